@@ -1,0 +1,129 @@
+"""Bus spec parsing and opening (DESIGN 3.1): ``--bus INTERFACE:CHANNEL`` for any
+python-can interface, plus ``auto``.
+
+- ``socketcan:vcan0``, ``virtual:NAME`` (in-process only), ``udp_multicast:GROUP``
+  (only inside a private network namespace on the project's machines).
+- ``auto`` = ``socketcan:vcan0`` if that interface exists; otherwise an in-process virtual
+  bus for ``hil run`` (``standalone=False``), and a refusal for a standalone process.
+"""
+from __future__ import annotations
+
+import os
+import socket
+from dataclasses import dataclass
+
+import can
+
+from drivers.errors import BusError, BusSpecError
+
+AUTO_CHANNEL = "vcan0"
+
+
+@dataclass(frozen=True)
+class BusSpec:
+    """A parsed bus spec: python-can interface name and channel."""
+
+    interface: str
+    channel: str
+
+    def __str__(self) -> str:
+        return f"{self.interface}:{self.channel}"
+
+    @property
+    def in_process_only(self) -> bool:
+        return self.interface == "virtual"
+
+
+def known_interfaces() -> list[str]:
+    from can.interfaces import VALID_INTERFACES
+    return sorted(VALID_INTERFACES)
+
+
+def parse_bus_spec(spec: str) -> BusSpec | None:
+    """Parse ``INTERFACE:CHANNEL``; ``auto`` gives None. BusSpecError says what was expected."""
+    if not isinstance(spec, str) or not spec.strip():
+        raise BusSpecError("bus spec is empty: expected INTERFACE:CHANNEL (e.g. socketcan:vcan0) or auto")
+    spec = spec.strip()
+    if spec == "auto":
+        return None
+    iface, sep, channel = spec.partition(":")
+    if not sep or not iface or not channel:
+        raise BusSpecError(
+            f"bus spec {spec!r}: expected INTERFACE:CHANNEL (e.g. socketcan:vcan0, "
+            "virtual:test, udp_multicast:239.74.163.2) or auto"
+        )
+    if iface not in known_interfaces():
+        raise BusSpecError(
+            f"bus spec {spec!r}: unknown python-can interface {iface!r}; "
+            f"expected one of {', '.join(known_interfaces())}"
+        )
+    return BusSpec(iface, channel)
+
+
+def socketcan_available(channel: str = AUTO_CHANNEL) -> bool:
+    """True if AF_CAN exists and the network interface ``channel`` is present."""
+    if not hasattr(socket, "AF_CAN"):
+        return False
+    if not os.path.exists(f"/sys/class/net/{channel}"):
+        return False
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError:
+        return False
+    s.close()
+    return True
+
+
+def resolve_bus_spec(spec: str, *, standalone: bool, virtual_fallback: str = "hil") -> tuple[BusSpec, str | None]:
+    """Resolve ``auto`` and apply the standalone refusals.
+
+    Returns (spec, note): ``note`` says what ``auto`` chose when it fell back to a virtual
+    bus. A standalone process (``python -m sim_target`` / ``python -m controller``) is
+    refused a virtual bus: two processes cannot share one.
+    """
+    parsed = parse_bus_spec(spec)
+    note = None
+    if parsed is None:
+        if socketcan_available(AUTO_CHANNEL):
+            parsed = BusSpec("socketcan", AUTO_CHANNEL)
+        elif standalone:
+            raise BusSpecError(
+                "--bus auto: no socketcan interface vcan0 here (create it with "
+                "'modprobe vcan && ip link add vcan0 type vcan && ip link set vcan0 up'), "
+                "and a standalone process cannot use an in-process virtual bus: "
+                "give --bus socketcan:IFACE or udp_multicast:GROUP, or use 'hil run'"
+            )
+        else:
+            parsed = BusSpec("virtual", virtual_fallback)
+            note = f"--bus auto: vcan0 not available, using an in-process virtual bus ({parsed})"
+    if standalone and parsed.in_process_only:
+        raise BusSpecError(
+            f"--bus {parsed}: a virtual bus exists only inside one process, so a standalone "
+            "process has no peer on it; give --bus socketcan:IFACE or udp_multicast:GROUP, "
+            "or use 'hil run' which runs both ends in one process on a virtual bus"
+        )
+    return parsed, note
+
+
+def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False) -> can.BusABC:
+    """Open a python-can bus for a resolved spec. BusError names the spec and the cause."""
+    if isinstance(spec, str):
+        parsed = parse_bus_spec(spec)
+        if parsed is None:
+            raise BusSpecError("open_bus needs a resolved spec; call resolve_bus_spec for 'auto'")
+        spec = parsed
+    kwargs: dict = {}
+    if spec.interface == "virtual":
+        kwargs["receive_own_messages"] = receive_own_messages
+    elif spec.interface == "socketcan":
+        kwargs["receive_own_messages"] = receive_own_messages
+    try:
+        return can.Bus(interface=spec.interface, channel=spec.channel, **kwargs)
+    except (OSError, can.CanError, ImportError, ValueError) as exc:
+        hint = ""
+        if spec.interface == "socketcan":
+            if not hasattr(socket, "AF_CAN"):
+                hint = " (this kernel has no AF_CAN: use ../shared/vcan-uml/uml-run, or a virtual bus via 'hil run')"
+            elif not os.path.exists(f"/sys/class/net/{spec.channel}"):
+                hint = f" (no interface {spec.channel}: 'ip link add {spec.channel} type vcan && ip link set {spec.channel} up')"
+        raise BusError(f"cannot open bus {spec}: {exc}{hint}") from exc

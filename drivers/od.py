@@ -1,0 +1,384 @@
+"""Object dictionaries as data, one per device type (joint drive, F/T sensor).
+
+This is the single source of the objects: the EDS files in ``drivers/eds/`` are generated
+from it (``python -m drivers.eds``, checked by ``tests/test_eds.py``) and the object table
+in docs/PROTOCOL.md is checked against it. :class:`ObjectStore` holds one node's values and
+enforces access, length and range exactly as the SDO server reports them (abort codes).
+"""
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Iterator
+
+from drivers.codec import DataType, MappingEntry, pack_value, unpack_value
+from drivers.errors import ProtocolError, SdoAbortError
+from drivers.protocol import Abort, FT_NODE_ID, SYNC_COUNTER_MAX
+
+
+class Access(enum.Enum):
+    """Access type as written in an EDS file."""
+
+    RO = "ro"
+    WO = "wo"
+    RW = "rw"
+    CONST = "const"
+
+    @property
+    def readable(self) -> bool:
+        return self is not Access.WO
+
+    @property
+    def writable(self) -> bool:
+        return self in (Access.RW, Access.WO)
+
+
+class ObjectType(enum.IntEnum):
+    """CiA 306 object code."""
+
+    VAR = 7
+    ARRAY = 8
+    RECORD = 9
+
+
+@dataclass(frozen=True)
+class NodeRelative:
+    """A default that depends on the node id: ``base + node_id`` (EDS: ``$NODEID+0x..``)."""
+
+    base: int
+
+    def resolve(self, node_id: int) -> int:
+        return self.base + node_id
+
+
+Default = int | float | str | NodeRelative
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One (index, subindex) of the dictionary."""
+
+    index: int
+    subindex: int
+    name: str
+    dtype: DataType
+    access: Access
+    default: Default
+    low: int | None = None
+    high: int | None = None
+    pdo_mappable: bool = False
+    unit: str = ""
+
+    def default_for(self, node_id: int) -> int | float | str:
+        d = self.default
+        return d.resolve(node_id) if isinstance(d, NodeRelative) else d
+
+
+@dataclass(frozen=True)
+class Object:
+    """An object (VAR, ARRAY or RECORD) with its sub-entries (sub 0 first for ARRAY/RECORD)."""
+
+    index: int
+    name: str
+    otype: ObjectType
+    entries: tuple[Entry, ...]
+
+
+@dataclass(frozen=True)
+class ObjectDictionary:
+    """All objects of one device type, ordered by index."""
+
+    device: str
+    objects: tuple[Object, ...]
+    _by_key: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        for obj in self.objects:
+            for e in obj.entries:
+                self._by_key[(e.index, e.subindex)] = e
+
+    def entry(self, index: int, subindex: int) -> Entry:
+        """The entry, or SdoAbortError 0x06020000 / 0x06090011 as an SDO server answers."""
+        e = self._by_key.get((index, subindex))
+        if e is None:
+            code = Abort.NO_SUBINDEX if self.has_object(index) else Abort.NO_OBJECT
+            raise SdoAbortError(code, index=index, subindex=subindex)
+        return e
+
+    def has_object(self, index: int) -> bool:
+        return any(o.index == index for o in self.objects)
+
+    def __iter__(self) -> Iterator[Entry]:
+        for obj in self.objects:
+            yield from obj.entries
+
+
+# --------------------------------------------------------------------------- builders
+
+U8, U16, U32 = DataType.UNSIGNED8, DataType.UNSIGNED16, DataType.UNSIGNED32
+I8, I16, I32 = DataType.INTEGER8, DataType.INTEGER16, DataType.INTEGER32
+STR = DataType.VISIBLE_STRING
+RO, RW, CONST = Access.RO, Access.RW, Access.CONST
+
+
+def _var(index: int, name: str, dtype: DataType, access: Access, default: Default, **kw) -> Object:
+    return Object(index, name, ObjectType.VAR, (Entry(index, 0, name, dtype, access, default, **kw),))
+
+
+def _record(index: int, name: str, subs: list[tuple], otype=ObjectType.RECORD) -> Object:
+    """subs: (name, dtype, access, default, kwargs) for sub 1..n; sub 0 is the highest sub."""
+    entries = [Entry(index, 0, "Highest sub-index supported", U8, CONST, len(subs))]
+    for i, (name, dtype, access, default, kw) in enumerate(subs, start=1):
+        entries.append(Entry(index, i, name, dtype, access, default, **kw))
+    return Object(index, name, otype, tuple(entries))
+
+
+def _pdo_comm(index: int, name: str, cob: Default, tx_type: int) -> Object:
+    return _record(index, name, [
+        ("COB-ID used by PDO", U32, RW, cob, {}),
+        ("Transmission type", U8, RW, tx_type, {}),
+    ])
+
+
+def _pdo_map(index: int, name: str, mapped: list[MappingEntry]) -> Object:
+    entries = [Entry(index, 0, "Number of mapped objects", U8, RW, len(mapped), low=0, high=8)]
+    for i in range(1, 9):
+        default = mapped[i - 1].to_u32() if i <= len(mapped) else 0
+        entries.append(Entry(index, i, f"Mapped object {i}", U32, RW, default))
+    return Object(index, name, ObjectType.RECORD, tuple(entries))
+
+
+# default PDO mappings (DESIGN 3.2); the fixed codec layouts are checked against these
+JOINT_TPDO1_MAP = [MappingEntry(0x6064, 0, 32), MappingEntry(0x2001, 0, 16), MappingEntry(0x2002, 0, 16)]
+JOINT_TPDO2_MAP = [MappingEntry(0x6041, 0, 16), MappingEntry(0x1001, 0, 8), MappingEntry(0x6061, 0, 8)]
+JOINT_RPDO1_MAP = [MappingEntry(0x6040, 0, 16), MappingEntry(0x2003, 0, 16)]
+FT_TPDO1_MAP = [MappingEntry(0x2100, i, 16) for i in (1, 2, 3)] + [MappingEntry(0x2102, 0, 16)]
+FT_TPDO2_MAP = [MappingEntry(0x2101, i, 16) for i in (1, 2, 3)] + [MappingEntry(0x2103, 0, 16)]
+
+DEVICE_TYPE_JOINT = 0x0002_0192
+"""0x1000 of a joint: CiA 402 (0x192 = 402), additional info 0x0002 = servo drive."""
+DEVICE_TYPE_FT = 0x0000_0194
+"""0x1000 of the F/T sensor: CiA 404 measuring device (0x194 = 404)."""
+VENDOR_ID = 0x0000_0A3B
+"""Identity vendor id used by the simulated devices (not a registered vendor id)."""
+MODE_CST = 10
+"""Modes of operation value of cyclic synchronous torque (CiA 402)."""
+PDO_COB_INVALID = 0x8000_0000
+"""Bit 31 of a PDO COB-ID entry: PDO does not exist / is not valid."""
+
+
+@dataclass(frozen=True)
+class JointParams:
+    """The per-joint values a joint node exposes (read by the master over SDO at bring-up)."""
+
+    gear_motor_revs: int = 160
+    """0x6091:1 motor revolutions of the gear ratio"""
+    gear_shaft_revs: int = 1
+    """0x6091:2 shaft revolutions of the gear ratio"""
+    rated_torque_mnm: int = 176_000
+    """0x6076 rated torque = joint torque limit [mN m]"""
+    torque_scale_unm: int = 10_000
+    """0x2000 torque PDO scale [uN m per count]"""
+    position_min_urad: int = -3_141_593
+    """0x607D:1 software position limit, minimum [urad]"""
+    position_max_urad: int = 3_141_593
+    """0x607D:2 software position limit, maximum [urad]"""
+    velocity_max_mrad_s: int = 2_000
+    """0x607F max velocity [mrad/s]"""
+    device_name: str = "LWA3-sim joint"
+    product_code: int = 0x0000_0001
+
+
+def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
+    """Object dictionary of a joint drive (CiA 402 style, cyclic synchronous torque)."""
+    m = dict(pdo_mappable=True)
+    objs = [
+        _var(0x1000, "Device type", U32, CONST, DEVICE_TYPE_JOINT),
+        _var(0x1001, "Error register", U8, RO, 0, **m),
+        _var(0x1005, "COB-ID SYNC message", U32, RW, 0x80),
+        _var(0x1006, "Communication cycle period", U32, RW, 0, unit="us"),
+        _var(0x1008, "Manufacturer device name", STR, CONST, p.device_name),
+        _record(0x1016, "Consumer heartbeat time", [
+            ("Consumer heartbeat time 1", U32, RW, 0, {"unit": "node id << 16 | ms"}),
+        ], otype=ObjectType.ARRAY),
+        _var(0x1017, "Producer heartbeat time", U16, RW, 100, unit="ms"),
+        _record(0x1018, "Identity object", [
+            ("Vendor-ID", U32, RO, VENDOR_ID, {}),
+            ("Product code", U32, RO, p.product_code, {}),
+            ("Revision number", U32, RO, 0x0001_0000, {}),
+            ("Serial number", U32, RO, 0, {}),
+        ]),
+        _var(0x1019, "Synchronous counter overflow value", U8, RW, SYNC_COUNTER_MAX,
+             low=0, high=SYNC_COUNTER_MAX),
+        _pdo_comm(0x1400, "RPDO1 communication parameter", NodeRelative(0x200), 1),
+        _pdo_comm(0x1401, "RPDO2 communication parameter", PDO_COB_INVALID | 0x300, 1),
+        _pdo_map(0x1600, "RPDO1 mapping parameter", JOINT_RPDO1_MAP),
+        _pdo_map(0x1601, "RPDO2 mapping parameter", []),
+        _pdo_comm(0x1800, "TPDO1 communication parameter", NodeRelative(0x180), 1),
+        _pdo_comm(0x1801, "TPDO2 communication parameter", NodeRelative(0x280), 0),
+        _pdo_map(0x1A00, "TPDO1 mapping parameter", JOINT_TPDO1_MAP),
+        _pdo_map(0x1A01, "TPDO2 mapping parameter", JOINT_TPDO2_MAP),
+        _var(0x2000, "Torque PDO scale", U32, RO, p.torque_scale_unm, unit="uN m/count"),
+        _var(0x2001, "Velocity actual value (PDO)", I16, RO, 0, unit="mrad/s", **m),
+        _var(0x2002, "Torque actual value (PDO)", I16, RO, 0, unit="torque scale", **m),
+        _var(0x2003, "Target torque (PDO)", I16, RW, 0, unit="torque scale", **m),
+        _var(0x603F, "Error code", U16, RO, 0, **m),
+        _var(0x605A, "Quick stop option code", I16, RW, 2, low=0, high=2),
+        _var(0x605E, "Fault reaction option code", I16, RW, 0, low=0, high=2),
+        _var(0x6040, "Controlword", U16, RW, 0, **m),
+        _var(0x6041, "Statusword", U16, RO, 0, **m),
+        _var(0x6060, "Modes of operation", I8, RW, 0, low=0, high=MODE_CST, **m),
+        _var(0x6061, "Modes of operation display", I8, RO, 0, **m),
+        _var(0x6064, "Position actual value", I32, RO, 0, unit="urad", **m),
+        _var(0x606C, "Velocity actual value", I32, RO, 0, unit="mrad/s", **m),
+        _var(0x6071, "Target torque", I16, RW, 0, unit="per mille of rated torque", **m),
+        _var(0x6072, "Max torque", U16, RW, 1000, low=0, high=1000, unit="per mille of rated torque"),
+        _var(0x6076, "Motor rated torque", U32, RO, p.rated_torque_mnm, unit="mN m"),
+        _var(0x6077, "Torque actual value", I16, RO, 0, unit="per mille of rated torque", **m),
+        _record(0x607D, "Software position limit", [
+            ("Min position limit", I32, RO, p.position_min_urad, {"unit": "urad"}),
+            ("Max position limit", I32, RO, p.position_max_urad, {"unit": "urad"}),
+        ], otype=ObjectType.ARRAY),
+        _var(0x607F, "Max profile velocity", U32, RO, p.velocity_max_mrad_s, unit="mrad/s"),
+        _record(0x6091, "Gear ratio", [
+            ("Motor revolutions", U32, RO, p.gear_motor_revs, {}),
+            ("Shaft revolutions", U32, RO, p.gear_shaft_revs, {}),
+        ]),
+        _var(0x6502, "Supported drive modes", U32, RO, 1 << 9),  # bit 9: cst
+    ]
+    return ObjectDictionary("joint", tuple(objs))
+
+
+def ft_dictionary(device_name: str = "LWA3-sim F/T sensor") -> ObjectDictionary:
+    """Object dictionary of the force/torque sensor (node 16)."""
+    m = dict(pdo_mappable=True)
+    objs = [
+        _var(0x1000, "Device type", U32, CONST, DEVICE_TYPE_FT),
+        _var(0x1001, "Error register", U8, RO, 0, **m),
+        _var(0x1005, "COB-ID SYNC message", U32, RW, 0x80),
+        _var(0x1006, "Communication cycle period", U32, RW, 0, unit="us"),
+        _var(0x1008, "Manufacturer device name", STR, CONST, device_name),
+        _record(0x1016, "Consumer heartbeat time", [
+            ("Consumer heartbeat time 1", U32, RW, 0, {"unit": "node id << 16 | ms"}),
+        ], otype=ObjectType.ARRAY),
+        _var(0x1017, "Producer heartbeat time", U16, RW, 100, unit="ms"),
+        _record(0x1018, "Identity object", [
+            ("Vendor-ID", U32, RO, VENDOR_ID, {}),
+            ("Product code", U32, RO, 0x0000_0010, {}),
+            ("Revision number", U32, RO, 0x0001_0000, {}),
+            ("Serial number", U32, RO, 0, {}),
+        ]),
+        _var(0x1019, "Synchronous counter overflow value", U8, RW, SYNC_COUNTER_MAX,
+             low=0, high=SYNC_COUNTER_MAX),
+        _pdo_comm(0x1800, "TPDO1 communication parameter", NodeRelative(0x180), 1),
+        _pdo_comm(0x1801, "TPDO2 communication parameter", NodeRelative(0x280), 4),
+        _pdo_map(0x1A00, "TPDO1 mapping parameter", FT_TPDO1_MAP),
+        _pdo_map(0x1A01, "TPDO2 mapping parameter", FT_TPDO2_MAP),
+        _record(0x2100, "Force", [
+            (f"F{a}", I16, RO, 0, {"unit": "0.01 N", "pdo_mappable": True}) for a in "xyz"
+        ], otype=ObjectType.ARRAY),
+        _record(0x2101, "Torque", [
+            (f"T{a}", I16, RO, 0, {"unit": "0.001 N m", "pdo_mappable": True}) for a in "xyz"
+        ], otype=ObjectType.ARRAY),
+        _var(0x2102, "Sensor status", U16, RO, 0, **m),
+        _var(0x2103, "Sample counter", U16, RO, 0, **m),
+    ]
+    return ObjectDictionary("ft_sensor", tuple(objs))
+
+
+DUMMY_TYPES = {int(dt): dt for dt in (I8, I16, I32, U8, U16, U32)}
+"""Dummy mapping objects 0x0002..0x0007 (EDS [DummyUsage]): their index is their data type."""
+
+
+# --------------------------------------------------------------------------- one node's values
+
+WriteHook = Callable[[Entry, int | float | str], None]
+
+
+class ObjectStore:
+    """One node's object values, with the checks of an SDO server.
+
+    ``read``/``write`` take and return wire bytes (what SDO carries) and raise
+    :class:`SdoAbortError` with the abort code a CiA 301 server answers. ``get``/``set`` are
+    the device's own (local) access, without access-type checks. Hooks registered with
+    :meth:`on_write` run after the range check and may veto by raising SdoAbortError.
+    """
+
+    def __init__(self, od: ObjectDictionary, node_id: int):
+        self.od = od
+        self.node_id = node_id
+        self._values: dict[tuple[int, int], int | float | str] = {}
+        self._hooks: dict[tuple[int, int], WriteHook] = {}
+        self.reset()
+
+    def reset(self, indices: Iterable[int] | None = None) -> None:
+        """Load defaults (all objects, or only those in ``indices``, e.g. the comm area)."""
+        keep = None if indices is None else set(indices)
+        for e in self.od:
+            if keep is None or e.index in keep:
+                self._values[(e.index, e.subindex)] = e.default_for(self.node_id)
+
+    def on_write(self, index: int, subindex: int, hook: WriteHook) -> None:
+        self.od.entry(index, subindex)
+        self._hooks[(index, subindex)] = hook
+
+    def get(self, index: int, subindex: int = 0):
+        try:
+            return self._values[(index, subindex)]
+        except KeyError:
+            self.od.entry(index, subindex)  # raises the right abort
+            raise
+
+    def set(self, index: int, subindex: int, value) -> None:
+        """Local write by the device itself (no access or hook checks)."""
+        self._values[(index, subindex)] = value
+
+    def read(self, index: int, subindex: int) -> bytes:
+        e = self.od.entry(index, subindex)
+        if not e.access.readable:
+            raise SdoAbortError(Abort.WRITE_ONLY, index=index, subindex=subindex)
+        return pack_value(e.dtype, self._values[(index, subindex)])
+
+    def write(self, index: int, subindex: int, data: bytes) -> None:
+        e = self.od.entry(index, subindex)
+        if not e.access.writable:
+            raise SdoAbortError(Abort.READ_ONLY, index=index, subindex=subindex)
+        if e.dtype.size is not None and len(data) != e.dtype.size:
+            code = Abort.LENGTH_TOO_HIGH if len(data) > e.dtype.size else Abort.LENGTH_TOO_LOW
+            raise SdoAbortError(code, index=index, subindex=subindex)
+        try:
+            value = unpack_value(e.dtype, data)
+        except ProtocolError:
+            raise SdoAbortError(Abort.LENGTH_MISMATCH, index=index, subindex=subindex) from None
+        if e.low is not None and value < e.low:
+            raise SdoAbortError(Abort.VALUE_TOO_LOW, index=index, subindex=subindex)
+        if e.high is not None and value > e.high:
+            raise SdoAbortError(Abort.VALUE_TOO_HIGH, index=index, subindex=subindex)
+        hook = self._hooks.get((index, subindex))
+        if hook is not None:
+            hook(e, value)
+        self._values[(index, subindex)] = value
+
+    # --- PDO mapping helpers (shared by nodes; the codec packs the values)
+    def mapping(self, map_index: int) -> list[MappingEntry]:
+        n = self.get(map_index, 0)
+        return [MappingEntry.from_u32(self.get(map_index, i)) for i in range(1, n + 1)]
+
+    def check_mappable(self, me: MappingEntry, rpdo: bool) -> DataType:
+        """Data type of a mapping entry, or the abort a server answers (0x06040041 etc.)."""
+        if me.index in DUMMY_TYPES and me.subindex == 0:
+            dt = DUMMY_TYPES[me.index]
+            if not rpdo:  # dummy entries only make sense in a received PDO
+                raise SdoAbortError(Abort.NOT_MAPPABLE, index=me.index, subindex=me.subindex)
+        else:
+            try:
+                e = self.od.entry(me.index, me.subindex)
+            except SdoAbortError:
+                raise SdoAbortError(Abort.NO_OBJECT, index=me.index, subindex=me.subindex) from None
+            if not e.pdo_mappable or (rpdo and not e.access.writable) or (
+                    not rpdo and not e.access.readable):
+                raise SdoAbortError(Abort.NOT_MAPPABLE, index=me.index, subindex=me.subindex)
+            dt = e.dtype
+        if dt.bits != me.bits:
+            raise SdoAbortError(Abort.LENGTH_MISMATCH, index=me.index, subindex=me.subindex)
+        return dt

@@ -1,0 +1,205 @@
+"""Protocol constants (CiA 301 predefined connection set, NMT, SDO abort codes).
+
+These are the numbers of ../docs/PROTOCOL.md; the document's tables are checked
+against this module by ``tests/test_protocol_doc.py``.
+"""
+from __future__ import annotations
+
+import enum
+
+BITRATE_BPS = 1_000_000
+"""Nominal bit rate (bit/s) used for bus-load accounting. vcan itself has no bit timing."""
+
+MAX_NODE_ID = 127
+SYNC_COUNTER_MAX = 240
+"""Value of 0x1019 (synchronous counter overflow): SYNC carries a counter 1..240."""
+
+FT_NODE_ID = 16
+"""Default node ID of the force/torque sensor."""
+
+
+class Function(enum.IntEnum):
+    """Function code = COB-ID base of the predefined connection set (CiA 301)."""
+
+    NMT = 0x000
+    SYNC = 0x080  # node id 0
+    EMCY = 0x080  # + node id 1..127
+    TPDO1 = 0x180
+    RPDO1 = 0x200
+    TPDO2 = 0x280
+    RPDO2 = 0x300
+    TPDO3 = 0x380
+    RPDO3 = 0x400
+    TPDO4 = 0x480
+    RPDO4 = 0x500
+    SDO_TX = 0x580  # server -> client
+    SDO_RX = 0x600  # client -> server
+    HEARTBEAT = 0x700
+
+
+COB_NMT = 0x000
+COB_SYNC = 0x080
+
+TPDO_BASES = (0x180, 0x280, 0x380, 0x480)
+RPDO_BASES = (0x200, 0x300, 0x400, 0x500)
+
+PACKED_RPDO_COB_IDS = (0x1F0, 0x1F1)
+"""Default COB-IDs of the optional packed torque RPDO (two frames for 7 joints).
+
+Outside 0x201..0x27F (every joint's RPDO1) and outside the CiA 301 restricted IDs: they
+are the TPDO1 IDs of node IDs 0x70/0x71, which this stack never assigns. See
+docs/PROTOCOL.md, "Packed RPDO"."""
+
+
+class NmtCommand(enum.IntEnum):
+    """NMT command specifier (first byte of a frame on COB-ID 0x000)."""
+
+    START = 0x01
+    STOP = 0x02
+    ENTER_PREOPERATIONAL = 0x80
+    RESET_NODE = 0x81
+    RESET_COMMUNICATION = 0x82
+
+
+class HeartbeatState(enum.IntEnum):
+    """NMT state byte of a heartbeat / boot-up frame on 0x700 + id."""
+
+    BOOTUP = 0x00
+    STOPPED = 0x04
+    OPERATIONAL = 0x05
+    PRE_OPERATIONAL = 0x7F
+
+
+ABORT_CODES: dict[int, str] = {
+    0x05030000: "toggle bit not alternated",
+    0x05040000: "SDO protocol timed out",
+    0x05040001: "client/server command specifier not valid or unknown",
+    0x05040005: "out of memory",
+    0x06010000: "unsupported access to an object",
+    0x06010001: "attempt to read a write only object",
+    0x06010002: "attempt to write a read only object",
+    0x06020000: "object does not exist in the object dictionary",
+    0x06040041: "object cannot be mapped to the PDO",
+    0x06040042: "the number and length of the objects to be mapped would exceed PDO length",
+    0x06040043: "general parameter incompatibility",
+    0x06060000: "access failed due to a hardware error",
+    0x06070010: "data type does not match, length of service parameter does not match",
+    0x06070012: "data type does not match, length of service parameter too high",
+    0x06070013: "data type does not match, length of service parameter too low",
+    0x06090011: "sub-index does not exist",
+    0x06090030: "invalid value for parameter (download only)",
+    0x06090031: "value of parameter written too high (download only)",
+    0x06090032: "value of parameter written too low (download only)",
+    0x08000000: "general error",
+    0x08000020: "data cannot be transferred or stored to the application",
+    0x08000021: "data cannot be transferred because of local control",
+    0x08000022: "data cannot be transferred because of the present device state",
+}
+
+
+class Abort(enum.IntEnum):
+    """The SDO abort codes this stack produces (CiA 301 table 22)."""
+
+    TOGGLE = 0x05030000
+    TIMEOUT = 0x05040000
+    BAD_COMMAND = 0x05040001
+    WRITE_ONLY = 0x06010001
+    READ_ONLY = 0x06010002
+    NO_OBJECT = 0x06020000
+    NOT_MAPPABLE = 0x06040041
+    PDO_LENGTH = 0x06040042
+    LENGTH_MISMATCH = 0x06070010
+    LENGTH_TOO_HIGH = 0x06070012
+    LENGTH_TOO_LOW = 0x06070013
+    NO_SUBINDEX = 0x06090011
+    VALUE_RANGE = 0x06090030
+    VALUE_TOO_HIGH = 0x06090031
+    VALUE_TOO_LOW = 0x06090032
+    GENERAL = 0x08000000
+    DEVICE_STATE = 0x08000022
+
+
+def abort_meaning(code: int) -> str:
+    """Human-readable meaning of a CiA 301 SDO abort code ("unknown abort code" if unlisted)."""
+    return ABORT_CODES.get(code, "unknown abort code")
+
+
+EMCY_CODES: dict[int, str] = {
+    0x0000: "error reset or no error",
+    0x1000: "generic error",
+    0x2310: "continuous over-current (device output side)",
+    0x3210: "DC link over-voltage",
+    0x4310: "drive temperature too high",
+    0x5000: "device hardware",
+    0x6100: "internal software",
+    0x7121: "motor blocked",
+    0x8100: "communication: SYNC/heartbeat lost",
+    0x8110: "CAN overrun (objects lost)",
+    0x8130: "life guard error or heartbeat error",
+    0x8250: "RPDO timeout",
+    0x8611: "following error",
+    0xFF00: "manufacturer specific",
+}
+
+
+def emcy_meaning(code: int) -> str:
+    """Meaning of an EMCY error code (exact entry, else its CiA 301 class by the high byte)."""
+    if code in EMCY_CODES:
+        return EMCY_CODES[code]
+    classes = {
+        0x10: "generic error", 0x20: "current", 0x30: "voltage", 0x40: "temperature",
+        0x50: "device hardware", 0x60: "device software", 0x70: "additional modules",
+        0x80: "monitoring / communication", 0x90: "external error", 0xF0: "additional functions",
+        0xFF: "device specific",
+    }
+    return classes.get((code >> 8) & 0xF0 if (code >> 8) != 0xFF else 0xFF, "unknown error code")
+
+
+class FrameKind(enum.Enum):
+    """What a COB-ID means in the predefined connection set."""
+
+    NMT = "nmt"
+    SYNC = "sync"
+    EMCY = "emcy"
+    TPDO1 = "tpdo1"
+    TPDO2 = "tpdo2"
+    TPDO3 = "tpdo3"
+    TPDO4 = "tpdo4"
+    RPDO1 = "rpdo1"
+    RPDO2 = "rpdo2"
+    RPDO3 = "rpdo3"
+    RPDO4 = "rpdo4"
+    SDO_TX = "sdo_tx"
+    SDO_RX = "sdo_rx"
+    HEARTBEAT = "heartbeat"
+    UNKNOWN = "unknown"
+
+
+_KIND_BY_BASE = {
+    0x080: FrameKind.EMCY,
+    0x180: FrameKind.TPDO1, 0x200: FrameKind.RPDO1,
+    0x280: FrameKind.TPDO2, 0x300: FrameKind.RPDO2,
+    0x380: FrameKind.TPDO3, 0x400: FrameKind.RPDO3,
+    0x480: FrameKind.TPDO4, 0x500: FrameKind.RPDO4,
+    0x580: FrameKind.SDO_TX, 0x600: FrameKind.SDO_RX,
+    0x700: FrameKind.HEARTBEAT,
+}
+
+
+def classify(cob_id: int) -> tuple[FrameKind, int]:
+    """Split an 11-bit COB-ID into (kind, node id) per the predefined connection set.
+
+    >>> classify(0x185)
+    (<FrameKind.TPDO1: 'tpdo1'>, 5)
+    """
+    if cob_id == COB_NMT:
+        return FrameKind.NMT, 0
+    if cob_id == COB_SYNC:
+        return FrameKind.SYNC, 0
+    if not 0 <= cob_id <= 0x7FF:
+        return FrameKind.UNKNOWN, 0
+    base, node = cob_id & 0x780, cob_id & 0x7F
+    kind = _KIND_BY_BASE.get(base)
+    if kind is None or node == 0:
+        return FrameKind.UNKNOWN, node
+    return kind, node

@@ -1,0 +1,1 @@
+"""hil: the scenario schema (leaf :mod:`hil.config`), orchestration and the ``hil`` CLI."""

@@ -1,0 +1,8 @@
+"""Scenario schema and loader: a leaf module (imports nothing else of the project), so the
+controller and the sim target may both import it (DESIGN 3.6)."""
+from hil.config.schema import (  # noqa: F401
+    ConfigError, Scenario, RobotConfig, BusConfig, RunConfig, ControllerConfig,
+    ImpedanceConfig, NricConfig, NominalConfig, SafetyConfig, PlantConfig, DriveConfig,
+    FrictionConfig, WorldConfig, ForceProfile, SensorConfig, ControllerView,
+    load_scenario, scenario_names, scenario_path, controller_view, flatten, ROBOT_DOF,
+)

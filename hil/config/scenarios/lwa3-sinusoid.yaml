@@ -1,0 +1,60 @@
+# Paper Fig. 5: a human operator moves the LWA3 end effector sinusoidally. Law (7), 333 Hz.
+name: lwa3-sinusoid
+description: "7-DOF LWA3, 300-600:1 gears: an operator's hand moves the end effector sinusoidally (Fig. 5)"
+robot:
+  model: lwa3
+bus:
+  spec: auto
+run:
+  rate_hz: 333
+  duration_s: 15.0
+  mode: lockstep
+  tare_s: 0.5
+controller:
+  law: projection              # eq. (7)
+  impedance:
+    stiffness: [50.0, 1000.0, 1000.0]
+    damping: [30.0, 300.0, 300.0]
+    nullspace_damping: 2.0     # D_n [N m s/rad]
+  nric:
+    enabled: true
+    gamma: 0.3
+    k_aux: [10.0, 10.0, 10.0, 10.0, 5.0, 5.0, 5.0]
+    k_p: [30.0, 30.0, 30.0, 30.0, 30.0, 30.0, 30.0]   # K_P T = 0.09
+  nominal:
+    mass_scale: 1.0
+plant:
+  ideal: false
+  mass_scale: 1.05
+  drives:
+    - &lwa3_big {gear_ratio: 600.0, rotor_inertia: 1.5e-5, torque_constant: 0.05, resistance: 0.8,
+                 supply_voltage: 48.0, current_limit: 15.0, efficiency: 0.8, torque_scale: 0.05, rated_torque: 370.0}
+    - *lwa3_big
+    - &lwa3_mid {gear_ratio: 450.0, rotor_inertia: 8.0e-6, torque_constant: 0.04, resistance: 1.2,
+                 supply_voltage: 48.0, current_limit: 10.0, efficiency: 0.8, torque_scale: 0.01, rated_torque: 176.0}
+    - *lwa3_mid
+    - {gear_ratio: 400.0, rotor_inertia: 3.0e-6, torque_constant: 0.025, resistance: 2.5,
+       supply_voltage: 48.0, current_limit: 5.0, efficiency: 0.8, torque_scale: 0.01, rated_torque: 41.6}
+    - {gear_ratio: 300.0, rotor_inertia: 1.5e-6, torque_constant: 0.02, resistance: 3.5,
+       supply_voltage: 48.0, current_limit: 4.0, efficiency: 0.8, torque_scale: 0.01, rated_torque: 20.1}
+    - {gear_ratio: 300.0, rotor_inertia: 1.5e-6, torque_constant: 0.02, resistance: 3.5,
+       supply_voltage: 48.0, current_limit: 2.0, efficiency: 0.8, torque_scale: 0.01, rated_torque: 9.6}
+  friction:
+    - &lwa3_fr_big {coulomb: 0.02, stiction: 0.026, stribeck_velocity: 20.0, viscous: 2.0e-5, sigma0: 200.0, sigma1: 0.3, joint_damping: 1.0}
+    - *lwa3_fr_big
+    - &lwa3_fr_mid {coulomb: 0.012, stiction: 0.016, stribeck_velocity: 20.0, viscous: 1.0e-5, sigma0: 150.0, sigma1: 0.2, joint_damping: 0.5}
+    - *lwa3_fr_mid
+    - &lwa3_fr_small {coulomb: 0.004, stiction: 0.005, stribeck_velocity: 20.0, viscous: 4.0e-6, sigma0: 80.0, sigma1: 0.1, joint_damping: 0.2}
+    - *lwa3_fr_small
+    - *lwa3_fr_small
+world:
+  gravity: true
+  forces:
+    # operator: a spring-damper hand whose rest point moves sinusoidally (two frequencies)
+    - {kind: operator, axis: x, amplitude: [0.10, 0.03], frequency: [0.25, 0.9], stiffness: 400.0, damping: 20.0, start_s: 0.5}
+    - {kind: sines, axis: y, amplitude: [15.0, 6.0], frequency: [0.35, 1.2], start_s: 0.5}
+    - {kind: sines, axis: z, amplitude: [15.0, 6.0], frequency: [0.45, 1.4], start_s: 0.5}
+  sensor:
+    noise_n: 0.1
+    noise_nm: 0.005
+    offset_n: [0.5, -0.3, 1.2]

@@ -1,0 +1,62 @@
+# Paper Fig. 3(b): motor model, 100:1 gears, stick-slip friction, joint damping. Law (10).
+name: planar-friction
+description: "3-DOF planar arm, RBE01811-class motors, 100:1, stick-slip friction: impedance alone too stiff, NRIC recovers (Fig. 3b)"
+robot:
+  model: planar3
+bus:
+  spec: auto
+run:
+  rate_hz: 1000
+  duration_s: 12.0
+  mode: lockstep
+  tare_s: 0.5
+controller:
+  law: parameterization
+  impedance:
+    stiffness: [50.0, 1000.0]
+    damping: [30.0, 300.0]
+    nullspace_damping: 5.0
+  nric:
+    enabled: true
+    gamma: 0.3                 # 1/gamma^2 = 11.1 N m s/rad; the paper's 0.1 is unstable with one-cycle delay
+    k_aux: [20.0, 20.0, 20.0]
+    k_p: [50.0, 50.0, 50.0]    # K_P T = 0.05
+  nominal:
+    mass_scale: 1.0
+    armature: [0.0, 0.0, 0.0]  # the controller does not know the rotor inertia
+plant:
+  ideal: false
+  mass_scale: 1.1              # true links 10% heavier than the nominal model
+  drives:
+    - &rbe01811
+      gear_ratio: 100.0
+      rotor_inertia: 3.0e-6    # motor side [kg m^2] -> 0.03 kg m^2 at the joint
+      torque_constant: 0.0375  # [N m/A]
+      resistance: 2.0          # [ohm]
+      supply_voltage: 48.0     # [V]
+      current_limit: 10.0      # [A] -> 37.5 N m at the joint
+      current_bandwidth_hz: 2000.0
+      efficiency: 0.9
+      torque_scale: 0.01
+      rated_torque: 30.0
+    - *rbe01811
+    - *rbe01811
+  friction:
+    - &planar_friction
+      coulomb: 0.015           # motor side [N m] -> 1.5 N m at the joint
+      stiction: 0.02           # breakaway [N m] -> 2.0 N m at the joint
+      stribeck_velocity: 10.0  # motor side [rad/s]
+      viscous: 2.0e-5          # motor side [N m s/rad] -> 0.2 N m s/rad at the joint
+      sigma0: 100.0            # bristle stiffness, motor side [N m/rad]
+      sigma1: 0.2
+      joint_damping: 0.5       # [N m s/rad]
+    - *planar_friction
+    - *planar_friction
+world:
+  gravity: false
+  forces:
+    - {kind: sines, axis: x, amplitude: [4.0, 2.0], frequency: [0.3, 1.1], start_s: 0.5}
+    - {kind: sines, axis: y, amplitude: [20.0, 10.0], frequency: [0.4, 1.3], start_s: 0.5}
+  sensor:
+    noise_n: 0.05
+    offset_n: [0.3, -0.2, 0.1]

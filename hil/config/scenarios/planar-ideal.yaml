@@ -1,0 +1,31 @@
+# Paper Fig. 3(a): ideal torque sources, perfect nominal model. Control law (10).
+name: planar-ideal
+description: "3-DOF planar arm, ideal actuators, perfect model: impedance alone already exact (Fig. 3a)"
+robot:
+  model: planar3
+bus:
+  spec: auto
+run:
+  rate_hz: 1000
+  duration_s: 12.0
+  mode: lockstep
+  tare_s: 0.5
+controller:
+  law: parameterization        # eq. (10)
+  impedance:
+    stiffness: [50.0, 1000.0]  # K [N/m], x and y
+    damping: [30.0, 300.0]     # D [N s/m]
+    nullspace_damping: 5.0     # k_nv [1/s] of the velocity suppression
+  nric:
+    enabled: true
+    gamma: 0.3
+    k_aux: [20.0, 20.0, 20.0]
+    k_p: [50.0, 50.0, 50.0]
+plant:
+  ideal: true
+world:
+  gravity: false               # the arm moves in a horizontal plane
+  forces:
+    # two frequencies per axis so that k, d and m are separable by least squares
+    - {kind: sines, axis: x, amplitude: [4.0, 2.0], frequency: [0.3, 1.1], start_s: 0.5}
+    - {kind: sines, axis: y, amplitude: [20.0, 10.0], frequency: [0.4, 1.3], start_s: 0.5}

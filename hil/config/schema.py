@@ -1,0 +1,448 @@
+"""The scenario file (DESIGN 3.6): schema, loader and validator.
+
+One YAML file with the sections ``robot``, ``bus``, ``run``, ``controller``, ``plant``,
+``world``. It is validated once, into frozen dataclasses; every error names the file, the
+line, the key path and what was expected. This module is a leaf: it imports nothing of
+the project (only the standard library and PyYAML).
+
+The controller process is given :class:`ControllerView` (``robot``, ``bus``, ``run``,
+``controller``), never ``plant`` or ``world``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Union
+
+import yaml
+
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+ROBOT_DOF = {"planar3": 3, "lwa3": 7}
+"""Joint count of each robot model."""
+TASK_DIM = {"planar3": 2, "lwa3": 3}
+"""Task-space dimension (end-effector position axes) of each robot model."""
+
+
+class ConfigError(ValueError):
+    """A scenario does not validate. The message names file, line, key path, expectation."""
+
+    def __init__(self, message: str, file: str | None = None, line: int | None = None,
+                 path: str | None = None):
+        self.file, self.line, self.path = file, line, path
+        where = file or "<scenario>"
+        if line is not None:
+            where += f":{line}"
+        super().__init__(f"{where}: {path + ': ' if path else ''}{message}")
+
+
+def _f(default=dataclasses.MISSING, *, lo=None, hi=None, lo_open=False, doc="", factory=None):
+    """A schema field: range [lo, hi] (``lo_open``: lo excluded) and a one-line doc with unit."""
+    md = {"lo": lo, "hi": hi, "lo_open": lo_open, "doc": doc}
+    if factory is not None:
+        return field(default_factory=factory, metadata=md)
+    return field(default=default, metadata=md)
+
+
+# --------------------------------------------------------------------------- sections
+
+@dataclass(frozen=True, kw_only=True)
+class RobotConfig:
+    model: Literal["planar3", "lwa3"] = _f(doc="robot model")
+    urdf: str | None = _f(None, doc="URDF path (relative to the scenario file); default: shipped model")
+    node_ids: tuple[int, ...] | None = _f(None, lo=1, hi=127, doc="joint node ids; default 1..n")
+    ft_node_id: int = _f(16, lo=1, hi=127, doc="F/T sensor node id")
+    q0: tuple[float, ...] | None = _f(None, doc="initial joint positions [rad]; default: model's home")
+
+    @property
+    def dof(self) -> int:
+        return ROBOT_DOF[self.model]
+
+    @property
+    def task_dim(self) -> int:
+        return TASK_DIM[self.model]
+
+    @property
+    def joint_ids(self) -> tuple[int, ...]:
+        return self.node_ids if self.node_ids is not None else tuple(range(1, self.dof + 1))
+
+
+@dataclass(frozen=True, kw_only=True)
+class BusConfig:
+    spec: str = _f("auto", doc="INTERFACE:CHANNEL or auto (DESIGN 3.1)")
+    bitrate: int = _f(1_000_000, lo=10_000, hi=1_000_000, doc="nominal bit rate [bit/s] for load accounting")
+    packed_rpdo: bool = _f(False, doc="send torques in packed RPDOs (up to 4 joints per frame)")
+    heartbeat_ms: int = _f(100, lo=10, hi=10_000, doc="producer heartbeat time of every node [ms]")
+    rx_deadline_fraction: float = _f(0.5, lo=0.05, hi=0.95,
+                                     doc="receive deadline after SYNC, as a fraction of the period")
+    record_frames: bool = _f(False, doc="log raw frames to /can/frames")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunConfig:
+    rate_hz: float = _f(lo=1.0, hi=10_000.0, doc="control rate [Hz]")
+    duration_s: float = _f(10.0, lo=0.0, lo_open=True, hi=86_400.0, doc="run length [s]")
+    mode: Literal["lockstep", "realtime"] = _f("lockstep", doc="DESIGN 3.4 time mode")
+    tare_s: float = _f(0.5, lo=0.0, hi=60.0, doc="zero-force window at the start for the F/T tare [s]")
+    seed: int = _f(0, lo=0, doc="random seed of the sim (noise)")
+
+    @property
+    def period_ns(self) -> int:
+        """Control period in integer ns (333 Hz -> 3,003,003 ns)."""
+        return round(1e9 / self.rate_hz)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ImpedanceConfig:
+    stiffness: tuple[float, ...] = _f(lo=0.0, doc="K, diagonal, per task axis [N/m]")
+    damping: tuple[float, ...] = _f(lo=0.0, doc="D, diagonal, per task axis [N s/m]")
+    nullspace_damping: float = _f(1.0, lo=0.0, doc="D_n (eq. 7) or k_nv (eq. 10) [N m s/rad or 1/s]")
+    position_desired: tuple[float, ...] | None = _f(None, doc="p_D [m]; default: EE position at start")
+
+
+@dataclass(frozen=True, kw_only=True)
+class NricConfig:
+    enabled: bool = _f(True, doc="add the auxiliary input tau_a (eq. 24)")
+    gamma: float = _f(0.3, lo=0.0, lo_open=True, doc="L2-gain bound gamma (eq. 25)")
+    k_aux: tuple[float, ...] = _f(lo=0.0, doc="K_a of eq. 24 (the paper's K), diagonal, per joint [N m s/rad]")
+    k_p: tuple[float, ...] = _f(lo=0.0, lo_open=True, doc="K_P of s = de_RN + K_P e_RN (eq. 19), diagonal [1/s]")
+    delay_matched: bool = _f(True, doc="integrate the nominal plant with the torque the arm received (one-cycle delay)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class NominalConfig:
+    mass_scale: float = _f(1.0, lo=0.0, lo_open=True, doc="controller's link masses relative to the URDF")
+    armature: tuple[float, ...] | None = _f(None, lo=0.0, doc="reflected rotor inertia the controller assumes, per joint [kg m^2]")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SafetyConfig:
+    torque_rate_limit: float = _f(1e5, lo=0.0, lo_open=True, doc="max |d tau / dt| per joint [N m/s]")
+    torque_limit_fraction: float = _f(1.0, lo=0.0, lo_open=True, hi=1.0, doc="fraction of the joint's rated torque")
+    max_stale_cycles: int = _f(2, lo=0, hi=10, doc="cycles a missing TPDO may reuse its last value")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControllerConfig:
+    impedance: ImpedanceConfig = _f(doc="desired impedance (eq. 5)")
+    nric: NricConfig = _f(doc="NRIC gains (eq. 24)")
+    law: Literal["nonredundant", "projection", "parameterization"] = _f(
+        "projection", doc="eq. 5 (non-redundant), eq. 7 (null-space projection), eq. 10 (parameterization)")
+    passive: bool = _f(False, doc="passive variant: Coriolis terms not cancelled")
+    nominal: NominalConfig = _f(factory=lambda: NominalConfig(), doc="controller's nominal model")
+    safety: SafetyConfig = _f(factory=lambda: SafetyConfig(), doc="safety chain")
+
+
+@dataclass(frozen=True, kw_only=True)
+class DriveConfig:
+    gear_ratio: float = _f(lo=1.0, doc="N, motor revolutions per joint revolution")
+    rotor_inertia: float = _f(lo=0.0, doc="J_m, motor side [kg m^2] (reflected: N^2 J_m)")
+    torque_constant: float = _f(lo=0.0, lo_open=True, doc="k_t [N m/A]")
+    resistance: float = _f(lo=0.0, lo_open=True, doc="phase-to-phase winding resistance [ohm]")
+    supply_voltage: float = _f(lo=0.0, lo_open=True, doc="DC bus [V]")
+    current_limit: float = _f(lo=0.0, lo_open=True, doc="peak current [A]")
+    current_bandwidth_hz: float = _f(2000.0, lo=1.0, doc="closed current-loop bandwidth [Hz]")
+    efficiency: float = _f(1.0, lo=0.0, lo_open=True, hi=1.0, doc="gear efficiency")
+    torque_scale: float = _f(0.01, lo=0.0, lo_open=True, hi=0.05, doc="PDO torque scale [N m/count]")
+    rated_torque: float = _f(lo=0.0, lo_open=True, doc="joint torque limit [N m]")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FrictionConfig:
+    coulomb: float = _f(0.0, lo=0.0, doc="motor-side Coulomb friction [N m]")
+    stiction: float = _f(0.0, lo=0.0, doc="motor-side breakaway (static) friction [N m], >= coulomb")
+    stribeck_velocity: float = _f(1.0, lo=0.0, lo_open=True, doc="motor-side Stribeck velocity [rad/s]")
+    viscous: float = _f(0.0, lo=0.0, doc="motor-side viscous friction [N m s/rad]")
+    sigma0: float = _f(1e3, lo=0.0, lo_open=True, doc="LuGre bristle stiffness, motor side [N m/rad]")
+    sigma1: float = _f(1.0, lo=0.0, doc="LuGre bristle damping, motor side [N m s/rad]")
+    joint_damping: float = _f(0.0, lo=0.0, doc="joint-side viscous damping [N m s/rad]")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlantConfig:
+    ideal: bool = _f(False, doc="ideal torque sources, no friction, no motor (paper Fig. 3a)")
+    mass_scale: float = _f(1.0, lo=0.0, lo_open=True, doc="true link masses relative to the URDF")
+    drives: tuple[DriveConfig, ...] | None = _f(None, doc="per joint drive train (required unless ideal)")
+    friction: tuple[FrictionConfig, ...] | None = _f(None, doc="per joint friction (default: none)")
+    substep_s: float = _f(1e-4, lo=1e-6, hi=2e-4, doc="internal integration step [s] (<= 0.2 ms)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ForceProfile:
+    kind: Literal["sines", "operator", "constant", "wall"] = _f(doc="profile type")
+    axis: Literal["x", "y", "z"] = _f(doc="task axis (base frame)")
+    amplitude: tuple[float, ...] = _f(factory=tuple, doc="sines: amplitude per component [N]; operator: hand motion [m]; constant: force [N]")
+    frequency: tuple[float, ...] = _f(factory=tuple, lo=0.0, doc="per component [Hz]")
+    phase: tuple[float, ...] = _f(factory=tuple, doc="per component [rad]; default 0")
+    start_s: float = _f(0.0, lo=0.0, doc="profile starts at [s] (after the tare window)")
+    ramp_s: float = _f(0.5, lo=0.0, doc="smooth ramp-in time [s]")
+    stiffness: float = _f(0.0, lo=0.0, doc="operator hand / wall stiffness [N/m]")
+    damping: float = _f(0.0, lo=0.0, doc="operator hand / wall damping [N s/m]")
+    position: float = _f(0.0, doc="wall: surface offset from the start position along axis [m]")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SensorConfig:
+    noise_n: float = _f(0.0, lo=0.0, doc="force noise standard deviation [N]")
+    noise_nm: float = _f(0.0, lo=0.0, doc="torque noise standard deviation [N m]")
+    offset_n: tuple[float, ...] = _f((0.0, 0.0, 0.0), doc="force offset (tared by the controller) [N]")
+
+
+@dataclass(frozen=True, kw_only=True)
+class WorldConfig:
+    forces: tuple[ForceProfile, ...] = _f(factory=tuple, doc="external force profiles at the end effector")
+    sensor: SensorConfig = _f(factory=lambda: SensorConfig(), doc="simulated F/T sensor")
+    gravity: bool = _f(True, doc="gravity acts (for the planar arm: in the plane)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scenario:
+    name: str = _f(doc="scenario name")
+    robot: RobotConfig = _f(doc="robot section")
+    run: RunConfig = _f(doc="run section")
+    controller: ControllerConfig = _f(doc="controller section")
+    description: str = _f("", doc="one line for 'hil scenarios'")
+    bus: BusConfig = _f(factory=lambda: BusConfig(), doc="bus section")
+    plant: PlantConfig = _f(factory=lambda: PlantConfig(), doc="true plant (sim only)")
+    world: WorldConfig = _f(factory=lambda: WorldConfig(), doc="external forces (sim only)")
+    source: str = field(default="", compare=False, metadata={"internal": True})
+    """the file this scenario was loaded from"""
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControllerView:
+    """What the controller process may see: no ``plant``, no ``world`` (DESIGN 3.6)."""
+
+    name: str
+    robot: RobotConfig
+    bus: BusConfig
+    run: RunConfig
+    controller: ControllerConfig
+    source: str = ""
+
+
+def controller_view(s: Scenario) -> ControllerView:
+    return ControllerView(s.name, s.robot, s.bus, s.run, s.controller, s.source)
+
+
+# --------------------------------------------------------------------------- validation
+
+class _Ctx:
+    def __init__(self, file: str):
+        self.file = file
+
+    def err(self, node: yaml.Node | None, path: str, msg: str) -> ConfigError:
+        line = node.start_mark.line + 1 if node is not None else None
+        return ConfigError(msg, self.file, line, path)
+
+
+def _scalar(ctx: _Ctx, node: yaml.Node, path: str) -> Any:
+    if not isinstance(node, yaml.ScalarNode):
+        raise ctx.err(node, path, f"expected a single value, got a {_kind(node)}")
+    return yaml.safe_load(yaml.serialize(node))
+
+
+def _kind(node: yaml.Node) -> str:
+    return {yaml.MappingNode: "mapping", yaml.SequenceNode: "list"}.get(type(node), "value")
+
+
+def _check_range(ctx, node, path, value, md) -> None:
+    lo, hi = md.get("lo"), md.get("hi")
+    if lo is not None and (value < lo or (md.get("lo_open") and value == lo)):
+        op = ">" if md.get("lo_open") else ">="
+        raise ctx.err(node, path, f"expected a value {op} {lo}, got {value}")
+    if hi is not None and value > hi:
+        raise ctx.err(node, path, f"expected a value <= {hi}, got {value}")
+
+
+def _convert(ctx: _Ctx, node: yaml.Node, tp: Any, path: str, md: dict) -> Any:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (Union, types.UnionType):
+        non_none = [a for a in args if a is not type(None)]
+        if isinstance(node, yaml.ScalarNode) and node.tag == "tag:yaml.org,2002:null":
+            return None
+        return _convert(ctx, node, non_none[0], path, md)
+    if origin is Literal:
+        v = _scalar(ctx, node, path)
+        if v not in args:
+            raise ctx.err(node, path, f"expected one of {', '.join(map(repr, args))}, got {v!r}")
+        return v
+    if origin is tuple:
+        if not isinstance(node, yaml.SequenceNode):
+            raise ctx.err(node, path, f"expected a list, got a {_kind(node)}")
+        elem = args[0]
+        return tuple(_convert(ctx, n, elem, f"{path}[{i}]", md) for i, n in enumerate(node.value))
+    if dataclasses.is_dataclass(tp):
+        return _build(ctx, node, tp, path)
+    v = _scalar(ctx, node, path)
+    if tp is bool:
+        if not isinstance(v, bool):
+            raise ctx.err(node, path, f"expected true or false, got {v!r}")
+        return v
+    if tp is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ctx.err(node, path, f"expected an integer, got {v!r}")
+        _check_range(ctx, node, path, v, md)
+        return v
+    if tp is float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ctx.err(node, path, f"expected a number, got {v!r}")
+        v = float(v)
+        if not math.isfinite(v):
+            raise ctx.err(node, path, f"expected a finite number, got {v!r}")
+        _check_range(ctx, node, path, v, md)
+        return v
+    if tp is str:
+        if not isinstance(v, str):
+            raise ctx.err(node, path, f"expected a string, got {v!r}")
+        return v
+    raise TypeError(f"schema type {tp!r} not supported")  # a bug in the schema, not the input
+
+
+def _build(ctx: _Ctx, node: yaml.Node, cls: type, path: str) -> Any:
+    if not isinstance(node, yaml.MappingNode):
+        raise ctx.err(node, path or "<top>", f"expected a mapping (section {cls.__name__}), got a {_kind(node)}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
+    seen: dict[str, Any] = {}
+    for knode, vnode in node.value:
+        key = _scalar(ctx, knode, path or "<top>")
+        kpath = f"{path}.{key}" if path else str(key)
+        if key not in fields:
+            raise ctx.err(knode, kpath, f"unknown key; expected one of {', '.join(sorted(fields))}")
+        if key in seen:
+            raise ctx.err(knode, kpath, "key given twice")
+        seen[key] = _convert(ctx, vnode, hints[key], kpath, dict(fields[key].metadata))
+    for name, f in fields.items():
+        if name not in seen and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ctx.err(node, f"{path}.{name}" if path else name,
+                          f"missing required key ({f.metadata.get('doc', '')})")
+    return cls(**seen)
+
+
+def _cross_checks(ctx: _Ctx, root: yaml.Node, s: Scenario) -> None:
+    """Checks that span fields: lengths against the robot's joints and task axes."""
+    def node_at(*keys):
+        n = root
+        for k in keys:
+            if not isinstance(n, yaml.MappingNode):
+                return n
+            nxt = next((v for kn, v in n.value if kn.value == k), None)
+            if nxt is None:
+                return n
+            n = nxt
+        return n
+
+    dof, tdim = s.robot.dof, s.robot.task_dim
+    imp = s.controller.impedance
+
+    def need_len(value, n, keys, what):
+        if value is not None and len(value) != n:
+            raise ctx.err(node_at(*keys), ".".join(keys), f"expected {n} values ({what}), got {len(value)}")
+
+    need_len(imp.stiffness, tdim, ("controller", "impedance", "stiffness"), f"one per task axis of {s.robot.model}")
+    need_len(imp.damping, tdim, ("controller", "impedance", "damping"), f"one per task axis of {s.robot.model}")
+    need_len(imp.position_desired, 3, ("controller", "impedance", "position_desired"), "x, y, z")
+    need_len(s.controller.nric.k_aux, dof, ("controller", "nric", "k_aux"), f"one per joint of {s.robot.model}")
+    need_len(s.controller.nric.k_p, dof, ("controller", "nric", "k_p"), f"one per joint of {s.robot.model}")
+    need_len(s.controller.nominal.armature, dof, ("controller", "nominal", "armature"), "one per joint")
+    need_len(s.robot.node_ids, dof, ("robot", "node_ids"), f"one per joint of {s.robot.model}")
+    need_len(s.robot.q0, dof, ("robot", "q0"), f"one per joint of {s.robot.model}")
+    need_len(s.plant.drives, dof, ("plant", "drives"), "one per joint")
+    need_len(s.plant.friction, dof, ("plant", "friction"), "one per joint")
+    need_len(s.world.sensor.offset_n, 3, ("world", "sensor", "offset_n"), "Fx, Fy, Fz")
+    if s.robot.node_ids is not None:
+        ids = list(s.robot.node_ids) + [s.robot.ft_node_id]
+        if len(set(ids)) != len(ids):
+            raise ctx.err(node_at("robot", "node_ids"), "robot.node_ids",
+                          f"node ids must be unique (F/T sensor is {s.robot.ft_node_id}), got {ids}")
+    if not s.plant.ideal and s.plant.drives is None:
+        raise ctx.err(node_at("plant"), "plant.drives", "required when plant.ideal is false (one per joint)")
+    if s.run.tare_s >= s.run.duration_s:
+        raise ctx.err(node_at("run", "tare_s"), "run.tare_s",
+                      f"expected less than run.duration_s ({s.run.duration_s} s)")
+    for i, fr in enumerate(s.plant.friction or ()):
+        if fr.stiction < fr.coulomb:
+            raise ctx.err(node_at("plant", "friction"), f"plant.friction[{i}].stiction",
+                          f"expected >= coulomb ({fr.coulomb}), got {fr.stiction}")
+    for i, fp in enumerate(s.world.forces):
+        p = f"world.forces[{i}]"
+        if fp.kind in ("sines", "operator"):
+            if not fp.amplitude or len(fp.amplitude) != len(fp.frequency):
+                raise ctx.err(node_at("world", "forces"), p,
+                              "expected amplitude and frequency lists of the same, non-zero length")
+            if fp.phase and len(fp.phase) != len(fp.amplitude):
+                raise ctx.err(node_at("world", "forces"), p + ".phase", "expected one phase per amplitude")
+        if fp.kind == "constant" and len(fp.amplitude) != 1:
+            raise ctx.err(node_at("world", "forces"), p + ".amplitude", "constant: expected one value [N]")
+        if fp.kind in ("operator", "wall") and fp.stiffness <= 0:
+            raise ctx.err(node_at("world", "forces"), p + ".stiffness", f"{fp.kind}: expected a stiffness > 0")
+        if s.robot.model == "planar3" and fp.axis == "z":
+            raise ctx.err(node_at("world", "forces"), p + ".axis", "planar3 moves in x-y: expected x or y")
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load and validate a shipped scenario by name, or a YAML file by path."""
+    path = scenario_path(name_or_path)
+    file = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError("file not found", file) from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read: {exc.strerror}", file) from None
+    ctx = _Ctx(file)
+    try:
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        raise ConfigError(f"not valid YAML: {getattr(exc, 'problem', exc)}", file,
+                          mark.line + 1 if mark else None) from None
+    if root is None:
+        raise ConfigError("file is empty: expected a mapping with robot, run, controller, ...", file)
+    scen = _build(ctx, root, Scenario, "")
+    _cross_checks(ctx, root, scen)
+    if scen.robot.urdf is not None:
+        urdf = (path.parent / scen.robot.urdf).resolve()
+        if not urdf.is_file():
+            line = next((k.start_mark.line + 1 for k, v in root.value if k.value == "robot"), None)
+            raise ConfigError(f"URDF file not found: {urdf}", file, line, "robot.urdf")
+        scen = dataclasses.replace(scen, robot=dataclasses.replace(scen.robot, urdf=str(urdf)))
+    return dataclasses.replace(scen, source=file)
+
+
+def scenario_names() -> list[str]:
+    """Names of the shipped scenarios."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml"))
+
+
+def scenario_path(name_or_path: str | Path) -> Path:
+    """A shipped scenario name -> its file; anything else is taken as a path."""
+    s = str(name_or_path)
+    if s in scenario_names():
+        return SCENARIO_DIR / f"{s}.yaml"
+    p = Path(s)
+    if not p.suffix and not p.exists():
+        raise ConfigError(
+            f"unknown scenario {s!r}: expected one of {', '.join(scenario_names())} or a path to a YAML file"
+        )
+    return p
+
+
+def flatten(obj: Any, prefix: str = "") -> dict[str, str]:
+    """Flatten a config dataclass to ``{"controller.nric.gamma": "0.3", ...}`` (MCAP metadata)."""
+    out: dict[str, str] = {}
+    if dataclasses.is_dataclass(obj):
+        for f in dataclasses.fields(obj):
+            out.update(flatten(getattr(obj, f.name), f"{prefix}.{f.name}" if prefix else f.name))
+    elif isinstance(obj, tuple) and any(dataclasses.is_dataclass(x) for x in obj):
+        for i, x in enumerate(obj):
+            out.update(flatten(x, f"{prefix}[{i}]"))
+    else:
+        out[prefix] = "null" if obj is None else (
+            "[" + ", ".join(map(repr, obj)) + "]" if isinstance(obj, tuple) else str(obj))
+    return out
