@@ -119,6 +119,10 @@ def cycle_budget(frames: Iterable[PeriodicFrame | int], period_ns: int,
         raise ValueError(f"period must be > 0 ns, got {period_ns}")
     if bitrate_bps <= 0:
         raise ValueError(f"bit rate must be > 0 bit/s, got {bitrate_bps}")
+    for f in fs:
+        frame_bits(f.n_bytes)  # validates 0..8
+        if f.every < 1:
+            raise ValueError(f"frame {f.name or f.n_bytes}: 'every' must be >= 1 cycle, got {f.every}")
     return CycleBudget(fs, int(period_ns), int(bitrate_bps))
 
 

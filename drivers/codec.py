@@ -117,7 +117,10 @@ def unpack_value(dtype: DataType, data: bytes) -> int | float | str:
             raise ProtocolError(f"VISIBLE_STRING is not ASCII: {bytes(data)!r}") from exc
     if len(data) != dtype.size:
         raise ProtocolError(f"{dtype.name} needs {dtype.size} bytes, got {len(data)}")
-    return struct.unpack(_DT_FMT[dtype], data)[0]
+    value = struct.unpack(_DT_FMT[dtype], data)[0]
+    if dtype is DataType.BOOLEAN and value > 1:
+        raise ProtocolError(f"BOOLEAN must be 0 or 1, got {value}")
+    return value
 
 
 # --------------------------------------------------------------------------- helpers

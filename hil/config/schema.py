@@ -225,7 +225,8 @@ class ControllerView:
 
 
 def controller_view(s: Scenario) -> ControllerView:
-    return ControllerView(s.name, s.robot, s.bus, s.run, s.controller, s.source)
+    return ControllerView(name=s.name, robot=s.robot, bus=s.bus, run=s.run,
+                          controller=s.controller, source=s.source)
 
 
 # --------------------------------------------------------------------------- validation

@@ -1,0 +1,42 @@
+"""Shared test setup: the ``vcan`` marker's skip/fail policy.
+
+vcan tests need a real SocketCAN ``vcan0`` (inside ../shared/vcan-uml/uml-run here, or
+natively after ``modprobe vcan`` on a normal Linux machine). They are skipped where vcan0
+cannot be opened, and fail instead when ``REQUIRE_VCAN=1`` (so a broken guest cannot pass).
+"""
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from drivers.bus import socketcan_available  # noqa: E402
+
+
+def pytest_collection_modifyitems(config, items):
+    if socketcan_available("vcan0"):
+        return
+    require = os.environ.get("REQUIRE_VCAN") == "1"
+    for item in items:
+        if "vcan" in item.keywords:
+            if require:
+                item.add_marker(pytest.mark.usefixtures("_vcan_required_but_missing"))
+            else:
+                item.add_marker(pytest.mark.skip(reason="vcan0 cannot be opened here (run inside ../shared/vcan-uml/uml-run or 'modprobe vcan')"))
+
+
+@pytest.fixture
+def _vcan_required_but_missing():
+    pytest.fail("REQUIRE_VCAN=1 but vcan0 cannot be opened (AF_CAN missing or no vcan0 interface)")
+
+
+@pytest.fixture
+def python_exe() -> str:
+    """The interpreter running the tests, by absolute path (no pyenv shims in the UML guest)."""
+    return sys.executable

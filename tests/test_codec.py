@@ -1,0 +1,224 @@
+"""Codec: exact-byte golden tests for every frame kind, round trips, and decoder robustness."""
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from drivers import codec as c
+from drivers.errors import ProtocolError
+from drivers.protocol import FrameKind, HeartbeatState, NmtCommand, classify
+
+# ------------------------------------------------------------------ golden bytes
+
+
+def test_nmt_golden():
+    assert c.encode_nmt(NmtCommand.START, 5) == c.Frame(0x000, bytes.fromhex("0105"))
+    assert c.encode_nmt(NmtCommand.RESET_COMMUNICATION, 0) == c.Frame(0x000, bytes.fromhex("8200"))
+    assert c.decode_nmt(bytes.fromhex("8107")) == c.NmtMessage(NmtCommand.RESET_NODE, 7)
+    with pytest.raises(ProtocolError, match="unknown command"):
+        c.decode_nmt(bytes.fromhex("0305"))
+
+
+def test_sync_golden():
+    assert c.encode_sync(1) == c.Frame(0x080, b"\x01")
+    assert c.encode_sync(240) == c.Frame(0x080, b"\xf0")
+    assert c.encode_sync(None) == c.Frame(0x080, b"")
+    assert c.decode_sync(b"") is None and c.decode_sync(b"\x07") == 7
+    with pytest.raises(ProtocolError):
+        c.encode_sync(241)
+    with pytest.raises(ProtocolError):
+        c.decode_sync(b"\x00")
+    assert c.next_sync_counter(240) == 1 and c.next_sync_counter(5) == 6
+
+
+def test_emcy_golden():
+    f = c.encode_emcy(3, 0x8100, 0x11)
+    assert f == c.Frame(0x083, bytes.fromhex("0081110000000000"))
+    assert c.decode_emcy(f.data) == c.EmcyMessage(0x8100, 0x11, b"\0" * 5)
+    assert c.encode_emcy(7, 0x8250, 0x10, b"\x01\x02").data == bytes.fromhex("5082100102000000")
+
+
+def test_heartbeat_golden():
+    assert c.encode_heartbeat(2, HeartbeatState.BOOTUP) == c.Frame(0x702, b"\x00")
+    assert c.encode_heartbeat(16, HeartbeatState.OPERATIONAL) == c.Frame(0x710, b"\x05")
+    assert c.decode_heartbeat(b"\x7f") is HeartbeatState.PRE_OPERATIONAL
+    assert c.decode_heartbeat(b"\x84") is HeartbeatState.STOPPED  # toggle bit ignored
+
+
+def test_sdo_expedited_golden():
+    # read 0x6041:00 -> 2-byte answer 0x0237
+    assert c.encode_sdo_request(c.SdoInitiateUpload(0x6041, 0)) == bytes.fromhex("4041600000000000")
+    assert c.encode_sdo_response(c.SdoUploadResponse(0x6041, 0, data=b"\x37\x02")) == bytes.fromhex("4b41600037020000")
+    assert c.decode_sdo_response(bytes.fromhex("4b41600037020000")) == c.SdoUploadResponse(0x6041, 0, data=b"\x37\x02")
+    # write 0x1017:00 = 100 ms (UNSIGNED16) and its confirmation
+    assert c.encode_sdo_request(c.SdoInitiateDownload(0x1017, 0, data=b"\x64\x00")) == bytes.fromhex("2b17100064000000")
+    assert c.encode_sdo_response(c.SdoDownloadResponse(0x1017, 0)) == bytes.fromhex("6017100000000000")
+    # 4-byte and 1-byte forms
+    assert c.encode_sdo_request(c.SdoInitiateDownload(0x1016, 1, data=bytes.fromhex("c8000100"))) == bytes.fromhex("23161001c8000100")
+    assert c.encode_sdo_response(c.SdoUploadResponse(0x1001, 0, data=b"\x10")) == bytes.fromhex("4f01100010000000")
+
+
+def test_sdo_abort_golden():
+    m = c.SdoAbortMessage(0x6071, 0, 0x06010002)
+    assert c.encode_sdo_response(m) == bytes.fromhex("8071600002000106")
+    assert c.decode_sdo_request(bytes.fromhex("8071600002000106")) == m
+
+
+def test_sdo_segmented_upload_script():
+    """Scripted exchange: read the 14-byte device name 0x1008 in two segments."""
+    from drivers.od import ObjectStore, joint_dictionary
+    from drivers.sdo import SdoServer, UploadTransfer
+
+    srv = SdoServer(ObjectStore(joint_dictionary(), 1))
+    assert srv.handle(bytes.fromhex("4008100000000000")) == bytes.fromhex("410810000e000000")
+    assert srv.handle(bytes.fromhex("6000000000000000")) == bytes.fromhex("00") + b"LWA3-si"
+    assert srv.handle(bytes.fromhex("7000000000000000")) == bytes.fromhex("11") + b"m joint"
+    # the client side produces exactly these requests
+    t = UploadTransfer(0x1008, 0)
+    assert t.first() == bytes.fromhex("4008100000000000")
+    assert t.step(bytes.fromhex("410810000e000000")) == bytes.fromhex("6000000000000000")
+    assert t.step(bytes.fromhex("00") + b"LWA3-si") == bytes.fromhex("7000000000000000")
+    assert t.step(bytes.fromhex("11") + b"m joint") is None
+    assert t.result == b"LWA3-sim joint"
+
+
+def test_sdo_segmented_download_script():
+    """Scripted exchange: a 10-byte segmented download (first segment 7 bytes, last 3)."""
+    from drivers.sdo import DownloadTransfer
+
+    t = DownloadTransfer(0x2200, 0, b"ABCDEFGHIJ")
+    assert t.first() == bytes.fromhex("21002200" "0a000000")
+    assert t.step(bytes.fromhex("6000220000000000")) == bytes.fromhex("00") + b"ABCDEFG"
+    # 3 bytes in the last segment: n = 4 unused bytes, c = 1, toggle 1 -> 0x10 | 4 << 1 | 1 = 0x19
+    assert t.step(bytes.fromhex("2000000000000000")) == bytes.fromhex("19") + b"HIJ" + b"\0" * 4
+    assert t.step(bytes.fromhex("3000000000000000")) is None and t.done
+
+
+def test_joint_pdo_golden():
+    d = c.encode_joint_tpdo1(0.5, -1.25, 3.21, 0.01)
+    assert d == bytes.fromhex("20a10700" "1efb" "4101")  # 500000 urad, -1250 mrad/s, 321 counts
+    fb = c.decode_joint_tpdo1(d, 0.01)
+    assert fb.position == pytest.approx(0.5) and fb.velocity == pytest.approx(-1.25) and fb.torque == pytest.approx(3.21)
+    assert c.encode_joint_tpdo2(0x0237, 0x00, 10) == bytes.fromhex("3702000a")
+    assert c.decode_joint_tpdo2(bytes.fromhex("3702100a")) == c.JointStatus(0x0237, 0x10, 10)
+    assert c.encode_joint_rpdo1(0x000F, -100.0, 0.05) == bytes.fromhex("0f00" "30f8")  # -2000 counts
+    assert c.decode_joint_rpdo1(bytes.fromhex("0f0030f8"), 0.05).torque == pytest.approx(-100.0)
+
+
+def test_ft_pdo_golden():
+    d = c.encode_ft_tpdo1((1.0, -2.5, 100.0), 0)
+    assert d == bytes.fromhex("6400" "06ff" "1027" "0000")
+    assert c.decode_ft_tpdo1(d).force == pytest.approx((1.0, -2.5, 100.0))
+    d2 = c.encode_ft_tpdo2((0.1, 0.0, -0.005), 513)
+    assert d2 == bytes.fromhex("6400" "0000" "fbff" "0102")
+    assert c.decode_ft_tpdo2(d2) == c.FtTorque(pytest.approx((0.1, 0.0, -0.005)), 513)
+
+
+def test_encoders_refuse_values_that_do_not_fit():
+    with pytest.raises(ProtocolError, match="target torque.*expected -32768..32767"):
+        c.encode_joint_rpdo1(0x0F, 400.0, 0.01)
+    with pytest.raises(ProtocolError, match="not finite"):
+        c.encode_joint_tpdo1(math.nan, 0, 0, 0.01)
+    with pytest.raises(ProtocolError, match="joint velocity"):
+        c.encode_joint_tpdo1(0.0, 40.0, 0.0, 0.01)
+
+
+def test_classify():
+    assert classify(0x000) == (FrameKind.NMT, 0)
+    assert classify(0x080) == (FrameKind.SYNC, 0)
+    assert classify(0x081) == (FrameKind.EMCY, 1)
+    assert classify(0x190) == (FrameKind.TPDO1, 16)
+    assert classify(0x607) == (FrameKind.SDO_RX, 7)
+    assert classify(0x70A) == (FrameKind.HEARTBEAT, 10)
+    assert classify(0x100)[0] is FrameKind.UNKNOWN
+
+
+# ------------------------------------------------------------------ properties
+
+positions = st.floats(-2000.0, 2000.0)
+velocities = st.floats(-32.0, 32.0)
+torques = st.floats(-327.0, 327.0)
+
+
+@given(positions, velocities, torques)
+def test_joint_tpdo1_round_trip(q, dq, tau):
+    fb = c.decode_joint_tpdo1(c.encode_joint_tpdo1(q, dq, tau, 0.01), 0.01)
+    assert abs(fb.position - q) <= 0.5e-6 + 1e-12
+    assert abs(fb.velocity - dq) <= 0.5e-3 + 1e-12
+    assert abs(fb.torque - tau) <= 0.005 + 1e-12
+
+
+@given(st.integers(0, 0xFFFF), st.floats(-1600.0, 1600.0))
+def test_joint_rpdo1_round_trip(cw, tau):
+    cmd = c.decode_joint_rpdo1(c.encode_joint_rpdo1(cw, tau, 0.05), 0.05)
+    assert cmd.controlword == cw and abs(cmd.torque - tau) <= 0.025 + 1e-9
+
+
+@given(st.lists(st.floats(-327.0, 327.0), min_size=3, max_size=3), st.integers(0, 0xFFFF))
+def test_ft_round_trip(f, status):
+    out = c.decode_ft_tpdo1(c.encode_ft_tpdo1(f, status))
+    assert out.status == status and all(abs(a - b) <= 0.005 + 1e-9 for a, b in zip(out.force, f))
+
+
+sdo_requests = st.one_of(
+    st.builds(c.SdoInitiateDownload, st.integers(0, 0xFFFF), st.integers(0, 0xFF),
+              data=st.binary(min_size=1, max_size=4)),
+    st.builds(c.SdoInitiateDownload, st.integers(0, 0xFFFF), st.integers(0, 0xFF),
+              size=st.one_of(st.none(), st.integers(0, 0xFFFFFFFF))),
+    st.builds(c.SdoDownloadSegment, st.integers(0, 1), st.binary(max_size=7), st.booleans()),
+    st.builds(c.SdoInitiateUpload, st.integers(0, 0xFFFF), st.integers(0, 0xFF)),
+    st.builds(c.SdoUploadSegmentRequest, st.integers(0, 1)),
+    st.builds(c.SdoAbortMessage, st.integers(0, 0xFFFF), st.integers(0, 0xFF), st.integers(0, 0xFFFFFFFF)),
+)
+sdo_responses = st.one_of(
+    st.builds(c.SdoUploadResponse, st.integers(0, 0xFFFF), st.integers(0, 0xFF),
+              data=st.binary(min_size=1, max_size=4)),
+    st.builds(c.SdoUploadResponse, st.integers(0, 0xFFFF), st.integers(0, 0xFF),
+              size=st.one_of(st.none(), st.integers(0, 0xFFFFFFFF))),
+    st.builds(c.SdoUploadSegment, st.integers(0, 1), st.binary(max_size=7), st.booleans()),
+    st.builds(c.SdoDownloadResponse, st.integers(0, 0xFFFF), st.integers(0, 0xFF)),
+    st.builds(c.SdoDownloadSegmentResponse, st.integers(0, 1)),
+    st.builds(c.SdoAbortMessage, st.integers(0, 0xFFFF), st.integers(0, 0xFF), st.integers(0, 0xFFFFFFFF)),
+)
+
+
+@given(sdo_requests)
+def test_sdo_request_round_trip(m):
+    data = c.encode_sdo_request(m)
+    assert len(data) == 8
+    assert c.decode_sdo_request(data) == m
+
+
+@given(sdo_responses)
+def test_sdo_response_round_trip(m):
+    data = c.encode_sdo_response(m)
+    assert len(data) == 8
+    assert c.decode_sdo_response(data) == m
+
+
+DECODERS = [
+    c.decode_nmt, c.decode_sync, c.decode_emcy, c.decode_heartbeat,
+    c.decode_sdo_request, c.decode_sdo_response, c.decode_joint_tpdo2, c.decode_ft_tpdo1,
+    c.decode_ft_tpdo2, lambda d: c.decode_joint_tpdo1(d, 0.01), lambda d: c.decode_joint_rpdo1(d, 0.01),
+]
+
+
+@settings(max_examples=300)
+@given(st.binary(min_size=0, max_size=8), st.sampled_from(range(len(DECODERS))))
+def test_decoders_raise_only_protocol_error(data, which):
+    try:
+        DECODERS[which](data)
+    except ProtocolError:
+        pass
+
+
+@given(st.sampled_from(list(c.DataType)), st.binary(max_size=8))
+def test_unpack_value_raises_only_protocol_error(dt, data):
+    try:
+        v = c.unpack_value(dt, data)
+    except ProtocolError:
+        return
+    if dt is not c.DataType.REAL32:
+        assert c.pack_value(dt, v) == data
