@@ -127,3 +127,16 @@ def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False) -> can.
             elif not os.path.exists(f"/sys/class/net/{spec.channel}"):
                 hint = f" (no interface {spec.channel}: 'ip link add {spec.channel} type vcan && ip link set {spec.channel} up')"
         raise BusError(f"cannot open bus {spec}: {exc}{hint}") from exc
+
+
+def to_message(frame) -> can.Message:
+    """A codec Frame as a python-can message (11-bit id, data frame)."""
+    return can.Message(arbitration_id=frame.cob_id, data=frame.data, is_extended_id=False)
+
+
+def send_frame(bus: can.BusABC, frame) -> None:
+    """Send a codec Frame; BusError (with the frame) if the interface refuses it."""
+    try:
+        bus.send(to_message(frame))
+    except (can.CanError, OSError) as exc:
+        raise BusError(f"send of 0x{frame.cob_id:03X} [{frame.data.hex()}] failed: {exc}") from exc

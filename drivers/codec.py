@@ -561,6 +561,21 @@ def decode_joint_tpdo1(data: bytes, torque_scale: float) -> JointFeedback:
     return JointFeedback(p * POSITION_SCALE, v * VELOCITY_SCALE, t * torque_scale)
 
 
+def decode_joint_tpdo1_counts(data: bytes) -> tuple[int, int, int]:
+    """Fast path for the master's cycle: raw (position, velocity, torque) counts of TPDO1."""
+    if len(data) != 8:
+        raise ProtocolError(f"joint TPDO1: expected 8 data bytes, got {len(data)}")
+    return _TPDO1.unpack(data)
+
+
+def encode_joint_rpdo1_counts(controlword: int, torque_count: int) -> bytes:
+    """Fast path: RPDO1 from a controlword and a torque already in counts (range-checked)."""
+    if not -0x8000 <= torque_count <= 0x7FFF or not 0 <= controlword <= 0xFFFF:
+        raise ProtocolError(f"joint RPDO1: torque count {torque_count} / controlword "
+                            f"0x{controlword:X} out of range")
+    return _RPDO1.pack(controlword, torque_count)
+
+
 def encode_joint_tpdo2(statusword: int, error_register: int, mode: int) -> bytes:
     try:
         return _TPDO2.pack(statusword, error_register, mode)

@@ -25,6 +25,14 @@ ROBOT_DOF = {"planar3": 3, "lwa3": 7}
 """Joint count of each robot model."""
 TASK_DIM = {"planar3": 2, "lwa3": 3}
 """Task-space dimension (end-effector position axes) of each robot model."""
+ROBOT_DIR = Path(__file__).resolve().parent / "robots"
+HOME_Q0 = {"planar3": (0.4, 1.2, 0.9), "lwa3": (0.0, 0.5, 0.0, 1.3, 0.0, 0.8, 0.0)}
+"""Default initial joint positions [rad]: away from singularities and joint limits."""
+
+
+def default_urdf(model: str) -> Path:
+    """The shipped URDF of a robot model (one source for the sim and the controller)."""
+    return ROBOT_DIR / f"{model}.urdf"
 
 
 class ConfigError(ValueError):
@@ -64,6 +72,14 @@ class RobotConfig:
     @property
     def task_dim(self) -> int:
         return TASK_DIM[self.model]
+
+    @property
+    def urdf_path(self) -> Path:
+        return Path(self.urdf) if self.urdf is not None else default_urdf(self.model)
+
+    @property
+    def home(self) -> tuple[float, ...]:
+        return self.q0 if self.q0 is not None else HOME_Q0[self.model]
 
     @property
     def joint_ids(self) -> tuple[int, ...]:

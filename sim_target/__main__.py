@@ -1,0 +1,73 @@
+"""python -m sim_target --robot {planar3,lwa3} --bus SPEC [--scenario S] [--lockstep|--realtime] [--seed N] [--out TRUTH.mcap]
+
+Runs every node of the arm (joints + F/T sensor) in one process until SIGTERM/SIGINT.
+Exit codes: 0 done, 2 bad input, 1 runtime fault.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import signal
+import sys
+
+from drivers.bus import open_bus, resolve_bus_spec
+from drivers.errors import BusError, BusSpecError
+from hil.config import ConfigError, load_scenario
+
+DEFAULT_SCENARIO = {"planar3": "planar-ideal", "lwa3": "lwa3-sinusoid"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m sim_target", description=__doc__.split("\n\n")[1])
+    ap.add_argument("--robot", choices=("planar3", "lwa3"), required=True)
+    ap.add_argument("--bus", required=True, help="INTERFACE:CHANNEL (socketcan:vcan0, udp_multicast:GROUP) or auto")
+    ap.add_argument("--scenario", help="scenario name or YAML path (default: the robot's paper scenario)")
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", action="store_true")
+    mode.add_argument("--realtime", action="store_true")
+    ap.add_argument("--seed", type=int)
+    ap.add_argument("--out", help="write /sim/truth to this MCAP file (plant issue)")
+    ap.add_argument("--cycles", type=int, default=0, help="exit after this many SYNCs (0 = until signalled)")
+    args = ap.parse_args(argv)
+    try:
+        scenario = load_scenario(args.scenario or DEFAULT_SCENARIO[args.robot])
+        if scenario.robot.model != args.robot:
+            raise ConfigError(f"scenario is for robot {scenario.robot.model!r}, but --robot is {args.robot!r}",
+                              scenario.source, None, "robot.model")
+        if args.seed is not None:
+            scenario = dataclasses.replace(scenario, run=dataclasses.replace(scenario.run, seed=args.seed))
+        spec, _ = resolve_bus_spec(args.bus, standalone=True)
+    except (ConfigError, BusSpecError) as exc:
+        print(f"sim_target: {exc}", file=sys.stderr)
+        return 2
+    if args.out:
+        print("sim_target: --out (the /sim/truth log) comes with the full plant; not written by this build",
+              file=sys.stderr)
+        return 2
+    lockstep = not args.realtime if (args.lockstep or args.realtime) else scenario.run.mode == "lockstep"
+    from sim_target.arm import SimArm
+    from sim_target.runner import SimRunner
+    try:
+        bus = open_bus(spec)
+    except BusError as exc:
+        print(f"sim_target: {exc}", file=sys.stderr)
+        return 2
+    arm = SimArm(scenario, lockstep=lockstep)
+    runner = SimRunner(bus, arm)
+    signal.signal(signal.SIGTERM, lambda *_: runner.stop_event.set())
+    signal.signal(signal.SIGINT, lambda *_: runner.stop_event.set())
+    print(f"sim_target: {args.robot} with nodes {', '.join(map(str, scenario.robot.joint_ids))} "
+          f"and F/T {scenario.robot.ft_node_id} on {spec} ({'lock-step' if lockstep else 'real-time'})",
+          flush=True)
+    try:
+        runner.run(until=(lambda: arm.cycles >= args.cycles) if args.cycles else None)
+    except BusError as exc:
+        print(f"sim_target: bus failure: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        bus.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

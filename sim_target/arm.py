@@ -1,0 +1,105 @@
+"""The simulated arm on the bus: joint nodes + F/T node around one plant.
+
+:class:`SimArm` is sans I/O like the nodes: ``handle(cob_id, data, now)`` returns the
+frames to send. At a SYNC every node first applies its latched RPDO and samples (so all
+TPDOs of cycle k describe the same instant); in lock-step mode the plant then integrates
+exactly one period (DESIGN 3.4). In real-time mode the runner advances the plant on the
+sim's own clock with :meth:`advance`.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from drivers.codec import Frame
+from drivers.od import JointParams
+from drivers.protocol import COB_SYNC
+from hil.config import Scenario
+from sim_target.node import FtNode, JointIO, JointNode, WrenchIO
+from sim_target.plant import RigidBodyPlant
+
+DEFAULT_TORQUE_SCALE = {"lwa3": (0.05, 0.05, 0.01, 0.01, 0.01, 0.01, 0.01), "planar3": (0.01,) * 3}
+
+
+def joint_params(scenario: Scenario, plant: RigidBodyPlant) -> list[JointParams]:
+    """The per-joint values each node exposes over SDO, from the scenario and the URDF."""
+    out = []
+    model = scenario.robot.model
+    for i in range(plant.nq):
+        drive = scenario.plant.drives[i] if scenario.plant.drives else None
+        rated = drive.rated_torque if drive else float(plant.model.effortLimit[i])
+        scale = drive.torque_scale if drive else DEFAULT_TORQUE_SCALE[model][i]
+        gear = drive.gear_ratio if drive else 1.0
+        # gear ratio as motor revs : shaft revs in integers (0x6091), 3 decimals kept
+        motor, shaft = (round(gear), 1) if float(gear).is_integer() else (round(gear * 1000), 1000)
+        out.append(JointParams(
+            gear_motor_revs=motor, gear_shaft_revs=shaft,
+            rated_torque_mnm=round(rated * 1000), torque_scale_unm=round(scale * 1e6),
+            position_min_urad=round(plant.lower[i] * 1e6), position_max_urad=round(plant.upper[i] * 1e6),
+            velocity_max_mrad_s=round(float(plant.model.velocityLimit[i]) * 1000),
+            device_name=f"{model} joint {i + 1}",
+        ))
+    return out
+
+
+class SimArm:
+    """All nodes of one arm and its plant."""
+
+    def __init__(self, scenario: Scenario, *, lockstep: bool = True):
+        self.scenario = scenario
+        self.lockstep = lockstep
+        self.period_ns = scenario.run.period_ns
+        r = scenario.robot
+        self.plant = RigidBodyPlant(r.urdf_path, r.home, gravity=scenario.world.gravity,
+                                    mass_scale=scenario.plant.mass_scale,
+                                    substep_s=scenario.plant.substep_s)
+        self.joint_io = [JointIO() for _ in range(self.plant.nq)]
+        self.params = joint_params(scenario, self.plant)
+        self.joints = [JointNode(nid, p, io, period_ns=self.period_ns, realtime=not lockstep)
+                       for nid, p, io in zip(r.joint_ids, self.params, self.joint_io)]
+        self.wrench_io = WrenchIO()
+        self.ft = FtNode(r.ft_node_id, self.wrench_io, realtime=not lockstep)
+        self.nodes = [*self.joints, self.ft]
+        self.cycles = 0
+        self.sim_time_ns = 0
+        self._publish()
+
+    def power_on(self, now_ns: int) -> list[Frame]:
+        out: list[Frame] = []
+        for n in self.nodes:
+            out += n.power_on(now_ns)
+        return out
+
+    def handle(self, cob_id: int, data: bytes, now_ns: int, *, rtr: bool = False) -> list[Frame]:
+        out: list[Frame] = []
+        for n in self.nodes:
+            out += n.handle(cob_id, data, now_ns, rtr=rtr)
+        if cob_id == COB_SYNC and not rtr:
+            self.cycles += 1
+            if self.lockstep:
+                self.advance(self.period_ns)
+        return out
+
+    def tick(self, now_ns: int) -> list[Frame]:
+        out: list[Frame] = []
+        for n in self.nodes:
+            out += n.tick(now_ns)
+        return out
+
+    def advance(self, duration_ns: int) -> None:
+        """Integrate the plant with the drives' current commands for ``duration_ns``."""
+        tau = np.array([io.tau_command for io in self.joint_io])
+        brake = np.array([not io.brake_released for io in self.joint_io])
+        self.plant.step(tau, brake, duration_ns * 1e-9)
+        self.sim_time_ns += duration_ns
+        self._publish()
+
+    def _publish(self) -> None:
+        """Plant state -> joint IO (the ideal drive measures exactly the torque it applies)."""
+        for i, io in enumerate(self.joint_io):
+            io.q = float(self.plant.q[i])
+            io.dq = float(self.plant.dq[i])
+            io.tau_measured = io.tau_command if io.brake_released else 0.0
+            if not math.isfinite(io.q):
+                io.q = 0.0

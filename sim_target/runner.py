@@ -1,0 +1,71 @@
+"""The sim target's I/O loop: a python-can bus in, the arm's frames out.
+
+Lock-step: frames are processed strictly in order and the plant advances one period per
+SYNC. Real-time: the plant advances on the sim's own monotonic clock between frames.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable
+
+import can
+
+from drivers.bus import send_frame
+from sim_target.arm import SimArm
+
+
+class SimRunner:
+    def __init__(self, bus: can.BusABC, arm: SimArm, *, clock: Callable[[], int] = time.monotonic_ns,
+                 poll_s: float = 0.0005):
+        self.bus = bus
+        self.arm = arm
+        self.clock = clock
+        self.poll_s = poll_s
+        self.stop_event = threading.Event()
+        self.frames_in = 0
+        self.frames_out = 0
+        self.send_errors = 0
+        self._thread: threading.Thread | None = None
+
+    def _send(self, frames) -> None:
+        for f in frames:
+            try:
+                send_frame(self.bus, f)
+                self.frames_out += 1
+            except Exception:  # a full tx queue must not kill the sim; counted
+                self.send_errors += 1
+
+    def run(self, until: Callable[[], bool] | None = None) -> None:
+        arm = self.arm
+        now = self.clock()
+        self._send(arm.power_on(now))
+        last_advance = now
+        while not self.stop_event.is_set() and not (until and until()):
+            msg = self.bus.recv(self.poll_s)
+            now = self.clock()
+            if not arm.lockstep:
+                # integrate up to now in whole substeps of the plant
+                dt = now - last_advance
+                if dt > 0:
+                    arm.advance(dt)
+                    last_advance = now
+            if msg is not None and not msg.is_error_frame:
+                if msg.is_extended_id:
+                    for n in arm.nodes:
+                        n.counters["extended_id_ignored"] += 1
+                else:
+                    self.frames_in += 1
+                    self._send(arm.handle(msg.arbitration_id, bytes(msg.data), now,
+                                          rtr=msg.is_remote_frame))
+            self._send(arm.tick(now))
+
+    def start(self) -> "SimRunner":
+        self._thread = threading.Thread(target=self.run, name="sim-target", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self.stop_event.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
