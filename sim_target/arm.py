@@ -63,6 +63,7 @@ class SimArm:
         self.nodes = [*self.joints, self.ft]
         self.cycles = 0
         self.sim_time_ns = 0
+        self.advance_pending = False
         self._publish()
 
     def power_on(self, now_ns: int) -> list[Frame]:
@@ -78,8 +79,14 @@ class SimArm:
         if cob_id == COB_SYNC and not rtr:
             self.cycles += 1
             if self.lockstep:
-                self.advance(self.period_ns)
+                self.advance_pending = True  # the runner integrates after sending the TPDOs
         return out
+
+    def finish_cycle(self) -> None:
+        """Lock-step: integrate exactly one period after this SYNC's TPDOs went out."""
+        if self.advance_pending:
+            self.advance_pending = False
+            self.advance(self.period_ns)
 
     def tick(self, now_ns: int) -> list[Frame]:
         out: list[Frame] = []

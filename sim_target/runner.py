@@ -58,6 +58,7 @@ class SimRunner:
                     self.frames_in += 1
                     self._send(arm.handle(msg.arbitration_id, bytes(msg.data), now,
                                           rtr=msg.is_remote_frame))
+                    arm.finish_cycle()  # lock-step: the master computes while we integrate
             self._send(arm.tick(now))
 
     def start(self) -> "SimRunner":

@@ -1,0 +1,249 @@
+"""ArmDriver against the simulated nodes on the in-process bus: bring-up, exchange,
+refused transitions, SDO aborts surfaced, a node that never boots, faults."""
+from __future__ import annotations
+
+import itertools
+import time
+
+import numpy as np
+import pytest
+
+from drivers import codec as c
+from drivers.bus import open_bus
+from drivers.driver import ArmDriver
+from drivers.ds402 import Ds402State
+from drivers.errors import NodeFault, NodeTimeout, SdoAbortError
+from drivers.protocol import Abort
+from hil.config import load_scenario
+from sim_target.arm import SimArm
+from sim_target.runner import SimRunner
+
+_ids = itertools.count()
+
+
+@pytest.fixture
+def rig(request):
+    """(driver, arm, runner) on a fresh virtual channel; lwa3 lock-step by default."""
+    params = getattr(request, "param", {})
+    scen = load_scenario(params.get("scenario", "lwa3-sinusoid"))
+    lockstep = params.get("lockstep", True)
+    ch = f"virtual:it-{next(_ids)}"
+    arm = SimArm(scen, lockstep=lockstep)
+    sim_bus, bus = open_bus(ch), open_bus(ch)
+    runner = SimRunner(sim_bus, arm)
+    if params.get("drop_node"):
+        arm.nodes = [n for n in arm.nodes if n.node_id != params["drop_node"]]
+    runner.start()
+    drv = ArmDriver(bus, scen.robot.joint_ids, scen.robot.ft_node_id, period_ns=scen.run.period_ns,
+                    lockstep=lockstep, boot_timeout_s=params.get("boot_timeout_s", 3.0))
+    yield drv, arm, runner
+    runner.stop()
+    sim_bus.shutdown()
+    bus.shutdown()
+
+
+def test_bring_up_reads_the_joints_and_enables(rig):
+    drv, arm, _ = rig
+    t0 = time.perf_counter()
+    joints = drv.bring_up()
+    assert time.perf_counter() - t0 < 1.0  # 7 joints + F/T on the host
+    assert [j.node_id for j in joints] == list(range(1, 8))
+    assert [j.gear_ratio for j in joints] == [d.gear_ratio for d in arm.scenario.plant.drives]
+    assert [j.rated_torque for j in joints] == pytest.approx([370, 370, 176, 176, 41.6, 20.1, 9.6])
+    assert joints[0].torque_scale == pytest.approx(0.05) and joints[4].torque_scale == pytest.approx(0.01)
+    assert joints[1].position_max == pytest.approx(arm.plant.upper[1])
+    assert all(n.state is Ds402State.OPERATION_ENABLED for n in arm.joints)
+    assert all(io.brake_released for io in arm.joint_io)
+    assert arm.joints[0].store.get(0x1017) == drv.heartbeat_ms
+    assert arm.joints[0].store.get(0x6060) == 10
+
+
+def test_cyclic_exchange_matches_the_plant(rig):
+    drv, arm, _ = rig
+    drv.bring_up()
+    sampled = []  # plant state at each SYNC, recorded just before the lock-step integration
+    advance = arm.advance
+    arm.advance = lambda d: (sampled.append(arm.plant.q.copy()), advance(d))
+    tau = np.array([5.0, -30.0, 2.0, -10.0, 0.5, -0.5, 0.1])
+    qs = []
+    for k in range(50):
+        assert drv.sync() == k
+        st = drv.collect()
+        assert st.cycle == k and not st.missing
+        qs.append(st.q)
+        drv.send_torques(tau)
+    time.sleep(0.05)
+    # TPDO of cycle k = plant state at SYNC k, quantised to 1 urad
+    np.testing.assert_allclose(np.array(qs), np.array(sampled[:50]), atol=0.51e-6)
+    assert np.abs(qs[-1] - qs[0]).max() > 1e-3
+    # the torque of cycle k acts from SYNC k+1: measured torque equals the command (ideal drive)
+    np.testing.assert_allclose(st.tau, tau, atol=0.05)
+    assert drv.stats.deadline_misses == 0 and drv.stats.cycles == 50
+    assert arm.cycles == 50
+    assert st.rx_ns > 0
+
+
+def test_one_cycle_delay(rig):
+    """The torque computed at cycle k is latched at SYNC k+1 (CiA 301 synchronous RPDO)."""
+    drv, arm, _ = rig
+    drv.bring_up()
+    drv.sync(); drv.collect(); drv.send_torques([10.0] + [0.0] * 6)  # computed in cycle 0
+    time.sleep(0.02)
+    assert arm.joint_io[0].tau_command == 0.0  # latched, not applied before SYNC 1
+    drv.sync(); st1 = drv.collect(); drv.send_torques([0.0] * 7)
+    assert arm.joint_io[0].tau_command == pytest.approx(10.0, abs=0.05)  # acts over [SYNC 1, SYNC 2]
+    assert st1.tau[0] == 0.0  # sampled at SYNC 1: the current of the previous interval
+    drv.sync(); st2 = drv.collect()
+    assert st2.tau[0] == pytest.approx(10.0, abs=0.05)
+
+
+def test_shutdown_closes_brakes_and_stops(rig):
+    drv, arm, _ = rig
+    with drv:
+        drv.bring_up()
+        drv.sync(); drv.collect(); drv.send_torques([0.0] * 7)
+    time.sleep(0.05)
+    assert all(not io.brake_released for io in arm.joint_io)
+    assert all(n.state is Ds402State.SWITCH_ON_DISABLED for n in arm.joints)
+    assert all(n.nmt.value == "stopped" for n in arm.nodes)
+
+
+def test_quick_stop(rig):
+    drv, arm, _ = rig
+    drv.bring_up()
+    drv.quick_stop()
+    assert all(n.state is Ds402State.QUICK_STOP_ACTIVE for n in arm.joints)
+    assert all(not io.brake_released for io in arm.joint_io)
+
+
+def test_sdo_aborts_surface_with_code_and_meaning(rig):
+    drv, _, _ = rig
+    drv.wait_for_nodes()
+    with pytest.raises(SdoAbortError) as e:
+        drv.sdo_write(3, 0x6041, 0, b"\0\0")
+    assert e.value.code == Abort.READ_ONLY and e.value.node_id == 3
+    assert "0x06010002 (attempt to write a read only object)" in str(e.value)
+    with pytest.raises(SdoAbortError) as e:
+        drv.sdo_read(3, 0x5FFF, 0)
+    assert e.value.code == Abort.NO_OBJECT
+    with pytest.raises(SdoAbortError) as e:
+        drv.sdo_write(3, 0x6060, 0, bytes([7]))  # only mode 10 is offered
+    assert e.value.code == Abort.VALUE_RANGE
+    with pytest.raises(SdoAbortError) as e:  # mapping while the PDO is valid
+        drv.sdo_write(3, 0x1A00, 0, bytes([0]))
+    assert e.value.code == Abort.DEVICE_STATE
+    with pytest.raises(SdoAbortError) as e:  # heartbeat time into a TPDO
+        drv.sdo_write(3, 0x1800, 1, (0x80000183).to_bytes(4, "little"))
+        drv.sdo_write(3, 0x1A00, 0, bytes([0]))
+        drv.sdo_write(3, 0x1A00, 1, (0x10170010).to_bytes(4, "little"))
+    assert e.value.code == Abort.NOT_MAPPABLE
+
+
+@pytest.mark.parametrize("start,cw", [
+    (Ds402State.SWITCH_ON_DISABLED, 0x07),  # switch on without shutdown first
+    (Ds402State.SWITCH_ON_DISABLED, 0x0F),  # enable operation from switch on disabled
+    (Ds402State.READY_TO_SWITCH_ON, 0x80),  # fault reset without a fault
+    (Ds402State.SWITCH_ON_DISABLED, 0x02),  # quick stop when not enabled: stays (no transition)
+])
+def test_refused_transitions_are_counted_and_state_kept(rig, start, cw):
+    drv, arm, _ = rig
+    drv.wait_for_nodes()
+    node = arm.joints[2]
+    drv.sdo_write(3, 0x6060, 0, bytes([10]))
+    if start is Ds402State.READY_TO_SWITCH_ON:
+        drv.sdo_write(3, 0x6040, 0, (0x06).to_bytes(2, "little"))
+    assert drv.joint_state(3) is start
+    before = node.counters["refused_transition"]
+    drv.sdo_write(3, 0x6040, 0, cw.to_bytes(2, "little"))
+    assert drv.joint_state(3) is start
+    if cw != 0x02:
+        assert node.counters["refused_transition"] == before + 1
+
+
+def test_enable_refused_without_torque_mode(rig):
+    drv, arm, _ = rig
+    drv.wait_for_nodes()
+    for cw in (0x06, 0x07, 0x0F):
+        drv.sdo_write(2, 0x6040, 0, cw.to_bytes(2, "little"))
+    assert drv.joint_state(2) is Ds402State.SWITCHED_ON  # mode 0x6060 still 0
+    assert arm.joints[1].counters["refused_transition"] == 1
+
+
+@pytest.mark.parametrize("rig", [{"drop_node": 5, "boot_timeout_s": 0.5}], indirect=True)
+def test_node_that_never_boots_is_named(rig):
+    drv, _, _ = rig
+    with pytest.raises(NodeTimeout) as e:
+        drv.bring_up()
+    assert e.value.node_ids == (5,) and "node 5 sent no boot-up or heartbeat" in str(e.value)
+
+
+def test_malformed_and_foreign_frames_never_crash_a_node(rig):
+    drv, arm, _ = rig
+    drv.bring_up()
+    import can
+    bad = [
+        can.Message(arbitration_id=0x603, data=b"\x40\x00", is_extended_id=False),  # short SDO
+        can.Message(arbitration_id=0x603, data=bytes.fromhex("e000100000000000"), is_extended_id=False),
+        can.Message(arbitration_id=0x203, data=b"\x0f", is_extended_id=False),  # short RPDO
+        can.Message(arbitration_id=0x000, data=b"\x07\x03", is_extended_id=False),  # bad NMT
+        can.Message(arbitration_id=0x080, data=b"\x00\x01", is_extended_id=False),  # bad SYNC length
+        can.Message(arbitration_id=0x183, is_remote_frame=True, dlc=8, is_extended_id=False),  # RTR
+        can.Message(arbitration_id=0x645, data=b"\x40\x00\x10\x00\0\0\0\0", is_extended_id=False),  # other node
+        can.Message(arbitration_id=0x12345, data=b"\x01", is_extended_id=True),
+    ]
+    for m in bad:
+        drv.bus.send(m)
+    time.sleep(0.1)
+    drv._pump(0.05)
+    n3 = arm.joints[2]
+    assert n3.counters["rpdo_too_short"] == 1 and n3.counters["malformed"] >= 2
+    assert n3.counters["rtr_ignored"] == 1
+    assert n3.sdo.aborts_sent >= 2  # both bad SDO requests answered with an abort
+    for k in range(5):  # still cycling
+        drv.sync(); st = drv.collect(); drv.send_torques([0.0] * 7)
+    assert not st.missing and n3.state is Ds402State.OPERATION_ENABLED
+
+
+@pytest.mark.parametrize("rig", [{"lockstep": False}], indirect=True)
+def test_realtime_sync_loss_is_a_joint_fault_with_emcy(rig):
+    drv, arm, _ = rig
+    drv.period_ns = arm.period_ns
+    drv.bring_up()
+    for _ in range(3):
+        drv.sync(); drv.collect(); drv.send_torques([0.0] * 7)
+    time.sleep(6 * arm.period_ns * 1e-9)  # no SYNC for 6 periods
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline and not drv.emcy_events:
+        drv._pump(0.01)
+    codes = {code for _, code, _ in drv.emcy_events}
+    assert codes & {0x8100, 0x8250}
+    assert all(n.state is Ds402State.FAULT for n in arm.joints)
+    assert all(not io.brake_released for io in arm.joint_io)
+    assert arm.joints[0].store.get(0x1001) & 0x10  # communication error bit
+    with pytest.raises(NodeFault, match=r"EMCY 0x8(100|250)"):
+        drv.sync(); drv.collect()
+    # recovery only through fault reset and re-enable
+    drv.emcy_events.clear()
+    drv.enable_joint(1)
+    assert arm.joints[0].state is Ds402State.OPERATION_ENABLED
+
+
+def test_lockstep_is_deterministic():
+    def run():
+        scen = load_scenario("planar-ideal")
+        ch = f"virtual:det-{next(_ids)}"
+        arm = SimArm(scen)
+        sb, mb = open_bus(ch), open_bus(ch)
+        r = SimRunner(sb, arm).start()
+        drv = ArmDriver(mb, scen.robot.joint_ids, 16, period_ns=scen.run.period_ns)
+        drv.bring_up()
+        qs = []
+        for k in range(100):
+            drv.sync(); st = drv.collect()
+            drv.send_torques([0.5 * np.sin(0.05 * k), -0.3, 0.1])
+            qs.append(st.q.copy())
+        r.stop(); sb.shutdown(); mb.shutdown()
+        return np.array(qs)
+    a, b = run(), run()
+    assert np.array_equal(a, b)
+    assert np.abs(a[-1] - a[0]).max() > 1e-3  # the arm actually moved
