@@ -30,6 +30,9 @@ from drivers.sdo import DownloadTransfer, UploadTransfer
 
 U8, U16, U32 = DataType.UNSIGNED8, DataType.UNSIGNED16, DataType.UNSIGNED32
 I8, I32 = DataType.INTEGER8, DataType.INTEGER32
+FT_TPDO2_EVERY = 4
+"""The F/T TPDO2 (torque) is configured as transmission type 4: it is sent at the SYNCs
+whose counter is a multiple of 4, and the master waits for it in those cycles."""
 MASTER_NODE_ID = 0x7F
 """Node id under which the master produces its heartbeat (0x77F)."""
 
@@ -153,7 +156,7 @@ class ArmDriver:
 
     def _dispatch(self, msg: can.Message, now: int) -> int | None:
         """Handle one received frame; returns the joint index for a joint TPDO1, -2 for the
-        F/T TPDO1, else None."""
+        F/T TPDO1, -3 for the F/T TPDO2, else None."""
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             self.stats.counters["non_data_frames"] += 1
             return None
@@ -175,7 +178,7 @@ class ArmDriver:
                 return -2
             if cob == self._ft_tpdo2:
                 self._torque[:] = c.decode_ft_tpdo2(data).torque
-                return None
+                return -3
             j = self._tpdo2.get(cob)
             if j is not None:
                 self._sw[j] = c.decode_joint_tpdo2(data).statusword
@@ -378,6 +381,7 @@ class ArmDriver:
         (real-time) / watchdog (lock-step) passes."""
         need = set(range(len(self.joint_ids)))
         ft_needed = self.ft_id is not None
+        ft2_needed = ft_needed and self._sync_counter % FT_TPDO2_EVERY == 0
         t0 = self._t_sync
         last = t0
         if self.lockstep:
@@ -385,7 +389,7 @@ class ArmDriver:
         else:
             limit = t0 + self.rx_deadline_ns
         recv = self.bus.recv
-        while need or ft_needed:
+        while need or ft_needed or ft2_needed:
             now = self.clock()
             left = limit - now
             if left <= 0:
@@ -398,10 +402,13 @@ class ArmDriver:
             if r is not None:
                 if r >= 0:
                     need.discard(r)
-                else:
+                elif r == -2:
                     ft_needed = False
+                else:
+                    ft2_needed = False
                 last = now
-        missing = tuple(self.joint_ids[i] for i in sorted(need)) + ((self.ft_id,) if ft_needed else ())
+        missing = tuple(self.joint_ids[i] for i in sorted(need)) + (
+            (self.ft_id,) if ft_needed or ft2_needed else ())
         self.stats.cycles += 1
         if missing:
             self.stats.deadline_misses += 1

@@ -57,6 +57,7 @@ class SimNode:
         self.nmt = NmtState.INITIALISING
         self.counters: Counter[str] = Counter()
         self.sync_count = 0
+        self._sync_phase = 0
         self._expected_sync: int | None = None
         self._last_hb_ns: int | None = None
         self._master_hb_ns: int | None = None
@@ -168,6 +169,9 @@ class SimNode:
         if counter is not None:
             self._expected_sync = c.next_sync_counter(counter, overflow or 240)
         self.sync_count += 1
+        # cyclic TPDOs of type n go out when the SYNC counter is a multiple of n (so the
+        # master knows which SYNC carries them); without a counter, every n-th SYNC received
+        self._sync_phase = counter if counter is not None else self.sync_count
         if self.nmt is not NmtState.OPERATIONAL:
             return []
         frames = self.on_sync(now_ns)
@@ -227,7 +231,7 @@ class SimNode:
                 if data == p.last_sent:
                     continue
             elif 1 <= ttype <= 240:
-                if self.sync_count % ttype:
+                if self._sync_phase % ttype:
                     continue
             else:
                 continue  # event-driven types are not produced on SYNC
