@@ -128,8 +128,8 @@ def _var(index: int, name: str, dtype: DataType, access: Access, default: Defaul
 def _record(index: int, name: str, subs: list[tuple], otype=ObjectType.RECORD) -> Object:
     """subs: (name, dtype, access, default, kwargs) for sub 1..n; sub 0 is the highest sub."""
     entries = [Entry(index, 0, "Highest sub-index supported", U8, CONST, len(subs))]
-    for i, (name, dtype, access, default, kw) in enumerate(subs, start=1):
-        entries.append(Entry(index, i, name, dtype, access, default, **kw))
+    for i, (sub_name, dtype, access, default, kw) in enumerate(subs, start=1):
+        entries.append(Entry(index, i, sub_name, dtype, access, default, **kw))
     return Object(index, name, otype, tuple(entries))
 
 

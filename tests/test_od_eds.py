@@ -28,6 +28,8 @@ def test_third_party_tool_loads_the_same_objects(name, node_id):
     ours = EDS_FILES[name]()
     theirs = canopen.objectdictionary.import_od(str(EDS_DIR / name), node_id)
     access_map = {"ro": Access.RO, "rw": Access.RW, "wo": Access.WO, "const": Access.CONST}
+    for o in ours.objects:  # object names, as a tool shows them (records and arrays too)
+        assert theirs[o.index].name == o.name, hex(o.index)
     n = 0
     for e in ours:
         obj = theirs[e.index]

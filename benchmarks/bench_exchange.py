@@ -1,0 +1,148 @@
+"""Master-side Python time per cycle for 7 joints on the in-process bus.
+
+One cycle = SYNC sent, 7 joint TPDO1s (+ F/T) received and decoded, 7 RPDOs encoded and
+sent. The simulated nodes run in another thread; only the CPU time of the master-side
+threads is counted (per-thread CPU clocks): the calling thread for ArmDriver, the calling
+thread plus the python-can notifier thread for canopen, which decodes PDOs there.
+The same exchange through the canopen package's PDO API is measured in the same run.
+
+    .venv/bin/python benchmarks/bench_exchange.py [--cycles N]
+"""
+from __future__ import annotations
+
+import argparse
+import gc
+import threading
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from drivers.bus import open_bus  # noqa: E402
+from drivers.driver import ArmDriver  # noqa: E402
+from drivers.eds import EDS_DIR  # noqa: E402
+from hil.config import load_scenario  # noqa: E402
+from sim_target.arm import SimArm  # noqa: E402
+from sim_target.runner import SimRunner  # noqa: E402
+
+
+def start_sim(channel: str):
+    arm = SimArm(load_scenario("lwa3-sinusoid"))
+    bus = open_bus(channel)
+    runner = SimRunner(bus, arm).start()
+    return runner, bus
+
+
+def measure(cycle, master_threads, n: int) -> np.ndarray:
+    """CPU ns of the master-side threads for each of ``n`` cycles."""
+    out = np.empty(n)
+    clocks = [time.pthread_getcpuclockid(t.ident) for t in master_threads]
+
+    def cpu() -> int:
+        return sum(time.clock_gettime_ns(c) for c in clocks)
+
+    gc.disable()
+    try:
+        for k in range(n):
+            t0 = cpu()
+            cycle(k)
+            out[k] = cpu() - t0
+    finally:
+        gc.enable()
+    return out
+
+
+def bench_ours(n: int) -> np.ndarray:
+    runner, sim_bus = start_sim("virtual:bench-ours")
+    bus = open_bus("virtual:bench-ours")
+    drv = ArmDriver(bus, range(1, 8), 16, period_ns=3_003_003, lockstep=True)
+    drv.bring_up()
+    tau = np.zeros(7)
+
+    def cycle(k):
+        drv.sync()
+        st = drv.collect()
+        tau[:] = -0.01 * st.dq
+        drv.send_torques(tau)
+
+    for k in range(200):
+        cycle(k)
+    res = measure(cycle, [threading.main_thread()], n)
+    drv.shutdown()
+    runner.stop(); sim_bus.shutdown(); bus.shutdown()
+    return res
+
+
+def bench_canopen(n: int) -> np.ndarray:
+    import canopen
+    runner, sim_bus = start_sim("virtual:bench-canopen")
+    net = canopen.Network()
+    net.connect(interface="virtual", channel="virtual:bench-canopen".split(":", 1)[1])
+    nodes = []
+    for nid in range(1, 8):
+        node = canopen.RemoteNode(nid, str(EDS_DIR / "lwa3_joint.eds"))
+        net.add_node(node)
+        node.sdo["Modes of operation"].raw = 10
+        for cw in (0x06, 0x07, 0x0F):
+            node.sdo["Controlword"].raw = cw
+        node.tpdo.read()
+        node.rpdo.read()
+        nodes.append(node)
+    net.nmt.send_command(0x01)
+    time.sleep(0.05)
+    q = np.zeros(7)
+    dq = np.zeros(7)
+    got = {"n": 0}
+    all_in = threading.Event()
+
+    def on_tpdo(_map):
+        got["n"] += 1
+        if got["n"] == len(nodes):
+            all_in.set()
+
+    for node in nodes:
+        node.tpdo[1].add_callback(on_tpdo)
+
+    def cycle(k):
+        got["n"] = 0
+        all_in.clear()
+        net.sync.transmit(k % 240 + 1)
+        if not all_in.wait(2.0):
+            raise RuntimeError("canopen: TPDOs did not arrive")
+        for i, node in enumerate(nodes):
+            t = node.tpdo[1]
+            q[i] = t["Position actual value"].raw * 1e-6
+            dq[i] = t["Velocity actual value (PDO)"].raw * 1e-3
+        for i, node in enumerate(nodes):
+            r = node.rpdo[1]
+            r["Controlword"].raw = 0x0F
+            r["Target torque (PDO)"].raw = int(round(-0.01 * dq[i] / 0.01))
+            r.transmit()
+
+    for k in range(200):
+        cycle(k)
+    notifier = [t for t in threading.enumerate() if t.name.startswith("can.notifier")]
+    res = measure(cycle, [threading.main_thread(), *notifier], n)
+    net.disconnect()
+    runner.stop(); sim_bus.shutdown()
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cycles", type=int, default=5000)
+    args = ap.parse_args()
+    ours = bench_ours(args.cycles) / 1000
+    theirs = bench_canopen(args.cycles) / 1000
+    print(f"master-side CPU per cycle, 7 joints + F/T, in-process bus, {args.cycles} cycles each")
+    for name, v in (("lwa3-hil ArmDriver", ours), ("canopen PDO API", theirs)):
+        print(f"  {name:20s} p50 {np.percentile(v, 50):7.1f} us   p99 {np.percentile(v, 99):7.1f} us   "
+              f"max {v.max():8.1f} us")
+    print(f"  ratio canopen / ours at p50: {np.percentile(theirs, 50) / np.percentile(ours, 50):.1f}x")
+
+
+if __name__ == "__main__":
+    main()
