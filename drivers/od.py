@@ -13,7 +13,7 @@ from typing import Callable, Iterable, Iterator
 
 from drivers.codec import DataType, MappingEntry, pack_value, unpack_value
 from drivers.errors import ProtocolError, SdoAbortError
-from drivers.protocol import Abort, FT_NODE_ID, SYNC_COUNTER_MAX
+from drivers.protocol import Abort, SYNC_COUNTER_MAX
 
 
 class Access(enum.Enum):

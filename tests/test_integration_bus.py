@@ -8,7 +8,6 @@ import time
 import numpy as np
 import pytest
 
-from drivers import codec as c
 from drivers.bus import open_bus
 from drivers.driver import ArmDriver
 from drivers.ds402 import Ds402State

@@ -1,7 +1,6 @@
 """docs/PROTOCOL.md is checked against the code: object tables, COB-IDs, abort codes, budget."""
 from __future__ import annotations
 
-import re
 
 from drivers.budget import arm_cycle_budget, frame_bits
 from drivers.docgen import DOC, render
