@@ -113,9 +113,7 @@ def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False) -> can.
             raise BusSpecError("open_bus needs a resolved spec; call resolve_bus_spec for 'auto'")
         spec = parsed
     kwargs: dict = {}
-    if spec.interface == "virtual":
-        kwargs["receive_own_messages"] = receive_own_messages
-    elif spec.interface == "socketcan":
+    if spec.interface in ("virtual", "socketcan"):
         kwargs["receive_own_messages"] = receive_own_messages
     try:
         return can.Bus(interface=spec.interface, channel=spec.channel, **kwargs)

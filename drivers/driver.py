@@ -134,7 +134,6 @@ class ArmDriver:
         self._scales = [0.01] * n
         self._last_seen_ns: dict[int, int] = {}
         self._booted: set[int] = set()
-        self._nmt_state: dict[int, HeartbeatState] = {}
         self._sdo_pending: dict[int, list[bytes]] = {}
         self._sync_counter = 0
         self._cycle = -1
@@ -195,7 +194,6 @@ class ArmDriver:
             elif kind is FrameKind.HEARTBEAT:
                 st = c.decode_heartbeat(data)
                 self._last_seen_ns[node] = now
-                self._nmt_state[node] = st
                 if st is HeartbeatState.BOOTUP:
                     self._booted.add(node)
             elif kind is FrameKind.EMCY:

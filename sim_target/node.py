@@ -319,7 +319,6 @@ class JointNode(SimNode):
         self._last_cw = 0
         self._last_sync_ns: int | None = None
         self._last_rpdo_ns: int | None = None
-        self._master_hb_ns: int | None = None
         self.emcy_log: list[int] = []
         self._pending: list[Frame] = []
         self.store.on_write(0x6040, 0, lambda e, v: self._controlword(v))
