@@ -6,11 +6,17 @@ threads is counted (per-thread CPU clocks): the calling thread for ArmDriver, th
 thread plus the python-can notifier thread for canopen, which decodes PDOs there.
 The same exchange through the canopen package's PDO API is measured in the same run.
 
-    .venv/bin/python benchmarks/bench_exchange.py [--cycles N]
+    .venv/bin/python benchmarks/bench_exchange.py [--cycles N] [--repeats R] [--no-pin]
+
+The process pins itself to one CPU: master and nodes share one GIL, so they never run in
+parallel anyway, and on this VM a cross-core wake-up per frame was measured to cost more
+than the whole cycle (p50 150-350 us unpinned against ~45 us pinned). Ours and canopen
+alternate ``--repeats`` times; the figures are the medians over the repeats.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import gc
 import threading
 import sys
@@ -79,8 +85,9 @@ def bench_ours(n: int) -> np.ndarray:
 def bench_canopen(n: int) -> np.ndarray:
     import canopen
     runner, sim_bus = start_sim("virtual:bench-canopen")
-    net = canopen.Network()
-    net.connect(interface="virtual", channel="virtual:bench-canopen".split(":", 1)[1])
+    # the same in-process bus object type as ours, so only the master-side code differs
+    net = canopen.Network(open_bus("virtual:bench-canopen"))
+    net.connect()
     nodes = []
     for nid in range(1, 8):
         node = canopen.RemoteNode(nid, str(EDS_DIR / "lwa3_joint.eds"))
@@ -134,14 +141,27 @@ def bench_canopen(n: int) -> np.ndarray:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--cycles", type=int, default=5000)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--no-pin", action="store_true", help="do not pin the process to one CPU")
     args = ap.parse_args()
-    ours = bench_ours(args.cycles) / 1000
-    theirs = bench_canopen(args.cycles) / 1000
-    print(f"master-side CPU per cycle, 7 joints + F/T, in-process bus, {args.cycles} cycles each")
-    for name, v in (("lwa3-hil ArmDriver", ours), ("canopen PDO API", theirs)):
-        print(f"  {name:20s} p50 {np.percentile(v, 50):7.1f} us   p99 {np.percentile(v, 99):7.1f} us   "
-              f"max {v.max():8.1f} us")
-    print(f"  ratio canopen / ours at p50: {np.percentile(theirs, 50) / np.percentile(ours, 50):.1f}x")
+    if not args.no_pin:
+        cpu = max(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cpu})
+    print(f"master-side CPU per cycle, 7 joints + F/T, in-process bus, {args.cycles} cycles x "
+          f"{args.repeats} repeats, {'unpinned' if args.no_pin else 'pinned to one CPU'}")
+    rows = {"lwa3-hil ArmDriver": [], "canopen PDO API": []}
+    for r in range(args.repeats):
+        for name, fn in (("lwa3-hil ArmDriver", bench_ours), ("canopen PDO API", bench_canopen)):
+            v = fn(args.cycles) / 1000
+            rows[name].append((np.percentile(v, 50), np.percentile(v, 99), v.max()))
+            print(f"  repeat {r + 1}: {name:20s} p50 {rows[name][-1][0]:7.1f} us   "
+                  f"p99 {rows[name][-1][1]:7.1f} us   max {rows[name][-1][2]:8.1f} us")
+    med = {k: np.median(np.array(v), axis=0) for k, v in rows.items()}
+    for name, (p50, p99, mx) in med.items():
+        print(f"  median {name:20s} p50 {p50:7.1f} us   p99 {p99:7.1f} us   max {mx:8.1f} us")
+    ratios = [t[0] / o[0] for o, t in zip(rows["lwa3-hil ArmDriver"], rows["canopen PDO API"])]
+    print(f"  ratio canopen / ours at p50, per repeat: {', '.join(f'{x:.2f}x' for x in ratios)}"
+          f"; median {np.median(ratios):.2f}x")
 
 
 if __name__ == "__main__":

@@ -8,11 +8,15 @@ python-can interface, plus ``auto``.
 """
 from __future__ import annotations
 
+import copy
 import os
+import queue
 import socket
+import time
 from dataclasses import dataclass
 
 import can
+from can.interfaces.virtual import VirtualBus, channels_lock as virtual_channels_lock
 
 from drivers.errors import BusError, BusSpecError
 
@@ -105,6 +109,46 @@ def resolve_bus_spec(spec: str, *, standalone: bool, virtual_fallback: str = "hi
     return parsed, note
 
 
+class LeanVirtualBus(VirtualBus):
+    """python-can's in-process ``virtual`` bus without its per-receiver ``deepcopy``.
+
+    Measured here: ``VirtualBus.send`` costs ~6 us per frame with one peer, almost all of it
+    ``copy.deepcopy`` of the message; a 7-joint cycle sends 8 frames from the master. This
+    subclass hands the sent :class:`can.Message` object itself to the receivers (its
+    timestamp, channel and ``is_rx`` set as a received frame): the contract is that a
+    message is not mutated after it was sent and that receivers treat it as read-only,
+    which holds for this stack, python-can's notifier and canopen (both build a new
+    message per send). Its own receive queue is the C ``queue.SimpleQueue``. It joins the
+    same channel registry as plain ``VirtualBus``, so third-party code (e.g. ``canopen``
+    connecting with ``interface="virtual"``) shares the channel with it.
+    """
+
+    def __init__(self, channel, receive_own_messages: bool = False, **kwargs):
+        super().__init__(channel=channel, receive_own_messages=receive_own_messages, **kwargs)
+        with virtual_channels_lock:
+            i = self.channel.index(self.queue)
+            self.queue = queue.SimpleQueue()  # same put/get(block, timeout) signature
+            self.channel[i] = self.queue
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._check_if_open()
+        if not self.preserve_timestamps:
+            msg.timestamp = time.time()
+        msg.channel = self.channel_id
+        if self.receive_own_messages:
+            own = copy.copy(msg)
+            own.is_rx = False
+            self.queue.put(own)
+        msg.is_rx = True
+        for q in self.channel:
+            if q is self.queue:
+                continue
+            try:
+                q.put(msg, True, timeout)
+            except queue.Full:
+                raise can.CanOperationError("Could not send message to one or more recipients") from None
+
+
 def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False) -> can.BusABC:
     """Open a python-can bus for a resolved spec. BusError names the spec and the cause."""
     if isinstance(spec, str):
@@ -116,6 +160,8 @@ def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False) -> can.
     if spec.interface in ("virtual", "socketcan"):
         kwargs["receive_own_messages"] = receive_own_messages
     try:
+        if spec.interface == "virtual":
+            return LeanVirtualBus(spec.channel, **kwargs)
         return can.Bus(interface=spec.interface, channel=spec.channel, **kwargs)
     except (OSError, can.CanError, ImportError, ValueError) as exc:
         hint = ""
@@ -138,3 +184,21 @@ def send_frame(bus: can.BusABC, frame) -> None:
         bus.send(to_message(frame))
     except (can.CanError, OSError) as exc:
         raise BusError(f"send of 0x{frame.cob_id:03X} [{frame.data.hex()}] failed: {exc}") from exc
+
+
+def fast_recv(bus: can.BusABC):
+    """A ``recv(timeout) -> Message | None`` for the master's cycle.
+
+    ``BusABC.recv`` wraps the backend hook ``_recv_internal`` (python-can's documented
+    extension point) with a software-filter check and a debug log call per frame; with no
+    filters set, both are dead weight on the hot path (measured ~2 us per frame here), so
+    the hook is called directly. With filters, the full ``recv`` is used.
+    """
+    hook = getattr(type(bus), "_recv_internal", None)
+    if bus.filters is None and hook is not None and hook is not can.BusABC._recv_internal:
+        internal = bus._recv_internal
+
+        def recv(timeout: float | None) -> can.Message | None:
+            return internal(timeout)[0]
+        return recv
+    return bus.recv

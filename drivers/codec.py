@@ -568,14 +568,6 @@ def decode_joint_tpdo1_counts(data: bytes) -> tuple[int, int, int]:
     return _TPDO1.unpack(data)
 
 
-def encode_joint_rpdo1_counts(controlword: int, torque_count: int) -> bytes:
-    """Fast path: RPDO1 from a controlword and a torque already in counts (range-checked)."""
-    if not -0x8000 <= torque_count <= 0x7FFF or not 0 <= controlword <= 0xFFFF:
-        raise ProtocolError(f"joint RPDO1: torque count {torque_count} / controlword "
-                            f"0x{controlword:X} out of range")
-    return _RPDO1.pack(controlword, torque_count)
-
-
 def encode_joint_tpdo2(statusword: int, error_register: int, mode: int) -> bytes:
     try:
         return _TPDO2.pack(statusword, error_register, mode)

@@ -17,7 +17,7 @@ import numpy as np
 
 from drivers import codec as c
 from drivers import ds402
-from drivers.bus import send_frame
+from drivers.bus import fast_recv, send_frame
 from drivers.codec import DataType, Frame, MappingEntry
 from drivers.ds402 import Command, Ds402State
 from drivers.errors import DriverError, NodeFault, NodeTimeout, ProtocolError, SdoAbortError
@@ -140,11 +140,13 @@ class ArmDriver:
         self._t_sync = 0
         self._last_hb_sent = 0
         self._enabled = False
+        self._recv = fast_recv(bus)
         self._build_dispatch()
 
     # ------------------------------------------------------------------ receive
     def _build_dispatch(self) -> None:
         self._tpdo1 = {0x180 + nid: i for i, nid in enumerate(self.joint_ids)}
+        self._rpdo_cobs = [0x200 + nid for nid in self.joint_ids]
         self._tpdo2 = {0x280 + nid: i for i, nid in enumerate(self.joint_ids)}
         self._ft_tpdo1 = 0x180 + self.ft_id if self.ft_id is not None else -1
         self._ft_tpdo2 = 0x280 + self.ft_id if self.ft_id is not None else -1
@@ -160,7 +162,7 @@ class ArmDriver:
             self.stats.counters["non_data_frames"] += 1
             return None
         cob = msg.arbitration_id
-        data = bytes(msg.data)
+        data = msg.data
         i = self._tpdo1.get(cob)
         try:
             if i is not None:
@@ -207,10 +209,10 @@ class ArmDriver:
         return None
 
     def _pump(self, timeout_s: float) -> None:
-        msg = self.bus.recv(timeout_s)
+        msg = self._recv(timeout_s)
         while msg is not None:
             self._dispatch(msg, self.clock())
-            msg = self.bus.recv(0.0)
+            msg = self._recv(0.0)
 
     def _send(self, frame: Frame) -> None:
         send_frame(self.bus, frame)
@@ -386,17 +388,17 @@ class ArmDriver:
             limit = t0 + int(self.watchdog_s * 1e9)
         else:
             limit = t0 + self.rx_deadline_ns
-        recv = self.bus.recv
+        recv, clock, dispatch = self._recv, self.clock, self._dispatch
+        now = clock()
         while need or ft_needed or ft2_needed:
-            now = self.clock()
             left = limit - now
             if left <= 0:
                 break
             msg = recv(left * 1e-9)
+            now = clock()
             if msg is None:
                 continue
-            now = self.clock()
-            r = self._dispatch(msg, now)
+            r = dispatch(msg, now)
             if r is not None:
                 if r >= 0:
                     need.discard(r)
@@ -405,27 +407,12 @@ class ArmDriver:
                 else:
                     ft2_needed = False
                 last = now
-        missing = tuple(self.joint_ids[i] for i in sorted(need)) + (
-            (self.ft_id,) if ft_needed or ft2_needed else ())
         self.stats.cycles += 1
-        if missing:
-            self.stats.deadline_misses += 1
-            if self.lockstep:
-                raise NodeTimeout(
-                    f"cycle {self._cycle}: no TPDO from node{'s' if len(missing) > 1 else ''} "
-                    f"{', '.join(map(str, missing))} within the {self.watchdog_s:g} s lock-step watchdog",
-                    missing)
-            for i in need:
-                self._stale[i] += 1
-                self.stats.stale_uses += 1
-                if self._stale[i] > self.max_stale_cycles:
-                    raise NodeTimeout(
-                        f"cycle {self._cycle}: node {self.joint_ids[i]} missed its TPDO for "
-                        f"{self._stale[i]} consecutive cycles (receive deadline "
-                        f"{self.rx_deadline_ns / 1e6:.2f} ms after SYNC)", (self.joint_ids[i],))
-        for i in range(len(self.joint_ids)):
-            if i not in need:
-                self._stale[i] = 0
+        missing: tuple[int, ...] = ()
+        if need or ft_needed or ft2_needed:
+            missing = self._missed(need, ft_needed or ft2_needed)
+        else:
+            self._stale = [0] * len(self.joint_ids)
         if self.emcy_events:
             node, code, reg = self.emcy_events[-1]
             if code != 0x0000:
@@ -435,18 +422,38 @@ class ArmDriver:
         return ArmState(self._cycle, self._q.copy(), self._dq.copy(), self._tau.copy(),
                         self._force.copy(), self._torque.copy(), tuple(self._sw), last - t0, missing)
 
+    def _missed(self, need: set[int], ft_missing: bool) -> tuple[int, ...]:
+        """Account for the TPDOs that did not arrive this cycle; raise when that is fatal."""
+        missing = tuple(self.joint_ids[i] for i in sorted(need)) + ((self.ft_id,) if ft_missing else ())
+        self.stats.deadline_misses += 1
+        if self.lockstep:
+            raise NodeTimeout(
+                f"cycle {self._cycle}: no TPDO from node{'s' if len(missing) > 1 else ''} "
+                f"{', '.join(map(str, missing))} within the {self.watchdog_s:g} s lock-step watchdog",
+                missing)
+        for i in range(len(self.joint_ids)):
+            if i not in need:
+                self._stale[i] = 0
+                continue
+            self._stale[i] += 1
+            self.stats.stale_uses += 1
+            if self._stale[i] > self.max_stale_cycles:
+                raise NodeTimeout(
+                    f"cycle {self._cycle}: node {self.joint_ids[i]} missed its TPDO for "
+                    f"{self._stale[i]} consecutive cycles (receive deadline "
+                    f"{self.rx_deadline_ns / 1e6:.2f} ms after SYNC)", (self.joint_ids[i],))
+        return missing
+
     def send_torques(self, tau: Sequence[float], controlword: int = 0x0F) -> None:
         """Encode and send one RPDO1 per joint (applied by the nodes at the next SYNC)."""
-        send = self.bus.send
-        for i, nid in enumerate(self.joint_ids):
-            scale = self._scales[i]
-            value = float(tau[i])
-            cnt = round(value / scale) if value == value else 0x10000  # NaN -> out of range
-            if not -0x8000 <= cnt <= 0x7FFF:
-                raise ProtocolError(f"joint {nid}: torque {value:.3f} N m is outside the PDO range "
-                                    f"(+-{0x7FFF * scale:.1f} N m at {scale:g} N m/count)")
-            send(can.Message(arbitration_id=0x200 + nid, is_extended_id=False,
-                             data=c.encode_joint_rpdo1_counts(controlword, cnt)))
+        send, encode, Message = self.bus.send, c.encode_joint_rpdo1, can.Message
+        for nid, cob, scale, value in zip(self.joint_ids, self._rpdo_cobs, self._scales, tau.tolist()
+                                          if isinstance(tau, np.ndarray) else tau):
+            try:
+                data = encode(controlword, value, scale)
+            except ProtocolError as exc:
+                raise ProtocolError(f"joint {nid}: {exc} (+-{0x7FFF * scale:.1f} N m)") from None
+            send(Message(arbitration_id=cob, is_extended_id=False, data=data))
         self.service()
 
     def service(self) -> None:

@@ -17,11 +17,14 @@ from sim_target.arm import SimArm
 
 class SimRunner:
     def __init__(self, bus: can.BusABC, arm: SimArm, *, clock: Callable[[], int] = time.monotonic_ns,
-                 poll_s: float = 0.0005):
+                 poll_s: float | None = None):
         self.bus = bus
         self.arm = arm
         self.clock = clock
-        self.poll_s = poll_s
+        # how long one recv may block: in real time the plant advances between frames, so
+        # short; in lock-step only heartbeats (>= 10 ms) need the wake-ups, and every
+        # needless wake-up competes for the GIL with an in-process master
+        self.poll_s = poll_s if poll_s is not None else (0.005 if arm.lockstep else 0.0005)
         self.stop_event = threading.Event()
         self.frames_in = 0
         self.frames_out = 0

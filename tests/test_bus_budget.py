@@ -81,3 +81,23 @@ def test_cycle_budget_validates():
         cycle_budget([9], 1000)
     with pytest.raises(ValueError):
         cycle_budget([1], 0)
+
+
+def test_lean_virtual_bus_interoperates_with_python_can_virtual():
+    import can
+    from drivers.bus import LeanVirtualBus
+    lean = open_bus("virtual:lean-interop", receive_own_messages=True)
+    assert isinstance(lean, LeanVirtualBus)
+    plain = can.Bus(interface="virtual", channel="lean-interop")
+    try:
+        lean.send(can.Message(arbitration_id=0x181, data=b"\x01\x02", is_extended_id=False))
+        got = plain.recv(1.0)
+        assert got.arbitration_id == 0x181 and bytes(got.data) == b"\x01\x02" and got.is_rx
+        own = lean.recv(1.0)  # receive_own_messages: a copy marked as sent
+        assert own.arbitration_id == 0x181 and not own.is_rx
+        plain.send(can.Message(arbitration_id=0x201, data=b"\x0f\x00", is_extended_id=False))
+        back = lean.recv(1.0)
+        assert back.arbitration_id == 0x201 and back.timestamp > 0
+        assert lean.recv(0.0) is None
+    finally:
+        lean.shutdown(), plain.shutdown()

@@ -82,6 +82,17 @@ def test_cyclic_exchange_matches_the_plant(rig):
     assert st.rx_ns > 0
 
 
+def test_torque_outside_the_pdo_range_names_the_joint(rig):
+    from drivers.errors import ProtocolError
+    drv, _, _ = rig
+    drv.bring_up()
+    drv.sync(); drv.collect()
+    with pytest.raises(ProtocolError, match=r"joint 3: target torque: 400.0 is 40000 counts"):
+        drv.send_torques([0.0, 0.0, 400.0, 0.0, 0.0, 0.0, 0.0])
+    with pytest.raises(ProtocolError, match=r"joint 1: target torque: value is not finite"):
+        drv.send_torques([float("nan")] + [0.0] * 6)
+
+
 def test_one_cycle_delay(rig):
     """The torque computed at cycle k is latched at SYNC k+1 (CiA 301 synchronous RPDO)."""
     drv, arm, _ = rig
