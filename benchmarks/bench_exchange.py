@@ -23,6 +23,7 @@ import sys
 import time
 from pathlib import Path
 
+import can
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -80,6 +81,37 @@ def bench_ours(n: int) -> np.ndarray:
     drv.shutdown()
     runner.stop(); sim_bus.shutdown(); bus.shutdown()
     return res
+
+
+def bench_pure(n: int) -> np.ndarray:
+    """The master path alone: the cycle's TPDOs are already queued, no node thread."""
+    from drivers import codec as c
+    bus = open_bus("virtual:bench-pure")
+    peer = open_bus("virtual:bench-pure")
+    drv = ArmDriver(bus, range(1, 8), 16, period_ns=3_003_003, lockstep=True)
+    drv._scales = [0.01] * 7  # what bring-up reads from the nodes
+    tpdo = [(0x180 + nid, c.encode_joint_tpdo1(0.1 * nid, 0.2, 1.0, 0.01)) for nid in range(1, 8)]
+    tpdo.append((0x190, c.encode_ft_tpdo1((1.0, 2.0, 3.0), 0)))
+    tpdo2 = (0x290, c.encode_ft_tpdo2((0.1, 0.2, 0.3), 1))
+    tau = np.zeros(7)
+    out = np.empty(n)
+    gc.disable()
+    try:
+        for k in range(n):
+            for cob, data in tpdo + ([tpdo2] if (k + 1) % 4 == 0 else []):
+                peer.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+            t0 = time.thread_time_ns()
+            drv.sync()
+            st = drv.collect()
+            tau[:] = -0.01 * st.dq
+            drv.send_torques(tau)
+            out[k] = time.thread_time_ns() - t0
+            while peer.recv(0.0) is not None:
+                pass
+    finally:
+        gc.enable()
+    bus.shutdown(); peer.shutdown()
+    return out
 
 
 def bench_canopen(n: int) -> np.ndarray:
@@ -159,6 +191,9 @@ def main() -> None:
     med = {k: np.median(np.array(v), axis=0) for k, v in rows.items()}
     for name, (p50, p99, mx) in med.items():
         print(f"  median {name:20s} p50 {p50:7.1f} us   p99 {p99:7.1f} us   max {mx:8.1f} us")
+    pure = bench_pure(args.cycles) / 1000
+    print(f"  master path alone (TPDOs pre-queued, no node thread): p50 {np.percentile(pure, 50):.1f} us"
+          f"   p99 {np.percentile(pure, 99):.1f} us")
     ratios = [t[0] / o[0] for o, t in zip(rows["lwa3-hil ArmDriver"], rows["canopen PDO API"])]
     print(f"  ratio canopen / ours at p50, per repeat: {', '.join(f'{x:.2f}x' for x in ratios)}"
           f"; median {np.median(ratios):.2f}x")
