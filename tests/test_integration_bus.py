@@ -257,3 +257,38 @@ def test_lockstep_is_deterministic():
     a, b = run(), run()
     assert np.array_equal(a, b)
     assert np.abs(a[-1] - a[0]).max() > 1e-3  # the arm actually moved
+
+
+def test_heartbeat_consumer_names_the_silent_node(rig):
+    drv, arm, runner = rig
+    drv.heartbeat_ms = 20
+    drv.bring_up()  # configures 0x1017 = 20 ms on every node
+    t_end = time.monotonic() + 0.2
+    while time.monotonic() < t_end:
+        drv._pump(0.01)
+    drv.check_heartbeats()  # everyone alive
+    arm.nodes.remove(arm.joints[3])  # node 4 goes silent (no heartbeat, no answers)
+    t_end = time.monotonic() + 0.2
+    while time.monotonic() < t_end:
+        drv._pump(0.01)
+    with pytest.raises(NodeTimeout) as e:
+        drv.check_heartbeats()
+    assert e.value.node_ids == (4,) and "node 4 silent for more than 30 ms" in str(e.value)
+
+
+def test_own_echoed_frames_are_ignored(rig):
+    """udp_multicast echoes a bus's own frames: SYNC/RPDO/NMT/SDO-request ids are not input."""
+    import can
+    drv, _, _ = rig
+    drv.bring_up()
+    echo = open_bus(f"virtual:{drv.bus.channel_id}")
+    try:
+        for cob, data in ((0x080, b"\x05"), (0x203, b"\x0f\x00\x00\x00"), (0x000, b"\x01\x00"),
+                          (0x603, b"\x40\x00\x10\x00\0\0\0\0"), (0x77F, b"\x05")):
+            echo.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+        before = drv.stats.echo_ignored
+        drv.sync(); st = drv.collect(); drv.send_torques([0.0] * 7)
+        drv._pump(0.05)
+        assert drv.stats.echo_ignored >= before + 5 and not st.missing
+    finally:
+        echo.shutdown()
