@@ -1,0 +1,205 @@
+"""The whole control law of one cycle: impedance on the nominal plant + NRIC (paper III).
+
+``ImpedanceController.compute(measured, period_s) -> (Command, Internals)`` is pure: it
+reads no clock and does no I/O; the period is an argument. With NRIC on (Fig. 1):
+
+1. The nominal plant (18), M_N ddq_N + C_N dq_N + g_N = tau_ext + tau_c, is integrated over
+   the last period inside the controller, driven by the impedance torque and by the
+   measured external torque tau_ext = J(q_N)^T f (tared F/T force), both held over the
+   period as sampled at its start (zero-order hold, as the real arm sees them).
+   J(q_N), not J(q_R): (18) is written entirely in the nominal coordinates, and with
+   J(q_N) the nominal plant realizes the impedance (5) in its own task space exactly; the
+   auxiliary input then makes the real arm follow it. (tests/test_control_law.py checks
+   that the nominal plant alone realizes (5) with this choice.)
+2. tau_c is computed from the nominal state with the configured law (5), (7) or (10).
+3. tau_a = -(K_a + I/gamma^2)(de_RN + K_P e_RN), e_RN = q_R - q_N (24); tau = tau_c + tau_a.
+
+Delay matching: over the bus the torque computed from the state sampled at SYNC k acts on
+the real arm from SYNC k+1 on. With ``delay_matched`` the nominal plant is integrated over
+[k, k+1] with the impedance torque the real arm actually receives in that interval (the
+one computed at k-1), so e_RN compares like with like; otherwise the nominal plant gets
+tau_c(k) at once and leads the real arm by one period.
+
+Anti-windup: the safety chain reports the torque it actually sent (``commit``). The
+nominal plant is then driven by the impedance part the arm received, tau_sent - tau_a,
+instead of tau_c: when the drives saturate, the nominal plant does not run away from the
+real arm. As a last resort, if |e_RN| exceeds ``resync_rad`` on any joint the nominal
+state is reset to the measured one (counted in ``resyncs``).
+
+With NRIC off, tau = tau_c computed from the real (measured) state.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.laws import (
+    ImpedanceGains, NullspaceBasis, law_nonredundant, law_parameterization, law_projection,
+)
+from controller.model import NominalModel
+
+
+@dataclass(frozen=True)
+class Measured:
+    """What the controller gets from the arm each cycle (SI, joint order, base frame)."""
+
+    q: np.ndarray
+    """joint positions q_R [rad]"""
+    dq: np.ndarray
+    """joint velocities dq_R [rad/s]"""
+    force: np.ndarray
+    """tared external force on the end effector, base frame [N] (3 components)"""
+
+
+@dataclass(frozen=True)
+class Command:
+    tau: np.ndarray
+    """total joint torque tau_c + tau_a [N m]"""
+    tau_c: np.ndarray
+    """impedance torque, from the nominal state with NRIC on [N m]"""
+    tau_a: np.ndarray
+    """NRIC auxiliary torque (24) [N m] (zero with NRIC off)"""
+
+
+@dataclass(frozen=True)
+class Internals:
+    q_n: np.ndarray
+    """nominal joint positions q_N [rad]"""
+    dq_n: np.ndarray
+    """nominal joint velocities [rad/s]"""
+    e_rn: np.ndarray
+    """e_RN = q_R - q_N (14) [rad]"""
+    p: np.ndarray
+    """FK of the measured state [m] (3)"""
+    pdot: np.ndarray
+    """end-effector velocity of the measured state [m/s] (3)"""
+    p_n: np.ndarray
+    """FK of the nominal state [m] (3)"""
+    pdot_n: np.ndarray
+    """end-effector velocity of the nominal state [m/s] (3)"""
+    p_desired: np.ndarray
+    """p_D [m] (3)"""
+    resyncs: int
+    """times the nominal state was reset to the measured one"""
+
+
+@dataclass(frozen=True)
+class NricGains:
+    gamma: float
+    K_a: np.ndarray
+    """K of (24), diagonal, per joint [N m s/rad]"""
+    K_P: np.ndarray
+    """K_P of s = de_RN + K_P e_RN, diagonal [1/s]"""
+
+    @property
+    def gain(self) -> np.ndarray:
+        """K_a + I/gamma^2, diagonal [N m s/rad]"""
+        return self.K_a + 1.0 / self.gamma ** 2
+
+
+def _pad3(v: np.ndarray) -> np.ndarray:
+    out = np.zeros(3)
+    out[:v.size] = v
+    return out
+
+
+class ImpedanceController:
+    def __init__(self, model: NominalModel, law: str, gains: ImpedanceGains, nric: NricGains | None, *,
+                 delay_matched: bool = True, p_desired: np.ndarray | None = None,
+                 resync_rad: float = 0.3, max_substep_s: float = 1e-3):
+        if law not in ("nonredundant", "projection", "parameterization"):
+            raise ValueError(f"unknown law {law!r}: expected nonredundant, projection or parameterization")
+        self.model = model
+        self.law = law
+        self.gains = gains
+        self.nric = nric
+        self.delay_matched = delay_matched
+        self.p_desired_cfg = None if p_desired is None else np.asarray(p_desired, float)
+        self.resync_rad = resync_rad
+        self.max_substep_s = max_substep_s
+        self.basis = NullspaceBasis(model.nq, model.task_dim) if law == "parameterization" else None
+        self.p_desired: np.ndarray | None = None
+        self.q_n = self.dq_n = None
+        self.resyncs = 0
+        self._u_hist: list[np.ndarray] = []  # committed impedance torques, oldest first
+        self._last: Command | None = None
+
+    @classmethod
+    def from_config(cls, cfg, model: NominalModel, *, nric: bool | None = None) -> "ImpedanceController":
+        """From a scenario's ``controller`` section (``nric`` overrides ``nric.enabled``)."""
+        imp = cfg.impedance
+        gains = ImpedanceGains(K=np.array(imp.stiffness), D=np.array(imp.damping),
+                               D_n=imp.nullspace_damping, passive=cfg.passive)
+        on = cfg.nric.enabled if nric is None else nric
+        ng = NricGains(cfg.nric.gamma, np.array(cfg.nric.k_aux), np.array(cfg.nric.k_p)) if on else None
+        return cls(model, cfg.law, gains, ng, delay_matched=cfg.nric.delay_matched,
+                   p_desired=imp.position_desired)
+
+    # ------------------------------------------------------------------
+    def reset(self, meas: Measured) -> None:
+        """Start: the nominal plant at the measured state; p_D = FK(q) unless configured."""
+        self.q_n = np.array(meas.q, float)
+        self.dq_n = np.array(meas.dq, float)
+        self.p_desired = (self.p_desired_cfg.copy() if self.p_desired_cfg is not None
+                          else self.model.ee_position(self.q_n))
+        self._u_hist = [np.zeros(self.model.nq)]  # what acted before the first command
+        self._f_prev = np.asarray(meas.force, float)
+        self._last = None
+        self.resyncs = 0
+
+    def _tau_c(self, q, dq) -> tuple[np.ndarray, object]:
+        dyn = self.model.compute(q, dq)
+        if self.law == "projection":
+            return law_projection(dyn, self.p_desired, self.gains), dyn
+        if self.law == "parameterization":
+            return law_parameterization(dyn, self.p_desired, self.gains, self.model, self.basis), dyn
+        return law_nonredundant(dyn, self.p_desired, self.gains), dyn
+
+    def _advance_nominal(self, u: np.ndarray, force: np.ndarray, period_s: float) -> None:
+        """Integrate (18) over one period with the impedance torque u held (semi-implicit Euler)."""
+        n = max(1, math.ceil(period_s / self.max_substep_s - 1e-9))
+        h = period_s / n
+        # tau_ext = J(q_N)^T f, held over the period like the force sample itself
+        tau = u + self.model.jacobian(self.q_n).T @ force[:self.model.task_dim]
+        for _ in range(n):
+            ddq = self.model.forward_dynamics(self.q_n, self.dq_n, tau)
+            self.dq_n = self.dq_n + h * ddq
+            self.q_n = self.q_n + h * self.dq_n
+
+    def compute(self, meas: Measured, period_s: float) -> tuple[Command, Internals]:
+        if self.q_n is None:
+            self.reset(meas)
+        q_r, dq_r = np.asarray(meas.q, float), np.asarray(meas.dq, float)
+        if self.nric is None:
+            tau_c, dyn = self._tau_c(q_r, dq_r)
+            cmd = Command(tau_c, tau_c, np.zeros_like(tau_c))
+            p, pdot = dyn.p, _pad3(dyn.pdot)
+            self._last = cmd
+            return cmd, Internals(q_r, dq_r, np.zeros_like(q_r), p, pdot, p, pdot, self.p_desired, 0)
+        if self._last is not None:
+            # the interval [k-1, k] just ended: what did the nominal plant receive in it?
+            u = self._u_hist[-2] if self.delay_matched and len(self._u_hist) >= 2 else self._u_hist[-1]
+            # the force sampled at k-1, held over [k-1, k] like the torque (zero-order hold)
+            self._advance_nominal(u, self._f_prev, period_s)
+            if np.max(np.abs(q_r - self.q_n)) > self.resync_rad or not np.all(np.isfinite(self.q_n)):
+                self.q_n, self.dq_n = q_r.copy(), dq_r.copy()
+                self.resyncs += 1
+        self._f_prev = np.asarray(meas.force, float)
+        tau_c, dyn_n = self._tau_c(self.q_n, self.dq_n)
+        e_rn = q_r - self.q_n
+        s = (dq_r - self.dq_n) + self.nric.K_P * e_rn  # s of (19)
+        tau_a = -self.nric.gain * s  # (24)
+        cmd = Command(tau_c + tau_a, tau_c, tau_a)
+        self._last = cmd
+        self._u_hist = [self._u_hist[-1], tau_c]
+        p_r, J_r = self.model.kinematics(q_r)
+        return cmd, Internals(self.q_n.copy(), self.dq_n.copy(), e_rn, p_r, _pad3(J_r @ dq_r),
+                              dyn_n.p, _pad3(dyn_n.pdot), self.p_desired, self.resyncs)
+
+    def commit(self, tau_sent: np.ndarray) -> None:
+        """Anti-windup: the safety chain tells what it actually sent this cycle."""
+        if self.nric is None or self._last is None:
+            return
+        self._u_hist[-1] = np.asarray(tau_sent, float) - self._last.tau_a

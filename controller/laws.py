@@ -1,0 +1,130 @@
+"""Impedance control laws of the paper, pure functions of the nominal model terms.
+
+Notation (paper section II): task position p (x, y for the planar arm; x, y, z for the
+LWA3), e_p = p - p_D, operational-space inertia Lambda = (J M^-1 J^T)^-1, the dynamically
+consistent inverse Jbar = M^-1 J^T Lambda (W = M), and the operational-space Coriolis and
+gravity terms of (4):
+
+    Gamma pdot = Jbar^T C dq - Lambda Jdot dq          zeta = Jbar^T g
+
+- (5) non-redundant:  f_c = -(D pdot + K e_p) + Gamma pdot + zeta,   tau_c = J^T f_c
+- (7) null-space projection:  tau_c = J^T f_c + (I - J^T Jbar^T) xi_c
+  The printed projector I - J^T J_W^+ has mismatched dimensions; the dynamically
+  consistent one is I - J^T Jbar^T = I - J^T Lambda J M^-1. xi_c = -D_n dq + g + C dq:
+  -D_n dq damps the null-space motion (the paper's "xi_c = D dq" with the sign that
+  damps); g and C dq complete, in the null space, the gravity and Coriolis compensation
+  that zeta and Gamma pdot make in the task space (without them a redundant arm under
+  gravity sags along its null space). The task-space closed loop is (5) either way,
+  because Jbar^T (I - J^T Jbar^T) = 0.
+- (10) null-space parameterization: ndot = Z M dq with a null-space basis Z (J Z^T = 0),
+  Lambda_nn = (Z M Z^T)^-1, Z# = Z^T Lambda_nn, and tau_c = J^T f_c + M Z^T eta_c with
+  velocity suppression  eta_c = -Lambda_nn k_nv ndot + Gamma_np pdot + Gamma_nn ndot + zeta_n,
+  where (Gamma_np pdot + Gamma_nn ndot) = Z#^T C dq - Lambda_nn d(ZM)/dt dq and
+  zeta_n = Z#^T g. The paper's eta_c also has a position term k_np e_n, but a null-space
+  coordinate n with ndot = Z M dq does not exist in general (Z M is not integrable: its
+  rows are not gradients), so e_n is undefined; only the velocity is suppressed.
+- passive variants: the Coriolis terms (Gamma pdot, C dq, Gamma_n) are not cancelled, which
+  keeps the skew-symmetry of Mdot - 2C and with it passivity (paper II-D).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.model import Dynamics, NominalModel
+
+
+@dataclass(frozen=True)
+class ImpedanceGains:
+    """Desired impedance (5) and the null-space gain."""
+
+    K: np.ndarray
+    """task stiffness, diagonal [N/m]"""
+    D: np.ndarray
+    """task damping, diagonal [N s/m]"""
+    D_n: float
+    """null-space damping: D_n of (7) [N m s/rad], k_nv of (10) [1/s]"""
+    passive: bool = False
+
+
+def task_terms(dyn: Dynamics, passive: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(Jbar^T, Gamma pdot + zeta) of (4) at the nominal state."""
+    JbarT = dyn.Lambda @ dyn.J @ dyn.M_inv  # Jbar^T = Lambda J M^-1
+    comp = JbarT @ dyn.g
+    if not passive:
+        comp = comp + JbarT @ (dyn.C @ dyn.dq) - dyn.Lambda @ dyn.Jdot_dq
+    return JbarT, comp
+
+
+def impedance_force(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains) -> np.ndarray:
+    """-(D pdot + K e_p): the desired impedance part of f_c in (5)."""
+    k = dyn.J.shape[0]
+    e_p = dyn.p[:k] - p_desired[:k]
+    return -(gains.D * dyn.pdot + gains.K * e_p)
+
+
+def law_nonredundant(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains) -> np.ndarray:
+    """Eq. (5): tau_c = J^T f_c (J square)."""
+    if dyn.J.shape[0] != dyn.J.shape[1]:
+        raise ValueError(f"law (5) needs a square Jacobian, got {dyn.J.shape}: use (7) or (10)")
+    _, comp = task_terms(dyn, gains.passive)
+    return dyn.J.T @ (impedance_force(dyn, p_desired, gains) + comp)
+
+
+def law_projection(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains) -> np.ndarray:
+    """Eq. (7): tau_c = J^T f_c + (I - J^T Jbar^T) xi_c."""
+    JbarT, comp = task_terms(dyn, gains.passive)
+    f_c = impedance_force(dyn, p_desired, gains) + comp
+    xi = -gains.D_n * dyn.dq + dyn.g
+    if not gains.passive:
+        xi = xi + dyn.C @ dyn.dq
+    NT = np.eye(dyn.M.shape[0]) - dyn.J.T @ JbarT
+    return dyn.J.T @ f_c + NT @ xi
+
+
+class NullspaceBasis:
+    """Z(q) = [-(J_a^-1 J_b)^T | I_r] in the columns (a, b) of a fixed joint partition.
+
+    Smooth in q wherever J_a is invertible (no SVD sign flips), so d(ZM)/dt can be taken by
+    finite differences along dq. ``free`` are the r = n - m joints of block b (default: the
+    last r joints).
+    """
+
+    def __init__(self, n: int, m: int, free: tuple[int, ...] | None = None):
+        self.n, self.m = n, m
+        self.b = list(free) if free is not None else list(range(m, n))
+        self.a = [i for i in range(n) if i not in self.b]
+        if len(self.b) != n - m:
+            raise ValueError(f"need {n - m} free joints for the null-space basis, got {self.b}")
+
+    def __call__(self, J: np.ndarray) -> np.ndarray:
+        Ja, Jb = J[:, self.a], J[:, self.b]
+        Z = np.zeros((self.n - self.m, self.n))
+        Z[:, self.a] = -np.linalg.solve(Ja, Jb).T
+        Z[:, self.b] = np.eye(self.n - self.m)
+        return Z
+
+
+def law_parameterization(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains,
+                         model: NominalModel, basis: NullspaceBasis, h: float = 1e-6) -> np.ndarray:
+    """Eq. (10): tau_c = J^T f_c + M Z^T eta_c with velocity suppression (see module doc)."""
+    _, comp = task_terms(dyn, gains.passive)
+    f_c = impedance_force(dyn, p_desired, gains) + comp
+    Z = basis(dyn.J)
+    ZM = Z @ dyn.M
+    L_nn = np.linalg.inv(ZM @ Z.T)
+    ZsharpT = L_nn @ Z  # Z#^T = Lambda_nn Z
+    ndot = ZM @ dyn.dq
+    eta = -L_nn @ (gains.D_n * ndot) + ZsharpT @ dyn.g
+    if not gains.passive:
+        eta = eta + ZsharpT @ (dyn.C @ dyn.dq) - L_nn @ (_dZM_dt(dyn, ZM, model, basis, h) @ dyn.dq)
+    return dyn.J.T @ f_c + dyn.M @ Z.T @ eta
+
+
+def _dZM_dt(dyn: Dynamics, ZM: np.ndarray, model: NominalModel, basis: NullspaceBasis,
+            h: float) -> np.ndarray:
+    """d(Z M)/dt along the motion: forward difference in q along dq (relative error ~h)."""
+    q1 = dyn.q + h * dyn.dq
+    M1 = model.mass_matrix(q1)
+    return (basis(model.jacobian(q1)) @ M1 - ZM) / h

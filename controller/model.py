@@ -1,0 +1,108 @@
+"""The controller's nominal model of the arm (Pinocchio, from the same URDF).
+
+Everything the laws need at one state, in SI units, world-aligned task frame:
+M, C (Coriolis matrix, C dq = Coriolis/centrifugal torques), g, the end-effector position
+Jacobian J (task rows only: x, y for the planar arm; x, y, z for the LWA3), Jdot dq, and
+the task-space inertia Lambda = (J M^-1 J^T)^-1.
+The controller's own parameters (mass scale, armature) come from the scenario's
+``controller.nominal`` section; the true plant parameters are never seen here.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+
+@dataclass(frozen=True)
+class Dynamics:
+    """Nominal model terms at one state (q, dq)."""
+
+    q: np.ndarray
+    """joint positions [rad]"""
+    dq: np.ndarray
+    """joint velocities [rad/s]"""
+    M: np.ndarray
+    """joint-space inertia (armature included) [kg m^2]"""
+    C: np.ndarray
+    """Coriolis matrix, C @ dq = Coriolis and centrifugal torques [N m s/rad]"""
+    g: np.ndarray
+    """gravity torques [N m]"""
+    J: np.ndarray
+    """end-effector position Jacobian, task rows, world-aligned [m/rad]"""
+    Jdot_dq: np.ndarray
+    """Jdot @ dq, task rows [m/s^2]"""
+    p: np.ndarray
+    """end-effector position, 3 components [m]"""
+    pdot: np.ndarray
+    """end-effector velocity J dq, task rows [m/s]"""
+    M_inv: np.ndarray
+    """M^-1"""
+    Lambda: np.ndarray
+    """task-space inertia (J M^-1 J^T)^-1 [kg]"""
+
+
+class NominalModel:
+    def __init__(self, urdf: str | Path, task_dim: int, *, gravity: bool = True, mass_scale: float = 1.0,
+                 armature=None, ee_frame: str = "ee"):
+        self.model = pin.buildModelFromUrdf(str(urdf))
+        if mass_scale != 1.0:
+            for i in range(1, self.model.njoints):
+                inert = self.model.inertias[i]
+                self.model.inertias[i] = pin.Inertia(inert.mass * mass_scale, inert.lever,
+                                                     inert.inertia * mass_scale)
+        if not gravity:
+            self.model.gravity.linear[:] = 0.0
+        if armature is not None:
+            self.model.armature = np.asarray(armature, dtype=float)
+        self.data = self.model.createData()
+        self.nq = self.model.nq
+        self.task_dim = task_dim
+        self.ee = self.model.getFrameId(ee_frame)
+        self._lower = np.tril_indices(self.nq, -1)
+        self.lower = self.model.lowerPositionLimit.copy()
+        self.upper = self.model.upperPositionLimit.copy()
+
+    def compute(self, q: np.ndarray, dq: np.ndarray) -> Dynamics:
+        m, d, k = self.model, self.data, self.task_dim
+        M = self.mass_matrix(q)
+        C = pin.computeCoriolisMatrix(m, d, q, dq).copy()
+        g = pin.computeGeneralizedGravity(m, d, q).copy()
+        pin.forwardKinematics(m, d, q, dq, np.zeros(self.nq))
+        pin.updateFramePlacements(m, d)
+        J6 = pin.computeFrameJacobian(m, d, q, self.ee, pin.LOCAL_WORLD_ALIGNED)
+        J = J6[:k].copy()
+        acc = pin.getFrameClassicalAcceleration(m, d, self.ee, pin.LOCAL_WORLD_ALIGNED).linear
+        p = d.oMf[self.ee].translation.copy()
+        M_inv = np.linalg.inv(M)
+        Lambda = np.linalg.inv(J @ M_inv @ J.T)
+        return Dynamics(q=q, dq=dq, M=M, C=C, g=g, J=J, Jdot_dq=acc[:k].copy(), p=p, pdot=J @ dq,
+                        M_inv=M_inv, Lambda=Lambda)
+
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """M(q), symmetric (Pinocchio's crba fills the upper triangle only)."""
+        M = pin.crba(self.model, self.data, q).copy()
+        M[self._lower] = M.T[self._lower]
+        return M
+
+    def forward_dynamics(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """ddq of M ddq + C dq + g = tau (articulated-body algorithm)."""
+        return pin.aba(self.model, self.data, q, dq, tau)
+
+    def ee_position(self, q: np.ndarray) -> np.ndarray:
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return self.data.oMf[self.ee].translation.copy()
+
+    def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(end-effector position [3], task rows of the world-aligned Jacobian) with one FK."""
+        m, d = self.model, self.data
+        pin.computeJointJacobians(m, d, q)
+        pin.updateFramePlacements(m, d)
+        J = pin.getFrameJacobian(m, d, self.ee, pin.LOCAL_WORLD_ALIGNED)[:self.task_dim].copy()
+        return d.oMf[self.ee].translation.copy(), J
+
+    def jacobian(self, q: np.ndarray) -> np.ndarray:
+        """Task rows of the world-aligned end-effector Jacobian at q."""
+        return pin.computeFrameJacobian(self.model, self.data, q, self.ee, pin.LOCAL_WORLD_ALIGNED)[:self.task_dim].copy()
