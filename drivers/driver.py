@@ -209,6 +209,7 @@ class ArmDriver:
         return None
 
     def _pump(self, timeout_s: float) -> None:
+        self._produce_heartbeat(self.clock())  # also while waiting (bring-up, SDO)
         msg = self._recv(timeout_s)
         while msg is not None:
             self._dispatch(msg, self.clock())
@@ -459,11 +460,14 @@ class ArmDriver:
     def service(self) -> None:
         """Housekeeping each cycle: the master's heartbeat and the heartbeat consumer."""
         now = self.clock()
+        self._produce_heartbeat(now)
+        if not self.lockstep:
+            self.check_heartbeats(now)
+
+    def _produce_heartbeat(self, now: int) -> None:
         if now - self._last_hb_sent >= self.heartbeat_ms * 1_000_000:
             self._last_hb_sent = now
             self._send(c.encode_heartbeat(MASTER_NODE_ID, HeartbeatState.OPERATIONAL))
-        if not self.lockstep:
-            self.check_heartbeats(now)
 
     def check_heartbeats(self, now: int | None = None) -> None:
         """NodeTimeout naming every node silent for more than 1.5x its heartbeat time."""

@@ -17,6 +17,7 @@ from drivers.od import JointParams
 from drivers.protocol import COB_SYNC
 from hil.config import Scenario
 from sim_target.node import FtNode, JointIO, JointNode, WrenchIO
+from sim_target.drive import DriveParams, DriveTrain
 from sim_target.plant import RigidBodyPlant
 
 DEFAULT_TORQUE_SCALE = {"lwa3": (0.05, 0.05, 0.01, 0.01, 0.01, 0.01, 0.01), "planar3": (0.01,) * 3}
@@ -51,9 +52,12 @@ class SimArm:
         self.lockstep = lockstep
         self.period_ns = scenario.run.period_ns
         r = scenario.robot
+        drive = None
+        if not scenario.plant.ideal:
+            drive = DriveTrain(DriveParams.from_config(scenario.plant.drives, scenario.plant.friction))
         self.plant = RigidBodyPlant(r.urdf_path, r.home, gravity=scenario.world.gravity,
                                     mass_scale=scenario.plant.mass_scale,
-                                    substep_s=scenario.plant.substep_s)
+                                    substep_s=scenario.plant.substep_s, drive=drive)
         self.joint_io = [JointIO() for _ in range(self.plant.nq)]
         self.params = joint_params(scenario, self.plant)
         self.joints = [JointNode(nid, p, io, period_ns=self.period_ns, realtime=not lockstep)
@@ -103,10 +107,11 @@ class SimArm:
         self._publish()
 
     def _publish(self) -> None:
-        """Plant state -> joint IO (the ideal drive measures exactly the torque it applies)."""
+        """Plant state -> joint IO (measured torque: current-derived, or the ideal source's)."""
         for i, io in enumerate(self.joint_io):
             io.q = float(self.plant.q[i])
             io.dq = float(self.plant.dq[i])
-            io.tau_measured = io.tau_command if io.brake_released else 0.0
+            io.tau_measured = float(self.plant.tau_measured[i]) if io.brake_released else 0.0
+            io.torque_limited = bool(self.plant.torque_limited[i])
             if not math.isfinite(io.q):
                 io.q = 0.0

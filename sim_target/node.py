@@ -328,7 +328,7 @@ class JointNode(SimNode):
         self.state = Ds402State.SWITCH_ON_DISABLED  # transitions 0 + 1: self test done
         self._latched = None
         self._last_sync_ns = self._last_rpdo_ns = None
-        self._master_hb_ns = now_ns
+        self._master_hb_ns = None  # CiA 301: consumer monitoring starts with the first heartbeat
         self._publish_state()
 
     def _mode_hook(self, entry, value):

@@ -1,8 +1,12 @@
-"""The arm's rigid-body plant: Pinocchio forward dynamics with brakes and hard stops.
+"""The arm's plant: Pinocchio rigid-body dynamics, optionally with the drive train of
+:mod:`sim_target.drive` (motor, current loop, gear, rotor inertia, LuGre friction), brakes
+and hard stops.
 
-This is the plain rigid-body model the joint nodes integrate (ideal torque sources: the
-drive produces exactly the commanded torque, saturated at the joint's rated torque). The
-drive train (gears, rotor inertia, friction, motor) is layered on it by the plant issue.
+Without a drive train (``drive=None``) the joints are ideal torque sources: the paper's
+Fig. 3(a) case. With it, the rotor inertia N^2 J_m is Pinocchio's ``armature`` (added to
+the diagonal of M), the joint torque is what the current loop delivers, and friction acts
+through the gear. Integration: semi-implicit Euler at a fixed substep (<= 0.2 ms), with the
+linear friction damping treated implicitly, (M + h C_d) dq' = M (dq + h ddq_explicit).
 """
 from __future__ import annotations
 
@@ -21,8 +25,11 @@ class RigidBodyPlant:
     """
 
     def __init__(self, urdf: str | Path, q0, *, gravity: bool = True, mass_scale: float = 1.0,
-                 substep_s: float = 1e-4, ee_frame: str = "ee"):
+                 substep_s: float = 1e-4, ee_frame: str = "ee", drive=None):
         self.model = pin.buildModelFromUrdf(str(urdf))
+        self.drive = drive
+        if drive is not None:
+            self.model.armature = drive.p.armature.copy()
         if mass_scale != 1.0:
             for i in range(1, self.model.njoints):
                 inert = self.model.inertias[i]
@@ -32,6 +39,10 @@ class RigidBodyPlant:
             self.model.gravity.linear[:] = 0.0
         self.data = self.model.createData()
         self.nq = self.model.nq
+        # Stepping model: the implicit friction damping folded into the inertia.
+        # (M + h C_d) dq' = M dq + h (tau - nle - C_d dq)  <=>  dq' = dq + h aba_{M + h C_d}(tau - C_d dq)
+        self._step_model = None
+        self._step_h = None
         self.q = np.array(q0, dtype=float)
         if self.q.shape != (self.nq,):
             raise ValueError(f"q0 has {self.q.size} values, the model {urdf} has {self.nq} joints")
@@ -41,6 +52,10 @@ class RigidBodyPlant:
         self.upper = self.model.upperPositionLimit.copy()
         self.ee_frame = self.model.getFrameId(ee_frame)
         self.time_s = 0.0
+        self.tau_measured = np.zeros(self.nq)
+        """current-derived joint torque k_t N i (the commanded torque without a drive) [N m]"""
+        self.torque_limited = np.zeros(self.nq, dtype=bool)
+        self._lower_tri = np.tril_indices(self.nq, -1)
 
     def step(self, tau: np.ndarray, brake_closed: np.ndarray, duration_s: float,
              f_ext_world: np.ndarray | None = None) -> None:
@@ -49,16 +64,37 @@ class RigidBodyPlant:
         n = max(1, round(duration_s / self.substep_s))
         h = duration_s / n
         locked = np.asarray(brake_closed, dtype=bool)
+        drive = self.drive
+        tau = np.asarray(tau, dtype=float)
+        model, data = self.model, self.data
+        c = None
+        if drive is not None and np.any(drive.c > 0):
+            if self._step_h != h:
+                self._step_model = pin.Model(self.model)
+                self._step_model.armature = drive.p.armature + h * drive.c
+                self._step_data = self._step_model.createData()
+                self._step_h = h
+            model, data, c = self._step_model, self._step_data, drive.c
+        any_locked = bool(locked.any())
         for _ in range(n):
-            tau_total = tau
+            if drive is not None:
+                tau_total, self.tau_measured = drive.step_current(tau, self.dq, h)
+                tau_total = tau_total - drive.step_friction(self.dq, h)
+                if c is not None:
+                    tau_total = tau_total - c * self.dq
+            else:
+                tau_total = tau
+                self.tau_measured = tau
             if f_ext_world is not None:
                 J = pin.computeFrameJacobian(self.model, self.data, self.q, self.ee_frame,
                                              pin.LOCAL_WORLD_ALIGNED)[:3]
-                tau_total = tau + J.T @ f_ext_world
-            ddq = pin.aba(self.model, self.data, self.q, self.dq, tau_total)
-            ddq[locked] = 0.0
+                tau_total = tau_total + J.T @ f_ext_world
+            ddq = pin.aba(model, data, self.q, self.dq, tau_total)
+            if any_locked:
+                ddq[locked] = 0.0
             self.dq = self.dq + h * ddq
-            self.dq[locked] = 0.0
+            if any_locked:
+                self.dq[locked] = 0.0
             self.q = self.q + h * self.dq
             low, high = self.q < self.lower, self.q > self.upper
             if low.any() or high.any():
@@ -66,6 +102,8 @@ class RigidBodyPlant:
                 self.dq[low & (self.dq < 0)] = 0.0
                 self.dq[high & (self.dq > 0)] = 0.0
         self.time_s += duration_s
+        if drive is not None:
+            self.torque_limited = drive.limited(tau, self.dq)
 
     def ee_position(self) -> np.ndarray:
         pin.framesForwardKinematics(self.model, self.data, self.q)
@@ -73,6 +111,10 @@ class RigidBodyPlant:
 
     def gravity_torque(self) -> np.ndarray:
         return pin.computeGeneralizedGravity(self.model, self.data, self.q).copy()
+
+    def friction_torque(self) -> np.ndarray:
+        """True joint friction torque at the current state [N m] (zero without a drive)."""
+        return self.drive.friction_torque(self.dq) if self.drive is not None else np.zeros(self.nq)
 
     def energy(self) -> tuple[float, float]:
         """(kinetic, potential) energy [J]."""

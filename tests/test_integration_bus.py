@@ -63,7 +63,8 @@ def test_cyclic_exchange_matches_the_plant(rig):
     sampled = []  # plant state at each SYNC, recorded just before the lock-step integration
     advance = arm.advance
     arm.advance = lambda d: (sampled.append(arm.plant.q.copy()), advance(d))
-    tau = np.array([5.0, -30.0, 2.0, -10.0, 0.5, -0.5, 0.1])
+    # gravity hold plus more than joint 1's breakaway (600 x 0.026 N m) so the arm moves
+    tau = arm.plant.gravity_torque() + np.array([40.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     qs = []
     for k in range(50):
         assert drv.sync() == k
@@ -225,6 +226,7 @@ def test_realtime_sync_loss_is_a_joint_fault_with_emcy(rig):
     deadline = time.monotonic() + 1.0
     while time.monotonic() < deadline and not drv.emcy_events:
         drv._pump(0.01)
+        drv.service()  # the master's heartbeat goes on: only SYNC/RPDO stop
     codes = {code for _, code, _ in drv.emcy_events}
     assert codes & {0x8100, 0x8250}
     assert all(n.state is Ds402State.FAULT for n in arm.joints)
@@ -234,6 +236,7 @@ def test_realtime_sync_loss_is_a_joint_fault_with_emcy(rig):
         drv.sync(); drv.collect()
     # recovery only through fault reset and re-enable
     drv.emcy_events.clear()
+    drv.service()
     drv.enable_joint(1)
     assert arm.joints[0].state is Ds402State.OPERATION_ENABLED
 
