@@ -19,6 +19,7 @@ from hil.config import Scenario
 from sim_target.node import FtNode, JointIO, JointNode, WrenchIO
 from sim_target.drive import DriveParams, DriveTrain
 from sim_target.plant import RigidBodyPlant
+from sim_target.world import World
 
 DEFAULT_TORQUE_SCALE = {"lwa3": (0.05, 0.05, 0.01, 0.01, 0.01, 0.01, 0.01), "planar3": (0.01,) * 3}
 
@@ -63,6 +64,10 @@ class SimArm:
         self.joints = [JointNode(nid, p, io, period_ns=self.period_ns, realtime=not lockstep)
                        for nid, p, io in zip(r.joint_ids, self.params, self.joint_io)]
         self.wrench_io = WrenchIO()
+        self.world = World(scenario.world, self.plant.ee_position(), scenario.run.tare_s)
+        self.rng = np.random.default_rng(scenario.run.seed)
+        self.f_ext = np.zeros(3)
+        """external force applied in the last interval, world frame [N] (/sim/truth)"""
         self.ft = FtNode(r.ft_node_id, self.wrench_io, realtime=not lockstep)
         self.nodes = [*self.joints, self.ft]
         self.cycles = 0
@@ -99,15 +104,30 @@ class SimArm:
         return out
 
     def advance(self, duration_ns: int) -> None:
-        """Integrate the plant with the drives' current commands for ``duration_ns``."""
+        """Integrate the plant with the drives' current commands for ``duration_ns``; the
+        external force is evaluated at the start of the interval and held over it."""
         tau = np.array([io.tau_command for io in self.joint_io])
         brake = np.array([not io.brake_released for io in self.joint_io])
-        self.plant.step(tau, brake, duration_ns * 1e-9)
+        p = self.plant.ee_position()
+        J = self.plant.ee_jacobian()
+        self.f_ext = self.world.force(self.sim_time_ns * 1e-9, p, J @ self.plant.dq)
+        self.plant.step(tau, brake, duration_ns * 1e-9, self.f_ext if self.f_ext.any() else None)
         self.sim_time_ns += duration_ns
         self._publish()
 
+    def _publish_wrench(self) -> None:
+        """F/T sensor: the force the environment exerts on the robot, in the sensor (= end
+        effector) frame, plus the scenario's offset and Gaussian noise."""
+        sc = self.scenario.world.sensor
+        R = self.plant.ee_rotation()
+        f = R.T @ self.f_ext + np.asarray(sc.offset_n) + (self.rng.normal(0.0, sc.noise_n, 3) if sc.noise_n else 0.0)
+        t = self.rng.normal(0.0, sc.noise_nm, 3) if sc.noise_nm else np.zeros(3)
+        self.wrench_io.force = tuple(float(x) for x in f)
+        self.wrench_io.torque = tuple(float(x) for x in t)
+
     def _publish(self) -> None:
         """Plant state -> joint IO (measured torque: current-derived, or the ideal source's)."""
+        self._publish_wrench()
         for i, io in enumerate(self.joint_io):
             io.q = float(self.plant.q[i])
             io.dq = float(self.plant.dq[i])

@@ -109,6 +109,16 @@ class RigidBodyPlant:
         pin.framesForwardKinematics(self.model, self.data, self.q)
         return self.data.oMf[self.ee_frame].translation.copy()
 
+    def ee_rotation(self) -> np.ndarray:
+        """Orientation of the end-effector (= sensor) frame in the world [3x3]."""
+        pin.framesForwardKinematics(self.model, self.data, self.q)
+        return self.data.oMf[self.ee_frame].rotation.copy()
+
+    def ee_jacobian(self) -> np.ndarray:
+        """World-aligned linear Jacobian of the end effector [3 x n]."""
+        return pin.computeFrameJacobian(self.model, self.data, self.q, self.ee_frame,
+                                        pin.LOCAL_WORLD_ALIGNED)[:3].copy()
+
     def gravity_torque(self) -> np.ndarray:
         return pin.computeGeneralizedGravity(self.model, self.data, self.q).copy()
 
