@@ -26,7 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     mode.add_argument("--lockstep", action="store_true")
     mode.add_argument("--realtime", action="store_true")
     ap.add_argument("--seed", type=int)
-    ap.add_argument("--out", help="write /sim/truth to this MCAP file (plant issue)")
+    ap.add_argument("--out", help="write /sim/truth (true f_ext, friction, q, dq per cycle) to this MCAP file")
     ap.add_argument("--cycles", type=int, default=0, help="exit after this many SYNCs (0 = until signalled)")
     args = ap.parse_args(argv)
     try:
@@ -40,10 +40,6 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, BusSpecError) as exc:
         print(f"sim_target: {exc}", file=sys.stderr)
         return 2
-    if args.out:
-        print("sim_target: --out (the /sim/truth log) comes with the full plant; not written by this build",
-              file=sys.stderr)
-        return 2
     lockstep = not args.realtime if (args.lockstep or args.realtime) else scenario.run.mode == "lockstep"
     from sim_target.arm import SimArm
     from sim_target.runner import SimRunner
@@ -53,6 +49,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sim_target: {exc}", file=sys.stderr)
         return 2
     arm = SimArm(scenario, lockstep=lockstep)
+    if args.out:
+        from hil.config import flatten
+        from sim_target.truth import TruthWriter
+        try:
+            arm.truth = TruthWriter(args.out, flatten(scenario))
+        except OSError as exc:
+            bus.shutdown()
+            print(f"sim_target: cannot write --out {args.out}: {exc.strerror}", file=sys.stderr)
+            return 2
     runner = SimRunner(bus, arm)
     signal.signal(signal.SIGTERM, lambda *_: runner.stop_event.set())
     signal.signal(signal.SIGINT, lambda *_: runner.stop_event.set())
@@ -66,6 +71,9 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         bus.shutdown()
+        if arm.truth is not None:
+            arm.truth.close()
+            print(f"sim_target: wrote {arm.truth.count} /sim/truth messages to {args.out}", flush=True)
     return 0
 
 

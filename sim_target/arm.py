@@ -73,6 +73,9 @@ class SimArm:
         self.cycles = 0
         self.sim_time_ns = 0
         self.advance_pending = False
+        self.truth = None
+        """optional :class:`sim_target.truth.TruthWriter`"""
+        self._sync_state = None
         self._publish()
 
     def power_on(self, now_ns: int) -> list[Frame]:
@@ -87,15 +90,21 @@ class SimArm:
             out += n.handle(cob_id, data, now_ns, rtr=rtr)
         if cob_id == COB_SYNC and not rtr:
             self.cycles += 1
+            self._sync_state = (self.plant.q.copy(), self.plant.dq.copy(), self.sim_time_ns)
             if self.lockstep:
                 self.advance_pending = True  # the runner integrates after sending the TPDOs
         return out
 
     def finish_cycle(self) -> None:
-        """Lock-step: integrate exactly one period after this SYNC's TPDOs went out."""
+        """Lock-step: integrate exactly one period after this SYNC's TPDOs went out; then
+        record the cycle's truth (if a truth writer is attached)."""
         if self.advance_pending:
             self.advance_pending = False
             self.advance(self.period_ns)
+        if self.truth is not None and self._sync_state is not None:
+            q, dq, t_ns = self._sync_state
+            self._sync_state = None
+            self.truth.write(self.cycles - 1, t_ns, self.f_ext, self.plant.friction_torque(), q, dq)
 
     def tick(self, now_ns: int) -> list[Frame]:
         out: list[Frame] = []

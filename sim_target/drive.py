@@ -88,8 +88,12 @@ class DriveTrain:
         self._emf_R = self._ktN / p.R
         self._Vs_R = p.V_s / p.R
         self._eta_ktN = p.eta * self._ktN
+        self._F_c = np.maximum(p.F_c, 1e-12)  # g(w) > 0 even for a frictionless joint
         self._dF = p.F_s - p.F_c
         self._inv_ws = 1.0 / p.w_s
+        self._inv_s0 = 1.0 / p.sigma0
+        self._N_s0 = p.N * p.sigma0
+        self._N_s1 = p.N * p.sigma1
         self._h = None
 
     def _prepare(self, h: float) -> None:
@@ -121,7 +125,8 @@ class DriveTrain:
         return (i_ref < lo - 1e-9) | (i_ref > hi + 1e-9)
 
     def g(self, w: np.ndarray) -> np.ndarray:
-        return self.p.F_c + self._dF * np.exp(-(w * self._inv_ws) ** 2)
+        """Stribeck curve g(w) = F_c + (F_s - F_c) exp(-(w/w_s)^2), motor side [N m]."""
+        return self._F_c + self._dF * np.exp(-(w * self._inv_ws) ** 2)
 
     def step_friction(self, dq: np.ndarray, h: float) -> np.ndarray:
         """Advance z by h at joint speed dq; returns the explicit part of the joint friction
@@ -130,18 +135,19 @@ class DriveTrain:
             return 0.0
         p = self.p
         w = p.N * dq
-        g = np.maximum(self.g(w), 1e-12)
+        g = self._F_c + self._dF * np.exp(-(w * self._inv_ws) ** 2)
         rate = p.sigma0 * np.abs(w) / g
-        z_ss = np.sign(w) * g / p.sigma0
-        self.z = z_ss + (self.z - z_ss) * np.exp(-rate * h)
+        z_ss = np.sign(w) * g * self._inv_s0
+        z = z_ss + (self.z - z_ss) * np.exp(-h * rate)
+        self.z = z
         # F_m = sigma0 z + sigma1 (w - sigma0 |w| z / g) + sigma2 w: the w terms go implicit
-        return p.N * (p.sigma0 - p.sigma1 * rate) * self.z
+        return (self._N_s0 - self._N_s1 * rate) * z
 
     def friction_torque(self, dq: np.ndarray) -> np.ndarray:
         """tau_f at the current state (joint side) [N m], for logging / energy checks."""
         p = self.p
         w = p.N * dq
-        g = np.maximum(self.g(w), 1e-12)
+        g = self.g(w)
         zdot = w - p.sigma0 * np.abs(w) * self.z / g
         return p.N * (p.sigma0 * self.z + p.sigma1 * zdot + p.sigma2 * w) + p.b_j * dq
 

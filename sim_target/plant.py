@@ -96,8 +96,8 @@ class RigidBodyPlant:
             if any_locked:
                 self.dq[locked] = 0.0
             self.q = self.q + h * self.dq
-            low, high = self.q < self.lower, self.q > self.upper
-            if low.any() or high.any():
+            if (self.q < self.lower).any() or (self.q > self.upper).any():
+                low, high = self.q < self.lower, self.q > self.upper
                 self.q = np.clip(self.q, self.lower, self.upper)
                 self.dq[low & (self.dq < 0)] = 0.0
                 self.dq[high & (self.dq > 0)] = 0.0

@@ -15,7 +15,7 @@ from sim_target.plant import RigidBodyPlant
 from sim_target.world import World
 
 
-def plant_of(scenario: str, *, drive: bool = True, gravity: bool | None = None, substep: float = 1e-4,
+def plant_of(scenario: str, *, drive: bool = True, gravity: bool | None = None, substep: float | None = None,
              friction: bool = True, q0=None):
     s = load_scenario(scenario)
     d = None
@@ -23,7 +23,7 @@ def plant_of(scenario: str, *, drive: bool = True, gravity: bool | None = None, 
         d = DriveTrain(DriveParams.from_config(s.plant.drives, s.plant.friction if friction else None))
     g = s.world.gravity if gravity is None else gravity
     return RigidBodyPlant(s.robot.urdf_path, q0 if q0 is not None else s.robot.home, gravity=g,
-                          substep_s=substep, drive=d), s
+                          substep_s=substep or s.plant.substep_s, drive=d), s
 
 
 def total_energy(p: RigidBodyPlant) -> float:

@@ -23,6 +23,7 @@ controller:
     k_p: [30.0, 30.0, 30.0, 30.0, 30.0, 30.0, 30.0]
 plant:
   ideal: false
+  substep_s: 2.0e-4           # 0.2 ms: bristle mode omega h ~ 1 (planar) / 0.7 (LWA3) < 2
   mass_scale: 1.05
   drives:
     - &lwa3_big {gear_ratio: 600.0, rotor_inertia: 1.5e-5, torque_constant: 0.05, resistance: 0.8,

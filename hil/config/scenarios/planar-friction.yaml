@@ -26,6 +26,7 @@ controller:
     armature: [0.0, 0.0, 0.0]  # the controller does not know the rotor inertia
 plant:
   ideal: false
+  substep_s: 2.0e-4           # 0.2 ms: bristle mode omega h ~ 1 (planar) / 0.7 (LWA3) < 2
   mass_scale: 1.1              # true links 10% heavier than the nominal model
   drives:
     - &rbe01811

@@ -1,0 +1,60 @@
+"""/sim/truth MCAP read back with the mcap package's reader; sim_target CLI refusals."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+
+from drivers.bus import open_bus
+from drivers.driver import ArmDriver
+from hil.config import flatten, load_scenario
+from sim_target.arm import SimArm
+from sim_target.runner import SimRunner
+from sim_target.truth import TruthWriter
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_truth_file_has_one_message_per_cycle(tmp_path):
+    s = load_scenario("planar-friction")
+    arm = SimArm(s)
+    out = tmp_path / "truth.mcap"
+    arm.truth = TruthWriter(out, flatten(s))
+    sb, mb = open_bus("virtual:truth"), open_bus("virtual:truth")
+    runner = SimRunner(sb, arm).start()
+    drv = ArmDriver(mb, s.robot.joint_ids, 16, period_ns=s.run.period_ns)
+    drv.bring_up()
+    for _ in range(700):  # past the 0.5 s tare window: forces act
+        drv.sync(); drv.collect(); drv.send_torques([0.0, 0.0, 0.0])
+    drv.shutdown()
+    runner.stop(); sb.shutdown(); mb.shutdown()
+    arm.truth.close()
+    with out.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert [c.topic for c in summary.channels.values()] == ["/sim/truth"]
+        schema = next(iter(summary.schemas.values()))
+        assert schema.encoding == "jsonschema" and json.loads(schema.data)["required"][0] == "cycle"
+        msgs = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/sim/truth"])]
+        meta = {r.name: r.metadata for r in reader.iter_metadata()}
+    assert [m["cycle"] for m in msgs] == list(range(700))
+    assert meta["sim_config"]["robot.model"] == "planar3"
+    f = np.array([m["f_ext"] for m in msgs])
+    assert np.all(f[:400] == 0) and np.abs(f[600:, :2]).max() > 1.0  # tare window, then forces
+    assert len(msgs[0]["tau_friction"]) == 3 and len(msgs[0]["q"]) == 3
+
+
+def test_standalone_sim_refuses_a_virtual_bus():
+    r = subprocess.run([sys.executable, "-m", "sim_target", "--robot", "planar3", "--bus", "virtual:x"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "virtual bus exists only inside one process" in r.stderr
+
+
+def test_sim_refuses_a_scenario_of_another_robot():
+    r = subprocess.run([sys.executable, "-m", "sim_target", "--robot", "lwa3", "--bus", "socketcan:vcan0",
+                        "--scenario", "planar-ideal"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "scenario is for robot 'planar3'" in r.stderr
