@@ -23,7 +23,7 @@ from hil.config import load_scenario  # noqa: E402
 def bench(scenario: str, n: int) -> np.ndarray:
     s = load_scenario(scenario)
     arm = [d.gear_ratio ** 2 * d.rotor_inertia for d in s.plant.drives]
-    model = NominalModel(s.robot.urdf_path, s.robot.task_dim, gravity=s.world.gravity, armature=arm)
+    model = NominalModel(s.robot.urdf_path, s.robot.task_dim, gravity=s.robot.gravity, armature=arm)
     ctl = ImpedanceController.from_config(s.controller, model)
     period = s.run.period_ns * 1e-9
     limit = np.array([d.rated_torque for d in s.plant.drives])

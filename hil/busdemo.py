@@ -53,7 +53,7 @@ def run(robot: str, bus_spec: str, cycles: int, every: int, python: str = sys.ex
                                   "--lockstep"])
     bus = open_bus(spec)
     model = pin.buildModelFromUrdf(str(scenario.robot.urdf_path))
-    if not scenario.world.gravity:
+    if not scenario.robot.gravity:
         model.gravity.linear[:] = 0.0
     data = model.createData()
     period_s = scenario.run.period_ns * 1e-9

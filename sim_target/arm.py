@@ -56,7 +56,7 @@ class SimArm:
         drive = None
         if not scenario.plant.ideal:
             drive = DriveTrain(DriveParams.from_config(scenario.plant.drives, scenario.plant.friction))
-        self.plant = RigidBodyPlant(r.urdf_path, r.home, gravity=scenario.world.gravity,
+        self.plant = RigidBodyPlant(r.urdf_path, r.home, gravity=scenario.robot.gravity,
                                     mass_scale=scenario.plant.mass_scale,
                                     substep_s=scenario.plant.substep_s, drive=drive)
         self.joint_io = [JointIO() for _ in range(self.plant.nq)]

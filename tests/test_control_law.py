@@ -259,8 +259,8 @@ def test_closed_loop_realizes_impedance_5(scenario, law, nric):
     k = s.robot.task_dim
     # the geared arm's reflected rotor inertia N^2 J_m, known to both (perfect model)
     arm = [d.gear_ratio ** 2 * d.rotor_inertia for d in s.plant.drives] if s.plant.drives else None
-    model = NominalModel(s.robot.urdf_path, k, gravity=s.world.gravity, armature=arm)
-    plant = NominalModel(s.robot.urdf_path, k, gravity=s.world.gravity, armature=arm)
+    model = NominalModel(s.robot.urdf_path, k, gravity=s.robot.gravity, armature=arm)
+    plant = NominalModel(s.robot.urdf_path, k, gravity=s.robot.gravity, armature=arm)
     gains = ImpedanceGains(K=np.array(s.controller.impedance.stiffness), D=np.array(s.controller.impedance.damping),
                            D_n=s.controller.impedance.nullspace_damping)
     ng = NricGains(0.5, np.full(model.nq, 5.0), np.full(model.nq, 20.0)) if nric else None

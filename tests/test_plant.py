@@ -21,7 +21,7 @@ def plant_of(scenario: str, *, drive: bool = True, gravity: bool | None = None, 
     d = None
     if drive:
         d = DriveTrain(DriveParams.from_config(s.plant.drives, s.plant.friction if friction else None))
-    g = s.world.gravity if gravity is None else gravity
+    g = s.robot.gravity if gravity is None else gravity
     return RigidBodyPlant(s.robot.urdf_path, q0 if q0 is not None else s.robot.home, gravity=g,
                           substep_s=substep or s.plant.substep_s, drive=d), s
 

@@ -64,6 +64,7 @@ class RobotConfig:
     node_ids: tuple[int, ...] | None = _f(None, lo=1, hi=127, doc="joint node ids; default 1..n")
     ft_node_id: int = _f(16, lo=1, hi=127, doc="F/T sensor node id")
     q0: tuple[float, ...] | None = _f(None, doc="initial joint positions [rad]; default: model's home")
+    gravity: bool = _f(True, doc="gravity acts on the arm as mounted (false: the planar arm lies in a horizontal plane); known to sim and controller")
 
     @property
     def dof(self) -> int:
@@ -211,7 +212,6 @@ class SensorConfig:
 class WorldConfig:
     forces: tuple[ForceProfile, ...] = _f(factory=tuple, doc="external force profiles at the end effector")
     sensor: SensorConfig = _f(factory=lambda: SensorConfig(), doc="simulated F/T sensor")
-    gravity: bool = _f(True, doc="gravity acts (for the planar arm: in the plane)")
 
 
 @dataclass(frozen=True, kw_only=True)

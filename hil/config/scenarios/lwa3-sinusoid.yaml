@@ -2,6 +2,7 @@
 name: lwa3-sinusoid
 description: "7-DOF LWA3, 300-600:1 gears: an operator's hand moves the end effector sinusoidally (Fig. 5)"
 robot:
+  gravity: true
   model: lwa3
 bus:
   spec: auto
@@ -49,7 +50,6 @@ plant:
     - *lwa3_fr_small
     - *lwa3_fr_small
 world:
-  gravity: true
   forces:
     # operator: a spring-damper hand whose rest point moves sinusoidally (two frequencies)
     - {kind: operator, axis: x, amplitude: [0.10, 0.03], frequency: [0.25, 0.9], stiffness: 400.0, damping: 20.0, start_s: 0.5}

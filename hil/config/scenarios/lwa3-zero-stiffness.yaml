@@ -2,6 +2,7 @@
 name: lwa3-zero-stiffness
 description: "7-DOF LWA3 with K_x = 0: the end effector's neutral x follows a push, y and z stay stiff (Fig. 6)"
 robot:
+  gravity: true
   model: lwa3
 bus:
   spec: auto
@@ -47,7 +48,6 @@ plant:
     - *lwa3_fr_small
     - *lwa3_fr_small
 world:
-  gravity: true
   forces:
     # a push along x (K_x = 0: the neutral position follows it), then a return push
     - {kind: constant, axis: x, amplitude: [8.0], start_s: 1.0, ramp_s: 0.5}

@@ -2,6 +2,7 @@
 name: planar-friction
 description: "3-DOF planar arm, RBE01811-class motors, 100:1, stick-slip friction: impedance alone too stiff, NRIC recovers (Fig. 3b)"
 robot:
+  gravity: false                # the arm moves in a horizontal plane
   model: planar3
 bus:
   spec: auto
@@ -54,7 +55,6 @@ plant:
     - *planar_friction
     - *planar_friction
 world:
-  gravity: false
   forces:
     - {kind: sines, axis: x, amplitude: [4.0, 2.0], frequency: [0.3, 1.1], start_s: 0.5}
     - {kind: sines, axis: y, amplitude: [20.0, 10.0], frequency: [0.4, 1.3], start_s: 0.5}

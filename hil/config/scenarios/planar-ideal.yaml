@@ -2,6 +2,7 @@
 name: planar-ideal
 description: "3-DOF planar arm, ideal actuators, perfect model: impedance alone already exact (Fig. 3a)"
 robot:
+  gravity: false                # the arm moves in a horizontal plane
   model: planar3
 bus:
   spec: auto
@@ -24,7 +25,6 @@ controller:
 plant:
   ideal: true
 world:
-  gravity: false               # the arm moves in a horizontal plane
   forces:
     # two frequencies per axis so that k, d and m are separable by least squares
     - {kind: sines, axis: x, amplitude: [4.0, 2.0], frequency: [0.3, 1.1], start_s: 0.5}
