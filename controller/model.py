@@ -103,6 +103,11 @@ class NominalModel:
         J = pin.getFrameJacobian(m, d, self.ee, pin.LOCAL_WORLD_ALIGNED)[:self.task_dim].copy()
         return d.oMf[self.ee].translation.copy(), J
 
+    def ee_rotation(self, q: np.ndarray) -> np.ndarray:
+        """Orientation of the end-effector (= F/T sensor) frame in the base frame."""
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return self.data.oMf[self.ee].rotation.copy()
+
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """Task rows of the world-aligned end-effector Jacobian at q."""
         return pin.computeFrameJacobian(self.model, self.data, q, self.ee, pin.LOCAL_WORLD_ALIGNED)[:self.task_dim].copy()

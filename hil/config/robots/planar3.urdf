@@ -1,7 +1,9 @@
 <?xml version="1.0"?>
 <!-- 3-DOF planar arm of the paper (Fig. 2a): three revolute joints about z,
-     links along x. Lengths 0.30/0.30/0.20 m, masses 1.0/0.8/0.5 kg (aluminium tube links
-     with a motor at each joint, chosen for this project; see docs/ROBOTS.md). -->
+     links along x. Lengths 0.30/0.30/0.20 m, link masses 1.0/0.8/0.5 kg (aluminium tubes),
+     the motors of joints 2 and 3 (0.5 kg each) at the ends of links 1 and 2, and an F/T
+     sensor with handle (1.0 kg) at the end effector. Chosen for this project; see
+     docs/ROBOTS.md. -->
 <robot name="planar3">
   <link name="base"/>
   <joint name="joint1" type="revolute">
@@ -46,10 +48,37 @@
       <inertia ixx="0.000225" ixy="0" ixz="0" iyy="0.00177917" iyz="0" izz="0.00177917"/>
     </inertial>
   </link>
+  <joint name="motor2_mount" type="fixed">
+    <parent link="link1"/>
+    <child link="motor2"/>
+    <origin xyz="0.3 0 0"/>
+  </joint>
+  <link name="motor2">
+    <inertial>
+      <mass value="0.5"/>
+      <inertia ixx="0.0002" ixy="0" ixz="0" iyy="0.0002" iyz="0" izz="0.0002"/>
+    </inertial>
+  </link>
+  <joint name="motor3_mount" type="fixed">
+    <parent link="link2"/>
+    <child link="motor3"/>
+    <origin xyz="0.3 0 0"/>
+  </joint>
+  <link name="motor3">
+    <inertial>
+      <mass value="0.5"/>
+      <inertia ixx="0.0002" ixy="0" ixz="0" iyy="0.0002" iyz="0" izz="0.0002"/>
+    </inertial>
+  </link>
   <joint name="ee_joint" type="fixed">
     <parent link="link3"/>
     <child link="ee"/>
     <origin xyz="0.2 0 0"/>
   </joint>
-  <link name="ee"/>
+  <link name="ee">
+    <inertial>
+      <mass value="1.0"/>
+      <inertia ixx="0.0005" ixy="0" ixz="0" iyy="0.0005" iyz="0" izz="0.0005"/>
+    </inertial>
+  </link>
 </robot>

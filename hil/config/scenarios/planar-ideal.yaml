@@ -19,9 +19,11 @@ controller:
     nullspace_damping: 5.0     # k_nv [1/s] of the velocity suppression
   nric:
     enabled: true
-    gamma: 0.3
-    k_aux: [20.0, 20.0, 20.0]
-    k_p: [50.0, 50.0, 50.0]
+    # one-cycle delay caps the loop gain: (K_a + 1/gamma^2) T < lambda_min(M) ~ 0.009-0.012
+    # kg m^2 for this arm without rotor inertia, so K_a + 1/gamma^2 = 8.25 N m s/rad
+    gamma: 0.4
+    k_aux: [2.0, 2.0, 2.0]
+    k_p: [20.0, 20.0, 20.0]
 plant:
   ideal: true
 world:

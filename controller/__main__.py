@@ -1,0 +1,89 @@
+"""python -m controller --scenario S --bus SPEC --out PATH [--no-nric] [--duration S] [--lockstep|--realtime] [--force]
+
+The controller daemon. Exit codes: 0 done (duration reached, or SIGTERM/SIGINT: clean
+stop), 2 bad input (config, arguments, bus, budget, log path), 1 runtime fault (node lost,
+EMCY, limit breach), with a one-line reason on stderr.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m controller", description="lwa3-hil controller daemon")
+    ap.add_argument("--scenario", required=True, help="scenario name or YAML path")
+    ap.add_argument("--bus", required=True, help="INTERFACE:CHANNEL or auto (a standalone process needs a real bus)")
+    ap.add_argument("--out", required=True, help="MCAP log to write")
+    ap.add_argument("--no-nric", action="store_true", help="impedance control alone (tau = tau_c on the real state)")
+    ap.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", action="store_true")
+    mode.add_argument("--realtime", action="store_true")
+    ap.add_argument("--force", action="store_true", help="run even if the bus budget exceeds 100%%")
+    ap.add_argument("--no-record-own", action="store_true",
+                    help="log only the measured state, wrench and timing (not the controller's own messages)")
+    args = ap.parse_args(argv)
+
+    from drivers.budget import arm_cycle_budget, check_budget
+    from drivers.bus import open_bus, resolve_bus_spec
+    from drivers.errors import BusError, BusSpecError
+    from hil.config import ConfigError, controller_view, flatten, load_scenario
+
+    try:
+        view = controller_view(load_scenario(args.scenario))  # plant and world dropped here
+        if args.duration is not None and not (args.duration > 0):
+            raise ConfigError(f"--duration must be > 0 s, got {args.duration}")
+        spec, _ = resolve_bus_spec(args.bus, standalone=True)
+    except (ConfigError, BusSpecError) as exc:
+        print(f"controller: {exc}", file=sys.stderr)
+        return 2
+    verdict = check_budget(arm_cycle_budget(view.robot.dof, view.run.period_ns, packed=view.bus.packed_rpdo,
+                                            bitrate_bps=view.bus.bitrate), force=args.force)
+    if verdict.exit_code is not None:
+        print(f"controller: {verdict.message}", file=sys.stderr)
+        return 2
+    print(f"controller: {verdict.message}", flush=True)
+    lockstep = args.lockstep or (not args.realtime and view.run.mode == "lockstep")
+    duration = args.duration if args.duration is not None else view.run.duration_s
+
+    from controller.daemon import install_signal_handlers, run
+    from controller.recorder import Recorder, RecorderError
+    from controller.rt import setup_realtime
+
+    stop = install_signal_handlers()
+    try:
+        urdf = Path(view.robot.urdf_path)
+        recorder = Recorder(args.out, view.robot.dof, flatten(view) | {"run.nric": str(not args.no_nric),
+                                                                      "run.lockstep": str(lockstep)},
+                            {urdf.name: urdf.read_bytes()}, record_own=not args.no_record_own,
+                            blocking=lockstep)
+    except (RecorderError, OSError) as exc:
+        print(f"controller: {exc}", file=sys.stderr)
+        return 2
+    try:
+        bus = open_bus(spec)
+    except BusError as exc:
+        recorder.close()
+        print(f"controller: {exc}", file=sys.stderr)
+        return 2
+    try:
+        res = run(view, bus, recorder, lockstep=lockstep, nric=not args.no_nric, duration_s=duration,
+                  stop=stop, realtime_setup=setup_realtime)
+    finally:
+        bus.shutdown()
+        ok = recorder.close()
+    summary = (f"{res.cycles} cycles, {res.missed} missed deadlines, {res.stale} stale TPDO uses, "
+               f"{res.saturated} saturated, {res.rate_limited} rate-limited, {recorder.dropped} log records dropped"
+               + ("" if ok else "; the log did not finish cleanly"))
+    if res.exit_code == 0:
+        print(f"controller: done ({res.reason}): {summary}; log {args.out}", flush=True)
+    else:
+        print(f"controller: fault: {res.reason}", file=sys.stderr)
+        print(f"controller: {summary}; log {args.out}", flush=True)
+    return res.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

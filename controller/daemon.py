@@ -1,0 +1,153 @@
+"""The controller daemon: bring-up, tare, the fixed-period loop, clean stop or safe fault.
+
+Per cycle (DESIGN 2): wait for the deadline (real time) -> SYNC -> collect TPDOs -> the
+control law -> the safety chain -> RPDOs -> one record to the recorder child. SIGTERM and
+SIGINT end the run cleanly: hold gravity, close the brakes, disable, stop the nodes,
+finish the MCAP, exit 0. A fault (node lost, EMCY, limit breach, non-finite value) stops
+the arm safely (quick stop, brakes), records and prints a one-line reason, exits 1.
+"""
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controller.law import ImpedanceController, Measured
+from controller.model import NominalModel
+from controller.recorder import Recorder
+from controller.safety import JointLimits, SafetyChain
+from controller.scheduler import PeriodicScheduler
+from drivers.driver import ArmDriver
+from drivers.errors import DriverError
+
+
+@dataclass
+class RunResult:
+    exit_code: int
+    reason: str
+    cycles: int = 0
+    missed: int = 0
+    stale: int = 0
+    saturated: int = 0
+    rate_limited: int = 0
+    dropped_records: int = 0
+    rt_report: list[str] = field(default_factory=list)
+
+
+class StopFlag:
+    def __init__(self):
+        self.set_by: str | None = None
+
+    def __call__(self, signum, _frame) -> None:
+        self.set_by = signal.Signals(signum).name
+
+
+def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, duration_s: float,
+        stop: StopFlag, realtime_setup=None, log=print) -> RunResult:
+    r, c = view.robot, view.controller
+    period_ns = view.run.period_ns
+    period_s = period_ns * 1e-9
+    drv = ArmDriver(bus, r.joint_ids, r.ft_node_id, period_ns=period_ns, lockstep=lockstep,
+                    heartbeat_ms=view.bus.heartbeat_ms,
+                    rx_deadline_ns=int(view.bus.rx_deadline_fraction * period_ns),
+                    max_stale_cycles=c.safety.max_stale_cycles, boot_timeout_s=60.0, sdo_timeout_s=2.0)
+    res = RunResult(1, "")
+    k = -1
+    tau_sent = np.zeros(r.dof)
+    t_start = time.monotonic_ns()
+
+    def event(level: str, text: str) -> None:
+        if recorder is not None:
+            t = k * period_ns if lockstep else time.monotonic_ns() - t_start
+            recorder.event(max(k, 0), max(t, 0), level, text)
+
+    try:
+        joints = drv.bring_up()
+        log(f"controller: {len(joints)} joints + F/T {r.ft_node_id} in operation enabled "
+            f"({'lock-step' if lockstep else 'real-time'}, {1e9 / period_ns:.1f} Hz, NRIC {'on' if nric else 'off'})")
+        model = NominalModel(r.urdf_path, r.task_dim, gravity=r.gravity, mass_scale=c.nominal.mass_scale,
+                             armature=c.nominal.armature)
+        ctl = ImpedanceController.from_config(c, model, nric=nric)
+        safety = SafetyChain(JointLimits.from_joints(joints, c.safety.torque_limit_fraction),
+                             c.safety.torque_rate_limit)
+        if not lockstep and realtime_setup is not None:
+            res.rt_report = realtime_setup()
+            for line in res.rt_report:
+                log(f"controller: {line}")
+        n_cycles = max(1, round(duration_s / period_s))
+        n_tare = max(1, round(view.run.tare_s / period_s))
+        tare_sum, offset_f, offset_t = np.zeros(6), np.zeros(3), np.zeros(3)
+        sched = None if lockstep else PeriodicScheduler(period_ns)
+        t_start = time.monotonic_ns() if sched is None else sched.t0
+        wake_late = missed = 0
+        for k in range(n_cycles):
+            if stop.set_by:
+                break
+            if sched is not None:
+                tick = sched.wait()
+                wake_late, missed = tick.wake_late_ns, tick.missed
+                res.missed += missed
+            drv.sync()
+            st = drv.collect()
+            t0 = time.perf_counter_ns()
+            R = model.ee_rotation(st.q)
+            if k < n_tare:  # zero-force window: estimate the sensor offset
+                tare_sum[:3] += st.force
+                tare_sum[3:] += st.torque
+                f_base = t_base = np.zeros(3)
+                if k == n_tare - 1:
+                    offset_f, offset_t = tare_sum[:3] / n_tare, tare_sum[3:] / n_tare
+                    event("info", f"F/T tared over {n_tare} cycles: force offset {np.round(offset_f, 3).tolist()} N")
+            else:
+                f_base = R @ (st.force - offset_f)
+                t_base = R @ (st.torque - offset_t)
+            cmd, it = ctl.compute(Measured(st.q, st.dq, f_base), period_s)
+            sres = safety.apply(st.q, st.dq, cmd.tau, period_s)
+            if sres.stop:
+                raise _Fault(f"limit: {sres.stop}")
+            ctl.commit(sres.tau)
+            drv.send_torques(sres.tau)
+            tau_sent = sres.tau
+            compute_ns = time.perf_counter_ns() - t0
+            if recorder is not None:
+                log_t = k * period_ns if lockstep else (sched.t0 + tick.index * period_ns - t_start)
+                recorder.record(k, log_t, q=st.q, dq=st.dq, tau_meas=st.tau, tau=sres.tau, tau_c=cmd.tau_c,
+                                tau_a=cmd.tau_a, q_n=it.q_n, dq_n=it.dq_n, force=f_base, torque=t_base,
+                                p=it.p, p_d=it.p_desired, v=it.pdot, p_n=it.p_n, v_n=it.pdot_n,
+                                wake_late=wake_late, compute=compute_ns, rx=st.rx_ns, missed=missed)
+        res.cycles = k + 1 if k >= 0 else 0
+        why = f"stopped by {stop.set_by}" if stop.set_by else f"duration {duration_s:g} s reached"
+        # clean stop: hold gravity for one cycle, then brakes, disable, NMT stop
+        hold = np.clip(model.compute(st.q, np.zeros(r.dof)).g, -safety.limits.tau_max, safety.limits.tau_max)
+        problems = drv.shutdown(hold_torque=hold)
+        event("info", f"clean stop: {why}" + (f" ({'; '.join(problems)})" if problems else ""))
+        res.exit_code, res.reason = 0, why
+    except (_Fault, DriverError) as exc:
+        reason = str(exc) if isinstance(exc, _Fault) else f"{type(exc).__name__}: {exc}"
+        res.exit_code, res.reason = 1, reason
+        res.cycles = max(k, 0)
+        event("fault", reason)
+        try:
+            drv.quick_stop()
+            drv.shutdown()
+        except DriverError:
+            pass
+    res.stale = drv.stats.stale_uses
+    if "safety" in locals():
+        res.saturated, res.rate_limited = safety.counters.saturated, safety.counters.rate_limited
+    return res
+
+
+class _Fault(Exception):
+    pass
+
+
+def install_signal_handlers() -> StopFlag:
+    flag = StopFlag()
+    signal.signal(signal.SIGTERM, flag)
+    signal.signal(signal.SIGINT, flag)
+    return flag

@@ -1,0 +1,223 @@
+"""The MCAP recorder, in a child process fed through a non-blocking pipe.
+
+The control process never serializes JSON, compresses or writes a chunk: per cycle it
+packs one fixed-layout record of float64 (numpy ``tobytes``, ~1 us) and writes it to a
+pipe opened non-blocking. A record is smaller than PIPE_BUF, so the write is atomic:
+either all of it goes in or the pipe is full and the record is dropped and counted (the
+loop never waits for the disk). The child decodes the records and writes the DESIGN 3.7
+topics as JSON messages with JSON Schemas. Chunks of 256 KiB (about 0.3-1 s of data at
+the shipped rates), so a SIGKILL of the whole process group loses at most about a second;
+a SIGKILL of the daemon alone loses nothing: the child sees end-of-file and finishes the
+file. The child ignores SIGINT/SIGTERM so that Ctrl-C in a terminal does not cut the log.
+"""
+from __future__ import annotations
+
+import fcntl
+import json
+import multiprocessing as mp
+import os
+import signal
+import struct
+import time
+from pathlib import Path
+
+import numpy as np
+
+REC_CYCLE, REC_EVENT = 1, 2
+_HDR = struct.Struct("<BIqq")  # type, payload length, cycle, log time [ns]
+F_SETPIPE_SZ = 1031
+CHUNK_SIZE = 256 * 1024
+
+
+def _arr(desc: str, n: int | None = None) -> dict:
+    d = {"type": "array", "items": {"type": "number"}, "description": desc}
+    if n is not None:
+        d["minItems"] = d["maxItems"] = n
+    return d
+
+
+_CYCLE = {"type": "integer", "description": "global cycle index"}
+
+
+def _schema(title: str, props: dict) -> dict:
+    return {"title": title, "type": "object", "properties": {"cycle": _CYCLE, **props},
+            "required": ["cycle", *props]}
+
+
+SCHEMAS = {
+    "/arm/measured": _schema("lwa3_hil.ArmMeasured", {
+        "q": _arr("joint positions (decoded TPDO) [rad]"), "dq": _arr("joint velocities [rad/s]"),
+        "tau": _arr("current-derived joint torques [N m]")}),
+    "/arm/command": _schema("lwa3_hil.ArmCommand", {
+        "tau": _arr("torque sent, after the safety chain [N m]"), "tau_c": _arr("impedance torque [N m]"),
+        "tau_a": _arr("NRIC auxiliary torque (24) [N m]")}),
+    "/arm/nominal": _schema("lwa3_hil.ArmNominal", {
+        "q": _arr("nominal plant joint positions q_N [rad]"), "dq": _arr("nominal joint velocities [rad/s]")}),
+    "/ee/wrench": _schema("lwa3_hil.Wrench", {
+        "force": _arr("external force, tared, base frame [N]", 3), "torque": _arr("external torque, base frame [N m]", 3)}),
+    "/ee/pose": _schema("lwa3_hil.EePose", {
+        "position": _arr("FK of the measured q [m]", 3), "position_desired": _arr("p_D [m]", 3),
+        "velocity": _arr("end-effector velocity [m/s]", 3)}),
+    "/ee/pose_nominal": _schema("lwa3_hil.EePoseNominal", {
+        "position": _arr("FK of the nominal state [m]", 3), "velocity": _arr("nominal end-effector velocity [m/s]", 3)}),
+    "/loop/timing": _schema("lwa3_hil.LoopTiming", {
+        "wake_late_ns": {"type": "integer", "description": "wake-up lateness after the deadline [ns]"},
+        "compute_ns": {"type": "integer", "description": "control-law + safety chain time [ns]"},
+        "rx_ns": {"type": "integer", "description": "SYNC to last TPDO [ns]"},
+        "deadline_missed": {"type": "boolean", "description": "deadlines skipped just before this cycle"}}),
+    "/loop/events": _schema("lwa3_hil.Event", {
+        "level": {"type": "string", "description": "info, warning or fault"},
+        "text": {"type": "string", "description": "what happened"}}),
+}
+
+
+class Layout:
+    """Field order of a cycle record (float64 each)."""
+
+    def __init__(self, n: int):
+        self.n = n
+        fields = [("q", n), ("dq", n), ("tau_meas", n), ("tau", n), ("tau_c", n), ("tau_a", n),
+                  ("q_n", n), ("dq_n", n), ("force", 3), ("torque", 3), ("p", 3), ("p_d", 3), ("v", 3),
+                  ("p_n", 3), ("v_n", 3), ("wake_late", 1), ("compute", 1), ("rx", 1), ("missed", 1)]
+        self.slices, pos = {}, 0
+        for name, k in fields:
+            self.slices[name] = slice(pos, pos + k)
+            pos += k
+        self.size = pos
+        self.nbytes = pos * 8
+
+
+def _messages(rec: np.ndarray, L: Layout, cycle: int) -> dict[str, dict]:
+    g = lambda k: [float(x) if np.isfinite(x) else None for x in rec[L.slices[k]]]  # noqa: E731
+    s = lambda k: float(rec[L.slices[k]][0])  # noqa: E731
+    return {
+        "/arm/measured": {"cycle": cycle, "q": g("q"), "dq": g("dq"), "tau": g("tau_meas")},
+        "/arm/command": {"cycle": cycle, "tau": g("tau"), "tau_c": g("tau_c"), "tau_a": g("tau_a")},
+        "/arm/nominal": {"cycle": cycle, "q": g("q_n"), "dq": g("dq_n")},
+        "/ee/wrench": {"cycle": cycle, "force": g("force"), "torque": g("torque")},
+        "/ee/pose": {"cycle": cycle, "position": g("p"), "position_desired": g("p_d"), "velocity": g("v")},
+        "/ee/pose_nominal": {"cycle": cycle, "position": g("p_n"), "velocity": g("v_n")},
+        "/loop/timing": {"cycle": cycle, "wake_late_ns": int(s("wake_late")), "compute_ns": int(s("compute")),
+                         "rx_ns": int(s("rx")), "deadline_missed": bool(s("missed"))},
+    }
+
+
+def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str]) -> None:
+    from mcap.writer import CompressionType, Writer
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    os.close(fd_w)
+    L = Layout(n)
+    with open(path, "wb") as fh:
+        w = Writer(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        w.start(profile="", library="lwa3-hil controller recorder")
+        ch = {}
+        for topic in topics:
+            sid = w.register_schema(SCHEMAS[topic]["title"], "jsonschema", json.dumps(SCHEMAS[topic]).encode())
+            ch[topic] = w.register_channel(topic, "json", sid)
+        w.add_metadata("config", metadata)
+        now = time.time_ns()
+        for name, data in attachments.items():
+            w.add_attachment(create_time=now, log_time=0, name=name, media_type="application/xml", data=data)
+        buf = b""
+        seq = 0
+        while True:
+            chunk = os.read(fd_r, 1 << 16)
+            if not chunk:
+                break
+            buf += chunk
+            while len(buf) >= _HDR.size:
+                kind, ln, cycle, t_ns = _HDR.unpack_from(buf)
+                if len(buf) < _HDR.size + ln:
+                    break
+                payload = buf[_HDR.size:_HDR.size + ln]
+                buf = buf[_HDR.size + ln:]
+                if kind == REC_CYCLE:
+                    rec = np.frombuffer(payload, dtype=np.float64)
+                    for topic, msg in _messages(rec, L, cycle).items():
+                        if topic in ch:
+                            w.add_message(ch[topic], log_time=t_ns, publish_time=t_ns, sequence=seq,
+                                          data=json.dumps(msg, separators=(",", ":")).encode())
+                elif kind == REC_EVENT and "/loop/events" in ch:
+                    ev = json.loads(payload)
+                    w.add_message(ch["/loop/events"], log_time=t_ns, publish_time=t_ns, sequence=seq,
+                                  data=json.dumps({"cycle": cycle, **ev}).encode())
+                seq += 1
+        w.finish()
+
+
+class RecorderError(OSError):
+    pass
+
+
+class Recorder:
+    """Parent side. ``record(...)`` never blocks; ``close()`` waits for the file to finish."""
+
+    def __init__(self, path: str | Path, n_joints: int, metadata: dict[str, str],
+                 attachments: dict[str, bytes] | None = None, *, record_own: bool = True,
+                 blocking: bool = False):
+        self.path = Path(path)
+        try:  # refuse an unwritable path before anything starts
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            with self.path.open("wb"):
+                pass
+        except OSError as exc:
+            raise RecorderError(exc.errno, f"cannot write the log {self.path}: {exc.strerror}") from None
+        self.layout = Layout(n_joints)
+        self.dropped = 0
+        self.sent = 0
+        r, w = os.pipe()
+        try:
+            fcntl.fcntl(w, F_SETPIPE_SZ, 1 << 20)
+        except OSError:
+            pass
+        topics = [t for t in SCHEMAS if record_own or t in ("/arm/measured", "/ee/wrench", "/loop/timing",
+                                                            "/loop/events")]
+        ctx = mp.get_context("fork")
+        self._proc = ctx.Process(target=_child, args=(r, w, str(self.path), n_joints, metadata,
+                                                      attachments or {}, topics), daemon=False,
+                                 name="lwa3-recorder")
+        self._proc.start()
+        os.close(r)
+        if not blocking:  # real time: drop and count rather than wait; lock-step: wait, lose nothing
+            fl = fcntl.fcntl(w, fcntl.F_GETFL)
+            fcntl.fcntl(w, fcntl.F_SETFL, fl | os.O_NONBLOCK)
+        self._w = w
+        self._buf = np.zeros(self.layout.size)
+
+    @property
+    def child_pid(self) -> int:
+        return self._proc.pid
+
+    def _write(self, data: bytes) -> bool:
+        try:
+            os.write(self._w, data)
+            self.sent += 1
+            return True
+        except BlockingIOError:
+            self.dropped += 1
+            return False
+        except BrokenPipeError:
+            self.dropped += 1
+            return False
+
+    def record(self, cycle: int, t_ns: int, **fields) -> bool:
+        """One cycle (fields named as in :class:`Layout`); False if it had to be dropped."""
+        b = self._buf
+        sl = self.layout.slices
+        for k, v in fields.items():
+            b[sl[k]] = v
+        return self._write(_HDR.pack(REC_CYCLE, self.layout.nbytes, cycle, t_ns) + b.tobytes())
+
+    def event(self, cycle: int, t_ns: int, level: str, text: str) -> bool:
+        data = json.dumps({"level": level, "text": text}).encode()[:3000]
+        return self._write(_HDR.pack(REC_EVENT, len(data), cycle, t_ns) + data)
+
+    def close(self, timeout_s: float = 30.0) -> bool:
+        """Close the pipe and wait for the child to finish the MCAP; True if it did."""
+        if self._w >= 0:
+            os.close(self._w)
+            self._w = -1
+        self._proc.join(timeout_s)
+        return self._proc.exitcode == 0
