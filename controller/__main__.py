@@ -22,6 +22,8 @@ def main(argv: list[str] | None = None) -> int:
     mode.add_argument("--lockstep", action="store_true")
     mode.add_argument("--realtime", action="store_true")
     ap.add_argument("--force", action="store_true", help="run even if the bus budget exceeds 100%%")
+    ap.add_argument("--no-rt", action="store_true",
+                    help="real-time mode without SCHED_FIFO/affinity/mlockall (for shared machines)")
     ap.add_argument("--no-record-own", action="store_true",
                     help="log only the measured state, wrench and timing (not the controller's own messages)")
     args = ap.parse_args(argv)
@@ -70,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         res = run(view, bus, recorder, lockstep=lockstep, nric=not args.no_nric, duration_s=duration,
-                  stop=stop, realtime_setup=setup_realtime)
+                  stop=stop, realtime_setup=None if args.no_rt else setup_realtime)
     finally:
         bus.shutdown()
         ok = recorder.close()

@@ -8,9 +8,7 @@ the arm safely (quick stop, brakes), records and prints a one-line reason, exits
 """
 from __future__ import annotations
 
-import math
 import signal
-import sys
 import time
 from dataclasses import dataclass, field
 
@@ -105,7 +103,11 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
             else:
                 f_base = R @ (st.force - offset_f)
                 t_base = R @ (st.torque - offset_t)
-            cmd, it = ctl.compute(Measured(st.q, st.dq, f_base), period_s)
+            try:
+                cmd, it = ctl.compute(Measured(st.q, st.dq, f_base), period_s)
+            except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
+                raise _Fault(f"control law failed at q = {np.round(st.q, 4).tolist()} rad: {exc} "
+                             "(singular configuration?)") from None
             sres = safety.apply(st.q, st.dq, cmd.tau, period_s)
             if sres.stop:
                 raise _Fault(f"limit: {sres.stop}")
@@ -133,7 +135,7 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
         event("fault", reason)
         try:
             drv.quick_stop()
-            drv.shutdown()
+            drv.shutdown(sdo_timeout_s=0.1)
         except DriverError:
             pass
     res.stale = drv.stats.stale_uses

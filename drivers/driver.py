@@ -297,6 +297,9 @@ class ArmDriver:
         self._send(c.encode_nmt(NmtCommand.START, 0))
         for nid in self.joint_ids:
             self.enable_joint(nid)
+        for i, nid in enumerate(self.joint_ids):  # a valid "last value" before the first TPDO
+            self._q[i] = self._read_u(nid, 0x6064, 0, I32) * c.POSITION_SCALE
+            self._dq[i] = self._read_u(nid, 0x606C, 0, I32) * c.VELOCITY_SCALE
         self._enabled = True
         self._cycle = -1
         return self.joints
@@ -385,7 +388,9 @@ class ArmDriver:
         ft2_needed = ft_needed and self._sync_counter % FT_TPDO2_EVERY == 0
         t0 = self._t_sync
         last = t0
-        if self.lockstep:
+        if self.lockstep or self._cycle == 0:
+            # lock-step: the >= 1 s watchdog; real time: the first cycle after bring-up too
+            # (the nodes' first SYNC answer), the receive deadline from then on
             limit = t0 + int(self.watchdog_s * 1e9)
         else:
             limit = t0 + self.rx_deadline_ns
@@ -427,11 +432,11 @@ class ArmDriver:
         """Account for the TPDOs that did not arrive this cycle; raise when that is fatal."""
         missing = tuple(self.joint_ids[i] for i in sorted(need)) + ((self.ft_id,) if ft_missing else ())
         self.stats.deadline_misses += 1
-        if self.lockstep:
+        if self.lockstep or self._cycle == 0:
+            what = "lock-step watchdog" if self.lockstep else "start-up watchdog of the first cycle"
             raise NodeTimeout(
                 f"cycle {self._cycle}: no TPDO from node{'s' if len(missing) > 1 else ''} "
-                f"{', '.join(map(str, missing))} within the {self.watchdog_s:g} s lock-step watchdog",
-                missing)
+                f"{', '.join(map(str, missing))} within the {self.watchdog_s:g} s {what}", missing)
         for i in range(len(self.joint_ids)):
             if i not in need:
                 self._stale[i] = 0
@@ -481,18 +486,23 @@ class ArmDriver:
 
     # ------------------------------------------------------------------ stopping
     def quick_stop(self) -> None:
-        """CiA 402 quick stop on every joint (torque off, brake closes)."""
-        for nid in self.joint_ids:
-            try:
-                self._write(nid, 0x6040, 0, U16, ds402.CONTROLWORD[Command.QUICK_STOP])
-            except DriverError:
-                pass
+        """CiA 402 quick stop on every joint (torque off, brake closes), without waiting on
+        any node: the quick-stop controlword goes out in every joint's RPDO and a SYNC
+        makes the nodes latch it (a lost node cannot delay the others)."""
+        try:
+            self.send_torques([0.0] * len(self.joint_ids), controlword=ds402.CONTROLWORD[Command.QUICK_STOP])
+            self.sync()
+        except DriverError:
+            pass
 
-    def shutdown(self, hold_torque: Sequence[float] | None = None) -> list[str]:
+    def shutdown(self, hold_torque: Sequence[float] | None = None, *, sdo_timeout_s: float | None = None) -> list[str]:
         """Clean stop: hold, close the brakes (CiA 402 shutdown), disable voltage, NMT stop.
 
-        Returns the problems met (each node is tried even if another fails)."""
+        Returns the problems met (each node is tried even if another fails; after a fault
+        give a short ``sdo_timeout_s`` so that lost nodes do not hold up the stop)."""
         problems: list[str] = []
+        if sdo_timeout_s is not None:
+            self.sdo_timeout_s = sdo_timeout_s
         if self._enabled and hold_torque is not None:
             try:
                 self.send_torques(hold_torque)

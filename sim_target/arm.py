@@ -78,6 +78,14 @@ class SimArm:
         self._sync_state = None
         self._publish()
 
+    def transmitted_cob_ids(self) -> set[int]:
+        """COB-IDs this arm's nodes send (their echo on udp_multicast is not input)."""
+        ids = set()
+        for n in self.nodes:
+            nid = n.node_id
+            ids |= {0x080 + nid, 0x580 + nid, 0x700 + nid, 0x180 + nid, 0x280 + nid, 0x380 + nid, 0x480 + nid}
+        return ids
+
     def power_on(self, now_ns: int) -> list[Frame]:
         out: list[Frame] = []
         for n in self.nodes:

@@ -443,6 +443,7 @@ class JointNode(SimNode):
 
     def tick(self, now_ns: int) -> list[Frame]:
         out = super().tick(now_ns)
+        self.sample()  # SDO reads of 0x6064/0x606C/0x6077 between SYNCs see the present state
         if self.realtime and self.state is Ds402State.OPERATION_ENABLED and self.nmt is NmtState.OPERATIONAL:
             limit = WATCHDOG_PERIODS * self.period_ns
             if self._last_sync_ns is not None and now_ns - self._last_sync_ns > limit:

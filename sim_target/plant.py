@@ -43,6 +43,7 @@ class RigidBodyPlant:
         # (M + h C_d) dq' = M dq + h (tau - nle - C_d dq)  <=>  dq' = dq + h aba_{M + h C_d}(tau - C_d dq)
         self._step_model = None
         self._step_h = None
+        self._debt_s = 0.0
         self.q = np.array(q0, dtype=float)
         if self.q.shape != (self.nq,):
             raise ValueError(f"q0 has {self.q.size} values, the model {urdf} has {self.nq} joints")
@@ -61,8 +62,12 @@ class RigidBodyPlant:
              f_ext_world: np.ndarray | None = None) -> None:
         """Integrate ``duration_s`` with joint torques ``tau`` [N m] and an optional force
         [N] at the end effector (world frame), applied as J^T f."""
-        n = max(1, round(duration_s / self.substep_s))
-        h = duration_s / n
+        # whole substeps of exactly substep_s; the remainder is carried to the next call, so
+        # the stepping model (which depends on h) is built once, and any duration works
+        total = duration_s + self._debt_s
+        n = int(total / self.substep_s + 1e-9)
+        self._debt_s = total - n * self.substep_s
+        h = self.substep_s
         locked = np.asarray(brake_closed, dtype=bool)
         drive = self.drive
         tau = np.asarray(tau, dtype=float)

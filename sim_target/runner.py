@@ -29,6 +29,7 @@ class SimRunner:
         self.frames_in = 0
         self.frames_out = 0
         self.send_errors = 0
+        self.echo_ignored = 0
         self._thread: threading.Thread | None = None
 
     def _send(self, frames) -> None:
@@ -44,24 +45,38 @@ class SimRunner:
         now = self.clock()
         self._send(arm.power_on(now))
         last_advance = now
+        own = arm.transmitted_cob_ids()
+        min_advance_ns = int(self.poll_s * 1e9)
+        if not arm.lockstep:  # keep the collector's pauses out of the node timing
+            import gc
+            gc.collect()
+            gc.freeze()
+        recv = self.bus.recv
         while not self.stop_event.is_set() and not (until and until()):
-            msg = self.bus.recv(self.poll_s)
-            now = self.clock()
-            if not arm.lockstep:
-                # integrate up to now in whole substeps of the plant
-                dt = now - last_advance
-                if dt > 0:
-                    arm.advance(dt)
-                    last_advance = now
-            if msg is not None and not msg.is_error_frame:
+            msg = recv(self.poll_s)
+            # drain everything that is queued before any watchdog looks at the time: frames
+            # that arrived in time but waited for this process are not "missing"
+            while msg is not None:
+                now = self.clock()
                 if msg.is_extended_id:
                     for n in arm.nodes:
                         n.counters["extended_id_ignored"] += 1
-                else:
+                elif msg.arbitration_id in own and not msg.is_remote_frame:
+                    self.echo_ignored += 1  # our own frame echoed back (udp_multicast)
+                elif not msg.is_error_frame:
+                    if not arm.lockstep and msg.arbitration_id == 0x080 and now > last_advance:
+                        arm.advance(now - last_advance)  # sample the plant as it is at the SYNC
+                        last_advance = now
                     self.frames_in += 1
-                    self._send(arm.handle(msg.arbitration_id, bytes(msg.data), now,
-                                          rtr=msg.is_remote_frame))
+                    self._send(arm.handle(msg.arbitration_id, bytes(msg.data), now, rtr=msg.is_remote_frame))
                     arm.finish_cycle()  # lock-step: the master computes while we integrate
+                msg = recv(0.0)
+            now = self.clock()
+            if not arm.lockstep and now - last_advance >= min_advance_ns:
+                # the plant runs on the sim's own clock, in steps of at least the poll
+                # interval (each advance has a fixed cost)
+                arm.advance(now - last_advance)
+                last_advance = now
             self._send(arm.tick(now))
 
     def start(self) -> "SimRunner":

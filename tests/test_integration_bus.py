@@ -122,7 +122,8 @@ def test_shutdown_closes_brakes_and_stops(rig):
 def test_quick_stop(rig):
     drv, arm, _ = rig
     drv.bring_up()
-    drv.quick_stop()
+    drv.quick_stop()  # controlword 0x02 in every RPDO, latched at the SYNC it sends
+    drv.collect()
     assert all(n.state is Ds402State.QUICK_STOP_ACTIVE for n in arm.joints)
     assert all(not io.brake_released for io in arm.joint_io)
 

@@ -24,6 +24,9 @@ controller:
     k_p: [30.0, 30.0, 30.0, 30.0, 30.0, 30.0, 30.0]   # K_P T = 0.09
   nominal:
     mass_scale: 1.0
+    # rotor inertia from the modules' data sheets, 10% below the true N^2 J_m: without it the
+    # nominal wrist (M_77 ~ 5e-4 kg m^2) is unstable under the 333 Hz zero-order hold
+    armature: [4.86, 4.86, 1.458, 1.458, 0.432, 0.1215, 0.1215]
 plant:
   ideal: false
   substep_s: 2.0e-4           # 0.2 ms: bristle mode omega h ~ 1 (planar) / 0.7 (LWA3) < 2

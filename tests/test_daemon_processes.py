@@ -1,0 +1,113 @@
+"""The daemon and the sim target as separate processes on udp_multicast inside a private
+network namespace (unshare -n; skipped where that is not permitted), and the daemon
+in-process on the virtual bus for its fault paths."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+ROOT = Path(__file__).resolve().parent.parent
+TOPICS = {"/arm/measured", "/arm/command", "/arm/nominal", "/ee/wrench", "/ee/pose", "/ee/pose_nominal",
+          "/loop/timing", "/loop/events"}
+
+
+def netns_available() -> bool:
+    if not shutil.which("unshare") or not shutil.which("ip"):
+        return False
+    r = subprocess.run(["unshare", "-n", "true"], capture_output=True)
+    return r.returncode == 0
+
+
+needs_netns = pytest.mark.skipif(not netns_available(), reason="unshare -n not permitted here")
+
+
+def orchestrate(scenario, out, duration, mode, action="none", *extra, env=None):
+    r = subprocess.run(["unshare", "-n", sys.executable, str(ROOT / "tests" / "netns_orchestrate.py"),
+                        scenario, str(out), str(duration), mode, action, *extra],
+                       capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def read_log(path):
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        counts = {ch.topic: summary.statistics.channel_message_counts.get(cid, 0)
+                  for cid, ch in summary.channels.items()}
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        atts = [a.name for a in reader.iter_attachments()]
+        events = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/loop/events"])]
+    return counts, meta, atts, events
+
+
+@needs_netns
+def test_lockstep_run_as_two_processes(tmp_path):
+    out = tmp_path / "run.mcap"
+    res = orchestrate("planar-ideal", out, 1.0, "lockstep")
+    assert res["rc"] == 0, res["stderr"]
+    assert "done (duration 1 s reached)" in res["stdout"]
+    counts, meta, atts, events = read_log(out)
+    assert set(counts) == TOPICS
+    assert counts["/arm/measured"] == 1000 and counts["/loop/timing"] == 1000
+    assert meta["config"]["robot.model"] == "planar3" and "plant.ideal" not in meta["config"]
+    assert atts == ["planar3.urdf"]
+    assert events[-1]["text"].startswith("clean stop")
+
+
+@needs_netns
+def test_sigterm_stops_cleanly_with_a_complete_log(tmp_path):
+    out = tmp_path / "run.mcap"
+    res = orchestrate("lwa3-sinusoid", out, 60.0, "realtime", "sigterm", "--no-nric")
+    assert res["rc"] == 0, res["stderr"]
+    assert "stopped by SIGTERM" in res["stdout"]
+    counts, _, _, events = read_log(out)  # a summary section exists: the file was finished
+    assert set(counts) == TOPICS and counts["/loop/timing"] > 100
+    assert "clean stop: stopped by SIGTERM" in events[-1]["text"]
+
+
+@needs_netns
+def test_sim_killed_mid_run_is_a_fault_naming_the_nodes(tmp_path):
+    out = tmp_path / "run.mcap"
+    res = orchestrate("lwa3-sinusoid", out, 60.0, "realtime", "kill-sim", "--no-nric")
+    assert res["rc"] == 1
+    assert res["stderr"].startswith("controller: fault: NodeTimeout: cycle")
+    assert "node 1 missed its TPDO" in res["stderr"] or "silent for more than" in res["stderr"]
+    assert res["t_exit"] < 5.0
+    counts, _, _, events = read_log(out)
+    assert events[-1]["level"] == "fault"
+
+
+def test_bad_inputs_exit_2_with_one_clear_line(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    cases = [
+        (["--scenario", "nope", "--bus", "socketcan:vcan0", "--out", str(tmp_path / "a.mcap")], "unknown scenario 'nope'"),
+        (["--scenario", "planar-ideal", "--bus", "virtual:x", "--out", str(tmp_path / "a.mcap")], "virtual bus exists only"),
+        (["--scenario", "planar-ideal", "--bus", "nosuch:x", "--out", str(tmp_path / "a.mcap")], "unknown python-can interface"),
+        (["--scenario", "planar-ideal", "--bus", "socketcan:vcan0", "--out", "/proc/nope/x.mcap"], "cannot write the log"),
+    ]
+    for args, msg in cases:
+        r = subprocess.run([sys.executable, "-m", "controller", *args], cwd=ROOT, env=env,
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
+        assert not (tmp_path / "a.mcap").exists()
+
+
+def test_budget_refusal_and_force(tmp_path):
+    import yaml
+    data = yaml.safe_load((ROOT / "hil/config/scenarios/lwa3-sinusoid.yaml").read_text())
+    data["run"]["rate_hz"] = 1000
+    p = tmp_path / "fast.yaml"
+    p.write_text(yaml.safe_dump(data))
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "-m", "controller", "--scenario", str(p), "--bus", "socketcan:vcan0",
+                        "--out", str(tmp_path / "b.mcap")], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "refused: bus load 184.4%" in r.stderr and "--force" in r.stderr
+    assert not (tmp_path / "b.mcap").exists()
