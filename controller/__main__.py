@@ -11,11 +11,16 @@ import sys
 from pathlib import Path
 
 
+class _NoLog(Exception):
+    pass
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m controller", description="lwa3-hil controller daemon")
     ap.add_argument("--scenario", required=True, help="scenario name or YAML path")
     ap.add_argument("--bus", required=True, help="INTERFACE:CHANNEL or auto (a standalone process needs a real bus)")
-    ap.add_argument("--out", required=True, help="MCAP log to write")
+    ap.add_argument("--out", help="MCAP log to write (required unless --no-log)")
+    ap.add_argument("--no-log", action="store_true", help="run without the recorder (timing baseline)")
     ap.add_argument("--no-nric", action="store_true", help="impedance control alone (tau = tau_c on the real state)")
     ap.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
     mode = ap.add_mutually_exclusive_group()
@@ -27,6 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-record-own", action="store_true",
                     help="log only the measured state, wrench and timing (not the controller's own messages)")
     args = ap.parse_args(argv)
+    if not args.out and not args.no_log:
+        ap.error("--out PATH is required (or --no-log)")
 
     from drivers.budget import arm_cycle_budget, check_budget
     from drivers.bus import open_bus, resolve_bus_spec
@@ -55,19 +62,25 @@ def main(argv: list[str] | None = None) -> int:
     from controller.rt import setup_realtime
 
     stop = install_signal_handlers()
+    recorder = None
     try:
         urdf = Path(view.robot.urdf_path)
+        if args.no_log:
+            raise _NoLog
         recorder = Recorder(args.out, view.robot.dof, flatten(view) | {"run.nric": str(not args.no_nric),
                                                                       "run.lockstep": str(lockstep)},
                             {urdf.name: urdf.read_bytes()}, record_own=not args.no_record_own,
                             blocking=lockstep)
+    except _NoLog:
+        pass
     except (RecorderError, OSError) as exc:
         print(f"controller: {exc}", file=sys.stderr)
         return 2
     try:
         bus = open_bus(spec)
     except BusError as exc:
-        recorder.close()
+        if recorder is not None:
+            recorder.close()
         print(f"controller: {exc}", file=sys.stderr)
         return 2
     try:
@@ -75,15 +88,19 @@ def main(argv: list[str] | None = None) -> int:
                   stop=stop, realtime_setup=None if args.no_rt else setup_realtime)
     finally:
         bus.shutdown()
-        ok = recorder.close()
+        ok = recorder.close() if recorder is not None else True
+    dropped = recorder.dropped if recorder is not None else 0
     summary = (f"{res.cycles} cycles, {res.missed} missed deadlines, {res.stale} stale TPDO uses, "
-               f"{res.saturated} saturated, {res.rate_limited} rate-limited, {recorder.dropped} log records dropped"
+               f"{res.saturated} saturated, {res.rate_limited} rate-limited, {dropped} log records dropped"
                + ("" if ok else "; the log did not finish cleanly"))
+    if res.timing:
+        import json
+        print("controller: timing " + json.dumps(res.timing), flush=True)
     if res.exit_code == 0:
-        print(f"controller: done ({res.reason}): {summary}; log {args.out}", flush=True)
+        print(f"controller: done ({res.reason}): {summary}; log {args.out or 'none'}", flush=True)
     else:
         print(f"controller: fault: {res.reason}", file=sys.stderr)
-        print(f"controller: {summary}; log {args.out}", flush=True)
+        print(f"controller: {summary}; log {args.out or 'none'}", flush=True)
     return res.exit_code
 
 

@@ -34,6 +34,8 @@ class RunResult:
     rate_limited: int = 0
     dropped_records: int = 0
     rt_report: list[str] = field(default_factory=list)
+    timing: dict = field(default_factory=dict)
+    """wake lateness / compute / rx percentiles [us] and misses per 10,000 cycles"""
 
 
 class StopFlag:
@@ -79,6 +81,7 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
         n_cycles = max(1, round(duration_s / period_s))
         n_tare = max(1, round(view.run.tare_s / period_s))
         tare_sum, offset_f, offset_t = np.zeros(6), np.zeros(3), np.zeros(3)
+        wake_arr, comp_arr, rx_arr = (np.zeros(n_cycles, dtype=np.int64) for _ in range(3))
         sched = None if lockstep else PeriodicScheduler(period_ns)
         t_start = time.monotonic_ns() if sched is None else sched.t0
         wake_late = missed = 0
@@ -115,6 +118,7 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
             drv.send_torques(sres.tau)
             tau_sent = sres.tau
             compute_ns = time.perf_counter_ns() - t0
+            wake_arr[k], comp_arr[k], rx_arr[k] = wake_late, compute_ns, st.rx_ns
             if recorder is not None:
                 log_t = k * period_ns if lockstep else (sched.t0 + tick.index * period_ns - t_start)
                 recorder.record(k, log_t, q=st.q, dq=st.dq, tau_meas=st.tau, tau=sres.tau, tau_c=cmd.tau_c,
@@ -122,6 +126,8 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
                                 p=it.p, p_d=it.p_desired, v=it.pdot, p_n=it.p_n, v_n=it.pdot_n,
                                 wake_late=wake_late, compute=compute_ns, rx=st.rx_ns, missed=missed)
         res.cycles = k + 1 if k >= 0 else 0
+        res.timing = timing_summary(wake_arr[:res.cycles], comp_arr[:res.cycles], rx_arr[:res.cycles],
+                                    res.missed, res.cycles)
         why = f"stopped by {stop.set_by}" if stop.set_by else f"duration {duration_s:g} s reached"
         # clean stop: hold gravity for one cycle, then brakes, disable, NMT stop
         hold = np.clip(model.compute(st.q, np.zeros(r.dof)).g, -safety.limits.tau_max, safety.limits.tau_max)
@@ -146,6 +152,19 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
 
 class _Fault(Exception):
     pass
+
+
+def timing_summary(wake, comp, rx, missed: int, cycles: int) -> dict:
+    """Percentiles in microseconds (the first second is skipped as warm-up when longer)."""
+    skip = min(len(wake) // 10, 1000)
+    out = {"cycles": int(cycles), "missed": int(missed),
+           "misses_per_10k": round(1e4 * missed / max(1, cycles + missed), 2)}
+    for name, a in (("wake_late", wake), ("compute", comp), ("rx", rx)):
+        a = a[skip:] / 1000.0
+        if a.size:
+            out[name] = {"p50": round(float(np.percentile(a, 50)), 1), "p99": round(float(np.percentile(a, 99)), 1),
+                         "p99.9": round(float(np.percentile(a, 99.9)), 1), "max": round(float(a.max()), 1)}
+    return out
 
 
 def install_signal_handlers() -> StopFlag:

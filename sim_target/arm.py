@@ -95,7 +95,10 @@ class SimArm:
     def handle(self, cob_id: int, data: bytes, now_ns: int, *, rtr: bool = False) -> list[Frame]:
         out: list[Frame] = []
         for n in self.nodes:
-            out += n.handle(cob_id, data, now_ns, rtr=rtr)
+            if n.wants(cob_id):
+                out += n.handle(cob_id, data, now_ns, rtr=rtr)
+            else:
+                n.counters["other_traffic"] += 1
         if cob_id == COB_SYNC and not rtr:
             self.cycles += 1
             self._sync_state = (self.plant.q.copy(), self.plant.dq.copy(), self.sim_time_ns)

@@ -117,6 +117,7 @@ class SimNode:
             if self.nmt not in SDO_ALLOWED:
                 self.counters["sdo_ignored_stopped"] += 1
                 return []
+            self.before_sdo()
             resp = self.sdo.handle(data)
             return [] if resp is None else [Frame(0x580 + self.node_id, resp)]
         pdo = self._rpdo_by_cob.get(cob_id)
@@ -158,6 +159,15 @@ class SimNode:
 
     def on_nmt_state(self, state: NmtState, now_ns: int) -> None:
         """Hook: NMT state changed by a command (overridden)."""
+
+    def before_sdo(self) -> None:
+        """Hook: an SDO request is about to be served (a joint refreshes its actual values)."""
+
+    def wants(self, cob_id: int) -> bool:
+        """Cheap pre-filter: could this frame concern this node? (NMT, SYNC, its SDO
+        requests, its RPDOs, the heartbeat it consumes; anything else is other traffic.)"""
+        return (cob_id == COB_NMT or cob_id == (self.store.get(0x1005) & 0x7FF) or cob_id == 0x600 + self.node_id
+                or cob_id in self._rpdo_by_cob or (cob_id & 0x780) == 0x700 or (cob_id & 0x7F) == self.node_id)
 
     def _on_sync(self, data: bytes, now_ns: int) -> list[Frame]:
         overflow = self.store.get(0x1019)
@@ -441,9 +451,11 @@ class JointNode(SimNode):
         limited = (sw | ds402.SW_INTERNAL_LIMIT) if io.torque_limited else (sw & ~ds402.SW_INTERNAL_LIMIT)
         self.store.set(0x6041, 0, limited)
 
+    def before_sdo(self) -> None:
+        self.sample()  # SDO reads of 0x6064/0x606C/0x6077 between SYNCs see the present state
+
     def tick(self, now_ns: int) -> list[Frame]:
         out = super().tick(now_ns)
-        self.sample()  # SDO reads of 0x6064/0x606C/0x6077 between SYNCs see the present state
         if self.realtime and self.state is Ds402State.OPERATION_ENABLED and self.nmt is NmtState.OPERATIONAL:
             limit = WATCHDOG_PERIODS * self.period_ns
             if self._last_sync_ns is not None and now_ns - self._last_sync_ns > limit:

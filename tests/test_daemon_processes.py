@@ -65,22 +65,25 @@ def test_lockstep_run_as_two_processes(tmp_path):
 @needs_netns
 def test_sigterm_stops_cleanly_with_a_complete_log(tmp_path):
     out = tmp_path / "run.mcap"
-    res = orchestrate("lwa3-sinusoid", out, 60.0, "realtime", "sigterm", "--no-nric")
+    # lock-step: the clean stop does not depend on timing (real-time runs on this shared
+    # VM can trip the joints' 3-period watchdogs, see docs/BENCHMARKS.md)
+    res = orchestrate("lwa3-sinusoid", out, 600.0, "lockstep", "sigterm", "--no-nric")
     assert res["rc"] == 0, res["stderr"]
     assert "stopped by SIGTERM" in res["stdout"]
     counts, _, _, events = read_log(out)  # a summary section exists: the file was finished
     assert set(counts) == TOPICS and counts["/loop/timing"] > 100
+    assert counts["/loop/timing"] == counts["/arm/measured"] == counts["/ee/pose"]
     assert "clean stop: stopped by SIGTERM" in events[-1]["text"]
 
 
 @needs_netns
 def test_sim_killed_mid_run_is_a_fault_naming_the_nodes(tmp_path):
     out = tmp_path / "run.mcap"
-    res = orchestrate("lwa3-sinusoid", out, 60.0, "realtime", "kill-sim", "--no-nric")
+    res = orchestrate("lwa3-sinusoid", out, 600.0, "lockstep", "kill-sim", "--no-nric")
     assert res["rc"] == 1
     assert res["stderr"].startswith("controller: fault: NodeTimeout: cycle")
-    assert "node 1 missed its TPDO" in res["stderr"] or "silent for more than" in res["stderr"]
-    assert res["t_exit"] < 5.0
+    assert "no TPDO from nodes 1, 2, 3, 4, 5, 6, 7, 16 within the 2 s lock-step watchdog" in res["stderr"]
+    assert res["t_exit"] < 5.0  # watchdog + a fault stop that does not wait on lost nodes
     counts, _, _, events = read_log(out)
     assert events[-1]["level"] == "fault"
 

@@ -1,0 +1,109 @@
+"""Daemon wake lateness and deadline misses, with and without recording, the sim target
+in another process on udp_multicast inside a private network namespace.
+
+    unshare -n .venv/bin/python benchmarks/bench_daemon.py [--seconds 20] [--repeats 2]
+
+(The script refuses to run in the host's network namespace: it must not send multicast
+out of the machine.) For each scenario it alternates runs with and without the recorder
+and prints each run's /loop timing summary as the daemon measured it, then the medians.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+BUS = "udp_multicast:239.74.163.2"
+EXTRA: list[str] = []
+
+
+def in_private_netns() -> bool:
+    """Only a loopback interface exists: a private namespace made by unshare -n."""
+    import socket
+    return [name for _, name in socket.if_nameindex()] == ["lo"]
+
+
+def relaxed(scenario: str, tmp: Path) -> Path:
+    """The scenario with a receive deadline of 0.9 periods and up to 10 stale cycles: the
+    Python sim over udp_multicast answers a SYNC in ~0.3 ms typically but several ms now
+    and then, and this benchmark measures the loop, not the sim's latency (reported)."""
+    import yaml
+    from hil.config import scenario_path
+    d = yaml.safe_load(scenario_path(scenario).read_text())
+    d.setdefault("bus", {})["rx_deadline_fraction"] = 0.9
+    d["controller"].setdefault("safety", {})["max_stale_cycles"] = 10
+    p = tmp / f"{scenario}-bench.yaml"
+    p.write_text(yaml.safe_dump(d))
+    return p
+
+
+def one(scenario: str, record: bool, seconds: float, tmp: Path) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    robot = "planar3" if scenario.startswith("planar") else "lwa3"
+    scenario_file = relaxed(scenario, tmp)
+    sim = subprocess.Popen([sys.executable, "-m", "sim_target", "--robot", robot, "--bus", BUS, "--scenario",
+                            str(scenario_file), "--realtime"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL)
+    args = [sys.executable, "-m", "controller", "--scenario", str(scenario_file), "--bus", BUS, "--realtime",
+            "--duration", str(seconds), "--no-nric", *EXTRA]
+    args += ["--out", str(tmp / f"{scenario}.mcap")] if record else ["--no-log"]
+    r = subprocess.run(args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=seconds + 120)
+    sim.send_signal(signal.SIGTERM)
+    sim.wait(30)
+    line = next((ln for ln in r.stdout.splitlines() if ln.startswith("controller: timing ")), None)
+    if r.returncode != 0 or line is None:
+        return {"error": (r.stderr.strip().splitlines() or ["?"])[-1]}
+    t = json.loads(line[len("controller: timing "):])
+    stale = next((ln for ln in r.stdout.splitlines() if "stale TPDO uses" in ln), "")
+    t["summary"] = stale.split(": ", 2)[-1] if stale else ""
+    return t
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--no-rt", action="store_true", help="pass --no-rt to the daemon (no SCHED_FIFO/affinity/mlockall)")
+    a = ap.parse_args()
+    if a.no_rt:
+        EXTRA.append("--no-rt")
+    if not in_private_netns():
+        sys.exit("bench_daemon: run me inside a private network namespace: unshare -n ... (never multicast here)")
+    subprocess.run(["ip", "link", "set", "lo", "up"], check=True)
+    subprocess.run(["ip", "route", "add", "224.0.0.0/4", "dev", "lo"], check=False)
+    tmp = Path("/tmp/bench_daemon")
+    tmp.mkdir(exist_ok=True)
+    for scenario in ("planar-friction", "lwa3-sinusoid"):
+        res = {True: [], False: []}
+        for _ in range(a.repeats):
+            for record in (False, True):
+                t = one(scenario, record, a.seconds, tmp)
+                res[record].append(t)
+                tag = "recording" if record else "no log   "
+                if "error" in t:
+                    print(f"{scenario:16s} {tag}  run failed: {t['error']}")
+                    continue
+                w = t["wake_late"]
+                print(f"{scenario:16s} {tag}  wake late p50 {w['p50']:7.1f} us  p99 {w['p99']:7.1f}  max {w['max']:8.1f}"
+                      f"   compute p99 {t['compute']['p99']:6.1f} us   misses/10k {t['misses_per_10k']:6.2f}"
+                      f"   ({t['cycles']} cycles; rx p99 {t['rx']['p99']:.0f} us)", flush=True)
+        for record in (False, True):
+            ok = [t for t in res[record] if "error" not in t]
+            if ok:
+                med = lambda k, q: np.median([t[k][q] for t in ok])  # noqa: E731
+                print(f"{scenario:16s} median {'recording' if record else 'no log'}: wake p99 {med('wake_late', 'p99'):.1f} us, "
+                      f"max {med('wake_late', 'max'):.1f} us, compute p99 {med('compute', 'p99'):.1f} us, "
+                      f"misses/10k {np.median([t['misses_per_10k'] for t in ok]):.2f}")
+
+
+if __name__ == "__main__":
+    main()
