@@ -166,17 +166,20 @@ def test_world_profiles_and_tare_window():
     s = load_scenario("lwa3-zero-stiffness")
     w = World(s.world, np.zeros(3), s.run.tare_s)
     assert np.all(w.force(0.2, np.zeros(3), np.zeros(3)) == 0)  # tare window
-    f = w.force(3.0, np.zeros(3), np.zeros(3))
-    assert f[0] == pytest.approx(8.0)  # constant push, ramped in
-    assert w.force(7.0, np.zeros(3), np.zeros(3))[0] == pytest.approx(0.0, abs=1e-9)  # +8 then -8
-    op = dataclasses.replace(s.world, forces=(dataclasses.replace(
-        load_scenario("lwa3-sinusoid").world.forces[0]),))
-    wo = World(op, np.zeros(3), 0.5)
-    # operator hand: a spring to the hand's rest point
+    assert w.force(1.5, np.zeros(3), np.zeros(3))[0] == pytest.approx(4.0)  # push, ramped in
+    assert w.force(1.1, np.zeros(3), np.zeros(3))[0] == pytest.approx(2.0)  # half way up the ramp
+    assert w.force(3.0, np.zeros(3), np.zeros(3))[0] == pytest.approx(0.0, abs=1e-9)  # +4 then -4
+    assert w.force(5.5, np.zeros(3), np.zeros(3))[0] == pytest.approx(-4.0)
+    assert w.force(7.0, np.zeros(3), np.zeros(3))[0] == pytest.approx(0.0, abs=1e-9)
+    hand = load_scenario("lwa3-sinusoid").world.forces[0]
+    assert hand.kind == "operator"
+    wo = World(dataclasses.replace(s.world, forces=(hand,)), np.zeros(3), 0.5)
+    # operator hand: a spring-damper to the hand's moving rest point, t = 10 s (9.5 s after start)
+    (a1, a2), (f1, f2), t = hand.amplitude, hand.frequency, 9.5
+    x_h = a1 * np.sin(2 * np.pi * f1 * t) + a2 * np.sin(2 * np.pi * f2 * t)
+    v_h = 2 * np.pi * (a1 * f1 * np.cos(2 * np.pi * f1 * t) + a2 * f2 * np.cos(2 * np.pi * f2 * t))
     assert wo.force(10.0, np.array([0.01, 0, 0]), np.zeros(3))[0] == pytest.approx(
-        400.0 * (0.10 * np.sin(2 * np.pi * 0.25 * 9.5) + 0.03 * np.sin(2 * np.pi * 0.9 * 9.5) - 0.01)
-        + 20.0 * (2 * np.pi * (0.10 * 0.25 * np.cos(2 * np.pi * 0.25 * 9.5) + 0.03 * 0.9 * np.cos(2 * np.pi * 0.9 * 9.5))),
-        rel=1e-9)
+        hand.stiffness * (x_h - 0.01) + hand.damping * v_h, rel=1e-9)
 
 
 def test_ft_sensor_reports_world_force_in_the_ee_frame_with_offset():

@@ -20,7 +20,10 @@ controller:
   nric:
     enabled: true
     gamma: 0.3
-    k_aux: [10.0, 10.0, 10.0, 10.0, 5.0, 5.0, 5.0]
+    # per joint (K_a + 1/gamma^2) ~ 0.3 M_ii / T, M_ii ~ N^2 J_m (the one-cycle-delay cap
+    # is about M/T): big gains where the reflected inertia is big, so the residual friction
+    # error breakaway / ((K_a + 1/gamma^2) K_P) stays ~1e-3 rad on the 600:1 joints
+    k_aux: [490.0, 490.0, 140.0, 140.0, 30.0, 4.0, 4.0]
     k_p: [30.0, 30.0, 30.0, 30.0, 30.0, 30.0, 30.0]   # K_P T = 0.09
   nominal:
     mass_scale: 1.0
@@ -55,7 +58,7 @@ plant:
 world:
   forces:
     # operator: a spring-damper hand whose rest point moves sinusoidally (two frequencies)
-    - {kind: operator, axis: x, amplitude: [0.10, 0.03], frequency: [0.25, 0.9], stiffness: 400.0, damping: 20.0, start_s: 0.5}
+    - {kind: operator, axis: x, amplitude: [0.06, 0.02], frequency: [0.25, 0.9], stiffness: 400.0, damping: 20.0, start_s: 0.5}
     - {kind: sines, axis: y, amplitude: [15.0, 6.0], frequency: [0.35, 1.2], start_s: 0.5}
     - {kind: sines, axis: z, amplitude: [15.0, 6.0], frequency: [0.45, 1.4], start_s: 0.5}
   sensor:

@@ -20,7 +20,10 @@ controller:
   nric:
     enabled: true
     gamma: 0.3
-    k_aux: [10.0, 10.0, 10.0, 10.0, 5.0, 5.0, 5.0]
+    # per joint (K_a + 1/gamma^2) ~ 0.3 M_ii / T, M_ii ~ N^2 J_m (the one-cycle-delay cap
+    # is about M/T): big gains where the reflected inertia is big, so the residual friction
+    # error breakaway / ((K_a + 1/gamma^2) K_P) stays ~1e-3 rad on the 600:1 joints
+    k_aux: [490.0, 490.0, 140.0, 140.0, 30.0, 4.0, 4.0]
     k_p: [30.0, 30.0, 30.0, 30.0, 30.0, 30.0, 30.0]
   nominal:
     mass_scale: 1.0
@@ -54,9 +57,12 @@ plant:
     - *lwa3_fr_small
 world:
   forces:
-    # a push along x (K_x = 0: the neutral position follows it), then a return push
-    - {kind: constant, axis: x, amplitude: [8.0], start_s: 1.0, ramp_s: 0.5}
-    - {kind: constant, axis: x, amplitude: [-8.0], start_s: 5.0, ramp_s: 0.5}
+    # K_x = 0: a 4 N push for 1 s moves the neutral x position by about 4 N / D_x * 1 s =
+    # 0.13 m and it stays there; a push back 3 s later returns it (pushes sum in time)
+    - {kind: constant, axis: x, amplitude: [4.0], start_s: 1.0, ramp_s: 0.2}
+    - {kind: constant, axis: x, amplitude: [-4.0], start_s: 2.0, ramp_s: 0.2}
+    - {kind: constant, axis: x, amplitude: [-4.0], start_s: 5.0, ramp_s: 0.2}
+    - {kind: constant, axis: x, amplitude: [4.0], start_s: 6.0, ramp_s: 0.2}
     - {kind: sines, axis: y, amplitude: [15.0, 6.0], frequency: [0.35, 1.2], start_s: 0.5}
     - {kind: sines, axis: z, amplitude: [15.0, 6.0], frequency: [0.45, 1.4], start_s: 0.5}
   sensor:
