@@ -47,7 +47,7 @@ class StopFlag:
 
 
 def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, duration_s: float,
-        stop: StopFlag, realtime_setup=None, log=print) -> RunResult:
+        stop: StopFlag, realtime_setup=None, log=print, progress=None) -> RunResult:
     r, c = view.robot, view.controller
     period_ns = view.run.period_ns
     period_s = period_ns * 1e-9
@@ -119,6 +119,8 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
             tau_sent = sres.tau
             compute_ns = time.perf_counter_ns() - t0
             wake_arr[k], comp_arr[k], rx_arr[k] = wake_late, compute_ns, st.rx_ns
+            if progress is not None:
+                progress(k, res.missed)
             if recorder is not None:
                 log_t = k * period_ns if lockstep else (sched.t0 + tick.index * period_ns - t_start)
                 recorder.record(k, log_t, q=st.q, dq=st.dq, tau_meas=st.tau, tau=sres.tau, tau_c=cmd.tau_c,

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from drivers.errors import BusError, BusSpecError, DriverError
 from hil.config import ConfigError, load_scenario, scenario_names
@@ -20,11 +21,43 @@ def cmd_bus_demo(args) -> int:
     return run(args.robot, args.bus, args.cycles, args.every)
 
 
+def cmd_run(args) -> int:
+    from hil.run import run
+    mode = "lockstep" if args.lockstep else "realtime" if args.realtime else None
+    return run(args.scenario, bus=args.bus, duration=args.duration, nric=not args.no_nric, mode=mode,
+               out=args.out, force=args.force)
+
+
+def cmd_inspect(args) -> int:
+    from hil.inspect import inspect_files
+    for p in args.logs:
+        if not Path(p).is_file():
+            raise ConfigError(f"no such log file: {p}")
+    text, rc = inspect_files(args.logs, args.json)
+    print(text)
+    return rc
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hil", description="lwa3-hil: hardware-in-the-loop CAN stack for an LWA3-style arm")
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("scenarios", help="list the shipped scenarios, one line each")
     p.set_defaults(func=cmd_scenarios)
+    p = sub.add_parser("run", help="run a scenario: sim target + controller, one merged MCAP, a summary")
+    p.add_argument("scenario", help="scenario name (hil scenarios) or YAML path")
+    p.add_argument("--bus", default="auto", help="INTERFACE:CHANNEL or auto (vcan0, else in-process virtual)")
+    p.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
+    p.add_argument("--no-nric", action="store_true", help="impedance control alone")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", action="store_true")
+    mode.add_argument("--realtime", action="store_true")
+    p.add_argument("--out", help="MCAP to write (default logs/<timestamp>-<scenario>[-nonric].mcap)")
+    p.add_argument("--force", action="store_true", help="run even if the bus budget exceeds 100%%")
+    p.set_defaults(func=cmd_run)
+    p = sub.add_parser("inspect", help="summarize run logs: topics, timing, bus load, identified impedance")
+    p.add_argument("logs", nargs="+", help="MCAP files")
+    p.add_argument("--json", action="store_true", help="print one JSON object (a list for several files)")
+    p.set_defaults(func=cmd_inspect)
     p = sub.add_parser("bus-demo", help="bring up the simulated arm over the bus and show a live joint table")
     p.add_argument("--robot", choices=("planar3", "lwa3"), default="lwa3")
     p.add_argument("--bus", default="auto", help="INTERFACE:CHANNEL or auto (default)")
@@ -38,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, BusSpecError) as exc:
+    except (ConfigError, BusSpecError, ValueError) as exc:
         print(f"hil: {exc}", file=sys.stderr)
         return 2
     except (DriverError, BusError) as exc:

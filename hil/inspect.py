@@ -1,0 +1,191 @@
+"""``hil inspect``: what a user checks first in a run's MCAP.
+
+Topics with counts and rates, duration, loop timing, bus load, and impedance fidelity:
+per task axis, stiffness k, damping d and mass m identified by least squares from the
+measured arm (``/ee/wrench`` force against ``/ee/pose``: f = m a + d v + k e + c, a by
+central differences of v), against the desired K and D; cross-checked with the true
+external force of ``/sim/truth`` when present; and the RMS error between the actual
+displacement and the ideal impedance (5) driven by the measured force with a constant
+Lambda (the paper's footnote 4), Lambda taken at the first measured pose.
+"""
+from __future__ import annotations
+
+import ast
+import json
+
+import numpy as np
+
+from hil.mcaplog import Log, read_log
+
+AXES = "xyz"
+
+
+def _cfg(log: Log) -> dict[str, str]:
+    return log.metadata.get("config", {})
+
+
+def _vec(cfg: dict, key: str):
+    v = cfg.get(key)
+    return None if v in (None, "null") else ast.literal_eval(v)
+
+
+def _series(log: Log, topic: str, field: str) -> np.ndarray:
+    return np.array([m[field] for _, m in log.messages.get(topic, [])], dtype=float)
+
+
+def _pct(a: np.ndarray) -> dict:
+    if a.size == 0:
+        return {}
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+def identify(f: np.ndarray, e: np.ndarray, v: np.ndarray, dt: float) -> tuple[float, float, float]:
+    """(k, d, m) of f = m a + d v + k e + c for one axis."""
+    a = np.gradient(v, dt)
+    X = np.column_stack([e, v, a, np.ones_like(e)])
+    coef, *_ = np.linalg.lstsq(X, f, rcond=None)
+    return float(coef[0]), float(coef[1]), float(coef[2])
+
+
+def ideal_response(f: np.ndarray, m: float, d: float, k: float, dt: float, x0: float, v0: float) -> np.ndarray:
+    """x of m x'' + d x' + k x = f, semi-implicit Euler at the log's dt."""
+    x, v = x0, v0
+    out = np.empty_like(f)
+    for i, fi in enumerate(f):
+        out[i] = x
+        v += dt * (fi - d * v - k * x) / m
+        x += dt * v
+    return out
+
+
+def lambda_diag(cfg: dict, q0: np.ndarray) -> np.ndarray | None:
+    """Diagonal of the nominal task-space inertia at q0 (the controller's model)."""
+    try:
+        from controller.model import NominalModel
+        from hil.config.schema import default_urdf
+        model = cfg["robot.model"]
+        urdf = cfg["robot.urdf"] if cfg.get("robot.urdf", "null") != "null" else str(default_urdf(model))
+        k = 2 if model == "planar3" else 3
+        arm = _vec(cfg, "controller.nominal.armature")
+        nm = NominalModel(urdf, k, gravity=cfg.get("robot.gravity", "True") == "True",
+                          mass_scale=float(cfg.get("controller.nominal.mass_scale", "1.0")), armature=arm)
+        return np.diag(nm.compute(q0, np.zeros_like(q0)).Lambda)
+    except Exception:  # noqa: BLE001 - the fidelity check is optional
+        return None
+
+
+def analyze(log: Log) -> dict:
+    cfg = _cfg(log)
+    out: dict = {"file": str(log.path), "complete": log.complete}
+    if log.note:
+        out["note"] = log.note
+    topics = {}
+    for t, msgs in sorted(log.messages.items()):
+        times = np.array([x[0] for x in msgs], dtype=float)
+        span = (times[-1] - times[0]) * 1e-9 if len(times) > 1 else 0.0
+        topics[t] = {"count": len(msgs), "rate_hz": round((len(msgs) - 1) / span, 2) if span > 0 else None}
+    out["topics"] = topics
+    meas = log.messages.get("/arm/measured", [])
+    rate = float(cfg.get("run.rate_hz", "0") or 0)
+    dt = 1.0 / rate if rate else None
+    out["duration_s"] = round((meas[-1][0] - meas[0][0]) * 1e-9, 3) if len(meas) > 1 else 0.0
+    out["cycles"] = len(meas)
+    if "/loop/timing" in log.messages:
+        out["timing_us"] = {
+            "wake_late": _pct(_series(log, "/loop/timing", "wake_late_ns") / 1000),
+            "compute": _pct(_series(log, "/loop/timing", "compute_ns") / 1000),
+            "rx": _pct(_series(log, "/loop/timing", "rx_ns") / 1000),
+            "deadline_missed_cycles": int(_series(log, "/loop/timing", "deadline_missed").sum()),
+        }
+    if cfg.get("robot.model") and rate:
+        from drivers.budget import arm_cycle_budget
+        dof = 3 if cfg["robot.model"] == "planar3" else 7
+        b = arm_cycle_budget(dof, round(1e9 / rate), packed=cfg.get("bus.packed_rpdo") == "True")
+        out["bus_load"] = {"worst_case": round(b.load_worst, 4), "nominal": round(b.load_nominal, 4),
+                           "busiest_cycle": round(b.load_worst_cycle, 4), "text": b.describe()}
+    out["impedance"] = _fidelity(log, cfg, dt)
+    return out
+
+
+def _fidelity(log: Log, cfg: dict, dt: float | None) -> dict | None:
+    pose, wrench = log.messages.get("/ee/pose", []), log.messages.get("/ee/wrench", [])
+    if not pose or not wrench or not dt:
+        return None
+    n = min(len(pose), len(wrench))
+    K, D = _vec(cfg, "controller.impedance.stiffness"), _vec(cfg, "controller.impedance.damping")
+    tare = float(cfg.get("run.tare_s", "0.5"))
+    start = int((tare + 1.0) / dt)  # past the tare window and the first transient
+    if n - start < int(1.0 / dt):
+        return {"note": "too short to identify the impedance (needs > 1 s after the tare window + 1 s)"}
+    P = np.array([m["position"] for _, m in pose[:n]])
+    Pd = np.array([m["position_desired"] for _, m in pose[:n]])
+    V = np.array([m["velocity"] for _, m in pose[:n]])
+    F = np.array([m["force"] for _, m in wrench[:n]])
+    E = P - Pd
+    truth = log.messages.get("/sim/truth")
+    Ft = None
+    if truth:
+        tmap = {m["cycle"]: m["f_ext"] for _, m in truth}
+        cyc = [m["cycle"] for _, m in pose[:n]]
+        if all(c in tmap for c in cyc[start:]):
+            Ft = np.array([tmap.get(c, [0, 0, 0]) for c in cyc])
+    q0 = np.array(log.messages["/arm/measured"][0][1]["q"]) if "/arm/measured" in log.messages else None
+    lam = lambda_diag(cfg, q0) if q0 is not None else None
+    axes = {}
+    for i in range(len(K or [])):
+        k, d, m = identify(F[start:, i], E[start:, i], V[start:, i], dt)
+        ax = {"k": round(k, 3), "d": round(d, 3), "m": round(m, 4), "k_desired": K[i], "d_desired": D[i],
+              "k_error": round((k - K[i]) / K[i], 4) if K[i] else None,
+              "d_error": round((d - D[i]) / D[i], 4) if D[i] else None}
+        if Ft is not None:
+            kt, dtt, _ = identify(Ft[start:, i], E[start:, i], V[start:, i], dt)
+            ax["k_from_truth"], ax["d_from_truth"] = round(kt, 3), round(dtt, 3)
+        if lam is not None:
+            x_id = ideal_response(F[start:, i], float(lam[i]), D[i], K[i], dt, E[start, i], V[start, i])
+            err = E[start:, i] - x_id
+            ax["rms_error_vs_ideal_m"] = float(np.sqrt(np.mean(err ** 2)))
+            ax["rms_displacement_m"] = float(np.sqrt(np.mean((E[start:, i] - E[start:, i].mean()) ** 2)))
+            ax["lambda_kg"] = round(float(lam[i]), 4)
+        axes[AXES[i]] = ax
+    return {"axes": axes, "window_s": [round(start * dt, 3), round(n * dt, 3)], "nric": cfg.get("run.nric")}
+
+
+def format_text(r: dict) -> str:
+    lines = [f"{r['file']}: {r['cycles']} cycles, {r['duration_s']} s" + ("" if r["complete"] else "  [incomplete]")]
+    if r.get("note"):
+        lines.append(f"  note: {r['note']}")
+    lines.append("  topics:")
+    for t, v in r["topics"].items():
+        lines.append(f"    {t:18s} {v['count']:7d} msgs  {v['rate_hz'] or 0:9.2f} Hz")
+    if "timing_us" in r:
+        t = r["timing_us"]
+        w = t.get("wake_late", {})
+        lines.append(f"  loop: wake late p50 {w.get('p50', 0):.1f} us p99 {w.get('p99', 0):.1f} us max {w.get('max', 0):.1f} us; "
+                     f"{t['deadline_missed_cycles']} cycles after missed deadlines; "
+                     f"rx p99 {t.get('rx', {}).get('p99', 0):.0f} us; compute p99 {t.get('compute', {}).get('p99', 0):.0f} us")
+    if "bus_load" in r:
+        lines.append(f"  {r['bus_load']['text']}")
+    imp = r.get("impedance")
+    if imp and "axes" in imp:
+        lines.append(f"  impedance (NRIC {imp['nric']}), identified over {imp['window_s'][0]}-{imp['window_s'][1]} s:")
+        for a, v in imp["axes"].items():
+            s = (f"    {a}: k {v['k']:9.2f} N/m (desired {v['k_desired']:g}"
+                 + (f", {100 * v['k_error']:+.1f}%" if v["k_error"] is not None else "") + ")"
+                 + f"  d {v['d']:8.2f} N s/m (desired {v['d_desired']:g})  m {v['m']:.3f} kg")
+            if "rms_error_vs_ideal_m" in v:
+                s += f"  RMS vs ideal {1000 * v['rms_error_vs_ideal_m']:.2f} mm"
+            if "k_from_truth" in v:
+                s += f"  [truth force: k {v['k_from_truth']:.1f}]"
+            lines.append(s)
+    elif imp:
+        lines.append(f"  impedance: {imp.get('note')}")
+    return "\n".join(lines)
+
+
+def inspect_files(paths: list[str], as_json: bool) -> tuple[str, int]:
+    results = []
+    for p in paths:
+        results.append(analyze(read_log(p)))
+    if as_json:
+        return json.dumps(results[0] if len(results) == 1 else results, indent=None), 0
+    return "\n".join(format_text(r) for r in results), 0

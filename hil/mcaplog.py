@@ -1,0 +1,90 @@
+"""Reading and merging MCAP logs (the mcap package), tolerant of a killed run's file."""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
+from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.writer import CompressionType, Writer
+
+
+@dataclass
+class Log:
+    path: Path
+    messages: dict[str, list[tuple[int, dict]]] = field(default_factory=dict)
+    """topic -> [(log time ns, decoded JSON message)]"""
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    attachments: list[str] = field(default_factory=list)
+    complete: bool = True
+    """False when the file had no summary (a killed run): read as far as it goes"""
+    note: str = ""
+
+
+def read_log(path: str | Path) -> Log:
+    path = Path(path)
+    log = Log(path)
+    with path.open("rb") as fh:
+        try:
+            reader = make_reader(fh)
+            summary = reader.get_summary()
+            if summary is None:
+                raise ValueError("no summary")
+            for _, ch, m in reader.iter_messages():
+                log.messages.setdefault(ch.topic, []).append((m.log_time, json.loads(m.data)))
+            log.metadata = {r.name: dict(r.metadata) for r in reader.iter_metadata()}
+            log.attachments = [a.name for a in reader.iter_attachments()]
+            return log
+        except Exception:  # noqa: BLE001 - fall back to the stream reader below
+            pass
+    log.complete = False
+    channels: dict[int, str] = {}
+    with path.open("rb") as fh:
+        try:
+            for rec in StreamReader(fh, skip_magic=False).records:
+                if isinstance(rec, Channel):
+                    channels[rec.id] = rec.topic
+                elif isinstance(rec, Message) and rec.channel_id in channels:
+                    log.messages.setdefault(channels[rec.channel_id], []).append(
+                        (rec.log_time, json.loads(rec.data)))
+                elif isinstance(rec, Metadata):
+                    log.metadata[rec.name] = dict(rec.metadata)
+                elif isinstance(rec, Attachment):
+                    log.attachments.append(rec.name)
+        except Exception as exc:  # noqa: BLE001 - the end of a truncated file
+            log.note = f"file ends early ({type(exc).__name__}); read up to the last complete record"
+    if not log.note:
+        log.note = "file has no summary section (the run was killed); read as far as it goes"
+    return log
+
+
+def merge(out: str | Path, *inputs: str | Path) -> int:
+    """Write one MCAP with every schema, channel, message, metadata record and attachment
+    of the inputs (messages in log-time order). Returns the message count."""
+    items = []
+    with open(out, "wb") as fo:
+        w = Writer(fo, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
+        w.start(profile="", library="lwa3-hil hil run")
+        for src in inputs:
+            with open(src, "rb") as fh:
+                sch: dict[int, int] = {}
+                chs: dict[int, int] = {}
+                for rec in StreamReader(fh, skip_magic=False).records:
+                    if isinstance(rec, Schema):
+                        sch[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+                    elif isinstance(rec, Channel):
+                        chs[rec.id] = w.register_channel(rec.topic, rec.message_encoding, sch.get(rec.schema_id, 0),
+                                                         dict(rec.metadata))
+                    elif isinstance(rec, Message) and rec.channel_id in chs:
+                        items.append((rec.log_time, chs[rec.channel_id], rec))
+                    elif isinstance(rec, Metadata):
+                        w.add_metadata(rec.name, dict(rec.metadata))
+                    elif isinstance(rec, Attachment):
+                        w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+        items.sort(key=lambda x: x[0])
+        for t, ch, rec in items:
+            w.add_message(ch, log_time=t, publish_time=rec.publish_time, data=rec.data, sequence=rec.sequence)
+        w.finish()
+    return len(items)

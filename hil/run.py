@@ -1,0 +1,157 @@
+"""``hil run``: the sim target and the controller together, one merged log, a summary.
+
+On an in-process virtual bus (``--bus auto`` without vcan0, or ``virtual:NAME``) the sim
+target runs in a thread of this process and the daemon's loop in the main thread; on
+socketcan or udp_multicast both run as their own processes (``python -m sim_target``,
+``python -m controller``). The sim's ``/sim/truth`` file is merged into the run's MCAP.
+Ctrl-C stops everything cleanly (the daemon's clean stop; the child processes get the
+signal too and are waited for), and the log is finished.
+"""
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from drivers.budget import arm_cycle_budget, check_budget
+from drivers.bus import open_bus, resolve_bus_spec
+from hil.config import controller_view, flatten, load_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def default_out(name: str, nric: bool) -> Path:
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return ROOT / "logs" / f"{stamp}-{Path(name).stem}{'' if nric else '-nonric'}.mcap"
+
+
+def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric: bool = True,
+        mode: str | None = None, out: str | None = None, force: bool = False, quiet: bool = False) -> int:
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+    scen = load_scenario(scenario)
+    if duration is not None:
+        if not duration > 0:
+            raise ValueError(f"--duration must be > 0 s, got {duration}")
+        scen = dataclasses.replace(scen, run=dataclasses.replace(scen.run, duration_s=float(duration)))
+    lockstep = (mode or scen.run.mode) == "lockstep"
+    spec, note = resolve_bus_spec(bus if bus != "auto" else scen.bus.spec, standalone=False)
+    if note:
+        say(f"hil: {note}")
+    verdict = check_budget(arm_cycle_budget(scen.robot.dof, scen.run.period_ns, packed=scen.bus.packed_rpdo,
+                                            bitrate_bps=scen.bus.bitrate), force=force)
+    if verdict.exit_code is not None:
+        print(f"hil: {verdict.message}", file=sys.stderr)
+        return 2
+    say(f"hil: {verdict.message}")
+    out_path = Path(out) if out else default_out(scen.name, nric)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix="hil-run-"))
+    ctl_log, truth_log = tmp / "controller.mcap", tmp / "truth.mcap"
+    t0 = time.monotonic()
+    if spec.interface == "virtual":
+        rc = _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say)
+    else:
+        rc = _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say)
+    wall = time.monotonic() - t0
+    inputs = [p for p in (ctl_log, truth_log) if p.exists() and p.stat().st_size > 0]
+    if inputs:
+        from hil.mcaplog import merge
+        n = merge(out_path, *inputs)
+        say(f"hil: wrote {out_path} ({n} messages, {wall:.1f} s wall)")
+        _summary(out_path, say)
+    for p in (ctl_log, truth_log):
+        p.unlink(missing_ok=True)
+    tmp.rmdir()
+    return rc
+
+
+def _summary(path: Path, say) -> None:
+    from hil.inspect import analyze
+    from hil.mcaplog import read_log
+    r = analyze(read_log(path))
+    t = r.get("timing_us", {})
+    say(f"hil: {r['cycles']} cycles, {r['duration_s']} s simulated, "
+        f"{t.get('deadline_missed_cycles', 0)} cycles after missed deadlines; {r.get('bus_load', {}).get('text', '')}")
+    imp = r.get("impedance") or {}
+    for a, v in (imp.get("axes") or {}).items():
+        err = f" ({100 * v['k_error']:+.1f}%)" if v.get("k_error") is not None else ""
+        say(f"hil:   {a}: identified k {v['k']:.1f} N/m vs desired {v['k_desired']:g}{err}, "
+            f"d {v['d']:.1f} vs {v['d_desired']:g} N s/m")
+
+
+def _progress_printer(say, period_s: float, every_s: float = 1.0):
+    every = max(1, round(every_s / period_s))
+
+    def progress(k: int, missed: int) -> None:
+        if k % every == 0 and k:
+            say(f"hil: t = {k * period_s:6.1f} s simulated, {k} cycles, {missed} missed")
+    return progress
+
+
+def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say) -> int:
+    from controller.daemon import StopFlag, run as run_daemon
+    from controller.recorder import Recorder
+    from sim_target.arm import SimArm
+    from sim_target.runner import SimRunner
+    from sim_target.truth import TruthWriter
+
+    view = controller_view(scen)
+    arm = SimArm(scen, lockstep=lockstep)
+    arm.truth = TruthWriter(truth_log, flatten(scen))
+    sim_bus, bus = open_bus(spec), open_bus(spec)
+    runner = SimRunner(sim_bus, arm).start()
+    urdf = Path(view.robot.urdf_path)
+    rec = Recorder(ctl_log, view.robot.dof, flatten(view) | {"run.nric": str(nric), "run.lockstep": str(lockstep)},
+                   {urdf.name: urdf.read_bytes()}, blocking=lockstep)
+    stop = StopFlag()
+    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        res = run_daemon(view, bus, rec, lockstep=lockstep, nric=nric, duration_s=scen.run.duration_s, stop=stop,
+                         log=say, progress=_progress_printer(say, scen.run.period_ns * 1e-9))
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        bus.shutdown()
+        rec.close()
+        runner.stop()
+        sim_bus.shutdown()
+        arm.truth.close()
+    if res.exit_code:
+        print(f"hil: fault: {res.reason}", file=sys.stderr)
+    else:
+        say(f"hil: done ({res.reason})")
+    return res.exit_code
+
+
+def _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say) -> int:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    m = "--lockstep" if lockstep else "--realtime"
+    src = scen.source
+    sim = subprocess.Popen([sys.executable, "-m", "sim_target", "--robot", scen.robot.model, "--bus", str(spec),
+                            "--scenario", src, m, "--out", str(truth_log)], cwd=ROOT, env=env)
+    ctl_cmd = [sys.executable, "-m", "controller", "--scenario", src, "--bus", str(spec), "--out", str(ctl_log),
+               "--duration", str(scen.run.duration_s), m, "--force"] + ([] if nric else ["--no-nric"])
+    ctl = subprocess.Popen(ctl_cmd, cwd=ROOT, env=env)
+    interrupted = False
+    while True:
+        try:
+            rc = ctl.wait()
+            break
+        except KeyboardInterrupt:  # the children got SIGINT too (same process group)
+            interrupted = True
+            ctl.send_signal(signal.SIGINT)
+    sim.send_signal(signal.SIGTERM)
+    try:
+        sim.wait(30)
+    except subprocess.TimeoutExpired:
+        sim.kill()
+        sim.wait()
+    if interrupted and rc == 0:
+        say("hil: interrupted: stopped cleanly")
+    return rc
