@@ -72,9 +72,13 @@ def merge(out: str | Path, *inputs: str | Path) -> int:
                 sch: dict[int, int] = {}
                 chs: dict[int, int] = {}
                 for rec in StreamReader(fh, skip_magic=False).records:
+                    # schemas and channels repeat in the summary section: register each once
                     if isinstance(rec, Schema):
-                        sch[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+                        if rec.id not in sch:
+                            sch[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
                     elif isinstance(rec, Channel):
+                        if rec.id in chs:
+                            continue
                         chs[rec.id] = w.register_channel(rec.topic, rec.message_encoding, sch.get(rec.schema_id, 0),
                                                          dict(rec.metadata))
                     elif isinstance(rec, Message) and rec.channel_id in chs:

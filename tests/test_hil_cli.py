@@ -1,0 +1,127 @@
+"""hil CLI with real subprocesses and real files: run, inspect (text, JSON, killed files),
+scenarios; impedance identification on a synthetic log with known K and D."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from controller.recorder import Recorder
+from hil.config import flatten, controller_view, load_scenario
+from hil.mcaplog import read_log
+
+ROOT = Path(__file__).resolve().parent.parent
+TOPICS = {"/arm/measured", "/arm/command", "/arm/nominal", "/ee/wrench", "/ee/pose", "/ee/pose_nominal",
+          "/loop/timing", "/loop/events", "/sim/truth"}
+
+
+def hil(*args, timeout=300):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env.pop("REQUIRE_VCAN", None)
+    return subprocess.run([sys.executable, "-m", "hil", *args], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("scenario", ["planar-ideal", "planar-friction", "lwa3-sinusoid", "lwa3-zero-stiffness"])
+def test_short_lockstep_run_writes_one_mcap_with_every_topic(tmp_path, scenario):
+    out = tmp_path / "run.mcap"
+    r = hil("run", scenario, "--duration", "1.0", "--lockstep", "--out", str(out), "--bus", "virtual:t-" + scenario)
+    assert r.returncode == 0, r.stderr
+    assert f"wrote {out}" in r.stdout
+    with out.open("rb") as fh:  # the mcap package's reader, not our code path
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        counts = {ch.topic: summary.statistics.channel_message_counts.get(cid, 0)
+                  for cid, ch in summary.channels.items()}
+        schemas = {s.encoding for s in summary.schemas.values()}
+    assert set(counts) == TOPICS
+    n = round(1.0 * load_scenario(scenario).run.rate_hz)
+    assert counts["/arm/measured"] == n
+    assert counts["/sim/truth"] in (n, n + 1)  # + the SYNC of the clean stop's hold cycle
+    assert schemas == {"jsonschema"}
+
+
+def test_scenarios_lists_one_line_each():
+    r = hil("scenarios")
+    assert r.returncode == 0
+    lines = r.stdout.strip().splitlines()
+    assert {ln.split()[0] for ln in lines} == {"planar-ideal", "planar-friction", "lwa3-sinusoid", "lwa3-zero-stiffness"}
+
+
+def test_bad_inputs_exit_2():
+    r = hil("run", "nope")
+    assert r.returncode == 2 and "unknown scenario 'nope'" in r.stderr
+    r = hil("run", "planar-ideal", "--bus", "virtual:x", "--duration", "-1")
+    assert r.returncode == 2 and "--duration must be > 0" in r.stderr
+    r = hil("inspect", "/nonexistent.mcap")
+    assert r.returncode == 2 and "no such log file" in r.stderr
+
+
+def synthetic_log(path: Path, K=(80.0, 1200.0), D=(25.0, 250.0), m=(1.3, 2.1), rate=1000.0, T=12.0):
+    """A log whose measured end effector obeys m a + D v + K e = f per axis (RK4, 10 steps
+    per sample), with two frequencies per axis so that k, d and m are separable."""
+    s = load_scenario("planar-ideal")
+    meta = flatten(controller_view(s))
+    meta["controller.impedance.stiffness"] = repr(list(K))
+    meta["controller.impedance.damping"] = repr(list(D))
+    rec = Recorder(path, 3, meta, blocking=True)
+    dt = 1.0 / rate
+    n = int(T * rate)
+    amps, freqs = ((4.0, 2.0), (20.0, 10.0)), ((0.3, 1.1), (0.4, 1.3))
+
+    def force(i, t):
+        return sum(A * np.sin(2 * np.pi * f * t) for A, f in zip(amps[i], freqs[i]))
+
+    x = np.zeros((n, 2)); v = np.zeros((n, 2)); F = np.zeros((n, 2))
+    for i in range(2):
+        def deriv(t, xx, vv):
+            return vv, (force(i, t) - D[i] * vv - K[i] * xx) / m[i]
+        xi = vi = 0.0
+        h = dt / 10
+        for k in range(n):
+            x[k, i], v[k, i], F[k, i] = xi, vi, force(i, k * dt)
+            for j in range(10):
+                t = k * dt + j * h
+                a1, b1 = deriv(t, xi, vi)
+                a2, b2 = deriv(t + h / 2, xi + h / 2 * a1, vi + h / 2 * b1)
+                a3, b3 = deriv(t + h / 2, xi + h / 2 * a2, vi + h / 2 * b2)
+                a4, b4 = deriv(t + h, xi + h * a3, vi + h * b3)
+                xi += h / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
+                vi += h / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
+    q = np.array(s.robot.home)
+    for k in range(n):
+        rec.record(k, int(k * 1e9 / rate), q=q, dq=np.zeros(3), force=[F[k, 0], F[k, 1], 0.0],
+                   p=[0.5 + x[k, 0], 0.2 + x[k, 1], 0.0], p_d=[0.5, 0.2, 0.0], v=[v[k, 0], v[k, 1], 0.0])
+    assert rec.close()
+
+
+def test_inspect_json_identifies_known_impedance_within_1_percent(tmp_path):
+    p = tmp_path / "synthetic.mcap"
+    synthetic_log(p)
+    r = hil("inspect", str(p), "--json")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    ax = res["impedance"]["axes"]
+    for a, (K, D) in (("x", (80.0, 25.0)), ("y", (1200.0, 250.0))):
+        assert ax[a]["k"] == pytest.approx(K, rel=0.01) and ax[a]["d"] == pytest.approx(D, rel=0.01)
+    assert res["topics"]["/arm/measured"]["count"] == 12000
+    assert res["topics"]["/arm/measured"]["rate_hz"] == pytest.approx(1000.0, rel=1e-3)
+
+
+def test_inspect_reads_a_killed_runs_file(tmp_path):
+    p = tmp_path / "synthetic.mcap"
+    synthetic_log(p, T=6.0)
+    data = p.read_bytes()
+    cut = tmp_path / "killed.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])  # as a SIGKILL would leave it: no summary
+    log = read_log(cut)
+    assert not log.complete and log.note
+    assert 0 < len(log.messages["/arm/measured"]) < 6000
+    r = hil("inspect", str(cut))
+    assert r.returncode == 0 and "[incomplete]" in r.stdout and "note:" in r.stdout
