@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from hil.config.robot_model import build_model
+
 
 @dataclass(frozen=True)
 class Dynamics:
@@ -47,16 +49,7 @@ class Dynamics:
 class NominalModel:
     def __init__(self, urdf: str | Path, task_dim: int, *, gravity: bool = True, mass_scale: float = 1.0,
                  armature=None, ee_frame: str = "ee"):
-        self.model = pin.buildModelFromUrdf(str(urdf))
-        if mass_scale != 1.0:
-            for i in range(1, self.model.njoints):
-                inert = self.model.inertias[i]
-                self.model.inertias[i] = pin.Inertia(inert.mass * mass_scale, inert.lever,
-                                                     inert.inertia * mass_scale)
-        if not gravity:
-            self.model.gravity.linear[:] = 0.0
-        if armature is not None:
-            self.model.armature = np.asarray(armature, dtype=float)
+        self.model = build_model(urdf, gravity=gravity, mass_scale=mass_scale, armature=armature)
         self.data = self.model.createData()
         self.nq = self.model.nq
         self.task_dim = task_dim

@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from hil.config.robot_model import build_model
+
 
 class RigidBodyPlant:
     """q, dq integrated with semi-implicit Euler at a fixed substep.
@@ -26,17 +28,9 @@ class RigidBodyPlant:
 
     def __init__(self, urdf: str | Path, q0, *, gravity: bool = True, mass_scale: float = 1.0,
                  substep_s: float = 1e-4, ee_frame: str = "ee", drive=None):
-        self.model = pin.buildModelFromUrdf(str(urdf))
         self.drive = drive
-        if drive is not None:
-            self.model.armature = drive.p.armature.copy()
-        if mass_scale != 1.0:
-            for i in range(1, self.model.njoints):
-                inert = self.model.inertias[i]
-                self.model.inertias[i] = pin.Inertia(inert.mass * mass_scale, inert.lever,
-                                                     inert.inertia * mass_scale)
-        if not gravity:
-            self.model.gravity.linear[:] = 0.0
+        self.model = build_model(urdf, gravity=gravity, mass_scale=mass_scale,
+                                 armature=drive.p.armature if drive is not None else None)
         self.data = self.model.createData()
         self.nq = self.model.nq
         # Stepping model: the implicit friction damping folded into the inertia.
