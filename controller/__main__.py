@@ -29,6 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--force", action="store_true", help="run even if the bus budget exceeds 100%%")
     ap.add_argument("--no-rt", action="store_true",
                     help="real-time mode without SCHED_FIFO/affinity/mlockall (for shared machines)")
+    ap.add_argument("--record-frames", action="store_true", help="log every raw CAN frame to /can/frames")
     ap.add_argument("--no-record-own", action="store_true",
                     help="log only the measured state, wrench and timing (not the controller's own messages)")
     args = ap.parse_args(argv)
@@ -42,6 +43,9 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         view = controller_view(load_scenario(args.scenario))  # plant and world dropped here
+        if args.record_frames:
+            import dataclasses
+            view = dataclasses.replace(view, bus=dataclasses.replace(view.bus, record_frames=True))
         if args.duration is not None and not (args.duration > 0):
             raise ConfigError(f"--duration must be > 0 s, got {args.duration}")
         spec, _ = resolve_bus_spec(args.bus, standalone=True)
@@ -70,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
         recorder = Recorder(args.out, view.robot.dof, flatten(view) | {"run.nric": str(not args.no_nric),
                                                                       "run.lockstep": str(lockstep)},
                             {urdf.name: urdf.read_bytes()}, record_own=not args.no_record_own,
-                            blocking=lockstep)
+                            blocking=lockstep, frames=view.bus.record_frames)
     except _NoLog:
         pass
     except (RecorderError, OSError) as exc:

@@ -65,6 +65,10 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
             t = k * period_ns if lockstep else time.monotonic_ns() - t_start
             recorder.event(max(k, 0), max(t, 0), level, text)
 
+    if recorder is not None and view.bus.record_frames:
+        def tap(t_ns: int, cob: int, data: bytes, tx: bool) -> None:
+            recorder.frame(max(k, 0), max(0, t_ns - t_start), cob, data, tx)
+        drv.frame_tap = tap
     try:
         joints = drv.bring_up()
         log(f"controller: {len(joints)} joints + F/T {r.ft_node_id} in operation enabled "

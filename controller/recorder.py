@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-REC_CYCLE, REC_EVENT = 1, 2
+REC_CYCLE, REC_EVENT, REC_FRAME = 1, 2, 3
+_FRAME = struct.Struct("<HBB8s")  # COB-ID, flags (bit 0: sent by us), length, data
 _HDR = struct.Struct("<BIqq")  # type, payload length, cycle, log time [ns]
 F_SETPIPE_SZ = 1031
 CHUNK_SIZE = 256 * 1024
@@ -65,6 +66,11 @@ SCHEMAS = {
         "compute_ns": {"type": "integer", "description": "control-law + safety chain time [ns]"},
         "rx_ns": {"type": "integer", "description": "SYNC to last TPDO [ns]"},
         "deadline_missed": {"type": "boolean", "description": "deadlines skipped just before this cycle"}}),
+    "/can/frames": _schema("lwa3_hil.CanFrame", {
+        "id": {"type": "integer", "description": "11-bit COB-ID"},
+        "data": {"type": "string", "description": "data bytes, hex"},
+        "timestamp_ns": {"type": "integer", "description": "monotonic time since the run started [ns]"},
+        "direction": {"type": "string", "description": "tx (sent by the controller) or rx"}}),
     "/loop/events": _schema("lwa3_hil.Event", {
         "level": {"type": "string", "description": "info, warning or fault"},
         "text": {"type": "string", "description": "what happened"}}),
@@ -139,6 +145,12 @@ def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments:
                         if topic in ch:
                             w.add_message(ch[topic], log_time=t_ns, publish_time=t_ns, sequence=seq,
                                           data=json.dumps(msg, separators=(",", ":")).encode())
+                elif kind == REC_FRAME and "/can/frames" in ch:
+                    cob, flags, n, data = _FRAME.unpack(payload)
+                    w.add_message(ch["/can/frames"], log_time=t_ns, publish_time=t_ns, sequence=seq,
+                                  data=json.dumps({"cycle": cycle, "id": cob, "data": data[:n].hex(),
+                                                   "timestamp_ns": t_ns,
+                                                   "direction": "tx" if flags & 1 else "rx"}).encode())
                 elif kind == REC_EVENT and "/loop/events" in ch:
                     ev = json.loads(payload)
                     w.add_message(ch["/loop/events"], log_time=t_ns, publish_time=t_ns, sequence=seq,
@@ -156,7 +168,7 @@ class Recorder:
 
     def __init__(self, path: str | Path, n_joints: int, metadata: dict[str, str],
                  attachments: dict[str, bytes] | None = None, *, record_own: bool = True,
-                 blocking: bool = False):
+                 blocking: bool = False, frames: bool = False):
         self.path = Path(path)
         try:  # refuse an unwritable path before anything starts
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -172,8 +184,8 @@ class Recorder:
             fcntl.fcntl(w, F_SETPIPE_SZ, 1 << 20)
         except OSError:
             pass
-        topics = [t for t in SCHEMAS if record_own or t in ("/arm/measured", "/ee/wrench", "/loop/timing",
-                                                            "/loop/events")]
+        topics = [t for t in SCHEMAS if (record_own or t in ("/arm/measured", "/ee/wrench", "/loop/timing",
+                                                             "/loop/events")) and (frames or t != "/can/frames")]
         ctx = mp.get_context("fork")
         self._proc = ctx.Process(target=_child, args=(r, w, str(self.path), n_joints, metadata,
                                                       attachments or {}, topics), daemon=False,
@@ -209,6 +221,11 @@ class Recorder:
         for k, v in fields.items():
             b[sl[k]] = v
         return self._write(_HDR.pack(REC_CYCLE, self.layout.nbytes, cycle, t_ns) + b.tobytes())
+
+    def frame(self, cycle: int, t_ns: int, cob_id: int, data: bytes, transmitted: bool) -> bool:
+        """One raw CAN frame for /can/frames (only recorded when enabled)."""
+        payload = _FRAME.pack(cob_id & 0xFFFF, int(transmitted), len(data), bytes(data[:8]))
+        return self._write(_HDR.pack(REC_FRAME, len(payload), cycle, t_ns) + payload)
 
     def event(self, cycle: int, t_ns: int, level: str, text: str) -> bool:
         data = json.dumps({"level": level, "text": text}).encode()[:3000]

@@ -141,6 +141,8 @@ class ArmDriver:
         self._last_hb_sent = 0
         self._enabled = False
         self._recv = fast_recv(bus)
+        self.frame_tap: Callable[[int, int, bytes, bool], None] | None = None
+        """optional (t_ns, cob_id, data, transmitted) callback for every frame sent and received"""
         self._build_dispatch()
 
     # ------------------------------------------------------------------ receive
@@ -158,6 +160,8 @@ class ArmDriver:
     def _dispatch(self, msg: can.Message, now: int) -> int | None:
         """Handle one received frame; returns the joint index for a joint TPDO1, -2 for the
         F/T TPDO1, -3 for the F/T TPDO2, else None."""
+        if self.frame_tap is not None:
+            self.frame_tap(now, msg.arbitration_id, bytes(msg.data), False)
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             self.stats.counters["non_data_frames"] += 1
             return None
@@ -217,6 +221,8 @@ class ArmDriver:
 
     def _send(self, frame: Frame) -> None:
         send_frame(self.bus, frame)
+        if self.frame_tap is not None:
+            self.frame_tap(self.clock(), frame.cob_id, frame.data, True)
 
     # ------------------------------------------------------------------ SDO
     def _sdo(self, node: int, transfer) -> bytes | None:
@@ -460,6 +466,8 @@ class ArmDriver:
             except ProtocolError as exc:
                 raise ProtocolError(f"joint {nid}: {exc} (+-{0x7FFF * scale:.1f} N m)") from None
             send(Message(arbitration_id=cob, is_extended_id=False, data=data))
+            if self.frame_tap is not None:
+                self.frame_tap(self.clock(), cob, data, True)
         self.service()
 
     def service(self) -> None:

@@ -108,7 +108,7 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say) -> int:
     runner = SimRunner(sim_bus, arm).start()
     urdf = Path(view.robot.urdf_path)
     rec = Recorder(ctl_log, view.robot.dof, flatten(view) | {"run.nric": str(nric), "run.lockstep": str(lockstep)},
-                   {urdf.name: urdf.read_bytes()}, blocking=lockstep)
+                   {urdf.name: urdf.read_bytes()}, blocking=lockstep, frames=view.bus.record_frames)
     stop = StopFlag()
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:

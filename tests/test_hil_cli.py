@@ -125,3 +125,24 @@ def test_inspect_reads_a_killed_runs_file(tmp_path):
     assert 0 < len(log.messages["/arm/measured"]) < 6000
     r = hil("inspect", str(cut))
     assert r.returncode == 0 and "[incomplete]" in r.stdout and "note:" in r.stdout
+
+
+def test_raw_frames_are_recorded_when_switched_on(tmp_path):
+    import yaml
+    d = yaml.safe_load((ROOT / "hil/config/scenarios/planar-ideal.yaml").read_text())
+    d["bus"]["record_frames"] = True
+    scen = tmp_path / "frames.yaml"
+    scen.write_text(yaml.safe_dump(d))
+    out = tmp_path / "run.mcap"
+    r = hil("run", str(scen), "--duration", "0.6", "--lockstep", "--out", str(out), "--bus", "virtual:frames")
+    assert r.returncode == 0, r.stderr
+    log = read_log(out)
+    frames = [m for _, m in log.messages["/can/frames"]]
+    cyc = [f for f in frames if f["cycle"] == 100]
+    ids = {(f["id"], f["direction"]) for f in cyc}
+    assert (0x080, "tx") in ids and {(0x201, "tx"), (0x202, "tx"), (0x203, "tx")} <= ids
+    assert {(0x181, "rx"), (0x182, "rx"), (0x183, "rx"), (0x190, "rx")} <= ids
+    sync = next(f for f in cyc if f["id"] == 0x080)
+    assert sync["data"] == "65"  # SYNC counter 101 (cycle 100), hex
+    assert len(frames) > 600 * 8
+    # (off by default: the shipped scenarios' logs have exactly TOPICS, without /can/frames)
