@@ -35,6 +35,12 @@ def cmd_inspect(args) -> int:
             raise ConfigError(f"no such log file: {p}")
     text, rc = inspect_files(args.logs, args.json)
     print(text)
+    if args.plot:
+        from hil.mcaplog import read_log
+        from hil.plot import plot_logs
+        out, _ = plot_logs([read_log(p) for p in args.logs], args.plot)
+        if not args.json:
+            print(f"plot: {out}")
     return rc
 
 
@@ -57,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("inspect", help="summarize run logs: topics, timing, bus load, identified impedance")
     p.add_argument("logs", nargs="+", help="MCAP files")
     p.add_argument("--json", action="store_true", help="print one JSON object (a list for several files)")
+    p.add_argument("--plot", metavar="OUT.png", help="force against displacement per axis, ideal vs actual, and time plots (logs overlaid)")
     p.set_defaults(func=cmd_inspect)
     p = sub.add_parser("bus-demo", help="bring up the simulated arm over the bus and show a live joint table")
     p.add_argument("--robot", choices=("planar3", "lwa3"), default="lwa3")

@@ -146,3 +146,17 @@ def test_raw_frames_are_recorded_when_switched_on(tmp_path):
     assert sync["data"] == "65"  # SYNC counter 101 (cycle 100), hex
     assert len(frames) > 600 * 8
     # (off by default: the shipped scenarios' logs have exactly TOPICS, without /can/frames)
+
+
+def test_plot_and_overlay_write_pngs_with_the_expected_axes(tmp_path):
+    from hil.plot import plot_logs
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    synthetic_log(a, T=4.0)
+    synthetic_log(b, K=(40.0, 900.0), T=4.0)
+    png, axes = plot_logs([read_log(a), read_log(b)], tmp_path / "overlay.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert [x[:2] for x in axes] == [("displacement e_x [mm]", "force f_x [N]"), ("displacement e_y [mm]", "force f_y [N]"),
+                                     ("time [s]", "e_x [mm]"), ("time [s]", "e_y [mm]")]
+    assert all(n == 3 for *_, n in axes)  # two runs overlaid + the ideal
+    r = hil("inspect", str(a), "--plot", str(tmp_path / "one.png"))
+    assert r.returncode == 0 and (tmp_path / "one.png").stat().st_size > 10_000

@@ -1,0 +1,76 @@
+"""``hil inspect --plot OUT.png``: the paper's kind of figure (Fig. 3 / 5).
+
+Per task axis: force against displacement, the actual behaviour against the ideal
+impedance (5) driven by the same measured force (constant Lambda), and below it the
+displacement over time. Several logs (e.g. with and without NRIC) are overlaid.
+matplotlib with the non-interactive Agg backend (no display needed).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from hil.inspect import AXES, _vec, ideal_response, lambda_diag
+from hil.mcaplog import Log
+
+
+def _arrays(log: Log):
+    pose, wrench = log.messages.get("/ee/pose", []), log.messages.get("/ee/wrench", [])
+    n = min(len(pose), len(wrench))
+    P = np.array([m["position"] for _, m in pose[:n]])
+    Pd = np.array([m["position_desired"] for _, m in pose[:n]])
+    V = np.array([m["velocity"] for _, m in pose[:n]])
+    F = np.array([m["force"] for _, m in wrench[:n]])
+    t = np.array([ts for ts, _ in pose[:n]]) * 1e-9
+    return t, P - Pd, V, F
+
+
+def plot_logs(logs: list[Log], out: str | Path) -> tuple[Path, list[tuple[str, str, int]]]:
+    """Write the PNG; returns it and, per subplot, (x label, y label, number of curves)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cfg = logs[0].metadata.get("config", {})
+    K, D = _vec(cfg, "controller.impedance.stiffness"), _vec(cfg, "controller.impedance.damping")
+    rate = float(cfg.get("run.rate_hz", "1000"))
+    dt = 1.0 / rate
+    tare = float(cfg.get("run.tare_s", "0.5"))
+    k = len(K)
+    fig, axs = plt.subplots(2, k, figsize=(5 * k, 8), squeeze=False)
+    for j, log in enumerate(logs):
+        if not log.messages.get("/ee/pose"):
+            continue
+        t, E, V, F = _arrays(log)
+        s0 = min(len(t) - 1, int(tare / dt))
+        c = log.metadata.get("config", {})
+        label = f"{log.path.stem} (NRIC {c.get('run.nric', '?')})"
+        q0 = np.array(log.messages["/arm/measured"][0][1]["q"])
+        lam = lambda_diag(c, q0)
+        for i in range(k):
+            ax = axs[0][i]
+            ax.plot(E[s0:, i] * 1000, F[s0:, i], lw=0.8, label=f"actual: {label}")
+            if lam is not None and j == 0:
+                x_id = ideal_response(F[s0:, i], float(lam[i]), D[i], K[i], dt, E[s0, i], V[s0, i])
+                ax.plot(x_id * 1000, F[s0:, i], "k-", lw=1.2, label="ideal impedance (5)")
+            axs[1][i].plot(t, E[:, i] * 1000, lw=0.8, label=label)
+            if lam is not None and j == 0:
+                axs[1][i].plot(t[s0:], x_id * 1000, "k-", lw=1.0, label="ideal (5)")
+    for i in range(k):
+        axs[0][i].set_xlabel(f"displacement e_{AXES[i]} [mm]")
+        axs[0][i].set_ylabel(f"force f_{AXES[i]} [N]")
+        axs[0][i].set_title(f"{AXES[i]}: K = {K[i]:g} N/m, D = {D[i]:g} N s/m")
+        axs[0][i].grid(True, alpha=0.3)
+        axs[0][i].legend(fontsize=7)
+        axs[1][i].set_xlabel("time [s]")
+        axs[1][i].set_ylabel(f"e_{AXES[i]} [mm]")
+        axs[1][i].grid(True, alpha=0.3)
+        axs[1][i].legend(fontsize=7)
+    fig.suptitle(f"{cfg.get('name', '')}: actual against ideal impedance behaviour")
+    fig.tight_layout()
+    out = Path(out)
+    fig.savefig(out, dpi=110)
+    axes = [(a.get_xlabel(), a.get_ylabel(), len(a.lines)) for row in axs for a in row]
+    plt.close(fig)
+    return out, axes
