@@ -44,6 +44,11 @@ def cmd_inspect(args) -> int:
     return rc
 
 
+def cmd_reproduce(args) -> int:
+    from hil.reproduce import reproduce
+    return reproduce(args.out_dir, bus=args.bus, duration=args.duration)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hil", description="lwa3-hil: hardware-in-the-loop CAN stack for an LWA3-style arm")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -65,6 +70,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object (a list for several files)")
     p.add_argument("--plot", metavar="OUT.png", help="force against displacement per axis, ideal vs actual, and time plots (logs overlaid)")
     p.set_defaults(func=cmd_inspect)
+    p = sub.add_parser("reproduce", help="run every paper scenario with and without NRIC, write docs/RESULTS.md")
+    p.add_argument("--out-dir", help="where RESULTS.md and results/*.png go (default docs/)")
+    p.add_argument("--bus", default="auto")
+    p.add_argument("--duration", type=float, help="override every scenario's duration [s]")
+    p.set_defaults(func=cmd_reproduce)
     p = sub.add_parser("bus-demo", help="bring up the simulated arm over the bus and show a live joint table")
     p.add_argument("--robot", choices=("planar3", "lwa3"), default="lwa3")
     p.add_argument("--bus", default="auto", help="INTERFACE:CHANNEL or auto (default)")

@@ -70,7 +70,7 @@ def plot_logs(logs: list[Log], out: str | Path) -> tuple[Path, list[tuple[str, s
     fig.suptitle(f"{cfg.get('name', '')}: actual against ideal impedance behaviour")
     fig.tight_layout()
     out = Path(out)
-    fig.savefig(out, dpi=110)
+    fig.savefig(out, dpi=80)
     axes = [(a.get_xlabel(), a.get_ylabel(), len(a.lines)) for row in axs for a in row]
     plt.close(fig)
     return out, axes
