@@ -160,3 +160,36 @@ def test_plot_and_overlay_write_pngs_with_the_expected_axes(tmp_path):
     assert all(n == 3 for *_, n in axes)  # two runs overlaid + the ideal
     r = hil("inspect", str(a), "--plot", str(tmp_path / "one.png"))
     assert r.returncode == 0 and (tmp_path / "one.png").stat().st_size > 10_000
+
+
+def _processes_mentioning(token: str) -> list[int]:
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if token.encode() in (d / "cmdline").read_bytes():
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
+
+
+def test_ctrl_c_during_hil_run_stops_cleanly_and_leaves_no_process(tmp_path):
+    import signal
+    import time
+    out = tmp_path / "interrupted.mcap"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.Popen([sys.executable, "-m", "hil", "run", "planar-friction", "--duration", "600", "--lockstep",
+                          "--bus", "virtual:ctrlc", "--out", str(out)], cwd=ROOT, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in p.stdout:
+        if "t =    1.0 s simulated" in line:
+            break
+    p.send_signal(signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 0, stderr
+    assert "stopped by SIGINT" in stdout and f"wrote {out}" in stdout
+    time.sleep(0.5)
+    assert _processes_mentioning(str(out)) == []  # the recorder child is gone too
+    log = read_log(out)
+    assert log.complete and log.messages["/loop/events"][-1][1]["text"] == "clean stop: stopped by SIGINT"
