@@ -265,19 +265,19 @@ def test_lockstep_is_deterministic():
 
 def test_heartbeat_consumer_names_the_silent_node(rig):
     drv, arm, runner = rig
-    drv.heartbeat_ms = 20
-    drv.bring_up()  # configures 0x1017 = 20 ms on every node
-    t_end = time.monotonic() + 0.2
+    drv.heartbeat_ms = 50
+    drv.bring_up()  # configures 0x1017 = 50 ms on every node
+    t_end = time.monotonic() + 0.3
     while time.monotonic() < t_end:
-        drv._pump(0.01)
+        drv._pump(0.005)
     drv.check_heartbeats()  # everyone alive
     arm.nodes.remove(arm.joints[3])  # node 4 goes silent (no heartbeat, no answers)
-    t_end = time.monotonic() + 0.2
+    t_end = time.monotonic() + 0.3
     while time.monotonic() < t_end:
-        drv._pump(0.01)
+        drv._pump(0.005)
     with pytest.raises(NodeTimeout) as e:
         drv.check_heartbeats()
-    assert e.value.node_ids == (4,) and "node 4 silent for more than 30 ms" in str(e.value)
+    assert e.value.node_ids == (4,) and "node 4 silent for more than 75 ms" in str(e.value)
 
 
 def test_own_echoed_frames_are_ignored(rig):
