@@ -89,6 +89,7 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
         sched = None if lockstep else PeriodicScheduler(period_ns)
         t_start = time.monotonic_ns() if sched is None else sched.t0
         wake_late = missed = 0
+        done = 0
         for k in range(n_cycles):
             if stop.set_by:
                 break
@@ -123,6 +124,7 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
             tau_sent = sres.tau
             compute_ns = time.perf_counter_ns() - t0
             wake_arr[k], comp_arr[k], rx_arr[k] = wake_late, compute_ns, st.rx_ns
+            done = k + 1
             if progress is not None:
                 progress(k, res.missed)
             if recorder is not None:
@@ -131,12 +133,14 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
                                 tau_a=cmd.tau_a, q_n=it.q_n, dq_n=it.dq_n, force=f_base, torque=t_base,
                                 p=it.p, p_d=it.p_desired, v=it.pdot, p_n=it.p_n, v_n=it.pdot_n,
                                 wake_late=wake_late, compute=compute_ns, rx=st.rx_ns, missed=missed)
-        res.cycles = k + 1 if k >= 0 else 0
+        res.cycles = done
         res.timing = timing_summary(wake_arr[:res.cycles], comp_arr[:res.cycles], rx_arr[:res.cycles],
                                     res.missed, res.cycles)
         why = f"stopped by {stop.set_by}" if stop.set_by else f"duration {duration_s:g} s reached"
         # clean stop: hold gravity for one cycle, then brakes, disable, NMT stop
-        hold = np.clip(model.compute(st.q, np.zeros(r.dof)).g, -safety.limits.tau_max, safety.limits.tau_max)
+        hold = None
+        if res.cycles:  # a signal before the first cycle: nothing to hold yet
+            hold = np.clip(model.compute(st.q, np.zeros(r.dof)).g, -safety.limits.tau_max, safety.limits.tau_max)
         problems = drv.shutdown(hold_torque=hold)
         event("info", f"clean stop: {why}" + (f" ({'; '.join(problems)})" if problems else ""))
         res.exit_code, res.reason = 0, why

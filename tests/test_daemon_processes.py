@@ -114,3 +114,35 @@ def test_budget_refusal_and_force(tmp_path):
                         "--out", str(tmp_path / "b.mcap")], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "refused: bus load 184.4%" in r.stderr and "--force" in r.stderr
     assert not (tmp_path / "b.mcap").exists()
+
+
+def test_signal_before_the_first_cycle_still_stops_cleanly(tmp_path):
+    """In-process: a stop request that arrives during bring-up ends with zero cycles,
+    brakes closed, nodes stopped, a finished log, exit 0 (no hold torque to compute)."""
+    from controller.daemon import StopFlag, run
+    from controller.recorder import Recorder
+    from drivers.bus import open_bus
+    from drivers.ds402 import Ds402State
+    from hil.config import controller_view, flatten, load_scenario
+    from sim_target.arm import SimArm
+    from sim_target.runner import SimRunner
+
+    s = load_scenario("planar-ideal")
+    v = controller_view(s)
+    arm = SimArm(s)
+    sb, mb = open_bus("virtual:early-stop"), open_bus("virtual:early-stop")
+    runner = SimRunner(sb, arm).start()
+    rec = Recorder(tmp_path / "early.mcap", 3, flatten(v), blocking=True)
+    stop = StopFlag()
+    stop.set_by = "SIGTERM"
+    try:
+        res = run(v, mb, rec, lockstep=True, nric=True, duration_s=5.0, stop=stop, log=lambda *a: None)
+    finally:
+        mb.shutdown()
+        assert rec.close()
+        runner.stop()
+        sb.shutdown()
+    assert res.exit_code == 0 and res.cycles == 0 and res.reason == "stopped by SIGTERM"
+    assert all(n.state is Ds402State.SWITCH_ON_DISABLED for n in arm.joints)
+    counts, _, _, events = read_log(tmp_path / "early.mcap")
+    assert events[-1]["text"] == "clean stop: stopped by SIGTERM" and counts.get("/arm/measured", 0) == 0
