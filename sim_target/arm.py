@@ -18,13 +18,13 @@ from drivers.protocol import COB_SYNC
 from hil.config import Scenario
 from sim_target.node import FtNode, JointIO, JointNode, WrenchIO
 from sim_target.drive import DriveParams, DriveTrain
-from sim_target.plant import RigidBodyPlant
+from sim_target.plant import ArmPlant
 from sim_target.world import World
 
 DEFAULT_TORQUE_SCALE = {"lwa3": (0.05, 0.05, 0.01, 0.01, 0.01, 0.01, 0.01), "planar3": (0.01,) * 3}
 
 
-def joint_params(scenario: Scenario, plant: RigidBodyPlant) -> list[JointParams]:
+def joint_params(scenario: Scenario, plant: ArmPlant) -> list[JointParams]:
     """The per-joint values each node exposes over SDO, from the scenario and the URDF."""
     out = []
     model = scenario.robot.model
@@ -56,7 +56,7 @@ class SimArm:
         drive = None
         if not scenario.plant.ideal:
             drive = DriveTrain(DriveParams.from_config(scenario.plant.drives, scenario.plant.friction))
-        self.plant = RigidBodyPlant(r.urdf_path, r.home, gravity=scenario.robot.gravity,
+        self.plant = ArmPlant(r.urdf_path, r.home, gravity=scenario.robot.gravity,
                                     mass_scale=scenario.plant.mass_scale,
                                     substep_s=scenario.plant.substep_s, drive=drive)
         self.joint_io = [JointIO() for _ in range(self.plant.nq)]

@@ -18,7 +18,7 @@ import pinocchio as pin
 from hil.config.robot_model import build_model
 
 
-class RigidBodyPlant:
+class ArmPlant:
     """q, dq integrated with semi-implicit Euler at a fixed substep.
 
     - brake closed on a joint: the joint is locked (its velocity and acceleration are zero)

@@ -11,7 +11,7 @@ import pytest
 from hil.config import load_scenario
 from sim_target.arm import SimArm
 from sim_target.drive import DriveParams, DriveTrain
-from sim_target.plant import RigidBodyPlant
+from sim_target.plant import ArmPlant
 from sim_target.world import World
 
 
@@ -22,17 +22,17 @@ def plant_of(scenario: str, *, drive: bool = True, gravity: bool | None = None, 
     if drive:
         d = DriveTrain(DriveParams.from_config(s.plant.drives, s.plant.friction if friction else None))
     g = s.robot.gravity if gravity is None else gravity
-    return RigidBodyPlant(s.robot.urdf_path, q0 if q0 is not None else s.robot.home, gravity=g,
+    return ArmPlant(s.robot.urdf_path, q0 if q0 is not None else s.robot.home, gravity=g,
                           substep_s=substep or s.plant.substep_s, drive=d), s
 
 
-def total_energy(p: RigidBodyPlant) -> float:
+def total_energy(p: ArmPlant) -> float:
     M = pin.crba(p.model, p.data, p.q)
     M = np.triu(M) + np.triu(M, 1).T
     return 0.5 * p.dq @ M @ p.dq + pin.computePotentialEnergy(p.model, p.data, p.q)
 
 
-def kinetic(p: RigidBodyPlant) -> float:
+def kinetic(p: ArmPlant) -> float:
     M = pin.crba(p.model, p.data, p.q)
     M = np.triu(M) + np.triu(M, 1).T
     return 0.5 * p.dq @ M @ p.dq
