@@ -3,7 +3,9 @@
 Topics with counts and rates, duration, loop timing, bus load, and impedance fidelity:
 per task axis, stiffness k, damping d and mass m identified by least squares from the
 measured arm (``/ee/wrench`` force against ``/ee/pose``: f = m a + d v + k e + c, a by
-central differences of v), against the desired K and D; cross-checked with the true
+central differences of v), against the desired K and D; a second estimate takes the
+inertial term from the nominal model along the motion (f - Lambda(q) a = d v + k e + c),
+because a constant m is biased when Lambda varies with q and couples the axes; cross-checked with the true
 external force of ``/sim/truth`` when present; and the RMS error between the actual
 displacement and the ideal impedance (5) driven by the measured force with a constant
 Lambda (the paper's footnote 4), Lambda taken at the first measured pose.
@@ -56,6 +58,20 @@ def ideal_response(f: np.ndarray, m: float, d: float, k: float, dt: float, x0: f
         v += dt * (fi - d * v - k * x) / m
         x += dt * v
     return out
+
+
+def nominal_model(cfg: dict):
+    """The controller's nominal model as configured in the log's metadata (or None)."""
+    try:
+        from controller.model import NominalModel
+        from hil.config.schema import default_urdf
+        model = cfg["robot.model"]
+        urdf = cfg["robot.urdf"] if cfg.get("robot.urdf", "null") != "null" else str(default_urdf(model))
+        return NominalModel(urdf, 2 if model == "planar3" else 3, gravity=cfg.get("robot.gravity", "True") == "True",
+                            mass_scale=float(cfg.get("controller.nominal.mass_scale", "1.0")),
+                            armature=_vec(cfg, "controller.nominal.armature"))
+    except Exception:  # noqa: BLE001 - optional
+        return None
 
 
 def lambda_diag(cfg: dict, q0: np.ndarray) -> np.ndarray | None:
@@ -131,12 +147,27 @@ def _fidelity(log: Log, cfg: dict, dt: float | None) -> dict | None:
             Ft = np.array([tmap.get(c, [0, 0, 0]) for c in cyc])
     q0 = np.array(log.messages["/arm/measured"][0][1]["q"]) if "/arm/measured" in log.messages else None
     lam = lambda_diag(cfg, q0) if q0 is not None else None
+    # second estimate: the inertial term from the model along the motion, f - Lambda(q) a = d v + k e + c
+    # (the constant-m fit is biased when Lambda varies and couples the axes)
+    LA = None
+    meas = log.messages.get("/arm/measured", [])
+    nm = nominal_model(cfg) if len(meas) >= n else None
+    if nm is not None:
+        A = np.gradient(V[:, :len(K)], dt, axis=0)
+        LA = np.zeros((n, len(K)))
+        for j in range(start, n):
+            q = np.array(meas[j][1]["q"])
+            LA[j] = nm.compute(q, np.zeros_like(q)).Lambda @ A[j]
     axes = {}
     for i in range(len(K or [])):
         k, d, m = identify(F[start:, i], E[start:, i], V[start:, i], dt)
         ax = {"k": round(k, 3), "d": round(d, 3), "m": round(m, 4), "k_desired": K[i], "d_desired": D[i],
               "k_error": round((k - K[i]) / K[i], 4) if K[i] else None,
               "d_error": round((d - D[i]) / D[i], 4) if D[i] else None}
+        if LA is not None:
+            X = np.column_stack([E[start:, i], V[start:, i], np.ones(n - start)])
+            c, *_ = np.linalg.lstsq(X, F[start:, i] - LA[start:, i], rcond=None)
+            ax["k_lambda"], ax["d_lambda"] = round(float(c[0]), 3), round(float(c[1]), 3)
         if Ft is not None:
             kt, dtt, _ = identify(Ft[start:, i], E[start:, i], V[start:, i], dt)
             ax["k_from_truth"], ax["d_from_truth"] = round(kt, 3), round(dtt, 3)
@@ -174,6 +205,8 @@ def format_text(r: dict) -> str:
                  + f"  d {v['d']:8.2f} N s/m (desired {v['d_desired']:g})  m {v['m']:.3f} kg")
             if "rms_error_vs_ideal_m" in v:
                 s += f"  RMS vs ideal {1000 * v['rms_error_vs_ideal_m']:.2f} mm"
+            if "k_lambda" in v:
+                s += f"  [with Lambda(q): k {v['k_lambda']:.1f}, d {v['d_lambda']:.1f}]"
             if "k_from_truth" in v:
                 s += f"  [truth force: k {v['k_from_truth']:.1f}]"
             lines.append(s)

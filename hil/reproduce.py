@@ -66,7 +66,8 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
         for ax in _axes(res[True]):
             on, off = _axes(res[True])[ax], _axes(res[False]).get(ax, {})
             rows.append((name, ax, on["k_desired"], on["d_desired"], off.get("k"), on["k"], off.get("d"), on["d"],
-                         off.get("rms_error_vs_ideal_m"), on.get("rms_error_vs_ideal_m")))
+                         off.get("rms_error_vs_ideal_m"), on.get("rms_error_vs_ideal_m"),
+                         off.get("k_lambda"), on.get("k_lambda")))
         cs = acceptance(name, res[True], res[False]) if _axes(res[True]) and _axes(res[False]) else []
         checks.append((name, cs))
         for text, ok in cs:
@@ -76,12 +77,15 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
           "and without NRIC). Logs in `logs/reproduce/`; regenerate with `.venv/bin/hil reproduce`.",
           "Stiffness and damping are identified by least squares on the measured arm (`hil inspect`); the RMS "
           "error is against the ideal impedance (5) driven by the measured force with constant Lambda.", "",
-          "| scenario | axis | K desired | D desired | K without NRIC | K with NRIC | D without | D with | RMS vs ideal without [mm] | with [mm] |",
-          "|---|---|---|---|---|---|---|---|---|---|"]
+          "The K columns use f = m a + d v + k e (constant m; the acceptance uses these); the "
+          "Lambda(q) columns take the inertial term from the nominal model along the motion.", "",
+          "| scenario | axis | K desired | D desired | K without NRIC | K with NRIC | D without | D with | RMS vs ideal without [mm] | with [mm] | K Lambda(q) without | with |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     f = lambda v, p=1: "n/a" if v is None else f"{v:.{p}f}"  # noqa: E731
     for r in rows:
         md.append(f"| {r[0]} | {r[1]} | {r[2]:g} | {r[3]:g} | {f(r[4])} | {f(r[5])} | {f(r[6])} | {f(r[7])} | "
-                  f"{f(None if r[8] is None else 1000 * r[8], 2)} | {f(None if r[9] is None else 1000 * r[9], 2)} |")
+                  f"{f(None if r[8] is None else 1000 * r[8], 2)} | {f(None if r[9] is None else 1000 * r[9], 2)} | "
+                  f"{f(r[10])} | {f(r[11])} |")
     md += ["", "## Acceptance", ""]
     for name, cs in checks:
         for text, ok in cs:
