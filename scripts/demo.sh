@@ -8,4 +8,4 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 .venv/bin/hil run planar-friction --lockstep --out logs/demo-nric.mcap "$@"
 .venv/bin/hil run planar-friction --lockstep --no-nric --out logs/demo-nonric.mcap "$@"
-.venv/bin/hil inspect logs/demo-nric.mcap logs/demo-nonric.mcap
+.venv/bin/hil inspect logs/demo-nric.mcap logs/demo-nonric.mcap --plot logs/demo.png
