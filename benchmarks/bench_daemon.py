@@ -50,7 +50,7 @@ def one(scenario: str, record: bool, seconds: float, tmp: Path) -> dict:
     robot = "planar3" if scenario.startswith("planar") else "lwa3"
     scenario_file = relaxed(scenario, tmp)
     sim = subprocess.Popen([sys.executable, "-m", "sim_target", "--robot", robot, "--bus", BUS, "--scenario",
-                            str(scenario_file), "--realtime"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                            str(scenario_file), "--realtime", *EXTRA], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL)
     args = [sys.executable, "-m", "controller", "--scenario", str(scenario_file), "--bus", BUS, "--realtime",
             "--duration", str(seconds), "--no-nric", *EXTRA]

@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from controller.daemon import install_signal_handlers, run
     from controller.recorder import Recorder, RecorderError
-    from controller.rt import setup_realtime
+    from realtime import setup_realtime
 
     stop = install_signal_handlers()
     recorder = None

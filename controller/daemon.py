@@ -78,6 +78,15 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
         ctl = ImpedanceController.from_config(c, model, nric=nric)
         safety = SafetyChain(JointLimits.from_joints(joints, c.safety.torque_limit_fraction),
                              c.safety.torque_rate_limit)
+        # warm-up: the first calls into the model and the law cost milliseconds (lazy
+        # set-up in numpy/Pinocchio); in real time that first cycle would reach the nodes'
+        # 3-period watchdogs, so pay it before the first SYNC and start the law afresh
+        warm = Measured(drv.positions(), np.zeros(r.dof), np.zeros(3))
+        for _ in range(3):
+            model.ee_rotation(warm.q)
+            ctl.compute(warm, period_s)
+            drv.service()
+        ctl.q_n = None  # the first real cycle resets the nominal plant to the measured state
         if not lockstep and realtime_setup is not None:
             res.rt_report = realtime_setup()
             for line in res.rt_report:

@@ -86,6 +86,8 @@ class DriverStats:
     cycles: int = 0
     deadline_misses: int = 0
     stale_uses: int = 0
+    late_frames: int = 0
+    """TPDOs that arrived after their cycle's receive deadline (taken before the next SYNC)"""
     echo_ignored: int = 0
     foreign_ignored: int = 0
     malformed: int = 0
@@ -377,9 +379,23 @@ class ArmDriver:
                             node_id=nid)
         self._sw[self.joint_ids.index(nid)] = ds402.statusword(final)
 
+    def positions(self) -> np.ndarray:
+        """The last joint positions received (after bring-up: read over SDO) [rad]."""
+        return self._q.copy()
+
     # ------------------------------------------------------------------ cyclic
     def sync(self) -> int:
-        """Send SYNC (counter 1..240); returns the new cycle index."""
+        """Send SYNC (counter 1..240); returns the new cycle index.
+
+        Frames still queued from earlier cycles (a TPDO that missed its receive deadline)
+        are taken first, counted as ``late_frames``, and cannot be mistaken for answers to
+        this SYNC: without this, one late TPDO would shift every later cycle by one."""
+        recv, dispatch = self._recv, self._dispatch
+        msg = recv(0.0)
+        while msg is not None:
+            if dispatch(msg, self.clock()) is not None:
+                self.stats.late_frames += 1
+            msg = recv(0.0)
         self._sync_counter = c.next_sync_counter(self._sync_counter)
         self._cycle += 1
         self._t_sync = self.clock()

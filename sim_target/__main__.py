@@ -27,6 +27,8 @@ def main(argv: list[str] | None = None) -> int:
     mode.add_argument("--realtime", action="store_true")
     ap.add_argument("--seed", type=int)
     ap.add_argument("--out", help="write /sim/truth (true f_ext, friction, q, dq per cycle) to this MCAP file")
+    ap.add_argument("--no-rt", action="store_true",
+                    help="real-time mode without SCHED_FIFO/affinity/mlockall (they are used when permitted)")
     ap.add_argument("--cycles", type=int, default=0, help="exit after this many SYNCs (0 = until signalled)")
     args = ap.parse_args(argv)
     try:
@@ -64,6 +66,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"sim_target: {args.robot} with nodes {', '.join(map(str, scenario.robot.joint_ids))} "
           f"and F/T {scenario.robot.ft_node_id} on {spec} ({'lock-step' if lockstep else 'real-time'})",
           flush=True)
+    if not lockstep and not args.no_rt:
+        import os
+        from realtime import setup_realtime
+        # below the daemon's priority 80 and on the first CPU (the daemon takes the last)
+        for line in setup_realtime(70, sorted(os.sched_getaffinity(0))[0], disable_gc=False):
+            print(f"sim_target: {line}", flush=True)
     try:
         runner.run(until=(lambda: arm.cycles >= args.cycles) if args.cycles else None)
     except BusError as exc:
