@@ -100,6 +100,12 @@ def main(argv: list[str] | None = None) -> int:
     if res.timing:
         import json
         print("controller: timing " + json.dumps(res.timing), flush=True)
+    if res.bus_load:
+        b = res.bus_load
+        print(f"controller: bus load measured {100 * b['load_worst']:.1f}% worst-case stuffing "
+              f"({100 * b['load_nominal']:.1f}% nominal), {b['frames']} frames in {b['duration_s']:g} s at "
+              f"{b['bitrate_bps'] / 1e6:g} Mbit/s; {b['late_frames']} late, {b['send_failures']} send failures, "
+              f"{b['error_frames']} error frames, {b['foreign_ignored']} foreign, {b['malformed']} malformed", flush=True)
     if res.exit_code == 0:
         print(f"controller: done ({res.reason}): {summary}; log {args.out or 'none'}", flush=True)
     else:

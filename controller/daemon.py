@@ -34,6 +34,7 @@ class RunResult:
     rate_limited: int = 0
     dropped_records: int = 0
     rt_report: list[str] = field(default_factory=list)
+    bus_load: dict = field(default_factory=dict)
     timing: dict = field(default_factory=dict)
     """wake lateness / compute / rx percentiles [us] and misses per 10,000 cycles"""
 
@@ -54,7 +55,8 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
     drv = ArmDriver(bus, r.joint_ids, r.ft_node_id, period_ns=period_ns, lockstep=lockstep,
                     heartbeat_ms=view.bus.heartbeat_ms,
                     rx_deadline_ns=int(view.bus.rx_deadline_fraction * period_ns),
-                    max_stale_cycles=c.safety.max_stale_cycles, boot_timeout_s=60.0, sdo_timeout_s=2.0)
+                    max_stale_cycles=c.safety.max_stale_cycles, boot_timeout_s=60.0, sdo_timeout_s=2.0,
+                    packed_rpdo=view.bus.packed_rpdo)
     res = RunResult(1, "")
     k = -1
     tau_sent = np.zeros(r.dof)
@@ -95,6 +97,9 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
         n_tare = max(1, round(view.run.tare_s / period_s))
         tare_sum, offset_f, offset_t = np.zeros(6), np.zeros(3), np.zeros(3)
         wake_arr, comp_arr, rx_arr = (np.zeros(n_cycles, dtype=np.int64) for _ in range(3))
+        # the measured bus load covers the cyclic run (heartbeats included), not bring-up
+        drv.stats.frames_tx[:] = [0] * 9
+        drv.stats.frames_rx[:] = [0] * 9
         sched = None if lockstep else PeriodicScheduler(period_ns)
         t_start = time.monotonic_ns() if sched is None else sched.t0
         wake_late = missed = 0
@@ -143,6 +148,10 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
                                 p=it.p, p_d=it.p_desired, v=it.pdot, p_n=it.p_n, v_n=it.pdot_n,
                                 wake_late=wake_late, compute=compute_ns, rx=st.rx_ns, missed=missed)
         res.cycles = done
+        t_cyclic_ns = (time.monotonic_ns() - t_start) if not lockstep else done * period_ns
+        res.bus_load = measured_bus_load(drv.stats, t_cyclic_ns, view.bus.bitrate, cycles=done)
+        if recorder is not None:
+            recorder.metadata("bus_load", {k: str(v) for k, v in res.bus_load.items()})
         res.timing = timing_summary(wake_arr[:res.cycles], comp_arr[:res.cycles], rx_arr[:res.cycles],
                                     res.missed, res.cycles)
         why = f"stopped by {stop.set_by}" if stop.set_by else f"duration {duration_s:g} s reached"
@@ -171,6 +180,24 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
 
 class _Fault(Exception):
     pass
+
+
+def measured_bus_load(stats, duration_ns: int, bitrate_bps: int, *, cycles: int) -> dict:
+    """DESIGN 3.3 from the frames this master actually sent and received in the cyclic
+    phase (heartbeats included, bring-up and own echoes excluded): bits per second at nominal and
+    worst-case stuffing, as a fraction of the bit rate."""
+    from drivers.budget import frame_bits
+    counts = [a + b for a, b in zip(stats.frames_tx, stats.frames_rx)]
+    bits_w = sum(n * frame_bits(k, True) for k, n in enumerate(counts))
+    bits_n = sum(n * frame_bits(k, False) for k, n in enumerate(counts))
+    secs = max(duration_ns, 1) * 1e-9
+    return {"frames": sum(counts), "frames_tx": sum(stats.frames_tx), "frames_rx": sum(stats.frames_rx),
+            "duration_s": round(secs, 3), "cycles": cycles, "bitrate_bps": bitrate_bps,
+            "bits_per_s_worst": round(bits_w / secs), "bits_per_s_nominal": round(bits_n / secs),
+            "load_worst": round(bits_w / secs / bitrate_bps, 4), "load_nominal": round(bits_n / secs / bitrate_bps, 4),
+            "late_frames": stats.late_frames, "send_failures": stats.send_failures,
+            "error_frames": stats.counters.get("error_frames", 0), "foreign_ignored": stats.foreign_ignored,
+            "malformed": stats.malformed}
 
 
 def timing_summary(wake, comp, rx, missed: int, cycles: int) -> dict:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-REC_CYCLE, REC_EVENT, REC_FRAME = 1, 2, 3
+REC_CYCLE, REC_EVENT, REC_FRAME, REC_META = 1, 2, 3, 4
 _FRAME = struct.Struct("<HBB8s")  # COB-ID, flags (bit 0: sent by us), length, data
 _HDR = struct.Struct("<BIqq")  # type, payload length, cycle, log time [ns]
 F_SETPIPE_SZ = 1031
@@ -151,6 +151,9 @@ def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments:
                                   data=json.dumps({"cycle": cycle, "id": cob, "data": data[:n].hex(),
                                                    "timestamp_ns": t_ns,
                                                    "direction": "tx" if flags & 1 else "rx"}).encode())
+                elif kind == REC_META:
+                    meta = json.loads(payload)
+                    w.add_metadata(meta["name"], meta["data"])
                 elif kind == REC_EVENT and "/loop/events" in ch:
                     ev = json.loads(payload)
                     w.add_message(ch["/loop/events"], log_time=t_ns, publish_time=t_ns, sequence=seq,
@@ -230,6 +233,13 @@ class Recorder:
     def event(self, cycle: int, t_ns: int, level: str, text: str) -> bool:
         data = json.dumps({"level": level, "text": text}).encode()[:3000]
         return self._write(_HDR.pack(REC_EVENT, len(data), cycle, t_ns) + data)
+
+    def metadata(self, name: str, data: dict[str, str]) -> bool:
+        """One MCAP metadata record (e.g. the measured bus load at the end of the run)."""
+        payload = json.dumps({"name": name, "data": data}).encode()
+        if len(payload) > 4000:
+            raise ValueError(f"metadata {name!r} too large for one pipe record ({len(payload)} bytes)")
+        return self._write(_HDR.pack(REC_META, len(payload), 0, 0) + payload)
 
     def close(self, timeout_s: float = 30.0) -> bool:
         """Close the pipe and wait for the child to finish the MCAP; True if it did."""

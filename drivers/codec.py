@@ -587,6 +587,22 @@ def encode_joint_rpdo1(controlword: int, torque: float, torque_scale: float) -> 
     return _RPDO1.pack(controlword, _to_count(torque, torque_scale, *_I16, "target torque"))
 
 
+def encode_packed_torques(torques: Sequence[float], torque_scales: Sequence[float]) -> bytes:
+    """Packed RPDO (DESIGN 3.2): up to 4 target torques [N m], INT16 each at its joint's
+    torque scale, in joint order -> 2 bytes per joint. Each node maps its own slot and
+    dummy entries (0x0003, INTEGER16) for the others."""
+    if not 1 <= len(torques) <= 4 or len(torques) != len(torque_scales):
+        raise ProtocolError(f"packed RPDO: 1..4 torques with a scale each, got {len(torques)} and "
+                            f"{len(torque_scales)}")
+    return struct.pack(f"<{len(torques)}h", *(_to_count(t, sc, *_I16, f"target torque {k + 1}")
+                                               for k, (t, sc) in enumerate(zip(torques, torque_scales))))
+
+
+def decode_packed_torques(data: bytes, torque_scales: Sequence[float]) -> tuple[float, ...]:
+    _need_len(data, 2 * len(torque_scales), "packed RPDO")
+    return tuple(v * sc for v, sc in zip(struct.unpack(f"<{len(torque_scales)}h", data), torque_scales))
+
+
 def decode_joint_rpdo1(data: bytes, torque_scale: float) -> JointCommand:
     _need_len(data, 4, "joint RPDO1")
     cw, t = _RPDO1.unpack(data)

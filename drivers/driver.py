@@ -20,12 +20,12 @@ from drivers import ds402
 from drivers.bus import fast_recv, send_frame
 from drivers.codec import DataType, Frame, MappingEntry
 from drivers.ds402 import Command, Ds402State
-from drivers.errors import DriverError, NodeFault, NodeTimeout, ProtocolError, SdoAbortError
+from drivers.errors import BusError, DriverError, NodeFault, NodeTimeout, ProtocolError, SdoAbortError
 from drivers.od import (
     DEVICE_TYPE_FT, DEVICE_TYPE_JOINT, FT_TPDO1_MAP, FT_TPDO2_MAP, JOINT_RPDO1_MAP, JOINT_TPDO1_MAP,
     JOINT_TPDO2_MAP, MODE_CST, PDO_COB_INVALID,
 )
-from drivers.protocol import COB_NMT, COB_SYNC, FrameKind, HeartbeatState, NmtCommand, classify, emcy_meaning
+from drivers.protocol import COB_NMT, COB_SYNC, PACKED_RPDO_COB_IDS, FrameKind, HeartbeatState, NmtCommand, classify, emcy_meaning
 from drivers.sdo import DownloadTransfer, UploadTransfer
 
 U8, U16, U32 = DataType.UNSIGNED8, DataType.UNSIGNED16, DataType.UNSIGNED32
@@ -88,6 +88,12 @@ class DriverStats:
     stale_uses: int = 0
     late_frames: int = 0
     """TPDOs that arrived after their cycle's receive deadline (taken before the next SYNC)"""
+    send_failures: int = 0
+    """cyclic frames the interface refused (counted and dropped)"""
+    frames_tx: list = field(default_factory=lambda: [0] * 9)
+    """frames sent, by data length 0..8"""
+    frames_rx: list = field(default_factory=lambda: [0] * 9)
+    """frames received from other nodes (own echoes excluded), by data length 0..8"""
     echo_ignored: int = 0
     foreign_ignored: int = 0
     malformed: int = 0
@@ -105,7 +111,8 @@ class ArmDriver:
     def __init__(self, bus: can.BusABC, joint_ids: Sequence[int], ft_id: int | None = 16, *,
                  period_ns: int = 1_000_000, lockstep: bool = True, heartbeat_ms: int = 100,
                  rx_deadline_ns: int | None = None, watchdog_s: float = 2.0, sdo_timeout_s: float = 0.5,
-                 boot_timeout_s: float = 3.0, max_stale_cycles: int = 2,
+                 boot_timeout_s: float = 3.0, max_stale_cycles: int = 2, packed_rpdo: bool = False,
+                 packed_cob_ids: Sequence[int] = PACKED_RPDO_COB_IDS,
                  clock: Callable[[], int] = time.monotonic_ns):
         self.bus = bus
         self.joint_ids = tuple(joint_ids)
@@ -121,6 +128,12 @@ class ArmDriver:
         self.sdo_timeout_s = sdo_timeout_s
         self.boot_timeout_s = boot_timeout_s
         self.max_stale_cycles = max_stale_cycles
+        self.packed_rpdo = packed_rpdo
+        n_packed = -(-len(self.joint_ids) // 4)
+        if packed_rpdo and len(packed_cob_ids) < n_packed:
+            raise DriverError(f"packed RPDO: {len(self.joint_ids)} joints need {n_packed} COB-IDs, "
+                              f"got {len(packed_cob_ids)}")
+        self.packed_cob_ids = tuple(packed_cob_ids[:n_packed]) if packed_rpdo else ()
         self.clock = clock
         self.stats = DriverStats()
         self.joints: list[JointInfo] = []
@@ -143,6 +156,9 @@ class ArmDriver:
         self._last_hb_sent = 0
         self._enabled = False
         self._recv = fast_recv(bus)
+        self._send_failed_this_cycle = False
+        self._send_fail_cycles = 0
+        self._last_send_error = ""
         self.frame_tap: Callable[[int, int, bytes, bool], None] | None = None
         """optional (t_ns, cob_id, data, transmitted) callback for every frame sent and received"""
         self._build_dispatch()
@@ -157,6 +173,7 @@ class ArmDriver:
         own = {COB_NMT, COB_SYNC, 0x700 + MASTER_NODE_ID}
         own |= {0x600 + nid for nid in self.node_ids}
         own |= {0x200 + nid for nid in self.joint_ids}
+        own |= set(self.packed_cob_ids)
         self._own = own
 
     def _dispatch(self, msg: can.Message, now: int) -> int | None:
@@ -164,11 +181,15 @@ class ArmDriver:
         F/T TPDO1, -3 for the F/T TPDO2, else None."""
         if self.frame_tap is not None:
             self.frame_tap(now, msg.arbitration_id, bytes(msg.data), False)
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+        if msg.is_error_frame:
+            self.stats.counters["error_frames"] += 1  # bus errors reported by the adapter
+            return None
+        if msg.is_remote_frame or msg.is_extended_id:
             self.stats.counters["non_data_frames"] += 1
             return None
         cob = msg.arbitration_id
         data = msg.data
+        self.stats.frames_rx[len(data) if len(data) <= 8 else 8] += 1
         i = self._tpdo1.get(cob)
         try:
             if i is not None:
@@ -192,6 +213,7 @@ class ArmDriver:
                 return None
             if cob in self._own:
                 self.stats.echo_ignored += 1  # our own frame echoed (udp_multicast)
+                self.stats.frames_rx[len(data) if len(data) <= 8 else 8] -= 1
                 return None
             kind, node = classify(cob)
             if node not in self.node_ids:
@@ -223,8 +245,25 @@ class ArmDriver:
 
     def _send(self, frame: Frame) -> None:
         send_frame(self.bus, frame)
+        self.stats.frames_tx[len(frame.data)] += 1
         if self.frame_tap is not None:
             self.frame_tap(self.clock(), frame.cob_id, frame.data, True)
+
+    def _send_raw(self, cob: int, data: bytes) -> bool:
+        """Cyclic send that never raises on the first failures: a refused frame (e.g.
+        ENOBUFS, "No buffer space available", from a full socketcan tx queue, or a bus-off
+        adapter) is counted and dropped; the nodes then miss one RPDO/SYNC, which their
+        own watchdogs and the stale rule cover. :meth:`sync` gives up (BusError) once
+        sends failed in more than ``max_stale_cycles`` consecutive cycles."""
+        try:
+            self.bus.send(can.Message(arbitration_id=cob, is_extended_id=False, data=data))
+        except (can.CanError, OSError) as exc:
+            self.stats.send_failures += 1
+            self._send_failed_this_cycle = True
+            self._last_send_error = f"send of 0x{cob:03X} failed: {exc}"
+            return False
+        self.stats.frames_tx[len(data)] += 1
+        return True
 
     # ------------------------------------------------------------------ SDO
     def _sdo(self, node: int, transfer) -> bytes | None:
@@ -353,6 +392,13 @@ class ArmDriver:
         self._map_pdo(nid, 0x1800, 0x1A00, JOINT_TPDO1_MAP, 0x180 + nid, 1)
         self._map_pdo(nid, 0x1801, 0x1A01, JOINT_TPDO2_MAP, 0x280 + nid, 0)
         self._map_pdo(nid, 0x1400, 0x1600, JOINT_RPDO1_MAP, 0x200 + nid, 1)
+        if self.packed_rpdo:  # RPDO2 = this joint's slot of a packed torque frame
+            i = self.joint_ids.index(nid)
+            frame, slot = divmod(i, 4)
+            in_frame = min(4, len(self.joint_ids) - 4 * frame)
+            dummy = MappingEntry(int(DataType.INTEGER16), 0, 16)
+            entries = [dummy] * slot + [MappingEntry(0x2003, 0, 16)] + [dummy] * (in_frame - slot - 1)
+            self._map_pdo(nid, 0x1401, 0x1601, entries, self.packed_cob_ids[frame], 1)
         self._write(nid, 0x6060, 0, I8, MODE_CST)
         self._write(nid, 0x6072, 0, U16, 1000)
 
@@ -396,10 +442,20 @@ class ArmDriver:
             if dispatch(msg, self.clock()) is not None:
                 self.stats.late_frames += 1
             msg = recv(0.0)
+        if self._send_failed_this_cycle:
+            self._send_failed_this_cycle = False
+            self._send_fail_cycles += 1
+            if self._send_fail_cycles > self.max_stale_cycles:
+                raise BusError(f"cycle {self._cycle}: sends failed in {self._send_fail_cycles} consecutive "
+                               f"cycles ({self.stats.send_failures} frames in all); last: {self._last_send_error}")
+        else:
+            self._send_fail_cycles = 0
         self._sync_counter = c.next_sync_counter(self._sync_counter)
         self._cycle += 1
         self._t_sync = self.clock()
-        self._send(c.encode_sync(self._sync_counter))
+        data = c.encode_sync(self._sync_counter).data
+        if self._send_raw(COB_SYNC, data) and self.frame_tap is not None:
+            self.frame_tap(self._t_sync, COB_SYNC, data, True)
         return self._cycle
 
     def collect(self) -> ArmState:
@@ -473,17 +529,32 @@ class ArmDriver:
         return missing
 
     def send_torques(self, tau: Sequence[float], controlword: int = 0x0F) -> None:
-        """Encode and send one RPDO1 per joint (applied by the nodes at the next SYNC)."""
-        send, encode, Message = self.bus.send, c.encode_joint_rpdo1, can.Message
-        for nid, cob, scale, value in zip(self.joint_ids, self._rpdo_cobs, self._scales, tau.tolist()
-                                          if isinstance(tau, np.ndarray) else tau):
-            try:
-                data = encode(controlword, value, scale)
-            except ProtocolError as exc:
-                raise ProtocolError(f"joint {nid}: {exc} (+-{0x7FFF * scale:.1f} N m)") from None
-            send(Message(arbitration_id=cob, is_extended_id=False, data=data))
-            if self.frame_tap is not None:
-                self.frame_tap(self.clock(), cob, data, True)
+        """Send the target torques (applied by the nodes at the next SYNC): one RPDO1
+        (controlword + torque) per joint, or, with packed RPDOs and the steady "enable
+        operation" controlword, one frame per 4 joints (a different controlword, e.g. quick
+        stop, always goes out in every joint's RPDO1)."""
+        values = tau.tolist() if isinstance(tau, np.ndarray) else list(tau)
+        tap = self.frame_tap
+        if self.packed_rpdo and controlword == 0x0F:
+            for f, cob in enumerate(self.packed_cob_ids):
+                sl = slice(4 * f, 4 * f + 4)
+                try:
+                    data = c.encode_packed_torques(values[sl], self._scales[sl])
+                except ProtocolError as exc:
+                    raise ProtocolError(f"joints {', '.join(map(str, self.joint_ids[sl]))}: {exc}") from None
+                self._send_raw(cob, data)
+                if tap is not None:
+                    tap(self.clock(), cob, data, True)
+        else:
+            encode = c.encode_joint_rpdo1
+            for nid, cob, scale, value in zip(self.joint_ids, self._rpdo_cobs, self._scales, values):
+                try:
+                    data = encode(controlword, value, scale)
+                except ProtocolError as exc:
+                    raise ProtocolError(f"joint {nid}: {exc} (+-{0x7FFF * scale:.1f} N m)") from None
+                self._send_raw(cob, data)
+                if tap is not None:
+                    tap(self.clock(), cob, data, True)
         self.service()
 
     def service(self) -> None:

@@ -118,9 +118,40 @@ def analyze(log: Log) -> dict:
         dof = 3 if cfg["robot.model"] == "planar3" else 7
         b = arm_cycle_budget(dof, round(1e9 / rate), packed=cfg.get("bus.packed_rpdo") == "True")
         out["bus_load"] = {"worst_case": round(b.load_worst, 4), "nominal": round(b.load_nominal, 4),
-                           "busiest_cycle": round(b.load_worst_cycle, 4), "text": b.describe()}
+                           "busiest_cycle": round(b.load_worst_cycle, 4), "text": "model: " + b.describe()}
+    measured = _measured_bus_load(log)
+    if measured:
+        out.setdefault("bus_load", {})["measured"] = measured
     out["impedance"] = _fidelity(log, cfg, dt)
     return out
+
+
+def _measured_bus_load(log: Log) -> dict | None:
+    """The bus load of the frames actually exchanged: from /can/frames when recorded
+    (every frame, both directions), else from the daemon's end-of-run counts (metadata)."""
+    frames = log.messages.get("/can/frames")
+    if frames and len(frames) > 1:
+        from drivers.budget import frame_bits
+        n_by_len = np.bincount([len(m["data"]) // 2 for _, m in frames], minlength=9)
+        secs = (frames[-1][0] - frames[0][0]) * 1e-9
+        rate = float(log.metadata.get("config", {}).get("bus.bitrate", "1000000"))
+        if secs > 0:
+            w = sum(int(n) * frame_bits(k, True) for k, n in enumerate(n_by_len)) / secs
+            nom = sum(int(n) * frame_bits(k, False) for k, n in enumerate(n_by_len)) / secs
+            return {"source": "/can/frames", "frames": len(frames), "duration_s": round(secs, 3),
+                    "load_worst": round(w / rate, 4), "load_nominal": round(nom / rate, 4),
+                    "text": f"bus load measured from {len(frames)} logged frames: {100 * w / rate:.1f}% worst-case stuffing, "
+                            f"{100 * nom / rate:.1f}% nominal"}
+    meta = log.metadata.get("bus_load")
+    if meta:
+        d = {k: float(v) for k, v in meta.items()}
+        return {"source": "daemon frame counts", "frames": int(d["frames"]), "duration_s": d["duration_s"],
+                "load_worst": d["load_worst"], "load_nominal": d["load_nominal"],
+                "late_frames": int(d.get("late_frames", 0)), "send_failures": int(d.get("send_failures", 0)),
+                "error_frames": int(d.get("error_frames", 0)),
+                "text": f"bus load measured from the daemon's {int(d['frames'])} frames in {d['duration_s']:g} s: "
+                        f"{100 * d['load_worst']:.1f}% worst-case stuffing, {100 * d['load_nominal']:.1f}% nominal"}
+    return None
 
 
 def _fidelity(log: Log, cfg: dict, dt: float | None) -> dict | None:
@@ -195,7 +226,10 @@ def format_text(r: dict) -> str:
                      f"{t['deadline_missed_cycles']} cycles after missed deadlines; "
                      f"rx p99 {t.get('rx', {}).get('p99', 0):.0f} us; compute p99 {t.get('compute', {}).get('p99', 0):.0f} us")
     if "bus_load" in r:
-        lines.append(f"  {r['bus_load']['text']}")
+        if "text" in r["bus_load"]:
+            lines.append(f"  {r['bus_load']['text']}")
+        if "measured" in r["bus_load"]:
+            lines.append(f"  {r['bus_load']['measured']['text']}")
     imp = r.get("impedance")
     if imp and "axes" in imp:
         lines.append(f"  impedance (NRIC {imp['nric']}), identified over {imp['window_s'][0]}-{imp['window_s'][1]} s:")

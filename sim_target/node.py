@@ -409,7 +409,9 @@ class JointNode(SimNode):
 
     # ------------------------------------------------------------------ cyclic
     def on_rpdo(self, values, now_ns: int) -> None:
-        self._latched = values  # applied at the next SYNC (CiA 301 synchronous RPDO)
+        # applied at the next SYNC (CiA 301 synchronous RPDO); RPDOs of one cycle merge (a
+        # packed torque RPDO and an RPDO1 with a new controlword both count)
+        self._latched = values if self._latched is None else self._latched + values
         self._last_rpdo_ns = now_ns
 
     def on_sync(self, now_ns: int) -> list[Frame]:

@@ -34,7 +34,8 @@ def rig(request):
         arm.nodes = [n for n in arm.nodes if n.node_id != params["drop_node"]]
     runner.start()
     drv = ArmDriver(bus, scen.robot.joint_ids, scen.robot.ft_node_id, period_ns=scen.run.period_ns,
-                    lockstep=lockstep, boot_timeout_s=params.get("boot_timeout_s", 3.0))
+                    lockstep=lockstep, boot_timeout_s=params.get("boot_timeout_s", 3.0),
+                    packed_rpdo=params.get("packed", False))
     yield drv, arm, runner
     runner.stop()
     sim_bus.shutdown()
@@ -81,6 +82,29 @@ def test_cyclic_exchange_matches_the_plant(rig):
     assert drv.stats.deadline_misses == 0 and drv.stats.cycles == 50
     assert arm.cycles == 50
     assert st.rx_ns > 0
+
+
+@pytest.mark.parametrize("rig", [{"packed": True}, {"packed": True, "scenario": "planar-ideal"}], indirect=True)
+def test_packed_rpdo_carries_every_joints_torque_in_one_frame_per_four_joints(rig):
+    """Packed RPDO (DESIGN 3.2): each node maps its slot of 0x1F0/0x1F1 over SDO at
+    bring-up, dummy entries for the others; quick stop still goes out per joint."""
+    drv, arm, _ = rig
+    drv.bring_up()
+    n = len(drv.joint_ids)
+    assert [j.store.get(0x1401, 1) for j in arm.joints] == [0x1F0] * min(n, 4) + [0x1F1] * (n - 4)
+    sent = []
+    drv.frame_tap = lambda t, cob, data, tx: sent.append((cob, len(data))) if tx else None
+    tau = np.linspace(1.0, 3.0, n) * np.array([j.torque_scale for j in drv.joints]) * 100
+    drv.sync(); drv.collect(); drv.send_torques(tau)
+    drv.sync(); drv.collect()
+    scales = np.array([j.torque_scale for j in drv.joints])
+    assert np.all(np.abs([io.tau_command for io in arm.joint_io] - tau) <= 0.5 * scales + 1e-12)  # +-1/2 count
+    rpdos = [x for x in sent if x[0] != 0x080]
+    assert rpdos == ([(0x1F0, 8), (0x1F1, 2 * (n - 4))] if n > 4 else [(0x1F0, 2 * n)])
+    assert not any(j.counters["rpdo_too_short"] or j.counters["rpdo_too_long"] for j in arm.joints)
+    drv.quick_stop()
+    drv.collect()
+    assert all(j.state is Ds402State.QUICK_STOP_ACTIVE for j in arm.joints)
 
 
 def test_torque_outside_the_pdo_range_names_the_joint(rig):
