@@ -154,6 +154,8 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
             recorder.metadata("bus_load", {k: str(v) for k, v in res.bus_load.items()})
         res.timing = timing_summary(wake_arr[:res.cycles], comp_arr[:res.cycles], rx_arr[:res.cycles],
                                     res.missed, res.cycles)
+        if sched is not None:  # wall time from the first deadline to the end of the last cycle
+            res.timing["elapsed_s"] = round((time.monotonic_ns() - sched.t0) * 1e-9, 6)
         why = f"stopped by {stop.set_by}" if stop.set_by else f"duration {duration_s:g} s reached"
         # clean stop: hold gravity for one cycle, then brakes, disable, NMT stop
         hold = None

@@ -44,6 +44,12 @@ def cmd_inspect(args) -> int:
     return rc
 
 
+def cmd_jitter(args) -> int:
+    from hil.jitter import jitter
+    return jitter(args.scenario, rate=args.rate, duration=args.duration, bus=args.bus, plot=args.plot,
+                  as_json=args.json, out=args.out, rt=not args.no_rt, force=args.force)
+
+
 def cmd_reproduce(args) -> int:
     from hil.reproduce import reproduce
     return reproduce(args.out_dir, bus=args.bus, duration=args.duration)
@@ -75,6 +81,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bus", default="auto")
     p.add_argument("--duration", type=float, help="override every scenario's duration [s]")
     p.set_defaults(func=cmd_reproduce)
+    p = sub.add_parser("jitter", help="the real loop's timing against the machine's floor (cyclictest, empty loop)")
+    p.add_argument("--scenario", help="scenario name or YAML path (default planar-friction)")
+    p.add_argument("--rate", type=float, help="loop rate [Hz] (default: the scenario's)")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds per phase (5 phases; default 10)")
+    p.add_argument("--bus", default="auto", help="socketcan:IFACE, or udp_multicast:GROUP inside 'unshare -n'")
+    p.add_argument("--plot", metavar="OUT.png", help="histogram of wake lateness, ours against the floors")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--out", help="MCAP to keep (default logs/<timestamp>-jitter-<scenario>.mcap)")
+    p.add_argument("--no-rt", action="store_true", help="no SCHED_FIFO/affinity/mlockall anywhere")
+    p.add_argument("--force", action="store_true", help="run even if the bus budget exceeds 100%%")
+    p.set_defaults(func=cmd_jitter)
     p = sub.add_parser("bus-demo", help="bring up the simulated arm over the bus and show a live joint table")
     p.add_argument("--robot", choices=("planar3", "lwa3"), default="lwa3")
     p.add_argument("--bus", default="auto", help="INTERFACE:CHANNEL or auto (default)")

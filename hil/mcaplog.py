@@ -60,9 +60,10 @@ def read_log(path: str | Path) -> Log:
     return log
 
 
-def merge(out: str | Path, *inputs: str | Path) -> int:
+def merge(out: str | Path, *inputs: str | Path, extra_metadata: dict[str, dict[str, str]] | None = None) -> int:
     """Write one MCAP with every schema, channel, message, metadata record and attachment
-    of the inputs (messages in log-time order). Returns the message count."""
+    of the inputs (messages in log-time order), plus ``extra_metadata``. Returns the
+    message count."""
     items = []
     with open(out, "wb") as fo:
         w = Writer(fo, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
@@ -87,6 +88,8 @@ def merge(out: str | Path, *inputs: str | Path) -> int:
                         w.add_metadata(rec.name, dict(rec.metadata))
                     elif isinstance(rec, Attachment):
                         w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+        for name, md in (extra_metadata or {}).items():
+            w.add_metadata(name, md)
         items.sort(key=lambda x: x[0])
         for t, ch, rec in items:
             w.add_message(ch, log_time=t, publish_time=rec.publish_time, data=rec.data, sequence=rec.sequence)

@@ -1,0 +1,58 @@
+"""The machine's own timing floor for ``hil jitter``: the controller's loop with no work.
+
+    python -m controller.floor --period-ns N --duration S --out LATE.npy [--no-rt]
+
+The same :class:`controller.scheduler.PeriodicScheduler` (absolute deadlines, sleep then
+spin, skip-and-count) and the same real-time set-up as the daemon (SCHED_FIFO 80 on the
+last CPU, mlockall, timer slack, cpu_dma_latency), but nothing between the wake-ups: what
+is left is the machine's and Python's lateness. Writes the wake lateness of every cycle
+[ns] (int64 .npy) and prints one JSON line with the count of skipped deadlines.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+
+def run(period_ns: int, duration_s: float, rt: bool) -> tuple[np.ndarray, int, list[str], int]:
+    from controller.scheduler import PeriodicScheduler
+    report = []
+    if rt:
+        from realtime import setup_realtime
+        report = setup_realtime()
+    n = max(1, round(duration_s * 1e9 / period_ns))
+    late = np.zeros(n, dtype=np.int64)
+    sched = PeriodicScheduler(period_ns)
+    done = 0
+    while done < n:
+        tick = sched.wait()
+        late[done] = tick.wake_late_ns
+        done += 1
+        if sched.k >= n:  # skipped deadlines count against the same wall-clock duration
+            break
+    elapsed_ns = sched.clock() - sched.t0
+    return late[:done], sched.missed_total, report, elapsed_ns
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m controller.floor", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--period-ns", type=int, required=True)
+    ap.add_argument("--duration", type=float, required=True)
+    ap.add_argument("--out", required=True, help="where the per-cycle wake lateness [ns] goes (.npy)")
+    ap.add_argument("--no-rt", action="store_true")
+    a = ap.parse_args(argv)
+    if a.period_ns <= 0 or a.duration <= 0:
+        print("controller.floor: --period-ns and --duration must be > 0", file=sys.stderr)
+        return 2
+    late, missed, report, elapsed_ns = run(a.period_ns, a.duration, not a.no_rt)
+    np.save(a.out, late)
+    print(json.dumps({"cycles": int(late.size), "missed": int(missed), "elapsed_ns": int(elapsed_ns),
+                      "rt": report}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

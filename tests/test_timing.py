@@ -1,0 +1,99 @@
+"""Real-time sanity on the host (marker ``timing``; never inside the UML guest, whose
+syscalls are slow). Sanity only: the asked rate is kept on average, every cycle has a
+timing record, and missed deadlines are counted, never hidden. Absolute figures belong
+in the benchmarks (docs/BENCHMARKS.md), not in assertions."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from test_daemon_processes import needs_netns, orchestrate
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.timing
+PERIOD_NS = 1_000_000
+
+
+def test_empty_loop_keeps_1khz_on_average_and_counts_every_skipped_deadline(tmp_path):
+    out = tmp_path / "late.npy"
+    r = subprocess.run([sys.executable, "-m", "controller.floor", "--period-ns", str(PERIOD_NS), "--duration", "2",
+                        "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout.strip().splitlines()[-1])
+    late = np.load(out)
+    assert late.size == info["cycles"]
+    assert info["cycles"] + info["missed"] in (2000, 2001)  # every deadline: run or counted as skipped
+    rate = (info["cycles"] + info["missed"] - 1) / (info["elapsed_ns"] * 1e-9)
+    assert rate == pytest.approx(1000.0, rel=0.01)
+    assert np.all(late >= 0)
+
+
+def _daemon_run(tmp_path, k: int) -> tuple[dict, Path]:
+    out = tmp_path / f"rt{k}.mcap"
+    return orchestrate("planar-ideal", out, 2.0, "realtime"), out
+
+
+@needs_netns
+def test_daemon_at_1khz_real_time_keeps_the_rate_and_logs_every_cycle(tmp_path):
+    """Separate processes on udp_multicast in a private network namespace. On this shared
+    2-core VM a multi-ms stall now and then trips a joint's 3-period watchdog (a real
+    fault, reported as such); so up to three runs, each checked for honest accounting,
+    and at least one must complete for the rate check."""
+    completed = None
+    for k in range(3):
+        res, out = _daemon_run(tmp_path, k)
+        summary = [ln for ln in res["stdout"].splitlines() if " cycles, " in ln][-1]
+        cycles = int(summary.split("controller: ")[-1].split(": ")[-1].split(" cycles")[0])
+        missed = int(summary.split(" cycles, ")[1].split(" missed")[0])
+        with open(out, "rb") as fh:
+            idx = [m.log_time // PERIOD_NS for _, _, m in make_reader(fh).iter_messages(topics=["/loop/timing"])]
+        # a timing record for every cycle run, at the index of its deadline
+        assert len(idx) == cycles
+        assert idx == sorted(set(idx))
+        if res["rc"] == 0:
+            # skipped deadlines appear as gaps in the indices: all of them counted
+            assert idx[-1] + 1 == cycles + missed
+            completed = (res, cycles, missed)
+            break
+        assert res["rc"] == 1 and "controller: fault:" in res["stderr"], res["stderr"]
+    assert completed is not None, "three 2 s runs at 1 kHz all faulted"
+    res, cycles, missed = completed
+    t = json.loads([ln for ln in res["stdout"].splitlines() if ln.startswith("controller: timing ")][-1][19:])
+    assert t["cycles"] == cycles and t["missed"] == missed
+    # the cycles run, over the wall time from the first deadline to the last cycle
+    assert cycles / t["elapsed_s"] == pytest.approx(1000.0, rel=0.01)
+    assert "misses_per_10k" in t and t["wake_late"]["max"] >= t["wake_late"]["p99"] >= t["wake_late"]["p50"] >= 0
+
+
+@needs_netns
+def test_hil_jitter_reports_ours_against_the_floors_and_keeps_the_figures_in_the_mcap(tmp_path):
+    out, png = tmp_path / "jitter.mcap", tmp_path / "jitter.png"
+    r = subprocess.run(["unshare", "-n", sys.executable, "-m", "hil", "jitter", "--scenario", "lwa3-sinusoid",
+                        "--duration", "1.5", "--bus", "udp_multicast:239.74.163.7", "--json", "--out", str(out),
+                        "--plot", str(png)], cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert r.returncode in (0, 1), r.stderr
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    names = set(res["series"])
+    assert {"empty loop idle", "empty loop with sim"} <= names
+    if res["cyclictest"]:
+        assert {"cyclictest idle", "cyclictest with sim"} <= names
+    for name in ("empty loop idle", "empty loop with sim"):
+        s = res["series"][name]
+        assert s["cycles"] + s["misses"] == pytest.approx(1.5 * 333, abs=2)
+    if r.returncode == 0:
+        ours = res["series"]["controller loop"]
+        assert ours["cycles"] == res["controller"]["timing"]["cycles"]
+        assert set(res["p99_ratio_vs_floor"]) == {n for n in names if "with sim" in n}
+        assert res["bus_load_measured"]["load_worst"] == pytest.approx(res["bus_load_model"]["worst_case"], abs=0.03)
+    else:
+        assert res["controller"]["fault"]
+    assert png.stat().st_size > 10_000
+    with open(out, "rb") as fh:
+        meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
+    assert meta["jitter"]["rate_hz"] == "333.0" and "series.empty loop idle.wake_late_us.p99" in meta["jitter"]
