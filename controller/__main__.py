@@ -94,6 +94,10 @@ def main(argv: list[str] | None = None) -> int:
         bus.shutdown()
         ok = recorder.close() if recorder is not None else True
     dropped = recorder.dropped if recorder is not None else 0
+    if recorder is not None and recorder.failed and res.exit_code == 0:
+        # control finished safely, but the run's log is cut: not a clean result
+        res.exit_code, res.reason = 1, (f"the log {args.out} failed after {recorder.failed_at} records "
+                                        "(control continued to the end)")
     summary = (f"{res.cycles} cycles, {res.missed} missed deadlines, {res.stale} stale TPDO uses, "
                f"{res.saturated} saturated, {res.rate_limited} rate-limited, {dropped} log records dropped"
                + ("" if ok else "; the log did not finish cleanly"))

@@ -20,7 +20,7 @@ from controller.recorder import Recorder
 from controller.safety import JointLimits, SafetyChain
 from controller.scheduler import PeriodicScheduler
 from drivers.driver import ArmDriver
-from drivers.errors import DriverError
+from drivers.errors import BusBusyError, DriverError
 
 
 @dataclass
@@ -102,8 +102,12 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
         drv.stats.frames_rx[:] = [0] * 9
         sched = None if lockstep else PeriodicScheduler(period_ns)
         t_start = time.monotonic_ns() if sched is None else sched.t0
+        if recorder is not None:  # log time 0 on the system-wide monotonic clock (other processes)
+            recorder.metadata("clock", {"t0_monotonic_ns": str(t_start), "log_time": "lockstep: cycle x period"
+                                        if lockstep else "real time: deadline index x period since t0"})
         wake_late = missed = 0
         done = 0
+        log_failed_said = False
         for k in range(n_cycles):
             if stop.set_by:
                 break
@@ -147,6 +151,10 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
                                 tau_a=cmd.tau_a, q_n=it.q_n, dq_n=it.dq_n, force=f_base, torque=t_base,
                                 p=it.p, p_d=it.p_desired, v=it.pdot, p_n=it.p_n, v_n=it.pdot_n,
                                 wake_late=wake_late, compute=compute_ns, rx=st.rx_ns, missed=missed)
+                if recorder.failed and not log_failed_said:
+                    log_failed_said = True  # said once; the loop goes on without a log
+                    log(f"controller: logging failed at cycle {k} (see the recorder's message); "
+                        "control continues, the log ends at its last complete chunk")
         res.cycles = done
         t_cyclic_ns = (time.monotonic_ns() - t_start) if not lockstep else done * period_ns
         res.bus_load = measured_bus_load(drv.stats, t_cyclic_ns, view.bus.bitrate, cycles=done)
@@ -164,6 +172,10 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
         problems = drv.shutdown(hold_torque=hold)
         event("info", f"clean stop: {why}" + (f" ({'; '.join(problems)})" if problems else ""))
         res.exit_code, res.reason = 0, why
+    except BusBusyError as exc:  # another master owns the bus: touch nothing, send nothing
+        res.exit_code, res.reason = 1, f"{type(exc).__name__}: {exc}"
+        event("fault", res.reason)
+        return res
     except (_Fault, DriverError) as exc:
         reason = str(exc) if isinstance(exc, _Fault) else f"{type(exc).__name__}: {exc}"
         res.exit_code, res.reason = 1, reason

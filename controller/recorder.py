@@ -28,6 +28,9 @@ _FRAME = struct.Struct("<HBB8s")  # COB-ID, flags (bit 0: sent by us), length, d
 _HDR = struct.Struct("<BIqq")  # type, payload length, cycle, log time [ns]
 F_SETPIPE_SZ = 1031
 CHUNK_SIZE = 256 * 1024
+PROBE_BYTES = 64 * 1024
+"""written and synced at start: an unwritable file or a full disk is refused before the run"""
+MIN_FREE_BYTES = 16 * 2**20
 
 
 def _arr(desc: str, n: int | None = None) -> dict:
@@ -109,11 +112,23 @@ def _messages(rec: np.ndarray, L: Layout, cycle: int) -> dict[str, dict]:
 
 
 def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str]) -> None:
-    from mcap.writer import CompressionType, Writer
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     os.close(fd_w)
+    try:
+        _write_log(fd_r, path, n, metadata, attachments, topics)
+    except OSError as exc:
+        # disk full, file size limit, file system gone: say so and exit; the parent sees the
+        # pipe break, reports it and keeps controlling (the log is cut at the last chunk)
+        import sys
+        print(f"controller: recorder: writing {path} failed: {exc.strerror or exc}; the log ends at its "
+              "last complete chunk", file=sys.stderr, flush=True)
+        os._exit(3)
+
+
+def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str]) -> None:
+    from mcap.writer import CompressionType, Writer
+
     L = Layout(n)
     with open(path, "wb") as fh:
         w = Writer(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
@@ -163,7 +178,8 @@ def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments:
 
 
 class RecorderError(OSError):
-    pass
+    def __str__(self) -> str:  # the message alone, not "[Errno 28] ..."
+        return self.strerror or super().__str__()
 
 
 class Recorder:
@@ -173,15 +189,25 @@ class Recorder:
                  attachments: dict[str, bytes] | None = None, *, record_own: bool = True,
                  blocking: bool = False, frames: bool = False):
         self.path = Path(path)
-        try:  # refuse an unwritable path before anything starts
+        try:  # refuse an unwritable path or a full disk before anything starts
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            with self.path.open("wb"):
-                pass
+            with self.path.open("wb") as fh:
+                fh.write(b"\0" * PROBE_BYTES)  # a full disk fails here (ENOSPC), not mid-run
+                fh.flush()
+                os.fsync(fh.fileno())
+            st = os.statvfs(self.path.parent)
+            free = st.f_bavail * st.f_frsize
+            if self.path.is_file() and free < MIN_FREE_BYTES:
+                raise OSError(28, f"only {free / 2**20:.1f} MiB free on the log's file system "
+                                  f"(at least {MIN_FREE_BYTES / 2**20:.0f} MiB expected)")
         except OSError as exc:
             raise RecorderError(exc.errno, f"cannot write the log {self.path}: {exc.strerror}") from None
         self.layout = Layout(n_joints)
         self.dropped = 0
         self.sent = 0
+        self.failed = False
+        """the recorder child stopped writing (disk full, ...): control goes on, the log is cut"""
+        self.failed_at = 0
         r, w = os.pipe()
         try:
             fcntl.fcntl(w, F_SETPIPE_SZ, 1 << 20)
@@ -213,8 +239,11 @@ class Recorder:
         except BlockingIOError:
             self.dropped += 1
             return False
-        except BrokenPipeError:
+        except BrokenPipeError:  # the child died (it said why on stderr): count, never raise
             self.dropped += 1
+            if not self.failed:
+                self.failed = True
+                self.failed_at = self.sent
             return False
 
     def record(self, cycle: int, t_ns: int, **fields) -> bool:

@@ -20,7 +20,7 @@ from drivers import ds402
 from drivers.bus import fast_recv, send_frame
 from drivers.codec import DataType, Frame, MappingEntry
 from drivers.ds402 import Command, Ds402State
-from drivers.errors import BusError, DriverError, NodeFault, NodeTimeout, ProtocolError, SdoAbortError
+from drivers.errors import BusBusyError, BusError, DriverError, NodeFault, NodeTimeout, ProtocolError, SdoAbortError
 from drivers.od import (
     DEVICE_TYPE_FT, DEVICE_TYPE_JOINT, FT_TPDO1_MAP, FT_TPDO2_MAP, JOINT_RPDO1_MAP, JOINT_TPDO1_MAP,
     JOINT_TPDO2_MAP, MODE_CST, PDO_COB_INVALID,
@@ -156,6 +156,8 @@ class ArmDriver:
         self._last_hb_sent = 0
         self._enabled = False
         self._recv = fast_recv(bus)
+        self._seen: set[int] = set()
+        self._jump_limit = [float("inf")] * n  # set from the velocity limits at bring-up
         self._send_failed_this_cycle = False
         self._send_fail_cycles = 0
         self._last_send_error = ""
@@ -194,7 +196,16 @@ class ArmDriver:
         try:
             if i is not None:
                 p, v, t = c.decode_joint_tpdo1_counts(data)
-                self._q[i] = p * c.POSITION_SCALE
+                if i in self._seen:
+                    # a second TPDO1 of one node in one cycle: a foreign frame reusing its
+                    # COB-ID (or a node answering twice); the first one of the cycle is kept
+                    self.stats.counters["duplicate_tpdo"] += 1
+                    return None
+                self._seen.add(i)
+                q_new = p * c.POSITION_SCALE
+                if abs(q_new - self._q[i]) > self._jump_limit[i]:
+                    self.stats.counters["implausible_jump"] += 1  # counted; the value is used
+                self._q[i] = q_new
                 self._dq[i] = v * c.VELOCITY_SCALE
                 self._tau[i] = t * self._scales[i]
                 self._last_seen_ns[self.joint_ids[i]] = now
@@ -325,8 +336,28 @@ class ArmDriver:
                     f"(expected {', '.join(map(str, self.node_ids))})", tuple(missing))
             self._pump(min(left, 0.05))
 
-    def bring_up(self) -> list[JointInfo]:
+    def check_no_other_master(self, listen_s: float = 0.3) -> None:
+        """One controller per bus: listen before sending anything; a SYNC, an NMT command or
+        a master heartbeat (0x77F) heard now comes from another master (our own frames
+        cannot echo yet: nothing has been sent). Raises :class:`BusBusyError`."""
+        deadline = time.monotonic() + listen_s
+        while (left := deadline - time.monotonic()) > 0:
+            msg = self._recv(left)
+            if msg is None or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+                continue
+            cob = msg.arbitration_id
+            if cob in (COB_SYNC, COB_NMT, 0x700 + MASTER_NODE_ID):
+                what = {COB_SYNC: "a SYNC (0x080)", COB_NMT: "an NMT command (0x000)"}.get(
+                    cob, f"a master heartbeat (0x{0x700 + MASTER_NODE_ID:03X})")
+                raise BusBusyError(f"another master is active on this bus: {what} was heard before this "
+                                   "controller sent anything; one controller per bus (stop the other "
+                                   "daemon or use another channel)")
+            self._dispatch(msg, self.clock())  # boot-ups and heartbeats of the nodes still count
+
+    def bring_up(self, *, check_master: bool = True) -> list[JointInfo]:
         """Full bring-up to "operation enabled" (DESIGN 2 / issue 3 order)."""
+        if check_master:
+            self.check_no_other_master()
         self.wait_for_nodes()
         self._booted.clear()
         self._send(c.encode_nmt(NmtCommand.RESET_COMMUNICATION, 0))
@@ -335,6 +366,8 @@ class ArmDriver:
         for nid in self.joint_ids:
             self.joints.append(self._read_joint(nid))
         self._scales = [j.torque_scale for j in self.joints]
+        # a position step no joint can make in one period at 2x its velocity limit (+1 mrad)
+        self._jump_limit = [2.0 * j.velocity_max * self.period_ns * 1e-9 + 1e-3 for j in self.joints]
         for nid in self.node_ids:
             self._configure_common(nid)
         for nid in self.joint_ids:
@@ -450,6 +483,7 @@ class ArmDriver:
                                f"cycles ({self.stats.send_failures} frames in all); last: {self._last_send_error}")
         else:
             self._send_fail_cycles = 0
+        self._seen.clear()
         self._sync_counter = c.next_sync_counter(self._sync_counter)
         self._cycle += 1
         self._t_sync = self.clock()
@@ -476,9 +510,11 @@ class ArmDriver:
         now = clock()
         while need or ft_needed or ft2_needed:
             left = limit - now
-            if left <= 0:
+            # at the deadline, frames already queued still count: they arrived in time and
+            # waited for this process (a loaded machine), they are not missing
+            msg = recv(left * 1e-9) if left > 0 else recv(0.0)
+            if msg is None and left <= 0:
                 break
-            msg = recv(left * 1e-9)
             now = clock()
             if msg is None:
                 continue
@@ -567,7 +603,9 @@ class ArmDriver:
     def _produce_heartbeat(self, now: int) -> None:
         if now - self._last_hb_sent >= self.heartbeat_ms * 1_000_000:
             self._last_hb_sent = now
-            self._send(c.encode_heartbeat(MASTER_NODE_ID, HeartbeatState.OPERATIONAL))
+            f = c.encode_heartbeat(MASTER_NODE_ID, HeartbeatState.OPERATIONAL)
+            if self._send_raw(f.cob_id, f.data) and self.frame_tap is not None:  # a refusal is counted
+                self.frame_tap(now, f.cob_id, f.data, True)
 
     def check_heartbeats(self, now: int | None = None) -> None:
         """NodeTimeout naming every node silent for more than 1.5x its heartbeat time."""

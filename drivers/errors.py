@@ -14,6 +14,10 @@ class BusError(DriverError):
     """The bus could not be opened, or a send/receive failed at the interface."""
 
 
+class BusBusyError(BusError):
+    """Another master already drives this bus (one controller per bus)."""
+
+
 class BusSpecError(BusError, ValueError):
     """A ``--bus INTERFACE:CHANNEL`` spec is malformed or refused for this process."""
 

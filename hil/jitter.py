@@ -222,6 +222,7 @@ class Jitter:
         if ours is not None:
             series.append(ours)
             res["series"][ours.name] = ours.as_dict()
+        if ours is not None and info["exit_code"] == 0:  # a run that stopped early has no ratio
             ratios = {}
             for s in series[:-1]:
                 if "with sim" in s.name and s.p99 > 0:
@@ -304,7 +305,8 @@ def format_text(res: dict) -> str:
         lines.append(f"  controller compute p50 {t['compute']['p50']} us, p99 {t['compute']['p99']} us; "
                      f"SYNC to last TPDO p50 {t['rx']['p50']} us, p99 {t['rx']['p99']} us")
     if res["controller"].get("fault"):
-        lines.append(f"  controller stopped: {res['controller']['fault']}")
+        lines.append(f"  controller stopped: {res['controller']['fault']} (no ratio against the floors: "
+                     "the run did not complete)")
     for k, v in res.get("p99_ratio_vs_floor", {}).items():
         lines.append(f"  p99 ratio controller / {k}: {v:.2f}x (target <= 1.5x); extra misses/10k "
                      f"{res['extra_misses_per_10k'][k]:+.2f} (target <= +5)")

@@ -79,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         bus.shutdown()
+        print(f"sim_target: {arm.cycles} SYNCs received", flush=True)
         if arm.truth is not None:
             arm.truth.close()
             print(f"sim_target: wrote {arm.truth.count} /sim/truth messages to {args.out}", flush=True)

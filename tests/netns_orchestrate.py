@@ -26,12 +26,20 @@ def main() -> int:
     sim = subprocess.Popen([sys.executable, "-m", "sim_target", "--robot", robot, "--bus", bus,
                             "--scenario", scenario, f"--{mode}"], cwd=ROOT, env=env,
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    fsize = int(os.environ.get("CTL_FSIZE_LIMIT", "0"))
+
+    def limit_file_size():  # a disk that fills up mid-run: writes past the limit fail (EFBIG)
+        import resource
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
     ctl = subprocess.Popen([sys.executable, "-m", "controller", "--scenario", scenario, "--bus", bus,
                             "--out", out, "--duration", duration, f"--{mode}", *extra], cwd=ROOT, env=env,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           preexec_fn=limit_file_size if fsize else None, start_new_session=True)
     t_up = None
     lines = []
-    if action in ("sigterm", "sigkill", "kill-sim"):
+    extra_out = {}
+    if action in ("sigterm", "sigkill", "kill-sim", "second-daemon", "sigkill-group"):
         t0 = time.monotonic()
         for line in ctl.stdout:
             lines.append(line)
@@ -43,7 +51,16 @@ def main() -> int:
             ctl.send_signal(signal.SIGTERM)
         elif action == "sigkill":
             ctl.send_signal(signal.SIGKILL)
+        elif action == "sigkill-group":  # the daemon and its recorder child at once
+            os.killpg(ctl.pid, signal.SIGKILL)
+        elif action == "second-daemon":
+            r2 = subprocess.run([sys.executable, "-m", "controller", "--scenario", scenario, "--bus", bus,
+                                 "--out", out + ".second", "--duration", "5", f"--{mode}", *extra], cwd=ROOT,
+                                env=env, capture_output=True, text=True, timeout=120)
+            extra_out = {"second_rc": r2.returncode, "second_stderr": r2.stderr, "second_stdout": r2.stdout}
+            ctl.send_signal(signal.SIGTERM)
         else:
+            extra_out["t_kill_ns"] = time.monotonic_ns()
             sim.send_signal(signal.SIGKILL)
     t_sig = time.monotonic()
     try:
@@ -59,8 +76,11 @@ def main() -> int:
     except subprocess.TimeoutExpired:
         sim.kill()
         sim_out, sim_err = sim.communicate()
+    syncs = [int(ln.split()[1]) for ln in sim_out.splitlines() if ln.startswith("sim_target: ") and
+             ln.endswith(" SYNCs received")]
     print(json.dumps({"rc": ctl.returncode, "stdout": "".join(lines) + out_s, "stderr": err_s,
-                      "sim_rc": sim.returncode, "sim_stderr": sim_err, "t_up": t_up, "t_exit": t_exit}))
+                      "sim_rc": sim.returncode, "sim_stderr": sim_err, "t_up": t_up, "t_exit": t_exit,
+                      "sim_syncs": syncs[-1] if syncs else None, **extra_out}))
     return 0
 
 

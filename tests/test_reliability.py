@@ -1,0 +1,422 @@
+"""Reliability (issue 9): faults injected on the in-process bus and over udp_multicast in
+a private network namespace; each test names the fault, the expected behaviour, and what
+it measures. docs/RELIABILITY.md lists these tests (checked by the last test here)."""
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from drivers import codec as c
+from drivers.bus import open_bus
+from drivers.driver import ArmDriver
+from drivers.errors import BusBusyError, BusError, NodeTimeout, ProtocolError
+from test_daemon_processes import needs_netns, orchestrate, read_log
+
+ROOT = Path(__file__).resolve().parent.parent
+_ids = itertools.count()
+
+
+def _pair(**kw):
+    ch = f"virtual:rel-{next(_ids)}"
+    master, node = open_bus(ch), open_bus(ch)
+    args = dict(period_ns=10_000_000, lockstep=False, rx_deadline_ns=1_000_000, max_stale_cycles=2) | kw
+    drv = ArmDriver(master, [1, 2], ft_id=None, **args)
+    drv._cycle = 5  # past the start-up watchdog of cycle 0
+    return drv, master, node
+
+
+def _tpdo(node, nid: int, q: float, data: bytes | None = None) -> None:
+    node.send(can.Message(arbitration_id=0x180 + nid, is_extended_id=False,
+                          data=data if data is not None else c.encode_joint_tpdo1(q, 0.0, 0.0, 0.01)))
+
+
+# ---------------------------------------------------------------- lossy bus
+@pytest.mark.parametrize("loss", [0.01, 0.05])
+def test_tpdo_loss_reuses_the_last_value_at_most_2_cycles_counts_every_stale_use_then_stops(loss):
+    """Fault: a fraction of the TPDOs lost (seeded). Expected: every lost TPDO is one stale
+    use (the last value reused), and the third consecutive loss of one node stops the run
+    with NodeTimeout naming it. Measured: stale uses against losses injected, exactly."""
+    drv, master, node = _pair()
+    rng = np.random.default_rng(int(loss * 1000))
+    injected, run_of, stopped = 0, [0, 0], None
+    try:
+        for k in range(3000):
+            drv.sync()
+            for j, nid in enumerate((1, 2)):
+                if rng.random() < loss:
+                    injected += 1
+                    run_of[j] += 1
+                else:
+                    run_of[j] = 0
+                    _tpdo(node, nid, 1e-3 * k)
+            if max(run_of) > 2:
+                with pytest.raises(NodeTimeout, match=r"missed its TPDO for 3 consecutive cycles") as ei:
+                    drv.collect()
+                stopped = (k, ei.value.node_ids)
+                break
+            st_ = drv.collect()
+            assert set(st_.missing) == {nid for j, nid in enumerate((1, 2)) if run_of[j]}
+        assert drv.stats.stale_uses == injected
+        if stopped:
+            assert stopped[1] == (1 + run_of.index(3),)
+    finally:
+        master.shutdown()
+        node.shutdown()
+
+
+def test_a_node_counts_lost_syncs_by_the_counter():
+    from hil.config import load_scenario
+    from sim_target.arm import SimArm
+    arm = SimArm(load_scenario("planar-ideal"), lockstep=True)
+    j = arm.joints[0]
+    j.power_on(0)
+    for k, counter in enumerate([1, 2, 3, 6, 7, 9]):  # 4, 5 and 8 lost
+        j.handle(0x080, bytes([counter]), k * 1_000_000)
+    assert j.counters["sync_lost"] == 3
+
+
+# ---------------------------------------------------------------- hostile bus
+def test_duplicates_and_implausible_jumps_of_our_cob_ids_are_detected_and_counted():
+    drv, master, node = _pair()
+    try:
+        from drivers.driver import JointInfo
+        drv.joints = [JointInfo(n, 100.0, 0.01, 10.0, -3, 3, 2.0) for n in (1, 2)]
+        drv._jump_limit = [2.0 * 2.0 * 0.01 + 1e-3] * 2  # as bring-up sets it
+        drv.sync()
+        _tpdo(node, 1, 0.01); _tpdo(node, 1, 0.9); _tpdo(node, 2, 0.0)  # noqa: E702
+        st_ = drv.collect()
+        assert st_.q[0] == pytest.approx(0.01, abs=1e-6)  # the first of the cycle is kept
+        drv.sync()
+        _tpdo(node, 1, 0.01); _tpdo(node, 2, 1.5)  # noqa: E702  # 1.5 rad in 10 ms at 2 rad/s: impossible
+        drv.collect()
+        drv.sync()
+        _tpdo(node, 1, 0.1, data=b"\x00\x01\x02"); _tpdo(node, 1, 0.01); _tpdo(node, 2, 1.5)  # noqa: E702
+        drv.collect()
+        drv.sync()
+        assert drv.stats.counters["duplicate_tpdo"] == 1
+        assert drv.stats.counters["implausible_jump"] == 1
+        assert drv.stats.malformed == 1
+    finally:
+        master.shutdown()
+        node.shutdown()
+
+
+def test_foreign_traffic_during_a_run_is_ignored_and_counted_and_the_run_completes(tmp_path):
+    """Fault: ~5 kHz of random frames (random foreign IDs, random lengths; plus frames on
+    our TPDO COB-IDs with wrong lengths) injected on the in-process bus for the whole
+    cyclic phase of a lock-step run. Expected: no exception, every cycle run, anomalies
+    counted in the run's bus_load metadata. (Frames with valid EMCY/NMT on our IDs would
+    stop the run safely: CAN frames carry no sender, see docs/RELIABILITY.md.)"""
+    from controller.daemon import StopFlag, run
+    from controller.recorder import Recorder
+    from hil.config import controller_view, flatten, load_scenario
+    from hil.mcaplog import read_log as read_any
+    from sim_target.arm import SimArm
+    from sim_target.runner import SimRunner
+    scen = load_scenario("planar-ideal")
+    ch = f"virtual:rel-{next(_ids)}"
+    sim_bus, ctl_bus, inj_bus = open_bus(ch), open_bus(ch), open_bus(ch)
+    runner = SimRunner(sim_bus, SimArm(scen, lockstep=True)).start()
+    ours = {0x000, 0x080} | {base + n for n in (1, 2, 3, 16) for base in (0x080, 0x180, 0x200, 0x280, 0x580, 0x600, 0x700)}
+    foreign = np.array([i for i in range(0x800) if i not in ours and i not in (0x77F,)])
+    stop_inj = threading.Event()
+    sent = {"foreign": 0, "bad_length": 0}
+
+    def inject():
+        rng = np.random.default_rng(7)
+        while not stop_inj.is_set():
+            if rng.random() < 0.1:  # our joint TPDO1 COB-ID, wrong length
+                inj_bus.send(can.Message(arbitration_id=0x181 + int(rng.integers(0, 3)), is_extended_id=False,
+                                         data=bytes(rng.integers(0, 256, int(rng.integers(0, 8))).tolist())))
+                sent["bad_length"] += 1
+            else:
+                inj_bus.send(can.Message(arbitration_id=int(rng.choice(foreign)), is_extended_id=False,
+                                         data=bytes(rng.integers(0, 256, int(rng.integers(0, 9))).tolist())))
+                sent["foreign"] += 1
+            time.sleep(0.0002)
+    view = controller_view(scen)
+    out = tmp_path / "foreign.mcap"
+    rec = Recorder(out, view.robot.dof, flatten(view), blocking=True)
+    inj = threading.Thread(target=inject, daemon=True)
+    started = []
+
+    def progress(k, missed):
+        if k == 0 and not started:
+            started.append(1)
+            inj.start()  # after bring-up: the cyclic phase is what is tested
+    try:
+        res = run(view, ctl_bus, rec, lockstep=True, nric=True, duration_s=2.0, stop=StopFlag(), progress=progress)
+    finally:
+        stop_inj.set()
+        rec.close()
+        runner.stop()
+        for b in (sim_bus, ctl_bus, inj_bus):
+            b.shutdown()
+    assert res.exit_code == 0, res.reason
+    assert res.cycles == 2000
+    bl = read_any(out).metadata["bus_load"]
+    print(f"injected {sent}; counted foreign {bl['foreign_ignored']}, malformed {bl['malformed']}")
+    assert int(bl["foreign_ignored"]) > 0.9 * sent["foreign"] > 1000
+    assert int(bl["malformed"]) > 0.5 * sent["bad_length"]
+
+
+# ---------------------------------------------------------------- send failures
+class _FailingBus(can.BusABC):
+    """Wraps a bus; refuses sends while ``fail`` is set (like ENOBUFS on a full tx queue)."""
+
+    def __init__(self, inner):
+        self.inner, self.fail, self.channel_info = inner, False, "failing"
+        super().__init__(channel="failing")
+
+    def send(self, msg, timeout=None):
+        if self.fail:
+            raise can.CanOperationError("Failed to transmit: [Errno 105] No buffer space available")
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout):
+        return self.inner._recv_internal(timeout)
+
+    def shutdown(self):
+        self.inner.shutdown()
+        super().shutdown()
+
+
+def test_send_failures_are_counted_and_only_a_lasting_failure_stops():
+    ch = f"virtual:rel-{next(_ids)}"
+    fb, node = _FailingBus(open_bus(ch)), open_bus(ch)
+    drv = ArmDriver(fb, [1], ft_id=None, period_ns=10_000_000, lockstep=False, rx_deadline_ns=1_000_000)
+    drv._cycle = 5
+    try:
+        fb.fail = True
+        drv.sync()  # the SYNC is refused: counted, no exception
+        drv.collect()
+        drv.send_torques([0.0])
+        assert drv.stats.send_failures == 3  # the SYNC, the RPDO1 and the master heartbeat
+        fb.fail = False
+        drv.sync(); _tpdo(node, 1, 0.0); drv.collect(); drv.send_torques([0.0])  # noqa: E702
+        fb.fail = True
+        with pytest.raises(BusError, match=r"sends failed in 3 consecutive cycles .*No buffer space available"):
+            for _ in range(4):
+                drv.sync()
+                _tpdo(node, 1, 0.0)  # the node still answers: only the send-failure rule is tested
+                drv.collect()
+                drv.send_torques([0.0])
+    finally:
+        fb.shutdown()
+        node.shutdown()
+
+
+def test_error_frames_are_counted_never_raised():
+    drv, master, node = _pair()
+    try:
+        node.send(can.Message(is_error_frame=True, arbitration_id=0x20000004, is_extended_id=True, data=bytes(8)))
+        drv.sync()
+        assert drv.stats.counters["error_frames"] == 1
+    finally:
+        master.shutdown()
+        node.shutdown()
+
+
+# ---------------------------------------------------------------- one master per bus
+def test_a_second_master_on_the_bus_is_refused_before_it_sends_anything():
+    ch = f"virtual:rel-{next(_ids)}"
+    other, mine = open_bus(ch), open_bus(ch)
+    stop = threading.Event()
+
+    def other_master():
+        while not stop.is_set():
+            other.send(can.Message(arbitration_id=0x080, is_extended_id=False, data=b"\x01"))
+            time.sleep(0.003)
+    t = threading.Thread(target=other_master, daemon=True)
+    t.start()
+    seen = []
+    drv = ArmDriver(mine, [1], ft_id=None)
+    drv.frame_tap = lambda *a: seen.append(a) if a[3] else None
+    try:
+        with pytest.raises(BusBusyError, match=r"another master is active on this bus: a SYNC \(0x080\)"):
+            drv.bring_up()
+        assert seen == []  # nothing sent
+    finally:
+        stop.set()
+        t.join()
+        other.shutdown()
+        mine.shutdown()
+
+
+@needs_netns
+def test_a_second_daemon_on_the_same_channel_refuses_to_start(tmp_path):
+    res = orchestrate("planar-ideal", tmp_path / "a.mcap", 600.0, "lockstep", "second-daemon", "--no-nric")
+    assert res["second_rc"] == 1, res["second_stderr"]
+    assert "another master is active on this bus" in res["second_stderr"]
+    assert not (tmp_path / "a.mcap.second").exists() or (tmp_path / "a.mcap.second").stat().st_size < 70_000
+    assert res["rc"] == 0  # the first one was not disturbed and stopped cleanly on SIGTERM
+
+
+# ---------------------------------------------------------------- node and master loss
+@needs_netns
+def test_killing_the_sim_at_333hz_real_time_stops_the_arm_within_100ms(tmp_path):
+    """Fault: SIGKILL of the sim target process mid-run (real time, lwa3 at 333 Hz).
+    Expected: the master sees the TPDOs missing 3 cycles in a row, stops (quick stop,
+    brake), names the node, exits 1. Measured: kill -> fault event in the log."""
+    out = tmp_path / "kill.mcap"
+    res = orchestrate("lwa3-sinusoid", out, 600.0, "realtime", "kill-sim", "--no-nric")
+    assert res["rc"] == 1
+    assert re.search(r"fault: NodeTimeout: cycle \d+: node \d+ missed its TPDO for 3 consecutive", res["stderr"]), \
+        res["stderr"]
+    from mcap.reader import make_reader
+    with open(out, "rb") as fh:
+        reader = make_reader(fh)
+        t0 = int({m.name: m.metadata for m in reader.iter_metadata()}["clock"]["t0_monotonic_ns"])
+        faults = [(m.log_time, json.loads(m.data)) for _, _, m in reader.iter_messages(topics=["/loop/events"])
+                  if json.loads(m.data)["level"] == "fault"]
+    assert faults and "missed its TPDO" in faults[-1][1]["text"]
+    t_stop_ms = (t0 + faults[-1][0] - res["t_kill_ns"]) / 1e6
+    print(f"kill -> fault event: {t_stop_ms:.1f} ms")
+    assert 0 < t_stop_ms < 100, t_stop_ms
+
+
+@needs_netns
+def test_sigkill_of_the_daemon_leaves_a_log_that_reads_to_the_last_second(tmp_path):
+    out = tmp_path / "killed.mcap"
+    env = dict(os.environ, RUN_BEFORE_SIGNAL_S="3.0")
+    res = orchestrate("planar-ideal", out, 600.0, "lockstep", "sigkill-group", "--no-nric", env=env)
+    assert res["rc"] == -9
+    r = subprocess.run([sys.executable, "-m", "hil", "inspect", str(out), "--json"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    ran_s = res["sim_syncs"] / 1000.0  # cycles the daemon ran (1 kHz log time)
+    assert ran_s > 1.0
+    print(f"ran {ran_s:.3f} s, log reads {info['duration_s']:.3f} s")
+    assert ran_s - 1.0 < info["duration_s"] <= ran_s  # at most about the last second lost
+
+
+# ---------------------------------------------------------------- logging
+@needs_netns
+def test_disk_full_mid_run_is_reported_and_control_continues(tmp_path):
+    """Fault: the log's file system fills up mid-run (RLIMIT_FSIZE on the daemon: writes
+    past 600 kB fail). Expected: the recorder says so, the loop goes on to the end, the
+    run ends with exit 1 naming the log; the file reads up to its last chunk."""
+    out = tmp_path / "full.mcap"
+    env = dict(os.environ, CTL_FSIZE_LIMIT=str(600_000))
+    res = orchestrate("planar-ideal", out, 4.0, "lockstep", "none", env=env)
+    assert res["rc"] == 1
+    assert "recorder: writing" in res["stderr"] and "failed" in res["stderr"]
+    assert "control continued to the end" in res["stderr"]
+    assert "logging failed at cycle" in res["stdout"]
+    assert "4000 cycles" in res["stdout"]  # every cycle ran
+    from hil.mcaplog import read_log as read_any
+    log = read_any(out)
+    print(f"log cut at {len(log.messages['/loop/timing'])} of 4000 cycles")
+    assert 0 < len(log.messages["/loop/timing"]) < 4000
+
+
+def test_a_full_disk_at_start_is_refused_with_exit_2_and_nothing_started(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "controller", "--scenario", "planar-ideal", "--bus", "socketcan:vcan0",
+                        "--out", "/dev/full"], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert r.returncode == 2
+    assert r.stderr.strip() == "controller: cannot write the log /dev/full: No space left on device"
+
+
+# ---------------------------------------------------------------- fuzzing
+@settings(max_examples=400, deadline=None)
+@given(st.integers(0, 0x7FF), st.binary(max_size=8), st.booleans())
+def test_fuzz_a_joint_node_takes_any_frame_without_exception(cob, data, rtr):
+    from hil.config import load_scenario
+    from sim_target.arm import SimArm
+    global _ARM
+    if "_ARM" not in globals():
+        _ARM = SimArm(load_scenario("planar-ideal"), lockstep=True)
+        _ARM.power_on(0)
+    for n in _ARM.nodes:
+        n.handle(cob, data, 1_000_000, rtr=rtr)  # only frames back, never an exception
+        assert n.nmt is not None
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.integers(0, 0x7FF), st.binary(max_size=8))
+def test_fuzz_the_master_dispatch_takes_any_frame_without_exception(cob, data):
+    global _DRV
+    if "_DRV" not in globals():
+        _DRV = ArmDriver(open_bus(f"virtual:rel-fuzz-{next(_ids)}"), [1, 2, 3], ft_id=16)
+    _DRV._dispatch(can.Message(arbitration_id=cob, is_extended_id=False, data=data), 0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(["cw", "nmt", "sync"]), st.integers(0, 0xFFFF)), max_size=30))
+def test_fuzz_both_state_machines_with_command_sequences(seq):
+    """Random controlwords (CiA 402) and NMT commands in any order: the joint stays in a
+    defined state and the brake is released only in operation enabled."""
+    from drivers.ds402 import Ds402State
+    from hil.config import load_scenario
+    from sim_target.arm import SimArm
+    arm = SimArm(load_scenario("planar-ideal"), lockstep=True)
+    arm.power_on(0)
+    j = arm.joints[0]
+    for kind, v in seq:
+        if kind == "cw":
+            j.handle(0x601, bytes([0x2B, 0x40, 0x60, 0x00, v & 0xFF, v >> 8, 0, 0]), 0)
+        elif kind == "nmt":
+            j.handle(0x000, bytes([v & 0xFF, (v >> 8) % 2]), 0)
+        else:
+            j.handle(0x080, bytes([1 + v % 240]), 0)
+        assert isinstance(j.state, Ds402State)
+        assert arm.joint_io[0].brake_released == (j.state is Ds402State.OPERATION_ENABLED)
+
+
+def test_decoders_raise_only_the_protocols_own_error():
+    rng = np.random.default_rng(3)
+    decoders = [c.decode_nmt, c.decode_sync, c.decode_emcy, c.decode_heartbeat, c.decode_sdo_request,
+                c.decode_sdo_response, c.decode_joint_tpdo1_counts, c.decode_joint_tpdo2, c.decode_ft_tpdo1,
+                c.decode_ft_tpdo2, lambda d: c.decode_packed_torques(d, [0.01] * 4)]
+    for _ in range(3000):
+        data = bytes(rng.integers(0, 256, int(rng.integers(0, 9))).tolist())
+        for dec in decoders:
+            try:
+                dec(data)
+            except ProtocolError:
+                pass
+
+
+# ---------------------------------------------------------------- the report
+def test_reliability_doc_lists_only_tests_that_exist():
+    doc = (ROOT / "docs" / "RELIABILITY.md").read_text()
+    named = set(re.findall(r"`(test_[a-z0-9_]+)`", doc))
+    have = set()
+    for f in (ROOT / "tests").glob("test_*.py"):
+        have |= set(re.findall(r"^def (test_[a-z0-9_]+)", f.read_text(), re.M))
+    assert named, "docs/RELIABILITY.md names no tests"
+    assert named <= have, sorted(named - have)
+    mine = set(re.findall(r"^def (test_[a-z0-9_]+)", Path(__file__).read_text(), re.M))
+    assert mine - {"test_reliability_doc_lists_only_tests_that_exist"} <= named, sorted(mine - named)
+
+
+def test_emcy_stops_the_run_with_the_decoded_code_but_error_reset_does_not():
+    from drivers.errors import NodeFault
+    drv, master, node = _pair()
+    try:
+        node.send(can.Message(arbitration_id=0x081, is_extended_id=False, data=bytes(8)))  # 0x0000 error reset
+        drv.sync(); _tpdo(node, 1, 0.0); _tpdo(node, 2, 0.0)  # noqa: E702
+        drv.collect()  # no fault
+        node.send(can.Message(arbitration_id=0x082, is_extended_id=False,
+                              data=bytes([0x50, 0x82, 0x11, 0, 0, 0, 0, 0])))  # 0x8250 RPDO timeout
+        drv.sync(); _tpdo(node, 1, 0.0); _tpdo(node, 2, 0.0)  # noqa: E702
+        with pytest.raises(NodeFault, match=r"node 2: EMCY 0x8250 \(RPDO timeout\), error register 0x11") as ei:
+            drv.collect()
+        assert ei.value.node_id == 2 and ei.value.code == 0x8250
+    finally:
+        master.shutdown()
+        node.shutdown()
