@@ -22,7 +22,7 @@ from drivers import codec as c
 from drivers.bus import open_bus
 from drivers.driver import ArmDriver
 from drivers.errors import BusBusyError, BusError, NodeTimeout, ProtocolError
-from test_daemon_processes import needs_netns, orchestrate, read_log
+from test_daemon_processes import needs_netns, orchestrate
 
 ROOT = Path(__file__).resolve().parent.parent
 _ids = itertools.count()
