@@ -23,6 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 BUS = "udp_multicast:239.74.163.2"
 EXTRA: list[str] = []
+RELAXED = [False]
 
 
 def in_private_netns() -> bool:
@@ -48,7 +49,8 @@ def relaxed(scenario: str, tmp: Path) -> Path:
 def one(scenario: str, record: bool, seconds: float, tmp: Path) -> dict:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     robot = "planar3" if scenario.startswith("planar") else "lwa3"
-    scenario_file = relaxed(scenario, tmp)
+    from hil.config import scenario_path
+    scenario_file = relaxed(scenario, tmp) if RELAXED[0] else scenario_path(scenario)
     sim = subprocess.Popen([sys.executable, "-m", "sim_target", "--robot", robot, "--bus", BUS, "--scenario",
                             str(scenario_file), "--realtime", *EXTRA], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL)
@@ -71,6 +73,9 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--scenario", action="append", help="scenario(s) to run (default planar-friction and lwa3-sinusoid)")
+    ap.add_argument("--relaxed", action="store_true",
+                    help="receive deadline 0.9 periods and 10 stale cycles (for machines where the defaults fault)")
     ap.add_argument("--no-rt", action="store_true", help="pass --no-rt to the daemon (no SCHED_FIFO/affinity/mlockall)")
     a = ap.parse_args()
     if a.no_rt:
@@ -81,7 +86,8 @@ def main() -> None:
     subprocess.run(["ip", "route", "add", "224.0.0.0/4", "dev", "lo"], check=False)
     tmp = Path("/tmp/bench_daemon")
     tmp.mkdir(exist_ok=True)
-    for scenario in ("planar-friction", "lwa3-sinusoid"):
+    RELAXED[0] = a.relaxed
+    for scenario in a.scenario or ("planar-friction", "lwa3-sinusoid"):
         res = {True: [], False: []}
         for _ in range(a.repeats):
             for record in (False, True):
