@@ -21,15 +21,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from drivers.bus import in_private_netns, prepare_private_netns  # noqa: E402
 BUS = "udp_multicast:239.74.163.2"
 EXTRA: list[str] = []
-RELAXED = [False]
-
-
-def in_private_netns() -> bool:
-    """Only a loopback interface exists: a private namespace made by unshare -n."""
-    import socket
-    return [name for _, name in socket.if_nameindex()] == ["lo"]
 
 
 def relaxed(scenario: str, tmp: Path) -> Path:
@@ -46,11 +40,11 @@ def relaxed(scenario: str, tmp: Path) -> Path:
     return p
 
 
-def one(scenario: str, record: bool, seconds: float, tmp: Path) -> dict:
+def one(scenario: str, record: bool, seconds: float, tmp: Path, relax: bool) -> dict:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     robot = "planar3" if scenario.startswith("planar") else "lwa3"
     from hil.config import scenario_path
-    scenario_file = relaxed(scenario, tmp) if RELAXED[0] else scenario_path(scenario)
+    scenario_file = relaxed(scenario, tmp) if relax else scenario_path(scenario)
     sim = subprocess.Popen([sys.executable, "-m", "sim_target", "--robot", robot, "--bus", BUS, "--scenario",
                             str(scenario_file), "--realtime", *EXTRA], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL)
@@ -82,16 +76,14 @@ def main() -> None:
         EXTRA.append("--no-rt")
     if not in_private_netns():
         sys.exit("bench_daemon: run me inside a private network namespace: unshare -n ... (never multicast here)")
-    subprocess.run(["ip", "link", "set", "lo", "up"], check=True)
-    subprocess.run(["ip", "route", "add", "224.0.0.0/4", "dev", "lo"], check=False)
+    prepare_private_netns()
     tmp = Path("/tmp/bench_daemon")
     tmp.mkdir(exist_ok=True)
-    RELAXED[0] = a.relaxed
     for scenario in a.scenario or ("planar-friction", "lwa3-sinusoid"):
         res = {True: [], False: []}
         for _ in range(a.repeats):
             for record in (False, True):
-                t = one(scenario, record, a.seconds, tmp)
+                t = one(scenario, record, a.seconds, tmp, a.relaxed)
                 res[record].append(t)
                 tag = "recording" if record else "no log   "
                 if "error" in t:

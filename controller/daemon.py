@@ -88,7 +88,7 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
             model.ee_rotation(warm.q)
             ctl.compute(warm, period_s)
             drv.service()
-        ctl.q_n = None  # the first real cycle resets the nominal plant to the measured state
+        ctl.restart()  # the first real cycle resets the nominal plant to the measured state
         if not lockstep and realtime_setup is not None:
             res.rt_report = realtime_setup()
             for line in res.rt_report:
@@ -198,12 +198,11 @@ class _Fault(Exception):
 
 def measured_bus_load(stats, duration_ns: int, bitrate_bps: int, *, cycles: int) -> dict:
     """DESIGN 3.3 from the frames this master actually sent and received in the cyclic
-    phase (heartbeats included, bring-up and own echoes excluded): bits per second at nominal and
-    worst-case stuffing, as a fraction of the bit rate."""
-    from drivers.budget import frame_bits
+    phase (heartbeats included, bring-up and own echoes excluded): bits per second at nominal
+    and worst-case stuffing, as a fraction of the bit rate."""
+    from drivers.budget import bits_for_counts
     counts = [a + b for a, b in zip(stats.frames_tx, stats.frames_rx)]
-    bits_w = sum(n * frame_bits(k, True) for k, n in enumerate(counts))
-    bits_n = sum(n * frame_bits(k, False) for k, n in enumerate(counts))
+    bits_w, bits_n = bits_for_counts(counts, True), bits_for_counts(counts, False)
     secs = max(duration_ns, 1) * 1e-9
     return {"frames": sum(counts), "frames_tx": sum(stats.frames_tx), "frames_rx": sum(stats.frames_rx),
             "duration_s": round(secs, 3), "cycles": cycles, "bitrate_bps": bitrate_bps,

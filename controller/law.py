@@ -149,6 +149,11 @@ class ImpedanceController:
         self._last = None
         self.resyncs = 0
 
+    def restart(self) -> None:
+        """Forget the nominal plant: the next :meth:`compute` starts from the measured state
+        (after a warm-up, or when control resumes)."""
+        self.q_n = self.dq_n = None
+
     def _tau_c(self, q, dq) -> tuple[np.ndarray, object]:
         dyn = self.model.compute(q, dq)
         if self.law == "projection":

@@ -28,6 +28,11 @@ def frame_bits(n_bytes: int, stuffing: bool = True) -> int:
     return bits
 
 
+def bits_for_counts(counts_by_length: Iterable[int], stuffing: bool = True) -> int:
+    """Bits on the wire of frames counted by data length (index 0..8 = bytes of data)."""
+    return sum(int(n) * frame_bits(k, stuffing) for k, n in enumerate(counts_by_length))
+
+
 class BudgetLevel(enum.Enum):
     OK = "ok"
     WARN = "warn"

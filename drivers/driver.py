@@ -255,12 +255,17 @@ class ArmDriver:
             msg = self._recv(0.0)
 
     def _send(self, frame: Frame) -> None:
+        """Send that raises BusError (bring-up, SDO, NMT: a refusal there ends the step)."""
         send_frame(self.bus, frame)
-        self.stats.frames_tx[len(frame.data)] += 1
-        if self.frame_tap is not None:
-            self.frame_tap(self.clock(), frame.cob_id, frame.data, True)
+        self._sent(frame.cob_id, frame.data, None)
 
-    def _send_raw(self, cob: int, data: bytes) -> bool:
+    def _sent(self, cob: int, data: bytes, t_ns: int | None) -> None:
+        """Account for a frame the interface took: count it, show it to the frame tap."""
+        self.stats.frames_tx[len(data)] += 1
+        if self.frame_tap is not None:
+            self.frame_tap(self.clock() if t_ns is None else t_ns, cob, data, True)
+
+    def _send_raw(self, cob: int, data: bytes, t_ns: int | None = None) -> bool:
         """Cyclic send that never raises on the first failures: a refused frame (e.g.
         ENOBUFS, "No buffer space available", from a full socketcan tx queue, or a bus-off
         adapter) is counted and dropped; the nodes then miss one RPDO/SYNC, which their
@@ -273,7 +278,7 @@ class ArmDriver:
             self._send_failed_this_cycle = True
             self._last_send_error = f"send of 0x{cob:03X} failed: {exc}"
             return False
-        self.stats.frames_tx[len(data)] += 1
+        self._sent(cob, data, t_ns)
         return True
 
     # ------------------------------------------------------------------ SDO
@@ -488,8 +493,7 @@ class ArmDriver:
         self._cycle += 1
         self._t_sync = self.clock()
         data = c.encode_sync(self._sync_counter).data
-        if self._send_raw(COB_SYNC, data) and self.frame_tap is not None:
-            self.frame_tap(self._t_sync, COB_SYNC, data, True)
+        self._send_raw(COB_SYNC, data, self._t_sync)
         return self._cycle
 
     def collect(self) -> ArmState:
@@ -570,7 +574,6 @@ class ArmDriver:
         operation" controlword, one frame per 4 joints (a different controlword, e.g. quick
         stop, always goes out in every joint's RPDO1)."""
         values = tau.tolist() if isinstance(tau, np.ndarray) else list(tau)
-        tap = self.frame_tap
         if self.packed_rpdo and controlword == 0x0F:
             for f, cob in enumerate(self.packed_cob_ids):
                 sl = slice(4 * f, 4 * f + 4)
@@ -579,8 +582,6 @@ class ArmDriver:
                 except ProtocolError as exc:
                     raise ProtocolError(f"joints {', '.join(map(str, self.joint_ids[sl]))}: {exc}") from None
                 self._send_raw(cob, data)
-                if tap is not None:
-                    tap(self.clock(), cob, data, True)
         else:
             encode = c.encode_joint_rpdo1
             for nid, cob, scale, value in zip(self.joint_ids, self._rpdo_cobs, self._scales, values):
@@ -589,8 +590,6 @@ class ArmDriver:
                 except ProtocolError as exc:
                     raise ProtocolError(f"joint {nid}: {exc} (+-{0x7FFF * scale:.1f} N m)") from None
                 self._send_raw(cob, data)
-                if tap is not None:
-                    tap(self.clock(), cob, data, True)
         self.service()
 
     def service(self) -> None:
@@ -604,8 +603,7 @@ class ArmDriver:
         if now - self._last_hb_sent >= self.heartbeat_ms * 1_000_000:
             self._last_hb_sent = now
             f = c.encode_heartbeat(MASTER_NODE_ID, HeartbeatState.OPERATIONAL)
-            if self._send_raw(f.cob_id, f.data) and self.frame_tap is not None:  # a refusal is counted
-                self.frame_tap(now, f.cob_id, f.data, True)
+            self._send_raw(f.cob_id, f.data, now)  # a refusal is counted
 
     def check_heartbeats(self, now: int | None = None) -> None:
         """NodeTimeout naming every node silent for more than 1.5x its heartbeat time."""

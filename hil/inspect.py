@@ -119,25 +119,25 @@ def analyze(log: Log) -> dict:
         b = arm_cycle_budget(dof, round(1e9 / rate), packed=cfg.get("bus.packed_rpdo") == "True")
         out["bus_load"] = {"worst_case": round(b.load_worst, 4), "nominal": round(b.load_nominal, 4),
                            "busiest_cycle": round(b.load_worst_cycle, 4), "text": "model: " + b.describe()}
-    measured = _measured_bus_load(log)
+    measured = bus_load_from_log(log)
     if measured:
         out.setdefault("bus_load", {})["measured"] = measured
     out["impedance"] = _fidelity(log, cfg, dt)
     return out
 
 
-def _measured_bus_load(log: Log) -> dict | None:
+def bus_load_from_log(log: Log) -> dict | None:
     """The bus load of the frames actually exchanged: from /can/frames when recorded
     (every frame, both directions), else from the daemon's end-of-run counts (metadata)."""
     frames = log.messages.get("/can/frames")
     if frames and len(frames) > 1:
-        from drivers.budget import frame_bits
+        from drivers.budget import bits_for_counts
         n_by_len = np.bincount([len(m["data"]) // 2 for _, m in frames], minlength=9)
         secs = (frames[-1][0] - frames[0][0]) * 1e-9
         rate = float(log.metadata.get("config", {}).get("bus.bitrate", "1000000"))
         if secs > 0:
-            w = sum(int(n) * frame_bits(k, True) for k, n in enumerate(n_by_len)) / secs
-            nom = sum(int(n) * frame_bits(k, False) for k, n in enumerate(n_by_len)) / secs
+            w = bits_for_counts(n_by_len, True) / secs
+            nom = bits_for_counts(n_by_len, False) / secs
             return {"source": "/can/frames", "frames": len(frames), "duration_s": round(secs, 3),
                     "load_worst": round(w / rate, 4), "load_nominal": round(nom / rate, 4),
                     "text": f"bus load measured from {len(frames)} logged frames: {100 * w / rate:.1f}% worst-case stuffing, "

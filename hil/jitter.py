@@ -22,7 +22,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.bus import resolve_bus_spec
+from drivers.bus import in_private_netns, prepare_private_netns, resolve_bus_spec
 from drivers.errors import BusSpecError
 from hil.config import ConfigError, load_scenario, scenario_path
 
@@ -96,11 +95,6 @@ def parse_cyclictest(text: str, period_us: float, name: str) -> Series:
     misses = int(c[b >= period_us].sum()) + n_over  # a wake-up later than one period
     return Series(name, total, misses, pct(0.50), pct(0.99), pct(0.999), float(mx.group(1)), hist=(b, c),
                   note=f"{n_over} samples above the {HIST_MAX_US} us histogram" if n_over else "")
-
-
-def in_private_netns() -> bool:
-    """Only a loopback interface: a private namespace (``unshare -n``)."""
-    return [name for _, name in socket.if_nameindex()] == ["lo"]
 
 
 class Jitter:
@@ -231,8 +225,8 @@ class Jitter:
             res["extra_misses_per_10k"] = {s.name: round(ours.misses_per_10k - s.misses_per_10k, 2)
                                            for s in series[:-1] if "with sim" in s.name}
         if "log" in info:
-            from hil.inspect import _measured_bus_load
-            bl = _measured_bus_load(info["log"])
+            from hil.inspect import bus_load_from_log
+            bl = bus_load_from_log(info["log"])
             if bl:
                 res["bus_load_measured"] = bl
         from drivers.budget import arm_cycle_budget
@@ -248,9 +242,10 @@ class Jitter:
         """The daemon's MCAP with the figures as ``jitter`` metadata (flattened strings)."""
         if not self._mcap.is_file():
             return None
+        from hil.config import flatten
         from hil.mcaplog import merge
         out.parent.mkdir(parents=True, exist_ok=True)
-        merge(out, self._mcap, extra_metadata={"jitter": _flatten(res)})
+        merge(out, self._mcap, extra_metadata={"jitter": flatten(res)})
         return out
 
     def plot(self, out: str) -> str:
@@ -277,17 +272,6 @@ class Jitter:
         fig.savefig(out, dpi=110)
         plt.close(fig)
         return out
-
-
-def _flatten(d: dict, prefix: str = "") -> dict[str, str]:
-    out: dict[str, str] = {}
-    for k, v in d.items():
-        key = f"{prefix}.{k}" if prefix else str(k)
-        if isinstance(v, dict):
-            out.update(_flatten(v, key))
-        else:
-            out[key] = str(v)
-    return out
 
 
 def format_text(res: dict) -> str:
@@ -321,9 +305,7 @@ def jitter(scenario: str | None, *, rate: float | None, duration: float, bus: st
            as_json: bool, out: str | None, rt: bool = True, force: bool = False) -> int:
     j = Jitter(scenario or "planar-friction", rate=rate, duration=duration, bus=bus, rt=rt, force=force)
     if j.spec.interface == "udp_multicast" and os.geteuid() == 0:
-        # a fresh private namespace has lo down and no multicast route
-        subprocess.run(["ip", "link", "set", "lo", "up"], check=False)
-        subprocess.run(["ip", "route", "add", "224.0.0.0/4", "dev", "lo"], check=False, capture_output=True)
+        prepare_private_netns()
     if not as_json:
         print(f"hil jitter: 4 phases of {duration:g} s (floors idle, floors with the sim target, the controller)...",
               flush=True)

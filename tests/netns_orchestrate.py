@@ -13,13 +13,14 @@ import sys
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+from drivers.bus import prepare_private_netns  # noqa: E402
 
 
 def main() -> int:
     scenario, out, duration, mode, action = sys.argv[1:6]
     extra = sys.argv[6:]
-    subprocess.run(["ip", "link", "set", "lo", "up"], check=True)
-    subprocess.run(["ip", "route", "add", "224.0.0.0/4", "dev", "lo"], check=True)
+    prepare_private_netns()
     bus = "udp_multicast:239.74.163.2"
     env = dict(os.environ, PYTHONPATH=ROOT)
     robot = "planar3" if scenario.startswith("planar") else "lwa3"

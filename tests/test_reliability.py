@@ -22,24 +22,11 @@ from drivers import codec as c
 from drivers.bus import open_bus
 from drivers.driver import ArmDriver
 from drivers.errors import BusBusyError, BusError, NodeTimeout, ProtocolError
+from helpers import driver_pair, send_tpdo
 from test_daemon_processes import needs_netns, orchestrate
 
 ROOT = Path(__file__).resolve().parent.parent
 _ids = itertools.count()
-
-
-def _pair(**kw):
-    ch = f"virtual:rel-{next(_ids)}"
-    master, node = open_bus(ch), open_bus(ch)
-    args = dict(period_ns=10_000_000, lockstep=False, rx_deadline_ns=1_000_000, max_stale_cycles=2) | kw
-    drv = ArmDriver(master, [1, 2], ft_id=None, **args)
-    drv._cycle = 5  # past the start-up watchdog of cycle 0
-    return drv, master, node
-
-
-def _tpdo(node, nid: int, q: float, data: bytes | None = None) -> None:
-    node.send(can.Message(arbitration_id=0x180 + nid, is_extended_id=False,
-                          data=data if data is not None else c.encode_joint_tpdo1(q, 0.0, 0.0, 0.01)))
 
 
 # ---------------------------------------------------------------- lossy bus
@@ -48,7 +35,7 @@ def test_tpdo_loss_reuses_the_last_value_at_most_2_cycles_counts_every_stale_use
     """Fault: a fraction of the TPDOs lost (seeded). Expected: every lost TPDO is one stale
     use (the last value reused), and the third consecutive loss of one node stops the run
     with NodeTimeout naming it. Measured: stale uses against losses injected, exactly."""
-    drv, master, node = _pair()
+    drv, master, node = driver_pair()
     rng = np.random.default_rng(int(loss * 1000))
     injected, run_of, stopped = 0, [0, 0], None
     try:
@@ -60,7 +47,7 @@ def test_tpdo_loss_reuses_the_last_value_at_most_2_cycles_counts_every_stale_use
                     run_of[j] += 1
                 else:
                     run_of[j] = 0
-                    _tpdo(node, nid, 1e-3 * k)
+                    send_tpdo(node, nid, 1e-3 * k)
             if max(run_of) > 2:
                 with pytest.raises(NodeTimeout, match=r"missed its TPDO for 3 consecutive cycles") as ei:
                     drv.collect()
@@ -89,20 +76,20 @@ def test_a_node_counts_lost_syncs_by_the_counter():
 
 # ---------------------------------------------------------------- hostile bus
 def test_duplicates_and_implausible_jumps_of_our_cob_ids_are_detected_and_counted():
-    drv, master, node = _pair()
+    drv, master, node = driver_pair()
     try:
         from drivers.driver import JointInfo
         drv.joints = [JointInfo(n, 100.0, 0.01, 10.0, -3, 3, 2.0) for n in (1, 2)]
         drv._jump_limit = [2.0 * 2.0 * 0.01 + 1e-3] * 2  # as bring-up sets it
         drv.sync()
-        _tpdo(node, 1, 0.01); _tpdo(node, 1, 0.9); _tpdo(node, 2, 0.0)  # noqa: E702
+        send_tpdo(node, 1, 0.01); send_tpdo(node, 1, 0.9); send_tpdo(node, 2, 0.0)  # noqa: E702
         st_ = drv.collect()
         assert st_.q[0] == pytest.approx(0.01, abs=1e-6)  # the first of the cycle is kept
         drv.sync()
-        _tpdo(node, 1, 0.01); _tpdo(node, 2, 1.5)  # noqa: E702  # 1.5 rad in 10 ms at 2 rad/s: impossible
+        send_tpdo(node, 1, 0.01); send_tpdo(node, 2, 1.5)  # noqa: E702  # 1.5 rad in 10 ms at 2 rad/s: impossible
         drv.collect()
         drv.sync()
-        _tpdo(node, 1, 0.1, data=b"\x00\x01\x02"); _tpdo(node, 1, 0.01); _tpdo(node, 2, 1.5)  # noqa: E702
+        send_tpdo(node, 1, 0.1, data=b"\x00\x01\x02"); send_tpdo(node, 1, 0.01); send_tpdo(node, 2, 1.5)  # noqa: E702
         drv.collect()
         drv.sync()
         assert drv.stats.counters["duplicate_tpdo"] == 1
@@ -205,12 +192,12 @@ def test_send_failures_are_counted_and_only_a_lasting_failure_stops():
         drv.send_torques([0.0])
         assert drv.stats.send_failures == 3  # the SYNC, the RPDO1 and the master heartbeat
         fb.fail = False
-        drv.sync(); _tpdo(node, 1, 0.0); drv.collect(); drv.send_torques([0.0])  # noqa: E702
+        drv.sync(); send_tpdo(node, 1, 0.0); drv.collect(); drv.send_torques([0.0])  # noqa: E702
         fb.fail = True
         with pytest.raises(BusError, match=r"sends failed in 3 consecutive cycles .*No buffer space available"):
             for _ in range(4):
                 drv.sync()
-                _tpdo(node, 1, 0.0)  # the node still answers: only the send-failure rule is tested
+                send_tpdo(node, 1, 0.0)  # the node still answers: only the send-failure rule is tested
                 drv.collect()
                 drv.send_torques([0.0])
     finally:
@@ -219,7 +206,7 @@ def test_send_failures_are_counted_and_only_a_lasting_failure_stops():
 
 
 def test_error_frames_are_counted_never_raised():
-    drv, master, node = _pair()
+    drv, master, node = driver_pair()
     try:
         node.send(can.Message(is_error_frame=True, arbitration_id=0x20000004, is_extended_id=True, data=bytes(8)))
         drv.sync()
@@ -406,14 +393,14 @@ def test_reliability_doc_lists_only_tests_that_exist():
 
 def test_emcy_stops_the_run_with_the_decoded_code_but_error_reset_does_not():
     from drivers.errors import NodeFault
-    drv, master, node = _pair()
+    drv, master, node = driver_pair()
     try:
         node.send(can.Message(arbitration_id=0x081, is_extended_id=False, data=bytes(8)))  # 0x0000 error reset
-        drv.sync(); _tpdo(node, 1, 0.0); _tpdo(node, 2, 0.0)  # noqa: E702
+        drv.sync(); send_tpdo(node, 1, 0.0); send_tpdo(node, 2, 0.0)  # noqa: E702
         drv.collect()  # no fault
         node.send(can.Message(arbitration_id=0x082, is_extended_id=False,
                               data=bytes([0x50, 0x82, 0x11, 0, 0, 0, 0, 0])))  # 0x8250 RPDO timeout
-        drv.sync(); _tpdo(node, 1, 0.0); _tpdo(node, 2, 0.0)  # noqa: E702
+        drv.sync(); send_tpdo(node, 1, 0.0); send_tpdo(node, 2, 0.0)  # noqa: E702
         with pytest.raises(NodeFault, match=r"node 2: EMCY 0x8250 \(RPDO timeout\), error register 0x11") as ei:
             drv.collect()
         assert ei.value.node_id == 2 and ei.value.code == 0x8250

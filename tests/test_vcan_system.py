@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from drivers.bus import open_bus
+from helpers import stop
 from drivers.driver import ArmDriver
 
 pytestmark = pytest.mark.vcan
@@ -51,11 +52,7 @@ def test_bring_up_and_100_cycles_captured_by_candump(tmp_path, python_exe):
         time.sleep(0.5)
     finally:
         bus.shutdown()
-        sim.send_signal(signal.SIGTERM)
-        try:
-            sim.wait(60)
-        except subprocess.TimeoutExpired:
-            sim.kill()
+        stop(sim)
         dump.send_signal(signal.SIGINT)
         dump.wait(10)
     assert sim.returncode == 0, sim.stderr.read()

@@ -451,11 +451,15 @@ def scenario_path(name_or_path: str | Path) -> Path:
 
 
 def flatten(obj: Any, prefix: str = "") -> dict[str, str]:
-    """Flatten a config dataclass to ``{"controller.nric.gamma": "0.3", ...}`` (MCAP metadata)."""
+    """Flatten a config dataclass (or a nested dict of results) to ``{"controller.nric.gamma":
+    "0.3", ...}`` (MCAP metadata)."""
     out: dict[str, str] = {}
     if dataclasses.is_dataclass(obj):
         for f in dataclasses.fields(obj):
             out.update(flatten(getattr(obj, f.name), f"{prefix}.{f.name}" if prefix else f.name))
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            out.update(flatten(v, f"{prefix}.{k}" if prefix else str(k)))
     elif isinstance(obj, tuple) and any(dataclasses.is_dataclass(x) for x in obj):
         for i, x in enumerate(obj):
             out.update(flatten(x, f"{prefix}[{i}]"))

@@ -1,0 +1,70 @@
+"""Helpers shared by the tests: process lifecycles and a master driver against frames the
+test plays itself."""
+from __future__ import annotations
+
+import itertools
+import os
+import signal
+import subprocess
+from contextlib import contextmanager
+from pathlib import Path
+
+import can
+
+from drivers import codec as c
+from drivers.bus import open_bus
+from drivers.driver import ArmDriver
+
+ROOT = Path(__file__).resolve().parent.parent
+_ids = itertools.count()
+
+
+def stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 60.0) -> None:
+    """Signal a process and wait for it; kill it if it does not exit in ``timeout``."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+@contextmanager
+def vcan_run(python_exe: str, scenario: str, robot: str, out: Path):
+    """Sim target and controller daemon (lock-step) as two processes on vcan0; yields the
+    daemon's Popen once it reported "operation enabled". The sim is stopped on exit and the
+    daemon killed if it is still running."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    sim = subprocess.Popen([python_exe, "-m", "sim_target", "--robot", robot, "--bus", "socketcan:vcan0",
+                            "--scenario", scenario, "--lockstep"], cwd=ROOT, env=env,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    ctl = subprocess.Popen([python_exe, "-m", "controller", "--scenario", scenario, "--bus",
+                            "socketcan:vcan0", "--out", str(out), "--duration", "600", "--lockstep"],
+                           cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in ctl.stdout:
+            if "operation enabled" in line:
+                break
+        yield ctl
+    finally:
+        if ctl.poll() is None:
+            ctl.kill()
+        stop(sim)
+
+
+def driver_pair(**kw) -> tuple[ArmDriver, can.BusABC, can.BusABC]:
+    """(driver of joints 1 and 2 in real time, its bus, the bus the test plays the nodes on),
+    past the start-up watchdog of cycle 0. ``kw`` overrides the driver's arguments."""
+    ch = f"virtual:helpers-{next(_ids)}"
+    master, node = open_bus(ch), open_bus(ch)
+    args = dict(period_ns=10_000_000, lockstep=False, rx_deadline_ns=1_000_000, max_stale_cycles=2) | kw
+    drv = ArmDriver(master, [1, 2], ft_id=None, **args)
+    drv._cycle = 5
+    return drv, master, node
+
+
+def send_tpdo(node: can.BusABC, nid: int, q: float, data: bytes | None = None) -> None:
+    """A joint TPDO1 of node ``nid`` at position ``q`` [rad] (or these raw ``data`` bytes)."""
+    node.send(can.Message(arbitration_id=0x180 + nid, is_extended_id=False,
+                          data=data if data is not None else c.encode_joint_tpdo1(q, 0.0, 0.0, 0.01)))
