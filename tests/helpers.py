@@ -31,7 +31,7 @@ def stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 60.
 
 
 @contextmanager
-def vcan_run(python_exe: str, scenario: str, robot: str, out: Path):
+def vcan_run(python_exe: str, scenario: str, robot: str, out: Path, extra: tuple[str, ...] = ()):
     """Sim target and controller daemon (lock-step) as two processes on vcan0; yields the
     daemon's Popen once it reported "operation enabled". The sim is stopped on exit and the
     daemon killed if it is still running."""
@@ -40,7 +40,7 @@ def vcan_run(python_exe: str, scenario: str, robot: str, out: Path):
                             "--scenario", scenario, "--lockstep"], cwd=ROOT, env=env,
                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     ctl = subprocess.Popen([python_exe, "-m", "controller", "--scenario", scenario, "--bus",
-                            "socketcan:vcan0", "--out", str(out), "--duration", "600", "--lockstep"],
+                            "socketcan:vcan0", "--out", str(out), "--duration", "600", "--lockstep", *extra],
                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         for line in ctl.stdout:
