@@ -198,9 +198,10 @@ class ArmDriver:
                 p, v, t = c.decode_joint_tpdo1_counts(data)
                 if i in self._seen:
                     # a second TPDO1 of one node in one cycle: a foreign frame reusing its
-                    # COB-ID (or a node answering twice); the first one of the cycle is kept
+                    # COB-ID, or the previous cycle's answer still in flight at SYNC followed
+                    # by this cycle's; counted, and the newer value is used (keeping the
+                    # first would keep the stale one in the second case)
                     self.stats.counters["duplicate_tpdo"] += 1
-                    return None
                 self._seen.add(i)
                 q_new = p * c.POSITION_SCALE
                 if abs(q_new - self._q[i]) > self._jump_limit[i]:

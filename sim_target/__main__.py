@@ -27,6 +27,8 @@ def main(argv: list[str] | None = None) -> int:
     mode.add_argument("--realtime", action="store_true")
     ap.add_argument("--seed", type=int)
     ap.add_argument("--out", help="write /sim/truth (true f_ext, friction, q, dq per cycle) to this MCAP file")
+    ap.add_argument("--wire-time", action="store_true",
+                    help="emulate wire time at the scenario's bit rate (also bus.wire_time in the scenario)")
     ap.add_argument("--no-rt", action="store_true",
                     help="real-time mode without SCHED_FIFO/affinity/mlockall (they are used when permitted)")
     ap.add_argument("--cycles", type=int, default=0, help="exit after this many SYNCs (0 = until signalled)")
@@ -60,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
             bus.shutdown()
             print(f"sim_target: cannot write --out {args.out}: {exc.strerror}", file=sys.stderr)
             return 2
-    runner = SimRunner(bus, arm)
+    runner = SimRunner(bus, arm, wire_time=True if args.wire_time else None)
     signal.signal(signal.SIGTERM, lambda *_: runner.stop_event.set())
     signal.signal(signal.SIGINT, lambda *_: runner.stop_event.set())
     print(f"sim_target: {args.robot} with nodes {', '.join(map(str, scenario.robot.joint_ids))} "

@@ -13,16 +13,22 @@ from typing import Callable
 
 import can
 
+from drivers.budget import frame_bits
 from drivers.bus import send_frame
 from sim_target.arm import SimArm
 
 
 class SimRunner:
     def __init__(self, bus: can.BusABC, arm: SimArm, *, clock: Callable[[], int] = time.monotonic_ns,
-                 poll_s: float | None = None):
+                 poll_s: float | None = None, wire_time: bool | None = None):
         self.bus = bus
         self.arm = arm
         self.clock = clock
+        bus_cfg = arm.scenario.bus
+        self.wire_time = bus_cfg.wire_time if wire_time is None else wire_time
+        self.ns_per_bit = 1e9 / bus_cfg.bitrate
+        self.bus_free_ns = 0
+        """emulated wire: when the bus falls idle [ns, this process's clock]"""
         # how long one recv may block: in real time the plant advances between frames, so
         # short; in lock-step only heartbeats (>= 10 ms) need the wake-ups, and every
         # needless wake-up competes for the GIL with an in-process master
@@ -34,13 +40,36 @@ class SimRunner:
         self.echo_ignored = 0
         self._thread: threading.Thread | None = None
 
-    def _send(self, frames) -> None:
+    def _send(self, frames, *, answer: bool = False) -> None:
+        if self.wire_time and len(frames) > 1:
+            frames = sorted(frames, key=lambda f: f.cob_id)  # arbitration: the lowest COB-ID wins
         for f in frames:
+            if self.wire_time:
+                # delivered once its last bit is on the wire; the nodes' answers queue for the
+                # wire from the end of the frame they answer (real nodes answer in parallel,
+                # within microseconds), not from when this one process got round to them
+                self._wait_for_wire(len(f.data), from_ns=self.bus_free_ns if answer else None)
             try:
                 send_frame(self.bus, f)
                 self.frames_out += 1
             except Exception:  # a full tx queue must not kill the sim; counted
                 self.send_errors += 1
+
+    def _wait_for_wire(self, n_bytes: int, from_ns: int | None = None) -> None:
+        """Emulated wire time: a frame occupies the bus for its worst-case-stuffed bits
+        (DESIGN 3.3) at the bit rate, starting when the bus falls idle; block until then.
+        Frames the master sends are charged the same on arrival (see :meth:`run`), so the
+        SYNC-to-last-TPDO latency matches a real bus. Arbitration between the master's and
+        the sim's frames is approximated: whatever this process sees first goes first."""
+        now = self.clock()
+        start = max(now if from_ns is None else from_ns, self.bus_free_ns)
+        done = start + int(frame_bits(n_bytes) * self.ns_per_bit)
+        self.bus_free_ns = done
+        left = done - now
+        if left > 300_000:
+            time.sleep((left - 200_000) * 1e-9)
+        while self.clock() < done:
+            pass
 
     def run(self, until: Callable[[], bool] | None = None) -> None:
         arm = self.arm
@@ -67,11 +96,15 @@ class SimRunner:
                 elif msg.arbitration_id in own and not msg.is_remote_frame:
                     self.echo_ignored += 1  # our own frame echoed back (udp_multicast)
                 elif not msg.is_error_frame:
+                    if self.wire_time:  # the master's frame reaches us after its own wire time
+                        self._wait_for_wire(len(msg.data))
+                        now = self.clock()
                     is_sync = msg.arbitration_id == 0x080 and not msg.is_remote_frame
                     if is_sync and not arm.lockstep:
                         self._catch_up(now, period)
                     self.frames_in += 1
-                    self._send(arm.handle(msg.arbitration_id, bytes(msg.data), now, rtr=msg.is_remote_frame))
+                    self._send(arm.handle(msg.arbitration_id, bytes(msg.data), now, rtr=msg.is_remote_frame),
+                               answer=True)
                     if is_sync and not arm.lockstep and self.plant_wall_ns - now < 2 * period:
                         # integrate the coming period now, right after the TPDOs went out,
                         # with the torques just latched (the same order as lock-step)

@@ -29,7 +29,7 @@ def rig(request):
     ch = f"virtual:it-{next(_ids)}"
     arm = SimArm(scen, lockstep=lockstep)
     sim_bus, bus = open_bus(ch), open_bus(ch)
-    runner = SimRunner(sim_bus, arm)
+    runner = SimRunner(sim_bus, arm, wire_time=params.get("wire_time", False))
     if params.get("drop_node"):
         arm.nodes = [n for n in arm.nodes if n.node_id != params["drop_node"]]
     runner.start()
@@ -105,6 +105,32 @@ def test_packed_rpdo_carries_every_joints_torque_in_one_frame_per_four_joints(ri
     drv.quick_stop()
     drv.collect()
     assert all(j.state is Ds402State.QUICK_STOP_ACTIVE for j in arm.joints)
+
+
+@pytest.mark.parametrize("rig", [{"wire_time": True}], indirect=True)
+def test_emulated_wire_time_delays_the_answers_by_their_bits_in_arbitration_order(rig):
+    """bus.wire_time: every frame takes its worst-case-stuffed bits at 1 Mbit/s on one
+    shared wire; the nodes' TPDOs go out lowest COB-ID first."""
+    from drivers.budget import frame_bits
+    drv, _, _ = rig
+    drv.bring_up()
+    order = []
+    drv.frame_tap = lambda t, cob, data, tx: order.append(cob) if not tx else None
+    floor_ns = (frame_bits(1) + 8 * frame_bits(8)) * 1000  # SYNC, then 7 joint TPDO1 + F/T TPDO1
+    rx = []
+    for k in range(20):
+        order.clear()
+        drv.sync()
+        st = drv.collect()
+        drv.send_torques(np.zeros(7))
+        time.sleep(0.002)  # the TPDO2s after the TPDO1s
+        drv._pump(0.0)
+        rx.append(st.rx_ns)
+        data = [cob for cob in order if 0x181 <= cob <= 0x290]
+        assert data == sorted(data), (k, [hex(x) for x in data])
+        if k == 0:  # the first SYNC after enable also carries every joint's TPDO2 (0x281..)
+            assert sum(0x281 <= cob <= 0x287 for cob in data) == 7
+    assert min(rx) >= floor_ns  # never faster than the wire
 
 
 def test_torque_outside_the_pdo_range_names_the_joint(rig):

@@ -84,16 +84,17 @@ def test_duplicates_and_implausible_jumps_of_our_cob_ids_are_detected_and_counte
         drv.sync()
         send_tpdo(node, 1, 0.01); send_tpdo(node, 1, 0.9); send_tpdo(node, 2, 0.0)  # noqa: E702
         st_ = drv.collect()
-        assert st_.q[0] == pytest.approx(0.01, abs=1e-6)  # the first of the cycle is kept
+        assert st_.q[0] == pytest.approx(0.9, abs=1e-6)  # the newer of the cycle is used
         drv.sync()
-        send_tpdo(node, 1, 0.01); send_tpdo(node, 2, 1.5)  # noqa: E702  # 1.5 rad in 10 ms at 2 rad/s: impossible
+        send_tpdo(node, 1, 0.9); send_tpdo(node, 2, 1.5)  # noqa: E702  # 1.5 rad in 10 ms at 2 rad/s: impossible
         drv.collect()
         drv.sync()
-        send_tpdo(node, 1, 0.1, data=b"\x00\x01\x02"); send_tpdo(node, 1, 0.01); send_tpdo(node, 2, 1.5)  # noqa: E702
+        send_tpdo(node, 1, 0.1, data=b"\x00\x01\x02"); send_tpdo(node, 1, 0.9); send_tpdo(node, 2, 1.5)  # noqa: E702
         drv.collect()
         drv.sync()
         assert drv.stats.counters["duplicate_tpdo"] == 1
-        assert drv.stats.counters["implausible_jump"] == 1
+        # node 1's duplicate (0.01 -> 0.9 rad) and node 2 (0 -> 1.5 rad), each in one period
+        assert drv.stats.counters["implausible_jump"] == 2
         assert drv.stats.malformed == 1
     finally:
         master.shutdown()

@@ -96,6 +96,8 @@ class BusConfig:
     rx_deadline_fraction: float = _f(0.5, lo=0.05, hi=0.95,
                                      doc="receive deadline after SYNC, as a fraction of the period")
     record_frames: bool = _f(False, doc="log raw frames to /can/frames")
+    wire_time: bool = _f(False, doc="the sim target emulates wire time at the bit rate: frames take their "
+                                    "worst-case-stuffed duration on a shared bus, its own sent in arbitration order")
 
 
 @dataclass(frozen=True, kw_only=True)
