@@ -74,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
         recorder = Recorder(args.out, view.robot.dof, flatten(view) | {"run.nric": str(not args.no_nric),
                                                                       "run.lockstep": str(lockstep)},
                             {urdf.name: urdf.read_bytes()}, record_own=not args.no_record_own,
-                            blocking=lockstep, frames=view.bus.record_frames)
+                            blocking=lockstep, frames=view.bus.record_frames,
+                            background_cpu=_background_cpu() if not lockstep and not args.no_rt else None)
     except _NoLog:
         pass
     except (RecorderError, OSError) as exc:
@@ -116,6 +117,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"controller: fault: {res.reason}", file=sys.stderr)
         print(f"controller: {summary}; log {args.out or 'none'}", flush=True)
     return res.exit_code
+
+
+def _background_cpu() -> int | None:
+    """The CPU the recorder child may use in real time: the first one (the loop takes the
+    last, see realtime.setup_realtime); None on a single CPU."""
+    import os
+    cpus = sorted(os.sched_getaffinity(0))
+    return cpus[0] if len(cpus) > 1 else None
 
 
 if __name__ == "__main__":

@@ -111,10 +111,19 @@ def _messages(rec: np.ndarray, L: Layout, cycle: int) -> dict[str, dict]:
     }
 
 
-def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str]) -> None:
+def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str],
+           background_cpu: int | None = None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     os.close(fd_w)
+    if background_cpu is not None:
+        # out of the loop's way: on the other CPU, and only when nothing else wants it
+        # (SCHED_IDLE); the pipe buffers what it has not written yet
+        try:
+            os.sched_setaffinity(0, {background_cpu})
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        except OSError:
+            pass
     try:
         _write_log(fd_r, path, n, metadata, attachments, topics)
     except OSError as exc:
@@ -187,7 +196,7 @@ class Recorder:
 
     def __init__(self, path: str | Path, n_joints: int, metadata: dict[str, str],
                  attachments: dict[str, bytes] | None = None, *, record_own: bool = True,
-                 blocking: bool = False, frames: bool = False):
+                 blocking: bool = False, frames: bool = False, background_cpu: int | None = None):
         self.path = Path(path)
         try:  # refuse an unwritable path or a full disk before anything starts
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -217,7 +226,7 @@ class Recorder:
                                                              "/loop/events")) and (frames or t != "/can/frames")]
         ctx = mp.get_context("fork")
         self._proc = ctx.Process(target=_child, args=(r, w, str(self.path), n_joints, metadata,
-                                                      attachments or {}, topics), daemon=False,
+                                                      attachments or {}, topics, background_cpu), daemon=False,
                                  name="lwa3-recorder")
         self._proc.start()
         os.close(r)
