@@ -101,6 +101,12 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
         drv.stats.frames_tx[:] = [0] * 9
         drv.stats.frames_rx[:] = [0] * 9
         sched = None if lockstep else PeriodicScheduler(period_ns)
+
+        def summarize(t_end_ns: int) -> dict:
+            out = timing_summary(wake_arr[:done], comp_arr[:done], rx_arr[:done], res.missed, done)
+            if sched is not None:  # wall time from the first deadline to the end of the last cycle
+                out["elapsed_s"] = round((t_end_ns - sched.t0) * 1e-9, 6)
+            return out
         t_start = time.monotonic_ns() if sched is None else sched.t0
         if recorder is not None:  # log time 0 on the system-wide monotonic clock (other processes)
             recorder.metadata("clock", {"t0_monotonic_ns": str(t_start), "log_time": "lockstep: cycle x period"
@@ -160,10 +166,7 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
         res.bus_load = measured_bus_load(drv.stats, t_cyclic_ns, view.bus.bitrate, cycles=done)
         if recorder is not None:
             recorder.metadata("bus_load", {k: str(v) for k, v in res.bus_load.items()})
-        res.timing = timing_summary(wake_arr[:res.cycles], comp_arr[:res.cycles], rx_arr[:res.cycles],
-                                    res.missed, res.cycles)
-        if sched is not None:  # wall time from the first deadline to the end of the last cycle
-            res.timing["elapsed_s"] = round((time.monotonic_ns() - sched.t0) * 1e-9, 6)
+        res.timing = summarize(time.monotonic_ns())
         why = f"stopped by {stop.set_by}" if stop.set_by else f"duration {duration_s:g} s reached"
         # clean stop: hold gravity for one cycle, then brakes, disable, NMT stop
         hold = None
@@ -179,6 +182,7 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
     except (_Fault, DriverError) as exc:
         reason = str(exc) if isinstance(exc, _Fault) else f"{type(exc).__name__}: {exc}"
         res.exit_code, res.reason = 1, reason
+        t_fault = time.monotonic_ns()
         res.cycles = max(k, 0)
         event("fault", reason)
         try:
@@ -186,6 +190,8 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
             drv.shutdown(sdo_timeout_s=0.1)
         except DriverError:
             pass
+        if "wake_arr" in locals():  # the cycles that ran before the fault
+            res.timing = summarize(t_fault)
     res.stale = drv.stats.stale_uses
     if "safety" in locals():
         res.saturated, res.rate_limited = safety.counters.saturated, safety.counters.rate_limited
