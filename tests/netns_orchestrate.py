@@ -17,6 +17,49 @@ sys.path.insert(0, ROOT)
 from drivers.bus import prepare_private_netns  # noqa: E402
 
 
+class Injector:
+    """Foreign traffic on the bus from this (third) process, ~1 kHz: random IDs none of the
+    arm's nodes or the master use (random lengths and data), and 1 in 10 frames on joint
+    1's TPDO1 COB-ID with a wrong length."""
+
+    def __init__(self, bus: str):
+        import threading
+        from drivers.bus import open_bus
+        self.bus = open_bus(bus)
+        self.stop_event = threading.Event()
+        self.sent = {"foreign": 0, "bad_length": 0}
+        self.thread = threading.Thread(target=self.run, daemon=True)
+
+    def start(self) -> "Injector":
+        self.thread.start()
+        return self
+
+    def run(self) -> None:
+        import random
+        import can
+        rng = random.Random(11)
+        ours = {0x000, 0x080, 0x77F} | {b + n for n in (*range(1, 8), 16)
+                                        for b in (0x080, 0x180, 0x200, 0x280, 0x380, 0x480, 0x580, 0x600, 0x700)}
+        foreign = [i for i in range(0x800) if i not in ours and i not in (0x1F0, 0x1F1)]
+        while not self.stop_event.is_set():
+            if rng.random() < 0.1:
+                msg = can.Message(arbitration_id=0x181, is_extended_id=False,
+                                  data=bytes(rng.randrange(256) for _ in range(rng.randrange(8))))
+                self.sent["bad_length"] += 1
+            else:
+                msg = can.Message(arbitration_id=rng.choice(foreign), is_extended_id=False,
+                                  data=bytes(rng.randrange(256) for _ in range(rng.randrange(9))))
+                self.sent["foreign"] += 1
+            self.bus.send(msg)
+            time.sleep(0.001)
+
+    def stop(self) -> dict:
+        self.stop_event.set()
+        self.thread.join(5)
+        self.bus.shutdown()
+        return self.sent
+
+
 def main() -> int:
     scenario, out, duration, mode, action = sys.argv[1:6]
     extra = sys.argv[6:]
@@ -40,15 +83,21 @@ def main() -> int:
     t_up = None
     lines = []
     extra_out = {}
-    if action in ("sigterm", "sigkill", "kill-sim", "second-daemon", "sigkill-group"):
+    injector = None
+    if action in ("sigterm", "sigkill", "kill-sim", "second-daemon", "sigkill-group", "inject"):
         t0 = time.monotonic()
         for line in ctl.stdout:
             lines.append(line)
             if "operation enabled" in line:
                 t_up = time.monotonic() - t0
                 break
-        time.sleep(float(os.environ.get("RUN_BEFORE_SIGNAL_S", "1.0")))
-        if action == "sigterm":
+        if action == "inject":
+            injector = Injector(bus).start()
+        else:
+            time.sleep(float(os.environ.get("RUN_BEFORE_SIGNAL_S", "1.0")))
+        if action == "inject":
+            pass
+        elif action == "sigterm":
             ctl.send_signal(signal.SIGTERM)
         elif action == "sigkill":
             ctl.send_signal(signal.SIGKILL)
@@ -70,6 +119,8 @@ def main() -> int:
         ctl.kill()
         out_s, err_s = ctl.communicate()
     t_exit = time.monotonic() - t_sig
+    if injector is not None:
+        extra_out["injected"] = injector.stop()
     if sim.poll() is None:
         sim.send_signal(signal.SIGTERM)
     try:

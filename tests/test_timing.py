@@ -100,3 +100,27 @@ def test_hil_jitter_reports_ours_against_the_floors_and_keeps_the_figures_in_the
     with open(out, "rb") as fh:
         meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
     assert meta["jitter"]["rate_hz"] == "333.0" and "series.empty loop idle.wake_late_us.p99" in meta["jitter"]
+
+
+@needs_netns
+def test_foreign_traffic_in_real_time_keeps_the_rate_and_is_counted(tmp_path):
+    """Issue 9 on the host: ~1 kHz of foreign frames from a third process on
+    udp_multicast during a real-time lwa3 run at 333 Hz. Expected: no crash, the deadline
+    rate kept within 1%, every injected frame that reached the master counted."""
+    for k in range(3):
+        out = tmp_path / f"foreign{k}.mcap"
+        res = orchestrate("lwa3-sinusoid", out, 4.0, "realtime", "inject", "--no-nric")
+        assert "Traceback" not in res["stderr"], res["stderr"]
+        if res["rc"] == 0:
+            break
+        assert res["rc"] == 1 and "controller: fault:" in res["stderr"], res["stderr"]
+    assert res["rc"] == 0, "three real-time runs at 333 Hz all faulted"
+    t = json.loads([ln for ln in res["stdout"].splitlines() if ln.startswith("controller: timing ")][-1][19:])
+    assert (t["cycles"] + t["missed"]) / t["elapsed_s"] == pytest.approx(1e9 / 3_003_003, rel=0.01)
+    with open(out, "rb") as fh:
+        meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
+    sent = res["injected"]
+    assert int(meta["bus_load"]["foreign_ignored"]) > 0.5 * sent["foreign"] > 1000
+    assert int(meta["bus_load"]["malformed"]) > 0.5 * sent["bad_length"] > 100
+    print(f"injected {sent}; counted {meta['bus_load']['foreign_ignored']} foreign, "
+          f"{meta['bus_load']['malformed']} malformed; timing {t['wake_late']}, misses {t['missed']}")
