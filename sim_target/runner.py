@@ -78,7 +78,7 @@ class SimRunner:
         own = arm.transmitted_cob_ids()
         period = arm.period_ns
         self.plant_wall_ns = now
-        """wall time [ns] the plant's state describes (real time; see :meth:`_realtime_sync`)"""
+        """wall time [ns] the plant's state describes (real time; see :meth:`_catch_up`)"""
         if not arm.lockstep:  # keep the collector's pauses out of the node timing
             import gc
             gc.collect()

@@ -408,3 +408,17 @@ def test_emcy_stops_the_run_with_the_decoded_code_but_error_reset_does_not():
     finally:
         master.shutdown()
         node.shutdown()
+
+
+@pytest.mark.parametrize("value", ["!!python/name:os.system ''", "!!python/object/apply:os.system ['touch {flag}']"])
+def test_no_config_value_is_ever_executed(tmp_path, value):
+    """YAML tags that would construct Python objects are refused with the file, line and
+    key; nothing runs (the scenario is composed with yaml.SafeLoader)."""
+    from hil.config import ConfigError, load_scenario
+    flag = tmp_path / "executed"
+    text = (ROOT / "hil/config/scenarios/planar-ideal.yaml").read_text()
+    bad = tmp_path / "evil.yaml"
+    bad.write_text(text.replace("  rate_hz: 1000", "  rate_hz: " + value.format(flag=flag)))
+    with pytest.raises(ConfigError, match=r"evil\.yaml:\d+: run\.rate_hz: "):
+        load_scenario(str(bad))
+    assert not flag.exists()

@@ -261,7 +261,10 @@ class _Ctx:
 def _scalar(ctx: _Ctx, node: yaml.Node, path: str) -> Any:
     if not isinstance(node, yaml.ScalarNode):
         raise ctx.err(node, path, f"expected a single value, got a {_kind(node)}")
-    return yaml.safe_load(yaml.serialize(node))
+    try:
+        return yaml.safe_load(yaml.serialize(node))
+    except yaml.YAMLError:  # e.g. !!python/name:...: a tag safe YAML does not construct
+        raise ctx.err(node, path, f"unsupported YAML tag {node.tag!r}: expected a plain value") from None
 
 
 def _kind(node: yaml.Node) -> str:
