@@ -30,17 +30,20 @@ plant:
   substep_s: 2.0e-4           # 0.2 ms: bristle mode omega h ~ 1 (planar) / 0.7 (LWA3) < 2
   mass_scale: 1.1              # true links 10% heavier than the nominal model
   drives:
+    # Kollmorgen RBE01811-C catalogue values (see docs/ROBOTS.md for the source): K_t
+    # 0.121 N m/A (K_e 12.7 V/krpm), 0.753 ohm, 67 V design voltage, peak 3.04 N m,
+    # continuous stall 0.856 N m; the rotor inertia is not in that source (kept, unverified)
     - &rbe01811
       gear_ratio: 100.0
       rotor_inertia: 3.0e-6    # motor side [kg m^2] -> 0.03 kg m^2 at the joint
-      torque_constant: 0.0375  # [N m/A]
-      resistance: 2.0          # [ohm]
-      supply_voltage: 48.0     # [V]
-      current_limit: 10.0      # [A] -> 37.5 N m at the joint
+      torque_constant: 0.121   # [N m/A]
+      resistance: 0.753        # [ohm]
+      supply_voltage: 67.0     # [V]
+      current_limit: 25.1      # [A] = peak 3.04 N m / K_t -> 304 N m at the joint (x 0.9)
       current_bandwidth_hz: 2000.0
       efficiency: 0.9
       torque_scale: 0.01
-      rated_torque: 30.0
+      rated_torque: 77.0       # continuous stall 0.856 N m x 100 x 0.9 [N m]
     - *rbe01811
     - *rbe01811
   friction:
