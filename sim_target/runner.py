@@ -48,21 +48,22 @@ class SimRunner:
                 # delivered once its last bit is on the wire; the nodes' answers queue for the
                 # wire from the end of the frame they answer (real nodes answer in parallel,
                 # within microseconds), not from when this one process got round to them
-                self._wait_for_wire(len(f.data), from_ns=self.bus_free_ns if answer else None)
+                self._wait_for_wire(len(f.data), answer=answer)
             try:
                 send_frame(self.bus, f)
                 self.frames_out += 1
             except Exception:  # a full tx queue must not kill the sim; counted
                 self.send_errors += 1
 
-    def _wait_for_wire(self, n_bytes: int, from_ns: int | None = None) -> None:
+    def _wait_for_wire(self, n_bytes: int, *, answer: bool = False) -> None:
         """Emulated wire time: a frame occupies the bus for its worst-case-stuffed bits
         (DESIGN 3.3) at the bit rate, starting when the bus falls idle; block until then.
         Frames the master sends are charged the same on arrival (see :meth:`run`), so the
         SYNC-to-last-TPDO latency matches a real bus. Arbitration between the master's and
-        the sim's frames is approximated: whatever this process sees first goes first."""
+        the sim's frames is approximated: whatever this process sees first goes first.
+        ``answer``: queue from when the wire falls idle even if that is already past."""
         now = self.clock()
-        start = max(now if from_ns is None else from_ns, self.bus_free_ns)
+        start = self.bus_free_ns if answer else max(now, self.bus_free_ns)
         done = start + int(frame_bits(n_bytes) * self.ns_per_bit)
         self.bus_free_ns = done
         left = done - now
