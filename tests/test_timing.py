@@ -60,8 +60,10 @@ def test_daemon_at_1khz_real_time_keeps_the_rate_and_logs_every_cycle(tmp_path):
         # a timing record for every cycle run, at the index of its deadline
         assert len(idx) == cycles
         assert idx == sorted(set(idx))
-        # skipped deadlines appear as gaps in the indices: all of them counted
-        assert idx[-1] + 1 == cycles + missed
+        # skipped deadlines appear as gaps in the indices: all of them counted (a run that
+        # faulted may also have skipped deadlines just before its last, unrecorded cycle)
+        gaps = idx[-1] + 1 - len(idx)
+        assert gaps == missed if res["rc"] == 0 else gaps <= missed
         if cycles < 500:
             continue  # stopped too early to judge a mean rate
         # every deadline, run or skipped, over the wall time from the first deadline
