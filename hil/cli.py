@@ -32,8 +32,10 @@ def cmd_inspect(args) -> int:
     from hil.inspect import inspect_files
     for p in args.logs:
         if not Path(p).is_file():
-            raise ConfigError(f"no such log file: {p}")
-    text, rc = inspect_files(args.logs, args.json)
+            raise ValueError(f"inspect: no such log file: {p}")
+    if not args.smooth >= 0:
+        raise ValueError(f"inspect: --smooth must be a width in seconds >= 0 (0: no smoothing), got {args.smooth}")
+    text, rc = inspect_files(args.logs, args.json, args.smooth)
     print(text)
     if args.plot:
         from hil.mcaplog import read_log
@@ -56,6 +58,7 @@ def cmd_reproduce(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from hil.inspect import SMOOTH_S
     ap = argparse.ArgumentParser(prog="hil", description="lwa3-hil: hardware-in-the-loop CAN stack for an LWA3-style arm")
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("scenarios", help="list the shipped scenarios, one line each")
@@ -74,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("inspect", help="summarize run logs: topics, timing, bus load, identified impedance")
     p.add_argument("logs", nargs="+", help="MCAP files")
     p.add_argument("--json", action="store_true", help="print one JSON object (a list for several files)")
+    p.add_argument("--smooth", type=float, default=SMOOTH_S, metavar="S",
+                   help=f"width [s] of the zero-phase smoothing of f, e, v before least squares (default {SMOOTH_S}; "
+                        "keep it well below the period of the fastest excitation)")
     p.add_argument("--plot", metavar="OUT.png", help="force against displacement per axis, ideal vs actual, and time plots (logs overlaid)")
     p.set_defaults(func=cmd_inspect)
     p = sub.add_parser("reproduce", help="run every paper scenario with and without NRIC, write docs/RESULTS.md")

@@ -41,11 +41,50 @@ def _pct(a: np.ndarray) -> dict:
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
-def identify(f: np.ndarray, e: np.ndarray, v: np.ndarray, dt: float) -> tuple[float, float, float]:
-    """(k, d, m) of f = m a + d v + k e + c for one axis."""
+SMOOTH_S = 0.1
+"""Default width [s] of the zero-phase smoothing applied to every signal of the
+identification: the boxcar's first zero is at 10 Hz, and the fastest excitation of the
+shipped scenarios (1.3 Hz) keeps 95% of its amplitude. `hil inspect --smooth` changes it
+for faster excitation."""
+
+
+def smooth(x: np.ndarray, dt: float, width_s: float = SMOOTH_S) -> np.ndarray:
+    """Zero-phase triangular moving average (a boxcar of width_s, forwards then backwards
+    through the same centred window), along axis 0, ends padded with the edge value.
+
+    The identification filters f, e and v with this same linear filter before it
+    differentiates v: a linear time-invariant filter commutes with f = m a + d v + k e + c,
+    so the relation between the filtered signals is the same, while the noise that
+    np.gradient amplifies in a (the encoder and velocity quantization of the TPDOs: a few
+    m/s^2 at 1 kHz) is removed; the slower the excitation, the smaller the true a
+    against that noise, hence a width of 0.1 s rather than a few ms. Without it a is an errors-in-variables regressor: least
+    squares shrinks m towards 0 and k then absorbs -m w^2 (measured on the same log:
+    planar-ideal K_x -3.6% unfiltered, 0.0% filtered, m 1.66 -> 2.05 kg against the model's
+    Lambda_xx 2.1)."""
+    w = max(1, int(round(width_s / dt)))
+    if w <= 1:
+        return np.asarray(x, dtype=float)
+    kern = np.ones(w) / w
+    y = np.asarray(x, dtype=float)
+    squeeze = y.ndim == 1
+    y = y.reshape(len(y), -1)
+    for _ in range(2):
+        y = np.column_stack([np.convolve(np.pad(c, (w // 2, w - 1 - w // 2), mode="edge"), kern, "valid")
+                             for c in y.T])
+    return y[:, 0] if squeeze else y
+
+
+def identify(f: np.ndarray, e: np.ndarray, v: np.ndarray, dt: float,
+             smooth_s: float = SMOOTH_S) -> tuple[float, float, float]:
+    """(k, d, m) of f = m a + d v + k e + c for one axis, by least squares on the signals
+    smoothed alike (see smooth()); a is the derivative of the smoothed v. The first and last
+    smoothing widths are left out (edge padding)."""
+    f, e, v = (smooth(x, dt, smooth_s) for x in (f, e, v))
     a = np.gradient(v, dt)
-    X = np.column_stack([e, v, a, np.ones_like(e)])
-    coef, *_ = np.linalg.lstsq(X, f, rcond=None)
+    cut = max(1, int(round(smooth_s / dt)))
+    sl = slice(cut, len(f) - cut) if len(f) > 4 * cut else slice(None)
+    X = np.column_stack([e, v, a, np.ones_like(e)])[sl]
+    coef, *_ = np.linalg.lstsq(X, f[sl], rcond=None)
     return float(coef[0]), float(coef[1]), float(coef[2])
 
 
@@ -90,7 +129,7 @@ def lambda_diag(cfg: dict, q0: np.ndarray) -> np.ndarray | None:
         return None
 
 
-def analyze(log: Log) -> dict:
+def analyze(log: Log, smooth_s: float = SMOOTH_S) -> dict:
     cfg = _cfg(log)
     out: dict = {"file": str(log.path), "complete": log.complete}
     if log.note:
@@ -122,7 +161,7 @@ def analyze(log: Log) -> dict:
     measured = bus_load_from_log(log)
     if measured:
         out.setdefault("bus_load", {})["measured"] = measured
-    out["impedance"] = _fidelity(log, cfg, dt)
+    out["impedance"] = _fidelity(log, cfg, dt, smooth_s)
     return out
 
 
@@ -154,7 +193,7 @@ def bus_load_from_log(log: Log) -> dict | None:
     return None
 
 
-def _fidelity(log: Log, cfg: dict, dt: float | None) -> dict | None:
+def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S) -> dict | None:
     pose, wrench = log.messages.get("/ee/pose", []), log.messages.get("/ee/wrench", [])
     if not pose or not wrench or not dt:
         return None
@@ -184,23 +223,23 @@ def _fidelity(log: Log, cfg: dict, dt: float | None) -> dict | None:
     meas = log.messages.get("/arm/measured", [])
     nm = nominal_model(cfg) if len(meas) >= n else None
     if nm is not None:
-        A = np.gradient(V[:, :len(K)], dt, axis=0)
+        A = np.gradient(smooth(V[:, :len(K)], dt, smooth_s), dt, axis=0)
         LA = np.zeros((n, len(K)))
         for j in range(start, n):
             q = np.array(meas[j][1]["q"])
             LA[j] = nm.compute(q, np.zeros_like(q)).Lambda @ A[j]
     axes = {}
     for i in range(len(K or [])):
-        k, d, m = identify(F[start:, i], E[start:, i], V[start:, i], dt)
+        k, d, m = identify(F[start:, i], E[start:, i], V[start:, i], dt, smooth_s)
         ax = {"k": round(k, 3), "d": round(d, 3), "m": round(m, 4), "k_desired": K[i], "d_desired": D[i],
               "k_error": round((k - K[i]) / K[i], 4) if K[i] else None,
               "d_error": round((d - D[i]) / D[i], 4) if D[i] else None}
         if LA is not None:
-            X = np.column_stack([E[start:, i], V[start:, i], np.ones(n - start)])
-            c, *_ = np.linalg.lstsq(X, F[start:, i] - LA[start:, i], rcond=None)
+            X = np.column_stack([smooth(E[start:, i], dt, smooth_s), smooth(V[start:, i], dt, smooth_s), np.ones(n - start)])
+            c, *_ = np.linalg.lstsq(X, smooth(F[start:, i], dt, smooth_s) - LA[start:, i], rcond=None)
             ax["k_lambda"], ax["d_lambda"] = round(float(c[0]), 3), round(float(c[1]), 3)
         if Ft is not None:
-            kt, dtt, _ = identify(Ft[start:, i], E[start:, i], V[start:, i], dt)
+            kt, dtt, _ = identify(Ft[start:, i], E[start:, i], V[start:, i], dt, smooth_s)
             ax["k_from_truth"], ax["d_from_truth"] = round(kt, 3), round(dtt, 3)
         if lam is not None:
             x_id = ideal_response(F[start:, i], float(lam[i]), D[i], K[i], dt, E[start, i], V[start, i])
@@ -209,7 +248,8 @@ def _fidelity(log: Log, cfg: dict, dt: float | None) -> dict | None:
             ax["rms_displacement_m"] = float(np.sqrt(np.mean((E[start:, i] - E[start:, i].mean()) ** 2)))
             ax["lambda_kg"] = round(float(lam[i]), 4)
         axes[AXES[i]] = ax
-    return {"axes": axes, "window_s": [round(start * dt, 3), round(n * dt, 3)], "nric": cfg.get("run.nric")}
+    return {"axes": axes, "window_s": [round(start * dt, 3), round(n * dt, 3)], "nric": cfg.get("run.nric"),
+            "smooth_s": smooth_s}
 
 
 def format_text(r: dict) -> str:
@@ -232,7 +272,8 @@ def format_text(r: dict) -> str:
             lines.append(f"  {r['bus_load']['measured']['text']}")
     imp = r.get("impedance")
     if imp and "axes" in imp:
-        lines.append(f"  impedance (NRIC {imp['nric']}), identified over {imp['window_s'][0]}-{imp['window_s'][1]} s:")
+        lines.append(f"  impedance (NRIC {imp['nric']}), identified over {imp['window_s'][0]}-{imp['window_s'][1]} s"
+                     f" (signals smoothed over {imp.get('smooth_s', 0):g} s):")
         for a, v in imp["axes"].items():
             s = (f"    {a}: k {v['k']:9.2f} N/m (desired {v['k_desired']:g}"
                  + (f", {100 * v['k_error']:+.1f}%" if v["k_error"] is not None else "") + ")"
@@ -249,10 +290,10 @@ def format_text(r: dict) -> str:
     return "\n".join(lines)
 
 
-def inspect_files(paths: list[str], as_json: bool) -> tuple[str, int]:
+def inspect_files(paths: list[str], as_json: bool, smooth_s: float = SMOOTH_S) -> tuple[str, int]:
     results = []
     for p in paths:
-        results.append(analyze(read_log(p)))
+        results.append(analyze(read_log(p), smooth_s))
     if as_json:
         return json.dumps(results[0] if len(results) == 1 else results, indent=None), 0
     return "\n".join(format_text(r) for r in results), 0

@@ -63,9 +63,11 @@ def test_bad_inputs_exit_2():
     assert r.returncode == 2 and "no such log file" in r.stderr
 
 
-def synthetic_log(path: Path, K=(80.0, 1200.0), D=(25.0, 250.0), m=(1.3, 2.1), rate=1000.0, T=12.0):
+def synthetic_log(path: Path, K=(80.0, 1200.0), D=(25.0, 250.0), m=(1.3, 2.1), rate=1000.0, T=12.0,
+                  v_noise=0.0):
     """A log whose measured end effector obeys m a + D v + K e = f per axis (RK4, 10 steps
-    per sample), with two frequencies per axis so that k, d and m are separable."""
+    per sample), with two frequencies per axis so that k, d and m are separable.
+    v_noise [m/s]: white noise on the logged velocity (the TPDOs' quantization)."""
     s = load_scenario("planar-ideal")
     meta = flatten(controller_view(s))
     meta["controller.impedance.stiffness"] = repr(list(K))
@@ -94,6 +96,7 @@ def synthetic_log(path: Path, K=(80.0, 1200.0), D=(25.0, 250.0), m=(1.3, 2.1), r
                 a4, b4 = deriv(t + h, xi + h * a3, vi + h * b3)
                 xi += h / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
                 vi += h / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
+    v = v + np.random.default_rng(7).normal(0.0, v_noise, v.shape) if v_noise else v
     q = np.array(s.robot.home)
     for k in range(n):
         rec.record(k, int(k * 1e9 / rate), q=q, dq=np.zeros(3), force=[F[k, 0], F[k, 1], 0.0],
@@ -112,6 +115,19 @@ def test_inspect_json_identifies_known_impedance_within_1_percent(tmp_path):
         assert ax[a]["k"] == pytest.approx(K, rel=0.01) and ax[a]["d"] == pytest.approx(D, rel=0.01)
     assert res["topics"]["/arm/measured"]["count"] == 12000
     assert res["topics"]["/arm/measured"]["rate_hz"] == pytest.approx(1000.0, rel=1e-3)
+
+
+def test_inspect_smoothing_removes_the_bias_of_a_noisy_velocity(tmp_path):
+    """np.gradient of a noisy v makes a an errors-in-variables regressor: unsmoothed, least
+    squares shrinks m and k absorbs -m w^2. The default smoothing must keep k within 1%."""
+    p = tmp_path / "noisy.mcap"
+    synthetic_log(p, v_noise=0.002)
+    raw = json.loads(hil("inspect", str(p), "--json", "--smooth", "0").stdout)["impedance"]["axes"]
+    res = json.loads(hil("inspect", str(p), "--json").stdout)["impedance"]["axes"]
+    assert raw["x"]["m"] < 0.5 * 1.3 and abs(raw["x"]["k_error"]) > 0.02  # the bias is real
+    for a, (K, D, m) in (("x", (80.0, 25.0, 1.3)), ("y", (1200.0, 250.0, 2.1))):
+        assert res[a]["k"] == pytest.approx(K, rel=0.01) and res[a]["d"] == pytest.approx(D, rel=0.01)
+        assert res[a]["m"] == pytest.approx(m, rel=0.1)
 
 
 def test_inspect_reads_a_killed_runs_file(tmp_path):
