@@ -111,6 +111,8 @@ class ImpedanceController:
                  resync_rad: float = 0.3, max_substep_s: float = 1e-3):
         if law not in ("nonredundant", "projection", "parameterization"):
             raise ValueError(f"unknown law {law!r}: expected nonredundant, projection or parameterization")
+        if gains.K_n and law != "projection":
+            raise ValueError(f"a null-space posture stiffness K_n needs law projection (7), not {law}")
         self.model = model
         self.law = law
         self.gains = gains
@@ -122,6 +124,7 @@ class ImpedanceController:
         self.basis = NullspaceBasis(model.nq, model.task_dim) if law == "parameterization" else None
         self.p_desired: np.ndarray | None = None
         self.q_n = self.dq_n = None
+        self.q_rest: np.ndarray | None = None
         self.resyncs = 0
         self._u_hist: list[np.ndarray] = []  # committed impedance torques, oldest first
         self._last: Command | None = None
@@ -131,7 +134,8 @@ class ImpedanceController:
         """From a scenario's ``controller`` section (``nric`` overrides ``nric.enabled``)."""
         imp = cfg.impedance
         gains = ImpedanceGains(K=np.array(imp.stiffness), D=np.array(imp.damping),
-                               D_n=imp.nullspace_damping, passive=cfg.passive)
+                               D_n=imp.nullspace_damping, passive=cfg.passive,
+                               K_n=imp.nullspace_stiffness)
         on = cfg.nric.enabled if nric is None else nric
         ng = NricGains(cfg.nric.gamma, np.array(cfg.nric.k_aux), np.array(cfg.nric.k_p)) if on else None
         return cls(model, cfg.law, gains, ng, delay_matched=cfg.nric.delay_matched,
@@ -142,6 +146,7 @@ class ImpedanceController:
         """Start: the nominal plant at the measured state; p_D = FK(q) unless configured."""
         self.q_n = np.array(meas.q, float)
         self.dq_n = np.array(meas.dq, float)
+        self.q_rest = self.q_n.copy()  # the null-space posture K_n of (7) holds
         self.p_desired = (self.p_desired_cfg.copy() if self.p_desired_cfg is not None
                           else self.model.ee_position(self.q_n))
         self._u_hist = [np.zeros(self.model.nq)]  # what acted before the first command
@@ -157,7 +162,7 @@ class ImpedanceController:
     def _tau_c(self, q, dq) -> tuple[np.ndarray, object]:
         dyn = self.model.compute(q, dq)
         if self.law == "projection":
-            return law_projection(dyn, self.p_desired, self.gains), dyn
+            return law_projection(dyn, self.p_desired, self.gains, self.q_rest), dyn
         if self.law == "parameterization":
             return law_parameterization(dyn, self.p_desired, self.gains, self.model, self.basis), dyn
         return law_nonredundant(dyn, self.p_desired, self.gains), dyn

@@ -14,8 +14,10 @@ gravity terms of (4):
   -D_n dq damps the null-space motion (the paper's "xi_c = D dq" with the sign that
   damps); g and C dq complete, in the null space, the gravity and Coriolis compensation
   that zeta and Gamma pdot make in the task space (without them a redundant arm under
-  gravity sags along its null space). The task-space closed loop is (5) either way,
-  because Jbar^T (I - J^T Jbar^T) = 0.
+  gravity sags along its null space). Optionally -K_n (q - q_rest) holds the posture in
+  the null space (K_n = 0 by default, the paper's law; damping alone lets a 7-DOF arm
+  drift along its self-motion, which the usual posture task stops). The task-space closed
+  loop is (5) either way, because Jbar^T (I - J^T Jbar^T) = 0.
 - (10) null-space parameterization: ndot = Z M dq with a null-space basis Z (J Z^T = 0),
   Lambda_nn = (Z M Z^T)^-1, Z# = Z^T Lambda_nn, and tau_c = J^T f_c + M Z^T eta_c with
   velocity suppression  eta_c = -Lambda_nn k_nv ndot + Gamma_np pdot + Gamma_nn ndot + zeta_n,
@@ -46,6 +48,8 @@ class ImpedanceGains:
     D_n: float
     """null-space damping: D_n of (7) [N m s/rad], k_nv of (10) [1/s]"""
     passive: bool = False
+    K_n: float = 0.0
+    """null-space posture stiffness of (7) [N m/rad], towards q_rest"""
 
 
 def task_terms(dyn: Dynamics, passive: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -72,11 +76,14 @@ def law_nonredundant(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains
     return dyn.J.T @ (impedance_force(dyn, p_desired, gains) + comp)
 
 
-def law_projection(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains) -> np.ndarray:
-    """Eq. (7): tau_c = J^T f_c + (I - J^T Jbar^T) xi_c."""
+def law_projection(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains,
+                   q_rest: np.ndarray | None = None) -> np.ndarray:
+    """Eq. (7): tau_c = J^T f_c + (I - J^T Jbar^T) xi_c, xi_c = -D_n dq [- K_n (q - q_rest)] + g [+ C dq]."""
     JbarT, comp = task_terms(dyn, gains.passive)
     f_c = impedance_force(dyn, p_desired, gains) + comp
     xi = -gains.D_n * dyn.dq + dyn.g
+    if gains.K_n and q_rest is not None:
+        xi = xi - gains.K_n * (dyn.q - q_rest)
     if not gains.passive:
         xi = xi + dyn.C @ dyn.dq
     NT = np.eye(dyn.M.shape[0]) - dyn.J.T @ JbarT

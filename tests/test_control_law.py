@@ -215,6 +215,29 @@ def test_projection_and_parameterization_reduce_to_5_when_square(two_link):
     np.testing.assert_allclose(law_projection(dyn, p_d, gains), law_nonredundant(dyn, p_d, gains), atol=1e-9)
 
 
+def test_projection_posture_stiffness_acts_only_in_the_null_space():
+    """K_n (q - q_rest) in xi_c of (7): the task-space accelerations are those without it
+    (Jbar^T (I - J^T Jbar^T) = 0), while the joint accelerations differ."""
+    model = model_of("lwa3")
+    rng = np.random.default_rng(11)
+    for _ in range(10):
+        q = rng.uniform(model.lower, model.upper) * 0.8
+        dq = rng.uniform(-0.5, 0.5, model.nq)
+        dyn = model.compute(q, dq)
+        p_d = dyn.p + rng.uniform(-0.02, 0.02, 3)
+        base = ImpedanceGains(K=np.array([50.0, 1000.0, 1000.0]), D=np.array([30.0, 300.0, 300.0]), D_n=2.0)
+        posture = ImpedanceGains(base.K, base.D, base.D_n, K_n=40.0)
+        q_rest = q + rng.uniform(-0.3, 0.3, model.nq)
+        t0 = law_projection(dyn, p_d, base)
+        t1 = law_projection(dyn, p_d, posture, q_rest)
+        a0, a1 = (np.linalg.solve(dyn.M, t - dyn.C @ dq - dyn.g) for t in (t0, t1))
+        np.testing.assert_allclose(dyn.J @ a1, dyn.J @ a0, atol=1e-8)
+        assert np.linalg.norm(a1 - a0) > 1e-2
+    with pytest.raises(ValueError, match="needs law projection"):
+        ImpedanceController(model_of("planar3"), "parameterization",
+                            ImpedanceGains(np.ones(2), np.ones(2), 1.0, K_n=1.0), None)
+
+
 def test_nullspace_basis_and_parameterization_terms():
     model = model_of("planar3")
     basis = NullspaceBasis(3, 2)

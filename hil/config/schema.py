@@ -119,6 +119,8 @@ class ImpedanceConfig:
     stiffness: tuple[float, ...] = _f(lo=0.0, doc="K, diagonal, per task axis [N/m]")
     damping: tuple[float, ...] = _f(lo=0.0, doc="D, diagonal, per task axis [N s/m]")
     nullspace_damping: float = _f(1.0, lo=0.0, doc="D_n (eq. 7) or k_nv (eq. 10) [N m s/rad or 1/s]")
+    nullspace_stiffness: float = _f(0.0, lo=0.0, doc="K_n (eq. 7 only): xi_c += -K_n (q - q_start), "
+                                                    "holds the posture in the null space [N m/rad]")
     position_desired: tuple[float, ...] | None = _f(None, doc="p_D [m]; default: EE position at start")
 
 
@@ -366,6 +368,10 @@ def _cross_checks(ctx: _Ctx, root: yaml.Node, s: Scenario) -> None:
         if value is not None and len(value) != n:
             raise ctx.err(node_at(*keys), ".".join(keys), f"expected {n} values ({what}), got {len(value)}")
 
+    if imp.nullspace_stiffness and s.controller.law != "projection":
+        raise ctx.err(node_at("controller", "impedance", "nullspace_stiffness"), "controller.impedance.nullspace_stiffness",
+                      f"only law projection (7) has a null-space posture stiffness (law is {s.controller.law}); "
+                      "expected 0 or no key")
     need_len(imp.stiffness, tdim, ("controller", "impedance", "stiffness"), f"one per task axis of {s.robot.model}")
     need_len(imp.damping, tdim, ("controller", "impedance", "damping"), f"one per task axis of {s.robot.model}")
     need_len(imp.position_desired, 3, ("controller", "impedance", "position_desired"), "x, y, z")
