@@ -48,6 +48,11 @@ shipped scenarios (1.3 Hz) keeps 95% of its amplitude. `hil inspect --smooth` ch
 for faster excitation."""
 
 
+STUCK_M = 1e-4
+"""An axis whose RMS displacement stays below this [m] did not move: friction held it, and
+least squares on it would only fit the sensor noise (it is reported as stuck, no k)."""
+
+
 def smooth(x: np.ndarray, dt: float, width_s: float = SMOOTH_S) -> np.ndarray:
     """Zero-phase triangular moving average (a boxcar of width_s, forwards then backwards
     through the same centred window), along axis 0, ends padded with the edge value.
@@ -86,6 +91,16 @@ def identify(f: np.ndarray, e: np.ndarray, v: np.ndarray, dt: float,
     X = np.column_stack([e, v, a, np.ones_like(e)])[sl]
     coef, *_ = np.linalg.lstsq(X, f[sl], rcond=None)
     return float(coef[0]), float(coef[1]), float(coef[2])
+
+
+def _range_ratio(ideal: np.ndarray, actual: np.ndarray) -> float | None:
+    """How much stiffer the arm looks than the ideal impedance under the same force: the
+    ideal's displacement range over the actual one (1st-99th percentile), the slope one
+    reads off a force-displacement figure like the paper's. Unlike the least-squares k it
+    does not fold stick-slip into a damping term. None when the arm did not move."""
+    span = lambda x: float(np.percentile(x, 99) - np.percentile(x, 1))  # noqa: E731
+    a = span(actual)
+    return round(span(ideal) / a, 3) if a > 0 else None
 
 
 def ideal_response(f: np.ndarray, m: float, d: float, k: float, dt: float, x0: float, v0: float) -> np.ndarray:
@@ -230,6 +245,17 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
             LA[j] = nm.compute(q, np.zeros_like(q)).Lambda @ A[j]
     axes = {}
     for i in range(len(K or [])):
+        rms_disp = float(np.sqrt(np.mean((E[start:, i] - E[start:, i].mean()) ** 2)))
+        if rms_disp < STUCK_M:
+            ax = {"k": None, "d": None, "m": None, "k_desired": K[i], "d_desired": D[i], "k_error": None,
+                  "d_error": None, "stuck": True, "rms_displacement_m": rms_disp,
+                  "note": f"did not move (RMS displacement {1000 * rms_disp:.3f} mm < {1000 * STUCK_M:g} mm): "
+                          "held by friction, stiffness not identifiable"}
+            if lam is not None:
+                x_id = ideal_response(F[start:, i], float(lam[i]), D[i], K[i], dt, E[start, i], V[start, i])
+                ax["rms_error_vs_ideal_m"] = float(np.sqrt(np.mean((E[start:, i] - x_id) ** 2)))
+            axes[AXES[i]] = ax
+            continue
         k, d, m = identify(F[start:, i], E[start:, i], V[start:, i], dt, smooth_s)
         ax = {"k": round(k, 3), "d": round(d, 3), "m": round(m, 4), "k_desired": K[i], "d_desired": D[i],
               "k_error": round((k - K[i]) / K[i], 4) if K[i] else None,
@@ -245,8 +271,9 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
             x_id = ideal_response(F[start:, i], float(lam[i]), D[i], K[i], dt, E[start, i], V[start, i])
             err = E[start:, i] - x_id
             ax["rms_error_vs_ideal_m"] = float(np.sqrt(np.mean(err ** 2)))
-            ax["rms_displacement_m"] = float(np.sqrt(np.mean((E[start:, i] - E[start:, i].mean()) ** 2)))
             ax["lambda_kg"] = round(float(lam[i]), 4)
+            ax["stiffer_than_ideal"] = _range_ratio(x_id, E[start:, i])
+        ax["rms_displacement_m"] = rms_disp
         axes[AXES[i]] = ax
     return {"axes": axes, "window_s": [round(start * dt, 3), round(n * dt, 3)], "nric": cfg.get("run.nric"),
             "smooth_s": smooth_s}
@@ -275,6 +302,12 @@ def format_text(r: dict) -> str:
         lines.append(f"  impedance (NRIC {imp['nric']}), identified over {imp['window_s'][0]}-{imp['window_s'][1]} s"
                      f" (signals smoothed over {imp.get('smooth_s', 0):g} s):")
         for a, v in imp["axes"].items():
+            if v.get("stuck"):
+                s = f"    {a}: {v['note']} (desired k {v['k_desired']:g}, d {v['d_desired']:g})"
+                if "rms_error_vs_ideal_m" in v:
+                    s += f"  RMS vs ideal {1000 * v['rms_error_vs_ideal_m']:.2f} mm"
+                lines.append(s)
+                continue
             s = (f"    {a}: k {v['k']:9.2f} N/m (desired {v['k_desired']:g}"
                  + (f", {100 * v['k_error']:+.1f}%" if v["k_error"] is not None else "") + ")"
                  + f"  d {v['d']:8.2f} N s/m (desired {v['d_desired']:g})  m {v['m']:.3f} kg")

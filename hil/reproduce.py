@@ -9,6 +9,8 @@ from __future__ import annotations
 import datetime as _dt
 from pathlib import Path
 
+import numpy as np
+
 from hil.inspect import analyze
 from hil.mcaplog import read_log
 from hil.plot import plot_logs
@@ -17,11 +19,77 @@ from hil.run import ROOT, run
 SCENARIOS = ("planar-ideal", "planar-friction", "lwa3-sinusoid", "lwa3-zero-stiffness")
 
 
+METHOD_NOTES = """
+## Identification
+
+Least squares per axis on f = m a + d v + k e + c over the measured arm (`/ee/wrench`,
+`/ee/pose`; never the nominal plant), from 1 s after the tare window. f, e and v are first
+smoothed with the same zero-phase filter (a 0.1 s triangular moving average; `hil inspect
+--smooth`), then a is the derivative of the smoothed v. The same linear filter on both sides
+leaves the relation unchanged; without it a, differentiated from the TPDOs' quantized
+velocity, is so noisy that least squares shrinks m towards 0 and k absorbs -m w^2 (an
+errors-in-variables bias: with the earlier excitation planar-ideal K_x came out 3.6% low
+for that reason alone).
+
+## Excitation
+
+The scenarios' forces are designed for this identification (the plant was fixed before):
+
+- two frequencies per axis, so that k, d and m separate (one sinusoid makes k and m
+  collinear);
+- all of them below the axis' natural frequency sqrt(K / Lambda), so that K e dominates
+  m a: with the inertial term dominant, the small variation of Lambda(q) along the motion
+  (which the constant-m model and the paper's constant-Lambda ideal, its footnote 4, ignore)
+  biases k by more than the friction does;
+- no frequency shared between axes (the off-diagonal Lambda would correlate them);
+- on the LWA3 the base is turned 90 deg so that x, the compliant axis, is tangential: there
+  Lambda_xx varies by 4% over +-5 cm, against 6 to 23 kg along the reach;
+- forces of the order of the joints' breakaway torques seen at the end effector, so that
+  without NRIC stiction holds the arm for much of each cycle (the paper's Fig. 3b).
+
+Without NRIC stick-slip is not a spring-damper: least squares folds the stick phases into a
+large d and a k that can come out low, while the figures, like the paper's, show the arm far
+stiffer than asked ("stiffer than ideal" column). The acceptance reads the least-squares k.
+"""
+
+
 def _axes(r: dict) -> dict:
     return (r.get("impedance") or {}).get("axes") or {}
 
 
-def acceptance(name: str, on: dict, off: dict) -> list[tuple[str, bool]]:
+def push_holds(log, axis: int = 0, quiet_n: float = 0.3, settle_s: float = 0.75,
+               min_s: float = 1.0) -> list[tuple[float, float, float, float]]:
+    """Windows in which the measured force on ``axis`` stays below quiet_n [N] (after the
+    tare window) for settle_s + at least min_s: (t0, t1, e(t0), e(t1)) [s, m] with t0 =
+    settle_s after the force went quiet (the arm coasts for a few Lambda/D ~ 0.2 s). With
+    zero stiffness the displacement a push left must stay through such a window."""
+    from hil.inspect import _cfg, smooth
+    cfg = _cfg(log)
+    dt = 1.0 / float(cfg["run.rate_hz"])
+    pose, wrench = log.messages.get("/ee/pose", []), log.messages.get("/ee/wrench", [])
+    n = min(len(pose), len(wrench))
+    if n < 2:
+        return []
+    e = np.array([m["position"][axis] - m["position_desired"][axis] for _, m in pose[:n]])
+    f = smooth(np.array([m["force"][axis] for _, m in wrench[:n]]), dt)
+    quiet = np.abs(f) < quiet_n
+    quiet[: int((float(cfg.get("run.tare_s", "0.5")) + 0.5) / dt)] = False
+    out, i = [], 0
+    while i < n:
+        if quiet[i]:
+            j = i
+            while j < n and quiet[j]:
+                j += 1
+            i0 = i + int(settle_s / dt)
+            if (j - i0) * dt >= min_s:
+                out.append((i0 * dt, (j - 1) * dt, float(e[i0]), float(e[j - 1])))
+            i = j
+        else:
+            i += 1
+    return out
+
+
+def acceptance(name: str, on: dict, off: dict, log_on=None) -> list[tuple[str, bool]]:
     a_on, a_off = _axes(on), _axes(off)
     out = []
     rms = lambda a, ax: a[ax].get("rms_error_vs_ideal_m", float("nan"))  # noqa: E731
@@ -30,19 +98,35 @@ def acceptance(name: str, on: dict, off: dict) -> list[tuple[str, bool]]:
             for ax, v in a.items():
                 out.append((f"{tag}: K_{ax} within 3% ({100 * v['k_error']:+.1f}%)", abs(v["k_error"]) <= 0.03))
     elif name in ("planar-friction", "lwa3-sinusoid"):
-        worst = max(abs(v["k_error"]) for v in a_off.values() if v["k_error"] is not None)
-        out.append((f"no NRIC: some axis off by >= 50% in K (worst {100 * worst:.0f}%)", worst >= 0.5))
+        stuck = [ax for ax, v in a_off.items() if v.get("stuck")]
+        worst = max([abs(v["k_error"]) for v in a_off.values() if v["k_error"] is not None] or [0.0])
+        if stuck:  # held by friction the whole run: infinitely stiff
+            out.append((f"no NRIC: some axis off by >= 50% in K ({', '.join(stuck)} did not move)", True))
+        else:
+            out.append((f"no NRIC: some axis off by >= 50% in K (worst {100 * worst:.0f}%)", worst >= 0.5))
         for ax, v in a_on.items():
-            if v["k_error"] is not None:
+            if v.get("stuck"):
+                out.append((f"NRIC: K_{ax} within 10% ({ax} did not move)", False))
+            elif v["k_error"] is not None:
                 out.append((f"NRIC: K_{ax} within 10% ({100 * v['k_error']:+.1f}%)", abs(v["k_error"]) <= 0.10))
             ratio = rms(a_off, ax) / rms(a_on, ax)
             out.append((f"RMS vs ideal on {ax} >= 5x smaller with NRIC ({ratio:.1f}x)", ratio >= 5))
     elif name == "lwa3-zero-stiffness":
         kx = a_on["x"]["k"]
-        out.append((f"NRIC: identified K_x below 5 N/m ({kx:.1f})", abs(kx) < 5))
+        out.append((f"NRIC: identified K_x below 5 N/m ({'did not move' if kx is None else f'{kx:.1f}'})",
+                    kx is not None and abs(kx) < 5))
+        if log_on is not None:
+            holds = push_holds(log_on, axis=0)
+            moved = [h for h in holds if abs(h[2]) >= 0.01]
+            held = [h for h in moved if abs(h[3] - h[2]) <= 0.2 * abs(h[2])]
+            desc = "; ".join(f"{1000 * e0:+.0f} -> {1000 * e1:+.0f} mm over {t0:.1f}-{t1:.1f} s" for t0, t1, e0, e1 in moved)
+            out.append((f"NRIC: the neutral x follows each push and stays ({len(held)} of {len(moved)} pushes held "
+                        f"within 20%: {desc or 'no push moved x by 10 mm'})", len(moved) >= 2 and len(held) == len(moved)))
         for ax in ("y", "z"):
             v = a_on[ax]
-            out.append((f"NRIC: K_{ax} within 10% ({100 * v['k_error']:+.1f}%)", abs(v["k_error"]) <= 0.10))
+            ok = v["k_error"] is not None and abs(v["k_error"]) <= 0.10
+            txt = "did not move" if v["k_error"] is None else f"{100 * v['k_error']:+.1f}%"
+            out.append((f"NRIC: K_{ax} within 10% ({txt})", ok))
     return out
 
 
@@ -65,10 +149,12 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
                            figs / f"{name}.png")
         for ax in _axes(res[True]):
             on, off = _axes(res[True])[ax], _axes(res[False]).get(ax, {})
-            rows.append((name, ax, on["k_desired"], on["d_desired"], off.get("k"), on["k"], off.get("d"), on["d"],
+            st = lambda v, key: "stuck" if v.get("stuck") else v.get(key)  # noqa: E731
+            rows.append((name, ax, on["k_desired"], on["d_desired"], st(off, "k"), st(on, "k"), st(off, "d"), st(on, "d"),
                          off.get("rms_error_vs_ideal_m"), on.get("rms_error_vs_ideal_m"),
-                         off.get("k_lambda"), on.get("k_lambda")))
-        cs = acceptance(name, res[True], res[False]) if _axes(res[True]) and _axes(res[False]) else []
+                         st(off, "stiffer_than_ideal"), st(on, "stiffer_than_ideal"),
+                         st(off, "k_lambda"), st(on, "k_lambda")))
+        cs = acceptance(name, res[True], res[False], read_log(logs / f"{name}.mcap")) if _axes(res[True]) and _axes(res[False]) else []
         checks.append((name, cs))
         for text, ok in cs:
             print(f"{name:20s} {'PASS' if ok else 'MISS'}  {text}", flush=True)
@@ -77,22 +163,30 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
           "and without NRIC). Logs in `logs/reproduce/`; regenerate with `.venv/bin/hil reproduce`.",
           "Stiffness and damping are identified by least squares on the measured arm (`hil inspect`); the RMS "
           "error is against the ideal impedance (5) driven by the measured force with constant Lambda.", "",
-          "The K columns use f = m a + d v + k e (constant m; the acceptance uses these); the "
-          "Lambda(q) columns take the inertial term from the nominal model along the motion.", "",
-          "| scenario | axis | K desired | D desired | K without NRIC | K with NRIC | D without | D with | RMS vs ideal without [mm] | with [mm] | K Lambda(q) without | with |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    f = lambda v, p=1: "n/a" if v is None else f"{v:.{p}f}"  # noqa: E731
+          "The K columns use f = m a + d v + k e (constant m; the acceptance uses these), on f, e and v "
+          "smoothed alike over 0.1 s before a is differentiated (see \"Identification\" below); the "
+          "Lambda(q) columns take the inertial term from the nominal model along the motion. "
+          "\"Stiffer than ideal\" is the ideal impedance's displacement range over the actual one under "
+          "the same measured force (the slope one reads off the force-displacement figures, like the "
+          "paper's): above 1 the arm is stiffer than asked. \"stuck\": the axis never moved (friction "
+          "held it), so no stiffness can be fitted.", "",
+          "| scenario | axis | K desired | D desired | K without NRIC | K with NRIC | D without | D with | "
+          "RMS vs ideal without [mm] | with [mm] | stiffer than ideal without | with | K Lambda(q) without | with |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def f(v, p=1):
+        return "n/a" if v is None else v if isinstance(v, str) else f"{v:.{p}f}"
     for r in rows:
         md.append(f"| {r[0]} | {r[1]} | {r[2]:g} | {r[3]:g} | {f(r[4])} | {f(r[5])} | {f(r[6])} | {f(r[7])} | "
                   f"{f(None if r[8] is None else 1000 * r[8], 2)} | {f(None if r[9] is None else 1000 * r[9], 2)} | "
-                  f"{f(r[10])} | {f(r[11])} |")
+                  f"{f(r[10], 2)} | {f(r[11], 2)} | {f(r[12])} | {f(r[13])} |")
     md += ["", "## Acceptance", ""]
     for name, cs in checks:
         for text, ok in cs:
             md.append(f"- {'PASS' if ok else '**MISS**'} {name}: {text}")
     if failed_runs:
         md += ["", "Runs that did not finish cleanly: " + "; ".join(failed_runs)]
-    md += ["", "## Figures", ""]
+    md += ["", METHOD_NOTES.strip(), "", "## Figures", ""]
     for name in SCENARIOS:
         md += [f"### {name}", "", f"![{name}](results/{name}.png)", ""]
     (docs / "RESULTS.md").write_text("\n".join(md) + "\n")

@@ -80,6 +80,9 @@ def _summary(path: Path, say) -> None:
         f"{t.get('deadline_missed_cycles', 0)} cycles after missed deadlines; {r.get('bus_load', {}).get('text', '')}")
     imp = r.get("impedance") or {}
     for a, v in (imp.get("axes") or {}).items():
+        if v.get("stuck"):
+            say(f"hil:   {a}: {v['note']}")
+            continue
         err = f" ({100 * v['k_error']:+.1f}%)" if v.get("k_error") is not None else ""
         say(f"hil:   {a}: identified k {v['k']:.1f} N/m vs desired {v['k_desired']:g}{err}, "
             f"d {v['d']:.1f} vs {v['d_desired']:g} N s/m")

@@ -150,12 +150,15 @@ def test_empty_and_non_mapping(tmp_path):
 
 
 def test_cross_field_checks(tmp_path):
-    p = _write(tmp_path, lambda d: d["run"].__setitem__("tare_s", 20.0))
+    p = _write(tmp_path, lambda d: d["run"].__setitem__("tare_s", d["run"]["duration_s"] + 1.0))
     assert "expected less than run.duration_s" in str(_err(p))
     p = _write(tmp_path, lambda d: d["plant"]["friction"][0].__setitem__("stiction", 0.001))
     assert _err(p).path == "plant.friction[0].stiction"
     p = _write(tmp_path, lambda d: d["robot"].__setitem__("node_ids", [1, 2, 16]))
     assert "unique" in str(_err(p))
+    p = _write(tmp_path, lambda d: d["controller"]["impedance"].__setitem__("nullspace_stiffness", 5.0))
+    e = _err(p)  # planar-friction uses law (10): the posture stiffness belongs to (7) only
+    assert e.path == "controller.impedance.nullspace_stiffness" and "only law projection" in str(e)
 
 
 def test_controller_view_excludes_plant_and_world():

@@ -209,3 +209,46 @@ def test_ctrl_c_during_hil_run_stops_cleanly_and_leaves_no_process(tmp_path):
     assert _processes_mentioning(str(out)) == []  # the recorder child is gone too
     log = read_log(out)
     assert log.complete and log.messages["/loop/events"][-1][1]["text"] == "clean stop: stopped by SIGINT"
+
+
+def push_log(path: Path, D=30.0, m=6.0, rate=333.0, T=10.0, stuck=False):
+    """Zero stiffness along x: m a + D v = f for pushes of +2 N at 1-2 s and -2 N at 5-6 s
+    (the arm stays where each push left it); ``stuck``: friction holds x at 0 throughout.
+    y obeys a stiff spring under a sinusoid, so that it is identifiable."""
+    s = load_scenario("lwa3-zero-stiffness")
+    meta = flatten(controller_view(s))
+    meta["run.rate_hz"] = repr(rate)
+    rec = Recorder(path, 7, meta, blocking=True)
+    dt, n = 1.0 / rate, int(T * rate)
+    x = v = 0.0
+    q = np.array(s.robot.home)
+    for k in range(n):
+        t = k * dt
+        fx = 2.0 * ((1.0 <= t < 2.0) - (5.0 <= t < 6.0))
+        fy = 10.0 * np.sin(2 * np.pi * 0.3 * t)
+        if not stuck:
+            v += dt * (fx - D * v) / m
+            x += dt * v
+        y = fy / 1000.0
+        rec.record(k, int(k * 1e9 / rate), q=q, dq=np.zeros(7), force=[fx, fy, 0.0],
+                   p=[x, 0.5 + y, 0.4], p_d=[0.0, 0.5, 0.4], v=[v, 0.0, 0.0])
+    assert rec.close()
+
+
+def test_zero_stiffness_push_holds_and_a_stuck_axis(tmp_path):
+    from hil.reproduce import push_holds
+    p = tmp_path / "push.mcap"
+    push_log(p)
+    holds = push_holds(read_log(p))
+    moved = [h for h in holds if abs(h[2]) > 0.01]
+    assert len(moved) == 1  # after the first push (2 N / 30 N s/m * 1 s ~ 6 cm); the second returns it
+    t0, t1, e0, e1 = moved[0]
+    assert 2.0 < t0 < 3.5 and t1 > 4.5 and e0 == pytest.approx(2.0 / 30.0, rel=0.15) and e1 == pytest.approx(e0, rel=0.01)
+    s = tmp_path / "stuck.mcap"
+    push_log(s, stuck=True)
+    r = hil("inspect", str(s), "--json")
+    assert r.returncode == 0, r.stderr
+    ax = json.loads(r.stdout)["impedance"]["axes"]
+    assert ax["x"]["stuck"] and ax["x"]["k"] is None and "did not move" in ax["x"]["note"]
+    assert not ax["y"].get("stuck") and ax["y"]["k"] is not None
+    assert "did not move" in hil("inspect", str(s)).stdout

@@ -4,11 +4,15 @@ description: "7-DOF LWA3, 300-600:1 gears: an operator's hand moves the end effe
 robot:
   gravity: true
   model: lwa3
+  # the base turned 90 deg from home: the arm reaches along +y, so x is tangential and
+  # Lambda_xx stays within 5% over +-5 cm (6.15-6.42 kg); along the reach (home's x) it
+  # spans 6.3-23.5 kg, which the constant-Lambda comparison (paper footnote 4) cannot follow
+  q0: [1.5708, 0.5, 0.0, 1.3, 0.0, 0.8, 0.0]
 bus:
   spec: auto
 run:
   rate_hz: 333
-  duration_s: 15.0
+  duration_s: 30.0
   mode: lockstep
   tare_s: 0.5
 controller:
@@ -24,7 +28,7 @@ controller:
     # is about M/T): big gains where the reflected inertia is big, so the residual friction
     # error breakaway / ((K_a + 1/gamma^2) K_P) stays ~1e-3 rad on the 600:1 joints
     k_aux: [490.0, 490.0, 140.0, 140.0, 30.0, 4.0, 4.0]
-    k_p: [30.0, 30.0, 30.0, 30.0, 30.0, 30.0, 30.0]   # K_P T = 0.09
+    k_p: [50.0, 50.0, 50.0, 50.0, 50.0, 50.0, 50.0]   # K_P T = 0.15
   nominal:
     mass_scale: 1.0
     # rotor inertia from the modules' data sheets, 10% below the true N^2 J_m: without it the
@@ -57,10 +61,13 @@ plant:
     - *lwa3_fr_small
 world:
   forces:
-    # operator: a spring-damper hand whose rest point moves sinusoidally (two frequencies)
-    - {kind: operator, axis: x, amplitude: [0.06, 0.02], frequency: [0.25, 0.9], stiffness: 400.0, damping: 20.0, start_s: 0.5}
-    - {kind: sines, axis: y, amplitude: [15.0, 6.0], frequency: [0.35, 1.2], start_s: 0.5}
-    - {kind: sines, axis: z, amplitude: [15.0, 6.0], frequency: [0.45, 1.4], start_s: 0.5}
+    # operator: a spring-damper hand whose rest point moves slowly (two frequencies below
+    # the x axis' natural frequency sqrt(50 / 6.2) / 2 pi = 0.45 Hz, so that K e, not
+    # Lambda a, dominates the force); y and z: two frequencies each, none shared, below
+    # their 2 Hz (see docs/RESULTS.md, "Excitation")
+    - {kind: operator, axis: x, amplitude: [0.05, 0.02], frequency: [0.08, 0.25], stiffness: 400.0, damping: 20.0, start_s: 0.5}
+    - {kind: sines, axis: y, amplitude: [25.0, 10.0], frequency: [0.3, 0.8], start_s: 0.5}
+    - {kind: sines, axis: z, amplitude: [25.0, 10.0], frequency: [0.4, 0.95], start_s: 0.5}
   sensor:
     noise_n: 0.1
     noise_nm: 0.005

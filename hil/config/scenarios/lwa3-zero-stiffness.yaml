@@ -4,11 +4,15 @@ description: "7-DOF LWA3 with K_x = 0: the end effector's neutral x follows a pu
 robot:
   gravity: true
   model: lwa3
+  # the base turned 90 deg from home: the arm reaches along +y, so x is tangential and
+  # Lambda_xx stays within 5% over +-5 cm (6.15-6.42 kg); along the reach (home's x) it
+  # spans 6.3-23.5 kg, which the constant-Lambda comparison (paper footnote 4) cannot follow
+  q0: [1.5708, 0.5, 0.0, 1.3, 0.0, 0.8, 0.0]
 bus:
   spec: auto
 run:
   rate_hz: 333
-  duration_s: 12.0
+  duration_s: 14.0
   mode: lockstep
   tare_s: 0.5
 controller:
@@ -24,7 +28,7 @@ controller:
     # is about M/T): big gains where the reflected inertia is big, so the residual friction
     # error breakaway / ((K_a + 1/gamma^2) K_P) stays ~1e-3 rad on the 600:1 joints
     k_aux: [490.0, 490.0, 140.0, 140.0, 30.0, 4.0, 4.0]
-    k_p: [30.0, 30.0, 30.0, 30.0, 30.0, 30.0, 30.0]
+    k_p: [50.0, 50.0, 50.0, 50.0, 50.0, 50.0, 50.0]
   nominal:
     mass_scale: 1.0
     # rotor inertia from the modules' data sheets, 10% below the true N^2 J_m: without it the
@@ -57,14 +61,17 @@ plant:
     - *lwa3_fr_small
 world:
   forces:
-    # K_x = 0: a 4 N push for 1 s moves the neutral x position by about 4 N / D_x * 1 s =
-    # 0.13 m and it stays there; a push back 3 s later returns it (pushes sum in time)
-    - {kind: constant, axis: x, amplitude: [4.0], start_s: 1.0, ramp_s: 0.2}
-    - {kind: constant, axis: x, amplitude: [-4.0], start_s: 2.0, ramp_s: 0.2}
-    - {kind: constant, axis: x, amplitude: [-4.0], start_s: 5.0, ramp_s: 0.2}
-    - {kind: constant, axis: x, amplitude: [4.0], start_s: 6.0, ramp_s: 0.2}
-    - {kind: sines, axis: y, amplitude: [15.0, 6.0], frequency: [0.35, 1.2], start_s: 0.5}
-    - {kind: sines, axis: z, amplitude: [15.0, 6.0], frequency: [0.45, 1.4], start_s: 0.5}
+    # K_x = 0: a 2.5 N push for 1 s moves the neutral x position by about
+    # 2.5 N / D_x * 1 s ~ 8 cm and it stays there; pushes sum in time: +x at 1-2 s,
+    # -x at 4-6 s (to about -8 cm), +x at 8-9 s (back near the start)
+    - {kind: constant, axis: x, amplitude: [2.5], start_s: 1.0, ramp_s: 0.2}
+    - {kind: constant, axis: x, amplitude: [-2.5], start_s: 2.0, ramp_s: 0.2}
+    - {kind: constant, axis: x, amplitude: [-2.5], start_s: 4.0, ramp_s: 0.2}
+    - {kind: constant, axis: x, amplitude: [2.5], start_s: 6.0, ramp_s: 0.2}
+    - {kind: constant, axis: x, amplitude: [2.5], start_s: 8.0, ramp_s: 0.2}
+    - {kind: constant, axis: x, amplitude: [-2.5], start_s: 9.0, ramp_s: 0.2}
+    - {kind: sines, axis: y, amplitude: [25.0, 10.0], frequency: [0.3, 0.8], start_s: 0.5}
+    - {kind: sines, axis: z, amplitude: [25.0, 10.0], frequency: [0.4, 0.95], start_s: 0.5}
   sensor:
     noise_n: 0.1
     noise_nm: 0.005

@@ -8,7 +8,7 @@ bus:
   spec: auto
 run:
   rate_hz: 1000
-  duration_s: 12.0
+  duration_s: 25.0
   mode: lockstep
   tare_s: 0.5
 controller:
@@ -21,7 +21,7 @@ controller:
     enabled: true
     gamma: 0.3                 # 1/gamma^2 = 11.1 N m s/rad; the paper's 0.1 is unstable with one-cycle delay
     k_aux: [20.0, 20.0, 20.0]
-    k_p: [50.0, 50.0, 50.0]    # K_P T = 0.05
+    k_p: [150.0, 150.0, 150.0] # K_P T = 0.15: residual stiction error breakaway / (G K_P) = 0.4 mrad
   nominal:
     mass_scale: 1.0
     armature: [0.0, 0.0, 0.0]  # the controller does not know the rotor inertia
@@ -59,8 +59,14 @@ plant:
     - *planar_friction
 world:
   forces:
-    - {kind: sines, axis: x, amplitude: [4.0, 2.0], frequency: [0.3, 1.1], start_s: 0.5}
-    - {kind: sines, axis: y, amplitude: [20.0, 10.0], frequency: [0.4, 1.3], start_s: 0.5}
+    # Excitation designed for the identification (docs/RESULTS.md, "Excitation"): two
+    # frequencies per axis so that k, d and m separate; all below each axis' natural
+    # frequency sqrt(K/Lambda) (x 0.78 Hz, y 3.9 Hz) so that K e dominates m a; no frequency
+    # shared between the axes (the off-diagonal Lambda_xy would correlate them); forces of
+    # the order of the joints' breakaway torque seen at the end effector, so that without
+    # NRIC stiction holds the arm for much of each cycle, as in the paper's Fig. 3(b)
+    - {kind: sines, axis: x, amplitude: [3.0, 1.5], frequency: [0.1, 0.3], start_s: 0.5}
+    - {kind: sines, axis: y, amplitude: [12.0, 6.0], frequency: [0.35, 0.95], start_s: 0.5}
   sensor:
     noise_n: 0.05
     offset_n: [0.3, -0.2, 0.1]

@@ -8,7 +8,7 @@ bus:
   spec: auto
 run:
   rate_hz: 1000
-  duration_s: 12.0
+  duration_s: 25.0
   mode: lockstep
   tare_s: 0.5
 controller:
@@ -28,6 +28,11 @@ plant:
   ideal: true
 world:
   forces:
-    # two frequencies per axis so that k, d and m are separable by least squares
-    - {kind: sines, axis: x, amplitude: [4.0, 2.0], frequency: [0.3, 1.1], start_s: 0.5}
-    - {kind: sines, axis: y, amplitude: [20.0, 10.0], frequency: [0.4, 1.3], start_s: 0.5}
+    # Excitation designed for the identification (docs/RESULTS.md, "Excitation"): two
+    # frequencies per axis so that k, d and m separate; all below each axis' natural
+    # frequency sqrt(K/Lambda) (x 0.78 Hz, y 3.9 Hz) so that K e dominates m a; no frequency
+    # shared between the axes (the off-diagonal Lambda_xy would correlate them); forces of
+    # the order of the joints' breakaway torque seen at the end effector, so that without
+    # NRIC stiction holds the arm for much of each cycle, as in the paper's Fig. 3(b)
+    - {kind: sines, axis: x, amplitude: [3.0, 1.5], frequency: [0.1, 0.3], start_s: 0.5}
+    - {kind: sines, axis: y, amplitude: [12.0, 6.0], frequency: [0.35, 0.95], start_s: 0.5}
