@@ -1,6 +1,11 @@
 """Control-law compute time per cycle: nominal step (18) + impedance law + NRIC (24) +
 a saturation clip (the safety chain's arithmetic), p50/p99 over N cycles, per robot.
 
+Each cycle is followed by one of a baseline: a fixed chain of small numpy matrix products
+calibrated to the same median, so both see the same machine noise. Its p99 is what this
+machine's tail alone does to a workload of that size; the ratio of ours to it is the part
+of our tail that is ours.
+
     .venv/bin/python benchmarks/bench_control.py [--cycles N]
 """
 from __future__ import annotations
@@ -20,7 +25,13 @@ from controller.model import NominalModel  # noqa: E402
 from hil.config import load_scenario  # noqa: E402
 
 
-def bench(scenario: str, n: int) -> np.ndarray:
+def _baseline(reps: int, A: np.ndarray, x: np.ndarray) -> None:
+    for _ in range(reps):
+        x = A @ x
+
+
+def bench(scenario: str, n: int) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """(ours [us], baseline [us], baseline matrix products per call, dof), interleaved."""
     s = load_scenario(scenario)
     arm = [d.gear_ratio ** 2 * d.rotor_inertia for d in s.plant.drives]
     model = NominalModel(s.robot.urdf_path, s.robot.task_dim, gravity=s.robot.gravity, armature=arm)
@@ -29,33 +40,52 @@ def bench(scenario: str, n: int) -> np.ndarray:
     limit = np.array([d.rated_torque for d in s.plant.drives])
     q0 = np.array(s.robot.home)
     rng = np.random.default_rng(0)
-    out = np.empty(n)
+    A, x = np.eye(q0.size) * 0.999, np.ones(q0.size)
+    ours, base = np.empty(n), np.empty(n)
+    clock = time.perf_counter_ns
+
+    def cycle() -> int:
+        meas = Measured(q0 + 1e-3 * rng.standard_normal(q0.size), 1e-2 * rng.standard_normal(q0.size),
+                        np.array([1.0, -2.0, 0.5]))
+        t0 = clock()
+        cmd, _ = ctl.compute(meas, period)
+        tau = np.clip(cmd.tau, -limit, limit)
+        ok = bool(np.all(np.isfinite(tau)))
+        ctl.commit(tau)
+        dt = clock() - t0
+        assert ok
+        return dt
+
+    def base_call(reps: int) -> int:
+        t0 = clock()
+        _baseline(reps, A, x)
+        return clock() - t0
+
     gc.disable()
     try:
+        warm = np.array([cycle() for _ in range(500)])
+        per = np.median([base_call(100) for _ in range(200)]) / 100
+        reps = max(1, round(np.median(warm) / per))
         for k in range(n):
-            meas = Measured(q0 + 1e-3 * rng.standard_normal(q0.size), 1e-2 * rng.standard_normal(q0.size),
-                            np.array([1.0, -2.0, 0.5]))
-            t0 = time.perf_counter_ns()
-            cmd, _ = ctl.compute(meas, period)
-            tau = np.clip(cmd.tau, -limit, limit)
-            ok = bool(np.all(np.isfinite(tau)))
-            ctl.commit(tau)
-            out[k] = time.perf_counter_ns() - t0
-            assert ok
+            ours[k] = cycle()
+            base[k] = base_call(reps)
     finally:
         gc.enable()
-    return out / 1000
+    return ours / 1000, base / 1000, reps, q0.size
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--cycles", type=int, default=5000)
+    ap.add_argument("--cycles", type=int, default=20000)
     args = ap.parse_args()
-    print(f"control-law compute per cycle (NRIC on), {args.cycles} cycles")
+    print(f"control-law compute per cycle (NRIC on), {args.cycles} cycles, each followed by a baseline call")
     for scen in ("planar-friction", "lwa3-sinusoid"):
-        v = bench(scen, args.cycles)
-        print(f"  {scen:16s} p50 {np.percentile(v, 50):7.1f} us   p99 {np.percentile(v, 99):7.1f} us   "
-              f"max {v.max():8.1f} us")
+        v, b, reps, dof = bench(scen, args.cycles)
+        p = lambda a, q: np.percentile(a, q)  # noqa: E731
+        print(f"  {scen:16s} p50 {p(v, 50):7.1f} us   p99 {p(v, 99):7.1f} us   max {v.max():8.1f} us")
+        print(f"  {'baseline':16s} p50 {p(b, 50):7.1f} us   p99 {p(b, 99):7.1f} us   max {b.max():8.1f} us"
+              f"   ({reps} products of {dof}x{dof} matrices)")
+        print(f"  {'ours / baseline':16s} p50 {p(v, 50) / p(b, 50):7.2f}x     p99 {p(v, 99) / p(b, 99):7.2f}x")
 
 
 if __name__ == "__main__":

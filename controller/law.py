@@ -31,7 +31,7 @@ With NRIC off, tau = tau_c computed from the real (measured) state.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -93,10 +93,11 @@ class NricGains:
     K_P: np.ndarray
     """K_P of s = de_RN + K_P e_RN, diagonal [1/s]"""
 
-    @property
-    def gain(self) -> np.ndarray:
-        """K_a + I/gamma^2, diagonal [N m s/rad]"""
-        return self.K_a + 1.0 / self.gamma ** 2
+    def __post_init__(self):
+        object.__setattr__(self, "gain", self.K_a + 1.0 / self.gamma ** 2)
+
+    gain: np.ndarray = field(init=False, repr=False)
+    """K_a + I/gamma^2, diagonal [N m s/rad] (computed once)"""
 
 
 def _pad3(v: np.ndarray) -> np.ndarray:
@@ -124,6 +125,7 @@ class ImpedanceController:
         self.basis = NullspaceBasis(model.nq, model.task_dim) if law == "parameterization" else None
         self.p_desired: np.ndarray | None = None
         self.q_n = self.dq_n = None
+        self._J_n: np.ndarray | None = None
         self.q_rest: np.ndarray | None = None
         self.resyncs = 0
         self._u_hist: list[np.ndarray] = []  # committed impedance torques, oldest first
@@ -146,6 +148,7 @@ class ImpedanceController:
         """Start: the nominal plant at the measured state; p_D = FK(q) unless configured."""
         self.q_n = np.array(meas.q, float)
         self.dq_n = np.array(meas.dq, float)
+        self._J_n = None
         self.q_rest = self.q_n.copy()  # the null-space posture K_n of (7) holds
         self.p_desired = (self.p_desired_cfg.copy() if self.p_desired_cfg is not None
                           else self.model.ee_position(self.q_n))
@@ -158,6 +161,7 @@ class ImpedanceController:
         """Forget the nominal plant: the next :meth:`compute` starts from the measured state
         (after a warm-up, or when control resumes)."""
         self.q_n = self.dq_n = None
+        self._J_n = None
 
     def _tau_c(self, q, dq) -> tuple[np.ndarray, object]:
         dyn = self.model.compute(q, dq)
@@ -171,8 +175,10 @@ class ImpedanceController:
         """Integrate (18) over one period with the impedance torque u held (semi-implicit Euler)."""
         n = max(1, math.ceil(period_s / self.max_substep_s - 1e-9))
         h = period_s / n
-        # tau_ext = J(q_N)^T f, held over the period like the force sample itself
-        tau = u + self.model.jacobian(self.q_n).T @ force[:self.model.task_dim]
+        # tau_ext = J(q_N)^T f, held over the period like the force sample itself; J(q_N) at
+        # the interval's start is the one the law used there (cached), else computed
+        J = self._J_n if self._J_n is not None else self.model.jacobian(self.q_n)
+        tau = u + J.T @ force[:self.model.task_dim]
         for _ in range(n):
             ddq = self.model.forward_dynamics(self.q_n, self.dq_n, tau)
             self.dq_n = self.dq_n + h * ddq
@@ -193,11 +199,13 @@ class ImpedanceController:
             u = self._u_hist[-2] if self.delay_matched and len(self._u_hist) >= 2 else self._u_hist[-1]
             # the force sampled at k-1, held over [k-1, k] like the torque (zero-order hold)
             self._advance_nominal(u, self._f_prev, period_s)
-            if np.max(np.abs(q_r - self.q_n)) > self.resync_rad or not np.all(np.isfinite(self.q_n)):
+            if not np.abs(q_r - self.q_n).max() <= self.resync_rad:  # also true for NaN
                 self.q_n, self.dq_n = q_r.copy(), dq_r.copy()
+                self._J_n = None
                 self.resyncs += 1
         self._f_prev = np.asarray(meas.force, float)
         tau_c, dyn_n = self._tau_c(self.q_n, self.dq_n)
+        self._J_n = dyn_n.J  # J(q_N(k)): the start of the next interval
         e_rn = q_r - self.q_n
         s = (dq_r - self.dq_n) + self.nric.K_P * e_rn  # s of (19)
         tau_a = -self.nric.gain * s  # (24)

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.model import Dynamics, NominalModel
+from controller.model import Dynamics, NominalModel, inv_small
 
 
 @dataclass(frozen=True)
@@ -55,10 +55,9 @@ class ImpedanceGains:
 def task_terms(dyn: Dynamics, passive: bool) -> tuple[np.ndarray, np.ndarray]:
     """(Jbar^T, Gamma pdot + zeta) of (4) at the nominal state."""
     JbarT = dyn.Lambda @ dyn.J @ dyn.M_inv  # Jbar^T = Lambda J M^-1
-    comp = JbarT @ dyn.g
-    if not passive:
-        comp = comp + JbarT @ (dyn.C @ dyn.dq) - dyn.Lambda @ dyn.Jdot_dq
-    return JbarT, comp
+    if passive:
+        return JbarT, JbarT @ dyn.g
+    return JbarT, JbarT @ (dyn.g + dyn.Cdq) - dyn.Lambda @ dyn.Jdot_dq
 
 
 def impedance_force(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains) -> np.ndarray:
@@ -85,7 +84,7 @@ def law_projection(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains,
     if gains.K_n and q_rest is not None:
         xi = xi - gains.K_n * (dyn.q - q_rest)
     if not gains.passive:
-        xi = xi + dyn.C @ dyn.dq
+        xi = xi + dyn.Cdq
     NT = np.eye(dyn.M.shape[0]) - dyn.J.T @ JbarT
     return dyn.J.T @ f_c + NT @ xi
 
@@ -93,45 +92,62 @@ def law_projection(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains,
 class NullspaceBasis:
     """Z(q) = [-(J_a^-1 J_b)^T | I_r] in the columns (a, b) of a fixed joint partition.
 
-    Smooth in q wherever J_a is invertible (no SVD sign flips), so d(ZM)/dt can be taken by
-    finite differences along dq. ``free`` are the r = n - m joints of block b (default: the
-    last r joints).
+    Smooth in q wherever J_a is invertible (no SVD sign flips), so d(ZM)/dt exists and is
+    taken analytically (see :meth:`dZ`). ``free`` are the r = n - m joints of block b
+    (default: the last r joints).
     """
 
     def __init__(self, n: int, m: int, free: tuple[int, ...] | None = None):
         self.n, self.m = n, m
-        self.b = list(free) if free is not None else list(range(m, n))
-        self.a = [i for i in range(n) if i not in self.b]
-        if len(self.b) != n - m:
-            raise ValueError(f"need {n - m} free joints for the null-space basis, got {self.b}")
+        b = list(free) if free is not None else list(range(m, n))
+        a = [i for i in range(n) if i not in b]
+        if len(b) != n - m:
+            raise ValueError(f"need {n - m} free joints for the null-space basis, got {b}")
+        # contiguous blocks as slices (views, no fancy-index copies); the default is a | b
+        self.a = slice(0, m) if a == list(range(m)) else a
+        self.b = slice(m, n) if b == list(range(m, n)) else b
+        self._I = np.eye(n - m)
+
+    def X(self, J: np.ndarray) -> np.ndarray:
+        """X = J_a^-1 J_b (m x r)."""
+        Ja, Jb = J[:, self.a], J[:, self.b]
+        return inv_small(Ja) @ Jb if self.m <= 2 else np.linalg.solve(Ja, Jb)
+
+    def Z(self, X: np.ndarray) -> np.ndarray:
+        Z = np.empty((self.n - self.m, self.n))
+        Z[:, self.a] = -X.T
+        Z[:, self.b] = self._I
+        return Z
 
     def __call__(self, J: np.ndarray) -> np.ndarray:
-        Ja, Jb = J[:, self.a], J[:, self.b]
-        Z = np.zeros((self.n - self.m, self.n))
-        Z[:, self.a] = -np.linalg.solve(Ja, Jb).T
-        Z[:, self.b] = np.eye(self.n - self.m)
-        return Z
+        return self.Z(self.X(J))
+
+    def with_rate(self, J: np.ndarray, Jdot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(Z, dZ_a/dt): the a-block of dZ/dt is -(dX/dt)^T with
+        dX/dt = J_a^-1 (Jdot_b - Jdot_a X); the b-block (I) is constant."""
+        Ja_inv = inv_small(J[:, self.a]) if self.m <= 2 else np.linalg.inv(J[:, self.a])
+        X = Ja_inv @ J[:, self.b]
+        dX = Ja_inv @ (Jdot[:, self.b] - Jdot[:, self.a] @ X)
+        return self.Z(X), -dX.T
 
 
 def law_parameterization(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains,
-                         model: NominalModel, basis: NullspaceBasis, h: float = 1e-6) -> np.ndarray:
-    """Eq. (10): tau_c = J^T f_c + M Z^T eta_c with velocity suppression (see module doc)."""
+                         model: NominalModel, basis: NullspaceBasis) -> np.ndarray:
+    """Eq. (10): tau_c = J^T f_c + M Z^T eta_c with velocity suppression (see module doc).
+
+    With Z#^T = Lambda_nn Z the terms of eta_c share one Lambda_nn:
+        eta_c = Lambda_nn (-k_nv ndot + Z g + Z C dq - d(ZM)/dt dq),
+    and d(ZM)/dt dq = dZ/dt M dq + Z Mdot dq with Mdot = C + C^T (Pinocchio's C makes
+    Mdot - 2C skew), so Z C dq - Z Mdot dq = -Z C^T dq. dZ/dt is analytic, from Jdot
+    (NullspaceBasis.with_rate); the tests check it against a finite difference."""
     _, comp = task_terms(dyn, gains.passive)
     f_c = impedance_force(dyn, p_desired, gains) + comp
-    Z = basis(dyn.J)
-    ZM = Z @ dyn.M
-    L_nn = np.linalg.inv(ZM @ Z.T)
-    ZsharpT = L_nn @ Z  # Z#^T = Lambda_nn Z
-    ndot = ZM @ dyn.dq
-    eta = -L_nn @ (gains.D_n * ndot) + ZsharpT @ dyn.g
-    if not gains.passive:
-        eta = eta + ZsharpT @ (dyn.C @ dyn.dq) - L_nn @ (_dZM_dt(dyn, ZM, model, basis, h) @ dyn.dq)
-    return dyn.J.T @ f_c + dyn.M @ Z.T @ eta
-
-
-def _dZM_dt(dyn: Dynamics, ZM: np.ndarray, model: NominalModel, basis: NullspaceBasis,
-            h: float) -> np.ndarray:
-    """d(Z M)/dt along the motion: forward difference in q along dq (relative error ~h)."""
-    q1 = dyn.q + h * dyn.dq
-    M1 = model.mass_matrix(q1)
-    return (basis(model.jacobian(q1)) @ M1 - ZM) / h
+    Z, dZ_a = basis.with_rate(dyn.J, dyn.Jdot)
+    Mdq = dyn.M @ dyn.dq
+    ndot = Z @ Mdq  # ndot = Z M dq
+    L_nn = inv_small(Z @ dyn.M @ Z.T)
+    if gains.passive:
+        w = Z @ dyn.g - gains.D_n * ndot
+    else:
+        w = Z @ (dyn.g - dyn.C.T @ dyn.dq) - gains.D_n * ndot - dZ_a @ Mdq[basis.a]
+    return dyn.J.T @ f_c + dyn.M @ (Z.T @ (L_nn @ w))

@@ -30,12 +30,16 @@ class Dynamics:
     """joint-space inertia (armature included) [kg m^2]"""
     C: np.ndarray
     """Coriolis matrix, C @ dq = Coriolis and centrifugal torques [N m s/rad]"""
+    Cdq: np.ndarray
+    """C @ dq, the Coriolis and centrifugal torques [N m]"""
     g: np.ndarray
     """gravity torques [N m]"""
     J: np.ndarray
     """end-effector position Jacobian, task rows, world-aligned [m/rad]"""
     Jdot_dq: np.ndarray
     """Jdot @ dq, task rows [m/s^2]"""
+    Jdot: np.ndarray
+    """time derivative of J along dq, task rows [m/(rad s)]"""
     p: np.ndarray
     """end-effector position, 3 components [m]"""
     pdot: np.ndarray
@@ -44,6 +48,23 @@ class Dynamics:
     """M^-1"""
     Lambda: np.ndarray
     """task-space inertia (J M^-1 J^T)^-1 [kg]"""
+
+
+def inv_small(A: np.ndarray) -> np.ndarray:
+    """Inverse of a 1x1 or 2x2 matrix in closed form (np.linalg.inv costs ~3.5 us of Python
+    wrapper for them), larger ones by np.linalg.inv. Raises on a singular matrix."""
+    n = A.shape[0]
+    if n == 1:
+        if A[0, 0] == 0.0:
+            raise np.linalg.LinAlgError("singular 1x1 matrix")
+        return np.array([[1.0 / A[0, 0]]])
+    if n == 2:
+        a, b, c, e = A[0, 0], A[0, 1], A[1, 0], A[1, 1]
+        det = a * e - b * c
+        if det == 0.0:
+            raise np.linalg.LinAlgError("singular 2x2 matrix")
+        return np.array([[e, -b], [-c, a]]) / det
+    return np.linalg.inv(A)
 
 
 class NominalModel:
@@ -59,20 +80,22 @@ class NominalModel:
         self.upper = self.model.upperPositionLimit.copy()
 
     def compute(self, q: np.ndarray, dq: np.ndarray) -> Dynamics:
+        """All terms at (q, dq): about 20 Pinocchio and numpy calls, written for the
+        per-cycle budget (each small numpy call costs ~1 us, more than a Pinocchio pass)."""
         m, d, k = self.model, self.data, self.task_dim
         M = self.mass_matrix(q)
+        M_inv = pin.computeMinverse(m, d, q).copy()  # upper triangle (the armature included)
+        M_inv[self._lower] = M_inv.T[self._lower]
         C = pin.computeCoriolisMatrix(m, d, q, dq).copy()
         g = pin.computeGeneralizedGravity(m, d, q).copy()
-        pin.forwardKinematics(m, d, q, dq, np.zeros(self.nq))
+        # one pass: placements, J and dJ/dt of every joint along dq
+        pin.computeJointJacobiansTimeVariation(m, d, q, dq)
         pin.updateFramePlacements(m, d)
-        J6 = pin.computeFrameJacobian(m, d, q, self.ee, pin.LOCAL_WORLD_ALIGNED)
-        J = J6[:k].copy()
-        acc = pin.getFrameClassicalAcceleration(m, d, self.ee, pin.LOCAL_WORLD_ALIGNED).linear
+        J = pin.getFrameJacobian(m, d, self.ee, pin.LOCAL_WORLD_ALIGNED)[:k].copy()
+        Jdot = pin.getFrameJacobianTimeVariation(m, d, self.ee, pin.LOCAL_WORLD_ALIGNED)[:k].copy()
         p = d.oMf[self.ee].translation.copy()
-        M_inv = np.linalg.inv(M)
-        Lambda = np.linalg.inv(J @ M_inv @ J.T)
-        return Dynamics(q=q, dq=dq, M=M, C=C, g=g, J=J, Jdot_dq=acc[:k].copy(), p=p, pdot=J @ dq,
-                        M_inv=M_inv, Lambda=Lambda)
+        return Dynamics(q=q, dq=dq, M=M, C=C, Cdq=C @ dq, g=g, J=J, Jdot_dq=Jdot @ dq, Jdot=Jdot, p=p, pdot=J @ dq,
+                        M_inv=M_inv, Lambda=inv_small(J @ M_inv @ J.T))
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """M(q), symmetric (Pinocchio's crba fills the upper triangle only)."""
