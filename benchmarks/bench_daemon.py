@@ -71,14 +71,16 @@ def main() -> None:
     ap.add_argument("--relaxed", action="store_true",
                     help="receive deadline 0.9 periods and 10 stale cycles (for machines where the defaults fault)")
     ap.add_argument("--no-rt", action="store_true", help="pass --no-rt to the daemon (no SCHED_FIFO/affinity/mlockall)")
+    ap.add_argument("--out-dir", default="/tmp/bench_daemon",
+                    help="where the recorded MCAPs go (default /tmp/bench_daemon; /dev/shm takes the disk out)")
     a = ap.parse_args()
     if a.no_rt:
         EXTRA.append("--no-rt")
     if not in_private_netns():
         sys.exit("bench_daemon: run me inside a private network namespace: unshare -n ... (never multicast here)")
     prepare_private_netns()
-    tmp = Path("/tmp/bench_daemon")
-    tmp.mkdir(exist_ok=True)
+    tmp = Path(a.out_dir)
+    tmp.mkdir(parents=True, exist_ok=True)
     for scenario in a.scenario or ("planar-friction", "lwa3-sinusoid"):
         res = {True: [], False: []}
         for _ in range(a.repeats):
