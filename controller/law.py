@@ -152,6 +152,8 @@ class ImpedanceController:
         self.q_rest = self.q_n.copy()  # the null-space posture K_n of (7) holds
         self.p_desired = (self.p_desired_cfg.copy() if self.p_desired_cfg is not None
                           else self.model.ee_position(self.q_n))
+        if self.law == "parameterization":  # the null-space basis of (10), well posed at the start pose
+            self.basis = NullspaceBasis.best_for(self.model.jacobian(self.q_n))
         self._u_hist = [np.zeros(self.model.nq)]  # what acted before the first command
         self._f_prev = np.asarray(meas.force, float)
         self._last = None
@@ -168,7 +170,7 @@ class ImpedanceController:
         if self.law == "projection":
             return law_projection(dyn, self.p_desired, self.gains, self.q_rest), dyn
         if self.law == "parameterization":
-            return law_parameterization(dyn, self.p_desired, self.gains, self.model, self.basis), dyn
+            return law_parameterization(dyn, self.p_desired, self.gains, self.basis), dyn
         return law_nonredundant(dyn, self.p_desired, self.gains), dyn
 
     def _advance_nominal(self, u: np.ndarray, force: np.ndarray, period_s: float) -> None:

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.model import Dynamics, NominalModel, inv_small
+from controller.model import Dynamics, inv_small
 
 
 @dataclass(frozen=True)
@@ -93,7 +93,7 @@ class NullspaceBasis:
     """Z(q) = [-(J_a^-1 J_b)^T | I_r] in the columns (a, b) of a fixed joint partition.
 
     Smooth in q wherever J_a is invertible (no SVD sign flips), so d(ZM)/dt exists and is
-    taken analytically (see :meth:`dZ`). ``free`` are the r = n - m joints of block b
+    taken analytically (see :meth:`with_rate`). ``free`` are the r = n - m joints of block b
     (default: the last r joints).
     """
 
@@ -107,6 +107,17 @@ class NullspaceBasis:
         self.a = slice(0, m) if a == list(range(m)) else a
         self.b = slice(m, n) if b == list(range(m, n)) else b
         self._I = np.eye(n - m)
+
+    @classmethod
+    def best_for(cls, J: np.ndarray) -> "NullspaceBasis":
+        """The partition whose block J_a is best conditioned (largest smallest singular
+        value) at this Jacobian: the default one can be singular by design, e.g. the LWA3's
+        spherical shoulder (joints 1-3 move the end effector in two directions only)."""
+        import itertools
+        m, n = J.shape
+        best = max(itertools.combinations(range(n), m),
+                   key=lambda a: np.linalg.svd(J[:, list(a)], compute_uv=False)[-1])
+        return cls(n, m, tuple(i for i in range(n) if i not in best))
 
     def X(self, J: np.ndarray) -> np.ndarray:
         """X = J_a^-1 J_b (m x r)."""
@@ -132,7 +143,7 @@ class NullspaceBasis:
 
 
 def law_parameterization(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains,
-                         model: NominalModel, basis: NullspaceBasis) -> np.ndarray:
+                         basis: NullspaceBasis) -> np.ndarray:
     """Eq. (10): tau_c = J^T f_c + M Z^T eta_c with velocity suppression (see module doc).
 
     With Z#^T = Lambda_nn Z the terms of eta_c share one Lambda_nn:

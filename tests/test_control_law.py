@@ -238,25 +238,53 @@ def test_projection_posture_stiffness_acts_only_in_the_null_space():
                             ImpedanceGains(np.ones(2), np.ones(2), 1.0, K_n=1.0), None)
 
 
-def test_nullspace_basis_and_parameterization_terms():
-    model = model_of("planar3")
-    basis = NullspaceBasis(3, 2)
-    q, dq = np.array([0.4, 1.2, 0.9]), np.array([0.3, -0.2, 0.5])
+def test_parameterization_picks_a_well_posed_partition():
+    """The default basis partition of the LWA3 (J_a = the spherical shoulder) is singular:
+    the controller picks the best-conditioned one at the start pose and runs law (10)."""
+    model = model_of("lwa3")
+    q0 = np.array([0.0, 0.5, 0.0, 1.3, 0.0, 0.8, 0.0])
+    assert np.linalg.svd(model.jacobian(q0)[:, :3], compute_uv=False)[-1] < 1e-9
+    ctl = ImpedanceController(model, "parameterization",
+                              ImpedanceGains(np.array([50.0, 1000.0, 1000.0]), np.array([30.0, 300.0, 300.0]), 2.0), None)
+    cmd, _ = ctl.compute(Measured(q0, np.full(7, 0.01), np.zeros(3)), 0.003)
+    assert np.all(np.isfinite(cmd.tau))
+    assert np.linalg.svd(model.jacobian(q0)[:, ctl.basis.a], compute_uv=False)[-1] > 0.1
+    planar = ImpedanceController(model_of("planar3"), "parameterization",
+                                 ImpedanceGains(np.ones(2), np.ones(2), 1.0), None)
+    planar.compute(Measured(np.array([0.4, 1.2, 0.9]), np.zeros(3), np.zeros(3)), 0.001)
+    assert planar.basis.a == slice(0, 2)  # the default is the best there
+
+
+@pytest.mark.parametrize("robot,free", [("planar3", None), ("planar3", (0,)), ("lwa3", (2, 4, 5, 6)), ("lwa3", (1, 2, 4, 6))])
+def test_nullspace_basis_and_parameterization_terms(robot, free):
+    """Law (10) in closed loop: the task accelerations are the desired ones, and the
+    null-space velocity ndot = Z M dq is suppressed at the rate k_nv, with d(ZM)/dt taken
+    here by a central difference of Z M (independent of the law's analytic dZ/dt). On the
+    LWA3 block a must not be the spherical shoulder (joints 1-3 move the end effector in
+    two directions only), hence the partitions."""
+    model = model_of(robot)
+    n, k = model.nq, model.task_dim
+    basis = NullspaceBasis(n, k, free)
+    rng = np.random.default_rng(3)
+    q = np.array([0.4, 1.2, 0.9]) if robot == "planar3" else np.array([0.1, 0.5, 0.2, 1.3, -0.1, 0.8, 0.3])
+    dq = rng.uniform(-0.5, 0.5, n)
     dyn = model.compute(q, dq)
     Z = basis(dyn.J)
     np.testing.assert_allclose(dyn.J @ Z.T, 0, atol=1e-12)
-    gains = ImpedanceGains(K=np.array([50.0, 1000.0]), D=np.array([30.0, 300.0]), D_n=5.0)
-    tau = law_parameterization(dyn, dyn.p, gains, model, basis)
+    K = np.array([50.0, 1000.0, 1000.0])[:k]
+    gains = ImpedanceGains(K=K, D=np.array([30.0, 300.0, 300.0])[:k], D_n=5.0)
+    tau = law_parameterization(dyn, dyn.p, gains, basis)
     # closed loop: the extended-space accelerations are the desired ones (no external force)
     ddq = np.linalg.solve(dyn.M, tau - dyn.C @ dq - dyn.g)
     pddot = dyn.J @ ddq + dyn.Jdot_dq
     np.testing.assert_allclose(dyn.Lambda @ pddot, -(gains.D * dyn.pdot), atol=1e-6)  # e_p = 0
     ZM = Z @ dyn.M
     h = 1e-6
-    ZM_next = basis(model.jacobian(q + h * dq)) @ M_of(model, q + h * dq)
-    nddot = ZM @ ddq + (ZM_next - ZM) / h @ dq
+    ZM_of = lambda qq: basis(model.jacobian(qq)) @ M_of(model, qq)  # noqa: E731
+    dZM = (ZM_of(q + h * dq) - ZM_of(q - h * dq)) / (2 * h)
+    nddot = ZM @ ddq + dZM @ dq
     L_nn = np.linalg.inv(ZM @ Z.T)
-    np.testing.assert_allclose(L_nn @ nddot, -L_nn @ (gains.D_n * (ZM @ dq)), atol=1e-4)
+    np.testing.assert_allclose(L_nn @ nddot, -L_nn @ (gains.D_n * (ZM @ dq)), atol=1e-6)
 
 
 # ------------------------------------------------------------------ closed loop, perfect model
