@@ -63,6 +63,24 @@ def one(scenario: str, record: bool, seconds: float, tmp: Path, relax: bool) -> 
     return t
 
 
+def ratio_report(scenario: str, res: dict) -> None:
+    """Recording against no log, per statistic: the ratio of the medians over the completed
+    runs and a bootstrap 90% interval of it (resampling runs), so that a difference can be
+    told from the run-to-run spread (on a VM the per-run maximum is one stall)."""
+    rng = np.random.default_rng(0)
+    for key, q in (("wake_late", "p99"), ("wake_late", "max"), ("compute", "p99")):
+        a = np.array([t[key][q] for t in res[False] if "error" not in t])
+        b = np.array([t[key][q] for t in res[True] if "error" not in t])
+        if len(a) < 2 or len(b) < 2:
+            print(f"{scenario:16s} {key} {q}: too few completed runs to compare ({len(a)} no log, {len(b)} recording)")
+            continue
+        boot = [np.median(rng.choice(b, len(b))) / np.median(rng.choice(a, len(a))) for _ in range(2000)]
+        lo, hi = np.percentile(boot, [5, 95])
+        print(f"{scenario:16s} {key} {q}: recording / no log = {np.median(b) / np.median(a):.2f}x "
+              f"(90% bootstrap {lo:.2f}-{hi:.2f}); no log {np.round(np.sort(a), 1).tolist()}, "
+              f"recording {np.round(np.sort(b), 1).tolist()} us")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=20.0)
@@ -95,6 +113,7 @@ def main() -> None:
                 print(f"{scenario:16s} {tag}  wake late p50 {w['p50']:7.1f} us  p99 {w['p99']:7.1f}  max {w['max']:8.1f}"
                       f"   compute p99 {t['compute']['p99']:6.1f} us   misses/10k {t['misses_per_10k']:6.2f}"
                       f"   ({t['cycles']} cycles; rx p99 {t['rx']['p99']:.0f} us)", flush=True)
+        ratio_report(scenario, res)
         for record in (False, True):
             ok = [t for t in res[record] if "error" not in t]
             if ok:

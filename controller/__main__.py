@@ -59,6 +59,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(f"controller: {verdict.message}", flush=True)
     lockstep = args.lockstep or (not args.realtime and view.run.mode == "lockstep")
+    if not lockstep and not args.no_rt:
+        from realtime import loop_cpu
+        try:
+            loop_cpu()
+        except ValueError as exc:
+            print(f"controller: {exc}", file=sys.stderr)
+            return 2
     duration = args.duration if args.duration is not None else view.run.duration_s
 
     from controller.daemon import install_signal_handlers, run
@@ -120,11 +127,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _background_cpu() -> int | None:
-    """The CPU the recorder child may use in real time: the first one (the loop takes the
-    last, see realtime.setup_realtime); None on a single CPU."""
-    import os
-    cpus = sorted(os.sched_getaffinity(0))
-    return cpus[0] if len(cpus) > 1 else None
+    """The CPU the recorder child may use in real time (realtime.background_cpu)."""
+    from realtime import background_cpu
+    return background_cpu()
 
 
 if __name__ == "__main__":

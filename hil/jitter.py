@@ -123,7 +123,8 @@ class Jitter:
         self.scenario_file.write_text(yaml.safe_dump(d))
         load_scenario(str(self.scenario_file))  # the override is valid (rate vs bus budget checked later)
         self.env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        self.cpu = sorted(os.sched_getaffinity(0))[-1]
+        from realtime import loop_cpu
+        self.cpu = loop_cpu()  # the CPU the daemon's loop will take
 
     # ------------------------------------------------------------------ phases
     def cyclictest(self, name: str) -> Series | None:

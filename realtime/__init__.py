@@ -2,8 +2,10 @@
 used when permitted and reported when not: SCHED_FIFO, CPU affinity, mlockall, timer
 slack, and the garbage collector kept out of the cycle (frozen after start-up).
 
-On a 2-core machine the daemon takes the last CPU at priority 80 and the sim target the
-first at priority 70: each process then waits only for the kernel, not for the other."""
+On a 2-core machine the daemon takes the last CPU at priority 80 and the sim target (and
+the daemon's recorder child, SCHED_IDLE) the first at priority 70: each process then waits
+only for the kernel, not for the other. ``HIL_LOOP_CPU=N`` gives the loop CPU N instead
+(e.g. the CPU that serves no device interrupts: :func:`irq_report` says which do)."""
 from __future__ import annotations
 
 import ctypes
@@ -16,10 +18,77 @@ _PM_QOS_FD = None  # held open for the life of the process: closing it drops the
 MCL_CURRENT, MCL_FUTURE = 1, 2
 
 
+LOOP_CPU_ENV = "HIL_LOOP_CPU"
+
+
+def loop_cpu() -> int:
+    """The control loop's CPU: $HIL_LOOP_CPU if set (must be one this process may use),
+    else the last allowed CPU."""
+    cpus = sorted(os.sched_getaffinity(0))
+    env = os.environ.get(LOOP_CPU_ENV)
+    if env is None or env == "":
+        return cpus[-1]
+    try:
+        n = int(env)
+    except ValueError:
+        raise ValueError(f"${LOOP_CPU_ENV}={env!r}: expected a CPU number out of {cpus}") from None
+    if n not in cpus:
+        raise ValueError(f"${LOOP_CPU_ENV}={n}: not a CPU this process may use ({cpus})")
+    return n
+
+
+def background_cpu() -> int | None:
+    """The CPU for everything else in real time (sim target, recorder child): the first
+    allowed CPU that is not the loop's; None on a single CPU."""
+    cpus = sorted(os.sched_getaffinity(0))
+    loop = loop_cpu()
+    rest = [c for c in cpus if c != loop]
+    return rest[0] if rest else None
+
+
+def irq_report(cpu: int, proc: str = "/proc") -> str:
+    """Which device interrupts this CPU has served (from /proc/interrupts and each IRQ's
+    effective affinity): each can delay the loop's wake-up by its handler's run time, and
+    on a kernel without full preemption a softirq or kworker it raises by more."""
+    try:
+        lines = open(f"{proc}/interrupts").read().splitlines()
+    except OSError as exc:
+        return f"device IRQs on CPU {cpu}: unknown ({exc.strerror})"
+    ncpu = len(lines[0].split()) if lines else 0
+    hits = []
+    for ln in lines[1:]:
+        parts = ln.split()
+        if not parts or not parts[0].rstrip(":").isdigit() or len(parts) < ncpu + 1:
+            continue
+        irq = parts[0].rstrip(":")
+        try:
+            eff = open(f"{proc}/irq/{irq}/effective_affinity_list").read().strip()
+            counts = [int(x) for x in parts[1:1 + ncpu]]
+        except (OSError, ValueError):
+            continue
+        served = counts[cpu] if cpu < len(counts) else 0
+        if served and _in_list(cpu, eff):
+            hits.append((served, f"{parts[-1]} (IRQ {irq}, {served} so far)"))
+    if not hits:
+        return f"device IRQs on CPU {cpu}: none"
+    hits.sort(reverse=True)
+    return (f"device IRQs on CPU {cpu}: " + ", ".join(h for _, h in hits[:4])
+            + ("" if len(hits) <= 4 else f" and {len(hits) - 4} more")
+            + f" (move them off the loop's CPU, or set ${LOOP_CPU_ENV})")
+
+
+def _in_list(cpu: int, spec: str) -> bool:
+    for part in spec.split(","):
+        a, _, b = part.partition("-")
+        if a.isdigit() and (int(a) <= cpu <= int(b or a)):
+            return True
+    return False
+
+
 def setup_realtime(priority: int = 80, cpu: int | None = None, *, disable_gc: bool = True) -> list[str]:
     """Apply what the OS allows; returns one line per step saying what happened.
 
-    ``cpu`` None pins to the last CPU, a negative value counts from the end (-1 = last).
+    ``cpu`` None pins to :func:`loop_cpu`, a negative value counts from the end (-1 = last).
     ``disable_gc`` False keeps the collector running (a process that allocates cycles)."""
     report = []
     libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
@@ -30,9 +99,10 @@ def setup_realtime(priority: int = 80, cpu: int | None = None, *, disable_gc: bo
         report.append(f"SCHED_FIFO: not permitted ({exc.strerror}); running SCHED_OTHER")
     try:
         cpus = sorted(os.sched_getaffinity(0))
-        target = cpus[-1] if cpu is None else cpus[cpu] if cpu < 0 else cpu
+        target = loop_cpu() if cpu is None else cpus[cpu] if cpu < 0 else cpu
         os.sched_setaffinity(0, {target})
         report.append(f"CPU affinity: pinned to CPU {target} of {cpus}")
+        report.append(irq_report(target))
     except OSError as exc:
         report.append(f"CPU affinity: not set ({exc.strerror})")
     if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:

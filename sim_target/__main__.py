@@ -45,6 +45,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sim_target: {exc}", file=sys.stderr)
         return 2
     lockstep = not args.realtime if (args.lockstep or args.realtime) else scenario.run.mode == "lockstep"
+    if not lockstep and not args.no_rt:
+        from realtime import loop_cpu
+        try:
+            loop_cpu()  # the sim keeps off the loop's CPU: a bad $HIL_LOOP_CPU is an input error
+        except ValueError as exc:
+            print(f"sim_target: {exc}", file=sys.stderr)
+            return 2
     from sim_target.arm import SimArm
     from sim_target.runner import SimRunner
     try:
@@ -70,9 +77,11 @@ def main(argv: list[str] | None = None) -> int:
           flush=True)
     if not lockstep and not args.no_rt:
         import os
-        from realtime import setup_realtime
-        # below the daemon's priority 80 and on the first CPU (the daemon takes the last)
-        for line in setup_realtime(70, sorted(os.sched_getaffinity(0))[0], disable_gc=False):
+        from realtime import background_cpu, setup_realtime
+        # below the daemon's priority 80 and off the loop's CPU (realtime.loop_cpu)
+        bg = background_cpu()
+        for line in setup_realtime(70, bg if bg is not None else sorted(os.sched_getaffinity(0))[0],
+                                   disable_gc=False):
             print(f"sim_target: {line}", flush=True)
     try:
         runner.run(until=(lambda: arm.cycles >= args.cycles) if args.cycles else None)
