@@ -166,11 +166,13 @@ def test_world_profiles_and_tare_window():
     s = load_scenario("lwa3-zero-stiffness")
     w = World(s.world, np.zeros(3), s.run.tare_s)
     assert np.all(w.force(0.2, np.zeros(3), np.zeros(3)) == 0)  # tare window
-    assert w.force(1.5, np.zeros(3), np.zeros(3))[0] == pytest.approx(4.0)  # push, ramped in
-    assert w.force(1.1, np.zeros(3), np.zeros(3))[0] == pytest.approx(2.0)  # half way up the ramp
-    assert w.force(3.0, np.zeros(3), np.zeros(3))[0] == pytest.approx(0.0, abs=1e-9)  # +4 then -4
-    assert w.force(5.5, np.zeros(3), np.zeros(3))[0] == pytest.approx(-4.0)
+    assert w.force(1.5, np.zeros(3), np.zeros(3))[0] == pytest.approx(2.5)  # push, ramped in
+    assert w.force(1.1, np.zeros(3), np.zeros(3))[0] == pytest.approx(1.25)  # half way up the ramp
+    assert w.force(3.0, np.zeros(3), np.zeros(3))[0] == pytest.approx(0.0, abs=1e-9)  # +2.5 then -2.5
+    assert w.force(5.5, np.zeros(3), np.zeros(3))[0] == pytest.approx(-2.5)
     assert w.force(7.0, np.zeros(3), np.zeros(3))[0] == pytest.approx(0.0, abs=1e-9)
+    assert w.force(8.5, np.zeros(3), np.zeros(3))[0] == pytest.approx(2.5)
+    assert w.force(9.5, np.zeros(3), np.zeros(3))[0] == pytest.approx(0.0, abs=1e-9)
     hand = load_scenario("lwa3-sinusoid").world.forces[0]
     assert hand.kind == "operator"
     wo = World(dataclasses.replace(s.world, forces=(hand,)), np.zeros(3), 0.5)

@@ -334,13 +334,19 @@ def test_fuzz_a_joint_node_takes_any_frame_without_exception(cob, data, rtr):
         assert n.nmt is not None
 
 
+@pytest.fixture(scope="module")
+def fuzz_driver():
+    """One master for all fuzz examples (module scope: hypothesis reruns the test body),
+    its bus shut down at the end."""
+    bus = open_bus(f"virtual:rel-fuzz-{next(_ids)}")
+    yield ArmDriver(bus, [1, 2, 3], ft_id=16)
+    bus.shutdown()
+
+
 @settings(max_examples=400, deadline=None)
 @given(st.integers(0, 0x7FF), st.binary(max_size=8))
-def test_fuzz_the_master_dispatch_takes_any_frame_without_exception(cob, data):
-    global _DRV
-    if "_DRV" not in globals():
-        _DRV = ArmDriver(open_bus(f"virtual:rel-fuzz-{next(_ids)}"), [1, 2, 3], ft_id=16)
-    _DRV._dispatch(can.Message(arbitration_id=cob, is_extended_id=False, data=data), 0)
+def test_fuzz_the_master_dispatch_takes_any_frame_without_exception(fuzz_driver, cob, data):
+    fuzz_driver._dispatch(can.Message(arbitration_id=cob, is_extended_id=False, data=data), 0)
 
 
 @settings(max_examples=200, deadline=None)
