@@ -44,7 +44,7 @@ def _pct(a: np.ndarray) -> dict:
 SMOOTH_S = 0.1
 """Default width [s] of the zero-phase smoothing applied to every signal of the
 identification: the boxcar's first zero is at 10 Hz, and the fastest excitation of the
-shipped scenarios (1.3 Hz) keeps 95% of its amplitude. `hil inspect --smooth` changes it
+shipped scenarios (0.95 Hz) keeps 97% of its amplitude. `hil inspect --smooth` changes it
 for faster excitation."""
 
 
@@ -61,11 +61,11 @@ def smooth(x: np.ndarray, dt: float, width_s: float = SMOOTH_S) -> np.ndarray:
     differentiates v: a linear time-invariant filter commutes with f = m a + d v + k e + c,
     so the relation between the filtered signals is the same, while the noise that
     np.gradient amplifies in a (the encoder and velocity quantization of the TPDOs: a few
-    m/s^2 at 1 kHz) is removed; the slower the excitation, the smaller the true a
-    against that noise, hence a width of 0.1 s rather than a few ms. Without it a is an errors-in-variables regressor: least
-    squares shrinks m towards 0 and k then absorbs -m w^2 (measured on the same log:
-    planar-ideal K_x -3.6% unfiltered, 0.0% filtered, m 1.66 -> 2.05 kg against the model's
-    Lambda_xx 2.1)."""
+    m/s^2 at 1 kHz) is removed. The slower the excitation, the smaller the true a against
+    that noise, hence 0.1 s rather than a few ms. Without it a is an errors-in-variables
+    regressor: least squares shrinks m towards 0 and k then absorbs -m w^2 (measured on one
+    planar-ideal log: K_x -3.6% unfiltered, +0.1% filtered; m 1.66 -> 2.05 kg against the
+    model's Lambda_xx 2.1)."""
     w = max(1, int(round(width_s / dt)))
     if w <= 1:
         return np.asarray(x, dtype=float)
