@@ -68,7 +68,7 @@ def ratio_report(scenario: str, res: dict) -> None:
     runs and a bootstrap 90% interval of it (resampling runs), so that a difference can be
     told from the run-to-run spread (on a VM the per-run maximum is one stall)."""
     rng = np.random.default_rng(0)
-    for key, q in (("wake_late", "p99"), ("wake_late", "max"), ("compute", "p99")):
+    for key, q in (("wake_late", "p99"), ("wake_late", "max"), ("compute", "p99"), ("compute", "max")):
         a = np.array([t[key][q] for t in res[False] if "error" not in t])
         b = np.array([t[key][q] for t in res[True] if "error" not in t])
         if len(a) < 2 or len(b) < 2:
