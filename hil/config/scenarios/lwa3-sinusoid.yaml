@@ -64,7 +64,7 @@ world:
     # operator: a spring-damper hand whose rest point moves slowly (two frequencies below
     # the x axis' natural frequency sqrt(50 / 6.2) / 2 pi = 0.45 Hz, so that K e, not
     # Lambda a, dominates the force); y and z: two frequencies each, none shared, below
-    # their 2 Hz (see docs/RESULTS.md, "Excitation")
+    # their sqrt(1000 / Lambda) / 2 pi = 1.5 and 1.4 Hz (see docs/RESULTS.md, "Excitation")
     - {kind: operator, axis: x, amplitude: [0.05, 0.02], frequency: [0.08, 0.25], stiffness: 400.0, damping: 20.0, start_s: 0.5}
     - {kind: sines, axis: y, amplitude: [25.0, 10.0], frequency: [0.3, 0.8], start_s: 0.5}
     - {kind: sines, axis: z, amplitude: [25.0, 10.0], frequency: [0.4, 0.95], start_s: 0.5}
