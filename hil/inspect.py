@@ -79,12 +79,10 @@ def smooth(x: np.ndarray, dt: float, width_s: float = SMOOTH_S) -> np.ndarray:
     return y[:, 0] if squeeze else y
 
 
-def identify(f: np.ndarray, e: np.ndarray, v: np.ndarray, dt: float,
-             smooth_s: float = SMOOTH_S) -> tuple[float, float, float]:
-    """(k, d, m) of f = m a + d v + k e + c for one axis, by least squares on the signals
-    smoothed alike (see smooth()); a is the derivative of the smoothed v. The first and last
-    smoothing widths are left out (edge padding)."""
-    f, e, v = (smooth(x, dt, smooth_s) for x in (f, e, v))
+def identify(f: np.ndarray, e: np.ndarray, v: np.ndarray, dt: float, smooth_s: float) -> tuple[float, float, float]:
+    """(k, d, m) of f = m a + d v + k e + c for one axis, by least squares on f, e, v
+    already smoothed alike by smooth(..., smooth_s); a is the derivative of the smoothed v.
+    The first and last smoothing widths are left out (edge padding)."""
     a = np.gradient(v, dt)
     cut = max(1, int(round(smooth_s / dt)))
     sl = slice(cut, len(f) - cut) if len(f) > 4 * cut else slice(None)
@@ -128,17 +126,13 @@ def nominal_model(cfg: dict):
         return None
 
 
-def lambda_diag(cfg: dict, q0: np.ndarray) -> np.ndarray | None:
-    """Diagonal of the nominal task-space inertia at q0 (the controller's model)."""
+def lambda_diag(cfg: dict, q0: np.ndarray, nm=None) -> np.ndarray | None:
+    """Diagonal of the nominal task-space inertia at q0 (the controller's model; ``nm`` if
+    already built)."""
+    nm = nm if nm is not None else nominal_model(cfg)
+    if nm is None:
+        return None
     try:
-        from controller.model import NominalModel
-        from hil.config.schema import default_urdf
-        model = cfg["robot.model"]
-        urdf = cfg["robot.urdf"] if cfg.get("robot.urdf", "null") != "null" else str(default_urdf(model))
-        k = 2 if model == "planar3" else 3
-        arm = _vec(cfg, "controller.nominal.armature")
-        nm = NominalModel(urdf, k, gravity=cfg.get("robot.gravity", "True") == "True",
-                          mass_scale=float(cfg.get("controller.nominal.mass_scale", "1.0")), armature=arm)
         return np.diag(nm.compute(q0, np.zeros_like(q0)).Lambda)
     except Exception:  # noqa: BLE001 - the fidelity check is optional
         return None
@@ -231,13 +225,13 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
         if all(c in tmap for c in cyc[start:]):
             Ft = np.array([tmap.get(c, [0, 0, 0]) for c in cyc])
     q0 = np.array(log.messages["/arm/measured"][0][1]["q"]) if "/arm/measured" in log.messages else None
-    lam = lambda_diag(cfg, q0) if q0 is not None else None
+    nm = nominal_model(cfg)
+    lam = lambda_diag(cfg, q0, nm) if q0 is not None else None
     # second estimate: the inertial term from the model along the motion, f - Lambda(q) a = d v + k e + c
     # (the constant-m fit is biased when Lambda varies and couples the axes)
     LA = None
     meas = log.messages.get("/arm/measured", [])
-    nm = nominal_model(cfg) if len(meas) >= n else None
-    if nm is not None:
+    if nm is not None and len(meas) >= n:
         A = np.gradient(smooth(V[:, :len(K)], dt, smooth_s), dt, axis=0)
         LA = np.zeros((n, len(K)))
         for j in range(start, n):
@@ -256,16 +250,17 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
                 ax["rms_error_vs_ideal_m"] = float(np.sqrt(np.mean((E[start:, i] - x_id) ** 2)))
             axes[AXES[i]] = ax
             continue
-        k, d, m = identify(F[start:, i], E[start:, i], V[start:, i], dt, smooth_s)
+        Fs, Es, Vs = (smooth(x[start:, i], dt, smooth_s) for x in (F, E, V))
+        k, d, m = identify(Fs, Es, Vs, dt, smooth_s)
         ax = {"k": round(k, 3), "d": round(d, 3), "m": round(m, 4), "k_desired": K[i], "d_desired": D[i],
               "k_error": round((k - K[i]) / K[i], 4) if K[i] else None,
               "d_error": round((d - D[i]) / D[i], 4) if D[i] else None}
         if LA is not None:
-            X = np.column_stack([smooth(E[start:, i], dt, smooth_s), smooth(V[start:, i], dt, smooth_s), np.ones(n - start)])
-            c, *_ = np.linalg.lstsq(X, smooth(F[start:, i], dt, smooth_s) - LA[start:, i], rcond=None)
+            X = np.column_stack([Es, Vs, np.ones(n - start)])
+            c, *_ = np.linalg.lstsq(X, Fs - LA[start:, i], rcond=None)
             ax["k_lambda"], ax["d_lambda"] = round(float(c[0]), 3), round(float(c[1]), 3)
         if Ft is not None:
-            kt, dtt, _ = identify(Ft[start:, i], E[start:, i], V[start:, i], dt, smooth_s)
+            kt, dtt, _ = identify(smooth(Ft[start:, i], dt, smooth_s), Es, Vs, dt, smooth_s)
             ax["k_from_truth"], ax["d_from_truth"] = round(kt, 3), round(dtt, 3)
         if lam is not None:
             x_id = ideal_response(F[start:, i], float(lam[i]), D[i], K[i], dt, E[start, i], V[start, i])
