@@ -138,14 +138,16 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
     logs.mkdir(parents=True, exist_ok=True)
     rows, checks, failed_runs = [], [], []
     for name in SCENARIOS:
-        res = {}
+        res, read, paths = {}, {}, {}
         for nric in (True, False):
-            path = logs / f"{name}{'' if nric else '-nonric'}.mcap"
+            path = paths[nric] = logs / f"{name}{'' if nric else '-nonric'}.mcap"
             rc = run(name, bus=bus, nric=nric, mode="lockstep", out=str(path), duration=duration, quiet=True)
             if rc != 0:
                 failed_runs.append(f"{name} ({'NRIC' if nric else 'no NRIC'}): exit {rc}")
-            res[nric] = analyze(read_log(path)) if path.exists() else {}
-        png, _ = plot_logs([read_log(logs / f"{name}.mcap"), read_log(logs / f"{name}-nonric.mcap")],
+            read[nric] = read_log(path) if path.exists() else None  # read once: analysis, figure, acceptance
+            res[nric] = analyze(read[nric]) if read[nric] is not None else {}
+        # a missing log fails here, in read_log, with its own message (as before)
+        png, _ = plot_logs([read[x] if read[x] is not None else read_log(paths[x]) for x in (True, False)],
                            figs / f"{name}.png")
         for ax in _axes(res[True]):
             on, off = _axes(res[True])[ax], _axes(res[False]).get(ax, {})
@@ -154,7 +156,7 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
                          off.get("rms_error_vs_ideal_m"), on.get("rms_error_vs_ideal_m"),
                          st(off, "stiffer_than_ideal"), st(on, "stiffer_than_ideal"),
                          st(off, "k_lambda"), st(on, "k_lambda")))
-        cs = acceptance(name, res[True], res[False], read_log(logs / f"{name}.mcap")) if _axes(res[True]) and _axes(res[False]) else []
+        cs = acceptance(name, res[True], res[False], read[True]) if _axes(res[True]) and _axes(res[False]) else []
         checks.append((name, cs))
         for text, ok in cs:
             print(f"{name:20s} {'PASS' if ok else 'MISS'}  {text}", flush=True)
