@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from controller.daemon import install_signal_handlers, run
     from controller.recorder import Recorder, RecorderError
-    from realtime import setup_realtime
+    from realtime import background_cpu, setup_realtime
 
     stop = install_signal_handlers()
     recorder = None
@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
                                                                       "run.lockstep": str(lockstep)},
                             {urdf.name: urdf.read_bytes()}, record_own=not args.no_record_own,
                             blocking=lockstep, frames=view.bus.record_frames,
-                            background_cpu=_background_cpu() if not lockstep and not args.no_rt else None)
+                            background_cpu=background_cpu() if not lockstep and not args.no_rt else None)
     except _NoLog:
         pass
     except (RecorderError, OSError) as exc:
@@ -124,12 +124,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"controller: fault: {res.reason}", file=sys.stderr)
         print(f"controller: {summary}; log {args.out or 'none'}", flush=True)
     return res.exit_code
-
-
-def _background_cpu() -> int | None:
-    """The CPU the recorder child may use in real time (realtime.background_cpu)."""
-    from realtime import background_cpu
-    return background_cpu()
 
 
 if __name__ == "__main__":
