@@ -219,16 +219,26 @@ def measured_bus_load(stats, duration_ns: int, bitrate_bps: int, *, cycles: int)
             "malformed": stats.malformed}
 
 
+def warm_percentiles(a_us: np.ndarray) -> dict | None:
+    """p50, p99, p99.9 and max of per-cycle times [us, 1 decimal], the first tenth (at most
+    1000 cycles, a second at 1 kHz) skipped as warm-up; None without samples. The one rule
+    for the daemon's summary and for ``hil jitter``'s floors."""
+    a = np.asarray(a_us, dtype=float)[min(len(a_us) // 10, 1000):]
+    if not a.size:
+        return None
+    p50, p99, p999 = np.percentile(a, [50, 99, 99.9])
+    return {"p50": round(float(p50), 1), "p99": round(float(p99), 1), "p99.9": round(float(p999), 1),
+            "max": round(float(a.max()), 1)}
+
+
 def timing_summary(wake, comp, rx, missed: int, cycles: int) -> dict:
     """Percentiles in microseconds (the first second is skipped as warm-up when longer)."""
-    skip = min(len(wake) // 10, 1000)
     out = {"cycles": int(cycles), "missed": int(missed),
            "misses_per_10k": round(1e4 * missed / max(1, cycles + missed), 2)}
     for name, a in (("wake_late", wake), ("compute", comp), ("rx", rx)):
-        a = a[skip:] / 1000.0
-        if a.size:
-            out[name] = {"p50": round(float(np.percentile(a, 50)), 1), "p99": round(float(np.percentile(a, 99)), 1),
-                         "p99.9": round(float(np.percentile(a, 99.9)), 1), "max": round(float(a.max()), 1)}
+        pct = warm_percentiles(np.asarray(a) / 1000.0)
+        if pct is not None:
+            out[name] = pct
     return out
 
 

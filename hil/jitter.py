@@ -65,11 +65,10 @@ class Series:
 
 
 def _from_samples(name: str, late_us: np.ndarray, misses: int, note: str = "") -> Series:
-    skip = min(late_us.size // 10, 1000)  # the first second (or tenth) is warm-up
-    a = late_us[skip:] if late_us.size > skip else late_us
-    p = np.percentile(a, [50, 99, 99.9]) if a.size else [np.nan] * 3
-    return Series(name, int(late_us.size), int(misses), round(float(p[0]), 1), round(float(p[1]), 1),
-                  round(float(p[2]), 1), round(float(a.max()), 1) if a.size else np.nan, samples_us=late_us, note=note)
+    from controller.daemon import warm_percentiles  # the daemon's own warm-up rule
+    p = warm_percentiles(late_us) or dict.fromkeys(("p50", "p99", "p99.9", "max"), np.nan)
+    return Series(name, int(late_us.size), int(misses), p["p50"], p["p99"], p["p99.9"], p["max"],
+                  samples_us=late_us, note=note)
 
 
 def parse_cyclictest(text: str, period_us: float, name: str) -> Series:
