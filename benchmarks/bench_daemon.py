@@ -27,14 +27,14 @@ EXTRA: list[str] = []
 
 
 def relaxed(scenario: str, tmp: Path) -> Path:
-    """The scenario with a receive deadline of 0.9 periods and up to 10 stale cycles: the
-    Python sim over udp_multicast answers a SYNC in ~0.3 ms typically but several ms now
-    and then, and this benchmark measures the loop, not the sim's latency (reported)."""
+    """The scenario with a receive deadline of 0.9 periods and a stale-TPDO time of at least
+    10 periods: the Python sim over udp_multicast answers a SYNC in ~0.3 ms typically but
+    several ms now and then, and this benchmark measures the loop, not the sim's latency (reported)."""
     import yaml
     from hil.config import scenario_path
     d = yaml.safe_load(scenario_path(scenario).read_text())
     d.setdefault("bus", {})["rx_deadline_fraction"] = 0.9
-    d["controller"].setdefault("safety", {})["max_stale_cycles"] = 10
+    d["controller"].setdefault("safety", {})["max_stale_ms"] = max(20.0, 10e3 / d["run"]["rate_hz"])
     p = tmp / f"{scenario}-bench.yaml"
     p.write_text(yaml.safe_dump(d))
     return p

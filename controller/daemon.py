@@ -53,9 +53,10 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
     period_ns = view.run.period_ns
     period_s = period_ns * 1e-9
     drv = ArmDriver(bus, r.joint_ids, r.ft_node_id, period_ns=period_ns, lockstep=lockstep,
-                    heartbeat_ms=view.bus.heartbeat_ms,
+                    heartbeat_ms=view.bus.heartbeat_ms, heartbeat_consumer_ms=view.bus.heartbeat_consumer_ms,
                     rx_deadline_ns=int(view.bus.rx_deadline_fraction * period_ns),
-                    max_stale_cycles=c.safety.max_stale_cycles, boot_timeout_s=60.0, sdo_timeout_s=2.0,
+                    max_stale_ms=c.safety.max_stale_ms, rpdo_timeout_ms=view.bus.rpdo_timeout_ms,
+                    sync_watchdog_ms=view.bus.sync_watchdog_ms, boot_timeout_s=60.0, sdo_timeout_s=2.0,
                     packed_rpdo=view.bus.packed_rpdo)
     res = RunResult(1, "")
     k = -1
@@ -72,27 +73,29 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
             recorder.frame(max(k, 0), max(0, t_ns - t_start), cob, data, tx)
         drv.frame_tap = tap
     try:
-        joints = drv.bring_up()
-        log(f"controller: {len(joints)} joints + F/T {r.ft_node_id} in operation enabled "
-            f"({'lock-step' if lockstep else 'real-time'}, {1e9 / period_ns:.1f} Hz, NRIC {'on' if nric else 'off'})")
+        if not lockstep and realtime_setup is not None:
+            # before bring-up: mlockall and the rest take long enough (hundreds of ms) to
+            # reach the nodes' heartbeat consumer time once the master's heartbeat is armed
+            res.rt_report = realtime_setup()
+            for line in res.rt_report:
+                log(f"controller: {line}")
         model = NominalModel(r.urdf_path, r.task_dim, gravity=r.gravity, mass_scale=c.nominal.mass_scale,
                              armature=c.nominal.armature)
         ctl = ImpedanceController.from_config(c, model, nric=nric)
+        joints = drv.bring_up()
+        log(f"controller: {len(joints)} joints + F/T {r.ft_node_id} in operation enabled "
+            f"({'lock-step' if lockstep else 'real-time'}, {1e9 / period_ns:.1f} Hz, NRIC {'on' if nric else 'off'})")
         safety = SafetyChain(JointLimits.from_joints(joints, c.safety.torque_limit_fraction),
                              c.safety.torque_rate_limit)
         # warm-up: the first calls into the model and the law cost milliseconds (lazy
-        # set-up in numpy/Pinocchio); in real time that first cycle would reach the nodes'
-        # 3-period watchdogs, so pay it before the first SYNC and start the law afresh
+        # set-up in numpy/Pinocchio); pay them before the first SYNC (the nodes' watchdogs
+        # run from it) and start the law afresh
         warm = Measured(drv.positions(), np.zeros(r.dof), np.zeros(3))
         for _ in range(3):
             model.ee_rotation(warm.q)
             ctl.compute(warm, period_s)
             drv.service()
         ctl.restart()  # the first real cycle resets the nominal plant to the measured state
-        if not lockstep and realtime_setup is not None:
-            res.rt_report = realtime_setup()
-            for line in res.rt_report:
-                log(f"controller: {line}")
         n_cycles = max(1, round(duration_s / period_s))
         n_tare = max(1, round(view.run.tare_s / period_s))
         tare_sum, offset_f, offset_t = np.zeros(6), np.zeros(3), np.zeros(3)

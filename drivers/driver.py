@@ -23,7 +23,7 @@ from drivers.ds402 import Command, Ds402State
 from drivers.errors import BusBusyError, BusError, DriverError, NodeFault, NodeTimeout, ProtocolError, SdoAbortError
 from drivers.od import (
     DEVICE_TYPE_FT, DEVICE_TYPE_JOINT, FT_TPDO1_MAP, FT_TPDO2_MAP, JOINT_RPDO1_MAP, JOINT_TPDO1_MAP,
-    JOINT_TPDO2_MAP, MODE_CST, PDO_COB_INVALID,
+    JOINT_TPDO2_MAP, MODE_CST, PDO_COB_INVALID, PDO_EVENT_TIMER_SUB, SYNC_WATCHDOG_INDEX,
 )
 from drivers.protocol import COB_NMT, COB_SYNC, PACKED_RPDO_COB_IDS, FrameKind, HeartbeatState, NmtCommand, classify, emcy_meaning
 from drivers.sdo import DownloadTransfer, UploadTransfer
@@ -86,6 +86,7 @@ class DriverStats:
     cycles: int = 0
     deadline_misses: int = 0
     stale_uses: int = 0
+    """cycles x nodes whose TPDO was missing at the receive deadline (the last value reused)"""
     late_frames: int = 0
     """TPDOs that arrived after their cycle's receive deadline (taken before the next SYNC)"""
     send_failures: int = 0
@@ -106,12 +107,21 @@ class ArmDriver:
 
     ``with ArmDriver(bus, [1, 2, 3]) as drv: drv.bring_up(); ...`` shuts the arm down
     cleanly on exit (brakes closed, drives disabled, nodes stopped).
+
+    Watchdogs are times, as CANopen has them (real time only; lock-step has its >= 1 s
+    watchdog instead): ``max_stale_ms``, the master's own rule, allows a node's TPDO to be
+    missing (its last value reused, every use counted) until that long after the last one
+    arrived; ``rpdo_timeout_ms`` (RPDO event timer, 0x1400+n sub 5) and ``sync_watchdog_ms``
+    (0x2010) are written to every joint at bring-up; ``heartbeat_consumer_ms`` is both the
+    nodes' time for the master's heartbeat (0x1016) and the master's for theirs, and must
+    be at least twice the producer time, so that one late heartbeat is no fault.
     """
 
     def __init__(self, bus: can.BusABC, joint_ids: Sequence[int], ft_id: int | None = 16, *,
                  period_ns: int = 1_000_000, lockstep: bool = True, heartbeat_ms: int = 100,
                  rx_deadline_ns: int | None = None, watchdog_s: float = 2.0, sdo_timeout_s: float = 0.5,
-                 boot_timeout_s: float = 3.0, max_stale_cycles: int = 2, packed_rpdo: bool = False,
+                 boot_timeout_s: float = 3.0, max_stale_ms: float = 20.0, rpdo_timeout_ms: int = 20,
+                 sync_watchdog_ms: int = 20, heartbeat_consumer_ms: int | None = None, packed_rpdo: bool = False,
                  packed_cob_ids: Sequence[int] = PACKED_RPDO_COB_IDS,
                  clock: Callable[[], int] = time.monotonic_ns):
         self.bus = bus
@@ -127,7 +137,14 @@ class ArmDriver:
         self.watchdog_s = max(1.0, watchdog_s)
         self.sdo_timeout_s = sdo_timeout_s
         self.boot_timeout_s = boot_timeout_s
-        self.max_stale_cycles = max_stale_cycles
+        self.max_stale_ns = int(max_stale_ms * 1e6)
+        self.rpdo_timeout_ms = int(rpdo_timeout_ms)
+        self.sync_watchdog_ms = int(sync_watchdog_ms)
+        self.heartbeat_consumer_ms = int(heartbeat_consumer_ms if heartbeat_consumer_ms is not None
+                                         else 2.5 * heartbeat_ms)
+        if self.heartbeat_consumer_ms < 2 * heartbeat_ms:
+            raise DriverError(f"heartbeat consumer time {self.heartbeat_consumer_ms} ms is shorter than twice the "
+                              f"producer time {heartbeat_ms} ms: one late heartbeat would be a fault")
         self.packed_rpdo = packed_rpdo
         n_packed = -(-len(self.joint_ids) // 4)
         if packed_rpdo and len(packed_cob_ids) < n_packed:
@@ -145,7 +162,11 @@ class ArmDriver:
         self._force = np.zeros(3)
         self._torque = np.zeros(3)
         self._sw = [0] * n
-        self._stale = [0] * n
+        n_nodes = n + (ft_id is not None)
+        self._stale = [0] * n_nodes
+        """consecutive cycles each node's TPDO1 was missing (joints in order, then the F/T sensor)"""
+        self._tpdo_ns = [clock()] * n_nodes
+        """when each node's TPDO1 last arrived [ns, driver clock] (the stale-TPDO time runs from it)"""
         self._scales = [0.01] * n
         self._last_seen_ns: dict[int, int] = {}
         self._booted: set[int] = set()
@@ -210,11 +231,13 @@ class ArmDriver:
                 self._dq[i] = v * c.VELOCITY_SCALE
                 self._tau[i] = t * self._scales[i]
                 self._last_seen_ns[self.joint_ids[i]] = now
+                self._tpdo_ns[i] = now
                 return i
             if cob == self._ft_tpdo1:
                 ft = c.decode_ft_tpdo1(data)
                 self._force[:] = ft.force
                 self._last_seen_ns[self.ft_id] = now
+                self._tpdo_ns[-1] = now
                 return -2
             if cob == self._ft_tpdo2:
                 self._torque[:] = c.decode_ft_tpdo2(data).torque
@@ -271,7 +294,7 @@ class ArmDriver:
         ENOBUFS, "No buffer space available", from a full socketcan tx queue, or a bus-off
         adapter) is counted and dropped; the nodes then miss one RPDO/SYNC, which their
         own watchdogs and the stale rule cover. :meth:`sync` gives up (BusError) once
-        sends failed in more than ``max_stale_cycles`` consecutive cycles."""
+        sends failed in consecutive cycles for longer than the stale-TPDO time ``max_stale_ms``."""
         try:
             self.bus.send(can.Message(arbitration_id=cob, is_extended_id=False, data=data))
         except (can.CanError, OSError) as exc:
@@ -388,6 +411,7 @@ class ArmDriver:
             self._dq[i] = self._read_u(nid, 0x606C, 0, I32) * c.VELOCITY_SCALE
         self._enabled = True
         self._cycle = -1
+        self._tpdo_ns = [self.clock()] * len(self._tpdo_ns)
         return self.joints
 
     def _read_joint(self, nid: int) -> JointInfo:
@@ -411,8 +435,8 @@ class ArmDriver:
 
     def _configure_common(self, nid: int) -> None:
         self._write(nid, 0x1017, 0, U16, self.heartbeat_ms)
-        # consume the master's heartbeat: 3 heartbeat periods of slack
-        self._write(nid, 0x1016, 1, U32, MASTER_NODE_ID << 16 | min(0xFFFF, 3 * self.heartbeat_ms))
+        # consume the master's heartbeat (produced every heartbeat_ms): one may be late
+        self._write(nid, 0x1016, 1, U32, MASTER_NODE_ID << 16 | min(0xFFFF, self.heartbeat_consumer_ms))
         self._write(nid, 0x1006, 0, U32, self.period_ns // 1000)
 
     def _map_pdo(self, nid: int, comm: int, mapping: int, entries: Iterable[MappingEntry],
@@ -431,6 +455,11 @@ class ArmDriver:
         self._map_pdo(nid, 0x1800, 0x1A00, JOINT_TPDO1_MAP, 0x180 + nid, 1)
         self._map_pdo(nid, 0x1801, 0x1A01, JOINT_TPDO2_MAP, 0x280 + nid, 0)
         self._map_pdo(nid, 0x1400, 0x1600, JOINT_RPDO1_MAP, 0x200 + nid, 1)
+        # deadline monitoring (real time): on the RPDO that carries the torque every cycle;
+        # with packed RPDOs, RPDO1 goes out only when the controlword changes
+        rpdo_ms = 0 if self.lockstep else self.rpdo_timeout_ms
+        self._write(nid, 0x1400, PDO_EVENT_TIMER_SUB, U16, 0 if self.packed_rpdo else rpdo_ms)
+        self._write(nid, SYNC_WATCHDOG_INDEX, 0, U16, 0 if self.lockstep else self.sync_watchdog_ms)
         if self.packed_rpdo:  # RPDO2 = this joint's slot of a packed torque frame
             i = self.joint_ids.index(nid)
             frame, slot = divmod(i, 4)
@@ -438,6 +467,7 @@ class ArmDriver:
             dummy = MappingEntry(int(DataType.INTEGER16), 0, 16)
             entries = [dummy] * slot + [MappingEntry(0x2003, 0, 16)] + [dummy] * (in_frame - slot - 1)
             self._map_pdo(nid, 0x1401, 0x1601, entries, self.packed_cob_ids[frame], 1)
+            self._write(nid, 0x1401, PDO_EVENT_TIMER_SUB, U16, rpdo_ms)
         self._write(nid, 0x6060, 0, I8, MODE_CST)
         self._write(nid, 0x6072, 0, U16, 1000)
 
@@ -484,7 +514,7 @@ class ArmDriver:
         if self._send_failed_this_cycle:
             self._send_failed_this_cycle = False
             self._send_fail_cycles += 1
-            if self._send_fail_cycles > self.max_stale_cycles:
+            if self._send_fail_cycles * self.period_ns > self.max_stale_ns:
                 raise BusError(f"cycle {self._cycle}: sends failed in {self._send_fail_cycles} consecutive "
                                f"cycles ({self.stats.send_failures} frames in all); last: {self._last_send_error}")
         else:
@@ -537,7 +567,7 @@ class ArmDriver:
         if need or ft_needed or ft2_needed:
             missing = self._missed(need, ft_needed or ft2_needed)
         else:
-            self._stale = [0] * len(self.joint_ids)
+            self._stale = [0] * len(self._stale)
         if self.emcy_events:
             node, code, reg = self.emcy_events[-1]
             if code != 0x0000:
@@ -556,17 +586,26 @@ class ArmDriver:
             raise NodeTimeout(
                 f"cycle {self._cycle}: no TPDO from node{'s' if len(missing) > 1 else ''} "
                 f"{', '.join(map(str, missing))} within the {self.watchdog_s:g} s {what}", missing)
-        for i in range(len(self.joint_ids)):
-            if i not in need:
+        now = self.clock()
+        over = []
+        for i in range(len(self._stale)):
+            is_ft = i == len(self.joint_ids)
+            if not (ft_missing if is_ft else i in need):
                 self._stale[i] = 0
                 continue
             self._stale[i] += 1
             self.stats.stale_uses += 1
-            if self._stale[i] > self.max_stale_cycles:
-                raise NodeTimeout(
-                    f"cycle {self._cycle}: node {self.joint_ids[i]} missed its TPDO for "
-                    f"{self._stale[i]} consecutive cycles (receive deadline "
-                    f"{self.rx_deadline_ns / 1e6:.2f} ms after SYNC)", (self.joint_ids[i],))
+            if now - self._tpdo_ns[i] > self.max_stale_ns:
+                over.append(i)
+        if over:
+            i = over[0]
+            nodes = [self.node_ids[j] for j in over]
+            raise NodeTimeout(
+                f"cycle {self._cycle}: node{'s' if len(nodes) > 1 else ''} {', '.join(map(str, nodes))} missed "
+                f"{'their' if len(nodes) > 1 else 'its'} TPDO for {self._stale[i]} consecutive cycles, "
+                f"{(now - self._tpdo_ns[i]) / 1e6:.1f} ms since the last (stale-TPDO time "
+                f"{self.max_stale_ns / 1e6:g} ms; receive deadline {self.rx_deadline_ns / 1e6:.2f} ms after SYNC)",
+                tuple(nodes))
         return missing
 
     def send_torques(self, tau: Sequence[float], controlword: int = 0x0F) -> None:
@@ -607,14 +646,14 @@ class ArmDriver:
             self._send_raw(f.cob_id, f.data, now)  # a refusal is counted
 
     def check_heartbeats(self, now: int | None = None) -> None:
-        """NodeTimeout naming every node silent for more than 1.5x its heartbeat time."""
+        """NodeTimeout naming every node silent for longer than the heartbeat consumer time."""
         now = self.clock() if now is None else now
-        limit = int(1.5 * self.heartbeat_ms * 1_000_000)
+        limit = self.heartbeat_consumer_ms * 1_000_000
         silent = [n for n in self.node_ids if now - self._last_seen_ns.get(n, now) > limit]
         if silent:
             raise NodeTimeout(f"node{'s' if len(silent) > 1 else ''} {', '.join(map(str, silent))} "
-                              f"silent for more than {1.5 * self.heartbeat_ms:g} ms (1.5 x heartbeat)",
-                              tuple(silent))
+                              f"silent for more than {self.heartbeat_consumer_ms} ms (heartbeat consumer time; "
+                              f"producer time {self.heartbeat_ms} ms)", tuple(silent))
 
     # ------------------------------------------------------------------ stopping
     def quick_stop(self) -> None:

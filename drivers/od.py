@@ -134,9 +134,15 @@ def _record(index: int, name: str, subs: list[tuple], otype=ObjectType.RECORD) -
 
 
 def _pdo_comm(index: int, name: str, cob: Default, tx_type: int) -> Object:
+    """CiA 301 PDO communication parameter. Sub 5 is the event timer: for an RPDO the
+    deadline monitoring time (no RPDO for that long in operation enabled is a fault, EMCY
+    0x8250), for a TPDO the period of event-driven types 0xFE/0xFF; 0 = off."""
     return _record(index, name, [
         ("COB-ID used by PDO", U32, RW, cob, {}),
         ("Transmission type", U8, RW, tx_type, {}),
+        ("Inhibit time", U16, RW, 0, {"unit": "100 us"}),
+        ("Compatibility entry", U8, RW, 0, {}),
+        ("Event timer", U16, RW, 0, {"unit": "ms"}),
     ])
 
 
@@ -163,6 +169,12 @@ VENDOR_ID = 0x0000_0A3B
 """Identity vendor id used by the simulated devices (not a registered vendor id)."""
 MODE_CST = 10
 """Modes of operation value of cyclic synchronous torque (CiA 402)."""
+SYNC_WATCHDOG_INDEX = 0x2010
+"""Manufacturer object of a joint: SYNC watchdog time [ms]. In operation enabled, no SYNC
+for longer than this (while 0x1006, the communication cycle period, is non-zero) is SYNC
+loss: fault, EMCY 0x8100. 0 = off. Written by the master at bring-up."""
+PDO_EVENT_TIMER_SUB = 5
+"""Sub-index of the event timer (RPDO: deadline monitoring time) in 0x1400../0x1800.. [ms]."""
 PDO_COB_INVALID = 0x8000_0000
 """Bit 31 of a PDO COB-ID entry: PDO does not exist / is not valid."""
 
@@ -222,6 +234,7 @@ def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
         _var(0x2001, "Velocity actual value (PDO)", I16, RO, 0, unit="mrad/s", **m),
         _var(0x2002, "Torque actual value (PDO)", I16, RO, 0, unit="torque scale", **m),
         _var(0x2003, "Target torque (PDO)", I16, RW, 0, unit="torque scale", **m),
+        _var(SYNC_WATCHDOG_INDEX, "SYNC watchdog time", U16, RW, 0, unit="ms"),
         _var(0x603F, "Error code", U16, RO, 0, **m),
         _var(0x605A, "Quick stop option code", I16, RW, 2, low=0, high=2),
         _var(0x605E, "Fault reaction option code", I16, RW, 0, low=0, high=2),

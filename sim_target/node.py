@@ -18,7 +18,8 @@ from drivers.ds402 import Command, Ds402State
 from drivers.errors import ProtocolError, SdoAbortError
 from drivers.nmt import NmtEvent, NmtState, PDO_ALLOWED, SDO_ALLOWED, nmt_transition
 from drivers.od import (
-    DUMMY_TYPES, MODE_CST, PDO_COB_INVALID, JointParams, ObjectStore, ft_dictionary, joint_dictionary,
+    DUMMY_TYPES, MODE_CST, PDO_COB_INVALID, PDO_EVENT_TIMER_SUB, SYNC_WATCHDOG_INDEX, JointParams, ObjectStore,
+    ft_dictionary, joint_dictionary,
 )
 from drivers.protocol import Abort, COB_NMT, FrameKind, HeartbeatState, classify
 
@@ -31,7 +32,6 @@ EMCY_SYNC_LOST = 0x8100
 EMCY_RPDO_TIMEOUT = 0x8250
 EMCY_HEARTBEAT = 0x8130
 EMCY_PDO_LENGTH = 0x8210
-WATCHDOG_PERIODS = 3
 
 
 @dataclass
@@ -42,6 +42,8 @@ class _Pdo:
     dtypes: tuple[DataType, ...] = ()
     entries: tuple[MappingEntry, ...] = ()
     last_sent: bytes | None = None
+    last_rx_ns: int | None = None
+    """RPDO: when it last arrived (deadline monitoring, sub 5); None until the first one"""
 
 
 class SimNode:
@@ -201,6 +203,7 @@ class SimNode:
             self.counters["rpdo_too_long"] += 1
             data = data[:need]
         values = c.unpack_pdo(pdo.dtypes, data)
+        pdo.last_rx_ns = now_ns
         self.on_rpdo([(e, v) for e, v in zip(pdo.entries, values) if e.index not in DUMMY_TYPES], now_ns)
         return []
 
@@ -328,7 +331,6 @@ class JointNode(SimNode):
         self._latched: list[tuple[MappingEntry, int]] | None = None
         self._last_cw = 0
         self._last_sync_ns: int | None = None
-        self._last_rpdo_ns: int | None = None
         self.emcy_log: list[int] = []
         self._pending: list[Frame] = []
         self.store.on_write(0x6040, 0, lambda e, v: self._controlword(v))
@@ -337,7 +339,7 @@ class JointNode(SimNode):
     def on_boot(self, now_ns: int) -> None:
         self.state = Ds402State.SWITCH_ON_DISABLED  # transitions 0 + 1: self test done
         self._latched = None
-        self._last_sync_ns = self._last_rpdo_ns = None
+        self._restart_watchdogs()
         self._master_hb_ns = None  # CiA 301: consumer monitoring starts with the first heartbeat
         self._publish_state()
 
@@ -372,7 +374,7 @@ class JointNode(SimNode):
             self.store.set(0x603F, 0, 0)
             self._pending.append(c.encode_emcy(self.node_id, 0x0000, 0))
         if nxt is Ds402State.OPERATION_ENABLED:
-            self._last_rpdo_ns = self._last_sync_ns = None  # watchdogs restart
+            self._restart_watchdogs()
         self.state = nxt
         self._publish_state()
 
@@ -412,7 +414,6 @@ class JointNode(SimNode):
         # applied at the next SYNC (CiA 301 synchronous RPDO); RPDOs of one cycle merge (a
         # packed torque RPDO and an RPDO1 with a new controlword both count)
         self._latched = values if self._latched is None else self._latched + values
-        self._last_rpdo_ns = now_ns
 
     def on_sync(self, now_ns: int) -> list[Frame]:
         self._last_sync_ns = now_ns
@@ -456,14 +457,28 @@ class JointNode(SimNode):
     def before_sdo(self) -> None:
         self.sample()  # SDO reads of 0x6064/0x606C/0x6077 between SYNCs see the present state
 
+    def _restart_watchdogs(self) -> None:
+        """SYNC and RPDO monitoring start afresh with the first SYNC / RPDO after this."""
+        self._last_sync_ns = None
+        for p in self._pdos:
+            p.last_rx_ns = None
+
     def tick(self, now_ns: int) -> list[Frame]:
         out = super().tick(now_ns)
         if self.realtime and self.state is Ds402State.OPERATION_ENABLED and self.nmt is NmtState.OPERATIONAL:
-            limit = WATCHDOG_PERIODS * self.period_ns
-            if self._last_sync_ns is not None and now_ns - self._last_sync_ns > limit:
+            # the watchdogs are times, as CiA 301 has them (a stall shorter than one is ridden through):
+            # SYNC loss against the SYNC watchdog time (monitored while 0x1006 is set); RPDO
+            # deadline monitoring per valid RPDO against its event timer (0x1400+n sub 5)
+            sync_ms = self.store.get(SYNC_WATCHDOG_INDEX)
+            if sync_ms and self.store.get(0x1006) and self._last_sync_ns is not None \
+                    and now_ns - self._last_sync_ns > sync_ms * 1_000_000:
                 self.fault(EMCY_SYNC_LOST, now_ns)
-            elif self._last_rpdo_ns is not None and now_ns - self._last_rpdo_ns > limit:
-                self.fault(EMCY_RPDO_TIMEOUT, now_ns)
+            else:
+                for p in self._rpdo_by_cob.values():
+                    timer_ms = self.store.get(p.comm, PDO_EVENT_TIMER_SUB)
+                    if timer_ms and p.last_rx_ns is not None and now_ns - p.last_rx_ns > timer_ms * 1_000_000:
+                        self.fault(EMCY_RPDO_TIMEOUT, now_ns)
+                        break
         hb = self.store.get(0x1016, 1)
         if self.realtime and hb & 0xFFFF and self._master_hb_ns is not None \
                 and self.state is Ds402State.OPERATION_ENABLED \

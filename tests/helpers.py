@@ -6,6 +6,7 @@ import itertools
 import os
 import signal
 import subprocess
+import time
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -53,13 +54,35 @@ def vcan_run(python_exe: str, scenario: str, robot: str, out: Path, extra: tuple
         stop(sim)
 
 
+class CycleClock:
+    """The driver's clock for a test that plays the cycles faster than real time: cycle k
+    (counted by :meth:`next_cycle`) starts at k periods, and within a cycle the clock runs
+    in real time (the receive deadline is waited for), so that the driver's times (the
+    stale-TPDO time) see the cycles at their nominal period."""
+
+    def __init__(self, period_ns: int):
+        self.period_ns = period_ns
+        self.k = 0
+        self._t_cycle = time.monotonic_ns()
+
+    def __call__(self) -> int:
+        return self.k * self.period_ns + time.monotonic_ns() - self._t_cycle
+
+    def next_cycle(self) -> None:
+        self.k += 1
+        self._t_cycle = time.monotonic_ns()
+
+
 def driver_pair(**kw) -> tuple[ArmDriver, can.BusABC, can.BusABC]:
     """(driver of joints 1 and 2 in real time, its bus, the bus the test plays the nodes on),
-    past the start-up watchdog of cycle 0. ``kw`` overrides the driver's arguments."""
+    past the start-up watchdog of cycle 0. The driver's clock is a :class:`CycleClock`
+    (``drv.clock.next_cycle()`` before each SYNC); a stale-TPDO time of 2.5 periods lets a
+    node's TPDO be missing in at most 2 consecutive cycles. ``kw`` overrides the driver's
+    arguments."""
     ch = f"virtual:helpers-{next(_ids)}"
     master, node = open_bus(ch), open_bus(ch)
-    args = dict(period_ns=10_000_000, lockstep=False, rx_deadline_ns=1_000_000, max_stale_cycles=2) | kw
-    drv = ArmDriver(master, [1, 2], ft_id=None, **args)
+    args = dict(period_ns=10_000_000, lockstep=False, rx_deadline_ns=1_000_000, max_stale_ms=25.0) | kw
+    drv = ArmDriver(master, [1, 2], ft_id=None, clock=CycleClock(args["period_ns"]), **args)
     drv._cycle = 5
     return drv, master, node
 

@@ -271,9 +271,10 @@ def test_realtime_sync_loss_is_a_joint_fault_with_emcy(rig):
     drv, arm, _ = rig
     drv.period_ns = arm.period_ns
     drv.bring_up()
+    assert arm.joints[0].store.get(0x2010) == 20 and arm.joints[0].store.get(0x1400, 5) == 20
     for _ in range(3):
         drv.sync(); drv.collect(); drv.send_torques([0.0] * 7)
-    time.sleep(6 * arm.period_ns * 1e-9)  # no SYNC for 6 periods
+    time.sleep(0.030)  # no SYNC and no RPDO for longer than the 20 ms watchdogs
     deadline = time.monotonic() + 1.0
     while time.monotonic() < deadline and not drv.emcy_events:
         drv._pump(0.01)
@@ -315,7 +316,7 @@ def test_lockstep_is_deterministic():
 
 def test_heartbeat_consumer_names_the_silent_node(rig):
     drv, arm, runner = rig
-    drv.heartbeat_ms = 50
+    drv.heartbeat_ms, drv.heartbeat_consumer_ms = 50, 125
     drv.bring_up()  # configures 0x1017 = 50 ms on every node
     t_end = time.monotonic() + 0.3
     while time.monotonic() < t_end:
@@ -327,7 +328,7 @@ def test_heartbeat_consumer_names_the_silent_node(rig):
         drv._pump(0.005)
     with pytest.raises(NodeTimeout) as e:
         drv.check_heartbeats()
-    assert e.value.node_ids == (4,) and "node 4 silent for more than 75 ms" in str(e.value)
+    assert e.value.node_ids == (4,) and "node 4 silent for more than 125 ms" in str(e.value)
 
 
 def test_own_echoed_frames_are_ignored(rig):

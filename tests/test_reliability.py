@@ -33,13 +33,15 @@ _ids = itertools.count()
 @pytest.mark.parametrize("loss", [0.01, 0.05])
 def test_tpdo_loss_reuses_the_last_value_at_most_2_cycles_counts_every_stale_use_then_stops(loss):
     """Fault: a fraction of the TPDOs lost (seeded). Expected: every lost TPDO is one stale
-    use (the last value reused), and the third consecutive loss of one node stops the run
-    with NodeTimeout naming it. Measured: stale uses against losses injected, exactly."""
+    use (the last value reused), and a loss past the stale-TPDO time (25 ms at a 10 ms
+    period: the third consecutive loss of one node) stops the run with NodeTimeout naming
+    it. Measured: stale uses against losses injected, exactly."""
     drv, master, node = driver_pair()
     rng = np.random.default_rng(int(loss * 1000))
     injected, run_of, stopped = 0, [0, 0], None
     try:
         for k in range(3000):
+            drv.clock.next_cycle()
             drv.sync()
             for j, nid in enumerate((1, 2)):
                 if rng.random() < loss:

@@ -93,6 +93,15 @@ class BusConfig:
     bitrate: int = _f(1_000_000, lo=10_000, hi=1_000_000, doc="nominal bit rate [bit/s] for load accounting")
     packed_rpdo: bool = _f(False, doc="send torques in packed RPDOs (up to 4 joints per frame)")
     heartbeat_ms: int = _f(100, lo=10, hi=10_000, doc="producer heartbeat time of every node [ms]")
+    heartbeat_consumer_ms: int = _f(250, lo=20, hi=65_535,
+                                    doc="heartbeat consumer time, the nodes' for the master's heartbeat (0x1016) "
+                                        "and the master's for theirs [ms]; at least 2 x heartbeat_ms")
+    rpdo_timeout_ms: int = _f(20, lo=1, hi=65_535,
+                              doc="RPDO deadline monitoring of every joint (event timer 0x1400+n sub 5), "
+                                  "real time only [ms]")
+    sync_watchdog_ms: int = _f(20, lo=1, hi=65_535,
+                               doc="SYNC watchdog of every joint (0x2010): no SYNC for this long is SYNC loss, "
+                                   "real time only [ms]")
     rx_deadline_fraction: float = _f(0.5, lo=0.05, hi=0.95,
                                      doc="receive deadline after SYNC, as a fraction of the period")
     record_frames: bool = _f(False, doc="log raw frames to /can/frames")
@@ -143,7 +152,9 @@ class NominalConfig:
 class SafetyConfig:
     torque_rate_limit: float = _f(1e5, lo=0.0, lo_open=True, doc="max |d tau / dt| per joint [N m/s]")
     torque_limit_fraction: float = _f(1.0, lo=0.0, lo_open=True, hi=1.0, doc="fraction of the joint's rated torque")
-    max_stale_cycles: int = _f(2, lo=0, hi=10, doc="cycles a missing TPDO may reuse its last value")
+    max_stale_ms: float = _f(20.0, lo=0.0, hi=10_000.0,
+                             doc="stale-TPDO time: a node's last value is reused (each use counted) until "
+                                 "this long after its last TPDO, then the run stops, real time only [ms]")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -390,6 +401,18 @@ def _cross_checks(ctx: _Ctx, root: yaml.Node, s: Scenario) -> None:
                           f"node ids must be unique (F/T sensor is {s.robot.ft_node_id}), got {ids}")
     if not s.plant.ideal and s.plant.drives is None:
         raise ctx.err(node_at("plant"), "plant.drives", "required when plant.ideal is false (one per joint)")
+    # a watchdog shorter than two periods trips on one late cycle (the machine's, not a fault)
+    period_ms = s.run.period_ns / 1e6
+    for keys, value in ((("bus", "rpdo_timeout_ms"), s.bus.rpdo_timeout_ms),
+                        (("bus", "sync_watchdog_ms"), s.bus.sync_watchdog_ms),
+                        (("controller", "safety", "max_stale_ms"), s.controller.safety.max_stale_ms)):
+        if value < 2 * period_ms:
+            raise ctx.err(node_at(*keys), ".".join(keys), f"expected at least two periods "
+                          f"({2 * period_ms:g} ms at {s.run.rate_hz:g} Hz), got {value:g} ms")
+    if s.bus.heartbeat_consumer_ms < 2 * s.bus.heartbeat_ms:
+        raise ctx.err(node_at("bus", "heartbeat_consumer_ms"), "bus.heartbeat_consumer_ms",
+                      f"expected at least 2 x bus.heartbeat_ms ({2 * s.bus.heartbeat_ms} ms), so that one late "
+                      f"heartbeat is no fault; got {s.bus.heartbeat_consumer_ms} ms")
     if s.run.tare_s >= s.run.duration_s:
         raise ctx.err(node_at("run", "tare_s"), "run.tare_s",
                       f"expected less than run.duration_s ({s.run.duration_s} s)")
