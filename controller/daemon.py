@@ -196,6 +196,13 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, dur
         if "wake_arr" in locals():  # the cycles that ran before the fault
             res.timing = summarize(t_fault)
     res.stale = drv.stats.stale_uses
+    if recorder is not None:  # what the watchdogs allowed and what they saw (also after a fault)
+        recorder.metadata("watchdogs", {
+            "max_stale_ms": str(c.safety.max_stale_ms), "rpdo_timeout_ms": str(view.bus.rpdo_timeout_ms),
+            "sync_watchdog_ms": str(view.bus.sync_watchdog_ms),
+            "heartbeat_consumer_ms": str(view.bus.heartbeat_consumer_ms),
+            "mode": "lock-step (>= 1 s watchdog, the times unused)" if lockstep else "real time",
+            "stale_uses": str(drv.stats.stale_uses), "late_frames": str(drv.stats.late_frames)})
     if "safety" in locals():
         res.saturated, res.rate_limited = safety.counters.saturated, safety.counters.rate_limited
     return res

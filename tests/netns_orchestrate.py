@@ -1,8 +1,11 @@
 """Run inside a private network namespace (``unshare -n``): bring up lo with a multicast
 route, start the sim target and the controller daemon as separate processes on
-udp_multicast, optionally SIGTERM the daemon after it is up, and print one JSON line
-with what happened. Used by tests/test_daemon_processes.py (never multicast in the host
-namespace)."""
+udp_multicast, optionally provoke something once the daemon is up (a signal to the daemon,
+a kill or a stop of the sim target, foreign traffic, a second daemon), and print one JSON
+line with what happened. Beside the run, one stall probe per CPU (``realtime.stallprobe``)
+records the machine's own stalls, so that a test can tell a fault it provoked from one the
+machine caused; ``t_provoke_ns`` says when the provocation began (CLOCK_MONOTONIC).
+Used by tests/test_daemon_processes.py (never multicast in the host namespace)."""
 from __future__ import annotations
 
 import json
@@ -60,12 +63,56 @@ class Injector:
         return self.sent
 
 
+def start_probes(env: dict) -> list[subprocess.Popen]:
+    """One stall probe per CPU this process may use, each ready before the run starts."""
+    probes = [subprocess.Popen([sys.executable, "-m", "realtime.stallprobe", "--cpu", str(cpu)], cwd=ROOT, env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+              for cpu in sorted(os.sched_getaffinity(0))]
+    for p in probes:
+        p.stderr.readline()  # "stallprobe: ready"
+    return probes
+
+
+def stop_probes(probes: list[subprocess.Popen]) -> dict:
+    """Every stall the probes saw, [cpu, due ns, late ns], in time order, and each CPU's longest."""
+    stalls, longest = [], {}
+    for p in probes:
+        p.send_signal(signal.SIGTERM)
+        out, _ = p.communicate(timeout=10)
+        r = json.loads(out.strip().splitlines()[-1])
+        stalls += [[r["cpu"], due, late] for due, late in r["stalls"]]
+        longest[str(r["cpu"])] = r["max_late_ns"]
+    return {"stalls": sorted(stalls, key=lambda s: s[1]), "probe_max_late_ns": longest}
+
+
+def stop_sim_for(sim: subprocess.Popen, stop_ms: float) -> dict:
+    """SIGSTOP the sim target for ``stop_ms``, timed at SCHED_FIFO 95 (when permitted) so that
+    this process's own scheduling does not stretch the stop; returns when it began and how
+    long it really lasted."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(95))
+    except OSError:
+        pass
+    t_stop = time.monotonic_ns()
+    os.kill(sim.pid, signal.SIGSTOP)
+    end = t_stop + int(stop_ms * 1e6)
+    if end - time.monotonic_ns() > 2_000_000:
+        time.sleep((end - time.monotonic_ns() - 1_000_000) * 1e-9)
+    while time.monotonic_ns() < end:
+        pass
+    os.kill(sim.pid, signal.SIGCONT)
+    t_cont = time.monotonic_ns()
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return {"t_provoke_ns": t_stop, "stop_ms": (t_cont - t_stop) / 1e6}
+
+
 def main() -> int:
     scenario, out, duration, mode, action = sys.argv[1:6]
     extra = sys.argv[6:]
     prepare_private_netns()
     bus = "udp_multicast:239.74.163.2"
     env = dict(os.environ, PYTHONPATH=ROOT)
+    probes = start_probes(env)
     robot = "planar3" if scenario.startswith("planar") else "lwa3"
     sim = subprocess.Popen([sys.executable, "-m", "sim_target", "--robot", robot, "--bus", bus,
                             "--scenario", scenario, f"--{mode}"], cwd=ROOT, env=env,
@@ -84,7 +131,8 @@ def main() -> int:
     lines = []
     extra_out = {}
     injector = None
-    if action in ("sigterm", "sigkill", "kill-sim", "second-daemon", "sigkill-group", "inject"):
+    if action in ("sigterm", "sigkill", "kill-sim", "second-daemon", "sigkill-group", "inject") \
+            or action.startswith("stop-sim:"):
         t0 = time.monotonic()
         for line in ctl.stdout:
             lines.append(line)
@@ -97,6 +145,8 @@ def main() -> int:
             time.sleep(float(os.environ.get("RUN_BEFORE_SIGNAL_S", "1.0")))
         if action == "inject":
             pass
+        elif action.startswith("stop-sim:"):
+            extra_out.update(stop_sim_for(sim, float(action.split(":", 1)[1])))
         elif action == "sigterm":
             ctl.send_signal(signal.SIGTERM)
         elif action == "sigkill":
@@ -110,7 +160,7 @@ def main() -> int:
             extra_out = {"second_rc": r2.returncode, "second_stderr": r2.stderr, "second_stdout": r2.stdout}
             ctl.send_signal(signal.SIGTERM)
         else:
-            extra_out["t_kill_ns"] = time.monotonic_ns()
+            extra_out["t_kill_ns"] = extra_out["t_provoke_ns"] = time.monotonic_ns()
             sim.send_signal(signal.SIGKILL)
     t_sig = time.monotonic()
     try:
@@ -128,6 +178,7 @@ def main() -> int:
     except subprocess.TimeoutExpired:
         sim.kill()
         sim_out, sim_err = sim.communicate()
+    extra_out.update(stop_probes(probes))
     syncs = [int(ln.split()[1]) for ln in sim_out.splitlines() if ln.startswith("sim_target: ") and
              ln.endswith(" SYNCs received")]
     print(json.dumps({"rc": ctl.returncode, "stdout": "".join(lines) + out_s, "stderr": err_s,

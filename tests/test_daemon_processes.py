@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -34,6 +35,64 @@ def orchestrate(scenario, out, duration, mode, action="none", *extra, env=None):
                        capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+STALL_EXPLAINS_MS = 10.0
+"""A fault nobody provoked is the machine's only if a stall probe saw a stall at least this
+long (half the 20 ms default watchdogs) shortly before it; any other is the stack's."""
+STALL_WINDOW_MS = 200.0
+"""how far before a fault a machine stall is looked for [ms]"""
+
+
+def fault_time_ns(path) -> int | None:
+    """CLOCK_MONOTONIC time of a real-time run's first fault event (the log's t0 + its log
+    time), or None without one."""
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        t0 = int({m.name: m.metadata for m in reader.iter_metadata()}["clock"]["t0_monotonic_ns"])
+        for _, _, m in reader.iter_messages(topics=["/loop/events"]):
+            if json.loads(m.data)["level"] == "fault":
+                return t0 + m.log_time
+    return None
+
+
+def machine_stall_ms(res: dict, t_ns: int) -> float:
+    """The longest stall the probes saw in the STALL_WINDOW_MS before ``t_ns`` (and up to
+    5 ms after it, a stall still going on) [ms]."""
+    lo, hi = t_ns - int(STALL_WINDOW_MS * 1e6), t_ns + 5_000_000
+    return max((late for _, due, late in res["stalls"] if lo <= due + late and due <= hi), default=0) / 1e6
+
+
+def run_realtime(attempt, *, expect_fault: bool, tries: int = 3):
+    """A real-time test's runs, never passing or failing by the machine's luck.
+
+    ``attempt(k)`` makes run k and returns (orchestrate result, log path). A run that ends
+    as expected is returned with the list of earlier attempts' reasons. A fault the test did
+    not provoke (any fault when ``expect_fault`` is False; one before ``t_provoke_ns``
+    otherwise) is the machine's only if the stall probes saw a stall of at least
+    STALL_EXPLAINS_MS just before it: that attempt is reported, with the stall, and the run
+    is made again, at most ``tries`` times in all. Any other such fault fails the test at
+    once: the stack faulted on its own."""
+    reasons: list[str] = []
+    for k in range(tries):
+        res, out = attempt(k)
+        assert "Traceback" not in res["stderr"], res["stderr"]
+        if res["rc"] == 0 and not expect_fault:
+            return res, out, reasons
+        assert res["rc"] == 1 and "controller: fault:" in res["stderr"], (res["rc"], res["stderr"])
+        t_fault = fault_time_ns(out)
+        assert t_fault is not None, f"exit 1 without a fault event in the log: {res['stderr']}"
+        t_prov = res.get("t_provoke_ns")
+        if expect_fault and t_prov is not None and t_fault >= t_prov:
+            return res, out, reasons
+        stall = machine_stall_ms(res, t_fault)
+        when = "" if t_prov is None else f" {(t_prov - t_fault) / 1e6:.0f} ms before the provocation"
+        reason = (f"attempt {k + 1}: a fault nobody provoked{when}: {res['stderr'].strip().splitlines()[0]}; "
+                  f"the machine's longest stall in the {STALL_WINDOW_MS:g} ms before it: {stall:.1f} ms")
+        assert stall >= STALL_EXPLAINS_MS, reason + f" (under {STALL_EXPLAINS_MS:g} ms: the stack's fault, not the machine's)"
+        print(reason)
+        reasons.append(reason)
+    pytest.fail(f"all {tries} attempts ended in faults the machine caused: {reasons}")
 
 
 def read_log(path):
@@ -81,8 +140,11 @@ def test_sim_killed_mid_run_is_a_fault_naming_the_nodes(tmp_path):
     out = tmp_path / "run.mcap"
     res = orchestrate("lwa3-sinusoid", out, 600.0, "lockstep", "kill-sim", "--no-nric")
     assert res["rc"] == 1
-    assert res["stderr"].startswith("controller: fault: NodeTimeout: cycle")
-    assert "no TPDO from nodes 1, 2, 3, 4, 5, 6, 7, 16 within the 2 s lock-step watchdog" in res["stderr"]
+    # the kill may fall between two TPDOs of one cycle: the nodes that did not answer are named
+    m = re.match(r"controller: fault: NodeTimeout: cycle \d+: no TPDO from nodes? ([\d, ]+) within the 2 s "
+                 r"lock-step watchdog", res["stderr"])
+    assert m, res["stderr"]
+    assert set(map(int, m.group(1).split(", "))) <= {1, 2, 3, 4, 5, 6, 7, 16}
     assert res["t_exit"] < 5.0  # watchdog + a fault stop that does not wait on lost nodes
     counts, _, _, events = read_log(out)
     assert events[-1]["level"] == "fault"

@@ -23,7 +23,7 @@ from drivers.bus import open_bus
 from drivers.driver import ArmDriver
 from drivers.errors import BusBusyError, BusError, NodeTimeout, ProtocolError
 from helpers import driver_pair, send_tpdo
-from test_daemon_processes import needs_netns, orchestrate
+from test_daemon_processes import fault_time_ns, needs_netns, orchestrate, run_realtime
 
 ROOT = Path(__file__).resolve().parent.parent
 _ids = itertools.count()
@@ -255,26 +255,68 @@ def test_a_second_daemon_on_the_same_channel_refuses_to_start(tmp_path):
 
 
 # ---------------------------------------------------------------- node and master loss
+ALL_LWA3_NODES = {1, 2, 3, 4, 5, 6, 7, 16}
+
+
+def _stale_fault_nodes(stderr: str) -> set[int]:
+    m = re.search(r"fault: NodeTimeout: cycle \d+: nodes? ([\d, ]+) missed (?:its|their) TPDO for \d+ consecutive "
+                  r"cycles, ([\d.]+) ms since the last \(stale-TPDO time 20 ms", stderr)
+    assert m, stderr
+    assert float(m.group(2)) > 20.0
+    return {int(n) for n in m.group(1).split(", ")}
+
+
 @needs_netns
 def test_killing_the_sim_at_333hz_real_time_stops_the_arm_within_100ms(tmp_path):
     """Fault: SIGKILL of the sim target process mid-run (real time, lwa3 at 333 Hz).
-    Expected: the master sees the TPDOs missing 3 cycles in a row, stops (quick stop,
-    brake), names the node, exits 1. Measured: kill -> fault event in the log."""
-    out = tmp_path / "kill.mcap"
-    res = orchestrate("lwa3-sinusoid", out, 600.0, "realtime", "kill-sim", "--no-nric")
-    assert res["rc"] == 1
-    assert re.search(r"fault: NodeTimeout: cycle \d+: node \d+ missed its TPDO for 3 consecutive", res["stderr"]), \
-        res["stderr"]
-    from mcap.reader import make_reader
-    with open(out, "rb") as fh:
-        reader = make_reader(fh)
-        t0 = int({m.name: m.metadata for m in reader.iter_metadata()}["clock"]["t0_monotonic_ns"])
-        faults = [(m.log_time, json.loads(m.data)) for _, _, m in reader.iter_messages(topics=["/loop/events"])
-                  if json.loads(m.data)["level"] == "fault"]
-    assert faults and "missed its TPDO" in faults[-1][1]["text"]
-    t_stop_ms = (t0 + faults[-1][0] - res["t_kill_ns"]) / 1e6
+    Expected: the master sees the TPDOs missing past the 20 ms stale-TPDO time, stops (quick
+    stop, brake), names the nodes, exits 1. Measured: kill -> fault event in the log. A
+    fault before the kill is not taken for the provoked one (``run_realtime``)."""
+    res, out, _ = run_realtime(lambda k: (orchestrate("lwa3-sinusoid", tmp_path / f"kill{k}.mcap", 600.0, "realtime",
+                                                      "kill-sim", "--no-nric"), tmp_path / f"kill{k}.mcap"),
+                               expect_fault=True)
+    assert _stale_fault_nodes(res["stderr"]) <= ALL_LWA3_NODES
+    t_stop_ms = (fault_time_ns(out) - res["t_kill_ns"]) / 1e6
     print(f"kill -> fault event: {t_stop_ms:.1f} ms")
-    assert 0 < t_stop_ms < 100, t_stop_ms
+    assert 20 - 3.1 < t_stop_ms < 100, t_stop_ms  # from the last TPDO, up to a period before the kill
+
+
+def _stop_sim(tmp_path, stop_ms: float, *, expect_fault: bool):
+    return run_realtime(lambda k: (orchestrate("lwa3-sinusoid", tmp_path / f"stop{k}.mcap", 3.0, "realtime",
+                                               f"stop-sim:{stop_ms:g}", "--no-nric"), tmp_path / f"stop{k}.mcap"),
+                        expect_fault=expect_fault)
+
+
+@needs_netns
+def test_a_10ms_stall_of_the_sim_in_real_time_is_ridden_through_and_counted(tmp_path):
+    """Fault: the sim target stopped (SIGSTOP) for 10 ms mid-run, lwa3 at 333 Hz, real time:
+    at least two SYNCs go unanswered in time. Expected: shorter than every 20 ms watchdog,
+    so the run completes; the missing TPDOs are stale uses and their late arrival late
+    frames, both counted in the summary and in the log's metadata."""
+    res, out, _ = _stop_sim(tmp_path, 10, expect_fault=False)
+    assert 10 <= res["stop_ms"] < 15, res["stop_ms"]
+    m = re.search(r"(\d+) stale TPDO uses", res["stdout"])
+    assert m and int(m.group(1)) >= len(ALL_LWA3_NODES), res["stdout"]  # at least one whole cycle
+    from hil.mcaplog import read_log as read_any
+    meta = read_any(out).metadata
+    assert int(meta["watchdogs"]["stale_uses"]) == int(m.group(1))
+    assert int(meta["watchdogs"]["late_frames"]) >= 1 and int(meta["bus_load"]["late_frames"]) >= 1
+    assert meta["watchdogs"]["max_stale_ms"] == "20.0" and meta["watchdogs"]["rpdo_timeout_ms"] == "20"
+    print(f"stopped {res['stop_ms']:.1f} ms: {m.group(1)} stale uses, {meta['watchdogs']['late_frames']} late frames")
+
+
+@needs_netns
+def test_a_60ms_stall_of_the_sim_in_real_time_is_a_fault_naming_the_nodes(tmp_path):
+    """Fault: the sim target stopped (SIGSTOP) for 60 ms mid-run, lwa3 at 333 Hz. Expected:
+    past the 20 ms stale-TPDO time the master stops the arm, naming the nodes it lost,
+    within the stop (20 ms after the last TPDO before it, so at most a period less after its
+    start; before its end + 10 ms)."""
+    res, out, _ = _stop_sim(tmp_path, 60, expect_fault=True)
+    assert 60 <= res["stop_ms"] < 70, res["stop_ms"]
+    assert _stale_fault_nodes(res["stderr"]) <= ALL_LWA3_NODES
+    dt_ms = (fault_time_ns(out) - res["t_provoke_ns"]) / 1e6
+    print(f"stop -> fault event: {dt_ms:.1f} ms")
+    assert 20 - 3.1 < dt_ms < res["stop_ms"] + 10, dt_ms  # from the last TPDO, up to a period before the stop
 
 
 @needs_netns

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from test_daemon_processes import needs_netns, orchestrate
+from test_daemon_processes import needs_netns, orchestrate, run_realtime
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.timing
@@ -41,39 +41,25 @@ def _daemon_run(tmp_path, k: int) -> tuple[dict, Path]:
 
 @needs_netns
 def test_daemon_at_1khz_real_time_keeps_the_rate_and_logs_every_cycle(tmp_path):
-    """Separate processes on udp_multicast in a private network namespace. On this shared
-    2-core VM a multi-ms stall now and then trips a joint's 3-period watchdog (a real
-    fault, reported as such, with the timing of the cycles that ran): a run that faults is
-    checked the same way if it ran at least 500 cycles; up to five runs for one such."""
-    checked = 0
-    for k in range(5):
-        res, out = _daemon_run(tmp_path, k)
-        if res["rc"] != 0:
-            assert res["rc"] == 1 and "controller: fault:" in res["stderr"], res["stderr"]
-        summary = [ln for ln in res["stdout"].splitlines() if " cycles, " in ln][-1]
-        cycles = int(summary.split("controller: ")[-1].split(": ")[-1].split(" cycles")[0])
-        missed = int(summary.split(" cycles, ")[1].split(" missed")[0])
-        t = json.loads([ln for ln in res["stdout"].splitlines() if ln.startswith("controller: timing ")][-1][19:])
-        assert t["cycles"] == cycles and t["missed"] == missed
-        with open(out, "rb") as fh:
-            idx = [m.log_time // PERIOD_NS for _, _, m in make_reader(fh).iter_messages(topics=["/loop/timing"])]
-        # a timing record for every cycle run, at the index of its deadline
-        assert len(idx) == cycles
-        assert idx == sorted(set(idx))
-        # skipped deadlines appear as gaps in the indices: all of them counted (a run that
-        # faulted may also have skipped deadlines just before its last, unrecorded cycle)
-        gaps = idx[-1] + 1 - len(idx)
-        assert gaps == missed if res["rc"] == 0 else gaps <= missed
-        if cycles < 500:
-            continue  # stopped too early to judge a mean rate
-        # every deadline, run or skipped, over the wall time from the first deadline
-        assert (cycles + missed) / t["elapsed_s"] == pytest.approx(1000.0, rel=0.01)
-        assert t["wake_late"]["max"] >= t["wake_late"]["p99"] >= t["wake_late"]["p50"] >= 0
-        if res["rc"] == 0:
-            assert cycles == 2000
-        checked += 1
-        break
-    assert checked, "five runs at 1 kHz all stopped before 500 cycles"
+    """Separate processes on udp_multicast in a private network namespace, planar-ideal at
+    1 kHz for 2 s. A fault is allowed only as one the machine caused (``run_realtime``:
+    a stall probe saw it), and then the run is made again."""
+    res, out, _ = run_realtime(lambda k: _daemon_run(tmp_path, k), expect_fault=False)
+    summary = [ln for ln in res["stdout"].splitlines() if " cycles, " in ln][-1]
+    cycles = int(summary.split("controller: ")[-1].split(": ")[-1].split(" cycles")[0])
+    missed = int(summary.split(" cycles, ")[1].split(" missed")[0])
+    t = json.loads([ln for ln in res["stdout"].splitlines() if ln.startswith("controller: timing ")][-1][19:])
+    assert t["cycles"] == cycles == 2000 and t["missed"] == missed
+    with open(out, "rb") as fh:
+        idx = [m.log_time // PERIOD_NS for _, _, m in make_reader(fh).iter_messages(topics=["/loop/timing"])]
+    # a timing record for every cycle run, at the index of its deadline
+    assert len(idx) == cycles
+    assert idx == sorted(set(idx))
+    # skipped deadlines appear as gaps in the indices: all of them counted
+    assert idx[-1] + 1 - len(idx) == missed
+    # every deadline, run or skipped, over the wall time from the first deadline
+    assert (cycles + missed) / t["elapsed_s"] == pytest.approx(1000.0, rel=0.01)
+    assert t["wake_late"]["max"] >= t["wake_late"]["p99"] >= t["wake_late"]["p50"] >= 0
 
 
 @needs_netns
@@ -108,15 +94,11 @@ def test_hil_jitter_reports_ours_against_the_floors_and_keeps_the_figures_in_the
 def test_foreign_traffic_in_real_time_keeps_the_rate_and_is_counted(tmp_path):
     """Issue 9 on the host: ~1 kHz of foreign frames from a third process on
     udp_multicast during a real-time lwa3 run at 333 Hz. Expected: no crash, the deadline
-    rate kept within 1%, every injected frame that reached the master counted."""
-    for k in range(3):
-        out = tmp_path / f"foreign{k}.mcap"
-        res = orchestrate("lwa3-sinusoid", out, 4.0, "realtime", "inject", "--no-nric")
-        assert "Traceback" not in res["stderr"], res["stderr"]
-        if res["rc"] == 0:
-            break
-        assert res["rc"] == 1 and "controller: fault:" in res["stderr"], res["stderr"]
-    assert res["rc"] == 0, "three real-time runs at 333 Hz all faulted"
+    rate kept within 1%, every injected frame that reached the master counted. A fault is
+    allowed only as one the machine caused (``run_realtime``), and then the run is made again."""
+    res, out, _ = run_realtime(lambda k: (orchestrate("lwa3-sinusoid", tmp_path / f"foreign{k}.mcap", 4.0, "realtime",
+                                                      "inject", "--no-nric"), tmp_path / f"foreign{k}.mcap"),
+                               expect_fault=False)
     t = json.loads([ln for ln in res["stdout"].splitlines() if ln.startswith("controller: timing ")][-1][19:])
     assert (t["cycles"] + t["missed"]) / t["elapsed_s"] == pytest.approx(1e9 / 3_003_003, rel=0.01)
     with open(out, "rb") as fh:
