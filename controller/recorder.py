@@ -4,11 +4,16 @@ The control process never serializes JSON, compresses or writes a chunk: per cyc
 packs one fixed-layout record of float64 (numpy ``tobytes``, ~1 us) and writes it to a
 pipe opened non-blocking. A record is smaller than PIPE_BUF, so the write is atomic:
 either all of it goes in or the pipe is full and the record is dropped and counted (the
-loop never waits for the disk). The child decodes the records and writes the DESIGN 3.7
+loop never waits for the disk). A larger record (a long event text, metadata) is sent as
+pieces of at most PIPE_BUF bytes, each atomic, that the child reassembles; if one piece
+is dropped the rest of that record is not sent and the child discards what it has of it. The child decodes the records and writes the DESIGN 3.7
 topics as JSON messages with JSON Schemas. Chunks of 256 KiB (about 0.3-1 s of data at
 the shipped rates), so a SIGKILL of the whole process group loses at most about a second;
 a SIGKILL of the daemon alone loses nothing: the child sees end-of-file and finishes the
 file. The child ignores SIGINT/SIGTERM so that Ctrl-C in a terminal does not cut the log.
+Whatever stops the child (disk full, a bad record, a bug), it says why in one line on
+stderr and exits; the file ends at its last complete chunk and the parent's writes fail
+from then on (``Recorder.failed``) without ever raising into the control loop.
 """
 from __future__ import annotations
 
@@ -16,6 +21,7 @@ import fcntl
 import json
 import multiprocessing as mp
 import os
+import select
 import signal
 import struct
 import time
@@ -23,9 +29,12 @@ from pathlib import Path
 
 import numpy as np
 
-REC_CYCLE, REC_EVENT, REC_FRAME, REC_META = 1, 2, 3, 4
+REC_CYCLE, REC_EVENT, REC_FRAME, REC_META, REC_PIECE = 1, 2, 3, 4, 5
 _FRAME = struct.Struct("<HBB8s")  # COB-ID, flags (bit 0: sent by us), length, data
 _HDR = struct.Struct("<BIqq")  # type, payload length, cycle, log time [ns]
+_PIECE = struct.Struct("<BHH")  # a piece of a larger record: its type, piece index, piece count
+PIECE_BYTES = select.PIPE_BUF - _HDR.size - _PIECE.size
+"""payload bytes per piece: header + piece header + payload = PIPE_BUF, one atomic write"""
 F_SETPIPE_SZ = 1031
 CHUNK_SIZE = 256 * 1024
 PROBE_BYTES = 64 * 1024
@@ -126,11 +135,13 @@ def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments:
             pass
     try:
         _write_log(fd_r, path, n, metadata, attachments, topics)
-    except OSError as exc:
-        # disk full, file size limit, file system gone: say so and exit; the parent sees the
-        # pipe break, reports it and keeps controlling (the log is cut at the last chunk)
+    except Exception as exc:  # noqa: BLE001 - any failure ends the log, never the control
+        # disk full, file size limit, file system gone, an undecodable record: say so and
+        # exit; the parent sees the pipe break, reports it and keeps controlling (the log is
+        # cut at the last chunk)
         import sys
-        print(f"controller: recorder: writing {path} failed: {exc.strerror or exc}; the log ends at its "
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else f"{type(exc).__name__}: {exc}"
+        print(f"controller: recorder: writing {path} failed: {why}; the log ends at its "
               "last complete chunk", file=sys.stderr, flush=True)
         os._exit(3)
 
@@ -152,6 +163,7 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
             w.add_attachment(create_time=now, log_time=0, name=name, media_type="application/xml", data=data)
         buf = b""
         seq = 0
+        pieces: list[bytes] = []  # the pieces so far of a record larger than PIPE_BUF
         while True:
             chunk = os.read(fd_r, 1 << 16)
             if not chunk:
@@ -163,6 +175,18 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
                     break
                 payload = buf[_HDR.size:_HDR.size + ln]
                 buf = buf[_HDR.size + ln:]
+                if kind == REC_PIECE:
+                    kind, index, count = _PIECE.unpack_from(payload)
+                    if index != len(pieces):  # a piece of this record was dropped: discard it
+                        pieces = []
+                        if index != 0:
+                            continue
+                    pieces.append(payload[_PIECE.size:])
+                    if len(pieces) < count:
+                        continue
+                    payload, pieces = b"".join(pieces), []
+                else:
+                    pieces = []  # a record between pieces: the sender gave the big one up
                 if kind == REC_CYCLE:
                     rec = np.frombuffer(payload, dtype=np.float64)
                     for topic, msg in _messages(rec, L, cycle).items():
@@ -241,19 +265,39 @@ class Recorder:
         return self._proc.pid
 
     def _write(self, data: bytes) -> bool:
+        """One atomic write (at most PIPE_BUF bytes); False if dropped (pipe full or child gone)."""
         try:
             os.write(self._w, data)
-            self.sent += 1
             return True
         except BlockingIOError:
-            self.dropped += 1
             return False
         except BrokenPipeError:  # the child died (it said why on stderr): count, never raise
-            self.dropped += 1
             if not self.failed:
                 self.failed = True
                 self.failed_at = self.sent
             return False
+
+    def _send(self, kind: int, cycle: int, t_ns: int, payload: bytes) -> bool:
+        """One record, in atomic pieces when larger than PIPE_BUF; False (and counted as
+        dropped) if any of it could not go in."""
+        if _HDR.size + len(payload) <= select.PIPE_BUF:
+            ok = self._write(_HDR.pack(kind, len(payload), cycle, t_ns) + payload)
+        else:
+            count = -(-len(payload) // PIECE_BYTES)
+            if count > 0xFFFF:
+                raise ValueError(f"record of {len(payload)} bytes too large for the recorder pipe "
+                                 f"(at most {0xFFFF * PIECE_BYTES} bytes)")
+            ok = True
+            for i in range(count):
+                piece = _PIECE.pack(kind, i, count) + payload[i * PIECE_BYTES:(i + 1) * PIECE_BYTES]
+                if not self._write(_HDR.pack(REC_PIECE, len(piece), cycle, t_ns) + piece):
+                    ok = False  # the child discards the pieces it got of this record
+                    break
+        if ok:
+            self.sent += 1
+        else:
+            self.dropped += 1
+        return ok
 
     def record(self, cycle: int, t_ns: int, **fields) -> bool:
         """One cycle (fields named as in :class:`Layout`); False if it had to be dropped."""
@@ -261,23 +305,20 @@ class Recorder:
         sl = self.layout.slices
         for k, v in fields.items():
             b[sl[k]] = v
-        return self._write(_HDR.pack(REC_CYCLE, self.layout.nbytes, cycle, t_ns) + b.tobytes())
+        return self._send(REC_CYCLE, cycle, t_ns, b.tobytes())
 
     def frame(self, cycle: int, t_ns: int, cob_id: int, data: bytes, transmitted: bool) -> bool:
         """One raw CAN frame for /can/frames (only recorded when enabled)."""
         payload = _FRAME.pack(cob_id & 0xFFFF, int(transmitted), len(data), bytes(data[:8]))
-        return self._write(_HDR.pack(REC_FRAME, len(payload), cycle, t_ns) + payload)
+        return self._send(REC_FRAME, cycle, t_ns, payload)
 
     def event(self, cycle: int, t_ns: int, level: str, text: str) -> bool:
-        data = json.dumps({"level": level, "text": text}).encode()[:3000]
-        return self._write(_HDR.pack(REC_EVENT, len(data), cycle, t_ns) + data)
+        """One /loop/events message, whole whatever its length."""
+        return self._send(REC_EVENT, cycle, t_ns, json.dumps({"level": level, "text": text}).encode())
 
     def metadata(self, name: str, data: dict[str, str]) -> bool:
         """One MCAP metadata record (e.g. the measured bus load at the end of the run)."""
-        payload = json.dumps({"name": name, "data": data}).encode()
-        if len(payload) > 4000:
-            raise ValueError(f"metadata {name!r} too large for one pipe record ({len(payload)} bytes)")
-        return self._write(_HDR.pack(REC_META, len(payload), 0, 0) + payload)
+        return self._send(REC_META, 0, 0, json.dumps({"name": name, "data": data}).encode())
 
     def close(self, timeout_s: float = 30.0) -> bool:
         """Close the pipe and wait for the child to finish the MCAP; True if it did."""
