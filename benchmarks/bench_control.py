@@ -20,8 +20,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from controller.law import ImpedanceController, Measured  # noqa: E402
-from controller.model import NominalModel  # noqa: E402
+from controller.nric import ImpedanceController, Measured  # noqa: E402
+from controller.nominal_model import NominalModel  # noqa: E402
 from hil.config import load_scenario  # noqa: E402
 
 

@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.law import ImpedanceController, Measured
-from controller.model import NominalModel
+from controller.nric import ImpedanceController, Measured
+from controller.nominal_model import NominalModel
 from controller.recorder import Recorder
 from controller.safety import JointLimits, SafetyChain
 from controller.scheduler import PeriodicScheduler

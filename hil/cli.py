@@ -58,7 +58,7 @@ def cmd_reproduce(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hil.inspect import SMOOTH_S
+    from hil.analysis import SMOOTH_S
     ap = argparse.ArgumentParser(prog="hil", description="lwa3-hil: hardware-in-the-loop CAN stack for an LWA3-style arm")
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("scenarios", help="list the shipped scenarios, one line each")

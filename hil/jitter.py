@@ -225,7 +225,7 @@ class Jitter:
             res["extra_misses_per_10k"] = {s.name: round(ours.misses_per_10k - s.misses_per_10k, 2)
                                            for s in series[:-1] if "with sim" in s.name}
         if "log" in info:
-            from hil.inspect import bus_load_from_log
+            from hil.analysis import bus_load_from_log
             bl = bus_load_from_log(info["log"])
             if bl:
                 res["bus_load_measured"] = bl

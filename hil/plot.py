@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.inspect import AXES, _vec, ideal_response, lambda_diag
+from hil.analysis import AXES, config_value, ideal_response, lambda_diag
 from hil.mcaplog import Log
 
 
@@ -33,7 +33,7 @@ def plot_logs(logs: list[Log], out: str | Path) -> tuple[Path, list[tuple[str, s
     import matplotlib.pyplot as plt
 
     cfg = logs[0].metadata.get("config", {})
-    K, D = _vec(cfg, "controller.impedance.stiffness"), _vec(cfg, "controller.impedance.damping")
+    K, D = config_value(cfg, "controller.impedance.stiffness"), config_value(cfg, "controller.impedance.damping")
     rate = float(cfg.get("run.rate_hz", "1000"))
     dt = 1.0 / rate
     tare = float(cfg.get("run.tare_s", "0.5"))

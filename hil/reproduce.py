@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.inspect import analyze
+from hil.analysis import analyze
 from hil.mcaplog import read_log
 from hil.plot import plot_logs
 from hil.run import ROOT, run
@@ -63,8 +63,8 @@ def push_holds(log, axis: int = 0, quiet_n: float = 0.3, settle_s: float = 0.75,
     tare window) for settle_s + at least min_s: (t0, t1, e(t0), e(t1)) [s, m] with t0 =
     settle_s after the force went quiet (the arm coasts for a few Lambda/D ~ 0.2 s). With
     zero stiffness the displacement a push left must stay through such a window."""
-    from hil.inspect import _cfg, smooth
-    cfg = _cfg(log)
+    from hil.analysis import run_config, smooth
+    cfg = run_config(log)
     dt = 1.0 / float(cfg["run.rate_hz"])
     pose, wrench = log.messages.get("/ee/pose", []), log.messages.get("/ee/wrench", [])
     n = min(len(pose), len(wrench))

@@ -72,7 +72,7 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
 
 
 def _summary(path: Path, say) -> None:
-    from hil.inspect import analyze
+    from hil.analysis import analyze
     from hil.mcaplog import read_log
     r = analyze(read_log(path))
     t = r.get("timing_us", {})

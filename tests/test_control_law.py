@@ -8,11 +8,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from controller.law import ImpedanceController, Measured, NricGains
-from controller.laws import (
+from controller.nric import ImpedanceController, Measured, NricGains
+from controller.impedance import (
     ImpedanceGains, NullspaceBasis, law_nonredundant, law_parameterization, law_projection,
 )
-from controller.model import NominalModel
+from controller.nominal_model import NominalModel
 from hil.config import load_scenario
 
 ROBOTS = {"planar3": (2, "hil/config/robots/planar3.urdf"), "lwa3": (3, "hil/config/robots/lwa3.urdf")}

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.model import Dynamics, inv_small
+from controller.nominal_model import Dynamics, inv_small
 
 
 @dataclass(frozen=True)

@@ -35,10 +35,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.laws import (
+from controller.impedance import (
     ImpedanceGains, NullspaceBasis, law_nonredundant, law_parameterization, law_projection,
 )
-from controller.model import NominalModel
+from controller.nominal_model import NominalModel
 
 
 @dataclass(frozen=True)

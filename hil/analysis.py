@@ -1,0 +1,269 @@
+"""The analysis of a run's MCAP behind ``hil inspect``, ``hil plot``, ``hil run``'s summary
+and ``hil reproduce``: what a user checks first.
+
+Topics with counts and rates, duration, loop timing, bus load, and impedance fidelity:
+per task axis, stiffness k, damping d and mass m identified by least squares from the
+measured arm (``/ee/wrench`` force against ``/ee/pose``: f = m a + d v + k e + c, a by
+central differences of v), against the desired K and D; a second estimate takes the
+inertial term from the nominal model along the motion (f - Lambda(q) a = d v + k e + c),
+because a constant m is biased when Lambda varies with q and couples the axes; cross-checked with the true
+external force of ``/sim/truth`` when present; and the RMS error between the actual
+displacement and the ideal impedance (5) driven by the measured force with a constant
+Lambda (the paper's footnote 4), Lambda taken at the first measured pose.
+"""
+from __future__ import annotations
+
+import ast
+
+import numpy as np
+
+from hil.mcaplog import Log
+
+AXES = "xyz"
+
+
+def run_config(log: Log) -> dict[str, str]:
+    """The run's resolved scenario as logged (flattened dotted keys -> strings)."""
+    return log.metadata.get("config", {})
+
+
+def config_value(cfg: dict, key: str):
+    """A list or number of the flattened config (``None`` for null or absent)."""
+    v = cfg.get(key)
+    return None if v in (None, "null") else ast.literal_eval(v)
+
+
+def _series(log: Log, topic: str, field: str) -> np.ndarray:
+    return np.array([m[field] for _, m in log.messages.get(topic, [])], dtype=float)
+
+
+SMOOTH_S = 0.1
+"""Default width [s] of the zero-phase smoothing applied to every signal of the
+identification: the boxcar's first zero is at 10 Hz, and the fastest excitation of the
+shipped scenarios (0.95 Hz) keeps 97% of its amplitude. `hil inspect --smooth` changes it
+for faster excitation."""
+
+
+STUCK_M = 1e-4
+"""An axis whose RMS displacement stays below this [m] did not move: friction held it, and
+least squares on it would only fit the sensor noise (it is reported as stuck, no k)."""
+
+
+def smooth(x: np.ndarray, dt: float, width_s: float = SMOOTH_S) -> np.ndarray:
+    """Zero-phase triangular moving average (a boxcar of width_s, forwards then backwards
+    through the same centred window), along axis 0, ends padded with the edge value.
+
+    The identification filters f, e and v with this same linear filter before it
+    differentiates v: a linear time-invariant filter commutes with f = m a + d v + k e + c,
+    so the relation between the filtered signals is the same, while the noise that
+    np.gradient amplifies in a (the encoder and velocity quantization of the TPDOs: a few
+    m/s^2 at 1 kHz) is removed. The slower the excitation, the smaller the true a against
+    that noise, hence 0.1 s rather than a few ms. Without it a is an errors-in-variables
+    regressor: least squares shrinks m towards 0 and k then absorbs -m w^2 (measured on one
+    planar-ideal log: K_x -3.6% unfiltered, +0.1% filtered; m 1.66 -> 2.05 kg against the
+    model's Lambda_xx 2.1)."""
+    w = max(1, int(round(width_s / dt)))
+    if w <= 1:
+        return np.asarray(x, dtype=float)
+    kern = np.ones(w) / w
+    y = np.asarray(x, dtype=float)
+    squeeze = y.ndim == 1
+    y = y.reshape(len(y), -1)
+    for _ in range(2):
+        y = np.column_stack([np.convolve(np.pad(c, (w // 2, w - 1 - w // 2), mode="edge"), kern, "valid")
+                             for c in y.T])
+    return y[:, 0] if squeeze else y
+
+
+def identify(f: np.ndarray, e: np.ndarray, v: np.ndarray, dt: float, smooth_s: float) -> tuple[float, float, float]:
+    """(k, d, m) of f = m a + d v + k e + c for one axis, by least squares on f, e, v
+    already smoothed alike by smooth(..., smooth_s); a is the derivative of the smoothed v.
+    The first and last smoothing widths are left out (edge padding)."""
+    a = np.gradient(v, dt)
+    cut = max(1, int(round(smooth_s / dt)))
+    sl = slice(cut, len(f) - cut) if len(f) > 4 * cut else slice(None)
+    X = np.column_stack([e, v, a, np.ones_like(e)])[sl]
+    coef, *_ = np.linalg.lstsq(X, f[sl], rcond=None)
+    return float(coef[0]), float(coef[1]), float(coef[2])
+
+
+def _range_ratio(ideal: np.ndarray, actual: np.ndarray) -> float | None:
+    """How much stiffer the arm looks than the ideal impedance under the same force: the
+    ideal's displacement range over the actual one (1st-99th percentile), the slope one
+    reads off a force-displacement figure like the paper's. Unlike the least-squares k it
+    does not fold stick-slip into a damping term. None when the arm did not move."""
+    span = lambda x: float(np.percentile(x, 99) - np.percentile(x, 1))  # noqa: E731
+    a = span(actual)
+    return round(span(ideal) / a, 3) if a > 0 else None
+
+
+def ideal_response(f: np.ndarray, m: float, d: float, k: float, dt: float, x0: float, v0: float) -> np.ndarray:
+    """x of m x'' + d x' + k x = f, semi-implicit Euler at the log's dt."""
+    x, v = x0, v0
+    out = np.empty_like(f)
+    for i, fi in enumerate(f):
+        out[i] = x
+        v += dt * (fi - d * v - k * x) / m
+        x += dt * v
+    return out
+
+
+def nominal_model(cfg: dict):
+    """The controller's nominal model as configured in the log's metadata (or None)."""
+    try:
+        from controller.nominal_model import NominalModel
+        from hil.config.schema import default_urdf
+        model = cfg["robot.model"]
+        urdf = cfg["robot.urdf"] if cfg.get("robot.urdf", "null") != "null" else str(default_urdf(model))
+        return NominalModel(urdf, 2 if model == "planar3" else 3, gravity=cfg.get("robot.gravity", "True") == "True",
+                            mass_scale=float(cfg.get("controller.nominal.mass_scale", "1.0")),
+                            armature=config_value(cfg, "controller.nominal.armature"))
+    except Exception:  # noqa: BLE001 - optional
+        return None
+
+
+def lambda_diag(cfg: dict, q0: np.ndarray, nm=None) -> np.ndarray | None:
+    """Diagonal of the nominal task-space inertia at q0 (the controller's model; ``nm`` if
+    already built)."""
+    nm = nm if nm is not None else nominal_model(cfg)
+    if nm is None:
+        return None
+    try:
+        return np.diag(nm.compute(q0, np.zeros_like(q0)).Lambda)
+    except Exception:  # noqa: BLE001 - the fidelity check is optional
+        return None
+
+
+def analyze(log: Log, smooth_s: float = SMOOTH_S) -> dict:
+    cfg = run_config(log)
+    out: dict = {"file": str(log.path), "complete": log.complete}
+    if log.note:
+        out["note"] = log.note
+    topics = {}
+    for t, msgs in sorted(log.messages.items()):
+        times = np.array([x[0] for x in msgs], dtype=float)
+        span = (times[-1] - times[0]) * 1e-9 if len(times) > 1 else 0.0
+        topics[t] = {"count": len(msgs), "rate_hz": round((len(msgs) - 1) / span, 2) if span > 0 else None}
+    out["topics"] = topics
+    meas = log.messages.get("/arm/measured", [])
+    rate = float(cfg.get("run.rate_hz", "0") or 0)
+    dt = 1.0 / rate if rate else None
+    out["duration_s"] = round((meas[-1][0] - meas[0][0]) * 1e-9, 3) if len(meas) > 1 else 0.0
+    out["cycles"] = len(meas)
+    if "/loop/timing" in log.messages:
+        from controller.daemon import warm_percentiles  # the daemon's rule: warm-up skipped alike
+        t = {name: warm_percentiles(_series(log, "/loop/timing", f"{name}_ns") / 1000) or {}
+             for name in ("wake_late", "compute", "rx")}
+        t["deadline_missed_cycles"] = int(_series(log, "/loop/timing", "deadline_missed").sum())
+        out["timing_us"] = t
+    if cfg.get("robot.model") and rate:
+        from drivers.budget import arm_cycle_budget
+        dof = 3 if cfg["robot.model"] == "planar3" else 7
+        b = arm_cycle_budget(dof, round(1e9 / rate), packed=cfg.get("bus.packed_rpdo") == "True")
+        out["bus_load"] = {"worst_case": round(b.load_worst, 4), "nominal": round(b.load_nominal, 4),
+                           "busiest_cycle": round(b.load_worst_cycle, 4), "text": "model: " + b.describe()}
+    measured = bus_load_from_log(log)
+    if measured:
+        out.setdefault("bus_load", {})["measured"] = measured
+    out["impedance"] = _fidelity(log, cfg, dt, smooth_s)
+    return out
+
+
+def bus_load_from_log(log: Log) -> dict | None:
+    """The bus load of the frames actually exchanged: from /can/frames when recorded
+    (every frame, both directions), else from the daemon's end-of-run counts (metadata)."""
+    frames = log.messages.get("/can/frames")
+    if frames and len(frames) > 1:
+        from drivers.budget import bits_for_counts
+        n_by_len = np.bincount([len(m["data"]) // 2 for _, m in frames], minlength=9)
+        secs = (frames[-1][0] - frames[0][0]) * 1e-9
+        rate = float(log.metadata.get("config", {}).get("bus.bitrate", "1000000"))
+        if secs > 0:
+            w = bits_for_counts(n_by_len, True) / secs
+            nom = bits_for_counts(n_by_len, False) / secs
+            return {"source": "/can/frames", "frames": len(frames), "duration_s": round(secs, 3),
+                    "load_worst": round(w / rate, 4), "load_nominal": round(nom / rate, 4),
+                    "text": f"bus load measured from {len(frames)} logged frames: {100 * w / rate:.1f}% worst-case stuffing, "
+                            f"{100 * nom / rate:.1f}% nominal"}
+    meta = log.metadata.get("bus_load")
+    if meta:
+        d = {k: float(v) for k, v in meta.items()}
+        return {"source": "daemon frame counts", "frames": int(d["frames"]), "duration_s": d["duration_s"],
+                "load_worst": d["load_worst"], "load_nominal": d["load_nominal"],
+                "late_frames": int(d.get("late_frames", 0)), "send_failures": int(d.get("send_failures", 0)),
+                "error_frames": int(d.get("error_frames", 0)),
+                "text": f"bus load measured from the daemon's {int(d['frames'])} frames in {d['duration_s']:g} s: "
+                        f"{100 * d['load_worst']:.1f}% worst-case stuffing, {100 * d['load_nominal']:.1f}% nominal"}
+    return None
+
+
+def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S) -> dict | None:
+    pose, wrench = log.messages.get("/ee/pose", []), log.messages.get("/ee/wrench", [])
+    if not pose or not wrench or not dt:
+        return None
+    n = min(len(pose), len(wrench))
+    K, D = config_value(cfg, "controller.impedance.stiffness"), config_value(cfg, "controller.impedance.damping")
+    tare = float(cfg.get("run.tare_s", "0.5"))
+    start = int((tare + 1.0) / dt)  # past the tare window and the first transient
+    if n - start < int(1.0 / dt):
+        return {"note": "too short to identify the impedance (needs > 1 s after the tare window + 1 s)"}
+    P = np.array([m["position"] for _, m in pose[:n]])
+    Pd = np.array([m["position_desired"] for _, m in pose[:n]])
+    V = np.array([m["velocity"] for _, m in pose[:n]])
+    F = np.array([m["force"] for _, m in wrench[:n]])
+    E = P - Pd
+    truth = log.messages.get("/sim/truth")
+    Ft = None
+    if truth:
+        tmap = {m["cycle"]: m["f_ext"] for _, m in truth}
+        cyc = [m["cycle"] for _, m in pose[:n]]
+        if all(c in tmap for c in cyc[start:]):
+            Ft = np.array([tmap.get(c, [0, 0, 0]) for c in cyc])
+    q0 = np.array(log.messages["/arm/measured"][0][1]["q"]) if "/arm/measured" in log.messages else None
+    nm = nominal_model(cfg)
+    lam = lambda_diag(cfg, q0, nm) if q0 is not None else None
+    # second estimate: the inertial term from the model along the motion, f - Lambda(q) a = d v + k e + c
+    # (the constant-m fit is biased when Lambda varies and couples the axes)
+    LA = None
+    meas = log.messages.get("/arm/measured", [])
+    if nm is not None and len(meas) >= n:
+        A = np.gradient(smooth(V[:, :len(K)], dt, smooth_s), dt, axis=0)
+        LA = np.zeros((n, len(K)))
+        for j in range(start, n):
+            q = np.array(meas[j][1]["q"])
+            LA[j] = nm.compute(q, np.zeros_like(q)).Lambda @ A[j]
+    axes = {}
+    for i in range(len(K or [])):
+        rms_disp = float(np.sqrt(np.mean((E[start:, i] - E[start:, i].mean()) ** 2)))
+        if rms_disp < STUCK_M:
+            ax = {"k": None, "d": None, "m": None, "k_desired": K[i], "d_desired": D[i], "k_error": None,
+                  "d_error": None, "stuck": True, "rms_displacement_m": rms_disp,
+                  "note": f"did not move (RMS displacement {1000 * rms_disp:.3f} mm < {1000 * STUCK_M:g} mm): "
+                          "held by friction, stiffness not identifiable"}
+            if lam is not None:
+                x_id = ideal_response(F[start:, i], float(lam[i]), D[i], K[i], dt, E[start, i], V[start, i])
+                ax["rms_error_vs_ideal_m"] = float(np.sqrt(np.mean((E[start:, i] - x_id) ** 2)))
+            axes[AXES[i]] = ax
+            continue
+        Fs, Es, Vs = (smooth(x[start:, i], dt, smooth_s) for x in (F, E, V))
+        k, d, m = identify(Fs, Es, Vs, dt, smooth_s)
+        ax = {"k": round(k, 3), "d": round(d, 3), "m": round(m, 4), "k_desired": K[i], "d_desired": D[i],
+              "k_error": round((k - K[i]) / K[i], 4) if K[i] else None,
+              "d_error": round((d - D[i]) / D[i], 4) if D[i] else None}
+        if LA is not None:
+            X = np.column_stack([Es, Vs, np.ones(n - start)])
+            c, *_ = np.linalg.lstsq(X, Fs - LA[start:, i], rcond=None)
+            ax["k_lambda"], ax["d_lambda"] = round(float(c[0]), 3), round(float(c[1]), 3)
+        if Ft is not None:
+            kt, dtt, _ = identify(smooth(Ft[start:, i], dt, smooth_s), Es, Vs, dt, smooth_s)
+            ax["k_from_truth"], ax["d_from_truth"] = round(kt, 3), round(dtt, 3)
+        if lam is not None:
+            x_id = ideal_response(F[start:, i], float(lam[i]), D[i], K[i], dt, E[start, i], V[start, i])
+            err = E[start:, i] - x_id
+            ax["rms_error_vs_ideal_m"] = float(np.sqrt(np.mean(err ** 2)))
+            ax["lambda_kg"] = round(float(lam[i]), 4)
+            ax["stiffer_than_ideal"] = _range_ratio(x_id, E[start:, i])
+        ax["rms_displacement_m"] = rms_disp
+        axes[AXES[i]] = ax
+    return {"axes": axes, "window_s": [round(start * dt, 3), round(n * dt, 3)], "nric": cfg.get("run.nric"),
+            "smooth_s": smooth_s}
