@@ -1,26 +1,39 @@
-"""The controller daemon: bring-up, tare, the fixed-period loop, clean stop or safe fault.
+"""The controller daemon: bring-up, the fixed-period loop, clean stop or safe fault.
 
-Per cycle (DESIGN 2): wait for the deadline (real time) -> SYNC -> collect TPDOs -> the
-control law -> the safety chain -> RPDOs -> one record to the recorder child. SIGTERM and
-SIGINT end the run cleanly: hold gravity, close the brakes, disable, stop the nodes,
-finish the MCAP, exit 0. A fault (node lost, EMCY, limit breach, non-finite value) stops
-the arm safely (quick stop, brakes), records and prints a one-line reason, exits 1.
+The daemon owns time and the loop (ros2_control's read / update / write, DESIGN 2):
+
+- read: wait for the deadline (real time; lock-step does not wait), SYNC, collect the
+  TPDOs into one ``ArmState``;
+- update: the F/T tare step, the controller (``controller.api.Controller.compute``: the
+  scenario's NRIC/impedance controller, or your own), the safety chain;
+- write: the RPDOs, then one record to the recorder child.
+
+SIGTERM and SIGINT end the run cleanly: hold gravity, close the brakes, disable, stop the
+nodes, finish the MCAP, exit 0. A fault (node lost, EMCY, limit breach, non-finite value)
+stops the arm safely (quick stop, brakes), records and prints a one-line reason, exits 1.
 """
 from __future__ import annotations
 
+import dataclasses
 import signal
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
-from controller.nric import ImpedanceController, Measured
+from controller.api import Command, Controller, Internals, LoopTiming, Measured, Wrench
 from controller.nominal_model import NominalModel
+from controller.nric import ImpedanceController
 from controller.recorder import Recorder
 from controller.safety import JointLimits, SafetyChain
-from controller.scheduler import PeriodicScheduler
-from drivers.driver import ArmDriver
+from controller.scheduler import LockstepClock, PeriodicScheduler, Tick
+from controller.tare import FtTare
+from drivers.driver import ArmDriver, ArmState
 from drivers.errors import BusBusyError, DriverError
+
+ControllerFactory = Callable[[NominalModel], Controller]
+"""builds the controller once the arm is up, from the nominal model of the scenario's robot"""
 
 
 @dataclass
@@ -47,155 +60,239 @@ class StopFlag:
         self.set_by = signal.Signals(signum).name
 
 
-def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool, duration_s: float,
-        stop: StopFlag, realtime_setup=None, log=print, progress=None) -> RunResult:
+def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool = True, duration_s: float,
+        stop: StopFlag, realtime_setup=None, log=print, progress=None,
+        controller: ControllerFactory | None = None) -> RunResult:
+    """One run of the scenario ``view`` (``hil.config.controller_view``) on ``bus``.
+
+    ``controller``: a factory from the nominal model to a :class:`controller.api.Controller`;
+    default the scenario's impedance controller with NRIC on or off (``nric``).
+    ``progress(k, missed)`` is called after every cycle, ``log(line)`` for what to tell the user."""
     r, c = view.robot, view.controller
     period_ns = view.run.period_ns
-    period_s = period_ns * 1e-9
     drv = ArmDriver(bus, r.joint_ids, r.ft_node_id, period_ns=period_ns, lockstep=lockstep,
                     heartbeat_ms=view.bus.heartbeat_ms,
                     rx_deadline_ns=int(view.bus.rx_deadline_fraction * period_ns),
                     max_stale_cycles=c.safety.max_stale_cycles, boot_timeout_s=60.0, sdo_timeout_s=2.0,
                     packed_rpdo=view.bus.packed_rpdo)
-    res = RunResult(1, "")
-    k = -1
-    tau_sent = np.zeros(r.dof)
-    t_start = time.monotonic_ns()
+    if controller is None:
+        def controller(model: NominalModel) -> Controller:
+            return ImpedanceController.from_config(c, model, nric=nric)
+        label = f"NRIC {'on' if nric else 'off'}"
+    else:
+        label = "own controller"
+    return ControlLoop(view, drv, recorder, lockstep=lockstep, log=log, progress=progress).run(
+        controller, label, duration_s, stop, realtime_setup)
 
-    def event(level: str, text: str) -> None:
-        if recorder is not None:
-            t = k * period_ns if lockstep else time.monotonic_ns() - t_start
-            recorder.event(max(k, 0), max(t, 0), level, text)
 
-    if recorder is not None and view.bus.record_frames:
-        def tap(t_ns: int, cob: int, data: bytes, tx: bool) -> None:
-            recorder.frame(max(k, 0), max(0, t_ns - t_start), cob, data, tx)
-        drv.frame_tap = tap
-    try:
+class TimingTrace:
+    """Per-cycle wake lateness, compute and rx times [ns] of the cycles run so far."""
+
+    def __init__(self, n_cycles: int):
+        self.wake, self.compute, self.rx = (np.zeros(n_cycles, dtype=np.int64) for _ in range(3))
+        self.done = 0
+
+    def add(self, k: int, wake_late_ns: int, compute_ns: int, rx_ns: int) -> None:
+        self.wake[k], self.compute[k], self.rx[k] = wake_late_ns, compute_ns, rx_ns
+        self.done = k + 1
+
+    def summary(self, missed: int, elapsed_ns: int | None) -> dict:
+        """:func:`timing_summary`, plus the wall time [s] from the first deadline to the end
+        of the last cycle (real time)."""
+        n = self.done
+        out = timing_summary(self.wake[:n], self.compute[:n], self.rx[:n], missed, n)
+        if elapsed_ns is not None:
+            out["elapsed_s"] = round(elapsed_ns * 1e-9, 6)
+        return out
+
+
+class ControlLoop:
+    """The loop around one :class:`ArmDriver`: bring-up, warm-up, the cycles (read, update,
+    write), the clean stop, or the safe stop on a fault."""
+
+    def __init__(self, view, drv: ArmDriver, recorder: Recorder | None, *, lockstep: bool, log=print,
+                 progress=None):
+        self.view, self.drv, self.recorder = view, drv, recorder
+        self.lockstep, self.log, self.progress = lockstep, log, progress
+        self.period_ns = view.run.period_ns
+        self.period_s = self.period_ns * 1e-9
+        self.res = RunResult(1, "")
+        self.k = -1
+        """index of the current cycle (-1 before the first)"""
+        self.t_start = time.monotonic_ns()
+        """log time 0 on the monotonic clock: the first deadline once the cycles start"""
+        self.trace: TimingTrace | None = None
+        self.clock: PeriodicScheduler | LockstepClock | None = None
+        self.state: ArmState | None = None
+        """the last measured state"""
+        self.model: NominalModel | None = None
+        self.ctl: Controller | None = None
+        self.safety: SafetyChain | None = None
+        self.tare: FtTare | None = None
+        self._log_failed_said = False
+        if recorder is not None and view.bus.record_frames:
+            drv.frame_tap = self._tap
+
+    def _tap(self, t_ns: int, cob: int, data: bytes, tx: bool) -> None:
+        self.recorder.frame(max(self.k, 0), max(0, t_ns - self.t_start), cob, data, tx)
+
+    def event(self, level: str, text: str) -> None:
+        if self.recorder is not None:
+            t = self.k * self.period_ns if self.lockstep else time.monotonic_ns() - self.t_start
+            self.recorder.event(max(self.k, 0), max(t, 0), level, text)
+
+    # ------------------------------------------------------------------ the run
+    def run(self, make_controller: ControllerFactory, label: str, duration_s: float, stop: StopFlag,
+            realtime_setup=None) -> RunResult:
+        res, drv = self.res, self.drv
+        try:
+            self._start(make_controller, label, realtime_setup)
+            self._cycles(max(1, round(duration_s / self.period_s)), stop)
+            why = f"stopped by {stop.set_by}" if stop.set_by else f"duration {duration_s:g} s reached"
+            self._clean_stop(why)
+        except BusBusyError as exc:  # another master owns the bus: touch nothing, send nothing
+            res.exit_code, res.reason = 1, f"{type(exc).__name__}: {exc}"
+            self.event("fault", res.reason)
+            return res
+        except (_Fault, DriverError) as exc:
+            self._fault(str(exc) if isinstance(exc, _Fault) else f"{type(exc).__name__}: {exc}")
+        res.stale = drv.stats.stale_uses
+        if self.safety is not None:
+            res.saturated, res.rate_limited = self.safety.counters.saturated, self.safety.counters.rate_limited
+        return res
+
+    def _start(self, make_controller: ControllerFactory, label: str, realtime_setup) -> None:
+        """Bring-up, the controller, its warm-up, the real-time set-up."""
+        r, c, drv = self.view.robot, self.view.controller, self.drv
         joints = drv.bring_up()
-        log(f"controller: {len(joints)} joints + F/T {r.ft_node_id} in operation enabled "
-            f"({'lock-step' if lockstep else 'real-time'}, {1e9 / period_ns:.1f} Hz, NRIC {'on' if nric else 'off'})")
-        model = NominalModel(r.urdf_path, r.task_dim, gravity=r.gravity, mass_scale=c.nominal.mass_scale,
-                             armature=c.nominal.armature)
-        ctl = ImpedanceController.from_config(c, model, nric=nric)
-        safety = SafetyChain(JointLimits.from_joints(joints, c.safety.torque_limit_fraction),
-                             c.safety.torque_rate_limit)
+        self.log(f"controller: {len(joints)} joints + F/T {r.ft_node_id} in operation enabled "
+                 f"({'lock-step' if self.lockstep else 'real-time'}, {1e9 / self.period_ns:.1f} Hz, {label})")
+        self.model = model = NominalModel(r.urdf_path, r.task_dim, gravity=r.gravity,
+                                          mass_scale=c.nominal.mass_scale, armature=c.nominal.armature)
+        self.ctl = make_controller(model)
+        self.safety = SafetyChain(JointLimits.from_joints(joints, c.safety.torque_limit_fraction),
+                                  c.safety.torque_rate_limit)
+        self.tare = FtTare(max(1, round(self.view.run.tare_s / self.period_s)))
         # warm-up: the first calls into the model and the law cost milliseconds (lazy
         # set-up in numpy/Pinocchio); in real time that first cycle would reach the nodes'
         # 3-period watchdogs, so pay it before the first SYNC and start the law afresh
         warm = Measured(drv.positions(), np.zeros(r.dof), np.zeros(3))
         for _ in range(3):
             model.ee_rotation(warm.q)
-            ctl.compute(warm, period_s)
+            self.ctl.compute(warm, self.period_s)
             drv.service()
-        ctl.restart()  # the first real cycle resets the nominal plant to the measured state
-        if not lockstep and realtime_setup is not None:
-            res.rt_report = realtime_setup()
-            for line in res.rt_report:
-                log(f"controller: {line}")
-        n_cycles = max(1, round(duration_s / period_s))
-        n_tare = max(1, round(view.run.tare_s / period_s))
-        tare_sum, offset_f, offset_t = np.zeros(6), np.zeros(3), np.zeros(3)
-        wake_arr, comp_arr, rx_arr = (np.zeros(n_cycles, dtype=np.int64) for _ in range(3))
+        self.ctl.restart()  # the first real cycle starts the controller from the measured state
+        if not self.lockstep and realtime_setup is not None:
+            self.res.rt_report = realtime_setup()
+            for line in self.res.rt_report:
+                self.log(f"controller: {line}")
+
+    def _cycles(self, n_cycles: int, stop: StopFlag) -> None:
+        drv, res = self.drv, self.res
+        self.trace = trace = TimingTrace(n_cycles)
         # the measured bus load covers the cyclic run (heartbeats included), not bring-up
         drv.stats.frames_tx[:] = [0] * 9
         drv.stats.frames_rx[:] = [0] * 9
-        sched = None if lockstep else PeriodicScheduler(period_ns)
-
-        def summarize(t_end_ns: int) -> dict:
-            out = timing_summary(wake_arr[:done], comp_arr[:done], rx_arr[:done], res.missed, done)
-            if sched is not None:  # wall time from the first deadline to the end of the last cycle
-                out["elapsed_s"] = round((t_end_ns - sched.t0) * 1e-9, 6)
-            return out
-        t_start = time.monotonic_ns() if sched is None else sched.t0
-        if recorder is not None:  # log time 0 on the system-wide monotonic clock (other processes)
-            recorder.metadata("clock", {"t0_monotonic_ns": str(t_start), "log_time": "lockstep: cycle x period"
-                                        if lockstep else "real time: deadline index x period since t0"})
-        wake_late = missed = 0
-        done = 0
-        log_failed_said = False
+        self.clock = LockstepClock(self.period_ns) if self.lockstep else PeriodicScheduler(self.period_ns)
+        self.t_start = self.clock.t0
+        if self.recorder is not None:  # log time 0 on the system-wide monotonic clock (other processes)
+            self.recorder.metadata("clock", {"t0_monotonic_ns": str(self.t_start), "log_time": "lockstep: cycle x period"
+                                             if self.lockstep else "real time: deadline index x period since t0"})
         for k in range(n_cycles):
+            self.k = k
             if stop.set_by:
                 break
-            if sched is not None:
-                tick = sched.wait()
-                wake_late, missed = tick.wake_late_ns, tick.missed
-                res.missed += missed
-            drv.sync()
-            st = drv.collect()
+            tick = self.clock.wait()
+            res.missed += tick.missed
+            state, stale_nodes, late_frames = self.read()
             t0 = time.perf_counter_ns()
-            R = model.ee_rotation(st.q)
-            if k < n_tare:  # zero-force window: estimate the sensor offset
-                tare_sum[:3] += st.force
-                tare_sum[3:] += st.torque
-                f_base = t_base = np.zeros(3)
-                if k == n_tare - 1:
-                    offset_f, offset_t = tare_sum[:3] / n_tare, tare_sum[3:] / n_tare
-                    event("info", f"F/T tared over {n_tare} cycles: force offset {np.round(offset_f, 3).tolist()} N")
-            else:
-                f_base = R @ (st.force - offset_f)
-                t_base = R @ (st.torque - offset_t)
-            try:
-                cmd, it = ctl.compute(Measured(st.q, st.dq, f_base), period_s)
-            except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
-                raise _Fault(f"control law failed at q = {np.round(st.q, 4).tolist()} rad: {exc} "
-                             "(singular configuration?)") from None
-            sres = safety.apply(st.q, st.dq, cmd.tau, period_s)
-            if sres.stop:
-                raise _Fault(f"limit: {sres.stop}")
-            ctl.commit(sres.tau)
-            drv.send_torques(sres.tau)
-            tau_sent = sres.tau
+            command, internals, wrench = self.update(state)
+            self.write(command)
             compute_ns = time.perf_counter_ns() - t0
-            wake_arr[k], comp_arr[k], rx_arr[k] = wake_late, compute_ns, st.rx_ns
-            done = k + 1
-            if progress is not None:
-                progress(k, res.missed)
-            if recorder is not None:
-                log_t = k * period_ns if lockstep else (sched.t0 + tick.index * period_ns - t_start)
-                recorder.record(k, log_t, q=st.q, dq=st.dq, tau_meas=st.tau, tau=sres.tau, tau_c=cmd.tau_c,
-                                tau_a=cmd.tau_a, q_n=it.q_n, dq_n=it.dq_n, force=f_base, torque=t_base,
-                                p=it.p, p_d=it.p_desired, v=it.pdot, p_n=it.p_n, v_n=it.pdot_n,
-                                wake_late=wake_late, compute=compute_ns, rx=st.rx_ns, missed=missed)
-                if recorder.failed and not log_failed_said:
-                    log_failed_said = True  # said once; the loop goes on without a log
-                    log(f"controller: logging failed at cycle {k} (see the recorder's message); "
-                        "control continues, the log ends at its last complete chunk")
-        res.cycles = done
-        t_cyclic_ns = (time.monotonic_ns() - t_start) if not lockstep else done * period_ns
-        res.bus_load = measured_bus_load(drv.stats, t_cyclic_ns, view.bus.bitrate, cycles=done)
-        if recorder is not None:
-            recorder.metadata("bus_load", {k: str(v) for k, v in res.bus_load.items()})
-        res.timing = summarize(time.monotonic_ns())
-        why = f"stopped by {stop.set_by}" if stop.set_by else f"duration {duration_s:g} s reached"
-        # clean stop: hold gravity for one cycle, then brakes, disable, NMT stop
+            trace.add(k, tick.wake_late_ns, compute_ns, state.rx_ns)
+            if self.progress is not None:
+                self.progress(k, res.missed)
+            self.record(tick, state, wrench, command, internals,
+                        LoopTiming(tick.wake_late_ns, compute_ns, state.rx_ns, tick.missed > 0, stale_nodes, late_frames))
+        res.cycles = trace.done
+
+    def read(self) -> tuple[ArmState, int, int]:
+        """SYNC and collect: (the measured state, nodes whose TPDO was missing at the receive
+        deadline, TPDOs of earlier cycles taken late at this SYNC)."""
+        stats = self.drv.stats
+        late0 = stats.late_frames
+        self.drv.sync()
+        late_frames = stats.late_frames - late0
+        stale0 = stats.stale_uses
+        self.state = st = self.drv.collect()
+        return st, stats.stale_uses - stale0, late_frames
+
+    def update(self, st: ArmState) -> tuple[Command, Internals | None, Wrench]:
+        """Tare -> controller -> safety chain: (the command as it will be sent, the
+        controller's internals, the tared base-frame wrench)."""
+        wrench, said = self.tare.apply(st.force, st.torque, self.model.ee_rotation(st.q))
+        if said:
+            self.event("info", said)
+        try:
+            cmd, internals = self.ctl.compute(Measured(st.q, st.dq, wrench.force), self.period_s)
+        except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
+            raise _Fault(f"control law failed at q = {np.round(st.q, 4).tolist()} rad: {exc} "
+                         "(singular configuration?)") from None
+        sres = self.safety.apply(st.q, st.dq, cmd.tau, self.period_s)
+        if sres.stop:
+            raise _Fault(f"limit: {sres.stop}")
+        self.ctl.commit(sres.tau)
+        return dataclasses.replace(cmd, tau=sres.tau), internals, wrench
+
+    def write(self, command: Command) -> None:
+        self.drv.send_torques(command.tau)
+
+    def record(self, tick: Tick, state: ArmState, wrench: Wrench, command: Command, internals: Internals | None,
+               timing: LoopTiming) -> None:
+        rec = self.recorder
+        if rec is None:
+            return
+        rec.record(self.k, tick.index * self.period_ns, state, wrench, command, internals, timing)
+        if rec.failed and not self._log_failed_said:
+            self._log_failed_said = True  # said once; the loop goes on without a log
+            self.log(f"controller: logging failed at cycle {self.k} (see the recorder's message); "
+                     "control continues, the log ends at its last complete chunk")
+
+    # ------------------------------------------------------------------ the end
+    def _elapsed_ns(self, t_end_ns: int) -> int | None:
+        """Real time: from the first deadline to ``t_end_ns``; lock-step: None."""
+        return None if self.lockstep else t_end_ns - self.clock.t0
+
+    def _clean_stop(self, why: str) -> None:
+        """Bus load and timing of the run, then hold gravity for one cycle, brakes, disable, NMT stop."""
+        res, drv = self.res, self.drv
+        t_cyclic_ns = res.cycles * self.period_ns if self.lockstep else time.monotonic_ns() - self.t_start
+        res.bus_load = measured_bus_load(drv.stats, t_cyclic_ns, self.view.bus.bitrate, cycles=res.cycles)
+        if self.recorder is not None:
+            self.recorder.metadata("bus_load", {k: str(v) for k, v in res.bus_load.items()})
+        res.timing = self.trace.summary(res.missed, self._elapsed_ns(time.monotonic_ns()))
         hold = None
         if res.cycles:  # a signal before the first cycle: nothing to hold yet
-            hold = np.clip(model.compute(st.q, np.zeros(r.dof)).g, -safety.limits.tau_max, safety.limits.tau_max)
+            lim = self.safety.limits.tau_max
+            hold = np.clip(self.model.compute(self.state.q, np.zeros(self.view.robot.dof)).g, -lim, lim)
         problems = drv.shutdown(hold_torque=hold)
-        event("info", f"clean stop: {why}" + (f" ({'; '.join(problems)})" if problems else ""))
+        self.event("info", f"clean stop: {why}" + (f" ({'; '.join(problems)})" if problems else ""))
         res.exit_code, res.reason = 0, why
-    except BusBusyError as exc:  # another master owns the bus: touch nothing, send nothing
-        res.exit_code, res.reason = 1, f"{type(exc).__name__}: {exc}"
-        event("fault", res.reason)
-        return res
-    except (_Fault, DriverError) as exc:
-        reason = str(exc) if isinstance(exc, _Fault) else f"{type(exc).__name__}: {exc}"
+
+    def _fault(self, reason: str) -> None:
+        """Quick stop and shut down what still answers; the timing of the cycles that ran."""
+        res = self.res
         res.exit_code, res.reason = 1, reason
         t_fault = time.monotonic_ns()
-        res.cycles = max(k, 0)
-        event("fault", reason)
+        res.cycles = max(self.k, 0)
+        self.event("fault", reason)
         try:
-            drv.quick_stop()
-            drv.shutdown(sdo_timeout_s=0.1)
+            self.drv.quick_stop()
+            self.drv.shutdown(sdo_timeout_s=0.1)
         except DriverError:
             pass
-        if "wake_arr" in locals():  # the cycles that ran before the fault
-            res.timing = summarize(t_fault)
-    res.stale = drv.stats.stale_uses
-    if "safety" in locals():
-        res.saturated, res.rate_limited = safety.counters.saturated, safety.counters.rate_limited
-    return res
+        if self.trace is not None:  # the cycles that ran before the fault
+            res.timing = self.trace.summary(res.missed, self._elapsed_ns(t_fault))
 
 
 class _Fault(Exception):

@@ -35,54 +35,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from controller.api import Command, Controller, EePose, Internals, JointState, Measured
 from controller.impedance import (
     ImpedanceGains, NullspaceBasis, law_nonredundant, law_parameterization, law_projection,
 )
 from controller.nominal_model import NominalModel
-
-
-@dataclass(frozen=True)
-class Measured:
-    """What the controller gets from the arm each cycle (SI, joint order, base frame)."""
-
-    q: np.ndarray
-    """joint positions q_R [rad]"""
-    dq: np.ndarray
-    """joint velocities dq_R [rad/s]"""
-    force: np.ndarray
-    """tared external force on the end effector, base frame [N] (3 components)"""
-
-
-@dataclass(frozen=True)
-class Command:
-    tau: np.ndarray
-    """total joint torque tau_c + tau_a [N m]"""
-    tau_c: np.ndarray
-    """impedance torque, from the nominal state with NRIC on [N m]"""
-    tau_a: np.ndarray
-    """NRIC auxiliary torque (24) [N m] (zero with NRIC off)"""
-
-
-@dataclass(frozen=True)
-class Internals:
-    q_n: np.ndarray
-    """nominal joint positions q_N [rad]"""
-    dq_n: np.ndarray
-    """nominal joint velocities [rad/s]"""
-    e_rn: np.ndarray
-    """e_RN = q_R - q_N (14) [rad]"""
-    p: np.ndarray
-    """FK of the measured state [m] (3)"""
-    pdot: np.ndarray
-    """end-effector velocity of the measured state [m/s] (3)"""
-    p_n: np.ndarray
-    """FK of the nominal state [m] (3)"""
-    pdot_n: np.ndarray
-    """end-effector velocity of the nominal state [m/s] (3)"""
-    p_desired: np.ndarray
-    """p_D [m] (3)"""
-    resyncs: int
-    """times the nominal state was reset to the measured one"""
 
 
 @dataclass(frozen=True)
@@ -106,7 +63,7 @@ def _pad3(v: np.ndarray) -> np.ndarray:
     return out
 
 
-class ImpedanceController:
+class ImpedanceController(Controller):
     def __init__(self, model: NominalModel, law: str, gains: ImpedanceGains, nric: NricGains | None, *,
                  delay_matched: bool = True, p_desired: np.ndarray | None = None,
                  resync_rad: float = 0.3, max_substep_s: float = 1e-3):
@@ -193,9 +150,9 @@ class ImpedanceController:
         if self.nric is None:
             tau_c, dyn = self._tau_c(q_r, dq_r)
             cmd = Command(tau_c, tau_c, np.zeros_like(tau_c))
-            p, pdot = dyn.p, _pad3(dyn.pdot)
+            pose = EePose(dyn.p, _pad3(dyn.pdot), self.p_desired)
             self._last = cmd
-            return cmd, Internals(q_r, dq_r, np.zeros_like(q_r), p, pdot, p, pdot, self.p_desired, 0)
+            return cmd, Internals(JointState(q_r, dq_r), pose, pose, np.zeros_like(q_r), 0)
         if self._last is not None:
             # the interval [k-1, k] just ended: what did the nominal plant receive in it?
             u = self._u_hist[-2] if self.delay_matched and len(self._u_hist) >= 2 else self._u_hist[-1]
@@ -215,8 +172,9 @@ class ImpedanceController:
         self._last = cmd
         self._u_hist = [self._u_hist[-1], tau_c]
         p_r, J_r = self.model.kinematics(q_r)
-        return cmd, Internals(self.q_n.copy(), self.dq_n.copy(), e_rn, p_r, _pad3(J_r @ dq_r),
-                              dyn_n.p, _pad3(dyn_n.pdot), self.p_desired, self.resyncs)
+        return cmd, Internals(JointState(self.q_n.copy(), self.dq_n.copy()),
+                              EePose(p_r, _pad3(J_r @ dq_r), self.p_desired),
+                              EePose(dyn_n.p, _pad3(dyn_n.pdot), self.p_desired), e_rn, self.resyncs)
 
     def commit(self, tau_sent: np.ndarray) -> None:
         """Anti-windup: the safety chain tells what it actually sent this cycle."""

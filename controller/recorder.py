@@ -26,10 +26,16 @@ import signal
 import struct
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-REC_CYCLE, REC_EVENT, REC_FRAME, REC_META, REC_PIECE = 1, 2, 3, 4, 5
+import logformat as lf
+
+if TYPE_CHECKING:
+    from controller.api import Command, Internals, LoopTiming, Wrench
+
+REC_CYCLE, REC_EVENT, REC_FRAME, REC_META, REC_PIECE, REC_CYCLE_INTERNALS = 1, 2, 3, 4, 5, 6
 _FRAME = struct.Struct("<HBB8s")  # COB-ID, flags (bit 0: sent by us), length, data
 _HDR = struct.Struct("<BIqq")  # type, payload length, cycle, log time [ns]
 _PIECE = struct.Struct("<BHH")  # a piece of a larger record: its type, piece index, piece count
@@ -42,82 +48,45 @@ PROBE_BYTES = 64 * 1024
 MIN_FREE_BYTES = 16 * 2**20
 
 
-def _arr(desc: str, n: int | None = None) -> dict:
-    d = {"type": "array", "items": {"type": "number"}, "description": desc}
-    if n is not None:
-        d["minItems"] = d["maxItems"] = n
-    return d
-
-
-_CYCLE = {"type": "integer", "description": "global cycle index"}
-
-
-def _schema(title: str, props: dict) -> dict:
-    return {"title": title, "type": "object", "properties": {"cycle": _CYCLE, **props},
-            "required": ["cycle", *props]}
-
-
-SCHEMAS = {
-    "/arm/measured": _schema("lwa3_hil.ArmMeasured", {
-        "q": _arr("joint positions (decoded TPDO) [rad]"), "dq": _arr("joint velocities [rad/s]"),
-        "tau": _arr("current-derived joint torques [N m]")}),
-    "/arm/command": _schema("lwa3_hil.ArmCommand", {
-        "tau": _arr("torque sent, after the safety chain [N m]"), "tau_c": _arr("impedance torque [N m]"),
-        "tau_a": _arr("NRIC auxiliary torque (24) [N m]")}),
-    "/arm/nominal": _schema("lwa3_hil.ArmNominal", {
-        "q": _arr("nominal plant joint positions q_N [rad]"), "dq": _arr("nominal joint velocities [rad/s]")}),
-    "/ee/wrench": _schema("lwa3_hil.Wrench", {
-        "force": _arr("external force, tared, base frame [N]", 3), "torque": _arr("external torque, base frame [N m]", 3)}),
-    "/ee/pose": _schema("lwa3_hil.EePose", {
-        "position": _arr("FK of the measured q [m]", 3), "position_desired": _arr("p_D [m]", 3),
-        "velocity": _arr("end-effector velocity [m/s]", 3)}),
-    "/ee/pose_nominal": _schema("lwa3_hil.EePoseNominal", {
-        "position": _arr("FK of the nominal state [m]", 3), "velocity": _arr("nominal end-effector velocity [m/s]", 3)}),
-    "/loop/timing": _schema("lwa3_hil.LoopTiming", {
-        "wake_late_ns": {"type": "integer", "description": "wake-up lateness after the deadline [ns]"},
-        "compute_ns": {"type": "integer", "description": "control-law + safety chain time [ns]"},
-        "rx_ns": {"type": "integer", "description": "SYNC to last TPDO [ns]"},
-        "deadline_missed": {"type": "boolean", "description": "deadlines skipped just before this cycle"}}),
-    "/can/frames": _schema("lwa3_hil.CanFrame", {
-        "id": {"type": "integer", "description": "11-bit COB-ID"},
-        "data": {"type": "string", "description": "data bytes, hex"},
-        "timestamp_ns": {"type": "integer", "description": "monotonic time since the run started [ns]"},
-        "direction": {"type": "string", "description": "tx (sent by the controller) or rx"}}),
-    "/loop/events": _schema("lwa3_hil.Event", {
-        "level": {"type": "string", "description": "info, warning or fault"},
-        "text": {"type": "string", "description": "what happened"}}),
-}
+CYCLE_TOPICS = (lf.ARM_MEASURED, lf.ARM_COMMAND, lf.EE_WRENCH, lf.LOOP_TIMING)
+"""logged every cycle, whatever the controller"""
+INTERNALS_TOPICS = (lf.ARM_NOMINAL, lf.EE_POSE, lf.EE_POSE_NOMINAL)
+"""logged when the controller returns its ``Internals``"""
+OWN_TOPICS = {lf.ARM_COMMAND.name, *(t.name for t in INTERNALS_TOPICS)}
+"""the controller's own messages (left out with ``record_own=False``)"""
 
 
 class Layout:
-    """Field order of a cycle record (float64 each)."""
+    """Where each topic's fields sit in a cycle record (float64 each, a per-joint vector
+    ``n`` values, integers and booleans one value), in the given topics' order."""
 
-    def __init__(self, n: int):
+    def __init__(self, n: int, topics: tuple[lf.Topic, ...]):
         self.n = n
-        fields = [("q", n), ("dq", n), ("tau_meas", n), ("tau", n), ("tau_c", n), ("tau_a", n),
-                  ("q_n", n), ("dq_n", n), ("force", 3), ("torque", 3), ("p", 3), ("p_d", 3), ("v", 3),
-                  ("p_n", 3), ("v_n", 3), ("wake_late", 1), ("compute", 1), ("rx", 1), ("missed", 1)]
-        self.slices, pos = {}, 0
-        for name, k in fields:
-            self.slices[name] = slice(pos, pos + k)
-            pos += k
-        self.size = pos
-        self.nbytes = pos * 8
+        self.topics = tuple(t for t in lf.CONTROLLER_TOPICS if t in topics)
+        self.slots: list[tuple[int, lf.Field, slice]] = []
+        """(topic index, field, slice) in record order"""
+        pos = 0
+        for i, topic in enumerate(self.topics):
+            for f in topic.fields:
+                k = (n if f.size == lf.JOINTS else f.size) if f.kind == "vector" else 1
+                self.slots.append((i, f, slice(pos, pos + k)))
+                pos += k
+        self.buf = np.zeros(pos)
 
+    def pack(self, sources: dict[lf.Topic, object]) -> bytes:
+        """``sources[topic]`` carries the topic's fields as attributes of the same names."""
+        objs = [sources[t] for t in self.topics]
+        buf = self.buf
+        for i, f, sl in self.slots:
+            buf[sl] = getattr(objs[i], f.name)
+        return buf.tobytes()
 
-def _messages(rec: np.ndarray, L: Layout, cycle: int) -> dict[str, dict]:
-    g = lambda k: [float(x) if np.isfinite(x) else None for x in rec[L.slices[k]]]  # noqa: E731
-    s = lambda k: float(rec[L.slices[k]][0])  # noqa: E731
-    return {
-        "/arm/measured": {"cycle": cycle, "q": g("q"), "dq": g("dq"), "tau": g("tau_meas")},
-        "/arm/command": {"cycle": cycle, "tau": g("tau"), "tau_c": g("tau_c"), "tau_a": g("tau_a")},
-        "/arm/nominal": {"cycle": cycle, "q": g("q_n"), "dq": g("dq_n")},
-        "/ee/wrench": {"cycle": cycle, "force": g("force"), "torque": g("torque")},
-        "/ee/pose": {"cycle": cycle, "position": g("p"), "position_desired": g("p_d"), "velocity": g("v")},
-        "/ee/pose_nominal": {"cycle": cycle, "position": g("p_n"), "velocity": g("v_n")},
-        "/loop/timing": {"cycle": cycle, "wake_late_ns": int(s("wake_late")), "compute_ns": int(s("compute")),
-                         "rx_ns": int(s("rx")), "deadline_missed": bool(s("missed"))},
-    }
+    def messages(self, rec: np.ndarray) -> list[tuple[lf.Topic, dict]]:
+        """The record back as (topic, field name -> value) in the topics' order."""
+        values: list[dict] = [{} for _ in self.topics]
+        for i, f, sl in self.slots:
+            values[i][f.name] = rec[sl] if f.kind == "vector" else rec[sl.start]
+        return list(zip(self.topics, values))
 
 
 def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str],
@@ -149,14 +118,13 @@ def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments:
 def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str]) -> None:
     from mcap.writer import CompressionType, Writer
 
-    L = Layout(n)
+    layouts = {REC_CYCLE: Layout(n, CYCLE_TOPICS), REC_CYCLE_INTERNALS: Layout(n, CYCLE_TOPICS + INTERNALS_TOPICS)}
     with open(path, "wb") as fh:
         w = Writer(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
         w.start(profile="", library="lwa3-hil controller recorder")
         ch = {}
         for topic in topics:
-            sid = w.register_schema(SCHEMAS[topic]["title"], "jsonschema", json.dumps(SCHEMAS[topic]).encode())
-            ch[topic] = w.register_channel(topic, "json", sid)
+            ch[topic] = lf.TOPICS[topic].register(w)
         w.add_metadata("config", metadata)
         now = time.time_ns()
         for name, data in attachments.items():
@@ -187,25 +155,23 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
                     payload, pieces = b"".join(pieces), []
                 else:
                     pieces = []  # a record between pieces: the sender gave the big one up
-                if kind == REC_CYCLE:
+                if kind in layouts:
                     rec = np.frombuffer(payload, dtype=np.float64)
-                    for topic, msg in _messages(rec, L, cycle).items():
-                        if topic in ch:
-                            w.add_message(ch[topic], log_time=t_ns, publish_time=t_ns, sequence=seq,
-                                          data=json.dumps(msg, separators=(",", ":")).encode())
-                elif kind == REC_FRAME and "/can/frames" in ch:
+                    for topic, values in layouts[kind].messages(rec):
+                        if topic.name in ch:
+                            w.add_message(ch[topic.name], log_time=t_ns, publish_time=t_ns, sequence=seq,
+                                          data=topic.encode(cycle, values))
+                elif kind == REC_FRAME and lf.CAN_FRAMES.name in ch:
                     cob, flags, n, data = _FRAME.unpack(payload)
-                    w.add_message(ch["/can/frames"], log_time=t_ns, publish_time=t_ns, sequence=seq,
-                                  data=json.dumps({"cycle": cycle, "id": cob, "data": data[:n].hex(),
-                                                   "timestamp_ns": t_ns,
-                                                   "direction": "tx" if flags & 1 else "rx"}).encode())
+                    msg = {"id": cob, "data": data[:n].hex(), "timestamp_ns": t_ns, "direction": "tx" if flags & 1 else "rx"}
+                    w.add_message(ch[lf.CAN_FRAMES.name], log_time=t_ns, publish_time=t_ns, sequence=seq,
+                                  data=lf.CAN_FRAMES.encode(cycle, msg))
                 elif kind == REC_META:
                     meta = json.loads(payload)
                     w.add_metadata(meta["name"], meta["data"])
-                elif kind == REC_EVENT and "/loop/events" in ch:
-                    ev = json.loads(payload)
-                    w.add_message(ch["/loop/events"], log_time=t_ns, publish_time=t_ns, sequence=seq,
-                                  data=json.dumps({"cycle": cycle, **ev}).encode())
+                elif kind == REC_EVENT and lf.LOOP_EVENTS.name in ch:
+                    w.add_message(ch[lf.LOOP_EVENTS.name], log_time=t_ns, publish_time=t_ns, sequence=seq,
+                                  data=lf.LOOP_EVENTS.encode(cycle, json.loads(payload)))
                 seq += 1
         w.finish()
 
@@ -235,7 +201,7 @@ class Recorder:
                                   f"(at least {MIN_FREE_BYTES / 2**20:.0f} MiB expected)")
         except OSError as exc:
             raise RecorderError(exc.errno, f"cannot write the log {self.path}: {exc.strerror}") from None
-        self.layout = Layout(n_joints)
+        self._layouts = (Layout(n_joints, CYCLE_TOPICS), Layout(n_joints, CYCLE_TOPICS + INTERNALS_TOPICS))
         self.dropped = 0
         self.sent = 0
         self.failed = False
@@ -246,8 +212,8 @@ class Recorder:
             fcntl.fcntl(w, F_SETPIPE_SZ, 1 << 20)
         except OSError:
             pass
-        topics = [t for t in SCHEMAS if (record_own or t in ("/arm/measured", "/ee/wrench", "/loop/timing",
-                                                             "/loop/events")) and (frames or t != "/can/frames")]
+        topics = [t.name for t in lf.CONTROLLER_TOPICS if (record_own or t.name not in OWN_TOPICS)
+                  and (frames or t is not lf.CAN_FRAMES)]
         ctx = mp.get_context("fork")
         self._proc = ctx.Process(target=_child, args=(r, w, str(self.path), n_joints, metadata,
                                                       attachments or {}, topics, background_cpu), daemon=False,
@@ -258,7 +224,6 @@ class Recorder:
             fl = fcntl.fcntl(w, fcntl.F_GETFL)
             fcntl.fcntl(w, fcntl.F_SETFL, fl | os.O_NONBLOCK)
         self._w = w
-        self._buf = np.zeros(self.layout.size)
 
     @property
     def child_pid(self) -> int:
@@ -299,13 +264,17 @@ class Recorder:
             self.dropped += 1
         return ok
 
-    def record(self, cycle: int, t_ns: int, **fields) -> bool:
-        """One cycle (fields named as in :class:`Layout`); False if it had to be dropped."""
-        b = self._buf
-        sl = self.layout.slices
-        for k, v in fields.items():
-            b[sl[k]] = v
-        return self._send(REC_CYCLE, cycle, t_ns, b.tobytes())
+    def record(self, cycle: int, t_ns: int, state, wrench: Wrench, command: Command, internals: Internals | None,
+               timing: LoopTiming) -> bool:
+        """One cycle: the measured state (``q``, ``dq``, ``tau``: the driver's ``ArmState``),
+        the tared wrench, the command as sent, the controller's internals (None: the
+        ``/arm/nominal`` and ``/ee/pose*`` messages of this cycle are left out) and the
+        loop's timing. False if the record had to be dropped."""
+        src = {lf.ARM_MEASURED: state, lf.ARM_COMMAND: command, lf.EE_WRENCH: wrench, lf.LOOP_TIMING: timing}
+        if internals is None:
+            return self._send(REC_CYCLE, cycle, t_ns, self._layouts[0].pack(src))
+        src |= {lf.ARM_NOMINAL: internals.nominal, lf.EE_POSE: internals.pose, lf.EE_POSE_NOMINAL: internals.pose_nominal}
+        return self._send(REC_CYCLE_INTERNALS, cycle, t_ns, self._layouts[1].pack(src))
 
     def frame(self, cycle: int, t_ns: int, cob_id: int, data: bytes, transmitted: bool) -> bool:
         """One raw CAN frame for /can/frames (only recorded when enabled)."""

@@ -59,3 +59,17 @@ class PeriodicScheduler:
             now = self.clock()
         self.k = nxt
         return Tick(nxt, deadline, max(0, now - deadline), missed)
+
+
+class LockstepClock:
+    """The lock-step counterpart of :class:`PeriodicScheduler` (DESIGN 3.4): never sleeps;
+    deadline k is simply the k-th call, nothing is ever late or missed."""
+
+    def __init__(self, period_ns: int, *, clock: Callable[[], int] = time.monotonic_ns):
+        self.period_ns = int(period_ns)
+        self.t0 = clock()
+        self.k = -1
+
+    def wait(self) -> Tick:
+        self.k += 1
+        return Tick(self.k, self.t0 + self.k * self.period_ns, 0, 0)

@@ -17,6 +17,7 @@ import ast
 
 import numpy as np
 
+import logformat as lf
 from hil.mcaplog import Log
 
 AXES = "xyz"
@@ -33,8 +34,21 @@ def config_value(cfg: dict, key: str):
     return None if v in (None, "null") else ast.literal_eval(v)
 
 
-def _series(log: Log, topic: str, field: str) -> np.ndarray:
-    return np.array([m[field] for _, m in log.messages.get(topic, [])], dtype=float)
+def _series(log: Log, topic: lf.Topic, field: str) -> np.ndarray:
+    return np.array([m[field] for _, m in log.messages.get(topic.name, [])], dtype=float)
+
+
+def pose_series(log: Log) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(t [s], e = p - p_D [m], v [m/s], f [N]) per cycle from ``/ee/pose`` and ``/ee/wrench``
+    (as many cycles as both have; rows x 3 columns)."""
+    pose, wrench = log.messages.get(lf.EE_POSE.name, []), log.messages.get(lf.EE_WRENCH.name, [])
+    n = min(len(pose), len(wrench))
+    P = np.array([m["position"] for _, m in pose[:n]], dtype=float).reshape(n, 3)
+    Pd = np.array([m["position_desired"] for _, m in pose[:n]], dtype=float).reshape(n, 3)
+    V = np.array([m["velocity"] for _, m in pose[:n]], dtype=float).reshape(n, 3)
+    F = np.array([m["force"] for _, m in wrench[:n]], dtype=float).reshape(n, 3)
+    t = np.array([ts for ts, _ in pose[:n]], dtype=float) * 1e-9
+    return t, P - Pd, V, F
 
 
 SMOOTH_S = 0.1
@@ -145,16 +159,20 @@ def analyze(log: Log, smooth_s: float = SMOOTH_S) -> dict:
         span = (times[-1] - times[0]) * 1e-9 if len(times) > 1 else 0.0
         topics[t] = {"count": len(msgs), "rate_hz": round((len(msgs) - 1) / span, 2) if span > 0 else None}
     out["topics"] = topics
-    meas = log.messages.get("/arm/measured", [])
+    meas = log.messages.get(lf.ARM_MEASURED.name, [])
     rate = float(cfg.get("run.rate_hz", "0") or 0)
     dt = 1.0 / rate if rate else None
     out["duration_s"] = round((meas[-1][0] - meas[0][0]) * 1e-9, 3) if len(meas) > 1 else 0.0
     out["cycles"] = len(meas)
-    if "/loop/timing" in log.messages:
+    timing = log.messages.get(lf.LOOP_TIMING.name)
+    if timing:
         from controller.daemon import warm_percentiles  # the daemon's rule: warm-up skipped alike
-        t = {name: warm_percentiles(_series(log, "/loop/timing", f"{name}_ns") / 1000) or {}
+        t = {name: warm_percentiles(_series(log, lf.LOOP_TIMING, f"{name}_ns") / 1000) or {}
              for name in ("wake_late", "compute", "rx")}
-        t["deadline_missed_cycles"] = int(_series(log, "/loop/timing", "deadline_missed").sum())
+        t["deadline_missed_cycles"] = int(_series(log, lf.LOOP_TIMING, "deadline_missed").sum())
+        if "stale_nodes" in timing[0][1]:  # logs written before these fields existed lack them
+            t["stale_node_uses"] = int(_series(log, lf.LOOP_TIMING, "stale_nodes").sum())
+            t["late_frames"] = int(_series(log, lf.LOOP_TIMING, "late_frames").sum())
         out["timing_us"] = t
     if cfg.get("robot.model") and rate:
         from drivers.budget import arm_cycle_budget
@@ -172,7 +190,7 @@ def analyze(log: Log, smooth_s: float = SMOOTH_S) -> dict:
 def bus_load_from_log(log: Log) -> dict | None:
     """The bus load of the frames actually exchanged: from /can/frames when recorded
     (every frame, both directions), else from the daemon's end-of-run counts (metadata)."""
-    frames = log.messages.get("/can/frames")
+    frames = log.messages.get(lf.CAN_FRAMES.name)
     if frames and len(frames) > 1:
         from drivers.budget import bits_for_counts
         n_by_len = np.bincount([len(m["data"]) // 2 for _, m in frames], minlength=9)
@@ -181,7 +199,7 @@ def bus_load_from_log(log: Log) -> dict | None:
         if secs > 0:
             w = bits_for_counts(n_by_len, True) / secs
             nom = bits_for_counts(n_by_len, False) / secs
-            return {"source": "/can/frames", "frames": len(frames), "duration_s": round(secs, 3),
+            return {"source": lf.CAN_FRAMES.name, "frames": len(frames), "duration_s": round(secs, 3),
                     "load_worst": round(w / rate, 4), "load_nominal": round(nom / rate, 4),
                     "text": f"bus load measured from {len(frames)} logged frames: {100 * w / rate:.1f}% worst-case stuffing, "
                             f"{100 * nom / rate:.1f}% nominal"}
@@ -198,7 +216,7 @@ def bus_load_from_log(log: Log) -> dict | None:
 
 
 def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S) -> dict | None:
-    pose, wrench = log.messages.get("/ee/pose", []), log.messages.get("/ee/wrench", [])
+    pose, wrench = log.messages.get(lf.EE_POSE.name, []), log.messages.get(lf.EE_WRENCH.name, [])
     if not pose or not wrench or not dt:
         return None
     n = min(len(pose), len(wrench))
@@ -207,25 +225,21 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
     start = int((tare + 1.0) / dt)  # past the tare window and the first transient
     if n - start < int(1.0 / dt):
         return {"note": "too short to identify the impedance (needs > 1 s after the tare window + 1 s)"}
-    P = np.array([m["position"] for _, m in pose[:n]])
-    Pd = np.array([m["position_desired"] for _, m in pose[:n]])
-    V = np.array([m["velocity"] for _, m in pose[:n]])
-    F = np.array([m["force"] for _, m in wrench[:n]])
-    E = P - Pd
-    truth = log.messages.get("/sim/truth")
+    _, E, V, F = pose_series(log)
+    truth = log.messages.get(lf.SIM_TRUTH.name)
     Ft = None
     if truth:
         tmap = {m["cycle"]: m["f_ext"] for _, m in truth}
         cyc = [m["cycle"] for _, m in pose[:n]]
         if all(c in tmap for c in cyc[start:]):
             Ft = np.array([tmap.get(c, [0, 0, 0]) for c in cyc])
-    q0 = np.array(log.messages["/arm/measured"][0][1]["q"]) if "/arm/measured" in log.messages else None
+    meas = log.messages.get(lf.ARM_MEASURED.name, [])
+    q0 = np.array(meas[0][1]["q"]) if meas else None
     nm = nominal_model(cfg)
     lam = lambda_diag(cfg, q0, nm) if q0 is not None else None
     # second estimate: the inertial term from the model along the motion, f - Lambda(q) a = d v + k e + c
     # (the constant-m fit is biased when Lambda varies and couples the axes)
     LA = None
-    meas = log.messages.get("/arm/measured", [])
     if nm is not None and len(meas) >= n:
         A = np.gradient(smooth(V[:, :len(K)], dt, smooth_s), dt, axis=0)
         LA = np.zeros((n, len(K)))

@@ -19,7 +19,9 @@ def format_text(r: dict) -> str:
         w = t.get("wake_late", {})
         lines.append(f"  loop: wake late p50 {w.get('p50', 0):.1f} us p99 {w.get('p99', 0):.1f} us max {w.get('max', 0):.1f} us; "
                      f"{t['deadline_missed_cycles']} cycles after missed deadlines; "
-                     f"rx p99 {t.get('rx', {}).get('p99', 0):.0f} us; compute p99 {t.get('compute', {}).get('p99', 0):.0f} us")
+                     f"rx p99 {t.get('rx', {}).get('p99', 0):.0f} us; compute p99 {t.get('compute', {}).get('p99', 0):.0f} us"
+                     + (f"; {t['stale_node_uses']} stale node uses, {t['late_frames']} late frames"
+                        if "stale_node_uses" in t else ""))
     if "bus_load" in r:
         if "text" in r["bus_load"]:
             lines.append(f"  {r['bus_load']['text']}")

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+import logformat as lf
 from drivers.bus import in_private_netns, prepare_private_netns, resolve_bus_spec
 from drivers.errors import BusSpecError
 from hil.config import ConfigError, load_scenario, scenario_path
@@ -178,7 +179,7 @@ class Jitter:
         if mcap.is_file():
             from hil.mcaplog import read_log
             log = read_log(mcap)
-            t = [m for _, m in log.messages.get("/loop/timing", [])]
+            t = [m for _, m in log.messages.get(lf.LOOP_TIMING.name, [])]
             if t:
                 late = np.array([m["wake_late_ns"] for m in t], float) / 1000
                 missed = info.get("timing", {}).get("missed", int(sum(m["deadline_missed"] for m in t)))

@@ -1,7 +1,7 @@
-"""Reading and merging MCAP logs (the mcap package), tolerant of a killed run's file."""
+"""Reading and merging MCAP logs (the mcap package), tolerant of a killed run's file; messages
+decoded by ``logformat`` (non-finite values are null, read as None)."""
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -9,6 +9,8 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
+
+import logformat as lf
 
 
 @dataclass
@@ -33,7 +35,7 @@ def read_log(path: str | Path) -> Log:
             if summary is None:
                 raise ValueError("no summary")
             for _, ch, m in reader.iter_messages():
-                log.messages.setdefault(ch.topic, []).append((m.log_time, json.loads(m.data)))
+                log.messages.setdefault(ch.topic, []).append((m.log_time, lf.decode(m.data)))
             log.metadata = {r.name: dict(r.metadata) for r in reader.iter_metadata()}
             log.attachments = [a.name for a in reader.iter_attachments()]
             return log
@@ -48,7 +50,7 @@ def read_log(path: str | Path) -> Log:
                     channels[rec.id] = rec.topic
                 elif isinstance(rec, Message) and rec.channel_id in channels:
                     log.messages.setdefault(channels[rec.channel_id], []).append(
-                        (rec.log_time, json.loads(rec.data)))
+                        (rec.log_time, lf.decode(rec.data)))
                 elif isinstance(rec, Metadata):
                     log.metadata[rec.name] = dict(rec.metadata)
                 elif isinstance(rec, Attachment):

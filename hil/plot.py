@@ -11,19 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.analysis import AXES, config_value, ideal_response, lambda_diag
+import logformat as lf
+from hil.analysis import AXES, config_value, ideal_response, lambda_diag, pose_series
 from hil.mcaplog import Log
-
-
-def _arrays(log: Log):
-    pose, wrench = log.messages.get("/ee/pose", []), log.messages.get("/ee/wrench", [])
-    n = min(len(pose), len(wrench))
-    P = np.array([m["position"] for _, m in pose[:n]])
-    Pd = np.array([m["position_desired"] for _, m in pose[:n]])
-    V = np.array([m["velocity"] for _, m in pose[:n]])
-    F = np.array([m["force"] for _, m in wrench[:n]])
-    t = np.array([ts for ts, _ in pose[:n]]) * 1e-9
-    return t, P - Pd, V, F
 
 
 def plot_logs(logs: list[Log], out: str | Path) -> tuple[Path, list[tuple[str, str, int]]]:
@@ -40,13 +30,13 @@ def plot_logs(logs: list[Log], out: str | Path) -> tuple[Path, list[tuple[str, s
     k = len(K)
     fig, axs = plt.subplots(2, k, figsize=(5 * k, 8), squeeze=False)
     for j, log in enumerate(logs):
-        if not log.messages.get("/ee/pose"):
+        if not log.messages.get(lf.EE_POSE.name):
             continue
-        t, E, V, F = _arrays(log)
+        t, E, V, F = pose_series(log)
         s0 = min(len(t) - 1, int(tare / dt))
         c = log.metadata.get("config", {})
         label = f"{log.path.stem} (NRIC {c.get('run.nric', '?')})"
-        q0 = np.array(log.messages["/arm/measured"][0][1]["q"])
+        q0 = np.array(log.messages[lf.ARM_MEASURED.name][0][1]["q"])
         lam = lambda_diag(c, q0)
         for i in range(k):
             ax = axs[0][i]

@@ -63,15 +63,15 @@ def push_holds(log, axis: int = 0, quiet_n: float = 0.3, settle_s: float = 0.75,
     tare window) for settle_s + at least min_s: (t0, t1, e(t0), e(t1)) [s, m] with t0 =
     settle_s after the force went quiet (the arm coasts for a few Lambda/D ~ 0.2 s). With
     zero stiffness the displacement a push left must stay through such a window."""
-    from hil.analysis import run_config, smooth
+    from hil.analysis import pose_series, run_config, smooth
     cfg = run_config(log)
     dt = 1.0 / float(cfg["run.rate_hz"])
-    pose, wrench = log.messages.get("/ee/pose", []), log.messages.get("/ee/wrench", [])
-    n = min(len(pose), len(wrench))
+    _, E, _, F = pose_series(log)
+    n = len(E)
     if n < 2:
         return []
-    e = np.array([m["position"][axis] - m["position_desired"][axis] for _, m in pose[:n]])
-    f = smooth(np.array([m["force"][axis] for _, m in wrench[:n]]), dt)
+    e = E[:, axis]
+    f = smooth(F[:, axis], dt)
     quiet = np.abs(f) < quiet_n
     quiet[: int((float(cfg.get("run.tare_s", "0.5")) + 0.5) / dt)] = False
     out, i = [], 0

@@ -329,7 +329,7 @@ def test_closed_loop_realizes_impedance_5(scenario, law, nric):
         dyn = plant.compute(q, dq)
         ddq = np.linalg.solve(dyn.M, cmd.tau + dyn.J.T @ f - dyn.C @ dq - dyn.g)
         a = dyn.J @ ddq + dyn.Jdot_dq
-        rows.append((f, dyn.p[:k] - it.p_desired[:k], dyn.pdot, dyn.Lambda @ a))
+        rows.append((f, dyn.p[:k] - it.pose.position_desired[:k], dyn.pdot, dyn.Lambda @ a))
         dq = dq + dt * ddq
         q = q + dt * dq
     F, E, V, LA = (np.array(x) for x in zip(*rows))
@@ -384,7 +384,7 @@ def test_nominal_plant_realizes_5_with_J_of_q_n():
         cmd, it = ctl.compute(Measured(ctl.q_n.copy(), ctl.dq_n.copy(), f), 1e-3)
     assert ctl.resyncs == 0
     # static equilibrium of (5): K e = f
-    np.testing.assert_allclose((it.p_n - it.p_desired)[:2] * np.array([50.0, 1000.0]), f[:2], rtol=0.02, atol=0.02)
+    np.testing.assert_allclose((it.pose_nominal.position - it.pose_nominal.position_desired)[:2] * np.array([50.0, 1000.0]), f[:2], rtol=0.02, atol=0.02)
 
 
 def test_delay_matched_integrates_with_the_previous_torque():

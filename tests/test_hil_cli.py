@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from controller.api import Command, EePose, Internals, JointState, LoopTiming, Wrench
 from controller.recorder import Recorder
+from drivers.driver import ArmState
 from hil.config import flatten, controller_view, load_scenario
 from hil.mcaplog import read_log
 
@@ -63,6 +65,15 @@ def test_bad_inputs_exit_2():
     assert r.returncode == 2 and "no such log file" in r.stderr
 
 
+def record_pose(rec: Recorder, k: int, t_ns: int, q, force, p, p_d, v) -> None:
+    """One cycle of a synthetic log: the measured end-effector pose and force, zeros elsewhere."""
+    z, z3 = np.zeros(len(q)), np.zeros(3)
+    pose = EePose(np.asarray(p, float), np.asarray(v, float), np.asarray(p_d, float))
+    rec.record(k, t_ns, ArmState(k, np.asarray(q, float), z, z, z3, z3, (), 0), Wrench(np.asarray(force, float), z3),
+               Command(z, z, z), Internals(JointState(z, z), pose, EePose(z3, z3, z3), z, 0),
+               LoopTiming(0, 0, 0, False, 0, 0))
+
+
 def synthetic_log(path: Path, K=(80.0, 1200.0), D=(25.0, 250.0), m=(1.3, 2.1), rate=1000.0, T=12.0,
                   v_noise=0.0):
     """A log whose measured end effector obeys m a + D v + K e = f per axis (RK4, 10 steps
@@ -99,8 +110,8 @@ def synthetic_log(path: Path, K=(80.0, 1200.0), D=(25.0, 250.0), m=(1.3, 2.1), r
     v = v + np.random.default_rng(7).normal(0.0, v_noise, v.shape) if v_noise else v
     q = np.array(s.robot.home)
     for k in range(n):
-        rec.record(k, int(k * 1e9 / rate), q=q, dq=np.zeros(3), force=[F[k, 0], F[k, 1], 0.0],
-                   p=[0.5 + x[k, 0], 0.2 + x[k, 1], 0.0], p_d=[0.5, 0.2, 0.0], v=[v[k, 0], v[k, 1], 0.0])
+        record_pose(rec, k, int(k * 1e9 / rate), q, force=[F[k, 0], F[k, 1], 0.0],
+                    p=[0.5 + x[k, 0], 0.2 + x[k, 1], 0.0], p_d=[0.5, 0.2, 0.0], v=[v[k, 0], v[k, 1], 0.0])
     assert rec.close()
 
 
@@ -230,8 +241,8 @@ def push_log(path: Path, D=30.0, m=6.0, rate=333.0, T=10.0, stuck=False):
             v += dt * (fx - D * v) / m
             x += dt * v
         y = fy / 1000.0
-        rec.record(k, int(k * 1e9 / rate), q=q, dq=np.zeros(7), force=[fx, fy, 0.0],
-                   p=[x, 0.5 + y, 0.4], p_d=[0.0, 0.5, 0.4], v=[v, 0.0, 0.0])
+        record_pose(rec, k, int(k * 1e9 / rate), q, force=[fx, fy, 0.0],
+                    p=[x, 0.5 + y, 0.4], p_d=[0.0, 0.5, 0.4], v=[v, 0.0, 0.0])
     assert rec.close()
 
 
