@@ -32,7 +32,12 @@ def default_out(name: str, nric: bool) -> Path:
 
 
 def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric: bool = True,
-        mode: str | None = None, out: str | None = None, force: bool = False, quiet: bool = False) -> int:
+        mode: str | None = None, out: str | None = None, force: bool = False, quiet: bool = False,
+        controller=None) -> int:
+    """``hil run`` as a function; the exit code. ``controller``: your own controller, a
+    factory from the nominal model to a ``controller.api.Controller`` (see
+    ``controller.daemon.run``; docs/examples/joint_pd.py); it runs in this process, so it
+    needs an in-process ``virtual:`` bus."""
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     scen = load_scenario(scenario)
     if duration is not None:
@@ -43,6 +48,9 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
     spec, note = resolve_bus_spec(bus if bus != "auto" else scen.bus.spec, standalone=False)
     if note:
         say(f"hil: {note}")
+    if controller is not None and spec.interface != "virtual":
+        raise ValueError(f"an own controller runs in this process: it needs an in-process bus (virtual:NAME), "
+                         f"not {spec}")
     verdict = check_budget(arm_cycle_budget(scen.robot.dof, scen.run.period_ns, packed=scen.bus.packed_rpdo,
                                             bitrate_bps=scen.bus.bitrate), force=force)
     if verdict.exit_code is not None:
@@ -55,7 +63,7 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
     ctl_log, truth_log = tmp / "controller.mcap", tmp / "truth.mcap"
     t0 = time.monotonic()
     if spec.interface == "virtual":
-        rc = _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say)
+        rc = _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller)
     else:
         rc = _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say)
     wall = time.monotonic() - t0
@@ -97,7 +105,7 @@ def _progress_printer(say, period_s: float, every_s: float = 1.0):
     return progress
 
 
-def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say) -> int:
+def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=None) -> int:
     from controller.daemon import StopFlag, run as run_daemon
     from controller.recorder import Recorder
     from sim_target.arm import SimArm
@@ -116,7 +124,7 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say) -> int:
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         res = run_daemon(view, bus, rec, lockstep=lockstep, nric=nric, duration_s=scen.run.duration_s, stop=stop,
-                         log=say, progress=_progress_printer(say, scen.run.period_ns * 1e-9))
+                         log=say, progress=_progress_printer(say, scen.run.period_ns * 1e-9), controller=controller)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
