@@ -1,14 +1,22 @@
-"""python -m controller --scenario S --bus SPEC --out PATH [--no-nric] [--duration S] [--lockstep|--realtime] [--force]
+"""python -m controller --scenario S --bus SPEC --out PATH [--no-nric] [--duration S] [--lockstep|--realtime] [--force] [--summary PATH]
 
 The controller daemon. Exit codes: 0 done (duration reached, or SIGTERM/SIGINT: clean
 stop), 2 bad input (config, arguments, bus, budget, log path), 1 runtime fault (node lost,
-EMCY, limit breach), with a one-line reason on stderr.
+EMCY, limit breach), with a one-line reason on stderr. ``--summary PATH``: the run's
+result as one JSON object (``SUMMARY_KEYS``), for programs (``hil jitter``) instead of
+parsing stdout.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
+
+
+SUMMARY_KEYS = ("exit_code", "reason", "cycles", "missed", "stale", "saturated", "rate_limited", "dropped_records",
+                "timing", "bus_load")
+"""what ``--summary`` writes: the fields of ``controller.daemon.RunResult`` of those names"""
 
 
 class _NoLog(Exception):
@@ -32,6 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--record-frames", action="store_true", help="log every raw CAN frame to /can/frames")
     ap.add_argument("--no-record-own", action="store_true",
                     help="log only the measured state, wrench and timing (not the controller's own messages)")
+    ap.add_argument("--summary", metavar="PATH",
+                    help="write the run's result as one JSON object: " + ", ".join(SUMMARY_KEYS))
     args = ap.parse_args(argv)
     if not args.out and not args.no_log:
         ap.error("--out PATH is required (or --no-log)")
@@ -68,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     duration = args.duration if args.duration is not None else view.run.duration_s
 
-    from controller.daemon import install_signal_handlers, run
+    from controller.daemon import describe_bus_load, install_signal_handlers, run
     from controller.recorder import Recorder, RecorderError
     from realtime import background_cpu, setup_realtime
 
@@ -101,23 +111,20 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         bus.shutdown()
         ok = recorder.close() if recorder is not None else True
-    dropped = recorder.dropped if recorder is not None else 0
+    res.dropped_records = recorder.dropped if recorder is not None else 0
     if recorder is not None and recorder.failed and res.exit_code == 0:
         # control finished safely, but the run's log is cut: not a clean result
         res.exit_code, res.reason = 1, (f"the log {args.out} failed after {recorder.failed_at} records "
                                         "(control continued to the end)")
     summary = (f"{res.cycles} cycles, {res.missed} missed deadlines, {res.stale} stale TPDO uses, "
-               f"{res.saturated} saturated, {res.rate_limited} rate-limited, {dropped} log records dropped"
+               f"{res.saturated} saturated, {res.rate_limited} rate-limited, {res.dropped_records} log records dropped"
                + ("" if ok else "; the log did not finish cleanly"))
     if res.timing:
-        import json
         print("controller: timing " + json.dumps(res.timing), flush=True)
     if res.bus_load:
-        b = res.bus_load
-        print(f"controller: bus load measured {100 * b['load_worst']:.1f}% worst-case stuffing "
-              f"({100 * b['load_nominal']:.1f}% nominal), {b['frames']} frames in {b['duration_s']:g} s at "
-              f"{b['bitrate_bps'] / 1e6:g} Mbit/s; {b['late_frames']} late, {b['send_failures']} send failures, "
-              f"{b['error_frames']} error frames, {b['foreign_ignored']} foreign, {b['malformed']} malformed", flush=True)
+        print(f"controller: {describe_bus_load(res.bus_load)}", flush=True)
+    if args.summary:
+        Path(args.summary).write_text(json.dumps({k: getattr(res, k) for k in SUMMARY_KEYS}) + "\n")
     if res.exit_code == 0:
         print(f"controller: done ({res.reason}): {summary}; log {args.out or 'none'}", flush=True)
     else:

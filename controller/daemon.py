@@ -316,6 +316,14 @@ def measured_bus_load(stats, duration_ns: int, bitrate_bps: int, *, cycles: int)
             "malformed": stats.malformed}
 
 
+def describe_bus_load(b: dict) -> str:
+    """One line for a :func:`measured_bus_load` result."""
+    return (f"bus load measured {100 * b['load_worst']:.1f}% worst-case stuffing "
+            f"({100 * b['load_nominal']:.1f}% nominal), {b['frames']} frames in {b['duration_s']:g} s at "
+            f"{b['bitrate_bps'] / 1e6:g} Mbit/s; {b['late_frames']} late, {b['send_failures']} send failures, "
+            f"{b['error_frames']} error frames, {b['foreign_ignored']} foreign, {b['malformed']} malformed")
+
+
 def warm_percentiles(a_us: np.ndarray) -> dict | None:
     """p50, p99, p99.9 and max of per-cycle times [us, 1 decimal], the first tenth (at most
     1000 cycles, a second at 1 kHz) skipped as warm-up; None without samples. The one rule

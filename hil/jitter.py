@@ -160,17 +160,20 @@ class Jitter:
         return sim
 
     def controller(self, mcap: Path) -> tuple[Series | None, dict]:
+        summary = self.tmp / "controller-summary.json"
         cmd = [sys.executable, "-m", "controller", "--scenario", str(self.scenario_file), "--bus", str(self.spec),
-               "--realtime", "--duration", f"{self.duration:g}", "--out", str(mcap)]
+               "--realtime", "--duration", f"{self.duration:g}", "--out", str(mcap), "--summary", str(summary)]
         cmd += [] if self.rt else ["--no-rt"]
         cmd += ["--force"] if self.force else []
         r = subprocess.run(cmd, cwd=ROOT, env=self.env, capture_output=True, text=True, timeout=self.duration + 180)
         info: dict = {"exit_code": r.returncode}
-        for ln in r.stdout.splitlines():
-            if ln.startswith("controller: timing "):
-                info["timing"] = json.loads(ln[len("controller: timing "):])
-            elif ln.startswith("controller: bus load measured"):
-                info["bus_load_text"] = ln[len("controller: "):]
+        if summary.is_file():  # the daemon's result (python -m controller --summary), not its stdout
+            from controller.daemon import describe_bus_load
+            result = json.loads(summary.read_text())
+            if result["timing"]:
+                info["timing"] = result["timing"]
+            if result["bus_load"]:
+                info["bus_load_text"] = describe_bus_load(result["bus_load"])
         if r.returncode != 0:
             info["fault"] = (r.stderr.strip().splitlines() or ["?"])[-1]
         if r.returncode == 2:
