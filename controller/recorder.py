@@ -7,7 +7,7 @@ either all of it goes in or the pipe is full and the record is dropped and count
 loop never waits for the disk). A larger record (a long event text, metadata) is sent as
 pieces of at most PIPE_BUF bytes, each atomic, that the child reassembles; if one piece
 is dropped the rest of that record is not sent and the child discards what it has of it. The child decodes the records and writes the DESIGN 3.7
-topics as JSON messages with JSON Schemas. Chunks of 256 KiB (about 0.3-1 s of data at
+topics as JSON messages with JSON Schemas (names, fields and the NaN rule from ``logformat``). Chunks of 256 KiB (about 0.3-1 s of data at
 the shipped rates), so a SIGKILL of the whole process group loses at most about a second;
 a SIGKILL of the daemon alone loses nothing: the child sees end-of-file and finishes the
 file. The child ignores SIGINT/SIGTERM so that Ctrl-C in a terminal does not cut the log.
