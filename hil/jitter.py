@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+import logformat as lf
 from drivers.bus import in_private_netns, prepare_private_netns, resolve_bus_spec
 from drivers.errors import BusSpecError
 from hil.config import ConfigError, load_scenario, scenario_path
@@ -159,17 +160,20 @@ class Jitter:
         return sim
 
     def controller(self, mcap: Path) -> tuple[Series | None, dict]:
+        summary = self.tmp / "controller-summary.json"
         cmd = [sys.executable, "-m", "controller", "--scenario", str(self.scenario_file), "--bus", str(self.spec),
-               "--realtime", "--duration", f"{self.duration:g}", "--out", str(mcap)]
+               "--realtime", "--duration", f"{self.duration:g}", "--out", str(mcap), "--summary", str(summary)]
         cmd += [] if self.rt else ["--no-rt"]
         cmd += ["--force"] if self.force else []
         r = subprocess.run(cmd, cwd=ROOT, env=self.env, capture_output=True, text=True, timeout=self.duration + 180)
         info: dict = {"exit_code": r.returncode}
-        for ln in r.stdout.splitlines():
-            if ln.startswith("controller: timing "):
-                info["timing"] = json.loads(ln[len("controller: timing "):])
-            elif ln.startswith("controller: bus load measured"):
-                info["bus_load_text"] = ln[len("controller: "):]
+        if summary.is_file():  # the daemon's result (python -m controller --summary), not its stdout
+            from controller.daemon import describe_bus_load
+            result = json.loads(summary.read_text())
+            if result["timing"]:
+                info["timing"] = result["timing"]
+            if result["bus_load"]:
+                info["bus_load_text"] = describe_bus_load(result["bus_load"])
         if r.returncode != 0:
             info["fault"] = (r.stderr.strip().splitlines() or ["?"])[-1]
         if r.returncode == 2:
@@ -178,7 +182,7 @@ class Jitter:
         if mcap.is_file():
             from hil.mcaplog import read_log
             log = read_log(mcap)
-            t = [m for _, m in log.messages.get("/loop/timing", [])]
+            t = [m for _, m in log.messages.get(lf.LOOP_TIMING.name, [])]
             if t:
                 late = np.array([m["wake_late_ns"] for m in t], float) / 1000
                 missed = info.get("timing", {}).get("missed", int(sum(m["deadline_missed"] for m in t)))
@@ -225,7 +229,7 @@ class Jitter:
             res["extra_misses_per_10k"] = {s.name: round(ours.misses_per_10k - s.misses_per_10k, 2)
                                            for s in series[:-1] if "with sim" in s.name}
         if "log" in info:
-            from hil.inspect import bus_load_from_log
+            from hil.analysis import bus_load_from_log
             bl = bus_load_from_log(info["log"])
             if bl:
                 res["bus_load_measured"] = bl
