@@ -21,7 +21,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-from drivers.bus import in_private_netns, prepare_private_netns  # noqa: E402
+from realtime.netns import in_private_netns, prepare_private_netns  # noqa: E402
 BUS = "udp_multicast:239.74.163.2"
 EXTRA: list[str] = []
 

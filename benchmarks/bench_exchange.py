@@ -29,8 +29,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from drivers.bus import open_bus  # noqa: E402
-from drivers.driver import ArmDriver  # noqa: E402
-from drivers.eds import EDS_DIR  # noqa: E402
+from drivers.master.driver import ArmDriver  # noqa: E402
+from drivers.protocol.eds import EDS_DIR  # noqa: E402
 from hil.config import load_scenario  # noqa: E402
 from sim_target.arm import SimArm  # noqa: E402
 from sim_target.runner import SimRunner  # noqa: E402
@@ -85,14 +85,15 @@ def bench_ours(n: int) -> np.ndarray:
 
 def bench_pure(n: int) -> np.ndarray:
     """The master path alone: the cycle's TPDOs are already queued, no node thread."""
-    from drivers import codec as c
+    from drivers.protocol import codec as c
+    from drivers.protocol.constants import tpdo_cob
     bus = open_bus("virtual:bench-pure")
     peer = open_bus("virtual:bench-pure")
     drv = ArmDriver(bus, range(1, 8), 16, period_ns=3_003_003, lockstep=True)
     drv._scales = [0.01] * 7  # what bring-up reads from the nodes
-    tpdo = [(0x180 + nid, c.encode_joint_tpdo1(0.1 * nid, 0.2, 1.0, 0.01)) for nid in range(1, 8)]
-    tpdo.append((0x190, c.encode_ft_tpdo1((1.0, 2.0, 3.0), 0)))
-    tpdo2 = (0x290, c.encode_ft_tpdo2((0.1, 0.2, 0.3), 1))
+    tpdo = [(tpdo_cob(1, nid), c.encode_joint_tpdo1(0.1 * nid, 0.2, 1.0, 0.01)) for nid in range(1, 8)]
+    tpdo.append((tpdo_cob(1, 16), c.encode_ft_tpdo1((1.0, 2.0, 3.0), 0)))
+    tpdo2 = (tpdo_cob(2, 16), c.encode_ft_tpdo2((0.1, 0.2, 0.3), 1))
     tau = np.zeros(7)
     out = np.empty(n)
     gc.disable()

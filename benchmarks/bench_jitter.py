@@ -28,7 +28,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0)
     a = ap.parse_args()
     from hil.config import scenario_path
-    from drivers.bus import in_private_netns
+    from realtime.netns import in_private_netns
     from hil.jitter import format_text
     if not in_private_netns():
         sys.exit("bench_jitter: run me inside a private network namespace: unshare -n ... (never multicast here)")

@@ -29,8 +29,9 @@ from controller.recorder import Recorder
 from controller.safety import JointLimits, SafetyChain
 from controller.scheduler import LockstepClock, PeriodicScheduler, Tick
 from controller.tare import FtTare
-from drivers.driver import ArmDriver, ArmState
 from drivers.errors import BusBusyError, DriverError
+from drivers.master.driver import ArmDriver
+from drivers.master.state import ArmState
 
 ControllerFactory = Callable[[NominalModel], Controller]
 """builds the controller once the arm is up, from the nominal model of the scenario's robot"""

@@ -1,7 +1,12 @@
-"""drivers: everything about the wire, from both ends.
+"""drivers: everything about the wire, from both ends, split by side (docs/ARCHITECTURE.md).
 
-The codec (:mod:`drivers.codec`) is the one place where bytes exist; the object
-dictionary (:mod:`drivers.od`), the state machines (:mod:`drivers.nmt`,
-:mod:`drivers.ds402`), the SDO transfer logic (:mod:`drivers.sdo`), bus opening
-(:mod:`drivers.bus`) and the bus budget (:mod:`drivers.budget`) build on it.
+- :mod:`drivers.protocol`: what both sides share, sans I/O: constants, the codec (the one
+  place where bytes exist; SI values past it), object dictionaries, SDO transfers, NMT
+  and CiA 402 state machines, EDS and doc generation;
+- :mod:`drivers.master`: ``ArmDriver`` (bring-up and the cyclic exchange);
+- :mod:`drivers.slave`: the generic CiA 301 node and CiA 402 drive any device builds on;
+- :mod:`drivers.bus` (spec parsing and opening), :mod:`drivers.budget` (bus load) and
+  :mod:`drivers.errors` (the error tree of the whole package).
+
+``master`` and ``slave`` never import each other; both import ``protocol``.
 """

@@ -12,7 +12,7 @@ import enum
 from dataclasses import dataclass
 from typing import Iterable
 
-from drivers.protocol import BITRATE_BPS
+from drivers.protocol.constants import BITRATE_BPS
 
 WARN_FRACTION = 0.70
 REFUSE_FRACTION = 1.00

@@ -1,5 +1,6 @@
 """Bus spec parsing and opening (DESIGN 3.1): ``--bus INTERFACE:CHANNEL`` for any
-python-can interface, plus ``auto``.
+python-can interface, plus ``auto``; the lean in-process bus (:class:`LeanVirtualBus`),
+and the two send/receive helpers both sides use (:func:`send_frame`, :func:`fast_recv`).
 
 - ``socketcan:vcan0``, ``virtual:NAME`` (in-process only), ``udp_multicast:GROUP``
   (only inside a private network namespace on the project's machines).
@@ -62,24 +63,6 @@ def parse_bus_spec(spec: str) -> BusSpec | None:
             f"expected one of {', '.join(known_interfaces())}"
         )
     return BusSpec(iface, channel)
-
-
-def in_private_netns() -> bool:
-    """Only a loopback interface exists: a private network namespace (``unshare -n``), the
-    one place udp_multicast may be used on a shared machine."""
-    return [name for _, name in socket.if_nameindex()] == ["lo"]
-
-
-def prepare_private_netns() -> None:
-    """A fresh private namespace has lo down and no multicast route: bring both up (root).
-    OSError if lo cannot be brought up; an existing route is fine."""
-    import subprocess
-    r = subprocess.run(["ip", "link", "set", "lo", "up"], capture_output=True, text=True)
-    if r.returncode != 0:
-        raise OSError(f"ip link set lo up failed: {r.stderr.strip()}")
-    r = subprocess.run(["ip", "route", "add", "224.0.0.0/4", "dev", "lo"], capture_output=True, text=True)
-    if r.returncode != 0 and "File exists" not in r.stderr:
-        raise OSError(f"ip route add 224.0.0.0/4 dev lo failed: {r.stderr.strip()}")
 
 
 def socketcan_available(channel: str = AUTO_CHANNEL) -> bool:

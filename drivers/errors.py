@@ -47,7 +47,7 @@ class SdoAbortError(ProtocolError):
     """An SDO transfer was aborted (by the server or by us), with its CiA 301 abort code."""
 
     def __init__(self, code: int, node_id: int | None = None, index: int = 0, subindex: int = 0):
-        from drivers.protocol import abort_meaning
+        from drivers.protocol.constants import abort_meaning
 
         self.code = code
         self.node_id = node_id

@@ -1,6 +1,6 @@
 """``hil bus-demo``: bring up the simulated arm over the bus and show a live joint table.
 
-The master side is the real :class:`drivers.driver.ArmDriver`; the torques are a joint PD
+The master side is the real :class:`drivers.master.driver.ArmDriver`; the torques are a joint PD
 hold around the start pose with gravity compensation from the robot's URDF (Pinocchio),
 and the first joint's set point moves on a slow 0.1 rad sinusoid, so the table shows the
 arm moving. (The impedance controller is the controller daemon's job, not this demo's.) On an in-process virtual bus the sim target runs in a
@@ -17,8 +17,8 @@ import numpy as np
 import pinocchio as pin
 
 from drivers.bus import open_bus, resolve_bus_spec
-from drivers.driver import ArmDriver
-from drivers.ds402 import state_from_statusword
+from drivers.master.driver import ArmDriver
+from drivers.protocol.ds402 import state_from_statusword
 from hil.config import load_scenario
 
 SCENARIO_FOR = {"planar3": "planar-ideal", "lwa3": "lwa3-sinusoid"}

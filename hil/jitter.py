@@ -32,9 +32,10 @@ from pathlib import Path
 import numpy as np
 
 import logformat as lf
-from drivers.bus import in_private_netns, prepare_private_netns, resolve_bus_spec
+from drivers.bus import resolve_bus_spec
 from drivers.errors import BusSpecError
 from hil.config import ConfigError, load_scenario, scenario_path
+from realtime.netns import in_private_netns, prepare_private_netns
 
 ROOT = Path(__file__).resolve().parent.parent
 HIST_MAX_US = 20_000

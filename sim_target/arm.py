@@ -12,9 +12,9 @@ import math
 
 import numpy as np
 
-from drivers.codec import Frame
-from drivers.od import JointParams
-from drivers.protocol import COB_SYNC
+from drivers.protocol.codec import Frame
+from drivers.protocol.constants import COB_SYNC
+from drivers.protocol.od import JointParams
 from hil.config import Scenario
 from sim_target.node import FtNode, JointIO, JointNode, WrenchIO
 from sim_target.drive import DriveParams, DriveTrain

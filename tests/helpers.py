@@ -12,9 +12,9 @@ from pathlib import Path
 
 import can
 
-from drivers import codec as c
+from drivers.protocol import codec as c
 from drivers.bus import open_bus
-from drivers.driver import ArmDriver
+from drivers.master.driver import ArmDriver
 
 ROOT = Path(__file__).resolve().parent.parent
 _ids = itertools.count()

@@ -17,7 +17,7 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-from drivers.bus import prepare_private_netns  # noqa: E402
+from realtime.netns import prepare_private_netns  # noqa: E402
 
 
 class Injector:

@@ -6,9 +6,9 @@ import math
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from drivers import codec as c
+from drivers.protocol import codec as c
 from drivers.errors import ProtocolError
-from drivers.protocol import FrameKind, HeartbeatState, NmtCommand, classify
+from drivers.protocol.constants import FrameKind, HeartbeatState, NmtCommand, classify
 
 # ------------------------------------------------------------------ golden bytes
 
@@ -68,8 +68,8 @@ def test_sdo_abort_golden():
 
 def test_sdo_segmented_upload_script():
     """Scripted exchange: read the 14-byte device name 0x1008 in two segments."""
-    from drivers.od import ObjectStore, joint_dictionary
-    from drivers.sdo import SdoServer, UploadTransfer
+    from drivers.protocol.od import ObjectStore, joint_dictionary
+    from drivers.protocol.sdo import SdoServer, UploadTransfer
 
     srv = SdoServer(ObjectStore(joint_dictionary(), 1))
     assert srv.handle(bytes.fromhex("4008100000000000")) == bytes.fromhex("410810000e000000")
@@ -86,7 +86,7 @@ def test_sdo_segmented_upload_script():
 
 def test_sdo_segmented_download_script():
     """Scripted exchange: a 10-byte segmented download (first segment 7 bytes, last 3)."""
-    from drivers.sdo import DownloadTransfer
+    from drivers.protocol.sdo import DownloadTransfer
 
     t = DownloadTransfer(0x2200, 0, b"ABCDEFGHIJ")
     assert t.first() == bytes.fromhex("21002200" "0a000000")

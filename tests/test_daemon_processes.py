@@ -184,7 +184,7 @@ def test_signal_before_the_first_cycle_still_stops_cleanly(tmp_path):
     from controller.daemon import StopFlag, run
     from controller.recorder import Recorder
     from drivers.bus import open_bus
-    from drivers.ds402 import Ds402State
+    from drivers.protocol.ds402 import Ds402State
     from hil.config import controller_view, flatten, load_scenario
     from sim_target.arm import SimArm
     from sim_target.runner import SimRunner

@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 
 from controller.api import Command, EePose, Internals, JointState, LoopTiming, Wrench
 from controller.recorder import Recorder
-from drivers.driver import ArmState
+from drivers.master.state import ArmState
 from hil.config import flatten, controller_view, load_scenario
 from hil.mcaplog import read_log
 

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from drivers.bus import open_bus
-from drivers.driver import ArmDriver
-from drivers.ds402 import Ds402State
+from drivers.master.driver import ArmDriver
+from drivers.protocol.ds402 import Ds402State
 from drivers.errors import NodeFault, NodeTimeout, SdoAbortError
-from drivers.protocol import Abort
+from drivers.protocol.constants import Abort
 from hil.config import load_scenario
 from sim_target.arm import SimArm
 from sim_target.runner import SimRunner

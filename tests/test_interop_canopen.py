@@ -7,8 +7,8 @@ import time
 import canopen
 import pytest
 
-from drivers.ds402 import Ds402State, state_from_statusword
-from drivers.eds import EDS_DIR
+from drivers.protocol.ds402 import Ds402State, state_from_statusword
+from drivers.protocol.eds import EDS_DIR
 from hil.config import load_scenario
 from sim_target.arm import SimArm
 from sim_target.runner import SimRunner

@@ -4,22 +4,22 @@ from __future__ import annotations
 import canopen
 import pytest
 
-from drivers import codec as c
-from drivers.eds import EDS_DIR, EDS_FILES, generate_eds
+from drivers.protocol import codec as c
+from drivers.protocol.eds import EDS_DIR, EDS_FILES, generate_eds
 from drivers.errors import SdoAbortError
-from drivers.od import (
+from drivers.protocol.od import (
     DUMMY_TYPES,
     FT_TPDO1_MAP, FT_TPDO2_MAP, JOINT_RPDO1_MAP, JOINT_TPDO1_MAP, JOINT_TPDO2_MAP, Access,
     MappingEntry, ObjectStore, ft_dictionary, joint_dictionary,
 )
-from drivers.protocol import Abort
+from drivers.protocol.constants import Abort
 
 
 @pytest.mark.parametrize("name", sorted(EDS_FILES))
 def test_shipped_eds_is_generated_from_the_dictionary(name):
     shipped = (EDS_DIR / name).read_text(encoding="ascii")
     assert shipped == generate_eds(EDS_FILES[name](), name), (
-        f"drivers/eds/{name} is stale: run 'python -m drivers.eds'")
+        f"drivers/eds/{name} is stale: run 'python -m drivers.protocol.eds'")
 
 
 @pytest.mark.parametrize("name,node_id", [("lwa3_joint.eds", 3), ("ft_sensor.eds", 16)])

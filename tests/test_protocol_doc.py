@@ -3,14 +3,14 @@ from __future__ import annotations
 
 
 from drivers.budget import arm_cycle_budget, frame_bits
-from drivers.docgen import DOC, render
-from drivers.protocol import ABORT_CODES, Abort, PACKED_RPDO_COB_IDS
+from drivers.protocol.docgen import DOC, render
+from drivers.protocol.constants import ABORT_CODES, Abort, PACKED_RPDO_COB_IDS
 
 TEXT = DOC.read_text()
 
 
 def test_object_tables_are_current():
-    assert render(TEXT) == TEXT, "docs/PROTOCOL.md object tables are stale: run 'python -m drivers.docgen'"
+    assert render(TEXT) == TEXT, "docs/PROTOCOL.md object tables are stale: run 'python -m drivers.protocol.docgen'"
 
 
 def test_every_abort_code_we_produce_is_documented_with_its_meaning():

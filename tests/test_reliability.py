@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from drivers import codec as c
+from drivers.protocol import codec as c
 from drivers.bus import open_bus
-from drivers.driver import ArmDriver
+from drivers.master.driver import ArmDriver
 from drivers.errors import BusBusyError, BusError, NodeTimeout, ProtocolError
 from helpers import driver_pair, send_tpdo
 from test_daemon_processes import fault_time_ns, needs_netns, orchestrate, run_realtime
@@ -80,7 +80,7 @@ def test_a_node_counts_lost_syncs_by_the_counter():
 def test_duplicates_and_implausible_jumps_of_our_cob_ids_are_detected_and_counted():
     drv, master, node = driver_pair()
     try:
-        from drivers.driver import JointInfo
+        from drivers.master.state import JointInfo
         drv.joints = [JointInfo(n, 100.0, 0.01, 10.0, -3, 3, 2.0) for n in (1, 2)]
         drv._jump_limit = [2.0 * 2.0 * 0.01 + 1e-3] * 2  # as bring-up sets it
         drv.sync()
@@ -398,7 +398,7 @@ def test_fuzz_the_master_dispatch_takes_any_frame_without_exception(fuzz_driver,
 def test_fuzz_both_state_machines_with_command_sequences(seq):
     """Random controlwords (CiA 402) and NMT commands in any order: the joint stays in a
     defined state and the brake is released only in operation enabled."""
-    from drivers.ds402 import Ds402State
+    from drivers.protocol.ds402 import Ds402State
     from hil.config import load_scenario
     from sim_target.arm import SimArm
     arm = SimArm(load_scenario("planar-ideal"), lockstep=True)
@@ -418,7 +418,7 @@ def test_fuzz_both_state_machines_with_command_sequences(seq):
 def test_decoders_raise_only_the_protocols_own_error():
     rng = np.random.default_rng(3)
     decoders = [c.decode_nmt, c.decode_sync, c.decode_emcy, c.decode_heartbeat, c.decode_sdo_request,
-                c.decode_sdo_response, c.decode_joint_tpdo1_counts, c.decode_joint_tpdo2, c.decode_ft_tpdo1,
+                c.decode_sdo_response, lambda d: c.decode_joint_tpdo1_values(d, 0.01), c.decode_joint_tpdo2, c.decode_ft_tpdo1,
                 c.decode_ft_tpdo2, lambda d: c.decode_packed_torques(d, [0.01] * 4)]
     for _ in range(3000):
         data = bytes(rng.integers(0, 256, int(rng.integers(0, 9))).tolist())

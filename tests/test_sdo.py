@@ -4,11 +4,11 @@ from __future__ import annotations
 import pytest
 from hypothesis import given, strategies as st
 
-from drivers import codec as c
+from drivers.protocol import codec as c
 from drivers.errors import SdoAbortError
-from drivers.od import ObjectStore, joint_dictionary
-from drivers.protocol import Abort
-from drivers.sdo import DownloadTransfer, SdoServer, UploadTransfer
+from drivers.protocol.od import ObjectStore, joint_dictionary
+from drivers.protocol.constants import Abort
+from drivers.protocol.sdo import DownloadTransfer, SdoServer, UploadTransfer
 
 
 def run(transfer, server):

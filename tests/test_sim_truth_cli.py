@@ -10,7 +10,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from drivers.bus import open_bus
-from drivers.driver import ArmDriver
+from drivers.master.driver import ArmDriver
 from hil.config import flatten, load_scenario
 from sim_target.arm import SimArm
 from sim_target.runner import SimRunner

@@ -6,11 +6,11 @@ import itertools
 import pytest
 from hypothesis import given, strategies as st
 
-from drivers import ds402
-from drivers.ds402 import Command, Ds402State, ds402_transition, state_from_statusword, statusword
+from drivers.protocol import ds402
+from drivers.protocol.ds402 import Command, Ds402State, ds402_transition, state_from_statusword, statusword
 from drivers.errors import ProtocolError
-from drivers.nmt import NmtEvent, NmtState, nmt_transition
-from drivers.protocol import HeartbeatState, NmtCommand
+from drivers.protocol.nmt import NmtEvent, NmtState, nmt_transition
+from drivers.protocol.constants import HeartbeatState, NmtCommand
 
 N, NC = NmtState, NmtCommand
 NMT_EXPECTED = {

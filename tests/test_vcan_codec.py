@@ -6,7 +6,7 @@ import textwrap
 
 import pytest
 
-from drivers import codec as c
+from drivers.protocol import codec as c
 from drivers.bus import open_bus
 
 pytestmark = pytest.mark.vcan
@@ -14,7 +14,7 @@ pytestmark = pytest.mark.vcan
 PEER = textwrap.dedent("""
     import can, sys
     sys.path.insert(0, %(root)r)
-    from drivers import codec as c
+    from drivers.protocol import codec as c
     bus = can.Bus(interface="socketcan", channel="vcan0")
     print("ready", flush=True)
     for _ in range(5):

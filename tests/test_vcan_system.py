@@ -15,7 +15,7 @@ import pytest
 
 from drivers.bus import open_bus
 from helpers import stop
-from drivers.driver import ArmDriver
+from drivers.master.driver import ArmDriver
 
 pytestmark = pytest.mark.vcan
 ROOT = Path(__file__).resolve().parent.parent

@@ -1,7 +1,7 @@
 """Object dictionaries as data, one per device type (joint drive, F/T sensor).
 
 This is the single source of the objects: the EDS files in ``drivers/eds/`` are generated
-from it (``python -m drivers.eds``, checked by ``tests/test_eds.py``) and the object table
+from it (``python -m drivers.protocol.eds``, checked by ``tests/test_od_eds.py``) and the object table
 in docs/PROTOCOL.md is checked against it. :class:`ObjectStore` holds one node's values and
 enforces access, length and range exactly as the SDO server reports them (abort codes).
 """
@@ -11,9 +11,9 @@ import enum
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Iterator
 
-from drivers.codec import DataType, MappingEntry, pack_value, unpack_value
+from drivers.protocol.codec import DataType, MappingEntry, pack_value, unpack_value
 from drivers.errors import ProtocolError, SdoAbortError
-from drivers.protocol import Abort, SYNC_COUNTER_MAX
+from drivers.protocol.constants import COB_SYNC, RPDO_BASES, SYNC_COUNTER_MAX, TPDO_BASES, Abort
 
 
 class Access(enum.Enum):
@@ -177,6 +177,9 @@ PDO_EVENT_TIMER_SUB = 5
 """Sub-index of the event timer (RPDO: deadline monitoring time) in 0x1400../0x1800.. [ms]."""
 PDO_COB_INVALID = 0x8000_0000
 """Bit 31 of a PDO COB-ID entry: PDO does not exist / is not valid."""
+FT_TPDO2_EVERY = 4
+"""Transmission type of the F/T TPDO2 (torque): sent at the SYNCs whose counter is a
+multiple of 4; the master waits for it in those cycles."""
 
 
 @dataclass(frozen=True)
@@ -200,6 +203,16 @@ class JointParams:
     device_name: str = "LWA3-sim joint"
     product_code: int = 0x0000_0001
 
+    @property
+    def torque_scale(self) -> float:
+        """0x2000 in SI: torque PDO scale [N m per count]"""
+        return self.torque_scale_unm * 1e-6
+
+    @property
+    def rated_torque(self) -> float:
+        """0x6076 in SI: rated torque = joint torque limit [N m]"""
+        return self.rated_torque_mnm * 1e-3
+
 
 def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
     """Object dictionary of a joint drive (CiA 402 style, cyclic synchronous torque)."""
@@ -207,7 +220,7 @@ def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
     objs = [
         _var(0x1000, "Device type", U32, CONST, DEVICE_TYPE_JOINT),
         _var(0x1001, "Error register", U8, RO, 0, **m),
-        _var(0x1005, "COB-ID SYNC message", U32, RW, 0x80),
+        _var(0x1005, "COB-ID SYNC message", U32, RW, COB_SYNC),
         _var(0x1006, "Communication cycle period", U32, RW, 0, unit="us"),
         _var(0x1008, "Manufacturer device name", STR, CONST, p.device_name),
         _record(0x1016, "Consumer heartbeat time", [
@@ -222,12 +235,12 @@ def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
         ]),
         _var(0x1019, "Synchronous counter overflow value", U8, RW, SYNC_COUNTER_MAX,
              low=0, high=SYNC_COUNTER_MAX),
-        _pdo_comm(0x1400, "RPDO1 communication parameter", NodeRelative(0x200), 1),
-        _pdo_comm(0x1401, "RPDO2 communication parameter", PDO_COB_INVALID | 0x300, 1),
+        _pdo_comm(0x1400, "RPDO1 communication parameter", NodeRelative(RPDO_BASES[0]), 1),
+        _pdo_comm(0x1401, "RPDO2 communication parameter", PDO_COB_INVALID | RPDO_BASES[1], 1),
         _pdo_map(0x1600, "RPDO1 mapping parameter", JOINT_RPDO1_MAP),
         _pdo_map(0x1601, "RPDO2 mapping parameter", []),
-        _pdo_comm(0x1800, "TPDO1 communication parameter", NodeRelative(0x180), 1),
-        _pdo_comm(0x1801, "TPDO2 communication parameter", NodeRelative(0x280), 0),
+        _pdo_comm(0x1800, "TPDO1 communication parameter", NodeRelative(TPDO_BASES[0]), 1),
+        _pdo_comm(0x1801, "TPDO2 communication parameter", NodeRelative(TPDO_BASES[1]), 0),
         _pdo_map(0x1A00, "TPDO1 mapping parameter", JOINT_TPDO1_MAP),
         _pdo_map(0x1A01, "TPDO2 mapping parameter", JOINT_TPDO2_MAP),
         _var(0x2000, "Torque PDO scale", U32, RO, p.torque_scale_unm, unit="uN m/count"),
@@ -268,7 +281,7 @@ def ft_dictionary(device_name: str = "LWA3-sim F/T sensor") -> ObjectDictionary:
     objs = [
         _var(0x1000, "Device type", U32, CONST, DEVICE_TYPE_FT),
         _var(0x1001, "Error register", U8, RO, 0, **m),
-        _var(0x1005, "COB-ID SYNC message", U32, RW, 0x80),
+        _var(0x1005, "COB-ID SYNC message", U32, RW, COB_SYNC),
         _var(0x1006, "Communication cycle period", U32, RW, 0, unit="us"),
         _var(0x1008, "Manufacturer device name", STR, CONST, device_name),
         _record(0x1016, "Consumer heartbeat time", [
@@ -283,8 +296,8 @@ def ft_dictionary(device_name: str = "LWA3-sim F/T sensor") -> ObjectDictionary:
         ]),
         _var(0x1019, "Synchronous counter overflow value", U8, RW, SYNC_COUNTER_MAX,
              low=0, high=SYNC_COUNTER_MAX),
-        _pdo_comm(0x1800, "TPDO1 communication parameter", NodeRelative(0x180), 1),
-        _pdo_comm(0x1801, "TPDO2 communication parameter", NodeRelative(0x280), 4),
+        _pdo_comm(0x1800, "TPDO1 communication parameter", NodeRelative(TPDO_BASES[0]), 1),
+        _pdo_comm(0x1801, "TPDO2 communication parameter", NodeRelative(TPDO_BASES[1]), FT_TPDO2_EVERY),
         _pdo_map(0x1A00, "TPDO1 mapping parameter", FT_TPDO1_MAP),
         _pdo_map(0x1A01, "TPDO2 mapping parameter", FT_TPDO2_MAP),
         _record(0x2100, "Force", [

@@ -1,7 +1,8 @@
-"""Protocol constants (CiA 301 predefined connection set, NMT, SDO abort codes).
+"""Protocol constants, each named once: the CiA 301 predefined connection set (COB-ID
+bases), NMT commands and states, SDO abort codes, EMCY codes, the master's node id.
 
-These are the numbers of ../docs/PROTOCOL.md; the document's tables are checked
-against this module by ``tests/test_protocol_doc.py``.
+These are the numbers of docs/PROTOCOL.md; the document's tables are checked against this
+module by ``tests/test_protocol_doc.py``.
 """
 from __future__ import annotations
 
@@ -18,30 +19,58 @@ FT_NODE_ID = 16
 """Default node ID of the force/torque sensor."""
 
 
-class Function(enum.IntEnum):
-    """Function code = COB-ID base of the predefined connection set (CiA 301)."""
-
-    NMT = 0x000
-    SYNC = 0x080  # node id 0
-    EMCY = 0x080  # + node id 1..127
-    TPDO1 = 0x180
-    RPDO1 = 0x200
-    TPDO2 = 0x280
-    RPDO2 = 0x300
-    TPDO3 = 0x380
-    RPDO3 = 0x400
-    TPDO4 = 0x480
-    RPDO4 = 0x500
-    SDO_TX = 0x580  # server -> client
-    SDO_RX = 0x600  # client -> server
-    HEARTBEAT = 0x700
-
-
+# COB-IDs of the predefined connection set: function code (bits 7..10) + node id (bits 0..6)
 COB_NMT = 0x000
 COB_SYNC = 0x080
-
+EMCY_BASE = 0x080
+"""EMCY of node n is 0x080 + n (n = 1..127; 0x080 itself is SYNC)."""
 TPDO_BASES = (0x180, 0x280, 0x380, 0x480)
+"""COB-ID bases of TPDO1..4 (node -> master)."""
 RPDO_BASES = (0x200, 0x300, 0x400, 0x500)
+"""COB-ID bases of RPDO1..4 (master -> node)."""
+SDO_TX_BASE = 0x580
+"""SDO server -> client (the node's answers)."""
+SDO_RX_BASE = 0x600
+"""SDO client -> server (the master's requests)."""
+HEARTBEAT_BASE = 0x700
+"""Heartbeat and boot-up of node n: 0x700 + n."""
+FUNCTION_MASK = 0x780
+NODE_ID_MASK = 0x07F
+
+MASTER_NODE_ID = 0x7F
+"""Node id under which the master produces its heartbeat (0x77F); the joints consume it
+(0x1016)."""
+
+
+def tpdo_cob(n: int, node_id: int) -> int:
+    """COB-ID of TPDO ``n`` (1..4) of ``node_id``."""
+    return TPDO_BASES[n - 1] + node_id
+
+
+def rpdo_cob(n: int, node_id: int) -> int:
+    """COB-ID of RPDO ``n`` (1..4) of ``node_id``."""
+    return RPDO_BASES[n - 1] + node_id
+
+
+def sdo_tx_cob(node_id: int) -> int:
+    """COB-ID of the SDO answers of ``node_id`` (server -> client)."""
+    return SDO_TX_BASE + node_id
+
+
+def sdo_rx_cob(node_id: int) -> int:
+    """COB-ID of the SDO requests to ``node_id`` (client -> server)."""
+    return SDO_RX_BASE + node_id
+
+
+def heartbeat_cob(node_id: int) -> int:
+    """COB-ID of the heartbeat and boot-up of ``node_id``."""
+    return HEARTBEAT_BASE + node_id
+
+
+def emcy_cob(node_id: int) -> int:
+    """COB-ID of the EMCY of ``node_id`` (1..127)."""
+    return EMCY_BASE + node_id
+
 
 PACKED_RPDO_COB_IDS = (0x1F0, 0x1F1)
 """Default COB-IDs of the optional packed torque RPDO (two frames for 7 joints).
@@ -176,13 +205,11 @@ class FrameKind(enum.Enum):
 
 
 _KIND_BY_BASE = {
-    0x080: FrameKind.EMCY,
-    0x180: FrameKind.TPDO1, 0x200: FrameKind.RPDO1,
-    0x280: FrameKind.TPDO2, 0x300: FrameKind.RPDO2,
-    0x380: FrameKind.TPDO3, 0x400: FrameKind.RPDO3,
-    0x480: FrameKind.TPDO4, 0x500: FrameKind.RPDO4,
-    0x580: FrameKind.SDO_TX, 0x600: FrameKind.SDO_RX,
-    0x700: FrameKind.HEARTBEAT,
+    EMCY_BASE: FrameKind.EMCY,
+    **dict(zip(TPDO_BASES, (FrameKind.TPDO1, FrameKind.TPDO2, FrameKind.TPDO3, FrameKind.TPDO4))),
+    **dict(zip(RPDO_BASES, (FrameKind.RPDO1, FrameKind.RPDO2, FrameKind.RPDO3, FrameKind.RPDO4))),
+    SDO_TX_BASE: FrameKind.SDO_TX, SDO_RX_BASE: FrameKind.SDO_RX,
+    HEARTBEAT_BASE: FrameKind.HEARTBEAT,
 }
 
 
@@ -198,7 +225,7 @@ def classify(cob_id: int) -> tuple[FrameKind, int]:
         return FrameKind.SYNC, 0
     if not 0 <= cob_id <= 0x7FF:
         return FrameKind.UNKNOWN, 0
-    base, node = cob_id & 0x780, cob_id & 0x7F
+    base, node = cob_id & FUNCTION_MASK, cob_id & NODE_ID_MASK
     kind = _KIND_BY_BASE.get(base)
     if kind is None or node == 0:
         return FrameKind.UNKNOWN, node

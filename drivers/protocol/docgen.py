@@ -1,6 +1,6 @@
 """Generate the object tables of docs/PROTOCOL.md from the dictionaries.
 
-``python -m drivers.docgen`` rewrites the text between the ``<!-- objects:NAME -->`` and
+``python -m drivers.protocol.docgen`` rewrites the text between the ``<!-- objects:NAME -->`` and
 ``<!-- /objects:NAME -->`` markers; ``tests/test_protocol_doc.py`` checks it is current.
 """
 from __future__ import annotations
@@ -9,9 +9,9 @@ import re
 import sys
 from pathlib import Path
 
-from drivers.od import NodeRelative, ObjectDictionary, ft_dictionary, joint_dictionary
+from drivers.protocol.od import NodeRelative, ObjectDictionary, ft_dictionary, joint_dictionary
 
-DOC = Path(__file__).resolve().parent.parent / "docs" / "PROTOCOL.md"
+DOC = Path(__file__).resolve().parents[2] / "docs" / "PROTOCOL.md"
 TABLES = {"joint": joint_dictionary, "ft_sensor": ft_dictionary}
 
 

@@ -10,9 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from drivers import codec as c
+from drivers.protocol import codec as c
 from drivers.errors import ProtocolError, SdoAbortError
-from drivers.protocol import Abort
+from drivers.protocol.constants import Abort
 
 
 class ObjectAccess(Protocol):

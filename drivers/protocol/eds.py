@@ -1,6 +1,6 @@
-"""EDS (CiA 306) files generated from the object dictionaries in :mod:`drivers.od`.
+"""EDS (CiA 306) files generated from the object dictionaries in :mod:`drivers.protocol.od`.
 
-``python -m drivers.eds`` rewrites ``drivers/eds/*.eds``; ``tests/test_eds.py`` checks that
+``python -m drivers.protocol.eds`` rewrites ``drivers/eds/*.eds``; ``tests/test_od_eds.py`` checks that
 the shipped files equal the generated text and that a third-party CANopen tool (the
 ``canopen`` package) loads them into the same objects.
 """
@@ -9,11 +9,12 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from drivers.od import (
+from drivers.protocol.od import (
     DUMMY_TYPES, Entry, NodeRelative, ObjectDictionary, ObjectType, ft_dictionary, joint_dictionary,
 )
 
-EDS_DIR = Path(__file__).resolve().parent / "eds"
+EDS_DIR = Path(__file__).resolve().parents[1] / "eds"
+"""Where the shipped EDS files live (``drivers/eds/``, the place users load them from)."""
 EDS_FILES = {"lwa3_joint.eds": joint_dictionary, "ft_sensor.eds": ft_dictionary}
 MANDATORY = (0x1000, 0x1001, 0x1018)
 

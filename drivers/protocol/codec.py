@@ -23,8 +23,8 @@ from dataclasses import dataclass
 from typing import NamedTuple, Sequence
 
 from drivers.errors import ProtocolError
-from drivers.protocol import (
-    COB_NMT, COB_SYNC, HeartbeatState, NmtCommand, SYNC_COUNTER_MAX, MAX_NODE_ID,
+from drivers.protocol.constants import (
+    COB_NMT, COB_SYNC, MAX_NODE_ID, SYNC_COUNTER_MAX, HeartbeatState, NmtCommand, emcy_cob, heartbeat_cob,
 )
 
 
@@ -220,7 +220,7 @@ def encode_emcy(node_id: int, code: int, error_register: int, manufacturer: byte
     if len(manufacturer) > 5:
         raise ProtocolError(f"EMCY: at most 5 manufacturer bytes, got {len(manufacturer)}")
     data = struct.pack("<HB", code, error_register) + bytes(manufacturer).ljust(5, b"\x00")
-    return Frame(0x080 + node_id, data)
+    return Frame(emcy_cob(node_id), data)
 
 
 def decode_emcy(data: bytes) -> EmcyMessage:
@@ -234,7 +234,7 @@ def decode_emcy(data: bytes) -> EmcyMessage:
 def encode_heartbeat(node_id: int, state: HeartbeatState) -> Frame:
     """Heartbeat (or boot-up, state 0x00) on 0x700 + id."""
     _check_node(node_id)
-    return Frame(0x700 + node_id, bytes((int(HeartbeatState(state)),)))
+    return Frame(heartbeat_cob(node_id), bytes((int(HeartbeatState(state)),)))
 
 
 def decode_heartbeat(data: bytes) -> HeartbeatState:
@@ -486,6 +486,32 @@ _I16 = (-0x8000, 0x7FFF)
 _I32 = (-0x8000_0000, 0x7FFF_FFFF)
 
 
+def position_from_counts(count: int) -> float:
+    """Joint position [rad] of a count at 1 urad (TPDO1, and 0x6064/0x607D over SDO)."""
+    return count * POSITION_SCALE
+
+
+def velocity_from_counts(count: int) -> float:
+    """Joint velocity [rad/s] of a count at 1 mrad/s (TPDO1, and 0x606C/0x607F over SDO)."""
+    return count * VELOCITY_SCALE
+
+
+def torque_from_counts(count: int, torque_scale: float) -> float:
+    """Joint torque [N m] of a count at ``torque_scale`` N m per count (0x2002, 0x2003)."""
+    return count * torque_scale
+
+
+def saturated_counts(value: float, scale: float, dtype: DataType) -> int:
+    """A device's sample: SI ``value`` -> counts at ``scale`` SI units per count, rounded
+    and saturated to the integer type's range; a non-finite value reads 0. Never raises
+    (the encoders raise instead: a master must not send what does not fit)."""
+    if not math.isfinite(value):
+        return 0
+    lo, hi = dtype.int_range
+    count = round(value / scale)
+    return lo if count < lo else hi if count > hi else count
+
+
 @dataclass(frozen=True)
 class JointFeedback:
     """Joint TPDO1 decoded."""
@@ -556,16 +582,16 @@ def encode_joint_tpdo1(position: float, velocity: float, torque: float, torque_s
 
 
 def decode_joint_tpdo1(data: bytes, torque_scale: float) -> JointFeedback:
-    _need_len(data, 8, "joint TPDO1")
-    p, v, t = _TPDO1.unpack(data)
-    return JointFeedback(p * POSITION_SCALE, v * VELOCITY_SCALE, t * torque_scale)
+    return JointFeedback(*decode_joint_tpdo1_values(data, torque_scale))
 
 
-def decode_joint_tpdo1_counts(data: bytes) -> tuple[int, int, int]:
-    """Fast path for the master's cycle: raw (position, velocity, torque) counts of TPDO1."""
+def decode_joint_tpdo1_values(data: bytes, torque_scale: float) -> tuple[float, float, float]:
+    """Fast path for the master's cycle: (q [rad], dq [rad/s], tau [N m]) of a joint
+    TPDO1, without building a :class:`JointFeedback`; ``torque_scale`` in N m per count."""
     if len(data) != 8:
         raise ProtocolError(f"joint TPDO1: expected 8 data bytes, got {len(data)}")
-    return _TPDO1.unpack(data)
+    p, v, t = _TPDO1.unpack(data)
+    return p * POSITION_SCALE, v * VELOCITY_SCALE, t * torque_scale
 
 
 def encode_joint_tpdo2(statusword: int, error_register: int, mode: int) -> bytes:

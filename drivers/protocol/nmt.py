@@ -8,7 +8,7 @@ from __future__ import annotations
 import enum
 
 from drivers.errors import ProtocolError
-from drivers.protocol import HeartbeatState, NmtCommand
+from drivers.protocol.constants import HeartbeatState, NmtCommand
 
 
 class NmtState(enum.Enum):

@@ -1,0 +1,319 @@
+"""The cyclic exchange of the master (DESIGN 2): SYNC, collect the TPDOs into one
+:class:`~drivers.master.state.ArmState`, send the torque RPDOs; the master's heartbeat,
+the heartbeat consumer and the stale-TPDO rule.
+
+:class:`CyclicExchange` is one half of :class:`~drivers.master.driver.ArmDriver` (the
+state it works on is set up in ``ArmDriver.__init__``). Its receive side, :meth:`_dispatch`,
+handles every frame the master gets, in bring-up too.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import can
+import numpy as np
+
+from drivers.bus import send_frame
+from drivers.errors import BusError, NodeFault, NodeTimeout, ProtocolError
+from drivers.master.state import ArmState
+from drivers.protocol import codec as c
+from drivers.protocol.codec import Frame
+from drivers.protocol.constants import (
+    COB_NMT, COB_SYNC, MASTER_NODE_ID, FrameKind, HeartbeatState, classify, emcy_meaning, rpdo_cob, sdo_rx_cob,
+    heartbeat_cob, tpdo_cob,
+)
+from drivers.protocol.ds402 import CONTROLWORD, Command
+
+FT_TPDO2_EVERY = 4
+"""The F/T TPDO2 (torque) is configured as transmission type 4: it is sent at the SYNCs
+whose counter is a multiple of 4, and the master waits for it in those cycles."""
+ENABLE_OPERATION = CONTROLWORD[Command.ENABLE_OPERATION]
+
+
+class CyclicExchange:
+    """SYNC -> TPDO -> RPDO on the bus, and every received frame's dispatch."""
+
+    # ------------------------------------------------------------------ receive
+    def _build_dispatch(self) -> None:
+        n = len(self.joint_ids)
+        self._tpdo1 = {tpdo_cob(1, nid): i for i, nid in enumerate(self.joint_ids)}
+        self._rpdo_cobs = [rpdo_cob(1, nid) for nid in self.joint_ids]
+        self._tpdo2 = {tpdo_cob(2, nid): i for i, nid in enumerate(self.joint_ids)}
+        self._ft_tpdo1 = tpdo_cob(1, self.ft_id) if self.ft_id is not None else -1
+        self._ft_tpdo2 = tpdo_cob(2, self.ft_id) if self.ft_id is not None else -1
+        # the TPDOs a cycle waits for, by slot: joint i's TPDO1 is slot i, then the F/T
+        # sensor's TPDO1 (its node index, n) and, every FT_TPDO2_EVERY-th SYNC, its TPDO2
+        self._ft_force_slot = n
+        self._ft_torque_slot = n + 1
+        self._awaited = frozenset(range(n)) | ({self._ft_force_slot} if self.ft_id is not None else set())
+        own = {COB_NMT, COB_SYNC, heartbeat_cob(MASTER_NODE_ID)}
+        own |= {sdo_rx_cob(nid) for nid in self.node_ids}
+        own |= set(self._rpdo_cobs)
+        own |= set(self.packed_cob_ids)
+        self._own = own
+
+    def _dispatch(self, msg: can.Message, now: int) -> int | None:
+        """Handle one received frame. Returns its slot among the TPDOs a cycle waits for
+        (joint i's TPDO1: i; the F/T TPDO1: ``_ft_force_slot``; the F/T TPDO2:
+        ``_ft_torque_slot``), None for any other frame."""
+        if self.frame_tap is not None:
+            self.frame_tap(now, msg.arbitration_id, bytes(msg.data), False)
+        if msg.is_error_frame:
+            self.stats.counters["error_frames"] += 1  # bus errors reported by the adapter
+            return None
+        if msg.is_remote_frame or msg.is_extended_id:
+            self.stats.counters["non_data_frames"] += 1
+            return None
+        cob = msg.arbitration_id
+        data = msg.data
+        self.stats.frames_rx[len(data) if len(data) <= 8 else 8] += 1
+        i = self._tpdo1.get(cob)
+        try:
+            if i is not None:
+                q_new, dq, tau = c.decode_joint_tpdo1_values(data, self._scales[i])
+                if i in self._seen:
+                    # a second TPDO1 of one node in one cycle: a foreign frame reusing its
+                    # COB-ID, or the previous cycle's answer still in flight at SYNC followed
+                    # by this cycle's; counted, and the newer value is used (keeping the
+                    # first would keep the stale one in the second case)
+                    self.stats.counters["duplicate_tpdo"] += 1
+                self._seen.add(i)
+                if abs(q_new - self._q[i]) > self._jump_limit[i]:
+                    self.stats.counters["implausible_jump"] += 1  # counted; the value is used
+                self._q[i] = q_new
+                self._dq[i] = dq
+                self._tau[i] = tau
+                self._last_seen_ns[self.joint_ids[i]] = now
+                self._tpdo_ns[i] = now
+                return i
+            if cob == self._ft_tpdo1:
+                ft = c.decode_ft_tpdo1(data)
+                self._force[:] = ft.force
+                self._last_seen_ns[self.ft_id] = now
+                self._tpdo_ns[-1] = now
+                return self._ft_force_slot
+            if cob == self._ft_tpdo2:
+                self._torque[:] = c.decode_ft_tpdo2(data).torque
+                return self._ft_torque_slot
+            j = self._tpdo2.get(cob)
+            if j is not None:
+                self._sw[j] = c.decode_joint_tpdo2(data).statusword
+                return None
+            if cob in self._own:
+                self.stats.echo_ignored += 1  # our own frame echoed (udp_multicast)
+                self.stats.frames_rx[len(data) if len(data) <= 8 else 8] -= 1
+                return None
+            kind, node = classify(cob)
+            if node not in self.node_ids:
+                self.stats.foreign_ignored += 1
+                return None
+            if kind is FrameKind.SDO_TX:
+                self._sdo_pending.setdefault(node, []).append(data)
+            elif kind is FrameKind.HEARTBEAT:
+                st = c.decode_heartbeat(data)
+                self._last_seen_ns[node] = now
+                if st is HeartbeatState.BOOTUP:
+                    self._booted.add(node)
+            elif kind is FrameKind.EMCY:
+                e = c.decode_emcy(data)
+                self.stats.emcy += 1
+                self.emcy_events.append((node, e.code, e.error_register))
+            else:
+                self.stats.counters[f"unexpected_{kind.value}"] += 1
+        except ProtocolError:
+            self.stats.malformed += 1
+        return None
+
+    def _pump(self, timeout_s: float) -> None:
+        self._produce_heartbeat(self.clock())  # also while waiting (bring-up, SDO)
+        msg = self._recv(timeout_s)
+        while msg is not None:
+            self._dispatch(msg, self.clock())
+            msg = self._recv(0.0)
+
+    # ------------------------------------------------------------------ send
+    def _send(self, frame: Frame) -> None:
+        """Send that raises BusError (bring-up, SDO, NMT: a refusal there ends the step)."""
+        send_frame(self.bus, frame)
+        self._sent(frame.cob_id, frame.data, None)
+
+    def _sent(self, cob: int, data: bytes, t_ns: int | None) -> None:
+        """Account for a frame the interface took: count it, show it to the frame tap."""
+        self.stats.frames_tx[len(data)] += 1
+        if self.frame_tap is not None:
+            self.frame_tap(self.clock() if t_ns is None else t_ns, cob, data, True)
+
+    def _send_raw(self, cob: int, data: bytes, t_ns: int | None = None) -> bool:
+        """Cyclic send that never raises on the first failures: a refused frame (e.g.
+        ENOBUFS, "No buffer space available", from a full socketcan tx queue, or a bus-off
+        adapter) is counted and dropped; the nodes then miss one RPDO/SYNC, which their
+        own watchdogs and the stale rule cover. :meth:`sync` gives up (BusError) once
+        sends failed in consecutive cycles for longer than the stale-TPDO time ``max_stale_ms``."""
+        try:
+            self.bus.send(can.Message(arbitration_id=cob, is_extended_id=False, data=data))
+        except (can.CanError, OSError) as exc:
+            self.stats.send_failures += 1
+            self._send_failed_this_cycle = True
+            self._last_send_error = f"send of 0x{cob:03X} failed: {exc}"
+            return False
+        self._sent(cob, data, t_ns)
+        return True
+
+    # ------------------------------------------------------------------ cyclic
+    def positions(self) -> np.ndarray:
+        """The last joint positions received (after bring-up: read over SDO) [rad]."""
+        return self._q.copy()
+
+    def sync(self) -> int:
+        """Send SYNC (counter 1..240); returns the new cycle index.
+
+        Frames still queued from earlier cycles (a TPDO that missed its receive deadline)
+        are taken first, counted as ``late_frames``, and cannot be mistaken for answers to
+        this SYNC: without this, one late TPDO would shift every later cycle by one."""
+        recv, dispatch = self._recv, self._dispatch
+        msg = recv(0.0)
+        while msg is not None:
+            if dispatch(msg, self.clock()) is not None:
+                self.stats.late_frames += 1
+            msg = recv(0.0)
+        if self._send_failed_this_cycle:
+            self._send_failed_this_cycle = False
+            self._send_fail_cycles += 1
+            if self._send_fail_cycles * self.period_ns > self.max_stale_ns:
+                raise BusError(f"cycle {self._cycle}: sends failed in {self._send_fail_cycles} consecutive "
+                               f"cycles ({self.stats.send_failures} frames in all); last: {self._last_send_error}")
+        else:
+            self._send_fail_cycles = 0
+        self._seen.clear()
+        self._sync_counter = c.next_sync_counter(self._sync_counter)
+        self._cycle += 1
+        self._t_sync = self.clock()
+        data = c.encode_sync(self._sync_counter).data
+        self._send_raw(COB_SYNC, data, self._t_sync)
+        return self._cycle
+
+    def collect(self) -> ArmState:
+        """Collect this cycle's TPDOs: until all arrived, or the receive deadline
+        (real-time) / watchdog (lock-step) passes."""
+        need = set(self._awaited)
+        if self.ft_id is not None and self._sync_counter % FT_TPDO2_EVERY == 0:
+            need.add(self._ft_torque_slot)
+        t0 = self._t_sync
+        last = t0
+        if self.lockstep or self._cycle == 0:
+            # lock-step: the >= 1 s watchdog; real time: the first cycle after bring-up too
+            # (the nodes' first SYNC answer), the receive deadline from then on
+            limit = t0 + int(self.watchdog_s * 1e9)
+        else:
+            limit = t0 + self.rx_deadline_ns
+        recv, clock, dispatch = self._recv, self.clock, self._dispatch
+        now = clock()
+        while need:
+            left = limit - now
+            # at the deadline, frames already queued still count: they arrived in time and
+            # waited for this process (a loaded machine), they are not missing
+            msg = recv(left * 1e-9) if left > 0 else recv(0.0)
+            if msg is None and left <= 0:
+                break
+            now = clock()
+            if msg is None:
+                continue
+            slot = dispatch(msg, now)
+            if slot is not None:
+                need.discard(slot)
+                last = now
+        self.stats.cycles += 1
+        missing: tuple[int, ...] = ()
+        if need:
+            missing = self._missed(need)
+        else:
+            self._stale = [0] * len(self._stale)
+        if self.emcy_events:
+            node, code, reg = self.emcy_events[-1]
+            if code != 0x0000:
+                raise NodeFault(f"node {node}: EMCY 0x{code:04X} ({emcy_meaning(code)}), "
+                                f"error register 0x{reg:02X}", node_id=node, code=code)
+            self.emcy_events.clear()
+        return ArmState(self._cycle, self._q.copy(), self._dq.copy(), self._tau.copy(),
+                        self._force.copy(), self._torque.copy(), tuple(self._sw), last - t0, missing)
+
+    def _missed(self, need: set[int]) -> tuple[int, ...]:
+        """Account for the TPDOs (slots) that did not arrive this cycle; raise when that is fatal."""
+        n = len(self.joint_ids)
+        ft_missing = self._ft_force_slot in need or self._ft_torque_slot in need
+        missing = tuple(self.joint_ids[i] for i in sorted(need) if i < n) + ((self.ft_id,) if ft_missing else ())
+        self.stats.deadline_misses += 1
+        if self.lockstep or self._cycle == 0:
+            what = "lock-step watchdog" if self.lockstep else "start-up watchdog of the first cycle"
+            raise NodeTimeout(
+                f"cycle {self._cycle}: no TPDO from node{'s' if len(missing) > 1 else ''} "
+                f"{', '.join(map(str, missing))} within the {self.watchdog_s:g} s {what}", missing)
+        now = self.clock()
+        over = []
+        for i in range(len(self._stale)):
+            is_ft = i == n
+            if not (ft_missing if is_ft else i in need):
+                self._stale[i] = 0
+                continue
+            self._stale[i] += 1
+            self.stats.stale_uses += 1
+            if now - self._tpdo_ns[i] > self.max_stale_ns:
+                over.append(i)
+        if over:
+            i = over[0]
+            nodes = [self.node_ids[j] for j in over]
+            raise NodeTimeout(
+                f"cycle {self._cycle}: node{'s' if len(nodes) > 1 else ''} {', '.join(map(str, nodes))} missed "
+                f"{'their' if len(nodes) > 1 else 'its'} TPDO for {self._stale[i]} consecutive cycles, "
+                f"{(now - self._tpdo_ns[i]) / 1e6:.1f} ms since the last (stale-TPDO time "
+                f"{self.max_stale_ns / 1e6:g} ms; receive deadline {self.rx_deadline_ns / 1e6:.2f} ms after SYNC)",
+                tuple(nodes))
+        return missing
+
+    def send_torques(self, tau: Sequence[float], controlword: int = ENABLE_OPERATION) -> None:
+        """Send the target torques (applied by the nodes at the next SYNC): one RPDO1
+        (controlword + torque) per joint, or, with packed RPDOs and the steady "enable
+        operation" controlword, one frame per 4 joints (a different controlword, e.g. quick
+        stop, always goes out in every joint's RPDO1)."""
+        values = tau.tolist() if isinstance(tau, np.ndarray) else list(tau)
+        if self.packed_rpdo and controlword == ENABLE_OPERATION:
+            for f, cob in enumerate(self.packed_cob_ids):
+                sl = slice(4 * f, 4 * f + 4)
+                try:
+                    data = c.encode_packed_torques(values[sl], self._scales[sl])
+                except ProtocolError as exc:
+                    raise ProtocolError(f"joints {', '.join(map(str, self.joint_ids[sl]))}: {exc}") from None
+                self._send_raw(cob, data)
+        else:
+            encode = c.encode_joint_rpdo1
+            for nid, cob, scale, value in zip(self.joint_ids, self._rpdo_cobs, self._scales, values):
+                try:
+                    data = encode(controlword, value, scale)
+                except ProtocolError as exc:
+                    raise ProtocolError(f"joint {nid}: {exc} (+-{0x7FFF * scale:.1f} N m)") from None
+                self._send_raw(cob, data)
+        self.service()
+
+    # ------------------------------------------------------------------ heartbeats
+    def service(self) -> None:
+        """Housekeeping each cycle: the master's heartbeat and the heartbeat consumer."""
+        now = self.clock()
+        self._produce_heartbeat(now)
+        if not self.lockstep:
+            self.check_heartbeats(now)
+
+    def _produce_heartbeat(self, now: int) -> None:
+        if now - self._last_hb_sent >= self.heartbeat_ms * 1_000_000:
+            self._last_hb_sent = now
+            f = c.encode_heartbeat(MASTER_NODE_ID, HeartbeatState.OPERATIONAL)
+            self._send_raw(f.cob_id, f.data, now)  # a refusal is counted
+
+    def check_heartbeats(self, now: int | None = None) -> None:
+        """NodeTimeout naming every node silent for longer than the heartbeat consumer time."""
+        now = self.clock() if now is None else now
+        limit = self.heartbeat_consumer_ms * 1_000_000
+        silent = [n for n in self.node_ids if now - self._last_seen_ns.get(n, now) > limit]
+        if silent:
+            raise NodeTimeout(f"node{'s' if len(silent) > 1 else ''} {', '.join(map(str, silent))} "
+                              f"silent for more than {self.heartbeat_consumer_ms} ms (heartbeat consumer time; "
+                              f"producer time {self.heartbeat_ms} ms)", tuple(silent))

@@ -1,0 +1,116 @@
+"""The master of one arm: :class:`ArmDriver`, composed of the bring-up
+(:mod:`drivers.master.bringup`: SDO, NMT, CiA 402, PDO configuration, shutdown) and the
+cyclic exchange (:mod:`drivers.master.cyclic`: SYNC -> TPDO -> RPDO, heartbeats, the
+stale-TPDO rule) on any python-can bus.
+
+The driver owns no clock policy: the controller's loop decides when to call
+:meth:`ArmDriver.sync`; the driver only measures (SYNC to last TPDO) and enforces the
+receive deadline (real-time) or the >= 1 s watchdog (lock-step). Every time it measures
+or waits for comes from its injected ``clock`` (ns).
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable, Sequence
+
+import can
+import numpy as np
+
+from drivers.bus import fast_recv
+from drivers.errors import DriverError
+from drivers.master.bringup import BringUp
+from drivers.master.cyclic import CyclicExchange
+from drivers.master.state import DriverStats, JointInfo
+from drivers.protocol.constants import FT_NODE_ID, PACKED_RPDO_COB_IDS
+
+
+class ArmDriver(BringUp, CyclicExchange):
+    """Master of one arm (joints + F/T sensor) on a python-can bus.
+
+    ``with ArmDriver(bus, [1, 2, 3]) as drv: drv.bring_up(); ...`` shuts the arm down
+    cleanly on exit (brakes closed, drives disabled, nodes stopped).
+
+    Watchdogs are times, as CANopen has them (real time only; lock-step has its >= 1 s
+    watchdog instead): ``max_stale_ms``, the master's own rule, allows a node's TPDO to be
+    missing (its last value reused, every use counted) until that long after the last one
+    arrived; ``rpdo_timeout_ms`` (RPDO event timer, 0x1400+n sub 5) and ``sync_watchdog_ms``
+    (0x2010) are written to every joint at bring-up; ``heartbeat_consumer_ms`` is both the
+    nodes' time for the master's heartbeat (0x1016) and the master's for theirs, and must
+    be at least twice the producer time, so that one late heartbeat is no fault.
+    """
+
+    def __init__(self, bus: can.BusABC, joint_ids: Sequence[int], ft_id: int | None = FT_NODE_ID, *,
+                 period_ns: int = 1_000_000, lockstep: bool = True, heartbeat_ms: int = 100,
+                 rx_deadline_ns: int | None = None, watchdog_s: float = 2.0, sdo_timeout_s: float = 0.5,
+                 boot_timeout_s: float = 3.0, max_stale_ms: float = 20.0, rpdo_timeout_ms: int = 20,
+                 sync_watchdog_ms: int = 20, heartbeat_consumer_ms: int | None = None, packed_rpdo: bool = False,
+                 packed_cob_ids: Sequence[int] = PACKED_RPDO_COB_IDS,
+                 clock: Callable[[], int] = time.monotonic_ns):
+        self.bus = bus
+        self.joint_ids = tuple(joint_ids)
+        self.ft_id = ft_id
+        self.node_ids = self.joint_ids + ((ft_id,) if ft_id is not None else ())
+        if len(set(self.node_ids)) != len(self.node_ids):
+            raise DriverError(f"node ids must be unique, got {self.node_ids}")
+        self.period_ns = int(period_ns)
+        self.lockstep = lockstep
+        self.heartbeat_ms = heartbeat_ms
+        self.rx_deadline_ns = rx_deadline_ns if rx_deadline_ns is not None else self.period_ns // 2
+        self.watchdog_s = max(1.0, watchdog_s)
+        self.sdo_timeout_s = sdo_timeout_s
+        self.boot_timeout_s = boot_timeout_s
+        self.max_stale_ns = int(max_stale_ms * 1e6)
+        self.rpdo_timeout_ms = int(rpdo_timeout_ms)
+        self.sync_watchdog_ms = int(sync_watchdog_ms)
+        self.heartbeat_consumer_ms = int(heartbeat_consumer_ms if heartbeat_consumer_ms is not None
+                                         else 2.5 * heartbeat_ms)
+        if self.heartbeat_consumer_ms < 2 * heartbeat_ms:
+            raise DriverError(f"heartbeat consumer time {self.heartbeat_consumer_ms} ms is shorter than twice the "
+                              f"producer time {heartbeat_ms} ms: one late heartbeat would be a fault")
+        self.packed_rpdo = packed_rpdo
+        n_packed = -(-len(self.joint_ids) // 4)
+        if packed_rpdo and len(packed_cob_ids) < n_packed:
+            raise DriverError(f"packed RPDO: {len(self.joint_ids)} joints need {n_packed} COB-IDs, "
+                              f"got {len(packed_cob_ids)}")
+        self.packed_cob_ids = tuple(packed_cob_ids[:n_packed]) if packed_rpdo else ()
+        self.clock = clock
+        self.stats = DriverStats()
+        self.joints: list[JointInfo] = []
+        self.emcy_events: list[tuple[int, int, int]] = []  # (node, code, error register)
+        n = len(self.joint_ids)
+        self._q = np.zeros(n)
+        self._dq = np.zeros(n)
+        self._tau = np.zeros(n)
+        self._force = np.zeros(3)
+        self._torque = np.zeros(3)
+        self._sw = [0] * n
+        n_nodes = n + (ft_id is not None)
+        self._stale = [0] * n_nodes
+        """consecutive cycles each node's TPDO1 was missing (joints in order, then the F/T sensor)"""
+        self._tpdo_ns = [clock()] * n_nodes
+        """when each node's TPDO1 last arrived [ns, driver clock] (the stale-TPDO time runs from it)"""
+        self._scales = [0.01] * n
+        self._last_seen_ns: dict[int, int] = {}
+        self._booted: set[int] = set()
+        self._sdo_pending: dict[int, list[bytes]] = {}
+        self._sync_counter = 0
+        self._cycle = -1
+        self._t_sync = 0
+        self._last_hb_sent = 0
+        self._enabled = False
+        self._recv = fast_recv(bus)
+        self._seen: set[int] = set()
+        self._jump_limit = [float("inf")] * n  # set from the velocity limits at bring-up
+        self._send_failed_this_cycle = False
+        self._send_fail_cycles = 0
+        self._last_send_error = ""
+        self.frame_tap: Callable[[int, int, bytes, bool], None] | None = None
+        """optional (t_ns, cob_id, data, transmitted) callback for every frame sent and received"""
+        self._build_dispatch()
+
+    def __enter__(self) -> "ArmDriver":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._enabled:
+            self.shutdown()

@@ -1,0 +1,75 @@
+"""What the master reports, in SI units: :class:`ArmState` (one cycle's measurements),
+:class:`JointInfo` (what bring-up read from each joint), :class:`DriverStats` (counters)."""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class JointInfo:
+    """What the master read from one joint at bring-up (SI units)."""
+
+    node_id: int
+    gear_ratio: float
+    """motor revolutions per joint revolution (0x6091:1 / 0x6091:2)"""
+    torque_scale: float
+    """PDO torque scale [N m/count] (0x2000)"""
+    rated_torque: float
+    """joint torque limit [N m] (0x6076)"""
+    position_min: float
+    """software position limit [rad] (0x607D:1)"""
+    position_max: float
+    """software position limit [rad] (0x607D:2)"""
+    velocity_max: float
+    """joint velocity limit [rad/s] (0x607F)"""
+    name: str = ""
+
+
+@dataclass(frozen=True)
+class ArmState:
+    """One cycle's measurements of the whole arm, decoded (SI units, joint order)."""
+
+    cycle: int
+    """global cycle index (0 = first SYNC after bring-up)"""
+    q: np.ndarray
+    """joint positions [rad]"""
+    dq: np.ndarray
+    """joint velocities [rad/s]"""
+    tau: np.ndarray
+    """current-derived joint torques k_t * i * N [N m]"""
+    force: np.ndarray
+    """F/T sensor force, sensor frame, raw (not tared) [N]"""
+    torque: np.ndarray
+    """F/T sensor torque, sensor frame, raw [N m] (updated every 4th cycle)"""
+    statuswords: tuple[int, ...]
+    """last CiA 402 statusword of each joint"""
+    rx_ns: int
+    """time from sending SYNC to the last TPDO of this cycle [ns]"""
+    missing: tuple[int, ...] = ()
+    """node ids whose TPDO1 did not arrive by the deadline (their values are the last ones)"""
+
+
+@dataclass
+class DriverStats:
+    """The master's counters over its life (cycles, frames, every anomaly met)."""
+
+    cycles: int = 0
+    deadline_misses: int = 0
+    stale_uses: int = 0
+    """cycles x nodes whose TPDO was missing at the receive deadline (the last value reused)"""
+    late_frames: int = 0
+    """TPDOs that arrived after their cycle's receive deadline (taken before the next SYNC)"""
+    send_failures: int = 0
+    """cyclic frames the interface refused (counted and dropped)"""
+    frames_tx: list = field(default_factory=lambda: [0] * 9)
+    """frames sent, by data length 0..8"""
+    frames_rx: list = field(default_factory=lambda: [0] * 9)
+    """frames received from other nodes (own echoes excluded), by data length 0..8"""
+    echo_ignored: int = 0
+    foreign_ignored: int = 0
+    malformed: int = 0
+    emcy: int = 0
+    counters: Counter = field(default_factory=Counter)

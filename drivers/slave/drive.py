@@ -1,0 +1,192 @@
+"""The generic CiA 402 drive on the CiA 301 node: the power state machine driven by the
+controlword (SDO or RPDO), the statusword, synchronous RPDOs latched until the next SYNC,
+the fault reaction (EMCY, error register, 0x603F) and the watchdogs, which are times as
+CANopen has them (real time only): SYNC loss against the SYNC watchdog time (0x2010,
+while 0x1006 is set), RPDO deadline monitoring per RPDO against its event timer
+(0x1400+n sub 5), and the consumed master heartbeat (0x1016).
+
+What the drive does with the target and where its actual values come from is the
+device's: a subclass implements :meth:`Cia402Drive.apply_target`, :meth:`Cia402Drive.sample`
+and :meth:`Cia402Drive.on_power_state` (e.g. ``sim_target.node.JointNode`` on a plant).
+"""
+from __future__ import annotations
+
+from drivers.errors import ProtocolError, SdoAbortError
+from drivers.protocol import codec as c
+from drivers.protocol import ds402
+from drivers.protocol.codec import Frame
+from drivers.protocol.constants import Abort
+from drivers.protocol.ds402 import Command, Ds402State
+from drivers.protocol.nmt import NmtState
+from drivers.protocol.od import MODE_CST, PDO_EVENT_TIMER_SUB, SYNC_WATCHDOG_INDEX, ObjectStore
+from drivers.slave.node import Cia301Node
+
+ERR_GENERIC = 0x01
+"""Error register (0x1001) bit 0: generic error."""
+ERR_COMMUNICATION = 0x10
+"""Error register (0x1001) bit 4: communication error."""
+EMCY_ERROR_RESET = 0x0000
+EMCY_SYNC_LOST = 0x8100
+EMCY_HEARTBEAT = 0x8130
+EMCY_RPDO_TIMEOUT = 0x8250
+
+
+class Cia402Drive(Cia301Node):
+    """A CiA 402 drive in cyclic synchronous torque mode (the only mode it offers)."""
+
+    def __init__(self, node_id: int, store: ObjectStore, *, realtime: bool = False):
+        super().__init__(node_id, store, realtime=realtime)
+        self.state = Ds402State.NOT_READY_TO_SWITCH_ON
+        self._latched = None
+        self._last_cw = 0
+        self._last_sync_ns: int | None = None
+        self.emcy_log: list[int] = []
+        self._pending: list[Frame] = []
+        self.store.on_write(0x6040, 0, lambda e, v: self._controlword(v))
+        self.store.on_write(0x6060, 0, self._mode_hook)
+
+    # ------------------------------------------------------------------ the device's part
+    def apply_target(self) -> None:
+        """At each SYNC, after the latched RPDOs were applied: act on the target."""
+
+    def sample(self) -> None:
+        """Copy the device's actual values into the dictionary (at each SYNC, before SDO)."""
+
+    def on_power_state(self) -> None:
+        """The power state changed (``self.state``): e.g. close the brake, drop the torque."""
+
+    def internal_limit(self) -> bool:
+        """Statusword bit 11: the device limits its output (current or max torque)."""
+        return False
+
+    # ------------------------------------------------------------------ lifecycle
+    def on_boot(self, now_ns: int) -> None:
+        self.state = Ds402State.SWITCH_ON_DISABLED  # transitions 0 + 1: self test done
+        self._latched = None
+        self._restart_watchdogs()
+        self._master_hb_ns = None  # CiA 301: consumer monitoring starts with the first heartbeat
+        self._publish_state()
+
+    def _mode_hook(self, entry, value):
+        if value not in (0, MODE_CST):
+            raise SdoAbortError(Abort.VALUE_RANGE, index=0x6060, subindex=0)
+
+    # ------------------------------------------------------------------ DS402
+    def _controlword(self, cw: int) -> None:
+        rising_reset = bool(cw & 0x80) and not self._last_cw & 0x80
+        self._last_cw = cw
+        cmd = ds402.decode_controlword(cw)
+        if cmd is Command.FAULT_RESET and not rising_reset:
+            return
+        if cmd is None:
+            return
+        if (self.state, cmd) in ((Ds402State.OPERATION_ENABLED, Command.ENABLE_OPERATION),
+                                 (Ds402State.SWITCHED_ON, Command.SWITCH_ON),
+                                 (Ds402State.READY_TO_SWITCH_ON, Command.SHUTDOWN),
+                                 (Ds402State.SWITCH_ON_DISABLED, Command.DISABLE_VOLTAGE)):
+            return  # holding the current state: not a transition
+        if cmd is Command.ENABLE_OPERATION and self.store.get(0x6060) != MODE_CST:
+            self.counters["refused_transition"] += 1  # only cyclic synchronous torque is offered
+            return
+        try:
+            nxt = ds402.ds402_transition(self.state, cmd)
+        except ProtocolError:
+            self.counters["refused_transition"] += 1
+            return
+        if self.state is Ds402State.FAULT and nxt is Ds402State.SWITCH_ON_DISABLED:
+            self.store.set(0x1001, 0, 0)
+            self.store.set(0x603F, 0, 0)
+            self._pending.append(c.encode_emcy(self.node_id, EMCY_ERROR_RESET, 0))
+        if nxt is Ds402State.OPERATION_ENABLED:
+            self._restart_watchdogs()
+        self.state = nxt
+        self._publish_state()
+
+    def fault(self, code: int, now_ns: int) -> None:
+        """Transition 13: fault reaction (torque off, brake closes), EMCY, then fault."""
+        if self.state in (Ds402State.FAULT, Ds402State.FAULT_REACTION_ACTIVE):
+            return
+        self.state = ds402.fault(self.state)
+        reg = ERR_GENERIC | (ERR_COMMUNICATION if code >> 8 == 0x81 or code >> 8 == 0x82 else 0)
+        self.store.set(0x1001, 0, reg)
+        self.store.set(0x603F, 0, code)
+        self.emcy_log.append(code)
+        self._pending.append(c.encode_emcy(self.node_id, code, reg))
+        self.on_power_state()
+        # 0x605E fault reaction: 0 = disable drive at once; 1/2 = ramp (the torque is already
+        # zero in a torque drive, so both end in fault within this cycle)
+        self.state = Ds402State.FAULT  # transition 14
+        self._publish_state()
+
+    def _publish_state(self) -> None:
+        extra = ds402.SW_REMOTE | (ds402.SW_INTERNAL_LIMIT if self.internal_limit() else 0)
+        self.store.set(0x6041, 0, ds402.statusword(self.state, extra))
+        self.store.set(0x6061, 0, self.store.get(0x6060))
+        self.on_power_state()
+
+    def _publish_internal_limit(self) -> None:
+        """Statusword bit 11 follows :meth:`internal_limit` (called by ``sample``)."""
+        sw = self.store.get(0x6041)
+        limited = (sw | ds402.SW_INTERNAL_LIMIT) if self.internal_limit() else (sw & ~ds402.SW_INTERNAL_LIMIT)
+        self.store.set(0x6041, 0, limited)
+
+    def on_nmt_state(self, state: NmtState, now_ns: int) -> None:
+        if state is not NmtState.OPERATIONAL and self.state is Ds402State.OPERATION_ENABLED:
+            # leaving operational stops PDOs: the drive disables rather than run open loop
+            self.state = Ds402State.SWITCH_ON_DISABLED
+            self._publish_state()
+
+    # ------------------------------------------------------------------ cyclic
+    def on_rpdo(self, values, now_ns: int) -> None:
+        # applied at the next SYNC (CiA 301 synchronous RPDO); RPDOs of one cycle merge (a
+        # packed torque RPDO and an RPDO1 with a new controlword both count)
+        self._latched = values if self._latched is None else self._latched + values
+
+    def on_sync(self, now_ns: int) -> list[Frame]:
+        self._last_sync_ns = now_ns
+        if self._latched is not None:
+            for e, v in self._latched:
+                if (e.index, e.subindex) == (0x6040, 0):
+                    self._controlword(v)
+                else:
+                    self.store.set(e.index, e.subindex, v)
+            self._latched = None
+        self.apply_target()
+        self.sample()
+        out, self._pending = self._pending, []
+        return out
+
+    def before_sdo(self) -> None:
+        self.sample()  # SDO reads of the actual values between SYNCs see the present state
+
+    # ------------------------------------------------------------------ watchdogs
+    def _restart_watchdogs(self) -> None:
+        """SYNC and RPDO monitoring start afresh with the first SYNC / RPDO after this."""
+        self._last_sync_ns = None
+        for p in self._pdos:
+            p.last_rx_ns = None
+
+    def tick(self, now_ns: int) -> list[Frame]:
+        out = super().tick(now_ns)
+        if self.realtime and self.state is Ds402State.OPERATION_ENABLED and self.nmt is NmtState.OPERATIONAL:
+            # the watchdogs are times, as CiA 301 has them (a stall shorter than one is ridden through):
+            # SYNC loss against the SYNC watchdog time (monitored while 0x1006 is set); RPDO
+            # deadline monitoring per valid RPDO against its event timer (0x1400+n sub 5)
+            sync_ms = self.store.get(SYNC_WATCHDOG_INDEX)
+            if sync_ms and self.store.get(0x1006) and self._last_sync_ns is not None \
+                    and now_ns - self._last_sync_ns > sync_ms * 1_000_000:
+                self.fault(EMCY_SYNC_LOST, now_ns)
+            else:
+                for p in self._rpdo_by_cob.values():
+                    timer_ms = self.store.get(p.comm, PDO_EVENT_TIMER_SUB)
+                    if timer_ms and p.last_rx_ns is not None and now_ns - p.last_rx_ns > timer_ms * 1_000_000:
+                        self.fault(EMCY_RPDO_TIMEOUT, now_ns)
+                        break
+        hb = self.store.get(0x1016, 1)
+        if self.realtime and hb & 0xFFFF and self._master_hb_ns is not None \
+                and self.state is Ds402State.OPERATION_ENABLED \
+                and now_ns - self._master_hb_ns > (hb & 0xFFFF) * 1_000_000:
+            self.fault(EMCY_HEARTBEAT, now_ns)
+        out += self._pending
+        self._pending = []
+        return out

@@ -1,0 +1,290 @@
+"""The generic CiA 301 slave, sans I/O: ``handle(frame) -> frames`` and ``tick(now) -> frames``.
+
+The slave side of the protocol the master speaks (:mod:`drivers.master`), built on the
+shared codec, object dictionary, SDO server and NMT state machine of
+:mod:`drivers.protocol`: NMT, the SDO server, SYNC (with counter), heartbeat production and
+the consumed heartbeat, PDO mapping by SDO (CiA 301 procedure) and the RPDO arrival times
+that deadline monitoring needs. A node never raises on a bad frame: SDO requests get the
+right abort, everything else that does not fit is counted in ``counters`` and ignored.
+Whoever owns the bus (e.g. ``sim_target.runner``) does the I/O.
+"""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+from drivers.errors import ProtocolError, SdoAbortError
+from drivers.protocol import codec as c
+from drivers.protocol.codec import DataType, Frame, MappingEntry
+from drivers.protocol.constants import (
+    COB_NMT, FUNCTION_MASK, HEARTBEAT_BASE, NODE_ID_MASK, SYNC_COUNTER_MAX, Abort, FrameKind, HeartbeatState,
+    classify, sdo_rx_cob, sdo_tx_cob,
+)
+from drivers.protocol.nmt import NmtEvent, NmtState, PDO_ALLOWED, SDO_ALLOWED, nmt_transition
+from drivers.protocol.od import DUMMY_TYPES, PDO_COB_INVALID, ObjectStore
+from drivers.protocol.sdo import SdoServer
+
+
+@dataclass
+class _Pdo:
+    comm: int  # 0x1400.. / 0x1800..
+    mapping: int  # 0x1600.. / 0x1A00..
+    rx: bool
+    dtypes: tuple[DataType, ...] = ()
+    entries: tuple[MappingEntry, ...] = ()
+    last_sent: bytes | None = None
+    last_rx_ns: int | None = None
+    """RPDO: when it last arrived (deadline monitoring, sub 5); None until the first one"""
+
+
+class Cia301Node:
+    """Common CiA 301 behaviour: NMT, SDO server, SYNC, heartbeat, PDO mapping, RPDO
+    deadline bookkeeping. Devices subclass it and fill in the hooks (``on_boot``,
+    ``on_nmt_state``, ``before_sdo``, ``on_sync``, ``on_rpdo``)."""
+
+    def __init__(self, node_id: int, store: ObjectStore, *, realtime: bool = False):
+        self.node_id = node_id
+        self._sdo_rx, self._sdo_tx = sdo_rx_cob(node_id), sdo_tx_cob(node_id)
+        self.store = store
+        self.sdo = SdoServer(store)
+        self.realtime = realtime
+        self.nmt = NmtState.INITIALISING
+        self.counters: Counter[str] = Counter()
+        self.sync_count = 0
+        self._sync_phase = 0
+        self._expected_sync: int | None = None
+        self._last_hb_ns: int | None = None
+        self._master_hb_ns: int | None = None
+        self._pdos: list[_Pdo] = []
+        self._rpdo_by_cob: dict[int, _Pdo] = {}
+        for base_c, base_m, rx in ((0x1400, 0x1600, True), (0x1800, 0x1A00, False)):
+            for i in range(4):
+                if store.od.has_object(base_c + i):
+                    self._pdos.append(_Pdo(base_c + i, base_m + i, rx))
+        for p in self._pdos:
+            store.on_write(p.mapping, 0, self._mapping_count_hook(p))
+            for sub in range(1, 9):
+                store.on_write(p.mapping, sub, self._mapping_entry_hook(p))
+            store.on_write(p.comm, 1, self._cob_hook(p))
+        self._refresh_pdos()
+
+    # ------------------------------------------------------------------ lifecycle
+    def power_on(self, now_ns: int) -> list[Frame]:
+        """Boot: load defaults, enter pre-operational, send the boot-up message."""
+        self.store.reset()
+        return self._boot(now_ns)
+
+    def _boot(self, now_ns: int) -> list[Frame]:
+        self._refresh_pdos()
+        self.nmt = NmtState.PRE_OPERATIONAL
+        self._expected_sync = None
+        self._last_hb_ns = now_ns
+        self.on_boot(now_ns)
+        return [c.encode_heartbeat(self.node_id, HeartbeatState.BOOTUP)]
+
+    def on_boot(self, now_ns: int) -> None:
+        """Device-specific reset (overridden)."""
+
+    # ------------------------------------------------------------------ frames in
+    def handle(self, cob_id: int, data: bytes, now_ns: int, *, rtr: bool = False) -> list[Frame]:
+        """Process one received frame; returns the frames to send (never raises)."""
+        if rtr:
+            self.counters["rtr_ignored"] += 1
+            return []
+        if len(data) > 8:
+            self.counters["malformed"] += 1
+            return []
+        try:
+            return self._handle(cob_id, bytes(data), now_ns)
+        except ProtocolError:
+            self.counters["malformed"] += 1
+            return []
+
+    def _handle(self, cob_id: int, data: bytes, now_ns: int) -> list[Frame]:
+        if cob_id == COB_NMT:
+            return self._on_nmt(data, now_ns)
+        if self.nmt is NmtState.INITIALISING:
+            return []
+        if cob_id == (self.store.get(0x1005) & 0x7FF):
+            return self._on_sync(data, now_ns)
+        if cob_id == self._sdo_rx:
+            if self.nmt not in SDO_ALLOWED:
+                self.counters["sdo_ignored_stopped"] += 1
+                return []
+            self.before_sdo()
+            resp = self.sdo.handle(data)
+            return [] if resp is None else [Frame(self._sdo_tx, resp)]
+        pdo = self._rpdo_by_cob.get(cob_id)
+        if pdo is not None:
+            if self.nmt not in PDO_ALLOWED:
+                self.counters["pdo_ignored_not_operational"] += 1
+                return []
+            return self._on_rpdo(pdo, data, now_ns)
+        kind, node = classify(cob_id)
+        if kind is FrameKind.HEARTBEAT and node == self._consumed_node():
+            self._master_hb_ns = now_ns
+            return []
+        if node == self.node_id and kind is not FrameKind.UNKNOWN:
+            self.counters["own_id_unexpected"] += 1  # e.g. a TPDO/EMCY with our id from elsewhere
+        else:
+            self.counters["other_traffic"] += 1  # addressed to another node: normal
+        return []
+
+    def _on_nmt(self, data: bytes, now_ns: int) -> list[Frame]:
+        msg = c.decode_nmt(data)
+        if msg.node_id not in (0, self.node_id):
+            return []
+        if self.nmt is NmtState.INITIALISING:
+            return []
+        try:
+            nxt, event = nmt_transition(self.nmt, msg.command)
+        except ProtocolError:
+            self.counters["nmt_refused"] += 1
+            return []
+        if event is NmtEvent.RESET_APPLICATION:
+            self.store.reset()
+            return self._boot(now_ns)
+        if event is NmtEvent.RESET_COMMUNICATION:
+            self.store.reset(idx for idx in {e.index for e in self.store.od} if 0x1000 <= idx < 0x2000)
+            return self._boot(now_ns)
+        self.nmt = nxt
+        self.on_nmt_state(nxt, now_ns)
+        return []
+
+    def on_nmt_state(self, state: NmtState, now_ns: int) -> None:
+        """Hook: NMT state changed by a command (overridden)."""
+
+    def before_sdo(self) -> None:
+        """Hook: an SDO request is about to be served (a joint refreshes its actual values)."""
+
+    def wants(self, cob_id: int) -> bool:
+        """Cheap pre-filter: could this frame concern this node? (NMT, SYNC, its SDO
+        requests, its RPDOs, the heartbeat it consumes; anything else is other traffic.)"""
+        return (cob_id == COB_NMT or cob_id == (self.store.get(0x1005) & 0x7FF) or cob_id == self._sdo_rx
+                or cob_id in self._rpdo_by_cob or (cob_id & FUNCTION_MASK) == HEARTBEAT_BASE
+                or (cob_id & NODE_ID_MASK) == self.node_id)
+
+    def _on_sync(self, data: bytes, now_ns: int) -> list[Frame]:
+        overflow = self.store.get(0x1019)
+        counter = c.decode_sync(data)
+        if overflow and counter is None:
+            self.counters["sync_without_counter"] += 1
+        if counter is not None and self._expected_sync is not None and counter != self._expected_sync:
+            self.counters["sync_lost"] += (counter - self._expected_sync) % (overflow or SYNC_COUNTER_MAX)
+        if counter is not None:
+            self._expected_sync = c.next_sync_counter(counter, overflow or SYNC_COUNTER_MAX)
+        self.sync_count += 1
+        # cyclic TPDOs of type n go out when the SYNC counter is a multiple of n (so the
+        # master knows which SYNC carries them); without a counter, every n-th SYNC received
+        self._sync_phase = counter if counter is not None else self.sync_count
+        if self.nmt is not NmtState.OPERATIONAL:
+            return []
+        frames = self.on_sync(now_ns)
+        frames += self._tpdo_frames()
+        return frames
+
+    def on_sync(self, now_ns: int) -> list[Frame]:
+        """Hook: apply latched commands and sample the device (overridden)."""
+        return []
+
+    def _on_rpdo(self, pdo: _Pdo, data: bytes, now_ns: int) -> list[Frame]:
+        need = sum(dt.size for dt in pdo.dtypes)
+        if len(data) < need:
+            self.counters["rpdo_too_short"] += 1
+            return []
+        if len(data) > need:
+            self.counters["rpdo_too_long"] += 1
+            data = data[:need]
+        values = c.unpack_pdo(pdo.dtypes, data)
+        pdo.last_rx_ns = now_ns
+        self.on_rpdo([(e, v) for e, v in zip(pdo.entries, values) if e.index not in DUMMY_TYPES], now_ns)
+        return []
+
+    def on_rpdo(self, values: list[tuple[MappingEntry, int]], now_ns: int) -> None:
+        """Hook: an RPDO arrived (latched by the joint until the next SYNC)."""
+        for e, v in values:
+            self.store.set(e.index, e.subindex, v)
+
+    # ------------------------------------------------------------------ time
+    def tick(self, now_ns: int) -> list[Frame]:
+        """Heartbeat production (0x1017); call often (every cycle at least)."""
+        if self.nmt is NmtState.INITIALISING:
+            return []
+        hb_ms = self.store.get(0x1017)
+        if hb_ms and (self._last_hb_ns is None or now_ns - self._last_hb_ns >= hb_ms * 1_000_000):
+            self._last_hb_ns = now_ns
+            return [c.encode_heartbeat(self.node_id, self.nmt.heartbeat)]
+        return []
+
+    def _consumed_node(self) -> int | None:
+        if not self.store.od.has_object(0x1016):
+            return None
+        v = self.store.get(0x1016, 1)
+        return (v >> 16) & 0x7F if v & 0xFFFF else None
+
+    # ------------------------------------------------------------------ PDOs
+    def _tpdo_frames(self) -> list[Frame]:
+        out = []
+        for p in self._pdos:
+            if p.rx:
+                continue
+            cob = self.store.get(p.comm, 1)
+            if cob & PDO_COB_INVALID or not p.entries:
+                continue
+            ttype = self.store.get(p.comm, 2)
+            data = c.pack_pdo([(dt, self.store.get(e.index, e.subindex)) for dt, e in zip(p.dtypes, p.entries)])
+            if ttype == 0:
+                if data == p.last_sent:
+                    continue
+            elif 1 <= ttype <= 240:
+                if self._sync_phase % ttype:
+                    continue
+            else:
+                continue  # event-driven types are not produced on SYNC
+            p.last_sent = data
+            out.append(Frame(cob & 0x7FF, data))
+        return out
+
+    def _refresh_pdos(self) -> None:
+        self._rpdo_by_cob = {}
+        for p in self._pdos:
+            n = self.store.get(p.mapping, 0)
+            entries = tuple(MappingEntry.from_u32(self.store.get(p.mapping, i)) for i in range(1, n + 1))
+            p.entries = entries
+            p.dtypes = tuple(self.store.check_mappable(e, p.rx) for e in entries)
+            p.last_sent = None
+            cob = self.store.get(p.comm, 1)
+            if p.rx and not cob & PDO_COB_INVALID and entries:
+                self._rpdo_by_cob[cob & 0x7FF] = p
+
+    def _mapping_count_hook(self, p: _Pdo):
+        def hook(entry, value):
+            if not self.store.get(p.comm, 1) & PDO_COB_INVALID:
+                raise SdoAbortError(Abort.DEVICE_STATE, index=p.mapping, subindex=0)
+            entries = [MappingEntry.from_u32(self.store.get(p.mapping, i)) for i in range(1, value + 1)]
+            for e in entries:
+                self.store.check_mappable(e, p.rx)
+            if sum(e.bits for e in entries) > 64:
+                raise SdoAbortError(Abort.PDO_LENGTH, index=p.mapping, subindex=0)
+            self.store.set(p.mapping, 0, value)
+            self._refresh_pdos()
+        return hook
+
+    def _mapping_entry_hook(self, p: _Pdo):
+        def hook(entry, value):
+            if self.store.get(p.mapping, 0) != 0:
+                raise SdoAbortError(Abort.DEVICE_STATE, index=p.mapping, subindex=entry.subindex)
+            self.store.check_mappable(MappingEntry.from_u32(value), p.rx)
+        return hook
+
+    def _cob_hook(self, p: _Pdo):
+        def hook(entry, value):
+            cur = self.store.get(p.comm, 1)
+            # CiA 301: the COB-ID may only change while the PDO is invalid (bit 31 set)
+            if not cur & PDO_COB_INVALID and not value & PDO_COB_INVALID and (value & 0x7FF) != (cur & 0x7FF):
+                raise SdoAbortError(Abort.VALUE_RANGE, index=p.comm, subindex=1)
+            if value & 0x7FF == 0 or value & 0x2000_0000:
+                raise SdoAbortError(Abort.VALUE_RANGE, index=p.comm, subindex=1)
+            self.store.set(p.comm, 1, value)
+            self._refresh_pdos()
+        return hook
