@@ -329,6 +329,30 @@ class SdoAbortMessage(SdoMessage):
     code: int
 
 
+class ClientCommand(enum.IntEnum):
+    """SDO client command specifier: bits 5..7 of byte 0 of a request (CiA 301)."""
+
+    DOWNLOAD_SEGMENT = 0
+    INITIATE_DOWNLOAD = 1
+    INITIATE_UPLOAD = 2
+    UPLOAD_SEGMENT = 3
+    ABORT = 4
+
+
+class ServerCommand(enum.IntEnum):
+    """SDO server command specifier: bits 5..7 of byte 0 of a response (CiA 301)."""
+
+    UPLOAD_SEGMENT = 0
+    DOWNLOAD_SEGMENT = 1
+    INITIATE_UPLOAD = 2
+    INITIATE_DOWNLOAD = 3
+    ABORT = 4
+
+
+_CS_SHIFT = 5
+_CS_WITH_MUX = frozenset((ClientCommand.INITIATE_DOWNLOAD, ClientCommand.INITIATE_UPLOAD, ServerCommand.INITIATE_UPLOAD,
+                          ServerCommand.INITIATE_DOWNLOAD, ClientCommand.ABORT))
+"""Command specifiers of the SDO frames that carry index and subindex (either direction)."""
 _MUX = struct.Struct("<HB")
 _ABORT = struct.Struct("<BHBI")
 _SIZE = struct.Struct("<BHBI")
@@ -348,15 +372,15 @@ def _expedited(cs: int, index: int, sub: int, data: bytes) -> bytes:
     if not 1 <= len(data) <= 4:
         raise ProtocolError(f"SDO: expedited data must be 1..4 bytes, got {len(data)}")
     n = 4 - len(data)
-    return bytes((cs << 5 | n << 2 | 0x03,)) + _MUX.pack(index, sub) + bytes(data).ljust(4, b"\0")
+    return bytes((cs << _CS_SHIFT | n << 2 | 0x03,)) + _MUX.pack(index, sub) + bytes(data).ljust(4, b"\0")
 
 
 def _initiate_segmented(cs: int, index: int, sub: int, size: int | None) -> bytes:
     if size is None:
-        return bytes((cs << 5,)) + _MUX.pack(index, sub) + b"\0" * 4
+        return bytes((cs << _CS_SHIFT,)) + _MUX.pack(index, sub) + b"\0" * 4
     if not 0 <= size <= 0xFFFF_FFFF:
         raise ProtocolError(f"SDO: size {size} out of range")
-    return _SIZE.pack(cs << 5 | 0x01, index, sub, size)
+    return _SIZE.pack(cs << _CS_SHIFT | 0x01, index, sub, size)
 
 
 def _segment(cs: int, toggle: int, data: bytes, last: bool) -> bytes:
@@ -364,14 +388,14 @@ def _segment(cs: int, toggle: int, data: bytes, last: bool) -> bytes:
     if len(data) > 7:
         raise ProtocolError(f"SDO: a segment carries at most 7 bytes, got {len(data)}")
     n = 7 - len(data)
-    return bytes((cs << 5 | toggle << 4 | n << 1 | int(last),)) + bytes(data).ljust(7, b"\0")
+    return bytes((cs << _CS_SHIFT | toggle << 4 | n << 1 | int(last),)) + bytes(data).ljust(7, b"\0")
 
 
 def _encode_abort(m: SdoAbortMessage) -> bytes:
     _check_mux(m.index, m.subindex)
     if not 0 <= m.code <= 0xFFFF_FFFF:
         raise ProtocolError(f"SDO: abort code {m.code} out of range")
-    return _ABORT.pack(0x80, m.index, m.subindex, m.code)
+    return _ABORT.pack(ClientCommand.ABORT << _CS_SHIFT, m.index, m.subindex, m.code)  # same code both ways
 
 
 def encode_sdo_request(m: SdoMessage) -> bytes:
@@ -379,16 +403,16 @@ def encode_sdo_request(m: SdoMessage) -> bytes:
     if isinstance(m, SdoInitiateDownload):
         _check_mux(m.index, m.subindex)
         if m.data is not None:
-            return _expedited(1, m.index, m.subindex, m.data)
-        return _initiate_segmented(1, m.index, m.subindex, m.size)
+            return _expedited(ClientCommand.INITIATE_DOWNLOAD, m.index, m.subindex, m.data)
+        return _initiate_segmented(ClientCommand.INITIATE_DOWNLOAD, m.index, m.subindex, m.size)
     if isinstance(m, SdoDownloadSegment):
-        return _segment(0, m.toggle, m.data, m.last)
+        return _segment(ClientCommand.DOWNLOAD_SEGMENT, m.toggle, m.data, m.last)
     if isinstance(m, SdoInitiateUpload):
         _check_mux(m.index, m.subindex)
-        return bytes((0x40,)) + _MUX.pack(m.index, m.subindex) + b"\0" * 4
+        return bytes((ClientCommand.INITIATE_UPLOAD << _CS_SHIFT,)) + _MUX.pack(m.index, m.subindex) + b"\0" * 4
     if isinstance(m, SdoUploadSegmentRequest):
         _check_toggle(m.toggle)
-        return bytes((0x60 | m.toggle << 4,)) + b"\0" * 7
+        return bytes((ClientCommand.UPLOAD_SEGMENT << _CS_SHIFT | m.toggle << 4,)) + b"\0" * 7
     if isinstance(m, SdoAbortMessage):
         return _encode_abort(m)
     raise ProtocolError(f"SDO: {type(m).__name__} is not a client request")
@@ -399,16 +423,16 @@ def encode_sdo_response(m: SdoMessage) -> bytes:
     if isinstance(m, SdoUploadResponse):
         _check_mux(m.index, m.subindex)
         if m.data is not None:
-            return _expedited(2, m.index, m.subindex, m.data)
-        return _initiate_segmented(2, m.index, m.subindex, m.size)
+            return _expedited(ServerCommand.INITIATE_UPLOAD, m.index, m.subindex, m.data)
+        return _initiate_segmented(ServerCommand.INITIATE_UPLOAD, m.index, m.subindex, m.size)
     if isinstance(m, SdoUploadSegment):
-        return _segment(0, m.toggle, m.data, m.last)
+        return _segment(ServerCommand.UPLOAD_SEGMENT, m.toggle, m.data, m.last)
     if isinstance(m, SdoDownloadResponse):
         _check_mux(m.index, m.subindex)
-        return bytes((0x60,)) + _MUX.pack(m.index, m.subindex) + b"\0" * 4
+        return bytes((ServerCommand.INITIATE_DOWNLOAD << _CS_SHIFT,)) + _MUX.pack(m.index, m.subindex) + b"\0" * 4
     if isinstance(m, SdoDownloadSegmentResponse):
         _check_toggle(m.toggle)
-        return bytes((0x20 | m.toggle << 4,)) + b"\0" * 7
+        return bytes((ServerCommand.DOWNLOAD_SEGMENT << _CS_SHIFT | m.toggle << 4,)) + b"\0" * 7
     if isinstance(m, SdoAbortMessage):
         return _encode_abort(m)
     raise ProtocolError(f"SDO: {type(m).__name__} is not a server response")
@@ -428,17 +452,17 @@ def decode_sdo_request(data: bytes) -> SdoMessage:
     """Client -> server frame; raises ProtocolError for a bad length or command specifier."""
     _need_len(data, 8, "SDO request")
     b0 = data[0]
-    ccs = b0 >> 5
-    if ccs == 1:
+    ccs = b0 >> _CS_SHIFT
+    if ccs == ClientCommand.INITIATE_DOWNLOAD:
         return _decode_initiate(b0, data, SdoInitiateDownload, SdoInitiateDownload)
-    if ccs == 0:
+    if ccs == ClientCommand.DOWNLOAD_SEGMENT:
         n = b0 >> 1 & 7
         return SdoDownloadSegment(b0 >> 4 & 1, bytes(data[1:8 - n]), bool(b0 & 1))
-    if ccs == 2:
+    if ccs == ClientCommand.INITIATE_UPLOAD:
         return SdoInitiateUpload(*_MUX.unpack_from(data, 1))
-    if ccs == 3:
+    if ccs == ClientCommand.UPLOAD_SEGMENT:
         return SdoUploadSegmentRequest(b0 >> 4 & 1)
-    if ccs == 4:
+    if ccs == ClientCommand.ABORT:
         _, index, sub, code = _ABORT.unpack(data)
         return SdoAbortMessage(index, sub, code)
     raise ProtocolError(f"SDO request: client command specifier {ccs} not supported (0x{b0:02X})")
@@ -448,17 +472,17 @@ def decode_sdo_response(data: bytes) -> SdoMessage:
     """Server -> client frame; raises ProtocolError for a bad length or command specifier."""
     _need_len(data, 8, "SDO response")
     b0 = data[0]
-    scs = b0 >> 5
-    if scs == 2:
+    scs = b0 >> _CS_SHIFT
+    if scs == ServerCommand.INITIATE_UPLOAD:
         return _decode_initiate(b0, data, SdoUploadResponse, SdoUploadResponse)
-    if scs == 0:
+    if scs == ServerCommand.UPLOAD_SEGMENT:
         n = b0 >> 1 & 7
         return SdoUploadSegment(b0 >> 4 & 1, bytes(data[1:8 - n]), bool(b0 & 1))
-    if scs == 3:
+    if scs == ServerCommand.INITIATE_DOWNLOAD:
         return SdoDownloadResponse(*_MUX.unpack_from(data, 1))
-    if scs == 1:
+    if scs == ServerCommand.DOWNLOAD_SEGMENT:
         return SdoDownloadSegmentResponse(b0 >> 4 & 1)
-    if scs == 4:
+    if scs == ServerCommand.ABORT:
         _, index, sub, code = _ABORT.unpack(data)
         return SdoAbortMessage(index, sub, code)
     raise ProtocolError(f"SDO response: server command specifier {scs} not supported (0x{b0:02X})")
@@ -466,7 +490,7 @@ def decode_sdo_response(data: bytes) -> SdoMessage:
 
 def sdo_mux(data: bytes) -> tuple[int, int] | None:
     """(index, subindex) of an 8-byte initiate/abort SDO frame, else None (for error replies)."""
-    if len(data) == 8 and data[0] >> 5 in (1, 2, 3, 4):
+    if len(data) == 8 and data[0] >> _CS_SHIFT in _CS_WITH_MUX:
         return _MUX.unpack_from(data, 1)
     return None
 
