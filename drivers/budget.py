@@ -28,6 +28,11 @@ def frame_bits(n_bytes: int, stuffing: bool = True) -> int:
     return bits
 
 
+def load_fraction(bits: float, duration_ns: float, bitrate_bps: float) -> float:
+    """Fraction of ``duration_ns`` that ``bits`` occupy the bus at ``bitrate_bps`` (the bus load)."""
+    return bits * 1e9 / (bitrate_bps * duration_ns)
+
+
 def bits_for_counts(counts_by_length: Iterable[int], stuffing: bool = True) -> int:
     """Bits on the wire of frames counted by data length (index 0..8 = bytes of data)."""
     return sum(int(n) * frame_bits(k, stuffing) for k, n in enumerate(counts_by_length))
@@ -83,15 +88,15 @@ class CycleBudget:
     @property
     def load_worst(self) -> float:
         """Fraction of the period the frames occupy the bus, worst-case stuffing (average)."""
-        return self.bits_worst * 1e9 / (self.bitrate_bps * self.period_ns)
+        return load_fraction(self.bits_worst, self.period_ns, self.bitrate_bps)
 
     @property
     def load_nominal(self) -> float:
-        return self.bits_nominal * 1e9 / (self.bitrate_bps * self.period_ns)
+        return load_fraction(self.bits_nominal, self.period_ns, self.bitrate_bps)
 
     @property
     def load_worst_cycle(self) -> float:
-        return self.bits_worst_cycle * 1e9 / (self.bitrate_bps * self.period_ns)
+        return load_fraction(self.bits_worst_cycle, self.period_ns, self.bitrate_bps)
 
     @property
     def wire_time_ns(self) -> int:

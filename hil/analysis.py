@@ -176,8 +176,9 @@ def analyze(log: Log, smooth_s: float = SMOOTH_S) -> dict:
         out["timing_us"] = t
     if cfg.get("robot.model") and rate:
         from drivers.budget import arm_cycle_budget
+        from hil.config import period_ns_of
         dof = 3 if cfg["robot.model"] == "planar3" else 7
-        b = arm_cycle_budget(dof, round(1e9 / rate), packed=cfg.get("bus.packed_rpdo") == "True")
+        b = arm_cycle_budget(dof, period_ns_of(rate), packed=cfg.get("bus.packed_rpdo") == "True")
         out["bus_load"] = {"worst_case": round(b.load_worst, 4), "nominal": round(b.load_nominal, 4),
                            "busiest_cycle": round(b.load_worst_cycle, 4), "text": "model: " + b.describe()}
     measured = bus_load_from_log(log)
@@ -192,17 +193,17 @@ def bus_load_from_log(log: Log) -> dict | None:
     (every frame, both directions), else from the daemon's end-of-run counts (metadata)."""
     frames = log.messages.get(lf.CAN_FRAMES.name)
     if frames and len(frames) > 1:
-        from drivers.budget import bits_for_counts
+        from drivers.budget import bits_for_counts, load_fraction
         n_by_len = np.bincount([len(m["data"]) // 2 for _, m in frames], minlength=9)
-        secs = (frames[-1][0] - frames[0][0]) * 1e-9
+        span_ns = frames[-1][0] - frames[0][0]
         rate = float(log.metadata.get("config", {}).get("bus.bitrate", "1000000"))
-        if secs > 0:
-            w = bits_for_counts(n_by_len, True) / secs
-            nom = bits_for_counts(n_by_len, False) / secs
-            return {"source": lf.CAN_FRAMES.name, "frames": len(frames), "duration_s": round(secs, 3),
-                    "load_worst": round(w / rate, 4), "load_nominal": round(nom / rate, 4),
-                    "text": f"bus load measured from {len(frames)} logged frames: {100 * w / rate:.1f}% worst-case stuffing, "
-                            f"{100 * nom / rate:.1f}% nominal"}
+        if span_ns > 0:
+            w = load_fraction(bits_for_counts(n_by_len, True), span_ns, rate)
+            nom = load_fraction(bits_for_counts(n_by_len, False), span_ns, rate)
+            return {"source": lf.CAN_FRAMES.name, "frames": len(frames), "duration_s": round(span_ns * 1e-9, 3),
+                    "load_worst": round(w, 4), "load_nominal": round(nom, 4),
+                    "text": f"bus load measured from {len(frames)} logged frames: {100 * w:.1f}% worst-case stuffing, "
+                            f"{100 * nom:.1f}% nominal"}
     meta = log.metadata.get("bus_load")
     if meta:
         d = {k: float(v) for k, v in meta.items()}

@@ -34,7 +34,7 @@ import numpy as np
 import logformat as lf
 from drivers.bus import resolve_bus_spec
 from drivers.errors import BusSpecError
-from hil.config import ConfigError, load_scenario, scenario_path
+from hil.config import ConfigError, load_scenario, period_ns_of, scenario_path
 from realtime.netns import in_private_netns, prepare_private_netns
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -107,7 +107,7 @@ class Jitter:
         if not duration > 0:
             raise ConfigError(f"--duration must be > 0 s, got {duration}")
         self.duration = duration
-        self.period_ns = round(1e9 / self.rate)
+        self.period_ns = period_ns_of(self.rate)
         self.rt = rt
         self.force = force
         self.spec, _ = resolve_bus_spec(bus, standalone=True)

@@ -30,6 +30,11 @@ HOME_Q0 = {"planar3": (0.4, 1.2, 0.9), "lwa3": (0.0, 0.5, 0.0, 1.3, 0.0, 0.8, 0.
 """Default initial joint positions [rad]: away from singularities and joint limits."""
 
 
+def period_ns_of(rate_hz: float) -> int:
+    """Control period in integer ns of a rate [Hz] (333 Hz -> 3,003,003 ns, DESIGN 3.4)."""
+    return round(1e9 / rate_hz)
+
+
 def default_urdf(model: str) -> Path:
     """The shipped URDF of a robot model (one source for the sim and the controller)."""
     return ROBOT_DIR / f"{model}.urdf"
@@ -120,7 +125,7 @@ class RunConfig:
     @property
     def period_ns(self) -> int:
         """Control period in integer ns (333 Hz -> 3,003,003 ns)."""
-        return round(1e9 / self.rate_hz)
+        return period_ns_of(self.rate_hz)
 
 
 @dataclass(frozen=True, kw_only=True)
