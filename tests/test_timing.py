@@ -96,7 +96,7 @@ def test_foreign_traffic_in_real_time_keeps_the_rate_and_is_counted(tmp_path):
     udp_multicast during a real-time lwa3 run at 333 Hz. Expected: no crash, the deadline
     rate kept within 1%, every injected frame that reached the master counted. A fault is
     allowed only as one the machine caused (``run_realtime``), and then the run is made again."""
-    res, out, _ = run_realtime(lambda k: (orchestrate("lwa3-sinusoid", tmp_path / f"foreign{k}.mcap", 4.0, "realtime",
+    res, out, _ = run_realtime(lambda k: (orchestrate("lwa3-sinusoid", tmp_path / f"foreign{k}.mcap", 6.0, "realtime",
                                                       "inject", "--no-nric"), tmp_path / f"foreign{k}.mcap"),
                                expect_fault=False)
     t = json.loads([ln for ln in res["stdout"].splitlines() if ln.startswith("controller: timing ")][-1][19:])
