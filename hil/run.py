@@ -1,7 +1,8 @@
 """``hil run``: the sim target and the controller together, one merged log, a summary.
 
-On an in-process virtual bus (``--bus auto`` without vcan0, or ``virtual:NAME``) the sim
-target runs in a thread of this process and the daemon's loop in the main thread; on
+On an in-process virtual bus (``--bus auto`` without vcan0, or ``virtual:NAME``) in
+lock-step the sim target is driven in the daemon's own thread (``sim_target.inline``: no
+thread hand-over per frame), in real time it runs in a thread of this process; on
 socketcan or udp_multicast both run as their own processes (``python -m sim_target``,
 ``python -m controller``). The sim's ``/sim/truth`` file is merged into the run's MCAP.
 Ctrl-C stops everything cleanly (the daemon's clean stop; the child processes get the
@@ -109,14 +110,19 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
     from controller.daemon import StopFlag, run as run_daemon
     from controller.recorder import Recorder
     from sim_target.arm import SimArm
+    from sim_target.inline import InlineSimBus
     from sim_target.runner import SimRunner
     from sim_target.truth import TruthWriter
 
     view = controller_view(scen)
     arm = SimArm(scen, lockstep=lockstep)
     arm.truth = TruthWriter(truth_log, flatten(scen))
-    sim_bus, bus = open_bus(spec), open_bus(spec)
-    runner = SimRunner(sim_bus, arm).start()
+    if lockstep:  # the sim in the daemon's thread, frames in order through InlineSimBus
+        sim_bus, runner = None, None
+        bus = InlineSimBus(arm, channel=spec.channel)
+    else:
+        sim_bus, bus = open_bus(spec), open_bus(spec)
+        runner = SimRunner(sim_bus, arm).start()
     urdf = Path(view.robot.urdf_path)
     rec = Recorder(ctl_log, view.robot.dof, flatten(view) | {"run.nric": str(nric), "run.lockstep": str(lockstep)},
                    {urdf.name: urdf.read_bytes()}, blocking=lockstep, frames=view.bus.record_frames)
@@ -130,8 +136,9 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
             signal.signal(s, h)
         bus.shutdown()
         rec.close()
-        runner.stop()
-        sim_bus.shutdown()
+        if runner is not None:
+            runner.stop()
+            sim_bus.shutdown()
         arm.truth.close()
     if res.exit_code:
         print(f"hil: fault: {res.reason}", file=sys.stderr)

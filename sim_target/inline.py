@@ -1,0 +1,81 @@
+"""The sim target on the master's own thread: lock-step without a thread hand-over.
+
+:class:`InlineSimBus` is a python-can bus (``can.BusABC``) whose far end is a
+:class:`~sim_target.arm.SimArm`: ``send()`` hands each frame to the arm at once, in order,
+and queues the frames the arm answers with; ``recv()`` takes them from that queue. Every
+frame is still encoded and decoded by the codec on both sides and passes through a
+python-can bus, in order, exactly as the threaded :class:`~sim_target.runner.SimRunner`
+delivers it (DESIGN 3.4: at SYNC k the nodes latch the RPDOs of cycle k-1, sample and
+answer, then the plant integrates one period), so a run gives the same log; what goes is
+the hand-over of every frame between two threads under one GIL, which was a fifth of a
+lock-step cycle (docs/BENCHMARKS.md).
+
+Lock-step only: in real time the plant must run on its own clock between SYNCs, which
+needs the runner's thread (or process). Heartbeats and the nodes' other timed duties run
+at each SYNC and while the master waits with nothing queued.
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+from typing import Callable
+
+import can
+
+from drivers.protocol import COB_SYNC
+from sim_target.arm import SimArm
+
+
+class InlineSimBus(can.BusABC):
+    """A bus with the simulated arm on its other end, driven in the caller's thread."""
+
+    def __init__(self, arm: SimArm, *, channel: str = "inline", clock: Callable[[], int] = time.monotonic_ns,
+                 idle_sleep_s: float = 0.001, **kwargs):
+        if not arm.lockstep:
+            raise ValueError("InlineSimBus drives the arm in the master's thread: lock-step only "
+                             "(real time needs the sim's own clock: sim_target.runner.SimRunner)")
+        self.arm = arm
+        self.clock = clock
+        self.idle_sleep_s = idle_sleep_s
+        self.channel_info = f"inline sim target ({channel})"
+        self._rx: deque[can.Message] = deque()
+        self.frames_in = 0
+        self.frames_out = 0
+        super().__init__(channel=channel, **kwargs)
+        self._queue(arm.power_on(clock()))
+
+    def _queue(self, frames) -> None:
+        rx = self._rx
+        for f in frames:
+            rx.append(can.Message(arbitration_id=f.cob_id, data=f.data, is_extended_id=False, is_rx=True,
+                                  channel=self.channel_info))
+        self.frames_out += len(frames)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Deliver one frame to the arm's nodes and queue their answers (never blocks)."""
+        if msg.is_extended_id or msg.is_error_frame:
+            for n in self.arm.nodes:
+                n.counters["extended_id_ignored" if msg.is_extended_id else "other_traffic"] += 1
+            return
+        arm = self.arm
+        now = self.clock()
+        self.frames_in += 1
+        self._queue(arm.handle(msg.arbitration_id, bytes(msg.data), now, rtr=msg.is_remote_frame))
+        if msg.arbitration_id == COB_SYNC:
+            arm.finish_cycle()  # the plant integrates one period after this SYNC's TPDOs
+            self._queue(arm.tick(now))
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._rx:
+            return self._rx.popleft(), False
+        # nothing queued: nothing else is on this bus, so only time can make frames (the
+        # nodes' heartbeats): let it pass, at most ``timeout``
+        self._queue(self.arm.tick(self.clock()))
+        if not self._rx and timeout:
+            time.sleep(min(timeout, self.idle_sleep_s))
+            self._queue(self.arm.tick(self.clock()))
+        return (self._rx.popleft(), False) if self._rx else (None, False)
+
+    def shutdown(self) -> None:
+        self._rx.clear()
+        super().shutdown()
