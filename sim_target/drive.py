@@ -23,12 +23,68 @@ Integration (called by the plant at every substep h):
 - the linear damping part of the friction, c = N^2 (sigma1 + sigma2) + b_j, is returned
   separately so that the plant treats it implicitly (it is far too stiff for explicit
   Euler with the reflected inertia: e.g. 2000 N m s/rad on 0.03 kg m^2).
+
+The per-substep arithmetic is compiled (numba, per joint, in float64 as numpy computes
+it): on 3-7 joints numpy's per-call overhead was most of the cost (about 30 us of numpy
+calls per substep against a few us of arithmetic, docs/BENCHMARKS.md). ``exp`` may round
+differently from numpy's in the last bit.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
+
+
+@njit(cache=True, inline="always")
+def _current_joint(i, tau_cmd, dq, alpha, inv_ktN, emf_R, Vs_R, I_max):
+    """One joint's current loop over one substep: the new current [A], clipped to what the
+    supply can push against the back-EMF and to the current limit."""
+    emf = emf_R * dq
+    lo = max(-I_max, -Vs_R - emf)
+    hi = max(lo, min(I_max, Vs_R - emf))
+    i_cl = min(max(tau_cmd * inv_ktN, lo), hi)
+    return min(max(i + (i_cl - i) * alpha, lo), hi)
+
+
+@njit(cache=True, inline="always")
+def _friction_joint(z, dq, h, N, F_c, dF, inv_ws, sigma0, inv_s0, N_s0, N_s1):
+    """One joint's LuGre bristle over one substep (exact for w held): (new z, explicit part
+    of the joint friction torque [N m])."""
+    w = N * dq
+    g = F_c + dF * math.exp(-(w * inv_ws) ** 2)
+    rate = sigma0 * abs(w) / g
+    z_ss = (1.0 if w > 0 else -1.0 if w < 0 else 0.0) * g * inv_s0
+    z_new = z_ss + (z - z_ss) * math.exp(-h * rate)
+    # F_m = sigma0 z + sigma1 (w - sigma0 |w| z / g) + sigma2 w: the w terms go implicit
+    return z_new, (N_s0 - N_s1 * rate) * z_new
+
+
+@njit(cache=True)
+def _current_step(i, tau_cmd, dq, alpha, inv_ktN, emf_R, Vs_R, I_max, ktN, eta_ktN, tau_out, meas_out):
+    for j in range(i.size):
+        i[j] = _current_joint(i[j], tau_cmd[j], dq[j], alpha[j], inv_ktN[j], emf_R[j], Vs_R[j], I_max[j])
+        tau_out[j] = eta_ktN[j] * i[j]
+        meas_out[j] = ktN[j] * i[j]
+
+
+@njit(cache=True)
+def _drive_substep(i, z, tau_cmd, dq, h, friction, alpha, inv_ktN, emf_R, Vs_R, I_max, eta_ktN, ktN, N, F_c, dF,
+                   inv_ws, sigma0, inv_s0, N_s0, N_s1, c, tau_out, meas_out):
+    """Current loop, friction and the implicit damping's explicit share in one pass: the
+    joint torque for the rigid body [N m] and the measured current-derived torque."""
+    for j in range(i.size):
+        ij = _current_joint(i[j], tau_cmd[j], dq[j], alpha[j], inv_ktN[j], emf_R[j], Vs_R[j], I_max[j])
+        i[j] = ij
+        meas_out[j] = ktN[j] * ij
+        t = eta_ktN[j] * ij
+        if friction:
+            z[j], f = _friction_joint(z[j], dq[j], h, N[j], F_c[j], dF[j], inv_ws[j], sigma0[j], inv_s0[j],
+                                      N_s0[j], N_s1[j])
+            t = t - f
+        tau_out[j] = t - c[j] * dq[j]
 
 
 @dataclass
@@ -112,11 +168,21 @@ class DriveTrain:
         measured current-derived torque) [N m]."""
         if h != self._h:
             self._prepare(h)
-        lo, hi = self.current_limits(dq)
-        i_cl = np.minimum(np.maximum(tau_cmd * self._inv_ktN, lo), hi)
-        self.i = np.minimum(np.maximum(self.i + (i_cl - self.i) * self._alpha, lo), hi)
-        tau_m = self._ktN * self.i
-        return self._eta_ktN * self.i, tau_m
+        tau, meas = np.empty_like(self.i), np.empty_like(self.i)
+        _current_step(self.i, np.asarray(tau_cmd, float), np.asarray(dq, float), self._alpha, self._inv_ktN,
+                      self._emf_R, self._Vs_R, self.p.I_max, self._ktN, self._eta_ktN, tau, meas)
+        return tau, meas
+
+    def substep(self, tau_cmd: np.ndarray, dq: np.ndarray, h: float, tau_out: np.ndarray,
+                meas_out: np.ndarray) -> None:
+        """One plant substep of the whole drive train: ``tau_out`` = motor torque at the joint
+        - explicit friction - c dq (the plant adds c dq_new implicitly), ``meas_out`` = the
+        current-derived torque [N m]."""
+        if h != self._h:
+            self._prepare(h)
+        _drive_substep(self.i, self.z, tau_cmd, dq, h, self.has_friction, self._alpha, self._inv_ktN, self._emf_R,
+                       self._Vs_R, self.p.I_max, self._eta_ktN, self._ktN, self.p.N, self._F_c, self._dF,
+                       self._inv_ws, self.p.sigma0, self._inv_s0, self._N_s0, self._N_s1, self.c, tau_out, meas_out)
 
     def limited(self, tau_cmd: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """Joints whose commanded torque exceeds what the drive can deliver now."""
@@ -127,21 +193,6 @@ class DriveTrain:
     def g(self, w: np.ndarray) -> np.ndarray:
         """Stribeck curve g(w) = F_c + (F_s - F_c) exp(-(w/w_s)^2), motor side [N m]."""
         return self._F_c + self._dF * np.exp(-(w * self._inv_ws) ** 2)
-
-    def step_friction(self, dq: np.ndarray, h: float) -> np.ndarray:
-        """Advance z by h at joint speed dq; returns the explicit part of the joint friction
-        torque (the total is explicit + c dq_new, c = ``self.c``) [N m]."""
-        if not self.has_friction:
-            return 0.0
-        p = self.p
-        w = p.N * dq
-        g = self._F_c + self._dF * np.exp(-(w * self._inv_ws) ** 2)
-        rate = p.sigma0 * np.abs(w) / g
-        z_ss = np.sign(w) * g * self._inv_s0
-        z = z_ss + (self.z - z_ss) * np.exp(-h * rate)
-        self.z = z
-        # F_m = sigma0 z + sigma1 (w - sigma0 |w| z / g) + sigma2 w: the w terms go implicit
-        return (self._N_s0 - self._N_s1 * rate) * z
 
     def friction_torque(self, dq: np.ndarray) -> np.ndarray:
         """tau_f at the current state (joint side) [N m], for logging / energy checks."""

@@ -14,8 +14,28 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
+from numba import njit
 
 from hil.config.robot_model import build_model
+
+
+@njit(cache=True)
+def _integrate(q, dq, ddq, h, locked, lower, upper) -> None:
+    """Semi-implicit Euler, in place: dq += h ddq, q += h dq; a locked joint (brake) keeps
+    dq = 0; a joint past its hard stop is clamped there and its velocity into the stop
+    removed (a perfectly inelastic stop)."""
+    for j in range(q.size):
+        v = 0.0 if locked[j] else dq[j] + h * ddq[j]
+        x = q[j] + h * v
+        if x < lower[j]:
+            x = lower[j]
+            if v < 0.0:
+                v = 0.0
+        elif x > upper[j]:
+            x = upper[j]
+            if v > 0.0:
+                v = 0.0
+        q[j], dq[j] = x, v
 
 
 class ArmPlant:
@@ -66,40 +86,29 @@ class ArmPlant:
         drive = self.drive
         tau = np.asarray(tau, dtype=float)
         model, data = self.model, self.data
-        c = None
         if drive is not None and np.any(drive.c > 0):
             if self._step_h != h:
                 self._step_model = pin.Model(self.model)
                 self._step_model.armature = drive.p.armature + h * drive.c
                 self._step_data = self._step_model.createData()
                 self._step_h = h
-            model, data, c = self._step_model, self._step_data, drive.c
-        any_locked = bool(locked.any())
+            model, data = self._step_model, self._step_data
+        q, dq = np.array(self.q, dtype=float), np.array(self.dq, dtype=float)  # integrated in place
+        tau_total, meas = np.empty(self.nq), np.empty(self.nq)
+        lower, upper = self.lower, self.upper
         for _ in range(n):
             if drive is not None:
-                tau_total, self.tau_measured = drive.step_current(tau, self.dq, h)
-                tau_total = tau_total - drive.step_friction(self.dq, h)
-                if c is not None:
-                    tau_total = tau_total - c * self.dq
+                drive.substep(tau, dq, h, tau_total, meas)  # c dq (if any) is in tau_total, explicit share
+                applied = tau_total
             else:
-                tau_total = tau
-                self.tau_measured = tau
+                applied = meas = tau
             if f_ext_world is not None:
-                J = pin.computeFrameJacobian(self.model, self.data, self.q, self.ee_frame,
-                                             pin.LOCAL_WORLD_ALIGNED)[:3]
-                tau_total = tau_total + J.T @ f_ext_world
-            ddq = pin.aba(model, data, self.q, self.dq, tau_total)
-            if any_locked:
-                ddq[locked] = 0.0
-            self.dq = self.dq + h * ddq
-            if any_locked:
-                self.dq[locked] = 0.0
-            self.q = self.q + h * self.dq
-            if (self.q < self.lower).any() or (self.q > self.upper).any():
-                low, high = self.q < self.lower, self.q > self.upper
-                self.q = np.clip(self.q, self.lower, self.upper)
-                self.dq[low & (self.dq < 0)] = 0.0
-                self.dq[high & (self.dq > 0)] = 0.0
+                J = pin.computeFrameJacobian(self.model, self.data, q, self.ee_frame, pin.LOCAL_WORLD_ALIGNED)[:3]
+                applied = applied + J.T @ f_ext_world
+            ddq = pin.aba(model, data, q, dq, applied)
+            _integrate(q, dq, ddq, h, locked, lower, upper)
+        self.q, self.dq = q, dq
+        self.tau_measured = meas.copy() if drive is not None else np.array(tau)
         self.time_s += duration_s
         if drive is not None:
             self.torque_limited = drive.limited(tau, self.dq)
