@@ -319,14 +319,16 @@ def measured_bus_load(stats, duration_ns: int, bitrate_bps: int, *, cycles: int)
     """DESIGN 3.3 from the frames this master actually sent and received in the cyclic
     phase (heartbeats included, bring-up and own echoes excluded): bits per second at nominal
     and worst-case stuffing, as a fraction of the bit rate."""
-    from drivers.budget import bits_for_counts
+    from drivers.budget import bits_for_counts, load_fraction
     counts = [a + b for a, b in zip(stats.frames_tx, stats.frames_rx)]
     bits_w, bits_n = bits_for_counts(counts, True), bits_for_counts(counts, False)
-    secs = max(duration_ns, 1) * 1e-9
+    duration_ns = max(duration_ns, 1)
+    secs = duration_ns * 1e-9
     return {"frames": sum(counts), "frames_tx": sum(stats.frames_tx), "frames_rx": sum(stats.frames_rx),
             "duration_s": round(secs, 3), "cycles": cycles, "bitrate_bps": bitrate_bps,
             "bits_per_s_worst": round(bits_w / secs), "bits_per_s_nominal": round(bits_n / secs),
-            "load_worst": round(bits_w / secs / bitrate_bps, 4), "load_nominal": round(bits_n / secs / bitrate_bps, 4),
+            "load_worst": round(load_fraction(bits_w, duration_ns, bitrate_bps), 4),
+            "load_nominal": round(load_fraction(bits_n, duration_ns, bitrate_bps), 4),
             "late_frames": stats.late_frames, "send_failures": stats.send_failures,
             "error_frames": stats.counters.get("error_frames", 0), "foreign_ignored": stats.foreign_ignored,
             "malformed": stats.malformed}

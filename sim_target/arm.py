@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from drivers.protocol.codec import Frame
-from drivers.protocol.constants import COB_SYNC
+from drivers.protocol.constants import COB_SYNC, emcy_cob, heartbeat_cob, sdo_tx_cob, tpdo_cob
 from drivers.protocol.od import JointParams
 from hil.config import Scenario
 from sim_target.node import FtNode, JointIO, JointNode, WrenchIO
@@ -83,7 +83,7 @@ class SimArm:
         ids = set()
         for n in self.nodes:
             nid = n.node_id
-            ids |= {0x080 + nid, 0x580 + nid, 0x700 + nid, 0x180 + nid, 0x280 + nid, 0x380 + nid, 0x480 + nid}
+            ids |= {emcy_cob(nid), sdo_tx_cob(nid), heartbeat_cob(nid), *(tpdo_cob(n, nid) for n in (1, 2, 3, 4))}
         return ids
 
     def power_on(self, now_ns: int) -> list[Frame]:

@@ -15,6 +15,7 @@ import can
 
 from drivers.budget import frame_bits
 from drivers.bus import send_frame
+from drivers.protocol.constants import COB_SYNC
 from sim_target.arm import SimArm
 
 
@@ -100,7 +101,7 @@ class SimRunner:
                     if self.wire_time:  # the master's frame reaches us after its own wire time
                         self._wait_for_wire(len(msg.data))
                         now = self.clock()
-                    is_sync = msg.arbitration_id == 0x080 and not msg.is_remote_frame
+                    is_sync = msg.arbitration_id == COB_SYNC and not msg.is_remote_frame
                     if is_sync and not arm.lockstep:
                         self._catch_up(now, period)
                     self.frames_in += 1

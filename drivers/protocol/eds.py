@@ -50,7 +50,7 @@ def generate_eds(od: ObjectDictionary, file_name: str) -> str:
     n_tpdo = sum(1 for o in od.objects if 0x1800 <= o.index < 0x1A00)
     out = [
         "[FileInfo]", f"FileName={file_name}", "FileVersion=1", "FileRevision=1", "EDSVersion=4.0",
-        f"Description={name_entry.default} (lwa3-hil simulated device, generated from drivers/od.py)",
+        f"Description={name_entry.default} (lwa3-hil simulated device, generated from drivers/protocol/od.py)",
         "CreatedBy=lwa3-hil", "",
         "[DeviceInfo]", "VendorName=lwa3-hil", f"VendorNumber=0x{ident[1]:08X}",
         f"ProductName={name_entry.default}", f"ProductNumber=0x{ident[2]:08X}",
