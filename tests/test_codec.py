@@ -222,3 +222,22 @@ def test_unpack_value_raises_only_protocol_error(dt, data):
         return
     if dt is not c.DataType.REAL32:
         assert c.pack_value(dt, v) == data
+
+
+def test_pdo_layout_packs_like_the_values_one_by_one_and_refuses_what_pack_value_refuses():
+    D = c.DataType
+    layout = c.PdoLayout([D.INTEGER32, D.INTEGER16, D.UNSIGNED8, D.BOOLEAN])
+    vals = [-500000, 1250, 255, 1]
+    assert layout.pack(vals) == b"".join(c.pack_value(dt, v) for dt, v in zip(layout.dtypes, vals))
+    assert layout.size == 8 and layout.unpack(layout.pack(vals)) == tuple(vals)
+    for bad, msg in (([0x8000_0000, 0, 0, 0], "does not fit INTEGER32"), ([0, 0x8000, 0, 0], "does not fit INTEGER16"),
+                     ([0, 0, 0, 2], "BOOLEAN must be 0 or 1"), ([0, 1.0, 0, 0], "INTEGER16 needs an int"),
+                     ([True, 0, 0, 0], "needs an int")):
+        with pytest.raises(c.ProtocolError, match=msg):
+            layout.pack(bad)
+    with pytest.raises(c.ProtocolError, match=r"PDO \(mapped length\)"):
+        layout.unpack(b"\x00" * 7)
+    with pytest.raises(c.ProtocolError, match="BOOLEAN must be 0 or 1"):
+        layout.unpack(b"\x00" * 7 + b"\x02")
+    with pytest.raises(c.ProtocolError, match="only integer types"):
+        c.PdoLayout([D.VISIBLE_STRING])

@@ -702,17 +702,52 @@ class MappingEntry(NamedTuple):
         return self.index << 16 | self.subindex << 8 | self.bits
 
 
+class PdoLayout:
+    """The wire layout of one PDO mapping: its byte-aligned types, in mapping order, packed
+    and unpacked by one ``struct`` (a node builds it when the mapping changes, then uses
+    it at every SYNC / RPDO). The same checks as :func:`pack_value`: integers only, each
+    in its type's range (a BOOLEAN 0 or 1), else ProtocolError."""
+
+    def __init__(self, dtypes: Sequence[DataType]):
+        self.dtypes = tuple(dtypes)
+        bad = [dt.name for dt in self.dtypes if dt not in _DT_INT_RANGE]
+        if bad:
+            raise ProtocolError(f"PDO layout: only integer types are mapped here, got {', '.join(bad)}")
+        self._struct = struct.Struct("<" + "".join(_DT_FMT[dt][1] for dt in self.dtypes))
+        self.size = self._struct.size
+        """mapped length [bytes]"""
+        self._bool = tuple(i for i, dt in enumerate(self.dtypes) if dt is DataType.BOOLEAN)
+
+    def pack(self, values: Sequence[int]) -> bytes:
+        try:
+            data = self._struct.pack(*values)
+        except struct.error:  # a wrong type or a value out of range: say which
+            for dt, v in zip(self.dtypes, values):
+                pack_value(dt, v)
+            raise ProtocolError(f"PDO layout {[dt.name for dt in self.dtypes]}: {len(values)} values "
+                                f"for {len(self.dtypes)} mapped objects") from None
+        for i in self._bool:
+            if values[i] not in (0, 1) or isinstance(values[i], float):
+                raise ProtocolError(f"BOOLEAN must be 0 or 1, got {values[i]!r}")
+        for v in values:
+            if isinstance(v, bool) or not isinstance(v, int):
+                pack_value(DataType.INTEGER32, v)  # raises: integers only
+        return data
+
+    def unpack(self, data: bytes) -> tuple[int, ...]:
+        _need_len(data, self.size, "PDO (mapped length)")
+        values = self._struct.unpack(data)
+        for i in self._bool:
+            if values[i] > 1:
+                raise ProtocolError(f"BOOLEAN must be 0 or 1, got {values[i]}")
+        return values
+
+
 def pack_pdo(fields: Sequence[tuple[DataType, int]]) -> bytes:
     """Pack mapped integer values (byte-aligned types only) in mapping order."""
-    return b"".join(pack_value(dt, v) for dt, v in fields)
+    return PdoLayout([dt for dt, _ in fields]).pack([v for _, v in fields])
 
 
 def unpack_pdo(dtypes: Sequence[DataType], data: bytes) -> list[int]:
     """Split PDO data into values of the given byte-aligned types (length must match)."""
-    need = sum(dt.size or 0 for dt in dtypes)
-    _need_len(data, need, "PDO (mapped length)")
-    out, pos = [], 0
-    for dt in dtypes:
-        out.append(unpack_value(dt, data[pos:pos + dt.size]))
-        pos += dt.size
-    return out
+    return list(PdoLayout(dtypes).unpack(data))

@@ -355,6 +355,11 @@ class ObjectStore:
             self.od.entry(index, subindex)  # raises the right abort
             raise
 
+    def values(self, keys: Iterable[tuple[int, int]]) -> list:
+        """The values of several (index, sub-index) at once (a PDO's mapped objects)."""
+        v = self._values
+        return [v[k] for k in keys]
+
     def set(self, index: int, subindex: int, value) -> None:
         """Local write by the device itself (no access or hook checks)."""
         self._values[(index, subindex)] = value

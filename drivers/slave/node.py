@@ -32,6 +32,10 @@ class _Pdo:
     rx: bool
     dtypes: tuple[DataType, ...] = ()
     entries: tuple[MappingEntry, ...] = ()
+    layout: c.PdoLayout = c.PdoLayout(())
+    """the mapping's wire layout (built when the mapping changes)"""
+    keys: tuple[tuple[int, int], ...] = ()
+    """(index, sub-index) of each mapped object"""
     last_sent: bytes | None = None
     last_rx_ns: int | None = None
     """RPDO: when it last arrived (deadline monitoring, sub 5); None until the first one"""
@@ -188,14 +192,14 @@ class Cia301Node:
         return []
 
     def _on_rpdo(self, pdo: _Pdo, data: bytes, now_ns: int) -> list[Frame]:
-        need = sum(dt.size for dt in pdo.dtypes)
+        need = pdo.layout.size
         if len(data) < need:
             self.counters["rpdo_too_short"] += 1
             return []
         if len(data) > need:
             self.counters["rpdo_too_long"] += 1
             data = data[:need]
-        values = c.unpack_pdo(pdo.dtypes, data)
+        values = pdo.layout.unpack(data)
         pdo.last_rx_ns = now_ns
         self.on_rpdo([(e, v) for e, v in zip(pdo.entries, values) if e.index not in DUMMY_TYPES], now_ns)
         return []
@@ -232,7 +236,7 @@ class Cia301Node:
             if cob & PDO_COB_INVALID or not p.entries:
                 continue
             ttype = self.store.get(p.comm, 2)
-            data = c.pack_pdo([(dt, self.store.get(e.index, e.subindex)) for dt, e in zip(p.dtypes, p.entries)])
+            data = p.layout.pack(self.store.values(p.keys))
             if ttype == 0:
                 if data == p.last_sent:
                     continue
@@ -252,6 +256,8 @@ class Cia301Node:
             entries = tuple(MappingEntry.from_u32(self.store.get(p.mapping, i)) for i in range(1, n + 1))
             p.entries = entries
             p.dtypes = tuple(self.store.check_mappable(e, p.rx) for e in entries)
+            p.layout = c.PdoLayout(p.dtypes)
+            p.keys = tuple((e.index, e.subindex) for e in entries)
             p.last_sent = None
             cob = self.store.get(p.comm, 1)
             if p.rx and not cob & PDO_COB_INVALID and entries:
