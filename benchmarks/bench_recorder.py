@@ -5,7 +5,8 @@
   throughput in us per cycle = wall time from the first record to the finished file / N.
   The pipe holds ~1 MiB, far less than N records, so the time is the child's, not the
   parent's. The parent's own cost per ``record()`` call is printed beside it.
-  The child's CPU time per cycle is printed too (less disturbed by other load).
+  The child's CPU time per cycle is printed too: on a loaded machine (another process
+  at real-time priority) the wall time is mostly waiting for a CPU, the CPU time is not.
 * truth writer: ``sim_target.truth.TruthWriter.write`` per call (it runs in the loop's own
   thread in lock-step).
 
@@ -85,18 +86,19 @@ def child_us_per_cycle(n: int, cycles: int, tmp: Path) -> tuple[float, float, fl
     return (t1 - t0) / cycles * 1e6, (_children_cpu_s() - cpu0) / cycles * 1e6, parent / cycles * 1e6
 
 
-def truth_us_per_call(n: int, cycles: int, tmp: Path) -> float:
+def truth_us_per_call(n: int, cycles: int, tmp: Path) -> tuple[float, float]:
+    """(wall us per call, CPU us per call)"""
     rng = np.random.default_rng(2)
     vals = [(rng.standard_normal(3), rng.standard_normal(n), rng.standard_normal(n), rng.standard_normal(n))
             for _ in range(64)]
     tw = TruthWriter(tmp / f"truth_{n}.mcap", {"bench": "1"})
-    t0 = time.perf_counter()
+    t0, u0 = time.perf_counter(), time.process_time()
     for c in range(cycles):
         f, fr, q, dq = vals[c % 64]
         tw.write(c, c * 1_000_000, f, fr, q, dq)
-    t1 = time.perf_counter()
+    t1, u1 = time.perf_counter(), time.process_time()
     tw.close()
-    return (t1 - t0) / cycles * 1e6
+    return (t1 - t0) / cycles * 1e6, (u1 - u0) / cycles * 1e6
 
 
 def main() -> None:
@@ -107,16 +109,18 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         for name, n in (("planar", 3), ("lwa3", 7)):
-            ch, cpu, pa, tr = [], [], [], []
+            ch, cpu, pa, tr, trc = [], [], [], [], []
             for _ in range(a.runs):
                 c, u, p = child_us_per_cycle(n, a.cycles, tmp)
                 ch.append(c)
                 cpu.append(u)
                 pa.append(p)
-                tr.append(truth_us_per_call(n, a.cycles, tmp))
+                t, u = truth_us_per_call(n, a.cycles, tmp)
+                tr.append(t)
+                trc.append(u)
             print(f"{name:6s} ({n} joints): recorder child {statistics.median(ch):6.1f} us/cycle "
                   f"(runs {', '.join(f'{x:.1f}' for x in ch)}; CPU {statistics.median(cpu):.1f}), parent record() {statistics.median(pa):5.1f} us, "
-                  f"truth writer {statistics.median(tr):5.1f} us/call")
+                  f"truth writer {statistics.median(tr):5.1f} us/call (CPU {statistics.median(trc):.1f})")
 
 
 if __name__ == "__main__":
