@@ -82,10 +82,12 @@ class Layout:
         return buf.tobytes()
 
     def messages(self, rec: np.ndarray) -> list[tuple[lf.Topic, dict]]:
-        """The record back as (topic, field name -> value) in the topics' order."""
+        """The record back as (topic, field name -> value) in the topics' order (vectors
+        as lists of Python floats: one ``tolist`` for the whole record)."""
+        flat = rec.tolist()
         values: list[dict] = [{} for _ in self.topics]
         for i, f, sl in self.slots:
-            values[i][f.name] = rec[sl] if f.kind == "vector" else rec[sl.start]
+            values[i][f.name] = flat[sl] if f.kind == "vector" else flat[sl.start]
         return list(zip(self.topics, values))
 
 

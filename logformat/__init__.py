@@ -4,8 +4,8 @@ names, and the one rule for values JSON cannot hold.
 The one owner of the format: the controller's recorder, the sim target's truth writer,
 ``hil inspect``/``plot``/``reproduce`` and the merge all take topic names and fields from
 here. A top-level package that imports nothing else of the project (only the standard
-library), because both ``controller`` and ``sim_target`` write logs and neither may
-import the other or ``hil`` (beyond ``hil.config``).
+library and ``orjson``), because both ``controller`` and ``sim_target`` write logs and
+neither may import the other or ``hil`` (beyond ``hil.config``).
 
 Field names are the names of the values all the way from the driver to the file: a
 topic's fields are read by name from the typed object that carries them
@@ -20,6 +20,8 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
+
+import orjson
 
 JSON_SCHEMA, JSON = "jsonschema", "json"
 """schema encoding and message encoding of every channel"""
@@ -65,25 +67,43 @@ class Topic:
         sid = writer.register_schema(self.title, JSON_SCHEMA, json.dumps(self.schema()).encode())
         return writer.register_channel(self.name, JSON, sid)
 
+    def __post_init__(self) -> None:
+        # (name, conversion) per field, looked up once: encode() runs 7-8 times a cycle
+        object.__setattr__(self, "_convert", tuple((f.name, _CONVERT[f.kind]) for f in self.fields))
+
     def encode(self, cycle: int, values: dict) -> bytes:
-        """One message as JSON bytes; ``values`` maps every field name to its value."""
+        """One message as JSON bytes; ``values`` maps every field name to its value (a
+        vector: a sequence or array of numbers, written as float64; non-finite ones null).
+
+        Serialized by orjson: the same JSON values as ``json.dumps`` (floats printed as the
+        shortest repr that round-trips, so they decode to the same bits; NaN and +-inf as
+        null, the rule above), ~10x faster. What orjson refuses (an integer beyond 64 bits,
+        a string with a lone surrogate) is written by ``json`` instead, as before."""
         msg = {"cycle": int(cycle)}
-        for f in self.fields:
-            v = values[f.name]
-            if f.kind == "vector":
-                msg[f.name] = finite_or_null(v)
-            elif f.kind == "integer":
-                msg[f.name] = int(v)
-            elif f.kind == "boolean":
-                msg[f.name] = bool(v)
-            else:
-                msg[f.name] = str(v)
-        return json.dumps(msg, separators=(",", ":")).encode()
+        for name, convert in self._convert:
+            msg[name] = convert(values[name])
+        try:
+            return orjson.dumps(msg)
+        except orjson.JSONEncodeError:
+            for f in self.fields:
+                if f.kind == "vector":
+                    msg[f.name] = finite_or_null(msg[f.name])
+            return json.dumps(msg, separators=(",", ":")).encode()
 
 
 def finite_or_null(values) -> list[float | None]:
     """The NaN rule: floats, non-finite ones as None (JSON null)."""
     return [x if math.isfinite(x) else None for x in map(float, values)]
+
+
+def _floats(values) -> list[float]:
+    """A vector as Python floats (non-finite ones kept: orjson writes them as null);
+    ``tolist`` first, so that an array is converted in one call, not value by value."""
+    tolist = getattr(values, "tolist", None)
+    return list(map(float, values if tolist is None else tolist()))
+
+
+_CONVERT = {"vector": _floats, "integer": int, "boolean": bool, "string": str}
 
 
 def decode(data: bytes) -> dict:
