@@ -131,6 +131,7 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
         now = time.time_ns()
         for name, data in attachments.items():
             w.add_attachment(create_time=now, log_time=0, name=name, media_type="application/xml", data=data)
+        add = w.add_message
         buf = b""
         seq = 0
         pieces: list[bytes] = []  # the pieces so far of a record larger than PIPE_BUF
@@ -138,13 +139,17 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
             chunk = os.read(fd_r, 1 << 16)
             if not chunk:
                 break
-            buf += chunk
-            while len(buf) >= _HDR.size:
-                kind, ln, cycle, t_ns = _HDR.unpack_from(buf)
-                if len(buf) < _HDR.size + ln:
+            buf = buf + chunk if buf else chunk
+            # walk the records with an offset; what is left (a partial record) is kept
+            # once per read, not copied again after every record
+            pos, end = 0, len(buf)
+            while end - pos >= _HDR.size:
+                kind, ln, cycle, t_ns = _HDR.unpack_from(buf, pos)
+                start = pos + _HDR.size
+                if end - start < ln:
                     break
-                payload = buf[_HDR.size:_HDR.size + ln]
-                buf = buf[_HDR.size + ln:]
+                pos = start + ln
+                payload = buf[start:pos]
                 if kind == REC_PIECE:
                     kind, index, count = _PIECE.unpack_from(payload)
                     if index != len(pieces):  # a piece of this record was dropped: discard it
@@ -160,9 +165,9 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
                 if kind in layouts:
                     rec = np.frombuffer(payload, dtype=np.float64)
                     for topic, values in layouts[kind].messages(rec):
-                        if topic.name in ch:
-                            w.add_message(ch[topic.name], log_time=t_ns, publish_time=t_ns, sequence=seq,
-                                          data=topic.encode(cycle, values))
+                        cid = ch.get(topic.name)
+                        if cid is not None:
+                            add(cid, log_time=t_ns, publish_time=t_ns, sequence=seq, data=topic.encode(cycle, values))
                 elif kind == REC_FRAME and lf.CAN_FRAMES.name in ch:
                     cob, flags, n, data = _FRAME.unpack(payload)
                     msg = {"id": cob, "data": data[:n].hex(), "timestamp_ns": t_ns, "direction": "tx" if flags & 1 else "rx"}
@@ -175,6 +180,7 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
                     w.add_message(ch[lf.LOOP_EVENTS.name], log_time=t_ns, publish_time=t_ns, sequence=seq,
                                   data=lf.LOOP_EVENTS.encode(cycle, json.loads(payload)))
                 seq += 1
+            buf = buf[pos:]
         w.finish()
 
 
