@@ -135,6 +135,9 @@ def main() -> int:
     ap.add_argument("--budget", action="store_true", help="also the per-step budget (one extra run, slower)")
     args = ap.parse_args()
     import dataclasses
+    t0 = time.perf_counter()
+    plant_alone(load_scenario("planar-friction"), 2)  # the compiled kernels: compiled or loaded from the cache
+    print(f"compiled plant kernels ready in {time.perf_counter() - t0:.2f} s (once per process; not in the figures)")
     for name in args.scenario or ["planar-friction", "lwa3-sinusoid"]:
         scen = load_scenario(name)
         scen = dataclasses.replace(scen, run=dataclasses.replace(scen.run, duration_s=args.duration))

@@ -24,6 +24,10 @@ class _NoLog(Exception):
 
 
 def main(argv: list[str] | None = None) -> int:
+    # one line at a time to whoever reads our stdout (an orchestrator waits for "operation
+    # enabled"): a pipe is otherwise block-buffered unless PYTHONUNBUFFERED is set
+    if hasattr(sys.stdout, "reconfigure"):
+        sys.stdout.reconfigure(line_buffering=True)
     ap = argparse.ArgumentParser(prog="python -m controller", description="lwa3-hil controller daemon")
     ap.add_argument("--scenario", required=True, help="scenario name or YAML path")
     ap.add_argument("--bus", required=True, help="INTERFACE:CHANNEL or auto (a standalone process needs a real bus)")

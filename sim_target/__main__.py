@@ -18,6 +18,10 @@ DEFAULT_SCENARIO = {"planar3": "planar-ideal", "lwa3": "lwa3-sinusoid"}
 
 
 def main(argv: list[str] | None = None) -> int:
+    # one line at a time to whoever reads our stdout (an orchestrator waits for "operation
+    # enabled"): a pipe is otherwise block-buffered unless PYTHONUNBUFFERED is set
+    if hasattr(sys.stdout, "reconfigure"):
+        sys.stdout.reconfigure(line_buffering=True)
     ap = argparse.ArgumentParser(prog="python -m sim_target", description=__doc__.split("\n\n")[1])
     ap.add_argument("--robot", choices=("planar3", "lwa3"), required=True)
     ap.add_argument("--bus", required=True, help="INTERFACE:CHANNEL (socketcan:vcan0, udp_multicast:GROUP) or auto")
