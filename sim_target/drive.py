@@ -173,6 +173,16 @@ class DriveTrain:
                       self._emf_R, self._Vs_R, self.p.I_max, self._ktN, self._eta_ktN, tau, meas)
         return tau, meas
 
+    def warm(self, n: int) -> None:
+        """Compile (or load from the cache) the kernels without touching this drive's state."""
+        i, z = self.i.copy(), self.z.copy()
+        _drive_substep(i, z, np.zeros(n), np.zeros(n), 1e-4, self.has_friction, self._alpha if self._h else
+                       np.zeros(n), self._inv_ktN, self._emf_R, self._Vs_R, self.p.I_max, self._eta_ktN, self._ktN,
+                       self.p.N, self._F_c, self._dF, self._inv_ws, self.p.sigma0, self._inv_s0, self._N_s0,
+                       self._N_s1, self.c, np.empty(n), np.empty(n))
+        _current_step(i, np.zeros(n), np.zeros(n), np.zeros(n), self._inv_ktN, self._emf_R, self._Vs_R, self.p.I_max,
+                      self._ktN, self._eta_ktN, np.empty(n), np.empty(n))
+
     def substep(self, tau_cmd: np.ndarray, dq: np.ndarray, h: float, tau_out: np.ndarray,
                 meas_out: np.ndarray) -> None:
         """One plant substep of the whole drive train: ``tau_out`` = motor torque at the joint

@@ -71,6 +71,15 @@ class ArmPlant:
         """current-derived joint torque k_t N i (the commanded torque without a drive) [N m]"""
         self.torque_limited = np.zeros(self.nq, dtype=bool)
         self._lower_tri = np.tril_indices(self.nq, -1)
+        self._warm_kernels()
+
+    def _warm_kernels(self) -> None:
+        """Compile (or load from numba's cache) the substep kernels now, on scratch copies:
+        the first call costs up to seconds, which in real time must not fall on a SYNC."""
+        n = self.nq
+        _integrate(np.zeros(n), np.zeros(n), np.zeros(n), 0.0, np.zeros(n, dtype=bool), self.lower, self.upper)
+        if self.drive is not None:
+            self.drive.warm(n)
 
     def step(self, tau: np.ndarray, brake_closed: np.ndarray, duration_s: float,
              f_ext_world: np.ndarray | None = None) -> None:

@@ -76,12 +76,13 @@ class CycleClock:
 def driver_pair(**kw) -> tuple[ArmDriver, can.BusABC, can.BusABC]:
     """(driver of joints 1 and 2 in real time, its bus, the bus the test plays the nodes on),
     past the start-up watchdog of cycle 0. The driver's clock is a :class:`CycleClock`
-    (``drv.clock.next_cycle()`` before each SYNC); a stale-TPDO time of 2.5 periods lets a
-    node's TPDO be missing in at most 2 consecutive cycles. ``kw`` overrides the driver's
+    (``drv.clock.next_cycle()`` before each SYNC); a stale-TPDO time of 1.5 periods lets a
+    node's TPDO be missing in at most 2 consecutive cycles (from the first unanswered SYNC,
+    the second miss is 1 period and a receive deadline later, the third 2 periods). ``kw`` overrides the driver's
     arguments."""
     ch = f"virtual:helpers-{next(_ids)}"
     master, node = open_bus(ch), open_bus(ch)
-    args = dict(period_ns=10_000_000, lockstep=False, rx_deadline_ns=1_000_000, max_stale_ms=25.0) | kw
+    args = dict(period_ns=10_000_000, lockstep=False, rx_deadline_ns=1_000_000, max_stale_ms=15.0) | kw
     drv = ArmDriver(master, [1, 2], ft_id=None, clock=CycleClock(args["period_ns"]), **args)
     drv._cycle = 5
     return drv, master, node

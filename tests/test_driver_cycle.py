@@ -29,8 +29,9 @@ def test_a_late_tpdo_is_counted_and_never_taken_as_the_next_cycles_answer(pair):
 
 
 def test_stale_values_are_reused_until_the_stale_tpdo_time_then_the_node_is_named(pair):
-    """Stale-TPDO time 25 ms at a 10 ms period: missing in 2 cycles is ridden through
-    (each use counted), the third consecutive miss (30 ms) stops the run naming the node."""
+    """Stale-TPDO time 15 ms at a 10 ms period: missing in 2 cycles is ridden through
+    (each use counted), the third consecutive miss (20 ms after the first unanswered SYNC)
+    stops the run naming the node."""
     drv, node = pair
     for k in range(2):
         drv.clock.next_cycle()
@@ -42,8 +43,8 @@ def test_stale_values_are_reused_until_the_stale_tpdo_time_then_the_node_is_name
     drv.clock.next_cycle()
     drv.sync()
     send_tpdo(node, 2, 0.5)
-    with pytest.raises(NodeTimeout, match=r"node 1 missed its TPDO for 3 consecutive cycles, 3\d\.\d ms since "
-                       r"the last \(stale-TPDO time 25 ms") as ei:
+    with pytest.raises(NodeTimeout, match=r"node 1 missed its TPDO for 3 consecutive cycles, missing for 2\d\.\d ms "
+                       r"since the first unanswered SYNC \(stale-TPDO time 15 ms") as ei:
         drv.collect()
     assert ei.value.node_ids == (1,)
     assert drv.positions()[0] == 0.0  # the last value, never invented

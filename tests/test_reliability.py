@@ -33,8 +33,8 @@ _ids = itertools.count()
 @pytest.mark.parametrize("loss", [0.01, 0.05])
 def test_tpdo_loss_reuses_the_last_value_at_most_2_cycles_counts_every_stale_use_then_stops(loss):
     """Fault: a fraction of the TPDOs lost (seeded). Expected: every lost TPDO is one stale
-    use (the last value reused), and a loss past the stale-TPDO time (25 ms at a 10 ms
-    period: the third consecutive loss of one node) stops the run with NodeTimeout naming
+    use (the last value reused), and a loss past the stale-TPDO time (15 ms at a 10 ms
+    period from the first unanswered SYNC: the third consecutive loss of one node) stops the run with NodeTimeout naming
     it. Measured: stale uses against losses injected, exactly."""
     drv, master, node = driver_pair()
     rng = np.random.default_rng(int(loss * 1000))
@@ -260,7 +260,7 @@ ALL_LWA3_NODES = {1, 2, 3, 4, 5, 6, 7, 16}
 
 def _stale_fault_nodes(stderr: str) -> set[int]:
     m = re.search(r"fault: NodeTimeout: cycle \d+: nodes? ([\d, ]+) missed (?:its|their) TPDO for \d+ consecutive "
-                  r"cycles, ([\d.]+) ms since the last \(stale-TPDO time 20 ms", stderr)
+                  r"cycles, missing for ([\d.]+) ms since the first unanswered SYNC \(stale-TPDO time 20 ms", stderr)
     assert m, stderr
     assert float(m.group(2)) > 20.0
     return {int(n) for n in m.group(1).split(", ")}
@@ -269,7 +269,7 @@ def _stale_fault_nodes(stderr: str) -> set[int]:
 @needs_netns
 def test_killing_the_sim_at_333hz_real_time_stops_the_arm_within_100ms(tmp_path):
     """Fault: SIGKILL of the sim target process mid-run (real time, lwa3 at 333 Hz).
-    Expected: the master sees the TPDOs missing past the 20 ms stale-TPDO time, stops (quick
+    Expected: the master sees the TPDOs missing for the 20 ms stale-TPDO time, stops (quick
     stop, brake), names the nodes, exits 1. Measured: kill -> fault event in the log. A
     fault before the kill is not taken for the provoked one (``run_realtime``)."""
     res, out, _ = run_realtime(lambda k: (orchestrate("lwa3-sinusoid", tmp_path / f"kill{k}.mcap", 600.0, "realtime",
@@ -278,7 +278,9 @@ def test_killing_the_sim_at_333hz_real_time_stops_the_arm_within_100ms(tmp_path)
     assert _stale_fault_nodes(res["stderr"]) <= ALL_LWA3_NODES
     t_stop_ms = (fault_time_ns(out) - res["t_kill_ns"]) / 1e6
     print(f"kill -> fault event: {t_stop_ms:.1f} ms")
-    assert 20 - 3.1 < t_stop_ms < 100, t_stop_ms  # from the last TPDO, up to a period before the kill
+    # 20 ms from the first unanswered SYNC: after the kill, or up to a receive deadline
+    # (1.5 ms) before it if the kill caught the sim answering
+    assert 20 - 1.5 < t_stop_ms < 100, t_stop_ms
 
 
 def _stop_sim(tmp_path, stop_ms: float, *, expect_fault: bool):
@@ -309,14 +311,13 @@ def test_a_10ms_stall_of_the_sim_in_real_time_is_ridden_through_and_counted(tmp_
 def test_a_60ms_stall_of_the_sim_in_real_time_is_a_fault_naming_the_nodes(tmp_path):
     """Fault: the sim target stopped (SIGSTOP) for 60 ms mid-run, lwa3 at 333 Hz. Expected:
     past the 20 ms stale-TPDO time the master stops the arm, naming the nodes it lost,
-    within the stop (20 ms after the last TPDO before it, so at most a period less after its
-    start; before its end + 10 ms)."""
+    within the stop (20 ms after the first SYNC it left unanswered; before its end + 10 ms)."""
     res, out, _ = _stop_sim(tmp_path, 60, expect_fault=True)
     assert 60 <= res["stop_ms"] < 70, res["stop_ms"]
     assert _stale_fault_nodes(res["stderr"]) <= ALL_LWA3_NODES
     dt_ms = (fault_time_ns(out) - res["t_provoke_ns"]) / 1e6
     print(f"stop -> fault event: {dt_ms:.1f} ms")
-    assert 20 - 3.1 < dt_ms < res["stop_ms"] + 10, dt_ms  # from the last TPDO, up to a period before the stop
+    assert 20 - 1.5 < dt_ms < res["stop_ms"] + 10, dt_ms  # as in the kill test
 
 
 @needs_netns

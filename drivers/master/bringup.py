@@ -141,7 +141,6 @@ class BringUp:
             self._dq[i] = c.velocity_from_counts(self._read_u(nid, 0x606C, 0, I32))
         self._enabled = True
         self._cycle = -1
-        self._tpdo_ns = [self.clock()] * len(self._tpdo_ns)
         return self.joints
 
     def _read_joint(self, nid: int) -> JointInfo:

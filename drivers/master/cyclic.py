@@ -84,13 +84,11 @@ class CyclicExchange:
                 self._dq[i] = dq
                 self._tau[i] = tau
                 self._last_seen_ns[self.joint_ids[i]] = now
-                self._tpdo_ns[i] = now
                 return i
             if cob == self._ft_tpdo1:
                 ft = c.decode_ft_tpdo1(data)
                 self._force[:] = ft.force
                 self._last_seen_ns[self.ft_id] = now
-                self._tpdo_ns[-1] = now
                 return self._ft_force_slot
             if cob == self._ft_tpdo2:
                 self._torque[:] = c.decode_ft_tpdo2(data).torque
@@ -255,9 +253,11 @@ class CyclicExchange:
             if not (ft_missing if is_ft else i in need):
                 self._stale[i] = 0
                 continue
+            if self._stale[i] == 0:
+                self._missing_since[i] = self._t_sync
             self._stale[i] += 1
             self.stats.stale_uses += 1
-            if now - self._tpdo_ns[i] > self.max_stale_ns:
+            if now - self._missing_since[i] > self.max_stale_ns:
                 over.append(i)
         if over:
             i = over[0]
@@ -265,7 +265,8 @@ class CyclicExchange:
             raise NodeTimeout(
                 f"cycle {self._cycle}: node{'s' if len(nodes) > 1 else ''} {', '.join(map(str, nodes))} missed "
                 f"{'their' if len(nodes) > 1 else 'its'} TPDO for {self._stale[i]} consecutive cycles, "
-                f"{(now - self._tpdo_ns[i]) / 1e6:.1f} ms since the last (stale-TPDO time "
+                f"missing for {(now - self._missing_since[i]) / 1e6:.1f} ms since the first unanswered SYNC "
+                f"(stale-TPDO time "
                 f"{self.max_stale_ns / 1e6:g} ms; receive deadline {self.rx_deadline_ns / 1e6:.2f} ms after SYNC)",
                 tuple(nodes))
         return missing

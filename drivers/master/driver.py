@@ -87,8 +87,10 @@ class ArmDriver(BringUp, CyclicExchange):
         n_nodes = n + (ft_id is not None)
         self._stale = [0] * n_nodes
         """consecutive cycles each node's TPDO1 was missing (joints in order, then the F/T sensor)"""
-        self._tpdo_ns = [clock()] * n_nodes
-        """when each node's TPDO1 last arrived [ns, driver clock] (the stale-TPDO time runs from it)"""
+        self._missing_since = [0] * n_nodes
+        """SYNC time of the first cycle of each node's current run of missing TPDOs [ns, driver
+        clock]: the stale-TPDO time runs from when the node was first asked and did not answer,
+        so a stall of the master itself (no SYNC sent) is not held against the nodes"""
         self._scales = [0.01] * n
         self._last_seen_ns: dict[int, int] = {}
         self._booted: set[int] = set()
