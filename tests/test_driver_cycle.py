@@ -44,7 +44,26 @@ def test_stale_values_are_reused_until_the_stale_tpdo_time_then_the_node_is_name
     drv.sync()
     send_tpdo(node, 2, 0.5)
     with pytest.raises(NodeTimeout, match=r"node 1 missed its TPDO for 3 consecutive cycles, missing for 2\d\.\d ms "
-                       r"since the first unanswered SYNC \(stale-TPDO time 15 ms") as ei:
+                       r"of cycles since the first unanswered SYNC \(stale-TPDO time 15 ms") as ei:
         drv.collect()
     assert ei.value.node_ids == (1,)
     assert drv.positions()[0] == 0.0  # the last value, never invented
+
+
+def test_a_stall_of_the_master_itself_is_not_held_against_the_nodes(pair):
+    """The master sends no SYNC for 40 ms (its own stall, longer than the 15 ms stale-TPDO
+    time) while node 1 misses its answer before and after: only the cycles the master ran
+    count (at most one period per SYNC), so two misses are ridden through; a third is not."""
+    drv, node = pair
+    for k in range(2):
+        if k == 1:
+            drv.clock.k += 4  # 40 ms without a cycle
+        drv.clock.next_cycle()
+        drv.sync()
+        send_tpdo(node, 2, 0.5)
+        assert drv.collect().missing == (1,)
+    drv.clock.next_cycle()
+    drv.sync()
+    send_tpdo(node, 2, 0.5)
+    with pytest.raises(NodeTimeout, match=r"node 1 missed its TPDO for 3 consecutive cycles, missing for 2\d\.\d ms"):
+        drv.collect()

@@ -260,7 +260,7 @@ ALL_LWA3_NODES = {1, 2, 3, 4, 5, 6, 7, 16}
 
 def _stale_fault_nodes(stderr: str) -> set[int]:
     m = re.search(r"fault: NodeTimeout: cycle \d+: nodes? ([\d, ]+) missed (?:its|their) TPDO for \d+ consecutive "
-                  r"cycles, missing for ([\d.]+) ms since the first unanswered SYNC \(stale-TPDO time 20 ms", stderr)
+                  r"cycles, missing for ([\d.]+) ms of cycles since the first unanswered SYNC \(stale-TPDO time 20 ms", stderr)
     assert m, stderr
     assert float(m.group(2)) > 20.0
     return {int(n) for n in m.group(1).split(", ")}

@@ -185,7 +185,7 @@ class CyclicExchange:
         self._seen.clear()
         self._sync_counter = c.next_sync_counter(self._sync_counter)
         self._cycle += 1
-        self._t_sync = self.clock()
+        self._t_sync_prev, self._t_sync = self._t_sync, self.clock()
         data = c.encode_sync(self._sync_counter).data
         self._send_raw(COB_SYNC, data, self._t_sync)
         return self._cycle
@@ -254,10 +254,12 @@ class CyclicExchange:
                 self._stale[i] = 0
                 continue
             if self._stale[i] == 0:
-                self._missing_since[i] = self._t_sync
+                self._missing_ns[i] = 0
+            else:
+                self._missing_ns[i] += min(self._t_sync - self._t_sync_prev, self.period_ns)
             self._stale[i] += 1
             self.stats.stale_uses += 1
-            if now - self._missing_since[i] > self.max_stale_ns:
+            if self._missing_ns[i] + now - self._t_sync > self.max_stale_ns:
                 over.append(i)
         if over:
             i = over[0]
@@ -265,8 +267,8 @@ class CyclicExchange:
             raise NodeTimeout(
                 f"cycle {self._cycle}: node{'s' if len(nodes) > 1 else ''} {', '.join(map(str, nodes))} missed "
                 f"{'their' if len(nodes) > 1 else 'its'} TPDO for {self._stale[i]} consecutive cycles, "
-                f"missing for {(now - self._missing_since[i]) / 1e6:.1f} ms since the first unanswered SYNC "
-                f"(stale-TPDO time "
+                f"missing for {(self._missing_ns[i] + now - self._t_sync) / 1e6:.1f} ms of cycles since the first "
+                f"unanswered SYNC (stale-TPDO time "
                 f"{self.max_stale_ns / 1e6:g} ms; receive deadline {self.rx_deadline_ns / 1e6:.2f} ms after SYNC)",
                 tuple(nodes))
         return missing

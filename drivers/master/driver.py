@@ -32,8 +32,9 @@ class ArmDriver(BringUp, CyclicExchange):
 
     Watchdogs are times, as CANopen has them (real time only; lock-step has its >= 1 s
     watchdog instead): ``max_stale_ms``, the master's own rule, allows a node's TPDO to be
-    missing (its last value reused, every use counted) until that long after the last one
-    arrived; ``rpdo_timeout_ms`` (RPDO event timer, 0x1400+n sub 5) and ``sync_watchdog_ms``
+    missing (its last value reused, every use counted) for that long from the first SYNC it
+    left unanswered, at most one period per SYNC (a stall of the master is not the node's);
+    ``rpdo_timeout_ms`` (RPDO event timer, 0x1400+n sub 5) and ``sync_watchdog_ms``
     (0x2010) are written to every joint at bring-up; ``heartbeat_consumer_ms`` is both the
     nodes' time for the master's heartbeat (0x1016) and the master's for theirs, and must
     be at least twice the producer time, so that one late heartbeat is no fault.
@@ -87,10 +88,10 @@ class ArmDriver(BringUp, CyclicExchange):
         n_nodes = n + (ft_id is not None)
         self._stale = [0] * n_nodes
         """consecutive cycles each node's TPDO1 was missing (joints in order, then the F/T sensor)"""
-        self._missing_since = [0] * n_nodes
-        """SYNC time of the first cycle of each node's current run of missing TPDOs [ns, driver
-        clock]: the stale-TPDO time runs from when the node was first asked and did not answer,
-        so a stall of the master itself (no SYNC sent) is not held against the nodes"""
+        self._missing_ns = [0] * n_nodes
+        """how long each node's current run of missing TPDOs has lasted up to this cycle's
+        SYNC [ns, driver clock]: from the first SYNC it left unanswered, at most one period
+        per SYNC, so that a stall of the master itself (no SYNC sent) is not held against it"""
         self._scales = [0.01] * n
         self._last_seen_ns: dict[int, int] = {}
         self._booted: set[int] = set()
@@ -98,6 +99,7 @@ class ArmDriver(BringUp, CyclicExchange):
         self._sync_counter = 0
         self._cycle = -1
         self._t_sync = 0
+        self._t_sync_prev = 0
         self._last_hb_sent = 0
         self._enabled = False
         self._recv = fast_recv(bus)

@@ -158,8 +158,9 @@ class SafetyConfig:
     torque_rate_limit: float = _f(1e5, lo=0.0, lo_open=True, doc="max |d tau / dt| per joint [N m/s]")
     torque_limit_fraction: float = _f(1.0, lo=0.0, lo_open=True, hi=1.0, doc="fraction of the joint's rated torque")
     max_stale_ms: float = _f(20.0, lo=0.0, hi=10_000.0,
-                             doc="stale-TPDO time: a node's last value is reused (each use counted) until "
-                                 "this long after its last TPDO, then the run stops, real time only [ms]")
+                             doc="stale-TPDO time: a node's last value is reused (each use counted) while it "
+                                 "has been missing for less than this, from the first SYNC it left unanswered "
+                                 "(at most one period per SYNC), then the run stops, real time only [ms]")
 
 
 @dataclass(frozen=True, kw_only=True)
