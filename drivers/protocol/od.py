@@ -214,27 +214,34 @@ class JointParams:
         return self.rated_torque_mnm * 1e-3
 
 
-def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
-    """Object dictionary of a joint drive (CiA 402 style, cyclic synchronous torque)."""
-    m = dict(pdo_mappable=True)
-    objs = [
-        _var(0x1000, "Device type", U32, CONST, DEVICE_TYPE_JOINT),
-        _var(0x1001, "Error register", U8, RO, 0, **m),
+def _cia301_objects(device_type: int, device_name: str, product_code: int) -> list[Object]:
+    """The CiA 301 communication objects every device here has (0x1000-0x1019)."""
+    return [
+        _var(0x1000, "Device type", U32, CONST, device_type),
+        _var(0x1001, "Error register", U8, RO, 0, pdo_mappable=True),
         _var(0x1005, "COB-ID SYNC message", U32, RW, COB_SYNC),
         _var(0x1006, "Communication cycle period", U32, RW, 0, unit="us"),
-        _var(0x1008, "Manufacturer device name", STR, CONST, p.device_name),
+        _var(0x1008, "Manufacturer device name", STR, CONST, device_name),
         _record(0x1016, "Consumer heartbeat time", [
             ("Consumer heartbeat time 1", U32, RW, 0, {"unit": "node id << 16 | ms"}),
         ], otype=ObjectType.ARRAY),
         _var(0x1017, "Producer heartbeat time", U16, RW, 100, unit="ms"),
         _record(0x1018, "Identity object", [
             ("Vendor-ID", U32, RO, VENDOR_ID, {}),
-            ("Product code", U32, RO, p.product_code, {}),
+            ("Product code", U32, RO, product_code, {}),
             ("Revision number", U32, RO, 0x0001_0000, {}),
             ("Serial number", U32, RO, 0, {}),
         ]),
         _var(0x1019, "Synchronous counter overflow value", U8, RW, SYNC_COUNTER_MAX,
              low=0, high=SYNC_COUNTER_MAX),
+    ]
+
+
+def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
+    """Object dictionary of a joint drive (CiA 402 style, cyclic synchronous torque)."""
+    m = dict(pdo_mappable=True)
+    objs = [
+        *_cia301_objects(DEVICE_TYPE_JOINT, p.device_name, p.product_code),
         _pdo_comm(0x1400, "RPDO1 communication parameter", NodeRelative(RPDO_BASES[0]), 1),
         _pdo_comm(0x1401, "RPDO2 communication parameter", PDO_COB_INVALID | RPDO_BASES[1], 1),
         _pdo_map(0x1600, "RPDO1 mapping parameter", JOINT_RPDO1_MAP),
@@ -279,23 +286,7 @@ def ft_dictionary(device_name: str = "LWA3-sim F/T sensor") -> ObjectDictionary:
     """Object dictionary of the force/torque sensor (node 16)."""
     m = dict(pdo_mappable=True)
     objs = [
-        _var(0x1000, "Device type", U32, CONST, DEVICE_TYPE_FT),
-        _var(0x1001, "Error register", U8, RO, 0, **m),
-        _var(0x1005, "COB-ID SYNC message", U32, RW, COB_SYNC),
-        _var(0x1006, "Communication cycle period", U32, RW, 0, unit="us"),
-        _var(0x1008, "Manufacturer device name", STR, CONST, device_name),
-        _record(0x1016, "Consumer heartbeat time", [
-            ("Consumer heartbeat time 1", U32, RW, 0, {"unit": "node id << 16 | ms"}),
-        ], otype=ObjectType.ARRAY),
-        _var(0x1017, "Producer heartbeat time", U16, RW, 100, unit="ms"),
-        _record(0x1018, "Identity object", [
-            ("Vendor-ID", U32, RO, VENDOR_ID, {}),
-            ("Product code", U32, RO, 0x0000_0010, {}),
-            ("Revision number", U32, RO, 0x0001_0000, {}),
-            ("Serial number", U32, RO, 0, {}),
-        ]),
-        _var(0x1019, "Synchronous counter overflow value", U8, RW, SYNC_COUNTER_MAX,
-             low=0, high=SYNC_COUNTER_MAX),
+        *_cia301_objects(DEVICE_TYPE_FT, device_name, 0x0000_0010),
         _pdo_comm(0x1800, "TPDO1 communication parameter", NodeRelative(TPDO_BASES[0]), 1),
         _pdo_comm(0x1801, "TPDO2 communication parameter", NodeRelative(TPDO_BASES[1]), FT_TPDO2_EVERY),
         _pdo_map(0x1A00, "TPDO1 mapping parameter", FT_TPDO1_MAP),
