@@ -9,7 +9,6 @@ and the two send/receive helpers both sides use (:func:`send_frame`, :func:`fast
 """
 from __future__ import annotations
 
-import copy
 import os
 import queue
 import socket
@@ -110,44 +109,70 @@ def resolve_bus_spec(spec: str, *, standalone: bool, virtual_fallback: str = "hi
     return parsed, note
 
 
-class LeanVirtualBus(VirtualBus):
-    """python-can's in-process ``virtual`` bus without its per-receiver ``deepcopy``.
+def _received_copy(msg: can.Message, timestamp: float, channel, is_rx: bool) -> can.Message:
+    """A copy of ``msg`` as one receiver gets it: its own instance and its own ``data``
+    (a receiver may change either), stamped with the send time and the channel.
 
-    Measured here: ``VirtualBus.send`` costs ~6 us per frame with one peer, almost all of it
-    ``copy.deepcopy`` of the message; a 7-joint cycle sends 8 frames from the master. This
-    subclass hands the sent :class:`can.Message` object itself to the receivers (its
-    timestamp, channel and ``is_rx`` set as a received frame): the contract is that a
-    message is not mutated after it was sent and that receivers treat it as read-only,
-    which holds for this stack, python-can's notifier and canopen (both build a new
-    message per send). Its own receive queue is the C ``queue.SimpleQueue``. It joins the
-    same channel registry as plain ``VirtualBus``, so third-party code (e.g. ``canopen``
-    connecting with ``interface="virtual"``) shares the channel with it.
+    Built slot by slot: ``Message.__copy__`` runs ``Message.__init__`` and its checks
+    again, ``deepcopy`` walks every attribute; the data is the only mutable field.
+    """
+    m = _new_message(can.Message)
+    m.timestamp = timestamp
+    m.arbitration_id = msg.arbitration_id
+    m.is_extended_id = msg.is_extended_id
+    m.is_remote_frame = msg.is_remote_frame
+    m.is_error_frame = msg.is_error_frame
+    m.channel = channel
+    m.dlc = msg.dlc
+    m.data = bytearray(msg.data)
+    m.is_fd = msg.is_fd
+    m.is_rx = is_rx
+    m.bitrate_switch = msg.bitrate_switch
+    m.error_state_indicator = msg.error_state_indicator
+    return m
+
+
+_new_message = object.__new__
+
+
+class LeanVirtualBus(VirtualBus):
+    """python-can's in-process ``virtual`` bus, with the contract of ``VirtualBus`` and
+    without its per-receiver ``deepcopy``.
+
+    Measured here (``timeit``, send + recv, one peer): ``VirtualBus`` ~11 us per frame,
+    almost all of it ``copy.deepcopy``; this bus ~1.6 us. Like ``VirtualBus``, the sender's
+    :class:`can.Message` is left as it was, and every receiver (its own queue too with
+    ``receive_own_messages``) gets its own instance with its own data, stamped with the
+    send time, the channel and ``is_rx``; the copy is made field by field
+    (:func:`_received_copy`). Its receive queue is the C ``queue.SimpleQueue`` unless a
+    bounded ``rx_queue_size`` is asked for. It joins the same channel registry as plain
+    ``VirtualBus``, so third-party code (e.g. ``canopen`` connecting with
+    ``interface="virtual"``) shares the channel with it.
     """
 
-    def __init__(self, channel, receive_own_messages: bool = False, **kwargs):
-        super().__init__(channel=channel, receive_own_messages=receive_own_messages, **kwargs)
-        with virtual_channels_lock:
-            i = self.channel.index(self.queue)
-            self.queue = queue.SimpleQueue()  # same put/get(block, timeout) signature
-            self.channel[i] = self.queue
+    def __init__(self, channel="channel-0", receive_own_messages: bool = False, rx_queue_size: int = 0,
+                 **kwargs):
+        super().__init__(channel=channel, receive_own_messages=receive_own_messages, rx_queue_size=rx_queue_size,
+                         **kwargs)
+        if rx_queue_size <= 0:  # unbounded: the C queue (same put/get(block, timeout) signature)
+            with virtual_channels_lock:
+                i = self.channel.index(self.queue)
+                self.queue = queue.SimpleQueue()
+                self.channel[i] = self.queue
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._check_if_open()
-        if not self.preserve_timestamps:
-            msg.timestamp = time.time()
-        msg.channel = self.channel_id
-        if self.receive_own_messages:
-            own = copy.copy(msg)
-            own.is_rx = False
-            self.queue.put(own)
-        msg.is_rx = True
+        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
+        own, channel_id, all_sent = self.queue, self.channel_id, True
         for q in self.channel:
-            if q is self.queue:
+            if q is own and not self.receive_own_messages:
                 continue
             try:
-                q.put(msg, True, timeout)
+                q.put(_received_copy(msg, timestamp, channel_id, q is not own), True, timeout)
             except queue.Full:
-                raise can.CanOperationError("Could not send message to one or more recipients") from None
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")
 
 
 def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False) -> can.BusABC:
