@@ -279,13 +279,17 @@ class ControlLoop:
         """Real time: from the first deadline to ``t_end_ns``; lock-step: None."""
         return None if self.lockstep else t_end_ns - self.clock.t0
 
+    def _log_bus_load(self, t_cyclic_ns: int) -> None:
+        """The measured bus load and the frame counters of the cycles run, into the result and the log."""
+        res = self.res
+        res.bus_load = measured_bus_load(self.drv.stats, t_cyclic_ns, self.view.bus.bitrate, cycles=res.cycles)
+        if self.recorder is not None:
+            self.recorder.metadata("bus_load", {k: str(v) for k, v in res.bus_load.items()})
+
     def _clean_stop(self, why: str) -> None:
         """Bus load and timing of the run, then hold gravity for one cycle, brakes, disable, NMT stop."""
         res, drv = self.res, self.drv
-        t_cyclic_ns = res.cycles * self.period_ns if self.lockstep else time.monotonic_ns() - self.t_start
-        res.bus_load = measured_bus_load(drv.stats, t_cyclic_ns, self.view.bus.bitrate, cycles=res.cycles)
-        if self.recorder is not None:
-            self.recorder.metadata("bus_load", {k: str(v) for k, v in res.bus_load.items()})
+        self._log_bus_load(res.cycles * self.period_ns if self.lockstep else time.monotonic_ns() - self.t_start)
         res.timing = self.trace.summary(res.missed, self._elapsed_ns(time.monotonic_ns()))
         hold = None
         if res.cycles:  # a signal before the first cycle: nothing to hold yet
@@ -296,17 +300,26 @@ class ControlLoop:
         res.exit_code, res.reason = 0, why
 
     def _fault(self, reason: str) -> None:
-        """Quick stop and shut down what still answers; the timing of the cycles that ran."""
-        res = self.res
+        """Quick stop and shut down what is still heard; the timing of the cycles that ran."""
+        res, drv = self.res, self.drv
+        seen = drv.tpdo_anomalies()
+        if seen:  # e.g. a limit breach from a second station's frames on a node's COB-ID
+            reason = f"{reason}; {seen}"
         res.exit_code, res.reason = 1, reason
         t_fault = time.monotonic_ns()
         res.cycles = max(self.k, 0)
         self.event("fault", reason)
+        if self.trace is not None:  # the bus load and counters of the cycles that ran
+            self._log_bus_load(res.cycles * self.period_ns if self.lockstep else t_fault - self.t_start)
+        # quick stop and NMT stop go once to all; SDO only to the nodes still heard, all at
+        # once: a dead arm does not hold the stop one SDO timeout per node
         try:
             self.drv.quick_stop()
-            self.drv.shutdown(sdo_timeout_s=0.1)
-        except DriverError:
-            pass
+            problems = self.drv.shutdown(sdo_timeout_s=0.1)
+        except DriverError as exc:
+            problems = [str(exc)]
+        if problems:
+            self.event("info", f"fault stop: {'; '.join(problems)}")
         if self.trace is not None:  # the cycles that ran before the fault
             res.timing = self.trace.summary(res.missed, self._elapsed_ns(t_fault))
 
@@ -331,7 +344,8 @@ def measured_bus_load(stats, duration_ns: int, bitrate_bps: int, *, cycles: int)
             "load_nominal": round(load_fraction(bits_n, duration_ns, bitrate_bps), 4),
             "late_frames": stats.late_frames, "send_failures": stats.send_failures,
             "error_frames": stats.counters.get("error_frames", 0), "foreign_ignored": stats.foreign_ignored,
-            "malformed": stats.malformed}
+            "malformed": stats.malformed, "duplicate_tpdo": stats.counters.get("duplicate_tpdo", 0),
+            "implausible_jump": stats.counters.get("implausible_jump", 0)}
 
 
 def describe_bus_load(b: dict) -> str:

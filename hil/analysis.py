@@ -184,6 +184,9 @@ def analyze(log: Log, smooth_s: float = SMOOTH_S) -> dict:
     measured = bus_load_from_log(log)
     if measured:
         out.setdefault("bus_load", {})["measured"] = measured
+    anomalies = tpdo_anomalies_from_log(log)
+    if anomalies:
+        out["tpdo_anomalies"] = anomalies
     out["impedance"] = _fidelity(log, cfg, dt, smooth_s)
     return out
 
@@ -214,6 +217,18 @@ def bus_load_from_log(log: Log) -> dict | None:
                 "text": f"bus load measured from the daemon's {int(d['frames'])} frames in {d['duration_s']:g} s: "
                         f"{100 * d['load_worst']:.1f}% worst-case stuffing, {100 * d['load_nominal']:.1f}% nominal"}
     return None
+
+
+def tpdo_anomalies_from_log(log: Log) -> dict | None:
+    """The duplicate and implausible TPDOs the daemon counted (its ``bus_load`` metadata;
+    logs written before these counts existed lack them): None when absent."""
+    meta = log.metadata.get("bus_load") or {}
+    if "duplicate_tpdo" not in meta:
+        return None
+    dup, jump = int(meta["duplicate_tpdo"]), int(meta.get("implausible_jump", 0))
+    return {"duplicate_tpdo": dup, "implausible_jump": jump,
+            "text": f"TPDOs on our COB-IDs: {dup} duplicates in a cycle, {jump} implausible jumps"
+                    + (" (a second station sending on a node's COB-ID?)" if dup or jump else "")}
 
 
 def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S) -> dict | None:

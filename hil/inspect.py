@@ -27,6 +27,8 @@ def format_text(r: dict) -> str:
             lines.append(f"  {r['bus_load']['text']}")
         if "measured" in r["bus_load"]:
             lines.append(f"  {r['bus_load']['measured']['text']}")
+    if "tpdo_anomalies" in r:
+        lines.append(f"  {r['tpdo_anomalies']['text']}")
     imp = r.get("impedance")
     if imp and "axes" in imp:
         lines.append(f"  impedance (NRIC {imp['nric']}), identified over {imp['window_s'][0]}-{imp['window_s'][1]} s"

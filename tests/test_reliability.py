@@ -473,3 +473,168 @@ def test_no_config_value_is_ever_executed(tmp_path, value):
     with pytest.raises(ConfigError, match=r"evil\.yaml:\d+: run\.rate_hz: "):
         load_scenario(str(bad))
     assert not flag.exists()
+
+
+# ---------------------------------------------------------------- a dead arm
+class _DyingArmBus:
+    """An InlineSimBus whose nodes can all go silent at once (``dead``): from then on they
+    hear nothing and send nothing, as a powered-off arm."""
+
+    @staticmethod
+    def make(scenario: str):
+        from hil.config import load_scenario
+        from sim_target.arm import SimArm
+        from sim_target.inline import InlineSimBus
+
+        class Bus(InlineSimBus):
+            dead = False
+
+            def send(self, msg, timeout=None):
+                if not self.dead:
+                    super().send(msg, timeout)
+
+            def _recv_internal(self, timeout):
+                if self.dead:
+                    time.sleep(min(timeout or 0.0, 0.001))
+                    return None, False
+                return super()._recv_internal(timeout)
+        return Bus(SimArm(load_scenario(scenario), lockstep=True))
+
+
+def test_after_a_node_timeout_the_stop_sends_no_sdo_to_the_lost_nodes_and_returns_at_once():
+    """Fault: every node of the arm goes silent mid-run (lock-step). Expected: NodeTimeout
+    naming them; the quick stop (one RPDO per joint + SYNC) and the NMT stop go out once,
+    to all; no SDO to a lost node; the stop returns well within one SDO timeout."""
+    bus = _DyingArmBus.make("lwa3-sinusoid")
+    drv = ArmDriver(bus, range(1, 8), 16, period_ns=3_003_003, lockstep=True, watchdog_s=1.0, sdo_timeout_s=0.5)
+    drv.bring_up()
+    for _ in range(20):
+        drv.sync()
+        drv.collect()
+        drv.send_torques(np.zeros(7))
+    bus.dead = True
+    drv.sync()
+    with pytest.raises(NodeTimeout) as err:
+        drv.collect()
+    assert set(err.value.node_ids) == {1, 2, 3, 4, 5, 6, 7, 16}
+    sent = []
+    drv.frame_tap = lambda t, cob, data, tx: sent.append(cob) if tx else None
+    t0 = time.monotonic()
+    drv.quick_stop()
+    problems = drv.shutdown(sdo_timeout_s=0.5)
+    took = time.monotonic() - t0
+    print(f"stop after the fault: {took * 1e3:.1f} ms, frames sent {[hex(c) for c in sent]}")
+    assert not [cob for cob in sent if 0x600 < cob <= 0x67F], "an SDO request went to a lost node"
+    assert sorted(cob for cob in sent if 0x200 < cob <= 0x27F) == [0x200 + n for n in range(1, 8)]
+    assert sent.count(0x080) == 1 and sent.count(0x000) == 1  # one SYNC (quick stop), one NMT stop
+    assert any("not heard since" in p and "1, 2, 3, 4, 5, 6, 7" in p for p in problems), problems
+    assert took < 0.25
+
+
+def test_a_stop_waits_on_the_nodes_still_heard_at_once_not_in_turn():
+    """Fault: the nodes stop answering without a NodeTimeout naming them first (e.g. a
+    fault of another kind, then the arm loses power). Expected: the controlword SDOs go to
+    all joints at once: the stop takes about two SDO timeouts (shutdown, then disable
+    voltage is skipped for the nodes that did not answer), not one per joint."""
+    bus = _DyingArmBus.make("lwa3-sinusoid")
+    drv = ArmDriver(bus, range(1, 8), 16, period_ns=3_003_003, lockstep=True, sdo_timeout_s=0.5)
+    drv.bring_up()
+    bus.dead = True
+    t0 = time.monotonic()
+    problems = drv.shutdown(sdo_timeout_s=0.2)
+    took = time.monotonic() - t0
+    print(f"stop with 7 silent joints, SDO timeout 0.2 s: {took * 1e3:.0f} ms; {problems}")
+    assert len([p for p in problems if "shutdown: NodeTimeout" in p or "no SDO answer" in p]) == 7
+    assert took < 0.5  # one timeout of 0.2 s for all, not 7 x 0.2 s
+
+
+def test_a_dead_arm_in_lock_step_ends_the_daemon_within_1_5_s_of_the_fault():
+    """Fault: the arm's nodes all go silent mid-run of the daemon (lock-step, in-process).
+    Expected: the fault names the nodes, and ``controller.daemon.run`` returns within
+    1.5 s of the fault (not one SDO timeout per dead node)."""
+    from controller.daemon import StopFlag, run
+    from hil.config import controller_view, load_scenario
+    bus = _DyingArmBus.make("lwa3-sinusoid")
+    view = controller_view(load_scenario("lwa3-sinusoid"))
+    faults = []
+
+    class Events:  # the recorder's event hook: when the fault was taken
+        failed = False
+
+        def event(self, k, t, level, text):
+            if level == "fault":
+                faults.append(time.monotonic())
+
+        def metadata(self, *a):
+            pass
+
+        def record(self, *a):
+            pass
+
+        def frame(self, *a):
+            pass
+
+    def progress(k, missed):
+        if k == 100:
+            bus.dead = True
+    res = run(view, bus, Events(), lockstep=True, nric=False, duration_s=60.0, stop=StopFlag(), progress=progress,
+              log=lambda line: None)
+    t_return = time.monotonic()
+    assert res.exit_code == 1 and res.cycles == 101, res
+    assert re.match(r"NodeTimeout: cycle 101: no TPDO from nodes 1, 2, 3, 4, 5, 6, 7, 16 within", res.reason), res.reason
+    print(f"fault to the return of run: {(t_return - faults[0]) * 1e3:.1f} ms")
+    assert t_return - faults[0] < 1.5
+
+
+def test_a_second_sender_on_a_nodes_tpdo_cob_id_is_named_in_the_fault_and_counted_in_the_log(tmp_path):
+    """Fault: a rogue station sends random data on joint 1's TPDO1 COB-ID (0x181) every
+    2 ms during a lock-step run (in-process bus, the sim through SimRunner). Expected: the
+    run stops safely (exit 1), the reason names the duplicates on 0x181, and the log's
+    ``bus_load`` metadata holds the counts, which ``hil inspect`` shows."""
+    from controller.daemon import StopFlag, run
+    from controller.recorder import Recorder
+    from hil.config import controller_view, flatten, load_scenario
+    from hil.inspect import inspect_files
+    from sim_target.arm import SimArm
+    from sim_target.runner import SimRunner
+    scen = load_scenario("planar-ideal")
+    ch = f"virtual:rel-{next(_ids)}"
+    sim_bus, ctl_bus, rogue_bus = open_bus(ch), open_bus(ch), open_bus(ch)
+    runner = SimRunner(sim_bus, SimArm(scen, lockstep=True)).start()
+    stop_rogue = threading.Event()
+    sent = []
+
+    def rogue():
+        rng = np.random.default_rng(21)
+        while not stop_rogue.is_set():
+            rogue_bus.send(can.Message(arbitration_id=0x181, is_extended_id=False,
+                                       data=bytes(rng.integers(0, 256, 8).tolist())))
+            sent.append(1)
+            time.sleep(0.002)
+    view = controller_view(scen)
+    out = tmp_path / "rogue.mcap"
+    rec = Recorder(out, view.robot.dof, flatten(view), blocking=True)
+    th = threading.Thread(target=rogue, daemon=True)
+
+    def progress(k, missed):
+        if k == 0:
+            th.start()
+    try:
+        res = run(view, ctl_bus, rec, lockstep=True, nric=True, duration_s=20.0, stop=StopFlag(), progress=progress,
+                  log=lambda line: None)
+    finally:
+        stop_rogue.set()
+        rec.close()
+        runner.stop()
+        for b in (sim_bus, ctl_bus, rogue_bus):
+            b.shutdown()
+    print(f"{len(sent)} rogue frames; {res.cycles} cycles; reason: {res.reason}")
+    assert res.exit_code == 1 and res.cycles < 20_000
+    m = re.search(r"in the last \d+ cycles 0x181: (\d+) duplicate TPDOs, (\d+) implausible jumps: two stations may be "
+                  r"sending on this COB-ID", res.reason)
+    assert m and int(m.group(1)) > 0, res.reason
+    assert res.bus_load["duplicate_tpdo"] >= int(m.group(1))
+    text, _ = inspect_files([str(out)], as_json=False)
+    m2 = re.search(r"TPDOs on our COB-IDs: (\d+) duplicates in a cycle, (\d+) implausible jumps", text)
+    assert m2 and int(m2.group(1)) == res.bus_load["duplicate_tpdo"], text
+    assert int(m2.group(2)) == res.bus_load["implausible_jump"]

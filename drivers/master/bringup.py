@@ -35,29 +35,50 @@ class BringUp:
 
     # ------------------------------------------------------------------ SDO
     def _sdo(self, node: int, transfer: ClientTransfer) -> bytes | None:
-        req = transfer.first()
-        self._sdo_pending.pop(node, None)
+        error = self._sdo_each({node: transfer}).get(node)
+        if error is not None:
+            raise error
+        return transfer.result
+
+    def _sdo_each(self, transfers: dict[int, ClientTransfer]) -> dict[int, DriverError]:
+        """Run one SDO transfer per node, all at once (each node's server answers only its
+        own): the wait is that of the slowest node, at most the SDO timeout per step, not
+        the sum over the nodes. Returns the error of each node that failed (a node that
+        timed out is marked lost, see :meth:`_still_heard`); a refused send raises BusError."""
         timeout_ns = int(self.sdo_timeout_s * 1e9)
-        while req is not None:
-            self._send(Frame(sdo_rx_cob(node), req))
-            deadline = self.clock() + timeout_ns
-            while not self._sdo_pending.get(node):
-                left = deadline - self.clock()
-                if left <= 0:
+        errors: dict[int, DriverError] = {}
+        deadline: dict[int, int] = {}
+        for node, transfer in transfers.items():
+            self._sdo_pending.pop(node, None)
+            self._send(Frame(sdo_rx_cob(node), transfer.first()))
+            deadline[node] = self.clock() + timeout_ns
+        while deadline:
+            for node in list(deadline):
+                transfer = transfers[node]
+                if self._sdo_pending.get(node):
+                    try:
+                        req = transfer.step(self._sdo_pending[node].pop(0))
+                    except SdoAbortError as exc:
+                        if exc.node_id is None:
+                            exc.node_id = node
+                        errors[node] = exc
+                        del deadline[node]
+                        continue
+                    if req is None:
+                        del deadline[node]
+                    else:
+                        self._send(Frame(sdo_rx_cob(node), req))
+                        deadline[node] = self.clock() + timeout_ns
+                elif self.clock() >= deadline[node]:
+                    del deadline[node]
                     self._send(Frame(sdo_rx_cob(node), transfer.abort_request(Abort.TIMEOUT)))
-                    raise NodeTimeout(
+                    errors[node] = NodeTimeout(
                         f"node {node}: no SDO answer within {self.sdo_timeout_s * 1000:.0f} ms for "
                         f"0x{transfer.index:04X}:{transfer.subindex:02X} (is the node powered and "
-                        "on this bus, with this node id?)", (node,))
-                self._pump(min(left * 1e-9, 0.05))
-            resp = self._sdo_pending[node].pop(0)
-            try:
-                req = transfer.step(resp)
-            except SdoAbortError as exc:
-                if exc.node_id is None:
-                    exc.node_id = node
-                raise
-        return transfer.result
+                        "on this bus, with this node id?)", self._lose((node,)))
+            if deadline:
+                self._pump(min(0.05, max(0, min(deadline.values()) - self.clock()) * 1e-9))
+        return errors
 
     def sdo_read(self, node: int, index: int, subindex: int = 0) -> bytes:
         return self._sdo(node, UploadTransfer(index, subindex, node_id=node))
@@ -91,7 +112,7 @@ class BringUp:
                 raise NodeTimeout(
                     f"node{'s' if len(missing) > 1 else ''} {', '.join(map(str, missing))} sent no "
                     f"{what} within {timeout_s:g} s: check power, wiring/bus spec and node ids "
-                    f"(expected {', '.join(map(str, self.node_ids))})", tuple(missing))
+                    f"(expected {', '.join(map(str, self.node_ids))})", self._lose(missing))
             self._pump(min(left * 1e-9, 0.05))
 
     def check_no_other_master(self, listen_s: float = 0.3) -> None:
@@ -237,8 +258,10 @@ class BringUp:
     def shutdown(self, hold_torque: Sequence[float] | None = None, *, sdo_timeout_s: float | None = None) -> list[str]:
         """Clean stop: hold, close the brakes (CiA 402 shutdown), disable voltage, NMT stop.
 
-        Returns the problems met (each node is tried even if another fails; after a fault
-        give a short ``sdo_timeout_s`` so that lost nodes do not hold up the stop)."""
+        Returns the problems met. The controlword SDOs go to every joint still heard at
+        once (the stop waits at most ``sdo_timeout_s`` per step, not per node; after a
+        fault give a short one); a node a NodeTimeout named and not heard since gets none.
+        The hold torques and the NMT stop are unconfirmed: sent once, to all."""
         problems: list[str] = []
         if sdo_timeout_s is not None:
             self.sdo_timeout_s = sdo_timeout_s
@@ -248,13 +271,19 @@ class BringUp:
                 self.sync()
             except DriverError as exc:
                 problems.append(str(exc))
-        for nid in self.joint_ids:
-            for cmd in (Command.SHUTDOWN, Command.DISABLE_VOLTAGE):
-                try:
-                    self._write(nid, 0x6040, 0, U16, ds402.CONTROLWORD[cmd])
-                except DriverError as exc:
-                    problems.append(f"node {nid}: {cmd.value}: {exc}")
-                    break
+        gone = [nid for nid in self.joint_ids if not self._still_heard(nid)]
+        if gone:
+            problems.append(f"node{'s' if len(gone) > 1 else ''} {', '.join(map(str, gone))}: not heard since "
+                            "they were lost, no SDO sent (quick stop and NMT stop go to all)")
+        for cmd in (Command.SHUTDOWN, Command.DISABLE_VOLTAGE):
+            data = c.pack_value(U16, ds402.CONTROLWORD[cmd])
+            try:
+                errors = self._sdo_each({nid: DownloadTransfer(0x6040, 0, data, node_id=nid)
+                                         for nid in self.joint_ids if self._still_heard(nid)})
+            except DriverError as exc:
+                problems.append(f"{cmd.value}: {exc}")
+                break
+            problems.extend(f"node {nid}: {cmd.value}: {exc}" for nid, exc in errors.items())
         try:
             self._send(c.encode_nmt(NmtCommand.STOP, 0))
         except DriverError as exc:

@@ -8,6 +8,7 @@ handles every frame the master gets, in bring-up too.
 """
 from __future__ import annotations
 
+from collections import deque
 from typing import Sequence
 
 import can
@@ -28,6 +29,9 @@ FT_TPDO2_EVERY = 4
 """The F/T TPDO2 (torque) is configured as transmission type 4: it is sent at the SYNCs
 whose counter is a multiple of 4, and the master waits for it in those cycles."""
 ENABLE_OPERATION = CONTROLWORD[Command.ENABLE_OPERATION]
+ANOMALY_WINDOW = 100
+"""cycles over which :meth:`CyclicExchange.tpdo_anomalies` reports duplicate and
+implausible TPDOs (the last ones before a fault)"""
 
 
 class CyclicExchange:
@@ -76,10 +80,10 @@ class CyclicExchange:
                     # COB-ID, or the previous cycle's answer still in flight at SYNC followed
                     # by this cycle's; counted, and the newer value is used (keeping the
                     # first would keep the stale one in the second case)
-                    self.stats.counters["duplicate_tpdo"] += 1
+                    self._anomaly(cob, "duplicate_tpdo")
                 self._seen.add(i)
                 if abs(q_new - self._q[i]) > self._jump_limit[i]:
-                    self.stats.counters["implausible_jump"] += 1  # counted; the value is used
+                    self._anomaly(cob, "implausible_jump")  # counted; the value is used
                 self._q[i] = q_new
                 self._dq[i] = dq
                 self._tau[i] = tau
@@ -245,7 +249,7 @@ class CyclicExchange:
             what = "lock-step watchdog" if self.lockstep else "start-up watchdog of the first cycle"
             raise NodeTimeout(
                 f"cycle {self._cycle}: no TPDO from node{'s' if len(missing) > 1 else ''} "
-                f"{', '.join(map(str, missing))} within the {self.watchdog_s:g} s {what}", missing)
+                f"{', '.join(map(str, missing))} within the {self.watchdog_s:g} s {what}", self._lose(missing))
         now = self.clock()
         over = []
         for i in range(len(self._stale)):
@@ -268,7 +272,7 @@ class CyclicExchange:
                 f"missing for {(now - self._missing_since[i]) / 1e6:.1f} ms since the first unanswered SYNC "
                 f"(stale-TPDO time "
                 f"{self.max_stale_ns / 1e6:g} ms; receive deadline {self.rx_deadline_ns / 1e6:.2f} ms after SYNC)",
-                tuple(nodes))
+                self._lose(nodes))
         return missing
 
     def send_torques(self, tau: Sequence[float], controlword: int = ENABLE_OPERATION) -> None:
@@ -295,6 +299,44 @@ class CyclicExchange:
                 self._send_raw(cob, data)
         self.service()
 
+    # ------------------------------------------------------------------ anomalies
+    def _anomaly(self, cob: int, kind: str) -> None:
+        """Count a duplicate or implausible TPDO, and remember its cycle by COB-ID."""
+        self.stats.counters[kind] += 1
+        events = self._anomalies.get(cob)
+        if events is None:
+            events = self._anomalies[cob] = deque(maxlen=4 * ANOMALY_WINDOW)
+        events.append((self._cycle, kind))
+
+    def tpdo_anomalies(self, window: int = ANOMALY_WINDOW) -> str:
+        """Duplicate and implausible TPDOs in the last ``window`` cycles, by COB-ID, as one
+        sentence ("" if none): CAN frames carry no sender, so a second station sending on
+        a node's COB-ID shows only as these."""
+        since = self._cycle - window
+        parts = []
+        for cob, events in sorted(self._anomalies.items()):
+            recent = [kind for k, kind in events if k > since]
+            dup, jump = recent.count("duplicate_tpdo"), recent.count("implausible_jump")
+            if dup or jump:
+                parts.append(f"0x{cob:03X}: {dup} duplicate TPDOs, {jump} implausible jumps")
+        if not parts:
+            return ""
+        return (f"in the last {min(window, self._cycle + 1)} cycles {'; '.join(parts)}: two stations may be "
+                f"sending on {'this COB-ID' if len(parts) == 1 else 'these COB-IDs'}")
+
+    # ------------------------------------------------------------------ lost nodes
+    def _lose(self, nodes) -> tuple[int, ...]:
+        """Mark ``nodes`` lost now (a NodeTimeout names them); returns them as a tuple."""
+        now = self.clock()
+        for n in nodes:
+            self._lost[n] = now
+        return tuple(nodes)
+
+    def _still_heard(self, node: int) -> bool:
+        """False for a node marked lost and not heard from (TPDO, heartbeat) since."""
+        lost_at = self._lost.get(node)
+        return lost_at is None or self._last_seen_ns.get(node, lost_at) > lost_at
+
     # ------------------------------------------------------------------ heartbeats
     def service(self) -> None:
         """Housekeeping each cycle: the master's heartbeat and the heartbeat consumer."""
@@ -317,4 +359,4 @@ class CyclicExchange:
         if silent:
             raise NodeTimeout(f"node{'s' if len(silent) > 1 else ''} {', '.join(map(str, silent))} "
                               f"silent for more than {self.heartbeat_consumer_ms} ms (heartbeat consumer time; "
-                              f"producer time {self.heartbeat_ms} ms)", tuple(silent))
+                              f"producer time {self.heartbeat_ms} ms)", self._lose(silent))

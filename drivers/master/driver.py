@@ -11,6 +11,7 @@ or waits for comes from its injected ``clock`` (ns).
 from __future__ import annotations
 
 import time
+from collections import deque
 from typing import Callable, Sequence
 
 import can
@@ -94,6 +95,11 @@ class ArmDriver(BringUp, CyclicExchange):
         self._scales = [0.01] * n
         self._last_seen_ns: dict[int, int] = {}
         self._booted: set[int] = set()
+        self._lost: dict[int, int] = {}
+        self._anomalies: dict[int, deque] = {}
+        """(cycle, kind) of the last duplicate and implausible TPDOs, by COB-ID"""
+        """nodes a NodeTimeout named, with when [ns, driver clock]: the stop sends them no SDO
+        unless they were heard again since"""
         self._sdo_pending: dict[int, list[bytes]] = {}
         self._sync_counter = 0
         self._cycle = -1
