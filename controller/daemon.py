@@ -319,7 +319,7 @@ class ControlLoop:
         except DriverError as exc:
             problems = [str(exc)]
         if problems:
-            self.event("info", f"fault stop: {'; '.join(problems)}")
+            self.event("fault", f"fault stop: {'; '.join(problems)}")  # part of the fault's handling
         if self.trace is not None:  # the cycles that ran before the fault
             res.timing = self.trace.summary(res.missed, self._elapsed_ns(t_fault))
 
