@@ -145,7 +145,8 @@ def test_sim_killed_mid_run_is_a_fault_naming_the_nodes(tmp_path):
                  r"lock-step watchdog", res["stderr"])
     assert m, res["stderr"]
     assert set(map(int, m.group(1).split(", "))) <= {1, 2, 3, 4, 5, 6, 7, 16}
-    assert res["t_exit"] < 5.0  # watchdog + a fault stop that does not wait on lost nodes
+    # the 2 s watchdog + a fault stop that does not wait on lost nodes (issue 21: within 1.5 s)
+    assert res["t_exit"] < 2.0 + 1.5, res["t_exit"]
     counts, _, _, events = read_log(out)
     assert events[-1]["level"] == "fault"
 

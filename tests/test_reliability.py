@@ -270,14 +270,15 @@ def _stale_fault_nodes(stderr: str) -> set[int]:
 def test_killing_the_sim_at_333hz_real_time_stops_the_arm_within_100ms(tmp_path):
     """Fault: SIGKILL of the sim target process mid-run (real time, lwa3 at 333 Hz).
     Expected: the master sees the TPDOs missing for the 20 ms stale-TPDO time, stops (quick
-    stop, brake), names the nodes, exits 1. Measured: kill -> fault event in the log. A
-    fault before the kill is not taken for the provoked one (``run_realtime``)."""
+    stop, brake), names the nodes, exits 1. Measured: kill -> fault event in the log (and,
+    printed, kill -> exit). A fault before the kill is not
+    taken for the provoked one (``run_realtime``)."""
     res, out, _ = run_realtime(lambda k: (orchestrate("lwa3-sinusoid", tmp_path / f"kill{k}.mcap", 600.0, "realtime",
                                                       "kill-sim", "--no-nric"), tmp_path / f"kill{k}.mcap"),
                                expect_fault=True)
     assert _stale_fault_nodes(res["stderr"]) <= ALL_LWA3_NODES
     t_stop_ms = (fault_time_ns(out) - res["t_kill_ns"]) / 1e6
-    print(f"kill -> fault event: {t_stop_ms:.1f} ms")
+    print(f"kill -> fault event: {t_stop_ms:.1f} ms, kill -> exit {1000 * res['t_exit']:.0f} ms")
     # 20 ms from the first unanswered SYNC: after the kill, or up to a receive deadline
     # (1.5 ms) before it if the kill caught the sim answering
     assert 20 - 1.5 < t_stop_ms < 100, t_stop_ms
