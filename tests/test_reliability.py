@@ -588,47 +588,43 @@ def test_a_dead_arm_in_lock_step_ends_the_daemon_within_1_5_s_of_the_fault():
 
 
 def test_a_second_sender_on_a_nodes_tpdo_cob_id_is_named_in_the_fault_and_counted_in_the_log(tmp_path):
-    """Fault: a rogue station sends random data on joint 1's TPDO1 COB-ID (0x181) every
-    2 ms during a lock-step run (in-process bus, the sim through SimRunner). Expected: the
+    """Fault: a rogue station answers every SYNC with random data on joint 1's TPDO1 COB-ID
+    (0x181), after the joint's own, during a lock-step run (the sim on InlineSimBus, so the
+    order is fixed). Expected: the
     run stops safely (exit 1), the reason names the duplicates on 0x181, and the log's
     ``bus_load`` metadata holds the counts, which ``hil inspect`` shows."""
     from controller.daemon import StopFlag, run
     from controller.recorder import Recorder
+    from drivers.protocol.codec import Frame
     from hil.config import controller_view, flatten, load_scenario
     from hil.inspect import inspect_files
     from sim_target.arm import SimArm
-    from sim_target.runner import SimRunner
+    from sim_target.inline import InlineSimBus
     scen = load_scenario("planar-ideal")
-    ch = f"virtual:rel-{next(_ids)}"
-    sim_bus, ctl_bus, rogue_bus = open_bus(ch), open_bus(ch), open_bus(ch)
-    runner = SimRunner(sim_bus, SimArm(scen, lockstep=True)).start()
-    stop_rogue = threading.Event()
+    arm = SimArm(scen, lockstep=True)
+    rng = np.random.default_rng(21)
     sent = []
+    handle = arm.handle
 
-    def rogue():
-        rng = np.random.default_rng(21)
-        while not stop_rogue.is_set():
-            rogue_bus.send(can.Message(arbitration_id=0x181, is_extended_id=False,
-                                       data=bytes(rng.integers(0, 256, 8).tolist())))
+    def with_rogue(cob_id, data, now_ns, *, rtr=False):
+        """From cycle 50 on, a second station answers every SYNC on 0x181 too, right after
+        joint 1's own TPDO1 (deterministic: the order is the list's)."""
+        out = handle(cob_id, data, now_ns, rtr=rtr)
+        if cob_id == 0x080 and arm.cycles > 50:
+            i = next(k for k, f in enumerate(out) if f.cob_id == 0x181)
+            out.insert(i + 1, Frame(0x181, bytes(rng.integers(0, 256, 8).tolist())))
             sent.append(1)
-            time.sleep(0.002)
+        return out
+    arm.handle = with_rogue
+    bus = InlineSimBus(arm)
     view = controller_view(scen)
     out = tmp_path / "rogue.mcap"
     rec = Recorder(out, view.robot.dof, flatten(view), blocking=True)
-    th = threading.Thread(target=rogue, daemon=True)
-
-    def progress(k, missed):
-        if k == 0:
-            th.start()
     try:
-        res = run(view, ctl_bus, rec, lockstep=True, nric=True, duration_s=20.0, stop=StopFlag(), progress=progress,
-                  log=lambda line: None)
+        res = run(view, bus, rec, lockstep=True, nric=True, duration_s=20.0, stop=StopFlag(), log=lambda line: None)
     finally:
-        stop_rogue.set()
         rec.close()
-        runner.stop()
-        for b in (sim_bus, ctl_bus, rogue_bus):
-            b.shutdown()
+        bus.shutdown()
     print(f"{len(sent)} rogue frames; {res.cycles} cycles; reason: {res.reason}")
     assert res.exit_code == 1 and res.cycles < 20_000
     m = re.search(r"in the last \d+ cycles 0x181: (\d+) duplicate TPDOs, (\d+) implausible jumps: two stations may be "

@@ -36,7 +36,10 @@ def test_empty_loop_keeps_1khz_on_average_and_counts_every_skipped_deadline(tmp_
 
 def _daemon_run(tmp_path, k: int) -> tuple[dict, Path]:
     out = tmp_path / f"rt{k}.mcap"
-    return orchestrate("planar-ideal", out, 2.0, "realtime"), out
+    # impedance control alone: this test is about the loop's timing, and an overrun 1 kHz loop
+    # (late answers taken as stale values: a delay the nominal plant does not model) can
+    # drive NRIC at the shipped gains to a velocity-limit stop (docs/BENCHMARKS.md)
+    return orchestrate("planar-ideal", out, 2.0, "realtime", "none", "--no-nric"), out
 
 
 @needs_netns
