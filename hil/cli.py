@@ -24,8 +24,8 @@ def cmd_bus_demo(args) -> int:
 def cmd_run(args) -> int:
     from hil.run import run
     mode = "lockstep" if args.lockstep else "realtime" if args.realtime else None
-    return run(args.scenario, bus=args.bus, duration=args.duration, nric=not args.no_nric, mode=mode,
-               out=args.out, force=args.force)
+    return run(args.scenario, bus=args.bus, duration=args.duration, nric=False if args.no_nric else None,
+               compensation=args.compensation, overrides=args.set, mode=mode, out=args.out, force=args.force)
 
 
 def cmd_inspect(args) -> int:
@@ -52,6 +52,12 @@ def cmd_jitter(args) -> int:
                   as_json=args.json, out=args.out, rt=not args.no_rt, force=args.force)
 
 
+def cmd_sweep(args) -> int:
+    from hil.sweep import sweep
+    return sweep(args.sweep, engine=args.engine, jobs=args.jobs, address=args.address, out=args.out,
+                 logs=not args.no_logs)
+
+
 def cmd_reproduce(args) -> int:
     from hil.reproduce import reproduce
     return reproduce(args.out_dir, bus=args.bus, duration=args.duration)
@@ -59,6 +65,7 @@ def cmd_reproduce(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from hil.analysis import SMOOTH_S
+    from hil.run import COMPENSATIONS
     ap = argparse.ArgumentParser(prog="hil", description="lwa3-hil: hardware-in-the-loop CAN stack for an LWA3-style arm")
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("scenarios", help="list the shipped scenarios, one line each")
@@ -67,7 +74,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", help="scenario name (hil scenarios) or YAML path")
     p.add_argument("--bus", default="auto", help="INTERFACE:CHANNEL or auto (vcan0, else in-process virtual)")
     p.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
-    p.add_argument("--no-nric", action="store_true", help="impedance control alone")
+    p.add_argument("--no-nric", action="store_true", help="impedance control alone (= --compensation none)")
+    p.add_argument("--compensation", choices=COMPENSATIONS,
+                   help="what acts beside the impedance law: nric (eq. 24), none, dob, friction_ff "
+                        "(default: the scenario's controller.nric.enabled)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one scenario key by its dotted path, e.g. controller.nric.gamma=0.2 or "
+                        "plant.friction.0.coulomb=0.02 (repeatable; validated like the file)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", action="store_true")
     mode.add_argument("--realtime", action="store_true")
@@ -87,6 +100,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bus", default="auto")
     p.add_argument("--duration", type=float, help="override every scenario's duration [s]")
     p.set_defaults(func=cmd_reproduce)
+    p = sub.add_parser("sweep", help="a parameter study: every point one lock-step run, rows in DIR/results.csv/.json")
+    p.add_argument("sweep", metavar="SWEEP.yaml", help="sweep file (DESIGN 3.8), or the name of a shipped one")
+    p.add_argument("--engine", choices=("local", "ray"), default="local",
+                   help="local: a process per point on this machine (default); ray: a Ray task per point")
+    p.add_argument("--jobs", type=int, metavar="N",
+                   help="points at once (local: default the CPU count; ray: CPUs of the local cluster it starts, "
+                        "or the cap on points in flight with --address)")
+    p.add_argument("--address", metavar="ADDR", help="join the Ray cluster at ADDR (host:port or ray://host:port); "
+                                                     "without it --engine ray starts a local one")
+    p.add_argument("--out", metavar="DIR", help="results, figures and runs/ (default logs/sweep-<name>); "
+                                                "a rerun into DIR skips the points already done")
+    p.add_argument("--no-logs", action="store_true", help="delete each point's MCAP once its row is written")
+    p.set_defaults(func=cmd_sweep)
     p = sub.add_parser("jitter", help="the real loop's timing against the machine's floor (cyclictest, empty loop)")
     p.add_argument("--scenario", help="scenario name or YAML path (default planar-friction)")
     p.add_argument("--rate", type=float, help="loop rate [Hz] (default: the scenario's)")

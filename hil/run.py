@@ -22,29 +22,77 @@ from pathlib import Path
 
 from drivers.budget import arm_cycle_budget, check_budget
 from drivers.bus import open_bus, resolve_bus_spec
-from hil.config import controller_view, flatten, load_scenario
+from hil.config import controller_view, flatten, load_scenario, scenario_yaml
 
 ROOT = Path(__file__).resolve().parent.parent
 
+COMPENSATIONS = ("nric", "none", "dob", "friction_ff")
+"""``--compensation`` (DESIGN 3.5): NRIC's auxiliary input (24) on the impedance law,
+the impedance law alone, a joint-space disturbance observer, model-based friction
+feedforward."""
+NOT_BUILT = {"dob": "the joint-space disturbance observer baseline of issue 20",
+             "friction_ff": "the friction feedforward baseline of issue 20"}
+"""Compensations named by the design but not built yet, refused by check_compensation
+(``hil run`` and ``hil sweep`` alike): remove an entry when its controller lands."""
 
-def default_out(name: str, nric: bool) -> Path:
+
+def check_compensation(name: str) -> str:
+    """``name`` if this build can run it, else a ValueError that says why (exit 2)."""
+    if name not in COMPENSATIONS:
+        raise ValueError(f"unknown compensation {name!r}: expected one of {', '.join(COMPENSATIONS)}")
+    if name in NOT_BUILT:
+        ready = ", ".join(c for c in COMPENSATIONS if c not in NOT_BUILT)
+        raise ValueError(f"compensation {name!r} is not built yet ({NOT_BUILT[name]}); available now: {ready}")
+    return name
+
+
+@dataclasses.dataclass(frozen=True)
+class RunOutcome:
+    """What one run ended with: the exit code (0 done, 1 fault, 2 refused), the reason, the
+    merged log (None if none was written) and the wall time [s]."""
+
+    exit_code: int
+    reason: str
+    log: Path | None
+    wall_s: float
+
+
+def default_out(name: str, nric: bool, compensation: str | None = None) -> Path:
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return ROOT / "logs" / f"{stamp}-{Path(name).stem}{'' if nric else '-nonric'}.mcap"
+    comp = compensation or ("nric" if nric else "none")
+    tag = {"nric": "", "none": "-nonric"}.get(comp, f"-{comp}")
+    return ROOT / "logs" / f"{stamp}-{Path(name).stem}{tag}.mcap"
 
 
-def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric: bool = True,
-        mode: str | None = None, out: str | None = None, force: bool = False, quiet: bool = False,
-        controller=None) -> int:
-    """``hil run`` as a function; the exit code. ``controller``: your own controller, a
-    factory from the nominal model to a ``controller.api.Controller`` (see
+def run(scenario: str, **kw) -> int:
+    """``hil run`` as a function; the exit code (see :func:`run_outcome` for the arguments)."""
+    return run_outcome(scenario, **kw).exit_code
+
+
+def run_outcome(scenario: str, *, bus: str = "auto", duration: float | None = None, nric: bool | None = None,
+                compensation: str | None = None, overrides=(), mode: str | None = None, out: str | None = None,
+                force: bool = False, quiet: bool = False, controller=None) -> RunOutcome:
+    """One ``hil run``. ``overrides``: ``--set KEY=VALUE`` strings or ``hil.config.Override``
+    (validated with the file); ``compensation`` one of COMPENSATIONS (``nric=False`` is
+    ``none``; default: the scenario's ``controller.nric.enabled``). ``controller``: your own
+    controller, a factory from the nominal model to a ``controller.api.Controller`` (see
     ``controller.daemon.run``; docs/examples/joint_pd.py); it runs in this process, so it
     needs an in-process ``virtual:`` bus."""
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
-    scen = load_scenario(scenario)
+    scen = load_scenario(scenario, overrides)
     if duration is not None:
         if not duration > 0:
             raise ValueError(f"--duration must be > 0 s, got {duration}")
         scen = dataclasses.replace(scen, run=dataclasses.replace(scen.run, duration_s=float(duration)))
+    if nric is not None and compensation is not None and (compensation == "nric") != nric:
+        raise ValueError(f"--no-nric contradicts --compensation {compensation} (--no-nric is --compensation none)")
+    if compensation is None:
+        compensation = ("nric" if nric else "none") if nric is not None else (
+            "nric" if scen.controller.nric.enabled else "none")
+    check_compensation(compensation)
+    nric = compensation == "nric"
+    c = scen.controller
+    scen = dataclasses.replace(scen, controller=dataclasses.replace(c, nric=dataclasses.replace(c.nric, enabled=nric)))
     lockstep = (mode or scen.run.mode) == "lockstep"
     spec, note = resolve_bus_spec(bus if bus != "auto" else scen.bus.spec, standalone=False)
     if note:
@@ -56,28 +104,36 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
                                             bitrate_bps=scen.bus.bitrate), force=force)
     if verdict.exit_code is not None:
         print(f"hil: {verdict.message}", file=sys.stderr)
-        return 2
+        return RunOutcome(2, verdict.message, None, 0.0)
     say(f"hil: {verdict.message}")
-    out_path = Path(out) if out else default_out(scen.name, nric)
+    out_path = Path(out) if out else default_out(scen.name, nric, compensation)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix="hil-run-"))
     ctl_log, truth_log = tmp / "controller.mcap", tmp / "truth.mcap"
     t0 = time.monotonic()
     if spec.interface == "virtual":
-        rc = _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller)
+        rc, reason = _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller, compensation)
     else:
+        resolved = tmp / "scenario.yaml"  # the overrides reach the processes as the resolved file
+        resolved.write_text(scenario_yaml(scen))
+        scen = dataclasses.replace(scen, source=str(resolved))
         rc = _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say)
+        reason = "done" if rc == 0 else f"the controller process exited {rc} (its reason is on stderr above)"
+        resolved.unlink()
     wall = time.monotonic() - t0
     inputs = [p for p in (ctl_log, truth_log) if p.exists() and p.stat().st_size > 0]
+    log = None
     if inputs:
         from hil.mcaplog import merge
         n = merge(out_path, *inputs)
+        log = out_path
         say(f"hil: wrote {out_path} ({n} messages, {wall:.1f} s wall)")
-        _summary(out_path, say)
+        if not quiet:
+            _summary(out_path, say)
     for p in (ctl_log, truth_log):
         p.unlink(missing_ok=True)
     tmp.rmdir()
-    return rc
+    return RunOutcome(rc, reason, log, wall)
 
 
 def _summary(path: Path, say) -> None:
@@ -106,7 +162,8 @@ def _progress_printer(say, period_s: float, every_s: float = 1.0):
     return progress
 
 
-def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=None) -> int:
+def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=None,
+                compensation: str = "nric") -> tuple[int, str]:
     from controller.daemon import StopFlag, run as run_daemon
     from controller.recorder import Recorder
     from sim_target.arm import SimArm
@@ -124,7 +181,8 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
         sim_bus, bus = open_bus(spec), open_bus(spec)
         runner = SimRunner(sim_bus, arm).start()
     urdf = Path(view.robot.urdf_path)
-    rec = Recorder(ctl_log, view.robot.dof, flatten(view) | {"run.nric": str(nric), "run.lockstep": str(lockstep)},
+    meta = flatten(view) | {"run.nric": str(nric), "run.compensation": compensation, "run.lockstep": str(lockstep)}
+    rec = Recorder(ctl_log, view.robot.dof, meta,
                    {urdf.name: urdf.read_bytes()}, blocking=lockstep, frames=view.bus.record_frames)
     stop = StopFlag()
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -144,7 +202,7 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
         print(f"hil: fault: {res.reason}", file=sys.stderr)
     else:
         say(f"hil: done ({res.reason})")
-    return res.exit_code
+    return res.exit_code, res.reason
 
 
 def _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say) -> int:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -45,7 +46,7 @@ class ConfigError(ValueError):
 
     def __init__(self, message: str, file: str | None = None, line: int | None = None,
                  path: str | None = None):
-        self.file, self.line, self.path = file, line, path
+        self.file, self.line, self.path, self.detail = file, line, path, message
         where = file or "<scenario>"
         if line is not None:
             where += f":{line}"
@@ -273,7 +274,10 @@ class _Ctx:
         self.file = file
 
     def err(self, node: yaml.Node | None, path: str, msg: str) -> ConfigError:
-        line = node.start_mark.line + 1 if node is not None else None
+        mark = node.start_mark if node is not None else None
+        if isinstance(mark, _OriginMark):  # a value given by an override, not by the file
+            return ConfigError(msg, mark.origin, None, path)
+        line = mark.line + 1 if mark is not None else None
         return ConfigError(msg, self.file, line, path)
 
 
@@ -442,8 +446,13 @@ def _cross_checks(ctx: _Ctx, root: yaml.Node, s: Scenario) -> None:
             raise ctx.err(node_at("world", "forces"), p + ".axis", "planar3 moves in x-y: expected x or y")
 
 
-def load_scenario(name_or_path: str | Path) -> Scenario:
-    """Load and validate a shipped scenario by name, or a YAML file by path."""
+def load_scenario(name_or_path: str | Path, overrides: "typing.Iterable[Override | str]" = ()) -> Scenario:
+    """Load and validate a shipped scenario by name, or a YAML file by path.
+
+    ``overrides``: keys replaced by their dotted path before validation (``--set
+    KEY=VALUE`` strings or :class:`Override`), in order; the result is validated exactly
+    like the file, and an error in an overridden value names the override."""
+    ovs = [o if isinstance(o, Override) else Override.parse(o) for o in overrides]
     path = scenario_path(name_or_path)
     file = str(path)
     try:
@@ -461,8 +470,16 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
                           mark.line + 1 if mark else None) from None
     if root is None:
         raise ConfigError("file is empty: expected a mapping with robot, run, controller, ...", file)
-    scen = _build(ctx, root, Scenario, "")
-    _cross_checks(ctx, root, scen)
+    for ov in ovs:
+        root = ov.apply(ctx, root)
+    try:
+        scen = _build(ctx, root, Scenario, "")
+        _cross_checks(ctx, root, scen)
+    except ConfigError as exc:
+        if ovs and not any(exc.file == o.origin for o in ovs):  # the file's key is at fault only with the overrides
+            raise ConfigError(f"{exc.detail} (with {', '.join(o.origin for o in ovs)})", exc.file, exc.line,
+                              exc.path) from None
+        raise
     if scen.robot.urdf is not None:
         urdf = (path.parent / scen.robot.urdf).resolve()
         if not urdf.is_file():
@@ -507,3 +524,147 @@ def flatten(obj: Any, prefix: str = "") -> dict[str, str]:
         out[prefix] = "null" if obj is None else (
             "[" + ", ".join(map(repr, obj)) + "]" if isinstance(obj, tuple) else str(obj))
     return out
+
+
+# --------------------------------------------------------------------------- overrides
+
+class _OriginMark(yaml.Mark):
+    """The mark of a node that an override put into the tree: errors name the override."""
+
+    def __init__(self, origin: str):
+        super().__init__(origin, 0, 0, 0, None, None)
+        self.origin = origin
+
+
+_INDEX = re.compile(r"\[(\d+)\]")
+
+
+def split_key(key: str) -> list[str | int]:
+    """``"plant.friction.0.coulomb"`` or ``"plant.friction[0].coulomb"`` -> ``["plant",
+    "friction", 0, "coulomb"]`` (a list index as an int)."""
+    parts: list[str | int] = []
+    for seg in _INDEX.sub(r".\1", key.strip()).split("."):
+        if not seg or not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*|\d+", seg):
+            raise ValueError(f"expected a dotted scenario path such as controller.nric.gamma or "
+                             f"plant.friction.0.coulomb, got {key!r}")
+        parts.append(int(seg) if seg.isdigit() else seg)
+    if isinstance(parts[0], int):
+        raise ValueError(f"a scenario path starts with a section name (robot, bus, run, controller, plant, "
+                         f"world), got {key!r}")
+    return parts
+
+
+@dataclass(frozen=True)
+class Override:
+    """One scenario key replaced by its dotted path: ``--set KEY=VALUE`` or a sweep point.
+    ``value`` is a plain (YAML) value; ``origin`` is how an error names it."""
+
+    key: str
+    value: Any
+    origin: str = ""
+
+    def __post_init__(self):
+        if not self.origin:
+            object.__setattr__(self, "origin", f"--set {self.key}={_yaml_text(self.value)}")
+
+    @classmethod
+    def parse(cls, text: str) -> "Override":
+        """``"controller.nric.gamma=0.2"``: the value is read as YAML (``0.2``, ``true``,
+        ``[50, 500]``, ``lockstep``), as it would be in the file."""
+        origin = f"--set {text}"
+        key, sep, raw = text.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError("expected KEY=VALUE with KEY a dotted scenario path, e.g. --set controller.nric.gamma=0.2",
+                              origin)
+        try:
+            split_key(key)
+        except ValueError as exc:
+            raise ConfigError(str(exc), origin, None, key.strip()) from None
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"the value is not valid YAML ({getattr(exc, 'problem', exc)}); expected a number, "
+                              "true/false, a string or a [list]", origin, None, key.strip()) from None
+        return cls(key.strip(), value, origin)
+
+    def node(self) -> yaml.Node:
+        """The value as a YAML node whose every part carries this override's origin."""
+        root = yaml.compose(yaml.safe_dump(self.value), Loader=yaml.SafeLoader)
+        mark = _OriginMark(self.origin)
+        stack = [root]
+        while stack:
+            n = stack.pop()
+            n.start_mark = n.end_mark = mark
+            if isinstance(n, yaml.SequenceNode):
+                stack.extend(n.value)
+            elif isinstance(n, yaml.MappingNode):
+                stack.extend(x for kv in n.value for x in kv)
+        return root
+
+    def apply(self, ctx: "_Ctx", root: yaml.Node) -> yaml.Node:
+        """A copy of the tree ``root`` with this key replaced (the nodes along the path are
+        copied: the file's anchors and aliases share nodes, which must not all change)."""
+        try:
+            parts = split_key(self.key)
+        except ValueError as exc:
+            raise ConfigError(str(exc), self.origin, None, self.key) from None
+        mark = _OriginMark(self.origin)
+
+        def put(node: yaml.Node | None, i: int) -> yaml.Node:
+            if i == len(parts):
+                return self.node()
+            here = _join(parts[:i]) or "<top>"
+            head = parts[i]
+            if isinstance(head, int):
+                if not isinstance(node, yaml.SequenceNode):
+                    what = "absent" if node is None or node.tag.endswith(":null") else f"a {_kind(node)}"
+                    raise ConfigError(f"index {head}: {here} is {what}, not a list; expected the whole list, "
+                                      f"e.g. --set {here}=[...]", self.origin, None, _join(parts[:i + 1]))
+                if head >= len(node.value):
+                    raise ConfigError(f"index {head} out of range: {here} has {len(node.value)} entries "
+                                      f"(0..{len(node.value) - 1})", self.origin, None, _join(parts[:i + 1]))
+                items = list(node.value)
+                items[head] = put(items[head], i + 1)
+                return yaml.SequenceNode(node.tag, items, node.start_mark, node.end_mark, node.flow_style)
+            if node is None or (isinstance(node, yaml.ScalarNode) and node.tag.endswith(":null")):
+                node = yaml.MappingNode("tag:yaml.org,2002:map", [], mark, mark)
+            if not isinstance(node, yaml.MappingNode):
+                raise ConfigError(f"{here} is a {_kind(node)}, not a section: {self.key} has no key {head!r} there",
+                                  self.origin, None, _join(parts[:i + 1]))
+            pairs = list(node.value)
+            at = next((j for j, (k, _) in enumerate(pairs) if isinstance(k, yaml.ScalarNode) and k.value == head), None)
+            if at is None:
+                pairs.append((yaml.ScalarNode("tag:yaml.org,2002:str", head, mark, mark), put(None, i + 1)))
+            else:
+                pairs[at] = (pairs[at][0], put(pairs[at][1], i + 1))
+            return yaml.MappingNode(node.tag, pairs, node.start_mark, node.end_mark, node.flow_style)
+
+        return put(root, 0)
+
+
+def _join(parts: list[str | int]) -> str:
+    out = ""
+    for p in parts:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else p)
+    return out
+
+
+def _yaml_text(value: Any) -> str:
+    """A value as one line of YAML flow text (how an override is shown)."""
+    return yaml.safe_dump(value, default_flow_style=True, width=10_000).strip().removesuffix("...").strip()
+
+
+def to_plain(obj: Any) -> Any:
+    """A config dataclass as plain YAML values (dicts, lists, scalars), internal fields left out."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+                if not f.metadata.get("internal")}
+    if isinstance(obj, tuple):
+        return [to_plain(x) for x in obj]
+    return obj
+
+
+def scenario_yaml(s: Scenario) -> str:
+    """A resolved scenario as a scenario file (loading it gives an equal :class:`Scenario`;
+    the URDF path is already absolute): how overrides reach a separate process."""
+    return yaml.safe_dump(to_plain(s), sort_keys=False)
