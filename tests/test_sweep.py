@@ -1,0 +1,323 @@
+"""``hil sweep``: the sweep file's validation, the points, and real sweeps through the CLI
+on both engines (a real process pool, a real local Ray cluster): rows, resume, a worker
+killed with kill -9, the same rows from both engines.
+
+Runs are 2.5 s: the identification window starts 1.5 s in (tare + transient) and needs
+1 s, so a 2 s run has no identified k to compare."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hil.config import ConfigError
+from hil.mcaplog import read_log
+from hil.sweep import load_sweep
+
+ROOT = Path(__file__).resolve().parent.parent
+
+SWEEP4 = """\
+scenario: planar-friction
+duration_s: 2.5
+grid:
+  controller.nric.gamma: [0.2, 0.3]
+seeds: [0]
+compensation: [nric, none]
+"""
+"""the 4-point sweep both engines run"""
+
+SWEEP_KILL = """\
+scenario: planar-friction
+duration_s: 5
+seeds: [0, 1, 2]
+"""
+"""3 points of 5 s (several seconds of wall each): the first is killed within a second of its start"""
+
+
+def hil(*args, timeout=300, **kw):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-m", "hil", *args], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=timeout, **kw)
+
+
+def _file(tmp_path, text, name="sweep.yaml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def _rows(out: Path) -> list[dict]:
+    return json.loads((out / "results.json").read_text())
+
+
+# --------------------------------------------------------------------------- the file
+
+def test_points_are_the_product(tmp_path):
+    sw = load_sweep(_file(tmp_path, """\
+scenario: planar-friction
+duration_s: 3
+grid:
+  controller.nric.gamma: [0.2, 0.3]
+  plant.mass_scale: [1.0, 1.1, 1.2]
+random:
+  samples: 2
+  seed: 7
+  plant.friction.0.coulomb: [0.01, 0.02]
+  run.tare_s: [0, 1]
+seeds: [0, 1]
+compensation: [nric, none]
+"""))
+    assert len(sw.points) == 2 * 3 * 2 * 2 * 2
+    assert sw.keys == ("controller.nric.gamma", "plant.mass_scale", "plant.friction.0.coulomb", "run.tare_s")
+    assert len({p.id for p in sw.points}) == len(sw.points)
+    p0 = sw.points[0]
+    assert (p0.values["controller.nric.gamma"], p0.values["plant.mass_scale"], p0.seed, p0.compensation) == (0.2, 1.0, 0, "nric")
+    coulombs = {p.values["plant.friction.0.coulomb"] for p in sw.points}
+    tares = {p.values["run.tare_s"] for p in sw.points}
+    assert len(coulombs) == 2 and all(0.01 <= c <= 0.02 for c in coulombs)
+    assert tares <= {0, 1} and all(isinstance(t, int) for t in tares)  # integer bounds: integer draws
+    assert all(p.duration_s == 3.0 for p in sw.points)
+    again = load_sweep(tmp_path / "sweep.yaml")  # the random draws are the seed's, every time
+    assert [p.id for p in again.points] == [p.id for p in sw.points]
+
+
+@pytest.mark.parametrize("body, where, expected", [
+    ("scenario: planar-friction\ngrid:\n  controller.nric.gama: [0.2]\n", "grid controller.nric.gama=0.2",
+     "controller.nric.gama: unknown key"),
+    ("scenario: planar-friction\ngrid:\n  controller.nric.gamma:\n    - 0.2\n    - -1\n", "sweep.yaml:5: grid",
+     "controller.nric.gamma: expected a value > 0.0, got -1.0"),
+    ("scenario: planar-friction\ngrid:\n  controller.nric.gamma: 0.2\n", "sweep.yaml:3: grid.controller.nric.gamma",
+     "expected a non-empty list"),
+    ("scenario: planar-friction\nrandom:\n  samples: 2\n  plant.mass_scale: [2, 1]\n",
+     "sweep.yaml:4: random.plant.mass_scale", "expected [low, high] numbers with low <= high"),
+    ("scenario: planar-friction\nrandom:\n  plant.mass_scale: [1, 2]\n", "sweep.yaml:3: random.samples",
+     "missing required key"),
+    ("scenario: planar-friction\ncompensation: [nric, dob]\n", "sweep.yaml:2: compensation",
+     "compensation 'dob' is not built yet"),
+    ("scenario: planar-friction\ncompensation: [pid]\n", "sweep.yaml:2: compensation", "unknown compensation 'pid'"),
+    ("scenario: planar-friction\ngrid:\n  run.seed: [1, 2]\n", "sweep.yaml:3: grid.run.seed", "set by the sweep's seeds key"),
+    ("scenario: planar-friction\nseed: [1]\n", "sweep.yaml:2: seed", "unknown key; expected one of"),
+    ("scenario: nope\n", "sweep.yaml:1: scenario", "unknown scenario 'nope': expected one of"),
+    ("scenario: nope.yaml\n", "sweep.yaml:1: scenario", "nope.yaml: file not found"),
+    ("scenario: planar-friction\nduration_s: 0.2\n", "planar-friction.yaml", "run.tare_s: expected less than"),
+    ("scenario: planar-friction\ngrid:\n  plant.mass_scale: [1.0, 1.0]\n", "sweep.yaml", "are the same run"),
+])
+def test_bad_sweep_file_names_file_line_key(tmp_path, body, where, expected):
+    with pytest.raises(ConfigError) as e:
+        load_sweep(_file(tmp_path, body))
+    msg = str(e.value)
+    assert where in msg and expected in msg, msg
+
+
+def test_bad_sweep_exits_2_before_any_run(tmp_path):
+    out = tmp_path / "out"
+    r = hil("sweep", str(_file(tmp_path, "scenario: planar-friction\ngrid:\n  plant.mass_scale: [1.0, 0]\n")),
+            "--out", str(out))
+    assert r.returncode == 2, r.stderr
+    assert "plant.mass_scale: expected a value > 0.0, got 0" in r.stderr
+    assert not out.exists()
+    r = hil("sweep", str(_file(tmp_path, SWEEP4)), "--jobs", "0", "--out", str(out))
+    assert r.returncode == 2 and "--jobs must be >= 1" in r.stderr
+
+
+def test_shipped_sweep_loads():
+    sw = load_sweep("planar-friction-gamma")
+    assert len(sw.points) == 48 and {p.compensation for p in sw.points} == {"nric", "none"}
+
+
+def test_ray_missing_exits_2_saying_how_to_install(tmp_path):
+    code = ("import sys; sys.modules['ray'] = None\n"  # import ray -> ImportError, as if not installed
+            "from hil.cli import main; sys.exit(main(sys.argv[1:]))")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "-c", code, "sweep", str(_file(tmp_path, SWEEP4)), "--engine", "ray",
+                        "--out", str(tmp_path / "out")], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert "Ray is not installed" in r.stderr and "pip install" in r.stderr
+
+
+# --------------------------------------------------------------------------- real sweeps
+
+@pytest.fixture(scope="module")
+def local4(tmp_path_factory):
+    d = tmp_path_factory.mktemp("local4")
+    sweep = _file(d, SWEEP4)
+    r = hil("sweep", str(sweep), "--jobs", "2", "--out", str(d / "out"))
+    return sweep, d / "out", r
+
+
+def test_local_sweep_rows_logs_summary(local4):
+    _, out, r = local4
+    assert r.returncode == 0, r.stderr
+    rows = _rows(out)
+    assert [x["index"] for x in rows] == [0, 1, 2, 3]
+    assert [(x["controller.nric.gamma"], x["compensation"]) for x in rows] == [
+        (0.2, "nric"), (0.2, "none"), (0.3, "nric"), (0.3, "none")]
+    for x in rows:
+        assert x["status"] == "ok" and x["exit_code"] == 0 and x["cycles"] == 2500, x
+        assert x["k_desired_x"] == 50.0 and x["k_desired_y"] == 1000.0
+        assert x["k_error_x"] == pytest.approx((x["k_x"] - 50.0) / 50.0, abs=1e-4)
+        assert read_log(out / x["log"]).metadata["config"]["run.compensation"] == x["compensation"]
+    # the paper's claim in the rows: NRIC brings K_y within 10%, impedance control alone misses it by far
+    assert all(abs(x["k_error_y"]) < 0.10 for x in rows if x["compensation"] == "nric")
+    assert all(abs(x["k_error_y"]) > 0.5 for x in rows if x["compensation"] == "none")
+    with (out / "results.csv").open() as fh:
+        import csv
+        csv_rows = list(csv.DictReader(fh))
+    assert list(csv_rows[0]) == list(rows[0])  # keyed the same in both
+    for c, j in zip(csv_rows, rows):
+        for k, v in j.items():
+            assert c[k] == ("" if v is None else str(v)), k
+    assert (out / "summary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    md = (out / "summary.md").read_text()
+    assert md.count("\n| ") == 1 + 4 and md in r.stdout + "\n"
+    assert "ETA" in r.stderr and "4/4 points" in r.stderr
+
+
+def test_rerun_skips_done_points(local4):
+    sweep, out, _ = local4
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.mcap")}
+    r = hil("sweep", str(sweep), "--jobs", "2", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "(4 already done" in r.stderr
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.mcap")} == before
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def _ppid(pid: int) -> int:
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+
+
+def _kill_first_point(proc: subprocess.Popen, find) -> int:
+    """kill -9 the first point's process as soon as it is found (its run takes seconds)."""
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        pid = find()
+        if pid:
+            os.kill(pid, signal.SIGKILL)
+            return pid
+        time.sleep(0.02)
+    raise AssertionError("no point process found")
+
+
+def _sweep_popen(sweep: Path, out: Path, *args) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.Popen([sys.executable, "-m", "hil", "sweep", str(sweep), "--jobs", "1", "--out", str(out), *args],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _check_killed(proc, out, lost_reason):
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 1, stderr  # a point did not finish: the rerun retries it
+    rows = _rows(out)
+    assert [x["status"] for x in rows] == ["lost", "ok", "ok"], rows
+    assert lost_reason in rows[0]["reason"]
+    assert "point 0" in stderr and "lost" in stderr
+
+
+def test_local_worker_killed_is_one_lost_row_and_resumes(tmp_path):
+    sweep, out = _file(tmp_path, SWEEP_KILL), tmp_path / "out"
+    proc = _sweep_popen(sweep, out)
+    # the driver's direct children are the points' processes (their recorders are grandchildren)
+    _kill_first_point(proc, lambda: next(iter(_children(proc.pid)), None))
+    _check_killed(proc, out, "killed by SIGKILL")
+    r = hil("sweep", str(sweep), "--jobs", "1", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "(2 already done" in r.stderr and "1/3" not in r.stderr
+    assert [x["status"] for x in _rows(out)] == ["ok", "ok", "ok"]
+
+
+# --------------------------------------------------------------------------- Ray
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def ray_head(tmp_path_factory):
+    """One local Ray cluster for the module (``ray start --head --block``, ended by its process group)."""
+    pytest.importorskip("ray")
+    port = _free_port()
+    ray_bin = Path(sys.executable).parent / "ray"
+    proc = subprocess.Popen([str(ray_bin), "start", "--head", "--block", "--num-cpus", "2", "--port", str(port),
+                             "--include-dashboard", "false", "--disable-usage-stats"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    address = f"127.0.0.1:{port}"
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+            break
+        except OSError:
+            assert proc.poll() is None, "ray start --head exited"
+            time.sleep(0.5)
+    yield address
+    os.killpg(proc.pid, signal.SIGTERM)
+    try:
+        proc.wait(60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+def test_ray_gives_the_same_rows_as_local(local4, ray_head, tmp_path):
+    sweep, local_out, r0 = local4
+    assert r0.returncode == 0, r0.stderr
+    out = tmp_path / "ray"
+    r = hil("sweep", str(sweep), "--engine", "ray", "--address", ray_head, "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "ray engine, cluster at" in r.stderr
+    a, b = _rows(local_out), _rows(out)
+    assert len(a) == len(b) == 4
+    for x, y in zip(a, b):
+        x.pop("wall_s"), y.pop("wall_s")
+        assert x == y
+    for x in b:  # the driver wrote each worker's log
+        assert read_log(out / x["log"]).complete
+
+
+def test_ray_worker_killed_is_one_lost_row(tmp_path):
+    """On a local cluster the sweep starts itself (--jobs 1: one worker, point 0 first)."""
+    pytest.importorskip("ray")
+    sweep, out = _file(tmp_path, SWEEP_KILL), tmp_path / "out"
+    proc = _sweep_popen(sweep, out, "--engine", "ray")
+
+    def find():  # the Ray worker running a point (its title), not its recorder child (forked, same title)
+        for d in Path("/proc").iterdir():
+            if d.name.isdigit() and _cmdline(int(d.name)).startswith("ray::_ray_point"):
+                pid = int(d.name)
+                try:
+                    if not _cmdline(_ppid(pid)).startswith("ray::_ray_point"):
+                        return pid
+                except OSError:
+                    continue
+        return None
+    _kill_first_point(proc, find)
+    _check_killed(proc, out, "Ray worker died")
