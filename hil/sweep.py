@@ -377,6 +377,7 @@ class LocalEngine:
         import sim_target.arm  # noqa: F401
         import sim_target.inline  # noqa: F401
         ctx = mp.get_context("fork")
+        self._runs_dir = runs_dir
         pending = list(reversed(tasks))
         running = self._running
         try:
@@ -410,16 +411,19 @@ class LocalEngine:
             self.stop()
 
     def stop(self) -> None:
-        """SIGTERM to every running point (their runs stop cleanly), then wait for them."""
+        """SIGTERM to every running point (their runs stop cleanly), wait for them, and
+        delete their partial files (those points run again on a rerun)."""
         for proc, _, _ in self._running.values():
             if proc.is_alive():
                 os.kill(proc.pid, signal.SIGTERM)
-        for r, (proc, _, _) in list(self._running.items()):
+        for r, (proc, task, _) in list(self._running.items()):
             proc.join(30)
             if proc.is_alive():
                 proc.kill()
                 proc.join()
             r.close()
+            for suffix in (".mcap", ".out"):
+                (self._runs_dir / f"{task['id']}{suffix}").unlink(missing_ok=True)
         self._running.clear()
 
 
