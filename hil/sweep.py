@@ -27,7 +27,8 @@ compensation, so a rerun into the same ``--out`` skips the points already done (
 Engines: ``local`` runs each point in its own process forked from this one, at most
 ``--jobs`` at a time (a dead process is that point's ``lost`` row, nothing else); ``ray``
 submits each point as a Ray task (one CPU) to a cluster at ``--address`` or a local one it
-starts, the project's code shipped with the job. Only this process writes results: the
+starts (joining a cluster, the job carries this checkout's code; on a local one the workers
+import it in place). Only this process writes results: the
 workers return rows (and, on Ray, the log files' bytes).
 """
 from __future__ import annotations
@@ -448,12 +449,14 @@ class RayEngine:
             raise ValueError(f"--engine ray: Ray is not installed; {RAY_INSTALL}") from None
         self.ray, self.address, self.jobs = ray, address, jobs
         root = Path(__file__).resolve().parent.parent
-        env = {"py_modules": [str(root / p) for p in PACKAGES], "excludes": ["__pycache__", "*.pyc"]}
-        kw = dict(include_dashboard=False, log_to_driver=False, runtime_env=env, configure_logging=False)
-        if address:
-            ray.init(address=address, **kw)
-        else:
-            ray.init(address="local", num_cpus=jobs or os.cpu_count() or 1, **kw)
+        kw = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
+        if address:  # the cluster may be other machines: the job carries this checkout's code
+            env = {"py_modules": [str(root / p) for p in PACKAGES], "excludes": ["__pycache__", "*.pyc"]}
+            ray.init(address=address, runtime_env=env, **kw)
+        else:  # this machine: the workers import this checkout in place (its compiled kernels cached)
+            env = {"env_vars": {"PYTHONPATH": os.pathsep.join(
+                [str(root)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else []))}}
+            ray.init(address="local", num_cpus=jobs or os.cpu_count() or 1, runtime_env=env, **kw)
         self.remote = ray.remote(num_cpus=1, max_retries=0)(_ray_point)
         self._refs: dict = {}
 

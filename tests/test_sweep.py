@@ -35,10 +35,10 @@ compensation: [nric, none]
 
 SWEEP_KILL = """\
 scenario: planar-friction
-duration_s: 5
+duration_s: 4
 seeds: [0, 1, 2]
 """
-"""3 points of 5 s (several seconds of wall each): the first is killed within a second of its start"""
+"""3 points of 4 s (seconds of wall each): the first is killed as soon as its process is seen"""
 
 
 def hil(*args, timeout=300, **kw):
@@ -281,9 +281,14 @@ def ray_head(tmp_path_factory):
     yield address
     os.killpg(proc.pid, signal.SIGTERM)
     try:
-        proc.wait(60)
+        proc.wait(5)  # its monitor loop may take longer to notice; what is left gets SIGKILL
     except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
+        pass
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
         proc.wait()
 
 
