@@ -638,6 +638,11 @@ def sweep(sweep_file: str, *, engine: str = "local", jobs: int | None = None, ad
     # the earlier rows with the point values as this sweep names them (the index may have moved)
     rows = {p.id: make_row(sw, p, done[p.id], runs_dir, out_dir) for p in sw.points if p.id in done}
     todo = [p for p in sw.points if p.id not in rows]
+    ids = {p.id for p in sw.points}
+    other = sum(1 for i in done if i not in ids)
+    if other:
+        print(f"sweep: {other} done rows in {out_dir / 'results.json'} are of points not in this sweep: left out "
+              "of the results (their logs stay in runs/)", file=sys.stderr)
     eng = make_engine(engine, jobs, address)
     print(f"sweep: {len(sw.points)} points of {sw.file.name} ({len(rows)} already done in {out_dir}), "
           f"{eng.describe()}", file=sys.stderr, flush=True)

@@ -326,3 +326,30 @@ def test_ray_worker_killed_is_one_lost_row(tmp_path):
         return None
     _kill_first_point(proc, find)
     _check_killed(proc, out, "Ray worker died")
+
+
+def test_summary_figure_and_table_for_random_and_list_keys(tmp_path):
+    """summary.png and summary.md from rows of a sweep with a list-valued grid key and a
+    random key (no runs: the rows' identified values are given)."""
+    from hil.sweep import make_row, summary_markdown, summary_plot
+    sw = load_sweep(_file(tmp_path, """\
+scenario: planar-friction
+grid:
+  controller.impedance.stiffness: [[50, 1000], [60, 900]]
+random: {samples: 2, seed: 3, plant.mass_scale: [0.9, 1.2]}
+seeds: [0, 1]
+compensation: [nric, none]
+"""))
+    rows = []
+    for p in sw.points:
+        part = {"status": "ok" if p.index % 7 else "fault", "exit_code": 0 if p.index % 7 else 1,
+                "reason": "duration 10 s reached" if p.index % 7 else "velocity limit", "stuck": "",
+                "k_error_x": 0.01 * p.seed, "k_error_y": None if p.compensation == "none" else -0.02}
+        rows.append(make_row(sw, p, part, tmp_path, tmp_path))
+    png = summary_plot(sw, rows, tmp_path / "summary.png")
+    assert png is not None and png.read_bytes()[:4] == b"\x89PNG"
+    md = summary_markdown(sw, rows)
+    assert md.count("\n| ") == 1 + len(sw.points)
+    assert "## Points without a result" in md and "fault: velocity limit" in md
+    assert "[50, 1000]" in md
+    assert summary_plot(sw, [dict(r, status="lost") for r in rows], tmp_path / "none.png") is None
