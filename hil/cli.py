@@ -101,14 +101,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="override every scenario's duration [s]")
     p.set_defaults(func=cmd_reproduce)
     p = sub.add_parser("sweep", help="a parameter study: every point one lock-step run, rows in DIR/results.csv/.json")
-    p.add_argument("sweep", metavar="SWEEP.yaml", help="sweep file (DESIGN 3.8), or the name of a shipped one")
+    p.add_argument("sweep", metavar="SWEEP.yaml", help="sweep file (scenario, duration_s, grid, random, seeds, compensation; "
+                                                         "see hil/sweep.py), or the name of a shipped one")
     p.add_argument("--engine", choices=("local", "ray"), default="local",
                    help="local: a process per point on this machine (default); ray: a Ray task per point")
     p.add_argument("--jobs", type=int, metavar="N",
                    help="points at once (local: default the CPU count; ray: CPUs of the local cluster it starts, "
                         "or the cap on points in flight with --address)")
-    p.add_argument("--address", metavar="ADDR", help="join the Ray cluster at ADDR (host:port or ray://host:port); "
-                                                     "without it --engine ray starts a local one")
+    p.add_argument("--address", metavar="ADDR", help="join the Ray cluster whose head is at ADDR (host:port, as "
+                                                     "'ray start --head' prints); without it --engine ray starts a local one")
     p.add_argument("--out", metavar="DIR", help="results, figures and runs/ (default logs/sweep-<name>); "
                                                 "a rerun into DIR skips the points already done")
     p.add_argument("--no-logs", action="store_true", help="delete each point's MCAP once its row is written")

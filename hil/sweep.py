@@ -372,11 +372,9 @@ class LocalEngine:
     def run(self, tasks: list[dict], runs_dir: Path, keep_log: bool) -> Iterator[tuple[dict, dict]]:
         import multiprocessing as mp
         from multiprocessing.connection import wait
-        import hil.run  # noqa: F401 - imported once here, inherited by every forked point
-        import hil.analysis  # noqa: F401
-        import controller.daemon  # noqa: F401
-        import sim_target.arm  # noqa: F401
-        import sim_target.inline  # noqa: F401
+        import importlib
+        for m in ("hil.run", "hil.analysis", "hil.mcaplog", "controller.daemon", "sim_target.arm", "sim_target.inline"):
+            importlib.import_module(m)  # imported once here, inherited by every forked point
         ctx = mp.get_context("fork")
         self._runs_dir = runs_dir
         pending = list(reversed(tasks))
