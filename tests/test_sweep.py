@@ -246,10 +246,14 @@ def test_local_worker_killed_is_one_lost_row_and_resumes(tmp_path):
     # the driver's direct children are the points' processes (their recorders are grandchildren)
     _kill_first_point(proc, lambda: next(iter(_children(proc.pid)), None))
     _check_killed(proc, out, "killed by SIGKILL")
-    r = hil("sweep", str(sweep), "--jobs", "1", "--out", str(out))
+    r = hil("sweep", str(sweep), "--jobs", "1", "--out", str(out), "--no-logs")
     assert r.returncode == 0, r.stderr
     assert "(2 already done" in r.stderr and "1/3" not in r.stderr
-    assert [x["status"] for x in _rows(out)] == ["ok", "ok", "ok"]
+    rows = _rows(out)
+    assert [x["status"] for x in rows] == ["ok", "ok", "ok"]
+    # --no-logs: the retried point's log (and the killed run's partial one) deleted, the others kept
+    assert rows[0]["log"] is None and not list((out / "runs").glob(f"{rows[0]['point']}.*"))
+    assert all((out / x["log"]).is_file() for x in rows[1:])
 
 
 # --------------------------------------------------------------------------- Ray
