@@ -369,6 +369,9 @@ class LocalEngine:
     def describe(self) -> str:
         return f"local engine, {self.jobs} process{'es' if self.jobs != 1 else ''}"
 
+    def slots(self) -> int:
+        return self.jobs
+
     def run(self, tasks: list[dict], runs_dir: Path, keep_log: bool) -> Iterator[tuple[dict, dict]]:
         import multiprocessing as mp
         from multiprocessing.connection import wait
@@ -462,6 +465,10 @@ class RayEngine:
         cpus = self.ray.cluster_resources().get("CPU", 0)
         where = f"cluster at {self.address}" if self.address else "a local cluster"
         return f"ray engine, {where} with {cpus:g} CPUs" + (f", at most {self.jobs} in flight" if self.jobs else "")
+
+    def slots(self) -> int:
+        cpus = int(self.ray.cluster_resources().get("CPU", 1))
+        return min(cpus, self.jobs) if self.jobs else cpus
 
     def run(self, tasks: list[dict], runs_dir: Path, keep_log: bool) -> Iterator[tuple[dict, dict]]:
         ray = self.ray
@@ -577,9 +584,9 @@ class Progress:
     """One line on stderr: points done of all, failures, running, elapsed, ETA (rewritten in
     place on a terminal, a line per finished point otherwise)."""
 
-    def __init__(self, total: int, skipped: int, stream=sys.stderr):
+    def __init__(self, total: int, skipped: int, slots: int = 1, stream=sys.stderr):
         self.total, self.done, self.failed = total, skipped, 0
-        self.fresh = 0
+        self.fresh, self.slots, self.walls = 0, max(1, slots), []
         self.t0 = time.monotonic()
         self.stream = stream
         self.tty = stream.isatty()
@@ -587,6 +594,8 @@ class Progress:
     def point(self, row: dict) -> None:
         self.done += 1
         self.fresh += 1
+        if row.get("wall_s") is not None:
+            self.walls.append(row["wall_s"])
         if row["status"] != "ok":
             self.failed += 1
             self._line(f"sweep: point {row['index']} ({row['point']}) {row['status']}: {row['reason']}", final=True)
@@ -595,7 +604,8 @@ class Progress:
     def text(self) -> str:
         el = time.monotonic() - self.t0
         left = self.total - self.done
-        eta = el / self.fresh * left if self.fresh else float("nan")
+        # the points left, each the mean wall time of those run so far, over the points that run at once
+        eta = sum(self.walls) / len(self.walls) * left / self.slots if self.walls else float("nan")
         width = 24
         fill = int(width * self.done / self.total) if self.total else width
         bar = "#" * fill + "-" * (width - fill)
@@ -645,7 +655,7 @@ def sweep(sweep_file: str, *, engine: str = "local", jobs: int | None = None, ad
     print(f"sweep: {len(sw.points)} points of {sw.file.name} ({len(rows)} already done in {out_dir}), "
           f"{eng.describe()}", file=sys.stderr, flush=True)
     write_results(out_dir, cols, list(rows.values()))
-    prog = Progress(len(sw.points), len(rows))
+    prog = Progress(len(sw.points), len(rows), eng.slots())
     by_id = {p.id: p for p in sw.points}
     interrupted = False
     try:
