@@ -33,8 +33,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from controller.nominal_model import Dynamics, inv_small
+from controller.smallmat import inv, mm, mm_t, mtv, mv
 
 
 @dataclass(frozen=True)
@@ -52,12 +54,85 @@ class ImpedanceGains:
     """null-space posture stiffness of (7) [N m/rad], towards q_rest"""
 
 
+# The laws are written once, as compiled kernels on the model's arrays (numba, see
+# controller.smallmat: numpy's per-call cost on these 2x2-7x7 products was most of the
+# law's time); the functions below them take the model terms as a Dynamics.
+
+@njit(cache=True)
+def _task_terms(Lam, J, M_inv, g, Cdq, Jdot_dq, passive):
+    """(Jbar^T, Gamma pdot + zeta) of (4): Jbar^T = Lambda J M^-1."""
+    JbarT = mm(mm(Lam, J), M_inv)
+    if passive:
+        return JbarT, mv(JbarT, g)
+    return JbarT, mv(JbarT, g + Cdq) - mv(Lam, Jdot_dq)
+
+
+@njit(cache=True)
+def _f_c(p, p_desired, pdot, K, D, comp):
+    """f_c of (5): -(D pdot + K e_p) + Gamma pdot + zeta, e_p = p - p_D (task rows)."""
+    k = pdot.size
+    return -(D * pdot + K * (p[:k] - p_desired[:k])) + comp
+
+
+@njit(cache=True)
+def _law5(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive):
+    _, comp = _task_terms(Lam, J, M_inv, g, Cdq, Jdot_dq, passive)
+    return mtv(J, _f_c(p, p_desired, pdot, K, D, comp))
+
+
+@njit(cache=True)
+def _law7(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive, q, dq, D_n, K_n, q_rest, posture):
+    JbarT, comp = _task_terms(Lam, J, M_inv, g, Cdq, Jdot_dq, passive)
+    f_c = _f_c(p, p_desired, pdot, K, D, comp)
+    xi = -D_n * dq + g
+    if posture:
+        xi = xi - K_n * (q - q_rest)
+    if not passive:
+        xi = xi + Cdq
+    # (I - J^T Jbar^T) xi = xi - J^T (Jbar^T xi)
+    return mtv(J, f_c) + (xi - mtv(J, mv(JbarT, xi)))
+
+
+@njit(cache=True)
+def _columns(A, idx):
+    out = np.empty((A.shape[0], idx.size))
+    for i in range(A.shape[0]):
+        for j in range(idx.size):
+            out[i, j] = A[i, idx[j]]
+    return out
+
+
+@njit(cache=True)
+def _law10(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive, M, C, Jdot, dq, k_nv, a, b):
+    _, comp = _task_terms(Lam, J, M_inv, g, Cdq, Jdot_dq, passive)
+    f_c = _f_c(p, p_desired, pdot, K, D, comp)
+    # Z = [-X^T | I_r], X = J_a^-1 J_b; dX/dt = J_a^-1 (Jdot_b - Jdot_a X); dZ_a/dt = -(dX/dt)^T
+    Ja_inv = inv(_columns(J, a))
+    X = mm(Ja_inv, _columns(J, b))
+    dX = mm(Ja_inv, _columns(Jdot, b) - mm(_columns(Jdot, a), X))
+    n, r = dq.size, b.size
+    Z = np.zeros((r, n))
+    for i in range(r):
+        for j in range(a.size):
+            Z[i, a[j]] = -X[j, i]
+        Z[i, b[i]] = 1.0
+    Mdq = mv(M, dq)
+    ndot = mv(Z, Mdq)  # ndot = Z M dq
+    L_nn = inv(mm_t(mm(Z, M), Z))
+    if passive:
+        w = mv(Z, g) - k_nv * ndot
+    else:
+        Mdq_a = np.empty(a.size)
+        for j in range(a.size):
+            Mdq_a[j] = Mdq[a[j]]
+        # - dZ_a/dt (M dq)_a = + (dX/dt)^T (M dq)_a
+        w = mv(Z, g - mtv(C, dq)) - k_nv * ndot + mtv(dX, Mdq_a)
+    return mtv(J, f_c) + mv(M, mtv(Z, mv(L_nn, w)))
+
+
 def task_terms(dyn: Dynamics, passive: bool) -> tuple[np.ndarray, np.ndarray]:
     """(Jbar^T, Gamma pdot + zeta) of (4) at the nominal state."""
-    JbarT = dyn.Lambda @ dyn.J @ dyn.M_inv  # Jbar^T = Lambda J M^-1
-    if passive:
-        return JbarT, JbarT @ dyn.g
-    return JbarT, JbarT @ (dyn.g + dyn.Cdq) - dyn.Lambda @ dyn.Jdot_dq
+    return _task_terms(dyn.Lambda, dyn.J, dyn.M_inv, dyn.g, dyn.Cdq, dyn.Jdot_dq, passive)
 
 
 def impedance_force(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains) -> np.ndarray:
@@ -71,29 +146,25 @@ def law_nonredundant(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains
     """Eq. (5): tau_c = J^T f_c (J square)."""
     if dyn.J.shape[0] != dyn.J.shape[1]:
         raise ValueError(f"law (5) needs a square Jacobian, got {dyn.J.shape}: use (7) or (10)")
-    _, comp = task_terms(dyn, gains.passive)
-    return dyn.J.T @ (impedance_force(dyn, p_desired, gains) + comp)
+    return _law5(dyn.Lambda, dyn.J, dyn.M_inv, dyn.g, dyn.Cdq, dyn.Jdot_dq, dyn.p, dyn.pdot,
+                 np.asarray(p_desired, float), gains.K, gains.D, gains.passive)
 
 
 def law_projection(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains,
                    q_rest: np.ndarray | None = None) -> np.ndarray:
     """Eq. (7): tau_c = J^T f_c + (I - J^T Jbar^T) xi_c, xi_c = -D_n dq [- K_n (q - q_rest)] + g [+ C dq]."""
-    JbarT, comp = task_terms(dyn, gains.passive)
-    f_c = impedance_force(dyn, p_desired, gains) + comp
-    xi = -gains.D_n * dyn.dq + dyn.g
-    if gains.K_n and q_rest is not None:
-        xi = xi - gains.K_n * (dyn.q - q_rest)
-    if not gains.passive:
-        xi = xi + dyn.Cdq
-    NT = np.eye(dyn.M.shape[0]) - dyn.J.T @ JbarT
-    return dyn.J.T @ f_c + NT @ xi
+    posture = bool(gains.K_n) and q_rest is not None
+    return _law7(dyn.Lambda, dyn.J, dyn.M_inv, dyn.g, dyn.Cdq, dyn.Jdot_dq, dyn.p, dyn.pdot,
+                 np.asarray(p_desired, float), gains.K, gains.D, gains.passive, dyn.q, dyn.dq, float(gains.D_n),
+                 float(gains.K_n), q_rest if posture else dyn.q, posture)
 
 
 class NullspaceBasis:
     """Z(q) = [-(J_a^-1 J_b)^T | I_r] in the columns (a, b) of a fixed joint partition.
 
     Smooth in q wherever J_a is invertible (no SVD sign flips), so d(ZM)/dt exists and is
-    taken analytically (see :meth:`with_rate`). ``free`` are the r = n - m joints of block b
+    taken analytically (in law (10)'s kernel: dZ_a/dt = -(dX/dt)^T,
+    dX/dt = J_a^-1 (Jdot_b - Jdot_a X)). ``free`` are the r = n - m joints of block b
     (default: the last r joints).
     """
 
@@ -106,6 +177,8 @@ class NullspaceBasis:
         # contiguous blocks as slices (views, no fancy-index copies); the default is a | b
         self.a = slice(0, m) if a == list(range(m)) else a
         self.b = slice(m, n) if b == list(range(m, n)) else b
+        self.a_idx, self.b_idx = np.array(a, dtype=np.int64), np.array(b, dtype=np.int64)
+        """the partition as index arrays (the compiled law (10))"""
         self._I = np.eye(n - m)
 
     @classmethod
@@ -133,14 +206,6 @@ class NullspaceBasis:
     def __call__(self, J: np.ndarray) -> np.ndarray:
         return self.Z(self.X(J))
 
-    def with_rate(self, J: np.ndarray, Jdot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(Z, dZ_a/dt): the a-block of dZ/dt is -(dX/dt)^T with
-        dX/dt = J_a^-1 (Jdot_b - Jdot_a X); the b-block (I) is constant."""
-        Ja_inv = inv_small(J[:, self.a]) if self.m <= 2 else np.linalg.inv(J[:, self.a])
-        X = Ja_inv @ J[:, self.b]
-        dX = Ja_inv @ (Jdot[:, self.b] - Jdot[:, self.a] @ X)
-        return self.Z(X), -dX.T
-
 
 def law_parameterization(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains,
                          basis: NullspaceBasis) -> np.ndarray:
@@ -150,15 +215,7 @@ def law_parameterization(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceG
         eta_c = Lambda_nn (-k_nv ndot + Z g + Z C dq - d(ZM)/dt dq),
     and d(ZM)/dt dq = dZ/dt M dq + Z Mdot dq with Mdot = C + C^T (Pinocchio's C makes
     Mdot - 2C skew), so Z C dq - Z Mdot dq = -Z C^T dq. dZ/dt is analytic, from Jdot
-    (NullspaceBasis.with_rate); the tests check it against a finite difference."""
-    _, comp = task_terms(dyn, gains.passive)
-    f_c = impedance_force(dyn, p_desired, gains) + comp
-    Z, dZ_a = basis.with_rate(dyn.J, dyn.Jdot)
-    Mdq = dyn.M @ dyn.dq
-    ndot = Z @ Mdq  # ndot = Z M dq
-    L_nn = inv_small(Z @ dyn.M @ Z.T)
-    if gains.passive:
-        w = Z @ dyn.g - gains.D_n * ndot
-    else:
-        w = Z @ (dyn.g - dyn.C.T @ dyn.dq) - gains.D_n * ndot - dZ_a @ Mdq[basis.a]
-    return dyn.J.T @ f_c + dyn.M @ (Z.T @ (L_nn @ w))
+    (in the kernel, _law10); the tests check the closed loop against a finite difference."""
+    return _law10(dyn.Lambda, dyn.J, dyn.M_inv, dyn.g, dyn.Cdq, dyn.Jdot_dq, dyn.p, dyn.pdot,
+                  np.asarray(p_desired, float), gains.K, gains.D, gains.passive, dyn.M, dyn.C, dyn.Jdot, dyn.dq,
+                  float(gains.D_n), basis.a_idx, basis.b_idx)

@@ -14,7 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
+from numba import njit
 
+from controller.smallmat import inv, mm, mm_t, mv, symmetric_from_upper
 from hil.config.robot_model import build_model
 
 
@@ -67,6 +69,18 @@ def inv_small(A: np.ndarray) -> np.ndarray:
     return np.linalg.inv(A)
 
 
+@njit(cache=True)
+def _terms(M_upper, M_inv_upper, C, dq, J6, Jdot6, k):
+    """From Pinocchio's outputs: (M, M^-1 symmetric, C dq, J, Jdot (task rows), Jdot dq,
+    pdot = J dq, Lambda = (J M^-1 J^T)^-1)."""
+    M = symmetric_from_upper(M_upper)
+    M_inv = symmetric_from_upper(M_inv_upper)
+    J = J6[:k].copy()
+    Jdot = Jdot6[:k].copy()
+    Lam = inv(mm_t(mm(J, M_inv), J))
+    return M, M_inv, mv(C, dq), J, Jdot, mv(Jdot, dq), mv(J, dq), Lam
+
+
 class NominalModel:
     def __init__(self, urdf: str | Path, task_dim: int, *, gravity: bool = True, mass_scale: float = 1.0,
                  armature=None, ee_frame: str = "ee"):
@@ -80,22 +94,21 @@ class NominalModel:
         self.upper = self.model.upperPositionLimit.copy()
 
     def compute(self, q: np.ndarray, dq: np.ndarray) -> Dynamics:
-        """All terms at (q, dq): about 20 Pinocchio and numpy calls, written for the
-        per-cycle budget (each small numpy call costs ~1 us, more than a Pinocchio pass)."""
+        """All terms at (q, dq): eight Pinocchio passes and one compiled kernel for the
+        products (each small numpy call cost ~1 us, more than a Pinocchio pass)."""
         m, d, k = self.model, self.data, self.task_dim
-        M = self.mass_matrix(q)
-        M_inv = pin.computeMinverse(m, d, q).copy()  # upper triangle (the armature included)
-        M_inv[self._lower] = M_inv.T[self._lower]
+        M_up = pin.crba(m, d, q)  # upper triangles (the armature included); copied by _terms
+        M_inv_up = pin.computeMinverse(m, d, q)
         C = pin.computeCoriolisMatrix(m, d, q, dq).copy()
         g = pin.computeGeneralizedGravity(m, d, q).copy()
         # one pass: placements, J and dJ/dt of every joint along dq
         pin.computeJointJacobiansTimeVariation(m, d, q, dq)
         pin.updateFramePlacements(m, d)
-        J = pin.getFrameJacobian(m, d, self.ee, pin.LOCAL_WORLD_ALIGNED)[:k].copy()
-        Jdot = pin.getFrameJacobianTimeVariation(m, d, self.ee, pin.LOCAL_WORLD_ALIGNED)[:k].copy()
-        p = d.oMf[self.ee].translation.copy()
-        return Dynamics(q=q, dq=dq, M=M, C=C, Cdq=C @ dq, g=g, J=J, Jdot_dq=Jdot @ dq, Jdot=Jdot, p=p, pdot=J @ dq,
-                        M_inv=M_inv, Lambda=inv_small(J @ M_inv @ J.T))
+        J6 = pin.getFrameJacobian(m, d, self.ee, pin.LOCAL_WORLD_ALIGNED)
+        Jdot6 = pin.getFrameJacobianTimeVariation(m, d, self.ee, pin.LOCAL_WORLD_ALIGNED)
+        M, M_inv, Cdq, J, Jdot, Jdot_dq, pdot, Lam = _terms(M_up, M_inv_up, C, dq, J6, Jdot6, k)
+        return Dynamics(q=q, dq=dq, M=M, C=C, Cdq=Cdq, g=g, J=J, Jdot_dq=Jdot_dq, Jdot=Jdot,
+                        p=d.oMf[self.ee].translation.copy(), pdot=pdot, M_inv=M_inv, Lambda=Lam)
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """M(q), symmetric (Pinocchio's crba fills the upper triangle only)."""

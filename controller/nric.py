@@ -34,6 +34,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from controller.api import Command, Controller, EePose, Internals, JointState, Measured
 from controller.impedance import (
@@ -55,6 +56,22 @@ class NricGains:
 
     gain: np.ndarray = field(init=False, repr=False)
     """K_a + I/gamma^2, diagonal [N m s/rad] (computed once)"""
+
+
+@njit(cache=True)
+def _euler_step(q, dq, ddq, h):
+    """Semi-implicit Euler of the nominal plant (18): dq' = dq + h ddq, q' = q + h dq'
+    (new arrays)."""
+    dq_new = dq + h * ddq
+    return q + h * dq_new, dq_new
+
+
+@njit(cache=True)
+def _aux_input(q_r, dq_r, q_n, dq_n, K_P, gain):
+    """(e_RN, tau_a) of (24): e_RN = q_R - q_N, s = de_RN + K_P e_RN (19),
+    tau_a = -(K_a + I/gamma^2) s."""
+    e_rn = q_r - q_n
+    return e_rn, -gain * ((dq_r - dq_n) + K_P * e_rn)
 
 
 def _pad3(v: np.ndarray) -> np.ndarray:
@@ -140,8 +157,7 @@ class ImpedanceController(Controller):
         tau = u + J.T @ force[:self.model.task_dim]
         for _ in range(n):
             ddq = self.model.forward_dynamics(self.q_n, self.dq_n, tau)
-            self.dq_n = self.dq_n + h * ddq
-            self.q_n = self.q_n + h * self.dq_n
+            self.q_n, self.dq_n = _euler_step(self.q_n, self.dq_n, ddq, h)
 
     def compute(self, meas: Measured, period_s: float) -> tuple[Command, Internals]:
         if self.q_n is None:
@@ -165,9 +181,7 @@ class ImpedanceController(Controller):
         self._f_prev = np.asarray(meas.force, float)
         tau_c, dyn_n = self._tau_c(self.q_n, self.dq_n)
         self._J_n = dyn_n.J  # J(q_N(k)): the start of the next interval
-        e_rn = q_r - self.q_n
-        s = (dq_r - self.dq_n) + self.nric.K_P * e_rn  # s of (19)
-        tau_a = -self.nric.gain * s  # (24)
+        e_rn, tau_a = _aux_input(q_r, dq_r, self.q_n, self.dq_n, self.nric.K_P, self.nric.gain)  # (19), (24)
         cmd = Command(tau_c + tau_a, tau_c, tau_a)
         self._last = cmd
         self._u_hist = [self._u_hist[-1], tau_c]

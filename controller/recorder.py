@@ -9,7 +9,9 @@ pieces of at most PIPE_BUF bytes, each atomic, that the child reassembles; if on
 is dropped the rest of that record is not sent and the child discards what it has of it. The child decodes the records and writes the DESIGN 3.7
 topics as JSON messages with JSON Schemas (names, fields and the NaN rule from ``logformat``). Chunks of 256 KiB (about 0.3-1 s of data at
 the shipped rates), so a SIGKILL of the whole process group loses at most about a second;
-a SIGKILL of the daemon alone loses nothing: the child sees end-of-file and finishes the
+a SIGKILL of the daemon alone loses nothing in real time (in lock-step, where the pipe
+blocks instead of dropping, the records go in batches of ``BATCH_BYTES``, 20-40 cycles,
+and that batch is what it loses): the child sees end-of-file and finishes the
 file. The child ignores SIGINT/SIGTERM so that Ctrl-C in a terminal does not cut the log.
 Whatever stops the child (disk full, a bad record, a bug), it says why in one line on
 stderr and exits; the file ends at its last complete chunk and the parent's writes fail
@@ -46,6 +48,9 @@ CHUNK_SIZE = 256 * 1024
 PROBE_BYTES = 64 * 1024
 """written and synced at start: an unwritable file or a full disk is refused before the run"""
 MIN_FREE_BYTES = 16 * 2**20
+BATCH_BYTES = 16 * 1024
+"""lock-step (blocking) only: records are handed to the child in batches of about this
+size, one write and one wake-up of the child per ~20-40 cycles instead of per cycle"""
 
 
 CYCLE_TOPICS = (lf.ARM_MEASURED, lf.ARM_COMMAND, lf.EE_WRENCH, lf.LOOP_TIMING)
@@ -232,23 +237,49 @@ class Recorder:
             fl = fcntl.fcntl(w, fcntl.F_GETFL)
             fcntl.fcntl(w, fcntl.F_SETFL, fl | os.O_NONBLOCK)
         self._w = w
+        self._batch: bytearray | None = bytearray() if blocking else None
+        """lock-step: records not yet written (at most BATCH_BYTES; events and metadata are
+        written at once, so a SIGKILL of the daemon loses at most this batch of cycles)"""
 
     @property
     def child_pid(self) -> int:
         return self._proc.pid
 
     def _write(self, data: bytes) -> bool:
-        """One atomic write (at most PIPE_BUF bytes); False if dropped (pipe full or child gone)."""
+        """One atomic write (at most PIPE_BUF bytes); False if dropped (pipe full or child
+        gone). Lock-step: appended to the batch, written when it is full."""
+        if self._batch is not None:
+            self._batch += data
+            return self._flush() if len(self._batch) >= BATCH_BYTES else not self.failed
         try:
             os.write(self._w, data)
             return True
         except BlockingIOError:
             return False
         except BrokenPipeError:  # the child died (it said why on stderr): count, never raise
-            if not self.failed:
-                self.failed = True
-                self.failed_at = self.sent
+            self._child_gone()
             return False
+
+    def _child_gone(self) -> None:
+        if not self.failed:
+            self.failed = True
+            self.failed_at = self.sent
+
+    def _flush(self) -> bool:
+        """Lock-step: write the batch (blocking until the child has room: nothing is lost)."""
+        batch = self._batch
+        if not batch or self._w < 0:
+            return not self.failed
+        view = memoryview(batch)
+        try:
+            while view:
+                view = view[os.write(self._w, view):]
+        except BrokenPipeError:
+            self._child_gone()
+        finally:
+            view.release()
+            batch.clear()
+        return not self.failed
 
     def _send(self, kind: int, cycle: int, t_ns: int, payload: bytes) -> bool:
         """One record, in atomic pieces when larger than PIPE_BUF; False (and counted as
@@ -290,16 +321,20 @@ class Recorder:
         return self._send(REC_FRAME, cycle, t_ns, payload)
 
     def event(self, cycle: int, t_ns: int, level: str, text: str) -> bool:
-        """One /loop/events message, whole whatever its length."""
-        return self._send(REC_EVENT, cycle, t_ns, json.dumps({"level": level, "text": text}).encode())
+        """One /loop/events message, whole whatever its length (written at once)."""
+        ok = self._send(REC_EVENT, cycle, t_ns, json.dumps({"level": level, "text": text}).encode())
+        return self._flush() and ok if self._batch is not None else ok
 
     def metadata(self, name: str, data: dict[str, str]) -> bool:
         """One MCAP metadata record (e.g. the measured bus load at the end of the run)."""
-        return self._send(REC_META, 0, 0, json.dumps({"name": name, "data": data}).encode())
+        ok = self._send(REC_META, 0, 0, json.dumps({"name": name, "data": data}).encode())
+        return self._flush() and ok if self._batch is not None else ok
 
     def close(self, timeout_s: float = 30.0) -> bool:
         """Close the pipe and wait for the child to finish the MCAP; True if it did."""
         if self._w >= 0:
+            if self._batch is not None:
+                self._flush()
             os.close(self._w)
             self._w = -1
         self._proc.join(timeout_s)

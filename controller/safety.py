@@ -11,6 +11,46 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
+
+# what the compiled check found (its first return value)
+_OK, _NONFINITE_Q, _NONFINITE_DQ, _NONFINITE_TAU, _Q_LIMIT, _DQ_LIMIT = range(6)
+
+
+@njit(cache=True)
+def _check_and_limit(q, dq, tau, q_min, q_max, dq_max, tau_max, prev, has_prev, step, out):
+    """Steps (1)-(4) in one compiled pass (on 3-7 joints numpy's per-call cost was most of
+    the chain's): (what stopped it or _OK, on which joint, joints saturated, joints rate
+    limited); ``out`` receives the torque to send when nothing stopped it."""
+    n = tau.size
+    for j in range(n):  # (1) finite, in the order measured position, velocity, command
+        if not np.isfinite(q[j]):
+            return _NONFINITE_Q, j, 0, 0
+    for j in range(n):
+        if not np.isfinite(dq[j]):
+            return _NONFINITE_DQ, j, 0, 0
+    for j in range(n):
+        if not np.isfinite(tau[j]):
+            return _NONFINITE_TAU, j, 0, 0
+    for j in range(n):  # (2) limits
+        if q[j] < q_min[j] or q[j] > q_max[j]:
+            return _Q_LIMIT, j, 0, 0
+    for j in range(n):
+        if abs(dq[j]) > dq_max[j]:
+            return _DQ_LIMIT, j, 0, 0
+    n_sat = 0
+    n_rate = 0
+    for j in range(n):
+        t = min(max(tau[j], -tau_max[j]), tau_max[j])  # (3) saturation
+        if t != tau[j]:
+            n_sat += 1
+        if has_prev:  # (4) rate limit against what was sent last
+            r = min(max(t, prev[j] - step), prev[j] + step)
+            if r != t:
+                n_rate += 1
+            t = r
+        out[j] = t
+    return _OK, 0, n_sat, n_rate
 
 
 @dataclass(frozen=True)
@@ -57,6 +97,10 @@ class SafetyChain:
         self.rate = float(rate_limit_nm_s)
         self.prev: np.ndarray | None = None
         self.counters = SafetyCounters()
+        n = len(limits.node_ids)
+        # compile (or load from the cache) before the first cycle, not on it
+        _check_and_limit(np.zeros(n), np.zeros(n), np.zeros(n), limits.q_min, limits.q_max, limits.dq_max,
+                         limits.tau_max, np.zeros(n), False, 0.0, np.empty(n))
 
     def _stop(self, reason: str, n: int) -> SafetyResult:
         self.counters.stops.append(reason)
@@ -65,30 +109,21 @@ class SafetyChain:
     def apply(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, period_s: float) -> SafetyResult:
         L = self.limits
         n = tau.size
-        for name, v in (("measured position", q), ("measured velocity", dq), ("torque command", tau)):
-            bad = ~np.isfinite(v)
-            if bad.any():
-                i = int(np.argmax(bad))
+        out_tau = np.empty(n)
+        prev = self.prev if self.prev is not None else out_tau
+        what, i, n_sat, n_rate = _check_and_limit(
+            np.asarray(q, float), np.asarray(dq, float), np.asarray(tau, float), L.q_min, L.q_max, L.dq_max,
+            L.tau_max, prev, self.prev is not None, self.rate * period_s, out_tau)
+        if what != _OK:
+            if what in (_NONFINITE_Q, _NONFINITE_DQ, _NONFINITE_TAU):
+                name, v = {_NONFINITE_Q: ("measured position", q), _NONFINITE_DQ: ("measured velocity", dq),
+                           _NONFINITE_TAU: ("torque command", tau)}[what]
                 return self._stop(f"non-finite {name} on joint {L.node_ids[i]} ({v[i]})", n)
-        out = (q < L.q_min) | (q > L.q_max)
-        if out.any():
-            i = int(np.argmax(out))
-            return self._stop(f"joint {L.node_ids[i]} position {q[i]:.4f} rad outside its limits "
-                              f"[{L.q_min[i]:.4f}, {L.q_max[i]:.4f}] rad", n)
-        fast = np.abs(dq) > L.dq_max
-        if fast.any():
-            i = int(np.argmax(fast))
+            if what == _Q_LIMIT:
+                return self._stop(f"joint {L.node_ids[i]} position {q[i]:.4f} rad outside its limits "
+                                  f"[{L.q_min[i]:.4f}, {L.q_max[i]:.4f}] rad", n)
             return self._stop(f"joint {L.node_ids[i]} velocity {dq[i]:.3f} rad/s beyond its limit "
                               f"{L.dq_max[i]:.3f} rad/s", n)
-        sat = np.clip(tau, -L.tau_max, L.tau_max)
-        n_sat = int(np.count_nonzero(sat != tau))
-        out_tau = sat
-        n_rate = 0
-        if self.prev is not None:
-            step = self.rate * period_s
-            lim = np.clip(sat, self.prev - step, self.prev + step)
-            n_rate = int(np.count_nonzero(lim != sat))
-            out_tau = lim
         self.prev = out_tau
         self.counters.saturated += n_sat
         self.counters.rate_limited += n_rate

@@ -128,8 +128,7 @@ class SimArm:
         external force is evaluated at the start of the interval and held over it."""
         tau = np.array([io.tau_command for io in self.joint_io])
         brake = np.array([not io.brake_released for io in self.joint_io])
-        p = self.plant.ee_position()
-        J = self.plant.ee_jacobian()
+        p, _, J = self.plant.ee_kinematics()  # at the state the last period ended in
         self.f_ext = self.world.force(self.sim_time_ns * 1e-9, p, J @ self.plant.dq)
         self.plant.step(tau, brake, duration_ns * 1e-9, self.f_ext if self.f_ext.any() else None)
         self.sim_time_ns += duration_ns
@@ -139,7 +138,7 @@ class SimArm:
         """F/T sensor: the force the environment exerts on the robot, in the sensor (= end
         effector) frame, plus the scenario's offset and Gaussian noise."""
         sc = self.scenario.world.sensor
-        R = self.plant.ee_rotation()
+        R = self.plant.ee_kinematics()[1]
         f = R.T @ self.f_ext + np.asarray(sc.offset_n) + (self.rng.normal(0.0, sc.noise_n, 3) if sc.noise_n else 0.0)
         t = self.rng.normal(0.0, sc.noise_nm, 3) if sc.noise_nm else np.zeros(3)
         self.wrench_io.force = tuple(float(x) for x in f)

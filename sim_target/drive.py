@@ -62,29 +62,49 @@ def _friction_joint(z, dq, h, N, F_c, dF, inv_ws, sigma0, inv_s0, N_s0, N_s1):
     return z_new, (N_s0 - N_s1 * rate) * z_new
 
 
+# rows of the per-joint constants array handed to the kernels (one array: a numba call
+# costs about 60 ns per argument it unboxes, and the kernels run at every substep)
+(P_ALPHA, P_INV_KTN, P_EMF_R, P_VS_R, P_I_MAX, P_ETA_KTN, P_KTN, P_N, P_F_C, P_DF, P_INV_WS, P_SIGMA0, P_INV_S0,
+ P_N_S0, P_N_S1, P_C) = range(16)
+N_PARAMS = 16
+
+
 @njit(cache=True)
-def _current_step(i, tau_cmd, dq, alpha, inv_ktN, emf_R, Vs_R, I_max, ktN, eta_ktN, tau_out, meas_out):
+def _current_step(P, i, tau_cmd, dq, tau_out, meas_out):
     for j in range(i.size):
-        i[j] = _current_joint(i[j], tau_cmd[j], dq[j], alpha[j], inv_ktN[j], emf_R[j], Vs_R[j], I_max[j])
-        tau_out[j] = eta_ktN[j] * i[j]
-        meas_out[j] = ktN[j] * i[j]
+        i[j] = _current_joint(i[j], tau_cmd[j], dq[j], P[P_ALPHA, j], P[P_INV_KTN, j], P[P_EMF_R, j], P[P_VS_R, j],
+                              P[P_I_MAX, j])
+        tau_out[j] = P[P_ETA_KTN, j] * i[j]
+        meas_out[j] = P[P_KTN, j] * i[j]
 
 
 @njit(cache=True)
-def _drive_substep(i, z, tau_cmd, dq, h, friction, alpha, inv_ktN, emf_R, Vs_R, I_max, eta_ktN, ktN, N, F_c, dF,
-                   inv_ws, sigma0, inv_s0, N_s0, N_s1, c, tau_out, meas_out):
+def _drive_substep(P, i, z, tau_cmd, dq, h, friction, tau_out, meas_out):
     """Current loop, friction and the implicit damping's explicit share in one pass: the
     joint torque for the rigid body [N m] and the measured current-derived torque."""
     for j in range(i.size):
-        ij = _current_joint(i[j], tau_cmd[j], dq[j], alpha[j], inv_ktN[j], emf_R[j], Vs_R[j], I_max[j])
+        ij = _current_joint(i[j], tau_cmd[j], dq[j], P[P_ALPHA, j], P[P_INV_KTN, j], P[P_EMF_R, j], P[P_VS_R, j],
+                            P[P_I_MAX, j])
         i[j] = ij
-        meas_out[j] = ktN[j] * ij
-        t = eta_ktN[j] * ij
+        meas_out[j] = P[P_KTN, j] * ij
+        t = P[P_ETA_KTN, j] * ij
         if friction:
-            z[j], f = _friction_joint(z[j], dq[j], h, N[j], F_c[j], dF[j], inv_ws[j], sigma0[j], inv_s0[j],
-                                      N_s0[j], N_s1[j])
+            z[j], f = _friction_joint(z[j], dq[j], h, P[P_N, j], P[P_F_C, j], P[P_DF, j], P[P_INV_WS, j],
+                                      P[P_SIGMA0, j], P[P_INV_S0, j], P[P_N_S0, j], P[P_N_S1, j])
             t = t - f
-        tau_out[j] = t - c[j] * dq[j]
+        tau_out[j] = t - P[P_C, j] * dq[j]
+
+
+@njit(cache=True)
+def _limited(P, tau_cmd, dq, out) -> None:
+    """out[j]: joint j's commanded torque needs a current outside what the drive can reach
+    at speed dq (the supply against the back-EMF, the current limit)."""
+    for j in range(out.size):
+        emf = P[P_EMF_R, j] * dq[j]
+        lo = max(-P[P_I_MAX, j], -P[P_VS_R, j] - emf)
+        hi = max(lo, min(P[P_I_MAX, j], P[P_VS_R, j] - emf))
+        i_ref = tau_cmd[j] * P[P_INV_KTN, j]
+        out[j] = i_ref < lo - 1e-9 or i_ref > hi + 1e-9
 
 
 @dataclass
@@ -138,23 +158,30 @@ class DriveTrain:
         self.has_friction = bool(np.any(p.F_s > 0) or np.any(p.F_c > 0))
         self.c = p.N ** 2 * (p.sigma1 + p.sigma2) + p.b_j
         """linear friction damping at the joint, treated implicitly by the plant [N m s/rad]"""
+        self.implicit_damping = bool(np.any(self.c > 0))
+        """some joint has linear damping c > 0 (the plant folds it into its stepping model)"""
         # constants of the hot path (tiny arrays: every numpy call counts)
         self._ktN = p.k_t * p.N
         self._inv_ktN = 1.0 / self._ktN
         self._emf_R = self._ktN / p.R
         self._Vs_R = p.V_s / p.R
-        self._eta_ktN = p.eta * self._ktN
         self._F_c = np.maximum(p.F_c, 1e-12)  # g(w) > 0 even for a frictionless joint
         self._dF = p.F_s - p.F_c
         self._inv_ws = 1.0 / p.w_s
-        self._inv_s0 = 1.0 / p.sigma0
-        self._N_s0 = p.N * p.sigma0
-        self._N_s1 = p.N * p.sigma1
+        self.P = np.zeros((N_PARAMS, n))
+        """the kernels' per-joint constants (rows P_*); row P_ALPHA depends on the substep"""
+        for row, v in ((P_INV_KTN, self._inv_ktN), (P_EMF_R, self._emf_R), (P_VS_R, self._Vs_R),
+                       (P_I_MAX, p.I_max), (P_ETA_KTN, p.eta * self._ktN), (P_KTN, self._ktN), (P_N, p.N),
+                       (P_F_C, self._F_c), (P_DF, self._dF), (P_INV_WS, self._inv_ws), (P_SIGMA0, p.sigma0),
+                       (P_INV_S0, 1.0 / p.sigma0), (P_N_S0, p.N * p.sigma0), (P_N_S1, p.N * p.sigma1),
+                       (P_C, self.c)):
+            self.P[row] = v
         self._h = None
 
     def _prepare(self, h: float) -> None:
+        """The current loop's discrete gain for substep h [s]: alpha = 1 - exp(-2 pi f_c h)."""
         self._h = h
-        self._alpha = 1.0 - np.exp(-2 * np.pi * self.p.f_c * h)
+        self.P[P_ALPHA] = 1.0 - np.exp(-2 * np.pi * self.p.f_c * h)
 
     def current_limits(self, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(i_min, i_max) the drive can reach at joint speed dq [A]."""
@@ -169,36 +196,32 @@ class DriveTrain:
         if h != self._h:
             self._prepare(h)
         tau, meas = np.empty_like(self.i), np.empty_like(self.i)
-        _current_step(self.i, np.asarray(tau_cmd, float), np.asarray(dq, float), self._alpha, self._inv_ktN,
-                      self._emf_R, self._Vs_R, self.p.I_max, self._ktN, self._eta_ktN, tau, meas)
+        _current_step(self.P, self.i, np.asarray(tau_cmd, float), np.asarray(dq, float), tau, meas)
         return tau, meas
 
     def warm(self, n: int) -> None:
         """Compile (or load from the cache) the kernels without touching this drive's state."""
-        i, z = self.i.copy(), self.z.copy()
-        _drive_substep(i, z, np.zeros(n), np.zeros(n), 1e-4, self.has_friction, self._alpha if self._h else
-                       np.zeros(n), self._inv_ktN, self._emf_R, self._Vs_R, self.p.I_max, self._eta_ktN, self._ktN,
-                       self.p.N, self._F_c, self._dF, self._inv_ws, self.p.sigma0, self._inv_s0, self._N_s0,
-                       self._N_s1, self.c, np.empty(n), np.empty(n))
-        _current_step(i, np.zeros(n), np.zeros(n), np.zeros(n), self._inv_ktN, self._emf_R, self._Vs_R, self.p.I_max,
-                      self._ktN, self._eta_ktN, np.empty(n), np.empty(n))
+        i, z, P = self.i.copy(), self.z.copy(), self.P.copy()
+        _drive_substep(P, i, z, np.zeros(n), np.zeros(n), 1e-4, self.has_friction, np.empty(n), np.empty(n))
+        _current_step(P, i, np.zeros(n), np.zeros(n), np.empty(n), np.empty(n))
+        _limited(P, np.zeros(n), np.zeros(n), np.empty(n, dtype=np.bool_))
 
     def substep(self, tau_cmd: np.ndarray, dq: np.ndarray, h: float, tau_out: np.ndarray,
                 meas_out: np.ndarray) -> None:
         """One plant substep of the whole drive train: ``tau_out`` = motor torque at the joint
         - explicit friction - c dq (the plant adds c dq_new implicitly), ``meas_out`` = the
-        current-derived torque [N m]."""
+        current-derived torque [N m]. (The plant's loop calls ``_drive_substep`` directly
+        with the same arguments.)"""
         if h != self._h:
             self._prepare(h)
-        _drive_substep(self.i, self.z, tau_cmd, dq, h, self.has_friction, self._alpha, self._inv_ktN, self._emf_R,
-                       self._Vs_R, self.p.I_max, self._eta_ktN, self._ktN, self.p.N, self._F_c, self._dF,
-                       self._inv_ws, self.p.sigma0, self._inv_s0, self._N_s0, self._N_s1, self.c, tau_out, meas_out)
+        _drive_substep(self.P, self.i, self.z, tau_cmd, dq, h, self.has_friction, tau_out, meas_out)
 
     def limited(self, tau_cmd: np.ndarray, dq: np.ndarray) -> np.ndarray:
-        """Joints whose commanded torque exceeds what the drive can deliver now."""
-        lo, hi = self.current_limits(dq)
-        i_ref = tau_cmd * self._inv_ktN
-        return (i_ref < lo - 1e-9) | (i_ref > hi + 1e-9)
+        """Joints whose commanded torque exceeds what the drive can deliver now (the
+        current limits of :meth:`current_limits`)."""
+        out = np.empty(self.i.size, dtype=np.bool_)
+        _limited(self.P, np.asarray(tau_cmd, float), np.asarray(dq, float), out)
+        return out
 
     def g(self, w: np.ndarray) -> np.ndarray:
         """Stribeck curve g(w) = F_c + (F_s - F_c) exp(-(w/w_s)^2), motor side [N m]."""

@@ -17,6 +17,7 @@ import pinocchio as pin
 from numba import njit
 
 from hil.config.robot_model import build_model
+from sim_target.drive import _drive_substep
 
 
 @njit(cache=True)
@@ -36,6 +37,14 @@ def _integrate(q, dq, ddq, h, locked, lower, upper) -> None:
             if v > 0.0:
                 v = 0.0
         q[j], dq[j] = x, v
+
+
+@njit(cache=True)
+def _add_jt_f(out, tau, J, f) -> None:
+    """out = tau + J[:3]^T f: the joint torques of a force f [N] at the end effector, J the
+    6 x n world-aligned frame Jacobian (its linear rows)."""
+    for j in range(out.size):
+        out[j] = tau[j] + (J[0, j] * f[0] + J[1, j] * f[1] + J[2, j] * f[2])
 
 
 class ArmPlant:
@@ -58,6 +67,7 @@ class ArmPlant:
         self._step_model = None
         self._step_h = None
         self._debt_s = 0.0
+        self._kin_q = None  # the q that ee_kinematics() last saw
         self.q = np.array(q0, dtype=float)
         if self.q.shape != (self.nq,):
             raise ValueError(f"q0 has {self.q.size} values, the model {urdf} has {self.nq} joints")
@@ -78,6 +88,7 @@ class ArmPlant:
         the first call costs up to seconds, which in real time must not fall on a SYNC."""
         n = self.nq
         _integrate(np.zeros(n), np.zeros(n), np.zeros(n), 0.0, np.zeros(n, dtype=bool), self.lower, self.upper)
+        _add_jt_f(np.zeros(n), np.zeros(n), np.zeros((6, n)), np.zeros(3))
         if self.drive is not None:
             self.drive.warm(n)
 
@@ -95,26 +106,39 @@ class ArmPlant:
         drive = self.drive
         tau = np.asarray(tau, dtype=float)
         model, data = self.model, self.data
-        if drive is not None and np.any(drive.c > 0):
+        if drive is not None and drive.implicit_damping:
             if self._step_h != h:
                 self._step_model = pin.Model(self.model)
                 self._step_model.armature = drive.p.armature + h * drive.c
                 self._step_data = self._step_model.createData()
                 self._step_h = h
             model, data = self._step_model, self._step_data
-        q, dq = np.array(self.q, dtype=float), np.array(self.dq, dtype=float)  # integrated in place
+        q, dq = self.q.copy(), self.dq.copy()  # integrated in place (float64 arrays, never shared)
         tau_total, meas = np.empty(self.nq), np.empty(self.nq)
         lower, upper = self.lower, self.upper
+        # the loop calls Pinocchio and the compiled kernels directly: at 5-15 substeps per
+        # cycle, Python's attribute look-ups and numpy's temporaries were half its cost
+        aba, jacobian, LWA, ee = pin.aba, pin.computeFrameJacobian, pin.LOCAL_WORLD_ALIGNED, self.ee_frame
+        kin_model, kin_data = self.model, self.data
+        if drive is not None:
+            if h != drive._h:
+                drive._prepare(h)
+            P, cur, z, fr = drive.P, drive.i, drive.z, drive.has_friction
+        with_f = f_ext_world is not None
+        if with_f:
+            f = np.asarray(f_ext_world, dtype=float)
+            applied = np.empty(self.nq)
         for _ in range(n):
             if drive is not None:
-                drive.substep(tau, dq, h, tau_total, meas)  # c dq (if any) is in tau_total, explicit share
-                applied = tau_total
+                _drive_substep(P, cur, z, tau, dq, h, fr, tau_total, meas)  # c dq (if any) in tau_total, explicit share
+                joint_tau = tau_total
             else:
-                applied = meas = tau
-            if f_ext_world is not None:
-                J = pin.computeFrameJacobian(self.model, self.data, q, self.ee_frame, pin.LOCAL_WORLD_ALIGNED)[:3]
-                applied = applied + J.T @ f_ext_world
-            ddq = pin.aba(model, data, q, dq, applied)
+                joint_tau = meas = tau
+            if with_f:  # J(q)^T f at every substep, the force held over the call
+                _add_jt_f(applied, joint_tau, jacobian(kin_model, kin_data, q, ee, LWA), f)
+                ddq = aba(model, data, q, dq, applied)
+            else:
+                ddq = aba(model, data, q, dq, joint_tau)
             _integrate(q, dq, ddq, h, locked, lower, upper)
         self.q, self.dq = q, dq
         self.tau_measured = meas.copy() if drive is not None else np.array(tau)
@@ -122,19 +146,27 @@ class ArmPlant:
         if drive is not None:
             self.torque_limited = drive.limited(tau, self.dq)
 
+    def ee_kinematics(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(position [3], orientation [3x3], world-aligned linear Jacobian [3 x n]) of the end
+        effector at the current q, from one Pinocchio pass, kept until q changes (``step``
+        and assignments replace q, never change it in place). Shared: do not modify."""
+        if self._kin_q is not self.q:
+            J = pin.computeFrameJacobian(self.model, self.data, self.q, self.ee_frame, pin.LOCAL_WORLD_ALIGNED)
+            M = self.data.oMf[self.ee_frame]  # placed by the same pass
+            self._kin = (M.translation.copy(), M.rotation.copy(), J[:3].copy())
+            self._kin_q = self.q
+        return self._kin
+
     def ee_position(self) -> np.ndarray:
-        pin.framesForwardKinematics(self.model, self.data, self.q)
-        return self.data.oMf[self.ee_frame].translation.copy()
+        return self.ee_kinematics()[0].copy()
 
     def ee_rotation(self) -> np.ndarray:
         """Orientation of the end-effector (= sensor) frame in the world [3x3]."""
-        pin.framesForwardKinematics(self.model, self.data, self.q)
-        return self.data.oMf[self.ee_frame].rotation.copy()
+        return self.ee_kinematics()[1].copy()
 
     def ee_jacobian(self) -> np.ndarray:
         """World-aligned linear Jacobian of the end effector [3 x n]."""
-        return pin.computeFrameJacobian(self.model, self.data, self.q, self.ee_frame,
-                                        pin.LOCAL_WORLD_ALIGNED)[:3].copy()
+        return self.ee_kinematics()[2].copy()
 
     def gravity_torque(self) -> np.ndarray:
         return pin.computeGeneralizedGravity(self.model, self.data, self.q).copy()

@@ -70,3 +70,70 @@ def test_a_child_failure_of_any_kind_cuts_the_log_with_one_line_and_control_cont
     n = len(log.messages.get("/loop/timing", []))
     assert 0 < n <= 1001
     json.dumps(log.messages["/loop/timing"][-1][1])  # the last message read is whole
+
+
+def _record_cycles(rec: Recorder, n_joints: int, cycles: range) -> None:
+    import numpy as np
+
+    from types import SimpleNamespace
+
+    from controller.api import Command, LoopTiming, Wrench
+    for k in cycles:
+        v = np.full(n_joints, float(k))
+        st = SimpleNamespace(q=v, dq=v + 0.5, tau=v + 0.25)  # the ArmState fields the recorder reads
+        rec.record(k, k * 1_000_000, st, Wrench(np.zeros(3), np.zeros(3)), Command(v, v, v), None,
+                   LoopTiming(0, 0, 0, False, 0, 0))
+
+
+def test_lock_step_batches_lose_nothing_and_keep_the_order(tmp_path):
+    """Blocking (lock-step) mode hands the records over in batches: every cycle arrives, in
+    order, with events and metadata where they were recorded."""
+    out = tmp_path / "batch.mcap"
+    rec = Recorder(out, 3, {"name": "t"}, blocking=True)
+    _record_cycles(rec, 3, range(0, 500))
+    assert rec.event(500, 500_000_000, "info", "between")
+    _record_cycles(rec, 3, range(500, 1000))
+    assert rec.close()
+    assert rec.sent == 1001 and rec.dropped == 0
+    log = read_log(out)
+    cycles = [m["cycle"] for _, m in log.messages["/arm/measured"]]
+    assert cycles == list(range(1000))
+    assert [m["q"][0] for _, m in log.messages["/arm/measured"]] == [float(k) for k in range(1000)]
+    assert [m["cycle"] for _, m in log.messages["/loop/events"]] == [500]
+
+
+def test_an_event_reaches_the_child_at_once_in_lock_step(tmp_path):
+    """A SIGKILL of the daemon right after it logged a fault keeps the fault: events are not
+    held back in the lock-step batch (the cycles after the last batch are what is lost)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+    out = tmp_path / "killed.mcap"
+    script = textwrap.dedent(f"""
+        import os, signal, sys
+        sys.path.insert(0, {str(__import__('pathlib').Path(__file__).resolve().parent)!r})
+        from test_recorder import _record_cycles
+        from controller.recorder import Recorder
+        rec = Recorder({str(out)!r}, 3, {{"name": "t"}}, blocking=True)
+        _record_cycles(rec, 3, range(10))
+        rec.event(10, 10_000_000, "fault", "the reason")
+        _record_cycles(rec, 3, range(11, 15))  # still in the batch when the daemon dies
+        os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    root = __import__("pathlib").Path(__file__).resolve().parent.parent
+    p = subprocess.run([sys.executable, "-c", script], cwd=root, capture_output=True, text=True, timeout=60)
+    assert p.returncode == -signal.SIGKILL, p.stderr
+    # the child sees end-of-file and finishes the file
+    import time
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        log = read_log(out)
+        if log.complete:
+            break
+        time.sleep(0.1)
+    assert log.complete
+    assert [m["text"] for _, m in log.messages["/loop/events"]] == ["the reason"]
+    assert [m["cycle"] for _, m in log.messages["/arm/measured"]] == list(range(10))
+    assert os.path.getsize(out) > 0
