@@ -7,8 +7,9 @@
   parent's. The parent's own cost per ``record()`` call is printed beside it.
   The child's CPU time per cycle is printed too: on a loaded machine (another process
   at real-time priority) the wall time is mostly waiting for a CPU, the CPU time is not.
-* truth writer: ``sim_target.truth.TruthWriter.write`` per call (it runs in the loop's own
-  thread in lock-step).
+* truth writer: ``sim_target.truth.TruthWriter``: the sim's own CPU per ``write`` call (it
+  runs in the loop's thread in lock-step; it packs a record, its child encodes and writes)
+  and the child's throughput (wall time from the first record to the finished file / N).
 
 Values are random full-precision floats (the longest JSON numbers, as in a real run).
 Median of ``--runs`` runs, for a planar (3 joints) and an LWA3 (7 joints) sized record.
@@ -87,7 +88,8 @@ def child_us_per_cycle(n: int, cycles: int, tmp: Path) -> tuple[float, float, fl
 
 
 def truth_us_per_call(n: int, cycles: int, tmp: Path) -> tuple[float, float]:
-    """(wall us per call, CPU us per call)"""
+    """(the child's throughput: wall us per record to the finished file, the caller's CPU us
+    per write call)"""
     rng = np.random.default_rng(2)
     vals = [(rng.standard_normal(3), rng.standard_normal(n), rng.standard_normal(n), rng.standard_normal(n))
             for _ in range(64)]
@@ -96,8 +98,9 @@ def truth_us_per_call(n: int, cycles: int, tmp: Path) -> tuple[float, float]:
     for c in range(cycles):
         f, fr, q, dq = vals[c % 64]
         tw.write(c, c * 1_000_000, f, fr, q, dq)
-    t1, u1 = time.perf_counter(), time.process_time()
+    u1 = time.process_time()
     tw.close()
+    t1 = time.perf_counter()
     return (t1 - t0) / cycles * 1e6, (u1 - u0) / cycles * 1e6
 
 
@@ -120,7 +123,7 @@ def main() -> None:
                 trc.append(u)
             print(f"{name:6s} ({n} joints): recorder child {statistics.median(ch):6.1f} us/cycle "
                   f"(runs {', '.join(f'{x:.1f}' for x in ch)}; CPU {statistics.median(cpu):.1f}), parent record() {statistics.median(pa):5.1f} us, "
-                  f"truth writer {statistics.median(tr):5.1f} us/call (CPU {statistics.median(trc):.1f})")
+                  f"truth writer: child {statistics.median(tr):5.1f} us/record, write() CPU {statistics.median(trc):.1f} us")
 
 
 if __name__ == "__main__":

@@ -107,6 +107,18 @@ def _limited(P, tau_cmd, dq, out) -> None:
         out[j] = i_ref < lo - 1e-9 or i_ref > hi + 1e-9
 
 
+@njit(cache=True)
+def _friction_torque(N, sigma0, sigma1, sigma2, b_j, F_c, dF, inv_ws, z, dq):
+    """tau_f = N (sigma0 z + sigma1 dz/dt + sigma2 w) + b_j dq, w = N dq (joint side) [N m]."""
+    out = np.empty(dq.size)
+    for j in range(dq.size):
+        w = N[j] * dq[j]
+        g = F_c[j] + dF[j] * math.exp(-(w * inv_ws[j]) ** 2)
+        zdot = w - sigma0[j] * abs(w) * z[j] / g
+        out[j] = N[j] * (sigma0[j] * z[j] + sigma1[j] * zdot + sigma2[j] * w) + b_j[j] * dq[j]
+    return out
+
+
 @dataclass
 class DriveParams:
     N: np.ndarray
@@ -205,6 +217,7 @@ class DriveTrain:
         _drive_substep(P, i, z, np.zeros(n), np.zeros(n), 1e-4, self.has_friction, np.empty(n), np.empty(n))
         _current_step(P, i, np.zeros(n), np.zeros(n), np.empty(n), np.empty(n))
         _limited(P, np.zeros(n), np.zeros(n), np.empty(n, dtype=np.bool_))
+        self.friction_torque(np.zeros(n))
 
     def substep(self, tau_cmd: np.ndarray, dq: np.ndarray, h: float, tau_out: np.ndarray,
                 meas_out: np.ndarray) -> None:
@@ -230,10 +243,8 @@ class DriveTrain:
     def friction_torque(self, dq: np.ndarray) -> np.ndarray:
         """tau_f at the current state (joint side) [N m], for logging / energy checks."""
         p = self.p
-        w = p.N * dq
-        g = self.g(w)
-        zdot = w - p.sigma0 * np.abs(w) * self.z / g
-        return p.N * (p.sigma0 * self.z + p.sigma1 * zdot + p.sigma2 * w) + p.b_j * dq
+        return _friction_torque(p.N, p.sigma0, p.sigma1, p.sigma2, p.b_j, self._F_c, self._dF, self._inv_ws, self.z,
+                                np.asarray(dq, dtype=float))
 
     def stored_energy(self) -> float:
         """Potential energy in the LuGre bristles, 1/2 sigma0 z^2 (motor side) [J]."""

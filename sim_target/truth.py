@@ -4,34 +4,161 @@ it into the run's log. JSON messages with a JSON Schema (DESIGN 3.7), log time =
 cycle's simulated time in integer ns. Chunks of 64 KiB, so a killed sim loses little.
 The topic's schema, field names and the rule for non-finite values (null) are
 ``logformat.SIM_TRUTH``'s.
+
+The encoding and the file are a child process's: per cycle the sim packs one fixed-size
+record (cycle, time and the float64 values, ~1 us) into a batch that goes down a pipe
+every ``BATCH_BYTES``; the child encodes and writes. JSON and MCAP in the sim's own thread
+cost ~20 us a cycle, which in lock-step is the loop's time (docs/BENCHMARKS.md). The pipe
+blocks when full, so nothing is lost; ``close`` flushes and waits for the file.
 """
 from __future__ import annotations
 
+import os
+import signal
+import struct
+import sys
+import time
 from pathlib import Path
 
-from mcap.writer import CompressionType, Writer
+import numpy as np
 
 import logformat as lf
+
+_HDR = struct.Struct("<qq")  # cycle, log time [ns]
+BATCH_BYTES = 16 * 1024
+CHUNK_SIZE = 64 * 1024
+
+
+def _child(fd_r: int, path: str, n: int, metadata: dict | None) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the sim; the file still finishes
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # keep nothing of the parent's but our pipe and stdio: a write end of another pipe held
+    # here (the controller recorder's, in one process) would keep its reader from ever
+    # seeing end-of-file
+    os.closerange(3, fd_r)
+    os.closerange(fd_r + 1, 1 << 16)
+    try:
+        # the parent may be SCHED_FIFO by now in real time; the writer never needs to be
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
+    try:
+        _write(fd_r, path, n, metadata)
+    except Exception as exc:  # noqa: BLE001 - say why in one line; the parent sees the pipe break
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else f"{type(exc).__name__}: {exc}"
+        print(f"sim_target: truth writer: writing {path} failed: {why}", file=sys.stderr, flush=True)
+        os._exit(3)
+    os._exit(0)
+
+
+def _write(fd_r: int, path: str, n: int, metadata: dict | None) -> None:
+    from mcap.writer import CompressionType, Writer
+    size = _HDR.size + 8 * (3 + 3 * n)
+    f_ext, fric, q = slice(0, 3), slice(3, 3 + n), slice(3 + n, 3 + 2 * n)
+    dq = slice(3 + 2 * n, 3 + 3 * n)
+    with open(path, "wb") as fh:
+        w = Writer(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        w.start(profile="", library="lwa3-hil sim_target")
+        ch = lf.SIM_TRUTH.register(w)
+        if metadata:
+            w.add_metadata("sim_config", metadata)
+        buf = b""
+        seq = 0
+        while True:
+            data = os.read(fd_r, 1 << 16)
+            if not data:
+                break
+            buf += data
+            whole = len(buf) - len(buf) % size
+            for pos in range(0, whole, size):
+                cycle, t_ns = _HDR.unpack_from(buf, pos)
+                v = np.frombuffer(buf, np.float64, 3 + 3 * n, pos + _HDR.size).tolist()
+                w.add_message(ch, log_time=t_ns, publish_time=t_ns, sequence=seq, data=lf.SIM_TRUTH.encode(
+                    cycle, {"f_ext": v[f_ext], "tau_friction": v[fric], "q": v[q], "dq": v[dq]}))
+                seq += 1
+            buf = buf[whole:]
+        w.finish()
 
 
 class TruthWriter:
     def __init__(self, path: str | Path, metadata: dict[str, str] | None = None):
         self.path = Path(path)
-        self._fh = self.path.open("wb")
-        self._w = Writer(self._fh, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
-        self._w.start(profile="", library="lwa3-hil sim_target")
-        self._ch = lf.SIM_TRUTH.register(self._w)
-        if metadata:
-            self._w.add_metadata("sim_config", metadata)
+        self.path.open("wb").close()  # an unwritable path fails here, in the caller
         self.count = 0
+        self._n: int | None = None
+        self._metadata = metadata
+        self._batch = bytearray()
+        self._w = -1
+        self._pid: int | None = None
+        self.failed = False
+        """the child stopped writing (it said why on stderr): the rest of the truth is lost"""
+
+    def _start(self, n: int) -> None:
+        """The child, at the first record (when the number of joints is known)."""
+        self._n = n
+        r, w = os.pipe()
+        try:
+            import fcntl
+            fcntl.fcntl(w, 1031, 1 << 20)  # F_SETPIPE_SZ: ~10 s of records before it blocks
+        except OSError:
+            pass
+        pid = os.fork()
+        if pid == 0:  # the child: never returns
+            try:
+                _child(r, str(self.path), n, self._metadata)
+            finally:
+                os._exit(3)
+        os.close(r)
+        self._pid, self._w = pid, w
 
     def write(self, cycle: int, t_ns: int, f_ext, tau_friction, q, dq) -> None:
-        data = lf.SIM_TRUTH.encode(cycle, {"f_ext": f_ext, "tau_friction": tau_friction, "q": q, "dq": dq})
-        self._w.add_message(self._ch, log_time=int(t_ns), publish_time=int(t_ns), sequence=self.count, data=data)
+        if self._pid is None and self._n is None:
+            self._start(len(q))
+        b = self._batch
+        start = len(b)
+        b += _HDR.pack(cycle, int(t_ns))
+        for v in (f_ext, tau_friction, q, dq):
+            b += np.asarray(v, dtype=np.float64).tobytes()
+        if len(b) - start != _HDR.size + 8 * (3 + 3 * self._n):
+            del b[start:]
+            raise ValueError(f"/sim/truth record of cycle {cycle}: expected f_ext of 3 values and tau_friction, "
+                             f"q, dq of {self._n} each, got {np.size(f_ext)}, {np.size(tau_friction)}, "
+                             f"{np.size(q)}, {np.size(dq)}")
         self.count += 1
+        if len(b) >= BATCH_BYTES:
+            self._flush()
 
-    def close(self) -> None:
-        if self._fh.closed:
+    def _flush(self) -> None:
+        if not self._batch or self._w < 0 or self.failed:
+            self._batch.clear()
             return
-        self._w.finish()
-        self._fh.close()
+        view = memoryview(self._batch)
+        try:
+            while view:
+                view = view[os.write(self._w, view):]
+        except BrokenPipeError:
+            self.failed = True
+        finally:
+            view.release()
+            self._batch.clear()
+
+    def close(self, timeout_s: float = 30.0) -> bool:
+        """Flush, let the child finish the file and wait for it (an empty run: a log without
+        messages); True if it finished."""
+        if self._n is None:
+            self._start(0)
+        if self._w >= 0:
+            self._flush()
+            os.close(self._w)
+            self._w = -1
+        deadline = time.monotonic() + timeout_s
+        while self._pid is not None:
+            pid, status = os.waitpid(self._pid, os.WNOHANG)
+            if pid:
+                self._pid = None
+                self.failed = self.failed or os.waitstatus_to_exitcode(status) != 0
+                break
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.005)
+        return not self.failed

@@ -58,3 +58,29 @@ def test_sim_refuses_a_scenario_of_another_robot():
     r = subprocess.run([sys.executable, "-m", "sim_target", "--robot", "lwa3", "--bus", "socketcan:vcan0",
                         "--scenario", "planar-ideal"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "scenario is for robot 'planar3'" in r.stderr
+
+
+def test_truth_writer_child_keeps_order_refuses_a_bad_record_and_holds_no_other_pipe(tmp_path):
+    """The truth child writes every record in order; a record of the wrong size is refused
+    in the caller with what was expected; the child holds no other pipe's write end (a
+    recorder started before it still sees end-of-file and finishes at once)."""
+    import time
+
+    import pytest
+
+    from controller.recorder import Recorder
+    from hil.mcaplog import read_log
+    rec = Recorder(tmp_path / "ctl.mcap", 3, {"name": "t"}, blocking=True)
+    tw = TruthWriter(tmp_path / "truth.mcap")
+    for k in range(2000):  # several batches
+        tw.write(k, k * 1_000_000, [1.0, 2.0, 3.0], [0.1 * k] * 3, [float(k)] * 3, [-float(k)] * 3)
+    with pytest.raises(ValueError, match=r"expected f_ext of 3 values and tau_friction, q, dq of 3 each"):
+        tw.write(2000, 0, [1.0, 2.0], [0.0] * 3, [0.0] * 3, [0.0] * 3)
+    t0 = time.monotonic()
+    assert rec.close(timeout_s=10)
+    assert time.monotonic() - t0 < 5  # not held open by the truth child
+    assert tw.close() and tw.close()  # a second close is a no-op
+    msgs = read_log(tmp_path / "truth.mcap").messages["/sim/truth"]
+    assert [m["cycle"] for _, m in msgs] == list(range(2000))
+    assert msgs[1999][1]["q"] == [1999.0] * 3 and msgs[1999][1]["dq"] == [-1999.0] * 3
+    assert msgs[5][1]["tau_friction"] == [0.1 * 5] * 3 and msgs[5][1]["f_ext"] == [1.0, 2.0, 3.0]
