@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -137,5 +138,15 @@ def main(argv: list[str] | None = None) -> int:
     return res.exit_code
 
 
+def exit_now(rc: int) -> None:
+    """Exit without the interpreter's teardown: by now the bus is shut down, the log's child
+    has finished and been waited for, and the output is flushed here. The teardown of the
+    loaded modules (numpy, Pinocchio, numba) took ~150 ms, which after a fault is time the
+    process holds its caller (a supervisor, a test) for nothing."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_now(main())

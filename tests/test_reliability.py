@@ -23,7 +23,7 @@ from drivers.bus import open_bus
 from drivers.master.driver import ArmDriver
 from drivers.errors import BusBusyError, BusError, NodeTimeout, ProtocolError
 from helpers import driver_pair, send_tpdo
-from test_daemon_processes import fault_time_ns, needs_netns, orchestrate, run_realtime
+from test_daemon_processes import STALL_EXPLAINS_MS, fault_time_ns, needs_netns, orchestrate, run_realtime
 
 ROOT = Path(__file__).resolve().parent.parent
 _ids = itertools.count()
@@ -266,22 +266,44 @@ def _stale_fault_nodes(stderr: str) -> set[int]:
     return {int(n) for n in m.group(1).split(", ")}
 
 
+KILL_EXIT_BOUND_MS = 100 + 20
+"""issue 21: the daemon exits within 100 ms plus the 20 ms stale-TPDO watchdog of the kill"""
+
+
+def _stalls_between(res: dict, t0_ns: int, t1_ns: int) -> float:
+    """The longest stall the probes saw overlapping [t0, t1] [ms]."""
+    return max((late for _, due, late in res["stalls"] if t0_ns <= due + late and due <= t1_ns), default=0) / 1e6
+
+
 @needs_netns
 def test_killing_the_sim_at_333hz_real_time_stops_the_arm_within_100ms(tmp_path):
     """Fault: SIGKILL of the sim target process mid-run (real time, lwa3 at 333 Hz).
     Expected: the master sees the TPDOs missing for the 20 ms stale-TPDO time, stops (quick
-    stop, brake), names the nodes, exits 1. Measured: kill -> fault event in the log (and,
-    printed, kill -> exit). A fault before the kill is not
-    taken for the provoked one (``run_realtime``)."""
-    res, out, _ = run_realtime(lambda k: (orchestrate("lwa3-sinusoid", tmp_path / f"kill{k}.mcap", 600.0, "realtime",
-                                                      "kill-sim", "--no-nric"), tmp_path / f"kill{k}.mcap"),
-                               expect_fault=True)
-    assert _stale_fault_nodes(res["stderr"]) <= ALL_LWA3_NODES
-    t_stop_ms = (fault_time_ns(out) - res["t_kill_ns"]) / 1e6
-    print(f"kill -> fault event: {t_stop_ms:.1f} ms, kill -> exit {1000 * res['t_exit']:.0f} ms")
-    # 20 ms from the first unanswered SYNC: after the kill, or up to a receive deadline
-    # (1.5 ms) before it if the kill caught the sim answering
-    assert 20 - 1.5 < t_stop_ms < 100, t_stop_ms
+    stop, brake), names the nodes, exits 1 within KILL_EXIT_BOUND_MS of the kill. Measured:
+    kill -> fault event in the log, kill -> exit. A fault before the kill is not taken for
+    the provoked one (``run_realtime``); an exit later than the bound counts against the
+    stack unless the stall probes saw the machine stall for STALL_EXPLAINS_MS or more
+    between the kill and the exit (then the run is made again, at most 3 times)."""
+    notes = []
+    for k in range(3):
+        res, out, _ = run_realtime(lambda j: (orchestrate("lwa3-sinusoid", tmp_path / f"kill{k}{j}.mcap", 600.0,
+                                                          "realtime", "kill-sim", "--no-nric"),
+                                              tmp_path / f"kill{k}{j}.mcap"), expect_fault=True)
+        assert _stale_fault_nodes(res["stderr"]) <= ALL_LWA3_NODES
+        t_stop_ms = (fault_time_ns(out) - res["t_kill_ns"]) / 1e6
+        t_exit_ms = 1000 * res["t_exit"]
+        print(f"kill -> fault event: {t_stop_ms:.1f} ms, kill -> exit {t_exit_ms:.0f} ms")
+        # 20 ms from the first unanswered SYNC: after the kill, or up to a receive deadline
+        # (1.5 ms) before it if the kill caught the sim answering
+        assert 20 - 1.5 < t_stop_ms < 100, t_stop_ms
+        if t_exit_ms <= KILL_EXIT_BOUND_MS:
+            return
+        stall = _stalls_between(res, res["t_kill_ns"], res["t_kill_ns"] + int(t_exit_ms * 1e6))
+        note = f"attempt {k + 1}: kill -> exit {t_exit_ms:.0f} ms, the machine's longest stall meanwhile {stall:.1f} ms"
+        assert stall >= STALL_EXPLAINS_MS, note + f" (over {KILL_EXIT_BOUND_MS} ms without a machine stall)"
+        print(note)
+        notes.append(note)
+    pytest.fail(f"every attempt's exit was held up by the machine: {notes}")
 
 
 def _stop_sim(tmp_path, stop_ms: float, *, expect_fault: bool):
