@@ -5,7 +5,10 @@ in another process on udp_multicast inside a private network namespace.
 
 (The script refuses to run in the host's network namespace: it must not send multicast
 out of the machine.) For each scenario it alternates runs with and without the recorder
-and prints each run's /loop timing summary as the daemon measured it, then the medians.
+and prints each run's /loop timing summary as the daemon measured it, the per-cycle budget
+of both sides (the master's wake-up, SYNC to last TPDO, compute and sends; the sim
+target's SYNC answer, plant advance and other frames, as ``python -m sim_target`` prints
+them), then the medians.
 """
 from __future__ import annotations
 
@@ -45,8 +48,9 @@ def one(scenario: str, record: bool, seconds: float, tmp: Path, relax: bool) -> 
     robot = "planar3" if scenario.startswith("planar") else "lwa3"
     from hil.config import scenario_path
     scenario_file = relaxed(scenario, tmp) if relax else scenario_path(scenario)
+    sim_out = (tmp / f"{scenario}-sim.out").open("w+")
     sim = subprocess.Popen([sys.executable, "-m", "sim_target", "--robot", robot, "--bus", BUS, "--scenario",
-                            str(scenario_file), "--realtime", *EXTRA], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                            str(scenario_file), "--realtime", *EXTRA], cwd=ROOT, env=env, stdout=sim_out,
                            stderr=subprocess.DEVNULL)
     args = [sys.executable, "-m", "controller", "--scenario", str(scenario_file), "--bus", BUS, "--realtime",
             "--duration", str(seconds), "--no-nric", *EXTRA]
@@ -54,10 +58,14 @@ def one(scenario: str, record: bool, seconds: float, tmp: Path, relax: bool) -> 
     r = subprocess.run(args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=seconds + 120)
     sim.send_signal(signal.SIGTERM)
     sim.wait(30)
+    sim_out.seek(0)
+    sim_line = next((ln for ln in sim_out.read().splitlines() if ln.startswith("sim_target: timing ")), None)
+    sim_out.close()
     line = next((ln for ln in r.stdout.splitlines() if ln.startswith("controller: timing ")), None)
     if r.returncode != 0 or line is None:
         return {"error": (r.stderr.strip().splitlines() or ["?"])[-1]}
     t = json.loads(line[len("controller: timing "):])
+    t["sim"] = json.loads(sim_line[len("sim_target: timing "):]) if sim_line else {}
     stale = next((ln for ln in r.stdout.splitlines() if "stale TPDO uses" in ln), "")
     t["summary"] = stale.split(": ", 2)[-1] if stale else ""
     return t
@@ -113,6 +121,10 @@ def main() -> None:
                 print(f"{scenario:16s} {tag}  wake late p50 {w['p50']:7.1f} us  p99 {w['p99']:7.1f}  max {w['max']:8.1f}"
                       f"   compute p99 {t['compute']['p99']:6.1f} us   misses/10k {t['misses_per_10k']:6.2f}"
                       f"   ({t['cycles']} cycles; rx p99 {t['rx']['p99']:.0f} us)", flush=True)
+                print(f"{'':16s} {'':9s}  per-cycle budget p50/p99 [us]: master: wake late "
+                      f"{w['p50']:.0f}/{w['p99']:.0f}, SYNC to last TPDO {t['rx']['p50']:.0f}/{t['rx']['p99']:.0f}, "
+                      f"compute + RPDO sends {t['compute']['p50']:.0f}/{t['compute']['p99']:.0f}; sim: "
+                      + ", ".join(f"{k} {v['p50']:.0f}/{v['p99']:.0f}" for k, v in t["sim"].items()), flush=True)
         ratio_report(scenario, res)
         for record in (False, True):
             ok = [t for t in res[record] if "error" not in t]

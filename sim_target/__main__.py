@@ -95,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         bus.shutdown()
         print(f"sim_target: {arm.cycles} SYNCs received", flush=True)
+        import json
+        print("sim_target: timing " + json.dumps(runner.times.summary()), flush=True)
         if arm.truth is not None:
             arm.truth.close()
             print(f"sim_target: wrote {arm.truth.count} /sim/truth messages to {args.out}", flush=True)

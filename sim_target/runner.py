@@ -12,11 +12,44 @@ import time
 from typing import Callable
 
 import can
+import numpy as np
 
 from drivers.budget import frame_bits
 from drivers.bus import send_frame
 from drivers.protocol.constants import COB_SYNC
 from sim_target.arm import SimArm
+
+
+class StepTimes:
+    """The sim side's per-cycle budget: how long each step took [ns], the last ``size``
+    samples of each (fixed memory, however long the run): ``answer`` = a SYNC received to
+    its TPDOs sent (the nodes' handling, encoding and the sends), ``advance`` = the plant
+    integrating one period, ``frame`` = any other frame handled (RPDOs, SDO, NMT)."""
+
+    STEPS = ("answer", "advance", "frame")
+
+    def __init__(self, size: int = 1 << 16):
+        self.size = size
+        self._a = {k: np.zeros(size, dtype=np.int64) for k in self.STEPS}
+        self._n = dict.fromkeys(self.STEPS, 0)
+
+    def add(self, step: str, ns: int) -> None:
+        n = self._n[step]
+        self._a[step][n % self.size] = ns
+        self._n[step] = n + 1
+
+    def summary(self) -> dict:
+        """Per step: count and p50/p99/p99.9/max [us] over the samples kept."""
+        out = {}
+        for k in self.STEPS:
+            n = self._n[k]
+            if not n:
+                continue
+            a = self._a[k][:min(n, self.size)] / 1e3
+            p50, p99, p999 = np.percentile(a, [50, 99, 99.9])
+            out[k] = {"count": n, "p50": round(float(p50), 1), "p99": round(float(p99), 1),
+                      "p99.9": round(float(p999), 1), "max": round(float(a.max()), 1)}
+        return out
 
 
 class SimRunner:
@@ -39,6 +72,8 @@ class SimRunner:
         self.frames_out = 0
         self.send_errors = 0
         self.echo_ignored = 0
+        self.times = StepTimes()
+        """the sim side's per-cycle budget (``python -m sim_target`` prints its summary)"""
         self._thread: threading.Thread | None = None
 
     def _send(self, frames, *, answer: bool = False) -> None:
@@ -86,6 +121,7 @@ class SimRunner:
             gc.collect()
             gc.freeze()
         recv = self.bus.recv
+        times, perf = self.times, time.perf_counter_ns
         while not self.stop_event.is_set() and not (until and until()):
             msg = recv(self.poll_s)
             # drain everything that is queued before any watchdog looks at the time: frames
@@ -105,14 +141,19 @@ class SimRunner:
                     if is_sync and not arm.lockstep:
                         self._catch_up(now, period)
                     self.frames_in += 1
+                    t0 = perf()
                     self._send(arm.handle(msg.arbitration_id, bytes(msg.data), now, rtr=msg.is_remote_frame),
                                answer=True)
+                    t1 = perf()
+                    times.add("answer" if is_sync else "frame", t1 - t0)
                     if is_sync and not arm.lockstep and self.plant_wall_ns - now < 2 * period:
                         # integrate the coming period now, right after the TPDOs went out,
                         # with the torques just latched (the same order as lock-step)
                         arm.advance(period)
                         self.plant_wall_ns += period
                     arm.finish_cycle()  # lock-step: the master computes while we integrate
+                    if is_sync:
+                        times.add("advance", perf() - t1)
                 msg = recv(0.0)
             now = self.clock()
             if not arm.lockstep and now - self.plant_wall_ns > 2 * period:
