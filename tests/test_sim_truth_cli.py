@@ -84,3 +84,17 @@ def test_truth_writer_child_keeps_order_refuses_a_bad_record_and_holds_no_other_
     assert [m["cycle"] for _, m in msgs] == list(range(2000))
     assert msgs[1999][1]["q"] == [1999.0] * 3 and msgs[1999][1]["dq"] == [-1999.0] * 3
     assert msgs[5][1]["tau_friction"] == [0.1 * 5] * 3 and msgs[5][1]["f_ext"] == [1.0, 2.0, 3.0]
+
+
+def test_sim_step_times_keep_a_fixed_window_and_summarise_it():
+    import numpy as np
+
+    from sim_target.runner import StepTimes
+    t = StepTimes(size=1000)
+    for k in range(5000):  # the first 4000 fall out of the window
+        t.add("answer", 1_000_000 if k < 4000 else (k - 4000 + 1) * 1000)
+    s = t.summary()
+    assert set(s) == {"answer"} and s["answer"]["count"] == 5000
+    a = np.arange(1, 1001, dtype=float)  # the kept samples [us]
+    assert s["answer"]["p50"] == round(float(np.percentile(a, 50)), 1)
+    assert s["answer"]["max"] == 1000.0
