@@ -23,11 +23,7 @@ class _NoLog(Exception):
     pass
 
 
-def main(argv: list[str] | None = None) -> int:
-    # one line at a time to whoever reads our stdout (an orchestrator waits for "operation
-    # enabled"): a pipe is otherwise block-buffered unless PYTHONUNBUFFERED is set
-    if hasattr(sys.stdout, "reconfigure"):
-        sys.stdout.reconfigure(line_buffering=True)
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m controller", description="lwa3-hil controller daemon")
     ap.add_argument("--scenario", required=True, help="scenario name or YAML path")
     ap.add_argument("--bus", required=True, help="INTERFACE:CHANNEL or auto (a standalone process needs a real bus)")
@@ -36,8 +32,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-nric", action="store_true", help="impedance control alone (tau = tau_c on the real state)")
     ap.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
     mode = ap.add_mutually_exclusive_group()
-    mode.add_argument("--lockstep", action="store_true")
-    mode.add_argument("--realtime", action="store_true")
+    mode.add_argument("--lockstep", action="store_true",
+                      help="no sleeping: the next SYNC as soon as the cycle is done (the sim integrates one period per SYNC)")
+    mode.add_argument("--realtime", action="store_true", help="the loop runs on the wall clock at the scenario's rate")
     ap.add_argument("--force", action="store_true", help="run even if the bus budget exceeds 100%%")
     ap.add_argument("--no-rt", action="store_true",
                     help="real-time mode without SCHED_FIFO/affinity/mlockall (for shared machines)")
@@ -46,6 +43,15 @@ def main(argv: list[str] | None = None) -> int:
                     help="log only the measured state, wrench and timing (not the controller's own messages)")
     ap.add_argument("--summary", metavar="PATH",
                     help="write the run's result as one JSON object: " + ", ".join(SUMMARY_KEYS))
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    # one line at a time to whoever reads our stdout (an orchestrator waits for "operation
+    # enabled"): a pipe is otherwise block-buffered unless PYTHONUNBUFFERED is set
+    if hasattr(sys.stdout, "reconfigure"):
+        sys.stdout.reconfigure(line_buffering=True)
+    ap = build_parser()
     args = ap.parse_args(argv)
     if not args.out and not args.no_log:
         ap.error("--out PATH is required (or --no-log)")
@@ -87,6 +93,11 @@ def main(argv: list[str] | None = None) -> int:
     from realtime import background_cpu, setup_realtime
 
     stop = install_signal_handlers()
+    try:  # the bus first: a run that cannot start leaves no log file behind
+        bus = open_bus(spec)
+    except BusError as exc:
+        print(f"controller: {exc}", file=sys.stderr)
+        return 2
     recorder = None
     try:
         urdf = Path(view.robot.urdf_path)
@@ -100,13 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     except _NoLog:
         pass
     except (RecorderError, OSError) as exc:
-        print(f"controller: {exc}", file=sys.stderr)
-        return 2
-    try:
-        bus = open_bus(spec)
-    except BusError as exc:
-        if recorder is not None:
-            recorder.close()
+        bus.shutdown()
         print(f"controller: {exc}", file=sys.stderr)
         return 2
     try:

@@ -28,6 +28,21 @@ def run_config(log: Log) -> dict[str, str]:
     return log.metadata.get("config", {})
 
 
+def config_bool(cfg: dict, key: str) -> bool | None:
+    """A flag of the flattened config ("True"/"False") as a bool; None when absent."""
+    v = cfg.get(key)
+    if v in (None, "null"):
+        return None
+    if v not in ("True", "False"):
+        raise ValueError(f"log metadata config.{key}: expected True or False, got {v!r}")
+    return v == "True"
+
+
+def compensation_label(nric: bool | None) -> str:
+    """How a run's compensation is named in text and legends."""
+    return {True: "with NRIC", False: "impedance control alone", None: "compensation unknown"}[nric]
+
+
 def config_value(cfg: dict, key: str):
     """A list or number of the flattened config (``None`` for null or absent)."""
     v = cfg.get(key)
@@ -295,5 +310,5 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
             ax["stiffer_than_ideal"] = _range_ratio(x_id, E[start:, i])
         ax["rms_displacement_m"] = rms_disp
         axes[AXES[i]] = ax
-    return {"axes": axes, "window_s": [round(start * dt, 3), round(n * dt, 3)], "nric": cfg.get("run.nric"),
+    return {"axes": axes, "window_s": [round(start * dt, 3), round(n * dt, 3)], "nric": config_bool(cfg, "run.nric"),
             "smooth_s": smooth_s}

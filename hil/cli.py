@@ -30,9 +30,9 @@ def cmd_run(args) -> int:
 
 def cmd_inspect(args) -> int:
     from hil.inspect import inspect_files
+    from hil.mcaplog import check_mcap
     for p in args.logs:
-        if not Path(p).is_file():
-            raise ValueError(f"inspect: no such log file: {p}")
+        check_mcap(p, "inspect")
     if not args.smooth >= 0:
         raise ValueError(f"inspect: --smooth must be a width in seconds >= 0 (0: no smoothing), got {args.smooth}")
     text, rc = inspect_files(args.logs, args.json, args.smooth)
@@ -41,8 +41,7 @@ def cmd_inspect(args) -> int:
         from hil.mcaplog import read_log
         from hil.plot import plot_logs
         out, _ = plot_logs([read_log(p) for p in args.logs], args.plot)
-        if not args.json:
-            print(f"plot: {out}")
+        print(f"hil: plot written to {out}", file=sys.stderr)
     return rc
 
 
@@ -59,7 +58,10 @@ def cmd_reproduce(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from hil.analysis import SMOOTH_S
-    ap = argparse.ArgumentParser(prog="hil", description="lwa3-hil: hardware-in-the-loop CAN stack for an LWA3-style arm")
+    ap = argparse.ArgumentParser(prog="hil", description="lwa3-hil: hardware-in-the-loop CAN stack for an LWA3-style arm "
+                                 "(results on stdout, diagnostics and progress on stderr)")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {version()}",
+                    help="print the version and exit")
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("scenarios", help="list the shipped scenarios, one line each")
     p.set_defaults(func=cmd_scenarios)
@@ -69,14 +71,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
     p.add_argument("--no-nric", action="store_true", help="impedance control alone")
     mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--lockstep", action="store_true")
-    mode.add_argument("--realtime", action="store_true")
+    mode.add_argument("--lockstep", action="store_true",
+                      help="the sim integrates exactly one period per SYNC, as fast as the machine goes (deterministic)")
+    mode.add_argument("--realtime", action="store_true", help="the loop runs on the wall clock at the scenario's rate")
     p.add_argument("--out", help="MCAP to write (default logs/<timestamp>-<scenario>[-nonric].mcap)")
     p.add_argument("--force", action="store_true", help="run even if the bus budget exceeds 100%%")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("inspect", help="summarize run logs: topics, timing, bus load, identified impedance")
     p.add_argument("logs", nargs="+", help="MCAP files")
-    p.add_argument("--json", action="store_true", help="print one JSON object (a list for several files)")
+    p.add_argument("--json", action="store_true", help="print a JSON list with one object per file (also for one file)")
     p.add_argument("--smooth", type=float, default=SMOOTH_S, metavar="S",
                    help=f"width [s] of the zero-phase smoothing of f, e, v before least squares (default {SMOOTH_S}; "
                         "keep it well below the period of the fastest excitation)")
@@ -84,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_inspect)
     p = sub.add_parser("reproduce", help="run every paper scenario with and without NRIC, write docs/RESULTS.md")
     p.add_argument("--out-dir", help="where RESULTS.md and results/*.png go (default docs/)")
-    p.add_argument("--bus", default="auto")
+    p.add_argument("--bus", default="auto", help="INTERFACE:CHANNEL or auto (vcan0, else in-process virtual)")
     p.add_argument("--duration", type=float, help="override every scenario's duration [s]")
     p.set_defaults(func=cmd_reproduce)
     p = sub.add_parser("jitter", help="the real loop's timing against the machine's floor (cyclictest, empty loop)")
@@ -99,12 +102,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="run even if the bus budget exceeds 100%%")
     p.set_defaults(func=cmd_jitter)
     p = sub.add_parser("bus-demo", help="bring up the simulated arm over the bus and show a live joint table")
-    p.add_argument("--robot", choices=("planar3", "lwa3"), default="lwa3")
+    p.add_argument("--robot", choices=("planar3", "lwa3"), default="lwa3", help="which arm to bring up (default lwa3)")
     p.add_argument("--bus", default="auto", help="INTERFACE:CHANNEL or auto (default)")
     p.add_argument("--cycles", type=int, default=1000, help="cycles to run (default 1000)")
     p.add_argument("--every", type=int, default=250, help="print the table every N cycles")
     p.set_defaults(func=cmd_bus_demo)
     return ap
+
+
+def version() -> str:
+    """The installed package's version (pyproject.toml), or the source tree's when not installed."""
+    from importlib.metadata import PackageNotFoundError, version as _version
+    try:
+        return _version("lwa3-hil")
+    except PackageNotFoundError:
+        import tomllib
+        return tomllib.loads((Path(__file__).resolve().parent.parent / "pyproject.toml").read_text())["project"]["version"]
 
 
 def main(argv: list[str] | None = None) -> int:

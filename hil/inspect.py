@@ -1,9 +1,11 @@
-"""``hil inspect LOG.mcap [...] [--json]``: the analysis of :mod:`hil.analysis` as text or JSON."""
+"""``hil inspect LOG.mcap [...] [--json]``: the analysis of :mod:`hil.analysis` as text or JSON
+(``--json``: a list with one object per file, also for one file; booleans and numbers as
+JSON booleans and numbers)."""
 from __future__ import annotations
 
 import json
 
-from hil.analysis import SMOOTH_S, analyze
+from hil.analysis import SMOOTH_S, analyze, compensation_label
 from hil.mcaplog import read_log
 
 
@@ -31,7 +33,7 @@ def format_text(r: dict) -> str:
         lines.append(f"  {r['tpdo_anomalies']['text']}")
     imp = r.get("impedance")
     if imp and "axes" in imp:
-        lines.append(f"  impedance (NRIC {imp['nric']}), identified over {imp['window_s'][0]}-{imp['window_s'][1]} s"
+        lines.append(f"  impedance ({compensation_label(imp['nric'])}), identified over {imp['window_s'][0]}-{imp['window_s'][1]} s"
                      f" (signals smoothed over {imp.get('smooth_s', 0):g} s):")
         for a, v in imp["axes"].items():
             if v.get("stuck"):
@@ -60,5 +62,5 @@ def inspect_files(paths: list[str], as_json: bool, smooth_s: float = SMOOTH_S) -
     for p in paths:
         results.append(analyze(read_log(p), smooth_s))
     if as_json:
-        return json.dumps(results[0] if len(results) == 1 else results, indent=None), 0
+        return json.dumps(results, indent=None), 0  # one shape: a list, also for one file
     return "\n".join(format_text(r) for r in results), 0

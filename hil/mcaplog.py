@@ -25,8 +25,26 @@ class Log:
     note: str = ""
 
 
-def read_log(path: str | Path) -> Log:
+MAGIC = b"\x89MCAP0\r\n"
+"""the 8 bytes every MCAP file starts with (MCAP spec, "Magic")"""
+
+
+def check_mcap(path: str | Path, what: str = "log") -> Path:
+    """``path`` as a Path if it is a readable file that starts with the MCAP magic; else a
+    ValueError of one line (what, where, what was expected)."""
     path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{what}: no such log file: {path}")
+    with path.open("rb") as fh:
+        head = fh.read(len(MAGIC))
+    if head != MAGIC:
+        found = "an empty file" if not head else f"starts with {head!r}"
+        raise ValueError(f"{what}: {path} is not an MCAP file ({found}; an MCAP file starts with {MAGIC!r})")
+    return path
+
+
+def read_log(path: str | Path) -> Log:
+    path = check_mcap(path, "read")
     log = Log(path)
     with path.open("rb") as fh:
         try:

@@ -39,7 +39,9 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
     factory from the nominal model to a ``controller.api.Controller`` (see
     ``controller.daemon.run``; docs/examples/joint_pd.py); it runs in this process, so it
     needs an in-process ``virtual:`` bus."""
-    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+    # diagnostics and progress on stderr, results (the file written, the summary) on stdout
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
+    result = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     scen = load_scenario(scenario)
     if duration is not None:
         if not duration > 0:
@@ -69,11 +71,13 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
         rc = _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say)
     wall = time.monotonic() - t0
     inputs = [p for p in (ctl_log, truth_log) if p.exists() and p.stat().st_size > 0]
-    if inputs:
+    if rc == 2:  # the run could not start (bus, config, log path): no log file of it
+        say(f"hil: the run did not start: no log written to {out_path}")
+    elif inputs:
         from hil.mcaplog import merge
         n = merge(out_path, *inputs)
-        say(f"hil: wrote {out_path} ({n} messages, {wall:.1f} s wall)")
-        _summary(out_path, say)
+        result(f"hil: wrote {out_path} ({n} messages, {wall:.1f} s wall)")
+        _summary(out_path, result)
     for p in (ctl_log, truth_log):
         p.unlink(missing_ok=True)
     tmp.rmdir()
@@ -97,12 +101,29 @@ def _summary(path: Path, say) -> None:
             f"d {v['d']:.1f} vs {v['d_desired']:g} N s/m")
 
 
-def _progress_printer(say, period_s: float, every_s: float = 1.0):
+def _progress_printer(say, period_s: float, duration_s: float, every_s: float = 1.0, tty: bool | None = None):
+    """Progress on stderr with an ETA: a bar redrawn in place on a terminal, one plain line
+    per simulated second otherwise (a pipe, a log file). Called after every cycle; only
+    every ``every_s`` simulated seconds does it do more than a modulo."""
     every = max(1, round(every_s / period_s))
+    total = max(1, round(duration_s / period_s))
+    tty = sys.stderr.isatty() if tty is None else tty
+    t_start = time.monotonic()
 
     def progress(k: int, missed: int) -> None:
-        if k % every == 0 and k:
-            say(f"hil: t = {k * period_s:6.1f} s simulated, {k} cycles, {missed} missed")
+        if k % every or not k:
+            return
+        elapsed = time.monotonic() - t_start
+        eta = elapsed / k * max(0, total - k)
+        text = f"t = {k * period_s:6.1f} / {duration_s:g} s simulated, {k} cycles, {missed} missed, ETA {eta:.0f} s"
+        if tty:
+            done = min(1.0, k / total)
+            bar = "#" * round(30 * done) + "-" * (30 - round(30 * done))
+            print(f"\rhil: [{bar}] {100 * done:3.0f}% {text}", end="", file=sys.stderr, flush=True)
+            if k + every >= total:  # the last redraw: end the line
+                print(file=sys.stderr, flush=True)
+        else:
+            say(f"hil: {text}")
     return progress
 
 
@@ -130,7 +151,8 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         res = run_daemon(view, bus, rec, lockstep=lockstep, nric=nric, duration_s=scen.run.duration_s, stop=stop,
-                         log=say, progress=_progress_printer(say, scen.run.period_ns * 1e-9), controller=controller)
+                         log=say, progress=_progress_printer(say, scen.run.period_ns * 1e-9, scen.run.duration_s),
+                         controller=controller)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -152,10 +174,11 @@ def _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say) -> int:
     m = "--lockstep" if lockstep else "--realtime"
     src = scen.source
     sim = subprocess.Popen([sys.executable, "-m", "sim_target", "--robot", scen.robot.model, "--bus", str(spec),
-                            "--scenario", src, m, "--out", str(truth_log)], cwd=ROOT, env=env)
+                            "--scenario", src, m, "--out", str(truth_log)], cwd=ROOT, env=env, stdout=sys.stderr)
     ctl_cmd = [sys.executable, "-m", "controller", "--scenario", src, "--bus", str(spec), "--out", str(ctl_log),
                "--duration", str(scen.run.duration_s), m, "--force"] + ([] if nric else ["--no-nric"])
-    ctl = subprocess.Popen(ctl_cmd, cwd=ROOT, env=env)
+    # the daemon's own lines are diagnostics here: to our stderr, so that our stdout holds results only
+    ctl = subprocess.Popen(ctl_cmd, cwd=ROOT, env=env, stdout=sys.stderr)
     interrupted = False
     while True:
         try:

@@ -75,7 +75,7 @@ def record_pose(rec: Recorder, k: int, t_ns: int, q, force, p, p_d, v) -> None:
 
 
 def synthetic_log(path: Path, K=(80.0, 1200.0), D=(25.0, 250.0), m=(1.3, 2.1), rate=1000.0, T=12.0,
-                  v_noise=0.0):
+                  v_noise=0.0, nric: bool | None = None):
     """A log whose measured end effector obeys m a + D v + K e = f per axis (RK4, 10 steps
     per sample), with two frequencies per axis so that k, d and m are separable.
     v_noise [m/s]: white noise on the logged velocity (the TPDOs' quantization)."""
@@ -83,6 +83,8 @@ def synthetic_log(path: Path, K=(80.0, 1200.0), D=(25.0, 250.0), m=(1.3, 2.1), r
     meta = flatten(controller_view(s))
     meta["controller.impedance.stiffness"] = repr(list(K))
     meta["controller.impedance.damping"] = repr(list(D))
+    if nric is not None:
+        meta["run.nric"] = str(nric)  # as the daemon writes it
     rec = Recorder(path, 3, meta, blocking=True)
     dt = 1.0 / rate
     n = int(T * rate)
@@ -120,7 +122,7 @@ def test_inspect_json_identifies_known_impedance_within_1_percent(tmp_path):
     synthetic_log(p)
     r = hil("inspect", str(p), "--json")
     assert r.returncode == 0, r.stderr
-    res = json.loads(r.stdout)
+    [res] = json.loads(r.stdout)
     ax = res["impedance"]["axes"]
     for a, (K, D) in (("x", (80.0, 25.0)), ("y", (1200.0, 250.0))):
         assert ax[a]["k"] == pytest.approx(K, rel=0.01) and ax[a]["d"] == pytest.approx(D, rel=0.01)
@@ -133,8 +135,8 @@ def test_inspect_smoothing_removes_the_bias_of_a_noisy_velocity(tmp_path):
     squares shrinks m and k absorbs -m w^2. The default smoothing must keep k within 1%."""
     p = tmp_path / "noisy.mcap"
     synthetic_log(p, v_noise=0.002)
-    raw = json.loads(hil("inspect", str(p), "--json", "--smooth", "0").stdout)["impedance"]["axes"]
-    res = json.loads(hil("inspect", str(p), "--json").stdout)["impedance"]["axes"]
+    raw = json.loads(hil("inspect", str(p), "--json", "--smooth", "0").stdout)[0]["impedance"]["axes"]
+    res = json.loads(hil("inspect", str(p), "--json").stdout)[0]["impedance"]["axes"]
     assert raw["x"]["m"] < 0.5 * 1.3 and abs(raw["x"]["k_error"]) > 0.02  # the bias is real
     for a, (K, D, m) in (("x", (80.0, 25.0, 1.3)), ("y", (1200.0, 250.0, 2.1))):
         assert res[a]["k"] == pytest.approx(K, rel=0.01) and res[a]["d"] == pytest.approx(D, rel=0.01)
@@ -184,7 +186,7 @@ def test_plot_and_overlay_write_pngs_with_the_expected_axes(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     assert [x[:2] for x in axes] == [("displacement e_x [mm]", "force f_x [N]"), ("displacement e_y [mm]", "force f_y [N]"),
                                      ("time [s]", "e_x [mm]"), ("time [s]", "e_y [mm]")]
-    assert all(n == 3 for *_, n in axes)  # two runs overlaid + the ideal
+    assert all(x[2] == 3 for x in axes)  # two runs overlaid + the ideal
     r = hil("inspect", str(a), "--plot", str(tmp_path / "one.png"))
     assert r.returncode == 0 and (tmp_path / "one.png").stat().st_size > 10_000
 
@@ -209,13 +211,13 @@ def test_ctrl_c_during_hil_run_stops_cleanly_and_leaves_no_process(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "hil", "run", "planar-friction", "--duration", "600", "--lockstep",
                           "--bus", "virtual:ctrlc", "--out", str(out)], cwd=ROOT, env=env,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    for line in p.stdout:
-        if "t =    1.0 s simulated" in line:
+    for line in p.stderr:  # progress is on stderr
+        if "t =    1.0 / 600 s simulated" in line:
             break
     p.send_signal(signal.SIGINT)
     stdout, stderr = p.communicate(timeout=120)
     assert p.returncode == 0, stderr
-    assert "stopped by SIGINT" in stdout and f"wrote {out}" in stdout
+    assert "stopped by SIGINT" in stderr and f"wrote {out}" in stdout
     time.sleep(0.5)
     assert _processes_mentioning(str(out)) == []  # the recorder child is gone too
     log = read_log(out)
@@ -259,7 +261,7 @@ def test_zero_stiffness_push_holds_and_a_stuck_axis(tmp_path):
     push_log(s, stuck=True)
     r = hil("inspect", str(s), "--json")
     assert r.returncode == 0, r.stderr
-    ax = json.loads(r.stdout)["impedance"]["axes"]
+    ax = json.loads(r.stdout)[0]["impedance"]["axes"]
     assert ax["x"]["stuck"] and ax["x"]["k"] is None and "did not move" in ax["x"]["note"]
     assert not ax["y"].get("stuck") and ax["y"]["k"] is not None
     assert "did not move" in hil("inspect", str(s)).stdout

@@ -330,7 +330,7 @@ def test_sigkill_of_the_daemon_leaves_a_log_that_reads_to_the_last_second(tmp_pa
     r = subprocess.run([sys.executable, "-m", "hil", "inspect", str(out), "--json"], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    info = json.loads(r.stdout)
+    [info] = json.loads(r.stdout)  # inspect --json: a list, one object per file
     ran_s = res["sim_syncs"] / 1000.0  # cycles the daemon ran (1 kHz log time)
     assert ran_s > 1.0
     print(f"ran {ran_s:.3f} s, log reads {info['duration_s']:.3f} s")
