@@ -19,12 +19,14 @@ from __future__ import annotations
 
 import fcntl
 import json
+import math
 import multiprocessing as mp
 import os
 import select
 import signal
 import struct
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -48,11 +50,26 @@ PROBE_BYTES = 64 * 1024
 MIN_FREE_BYTES = 16 * 2**20
 
 
+@dataclass(frozen=True, eq=False)
+class Part:
+    """A part of the cycle record that is not one topic's message as it is (the end-effector
+    poses: the child turns them into ``/ee/pose*`` and ``/ee/task``)."""
+    name: str
+    fields: tuple[lf.Field, ...]
+
+
+POSE = Part("pose", (lf.Field("position", "vector", "FK of the measured q [m]", 3),
+                     lf.Field("position_desired", "vector", "p_D [m]", 3),
+                     lf.Field("velocity", "vector", "end-effector velocity [m/s]", 3)))
+POSE_NOMINAL = Part("pose_nominal", (lf.Field("position", "vector", "FK of the nominal state [m]", 3),
+                                     lf.Field("velocity", "vector", "nominal end-effector velocity [m/s]", 3)))
+RECORD_ORDER = (lf.ARM_MEASURED, lf.ARM_COMMAND, lf.ARM_NOMINAL, lf.EE_WRENCH, POSE, POSE_NOMINAL, lf.LOOP_TIMING)
+"""the parts of a cycle record, in record order"""
 CYCLE_TOPICS = (lf.ARM_MEASURED, lf.ARM_COMMAND, lf.EE_WRENCH, lf.LOOP_TIMING)
 """logged every cycle, whatever the controller"""
-INTERNALS_TOPICS = (lf.ARM_NOMINAL, lf.EE_POSE, lf.EE_POSE_NOMINAL)
+INTERNALS_TOPICS = (lf.ARM_NOMINAL, POSE, POSE_NOMINAL)
 """logged when the controller returns its ``Internals``"""
-OWN_TOPICS = {lf.ARM_COMMAND.name, *(t.name for t in INTERNALS_TOPICS)}
+OWN_TOPICS = {lf.ARM_COMMAND.name, lf.ARM_NOMINAL.name, lf.EE_POSE.name, lf.EE_POSE_NOMINAL.name, lf.EE_TASK.name}
 """the controller's own messages (left out with ``record_own=False``)"""
 
 
@@ -62,7 +79,7 @@ class Layout:
 
     def __init__(self, n: int, topics: tuple[lf.Topic, ...]):
         self.n = n
-        self.topics = tuple(t for t in lf.CONTROLLER_TOPICS if t in topics)
+        self.topics = tuple(t for t in RECORD_ORDER if t in topics)
         self.slots: list[tuple[int, lf.Field, slice]] = []
         """(topic index, field, slice) in record order"""
         pos = 0
@@ -117,10 +134,82 @@ def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments:
         os._exit(3)
 
 
+class Kinematics:
+    """Forward kinematics of the logged URDF in the child (Pinocchio): the end effector's
+    orientation for ``/ee/pose*`` and every link's placement for ``/tf``, from a q of the
+    record. Non-finite q give non-finite values (written as null)."""
+
+    def __init__(self, urdf_xml: str, ee_frame: str = "ee"):
+        import pinocchio as pin
+        self._pin = pin
+        self.model = pin.buildModelFromXML(urdf_xml)
+        self.data = self.model.createData()
+        if not self.model.existFrame(ee_frame):
+            raise ValueError(f"recorder: the URDF has no frame {ee_frame!r} (the end effector)")
+        self.ee = self.model.getFrameId(ee_frame)
+        self.links = [(i, f.name) for i, f in enumerate(self.model.frames)
+                      if f.type == pin.FrameType.BODY and f.name != lf.FRAME_BASE]
+        """(frame index, URDF link name) of every link below the root"""
+
+    def update(self, q) -> None:
+        self._pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
+
+    def ee_orientation(self) -> list[float]:
+        """(x, y, z, w) of the end effector in the base frame, after ``update``."""
+        return self._pin.Quaternion(self.data.oMf[self.ee].rotation).coeffs().tolist()
+
+    def transforms(self) -> list[tuple[str, str, list[float], list[float]]]:
+        """(parent, link, translation, quaternion) of every link in the base frame, after ``update``."""
+        out = []
+        quat = self._pin.Quaternion
+        for i, name in self.links:
+            M = self.data.oMf[i]
+            out.append((lf.FRAME_BASE, name, M.translation.tolist(), quat(M.rotation).coeffs().tolist()))
+        return out
+
+
+def _urdf_of(metadata: dict, attachments: dict) -> str | None:
+    """The URDF the log is of: its attachment, else the configured or the model's default one."""
+    for name, data in attachments.items():
+        if name.endswith(".urdf"):
+            return data.decode()
+    try:
+        from hil.config.schema import default_urdf
+        path = metadata.get("robot.urdf", "null")
+        if path == "null":
+            path = default_urdf(metadata["robot.model"])
+        return Path(path).read_text()
+    except (KeyError, OSError, ValueError):
+        return None
+
+
+def clock_metadata(data: dict, child_epoch_ns: int) -> tuple[int, dict]:
+    """The run's epoch start and the ``clock`` metadata completed with it: the daemon gives
+    ``t0_monotonic_ns`` (CLOCK_MONOTONIC, system-wide), the epoch is the wall clock at that
+    instant (wall - monotonic now, + t0). Without it, the child's own start."""
+    if "t0_monotonic_ns" in data:
+        t0 = int(data["t0_monotonic_ns"]) + time.time_ns() - time.monotonic_ns()
+    else:
+        t0 = child_epoch_ns
+    import datetime as dt
+    utc = dt.datetime.fromtimestamp(t0 / 1e9, dt.timezone.utc).isoformat(timespec="microseconds")
+    return t0, {**data, "t0_epoch_ns": str(t0), "t0_utc": utc,
+                "log_time_epoch": "log time = t0_epoch_ns + the record's time since the start"}
+
+
 def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str]) -> None:
     from mcap.writer import CompressionType, Writer
 
     layouts = {REC_CYCLE: Layout(n, CYCLE_TOPICS), REC_CYCLE_INTERNALS: Layout(n, CYCLE_TOPICS + INTERNALS_TOPICS)}
+    urdf = _urdf_of(metadata, attachments)
+    kin = Kinematics(urdf) if urdf is not None else None
+    if kin is None:
+        topics = [t for t in topics if t not in (lf.TF.name, lf.ROBOT_DESCRIPTION.name)]
+    rate = float(metadata.get("run.rate_hz", "0") or 0)
+    tf_every = max(1, round(rate / lf.TF_HZ)) if rate > 0 else 1
+    unknown = [math.nan] * 4
+    epoch = start_epoch = time.time_ns()  # until the daemon's clock metadata says when the run started
+    clock_said = False
     with open(path, "wb") as fh:
         w = Writer(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
         w.start(profile="", library="lwa3-hil controller recorder")
@@ -130,10 +219,15 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
         w.add_metadata("config", metadata)
         now = time.time_ns()
         for name, data in attachments.items():
-            w.add_attachment(create_time=now, log_time=0, name=name, media_type="application/xml", data=data)
+            w.add_attachment(create_time=now, log_time=start_epoch, name=name, media_type="application/xml", data=data)
         add = w.add_message
-        buf = b""
         seq = 0
+        if lf.ROBOT_DESCRIPTION.name in ch:
+            add(ch[lf.ROBOT_DESCRIPTION.name], log_time=start_epoch, publish_time=start_epoch, sequence=seq,
+                data=lf.ROBOT_DESCRIPTION.encode(urdf))
+            seq += 1
+        c_pose, c_pose_n, c_task, c_tf = (ch.get(t.name) for t in (lf.EE_POSE, lf.EE_POSE_NOMINAL, lf.EE_TASK, lf.TF))
+        buf = b""
         pieces: list[bytes] = []  # the pieces so far of a record larger than PIPE_BUF
         while True:
             chunk = os.read(fd_r, 1 << 16)
@@ -144,7 +238,7 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
             # once per read, not copied again after every record
             pos, end = 0, len(buf)
             while end - pos >= _HDR.size:
-                kind, ln, cycle, t_ns = _HDR.unpack_from(buf, pos)
+                kind, ln, cycle, t_rel = _HDR.unpack_from(buf, pos)
                 start = pos + _HDR.size
                 if end - start < ln:
                     break
@@ -162,25 +256,63 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
                     payload, pieces = b"".join(pieces), []
                 else:
                     pieces = []  # a record between pieces: the sender gave the big one up
+                t_ns = epoch + t_rel
                 if kind in layouts:
                     rec = np.frombuffer(payload, dtype=np.float64)
+                    pose = pose_n = None
                     for topic, values in layouts[kind].messages(rec):
+                        if topic is POSE:
+                            pose = values
+                            continue
+                        if topic is POSE_NOMINAL:
+                            pose_n = values
+                            continue
+                        if topic is lf.ARM_MEASURED:
+                            q = values["q"]
+                        elif topic is lf.ARM_NOMINAL:
+                            q_n = values["q"]
                         cid = ch.get(topic.name)
                         if cid is not None:
                             add(cid, log_time=t_ns, publish_time=t_ns, sequence=seq, data=topic.encode(cycle, values))
+                    if kin is not None and (pose is not None or (c_tf is not None and cycle % tf_every == 0)):
+                        kin.update(q)
+                    if c_tf is not None and cycle % tf_every == 0:
+                        add(c_tf, log_time=t_ns, publish_time=t_ns, sequence=seq,
+                            data=lf.encode_transforms(cycle, t_ns, kin.transforms()))
+                    if pose is not None:
+                        if c_pose is not None:
+                            add(c_pose, log_time=t_ns, publish_time=t_ns, sequence=seq,
+                                data=lf.encode_pose(cycle, t_ns, pose["position"],
+                                                    kin.ee_orientation() if kin is not None else unknown))
+                        if c_task is not None:
+                            add(c_task, log_time=t_ns, publish_time=t_ns, sequence=seq, data=lf.EE_TASK.encode(
+                                cycle, {"position_desired": pose["position_desired"], "velocity": pose["velocity"],
+                                        "velocity_nominal": pose_n["velocity"]}))
+                        if c_pose_n is not None:
+                            if kin is not None:
+                                kin.update(q_n)
+                            add(c_pose_n, log_time=t_ns, publish_time=t_ns, sequence=seq,
+                                data=lf.encode_pose(cycle, t_ns, pose_n["position"],
+                                                    kin.ee_orientation() if kin is not None else unknown))
                 elif kind == REC_FRAME and lf.CAN_FRAMES.name in ch:
                     cob, flags, n, data = _FRAME.unpack(payload)
-                    msg = {"id": cob, "data": data[:n].hex(), "timestamp_ns": t_ns, "direction": "tx" if flags & 1 else "rx"}
+                    msg = {"id": cob, "data": data[:n].hex(), "timestamp_ns": t_rel, "direction": "tx" if flags & 1 else "rx"}
                     w.add_message(ch[lf.CAN_FRAMES.name], log_time=t_ns, publish_time=t_ns, sequence=seq,
                                   data=lf.CAN_FRAMES.encode(cycle, msg))
                 elif kind == REC_META:
                     meta = json.loads(payload)
+                    if meta["name"] == "clock":
+                        epoch, meta["data"] = clock_metadata(meta["data"], start_epoch)
+                        clock_said = True
                     w.add_metadata(meta["name"], meta["data"])
                 elif kind == REC_EVENT and lf.LOOP_EVENTS.name in ch:
+                    ev = json.loads(payload)
                     w.add_message(ch[lf.LOOP_EVENTS.name], log_time=t_ns, publish_time=t_ns, sequence=seq,
-                                  data=lf.LOOP_EVENTS.encode(cycle, json.loads(payload)))
+                                  data=lf.encode_log(cycle, t_ns, ev["level"], ev["text"]))
                 seq += 1
             buf = buf[pos:]
+        if not clock_said:  # no daemon (a synthetic log): the record times count from the child's start
+            w.add_metadata("clock", clock_metadata({}, start_epoch)[1])
         w.finish()
 
 
@@ -281,7 +413,7 @@ class Recorder:
         src = {lf.ARM_MEASURED: state, lf.ARM_COMMAND: command, lf.EE_WRENCH: wrench, lf.LOOP_TIMING: timing}
         if internals is None:
             return self._send(REC_CYCLE, cycle, t_ns, self._layouts[0].pack(src))
-        src |= {lf.ARM_NOMINAL: internals.nominal, lf.EE_POSE: internals.pose, lf.EE_POSE_NOMINAL: internals.pose_nominal}
+        src |= {lf.ARM_NOMINAL: internals.nominal, POSE: internals.pose, POSE_NOMINAL: internals.pose_nominal}
         return self._send(REC_CYCLE_INTERNALS, cycle, t_ns, self._layouts[1].pack(src))
 
     def frame(self, cycle: int, t_ns: int, cob_id: int, data: bytes, transmitted: bool) -> bool:

@@ -54,15 +54,20 @@ def _series(log: Log, topic: lf.Topic, field: str) -> np.ndarray:
 
 
 def pose_series(log: Log) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(t [s], e = p - p_D [m], v [m/s], f [N]) per cycle from ``/ee/pose`` and ``/ee/wrench``
-    (as many cycles as both have; rows x 3 columns)."""
-    pose, wrench = log.messages.get(lf.EE_POSE.name, []), log.messages.get(lf.EE_WRENCH.name, [])
-    n = min(len(pose), len(wrench))
-    P = np.array([m["position"] for _, m in pose[:n]], dtype=float).reshape(n, 3)
-    Pd = np.array([m["position_desired"] for _, m in pose[:n]], dtype=float).reshape(n, 3)
-    V = np.array([m["velocity"] for _, m in pose[:n]], dtype=float).reshape(n, 3)
+    """(t [s] since the first pose, e = p - p_D [m], v [m/s], f [N]) per cycle from ``/ee/pose``,
+    ``/ee/task`` and ``/ee/wrench`` (as many cycles as all have; rows x 3 columns). Older
+    files had p_D and v on ``/ee/pose`` itself (``logformat.task_values``)."""
+    P, Pd, V = lf.task_values([m for _, m in log.messages.get(lf.EE_POSE.name, [])],
+                              [m for _, m in log.messages.get(lf.EE_TASK.name, [])])
+    wrench = log.messages.get(lf.EE_WRENCH.name, [])
+    pose = log.messages.get(lf.EE_POSE.name, [])
+    n = min(len(P), len(wrench))
+    P = np.array(P[:n], dtype=float).reshape(n, 3)
+    Pd = np.array(Pd[:n], dtype=float).reshape(n, 3)
+    V = np.array(V[:n], dtype=float).reshape(n, 3)
     F = np.array([m["force"] for _, m in wrench[:n]], dtype=float).reshape(n, 3)
-    t = np.array([ts for ts, _ in pose[:n]], dtype=float) * 1e-9
+    t = np.array([ts for ts, _ in pose[:n]], dtype=np.int64)
+    t = (t - t[0]) * 1e-9 if n else t.astype(float)  # log times are wall-clock (epoch) ns
     return t, P - Pd, V, F
 
 

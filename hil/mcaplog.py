@@ -80,15 +80,32 @@ def read_log(path: str | Path) -> Log:
     return log
 
 
-def merge(out: str | Path, *inputs: str | Path, extra_metadata: dict[str, dict[str, str]] | None = None) -> int:
+def epoch_start_ns(path: str | Path) -> int | None:
+    """The run's wall-clock start [ns since the epoch] from a log's ``clock`` metadata
+    (``t0_epoch_ns``); None for files written before log times were wall-clock."""
+    with open(path, "rb") as fh:
+        try:
+            for rec in StreamReader(fh, skip_magic=False).records:
+                if isinstance(rec, Metadata) and rec.name == "clock" and "t0_epoch_ns" in rec.metadata:
+                    return int(rec.metadata["t0_epoch_ns"])
+        except Exception:  # noqa: BLE001 - a truncated file: what was read
+            pass
+    return None
+
+
+def merge(out: str | Path, *inputs: str | Path, extra_metadata: dict[str, dict[str, str]] | None = None,
+          time_offset_ns: dict | None = None) -> int:
     """Write one MCAP with every schema, channel, message, metadata record and attachment
     of the inputs (messages in log-time order), plus ``extra_metadata``. Returns the
-    message count."""
+    message count. ``time_offset_ns[input]`` is added to that input's log and publish
+    times (the sim's truth, in simulated time since the start, onto the run's wall clock)."""
+    offsets = {str(k): int(v) for k, v in (time_offset_ns or {}).items() if v is not None}
     items = []
     with open(out, "wb") as fo:
         w = Writer(fo, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
         w.start(profile="", library="lwa3-hil hil run")
         for src in inputs:
+            dt = offsets.get(str(src), 0)
             with open(src, "rb") as fh:
                 sch: dict[int, int] = {}
                 chs: dict[int, int] = {}
@@ -103,7 +120,7 @@ def merge(out: str | Path, *inputs: str | Path, extra_metadata: dict[str, dict[s
                         chs[rec.id] = w.register_channel(rec.topic, rec.message_encoding, sch.get(rec.schema_id, 0),
                                                          dict(rec.metadata))
                     elif isinstance(rec, Message) and rec.channel_id in chs:
-                        items.append((rec.log_time, chs[rec.channel_id], rec))
+                        items.append((rec.log_time + dt, chs[rec.channel_id], rec, dt))
                     elif isinstance(rec, Metadata):
                         w.add_metadata(rec.name, dict(rec.metadata))
                     elif isinstance(rec, Attachment):
@@ -111,7 +128,7 @@ def merge(out: str | Path, *inputs: str | Path, extra_metadata: dict[str, dict[s
         for name, md in (extra_metadata or {}).items():
             w.add_metadata(name, md)
         items.sort(key=lambda x: x[0])
-        for t, ch, rec in items:
-            w.add_message(ch, log_time=t, publish_time=rec.publish_time, data=rec.data, sequence=rec.sequence)
+        for t, ch, rec, dt in items:
+            w.add_message(ch, log_time=t, publish_time=rec.publish_time + dt, data=rec.data, sequence=rec.sequence)
         w.finish()
     return len(items)

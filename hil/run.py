@@ -74,8 +74,10 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
     if rc == 2:  # the run could not start (bus, config, log path): no log file of it
         say(f"hil: the run did not start: no log written to {out_path}")
     elif inputs:
-        from hil.mcaplog import merge
-        n = merge(out_path, *inputs)
+        from hil.mcaplog import epoch_start_ns, merge
+        # the sim's truth is in simulated time since the start: onto the controller log's wall clock
+        t0 = epoch_start_ns(ctl_log) if ctl_log in inputs else None
+        n = merge(out_path, *inputs, time_offset_ns={truth_log: t0})
         result(f"hil: wrote {out_path} ({n} messages, {wall:.1f} s wall)")
         _summary(out_path, result)
     for p in (ctl_log, truth_log):

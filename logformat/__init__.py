@@ -14,12 +14,32 @@ topic's fields are read by name from the typed object that carries them
 Non-finite numbers (NaN, +-inf: a lost sensor value, a diverged law) are written as JSON
 ``null``; JSON has no NaN, and a substitute number such as 0.0 would be indistinguishable
 from a real zero. Every number schema says so (``"type": ["number", "null"]``).
+
+Where a Foxglove well-known schema fits, the topic uses it, so that Foxglove's 3D, Plot and
+Log panels work on the file as it is (:class:`FoxgloveTopic`): ``/ee/pose`` and
+``/ee/pose_nominal`` are ``foxglove.PoseInFrame``, ``/tf`` is ``foxglove.FrameTransforms``
+(every link of the URDF from the measured q, decimated to ``TF_HZ``), ``/loop/events`` is
+``foxglove.Log``; the URDF itself goes on ``/robot_description`` (``std_msgs/String``,
+``{"data": URDF}``, once, where Foxglove's URDF layer reads it from a topic) besides the
+attachment. They are JSON messages with Foxglove's own JSON Schemas
+(``foxglove_schemas.json``, taken unchanged from ``@foxglove/schemas`` 2.1.0, MIT, the
+foxglove-sdk repository's ``schemas/jsonschema``) plus one property of ours, ``cycle``, so
+that every message of the log carries the global cycle index; number properties admit null
+(the NaN rule). JSON rather than the SDK's protobuf: orjson measured cheaper per message in
+the recorder child (``benchmarks/bench_foxglove_encode.py``, docs/BENCHMARKS.md), and
+protobuf has no place for the extra ``cycle``. The desired position and the velocities
+that ``/ee/pose`` used to carry are on ``/ee/task`` (our schema).
+
+Files written before (``lwa3_hil.EePose`` on ``/ee/pose`` with ``position``,
+``position_desired`` and ``velocity``; ``lwa3_hil.Event`` with ``level``/``text`` strings)
+still read: :func:`pose_position`, :func:`task_values` and :func:`event_of` take either.
 """
 from __future__ import annotations
 
 import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import orjson
 
@@ -125,11 +145,9 @@ ARM_NOMINAL = Topic("/arm/nominal", "lwa3_hil.ArmNominal", (
     _v("q", "nominal plant joint positions q_N [rad]"), _v("dq", "nominal joint velocities [rad/s]")))
 EE_WRENCH = Topic("/ee/wrench", "lwa3_hil.Wrench", (
     _v("force", "external force, tared, base frame [N]", 3), _v("torque", "external torque, base frame [N m]", 3)))
-EE_POSE = Topic("/ee/pose", "lwa3_hil.EePose", (
-    _v("position", "FK of the measured q [m]", 3), _v("position_desired", "p_D [m]", 3),
-    _v("velocity", "end-effector velocity [m/s]", 3)))
-EE_POSE_NOMINAL = Topic("/ee/pose_nominal", "lwa3_hil.EePoseNominal", (
-    _v("position", "FK of the nominal state [m]", 3), _v("velocity", "nominal end-effector velocity [m/s]", 3)))
+EE_TASK = Topic("/ee/task", "lwa3_hil.EeTask", (
+    _v("position_desired", "p_D [m]", 3), _v("velocity", "end-effector velocity, from the measured q, dq [m/s]", 3),
+    _v("velocity_nominal", "nominal end-effector velocity [m/s]", 3)))
 LOOP_TIMING = Topic("/loop/timing", "lwa3_hil.LoopTiming", (
     Field("wake_late_ns", "integer", "wake-up lateness after the deadline [ns]"),
     Field("compute_ns", "integer", "control-law + safety chain time [ns]"),
@@ -143,15 +161,170 @@ CAN_FRAMES = Topic("/can/frames", "lwa3_hil.CanFrame", (
     Field("id", "integer", "11-bit COB-ID"), Field("data", "string", "data bytes, hex"),
     Field("timestamp_ns", "integer", "monotonic time since the run started [ns]"),
     Field("direction", "string", "tx (sent by the controller) or rx")))
-LOOP_EVENTS = Topic("/loop/events", "lwa3_hil.Event", (
-    Field("level", "string", "info, warning or fault"), Field("text", "string", "what happened")))
 SIM_TRUTH = Topic("/sim/truth", "lwa3_hil.SimTruth", (
     _v("f_ext", "external force applied on the end effector over the cycle, world frame [N]", 3),
     _v("tau_friction", "true joint friction torque per joint, joint side [N m]"),
     _v("q", "true joint positions at the SYNC [rad]"), _v("dq", "true joint velocities at the SYNC [rad/s]")),
     cycle_description="global cycle index (SYNC count since bring-up)")
 
-CONTROLLER_TOPICS = (ARM_MEASURED, ARM_COMMAND, ARM_NOMINAL, EE_WRENCH, EE_POSE, EE_POSE_NOMINAL, LOOP_TIMING,
-                     CAN_FRAMES, LOOP_EVENTS)
+
+
+# --------------------------------------------------------------- Foxglove well-known schemas
+_FOXGLOVE = json.loads((Path(__file__).with_name("foxglove_schemas.json")).read_text())
+"""Foxglove's JSON Schemas, as published (``@foxglove/schemas`` 2.1.0)"""
+
+TF_HZ = 50.0
+"""``/tf`` rate [Hz]: enough for a smooth 3D view, a fraction of the file at 1 kHz"""
+
+FRAME_BASE = "base"
+"""the frame ``/ee/pose*`` are in and ``/tf`` hangs from: the URDFs' root link"""
+
+LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "fault": 4}
+"""our event levels -> foxglove.LogLevel (a fault is ERROR: the run stops on it)"""
+_LEVEL_NAMES = {v: k for k, v in LOG_LEVELS.items()}
+
+
+def _nullable_numbers(schema):
+    """The schema with every ``"type": "number"`` admitting null (the NaN rule)."""
+    if isinstance(schema, dict):
+        out = {k: _nullable_numbers(v) for k, v in schema.items()}
+        if out.get("type") == "number":
+            out["type"] = ["number", "null"]
+        return out
+    if isinstance(schema, list):
+        return [_nullable_numbers(x) for x in schema]
+    return schema
+
+
+class FoxgloveTopic:
+    """A topic with a Foxglove well-known schema (JSON encoding), ``cycle`` added."""
+
+    def __init__(self, name: str, title: str, cycle_description: str = "global cycle index"):
+        self.name, self.title = name, title
+        schema = _nullable_numbers(_FOXGLOVE[title]) if title in _FOXGLOVE else None
+        if schema is None:
+            raise KeyError(f"logformat: no Foxglove schema {title!r} in foxglove_schemas.json")
+        schema["properties"] = {**schema["properties"], "cycle": {"type": "integer", "description": cycle_description}}
+        schema["required"] = [*schema["required"], "cycle"]
+        self._schema = schema
+
+    def schema(self) -> dict:
+        return self._schema
+
+    def register(self, writer) -> int:
+        sid = writer.register_schema(self.title, JSON_SCHEMA, json.dumps(self._schema).encode())
+        return writer.register_channel(self.name, JSON, sid)
+
+
+def stamp(t_ns: int) -> dict:
+    """A log time [ns since the epoch] as Foxglove's ``time``: {sec, nsec}."""
+    sec, nsec = divmod(int(t_ns), 1_000_000_000)
+    return {"sec": sec, "nsec": nsec}
+
+
+def _xyz(v) -> dict:
+    return {"x": v[0], "y": v[1], "z": v[2]}
+
+
+def _xyzw(q) -> dict:
+    return {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}
+
+
+def encode_pose(cycle: int, t_ns: int, position, orientation, frame_id: str = FRAME_BASE) -> bytes:
+    """One ``foxglove.PoseInFrame`` (+ ``cycle``): ``position`` [m] (3 floats), ``orientation``
+    a unit quaternion (x, y, z, w), both in ``frame_id``; non-finite values null."""
+    return orjson.dumps({"timestamp": stamp(t_ns), "frame_id": frame_id,
+                         "pose": {"position": _xyz(position), "orientation": _xyzw(orientation)}, "cycle": int(cycle)})
+
+
+def encode_transforms(cycle: int, t_ns: int, transforms) -> bytes:
+    """One ``foxglove.FrameTransforms`` (+ ``cycle``) from (parent, child, translation [m],
+    rotation quaternion x, y, z, w) per frame."""
+    ts = stamp(t_ns)
+    return orjson.dumps({"transforms": [
+        {"timestamp": ts, "parent_frame_id": parent, "child_frame_id": child, "translation": _xyz(tr),
+         "rotation": _xyzw(rot)} for parent, child, tr, rot in transforms], "cycle": int(cycle)})
+
+
+def encode_log(cycle: int, t_ns: int, level: str, text: str, name: str = "controller") -> bytes:
+    """One ``foxglove.Log`` (+ ``cycle``); ``level`` one of ``LOG_LEVELS``."""
+    if level not in LOG_LEVELS:
+        raise ValueError(f"logformat: event level {level!r}: expected one of {', '.join(LOG_LEVELS)}")
+    msg = {"timestamp": stamp(t_ns), "level": LOG_LEVELS[level], "message": text, "name": name, "file": "",
+           "line": 0, "cycle": int(cycle)}
+    try:
+        return orjson.dumps(msg)
+    except orjson.JSONEncodeError:  # a lone surrogate in the text: json escapes it
+        return json.dumps(msg, separators=(",", ":")).encode()
+
+
+def event_of(msg: dict) -> tuple[str, str]:
+    """(level, text) of a ``/loop/events`` message, ``foxglove.Log`` or the older ``lwa3_hil.Event``."""
+    if "message" in msg:
+        return _LEVEL_NAMES.get(msg["level"], str(msg["level"])), msg["message"]
+    return msg["level"], msg["text"]
+
+
+def pose_position(msg: dict) -> list:
+    """[x, y, z] of an ``/ee/pose*`` message, ``foxglove.PoseInFrame`` or the older ``lwa3_hil.EePose``."""
+    if "pose" in msg:
+        p = msg["pose"]["position"]
+        return [p["x"], p["y"], p["z"]]
+    return msg["position"]
+
+
+def pose_orientation(msg: dict) -> list | None:
+    """[x, y, z, w] of a ``foxglove.PoseInFrame`` (None for the older files, which had none)."""
+    if "pose" not in msg:
+        return None
+    o = msg["pose"]["orientation"]
+    return [o["x"], o["y"], o["z"], o["w"]]
+
+
+class RobotDescription:
+    """``/robot_description``: the URDF as ``std_msgs/String`` ({"data": URDF}), once at the
+    start, so that Foxglove's URDF layer (source: topic) draws the arm on ``/tf``."""
+
+    name, title = "/robot_description", "std_msgs/String"
+
+    def schema(self) -> dict:
+        return {"title": self.title, "type": "object", "description": "the robot's URDF (XML)",
+                "properties": {"data": {"type": "string", "description": "URDF XML"}}, "required": ["data"]}
+
+    def register(self, writer) -> int:
+        sid = writer.register_schema(self.title, JSON_SCHEMA, json.dumps(self.schema()).encode())
+        return writer.register_channel(self.name, JSON, sid)
+
+    @staticmethod
+    def encode(urdf: str) -> bytes:
+        return orjson.dumps({"data": urdf})
+
+
+EE_POSE = FoxgloveTopic("/ee/pose", "foxglove.PoseInFrame")
+"""FK of the measured q: position and orientation of the end effector (= F/T frame) in ``base``"""
+EE_POSE_NOMINAL = FoxgloveTopic("/ee/pose_nominal", "foxglove.PoseInFrame")
+"""FK of the nominal state"""
+TF = FoxgloveTopic("/tf", "foxglove.FrameTransforms")
+"""every URDF link in ``base`` from the measured q, at ``TF_HZ``"""
+LOOP_EVENTS = FoxgloveTopic("/loop/events", "foxglove.Log")
+ROBOT_DESCRIPTION = RobotDescription()
+
+
+def task_values(pose_msgs: list, task_msgs: list) -> tuple[list, list, list]:
+    """(position, position_desired, velocity) per cycle from ``/ee/pose`` and ``/ee/task``
+    messages (new files), or from ``/ee/pose`` alone (older files, no ``/ee/task``), as many
+    cycles as both have; each a list of [x, y, z]."""
+    if task_msgs:
+        n = min(len(pose_msgs), len(task_msgs))
+        return ([pose_position(m) for m in pose_msgs[:n]], [m["position_desired"] for m in task_msgs[:n]],
+                [m["velocity"] for m in task_msgs[:n]])
+    return ([m["position"] for m in pose_msgs], [m["position_desired"] for m in pose_msgs],
+            [m["velocity"] for m in pose_msgs])
+
+
+CONTROLLER_TOPICS = (ARM_MEASURED, ARM_COMMAND, ARM_NOMINAL, EE_WRENCH, EE_POSE, EE_POSE_NOMINAL, EE_TASK, TF,
+                     LOOP_TIMING, CAN_FRAMES, LOOP_EVENTS, ROBOT_DESCRIPTION)
 """what the controller's recorder writes, in this order"""
+FOXGLOVE_TOPICS = (EE_POSE, EE_POSE_NOMINAL, TF, LOOP_EVENTS)
+"""the topics with Foxglove well-known schemas"""
 TOPICS = {t.name: t for t in (*CONTROLLER_TOPICS, SIM_TRUTH)}

@@ -15,8 +15,8 @@ import pytest
 from mcap.reader import make_reader
 
 ROOT = Path(__file__).resolve().parent.parent
-TOPICS = {"/arm/measured", "/arm/command", "/arm/nominal", "/ee/wrench", "/ee/pose", "/ee/pose_nominal",
-          "/loop/timing", "/loop/events"}
+TOPICS = {"/arm/measured", "/arm/command", "/arm/nominal", "/ee/wrench", "/ee/pose", "/ee/pose_nominal", "/ee/task",
+          "/tf", "/robot_description", "/loop/timing", "/loop/events"}
 
 
 def netns_available() -> bool:
@@ -51,7 +51,7 @@ def fault_time_ns(path) -> int | None:
         reader = make_reader(fh)
         t0 = int({m.name: m.metadata for m in reader.iter_metadata()}["clock"]["t0_monotonic_ns"])
         for _, _, m in reader.iter_messages(topics=["/loop/events"]):
-            if json.loads(m.data)["level"] == "fault":
+            if json.loads(m.data)["level"] == 4:  # foxglove.Log ERROR: a fault
                 return t0 + m.log_time
     return None
 
@@ -118,7 +118,7 @@ def test_lockstep_run_as_two_processes(tmp_path):
     assert counts["/arm/measured"] == 1000 and counts["/loop/timing"] == 1000
     assert meta["config"]["robot.model"] == "planar3" and "plant.ideal" not in meta["config"]
     assert atts == ["planar3.urdf"]
-    assert events[-1]["text"].startswith("clean stop")
+    assert events[-1]["message"].startswith("clean stop")
 
 
 @needs_netns
@@ -132,7 +132,7 @@ def test_sigterm_stops_cleanly_with_a_complete_log(tmp_path):
     counts, _, _, events = read_log(out)  # a summary section exists: the file was finished
     assert set(counts) == TOPICS and counts["/loop/timing"] > 100
     assert counts["/loop/timing"] == counts["/arm/measured"] == counts["/ee/pose"]
-    assert "clean stop: stopped by SIGTERM" in events[-1]["text"]
+    assert "clean stop: stopped by SIGTERM" in events[-1]["message"]
 
 
 @needs_netns
@@ -148,7 +148,7 @@ def test_sim_killed_mid_run_is_a_fault_naming_the_nodes(tmp_path):
     # the 2 s watchdog + a fault stop that does not wait on lost nodes (issue 21: within 1.5 s)
     assert res["t_exit"] < 2.0 + 1.5, res["t_exit"]
     counts, _, _, events = read_log(out)
-    assert events[-1]["level"] == "fault"
+    assert events[-1]["level"] == 4  # foxglove.Log ERROR: a fault
 
 
 def test_bad_inputs_exit_2_with_one_clear_line(tmp_path):
@@ -208,4 +208,4 @@ def test_signal_before_the_first_cycle_still_stops_cleanly(tmp_path):
     assert res.exit_code == 0 and res.cycles == 0 and res.reason == "stopped by SIGTERM"
     assert all(n.state is Ds402State.SWITCH_ON_DISABLED for n in arm.joints)
     counts, _, _, events = read_log(tmp_path / "early.mcap")
-    assert events[-1]["text"] == "clean stop: stopped by SIGTERM" and counts.get("/arm/measured", 0) == 0
+    assert events[-1]["message"] == "clean stop: stopped by SIGTERM" and counts.get("/arm/measured", 0) == 0

@@ -19,8 +19,8 @@ from hil.config import flatten, controller_view, load_scenario
 from hil.mcaplog import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
-TOPICS = {"/arm/measured", "/arm/command", "/arm/nominal", "/ee/wrench", "/ee/pose", "/ee/pose_nominal",
-          "/loop/timing", "/loop/events", "/sim/truth"}
+TOPICS = {"/arm/measured", "/arm/command", "/arm/nominal", "/ee/wrench", "/ee/pose", "/ee/pose_nominal", "/ee/task",
+          "/tf", "/robot_description", "/loop/timing", "/loop/events", "/sim/truth"}
 
 
 def hil(*args, timeout=300):
@@ -221,7 +221,7 @@ def test_ctrl_c_during_hil_run_stops_cleanly_and_leaves_no_process(tmp_path):
     time.sleep(0.5)
     assert _processes_mentioning(str(out)) == []  # the recorder child is gone too
     log = read_log(out)
-    assert log.complete and log.messages["/loop/events"][-1][1]["text"] == "clean stop: stopped by SIGINT"
+    assert log.complete and log.messages["/loop/events"][-1][1]["message"] == "clean stop: stopped by SIGINT"
 
 
 def push_log(path: Path, D=30.0, m=6.0, rate=333.0, T=10.0, stuck=False):

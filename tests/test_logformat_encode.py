@@ -63,16 +63,18 @@ def test_integers_booleans_and_strings_keep_their_json_types():
     assert json.loads(new)["deadline_missed"] is True
     ints = {"q": np.arange(3), "dq": [1, 2, 3], "tau": np.zeros(3, dtype=np.int8)}  # integers as floats
     assert _exact(lf.ARM_MEASURED.encode(0, ints)) == _exact(_reference(lf.ARM_MEASURED, 0, ints))
-    ev = {"level": "fault", "text": "joint 3: \u00e9\u4e2d \U0001F600 \"quoted\"\n\ttab \x01"}
-    assert _exact(lf.LOOP_EVENTS.encode(9, ev)) == _exact(_reference(lf.LOOP_EVENTS, 9, ev))
+    text = "joint 3: \u00e9\u4e2d \U0001F600 \"quoted\"\n\ttab \x01"
+    ev = json.loads(lf.encode_log(9, 1_765_870_000_123_456_789, "fault", text))
+    assert ev == {"timestamp": {"sec": 1_765_870_000, "nsec": 123_456_789}, "level": 4, "message": text,
+                  "name": "controller", "file": "", "line": 0, "cycle": 9}
+    assert lf.event_of(ev) == ("fault", text) and lf.event_of({"level": "info", "text": "old"}) == ("info", "old")
 
 
 def test_what_orjson_refuses_is_written_by_json_as_before():
     big = {"wake_late_ns": 2**70, "compute_ns": 1, "rx_ns": 1, "deadline_missed": False, "stale_nodes": 0,
            "late_frames": 0}
     assert lf.LOOP_TIMING.encode(1, big) == _reference(lf.LOOP_TIMING, 1, big)
-    surrogate = {"level": "info", "text": "a lone \udc80 surrogate"}
-    assert lf.LOOP_EVENTS.encode(1, surrogate) == _reference(lf.LOOP_EVENTS, 1, surrogate)
+    assert json.loads(lf.encode_log(1, 0, "info", "a lone \udc80 surrogate"))["message"] == "a lone \udc80 surrogate"
     # the fallback keeps the NaN rule for the vectors of the same message
     mixed = lf.Topic("/test/mixed", "test.Mixed", (lf.Field("v", "vector", "x", 3), lf.Field("i", "integer", "y")))
     values = {"v": np.array([math.nan, -0.0, math.inf]), "i": -(2**70)}
@@ -121,7 +123,8 @@ def test_a_recorded_cycle_reads_back_every_value_with_null_for_non_finite(tmp_pa
     assert all(struct.pack("<d", x) == struct.pack("<d", -0.0) for x in meas[0]["tau"])
     assert [m["cycle"] for _, m in log.messages["/arm/nominal"]] == [0, 2]
     assert log.messages["/ee/wrench"][0][1]["force"] == [None, 1.0, 2.0]
-    assert log.messages["/ee/pose"][0][1]["position_desired"] == internals.pose.position_desired.tolist()
+    assert log.messages["/ee/task"][0][1]["position_desired"] == internals.pose.position_desired.tolist()
+    assert lf.pose_position(log.messages["/ee/pose"][0][1]) == internals.pose.position.tolist()
     t = log.messages["/loop/timing"][0][1]
     assert t == {"cycle": 0, "wake_late_ns": 123, "compute_ns": 45_678, "rx_ns": 900_001, "deadline_missed": True,
                  "stale_nodes": 2, "late_frames": 1}

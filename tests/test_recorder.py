@@ -24,8 +24,9 @@ def test_an_event_of_10_kB_reaches_the_log_intact(tmp_path):
     assert rec.close()
     log = read_log(out)
     assert log.complete
-    assert [m for _, m in log.messages["/loop/events"]] == [
-        {"cycle": 4, "level": "warning", "text": text}, {"cycle": 5, "level": "info", "text": "after it"}]
+    msgs = [m for _, m in log.messages["/loop/events"]]  # foxglove.Log, + the cycle
+    assert [(m["cycle"], m["level"], m["message"], m["name"]) for m in msgs] == [
+        (4, 3, text, "controller"), (5, 2, "after it", "controller")]  # WARNING, INFO
     assert log.metadata["big"]["key299"] == "v" * 20
 
 

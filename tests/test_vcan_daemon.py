@@ -16,8 +16,8 @@ from helpers import stop, vcan_run
 
 pytestmark = pytest.mark.vcan
 ROOT = Path(__file__).resolve().parent.parent
-TOPICS = {"/arm/measured", "/arm/command", "/arm/nominal", "/ee/wrench", "/ee/pose", "/ee/pose_nominal",
-          "/loop/timing", "/loop/events"}
+TOPICS = {"/arm/measured", "/arm/command", "/arm/nominal", "/ee/wrench", "/ee/pose", "/ee/pose_nominal", "/ee/task",
+          "/tf", "/robot_description", "/loop/timing", "/loop/events"}
 
 
 def test_daemon_on_vcan_sigterm_clean_stop(tmp_path, python_exe):
@@ -36,7 +36,7 @@ def test_daemon_on_vcan_sigterm_clean_stop(tmp_path, python_exe):
         events = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/loop/events"])]
     assert set(counts) == TOPICS and counts["/arm/measured"] > 10
     assert counts["/arm/measured"] == counts["/loop/timing"] == counts["/arm/command"]
-    assert events[-1]["text"] == "clean stop: stopped by SIGTERM"
+    assert events[-1]["message"] == "clean stop: stopped by SIGTERM"
 
 
 def test_cangen_foreign_traffic_on_vcan0_is_ignored_and_counted(tmp_path, python_exe):
