@@ -16,3 +16,8 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     fi
     touch "$stamp"
 fi
+# the independent MCAP reader of tests/test_foxglove_log.py (Node: @mcap/core, @mcap/support, ajv)
+if command -v npm >/dev/null && [ ! -d tests/mcap_reader_node/node_modules/@mcap/core ]; then
+    npm ci --prefix tests/mcap_reader_node --no-audit --no-fund >/dev/null 2>&1 \
+        || echo "setup.sh: npm ci in tests/mcap_reader_node failed; tests/test_foxglove_log.py installs it when it runs" >&2
+fi
