@@ -19,6 +19,10 @@ SUMMARY_KEYS = ("exit_code", "reason", "cycles", "missed", "stale", "saturated",
 """what ``--summary`` writes: the fields of ``controller.daemon.RunResult`` of those names"""
 
 
+LIVE_PORT = 8765
+"""the live view's default port (Foxglove's default for a WebSocket connection)"""
+
+
 class _NoLog(Exception):
     pass
 
@@ -41,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--record-frames", action="store_true", help="log every raw CAN frame to /can/frames")
     ap.add_argument("--no-record-own", action="store_true",
                     help="log only the measured state, wrench and timing (not the controller's own messages)")
+    ap.add_argument("--live", nargs="?", type=int, const=LIVE_PORT, metavar="PORT",
+                    help=f"serve the log's channels live over the Foxglove WebSocket protocol on 127.0.0.1:PORT "
+                         f"(default {LIVE_PORT}), decimated to 50 Hz, from the recorder process")
     ap.add_argument("--summary", metavar="PATH",
                     help="write the run's result as one JSON object: " + ", ".join(SUMMARY_KEYS))
     return ap
@@ -55,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not args.out and not args.no_log:
         ap.error("--out PATH is required (or --no-log)")
+    if args.live is not None and args.no_log:
+        ap.error("--live needs the log: the recorder process serves it (drop --no-log)")
 
     from drivers.budget import arm_cycle_budget, check_budget
     from drivers.bus import open_bus, resolve_bus_spec
@@ -107,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
                                                                       "run.lockstep": str(lockstep)},
                             {urdf.name: urdf.read_bytes()}, record_own=not args.no_record_own,
                             blocking=lockstep, frames=view.bus.record_frames,
-                            background_cpu=background_cpu() if not lockstep and not args.no_rt else None)
+                            background_cpu=background_cpu() if not lockstep and not args.no_rt else None,
+                            live_port=args.live)
     except _NoLog:
         pass
     except (RecorderError, OSError) as exc:

@@ -109,7 +109,7 @@ class Layout:
 
 
 def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str],
-           background_cpu: int | None = None) -> None:
+           background_cpu: int | None = None, live_port: int | None = None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     os.close(fd_w)
@@ -122,7 +122,7 @@ def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments:
         except OSError:
             pass
     try:
-        _write_log(fd_r, path, n, metadata, attachments, topics)
+        _write_log(fd_r, path, n, metadata, attachments, topics, live_port)
     except Exception as exc:  # noqa: BLE001 - any failure ends the log, never the control
         # disk full, file size limit, file system gone, an undecodable record: say so and
         # exit; the parent sees the pipe break, reports it and keeps controlling (the log is
@@ -197,7 +197,66 @@ def clock_metadata(data: dict, child_epoch_ns: int) -> tuple[int, dict]:
                 "log_time_epoch": "log time = t0_epoch_ns + the record's time since the start"}
 
 
-def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str]) -> None:
+class LiveView:
+    """The live view (``--live [PORT]``): the Foxglove SDK's WebSocket server
+    (foxglove.websocket.v1) on localhost, in the recorder child, serving the log's own
+    channels with the same message bytes, one cycle in every ``1 / hz`` seconds of wall
+    time (events all, ``/robot_description`` once a second for viewers that connect late).
+    The loop does nothing for it: the child decodes the records it gets anyway."""
+
+    def __init__(self, port: int, topics: dict, urdf: str | None, hz: float = 0.0):
+        import foxglove
+        hz = hz or LIVE_HZ
+        self.server = foxglove.start_server(name="lwa3-hil", host="127.0.0.1", port=port)
+        self.channels = {name: foxglove.Channel(name, message_encoding=lf.JSON, schema=foxglove.Schema(
+            name=t.title, encoding=lf.JSON_SCHEMA, data=json.dumps(t.schema()).encode())) for name, t in topics.items()}
+        self.every_ns = int(1e9 / hz)
+        self.next_ns = 0
+        self.urdf = lf.ROBOT_DESCRIPTION.encode(urdf) if urdf is not None else None
+        self.next_urdf_ns = 0
+        import sys
+        print(f"controller: live view on ws://127.0.0.1:{self.server.port} (foxglove.websocket.v1, {hz:g} Hz)",
+              file=sys.stderr, flush=True)
+
+    def due(self) -> bool:
+        """True once every ``1 / hz`` s of wall time (a cycle to publish)."""
+        now = time.monotonic_ns()
+        if now < self.next_ns:
+            return False
+        self.next_ns = now + self.every_ns
+        if self.urdf is not None and now >= self.next_urdf_ns and lf.ROBOT_DESCRIPTION.name in self.channels:
+            self.next_urdf_ns = now + 1_000_000_000
+            self.channels[lf.ROBOT_DESCRIPTION.name].log(self.urdf, log_time=time.time_ns())
+        return True
+
+    def log(self, name: str, data: bytes, t_ns: int) -> None:
+        ch = self.channels.get(name)
+        if ch is not None:
+            ch.log(data, log_time=t_ns)
+
+    def stop(self) -> None:
+        self.server.stop()
+
+
+LIVE_HZ = 50.0
+"""default live-view rate [Hz of wall time]: what a viewer needs, a twentieth of a 1 kHz loop"""
+
+
+def check_live_port(port: int) -> None:
+    """Refuse (OSError with what and where) a live-view port that cannot be bound on localhost."""
+    import socket
+    if not 0 <= port <= 65535:
+        raise OSError(22, f"--live port must be 0-65535, got {port}")
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise OSError(exc.errno, f"live view: cannot listen on 127.0.0.1:{port}: {exc.strerror}") from None
+
+
+def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str],
+               live_port: int | None = None) -> None:
     from mcap.writer import CompressionType, Writer
 
     layouts = {REC_CYCLE: Layout(n, CYCLE_TOPICS), REC_CYCLE_INTERNALS: Layout(n, CYCLE_TOPICS + INTERNALS_TOPICS)}
@@ -227,6 +286,14 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
                 data=lf.ROBOT_DESCRIPTION.encode(urdf))
             seq += 1
         c_pose, c_pose_n, c_task, c_tf = (ch.get(t.name) for t in (lf.EE_POSE, lf.EE_POSE_NOMINAL, lf.EE_TASK, lf.TF))
+        live = LiveView(live_port, {t: lf.TOPICS[t] for t in topics}, urdf) if live_port is not None else None
+        live_now = False
+
+        def put(cid: int, name: str, t: int, data: bytes) -> None:
+            """One message into the file, and to the live view in a cycle it publishes."""
+            add(cid, log_time=t, publish_time=t, sequence=seq, data=data)
+            if live_now:
+                live.log(name, data, t)
         buf = b""
         pieces: list[bytes] = []  # the pieces so far of a record larger than PIPE_BUF
         while True:
@@ -259,6 +326,7 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
                 t_ns = epoch + t_rel
                 if kind in layouts:
                     rec = np.frombuffer(payload, dtype=np.float64)
+                    live_now = live is not None and live.due()
                     pose = pose_n = None
                     for topic, values in layouts[kind].messages(rec):
                         if topic is POSE:
@@ -273,32 +341,36 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
                             q_n = values["q"]
                         cid = ch.get(topic.name)
                         if cid is not None:
-                            add(cid, log_time=t_ns, publish_time=t_ns, sequence=seq, data=topic.encode(cycle, values))
-                    if kin is not None and (pose is not None or (c_tf is not None and cycle % tf_every == 0)):
+                            put(cid, topic.name, t_ns, topic.encode(cycle, values))
+                    tf_file = c_tf is not None and cycle % tf_every == 0
+                    tf_live = live_now and c_tf is not None
+                    if kin is not None and (pose is not None or tf_file or tf_live):
                         kin.update(q)
-                    if c_tf is not None and cycle % tf_every == 0:
-                        add(c_tf, log_time=t_ns, publish_time=t_ns, sequence=seq,
-                            data=lf.encode_transforms(cycle, t_ns, kin.transforms()))
+                    if tf_file or tf_live:
+                        data = lf.encode_transforms(cycle, t_ns, kin.transforms())
+                        if tf_file:
+                            add(c_tf, log_time=t_ns, publish_time=t_ns, sequence=seq, data=data)
+                        if tf_live:
+                            live.log(lf.TF.name, data, t_ns)
                     if pose is not None:
                         if c_pose is not None:
-                            add(c_pose, log_time=t_ns, publish_time=t_ns, sequence=seq,
-                                data=lf.encode_pose(cycle, t_ns, pose["position"],
-                                                    kin.ee_orientation() if kin is not None else unknown))
+                            put(c_pose, lf.EE_POSE.name, t_ns, lf.encode_pose(
+                                cycle, t_ns, pose["position"], kin.ee_orientation() if kin is not None else unknown))
                         if c_task is not None:
-                            add(c_task, log_time=t_ns, publish_time=t_ns, sequence=seq, data=lf.EE_TASK.encode(
+                            put(c_task, lf.EE_TASK.name, t_ns, lf.EE_TASK.encode(
                                 cycle, {"position_desired": pose["position_desired"], "velocity": pose["velocity"],
                                         "velocity_nominal": pose_n["velocity"]}))
                         if c_pose_n is not None:
                             if kin is not None:
                                 kin.update(q_n)
-                            add(c_pose_n, log_time=t_ns, publish_time=t_ns, sequence=seq,
-                                data=lf.encode_pose(cycle, t_ns, pose_n["position"],
-                                                    kin.ee_orientation() if kin is not None else unknown))
+                            put(c_pose_n, lf.EE_POSE_NOMINAL.name, t_ns, lf.encode_pose(
+                                cycle, t_ns, pose_n["position"], kin.ee_orientation() if kin is not None else unknown))
+                    live_now = False
                 elif kind == REC_FRAME and lf.CAN_FRAMES.name in ch:
                     cob, flags, n, data = _FRAME.unpack(payload)
                     msg = {"id": cob, "data": data[:n].hex(), "timestamp_ns": t_rel, "direction": "tx" if flags & 1 else "rx"}
-                    w.add_message(ch[lf.CAN_FRAMES.name], log_time=t_ns, publish_time=t_ns, sequence=seq,
-                                  data=lf.CAN_FRAMES.encode(cycle, msg))
+                    add(ch[lf.CAN_FRAMES.name], log_time=t_ns, publish_time=t_ns, sequence=seq,
+                        data=lf.CAN_FRAMES.encode(cycle, msg))
                 elif kind == REC_META:
                     meta = json.loads(payload)
                     if meta["name"] == "clock":
@@ -307,10 +379,14 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
                     w.add_metadata(meta["name"], meta["data"])
                 elif kind == REC_EVENT and lf.LOOP_EVENTS.name in ch:
                     ev = json.loads(payload)
-                    w.add_message(ch[lf.LOOP_EVENTS.name], log_time=t_ns, publish_time=t_ns, sequence=seq,
-                                  data=lf.encode_log(cycle, t_ns, ev["level"], ev["text"]))
+                    data = lf.encode_log(cycle, t_ns, ev["level"], ev["text"])
+                    add(ch[lf.LOOP_EVENTS.name], log_time=t_ns, publish_time=t_ns, sequence=seq, data=data)
+                    if live is not None:  # every event, not decimated
+                        live.log(lf.LOOP_EVENTS.name, data, t_ns)
                 seq += 1
             buf = buf[pos:]
+        if live is not None:
+            live.stop()
         if not clock_said:  # no daemon (a synthetic log): the record times count from the child's start
             w.add_metadata("clock", clock_metadata({}, start_epoch)[1])
         w.finish()
@@ -326,7 +402,8 @@ class Recorder:
 
     def __init__(self, path: str | Path, n_joints: int, metadata: dict[str, str],
                  attachments: dict[str, bytes] | None = None, *, record_own: bool = True,
-                 blocking: bool = False, frames: bool = False, background_cpu: int | None = None):
+                 blocking: bool = False, frames: bool = False, background_cpu: int | None = None,
+                 live_port: int | None = None):
         self.path = Path(path)
         try:  # refuse an unwritable path or a full disk before anything starts
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -341,6 +418,12 @@ class Recorder:
                                   f"(at least {MIN_FREE_BYTES / 2**20:.0f} MiB expected)")
         except OSError as exc:
             raise RecorderError(exc.errno, f"cannot write the log {self.path}: {exc.strerror}") from None
+        if live_port is not None:
+            try:
+                check_live_port(live_port)
+            except OSError as exc:
+                self.path.unlink(missing_ok=True)
+                raise RecorderError(exc.errno, exc.strerror) from None
         self._layouts = (Layout(n_joints, CYCLE_TOPICS), Layout(n_joints, CYCLE_TOPICS + INTERNALS_TOPICS))
         self.dropped = 0
         self.sent = 0
@@ -356,7 +439,7 @@ class Recorder:
                   and (frames or t is not lf.CAN_FRAMES)]
         ctx = mp.get_context("fork")
         self._proc = ctx.Process(target=_child, args=(r, w, str(self.path), n_joints, metadata,
-                                                      attachments or {}, topics, background_cpu), daemon=False,
+                                                      attachments or {}, topics, background_cpu, live_port), daemon=False,
                                  name="lwa3-recorder")
         self._proc.start()
         os.close(r)

@@ -25,7 +25,7 @@ def cmd_run(args) -> int:
     from hil.run import run
     mode = "lockstep" if args.lockstep else "realtime" if args.realtime else None
     return run(args.scenario, bus=args.bus, duration=args.duration, nric=not args.no_nric, mode=mode,
-               out=args.out, force=args.force)
+               out=args.out, force=args.force, live=args.live)
 
 
 def cmd_inspect(args) -> int:
@@ -76,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--realtime", action="store_true", help="the loop runs on the wall clock at the scenario's rate")
     p.add_argument("--out", help="MCAP to write (default logs/<timestamp>-<scenario>[-nonric].mcap)")
     p.add_argument("--force", action="store_true", help="run even if the bus budget exceeds 100%%")
+    p.add_argument("--live", nargs="?", type=int, const=8765, metavar="PORT",
+                   help="watch the run in Foxglove: its channels over the Foxglove WebSocket protocol on "
+                        "127.0.0.1:PORT (default 8765), decimated to 50 Hz")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("inspect", help="summarize run logs: topics, timing, bus load, identified impedance")
     p.add_argument("logs", nargs="+", help="MCAP files")

@@ -34,11 +34,12 @@ def default_out(name: str, nric: bool) -> Path:
 
 def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric: bool = True,
         mode: str | None = None, out: str | None = None, force: bool = False, quiet: bool = False,
-        controller=None) -> int:
+        controller=None, live: int | None = None) -> int:
     """``hil run`` as a function; the exit code. ``controller``: your own controller, a
     factory from the nominal model to a ``controller.api.Controller`` (see
     ``controller.daemon.run``; docs/examples/joint_pd.py); it runs in this process, so it
-    needs an in-process ``virtual:`` bus."""
+    needs an in-process ``virtual:`` bus. ``live``: a port for the live view (Foxglove
+    WebSocket on localhost, served by the recorder process)."""
     # diagnostics and progress on stderr, results (the file written, the summary) on stdout
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
     result = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
@@ -60,15 +61,21 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
         print(f"hil: {verdict.message}", file=sys.stderr)
         return 2
     say(f"hil: {verdict.message}")
+    if live is not None:  # a port in use is bad input, found before anything starts
+        from controller.recorder import check_live_port
+        try:
+            check_live_port(live)
+        except OSError as exc:
+            raise ValueError(exc.strerror) from None
     out_path = Path(out) if out else default_out(scen.name, nric)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix="hil-run-"))
     ctl_log, truth_log = tmp / "controller.mcap", tmp / "truth.mcap"
     t0 = time.monotonic()
     if spec.interface == "virtual":
-        rc = _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller)
+        rc = _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller, live)
     else:
-        rc = _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say)
+        rc = _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say, live)
     wall = time.monotonic() - t0
     inputs = [p for p in (ctl_log, truth_log) if p.exists() and p.stat().st_size > 0]
     if rc == 2:  # the run could not start (bus, config, log path): no log file of it
@@ -129,7 +136,7 @@ def _progress_printer(say, period_s: float, duration_s: float, every_s: float = 
     return progress
 
 
-def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=None) -> int:
+def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=None, live=None) -> int:
     from controller.daemon import StopFlag, run as run_daemon
     from controller.recorder import Recorder
     from sim_target.arm import SimArm
@@ -148,7 +155,7 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
         runner = SimRunner(sim_bus, arm).start()
     urdf = Path(view.robot.urdf_path)
     rec = Recorder(ctl_log, view.robot.dof, flatten(view) | {"run.nric": str(nric), "run.lockstep": str(lockstep)},
-                   {urdf.name: urdf.read_bytes()}, blocking=lockstep, frames=view.bus.record_frames)
+                   {urdf.name: urdf.read_bytes()}, blocking=lockstep, frames=view.bus.record_frames, live_port=live)
     stop = StopFlag()
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -171,14 +178,15 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
     return res.exit_code
 
 
-def _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say) -> int:
+def _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say, live=None) -> int:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     m = "--lockstep" if lockstep else "--realtime"
     src = scen.source
     sim = subprocess.Popen([sys.executable, "-m", "sim_target", "--robot", scen.robot.model, "--bus", str(spec),
                             "--scenario", src, m, "--out", str(truth_log)], cwd=ROOT, env=env, stdout=sys.stderr)
     ctl_cmd = [sys.executable, "-m", "controller", "--scenario", src, "--bus", str(spec), "--out", str(ctl_log),
-               "--duration", str(scen.run.duration_s), m, "--force"] + ([] if nric else ["--no-nric"])
+               "--duration", str(scen.run.duration_s), m, "--force"] + ([] if nric else ["--no-nric"]) \
+        + ([] if live is None else ["--live", str(live)])
     # the daemon's own lines are diagnostics here: to our stderr, so that our stdout holds results only
     ctl = subprocess.Popen(ctl_cmd, cwd=ROOT, env=env, stdout=sys.stderr)
     interrupted = False
