@@ -147,9 +147,19 @@ class Kinematics:
         if not self.model.existFrame(ee_frame):
             raise ValueError(f"recorder: the URDF has no frame {ee_frame!r} (the end effector)")
         self.ee = self.model.getFrameId(ee_frame)
-        self.links = [(i, f.name) for i, f in enumerate(self.model.frames)
-                      if f.type == pin.FrameType.BODY and f.name != lf.FRAME_BASE]
-        """(frame index, URDF link name) of every link below the root"""
+        frames = self.model.frames
+        self.links = []
+        """(frame index, its parent link's frame index, parent link name, link name) of every
+        link below the root: the URDF's tree, as robot_state_publisher has it on /tf"""
+        for i, f in enumerate(frames):
+            if f.type != pin.FrameType.BODY or f.name == lf.FRAME_BASE or i == 0:
+                continue
+            j = f.parentFrame
+            while frames[j].type != pin.FrameType.BODY and j != 0:
+                j = frames[j].parentFrame
+            if j == 0:  # a link hung from the universe, not the root link: from the base frame
+                j = self.model.getFrameId(lf.FRAME_BASE) if self.model.existFrame(lf.FRAME_BASE) else 0
+            self.links.append((i, j, frames[j].name if j else lf.FRAME_BASE, f.name))
 
     def update(self, q) -> None:
         self._pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
@@ -159,12 +169,13 @@ class Kinematics:
         return self._pin.Quaternion(self.data.oMf[self.ee].rotation).coeffs().tolist()
 
     def transforms(self) -> list[tuple[str, str, list[float], list[float]]]:
-        """(parent, link, translation, quaternion) of every link in the base frame, after ``update``."""
+        """(parent link, link, translation, quaternion) of every link in its parent link's
+        frame (the URDF's tree), after ``update``."""
         out = []
-        quat = self._pin.Quaternion
-        for i, name in self.links:
-            M = self.data.oMf[i]
-            out.append((lf.FRAME_BASE, name, M.translation.tolist(), quat(M.rotation).coeffs().tolist()))
+        quat, oMf = self._pin.Quaternion, self.data.oMf
+        for i, j, parent, name in self.links:
+            M = oMf[j].actInv(oMf[i])
+            out.append((parent, name, M.translation.tolist(), quat(M.rotation).coeffs().tolist()))
         return out
 
 

@@ -18,7 +18,8 @@ from a real zero. Every number schema says so (``"type": ["number", "null"]``).
 Where a Foxglove well-known schema fits, the topic uses it, so that Foxglove's 3D, Plot and
 Log panels work on the file as it is (:class:`FoxgloveTopic`): ``/ee/pose`` and
 ``/ee/pose_nominal`` are ``foxglove.PoseInFrame``, ``/tf`` is ``foxglove.FrameTransforms``
-(every link of the URDF from the measured q, decimated to ``TF_HZ``), ``/loop/events`` is
+(every link of the URDF in its parent link's frame, the URDF's tree as
+robot_state_publisher publishes it, from the measured q, decimated to ``TF_HZ``), ``/loop/events`` is
 ``foxglove.Log``; the URDF itself goes on ``/robot_description`` (``std_msgs/String``,
 ``{"data": URDF}``, once, where Foxglove's URDF layer reads it from a topic) besides the
 attachment. They are JSON messages with Foxglove's own JSON Schemas
@@ -177,7 +178,7 @@ TF_HZ = 50.0
 """``/tf`` rate [Hz]: enough for a smooth 3D view, a fraction of the file at 1 kHz"""
 
 FRAME_BASE = "base"
-"""the frame ``/ee/pose*`` are in and ``/tf`` hangs from: the URDFs' root link"""
+"""the frame ``/ee/pose*`` are in and ``/tf``'s tree hangs from: the URDFs' root link"""
 
 LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "fault": 4}
 """our event levels -> foxglove.LogLevel (a fault is ERROR: the run stops on it)"""
@@ -305,7 +306,7 @@ EE_POSE = FoxgloveTopic("/ee/pose", "foxglove.PoseInFrame")
 EE_POSE_NOMINAL = FoxgloveTopic("/ee/pose_nominal", "foxglove.PoseInFrame")
 """FK of the nominal state"""
 TF = FoxgloveTopic("/tf", "foxglove.FrameTransforms")
-"""every URDF link in ``base`` from the measured q, at ``TF_HZ``"""
+"""every URDF link in its parent link's frame (the tree hangs from ``base``) from the measured q, at ``TF_HZ``"""
 LOOP_EVENTS = FoxgloveTopic("/loop/events", "foxglove.Log")
 ROBOT_DESCRIPTION = RobotDescription()
 

@@ -70,6 +70,13 @@ def test_an_independent_reader_decodes_every_channel_and_foxglove_schemas_are_na
     assert last["level"] == 2 and last["message"].startswith("clean stop") and last["name"] == "controller"
 
 
+def _rot(x, y, z, w) -> np.ndarray:
+    """The rotation matrix of a unit quaternion (x, y, z, w)."""
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
 def test_poses_and_transforms_agree_with_the_controllers_kinematics(lwa3_run):
     from controller.nominal_model import NominalModel
     out, _, _ = lwa3_run
@@ -81,24 +88,23 @@ def test_poses_and_transforms_agree_with_the_controllers_kinematics(lwa3_run):
         assert m["frame_id"] == "base"
         q = np.array(meas[m["cycle"]])
         np.testing.assert_allclose(lf.pose_position(m), nm.ee_position(q), atol=1e-9)
-        x, y, z, w = lf.pose_orientation(m)
-        R = nm.ee_rotation(q)
         # the rotation matrix of the quaternion (x, y, z, w) is the FK's
-        Rq = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                       [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                       [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-        np.testing.assert_allclose(Rq, R, atol=1e-9)
+        np.testing.assert_allclose(_rot(*lf.pose_orientation(m)), nm.ee_rotation(q), atol=1e-9)
     tf = log.messages["/tf"]
     n = len(log.messages["/arm/measured"])
     every = round(scen.run.rate_hz / lf.TF_HZ)
     assert [m["cycle"] for _, m in tf] == list(range(0, n, every))  # decimated to 50 Hz
-    links = {f"link{i}" for i in range(1, 8)} | {"ee"}
+    chain = ["base"] + [f"link{i}" for i in range(1, 8)] + ["ee"]  # the LWA3 URDF's tree: a chain
     for _, m in tf:
-        assert {t["parent_frame_id"] for t in m["transforms"]} == {"base"}
-        assert {t["child_frame_id"] for t in m["transforms"]} == links
-    ee = next(t for t in tf[-1][1]["transforms"] if t["child_frame_id"] == "ee")
+        assert [(t["parent_frame_id"], t["child_frame_id"]) for t in m["transforms"]] == list(zip(chain, chain[1:]))
+    # composing the tree from base to ee gives the FK of the measured q
+    p, R = np.zeros(3), np.eye(3)
+    for t in tf[-1][1]["transforms"]:
+        p = p + R @ np.array([t["translation"][k] for k in "xyz"])
+        R = R @ _rot(*(t["rotation"][k] for k in "xyzw"))
     q = np.array(meas[tf[-1][1]["cycle"]])
-    np.testing.assert_allclose([ee["translation"][k] for k in "xyz"], nm.ee_position(q), atol=1e-9)
+    np.testing.assert_allclose(p, nm.ee_position(q), atol=1e-9)
+    np.testing.assert_allclose(R, nm.ee_rotation(q), atol=1e-9)
 
 
 def test_log_times_are_wall_clock_with_the_start_in_metadata_and_the_cycle_in_every_message(lwa3_run):
