@@ -115,3 +115,23 @@ def test_the_daemon_refuses_live_without_a_log():
     r = subprocess.run([sys.executable, "-m", "controller", "--scenario", "planar-ideal", "--bus", "socketcan:vcan0",
                         "--no-log", "--live"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--live needs the log" in r.stderr
+
+
+@pytest.mark.vcan
+def test_the_daemon_alone_serves_live_over_vcan0(tmp_path, python_exe):
+    """``python -m controller --live PORT`` as its own process (what ``hil run`` starts on
+    socketcan): a client decodes pose and wrench, and SIGTERM still finishes the log."""
+    import signal
+    from helpers import vcan_run
+    port = _free_port()
+    out = tmp_path / "vcan-live.mcap"
+    with vcan_run(python_exe, "planar-ideal", "planar3", out, ("--live", str(port))) as ctl:
+        _, server, got = asyncio.run(_watch(port, 3, 120.0))
+        ctl.send_signal(signal.SIGTERM)
+        _, err = ctl.communicate(timeout=120)
+    assert ctl.returncode == 0, err
+    assert f"live view on ws://127.0.0.1:{port}" in err
+    assert server["channels"]["/ee/pose"]["schemaName"] == "foxglove.PoseInFrame"
+    assert all(m["frame_id"] == "base" for _, m in got["/ee/pose"])
+    assert all(len(m["force"]) == 3 for _, m in got["/ee/wrench"])
+    assert read_log(out).complete
