@@ -21,12 +21,14 @@ from __future__ import annotations
 
 import fcntl
 import json
+import math
 import multiprocessing as mp
 import os
 import select
 import signal
 import struct
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -53,11 +55,26 @@ BATCH_BYTES = 16 * 1024
 size, one write and one wake-up of the child per ~20-40 cycles instead of per cycle"""
 
 
+@dataclass(frozen=True, eq=False)
+class Part:
+    """A part of the cycle record that is not one topic's message as it is (the end-effector
+    poses: the child turns them into ``/ee/pose*`` and ``/ee/task``)."""
+    name: str
+    fields: tuple[lf.Field, ...]
+
+
+POSE = Part("pose", (lf.Field("position", "vector", "FK of the measured q [m]", 3),
+                     lf.Field("position_desired", "vector", "p_D [m]", 3),
+                     lf.Field("velocity", "vector", "end-effector velocity [m/s]", 3)))
+POSE_NOMINAL = Part("pose_nominal", (lf.Field("position", "vector", "FK of the nominal state [m]", 3),
+                                     lf.Field("velocity", "vector", "nominal end-effector velocity [m/s]", 3)))
+RECORD_ORDER = (lf.ARM_MEASURED, lf.ARM_COMMAND, lf.ARM_NOMINAL, lf.EE_WRENCH, POSE, POSE_NOMINAL, lf.LOOP_TIMING)
+"""the parts of a cycle record, in record order"""
 CYCLE_TOPICS = (lf.ARM_MEASURED, lf.ARM_COMMAND, lf.EE_WRENCH, lf.LOOP_TIMING)
 """logged every cycle, whatever the controller"""
-INTERNALS_TOPICS = (lf.ARM_NOMINAL, lf.EE_POSE, lf.EE_POSE_NOMINAL)
+INTERNALS_TOPICS = (lf.ARM_NOMINAL, POSE, POSE_NOMINAL)
 """logged when the controller returns its ``Internals``"""
-OWN_TOPICS = {lf.ARM_COMMAND.name, *(t.name for t in INTERNALS_TOPICS)}
+OWN_TOPICS = {lf.ARM_COMMAND.name, lf.ARM_NOMINAL.name, lf.EE_POSE.name, lf.EE_POSE_NOMINAL.name, lf.EE_TASK.name}
 """the controller's own messages (left out with ``record_own=False``)"""
 
 
@@ -67,7 +84,7 @@ class Layout:
 
     def __init__(self, n: int, topics: tuple[lf.Topic, ...]):
         self.n = n
-        self.topics = tuple(t for t in lf.CONTROLLER_TOPICS if t in topics)
+        self.topics = tuple(t for t in RECORD_ORDER if t in topics)
         self.slots: list[tuple[int, lf.Field, slice]] = []
         """(topic index, field, slice) in record order"""
         pos = 0
@@ -97,7 +114,7 @@ class Layout:
 
 
 def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str],
-           background_cpu: int | None = None) -> None:
+           background_cpu: int | None = None, live_port: int | None = None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     os.close(fd_w)
@@ -110,7 +127,7 @@ def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments:
         except OSError:
             pass
     try:
-        _write_log(fd_r, path, n, metadata, attachments, topics)
+        _write_log(fd_r, path, n, metadata, attachments, topics, live_port)
     except Exception as exc:  # noqa: BLE001 - any failure ends the log, never the control
         # disk full, file size limit, file system gone, an undecodable record: say so and
         # exit; the parent sees the pipe break, reports it and keeps controlling (the log is
@@ -122,10 +139,152 @@ def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments:
         os._exit(3)
 
 
-def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str]) -> None:
+class Kinematics:
+    """Forward kinematics of the logged URDF in the child (Pinocchio): the end effector's
+    orientation for ``/ee/pose*`` and every link's placement for ``/tf``, from a q of the
+    record. Non-finite q give non-finite values (written as null)."""
+
+    def __init__(self, urdf_xml: str, ee_frame: str = "ee"):
+        import pinocchio as pin
+        self._pin = pin
+        self.model = pin.buildModelFromXML(urdf_xml)
+        self.data = self.model.createData()
+        if not self.model.existFrame(ee_frame):
+            raise ValueError(f"recorder: the URDF has no frame {ee_frame!r} (the end effector)")
+        self.ee = self.model.getFrameId(ee_frame)
+        frames = self.model.frames
+        self.links = []
+        """(frame index, its parent link's frame index, parent link name, link name) of every
+        link below the root: the URDF's tree, as robot_state_publisher has it on /tf"""
+        for i, f in enumerate(frames):
+            if f.type != pin.FrameType.BODY or f.name == lf.FRAME_BASE or i == 0:
+                continue
+            j = f.parentFrame
+            while frames[j].type != pin.FrameType.BODY and j != 0:
+                j = frames[j].parentFrame
+            if j == 0:  # a link hung from the universe, not the root link: from the base frame
+                j = self.model.getFrameId(lf.FRAME_BASE) if self.model.existFrame(lf.FRAME_BASE) else 0
+            self.links.append((i, j, frames[j].name if j else lf.FRAME_BASE, f.name))
+
+    def update(self, q) -> None:
+        self._pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
+
+    def ee_orientation(self) -> list[float]:
+        """(x, y, z, w) of the end effector in the base frame, after ``update``."""
+        return self._pin.Quaternion(self.data.oMf[self.ee].rotation).coeffs().tolist()
+
+    def transforms(self) -> list[tuple[str, str, list[float], list[float]]]:
+        """(parent link, link, translation, quaternion) of every link in its parent link's
+        frame (the URDF's tree), after ``update``."""
+        out = []
+        quat, oMf = self._pin.Quaternion, self.data.oMf
+        for i, j, parent, name in self.links:
+            M = oMf[j].actInv(oMf[i])
+            out.append((parent, name, M.translation.tolist(), quat(M.rotation).coeffs().tolist()))
+        return out
+
+
+def _urdf_of(metadata: dict, attachments: dict) -> str | None:
+    """The URDF the log is of: its attachment, else the configured or the model's default one."""
+    for name, data in attachments.items():
+        if name.endswith(".urdf"):
+            return data.decode()
+    try:
+        from hil.config.schema import default_urdf
+        path = metadata.get("robot.urdf", "null")
+        if path == "null":
+            path = default_urdf(metadata["robot.model"])
+        return Path(path).read_text()
+    except (KeyError, OSError, ValueError):
+        return None
+
+
+def clock_metadata(data: dict, child_epoch_ns: int) -> tuple[int, dict]:
+    """The run's epoch start and the ``clock`` metadata completed with it: the daemon gives
+    ``t0_monotonic_ns`` (CLOCK_MONOTONIC, system-wide), the epoch is the wall clock at that
+    instant (wall - monotonic now, + t0). Without it, the child's own start."""
+    if "t0_monotonic_ns" in data:
+        t0 = int(data["t0_monotonic_ns"]) + time.time_ns() - time.monotonic_ns()
+    else:
+        t0 = child_epoch_ns
+    import datetime as dt
+    utc = dt.datetime.fromtimestamp(t0 / 1e9, dt.timezone.utc).isoformat(timespec="microseconds")
+    return t0, {**data, "t0_epoch_ns": str(t0), "t0_utc": utc,
+                "log_time_epoch": "log time = t0_epoch_ns + the record's time since the start"}
+
+
+class LiveView:
+    """The live view (``--live [PORT]``): the Foxglove SDK's WebSocket server
+    (foxglove.websocket.v1) on localhost, in the recorder child, serving the log's own
+    channels with the same message bytes, one cycle in every ``1 / hz`` seconds of wall
+    time (events all, ``/robot_description`` once a second for viewers that connect late).
+    The loop does nothing for it: the child decodes the records it gets anyway."""
+
+    def __init__(self, port: int, topics: dict, urdf: str | None, hz: float = 0.0):
+        import foxglove
+        hz = hz or LIVE_HZ
+        self.server = foxglove.start_server(name="lwa3-hil", host="127.0.0.1", port=port)
+        self.channels = {name: foxglove.Channel(name, message_encoding=lf.JSON, schema=foxglove.Schema(
+            name=t.title, encoding=lf.JSON_SCHEMA, data=json.dumps(t.schema()).encode())) for name, t in topics.items()}
+        self.every_ns = int(1e9 / hz)
+        self.next_ns = 0
+        self.urdf = lf.ROBOT_DESCRIPTION.encode(urdf) if urdf is not None else None
+        self.next_urdf_ns = 0
+        import sys
+        print(f"controller: live view on ws://127.0.0.1:{self.server.port} (foxglove.websocket.v1, {hz:g} Hz)",
+              file=sys.stderr, flush=True)
+
+    def due(self) -> bool:
+        """True once every ``1 / hz`` s of wall time (a cycle to publish)."""
+        now = time.monotonic_ns()
+        if now < self.next_ns:
+            return False
+        self.next_ns = now + self.every_ns
+        if self.urdf is not None and now >= self.next_urdf_ns and lf.ROBOT_DESCRIPTION.name in self.channels:
+            self.next_urdf_ns = now + 1_000_000_000
+            self.channels[lf.ROBOT_DESCRIPTION.name].log(self.urdf, log_time=time.time_ns())
+        return True
+
+    def log(self, name: str, data: bytes, t_ns: int) -> None:
+        ch = self.channels.get(name)
+        if ch is not None:
+            ch.log(data, log_time=t_ns)
+
+    def stop(self) -> None:
+        self.server.stop()
+
+
+LIVE_HZ = 50.0
+"""default live-view rate [Hz of wall time]: what a viewer needs, a twentieth of a 1 kHz loop"""
+
+
+def check_live_port(port: int) -> None:
+    """Refuse (OSError with what and where) a live-view port that cannot be bound on localhost."""
+    import socket
+    if not 0 <= port <= 65535:
+        raise OSError(22, f"--live port must be 0-65535, got {port}")
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise OSError(exc.errno, f"live view: cannot listen on 127.0.0.1:{port}: {exc.strerror}") from None
+
+
+def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str],
+               live_port: int | None = None) -> None:
     from mcap.writer import CompressionType, Writer
 
     layouts = {REC_CYCLE: Layout(n, CYCLE_TOPICS), REC_CYCLE_INTERNALS: Layout(n, CYCLE_TOPICS + INTERNALS_TOPICS)}
+    urdf = _urdf_of(metadata, attachments)
+    kin = Kinematics(urdf) if urdf is not None else None
+    if kin is None:
+        topics = [t for t in topics if t not in (lf.TF.name, lf.ROBOT_DESCRIPTION.name)]
+    rate = float(metadata.get("run.rate_hz", "0") or 0)
+    tf_every = max(1, round(rate / lf.TF_HZ)) if rate > 0 else 1
+    unknown = [math.nan] * 4
+    epoch = start_epoch = time.time_ns()  # until the daemon's clock metadata says when the run started
+    clock_said = False
     with open(path, "wb") as fh:
         w = Writer(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
         w.start(profile="", library="lwa3-hil controller recorder")
@@ -135,10 +294,23 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
         w.add_metadata("config", metadata)
         now = time.time_ns()
         for name, data in attachments.items():
-            w.add_attachment(create_time=now, log_time=0, name=name, media_type="application/xml", data=data)
+            w.add_attachment(create_time=now, log_time=start_epoch, name=name, media_type="application/xml", data=data)
         add = w.add_message
-        buf = b""
         seq = 0
+        if lf.ROBOT_DESCRIPTION.name in ch:
+            add(ch[lf.ROBOT_DESCRIPTION.name], log_time=start_epoch, publish_time=start_epoch, sequence=seq,
+                data=lf.ROBOT_DESCRIPTION.encode(urdf))
+            seq += 1
+        c_pose, c_pose_n, c_task, c_tf = (ch.get(t.name) for t in (lf.EE_POSE, lf.EE_POSE_NOMINAL, lf.EE_TASK, lf.TF))
+        live = LiveView(live_port, {t: lf.TOPICS[t] for t in topics}, urdf) if live_port is not None else None
+        live_now = False
+
+        def put(cid: int, name: str, t: int, data: bytes) -> None:
+            """One message into the file, and to the live view in a cycle it publishes."""
+            add(cid, log_time=t, publish_time=t, sequence=seq, data=data)
+            if live_now:
+                live.log(name, data, t)
+        buf = b""
         pieces: list[bytes] = []  # the pieces so far of a record larger than PIPE_BUF
         while True:
             chunk = os.read(fd_r, 1 << 16)
@@ -149,7 +321,7 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
             # once per read, not copied again after every record
             pos, end = 0, len(buf)
             while end - pos >= _HDR.size:
-                kind, ln, cycle, t_ns = _HDR.unpack_from(buf, pos)
+                kind, ln, cycle, t_rel = _HDR.unpack_from(buf, pos)
                 start = pos + _HDR.size
                 if end - start < ln:
                     break
@@ -167,25 +339,72 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
                     payload, pieces = b"".join(pieces), []
                 else:
                     pieces = []  # a record between pieces: the sender gave the big one up
+                t_ns = epoch + t_rel
                 if kind in layouts:
                     rec = np.frombuffer(payload, dtype=np.float64)
+                    live_now = live is not None and live.due()
+                    pose = pose_n = None
                     for topic, values in layouts[kind].messages(rec):
+                        if topic is POSE:
+                            pose = values
+                            continue
+                        if topic is POSE_NOMINAL:
+                            pose_n = values
+                            continue
+                        if topic is lf.ARM_MEASURED:
+                            q = values["q"]
+                        elif topic is lf.ARM_NOMINAL:
+                            q_n = values["q"]
                         cid = ch.get(topic.name)
                         if cid is not None:
-                            add(cid, log_time=t_ns, publish_time=t_ns, sequence=seq, data=topic.encode(cycle, values))
+                            put(cid, topic.name, t_ns, topic.encode(cycle, values))
+                    tf_file = c_tf is not None and cycle % tf_every == 0
+                    tf_live = live_now and c_tf is not None
+                    if kin is not None and (pose is not None or tf_file or tf_live):
+                        kin.update(q)
+                    if tf_file or tf_live:
+                        data = lf.encode_transforms(cycle, t_ns, kin.transforms())
+                        if tf_file:
+                            add(c_tf, log_time=t_ns, publish_time=t_ns, sequence=seq, data=data)
+                        if tf_live:
+                            live.log(lf.TF.name, data, t_ns)
+                    if pose is not None:
+                        if c_pose is not None:
+                            put(c_pose, lf.EE_POSE.name, t_ns, lf.encode_pose(
+                                cycle, t_ns, pose["position"], kin.ee_orientation() if kin is not None else unknown))
+                        if c_task is not None:
+                            put(c_task, lf.EE_TASK.name, t_ns, lf.EE_TASK.encode(
+                                cycle, {"position_desired": pose["position_desired"], "velocity": pose["velocity"],
+                                        "velocity_nominal": pose_n["velocity"]}))
+                        if c_pose_n is not None:
+                            if kin is not None:
+                                kin.update(q_n)
+                            put(c_pose_n, lf.EE_POSE_NOMINAL.name, t_ns, lf.encode_pose(
+                                cycle, t_ns, pose_n["position"], kin.ee_orientation() if kin is not None else unknown))
+                    live_now = False
                 elif kind == REC_FRAME and lf.CAN_FRAMES.name in ch:
                     cob, flags, n, data = _FRAME.unpack(payload)
-                    msg = {"id": cob, "data": data[:n].hex(), "timestamp_ns": t_ns, "direction": "tx" if flags & 1 else "rx"}
-                    w.add_message(ch[lf.CAN_FRAMES.name], log_time=t_ns, publish_time=t_ns, sequence=seq,
-                                  data=lf.CAN_FRAMES.encode(cycle, msg))
+                    msg = {"id": cob, "data": data[:n].hex(), "timestamp_ns": t_rel, "direction": "tx" if flags & 1 else "rx"}
+                    add(ch[lf.CAN_FRAMES.name], log_time=t_ns, publish_time=t_ns, sequence=seq,
+                        data=lf.CAN_FRAMES.encode(cycle, msg))
                 elif kind == REC_META:
                     meta = json.loads(payload)
+                    if meta["name"] == "clock":
+                        epoch, meta["data"] = clock_metadata(meta["data"], start_epoch)
+                        clock_said = True
                     w.add_metadata(meta["name"], meta["data"])
                 elif kind == REC_EVENT and lf.LOOP_EVENTS.name in ch:
-                    w.add_message(ch[lf.LOOP_EVENTS.name], log_time=t_ns, publish_time=t_ns, sequence=seq,
-                                  data=lf.LOOP_EVENTS.encode(cycle, json.loads(payload)))
+                    ev = json.loads(payload)
+                    data = lf.encode_log(cycle, t_ns, ev["level"], ev["text"])
+                    add(ch[lf.LOOP_EVENTS.name], log_time=t_ns, publish_time=t_ns, sequence=seq, data=data)
+                    if live is not None:  # every event, not decimated
+                        live.log(lf.LOOP_EVENTS.name, data, t_ns)
                 seq += 1
             buf = buf[pos:]
+        if live is not None:
+            live.stop()
+        if not clock_said:  # no daemon (a synthetic log): the record times count from the child's start
+            w.add_metadata("clock", clock_metadata({}, start_epoch)[1])
         w.finish()
 
 
@@ -199,7 +418,8 @@ class Recorder:
 
     def __init__(self, path: str | Path, n_joints: int, metadata: dict[str, str],
                  attachments: dict[str, bytes] | None = None, *, record_own: bool = True,
-                 blocking: bool = False, frames: bool = False, background_cpu: int | None = None):
+                 blocking: bool = False, frames: bool = False, background_cpu: int | None = None,
+                 live_port: int | None = None):
         self.path = Path(path)
         try:  # refuse an unwritable path or a full disk before anything starts
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -214,6 +434,12 @@ class Recorder:
                                   f"(at least {MIN_FREE_BYTES / 2**20:.0f} MiB expected)")
         except OSError as exc:
             raise RecorderError(exc.errno, f"cannot write the log {self.path}: {exc.strerror}") from None
+        if live_port is not None:
+            try:
+                check_live_port(live_port)
+            except OSError as exc:
+                self.path.unlink(missing_ok=True)
+                raise RecorderError(exc.errno, exc.strerror) from None
         self._layouts = (Layout(n_joints, CYCLE_TOPICS), Layout(n_joints, CYCLE_TOPICS + INTERNALS_TOPICS))
         self.dropped = 0
         self.sent = 0
@@ -229,7 +455,7 @@ class Recorder:
                   and (frames or t is not lf.CAN_FRAMES)]
         ctx = mp.get_context("fork")
         self._proc = ctx.Process(target=_child, args=(r, w, str(self.path), n_joints, metadata,
-                                                      attachments or {}, topics, background_cpu), daemon=False,
+                                                      attachments or {}, topics, background_cpu, live_port), daemon=False,
                                  name="lwa3-recorder")
         self._proc.start()
         os.close(r)
@@ -312,7 +538,7 @@ class Recorder:
         src = {lf.ARM_MEASURED: state, lf.ARM_COMMAND: command, lf.EE_WRENCH: wrench, lf.LOOP_TIMING: timing}
         if internals is None:
             return self._send(REC_CYCLE, cycle, t_ns, self._layouts[0].pack(src))
-        src |= {lf.ARM_NOMINAL: internals.nominal, lf.EE_POSE: internals.pose, lf.EE_POSE_NOMINAL: internals.pose_nominal}
+        src |= {lf.ARM_NOMINAL: internals.nominal, POSE: internals.pose, POSE_NOMINAL: internals.pose_nominal}
         return self._send(REC_CYCLE_INTERNALS, cycle, t_ns, self._layouts[1].pack(src))
 
     def frame(self, cycle: int, t_ns: int, cob_id: int, data: bytes, transmitted: bool) -> bool:

@@ -28,6 +28,21 @@ def run_config(log: Log) -> dict[str, str]:
     return log.metadata.get("config", {})
 
 
+def config_bool(cfg: dict, key: str) -> bool | None:
+    """A flag of the flattened config ("True"/"False") as a bool; None when absent."""
+    v = cfg.get(key)
+    if v in (None, "null"):
+        return None
+    if v not in ("True", "False"):
+        raise ValueError(f"log metadata config.{key}: expected True or False, got {v!r}")
+    return v == "True"
+
+
+def compensation_label(nric: bool | None) -> str:
+    """How a run's compensation is named in text and legends."""
+    return {True: "with NRIC", False: "impedance control alone", None: "compensation unknown"}[nric]
+
+
 def config_value(cfg: dict, key: str):
     """A list or number of the flattened config (``None`` for null or absent)."""
     v = cfg.get(key)
@@ -39,15 +54,20 @@ def _series(log: Log, topic: lf.Topic, field: str) -> np.ndarray:
 
 
 def pose_series(log: Log) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(t [s], e = p - p_D [m], v [m/s], f [N]) per cycle from ``/ee/pose`` and ``/ee/wrench``
-    (as many cycles as both have; rows x 3 columns)."""
-    pose, wrench = log.messages.get(lf.EE_POSE.name, []), log.messages.get(lf.EE_WRENCH.name, [])
-    n = min(len(pose), len(wrench))
-    P = np.array([m["position"] for _, m in pose[:n]], dtype=float).reshape(n, 3)
-    Pd = np.array([m["position_desired"] for _, m in pose[:n]], dtype=float).reshape(n, 3)
-    V = np.array([m["velocity"] for _, m in pose[:n]], dtype=float).reshape(n, 3)
+    """(t [s] since the first pose, e = p - p_D [m], v [m/s], f [N]) per cycle from ``/ee/pose``,
+    ``/ee/task`` and ``/ee/wrench`` (as many cycles as all have; rows x 3 columns). Older
+    files had p_D and v on ``/ee/pose`` itself (``logformat.task_values``)."""
+    P, Pd, V = lf.task_values([m for _, m in log.messages.get(lf.EE_POSE.name, [])],
+                              [m for _, m in log.messages.get(lf.EE_TASK.name, [])])
+    wrench = log.messages.get(lf.EE_WRENCH.name, [])
+    pose = log.messages.get(lf.EE_POSE.name, [])
+    n = min(len(P), len(wrench))
+    P = np.array(P[:n], dtype=float).reshape(n, 3)
+    Pd = np.array(Pd[:n], dtype=float).reshape(n, 3)
+    V = np.array(V[:n], dtype=float).reshape(n, 3)
     F = np.array([m["force"] for _, m in wrench[:n]], dtype=float).reshape(n, 3)
-    t = np.array([ts for ts, _ in pose[:n]], dtype=float) * 1e-9
+    t = np.array([ts for ts, _ in pose[:n]], dtype=np.int64)
+    t = (t - t[0]) * 1e-9 if n else t.astype(float)  # log times are wall-clock (epoch) ns
     return t, P - Pd, V, F
 
 
@@ -295,5 +315,5 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
             ax["stiffer_than_ideal"] = _range_ratio(x_id, E[start:, i])
         ax["rms_displacement_m"] = rms_disp
         axes[AXES[i]] = ax
-    return {"axes": axes, "window_s": [round(start * dt, 3), round(n * dt, 3)], "nric": cfg.get("run.nric"),
+    return {"axes": axes, "window_s": [round(start * dt, 3), round(n * dt, 3)], "nric": config_bool(cfg, "run.nric"),
             "smooth_s": smooth_s}
