@@ -6,6 +6,7 @@ import itertools
 import json
 import select
 
+import logformat as lf
 from controller.recorder import REC_EVENT, Recorder
 from hil.config import controller_view, flatten, load_scenario
 from hil.mcaplog import read_log
@@ -135,6 +136,6 @@ def test_an_event_reaches_the_child_at_once_in_lock_step(tmp_path):
             break
         time.sleep(0.1)
     assert log.complete
-    assert [m["text"] for _, m in log.messages["/loop/events"]] == ["the reason"]
+    assert [lf.event_of(m) for _, m in log.messages["/loop/events"]] == [("fault", "the reason")]
     assert [m["cycle"] for _, m in log.messages["/arm/measured"]] == list(range(10))
     assert os.path.getsize(out) > 0
