@@ -1,43 +1,83 @@
-"""Interop: the third-party ``canopen`` package, as master with our shipped EDS, brings a
-simulated joint to operation enabled over SDO and receives its TPDO on SYNC."""
+"""Interop: the third-party ``canopen`` package as the master, with our shipped EDS, on the
+in-process bus (and on a real vcan0 in the guest, marker ``vcan``).
+
+- raw CiA 402 over SDO and a TPDO on SYNC (the first thing any tool does);
+- canopen's own CiA 402 class ``BaseNode402``: ``setup_402_state_machine()``, the mode of
+  operation (0x6061 follows 0x6060), the power states through the statusword TPDO it waits
+  for (event-driven with inhibit time and event timer), quick stop, a fault (RPDO deadline)
+  seen by it and cleared with its fault reset, the brake closed outside operation enabled;
+- ``RemoteNode``: every readable object read, every writable one written and read back; a
+  PDO re-mapped with ``pdo.read()`` / map changes / ``pdo.save()``;
+- NMT through ``nmt.state``, heartbeat through ``nmt.wait_for_heartbeat``, EMCY through
+  canopen's ``emcy`` consumer.
+"""
 from __future__ import annotations
 
+import os
+import subprocess
 import time
+from pathlib import Path
 
 import canopen
 import pytest
+from canopen.profiles.p402 import BaseNode402
 
+from drivers.bus import open_bus
 from drivers.protocol.ds402 import Ds402State, state_from_statusword
 from drivers.protocol.eds import EDS_DIR
+from drivers.slave.drive import EMCY_RPDO_TIMEOUT
+from helpers import stop
 from hil.config import load_scenario
 from sim_target.arm import SimArm
 from sim_target.runner import SimRunner
-from drivers.bus import open_bus
+
+JOINT_EDS = str(EDS_DIR / "lwa3_joint.eds")
+ROOT = Path(__file__).resolve().parent.parent
+SYNC_S = 0.01
+"""SYNC and RPDO period of the canopen master [s] (10 ms: a slow but ordinary master)"""
+
+
+def _rig(channel: str, *, lockstep: bool):
+    scen = load_scenario("lwa3-sinusoid")
+    arm = SimArm(scen, lockstep=lockstep)
+    sim_bus = open_bus(f"virtual:{channel}")
+    runner = SimRunner(sim_bus, arm).start()
+    net = canopen.Network()
+    net.connect(interface="virtual", channel=channel)
+
+    def close():
+        net.sync.stop()
+        net.disconnect()
+        runner.stop()
+        sim_bus.shutdown()
+    return net, arm, close
 
 
 @pytest.fixture
 def network():
-    scen = load_scenario("lwa3-sinusoid")
-    arm = SimArm(scen)
-    sim_bus = open_bus("virtual:interop")
-    runner = SimRunner(sim_bus, arm).start()
-    net = canopen.Network()
-    net.connect(interface="virtual", channel="interop")
+    net, arm, close = _rig("interop", lockstep=True)
     yield net, arm
-    net.disconnect()
-    runner.stop()
-    sim_bus.shutdown()
+    close()
+
+
+@pytest.fixture
+def realtime_network():
+    """The sim target paced by the wall clock, so that its watchdogs (RPDO deadline) run."""
+    net, arm, close = _rig("interop-rt", lockstep=False)
+    yield net, arm
+    close()
 
 
 def test_canopen_master_enables_joint_and_receives_tpdo(network):
     net, arm = network
-    node = canopen.RemoteNode(3, str(EDS_DIR / "lwa3_joint.eds"))
+    node = canopen.RemoteNode(3, JOINT_EDS)
     net.add_node(node)
     node.sdo.RESPONSE_TIMEOUT = 1.0
     assert node.sdo["Device type"].raw & 0xFFFF == 402
     assert node.sdo["Gear ratio"]["Motor revolutions"].raw == 450
     assert node.sdo["Manufacturer device name"].raw == "lwa3 joint 3"  # segmented upload
     node.sdo["Modes of operation"].raw = 10
+    assert node.sdo["Modes of operation display"].raw == 10  # follows at once (CiA 402)
     for cw in (0x06, 0x07, 0x0F):
         node.sdo["Controlword"].raw = cw
     assert state_from_statusword(node.sdo["Statusword"].raw) is Ds402State.OPERATION_ENABLED
@@ -51,6 +91,129 @@ def test_canopen_master_enables_joint_and_receives_tpdo(network):
     for _ in range(3):
         net.sync.transmit()  # canopen sends a 0-byte SYNC: accepted (counted) by the node
         assert node.tpdo[1].wait_for_reception(2.0) is not None
-    assert node.tpdo[1]["Position actual value"].raw == round(arm.plant.q[2] * 1e6) or abs(
-        node.tpdo[1]["Position actual value"].raw - arm.plant.q[2] * 1e6) < 100
+    assert abs(node.tpdo[1]["Position actual value"].raw - arm.plant.q[2] * 1e6) < 100
     assert arm.joints[2].counters["sync_without_counter"] >= 3
+
+
+def _node402(net, nid: int) -> BaseNode402:
+    node = BaseNode402(nid, JOINT_EDS)
+    net.add_node(node)
+    node.sdo.RESPONSE_TIMEOUT = 1.0
+    node.nmt.state = "OPERATIONAL"
+    node.setup_402_state_machine()  # pdo.read() over SDO; statusword TPDO and controlword RPDO found
+    assert 0x6041 in node.tpdo_pointers and 0x6061 in node.tpdo_pointers and 0x6040 in node.rpdo_pointers
+    net.sync.start(SYNC_S)
+    node.rpdo[1].start(SYNC_S)  # RPDO1 is synchronous (type 1): canopen expects it sent cyclically
+    return node
+
+
+def _walk_402(node: BaseNode402, brake_open=None) -> None:
+    """The CiA 402 walk through BaseNode402's own API; ``brake_open()`` (in-process only)
+    reports the simulated drive's holding brake."""
+    node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"  # logs (does not raise) when not confirmed
+    assert node.op_mode == "CYCLIC SYNCHRONOUS TORQUE"
+    assert node.sdo[0x6061].raw == 10
+    node.state = "OPERATION ENABLED"
+    assert node.state == "OPERATION ENABLED"
+    if brake_open:
+        assert brake_open()
+    node.state = "QUICK STOP ACTIVE"
+    assert node.state == "QUICK STOP ACTIVE"
+    if brake_open:
+        assert not brake_open()
+    node.state = "SWITCH ON DISABLED"
+    assert node.state == "SWITCH ON DISABLED"
+    assert node.check_statusword() & 0x6F == 0x40 or node.statusword & 0x4F == 0x40
+    if brake_open:
+        assert not brake_open()
+    node.state = "OPERATION ENABLED"  # and once more all the way up from switch on disabled
+    assert node.state == "OPERATION ENABLED"
+    node.state = "SWITCHED ON"
+    assert node.state == "SWITCHED ON"
+    if brake_open:
+        assert not brake_open()
+
+
+def test_basenode402_mode_and_power_states(network):
+    net, arm = network
+    node = _node402(net, 3)
+    _walk_402(node, brake_open=lambda: arm.joint_io[2].brake_released)
+    assert arm.joints[2].counters["refused_transition"] == 0
+
+
+def test_basenode402_sees_rpdo_deadline_fault_and_resets_it(realtime_network):
+    net, arm = realtime_network
+    node = _node402(net, 2)
+    node.sdo[0x1400][5].raw = 50  # RPDO1 deadline monitoring: 50 ms (5 periods of this master)
+    node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
+    node.state = "OPERATION ENABLED"
+    assert arm.joint_io[1].brake_released
+    node.emcy.reset()
+    time.sleep(5 * SYNC_S)  # CiA 301: deadline monitoring starts with the first RPDO received
+    assert arm.joints[1].state is Ds402State.OPERATION_ENABLED
+    node.rpdo[1].stop()  # the master stops sending: the deadline passes
+    err = node.emcy.wait(EMCY_RPDO_TIMEOUT, timeout=2.0)
+    assert err is not None and err.code == EMCY_RPDO_TIMEOUT and err.register & 0x11 == 0x11
+    deadline = time.monotonic() + 1.0
+    while node.state != "FAULT" and time.monotonic() < deadline:
+        node.check_statusword()
+    assert node.state == "FAULT" and node.is_faulted()
+    assert not arm.joint_io[1].brake_released
+    assert node.sdo[0x603F].raw == EMCY_RPDO_TIMEOUT
+    assert [e.code for e in node.emcy.active] == [EMCY_RPDO_TIMEOUT]
+    node.rpdo[1].start(SYNC_S)
+    node.reset_from_fault()  # fault reset (0x80 edge), then up to operation enabled
+    assert node.state == "OPERATION ENABLED"
+    assert node.sdo[0x603F].raw == 0 and node.sdo[0x1001].raw == 0
+    assert node.emcy.active == []  # the error reset EMCY (0x0000) cleared canopen's list
+    assert arm.joint_io[1].brake_released
+
+
+def test_nmt_heartbeat_and_bootup_through_canopen(network):
+    net, arm = network
+    node = canopen.RemoteNode(5, JOINT_EDS)
+    net.add_node(node)
+    for state in ("OPERATIONAL", "STOPPED", "PRE-OPERATIONAL"):
+        node.nmt.state = state
+        # the next heartbeat may still be the old state's if it was already on its way
+        got = node.nmt.wait_for_heartbeat(1.0)
+        if got != state:
+            got = node.nmt.wait_for_heartbeat(1.0)
+        assert got == state
+    node.nmt.state = "RESET COMMUNICATION"
+    node.nmt.wait_for_bootup(1.0)
+    assert node.nmt.wait_for_heartbeat(1.0) == "PRE-OPERATIONAL"
+    assert arm.joints[4].nmt.name == "PRE_OPERATIONAL"
+
+
+# ---------------------------------------------------------------------------- vcan0 (guest)
+
+@pytest.mark.vcan
+def test_vcan_basenode402_against_sim_target_process(python_exe):
+    """The issue's set-up: ``python -m sim_target --robot lwa3 --bus socketcan:vcan0`` in
+    its own process, canopen's BaseNode402 on vcan0 in this one."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    sim = subprocess.Popen([python_exe, "-m", "sim_target", "--robot", "lwa3", "--bus", "socketcan:vcan0",
+                            "--lockstep"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True)
+    net = canopen.Network()
+    net.connect(interface="socketcan", channel="vcan0")
+    try:
+        scanner_deadline = time.monotonic() + 120  # the sim's first start compiles (numba)
+        node = BaseNode402(4, JOINT_EDS)
+        net.add_node(node)
+        node.nmt.wait_for_bootup(scanner_deadline - time.monotonic())
+        node.sdo.RESPONSE_TIMEOUT = 2.0
+        node.nmt.state = "OPERATIONAL"
+        node.setup_402_state_machine()
+        net.sync.start(SYNC_S)
+        node.rpdo[1].start(SYNC_S)
+        _walk_402(node)
+        node.nmt.state = "PRE-OPERATIONAL"
+        got = node.nmt.wait_for_heartbeat(1.0)
+        assert got == "PRE-OPERATIONAL" or node.nmt.wait_for_heartbeat(1.0) == "PRE-OPERATIONAL"
+    finally:
+        net.sync.stop()
+        net.disconnect()
+        stop(sim)
+    assert sim.returncode == 0, sim.stderr.read()

@@ -133,16 +133,18 @@ def _record(index: int, name: str, subs: list[tuple], otype=ObjectType.RECORD) -
     return Object(index, name, otype, tuple(entries))
 
 
-def _pdo_comm(index: int, name: str, cob: Default, tx_type: int) -> Object:
-    """CiA 301 PDO communication parameter. Sub 5 is the event timer: for an RPDO the
+def _pdo_comm(index: int, name: str, cob: Default, tx_type: int, *, inhibit_100us: int = 0,
+              event_timer_ms: int = 0) -> Object:
+    """CiA 301 PDO communication parameter. Sub 3 is the inhibit time of event-driven
+    TPDOs (the least time between two, 100 us). Sub 5 is the event timer: for an RPDO the
     deadline monitoring time (no RPDO for that long in operation enabled is a fault, EMCY
     0x8250), for a TPDO the period of event-driven types 0xFE/0xFF; 0 = off."""
     return _record(index, name, [
         ("COB-ID used by PDO", U32, RW, cob, {}),
         ("Transmission type", U8, RW, tx_type, {}),
-        ("Inhibit time", U16, RW, 0, {"unit": "100 us"}),
+        ("Inhibit time", U16, RW, inhibit_100us, {"unit": "100 us"}),
         ("Compatibility entry", U8, RW, 0, {}),
-        ("Event timer", U16, RW, 0, {"unit": "ms"}),
+        ("Event timer", U16, RW, event_timer_ms, {"unit": "ms"}),
     ])
 
 
@@ -167,6 +169,8 @@ DEVICE_TYPE_FT = 0x0000_0194
 """0x1000 of the F/T sensor: CiA 404 measuring device (0x194 = 404)."""
 VENDOR_ID = 0x0000_0A3B
 """Identity vendor id used by the simulated devices (not a registered vendor id)."""
+QUICK_STOP_STAY = 6
+"""0x605A default: quick stop ramp, then stay in quick stop active (CiA 402 option 6)."""
 MODE_CST = 10
 """Modes of operation value of cyclic synchronous torque (CiA 402)."""
 SYNC_WATCHDOG_INDEX = 0x2010
@@ -177,6 +181,15 @@ PDO_EVENT_TIMER_SUB = 5
 """Sub-index of the event timer (RPDO: deadline monitoring time) in 0x1400../0x1800.. [ms]."""
 PDO_COB_INVALID = 0x8000_0000
 """Bit 31 of a PDO COB-ID entry: PDO does not exist / is not valid."""
+TX_EVENT_DRIVEN = 0xFF
+"""Transmission type 0xFF: event-driven, device profile specific (CiA 301)."""
+JOINT_TPDO2_INHIBIT_100US = 10
+"""Joint TPDO2 (statusword) power-on inhibit time: at most one per 1 ms (10 x 100 us)."""
+JOINT_TPDO2_EVENT_TIMER_MS = 100
+"""Joint TPDO2 power-on event timer: repeated every 100 ms without a change, so that a
+master that waits for the next statusword (python canopen's ``BaseNode402`` waits 0.2 s)
+always gets one. Our own master re-configures TPDO2 to transmission type 0 at bring-up
+(DESIGN 3.2: sent at the SYNC after a change; inhibit time and event timer do not apply)."""
 FT_TPDO2_EVERY = 4
 """Transmission type of the F/T TPDO2 (torque): sent at the SYNCs whose counter is a
 multiple of 4; the master waits for it in those cycles."""
@@ -247,7 +260,8 @@ def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
         _pdo_map(0x1600, "RPDO1 mapping parameter", JOINT_RPDO1_MAP),
         _pdo_map(0x1601, "RPDO2 mapping parameter", []),
         _pdo_comm(0x1800, "TPDO1 communication parameter", NodeRelative(TPDO_BASES[0]), 1),
-        _pdo_comm(0x1801, "TPDO2 communication parameter", NodeRelative(TPDO_BASES[1]), 0),
+        _pdo_comm(0x1801, "TPDO2 communication parameter", NodeRelative(TPDO_BASES[1]), TX_EVENT_DRIVEN,
+                  inhibit_100us=JOINT_TPDO2_INHIBIT_100US, event_timer_ms=JOINT_TPDO2_EVENT_TIMER_MS),
         _pdo_map(0x1A00, "TPDO1 mapping parameter", JOINT_TPDO1_MAP),
         _pdo_map(0x1A01, "TPDO2 mapping parameter", JOINT_TPDO2_MAP),
         _var(0x2000, "Torque PDO scale", U32, RO, p.torque_scale_unm, unit="uN m/count"),
@@ -256,7 +270,9 @@ def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
         _var(0x2003, "Target torque (PDO)", I16, RW, 0, unit="torque scale", **m),
         _var(SYNC_WATCHDOG_INDEX, "SYNC watchdog time", U16, RW, 0, unit="ms"),
         _var(0x603F, "Error code", U16, RO, 0, **m),
-        _var(0x605A, "Quick stop option code", I16, RW, 2, low=0, high=2),
+        # 6: quick stop ramp, stay in quick stop active (a torque drive's ramp is immediate);
+        # 0-4 end in switch on disabled, 5-8 stay (CiA 402 6.3.1)
+        _var(0x605A, "Quick stop option code", I16, RW, QUICK_STOP_STAY, low=0, high=8),
         _var(0x605E, "Fault reaction option code", I16, RW, 0, low=0, high=2),
         _var(0x6040, "Controlword", U16, RW, 0, **m),
         _var(0x6041, "Statusword", U16, RO, 0, **m),

@@ -68,8 +68,32 @@ class Cia402Drive(Cia301Node):
         self._publish_state()
 
     def _mode_hook(self, entry, value):
+        self._set_mode(value)
+
+    def _set_mode(self, value: int) -> None:
+        """0x6060 written (SDO or RPDO). The drive offers cyclic synchronous torque and "no
+        mode" (0); the mode display 0x6061 follows at once when the mode is accepted
+        (CiA 402 6.2.3). Leaving the torque mode while the drive produces torque is refused
+        (0x08000022): the drive has no other mode to continue in."""
         if value not in (0, MODE_CST):
             raise SdoAbortError(Abort.VALUE_RANGE, index=0x6060, subindex=0)
+        if value != MODE_CST and self.state.torque_applied:
+            raise SdoAbortError(Abort.DEVICE_STATE, index=0x6060, subindex=0)
+        self.store.set(0x6060, 0, value)
+        self.store.set(0x6061, 0, value)
+
+    def _apply_rpdo_values(self, values) -> None:
+        for e, v in values:
+            key = (e.index, e.subindex)
+            if key == (0x6040, 0):
+                self._controlword(v)
+            elif key == (0x6060, 0):
+                try:
+                    self._set_mode(v)
+                except SdoAbortError:
+                    self.counters["refused_mode"] += 1
+            else:
+                self.store.set(e.index, e.subindex, v)
 
     # ------------------------------------------------------------------ DS402
     def _controlword(self, cw: int) -> None:
@@ -93,6 +117,13 @@ class Cia402Drive(Cia301Node):
         except ProtocolError:
             self.counters["refused_transition"] += 1
             return
+        if nxt is Ds402State.QUICK_STOP_ACTIVE and self.store.get(0x605A) <= 4:
+            # quick stop option codes 0-4 end in switch on disabled (transition 12 once the
+            # drive stopped: a torque drive drops its torque and closes the brake at once);
+            # 5-8 stay in quick stop active until disable voltage or enable operation
+            self.state = nxt
+            self.on_power_state()
+            nxt = Ds402State.SWITCH_ON_DISABLED
         if self.state is Ds402State.FAULT and nxt is Ds402State.SWITCH_ON_DISABLED:
             self.store.set(0x1001, 0, 0)
             self.store.set(0x603F, 0, 0)
@@ -121,7 +152,6 @@ class Cia402Drive(Cia301Node):
     def _publish_state(self) -> None:
         extra = ds402.SW_REMOTE | (ds402.SW_INTERNAL_LIMIT if self.internal_limit() else 0)
         self.store.set(0x6041, 0, ds402.statusword(self.state, extra))
-        self.store.set(0x6061, 0, self.store.get(0x6060))
         self.on_power_state()
 
     def _publish_internal_limit(self) -> None:
@@ -137,7 +167,11 @@ class Cia402Drive(Cia301Node):
             self._publish_state()
 
     # ------------------------------------------------------------------ cyclic
-    def on_rpdo(self, values, now_ns: int) -> None:
+    def on_rpdo(self, values, now_ns: int, *, synchronous: bool = True) -> None:
+        if not synchronous:  # transmission type 0xFE/0xFF: applied on arrival
+            self._apply_rpdo_values(values)
+            self.apply_target()  # (an EMCY it caused goes out with the next tick)
+            return
         # applied at the next SYNC (CiA 301 synchronous RPDO); RPDOs of one cycle merge (a
         # packed torque RPDO and an RPDO1 with a new controlword both count)
         self._latched = values if self._latched is None else self._latched + values
@@ -145,11 +179,7 @@ class Cia402Drive(Cia301Node):
     def on_sync(self, now_ns: int) -> list[Frame]:
         self._last_sync_ns = now_ns
         if self._latched is not None:
-            for e, v in self._latched:
-                if (e.index, e.subindex) == (0x6040, 0):
-                    self._controlword(v)
-                else:
-                    self.store.set(e.index, e.subindex, v)
+            self._apply_rpdo_values(self._latched)
             self._latched = None
         self.apply_target()
         self.sample()
@@ -189,4 +219,6 @@ class Cia402Drive(Cia301Node):
             self.fault(EMCY_HEARTBEAT, now_ns)
         out += self._pending
         self._pending = []
+        if self._event_tpdos and self.nmt is NmtState.OPERATIONAL:
+            out += self.event_tpdo_frames(now_ns)  # a fault just raised changes the statusword
         return out

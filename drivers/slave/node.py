@@ -21,7 +21,7 @@ from drivers.protocol.constants import (
     classify, sdo_rx_cob, sdo_tx_cob,
 )
 from drivers.protocol.nmt import NmtEvent, NmtState, PDO_ALLOWED, SDO_ALLOWED, nmt_transition
-from drivers.protocol.od import DUMMY_TYPES, PDO_COB_INVALID, ObjectStore
+from drivers.protocol.od import DUMMY_TYPES, PDO_COB_INVALID, PDO_EVENT_TIMER_SUB, ObjectStore
 from drivers.protocol.sdo import SdoServer
 
 
@@ -37,6 +37,10 @@ class _Pdo:
     keys: tuple[tuple[int, int], ...] = ()
     """(index, sub-index) of each mapped object"""
     last_sent: bytes | None = None
+    ttype: int = 0
+    """transmission type (comm sub 2), cached: refreshed by its write hook"""
+    last_sent_ns: int | None = None
+    """event-driven TPDO: when it was last sent (inhibit time, event timer)"""
     last_rx_ns: int | None = None
     """RPDO: when it last arrived (deadline monitoring, sub 5); None until the first one"""
 
@@ -70,6 +74,9 @@ class Cia301Node:
             for sub in range(1, 9):
                 store.on_write(p.mapping, sub, self._mapping_entry_hook(p))
             store.on_write(p.comm, 1, self._cob_hook(p))
+            store.on_write(p.comm, 2, self._ttype_hook(p))
+        self._event_tpdos: list[_Pdo] = []
+        """valid TPDOs of an event-driven type (0xFE/0xFF): checked after every frame and tick"""
         self._refresh_pdos()
 
     # ------------------------------------------------------------------ lifecycle
@@ -99,10 +106,13 @@ class Cia301Node:
             self.counters["malformed"] += 1
             return []
         try:
-            return self._handle(cob_id, bytes(data), now_ns)
+            out = self._handle(cob_id, bytes(data), now_ns)
         except ProtocolError:
             self.counters["malformed"] += 1
             return []
+        if self._event_tpdos and self.nmt is NmtState.OPERATIONAL:
+            out += self.event_tpdo_frames(now_ns)
+        return out
 
     def _handle(self, cob_id: int, data: bytes, now_ns: int) -> list[Frame]:
         if cob_id == COB_NMT:
@@ -151,6 +161,9 @@ class Cia301Node:
         if event is NmtEvent.RESET_COMMUNICATION:
             self.store.reset(idx for idx in {e.index for e in self.store.od} if 0x1000 <= idx < 0x2000)
             return self._boot(now_ns)
+        if nxt is NmtState.OPERATIONAL and self.nmt is not NmtState.OPERATIONAL:
+            for p in self._event_tpdos:  # entering operational: event-driven TPDOs go out once
+                p.last_sent = p.last_sent_ns = None
         self.nmt = nxt
         self.on_nmt_state(nxt, now_ns)
         return []
@@ -201,11 +214,13 @@ class Cia301Node:
             data = data[:need]
         values = pdo.layout.unpack(data)
         pdo.last_rx_ns = now_ns
-        self.on_rpdo([(e, v) for e, v in zip(pdo.entries, values) if e.index not in DUMMY_TYPES], now_ns)
+        self.on_rpdo([(e, v) for e, v in zip(pdo.entries, values) if e.index not in DUMMY_TYPES], now_ns,
+                     synchronous=pdo.ttype <= 240)
         return []
 
-    def on_rpdo(self, values: list[tuple[MappingEntry, int]], now_ns: int) -> None:
-        """Hook: an RPDO arrived (latched by the joint until the next SYNC)."""
+    def on_rpdo(self, values: list[tuple[MappingEntry, int]], now_ns: int, *, synchronous: bool = True) -> None:
+        """Hook: an RPDO arrived. ``synchronous`` (transmission type 0..240): to be applied
+        at the next SYNC (the joint latches it); otherwise (0xFE/0xFF) at once."""
         for e, v in values:
             self.store.set(e.index, e.subindex, v)
 
@@ -214,11 +229,14 @@ class Cia301Node:
         """Heartbeat production (0x1017); call often (every cycle at least)."""
         if self.nmt is NmtState.INITIALISING:
             return []
+        out = []
         hb_ms = self.store.get(0x1017)
         if hb_ms and (self._last_hb_ns is None or now_ns - self._last_hb_ns >= hb_ms * 1_000_000):
             self._last_hb_ns = now_ns
-            return [c.encode_heartbeat(self.node_id, self.nmt.heartbeat)]
-        return []
+            out.append(c.encode_heartbeat(self.node_id, self.nmt.heartbeat))
+        if self._event_tpdos and self.nmt is NmtState.OPERATIONAL:
+            out += self.event_tpdo_frames(now_ns)
+        return out
 
     def _consumed_node(self) -> int | None:
         if not self.store.od.has_object(0x1016):
@@ -235,18 +253,40 @@ class Cia301Node:
             cob = self.store.get(p.comm, 1)
             if cob & PDO_COB_INVALID or not p.entries:
                 continue
-            ttype = self.store.get(p.comm, 2)
+            ttype = p.ttype
+            if ttype > 240:
+                continue  # event-driven types are not produced on SYNC (event_tpdo_frames)
             data = p.layout.pack(self.store.values(p.keys))
             if ttype == 0:
                 if data == p.last_sent:
                     continue
-            elif 1 <= ttype <= 240:
-                if self._sync_phase % ttype:
-                    continue
-            else:
-                continue  # event-driven types are not produced on SYNC
+            elif self._sync_phase % ttype:
+                continue
             p.last_sent = data
             out.append(Frame(cob & 0x7FF, data))
+        return out
+
+    def event_tpdo_frames(self, now_ns: int) -> list[Frame]:
+        """Event-driven TPDOs (transmission type 0xFE/0xFF, CiA 301 7.5.2.35): sent when a
+        mapped value changed, but not sooner than the inhibit time (sub 3, 100 us) after the
+        previous one (a change inside it is sent when it ends), and at least every event
+        timer (sub 5, ms) when that is set. The device-profile event of CiA 402 for the
+        statusword TPDO is the same change of a mapped value."""
+        out = []
+        for p in self._event_tpdos:
+            data = p.layout.pack(self.store.values(p.keys))
+            last = p.last_sent_ns
+            if last is not None:
+                since = now_ns - last
+                if data == p.last_sent:
+                    timer_ms = self.store.get(p.comm, PDO_EVENT_TIMER_SUB)
+                    if not timer_ms or since < timer_ms * 1_000_000:
+                        continue
+                elif since < self.store.get(p.comm, 3) * 100_000:
+                    continue  # inhibit time: sent at the first look after it ends
+            p.last_sent = data
+            p.last_sent_ns = now_ns
+            out.append(Frame(self.store.get(p.comm, 1) & 0x7FF, data))
         return out
 
     def _refresh_pdos(self) -> None:
@@ -259,9 +299,13 @@ class Cia301Node:
             p.layout = c.PdoLayout(p.dtypes)
             p.keys = tuple((e.index, e.subindex) for e in entries)
             p.last_sent = None
+            p.last_sent_ns = None
+            p.ttype = self.store.get(p.comm, 2)
             cob = self.store.get(p.comm, 1)
             if p.rx and not cob & PDO_COB_INVALID and entries:
                 self._rpdo_by_cob[cob & 0x7FF] = p
+        self._event_tpdos = [p for p in self._pdos if not p.rx and p.ttype > 240 and p.entries
+                             and not self.store.get(p.comm, 1) & PDO_COB_INVALID]
 
     def _mapping_count_hook(self, p: _Pdo):
         def hook(entry, value):
@@ -281,6 +325,16 @@ class Cia301Node:
             if self.store.get(p.mapping, 0) != 0:
                 raise SdoAbortError(Abort.DEVICE_STATE, index=p.mapping, subindex=entry.subindex)
             self.store.check_mappable(MappingEntry.from_u32(value), p.rx)
+        return hook
+
+    def _ttype_hook(self, p: _Pdo):
+        def hook(entry, value):
+            # CiA 301: 0xF1..0xFB are reserved; 0xFC/0xFD (RTR only) are not offered, since
+            # the nodes ignore remote frames
+            if 241 <= value <= 253:
+                raise SdoAbortError(Abort.VALUE_RANGE, index=p.comm, subindex=2)
+            self.store.set(p.comm, 2, value)
+            self._refresh_pdos()
         return hook
 
     def _cob_hook(self, p: _Pdo):

@@ -1,0 +1,132 @@
+"""CiA 301 / CiA 402 details of the generic slave (drivers/slave) that third-party masters
+rely on, frame by frame and with explicit times: event-driven TPDOs (inhibit time, event
+timer), the transmission types a node accepts, the mode display following the mode,
+quick stop option codes and asynchronous RPDOs."""
+from __future__ import annotations
+
+import struct
+
+import pytest
+
+from drivers.protocol.ds402 import Ds402State
+from drivers.protocol.od import (
+    JOINT_TPDO2_EVENT_TIMER_MS, JOINT_TPDO2_INHIBIT_100US, MODE_CST, JointParams, TX_EVENT_DRIVEN,
+)
+from sim_target.node import JointIO, JointNode
+
+NID = 3
+TPDO2 = 0x280 + NID
+MS = 1_000_000
+
+
+def sdo_write(node: JointNode, index: int, sub: int, data: bytes, now: int):
+    """Expedited SDO download; returns (abort code or 0, the other frames the node sent)."""
+    req = bytes([0x23 | ((4 - len(data)) << 2), index & 0xFF, index >> 8, sub]) + data.ljust(4, b"\0")
+    out = node.handle(0x600 + NID, req, now)
+    resp = [f for f in out if f.cob_id == 0x580 + NID]
+    assert len(resp) == 1
+    abort = struct.unpack_from("<I", resp[0].data, 4)[0] if resp[0].data[0] == 0x80 else 0
+    return abort, [f for f in out if f.cob_id != 0x580 + NID]
+
+
+@pytest.fixture
+def joint():
+    j = JointNode(NID, JointParams(), JointIO(), period_ns=MS)
+    j.power_on(0)
+    return j
+
+
+def start(j: JointNode, now: int):
+    return j.handle(0x000, bytes([0x01, NID]), now)
+
+
+def test_statusword_tpdo_is_event_driven_with_inhibit_time_and_event_timer(joint):
+    assert joint.store.get(0x1801, 2) == TX_EVENT_DRIVEN
+    out = start(joint, 0)  # entering operational: the event-driven TPDO goes out once
+    assert [f.cob_id for f in out] == [TPDO2]
+    assert out[0].data == bytes([0x40, 0x02, 0x00, 0x00])  # switch on disabled, remote; no error; mode 0
+    assert joint.tick(1 * MS) == []  # nothing changed
+    # a change is sent at once ...
+    _, ev = sdo_write(joint, 0x6040, 0, b"\x06\x00", 2 * MS)
+    assert [(f.cob_id, f.data[:2]) for f in ev] == [(TPDO2, b"\x21\x02")]
+    # ... but not again inside the inhibit time: it is sent when the inhibit time ends
+    inhibit = JOINT_TPDO2_INHIBIT_100US * 100_000
+    _, ev = sdo_write(joint, 0x6040, 0, b"\x07\x00", 2 * MS + inhibit // 2)
+    assert ev == []
+    assert joint.tick(2 * MS + inhibit - 1) == []
+    late = joint.tick(2 * MS + inhibit)
+    assert [(f.cob_id, f.data[:2]) for f in late] == [(TPDO2, b"\x33\x02")]
+    # without a change, every event timer
+    t0 = 2 * MS + inhibit
+    assert [f for f in joint.tick(t0 + JOINT_TPDO2_EVENT_TIMER_MS * MS - 1) if f.cob_id == TPDO2] == []
+    rep = [f for f in joint.tick(t0 + JOINT_TPDO2_EVENT_TIMER_MS * MS) if f.cob_id == TPDO2]
+    assert [f.data[:2] for f in rep] == [b"\x33\x02"]
+    # an event-driven TPDO is never sent on SYNC, and not before operational
+    assert [f for f in joint.handle(0x080, b"", t0 + JOINT_TPDO2_EVENT_TIMER_MS * MS + 1) if f.cob_id == TPDO2] == []
+    joint.handle(0x000, bytes([0x80, NID]), t0 + 200 * MS)  # pre-operational
+    assert [f for f in joint.tick(t0 + 400 * MS) if f.cob_id == TPDO2] == []
+
+
+def test_transmission_type_0_sends_the_statusword_only_at_the_sync_after_a_change(joint):
+    """What our own master configures at bring-up (DESIGN 3.2)."""
+    for sub, data in ((1, struct.pack("<I", 0x8000_0000 | TPDO2)), (2, b"\x00"), (1, struct.pack("<I", TPDO2))):
+        assert sdo_write(joint, 0x1801, sub, data, 0)[0] == 0
+    assert start(joint, 0) == []
+    assert [f.cob_id for f in joint.handle(0x080, b"", MS)].count(TPDO2) == 1  # first SYNC: sent
+    assert [f.cob_id for f in joint.handle(0x080, b"", 2 * MS)].count(TPDO2) == 0  # unchanged
+    assert sdo_write(joint, 0x6040, 0, b"\x06\x00", 2 * MS)[1] == []  # a change: not at once
+    assert all(f.cob_id != TPDO2 for f in joint.tick(500 * MS))  # no event, no timer
+    assert [f.cob_id for f in joint.handle(0x080, b"", 501 * MS)].count(TPDO2) == 1
+
+
+@pytest.mark.parametrize("ttype, abort", [(0xF1, 0x06090030), (0xFB, 0x06090030), (0xFC, 0x06090030),
+                                          (0xFD, 0x06090030), (0xFE, 0), (0xFF, 0), (0, 0), (240, 0)])
+def test_reserved_and_rtr_only_transmission_types_are_refused(joint, ttype, abort):
+    assert sdo_write(joint, 0x1800, 2, bytes([ttype]), 0)[0] == abort
+    assert joint.store.get(0x1800, 2) == (ttype if not abort else 1)
+
+
+def test_mode_display_follows_the_mode_at_once(joint):
+    assert sdo_write(joint, 0x6060, 0, bytes([MODE_CST]), 0)[0] == 0
+    assert joint.store.get(0x6061) == MODE_CST
+    assert sdo_write(joint, 0x6060, 0, bytes([3]), 0)[0] == 0x06090030  # not offered: display unchanged
+    assert joint.store.get(0x6061) == MODE_CST
+    for cw in (0x06, 0x07, 0x0F):
+        sdo_write(joint, 0x6040, 0, bytes([cw, 0]), 0)
+    assert joint.state is Ds402State.OPERATION_ENABLED
+    # leaving the only torque mode while producing torque: refused, device state
+    assert sdo_write(joint, 0x6060, 0, b"\x00", 0)[0] == 0x08000022
+    assert joint.store.get(0x6061) == MODE_CST
+    sdo_write(joint, 0x6040, 0, b"\x06\x00", 0)
+    assert sdo_write(joint, 0x6060, 0, b"\x00", 0)[0] == 0
+    assert joint.store.get(0x6061) == 0
+
+
+@pytest.mark.parametrize("option, final", [(0, Ds402State.SWITCH_ON_DISABLED), (2, Ds402State.SWITCH_ON_DISABLED),
+                                           (4, Ds402State.SWITCH_ON_DISABLED), (5, Ds402State.QUICK_STOP_ACTIVE),
+                                           (6, Ds402State.QUICK_STOP_ACTIVE), (8, Ds402State.QUICK_STOP_ACTIVE)])
+def test_quick_stop_option_code(joint, option, final):
+    assert joint.store.get(0x605A) == 6  # default: stay in quick stop active
+    assert sdo_write(joint, 0x605A, 0, struct.pack("<h", option), 0)[0] == 0
+    sdo_write(joint, 0x6060, 0, bytes([MODE_CST]), 0)
+    for cw in (0x06, 0x07, 0x0F):
+        sdo_write(joint, 0x6040, 0, bytes([cw, 0]), 0)
+    assert joint.io.brake_released
+    sdo_write(joint, 0x6040, 0, b"\x02\x00", 0)
+    assert joint.state is final and not joint.io.brake_released
+    assert sdo_write(joint, 0x605A, 0, struct.pack("<h", 9), 0)[0] == 0x06090031
+
+
+def test_asynchronous_rpdo_is_applied_on_arrival_synchronous_at_the_next_sync(joint):
+    sdo_write(joint, 0x6060, 0, bytes([MODE_CST]), 0)
+    start(joint, 0)
+    rpdo1 = 0x200 + NID
+    joint.handle(rpdo1, bytes([0x06, 0, 0, 0]), MS)  # type 1: latched
+    assert joint.state is Ds402State.SWITCH_ON_DISABLED
+    joint.handle(0x080, b"", 2 * MS)
+    assert joint.state is Ds402State.READY_TO_SWITCH_ON
+    for sub, data in ((1, struct.pack("<I", 0x8000_0000 | rpdo1)), (2, b"\xFF"), (1, struct.pack("<I", rpdo1))):
+        assert sdo_write(joint, 0x1400, sub, data, 3 * MS)[0] == 0
+    out = joint.handle(rpdo1, bytes([0x07, 0, 0, 0]), 4 * MS)  # type 0xFF: at once, statusword event follows
+    assert joint.state is Ds402State.SWITCHED_ON
+    assert [f.data[:2] for f in out if f.cob_id == TPDO2] == [b"\x33\x02"]
