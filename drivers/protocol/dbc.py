@@ -1,0 +1,262 @@
+"""DBC databases generated from the object dictionaries, with cantools' database API.
+
+A DBC lets any CAN tool (cantools, SavvyCAN, PCAN-View, Vector tools, Foxglove's CAN
+decoders) decode a capture of our bus. :func:`build_database` takes the nodes of one bus
+as (node id, :class:`ObjectDictionary`) and makes one message per valid PDO of the
+dictionary's power-on mapping (the mapping our master also configures), one signal per
+mapped object with its scale to SI units, unit and range, plus the frames every CiA 301
+node has (NMT, SYNC, EMCY, heartbeat) and the optional packed torque RPDOs. The shipped
+files in ``drivers/dbc/`` are written by ``python -m sim_target.dbc`` from the sim target's
+own node dictionaries (per-joint torque scales included) and checked by
+``tests/test_dbc.py``. SDO frames are not described: they are a protocol, not signals.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import cantools
+from cantools.database.can import Database, Message, Node, Signal
+from cantools.database.conversion import BaseConversion
+
+from drivers.protocol import codec as c
+from drivers.protocol.codec import DataType, MappingEntry
+from drivers.protocol.constants import (
+    COB_NMT, COB_SYNC, MASTER_NODE_ID, PACKED_RPDO_COB_IDS, HeartbeatState, emcy_cob, heartbeat_cob,
+)
+from drivers.protocol.od import DUMMY_TYPES, MODE_CST, PDO_COB_INVALID, Entry, ObjectDictionary
+
+DBC_DIR = Path(__file__).resolve().parents[1] / "dbc"
+"""Where the shipped DBC files live (``drivers/dbc/``, beside ``drivers/eds/``)."""
+MASTER = "Master"
+TORQUE_SCALE_INDEX = 0x2000
+"""The joint's torque PDO scale [uN m per count]: its default is the node's own scale."""
+
+
+@dataclass(frozen=True)
+class BusNode:
+    """One node of the bus a DBC describes."""
+
+    node_id: int
+    od: ObjectDictionary
+
+    @property
+    def name(self) -> str:
+        return f"Joint{self.node_id}" if self.od.device == "joint" else f"FT{self.node_id}"
+
+
+def signal_name(entry: Entry) -> str:
+    """A DBC identifier from an object name: 'Velocity actual value (PDO)' -> 'VelocityActualValue'."""
+    words = re.sub(r"\(.*?\)", "", entry.name).replace("-", " ").split()
+    return "".join(w[:1].upper() + w[1:] for w in words)
+
+
+def scale_and_unit(entry: Entry, od: ObjectDictionary) -> tuple[float, str]:
+    """SI scale and unit of a mapped object, from its unit in the dictionary and the codec's
+    PDO scales (the one place they are defined)."""
+    unit = entry.unit
+    if unit == "urad":
+        return c.POSITION_SCALE, "rad"
+    if unit == "mrad/s":
+        return c.VELOCITY_SCALE, "rad/s"
+    if unit == "0.01 N":
+        return c.FORCE_SCALE, "N"
+    if unit == "0.001 N m":
+        return c.FT_TORQUE_SCALE, "N m"
+    if unit == "torque scale":
+        return od.entry(TORQUE_SCALE_INDEX, 0).default / 1e6, "N m"
+    if unit == "per mille of rated torque":
+        return od.entry(0x6076, 0).default / 1e6, "N m"  # 0x6076 [mN m] / 1000 per count
+    if unit:
+        raise ValueError(f"{od.device} 0x{entry.index:04X}:{entry.subindex:02X} '{entry.name}': "
+                         f"unit {unit!r} has no SI scale for a DBC (known: urad, mrad/s, 0.01 N, "
+                         f"0.001 N m, torque scale, per mille of rated torque)")
+    return 1, ""
+
+
+def _raw_range(dtype: DataType) -> tuple[int, int]:
+    bits = dtype.bits
+    if dtype.name.startswith("INTEGER"):
+        return -(1 << (bits - 1)), (1 << (bits - 1)) - 1
+    return 0, (1 << bits) - 1
+
+
+CHOICES = {
+    (0x6061, 0): {0: "NoMode", MODE_CST: "CyclicSynchronousTorque"},
+    (0x6060, 0): {0: "NoMode", MODE_CST: "CyclicSynchronousTorque"},
+}
+
+
+def _signal(name: str, start: int, entry: Entry, od: ObjectDictionary, receivers: list[str],
+            comment: str | None = None) -> Signal:
+    scale, unit = scale_and_unit(entry, od)
+    lo, hi = _raw_range(entry.dtype)
+    if entry.low is not None:
+        lo = entry.low
+    if entry.high is not None:
+        hi = entry.high
+    choices = CHOICES.get((entry.index, entry.subindex))
+    conv = BaseConversion.factory(scale=scale, offset=0, choices=dict(choices) if choices else None)
+    return Signal(name, start, entry.dtype.bits, "little_endian", entry.dtype.name.startswith("INTEGER"),
+                  conversion=conv, minimum=_round(lo * scale), maximum=_round(hi * scale), unit=unit or None,
+                  receivers=receivers,
+                  comment=comment or f"0x{entry.index:04X}:{entry.subindex:02X} {entry.name}")
+
+
+def _round(x: float) -> float | int:
+    r = round(x, 9)
+    return int(r) if float(r).is_integer() else r
+
+
+def _ttype_text(ttype: int) -> str:
+    if ttype == 0:
+        return "transmission type 0: at the SYNC after a change"
+    if ttype == 1:
+        return "transmission type 1: every SYNC"
+    if ttype <= 240:
+        return f"transmission type {ttype}: at the SYNCs whose counter is a multiple of {ttype}"
+    return f"transmission type 0x{ttype:X}: event-driven (on change, inhibit time, event timer)"
+
+
+def pdo_messages(node: BusNode) -> list[Message]:
+    """One message per valid PDO of the node's power-on mapping."""
+    od = node.od
+    out = []
+    for base_c, base_m, rx in ((0x1400, 0x1600, True), (0x1800, 0x1A00, False)):
+        for i in range(4):
+            if not od.has_object(base_c + i):
+                continue
+            cob = od.entry(base_c + i, 1).default_for(node.node_id)
+            count = od.entry(base_m + i, 0).default
+            if cob & PDO_COB_INVALID or not count:
+                continue
+            ttype = od.entry(base_c + i, 2).default
+            kind = f"{'R' if rx else 'T'}PDO{i + 1}"
+            receivers = [node.name] if rx else [MASTER]
+            signals, start = [], 0
+            for k in range(1, count + 1):
+                me = MappingEntry.from_u32(od.entry(base_m + i, k).default)
+                if me.index in DUMMY_TYPES:
+                    start += me.bits
+                    continue
+                e = od.entry(me.index, me.subindex)
+                signals.append(_signal(signal_name(e), start, e, od, receivers))
+                start += me.bits
+            out.append(Message(cob & 0x7FF, f"{node.name}_{kind}", start // 8, signals,
+                               senders=[MASTER if rx else node.name],
+                               comment=f"{kind} of node {node.node_id} ({od.device}), {_ttype_text(ttype)}"))
+    return out
+
+
+def _u(name: str, start: int, bits: int, receivers: list[str], comment: str, choices=None,
+       unit: str | None = None) -> Signal:
+    conv = BaseConversion.factory(scale=1, offset=0, choices=choices)
+    return Signal(name, start, bits, "little_endian", False, conversion=conv, minimum=0,
+                  maximum=(1 << bits) - 1, unit=unit, receivers=receivers, comment=comment)
+
+
+HEARTBEAT_CHOICES = {int(s): s.name.title().replace("_", "") for s in HeartbeatState}
+
+
+def service_messages(nodes: Sequence[BusNode]) -> list[Message]:
+    """NMT, SYNC (with counter), and each node's EMCY and heartbeat (CiA 301)."""
+    names = [n.name for n in nodes]
+    out = [
+        Message(COB_NMT, "NMT", 2, [
+            _u("Command", 0, 8, names, "NMT command specifier",
+               {1: "Start", 2: "Stop", 0x80: "EnterPreOperational", 0x81: "ResetNode", 0x82: "ResetCommunication"}),
+            _u("NodeId", 8, 8, names, "addressed node (0 = all)"),
+        ], senders=[MASTER], comment="CiA 301 NMT node control"),
+        Message(COB_SYNC, "SYNC", 1, [_u("Counter", 0, 8, names, "SYNC counter 1..0x1019 (a 0-byte SYNC has none)")],
+                senders=[MASTER], comment="CiA 301 SYNC with counter"),
+        Message(heartbeat_cob(MASTER_NODE_ID), "Heartbeat_Master", 1,
+                [_u("State", 0, 8, names, "NMT state of the master", HEARTBEAT_CHOICES)],
+                senders=[MASTER], comment="the master's heartbeat (node id 0x7F), consumed by the joints (0x1016)"),
+    ]
+    for n in nodes:
+        out.append(Message(emcy_cob(n.node_id), f"{n.name}_EMCY", 8, [
+            _u("ErrorCode", 0, 16, [MASTER], "CiA 301 emergency error code (0x0000 = error reset)"),
+            _u("ErrorRegister", 16, 8, [MASTER], "0x1001 error register"),
+            _u("Manufacturer", 24, 40, [MASTER], "manufacturer-specific error field"),
+        ], senders=[n.name], comment=f"EMCY of node {n.node_id}"))
+        out.append(Message(heartbeat_cob(n.node_id), f"{n.name}_Heartbeat", 1,
+                           [_u("State", 0, 8, [MASTER], "NMT state (0 = boot-up)", HEARTBEAT_CHOICES)],
+                           senders=[n.name], comment=f"heartbeat / boot-up of node {n.node_id}"))
+    return out
+
+
+def packed_rpdo_messages(nodes: Sequence[BusNode]) -> list[Message]:
+    """The optional packed torque RPDOs (``bus.packed_rpdo``): up to 4 joints' target
+    torques per frame at each joint's torque scale, mapped by the master at bring-up."""
+    joints = [n for n in nodes if n.od.device == "joint"]
+    out = []
+    for f, cob in enumerate(PACKED_RPDO_COB_IDS):
+        group = joints[4 * f: 4 * f + 4]
+        if not group:
+            break
+        sigs = [_signal(f"TargetTorque{n.name}", 16 * k, n.od.entry(0x2003, 0), n.od, [n.name],
+                        comment=f"0x2003 Target torque (PDO) of node {n.node_id}")
+                for k, n in enumerate(group)]
+        out.append(Message(cob, f"PackedTorque{f + 1}", 2 * len(group), sigs, senders=[MASTER],
+                           comment="packed torque RPDO (only with bus.packed_rpdo: true), transmission type 1"))
+    return out
+
+
+def build_database(nodes: Sequence[BusNode]) -> Database:
+    """The DBC database of one bus."""
+    ids = [n.node_id for n in nodes]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"DBC: node ids {ids} are not unique")
+    messages = service_messages(nodes) + packed_rpdo_messages(nodes)
+    for n in nodes:
+        messages += pdo_messages(n)
+    messages.sort(key=lambda m: m.frame_id)
+    db = Database(messages=messages, nodes=[Node(MASTER, comment="the CANopen master (NMT, SYNC)")]
+                  + [Node(n.name, comment=f"node {n.node_id}: {n.od.device}") for n in nodes],
+                  version="")
+    db.refresh()
+    return db
+
+
+def generate_dbc(nodes: Sequence[BusNode]) -> str:
+    """The DBC text (cantools writes CRLF; the shipped files use LF like the rest of the repo)."""
+    return build_database(nodes).as_dbc_string().replace("\r\n", "\n")
+
+
+def differences(shipped: Database, expected: Database) -> list[str]:
+    """What a shipped DBC says differently from the dictionaries (one line per difference,
+    naming the message and signal), empty when they agree."""
+    out = []
+    exp = {m.frame_id: m for m in expected.messages}
+    got = {m.frame_id: m for m in shipped.messages}
+    for fid in sorted(exp.keys() - got.keys()):
+        out.append(f"message 0x{fid:03X} {exp[fid].name}: missing")
+    for fid in sorted(got.keys() - exp.keys()):
+        out.append(f"message 0x{fid:03X} {got[fid].name}: not in the dictionaries")
+    for fid in sorted(exp.keys() & got.keys()):
+        e, g = exp[fid], got[fid]
+        where = f"message 0x{fid:03X} {e.name}"
+        if (g.name, g.length) != (e.name, e.length):
+            out.append(f"{where}: name/length {g.name}/{g.length}, expected {e.name}/{e.length}")
+        es = {s.name: s for s in e.signals}
+        gs = {s.name: s for s in g.signals}
+        for name in sorted(es.keys() ^ gs.keys()):
+            out.append(f"{where} signal {name}: {'missing' if name in es else 'not in the dictionaries'}")
+        for name in sorted(es.keys() & gs.keys()):
+            a, b = gs[name], es[name]
+            for field in ("start", "length", "byte_order", "is_signed", "scale", "offset", "minimum",
+                          "maximum", "unit", "choices"):
+                va, vb = getattr(a, field), getattr(b, field)
+                if field == "choices":
+                    va = {int(k): str(v) for k, v in (va or {}).items()}
+                    vb = {int(k): str(v) for k, v in (vb or {}).items()}
+                if va != vb:
+                    out.append(f"{where} signal {name}: {field} {va!r}, expected {vb!r}")
+    return out
+
+
+def load(path: Path) -> Database:
+    """A DBC file through cantools (a syntax error names the file and line)."""
+    return cantools.database.load_file(str(path), database_format="dbc", strict=True)

@@ -1,0 +1,119 @@
+"""DBC files vs the object dictionaries vs the codec: the shipped ``drivers/dbc/*.dbc`` are
+what ``python -m sim_target.dbc`` generates, cantools loads them into the same messages,
+an edit is caught and named, and cantools decodes the codec's frames to the codec's
+values within quantization."""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import cantools
+import numpy as np
+import pytest
+
+from drivers.protocol import codec as c
+from drivers.protocol.dbc import DBC_DIR, build_database, differences, load, scale_and_unit, signal_name
+from drivers.protocol.od import joint_dictionary
+from sim_target.dbc import ROBOT_SCENARIOS, bus_nodes, generate
+
+
+@pytest.fixture(scope="module", params=sorted(ROBOT_SCENARIOS))
+def robot(request):
+    nodes = bus_nodes(request.param)
+    return request.param, nodes, build_database(nodes)
+
+
+def test_shipped_dbc_is_generated_from_the_dictionaries(robot):
+    name, nodes, _ = robot
+    shipped = (DBC_DIR / f"{name}.dbc").read_text(encoding="ascii")
+    assert shipped == generate(name), f"drivers/dbc/{name}.dbc is stale: run 'python -m sim_target.dbc'"
+
+
+def test_cantools_loads_the_shipped_file_into_the_same_messages(robot):
+    name, nodes, expected = robot
+    db = load(DBC_DIR / f"{name}.dbc")
+    assert differences(db, expected) == []
+    # every valid PDO of every node is there, one signal per mapped object
+    joints = [n for n in nodes if n.od.device == "joint"]
+    for n in joints:
+        assert [s.name for s in db.get_message_by_frame_id(0x180 + n.node_id).signals] == [
+            "PositionActualValue", "VelocityActualValue", "TorqueActualValue"]
+        assert db.get_message_by_frame_id(0x180 + n.node_id).get_signal_by_name("TorqueActualValue").scale \
+            == n.od.entry(0x2000, 0).default / 1e6
+        assert {s.name for s in db.get_message_by_frame_id(0x280 + n.node_id).signals} == {
+            "Statusword", "ErrorRegister", "ModesOfOperationDisplay"}
+        assert {s.name for s in db.get_message_by_frame_id(0x200 + n.node_id).signals} == {
+            "Controlword", "TargetTorque"}
+    assert len(db.messages) == 3 + 2 * len(nodes) + 3 * len(joints) + 2 + math.ceil(len(joints) / 4)
+
+
+@pytest.mark.parametrize("edit, names", [
+    (("(0.001,0)", "(0.002,0)"), ["VelocityActualValue: scale 0.002, expected 0.001"]),
+    ((' "rad/s"', ' "deg/s"'), ["VelocityActualValue: unit 'deg/s', expected 'rad/s'"]),
+    (("0|32@1-", "0|32@1+"), ["PositionActualValue: is_signed False, expected True"]),
+])
+def test_an_edited_dbc_is_caught_and_named(tmp_path, robot, edit, names):
+    name, _, expected = robot
+    text = (DBC_DIR / f"{name}.dbc").read_text(encoding="ascii")
+    old, new = edit
+    assert old in text
+    bad = tmp_path / "edited.dbc"
+    bad.write_text(text.replace(old, new, 1), encoding="ascii")
+    diffs = differences(load(bad), expected)
+    assert len(diffs) == 1 and any(n in diffs[0] for n in names), diffs
+
+
+def test_a_syntax_error_is_caught(tmp_path, robot):
+    name, _, _ = robot
+    text = (DBC_DIR / f"{name}.dbc").read_text(encoding="ascii")
+    bad = tmp_path / "broken.dbc"
+    bad.write_text(text.replace(" SG_ PositionActualValue : 0|32@1-", " SG_ PositionActualValue : 0|32@1", 1))
+    with pytest.raises(cantools.database.UnsupportedDatabaseFormatError, match=r"line \d+, column \d+"):
+        load(bad)
+
+
+def test_cantools_decodes_the_codecs_frames_within_quantization(robot):
+    _, nodes, db = robot
+    rng = np.random.default_rng(7)
+    joints = [n for n in nodes if n.od.device == "joint"]
+    scales = []
+    for n in joints:
+        scale = n.od.entry(0x2000, 0).default / 1e6
+        scales.append(scale)
+        for _ in range(50):
+            q, dq, tau = rng.uniform(-3, 3), rng.uniform(-2, 2), rng.uniform(-300 * scale, 300 * scale)
+            got = db.decode_message(0x180 + n.node_id, c.encode_joint_tpdo1(q, dq, tau, scale))
+            assert abs(got["PositionActualValue"] - q) <= c.POSITION_SCALE / 2 + 1e-12
+            assert abs(got["VelocityActualValue"] - dq) <= c.VELOCITY_SCALE / 2 + 1e-12
+            assert abs(got["TorqueActualValue"] - tau) <= scale / 2 + 1e-12
+            cw = int(rng.integers(0, 0x10000))
+            got = db.decode_message(0x200 + n.node_id, c.encode_joint_rpdo1(cw, tau, scale))
+            assert got["Controlword"] == cw and abs(got["TargetTorque"] - tau) <= scale / 2 + 1e-12
+        got = db.decode_message(0x280 + n.node_id, c.encode_joint_tpdo2(0x0237, 0x11, 10), decode_choices=False)
+        assert (got["Statusword"], got["ErrorRegister"], got["ModesOfOperationDisplay"]) == (0x0237, 0x11, 10)
+        assert str(db.decode_message(0x280 + n.node_id, c.encode_joint_tpdo2(0x0237, 0, 10))[
+            "ModesOfOperationDisplay"]) == "CyclicSynchronousTorque"
+    for f in range(math.ceil(len(joints) / 4)):
+        group = joints[4 * f:4 * f + 4]
+        tau = rng.uniform(-50, 50, len(group)) * np.array(scales[4 * f:4 * f + 4])
+        got = db.decode_message(0x1F0 + f, c.encode_packed_torques(tau, scales[4 * f:4 * f + 4]))
+        for k, n in enumerate(group):
+            assert abs(got[f"TargetTorque{n.name}"] - tau[k]) <= scales[4 * f + k] / 2 + 1e-12
+    ft = next(n for n in nodes if n.od.device == "ft_sensor")
+    force, torque = rng.uniform(-100, 100, 3), rng.uniform(-10, 10, 3)
+    got = db.decode_message(0x180 + ft.node_id, c.encode_ft_tpdo1(force, 5))
+    assert got["SensorStatus"] == 5
+    assert all(abs(got[a] - v) <= c.FORCE_SCALE / 2 + 1e-12 for a, v in zip(("Fx", "Fy", "Fz"), force))
+    got = db.decode_message(0x280 + ft.node_id, c.encode_ft_tpdo2(torque, 77))
+    assert got["SampleCounter"] == 77
+    assert all(abs(got[a] - v) <= c.FT_TORQUE_SCALE / 2 + 1e-12 for a, v in zip(("Tx", "Ty", "Tz"), torque))
+    hb = db.decode_message(0x700 + ft.node_id, bytes([0x05]))
+    assert str(hb["State"]) == "Operational"
+
+
+def test_an_object_without_an_si_scale_is_refused_by_name():
+    od = joint_dictionary()
+    e = od.entry(0x2001, 0)
+    assert signal_name(e) == "VelocityActualValue"
+    with pytest.raises(ValueError, match=r"0x2001:00 'Velocity actual value \(PDO\)': unit 'furlong'"):
+        scale_and_unit(replace(e, unit="furlong"), od)
