@@ -132,11 +132,29 @@ class ControlLoop:
         self.safety: SafetyChain | None = None
         self.tare: FtTare | None = None
         self._log_failed_said = False
+        self._early_frames: list[tuple[int, int, bytes, bool]] = []
         if recorder is not None and view.bus.record_frames:
             drv.frame_tap = self._tap
 
     def _tap(self, t_ns: int, cob: int, data: bytes, tx: bool) -> None:
-        self.recorder.frame(max(self.k, 0), max(0, t_ns - self.t_start), cob, data, tx)
+        """/can/frames on the log's clock: in lock-step the cycle's time (cycle x period,
+        like every other topic), in real time the time since the first deadline. Frames
+        before cycle 0 (bring-up, warm-up) wait here until that clock starts and then go
+        out with their real (negative) times."""
+        k = self.k
+        if k < 0:
+            self._early_frames.append((t_ns, cob, bytes(data), tx))
+        elif self.lockstep:
+            self.recorder.frame(k, k * self.period_ns, cob, data, tx)
+        else:
+            self.recorder.frame(k, t_ns - self.t_start, cob, data, tx)
+
+    def _flush_early_frames(self) -> None:
+        """Send the frames held before cycle 0, timed from ``t_start`` (the first deadline
+        once the cycles started; the loop's creation if they never did)."""
+        for t_ns, cob, data, tx in self._early_frames:
+            self.recorder.frame(-1, t_ns - self.t_start, cob, data, tx)
+        self._early_frames = []
 
     def event(self, level: str, text: str) -> None:
         if self.recorder is not None:
@@ -155,9 +173,11 @@ class ControlLoop:
         except BusBusyError as exc:  # another master owns the bus: touch nothing, send nothing
             res.exit_code, res.reason = 1, f"{type(exc).__name__}: {exc}"
             self.event("fault", res.reason)
+            self._flush_early_frames()
             return res
         except (_Fault, DriverError) as exc:
             self._fault(str(exc) if isinstance(exc, _Fault) else f"{type(exc).__name__}: {exc}")
+        self._flush_early_frames()  # a run that ended before cycle 0 still logs its bring-up frames
         res.stale = drv.stats.stale_uses
         self._log_watchdogs()
         if self.safety is not None:
@@ -214,6 +234,7 @@ class ControlLoop:
         if self.recorder is not None:  # log time 0 on the system-wide monotonic clock (other processes)
             self.recorder.metadata("clock", {"t0_monotonic_ns": str(self.t_start), "log_time": "lockstep: cycle x period"
                                              if self.lockstep else "real time: deadline index x period since t0"})
+            self._flush_early_frames()
         for k in range(n_cycles):
             self.k = k
             if stop.set_by:

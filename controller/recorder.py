@@ -171,7 +171,9 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
                 elif kind == REC_FRAME and lf.CAN_FRAMES.name in ch:
                     cob, flags, n, data = _FRAME.unpack(payload)
                     msg = {"id": cob, "data": data[:n].hex(), "timestamp_ns": t_ns, "direction": "tx" if flags & 1 else "rx"}
-                    w.add_message(ch[lf.CAN_FRAMES.name], log_time=t_ns, publish_time=t_ns, sequence=seq,
+                    # frames before cycle 0 (bring-up) have negative times: logged at 0, in order
+                    lt = t_ns if t_ns > 0 else 0
+                    w.add_message(ch[lf.CAN_FRAMES.name], log_time=lt, publish_time=lt, sequence=seq,
                                   data=lf.CAN_FRAMES.encode(cycle, msg))
                 elif kind == REC_META:
                     meta = json.loads(payload)

@@ -25,7 +25,15 @@ def cmd_run(args) -> int:
     from hil.run import run
     mode = "lockstep" if args.lockstep else "realtime" if args.realtime else None
     return run(args.scenario, bus=args.bus, duration=args.duration, nric=not args.no_nric, mode=mode,
-               out=args.out, force=args.force)
+               out=args.out, force=args.force, record_frames=args.record_frames)
+
+
+def cmd_export(args) -> int:
+    from hil.export import export
+    out, n, complete = export(args.log, args.format, args.out)
+    note = "" if complete else " (the log was cut short: exported as far as it goes)"
+    print(f"export: wrote {n} frames to {out}{note}")
+    return 0
 
 
 def cmd_inspect(args) -> int:
@@ -73,7 +81,15 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--realtime", action="store_true")
     p.add_argument("--out", help="MCAP to write (default logs/<timestamp>-<scenario>[-nonric].mcap)")
     p.add_argument("--force", action="store_true", help="run even if the bus budget exceeds 100%%")
+    p.add_argument("--record-frames", action="store_true",
+                   help="log every raw CAN frame to /can/frames (for hil export; off by default)")
     p.set_defaults(func=cmd_run)
+    p = sub.add_parser("export", help="a log's raw CAN frames (/can/frames) as candump, ASC, BLF or TRC")
+    p.add_argument("log", help="MCAP written with --record-frames")
+    p.add_argument("--format", required=True, choices=("candump", "asc", "blf", "trc"),
+                   help="candump -L log, Vector ASC or BLF, PEAK TRC (python-can's writers)")
+    p.add_argument("--out", help="file to write (default: the log's path with .log/.asc/.blf/.trc)")
+    p.set_defaults(func=cmd_export)
     p = sub.add_parser("inspect", help="summarize run logs: topics, timing, bus load, identified impedance")
     p.add_argument("logs", nargs="+", help="MCAP files")
     p.add_argument("--json", action="store_true", help="print one JSON object (a list for several files)")

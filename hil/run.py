@@ -34,17 +34,20 @@ def default_out(name: str, nric: bool) -> Path:
 
 def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric: bool = True,
         mode: str | None = None, out: str | None = None, force: bool = False, quiet: bool = False,
-        controller=None) -> int:
+        controller=None, record_frames: bool = False) -> int:
     """``hil run`` as a function; the exit code. ``controller``: your own controller, a
     factory from the nominal model to a ``controller.api.Controller`` (see
     ``controller.daemon.run``; docs/examples/joint_pd.py); it runs in this process, so it
-    needs an in-process ``virtual:`` bus."""
+    needs an in-process ``virtual:`` bus. ``record_frames``: log every raw CAN frame to
+    ``/can/frames`` (``hil export`` writes them as candump/ASC/BLF/TRC)."""
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     scen = load_scenario(scenario)
     if duration is not None:
         if not duration > 0:
             raise ValueError(f"--duration must be > 0 s, got {duration}")
         scen = dataclasses.replace(scen, run=dataclasses.replace(scen.run, duration_s=float(duration)))
+    if record_frames:  # every raw frame to /can/frames (bus.record_frames in YAML)
+        scen = dataclasses.replace(scen, bus=dataclasses.replace(scen.bus, record_frames=True))
     lockstep = (mode or scen.run.mode) == "lockstep"
     spec, note = resolve_bus_spec(bus if bus != "auto" else scen.bus.spec, standalone=False)
     if note:
@@ -154,7 +157,8 @@ def _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say) -> int:
     sim = subprocess.Popen([sys.executable, "-m", "sim_target", "--robot", scen.robot.model, "--bus", str(spec),
                             "--scenario", src, m, "--out", str(truth_log)], cwd=ROOT, env=env)
     ctl_cmd = [sys.executable, "-m", "controller", "--scenario", src, "--bus", str(spec), "--out", str(ctl_log),
-               "--duration", str(scen.run.duration_s), m, "--force"] + ([] if nric else ["--no-nric"])
+               "--duration", str(scen.run.duration_s), m, "--force"] + ([] if nric else ["--no-nric"]) \
+        + (["--record-frames"] if scen.bus.record_frames else [])
     ctl = subprocess.Popen(ctl_cmd, cwd=ROOT, env=env)
     interrupted = False
     while True:

@@ -141,7 +141,9 @@ LOOP_TIMING = Topic("/loop/timing", "lwa3_hil.LoopTiming", (
                                     "absent in logs written before it existed")))
 CAN_FRAMES = Topic("/can/frames", "lwa3_hil.CanFrame", (
     Field("id", "integer", "11-bit COB-ID"), Field("data", "string", "data bytes, hex"),
-    Field("timestamp_ns", "integer", "monotonic time since the run started [ns]"),
+    Field("timestamp_ns", "integer", "the frame's time on the log's clock [ns]: lock-step cycle x period, real "
+                                     "time since the first deadline; frames before cycle 0 (bring-up) negative, their "
+                                     "real time before it (logged at log time 0)"),
     Field("direction", "string", "tx (sent by the controller) or rx")))
 LOOP_EVENTS = Topic("/loop/events", "lwa3_hil.Event", (
     Field("level", "string", "info, warning or fault"), Field("text", "string", "what happened")))
