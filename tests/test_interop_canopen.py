@@ -23,6 +23,7 @@ import pytest
 from canopen.profiles.p402 import BaseNode402
 
 from drivers.bus import open_bus
+from drivers.protocol.codec import MappingEntry
 from drivers.protocol.ds402 import Ds402State, state_from_statusword
 from drivers.protocol.eds import EDS_DIR
 from drivers.slave.drive import EMCY_RPDO_TIMEOUT
@@ -217,3 +218,140 @@ def test_vcan_basenode402_against_sim_target_process(python_exe):
         net.disconnect()
         stop(sim)
     assert sim.returncode == 0, sim.stderr.read()
+
+
+# ---------------------------------------------------------------------------- RemoteNode: every object
+
+def _vars(node):
+    """Every (index, sub) variable of the EDS as canopen sees it, with its SDO handle."""
+    for obj in node.object_dictionary.values():
+        if obj.index < 0x1000:
+            continue  # dummy mapping objects: not objects a node holds
+        if isinstance(obj, canopen.objectdictionary.ODVariable):
+            yield obj, node.sdo[obj.index]
+        else:
+            for sub in obj.values():
+                yield sub, node.sdo[obj.index][sub.subindex]
+
+
+def _other_value(var, store_value):
+    """A different value inside the object's type and range."""
+    lo = var.min if var.min is not None else 0
+    hi = var.max if var.max is not None else (1 << (8 * len(var) // 8)) - 1
+    cand = store_value + 1
+    return cand if cand <= hi else max(lo, store_value - 1)
+
+
+def test_remote_node_reads_every_object_and_writes_every_writable_one(network):
+    net, arm = network
+    nid = 6
+    joint = arm.joints[nid - 1]
+    node = canopen.RemoteNode(nid, JOINT_EDS)
+    net.add_node(node)
+    node.sdo.RESPONSE_TIMEOUT = 1.0
+    read = written = refused = 0
+    for var, sdo in _vars(node):
+        key = (var.index, var.subindex)
+        ours = joint.store.od.entry(*key)
+        assert sdo.raw == joint.store.get(*key), key  # everything is readable (no write-only objects)
+        read += 1
+        if not ours.access.writable:
+            with pytest.raises(canopen.SdoAbortedError) as err:
+                sdo.raw = joint.store.get(*key)
+            assert err.value.code == 0x06010002, key
+            refused += 1
+            continue
+        old = joint.store.get(*key)
+        if 0x1600 <= var.index < 0x1800 or 0x1A00 <= var.index < 0x1C00:  # a mapping: CiA 301 procedure
+            comm = var.index - 0x200
+            cob = node.sdo[comm][1].raw
+            node.sdo[comm][1].raw = cob | 0x8000_0000
+            count = node.sdo[var.index][0].raw
+            node.sdo[var.index][0].raw = 0
+            if var.subindex:
+                sdo.raw = old  # an entry (re)written while the count is 0
+            node.sdo[var.index][0].raw = count
+            node.sdo[comm][1].raw = cob
+            new = old
+        elif var.index in (0x1400, 0x1401, 0x1800, 0x1801) and var.subindex == 1:
+            new = old ^ 0x8000_0000  # COB-ID: valid <-> invalid (the id itself only while invalid)
+            sdo.raw = new
+        elif key == (0x1005, 0):
+            new = old  # moving the SYNC COB-ID would cut the node off this master's SYNC
+            sdo.raw = new
+        elif key == (0x6040, 0):
+            new = 0x06  # shutdown: switch on disabled -> ready to switch on
+            sdo.raw = new
+            assert joint.state is Ds402State.READY_TO_SWITCH_ON
+        elif key == (0x6060, 0):
+            new = 10
+            sdo.raw = new
+            assert node.sdo[0x6061].raw == 10
+        else:
+            new = _other_value(var, old)
+            assert new != old, key
+            sdo.raw = new
+        assert sdo.raw == new == joint.store.get(*key), key
+        if new != old and key != (0x6040, 0):
+            sdo.raw = old
+        written += 1
+    n_ours = sum(1 for _ in joint.store.od)
+    assert read == n_ours and written + refused == n_ours and written >= 40
+
+
+def test_pdo_remapped_through_canopen_sends_the_new_layout(network):
+    """canopen's own CiA 301 procedure (pdo.save(): invalidate, clear, map, enable): TPDO1
+    re-mapped to statusword + position, TPDO2 switched off; the node sends the new layout."""
+    net, arm = network
+    nid = 2
+    node = canopen.RemoteNode(nid, JOINT_EDS)
+    net.add_node(node)
+    node.sdo.RESPONSE_TIMEOUT = 1.0
+    node.tpdo.read()
+    node.rpdo.read()
+    assert node.tpdo[2].trans_type == 0xFF and node.tpdo[2].event_timer == 100 and node.tpdo[2].inhibit_time == 10
+    node.tpdo[1].clear()
+    node.tpdo[1].add_variable("Statusword")
+    node.tpdo[1].add_variable("Position actual value")
+    node.tpdo[1].add_variable("Modes of operation display")
+    node.tpdo[1].trans_type = 1
+    node.tpdo[1].enabled = True
+    node.tpdo[2].enabled = False
+    node.tpdo.save()
+    assert arm.joints[nid - 1].store.mapping(0x1A00) == [
+        MappingEntry(0x6041, 0, 16), MappingEntry(0x6064, 0, 32), MappingEntry(0x6061, 0, 8)]
+    # read back from the node itself, through a fresh canopen view (it replaces the first)
+    node = canopen.RemoteNode(nid, JOINT_EDS)
+    net.add_node(node)
+    node.tpdo.read()
+    node.rpdo.read()
+    assert [v.name for v in node.tpdo[1].map] == ["Statusword", "Position actual value", "Modes of operation display"]
+    assert not node.tpdo[2].enabled
+    assert node.tpdo[1].length == 56  # bits
+    node.nmt.state = "OPERATIONAL"
+    time.sleep(0.05)
+    seen = []
+    for _ in range(3):
+        net.sync.transmit()
+        assert node.tpdo[1].wait_for_reception(2.0) is not None
+        seen.append(len(node.tpdo[1].data))
+    assert seen == [7, 7, 7]
+    assert node.tpdo[1]["Statusword"].raw == 0x0240  # switch on disabled, remote
+    assert abs(node.tpdo[1]["Position actual value"].raw - arm.plant.q[nid - 1] * 1e6) < 100
+    assert node.tpdo[2].wait_for_reception(0.3) is None  # disabled: not sent
+    # the RPDO side: map the CiA 402 target torque (0x6071) instead of the PDO-scaled one
+    node.rpdo[1].clear()
+    node.rpdo[1].add_variable("Controlword")
+    node.rpdo[1].add_variable("Target torque")
+    node.rpdo[1].enabled = True
+    node.nmt.state = "PRE-OPERATIONAL"
+    node.rpdo.save()
+    node.nmt.state = "OPERATIONAL"
+    time.sleep(0.05)
+    node.rpdo[1]["Controlword"].raw = 0x06
+    node.rpdo[1]["Target torque"].raw = 123
+    node.rpdo[1].transmit()
+    net.sync.transmit()
+    time.sleep(0.1)
+    assert arm.joints[nid - 1].store.get(0x6071) == 123
+    assert arm.joints[nid - 1].state is Ds402State.READY_TO_SWITCH_ON

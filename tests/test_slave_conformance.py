@@ -130,3 +130,12 @@ def test_asynchronous_rpdo_is_applied_on_arrival_synchronous_at_the_next_sync(jo
     out = joint.handle(rpdo1, bytes([0x07, 0, 0, 0]), 4 * MS)  # type 0xFF: at once, statusword event follows
     assert joint.state is Ds402State.SWITCHED_ON
     assert [f.data[:2] for f in out if f.cob_id == TPDO2] == [b"\x33\x02"]
+
+
+def test_an_unused_mapping_entry_may_be_cleared_but_not_counted(joint):
+    assert sdo_write(joint, 0x1800, 1, struct.pack("<I", 0x8000_0000 | 0x180 + NID), 0)[0] == 0
+    assert sdo_write(joint, 0x1A00, 0, b"\x00", 0)[0] == 0
+    assert sdo_write(joint, 0x1A00, 4, struct.pack("<I", 0), 0)[0] == 0  # its default: accepted
+    assert sdo_write(joint, 0x1A00, 4, struct.pack("<I", 0x1234_0010), 0)[0] == 0x06020000  # no such object
+    assert sdo_write(joint, 0x1A00, 0, b"\x04", 0)[0] == 0x06020000  # sub 4 (0x0000:00) counted: refused
+    assert sdo_write(joint, 0x1A00, 0, b"\x03", 0)[0] == 0

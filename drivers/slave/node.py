@@ -324,7 +324,8 @@ class Cia301Node:
         def hook(entry, value):
             if self.store.get(p.mapping, 0) != 0:
                 raise SdoAbortError(Abort.DEVICE_STATE, index=p.mapping, subindex=entry.subindex)
-            self.store.check_mappable(MappingEntry.from_u32(value), p.rx)
+            if value:  # 0 = an unused entry (its default): accepted, checked if counted in sub 0
+                self.store.check_mappable(MappingEntry.from_u32(value), p.rx)
         return hook
 
     def _ttype_hook(self, p: _Pdo):
