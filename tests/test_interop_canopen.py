@@ -355,3 +355,28 @@ def test_pdo_remapped_through_canopen_sends_the_new_layout(network):
     time.sleep(0.1)
     assert arm.joints[nid - 1].store.get(0x6071) == 123
     assert arm.joints[nid - 1].state is Ds402State.READY_TO_SWITCH_ON
+
+
+def test_the_documented_canopen_example_drives_a_joint(network):
+    """docs/examples/canopen_drive.py (shown in docs/PROTOCOL.md) as a user runs it."""
+    import importlib.util
+    net, arm = network
+    spec = importlib.util.spec_from_file_location("canopen_drive", ROOT / "docs" / "examples" / "canopen_drive.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    joint = arm.joints[6]
+    applied = []
+    orig = joint.apply_target
+
+    def spy():
+        orig()
+        applied.append((joint.state, joint.io.tau_command, joint.io.brake_released))
+    joint.apply_target = spy
+    samples = example.drive(net, 7, torque_nm=0.5, hold_s=0.4)
+    assert len(samples) >= 15 and all(b[0] >= a[0] for a, b in zip(samples, samples[1:]))
+    assert all(abs(q - arm.plant.q[6]) < 0.5 for _, q in samples)
+    enabled = [tau for st, tau, brake in applied if st is Ds402State.OPERATION_ENABLED]
+    assert enabled and max(enabled) == pytest.approx(0.5, abs=joint.torque_scale)
+    assert all(brake for st, _, brake in applied if st is Ds402State.OPERATION_ENABLED)
+    assert joint.state is Ds402State.SWITCH_ON_DISABLED and not joint.io.brake_released
+    assert joint.store.get(0x6061) == 10

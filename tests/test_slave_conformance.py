@@ -139,3 +139,10 @@ def test_an_unused_mapping_entry_may_be_cleared_but_not_counted(joint):
     assert sdo_write(joint, 0x1A00, 4, struct.pack("<I", 0x1234_0010), 0)[0] == 0x06020000  # no such object
     assert sdo_write(joint, 0x1A00, 0, b"\x04", 0)[0] == 0x06020000  # sub 4 (0x0000:00) counted: refused
     assert sdo_write(joint, 0x1A00, 0, b"\x03", 0)[0] == 0
+
+
+def test_sync_counter_overflow_changes_only_while_the_cycle_period_is_zero(joint):
+    assert sdo_write(joint, 0x1006, 0, struct.pack("<I", 1000), 0)[0] == 0
+    assert sdo_write(joint, 0x1019, 0, b"\x00", 0)[0] == 0x08000022
+    assert sdo_write(joint, 0x1006, 0, struct.pack("<I", 0), 0)[0] == 0
+    assert sdo_write(joint, 0x1019, 0, b"\x00", 0)[0] == 0 and joint.store.get(0x1019) == 0

@@ -107,8 +107,9 @@ class Cia402Drive(Cia301Node):
         if (self.state, cmd) in ((Ds402State.OPERATION_ENABLED, Command.ENABLE_OPERATION),
                                  (Ds402State.SWITCHED_ON, Command.SWITCH_ON),
                                  (Ds402State.READY_TO_SWITCH_ON, Command.SHUTDOWN),
-                                 (Ds402State.SWITCH_ON_DISABLED, Command.DISABLE_VOLTAGE)):
-            return  # holding the current state: not a transition
+                                 (Ds402State.SWITCH_ON_DISABLED, Command.DISABLE_VOLTAGE),
+                                 (Ds402State.QUICK_STOP_ACTIVE, Command.QUICK_STOP)):
+            return  # holding the current state (a cyclic RPDO repeats it): not a transition
         if cmd is Command.ENABLE_OPERATION and self.store.get(0x6060) != MODE_CST:
             self.counters["refused_transition"] += 1  # only cyclic synchronous torque is offered
             return

@@ -75,6 +75,8 @@ class Cia301Node:
                 store.on_write(p.mapping, sub, self._mapping_entry_hook(p))
             store.on_write(p.comm, 1, self._cob_hook(p))
             store.on_write(p.comm, 2, self._ttype_hook(p))
+        if store.od.has_object(0x1019) and store.od.has_object(0x1006):
+            store.on_write(0x1019, 0, self._sync_overflow_hook)
         self._event_tpdos: list[_Pdo] = []
         """valid TPDOs of an event-driven type (0xFE/0xFF): checked after every frame and tick"""
         self._refresh_pdos()
@@ -327,6 +329,11 @@ class Cia301Node:
             if value:  # 0 = an unused entry (its default): accepted, checked if counted in sub 0
                 self.store.check_mappable(MappingEntry.from_u32(value), p.rx)
         return hook
+
+    def _sync_overflow_hook(self, entry, value):
+        # CiA 301 (0x1019): changed only while the communication cycle period 0x1006 is 0
+        if self.store.get(0x1006):
+            raise SdoAbortError(Abort.DEVICE_STATE, index=0x1019, subindex=0)
 
     def _ttype_hook(self, p: _Pdo):
         def hook(entry, value):
