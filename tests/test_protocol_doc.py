@@ -33,3 +33,29 @@ def test_worked_budget_numbers():
                               (7, 2_000_000, False), (7, 2_000_000, True), (7, 1_000_000, False)):
         b = arm_cycle_budget(n, period, packed=packed)
         assert f"{b.bits_worst:g} | {b.load_worst:.1%} |" in TEXT, (n, period, packed, b.bits_worst, b.load_worst)
+
+
+def test_the_can_utils_recipe_does_what_it_says():
+    """The cansend lines of "From can-utils", fed to the simulated arm in order: each
+    answers as its comment says."""
+    import re
+    from hil.config import load_scenario
+    from sim_target.arm import SimArm
+    block = TEXT[TEXT.index("### From can-utils"):TEXT.index("## CiA 301 / CiA 402")]
+    lines = re.findall(r"cansend vcan0 ([0-9A-F]{3})#([0-9A-F]*)\s+# (.*)", block)
+    assert len(lines) == 6
+    arm = SimArm(load_scenario("lwa3-sinusoid"))
+    arm.power_on(0)
+    answers = []
+    for k, (cob, data, _) in enumerate(lines):
+        answers.append({f.cob_id: f.data for f in arm.handle(int(cob, 16), bytes.fromhex(data), k * 1_000_000)})
+    sdo_expect = re.search(r"-> 583#([0-9A-F]{16})", lines[0][2]).group(1)
+    assert answers[0][0x583] == bytes.fromhex(sdo_expect)
+    assert arm.joints[2].store.get(0x6061) == 10
+    assert {0x280 + j for j in range(1, 8)} <= set(answers[2])  # NMT start: the statusword TPDOs
+    assert {0x180 + j for j in range(1, 8)} | {0x190} <= set(answers[4])  # SYNC: every TPDO1
+    arm.handle(0x603, bytes.fromhex("2B40600007000000"), 6_000_000)
+    arm.handle(0x603, bytes.fromhex("2B4060000F000000"), 6_000_000)
+    assert arm.joints[2].state.value == "operation enabled"
+    arm.handle(0x080, b"\x02", 7_000_000)  # the RPDO1 of the recipe is applied at the next SYNC
+    assert arm.joints[2].store.get(0x2003) == 1000

@@ -1,7 +1,10 @@
-"""Generate the object tables of docs/PROTOCOL.md from the dictionaries.
+"""Generate the object tables of docs/PROTOCOL.md from the dictionaries, and its examples
+from the files the test suite runs.
 
 ``python -m drivers.protocol.docgen`` rewrites the text between the ``<!-- objects:NAME -->`` and
-``<!-- /objects:NAME -->`` markers; ``tests/test_protocol_doc.py`` checks it is current.
+``<!-- /objects:NAME -->`` markers, and between ``<!-- example:FILE -->`` and
+``<!-- /example:FILE -->`` (``docs/examples/FILE``, shown whole); ``tests/test_protocol_doc.py``
+checks it is current.
 """
 from __future__ import annotations
 
@@ -12,7 +15,10 @@ from pathlib import Path
 from drivers.protocol.od import NodeRelative, ObjectDictionary, ft_dictionary, joint_dictionary
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "PROTOCOL.md"
+EXAMPLES = DOC.parent / "examples"
 TABLES = {"joint": joint_dictionary, "ft_sensor": ft_dictionary}
+EXAMPLE_FILES = ("canopen_drive.py",)
+"""examples shown in docs/PROTOCOL.md (each one run by the test suite)"""
 
 
 def object_table(od: ObjectDictionary) -> str:
@@ -38,6 +44,12 @@ def render(text: str) -> str:
         if not pat.search(text):
             raise ValueError(f"{DOC}: marker <!-- objects:{name} --> missing")
         text = pat.sub(lambda m: m.group(1) + object_table(builder()) + "\n" + m.group(2), text)
+    for name in EXAMPLE_FILES:
+        pat = re.compile(rf"(<!-- example:{re.escape(name)} -->\n).*?(<!-- /example:{re.escape(name)} -->)", re.S)
+        if not pat.search(text):
+            raise ValueError(f"{DOC}: marker <!-- example:{name} --> missing")
+        code = (EXAMPLES / name).read_text()
+        text = pat.sub(lambda m: m.group(1) + "```python\n" + code + "```\n" + m.group(2), text)
     return text
 
 
