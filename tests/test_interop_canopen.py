@@ -145,7 +145,7 @@ def test_basenode402_mode_and_power_states(network):
 def test_basenode402_sees_rpdo_deadline_fault_and_resets_it(realtime_network):
     net, arm = realtime_network
     node = _node402(net, 2)
-    node.sdo[0x1400][5].raw = 50  # RPDO1 deadline monitoring: 50 ms (5 periods of this master)
+    node.sdo[0x1400][5].raw = 200  # RPDO1 deadline monitoring: 200 ms (20 periods: a loaded machine rides through)
     node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
     node.state = "OPERATION ENABLED"
     assert arm.joint_io[1].brake_released

@@ -146,3 +146,19 @@ def test_sync_counter_overflow_changes_only_while_the_cycle_period_is_zero(joint
     assert sdo_write(joint, 0x1019, 0, b"\x00", 0)[0] == 0x08000022
     assert sdo_write(joint, 0x1006, 0, struct.pack("<I", 0), 0)[0] == 0
     assert sdo_write(joint, 0x1019, 0, b"\x00", 0)[0] == 0 and joint.store.get(0x1019) == 0
+
+
+def test_mode_written_by_an_rpdo_is_displayed_and_a_refused_one_counted(joint):
+    rpdo2 = 0x300 + NID
+    assert sdo_write(joint, 0x1601, 1, struct.pack("<I", 0x6060_0008), 0)[0] == 0
+    assert sdo_write(joint, 0x1601, 0, b"\x01", 0)[0] == 0
+    assert sdo_write(joint, 0x1401, 1, struct.pack("<I", rpdo2), 0)[0] == 0
+    start(joint, 0)
+    joint.handle(rpdo2, bytes([MODE_CST]), MS)
+    assert joint.store.get(0x6061) == 0  # synchronous: at the next SYNC
+    out = joint.handle(0x080, b"", 2 * MS)
+    assert joint.store.get(0x6060) == joint.store.get(0x6061) == MODE_CST
+    assert [f.data[3] for f in out if f.cob_id == TPDO2] == [MODE_CST]  # the display change is an event
+    joint.handle(rpdo2, bytes([4]), 3 * MS)  # a mode this drive does not offer
+    joint.handle(0x080, b"", 4 * MS)
+    assert joint.store.get(0x6061) == MODE_CST and joint.counters["refused_mode"] == 1
