@@ -31,6 +31,14 @@ EMCY_HEARTBEAT = 0x8130
 EMCY_RPDO_TIMEOUT = 0x8250
 
 
+_HOLDING = frozenset({(Ds402State.OPERATION_ENABLED, Command.ENABLE_OPERATION),
+                      (Ds402State.SWITCHED_ON, Command.SWITCH_ON),
+                      (Ds402State.READY_TO_SWITCH_ON, Command.SHUTDOWN),
+                      (Ds402State.SWITCH_ON_DISABLED, Command.DISABLE_VOLTAGE),
+                      (Ds402State.QUICK_STOP_ACTIVE, Command.QUICK_STOP)})
+"""(state, command) pairs that hold the state: a repeated command, not a transition"""
+
+
 class Cia402Drive(Cia301Node):
     """A CiA 402 drive in cyclic synchronous torque mode (the only mode it offers)."""
 
@@ -84,16 +92,16 @@ class Cia402Drive(Cia301Node):
 
     def _apply_rpdo_values(self, values) -> None:
         for e, v in values:
-            key = (e.index, e.subindex)
-            if key == (0x6040, 0):
+            index = e.index
+            if index == 0x6040 and not e.subindex:
                 self._controlword(v)
-            elif key == (0x6060, 0):
+            elif index == 0x6060 and not e.subindex:
                 try:
                     self._set_mode(v)
                 except SdoAbortError:
                     self.counters["refused_mode"] += 1
             else:
-                self.store.set(e.index, e.subindex, v)
+                self.store.set(index, e.subindex, v)
 
     # ------------------------------------------------------------------ DS402
     def _controlword(self, cw: int) -> None:
@@ -104,11 +112,7 @@ class Cia402Drive(Cia301Node):
             return
         if cmd is None:
             return
-        if (self.state, cmd) in ((Ds402State.OPERATION_ENABLED, Command.ENABLE_OPERATION),
-                                 (Ds402State.SWITCHED_ON, Command.SWITCH_ON),
-                                 (Ds402State.READY_TO_SWITCH_ON, Command.SHUTDOWN),
-                                 (Ds402State.SWITCH_ON_DISABLED, Command.DISABLE_VOLTAGE),
-                                 (Ds402State.QUICK_STOP_ACTIVE, Command.QUICK_STOP)):
+        if (self.state, cmd) in _HOLDING:
             return  # holding the current state (a cyclic RPDO repeats it): not a transition
         if cmd is Command.ENABLE_OPERATION and self.store.get(0x6060) != MODE_CST:
             self.counters["refused_transition"] += 1  # only cyclic synchronous torque is offered
