@@ -271,7 +271,7 @@ def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
         _var(SYNC_WATCHDOG_INDEX, "SYNC watchdog time", U16, RW, 0, unit="ms"),
         _var(0x603F, "Error code", U16, RO, 0, **m),
         # 6: quick stop ramp, stay in quick stop active (a torque drive's ramp is immediate);
-        # 0-4 end in switch on disabled, 5-8 stay (CiA 402 6.3.1)
+        # 0-4 end in switch on disabled, 5-8 stay (CiA 402)
         _var(0x605A, "Quick stop option code", I16, RW, QUICK_STOP_STAY, low=0, high=8),
         _var(0x605E, "Fault reaction option code", I16, RW, 0, low=0, high=2),
         _var(0x6040, "Controlword", U16, RW, 0, **m),

@@ -81,7 +81,7 @@ class Cia402Drive(Cia301Node):
     def _set_mode(self, value: int) -> None:
         """0x6060 written (SDO or RPDO). The drive offers cyclic synchronous torque and "no
         mode" (0); the mode display 0x6061 follows at once when the mode is accepted
-        (CiA 402 6.2.3). Leaving the torque mode while the drive produces torque is refused
+        (CiA 402). Leaving the torque mode while the drive produces torque is refused
         (0x08000022): the drive has no other mode to continue in."""
         if value not in (0, MODE_CST):
             raise SdoAbortError(Abort.VALUE_RANGE, index=0x6060, subindex=0)

@@ -269,7 +269,7 @@ class Cia301Node:
         return out
 
     def event_tpdo_frames(self, now_ns: int) -> list[Frame]:
-        """Event-driven TPDOs (transmission type 0xFE/0xFF, CiA 301 7.5.2.35): sent when a
+        """Event-driven TPDOs (transmission type 0xFE/0xFF, CiA 301): sent when a
         mapped value changed, but not sooner than the inhibit time (sub 3, 100 us) after the
         previous one (a change inside it is sent when it ends), and at least every event
         timer (sub 5, ms) when that is set. The device-profile event of CiA 402 for the
