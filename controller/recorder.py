@@ -384,8 +384,10 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
                     live_now = False
                 elif kind == REC_FRAME and lf.CAN_FRAMES.name in ch:
                     cob, flags, n, data = _FRAME.unpack(payload)
+                    # timestamp_ns: since the start of the cycles (bring-up frames, held until the
+                    # clock starts, have negative ones); log time: the run's epoch + that
                     msg = {"id": cob, "data": data[:n].hex(), "timestamp_ns": t_rel, "direction": "tx" if flags & 1 else "rx"}
-                    add(ch[lf.CAN_FRAMES.name], log_time=t_ns, publish_time=t_ns, sequence=seq,
+                    add(ch[lf.CAN_FRAMES.name], log_time=max(t_ns, 0), publish_time=max(t_ns, 0), sequence=seq,
                         data=lf.CAN_FRAMES.encode(cycle, msg))
                 elif kind == REC_META:
                     meta = json.loads(payload)

@@ -25,7 +25,16 @@ def cmd_run(args) -> int:
     from hil.run import run
     mode = "lockstep" if args.lockstep else "realtime" if args.realtime else None
     return run(args.scenario, bus=args.bus, duration=args.duration, nric=not args.no_nric, mode=mode,
-               out=args.out, force=args.force, live=args.live)
+               out=args.out, force=args.force, live=args.live,
+               record_frames=args.record_frames)
+
+
+def cmd_export(args) -> int:
+    from hil.export import export
+    out, n, complete = export(args.log, args.format, args.out)
+    note = "" if complete else " (the log was cut short: exported as far as it goes)"
+    print(f"export: wrote {n} frames to {out}{note}")
+    return 0
 
 
 def cmd_inspect(args) -> int:
@@ -79,7 +88,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--live", nargs="?", type=int, const=8765, metavar="PORT",
                    help="watch the run in Foxglove: its channels over the Foxglove WebSocket protocol on "
                         "127.0.0.1:PORT (default 8765), decimated to 50 Hz")
+    p.add_argument("--record-frames", action="store_true",
+                   help="log every raw CAN frame to /can/frames (for hil export; off by default)")
     p.set_defaults(func=cmd_run)
+    p = sub.add_parser("export", help="a log's raw CAN frames (/can/frames) as candump, ASC, BLF or TRC")
+    p.add_argument("log", help="MCAP written with --record-frames")
+    p.add_argument("--format", required=True, choices=("candump", "asc", "blf", "trc"),
+                   help="candump -L log, Vector ASC or BLF, PEAK TRC (python-can's writers)")
+    p.add_argument("--out", help="file to write (default: the log's path with .log/.asc/.blf/.trc)")
+    p.set_defaults(func=cmd_export)
     p = sub.add_parser("inspect", help="summarize run logs: topics, timing, bus load, identified impedance")
     p.add_argument("logs", nargs="+", help="MCAP files")
     p.add_argument("--json", action="store_true", help="print a JSON list with one object per file (also for one file)")

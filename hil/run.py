@@ -34,12 +34,13 @@ def default_out(name: str, nric: bool) -> Path:
 
 def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric: bool = True,
         mode: str | None = None, out: str | None = None, force: bool = False, quiet: bool = False,
-        controller=None, live: int | None = None) -> int:
+        controller=None, live: int | None = None, record_frames: bool = False) -> int:
     """``hil run`` as a function; the exit code. ``controller``: your own controller, a
     factory from the nominal model to a ``controller.api.Controller`` (see
     ``controller.daemon.run``; docs/examples/joint_pd.py); it runs in this process, so it
     needs an in-process ``virtual:`` bus. ``live``: a port for the live view (Foxglove
-    WebSocket on localhost, served by the recorder process)."""
+    WebSocket on localhost, served by the recorder process). ``record_frames``: log every
+    raw CAN frame to ``/can/frames`` (``hil export`` writes them as candump/ASC/BLF/TRC)."""
     # diagnostics and progress on stderr, results (the file written, the summary) on stdout
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
     result = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
@@ -48,6 +49,8 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
         if not duration > 0:
             raise ValueError(f"--duration must be > 0 s, got {duration}")
         scen = dataclasses.replace(scen, run=dataclasses.replace(scen.run, duration_s=float(duration)))
+    if record_frames:  # every raw frame to /can/frames (bus.record_frames in YAML)
+        scen = dataclasses.replace(scen, bus=dataclasses.replace(scen.bus, record_frames=True))
     lockstep = (mode or scen.run.mode) == "lockstep"
     spec, note = resolve_bus_spec(bus if bus != "auto" else scen.bus.spec, standalone=False)
     if note:
@@ -186,7 +189,8 @@ def _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say, live=None) -
                             "--scenario", src, m, "--out", str(truth_log)], cwd=ROOT, env=env, stdout=sys.stderr)
     ctl_cmd = [sys.executable, "-m", "controller", "--scenario", src, "--bus", str(spec), "--out", str(ctl_log),
                "--duration", str(scen.run.duration_s), m, "--force"] + ([] if nric else ["--no-nric"]) \
-        + ([] if live is None else ["--live", str(live)])
+        + ([] if live is None else ["--live", str(live)]) \
+        + (["--record-frames"] if scen.bus.record_frames else [])
     # the daemon's own lines are diagnostics here: to our stderr, so that our stdout holds results only
     ctl = subprocess.Popen(ctl_cmd, cwd=ROOT, env=env, stdout=sys.stderr)
     interrupted = False
