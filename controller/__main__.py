@@ -1,6 +1,9 @@
-"""python -m controller --scenario S --bus SPEC --out PATH [--no-nric] [--duration S] [--lockstep|--realtime] [--force] [--summary PATH]
+"""python -m controller --scenario S --bus SPEC --out PATH [--no-nric] [--duration S|inf] [--lockstep|--realtime] [--force] [--summary PATH] [--split-size MB] [--split-duration S]
 
-The controller daemon. Exit codes: 0 done (duration reached, or SIGTERM/SIGINT: clean
+The controller daemon. ``--duration inf`` runs until SIGTERM/SIGINT (a service);
+``--split-size``/``--split-duration`` rotate the log into complete MCAP files
+``STEM_00000.mcap``, ``STEM_00001.mcap``, ... (``logformat.split``). Exit codes: 0 done
+(duration reached, or SIGTERM/SIGINT: clean
 stop), 2 bad input (config, arguments, bus, budget, log path), 1 runtime fault (node lost,
 EMCY, limit breach), with a one-line reason on stderr. ``--summary PATH``: the run's
 result as one JSON object (``SUMMARY_KEYS``), for programs (``hil jitter``) instead of
@@ -15,7 +18,7 @@ from pathlib import Path
 
 
 SUMMARY_KEYS = ("exit_code", "reason", "cycles", "missed", "stale", "saturated", "rate_limited", "dropped_records",
-                "timing", "bus_load")
+                "timing", "timing_hist", "bus_load")
 """what ``--summary`` writes: the fields of ``controller.daemon.RunResult`` of those names"""
 
 
@@ -34,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", help="MCAP log to write (required unless --no-log)")
     ap.add_argument("--no-log", action="store_true", help="run without the recorder (timing baseline)")
     ap.add_argument("--no-nric", action="store_true", help="impedance control alone (tau = tau_c on the real state)")
-    ap.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
+    ap.add_argument("--duration", type=float, help="run length [s] (default: the scenario's; inf: until SIGTERM/SIGINT)")
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", action="store_true")
     mode.add_argument("--realtime", action="store_true")
@@ -44,6 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--record-frames", action="store_true", help="log every raw CAN frame to /can/frames")
     ap.add_argument("--no-record-own", action="store_true",
                     help="log only the measured state, wrench and timing (not the controller's own messages)")
+    ap.add_argument("--split-size", type=float, metavar="MB",
+                    help="rotate the log: a new complete MCAP file after MB megabytes (10^6 bytes)")
+    ap.add_argument("--split-duration", type=float, metavar="S",
+                    help="rotate the log: a new complete MCAP file every S seconds of log time")
+    ap.add_argument("--run-id", help=argparse.SUPPRESS)  # shared by split parts of one run (hil run)
     ap.add_argument("--summary", metavar="PATH",
                     help="write the run's result as one JSON object: " + ", ".join(SUMMARY_KEYS))
     args = ap.parse_args(argv)
@@ -61,7 +69,14 @@ def main(argv: list[str] | None = None) -> int:
             import dataclasses
             view = dataclasses.replace(view, bus=dataclasses.replace(view.bus, record_frames=True))
         if args.duration is not None and not (args.duration > 0):
-            raise ConfigError(f"--duration must be > 0 s, got {args.duration}")
+            raise ConfigError(f"--duration must be > 0 s (inf: until SIGTERM/SIGINT), got {args.duration}")
+        from logformat.split import Split
+        try:
+            split = Split.from_cli(args.split_size, args.split_duration)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        if split is not None and args.no_log:
+            raise ConfigError("--split-size/--split-duration rotate the log: not with --no-log")
         spec, _ = resolve_bus_spec(args.bus, standalone=True)
     except (ConfigError, BusSpecError) as exc:
         print(f"controller: {exc}", file=sys.stderr)
@@ -96,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
                                                                       "run.lockstep": str(lockstep)},
                             {urdf.name: urdf.read_bytes()}, record_own=not args.no_record_own,
                             blocking=lockstep, frames=view.bus.record_frames,
-                            background_cpu=background_cpu() if not lockstep and not args.no_rt else None)
+                            background_cpu=background_cpu() if not lockstep and not args.no_rt else None,
+                            split=split, run_id=args.run_id)
     except _NoLog:
         pass
     except (RecorderError, OSError) as exc:
@@ -127,6 +143,11 @@ def main(argv: list[str] | None = None) -> int:
         print("controller: timing " + json.dumps(res.timing), flush=True)
     if res.bus_load:
         print(f"controller: {describe_bus_load(res.bus_load)}", flush=True)
+    if split is not None and args.out:
+        from logformat.split import part_path, run_files
+        parts = run_files(args.out)
+        args.out = (f"{len(parts)} files {part_path(args.out, 0)} .. {parts[-1].name}" if parts
+                    else f"none ({part_path(args.out, 0)} not written)")
     if args.summary:
         Path(args.summary).write_text(json.dumps({k: getattr(res, k) for k in SUMMARY_KEYS}) + "\n")
     if res.exit_code == 0:

@@ -8,13 +8,15 @@ The daemon owns time and the loop (ros2_control's read / update / write, DESIGN 
   scenario's NRIC/impedance controller, or your own), the safety chain;
 - write: the RPDOs, then one record to the recorder child.
 
-SIGTERM and SIGINT end the run cleanly: hold gravity, close the brakes, disable, stop the
+A run lasts ``duration_s`` (``math.inf``: until stopped). SIGTERM and SIGINT end the run cleanly: hold gravity, close the brakes, disable, stop the
 nodes, finish the MCAP, exit 0. A fault (node lost, EMCY, limit breach, non-finite value)
 stops the arm safely (quick stop, brakes), records and prints a one-line reason, exits 1.
 """
 from __future__ import annotations
 
 import dataclasses
+import itertools
+import math
 import signal
 import time
 from dataclasses import dataclass, field
@@ -28,6 +30,7 @@ from controller.nric import ImpedanceController
 from controller.recorder import Recorder
 from controller.safety import JointLimits, SafetyChain
 from controller.scheduler import LockstepClock, PeriodicScheduler, Tick
+from controller.stats import TimingStats
 from controller.tare import FtTare
 from drivers.errors import BusBusyError, DriverError
 from drivers.master.driver import ArmDriver
@@ -51,6 +54,8 @@ class RunResult:
     bus_load: dict = field(default_factory=dict)
     timing: dict = field(default_factory=dict)
     """wake lateness / compute / rx percentiles [us] and misses per 10,000 cycles"""
+    timing_hist: dict = field(default_factory=dict)
+    """the histograms behind ``timing``: series -> [[bucket lower bound us, width us, count], ...]"""
 
 
 class StopFlag:
@@ -68,6 +73,7 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool = Tr
 
     ``controller``: a factory from the nominal model to a :class:`controller.api.Controller`;
     default the scenario's impedance controller with NRIC on or off (``nric``).
+    ``duration_s``: the run's length [s]; ``math.inf`` runs until ``stop`` is set (SIGTERM/SIGINT).
     ``progress(k, missed)`` is called after every cycle, ``log(line)`` for what to tell the user."""
     r, c = view.robot, view.controller
     period_ns = view.run.period_ns
@@ -87,27 +93,6 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool = Tr
         controller, label, duration_s, stop, realtime_setup)
 
 
-class TimingTrace:
-    """Per-cycle wake lateness, compute and rx times [ns] of the cycles run so far."""
-
-    def __init__(self, n_cycles: int):
-        self.wake, self.compute, self.rx = (np.zeros(n_cycles, dtype=np.int64) for _ in range(3))
-        self.done = 0
-
-    def add(self, k: int, wake_late_ns: int, compute_ns: int, rx_ns: int) -> None:
-        self.wake[k], self.compute[k], self.rx[k] = wake_late_ns, compute_ns, rx_ns
-        self.done = k + 1
-
-    def summary(self, missed: int, elapsed_ns: int | None) -> dict:
-        """:func:`timing_summary`, plus the wall time [s] from the first deadline to the end
-        of the last cycle (real time)."""
-        n = self.done
-        out = timing_summary(self.wake[:n], self.compute[:n], self.rx[:n], missed, n)
-        if elapsed_ns is not None:
-            out["elapsed_s"] = round(elapsed_ns * 1e-9, 6)
-        return out
-
-
 class ControlLoop:
     """The loop around one :class:`ArmDriver`: bring-up, warm-up, the cycles (read, update,
     write), the clean stop, or the safe stop on a fault."""
@@ -123,7 +108,8 @@ class ControlLoop:
         """index of the current cycle (-1 before the first)"""
         self.t_start = time.monotonic_ns()
         """log time 0 on the monotonic clock: the first deadline once the cycles start"""
-        self.trace: TimingTrace | None = None
+        self.stats = TimingStats()
+        """the timing statistics, fixed size (``controller.stats``), allocated and warmed before bring-up"""
         self.clock: PeriodicScheduler | LockstepClock | None = None
         self.state: ArmState | None = None
         """the last measured state"""
@@ -148,8 +134,10 @@ class ControlLoop:
             realtime_setup=None) -> RunResult:
         res, drv = self.res, self.drv
         try:
+            if not duration_s > 0:
+                raise ValueError(f"duration must be > 0 s (math.inf: until stopped), got {duration_s}")
             self._start(make_controller, label, realtime_setup)
-            self._cycles(max(1, round(duration_s / self.period_s)), stop)
+            self._cycles(None if math.isinf(duration_s) else max(1, round(duration_s / self.period_s)), stop)
             why = f"stopped by {stop.set_by}" if stop.set_by else f"duration {duration_s:g} s reached"
             self._clean_stop(why)
         except BusBusyError as exc:  # another master owns the bus: touch nothing, send nothing
@@ -184,6 +172,10 @@ class ControlLoop:
             self.res.rt_report = realtime_setup()
             for line in self.res.rt_report:
                 self.log(f"controller: {line}")
+        # the loop's own structures are fixed-size whatever the duration (nothing to
+        # populate or lock in proportion to the run); the statistics' binning kernel is
+        # compiled or loaded here, before bring-up arms the heartbeats and the first SYNC
+        self.stats.warm()
         self.model = model = NominalModel(r.urdf_path, r.task_dim, gravity=r.gravity,
                                           mass_scale=c.nominal.mass_scale, armature=c.nominal.armature)
         self.ctl = make_controller(model)
@@ -203,9 +195,10 @@ class ControlLoop:
             drv.service()
         self.ctl.restart()  # the first real cycle starts the controller from the measured state
 
-    def _cycles(self, n_cycles: int, stop: StopFlag) -> None:
+    def _cycles(self, n_cycles: int | None, stop: StopFlag) -> None:
+        """``n_cycles`` cycles, or (None) until ``stop`` is set."""
         drv, res = self.drv, self.res
-        self.trace = trace = TimingTrace(n_cycles)
+        stats = self.stats
         # the measured bus load covers the cyclic run (heartbeats included), not bring-up
         drv.stats.frames_tx[:] = [0] * 9
         drv.stats.frames_rx[:] = [0] * 9
@@ -214,7 +207,7 @@ class ControlLoop:
         if self.recorder is not None:  # log time 0 on the system-wide monotonic clock (other processes)
             self.recorder.metadata("clock", {"t0_monotonic_ns": str(self.t_start), "log_time": "lockstep: cycle x period"
                                              if self.lockstep else "real time: deadline index x period since t0"})
-        for k in range(n_cycles):
+        for k in range(n_cycles) if n_cycles is not None else itertools.count():
             self.k = k
             if stop.set_by:
                 break
@@ -225,12 +218,12 @@ class ControlLoop:
             command, internals, wrench = self.update(state)
             self.write(command)
             compute_ns = time.perf_counter_ns() - t0
-            trace.add(k, tick.wake_late_ns, compute_ns, state.rx_ns)
+            stats.add(tick.wake_late_ns, compute_ns, state.rx_ns)
             if self.progress is not None:
                 self.progress(k, res.missed)
             self.record(tick, state, wrench, command, internals,
                         LoopTiming(tick.wake_late_ns, compute_ns, state.rx_ns, tick.missed > 0, stale_nodes, late_frames))
-        res.cycles = trace.done
+        res.cycles = stats.done
 
     def read(self) -> tuple[ArmState, int, int]:
         """SYNC and collect: (the measured state, nodes whose TPDO was missing at the receive
@@ -286,11 +279,17 @@ class ControlLoop:
         if self.recorder is not None:
             self.recorder.metadata("bus_load", {k: str(v) for k, v in res.bus_load.items()})
 
+    def _timing(self, elapsed_ns: int | None) -> None:
+        """The run's timing summary and its histograms, from the fixed-size statistics."""
+        full = self.stats.summary(self.res.missed, elapsed_ns, histograms=True)
+        self.res.timing = {k: v for k, v in full.items() if not k.endswith("_hist")}
+        self.res.timing_hist = {k[:-5]: v for k, v in full.items() if k.endswith("_hist")}
+
     def _clean_stop(self, why: str) -> None:
         """Bus load and timing of the run, then hold gravity for one cycle, brakes, disable, NMT stop."""
         res, drv = self.res, self.drv
         self._log_bus_load(res.cycles * self.period_ns if self.lockstep else time.monotonic_ns() - self.t_start)
-        res.timing = self.trace.summary(res.missed, self._elapsed_ns(time.monotonic_ns()))
+        self._timing(self._elapsed_ns(time.monotonic_ns()))
         hold = None
         if res.cycles:  # a signal before the first cycle: nothing to hold yet
             lim = self.safety.limits.tau_max
@@ -309,7 +308,7 @@ class ControlLoop:
         t_fault = time.monotonic_ns()
         res.cycles = max(self.k, 0)
         self.event("fault", reason)
-        if self.trace is not None:  # the bus load and counters of the cycles that ran
+        if self.clock is not None:  # the bus load and counters of the cycles that ran
             self._log_bus_load(res.cycles * self.period_ns if self.lockstep else t_fault - self.t_start)
         # quick stop and NMT stop go once to all; SDO only to the nodes still heard, all at
         # once: a dead arm does not hold the stop one SDO timeout per node
@@ -320,8 +319,8 @@ class ControlLoop:
             problems = [str(exc)]
         if problems:
             self.event("fault", f"fault stop: {'; '.join(problems)}")  # part of the fault's handling
-        if self.trace is not None:  # the cycles that ran before the fault
-            res.timing = self.trace.summary(res.missed, self._elapsed_ns(t_fault))
+        if self.clock is not None:  # the cycles that ran before the fault
+            self._timing(self._elapsed_ns(t_fault))
 
 
 class _Fault(Exception):

@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 import logformat as lf
+from logformat.split import Split, SplitWriter, remove_probe, run_files
 
 if TYPE_CHECKING:
     from controller.api import Command, Internals, LoopTiming, Wrench
@@ -92,7 +93,7 @@ class Layout:
 
 
 def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str],
-           background_cpu: int | None = None) -> None:
+           background_cpu: int | None = None, split: Split | None = None, run_id: str | None = None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     os.close(fd_w)
@@ -105,7 +106,7 @@ def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments:
         except OSError:
             pass
     try:
-        _write_log(fd_r, path, n, metadata, attachments, topics)
+        _write_log(fd_r, path, n, metadata, attachments, topics, split, run_id)
     except Exception as exc:  # noqa: BLE001 - any failure ends the log, never the control
         # disk full, file size limit, file system gone, an undecodable record: say so and
         # exit; the parent sees the pipe break, reports it and keeps controlling (the log is
@@ -117,12 +118,11 @@ def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments:
         os._exit(3)
 
 
-def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str]) -> None:
-    from mcap.writer import CompressionType, Writer
-
+def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str],
+              split: Split | None = None, run_id: str | None = None) -> None:
     layouts = {REC_CYCLE: Layout(n, CYCLE_TOPICS), REC_CYCLE_INTERNALS: Layout(n, CYCLE_TOPICS + INTERNALS_TOPICS)}
-    with open(path, "wb") as fh:
-        w = Writer(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+    # one MCAP at ``path``, or its split parts (logformat.split)
+    with SplitWriter(path, split, chunk_size=CHUNK_SIZE, role="controller", run_id=run_id) as w:
         w.start(profile="", library="lwa3-hil controller recorder")
         ch = {}
         for topic in topics:
@@ -194,7 +194,10 @@ class Recorder:
 
     def __init__(self, path: str | Path, n_joints: int, metadata: dict[str, str],
                  attachments: dict[str, bytes] | None = None, *, record_own: bool = True,
-                 blocking: bool = False, frames: bool = False, background_cpu: int | None = None):
+                 blocking: bool = False, frames: bool = False, background_cpu: int | None = None,
+                 split: Split | None = None, run_id: str | None = None):
+        """``split``: rotate the log (``logformat.split``: ``STEM_00000.mcap``, ...);
+        ``run_id``: the id the parts carry (shared with the sim's truth parts)."""
         self.path = Path(path)
         try:  # refuse an unwritable path or a full disk before anything starts
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -209,6 +212,12 @@ class Recorder:
                                   f"(at least {MIN_FREE_BYTES / 2**20:.0f} MiB expected)")
         except OSError as exc:
             raise RecorderError(exc.errno, f"cannot write the log {self.path}: {exc.strerror}") from None
+        if split is not None and split.active:
+            remove_probe(self.path)  # the parts carry the log
+            old = run_files(self.path)
+            if old:  # never mix two runs' parts under one name
+                raise RecorderError(17, f"cannot write the split log {self.path}: {len(old)} parts of an earlier "
+                                        f"run exist ({old[0]} ...); choose another --out or remove them")
         self._layouts = (Layout(n_joints, CYCLE_TOPICS), Layout(n_joints, CYCLE_TOPICS + INTERNALS_TOPICS))
         self.dropped = 0
         self.sent = 0
@@ -224,7 +233,8 @@ class Recorder:
                   and (frames or t is not lf.CAN_FRAMES)]
         ctx = mp.get_context("fork")
         self._proc = ctx.Process(target=_child, args=(r, w, str(self.path), n_joints, metadata,
-                                                      attachments or {}, topics, background_cpu), daemon=False,
+                                                      attachments or {}, topics, background_cpu, split, run_id),
+                                 daemon=False,
                                  name="lwa3-recorder")
         self._proc.start()
         os.close(r)

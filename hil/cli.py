@@ -24,8 +24,9 @@ def cmd_bus_demo(args) -> int:
 def cmd_run(args) -> int:
     from hil.run import run
     mode = "lockstep" if args.lockstep else "realtime" if args.realtime else None
+    from logformat.split import Split
     return run(args.scenario, bus=args.bus, duration=args.duration, nric=not args.no_nric, mode=mode,
-               out=args.out, force=args.force)
+               out=args.out, force=args.force, split=Split.from_cli(args.split_size, args.split_duration))
 
 
 def cmd_inspect(args) -> int:
@@ -38,9 +39,9 @@ def cmd_inspect(args) -> int:
     text, rc = inspect_files(args.logs, args.json, args.smooth)
     print(text)
     if args.plot:
-        from hil.mcaplog import read_log
+        from hil.mcaplog import read_logs
         from hil.plot import plot_logs
-        out, _ = plot_logs([read_log(p) for p in args.logs], args.plot)
+        out, _ = plot_logs(read_logs(args.logs), args.plot)  # a split run's parts: one curve
         if not args.json:
             print(f"plot: {out}")
     return rc
@@ -66,13 +67,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run a scenario: sim target + controller, one merged MCAP, a summary")
     p.add_argument("scenario", help="scenario name (hil scenarios) or YAML path")
     p.add_argument("--bus", default="auto", help="INTERFACE:CHANNEL or auto (vcan0, else in-process virtual)")
-    p.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
+    p.add_argument("--duration", type=float, help="run length [s] (default: the scenario's; inf: until SIGTERM/SIGINT)")
     p.add_argument("--no-nric", action="store_true", help="impedance control alone")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", action="store_true")
     mode.add_argument("--realtime", action="store_true")
     p.add_argument("--out", help="MCAP to write (default logs/<timestamp>-<scenario>[-nonric].mcap)")
     p.add_argument("--force", action="store_true", help="run even if the bus budget exceeds 100%%")
+    p.add_argument("--split-size", type=float, metavar="MB",
+                   help="rotate the logs (no merge): a new complete MCAP file after MB megabytes, OUT_00000.mcap, ...")
+    p.add_argument("--split-duration", type=float, metavar="S",
+                   help="rotate the logs (no merge): a new complete MCAP file every S seconds of log time")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("inspect", help="summarize run logs: topics, timing, bus load, identified impedance")
     p.add_argument("logs", nargs="+", help="MCAP files")

@@ -1,14 +1,18 @@
-"""``hil inspect LOG.mcap [...] [--json]``: the analysis of :mod:`hil.analysis` as text or JSON."""
+"""``hil inspect LOG.mcap [...] [--json]``: the analysis of :mod:`hil.analysis` as text or JSON. The split
+parts of one run (``--split-size``/``--split-duration``) are analysed as one run."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 from hil.analysis import SMOOTH_S, analyze
-from hil.mcaplog import read_log
+from hil.mcaplog import read_logs
 
 
 def format_text(r: dict) -> str:
-    lines = [f"{r['file']}: {r['cycles']} cycles, {r['duration_s']} s" + ("" if r["complete"] else "  [incomplete]")]
+    lines = [f"{r['file']}" + (f" .. {Path(r['files'][-1]).name} ({len(r['files'])} split files, one run)"
+                               if "files" in r else "")
+             + f": {r['cycles']} cycles, {r['duration_s']} s" + ("" if r["complete"] else "  [incomplete]")]
     if r.get("note"):
         lines.append(f"  note: {r['note']}")
     lines.append("  topics:")
@@ -57,8 +61,11 @@ def format_text(r: dict) -> str:
 
 def inspect_files(paths: list[str], as_json: bool, smooth_s: float = SMOOTH_S) -> tuple[str, int]:
     results = []
-    for p in paths:
-        results.append(analyze(read_log(p), smooth_s))
+    for log in read_logs(paths):
+        r = analyze(log, smooth_s)
+        if len(log.files) > 1:
+            r["files"] = [str(f) for f in log.files]
+        results.append(r)
     if as_json:
         return json.dumps(results[0] if len(results) == 1 else results, indent=None), 0
     return "\n".join(format_text(r) for r in results), 0

@@ -1,7 +1,9 @@
 """Reading and merging MCAP logs (the mcap package), tolerant of a killed run's file; messages
-decoded by ``logformat`` (non-finite values are null, read as None)."""
+decoded by ``logformat`` (non-finite values are null, read as None). The split parts of one
+run (``logformat.split``: the same run id) are read as one run (:func:`read_logs`)."""
 from __future__ import annotations
 
+import heapq
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -11,6 +13,7 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 import logformat as lf
+from logformat.split import SPLIT_META
 
 
 @dataclass
@@ -23,11 +26,13 @@ class Log:
     complete: bool = True
     """False when the file had no summary (a killed run): read as far as it goes"""
     note: str = ""
+    files: list[Path] = field(default_factory=list)
+    """the files read (several: the split parts of one run, in order)"""
 
 
 def read_log(path: str | Path) -> Log:
     path = Path(path)
-    log = Log(path)
+    log = Log(path, files=[path])
     with path.open("rb") as fh:
         try:
             reader = make_reader(fh)
@@ -62,38 +67,77 @@ def read_log(path: str | Path) -> Log:
     return log
 
 
+def read_logs(paths) -> list[Log]:
+    """The logs of ``paths``, the split parts of one run (same run id in their ``split``
+    metadata) read as one :class:`Log` (messages per topic in the parts' order, metadata
+    and attachments of all, complete only if every part is), at the place of its first part."""
+    out: list[Log] = []
+    runs: dict[str, list[Log]] = {}
+    for p in paths:
+        log = read_log(p)
+        run_id = log.metadata.get(SPLIT_META, {}).get("run_id")
+        if run_id is None:
+            out.append(log)
+            continue
+        if run_id not in runs:
+            runs[run_id] = []
+            out.append(runs[run_id])  # placeholder, replaced below
+        runs[run_id].append(log)
+    return [_join(x) if isinstance(x, list) else x for x in out]
+
+
+def _join(parts: list[Log]) -> Log:
+    parts = sorted(parts, key=lambda g: (g.metadata[SPLIT_META].get("role", ""), int(g.metadata[SPLIT_META]["index"])))
+    if len(parts) == 1:
+        return parts[0]
+    log = Log(parts[0].path, files=[g.path for g in parts])
+    for g in parts:
+        for topic, msgs in g.messages.items():
+            log.messages.setdefault(topic, []).extend(msgs)
+        log.metadata.update(g.metadata)  # the last part's end-of-run records (bus load, watchdogs) win
+        log.attachments += [a for a in g.attachments if a not in log.attachments]
+    log.metadata[SPLIT_META] = {"run_id": parts[0].metadata[SPLIT_META]["run_id"], "files": str(len(parts))}
+    log.complete = all(g.complete for g in parts)
+    log.note = "; ".join(f"{g.path.name}: {g.note}" for g in parts if g.note)
+    return log
+
+
+def _records(src, w: Writer, sch: dict, chs: dict):
+    """The messages of one input, in file order, as (log time, output channel, record);
+    schemas, channels, metadata and attachments go to ``w`` on the way."""
+    with open(src, "rb") as fh:
+        for rec in StreamReader(fh, skip_magic=False).records:
+            # schemas and channels repeat in the summary section: register each once
+            if isinstance(rec, Schema):
+                if rec.id not in sch:
+                    sch[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel):
+                if rec.id in chs:
+                    continue
+                chs[rec.id] = w.register_channel(rec.topic, rec.message_encoding, sch.get(rec.schema_id, 0),
+                                                 dict(rec.metadata))
+            elif isinstance(rec, Message) and rec.channel_id in chs:
+                yield rec.log_time, chs[rec.channel_id], rec
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, dict(rec.metadata))
+            elif isinstance(rec, Attachment):
+                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+
+
 def merge(out: str | Path, *inputs: str | Path, extra_metadata: dict[str, dict[str, str]] | None = None) -> int:
     """Write one MCAP with every schema, channel, message, metadata record and attachment
-    of the inputs (messages in log-time order), plus ``extra_metadata``. Returns the
-    message count."""
-    items = []
+    of the inputs, plus ``extra_metadata``. Messages are interleaved by log time as they
+    stream in (each input's own order kept; memory does not grow with the run: nothing
+    is held but one record per input). Returns the message count."""
+    n = 0
     with open(out, "wb") as fo:
         w = Writer(fo, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
         w.start(profile="", library="lwa3-hil hil run")
-        for src in inputs:
-            with open(src, "rb") as fh:
-                sch: dict[int, int] = {}
-                chs: dict[int, int] = {}
-                for rec in StreamReader(fh, skip_magic=False).records:
-                    # schemas and channels repeat in the summary section: register each once
-                    if isinstance(rec, Schema):
-                        if rec.id not in sch:
-                            sch[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
-                    elif isinstance(rec, Channel):
-                        if rec.id in chs:
-                            continue
-                        chs[rec.id] = w.register_channel(rec.topic, rec.message_encoding, sch.get(rec.schema_id, 0),
-                                                         dict(rec.metadata))
-                    elif isinstance(rec, Message) and rec.channel_id in chs:
-                        items.append((rec.log_time, chs[rec.channel_id], rec))
-                    elif isinstance(rec, Metadata):
-                        w.add_metadata(rec.name, dict(rec.metadata))
-                    elif isinstance(rec, Attachment):
-                        w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+        streams = [_records(src, w, {}, {}) for src in inputs]
+        for t, ch, rec in heapq.merge(*streams, key=lambda x: x[0]):
+            w.add_message(ch, log_time=t, publish_time=rec.publish_time, data=rec.data, sequence=rec.sequence)
+            n += 1
         for name, md in (extra_metadata or {}).items():
             w.add_metadata(name, md)
-        items.sort(key=lambda x: x[0])
-        for t, ch, rec in items:
-            w.add_message(ch, log_time=t, publish_time=rec.publish_time, data=rec.data, sequence=rec.sequence)
         w.finish()
-    return len(items)
+    return n

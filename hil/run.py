@@ -5,8 +5,12 @@ lock-step the sim target is driven in the daemon's own thread (``sim_target.inli
 thread hand-over per frame), in real time it runs in a thread of this process; on
 socketcan or udp_multicast both run as their own processes (``python -m sim_target``,
 ``python -m controller``). The sim's ``/sim/truth`` file is merged into the run's MCAP.
-Ctrl-C stops everything cleanly (the daemon's clean stop; the child processes get the
-signal too and are waited for), and the log is finished.
+Ctrl-C or SIGTERM stops everything cleanly (the daemon's clean stop; the child processes
+get the signal too and are waited for), and the log is finished; ``duration=math.inf``
+(``--duration inf``) runs until then. With a ``split`` (``--split-size``/``--split-duration``)
+the daemon's log and the sim's ``/sim/truth`` are written straight to rotated files
+``OUT_00000.mcap``, ... and ``OUT.truth_00000.mcap``, ... (``logformat.split``; one run id,
+so that ``hil inspect OUT*.mcap`` reads them as one run) instead of being merged at the end.
 """
 from __future__ import annotations
 
@@ -34,16 +38,17 @@ def default_out(name: str, nric: bool) -> Path:
 
 def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric: bool = True,
         mode: str | None = None, out: str | None = None, force: bool = False, quiet: bool = False,
-        controller=None) -> int:
+        controller=None, split=None) -> int:
     """``hil run`` as a function; the exit code. ``controller``: your own controller, a
     factory from the nominal model to a ``controller.api.Controller`` (see
     ``controller.daemon.run``; docs/examples/joint_pd.py); it runs in this process, so it
-    needs an in-process ``virtual:`` bus."""
+    needs an in-process ``virtual:`` bus. ``duration``: [s], ``math.inf`` until SIGTERM/SIGINT;
+    ``split``: a ``logformat.split.Split`` to rotate the logs."""
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     scen = load_scenario(scenario)
     if duration is not None:
         if not duration > 0:
-            raise ValueError(f"--duration must be > 0 s, got {duration}")
+            raise ValueError(f"--duration must be > 0 s (inf: until SIGTERM/SIGINT), got {duration}")
         scen = dataclasses.replace(scen, run=dataclasses.replace(scen.run, duration_s=float(duration)))
     lockstep = (mode or scen.run.mode) == "lockstep"
     spec, note = resolve_bus_spec(bus if bus != "auto" else scen.bus.spec, standalone=False)
@@ -60,6 +65,8 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
     say(f"hil: {verdict.message}")
     out_path = Path(out) if out else default_out(scen.name, nric)
     out_path.parent.mkdir(parents=True, exist_ok=True)
+    if split is not None and split.active:
+        return _split_run(scen, spec, lockstep, nric, out_path, split, say, controller)
     tmp = Path(tempfile.mkdtemp(prefix="hil-run-"))
     ctl_log, truth_log = tmp / "controller.mcap", tmp / "truth.mcap"
     t0 = time.monotonic()
@@ -77,6 +84,33 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
     for p in (ctl_log, truth_log):
         p.unlink(missing_ok=True)
     tmp.rmdir()
+    return rc
+
+
+def truth_path(out: Path) -> Path:
+    """Where a split run's ``/sim/truth`` parts go: ``OUT.truth_00000.mcap``, ..."""
+    return out.with_name(f"{out.stem}.truth{out.suffix or '.mcap'}")
+
+
+def _split_run(scen, spec, lockstep, nric, out_path: Path, split, say, controller) -> int:
+    """Both logs rotated straight into their parts (nothing merged at the end: a day's run
+    is not copied once more)."""
+    import uuid
+    from logformat.split import run_files
+    for p in (out_path, truth_path(out_path)):
+        if run_files(p):
+            raise ValueError(f"--out {out_path}: {run_files(p)[0]} exists; choose another --out or remove the old parts")
+    run_id = uuid.uuid4().hex
+    t0 = time.monotonic()
+    if spec.interface == "virtual":
+        rc = _in_process(scen, spec, lockstep, nric, out_path, truth_path(out_path), say, controller,
+                         split=split, run_id=run_id)
+    else:
+        rc = _processes(scen, spec, lockstep, nric, out_path, truth_path(out_path), say, split=split, run_id=run_id)
+    parts = run_files(out_path) + run_files(truth_path(out_path))
+    say(f"hil: wrote {len(parts)} files {parts[0].name} .. {parts[-1].name} in {out_path.parent} "
+        f"({time.monotonic() - t0:.1f} s wall); read them as one run: hil inspect "
+        f"{out_path.with_name(out_path.stem)}*.mcap" if parts else "hil: no log written")
     return rc
 
 
@@ -106,7 +140,7 @@ def _progress_printer(say, period_s: float, every_s: float = 1.0):
     return progress
 
 
-def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=None) -> int:
+def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=None, split=None, run_id=None) -> int:
     from controller.daemon import StopFlag, run as run_daemon
     from controller.recorder import Recorder
     from sim_target.arm import SimArm
@@ -116,7 +150,7 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
 
     view = controller_view(scen)
     arm = SimArm(scen, lockstep=lockstep)
-    arm.truth = TruthWriter(truth_log, flatten(scen))
+    arm.truth = TruthWriter(truth_log, flatten(scen), split=split, run_id=run_id)
     if lockstep:  # the sim in the daemon's thread, frames in order through InlineSimBus
         sim_bus, runner = None, None
         bus = InlineSimBus(arm, channel=spec.channel)
@@ -125,7 +159,8 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
         runner = SimRunner(sim_bus, arm).start()
     urdf = Path(view.robot.urdf_path)
     rec = Recorder(ctl_log, view.robot.dof, flatten(view) | {"run.nric": str(nric), "run.lockstep": str(lockstep)},
-                   {urdf.name: urdf.read_bytes()}, blocking=lockstep, frames=view.bus.record_frames)
+                   {urdf.name: urdf.read_bytes()}, blocking=lockstep, frames=view.bus.record_frames,
+                   split=split, run_id=run_id)
     stop = StopFlag()
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -147,23 +182,36 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
     return res.exit_code
 
 
-def _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say) -> int:
+def _split_args(split, run_id) -> list[str]:
+    if split is None:
+        return []
+    return ((["--split-size", repr(split.max_bytes / 1e6)] if split.max_bytes else [])
+            + (["--split-duration", repr(split.max_ns / 1e9)] if split.max_ns else []) + ["--run-id", run_id])
+
+
+def _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say, split=None, run_id=None) -> int:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     m = "--lockstep" if lockstep else "--realtime"
     src = scen.source
     sim = subprocess.Popen([sys.executable, "-m", "sim_target", "--robot", scen.robot.model, "--bus", str(spec),
-                            "--scenario", src, m, "--out", str(truth_log)], cwd=ROOT, env=env)
+                            "--scenario", src, m, "--out", str(truth_log), *_split_args(split, run_id)],
+                           cwd=ROOT, env=env)
     ctl_cmd = [sys.executable, "-m", "controller", "--scenario", src, "--bus", str(spec), "--out", str(ctl_log),
-               "--duration", str(scen.run.duration_s), m, "--force"] + ([] if nric else ["--no-nric"])
+               "--duration", str(scen.run.duration_s), m, "--force", *_split_args(split, run_id)] + ([] if nric else ["--no-nric"])
     ctl = subprocess.Popen(ctl_cmd, cwd=ROOT, env=env)
     interrupted = False
-    while True:
-        try:
-            rc = ctl.wait()
-            break
-        except KeyboardInterrupt:  # the children got SIGINT too (same process group)
-            interrupted = True
-            ctl.send_signal(signal.SIGINT)
+    # SIGTERM to hil run alone (a service manager, kill PID): the daemon's clean stop
+    old_term = signal.signal(signal.SIGTERM, lambda *_: ctl.send_signal(signal.SIGTERM))
+    try:
+        while True:
+            try:
+                rc = ctl.wait()
+                break
+            except KeyboardInterrupt:  # the children got SIGINT too (same process group)
+                interrupted = True
+                ctl.send_signal(signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
     sim.send_signal(signal.SIGTERM)
     try:
         sim.wait(30)

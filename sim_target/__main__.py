@@ -31,6 +31,9 @@ def main(argv: list[str] | None = None) -> int:
     mode.add_argument("--realtime", action="store_true")
     ap.add_argument("--seed", type=int)
     ap.add_argument("--out", help="write /sim/truth (true f_ext, friction, q, dq per cycle) to this MCAP file")
+    ap.add_argument("--split-size", type=float, metavar="MB", help="rotate --out: a new MCAP file after MB megabytes")
+    ap.add_argument("--split-duration", type=float, metavar="S", help="rotate --out: a new MCAP file every S s")
+    ap.add_argument("--run-id", help=argparse.SUPPRESS)  # shared with the daemon's parts (hil run)
     ap.add_argument("--wire-time", action="store_true",
                     help="emulate wire time at the scenario's bit rate (also bus.wire_time in the scenario)")
     ap.add_argument("--no-rt", action="store_true",
@@ -45,6 +48,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.seed is not None:
             scenario = dataclasses.replace(scenario, run=dataclasses.replace(scenario.run, seed=args.seed))
         spec, _ = resolve_bus_spec(args.bus, standalone=True)
+        from logformat.split import Split
+        try:
+            split = Split.from_cli(args.split_size, args.split_duration)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        if split is not None and not args.out:
+            raise ConfigError("--split-size/--split-duration rotate the --out file: give --out")
     except (ConfigError, BusSpecError) as exc:
         print(f"sim_target: {exc}", file=sys.stderr)
         return 2
@@ -68,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         from hil.config import flatten
         from sim_target.truth import TruthWriter
         try:
-            arm.truth = TruthWriter(args.out, flatten(scenario))
+            arm.truth = TruthWriter(args.out, flatten(scenario), split=split, run_id=args.run_id)
         except OSError as exc:
             bus.shutdown()
             print(f"sim_target: cannot write --out {args.out}: {exc.strerror}", file=sys.stderr)
