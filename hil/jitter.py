@@ -31,7 +31,6 @@ from pathlib import Path
 
 import numpy as np
 
-import logformat as lf
 from drivers.bus import resolve_bus_spec
 from drivers.errors import BusSpecError
 from hil.config import ConfigError, load_scenario, period_ns_of, scenario_path
@@ -168,28 +167,28 @@ class Jitter:
         cmd += ["--force"] if self.force else []
         r = subprocess.run(cmd, cwd=ROOT, env=self.env, capture_output=True, text=True, timeout=self.duration + 180)
         info: dict = {"exit_code": r.returncode}
-        if summary.is_file():  # the daemon's result (python -m controller --summary), not its stdout
+        result = None
+        if summary.is_file():  # the daemon's result (python -m controller --summary), not its stdout or log
             from controller.daemon import describe_bus_load
             result = json.loads(summary.read_text())
             if result["timing"]:
                 info["timing"] = result["timing"]
             if result["bus_load"]:
                 info["bus_load_text"] = describe_bus_load(result["bus_load"])
+                info["bus_load"] = result["bus_load"]
         if r.returncode != 0:
             info["fault"] = (r.stderr.strip().splitlines() or ["?"])[-1]
         if r.returncode == 2:
             raise ConfigError(info["fault"])
         series = None
-        if mcap.is_file():
-            from hil.mcaplog import read_log
-            log = read_log(mcap)
-            t = [m for _, m in log.messages.get(lf.LOOP_TIMING.name, [])]
-            if t:
-                late = np.array([m["wake_late_ns"] for m in t], float) / 1000
-                missed = info.get("timing", {}).get("missed", int(sum(m["deadline_missed"] for m in t)))
-                series = _from_samples("controller loop", late, missed,
-                                       note="" if r.returncode == 0 else f"stopped early: {info['fault']}")
-                info["log"] = log
+        t = info.get("timing", {})
+        if "wake_late" in t:  # the daemon's fixed-size histogram: nothing per cycle is read back
+            w = t["wake_late"]
+            hist = result.get("timing_hist", {}).get("wake_late", [])
+            mid = np.array([lo + (wd / 2 if wd > 1e-3 else 0.0) for lo, wd, _ in hist], float)
+            series = Series("controller loop", int(t["cycles"]), int(t["missed"]), w["p50"], w["p99"], w["p99.9"],
+                            w["max"], hist=(mid, np.array([c for *_, c in hist], np.int64)),
+                            note="" if r.returncode == 0 else f"stopped early: {info['fault']}")
         return series, info
 
     # ------------------------------------------------------------------ all
@@ -217,7 +216,7 @@ class Jitter:
             except subprocess.TimeoutExpired:
                 sim.kill()
         res["series"] = {s.name: s.as_dict() for s in series}
-        res["controller"] = {k: v for k, v in info.items() if k != "log"}
+        res["controller"] = {k: v for k, v in info.items() if k != "bus_load"}
         if ours is not None:
             series.append(ours)
             res["series"][ours.name] = ours.as_dict()
@@ -229,9 +228,11 @@ class Jitter:
             res["p99_ratio_vs_floor"] = ratios
             res["extra_misses_per_10k"] = {s.name: round(ours.misses_per_10k - s.misses_per_10k, 2)
                                            for s in series[:-1] if "with sim" in s.name}
-        if "log" in info:
+        if "bus_load" in info:  # as hil inspect reads it from the log's metadata
             from hil.analysis import bus_load_from_log
-            bl = bus_load_from_log(info["log"])
+            from hil.mcaplog import Log
+            bl = bus_load_from_log(Log(self.tmp / "controller.mcap",
+                                       metadata={"bus_load": {k: str(v) for k, v in info["bus_load"].items()}}))
             if bl:
                 res["bus_load_measured"] = bl
         from drivers.budget import arm_cycle_budget
