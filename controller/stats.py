@@ -8,9 +8,9 @@ width is at most 2**-SUB_BITS = 0.39% of its value. Percentiles are taken as
 (n - 1) q), each order statistic read as its bucket's middle (clamped to the exact max):
 within 0.2% of the exact percentile of the same samples, whatever the run's length.
 
-Per cycle, ``add`` only writes the three values into preallocated ``array.array`` slots
+Per cycle, ``add`` only writes the three values into preallocated int64 slots (memoryviews)
 (cheaper than the three numpy stores of the per-run arrays it replaces: measured in
-``benchmarks/bench_daemon.py --stats``); every ``BATCH`` cycles a compiled kernel
+``benchmarks/bench_stats.py``); every ``BATCH`` cycles a compiled kernel
 (numba, a few microseconds) bins the batch. Nothing is allocated per cycle or sized by the
 run: about 210 KiB in all, allocated in the constructor; :meth:`TimingStats.warm` compiles
 (or loads from numba's cache) the kernel and runs the whole path once before the first SYNC.
@@ -21,7 +21,7 @@ held in a fixed buffer and binned, from the right index, only when the summary i
 """
 from __future__ import annotations
 
-import array
+import math
 
 import numpy as np
 from numba import njit
@@ -32,12 +32,19 @@ MAX_BITS = 40
 """values from 2**MAX_BITS ns (18 min) up count in the last bucket (the exact max is kept)"""
 WARM_MAX = 1000
 """the warm-up skip's upper bound in cycles (a second at 1 kHz), as in ``warm_percentiles``"""
-BATCH = 1024
-"""cycles per binning of the raw values"""
+BATCH = 256
+"""cycles per binning of the raw values (the binning add costs about 3 us: small against any period)"""
 SERIES = ("wake_late", "compute", "rx")
 
 _SUB = 1 << SUB_BITS
 N_BUCKETS = _SUB + (MAX_BITS - SUB_BITS) * _SUB
+
+
+@njit(cache=True)
+def _bin_rows(raw, k, n, counts, maxes):
+    """Add raw[row, k:n] to counts[row] and maxes[row] for every row (one call per batch)."""
+    for row in range(raw.shape[0]):
+        _bin(raw[row, k:n], n - k, counts, maxes, row)
 
 
 @njit(cache=True)
@@ -54,11 +61,11 @@ def _bin(values, n, counts, maxes, row):
         if v < 2 * _SUB:
             c[v] += 1
             continue
-        e = 0  # v >> e in [2**SUB_BITS, 2**(SUB_BITS + 1))
-        x = v >> (SUB_BITS + 1)
-        while x:
-            x >>= 1
+        e = math.frexp(float(v))[1] - SUB_BITS - 1  # v's bit length - 9: v >> e in [2**8, 2**9)
+        if v >> e >= 2 * _SUB:  # float rounding near a power of two (above 2**53 only)
             e += 1
+        elif v >> e < _SUB:
+            e -= 1
         b = (e << SUB_BITS) + (v >> e)
         c[b if b < N_BUCKETS else N_BUCKETS - 1] += 1
     maxes[row] = mx
@@ -101,9 +108,12 @@ class TimingStats:
     def __init__(self):
         self.counts = np.zeros((len(SERIES), N_BUCKETS), dtype=np.int64)
         self.maxes = np.zeros(len(SERIES), dtype=np.int64)
-        self._raw = tuple(array.array("q", bytes(8 * BATCH)) for _ in SERIES)
-        self._views = tuple(np.frombuffer(a, dtype=np.int64) for a in self._raw)
-        self._w, self._c, self._r = self._raw
+        # one buffer: written per cycle through three int64 memoryviews, binned as one 2-D array
+        self._buf = bytearray(8 * BATCH * len(SERIES))
+        self._raw2d = np.frombuffer(self._buf, dtype=np.int64).reshape(len(SERIES), BATCH)
+        self._views = tuple(self._raw2d)
+        mv = memoryview(self._buf)
+        self._w, self._c, self._r = (mv[8 * BATCH * i:8 * BATCH * (i + 1)].cast("q") for i in range(len(SERIES)))
         self._warm = np.zeros((len(SERIES), WARM_MAX), dtype=np.int64)
         self._i = 0
         """values in the current batch"""
@@ -129,11 +139,10 @@ class TimingStats:
         """Bin the batch's first ``n`` values; cycles below WARM_MAX go to the warm-up buffer."""
         start = self._batches * BATCH
         k = max(0, min(n, WARM_MAX - start))  # of this batch, still in the warm-up buffer
-        for row, v in enumerate(self._views):
-            if k:
-                self._warm[row, start:start + k] = v[:k]
-            if n > k:
-                _bin(v[k:], n - k, self.counts, self.maxes, row)
+        if k:
+            self._warm[:, start:start + k] = self._raw2d[:, :k]
+        if n > k:
+            _bin_rows(self._raw2d, k, n, self.counts, self.maxes)
         self._batches += 1
 
     def warm(self) -> None:
@@ -141,8 +150,7 @@ class TimingStats:
         for _ in range(BATCH):
             self.add(1, 1000, 100_000)
         self._flush(0)
-        tmp = np.zeros_like(self.counts)
-        _bin(self._views[0], BATCH, tmp, np.zeros_like(self.maxes), 0)
+        _bin_rows(self._raw2d, 0, BATCH, np.zeros_like(self.counts), np.zeros_like(self.maxes))
         self.summary(0)
         self.reset()
 

@@ -118,7 +118,7 @@ def _lockstep_run(scen, tmp: Path, *, duration_s: float, stop_after: int | None 
 @pytest.mark.parametrize("name", scenario_names())
 def test_the_daemons_summary_agrees_with_the_exact_percentiles_of_its_log_on_every_shipped_scenario(tmp_path, name):
     scen = load_scenario(name)
-    n = 2 * BATCH + 300  # past the warm-up buffer and two binned batches
+    n = WARM_MAX + 3 * BATCH + 77  # past the warm-up buffer, binned batches and a partial one
     res, out = _lockstep_run(scen, tmp_path, duration_s=n / scen.run.rate_hz)
     assert res.exit_code == 0, res.reason
     assert res.cycles == n
