@@ -209,3 +209,47 @@ def test_signal_before_the_first_cycle_still_stops_cleanly(tmp_path):
     assert all(n.state is Ds402State.SWITCH_ON_DISABLED for n in arm.joints)
     counts, _, _, events = read_log(tmp_path / "early.mcap")
     assert events[-1]["text"] == "clean stop: stopped by SIGTERM" and counts.get("/arm/measured", 0) == 0
+
+
+@needs_netns
+def test_indefinite_realtime_run_stops_cleanly_on_sigterm_with_complete_rotated_logs(tmp_path):
+    """Issue 23, for an idle machine: ``--duration inf --split-duration 1`` in real time,
+    SIGTERM after 4 s: exit 0, every part a complete MCAP, the cycles contiguous across them."""
+    from hil.mcaplog import read_logs
+    from logformat.split import run_files
+    env = dict(os.environ, RUN_BEFORE_SIGNAL_S="4")
+
+    def attempt(k):
+        out = tmp_path / f"svc{k}.mcap"
+        return orchestrate("planar-friction", out, "inf", "realtime", "sigterm", "--split-duration", "1",
+                           env=env), out
+
+    def attempt_parts(k):
+        res, out = attempt(k)
+        parts = run_files(out)
+        return res, (parts[-1] if parts else out)
+    res, last, _ = run_realtime(attempt_parts, expect_fault=False)
+    assert "done (stopped by SIGTERM)" in res["stdout"]
+    parts = run_files(last.with_name(last.name.rsplit("_", 1)[0] + ".mcap"))
+    assert len(parts) >= 3
+    for p in parts:
+        counts, meta, atts, _ = read_log(p)  # a summary in every part: each finished
+        assert meta["config"]["robot.model"] == "planar3" and atts == ["planar3.urdf"]
+    log = read_logs(parts)[0]
+    ks = [m["cycle"] for _, m in log.messages["/loop/timing"]]
+    assert log.complete and ks == list(range(len(ks))) and len(ks) > 3000
+    assert log.messages["/loop/events"][-1][1]["text"] == "clean stop: stopped by SIGTERM"
+
+
+@needs_netns
+def test_a_one_day_realtime_run_starts_like_a_short_one(tmp_path):
+    """Issue 23, for an idle machine: ``--duration 86400`` in real time used to preallocate
+    and lock GBs before the first SYNC and trip the nodes' watchdogs; now it runs as a 1 s run
+    does: SIGTERM after 2 s, exit 0, no fault."""
+    env = dict(os.environ, RUN_BEFORE_SIGNAL_S="2")
+    res, out, _ = run_realtime(lambda k: (orchestrate("planar-friction", tmp_path / f"day{k}.mcap", 86400.0,
+                                                      "realtime", "sigterm", env=env), tmp_path / f"day{k}.mcap"),
+                               expect_fault=False)
+    assert "done (stopped by SIGTERM)" in res["stdout"]
+    counts, _, _, events = read_log(out)
+    assert counts["/loop/timing"] > 1000 and events[-1]["text"] == "clean stop: stopped by SIGTERM"

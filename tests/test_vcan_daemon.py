@@ -62,3 +62,31 @@ def test_cangen_foreign_traffic_on_vcan0_is_ignored_and_counted(tmp_path, python
         meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
     assert int(meta["bus_load"]["foreign_ignored"]) > 100
     assert int(meta["bus_load"]["malformed"]) > 10
+
+
+def test_daemon_on_vcan_runs_until_sigterm_with_rotated_complete_logs(tmp_path, python_exe):
+    """``--duration inf --split-duration 1`` as a service runs it: SIGTERM, exit 0, every part
+    a complete MCAP with the run's metadata, and the parts read back as one run."""
+    from hil.mcaplog import read_logs
+    from logformat.split import run_files
+    out = tmp_path / "svc.mcap"
+    with vcan_run(python_exe, "planar-friction", "planar3", out,
+                  ("--duration", "inf", "--split-duration", "1")) as ctl:
+        time.sleep(6.0)  # some seconds of log time in the slow guest (lock-step)
+        ctl.send_signal(signal.SIGTERM)
+        out_s, err_s = ctl.communicate(timeout=120)
+    assert ctl.returncode == 0, err_s
+    assert "done (stopped by SIGTERM)" in out_s and "files svc_00000.mcap" in out_s.replace(str(tmp_path) + "/", "")
+    parts = run_files(out)
+    assert len(parts) >= 2, (parts, out_s)
+    for p in parts:
+        with p.open("rb") as fh:
+            reader = make_reader(fh)
+            assert reader.get_summary() is not None, p
+            meta = {m.name: m.metadata for m in reader.iter_metadata()}
+            assert meta["config"]["robot.model"] == "planar3" and "clock" in meta, p
+            assert [a.name for a in reader.iter_attachments()] == ["planar3.urdf"]
+    log = read_logs(parts)[0]
+    ks = [m["cycle"] for _, m in log.messages["/loop/timing"]]
+    assert log.complete and ks == list(range(len(ks))) and len(ks) > 10
+    assert log.messages["/loop/events"][-1][1]["text"] == "clean stop: stopped by SIGTERM"
