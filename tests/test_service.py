@@ -340,3 +340,39 @@ def test_sigkill_of_a_split_hil_run_keeps_every_finished_file_and_the_current_on
     # the cycles are contiguous across the files: nothing lost at a rotation
     ks = [m["cycle"] for _, m in log.messages[lf.LOOP_TIMING.name]]
     assert ks == list(range(len(ks))) and len(ks) >= 3000
+
+
+@pytest.mark.parametrize("name", ["planar-friction", "lwa3-sinusoid"])
+def test_a_cycle_leaves_no_cyclic_garbage_for_the_disabled_collector_of_a_real_time_run(tmp_path, name):
+    """Real time freezes and disables the garbage collector for the whole run
+    (``realtime.setup_realtime``): a cycle that left reference cycles behind would grow the
+    memory of an indefinite run without bound. 2000 cycles with the collector off leave
+    nothing for it to collect."""
+    import gc
+    found: dict[str, int] = {}
+    scen = load_scenario(name)
+    from sim_target.arm import SimArm
+    from sim_target.inline import InlineSimBus
+    view = controller_view(scen)
+    arm = SimArm(scen, lockstep=True)
+    bus = InlineSimBus(arm)
+    rec = Recorder(tmp_path / "gc.mcap", view.robot.dof, flatten(view), blocking=True)
+    stop = StopFlag()
+
+    def progress(k: int, _missed: int) -> None:
+        if k == 1500:  # past the tare and the warm-up
+            gc.collect()
+            gc.disable()
+        elif k == 3500:
+            found["unreachable"] = gc.collect()
+            gc.enable()
+            stop.set_by = "SIGTERM"
+    try:
+        res = run_daemon(view, bus, rec, lockstep=True, duration_s=math.inf, stop=stop, log=lambda *a: None,
+                         progress=progress)
+    finally:
+        gc.enable()
+        bus.shutdown()
+        assert rec.close()
+    assert res.exit_code == 0, res.reason
+    assert found == {"unreachable": 0}

@@ -90,3 +90,21 @@ def test_daemon_on_vcan_runs_until_sigterm_with_rotated_complete_logs(tmp_path, 
     ks = [m["cycle"] for _, m in log.messages["/loop/timing"]]
     assert log.complete and ks == list(range(len(ks))) and len(ks) > 10
     assert log.messages["/loop/events"][-1][1]["text"] == "clean stop: stopped by SIGTERM"
+
+
+def test_hil_run_on_vcan_rotates_both_processes_logs_into_one_readable_run(tmp_path, python_exe):
+    """``hil run`` with the sim target and the daemon as processes on vcan0 and
+    ``--split-duration``: both write their parts (one run id), read back as one run."""
+    import os
+    from hil.mcaplog import read_logs
+    from logformat.split import run_files
+    out = tmp_path / "h.mcap"
+    r = subprocess.run([python_exe, "-m", "hil", "run", "planar-ideal", "--bus", "socketcan:vcan0", "--lockstep",
+                        "--duration", "2", "--split-duration", "1", "--out", str(out)], cwd=ROOT,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    ctl, truth = run_files(out), run_files(tmp_path / "h.truth.mcap")
+    assert len(ctl) >= 2 and len(truth) >= 2, (ctl, truth, r.stdout)
+    logs = read_logs(ctl + truth)
+    assert len(logs) == 1 and logs[0].complete
+    assert len(logs[0].messages["/loop/timing"]) == 2000 and len(logs[0].messages["/sim/truth"]) >= 2000
