@@ -96,6 +96,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"controller: {exc}", file=sys.stderr)
             return 2
     duration = args.duration if args.duration is not None else view.run.duration_s
+    if duration == float("inf") and split is None and not args.no_log:
+        # the one thing that still grows: the MCAP writer's index of the file's chunks (the
+        # file's summary needs it), about 16 MiB per hour at 1 kHz (docs/BENCHMARKS.md)
+        print("controller: note: --duration inf writes one file whose chunk index grows with it; "
+              "--split-duration/--split-size rotate it (bounded memory, complete files)", flush=True)
 
     from controller.daemon import describe_bus_load, install_signal_handlers, run
     from controller.recorder import Recorder, RecorderError

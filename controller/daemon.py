@@ -8,9 +8,11 @@ The daemon owns time and the loop (ros2_control's read / update / write, DESIGN 
   scenario's NRIC/impedance controller, or your own), the safety chain;
 - write: the RPDOs, then one record to the recorder child.
 
-A run lasts ``duration_s`` (``math.inf``: until stopped). SIGTERM and SIGINT end the run cleanly: hold gravity, close the brakes, disable, stop the
-nodes, finish the MCAP, exit 0. A fault (node lost, EMCY, limit breach, non-finite value)
-stops the arm safely (quick stop, brakes), records and prints a one-line reason, exits 1.
+A run lasts ``duration_s`` (``math.inf``: until stopped). SIGTERM and SIGINT end the run
+cleanly: hold gravity, close the brakes, disable, stop the nodes, finish the MCAP, exit 0. A
+fault (node lost, EMCY, limit breach, non-finite value) stops the arm safely (quick stop,
+brakes), records and prints a one-line reason, exits 1. The timing statistics are
+fixed-size (``controller.stats``): nothing the loop holds grows with the run's length.
 """
 from __future__ import annotations
 

@@ -72,6 +72,19 @@ def _from_samples(name: str, late_us: np.ndarray, misses: int, note: str = "") -
                   samples_us=late_us, note=note)
 
 
+def series_from_summary(name: str, result: dict, note: str = "") -> Series | None:
+    """The daemon's wake lateness from its ``--summary`` result (``timing`` and the
+    fixed-size ``timing_hist``): nothing per cycle is read back; None without figures."""
+    t = result.get("timing") or {}
+    if "wake_late" not in t:
+        return None
+    w = t["wake_late"]
+    hist = (result.get("timing_hist") or {}).get("wake_late", [])
+    mid = np.array([lo + (wd / 2 if wd > 1e-3 else 0.0) for lo, wd, _ in hist], float)  # bucket middles [us]
+    return Series(name, int(t["cycles"]), int(t["missed"]), w["p50"], w["p99"], w["p99.9"], w["max"],
+                  hist=(mid, np.array([c for *_, c in hist], np.int64)), note=note)
+
+
 def parse_cyclictest(text: str, period_us: float, name: str) -> Series:
     """cyclictest -q -h N output: one 'bucket count' line per microsecond, then the summary."""
     buckets, counts = [], []
@@ -181,14 +194,9 @@ class Jitter:
         if r.returncode == 2:
             raise ConfigError(info["fault"])
         series = None
-        t = info.get("timing", {})
-        if "wake_late" in t:  # the daemon's fixed-size histogram: nothing per cycle is read back
-            w = t["wake_late"]
-            hist = result.get("timing_hist", {}).get("wake_late", [])
-            mid = np.array([lo + (wd / 2 if wd > 1e-3 else 0.0) for lo, wd, _ in hist], float)
-            series = Series("controller loop", int(t["cycles"]), int(t["missed"]), w["p50"], w["p99"], w["p99.9"],
-                            w["max"], hist=(mid, np.array([c for *_, c in hist], np.int64)),
-                            note="" if r.returncode == 0 else f"stopped early: {info['fault']}")
+        if result is not None:
+            series = series_from_summary("controller loop", result,
+                                         note="" if r.returncode == 0 else f"stopped early: {info['fault']}")
         return series, info
 
     # ------------------------------------------------------------------ all

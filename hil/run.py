@@ -65,6 +65,9 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
     say(f"hil: {verdict.message}")
     out_path = Path(out) if out else default_out(scen.name, nric)
     out_path.parent.mkdir(parents=True, exist_ok=True)
+    if duration == float("inf") and not (split is not None and split.active):
+        say("hil: note: --duration inf without --split-size/--split-duration: one file per log, merged and "
+            "analysed at the stop (its chunk index and the merge grow with the run); rotate for long runs")
     if split is not None and split.active:
         return _split_run(scen, spec, lockstep, nric, out_path, split, say, controller)
     tmp = Path(tempfile.mkdtemp(prefix="hil-run-"))

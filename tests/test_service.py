@@ -376,3 +376,29 @@ def test_a_cycle_leaves_no_cyclic_garbage_for_the_disabled_collector_of_a_real_t
         assert rec.close()
     assert res.exit_code == 0, res.reason
     assert found == {"unreachable": 0}
+
+
+def test_hil_jitter_takes_the_daemons_figures_and_histogram_from_its_summary():
+    from hil.jitter import series_from_summary
+    rng = np.random.default_rng(5)
+    n = 5000
+    wake = rng.integers(0, 400_000, n)
+    st = TimingStats()
+    for v in wake.tolist():
+        st.add(v, 1000, 1000)
+    full = st.summary(3, histograms=True)
+    result = {"timing": {k: v for k, v in full.items() if not k.endswith("_hist")},
+              "timing_hist": {k[:-5]: v for k, v in full.items() if k.endswith("_hist")}}
+    result = json.loads(json.dumps(result))  # as the daemon's --summary file holds it
+    s = series_from_summary("controller loop", result)
+    exact = warm_percentiles(wake / 1000.0)
+    assert s.cycles == n and s.misses == 3 and s.max == exact["max"]
+    assert abs(s.p99 - exact["p99"]) <= 0.01 * exact["p99"] + 0.1
+    mid, counts = s.hist
+    assert counts.sum() == n - min(n // 10, WARM_MAX)
+    # the bucket middles hold the samples: the same histogram on coarse bins, +-1 sample per edge
+    edges = np.linspace(0, 400, 9)
+    h_exact, _ = np.histogram(wake[min(n // 10, WARM_MAX):] / 1000.0, bins=edges)
+    h_ours, _ = np.histogram(mid, bins=edges, weights=counts)
+    assert np.abs(h_ours - h_exact).max() <= 30, (h_ours, h_exact)
+    assert series_from_summary("x", {"timing": {}, "timing_hist": {}}) is None
