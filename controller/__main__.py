@@ -58,6 +58,14 @@ def main(argv: list[str] | None = None) -> int:
     if not args.out and not args.no_log:
         ap.error("--out PATH is required (or --no-log)")
 
+    from logformat.split import Split
+    try:
+        split = Split.from_cli(args.split_size, args.split_duration)
+    except ValueError as exc:
+        ap.error(str(exc))  # exit 2, one line
+    if split is not None and args.no_log:
+        ap.error("--split-size/--split-duration rotate the log: not with --no-log")
+
     from drivers.budget import arm_cycle_budget, check_budget
     from drivers.bus import open_bus, resolve_bus_spec
     from drivers.errors import BusError, BusSpecError
@@ -70,13 +78,6 @@ def main(argv: list[str] | None = None) -> int:
             view = dataclasses.replace(view, bus=dataclasses.replace(view.bus, record_frames=True))
         if args.duration is not None and not (args.duration > 0):
             raise ConfigError(f"--duration must be > 0 s (inf: until SIGTERM/SIGINT), got {args.duration}")
-        from logformat.split import Split
-        try:
-            split = Split.from_cli(args.split_size, args.split_duration)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
-        if split is not None and args.no_log:
-            raise ConfigError("--split-size/--split-duration rotate the log: not with --no-log")
         spec, _ = resolve_bus_spec(args.bus, standalone=True)
     except (ConfigError, BusSpecError) as exc:
         print(f"controller: {exc}", file=sys.stderr)

@@ -40,6 +40,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="real-time mode without SCHED_FIFO/affinity/mlockall (they are used when permitted)")
     ap.add_argument("--cycles", type=int, default=0, help="exit after this many SYNCs (0 = until signalled)")
     args = ap.parse_args(argv)
+    from logformat.split import Split
+    try:
+        split = Split.from_cli(args.split_size, args.split_duration)
+    except ValueError as exc:
+        ap.error(str(exc))  # exit 2, one line
+    if split is not None and not args.out:
+        ap.error("--split-size/--split-duration rotate the --out file: give --out")
     try:
         scenario = load_scenario(args.scenario or DEFAULT_SCENARIO[args.robot])
         if scenario.robot.model != args.robot:
@@ -48,13 +55,6 @@ def main(argv: list[str] | None = None) -> int:
         if args.seed is not None:
             scenario = dataclasses.replace(scenario, run=dataclasses.replace(scenario.run, seed=args.seed))
         spec, _ = resolve_bus_spec(args.bus, standalone=True)
-        from logformat.split import Split
-        try:
-            split = Split.from_cli(args.split_size, args.split_duration)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
-        if split is not None and not args.out:
-            raise ConfigError("--split-size/--split-duration rotate the --out file: give --out")
     except (ConfigError, BusSpecError) as exc:
         print(f"sim_target: {exc}", file=sys.stderr)
         return 2
