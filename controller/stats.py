@@ -12,7 +12,7 @@ Per cycle, ``add`` only writes the three values into preallocated int64 slots (m
 (cheaper than the three numpy stores of the per-run arrays it replaces: measured in
 ``benchmarks/bench_stats.py``); every ``BATCH`` cycles a compiled kernel
 (numba, a few microseconds) bins the batch. Nothing is allocated per cycle or sized by the
-run: about 210 KiB in all, allocated in the constructor; :meth:`TimingStats.warm` compiles
+run: about 230 KiB in all, allocated in the constructor; :meth:`TimingStats.warm` compiles
 (or loads from numba's cache) the kernel and runs the whole path once before the first SYNC.
 
 The warm-up rule of :func:`controller.daemon.warm_percentiles` (the first tenth of the
@@ -33,7 +33,7 @@ MAX_BITS = 40
 WARM_MAX = 1000
 """the warm-up skip's upper bound in cycles (a second at 1 kHz), as in ``warm_percentiles``"""
 BATCH = 256
-"""cycles per binning of the raw values (the binning add costs about 3 us: small against any period)"""
+"""cycles per binning of the raw values (that one add costs 4-7 us here: small against any period)"""
 SERIES = ("wake_late", "compute", "rx")
 
 _SUB = 1 << SUB_BITS
