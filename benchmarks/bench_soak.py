@@ -4,9 +4,10 @@
         [--split-duration 60 | --no-split] [--out-dir DIR]
 
 The daemon's loop in lock-step on the in-process bus with the sim target inline (as ``hil
-run --lockstep`` runs it: this process is the daemon, the sim and its truth writer; the
-recorder is its forked child), the log rotated every ``--split-duration`` simulated seconds.
-VmRSS of both processes is read from /proc after every simulated minute; the figures after
+run --lockstep`` runs it: this process is the daemon and the sim; the recorder and the
+sim's truth writer are its forked children), the logs rotated every ``--split-duration``
+simulated seconds. VmRSS of the three processes is read from /proc after every simulated
+minute; the figures after
 1 and after ``--minutes`` minutes are compared (the issue asks for within 5%). At the end
 every log file is checked to be a complete MCAP (its own summary) and the message counts
 of the parts add up to the cycles run.
@@ -73,10 +74,11 @@ def main(argv=None) -> int:
     def progress(k: int, _missed: int) -> None:
         if (k + 1) % per_min == 0:
             samples.append({"minute": (k + 1) // per_min, "daemon_kib": rss_kib(), "recorder_kib": rss_kib(rec.child_pid),
-                            "wall_s": round(time.monotonic() - t0, 1)})
+                            "truth_kib": rss_kib(arm.truth.child_pid), "wall_s": round(time.monotonic() - t0, 1)})
             s = samples[-1]
             print(f"soak: {s['minute']:3d} min simulated: daemon {s['daemon_kib'] / 1024:7.1f} MiB, "
-                  f"recorder {s['recorder_kib'] / 1024:6.1f} MiB ({s['wall_s']:.0f} s wall)", flush=True)
+                  f"recorder {s['recorder_kib'] / 1024:6.1f} MiB, truth writer {s['truth_kib'] / 1024:6.1f} MiB "
+                  f"({s['wall_s']:.0f} s wall)", flush=True)
         if k + 1 >= n_total:
             stop.set_by = "soak end"
     res = run(view, bus, rec, lockstep=True, duration_s=float("inf"), stop=stop, log=lambda *x: None,
@@ -105,13 +107,17 @@ def main(argv=None) -> int:
            "recorder_mib": [round(first["recorder_kib"] / 1024, 1), round(last["recorder_kib"] / 1024, 1)],
            "daemon_growth": round(last["daemon_kib"] / first["daemon_kib"] - 1, 4),
            "recorder_growth": round(last["recorder_kib"] / first["recorder_kib"] - 1, 4),
+           "truth_writer_mib": [round(first["truth_kib"] / 1024, 1), round(last["truth_kib"] / 1024, 1)],
+           "truth_writer_growth": round(last["truth_kib"] / first["truth_kib"] - 1, 4),
            "wall_s": last["wall_s"], "timing": res.timing}
     print(json.dumps(out))
-    within = abs(out["daemon_growth"]) <= 0.05 and abs(out["recorder_growth"]) <= 0.05
+    within = all(abs(out[f"{p}_growth"]) <= 0.05 for p in ("daemon", "recorder", "truth_writer"))
     complete = out["loop_timing_messages"] == res.cycles
     print(f"soak: {res.cycles} cycles in {len(files)} complete files; RSS after {first['minute']} and {last['minute']} "
           f"min: daemon {out['daemon_mib'][0]} -> {out['daemon_mib'][1]} MiB ({100 * out['daemon_growth']:+.1f}%), "
-          f"recorder {out['recorder_mib'][0]} -> {out['recorder_mib'][1]} MiB ({100 * out['recorder_growth']:+.1f}%): "
+          f"recorder {out['recorder_mib'][0]} -> {out['recorder_mib'][1]} MiB ({100 * out['recorder_growth']:+.1f}%), "
+          f"truth writer {out['truth_writer_mib'][0]} -> {out['truth_writer_mib'][1]} MiB "
+          f"({100 * out['truth_writer_growth']:+.1f}%): "
           + ("within 5%" if within else "NOT within 5%") + ("" if complete else "; /loop/timing count differs from the cycles"))
     if not a.out_dir:
         shutil.rmtree(tmp)

@@ -152,6 +152,11 @@ class TruthWriter:
             self._batch.clear()
 
     @property
+    def child_pid(self) -> int | None:
+        """the writer child's pid (None before the first record and after close)"""
+        return self._pid
+
+    @property
     def paths(self) -> list[Path]:
         """the files written (one, or the split parts in order)"""
         return run_files(self.path)
