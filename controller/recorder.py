@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 import logformat as lf
+from logformat.split import Split, SplitWriter, remove_probe, run_files
 
 if TYPE_CHECKING:
     from controller.api import Command, Internals, LoopTiming, Wrench
@@ -114,7 +115,8 @@ class Layout:
 
 
 def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str],
-           background_cpu: int | None = None, live_port: int | None = None) -> None:
+           background_cpu: int | None = None, live_port: int | None = None, split: Split | None = None,
+           run_id: str | None = None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     os.close(fd_w)
@@ -127,7 +129,7 @@ def _child(fd_r: int, fd_w: int, path: str, n: int, metadata: dict, attachments:
         except OSError:
             pass
     try:
-        _write_log(fd_r, path, n, metadata, attachments, topics, live_port)
+        _write_log(fd_r, path, n, metadata, attachments, topics, live_port, split, run_id)
     except Exception as exc:  # noqa: BLE001 - any failure ends the log, never the control
         # disk full, file size limit, file system gone, an undecodable record: say so and
         # exit; the parent sees the pipe break, reports it and keeps controlling (the log is
@@ -272,9 +274,7 @@ def check_live_port(port: int) -> None:
 
 
 def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, topics: list[str],
-               live_port: int | None = None) -> None:
-    from mcap.writer import CompressionType, Writer
-
+               live_port: int | None = None, split: Split | None = None, run_id: str | None = None) -> None:
     layouts = {REC_CYCLE: Layout(n, CYCLE_TOPICS), REC_CYCLE_INTERNALS: Layout(n, CYCLE_TOPICS + INTERNALS_TOPICS)}
     urdf = _urdf_of(metadata, attachments)
     kin = Kinematics(urdf) if urdf is not None else None
@@ -285,8 +285,8 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
     unknown = [math.nan] * 4
     epoch = start_epoch = time.time_ns()  # until the daemon's clock metadata says when the run started
     clock_said = False
-    with open(path, "wb") as fh:
-        w = Writer(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+    # one MCAP at ``path``, or its split parts (logformat.split)
+    with SplitWriter(path, split, chunk_size=CHUNK_SIZE, role="controller", run_id=run_id) as w:
         w.start(profile="", library="lwa3-hil controller recorder")
         ch = {}
         for topic in topics:
@@ -421,7 +421,9 @@ class Recorder:
     def __init__(self, path: str | Path, n_joints: int, metadata: dict[str, str],
                  attachments: dict[str, bytes] | None = None, *, record_own: bool = True,
                  blocking: bool = False, frames: bool = False, background_cpu: int | None = None,
-                 live_port: int | None = None):
+                 live_port: int | None = None, split: Split | None = None, run_id: str | None = None):
+        """``split``: rotate the log (``logformat.split``: ``STEM_00000.mcap``, ...);
+        ``run_id``: the id the parts carry (shared with the sim's truth parts)."""
         self.path = Path(path)
         try:  # refuse an unwritable path or a full disk before anything starts
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -442,6 +444,12 @@ class Recorder:
             except OSError as exc:
                 self.path.unlink(missing_ok=True)
                 raise RecorderError(exc.errno, exc.strerror) from None
+        if split is not None and split.active:
+            remove_probe(self.path)  # the parts carry the log
+            old = run_files(self.path)
+            if old:  # never mix two runs' parts under one name
+                raise RecorderError(17, f"cannot write the split log {self.path}: {len(old)} parts of an earlier "
+                                        f"run exist ({old[0]} ...); choose another --out or remove them")
         self._layouts = (Layout(n_joints, CYCLE_TOPICS), Layout(n_joints, CYCLE_TOPICS + INTERNALS_TOPICS))
         self.dropped = 0
         self.sent = 0
@@ -457,7 +465,8 @@ class Recorder:
                   and (frames or t is not lf.CAN_FRAMES)]
         ctx = mp.get_context("fork")
         self._proc = ctx.Process(target=_child, args=(r, w, str(self.path), n_joints, metadata,
-                                                      attachments or {}, topics, background_cpu, live_port), daemon=False,
+                                                      attachments or {}, topics, background_cpu, live_port, split,
+                                                      run_id), daemon=False,
                                  name="lwa3-recorder")
         self._proc.start()
         os.close(r)

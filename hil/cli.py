@@ -24,9 +24,10 @@ def cmd_bus_demo(args) -> int:
 def cmd_run(args) -> int:
     from hil.run import run
     mode = "lockstep" if args.lockstep else "realtime" if args.realtime else None
+    from logformat.split import Split
     return run(args.scenario, bus=args.bus, duration=args.duration, nric=not args.no_nric, mode=mode,
                out=args.out, force=args.force, live=args.live,
-               record_frames=args.record_frames)
+               record_frames=args.record_frames, split=Split.from_cli(args.split_size, args.split_duration))
 
 
 def cmd_export(args) -> int:
@@ -47,9 +48,9 @@ def cmd_inspect(args) -> int:
     text, rc = inspect_files(args.logs, args.json, args.smooth)
     print(text)
     if args.plot:
-        from hil.mcaplog import read_log
+        from hil.mcaplog import read_logs
         from hil.plot import plot_logs
-        out, _ = plot_logs([read_log(p) for p in args.logs], args.plot)
+        out, _ = plot_logs(read_logs(args.logs), args.plot)  # a split run's parts: one curve
         print(f"hil: plot written to {out}", file=sys.stderr)
     return rc
 
@@ -77,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run a scenario: sim target + controller, one merged MCAP, a summary")
     p.add_argument("scenario", help="scenario name (hil scenarios) or YAML path")
     p.add_argument("--bus", default="auto", help="INTERFACE:CHANNEL or auto (vcan0, else in-process virtual)")
-    p.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
+    p.add_argument("--duration", type=float, help="run length [s] (default: the scenario's; inf: until SIGTERM/SIGINT)")
     p.add_argument("--no-nric", action="store_true", help="impedance control alone")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", action="store_true",
@@ -90,6 +91,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "127.0.0.1:PORT (default 8765), decimated to 50 Hz")
     p.add_argument("--record-frames", action="store_true",
                    help="log every raw CAN frame to /can/frames (for hil export; off by default)")
+    p.add_argument("--split-size", type=float, metavar="MB",
+                   help="rotate the logs (no merge): a new complete MCAP file after MB megabytes, OUT_00000.mcap, ...")
+    p.add_argument("--split-duration", type=float, metavar="S",
+                   help="rotate the logs (no merge): a new complete MCAP file every S seconds of log time")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("export", help="a log's raw CAN frames (/can/frames) as candump, ASC, BLF or TRC")
     p.add_argument("log", help="MCAP written with --record-frames")

@@ -5,8 +5,12 @@ lock-step the sim target is driven in the daemon's own thread (``sim_target.inli
 thread hand-over per frame), in real time it runs in a thread of this process; on
 socketcan or udp_multicast both run as their own processes (``python -m sim_target``,
 ``python -m controller``). The sim's ``/sim/truth`` file is merged into the run's MCAP.
-Ctrl-C stops everything cleanly (the daemon's clean stop; the child processes get the
-signal too and are waited for), and the log is finished.
+Ctrl-C or SIGTERM stops everything cleanly (the daemon's clean stop; the child processes
+get the signal too and are waited for), and the log is finished; ``duration=math.inf``
+(``--duration inf``) runs until then. With a ``split`` (``--split-size``/``--split-duration``)
+the daemon's log and the sim's ``/sim/truth`` are written straight to rotated files
+``OUT_00000.mcap``, ... and ``OUT.truth_00000.mcap``, ... (``logformat.split``; one run id,
+so that ``hil inspect OUT*.mcap`` reads them as one run) instead of being merged at the end.
 """
 from __future__ import annotations
 
@@ -34,20 +38,22 @@ def default_out(name: str, nric: bool) -> Path:
 
 def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric: bool = True,
         mode: str | None = None, out: str | None = None, force: bool = False, quiet: bool = False,
-        controller=None, live: int | None = None, record_frames: bool = False) -> int:
+        controller=None, live: int | None = None, record_frames: bool = False, split=None) -> int:
     """``hil run`` as a function; the exit code. ``controller``: your own controller, a
     factory from the nominal model to a ``controller.api.Controller`` (see
     ``controller.daemon.run``; docs/examples/joint_pd.py); it runs in this process, so it
-    needs an in-process ``virtual:`` bus. ``live``: a port for the live view (Foxglove
-    WebSocket on localhost, served by the recorder process). ``record_frames``: log every
-    raw CAN frame to ``/can/frames`` (``hil export`` writes them as candump/ASC/BLF/TRC)."""
+    needs an in-process ``virtual:`` bus. ``duration``: [s], ``math.inf`` until SIGTERM/SIGINT.
+    ``live``: a port for the live view (Foxglove WebSocket on localhost, served by the
+    recorder process). ``record_frames``: log every raw CAN frame to ``/can/frames`` (``hil
+    export`` writes them as candump/ASC/BLF/TRC). ``split``: a ``logformat.split.Split`` to
+    rotate the logs."""
     # diagnostics and progress on stderr, results (the file written, the summary) on stdout
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
     result = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     scen = load_scenario(scenario)
     if duration is not None:
         if not duration > 0:
-            raise ValueError(f"--duration must be > 0 s, got {duration}")
+            raise ValueError(f"--duration must be > 0 s (inf: until SIGTERM/SIGINT), got {duration}")
         scen = dataclasses.replace(scen, run=dataclasses.replace(scen.run, duration_s=float(duration)))
     if record_frames:  # every raw frame to /can/frames (bus.record_frames in YAML)
         scen = dataclasses.replace(scen, bus=dataclasses.replace(scen.bus, record_frames=True))
@@ -72,6 +78,11 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
             raise ValueError(exc.strerror) from None
     out_path = Path(out) if out else default_out(scen.name, nric)
     out_path.parent.mkdir(parents=True, exist_ok=True)
+    if duration == float("inf") and not (split is not None and split.active):
+        say("hil: note: --duration inf without --split-size/--split-duration: one file per log, merged and "
+            "analysed at the stop (its chunk index and the merge grow with the run); rotate for long runs")
+    if split is not None and split.active:
+        return _split_run(scen, spec, lockstep, nric, out_path, split, say, result, controller, live)
     tmp = Path(tempfile.mkdtemp(prefix="hil-run-"))
     ctl_log, truth_log = tmp / "controller.mcap", tmp / "truth.mcap"
     t0 = time.monotonic()
@@ -93,6 +104,34 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
     for p in (ctl_log, truth_log):
         p.unlink(missing_ok=True)
     tmp.rmdir()
+    return rc
+
+
+def truth_path(out: Path) -> Path:
+    """Where a split run's ``/sim/truth`` parts go: ``OUT.truth_00000.mcap``, ..."""
+    return out.with_name(f"{out.stem}.truth{out.suffix or '.mcap'}")
+
+
+def _split_run(scen, spec, lockstep, nric, out_path: Path, split, say, result, controller, live) -> int:
+    """Both logs rotated straight into their parts (nothing merged at the end: a day's run
+    is not copied once more)."""
+    import uuid
+    from logformat.split import run_files
+    for p in (out_path, truth_path(out_path)):
+        if run_files(p):
+            raise ValueError(f"--out {out_path}: {run_files(p)[0]} exists; choose another --out or remove the old parts")
+    run_id = uuid.uuid4().hex
+    t0 = time.monotonic()
+    if spec.interface == "virtual":
+        rc = _in_process(scen, spec, lockstep, nric, out_path, truth_path(out_path), say, controller, live,
+                         split=split, run_id=run_id)
+    else:
+        rc = _processes(scen, spec, lockstep, nric, out_path, truth_path(out_path), say, live, split=split,
+                        run_id=run_id)
+    parts = run_files(out_path) + run_files(truth_path(out_path))
+    (result if parts else say)(f"hil: wrote {len(parts)} files {parts[0].name} .. {parts[-1].name} in {out_path.parent} "
+        f"({time.monotonic() - t0:.1f} s wall); read them as one run: hil inspect "
+        f"{out_path.with_name(out_path.stem)}*.mcap" if parts else "hil: no log written")
     return rc
 
 
@@ -118,12 +157,16 @@ def _progress_printer(say, period_s: float, duration_s: float, every_s: float = 
     per simulated second otherwise (a pipe, a log file). Called after every cycle; only
     every ``every_s`` simulated seconds does it do more than a modulo."""
     every = max(1, round(every_s / period_s))
-    total = max(1, round(duration_s / period_s))
+    endless = duration_s == float("inf")  # --duration inf: no end, so no bar and no ETA
+    total = 0 if endless else max(1, round(duration_s / period_s))
     tty = sys.stderr.isatty() if tty is None else tty
     t_start = time.monotonic()
 
     def progress(k: int, missed: int) -> None:
         if k % every or not k:
+            return
+        if endless:
+            say(f"hil: t = {k * period_s:6.1f} s simulated, {k} cycles, {missed} missed (until SIGTERM/SIGINT)")
             return
         elapsed = time.monotonic() - t_start
         eta = elapsed / k * max(0, total - k)
@@ -139,7 +182,8 @@ def _progress_printer(say, period_s: float, duration_s: float, every_s: float = 
     return progress
 
 
-def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=None, live=None) -> int:
+def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=None, live=None, split=None,
+                run_id=None) -> int:
     from controller.daemon import StopFlag, run as run_daemon
     from controller.recorder import Recorder
     from sim_target.arm import SimArm
@@ -149,7 +193,7 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
 
     view = controller_view(scen)
     arm = SimArm(scen, lockstep=lockstep)
-    arm.truth = TruthWriter(truth_log, flatten(scen))
+    arm.truth = TruthWriter(truth_log, flatten(scen), split=split, run_id=run_id)
     if lockstep:  # the sim in the daemon's thread, frames in order through InlineSimBus
         sim_bus, runner = None, None
         bus = InlineSimBus(arm, channel=spec.channel)
@@ -158,7 +202,8 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
         runner = SimRunner(sim_bus, arm).start()
     urdf = Path(view.robot.urdf_path)
     rec = Recorder(ctl_log, view.robot.dof, flatten(view) | {"run.nric": str(nric), "run.lockstep": str(lockstep)},
-                   {urdf.name: urdf.read_bytes()}, blocking=lockstep, frames=view.bus.record_frames, live_port=live)
+                   {urdf.name: urdf.read_bytes()}, blocking=lockstep, frames=view.bus.record_frames, live_port=live,
+                   split=split, run_id=run_id)
     stop = StopFlag()
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -181,26 +226,39 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
     return res.exit_code
 
 
-def _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say, live=None) -> int:
+def _split_args(split, run_id) -> list[str]:
+    if split is None:
+        return []
+    return ((["--split-size", repr(split.max_bytes / 1e6)] if split.max_bytes else [])
+            + (["--split-duration", repr(split.max_ns / 1e9)] if split.max_ns else []) + ["--run-id", run_id])
+
+
+def _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say, live=None, split=None, run_id=None) -> int:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     m = "--lockstep" if lockstep else "--realtime"
     src = scen.source
     sim = subprocess.Popen([sys.executable, "-m", "sim_target", "--robot", scen.robot.model, "--bus", str(spec),
-                            "--scenario", src, m, "--out", str(truth_log)], cwd=ROOT, env=env, stdout=sys.stderr)
+                            "--scenario", src, m, "--out", str(truth_log), *_split_args(split, run_id)],
+                           cwd=ROOT, env=env, stdout=sys.stderr)
     ctl_cmd = [sys.executable, "-m", "controller", "--scenario", src, "--bus", str(spec), "--out", str(ctl_log),
-               "--duration", str(scen.run.duration_s), m, "--force"] + ([] if nric else ["--no-nric"]) \
-        + ([] if live is None else ["--live", str(live)]) \
+               "--duration", str(scen.run.duration_s), m, "--force", *_split_args(split, run_id)] \
+        + ([] if nric else ["--no-nric"]) + ([] if live is None else ["--live", str(live)]) \
         + (["--record-frames"] if scen.bus.record_frames else [])
     # the daemon's own lines are diagnostics here: to our stderr, so that our stdout holds results only
     ctl = subprocess.Popen(ctl_cmd, cwd=ROOT, env=env, stdout=sys.stderr)
     interrupted = False
-    while True:
-        try:
-            rc = ctl.wait()
-            break
-        except KeyboardInterrupt:  # the children got SIGINT too (same process group)
-            interrupted = True
-            ctl.send_signal(signal.SIGINT)
+    # SIGTERM to hil run alone (a service manager, kill PID): the daemon's clean stop
+    old_term = signal.signal(signal.SIGTERM, lambda *_: ctl.send_signal(signal.SIGTERM))
+    try:
+        while True:
+            try:
+                rc = ctl.wait()
+                break
+            except KeyboardInterrupt:  # the children got SIGINT too (same process group)
+                interrupted = True
+                ctl.send_signal(signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
     sim.send_signal(signal.SIGTERM)
     try:
         sim.wait(30)

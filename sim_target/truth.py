@@ -1,8 +1,9 @@
 """``/sim/truth``: what really happened in the simulated arm, one message per cycle, in the
 sim target's own MCAP file (``python -m sim_target --out TRUTH.mcap``); ``hil run`` merges
 it into the run's log. JSON messages with a JSON Schema (DESIGN 3.7), log time = the
-cycle's simulated time in integer ns. Chunks of 64 KiB, so a killed sim loses little.
-The topic's schema, field names and the rule for non-finite values (null) are
+cycle's simulated time in integer ns. Chunks of 64 KiB, so a killed sim loses little. With a
+``logformat.split.Split`` the file is rotated like the controller's log (``STEM_00000.mcap``,
+...; the parts carry the role ``truth`` and the run's id). The topic's schema, field names and the rule for non-finite values (null) are
 ``logformat.SIM_TRUTH``'s.
 
 The encoding and the file are a child process's: per cycle the sim packs one fixed-size
@@ -23,13 +24,15 @@ from pathlib import Path
 import numpy as np
 
 import logformat as lf
+from logformat.split import Split, SplitWriter, remove_probe, run_files
 
 _HDR = struct.Struct("<qq")  # cycle, log time [ns]
 BATCH_BYTES = 16 * 1024
 CHUNK_SIZE = 64 * 1024
 
 
-def _child(fd_r: int, path: str, n: int, metadata: dict | None) -> None:
+def _child(fd_r: int, path: str, n: int, metadata: dict | None, split: Split | None = None,
+           run_id: str | None = None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the sim; the file still finishes
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # keep nothing of the parent's but our pipe and stdio: a write end of another pipe held
@@ -43,7 +46,7 @@ def _child(fd_r: int, path: str, n: int, metadata: dict | None) -> None:
     except (OSError, AttributeError):
         pass
     try:
-        _write(fd_r, path, n, metadata)
+        _write(fd_r, path, n, metadata, split, run_id)
     except Exception as exc:  # noqa: BLE001 - say why in one line; the parent sees the pipe break
         why = exc.strerror if isinstance(exc, OSError) and exc.strerror else f"{type(exc).__name__}: {exc}"
         print(f"sim_target: truth writer: writing {path} failed: {why}", file=sys.stderr, flush=True)
@@ -51,13 +54,13 @@ def _child(fd_r: int, path: str, n: int, metadata: dict | None) -> None:
     os._exit(0)
 
 
-def _write(fd_r: int, path: str, n: int, metadata: dict | None) -> None:
-    from mcap.writer import CompressionType, Writer
+def _write(fd_r: int, path: str, n: int, metadata: dict | None, split: Split | None = None,
+           run_id: str | None = None) -> None:
     size = _HDR.size + 8 * (3 + 3 * n)
     f_ext, fric, q = slice(0, 3), slice(3, 3 + n), slice(3 + n, 3 + 2 * n)
     dq = slice(3 + 2 * n, 3 + 3 * n)
-    with open(path, "wb") as fh:
-        w = Writer(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+    # one MCAP at ``path``, or its split parts (logformat.split)
+    with SplitWriter(path, split, chunk_size=CHUNK_SIZE, role="truth", run_id=run_id) as w:
         w.start(profile="", library="lwa3-hil sim_target")
         ch = lf.SIM_TRUTH.register(w)
         if metadata:
@@ -81,9 +84,15 @@ def _write(fd_r: int, path: str, n: int, metadata: dict | None) -> None:
 
 
 class TruthWriter:
-    def __init__(self, path: str | Path, metadata: dict[str, str] | None = None):
+    def __init__(self, path: str | Path, metadata: dict[str, str] | None = None, *, split: Split | None = None,
+                 run_id: str | None = None):
+        """``split``: rotate the file (``logformat.split``); ``run_id``: the id its parts carry."""
         self.path = Path(path)
         self.path.open("wb").close()  # an unwritable path fails here, in the caller
+        self._split = split if split is not None and split.active else None
+        self._run_id = run_id
+        if self._split is not None:
+            remove_probe(self.path)  # the parts carry the truth
         self.count = 0
         self._n: int | None = None
         self._metadata = metadata
@@ -105,7 +114,7 @@ class TruthWriter:
         pid = os.fork()
         if pid == 0:  # the child: never returns
             try:
-                _child(r, str(self.path), n, self._metadata)
+                _child(r, str(self.path), n, self._metadata, self._split, self._run_id)
             finally:
                 os._exit(3)
         os.close(r)
@@ -141,6 +150,16 @@ class TruthWriter:
         finally:
             view.release()
             self._batch.clear()
+
+    @property
+    def child_pid(self) -> int | None:
+        """the writer child's pid (None before the first record and after close)"""
+        return self._pid
+
+    @property
+    def paths(self) -> list[Path]:
+        """the files written (one, or the split parts in order)"""
+        return run_files(self.path)
 
     def close(self, timeout_s: float = 30.0) -> bool:
         """Flush, let the child finish the file and wait for it (an empty run: a log without
