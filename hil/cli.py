@@ -24,25 +24,35 @@ def cmd_bus_demo(args) -> int:
 def cmd_run(args) -> int:
     from hil.run import run
     mode = "lockstep" if args.lockstep else "realtime" if args.realtime else None
+    from logformat.split import Split
     return run(args.scenario, bus=args.bus, duration=args.duration, nric=False if args.no_nric else None,
-               compensation=args.compensation, overrides=args.set, mode=mode, out=args.out, force=args.force)
+               compensation=args.compensation, overrides=args.set, mode=mode, out=args.out, force=args.force,
+               live=args.live,
+               record_frames=args.record_frames, split=Split.from_cli(args.split_size, args.split_duration))
+
+
+def cmd_export(args) -> int:
+    from hil.export import export
+    out, n, complete = export(args.log, args.format, args.out)
+    note = "" if complete else " (the log was cut short: exported as far as it goes)"
+    print(f"export: wrote {n} frames to {out}{note}")
+    return 0
 
 
 def cmd_inspect(args) -> int:
     from hil.inspect import inspect_files
+    from hil.mcaplog import check_mcap
     for p in args.logs:
-        if not Path(p).is_file():
-            raise ValueError(f"inspect: no such log file: {p}")
+        check_mcap(p, "inspect")
     if not args.smooth >= 0:
         raise ValueError(f"inspect: --smooth must be a width in seconds >= 0 (0: no smoothing), got {args.smooth}")
     text, rc = inspect_files(args.logs, args.json, args.smooth)
     print(text)
     if args.plot:
-        from hil.mcaplog import read_log
+        from hil.mcaplog import read_logs
         from hil.plot import plot_logs
-        out, _ = plot_logs([read_log(p) for p in args.logs], args.plot)
-        if not args.json:
-            print(f"plot: {out}")
+        out, _ = plot_logs(read_logs(args.logs), args.plot)  # a split run's parts: one curve
+        print(f"hil: plot written to {out}", file=sys.stderr)
     return rc
 
 
@@ -66,14 +76,17 @@ def cmd_reproduce(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from hil.analysis import SMOOTH_S
     from hil.run import COMPENSATIONS
-    ap = argparse.ArgumentParser(prog="hil", description="lwa3-hil: hardware-in-the-loop CAN stack for an LWA3-style arm")
+    ap = argparse.ArgumentParser(prog="hil", description="lwa3-hil: hardware-in-the-loop CAN stack for an LWA3-style arm "
+                                 "(results on stdout, diagnostics and progress on stderr)")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {version()}",
+                    help="print the version and exit")
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("scenarios", help="list the shipped scenarios, one line each")
     p.set_defaults(func=cmd_scenarios)
     p = sub.add_parser("run", help="run a scenario: sim target + controller, one merged MCAP, a summary")
     p.add_argument("scenario", help="scenario name (hil scenarios) or YAML path")
     p.add_argument("--bus", default="auto", help="INTERFACE:CHANNEL or auto (vcan0, else in-process virtual)")
-    p.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
+    p.add_argument("--duration", type=float, help="run length [s] (default: the scenario's; inf: until SIGTERM/SIGINT)")
     p.add_argument("--no-nric", action="store_true", help="impedance control alone (= --compensation none)")
     p.add_argument("--compensation", choices=COMPENSATIONS,
                    help="what acts beside the impedance law: nric (eq. 24), none, dob, friction_ff "
@@ -82,14 +95,30 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override one scenario key by its dotted path, e.g. controller.nric.gamma=0.2 or "
                         "plant.friction.0.coulomb=0.02 (repeatable; validated like the file)")
     mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--lockstep", action="store_true")
-    mode.add_argument("--realtime", action="store_true")
+    mode.add_argument("--lockstep", action="store_true",
+                      help="the sim integrates exactly one period per SYNC, as fast as the machine goes (deterministic)")
+    mode.add_argument("--realtime", action="store_true", help="the loop runs on the wall clock at the scenario's rate")
     p.add_argument("--out", help="MCAP to write (default logs/<timestamp>-<scenario>[-nonric].mcap)")
     p.add_argument("--force", action="store_true", help="run even if the bus budget exceeds 100%%")
+    p.add_argument("--live", nargs="?", type=int, const=8765, metavar="PORT",
+                   help="watch the run in Foxglove: its channels over the Foxglove WebSocket protocol on "
+                        "127.0.0.1:PORT (default 8765), decimated to 50 Hz")
+    p.add_argument("--record-frames", action="store_true",
+                   help="log every raw CAN frame to /can/frames (for hil export; off by default)")
+    p.add_argument("--split-size", type=float, metavar="MB",
+                   help="rotate the logs (no merge): a new complete MCAP file after MB megabytes, OUT_00000.mcap, ...")
+    p.add_argument("--split-duration", type=float, metavar="S",
+                   help="rotate the logs (no merge): a new complete MCAP file every S seconds of log time")
     p.set_defaults(func=cmd_run)
+    p = sub.add_parser("export", help="a log's raw CAN frames (/can/frames) as candump, ASC, BLF or TRC")
+    p.add_argument("log", help="MCAP written with --record-frames")
+    p.add_argument("--format", required=True, choices=("candump", "asc", "blf", "trc"),
+                   help="candump -L log, Vector ASC or BLF, PEAK TRC (python-can's writers)")
+    p.add_argument("--out", help="file to write (default: the log's path with .log/.asc/.blf/.trc)")
+    p.set_defaults(func=cmd_export)
     p = sub.add_parser("inspect", help="summarize run logs: topics, timing, bus load, identified impedance")
     p.add_argument("logs", nargs="+", help="MCAP files")
-    p.add_argument("--json", action="store_true", help="print one JSON object (a list for several files)")
+    p.add_argument("--json", action="store_true", help="print a JSON list with one object per file (also for one file)")
     p.add_argument("--smooth", type=float, default=SMOOTH_S, metavar="S",
                    help=f"width [s] of the zero-phase smoothing of f, e, v before least squares (default {SMOOTH_S}; "
                         "keep it well below the period of the fastest excitation)")
@@ -97,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_inspect)
     p = sub.add_parser("reproduce", help="run every paper scenario with and without NRIC, write docs/RESULTS.md")
     p.add_argument("--out-dir", help="where RESULTS.md and results/*.png go (default docs/)")
-    p.add_argument("--bus", default="auto")
+    p.add_argument("--bus", default="auto", help="INTERFACE:CHANNEL or auto (vcan0, else in-process virtual)")
     p.add_argument("--duration", type=float, help="override every scenario's duration [s]")
     p.set_defaults(func=cmd_reproduce)
     p = sub.add_parser("sweep", help="a parameter study: every point one lock-step run, rows in DIR/results.csv/.json")
@@ -126,12 +155,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="run even if the bus budget exceeds 100%%")
     p.set_defaults(func=cmd_jitter)
     p = sub.add_parser("bus-demo", help="bring up the simulated arm over the bus and show a live joint table")
-    p.add_argument("--robot", choices=("planar3", "lwa3"), default="lwa3")
+    p.add_argument("--robot", choices=("planar3", "lwa3"), default="lwa3", help="which arm to bring up (default lwa3)")
     p.add_argument("--bus", default="auto", help="INTERFACE:CHANNEL or auto (default)")
     p.add_argument("--cycles", type=int, default=1000, help="cycles to run (default 1000)")
     p.add_argument("--every", type=int, default=250, help="print the table every N cycles")
     p.set_defaults(func=cmd_bus_demo)
     return ap
+
+
+def version() -> str:
+    """The installed package's version (pyproject.toml), or the source tree's when not installed."""
+    from importlib.metadata import PackageNotFoundError, version as _version
+    try:
+        return _version("lwa3-hil")
+    except PackageNotFoundError:
+        import tomllib
+        return tomllib.loads((Path(__file__).resolve().parent.parent / "pyproject.toml").read_text())["project"]["version"]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -31,12 +31,22 @@ def main(argv: list[str] | None = None) -> int:
     mode.add_argument("--realtime", action="store_true")
     ap.add_argument("--seed", type=int)
     ap.add_argument("--out", help="write /sim/truth (true f_ext, friction, q, dq per cycle) to this MCAP file")
+    ap.add_argument("--split-size", type=float, metavar="MB", help="rotate --out: a new MCAP file after MB megabytes")
+    ap.add_argument("--split-duration", type=float, metavar="S", help="rotate --out: a new MCAP file every S s")
+    ap.add_argument("--run-id", help=argparse.SUPPRESS)  # shared with the daemon's parts (hil run)
     ap.add_argument("--wire-time", action="store_true",
                     help="emulate wire time at the scenario's bit rate (also bus.wire_time in the scenario)")
     ap.add_argument("--no-rt", action="store_true",
                     help="real-time mode without SCHED_FIFO/affinity/mlockall (they are used when permitted)")
     ap.add_argument("--cycles", type=int, default=0, help="exit after this many SYNCs (0 = until signalled)")
     args = ap.parse_args(argv)
+    from logformat.split import Split
+    try:
+        split = Split.from_cli(args.split_size, args.split_duration)
+    except ValueError as exc:
+        ap.error(str(exc))  # exit 2, one line
+    if split is not None and not args.out:
+        ap.error("--split-size/--split-duration rotate the --out file: give --out")
     try:
         scenario = load_scenario(args.scenario or DEFAULT_SCENARIO[args.robot])
         if scenario.robot.model != args.robot:
@@ -68,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         from hil.config import flatten
         from sim_target.truth import TruthWriter
         try:
-            arm.truth = TruthWriter(args.out, flatten(scenario))
+            arm.truth = TruthWriter(args.out, flatten(scenario), split=split, run_id=args.run_id)
         except OSError as exc:
             bus.shutdown()
             print(f"sim_target: cannot write --out {args.out}: {exc.strerror}", file=sys.stderr)
@@ -95,6 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         bus.shutdown()
         print(f"sim_target: {arm.cycles} SYNCs received", flush=True)
+        import json
+        print("sim_target: timing " + json.dumps(runner.times.summary()), flush=True)
         if arm.truth is not None:
             arm.truth.close()
             print(f"sim_target: wrote {arm.truth.count} /sim/truth messages to {args.out}", flush=True)

@@ -15,8 +15,8 @@ import pytest
 from mcap.reader import make_reader
 
 ROOT = Path(__file__).resolve().parent.parent
-TOPICS = {"/arm/measured", "/arm/command", "/arm/nominal", "/ee/wrench", "/ee/pose", "/ee/pose_nominal",
-          "/loop/timing", "/loop/events"}
+TOPICS = {"/arm/measured", "/arm/command", "/arm/nominal", "/ee/wrench", "/ee/pose", "/ee/pose_nominal", "/ee/task",
+          "/tf", "/robot_description", "/loop/timing", "/loop/events"}
 
 
 def netns_available() -> bool:
@@ -51,7 +51,7 @@ def fault_time_ns(path) -> int | None:
         reader = make_reader(fh)
         t0 = int({m.name: m.metadata for m in reader.iter_metadata()}["clock"]["t0_monotonic_ns"])
         for _, _, m in reader.iter_messages(topics=["/loop/events"]):
-            if json.loads(m.data)["level"] == "fault":
+            if json.loads(m.data)["level"] == 4:  # foxglove.Log ERROR: a fault
                 return t0 + m.log_time
     return None
 
@@ -118,7 +118,7 @@ def test_lockstep_run_as_two_processes(tmp_path):
     assert counts["/arm/measured"] == 1000 and counts["/loop/timing"] == 1000
     assert meta["config"]["robot.model"] == "planar3" and "plant.ideal" not in meta["config"]
     assert atts == ["planar3.urdf"]
-    assert events[-1]["text"].startswith("clean stop")
+    assert events[-1]["message"].startswith("clean stop")
 
 
 @needs_netns
@@ -132,7 +132,7 @@ def test_sigterm_stops_cleanly_with_a_complete_log(tmp_path):
     counts, _, _, events = read_log(out)  # a summary section exists: the file was finished
     assert set(counts) == TOPICS and counts["/loop/timing"] > 100
     assert counts["/loop/timing"] == counts["/arm/measured"] == counts["/ee/pose"]
-    assert "clean stop: stopped by SIGTERM" in events[-1]["text"]
+    assert "clean stop: stopped by SIGTERM" in events[-1]["message"]
 
 
 @needs_netns
@@ -148,7 +148,7 @@ def test_sim_killed_mid_run_is_a_fault_naming_the_nodes(tmp_path):
     # the 2 s watchdog + a fault stop that does not wait on lost nodes (issue 21: within 1.5 s)
     assert res["t_exit"] < 2.0 + 1.5, res["t_exit"]
     counts, _, _, events = read_log(out)
-    assert events[-1]["level"] == "fault"
+    assert events[-1]["level"] == 4  # foxglove.Log ERROR: a fault
 
 
 def test_bad_inputs_exit_2_with_one_clear_line(tmp_path):
@@ -208,4 +208,48 @@ def test_signal_before_the_first_cycle_still_stops_cleanly(tmp_path):
     assert res.exit_code == 0 and res.cycles == 0 and res.reason == "stopped by SIGTERM"
     assert all(n.state is Ds402State.SWITCH_ON_DISABLED for n in arm.joints)
     counts, _, _, events = read_log(tmp_path / "early.mcap")
-    assert events[-1]["text"] == "clean stop: stopped by SIGTERM" and counts.get("/arm/measured", 0) == 0
+    assert events[-1]["message"] == "clean stop: stopped by SIGTERM" and counts.get("/arm/measured", 0) == 0
+
+
+@needs_netns
+def test_indefinite_realtime_run_stops_cleanly_on_sigterm_with_complete_rotated_logs(tmp_path):
+    """Issue 23, for an idle machine: ``--duration inf --split-duration 1`` in real time,
+    SIGTERM after 4 s: exit 0, every part a complete MCAP, the cycles contiguous across them."""
+    from hil.mcaplog import read_logs
+    from logformat.split import run_files
+    env = dict(os.environ, RUN_BEFORE_SIGNAL_S="4")
+
+    def attempt(k):
+        out = tmp_path / f"svc{k}.mcap"
+        return orchestrate("planar-friction", out, "inf", "realtime", "sigterm", "--split-duration", "1",
+                           env=env), out
+
+    def attempt_parts(k):
+        res, out = attempt(k)
+        parts = run_files(out)
+        return res, (parts[-1] if parts else out)
+    res, last, _ = run_realtime(attempt_parts, expect_fault=False)
+    assert "done (stopped by SIGTERM)" in res["stdout"]
+    parts = run_files(last.with_name(last.name.rsplit("_", 1)[0] + ".mcap"))
+    assert len(parts) >= 3
+    for p in parts:
+        counts, meta, atts, _ = read_log(p)  # a summary in every part: each finished
+        assert meta["config"]["robot.model"] == "planar3" and atts == ["planar3.urdf"]
+    log = read_logs(parts)[0]
+    ks = [m["cycle"] for _, m in log.messages["/loop/timing"]]
+    assert log.complete and ks == list(range(len(ks))) and len(ks) > 3000
+    assert log.messages["/loop/events"][-1][1]["message"] == "clean stop: stopped by SIGTERM"
+
+
+@needs_netns
+def test_a_one_day_realtime_run_starts_like_a_short_one(tmp_path):
+    """Issue 23, for an idle machine: ``--duration 86400`` in real time used to preallocate
+    and lock GBs before the first SYNC and trip the nodes' watchdogs; now it runs as a 1 s run
+    does: SIGTERM after 2 s, exit 0, no fault."""
+    env = dict(os.environ, RUN_BEFORE_SIGNAL_S="2")
+    res, out, _ = run_realtime(lambda k: (orchestrate("planar-friction", tmp_path / f"day{k}.mcap", 86400.0,
+                                                      "realtime", "sigterm", env=env), tmp_path / f"day{k}.mcap"),
+                               expect_fault=False)
+    assert "done (stopped by SIGTERM)" in res["stdout"]
+    counts, _, _, events = read_log(out)
+    assert counts["/loop/timing"] > 1000 and events[-1]["message"] == "clean stop: stopped by SIGTERM"
