@@ -56,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="rotate the log: a new complete MCAP file after MB megabytes (10^6 bytes)")
     ap.add_argument("--split-duration", type=float, metavar="S",
                     help="rotate the log: a new complete MCAP file every S seconds of log time")
-    ap.add_argument("--run-id", help=argparse.SUPPRESS)  # shared by split parts of one run (hil run)
+    ap.add_argument("--run-id", metavar="ID",
+                    help="the run id every split part carries (hil run passes the one the sim's truth parts share)")
     ap.add_argument("--summary", metavar="PATH",
                     help="write the run's result as one JSON object: " + ", ".join(SUMMARY_KEYS))
     return ap

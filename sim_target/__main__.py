@@ -33,7 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", help="write /sim/truth (true f_ext, friction, q, dq per cycle) to this MCAP file")
     ap.add_argument("--split-size", type=float, metavar="MB", help="rotate --out: a new MCAP file after MB megabytes")
     ap.add_argument("--split-duration", type=float, metavar="S", help="rotate --out: a new MCAP file every S s")
-    ap.add_argument("--run-id", help=argparse.SUPPRESS)  # shared with the daemon's parts (hil run)
+    ap.add_argument("--run-id", metavar="ID",
+                    help="the run id every split part of the truth file carries (hil run passes the daemon's)")
     ap.add_argument("--wire-time", action="store_true",
                     help="emulate wire time at the scenario's bit rate (also bus.wire_time in the scenario)")
     ap.add_argument("--no-rt", action="store_true",

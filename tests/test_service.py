@@ -164,7 +164,7 @@ def test_duration_inf_runs_until_stopped_and_bad_durations_are_refused(tmp_path)
     assert res.exit_code == 0 and res.reason == "stopped by SIGTERM" and res.cycles == 1500
     log = read_log(out)
     assert log.complete and len(log.messages[lf.LOOP_TIMING.name]) == 1500
-    assert log.messages[lf.LOOP_EVENTS.name][-1][1]["text"] == "clean stop: stopped by SIGTERM"
+    assert lf.event_of(log.messages[lf.LOOP_EVENTS.name][-1][1])[1] == "clean stop: stopped by SIGTERM"
     r = subprocess.run([sys.executable, "-m", "hil", "run", "planar-ideal", "--duration", "0", "--bus", "virtual:d0"],
                        cwd=ROOT, capture_output=True, text=True, timeout=60, env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert r.returncode == 2 and "--duration must be > 0 s (inf: until SIGTERM/SIGINT), got 0.0" in r.stderr
@@ -193,7 +193,7 @@ def test_split_writer_files_are_each_complete_with_schemas_metadata_and_attachme
     w.add_attachment(0, 0, "arm.urdf", "application/xml", b"<robot/>")
     for k in range(35):  # 0.1 s apart: 3.5 s -> 4 files
         w.add_message(ch, log_time=k * 100_000_000, publish_time=k * 100_000_000, sequence=k,
-                      data=lf.LOOP_EVENTS.encode(k, {"level": "info", "text": f"m{k}"}))
+                      data=lf.encode_log(k, k * 100_000_000, "info", f"m{k}"))
         if k == 12:
             w.add_metadata("clock", {"t0": "5"})  # mid-run metadata: in this file and the later ones
     w.finish()
@@ -212,7 +212,7 @@ def test_split_writer_files_are_each_complete_with_schemas_metadata_and_attachme
             assert [s.name for s in r.get_summary().schemas.values()] == [lf.LOOP_EVENTS.title]
             times = [m.log_time for _, _, m in r.iter_messages()]
             assert times[-1] - times[0] < 1_000_000_000
-            seen += [json.loads(m.data)["text"] for _, _, m in r.iter_messages()]
+            seen += [lf.event_of(json.loads(m.data))[1] for _, _, m in r.iter_messages()]
     assert seen == [f"m{k}" for k in range(35)]  # in order, none lost at a boundary
     log = read_logs(w.paths)
     assert len(log) == 1 and log[0].complete and len(log[0].messages[lf.LOOP_EVENTS.name]) == 35
@@ -226,15 +226,18 @@ def test_hil_run_split_parts_read_as_one_run_by_inspect_and_plot(tmp_path):
                        cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 0, r.stderr
     ctl, truth = run_files(out), run_files(tmp_path / "day.truth.mcap")
-    # 1 s of log time each; the sim samples once more at the clean stop (t = 3.0 s: a 4th file)
-    assert len(ctl) == 3 and len(truth) in (3, 4), (ctl, truth)
+    # 1 s of log time each: the controller's log starts at the recorder's start (the URDF on
+    # /robot_description, bring-up) on the wall clock, before cycle 0, so its 3 s may take a
+    # 4th file; the sim samples once more at the clean stop (t = 3.0 s: a 4th file)
+    assert len(ctl) in (3, 4) and len(truth) in (3, 4), (ctl, truth)
     _parts_are_complete(ctl + truth)
     files = sorted(str(p) for p in tmp_path.glob("day*.mcap"))
     j = subprocess.run([sys.executable, "-m", "hil", "inspect", *files, "--json", "--plot", str(tmp_path / "p.png")],
                        cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
     assert j.returncode == 0, j.stderr
     res = json.loads(j.stdout.splitlines()[0])
-    assert isinstance(res, dict), "one run, not a list of files"
+    assert isinstance(res, list) and len(res) == 1, "one run, not one entry per file"
+    res = res[0]
     assert res["cycles"] == 3000 and res["topics"]["/sim/truth"]["count"] >= 3000
     assert len(res["files"]) == len(ctl) + len(truth) and res["impedance"]["axes"]["y"]["k_error"] is not None
     assert (tmp_path / "p.png").stat().st_size > 0
@@ -253,10 +256,11 @@ def _hil_run(args: list[str], tmp: Path) -> subprocess.Popen:
 
 
 def _wait_for(p: subprocess.Popen, text: str) -> None:
-    for line in p.stdout:
+    """Wait for a progress line (hil run's progress is on stderr)."""
+    for line in p.stderr:
         if text in line:
             return
-    raise AssertionError(f"never printed {text!r}: {p.stderr.read()[-500:]}")
+    raise AssertionError(f"never printed {text!r}: {p.stdout.read()[-500:]}")
 
 
 def test_hil_run_duration_inf_stops_on_sigterm_with_a_complete_log(tmp_path):
@@ -270,12 +274,12 @@ def test_hil_run_duration_inf_stops_on_sigterm_with_a_complete_log(tmp_path):
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
     assert p.returncode == 0, stderr
-    assert "done (stopped by SIGTERM)" in stdout and f"wrote {out}" in stdout
+    assert "done (stopped by SIGTERM)" in stderr and f"wrote {out}" in stdout  # diagnostics / results
     log = read_log(out)
     assert log.complete
     n = len(log.messages[lf.LOOP_TIMING.name])
     assert n >= 2000 and len(log.messages[lf.ARM_MEASURED.name]) == n and len(log.messages["/sim/truth"]) >= n
-    assert log.messages[lf.LOOP_EVENTS.name][-1][1]["text"] == "clean stop: stopped by SIGTERM"
+    assert lf.event_of(log.messages[lf.LOOP_EVENTS.name][-1][1])[1] == "clean stop: stopped by SIGTERM"
     assert log.metadata["config"]["run.duration_s"] == "inf"
 
 

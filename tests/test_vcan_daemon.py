@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+import logformat as lf
 from helpers import stop, vcan_run
 
 pytestmark = pytest.mark.vcan
@@ -89,7 +90,7 @@ def test_daemon_on_vcan_runs_until_sigterm_with_rotated_complete_logs(tmp_path, 
     log = read_logs(parts)[0]
     ks = [m["cycle"] for _, m in log.messages["/loop/timing"]]
     assert log.complete and ks == list(range(len(ks))) and len(ks) > 10
-    assert log.messages["/loop/events"][-1][1]["text"] == "clean stop: stopped by SIGTERM"
+    assert lf.event_of(log.messages["/loop/events"][-1][1])[1] == "clean stop: stopped by SIGTERM"
 
 
 def test_hil_run_on_vcan_rotates_both_processes_logs_into_one_readable_run(tmp_path, python_exe):
