@@ -531,7 +531,7 @@ def saturated_counts(value: float, scale: float, dtype: DataType) -> int:
     (the encoders raise instead: a master must not send what does not fit)."""
     if not math.isfinite(value):
         return 0
-    lo, hi = dtype.int_range
+    lo, hi = _DT_INT_RANGE[dtype]
     count = round(value / scale)
     return lo if count < lo else hi if count > hi else count
 
@@ -730,7 +730,7 @@ class PdoLayout:
             if values[i] not in (0, 1) or isinstance(values[i], float):
                 raise ProtocolError(f"BOOLEAN must be 0 or 1, got {values[i]!r}")
         for v in values:
-            if isinstance(v, bool) or not isinstance(v, int):
+            if type(v) is not int and (isinstance(v, bool) or not isinstance(v, int)):  # plain ints: one test
                 pack_value(DataType.INTEGER32, v)  # raises: integers only
         return data
 

@@ -39,6 +39,8 @@ class _Pdo:
     last_sent: bytes | None = None
     ttype: int = 0
     """transmission type (comm sub 2), cached: refreshed by its write hook"""
+    cob: int = PDO_COB_INVALID
+    """COB-ID entry (comm sub 1, valid bit included), cached: refreshed with the mapping"""
     last_sent_ns: int | None = None
     """event-driven TPDO: when it was last sent (inhibit time, event timer)"""
     last_rx_ns: int | None = None
@@ -77,6 +79,8 @@ class Cia301Node:
             store.on_write(p.comm, 2, self._ttype_hook(p))
         if store.od.has_object(0x1019) and store.od.has_object(0x1006):
             store.on_write(0x1019, 0, self._sync_overflow_hook)
+        if store.od.has_object(0x1005):
+            store.on_write(0x1005, 0, self._sync_cob_hook)
         self._event_tpdos: list[_Pdo] = []
         """valid TPDOs of an event-driven type (0xFE/0xFF): checked after every frame and tick"""
         self._refresh_pdos()
@@ -121,7 +125,7 @@ class Cia301Node:
             return self._on_nmt(data, now_ns)
         if self.nmt is NmtState.INITIALISING:
             return []
-        if cob_id == (self.store.get(0x1005) & 0x7FF):
+        if cob_id == self._sync_cob:
             return self._on_sync(data, now_ns)
         if cob_id == self._sdo_rx:
             if self.nmt not in SDO_ALLOWED:
@@ -179,7 +183,7 @@ class Cia301Node:
     def wants(self, cob_id: int) -> bool:
         """Cheap pre-filter: could this frame concern this node? (NMT, SYNC, its SDO
         requests, its RPDOs, the heartbeat it consumes; anything else is other traffic.)"""
-        return (cob_id == COB_NMT or cob_id == (self.store.get(0x1005) & 0x7FF) or cob_id == self._sdo_rx
+        return (cob_id == COB_NMT or cob_id == self._sync_cob or cob_id == self._sdo_rx
                 or cob_id in self._rpdo_by_cob or (cob_id & FUNCTION_MASK) == HEARTBEAT_BASE
                 or (cob_id & NODE_ID_MASK) == self.node_id)
 
@@ -252,7 +256,7 @@ class Cia301Node:
         for p in self._pdos:
             if p.rx:
                 continue
-            cob = self.store.get(p.comm, 1)
+            cob = p.cob
             if cob & PDO_COB_INVALID or not p.entries:
                 continue
             ttype = p.ttype
@@ -292,6 +296,9 @@ class Cia301Node:
         return out
 
     def _refresh_pdos(self) -> None:
+        """The PDOs' and the SYNC's cached settings, from the dictionary (at boot, and by the
+        write hooks of the mapping, COB-ID and transmission type entries)."""
+        self._sync_cob = self.store.get(0x1005) & 0x7FF if self.store.od.has_object(0x1005) else None
         self._rpdo_by_cob = {}
         for p in self._pdos:
             n = self.store.get(p.mapping, 0)
@@ -303,7 +310,7 @@ class Cia301Node:
             p.last_sent = None
             p.last_sent_ns = None
             p.ttype = self.store.get(p.comm, 2)
-            cob = self.store.get(p.comm, 1)
+            p.cob = cob = self.store.get(p.comm, 1)
             if p.rx and not cob & PDO_COB_INVALID and entries:
                 self._rpdo_by_cob[cob & 0x7FF] = p
         self._event_tpdos = [p for p in self._pdos if not p.rx and p.ttype > 240 and p.entries
@@ -329,6 +336,9 @@ class Cia301Node:
             if value:  # 0 = an unused entry (its default): accepted, checked if counted in sub 0
                 self.store.check_mappable(MappingEntry.from_u32(value), p.rx)
         return hook
+
+    def _sync_cob_hook(self, entry, value):
+        self._sync_cob = value & 0x7FF  # the store takes the value after this hook
 
     def _sync_overflow_hook(self, entry, value):
         # CiA 301 (0x1019): changed only while the communication cycle period 0x1006 is 0
