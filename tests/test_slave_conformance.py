@@ -162,3 +162,24 @@ def test_mode_written_by_an_rpdo_is_displayed_and_a_refused_one_counted(joint):
     joint.handle(rpdo2, bytes([4]), 3 * MS)  # a mode this drive does not offer
     joint.handle(0x080, b"", 4 * MS)
     assert joint.store.get(0x6061) == MODE_CST and joint.counters["refused_mode"] == 1
+
+
+def test_a_new_sync_cob_id_and_a_remapped_tpdo_cob_id_take_effect_at_once(joint):
+    """The node keeps the SYNC COB-ID (0x1005) and its PDOs' COB-IDs at hand (not read per
+    frame): an SDO write of either takes effect with the next frame, and a reset
+    communication brings the defaults back."""
+    start(joint, 0)
+    tpdo1 = [f.cob_id for f in joint.handle(0x080, b"\x01", 1 * MS)]
+    assert 0x180 + NID in tpdo1
+    assert sdo_write(joint, 0x1005, 0, struct.pack("<I", 0x081), 2 * MS)[0] == 0
+    assert joint.handle(0x080, b"\x02", 3 * MS) == []  # no longer the SYNC
+    assert 0x180 + NID in [f.cob_id for f in joint.handle(0x081, b"\x02", 4 * MS)]
+    # TPDO1 to another COB-ID: invalid, new id, valid again (CiA 301)
+    assert sdo_write(joint, 0x1800, 1, struct.pack("<I", 0x8000_0000 | (0x180 + NID)), 5 * MS)[0] == 0
+    assert sdo_write(joint, 0x1800, 1, struct.pack("<I", 0x8000_0000 | 0x1A5), 5 * MS)[0] == 0
+    assert sdo_write(joint, 0x1800, 1, struct.pack("<I", 0x1A5), 5 * MS)[0] == 0
+    ids = [f.cob_id for f in joint.handle(0x081, b"\x03", 6 * MS)]
+    assert 0x1A5 in ids and 0x180 + NID not in ids
+    joint.handle(0x000, bytes([0x82, NID]), 7 * MS)  # reset communication: the defaults
+    start(joint, 8 * MS)
+    assert 0x180 + NID in [f.cob_id for f in joint.handle(0x080, b"\x04", 9 * MS)]
