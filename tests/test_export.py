@@ -40,11 +40,12 @@ def test_lockstep_frames_are_on_the_cycle_clock_and_bring_up_comes_first(run_log
         period = measured[1] - measured[0]
     frames = log.messages["/can/frames"]
     cyclic = [(t, m) for t, m in frames if m["cycle"] >= 0]
+    t0 = int(log.metadata["clock"]["t0_epoch_ns"])  # log times are wall-clock: t0 + the time since the start
     # every frame of cycle k is at k x period, the log time of that cycle's /arm/measured
     last = max(measured)
     assert last >= 250
     for t, m in cyclic:
-        assert t == m["timestamp_ns"] == m["cycle"] * period
+        assert t - t0 == m["timestamp_ns"] == m["cycle"] * period
         if m["cycle"] in measured:
             assert t == measured[m["cycle"]]
     # bring-up: before cycle 0 in the log's order, with real negative times in order
@@ -53,7 +54,7 @@ def test_lockstep_frames_are_on_the_cycle_clock_and_bring_up_comes_first(run_log
     assert early and all(m["cycle"] == -1 for m in early)
     assert all(m["cycle"] >= 0 for _, m in frames[first_cyclic:])
     ts = [m["timestamp_ns"] for m in early]
-    assert ts == sorted(ts) and ts[-1] < 0 and all(t == 0 for t, _ in frames[:first_cyclic])
+    assert ts == sorted(ts) and ts[-1] < 0 and all(t == t0 + m["timestamp_ns"] for t, m in frames[:first_cyclic])
     nmt = [m["data"] for m in early if m["id"] == 0x000]
     assert nmt[0] in ("8100", "8200") and "0100" in nmt  # reset first, start later, all before cycle 0
     assert any(m["id"] == 0x601 for m in early) and any(m["id"] == 0x581 for m in early)  # SDO bring-up
