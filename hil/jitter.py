@@ -223,6 +223,10 @@ class Jitter:
                 sim.wait(20)
             except subprocess.TimeoutExpired:
                 sim.kill()
+        # the sim side's per-cycle budget, as python -m sim_target prints it at its exit
+        for line in (sim.stdout.read() if sim.stdout else "").splitlines():
+            if line.startswith("sim_target: timing "):
+                res["sim_budget_us"] = json.loads(line[len("sim_target: timing "):])
         res["series"] = {s.name: s.as_dict() for s in series}
         res["controller"] = {k: v for k, v in info.items() if k != "bus_load"}
         if ours is not None:
@@ -302,6 +306,11 @@ def format_text(res: dict) -> str:
     if t:
         lines.append(f"  controller compute p50 {t['compute']['p50']} us, p99 {t['compute']['p99']} us; "
                      f"SYNC to last TPDO p50 {t['rx']['p50']} us, p99 {t['rx']['p99']} us")
+    sb = res.get("sim_budget_us")
+    if sb:
+        what = {"answer": "SYNC to its TPDOs sent", "advance": "plant advance", "frame": "other frames"}
+        lines.append("  sim target per cycle p50/p99: " + "; ".join(
+            f"{what.get(k, k)} {v['p50']}/{v['p99']} us" for k, v in sb.items()))
     if res["controller"].get("fault"):
         lines.append(f"  controller stopped: {res['controller']['fault']} (no ratio against the floors: "
                      "the run did not complete)")

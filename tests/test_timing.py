@@ -80,6 +80,9 @@ def test_hil_jitter_reports_ours_against_the_floors_and_keeps_the_figures_in_the
     for name in ("empty loop idle", "empty loop with sim"):
         s = res["series"][name]
         assert s["cycles"] + s["misses"] == pytest.approx(1.5 * 333, abs=2)
+    sb = res["sim_budget_us"]  # the sim side's per-cycle budget, from python -m sim_target
+    assert {"answer", "advance"} <= set(sb) and sb["answer"]["count"] >= 1.5 * 333 * 0.9
+    assert 0 < sb["answer"]["p50"] <= sb["answer"]["p99"] <= sb["answer"]["max"]
     if r.returncode == 0:
         ours = res["series"]["controller loop"]
         assert ours["cycles"] == res["controller"]["timing"]["cycles"]
