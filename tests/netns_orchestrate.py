@@ -164,7 +164,9 @@ def main() -> int:
             sim.send_signal(signal.SIGKILL)
     t_sig = time.monotonic()
     try:
-        out_s, err_s = ctl.communicate(timeout=120)
+        # the run's own length (inf: until the signal) plus bring-up and the stop
+        finite = duration not in ("inf", "infinity")
+        out_s, err_s = ctl.communicate(timeout=float(duration) + 120 if finite else 120)
     except subprocess.TimeoutExpired:
         ctl.kill()
         out_s, err_s = ctl.communicate()
