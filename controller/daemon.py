@@ -30,7 +30,7 @@ from controller.api import Command, Controller, Internals, LoopTiming, Measured,
 from controller.nominal_model import NominalModel
 from controller.nric import ImpedanceController
 from controller.recorder import Recorder
-from controller.safety import JointLimits, SafetyChain
+from controller.safety import JointLimits, SafetyChain, warm_kernels as warm_safety
 from controller.scheduler import LockstepClock, PeriodicScheduler, Tick
 from controller.stats import TimingStats
 from controller.tare import FtTare
@@ -186,7 +186,7 @@ class ControlLoop:
             "stale_uses": str(st.stale_uses), "late_frames": str(st.late_frames)})
 
     def _start(self, make_controller: ControllerFactory, label: str, realtime_setup) -> None:
-        """The real-time set-up, the controller, bring-up, the controller's warm-up."""
+        """The real-time set-up, the controller and its warm-up, then bring-up (the drives enabled last)."""
         r, c, drv = self.view.robot, self.view.controller, self.drv
         if not self.lockstep and realtime_setup is not None:
             # before bring-up: mlockall and the rest take long enough (hundreds of ms) to
@@ -201,21 +201,23 @@ class ControlLoop:
         self.model = model = NominalModel(r.urdf_path, r.task_dim, gravity=r.gravity,
                                           mass_scale=c.nominal.mass_scale, armature=c.nominal.armature)
         self.ctl = make_controller(model)
-        joints = drv.bring_up()
+        # warm-up, before bring-up: the first calls into the model and the law cost up to
+        # hundreds of ms (numba's cached kernels load, Pinocchio's and numpy's lazy set-up).
+        # Paid here, with the brakes still closed and no watchdog armed, at the robot's home
+        # pose: after bring-up the drives are enabled (brakes open) and the first SYNC
+        # follows at once. The law then starts afresh from the measured state.
+        warm = Measured(np.array(r.home, dtype=float), np.zeros(r.dof), np.zeros(3))
+        for _ in range(3):
+            model.ee_rotation(warm.q)
+            self.ctl.compute(warm, self.period_s)
+        self.ctl.restart()
+        warm_safety(r.dof)
+        joints = drv.bring_up()  # ends with the drives' enable: the brakes open just before the first SYNC
         self.log(f"controller: {len(joints)} joints + F/T {r.ft_node_id} in operation enabled "
                  f"({'lock-step' if self.lockstep else 'real-time'}, {1e9 / self.period_ns:.1f} Hz, {label})")
         self.safety = SafetyChain(JointLimits.from_joints(joints, c.safety.torque_limit_fraction),
                                   c.safety.torque_rate_limit)
         self.tare = FtTare(max(1, round(self.view.run.tare_s / self.period_s)))
-        # warm-up: the first calls into the model and the law cost milliseconds (lazy
-        # set-up in numpy/Pinocchio); pay them before the first SYNC (the nodes' watchdogs
-        # run from it) and start the law afresh
-        warm = Measured(drv.positions(), np.zeros(r.dof), np.zeros(3))
-        for _ in range(3):
-            model.ee_rotation(warm.q)
-            self.ctl.compute(warm, self.period_s)
-            drv.service()
-        self.ctl.restart()  # the first real cycle starts the controller from the measured state
 
     def _cycles(self, n_cycles: int | None, stop: StopFlag) -> None:
         """``n_cycles`` cycles, or (None) until ``stop`` is set."""

@@ -91,16 +91,20 @@ class SafetyCounters:
     stops: list[str] = field(default_factory=list)
 
 
+def warm_kernels(n: int) -> None:
+    """Compile (or load from numba's cache) the chain's kernel for ``n`` joints: the first
+    call costs up to a second, which must fall before bring-up, not on a cycle."""
+    z = np.zeros(n)
+    _check_and_limit(z, z, z, z - 1.0, z + 1.0, z + 1.0, z + 1.0, z, False, 0.0, np.empty(n))
+
+
 class SafetyChain:
     def __init__(self, limits: JointLimits, rate_limit_nm_s: float):
         self.limits = limits
         self.rate = float(rate_limit_nm_s)
         self.prev: np.ndarray | None = None
         self.counters = SafetyCounters()
-        n = len(limits.node_ids)
-        # compile (or load from the cache) before the first cycle, not on it
-        _check_and_limit(np.zeros(n), np.zeros(n), np.zeros(n), limits.q_min, limits.q_max, limits.dq_max,
-                         limits.tau_max, np.zeros(n), False, 0.0, np.empty(n))
+        warm_kernels(len(limits.node_ids))  # compiled or loaded before the first cycle, not on it
 
     def _stop(self, reason: str, n: int) -> SafetyResult:
         self.counters.stops.append(reason)

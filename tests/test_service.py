@@ -137,6 +137,9 @@ def test_a_long_run_starts_like_a_short_one(tmp_path):
     run's length), the same nodes' state, the same first cycles."""
     scen = load_scenario("planar-friction")
     seen: dict[float, dict] = {}
+    # once untraced first: what a process loads once (numba's cached kernels, Pinocchio's
+    # set-up) is not the run's, and this test must not depend on which tests ran before it
+    _lockstep_run(scen, tmp_path / "first", duration_s=1.0, stop_after=10)
     for duration in (1.0, 86_400.0):
         tracemalloc.start()
         t0 = time.monotonic()
@@ -156,6 +159,50 @@ def test_a_long_run_starts_like_a_short_one(tmp_path):
     assert day["q0"] == short["q0"] and day["states"] == short["states"] and day["q"] == short["q"]
     # lock-step's watchdog is >= 1 s; the start itself takes about as long either way
     assert day["s"] < short["s"] + 1.0, (short["s"], day["s"])
+
+
+def test_the_warm_up_runs_with_the_brakes_closed_and_the_enable_comes_last(tmp_path):
+    """Issue 23 point 4: the controller's warm-up (the slow first calls) happens before
+    bring-up, while every brake is closed; the drives are enabled at the end of bring-up,
+    so that nothing long falls between the brakes opening and the first SYNC (in real time
+    an arm with open brakes and no torque sags until the loop starts)."""
+    from controller.nric import ImpedanceController
+    scen = load_scenario("planar-friction")
+    seen = {"warm": [], "first_sync": None}
+    arm_ref = {}
+
+    def factory(model):
+        ctl = ImpedanceController.from_config(controller_view(scen).controller, model)
+        compute = ctl.compute
+
+        def watched(meas, period_s):
+            if seen["first_sync"] is None:  # the warm-up calls
+                seen["warm"].append([io.brake_released for io in arm_ref["arm"].joint_io])
+            return compute(meas, period_s)
+        ctl.compute = watched
+        return ctl
+
+    from sim_target.arm import SimArm
+    from sim_target.inline import InlineSimBus
+    view = controller_view(scen)
+    arm = arm_ref["arm"] = SimArm(scen, lockstep=True)
+    bus = InlineSimBus(arm)
+    orig = bus.send
+
+    def send(msg, timeout=None):
+        if msg.arbitration_id == 0x80 and seen["first_sync"] is None:
+            seen["first_sync"] = [io.brake_released for io in arm.joint_io]
+        return orig(msg, timeout)
+    bus.send = send
+    stop = StopFlag()
+    try:
+        res = run_daemon(view, bus, None, lockstep=True, duration_s=0.05, stop=stop, log=lambda *a: None,
+                         controller=factory)
+    finally:
+        bus.shutdown()
+    assert res.exit_code == 0, res.reason
+    assert len(seen["warm"]) == 3 and all(not any(b) for b in seen["warm"])  # brakes closed throughout
+    assert seen["first_sync"] == [True] * 3  # enabled by the first SYNC
 
 
 def test_duration_inf_runs_until_stopped_and_bad_durations_are_refused(tmp_path):

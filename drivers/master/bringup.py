@@ -155,11 +155,13 @@ class BringUp:
         if self.ft_id is not None:
             self._configure_ft(self.ft_id)
         self._send(c.encode_nmt(NmtCommand.START, 0))
-        for nid in self.joint_ids:
-            self.enable_joint(nid)
         for i, nid in enumerate(self.joint_ids):  # a valid "last value" before the first TPDO
             self._q[i] = c.position_from_counts(self._read_u(nid, 0x6064, 0, I32))
             self._dq[i] = c.velocity_from_counts(self._read_u(nid, 0x606C, 0, I32))
+        # the enable last: from here the brakes are open, so the caller's first SYNC should
+        # follow at once (the daemon warms up before bring-up)
+        for nid in self.joint_ids:
+            self.enable_joint(nid)
         self._enabled = True
         self._cycle = -1
         return self.joints
