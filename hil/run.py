@@ -26,21 +26,61 @@ from pathlib import Path
 
 from drivers.budget import arm_cycle_budget, check_budget
 from drivers.bus import open_bus, resolve_bus_spec
-from hil.config import controller_view, flatten, load_scenario
+from hil.config import controller_view, flatten, load_scenario, scenario_yaml
 
 ROOT = Path(__file__).resolve().parent.parent
 
+COMPENSATIONS = ("nric", "none", "dob", "friction_ff")
+"""``--compensation`` (DESIGN 3.5): NRIC's auxiliary input (24) on the impedance law,
+the impedance law alone, a joint-space disturbance observer, model-based friction
+feedforward."""
+NOT_BUILT = {"dob": "the joint-space disturbance observer baseline of issue 20",
+             "friction_ff": "the friction feedforward baseline of issue 20"}
+"""Compensations named by the design but not built yet, refused by check_compensation
+(``hil run`` and ``hil sweep`` alike): remove an entry when its controller lands."""
 
-def default_out(name: str, nric: bool) -> Path:
+
+def check_compensation(name: str) -> str:
+    """``name`` if this build can run it, else a ValueError that says why (exit 2)."""
+    if name not in COMPENSATIONS:
+        raise ValueError(f"unknown compensation {name!r}: expected one of {', '.join(COMPENSATIONS)}")
+    if name in NOT_BUILT:
+        ready = ", ".join(c for c in COMPENSATIONS if c not in NOT_BUILT)
+        raise ValueError(f"compensation {name!r} is not built yet ({NOT_BUILT[name]}); available now: {ready}")
+    return name
+
+
+@dataclasses.dataclass(frozen=True)
+class RunOutcome:
+    """What one run ended with: the exit code (0 done, 1 fault, 2 refused), the reason, the
+    merged log (None if none was written) and the wall time [s]."""
+
+    exit_code: int
+    reason: str
+    log: Path | None
+    wall_s: float
+
+
+def default_out(name: str, nric: bool, compensation: str | None = None) -> Path:
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return ROOT / "logs" / f"{stamp}-{Path(name).stem}{'' if nric else '-nonric'}.mcap"
+    comp = compensation or ("nric" if nric else "none")
+    tag = {"nric": "", "none": "-nonric"}.get(comp, f"-{comp}")
+    return ROOT / "logs" / f"{stamp}-{Path(name).stem}{tag}.mcap"
 
 
-def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric: bool = True,
-        mode: str | None = None, out: str | None = None, force: bool = False, quiet: bool = False,
-        controller=None, live: int | None = None, record_frames: bool = False, split=None) -> int:
-    """``hil run`` as a function; the exit code. ``controller``: your own controller, a
-    factory from the nominal model to a ``controller.api.Controller`` (see
+def run(scenario: str, **kw) -> int:
+    """``hil run`` as a function; the exit code (see :func:`run_outcome` for the arguments)."""
+    return run_outcome(scenario, **kw).exit_code
+
+
+def run_outcome(scenario: str, *, bus: str = "auto", duration: float | None = None, nric: bool | None = None,
+                compensation: str | None = None, overrides=(), mode: str | None = None, out: str | None = None,
+                force: bool = False, quiet: bool = False, controller=None, live: int | None = None,
+                record_frames: bool = False, split=None) -> RunOutcome:
+    """One ``hil run``. ``overrides``: ``--set KEY=VALUE`` strings or ``hil.config.Override``
+    (validated with the file); ``compensation`` one of COMPENSATIONS (``nric=False`` is
+    ``none``; default: the scenario's ``controller.nric.enabled``). ``controller``: your own
+    controller, a factory from the nominal model to a ``controller.api.Controller`` (see
     ``controller.daemon.run``; docs/examples/joint_pd.py); it runs in this process, so it
     needs an in-process ``virtual:`` bus. ``duration``: [s], ``math.inf`` until SIGTERM/SIGINT.
     ``live``: a port for the live view (Foxglove WebSocket on localhost, served by the
@@ -50,13 +90,22 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
     # diagnostics and progress on stderr, results (the file written, the summary) on stdout
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
     result = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
-    scen = load_scenario(scenario)
+    scen = load_scenario(scenario, overrides)
     if duration is not None:
         if not duration > 0:
             raise ValueError(f"--duration must be > 0 s (inf: until SIGTERM/SIGINT), got {duration}")
         scen = dataclasses.replace(scen, run=dataclasses.replace(scen.run, duration_s=float(duration)))
     if record_frames:  # every raw frame to /can/frames (bus.record_frames in YAML)
         scen = dataclasses.replace(scen, bus=dataclasses.replace(scen.bus, record_frames=True))
+    if nric is not None and compensation is not None and (compensation == "nric") != nric:
+        raise ValueError(f"--no-nric contradicts --compensation {compensation} (--no-nric is --compensation none)")
+    if compensation is None:
+        compensation = ("nric" if nric else "none") if nric is not None else (
+            "nric" if scen.controller.nric.enabled else "none")
+    check_compensation(compensation)
+    nric = compensation == "nric"
+    c = scen.controller
+    scen = dataclasses.replace(scen, controller=dataclasses.replace(c, nric=dataclasses.replace(c.nric, enabled=nric)))
     lockstep = (mode or scen.run.mode) == "lockstep"
     spec, note = resolve_bus_spec(bus if bus != "auto" else scen.bus.spec, standalone=False)
     if note:
@@ -68,7 +117,7 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
                                             bitrate_bps=scen.bus.bitrate), force=force)
     if verdict.exit_code is not None:
         print(f"hil: {verdict.message}", file=sys.stderr)
-        return 2
+        return RunOutcome(2, verdict.message, None, 0.0)
     say(f"hil: {verdict.message}")
     if live is not None:  # a port in use is bad input, found before anything starts
         from controller.recorder import check_live_port
@@ -76,35 +125,48 @@ def run(scenario: str, *, bus: str = "auto", duration: float | None = None, nric
             check_live_port(live)
         except OSError as exc:
             raise ValueError(exc.strerror) from None
-    out_path = Path(out) if out else default_out(scen.name, nric)
+    out_path = Path(out) if out else default_out(scen.name, nric, compensation)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     if duration == float("inf") and not (split is not None and split.active):
         say("hil: note: --duration inf without --split-size/--split-duration: one file per log, merged and "
             "analysed at the stop (its chunk index and the merge grow with the run); rotate for long runs")
-    if split is not None and split.active:
-        return _split_run(scen, spec, lockstep, nric, out_path, split, say, result, controller, live)
     tmp = Path(tempfile.mkdtemp(prefix="hil-run-"))
-    ctl_log, truth_log = tmp / "controller.mcap", tmp / "truth.mcap"
+    if spec.interface != "virtual":  # the overrides reach the processes as the resolved scenario file
+        resolved = tmp / "scenario.yaml"
+        resolved.write_text(scenario_yaml(scen))
+        scen = dataclasses.replace(scen, source=str(resolved))
     t0 = time.monotonic()
-    if spec.interface == "virtual":
-        rc = _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller, live)
-    else:
-        rc = _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say, live)
-    wall = time.monotonic() - t0
-    inputs = [p for p in (ctl_log, truth_log) if p.exists() and p.stat().st_size > 0]
-    if rc == 2:  # the run could not start (bus, config, log path): no log file of it
-        say(f"hil: the run did not start: no log written to {out_path}")
-    elif inputs:
-        from hil.mcaplog import epoch_start_ns, merge
-        # the sim's truth is in simulated time since the start: onto the controller log's wall clock
-        t0 = epoch_start_ns(ctl_log) if ctl_log in inputs else None
-        n = merge(out_path, *inputs, time_offset_ns={truth_log: t0})
-        result(f"hil: wrote {out_path} ({n} messages, {wall:.1f} s wall)")
-        _summary(out_path, result)
-    for p in (ctl_log, truth_log):
-        p.unlink(missing_ok=True)
-    tmp.rmdir()
-    return rc
+    try:
+        if split is not None and split.active:
+            rc, reason = _split_run(scen, spec, lockstep, nric, out_path, split, say, result, controller, live,
+                                    compensation)
+            return RunOutcome(rc, reason, None, time.monotonic() - t0)
+        ctl_log, truth_log = tmp / "controller.mcap", tmp / "truth.mcap"
+        if spec.interface == "virtual":
+            rc, reason = _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller, live,
+                                     compensation=compensation)
+        else:
+            rc = _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say, live)
+            reason = "done" if rc == 0 else f"the controller process exited {rc} (its reason is on stderr above)"
+        wall = time.monotonic() - t0
+        inputs = [p for p in (ctl_log, truth_log) if p.exists() and p.stat().st_size > 0]
+        log = None
+        if rc == 2:  # the run could not start (bus, config, log path): no log file of it
+            say(f"hil: the run did not start: no log written to {out_path}")
+        elif inputs:
+            from hil.mcaplog import epoch_start_ns, merge
+            # the sim's truth is in simulated time since the start: onto the controller log's wall clock
+            t0 = epoch_start_ns(ctl_log) if ctl_log in inputs else None
+            n = merge(out_path, *inputs, time_offset_ns={truth_log: t0})
+            log = out_path
+            result(f"hil: wrote {out_path} ({n} messages, {wall:.1f} s wall)")
+            if not quiet:
+                _summary(out_path, result)
+        return RunOutcome(rc, reason, log, wall)
+    finally:
+        for p in tmp.iterdir():
+            p.unlink()
+        tmp.rmdir()
 
 
 def truth_path(out: Path) -> Path:
@@ -112,7 +174,8 @@ def truth_path(out: Path) -> Path:
     return out.with_name(f"{out.stem}.truth{out.suffix or '.mcap'}")
 
 
-def _split_run(scen, spec, lockstep, nric, out_path: Path, split, say, result, controller, live) -> int:
+def _split_run(scen, spec, lockstep, nric, out_path: Path, split, say, result, controller, live,
+               compensation: str = "nric") -> tuple[int, str]:
     """Both logs rotated straight into their parts (nothing merged at the end: a day's run
     is not copied once more)."""
     import uuid
@@ -123,16 +186,17 @@ def _split_run(scen, spec, lockstep, nric, out_path: Path, split, say, result, c
     run_id = uuid.uuid4().hex
     t0 = time.monotonic()
     if spec.interface == "virtual":
-        rc = _in_process(scen, spec, lockstep, nric, out_path, truth_path(out_path), say, controller, live,
-                         split=split, run_id=run_id)
+        rc, reason = _in_process(scen, spec, lockstep, nric, out_path, truth_path(out_path), say, controller, live,
+                                 split=split, run_id=run_id, compensation=compensation)
     else:
         rc = _processes(scen, spec, lockstep, nric, out_path, truth_path(out_path), say, live, split=split,
                         run_id=run_id)
+        reason = "done" if rc == 0 else f"the controller process exited {rc} (its reason is on stderr above)"
     parts = run_files(out_path) + run_files(truth_path(out_path))
     (result if parts else say)(f"hil: wrote {len(parts)} files {parts[0].name} .. {parts[-1].name} in {out_path.parent} "
         f"({time.monotonic() - t0:.1f} s wall); read them as one run: hil inspect "
         f"{out_path.with_name(out_path.stem)}*.mcap" if parts else "hil: no log written")
-    return rc
+    return rc, reason
 
 
 def _summary(path: Path, say) -> None:
@@ -183,7 +247,7 @@ def _progress_printer(say, period_s: float, duration_s: float, every_s: float = 
 
 
 def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=None, live=None, split=None,
-                run_id=None) -> int:
+                run_id=None, compensation: str = "nric") -> tuple[int, str]:
     from controller.daemon import StopFlag, run as run_daemon
     from controller.recorder import Recorder
     from sim_target.arm import SimArm
@@ -201,7 +265,8 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
         sim_bus, bus = open_bus(spec), open_bus(spec)
         runner = SimRunner(sim_bus, arm).start()
     urdf = Path(view.robot.urdf_path)
-    rec = Recorder(ctl_log, view.robot.dof, flatten(view) | {"run.nric": str(nric), "run.lockstep": str(lockstep)},
+    meta = flatten(view) | {"run.nric": str(nric), "run.compensation": compensation, "run.lockstep": str(lockstep)}
+    rec = Recorder(ctl_log, view.robot.dof, meta,
                    {urdf.name: urdf.read_bytes()}, blocking=lockstep, frames=view.bus.record_frames, live_port=live,
                    split=split, run_id=run_id)
     stop = StopFlag()
@@ -223,7 +288,7 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
         print(f"hil: fault: {res.reason}", file=sys.stderr)
     else:
         say(f"hil: done ({res.reason})")
-    return res.exit_code
+    return res.exit_code, res.reason
 
 
 def _split_args(split, run_id) -> list[str]:
