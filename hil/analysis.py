@@ -113,12 +113,63 @@ def identify(f: np.ndarray, e: np.ndarray, v: np.ndarray, dt: float, smooth_s: f
     """(k, d, m) of f = m a + d v + k e + c for one axis, by least squares on f, e, v
     already smoothed alike by smooth(..., smooth_s); a is the derivative of the smoothed v.
     The first and last smoothing widths are left out (edge padding)."""
+    k, d, m, _ = identify_r2(f, e, v, dt, smooth_s)
+    return k, d, m
+
+
+def identify_r2(f: np.ndarray, e: np.ndarray, v: np.ndarray, dt: float,
+                smooth_s: float) -> tuple[float, float, float, float]:
+    """identify() and the fit's R^2 (1 - residual / total variance of f): how well a
+    spring-damper-mass explains the force at all. Stick-slip is not one: without NRIC R^2
+    drops (0.4-0.7 on the friction scenarios, against 0.97-0.9997 with NRIC), and then k, d
+    and m are the least-squares answer to a question the arm does not pose."""
     a = np.gradient(v, dt)
     cut = max(1, int(round(smooth_s / dt)))
     sl = slice(cut, len(f) - cut) if len(f) > 4 * cut else slice(None)
     X = np.column_stack([e, v, a, np.ones_like(e)])[sl]
     coef, *_ = np.linalg.lstsq(X, f[sl], rcond=None)
-    return float(coef[0]), float(coef[1]), float(coef[2])
+    res = f[sl] - X @ coef
+    tot = float(np.sum((f[sl] - f[sl].mean()) ** 2))
+    r2 = 1.0 - float(res @ res) / tot if tot > 0 else float("nan")
+    return float(coef[0]), float(coef[1]), float(coef[2]), r2
+
+
+def compliance_slope(e: np.ndarray, f: np.ndarray) -> tuple[float | None, float]:
+    """(c [m/N], R^2) of the straight line e = c f + b fitted by least squares: the slope of
+    the force-displacement figure (the paper's Fig. 3), signed. The applied force is the
+    regressor (it is the excitation, known up to sensor noise); e is what the arm made of
+    it. A stuck arm gives c ~ 0 (infinitely stiff), an arm moving against the force c < 0.
+    None when f does not vary."""
+    fc, ec = f - f.mean(), e - e.mean()
+    vf = float(fc @ fc)
+    if vf <= 0:
+        return None, float("nan")
+    c = float(fc @ ec) / vf
+    ve = float(ec @ ec)
+    r2 = (float(fc @ ec) ** 2 / (vf * ve)) if ve > 0 else float("nan")
+    return c, r2
+
+
+def slope_ratio(ideal: np.ndarray, actual: np.ndarray, f: np.ndarray) -> float | None:
+    """How much stiffer than asked, signed: the ideal impedance's force-displacement slope
+    over the actual one under the same measured force, c_ideal / c_actual with c from
+    compliance_slope. 1 = as asked, > 1 stiffer, between 0 and 1 softer, < 0 the arm moved
+    against the force. The ideal's own slope carries the inertial and damping terms at the
+    excitation's frequencies, so they cancel in the ratio (a fit of e on f alone would read
+    K - Lambda w^2, not K). None when the arm did not move at all (c = 0: infinitely stiff,
+    reported as stuck) or f did not vary."""
+    ci, _ = compliance_slope(ideal, f)
+    ca, _ = compliance_slope(actual, f)
+    if ci is None or ca is None or ca == 0:
+        return None
+    return ci / ca
+
+
+WINDOW_ENDS = (0.6, 0.8, 1.0)
+"""The identification is repeated over windows from the same start to these fractions of
+the run (the full window last): a figure that moves between them is a property of the
+window, not of the arm (without NRIC planar y read 118 N/m over 20 s and 299 N/m over 25 s).
+Every identified figure is reported with its [min, max] over them."""
 
 
 def _range_ratio(ideal: np.ndarray, actual: np.ndarray) -> float | None:
@@ -253,6 +304,30 @@ def tpdo_anomalies_from_log(log: Log) -> dict | None:
                     + (" (a second station sending on a node's COB-ID?)" if dup or jump else "")}
 
 
+def _window_spread(F: np.ndarray, E: np.ndarray, V: np.ndarray, dt: float, smooth_s: float,
+                   lam: float | None, D: float, K: float) -> dict:
+    """[min, max] of k, d, m, R^2 and the signed stiffer-than-asked slope ratio over the
+    windows of WINDOW_ENDS (all from the same start); ``windows_s`` their lengths."""
+    vals: dict[str, list] = {"k": [], "d": [], "m": [], "r2": [], "stiffer_slope": []}
+    lens = []
+    for frac in WINDOW_ENDS:
+        n = int(round(frac * len(F)))
+        if n * dt < 1.0:
+            continue
+        Fs, Es, Vs = (smooth(x[:n], dt, smooth_s) for x in (F, E, V))
+        k, d, m, r2 = identify_r2(Fs, Es, Vs, dt, smooth_s)
+        vals["k"].append(k), vals["d"].append(d), vals["m"].append(m), vals["r2"].append(r2)
+        if lam is not None:
+            x_id = ideal_response(F[:n], float(lam), D, K, dt, E[0], V[0])
+            sr = slope_ratio(x_id, E[:n], F[:n])
+            if sr is not None:
+                vals["stiffer_slope"].append(sr)
+        lens.append(round(n * dt, 3))
+    out = {key: [round(min(v), 4), round(max(v), 4)] if v else None for key, v in vals.items()}
+    out["windows_s"] = lens
+    return out
+
+
 def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S) -> dict | None:
     pose, wrench = log.messages.get(lf.EE_POSE.name, []), log.messages.get(lf.EE_WRENCH.name, [])
     if not pose or not wrench or not dt:
@@ -295,11 +370,14 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
             if lam is not None:
                 x_id = ideal_response(F[start:, i], float(lam[i]), D[i], K[i], dt, E[start, i], V[start, i])
                 ax["rms_error_vs_ideal_m"] = float(np.sqrt(np.mean((E[start:, i] - x_id) ** 2)))
+                sr = slope_ratio(x_id, E[start:, i], F[start:, i])  # of the sensor noise: shown, never judged
+                ax["stiffer_slope"] = None if sr is None else round(sr, 3)
             axes[AXES[i]] = ax
             continue
         Fs, Es, Vs = (smooth(x[start:, i], dt, smooth_s) for x in (F, E, V))
-        k, d, m = identify(Fs, Es, Vs, dt, smooth_s)
-        ax = {"k": round(k, 3), "d": round(d, 3), "m": round(m, 4), "k_desired": K[i], "d_desired": D[i],
+        k, d, m, r2 = identify_r2(Fs, Es, Vs, dt, smooth_s)
+        ax = {"k": round(k, 3), "d": round(d, 3), "m": round(m, 4), "r2": round(r2, 4),
+              "k_desired": K[i], "d_desired": D[i],
               "k_error": round((k - K[i]) / K[i], 4) if K[i] else None,
               "d_error": round((d - D[i]) / D[i], 4) if D[i] else None}
         if LA is not None:
@@ -315,6 +393,13 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
             ax["rms_error_vs_ideal_m"] = float(np.sqrt(np.mean(err ** 2)))
             ax["lambda_kg"] = round(float(lam[i]), 4)
             ax["stiffer_than_ideal"] = _range_ratio(x_id, E[start:, i])
+            sr = slope_ratio(x_id, E[start:, i], F[start:, i])
+            ax["stiffer_slope"] = None if sr is None else round(sr, 3)
+            c, cr2 = compliance_slope(E[start:, i], F[start:, i])
+            ax["k_slope"] = None if not c else round(1.0 / c, 3)  # 1 / (slope of e on f) [N/m], signed
+            ax["slope_r2"] = round(cr2, 4)
+        ax["spread"] = _window_spread(F[start:, i], E[start:, i], V[start:, i], dt, smooth_s,
+                                      lam[i] if lam is not None else None, D[i], K[i])
         ax["rms_displacement_m"] = rms_disp
         axes[AXES[i]] = ax
     return {"axes": axes, "window_s": [round(start * dt, 3), round(n * dt, 3)], "nric": config_bool(cfg, "run.nric"),

@@ -49,8 +49,21 @@ The scenarios' forces are designed for this identification (the plant was fixed 
 
 Without NRIC stick-slip is not a spring-damper: least squares folds the stick phases into a
 large d and a k that can come out low, while the figures, like the paper's, show the arm far
-stiffer than asked ("stiffer than ideal" column). The acceptance reads the least-squares k.
+stiffer than asked. The acceptance therefore judges "stiffer than asked" by the signed
+force-displacement slope ratio, never by the least-squares k, which it reports beside it with
+its R^2 (0.4-0.7 without NRIC on the friction scenarios, 0.97-0.9997 with it); the
+least-squares k is judged only where the model fits (NRIC within 10%, planar-ideal within 3%).
+Every figure is shown with its spread over windows: without NRIC it moves with the window
+(planar y 118 N/m over 20 s, 299 N/m over 25 s), with NRIC it does not.
 """
+
+
+def _sp(v: dict, key: str, p: int = 1) -> str:
+    """A figure's [min, max] over the identification windows as table text."""
+    if v.get("stuck"):
+        return "stuck"
+    sp = (v.get("spread") or {}).get(key)
+    return "n/a" if not sp else f"{sp[0]:.{p}f}..{sp[1]:.{p}f}"
 
 
 def _axes(r: dict) -> dict:
@@ -89,26 +102,59 @@ def push_holds(log, axis: int = 0, quiet_n: float = 0.3, settle_s: float = 0.75,
     return out
 
 
+FRICTION_AXES = {"planar-friction": ("x", "y"), "lwa3-sinusoid": ("x",)}
+"""The axes on which a scenario claims "impedance control alone is stiffer than asked" (the
+paper's Fig. 3b): the planar arm's both; on the LWA3 the compliant x (K = 50 N/m), where the
+joints' breakaway torque is of the order of the force - y and z (K = 1000 N/m) move much as
+asked without NRIC too (slope ratio 0.95-1.13 over 30 s), so no stiffening is claimed there."""
+
+STIFFER_MIN = 1.5
+"""Impedance control alone must read at least this much stiffer than asked, by the signed
+slope ratio (hil.analysis.slope_ratio), on every friction axis."""
+
+
+def _pct(v) -> str:
+    return "n/a" if v is None else f"{100 * v:+.1f}%"
+
+
+def _spread_txt(v: dict, key: str, scale: float = 1.0, fmt: str = ".2f") -> str:
+    sp = (v.get("spread") or {}).get(key)
+    return "" if not sp else f", {format(scale * sp[0], fmt)}..{format(scale * sp[1], fmt)} over windows"
+
+
 def acceptance(name: str, on: dict, off: dict, log_on=None) -> list[tuple[str, bool]]:
+    """The paper's claims as (text, passed) checks on the analyses of a run with NRIC (on)
+    and one with impedance control alone (off). A stuck axis is reported as stuck and is
+    never a pass by itself: it is infinitely stiff, but nothing was measured on it."""
     a_on, a_off = _axes(on), _axes(off)
     out = []
     rms = lambda a, ax: a[ax].get("rms_error_vs_ideal_m", float("nan"))  # noqa: E731
+
+    def k_within(tag: str, ax: str, v: dict, tol: float) -> tuple[str, bool]:
+        if v.get("stuck") or v.get("k_error") is None:
+            return (f"{tag}: K_{ax} within {100 * tol:g}% ({ax} stuck: did not move, nothing identified)", False)
+        txt = (f"{tag}: K_{ax} within {100 * tol:g}% ({_pct(v['k_error'])}, R^2 {v.get('r2', float('nan')):.3f}"
+               f"{_spread_txt(v, 'k', 1.0, '.1f')} N/m)")
+        return (txt, abs(v["k_error"]) <= tol)
+
     if name == "planar-ideal":
         for tag, a in (("NRIC", a_on), ("no NRIC", a_off)):
             for ax, v in a.items():
-                out.append((f"{tag}: K_{ax} within 3% ({100 * v['k_error']:+.1f}%)", abs(v["k_error"]) <= 0.03))
+                out.append(k_within(tag, ax, v, 0.03))
     elif name in ("planar-friction", "lwa3-sinusoid"):
-        stuck = [ax for ax, v in a_off.items() if v.get("stuck")]
-        worst = max([abs(v["k_error"]) for v in a_off.values() if v["k_error"] is not None] or [0.0])
-        if stuck:  # held by friction the whole run: infinitely stiff
-            out.append((f"no NRIC: some axis off by >= 50% in K ({', '.join(stuck)} did not move)", True))
-        else:
-            out.append((f"no NRIC: some axis off by >= 50% in K (worst {100 * worst:.0f}%)", worst >= 0.5))
-        for ax, v in a_on.items():
+        for ax in FRICTION_AXES[name]:
+            v = a_off.get(ax, {})
+            sr = v.get("stiffer_slope")
             if v.get("stuck"):
-                out.append((f"NRIC: K_{ax} within 10% ({ax} did not move)", False))
-            elif v["k_error"] is not None:
-                out.append((f"NRIC: K_{ax} within 10% ({100 * v['k_error']:+.1f}%)", abs(v["k_error"]) <= 0.10))
+                out.append((f"no NRIC: {ax} at least {STIFFER_MIN:g}x stiffer than asked by the force-displacement "
+                            f"slope ({ax} stuck: did not move, so no slope was measured)", False))
+            else:
+                out.append((f"no NRIC: {ax} at least {STIFFER_MIN:g}x stiffer than asked by the force-displacement "
+                            f"slope ({'n/a' if sr is None else f'{sr:.2f}x'}{_spread_txt(v, 'stiffer_slope')}; "
+                            f"least squares K {v.get('k')} with R^2 {v.get('r2')})",
+                            sr is not None and sr >= STIFFER_MIN))
+        for ax, v in a_on.items():
+            out.append(k_within("NRIC", ax, v, 0.10))
             ratio = rms(a_off, ax) / rms(a_on, ax)
             out.append((f"RMS vs ideal on {ax} >= 5x smaller with NRIC ({ratio:.1f}x)", ratio >= 5))
     elif name == "lwa3-zero-stiffness":
@@ -154,8 +200,10 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
             st = lambda v, key: "stuck" if v.get("stuck") else v.get(key)  # noqa: E731
             rows.append((name, ax, on["k_desired"], on["d_desired"], st(off, "k"), st(on, "k"), st(off, "d"), st(on, "d"),
                          off.get("rms_error_vs_ideal_m"), on.get("rms_error_vs_ideal_m"),
-                         st(off, "stiffer_than_ideal"), st(on, "stiffer_than_ideal"),
-                         st(off, "k_lambda"), st(on, "k_lambda")))
+                         st(off, "stiffer_slope"), st(on, "stiffer_slope"),
+                         st(off, "k_lambda"), st(on, "k_lambda"),
+                         off.get("r2"), on.get("r2"), _sp(off, "k"), _sp(on, "k"), _sp(off, "stiffer_slope"),
+                         st(off, "stiffer_than_ideal")))
         cs = acceptance(name, res[True], res[False], read[True]) if _axes(res[True]) and _axes(res[False]) else []
         checks.append((name, cs))
         for text, ok in cs:
@@ -165,23 +213,30 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
           "and without NRIC). Logs in `logs/reproduce/`; regenerate with `.venv/bin/hil reproduce`.",
           "Stiffness and damping are identified by least squares on the measured arm (`hil inspect`); the RMS "
           "error is against the ideal impedance (5) driven by the measured force with constant Lambda.", "",
-          "The K columns use f = m a + d v + k e (constant m; the acceptance uses these), on f, e and v "
+          "The K columns use f = m a + d v + k e (constant m), on f, e and v "
           "smoothed alike over 0.1 s before a is differentiated (see \"Identification\" below); the "
           "Lambda(q) columns take the inertial term from the nominal model along the motion. "
-          "\"Stiffer than ideal\" is the ideal impedance's displacement range over the actual one under "
-          "the same measured force (the slope one reads off the force-displacement figures, like the "
-          "paper's): above 1 the arm is stiffer than asked. \"stuck\": the axis never moved (friction "
+          "\"Stiffer than asked (slope)\" is the signed ratio of the force-displacement slopes, the "
+          "ideal impedance's over the actual arm's under the same measured force (a line e = c f + b "
+          "fitted to each; the slope one reads off the paper's Fig. 3): above 1 the arm is stiffer than "
+          "asked, below 1 softer, negative against the force; the acceptance judges the stiffening by it. "
+          "R^2 is the least-squares fit's: low R^2 means the arm is no spring-damper and its K is not a "
+          "property. \"over windows\": [min..max] over windows of 60, 80 and 100% of the run. The range "
+          "ratio is the ideal's displacement range over the actual one (unsigned). \"stuck\": the axis never moved (friction "
           "held it), so no stiffness can be fitted.", "",
           "| scenario | axis | K desired | D desired | K without NRIC | K with NRIC | D without | D with | "
-          "RMS vs ideal without [mm] | with [mm] | stiffer than ideal without | with | K Lambda(q) without | with |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "RMS vs ideal without [mm] | with [mm] | stiffer than asked (slope) without | with | K Lambda(q) without | with | "
+          "R^2 without | with | K without over windows | K with over windows | stiffer (slope) without over windows | "
+          "range ratio without |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def f(v, p=1):
         return "n/a" if v is None else v if isinstance(v, str) else f"{v:.{p}f}"
     for r in rows:
         md.append(f"| {r[0]} | {r[1]} | {r[2]:g} | {r[3]:g} | {f(r[4])} | {f(r[5])} | {f(r[6])} | {f(r[7])} | "
                   f"{f(None if r[8] is None else 1000 * r[8], 2)} | {f(None if r[9] is None else 1000 * r[9], 2)} | "
-                  f"{f(r[10], 2)} | {f(r[11], 2)} | {f(r[12])} | {f(r[13])} |")
+                  f"{f(r[10], 2)} | {f(r[11], 2)} | {f(r[12])} | {f(r[13])} | {f(r[14], 3)} | {f(r[15], 3)} | "
+                  f"{r[16]} | {r[17]} | {r[18]} | {f(r[19], 2)} |")
     md += ["", "## Acceptance", ""]
     for name, cs in checks:
         for text, ok in cs:
