@@ -1,5 +1,5 @@
-"""The control law: nominal model, laws (5), (7), (10), NRIC (18), (24), and the paper's
-optimality (Riccati (30), V (32), L2 gain (25)) checked numerically."""
+"""The control law: nominal model, laws (5), (7), (10), NRIC (18), (24), and the L2 gain
+(25) of the controller's own tau_a in a closed loop (with mutants that must fail it)."""
 from __future__ import annotations
 
 import textwrap
@@ -28,112 +28,87 @@ def M_of(model, q):  # independent of NominalModel.mass_matrix
     return np.triu(M) + np.triu(M, 1).T
 
 
-# ------------------------------------------------------------------ optimality (paper III-B, C)
+# ------------------------------------------------------------------ L2 gain (25) of the controller's own code
 
-def riccati_pieces(model, q, dq, K_P, K_a, h=1e-6):
-    n = model.nq
-    M = M_of(model, q)
-    Mdot = (M_of(model, q + h * dq) - M_of(model, q - h * dq)) / (2 * h)  # along the motion
-    C = pin.computeCoriolisMatrix(model.model, model.data, q, dq).copy()
-    Mi = np.linalg.inv(M)
-    I, Z = np.eye(n), np.zeros((n, n))
-    A = np.block([[Z, I], [-Mi @ C @ K_P, -Mi @ C - K_P]])  # (22)
-    B = np.vstack([Z, Mi])  # (23)
-    P = np.block([[K_P @ M @ K_P + K_P @ K_a, K_P @ M], [M @ K_P, M]])  # (29)
-    Pdot = np.block([[K_P @ Mdot @ K_P, K_P @ Mdot], [Mdot @ K_P, Mdot]])
-    Q = np.block([[K_P @ K_P @ K_a, Z], [Z, K_a]])  # (31)
-    return A, B, P, Pdot, Q, M
-
-
-@pytest.mark.parametrize("robot", ["planar3", "lwa3"])
-def test_riccati_30_holds_at_random_states(robot):
-    model = model_of(robot)
-    rng = np.random.default_rng(1)
-    n = model.nq
-    for _ in range(50):
-        q = rng.uniform(model.lower, model.upper)
-        dq = rng.uniform(-2, 2, n)
-        K_P = np.diag(rng.uniform(1, 60, n))
-        K_a = np.diag(rng.uniform(0.5, 40, n))
-        gamma = rng.uniform(0.1, 2.0)
-        R = np.linalg.inv(K_a + np.eye(n) / gamma ** 2)  # (28)
-        A, B, P, Pdot, Q, _ = riccati_pieces(model, q, dq, K_P, K_a)
-        res = Pdot + A.T @ P + P @ A - P @ B @ (np.linalg.inv(R) - np.eye(n) / gamma ** 2) @ B.T @ P + Q
-        scale = max(np.abs(A.T @ P).max(), np.abs(Q).max(), np.abs(P @ B @ K_a @ B.T @ P).max())
-        assert np.abs(res).max() / scale <= 1e-6
-
-
-@pytest.mark.parametrize("robot", ["planar3", "lwa3"])
-def test_storage_function_32(robot):
-    model = model_of(robot)
-    rng = np.random.default_rng(2)
-    n = model.nq
-    for _ in range(20):
-        q = rng.uniform(model.lower, model.upper)
-        e, de = rng.normal(size=n), rng.normal(size=n)
-        K_P, K_a = np.diag(rng.uniform(1, 60, n)), np.diag(rng.uniform(0.5, 40, n))
-        _, _, P, _, _, M = riccati_pieces(model, q, np.zeros(n), K_P, K_a)
-        x = np.concatenate([e, de])
-        s = de + K_P @ e
-        assert 0.5 * x @ P @ x == pytest.approx(0.5 * s @ M @ s + 0.5 * e @ K_P @ K_a @ e, rel=1e-10)
+def _closed_loop(scenario: str = "planar-friction", T: float = 3.0, seed: int = 0):
+    """The shipped controller (ImpedanceController as the daemon builds it, the scenario's
+    own nominal model: armature 0) closing the loop at its rate around a different "real"
+    arm: links 10% heavier, the drives' rotor inertia (0.03 kg m^2 at the joint), Coulomb
+    1.5 N m (smoothed) + viscous 0.5 N m s/rad, one period of bus delay (the command of k
+    acts over [k+1, k+2]), a sinusoidal external force sensed perfectly. Integrated at 10
+    substeps per period. Rows per cycle: the real state (the sim's truth), the nominal
+    state and tau_a as the controller computed them."""
+    s = load_scenario(scenario)
+    k = 2 if s.robot.model == "planar3" else 3
+    nom = NominalModel(s.robot.urdf_path, k, gravity=s.robot.gravity, mass_scale=s.controller.nominal.mass_scale,
+                       armature=s.controller.nominal.armature)
+    real = NominalModel(s.robot.urdf_path, k, gravity=s.robot.gravity, mass_scale=1.1, armature=[0.03] * nom.nq)
+    ctl = ImpedanceController.from_config(s.controller, nom)
+    n, dt, sub = nom.nq, 1.0 / s.run.rate_hz, 10
+    q, dq = np.array(s.robot.home, float), np.zeros(n)
+    ph = np.random.default_rng(seed).uniform(0, 2 * np.pi, 2)
+    applied = np.zeros(n)
+    rows = []
+    for i in range(int(T / dt)):
+        t = i * dt
+        f = np.array([3 * np.sin(2 * np.pi * 0.7 * t + ph[0]), 12 * np.sin(2 * np.pi * 0.95 * t + ph[1]), 0.0])
+        cmd, it = ctl.compute(Measured(q.copy(), dq.copy(), f), dt)
+        ctl.commit(cmd.tau)
+        rows.append((q.copy(), dq.copy(), it.nominal.q.copy(), it.nominal.dq.copy(), cmd.tau_a.copy()))
+        J = real.jacobian(q)
+        for _ in range(sub):
+            fr = -1.5 * np.tanh(dq / 0.01) - 0.5 * dq
+            dq = dq + dt / sub * real.forward_dynamics(q, dq, applied + J.T @ f[:k] + fr)
+            q = q + dt / sub * dq
+        applied = cmd.tau
+    return rows, ctl, real, dt
 
 
-@pytest.mark.parametrize("robot,dist", [("planar3", "sines"), ("planar3", "steps"), ("lwa3", "sines"),
-                                        ("lwa3", "noise")])
-def test_l2_gain_25_in_closed_loop(robot, dist):
-    """int(x'Qx + tau_a'R tau_a) <= gamma^2 int(w'w) + 2 V(0) on the difference system (19)
-    M_R ds/dt + C_R s = tau_a + w, simulated in continuous time (RK4) along a
-    moving nominal trajectory q_N(t)."""
-    model = model_of(robot)
-    n = model.nq
-    rng = np.random.default_rng(3)
-    K_P, K_a, gamma = np.full(n, 20.0), np.full(n, 5.0), 0.5
-    q0 = np.array(load_scenario("planar-ideal" if robot == "planar3" else "lwa3-sinusoid").robot.home)
-    w_amp = rng.uniform(0.5, 2.0, n)
-    # RK4 needs |lambda| dt < 2.8: the LWA3 wrist (M_77 ~ 5e-4 kg m^2) with gain 9 N m s/rad
-    dt, T = (2e-4, 2.0) if robot == "planar3" else (4e-5, 1.0)
-    noise = rng.normal(size=(int(T / dt) + 2, n))
-
-    def q_nom(t):  # nominal trajectory and its velocity
-        return q0 + 0.3 * np.sin(1.3 * t + np.arange(n)), 0.39 * np.cos(1.3 * t + np.arange(n))
-
-    def w_of(t):
-        if dist == "sines":
-            return w_amp * np.sin(2 * np.pi * 0.8 * t) + 0.5 * w_amp * np.sin(2 * np.pi * 3.1 * t)
-        if dist == "steps":
-            return w_amp * np.sign(np.sin(2 * np.pi * 0.5 * t))
-        return 2 * noise[int(t / dt)]
-
-    def f(t, x):
-        e, de = x[:n], x[n:]
-        qn, dqn = q_nom(t)
-        qr, dqr = qn + e, dqn + de
-        M = M_of(model, qr)
-        C = pin.computeCoriolisMatrix(model.model, model.data, qr, dqr)
-        s = de + K_P * e
-        tau_a = -(K_a + 1 / gamma ** 2) * s
-        ds = np.linalg.solve(M, tau_a + w_of(t) - C @ s)
-        return np.concatenate([de, ds - K_P * de]), tau_a
-
-    x = np.concatenate([rng.normal(scale=0.05, size=n), rng.normal(scale=0.1, size=n)])
-    _, _, P, _, _, _ = riccati_pieces(model, q_nom(0)[0] + x[:n], np.zeros(n), np.diag(K_P), np.diag(K_a))
-    V0 = 0.5 * x @ P @ x
+def l2_gain_terms(rows, ctl, real, dt) -> tuple[float, float]:
+    """(int x'Qx + tau_a'R tau_a dt, gamma^2 int w'w dt) of (25) along a closed-loop run,
+    Q (31), R (28) with the controller's own gains; w rebuilt from (19), w = M_R ds/dt +
+    C_R s - tau_a, with the truth's M_R, C_R and the tau_a that acted in each period (the
+    one computed a period before). x(0) = 0: the nominal plant starts at the measured state."""
+    KP, Ka, g, gam = ctl.nric.K_P, ctl.nric.K_a, ctl.nric.gain, ctl.nric.gamma
+    S = [(dqr - dqn) + KP * (qr - qn) for qr, dqr, qn, dqn, _ in rows]
     lhs = rhs = 0.0
-    Q = np.concatenate([K_P ** 2 * K_a, K_a])
-    R = 1 / (K_a + 1 / gamma ** 2)
-    t = 0.0
-    while t < T - 1e-12:
-        k1, tau_a = f(t, x)
-        w = w_of(t)
-        lhs += dt * (x @ (Q * x) + tau_a @ (R * tau_a))
-        rhs += dt * gamma ** 2 * (w @ w)
-        k2, _ = f(t + dt / 2, x + dt / 2 * k1)
-        k3, _ = f(t + dt / 2, x + dt / 2 * k2)
-        k4, _ = f(t + dt, x + dt * k3)
-        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        t += dt
-    assert lhs <= rhs + 2 * V0
-    assert lhs > 0.05 * (rhs + 2 * V0)  # not trivially satisfied
+    acted = np.zeros_like(KP)
+    for k in range(len(rows) - 1):
+        qr, dqr, qn, dqn, ta = rows[k]
+        e, de = qr - qn, dqr - dqn
+        dyn = real.compute(qr, dqr)
+        w = dyn.M @ (S[k + 1] - S[k]) / dt + dyn.C @ S[k] - acted
+        lhs += dt * (e @ (KP ** 2 * Ka * e) + de @ (Ka * de) + ta @ (ta / g))
+        rhs += dt * gam ** 2 * (w @ w)
+        acted = ta
+    return lhs, rhs
+
+
+def test_l2_gain_25_of_the_controllers_own_tau_a():
+    """(25) with x(0) = 0 on a closed loop of the shipped controller: the bound holds and is
+    not loose (lhs over half of rhs), and the nominal plant never resynced."""
+    rows, ctl, real, dt = _closed_loop()
+    assert np.abs(rows[0][0] - rows[0][2]).max() == 0  # x(0) = 0
+    lhs, rhs = l2_gain_terms(rows, ctl, real, dt)
+    assert ctl.resyncs == 0
+    assert 0.3 * rhs < lhs <= rhs, (lhs, rhs)
+
+
+@pytest.mark.parametrize("mutant", ["wrong sign", "gain x0.3", "no tau_a"])
+def test_l2_gain_25_fails_for_a_wrong_tau_a(monkeypatch, mutant):
+    """The check above can fail: with tau_a of the wrong sign (the loop runs away: resyncs)
+    or a third of the gain, (25) is broken."""
+    import controller.nric as nric_mod
+    orig = nric_mod._aux_input
+    scale = {"wrong sign": -1.0, "gain x0.3": 0.3, "no tau_a": 0.0}[mutant]
+
+    def mutated(q_r, dq_r, q_n, dq_n, K_P, gain):
+        e, tau_a = orig(q_r, dq_r, q_n, dq_n, K_P, gain)
+        return e, scale * tau_a
+    monkeypatch.setattr(nric_mod, "_aux_input", mutated)
+    rows, ctl, real, dt = _closed_loop()
+    lhs, rhs = l2_gain_terms(rows, ctl, real, dt)
+    assert ctl.resyncs > 0 or not lhs <= rhs, (mutant, lhs, rhs)
 
 
 # ------------------------------------------------------------------ hand-derived 2-DOF arm
@@ -342,9 +317,9 @@ def test_closed_loop_realizes_impedance_5(scenario, law, nric):
 
 def _planar_ctl(**kw):
     s = load_scenario("planar-friction")
-    # with the rotor inertia of the 100:1 drives (0.03 kg m^2): without it the nominal plant
-    # of this light arm is unstable under a 1 kHz zero-order hold with D_y = 300 N s/m
-    model = NominalModel(s.robot.urdf_path, 2, gravity=False, armature=[0.03] * 3)
+    # the shipped nominal model (armature 0, as configured): what the daemon builds
+    model = NominalModel(s.robot.urdf_path, 2, gravity=False, mass_scale=s.controller.nominal.mass_scale,
+                         armature=s.controller.nominal.armature)
     return ImpedanceController.from_config(s.controller, model, **kw), s
 
 
@@ -376,15 +351,24 @@ def test_nominal_plant_realizes_5_with_J_of_q_n():
     """The nominal plant alone, driven by J(q_N)^T f, follows the impedance (5) in its own
     task space (this is why tau_ext uses J(q_N))."""
     ctl, s = _planar_ctl()
-    ctl.max_substep_s = 1e-4
     q = np.array(s.robot.home)
     f = np.array([3.0, 0.0, 0.0])
     ctl.compute(Measured(q, np.zeros(3), f), 1e-3)
-    for _ in range(4000):  # the nominal plant's motion does not depend on q_R (no resync here)
-        cmd, it = ctl.compute(Measured(ctl.q_n.copy(), ctl.dq_n.copy(), f), 1e-3)
+    # the real arm held 0.2 rad away on joint 2 and 3: the nominal plant's motion must not
+    # depend on q_R (no resync within resync_rad 0.3), and J(q_R) differs from J(q_N)
+    q_r = q + np.array([0.0, 0.2, -0.2])
+    for _ in range(4000):
+        cmd, it = ctl.compute(Measured(q_r, np.zeros(3), f), 1e-3)
     assert ctl.resyncs == 0
     # static equilibrium of (5): K e = f
-    np.testing.assert_allclose((it.pose_nominal.position - it.pose_nominal.position_desired)[:2] * np.array([50.0, 1000.0]), f[:2], rtol=0.02, atol=0.02)
+    e_n = (it.pose_nominal.position - it.pose_nominal.position_desired)[:2]
+    np.testing.assert_allclose(e_n * np.array([50.0, 1000.0]), f[:2], rtol=0.02, atol=0.02)
+    # and the test tells the two apart: driven by J(q_R)^T f the nominal plant would settle
+    # elsewhere: the task force it would balance, J(q_N)^-T J(q_R)^T f, is outside the
+    # tolerance of the check above
+    J_n, J_r = ctl.model.jacobian(ctl.q_n), ctl.model.jacobian(q_r)
+    f_seen = np.linalg.pinv(J_n.T) @ (J_r.T @ f[:2])
+    assert not np.allclose(f_seen, f[:2], rtol=0.02, atol=0.02), f_seen
 
 
 def test_delay_matched_integrates_with_the_previous_torque():
