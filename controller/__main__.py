@@ -1,4 +1,4 @@
-"""python -m controller --scenario S --bus SPEC --out PATH [--no-nric] [--duration S|inf] [--lockstep|--realtime] [--force] [--summary PATH] [--split-size MB] [--split-duration S]
+"""python -m controller --scenario S --bus SPEC --out PATH [--no-nric] [--compensation {nric,none,dob,friction_ff}] [--duration S|inf] [--lockstep|--realtime] [--force] [--summary PATH] [--split-size MB] [--split-duration S]
 
 The controller daemon. ``--duration inf`` runs until SIGTERM/SIGINT (a service);
 ``--split-size``/``--split-duration`` rotate the log into complete MCAP files
@@ -37,7 +37,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--bus", required=True, help="INTERFACE:CHANNEL or auto (a standalone process needs a real bus)")
     ap.add_argument("--out", help="MCAP log to write (required unless --no-log)")
     ap.add_argument("--no-log", action="store_true", help="run without the recorder (timing baseline)")
-    ap.add_argument("--no-nric", action="store_true", help="impedance control alone (tau = tau_c on the real state)")
+    ap.add_argument("--no-nric", action="store_true", help="impedance control alone (tau = tau_c on the real state); "
+                                                           "= --compensation none")
+    ap.add_argument("--compensation", choices=("nric", "none", "dob", "friction_ff"),  # controller.baselines.COMPENSATIONS
+                    help="nric (default: the scenario's controller.nric.enabled), none, dob (joint-space disturbance "
+                         "observer) or friction_ff (nominal friction feedforward), all with the same impedance law")
     ap.add_argument("--duration", type=float, help="run length [s] (default: the scenario's; inf: until SIGTERM/SIGINT)")
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", action="store_true",
@@ -74,6 +78,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--out PATH is required (or --no-log)")
     if args.live is not None and args.no_log:
         ap.error("--live needs the log: the recorder process serves it (drop --no-log)")
+    if args.no_nric and args.compensation not in (None, "none"):
+        ap.error(f"--no-nric is --compensation none: not with --compensation {args.compensation}")
+    comp = args.compensation or ("none" if args.no_nric else "nric")
 
     from logformat.split import Split
     try:
@@ -96,7 +103,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.duration is not None and not (args.duration > 0):
             raise ConfigError(f"--duration must be > 0 s (inf: until SIGTERM/SIGINT), got {args.duration}")
         spec, _ = resolve_bus_spec(args.bus, standalone=True)
-    except (ConfigError, BusSpecError) as exc:
+        from controller.baselines import controller_factory
+        controller_factory(view.controller, comp)  # a baseline's missing parameters: bad input, exit 2
+    except (ConfigError, BusSpecError, ValueError) as exc:
         print(f"controller: {exc}", file=sys.stderr)
         return 2
     verdict = check_budget(arm_cycle_budget(view.robot.dof, view.run.period_ns, packed=view.bus.packed_rpdo,
@@ -135,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
         urdf = Path(view.robot.urdf_path)
         if args.no_log:
             raise _NoLog
-        recorder = Recorder(args.out, view.robot.dof, flatten(view) | {"run.nric": str(not args.no_nric),
+        recorder = Recorder(args.out, view.robot.dof, flatten(view) | {"run.nric": str(comp == "nric"),
+                                                                      "run.compensation": comp,
                                                                       "run.lockstep": str(lockstep)},
                             {urdf.name: urdf.read_bytes()}, record_own=not args.no_record_own,
                             blocking=lockstep, frames=view.bus.record_frames,
@@ -148,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"controller: {exc}", file=sys.stderr)
         return 2
     try:
-        res = run(view, bus, recorder, lockstep=lockstep, nric=not args.no_nric, duration_s=duration,
+        res = run(view, bus, recorder, lockstep=lockstep, compensation=comp, duration_s=duration,
                   stop=stop, realtime_setup=None if args.no_rt else setup_realtime)
     finally:
         bus.shutdown()

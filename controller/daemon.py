@@ -28,7 +28,7 @@ import numpy as np
 
 from controller.api import Command, Controller, Internals, LoopTiming, Measured, Wrench
 from controller.nominal_model import NominalModel
-from controller.nric import ImpedanceController
+from controller.baselines import controller_factory
 from controller.recorder import Recorder
 from controller.safety import JointLimits, SafetyChain
 from controller.scheduler import LockstepClock, PeriodicScheduler, Tick
@@ -70,14 +70,23 @@ class StopFlag:
 
 def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool = True, duration_s: float,
         stop: StopFlag, realtime_setup=None, log=print, progress=None,
-        controller: ControllerFactory | None = None) -> RunResult:
+        controller: ControllerFactory | None = None, compensation: str | None = None) -> RunResult:
     """One run of the scenario ``view`` (``hil.config.controller_view``) on ``bus``.
 
     ``controller``: a factory from the nominal model to a :class:`controller.api.Controller`;
     default the scenario's impedance controller with NRIC on or off (``nric``).
+    ``compensation``: one of ``controller.baselines.COMPENSATIONS`` (``--compensation``:
+    nric, none, dob, friction_ff; all with the scenario's impedance law), overrides ``nric``;
+    an unknown name or a missing parameter raises ValueError before the bus is touched.
     ``duration_s``: the run's length [s]; ``math.inf`` runs until ``stop`` is set (SIGTERM/SIGINT).
     ``progress(k, missed)`` is called after every cycle, ``log(line)`` for what to tell the user."""
     r, c = view.robot, view.controller
+    if controller is None:  # before the bus is touched: a bad name or a missing parameter fails here
+        comp = compensation if compensation is not None else ("nric" if nric else "none")
+        controller = controller_factory(c, comp)
+        label = {"nric": "NRIC on", "none": "NRIC off"}.get(comp, f"compensation {comp}")
+    else:
+        label = "own controller"
     period_ns = view.run.period_ns
     drv = ArmDriver(bus, r.joint_ids, r.ft_node_id, period_ns=period_ns, lockstep=lockstep,
                     heartbeat_ms=view.bus.heartbeat_ms, heartbeat_consumer_ms=view.bus.heartbeat_consumer_ms,
@@ -85,12 +94,6 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool = Tr
                     max_stale_ms=c.safety.max_stale_ms, rpdo_timeout_ms=view.bus.rpdo_timeout_ms,
                     sync_watchdog_ms=view.bus.sync_watchdog_ms, boot_timeout_s=60.0, sdo_timeout_s=2.0,
                     packed_rpdo=view.bus.packed_rpdo)
-    if controller is None:
-        def controller(model: NominalModel) -> Controller:
-            return ImpedanceController.from_config(c, model, nric=nric)
-        label = f"NRIC {'on' if nric else 'off'}"
-    else:
-        label = "own controller"
     return ControlLoop(view, drv, recorder, lockstep=lockstep, log=log, progress=progress).run(
         controller, label, duration_s, stop, realtime_setup)
 

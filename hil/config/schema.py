@@ -154,6 +154,21 @@ class NominalConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class DobConfig:
+    bandwidth_hz: float = _f(20.0, lo=0.0, lo_open=True, doc="Q-filter bandwidth of the joint-space disturbance "
+                                                           "observer (compensation dob) [Hz]")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FrictionFfConfig:
+    coulomb: tuple[float, ...] | None = _f(None, lo=0.0, doc="the controller's nominal Coulomb friction, joint side, "
+                                                             "per joint (compensation friction_ff) [N m]")
+    viscous: tuple[float, ...] | None = _f(None, lo=0.0, doc="the controller's nominal viscous friction, joint side, "
+                                                             "per joint (compensation friction_ff) [N m s/rad]")
+    velocity_eps: float = _f(0.01, lo=0.0, lo_open=True, doc="tanh smoothing of the Coulomb term [rad/s]")
+
+
+@dataclass(frozen=True, kw_only=True)
 class SafetyConfig:
     torque_rate_limit: float = _f(1e5, lo=0.0, lo_open=True, doc="max |d tau / dt| per joint [N m/s]")
     torque_limit_fraction: float = _f(1.0, lo=0.0, lo_open=True, hi=1.0, doc="fraction of the joint's rated torque")
@@ -171,6 +186,10 @@ class ControllerConfig:
         "projection", doc="eq. 5 (non-redundant), eq. 7 (null-space projection), eq. 10 (parameterization)")
     passive: bool = _f(False, doc="passive variant: Coriolis terms not cancelled")
     nominal: NominalConfig = _f(factory=lambda: NominalConfig(), doc="controller's nominal model")
+    dob: DobConfig = _f(factory=lambda: DobConfig(), doc="disturbance-observer baseline (compensation dob)")
+    friction_ff: FrictionFfConfig = _f(factory=lambda: FrictionFfConfig(),
+                                       doc="friction-feedforward baseline (compensation friction_ff): the "
+                                           "controller's own nominal friction model")
     safety: SafetyConfig = _f(factory=lambda: SafetyConfig(), doc="safety chain")
 
 
@@ -395,6 +414,8 @@ def _cross_checks(ctx: _Ctx, root: yaml.Node, s: Scenario) -> None:
     need_len(s.controller.nric.k_aux, dof, ("controller", "nric", "k_aux"), f"one per joint of {s.robot.model}")
     need_len(s.controller.nric.k_p, dof, ("controller", "nric", "k_p"), f"one per joint of {s.robot.model}")
     need_len(s.controller.nominal.armature, dof, ("controller", "nominal", "armature"), "one per joint")
+    need_len(s.controller.friction_ff.coulomb, dof, ("controller", "friction_ff", "coulomb"), "one per joint")
+    need_len(s.controller.friction_ff.viscous, dof, ("controller", "friction_ff", "viscous"), "one per joint")
     need_len(s.robot.node_ids, dof, ("robot", "node_ids"), f"one per joint of {s.robot.model}")
     need_len(s.robot.q0, dof, ("robot", "q0"), f"one per joint of {s.robot.model}")
     need_len(s.plant.drives, dof, ("plant", "drives"), "one per joint")

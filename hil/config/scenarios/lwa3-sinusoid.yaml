@@ -34,6 +34,9 @@ controller:
     # rotor inertia from the modules' data sheets, 10% below the true N^2 J_m: without it the
     # nominal wrist (M_77 ~ 5e-4 kg m^2) is unstable under the 333 Hz zero-order hold
     armature: [4.86, 4.86, 1.458, 1.458, 0.432, 0.1215, 0.1215]
+  friction_ff:                 # the friction_ff baseline's own nominal model: 80% of the truth below
+    coulomb: [9.6, 9.6, 4.32, 4.32, 1.28, 0.96, 0.96]     # [N m] joint side (truth N F_c: 12, 12, 5.4, 5.4, 1.6, 1.2, 1.2)
+    viscous: [6.56, 6.56, 2.02, 2.02, 0.672, 0.448, 0.448] # [N m s/rad] (truth N^2 sigma2 + b_j: 8.2, 8.2, 2.53, 2.53, 0.84, 0.56, 0.56)
 plant:
   ideal: false
   substep_s: 2.0e-4           # 0.2 ms: bristle mode omega h ~ 1 (planar) / 0.7 (LWA3) < 2

@@ -19,12 +19,15 @@ controller:
     nullspace_damping: 5.0
   nric:
     enabled: true
-    gamma: 0.3                 # 1/gamma^2 = 11.1 N m s/rad; the paper's 0.1 is unstable with one-cycle delay
+    gamma: 0.3                 # 1/gamma^2 = 11.1 N m s/rad; 0.1 diverges with the one-cycle delay (docs/TUNING.md; the paper gives no gamma)
     k_aux: [20.0, 20.0, 20.0]
     k_p: [150.0, 150.0, 150.0] # K_P T = 0.15: residual stiction error breakaway / (G K_P) = 0.4 mrad
   nominal:
     mass_scale: 1.0
     armature: [0.0, 0.0, 0.0]  # the controller does not know the rotor inertia
+  friction_ff:                 # the friction_ff baseline's own nominal model: 80% of the truth below
+    coulomb: [1.2, 1.2, 1.2]   # [N m] joint side (truth 100 x 0.015 = 1.5; breakaway 2.0)
+    viscous: [0.56, 0.56, 0.56] # [N m s/rad] (truth 100^2 x 2e-5 + 0.5 = 0.7)
 plant:
   ideal: false
   substep_s: 2.0e-4           # 0.2 ms: bristle mode omega h ~ 1 (planar) / 0.7 (LWA3) < 2
