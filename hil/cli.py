@@ -63,7 +63,8 @@ def cmd_jitter(args) -> int:
 
 def cmd_reproduce(args) -> int:
     from hil.reproduce import reproduce
-    return reproduce(args.out_dir, bus=args.bus, duration=args.duration)
+    return reproduce(args.out_dir, bus=args.bus, duration=args.duration, seeds=tuple(args.seeds),
+                     baselines=not args.no_baselines)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -114,6 +115,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out-dir", help="where RESULTS.md and results/*.png go (default docs/)")
     p.add_argument("--bus", default="auto", help="INTERFACE:CHANNEL or auto (vcan0, else in-process virtual)")
     p.add_argument("--duration", type=float, help="override every scenario's duration [s]")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0], metavar="N",
+                   help="the sim's noise seeds (run.seed); the first makes the table and figures, all the spread "
+                        "over seeds (default 0)")
+    p.add_argument("--no-baselines", action="store_true",
+                   help="skip the dob and friction_ff baselines on the friction scenarios")
     p.set_defaults(func=cmd_reproduce)
     p = sub.add_parser("jitter", help="the real loop's timing against the machine's floor (cyclictest, empty loop)")
     p.add_argument("--scenario", help="scenario name or YAML path (default planar-friction)")

@@ -176,13 +176,81 @@ def acceptance(name: str, on: dict, off: dict, log_on=None) -> list[tuple[str, b
     return out
 
 
-def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: float | None = None) -> int:
+BASELINES = ("dob", "friction_ff")
+"""The baselines run beside NRIC on the friction scenarios (controller.baselines)."""
+
+
+def seeded_scenario(name: str, seed: int, where: Path) -> str:
+    """The scenario ``name`` with ``run.seed`` = seed (the sim's noise), as a YAML file in
+    ``where`` (the shipped file's values, anchors resolved); seed 0 is the shipped file."""
+    import yaml
+
+    from hil.config import load_scenario
+    from hil.config.schema import scenario_path
+    if seed == load_scenario(name).run.seed:
+        return name
+    doc = yaml.safe_load(scenario_path(name).read_text())
+    doc.setdefault("run", {})["seed"] = int(seed)
+    path = where / f"{name}-seed{seed}.yaml"
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return str(path)
+
+
+def _baseline_runs(name: str, logs: Path, duration: float | None, failed_runs: list) -> dict[str, dict]:
+    """{compensation: analyze(log)} of the baselines on ``name`` (an in-process bus: they run
+    as this process' controller)."""
+    from controller.baselines import controller_factory
+    from hil.config import load_scenario
+    cfg = load_scenario(name).controller
+    out = {}
+    for comp in BASELINES:
+        if comp == "friction_ff" and cfg.friction_ff.coulomb is None:
+            continue
+        path = logs / f"{name}-{comp}.mcap"
+        rc = run(name, bus=f"virtual:reproduce-{comp}", controller=controller_factory(cfg, comp), mode="lockstep",
+                 out=str(path), duration=duration, quiet=True)
+        if rc != 0:
+            failed_runs.append(f"{name} ({comp}): exit {rc}")
+        out[comp] = analyze(read_log(path)) if path.exists() else {}
+    return out
+
+
+def _seed_spread(name: str, logs: Path, seeds, duration: float | None, failed_runs: list) -> dict:
+    """{(nric, axis): {"k": [min, max], "stiffer_slope": [min, max]}} over the extra seeds' runs
+    together with seed 0's figures (filled in by the caller)."""
+    out: dict = {}
+    for seed in seeds:
+        scen = seeded_scenario(name, seed, logs)
+        for nric in (True, False):
+            path = logs / f"{name}{'' if nric else '-nonric'}-seed{seed}.mcap"
+            rc = run(scen, bus="auto", nric=nric, mode="lockstep", out=str(path), duration=duration, quiet=True)
+            if rc != 0:
+                failed_runs.append(f"{name} seed {seed} ({'NRIC' if nric else 'no NRIC'}): exit {rc}")
+                continue
+            for ax, v in _axes(analyze(read_log(path))).items():
+                d = out.setdefault((nric, ax), {"k": [], "stiffer_slope": []})
+                for key in d:
+                    if v.get(key) is not None:
+                        d[key].append(v[key])
+    return out
+
+
+def _range(vals) -> str:
+    return "n/a" if not vals else f"{min(vals):.2f}..{max(vals):.2f}"
+
+
+def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: float | None = None,
+              seeds: tuple[int, ...] = (0,), baselines: bool = True) -> int:
+    """Run every scenario with and without NRIC (and the baselines on the friction
+    scenarios), write RESULTS.md; ``seeds``: the sim's noise seeds, the first one's runs make
+    the main table and figures, all of them the spread over seeds."""
     docs = Path(out_dir) if out_dir else ROOT / "docs"
     figs = docs / "results"
     figs.mkdir(parents=True, exist_ok=True)
     logs = ROOT / "logs" / "reproduce"
     logs.mkdir(parents=True, exist_ok=True)
     rows, checks, failed_runs = [], [], []
+    base_rows, seed_rows = [], []
     for name in SCENARIOS:
         res, read, paths = {}, {}, {}
         for nric in (True, False):
@@ -204,6 +272,23 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
                          st(off, "k_lambda"), st(on, "k_lambda"),
                          off.get("r2"), on.get("r2"), _sp(off, "k"), _sp(on, "k"), _sp(off, "stiffer_slope"),
                          st(off, "stiffer_than_ideal")))
+        if baselines and name in FRICTION_AXES:
+            res_b = _baseline_runs(name, logs, duration, failed_runs)
+            for ax in _axes(res[True]):
+                cells = []
+                for comp, r in (("none", res[False]), ("nric", res[True]), *res_b.items()):
+                    v = _axes(r).get(ax, {})
+                    cells.append((comp, v))
+                base_rows.append((name, ax, cells))
+        if len(seeds) > 1:
+            sp = _seed_spread(name, logs, seeds[1:], duration, failed_runs)
+            for ax in _axes(res[True]):
+                for nric in (True, False):
+                    v = _axes(res[nric]).get(ax, {})
+                    d = sp.get((nric, ax), {"k": [], "stiffer_slope": []})
+                    ks = d["k"] + ([v["k"]] if v.get("k") is not None else [])
+                    ss = d["stiffer_slope"] + ([v["stiffer_slope"]] if v.get("stiffer_slope") is not None else [])
+                    seed_rows.append((name, ax, "NRIC" if nric else "impedance alone", len(ks), _range(ks), _range(ss)))
         cs = acceptance(name, res[True], res[False], read[True]) if _axes(res[True]) and _axes(res[False]) else []
         checks.append((name, cs))
         for text, ok in cs:
@@ -237,6 +322,34 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
                   f"{f(None if r[8] is None else 1000 * r[8], 2)} | {f(None if r[9] is None else 1000 * r[9], 2)} | "
                   f"{f(r[10], 2)} | {f(r[11], 2)} | {f(r[12])} | {f(r[13])} | {f(r[14], 3)} | {f(r[15], 3)} | "
                   f"{r[16]} | {r[17]} | {r[18]} | {f(r[19], 2)} |")
+    if base_rows:
+        md += ["", "## Baselines against NRIC", "",
+               "The same impedance law with each compensation, same scenario and duration (lock-step): `none` "
+               "impedance control alone, `nric` the paper's, `dob` a joint-space disturbance observer with the "
+               f"nominal inertia (Q-filter bandwidth `controller.dob.bandwidth_hz`), `friction_ff` Coulomb + "
+               "viscous feedforward from the controller's own nominal friction model (80% of the truth in the "
+               "shipped scenarios). Per compensation: least-squares K (R^2), the signed stiffer-than-asked slope "
+               "ratio, the RMS error against the ideal impedance [mm].", "",
+               "| scenario | axis | K desired | " + " | ".join(
+                   f"{c} K (R^2) | {c} slope | {c} RMS [mm]" for c, _ in base_rows[0][2]) + " |",
+               "|---|---|---|" + "---|---|---|" * len(base_rows[0][2])]
+        for name, ax, cells in base_rows:
+            kd = next((v.get("k_desired") for _, v in cells if v.get("k_desired") is not None), None)
+            txt = []
+            for _, v in cells:
+                if v.get("stuck"):
+                    txt += ["stuck", "stuck", f(1000 * v["rms_error_vs_ideal_m"], 2) if v.get("rms_error_vs_ideal_m") is not None else "n/a"]
+                    continue
+                k = "n/a" if v.get("k") is None else f"{v['k']:.1f} ({v.get('r2', float('nan')):.2f})"
+                rm = v.get("rms_error_vs_ideal_m")
+                txt += [k, f(v.get("stiffer_slope"), 2), "n/a" if rm is None else f"{1000 * rm:.2f}"]
+            md.append(f"| {name} | {ax} | {kd:g} | " + " | ".join(txt) + " |")
+    if seed_rows:
+        md += ["", "## Spread over seeds", "",
+               f"The sim's noise seeds {', '.join(map(str, seeds))} (`hil reproduce --seeds`): [min..max] of the "
+               "least-squares K and of the signed slope ratio over the runs.", "",
+               "| scenario | axis | compensation | runs | K | stiffer than asked (slope) |", "|---|---|---|---|---|---|"]
+        md += [f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]} | {r[5]} |" for r in seed_rows]
     md += ["", "## Acceptance", ""]
     for name, cs in checks:
         for text, ok in cs:
