@@ -28,6 +28,7 @@ import select
 import signal
 import struct
 import time
+import types
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -451,6 +452,7 @@ class Recorder:
                 raise RecorderError(17, f"cannot write the split log {self.path}: {len(old)} parts of an earlier "
                                         f"run exist ({old[0]} ...); choose another --out or remove them")
         self._layouts = (Layout(n_joints, CYCLE_TOPICS), Layout(n_joints, CYCLE_TOPICS + INTERNALS_TOPICS))
+        self._nominal = types.SimpleNamespace(q=None, dq=None, resyncs=0)  # the /arm/nominal source of record()
         self.dropped = 0
         self.sent = 0
         self.failed = False
@@ -549,7 +551,9 @@ class Recorder:
         src = {lf.ARM_MEASURED: state, lf.ARM_COMMAND: command, lf.EE_WRENCH: wrench, lf.LOOP_TIMING: timing}
         if internals is None:
             return self._send(REC_CYCLE, cycle, t_ns, self._layouts[0].pack(src))
-        src |= {lf.ARM_NOMINAL: internals.nominal, POSE: internals.pose, POSE_NOMINAL: internals.pose_nominal}
+        nom = self._nominal  # /arm/nominal: the nominal state and the resync count (one reused holder)
+        nom.q, nom.dq, nom.resyncs = internals.nominal.q, internals.nominal.dq, internals.resyncs
+        src |= {lf.ARM_NOMINAL: nom, POSE: internals.pose, POSE_NOMINAL: internals.pose_nominal}
         return self._send(REC_CYCLE_INTERNALS, cycle, t_ns, self._layouts[1].pack(src))
 
     def frame(self, cycle: int, t_ns: int, cob_id: int, data: bytes, transmitted: bool) -> bool:

@@ -245,6 +245,9 @@ def analyze(log: Log, smooth_s: float = SMOOTH_S) -> dict:
             t["stale_node_uses"] = int(_series(log, lf.LOOP_TIMING, "stale_nodes").sum())
             t["late_frames"] = int(_series(log, lf.LOOP_TIMING, "late_frames").sum())
         out["timing_us"] = t
+    nominal = log.messages.get(lf.ARM_NOMINAL.name)
+    if nominal and "resyncs" in nominal[-1][1]:  # logs written before the field existed lack it
+        out["nric_resyncs"] = int(nominal[-1][1]["resyncs"])
     if cfg.get("robot.model") and rate:
         from drivers.budget import arm_cycle_budget
         from hil.config import period_ns_of

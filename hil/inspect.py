@@ -28,6 +28,8 @@ def format_text(r: dict) -> str:
                      f"rx p99 {t.get('rx', {}).get('p99', 0):.0f} us; compute p99 {t.get('compute', {}).get('p99', 0):.0f} us"
                      + (f"; {t['stale_node_uses']} stale node uses, {t['late_frames']} late frames"
                         if "stale_node_uses" in t else ""))
+    if "nric_resyncs" in r:
+        lines.append(f"  NRIC resyncs (nominal state reset to the measured one): {r['nric_resyncs']}")
     if "bus_load" in r:
         if "text" in r["bus_load"]:
             lines.append(f"  {r['bus_load']['text']}")
@@ -55,6 +57,15 @@ def format_text(r: dict) -> str:
                 s += f"  [with Lambda(q): k {v['k_lambda']:.1f}, d {v['d_lambda']:.1f}]"
             if "k_from_truth" in v:
                 s += f"  [truth force: k {v['k_from_truth']:.1f}]"
+            if "r2" in v:
+                s += f"  R^2 {v['r2']:.3f}"
+            if v.get("stiffer_slope") is not None:
+                s += f"  stiffer than asked (slope) {v['stiffer_slope']:.2f}x"
+            sp = v.get("spread") or {}
+            if sp.get("k"):
+                s += f"  [over {', '.join(f'{w:g}' for w in sp['windows_s'])} s windows: k {sp['k'][0]:.1f}..{sp['k'][1]:.1f}"
+                s += (f", slope {sp['stiffer_slope'][0]:.2f}..{sp['stiffer_slope'][1]:.2f}x]" if sp.get("stiffer_slope")
+                      else "]")
             lines.append(s)
     elif imp:
         lines.append(f"  impedance: {imp.get('note')}")

@@ -143,7 +143,9 @@ ARM_COMMAND = Topic("/arm/command", "lwa3_hil.ArmCommand", (
     _v("tau", "torque sent, after the safety chain [N m]"), _v("tau_c", "impedance torque [N m]"),
     _v("tau_a", "NRIC auxiliary torque (24) [N m]")))
 ARM_NOMINAL = Topic("/arm/nominal", "lwa3_hil.ArmNominal", (
-    _v("q", "nominal plant joint positions q_N [rad]"), _v("dq", "nominal joint velocities [rad/s]")))
+    _v("q", "nominal plant joint positions q_N [rad]"), _v("dq", "nominal joint velocities [rad/s]"),
+    Field("resyncs", "integer", "times so far the nominal state was reset to the measured one (NRIC's resync "
+                                "count; 0 without NRIC); absent in logs written before it existed")))
 EE_WRENCH = Topic("/ee/wrench", "lwa3_hil.Wrench", (
     _v("force", "external force, tared, base frame [N]", 3), _v("torque", "external torque, base frame [N m]", 3)))
 EE_TASK = Topic("/ee/task", "lwa3_hil.EeTask", (
