@@ -1,0 +1,12 @@
+# NRIC's gains across the stability edge of docs/TUNING.md's rule K_P T <= 0.2 (at 1 kHz:
+# K_P 100-500 1/s, K_P T 0.1-0.5) and gamma 0.15-0.5 (G = K_a + 1/gamma^2 = 64-24 N m s/rad),
+# three sensor-noise seeds (the DOB's bandwidth: robustness-dob.yaml).
+# 5 x 4 x 3 = 60 runs of 25 s (hil sweep robustness-gains).
+scenario: planar-friction
+duration_s: 25
+grid:
+  controller.nric.k_p: [[100.0, 100.0, 100.0], [150.0, 150.0, 150.0], [200.0, 200.0, 200.0],
+                        [300.0, 300.0, 300.0], [500.0, 500.0, 500.0]]
+  controller.nric.gamma: [0.15, 0.2, 0.3, 0.5]
+seeds: [0, 1, 2]
+compensation: [nric]
