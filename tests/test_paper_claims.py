@@ -4,7 +4,9 @@ scenarios through ``hil run``'s own code, judged by ``hil reproduce``'s own acce
 - planar-friction and lwa3-sinusoid: with NRIC the identified K within 10% on every axis;
   impedance control alone at least 1.5x stiffer than asked by the signed force-displacement
   slope on the friction axes (hil.reproduce.FRICTION_AXES), a stuck axis never a pass;
-- planar-ideal: K within 3% with and without NRIC.
+- planar-ideal: K within 3% with and without NRIC;
+- the L2 gain (25) on the NRIC run's log with w from the sim's truth, and broken by a
+  mutant whose tau_a has a third of the gain.
 
 The six runs are shared by module-scoped fixtures and run two at a time (the machine has
 two cores). Durations are the shortest at which the figures are stable over the
@@ -26,18 +28,42 @@ from hil.reproduce import FRICTION_AXES, STIFFER_MIN, acceptance
 DURATION_S = {"planar-friction": 12.0, "lwa3-sinusoid": 16.0, "planar-ideal": 6.0}
 
 
-def _one_run(args: tuple[str, bool, str, float]) -> int:
+MUTANT_GAIN = 0.3
+"""The mutant of the L2-gain check: NRIC with tau_a at this fraction of (24)."""
+
+
+def _mutant_factory(model):
+    """ImpedanceController whose tau_a is MUTANT_GAIN x (24) (and consistently so for the
+    anti-windup): the controller a wrong gain in the implementation would be."""
+    from controller.api import Command
+    from controller.nric import ImpedanceController
+    from hil.config import load_scenario
+
+    class Mutant(ImpedanceController):
+        def compute(self, meas, period_s):
+            cmd, it = super().compute(meas, period_s)
+            cmd = Command(cmd.tau_c + MUTANT_GAIN * cmd.tau_a, cmd.tau_c, MUTANT_GAIN * cmd.tau_a)
+            self._last = cmd
+            return cmd, it
+    return Mutant.from_config(load_scenario("planar-friction").controller, model)
+
+
+def _one_run(args: tuple[str, bool | str, str, float]) -> int:
     from hil.run import run
     name, nric, out, duration = args
+    if nric == "mutant":
+        return run(name, bus="virtual:claims-mutant", controller=_mutant_factory, mode="lockstep", out=out,
+                   duration=duration, quiet=True, force=True)
     return run(name, bus="auto", nric=nric, mode="lockstep", out=out, duration=duration, quiet=True, force=True)
 
 
 @pytest.fixture(scope="module")
-def analyses(tmp_path_factory) -> dict[tuple[str, bool], dict]:
-    """{(scenario, nric): analyze(log)} of the six runs (one pool for the module)."""
+def logs(tmp_path_factory) -> dict[tuple[str, bool | str], Path]:
+    """{(scenario, nric): log path} of the six runs and the mutant's (one pool for the module)."""
     tmp = tmp_path_factory.mktemp("claims")
     jobs = [(name, nric, str(tmp / f"{name}-{int(nric)}.mcap"), d)
             for name, d in DURATION_S.items() for nric in (True, False)]
+    jobs.append(("planar-friction", "mutant", str(tmp / "planar-friction-mutant.mcap"), 6.0))
     jobs.sort(key=lambda j: -j[3])  # the longest first: the pool's two workers end together
     ctx = mp.get_context("spawn")  # no fork of the test process (threads of numba, mcap)
     env_before = os.environ.get("PYTHONPATH")
@@ -52,8 +78,64 @@ def analyses(tmp_path_factory) -> dict[tuple[str, bool], dict]:
         else:
             os.environ["PYTHONPATH"] = env_before
     for job, rc in zip(jobs, rcs):
-        assert rc == 0, f"hil run {job[0]} ({'NRIC' if job[1] else 'no NRIC'}) exited {rc}"
-    return {(name, nric): analyze(read_log(path)) for name, nric, path, _ in jobs}
+        assert rc == 0, f"hil run {job[0]} ({job[1]}) exited {rc}"
+    return {(name, nric): Path(path) for name, nric, path, _ in jobs}
+
+
+@pytest.fixture(scope="module")
+def analyses(logs) -> dict[tuple[str, bool], dict]:
+    """{(scenario, nric): analyze(log)} of the six runs."""
+    return {key: analyze(read_log(path)) for key, path in logs.items() if key[1] != "mutant"}
+
+
+def l2_gain_of_log(path: Path, scenario: str, max_s: float = 6.0) -> tuple[float, float, float]:
+    """(int x'Qx + tau_a'R tau_a dt, gamma^2 int w'w dt, |x(0)|) of (25) on a closed-loop
+    log: x_RN from the sim's truth (``/sim/truth`` q, dq: the real arm) against the nominal
+    plant (``/arm/nominal``), tau_a from ``/arm/command``, Q (31) and R (28) with the logged
+    run's gains, and w rebuilt from (19), w = M_R ds/dt + C_R s - tau_a, with the true
+    plant's M_R, C_R (the scenario's plant: link masses x plant.mass_scale, the drives'
+    reflected rotor inertia N^2 J_m) and the tau_a that acted (computed a period before);
+    over the first ``max_s`` of the log (the mutant's length)."""
+    import numpy as np
+
+    import logformat as lf
+    from controller.nominal_model import NominalModel
+    from hil.config import load_scenario
+    s = load_scenario(scenario)
+    real = NominalModel(s.robot.urdf_path, s.robot.task_dim, gravity=s.robot.gravity, mass_scale=s.plant.mass_scale,
+                        armature=[d.gear_ratio ** 2 * d.rotor_inertia for d in s.plant.drives])
+    log = read_log(path)
+    truth = {m["cycle"]: m for _, m in log.messages[lf.SIM_TRUTH.name]}
+    nominal = {m["cycle"]: m for _, m in log.messages[lf.ARM_NOMINAL.name]}
+    command = {m["cycle"]: m for _, m in log.messages[lf.ARM_COMMAND.name]}
+    cycles = sorted(set(truth) & set(nominal) & set(command))
+    assert cycles and cycles == list(range(cycles[0], cycles[0] + len(cycles))), "cycles missing from the log"
+    cycles = cycles[:int(round(max_s * s.run.rate_hz))]
+    KP, Ka, gam = np.array(s.controller.nric.k_p), np.array(s.controller.nric.k_aux), s.controller.nric.gamma
+    g = Ka + 1 / gam ** 2
+    dt = 1.0 / s.run.rate_hz
+    E = {c: (np.subtract(truth[c]["q"], nominal[c]["q"]), np.subtract(truth[c]["dq"], nominal[c]["dq"])) for c in cycles}
+    S = {c: de + KP * e for c, (e, de) in E.items()}
+    lhs = rhs = 0.0
+    for c in cycles[1:-1]:
+        e, de = E[c]
+        tau_a, acted = np.array(command[c]["tau_a"]), np.array(command[c - 1]["tau_a"])
+        dyn = real.compute(np.array(truth[c]["q"]), np.array(truth[c]["dq"]))
+        w = dyn.M @ (S[c + 1] - S[c]) / dt + dyn.C @ S[c] - acted
+        lhs += dt * (e @ (KP ** 2 * Ka * e) + de @ (Ka * de) + tau_a @ (tau_a / g))
+        rhs += dt * gam ** 2 * (w @ w)
+    e0, de0 = E[cycles[0]]
+    return lhs, rhs, float(np.abs(np.concatenate([e0, de0])).max())
+
+
+def test_l2_gain_25_on_the_closed_loop_log(logs):
+    """(25) on the planar-friction run with NRIC, w from the sim's truth, x(0) = 0: the bound
+    holds and is not loose; the same check on the mutant (tau_a at 0.3 x (24)) is broken."""
+    lhs, rhs, x0 = l2_gain_of_log(logs[("planar-friction", True)], "planar-friction")
+    assert x0 < 1e-12, x0
+    assert 0.3 * rhs < lhs <= rhs, (lhs, rhs)
+    lhs_m, rhs_m, _ = l2_gain_of_log(logs[("planar-friction", "mutant")], "planar-friction")
+    assert lhs_m > rhs_m, (lhs_m, rhs_m)
 
 
 def _failed(checks: list[tuple[str, bool]]) -> list[str]:
