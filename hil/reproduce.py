@@ -105,8 +105,10 @@ def push_holds(log, axis: int = 0, quiet_n: float = 0.3, settle_s: float = 0.75,
 FRICTION_AXES = {"planar-friction": ("x", "y"), "lwa3-sinusoid": ("x",)}
 """The axes on which a scenario claims "impedance control alone is stiffer than asked" (the
 paper's Fig. 3b): the planar arm's both; on the LWA3 the compliant x (K = 50 N/m), where the
-joints' breakaway torque is of the order of the force - y and z (K = 1000 N/m) move much as
-asked without NRIC too (slope ratio 0.95-1.13 over 30 s), so no stiffening is claimed there."""
+joints' breakaway torque is of the order of the force. On the LWA3's y and z (K = 1000 N/m)
+the two measures disagree without NRIC: the slope ratio reads 3.1x and 6.8x stiffer over
+30 s, the range ratio 0.95 and 1.13 (the displacement's range is as asked, its correlation
+with the force is not), so no stiffening is claimed there; both are in the table."""
 
 STIFFER_MIN = 1.5
 """Impedance control alone must read at least this much stiffer than asked, by the signed
