@@ -328,7 +328,7 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
         md += ["", "## Baselines against NRIC", "",
                "The same impedance law with each compensation, same scenario and duration (lock-step): `none` "
                "impedance control alone, `nric` the paper's, `dob` a joint-space disturbance observer with the "
-               f"nominal inertia (Q-filter bandwidth `controller.dob.bandwidth_hz`), `friction_ff` Coulomb + "
+               "nominal inertia (Q-filter bandwidth `controller.dob.bandwidth_hz`), `friction_ff` Coulomb + "
                "viscous feedforward from the controller's own nominal friction model (80% of the truth in the "
                "shipped scenarios). Per compensation: least-squares K (R^2), the signed stiffer-than-asked slope "
                "ratio, the RMS error against the ideal impedance [mm].", "",
