@@ -34,10 +34,10 @@ COMPENSATIONS = ("nric", "none", "dob", "friction_ff")
 """``--compensation`` (DESIGN 3.5): NRIC's auxiliary input (24) on the impedance law,
 the impedance law alone, a joint-space disturbance observer, model-based friction
 feedforward."""
-NOT_BUILT = {"dob": "the joint-space disturbance observer baseline of issue 20",
-             "friction_ff": "the friction feedforward baseline of issue 20"}
+NOT_BUILT: dict[str, str] = {}
 """Compensations named by the design but not built yet, refused by check_compensation
-(``hil run`` and ``hil sweep`` alike): remove an entry when its controller lands."""
+(``hil run`` and ``hil sweep`` alike; empty since the baselines of controller/baselines.py
+landed)."""
 
 
 def check_compensation(name: str) -> str:
@@ -103,6 +103,9 @@ def run_outcome(scenario: str, *, bus: str = "auto", duration: float | None = No
         compensation = ("nric" if nric else "none") if nric is not None else (
             "nric" if scen.controller.nric.enabled else "none")
     check_compensation(compensation)
+    if controller is None:  # its parameters (e.g. friction_ff's nominal friction model) before anything starts
+        from controller.baselines import controller_factory
+        controller_factory(controller_view(scen).controller, compensation)
     nric = compensation == "nric"
     c = scen.controller
     scen = dataclasses.replace(scen, controller=dataclasses.replace(c, nric=dataclasses.replace(c.nric, enabled=nric)))
@@ -146,7 +149,7 @@ def run_outcome(scenario: str, *, bus: str = "auto", duration: float | None = No
             rc, reason = _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller, live,
                                      compensation=compensation)
         else:
-            rc = _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say, live)
+            rc = _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say, live, compensation=compensation)
             reason = "done" if rc == 0 else f"the controller process exited {rc} (its reason is on stderr above)"
         wall = time.monotonic() - t0
         inputs = [p for p in (ctl_log, truth_log) if p.exists() and p.stat().st_size > 0]
@@ -190,7 +193,7 @@ def _split_run(scen, spec, lockstep, nric, out_path: Path, split, say, result, c
                                  split=split, run_id=run_id, compensation=compensation)
     else:
         rc = _processes(scen, spec, lockstep, nric, out_path, truth_path(out_path), say, live, split=split,
-                        run_id=run_id)
+                        run_id=run_id, compensation=compensation)
         reason = "done" if rc == 0 else f"the controller process exited {rc} (its reason is on stderr above)"
     parts = run_files(out_path) + run_files(truth_path(out_path))
     (result if parts else say)(f"hil: wrote {len(parts)} files {parts[0].name} .. {parts[-1].name} in {out_path.parent} "
@@ -274,7 +277,7 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
     try:
         res = run_daemon(view, bus, rec, lockstep=lockstep, nric=nric, duration_s=scen.run.duration_s, stop=stop,
                          log=say, progress=_progress_printer(say, scen.run.period_ns * 1e-9, scen.run.duration_s),
-                         controller=controller)
+                         controller=controller, compensation=None if controller is not None else compensation)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -298,7 +301,8 @@ def _split_args(split, run_id) -> list[str]:
             + (["--split-duration", repr(split.max_ns / 1e9)] if split.max_ns else []) + ["--run-id", run_id])
 
 
-def _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say, live=None, split=None, run_id=None) -> int:
+def _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say, live=None, split=None, run_id=None,
+               compensation: str = "nric") -> int:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     m = "--lockstep" if lockstep else "--realtime"
     src = scen.source
@@ -307,7 +311,7 @@ def _processes(scen, spec, lockstep, nric, ctl_log, truth_log, say, live=None, s
                            cwd=ROOT, env=env, stdout=sys.stderr)
     ctl_cmd = [sys.executable, "-m", "controller", "--scenario", src, "--bus", str(spec), "--out", str(ctl_log),
                "--duration", str(scen.run.duration_s), m, "--force", *_split_args(split, run_id)] \
-        + ([] if nric else ["--no-nric"]) + ([] if live is None else ["--live", str(live)]) \
+        + ["--compensation", compensation] + ([] if live is None else ["--live", str(live)]) \
         + (["--record-frames"] if scen.bus.record_frames else [])
     # the daemon's own lines are diagnostics here: to our stderr, so that our stdout holds results only
     ctl = subprocess.Popen(ctl_cmd, cwd=ROOT, env=env, stdout=sys.stderr)

@@ -137,8 +137,7 @@ def hil(*args, timeout=120):
     (["--set", "controller.nric.gama=0.2"], "--set controller.nric.gama=0.2: controller.nric.gama: unknown key"),
     (["--set", "plant.mass_scale=0"], "plant.mass_scale: expected a value > 0.0, got 0.0"),
     (["--set", "gamma"], "--set gamma: expected KEY=VALUE"),
-    (["--compensation", "dob"], "compensation 'dob' is not built yet"),
-    (["--compensation", "friction_ff"], "compensation 'friction_ff' is not built yet"),
+    (["--compensation", "friction_ff"], "compensation friction_ff needs the controller's nominal friction model"),
     (["--compensation", "pid"], "invalid choice: 'pid'"),
     (["--no-nric", "--compensation", "nric"], "--no-nric contradicts --compensation nric"),
 ])
@@ -169,7 +168,19 @@ def test_run_set_and_compensation_reach_the_log(tmp_path):
 
 def test_compensation_refusal_lives_in_one_place(monkeypatch):
     import hil.run as hr
-    with pytest.raises(ValueError, match="not built yet"):
+    assert hr.NOT_BUILT == {}  # every compensation of DESIGN 3.5 is built (controller/baselines.py)
+    assert hr.check_compensation("dob") == "dob" and hr.check_compensation("friction_ff") == "friction_ff"
+    monkeypatch.setitem(hr.NOT_BUILT, "dob", "a test's reason")  # one entry refuses it, in hil run and sweeps
+    with pytest.raises(ValueError, match=r"compensation 'dob' is not built yet \(a test's reason\)"):
         hr.check_compensation("dob")
-    monkeypatch.delitem(hr.NOT_BUILT, "dob")  # what landing the baseline does
-    assert hr.check_compensation("dob") == "dob"
+
+
+def test_run_with_the_baselines_reaches_the_log(tmp_path):
+    from hil.run import run_outcome
+    for comp in ("dob", "friction_ff"):
+        out = tmp_path / f"{comp}.mcap"
+        o = run_outcome("planar-friction", bus=f"virtual:t-{comp}", mode="lockstep", duration=1.0, out=str(out),
+                        quiet=True, compensation=comp)
+        assert o.exit_code == 0 and o.log == out, o.reason
+        cfg = read_log(out).metadata["config"]
+        assert cfg["run.compensation"] == comp and cfg["run.nric"] == "False"

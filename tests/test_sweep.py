@@ -99,8 +99,6 @@ compensation: [nric, none]
      "sweep.yaml:4: random.plant.mass_scale", "expected [low, high] numbers with low <= high"),
     ("scenario: planar-friction\nrandom:\n  plant.mass_scale: [1, 2]\n", "sweep.yaml:3: random.samples",
      "missing required key"),
-    ("scenario: planar-friction\ncompensation: [nric, dob]\n", "sweep.yaml:2: compensation",
-     "compensation 'dob' is not built yet"),
     ("scenario: planar-friction\ncompensation: [pid]\n", "sweep.yaml:2: compensation", "unknown compensation 'pid'"),
     ("scenario: planar-friction\ngrid:\n  run.seed: [1, 2]\n", "sweep.yaml:3: grid.run.seed", "set by the sweep's seeds key"),
     ("scenario: planar-friction\nseed: [1]\n", "sweep.yaml:2: seed", "unknown key; expected one of"),
