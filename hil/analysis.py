@@ -342,6 +342,12 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
     if n - start < int(1.0 / dt):
         return {"note": "too short to identify the impedance (needs > 1 s after the tare window + 1 s)"}
     _, E, V, F = pose_series(log)
+    # a killed run's file: its topics end at different cycles (the pose, the task velocities
+    # and the wrench are messages of their own), so use what all of them have
+    n = min(n, len(E), len(V), len(F))
+    E, V, F = E[:n], V[:n], F[:n]
+    if n - start < int(1.0 / dt):
+        return {"note": "too short to identify the impedance (needs > 1 s after the tare window + 1 s)"}
     truth = log.messages.get(lf.SIM_TRUTH.name)
     Ft = None
     if truth:

@@ -156,6 +156,22 @@ def test_inspect_reads_a_killed_runs_file(tmp_path):
     assert r.returncode == 0 and "[incomplete]" in r.stdout and "note:" in r.stdout
 
 
+def test_analysis_reads_a_log_cut_at_any_byte(tmp_path):
+    """A killed run's file ends at an arbitrary byte, so its topics end at different cycles
+    (the pose, the task velocities and the wrench are messages of their own): the analysis
+    uses what all of them have, wherever the cut falls (40 cuts 1% apart)."""
+    from hil.analysis import analyze
+    p = tmp_path / "synthetic.mcap"
+    synthetic_log(p, T=6.0)
+    data = p.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    for k in range(40):
+        cut.write_bytes(data[: int(len(data) * (0.40 + 0.01 * k))])
+        log = read_log(cut)
+        r = analyze(log)
+        assert not log.complete and r["cycles"] > 0, k
+
+
 def test_raw_frames_are_recorded_when_switched_on(tmp_path):
     import yaml
     d = yaml.safe_load((ROOT / "hil/config/scenarios/planar-ideal.yaml").read_text())
