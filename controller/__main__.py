@@ -17,6 +17,8 @@ import os
 import sys
 from pathlib import Path
 
+from hil.config import COMPENSATIONS  # the schema leaf: light, no numpy
+
 
 SUMMARY_KEYS = ("exit_code", "reason", "cycles", "missed", "stale", "saturated", "rate_limited", "dropped_records",
                 "timing", "timing_hist", "bus_load")
@@ -39,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-log", action="store_true", help="run without the recorder (timing baseline)")
     ap.add_argument("--no-nric", action="store_true", help="impedance control alone (tau = tau_c on the real state); "
                                                            "= --compensation none")
-    ap.add_argument("--compensation", choices=("nric", "none", "dob", "friction_ff"),  # controller.baselines.COMPENSATIONS
+    ap.add_argument("--compensation", choices=COMPENSATIONS,
                     help="nric (default: the scenario's controller.nric.enabled), none, dob (joint-space disturbance "
                          "observer) or friction_ff (nominal friction feedforward), all with the same impedance law")
     ap.add_argument("--duration", type=float, help="run length [s] (default: the scenario's; inf: until SIGTERM/SIGINT)")

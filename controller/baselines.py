@@ -31,6 +31,7 @@ import numpy as np
 from controller.api import Command, EePose, Internals, JointState, Measured
 from controller.nominal_model import NominalModel
 from controller.nric import ImpedanceController, _pad3
+from hil.config import COMPENSATIONS as _COMPENSATIONS
 
 
 class _CompensatedImpedance(ImpedanceController):
@@ -136,8 +137,8 @@ def _gains(cfg):
                           passive=cfg.passive, K_n=imp.nullspace_stiffness)
 
 
-COMPENSATIONS = ("nric", "none", "dob", "friction_ff")
-"""The values of ``--compensation`` (DESIGN 3.5)."""
+COMPENSATIONS = _COMPENSATIONS
+"""The values of ``--compensation`` (DESIGN 3.5), as the scenario schema names them."""
 
 
 def controller_factory(cfg, compensation: str):

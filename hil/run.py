@@ -26,27 +26,15 @@ from pathlib import Path
 
 from drivers.budget import arm_cycle_budget, check_budget
 from drivers.bus import open_bus, resolve_bus_spec
-from hil.config import controller_view, flatten, load_scenario, scenario_yaml
+from hil.config import COMPENSATIONS, controller_view, flatten, load_scenario, scenario_yaml
 
 ROOT = Path(__file__).resolve().parent.parent
 
-COMPENSATIONS = ("nric", "none", "dob", "friction_ff")
-"""``--compensation`` (DESIGN 3.5): NRIC's auxiliary input (24) on the impedance law,
-the impedance law alone, a joint-space disturbance observer, model-based friction
-feedforward."""
-NOT_BUILT: dict[str, str] = {}
-"""Compensations named by the design but not built yet, refused by check_compensation
-(``hil run`` and ``hil sweep`` alike; empty since the baselines of controller/baselines.py
-landed)."""
-
-
 def check_compensation(name: str) -> str:
-    """``name`` if this build can run it, else a ValueError that says why (exit 2)."""
+    """``name`` if it is one of DESIGN 3.5's compensations, else a ValueError that says
+    which are (exit 2; ``hil run`` and ``hil sweep`` alike)."""
     if name not in COMPENSATIONS:
         raise ValueError(f"unknown compensation {name!r}: expected one of {', '.join(COMPENSATIONS)}")
-    if name in NOT_BUILT:
-        ready = ", ".join(c for c in COMPENSATIONS if c not in NOT_BUILT)
-        raise ValueError(f"compensation {name!r} is not built yet ({NOT_BUILT[name]}); available now: {ready}")
     return name
 
 

@@ -166,13 +166,15 @@ def test_run_set_and_compensation_reach_the_log(tmp_path):
     assert o.exit_code == 0 and read_log(out).metadata["config"]["run.compensation"] == "none"
 
 
-def test_compensation_refusal_lives_in_one_place(monkeypatch):
+def test_the_compensations_are_named_in_one_place():
+    import controller.__main__ as daemon_cli
     import hil.run as hr
-    assert hr.NOT_BUILT == {}  # every compensation of DESIGN 3.5 is built (controller/baselines.py)
-    assert hr.check_compensation("dob") == "dob" and hr.check_compensation("friction_ff") == "friction_ff"
-    monkeypatch.setitem(hr.NOT_BUILT, "dob", "a test's reason")  # one entry refuses it, in hil run and sweeps
-    with pytest.raises(ValueError, match=r"compensation 'dob' is not built yet \(a test's reason\)"):
-        hr.check_compensation("dob")
+    from controller.baselines import COMPENSATIONS as built
+    from hil.config import COMPENSATIONS
+    assert COMPENSATIONS == ("nric", "none", "dob", "friction_ff") == built  # DESIGN 3.5
+    assert daemon_cli.COMPENSATIONS is COMPENSATIONS and hr.COMPENSATIONS is COMPENSATIONS
+    with pytest.raises(ValueError, match=r"unknown compensation 'pid': expected one of nric, none, dob, friction_ff"):
+        hr.check_compensation("pid")
 
 
 def test_run_with_the_baselines_reaches_the_log(tmp_path):

@@ -179,6 +179,12 @@ class SafetyConfig:
                                  "(at most one period per SYNC), then the run stops, real time only [ms]")
 
 
+COMPENSATIONS = ("nric", "none", "dob", "friction_ff")
+"""The compensations of DESIGN 3.5 (``--compensation``): NRIC's auxiliary input (24) on the
+impedance law, the impedance law alone, a joint-space disturbance observer, model-based
+friction feed-forward (the controllers: ``controller.baselines.controller_factory``)."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class ControllerConfig:
     impedance: ImpedanceConfig = _f(doc="desired impedance (eq. 5)")
