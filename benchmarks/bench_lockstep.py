@@ -54,7 +54,7 @@ def whole_stack(scen, tmp: Path) -> tuple[float, float, int]:
     t_call = time.perf_counter()
     view = controller_view(scen)
     arm = SimArm(scen, lockstep=True)
-    arm.truth = TruthWriter(tmp / "truth.mcap", flatten(scen))
+    arm.truth = TruthWriter(tmp / "truth.mcap", flatten(scen), n_joints=scen.robot.dof)
     bus = InlineSimBus(arm)
     urdf = Path(view.robot.urdf_path)
     rec = Recorder(tmp / "ctl.mcap", view.robot.dof, flatten(view), {urdf.name: urdf.read_bytes()}, blocking=True)

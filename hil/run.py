@@ -248,7 +248,7 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
 
     view = controller_view(scen)
     arm = SimArm(scen, lockstep=lockstep)
-    arm.truth = TruthWriter(truth_log, flatten(scen), split=split, run_id=run_id)
+    arm.truth = TruthWriter(truth_log, flatten(scen), split=split, run_id=run_id, n_joints=scen.robot.dof)
     if lockstep:  # the sim in the daemon's thread, frames in order through InlineSimBus
         sim_bus, runner = None, None
         bus = InlineSimBus(arm, channel=spec.channel)
@@ -270,11 +270,15 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
         for s, h in old.items():
             signal.signal(s, h)
         bus.shutdown()
-        rec.close()
+        rec_ok = rec.close()
         if runner is not None:
             runner.stop()
             sim_bus.shutdown()
-        arm.truth.close()
+        truth_ok = arm.truth.close()
+    if res.exit_code == 0 and not (rec_ok and truth_ok):  # control finished, but a log is cut: not clean
+        which = " and ".join(w for w, ok in (("the controller's log", rec_ok), ("the sim's truth", truth_ok)) if not ok)
+        res.exit_code, res.reason = 1, (f"{which} did not finish cleanly (its writer failed or timed out; "
+                                        "cut at its last complete chunk)")
     if res.exit_code:
         print(f"hil: fault: {res.reason}", file=sys.stderr)
     else:

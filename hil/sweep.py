@@ -282,7 +282,8 @@ def _text(v: Any) -> str:
 # --------------------------------------------------------------------------- one point (in a worker)
 
 AXIS_FIELDS = (("k", "k"), ("k_desired", "k_desired"), ("k_error", "k_error"), ("d", "d"), ("d_error", "d_error"),
-               ("m", "m"), ("rms_vs_ideal_m", "rms_error_vs_ideal_m"), ("stiffer_than_ideal", "stiffer_than_ideal"))
+               ("m", "m"), ("r2", "r2"), ("rms_vs_ideal_m", "rms_error_vs_ideal_m"),
+               ("stiffer_slope", "stiffer_slope"), ("slope_r2", "slope_r2"), ("stiffer_than_ideal", "stiffer_than_ideal"))
 """(row column suffix, field of hil.analysis' axis result)"""
 
 
@@ -538,7 +539,9 @@ def make_row(sw: Sweep, p: Point, part: dict, runs_dir: Path, out_dir: Path) -> 
                else p.scenario, seed=p.seed, compensation=p.compensation, duration_s=p.duration_s, **p.values)
     log = runs_dir / f"{p.id}.mcap"
     row["log"] = str(log.relative_to(out_dir)) if log.exists() else None
-    return row
+    # a non-finite figure (e.g. the RMS of a log with null samples) is an empty cell, never
+    # the end of the sweep at json.dumps(allow_nan=False)
+    return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in row.items()}
 
 
 def _cell(v: Any) -> str:
@@ -706,8 +709,9 @@ def summary_markdown(sw: Sweep, rows: list[dict]) -> str:
     lines = [f"# Sweep {sw.file.name}: {sw.scenario if sw.scenario in scenario_names() else Path(sw.scenario).name}", "",
              f"{len(rows)} of {len(sw.points)} points have rows; "
              f"{sum(r['status'] == 'ok' for r in rows)} ok. K err: identified k against the desired K "
-             "(least squares, `hil inspect`); RMS: against the ideal impedance (5); stiffer: the ideal's "
-             "displacement range over the actual one (> 1: stiffer than asked); stuck: did not move.", "",
+             "(least squares, `hil inspect`); RMS: against the ideal impedance (5); stiffer: the signed slope "
+             "ratio of `hil inspect` (the ideal's force-displacement slope over the arm's: > 1 stiffer than "
+             "asked, < 0 the wrong way); stuck: did not move.", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [str(r["index"]), *[_fmt(r.get(k), 4) for k in sw.keys], str(r["seed"]), r["compensation"], r["status"]]
@@ -719,7 +723,7 @@ def summary_markdown(sw: Sweep, rows: list[dict]) -> str:
                 continue
             e, rms = r.get(f"k_error_{a}"), r.get(f"rms_vs_ideal_m_{a}")
             cells += [_fmt(None if e is None else 100 * e), _fmt(None if rms is None else 1000 * rms, 2),
-                      _fmt(r.get(f"stiffer_than_ideal_{a}"), 2)]
+                      _fmt(r.get(f"stiffer_slope_{a}"), 2)]
         lines.append("| " + " | ".join(cells) + " |")
     bad = [r for r in rows if r["status"] != "ok"]
     if bad:

@@ -79,7 +79,9 @@ def main(argv: list[str] | None = None) -> int:
         from hil.config import flatten
         from sim_target.truth import TruthWriter
         try:
-            arm.truth = TruthWriter(args.out, flatten(scenario), split=split, run_id=args.run_id)
+            # the child now, before the real-time set-up and the first SYNC
+            arm.truth = TruthWriter(args.out, flatten(scenario), split=split, run_id=args.run_id,
+                                    n_joints=scenario.robot.dof)
         except OSError as exc:
             bus.shutdown()
             print(f"sim_target: cannot write --out {args.out}: {exc.strerror}", file=sys.stderr)
@@ -109,9 +111,12 @@ def main(argv: list[str] | None = None) -> int:
         import json
         print("sim_target: timing " + json.dumps(runner.times.summary()), flush=True)
         if arm.truth is not None:
-            arm.truth.close()
-            print(f"sim_target: wrote {arm.truth.count} /sim/truth messages to {args.out}", flush=True)
-    return 0
+            if arm.truth.close():
+                print(f"sim_target: wrote {arm.truth.count} /sim/truth messages to {args.out}", flush=True)
+            else:
+                print(f"sim_target: the truth log {args.out} did not finish cleanly (its writer failed or "
+                      "timed out; it is cut at its last complete chunk)", file=sys.stderr, flush=True)
+    return 0 if arm.truth is None or not arm.truth.failed else 1
 
 
 if __name__ == "__main__":

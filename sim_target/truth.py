@@ -85,11 +85,19 @@ def _write(fd_r: int, path: str, n: int, metadata: dict | None, split: Split | N
 
 class TruthWriter:
     def __init__(self, path: str | Path, metadata: dict[str, str] | None = None, *, split: Split | None = None,
-                 run_id: str | None = None):
-        """``split``: rotate the file (``logformat.split``); ``run_id``: the id its parts carry."""
+                 run_id: str | None = None, n_joints: int | None = None):
+        """``split``: rotate the file (``logformat.split``); ``run_id``: the id its parts carry.
+        ``n_joints``: start the child now (a fork of a large process costs milliseconds: in
+        real time it must come before the real-time set-up and the first SYNC, not on a
+        cycle); without it, at the first record."""
         self.path = Path(path)
-        self.path.open("wb").close()  # an unwritable path fails here, in the caller
         self._split = split if split is not None and split.active else None
+        if self._split is not None:
+            old = run_files(self.path)
+            if old:  # never mix two runs' parts under one name
+                raise FileExistsError(17, f"cannot write the split truth log {self.path}: {len(old)} parts of an "
+                                          f"earlier run exist ({old[0]} ...); choose another --out or remove them")
+        self.path.open("wb").close()  # an unwritable path fails here, in the caller
         self._run_id = run_id
         if self._split is not None:
             remove_probe(self.path)  # the parts carry the truth
@@ -101,9 +109,11 @@ class TruthWriter:
         self._pid: int | None = None
         self.failed = False
         """the child stopped writing (it said why on stderr): the rest of the truth is lost"""
+        if n_joints is not None:
+            self._start(n_joints)
 
     def _start(self, n: int) -> None:
-        """The child, at the first record (when the number of joints is known)."""
+        """The child, for records of ``n`` joints."""
         self._n = n
         r, w = os.pipe()
         try:
@@ -177,7 +187,11 @@ class TruthWriter:
                 self._pid = None
                 self.failed = self.failed or os.waitstatus_to_exitcode(status) != 0
                 break
-            if time.monotonic() > deadline:
-                return False
+            if time.monotonic() > deadline:  # a child that cannot finish: stopped, the file cut
+                os.kill(self._pid, signal.SIGKILL)
+                os.waitpid(self._pid, 0)
+                self._pid = None
+                self.failed = True
+                break
             time.sleep(0.005)
         return not self.failed

@@ -98,3 +98,23 @@ def test_sim_step_times_keep_a_fixed_window_and_summarise_it():
     a = np.arange(1, 1001, dtype=float)  # the kept samples [us]
     assert s["answer"]["p50"] == round(float(np.percentile(a, 50)), 1)
     assert s["answer"]["max"] == 1000.0
+
+
+def test_truth_writer_starts_its_child_at_once_when_told_the_joints_and_refuses_an_earlier_runs_parts(tmp_path):
+    """With ``n_joints`` the child is forked in the constructor (in real time before the
+    real-time set-up and the first SYNC, not on a cycle); split parts of an earlier run
+    under the same name are refused, as the controller's recorder refuses them."""
+    import pytest
+
+    from logformat.split import Split
+    tw = TruthWriter(tmp_path / "t.mcap", n_joints=3)
+    assert tw.child_pid is not None
+    tw.write(0, 0, [0.0] * 3, [0.0] * 3, [0.0] * 3, [0.0] * 3)
+    assert tw.close()
+    split = Split(max_bytes=10_000)
+    first = TruthWriter(tmp_path / "run.mcap", split=split, run_id="a", n_joints=3)
+    for k in range(200):
+        first.write(k, k * 1_000_000, [0.0] * 3, [0.1] * 3, [0.2] * 3, [0.3] * 3)
+    assert first.close() and len(first.paths) >= 1
+    with pytest.raises(FileExistsError, match=r"parts of an earlier run exist"):
+        TruthWriter(tmp_path / "run.mcap", split=split, run_id="b", n_joints=3)

@@ -130,6 +130,23 @@ def test_shipped_sweep_loads():
     assert len(sw.points) == 48 and {p.compensation for p in sw.points} == {"nric", "none"}
 
 
+def test_a_non_finite_figure_is_an_empty_cell_not_the_end_of_the_sweep(tmp_path):
+    """A point whose analysis gives NaN (e.g. the RMS of a log with null samples) writes its
+    row with an empty cell; results.json is strict JSON (no NaN)."""
+    import json as js
+
+    from hil.sweep import columns, make_row, write_results
+    sw = load_sweep("planar-friction-gamma")
+    p = sw.points[0]
+    part = {"status": "ok", "exit_code": 0, "reason": "done", "rms_vs_ideal_m_x": float("nan"),
+            "k_x": float("inf"), "k_y": 998.0}
+    row = make_row(sw, p, part, tmp_path / "runs", tmp_path)
+    assert row["rms_vs_ideal_m_x"] is None and row["k_x"] is None and row["k_y"] == 998.0
+    write_results(tmp_path, columns(sw), [row])
+    rows = js.loads((tmp_path / "results.json").read_text())
+    assert rows[0]["rms_vs_ideal_m_x"] is None and rows[0]["k_y"] == 998.0
+
+
 def test_ray_missing_exits_2_saying_how_to_install(tmp_path):
     code = ("import sys; sys.modules['ray'] = None\n"  # import ray -> ImportError, as if not installed
             "from hil.cli import main; sys.exit(main(sys.argv[1:]))")
