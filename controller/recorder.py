@@ -278,7 +278,14 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
                live_port: int | None = None, split: Split | None = None, run_id: str | None = None) -> None:
     layouts = {REC_CYCLE: Layout(n, CYCLE_TOPICS), REC_CYCLE_INTERNALS: Layout(n, CYCLE_TOPICS + INTERNALS_TOPICS)}
     urdf = _urdf_of(metadata, attachments)
-    kin = Kinematics(urdf) if urdf is not None else None
+    kin = None
+    if urdf is not None:
+        try:
+            kin = Kinematics(urdf)
+        except ValueError as exc:  # the log goes on without orientations and /tf, never stops for them
+            import sys
+            print(f"controller: recorder: {exc}; /ee/pose orientations and /tf are not logged", file=sys.stderr,
+                  flush=True)
     if kin is None:
         topics = [t for t in topics if t not in (lf.TF.name, lf.ROBOT_DESCRIPTION.name)]
     rate = float(metadata.get("run.rate_hz", "0") or 0)
@@ -303,7 +310,14 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
                 data=lf.ROBOT_DESCRIPTION.encode(urdf))
             seq += 1
         c_pose, c_pose_n, c_task, c_tf = (ch.get(t.name) for t in (lf.EE_POSE, lf.EE_POSE_NOMINAL, lf.EE_TASK, lf.TF))
-        live = LiveView(live_port, {t: lf.TOPICS[t] for t in topics}, urdf) if live_port is not None else None
+        live = None
+        if live_port is not None:
+            try:
+                live = LiveView(live_port, {t: lf.TOPICS[t] for t in topics}, urdf)
+            except Exception as exc:  # noqa: BLE001 - a viewer's server must not cost the run its log
+                import sys
+                print(f"controller: live view on port {live_port} could not start ({type(exc).__name__}: {exc}); "
+                      "the log is written without it", file=sys.stderr, flush=True)
         live_now = False
 
         def put(cid: int, name: str, t: int, data: bytes) -> None:
@@ -388,7 +402,7 @@ def _write_log(fd_r: int, path: str, n: int, metadata: dict, attachments: dict, 
                     # timestamp_ns: since the start of the cycles (bring-up frames, held until the
                     # clock starts, have negative ones); log time: the run's epoch + that
                     msg = {"id": cob, "data": data[:n].hex(), "timestamp_ns": t_rel, "direction": "tx" if flags & 1 else "rx"}
-                    add(ch[lf.CAN_FRAMES.name], log_time=max(t_ns, 0), publish_time=max(t_ns, 0), sequence=seq,
+                    add(ch[lf.CAN_FRAMES.name], log_time=t_ns, publish_time=t_ns, sequence=seq,
                         data=lf.CAN_FRAMES.encode(cycle, msg))
                 elif kind == REC_META:
                     meta = json.loads(payload)

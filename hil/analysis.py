@@ -269,7 +269,7 @@ def bus_load_from_log(log: Log) -> dict | None:
     """The bus load of the frames actually exchanged: from /can/frames when recorded
     (every frame, both directions), else from the daemon's end-of-run counts (metadata)."""
     frames = log.messages.get(lf.CAN_FRAMES.name)
-    if frames:  # the cyclic run only: bring-up frames (cycle -1) are logged at log time 0
+    if frames:  # the cyclic run only: bring-up frames (cycle -1) are logged before the run's start
         frames = [f for f in frames if f[1].get("cycle", 0) >= 0]
     if frames and len(frames) > 1:
         from drivers.budget import bits_for_counts, load_fraction

@@ -159,8 +159,10 @@ def merge(out: str | Path, *inputs: str | Path, extra_metadata: dict[str, dict[s
           time_offset_ns: dict | None = None) -> int:
     """Write one MCAP with every schema, channel, message, metadata record and attachment
     of the inputs, plus ``extra_metadata``. Messages are interleaved by log time as they
-    stream in (each input's own order kept; memory does not grow with the run: nothing
-    is held but one record per input). ``time_offset_ns[input]`` is added to that input's
+    stream in, each input in its own order (memory does not grow with the run: nothing is
+    held but one record per input); where an input is not in log-time order itself (the
+    controller's bring-up frames, logged after the clock starts with their earlier times)
+    the merged file is not either: MCAP readers sort by log time where they need to. ``time_offset_ns[input]`` is added to that input's
     log and publish times (the sim's truth, in simulated time since the start, onto the
     run's wall clock). Returns the message count."""
     offsets = {str(k): int(v) for k, v in (time_offset_ns or {}).items() if v is not None}

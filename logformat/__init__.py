@@ -164,7 +164,7 @@ CAN_FRAMES = Topic("/can/frames", "lwa3_hil.CanFrame", (
     Field("id", "integer", "11-bit COB-ID"), Field("data", "string", "data bytes, hex"),
     Field("timestamp_ns", "integer", "the frame's time on the log's clock [ns]: lock-step cycle x period, real "
                                      "time since the first deadline; frames before cycle 0 (bring-up) negative, their "
-                                     "real time before it (logged at log time 0)"),
+                                     "real time before it (logged at the run's start + that negative time)"),
     Field("direction", "string", "tx (sent by the controller) or rx")))
 SIM_TRUTH = Topic("/sim/truth", "lwa3_hil.SimTruth", (
     _v("f_ext", "external force applied on the end effector over the cycle, world frame [N]", 3),

@@ -24,7 +24,8 @@ class StepTimes:
     """The sim side's per-cycle budget: how long each step took [ns], the last ``size``
     samples of each (fixed memory, however long the run): ``answer`` = a SYNC received to
     its TPDOs sent (the nodes' handling, encoding and the sends), ``advance`` = the plant
-    integrating one period, ``frame`` = any other frame handled (RPDOs, SDO, NMT)."""
+    integrating one period and the truth record (only the SYNCs after which it integrated),
+    ``frame`` = any other frame handled (RPDOs, SDO, NMT)."""
 
     STEPS = ("answer", "advance", "frame")
 
@@ -146,13 +147,16 @@ class SimRunner:
                                answer=True)
                     t1 = perf()
                     times.add("answer" if is_sync else "frame", t1 - t0)
+                    advanced = False
                     if is_sync and not arm.lockstep and self.plant_wall_ns - now < 2 * period:
                         # integrate the coming period now, right after the TPDOs went out,
                         # with the torques just latched (the same order as lock-step)
                         arm.advance(period)
                         self.plant_wall_ns += period
+                        advanced = True
+                    advanced |= arm.advance_pending  # lock-step: finish_cycle integrates the period
                     arm.finish_cycle()  # lock-step: the master computes while we integrate
-                    if is_sync:
+                    if advanced:  # only the SYNCs after which the plant integrated a period
                         times.add("advance", perf() - t1)
                 msg = recv(0.0)
             now = self.clock()
