@@ -130,18 +130,6 @@ def _law10(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive, M,
     return mtv(J, f_c) + mv(M, mtv(Z, mv(L_nn, w)))
 
 
-def task_terms(dyn: Dynamics, passive: bool) -> tuple[np.ndarray, np.ndarray]:
-    """(Jbar^T, Gamma pdot + zeta) of (4) at the nominal state."""
-    return _task_terms(dyn.Lambda, dyn.J, dyn.M_inv, dyn.g, dyn.Cdq, dyn.Jdot_dq, passive)
-
-
-def impedance_force(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains) -> np.ndarray:
-    """-(D pdot + K e_p): the desired impedance part of f_c in (5)."""
-    k = dyn.J.shape[0]
-    e_p = dyn.p[:k] - p_desired[:k]
-    return -(gains.D * dyn.pdot + gains.K * e_p)
-
-
 def law_nonredundant(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains) -> np.ndarray:
     """Eq. (5): tau_c = J^T f_c (J square)."""
     if dyn.J.shape[0] != dyn.J.shape[1]:

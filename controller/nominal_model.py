@@ -89,7 +89,6 @@ class NominalModel:
         self.nq = self.model.nq
         self.task_dim = task_dim
         self.ee = self.model.getFrameId(ee_frame)
-        self._lower = np.tril_indices(self.nq, -1)
         self.lower = self.model.lowerPositionLimit.copy()
         self.upper = self.model.upperPositionLimit.copy()
 
@@ -109,12 +108,6 @@ class NominalModel:
         M, M_inv, Cdq, J, Jdot, Jdot_dq, pdot, Lam = _terms(M_up, M_inv_up, C, dq, J6, Jdot6, k)
         return Dynamics(q=q, dq=dq, M=M, C=C, Cdq=Cdq, g=g, J=J, Jdot_dq=Jdot_dq, Jdot=Jdot,
                         p=d.oMf[self.ee].translation.copy(), pdot=pdot, M_inv=M_inv, Lambda=Lam)
-
-    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
-        """M(q), symmetric (Pinocchio's crba fills the upper triangle only)."""
-        M = pin.crba(self.model, self.data, q).copy()
-        M[self._lower] = M.T[self._lower]
-        return M
 
     def forward_dynamics(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """ddq of M ddq + C dq + g = tau (articulated-body algorithm)."""

@@ -195,13 +195,6 @@ class DriveTrain:
         self._h = h
         self.P[P_ALPHA] = 1.0 - np.exp(-2 * np.pi * self.p.f_c * h)
 
-    def current_limits(self, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(i_min, i_max) the drive can reach at joint speed dq [A]."""
-        emf = self._emf_R * dq  # back-EMF k_t N dq over R
-        hi = np.minimum(self.p.I_max, self._Vs_R - emf)
-        lo = np.maximum(-self.p.I_max, -self._Vs_R - emf)
-        return lo, np.maximum(lo, hi)
-
     def step_current(self, tau_cmd: np.ndarray, dq: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
         """Advance the current loop by h; returns (joint torque from the motor,
         measured current-derived torque) [N m]."""
@@ -230,15 +223,11 @@ class DriveTrain:
         _drive_substep(self.P, self.i, self.z, tau_cmd, dq, h, self.has_friction, tau_out, meas_out)
 
     def limited(self, tau_cmd: np.ndarray, dq: np.ndarray) -> np.ndarray:
-        """Joints whose commanded torque exceeds what the drive can deliver now (the
-        current limits of :meth:`current_limits`)."""
+        """Joints whose commanded torque exceeds what the drive can deliver now: a current
+        outside what the supply can push against the back-EMF or beyond the current limit."""
         out = np.empty(self.i.size, dtype=np.bool_)
         _limited(self.P, np.asarray(tau_cmd, float), np.asarray(dq, float), out)
         return out
-
-    def g(self, w: np.ndarray) -> np.ndarray:
-        """Stribeck curve g(w) = F_c + (F_s - F_c) exp(-(w/w_s)^2), motor side [N m]."""
-        return self._F_c + self._dF * np.exp(-(w * self._inv_ws) ** 2)
 
     def friction_torque(self, dq: np.ndarray) -> np.ndarray:
         """tau_f at the current state (joint side) [N m], for logging / energy checks."""
