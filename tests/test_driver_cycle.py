@@ -67,3 +67,35 @@ def test_a_stall_of_the_master_itself_is_not_held_against_the_nodes(pair):
     send_tpdo(node, 2, 0.5)
     with pytest.raises(NodeTimeout, match=r"node 1 missed its TPDO for 3 consecutive cycles, missing for 2\d\.\d ms"):
         drv.collect()
+
+
+def test_one_late_answer_is_not_named_as_a_second_station_but_repeated_duplicates_are():
+    """After a stall of the machine one cycle's answers arrive with the next cycle's: one
+    duplicate per COB-ID, which the fault reason must not blame on a second station; a
+    second station sends its frames cycle after cycle, and from ANOMALY_MIN on it is named."""
+    from drivers.master.cyclic import ANOMALY_MIN
+    from helpers import driver_pair, send_tpdo
+    drv, master, node = driver_pair()
+    try:
+        def cycle(duplicates: bool):
+            drv.clock.next_cycle()
+            drv.sync()
+            send_tpdo(node, 1, 0.1)
+            send_tpdo(node, 2, 0.2)
+            if duplicates:
+                send_tpdo(node, 1, 0.1)
+            drv.collect()
+        cycle(True)
+        for _ in range(3):
+            cycle(False)
+        assert drv.stats.counters["duplicate_tpdo"] == 1
+        assert drv.tpdo_anomalies() == ""  # one duplicate: not named
+        for _ in range(ANOMALY_MIN - 1):
+            cycle(True)
+        cycle(False)  # the last duplicate is taken at this SYNC (queued behind the cycle's answers)
+        assert drv.stats.counters["duplicate_tpdo"] == ANOMALY_MIN == 3
+        assert "0x181: 3 duplicate TPDOs, 0 implausible jumps: two stations may be sending" in drv.tpdo_anomalies()
+        assert "0x182" not in drv.tpdo_anomalies()
+    finally:
+        master.shutdown()
+        node.shutdown()

@@ -32,6 +32,10 @@ ENABLE_OPERATION = CONTROLWORD[Command.ENABLE_OPERATION]
 ANOMALY_WINDOW = 100
 """cycles over which :meth:`CyclicExchange.tpdo_anomalies` reports duplicate and
 implausible TPDOs (the last ones before a fault)"""
+ANOMALY_MIN = 3
+"""duplicate + implausible TPDOs of one COB-ID in the window before it is named: one of each
+is what a stall of the machine leaves (last cycle's answers arriving with this cycle's),
+a second station sends them cycle after cycle"""
 
 
 class CyclicExchange:
@@ -319,7 +323,7 @@ class CyclicExchange:
         for cob, events in sorted(self._anomalies.items()):
             recent = [kind for k, kind in events if k > since]
             dup, jump = recent.count("duplicate_tpdo"), recent.count("implausible_jump")
-            if dup or jump:
+            if dup + jump >= ANOMALY_MIN:
                 parts.append(f"0x{cob:03X}: {dup} duplicate TPDOs, {jump} implausible jumps")
         if not parts:
             return ""
