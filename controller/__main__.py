@@ -132,11 +132,17 @@ def main(argv: list[str] | None = None) -> int:
               "--split-duration/--split-size rotate it (bounded memory, complete files)", flush=True)
 
     from controller.daemon import describe_bus_load, install_signal_handlers, run
-    from controller.recorder import Recorder, RecorderError
+    from controller.recorder import Recorder, RecorderError, check_log_path
     from realtime import background_cpu, setup_realtime
 
     stop = install_signal_handlers()
-    try:  # the bus first: a run that cannot start leaves no log file behind
+    if not args.no_log:  # a log that cannot be written is refused first, leaving nothing behind
+        try:
+            check_log_path(args.out)
+        except RecorderError as exc:
+            print(f"controller: {exc}", file=sys.stderr)
+            return 2
+    try:  # then the bus: a run that cannot start leaves no log file behind
         bus = open_bus(spec)
     except BusError as exc:
         print(f"controller: {exc}", file=sys.stderr)

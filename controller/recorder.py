@@ -430,6 +430,31 @@ class RecorderError(OSError):
         return self.strerror or super().__str__()
 
 
+def check_log_path(path: str | Path) -> None:
+    """Refuse (RecorderError: what, where) a log path that cannot be written or a file
+    system without room, before anything starts, and leave nothing behind: the probe the
+    check writes is removed again if it was not there before (the daemon checks the path,
+    then opens the bus, then creates the log, so that a run that cannot start leaves no file)."""
+    p = Path(path)
+    existed = p.exists()
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        with p.open("wb") as fh:
+            fh.write(b"\0" * PROBE_BYTES)  # a full disk fails here (ENOSPC), not mid-run
+            fh.flush()
+            os.fsync(fh.fileno())
+        st = os.statvfs(p.parent)
+        free = st.f_bavail * st.f_frsize
+        if p.is_file() and free < MIN_FREE_BYTES:
+            raise OSError(28, f"only {free / 2**20:.1f} MiB free on the log's file system "
+                              f"(at least {MIN_FREE_BYTES / 2**20:.0f} MiB expected)")
+    except OSError as exc:
+        raise RecorderError(exc.errno, f"cannot write the log {p}: {exc.strerror}") from None
+    finally:
+        if not existed and p.is_file():
+            p.unlink()
+
+
 class Recorder:
     """Parent side. ``record(...)`` never blocks; ``close()`` waits for the file to finish."""
 

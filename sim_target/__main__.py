@@ -97,8 +97,11 @@ def main(argv: list[str] | None = None) -> int:
         from realtime import background_cpu, setup_realtime
         # below the daemon's priority 80 and off the loop's CPU (realtime.loop_cpu)
         bg = background_cpu()
-        for line in setup_realtime(70, bg if bg is not None else sorted(os.sched_getaffinity(0))[0],
-                                   disable_gc=False):
+        # the collector off in the loop, as in the daemon: the sim makes no cyclic garbage
+        # (counted at the exit below), and a collection of its heap stalled a SYNC answer
+        # for tens of ms (all TPDOs missing for 22 ms at 500 Hz while the stall probes saw
+        # the machine run)
+        for line in setup_realtime(70, bg if bg is not None else sorted(os.sched_getaffinity(0))[0]):
             print(f"sim_target: {line}", flush=True)
     try:
         runner.run(until=(lambda: arm.cycles >= args.cycles) if args.cycles else None)
@@ -108,8 +111,12 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         bus.shutdown()
         print(f"sim_target: {arm.cycles} SYNCs received", flush=True)
+        import gc
         import json
         print("sim_target: timing " + json.dumps(runner.times.summary()), flush=True)
+        if not gc.isenabled():  # what the collector would have found: cyclic garbage of the loop
+            print(f"sim_target: garbage collector: {gc.collect()} unreachable objects at the end "
+                  "(off in the loop)", flush=True)
         if arm.truth is not None:
             if arm.truth.close():
                 print(f"sim_target: wrote {arm.truth.count} /sim/truth messages to {args.out}", flush=True)

@@ -45,14 +45,16 @@ STALL_WINDOW_MS = 200.0
 
 
 def fault_time_ns(path) -> int | None:
-    """CLOCK_MONOTONIC time of a real-time run's first fault event (the log's t0 + its log
-    time), or None without one."""
+    """CLOCK_MONOTONIC time of a real-time run's first fault event, or None without one. Log
+    times are wall-clock (the run's epoch start t0_epoch_ns + the time since the start), the
+    clock metadata says where the start is on CLOCK_MONOTONIC (t0_monotonic_ns)."""
     with open(path, "rb") as fh:
         reader = make_reader(fh)
-        t0 = int({m.name: m.metadata for m in reader.iter_metadata()}["clock"]["t0_monotonic_ns"])
+        clock = {m.name: m.metadata for m in reader.iter_metadata()}["clock"]
+        t0_mono, t0_epoch = int(clock["t0_monotonic_ns"]), int(clock.get("t0_epoch_ns", 0))
         for _, _, m in reader.iter_messages(topics=["/loop/events"]):
             if json.loads(m.data)["level"] == 4:  # foxglove.Log ERROR: a fault
-                return t0 + m.log_time
+                return t0_mono + m.log_time - t0_epoch
     return None
 
 

@@ -71,8 +71,9 @@ def test_a_stall_of_the_master_itself_is_not_held_against_the_nodes(pair):
 
 def test_one_late_answer_is_not_named_as_a_second_station_but_repeated_duplicates_are():
     """After a stall of the machine one cycle's answers arrive with the next cycle's: one
-    duplicate per COB-ID, which the fault reason must not blame on a second station; a
-    second station sends its frames cycle after cycle, and from ANOMALY_MIN on it is named."""
+    plausible duplicate per COB-ID, which the fault reason must not blame on a second
+    station; a second station sends its frames cycle after cycle (named from ANOMALY_MIN
+    duplicates on), or other data (an implausible jump: named at once)."""
     from drivers.master.cyclic import ANOMALY_MIN
     from helpers import driver_pair, send_tpdo
     drv, master, node = driver_pair()
@@ -96,6 +97,13 @@ def test_one_late_answer_is_not_named_as_a_second_station_but_repeated_duplicate
         assert drv.stats.counters["duplicate_tpdo"] == ANOMALY_MIN == 3
         assert "0x181: 3 duplicate TPDOs, 0 implausible jumps: two stations may be sending" in drv.tpdo_anomalies()
         assert "0x182" not in drv.tpdo_anomalies()
+        drv._jump_limit = [0.1, 0.1]  # what bring-up sets from the velocity limits [rad per period]
+        drv.clock.next_cycle()
+        drv.sync()
+        send_tpdo(node, 1, 0.1)
+        send_tpdo(node, 2, 2.5)  # another station's data on 0x182: a jump of 2.3 rad in one period
+        drv.collect()
+        assert "0x182: 0 duplicate TPDOs, 1 implausible jumps" in drv.tpdo_anomalies()
     finally:
         master.shutdown()
         node.shutdown()

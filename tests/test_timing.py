@@ -54,7 +54,9 @@ def test_daemon_at_1khz_real_time_keeps_the_rate_and_logs_every_cycle(tmp_path):
     t = json.loads([ln for ln in res["stdout"].splitlines() if ln.startswith("controller: timing ")][-1][19:])
     assert t["cycles"] == cycles == 2000 and t["missed"] == missed
     with open(out, "rb") as fh:
-        idx = [m.log_time // PERIOD_NS for _, _, m in make_reader(fh).iter_messages(topics=["/loop/timing"])]
+        reader = make_reader(fh)
+        t0 = int({m.name: m.metadata for m in reader.iter_metadata()}["clock"]["t0_epoch_ns"])  # wall-clock log times
+        idx = [(m.log_time - t0) // PERIOD_NS for _, _, m in reader.iter_messages(topics=["/loop/timing"])]
     # a timing record for every cycle run, at the index of its deadline
     assert len(idx) == cycles
     assert idx == sorted(set(idx))

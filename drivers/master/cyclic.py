@@ -33,9 +33,10 @@ ANOMALY_WINDOW = 100
 """cycles over which :meth:`CyclicExchange.tpdo_anomalies` reports duplicate and
 implausible TPDOs (the last ones before a fault)"""
 ANOMALY_MIN = 3
-"""duplicate + implausible TPDOs of one COB-ID in the window before it is named: one of each
-is what a stall of the machine leaves (last cycle's answers arriving with this cycle's),
-a second station sends them cycle after cycle"""
+"""duplicate TPDOs of one COB-ID in the window before it is named when none of them was an
+implausible jump: a stall of the machine leaves one duplicate per COB-ID (last cycle's
+answer, plausible, arriving with this cycle's); a second station sends its frames cycle
+after cycle, and a frame of other data is an implausible jump, named at once"""
 
 
 class CyclicExchange:
@@ -323,7 +324,7 @@ class CyclicExchange:
         for cob, events in sorted(self._anomalies.items()):
             recent = [kind for k, kind in events if k > since]
             dup, jump = recent.count("duplicate_tpdo"), recent.count("implausible_jump")
-            if dup + jump >= ANOMALY_MIN:
+            if jump or dup >= ANOMALY_MIN:
                 parts.append(f"0x{cob:03X}: {dup} duplicate TPDOs, {jump} implausible jumps")
         if not parts:
             return ""
