@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from controller.nominal_model import Dynamics, inv_small
+from controller.nominal_model import Dynamics
 from controller.smallmat import inv, mm, mm_t, mtv, mv
 
 
@@ -183,7 +183,7 @@ class NullspaceBasis:
     def X(self, J: np.ndarray) -> np.ndarray:
         """X = J_a^-1 J_b (m x r)."""
         Ja, Jb = J[:, self.a], J[:, self.b]
-        return inv_small(Ja) @ Jb if self.m <= 2 else np.linalg.solve(Ja, Jb)
+        return mm(inv(np.ascontiguousarray(Ja)), np.ascontiguousarray(Jb))  # the same inverse as law (10)'s
 
     def Z(self, X: np.ndarray) -> np.ndarray:
         Z = np.empty((self.n - self.m, self.n))

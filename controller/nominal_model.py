@@ -52,23 +52,6 @@ class Dynamics:
     """task-space inertia (J M^-1 J^T)^-1 [kg]"""
 
 
-def inv_small(A: np.ndarray) -> np.ndarray:
-    """Inverse of a 1x1 or 2x2 matrix in closed form (np.linalg.inv costs ~3.5 us of Python
-    wrapper for them), larger ones by np.linalg.inv. Raises on a singular matrix."""
-    n = A.shape[0]
-    if n == 1:
-        if A[0, 0] == 0.0:
-            raise np.linalg.LinAlgError("singular 1x1 matrix")
-        return np.array([[1.0 / A[0, 0]]])
-    if n == 2:
-        a, b, c, e = A[0, 0], A[0, 1], A[1, 0], A[1, 1]
-        det = a * e - b * c
-        if det == 0.0:
-            raise np.linalg.LinAlgError("singular 2x2 matrix")
-        return np.array([[e, -b], [-c, a]]) / det
-    return np.linalg.inv(A)
-
-
 @njit(cache=True)
 def _terms(M_upper, M_inv_upper, C, dq, J6, Jdot6, k):
     """From Pinocchio's outputs: (M, M^-1 symmetric, C dq, J, Jdot (task rows), Jdot dq,
