@@ -9,6 +9,7 @@ sim's own clock with :meth:`advance`.
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -55,7 +56,8 @@ class SimArm:
         r = scenario.robot
         drive = None
         if not scenario.plant.ideal:
-            drive = DriveTrain(DriveParams.from_config(scenario.plant.drives, scenario.plant.friction))
+            drive = DriveTrain(DriveParams.from_config(scenario.plant.drives, scenario.plant.friction,
+                                                       scenario.plant.friction_scale))
         self.plant = ArmPlant(r.urdf_path, r.home, gravity=scenario.robot.gravity,
                                     mass_scale=scenario.plant.mass_scale,
                                     substep_s=scenario.plant.substep_s, drive=drive)
@@ -76,6 +78,11 @@ class SimArm:
         self.truth = None
         """optional :class:`sim_target.truth.TruthWriter`"""
         self._sync_state = None
+        d = scenario.plant.delay_cycles
+        self._held = deque(np.zeros(self.plant.nq) for _ in range(d - 1)) if d > 1 else None
+        """plant.delay_cycles > 1: the commands latched at the last d - 1 SYNCs, oldest first"""
+        self._tau_acting = np.zeros(self.plant.nq)
+        """plant.delay_cycles > 1: the command latched d - 1 SYNCs ago, acting now [N m]"""
         self._publish()
 
     def transmitted_cob_ids(self) -> set[int]:
@@ -101,10 +108,22 @@ class SimArm:
                 n.counters["other_traffic"] += 1
         if cob_id == COB_SYNC and not rtr:
             self.cycles += 1
+            if self._held is not None:
+                self._hold_commands()
             self._sync_state = (self.plant.q.copy(), self.plant.dq.copy(), self.sim_time_ns)
             if self.lockstep:
                 self.advance_pending = True  # the runner integrates after sending the TPDOs
         return out
+
+    def _hold_commands(self) -> None:
+        """plant.delay_cycles: latch this SYNC's commands, act with the one d - 1 SYNCs old.
+        A joint whose drive has stopped (brake closed) drops what it held: a re-enabled
+        drive never acts with a command from before its stop."""
+        self._held.append(np.array([io.tau_command for io in self.joint_io]))
+        self._tau_acting = self._held.popleft()
+        stopped = [i for i, io in enumerate(self.joint_io) if not io.brake_released]
+        for held in (*self._held, self._tau_acting):
+            held[stopped] = 0.0
 
     def finish_cycle(self) -> None:
         """Lock-step: integrate exactly one period after this SYNC's TPDOs went out; then
@@ -126,7 +145,8 @@ class SimArm:
     def advance(self, duration_ns: int) -> None:
         """Integrate the plant with the drives' current commands for ``duration_ns``; the
         external force is evaluated at the start of the interval and held over it."""
-        tau = np.array([io.tau_command for io in self.joint_io])
+        tau = (np.array([io.tau_command for io in self.joint_io]) if self._held is None
+               else self._tau_acting)  # plant.delay_cycles > 1: the command of d - 1 SYNCs ago
         brake = np.array([not io.brake_released for io in self.joint_io])
         p, _, J = self.plant.ee_kinematics()  # at the state the last period ended in
         self.f_ext = self.world.force(self.sim_time_ns * 1e-9, p, J @ self.plant.dq)

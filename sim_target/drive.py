@@ -138,7 +138,9 @@ class DriveParams:
     b_j: np.ndarray
 
     @classmethod
-    def from_config(cls, drives, friction) -> "DriveParams":
+    def from_config(cls, drives, friction, friction_scale: float = 1.0) -> "DriveParams":
+        """``friction_scale`` multiplies every joint's Coulomb, breakaway and viscous friction
+        (``plant.friction_scale``; the LuGre bristle parameters and the joint damping stay)."""
         n = len(drives)
         a = lambda f: np.array([f(d) for d in drives], dtype=float)  # noqa: E731
         fr = friction or [None] * n
@@ -147,9 +149,9 @@ class DriveParams:
             N=a(lambda d: d.gear_ratio), J_m=a(lambda d: d.rotor_inertia), k_t=a(lambda d: d.torque_constant),
             R=a(lambda d: d.resistance), V_s=a(lambda d: d.supply_voltage), I_max=a(lambda d: d.current_limit),
             f_c=a(lambda d: d.current_bandwidth_hz), eta=a(lambda d: d.efficiency),
-            F_c=b(lambda f: f.coulomb, 0.0), F_s=b(lambda f: f.stiction, 0.0),
+            F_c=friction_scale * b(lambda f: f.coulomb, 0.0), F_s=friction_scale * b(lambda f: f.stiction, 0.0),
             w_s=b(lambda f: f.stribeck_velocity, 1.0), sigma0=b(lambda f: f.sigma0, 1.0),
-            sigma1=b(lambda f: f.sigma1, 0.0), sigma2=b(lambda f: f.viscous, 0.0),
+            sigma1=b(lambda f: f.sigma1, 0.0), sigma2=friction_scale * b(lambda f: f.viscous, 0.0),
             b_j=b(lambda f: f.joint_damping, 0.0),
         )
 

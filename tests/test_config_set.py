@@ -86,6 +86,9 @@ def test_overrides_apply_in_order():
     ("run.rate_hz.x=1", "run.rate_hz.x", "run.rate_hz is a value, not a section"),
     ("controller.nominal.armature.x=1", "controller.nominal.armature.x", "not a section"),
     ("controller.nric.gamma=[1,", "controller.nric.gamma", "not valid YAML"),
+    ("plant.delay_cycles=0", "plant.delay_cycles", "expected a value >= 1, got 0"),
+    ("plant.delay_cycles=1.5", "plant.delay_cycles", "expected an integer"),
+    ("plant.friction_scale=-1", "plant.friction_scale", "expected a value >= 0.0, got -1.0"),
 ])
 def test_bad_set_names_the_override_key_and_expectation(text, path, expected):
     with pytest.raises(ConfigError) as e:

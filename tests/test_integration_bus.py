@@ -24,7 +24,7 @@ _ids = itertools.count()
 def rig(request):
     """(driver, arm, runner) on a fresh virtual channel; lwa3 lock-step by default."""
     params = getattr(request, "param", {})
-    scen = load_scenario(params.get("scenario", "lwa3-sinusoid"))
+    scen = load_scenario(params.get("scenario", "lwa3-sinusoid"), params.get("overrides", ()))
     lockstep = params.get("lockstep", True)
     ch = f"virtual:it-{next(_ids)}"
     arm = SimArm(scen, lockstep=lockstep)
@@ -131,6 +131,46 @@ def test_emulated_wire_time_delays_the_answers_by_their_bits_in_arbitration_orde
         if k == 0:  # the first SYNC after enable also carries every joint's TPDO2 (0x281..)
             assert sum(0x281 <= cob <= 0x287 for cob in data) == 7
     assert min(rx) >= floor_ns  # never faster than the wire
+
+
+@pytest.mark.parametrize("rig,delay", [({"overrides": [f"plant.delay_cycles={d}"]}, d) for d in (1, 2, 3)],
+                         indirect=["rig"])
+def test_plant_delay_cycles_holds_the_command_in_the_drives(rig, delay):
+    """plant.delay_cycles = d: a torque computed at cycle 0 acts over [SYNC d, SYNC d+1]
+    and is seen in the current-derived torque sampled at SYNC d+1, never before; d = 1 is
+    the bus's own delay (test_one_cycle_delay)."""
+    drv, arm, _ = rig
+    drv.bring_up()
+    seen = []
+    for k in range(delay + 4):
+        drv.sync()
+        seen.append(drv.collect().tau[0])
+        drv.send_torques([10.0 if k == 0 else 0.0] + [0.0] * 6)
+    # seen[k] is sampled at SYNC k: the command of cycle 0 acted over [SYNC d, SYNC d+1]
+    assert seen[delay + 1] == pytest.approx(10.0, abs=0.05), seen
+    assert all(abs(x) < 0.05 for i, x in enumerate(seen) if i != delay + 1), seen
+
+
+@pytest.mark.parametrize("rig", [{"overrides": ["plant.delay_cycles=3"]}], indirect=True)
+def test_plant_delay_drops_what_a_stopped_drive_held(rig):
+    """A command held in the drives does not survive a stop: 10 N m commanded at cycle 0
+    (due over [SYNC 3, SYNC 4]), a quick stop at SYNC 2, the drives enabled again: the
+    10 N m never reaches the joint."""
+    drv, arm, _ = rig
+    drv.bring_up()
+    drv.sync(); drv.collect(); drv.send_torques([10.0] + [0.0] * 6)
+    drv.sync(); drv.collect(); drv.send_torques([0.0] * 7)  # SYNC 1 latched the 10 N m
+    drv.quick_stop()
+    drv.collect()  # the quick stop's SYNC answered: the drives have stopped
+    assert not arm.joint_io[0].brake_released
+    drv.bring_up()
+    seen = []
+    for _ in range(4):
+        drv.sync()
+        seen.append(drv.collect().tau[0])
+        drv.send_torques([0.0] * 7)
+    assert arm.joint_io[0].brake_released
+    assert max(abs(x) for x in seen) < 0.05, seen
 
 
 def test_torque_outside_the_pdo_range_names_the_joint(rig):

@@ -98,6 +98,25 @@ def test_stick_below_breakaway_slip_above():
             assert fr.sigma0 * p.drive.z[0] == pytest.approx(factor * fr.stiction, rel=1e-6)
 
 
+@pytest.mark.parametrize("scale", [0.5, 3.0])
+def test_friction_scale_moves_the_breakaway_torque(scale):
+    """plant.friction_scale through the scenario (the path a sweep takes): the sim's joint
+    sticks at 0.8 x and slips at 1.2 x the scaled breakaway torque, and its viscous
+    friction is scaled too; the LuGre bristles are not."""
+    s = load_scenario("planar-friction", [f"plant.friction_scale={scale}"])
+    dr, fr = s.plant.drives[0], s.plant.friction[0]
+    np.testing.assert_allclose(SimArm(s).plant.drive.p.sigma2, scale * np.array([f.viscous for f in s.plant.friction]))
+    assert SimArm(s).plant.drive.p.sigma0[0] == fr.sigma0
+    breakaway = scale * dr.gear_ratio * fr.stiction  # joint side [N m]
+    for factor, moves in ((0.8, False), (1.2, True)):
+        p = SimArm(load_scenario("planar-friction", [f"plant.friction_scale={scale}", "robot.gravity=false"])).plant
+        q0 = p.q.copy()
+        tau = np.array([factor * breakaway / dr.efficiency, 0.0, 0.0])
+        for _ in range(1000):
+            p.step(tau, np.array([False, True, True]), 0.001)
+        assert (abs(p.q[0] - q0[0]) > 0.05) == moves, (factor, p.q[0] - q0[0])
+
+
 def test_reflected_inertia_is_pinocchio_armature():
     p, s = plant_of("lwa3-sinusoid")
     bare = pin.buildModelFromUrdf(str(s.robot.urdf_path))

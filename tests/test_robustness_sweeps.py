@@ -16,7 +16,8 @@ SWEEPS = sorted((Path(__file__).resolve().parents[1] / "hil/config/scenarios/swe
 
 
 def test_the_study_has_its_files():
-    assert {p.stem for p in SWEEPS} >= {"robustness-model", "robustness-gains", "robustness-dob", "robustness-rate"}
+    assert {p.stem for p in SWEEPS} >= {"robustness-model", "robustness-gains", "robustness-dob", "robustness-rate",
+                                       "robustness-friction", "robustness-delay"}
 
 
 @pytest.mark.parametrize("path", SWEEPS, ids=lambda p: p.stem)

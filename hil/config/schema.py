@@ -231,6 +231,12 @@ class PlantConfig:
     mass_scale: float = _f(1.0, lo=0.0, lo_open=True, doc="true link masses relative to the URDF")
     drives: tuple[DriveConfig, ...] | None = _f(None, doc="per joint drive train (required unless ideal)")
     friction: tuple[FrictionConfig, ...] | None = _f(None, doc="per joint friction (default: none)")
+    friction_scale: float = _f(1.0, lo=0.0, doc="every joint's Coulomb, breakaway and viscous friction times this "
+                                                 "(a robustness study's common scale; the controller's own "
+                                                 "friction model is not scaled)")
+    delay_cycles: int = _f(1, lo=1, hi=10, doc="control cycles from a SYNC to the torque commanded after it "
+                                               "acting: 1 = the bus's own (the command of SYNC k acts from "
+                                               "SYNC k+1), n > 1 holds it n - 1 more periods in the drives")
     substep_s: float = _f(1e-4, lo=1e-6, hi=2e-4, doc="internal integration step [s] (<= 0.2 ms)")
 
 

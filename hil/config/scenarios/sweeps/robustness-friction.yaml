@@ -1,0 +1,11 @@
+# The true friction 0.5-3x the shipped planar-friction (plant.friction_scale: every joint's
+# Coulomb, breakaway and viscous friction), the controllers unchanged: friction_ff keeps its
+# own model (80% of the unscaled truth), so its error grows with the scale, as a real
+# friction model's does with wear and temperature. Every compensation, three seeds.
+# 4 x 4 x 3 = 48 runs of 25 s (hil sweep robustness-friction).
+scenario: planar-friction
+duration_s: 25
+grid:
+  plant.friction_scale: [0.5, 1.0, 2.0, 3.0]
+seeds: [0, 1, 2]
+compensation: [none, nric, dob, friction_ff]
