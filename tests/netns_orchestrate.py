@@ -64,8 +64,11 @@ class Injector:
 
 
 def start_probes(env: dict) -> list[subprocess.Popen]:
-    """One stall probe per CPU this process may use, each ready before the run starts."""
-    probes = [subprocess.Popen([sys.executable, "-m", "realtime.stallprobe", "--cpu", str(cpu)], cwd=ROOT, env=env,
+    """One stall probe per CPU this process may use, each ready before the run starts
+    (``PROBE_THRESHOLD_US``: the shortest stall recorded, default the probe's own)."""
+    threshold = os.environ.get("PROBE_THRESHOLD_US")
+    opt = ["--threshold-us", threshold] if threshold else []
+    probes = [subprocess.Popen([sys.executable, "-m", "realtime.stallprobe", "--cpu", str(cpu), *opt], cwd=ROOT, env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
               for cpu in sorted(os.sched_getaffinity(0))]
     for p in probes:

@@ -1,0 +1,156 @@
+"""Real time over udp_multicast, two processes, with the machine's stalls told apart.
+
+    .venv/bin/python benchmarks/bench_realtime.py [--scenario lwa3-sinusoid] [--duration 300]
+        [--runs 3] [--probe-threshold-us 1000] [--out-dir DIR]
+
+Each run is ``tests/netns_orchestrate.py`` in a private network namespace (``unshare -n``;
+never multicast in the host's): the sim target and the controller daemon as separate
+processes in real time, and beside them one stall probe per CPU (``realtime.stallprobe``,
+SCHED_FIFO 90, above everything of the stack) recording every wake-up later than
+``--probe-threshold-us``. A stall such a probe sees is the machine's (the hypervisor, the
+kernel), not the stack's.
+
+Per run, from the daemon's own log (``/loop/timing``, one record per cycle):
+- completed or the fault; cycles; SYNC to the last TPDO (rx) p50/p99/p99.9 and as a share of
+  the period; wake lateness p99;
+- stale TPDO uses per 10,000 cycles (a node's TPDO missed the receive deadline and its last
+  value was used: the daemon's count), and stale *cycles* (cycles with at least one);
+- of the stale cycles and the missed deadlines, how many a probe-seen stall explains: a stall
+  on any CPU overlapping the cycle's window, from one period before its deadline to the end
+  of its receive deadline (the sim's integration and the SYNC's delivery both fall in it);
+  the rest are the stack's own, reported per 10,000 cycles; beside it the chance level, the
+  share of all cycles whose window a stall overlaps.
+At the end the medians over the runs. Take it on an idle machine; the figures say what the
+run saw, nothing is assumed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def cycle_records(path: Path) -> tuple[np.ndarray, dict]:
+    """(per cycle [deadline time on CLOCK_MONOTONIC ns, rx_ns, stale_nodes, wake_late_ns,
+    deadline_missed], the log's clock metadata) of a real-time run's log."""
+    from mcap.reader import make_reader
+
+    import logformat as lf
+    rows = []
+    with path.open("rb") as fh:
+        reader = make_reader(fh)
+        clock = {m.name: dict(m.metadata) for m in reader.iter_metadata()}["clock"]
+        t0_mono, t0_epoch = int(clock["t0_monotonic_ns"]), int(clock["t0_epoch_ns"])
+        for _, _, m in reader.iter_messages(topics=[lf.LOOP_TIMING.name]):
+            d = lf.decode(m.data)
+            rows.append((t0_mono + m.log_time - t0_epoch, d["rx_ns"], d["stale_nodes"], d["wake_late_ns"],
+                         int(d["deadline_missed"])))
+    return np.array(rows, dtype=np.int64).reshape(-1, 5), clock
+
+
+def explained(t_ns: np.ndarray, stalls: list, before_ns: int, after_ns: int) -> np.ndarray:
+    """For each time: does a probe-seen stall [due, due + late] overlap [t - before, t + after]?"""
+    if not len(t_ns) or not stalls:
+        return np.zeros(len(t_ns), dtype=bool)
+    s = np.array([[due, due + late] for _, due, late in stalls], dtype=np.int64)
+    lo, hi = t_ns - before_ns, t_ns + after_ns
+    return ((s[None, :, 0] <= hi[:, None]) & (s[None, :, 1] >= lo[:, None])).any(axis=1)
+
+
+def one_run(scenario: str, out: Path, duration: float, threshold_us: int) -> dict:
+    env = dict(os.environ, PROBE_THRESHOLD_US=str(threshold_us))
+    r = subprocess.run(["unshare", "-n", sys.executable, str(ROOT / "tests" / "netns_orchestrate.py"), scenario,
+                        str(out), str(duration), "realtime", "none"],
+                       capture_output=True, text=True, timeout=duration + 300, env=env)
+    if r.returncode != 0:
+        raise SystemExit(f"bench_realtime: the orchestrator exited {r.returncode}: {r.stderr.strip()[-2000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def figures(res: dict, log: Path, period_ns: int, rx_deadline_ns: int) -> dict:
+    cyc, _ = cycle_records(log)
+    n = len(cyc)
+    stale = cyc[:, 2] > 0
+    missed = cyc[:, 4] > 0
+    ok = cyc[:, 1] > 0  # rx 0: nothing arrived before the deadline
+    rx = cyc[ok, 1] / 1e3
+    ex_stale = explained(cyc[stale, 0], res["stalls"], period_ns, rx_deadline_ns)
+    ex_missed = explained(cyc[missed, 0], res["stalls"], 2 * period_ns, period_ns)
+    per10k = (lambda k: round(1e4 * k / n, 1)) if n else (lambda k: float("nan"))
+    fault = next((ln for ln in res["stderr"].splitlines() if "fault" in ln), None)
+    p50, p99, p999 = np.percentile(rx, [50, 99, 99.9]) if len(rx) else (np.nan,) * 3
+    return {
+        "completed": res["rc"] == 0, "fault": fault, "cycles": n,
+        "rx_us": {"p50": round(float(p50), 1), "p99": round(float(p99), 1), "p99.9": round(float(p999), 1)},
+        "rx_p99_of_period": round(float(p99) * 1e3 / period_ns, 3),
+        "wake_late_p99_us": round(float(np.percentile(cyc[:, 3], 99)) / 1e3, 1) if n else None,
+        "stale_uses_per_10k": per10k(int(cyc[:, 2].sum())),
+        "stale_cycles_per_10k": per10k(int(stale.sum())),
+        "stale_cycles_machine": int(ex_stale.sum()), "stale_cycles_stack": int((~ex_stale).sum()),
+        "stale_cycles_stack_per_10k": per10k(int((~ex_stale).sum())),
+        "stale_uses_stack_per_10k": per10k(int(cyc[stale, 2][~ex_stale].sum())),
+        "missed_deadlines": int(missed.sum()), "missed_machine": int(ex_missed.sum()),
+        "missed_stack_per_10k": per10k(int((~ex_missed).sum())),
+        # the chance level: the share of all cycles whose window a stall overlaps (a stale
+        # cycle explained no more often than this would say the attribution means nothing)
+        "cycles_in_stall_windows": round(float(explained(cyc[:, 0], res["stalls"], period_ns, rx_deadline_ns).mean()), 4)
+        if n else None,
+        "probe_stalls": len(res["stalls"]),
+        "probe_longest_ms": round(max((late for _, _, late in res["stalls"]), default=0) / 1e6, 2),
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenario", default="lwa3-sinusoid",
+                    help="shipped scenario name or a YAML path (both processes read it)")
+    ap.add_argument("--duration", type=float, default=300.0, help="seconds per run (default 300)")
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--probe-threshold-us", type=int, default=1000,
+                    help="the probes record wake-ups later than this [us] (default 1000)")
+    ap.add_argument("--out-dir", help="keep the logs here (default: a temporary directory, removed)")
+    a = ap.parse_args(argv)
+    if a.runs < 1 or not a.duration > 0 or a.probe_threshold_us <= 0:
+        ap.error("--runs >= 1, --duration > 0 and --probe-threshold-us > 0 expected")
+    from hil.config import load_scenario
+    scen = load_scenario(a.scenario)
+    period = scen.run.period_ns
+    rx_deadline = int(scen.bus.rx_deadline_fraction * period)
+    out_dir = Path(a.out_dir) if a.out_dir else Path(tempfile.mkdtemp(prefix="hil-rt-"))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    print(f"bench_realtime: {a.scenario} at {scen.run.rate_hz:g} Hz, {a.runs} x {a.duration:g} s, receive deadline "
+          f"{rx_deadline / 1e3:.0f} us, probes record stalls > {a.probe_threshold_us} us", flush=True)
+    rows = []
+    for k in range(a.runs):
+        log = out_dir / f"run{k}.mcap"
+        res = one_run(a.scenario, log, a.duration, a.probe_threshold_us)
+        if not log.exists():
+            raise SystemExit(f"bench_realtime: run {k}: no log ({res['stderr'].strip()[-1000:]})")
+        row = figures(res, log, period, rx_deadline)
+        rows.append(row)
+        print(json.dumps({"run": k, **row}), flush=True)
+        if not a.out_dir:
+            log.unlink()
+    med = lambda key: float(np.median([r[key] for r in rows]))  # noqa: E731
+    print(json.dumps({"median_of": len(rows), "completed": sum(r["completed"] for r in rows),
+                      "rx_p99_of_period": med("rx_p99_of_period"), "stale_uses_per_10k": med("stale_uses_per_10k"),
+                      "stale_cycles_per_10k": med("stale_cycles_per_10k"),
+                      "stale_cycles_stack_per_10k": med("stale_cycles_stack_per_10k"),
+                      "stale_uses_stack_per_10k": med("stale_uses_stack_per_10k"),
+                      "missed_stack_per_10k": med("missed_stack_per_10k")}))
+    if not a.out_dir:
+        out_dir.rmdir()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
