@@ -40,18 +40,18 @@ def cmd_export(args) -> int:
 
 
 def cmd_inspect(args) -> int:
-    from hil.inspect import inspect_files
-    from hil.mcaplog import check_mcap
+    from hil.inspect import inspect_logs
+    from hil.mcaplog import check_mcap, read_logs
     for p in args.logs:
         check_mcap(p, "inspect")
     if not args.smooth >= 0:
         raise ValueError(f"inspect: --smooth must be a width in seconds >= 0 (0: no smoothing), got {args.smooth}")
-    text, rc = inspect_files(args.logs, args.json, args.smooth)
+    logs = read_logs(args.logs)  # read once: the text and the figure
+    text, rc = inspect_logs(logs, args.json, args.smooth)
     print(text)
     if args.plot:
-        from hil.mcaplog import read_logs
         from hil.plot import plot_logs
-        out, _ = plot_logs(read_logs(args.logs), args.plot)  # a split run's parts: one curve
+        out, _ = plot_logs(logs, args.plot)  # a split run's parts: one curve
         print(f"hil: plot written to {out}", file=sys.stderr)
     return rc
 

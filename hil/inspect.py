@@ -73,8 +73,13 @@ def format_text(r: dict) -> str:
 
 
 def inspect_files(paths: list[str], as_json: bool, smooth_s: float = SMOOTH_S) -> tuple[str, int]:
+    return inspect_logs(read_logs(paths), as_json, smooth_s)
+
+
+def inspect_logs(logs: list, as_json: bool, smooth_s: float = SMOOTH_S) -> tuple[str, int]:
+    """:func:`inspect_files` on logs already read (``hil inspect --plot`` reads them once)."""
     results = []
-    for log in read_logs(paths):
+    for log in logs:
         r = analyze(log, smooth_s)
         if len(log.files) > 1:
             r["files"] = [str(f) for f in log.files]

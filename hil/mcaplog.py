@@ -57,8 +57,18 @@ def read_log(path: str | Path) -> Log:
             summary = reader.get_summary()
             if summary is None:
                 raise ValueError("no summary")
-            for _, ch, m in reader.iter_messages():
-                log.messages.setdefault(ch.topic, []).append((m.log_time, lf.decode(m.data)))
+            # in file order (the writer's order; no merge across chunks by log time: a tenth
+            # of the read), each topic then checked, and sorted only if out of order
+            decode, by_topic = lf.decode, log.messages
+            for _, ch, m in reader.iter_messages(log_time_order=False):
+                msgs = by_topic.get(ch.topic)
+                if msgs is None:
+                    msgs = by_topic[ch.topic] = []
+                msgs.append((m.log_time, decode(m.data)))
+            for topic, msgs in by_topic.items():
+                times = [t for t, _ in msgs]
+                if times != sorted(times):  # linear on sorted input
+                    msgs.sort(key=lambda x: x[0])  # stable: equal times keep the file's order
             log.metadata = {r.name: dict(r.metadata) for r in reader.iter_metadata()}
             log.attachments = [a.name for a in reader.iter_attachments()]
             return log

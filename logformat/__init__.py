@@ -128,8 +128,13 @@ _CONVERT = {"vector": _floats, "integer": int, "boolean": bool, "string": str}
 
 
 def decode(data: bytes) -> dict:
-    """One message back from its JSON bytes (null stays None)."""
-    return json.loads(data)
+    """One message back from its JSON bytes (null stays None). orjson: ~2x faster than
+    ``json.loads`` on these messages (reading a log is mostly this); files written before
+    the NaN rule may hold the literals NaN/Infinity, which only ``json`` reads."""
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(data)
 
 
 def _v(name: str, desc: str, size: int | None = JOINTS) -> Field:
