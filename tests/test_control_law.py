@@ -1,5 +1,6 @@
 """The control law: nominal model, laws (5), (7), (10), NRIC (18), (24), and the L2 gain
-(25) of the controller's own tau_a in a closed loop (with mutants that must fail it)."""
+(25) and passivity (38)-(39) of the controller's own code in a closed loop (with mutants
+that must fail them; the balances: tests/nric_balance.py)."""
 from __future__ import annotations
 
 import textwrap
@@ -14,6 +15,7 @@ from controller.impedance import (
 )
 from controller.nominal_model import NominalModel
 from hil.config import load_scenario
+from nric_balance import Trajectory, l2_gain_25, passivity_39
 
 ROBOTS = {"planar3": (2, "hil/config/robots/planar3.urdf"), "lwa3": (3, "hil/config/robots/lwa3.urdf")}
 
@@ -28,22 +30,27 @@ def M_of(model, q):  # independent of NominalModel.mass_matrix
     return np.triu(M) + np.triu(M, 1).T
 
 
-# ------------------------------------------------------------------ L2 gain (25) of the controller's own code
+# ------------------------------------------------------------------ L2 gain (25), passivity (39) of the controller's own code
 
-def _closed_loop(scenario: str = "planar-friction", T: float = 3.0, seed: int = 0):
+def _closed_loop(scenario: str = "planar-friction", T: float = 3.0, seed: int = 0, overrides=(), gains=None):
     """The shipped controller (ImpedanceController as the daemon builds it, the scenario's
     own nominal model: armature 0) closing the loop at its rate around a different "real"
     arm: links 10% heavier, the drives' rotor inertia (0.03 kg m^2 at the joint), Coulomb
     1.5 N m (smoothed) + viscous 0.5 N m s/rad, one period of bus delay (the command of k
     acts over [k+1, k+2]), a sinusoidal external force sensed perfectly. Integrated at 10
-    substeps per period. Rows per cycle: the real state (the sim's truth), the nominal
-    state and tau_a as the controller computed them."""
-    s = load_scenario(scenario)
+    substeps per period. ``overrides``: ``--set`` strings on the scenario; ``gains``: a
+    function of the controller's ImpedanceGains to the ones it runs with (a mutant).
+    Returns (the Trajectory: the real state = the sim's truth, the nominal state and the
+    torques as the controller computed them, the force it was given; the controller; the
+    real arm's model)."""
+    s = load_scenario(scenario, overrides)
     k = 2 if s.robot.model == "planar3" else 3
     nom = NominalModel(s.robot.urdf_path, k, gravity=s.robot.gravity, mass_scale=s.controller.nominal.mass_scale,
                        armature=s.controller.nominal.armature)
     real = NominalModel(s.robot.urdf_path, k, gravity=s.robot.gravity, mass_scale=1.1, armature=[0.03] * nom.nq)
     ctl = ImpedanceController.from_config(s.controller, nom)
+    if gains is not None:
+        ctl.gains = gains(ctl.gains)
     n, dt, sub = nom.nq, 1.0 / s.run.rate_hz, 10
     q, dq = np.array(s.robot.home, float), np.zeros(n)
     ph = np.random.default_rng(seed).uniform(0, 2 * np.pi, 2)
@@ -54,42 +61,28 @@ def _closed_loop(scenario: str = "planar-friction", T: float = 3.0, seed: int = 
         f = np.array([3 * np.sin(2 * np.pi * 0.7 * t + ph[0]), 12 * np.sin(2 * np.pi * 0.95 * t + ph[1]), 0.0])
         cmd, it = ctl.compute(Measured(q.copy(), dq.copy(), f), dt)
         ctl.commit(cmd.tau)
-        rows.append((q.copy(), dq.copy(), it.nominal.q.copy(), it.nominal.dq.copy(), cmd.tau_a.copy()))
+        rows.append((q.copy(), dq.copy(), it.nominal.q.copy(), it.nominal.dq.copy(), cmd.tau.copy(), cmd.tau_a.copy(),
+                     f.copy(), it.resyncs))
         J = real.jacobian(q)
         for _ in range(sub):
             fr = -1.5 * np.tanh(dq / 0.01) - 0.5 * dq
             dq = dq + dt / sub * real.forward_dynamics(q, dq, applied + J.T @ f[:k] + fr)
             q = q + dt / sub * dq
         applied = cmd.tau
-    return rows, ctl, real, dt
+    return Trajectory.from_rows(dt, rows), ctl, real
 
 
-def l2_gain_terms(rows, ctl, real, dt) -> tuple[float, float]:
-    """(int x'Qx + tau_a'R tau_a dt, gamma^2 int w'w dt) of (25) along a closed-loop run,
-    Q (31), R (28) with the controller's own gains; w rebuilt from (19), w = M_R ds/dt +
-    C_R s - tau_a, with the truth's M_R, C_R and the tau_a that acted in each period (the
-    one computed a period before). x(0) = 0: the nominal plant starts at the measured state."""
-    KP, Ka, g, gam = ctl.nric.K_P, ctl.nric.K_a, ctl.nric.gain, ctl.nric.gamma
-    S = [(dqr - dqn) + KP * (qr - qn) for qr, dqr, qn, dqn, _ in rows]
-    lhs = rhs = 0.0
-    acted = np.zeros_like(KP)
-    for k in range(len(rows) - 1):
-        qr, dqr, qn, dqn, ta = rows[k]
-        e, de = qr - qn, dqr - dqn
-        dyn = real.compute(qr, dqr)
-        w = dyn.M @ (S[k + 1] - S[k]) / dt + dyn.C @ S[k] - acted
-        lhs += dt * (e @ (KP ** 2 * Ka * e) + de @ (Ka * de) + ta @ (ta / g))
-        rhs += dt * gam ** 2 * (w @ w)
-        acted = ta
-    return lhs, rhs
+def _l2_gain_terms(tr, ctl, real) -> tuple[float, float]:
+    """(25) with the controller's own gains (nric_balance.l2_gain_25)."""
+    return l2_gain_25(tr, ctl.nric.K_P, ctl.nric.K_a, ctl.nric.gamma, real)
 
 
 def test_l2_gain_25_of_the_controllers_own_tau_a():
     """(25) with x(0) = 0 on a closed loop of the shipped controller: the bound holds and is
     not loose (lhs over half of rhs), and the nominal plant never resynced."""
-    rows, ctl, real, dt = _closed_loop()
-    assert np.abs(rows[0][0] - rows[0][2]).max() == 0  # x(0) = 0
-    lhs, rhs = l2_gain_terms(rows, ctl, real, dt)
+    tr, ctl, real = _closed_loop()
+    assert tr.x0() == 0  # x(0) = 0
+    lhs, rhs = _l2_gain_terms(tr, ctl, real)
     assert ctl.resyncs == 0
     assert 0.3 * rhs < lhs <= rhs, (lhs, rhs)
 
@@ -106,9 +99,102 @@ def test_l2_gain_25_fails_for_a_wrong_tau_a(monkeypatch, mutant):
         e, tau_a = orig(q_r, dq_r, q_n, dq_n, K_P, gain)
         return e, scale * tau_a
     monkeypatch.setattr(nric_mod, "_aux_input", mutated)
-    rows, ctl, real, dt = _closed_loop()
-    lhs, rhs = l2_gain_terms(rows, ctl, real, dt)
+    tr, ctl, real = _closed_loop()
+    lhs, rhs = _l2_gain_terms(tr, ctl, real)
     assert ctl.resyncs > 0 or not lhs <= rhs, (mutant, lhs, rhs)
+
+
+PASSIVE = ("controller.passive=true",)
+"""The passive impedance law of paper II-D: Coriolis terms not cancelled."""
+
+
+def _passivity_terms(tr, ctl, real) -> dict:
+    """(39) with the controller's own K_P, nominal model, K and p_D (nric_balance.passivity_39)."""
+    return passivity_39(tr, ctl.nric.K_P, real, ctl.model, ctl.gains.K, ctl.p_desired)
+
+
+def test_passivity_39_of_the_controllers_own_code():
+    """(38)-(39) on a closed loop of the shipped controller with the passive law (10), x(0) = 0.
+
+    Derivation (continuous time). The difference system (19), tau_a + w = M_R ds/dt + C_R s,
+    with Pinocchio's C (M_R-dot = C_R + C_R^T, so s^T (M_R-dot/2 - C_R) s = 0):
+        d/dt (1/2 s^T M_R s) = s^T M_R ds/dt + 1/2 s^T M_R-dot s = s^T w + s^T tau_a,
+    and s^T tau_a = -s^T (K_a + I/gamma^2) s <= 0 by (24). The nominal plant (18), M_N ddq_N
+    + C_N dq_N + g_N = tau_ext + tau_c, with tau_c the passive law (10) (controller/
+    impedance.py, passive=True): f_c = -(D pdot + K e) + Jbar^T g, eta_c = Lambda_nn (Z g -
+    k_nv ndot), ndot = Z M dq. Since [J; Z M] has the inverse [Jbar, Z^T Lambda_nn] (J Z^T =
+    0), J^T Jbar^T + M Z^T Lambda_nn Z = I, and the law is
+        tau_c = g - J^T (D pdot + K e) - k_nv M Z^T Lambda_nn ndot
+    (all at q_N). With S_DN = 1/2 dq_N^T M_N dq_N + 1/2 e^T K e (e = p(q_N) - p_D, task rows:
+    kinetic energy of (18) and the impedance spring; law (10) has no null-space position
+    term, so nothing else), skew-symmetry again removes dq^T C dq - 1/2 dq^T M-dot dq and
+    the spring's power pdot^T K e cancels:
+        dS_DN/dt = tau_ext^T dq_N - pdot^T D pdot - k_nv ndot^T Lambda_nn ndot <= tau_ext^T dq_N,
+    i.e. the passive impedance controller of II-D is passive with this S_DN. Summed:
+        dS_o/dt = w^T s + tau_ext^T dq_N - s^T (K_a + I/gamma^2) s - pdot^T D pdot
+                  - k_nv ndot^T Lambda_nn ndot <= w^T s + tau_ext^T dq_N,           (39)
+    integrated: S_o(t) - S_o(0) <= int_0^t (w^T s + tau_ext^T dq_N) dt. (The law that
+    cancels the Coriolis terms adds the power dq^T (C dq - (Gamma terms)) to dS_DN/dt, cubic
+    in the velocity: at this run's speeds it moves S_DN by ~0.1%, far inside the margin,
+    so it is not one of the mutants below.)
+
+    What the implementation adds and the check covers: tau_a acts one period late (bus
+    delay), the nominal plant is integrated by the controller's own semi-implicit Euler with
+    the impedance torque of the cycle before (delay matching) and the zero-order-held force,
+    and the real arm differs from the nominal (mass, rotor inertia, friction, J(q_R)^T f
+    against J(q_N)^T f), all of it in w as (19) defines it. The tolerance of the discrete
+    form is PASSIVITY_REL_TOL = 2e-3 of the gross supply (sum of |w^T s dt| and |tau_ext^T
+    dq_N dt|): the test measures the chain-rule residuals of both halves (nric_balance.
+    passivity_39: the midpoint rule on the real arm's s, ~1e-7 of the gross supply; the
+    nominal plant's semi-implicit Euler step, kinetic energy against work, ~3e-4) and
+    asserts they are under half of it, and the mutants below break (39) by more than 100
+    times it."""
+    tr, ctl, real = _closed_loop(overrides=PASSIVE)
+    assert ctl.gains.passive
+    assert tr.x0() == 0 and ctl.resyncs == 0
+    b = _passivity_terms(tr, ctl, real)
+    assert b["s0"] == 0, b  # x(0) = 0 and the nominal plant at rest at p_D
+    assert b["res_rn"] + b["res_dn"] < 0.5 * b["tol"], b
+    assert b["gap"] <= b["tol"], b  # (39) at every t
+    assert b["lhs"] <= b["rhs"], b
+    # the storage moved: not a balance of zeros
+    assert b["d_s_dn"] > 0 and b["gross"] > 100 * b["tol"], b
+
+
+def _flip_tau_a(orig):
+    def mutated(q_r, dq_r, q_n, dq_n, K_P, gain):
+        e, tau_a = orig(q_r, dq_r, q_n, dq_n, K_P, gain)
+        return e, -tau_a
+    return mutated
+
+
+def _minus_kp(orig):
+    def mutated(q_r, dq_r, q_n, dq_n, K_P, gain):  # s built as de - K_P e
+        return orig(q_r, dq_r, q_n, dq_n, -K_P, gain)
+    return mutated
+
+
+@pytest.mark.parametrize("mutant", ["tau_a wrong sign", "s = de - K_P e in tau_a", "impedance damping -D"])
+def test_passivity_39_fails_for_a_wrong_controller(monkeypatch, mutant):
+    """The check above can fail: the aux input (24) with the wrong sign, or with s of the
+    wrong sign of K_P (s^T tau_a > 0 where K_P e dominates de), and the impedance law (10)
+    with negative damping (the nominal loop is not passive) each break (39) before the
+    nominal plant's first resync, by more than 100 times the tolerance (and by more than
+    the measured discretisation residuals, which grow as the loop runs away)."""
+    import dataclasses
+
+    import controller.nric as nric_mod
+    gains = None
+    if mutant == "impedance damping -D":
+        gains = lambda g: dataclasses.replace(g, D=-g.D)  # noqa: E731
+    else:
+        wrap = _flip_tau_a if mutant == "tau_a wrong sign" else _minus_kp
+        monkeypatch.setattr(nric_mod, "_aux_input", wrap(nric_mod._aux_input))
+    tr, ctl, real = _closed_loop(T=1.0, overrides=PASSIVE, gains=gains)
+    assert tr.x0() == 0
+    b = _passivity_terms(tr.until_first_resync(), ctl, real)
+    assert b["gap"] > 100 * b["tol"], (mutant, b)
+    assert b["gap"] > b["res_rn"] + b["res_dn"], (mutant, b)  # not a discretisation artefact either
 
 
 # ------------------------------------------------------------------ hand-derived 2-DOF arm

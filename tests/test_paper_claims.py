@@ -6,9 +6,11 @@ scenarios through ``hil run``'s own code, judged by ``hil reproduce``'s own acce
   slope on the friction axes (hil.reproduce.FRICTION_AXES), a stuck axis never a pass;
 - planar-ideal: K within 3% with and without NRIC;
 - the L2 gain (25) on the NRIC run's log with w from the sim's truth, and broken by a
-  mutant whose tau_a has a third of the gain.
+  mutant whose tau_a has a third of the gain;
+- the passivity (38)-(39) on the log of an NRIC run with the passive impedance law
+  (``--set controller.passive=true``), and broken by a mutant whose tau_a has the wrong sign.
 
-The six runs are shared by module-scoped fixtures and run two at a time (the machine has
+The six runs (and the three short ones of the L2 and passivity checks) are shared by module-scoped fixtures and run two at a time (the machine has
 two cores). Durations are the shortest at which the figures are stable over the
 identification windows (lwa3 x has a 0.08 Hz component: 12.5 s period).
 """
@@ -24,6 +26,7 @@ import pytest
 from hil.analysis import analyze
 from hil.mcaplog import read_log
 from hil.reproduce import FRICTION_AXES, STIFFER_MIN, acceptance
+from nric_balance import Trajectory, l2_gain_25, passivity_39
 
 DURATION_S = {"planar-friction": 12.0, "lwa3-sinusoid": 16.0, "planar-ideal": 6.0}
 
@@ -31,10 +34,17 @@ DURATION_S = {"planar-friction": 12.0, "lwa3-sinusoid": 16.0, "planar-ideal": 6.
 MUTANT_GAIN = 0.3
 """The mutant of the L2-gain check: NRIC with tau_a at this fraction of (24)."""
 
+PASSIVE = ("controller.passive=true",)
+"""The passive impedance law of paper II-D (Coriolis terms not cancelled): the passivity runs."""
 
-def _mutant_factory(model):
-    """ImpedanceController whose tau_a is MUTANT_GAIN x (24) (and consistently so for the
-    anti-windup): the controller a wrong gain in the implementation would be."""
+PASSIVE_S, PASSIVE_MUTANT_S = 6.0, 1.5
+"""Simulated length of the passivity run and of its mutant's (tau_a of the wrong sign runs
+away within tens of cycles once the force starts at 0.5 s)."""
+
+
+def _mutant_factory(model, gain: float = MUTANT_GAIN, overrides=()):
+    """ImpedanceController whose tau_a is ``gain`` x (24) (and consistently so for the
+    anti-windup): the controller a wrong gain or sign in the implementation would be."""
     from controller.api import Command
     from controller.nric import ImpedanceController
     from hil.config import load_scenario
@@ -42,18 +52,27 @@ def _mutant_factory(model):
     class Mutant(ImpedanceController):
         def compute(self, meas, period_s):
             cmd, it = super().compute(meas, period_s)
-            cmd = Command(cmd.tau_c + MUTANT_GAIN * cmd.tau_a, cmd.tau_c, MUTANT_GAIN * cmd.tau_a)
+            cmd = Command(cmd.tau_c + gain * cmd.tau_a, cmd.tau_c, gain * cmd.tau_a)
             self._last = cmd
             return cmd, it
-    return Mutant.from_config(load_scenario("planar-friction").controller, model)
+    return Mutant.from_config(load_scenario("planar-friction", overrides).controller, model)
 
 
 def _one_run(args: tuple[str, bool | str, str, float]) -> int:
+    import functools
+
     from hil.run import run
     name, nric, out, duration = args
     if nric == "mutant":
         return run(name, bus="virtual:claims-mutant", controller=_mutant_factory, mode="lockstep", out=out,
                    duration=duration, quiet=True, force=True)
+    if nric == "passive-mutant":
+        return run(name, bus="virtual:claims-passive-mutant", overrides=PASSIVE, mode="lockstep", out=out,
+                   controller=functools.partial(_mutant_factory, gain=-1.0, overrides=PASSIVE),
+                   duration=duration, quiet=True, force=True)
+    if nric == "passive":
+        return run(name, bus="auto", nric=True, overrides=PASSIVE, mode="lockstep", out=out, duration=duration,
+                   quiet=True, force=True)
     return run(name, bus="auto", nric=nric, mode="lockstep", out=out, duration=duration, quiet=True, force=True)
 
 
@@ -64,6 +83,9 @@ def logs(tmp_path_factory) -> dict[tuple[str, bool | str], Path]:
     jobs = [(name, nric, str(tmp / f"{name}-{int(nric)}.mcap"), d)
             for name, d in DURATION_S.items() for nric in (True, False)]
     jobs.append(("planar-friction", "mutant", str(tmp / "planar-friction-mutant.mcap"), 6.0))
+    jobs.append(("planar-friction", "passive", str(tmp / "planar-friction-passive.mcap"), PASSIVE_S))
+    jobs.append(("planar-friction", "passive-mutant", str(tmp / "planar-friction-passive-mutant.mcap"),
+                 PASSIVE_MUTANT_S))
     jobs.sort(key=lambda j: -j[3])  # the longest first: the pool's two workers end together
     ctx = mp.get_context("spawn")  # no fork of the test process (threads of numba, mcap)
     env_before = os.environ.get("PYTHONPATH")
@@ -78,54 +100,82 @@ def logs(tmp_path_factory) -> dict[tuple[str, bool | str], Path]:
         else:
             os.environ["PYTHONPATH"] = env_before
     for job, rc in zip(jobs, rcs):
-        assert rc == 0, f"hil run {job[0]} ({job[1]}) exited {rc}"
+        # the passivity mutant runs away until the safety chain stops it (exit 1, a fault;
+        # its log is complete up to there); every other run ends cleanly
+        assert rc == 0 or (job[1] == "passive-mutant" and rc == 1), f"hil run {job[0]} ({job[1]}) exited {rc}"
     return {(name, nric): Path(path) for name, nric, path, _ in jobs}
 
 
 @pytest.fixture(scope="module")
 def analyses(logs) -> dict[tuple[str, bool], dict]:
     """{(scenario, nric): analyze(log)} of the six runs."""
-    return {key: analyze(read_log(path)) for key, path in logs.items() if key[1] != "mutant"}
+    return {key: analyze(read_log(path)) for key, path in logs.items() if isinstance(key[1], bool)}
+
+
+def trajectory_of_log(log, scenario: str, max_s: float, overrides=()):
+    """(the nric_balance.Trajectory of a closed-loop log (hil.mcaplog.read_log) over its
+    first ``max_s``, the scenario): the real state from the sim's truth (``/sim/truth`` q,
+    dq), the nominal plant (``/arm/nominal`` q, dq, resyncs), the torques (``/arm/command``
+    tau: sent, tau_a), the force the controller used (``/ee/wrench``: the tared base-frame
+    force the daemon hands the controller and records), cycle by cycle."""
+    import logformat as lf
+    from hil.config import load_scenario
+    s = load_scenario(scenario, overrides)
+    by_cycle = [{m["cycle"]: m for _, m in log.messages[topic.name]}
+                for topic in (lf.SIM_TRUTH, lf.ARM_NOMINAL, lf.ARM_COMMAND, lf.EE_WRENCH)]
+    truth, nominal, command, wrench = by_cycle
+    cycles = sorted(set.intersection(*(set(d) for d in by_cycle)))
+    assert cycles and cycles == list(range(cycles[0], cycles[0] + len(cycles))), "cycles missing from the log"
+    cycles = cycles[:int(round(max_s * s.run.rate_hz))]
+    rows = [(truth[c]["q"], truth[c]["dq"], nominal[c]["q"], nominal[c]["dq"], command[c]["tau"],
+             command[c]["tau_a"], wrench[c]["force"], nominal[c]["resyncs"]) for c in cycles]
+    return Trajectory.from_rows(1.0 / s.run.rate_hz, rows), s
+
+
+def real_arm_of(s):
+    """The true plant's rigid body as (19) sees it: link masses x plant.mass_scale, the
+    drives' reflected rotor inertia N^2 J_m (friction and motor are in w)."""
+    from controller.nominal_model import NominalModel
+    return NominalModel(s.robot.urdf_path, s.robot.task_dim, gravity=s.robot.gravity, mass_scale=s.plant.mass_scale,
+                        armature=[d.gear_ratio ** 2 * d.rotor_inertia for d in s.plant.drives])
 
 
 def l2_gain_of_log(path: Path, scenario: str, max_s: float = 6.0) -> tuple[float, float, float]:
     """(int x'Qx + tau_a'R tau_a dt, gamma^2 int w'w dt, |x(0)|) of (25) on a closed-loop
-    log: x_RN from the sim's truth (``/sim/truth`` q, dq: the real arm) against the nominal
-    plant (``/arm/nominal``), tau_a from ``/arm/command``, Q (31) and R (28) with the logged
-    run's gains, and w rebuilt from (19), w = M_R ds/dt + C_R s - tau_a, with the true
-    plant's M_R, C_R (the scenario's plant: link masses x plant.mass_scale, the drives'
-    reflected rotor inertia N^2 J_m) and the tau_a that acted (computed a period before);
-    over the first ``max_s`` of the log (the mutant's length)."""
+    log (nric_balance.l2_gain_25 from the second cycle: the tau_a that acted in the first is
+    the log's): x_RN from the sim's truth against the nominal plant, tau_a from
+    ``/arm/command``, Q (31) and R (28) with the logged run's gains, and w rebuilt from
+    (19), w = M_R ds/dt + C_R s - tau_a, with the true plant's M_R, C_R (real_arm_of) and
+    the tau_a that acted (computed a period before); over the first ``max_s`` of the log
+    (the mutant's length)."""
+    import numpy as np
+    tr, s = trajectory_of_log(read_log(path), scenario, max_s)
+    n = s.controller.nric
+    lhs, rhs = l2_gain_25(tr, np.array(n.k_p), np.array(n.k_aux), n.gamma, real_arm_of(s), start=1)
+    return lhs, rhs, tr.x0()
+
+
+def passivity_of_log(path: Path, scenario: str, max_s: float, overrides=PASSIVE) -> tuple[dict, object]:
+    """(nric_balance.passivity_39 on a closed-loop log, the Trajectory): s from the sim's
+    truth against the logged nominal plant, w rebuilt from (19) with the true plant's M_R,
+    C_R (real_arm_of) and the logged tau_a that acted, tau_ext = J(q_N)^T f with the logged
+    force the controller used, S_DN with the controller's own nominal model (the
+    scenario's controller.nominal, as the daemon builds it), K and the logged p_D
+    (``/ee/task``); up to the first resync."""
     import numpy as np
 
     import logformat as lf
     from controller.nominal_model import NominalModel
-    from hil.config import load_scenario
-    s = load_scenario(scenario)
-    real = NominalModel(s.robot.urdf_path, s.robot.task_dim, gravity=s.robot.gravity, mass_scale=s.plant.mass_scale,
-                        armature=[d.gear_ratio ** 2 * d.rotor_inertia for d in s.plant.drives])
     log = read_log(path)
-    truth = {m["cycle"]: m for _, m in log.messages[lf.SIM_TRUTH.name]}
-    nominal = {m["cycle"]: m for _, m in log.messages[lf.ARM_NOMINAL.name]}
-    command = {m["cycle"]: m for _, m in log.messages[lf.ARM_COMMAND.name]}
-    cycles = sorted(set(truth) & set(nominal) & set(command))
-    assert cycles and cycles == list(range(cycles[0], cycles[0] + len(cycles))), "cycles missing from the log"
-    cycles = cycles[:int(round(max_s * s.run.rate_hz))]
-    KP, Ka, gam = np.array(s.controller.nric.k_p), np.array(s.controller.nric.k_aux), s.controller.nric.gamma
-    g = Ka + 1 / gam ** 2
-    dt = 1.0 / s.run.rate_hz
-    E = {c: (np.subtract(truth[c]["q"], nominal[c]["q"]), np.subtract(truth[c]["dq"], nominal[c]["dq"])) for c in cycles}
-    S = {c: de + KP * e for c, (e, de) in E.items()}
-    lhs = rhs = 0.0
-    for c in cycles[1:-1]:
-        e, de = E[c]
-        tau_a, acted = np.array(command[c]["tau_a"]), np.array(command[c - 1]["tau_a"])
-        dyn = real.compute(np.array(truth[c]["q"]), np.array(truth[c]["dq"]))
-        w = dyn.M @ (S[c + 1] - S[c]) / dt + dyn.C @ S[c] - acted
-        lhs += dt * (e @ (KP ** 2 * Ka * e) + de @ (Ka * de) + tau_a @ (tau_a / g))
-        rhs += dt * gam ** 2 * (w @ w)
-    e0, de0 = E[cycles[0]]
-    return lhs, rhs, float(np.abs(np.concatenate([e0, de0])).max())
+    tr, s = trajectory_of_log(log, scenario, max_s, overrides)
+    c = s.controller
+    nominal = NominalModel(s.robot.urdf_path, s.robot.task_dim, gravity=s.robot.gravity,
+                           mass_scale=c.nominal.mass_scale, armature=c.nominal.armature)
+    p_d = {tuple(m["position_desired"]) for _, m in log.messages[lf.EE_TASK.name]}
+    assert len(p_d) == 1, f"p_D moved during the run: {sorted(p_d)[:3]}"
+    tr = tr.until_first_resync()
+    return passivity_39(tr, np.array(c.nric.k_p), real_arm_of(s), nominal, np.array(c.impedance.stiffness),
+                        np.array(p_d.pop())), tr
 
 
 def test_l2_gain_25_on_the_closed_loop_log(logs):
@@ -136,6 +186,24 @@ def test_l2_gain_25_on_the_closed_loop_log(logs):
     assert 0.3 * rhs < lhs <= rhs, (lhs, rhs)
     lhs_m, rhs_m, _ = l2_gain_of_log(logs[("planar-friction", "mutant")], "planar-friction")
     assert lhs_m > rhs_m, (lhs_m, rhs_m)
+
+
+def test_passivity_39_on_the_closed_loop_log(logs):
+    """(38)-(39) on the planar-friction run with NRIC and the passive law (10), w from the
+    sim's truth, tau_ext from the logged force, x(0) = 0 (so S_o(0) = 0), no resync: S_o(t)
+    - S_o(0) <= int (w^T s + tau_ext^T dq_N) dt at every t within the discretisation
+    tolerance (the derivation: tests/test_control_law.py, test_passivity_39_of_the_
+    controllers_own_code). The same check on the mutant (tau_a of the wrong sign, same
+    passive law) is broken by more than 100 times that tolerance before its first resync."""
+    b, tr = passivity_of_log(logs[("planar-friction", "passive")], "planar-friction", PASSIVE_S)
+    assert tr.x0() < 1e-12 and b["s0"] < 1e-12, (tr.x0(), b)
+    assert tr.resyncs[-1] == 0 and b["rows"] == round(PASSIVE_S * 1000), b  # the whole run, no resync
+    assert b["res_rn"] + b["res_dn"] < 0.5 * b["tol"], b
+    assert b["gap"] <= b["tol"] and b["lhs"] <= b["rhs"], b
+    assert b["d_s_dn"] > 0 and b["gross"] > 100 * b["tol"], b  # the storage moved
+    m, tr_m = passivity_of_log(logs[("planar-friction", "passive-mutant")], "planar-friction", PASSIVE_MUTANT_S)
+    assert tr_m.x0() < 1e-12 and m["rows"] > 10, (tr_m.x0(), m)
+    assert m["gap"] > 100 * m["tol"] and m["gap"] > m["res_rn"] + m["res_dn"], m
 
 
 def _failed(checks: list[tuple[str, bool]]) -> list[str]:
