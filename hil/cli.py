@@ -68,6 +68,12 @@ def cmd_sweep(args) -> int:
                  logs=not args.no_logs)
 
 
+def cmd_robustness(args) -> int:
+    from hil.robustness import robustness
+    return robustness(args.out, engine=args.engine, jobs=args.jobs, address=args.address,
+                      report_only=args.report_only)
+
+
 def cmd_reproduce(args) -> int:
     from hil.reproduce import reproduce
     return reproduce(args.out_dir, bus=args.bus, duration=args.duration, seeds=tuple(args.seeds),
@@ -149,6 +155,13 @@ def build_parser() -> argparse.ArgumentParser:
                                                 "a rerun into DIR skips the points already done")
     p.add_argument("--no-logs", action="store_true", help="delete each point's MCAP once its row is written")
     p.set_defaults(func=cmd_sweep)
+    p = sub.add_parser("robustness", help="the robustness study: the robustness-*.yaml sweeps, then docs/ROBUSTNESS.md")
+    p.add_argument("--out", metavar="DIR", help="the sweeps' directories go here (default logs/sweeps; resumable)")
+    p.add_argument("--engine", choices=("local", "ray"), default="local", help="as hil sweep --engine")
+    p.add_argument("--jobs", type=int, metavar="N", help="as hil sweep --jobs")
+    p.add_argument("--address", metavar="ADDR", help="as hil sweep --address (a Ray cluster's head)")
+    p.add_argument("--report-only", action="store_true", help="run nothing: write docs/ROBUSTNESS.md from the rows in DIR")
+    p.set_defaults(func=cmd_robustness)
     p = sub.add_parser("jitter", help="the real loop's timing against the machine's floor (cyclictest, empty loop)")
     p.add_argument("--scenario", help="scenario name or YAML path (default planar-friction)")
     p.add_argument("--rate", type=float, help="loop rate [Hz] (default: the scenario's)")

@@ -309,6 +309,7 @@ def run_point(task: dict, work_dir: str | Path) -> dict:
                 from hil.mcaplog import read_log
                 r = analyze(read_log(o.log))
                 part["cycles"] = r["cycles"]
+                part["nric_resyncs"] = r.get("nric_resyncs")  # NRIC's nominal plant reset to the arm
                 axes = (r.get("impedance") or {}).get("axes") or {}
                 for a, v in axes.items():
                     for col, fld in AXIS_FIELDS:
@@ -529,7 +530,7 @@ def columns(sw: Sweep) -> list[str]:
             "reason"]
     for a in sw.axes:
         cols += [f"{c}_{a}" for c, _ in AXIS_FIELDS]
-    return cols + ["stuck", "cycles", "wall_s", "log"]
+    return cols + ["stuck", "cycles", "nric_resyncs", "wall_s", "log"]
 
 
 def make_row(sw: Sweep, p: Point, part: dict, runs_dir: Path, out_dir: Path) -> dict:

@@ -37,3 +37,76 @@ def test_sweep_keys_exist_in_the_scenario(path):
                 assert isinstance(v, (int, float)) and not isinstance(v, bool), f"{path.name}: {key}={v!r}"
     assert len(doc["seeds"]) >= 3
     assert set(doc["compensation"]) <= set(COMPENSATIONS)
+
+
+# --------------------------------------------------------------------------- hil robustness's judgement
+
+def _rows(study: str, fill) -> list[dict]:
+    """Rows with the real columns of the study's sweep, one per point, ``fill(point, row)``
+    setting the figures (what a finished run's row holds)."""
+    from hil.robustness import SWEEP_DIR
+    from hil.sweep import columns, load_sweep
+    sw = load_sweep(SWEEP_DIR / f"robustness-{study}.yaml")
+    rows = []
+    for p in sw.points:
+        r = {c: None for c in columns(sw)}
+        r.update(index=p.index, point=p.id, seed=p.seed, compensation=p.compensation, status="ok", reason="done",
+                 stuck="", nric_resyncs=0, **p.values)
+        for a in sw.axes:
+            r.update({f"k_error_{a}": 0.01, f"stiffer_slope_{a}": 1.0, f"rms_vs_ideal_m_{a}": 1e-3})
+        fill(p, r)
+        rows.append(r)
+    return rows
+
+
+def test_a_point_holds_only_when_every_seed_is_within_tolerance():
+    from hil.robustness import HOLD_TOL, group
+
+    def fill(p, r):
+        scale = p.values["plant.friction_scale"]
+        if p.compensation == "none":
+            r["k_error_y"] = -0.7  # impedance control alone: far too stiff a slope, K off
+        if p.compensation == "dob" and scale == 3.0 and p.seed == 1:
+            r.update(status="fault", reason="fault: joint 2 velocity limit")
+        if p.compensation == "friction_ff" and scale == 2.0:
+            r["k_error_x"] = (HOLD_TOL + 0.01) if p.seed == 2 else 0.0  # one seed just outside
+        if p.compensation == "nric" and scale == 0.5:
+            r["stuck"] = "x"
+    rows = _rows("friction", fill)
+    g = {(x["values"][0], x["compensation"]): x for x in group(rows, ("plant.friction_scale",), ("x", "y"))}
+    assert g[(1.0, "nric")]["holds"] and g[(3.0, "friction_ff")]["holds"]
+    assert not g[(1.0, "none")]["holds"] and "K_y off by -70%" in g[(1.0, "none")]["why"]
+    assert not g[(3.0, "dob")]["holds"] and g[(3.0, "dob")]["why"] == "1 of 3 seeds faulted"
+    assert not g[(2.0, "friction_ff")]["holds"] and "K_x off by +11%" in g[(2.0, "friction_ff")]["why"]
+    assert not g[(0.5, "nric")]["holds"] and "stuck on x" in g[(0.5, "nric")]["why"]
+
+
+def test_gains_edge_names_the_unstable_points(tmp_path):
+    from hil.robustness import gains_edge, group
+
+    def fill(p, r):
+        kp, gam = p.values["controller.nric.k_p"][0], p.values["controller.nric.gamma"]
+        if kp >= 300:
+            r["nric_resyncs"] = 2
+        if kp == 500 and gam == 0.1:
+            r.update(status="fault", reason="fault: torque rate limit")
+    rows = _rows("gains", fill)
+    lines = gains_edge(group(rows, ("controller.nric.k_p", "controller.nric.gamma"), ("x", "y")), 1000.0)
+    text = "\n".join(lines)
+    assert "| 500 (0.50) | fault (3/3) |" in text, text
+    assert "| 300 (0.30) | resyncs 6 |" in text, text
+    assert "| 100 (0.10) | stable, K err <= 1.0% |" in text, text
+    assert "faulted or resynced at K_P T = 0.30, 0.50" in text and "stable up to K_P T = 0.20" in text, text
+
+
+def test_report_says_which_studies_have_no_rows(tmp_path):
+    import json
+    from hil.robustness import STUDIES, report
+    d = tmp_path / "sweeps" / "robustness-friction"
+    d.mkdir(parents=True)
+    (d / "results.json").write_text(json.dumps(_rows("friction", lambda p, r: None)[:5]))
+    missing = report(tmp_path / "sweeps", tmp_path / "ROBUSTNESS.md", tmp_path / "results")
+    assert set(missing) == set(STUDIES)  # friction incomplete, the rest not run
+    doc = (tmp_path / "ROBUSTNESS.md").read_text()
+    assert "**Incomplete: 5 of 48 points have rows.**" in doc
+    assert "Not run: no" in doc and "robustness-model/results.json" in doc
