@@ -26,7 +26,13 @@ gravity terms of (4):
   coordinate n with ndot = Z M dq does not exist in general (Z M is not integrable: its
   rows are not gradients), so e_n is undefined; only the velocity is suppressed.
 - passive variants: the Coriolis terms (Gamma pdot, C dq, Gamma_n) are not cancelled, which
-  keeps the skew-symmetry of Mdot - 2C and with it passivity (paper II-D).
+  keeps the skew-symmetry of Mdot - 2C and with it passivity (paper II-D). Tested for (10)
+  with NRIC by the storage function (38)-(39) (tests/test_control_law.py, on a closed-loop
+  log in tests/test_paper_claims.py). (7)'s null-space damping -D_n (I - J^T Jbar^T) dq is
+  not dissipative in general: the symmetric part of (I - J^T Jbar^T) is indefinite
+  (smallest eigenvalue -8.97 on the LWA3, -2.80 on the planar arm over 300 random poses),
+  so (7)'s passive variant has no storage function of this form; where passivity matters,
+  use (10).
 """
 from __future__ import annotations
 
