@@ -21,3 +21,28 @@ if command -v npm >/dev/null && [ ! -d tests/mcap_reader_node/node_modules/@mcap
     npm ci --prefix tests/mcap_reader_node --no-audit --no-fund >/dev/null 2>&1 \
         || echo "setup.sh: npm ci in tests/mcap_reader_node failed; tests/test_foxglove_log.py installs it when it runs" >&2
 fi
+# the compiled kernels (numba, cached in __pycache__) once, here, rather than in the first
+# run (~20 s): a 10-cycle lock-step run of each robot and compensation compiles them all;
+# again only when a source file of the packages that hold kernels changed
+warm=.venv/.lwa3-hil-kernels
+if [ ! -f "$warm" ] || [ -n "$(find controller sim_target drivers -name '*.py' -newer "$warm" | head -1)" ]; then
+    if .venv/bin/python - <<'PY' >.venv/warm.log 2>&1
+import tempfile
+from pathlib import Path
+from hil.run import run
+with tempfile.TemporaryDirectory() as d:
+    for name in ("planar-friction", "lwa3-sinusoid"):
+        for comp in ("nric", "dob", "friction_ff"):
+            out = Path(d) / f"{name}-{comp}.mcap"
+            rc = run(name, bus=f"virtual:warm-{name}-{comp}", compensation=comp, mode="lockstep", duration=0.01,
+                     out=str(out), quiet=True, force=True)
+            assert rc == 0, f"{name} {comp}: exit {rc}"
+PY
+    then
+        touch "$warm"
+    else
+        cat .venv/warm.log >&2
+        echo "setup.sh: compiling the kernels failed (log above, also in .venv/warm.log)" >&2
+        exit 1
+    fi
+fi
