@@ -230,11 +230,20 @@ def _seed_spread(name: str, logs: Path, seeds, duration: float | None, failed_ru
                 failed_runs.append(f"{name} seed {seed} ({'NRIC' if nric else 'no NRIC'}): exit {rc}")
                 continue
             for ax, v in _axes(analyze(read_log(path))).items():
-                d = out.setdefault((nric, ax), {"k": [], "stiffer_slope": []})
-                for key in d:
-                    if v.get(key) is not None:
-                        d[key].append(v[key])
+                _add_seed(out.setdefault((nric, ax), {"k": [], "stiffer_slope": [], "stuck": 0, "runs": 0}), v)
     return out
+
+
+def _add_seed(d: dict, v: dict) -> None:
+    """One run's figures of an axis into the spread: a stuck axis is counted as stuck, its
+    slope (of a displacement that is only the bristles' deflection) never taken as a figure."""
+    d["runs"] += 1
+    if v.get("stuck"):
+        d["stuck"] += 1
+        return
+    for key in ("k", "stiffer_slope"):
+        if v.get(key) is not None:
+            d[key].append(v[key])
 
 
 def _range(vals) -> str:
@@ -286,11 +295,12 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
             sp = _seed_spread(name, logs, seeds[1:], duration, failed_runs)
             for ax in _axes(res[True]):
                 for nric in (True, False):
-                    v = _axes(res[nric]).get(ax, {})
-                    d = sp.get((nric, ax), {"k": [], "stiffer_slope": []})
-                    ks = d["k"] + ([v["k"]] if v.get("k") is not None else [])
-                    ss = d["stiffer_slope"] + ([v["stiffer_slope"]] if v.get("stiffer_slope") is not None else [])
-                    seed_rows.append((name, ax, "NRIC" if nric else "impedance alone", len(ks), _range(ks), _range(ss)))
+                    d = sp.get((nric, ax), {"k": [], "stiffer_slope": [], "stuck": 0, "runs": 0})
+                    _add_seed(d, _axes(res[nric]).get(ax, {}))
+                    stuck = f"stuck in {d['stuck']} of {d['runs']}" if d["stuck"] else ""
+                    seed_rows.append((name, ax, "NRIC" if nric else "impedance alone", d["runs"],
+                                      "; ".join(x for x in (_range(d["k"]) if d["k"] else "", stuck) if x) or "n/a",
+                                      _range(d["stiffer_slope"]) if d["stiffer_slope"] else (stuck or "n/a")))
         cs = acceptance(name, res[True], res[False], read[True]) if _axes(res[True]) and _axes(res[False]) else []
         checks.append((name, cs))
         for text, ok in cs:

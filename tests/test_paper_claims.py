@@ -266,3 +266,13 @@ def test_softer_is_not_stiffer():
         off = {"impedance": {"axes": {ax: dict(base, stiffer_slope=sr) for ax in "xy"}}}
         failed = _failed(acceptance("planar-friction", on, off))
         assert len([t for t in failed if "stiffer than asked" in t]) == 2, (sr, failed)
+
+
+def test_seed_spread_counts_a_stuck_axis_as_stuck():
+    """hil reproduce's spread over seeds: a stuck axis is counted, its slope (the bristles'
+    deflection against the force, ~1e6) never shown as a figure."""
+    from hil.reproduce import _add_seed
+    d = {"k": [], "stiffer_slope": [], "stuck": 0, "runs": 0}
+    _add_seed(d, {"stuck": True, "k": None, "stiffer_slope": 8.0e5})
+    _add_seed(d, {"stuck": False, "k": 49.5, "stiffer_slope": 1.01})
+    assert d == {"k": [49.5], "stiffer_slope": [1.01], "stuck": 1, "runs": 2}
