@@ -74,9 +74,12 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> lis
         g["resyncs"] = sum(int(r.get("nric_resyncs") or 0) for r in ok)
         g["axes"] = {}
         for a in axes:
-            errs = [r.get(f"k_error_{a}") for r in ok if r.get(f"k_error_{a}") is not None]
-            g["axes"][a] = {"k_err": errs, "slope": [r.get(f"stiffer_slope_{a}") for r in ok],
-                            "rms": [r.get(f"rms_vs_ideal_m_{a}") for r in ok]}
+            # a stuck axis has no stiffness: its K and slope (of the bristles' deflection) are
+            # not figures; its RMS against the ideal is
+            moved = [r for r in ok if a not in (r.get("stuck") or "").split(";")]
+            errs = [r.get(f"k_error_{a}") for r in moved if r.get(f"k_error_{a}") is not None]
+            g["axes"][a] = {"k_err": errs, "slope": [r.get(f"stiffer_slope_{a}") for r in moved],
+                            "rms": [r.get(f"rms_vs_ideal_m_{a}") for r in ok], "stuck": len(ok) - len(moved)}
         why = []
         if g["faults"]:
             why.append(f"{len(g['faults'])} of {len(rs)} seeds faulted")
@@ -84,6 +87,8 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> lis
             why.append("stuck on " + ", ".join(g["stuck"]))
         for a in axes:
             errs = g["axes"][a]["k_err"]
+            if g["axes"][a]["stuck"]:
+                continue  # said above
             if ok and (len(errs) < len(ok) or any(not abs(e) <= HOLD_TOL for e in errs)):
                 worst = max(errs, key=abs) if errs else None
                 why.append(f"K_{a} off by {100 * worst:+.0f}%" if worst is not None else f"K_{a} not identified")
@@ -104,14 +109,32 @@ def _num_cell(xs, scale=1.0, p=2) -> str:
     return "n/a" if not xs else f"{_mean(xs):.{p}f}"
 
 
+def _slope_cell(v: dict) -> str:
+    """The mean slope ratio; beyond +-100 (an axis that barely moved: the ratio of two
+    slopes of which one is ~0) as a bound, not as digits that mean nothing."""
+    if v["stuck"] and not v["slope"]:
+        return "stuck"
+    xs = [x for x in v["slope"] if x is not None and math.isfinite(x)]
+    if not xs:
+        return "n/a"
+    m = _mean(xs)
+    return "> 100" if m > 100 else "< -100" if m < -100 else f"{m:.2f}"
+
+
+def _k_cell(v: dict) -> str:
+    if v["stuck"] and not v["k_err"]:
+        return "stuck"
+    return _pct_cell(v["k_err"]) + (f" (stuck in {v['stuck']})" if v["stuck"] else "")
+
+
 def table(groups: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> list[str]:
     head = [*keys, "compensation"] + [f"K_{a} error [%] mean [range]" for a in axes] + \
         [f"slope ratio {a}" for a in axes] + [f"RMS {a} [mm]" for a in axes] + ["resyncs", "holds"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for g in groups:
         cells = [_value_text(v) for v in g["values"]] + [COMP_NAMES.get(g["compensation"], g["compensation"])]
-        cells += [_pct_cell(g["axes"][a]["k_err"]) for a in axes]
-        cells += [_num_cell(g["axes"][a]["slope"]) for a in axes]
+        cells += [_k_cell(g["axes"][a]) for a in axes]
+        cells += [_slope_cell(g["axes"][a]) for a in axes]
         cells += [_num_cell(g["axes"][a]["rms"], 1000.0, 2) for a in axes]
         cells += [str(g["resyncs"]), "yes" if g["holds"] else f"**no**: {g['why']}"]
         lines.append("| " + " | ".join(cells) + " |")
@@ -155,7 +178,7 @@ def gains_edge(groups: list[dict], rate_hz: float) -> list[str]:
             elif g["resyncs"]:
                 cells.append(f"resyncs {g['resyncs']}")
             else:
-                errs = [abs(e) for a in g["axes"].values() for e in a["k_err"]]
+                errs = [abs(e) for a in g["axes"].values() for e in a["k_err"]]  # stuck axes have none
                 cells.append(f"stable, K err <= {100 * max(errs):.1f}%" if errs else "stable")
         lines.append(f"| {kp:g} ({kp * T:.2f}) | " + " | ".join(cells) + " |")
     unstable = [(kp * T, gm) for (kp, gm), g in by.items() if g["faults"] or g["resyncs"]]

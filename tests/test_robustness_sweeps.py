@@ -79,6 +79,10 @@ def test_a_point_holds_only_when_every_seed_is_within_tolerance():
     assert not g[(3.0, "dob")]["holds"] and g[(3.0, "dob")]["why"] == "1 of 3 seeds faulted"
     assert not g[(2.0, "friction_ff")]["holds"] and "K_x off by +11%" in g[(2.0, "friction_ff")]["why"]
     assert not g[(0.5, "nric")]["holds"] and "stuck on x" in g[(0.5, "nric")]["why"]
+    from hil.robustness import _k_cell, _slope_cell
+    stuck_x = g[(0.5, "nric")]["axes"]["x"]
+    assert stuck_x["stuck"] == 3 and _k_cell(stuck_x) == "stuck" and _slope_cell(stuck_x) == "stuck"
+    assert _slope_cell({"stuck": 0, "slope": [250.0, 300.0]}) == "> 100"  # a ratio of ~0 slopes: a bound
 
 
 def test_gains_edge_names_the_unstable_points(tmp_path):
