@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     if split is not None and args.no_log:
         ap.error("--split-size/--split-duration rotate the log: not with --no-log")
 
-    from drivers.budget import arm_cycle_budget, check_budget
+    from drivers.budget import bus_cycle_budget, check_budget
     from drivers.bus import open_bus, resolve_bus_spec
     from drivers.errors import BusError, BusSpecError
     from hil.config import ConfigError, controller_view, flatten, load_scenario
@@ -110,8 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, BusSpecError, ValueError) as exc:
         print(f"controller: {exc}", file=sys.stderr)
         return 2
-    verdict = check_budget(arm_cycle_budget(view.robot.dof, view.run.period_ns, packed=view.bus.packed_rpdo,
-                                            bitrate_bps=view.bus.bitrate), force=args.force)
+    verdict = check_budget(bus_cycle_budget(view.bus, view.robot.dof, view.run.period_ns), force=args.force)
     if verdict.exit_code is not None:
         print(f"controller: {verdict.message}", file=sys.stderr)
         return 2
@@ -143,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"controller: {exc}", file=sys.stderr)
             return 2
     try:  # then the bus: a run that cannot start leaves no log file behind
-        bus = open_bus(spec)
+        bus = open_bus(spec, fd=view.bus.fd)
     except BusError as exc:
         print(f"controller: {exc}", file=sys.stderr)
         return 2

@@ -93,7 +93,7 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool = Tr
                     rx_deadline_ns=int(view.bus.rx_deadline_fraction * period_ns),
                     max_stale_ms=c.safety.max_stale_ms, rpdo_timeout_ms=view.bus.rpdo_timeout_ms,
                     sync_watchdog_ms=view.bus.sync_watchdog_ms, boot_timeout_s=60.0, sdo_timeout_s=2.0,
-                    packed_rpdo=view.bus.packed_rpdo)
+                    packed_rpdo=view.bus.packed_rpdo, fd=view.bus.fd)
     return ControlLoop(view, drv, recorder, lockstep=lockstep, log=log, progress=progress).run(
         controller, label, duration_s, stop, realtime_setup)
 
@@ -227,8 +227,8 @@ class ControlLoop:
         drv, res = self.drv, self.res
         stats = self.stats
         # the measured bus load covers the cyclic run (heartbeats included), not bring-up
-        drv.stats.frames_tx[:] = [0] * 9
-        drv.stats.frames_rx[:] = [0] * 9
+        drv.stats.frames_tx[:] = [0] * len(drv.stats.frames_tx)
+        drv.stats.frames_rx[:] = [0] * len(drv.stats.frames_rx)
         self.clock = LockstepClock(self.period_ns) if self.lockstep else PeriodicScheduler(self.period_ns)
         self.t_start = self.clock.t0
         if self.recorder is not None:  # log time 0 on the system-wide monotonic clock (other processes)
@@ -303,7 +303,9 @@ class ControlLoop:
     def _log_bus_load(self, t_cyclic_ns: int) -> None:
         """The measured bus load and the frame counters of the cycles run, into the result and the log."""
         res = self.res
-        res.bus_load = measured_bus_load(self.drv.stats, t_cyclic_ns, self.view.bus.bitrate, cycles=res.cycles)
+        bus = self.view.bus
+        res.bus_load = measured_bus_load(self.drv.stats, t_cyclic_ns, bus.bitrate, cycles=res.cycles,
+                                         data_bitrate_bps=bus.data_bitrate if bus.fd else None)
         if self.recorder is not None:
             self.recorder.metadata("bus_load", {k: str(v) for k, v in res.bus_load.items()})
 
@@ -355,13 +357,16 @@ class _Fault(Exception):
     pass
 
 
-def measured_bus_load(stats, duration_ns: int, bitrate_bps: int, *, cycles: int) -> dict:
+def measured_bus_load(stats, duration_ns: int, bitrate_bps: int, *, cycles: int,
+                      data_bitrate_bps: int | None = None) -> dict:
     """DESIGN 3.3 from the frames this master actually sent and received in the cyclic
     phase (heartbeats included, bring-up and own echoes excluded): bits per second at nominal
-    and worst-case stuffing, as a fraction of the bit rate."""
+    and worst-case stuffing, as a fraction of the bit rate (CAN FD, ``data_bitrate_bps``:
+    in bit times of the nominal rate)."""
     from drivers.budget import bits_for_counts, load_fraction
     counts = [a + b for a, b in zip(stats.frames_tx, stats.frames_rx)]
-    bits_w, bits_n = bits_for_counts(counts, True), bits_for_counts(counts, False)
+    kw = {"bitrate_bps": bitrate_bps, "data_bitrate_bps": data_bitrate_bps}
+    bits_w, bits_n = bits_for_counts(counts, True, **kw), bits_for_counts(counts, False, **kw)
     duration_ns = max(duration_ns, 1)
     secs = duration_ns * 1e-9
     return {"frames": sum(counts), "frames_tx": sum(stats.frames_tx), "frames_rx": sum(stats.frames_rx),

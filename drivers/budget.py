@@ -5,6 +5,30 @@ Worst-case bits of a classic base-format frame with n data bytes, interframe spa
 included: 8n + 47 + floor((33 + 8n) / 4). The nominal (no stuffing) figure is 8n + 47.
 Per cycle = SYNC + every PDO actually sent, averaged over the cycles (a PDO sent every
 4th SYNC counts a quarter); the busiest single cycle is reported beside it.
+
+CAN FD base-format frame with n data bytes (n one of 0..8, 12, 16, 20, 24, 32, 48, 64),
+bit-rate switch on, counted field by field after ISO 11898-1:2015 (clauses 10.4.2 frame
+format and 10.5 bit stuffing), :func:`fd_frame_bits`:
+
+- at the nominal (arbitration) rate: SOF 1, identifier 11, RRS 1, IDE 1, FDF 1, res 1,
+  BRS 1 (17 bits; BRS counted whole at the nominal rate, the switch is at its sample
+  point), then CRC delimiter 1 (the switch back, at its sample point: counted whole at
+  the nominal rate), ACK slot 1, ACK delimiter 1, EOF 7, interframe space 3 (13 bits):
+  30 bits, plus the dynamic stuff bits that fall in the arbitration field;
+- at the data rate: ESI 1, DLC 4, data 8n, stuff count 4 (3-bit Gray count + parity),
+  CRC 17 bits for n <= 16 else 21, and the fixed stuff bits of the CRC field: one before
+  the stuff count and one after every 4th bit, 1 + floor((4 + crc - 1) / 4) = 6 (CRC-17)
+  or 7 (CRC-21);
+- dynamic stuffing (worst case, a stuff bit after the first 5 equal bits, then after every
+  4) covers SOF through the end of the data field, L = 22 + 8n bits: at most
+  floor((L - 1) / 4) = floor((21 + 8n) / 4) stuff bits, of which at most floor((17 - 1)/4)
+  = 4 fall in the 17 arbitration bits. The count puts those 4 at the (slower) nominal
+  rate and the rest at the data rate. Like the classic formula it is an upper bound: the
+  fixed-value bits (RRS, IDE, FDF, res, BRS) keep some identifiers below it.
+
+Nominal rate: 34 bits worst case (30 unstuffed); data rate: 5 + 8n + 4 + crc + fsb +
+floor((21 + 8n) / 4) - 4 worst case. A frame's time is nominal / bitrate + data /
+data_bitrate; the load counts it in bit times of the nominal rate.
 """
 from __future__ import annotations
 
@@ -12,7 +36,7 @@ import enum
 from dataclasses import dataclass
 from typing import Iterable
 
-from drivers.protocol.constants import BITRATE_BPS
+from drivers.protocol.constants import BITRATE_BPS, DATA_BITRATE_BPS
 
 WARN_FRACTION = 0.70
 REFUSE_FRACTION = 1.00
@@ -28,14 +52,71 @@ def frame_bits(n_bytes: int, stuffing: bool = True) -> int:
     return bits
 
 
+FD_DATA_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+"""valid CAN FD data lengths [bytes] (the codec's :data:`drivers.protocol.codec.FD_DATA_LENGTHS`)"""
+FD_ARBITRATION_BITS = 17
+"""SOF, 11-bit identifier, RRS, IDE, FDF, res, BRS: sent at the nominal rate"""
+FD_TAIL_BITS = 13
+"""CRC delimiter, ACK slot, ACK delimiter, 7 EOF, 3 IFS: at the nominal rate"""
+
+
+def fd_crc_bits(n_bytes: int) -> int:
+    """CRC sequence length of a CAN FD frame: CRC-17 up to 16 data bytes, else CRC-21."""
+    return 17 if n_bytes <= 16 else 21
+
+
+def fd_frame_bits(n_bytes: int, stuffing: bool = True) -> tuple[int, int]:
+    """(bits at the nominal rate, bits at the data rate) of one CAN FD base-format frame
+    with bit-rate switch and ``n_bytes`` of data (interframe space included); worst-case
+    dynamic stuffing when ``stuffing`` (the fixed stuff bits of the CRC field always
+    count). See the module docstring for the field-by-field count (ISO 11898-1:2015)."""
+    if n_bytes not in FD_DATA_LENGTHS:
+        raise ValueError(f"CAN FD frames carry one of {', '.join(map(str, FD_DATA_LENGTHS))} data bytes, "
+                         f"got {n_bytes} (pad to the next valid length)")
+    crc = fd_crc_bits(n_bytes)
+    field = 4 + crc  # stuff count + CRC sequence
+    fixed_stuff = 1 + (field - 1) // 4
+    nominal = FD_ARBITRATION_BITS + FD_TAIL_BITS
+    data = 1 + 4 + 8 * n_bytes + field + fixed_stuff  # ESI, DLC, data, stuff count + CRC, FSB
+    if stuffing:
+        dynamic = (FD_ARBITRATION_BITS + 5 + 8 * n_bytes - 1) // 4  # SOF .. end of data
+        in_arbitration = (FD_ARBITRATION_BITS - 1) // 4
+        nominal += in_arbitration
+        data += dynamic - in_arbitration
+    return nominal, data
+
+
+def frame_time_ns(n_bytes: int, bitrate_bps: float, data_bitrate_bps: float | None = None,
+                  stuffing: bool = True) -> float:
+    """Time one frame occupies the bus [ns]: classic at ``bitrate_bps``, or, with a
+    ``data_bitrate_bps``, a CAN FD frame whose data phase runs at that rate."""
+    if data_bitrate_bps is None:
+        return frame_bits(n_bytes, stuffing) * (1e9 / bitrate_bps)
+    nominal, data = fd_frame_bits(n_bytes, stuffing)
+    return nominal * 1e9 / bitrate_bps + data * 1e9 / data_bitrate_bps
+
+
 def load_fraction(bits: float, duration_ns: float, bitrate_bps: float) -> float:
     """Fraction of ``duration_ns`` that ``bits`` occupy the bus at ``bitrate_bps`` (the bus load)."""
     return bits * 1e9 / (bitrate_bps * duration_ns)
 
 
-def bits_for_counts(counts_by_length: Iterable[int], stuffing: bool = True) -> int:
-    """Bits on the wire of frames counted by data length (index 0..8 = bytes of data)."""
-    return sum(int(n) * frame_bits(k, stuffing) for k, n in enumerate(counts_by_length))
+def bits_for_counts(counts_by_length: Iterable[int], stuffing: bool = True, *,
+                    bitrate_bps: float | None = None, data_bitrate_bps: float | None = None) -> float:
+    """Bits on the wire of frames counted by data length (index k = k bytes of data).
+
+    Classic CAN (no ``data_bitrate_bps``): lengths 0..8, bits as they are. CAN FD (with
+    ``data_bitrate_bps`` and the nominal ``bitrate_bps``): every frame an FD frame, counted
+    in bit times of the nominal rate (the data phase scaled by bitrate / data bitrate)."""
+    if data_bitrate_bps is None:
+        return sum(int(n) * frame_bits(k, stuffing) for k, n in enumerate(counts_by_length) if n)
+    scale = bitrate_bps / data_bitrate_bps
+    total = 0.0
+    for k, n in enumerate(counts_by_length):
+        if n:
+            nominal, data = fd_frame_bits(k, stuffing)
+            total += int(n) * (nominal + data * scale)
+    return total
 
 
 class BudgetLevel(enum.Enum):
@@ -51,6 +132,8 @@ class PeriodicFrame:
     n_bytes: int
     every: int = 1
     name: str = ""
+    fd: bool = False
+    """a CAN FD frame (bit-rate switch): counted by :func:`fd_frame_bits`"""
 
 
 @dataclass(frozen=True)
@@ -65,21 +148,30 @@ class CycleBudget:
     frames: tuple[PeriodicFrame, ...]
     period_ns: int
     bitrate_bps: int
+    data_bitrate_bps: int | None = None
+    """CAN FD: the data-phase rate [bit/s] of its frames; None on classic CAN"""
+
+    def _bits(self, f: PeriodicFrame, stuffing: bool = True) -> float:
+        """Bits of one frame in bit times of the nominal rate (classic: its bits)."""
+        if not f.fd:
+            return frame_bits(f.n_bytes, stuffing)
+        nominal, data = fd_frame_bits(f.n_bytes, stuffing)
+        return nominal + data * self.bitrate_bps / self.data_bitrate_bps
 
     @property
     def bits_worst(self) -> float:
-        """Average bits per cycle, worst-case stuffing."""
-        return sum(frame_bits(f.n_bytes) / f.every for f in self.frames)
+        """Average bits per cycle, worst-case stuffing (CAN FD: in nominal bit times)."""
+        return sum(self._bits(f) / f.every for f in self.frames)
 
     @property
     def bits_nominal(self) -> float:
         """Average bits per cycle, no stuffing."""
-        return sum(frame_bits(f.n_bytes, stuffing=False) / f.every for f in self.frames)
+        return sum(self._bits(f, stuffing=False) / f.every for f in self.frames)
 
     @property
-    def bits_worst_cycle(self) -> int:
+    def bits_worst_cycle(self) -> float:
         """Bits of the busiest cycle (every periodic frame due at once), worst-case stuffing."""
-        return sum(frame_bits(f.n_bytes) for f in self.frames)
+        return sum(self._bits(f) for f in self.frames)
 
     @property
     def frames_per_cycle(self) -> float:
@@ -101,7 +193,7 @@ class CycleBudget:
     @property
     def wire_time_ns(self) -> int:
         """Time the busiest cycle's frames take on the wire, worst-case stuffing."""
-        return self.bits_worst_cycle * 1_000_000_000 // self.bitrate_bps
+        return int(self.bits_worst_cycle * 1_000_000_000 // self.bitrate_bps)
 
     @property
     def level(self) -> BudgetLevel:
@@ -118,32 +210,62 @@ class CycleBudget:
             f"busiest cycle {self.load_worst_cycle:.1%}): {self.frames_per_cycle:.2f} frames, "
             f"{self.bits_worst:.0f} bits per {self.period_ns} ns cycle ({rate:.1f} Hz) "
             f"at {self.bitrate_bps / 1e6:g} Mbit/s"
+            + ("" if self.data_bitrate_bps is None else
+               f" nominal, CAN FD data phase at {self.data_bitrate_bps / 1e6:g} Mbit/s (bits in nominal bit times)")
         )
 
 
 def cycle_budget(frames: Iterable[PeriodicFrame | int], period_ns: int,
-                 bitrate_bps: int = BITRATE_BPS) -> CycleBudget:
-    """Budget of frames (PeriodicFrame, or a plain data length for an every-cycle frame)."""
-    fs = tuple(f if isinstance(f, PeriodicFrame) else PeriodicFrame(int(f)) for f in frames)
+                 bitrate_bps: int = BITRATE_BPS, data_bitrate_bps: int | None = None) -> CycleBudget:
+    """Budget of frames (PeriodicFrame, or a plain data length for an every-cycle frame).
+
+    With ``data_bitrate_bps`` (the CAN FD profile) every frame must be an FD frame, without
+    it none may be: the two profiles are never mixed on one bus."""
+    fd = data_bitrate_bps is not None
+    fs = tuple(f if isinstance(f, PeriodicFrame) else PeriodicFrame(int(f), fd=fd) for f in frames)
     if period_ns <= 0:
         raise ValueError(f"period must be > 0 ns, got {period_ns}")
     if bitrate_bps <= 0:
         raise ValueError(f"bit rate must be > 0 bit/s, got {bitrate_bps}")
+    if fd and data_bitrate_bps < bitrate_bps:
+        raise ValueError(f"CAN FD data bit rate {data_bitrate_bps} bit/s is below the nominal {bitrate_bps} bit/s")
     for f in fs:
-        frame_bits(f.n_bytes)  # validates 0..8
+        if f.fd != fd:
+            raise ValueError(f"frame {f.name or f.n_bytes}: a {'CAN FD' if f.fd else 'classic CAN'} frame in a "
+                             f"{'CAN FD' if fd else 'classic CAN'} budget (the profiles are never mixed on one bus)")
+        if fd:
+            fd_frame_bits(f.n_bytes)  # validates the FD lengths
+        else:
+            frame_bits(f.n_bytes)  # validates 0..8
         if f.every < 1:
             raise ValueError(f"frame {f.name or f.n_bytes}: 'every' must be >= 1 cycle, got {f.every}")
-    return CycleBudget(fs, int(period_ns), int(bitrate_bps))
+    return CycleBudget(fs, int(period_ns), int(bitrate_bps), None if not fd else int(data_bitrate_bps))
 
 
 def arm_cycle_frames(n_joints: int, *, ft_sensor: bool = True, ft_torque: bool = True,
-                     packed: bool = False) -> list[PeriodicFrame]:
+                     packed: bool = False, fd: bool = False) -> list[PeriodicFrame]:
     """The cyclic frames of this stack's protocol (DESIGN 3.2).
 
     SYNC (1 byte) + one joint TPDO1 (8) per joint + one RPDO1 (4) per joint or, packed,
     ceil(n/4) RPDOs of 2 bytes per joint; F/T TPDO1 (8) every SYNC and TPDO2 (8) every
     4th SYNC. Joint TPDO2 is event-driven (sent only after a status change): not cyclic.
+
+    ``fd`` (the CAN FD profile): the same SYNC, TPDOs and F/T frames as FD frames, and one
+    CAN FD arm RPDO of 4 bytes per joint padded to a valid FD length instead of the RPDO1s.
     """
+    if fd:
+        if packed:
+            raise ValueError("packed RPDOs are the classic-CAN packing; the CAN FD profile sends one "
+                             "arm RPDO instead (bus.packed_rpdo with bus.fd)")
+        rpdo_len = next(n for n in FD_DATA_LENGTHS if n >= 4 * n_joints)
+        frames = [PeriodicFrame(1, 1, "SYNC", True)]
+        frames += [PeriodicFrame(8, 1, f"TPDO1 joint {i + 1}", True) for i in range(n_joints)]
+        frames.append(PeriodicFrame(rpdo_len, 1, "FD arm RPDO", True))
+        if ft_sensor:
+            frames.append(PeriodicFrame(8, 1, "F/T TPDO1", True))
+            if ft_torque:
+                frames.append(PeriodicFrame(8, 4, "F/T TPDO2", True))
+        return frames
     frames = [PeriodicFrame(1, 1, "SYNC")]
     frames += [PeriodicFrame(8, 1, f"TPDO1 joint {i + 1}") for i in range(n_joints)]
     if packed:
@@ -161,8 +283,23 @@ def arm_cycle_frames(n_joints: int, *, ft_sensor: bool = True, ft_torque: bool =
 
 
 def arm_cycle_budget(n_joints: int, period_ns: int, *, bitrate_bps: int = BITRATE_BPS,
-                     **frames_kw) -> CycleBudget:
-    return cycle_budget(arm_cycle_frames(n_joints, **frames_kw), period_ns, bitrate_bps)
+                     fd: bool = False, data_bitrate_bps: int = DATA_BITRATE_BPS, **frames_kw) -> CycleBudget:
+    """The arm's cycle budget; ``fd``: the CAN FD profile with its data phase at ``data_bitrate_bps``."""
+    return cycle_budget(arm_cycle_frames(n_joints, fd=fd, **frames_kw), period_ns, bitrate_bps,
+                        data_bitrate_bps if fd else None)
+
+
+def bus_cycle_budget(bus, n_joints: int, period_ns: int) -> CycleBudget:
+    """The budget of a scenario's ``bus`` section (:class:`hil.config.schema.BusConfig`:
+    ``bitrate``, ``packed_rpdo``, ``fd``, ``data_bitrate``) for ``n_joints`` at ``period_ns``."""
+    return arm_cycle_budget(n_joints, period_ns, bitrate_bps=bus.bitrate, packed=bus.packed_rpdo,
+                            fd=bus.fd, data_bitrate_bps=bus.data_bitrate)
+
+
+def largest_rate_hz(n_joints: int, max_load: float = 0.80, **budget_kw) -> float:
+    """The largest control rate [Hz] whose worst-case average load is at most ``max_load``."""
+    bits = arm_cycle_budget(n_joints, 1_000_000_000, **budget_kw).bits_worst  # per cycle, any period
+    return max_load * budget_kw.get("bitrate_bps", BITRATE_BPS) / bits
 
 
 @dataclass(frozen=True)

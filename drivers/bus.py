@@ -6,6 +6,10 @@ and the two send/receive helpers both sides use (:func:`send_frame`, :func:`fast
   (only inside a private network namespace on the project's machines).
 - ``auto`` = ``socketcan:vcan0`` if that interface exists; otherwise an in-process virtual
   bus for ``hil run`` (``standalone=False``), and a refusal for a standalone process.
+- The CAN FD profile (``bus.fd: true``): the bus is opened with python-can's ``fd=True``
+  where the interface takes it (socketcan: the interface must have the CAN FD MTU of 72,
+  ``ip link set vcan0 mtu 72``; the in-process virtual bus carries FD frames as they are),
+  and every frame goes out with ``is_fd`` and ``bitrate_switch`` set.
 """
 from __future__ import annotations
 
@@ -21,6 +25,8 @@ from can.interfaces.virtual import VirtualBus, channels_lock as virtual_channels
 from drivers.errors import BusError, BusSpecError
 
 AUTO_CHANNEL = "vcan0"
+CANFD_MTU = 72
+"""MTU of a SocketCAN interface that carries CAN FD frames (``struct canfd_frame``; 16 = classic only)"""
 
 
 @dataclass(frozen=True)
@@ -175,8 +181,19 @@ class LeanVirtualBus(VirtualBus):
             raise can.CanOperationError("Could not send message to one or more recipients")
 
 
-def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False) -> can.BusABC:
-    """Open a python-can bus for a resolved spec. BusError names the spec and the cause."""
+def socketcan_mtu(channel: str) -> int | None:
+    """MTU of network interface ``channel`` (72: CAN FD, 16: classic CAN), None if unknown."""
+    try:
+        return int(open(f"/sys/class/net/{channel}/mtu").read())
+    except (OSError, ValueError):
+        return None
+
+
+def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False, fd: bool = False) -> can.BusABC:
+    """Open a python-can bus for a resolved spec. BusError names the spec and the cause.
+
+    ``fd``: the CAN FD profile. A socketcan interface without the CAN FD MTU is refused
+    (its socket would refuse every FD frame); the in-process virtual bus needs nothing."""
     if isinstance(spec, str):
         parsed = parse_bus_spec(spec)
         if parsed is None:
@@ -185,6 +202,15 @@ def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False) -> can.
     kwargs: dict = {}
     if spec.interface in ("virtual", "socketcan"):
         kwargs["receive_own_messages"] = receive_own_messages
+    if fd and spec.interface != "virtual":
+        kwargs["fd"] = True
+    if fd and spec.interface == "socketcan":
+        mtu = socketcan_mtu(spec.channel)
+        if mtu is not None and mtu != CANFD_MTU:
+            raise BusError(f"cannot open bus {spec} for CAN FD (bus.fd: true): {spec.channel} has MTU {mtu}, "
+                           f"a classic-CAN-only interface; expected MTU {CANFD_MTU} "
+                           f"('ip link set {spec.channel} mtu {CANFD_MTU}', with the link down on real CAN), "
+                           "or bus.fd: false")
     try:
         if spec.interface == "virtual":
             return LeanVirtualBus(spec.channel, **kwargs)
@@ -199,15 +225,32 @@ def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False) -> can.
         raise BusError(f"cannot open bus {spec}: {exc}{hint}") from exc
 
 
-def to_message(frame) -> can.Message:
-    """A codec Frame as a python-can message (11-bit id, data frame)."""
+def to_message(frame, fd: bool = False) -> can.Message:
+    """A codec Frame as a python-can message (11-bit id, data frame); ``fd``: a CAN FD
+    frame with bit-rate switch (the FD profile sends every frame so)."""
+    if fd:
+        return can.Message(arbitration_id=frame.cob_id, data=frame.data, is_extended_id=False, is_fd=True,
+                           bitrate_switch=True)
     return can.Message(arbitration_id=frame.cob_id, data=frame.data, is_extended_id=False)
 
 
-def send_frame(bus: can.BusABC, frame) -> None:
-    """Send a codec Frame; BusError (with the frame) if the interface refuses it."""
+def profile_mismatch(msg: can.Message, fd: bool) -> str | None:
+    """Why a received data frame does not belong to this bus profile (None if it does):
+    a classic frame on the CAN FD profile or an FD frame on classic CAN. The two are
+    never mixed on one bus; the message says what came, where, and what was expected."""
+    if msg.is_fd == fd or msg.is_error_frame:
+        return None
+    got, want = ("a CAN FD", "classic CAN") if msg.is_fd else ("a classic CAN", "CAN FD")
+    return (f"{got} frame 0x{msg.arbitration_id:03X} [{len(msg.data)} bytes] on a {want} bus profile "
+            f"(bus.fd: {'true' if fd else 'false'}): every station on one bus must use the same profile; expected "
+            f"{want} frames only (set bus.fd alike for every process{'; the canopen package speaks classic CAN only' if not msg.is_fd else ''})")
+
+
+def send_frame(bus: can.BusABC, frame, fd: bool = False) -> None:
+    """Send a codec Frame (``fd``: as a CAN FD frame); BusError (with the frame) if the
+    interface refuses it."""
     try:
-        bus.send(to_message(frame))
+        bus.send(to_message(frame, fd))
     except (can.CanError, OSError) as exc:
         raise BusError(f"send of 0x{frame.cob_id:03X} [{frame.data.hex()}] failed: {exc}") from exc
 

@@ -252,7 +252,10 @@ def analyze(log: Log, smooth_s: float = SMOOTH_S) -> dict:
         from drivers.budget import arm_cycle_budget
         from hil.config import period_ns_of
         dof = 3 if cfg["robot.model"] == "planar3" else 7
-        b = arm_cycle_budget(dof, period_ns_of(rate), packed=cfg.get("bus.packed_rpdo") == "True")
+        fd = cfg.get("bus.fd") == "True"  # logs written before the CAN FD profile have no bus.fd: classic
+        fd_kw = {"fd": True, "data_bitrate_bps": int(cfg["bus.data_bitrate"])} if fd else {}
+        b = arm_cycle_budget(dof, period_ns_of(rate), packed=cfg.get("bus.packed_rpdo") == "True",
+                             bitrate_bps=int(cfg.get("bus.bitrate", "1000000")), **fd_kw)
         out["bus_load"] = {"worst_case": round(b.load_worst, 4), "nominal": round(b.load_nominal, 4),
                            "busiest_cycle": round(b.load_worst_cycle, 4), "text": "model: " + b.describe()}
     measured = bus_load_from_log(log)
@@ -275,10 +278,13 @@ def bus_load_from_log(log: Log) -> dict | None:
         from drivers.budget import bits_for_counts, load_fraction
         n_by_len = np.bincount([len(m["data"]) // 2 for _, m in frames], minlength=9)
         span_ns = frames[-1][0] - frames[0][0]
-        rate = float(log.metadata.get("config", {}).get("bus.bitrate", "1000000"))
+        cfg = log.metadata.get("config", {})
+        rate = float(cfg.get("bus.bitrate", "1000000"))
+        kw = ({"bitrate_bps": rate, "data_bitrate_bps": float(cfg["bus.data_bitrate"])}
+              if cfg.get("bus.fd") == "True" else {})  # CAN FD: in bit times of the nominal rate
         if span_ns > 0:
-            w = load_fraction(bits_for_counts(n_by_len, True), span_ns, rate)
-            nom = load_fraction(bits_for_counts(n_by_len, False), span_ns, rate)
+            w = load_fraction(bits_for_counts(n_by_len, True, **kw), span_ns, rate)
+            nom = load_fraction(bits_for_counts(n_by_len, False, **kw), span_ns, rate)
             return {"source": lf.CAN_FRAMES.name, "frames": len(frames), "duration_s": round(span_ns * 1e-9, 3),
                     "load_worst": round(w, 4), "load_nominal": round(nom, 4),
                     "text": f"bus load measured from {len(frames)} logged frames: {100 * w:.1f}% worst-case stuffing, "

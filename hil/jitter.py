@@ -247,9 +247,8 @@ class Jitter:
                                        metadata={"bus_load": {k: str(v) for k, v in info["bus_load"].items()}}))
             if bl:
                 res["bus_load_measured"] = bl
-        from drivers.budget import arm_cycle_budget
-        b = arm_cycle_budget(self.scen.robot.dof, self.period_ns, packed=self.scen.bus.packed_rpdo,
-                             bitrate_bps=self.scen.bus.bitrate)
+        from drivers.budget import bus_cycle_budget
+        b = bus_cycle_budget(self.scen.bus, self.scen.robot.dof, self.period_ns)
         res["bus_load_model"] = {"worst_case": round(b.load_worst, 4), "nominal": round(b.load_nominal, 4),
                                  "busiest_cycle": round(b.load_worst_cycle, 4)}
         self._series = series

@@ -24,7 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from drivers.budget import arm_cycle_budget, check_budget
+from drivers.budget import bus_cycle_budget, check_budget
 from drivers.bus import open_bus, resolve_bus_spec
 from hil.config import COMPENSATIONS, controller_view, flatten, load_scenario, scenario_yaml
 
@@ -104,8 +104,7 @@ def run_outcome(scenario: str, *, bus: str = "auto", duration: float | None = No
     if controller is not None and spec.interface != "virtual":
         raise ValueError(f"an own controller runs in this process: it needs an in-process bus (virtual:NAME), "
                          f"not {spec}")
-    verdict = check_budget(arm_cycle_budget(scen.robot.dof, scen.run.period_ns, packed=scen.bus.packed_rpdo,
-                                            bitrate_bps=scen.bus.bitrate), force=force)
+    verdict = check_budget(bus_cycle_budget(scen.bus, scen.robot.dof, scen.run.period_ns), force=force)
     if verdict.exit_code is not None:
         print(f"hil: {verdict.message}", file=sys.stderr)
         return RunOutcome(2, verdict.message, None, 0.0)
@@ -253,7 +252,7 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
         sim_bus, runner = None, None
         bus = InlineSimBus(arm, channel=spec.channel)
     else:
-        sim_bus, bus = open_bus(spec), open_bus(spec)
+        sim_bus, bus = open_bus(spec, fd=scen.bus.fd), open_bus(spec, fd=scen.bus.fd)
         runner = SimRunner(sim_bus, arm).start()
     urdf = Path(view.robot.urdf_path)
     meta = flatten(view) | {"run.nric": str(nric), "run.compensation": compensation, "run.lockstep": str(lockstep)}

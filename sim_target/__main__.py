@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     from sim_target.arm import SimArm
     from sim_target.runner import SimRunner
     try:
-        bus = open_bus(spec)
+        bus = open_bus(spec, fd=scenario.bus.fd)
     except BusError as exc:
         print(f"sim_target: {exc}", file=sys.stderr)
         return 2

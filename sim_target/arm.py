@@ -63,14 +63,16 @@ class SimArm:
                                     substep_s=scenario.plant.substep_s, drive=drive)
         self.joint_io = [JointIO() for _ in range(self.plant.nq)]
         self.params = joint_params(scenario, self.plant)
-        self.joints = [JointNode(nid, p, io, period_ns=self.period_ns, realtime=not lockstep)
+        self.fd = scenario.bus.fd
+        """CAN FD bus profile (``bus.fd``): the nodes take FD frames and PDOs of up to 64 bytes"""
+        self.joints = [JointNode(nid, p, io, period_ns=self.period_ns, realtime=not lockstep, fd=self.fd)
                        for nid, p, io in zip(r.joint_ids, self.params, self.joint_io)]
         self.wrench_io = WrenchIO()
         self.world = World(scenario.world, self.plant.ee_position(), scenario.run.tare_s)
         self.rng = np.random.default_rng(scenario.run.seed)
         self.f_ext = np.zeros(3)
         """external force applied in the last interval, world frame [N] (/sim/truth)"""
-        self.ft = FtNode(r.ft_node_id, self.wrench_io, realtime=not lockstep)
+        self.ft = FtNode(r.ft_node_id, self.wrench_io, realtime=not lockstep, fd=self.fd)
         self.nodes = [*self.joints, self.ft]
         self.cycles = 0
         self.sim_time_ns = 0

@@ -22,6 +22,7 @@ from typing import Callable
 
 import can
 
+from drivers.bus import profile_mismatch
 from drivers.protocol.constants import COB_SYNC
 from sim_target.arm import SimArm
 
@@ -46,9 +47,14 @@ class InlineSimBus(can.BusABC):
 
     def _queue(self, frames) -> None:
         rx = self._rx
-        for f in frames:
-            rx.append(can.Message(arbitration_id=f.cob_id, data=f.data, is_extended_id=False, is_rx=True,
-                                  channel=self.channel_info))
+        if self.arm.fd:  # the CAN FD profile: every frame an FD frame with bit-rate switch
+            for f in frames:
+                rx.append(can.Message(arbitration_id=f.cob_id, data=f.data, is_extended_id=False, is_rx=True,
+                                      channel=self.channel_info, is_fd=True, bitrate_switch=True))
+        else:
+            for f in frames:
+                rx.append(can.Message(arbitration_id=f.cob_id, data=f.data, is_extended_id=False, is_rx=True,
+                                      channel=self.channel_info))
         self.frames_out += len(frames)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -57,6 +63,8 @@ class InlineSimBus(can.BusABC):
             for n in self.arm.nodes:
                 n.counters["extended_id_ignored" if msg.is_extended_id else "other_traffic"] += 1
             return
+        if msg.is_fd != self.arm.fd:  # the two profiles are never mixed on one bus
+            raise can.CanOperationError(profile_mismatch(msg, self.arm.fd))
         arm = self.arm
         now = self.clock()
         self.frames_in += 1

@@ -44,9 +44,9 @@ class JointNode(Cia402Drive):
     0x6072 of the rated torque), the plant's q, dq and current-derived torque come back."""
 
     def __init__(self, node_id: int, params: JointParams, io: JointIO, *, period_ns: int,
-                 realtime: bool = False):
+                 realtime: bool = False, fd: bool = False):
         self.io = io
-        super().__init__(node_id, ObjectStore(joint_dictionary(params), node_id), realtime=realtime)
+        super().__init__(node_id, ObjectStore(joint_dictionary(params), node_id), realtime=realtime, fd=fd)
         self.params = params
         self.period_ns = period_ns
         self.torque_scale = params.torque_scale
@@ -95,8 +95,8 @@ class WrenchIO:
 class FtNode(Cia301Node):
     """The force/torque sensor node (node 16 by default)."""
 
-    def __init__(self, node_id: int, io: WrenchIO, *, realtime: bool = False):
-        super().__init__(node_id, ObjectStore(ft_dictionary(), node_id), realtime=realtime)
+    def __init__(self, node_id: int, io: WrenchIO, *, realtime: bool = False, fd: bool = False):
+        super().__init__(node_id, ObjectStore(ft_dictionary(), node_id), realtime=realtime, fd=fd)
         self.io = io
         self.samples = 0
 

@@ -7,6 +7,7 @@ first integrates the gap, so the plant follows the sim's own monotonic clock.
 """
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from typing import Callable
@@ -14,8 +15,8 @@ from typing import Callable
 import can
 import numpy as np
 
-from drivers.budget import frame_bits
-from drivers.bus import send_frame
+from drivers.budget import frame_time_ns
+from drivers.bus import profile_mismatch, send_frame
 from drivers.protocol.constants import COB_SYNC
 from sim_target.arm import SimArm
 
@@ -62,6 +63,9 @@ class SimRunner:
         bus_cfg = arm.scenario.bus
         self.wire_time = bus_cfg.wire_time if wire_time is None else wire_time
         self.ns_per_bit = 1e9 / bus_cfg.bitrate
+        data_bps = bus_cfg.data_bitrate if bus_cfg.fd else None
+        self._frame_ns = lambda n_bytes: frame_time_ns(n_bytes, bus_cfg.bitrate, data_bps)
+        """worst-case-stuffed time of a frame with n data bytes on this bus profile [ns]"""
         self.bus_free_ns = 0
         """emulated wire: when the bus falls idle [ns, this process's clock]"""
         # how long one recv may block: in real time the plant advances between frames, so
@@ -73,6 +77,11 @@ class SimRunner:
         self.frames_out = 0
         self.send_errors = 0
         self.echo_ignored = 0
+        self.profile_refused = 0
+        """frames of the other bus profile (classic on CAN FD or FD on classic), ignored"""
+        self.profile_error: str | None = None
+        """what the first such frame was, and what this target expected (also on stderr)"""
+        self.fd = arm.fd
         self.times = StepTimes()
         """the sim side's per-cycle budget (``python -m sim_target`` prints its summary)"""
         self._thread: threading.Thread | None = None
@@ -87,7 +96,7 @@ class SimRunner:
                 # within microseconds), not from when this one process got round to them
                 self._wait_for_wire(len(f.data), answer=answer)
             try:
-                send_frame(self.bus, f)
+                send_frame(self.bus, f, self.fd)
                 self.frames_out += 1
             except Exception:  # a full tx queue must not kill the sim; counted
                 self.send_errors += 1
@@ -101,7 +110,7 @@ class SimRunner:
         ``answer``: queue from when the wire falls idle even if that is already past."""
         now = self.clock()
         start = self.bus_free_ns if answer else max(now, self.bus_free_ns)
-        done = start + int(frame_bits(n_bytes) * self.ns_per_bit)
+        done = start + int(self._frame_ns(n_bytes))
         self.bus_free_ns = done
         left = done - now
         if left > 300_000:
@@ -134,6 +143,8 @@ class SimRunner:
                         n.counters["extended_id_ignored"] += 1
                 elif msg.arbitration_id in own and not msg.is_remote_frame:
                     self.echo_ignored += 1  # our own frame echoed back (udp_multicast)
+                elif msg.is_fd != self.fd and not msg.is_error_frame:
+                    self._refuse_profile(msg)
                 elif not msg.is_error_frame:
                     if self.wire_time:  # the master's frame reaches us after its own wire time
                         self._wait_for_wire(len(msg.data))
@@ -165,6 +176,14 @@ class SimRunner:
                 # the plant keeps running on the sim's own clock
                 self._catch_up(now, period)
             self._send(arm.tick(now))
+
+    def _refuse_profile(self, msg: can.Message) -> None:
+        """A frame of the other bus profile: ignored (a node of the other profile would not
+        decode it), counted, and the first one said on stderr with what was expected."""
+        self.profile_refused += 1
+        if self.profile_error is None:
+            self.profile_error = f"sim target: refused {profile_mismatch(msg, self.fd)}"
+            print(self.profile_error, file=sys.stderr, flush=True)
 
     def _catch_up(self, now: int, period: int) -> None:
         """Real time: advance the plant to ``now`` if it is more than a quarter period behind.

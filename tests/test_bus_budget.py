@@ -4,9 +4,13 @@ from __future__ import annotations
 import pytest
 
 from drivers import bus as busmod
-from drivers.budget import BudgetLevel, arm_cycle_budget, check_budget, cycle_budget, frame_bits
+from drivers.budget import (
+    BudgetLevel, PeriodicFrame, arm_cycle_budget, arm_cycle_frames, bits_for_counts, check_budget, cycle_budget,
+    fd_frame_bits, frame_bits, frame_time_ns, largest_rate_hz,
+)
 from drivers.bus import BusSpec, open_bus, parse_bus_spec, resolve_bus_spec
 from drivers.errors import BusError, BusSpecError
+from drivers.protocol import codec as c
 
 
 def test_parse_specs():
@@ -101,3 +105,122 @@ def test_lean_virtual_bus_interoperates_with_python_can_virtual():
         assert lean.recv(0.0) is None
     finally:
         lean.shutdown(), plain.shutdown()
+
+
+# --------------------------------------------------------------------------- CAN FD
+
+def _stuffed(bits: list[int]) -> tuple[list[int], list[int]]:
+    """Dynamic bit stuffing (ISO 11898-1:2015 10.5): after 5 equal bits a complementary bit
+    (which starts the next run). Returns the stuffed stream and the index, in ``bits``, of
+    the bit after which each stuff bit went in."""
+    out, where, run, last = [], [], 0, None
+    for i, b in enumerate(bits):
+        out.append(b)
+        run = run + 1 if b == last else 1
+        last = b
+        if run == 5:
+            out.append(1 - b)
+            where.append(i)
+            last, run = 1 - b, 1
+    return out, where
+
+
+def test_fd_frame_hand_counted_bit_by_bit():
+    """One CAN FD frame, 8 data bytes, counted field by field (ISO 11898-1:2015 10.4.2)."""
+    nominal = {"SOF": 1, "identifier": 11, "RRS": 1, "IDE": 1, "FDF": 1, "res": 1, "BRS": 1,
+               "CRC delimiter": 1, "ACK slot": 1, "ACK delimiter": 1, "EOF": 7, "IFS": 3}
+    data = {"ESI": 1, "DLC": 4, "data": 64, "stuff count": 4, "CRC-17": 17,
+            "fixed stuff bits": 6}  # before the stuff count, then after bits 4, 8, 12, 16, 20 of 21
+    assert sum(nominal.values()) == 30 and sum(data.values()) == 96
+    # worst-case dynamic stuffing over SOF..data, 17 + 5 + 64 = 86 bits: one after the first
+    # 5, then one every 4: floor(85 / 4) = 21, of which floor(16 / 4) = 4 in the 17
+    # arbitration bits (after bits 5, 9, 13, 17 of the stuffed stream's source)
+    assert fd_frame_bits(8) == (30 + 4, 96 + 21 - 4)
+    assert fd_frame_bits(8, stuffing=False) == (30, 96)
+    # 32 bytes: CRC-21, 7 fixed stuff bits (4 + 21 = 25 bits: before, after 4, ..., 24)
+    assert fd_frame_bits(32) == (34, 1 + 4 + 256 + 4 + 21 + 7 + (17 + 5 + 256 - 1) // 4 - 4)
+    assert fd_frame_bits(16)[1] - 128 == fd_frame_bits(0)[1] + (17 + 5 + 128 - 1) // 4 - (17 + 5 - 1) // 4
+    # 16 -> 20 bytes: 32 data bits, CRC-17 -> CRC-21 (+4, one more fixed stuff bit), 8 more dynamic stuff bits
+    assert fd_frame_bits(20)[1] - fd_frame_bits(16)[1] == 32 + 4 + 1 + 8
+    # 5 Mbit/s data phase at 1 Mbit/s nominal: 34 us + 113 / 5 us
+    assert frame_time_ns(8, 1e6, 5e6) == pytest.approx(34_000 + 113 * 200)
+    assert frame_time_ns(8, 1e6) == frame_bits(8) * 1000  # classic unchanged
+
+
+@pytest.mark.parametrize("cob,fill", [(0x000, 0x00), (0x1F0, 0x00), (0x7FF, 0xFF), (0x0F0, 0x0F), (0x555, 0x55)])
+def test_real_stuffing_of_fd_frames_stays_within_the_worst_case(cob, fill):
+    """Actual dynamic stuffing of concrete frames (all-dominant, all-recessive, alternating
+    content) never exceeds the worst case, in total and within the arbitration field."""
+    for n in (0, 1, 8, 12, 32, 64):
+        dlc = c.FD_DATA_LENGTHS.index(n)
+        arb = [0] + [cob >> (10 - k) & 1 for k in range(11)] + [0, 0, 1, 0, 1]  # SOF ID RRS IDE FDF res BRS
+        ctrl = [0] + [dlc >> (3 - k) & 1 for k in range(4)]  # ESI, DLC
+        payload = [fill >> (7 - k) & 1 for _ in range(n) for k in range(8)]
+        bits = arb + ctrl + payload
+        _, where = _stuffed(bits)
+        in_arb = sum(1 for i in where if i < len(arb))
+        nominal, data = fd_frame_bits(n)
+        assert in_arb <= nominal - 30
+        assert len(where) <= nominal - 30 + data - fd_frame_bits(n, stuffing=False)[1]
+
+
+def test_fd_arm_budget_lwa3_at_1khz():
+    """SYNC (1 byte) + 7 joint TPDO1 (8) + one FD arm RPDO (28 -> 32) + F/T TPDO1 (8) +
+    F/T TPDO2 (8) every 4th, all FD frames, 1 Mbit/s nominal, 5 Mbit/s data."""
+    sync, tpdo, rpdo = fd_frame_bits(1), fd_frame_bits(8), fd_frame_bits(32)
+    assert (sync, tpdo, rpdo) == ((34, 43), (34, 113), (34, 358))
+    b = arm_cycle_budget(7, 1_000_000, fd=True)
+    bits = lambda nd: nd[0] + nd[1] / 5
+    assert b.bits_worst == pytest.approx(bits(sync) + 7 * bits(tpdo) + bits(rpdo) + bits(tpdo) + bits(tpdo) / 4)
+    assert b.load_worst == pytest.approx(0.61515)  # 615.15 nominal bit times per 1 ms
+    assert [f.n_bytes for f in b.frames] == [1] + [8] * 7 + [32, 8, 8] and all(f.fd for f in b.frames)
+    assert "CAN FD data phase at 5 Mbit/s" in b.describe()
+    assert largest_rate_hz(7, fd=True) == pytest.approx(0.8e6 / b.bits_worst)
+    assert largest_rate_hz(7, packed=True) == pytest.approx(559.9, abs=0.1)  # docs/BENCHMARKS.md, classic
+
+
+def test_fd_and_classic_are_never_mixed_in_one_budget():
+    with pytest.raises(ValueError, match="CAN FD frame in a classic CAN budget"):
+        cycle_budget([PeriodicFrame(8, fd=True)], 1_000_000)
+    with pytest.raises(ValueError, match="classic CAN frame in a CAN FD budget"):
+        cycle_budget([PeriodicFrame(8)], 1_000_000, data_bitrate_bps=5_000_000)
+    with pytest.raises(ValueError, match="pad to the next valid length"):
+        cycle_budget([9], 1_000_000, data_bitrate_bps=5_000_000)
+    with pytest.raises(ValueError, match="below the nominal"):
+        cycle_budget([8], 1_000_000, data_bitrate_bps=500_000)
+    with pytest.raises(ValueError, match="packed RPDOs are the classic-CAN packing"):
+        arm_cycle_frames(7, packed=True, fd=True)
+    assert cycle_budget([12, 64], 1_000_000, data_bitrate_bps=2_000_000).frames[1].fd
+
+
+def test_fd_bits_for_counts_in_nominal_bit_times():
+    counts = [0] * 65
+    counts[1], counts[8], counts[32] = 10, 70, 10
+    expect = 10 * (34 + 43 / 5) + 70 * (34 + 113 / 5) + 10 * (34 + 358 / 5)
+    assert bits_for_counts(counts, bitrate_bps=1e6, data_bitrate_bps=5e6) == pytest.approx(expect)
+    assert bits_for_counts([0, 2] + [0] * 63) == 2 * frame_bits(1)  # classic: zeros past 8 bytes are no frames
+
+
+def test_open_socketcan_for_fd_refuses_a_classic_mtu(monkeypatch):
+    monkeypatch.setattr(busmod, "socketcan_mtu", lambda ch: 16)
+    with pytest.raises(BusError, match=r"vcan0 has MTU 16, a classic-CAN-only interface; expected MTU 72 "
+                                       r"\('ip link set vcan0 mtu 72'"):
+        open_bus("socketcan:vcan0", fd=True)
+
+
+def test_fd_frames_cross_the_virtual_bus_as_fd():
+    from drivers.bus import profile_mismatch, send_frame
+    from drivers.protocol.codec import Frame
+    a, b = open_bus("virtual:fd-cross", fd=True), open_bus("virtual:fd-cross", fd=True)
+    try:
+        send_frame(a, Frame(0x1F0, bytes(range(32))), fd=True)
+        m = b.recv(1.0)
+        assert m.is_fd and m.bitrate_switch and bytes(m.data) == bytes(range(32)) and m.dlc == 32
+        assert profile_mismatch(m, fd=True) is None
+        assert "a CAN FD frame 0x1F0 [32 bytes] on a classic CAN bus profile (bus.fd: false)" in profile_mismatch(m, False)
+        send_frame(a, Frame(0x601, bytes(8)))
+        assert "a classic CAN frame 0x601 [8 bytes] on a CAN FD bus profile (bus.fd: true)" in \
+            profile_mismatch(b.recv(1.0), True)
+    finally:
+        a.shutdown()
+        b.shutdown()

@@ -241,3 +241,42 @@ def test_pdo_layout_packs_like_the_values_one_by_one_and_refuses_what_pack_value
         layout.unpack(b"\x00" * 7 + b"\x02")
     with pytest.raises(c.ProtocolError, match="only integer types"):
         c.PdoLayout([D.VISIBLE_STRING])
+
+
+# --------------------------------------------------------------------------- CAN FD profile
+
+def test_fd_lengths_are_the_sixteen_dlc_lengths_and_pad_up():
+    assert c.FD_DATA_LENGTHS == (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+    assert [c.fd_frame_length(n) for n in (0, 8, 9, 12, 13, 21, 25, 28, 33, 49, 64)] == \
+        [0, 8, 12, 12, 16, 24, 32, 32, 48, 64, 64]
+    for bad in (-1, 65):
+        with pytest.raises(ProtocolError, match="0..64 data bytes"):
+            c.fd_frame_length(bad)
+    assert c.fd_padded(b"\x01" * 9) == b"\x01" * 9 + b"\x00" * 3
+    assert c.fd_padded(b"\x01" * 8) == b"\x01" * 8
+
+
+def test_fd_arm_rpdo_golden_bytes():
+    """Per joint controlword UINT16 + torque INT16 at its scale, little-endian, in joint
+    order; 3 joints fill a 12-byte FD frame exactly, 7 joints (28 bytes) pad to 32."""
+    data = c.encode_fd_arm_rpdo([0x000F, 0x000F, 0x0002], [1.0, -0.5, 0.25], [0.01, 0.01, 0.05])
+    assert data == bytes.fromhex("0f006400" "0f00ceff" "02000500")
+    cmds = c.decode_fd_arm_rpdo(data, [0.01, 0.01, 0.05])
+    assert [m.controlword for m in cmds] == [0x0F, 0x0F, 0x02]
+    assert [m.torque for m in cmds] == pytest.approx([1.0, -0.5, 0.25])
+    seven = c.encode_fd_arm_rpdo([0x0F] * 7, [0.01 * k for k in range(1, 8)], [0.01] * 7)
+    assert seven == b"".join(bytes((0x0F, 0, k, 0)) for k in range(1, 8)) + b"\x00" * 4
+    assert c.fd_arm_rpdo_length(7) == 32 and c.fd_arm_rpdo_length(16) == 64
+
+
+def test_fd_arm_rpdo_refuses_what_does_not_fit():
+    with pytest.raises(ProtocolError, match="target torque 2: 400.0 is 40000 counts"):
+        c.encode_fd_arm_rpdo([0x0F, 0x0F], [1.0, 400.0], [0.01, 0.01])
+    with pytest.raises(ProtocolError, match="controlword 0x10000 of joint 1"):
+        c.encode_fd_arm_rpdo([0x10000], [0.0], [0.01])
+    with pytest.raises(ProtocolError, match="one controlword and one torque scale per torque"):
+        c.encode_fd_arm_rpdo([0x0F], [0.0, 0.0], [0.01, 0.01])
+    with pytest.raises(ProtocolError, match="1..16 joints"):
+        c.encode_fd_arm_rpdo([0x0F] * 17, [0.0] * 17, [0.01] * 17)
+    with pytest.raises(ProtocolError, match="CAN FD arm RPDO of 7 joints: expected 32 data bytes, got 28"):
+        c.decode_fd_arm_rpdo(b"\x00" * 28, [0.01] * 7)

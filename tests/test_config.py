@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from hil.config import (
-    ConfigError, ControllerView, controller_view, flatten, load_scenario, scenario_names,
+    ConfigError, ControllerView, controller_view, flatten, load_scenario, scenario_names, scenario_yaml,
 )
 from hil.config.schema import SCENARIO_DIR
 
@@ -196,3 +196,31 @@ def test_flatten_metadata_strings():
     assert flat["controller.impedance.stiffness"] == "[50.0, 1000.0, 1000.0]"
     assert flat["plant.drives[0].gear_ratio"] == "600.0"
     assert all(isinstance(v, str) for v in flat.values())
+
+
+def test_can_fd_keys(tmp_path):
+    """bus.fd (default false: classic CAN) and bus.data_bitrate (5 Mbit/s, CAN FD only)."""
+    s = load_scenario("lwa3-sinusoid")
+    assert s.bus.fd is False and s.bus.data_bitrate == 5_000_000
+    assert "data_bitrate" not in yaml.safe_load(scenario_yaml(s))["bus"]  # a classic file stays classic
+    fd = load_scenario("lwa3-sinusoid", ["bus.fd=true", "bus.data_bitrate=2000000"])
+    assert fd.bus.fd is True and fd.bus.data_bitrate == 2_000_000
+    back = tmp_path / "fd.yaml"
+    back.write_text(scenario_yaml(fd))
+    assert load_scenario(back).bus == fd.bus
+    assert flatten(fd)["bus.fd"] == "True" and flatten(fd)["bus.data_bitrate"] == "2000000"
+
+
+@pytest.mark.parametrize("bus,path,expected", [
+    ({"fd": True, "packed_rpdo": True}, "bus.packed_rpdo", "packed RPDOs are the classic-CAN packing"),
+    ({"data_bitrate": 2_000_000}, "bus.data_bitrate", "a data-phase bit rate exists only on CAN FD: expected "
+                                                      "bus.fd: true with it"),
+    ({"fd": True, "bitrate": 1_000_000, "data_bitrate": 800_000}, "bus.data_bitrate", "expected a value >= 1000000"),
+    ({"fd": True, "bitrate": 500_000, "data_bitrate": 9_000_000}, "bus.data_bitrate", "expected a value <= 8000000"),
+    ({"fd": "yes"}, "bus.fd", "expected true or false, got 'yes'"),
+])
+def test_can_fd_keys_refused_with_what_where_and_expected(tmp_path, bus, path, expected):
+    p = _write(tmp_path, lambda d: d.setdefault("bus", {}).update(bus))
+    e = _err(p)
+    assert e.path == path and expected in str(e), str(e)
+    assert e.line == _line_of(p, path.split(".")[1] + ":")

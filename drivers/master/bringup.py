@@ -11,7 +11,8 @@ from __future__ import annotations
 
 from typing import Iterable, Sequence
 
-from drivers.errors import BusBusyError, DriverError, NodeFault, NodeTimeout, ProtocolError, SdoAbortError
+from drivers.bus import profile_mismatch
+from drivers.errors import BusBusyError, BusError, DriverError, NodeFault, NodeTimeout, ProtocolError, SdoAbortError
 from drivers.master.state import JointInfo
 from drivers.protocol import codec as c
 from drivers.protocol import ds402
@@ -125,6 +126,8 @@ class BringUp:
             msg = self._recv(left * 1e-9)
             if msg is None or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 continue
+            if msg.is_fd != self.fd:  # the profiles are never mixed on one bus
+                raise BusError(f"controller: {profile_mismatch(msg, self.fd)}")
             cob = msg.arbitration_id
             if cob in (COB_SYNC, COB_NMT, master_hb):
                 what = {COB_SYNC: f"a SYNC (0x{COB_SYNC:03X})", COB_NMT: f"an NMT command (0x{COB_NMT:03X})"}.get(
@@ -206,7 +209,13 @@ class BringUp:
     def _configure_joint(self, nid: int) -> None:
         self._map_pdo(nid, 0x1800, 0x1A00, JOINT_TPDO1_MAP, tpdo_cob(1, nid), 1)
         self._map_pdo(nid, 0x1801, 0x1A01, JOINT_TPDO2_MAP, tpdo_cob(2, nid), 0)
-        self._map_pdo(nid, 0x1400, 0x1600, JOINT_RPDO1_MAP, rpdo_cob(1, nid), 1)
+        if self.fd:  # RPDO1 = this joint's slot (controlword + torque) of the CAN FD arm RPDO
+            slot = self.joint_ids.index(nid)
+            dummy = MappingEntry(int(DataType.UNSIGNED32), 0, 32)  # another joint's 4 bytes
+            entries = [dummy] * slot + JOINT_RPDO1_MAP + [dummy] * (len(self.joint_ids) - slot - 1)
+            self._map_pdo(nid, 0x1400, 0x1600, entries, self.fd_rpdo_cob_id, 1)
+        else:
+            self._map_pdo(nid, 0x1400, 0x1600, JOINT_RPDO1_MAP, rpdo_cob(1, nid), 1)
         # deadline monitoring (real time): on the RPDO that carries the torque every cycle;
         # with packed RPDOs, RPDO1 goes out only when the controlword changes
         rpdo_ms = 0 if self.lockstep else self.rpdo_timeout_ms

@@ -14,7 +14,7 @@ from typing import Sequence
 import can
 import numpy as np
 
-from drivers.bus import send_frame
+from drivers.bus import profile_mismatch, send_frame
 from drivers.errors import BusError, NodeFault, NodeTimeout, ProtocolError
 from drivers.master.state import ArmState
 from drivers.protocol import codec as c
@@ -59,6 +59,8 @@ class CyclicExchange:
         own |= {sdo_rx_cob(nid) for nid in self.node_ids}
         own |= set(self._rpdo_cobs)
         own |= set(self.packed_cob_ids)
+        if self.fd_rpdo_cob_id is not None:
+            own.add(self.fd_rpdo_cob_id)
         self._own = own
 
     def _dispatch(self, msg: can.Message, now: int) -> int | None:
@@ -75,7 +77,7 @@ class CyclicExchange:
             return None
         cob = msg.arbitration_id
         data = msg.data
-        self.stats.frames_rx[len(data) if len(data) <= 8 else 8] += 1
+        self.stats.frames_rx[len(data) if len(data) <= 64 else 64] += 1
         i = self._tpdo1.get(cob)
         try:
             if i is not None:
@@ -108,7 +110,7 @@ class CyclicExchange:
                 return None
             if cob in self._own:
                 self.stats.echo_ignored += 1  # our own frame echoed (udp_multicast)
-                self.stats.frames_rx[len(data) if len(data) <= 8 else 8] -= 1
+                self.stats.frames_rx[len(data) if len(data) <= 64 else 64] -= 1
                 return None
             kind, node = classify(cob)
             if node not in self.node_ids:
@@ -135,13 +137,15 @@ class CyclicExchange:
         self._produce_heartbeat(self.clock())  # also while waiting (bring-up, SDO)
         msg = self._recv(timeout_s)
         while msg is not None:
+            if msg.is_fd != self.fd and not msg.is_error_frame:  # bring-up: the profiles are never mixed
+                raise BusError(f"controller: {profile_mismatch(msg, self.fd)}")
             self._dispatch(msg, self.clock())
             msg = self._recv(0.0)
 
     # ------------------------------------------------------------------ send
     def _send(self, frame: Frame) -> None:
         """Send that raises BusError (bring-up, SDO, NMT: a refusal there ends the step)."""
-        send_frame(self.bus, frame)
+        send_frame(self.bus, frame, self.fd)
         self._sent(frame.cob_id, frame.data, None)
 
     def _sent(self, cob: int, data: bytes, t_ns: int | None) -> None:
@@ -157,7 +161,11 @@ class CyclicExchange:
         own watchdogs and the stale rule cover. :meth:`sync` gives up (BusError) once
         sends failed in consecutive cycles for longer than the stale-TPDO time ``max_stale_ms``."""
         try:
-            self.bus.send(can.Message(arbitration_id=cob, is_extended_id=False, data=data))
+            if self.fd:  # the CAN FD profile: every frame an FD frame with bit-rate switch
+                self.bus.send(can.Message(arbitration_id=cob, is_extended_id=False, data=data, is_fd=True,
+                                          bitrate_switch=True))
+            else:
+                self.bus.send(can.Message(arbitration_id=cob, is_extended_id=False, data=data))
         except (can.CanError, OSError) as exc:
             self.stats.send_failures += 1
             self._send_failed_this_cycle = True
@@ -286,9 +294,16 @@ class CyclicExchange:
         """Send the target torques (applied by the nodes at the next SYNC): one RPDO1
         (controlword + torque) per joint, or, with packed RPDOs and the steady "enable
         operation" controlword, one frame per 4 joints (a different controlword, e.g. quick
-        stop, always goes out in every joint's RPDO1)."""
+        stop, always goes out in every joint's RPDO1); on CAN FD one arm RPDO with every
+        joint's controlword and torque."""
         values = tau.tolist() if isinstance(tau, np.ndarray) else list(tau)
-        if self.packed_rpdo and controlword == ENABLE_OPERATION:
+        if self.fd:  # CAN FD: every joint's controlword and torque in one frame
+            try:
+                data = c.encode_fd_arm_rpdo([controlword] * len(values), values, self._scales)
+            except ProtocolError as exc:
+                raise ProtocolError(f"CAN FD arm RPDO: {exc}") from None
+            self._send_raw(self.fd_rpdo_cob_id, data)
+        elif self.packed_rpdo and controlword == ENABLE_OPERATION:
             for f, cob in enumerate(self.packed_cob_ids):
                 sl = slice(4 * f, 4 * f + 4)
                 try:

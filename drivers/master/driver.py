@@ -22,7 +22,7 @@ from drivers.errors import DriverError
 from drivers.master.bringup import BringUp
 from drivers.master.cyclic import CyclicExchange
 from drivers.master.state import DriverStats, JointInfo
-from drivers.protocol.constants import FT_NODE_ID, PACKED_RPDO_COB_IDS
+from drivers.protocol.constants import FD_ARM_RPDO_COB_ID, FT_NODE_ID, PACKED_RPDO_COB_IDS
 
 
 class ArmDriver(BringUp, CyclicExchange):
@@ -46,7 +46,8 @@ class ArmDriver(BringUp, CyclicExchange):
                  rx_deadline_ns: int | None = None, watchdog_s: float = 2.0, sdo_timeout_s: float = 0.5,
                  boot_timeout_s: float = 3.0, max_stale_ms: float = 20.0, rpdo_timeout_ms: int = 20,
                  sync_watchdog_ms: int = 20, heartbeat_consumer_ms: int | None = None, packed_rpdo: bool = False,
-                 packed_cob_ids: Sequence[int] = PACKED_RPDO_COB_IDS,
+                 packed_cob_ids: Sequence[int] = PACKED_RPDO_COB_IDS, fd: bool = False,
+                 fd_rpdo_cob_id: int = FD_ARM_RPDO_COB_ID,
                  clock: Callable[[], int] = time.monotonic_ns):
         self.bus = bus
         self.joint_ids = tuple(joint_ids)
@@ -75,6 +76,16 @@ class ArmDriver(BringUp, CyclicExchange):
             raise DriverError(f"packed RPDO: {len(self.joint_ids)} joints need {n_packed} COB-IDs, "
                               f"got {len(packed_cob_ids)}")
         self.packed_cob_ids = tuple(packed_cob_ids[:n_packed]) if packed_rpdo else ()
+        self.fd = fd
+        """CAN FD profile: every frame sent as an FD frame with bit-rate switch, the torques in
+        one CAN FD arm RPDO on ``fd_rpdo_cob_id`` (each joint's RPDO1 maps its slot)"""
+        if fd and packed_rpdo:
+            raise DriverError("packed RPDOs are the classic-CAN packing: with fd=True every joint's torque goes "
+                              "in the one CAN FD arm RPDO (give packed_rpdo=False)")
+        if fd and len(self.joint_ids) > 7:  # n - 1 dummy entries + 2 in the 8 of 0x1600
+            raise DriverError(f"the CAN FD arm RPDO maps into each joint's RPDO1 (8 mapping entries): at most "
+                              f"7 joints, got {len(self.joint_ids)}")
+        self.fd_rpdo_cob_id = fd_rpdo_cob_id if fd else None
         self.clock = clock
         self.stats = DriverStats()
         self.joints: list[JointInfo] = []

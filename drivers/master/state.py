@@ -64,10 +64,10 @@ class DriverStats:
     """TPDOs that arrived after their cycle's receive deadline (taken before the next SYNC)"""
     send_failures: int = 0
     """cyclic frames the interface refused (counted and dropped)"""
-    frames_tx: list = field(default_factory=lambda: [0] * 9)
-    """frames sent, by data length 0..8"""
-    frames_rx: list = field(default_factory=lambda: [0] * 9)
-    """frames received from other nodes (own echoes excluded), by data length 0..8"""
+    frames_tx: list = field(default_factory=lambda: [0] * 65)
+    """frames sent, by data length 0..64 (classic CAN: 0..8; CAN FD up to 64)"""
+    frames_rx: list = field(default_factory=lambda: [0] * 65)
+    """frames received from other nodes (own echoes excluded), by data length 0..64"""
     echo_ignored: int = 0
     foreign_ignored: int = 0
     malformed: int = 0

@@ -13,6 +13,8 @@ Layouts (DESIGN 3.2):
 - joint RPDO1: controlword UINT16, target torque INT16 @ torque scale
 - F/T TPDO1: Fx, Fy, Fz INT16 @ 0.01 N, status UINT16
 - F/T TPDO2: Tx, Ty, Tz INT16 @ 0.001 N m, counter UINT16
+- CAN FD arm RPDO (``bus.fd: true``): per joint controlword UINT16 + target torque INT16
+  @ its torque scale, in joint order, zero-padded to a valid CAN FD data length
 """
 from __future__ import annotations
 
@@ -29,10 +31,29 @@ from drivers.protocol.constants import (
 
 
 class Frame(NamedTuple):
-    """A classic CAN data frame as the codec sees it: 11-bit COB-ID and 0..8 data bytes."""
+    """A CAN data frame as the codec sees it: 11-bit COB-ID and 0..8 data bytes (classic
+    CAN), or one of :data:`FD_DATA_LENGTHS` on the CAN FD profile; whether it goes out
+    as an FD frame is the bus profile's, not the frame's."""
 
     cob_id: int
     data: bytes
+
+
+FD_DATA_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+"""The data lengths a CAN FD frame can have (DLC 0..15, ISO 11898-1:2015 table 5) [bytes]."""
+
+
+def fd_frame_length(n_bytes: int) -> int:
+    """The shortest CAN FD data length that holds ``n_bytes`` (e.g. 28 -> 32) [bytes]."""
+    if 0 <= n_bytes <= 64:
+        return next(n for n in FD_DATA_LENGTHS if n >= n_bytes)
+    raise ProtocolError(f"CAN FD frames carry 0..64 data bytes, got {n_bytes}")
+
+
+def fd_padded(data: bytes) -> bytes:
+    """``data`` zero-padded to the next valid CAN FD data length (unchanged if it is one)."""
+    n = fd_frame_length(len(data))
+    return data if n == len(data) else bytes(data).ljust(n, b"\0")
 
 
 # --------------------------------------------------------------------------- data types
@@ -651,6 +672,44 @@ def encode_packed_torques(torques: Sequence[float], torque_scales: Sequence[floa
 def decode_packed_torques(data: bytes, torque_scales: Sequence[float]) -> tuple[float, ...]:
     _need_len(data, 2 * len(torque_scales), "packed RPDO")
     return tuple(v * sc for v, sc in zip(struct.unpack(f"<{len(torque_scales)}h", data), torque_scales))
+
+
+_FD_SLOT = struct.Struct("<Hh")
+
+
+def fd_arm_rpdo_length(n_joints: int) -> int:
+    """Data length of the CAN FD arm RPDO for ``n_joints``: 4 bytes each, padded to a
+    valid CAN FD length (7 joints: 28 -> 32 bytes; at most 16 joints in 64 bytes)."""
+    if not 1 <= n_joints <= 16:
+        raise ProtocolError(f"CAN FD arm RPDO: 1..16 joints (4 bytes each in at most 64), got {n_joints}")
+    return fd_frame_length(4 * n_joints)
+
+
+def encode_fd_arm_rpdo(controlwords: Sequence[int], torques: Sequence[float],
+                       torque_scales: Sequence[float]) -> bytes:
+    """CAN FD arm RPDO: per joint, in joint order, controlword UINT16 + target torque
+    [N m] as INT16 at the joint's torque scale [N m/count]; zero bytes up to the FD
+    length (:func:`fd_arm_rpdo_length`). Joint k maps bytes 4k..4k+3 into its RPDO1,
+    with 32-bit dummy entries (0x0007) for the other joints' slots."""
+    n = len(torques)
+    if len(controlwords) != n or len(torque_scales) != n:
+        raise ProtocolError(f"CAN FD arm RPDO: one controlword and one torque scale per torque, got "
+                            f"{len(controlwords)}, {n} and {len(torque_scales)}")
+    size = fd_arm_rpdo_length(n)
+    out = bytearray(size)
+    for k, (cw, t, sc) in enumerate(zip(controlwords, torques, torque_scales)):
+        if not 0 <= cw <= 0xFFFF:
+            raise ProtocolError(f"CAN FD arm RPDO: controlword 0x{cw:X} of joint {k + 1} out of range 0..0xFFFF")
+        _FD_SLOT.pack_into(out, 4 * k, cw, _to_count(t, sc, *_I16, f"target torque {k + 1}"))
+    return bytes(out)
+
+
+def decode_fd_arm_rpdo(data: bytes, torque_scales: Sequence[float]) -> tuple[JointCommand, ...]:
+    """The joints' commands of a CAN FD arm RPDO (its length must be the padded one)."""
+    n = len(torque_scales)
+    _need_len(data, fd_arm_rpdo_length(n), f"CAN FD arm RPDO of {n} joints")
+    return tuple(JointCommand(cw, t * sc) for (cw, t), sc in
+                 zip((_FD_SLOT.unpack_from(data, 4 * k) for k in range(n)), torque_scales))
 
 
 def decode_joint_rpdo1(data: bytes, torque_scale: float) -> JointCommand:

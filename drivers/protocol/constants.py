@@ -10,6 +10,12 @@ import enum
 
 BITRATE_BPS = 1_000_000
 """Nominal bit rate (bit/s) used for bus-load accounting. vcan itself has no bit timing."""
+DATA_BITRATE_BPS = 5_000_000
+"""CAN FD data-phase bit rate (bit/s) of the FD bus profile (``bus.fd: true``), default of
+``bus.data_bitrate``: the bit-rate switch (BRS) of every FD frame this stack sends."""
+DATA_BITRATE_MAX_BPS = 8_000_000
+"""Highest data-phase bit rate accepted: ISO 11898-2:2016 specifies transceivers up to
+5 Mbit/s, SIC transceivers (CiA 601-4) reach 8 Mbit/s."""
 
 MAX_NODE_ID = 127
 SYNC_COUNTER_MAX = 240
@@ -78,6 +84,13 @@ PACKED_RPDO_COB_IDS = (0x1F0, 0x1F1)
 Outside 0x201..0x27F (every joint's RPDO1) and outside the CiA 301 restricted IDs: they
 are the TPDO1 IDs of node IDs 0x70/0x71, which this stack never assigns. See
 docs/PROTOCOL.md, "Packed RPDO"."""
+
+
+FD_ARM_RPDO_COB_ID = 0x1F0
+"""COB-ID of the CAN FD arm RPDO (``bus.fd: true``): one FD frame carrying every joint's
+controlword and target torque, each joint mapping its own slot into its RPDO1 (the
+classic packed RPDO's first COB-ID; the two are never configured together). See
+docs/PROTOCOL.md, "CAN FD profile"."""
 
 
 class NmtCommand(enum.IntEnum):

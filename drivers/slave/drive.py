@@ -42,8 +42,8 @@ _HOLDING = frozenset({(Ds402State.OPERATION_ENABLED, Command.ENABLE_OPERATION),
 class Cia402Drive(Cia301Node):
     """A CiA 402 drive in cyclic synchronous torque mode (the only mode it offers)."""
 
-    def __init__(self, node_id: int, store: ObjectStore, *, realtime: bool = False):
-        super().__init__(node_id, store, realtime=realtime)
+    def __init__(self, node_id: int, store: ObjectStore, *, realtime: bool = False, fd: bool = False):
+        super().__init__(node_id, store, realtime=realtime, fd=fd)
         self.state = Ds402State.NOT_READY_TO_SWITCH_ON
         self._latched = None
         self._last_cw = 0

@@ -52,8 +52,13 @@ class Cia301Node:
     deadline bookkeeping. Devices subclass it and fill in the hooks (``on_boot``,
     ``on_nmt_state``, ``before_sdo``, ``on_sync``, ``on_rpdo``)."""
 
-    def __init__(self, node_id: int, store: ObjectStore, *, realtime: bool = False):
+    def __init__(self, node_id: int, store: ObjectStore, *, realtime: bool = False, fd: bool = False):
         self.node_id = node_id
+        self.fd = fd
+        """CAN FD profile: frames of up to 64 data bytes, PDOs of up to 512 bits (CiA 1301),
+        an RPDO padded to a valid FD length taken as is; classic CAN: 8 bytes, 64 bits"""
+        self._max_len = 64 if fd else 8
+        self._max_pdo_bits = 8 * self._max_len
         self._sdo_rx, self._sdo_tx = sdo_rx_cob(node_id), sdo_tx_cob(node_id)
         self.store = store
         self.sdo = SdoServer(store)
@@ -108,7 +113,7 @@ class Cia301Node:
         if rtr:
             self.counters["rtr_ignored"] += 1
             return []
-        if len(data) > 8:
+        if len(data) > self._max_len:
             self.counters["malformed"] += 1
             return []
         try:
@@ -216,7 +221,8 @@ class Cia301Node:
             self.counters["rpdo_too_short"] += 1
             return []
         if len(data) > need:
-            self.counters["rpdo_too_long"] += 1
+            if not (self.fd and len(data) == c.fd_frame_length(need)):  # FD: zero padding, not too long
+                self.counters["rpdo_too_long"] += 1
             data = data[:need]
         values = pdo.layout.unpack(data)
         pdo.last_rx_ns = now_ns
@@ -269,7 +275,7 @@ class Cia301Node:
             elif self._sync_phase % ttype:
                 continue
             p.last_sent = data
-            out.append(Frame(cob & 0x7FF, data))
+            out.append(Frame(cob & 0x7FF, data if len(data) <= 8 else c.fd_padded(data)))
         return out
 
     def event_tpdo_frames(self, now_ns: int) -> list[Frame]:
@@ -323,7 +329,7 @@ class Cia301Node:
             entries = [MappingEntry.from_u32(self.store.get(p.mapping, i)) for i in range(1, value + 1)]
             for e in entries:
                 self.store.check_mappable(e, p.rx)
-            if sum(e.bits for e in entries) > 64:
+            if sum(e.bits for e in entries) > self._max_pdo_bits:
                 raise SdoAbortError(Abort.PDO_LENGTH, index=p.mapping, subindex=0)
             self.store.set(p.mapping, 0, value)
             self._refresh_pdos()

@@ -53,9 +53,11 @@ class ConfigError(ValueError):
         super().__init__(f"{where}: {path + ': ' if path else ''}{message}")
 
 
-def _f(default=dataclasses.MISSING, *, lo=None, hi=None, lo_open=False, doc="", factory=None):
-    """A schema field: range [lo, hi] (``lo_open``: lo excluded) and a one-line doc with unit."""
-    md = {"lo": lo, "hi": hi, "lo_open": lo_open, "doc": doc}
+def _f(default=dataclasses.MISSING, *, lo=None, hi=None, lo_open=False, doc="", factory=None, requires=None):
+    """A schema field: range [lo, hi] (``lo_open``: lo excluded) and a one-line doc with unit.
+    ``requires``: the name of a boolean sibling without which the key may not be given
+    (checked in the cross-checks; left out of :func:`to_plain` while the sibling is false)."""
+    md = {"lo": lo, "hi": hi, "lo_open": lo_open, "doc": doc, "requires": requires}
     if factory is not None:
         return field(default_factory=factory, metadata=md)
     return field(default=default, metadata=md)
@@ -97,7 +99,14 @@ class RobotConfig:
 class BusConfig:
     spec: str = _f("auto", doc="INTERFACE:CHANNEL or auto (DESIGN 3.1)")
     bitrate: int = _f(1_000_000, lo=10_000, hi=1_000_000, doc="nominal bit rate [bit/s] for load accounting")
-    packed_rpdo: bool = _f(False, doc="send torques in packed RPDOs (up to 4 joints per frame)")
+    packed_rpdo: bool = _f(False, doc="send torques in packed RPDOs (up to 4 joints per frame); classic CAN only")
+    fd: bool = _f(False, doc="CAN FD bus profile: every frame an FD frame with bit-rate switch, one FD arm RPDO "
+                             "carrying every joint's controlword and torque (docs/PROTOCOL.md, CAN FD profile); "
+                             "false: classic CAN")
+    data_bitrate: int = _f(5_000_000, lo=1_000_000, hi=8_000_000, requires="fd",
+                           doc="CAN FD data-phase bit rate [bit/s] for load accounting (bus.fd: true only; "
+                               "at least 1 Mbit/s, the highest nominal bus.bitrate; at most 8 Mbit/s, SIC "
+                               "transceivers)")
     heartbeat_ms: int = _f(100, lo=10, hi=10_000, doc="producer heartbeat time of every node [ms]")
     heartbeat_consumer_ms: int = _f(250, lo=20, hi=65_535,
                                     doc="heartbeat consumer time, the nodes' for the master's heartbeat (0x1016) "
@@ -452,6 +461,24 @@ def _cross_checks(ctx: _Ctx, root: yaml.Node, s: Scenario) -> None:
         if value < 2 * period_ms:
             raise ctx.err(node_at(*keys), ".".join(keys), f"expected at least two periods "
                           f"({2 * period_ms:g} ms at {s.run.rate_hz:g} Hz), got {value:g} ms")
+    def given(*keys) -> bool:
+        n = root
+        for k in keys:
+            if not isinstance(n, yaml.MappingNode):
+                return False
+            n = next((v for kn, v in n.value if kn.value == k), None)
+            if n is None:
+                return False
+        return True
+
+    if s.bus.fd and s.bus.packed_rpdo:
+        raise ctx.err(node_at("bus", "packed_rpdo"), "bus.packed_rpdo",
+                      "packed RPDOs are the classic-CAN packing; with bus.fd: true every joint's torque goes in "
+                      "the one CAN FD arm RPDO: expected bus.packed_rpdo: false (or bus.fd: false)")
+    if not s.bus.fd and given("bus", "data_bitrate"):
+        raise ctx.err(node_at("bus", "data_bitrate"), "bus.data_bitrate",
+                      "a data-phase bit rate exists only on CAN FD: expected bus.fd: true with it "
+                      "(classic CAN has one bit rate, bus.bitrate)")
     if s.bus.heartbeat_consumer_ms < 2 * s.bus.heartbeat_ms:
         raise ctx.err(node_at("bus", "heartbeat_consumer_ms"), "bus.heartbeat_consumer_ms",
                       f"expected at least 2 x bus.heartbeat_ms ({2 * s.bus.heartbeat_ms} ms), so that one late "
@@ -691,7 +718,8 @@ def to_plain(obj: Any) -> Any:
     """A config dataclass as plain YAML values (dicts, lists, scalars), internal fields left out."""
     if dataclasses.is_dataclass(obj):
         return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)
-                if not f.metadata.get("internal")}
+                if not f.metadata.get("internal")
+                and (not f.metadata.get("requires") or getattr(obj, f.metadata["requires"]))}
     if isinstance(obj, tuple):
         return [to_plain(x) for x in obj]
     return obj
