@@ -3,6 +3,7 @@ refused transitions, SDO aborts surfaced, a node that never boots, faults."""
 from __future__ import annotations
 
 import itertools
+import re
 import time
 
 import numpy as np
@@ -11,7 +12,7 @@ import pytest
 from drivers.bus import open_bus
 from drivers.master.driver import ArmDriver
 from drivers.protocol.ds402 import Ds402State
-from drivers.errors import NodeFault, NodeTimeout, SdoAbortError
+from drivers.errors import BusError, NodeFault, NodeTimeout, SdoAbortError
 from drivers.protocol.constants import Abort
 from hil.config import load_scenario
 from sim_target.arm import SimArm
@@ -35,7 +36,7 @@ def rig(request):
     runner.start()
     drv = ArmDriver(bus, scen.robot.joint_ids, scen.robot.ft_node_id, period_ns=scen.run.period_ns,
                     lockstep=lockstep, boot_timeout_s=params.get("boot_timeout_s", 3.0),
-                    packed_rpdo=params.get("packed", False))
+                    packed_rpdo=params.get("packed", False), fd=params.get("master_fd", scen.bus.fd))
     yield drv, arm, runner
     runner.stop()
     sim_bus.shutdown()
@@ -105,6 +106,54 @@ def test_packed_rpdo_carries_every_joints_torque_in_one_frame_per_four_joints(ri
     drv.quick_stop()
     drv.collect()
     assert all(j.state is Ds402State.QUICK_STOP_ACTIVE for j in arm.joints)
+
+
+@pytest.mark.parametrize("rig", [{"overrides": ["bus.fd=true"]},
+                                 {"overrides": ["bus.fd=true"], "scenario": "planar-ideal"}], indirect=True)
+def test_fd_arm_rpdo_configured_over_sdo_carries_every_joint_in_one_fd_frame(rig):
+    """CAN FD profile: each joint's RPDO1 is mapped at bring-up over SDO to its slot of the
+    one arm RPDO 0x1F0 (32-bit dummies for the other joints); every frame on the bus is an
+    FD frame with bit-rate switch; the torques and a quick stop arrive through it."""
+    drv, arm, runner = rig
+    sniff = open_bus(f"virtual:{runner.bus.channel_id}", fd=True)
+    drv.bring_up()
+    n = len(drv.joint_ids)
+    for k, j in enumerate(arm.joints):
+        assert j.store.get(0x1400, 1) == 0x1F0 and j.store.get(0x1400, 2) == 1
+        entries = [j.store.get(0x1600, s) for s in range(1, j.store.get(0x1600, 0) + 1)]
+        assert entries == [0x0007_0020] * k + [0x6040_0010, 0x2003_0010] + [0x0007_0020] * (n - 1 - k)
+    sent = []
+    drv.frame_tap = lambda t, cob, data, tx: sent.append((cob, len(data))) if tx else None
+    scales = np.array([j.torque_scale for j in drv.joints])
+    tau = np.linspace(1.0, 3.0, n) * scales * 100
+    drv.sync(); drv.collect(); drv.send_torques(tau)
+    drv.sync(); drv.collect()
+    assert np.all(np.abs([io.tau_command for io in arm.joint_io] - tau) <= 0.5 * scales + 1e-12)  # +-1/2 count
+    assert [x for x in sent if x[0] != 0x080] == [(0x1F0, 4 * n if n == 3 else 32)]
+    assert not any(j.counters["rpdo_too_short"] or j.counters["rpdo_too_long"] or j.counters["malformed"]
+                   for j in arm.joints)
+    drv.quick_stop()
+    drv.collect()
+    assert all(j.state is Ds402State.QUICK_STOP_ACTIVE for j in arm.joints)
+    seen = []
+    while (m := sniff.recv(0.0)) is not None:
+        seen.append(m)
+    sniff.shutdown()
+    assert len(seen) > 100 and all(m.is_fd and m.bitrate_switch for m in seen)
+    assert runner.profile_refused == 0
+
+
+@pytest.mark.parametrize("rig,got,want", [
+    ({"overrides": ["bus.fd=true"], "master_fd": False}, "a CAN FD", "classic CAN bus profile (bus.fd: false)"),
+    ({"master_fd": True}, "a classic CAN", "CAN FD bus profile (bus.fd: true)"),
+], indirect=["rig"])
+def test_the_two_profiles_are_never_mixed_on_one_bus(rig, got, want):
+    """A master of one profile and nodes of the other: the bring-up stops at the first
+    frame of the other profile (the nodes' boot-up), naming it and what was expected."""
+    drv, arm, _ = rig
+    with pytest.raises(BusError, match=f"{got} frame 0x7[0-9A-F]{{2}} \\[1 bytes\\] on a {re.escape(want)}"):
+        drv.bring_up()
+    assert all(n.nmt.name == "PRE_OPERATIONAL" for n in arm.nodes)  # nothing was configured
 
 
 @pytest.mark.parametrize("rig", [{"wire_time": True}], indirect=True)

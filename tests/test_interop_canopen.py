@@ -380,3 +380,32 @@ def test_the_documented_canopen_example_drives_a_joint(network):
     assert all(brake for st, _, brake in applied if st is Ds402State.OPERATION_ENABLED)
     assert joint.state is Ds402State.SWITCH_ON_DISABLED and not joint.io.brake_released
     assert joint.store.get(0x6061) == 10
+
+
+def test_canopen_is_refused_by_a_can_fd_target_with_a_clear_message(capfd):
+    """canopen speaks classic CAN only: a target on the CAN FD profile (bus.fd: true) takes
+    none of its frames, and says so once on stderr (what came, what it expects, why)."""
+    scen = load_scenario("lwa3-sinusoid", ["bus.fd=true"])
+    arm = SimArm(scen, lockstep=True)
+    sim_bus = open_bus("virtual:interop-fd", fd=True)
+    runner = SimRunner(sim_bus, arm).start()
+    net = canopen.Network()
+    net.connect(interface="virtual", channel="interop-fd")
+    try:
+        node = net.add_node(1, JOINT_EDS)
+        node.sdo.RESPONSE_TIMEOUT = 0.3
+        node.sdo.MAX_RETRIES = 1
+        with pytest.raises(canopen.SdoCommunicationError):
+            node.sdo.upload(0x1000, 0)
+        net.nmt.state = "OPERATIONAL"
+        time.sleep(0.1)
+    finally:
+        net.disconnect()
+        runner.stop()
+        sim_bus.shutdown()
+    assert runner.profile_refused >= 2 and runner.frames_in == 0
+    assert all(n.nmt.name == "PRE_OPERATIONAL" for n in arm.nodes)  # the NMT start was not taken either
+    err = capfd.readouterr().err
+    assert err.count("sim target: refused a classic CAN frame 0x601 [8 bytes] on a CAN FD bus profile "
+                     "(bus.fd: true)") == 1
+    assert "the canopen package speaks classic CAN only" in err and "expected CAN FD frames only" in err
