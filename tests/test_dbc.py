@@ -14,13 +14,14 @@ import pytest
 from drivers.protocol import codec as c
 from drivers.protocol.dbc import DBC_DIR, build_database, differences, load, scale_and_unit, signal_name
 from drivers.protocol.od import joint_dictionary
-from sim_target.dbc import ROBOT_SCENARIOS, bus_nodes, generate
+from sim_target.dbc import DBC_NAMES, bus_nodes, generate
 
 
-@pytest.fixture(scope="module", params=sorted(ROBOT_SCENARIOS))
+@pytest.fixture(scope="module", params=sorted(DBC_NAMES))
 def robot(request):
+    """(file stem, nodes, expected database): each robot on classic CAN and on CAN FD (``_fd``)."""
     nodes = bus_nodes(request.param)
-    return request.param, nodes, build_database(nodes)
+    return request.param, nodes, build_database(nodes, fd=request.param.endswith("_fd"))
 
 
 def test_shipped_dbc_is_generated_from_the_dictionaries(robot):
@@ -42,9 +43,19 @@ def test_cantools_loads_the_shipped_file_into_the_same_messages(robot):
             == n.od.entry(0x2000, 0).default / 1e6
         assert {s.name for s in db.get_message_by_frame_id(0x280 + n.node_id).signals} == {
             "Statusword", "ErrorRegister", "ModesOfOperationDisplay"}
-        assert {s.name for s in db.get_message_by_frame_id(0x200 + n.node_id).signals} == {
-            "Controlword", "TargetTorque"}
-    assert len(db.messages) == 3 + 2 * len(nodes) + 3 * len(joints) + 2 + math.ceil(len(joints) / 4)
+        if name.endswith("_fd"):  # RPDO1 remapped into the FD arm RPDO
+            assert 0x200 + n.node_id not in {m.frame_id for m in db.messages}
+        else:
+            assert {s.name for s in db.get_message_by_frame_id(0x200 + n.node_id).signals} == {
+                "Controlword", "TargetTorque"}
+    if name.endswith("_fd"):
+        assert len(db.messages) == 3 + 2 * len(nodes) + 2 * len(joints) + 2 + 1
+        assert all(m.is_fd for m in db.messages) and db.dbc.attributes["BusType"].value == "CAN FD"
+        arm = db.get_message_by_frame_id(0x1F0)
+        assert arm.length == c.fd_arm_rpdo_length(len(joints)) and len(arm.signals) == 2 * len(joints)
+    else:
+        assert len(db.messages) == 3 + 2 * len(nodes) + 3 * len(joints) + 2 + math.ceil(len(joints) / 4)
+        assert not any(m.is_fd for m in db.messages)
 
 
 @pytest.mark.parametrize("edit, names", [
@@ -72,8 +83,18 @@ def test_a_syntax_error_is_caught(tmp_path, robot):
         load(bad)
 
 
+def test_a_classic_frame_in_an_fd_dbc_is_caught_and_named(tmp_path):
+    text = (DBC_DIR / "lwa3_fd.dbc").read_text(encoding="ascii")
+    assert 'BA_ "VFrameFormat" BO_ 385 14;' in text
+    bad = tmp_path / "classic.dbc"
+    bad.write_text(text.replace('BA_ "VFrameFormat" BO_ 385 14;\n', ""), encoding="ascii")
+    assert differences(load(bad), build_database(bus_nodes("lwa3"), fd=True)) == [
+        "message 0x181 Joint1_TPDO1: a classic CAN frame, expected a CAN FD frame"]
+
+
 def test_cantools_decodes_the_codecs_frames_within_quantization(robot):
-    _, nodes, db = robot
+    name, nodes, db = robot
+    fd = name.endswith("_fd")
     rng = np.random.default_rng(7)
     joints = [n for n in nodes if n.od.device == "joint"]
     scales = []
@@ -87,13 +108,21 @@ def test_cantools_decodes_the_codecs_frames_within_quantization(robot):
             assert abs(got["VelocityActualValue"] - dq) <= c.VELOCITY_SCALE / 2 + 1e-12
             assert abs(got["TorqueActualValue"] - tau) <= scale / 2 + 1e-12
             cw = int(rng.integers(0, 0x10000))
-            got = db.decode_message(0x200 + n.node_id, c.encode_joint_rpdo1(cw, tau, scale))
-            assert got["Controlword"] == cw and abs(got["TargetTorque"] - tau) <= scale / 2 + 1e-12
+            if not fd:
+                got = db.decode_message(0x200 + n.node_id, c.encode_joint_rpdo1(cw, tau, scale))
+                assert got["Controlword"] == cw and abs(got["TargetTorque"] - tau) <= scale / 2 + 1e-12
         got = db.decode_message(0x280 + n.node_id, c.encode_joint_tpdo2(0x0237, 0x11, 10), decode_choices=False)
         assert (got["Statusword"], got["ErrorRegister"], got["ModesOfOperationDisplay"]) == (0x0237, 0x11, 10)
         assert str(db.decode_message(0x280 + n.node_id, c.encode_joint_tpdo2(0x0237, 0, 10))[
             "ModesOfOperationDisplay"]) == "CyclicSynchronousTorque"
-    for f in range(math.ceil(len(joints) / 4)):
+    if fd:
+        cws = [int(x) for x in rng.integers(0, 0x10000, len(joints))]
+        tau = rng.uniform(-50, 50, len(joints)) * np.array(scales)
+        got = db.decode_message(0x1F0, c.encode_fd_arm_rpdo(cws, tau, scales))
+        for k, n in enumerate(joints):
+            assert got[f"Controlword{n.name}"] == cws[k]
+            assert abs(got[f"TargetTorque{n.name}"] - tau[k]) <= scales[k] / 2 + 1e-12
+    for f in range(0 if fd else math.ceil(len(joints) / 4)):
         group = joints[4 * f:4 * f + 4]
         tau = rng.uniform(-50, 50, len(group)) * np.array(scales[4 * f:4 * f + 4])
         got = db.decode_message(0x1F0 + f, c.encode_packed_torques(tau, scales[4 * f:4 * f + 4]))

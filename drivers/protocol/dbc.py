@@ -9,6 +9,11 @@ node has (NMT, SYNC, EMCY, heartbeat) and the optional packed torque RPDOs. The 
 files in ``drivers/dbc/`` are written by ``python -m sim_target.dbc`` from the sim target's
 own node dictionaries (per-joint torque scales included) and checked by
 ``tests/test_dbc.py``. SDO frames are not described: they are a protocol, not signals.
+
+The CAN FD profile (``bus.fd: true``) has its own file per robot (``<robot>_fd.dbc``,
+``build_database(nodes, fd=True)``): bus type "CAN FD", every message an FD frame
+(``VFrameFormat`` StandardCAN_FD, bit-rate switch), and the one FD arm RPDO that the
+master maps into every joint's RPDO1 in place of the per-joint RPDO1 messages.
 """
 from __future__ import annotations
 
@@ -19,12 +24,16 @@ from typing import Sequence
 
 import cantools
 from cantools.database.can import Database, Message, Node, Signal
+from cantools.database.can.formats.dbc import DbcSpecifics
+from cantools.database.can.formats.dbc.dbc_attribute import DbcAttribute
+from cantools.database.can.formats.dbc.dbc_attribute_definition import DbcAttributeDefinition
 from cantools.database.conversion import BaseConversion
 
 from drivers.protocol import codec as c
 from drivers.protocol.codec import DataType, MappingEntry
 from drivers.protocol.constants import (
-    COB_NMT, COB_SYNC, MASTER_NODE_ID, PACKED_RPDO_COB_IDS, HeartbeatState, emcy_cob, heartbeat_cob,
+    COB_NMT, COB_SYNC, FD_ARM_RPDO_COB_ID, MASTER_NODE_ID, PACKED_RPDO_COB_IDS, HeartbeatState, emcy_cob,
+    heartbeat_cob, rpdo_cob,
 )
 from drivers.protocol.od import DUMMY_TYPES, MODE_CST, PDO_COB_INVALID, Entry, ObjectDictionary
 
@@ -204,25 +213,55 @@ def packed_rpdo_messages(nodes: Sequence[BusNode]) -> list[Message]:
     return out
 
 
-def build_database(nodes: Sequence[BusNode]) -> Database:
-    """The DBC database of one bus."""
+def fd_arm_rpdo_message(nodes: Sequence[BusNode]) -> Message:
+    """The CAN FD arm RPDO (``bus.fd``): per joint, in joint order, its controlword and
+    target torque at its torque scale, 4 bytes each, padded to a valid FD length; each
+    joint maps its slot into its RPDO1 at bring-up (32-bit dummies for the others)."""
+    joints = [n for n in nodes if n.od.device == "joint"]
+    sigs = []
+    for k, n in enumerate(joints):
+        sigs.append(_signal(f"Controlword{n.name}", 32 * k, n.od.entry(0x6040, 0), n.od, [n.name],
+                            comment=f"0x6040 Controlword of node {n.node_id}"))
+        sigs.append(_signal(f"TargetTorque{n.name}", 32 * k + 16, n.od.entry(0x2003, 0), n.od, [n.name],
+                            comment=f"0x2003 Target torque (PDO) of node {n.node_id}"))
+    return Message(FD_ARM_RPDO_COB_ID, "ArmRpdoFD", c.fd_arm_rpdo_length(len(joints)), sigs, senders=[MASTER],
+                   is_fd=True, comment="CAN FD arm RPDO (bus.fd: true): every joint's controlword and target torque, "
+                                       "transmission type 1; mapped into each joint's RPDO1")
+
+
+_BUS_TYPE = DbcAttributeDefinition("BusType", default_value="", kind=None, type_name="STRING")
+"""the database attribute by which DBC tools (and cantools' writer) tell a CAN FD bus"""
+
+
+def build_database(nodes: Sequence[BusNode], fd: bool = False) -> Database:
+    """The DBC database of one bus; ``fd``: the CAN FD profile (every message an FD frame,
+    the FD arm RPDO in place of the joints' RPDO1 and of the packed RPDOs)."""
     ids = [n.node_id for n in nodes]
     if len(set(ids)) != len(ids):
         raise ValueError(f"DBC: node ids {ids} are not unique")
-    messages = service_messages(nodes) + packed_rpdo_messages(nodes)
+    messages = service_messages(nodes) + ([fd_arm_rpdo_message(nodes)] if fd else packed_rpdo_messages(nodes))
     for n in nodes:
-        messages += pdo_messages(n)
+        pdos = pdo_messages(n)
+        if fd and n.od.device == "joint":  # its RPDO1 is remapped to its slot of the FD arm RPDO
+            pdos = [m for m in pdos if m.frame_id != rpdo_cob(1, n.node_id)]
+        messages += pdos
     messages.sort(key=lambda m: m.frame_id)
+    specifics = None
+    if fd:
+        for m in messages:
+            m.is_fd = True
+        specifics = DbcSpecifics(attributes={"BusType": DbcAttribute("CAN FD", _BUS_TYPE)},
+                                 attribute_definitions={"BusType": _BUS_TYPE})
     db = Database(messages=messages, nodes=[Node(MASTER, comment="the CANopen master (NMT, SYNC)")]
                   + [Node(n.name, comment=f"node {n.node_id}: {n.od.device}") for n in nodes],
-                  version="")
+                  version="", dbc_specifics=specifics)
     db.refresh()
     return db
 
 
-def generate_dbc(nodes: Sequence[BusNode]) -> str:
+def generate_dbc(nodes: Sequence[BusNode], fd: bool = False) -> str:
     """The DBC text (cantools writes CRLF; the shipped files use LF like the rest of the repo)."""
-    return build_database(nodes).as_dbc_string().replace("\r\n", "\n")
+    return build_database(nodes, fd).as_dbc_string().replace("\r\n", "\n")
 
 
 def differences(shipped: Database, expected: Database) -> list[str]:
@@ -240,6 +279,9 @@ def differences(shipped: Database, expected: Database) -> list[str]:
         where = f"message 0x{fid:03X} {e.name}"
         if (g.name, g.length) != (e.name, e.length):
             out.append(f"{where}: name/length {g.name}/{g.length}, expected {e.name}/{e.length}")
+        if g.is_fd != e.is_fd:
+            out.append(f"{where}: {'a CAN FD' if g.is_fd else 'a classic CAN'} frame, expected "
+                       f"{'a CAN FD' if e.is_fd else 'a classic CAN'} frame")
         es = {s.name: s for s in e.signals}
         gs = {s.name: s for s in g.signals}
         for name in sorted(es.keys() ^ gs.keys()):
