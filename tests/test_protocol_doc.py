@@ -59,3 +59,21 @@ def test_the_can_utils_recipe_does_what_it_says():
     assert arm.joints[2].state.value == "operation enabled"
     arm.handle(0x080, b"\x02", 7_000_000)  # the RPDO1 of the recipe is applied at the next SYNC
     assert arm.joints[2].store.get(0x2003) == 1000
+
+
+def test_can_fd_profile_numbers():
+    from drivers.budget import fd_frame_bits, largest_rate_hz
+    from drivers.protocol.constants import FD_ARM_RPDO_COB_ID
+    assert f"| CAN FD arm RPDO (`bus.fd: true`) | 0x{FD_ARM_RPDO_COB_ID:X} |" in TEXT
+    assert (f"SYNC (1 byte) {' + '.join(map(str, fd_frame_bits(1)))}, TPDO (8 bytes) "
+            f"{' + '.join(map(str, fd_frame_bits(8)))}, lwa3 arm RPDO (32 bytes) "
+            f"{' + '.join(map(str, fd_frame_bits(32)))}") in " ".join(TEXT.split())
+    for n in (3, 7):
+        b = arm_cycle_budget(n, 1_000_000, fd=True)
+        assert f"{b.bits_worst:g} | {b.load_worst:.1%} |" in TEXT, (n, b.bits_worst, b.load_worst)
+    text = " ".join(TEXT.split())
+    assert (f"lwa3 {int(largest_rate_hz(7, fd=True))} Hz, planar3 {int(largest_rate_hz(3, fd=True))} Hz (2 Mbit/s "
+            f"data: {int(largest_rate_hz(7, fd=True, data_bitrate_bps=2_000_000))} Hz, "
+            f"{int(largest_rate_hz(3, fd=True, data_bitrate_bps=2_000_000))} Hz; 8 Mbit/s: "
+            f"{int(largest_rate_hz(7, fd=True, data_bitrate_bps=8_000_000))} Hz, "
+            f"{int(largest_rate_hz(3, fd=True, data_bitrate_bps=8_000_000))} Hz)") in text
