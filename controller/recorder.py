@@ -42,7 +42,7 @@ if TYPE_CHECKING:
     from controller.api import Command, Internals, LoopTiming, Wrench
 
 REC_CYCLE, REC_EVENT, REC_FRAME, REC_META, REC_PIECE, REC_CYCLE_INTERNALS = 1, 2, 3, 4, 5, 6
-_FRAME = struct.Struct("<HBB8s")  # COB-ID, flags (bit 0: sent by us), length, data
+_FRAME = struct.Struct("<HBB64s")  # COB-ID, flags (bit 0: sent by us), length, data (CAN FD: up to 64 bytes)
 _HDR = struct.Struct("<BIqq")  # type, payload length, cycle, log time [ns]
 _PIECE = struct.Struct("<BHH")  # a piece of a larger record: its type, piece index, piece count
 PIECE_BYTES = select.PIPE_BUF - _HDR.size - _PIECE.size
@@ -597,7 +597,7 @@ class Recorder:
 
     def frame(self, cycle: int, t_ns: int, cob_id: int, data: bytes, transmitted: bool) -> bool:
         """One raw CAN frame for /can/frames (only recorded when enabled)."""
-        payload = _FRAME.pack(cob_id & 0xFFFF, int(transmitted), len(data), bytes(data[:8]))
+        payload = _FRAME.pack(cob_id & 0xFFFF, int(transmitted), len(data), bytes(data[:64]))
         return self._send(REC_FRAME, cycle, t_ns, payload)
 
     def event(self, cycle: int, t_ns: int, level: str, text: str) -> bool:

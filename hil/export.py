@@ -63,14 +63,16 @@ def read_frames(path: str | Path) -> tuple[list[can.Message], dict[str, dict[str
         raise ExportError(f"export: {path} has no {lf.CAN_FRAMES.name} topic: record the frames with "
                           f"'hil run --record-frames' (or bus.record_frames: true in the scenario)")
     t0_ns = int(metadata.get("clock", {}).get("t0_monotonic_ns", "0"))
-    return [_message(m, t0_ns, path, i) for i, m in enumerate(raw)], metadata, complete
+    fd = metadata.get("config", {}).get("bus.fd") == "True"  # the CAN FD profile: every frame FD, with BRS
+    return [_message(m, t0_ns, path, i, fd) for i, m in enumerate(raw)], metadata, complete
 
 
-def _message(m: dict, t0_ns: int, path: Path, i: int) -> can.Message:
+def _message(m: dict, t0_ns: int, path: Path, i: int, fd: bool = False) -> can.Message:
     try:
         data = bytes.fromhex(m["data"])
         return can.Message(timestamp=(t0_ns + int(m["timestamp_ns"])) * 1e-9, arbitration_id=int(m["id"]),
-                           is_extended_id=False, dlc=len(data), data=data, is_rx=m["direction"] != "tx")
+                           is_extended_id=False, dlc=len(data), data=data, is_rx=m["direction"] != "tx",
+                           is_fd=fd, bitrate_switch=fd)
     except (KeyError, ValueError, TypeError) as exc:
         raise ExportError(f"export: {path}: /can/frames message {i} is malformed ({type(exc).__name__}: {exc}); "
                           f"expected id, data (hex), timestamp_ns and direction") from None
