@@ -183,3 +183,37 @@ def test_a_new_sync_cob_id_and_a_remapped_tpdo_cob_id_take_effect_at_once(joint)
     joint.handle(0x000, bytes([0x82, NID]), 7 * MS)  # reset communication: the defaults
     start(joint, 8 * MS)
     assert 0x180 + NID in [f.cob_id for f in joint.handle(0x080, b"\x04", 9 * MS)]
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_pdo_length_limit_and_padding_follow_the_bus_profile(fd):
+    """Classic CAN: a mapping over 64 bits is refused (0x06040042), a frame over 8 bytes is
+    malformed. CAN FD (CiA 1301): up to 512 bits; a 10-byte TPDO goes out padded to 12
+    bytes, an RPDO padded to the next FD length is taken without complaint."""
+    j = JointNode(NID, JointParams(), JointIO(), period_ns=MS, fd=fd)
+    j.power_on(0)
+    u32 = lambda v: struct.pack("<I", v)
+    assert sdo_write(j, 0x1800, 1, u32(0x8000_0000 | 0x180 + NID), 0)[0] == 0
+    assert sdo_write(j, 0x1A00, 0, b"\x00", 0)[0] == 0
+    for k, e in enumerate((0x6064_0020, 0x606C_0020, 0x2002_0010), 1):  # 80 bits: q, dq (INT32), tau
+        assert sdo_write(j, 0x1A00, k, u32(e), 0)[0] == 0
+    assert sdo_write(j, 0x1A00, 0, b"\x03", 0)[0] == (0 if fd else 0x06040042)
+    if not fd:
+        assert j.handle(0x200 + NID, bytes(12), 0) == [] and j.counters["malformed"] == 1
+        return
+    assert sdo_write(j, 0x1800, 1, u32(0x180 + NID), 0)[0] == 0
+    start(j, 0)
+    tpdo1 = [f for f in j.handle(0x080, b"\x01", MS) if f.cob_id == 0x180 + NID]
+    assert len(tpdo1) == 1 and len(tpdo1[0].data) == 12 and tpdo1[0].data[10:] == b"\0\0"
+    # RPDO1 mapped to 10 bytes (dummies of 32 and 16 bits, controlword, torque): 12 on the wire
+    assert sdo_write(j, 0x1400, 1, u32(0x8000_0000 | 0x1F0), 0)[0] == 0
+    assert sdo_write(j, 0x1600, 0, b"\x00", 0)[0] == 0
+    for k, e in enumerate((0x0007_0020, 0x0006_0010, 0x6040_0010, 0x2003_0010), 1):
+        assert sdo_write(j, 0x1600, k, u32(e), 0)[0] == 0
+    assert sdo_write(j, 0x1600, 0, b"\x04", 0)[0] == 0
+    assert sdo_write(j, 0x1400, 1, u32(0x1F0), 0)[0] == 0
+    j.handle(0x1F0, bytes(6) + struct.pack("<Hh", 0x06, 123) + bytes(2), 2 * MS)  # 10 mapped + 2 padding
+    j.handle(0x080, b"\x02", 2 * MS)  # synchronous: latched at the next SYNC
+    assert j.store.get(0x2003) == 123 and j.counters["rpdo_too_long"] == 0
+    j.handle(0x1F0, bytes(6) + struct.pack("<Hh", 0x06, 124) + bytes(6), 3 * MS)  # 16: beyond the padding
+    assert j.counters["rpdo_too_long"] == 1 and j.counters["malformed"] == 0
