@@ -369,22 +369,27 @@ def measured_bus_load(stats, duration_ns: int, bitrate_bps: int, *, cycles: int,
     bits_w, bits_n = bits_for_counts(counts, True, **kw), bits_for_counts(counts, False, **kw)
     duration_ns = max(duration_ns, 1)
     secs = duration_ns * 1e-9
-    return {"frames": sum(counts), "frames_tx": sum(stats.frames_tx), "frames_rx": sum(stats.frames_rx),
-            "duration_s": round(secs, 3), "cycles": cycles, "bitrate_bps": bitrate_bps,
-            "bits_per_s_worst": round(bits_w / secs), "bits_per_s_nominal": round(bits_n / secs),
-            "load_worst": round(load_fraction(bits_w, duration_ns, bitrate_bps), 4),
-            "load_nominal": round(load_fraction(bits_n, duration_ns, bitrate_bps), 4),
-            "late_frames": stats.late_frames, "send_failures": stats.send_failures,
-            "error_frames": stats.counters.get("error_frames", 0), "foreign_ignored": stats.foreign_ignored,
-            "malformed": stats.malformed, "duplicate_tpdo": stats.counters.get("duplicate_tpdo", 0),
-            "implausible_jump": stats.counters.get("implausible_jump", 0)}
+    out = {"frames": sum(counts), "frames_tx": sum(stats.frames_tx), "frames_rx": sum(stats.frames_rx),
+           "duration_s": round(secs, 3), "cycles": cycles, "bitrate_bps": bitrate_bps,
+           "bits_per_s_worst": round(bits_w / secs), "bits_per_s_nominal": round(bits_n / secs),
+           "load_worst": round(load_fraction(bits_w, duration_ns, bitrate_bps), 4),
+           "load_nominal": round(load_fraction(bits_n, duration_ns, bitrate_bps), 4),
+           "late_frames": stats.late_frames, "send_failures": stats.send_failures,
+           "error_frames": stats.counters.get("error_frames", 0), "foreign_ignored": stats.foreign_ignored,
+           "malformed": stats.malformed, "duplicate_tpdo": stats.counters.get("duplicate_tpdo", 0),
+           "implausible_jump": stats.counters.get("implausible_jump", 0)}
+    if data_bitrate_bps is not None:  # the CAN FD profile (classic results keep their keys)
+        out["data_bitrate_bps"] = data_bitrate_bps
+    return out
 
 
 def describe_bus_load(b: dict) -> str:
     """One line for a :func:`measured_bus_load` result."""
     return (f"bus load measured {100 * b['load_worst']:.1f}% worst-case stuffing "
             f"({100 * b['load_nominal']:.1f}% nominal), {b['frames']} frames in {b['duration_s']:g} s at "
-            f"{b['bitrate_bps'] / 1e6:g} Mbit/s; {b['late_frames']} late, {b['send_failures']} send failures, "
+            f"{b['bitrate_bps'] / 1e6:g} Mbit/s"
+            + (f" nominal, CAN FD data phase at {b['data_bitrate_bps'] / 1e6:g} Mbit/s" if "data_bitrate_bps" in b else "")
+            + f"; {b['late_frames']} late, {b['send_failures']} send failures, "
             f"{b['error_frames']} error frames, {b['foreign_ignored']} foreign, {b['malformed']} malformed")
 
 

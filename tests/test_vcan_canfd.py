@@ -93,3 +93,26 @@ def test_fd_bring_up_and_cycles_at_1khz_between_two_processes(tmp_path, python_e
     assert np.all(counts == np.round(tau / scales))
     assert not any(0x201 <= cob <= 0x207 for cob, _ in parsed)  # no classic per-joint RPDO1
     assert sum(1 for cob, d in parsed if 0x181 <= cob <= 0x187 and len(d) == 8) >= 7 * n_cycles
+
+
+def test_daemon_and_sim_target_on_fd_vcan0_until_sigterm(tmp_path, python_exe, fd_vcan):
+    """``python -m sim_target`` and ``python -m controller`` with one FD scenario file on
+    vcan0 (MTU 72): the daemon reports the FD model load, runs, stops clean on SIGTERM, and
+    its measured load is the FD count of the frames it exchanged."""
+    from helpers import vcan_run
+    from mcap.reader import make_reader
+    scen_file = tmp_path / "fd.yaml"
+    scen_file.write_text(scenario_yaml(load_scenario("planar-ideal", ["bus.fd=true", "run.rate_hz=1000"])))
+    out = tmp_path / "run.mcap"
+    with vcan_run(python_exe, str(scen_file), "planar3", out) as ctl:
+        time.sleep(3.0)
+        ctl.send_signal(signal.SIGTERM)
+        out_s, err_s = ctl.communicate(timeout=120)
+    assert ctl.returncode == 0, err_s
+    assert "nominal, CAN FD data phase at 5 Mbit/s" in out_s, out_s  # the measured load's line
+    with out.open("rb") as fh:
+        meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
+    assert meta["config"]["bus.fd"] == "True" and meta["bus_load"]["data_bitrate_bps"] == "5000000"
+    assert int(meta["bus_load"]["cycles"]) > 100
+    # lock-step: the load per simulated second; the FD model's 34.8% plus the heartbeats
+    assert 0.348 <= float(meta["bus_load"]["load_worst"]) <= 0.37
