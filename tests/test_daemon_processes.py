@@ -74,7 +74,9 @@ def run_realtime(attempt, *, expect_fault: bool, tries: int = 3):
     otherwise) is the machine's only if the stall probes saw a stall of at least
     STALL_EXPLAINS_MS just before it: that attempt is reported, with the stall, and the run
     is made again, at most ``tries`` times in all. Any other such fault fails the test at
-    once: the stack faulted on its own."""
+    once: the stack faulted on its own. When every attempt's fault was the machine's, the
+    test is skipped with the reasons (it cannot judge the stack here), or fails under
+    REQUIRE_REALTIME=1."""
     reasons: list[str] = []
     for k in range(tries):
         res, out = attempt(k)
@@ -94,7 +96,14 @@ def run_realtime(attempt, *, expect_fault: bool, tries: int = 3):
         assert stall >= STALL_EXPLAINS_MS, reason + f" (under {STALL_EXPLAINS_MS:g} ms: the stack's fault, not the machine's)"
         print(reason)
         reasons.append(reason)
-    pytest.fail(f"all {tries} attempts ended in faults the machine caused: {reasons}")
+    # every attempt was the machine's: on this machine, now, real time cannot be judged (a
+    # host that takes the VM's CPUs away for 100 ms at a time; see docs/BENCHMARKS.md). Not
+    # a pass and not the stack's failure: a skip that says so with the evidence, and a
+    # failure where real time is required (REQUIRE_REALTIME=1, like REQUIRE_VCAN=1)
+    msg = f"all {tries} attempts ended in faults the machine caused: {reasons}"
+    if os.environ.get("REQUIRE_REALTIME") == "1":
+        pytest.fail(msg + " (REQUIRE_REALTIME=1)")
+    pytest.skip(msg + "; real time cannot be judged on this machine now (REQUIRE_REALTIME=1: fail instead)")
 
 
 def read_log(path):

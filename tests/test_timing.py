@@ -83,7 +83,10 @@ def test_hil_jitter_reports_ours_against_the_floors_and_keeps_the_figures_in_the
         s = res["series"][name]
         assert s["cycles"] + s["misses"] == pytest.approx(1.5 * 333, abs=2)
     sb = res["sim_budget_us"]  # the sim side's per-cycle budget, from python -m sim_target
-    assert {"answer", "advance"} <= set(sb) and sb["answer"]["count"] >= 1.5 * 333 * 0.9
+    # one SYNC answer per cycle the daemon ran (all of them, or those before a fault: the
+    # run may end in one the machine caused, which this test does not judge)
+    ran = 1.5 * 333 if r.returncode == 0 else (res["controller"].get("timing") or {}).get("cycles", 0)
+    assert {"answer", "advance"} <= set(sb) and sb["answer"]["count"] >= max(1, 0.9 * ran), (sb, ran)
     assert 0 < sb["answer"]["p50"] <= sb["answer"]["p99"] <= sb["answer"]["max"]
     if r.returncode == 0:
         ours = res["series"]["controller loop"]
