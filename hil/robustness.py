@@ -196,6 +196,10 @@ def gains_edge(groups: list[dict], rate_hz: float) -> list[str]:
     return lines
 
 
+def _point_key(values: dict, seed, compensation: str, keys) -> tuple:
+    return (*(json.dumps(values.get(k)) for k in keys), seed, compensation)
+
+
 def report(out_dir: Path, doc: Path, figs: Path) -> list[str]:
     """docs/ROBUSTNESS.md from the sweeps' rows under ``out_dir``; returns the studies missing."""
     from hil.config import load_scenario
@@ -209,6 +213,7 @@ def report(out_dir: Path, doc: Path, figs: Path) -> list[str]:
           "signed stiffer-than-asked ratio of the force-displacement slope (1 = as asked, > 1 stiffer, the "
           "paper's Fig. 3(b) reading); RMS: against the ideal impedance (5); resyncs: NRIC's nominal plant "
           "reset to the measured state (summed over the seeds).", ""]
+    tally: dict = {}
     for study in STUDIES:
         path = SWEEP_DIR / f"robustness-{study}.yaml"
         sw = load_sweep(path)
@@ -219,10 +224,17 @@ def report(out_dir: Path, doc: Path, figs: Path) -> list[str]:
             missing.append(study)
             md += [f"Not run: no {res}.", ""]
             continue
-        rows = json.loads(res.read_text())
-        ids = {p.id for p in sw.points}
-        rows = [r for r in rows if r["point"] in ids]
+        # matched to the sweep's points by what the study varies (the swept values, seed and
+        # compensation), not by the points' hashes: those are of the whole resolved scenario,
+        # which a new schema key with its default changes without changing the run
+        want = {_point_key(p.values, p.seed, p.compensation, sw.keys) for p in sw.points}
+        rows = [r for r in json.loads(res.read_text())
+                if _point_key(r, r["seed"], r["compensation"], sw.keys) in want and r["status"] in ("ok", "fault")]
         groups = group(rows, sw.keys, sw.axes)
+        for g in groups:
+            t = tally.setdefault(g["compensation"], {}).setdefault(study, [0, 0])
+            t[0] += g["holds"]
+            t[1] += 1
         if len(rows) < len(sw.points):
             missing.append(study)
             md += [f"**Incomplete: {len(rows)} of {len(sw.points)} points have rows.**", ""]
@@ -236,6 +248,16 @@ def report(out_dir: Path, doc: Path, figs: Path) -> list[str]:
             figs.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(png, figs / f"robustness-{study}.png")
             md += [f"![{study}](results/robustness-{study}.png)", ""]
+    # the summary first: per compensation, at how many of each study's points it holds
+    head = md.index(next(l for l in md if l.startswith("## ")))
+    comps = [c for c in COMP_NAMES if c in tally]
+    studies = [st for st in STUDIES if any(st in tally[c] for c in comps)]
+    summary = ["## Summary: points where each compensation holds", "",
+               "| compensation | " + " | ".join(studies) + " |", "|---|" + "---|" * len(studies)]
+    for c in comps:
+        summary.append(f"| {COMP_NAMES[c]} | " + " | ".join(
+            f"{tally[c][st][0]} of {tally[c][st][1]}" if st in tally[c] else "-" for st in studies) + " |")
+    md[head:head] = summary + [""]
     doc.write_text("\n".join(md) + "\n")
     return missing
 

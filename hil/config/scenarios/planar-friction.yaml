@@ -19,7 +19,7 @@ controller:
     nullspace_damping: 5.0
   nric:
     enabled: true
-    gamma: 0.3                 # 1/gamma^2 = 11.1 N m s/rad; 0.1 diverges with the one-cycle delay (docs/TUNING.md; the paper gives no gamma)
+    gamma: 0.3                 # 1/gamma^2 = 11.1 N m s/rad; 0.1 diverges on planar-ideal, held here in the gains sweep (docs/TUNING.md, ROBUSTNESS.md; the paper gives no gamma)
     k_aux: [20.0, 20.0, 20.0]
     k_p: [150.0, 150.0, 150.0] # K_P T = 0.15: residual stiction error breakaway / (G K_P) = 0.4 mrad
   nominal:
