@@ -304,8 +304,13 @@ class ControlLoop:
         """The measured bus load and the frame counters of the cycles run, into the result and the log."""
         res = self.res
         bus = self.view.bus
-        res.bus_load = measured_bus_load(self.drv.stats, t_cyclic_ns, bus.bitrate, cycles=res.cycles,
-                                         data_bitrate_bps=bus.data_bitrate if bus.fd else None)
+        try:
+            res.bus_load = measured_bus_load(self.drv.stats, t_cyclic_ns, bus.bitrate, cycles=res.cycles,
+                                             data_bitrate_bps=bus.data_bitrate if bus.fd else None)
+        except Exception as exc:  # noqa: BLE001 - a statistic never stands between the arm and its stop
+            self.log(f"controller: bus load of the run not computed: {type(exc).__name__}: {exc}")
+            self.event("warning", f"bus load of the run not computed: {type(exc).__name__}: {exc}")
+            return
         if self.recorder is not None:
             self.recorder.metadata("bus_load", {k: str(v) for k, v in res.bus_load.items()})
 

@@ -36,6 +36,7 @@ import enum
 from dataclasses import dataclass
 from typing import Iterable
 
+from drivers.protocol.codec import FD_DATA_LENGTHS, fd_arm_rpdo_length, fd_frame_length
 from drivers.protocol.constants import BITRATE_BPS, DATA_BITRATE_BPS
 
 WARN_FRACTION = 0.70
@@ -52,8 +53,6 @@ def frame_bits(n_bytes: int, stuffing: bool = True) -> int:
     return bits
 
 
-FD_DATA_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
-"""valid CAN FD data lengths [bytes] (the codec's :data:`drivers.protocol.codec.FD_DATA_LENGTHS`)"""
 FD_ARBITRATION_BITS = 17
 """SOF, 11-bit identifier, RRS, IDE, FDF, res, BRS: sent at the nominal rate"""
 FD_TAIL_BITS = 13
@@ -107,14 +106,18 @@ def bits_for_counts(counts_by_length: Iterable[int], stuffing: bool = True, *,
 
     Classic CAN (no ``data_bitrate_bps``): lengths 0..8, bits as they are. CAN FD (with
     ``data_bitrate_bps`` and the nominal ``bitrate_bps``): every frame an FD frame, counted
-    in bit times of the nominal rate (the data phase scaled by bitrate / data bitrate)."""
+    in bit times of the nominal rate (the data phase scaled by bitrate / data bitrate).
+    A count at a length the profile cannot carry (a foreign frame on a permissive bus, e.g.
+    udp_multicast or the in-process one, which deliver any length) is counted as the
+    frame the wire would need: classic at 8 bytes, FD at the next valid FD length (above
+    64: 64) - never an error at the end of a run, whose stop must not depend on it."""
     if data_bitrate_bps is None:
-        return sum(int(n) * frame_bits(k, stuffing) for k, n in enumerate(counts_by_length) if n)
+        return sum(int(n) * frame_bits(min(k, 8), stuffing) for k, n in enumerate(counts_by_length) if n)
     scale = bitrate_bps / data_bitrate_bps
     total = 0.0
     for k, n in enumerate(counts_by_length):
         if n:
-            nominal, data = fd_frame_bits(k, stuffing)
+            nominal, data = fd_frame_bits(fd_frame_length(min(k, 64)), stuffing)
             total += int(n) * (nominal + data * scale)
     return total
 
@@ -257,7 +260,7 @@ def arm_cycle_frames(n_joints: int, *, ft_sensor: bool = True, ft_torque: bool =
         if packed:
             raise ValueError("packed RPDOs are the classic-CAN packing; the CAN FD profile sends one "
                              "arm RPDO instead (bus.packed_rpdo with bus.fd)")
-        rpdo_len = next(n for n in FD_DATA_LENGTHS if n >= 4 * n_joints)
+        rpdo_len = fd_arm_rpdo_length(n_joints)
         frames = [PeriodicFrame(1, 1, "SYNC", True)]
         frames += [PeriodicFrame(8, 1, f"TPDO1 joint {i + 1}", True) for i in range(n_joints)]
         frames.append(PeriodicFrame(rpdo_len, 1, "FD arm RPDO", True))

@@ -224,3 +224,16 @@ def test_fd_frames_cross_the_virtual_bus_as_fd():
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_a_length_the_profile_cannot_carry_is_counted_as_the_wire_would_need_it():
+    """A foreign frame of 12 bytes on a permissive bus (udp_multicast, the in-process one)
+    counts as an 8-byte classic frame, or as the 12-byte FD frame; 13 bytes on FD as 16;
+    never an error at the end of a run (the daemon's stop sequence starts with this)."""
+    from drivers.budget import bits_for_counts, fd_frame_bits, frame_bits
+    twelve = [0] * 12 + [1]
+    assert bits_for_counts(twelve) == frame_bits(8)
+    n, d = fd_frame_bits(12)
+    assert bits_for_counts(twelve, bitrate_bps=1e6, data_bitrate_bps=5e6) == pytest.approx(n + d / 5)
+    n, d = fd_frame_bits(16)
+    assert bits_for_counts([0] * 13 + [1], bitrate_bps=1e6, data_bitrate_bps=5e6) == pytest.approx(n + d / 5)
