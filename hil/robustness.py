@@ -12,9 +12,11 @@ How a point is judged (per value of the swept key and compensation, over the see
   range over the seeds;
 - the signed stiffer-than-asked slope ratio per axis (1 = as asked, > 1 stiffer);
 - RMS against the ideal impedance (5) [mm];
-- **holds**: every seed finished without a fault and identified K within HOLD_TOL on every
-  axis (the tolerance of the paper-claims regression tests for NRIC); otherwise the row
-  says why it breaks (a fault, a stuck axis, or the K error).
+- **holds**: every seed finished without a fault and without a resync of NRIC's nominal plant
+  (its last resort when the arm runs away from it), and identified K within HOLD_TOL on
+  every axis (the tolerance of the paper-claims regression tests for NRIC); otherwise the
+  row says why it breaks (a fault, a resync, a stuck axis, or the K error). The gains
+  study's stability edge uses the same rule: stable = no fault and no resync.
 """
 from __future__ import annotations
 
@@ -85,6 +87,8 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> lis
             why.append(f"{len(g['faults'])} of {len(rs)} seeds faulted")
         if g["stuck"]:
             why.append("stuck on " + ", ".join(g["stuck"]))
+        if g["resyncs"]:
+            why.append(f"NRIC's nominal plant resynced {g['resyncs']} times")
         for a in axes:
             errs = g["axes"][a]["k_err"]
             if g["axes"][a]["stuck"]:
@@ -181,19 +185,21 @@ def gains_edge(groups: list[dict], rate_hz: float) -> list[str]:
                 errs = [abs(e) for a in g["axes"].values() for e in a["k_err"]]  # stuck axes have none
                 cells.append(f"stable, K err <= {100 * max(errs):.1f}%" if errs else "stable")
         lines.append(f"| {kp:g} ({kp * T:.2f}) | " + " | ".join(cells) + " |")
-    unstable = [(kp * T, gm) for (kp, gm), g in by.items() if g["faults"] or g["resyncs"]]
-    stable = [(kp * T, gm) for (kp, gm), g in by.items() if not (g["faults"] or g["resyncs"])]
     lines.append("")
-    if unstable:
-        lines.append(f"Measured edge: NRIC faulted or resynced at K_P T = "
-                     + ", ".join(sorted({f'{x:.2f}' for x, _ in unstable})) + " (at gamma "
-                     + ", ".join(sorted({f'{gm:g}' for _, gm in unstable})) + "); it stayed stable up to K_P T = "
-                     + f"{max(x for x, _ in stable):.2f} where stable points exist." if stable else
-                     "Measured edge: NRIC faulted or resynced at every point.")
-    else:
-        lines.append(f"Measured edge: none inside the grid: NRIC stayed stable at every point up to K_P T = "
-                     f"{max(x for x, _ in stable):.2f}.")
-    return lines
+    if not by:
+        return lines + ["Measured edge: no rows."]
+    edges = []
+    for gm in gammas:  # per gamma: the largest K_P T below the first unstable one
+        pts = sorted((kp * T, not (by[(kp, gm)]["faults"] or by[(kp, gm)]["resyncs"])) for kp in kps if (kp, gm) in by)
+        first_bad = next((x for x, ok in pts if not ok), None)
+        good = [x for x, ok in pts if ok and (first_bad is None or x < first_bad)]
+        if first_bad is None:
+            edges.append(f"gamma {gm:g}: stable at every K_P T run (up to {pts[-1][0]:.2f})")
+        elif good:
+            edges.append(f"gamma {gm:g}: stable up to K_P T = {good[-1]:.2f}, not at {first_bad:.2f}")
+        else:
+            edges.append(f"gamma {gm:g}: not stable even at K_P T = {first_bad:.2f}")
+    return lines + ["Measured edge (stable = no fault and no resync on any seed): " + "; ".join(edges) + "."]
 
 
 def _point_key(values: dict, seed, compensation: str, keys) -> tuple:

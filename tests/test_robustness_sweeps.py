@@ -100,7 +100,12 @@ def test_gains_edge_names_the_unstable_points(tmp_path):
     assert "| 500 (0.50) | fault (3/3) |" in text, text
     assert "| 300 (0.30) | resyncs 6 |" in text, text
     assert "| 100 (0.10) | stable, K err <= 1.0% |" in text, text
-    assert "faulted or resynced at K_P T = 0.30, 0.50" in text and "stable up to K_P T = 0.20" in text, text
+    assert "gamma 0.1: stable up to K_P T = 0.20, not at 0.30" in text, text
+    assert "gamma 0.3: stable up to K_P T = 0.20, not at 0.30" in text, text
+    g = {(x["values"][0][0], x["values"][1]): x for x in
+         group(rows, ("controller.nric.k_p", "controller.nric.gamma"), ("x", "y"))}
+    assert not g[(300.0, 0.15)]["holds"] and "resynced 6 times" in g[(300.0, 0.15)]["why"]  # the same rule
+    assert gains_edge([], 1000.0)[-1] == "Measured edge: no rows."
 
 
 def test_report_says_which_studies_have_no_rows(tmp_path):
