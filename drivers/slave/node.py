@@ -25,6 +25,12 @@ from drivers.protocol.od import DUMMY_TYPES, PDO_COB_INVALID, PDO_EVENT_TIMER_SU
 from drivers.protocol.sdo import SdoServer
 
 
+def _tpdo_frame(cob: int, data: bytes) -> Frame:
+    """A TPDO's frame: over 8 bytes (a mapping only the CAN FD profile allows) padded to
+    the next valid CAN FD length, for the synchronous and the event-driven TPDOs alike."""
+    return Frame(cob & 0x7FF, data if len(data) <= 8 else c.fd_padded(data))
+
+
 @dataclass
 class _Pdo:
     comm: int  # 0x1400.. / 0x1800..
@@ -275,7 +281,7 @@ class Cia301Node:
             elif self._sync_phase % ttype:
                 continue
             p.last_sent = data
-            out.append(Frame(cob & 0x7FF, data if len(data) <= 8 else c.fd_padded(data)))
+            out.append(_tpdo_frame(cob, data))
         return out
 
     def event_tpdo_frames(self, now_ns: int) -> list[Frame]:
@@ -298,7 +304,7 @@ class Cia301Node:
                     continue  # inhibit time: sent at the first look after it ends
             p.last_sent = data
             p.last_sent_ns = now_ns
-            out.append(Frame(self.store.get(p.comm, 1) & 0x7FF, data))
+            out.append(_tpdo_frame(self.store.get(p.comm, 1), data))
         return out
 
     def _refresh_pdos(self) -> None:
