@@ -184,7 +184,8 @@ class LeanVirtualBus(VirtualBus):
 def socketcan_mtu(channel: str) -> int | None:
     """MTU of network interface ``channel`` (72: CAN FD, 16: classic CAN), None if unknown."""
     try:
-        return int(open(f"/sys/class/net/{channel}/mtu").read())
+        with open(f"/sys/class/net/{channel}/mtu") as fh:
+            return int(fh.read())
     except (OSError, ValueError):
         return None
 

@@ -296,7 +296,8 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
             for ax in _axes(res[True]):
                 for nric in (True, False):
                     d = sp.get((nric, ax), {"k": [], "stiffer_slope": [], "stuck": 0, "runs": 0})
-                    _add_seed(d, _axes(res[nric]).get(ax, {}))
+                    if ax in _axes(res[nric]):  # seed 0's run, when it identified this axis
+                        _add_seed(d, _axes(res[nric])[ax])
                     stuck = f"stuck in {d['stuck']} of {d['runs']}" if d["stuck"] else ""
                     seed_rows.append((name, ax, "NRIC" if nric else "impedance alone", d["runs"],
                                       "; ".join(x for x in (_range(d["k"]) if d["k"] else "", stuck) if x) or "n/a",

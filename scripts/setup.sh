@@ -22,7 +22,7 @@ if command -v npm >/dev/null && [ ! -d tests/mcap_reader_node/node_modules/@mcap
         || echo "setup.sh: npm ci in tests/mcap_reader_node failed; tests/test_foxglove_log.py installs it when it runs" >&2
 fi
 # the compiled kernels (numba, cached in __pycache__) once, here, rather than in the first
-# run (~20 s): a 10-cycle lock-step run of each robot and compensation compiles them all;
+# run (~20 s): a 10 ms lock-step run of each robot and compensation compiles them all;
 # again only when a source file of the packages that hold kernels changed
 warm=.venv/.lwa3-hil-kernels
 if [ ! -f "$warm" ] || [ -n "$(find controller sim_target drivers -name '*.py' -newer "$warm" | head -1)" ]; then

@@ -119,8 +119,11 @@ class SimArm:
 
     def _hold_commands(self) -> None:
         """plant.delay_cycles: latch this SYNC's commands, act with the one d - 1 SYNCs old.
-        A joint whose drive has stopped (brake closed) drops what it held: a re-enabled
-        drive never acts with a command from before its stop."""
+        A joint whose brake is closed at this SYNC (its drive left operation enabled: quick
+        stop, disable, fault) drops what it held: a re-enabled drive never acts with a
+        command from before its stop. A stop that keeps the brake open (none of the shipped
+        drives' does) would act with the held commands for d - 1 more periods, as a drive
+        with that much internal delay would."""
         self._held.append(np.array([io.tau_command for io in self.joint_io]))
         self._tau_acting = self._held.popleft()
         stopped = [i for i, io in enumerate(self.joint_io) if not io.brake_released]
