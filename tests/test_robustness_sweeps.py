@@ -97,7 +97,9 @@ def test_gains_edge_names_the_unstable_points(tmp_path):
     rows = _rows("gains", fill)
     lines = gains_edge(group(rows, ("controller.nric.k_p", "controller.nric.gamma"), ("x", "y")), 1000.0)
     text = "\n".join(lines)
-    assert "| 500 (0.50) | fault (3/3) |" in text, text
+    cols = [c.strip() for c in next(l for l in lines if l.startswith("| K_P")).split("|")[1:-1]]
+    row500 = [c.strip() for c in next(l for l in lines if l.startswith("| 500 (0.50)")).split("|")[1:-1]]
+    assert row500[cols.index("gamma 0.1")] == "fault (3/3)", text
     assert "| 300 (0.30) | resyncs 6 |" in text, text
     assert "| 100 (0.10) | stable, K err <= 1.0% |" in text, text
     assert "gamma 0.1: stable up to K_P T = 0.20, not at 0.30" in text, text

@@ -573,6 +573,8 @@ def flatten(obj: Any, prefix: str = "") -> dict[str, str]:
     out: dict[str, str] = {}
     if dataclasses.is_dataclass(obj):
         for f in dataclasses.fields(obj):
+            if f.metadata.get("requires") and not getattr(obj, f.metadata["requires"]):
+                continue  # as in to_plain: e.g. bus.data_bitrate exists only with bus.fd
             out.update(flatten(getattr(obj, f.name), f"{prefix}.{f.name}" if prefix else f.name))
     elif isinstance(obj, dict):
         for k, v in obj.items():
