@@ -411,16 +411,23 @@ def _build(ctx: _Ctx, node: yaml.Node, cls: type, path: str) -> Any:
 
 def _cross_checks(ctx: _Ctx, root: yaml.Node, s: Scenario) -> None:
     """Checks that span fields: lengths against the robot's joints and task axes."""
-    def node_at(*keys):
+    def walk(*keys) -> tuple[yaml.Node, bool]:
+        """(the deepest node of the path the file has, whether it has the whole path)"""
         n = root
         for k in keys:
             if not isinstance(n, yaml.MappingNode):
-                return n
+                return n, False
             nxt = next((v for kn, v in n.value if kn.value == k), None)
             if nxt is None:
-                return n
+                return n, False
             n = nxt
-        return n
+        return n, True
+
+    def node_at(*keys):
+        return walk(*keys)[0]
+
+    def given(*keys) -> bool:
+        return walk(*keys)[1]
 
     dof, tdim = s.robot.dof, s.robot.task_dim
     imp = s.controller.impedance
@@ -461,15 +468,6 @@ def _cross_checks(ctx: _Ctx, root: yaml.Node, s: Scenario) -> None:
         if value < 2 * period_ms:
             raise ctx.err(node_at(*keys), ".".join(keys), f"expected at least two periods "
                           f"({2 * period_ms:g} ms at {s.run.rate_hz:g} Hz), got {value:g} ms")
-    def given(*keys) -> bool:
-        n = root
-        for k in keys:
-            if not isinstance(n, yaml.MappingNode):
-                return False
-            n = next((v for kn, v in n.value if kn.value == k), None)
-            if n is None:
-                return False
-        return True
 
     if s.bus.fd and s.bus.packed_rpdo:
         raise ctx.err(node_at("bus", "packed_rpdo"), "bus.packed_rpdo",
