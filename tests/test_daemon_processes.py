@@ -40,8 +40,10 @@ def orchestrate(scenario, out, duration, mode, action="none", *extra, env=None):
 STALL_EXPLAINS_MS = 10.0
 """A fault nobody provoked is the machine's only if a stall probe saw a stall at least this
 long (half the 20 ms default watchdogs) shortly before it; any other is the stack's."""
-STALL_WINDOW_MS = 200.0
-"""how far before a fault a machine stall is looked for [ms]"""
+STALL_WINDOW_MS = 300.0
+"""how far before a fault a machine stall is looked for [ms]: longer than the longest
+watchdog that can fire (the nodes' heartbeat consumer time, 250 ms by default), whose
+fault reflects that whole time"""
 
 
 def fault_time_ns(path) -> int | None:

@@ -258,12 +258,41 @@ def test_a_second_daemon_on_the_same_channel_refuses_to_start(tmp_path):
 ALL_LWA3_NODES = {1, 2, 3, 4, 5, 6, 7, 16}
 
 
+_STALE_FAULT = re.compile(r"fault: NodeTimeout: cycle \d+: nodes? ([\d, ]+) missed (?:its|their) TPDO for \d+ "
+                          r"consecutive cycles, missing for ([\d.]+) ms of cycles since the first unanswered SYNC "
+                          r"\(stale-TPDO time 20 ms")
+
+
 def _stale_fault_nodes(stderr: str) -> set[int]:
-    m = re.search(r"fault: NodeTimeout: cycle \d+: nodes? ([\d, ]+) missed (?:its|their) TPDO for \d+ consecutive "
-                  r"cycles, missing for ([\d.]+) ms of cycles since the first unanswered SYNC \(stale-TPDO time 20 ms", stderr)
+    m = _STALE_FAULT.search(stderr)
     assert m, stderr
     assert float(m.group(2)) > 20.0
     return {int(n) for n in m.group(1).split(", ")}
+
+
+def _provoked_stale_fault(make_run, tries: int = 3):
+    """A provoked loss of the sim whose fault must be the master's stale-TPDO rule. If the
+    fault came otherwise (e.g. a node's own SYNC watchdog fired first because the master
+    was held up), that is the machine's only if the stall probes saw a stall of at least
+    STALL_EXPLAINS_MS between the provocation and the fault: then the run is made again;
+    any other such outcome fails at once. All ``tries`` explained by the machine: a skip
+    with the reasons (a failure under REQUIRE_REALTIME=1), as in ``run_realtime``."""
+    notes = []
+    for k in range(tries):
+        res, out, _ = make_run(k)
+        if _STALE_FAULT.search(res["stderr"]):
+            return res, out
+        t_prov, t_fault = res["t_provoke_ns"], fault_time_ns(out)
+        stall = _stalls_between(res, t_prov, t_fault)
+        note = (f"attempt {k + 1}: {res['stderr'].strip().splitlines()[0]}; the machine's longest stall between "
+                f"the provocation and the fault: {stall:.1f} ms")
+        assert stall >= STALL_EXPLAINS_MS, note + " (not the stale-TPDO fault, and no machine stall to explain it)"
+        print(note)
+        notes.append(note)
+    msg = f"every attempt's fault was shaped by the machine's stalls: {notes}"
+    if os.environ.get("REQUIRE_REALTIME") == "1":
+        pytest.fail(msg + " (REQUIRE_REALTIME=1)")
+    pytest.skip(msg)
 
 
 KILL_EXIT_BOUND_MS = 100 + 20
@@ -306,9 +335,9 @@ def test_killing_the_sim_at_333hz_real_time_stops_the_arm_within_100ms(tmp_path)
     pytest.fail(f"every attempt's exit was held up by the machine: {notes}")
 
 
-def _stop_sim(tmp_path, stop_ms: float, *, expect_fault: bool):
-    return run_realtime(lambda k: (orchestrate("lwa3-sinusoid", tmp_path / f"stop{k}.mcap", 3.0, "realtime",
-                                               f"stop-sim:{stop_ms:g}", "--no-nric"), tmp_path / f"stop{k}.mcap"),
+def _stop_sim(tmp_path, stop_ms: float, *, expect_fault: bool, tag: str = ""):
+    return run_realtime(lambda k: (orchestrate("lwa3-sinusoid", tmp_path / f"stop{tag}{k}.mcap", 3.0, "realtime",
+                                               f"stop-sim:{stop_ms:g}", "--no-nric"), tmp_path / f"stop{tag}{k}.mcap"),
                         expect_fault=expect_fault)
 
 
@@ -335,7 +364,7 @@ def test_a_60ms_stall_of_the_sim_in_real_time_is_a_fault_naming_the_nodes(tmp_pa
     """Fault: the sim target stopped (SIGSTOP) for 60 ms mid-run, lwa3 at 333 Hz. Expected:
     past the 20 ms stale-TPDO time the master stops the arm, naming the nodes it lost,
     within the stop (20 ms after the first SYNC it left unanswered; before its end + 10 ms)."""
-    res, out, _ = _stop_sim(tmp_path, 60, expect_fault=True)
+    res, out = _provoked_stale_fault(lambda k: _stop_sim(tmp_path, 60, expect_fault=True, tag=f"try{k}-"))
     assert 60 <= res["stop_ms"] < 70, res["stop_ms"]
     assert _stale_fault_nodes(res["stderr"]) <= ALL_LWA3_NODES
     dt_ms = (fault_time_ns(out) - res["t_provoke_ns"]) / 1e6
