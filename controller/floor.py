@@ -34,7 +34,9 @@ def run(period_ns: int, duration_s: float, rt: bool) -> tuple[np.ndarray, int, l
         if sched.k >= n:  # skipped deadlines count against the same wall-clock duration
             break
     elapsed_ns = sched.clock() - sched.t0
-    return late[:done], sched.missed_total, report, elapsed_ns
+    # the deadlines of the phase (0..n-1) not run; a stall at the end that skips past n
+    # skips deadlines after the phase, which are not its misses
+    return late[:done], min(sched.missed_total, n - done), report, elapsed_ns
 
 
 def main(argv: list[str] | None = None) -> int:
