@@ -20,17 +20,44 @@ pytestmark = pytest.mark.timing
 PERIOD_NS = 1_000_000
 
 
+def _rate_hz(wakes: np.ndarray) -> float:
+    """The loop's rate [Hz] from its wake times against their deadline indices: the slope
+    between the medians of the two halves (a few stalled wake-ups, which a skip-and-count
+    scheduler leaves behind it, cannot move a median; a loop whose deadlines drift, e.g.
+    one that sleeps a period after each wake, moves every point)."""
+    k, t_ns = wakes[:, 0].astype(float), wakes[:, 1].astype(float)
+    h = len(k) // 2
+    slope_ns = (np.median(t_ns[h:]) - np.median(t_ns[:h])) / (np.median(k[h:]) - np.median(k[:h]))
+    return 1e9 / slope_ns
+
+
+def test_rate_fit_is_blind_to_a_stall_and_sees_drift():
+    k = np.arange(2000)
+    ideal = np.stack([k, k * PERIOD_NS + 30_000], axis=1)
+    stalled = ideal.copy()
+    stalled[-1, 1] += 44_000_000  # the CI run's last wake-up, 44 ms late after a host stall
+    drifting = np.stack([k, k * (PERIOD_NS + 20_000)], axis=1)  # +20 us per cycle: 980 Hz
+    assert _rate_hz(ideal) == pytest.approx(1000.0, rel=1e-9)
+    assert _rate_hz(stalled) == pytest.approx(1000.0, rel=1e-9)
+    assert _rate_hz(drifting) == pytest.approx(980.4, rel=1e-3)
+
+
 def test_empty_loop_keeps_1khz_on_average_and_counts_every_skipped_deadline(tmp_path):
-    out = tmp_path / "late.npy"
+    out, wakes_out = tmp_path / "late.npy", tmp_path / "wakes.npy"
     r = subprocess.run([sys.executable, "-m", "controller.floor", "--period-ns", str(PERIOD_NS), "--duration", "2",
-                        "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+                        "--out", str(out), "--wakes-out", str(wakes_out)], cwd=ROOT, capture_output=True, text=True,
+                       timeout=60)
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout.strip().splitlines()[-1])
-    late = np.load(out)
-    assert late.size == info["cycles"]
+    late, wakes = np.load(out), np.load(wakes_out)
+    assert late.size == info["cycles"] == len(wakes)
     assert info["cycles"] + info["missed"] in (2000, 2001)  # every deadline: run or counted as skipped
-    rate = (info["cycles"] + info["missed"] - 1) / (info["elapsed_ns"] * 1e-9)
-    assert rate == pytest.approx(1000.0, rel=0.01)
+    assert np.all(np.diff(wakes[:, 0]) >= 1)  # deadline indices only go forward (skips jump)
+    assert np.all(wakes[:, 1] >= wakes[:, 0] * PERIOD_NS)  # never woken before its deadline t0 + k T
+    # the asked rate on average: a fit of the wake times against k, which a host stall (this
+    # machine's host takes both CPUs for ~100 ms at times) cannot move, where the wall-clock
+    # span to the last wake-up includes that stall
+    assert _rate_hz(wakes) == pytest.approx(1000.0, rel=0.01)
     assert np.all(late >= 0)
 
 
