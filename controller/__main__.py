@@ -117,9 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"controller: {verdict.message}", flush=True)
     lockstep = args.lockstep or (not args.realtime and view.run.mode == "lockstep")
     if not lockstep and not args.no_rt:
-        from realtime import loop_cpu
+        from realtime import check_env
         try:
-            loop_cpu()
+            check_env()
         except ValueError as exc:
             print(f"controller: {exc}", file=sys.stderr)
             return 2

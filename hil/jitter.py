@@ -136,7 +136,8 @@ class Jitter:
         self.scenario_file.write_text(yaml.safe_dump(d))
         load_scenario(str(self.scenario_file))  # the override is valid (rate vs bus budget checked later)
         self.env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        from realtime import loop_cpu
+        from realtime import check_env, loop_cpu
+        check_env()  # $HIL_LOOP_CPU, $HIL_CPU_DMA_LATENCY_US: input errors before any phase runs
         self.cpu = loop_cpu()  # the CPU the daemon's loop will take
 
     # ------------------------------------------------------------------ phases

@@ -37,6 +37,13 @@ def loop_cpu() -> int:
     return n
 
 
+def check_env() -> None:
+    """Raise ValueError (what, and what was expected) for a bad $HIL_LOOP_CPU or
+    $HIL_CPU_DMA_LATENCY_US: an input error, said before any real-time set-up."""
+    loop_cpu()
+    cpu_dma_latency_request_us()
+
+
 def background_cpu() -> int | None:
     """The CPU for everything else in real time (sim target, recorder child): the first
     allowed CPU that is not the loop's; None on a single CPU."""
@@ -124,19 +131,65 @@ def setup_realtime(priority: int = 80, cpu: int | None = None, *, disable_gc: bo
     return report
 
 
-def _hold_cpu_dma_latency() -> str:
-    """PM QoS request of 0 us wake-up latency (/dev/cpu_dma_latency), as cyclictest does.
+LATENCY_ENV = "HIL_CPU_DMA_LATENCY_US"
 
-    Keeps idle CPUs out of deep C-states (on a VM: the haltpoll driver polls instead of
-    halting the vCPU). Measured here: a control-law cycle that follows 0.5 ms of idling
-    took 400 us (median) instead of 125 us back-to-back; with this request held, 190 us."""
+
+def halting_idle_latency_us(sysfs: str = "/sys/devices/system/cpu") -> int | None:
+    """The exit latency [us] of the shallowest idle state that halts the CPU (every state the
+    cpuidle driver lists but POLL, over all CPUs the lowest), None when no driver lists one."""
+    import glob
+    lat = []
+    for d in glob.glob(f"{sysfs}/cpu[0-9]*/cpuidle/state[0-9]*"):
+        try:
+            name = open(f"{d}/name").read().strip()
+            value = int(open(f"{d}/latency").read().strip())
+        except (OSError, ValueError):
+            continue
+        if name != "POLL":
+            lat.append(value)
+    return min(lat) if lat else None
+
+
+def cpu_dma_latency_request_us(sysfs: str = "/sys/devices/system/cpu") -> tuple[int, str]:
+    """The PM QoS wake-up latency to request [us] and why: $HIL_CPU_DMA_LATENCY_US if set,
+    else the shallowest halting idle state's exit latency (deeper C-states off, halting on),
+    else 0 (no cpuidle driver: nothing to choose between)."""
+    env = os.environ.get(LATENCY_ENV)
+    if env not in (None, ""):
+        try:
+            v = int(env)
+        except ValueError:
+            raise ValueError(f"${LATENCY_ENV}={env!r}: expected a whole number of microseconds >= 0") from None
+        if v < 0:
+            raise ValueError(f"${LATENCY_ENV}={v}: expected a whole number of microseconds >= 0")
+        return v, f"${LATENCY_ENV}"
+    lat = halting_idle_latency_us(sysfs)
+    if lat is None:
+        return 0, "no cpuidle states listed"
+    return lat, "the shallowest halting idle state"
+
+
+def _hold_cpu_dma_latency() -> str:
+    """PM QoS wake-up latency request (/dev/cpu_dma_latency), held for the process's life.
+
+    Keeps idle CPUs out of deep C-states, whose exit costs the loop its wake-up: measured
+    here, a control-law cycle that followed 0.5 ms of idling took 400 us (median) instead of
+    125 us back-to-back. The request is the shallowest *halting* state's latency, not 0 as
+    cyclictest asks: 0 allows only polling idle, and on a VM a vCPU that polls is never idle
+    to the hypervisor. Measured on this KVM guest (cpuidle driver haltpoll: states POLL 0 us,
+    haltpoll 1 us), probes at SCHED_FIFO 90 on both CPUs for 15 s with the VM otherwise idle:
+    with 0 us held, 23 wake-ups 100-102 ms late (the host took each polling vCPU away for a
+    100 ms slice, ~1 per second); with 1 us held (the haltpoll state, which polls briefly and
+    then halts), none over 5.4 ms. On bare metal the shallowest halting state is C1 (1-2 us).
+    $HIL_CPU_DMA_LATENCY_US sets the request (0: poll, where no hypervisor shares the CPU)."""
     global _PM_QOS_FD
     if _PM_QOS_FD is not None:
-        return "cpu_dma_latency: 0 us (held)"
+        return "cpu_dma_latency: held"
+    us, why = cpu_dma_latency_request_us()
     try:
         fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
-        os.write(fd, (0).to_bytes(4, "little", signed=True))
+        os.write(fd, us.to_bytes(4, "little", signed=True))
     except OSError as exc:
         return f"cpu_dma_latency: not set ({exc.strerror})"
     _PM_QOS_FD = fd
-    return "cpu_dma_latency: 0 us (held while the process runs)"
+    return f"cpu_dma_latency: {us} us ({why}; held while the process runs)"

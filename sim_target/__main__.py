@@ -61,9 +61,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     lockstep = not args.realtime if (args.lockstep or args.realtime) else scenario.run.mode == "lockstep"
     if not lockstep and not args.no_rt:
-        from realtime import loop_cpu
+        from realtime import check_env
         try:
-            loop_cpu()  # the sim keeps off the loop's CPU: a bad $HIL_LOOP_CPU is an input error
+            check_env()  # the sim keeps off the loop's CPU: a bad $HIL_LOOP_CPU is an input error
         except ValueError as exc:
             print(f"sim_target: {exc}", file=sys.stderr)
             return 2

@@ -186,9 +186,12 @@ def main() -> int:
     extra_out.update(stop_probes(probes))
     syncs = [int(ln.split()[1]) for ln in sim_out.splitlines() if ln.startswith("sim_target: ") and
              ln.endswith(" SYNCs received")]
+    sim_timing = [json.loads(ln[len("sim_target: timing "):]) for ln in sim_out.splitlines()
+                  if ln.startswith("sim_target: timing ")]
     print(json.dumps({"rc": ctl.returncode, "stdout": "".join(lines) + out_s, "stderr": err_s,
                       "sim_rc": sim.returncode, "sim_stderr": sim_err, "t_up": t_up, "t_exit": t_exit,
-                      "sim_syncs": syncs[-1] if syncs else None, **extra_out}))
+                      "sim_syncs": syncs[-1] if syncs else None, "sim_timing": sim_timing[-1] if sim_timing else None,
+                      **extra_out}))
     return 0
 
 

@@ -1,11 +1,13 @@
-"""realtime: the loop/background CPU split ($HIL_LOOP_CPU) and the device-IRQ report."""
+"""realtime: the loop/background CPU split ($HIL_LOOP_CPU), the device-IRQ report and the
+PM QoS wake-up latency request ($HIL_CPU_DMA_LATENCY_US)."""
 from __future__ import annotations
 
 import os
 
 import pytest
 
-from realtime import LOOP_CPU_ENV, background_cpu, irq_report, loop_cpu
+from realtime import (LATENCY_ENV, LOOP_CPU_ENV, background_cpu, cpu_dma_latency_request_us, halting_idle_latency_us,
+                      irq_report, loop_cpu)
 
 CPUS = sorted(os.sched_getaffinity(0))
 
@@ -40,3 +42,43 @@ def test_irq_report_names_the_device_irqs_a_cpu_serves(tmp_path):
     (tmp_path / "interrupts").write_text("           CPU0       CPU1\n")
     assert irq_report(1, proc=str(tmp_path)) == "device IRQs on CPU 1: none"
     assert "unknown" in irq_report(1, proc=str(tmp_path / "missing"))
+
+
+def _cpuidle(root, states):
+    for cpu, per_cpu in states.items():
+        for i, (name, lat) in enumerate(per_cpu):
+            d = root / f"cpu{cpu}" / "cpuidle" / f"state{i}"
+            d.mkdir(parents=True)
+            (d / "name").write_text(name + "\n")
+            (d / "latency").write_text(f"{lat}\n")
+
+
+def test_the_latency_request_keeps_the_shallowest_halting_state_never_poll_only(tmp_path, monkeypatch):
+    """0 us would allow only polling idle, which a hypervisor sees as a busy vCPU (it then
+    took each vCPU away for 100 ms slices here): the request is the shallowest halting
+    state's exit latency, over all CPUs, POLL ignored."""
+    monkeypatch.delenv(LATENCY_ENV, raising=False)
+    kvm = tmp_path / "kvm"
+    _cpuidle(kvm, {0: [("POLL", 0), ("haltpoll", 1)], 1: [("POLL", 0), ("haltpoll", 1)]})
+    assert halting_idle_latency_us(str(kvm)) == 1
+    assert cpu_dma_latency_request_us(str(kvm)) == (1, "the shallowest halting idle state")
+    metal = tmp_path / "metal"
+    _cpuidle(metal, {0: [("POLL", 0), ("C1", 2), ("C1E", 10), ("C6", 133)], 1: [("POLL", 0), ("C6", 133)]})
+    assert cpu_dma_latency_request_us(str(metal))[0] == 2
+    none = tmp_path / "none"
+    none.mkdir()
+    assert halting_idle_latency_us(str(none)) is None
+    assert cpu_dma_latency_request_us(str(none)) == (0, "no cpuidle states listed")
+    _cpuidle(tmp_path / "pollonly", {0: [("POLL", 0)]})
+    assert halting_idle_latency_us(str(tmp_path / "pollonly")) is None
+
+
+def test_the_latency_request_env_overrides_and_refuses_what_is_not_microseconds(tmp_path, monkeypatch):
+    kvm = tmp_path / "kvm"
+    _cpuidle(kvm, {0: [("POLL", 0), ("haltpoll", 1)]})
+    monkeypatch.setenv(LATENCY_ENV, "0")
+    assert cpu_dma_latency_request_us(str(kvm)) == (0, f"${LATENCY_ENV}")
+    for bad in ("-3", "1.5", "fast"):
+        monkeypatch.setenv(LATENCY_ENV, bad)
+        with pytest.raises(ValueError, match=rf"\${LATENCY_ENV}=.*expected a whole number of microseconds >= 0"):
+            cpu_dma_latency_request_us(str(kvm))
