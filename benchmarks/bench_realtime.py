@@ -15,6 +15,7 @@ Per run, from the daemon's own log (``/loop/timing``, one record per cycle):
   the period; wake lateness p99;
 - stale TPDO uses per 10,000 cycles (a node's TPDO missed the receive deadline and its last
   value was used: the daemon's count), and stale *cycles* (cycles with at least one);
+- a fault: the longest stall the probes saw in the 300 ms before it (0: none over the threshold);
 - of the stale cycles and the missed deadlines, how many a probe-seen stall explains: a stall
   on any CPU overlapping the cycle's window, from one period before its deadline to the end
   of its receive deadline (the sim's integration and the SYNC's delivery both fall in it);
@@ -88,8 +89,15 @@ def figures(res: dict, log: Path, period_ns: int, rx_deadline_ns: int) -> dict:
     per10k = (lambda k: round(1e4 * k / n, 1)) if n else (lambda k: float("nan"))
     fault = next((ln for ln in res["stderr"].splitlines() if "fault" in ln), None)
     p50, p99, p999 = np.percentile(rx, [50, 99, 99.9]) if len(rx) else (np.nan,) * 3
+    # a fault: the longest stall the probes saw in the 300 ms before the last cycle (the
+    # real-time tests' window, tests/test_daemon_processes.py STALL_WINDOW_MS)
+    before_fault = None
+    if fault is not None and n:
+        t_end = int(cyc[-1, 0])
+        before_fault = round(max((late for _, due, late in res["stalls"]
+                                  if t_end - 300_000_000 <= due + late and due <= t_end + 5_000_000), default=0) / 1e6, 2)
     return {
-        "completed": res["rc"] == 0, "fault": fault, "cycles": n,
+        "completed": res["rc"] == 0, "fault": fault, "cycles": n, "stall_before_fault_ms": before_fault,
         "rx_us": {"p50": round(float(p50), 1), "p99": round(float(p99), 1), "p99.9": round(float(p999), 1)},
         "rx_p99_of_period": round(float(p99) * 1e3 / period_ns, 3),
         "wake_late_p99_us": round(float(np.percentile(cyc[:, 3], 99)) / 1e3, 1) if n else None,
@@ -104,6 +112,10 @@ def figures(res: dict, log: Path, period_ns: int, rx_deadline_ns: int) -> dict:
         # cycle explained no more often than this would say the attribution means nothing)
         "cycles_in_stall_windows": round(float(explained(cyc[:, 0], res["stalls"], period_ns, rx_deadline_ns).mean()), 4)
         if n else None,
+        # the sim target's own per-SYNC steps [us] (its summary at exit): answer = SYNC in to
+        # its TPDOs sent, advance = the plant's period after it
+        "sim_us": {step: {q: v[q] for q in ("p50", "p99", "max")} for step, v in (res.get("sim_timing") or {}).items()
+                   if step in ("answer", "advance")},
         "probe_stalls": len(res["stalls"]),
         "probe_longest_ms": round(max((late for _, _, late in res["stalls"]), default=0) / 1e6, 2),
     }

@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         res = run(view, bus, recorder, lockstep=lockstep, compensation=comp, duration_s=duration,
-                  stop=stop, realtime_setup=None if args.no_rt else setup_realtime)
+                  stop=stop, realtime_setup=None if args.no_rt else setup_realtime, poll_rx=not args.no_rt)
     finally:
         bus.shutdown()
         ok = recorder.close() if recorder is not None else True

@@ -70,7 +70,8 @@ class StopFlag:
 
 def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool = True, duration_s: float,
         stop: StopFlag, realtime_setup=None, log=print, progress=None,
-        controller: ControllerFactory | None = None, compensation: str | None = None) -> RunResult:
+        controller: ControllerFactory | None = None, compensation: str | None = None,
+        poll_rx: bool = False) -> RunResult:
     """One run of the scenario ``view`` (``hil.config.controller_view``) on ``bus``.
 
     ``controller``: a factory from the nominal model to a :class:`controller.api.Controller`;
@@ -79,7 +80,9 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool = Tr
     nric, none, dob, friction_ff; all with the scenario's impedance law), overrides ``nric``;
     an unknown name or a missing parameter raises ValueError before the bus is touched.
     ``duration_s``: the run's length [s]; ``math.inf`` runs until ``stop`` is set (SIGTERM/SIGINT).
-    ``progress(k, missed)`` is called after every cycle, ``log(line)`` for what to tell the user."""
+    ``progress(k, missed)`` is called after every cycle, ``log(line)`` for what to tell the user.
+    ``poll_rx``: real time, the receive window polled (``ArmDriver.poll_rx``), for a daemon
+    with a CPU of its own (``python -m controller`` sets it with the real-time set-up)."""
     r, c = view.robot, view.controller
     if controller is None:  # before the bus is touched: a bad name or a missing parameter fails here
         comp = compensation if compensation is not None else ("nric" if nric else "none")
@@ -93,7 +96,7 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool = Tr
                     rx_deadline_ns=int(view.bus.rx_deadline_fraction * period_ns),
                     max_stale_ms=c.safety.max_stale_ms, rpdo_timeout_ms=view.bus.rpdo_timeout_ms,
                     sync_watchdog_ms=view.bus.sync_watchdog_ms, boot_timeout_s=60.0, sdo_timeout_s=2.0,
-                    packed_rpdo=view.bus.packed_rpdo, fd=view.bus.fd)
+                    packed_rpdo=view.bus.packed_rpdo, fd=view.bus.fd, poll_rx=poll_rx and not lockstep)
     return ControlLoop(view, drv, recorder, lockstep=lockstep, log=log, progress=progress).run(
         controller, label, duration_s, stop, realtime_setup)
 

@@ -86,7 +86,9 @@ def main(argv: list[str] | None = None) -> int:
             bus.shutdown()
             print(f"sim_target: cannot write --out {args.out}: {exc.strerror}", file=sys.stderr)
             return 2
-    runner = SimRunner(bus, arm, wire_time=True if args.wire_time else None)
+    # its own process in real time: it may poll for the SYNC (SimRunner.SYNC_SPIN_NS)
+    runner = SimRunner(bus, arm, wire_time=True if args.wire_time else None,
+                       sync_spin_ns=SimRunner.SYNC_SPIN_NS if not lockstep and not args.no_rt else None)
     signal.signal(signal.SIGTERM, lambda *_: runner.stop_event.set())
     signal.signal(signal.SIGINT, lambda *_: runner.stop_event.set())
     print(f"sim_target: {args.robot} with nodes {', '.join(map(str, scenario.robot.joint_ids))} "

@@ -55,8 +55,19 @@ class StepTimes:
 
 
 class SimRunner:
+    SYNC_SPIN_NS = 300_000
+    """real time, a target in its own process (``python -m sim_target`` passes it as
+    ``sync_spin_ns``): from this long before the next SYNC is due (the last one's arrival
+    plus a period) the target polls for it instead of blocking, so that its CPU is awake
+    when the SYNC lands; it blocks again if none came within three times this past the due
+    time. A halted CPU's wake-up (on this KVM guest ~90 us) otherwise delays every SYNC
+    answer: lwa3 at 333 Hz, SYNC-to-last-TPDO p50 416-445 us with it, 477-518 us without
+    (docs/BENCHMARKS.md). The same idea as the daemon's sleep-then-spin before a deadline.
+    Off by default: in a thread beside an in-process master a poll would hold the GIL
+    the master needs."""
+
     def __init__(self, bus: can.BusABC, arm: SimArm, *, clock: Callable[[], int] = time.monotonic_ns,
-                 poll_s: float | None = None, wire_time: bool | None = None):
+                 poll_s: float | None = None, wire_time: bool | None = None, sync_spin_ns: int | None = None):
         self.bus = bus
         self.arm = arm
         self.clock = clock
@@ -72,6 +83,9 @@ class SimRunner:
         # short; in lock-step only heartbeats (>= 10 ms) need the wake-ups, and every
         # needless wake-up competes for the GIL with an in-process master
         self.poll_s = poll_s if poll_s is not None else (0.005 if arm.lockstep else min(0.005, arm.period_ns * 0.5e-9))
+        self.sync_spin_ns = 0 if arm.lockstep or sync_spin_ns is None else int(sync_spin_ns)
+        self.last_sync_ns: int | None = None
+        """when the last SYNC arrived [ns, this process's clock]; real time only"""
         self.stop_event = threading.Event()
         self.frames_in = 0
         self.frames_out = 0
@@ -132,8 +146,9 @@ class SimRunner:
             gc.freeze()
         recv = self.bus.recv
         times, perf = self.times, time.perf_counter_ns
+        spin = self.sync_spin_ns
         while not self.stop_event.is_set() and not (until and until()):
-            msg = recv(self.poll_s)
+            msg = recv(self._recv_timeout(period, spin) if spin else self.poll_s)
             # drain everything that is queued before any watchdog looks at the time: frames
             # that arrived in time but waited for this process are not "missing"
             while msg is not None:
@@ -152,6 +167,7 @@ class SimRunner:
                     is_sync = msg.arbitration_id == COB_SYNC and not msg.is_remote_frame
                     if is_sync and not arm.lockstep:
                         self._catch_up(now, period)
+                        self.last_sync_ns = now
                     self.frames_in += 1
                     t0 = perf()
                     self._send(arm.handle(msg.arbitration_id, bytes(msg.data), now, rtr=msg.is_remote_frame),
@@ -176,6 +192,17 @@ class SimRunner:
                 # the plant keeps running on the sim's own clock
                 self._catch_up(now, period)
             self._send(arm.tick(now))
+
+    def _recv_timeout(self, period: int, spin: int) -> float:
+        """How long the next recv may block [s] (real time, :attr:`SYNC_SPIN_NS`): 0 (poll)
+        from ``spin`` before the next SYNC is due until 3 ``spin`` after it, else up to the
+        poll interval and never into that window."""
+        if self.last_sync_ns is None:
+            return self.poll_s
+        to_spin = self.last_sync_ns + period - spin - self.clock()
+        if to_spin > 0:
+            return min(self.poll_s, to_spin * 1e-9)
+        return 0.0 if -to_spin < 4 * spin else self.poll_s
 
     def _refuse_profile(self, msg: can.Message) -> None:
         """A frame of the other bus profile: ignored (a node of the other profile would not

@@ -107,3 +107,44 @@ def test_one_late_answer_is_not_named_as_a_second_station_but_repeated_duplicate
     finally:
         master.shutdown()
         node.shutdown()
+
+
+@pytest.mark.parametrize("poll_rx", [False, True])
+def test_the_receive_window_is_polled_only_when_asked_and_takes_the_same_answers(poll_rx):
+    """``poll_rx`` (a daemon with a CPU of its own): every recv in the receive window is
+    non-blocking, so the CPU never halts there; without it the window is slept in. The
+    answers taken and the missing node are the same either way."""
+    drv, master, node = driver_pair(rx_deadline_ns=2_000_000, poll_rx=poll_rx)
+    timeouts = []
+    inner = drv._recv
+
+    def recv(timeout):
+        timeouts.append(timeout)
+        return inner(timeout)
+    drv._recv = recv
+    try:
+        drv.sync()
+        send_tpdo(node, 1, 0.25)  # joint 2 stays silent: the window runs to its deadline
+        timeouts.clear()
+        st = drv.collect()
+        assert st.q[0] == pytest.approx(0.25, abs=1e-6) and st.missing == (2,)
+        if poll_rx:
+            assert timeouts and set(timeouts) == {0.0}
+            assert len(timeouts) > 10  # polled through the 2 ms window
+        else:
+            assert max(timeouts) > 1e-3  # blocked for (most of) the rest of the window
+    finally:
+        master.shutdown()
+        node.shutdown()
+
+
+def test_poll_rx_is_never_used_in_lock_step():
+    from drivers.master.driver import ArmDriver
+    from drivers.bus import open_bus
+    bus = open_bus("virtual:poll-lockstep")
+    try:
+        assert ArmDriver(bus, [1], ft_id=None, lockstep=True, poll_rx=True).poll_rx is False
+        assert ArmDriver(bus, [1], ft_id=None, lockstep=False, poll_rx=True).poll_rx is True
+        assert ArmDriver(bus, [1], ft_id=None, lockstep=False).poll_rx is False
+    finally:
+        bus.shutdown()

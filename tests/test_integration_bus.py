@@ -436,3 +436,29 @@ def test_own_echoed_frames_are_ignored(rig):
         assert drv.stats.echo_ignored >= before + 5 and not st.missing
     finally:
         echo.shutdown()
+
+
+def test_the_sim_target_polls_for_the_sync_only_around_its_due_time():
+    """SimRunner.SYNC_SPIN_NS (a target in its own process, real time): recv blocks until
+    the spin window before the next SYNC is due, polls (timeout 0) from then to three spins
+    past it, and blocks again after that (a master that stopped sending SYNC is not polled
+    for); off in lock-step and by default (a thread beside an in-process master)."""
+    scen = load_scenario("lwa3-sinusoid")
+    period = scen.run.period_ns
+    now = [0]
+    bus = open_bus(f"virtual:spin-{next(_ids)}")
+    try:
+        r = SimRunner(bus, SimArm(scen, lockstep=False), clock=lambda: now[0], sync_spin_ns=SimRunner.SYNC_SPIN_NS)
+        spin = r.sync_spin_ns
+        assert spin == 300_000
+        assert r._recv_timeout(period, spin) == r.poll_s  # no SYNC seen yet
+        r.last_sync_ns = 1_000_000_000
+        due = r.last_sync_ns + period
+        for t, expected in ((due - 2_500_000, r.poll_s), (due - spin - 200_000, 200e-6), (due - spin, 0.0),
+                            (due, 0.0), (due + 3 * spin - 1, 0.0), (due + 3 * spin, r.poll_s)):
+            now[0] = t
+            assert r._recv_timeout(period, spin) == pytest.approx(expected), t - due
+        assert SimRunner(bus, SimArm(scen, lockstep=False)).sync_spin_ns == 0
+        assert SimRunner(bus, SimArm(scen, lockstep=True), sync_spin_ns=300_000).sync_spin_ns == 0
+    finally:
+        bus.shutdown()

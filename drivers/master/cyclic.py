@@ -222,12 +222,13 @@ class CyclicExchange:
         else:
             limit = t0 + self.rx_deadline_ns
         recv, clock, dispatch = self._recv, self.clock, self._dispatch
+        poll = self.poll_rx and self._cycle > 0  # the receive window polled (real time only)
         now = clock()
         while need:
             left = limit - now
             # at the deadline, frames already queued still count: they arrived in time and
             # waited for this process (a loaded machine), they are not missing
-            msg = recv(left * 1e-9) if left > 0 else recv(0.0)
+            msg = recv(left * 1e-9) if left > 0 and not poll else recv(0.0)
             if msg is None and left <= 0:
                 break
             now = clock()

@@ -47,7 +47,7 @@ class ArmDriver(BringUp, CyclicExchange):
                  boot_timeout_s: float = 3.0, max_stale_ms: float = 20.0, rpdo_timeout_ms: int = 20,
                  sync_watchdog_ms: int = 20, heartbeat_consumer_ms: int | None = None, packed_rpdo: bool = False,
                  packed_cob_ids: Sequence[int] = PACKED_RPDO_COB_IDS, fd: bool = False,
-                 fd_rpdo_cob_id: int = FD_ARM_RPDO_COB_ID,
+                 fd_rpdo_cob_id: int = FD_ARM_RPDO_COB_ID, poll_rx: bool = False,
                  clock: Callable[[], int] = time.monotonic_ns):
         self.bus = bus
         self.joint_ids = tuple(joint_ids)
@@ -57,6 +57,16 @@ class ArmDriver(BringUp, CyclicExchange):
             raise DriverError(f"node ids must be unique, got {self.node_ids}")
         self.period_ns = int(period_ns)
         self.lockstep = lockstep
+        self.poll_rx = bool(poll_rx) and not lockstep
+        """real time: the receive window after SYNC is polled (recv without blocking), not
+        slept in; for a master with a CPU of its own (the daemon's process passes it; in a
+        thread beside an in-process sim target a poll would hold the GIL the sim needs to
+        answer, so off by default). A blocked wait lets the loop's CPU halt, and the wake-up when
+        the first TPDO lands costs the halted CPU's exit (on this KVM guest ~90 us per
+        wake-up, several per cycle); the window is at most the receive deadline
+        (``rx_deadline_ns``). Measured (docs/BENCHMARKS.md): planar-friction at 1 kHz,
+        SYNC-to-last-TPDO p50/p99 352-372/735-861 us blocked, 200/428-509 us polled, with
+        the sim target's pre-SYNC spin"""
         self.heartbeat_ms = heartbeat_ms
         self.rx_deadline_ns = rx_deadline_ns if rx_deadline_ns is not None else self.period_ns // 2
         self.watchdog_s = max(1.0, watchdog_s)
