@@ -146,6 +146,10 @@ class Jitter:
         if exe is None:
             return None
         pol = ["-p", "80", "--policy=fifo"] if self.rt else ["-p", "0", "--policy=other"]
+        if self.rt:  # the stack's own PM QoS request, not cyclictest's 0 us (polling idle:
+            # on a VM the host then takes the CPU away for 100 ms slices; realtime/__init__.py)
+            from realtime import cpu_dma_latency_request_us
+            pol.append(f"--latency={cpu_dma_latency_request_us()[0]}")
         cmd = [exe, "-q", "-m", "-D", f"{self.duration:g}", "-i", str(max(1, self.period_ns // 1000)),
                "-h", str(HIST_MAX_US), "-a", str(self.cpu), *pol]
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=self.duration + 60)
