@@ -269,6 +269,44 @@ def test_fd_arm_rpdo_golden_bytes():
     assert c.fd_arm_rpdo_length(7) == 32 and c.fd_arm_rpdo_length(16) == 64
 
 
+def test_fd_arm_tpdo_golden_bytes():
+    """The arm hub's TPDO: per joint the joint TPDO1's 8 bytes (position INT32 @ 1 urad,
+    velocity INT16 @ 1 mrad/s, torque INT16 at its scale), little-endian, in joint order;
+    3 joints fill a 24-byte FD frame exactly, 7 joints (56 bytes) pad to 64."""
+    scales = [0.01, 0.01, 0.05]
+    data = c.encode_fd_arm_tpdo([0.5, -1.0, 1e-6], [-1.25, 0.001, 32.767], [3.21, -0.5, 1.0], scales)
+    assert data == bytes.fromhex("20a10700" "1efb" "4101"  # 500000 urad, -1250 mrad/s, 321 counts
+                                 "c0bdf0ff" "0100" "ceff"  # -1000000 urad, 1 mrad/s, -50 counts
+                                 "01000000" "ff7f" "1400")  # 1 urad, 32767 mrad/s, 20 counts at 0.05
+    fb = c.decode_fd_arm_tpdo(data, scales)
+    assert [f.position for f in fb] == pytest.approx([0.5, -1.0, 1e-6])
+    assert [f.velocity for f in fb] == pytest.approx([-1.25, 0.001, 32.767])
+    assert [f.torque for f in fb] == pytest.approx([3.21, -0.5, 1.0])
+    for k in range(3):  # each slot is that joint's TPDO1, byte for byte
+        assert data[8 * k:8 * k + 8] == c.encode_joint_tpdo1(fb[k].position, fb[k].velocity, fb[k].torque, scales[k])
+    seven = c.encode_fd_arm_tpdo([0.001 * k for k in range(1, 8)], [0.0] * 7, [0.01 * k for k in range(1, 8)],
+                                 [0.01] * 7)
+    assert seven == b"".join((1000 * k).to_bytes(4, "little") + b"\x00\x00" + k.to_bytes(2, "little")
+                             for k in range(1, 8)) + b"\x00" * 8
+    q, dq, tau = c.decode_fd_arm_tpdo_values(seven, [0.01] * 7)
+    assert q == pytest.approx([0.001 * k for k in range(1, 8)]) and dq == [0.0] * 7
+    assert tau == pytest.approx([0.01 * k for k in range(1, 8)])
+    assert c.fd_arm_tpdo_length(7) == 64 and c.fd_arm_tpdo_length(3) == 24 and c.fd_arm_tpdo_length(8) == 64
+
+
+def test_fd_arm_tpdo_refuses_what_does_not_fit():
+    with pytest.raises(ProtocolError, match="joint 2 velocity: 40.0 is 40000 counts"):
+        c.encode_fd_arm_tpdo([0.0, 0.0], [0.0, 40.0], [0.0, 0.0], [0.01, 0.01])
+    with pytest.raises(ProtocolError, match="joint 1 position: value is not finite"):
+        c.encode_fd_arm_tpdo([float("nan")], [0.0], [0.0], [0.01])
+    with pytest.raises(ProtocolError, match="one velocity, torque and torque scale per position"):
+        c.encode_fd_arm_tpdo([0.0, 0.0], [0.0], [0.0, 0.0], [0.01, 0.01])
+    with pytest.raises(ProtocolError, match="1..8 joints"):
+        c.encode_fd_arm_tpdo([0.0] * 9, [0.0] * 9, [0.0] * 9, [0.01] * 9)
+    with pytest.raises(ProtocolError, match="CAN FD arm TPDO of 7 joints: expected 64 data bytes, got 56"):
+        c.decode_fd_arm_tpdo_values(b"\x00" * 56, [0.01] * 7)
+
+
 def test_fd_arm_rpdo_refuses_what_does_not_fit():
     with pytest.raises(ProtocolError, match="target torque 2: 400.0 is 40000 counts"):
         c.encode_fd_arm_rpdo([0x0F, 0x0F], [1.0, 400.0], [0.01, 0.01])

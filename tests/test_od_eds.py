@@ -22,7 +22,7 @@ def test_shipped_eds_is_generated_from_the_dictionary(name):
         f"drivers/eds/{name} is stale: run 'python -m drivers.protocol.eds'")
 
 
-@pytest.mark.parametrize("name,node_id", [("lwa3_joint.eds", 3), ("ft_sensor.eds", 16)])
+@pytest.mark.parametrize("name,node_id", [("lwa3_joint.eds", 3), ("ft_sensor.eds", 16), ("lwa3_fd_hub.eds", 32)])
 def test_third_party_tool_loads_the_same_objects(name, node_id):
     """The canopen package parses the EDS into exactly our entries (type, access, default)."""
     ours = EDS_FILES[name]()
@@ -125,3 +125,25 @@ def test_mapping_checks():
         s.check_mappable(MappingEntry(0x2003, 0, 32), rpdo=True)
     assert e.value.code == Abort.LENGTH_MISMATCH
     assert [m for m in s.mapping(0x1A00)] == JOINT_TPDO1_MAP
+
+
+def test_the_fd_arm_hubs_default_mapping_is_the_codecs_arm_tpdo():
+    """The CAN FD arm hub's TPDO1 mapping (3 entries per joint, 64 allowed by CiA 1301) packs
+    its arrays into the codec's arm TPDO, which is the joints' TPDO1s one after the other."""
+    from drivers.protocol.od import HUB_MAX_MAPPED, hub_dictionary, hub_tpdo_map
+    od = hub_dictionary((4, 5, 6))
+    s = ObjectStore(od, 32)
+    assert s.get(0x1800, 1) == 0x1A0 and s.get(0x1800, 2) == 1  # TPDO1 of node 32, every SYNC
+    assert s.mapping(0x1A00) == hub_tpdo_map(3) and od.entry(0x1A00, 0).high == HUB_MAX_MAPPED == 64
+    assert od.has_object(0x1A00) and od.entry(0x1A00, 64).default == 0  # mapping subs 1..64
+    assert [s.get(0x2203, k) for k in (1, 2, 3)] == [4, 5, 6]  # which joint each slot holds
+    counts = [(500_000, -1250, 321), (-7, 3, -32768), (2_000_000_000, 32767, 0)]
+    layout = c.PdoLayout([s.check_mappable(m, rpdo=False) for m in hub_tpdo_map(3)])
+    raw = layout.pack([v for joint in counts for v in joint])
+    scales = (0.01, 0.05, 0.002)
+    assert raw == b"".join(c.encode_joint_tpdo1(p * c.POSITION_SCALE, v * c.VELOCITY_SCALE, t * sc, sc)
+                           for (p, v, t), sc in zip(counts, scales))
+    assert c.fd_padded(raw) == c.encode_fd_arm_tpdo([p * 1e-6 for p, _, _ in counts], [v * 1e-3 for _, v, _ in counts],
+                                                    [t * sc for (_, _, t), sc in zip(counts, scales)], scales)
+    with pytest.raises(ValueError, match="1..8 joints"):
+        hub_dictionary(range(1, 10))

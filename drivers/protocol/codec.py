@@ -15,6 +15,9 @@ Layouts (DESIGN 3.2):
 - F/T TPDO2: Tx, Ty, Tz INT16 @ 0.001 N m, counter UINT16
 - CAN FD arm RPDO (``bus.fd: true``): per joint controlword UINT16 + target torque INT16
   @ its torque scale, in joint order, zero-padded to a valid CAN FD data length
+- CAN FD arm TPDO (the arm hub's TPDO1, ``bus.fd_arm_tpdo``): per joint the joint TPDO1's
+  8 bytes (position INT32 @ 1 urad, velocity INT16 @ 1 mrad/s, torque INT16 @ its torque
+  scale), in joint order, zero-padded to a valid CAN FD data length
 """
 from __future__ import annotations
 
@@ -710,6 +713,66 @@ def decode_fd_arm_rpdo(data: bytes, torque_scales: Sequence[float]) -> tuple[Joi
     _need_len(data, fd_arm_rpdo_length(n), f"CAN FD arm RPDO of {n} joints")
     return tuple(JointCommand(cw, t * sc) for (cw, t), sc in
                  zip((_FD_SLOT.unpack_from(data, 4 * k) for k in range(n)), torque_scales))
+
+
+def fd_arm_tpdo_length(n_joints: int) -> int:
+    """Data length of the CAN FD arm TPDO (the arm hub's TPDO1) for ``n_joints``: 8 bytes
+    each, padded to a valid CAN FD length (7 joints: 56 -> 64 bytes; 3 joints: 24; at
+    most 8 joints in 64 bytes)."""
+    if not 1 <= n_joints <= 8:
+        raise ProtocolError(f"CAN FD arm TPDO: 1..8 joints (8 bytes each in at most 64), got {n_joints}")
+    return fd_frame_length(8 * n_joints)
+
+
+_ARM_TPDO: dict[int, struct.Struct] = {}
+"""the arm TPDO's struct by joint count: ``<ihh`` per joint (the joint TPDO1's layout)"""
+
+
+def _arm_tpdo_struct(n_joints: int) -> struct.Struct:
+    st = _ARM_TPDO.get(n_joints)
+    if st is None:
+        fd_arm_tpdo_length(n_joints)  # raises for a count the frame cannot carry
+        st = _ARM_TPDO[n_joints] = struct.Struct("<" + "ihh" * n_joints)
+    return st
+
+
+def encode_fd_arm_tpdo(positions: Sequence[float], velocities: Sequence[float], torques: Sequence[float],
+                       torque_scales: Sequence[float]) -> bytes:
+    """CAN FD arm TPDO: per joint, in joint order, q [rad] as INT32 @ 1 urad, dq [rad/s]
+    as INT16 @ 1 mrad/s, tau [N m] as INT16 at the joint's torque scale [N m/count] (the
+    joint TPDO1's 8 bytes, :func:`encode_joint_tpdo1`); zero bytes up to the FD length
+    (:func:`fd_arm_tpdo_length`)."""
+    n = len(positions)
+    if not (len(velocities) == len(torques) == len(torque_scales) == n):
+        raise ProtocolError(f"CAN FD arm TPDO: one velocity, torque and torque scale per position, got "
+                            f"{n}, {len(velocities)}, {len(torques)} and {len(torque_scales)}")
+    counts = []
+    for k, (q, dq, tau, sc) in enumerate(zip(positions, velocities, torques, torque_scales)):
+        counts += (_to_count(q, POSITION_SCALE, *_I32, f"joint {k + 1} position"),
+                   _to_count(dq, VELOCITY_SCALE, *_I16, f"joint {k + 1} velocity"),
+                   _to_count(tau, sc, *_I16, f"joint {k + 1} torque"))
+    return _arm_tpdo_struct(n).pack(*counts).ljust(fd_arm_tpdo_length(n), b"\0")
+
+
+def decode_fd_arm_tpdo(data: bytes, torque_scales: Sequence[float]) -> tuple[JointFeedback, ...]:
+    """The joints' feedback of a CAN FD arm TPDO (one :class:`JointFeedback` per joint)."""
+    q, dq, tau = decode_fd_arm_tpdo_values(data, torque_scales)
+    return tuple(JointFeedback(*v) for v in zip(q, dq, tau))
+
+
+def decode_fd_arm_tpdo_values(data: bytes, torque_scales: Sequence[float]
+                              ) -> tuple[list[float], list[float], list[float]]:
+    """Fast path for the master's cycle: (q [rad], dq [rad/s], tau [N m]) of every joint of
+    a CAN FD arm TPDO, each a list in joint order; ``torque_scales`` [N m/count] one per
+    joint. The length must be the padded one; the padding is not looked at."""
+    n = len(torque_scales)
+    st = _arm_tpdo_struct(n)
+    if len(data) != fd_arm_tpdo_length(n):
+        raise ProtocolError(f"CAN FD arm TPDO of {n} joints: expected {fd_arm_tpdo_length(n)} data bytes, "
+                            f"got {len(data)}")
+    v = st.unpack_from(data)
+    return ([p * POSITION_SCALE for p in v[0::3]], [d * VELOCITY_SCALE for d in v[1::3]],
+            [t * sc for t, sc in zip(v[2::3], torque_scales)])
 
 
 def decode_joint_rpdo1(data: bytes, torque_scale: float) -> JointCommand:

@@ -92,6 +92,12 @@ controlword and target torque, each joint mapping its own slot into its RPDO1 (t
 classic packed RPDO's first COB-ID; the two are never configured together). See
 docs/PROTOCOL.md, "CAN FD profile"."""
 
+FD_HUB_NODE_ID = 32
+"""Default node ID of the CAN FD arm hub (``bus.fd_arm_tpdo``, ``bus.fd_hub_node_id``): the
+arm's gateway node, which sends every joint's q, dq and tau in one CAN FD TPDO (its TPDO1,
+0x180 + 32 = 0x1A0). No shipped robot uses it (joints 1..7, F/T sensor 16). See
+docs/PROTOCOL.md, "CAN FD profile"."""
+
 
 class NmtCommand(enum.IntEnum):
     """NMT command specifier (first byte of a frame on COB-ID 0x000)."""

@@ -10,12 +10,14 @@ import sys
 from pathlib import Path
 
 from drivers.protocol.od import (
-    DUMMY_TYPES, Entry, NodeRelative, ObjectDictionary, ObjectType, ft_dictionary, joint_dictionary,
+    DUMMY_TYPES, Entry, NodeRelative, ObjectDictionary, ObjectType, ft_dictionary, hub_dictionary, joint_dictionary,
 )
 
 EDS_DIR = Path(__file__).resolve().parents[1] / "eds"
 """Where the shipped EDS files live (``drivers/eds/``, the place users load them from)."""
-EDS_FILES = {"lwa3_joint.eds": joint_dictionary, "ft_sensor.eds": ft_dictionary}
+EDS_FILES = {"lwa3_joint.eds": joint_dictionary, "ft_sensor.eds": ft_dictionary,
+             "lwa3_fd_hub.eds": hub_dictionary}
+"""the shipped files and their dictionaries (the CAN FD arm hub's for the lwa3's joints 1..7)"""
 MANDATORY = (0x1000, 0x1001, 0x1018)
 
 

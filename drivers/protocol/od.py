@@ -148,9 +148,10 @@ def _pdo_comm(index: int, name: str, cob: Default, tx_type: int, *, inhibit_100u
     ])
 
 
-def _pdo_map(index: int, name: str, mapped: list[MappingEntry]) -> Object:
-    entries = [Entry(index, 0, "Number of mapped objects", U8, RW, len(mapped), low=0, high=8)]
-    for i in range(1, 9):
+def _pdo_map(index: int, name: str, mapped: list[MappingEntry], max_entries: int = 8) -> Object:
+    """CiA 301 PDO mapping parameter: 8 entries (classic CAN), or up to 64 (CiA 1301, CAN FD)."""
+    entries = [Entry(index, 0, "Number of mapped objects", U8, RW, len(mapped), low=0, high=max_entries)]
+    for i in range(1, max_entries + 1):
         default = mapped[i - 1].to_u32() if i <= len(mapped) else 0
         entries.append(Entry(index, i, f"Mapped object {i}", U32, RW, default))
     return Object(index, name, ObjectType.RECORD, tuple(entries))
@@ -317,6 +318,57 @@ def ft_dictionary(device_name: str = "LWA3-sim F/T sensor") -> ObjectDictionary:
         _var(0x2103, "Sample counter", U16, RO, 0, **m),
     ]
     return ObjectDictionary("ft_sensor", tuple(objs))
+
+
+DEVICE_TYPE_HUB = 0x0000_0000
+"""0x1000 of the CAN FD arm hub: no standardised device profile (CiA 301: 0), a gateway of
+the manufacturer's; the master tells it by its product code (0x1018:2)."""
+HUB_PRODUCT_CODE = 0x0000_0020
+"""0x1018:2 of the CAN FD arm hub."""
+HUB_POSITION_INDEX, HUB_VELOCITY_INDEX, HUB_TORQUE_INDEX, HUB_JOINT_IDS_INDEX = 0x2200, 0x2201, 0x2202, 0x2203
+"""The hub's arrays, sub k = joint k in joint order: position INT32 @ 1 urad, velocity INT16
+@ 1 mrad/s, torque INT16 @ joint k's torque scale (the joint TPDO1's objects 0x6064,
+0x2001, 0x2002 as sampled at the SYNC), and the node ID whose values sub k holds."""
+HUB_MAX_MAPPED = 64
+"""Mapping entries of the hub's TPDO1 (0x1A00 sub 1..64, CiA 1301: up to 64 in a CAN FD PDO)."""
+
+
+def hub_tpdo_map(n_joints: int) -> list[MappingEntry]:
+    """The hub's TPDO1 mapping (the CAN FD arm TPDO): per joint k, in joint order, its
+    position, velocity and torque (0x2200:k, 0x2201:k, 0x2202:k; 8 bytes, the joint TPDO1's
+    layout)."""
+    out = []
+    for k in range(1, n_joints + 1):
+        out += [MappingEntry(HUB_POSITION_INDEX, k, 32), MappingEntry(HUB_VELOCITY_INDEX, k, 16),
+                MappingEntry(HUB_TORQUE_INDEX, k, 16)]
+    return out
+
+
+def hub_dictionary(joint_ids=tuple(range(1, 8)), device_name: str = "LWA3-sim CAN FD arm hub") -> ObjectDictionary:
+    """Object dictionary of the CAN FD arm hub (``bus.fd_arm_tpdo``): the arm's gateway node
+    on its internal backplane to the joints ``joint_ids`` (in joint order), which sends
+    their sampled q, dq, tau in one CAN FD TPDO (TPDO1, 0x180 + its node ID). Its TPDO1
+    mapping powers on as :func:`hub_tpdo_map`; the master maps it again at bring-up."""
+    ids = tuple(joint_ids)
+    if not 1 <= len(ids) <= 8:
+        raise ValueError(f"CAN FD arm hub: 1..8 joints (8 bytes each in one 64-byte frame), got {len(ids)}")
+
+    def per_joint(dtype: DataType, unit: str, mappable: bool = True, default=None):
+        return [(f"Joint {k}", dtype, RO, ids[k - 1] if default == "id" else 0,
+                 {"unit": unit, "pdo_mappable": mappable}) for k in range(1, len(ids) + 1)]
+
+    objs = [
+        *_cia301_objects(DEVICE_TYPE_HUB, device_name, HUB_PRODUCT_CODE),
+        _pdo_comm(0x1800, "TPDO1 communication parameter", NodeRelative(TPDO_BASES[0]), 1),
+        _pdo_map(0x1A00, "TPDO1 mapping parameter", hub_tpdo_map(len(ids)), max_entries=HUB_MAX_MAPPED),
+        _record(HUB_POSITION_INDEX, "Joint position actual value", per_joint(I32, "urad"), otype=ObjectType.ARRAY),
+        _record(HUB_VELOCITY_INDEX, "Joint velocity actual value (PDO)", per_joint(I16, "mrad/s"),
+                otype=ObjectType.ARRAY),
+        _record(HUB_TORQUE_INDEX, "Joint torque actual value (PDO)", per_joint(I16, "the joint's torque scale"),
+                otype=ObjectType.ARRAY),
+        _record(HUB_JOINT_IDS_INDEX, "Joint node ID", per_joint(U8, "", False, "id"), otype=ObjectType.ARRAY),
+    ]
+    return ObjectDictionary("fd_arm_hub", tuple(objs))
 
 
 DUMMY_TYPES = {int(dt): dt for dt in (I8, I16, I32, U8, U16, U32)}

@@ -84,7 +84,8 @@ class Cia301Node:
                     self._pdos.append(_Pdo(base_c + i, base_m + i, rx))
         for p in self._pdos:
             store.on_write(p.mapping, 0, self._mapping_count_hook(p))
-            for sub in range(1, 9):
+            # 8 mapping entries (CiA 301), up to 64 in a CAN FD device's dictionary (CiA 1301)
+            for sub in range(1, max(e.subindex for e in store.od if e.index == p.mapping) + 1):
                 store.on_write(p.mapping, sub, self._mapping_entry_hook(p))
             store.on_write(p.comm, 1, self._cob_hook(p))
             store.on_write(p.comm, 2, self._ttype_hook(p))
