@@ -90,7 +90,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: runner.stop_event.set())
     signal.signal(signal.SIGINT, lambda *_: runner.stop_event.set())
     print(f"sim_target: {args.robot} with nodes {', '.join(map(str, scenario.robot.joint_ids))} "
-          f"and F/T {scenario.robot.ft_node_id} on {spec} ({'lock-step' if lockstep else 'real-time'})",
+          f"and F/T {scenario.robot.ft_node_id}"
+          + (f" and the CAN FD arm hub {arm.hub.node_id}" if arm.hub is not None else "")
+          + f" on {spec} ({'lock-step' if lockstep else 'real-time'})",
           flush=True)
     if not lockstep and not args.no_rt:
         import os

@@ -1,4 +1,5 @@
-"""The simulated arm on the bus: joint nodes + F/T node around one plant.
+"""The simulated arm on the bus: joint nodes + F/T node around one plant (on the CAN FD
+profile also the arm hub, which sends the joints' feedback in one frame).
 
 :class:`SimArm` is sans I/O like the nodes: ``handle(cob_id, data, now)`` returns the
 frames to send. At a SYNC every node first applies its latched RPDO and samples (so all
@@ -17,7 +18,7 @@ from drivers.protocol.codec import Frame
 from drivers.protocol.constants import COB_SYNC, emcy_cob, heartbeat_cob, sdo_tx_cob, tpdo_cob
 from drivers.protocol.od import JointParams
 from hil.config import Scenario
-from sim_target.node import FtNode, JointIO, JointNode, WrenchIO
+from sim_target.node import FtNode, HubNode, JointIO, JointNode, WrenchIO
 from sim_target.drive import DriveParams, DriveTrain
 from sim_target.plant import ArmPlant
 from sim_target.world import World
@@ -73,7 +74,11 @@ class SimArm:
         self.f_ext = np.zeros(3)
         """external force applied in the last interval, world frame [N] (/sim/truth)"""
         self.ft = FtNode(r.ft_node_id, self.wrench_io, realtime=not lockstep, fd=self.fd)
-        self.nodes = [*self.joints, self.ft]
+        self.hub = (HubNode(scenario.bus.fd_hub_node_id, self.joints, device_name=f"{r.model} CAN FD arm hub",
+                            realtime=not lockstep) if self.fd and scenario.bus.fd_arm_tpdo else None)
+        """the CAN FD arm hub (``bus.fd_arm_tpdo``): after the joints, so that at a SYNC it
+        sends what they sampled at that SYNC"""
+        self.nodes = [*self.joints, self.ft] + ([self.hub] if self.hub is not None else [])
         self.cycles = 0
         self.sim_time_ns = 0
         self.advance_pending = False

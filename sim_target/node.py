@@ -1,5 +1,5 @@
 """The simulated devices on the bus: what a joint drive and the F/T sensor do with the
-plant. The CANopen behaviour is the generic slave's (:mod:`drivers.slave`: the CiA 301
+plant, and the CAN FD arm hub that sends the joints' feedback in one frame. The CANopen behaviour is the generic slave's (:mod:`drivers.slave`: the CiA 301
 node and the CiA 402 drive); here are only the device glue and the SI values it
 exchanges with the plant (:class:`JointIO`, :class:`WrenchIO`), encoded into the
 dictionary through the codec's scales. Sans I/O: the runner (:mod:`sim_target.runner`)
@@ -12,7 +12,10 @@ from dataclasses import dataclass
 from drivers.protocol import codec as c
 from drivers.protocol.codec import DataType, Frame
 from drivers.protocol.ds402 import Ds402State
-from drivers.protocol.od import JointParams, ObjectStore, ft_dictionary, joint_dictionary
+from drivers.protocol.od import (
+    HUB_POSITION_INDEX, HUB_TORQUE_INDEX, HUB_VELOCITY_INDEX, JointParams, ObjectStore, ft_dictionary, hub_dictionary,
+    joint_dictionary,
+)
 from drivers.slave.drive import Cia402Drive
 from drivers.slave.node import Cia301Node
 
@@ -108,4 +111,30 @@ class FtNode(Cia301Node):
             self.store.set(0x2101, i, c.saturated_counts(t, c.FT_TORQUE_SCALE, I16))
         self.store.set(0x2102, 0, self.io.status)
         self.store.set(0x2103, 0, self.samples)
+        return []
+
+
+# ====================================================================== CAN FD arm hub
+
+class HubNode(Cia301Node):
+    """The CAN FD arm hub (``bus.fd_arm_tpdo``, node 32 by default): the arm's gateway, a
+    CANopen device of its own (NMT, heartbeat, boot-up, SDO server, its dictionary
+    :func:`drivers.protocol.od.hub_dictionary`) on the arm's internal backplane to its
+    joints. At each SYNC it takes every joint's values as the joint sampled them at that
+    SYNC (the joint TPDO1's objects 0x6064, 0x2001, 0x2002, in their counts) and sends
+    them in its one CAN FD TPDO1. The backplane is the joints' dictionaries: the arm hands
+    the SYNC to the joints before the hub (:class:`sim_target.arm.SimArm`)."""
+
+    def __init__(self, node_id: int, joints: list[JointNode], *, device_name: str, realtime: bool = False):
+        super().__init__(node_id, ObjectStore(hub_dictionary([j.node_id for j in joints], device_name), node_id),
+                         realtime=realtime, fd=True)
+        self.joints = joints
+
+    def on_sync(self, now_ns: int) -> list[Frame]:
+        store = self.store
+        for k, j in enumerate(self.joints, 1):  # the backplane: the values the joint sampled at this SYNC
+            js = j.store
+            store.set(HUB_POSITION_INDEX, k, js.get(0x6064))
+            store.set(HUB_VELOCITY_INDEX, k, js.get(0x2001))
+            store.set(HUB_TORQUE_INDEX, k, js.get(0x2002))
         return []

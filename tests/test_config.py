@@ -211,6 +211,24 @@ def test_can_fd_keys(tmp_path):
     assert flatten(fd)["bus.fd"] == "True" and flatten(fd)["bus.data_bitrate"] == "2000000"
 
 
+def test_the_can_fd_arm_hub_keys():
+    """bus.fd_arm_tpdo (default true, CAN FD only) and bus.fd_hub_node_id (32, only with the
+    hub): absent from a classic scenario's file and metadata, present on FD."""
+    from drivers.protocol.constants import FD_HUB_NODE_ID
+    classic = load_scenario("lwa3-sinusoid")
+    plain = yaml.safe_load(scenario_yaml(classic))["bus"]
+    assert "fd_arm_tpdo" not in plain and "fd_hub_node_id" not in plain
+    assert not any(k.startswith("bus.fd_") for k in flatten(classic))
+    fd = load_scenario("lwa3-sinusoid", ["bus.fd=true"])
+    assert fd.bus.fd_arm_tpdo is True and fd.bus.fd_hub_node_id == FD_HUB_NODE_ID == 32
+    assert (flatten(fd)["bus.fd_arm_tpdo"], flatten(fd)["bus.fd_hub_node_id"]) == ("True", "32")
+    off = load_scenario("lwa3-sinusoid", ["bus.fd=true", "bus.fd_arm_tpdo=false"])
+    assert "bus.fd_hub_node_id" not in flatten(off) and flatten(off)["bus.fd_arm_tpdo"] == "False"
+    assert "fd_hub_node_id" not in yaml.safe_load(scenario_yaml(off))["bus"]
+    moved = load_scenario("lwa3-sinusoid", ["bus.fd=true", "bus.fd_hub_node_id=40"])
+    assert moved.bus.fd_hub_node_id == 40
+
+
 @pytest.mark.parametrize("bus,path,expected", [
     ({"fd": True, "packed_rpdo": True}, "bus.packed_rpdo", "packed RPDOs are the classic-CAN packing"),
     ({"data_bitrate": 2_000_000}, "bus.data_bitrate", "a data-phase bit rate exists only on CAN FD: expected "
@@ -218,6 +236,16 @@ def test_can_fd_keys(tmp_path):
     ({"fd": True, "bitrate": 1_000_000, "data_bitrate": 800_000}, "bus.data_bitrate", "expected a value >= 1000000"),
     ({"fd": True, "bitrate": 500_000, "data_bitrate": 9_000_000}, "bus.data_bitrate", "expected a value <= 8000000"),
     ({"fd": "yes"}, "bus.fd", "expected true or false, got 'yes'"),
+    ({"fd_arm_tpdo": True}, "bus.fd_arm_tpdo", "the arm hub's one TPDO for the whole arm is a CAN FD frame (up to "
+                                               "64 bytes): expected bus.fd: true with it"),
+    ({"fd_hub_node_id": 40}, "bus.fd_hub_node_id", "the CAN FD arm hub exists only with bus.fd: true and "
+                                                   "bus.fd_arm_tpdo: true"),
+    ({"fd": True, "fd_arm_tpdo": False, "fd_hub_node_id": 40}, "bus.fd_hub_node_id",
+     "the CAN FD arm hub exists only with bus.fd: true and bus.fd_arm_tpdo: true"),
+    ({"fd": True, "fd_hub_node_id": 16}, "bus.fd_hub_node_id", "the CAN FD arm hub needs a node id of its own: 16 "
+                                                               "is taken by the F/T sensor (joints 1, 2, 3, F/T 16)"),
+    ({"fd": True, "fd_hub_node_id": 2}, "bus.fd_hub_node_id", "2 is taken by a joint"),
+    ({"fd": True, "fd_hub_node_id": 128}, "bus.fd_hub_node_id", "expected a value <= 127"),
 ])
 def test_can_fd_keys_refused_with_what_where_and_expected(tmp_path, bus, path, expected):
     p = _write(tmp_path, lambda d: d.setdefault("bus", {}).update(bus))

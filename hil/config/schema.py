@@ -55,12 +55,22 @@ class ConfigError(ValueError):
 
 def _f(default=dataclasses.MISSING, *, lo=None, hi=None, lo_open=False, doc="", factory=None, requires=None):
     """A schema field: range [lo, hi] (``lo_open``: lo excluded) and a one-line doc with unit.
-    ``requires``: the name of a boolean sibling without which the key may not be given
-    (checked in the cross-checks; left out of :func:`to_plain` while the sibling is false)."""
+    ``requires``: the name of a boolean sibling (or a tuple of them) without which the key
+    may not be given (checked in the cross-checks; left out of :func:`to_plain` and
+    :func:`flatten` while a sibling is false)."""
     md = {"lo": lo, "hi": hi, "lo_open": lo_open, "doc": doc, "requires": requires}
     if factory is not None:
         return field(default_factory=factory, metadata=md)
     return field(default=default, metadata=md)
+
+
+def _present(obj: Any, f: dataclasses.Field) -> bool:
+    """False for a key whose ``requires`` siblings are not all true (e.g. bus.data_bitrate
+    without bus.fd): such a key is not part of the configuration."""
+    req = f.metadata.get("requires")
+    if not req:
+        return True
+    return all(getattr(obj, r) for r in ((req,) if isinstance(req, str) else req))
 
 
 # --------------------------------------------------------------------------- sections
@@ -101,12 +111,21 @@ class BusConfig:
     bitrate: int = _f(1_000_000, lo=10_000, hi=1_000_000, doc="nominal bit rate [bit/s] for load accounting")
     packed_rpdo: bool = _f(False, doc="send torques in packed RPDOs (up to 4 joints per frame); classic CAN only")
     fd: bool = _f(False, doc="CAN FD bus profile: every frame an FD frame with bit-rate switch, one FD arm RPDO "
-                             "carrying every joint's controlword and torque (docs/PROTOCOL.md, CAN FD profile); "
+                             "carrying every joint's controlword and torque and (bus.fd_arm_tpdo) one arm TPDO "
+                             "carrying every joint's q, dq, tau (docs/PROTOCOL.md, CAN FD profile); "
                              "false: classic CAN")
     data_bitrate: int = _f(5_000_000, lo=1_000_000, hi=8_000_000, requires="fd",
                            doc="CAN FD data-phase bit rate [bit/s] for load accounting (bus.fd: true only; "
                                "at least 1 Mbit/s, the highest nominal bus.bitrate; at most 8 Mbit/s, SIC "
                                "transceivers)")
+    fd_arm_tpdo: bool = _f(True, requires="fd",
+                           doc="CAN FD only: the arm hub (bus.fd_hub_node_id) sends every joint's q, dq and tau in "
+                               "one CAN FD TPDO per SYNC and the joints' own TPDO1 are switched off at bring-up "
+                               "(docs/PROTOCOL.md, CAN FD profile); false: one TPDO1 per joint as on classic CAN")
+    fd_hub_node_id: int = _f(32, lo=1, hi=127, requires=("fd", "fd_arm_tpdo"),
+                             doc="node id of the CAN FD arm hub (bus.fd and bus.fd_arm_tpdo only); its arm TPDO "
+                                 "is its TPDO1, 0x180 + this id")
+    """default: drivers.protocol.constants.FD_HUB_NODE_ID (hil/config imports nothing of the project)"""
     heartbeat_ms: int = _f(100, lo=10, hi=10_000, doc="producer heartbeat time of every node [ms]")
     heartbeat_consumer_ms: int = _f(250, lo=20, hi=65_535,
                                     doc="heartbeat consumer time, the nodes' for the master's heartbeat (0x1016) "
@@ -477,6 +496,21 @@ def _cross_checks(ctx: _Ctx, root: yaml.Node, s: Scenario) -> None:
         raise ctx.err(node_at("bus", "data_bitrate"), "bus.data_bitrate",
                       "a data-phase bit rate exists only on CAN FD: expected bus.fd: true with it "
                       "(classic CAN has one bit rate, bus.bitrate)")
+    if not s.bus.fd and given("bus", "fd_arm_tpdo"):
+        raise ctx.err(node_at("bus", "fd_arm_tpdo"), "bus.fd_arm_tpdo",
+                      "the arm hub's one TPDO for the whole arm is a CAN FD frame (up to 64 bytes): expected "
+                      "bus.fd: true with it (on classic CAN every joint sends its own TPDO1)")
+    if given("bus", "fd_hub_node_id") and not (s.bus.fd and s.bus.fd_arm_tpdo):
+        raise ctx.err(node_at("bus", "fd_hub_node_id"), "bus.fd_hub_node_id",
+                      "the CAN FD arm hub exists only with bus.fd: true and bus.fd_arm_tpdo: true: expected "
+                      "both with it, or no bus.fd_hub_node_id")
+    if s.bus.fd and s.bus.fd_arm_tpdo and s.bus.fd_hub_node_id in (*s.robot.joint_ids, s.robot.ft_node_id):
+        raise ctx.err(node_at("bus", "fd_hub_node_id") if given("bus", "fd_hub_node_id") else node_at("bus"),
+                      "bus.fd_hub_node_id",
+                      f"the CAN FD arm hub needs a node id of its own: {s.bus.fd_hub_node_id} is taken by "
+                      f"{'the F/T sensor' if s.bus.fd_hub_node_id == s.robot.ft_node_id else 'a joint'} "
+                      f"(joints {', '.join(map(str, s.robot.joint_ids))}, F/T {s.robot.ft_node_id}): expected "
+                      "another bus.fd_hub_node_id")
     if s.bus.heartbeat_consumer_ms < 2 * s.bus.heartbeat_ms:
         raise ctx.err(node_at("bus", "heartbeat_consumer_ms"), "bus.heartbeat_consumer_ms",
                       f"expected at least 2 x bus.heartbeat_ms ({2 * s.bus.heartbeat_ms} ms), so that one late "
@@ -571,7 +605,7 @@ def flatten(obj: Any, prefix: str = "") -> dict[str, str]:
     out: dict[str, str] = {}
     if dataclasses.is_dataclass(obj):
         for f in dataclasses.fields(obj):
-            if f.metadata.get("requires") and not getattr(obj, f.metadata["requires"]):
+            if not _present(obj, f):
                 continue  # as in to_plain: e.g. bus.data_bitrate exists only with bus.fd
             out.update(flatten(getattr(obj, f.name), f"{prefix}.{f.name}" if prefix else f.name))
     elif isinstance(obj, dict):
@@ -718,8 +752,7 @@ def to_plain(obj: Any) -> Any:
     """A config dataclass as plain YAML values (dicts, lists, scalars), internal fields left out."""
     if dataclasses.is_dataclass(obj):
         return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)
-                if not f.metadata.get("internal")
-                and (not f.metadata.get("requires") or getattr(obj, f.metadata["requires"]))}
+                if not f.metadata.get("internal") and _present(obj, f)}
     if isinstance(obj, tuple):
         return [to_plain(x) for x in obj]
     return obj
