@@ -1,5 +1,5 @@
-"""Helpers shared by the tests: process lifecycles and a master driver against frames the
-test plays itself."""
+"""Helpers shared by the tests: process lifecycles, a captured exchange with the sim target
+on vcan0, and a master driver against frames the test plays itself."""
 from __future__ import annotations
 
 import itertools
@@ -8,9 +8,12 @@ import signal
 import subprocess
 import time
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import can
+import numpy as np
 
 from drivers.protocol import codec as c
 from drivers.bus import open_bus
@@ -54,6 +57,51 @@ def vcan_run(python_exe: str, scenario: str, robot: str, out: Path, extra: tuple
         stop(sim)
 
 
+@dataclass
+class CapturedCycles:
+    """What :func:`captured_cycles` leaves: the driver after its clean stop, the torques it
+    sent every cycle, and the sim target's exit code and stderr."""
+
+    drv: ArmDriver
+    tau: np.ndarray
+    sim_returncode: int
+    sim_stderr: str
+
+
+def captured_cycles(python_exe: str, cap: Path, sim_args: list[str], n_cycles: int,
+                    torques: "np.ndarray | Callable[[ArmDriver], np.ndarray]", *, fd: bool = False,
+                    **driver_kw) -> CapturedCycles:
+    """On vcan0 (the guest): ``candump -L vcan0`` into ``cap``, ``python -m sim_target
+    SIM_ARGS`` as its own process, and ArmDriver (lwa3: joints 1..7, F/T 16, lock-step;
+    ``driver_kw`` on top) in this one on socketcan:vcan0 (``fd``: the CAN FD profile):
+    bring-up, ``n_cycles`` of SYNC, collect (none missing) and ``torques`` (or
+    ``torques(drv)`` after bring-up), the clean stop (no problem); then all stopped."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    with cap.open("w") as out:
+        dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=out, stderr=subprocess.PIPE)
+        sim = subprocess.Popen([python_exe, "-m", "sim_target", *sim_args], cwd=ROOT, env=env,
+                               stderr=subprocess.PIPE, text=True)
+        bus = open_bus("socketcan:vcan0", fd=fd)
+        try:
+            drv = ArmDriver(bus, range(1, 8), 16, **(dict(lockstep=True, boot_timeout_s=120, sdo_timeout_s=5.0, fd=fd)
+                                                    | driver_kw))
+            drv.bring_up()
+            tau = np.asarray(torques(drv) if callable(torques) else torques)
+            for _ in range(n_cycles):
+                drv.sync()
+                st = drv.collect()
+                assert not st.missing
+                drv.send_torques(tau)
+            assert drv.shutdown() == []
+            time.sleep(0.5)
+        finally:
+            bus.shutdown()
+            stop(sim)
+            dump.send_signal(signal.SIGINT)
+            dump.wait(10)
+    return CapturedCycles(drv, tau, sim.returncode, sim.stderr.read())
+
+
 class CycleClock:
     """The driver's clock for a test that plays the cycles faster than real time: cycle k
     (counted by :meth:`next_cycle`) starts at k periods, and within a cycle the clock runs
@@ -92,3 +140,11 @@ def send_tpdo(node: can.BusABC, nid: int, q: float, data: bytes | None = None) -
     """A joint TPDO1 of node ``nid`` at position ``q`` [rad] (or these raw ``data`` bytes)."""
     node.send(can.Message(arbitration_id=0x180 + nid, is_extended_id=False,
                           data=data if data is not None else c.encode_joint_tpdo1(q, 0.0, 0.0, 0.01)))
+
+
+def send_hub_tpdo(node: can.BusABC, qs, hub_id: int = 32, scales=None) -> None:
+    """The CAN FD arm hub's TPDO (its TPDO1, 0x180 + ``hub_id``) with the joints at
+    positions ``qs`` [rad] (velocity and torque 0), as an FD frame with bit-rate switch."""
+    scales = scales if scales is not None else [0.01] * len(qs)
+    node.send(can.Message(arbitration_id=0x180 + hub_id, is_extended_id=False, is_fd=True, bitrate_switch=True,
+                          data=c.encode_fd_arm_tpdo(qs, [0.0] * len(qs), [0.0] * len(qs), scales)))

@@ -107,3 +107,62 @@ def test_one_late_answer_is_not_named_as_a_second_station_but_repeated_duplicate
     finally:
         master.shutdown()
         node.shutdown()
+
+
+@pytest.fixture
+def hub_pair():
+    """Joints 1 and 2 behind the CAN FD arm hub 32 (real time, no F/T sensor)."""
+    drv, master, node = driver_pair(rx_deadline_ns=3_000_000, fd=True, fd_hub_id=32)
+    yield drv, node
+    master.shutdown()
+    node.shutdown()
+
+
+def test_the_arm_hubs_frame_carries_every_joint_and_a_joint_tpdo1_is_not_taken(hub_pair):
+    from helpers import send_hub_tpdo
+    drv, node = hub_pair
+    assert drv.node_ids == (1, 2, 32)
+    drv.clock.next_cycle()
+    drv.sync()
+    send_tpdo(node, 1, 0.9)  # a joint's own TPDO1 (switched off at bring-up): not feedback
+    send_hub_tpdo(node, [0.25, -0.5])
+    st = drv.collect()
+    assert st.missing == () and st.q == pytest.approx([0.25, -0.5], abs=1e-6)
+    assert drv.stats.counters["unexpected_tpdo1"] == 1
+    drv.clock.next_cycle()
+    drv.sync()
+    send_hub_tpdo(node, [0.26, -0.49])
+    send_hub_tpdo(node, [0.27, -0.48])  # a second one in the cycle, after the cycle had all it awaited
+    st = drv.collect()
+    assert st.q == pytest.approx([0.26, -0.49], abs=1e-6)
+    drv.clock.next_cycle()
+    drv.sync()  # takes the second one first: late, a duplicate of its cycle, never this cycle's answer
+    assert drv.stats.late_frames == 1 and drv.stats.counters["duplicate_tpdo"] == 1
+    assert drv.positions() == pytest.approx([0.27, -0.48], abs=1e-6)
+    send_hub_tpdo(node, [0.28, -0.47])
+    assert drv.collect().q == pytest.approx([0.28, -0.47], abs=1e-6)
+
+
+def test_a_missing_hub_frame_is_the_stale_rule_of_the_hub_named_with_its_joints(hub_pair):
+    """Stale-TPDO time 15 ms at a 10 ms period: the hub's frame missing in 2 cycles is ridden
+    through (every joint's last values used, one stale use per cycle: one node), the third
+    consecutive miss stops the run naming node 32 and the joints it carries."""
+    from helpers import send_hub_tpdo
+    drv, node = hub_pair
+    drv.clock.next_cycle()
+    drv.sync()
+    send_hub_tpdo(node, [0.1, 0.2])
+    assert drv.collect().missing == ()
+    for k in range(2):
+        drv.clock.next_cycle()
+        drv.sync()
+        st = drv.collect()
+        assert st.missing == (32,) and st.q == pytest.approx([0.1, 0.2], abs=1e-6)
+        assert drv.stats.stale_uses == k + 1
+    drv.clock.next_cycle()
+    drv.sync()
+    with pytest.raises(NodeTimeout, match=r"node 32 missed its TPDO for 3 consecutive cycles, missing for 2\d\.\d ms "
+                       r".*; node 32 is the CAN FD arm hub, whose one TPDO \(0x1A0\) carries the q, dq and tau of "
+                       r"joints 1, 2$") as ei:
+        drv.collect()
+    assert ei.value.node_ids == (32,)

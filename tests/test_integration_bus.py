@@ -12,7 +12,7 @@ import pytest
 from drivers.bus import open_bus
 from drivers.master.driver import ArmDriver
 from drivers.protocol.ds402 import Ds402State
-from drivers.errors import BusError, NodeFault, NodeTimeout, SdoAbortError
+from drivers.errors import BusError, NodeFault, NodeTimeout, ProtocolError, SdoAbortError
 from drivers.protocol.constants import Abort
 from hil.config import load_scenario
 from sim_target.arm import SimArm
@@ -34,9 +34,11 @@ def rig(request):
     if params.get("drop_node"):
         arm.nodes = [n for n in arm.nodes if n.node_id != params["drop_node"]]
     runner.start()
+    fd = params.get("master_fd", scen.bus.fd)
+    hub = scen.bus.fd_hub_node_id if fd and scen.bus.fd and scen.bus.fd_arm_tpdo else None  # as the daemon
     drv = ArmDriver(bus, scen.robot.joint_ids, scen.robot.ft_node_id, period_ns=scen.run.period_ns,
                     lockstep=lockstep, boot_timeout_s=params.get("boot_timeout_s", 3.0),
-                    packed_rpdo=params.get("packed", False), fd=params.get("master_fd", scen.bus.fd))
+                    packed_rpdo=params.get("packed", False), fd=fd, fd_hub_id=hub)
     yield drv, arm, runner
     runner.stop()
     sim_bus.shutdown()
@@ -141,6 +143,98 @@ def test_fd_arm_rpdo_configured_over_sdo_carries_every_joint_in_one_fd_frame(rig
     sniff.shutdown()
     assert len(seen) > 100 and all(m.is_fd and m.bitrate_switch for m in seen)
     assert runner.profile_refused == 0
+
+
+@pytest.mark.parametrize("rig", [{"overrides": ["bus.fd=true"]},
+                                 {"overrides": ["bus.fd=true"], "scenario": "planar-ideal"}], indirect=True)
+def test_fd_arm_hub_configured_over_sdo_sends_every_joints_feedback_in_one_frame(rig):
+    """CAN FD profile with the arm hub (bus.fd_arm_tpdo, on by default): at bring-up, over
+    SDO, every joint's TPDO1 is switched off (the CiA 301 valid bit) and the hub's TPDO1 is
+    mapped (3 entries per joint); then each SYNC brings one hub frame (64 bytes for the
+    lwa3, 24 for planar3) instead of the joints' TPDO1s, carrying every joint's q, dq and
+    tau as sampled at that SYNC, and the joints' statusword TPDO2 as before."""
+    from drivers.protocol import codec as c
+    drv, arm, runner = rig
+    n = len(drv.joint_ids)
+    assert arm.hub is not None and arm.hub.node_id == drv.hub_id == 32
+    assert drv.node_ids == (*drv.joint_ids, 16, 32)
+    drv.bring_up()
+    for j in arm.joints:
+        assert j.store.get(0x1800, 1) == 0x8000_0000 | (0x180 + j.node_id)  # switched off
+        assert j.store.get(0x1801, 1) == 0x280 + j.node_id and j.store.get(0x1801, 2) == 0  # statusword as before
+    hub = arm.hub.store
+    assert hub.get(0x1800, 1) == 0x1A0 and hub.get(0x1800, 2) == 1
+    assert [hub.get(0x1A00, s) for s in range(1, hub.get(0x1A00, 0) + 1)] == [
+        idx << 16 | k << 8 | bits for k in range(1, n + 1) for idx, bits in ((0x2200, 32), (0x2201, 16), (0x2202, 16))]
+    assert hub.get(0x1017) == drv.heartbeat_ms and hub.get(0x1016, 1) >> 16 == 0x7F
+    assert arm.hub.nmt.name == "OPERATIONAL"
+    received = []
+    drv.frame_tap = lambda t, cob, data, tx: received.append((cob, len(data))) if not tx else None
+    sampled = []  # plant state at each SYNC, recorded just before the lock-step integration
+    advance = arm.advance
+    arm.advance = lambda d: (sampled.append((arm.plant.q.copy(), arm.plant.dq.copy())), advance(d))
+    tau = arm.plant.gravity_torque() + np.eye(n)[0] * (40.0 if n == 7 else 2.0)
+    states = []
+    for k in range(40):
+        drv.sync()
+        st = drv.collect()
+        assert st.cycle == k and not st.missing
+        # the torque as each joint sampled it at this SYNC (its 0x2002, at its scale)
+        assert st.tau == pytest.approx([j.store.get(0x2002) * j.torque_scale for j in arm.joints], abs=1e-12)
+        states.append(st)
+        drv.send_torques(tau)
+    np.testing.assert_allclose([s.q for s in states], [q for q, _ in sampled[:40]], atol=0.51e-6)
+    np.testing.assert_allclose([s.dq for s in states], [dq for _, dq in sampled[:40]], atol=0.51e-3)
+    assert np.abs(states[-1].q - states[0].q).max() > 1e-4  # it moved
+    hub_frames = [x for x in received if x[0] == 0x1A0]
+    assert len(hub_frames) == 40 and set(hub_frames) == {(0x1A0, c.fd_arm_tpdo_length(n))} == {
+        (0x1A0, {3: 24, 7: 64}[n])}
+    assert not any(0x181 <= cob <= 0x180 + n for cob, _ in received)
+    assert drv.stats.counters["unexpected_tpdo1"] == 0 and drv.stats.malformed == 0
+    assert runner.profile_refused == 0
+
+
+@pytest.mark.parametrize("rig", [{"overrides": ["bus.fd=true", "bus.fd_arm_tpdo=false"]}], indirect=True)
+def test_without_the_arm_hub_every_joint_sends_its_tpdo1_on_fd(rig):
+    """bus.fd_arm_tpdo: false: no hub node, the joints' TPDO1s (8 bytes each) as on classic CAN."""
+    drv, arm, _ = rig
+    assert arm.hub is None and drv.hub_id is None and 32 not in drv.node_ids
+    drv.bring_up()
+    assert all(j.store.get(0x1800, 1) == 0x180 + j.node_id for j in arm.joints)
+    received = []
+    drv.frame_tap = lambda t, cob, data, tx: received.append((cob, len(data))) if not tx else None
+    drv.sync()
+    assert not drv.collect().missing
+    assert sorted(x for x in received if x[0] < 0x190) == [(0x180 + j, 8) for j in range(1, 8)]
+
+
+@pytest.mark.parametrize("rig", [{"overrides": ["bus.fd=true"]}], indirect=True)
+def test_a_lost_arm_hub_is_named_with_the_joints_it_carries(rig):
+    """The hub falls silent after bring-up (lock-step): the watchdog's NodeTimeout names
+    node 32 and says its one TPDO carries joints 1..7; the stop still reaches the joints."""
+    drv, arm, _ = rig
+    drv.watchdog_s = 1.0
+    drv.bring_up()
+    drv.sync()
+    drv.collect()
+    arm.nodes.remove(arm.hub)
+    drv.sync()
+    with pytest.raises(NodeTimeout, match=r"no TPDO from node 32 within the 1 s lock-step watchdog; node 32 is the "
+                       r"CAN FD arm hub, whose one TPDO \(0x1A0\) carries the q, dq and tau of joints "
+                       r"1, 2, 3, 4, 5, 6, 7") as ei:
+        drv.collect()
+    assert ei.value.node_ids == (32,)
+    assert drv.shutdown(sdo_timeout_s=0.5) == []  # the joints are still heard: their stop is confirmed
+    assert all(j.state is Ds402State.SWITCH_ON_DISABLED for j in arm.joints)
+
+
+@pytest.mark.parametrize("rig", [{"overrides": ["bus.fd=true"], "scenario": "planar-ideal"}], indirect=True)
+def test_a_hub_that_carries_other_joints_is_refused_at_bring_up(rig):
+    drv, arm, _ = rig
+    arm.hub.store.set(0x2203, 1, 9)  # the hub's backplane says slot 1 holds node 9
+    with pytest.raises(ProtocolError, match=r"node 32: the CAN FD arm hub carries joints \[9, 2, 3\] \(0x2203\), "
+                       r"expected this arm's \[1, 2, 3\] in joint order"):
+        drv.bring_up()
 
 
 @pytest.mark.parametrize("rig,got,want", [

@@ -22,8 +22,9 @@ from drivers.protocol.constants import (
 )
 from drivers.protocol.ds402 import Command, Ds402State
 from drivers.protocol.od import (
-    DEVICE_TYPE_FT, DEVICE_TYPE_JOINT, FT_TPDO1_MAP, FT_TPDO2_EVERY, FT_TPDO2_MAP, JOINT_RPDO1_MAP,
-    JOINT_TPDO1_MAP, JOINT_TPDO2_MAP, MODE_CST, PDO_COB_INVALID, PDO_EVENT_TIMER_SUB, SYNC_WATCHDOG_INDEX,
+    DEVICE_TYPE_FT, DEVICE_TYPE_HUB, DEVICE_TYPE_JOINT, FT_TPDO1_MAP, FT_TPDO2_EVERY, FT_TPDO2_MAP,
+    HUB_JOINT_IDS_INDEX, HUB_PRODUCT_CODE, JOINT_RPDO1_MAP, JOINT_TPDO1_MAP, JOINT_TPDO2_MAP, MODE_CST,
+    PDO_COB_INVALID, PDO_EVENT_TIMER_SUB, SYNC_WATCHDOG_INDEX, hub_tpdo_map,
 )
 from drivers.protocol.sdo import ClientTransfer, DownloadTransfer, UploadTransfer
 
@@ -113,7 +114,7 @@ class BringUp:
                 raise NodeTimeout(
                     f"node{'s' if len(missing) > 1 else ''} {', '.join(map(str, missing))} sent no "
                     f"{what} within {timeout_s:g} s: check power, wiring/bus spec and node ids "
-                    f"(expected {', '.join(map(str, self.node_ids))})", self._lose(missing))
+                    f"(expected {', '.join(map(str, self.node_ids))}){self._hub_note(missing)}", self._lose(missing))
             self._pump(min(left * 1e-9, 0.05))
 
     def check_no_other_master(self, listen_s: float = 0.3) -> None:
@@ -157,6 +158,8 @@ class BringUp:
             self._configure_joint(nid)
         if self.ft_id is not None:
             self._configure_ft(self.ft_id)
+        if self.hub_id is not None:
+            self._configure_hub(self.hub_id)
         self._send(c.encode_nmt(NmtCommand.START, 0))
         for i, nid in enumerate(self.joint_ids):  # a valid "last value" before the first TPDO
             self._q[i] = c.position_from_counts(self._read_u(nid, 0x6064, 0, I32))
@@ -207,7 +210,10 @@ class BringUp:
         self._write(nid, comm, 1, U32, cob)
 
     def _configure_joint(self, nid: int) -> None:
-        self._map_pdo(nid, 0x1800, 0x1A00, JOINT_TPDO1_MAP, tpdo_cob(1, nid), 1)
+        if self.hub_id is None:
+            self._map_pdo(nid, 0x1800, 0x1A00, JOINT_TPDO1_MAP, tpdo_cob(1, nid), 1)
+        else:  # the CAN FD arm hub sends this joint's q, dq, tau: its own TPDO1 is switched off (CiA 301 valid bit)
+            self._write(nid, 0x1800, 1, U32, PDO_COB_INVALID | tpdo_cob(1, nid))
         self._map_pdo(nid, 0x1801, 0x1A01, JOINT_TPDO2_MAP, tpdo_cob(2, nid), 0)
         if self.fd:  # RPDO1 = this joint's slot (controlword + torque) of the CAN FD arm RPDO
             slot = self.joint_ids.index(nid)
@@ -239,6 +245,22 @@ class BringUp:
                                 f"(expected low 16 bits 0x{DEVICE_TYPE_FT & 0xFFFF:04X})")
         self._map_pdo(nid, 0x1800, 0x1A00, FT_TPDO1_MAP, tpdo_cob(1, nid), 1)
         self._map_pdo(nid, 0x1801, 0x1A01, FT_TPDO2_MAP, tpdo_cob(2, nid), FT_TPDO2_EVERY)
+
+    def _configure_hub(self, nid: int) -> None:
+        """The CAN FD arm hub: checked to be one (device type, product code) carrying exactly
+        this arm's joints in joint order (0x2203), then its TPDO1 mapped (the CiA 301
+        procedure, 3 entries per joint, CiA 1301 allows 64) to every SYNC."""
+        dev, product = self._read_u(nid, 0x1000), self._read_u(nid, 0x1018, 2)
+        if dev != DEVICE_TYPE_HUB or product != HUB_PRODUCT_CODE:
+            raise ProtocolError(f"node {nid}: device type 0x{dev:08X}, product code 0x{product:08X} is not the CAN FD "
+                                f"arm hub (expected 0x{DEVICE_TYPE_HUB:08X}, 0x{HUB_PRODUCT_CODE:08X}); wrong "
+                                "bus.fd_hub_node_id?")
+        n = self._read_u(nid, HUB_JOINT_IDS_INDEX, 0, U8)
+        carried = [self._read_u(nid, HUB_JOINT_IDS_INDEX, k, U8) for k in range(1, n + 1)]
+        if carried != list(self.joint_ids):
+            raise ProtocolError(f"node {nid}: the CAN FD arm hub carries joints {carried} (0x{HUB_JOINT_IDS_INDEX:04X}), "
+                                f"expected this arm's {list(self.joint_ids)} in joint order")
+        self._map_pdo(nid, 0x1800, 0x1A00, hub_tpdo_map(len(self.joint_ids)), tpdo_cob(1, nid), 1)
 
     def joint_state(self, nid: int) -> Ds402State:
         return ds402.state_from_statusword(self._read_u(nid, 0x6041, 0, U16))

@@ -45,7 +45,10 @@ class CyclicExchange:
     # ------------------------------------------------------------------ receive
     def _build_dispatch(self) -> None:
         n = len(self.joint_ids)
-        self._tpdo1 = {tpdo_cob(1, nid): i for i, nid in enumerate(self.joint_ids)}
+        hub = self.hub_id
+        # with the CAN FD arm hub every joint's feedback comes in its one TPDO, none in the joints' TPDO1
+        self._tpdo1 = {tpdo_cob(1, nid): i for i, nid in enumerate(self.joint_ids)} if hub is None else {}
+        self._hub_tpdo = tpdo_cob(1, hub) if hub is not None else -1
         self._rpdo_cobs = [rpdo_cob(1, nid) for nid in self.joint_ids]
         self._tpdo2 = {tpdo_cob(2, nid): i for i, nid in enumerate(self.joint_ids)}
         self._ft_tpdo1 = tpdo_cob(1, self.ft_id) if self.ft_id is not None else -1
@@ -54,7 +57,10 @@ class CyclicExchange:
         # sensor's TPDO1 (its node index, n) and, every FT_TPDO2_EVERY-th SYNC, its TPDO2
         self._ft_force_slot = n
         self._ft_torque_slot = n + 1
-        self._awaited = frozenset(range(n)) | ({self._ft_force_slot} if self.ft_id is not None else set())
+        self._hub_slot = n + 2
+        """the CAN FD arm hub's TPDO (every joint's feedback), awaited in place of the joints' TPDO1"""
+        joints = frozenset(range(n)) if hub is None else frozenset({self._hub_slot})
+        self._awaited = joints | ({self._ft_force_slot} if self.ft_id is not None else set())
         own = {COB_NMT, COB_SYNC, heartbeat_cob(MASTER_NODE_ID)}
         own |= {sdo_rx_cob(nid) for nid in self.node_ids}
         own |= set(self._rpdo_cobs)
@@ -66,7 +72,7 @@ class CyclicExchange:
     def _dispatch(self, msg: can.Message, now: int) -> int | None:
         """Handle one received frame. Returns its slot among the TPDOs a cycle waits for
         (joint i's TPDO1: i; the F/T TPDO1: ``_ft_force_slot``; the F/T TPDO2:
-        ``_ft_torque_slot``), None for any other frame."""
+        ``_ft_torque_slot``; the CAN FD arm hub's TPDO: ``_hub_slot``), None for any other frame."""
         if self.frame_tap is not None:
             self.frame_tap(now, msg.arbitration_id, bytes(msg.data), False)
         if msg.is_error_frame:
@@ -96,6 +102,8 @@ class CyclicExchange:
                 self._tau[i] = tau
                 self._last_seen_ns[self.joint_ids[i]] = now
                 return i
+            if cob == self._hub_tpdo:
+                return self._hub_feedback(data, now)
             if cob == self._ft_tpdo1:
                 ft = c.decode_ft_tpdo1(data)
                 self._force[:] = ft.force
@@ -132,6 +140,31 @@ class CyclicExchange:
         except ProtocolError:
             self.stats.malformed += 1
         return None
+
+    def _hub_feedback(self, data: bytes, now: int) -> int:
+        """The CAN FD arm hub's TPDO: every joint's q, dq, tau at once (the rules of a joint
+        TPDO1: a second one in a cycle counted as a duplicate and the newer used; a position
+        step beyond a joint's jump limit counted, once per frame, and used)."""
+        qs, dqs, taus = c.decode_fd_arm_tpdo_values(data, self._scales)
+        cob = self._hub_tpdo
+        if self._hub_slot in self._seen:
+            self._anomaly(cob, "duplicate_tpdo")
+        self._seen.add(self._hub_slot)
+        q, limit = self._q, self._jump_limit
+        if any(abs(qn - q[i]) > limit[i] for i, qn in enumerate(qs)):
+            self._anomaly(cob, "implausible_jump")
+        q[:] = qs
+        self._dq[:] = dqs
+        self._tau[:] = taus
+        self._last_seen_ns[self.hub_id] = now
+        return self._hub_slot
+
+    def _hub_note(self, nodes) -> str:
+        """What a NodeTimeout adds when it names the CAN FD arm hub: whose values it carries."""
+        if self.hub_id is None or self.hub_id not in nodes:
+            return ""
+        return (f"; node {self.hub_id} is the CAN FD arm hub, whose one TPDO (0x{self._hub_tpdo:03X}) carries "
+                f"the q, dq and tau of joints {', '.join(map(str, self.joint_ids))}")
 
     def _pump(self, timeout_s: float) -> None:
         self._produce_heartbeat(self.clock())  # also while waiting (bring-up, SDO)
@@ -256,18 +289,21 @@ class CyclicExchange:
         """Account for the TPDOs (slots) that did not arrive this cycle; raise when that is fatal."""
         n = len(self.joint_ids)
         ft_missing = self._ft_force_slot in need or self._ft_torque_slot in need
-        missing = tuple(self.joint_ids[i] for i in sorted(need) if i < n) + ((self.ft_id,) if ft_missing else ())
+        hub_missing = self._hub_slot in need
+        missing = (tuple(self.joint_ids[i] for i in sorted(need) if i < n) + ((self.ft_id,) if ft_missing else ())
+                   + ((self.hub_id,) if hub_missing else ()))
         self.stats.deadline_misses += 1
         if self.lockstep or self._cycle == 0:
             what = "lock-step watchdog" if self.lockstep else "start-up watchdog of the first cycle"
             raise NodeTimeout(
                 f"cycle {self._cycle}: no TPDO from node{'s' if len(missing) > 1 else ''} "
-                f"{', '.join(map(str, missing))} within the {self.watchdog_s:g} s {what}", self._lose(missing))
+                f"{', '.join(map(str, missing))} within the {self.watchdog_s:g} s {what}{self._hub_note(missing)}",
+                self._lose(missing))
         now = self.clock()
         over = []
+        hub_i = len(self._stale) - 1 if self.hub_id is not None else -1  # node_ids: joints, F/T, hub
         for i in range(len(self._stale)):
-            is_ft = i == n
-            if not (ft_missing if is_ft else i in need):
+            if not (hub_missing if i == hub_i else ft_missing if i == n else i in need):
                 self._stale[i] = 0
                 continue
             if self._stale[i] == 0:
@@ -286,8 +322,8 @@ class CyclicExchange:
                 f"{'their' if len(nodes) > 1 else 'its'} TPDO for {self._stale[i]} consecutive cycles, "
                 f"missing for {(self._missing_ns[i] + now - self._t_sync) / 1e6:.1f} ms of cycles since the first "
                 f"unanswered SYNC (stale-TPDO time "
-                f"{self.max_stale_ns / 1e6:g} ms; receive deadline {self.rx_deadline_ns / 1e6:.2f} ms after SYNC)",
-                self._lose(nodes))
+                f"{self.max_stale_ns / 1e6:g} ms; receive deadline {self.rx_deadline_ns / 1e6:.2f} ms after SYNC)"
+                f"{self._hub_note(nodes)}", self._lose(nodes))
         return missing
 
     def send_torques(self, tau: Sequence[float], controlword: int = ENABLE_OPERATION) -> None:
@@ -381,4 +417,4 @@ class CyclicExchange:
         if silent:
             raise NodeTimeout(f"node{'s' if len(silent) > 1 else ''} {', '.join(map(str, silent))} "
                               f"silent for more than {self.heartbeat_consumer_ms} ms (heartbeat consumer time; "
-                              f"producer time {self.heartbeat_ms} ms)", self._lose(silent))
+                              f"producer time {self.heartbeat_ms} ms){self._hub_note(silent)}", self._lose(silent))

@@ -47,12 +47,21 @@ class ArmDriver(BringUp, CyclicExchange):
                  boot_timeout_s: float = 3.0, max_stale_ms: float = 20.0, rpdo_timeout_ms: int = 20,
                  sync_watchdog_ms: int = 20, heartbeat_consumer_ms: int | None = None, packed_rpdo: bool = False,
                  packed_cob_ids: Sequence[int] = PACKED_RPDO_COB_IDS, fd: bool = False,
-                 fd_rpdo_cob_id: int = FD_ARM_RPDO_COB_ID,
+                 fd_rpdo_cob_id: int = FD_ARM_RPDO_COB_ID, fd_hub_id: int | None = None,
                  clock: Callable[[], int] = time.monotonic_ns):
         self.bus = bus
         self.joint_ids = tuple(joint_ids)
         self.ft_id = ft_id
-        self.node_ids = self.joint_ids + ((ft_id,) if ft_id is not None else ())
+        self.hub_id = fd_hub_id
+        """the CAN FD arm hub's node id (``fd_hub_id``, needs ``fd``): every joint's q, dq, tau
+        come in its one TPDO (its TPDO1), the joints' own TPDO1 are switched off at bring-up;
+        None: one TPDO1 per joint"""
+        if fd_hub_id is not None and not fd:
+            raise DriverError(f"the CAN FD arm hub (node {fd_hub_id}) sends a CAN FD frame of up to 64 bytes: it "
+                              "needs fd=True (on classic CAN every joint sends its own TPDO1)")
+        self.node_ids = (self.joint_ids + ((ft_id,) if ft_id is not None else ())
+                         + ((fd_hub_id,) if fd_hub_id is not None else ()))
+        """every node of the arm: the joints in order, then the F/T sensor, then the CAN FD arm hub"""
         if len(set(self.node_ids)) != len(self.node_ids):
             raise DriverError(f"node ids must be unique, got {self.node_ids}")
         self.period_ns = int(period_ns)
@@ -97,9 +106,10 @@ class ArmDriver(BringUp, CyclicExchange):
         self._force = np.zeros(3)
         self._torque = np.zeros(3)
         self._sw = [0] * n
-        n_nodes = n + (ft_id is not None)
+        n_nodes = len(self.node_ids)
         self._stale = [0] * n_nodes
-        """consecutive cycles each node's TPDO1 was missing (joints in order, then the F/T sensor)"""
+        """consecutive cycles each node's TPDO1 was missing (in the order of ``node_ids``: the
+        joints, the F/T sensor, the CAN FD arm hub; a joint's stays 0 with the hub)"""
         self._missing_ns = [0] * n_nodes
         """how long each node's current run of missing TPDOs has lasted up to this cycle's
         SYNC [ns, driver clock]: from the first SYNC it left unanswered, at most one period

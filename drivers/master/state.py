@@ -49,7 +49,8 @@ class ArmState:
     rx_ns: int
     """time from sending SYNC to the last TPDO of this cycle [ns]"""
     missing: tuple[int, ...] = ()
-    """node ids whose TPDO1 did not arrive by the deadline (their values are the last ones)"""
+    """node ids whose TPDO1 did not arrive by the deadline (their values are the last ones;
+    the CAN FD arm hub's id: every joint's values are the last ones)"""
 
 
 @dataclass
