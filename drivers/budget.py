@@ -36,7 +36,7 @@ import enum
 from dataclasses import dataclass
 from typing import Iterable
 
-from drivers.protocol.codec import FD_DATA_LENGTHS, fd_arm_rpdo_length, fd_frame_length
+from drivers.protocol.codec import FD_DATA_LENGTHS, fd_arm_rpdo_length, fd_arm_tpdo_length, fd_frame_length
 from drivers.protocol.constants import BITRATE_BPS, DATA_BITRATE_BPS
 
 WARN_FRACTION = 0.70
@@ -246,15 +246,18 @@ def cycle_budget(frames: Iterable[PeriodicFrame | int], period_ns: int,
 
 
 def arm_cycle_frames(n_joints: int, *, ft_sensor: bool = True, ft_torque: bool = True,
-                     packed: bool = False, fd: bool = False) -> list[PeriodicFrame]:
+                     packed: bool = False, fd: bool = False, fd_arm_tpdo: bool = True) -> list[PeriodicFrame]:
     """The cyclic frames of this stack's protocol (DESIGN 3.2).
 
     SYNC (1 byte) + one joint TPDO1 (8) per joint + one RPDO1 (4) per joint or, packed,
     ceil(n/4) RPDOs of 2 bytes per joint; F/T TPDO1 (8) every SYNC and TPDO2 (8) every
     4th SYNC. Joint TPDO2 is event-driven (sent only after a status change): not cyclic.
 
-    ``fd`` (the CAN FD profile): the same SYNC, TPDOs and F/T frames as FD frames, and one
-    CAN FD arm RPDO of 4 bytes per joint padded to a valid FD length instead of the RPDO1s.
+    ``fd`` (the CAN FD profile): the same SYNC and F/T frames as FD frames, one CAN FD arm
+    RPDO of 4 bytes per joint padded to a valid FD length instead of the RPDO1s, and
+    (``fd_arm_tpdo``, the profile's default) the arm hub's one CAN FD TPDO of 8 bytes per
+    joint padded to a valid FD length instead of the joints' TPDO1s (without it: one
+    8-byte TPDO1 per joint). ``fd_arm_tpdo`` means nothing on classic CAN.
     """
     if fd:
         if packed:
@@ -262,7 +265,10 @@ def arm_cycle_frames(n_joints: int, *, ft_sensor: bool = True, ft_torque: bool =
                              "arm RPDO instead (bus.packed_rpdo with bus.fd)")
         rpdo_len = fd_arm_rpdo_length(n_joints)
         frames = [PeriodicFrame(1, 1, "SYNC", True)]
-        frames += [PeriodicFrame(8, 1, f"TPDO1 joint {i + 1}", True) for i in range(n_joints)]
+        if fd_arm_tpdo:
+            frames.append(PeriodicFrame(fd_arm_tpdo_length(n_joints), 1, "FD arm TPDO (hub)", True))
+        else:
+            frames += [PeriodicFrame(8, 1, f"TPDO1 joint {i + 1}", True) for i in range(n_joints)]
         frames.append(PeriodicFrame(rpdo_len, 1, "FD arm RPDO", True))
         if ft_sensor:
             frames.append(PeriodicFrame(8, 1, "F/T TPDO1", True))
@@ -294,9 +300,9 @@ def arm_cycle_budget(n_joints: int, period_ns: int, *, bitrate_bps: int = BITRAT
 
 def bus_cycle_budget(bus, n_joints: int, period_ns: int) -> CycleBudget:
     """The budget of a scenario's ``bus`` section (:class:`hil.config.schema.BusConfig`:
-    ``bitrate``, ``packed_rpdo``, ``fd``, ``data_bitrate``) for ``n_joints`` at ``period_ns``."""
+    ``bitrate``, ``packed_rpdo``, ``fd``, ``data_bitrate``, ``fd_arm_tpdo``) for ``n_joints`` at ``period_ns``."""
     return arm_cycle_budget(n_joints, period_ns, bitrate_bps=bus.bitrate, packed=bus.packed_rpdo,
-                            fd=bus.fd, data_bitrate_bps=bus.data_bitrate)
+                            fd=bus.fd, data_bitrate_bps=bus.data_bitrate, fd_arm_tpdo=bus.fd_arm_tpdo)
 
 
 def largest_rate_hz(n_joints: int, max_load: float = 0.80, **budget_kw) -> float:

@@ -253,7 +253,9 @@ def analyze(log: Log, smooth_s: float = SMOOTH_S) -> dict:
         from hil.config import period_ns_of
         dof = 3 if cfg["robot.model"] == "planar3" else 7
         fd = cfg.get("bus.fd") == "True"  # logs written before the CAN FD profile have no bus.fd: classic
-        fd_kw = {"fd": True, "data_bitrate_bps": int(cfg["bus.data_bitrate"])} if fd else {}
+        # the arm hub's one TPDO (bus.fd_arm_tpdo); FD logs written before the hub have no key: a TPDO1 per joint
+        fd_kw = {"fd": True, "data_bitrate_bps": int(cfg["bus.data_bitrate"]),
+                 "fd_arm_tpdo": cfg.get("bus.fd_arm_tpdo") == "True"} if fd else {}
         b = arm_cycle_budget(dof, period_ns_of(rate), packed=cfg.get("bus.packed_rpdo") == "True",
                              bitrate_bps=int(cfg.get("bus.bitrate", "1000000")), **fd_kw)
         out["bus_load"] = {"worst_case": round(b.load_worst, 4), "nominal": round(b.load_nominal, 4),

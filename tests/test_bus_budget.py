@@ -164,19 +164,59 @@ def test_real_stuffing_of_fd_frames_stays_within_the_worst_case(cob, fill):
         assert len(where) <= nominal - 30 + data - fd_frame_bits(n, stuffing=False)[1]
 
 
-def test_fd_arm_budget_lwa3_at_1khz():
-    """SYNC (1 byte) + 7 joint TPDO1 (8) + one FD arm RPDO (28 -> 32) + F/T TPDO1 (8) +
-    F/T TPDO2 (8) every 4th, all FD frames, 1 Mbit/s nominal, 5 Mbit/s data."""
+def test_fd_arm_budget_lwa3_at_1khz_with_the_arm_hub_is_within_50_percent():
+    """The CAN FD profile as it defaults (the arm hub on): SYNC (1 byte) + the hub's one arm
+    TPDO (7 x 8 = 56 -> 64 bytes) + the FD arm RPDO (28 -> 32) + F/T TPDO1 (8) + F/T TPDO2
+    (8) every 4th, all FD frames, 1 Mbit/s nominal, 5 Mbit/s data: 38.9% at 1 kHz (issue 22:
+    <= 50%). The 64-byte frame counted here field by field, by hand."""
+    nominal = 1 + 11 + 1 + 1 + 1 + 1 + 1 + 1 + 1 + 1 + 7 + 3  # SOF ID RRS IDE FDF res BRS; CRC del, ACK, ACK del, EOF, IFS
+    arbitration_stuff = 4  # worst case in the 17 arbitration bits: after bits 5, 9, 13, 17
+    data = 1 + 4 + 64 * 8 + 4 + 21 + 7  # ESI, DLC, data, stuff count, CRC-21, fixed stuff bits (before, +6 of 25)
+    dynamic = (17 + 5 + 64 * 8 - 1) // 4  # SOF..data, 534 bits: 1 after the first 5, then 1 per 4 = 133
+    assert (nominal, data, dynamic) == (30, 549, 133)
+    hub = (nominal + arbitration_stuff, data + dynamic - arbitration_stuff)
+    assert fd_frame_bits(64) == hub == (34, 678)
     sync, tpdo, rpdo = fd_frame_bits(1), fd_frame_bits(8), fd_frame_bits(32)
     assert (sync, tpdo, rpdo) == ((34, 43), (34, 113), (34, 358))
     b = arm_cycle_budget(7, 1_000_000, fd=True)
-    bits = lambda nd: nd[0] + nd[1] / 5
-    assert b.bits_worst == pytest.approx(bits(sync) + 7 * bits(tpdo) + bits(rpdo) + bits(tpdo) + bits(tpdo) / 4)
-    assert b.load_worst == pytest.approx(0.61515)  # 615.15 nominal bit times per 1 ms
-    assert [f.n_bytes for f in b.frames] == [1] + [8] * 7 + [32, 8, 8] and all(f.fd for f in b.frames)
+    assert [(f.name, f.n_bytes) for f in b.frames] == [("SYNC", 1), ("FD arm TPDO (hub)", 64), ("FD arm RPDO", 32),
+                                                       ("F/T TPDO1", 8), ("F/T TPDO2", 8)]
+    assert all(f.fd for f in b.frames) and b.frames[-1].every == 4
+    # nominal bit times per cycle: 42.6 + 169.6 + 105.6 + 56.6 + 56.6 / 4
+    assert (34 + 43 / 5, 34 + 678 / 5, 34 + 358 / 5, 34 + 113 / 5) == pytest.approx((42.6, 169.6, 105.6, 56.6))
+    assert b.bits_worst == pytest.approx(42.6 + 169.6 + 105.6 + 56.6 + 56.6 / 4) == pytest.approx(388.55)
+    assert b.load_worst == pytest.approx(0.38855) and b.load_worst <= 0.50  # the target
+    assert b.frames_per_cycle == pytest.approx(4.25)
     assert "CAN FD data phase at 5 Mbit/s" in b.describe()
-    assert largest_rate_hz(7, fd=True) == pytest.approx(0.8e6 / b.bits_worst)
+    assert largest_rate_hz(7, fd=True) == pytest.approx(0.8e6 / 388.55)  # 2058.9 Hz
     assert largest_rate_hz(7, packed=True) == pytest.approx(559.9, abs=0.1)  # docs/BENCHMARKS.md, classic
+
+
+def test_fd_arm_budget_planar3_with_the_hub_and_both_arms_without_it():
+    """planar3: the hub's frame is 3 x 8 = 24 bytes exactly (CRC-21: 24 > 16), 26.8% at 1 kHz.
+    bus.fd_arm_tpdo: false, one 8-byte TPDO1 per joint: the lwa3 61.5%, planar3 34.8%."""
+    assert fd_frame_bits(24) == (34, 1 + 4 + 192 + 4 + 21 + 7 + (17 + 5 + 192 - 1) // 4 - 4) == (34, 278)
+    b = arm_cycle_budget(3, 1_000_000, fd=True)
+    assert [f.n_bytes for f in b.frames] == [1, 24, 12, 8, 8]
+    assert b.bits_worst == pytest.approx(42.6 + 89.6 + 64.6 + 56.6 + 56.6 / 4) == pytest.approx(267.55)
+    off7 = arm_cycle_budget(7, 1_000_000, fd=True, fd_arm_tpdo=False)
+    assert [f.n_bytes for f in off7.frames] == [1] + [8] * 7 + [32, 8, 8]
+    assert off7.bits_worst == pytest.approx(42.6 + 7 * 56.6 + 105.6 + 56.6 + 56.6 / 4)  # 615.15
+    assert off7.load_worst == pytest.approx(0.61515)
+    assert arm_cycle_budget(3, 1_000_000, fd=True, fd_arm_tpdo=False).load_worst == pytest.approx(0.34775)
+    # the classic frames ignore the key: classic CAN has no hub
+    assert arm_cycle_budget(7, 1_000_000, fd_arm_tpdo=True).bits_worst == arm_cycle_budget(7, 1_000_000).bits_worst
+
+
+def test_the_budget_of_a_scenario_follows_its_fd_keys():
+    from drivers.budget import bus_cycle_budget
+    from hil.config import load_scenario
+    on = load_scenario("lwa3-sinusoid", ["bus.fd=true", "run.rate_hz=1000"])
+    off = load_scenario("lwa3-sinusoid", ["bus.fd=true", "bus.fd_arm_tpdo=false", "run.rate_hz=1000"])
+    classic = load_scenario("lwa3-sinusoid")
+    assert bus_cycle_budget(on.bus, 7, on.run.period_ns).load_worst == pytest.approx(0.38855)
+    assert bus_cycle_budget(off.bus, 7, off.run.period_ns).load_worst == pytest.approx(0.61515)
+    assert bus_cycle_budget(classic.bus, 7, classic.run.period_ns).bits_worst == pytest.approx(1843.75)
 
 
 def test_fd_and_classic_are_never_mixed_in_one_budget():

@@ -285,24 +285,25 @@ def test_zero_stiffness_push_holds_and_a_stuck_axis(tmp_path):
 
 def test_can_fd_run_at_1khz_and_inspect_report_the_fd_load(tmp_path):
     """hil run on the CAN FD profile (lock-step, lwa3 at 1 kHz): every frame in the log is
-    the FD profile's (the arm RPDO of 32 bytes, no RPDO1s), and hil inspect reports the FD
-    model load and the load measured from the recorded frames beside it."""
+    the FD profile's (the arm RPDO of 32 bytes, no RPDO1s; the arm hub's one TPDO of 64
+    bytes, no joint TPDO1s), and hil inspect reports the FD model load and the load
+    measured from the recorded frames beside it."""
     out = tmp_path / "fd.mcap"
     r = hil("run", "lwa3-sinusoid", "--lockstep", "--set", "bus.fd=true", "--set", "run.rate_hz=1000",
             "--duration", "0.8", "--record-frames", "--out", str(out), "--bus", "virtual:fd-run")
     assert r.returncode == 0, r.stderr
-    assert "bus load 61.5% worst-case stuffing" in r.stdout and "CAN FD data phase at 5 Mbit/s" in r.stdout
+    assert "bus load 38.9% worst-case stuffing" in r.stdout and "CAN FD data phase at 5 Mbit/s" in r.stdout
     log = read_log(out)
     cyc = [m for _, m in log.messages["/can/frames"] if m["cycle"] == 500]
     assert {(f["id"], len(f["data"]) // 2) for f in cyc if f["direction"] == "tx"} == {(0x080, 1), (0x1F0, 32)}
-    assert {f["id"] for f in cyc if f["direction"] == "rx"} == {*range(0x181, 0x188), 0x190} | ({0x290} if any(
-        f["id"] == 0x290 for f in cyc) else set())
+    assert {(f["id"], len(f["data"]) // 2) for f in cyc if f["direction"] == "rx"} == {(0x1A0, 64), (0x190, 8)} | (
+        {(0x290, 8)} if any(f["id"] == 0x290 for f in cyc) else set())
     r = hil("inspect", str(out), "--json")
     assert r.returncode == 0, r.stderr
     load = json.loads(r.stdout)[0]["bus_load"]
-    assert load["worst_case"] == pytest.approx(0.6152, abs=1e-4) and "CAN FD" in load["text"]
+    assert load["worst_case"] == pytest.approx(0.38855, abs=1e-4) and "CAN FD" in load["text"]
     assert load["measured"]["source"] == "/can/frames"
-    assert load["measured"]["load_worst"] == pytest.approx(0.6152, abs=0.01)  # + heartbeats, - first cycle's gap
+    assert load["measured"]["load_worst"] == pytest.approx(0.38855, abs=0.01)  # + heartbeats, - first cycle's gap
     # the frames leave the log as FD frames (candump: '##' with the BRS flag)
     r = hil("export", str(out), "--format", "candump", "--out", str(tmp_path / "fd.log"))
     assert r.returncode == 0, r.stderr
