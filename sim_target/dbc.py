@@ -22,12 +22,14 @@ DBC_NAMES = tuple(name for robot in ROBOT_SCENARIOS for name in (robot, robot + 
 
 
 def bus_nodes(robot: str) -> list[BusNode]:
-    """The nodes of ``robot``'s bus, with the dictionaries the simulated nodes hold."""
+    """The nodes of ``robot``'s bus, with the dictionaries the simulated nodes hold
+    (``<robot>_fd``: on the CAN FD profile as it defaults, so with the arm hub)."""
     from sim_target.arm import SimArm
+    fd = robot.endswith(FD_SUFFIX)
     robot = robot.removesuffix(FD_SUFFIX)
     if robot not in ROBOT_SCENARIOS:
         raise ValueError(f"unknown robot {robot!r}: expected one of {sorted(ROBOT_SCENARIOS)}")
-    arm = SimArm(load_scenario(ROBOT_SCENARIOS[robot]))
+    arm = SimArm(load_scenario(ROBOT_SCENARIOS[robot], ["bus.fd=true"] if fd else ()))
     return [BusNode(n.node_id, n.store.od) for n in arm.nodes]
 
 

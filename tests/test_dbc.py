@@ -5,6 +5,7 @@ values within quantization."""
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import replace
 
 import cantools
@@ -36,11 +37,15 @@ def test_cantools_loads_the_shipped_file_into_the_same_messages(robot):
     assert differences(db, expected) == []
     # every valid PDO of every node is there, one signal per mapped object
     joints = [n for n in nodes if n.od.device == "joint"]
+    fd = name.endswith("_fd")
     for n in joints:
-        assert [s.name for s in db.get_message_by_frame_id(0x180 + n.node_id).signals] == [
-            "PositionActualValue", "VelocityActualValue", "TorqueActualValue"]
-        assert db.get_message_by_frame_id(0x180 + n.node_id).get_signal_by_name("TorqueActualValue").scale \
-            == n.od.entry(0x2000, 0).default / 1e6
+        if fd:  # TPDO1 switched off: the arm hub's one TPDO carries it
+            assert 0x180 + n.node_id not in {m.frame_id for m in db.messages}
+        else:
+            assert [s.name for s in db.get_message_by_frame_id(0x180 + n.node_id).signals] == [
+                "PositionActualValue", "VelocityActualValue", "TorqueActualValue"]
+            assert db.get_message_by_frame_id(0x180 + n.node_id).get_signal_by_name("TorqueActualValue").scale \
+                == n.od.entry(0x2000, 0).default / 1e6
         assert {s.name for s in db.get_message_by_frame_id(0x280 + n.node_id).signals} == {
             "Statusword", "ErrorRegister", "ModesOfOperationDisplay"}
         if name.endswith("_fd"):  # RPDO1 remapped into the FD arm RPDO
@@ -48,20 +53,32 @@ def test_cantools_loads_the_shipped_file_into_the_same_messages(robot):
         else:
             assert {s.name for s in db.get_message_by_frame_id(0x200 + n.node_id).signals} == {
                 "Controlword", "TargetTorque"}
-    if name.endswith("_fd"):
-        assert len(db.messages) == 3 + 2 * len(nodes) + 2 * len(joints) + 2 + 1
+    if fd:  # NMT, SYNC, master heartbeat; EMCY + heartbeat per node (the hub too); TPDO2 per joint; F/T; arm R/TPDO
+        assert [n.node_id for n in nodes if n.od.device == "fd_arm_hub"] == [32]
+        assert len(db.messages) == 3 + 2 * len(nodes) + len(joints) + 2 + 2
         assert all(m.is_fd for m in db.messages) and db.dbc.attributes["BusType"].value == "CAN FD"
         arm = db.get_message_by_frame_id(0x1F0)
         assert arm.length == c.fd_arm_rpdo_length(len(joints)) and len(arm.signals) == 2 * len(joints)
+        hub = db.get_message_by_frame_id(0x1A0)  # the hub's TPDO1, 0x180 + 32
+        assert hub.name == "Hub32_ArmTpdoFD" and hub.senders == ["Hub32"]
+        assert hub.length == c.fd_arm_tpdo_length(len(joints)) == {3: 24, 7: 64}[len(joints)]
+        assert [s.name for s in hub.signals] == [f"{w}{n.name}" for n in joints for w in ("Position", "Velocity",
+                                                                                            "Torque")]
+        assert [s.start for s in hub.signals] == [64 * k + o for k in range(len(joints)) for o in (0, 32, 48)]
+        assert [hub.get_signal_by_name(f"Torque{n.name}").scale for n in joints] == [
+            n.od.entry(0x2000, 0).default / 1e6 for n in joints]
     else:
         assert len(db.messages) == 3 + 2 * len(nodes) + 3 * len(joints) + 2 + math.ceil(len(joints) / 4)
         assert not any(m.is_fd for m in db.messages)
 
 
-@pytest.mark.parametrize("edit, names", [
-    (("(0.001,0)", "(0.002,0)"), ["VelocityActualValue: scale 0.002, expected 0.001"]),
-    ((' "rad/s"', ' "deg/s"'), ["VelocityActualValue: unit 'deg/s', expected 'rad/s'"]),
-    (("0|32@1-", "0|32@1+"), ["PositionActualValue: is_signed False, expected True"]),
+@pytest.mark.parametrize("edit, names", [  # the first match: a joint TPDO1, on FD a signal of the arm hub's TPDO
+    (("(0.001,0)", "(0.002,0)"), [r"VelocityActualValue: scale 0.002, expected 0.001",
+                                  r"Hub32_ArmTpdoFD signal VelocityJoint\d: scale 0.002, expected 0.001"]),
+    ((' "rad/s"', ' "deg/s"'), [r"VelocityActualValue: unit 'deg/s', expected 'rad/s'",
+                                r"Hub32_ArmTpdoFD signal VelocityJoint\d: unit 'deg/s', expected 'rad/s'"]),
+    (("0|32@1-", "0|32@1+"), [r"PositionActualValue: is_signed False, expected True",
+                              r"Hub32_ArmTpdoFD signal PositionJoint\d: is_signed False, expected True"]),
 ])
 def test_an_edited_dbc_is_caught_and_named(tmp_path, robot, edit, names):
     name, _, expected = robot
@@ -71,25 +88,26 @@ def test_an_edited_dbc_is_caught_and_named(tmp_path, robot, edit, names):
     bad = tmp_path / "edited.dbc"
     bad.write_text(text.replace(old, new, 1), encoding="ascii")
     diffs = differences(load(bad), expected)
-    assert len(diffs) == 1 and any(n in diffs[0] for n in names), diffs
+    assert len(diffs) == 1 and any(re.search(n, diffs[0]) for n in names), diffs
 
 
 def test_a_syntax_error_is_caught(tmp_path, robot):
     name, _, _ = robot
     text = (DBC_DIR / f"{name}.dbc").read_text(encoding="ascii")
     bad = tmp_path / "broken.dbc"
-    bad.write_text(text.replace(" SG_ PositionActualValue : 0|32@1-", " SG_ PositionActualValue : 0|32@1", 1))
+    assert " : 0|32@1-" in text
+    bad.write_text(text.replace(" : 0|32@1-", " : 0|32@1", 1))
     with pytest.raises(cantools.database.UnsupportedDatabaseFormatError, match=r"line \d+, column \d+"):
         load(bad)
 
 
 def test_a_classic_frame_in_an_fd_dbc_is_caught_and_named(tmp_path):
     text = (DBC_DIR / "lwa3_fd.dbc").read_text(encoding="ascii")
-    assert 'BA_ "VFrameFormat" BO_ 385 14;' in text
+    assert 'BA_ "VFrameFormat" BO_ 416 14;' in text  # 0x1A0, the arm hub's TPDO
     bad = tmp_path / "classic.dbc"
-    bad.write_text(text.replace('BA_ "VFrameFormat" BO_ 385 14;\n', ""), encoding="ascii")
-    assert differences(load(bad), build_database(bus_nodes("lwa3"), fd=True)) == [
-        "message 0x181 Joint1_TPDO1: a classic CAN frame, expected a CAN FD frame"]
+    bad.write_text(text.replace('BA_ "VFrameFormat" BO_ 416 14;\n', ""), encoding="ascii")
+    assert differences(load(bad), build_database(bus_nodes("lwa3_fd"), fd=True)) == [
+        "message 0x1A0 Hub32_ArmTpdoFD: a classic CAN frame, expected a CAN FD frame"]
 
 
 def test_cantools_decodes_the_codecs_frames_within_quantization(robot):
@@ -103,10 +121,11 @@ def test_cantools_decodes_the_codecs_frames_within_quantization(robot):
         scales.append(scale)
         for _ in range(50):
             q, dq, tau = rng.uniform(-3, 3), rng.uniform(-2, 2), rng.uniform(-300 * scale, 300 * scale)
-            got = db.decode_message(0x180 + n.node_id, c.encode_joint_tpdo1(q, dq, tau, scale))
-            assert abs(got["PositionActualValue"] - q) <= c.POSITION_SCALE / 2 + 1e-12
-            assert abs(got["VelocityActualValue"] - dq) <= c.VELOCITY_SCALE / 2 + 1e-12
-            assert abs(got["TorqueActualValue"] - tau) <= scale / 2 + 1e-12
+            if not fd:  # on FD the joints' TPDO1 are off (the arm hub's TPDO below)
+                got = db.decode_message(0x180 + n.node_id, c.encode_joint_tpdo1(q, dq, tau, scale))
+                assert abs(got["PositionActualValue"] - q) <= c.POSITION_SCALE / 2 + 1e-12
+                assert abs(got["VelocityActualValue"] - dq) <= c.VELOCITY_SCALE / 2 + 1e-12
+                assert abs(got["TorqueActualValue"] - tau) <= scale / 2 + 1e-12
             cw = int(rng.integers(0, 0x10000))
             if not fd:
                 got = db.decode_message(0x200 + n.node_id, c.encode_joint_rpdo1(cw, tau, scale))
@@ -122,6 +141,14 @@ def test_cantools_decodes_the_codecs_frames_within_quantization(robot):
         for k, n in enumerate(joints):
             assert got[f"Controlword{n.name}"] == cws[k]
             assert abs(got[f"TargetTorque{n.name}"] - tau[k]) <= scales[k] / 2 + 1e-12
+        for _ in range(50):
+            q, dq = rng.uniform(-3, 3, len(joints)), rng.uniform(-2, 2, len(joints))
+            tau = rng.uniform(-300, 300, len(joints)) * np.array(scales)
+            got = db.decode_message(0x1A0, c.encode_fd_arm_tpdo(q, dq, tau, scales))
+            for k, n in enumerate(joints):
+                assert abs(got[f"Position{n.name}"] - q[k]) <= c.POSITION_SCALE / 2 + 1e-12
+                assert abs(got[f"Velocity{n.name}"] - dq[k]) <= c.VELOCITY_SCALE / 2 + 1e-12
+                assert abs(got[f"Torque{n.name}"] - tau[k]) <= scales[k] / 2 + 1e-12
     for f in range(0 if fd else math.ceil(len(joints) / 4)):
         group = joints[4 * f:4 * f + 4]
         tau = rng.uniform(-50, 50, len(group)) * np.array(scales[4 * f:4 * f + 4])

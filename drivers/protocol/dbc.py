@@ -12,8 +12,10 @@ own node dictionaries (per-joint torque scales included) and checked by
 
 The CAN FD profile (``bus.fd: true``) has its own file per robot (``<robot>_fd.dbc``,
 ``build_database(nodes, fd=True)``): bus type "CAN FD", every message an FD frame
-(``VFrameFormat`` StandardCAN_FD, bit-rate switch), and the one FD arm RPDO that the
-master maps into every joint's RPDO1 in place of the per-joint RPDO1 messages.
+(``VFrameFormat`` StandardCAN_FD, bit-rate switch), the one FD arm RPDO that the
+master maps into every joint's RPDO1 in place of the per-joint RPDO1 messages, and, with
+the arm hub among the nodes (``bus.fd_arm_tpdo``), its one FD arm TPDO in place of the
+joints' TPDO1 messages.
 """
 from __future__ import annotations
 
@@ -33,9 +35,9 @@ from drivers.protocol import codec as c
 from drivers.protocol.codec import DataType, MappingEntry
 from drivers.protocol.constants import (
     COB_NMT, COB_SYNC, FD_ARM_RPDO_COB_ID, MASTER_NODE_ID, PACKED_RPDO_COB_IDS, HeartbeatState, emcy_cob,
-    heartbeat_cob, rpdo_cob,
+    heartbeat_cob, rpdo_cob, tpdo_cob,
 )
-from drivers.protocol.od import DUMMY_TYPES, MODE_CST, PDO_COB_INVALID, Entry, ObjectDictionary
+from drivers.protocol.od import DUMMY_TYPES, HUB_JOINT_IDS_INDEX, MODE_CST, PDO_COB_INVALID, Entry, ObjectDictionary
 
 DBC_DIR = Path(__file__).resolve().parents[1] / "dbc"
 """Where the shipped DBC files live (``drivers/dbc/``, beside ``drivers/eds/``)."""
@@ -53,7 +55,8 @@ class BusNode:
 
     @property
     def name(self) -> str:
-        return f"Joint{self.node_id}" if self.od.device == "joint" else f"FT{self.node_id}"
+        prefix = {"joint": "Joint", "fd_arm_hub": "Hub"}.get(self.od.device, "FT")
+        return f"{prefix}{self.node_id}"
 
 
 def signal_name(entry: Entry) -> str:
@@ -229,6 +232,34 @@ def fd_arm_rpdo_message(nodes: Sequence[BusNode]) -> Message:
                                        "transmission type 1; mapped into each joint's RPDO1")
 
 
+def fd_arm_tpdo_message(nodes: Sequence[BusNode]) -> Message | None:
+    """The CAN FD arm TPDO (``bus.fd_arm_tpdo``; None when ``nodes`` has no arm hub): the
+    hub's TPDO1, per joint in joint order its position, velocity and torque, scaled as the
+    joint's own TPDO1 (its torque at its torque scale), 8 bytes each, padded to a valid FD
+    length."""
+    hub = next((n for n in nodes if n.od.device == "fd_arm_hub"), None)
+    if hub is None:
+        return None
+    joints = {n.node_id: n for n in nodes if n.od.device == "joint"}
+    n_carried = hub.od.entry(HUB_JOINT_IDS_INDEX, 0).default
+    carried = [hub.od.entry(HUB_JOINT_IDS_INDEX, k).default for k in range(1, n_carried + 1)]
+    if sorted(carried) != sorted(joints):
+        raise ValueError(f"DBC: the arm hub {hub.node_id} carries joints {carried}, the bus has {sorted(joints)}")
+    sigs = []
+    for k, nid in enumerate(carried):
+        j = joints[nid]
+        for what, index, start in (("Position", 0x6064, 0), ("Velocity", 0x2001, 32), ("Torque", 0x2002, 48)):
+            e = j.od.entry(index, 0)
+            sigs.append(_signal(f"{what}{j.name}", 64 * k + start, e, j.od, [MASTER],
+                                comment=f"0x{index:04X} {e.name} of node {nid}, as its TPDO1 carries it"))
+    cob = hub.od.entry(0x1800, 1).default_for(hub.node_id)
+    return Message(cob & 0x7FF, f"{hub.name}_ArmTpdoFD", c.fd_arm_tpdo_length(len(carried)), sigs,
+                   senders=[hub.name], is_fd=True,
+                   comment=f"CAN FD arm TPDO (bus.fd_arm_tpdo): TPDO1 of the arm hub, node {hub.node_id}, every "
+                           "joint's position, velocity and torque, transmission type 1; the joints' own TPDO1 "
+                           "are switched off at bring-up")
+
+
 _BUS_TYPE = DbcAttributeDefinition("BusType", default_value="", kind=None, type_name="STRING")
 """the database attribute by which DBC tools (and cantools' writer) tell a CAN FD bus"""
 
@@ -240,10 +271,19 @@ def build_database(nodes: Sequence[BusNode], fd: bool = False) -> Database:
     if len(set(ids)) != len(ids):
         raise ValueError(f"DBC: node ids {ids} are not unique")
     messages = service_messages(nodes) + ([fd_arm_rpdo_message(nodes)] if fd else packed_rpdo_messages(nodes))
+    arm_tpdo = fd_arm_tpdo_message(nodes) if fd else None
+    if any(n.od.device == "fd_arm_hub" for n in nodes) and not fd:
+        raise ValueError("DBC: the CAN FD arm hub is on the CAN FD profile only (build_database(..., fd=True))")
+    if arm_tpdo is not None:
+        messages.append(arm_tpdo)
     for n in nodes:
+        if n.od.device == "fd_arm_hub":
+            continue  # its one PDO is the arm TPDO above
         pdos = pdo_messages(n)
         if fd and n.od.device == "joint":  # its RPDO1 is remapped to its slot of the FD arm RPDO
             pdos = [m for m in pdos if m.frame_id != rpdo_cob(1, n.node_id)]
+            if arm_tpdo is not None:  # its TPDO1 is switched off: the hub sends its values
+                pdos = [m for m in pdos if m.frame_id != tpdo_cob(1, n.node_id)]
         messages += pdos
     messages.sort(key=lambda m: m.frame_id)
     specifics = None
