@@ -68,12 +68,19 @@ def test_can_fd_profile_numbers():
     assert (f"SYNC (1 byte) {' + '.join(map(str, fd_frame_bits(1)))}, TPDO (8 bytes) "
             f"{' + '.join(map(str, fd_frame_bits(8)))}, lwa3 arm RPDO (32 bytes) "
             f"{' + '.join(map(str, fd_frame_bits(32)))}") in " ".join(TEXT.split())
+    from drivers.protocol.constants import FD_HUB_NODE_ID
+    from drivers.protocol.constants import tpdo_cob
+    assert (f"| CAN FD arm TPDO (`bus.fd_arm_tpdo`) | 0x{tpdo_cob(1, FD_HUB_NODE_ID):X} (TPDO1 of the hub, 0x180 + "
+            f"{FD_HUB_NODE_ID}) |") in TEXT
+    assert f"| CAN FD arm hub (`bus.fd: true` with `bus.fd_arm_tpdo`, the default there) | {FD_HUB_NODE_ID} |" in TEXT
     for n in (3, 7):
-        b = arm_cycle_budget(n, 1_000_000, fd=True)
-        assert f"{b.bits_worst:g} | {b.load_worst:.1%} |" in TEXT, (n, b.bits_worst, b.load_worst)
+        for hub in (True, False):
+            b = arm_cycle_budget(n, 1_000_000, fd=True, fd_arm_tpdo=hub)
+            assert f"{b.bits_worst:g} | {b.load_worst:.1%} |" in TEXT, (n, hub, b.bits_worst, b.load_worst)
+    assert f"is 34 + {fd_frame_bits(64)[1]} bits" in " ".join(TEXT.split())
     text = " ".join(TEXT.split())
-    assert (f"lwa3 {int(largest_rate_hz(7, fd=True))} Hz, planar3 {int(largest_rate_hz(3, fd=True))} Hz (2 Mbit/s "
-            f"data: {int(largest_rate_hz(7, fd=True, data_bitrate_bps=2_000_000))} Hz, "
-            f"{int(largest_rate_hz(3, fd=True, data_bitrate_bps=2_000_000))} Hz; 8 Mbit/s: "
-            f"{int(largest_rate_hz(7, fd=True, data_bitrate_bps=8_000_000))} Hz, "
-            f"{int(largest_rate_hz(3, fd=True, data_bitrate_bps=8_000_000))} Hz)") in text
+    r = lambda n, **kw: int(largest_rate_hz(n, fd=True, **kw))  # noqa: E731
+    assert (f"lwa3 {r(7)} Hz, planar3 {r(3)} Hz (2 Mbit/s data: {r(7, data_bitrate_bps=2_000_000)} Hz, "
+            f"{r(3, data_bitrate_bps=2_000_000)} Hz; 8 Mbit/s: {r(7, data_bitrate_bps=8_000_000)} Hz, "
+            f"{r(3, data_bitrate_bps=8_000_000)} Hz), against 559 Hz and 1061 Hz packed on classic CAN, and "
+            f"{r(7, fd_arm_tpdo=False)} Hz and {r(3, fd_arm_tpdo=False)} Hz on FD without the hub") in text

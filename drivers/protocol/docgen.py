@@ -12,11 +12,11 @@ import re
 import sys
 from pathlib import Path
 
-from drivers.protocol.od import NodeRelative, ObjectDictionary, ft_dictionary, joint_dictionary
+from drivers.protocol.od import NodeRelative, ObjectDictionary, ft_dictionary, hub_dictionary, joint_dictionary
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "PROTOCOL.md"
 EXAMPLES = DOC.parent / "examples"
-TABLES = {"joint": joint_dictionary, "ft_sensor": ft_dictionary}
+TABLES = {"joint": joint_dictionary, "ft_sensor": ft_dictionary, "fd_arm_hub": hub_dictionary}
 EXAMPLE_FILES = ("canopen_drive.py",)
 """examples shown in docs/PROTOCOL.md (each one run by the test suite)"""
 
