@@ -2,27 +2,24 @@
 (72; the test sets it, as root in the guest, and puts the classic 16 back), the sim target
 as its own process, ArmDriver in the test, both opening socketcan with ``fd=True``;
 candump captures the exchange and every frame of it is checked to be an FD frame with
-bit-rate switch, the arm RPDO one 32-byte frame per cycle."""
+bit-rate switch, the arm RPDO one 32-byte frame per cycle and the arm hub's TPDO one
+64-byte frame per cycle in place of the joints' TPDO1s."""
 from __future__ import annotations
 
-import os
 import re
 import signal
 import subprocess
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from drivers.bus import open_bus, socketcan_mtu
 from drivers.errors import BusError
-from drivers.master.driver import ArmDriver
-from helpers import stop
+from helpers import captured_cycles
 from hil.config import load_scenario, scenario_yaml
 
 pytestmark = pytest.mark.vcan
-ROOT = Path(__file__).resolve().parent.parent
 FD_LINE = re.compile(r"^\((\d+\.\d+)\)\s+vcan0\s+([0-9A-F]{3})##([0-9A-F])([0-9A-F]*)$")
 """candump -L of a CAN FD frame: ID##<flags nibble><data>, flags bit 0 = BRS"""
 
@@ -49,50 +46,39 @@ def test_opening_for_fd_is_refused_on_a_classic_mtu():
 
 
 def test_fd_bring_up_and_cycles_at_1khz_between_two_processes(tmp_path, python_exe, fd_vcan):
+    """The CAN FD profile as it defaults (the arm hub on): the sim target's hub, node 32,
+    sends every joint's q, dq, tau in one 64-byte frame per cycle and no joint sends its
+    TPDO1; the master's arm RPDO is one 32-byte frame per cycle."""
+    from drivers.protocol import codec as c
     scen = load_scenario("lwa3-sinusoid", ["bus.fd=true", "run.rate_hz=1000"])
     scen_file = tmp_path / "fd.yaml"
     scen_file.write_text(scen_yaml := scenario_yaml(scen))
-    assert "fd: true" in scen_yaml
+    assert "fd: true" in scen_yaml and "fd_arm_tpdo: true" in scen_yaml
     cap = tmp_path / "capture.log"
-    dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=cap.open("w"), stderr=subprocess.PIPE)
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    sim = subprocess.Popen([python_exe, "-m", "sim_target", "--robot", "lwa3", "--bus", "socketcan:vcan0",
-                            "--scenario", str(scen_file), "--lockstep"], cwd=ROOT, env=env,
-                           stderr=subprocess.PIPE, text=True)
-    bus = open_bus("socketcan:vcan0", fd=True)
     n_cycles = 200
-    try:
-        drv = ArmDriver(bus, range(1, 8), 16, period_ns=scen.run.period_ns, lockstep=True, boot_timeout_s=120,
-                        sdo_timeout_s=5.0, fd=True)
-        drv.bring_up()
-        scales = np.array([j.torque_scale for j in drv.joints])
-        tau = np.arange(1, 8) * scales * 10
-        for _ in range(n_cycles):
-            drv.sync()
-            st = drv.collect()
-            assert not st.missing
-            drv.send_torques(tau)
-        assert drv.shutdown() == []
-        time.sleep(0.5)
-    finally:
-        bus.shutdown()
-        stop(sim)
-        dump.send_signal(signal.SIGINT)
-        dump.wait(10)
-    err = sim.stderr.read()
-    assert sim.returncode == 0, err
-    assert "refused" not in err
+    run = captured_cycles(python_exe, cap, ["--robot", "lwa3", "--bus", "socketcan:vcan0", "--scenario",
+                                            str(scen_file), "--lockstep"], n_cycles,
+                          lambda drv: np.arange(1, 8) * np.array([j.torque_scale for j in drv.joints]) * 10,
+                          fd=True, period_ns=scen.run.period_ns, fd_hub_id=scen.bus.fd_hub_node_id)
+    assert run.sim_returncode == 0, run.sim_stderr
+    assert "refused" not in run.sim_stderr
+    scales = np.array([j.torque_scale for j in run.drv.joints])
     lines = [ln.strip() for ln in cap.read_text().splitlines() if ln.strip()]
     frames = [FD_LINE.match(ln) for ln in lines]
-    assert len(lines) > 9 * n_cycles and all(frames), [ln for ln, m in zip(lines, frames) if not m][:5]
+    assert len(lines) > 4 * n_cycles and all(frames), [ln for ln, m in zip(lines, frames) if not m][:5]
     assert all(int(m.group(3), 16) & 1 for m in frames)  # bit-rate switch on every frame
     parsed = [(int(m.group(2), 16), bytes.fromhex(m.group(4))) for m in frames]
+    assert (0x720, b"\x00") in parsed  # the hub's boot-up
     rpdos = [d for cob, d in parsed if cob == 0x1F0]
     assert len(rpdos) >= n_cycles and all(len(d) == 32 for d in rpdos)
     counts = np.frombuffer(rpdos[n_cycles // 2], dtype="<i2")[1:14:2]  # each joint's torque slot
-    assert np.all(counts == np.round(tau / scales))
+    assert np.all(counts == np.round(run.tau / scales))
     assert not any(0x201 <= cob <= 0x207 for cob, _ in parsed)  # no classic per-joint RPDO1
-    assert sum(1 for cob, d in parsed if 0x181 <= cob <= 0x187 and len(d) == 8) >= 7 * n_cycles
+    hub = [d for cob, d in parsed if cob == 0x1A0]
+    assert len(hub) == n_cycles and all(len(d) == 64 for d in hub)  # one per SYNC
+    assert not any(0x181 <= cob <= 0x187 for cob, _ in parsed)  # the joints' TPDO1 switched off
+    q, _, _ = c.decode_fd_arm_tpdo_values(hub[-1], scales)
+    np.testing.assert_allclose(run.drv.positions(), q, rtol=0, atol=1e-12)  # the master's q: the hub's
 
 
 def test_daemon_and_sim_target_on_fd_vcan0_until_sigterm(tmp_path, python_exe, fd_vcan):
@@ -114,5 +100,6 @@ def test_daemon_and_sim_target_on_fd_vcan0_until_sigterm(tmp_path, python_exe, f
         meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
     assert meta["config"]["bus.fd"] == "True" and meta["bus_load"]["data_bitrate_bps"] == "5000000"
     assert int(meta["bus_load"]["cycles"]) > 100
-    # lock-step: the load per simulated second; the FD model's 34.8% plus the heartbeats
-    assert 0.348 <= float(meta["bus_load"]["load_worst"]) <= 0.37
+    # lock-step: the load per simulated second; the FD model's 26.8% (with the arm hub) plus the heartbeats
+    assert meta["config"]["bus.fd_arm_tpdo"] == "True"
+    assert 0.2675 <= float(meta["bus_load"]["load_worst"]) <= 0.29

@@ -3,22 +3,15 @@ process, ArmDriver in the test; candump captures the exchange and the frame sequ
 every cycle is checked from the capture."""
 from __future__ import annotations
 
-import os
 import re
-import signal
-import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from drivers.bus import open_bus
-from helpers import stop
-from drivers.master.driver import ArmDriver
+from helpers import captured_cycles
 
 pytestmark = pytest.mark.vcan
-ROOT = Path(__file__).resolve().parent.parent
 LINE = re.compile(r"^\((\d+\.\d+)\)\s+vcan0\s+([0-9A-F]{3})#([0-9A-F]*)$")
 
 
@@ -33,29 +26,9 @@ def parse_candump(path: Path) -> list[tuple[float, int, bytes]]:
 
 def test_bring_up_and_100_cycles_captured_by_candump(tmp_path, python_exe):
     cap = tmp_path / "capture.log"
-    dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=cap.open("w"), stderr=subprocess.PIPE)
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    sim = subprocess.Popen([python_exe, "-m", "sim_target", "--robot", "lwa3", "--bus", "socketcan:vcan0",
-                            "--lockstep"], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
-    bus = open_bus("socketcan:vcan0")
-    try:
-        drv = ArmDriver(bus, range(1, 8), 16, period_ns=3_003_003, lockstep=True, boot_timeout_s=120,
-                        sdo_timeout_s=5.0)
-        drv.bring_up()
-        tau = np.zeros(7)
-        for k in range(100):
-            drv.sync()
-            st = drv.collect()
-            assert not st.missing
-            drv.send_torques(tau)
-        assert drv.shutdown() == []
-        time.sleep(0.5)
-    finally:
-        bus.shutdown()
-        stop(sim)
-        dump.send_signal(signal.SIGINT)
-        dump.wait(10)
-    assert sim.returncode == 0, sim.stderr.read()
+    run = captured_cycles(python_exe, cap, ["--robot", "lwa3", "--bus", "socketcan:vcan0", "--lockstep"], 100,
+                          np.zeros(7), period_ns=3_003_003)
+    assert run.sim_returncode == 0, run.sim_stderr
     frames = parse_candump(cap)
     assert frames, "candump captured nothing"
     # boot-up of every node before anything else of theirs
