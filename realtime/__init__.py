@@ -1,6 +1,7 @@
 """Real-time process setup shared by the controller daemon and the sim target, each step
-used when permitted and reported when not: SCHED_FIFO, CPU affinity, mlockall, timer
-slack, and the garbage collector kept out of the cycle (frozen after start-up).
+used when permitted and reported when not: SCHED_FIFO, CPU affinity, mlockall, a PM QoS
+wake-up latency request that keeps deep C-states off but lets CPUs halt, timer slack, and
+the garbage collector kept out of the cycle (frozen after start-up).
 
 On a 2-core machine the daemon takes the last CPU at priority 80 and the sim target (and
 the daemon's recorder child, SCHED_IDLE) the first at priority 70: each process then waits
@@ -137,12 +138,12 @@ LATENCY_ENV = "HIL_CPU_DMA_LATENCY_US"
 def halting_idle_latency_us(sysfs: str = "/sys/devices/system/cpu") -> int | None:
     """The exit latency [us] of the shallowest idle state that halts the CPU (every state the
     cpuidle driver lists but POLL, over all CPUs the lowest), None when no driver lists one."""
-    import glob
+    from pathlib import Path
     lat = []
-    for d in glob.glob(f"{sysfs}/cpu[0-9]*/cpuidle/state[0-9]*"):
+    for d in Path(sysfs).glob("cpu[0-9]*/cpuidle/state[0-9]*"):
         try:
-            name = open(f"{d}/name").read().strip()
-            value = int(open(f"{d}/latency").read().strip())
+            name = (d / "name").read_text().strip()
+            value = int((d / "latency").read_text().strip())
         except (OSError, ValueError):
             continue
         if name != "POLL":
@@ -179,8 +180,8 @@ def _hold_cpu_dma_latency() -> str:
     to the hypervisor. Measured on this KVM guest (cpuidle driver haltpoll: states POLL 0 us,
     haltpoll 1 us), probes at SCHED_FIFO 90 on both CPUs for 15 s with the VM otherwise idle:
     with 0 us held, 23 wake-ups 100-102 ms late (the host took each polling vCPU away for a
-    100 ms slice, ~1 per second); with 1 us held (the haltpoll state, which polls briefly and
-    then halts), none over 5.4 ms. On bare metal the shallowest halting state is C1 (1-2 us).
+    100 ms slice, ~1 per second); with 1 us held (the haltpoll state, which halts at once here:
+    guest_halt_poll_ns is 0), none over 5.4 ms. On bare metal the shallowest halting state is C1 (1-2 us).
     $HIL_CPU_DMA_LATENCY_US sets the request (0: poll, where no hypervisor shares the CPU)."""
     global _PM_QOS_FD
     if _PM_QOS_FD is not None:
