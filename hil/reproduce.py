@@ -217,6 +217,23 @@ def _baseline_runs(name: str, logs: Path, duration: float | None, failed_runs: l
     return out
 
 
+FD_RUN = ("lwa3-sinusoid", ("bus.fd=true", "run.rate_hz=1000"))
+"""issue 22: the LWA3 at 1 kHz on the CAN FD profile (the arm hub's one TPDO, the FD arm
+RPDO), NRIC on, against the same scenario at its 333 Hz on classic CAN"""
+
+
+def _fd_run(logs: Path, duration: float | None, failed_runs: list) -> dict:
+    """analyze() of :data:`FD_RUN` (lock-step, an in-process bus: a vcan0 without the CAN FD
+    MTU could not carry it)."""
+    name, sets = FD_RUN
+    path = logs / f"{name}-fd-1khz.mcap"
+    rc = run(name, bus="virtual:reproduce-fd", nric=True, overrides=sets, mode="lockstep", out=str(path),
+             duration=duration, quiet=True)
+    if rc != 0:
+        failed_runs.append(f"{name} ({', '.join(sets)}): exit {rc}")
+    return analyze(read_log(path)) if path.exists() else {}
+
+
 def _seed_spread(name: str, logs: Path, seeds, duration: float | None, failed_runs: list) -> dict:
     """{(nric, axis): {"k": [min, max], "stiffer_slope": [min, max]}} over the extra seeds' runs
     together with seed 0's figures (filled in by the caller)."""
@@ -261,6 +278,7 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
     logs = ROOT / "logs" / "reproduce"
     logs.mkdir(parents=True, exist_ok=True)
     rows, checks, failed_runs = [], [], []
+    classic_nric: dict = {}
     base_rows, seed_rows = [], []
     for name in SCENARIOS:
         res, read, paths = {}, {}, {}
@@ -302,6 +320,8 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
                     seed_rows.append((name, ax, "NRIC" if nric else "impedance alone", d["runs"],
                                       "; ".join(x for x in (_range(d["k"]) if d["k"] else "", stuck) if x) or "n/a",
                                       _range(d["stiffer_slope"]) if d["stiffer_slope"] else (stuck or "n/a")))
+        if name == FD_RUN[0]:
+            classic_nric = res[True]
         cs = acceptance(name, res[True], res[False], read[True]) if _axes(res[True]) and _axes(res[False]) else []
         checks.append((name, cs))
         for text, ok in cs:
@@ -363,6 +383,26 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
                "least-squares K and of the signed slope ratio over the runs.", "",
                "| scenario | axis | compensation | runs | K | stiffer than asked (slope) |", "|---|---|---|---|---|---|"]
         md += [f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]} | {r[5]} |" for r in seed_rows]
+    fd = _fd_run(logs, duration, failed_runs)
+    if _axes(fd):
+        from hil.config import load_scenario
+        name, sets = FD_RUN
+        md += ["", "## The LWA3 at 1 kHz on CAN FD", "",
+               f"`hil run {name} --lockstep {' '.join('--set ' + x for x in sets)}` (NRIC, the arm hub's one TPDO "
+               "and the FD arm RPDO, docs/PROTOCOL.md \"CAN FD profile\") against the same scenario at its "
+               f"{load_scenario(name).run.rate_hz:g} Hz on classic CAN (the table above), seed 0.", "",
+               "| axis | K desired | K classic | K 1 kHz FD | K error 1 kHz FD | R^2 1 kHz FD | slope 1 kHz FD | "
+               "RMS vs ideal classic [mm] | RMS 1 kHz FD [mm] |", "|---|---|---|---|---|---|---|---|---|"]
+        fd_ok = True
+        for ax, v in _axes(fd).items():
+            c = _axes(classic_nric).get(ax, {})
+            kd, k = v["k_desired"], v.get("k")
+            err = None if k is None or not kd else (k - kd) / kd
+            fd_ok &= err is not None and abs(err) <= 0.10 if kd else (k is not None and abs(k) <= 5.0)
+            rm = lambda d: "n/a" if d.get("rms_error_vs_ideal_m") is None else f"{1000 * d['rms_error_vs_ideal_m']:.2f}"  # noqa: E731
+            md.append(f"| {ax} | {kd:g} | {f(c.get('k'))} | {f(k)} | {'n/a' if err is None else f'{100 * err:+.1f}%'} | "
+                      f"{f(v.get('r2'), 3)} | {f(v.get('stiffer_slope'), 2)} | {rm(c)} | {rm(v)} |")
+        checks.append((f"{name} at 1 kHz on CAN FD", [("NRIC within 10% of the desired K on every axis", fd_ok)]))
     md += ["", "## Acceptance", ""]
     for name, cs in checks:
         for text, ok in cs:
