@@ -148,3 +148,23 @@ def send_hub_tpdo(node: can.BusABC, qs, hub_id: int = 32, scales=None) -> None:
     scales = scales if scales is not None else [0.01] * len(qs)
     node.send(can.Message(arbitration_id=0x180 + hub_id, is_extended_id=False, is_fd=True, bitrate_switch=True,
                           data=c.encode_fd_arm_tpdo(qs, [0.0] * len(qs), [0.0] * len(qs), scales)))
+
+
+def map_in_spawned_workers(fn: Callable, jobs: list, workers: int = 2) -> list:
+    """``fn`` over ``jobs`` in ``workers`` spawned processes (no fork of the test process: it
+    holds numba's and mcap's threads), each importing this checkout's code; the results in
+    job order. ``fn`` must be importable by the workers (a module-level function of a test
+    module)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    env_before = os.environ.get("PYTHONPATH")
+    root = str(Path(__file__).resolve().parents[1])
+    os.environ["PYTHONPATH"] = root + (os.pathsep + env_before if env_before else "")
+    try:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            return list(pool.map(fn, jobs))
+    finally:
+        if env_before is None:
+            os.environ.pop("PYTHONPATH", None)
+        else:
+            os.environ["PYTHONPATH"] = env_before

@@ -9,14 +9,12 @@ The two runs are as long as test_paper_claims.py's lwa3-sinusoid (16 s: the x ax
 0.08 Hz component) and run two at a time (the machine has two cores)."""
 from __future__ import annotations
 
-import multiprocessing as mp
-import os
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from helpers import map_in_spawned_workers
 from hil.analysis import analyze
 from hil.mcaplog import read_log
 from hil.reproduce import acceptance
@@ -38,18 +36,7 @@ def fd_logs(tmp_path_factory) -> dict[bool, Path]:
     """{nric: log path} of the two runs (NRIC on records its frames)."""
     tmp = tmp_path_factory.mktemp("fd-acceptance")
     jobs = [(nric, str(tmp / f"fd-{int(nric)}.mcap")) for nric in (True, False)]
-    ctx = mp.get_context("spawn")  # no fork of the test process (threads of numba, mcap)
-    env_before = os.environ.get("PYTHONPATH")
-    root = str(Path(__file__).resolve().parents[1])  # the workers import this checkout's code
-    os.environ["PYTHONPATH"] = root + (os.pathsep + env_before if env_before else "")
-    try:
-        with ProcessPoolExecutor(max_workers=2, mp_context=ctx) as pool:
-            rcs = list(pool.map(_one_run, jobs))
-    finally:
-        if env_before is None:
-            os.environ.pop("PYTHONPATH", None)
-        else:
-            os.environ["PYTHONPATH"] = env_before
+    rcs = map_in_spawned_workers(_one_run, jobs)
     assert rcs == [0, 0], rcs
     return {nric: Path(path) for nric, path in jobs}
 

@@ -16,13 +16,11 @@ identification windows (lwa3 x has a 0.08 Hz component: 12.5 s period).
 """
 from __future__ import annotations
 
-import multiprocessing as mp
-import os
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import pytest
 
+from helpers import map_in_spawned_workers
 from hil.analysis import analyze
 from hil.mcaplog import read_log
 from hil.reproduce import FRICTION_AXES, STIFFER_MIN, acceptance
@@ -87,18 +85,7 @@ def logs(tmp_path_factory) -> dict[tuple[str, bool | str], Path]:
     jobs.append(("planar-friction", "passive-mutant", str(tmp / "planar-friction-passive-mutant.mcap"),
                  PASSIVE_MUTANT_S))
     jobs.sort(key=lambda j: -j[3])  # the longest first: the pool's two workers end together
-    ctx = mp.get_context("spawn")  # no fork of the test process (threads of numba, mcap)
-    env_before = os.environ.get("PYTHONPATH")
-    root = str(Path(__file__).resolve().parents[1])  # the workers import this checkout's code
-    os.environ["PYTHONPATH"] = root + (os.pathsep + env_before if env_before else "")
-    try:
-        with ProcessPoolExecutor(max_workers=2, mp_context=ctx) as pool:
-            rcs = list(pool.map(_one_run, jobs))
-    finally:
-        if env_before is None:
-            os.environ.pop("PYTHONPATH", None)
-        else:
-            os.environ["PYTHONPATH"] = env_before
+    rcs = map_in_spawned_workers(_one_run, jobs)
     for job, rc in zip(jobs, rcs):
         # the passivity mutant runs away until the safety chain stops it (exit 1, a fault;
         # its log is complete up to there); every other run ends cleanly
