@@ -13,12 +13,18 @@ from drivers.bus import open_bus
 from drivers.master.driver import ArmDriver
 from drivers.protocol.ds402 import Ds402State
 from drivers.errors import BusError, NodeFault, NodeTimeout, ProtocolError, SdoAbortError
-from drivers.protocol.constants import Abort
+from drivers.protocol.constants import COB_SYNC, MASTER_NODE_ID, Abort, heartbeat_cob
 from hil.config import load_scenario
 from sim_target.arm import SimArm
 from sim_target.runner import SimRunner
 
 _ids = itertools.count()
+
+
+def _pdos(sent):
+    """The frames sent other than SYNC and the master's heartbeat (0x77F): the heartbeat is
+    produced every heartbeat_ms of wall time, so it may fall inside any window a test taps."""
+    return [x for x in sent if x[0] not in (COB_SYNC, heartbeat_cob(MASTER_NODE_ID))]
 
 
 @pytest.fixture
@@ -102,8 +108,7 @@ def test_packed_rpdo_carries_every_joints_torque_in_one_frame_per_four_joints(ri
     drv.sync(); drv.collect()
     scales = np.array([j.torque_scale for j in drv.joints])
     assert np.all(np.abs([io.tau_command for io in arm.joint_io] - tau) <= 0.5 * scales + 1e-12)  # +-1/2 count
-    rpdos = [x for x in sent if x[0] != 0x080]
-    assert rpdos == ([(0x1F0, 8), (0x1F1, 2 * (n - 4))] if n > 4 else [(0x1F0, 2 * n)])
+    assert _pdos(sent) == ([(0x1F0, 8), (0x1F1, 2 * (n - 4))] if n > 4 else [(0x1F0, 2 * n)])
     assert not any(j.counters["rpdo_too_short"] or j.counters["rpdo_too_long"] for j in arm.joints)
     drv.quick_stop()
     drv.collect()
@@ -131,7 +136,7 @@ def test_fd_arm_rpdo_configured_over_sdo_carries_every_joint_in_one_fd_frame(rig
     drv.sync(); drv.collect(); drv.send_torques(tau)
     drv.sync(); drv.collect()
     assert np.all(np.abs([io.tau_command for io in arm.joint_io] - tau) <= 0.5 * scales + 1e-12)  # +-1/2 count
-    assert [x for x in sent if x[0] != 0x080] == [(0x1F0, 4 * n if n == 3 else 32)]
+    assert _pdos(sent) == [(0x1F0, 4 * n if n == 3 else 32)]
     assert not any(j.counters["rpdo_too_short"] or j.counters["rpdo_too_long"] or j.counters["malformed"]
                    for j in arm.joints)
     drv.quick_stop()
