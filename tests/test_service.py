@@ -273,11 +273,16 @@ def test_hil_run_split_parts_read_as_one_run_by_inspect_and_plot(tmp_path):
                        cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 0, r.stderr
     ctl, truth = run_files(out), run_files(tmp_path / "day.truth.mcap")
-    # 1 s of log time each: the controller's log starts at the recorder's start (the URDF on
-    # /robot_description, bring-up) on the wall clock, before cycle 0, so its 3 s may take a
-    # 4th file; the sim samples once more at the clean stop (t = 3.0 s: a 4th file)
-    assert len(ctl) in (3, 4) and len(truth) in (3, 4), (ctl, truth)
+    # at most 1 s of log time each: the controller's log starts at the recorder's start (the
+    # URDF on /robot_description, bring-up) on the wall clock, before cycle 0, so its 3 s of
+    # cycles take 3 files and as many more as that lead's length (the machine's speed) needs;
+    # the sim's log is on its own clock and samples once more at the clean stop (t = 3.0 s)
+    assert len(ctl) >= 3 and len(truth) in (3, 4), (ctl, truth)
     _parts_are_complete(ctl + truth)
+    for p in ctl + truth:
+        with p.open("rb") as fh:
+            st = make_reader(fh).get_summary().statistics
+        assert st.message_end_time - st.message_start_time < 1_000_000_000, p
     files = sorted(str(p) for p in tmp_path.glob("day*.mcap"))
     j = subprocess.run([sys.executable, "-m", "hil", "inspect", *files, "--json", "--plot", str(tmp_path / "p.png")],
                        cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
