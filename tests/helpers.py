@@ -106,15 +106,18 @@ class CycleClock:
     """The driver's clock for a test that plays the cycles faster than real time: cycle k
     (counted by :meth:`next_cycle`) starts at k periods, and within a cycle the clock runs
     in real time (the receive deadline is waited for), so that the driver's times (the
-    stale-TPDO time) see the cycles at their nominal period."""
+    stale-TPDO time) see the cycles at their nominal period. ``cap_ns``: within a cycle the
+    clock stops there, so that a stall of the test's process inside a cycle cannot move its
+    times past what the test meant (a receive deadline just under the cap is still reached)."""
 
-    def __init__(self, period_ns: int):
+    def __init__(self, period_ns: int, cap_ns: int | None = None):
         self.period_ns = period_ns
+        self.cap_ns = cap_ns if cap_ns is not None else period_ns
         self.k = 0
         self._t_cycle = time.monotonic_ns()
 
     def __call__(self) -> int:
-        return self.k * self.period_ns + time.monotonic_ns() - self._t_cycle
+        return self.k * self.period_ns + min(time.monotonic_ns() - self._t_cycle, self.cap_ns)
 
     def next_cycle(self) -> None:
         self.k += 1
@@ -126,12 +129,14 @@ def driver_pair(**kw) -> tuple[ArmDriver, can.BusABC, can.BusABC]:
     past the start-up watchdog of cycle 0. The driver's clock is a :class:`CycleClock`
     (``drv.clock.next_cycle()`` before each SYNC); a stale-TPDO time of 1.5 periods lets a
     node's TPDO be missing in at most 2 consecutive cycles (from the first unanswered SYNC,
-    the second miss is 1 period and a receive deadline later, the third 2 periods). ``kw`` overrides the driver's
-    arguments."""
+    the second miss is 1 period and a receive deadline later, the third 2 periods). The clock
+    stops 1 ms past the receive deadline within a cycle: a stall of the test cannot turn a
+    second miss into a third. ``kw`` overrides the driver's arguments."""
     ch = f"virtual:helpers-{next(_ids)}"
     master, node = open_bus(ch), open_bus(ch)
     args = dict(period_ns=10_000_000, lockstep=False, rx_deadline_ns=1_000_000, max_stale_ms=15.0) | kw
-    drv = ArmDriver(master, [1, 2], ft_id=None, clock=CycleClock(args["period_ns"]), **args)
+    clock = CycleClock(args["period_ns"], cap_ns=min(args["rx_deadline_ns"] + 1_000_000, args["period_ns"]))
+    drv = ArmDriver(master, [1, 2], ft_id=None, clock=clock, **args)
     drv._cycle = 5
     return drv, master, node
 

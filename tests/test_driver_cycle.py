@@ -2,6 +2,8 @@
 the stale-reuse limit. Real time on the in-process bus."""
 from __future__ import annotations
 
+import itertools
+
 import pytest
 
 from drivers.errors import NodeTimeout
@@ -115,6 +117,9 @@ def test_the_receive_window_is_polled_only_when_asked_and_takes_the_same_answers
     non-blocking, so the CPU never halts there; without it the window is slept in. The
     answers taken and the missing node are the same either way."""
     drv, master, node = driver_pair(rx_deadline_ns=2_000_000, poll_rx=poll_rx)
+    # a clock that moves 50 us per reading: the window holds the same number of recvs
+    # however fast or loaded the machine is (a stall cannot end it early)
+    drv.clock = itertools.count(drv.clock(), 50_000).__next__
     timeouts = []
     inner = drv._recv
 
