@@ -14,10 +14,12 @@ import time
 import numpy as np
 import pytest
 
+from drivers.budget import bus_cycle_budget, frame_time_ns
 from drivers.bus import open_bus, socketcan_mtu
 from drivers.errors import BusError
 from helpers import captured_cycles
 from hil.config import load_scenario, scenario_yaml
+from hil.mcaplog import read_log
 
 pytestmark = pytest.mark.vcan
 FD_LINE = re.compile(r"^\((\d+\.\d+)\)\s+vcan0\s+([0-9A-F]{3})##([0-9A-F])([0-9A-F]*)$")
@@ -86,20 +88,26 @@ def test_daemon_and_sim_target_on_fd_vcan0_until_sigterm(tmp_path, python_exe, f
     vcan0 (MTU 72): the daemon reports the FD model load, runs, stops clean on SIGTERM, and
     its measured load is the FD count of the frames it exchanged."""
     from helpers import vcan_run
-    from mcap.reader import make_reader
     scen_file = tmp_path / "fd.yaml"
     scen_file.write_text(scenario_yaml(load_scenario("planar-ideal", ["bus.fd=true", "run.rate_hz=1000"])))
     out = tmp_path / "run.mcap"
-    with vcan_run(python_exe, str(scen_file), "planar3", out) as ctl:
+    with vcan_run(python_exe, str(scen_file), "planar3", out, ("--record-frames",)) as ctl:
         time.sleep(3.0)
         ctl.send_signal(signal.SIGTERM)
         out_s, err_s = ctl.communicate(timeout=120)
     assert ctl.returncode == 0, err_s
     assert "nominal, CAN FD data phase at 5 Mbit/s" in out_s, out_s  # the measured load's line
-    with out.open("rb") as fh:
-        meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
+    log = read_log(out)
+    meta = log.metadata
     assert meta["config"]["bus.fd"] == "True" and meta["bus_load"]["data_bitrate_bps"] == "5000000"
     assert int(meta["bus_load"]["cycles"]) > 100
-    # lock-step: the load per simulated second; the FD model's 26.8% (with the arm hub) plus the heartbeats
+    # lock-step: the load per simulated second; the FD model's 26.8% (with the arm hub) plus the
+    # heartbeats (1-byte FD frames), which come every 100 ms of *wall* time: as many as the
+    # guest's speed made, counted in the logged frames of the cyclic phase
     assert meta["config"]["bus.fd_arm_tpdo"] == "True"
-    assert 0.2675 <= float(meta["bus_load"]["load_worst"]) <= 0.29
+    scen = load_scenario("planar-ideal", ["bus.fd=true", "run.rate_hz=1000"])
+    model = bus_cycle_budget(scen.bus, 3, scen.run.period_ns).load_worst
+    hb = sum(1 for _, m in log.messages["/can/frames"] if m["cycle"] >= 0 and 0x701 <= m["id"] <= 0x77F)
+    hb_load = hb * frame_time_ns(1, 1e6, 5e6) * 1e-9 / float(meta["bus_load"]["duration_s"])
+    assert 0.2675 <= model <= 0.2685 and hb > 0
+    assert float(meta["bus_load"]["load_worst"]) == pytest.approx(model + hb_load, abs=0.002), (meta["bus_load"], hb)
