@@ -20,7 +20,9 @@ Per run, from the daemon's own log (``/loop/timing``, one record per cycle):
   on any CPU overlapping the cycle's window, from one period before its deadline to the end
   of its receive deadline (the sim's integration and the SYNC's delivery both fall in it);
   the rest are the stack's own, reported per 10,000 cycles; beside it the chance level, the
-  share of all cycles whose window a stall overlaps.
+  share of all cycles whose window a stall overlaps;
+- frames lost where the stack cannot see it: the sim's failed sends, the kernel's UDP drop
+  counters in the namespace and its softnet drops and receive-budget squeezes (machine-wide).
 At the end the medians over the runs. Take it on an idle machine; the figures say what the
 run saw, nothing is assumed.
 """
@@ -116,6 +118,10 @@ def figures(res: dict, log: Path, period_ns: int, rx_deadline_ns: int) -> dict:
         # its TPDOs sent, advance = the plant's period after it
         "sim_us": {step: {q: v[q] for q in ("p50", "p99", "max")} for step, v in (res.get("sim_timing") or {}).items()
                    if step in ("answer", "advance")},
+        # frames lost where no process of the stack sees it: the sim's failed sends, and
+        # the kernel's UDP drops (this namespace) and softnet drops / deferrals (the machine)
+        "sim_send_errors": (res.get("sim_frames") or {}).get("send_errors"),
+        "kernel_net": res.get("kernel_net"),
         "probe_stalls": len(res["stalls"]),
         "probe_longest_ms": round(max((late for _, _, late in res["stalls"]), default=0) / 1e6, 2),
     }

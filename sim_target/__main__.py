@@ -118,6 +118,9 @@ def main(argv: list[str] | None = None) -> int:
         import gc
         import json
         print("sim_target: timing " + json.dumps(runner.times.summary()), flush=True)
+        print("sim_target: frames " + json.dumps({"in": runner.frames_in, "out": runner.frames_out,
+                                                  "send_errors": runner.send_errors,
+                                                  "first_send_error": runner.first_send_error}), flush=True)
         if not gc.isenabled():  # what the collector would have found: cyclic garbage of the loop
             print(f"sim_target: garbage collector: {gc.collect()} unreachable objects at the end "
                   "(off in the loop)", flush=True)

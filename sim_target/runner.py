@@ -90,6 +90,8 @@ class SimRunner:
         self.frames_in = 0
         self.frames_out = 0
         self.send_errors = 0
+        self.first_send_error: str | None = None
+        """what the first failed send said (a full tx queue, a refused frame); counted, not fatal"""
         self.echo_ignored = 0
         self.profile_refused = 0
         """frames of the other bus profile (classic on CAN FD or FD on classic), ignored"""
@@ -112,8 +114,10 @@ class SimRunner:
             try:
                 send_frame(self.bus, f, self.fd)
                 self.frames_out += 1
-            except Exception:  # a full tx queue must not kill the sim; counted
+            except Exception as exc:  # a full tx queue must not kill the sim; counted
                 self.send_errors += 1
+                if self.first_send_error is None:
+                    self.first_send_error = f"{type(exc).__name__}: {exc}"
 
     def _wait_for_wire(self, n_bytes: int, *, answer: bool = False) -> None:
         """Emulated wire time: a frame occupies the bus for its worst-case-stuffed bits

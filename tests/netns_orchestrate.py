@@ -17,7 +17,7 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-from realtime.netns import prepare_private_netns  # noqa: E402
+from realtime.netns import kernel_net_counters, kernel_net_delta, prepare_private_netns  # noqa: E402
 
 
 class Injector:
@@ -113,6 +113,7 @@ def main() -> int:
     scenario, out, duration, mode, action = sys.argv[1:6]
     extra = sys.argv[6:]
     prepare_private_netns()
+    net_before = kernel_net_counters()
     bus = "udp_multicast:239.74.163.2"
     env = dict(os.environ, PYTHONPATH=ROOT)
     probes = start_probes(env)
@@ -184,13 +185,17 @@ def main() -> int:
         sim.kill()
         sim_out, sim_err = sim.communicate()
     extra_out.update(stop_probes(probes))
+    extra_out["kernel_net"] = kernel_net_delta(net_before, kernel_net_counters())
     syncs = [int(ln.split()[1]) for ln in sim_out.splitlines() if ln.startswith("sim_target: ") and
              ln.endswith(" SYNCs received")]
     sim_timing = [json.loads(ln[len("sim_target: timing "):]) for ln in sim_out.splitlines()
                   if ln.startswith("sim_target: timing ")]
+    sim_frames = [json.loads(ln[len("sim_target: frames "):]) for ln in sim_out.splitlines()
+                  if ln.startswith("sim_target: frames ")]
     print(json.dumps({"rc": ctl.returncode, "stdout": "".join(lines) + out_s, "stderr": err_s,
                       "sim_rc": sim.returncode, "sim_stderr": sim_err, "t_up": t_up, "t_exit": t_exit,
                       "sim_syncs": syncs[-1] if syncs else None, "sim_timing": sim_timing[-1] if sim_timing else None,
+                      "sim_frames": sim_frames[-1] if sim_frames else None,
                       **extra_out}))
     return 0
 

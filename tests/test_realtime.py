@@ -1,5 +1,6 @@
-"""realtime: the loop/background CPU split ($HIL_LOOP_CPU), the device-IRQ report and the
-PM QoS wake-up latency request ($HIL_CPU_DMA_LATENCY_US)."""
+"""realtime: the loop/background CPU split ($HIL_LOOP_CPU), the device-IRQ report, the
+PM QoS wake-up latency request ($HIL_CPU_DMA_LATENCY_US) and the kernel's network drop
+counters the real-time benchmark reads."""
 from __future__ import annotations
 
 import os
@@ -8,6 +9,7 @@ import pytest
 
 from realtime import (LATENCY_ENV, LOOP_CPU_ENV, background_cpu, cpu_dma_latency_request_us, halting_idle_latency_us,
                       irq_report, loop_cpu)
+from realtime.netns import kernel_net_counters, kernel_net_delta, softnet_counters, udp_counters
 
 CPUS = sorted(os.sched_getaffinity(0))
 
@@ -82,3 +84,28 @@ def test_the_latency_request_env_overrides_and_refuses_what_is_not_microseconds(
         monkeypatch.setenv(LATENCY_ENV, bad)
         with pytest.raises(ValueError, match=rf"\${LATENCY_ENV}=.*expected a whole number of microseconds >= 0"):
             cpu_dma_latency_request_us(str(kvm))
+
+
+SNMP = """Ip: Forwarding DefaultTTL
+Ip: 1 64
+Udp: InDatagrams NoPorts InErrors OutDatagrams RcvbufErrors SndbufErrors InCsumErrors IgnoredMulti MemErrors
+Udp: 1397 0 3 1342 2 1 0 0 0
+UdpLite: InDatagrams NoPorts InErrors OutDatagrams RcvbufErrors SndbufErrors InCsumErrors IgnoredMulti MemErrors
+UdpLite: 0 0 0 0 0 0 0 0 0
+"""
+
+
+def test_kernel_net_counters_read_udp_drops_and_softnet_per_cpu_summed():
+    udp = udp_counters(SNMP)
+    assert (udp["InErrors"], udp["RcvbufErrors"], udp["SndbufErrors"], udp["OutDatagrams"]) == (3, 2, 1, 1342)
+    soft = softnet_counters("013835b5 00000002 0000000b 00000000\n01171955 00000001 00000013 00000000\n")
+    assert soft == {"dropped": 3, "time_squeeze": 0x0B + 0x13}
+    with pytest.raises(ValueError, match="expected one 'Udp:' header"):
+        udp_counters("Ip: Forwarding\nIp: 1\n")
+    with pytest.raises(ValueError, match=r"softnet_stat line 2: expected at least 3 hexadecimal columns"):
+        softnet_counters("0 0 0\nzz 1\n")
+    now = kernel_net_counters()  # this machine's /proc, read as the benchmark reads it
+    assert set(now) == {"udp_InErrors", "udp_RcvbufErrors", "udp_SndbufErrors", "udp_MemErrors",
+                        "softnet_dropped", "softnet_time_squeeze"} and all(v >= 0 for v in now.values())
+    later = dict(now, udp_RcvbufErrors=now["udp_RcvbufErrors"] + 4)
+    assert kernel_net_delta(now, later) == dict.fromkeys(now, 0) | {"udp_RcvbufErrors": 4}

@@ -208,6 +208,29 @@ def test_send_failures_are_counted_and_only_a_lasting_failure_stops():
         node.shutdown()
 
 
+def test_the_sim_target_counts_its_refused_sends_and_keeps_the_first_reason():
+    """A refused send (ENOBUFS) does not stop the sim; it is counted, the first reason kept
+    (``python -m sim_target`` prints both at exit, the real-time benchmark reports them)."""
+    from hil.config import load_scenario
+    from sim_target.arm import SimArm
+    from sim_target.runner import SimRunner
+    ch = f"virtual:rel-{next(_ids)}"
+    fb, master = _FailingBus(open_bus(ch)), open_bus(ch)
+    runner = SimRunner(fb, SimArm(load_scenario("planar-ideal", ()), lockstep=True))
+    try:
+        frames = runner.arm.power_on(0)  # the boot-up heartbeats of the 3 joints and the F/T
+        runner._send(frames)
+        assert (runner.frames_out, runner.send_errors, runner.first_send_error) == (len(frames), 0, None)
+        fb.fail = True
+        runner._send(frames)
+        assert runner.frames_out == len(frames) and runner.send_errors == len(frames) == 4
+        assert runner.first_send_error == "BusError: send of 0x701 [00] failed: Failed to transmit: [Errno 105] " \
+                                          "No buffer space available"
+    finally:
+        fb.shutdown()
+        master.shutdown()
+
+
 def test_error_frames_are_counted_never_raised():
     drv, master, node = driver_pair()
     try:
