@@ -2,18 +2,85 @@
 TPDO1) and a tick, as the sim target runs them, with TPDO2 as our master configures it
 (transmission type 0). Best of 5 x 200,000 cycles.
 
-    .venv/bin/python benchmarks/bench_slave_node.py
+Then the whole arm's SYNC answer (``SimArm.handle``: every node samples the plant and
+encodes its TPDOs; no bus), the nodes brought up by our master as in a run: back to back
+(hot caches), and with one period of ``--gap-ms`` asleep before each SYNC, as in real time,
+where the CPU halts and other work runs between SYNCs. The second is what a real-time sim
+target pays (its ``answer_nodes`` step); the ratio says how much of it is cold caches and
+wake-up rather than the nodes' own work.
+
+    .venv/bin/python benchmarks/bench_slave_node.py [--scenario lwa3-sinusoid] [--gap-ms 3] [--syncs 2000]
 """
 from __future__ import annotations
 
+import argparse
 import struct
+import sys
+import time
 import timeit
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from drivers.protocol.od import JointParams
 from sim_target.node import JointIO, JointNode
 
 
+def arm_answer(scenario: str, gap_ms: float, syncs: int) -> None:
+    """SimArm.handle(SYNC) [us], p50/p99 over ``syncs``, hot and with ``gap_ms`` asleep before each."""
+    from drivers.bus import open_bus
+    from drivers.master.driver import ArmDriver
+    from drivers.protocol.constants import COB_SYNC
+    from hil.config import load_scenario
+    from sim_target.arm import SimArm
+    from sim_target.runner import SimRunner
+    scen = load_scenario(scenario, ())
+    arm = SimArm(scen, lockstep=True)
+    sim_bus, bus = open_bus("virtual:bench-node"), open_bus("virtual:bench-node")
+    runner = SimRunner(sim_bus, arm).start()
+    drv = ArmDriver(bus, scen.robot.joint_ids, scen.robot.ft_node_id, period_ns=scen.run.period_ns, lockstep=True)
+    try:
+        drv.bring_up()  # the PDO mapping and transmission types our master sets
+        for _ in range(5):
+            drv.sync(); drv.collect(); drv.send_torques(np.zeros(len(drv.joint_ids)))  # noqa: E702
+    finally:
+        runner.stop()
+        bus.shutdown()
+        sim_bus.shutdown()
+    counter = [0]
+
+    def answer() -> int:
+        counter[0] = counter[0] % 240 + 1
+        t0 = time.perf_counter_ns()
+        arm.handle(COB_SYNC, bytes([counter[0]]), time.monotonic_ns())
+        dt = time.perf_counter_ns() - t0
+        arm.advance_pending, arm._sync_state = False, None  # no plant step: the nodes alone
+        return dt
+    for _ in range(200):
+        answer()  # warm-up
+    hot = np.array([answer() for _ in range(syncs)]) / 1e3
+    cold = []
+    for _ in range(syncs):
+        time.sleep(gap_ms * 1e-3)
+        cold.append(answer())
+    cold = np.array(cold) / 1e3
+    n = len(arm.nodes)
+    for name, a in (("back to back", hot), (f"{gap_ms:g} ms asleep before each", cold)):
+        print(f"{scenario}: SYNC answer of {n} nodes, {name}: p50 {np.median(a):.1f} us "
+              f"({np.median(a) / n:.1f} us per node), p99 {np.percentile(a, 99):.1f} us")
+    print(f"{scenario}: ratio asleep / back to back (p50): {np.median(cold) / np.median(hot):.2f}x")
+
+
 def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenario", default="lwa3-sinusoid")
+    ap.add_argument("--gap-ms", type=float, default=3.0, help="asleep before each SYNC [ms] (default 3: 333 Hz)")
+    ap.add_argument("--syncs", type=int, default=2000)
+    a = ap.parse_args()
+    if a.gap_ms < 0 or a.syncs < 1:
+        ap.error("--gap-ms >= 0 and --syncs >= 1 expected")
     j = JointNode(3, JointParams(), JointIO(), period_ns=1_000_000)
     j.power_on(0)
 
@@ -34,6 +101,7 @@ def main() -> None:
     n = 200_000
     best = min(timeit.repeat(cycle, number=n, repeat=5)) / n
     print(f"RPDO1 + SYNC + tick, one joint node: {best * 1e6:.2f} us per cycle")
+    arm_answer(a.scenario, a.gap_ms, a.syncs)
 
 
 if __name__ == "__main__":

@@ -312,7 +312,8 @@ def format_text(res: dict) -> str:
                      f"SYNC to last TPDO p50 {t['rx']['p50']} us, p99 {t['rx']['p99']} us")
     sb = res.get("sim_budget_us")
     if sb:
-        what = {"answer": "SYNC to its TPDOs sent", "advance": "plant advance", "frame": "other frames"}
+        what = {"answer": "SYNC to its TPDOs sent", "answer_nodes": "of which the nodes",
+                "answer_sends": "the sends", "advance": "plant advance", "frame": "other frames"}
         lines.append("  sim target per cycle p50/p99: " + "; ".join(
             f"{what.get(k, k)} {v['p50']}/{v['p99']} us" for k, v in sb.items()))
     if res["controller"].get("fault"):

@@ -24,11 +24,13 @@ from sim_target.arm import SimArm
 class StepTimes:
     """The sim side's per-cycle budget: how long each step took [ns], the last ``size``
     samples of each (fixed memory, however long the run): ``answer`` = a SYNC received to
-    its TPDOs sent (the nodes' handling, encoding and the sends), ``advance`` = the plant
-    integrating one period and the truth record (only the SYNCs after which it integrated),
-    ``frame`` = any other frame handled (RPDOs, SDO, NMT)."""
+    its TPDOs sent (the nodes' handling, encoding and the sends), split into
+    ``answer_nodes`` (the nodes: sample the plant's state, encode the TPDOs) and
+    ``answer_sends`` (handing the frames to the bus: python-can and the kernel), ``advance``
+    = the plant integrating one period and the truth record (only the SYNCs after which it
+    integrated), ``frame`` = any other frame handled (RPDOs, SDO, NMT)."""
 
-    STEPS = ("answer", "advance", "frame")
+    STEPS = ("answer", "answer_nodes", "answer_sends", "advance", "frame")
 
     def __init__(self, size: int = 1 << 16):
         self.size = size
@@ -174,10 +176,16 @@ class SimRunner:
                         self.last_sync_ns = now
                     self.frames_in += 1
                     t0 = perf()
-                    self._send(arm.handle(msg.arbitration_id, bytes(msg.data), now, rtr=msg.is_remote_frame),
-                               answer=True)
+                    out = arm.handle(msg.arbitration_id, bytes(msg.data), now, rtr=msg.is_remote_frame)
+                    tn = perf()
+                    self._send(out, answer=True)
                     t1 = perf()
-                    times.add("answer" if is_sync else "frame", t1 - t0)
+                    if is_sync:
+                        times.add("answer", t1 - t0)
+                        times.add("answer_nodes", tn - t0)
+                        times.add("answer_sends", t1 - tn)
+                    else:
+                        times.add("frame", t1 - t0)
                     advanced = False
                     if is_sync and not arm.lockstep and self.plant_wall_ns - now < 2 * period:
                         # integrate the coming period now, right after the TPDOs went out,

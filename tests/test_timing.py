@@ -115,6 +115,9 @@ def test_hil_jitter_reports_ours_against_the_floors_and_keeps_the_figures_in_the
     ran = 1.5 * 333 if r.returncode == 0 else (res["controller"].get("timing") or {}).get("cycles", 0)
     assert {"answer", "advance"} <= set(sb) and sb["answer"]["count"] >= max(1, 0.9 * ran), (sb, ran)
     assert 0 < sb["answer"]["p50"] <= sb["answer"]["p99"] <= sb["answer"]["max"]
+    # split into the nodes' handling and the sends, one of each per answer, each within it
+    assert sb["answer_nodes"]["count"] == sb["answer_sends"]["count"] == sb["answer"]["count"]
+    assert max(sb["answer_nodes"]["max"], sb["answer_sends"]["max"]) <= sb["answer"]["max"]
     if r.returncode == 0:
         ours = res["series"]["controller loop"]
         assert ours["cycles"] == res["controller"]["timing"]["cycles"]
