@@ -458,17 +458,25 @@ def test_malformed_and_foreign_frames_never_crash_a_node(rig):
 def test_realtime_sync_loss_is_a_joint_fault_with_emcy(rig):
     drv, arm, _ = rig
     drv.period_ns = arm.period_ns
+    # 200 ms watchdogs (the driver's default is 20): a stall of this thread while the sim
+    # thread runs must not fault the joints inside the three cycles below
+    drv.sync_watchdog_ms = drv.rpdo_timeout_ms = 200
     drv.bring_up()
-    assert arm.joints[0].store.get(0x2010) == 20 and arm.joints[0].store.get(0x1400, 5) == 20
+    assert all(j.store.get(0x2010) == 200 and j.store.get(0x1400, 5) == 200 for j in arm.joints)
     for _ in range(3):
+        t_last_sync = time.monotonic()
         drv.sync(); drv.collect(); drv.send_torques([0.0] * 7)
-    time.sleep(0.030)  # no SYNC and no RPDO for longer than the 20 ms watchdogs
-    deadline = time.monotonic() + 1.0
-    while time.monotonic() < deadline and not drv.emcy_events:
+    # no SYNC and no RPDO from here: wait for every joint's EMCY, the master's heartbeat
+    # going on (only SYNC/RPDO stop)
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline and not set(drv.joint_ids) <= {n for n, _, _ in drv.emcy_events}:
         drv._pump(0.01)
-        drv.service()  # the master's heartbeat goes on: only SYNC/RPDO stop
+        drv.service()
+    t_detected = time.monotonic()
+    assert {n for n, _, _ in drv.emcy_events} == set(drv.joint_ids), drv.emcy_events
+    assert t_detected - t_last_sync > 0.200  # not before the watchdog time
     codes = {code for _, code, _ in drv.emcy_events}
-    assert codes & {0x8100, 0x8250}
+    assert codes <= {0x8100, 0x8250}, [hex(x) for x in codes]
     assert all(n.state is Ds402State.FAULT for n in arm.joints)
     assert all(not io.brake_released for io in arm.joint_io)
     assert arm.joints[0].store.get(0x1001) & 0x10  # communication error bit
