@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -36,6 +37,35 @@ JOINT_EDS = str(EDS_DIR / "lwa3_joint.eds")
 ROOT = Path(__file__).resolve().parent.parent
 SYNC_S = 0.01
 """SYNC and RPDO period of the canopen master [s] (10 ms: a slow but ordinary master)"""
+
+
+class _Receptions:
+    """How often canopen has received one PDO (counted in its callback), so that a test can
+    wait for the PDO its SYNC brings: canopen's ``wait_for_reception`` clears its flag when
+    the wait starts, and a PDO that came between the SYNC and the wait is never seen."""
+
+    def __init__(self, pdo):
+        self.count = 0
+        self._cond = threading.Condition()
+        pdo.add_callback(self._received)
+
+    def _received(self, _pdo) -> None:
+        with self._cond:
+            self.count += 1
+            self._cond.notify_all()
+
+    def wait_past(self, count: int, timeout: float = 2.0) -> bool:
+        """True once more than ``count`` receptions were counted, False after ``timeout`` [s]."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self.count > count, timeout)
+
+
+def _bootup_event(node) -> threading.Event:
+    """An event set by the node's next boot-up message (NMT state 0), registered now; unlike
+    canopen's ``wait_for_bootup``, it keeps a boot-up that came before the wait starts."""
+    booted = threading.Event()
+    node.nmt.add_heartbeat_callback(lambda state: booted.set() if state == 0 else None)
+    return booted
 
 
 def _rig(channel: str, *, lockstep: bool):
@@ -87,11 +117,13 @@ def test_canopen_master_enables_joint_and_receives_tpdo(network):
     node.tpdo.read()
     assert [v.name for v in node.tpdo[1].map] == [
         "Position actual value", "Velocity actual value (PDO)", "Torque actual value (PDO)"]
+    rx = _Receptions(node.tpdo[1])
     node.nmt.state = "OPERATIONAL"
     time.sleep(0.05)
     for _ in range(3):
+        before = rx.count
         net.sync.transmit()  # canopen sends a 0-byte SYNC: accepted (counted) by the node
-        assert node.tpdo[1].wait_for_reception(2.0) is not None
+        assert rx.wait_past(before), "no TPDO1 within 2 s of the SYNC"
     assert abs(node.tpdo[1]["Position actual value"].raw - arm.plant.q[2] * 1e6) < 100
     assert arm.joints[2].counters["sync_without_counter"] >= 3
 
@@ -181,8 +213,9 @@ def test_nmt_heartbeat_and_bootup_through_canopen(network):
         if got != state:
             got = node.nmt.wait_for_heartbeat(1.0)
         assert got == state
+    booted = _bootup_event(node)
     node.nmt.state = "RESET COMMUNICATION"
-    node.nmt.wait_for_bootup(1.0)
+    assert booted.wait(2.0), "no boot-up within 2 s of RESET COMMUNICATION"
     assert node.nmt.wait_for_heartbeat(1.0) == "PRE-OPERATIONAL"
     assert arm.joints[4].nmt.name == "PRE_OPERATIONAL"
 
@@ -328,12 +361,14 @@ def test_pdo_remapped_through_canopen_sends_the_new_layout(network):
     assert [v.name for v in node.tpdo[1].map] == ["Statusword", "Position actual value", "Modes of operation display"]
     assert not node.tpdo[2].enabled
     assert node.tpdo[1].length == 56  # bits
+    rx = _Receptions(node.tpdo[1])
     node.nmt.state = "OPERATIONAL"
     time.sleep(0.05)
     seen = []
     for _ in range(3):
+        before = rx.count
         net.sync.transmit()
-        assert node.tpdo[1].wait_for_reception(2.0) is not None
+        assert rx.wait_past(before), "no TPDO1 within 2 s of the SYNC"
         seen.append(len(node.tpdo[1].data))
     assert seen == [7, 7, 7]
     assert node.tpdo[1]["Statusword"].raw == 0x0240  # switch on disabled, remote
