@@ -227,16 +227,17 @@ def test_vcan_basenode402_against_sim_target_process(python_exe):
     """The issue's set-up: ``python -m sim_target --robot lwa3 --bus socketcan:vcan0`` in
     its own process, canopen's BaseNode402 on vcan0 in this one."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    sim = subprocess.Popen([python_exe, "-m", "sim_target", "--robot", "lwa3", "--bus", "socketcan:vcan0",
-                            "--lockstep"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                           text=True)
     net = canopen.Network()
     net.connect(interface="socketcan", channel="vcan0")
+    sim = None
     try:
-        scanner_deadline = time.monotonic() + 120  # the sim's first start compiles (numba)
         node = BaseNode402(4, JOINT_EDS)
         net.add_node(node)
-        node.nmt.wait_for_bootup(scanner_deadline - time.monotonic())
+        booted = _bootup_event(node)  # listening before the target starts: its boot-up cannot be missed
+        sim = subprocess.Popen([python_exe, "-m", "sim_target", "--robot", "lwa3", "--bus", "socketcan:vcan0",
+                                "--lockstep"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True)
+        assert booted.wait(120), "no boot-up from node 4 within 120 s"  # the sim's first start compiles (numba)
         node.sdo.RESPONSE_TIMEOUT = 2.0
         node.nmt.state = "OPERATIONAL"
         node.setup_402_state_machine()
@@ -249,7 +250,8 @@ def test_vcan_basenode402_against_sim_target_process(python_exe):
     finally:
         net.sync.stop()
         net.disconnect()
-        stop(sim)
+        if sim is not None:
+            stop(sim)
     assert sim.returncode == 0, sim.stderr.read()
 
 
@@ -362,6 +364,8 @@ def test_pdo_remapped_through_canopen_sends_the_new_layout(network):
     assert not node.tpdo[2].enabled
     assert node.tpdo[1].length == 56  # bits
     rx = _Receptions(node.tpdo[1])
+    tpdo2 = []  # on the network itself: canopen subscribes no disabled PDO, so its own wait would never see one
+    net.subscribe(0x280 + nid, lambda cob, data, t: tpdo2.append(bytes(data)))
     node.nmt.state = "OPERATIONAL"
     time.sleep(0.05)
     seen = []
@@ -373,7 +377,8 @@ def test_pdo_remapped_through_canopen_sends_the_new_layout(network):
     assert seen == [7, 7, 7]
     assert node.tpdo[1]["Statusword"].raw == 0x0240  # switch on disabled, remote
     assert abs(node.tpdo[1]["Position actual value"].raw - arm.plant.q[nid - 1] * 1e6) < 100
-    assert node.tpdo[2].wait_for_reception(0.3) is None  # disabled: not sent
+    time.sleep(0.3)  # three event-timer periods (100 ms) of the TPDO2 it was
+    assert tpdo2 == []  # disabled: not sent
     # the RPDO side: map the CiA 402 target torque (0x6071) instead of the PDO-scaled one
     node.rpdo[1].clear()
     node.rpdo[1].add_variable("Controlword")
@@ -387,7 +392,9 @@ def test_pdo_remapped_through_canopen_sends_the_new_layout(network):
     node.rpdo[1]["Target torque"].raw = 123
     node.rpdo[1].transmit()
     net.sync.transmit()
-    time.sleep(0.1)
+    # an SDO read after the RPDO and the SYNC: the node takes frames in bus order, so its
+    # answer comes after it latched them
+    assert node.sdo[0x6071].raw == 123
     assert arm.joints[nid - 1].store.get(0x6071) == 123
     assert arm.joints[nid - 1].state is Ds402State.READY_TO_SWITCH_ON
 
