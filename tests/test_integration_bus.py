@@ -271,12 +271,17 @@ def test_emulated_wire_time_delays_the_answers_by_their_bits_in_arbitration_orde
         drv.sync()
         st = drv.collect()
         drv.send_torques(np.zeros(7))
-        time.sleep(0.002)  # the TPDO2s after the TPDO1s
+        # the first SYNC after enable also carries every joint's TPDO2 (0x281..), on the wire
+        # after the TPDO1s that collect() waits for: all seven taken in before the next SYNC
+        tpdo2s = 7 if k == 0 else 0
+        deadline = time.monotonic() + 1.0
+        while sum(0x281 <= cob <= 0x287 for cob in order) < tpdo2s and time.monotonic() < deadline:
+            drv._pump(0.001)
         drv._pump(0.0)
         rx.append(st.rx_ns)
         data = [cob for cob in order if 0x181 <= cob <= 0x290]
         assert data == sorted(data), (k, [hex(x) for x in data])
-        if k == 0:  # the first SYNC after enable also carries every joint's TPDO2 (0x281..)
+        if k == 0:
             assert sum(0x281 <= cob <= 0x287 for cob in data) == 7
     assert min(rx) >= floor_ns  # never faster than the wire
 
