@@ -21,6 +21,17 @@ from sim_target.runner import SimRunner
 _ids = itertools.count()
 
 
+def _wait_until(cond, timeout_s: float = 2.0) -> bool:
+    """Poll ``cond()`` on state the sim thread changes until it holds or ``timeout_s`` [s]
+    passed (a deadline, not a sleep: a stalled sim thread only makes the wait longer)."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.001)
+    return True
+
+
 def _pdos(sent):
     """The frames sent other than SYNC and the master's heartbeat (0x77F): the heartbeat is
     produced every heartbeat_ms of wall time, so it may fall inside any window a test taps."""
@@ -82,7 +93,8 @@ def test_cyclic_exchange_matches_the_plant(rig):
         assert st.cycle == k and not st.missing
         qs.append(st.q)
         drv.send_torques(tau)
-    time.sleep(0.05)
+    # the sim thread integrates after it sent the TPDOs: the 50th sample may still be on its way
+    assert _wait_until(lambda: len(sampled) >= 50), len(sampled)
     # TPDO of cycle k = plant state at SYNC k, quantised to 1 urad
     np.testing.assert_allclose(np.array(qs), np.array(sampled[:50]), atol=0.51e-6)
     assert np.abs(qs[-1] - qs[0]).max() > 1e-3
@@ -188,6 +200,7 @@ def test_fd_arm_hub_configured_over_sdo_sends_every_joints_feedback_in_one_frame
         assert st.tau == pytest.approx([j.store.get(0x2002) * j.torque_scale for j in arm.joints], abs=1e-12)
         states.append(st)
         drv.send_torques(tau)
+    assert _wait_until(lambda: len(sampled) >= 40), len(sampled)  # the sim integrates after its answer
     np.testing.assert_allclose([s.q for s in states], [q for q, _ in sampled[:40]], atol=0.51e-6)
     np.testing.assert_allclose([s.dq for s in states], [dq for _, dq in sampled[:40]], atol=0.51e-3)
     assert np.abs(states[-1].q - states[0].q).max() > 1e-4  # it moved
@@ -356,7 +369,8 @@ def test_shutdown_closes_brakes_and_stops(rig):
     with drv:
         drv.bring_up()
         drv.sync(); drv.collect(); drv.send_torques([0.0] * 7)
-    time.sleep(0.05)
+    # the NMT stop is unconfirmed (no answer in CANopen): wait for the nodes to have taken it
+    _wait_until(lambda: all(n.nmt.value == "stopped" for n in arm.nodes))
     assert all(not io.brake_released for io in arm.joint_io)
     assert all(n.state is Ds402State.SWITCH_ON_DISABLED for n in arm.joints)
     assert all(n.nmt.value == "stopped" for n in arm.nodes)
@@ -448,9 +462,10 @@ def test_malformed_and_foreign_frames_never_crash_a_node(rig):
     ]
     for m in bad:
         drv.bus.send(m)
-    time.sleep(0.1)
-    drv._pump(0.05)
     n3 = arm.joints[2]
+    _wait_until(lambda: n3.counters["rpdo_too_short"] and n3.counters["rtr_ignored"] and n3.counters["malformed"] >= 2
+                and n3.sdo.aborts_sent >= 2)
+    drv._pump(0.05)  # the aborts in
     assert n3.counters["rpdo_too_short"] == 1 and n3.counters["malformed"] >= 2
     assert n3.counters["rtr_ignored"] == 1
     assert n3.sdo.aborts_sent >= 2  # both bad SDO requests answered with an abort
