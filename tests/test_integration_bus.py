@@ -532,19 +532,21 @@ def test_lockstep_is_deterministic():
 
 def test_heartbeat_consumer_names_the_silent_node(rig):
     drv, arm, runner = rig
-    drv.heartbeat_ms, drv.heartbeat_consumer_ms = 50, 125
+    # consumer time 5 producer times: a gap of up to 200 ms in the sim thread's heartbeats
+    # names no live node
+    drv.heartbeat_ms, drv.heartbeat_consumer_ms = 50, 250
     drv.bring_up()  # configures 0x1017 = 50 ms on every node
     t_end = time.monotonic() + 0.3
     while time.monotonic() < t_end:
         drv._pump(0.005)
     drv.check_heartbeats()  # everyone alive
     arm.nodes.remove(arm.joints[3])  # node 4 goes silent (no heartbeat, no answers)
-    t_end = time.monotonic() + 0.3
+    t_end = time.monotonic() + 0.6  # well past the consumer time
     while time.monotonic() < t_end:
         drv._pump(0.005)
     with pytest.raises(NodeTimeout) as e:
         drv.check_heartbeats()
-    assert e.value.node_ids == (4,) and "node 4 silent for more than 125 ms" in str(e.value)
+    assert e.value.node_ids == (4,) and "node 4 silent for more than 250 ms" in str(e.value)
 
 
 def test_own_echoed_frames_are_ignored(rig):
