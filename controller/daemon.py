@@ -96,8 +96,8 @@ def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool = Tr
                     rx_deadline_ns=int(view.bus.rx_deadline_fraction * period_ns),
                     max_stale_ms=c.safety.max_stale_ms, rpdo_timeout_ms=view.bus.rpdo_timeout_ms,
                     sync_watchdog_ms=view.bus.sync_watchdog_ms, boot_timeout_s=60.0, sdo_timeout_s=2.0,
-                    packed_rpdo=view.bus.packed_rpdo, fd=view.bus.fd, poll_rx=poll_rx and not lockstep,
-                    fd_hub_id=view.bus.fd_hub_node_id if view.bus.fd and view.bus.fd_arm_tpdo else None)
+                    packed_rpdo=view.bus.packed_rpdo, fd=view.bus.fd, poll_rx=poll_rx,
+                    fd_hub_id=view.bus.hub_node_id)
     return ControlLoop(view, drv, recorder, lockstep=lockstep, log=log, progress=progress).run(
         controller, label, duration_s, stop, realtime_setup)
 

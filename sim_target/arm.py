@@ -74,8 +74,9 @@ class SimArm:
         self.f_ext = np.zeros(3)
         """external force applied in the last interval, world frame [N] (/sim/truth)"""
         self.ft = FtNode(r.ft_node_id, self.wrench_io, realtime=not lockstep, fd=self.fd)
-        self.hub = (HubNode(scenario.bus.fd_hub_node_id, self.joints, device_name=f"{r.model} CAN FD arm hub",
-                            realtime=not lockstep) if self.fd and scenario.bus.fd_arm_tpdo else None)
+        hub_id = scenario.bus.hub_node_id
+        self.hub = (HubNode(hub_id, self.joints, device_name=f"{r.model} CAN FD arm hub", realtime=not lockstep)
+                    if hub_id is not None else None)
         """the CAN FD arm hub (``bus.fd_arm_tpdo``): after the joints, so that at a SYNC it
         sends what they sampled at that SYNC"""
         self.nodes = [*self.joints, self.ft] + ([self.hub] if self.hub is not None else [])

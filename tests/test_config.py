@@ -227,6 +227,9 @@ def test_the_can_fd_arm_hub_keys():
     assert "fd_hub_node_id" not in yaml.safe_load(scenario_yaml(off))["bus"]
     moved = load_scenario("lwa3-sinusoid", ["bus.fd=true", "bus.fd_hub_node_id=40"])
     assert moved.bus.fd_hub_node_id == 40
+    # the hub there is: its id with bus.fd and bus.fd_arm_tpdo, else none
+    assert (classic.bus.hub_node_id, fd.bus.hub_node_id, off.bus.hub_node_id, moved.bus.hub_node_id) == (
+        None, 32, None, 40)
 
 
 @pytest.mark.parametrize("bus,path,expected", [

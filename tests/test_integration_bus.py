@@ -52,7 +52,7 @@ def rig(request):
         arm.nodes = [n for n in arm.nodes if n.node_id != params["drop_node"]]
     runner.start()
     fd = params.get("master_fd", scen.bus.fd)
-    hub = scen.bus.fd_hub_node_id if fd and scen.bus.fd and scen.bus.fd_arm_tpdo else None  # as the daemon
+    hub = scen.bus.hub_node_id if fd else None  # as the daemon
     drv = ArmDriver(bus, scen.robot.joint_ids, scen.robot.ft_node_id, period_ns=scen.run.period_ns,
                     lockstep=lockstep, boot_timeout_s=params.get("boot_timeout_s", 3.0),
                     packed_rpdo=params.get("packed", False), fd=fd, fd_hub_id=hub)

@@ -142,6 +142,11 @@ class BusConfig:
     wire_time: bool = _f(False, doc="the sim target emulates wire time at the bit rate: frames take their "
                                     "worst-case-stuffed duration on a shared bus, its own sent in arbitration order")
 
+    @property
+    def hub_node_id(self) -> int | None:
+        """The CAN FD arm hub's node id when this bus has one (bus.fd and bus.fd_arm_tpdo), else None."""
+        return self.fd_hub_node_id if self.fd and self.fd_arm_tpdo else None
+
 
 @dataclass(frozen=True, kw_only=True)
 class RunConfig:
@@ -504,7 +509,7 @@ def _cross_checks(ctx: _Ctx, root: yaml.Node, s: Scenario) -> None:
         raise ctx.err(node_at("bus", "fd_hub_node_id"), "bus.fd_hub_node_id",
                       "the CAN FD arm hub exists only with bus.fd: true and bus.fd_arm_tpdo: true: expected "
                       "both with it, or no bus.fd_hub_node_id")
-    if s.bus.fd and s.bus.fd_arm_tpdo and s.bus.fd_hub_node_id in (*s.robot.joint_ids, s.robot.ft_node_id):
+    if s.bus.hub_node_id in (*s.robot.joint_ids, s.robot.ft_node_id):
         raise ctx.err(node_at("bus", "fd_hub_node_id") if given("bus", "fd_hub_node_id") else node_at("bus"),
                       "bus.fd_hub_node_id",
                       f"the CAN FD arm hub needs a node id of its own: {s.bus.fd_hub_node_id} is taken by "
