@@ -350,6 +350,10 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
 
     def f(v, p=1):
         return "n/a" if v is None else v if isinstance(v, str) else f"{v:.{p}f}"
+
+    def rms_mm(d: dict) -> str:  # an axis result's RMS against the ideal impedance [mm]
+        rms = d.get("rms_error_vs_ideal_m")
+        return f(None if rms is None else 1000 * rms, 2)
     for r in rows:
         md.append(f"| {r[0]} | {r[1]} | {r[2]:g} | {r[3]:g} | {f(r[4])} | {f(r[5])} | {f(r[6])} | {f(r[7])} | "
                   f"{f(None if r[8] is None else 1000 * r[8], 2)} | {f(None if r[9] is None else 1000 * r[9], 2)} | "
@@ -371,11 +375,10 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
             txt = []
             for _, v in cells:
                 if v.get("stuck"):
-                    txt += ["stuck", "stuck", f(1000 * v["rms_error_vs_ideal_m"], 2) if v.get("rms_error_vs_ideal_m") is not None else "n/a"]
+                    txt += ["stuck", "stuck", rms_mm(v)]
                     continue
                 k = "n/a" if v.get("k") is None else f"{v['k']:.1f} ({v.get('r2', float('nan')):.2f})"
-                rm = v.get("rms_error_vs_ideal_m")
-                txt += [k, f(v.get("stiffer_slope"), 2), "n/a" if rm is None else f"{1000 * rm:.2f}"]
+                txt += [k, f(v.get("stiffer_slope"), 2), rms_mm(v)]
             md.append(f"| {name} | {ax} | {kd:g} | " + " | ".join(txt) + " |")
     if seed_rows:
         md += ["", "## Spread over seeds", "",
@@ -398,10 +401,9 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
             c = _axes(classic_nric).get(ax, {})
             kd, k = v["k_desired"], v.get("k")
             err = None if k is None or not kd else (k - kd) / kd
-            fd_ok &= err is not None and abs(err) <= 0.10 if kd else (k is not None and abs(k) <= 5.0)
-            rm = lambda d: "n/a" if d.get("rms_error_vs_ideal_m") is None else f"{1000 * d['rms_error_vs_ideal_m']:.2f}"  # noqa: E731
+            fd_ok &= (err is not None and abs(err) <= 0.10) if kd else (k is not None and abs(k) <= 5.0)
             md.append(f"| {ax} | {kd:g} | {f(c.get('k'))} | {f(k)} | {'n/a' if err is None else f'{100 * err:+.1f}%'} | "
-                      f"{f(v.get('r2'), 3)} | {f(v.get('stiffer_slope'), 2)} | {rm(c)} | {rm(v)} |")
+                      f"{f(v.get('r2'), 3)} | {f(v.get('stiffer_slope'), 2)} | {rms_mm(c)} | {rms_mm(v)} |")
         checks.append((f"{name} at 1 kHz on CAN FD", [("NRIC within 10% of the desired K on every axis", fd_ok)]))
     md += ["", "## Acceptance", ""]
     for name, cs in checks:
