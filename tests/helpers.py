@@ -173,3 +173,19 @@ def map_in_spawned_workers(fn: Callable, jobs: list, workers: int = 2) -> list:
             os.environ.pop("PYTHONPATH", None)
         else:
             os.environ["PYTHONPATH"] = env_before
+
+
+def is_heartbeat(cob_id: int) -> bool:
+    """A node's or the master's heartbeat (0x701..0x77F): produced every heartbeat time of
+    *wall* time, so it falls into whichever cycles a machine's speed puts it in."""
+    return 0x701 <= cob_id <= 0x77F
+
+
+def fd_heartbeat_load(log, duration_s: float, bitrate_bps: float = 1e6, data_bitrate_bps: float = 5e6
+                      ) -> tuple[int, float]:
+    """(heartbeats in the cyclic phase of ``log``'s /can/frames, their share of the CAN FD bus
+    over ``duration_s`` [s]): each a 1-byte FD frame; what a lock-step run's load per
+    simulated second has on top of the model's, however fast the machine ran it."""
+    from drivers.budget import frame_time_ns
+    n = sum(1 for _, m in log.messages["/can/frames"] if m["cycle"] >= 0 and is_heartbeat(m["id"]))
+    return n, n * frame_time_ns(1, bitrate_bps, data_bitrate_bps) * 1e-9 / duration_s

@@ -78,8 +78,7 @@ def test_every_joints_q_comes_from_the_hubs_one_frame(fd_logs):
     load = {k: float(v) for k, v in log.metadata["bus_load"].items()}
     # the model's 38.9% plus the heartbeats (1-byte FD frames, 0x701..0x77F), which come every
     # 100 ms of *wall* time: as many as the run's speed made, counted in its logged frames
-    from drivers.budget import frame_time_ns
-    hb = sum(1 for _, m in log.messages["/can/frames"] if m["cycle"] >= 0 and 0x701 <= m["id"] <= 0x77F)
-    hb_load = hb * frame_time_ns(1, 1e6, 5e6) * 1e-9 / load["duration_s"]
+    from helpers import fd_heartbeat_load
+    hb, hb_load = fd_heartbeat_load(log, load["duration_s"])
     print(f"load {load['load_worst']}, heartbeats {hb} -> +{hb_load:.5f}")
     assert load["load_worst"] == pytest.approx(0.38855 + hb_load, abs=0.002), (load, hb)

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from drivers.budget import frame_time_ns
 from controller.api import Command, EePose, Internals, JointState, LoopTiming, Wrench
 from controller.recorder import Recorder
 from drivers.master.state import ArmState
+from helpers import fd_heartbeat_load, is_heartbeat
 from hil.config import flatten, controller_view, load_scenario
 from hil.mcaplog import read_log
 
@@ -284,10 +284,6 @@ def test_zero_stiffness_push_holds_and_a_stuck_axis(tmp_path):
     assert "did not move" in hil("inspect", str(s)).stdout
 
 
-def _is_heartbeat(cob_id: int) -> bool:
-    return 0x701 <= cob_id <= 0x77F
-
-
 def test_can_fd_run_at_1khz_and_inspect_report_the_fd_load(tmp_path):
     """hil run on the CAN FD profile (lock-step, lwa3 at 1 kHz): every frame in the log is
     the FD profile's (the arm RPDO of 32 bytes, no RPDO1s; the arm hub's one TPDO of 64
@@ -301,7 +297,7 @@ def test_can_fd_run_at_1khz_and_inspect_report_the_fd_load(tmp_path):
     log = read_log(out)
     # heartbeats (0x701..0x77F) are produced every 100 ms of wall time, so they fall into
     # whichever cycles the machine's speed puts them in: the cyclic frames without them
-    cyc = [m for _, m in log.messages["/can/frames"] if m["cycle"] == 500 and not _is_heartbeat(m["id"])]
+    cyc = [m for _, m in log.messages["/can/frames"] if m["cycle"] == 500 and not is_heartbeat(m["id"])]
     assert {(f["id"], len(f["data"]) // 2) for f in cyc if f["direction"] == "tx"} == {(0x080, 1), (0x1F0, 32)}
     assert {(f["id"], len(f["data"]) // 2) for f in cyc if f["direction"] == "rx"} == {(0x1A0, 64), (0x190, 8)} | (
         {(0x290, 8)} if any(f["id"] == 0x290 for f in cyc) else set())
@@ -312,8 +308,7 @@ def test_can_fd_run_at_1khz_and_inspect_report_the_fd_load(tmp_path):
     assert load["measured"]["source"] == "/can/frames"
     # measured = the model's cyclic load + the heartbeats the run's wall time produced (each a
     # 1-byte FD frame) + the clean stop's SDOs (< 0.004), - the first cycle's gap
-    hb = sum(1 for _, m in log.messages["/can/frames"] if m["cycle"] >= 0 and _is_heartbeat(m["id"]))
-    hb_load = hb * frame_time_ns(1, 1e6, 5e6) * 1e-9 / load["measured"]["duration_s"]
+    hb, hb_load = fd_heartbeat_load(log, load["measured"]["duration_s"])
     assert load["measured"]["load_worst"] == pytest.approx(0.38855 + hb_load, abs=0.006), hb
     # the frames leave the log as FD frames (candump: '##' with the BRS flag)
     r = hil("export", str(out), "--format", "candump", "--out", str(tmp_path / "fd.log"))

@@ -14,10 +14,10 @@ import time
 import numpy as np
 import pytest
 
-from drivers.budget import bus_cycle_budget, frame_time_ns
+from drivers.budget import bus_cycle_budget
 from drivers.bus import open_bus, socketcan_mtu
 from drivers.errors import BusError
-from helpers import captured_cycles
+from helpers import captured_cycles, fd_heartbeat_load
 from hil.config import load_scenario, scenario_yaml
 from hil.mcaplog import read_log
 
@@ -107,7 +107,6 @@ def test_daemon_and_sim_target_on_fd_vcan0_until_sigterm(tmp_path, python_exe, f
     assert meta["config"]["bus.fd_arm_tpdo"] == "True"
     scen = load_scenario("planar-ideal", ["bus.fd=true", "run.rate_hz=1000"])
     model = bus_cycle_budget(scen.bus, 3, scen.run.period_ns).load_worst
-    hb = sum(1 for _, m in log.messages["/can/frames"] if m["cycle"] >= 0 and 0x701 <= m["id"] <= 0x77F)
-    hb_load = hb * frame_time_ns(1, 1e6, 5e6) * 1e-9 / float(meta["bus_load"]["duration_s"])
+    hb, hb_load = fd_heartbeat_load(log, float(meta["bus_load"]["duration_s"]))
     assert 0.2675 <= model <= 0.2685 and hb > 0
     assert float(meta["bus_load"]["load_worst"]) == pytest.approx(model + hb_load, abs=0.002), (meta["bus_load"], hb)
