@@ -68,8 +68,7 @@ def test_can_fd_profile_numbers():
     assert (f"SYNC (1 byte) {' + '.join(map(str, fd_frame_bits(1)))}, TPDO (8 bytes) "
             f"{' + '.join(map(str, fd_frame_bits(8)))}, lwa3 arm RPDO (32 bytes) "
             f"{' + '.join(map(str, fd_frame_bits(32)))}") in " ".join(TEXT.split())
-    from drivers.protocol.constants import FD_HUB_NODE_ID
-    from drivers.protocol.constants import tpdo_cob
+    from drivers.protocol.constants import FD_HUB_NODE_ID, tpdo_cob
     assert (f"| CAN FD arm TPDO (`bus.fd_arm_tpdo`) | 0x{tpdo_cob(1, FD_HUB_NODE_ID):X} (TPDO1 of the hub, 0x180 + "
             f"{FD_HUB_NODE_ID}) |") in TEXT
     assert f"| CAN FD arm hub (`bus.fd: true` with `bus.fd_arm_tpdo`, the default there) | {FD_HUB_NODE_ID} |" in TEXT
