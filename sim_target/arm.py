@@ -80,6 +80,13 @@ class SimArm:
         """the CAN FD arm hub (``bus.fd_arm_tpdo``): after the joints, so that at a SYNC it
         sends what they sampled at that SYNC"""
         self.nodes = [*self.joints, self.ft] + ([self.hub] if self.hub is not None else [])
+        self._routes: dict[int, tuple[tuple, tuple]] = {}
+        """COB-ID -> (the nodes that want it, the others), from each node's ``wants``: asked
+        once per COB-ID instead of per frame, dropped when a node's answer may change or
+        ``nodes`` changes (a device taken off the bus)"""
+        self._routed_nodes = list(self.nodes)
+        for n in self.nodes:
+            n.on_routing_change = self._routes.clear
         self.cycles = 0
         self.sim_time_ns = 0
         self.advance_pending = False
@@ -108,12 +115,21 @@ class SimArm:
         return out
 
     def handle(self, cob_id: int, data: bytes, now_ns: int, *, rtr: bool = False) -> list[Frame]:
+        if self.nodes != self._routed_nodes:  # identities first: ~0.1 us for 8 nodes
+            self._routes.clear()
+            self._routed_nodes = list(self.nodes)
+            for n in self.nodes:
+                n.on_routing_change = self._routes.clear
+        route = self._routes.get(cob_id)
+        if route is None:
+            route = self._routes[cob_id] = (tuple(n for n in self.nodes if n.wants(cob_id)),
+                                            tuple(n for n in self.nodes if not n.wants(cob_id)))
+        wanting, others = route  # a node's handle changes only its own answer to wants
         out: list[Frame] = []
-        for n in self.nodes:
-            if n.wants(cob_id):
-                out += n.handle(cob_id, data, now_ns, rtr=rtr)
-            else:
-                n.counters["other_traffic"] += 1
+        for n in wanting:
+            out += n.handle(cob_id, data, now_ns, rtr=rtr)
+        for n in others:
+            n.counters["other_traffic"] += 1
         if cob_id == COB_SYNC and not rtr:
             self.cycles += 1
             if self._held is not None:

@@ -19,7 +19,7 @@ from drivers.protocol.od import (
 from drivers.slave.drive import Cia402Drive
 from drivers.slave.node import Cia301Node
 
-I16, I32 = DataType.INTEGER16, DataType.INTEGER32
+I16 = DataType.INTEGER16
 
 
 # ====================================================================== joint
@@ -54,6 +54,8 @@ class JointNode(Cia402Drive):
         self.period_ns = period_ns
         self.torque_scale = params.torque_scale
         """PDO torque scale [N m/count] (0x2000)"""
+        self._rated_torque = params.rated_torque
+        """0x6076 [N m] (the params are frozen)"""
 
     def on_power_state(self) -> None:
         self.io.brake_released = self.state.brake_released
@@ -67,19 +69,19 @@ class JointNode(Cia402Drive):
         if self.state is not Ds402State.OPERATION_ENABLED:
             self.io.tau_command = 0.0
             return
-        limit = self.params.rated_torque * min(self.store.get(0x6072), 1000) / 1000.0
-        tau = c.torque_from_counts(self.store.get(0x2003), self.torque_scale)
-        self.io.tau_command = max(-limit, min(limit, tau))
+        get = self.store.get
+        limit = self._rated_torque * min(get(0x6072), 1000) / 1000.0
+        tau = c.torque_from_counts(get(0x2003), self.torque_scale)
+        self.io.tau_command = -limit if tau < -limit else limit if tau > limit else tau
 
     def sample(self) -> None:
         """Copy the plant's joint state into the dictionary (saturated to the object ranges)."""
         io = self.io
-        self.store.set(0x6064, 0, c.saturated_counts(io.q, c.POSITION_SCALE, I32))
-        self.store.set(0x606C, 0, c.saturated_counts(io.dq, c.VELOCITY_SCALE, I32))
-        self.store.set(0x2001, 0, c.saturated_counts(io.dq, c.VELOCITY_SCALE, I16))
-        self.store.set(0x2002, 0, c.saturated_counts(io.tau_measured, self.torque_scale, I16))
         # 0x6077 in CiA units: per mille of the rated torque
-        self.store.set(0x6077, 0, c.saturated_counts(io.tau_measured, self.params.rated_torque / 1000, I16))
+        pos, vel, vel16, tau, permille = c.joint_sample_counts(io.q, io.dq, io.tau_measured, self.torque_scale,
+                                                                self._rated_torque / 1000)
+        self.store.set_many({(0x6064, 0): pos, (0x606C, 0): vel, (0x2001, 0): vel16, (0x2002, 0): tau,
+                             (0x6077, 0): permille})
         self._publish_internal_limit()
 
 
@@ -105,12 +107,13 @@ class FtNode(Cia301Node):
 
     def on_sync(self, now_ns: int) -> list[Frame]:
         self.samples = (self.samples + 1) & 0xFFFF
-        for i, f in enumerate(self.io.force, 1):
-            self.store.set(0x2100, i, c.saturated_counts(f, c.FORCE_SCALE, I16))
-        for i, t in enumerate(self.io.torque, 1):
-            self.store.set(0x2101, i, c.saturated_counts(t, c.FT_TORQUE_SCALE, I16))
-        self.store.set(0x2102, 0, self.io.status)
-        self.store.set(0x2103, 0, self.samples)
+        sat, (fx, fy, fz), (tx, ty, tz) = c.saturated_counts, self.io.force, self.io.torque
+        self.store.set_many({
+            (0x2100, 1): sat(fx, c.FORCE_SCALE, I16), (0x2100, 2): sat(fy, c.FORCE_SCALE, I16),
+            (0x2100, 3): sat(fz, c.FORCE_SCALE, I16),
+            (0x2101, 1): sat(tx, c.FT_TORQUE_SCALE, I16), (0x2101, 2): sat(ty, c.FT_TORQUE_SCALE, I16),
+            (0x2101, 3): sat(tz, c.FT_TORQUE_SCALE, I16),
+            (0x2102, 0): self.io.status, (0x2103, 0): self.samples})
         return []
 
 

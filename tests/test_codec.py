@@ -318,3 +318,41 @@ def test_fd_arm_rpdo_refuses_what_does_not_fit():
         c.encode_fd_arm_rpdo([0x0F] * 17, [0.0] * 17, [0.01] * 17)
     with pytest.raises(ProtocolError, match="CAN FD arm RPDO of 7 joints: expected 32 data bytes, got 28"):
         c.decode_fd_arm_rpdo(b"\x00" * 28, [0.01] * 7)
+
+
+_any_float = st.floats(allow_nan=True, allow_infinity=True) | st.floats(-1e4, 1e4) | st.sampled_from(
+    [2147.4836475, 2147.4836485, -2147.4836485, 32.7675, 32.7685, -32.7685, 0.0005, -0.0005, 0.0015])
+
+
+@settings(max_examples=2000, deadline=None)
+@given(q=_any_float, dq=_any_float, tau=_any_float, torque_scale=st.sampled_from([0.01, 0.05, 0.001]),
+       rated=st.floats(0.5, 500.0))
+def test_a_joints_sample_in_one_call_is_the_five_saturated_counts(q, dq, tau, torque_scale, rated):
+    """The joint node's per-SYNC sample (one call) gives exactly what five saturated_counts
+    give: rounding at the half-count boundaries, saturation to INT32/INT16 and 0 for a
+    non-finite value included."""
+    I16, I32 = c.DataType.INTEGER16, c.DataType.INTEGER32
+    permille = rated / 1000
+    assert c.joint_sample_counts(q, dq, tau, torque_scale, permille) == (
+        c.saturated_counts(q, c.POSITION_SCALE, I32), c.saturated_counts(dq, c.VELOCITY_SCALE, I32),
+        c.saturated_counts(dq, c.VELOCITY_SCALE, I16), c.saturated_counts(tau, torque_scale, I16),
+        c.saturated_counts(tau, permille, I16))
+
+
+def test_a_huge_finite_sample_saturates_instead_of_overflowing():
+    """1e305 rad / 1e-6 rad per count overflows to inf before rounding: saturated, not raised."""
+    I16, I32 = c.DataType.INTEGER16, c.DataType.INTEGER32
+    assert c.saturated_counts(1e305, c.POSITION_SCALE, I32) == 0x7FFF_FFFF
+    assert c.saturated_counts(-1e305, c.VELOCITY_SCALE, I16) == -0x8000
+    assert c.joint_sample_counts(1e305, -1e305, 1e305, 0.01, 0.001) == (
+        0x7FFF_FFFF, -0x8000_0000, -0x8000, 0x7FFF, 0x7FFF)
+
+
+def test_sync_counter_decoding_keeps_its_checks_on_the_fast_path():
+    assert [c.decode_sync(bytes([k])) for k in (1, 17, 240)] == [1, 17, 240]
+    assert c.decode_sync(b"") is None
+    for bad in (b"\x00", b"\xf1", b"\xff"):
+        with pytest.raises(ProtocolError, match=f"SYNC counter {bad[0]} out of range 1..240"):
+            c.decode_sync(bad)
+    with pytest.raises(ProtocolError, match="SYNC"):
+        c.decode_sync(b"\x01\x02")

@@ -217,3 +217,27 @@ def test_pdo_length_limit_and_padding_follow_the_bus_profile(fd):
     assert j.store.get(0x2003) == 123 and j.counters["rpdo_too_long"] == 0
     j.handle(0x1F0, bytes(6) + struct.pack("<Hh", 0x06, 124) + bytes(6), 3 * MS)  # 16: beyond the padding
     assert j.counters["rpdo_too_long"] == 1 and j.counters["malformed"] == 0
+
+
+def test_the_arm_routes_each_frame_by_its_nodes_present_cob_ids():
+    """SimArm asks each node once per COB-ID whether a frame concerns it and keeps the
+    answer: an SDO write of a node's SYNC COB-ID to one that nobody wanted re-routes at once
+    (that node answers the new SYNC only, the others the old one), and a node taken off the
+    bus hears nothing."""
+    from hil.config import load_scenario
+    from sim_target.arm import SimArm
+    arm = SimArm(load_scenario("planar-ideal", ()), lockstep=True)
+    arm.power_on(0)
+    arm.handle(0x000, bytes([0x01, 0]), 0)  # NMT start all
+    tpdo1s = lambda frames: sorted(f.cob_id for f in frames if 0x181 <= f.cob_id <= 0x183)  # noqa: E731
+    assert tpdo1s(arm.handle(0x080, b"\x01", MS)) == [0x181, 0x182, 0x183]
+    assert arm.handle(0x100, b"\x01", MS) == []  # nobody's: so remembered
+    req = bytes([0x23, 0x05, 0x10, 0]) + struct.pack("<I", 0x100)  # node 2: SYNC COB-ID 0x100
+    assert [f.data[0] for f in arm.handle(0x602, req, 2 * MS) if f.cob_id == 0x582] == [0x60]
+    assert tpdo1s(arm.handle(0x080, b"\x02", 3 * MS)) == [0x181, 0x183]
+    assert tpdo1s(arm.handle(0x100, b"\x02", 3 * MS)) == [0x182]
+    other = arm.joints[0].counters["other_traffic"]
+    arm.handle(0x100, b"\x03", 4 * MS)
+    assert arm.joints[0].counters["other_traffic"] == other + 1  # not its SYNC: counted, ignored
+    arm.nodes.remove(arm.joints[2])
+    assert tpdo1s(arm.handle(0x080, b"\x04", 5 * MS)) == [0x181]

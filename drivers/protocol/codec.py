@@ -213,6 +213,8 @@ def encode_sync(counter: int | None) -> Frame:
 
 def decode_sync(data: bytes) -> int | None:
     """Counter of a SYNC frame, None for a 0-byte SYNC."""
+    if len(data) == 1 and 1 <= data[0] <= SYNC_COUNTER_MAX:
+        return data[0]  # every SYNC of a cycle: the common case first
     _need_len(data, (0, 1), "SYNC")
     if not data:
         return None
@@ -556,8 +558,28 @@ def saturated_counts(value: float, scale: float, dtype: DataType) -> int:
     if not math.isfinite(value):
         return 0
     lo, hi = _DT_INT_RANGE[dtype]
-    count = round(value / scale)
-    return lo if count < lo else hi if count > hi else count
+    x = value / scale  # saturated before rounding: a huge finite value may overflow to inf here
+    return lo if x <= lo else hi if x >= hi else round(x)
+
+
+def joint_sample_counts(q: float, dq: float, tau: float, torque_scale: float,
+                        permille_scale: float) -> tuple[int, int, int, int, int]:
+    """A joint drive's sample at a SYNC, in one call (what five :func:`saturated_counts`
+    give, at a fifth of the calls; the nodes answer every SYNC with it): position q [rad]
+    -> INT32 at 1 urad (0x6064), velocity dq [rad/s] -> INT32 (0x606C) and INT16 (0x2001)
+    at 1 mrad/s, torque tau [N m] -> INT16 at ``torque_scale`` (0x2002) and at
+    ``permille_scale`` N m per count (0x6077, per mille of the rated torque). Each rounded,
+    saturated to its type, a non-finite value 0."""
+    isfinite = math.isfinite
+    # each quotient saturated before it is rounded (as saturated_counts does)
+    p = q / POSITION_SCALE if isfinite(q) else 0.0
+    v = dq / VELOCITY_SCALE if isfinite(dq) else 0.0
+    t, m = (tau / torque_scale, tau / permille_scale) if isfinite(tau) else (0.0, 0.0)
+    return (-0x8000_0000 if p <= -0x8000_0000 else 0x7FFF_FFFF if p >= 0x7FFF_FFFF else round(p),
+            -0x8000_0000 if v <= -0x8000_0000 else 0x7FFF_FFFF if v >= 0x7FFF_FFFF else round(v),
+            -0x8000 if v <= -0x8000 else 0x7FFF if v >= 0x7FFF else round(v),
+            -0x8000 if t <= -0x8000 else 0x7FFF if t >= 0x7FFF else round(t),
+            -0x8000 if m <= -0x8000 else 0x7FFF if m >= 0x7FFF else round(m))
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Iterator
+from operator import itemgetter
+from typing import Callable, Iterable, Iterator, Sequence
 
 from drivers.protocol.codec import DataType, MappingEntry, pack_value, unpack_value
 from drivers.errors import ProtocolError, SdoAbortError
@@ -419,9 +420,27 @@ class ObjectStore:
         v = self._values
         return [v[k] for k in keys]
 
+    def reader(self, keys: Sequence[tuple[int, int]]) -> Callable[[], tuple]:
+        """A function that returns the values of ``keys`` (index, sub-index) as a tuple, for
+        a PDO read at every SYNC: one C-level ``itemgetter`` on the value table, which stays
+        the same dict for the store's life (``reset`` reloads it in place)."""
+        values = self._values
+        if not keys:
+            return tuple
+        if len(keys) == 1:
+            key = keys[0]
+            return lambda: (values[key],)
+        get = itemgetter(*keys)
+        return lambda: get(values)
+
     def set(self, index: int, subindex: int, value) -> None:
         """Local write by the device itself (no access or hook checks)."""
         self._values[(index, subindex)] = value
+
+    def set_many(self, values: dict[tuple[int, int], int]) -> None:
+        """Local writes of several objects at once, ``{(index, sub-index): value}`` (a
+        device's sample at a SYNC): as :meth:`set`, no access or hook checks."""
+        self._values.update(values)
 
     def read(self, index: int, subindex: int) -> bytes:
         e = self.od.entry(index, subindex)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass
+from typing import Callable
 
 from drivers.errors import ProtocolError, SdoAbortError
 from drivers.protocol import codec as c
@@ -42,6 +43,8 @@ class _Pdo:
     """the mapping's wire layout (built when the mapping changes)"""
     keys: tuple[tuple[int, int], ...] = ()
     """(index, sub-index) of each mapped object"""
+    read: Callable[[], tuple] = tuple
+    """the mapped objects' values, read from the store in one call (built with the layout)"""
     last_sent: bytes | None = None
     ttype: int = 0
     """transmission type (comm sub 2), cached: refreshed by its write hook"""
@@ -89,12 +92,19 @@ class Cia301Node:
                 store.on_write(p.mapping, sub, self._mapping_entry_hook(p))
             store.on_write(p.comm, 1, self._cob_hook(p))
             store.on_write(p.comm, 2, self._ttype_hook(p))
-        if store.od.has_object(0x1019) and store.od.has_object(0x1006):
+        if store.od.has_object(0x1019):
             store.on_write(0x1019, 0, self._sync_overflow_hook)
         if store.od.has_object(0x1005):
             store.on_write(0x1005, 0, self._sync_cob_hook)
         self._event_tpdos: list[_Pdo] = []
         """valid TPDOs of an event-driven type (0xFE/0xFF): checked after every frame and tick"""
+        self._sync_tpdos: list[_Pdo] = []
+        """valid TPDOs of a synchronous type (0..240) with a mapping: looked at at every SYNC"""
+        self._sync_overflow = 0
+        """0x1019, cached: refreshed by its write hook and at boot"""
+        self.on_routing_change: Callable[[], None] | None = None
+        """called when what :meth:`wants` answers may have changed (the SYNC COB-ID, the
+        RPDOs' COB-IDs): whoever caches it (``sim_target.arm.SimArm``) drops its cache"""
         self._refresh_pdos()
 
     # ------------------------------------------------------------------ lifecycle
@@ -200,7 +210,7 @@ class Cia301Node:
                 or (cob_id & NODE_ID_MASK) == self.node_id)
 
     def _on_sync(self, data: bytes, now_ns: int) -> list[Frame]:
-        overflow = self.store.get(0x1019)
+        overflow = self._sync_overflow
         counter = c.decode_sync(data)
         if overflow and counter is None:
             self.counters["sync_without_counter"] += 1
@@ -265,24 +275,18 @@ class Cia301Node:
 
     # ------------------------------------------------------------------ PDOs
     def _tpdo_frames(self) -> list[Frame]:
+        """The synchronous TPDOs due at this SYNC (event-driven types: event_tpdo_frames)."""
         out = []
-        for p in self._pdos:
-            if p.rx:
-                continue
-            cob = p.cob
-            if cob & PDO_COB_INVALID or not p.entries:
-                continue
+        phase = self._sync_phase
+        for p in self._sync_tpdos:
             ttype = p.ttype
-            if ttype > 240:
-                continue  # event-driven types are not produced on SYNC (event_tpdo_frames)
-            data = p.layout.pack(self.store.values(p.keys))
-            if ttype == 0:
-                if data == p.last_sent:
-                    continue
-            elif self._sync_phase % ttype:
-                continue
+            if ttype and phase % ttype:
+                continue  # cyclic type n: not this SYNC (nothing sampled for it, nothing packed)
+            data = p.layout.pack(p.read())
+            if not ttype and data == p.last_sent:
+                continue  # acyclic synchronous (type 0): only a changed value goes out
             p.last_sent = data
-            out.append(_tpdo_frame(cob, data))
+            out.append(Frame(p.cob & 0x7FF, data) if len(data) <= 8 else _tpdo_frame(p.cob, data))
         return out
 
     def event_tpdo_frames(self, now_ns: int) -> list[Frame]:
@@ -293,7 +297,7 @@ class Cia301Node:
         statusword TPDO is the same change of a mapped value."""
         out = []
         for p in self._event_tpdos:
-            data = p.layout.pack(self.store.values(p.keys))
+            data = p.layout.pack(p.read())
             last = p.last_sent_ns
             if last is not None:
                 since = now_ns - last
@@ -312,6 +316,7 @@ class Cia301Node:
         """The PDOs' and the SYNC's cached settings, from the dictionary (at boot, and by the
         write hooks of the mapping, COB-ID and transmission type entries)."""
         self._sync_cob = self.store.get(0x1005) & 0x7FF if self.store.od.has_object(0x1005) else None
+        self._sync_overflow = self.store.get(0x1019) if self.store.od.has_object(0x1019) else 0
         self._rpdo_by_cob = {}
         for p in self._pdos:
             n = self.store.get(p.mapping, 0)
@@ -320,6 +325,7 @@ class Cia301Node:
             p.dtypes = tuple(self.store.check_mappable(e, p.rx) for e in entries)
             p.layout = c.PdoLayout(p.dtypes)
             p.keys = tuple((e.index, e.subindex) for e in entries)
+            p.read = self.store.reader(p.keys)
             p.last_sent = None
             p.last_sent_ns = None
             p.ttype = self.store.get(p.comm, 2)
@@ -328,6 +334,10 @@ class Cia301Node:
                 self._rpdo_by_cob[cob & 0x7FF] = p
         self._event_tpdos = [p for p in self._pdos if not p.rx and p.ttype > 240 and p.entries
                              and not self.store.get(p.comm, 1) & PDO_COB_INVALID]
+        self._sync_tpdos = [p for p in self._pdos if not p.rx and p.ttype <= 240 and p.entries
+                            and not p.cob & PDO_COB_INVALID]
+        if self.on_routing_change is not None:
+            self.on_routing_change()
 
     def _mapping_count_hook(self, p: _Pdo):
         def hook(entry, value):
@@ -352,11 +362,14 @@ class Cia301Node:
 
     def _sync_cob_hook(self, entry, value):
         self._sync_cob = value & 0x7FF  # the store takes the value after this hook
+        if self.on_routing_change is not None:
+            self.on_routing_change()
 
     def _sync_overflow_hook(self, entry, value):
         # CiA 301 (0x1019): changed only while the communication cycle period 0x1006 is 0
-        if self.store.get(0x1006):
+        if self.store.od.has_object(0x1006) and self.store.get(0x1006):
             raise SdoAbortError(Abort.DEVICE_STATE, index=0x1019, subindex=0)
+        self._sync_overflow = value  # the store takes the value after this hook
 
     def _ttype_hook(self, p: _Pdo):
         def hook(entry, value):
