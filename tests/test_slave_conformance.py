@@ -132,6 +132,21 @@ def test_asynchronous_rpdo_is_applied_on_arrival_synchronous_at_the_next_sync(jo
     assert [f.data[:2] for f in out if f.cob_id == TPDO2] == [b"\x33\x02"]
 
 
+def test_synchronous_rpdos_without_a_sync_keep_one_value_per_object(joint):
+    """RPDOs that arrive without SYNCs (a stalled or foreign master) are held one value per
+    mapped object, the latest winning at the next SYNC: 10,000 of them hold 2 values, not
+    20,000 (held as a list, each RPDO copied the whole list: quadratic time)."""
+    sdo_write(joint, 0x6060, 0, bytes([MODE_CST]), 0)
+    start(joint, 0)
+    rpdo1 = 0x200 + NID
+    for k in range(10_000):
+        joint.handle(rpdo1, struct.pack("<Hh", 0x06, k % 1000), MS)
+    assert len(joint._latched) == 2  # controlword 0x6040, target torque 0x2003
+    joint.handle(0x080, b"", 2 * MS)
+    assert joint.state is Ds402State.READY_TO_SWITCH_ON and joint.store.get(0x2003) == 999
+    assert joint._latched is None
+
+
 def test_an_unused_mapping_entry_may_be_cleared_but_not_counted(joint):
     assert sdo_write(joint, 0x1800, 1, struct.pack("<I", 0x8000_0000 | 0x180 + NID), 0)[0] == 0
     assert sdo_write(joint, 0x1A00, 0, b"\x00", 0)[0] == 0

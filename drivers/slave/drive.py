@@ -45,7 +45,8 @@ class Cia402Drive(Cia301Node):
     def __init__(self, node_id: int, store: ObjectStore, *, realtime: bool = False, fd: bool = False):
         super().__init__(node_id, store, realtime=realtime, fd=fd)
         self.state = Ds402State.NOT_READY_TO_SWITCH_ON
-        self._latched = None
+        self._latched: dict | None = None
+        """synchronous RPDO values since the last SYNC: (index, sub-index) -> (entry, value)"""
         self._last_cw = 0
         self._last_sync_ns: int | None = None
         self.emcy_log: list[int] = []
@@ -178,13 +179,19 @@ class Cia402Drive(Cia301Node):
             self.apply_target()  # (an EMCY it caused goes out with the next tick)
             return
         # applied at the next SYNC (CiA 301 synchronous RPDO); RPDOs of one cycle merge (a
-        # packed torque RPDO and an RPDO1 with a new controlword both count)
-        self._latched = values if self._latched is None else self._latched + values
+        # packed torque RPDO and an RPDO1 with a new controlword both count), the latest
+        # value of each object wins, as on a device that keeps one buffer per object: held
+        # per object, so RPDOs without SYNCs (a stalled or foreign master) cannot pile up
+        latched = self._latched
+        if latched is None:
+            latched = self._latched = {}
+        for e, v in values:
+            latched[e.index, e.subindex] = (e, v)
 
     def on_sync(self, now_ns: int) -> list[Frame]:
         self._last_sync_ns = now_ns
         if self._latched is not None:
-            self._apply_rpdo_values(self._latched)
+            self._apply_rpdo_values(self._latched.values())
             self._latched = None
         self.apply_target()
         self.sample()
