@@ -115,9 +115,11 @@ def figures(res: dict, log: Path, period_ns: int, rx_deadline_ns: int) -> dict:
         "cycles_in_stall_windows": round(float(explained(cyc[:, 0], res["stalls"], period_ns, rx_deadline_ns).mean()), 4)
         if n else None,
         # the sim target's own per-SYNC steps [us] (its summary at exit): answer = SYNC in to
-        # its TPDOs sent (= its nodes' handling + the sends), advance = the plant's period after it
-        "sim_us": {step: {q: v[q] for q in ("p50", "p99", "max")} for step, v in (res.get("sim_timing") or {}).items()
-                   if step in ("answer", "answer_nodes", "answer_sends", "advance")},
+        # its TPDOs sent (= its nodes' handling + the sends), advance = the plant's period after it,
+        # catch_up = a gap integrated before a late SYNC's answer (count: how many SYNCs waited)
+        "sim_us": {step: {q: v[q] for q in (("count",) if step == "catch_up" else ()) + ("p50", "p99", "max")}
+                   for step, v in (res.get("sim_timing") or {}).items()
+                   if step in ("answer", "answer_nodes", "answer_sends", "advance", "catch_up")},
         # frames lost where no process of the stack sees it: the sim's failed sends, and
         # the kernel's UDP drops (this namespace) and softnet drops / deferrals (the machine)
         "sim_send_errors": (res.get("sim_frames") or {}).get("send_errors"),

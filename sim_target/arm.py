@@ -169,12 +169,19 @@ class SimArm:
             out += n.tick(now_ns)
         return out
 
-    def advance(self, duration_ns: int) -> None:
-        """Integrate the plant with the drives' current commands for ``duration_ns``; the
-        external force is evaluated at the start of the interval and held over it."""
+    def commands(self) -> tuple[np.ndarray, np.ndarray]:
+        """(the joint torques acting now [N m], the joints whose brake is closed): what
+        :meth:`advance` integrates with; taken before a SYNC to integrate, after the answer,
+        a gap that the commands of the last cycle acted in."""
         tau = (np.array([io.tau_command for io in self.joint_io]) if self._held is None
-               else self._tau_acting)  # plant.delay_cycles > 1: the command of d - 1 SYNCs ago
-        brake = np.array([not io.brake_released for io in self.joint_io])
+               else self._tau_acting.copy())  # plant.delay_cycles > 1: the command of d - 1 SYNCs ago
+        return tau, np.array([not io.brake_released for io in self.joint_io])
+
+    def advance(self, duration_ns: int, commands: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Integrate the plant for ``duration_ns`` with the drives' current commands (or
+        ``commands``, from :meth:`commands`); the external force is evaluated at the start
+        of the interval and held over it."""
+        tau, brake = self.commands() if commands is None else commands
         p, _, J = self.plant.ee_kinematics()  # at the state the last period ended in
         self.f_ext = self.world.force(self.sim_time_ns * 1e-9, p, J @ self.plant.dq)
         self.plant.step(tau, brake, duration_ns * 1e-9, self.f_ext if self.f_ext.any() else None)

@@ -28,9 +28,11 @@ class StepTimes:
     ``answer_nodes`` (the nodes: sample the plant's state, encode the TPDOs) and
     ``answer_sends`` (handing the frames to the bus: python-can and the kernel), ``advance``
     = the plant integrating one period and the truth record (only the SYNCs after which it
-    integrated), ``frame`` = any other frame handled (RPDOs, SDO, NMT)."""
+    integrated), ``frame`` = any other frame handled (RPDOs, SDO, NMT), ``catch_up`` = the
+    plant integrating a gap after a SYNC's answer (real time: the SYNC came more than a
+    quarter period after the plant's time)."""
 
-    STEPS = ("answer", "answer_nodes", "answer_sends", "advance", "frame")
+    STEPS = ("answer", "answer_nodes", "answer_sends", "advance", "frame", "catch_up")
 
     def __init__(self, size: int = 1 << 16):
         self.size = size
@@ -171,9 +173,17 @@ class SimRunner:
                         self._wait_for_wire(len(msg.data))
                         now = self.clock()
                     is_sync = msg.arbitration_id == COB_SYNC and not msg.is_remote_frame
+                    gap_commands = None
                     if is_sync and not arm.lockstep:
-                        self._catch_up(now, period)
                         self.last_sync_ns = now
+                        if now - self.plant_wall_ns > period // 4:
+                            # the plant is more than a quarter period behind this SYNC (the sim
+                            # was held up, or the SYNC is late): the gap is integrated after the
+                            # answer, which never waits for it, with the commands that acted in
+                            # it (the last cycle's); the TPDOs then describe the plant up to the
+                            # gap earlier, fresher than the last cycle's values that a late
+                            # answer would leave the master with
+                            gap_commands = arm.commands()
                     self.frames_in += 1
                     t0 = perf()
                     out = arm.handle(msg.arbitration_id, bytes(msg.data), now, rtr=msg.is_remote_frame)
@@ -186,6 +196,11 @@ class SimRunner:
                         times.add("answer_sends", t1 - tn)
                     else:
                         times.add("frame", t1 - t0)
+                    if gap_commands is not None:
+                        self._catch_up(now, period, gap_commands)
+                        t2 = perf()
+                        times.add("catch_up", t2 - t1)
+                        t1 = t2
                     advanced = False
                     if is_sync and not arm.lockstep and self.plant_wall_ns - now < 2 * period:
                         # integrate the coming period now, right after the TPDOs went out,
@@ -224,14 +239,16 @@ class SimRunner:
             self.profile_error = f"sim target: refused {profile_mismatch(msg, self.fd)}"
             print(self.profile_error, file=sys.stderr, flush=True)
 
-    def _catch_up(self, now: int, period: int) -> None:
-        """Real time: advance the plant to ``now`` if it is more than a quarter period behind.
+    def _catch_up(self, now: int, period: int, commands=None) -> None:
+        """Real time: advance the plant to ``now`` if it is more than a quarter period behind
+        (with ``commands``, from ``SimArm.commands``, if given).
 
         The plant is integrated one period ahead after each SYNC (so the answer to the next
-        SYNC costs no integration); a late SYNC or a pause first integrates the gap."""
+        SYNC costs no integration); a late SYNC or a pause integrates the gap: after the
+        SYNC's answer, or while no SYNC comes."""
         gap = now - self.plant_wall_ns
         if gap > period // 4:
-            self.arm.advance(gap)
+            self.arm.advance(gap, commands)
             self.plant_wall_ns = now
 
     def start(self) -> "SimRunner":

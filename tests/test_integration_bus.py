@@ -6,6 +6,7 @@ import itertools
 import re
 import time
 
+import can
 import numpy as np
 import pytest
 
@@ -595,3 +596,47 @@ def test_the_sim_target_polls_for_the_sync_only_around_its_due_time():
         assert SimRunner(bus, SimArm(scen, lockstep=True), sync_spin_ns=300_000).sync_spin_ns == 0
     finally:
         bus.shutdown()
+
+
+def test_a_sync_the_real_time_plant_is_behind_is_answered_before_the_gap_is_integrated():
+    """Real time: when a SYNC comes more than a quarter period after the plant's time (the
+    sim was held up, or the SYNC is late), its TPDOs go out first and the plant integrates
+    the gap afterwards, with the commands that acted in it (the last cycle's, not the ones
+    latched at this SYNC); then the coming period, as after every SYNC. The answer never
+    waits for an integration. A fake clock: the SYNC comes 10 ms after the plant's time."""
+    scen = load_scenario("planar-ideal", ())
+    arm = SimArm(scen, lockstep=False)
+    sim_bus, master = open_bus("virtual:late-sync"), open_bus("virtual:late-sync")
+    clock = itertools.chain([0], itertools.repeat(10_000_000)).__next__
+    runner = SimRunner(sim_bus, arm, clock=clock)
+    tpdo1s = {0x180 + n for n in scen.robot.joint_ids}
+    seen: set[int] = set()
+    calls = []
+    real_advance, real_handle = arm.advance, arm.handle
+
+    def advance(duration_ns, commands=None):
+        while (m := master.recv(0.0)) is not None:
+            seen.add(m.arbitration_id)
+        calls.append((duration_ns, tpdo1s <= seen, (commands or arm.commands())[0].copy()))
+        real_advance(duration_ns, commands)
+
+    def handle(cob_id, data, now_ns, *, rtr=False):
+        out = real_handle(cob_id, data, now_ns, rtr=rtr)
+        if cob_id == 0x000:  # after NMT start: as if the drives had acted with 1 N m last cycle
+            for io in arm.joint_io:
+                io.brake_released, io.tau_command = True, 1.0
+        return out
+    arm.advance, arm.handle = advance, handle
+    try:
+        master.send(can.Message(arbitration_id=0x000, data=bytes([0x01, 0]), is_extended_id=False))
+        master.send(can.Message(arbitration_id=COB_SYNC, data=b"\x01", is_extended_id=False))
+        runner.run(until=lambda: arm.cycles >= 1)
+    finally:
+        sim_bus.shutdown()
+        master.shutdown()
+    period = scen.run.period_ns
+    assert [(d, answered) for d, answered, _ in calls] == [(10_000_000, True), (period, True)]
+    assert calls[0][2].tolist() == [1.0] * 3  # the gap: the commands that acted in it
+    assert calls[1][2].tolist() == [0.0] * 3  # the coming period: this SYNC's (drives not enabled)
+    assert runner.times.summary()["catch_up"]["count"] == 1
+    assert runner.plant_wall_ns == 10_000_000 + period
