@@ -256,3 +256,20 @@ def test_the_arm_routes_each_frame_by_its_nodes_present_cob_ids():
     assert arm.joints[0].counters["other_traffic"] == other + 1  # not its SYNC: counted, ignored
     arm.nodes.remove(arm.joints[2])
     assert tpdo1s(arm.handle(0x080, b"\x04", 5 * MS)) == [0x181]
+
+
+def test_the_producer_heartbeat_time_written_over_sdo_takes_effect_at_once(joint):
+    """0x1017 is kept at hand (not read per tick): an SDO write changes the heartbeat
+    production with the next tick, 0 stops it, and a reset communication brings the
+    default (100 ms) back."""
+    hb = lambda frames: [f for f in frames if f.cob_id == 0x700 + NID]  # noqa: E731
+    start(joint, 0)
+    assert hb(joint.tick(100 * MS)) and not hb(joint.tick(150 * MS))
+    assert sdo_write(joint, 0x1017, 0, struct.pack("<H", 10), 150 * MS)[0] == 0
+    assert len(hb(joint.tick(151 * MS))) == 1  # 51 ms since the last: at once
+    assert hb(joint.tick(155 * MS)) == [] and len(hb(joint.tick(161 * MS))) == 1
+    assert sdo_write(joint, 0x1017, 0, struct.pack("<H", 0), 161 * MS)[0] == 0
+    assert not any(hb(joint.tick(t * MS)) for t in range(170, 1000, 10))
+    joint.handle(0x000, bytes([0x82, NID]), 1000 * MS)  # reset communication: 0x1017 = 100 ms again
+    assert joint.store.get(0x1017) == 100
+    assert hb(joint.tick(1100 * MS)) and not hb(joint.tick(1150 * MS))

@@ -224,11 +224,10 @@ class Cia402Drive(Cia301Node):
                     if timer_ms and p.last_rx_ns is not None and now_ns - p.last_rx_ns > timer_ms * 1_000_000:
                         self.fault(EMCY_RPDO_TIMEOUT, now_ns)
                         break
-        hb = self.store.get(0x1016, 1)
-        if self.realtime and hb & 0xFFFF and self._master_hb_ns is not None \
-                and self.state is Ds402State.OPERATION_ENABLED \
-                and now_ns - self._master_hb_ns > (hb & 0xFFFF) * 1_000_000:
-            self.fault(EMCY_HEARTBEAT, now_ns)
+        if self.realtime and self._master_hb_ns is not None and self.state is Ds402State.OPERATION_ENABLED:
+            hb = self.store.get(0x1016, 1)  # the consumed heartbeat (real time only, as the watchdogs)
+            if hb & 0xFFFF and now_ns - self._master_hb_ns > (hb & 0xFFFF) * 1_000_000:
+                self.fault(EMCY_HEARTBEAT, now_ns)
         out += self._pending
         self._pending = []
         if self._event_tpdos and self.nmt is NmtState.OPERATIONAL:

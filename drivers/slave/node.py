@@ -96,6 +96,10 @@ class Cia301Node:
             store.on_write(0x1019, 0, self._sync_overflow_hook)
         if store.od.has_object(0x1005):
             store.on_write(0x1005, 0, self._sync_cob_hook)
+        if store.od.has_object(0x1017):
+            store.on_write(0x1017, 0, self._heartbeat_time_hook)
+        self._hb_ns = 0
+        """producer heartbeat time 0x1017 in ns (0: none), cached: refreshed by its write hook and at boot"""
         self._event_tpdos: list[_Pdo] = []
         """valid TPDOs of an event-driven type (0xFE/0xFF): checked after every frame and tick"""
         self._sync_tpdos: list[_Pdo] = []
@@ -259,8 +263,8 @@ class Cia301Node:
         if self.nmt is NmtState.INITIALISING:
             return []
         out = []
-        hb_ms = self.store.get(0x1017)
-        if hb_ms and (self._last_hb_ns is None or now_ns - self._last_hb_ns >= hb_ms * 1_000_000):
+        hb_ns = self._hb_ns
+        if hb_ns and (self._last_hb_ns is None or now_ns - self._last_hb_ns >= hb_ns):
             self._last_hb_ns = now_ns
             out.append(c.encode_heartbeat(self.node_id, self.nmt.heartbeat))
         if self._event_tpdos and self.nmt is NmtState.OPERATIONAL:
@@ -317,6 +321,7 @@ class Cia301Node:
         write hooks of the mapping, COB-ID and transmission type entries)."""
         self._sync_cob = self.store.get(0x1005) & 0x7FF if self.store.od.has_object(0x1005) else None
         self._sync_overflow = self.store.get(0x1019) if self.store.od.has_object(0x1019) else 0
+        self._hb_ns = self.store.get(0x1017) * 1_000_000 if self.store.od.has_object(0x1017) else 0
         self._rpdo_by_cob = {}
         for p in self._pdos:
             n = self.store.get(p.mapping, 0)
@@ -364,6 +369,9 @@ class Cia301Node:
         self._sync_cob = value & 0x7FF  # the store takes the value after this hook
         if self.on_routing_change is not None:
             self.on_routing_change()
+
+    def _heartbeat_time_hook(self, entry, value):
+        self._hb_ns = value * 1_000_000  # the store takes the value after this hook
 
     def _sync_overflow_hook(self, entry, value):
         # CiA 301 (0x1019): changed only while the communication cycle period 0x1006 is 0
