@@ -116,7 +116,7 @@ def figures(res: dict, log: Path, period_ns: int, rx_deadline_ns: int) -> dict:
         if n else None,
         # the sim target's own per-SYNC steps [us] (its summary at exit): answer = SYNC in to
         # its TPDOs sent (= its nodes' handling + the sends), advance = the plant's period after it,
-        # catch_up = a gap integrated before a late SYNC's answer (count: how many SYNCs waited)
+        # catch_up = a gap the plant fell behind, integrated after a SYNC's answer (count: how many SYNCs)
         "sim_us": {step: {q: v[q] for q in (("count",) if step == "catch_up" else ()) + ("p50", "p99", "max")}
                    for step, v in (res.get("sim_timing") or {}).items()
                    if step in ("answer", "answer_nodes", "answer_sends", "advance", "catch_up")},

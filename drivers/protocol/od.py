@@ -415,11 +415,6 @@ class ObjectStore:
             self.od.entry(index, subindex)  # raises the right abort
             raise
 
-    def values(self, keys: Iterable[tuple[int, int]]) -> list:
-        """The values of several (index, sub-index) at once (a PDO's mapped objects)."""
-        v = self._values
-        return [v[k] for k in keys]
-
     def reader(self, keys: Sequence[tuple[int, int]]) -> Callable[[], tuple]:
         """A function that returns the values of ``keys`` (index, sub-index) as a tuple, for
         a PDO read at every SYNC: one C-level ``itemgetter`` on the value table, which stays
