@@ -640,3 +640,34 @@ def test_a_sync_the_real_time_plant_is_behind_is_answered_before_the_gap_is_inte
     assert calls[1][2].tolist() == [0.0] * 3  # the coming period: this SYNC's (drives not enabled)
     assert runner.times.summary()["catch_up"]["count"] == 1
     assert runner.plant_wall_ns == 10_000_000 + period
+
+
+def test_emcy_faults_of_one_cycle_name_every_node_and_an_error_reset_does_not_hide_them(rig):
+    """Every joint's SYNC watchdog firing at once (a stall) is one NodeFault naming all of
+    them, grouped by code; another node's error reset (0x0000) in the same cycle does not
+    hide a fault, and a node's own later reset clears its own."""
+    from drivers.protocol import codec as c
+    drv, _, runner = rig
+    drv.bring_up()
+    inject = open_bus(f"virtual:{runner.bus.channel_id}")
+    try:
+        def emcys(*events):
+            for node, code, reg in events:
+                f = c.encode_emcy(node, code, reg)
+                inject.send(can.Message(arbitration_id=f.cob_id, data=f.data, is_extended_id=False))
+        drv.sync(); drv.collect(); drv.send_torques(np.zeros(7))  # noqa: E702
+        emcys(*[(n, 0x8100, 0x11) for n in (1, 2, 3, 4, 5, 6, 7)], (16, 0x5000, 0x01))
+        drv.sync()
+        with pytest.raises(NodeFault) as ei:
+            drv.collect()
+        assert str(ei.value) == ("nodes 1, 2, 3, 4, 5, 6, 7: EMCY 0x8100 (communication: SYNC/heartbeat lost), "
+                                 "error register 0x11; node 16: EMCY 0x5000 (device hardware), error register 0x01")
+        assert ei.value.code == 0x5000 and ei.value.node_id == 16
+        drv.emcy_events.clear()
+        emcys((3, 0x8250, 0x11), (4, 0x0000, 0x00), (5, 0x8250, 0x11), (5, 0x0000, 0x00))
+        drv.sync()
+        with pytest.raises(NodeFault, match=r"^node 3: EMCY 0x8250 \([^;]*\), error register 0x11$") as ei:
+            drv.collect()
+        assert ei.value.node_id == 3
+    finally:
+        inject.shutdown()

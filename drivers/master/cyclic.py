@@ -278,13 +278,31 @@ class CyclicExchange:
         else:
             self._stale = [0] * len(self._stale)
         if self.emcy_events:
-            node, code, reg = self.emcy_events[-1]
-            if code != 0x0000:
-                raise NodeFault(f"node {node}: EMCY 0x{code:04X} ({emcy_meaning(code)}), "
-                                f"error register 0x{reg:02X}", node_id=node, code=code)
-            self.emcy_events.clear()
+            self._raise_emcy_faults()
         return ArmState(self._cycle, self._q.copy(), self._dq.copy(), self._tau.copy(),
                         self._force.copy(), self._torque.copy(), tuple(self._sw), last - t0, missing)
+
+    def _raise_emcy_faults(self) -> None:
+        """The EMCYs received since the last cycle: NodeFault naming every node whose latest
+        EMCY is a fault (not 0x0000, error reset), grouped by code, e.g. all joints' SYNC
+        watchdogs at once after a stall. ``node_id``/``code``: the last such EMCY. Error
+        resets alone clear the list."""
+        latest = {}
+        for node, code, reg in self.emcy_events:
+            latest[node] = (code, reg)  # a node's later EMCY replaces its earlier one
+        faults = [(node, code, reg) for node, (code, reg) in latest.items() if code != 0x0000]
+        if not faults:
+            self.emcy_events.clear()
+            return
+        by_code: dict[tuple[int, int], list[int]] = {}
+        for node, code, reg in faults:
+            by_code.setdefault((code, reg), []).append(node)
+        said = "; ".join(f"node{'s' if len(nodes) > 1 else ''} {', '.join(map(str, sorted(nodes)))}: EMCY "
+                         f"0x{code:04X} ({emcy_meaning(code)}), error register 0x{reg:02X}"
+                         for (code, reg), nodes in by_code.items())
+        node, code, _ = next((n, c_, r) for n, c_, r in reversed(self.emcy_events) if c_ != 0x0000 and
+                             latest[n][0] == c_)
+        raise NodeFault(said, node_id=node, code=code)
 
     def _missed(self, need: set[int]) -> tuple[int, ...]:
         """Account for the TPDOs (slots) that did not arrive this cycle; raise when that is fatal."""
