@@ -213,14 +213,12 @@ def encode_sync(counter: int | None) -> Frame:
 
 def decode_sync(data: bytes) -> int | None:
     """Counter of a SYNC frame, None for a 0-byte SYNC."""
-    if len(data) == 1 and 1 <= data[0] <= SYNC_COUNTER_MAX:
-        return data[0]  # every SYNC of a cycle: the common case first
-    _need_len(data, (0, 1), "SYNC")
-    if not data:
-        return None
-    if not 1 <= data[0] <= SYNC_COUNTER_MAX:
-        raise ProtocolError(f"SYNC counter {data[0]} out of range 1..{SYNC_COUNTER_MAX}")
-    return data[0]
+    if len(data) == 1:  # every SYNC of a cycle: the common case first
+        if not 1 <= data[0] <= SYNC_COUNTER_MAX:
+            raise ProtocolError(f"SYNC counter {data[0]} out of range 1..{SYNC_COUNTER_MAX}")
+        return data[0]
+    _need_len(data, (0, 1), "SYNC")  # 0 bytes, or the length error
+    return None
 
 
 def next_sync_counter(counter: int, overflow: int = SYNC_COUNTER_MAX) -> int:
