@@ -290,7 +290,7 @@ class Cia301Node:
             if not ttype and data == p.last_sent:
                 continue  # acyclic synchronous (type 0): only a changed value goes out
             p.last_sent = data
-            out.append(Frame(p.cob & 0x7FF, data) if len(data) <= 8 else _tpdo_frame(p.cob, data))
+            out.append(_tpdo_frame(p.cob, data))
         return out
 
     def event_tpdo_frames(self, now_ns: int) -> list[Frame]:
@@ -313,7 +313,7 @@ class Cia301Node:
                     continue  # inhibit time: sent at the first look after it ends
             p.last_sent = data
             p.last_sent_ns = now_ns
-            out.append(_tpdo_frame(self.store.get(p.comm, 1), data))
+            out.append(_tpdo_frame(p.cob, data))
         return out
 
     def _refresh_pdos(self) -> None:
@@ -338,7 +338,7 @@ class Cia301Node:
             if p.rx and not cob & PDO_COB_INVALID and entries:
                 self._rpdo_by_cob[cob & 0x7FF] = p
         self._event_tpdos = [p for p in self._pdos if not p.rx and p.ttype > 240 and p.entries
-                             and not self.store.get(p.comm, 1) & PDO_COB_INVALID]
+                             and not p.cob & PDO_COB_INVALID]
         self._sync_tpdos = [p for p in self._pdos if not p.rx and p.ttype <= 240 and p.entries
                             and not p.cob & PDO_COB_INVALID]
         if self.on_routing_change is not None:
