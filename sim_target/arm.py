@@ -84,9 +84,9 @@ class SimArm:
         """COB-ID -> (the nodes that want it, the others), from each node's ``wants``: asked
         once per COB-ID instead of per frame, dropped when a node's answer may change or
         ``nodes`` changes (a device taken off the bus)"""
-        self._routed_nodes = list(self.nodes)
-        for n in self.nodes:
-            n.on_routing_change = self._routes.clear
+        self._routed_nodes: list = []
+        """the ``nodes`` the routes were made for (set up, with each node's
+        ``on_routing_change``, by the first frame)"""
         self.cycles = 0
         self.sim_time_ns = 0
         self.advance_pending = False
@@ -122,8 +122,9 @@ class SimArm:
                 n.on_routing_change = self._routes.clear
         route = self._routes.get(cob_id)
         if route is None:
-            route = self._routes[cob_id] = (tuple(n for n in self.nodes if n.wants(cob_id)),
-                                            tuple(n for n in self.nodes if not n.wants(cob_id)))
+            wants = [n.wants(cob_id) for n in self.nodes]
+            route = self._routes[cob_id] = (tuple(n for n, w in zip(self.nodes, wants) if w),
+                                            tuple(n for n, w in zip(self.nodes, wants) if not w))
         wanting, others = route  # a node's handle changes only its own answer to wants
         out: list[Frame] = []
         for n in wanting:
