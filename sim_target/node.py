@@ -56,6 +56,8 @@ class JointNode(Cia402Drive):
         """PDO torque scale [N m/count] (0x2000)"""
         self._rated_torque = params.rated_torque
         """0x6076 [N m] (the params are frozen)"""
+        self._permille_scale = params.rated_torque / 1000
+        """N m per count of 0x6077 (per mille of the rated torque)"""
 
     def on_power_state(self) -> None:
         self.io.brake_released = self.state.brake_released
@@ -79,7 +81,7 @@ class JointNode(Cia402Drive):
         io = self.io
         # 0x6077 in CiA units: per mille of the rated torque
         pos, vel, vel16, tau, permille = c.joint_sample_counts(io.q, io.dq, io.tau_measured, self.torque_scale,
-                                                                self._rated_torque / 1000)
+                                                                self._permille_scale)
         self.store.set_many({(0x6064, 0): pos, (0x606C, 0): vel, (0x2001, 0): vel16, (0x2002, 0): tau,
                              (0x6077, 0): permille})
         self._publish_internal_limit()
