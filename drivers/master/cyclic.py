@@ -300,9 +300,9 @@ class CyclicExchange:
         said = "; ".join(f"node{'s' if len(nodes) > 1 else ''} {', '.join(map(str, sorted(nodes)))}: EMCY "
                          f"0x{code:04X} ({emcy_meaning(code)}), error register 0x{reg:02X}"
                          for (code, reg), nodes in by_code.items())
-        node, code, _ = next((n, c_, r) for n, c_, r in reversed(self.emcy_events) if c_ != 0x0000 and
-                             latest[n][0] == c_)
-        raise NodeFault(said, node_id=node, code=code)
+        # the last EMCY of a node whose latest is a fault (reversed: a node's first is its latest)
+        node = next(n for n, _, _ in reversed(self.emcy_events) if latest[n][0] != 0x0000)
+        raise NodeFault(said, node_id=node, code=latest[node][0])
 
     def _missed(self, need: set[int]) -> tuple[int, ...]:
         """Account for the TPDOs (slots) that did not arrive this cycle; raise when that is fatal."""
