@@ -351,12 +351,14 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
     def f(v, p=1):
         return "n/a" if v is None else v if isinstance(v, str) else f"{v:.{p}f}"
 
+    def mm(v) -> str:  # a length [m] in mm, 2 decimals
+        return f(None if v is None else 1000 * v, 2)
+
     def rms_mm(d: dict) -> str:  # an axis result's RMS against the ideal impedance [mm]
-        rms = d.get("rms_error_vs_ideal_m")
-        return f(None if rms is None else 1000 * rms, 2)
+        return mm(d.get("rms_error_vs_ideal_m"))
     for r in rows:
         md.append(f"| {r[0]} | {r[1]} | {r[2]:g} | {r[3]:g} | {f(r[4])} | {f(r[5])} | {f(r[6])} | {f(r[7])} | "
-                  f"{f(None if r[8] is None else 1000 * r[8], 2)} | {f(None if r[9] is None else 1000 * r[9], 2)} | "
+                  f"{mm(r[8])} | {mm(r[9])} | "
                   f"{f(r[10], 2)} | {f(r[11], 2)} | {f(r[12])} | {f(r[13])} | {f(r[14], 3)} | {f(r[15], 3)} | "
                   f"{r[16]} | {r[17]} | {r[18]} | {f(r[19], 2)} |")
     if base_rows:
