@@ -1,4 +1,4 @@
-"""python -m sim_target --robot {planar3,lwa3} --bus SPEC [--scenario S] [--lockstep|--realtime] [--seed N] [--out TRUTH.mcap]
+"""python -m sim_target --robot {planar3,lwa3} --bus SPEC [--scenario S] [--lockstep|--realtime] [--seed N] [--out TRUTH.mcap] [--trace T.npz]
 
 Runs every node of the arm (joints + F/T sensor) in one process until SIGTERM/SIGINT.
 Exit codes: 0 done, 2 bad input, 1 runtime fault.
@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import signal
 import sys
 
@@ -39,6 +40,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="emulate wire time at the scenario's bit rate (also bus.wire_time in the scenario)")
     ap.add_argument("--no-rt", action="store_true",
                     help="real-time mode without SCHED_FIFO/affinity/mlockall (they are used when permitted)")
+    ap.add_argument("--trace", metavar="FILE.npz",
+                    help="real time: write when each SYNC arrived and was answered (the last 262,144) and the "
+                         "loop's pauses over 10 ms to this file at exit (sim_target.runner.SyncTrace)")
     ap.add_argument("--cycles", type=int, default=0, help="exit after this many SYNCs (0 = until signalled)")
     args = ap.parse_args(argv)
     from logformat.split import Split
@@ -69,9 +73,21 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     from sim_target.arm import SimArm
     from sim_target.runner import SimRunner
+    trace_file = None
+    if args.trace and lockstep:
+        print("sim_target: --trace records real-time runs only; ignored in lock-step", file=sys.stderr)
+    elif args.trace:
+        try:  # opened now: a path that cannot be written is said before the run, not after it
+            trace_file = open(args.trace, "wb")
+        except OSError as exc:
+            print(f"sim_target: cannot write --trace {args.trace}: {exc.strerror}", file=sys.stderr)
+            return 2
     try:
         bus = open_bus(spec, fd=scenario.bus.fd)
     except BusError as exc:
+        if trace_file is not None:  # nothing was run: no empty trace left behind
+            trace_file.close()
+            os.unlink(args.trace)
         print(f"sim_target: {exc}", file=sys.stderr)
         return 2
     arm = SimArm(scenario, lockstep=lockstep)
@@ -84,11 +100,17 @@ def main(argv: list[str] | None = None) -> int:
                                     n_joints=scenario.robot.dof)
         except OSError as exc:
             bus.shutdown()
+            if trace_file is not None:
+                trace_file.close()
+                os.unlink(args.trace)
             print(f"sim_target: cannot write --out {args.out}: {exc.strerror}", file=sys.stderr)
             return 2
     # its own process in real time: it may poll for the SYNC (SimRunner.SYNC_SPIN_NS)
     runner = SimRunner(bus, arm, wire_time=True if args.wire_time else None,
                        sync_spin_ns=SimRunner.SYNC_SPIN_NS if not lockstep and not args.no_rt else None)
+    if trace_file is not None:
+        from sim_target.runner import SyncTrace
+        runner.trace = SyncTrace()
     signal.signal(signal.SIGTERM, lambda *_: runner.stop_event.set())
     signal.signal(signal.SIGINT, lambda *_: runner.stop_event.set())
     print(f"sim_target: {args.robot} with nodes {', '.join(map(str, scenario.robot.joint_ids))} "
@@ -97,7 +119,6 @@ def main(argv: list[str] | None = None) -> int:
           + f" on {spec} ({'lock-step' if lockstep else 'real-time'})",
           flush=True)
     if not lockstep and not args.no_rt:
-        import os
         from realtime import background_cpu, setup_realtime
         # below the daemon's priority 80 and off the loop's CPU (realtime.loop_cpu)
         bg = background_cpu()
@@ -121,6 +142,13 @@ def main(argv: list[str] | None = None) -> int:
         print("sim_target: frames " + json.dumps({"in": runner.frames_in, "out": runner.frames_out,
                                                   "send_errors": runner.send_errors,
                                                   "first_send_error": runner.first_send_error}), flush=True)
+        if trace_file is not None:
+            try:
+                with trace_file:
+                    runner.trace.save(trace_file)
+                print(f"sim_target: wrote the SYNC trace to {args.trace}", flush=True)
+            except OSError as exc:
+                print(f"sim_target: writing --trace {args.trace} failed: {exc.strerror}", file=sys.stderr, flush=True)
         if not gc.isenabled():  # what the collector would have found: cyclic garbage of the loop
             print(f"sim_target: garbage collector: {gc.collect()} unreachable objects at the end "
                   "(off in the loop)", flush=True)

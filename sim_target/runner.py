@@ -58,6 +58,54 @@ class StepTimes:
         return out
 
 
+class SyncTrace:
+    """Real time: where the sim's time went around a fault, for an after-the-fact look
+    (``python -m sim_target --trace FILE``, ``benchmarks/bench_realtime.py``). Fixed memory:
+    - the last ``size`` SYNCs: when each arrived (the sim's clock, CLOCK_MONOTONIC [ns], the
+      clock every process of a run shares) and when its TPDOs were out;
+    - every pause of the sim's loop longer than ``pause_ns`` (the first ``max_pauses``): the
+      loop's wait (``recv`` with a timeout) returned, a frame or its timeout, later than
+      ``pause_ns`` after it last returned (the frames' handling in between included), as
+      [last return, pause ns, a frame came]. The wait never blocks longer than the poll
+      interval (<= 5 ms), so a longer pause is the process held up (not scheduled, blocked
+      in a call, or busy that long), not a quiet bus.
+    Told apart at a fault: SYNCs that stopped arriving while the loop ran (the master's or
+    the delivery's), a loop that stopped running (the sim's), answers that left late."""
+
+    def __init__(self, size: int = 1 << 18, pause_ns: int = 10_000_000, max_pauses: int = 10_000):
+        self.size = size
+        self.pause_ns = pause_ns
+        self.max_pauses = max_pauses
+        self.arrived = np.zeros(size, dtype=np.int64)
+        self.answered = np.zeros(size, dtype=np.int64)
+        self.n = 0
+        self.pauses: list[list[int]] = []
+        self.pauses_total = 0
+        self.last_return_ns: int | None = None
+
+    def loop_return(self, now_ns: int, frame: bool) -> None:
+        last, self.last_return_ns = self.last_return_ns, now_ns
+        if last is not None and now_ns - last > self.pause_ns:
+            self.pauses_total += 1
+            if len(self.pauses) < self.max_pauses:
+                self.pauses.append([last, now_ns - last, int(frame)])
+
+    def sync(self, arrived_ns: int, answered_ns: int) -> None:
+        i = self.n % self.size
+        self.arrived[i] = arrived_ns
+        self.answered[i] = answered_ns
+        self.n += 1
+
+    def save(self, file) -> None:
+        """To ``file`` (a path or a binary file), numpy's ``.npz``: ``arrived``/``answered`` [ns] oldest first, ``pauses`` (k x 3),
+        ``syncs_total``, ``pauses_total``, ``pause_ns``."""
+        k = min(self.n, self.size)
+        order = (np.arange(k) + (self.n - k)) % self.size
+        np.savez(file, arrived=self.arrived[order], answered=self.answered[order],
+                 pauses=np.array(self.pauses, dtype=np.int64).reshape(-1, 3),
+                 syncs_total=self.n, pauses_total=self.pauses_total, pause_ns=self.pause_ns)
+
+
 class SimRunner:
     SYNC_SPIN_NS = 300_000
     """real time, a target in its own process (``python -m sim_target`` passes it as
@@ -104,6 +152,8 @@ class SimRunner:
         self.fd = arm.fd
         self.times = StepTimes()
         """the sim side's per-cycle budget (``python -m sim_target`` prints its summary)"""
+        self.trace: SyncTrace | None = None
+        """real time, when set: the SYNCs' arrivals and answers and the loop's pauses"""
         self._thread: threading.Thread | None = None
 
     def _send(self, frames, *, answer: bool = False) -> None:
@@ -155,8 +205,11 @@ class SimRunner:
         recv = self.bus.recv
         times, perf = self.times, time.perf_counter_ns
         spin = self.sync_spin_ns
+        trace = self.trace if not arm.lockstep else None
         while not self.stop_event.is_set() and not (until and until()):
             msg = recv(self._recv_timeout(period, spin) if spin else self.poll_s)
+            if trace is not None:
+                trace.loop_return(self.clock(), msg is not None)
             # drain everything that is queued before any watchdog looks at the time: frames
             # that arrived in time but waited for this process are not "missing"
             while msg is not None:
@@ -191,6 +244,8 @@ class SimRunner:
                     self._send(out, answer=True)
                     t1 = perf()
                     if is_sync:
+                        if trace is not None:
+                            trace.sync(now, self.clock())
                         times.add("answer", t1 - t0)
                         times.add("answer_nodes", tn - t0)
                         times.add("answer_sends", t1 - tn)

@@ -118,3 +118,74 @@ def test_truth_writer_starts_its_child_at_once_when_told_the_joints_and_refuses_
     assert first.close() and len(first.paths) >= 1
     with pytest.raises(FileExistsError, match=r"parts of an earlier run exist"):
         TruthWriter(tmp_path / "run.mcap", split=split, run_id="b", n_joints=3)
+
+
+def test_sync_trace_keeps_the_last_syncs_oldest_first_and_every_long_pause(tmp_path):
+    from sim_target.runner import SyncTrace
+    t = SyncTrace(size=4, pause_ns=10_000_000, max_pauses=2)
+    for k in range(6):  # the first two fall out of the ring
+        t.sync(1000 * k, 1000 * k + 300)
+    # the loop's wait returned at 0, 5, 20 (a 15 ms pause, a frame), 30 (10 ms: not over),
+    # 45 (15 ms, a timeout) and 60 ms (kept in the total only: max_pauses)
+    for now_ms, frame in ((0, False), (5, False), (20, True), (30, False), (45, False), (60, True)):
+        t.loop_return(now_ms * 1_000_000, frame)
+    t.save(tmp_path / "t.npz")
+    with np.load(tmp_path / "t.npz") as z:
+        assert z["arrived"].tolist() == [2000, 3000, 4000, 5000]
+        assert (z["answered"] - z["arrived"]).tolist() == [300] * 4
+        assert z["pauses"].tolist() == [[5_000_000, 15_000_000, 1], [30_000_000, 15_000_000, 0]]
+        assert int(z["syncs_total"]) == 6 and int(z["pauses_total"]) == 3 and int(z["pause_ns"]) == 10_000_000
+
+
+def test_a_real_time_runner_traces_each_sync_when_it_arrived_and_when_it_was_answered():
+    """The trace's arrival is the sim's clock when the SYNC came out of the bus, its answer
+    the clock once the TPDOs were sent (a fake clock: one microsecond per reading)."""
+    import itertools
+
+    import can
+
+    from sim_target.runner import SyncTrace
+    scen = load_scenario("planar-ideal", ())
+    arm = SimArm(scen, lockstep=False)
+    sim_bus, master = open_bus("virtual:trace"), open_bus("virtual:trace")
+    clock = itertools.count(0, 1000).__next__
+    runner = SimRunner(sim_bus, arm, clock=clock)
+    runner.trace = SyncTrace()
+    sent_at = []
+    real_send = runner._send
+
+    def send(frames, *, answer=False):
+        real_send(frames, answer=answer)
+        sent_at.append(clock())
+    runner._send = send
+    try:
+        master.send(can.Message(arbitration_id=0x000, data=bytes([0x01, 0]), is_extended_id=False))
+        for _ in range(3):
+            master.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+        runner.run(until=lambda: arm.cycles >= 3)
+        while (m := master.recv(0.0)) is not None:
+            assert m.arbitration_id != 0x080
+    finally:
+        sim_bus.shutdown()
+        master.shutdown()
+    tr = runner.trace
+    assert tr.n == 3
+    arrived, answered = tr.arrived[:3], tr.answered[:3]
+    assert np.all(np.diff(arrived) > 0) and np.all(answered > arrived)
+    # each answer is read after its TPDOs' send returned, and before the next frame's handling
+    assert all(any(a < s <= b for s in sent_at) for a, b in zip(arrived, answered))
+    assert tr.pauses == []  # a fake microsecond clock never pauses 10 ms
+
+
+def test_sim_refuses_a_trace_it_cannot_write_before_it_starts_and_leaves_none_when_it_cannot(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "sim_target", "--robot", "planar3", "--bus", "socketcan:vcan0",
+                        "--realtime", "--no-rt", "--trace", str(tmp_path / "no-dir" / "t.npz")],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert f"cannot write --trace {tmp_path / 'no-dir' / 't.npz'}: No such file or directory" in r.stderr
+    # a bus that cannot open: exit 2 and no empty trace file left behind
+    r = subprocess.run([sys.executable, "-m", "sim_target", "--robot", "planar3", "--bus", "socketcan:hilnosuch0",
+                        "--realtime", "--no-rt", "--trace", str(tmp_path / "t.npz")],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "hilnosuch0" in r.stderr, r.stderr
+    assert not (tmp_path / "t.npz").exists()
