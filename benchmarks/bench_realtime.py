@@ -23,6 +23,13 @@ Per run, from the daemon's own log (``/loop/timing``, one record per cycle):
   share of all cycles whose window a stall overlaps;
 - frames lost where the stack cannot see it: the sim's failed sends, the kernel's UDP drop
   counters in the namespace and its softnet drops and receive-budget squeezes (machine-wide).
+- the sim's own record (``sim_target --trace``, ``SyncTrace``): each cycle's SYNC delivery (the
+  daemon's wake to its arrival at the sim) and the sim's answer, over all cycles and over the
+  stack's own stale cycles; the sim's loop pauses over 10 ms, and those the probes did not see
+  (less than half covered by a probe-seen stall); at a fault, the 100 ms before it: the
+  daemon's SYNCs, the sim's arrivals, its longest gap and its pauses.
+With ``--out-dir`` the logs, the sim's traces (``runK.simtrace.npz``) and what the orchestrator
+said (``runK.json``, the probes' stalls among it) are kept.
 At the end the medians over the runs. Take it on an idle machine; the figures say what the
 run saw, nothing is assumed.
 """
@@ -69,8 +76,73 @@ def explained(t_ns: np.ndarray, stalls: list, before_ns: int, after_ns: int) -> 
     return ((s[None, :, 0] <= hi[:, None]) & (s[None, :, 1] >= lo[:, None])).any(axis=1)
 
 
+def _covered(lo: int, hi: int, stalls: list) -> int:
+    """How much of [lo, hi] [ns] the probe-seen stalls ([cpu, due, late], any CPU) cover."""
+    iv = sorted((max(lo, due), min(hi, due + late)) for _, due, late in stalls if due < hi and due + late > lo)
+    total, end = 0, lo
+    for a, b in iv:
+        a = max(a, end)
+        if b > a:
+            total, end = total + b - a, b
+    return total
+
+
+def trace_figures(cyc: np.ndarray, trace, period_ns: int, rx_deadline_ns: int, stale_stack: np.ndarray,
+                  faulted: bool, stalls: list) -> dict:
+    """The daemon's cycles against the sim's own record of them (``SyncTrace``): each cycle's
+    SYNC matched to the first arrival at the sim after its deadline (within a period);
+    ``delivery`` = that arrival - the daemon's wake (the SYNC goes out right after it),
+    ``answer`` = the sim's TPDOs out - the arrival. For the stack's own stale cycles (no
+    probe-seen stall) the same, and how many the sim never saw a SYNC for. The sim's loop
+    pauses over 10 ms (held up, not waiting). At a fault: the 100 ms before the last logged
+    cycle, the daemon's SYNCs and the sim's arrivals in it, and the sim's longest gap."""
+    arrived, answered = trace["arrived"], trace["answered"]
+    pauses = trace["pauses"]
+    sent = cyc[:, 0] + cyc[:, 3]
+    i = np.searchsorted(arrived, cyc[:, 0])
+    ok = i < len(arrived)
+    ok[ok] &= arrived[i[ok]] < cyc[ok, 0] + period_ns
+    ok &= cyc[:, 0] >= (arrived[0] if len(arrived) else np.inf)  # the ring's oldest SYNC onwards
+    delivery = (arrived[i[ok]] - sent[ok]) / 1e3
+    answer = (answered[i[ok]] - arrived[i[ok]]) / 1e3
+    q = lambda a: {"p50": round(float(np.percentile(a, 50)), 1), "p99": round(float(np.percentile(a, 99)), 1),  # noqa: E731
+                   "max": round(float(a.max()), 1)} if len(a) else None
+    st = stale_stack & (cyc[:, 0] >= (arrived[0] if len(arrived) else np.inf))
+    st_ok = ok & st
+    out = {"cycles_matched": int(ok.sum()), "sync_delivery_us": q(delivery), "answer_us": q(answer),
+           "stale_stack": {"cycles": int(st.sum()), "sim_saw_no_sync": int((st & ~ok).sum()),
+                           "delivery_us": q((arrived[i[st_ok]] - sent[st_ok]) / 1e3),
+                           "answer_us": q((answered[i[st_ok]] - arrived[i[st_ok]]) / 1e3)},
+           "sim_loop_pauses": int(trace["pauses_total"]),
+           "sim_loop_pause_longest_ms": round(float(pauses[:, 1].max()) / 1e6, 2) if len(pauses) else 0.0}
+    # a pause the probes did not see: less than half of it covered by a probe-seen stall
+    # (any CPU); the sim was held up while a SCHED_FIFO 90 thread ran on every CPU
+    cover = np.array([_covered(p0, p0 + n, stalls) / n for p0, n, _ in pauses.tolist()])
+    unseen = pauses[cover < 0.5] if len(pauses) else pauses
+    out["sim_loop_pauses_unseen"] = int(len(unseen))
+    out["sim_loop_pause_unseen_longest_ms"] = round(float(unseen[:, 1].max()) / 1e6, 2) if len(unseen) else 0.0
+    if faulted and len(cyc):
+        t_end = int(cyc[-1, 0])
+        lo, hi = t_end - 100_000_000, t_end + 2 * period_ns
+        win = arrived[(arrived >= lo) & (arrived < hi)]
+        gaps = np.diff(np.concatenate(([lo], win, [hi])))
+        k = int(np.argmax(gaps))
+        over = [p for p in pauses.tolist() if p[0] < hi and p[0] + p[1] > lo]
+        out["fault"] = {
+            "daemon_syncs_100ms": int(((cyc[:, 0] >= lo) & (cyc[:, 0] <= t_end)).sum()),
+            "sim_syncs_100ms": int(len(win)),
+            "sim_longest_sync_gap_ms": round(float(gaps[k]) / 1e6, 2),
+            "gap_starts_ms_before_last_cycle": round((t_end - (lo if k == 0 else int(win[k - 1]))) / 1e6, 2),
+            # [ms before the last cycle, length ms, a frame ended it, ms of it the probes saw stalled]
+            "sim_loop_pauses": [[round((t_end - p[0]) / 1e6, 2), round(p[1] / 1e6, 2), p[2],
+                                 round(_covered(p[0], p[0] + p[1], stalls) / 1e6, 2)] for p in over],
+            "daemon_wake_late_max_ms": round(float(cyc[cyc[:, 0] >= lo, 3].max()) / 1e6, 2),
+        }
+    return out
+
+
 def one_run(scenario: str, out: Path, duration: float, threshold_us: int) -> dict:
-    env = dict(os.environ, PROBE_THRESHOLD_US=str(threshold_us))
+    env = dict(os.environ, PROBE_THRESHOLD_US=str(threshold_us), SIM_TRACE=str(out.with_suffix(".simtrace.npz")))
     r = subprocess.run(["unshare", "-n", sys.executable, str(ROOT / "tests" / "netns_orchestrate.py"), scenario,
                         str(out), str(duration), "realtime", "none"],
                        capture_output=True, text=True, timeout=duration + 300, env=env)
@@ -98,6 +170,12 @@ def figures(res: dict, log: Path, period_ns: int, rx_deadline_ns: int) -> dict:
         t_end = int(cyc[-1, 0])
         before_fault = round(max((late for _, due, late in res["stalls"]
                                   if t_end - 300_000_000 <= due + late and due <= t_end + 5_000_000), default=0) / 1e6, 2)
+    trace_path = log.with_suffix(".simtrace.npz")
+    trace = None
+    if trace_path.exists():
+        with np.load(trace_path) as z:
+            trace = trace_figures(cyc, z, period_ns, rx_deadline_ns, stale.copy() & ~_full(ex_stale, stale),
+                                  fault is not None, res["stalls"])
     return {
         "completed": res["rc"] == 0, "fault": fault, "cycles": n, "stall_before_fault_ms": before_fault,
         "rx_us": {"p50": round(float(p50), 1), "p99": round(float(p99), 1), "p99.9": round(float(p999), 1)},
@@ -126,7 +204,15 @@ def figures(res: dict, log: Path, period_ns: int, rx_deadline_ns: int) -> dict:
         "kernel_net": res.get("kernel_net"),
         "probe_stalls": len(res["stalls"]),
         "probe_longest_ms": round(max((late for _, _, late in res["stalls"]), default=0) / 1e6, 2),
+        "sim_trace": trace,
     }
+
+
+def _full(sub: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``sub`` (one value per True of ``mask``) spread back over all of ``mask``'s cycles."""
+    out = np.zeros(len(mask), dtype=bool)
+    out[mask] = sub
+    return out
 
 
 def main(argv=None) -> int:
@@ -155,11 +241,14 @@ def main(argv=None) -> int:
         res = one_run(a.scenario, log, a.duration, a.probe_threshold_us)
         if not log.exists():
             raise SystemExit(f"bench_realtime: run {k}: no log ({res['stderr'].strip()[-1000:]})")
+        if a.out_dir:  # what the orchestrator said (the probes' stalls among it), for a later look
+            (out_dir / f"run{k}.json").write_text(json.dumps(res))
         row = figures(res, log, period, rx_deadline)
         rows.append(row)
         print(json.dumps({"run": k, **row}), flush=True)
         if not a.out_dir:
             log.unlink()
+            log.with_suffix(".simtrace.npz").unlink(missing_ok=True)
     med = lambda key: float(np.median([r[key] for r in rows]))  # noqa: E731
     print(json.dumps({"median_of": len(rows), "completed": sum(r["completed"] for r in rows),
                       "rx_p99_of_period": med("rx_p99_of_period"), "stale_uses_per_10k": med("stale_uses_per_10k"),

@@ -118,8 +118,9 @@ def main() -> int:
     env = dict(os.environ, PYTHONPATH=ROOT)
     probes = start_probes(env)
     robot = "planar3" if scenario.startswith("planar") else "lwa3"
+    trace = ["--trace", os.environ["SIM_TRACE"]] if os.environ.get("SIM_TRACE") else []  # SyncTrace
     sim = subprocess.Popen([sys.executable, "-m", "sim_target", "--robot", robot, "--bus", bus,
-                            "--scenario", scenario, f"--{mode}"], cwd=ROOT, env=env,
+                            "--scenario", scenario, f"--{mode}", *trace], cwd=ROOT, env=env,
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     fsize = int(os.environ.get("CTL_FSIZE_LIMIT", "0"))
 
