@@ -24,9 +24,11 @@ Per run, from the daemon's own log (``/loop/timing``, one record per cycle):
 - frames lost where the stack cannot see it: the sim's failed sends, the kernel's UDP drop
   counters in the namespace and its softnet drops and receive-budget squeezes (machine-wide).
 - the sim's own record (``sim_target --trace``, ``SyncTrace``): each cycle's SYNC delivery (the
-  daemon's wake to its arrival at the sim) and the sim's answer, over all cycles and over the
-  stack's own stale cycles; the sim's loop pauses over 10 ms, and those the probes did not see
-  (less than half covered by a probe-seen stall); at a fault, the 100 ms before it: the
+  daemon's wake to its arrival at the sim) and the sim's answer, with the part of it the
+  sim's thread did not run (its CPU time, which leaves out time the hypervisor stole),
+  over all cycles and over the stack's own stale cycles; the sim's loop pauses over 10 ms,
+  the longest part of one that no probe-seen stall covers and the share of them the sim
+  ran; the CPUs' steal time over the run (/proc/stat); at a fault, the 100 ms before it: the
   daemon's SYNCs, the sim's arrivals, its longest gap and its pauses.
 With ``--out-dir`` the logs, the sim's traces (``runK.simtrace.npz``) and what the orchestrator
 said (``runK.json``, the probes' stalls among it) are kept.
@@ -96,7 +98,7 @@ def trace_figures(cyc: np.ndarray, trace, period_ns: int, rx_deadline_ns: int, s
     probe-seen stall) the same, and how many the sim never saw a SYNC for. The sim's loop
     pauses over 10 ms (held up, not waiting). At a fault: the 100 ms before the last logged
     cycle, the daemon's SYNCs and the sim's arrivals in it, and the sim's longest gap."""
-    arrived, answered = trace["arrived"], trace["answered"]
+    arrived, answered, answer_cpu = trace["arrived"], trace["answered"], trace["answer_cpu"]
     pauses = trace["pauses"]
     sent = cyc[:, 0] + cyc[:, 3]
     i = np.searchsorted(arrived, cyc[:, 0])
@@ -109,18 +111,25 @@ def trace_figures(cyc: np.ndarray, trace, period_ns: int, rx_deadline_ns: int, s
                    "max": round(float(a.max()), 1)} if len(a) else None
     st = stale_stack & (cyc[:, 0] >= (arrived[0] if len(arrived) else np.inf))
     st_ok = ok & st
+    # the answer's wall time the sim's thread did not run (CPU time excludes time the
+    # hypervisor stole, on a guest that accounts it, and time other tasks had the CPU)
+    held = lambda j: (answered[j] - arrived[j] - answer_cpu[j]) / 1e3  # noqa: E731
     out = {"cycles_matched": int(ok.sum()), "sync_delivery_us": q(delivery), "answer_us": q(answer),
+           "answer_not_running_us": q(held(i[ok])),
            "stale_stack": {"cycles": int(st.sum()), "sim_saw_no_sync": int((st & ~ok).sum()),
                            "delivery_us": q((arrived[i[st_ok]] - sent[st_ok]) / 1e3),
-                           "answer_us": q((answered[i[st_ok]] - arrived[i[st_ok]]) / 1e3)},
+                           "answer_us": q((answered[i[st_ok]] - arrived[i[st_ok]]) / 1e3),
+                           "answer_not_running_us": q(held(i[st_ok]))},
            "sim_loop_pauses": int(trace["pauses_total"]),
            "sim_loop_pause_longest_ms": round(float(pauses[:, 1].max()) / 1e6, 2) if len(pauses) else 0.0}
-    # a pause the probes did not see: less than half of it covered by a probe-seen stall
-    # (any CPU); the sim was held up while a SCHED_FIFO 90 thread ran on every CPU
-    cover = np.array([_covered(p0, p0 + n, stalls) / n for p0, n, _ in pauses.tolist()])
-    unseen = pauses[cover < 0.5] if len(pauses) else pauses
-    out["sim_loop_pauses_unseen"] = int(len(unseen))
-    out["sim_loop_pause_unseen_longest_ms"] = round(float(unseen[:, 1].max()) / 1e6, 2) if len(unseen) else 0.0
+    # the part of each pause no probe-seen stall (any CPU) covers: the sim held up while a
+    # SCHED_FIFO 90 thread ran on every CPU, or busy (a pause ends with the handling of what
+    # queued up meanwhile: after a 10 ms stall a few SYNCs' answers and a catch-up, ~1-3 ms)
+    uncovered = np.array([n - _covered(p0, p0 + n, stalls) for p0, n, *_ in pauses.tolist()], dtype=np.int64)
+    out["sim_loop_pause_uncovered_max_ms"] = round(float(uncovered.max()) / 1e6, 2) if len(uncovered) else 0.0
+    out["sim_loop_pauses_uncovered_over_5ms"] = int((uncovered > 5_000_000).sum())
+    # of all the pauses' time, the share the sim's thread ran (busy) rather than not (held up)
+    out["sim_loop_pauses_cpu_share"] = round(float(pauses[:, 3].sum() / pauses[:, 1].sum()), 3) if len(pauses) else None
     if faulted and len(cyc):
         t_end = int(cyc[-1, 0])
         lo, hi = t_end - 100_000_000, t_end + 2 * period_ns
@@ -132,9 +141,10 @@ def trace_figures(cyc: np.ndarray, trace, period_ns: int, rx_deadline_ns: int, s
             "daemon_syncs_100ms": int(((cyc[:, 0] >= lo) & (cyc[:, 0] <= t_end)).sum()),
             "sim_syncs_100ms": int(len(win)),
             "sim_longest_sync_gap_ms": round(float(gaps[k]) / 1e6, 2),
-            "gap_starts_ms_before_last_cycle": round((t_end - (lo if k == 0 else int(win[k - 1]))) / 1e6, 2),
-            # [ms before the last cycle, length ms, a frame ended it, ms of it the probes saw stalled]
-            "sim_loop_pauses": [[round((t_end - p[0]) / 1e6, 2), round(p[1] / 1e6, 2), p[2],
+            "gap_starts_ms_after_last_cycle": round(((lo if k == 0 else int(win[k - 1])) - t_end) / 1e6, 2),
+            # [ms after the last cycle, length ms, a frame ended it, ms of it the sim's thread
+            # ran, ms of it the probes saw stalled]
+            "sim_loop_pauses": [[round((p[0] - t_end) / 1e6, 2), round(p[1] / 1e6, 2), p[2], round(p[3] / 1e6, 2),
                                  round(_covered(p[0], p[0] + p[1], stalls) / 1e6, 2)] for p in over],
             "daemon_wake_late_max_ms": round(float(cyc[cyc[:, 0] >= lo, 3].max()) / 1e6, 2),
         }
@@ -201,6 +211,9 @@ def figures(res: dict, log: Path, period_ns: int, rx_deadline_ns: int) -> dict:
         # frames lost where no process of the stack sees it: the sim's failed sends, and
         # the kernel's UDP drops (this namespace) and softnet drops / deferrals (the machine)
         "sim_send_errors": (res.get("sim_frames") or {}).get("send_errors"),
+        # time the hypervisor ran something else while this guest wanted the CPU, per CPU over
+        # the run (/proc/stat, 10 ms ticks): the short thefts no probe sees among them
+        "steal_ms": res.get("steal_ms"),
         "kernel_net": res.get("kernel_net"),
         "probe_stalls": len(res["stalls"]),
         "probe_longest_ms": round(max((late for _, _, late in res["stalls"]), default=0) / 1e6, 2),

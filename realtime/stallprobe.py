@@ -21,6 +21,24 @@ import sys
 import time
 
 
+def steal_ms(proc: str = "/proc") -> dict[str, float]:
+    """Per CPU, the time the hypervisor ran something else while this guest wanted the CPU
+    [ms] (/proc/stat's steal column, in USER_HZ ticks), since boot; {} where there is no
+    /proc/stat. A probe sees a stolen stretch only when one lasts past its threshold; this
+    counts the short ones too (coarse: 10 ms ticks)."""
+    hz = os.sysconf("SC_CLK_TCK")
+    out = {}
+    try:
+        with open(f"{proc}/stat") as fh:
+            for line in fh:
+                f = line.split()
+                if f and f[0].startswith("cpu") and f[0] != "cpu" and len(f) > 8:
+                    out[f[0][3:]] = int(f[8]) * 1000 / hz
+    except OSError:
+        return {}
+    return out
+
+
 def probe(period_ns: int, threshold_ns: int, stop) -> dict:
     """Wake every ``period_ns`` until ``stop()``; relative deadlines, so a stall is one long
     wake-up, not a burst of short ones. Returns the wake count, the longest lateness and

@@ -62,13 +62,17 @@ class SyncTrace:
     """Real time: where the sim's time went around a fault, for an after-the-fact look
     (``python -m sim_target --trace FILE``, ``benchmarks/bench_realtime.py``). Fixed memory:
     - the last ``size`` SYNCs: when each arrived (the sim's clock, CLOCK_MONOTONIC [ns], the
-      clock every process of a run shares) and when its TPDOs were out;
+      clock every process of a run shares), when its TPDOs were out, and the CPU time the
+      sim's thread got in between (CLOCK_THREAD_CPUTIME_ID [ns]: on a guest kernel with
+      paravirt steal accounting, time the hypervisor took the CPU away is not counted, so
+      a slow answer with little CPU time was held up, one with all of it was slow work);
     - every pause of the sim's loop longer than ``pause_ns`` (the first ``max_pauses``): the
       loop's wait (``recv`` with a timeout) returned, a frame or its timeout, later than
       ``pause_ns`` after it last returned (the frames' handling in between included), as
-      [last return, pause ns, a frame came]. The wait never blocks longer than the poll
-      interval (<= 5 ms), so a longer pause is the process held up (not scheduled, blocked
-      in a call, or busy that long), not a quiet bus.
+      [last return, pause ns, a frame came, the thread's CPU time in it ns]. The wait never
+      blocks longer than the poll interval (<= 5 ms), so a longer pause is the process held
+      up (not scheduled, blocked in a call) or busy that long, not a quiet bus; the CPU
+      time tells the two apart.
     Told apart at a fault: SYNCs that stopped arriving while the loop ran (the master's or
     the delivery's), a loop that stopped running (the sim's), answers that left late."""
 
@@ -78,31 +82,39 @@ class SyncTrace:
         self.max_pauses = max_pauses
         self.arrived = np.zeros(size, dtype=np.int64)
         self.answered = np.zeros(size, dtype=np.int64)
+        self.answer_cpu = np.zeros(size, dtype=np.int64)
         self.n = 0
         self.pauses: list[list[int]] = []
         self.pauses_total = 0
         self.last_return_ns: int | None = None
+        self.last_return_cpu_ns = 0
 
-    def loop_return(self, now_ns: int, frame: bool) -> None:
+    def loop_return(self, now_ns: int, frame: bool, cpu_ns: int) -> None:
+        """The loop's wait returned at ``now_ns`` (the thread's CPU time then: ``cpu_ns``)."""
         last, self.last_return_ns = self.last_return_ns, now_ns
+        last_cpu, self.last_return_cpu_ns = self.last_return_cpu_ns, cpu_ns
         if last is not None and now_ns - last > self.pause_ns:
             self.pauses_total += 1
             if len(self.pauses) < self.max_pauses:
-                self.pauses.append([last, now_ns - last, int(frame)])
+                self.pauses.append([last, now_ns - last, int(frame), cpu_ns - last_cpu])
 
-    def sync(self, arrived_ns: int, answered_ns: int) -> None:
+    def sync(self, arrived_ns: int, answered_ns: int, cpu_ns: int) -> None:
+        """A SYNC that arrived at ``arrived_ns`` was answered at ``answered_ns`` with
+        ``cpu_ns`` of the thread's CPU time in between."""
         i = self.n % self.size
         self.arrived[i] = arrived_ns
         self.answered[i] = answered_ns
+        self.answer_cpu[i] = cpu_ns
         self.n += 1
 
     def save(self, file) -> None:
-        """To ``file`` (a path or a binary file), numpy's ``.npz``: ``arrived``/``answered`` [ns] oldest first, ``pauses`` (k x 3),
-        ``syncs_total``, ``pauses_total``, ``pause_ns``."""
+        """To ``file`` (a path or a binary file), numpy's ``.npz``: ``arrived``/``answered``/
+        ``answer_cpu`` [ns] oldest first, ``pauses`` (k x 4), ``syncs_total``, ``pauses_total``,
+        ``pause_ns``."""
         k = min(self.n, self.size)
         order = (np.arange(k) + (self.n - k)) % self.size
-        np.savez(file, arrived=self.arrived[order], answered=self.answered[order],
-                 pauses=np.array(self.pauses, dtype=np.int64).reshape(-1, 3),
+        np.savez(file, arrived=self.arrived[order], answered=self.answered[order], answer_cpu=self.answer_cpu[order],
+                 pauses=np.array(self.pauses, dtype=np.int64).reshape(-1, 4),
                  syncs_total=self.n, pauses_total=self.pauses_total, pause_ns=self.pause_ns)
 
 
@@ -206,10 +218,12 @@ class SimRunner:
         times, perf = self.times, time.perf_counter_ns
         spin = self.sync_spin_ns
         trace = self.trace if not arm.lockstep else None
+        cpu = time.thread_time_ns
+        cpu0 = 0
         while not self.stop_event.is_set() and not (until and until()):
             msg = recv(self._recv_timeout(period, spin) if spin else self.poll_s)
             if trace is not None:
-                trace.loop_return(self.clock(), msg is not None)
+                trace.loop_return(self.clock(), msg is not None, cpu())
             # drain everything that is queued before any watchdog looks at the time: frames
             # that arrived in time but waited for this process are not "missing"
             while msg is not None:
@@ -238,6 +252,8 @@ class SimRunner:
                             # answer would leave the master with
                             gap_commands = arm.commands()
                     self.frames_in += 1
+                    if trace is not None and is_sync:
+                        cpu0 = cpu()
                     t0 = perf()
                     out = arm.handle(msg.arbitration_id, bytes(msg.data), now, rtr=msg.is_remote_frame)
                     tn = perf()
@@ -245,7 +261,7 @@ class SimRunner:
                     t1 = perf()
                     if is_sync:
                         if trace is not None:
-                            trace.sync(now, self.clock())
+                            trace.sync(now, self.clock(), cpu() - cpu0)
                         times.add("answer", t1 - t0)
                         times.add("answer_nodes", tn - t0)
                         times.add("answer_sends", t1 - tn)

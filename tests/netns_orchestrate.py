@@ -18,6 +18,7 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 from realtime.netns import kernel_net_counters, kernel_net_delta, prepare_private_netns  # noqa: E402
+from realtime.stallprobe import steal_ms  # noqa: E402
 
 
 class Injector:
@@ -114,6 +115,7 @@ def main() -> int:
     extra = sys.argv[6:]
     prepare_private_netns()
     net_before = kernel_net_counters()
+    steal_before = steal_ms()
     bus = "udp_multicast:239.74.163.2"
     env = dict(os.environ, PYTHONPATH=ROOT)
     probes = start_probes(env)
@@ -187,6 +189,7 @@ def main() -> int:
         sim_out, sim_err = sim.communicate()
     extra_out.update(stop_probes(probes))
     extra_out["kernel_net"] = kernel_net_delta(net_before, kernel_net_counters())
+    extra_out["steal_ms"] = {cpu: round(v - steal_before.get(cpu, 0.0), 1) for cpu, v in steal_ms().items()}
     syncs = [int(ln.split()[1]) for ln in sim_out.splitlines() if ln.startswith("sim_target: ") and
              ln.endswith(" SYNCs received")]
     sim_timing = [json.loads(ln[len("sim_target: timing "):]) for ln in sim_out.splitlines()
