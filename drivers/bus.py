@@ -256,6 +256,16 @@ def send_frame(bus: can.BusABC, frame, fd: bool = False) -> None:
         raise BusError(f"send of 0x{frame.cob_id:03X} [{frame.data.hex()}] failed: {exc}") from exc
 
 
+def echoes_own_frames(bus: can.BusABC) -> bool:
+    """Whether ``bus`` hands this process back the frames it sent: udp_multicast always
+    (every member of the group gets each datagram, the sender too: python-can leaves
+    IP_MULTICAST_LOOP on, which is how processes on one host hear each other); the
+    in-process virtual bus when opened with ``receive_own_messages``; socketcan never as
+    :func:`open_bus` opens it (CAN_RAW_RECV_OWN_MSGS off, python-can's default)."""
+    from can.interfaces.udp_multicast import UdpMulticastBus
+    return isinstance(bus, UdpMulticastBus) or bool(getattr(bus, "receive_own_messages", False))
+
+
 def fast_recv(bus: can.BusABC):
     """A ``recv(timeout) -> Message | None`` for the master's cycle.
 

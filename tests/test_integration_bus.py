@@ -572,6 +572,43 @@ def test_own_echoed_frames_are_ignored(rig):
         echo.shutdown()
 
 
+def test_frames_a_bus_gives_back_are_logged_once_as_sent_and_another_stations_on_our_ids_as_received():
+    """udp_multicast gives the master every frame it sent back: the frame log (/can/frames,
+    ``frame_tap``) has each once, as sent, not a second time as received; on a bus that
+    does not echo, a frame of another station on one of our COB-IDs is logged as received.
+    A virtual bus with ``receive_own_messages`` stands for the echoing one."""
+    from drivers.bus import echoes_own_frames
+    scen = load_scenario("planar-ideal", ())
+    logs = {}
+    for echoing in (True, False):
+        ch = f"virtual:it-{next(_ids)}"
+        sim_bus, bus, other = open_bus(ch), open_bus(ch, receive_own_messages=echoing), open_bus(ch)
+        assert echoes_own_frames(bus) is echoing
+        runner = SimRunner(sim_bus, SimArm(scen, lockstep=True)).start()
+        drv = ArmDriver(bus, scen.robot.joint_ids, scen.robot.ft_node_id, period_ns=scen.run.period_ns, lockstep=True)
+        taps = logs[echoing] = []
+        drv.frame_tap = lambda t, cob, data, tx: taps.append((cob, bytes(data), tx))
+        try:
+            drv.bring_up()
+            for _ in range(5):
+                drv.sync(); drv.collect(); drv.send_torques([0.0] * 3)  # noqa: E702
+            other.send(can.Message(arbitration_id=COB_SYNC, data=b"\xf0", is_extended_id=False))
+            drv.sync(); drv.collect()  # noqa: E702
+        finally:
+            runner.stop()
+            for b in (sim_bus, bus, other):
+                b.shutdown()
+        if echoing:
+            assert drv.stats.echo_ignored >= sum(tx for *_, tx in taps)
+    received_on_ours = {e: [(cob, data) for cob, data, tx in taps if not tx and cob in drv._own]
+                        for e, taps in logs.items()}
+    assert received_on_ours == {True: [], False: [(COB_SYNC, b"\xf0")]}
+    # the same frames sent either way (the master's heartbeat left out: it goes by the wall clock)
+    hb = heartbeat_cob(MASTER_NODE_ID)
+    sent = {e: [(cob, data) for cob, data, tx in taps if tx and cob != hb] for e, taps in logs.items()}
+    assert sent[True] == sent[False] and len(sent[True]) > 30
+
+
 def test_the_sim_target_polls_for_the_sync_only_around_its_due_time():
     """SimRunner.SYNC_SPIN_NS (a target in its own process, real time): recv blocks until
     the spin window before the next SYNC is due, polls (timeout 0) from then to three spins

@@ -73,6 +73,11 @@ class CyclicExchange:
         """Handle one received frame. Returns its slot among the TPDOs a cycle waits for
         (joint i's TPDO1: i; the F/T TPDO1: ``_ft_force_slot``; the F/T TPDO2:
         ``_ft_torque_slot``; the CAN FD arm hub's TPDO: ``_hub_slot``), None for any other frame."""
+        if self._echoes and msg.arbitration_id in self._own and not msg.is_error_frame:
+            # our own frame given back by the bus (udp_multicast): already logged as sent,
+            # neither a received frame nor traffic of another station
+            self.stats.echo_ignored += 1
+            return None
         if self.frame_tap is not None:
             self.frame_tap(now, msg.arbitration_id, bytes(msg.data), False)
         if msg.is_error_frame:
@@ -117,7 +122,9 @@ class CyclicExchange:
                 self._sw[j] = c.decode_joint_tpdo2(data).statusword
                 return None
             if cob in self._own:
-                self.stats.echo_ignored += 1  # our own frame echoed (udp_multicast)
+                # a bus that does not echo (socketcan, virtual): another station sent on one of
+                # our COB-IDs; logged as received and counted with the echoes
+                self.stats.echo_ignored += 1
                 self.stats.frames_rx[len(data) if len(data) <= 64 else 64] -= 1
                 return None
             kind, node = classify(cob)

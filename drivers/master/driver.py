@@ -17,7 +17,7 @@ from typing import Callable, Sequence
 import can
 import numpy as np
 
-from drivers.bus import fast_recv
+from drivers.bus import echoes_own_frames, fast_recv
 from drivers.errors import DriverError
 from drivers.master.bringup import BringUp
 from drivers.master.cyclic import CyclicExchange
@@ -140,6 +140,8 @@ class ArmDriver(BringUp, CyclicExchange):
         self._last_hb_sent = 0
         self._enabled = False
         self._recv = fast_recv(bus)
+        self._echoes = echoes_own_frames(bus)
+        """the bus gives back what we send (udp_multicast): those frames are not received ones"""
         self._seen: set[int] = set()
         self._jump_limit = [float("inf")] * n  # set from the velocity limits at bring-up
         self._send_failed_this_cycle = False
