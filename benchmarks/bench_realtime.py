@@ -1,7 +1,7 @@
 """Real time over udp_multicast, two processes, with the machine's stalls told apart.
 
     .venv/bin/python benchmarks/bench_realtime.py [--scenario lwa3-sinusoid] [--duration 300]
-        [--runs 3] [--probe-threshold-us 1000] [--out-dir DIR]
+        [--runs 3] [--probe-threshold-us 1000] [--probe-work-us 0] [--out-dir DIR]
 
 Each run is ``tests/netns_orchestrate.py`` in a private network namespace (``unshare -n``;
 never multicast in the host's): the sim target and the controller daemon as separate
@@ -30,6 +30,9 @@ Per run, from the daemon's own log (``/loop/timing``, one record per cycle):
   the longest part of one that no probe-seen stall covers and the share of them the sim
   ran; the CPUs' steal time over the run (/proc/stat); at a fault, the 100 ms before it: the
   daemon's SYNCs, the sim's arrivals, its longest gap and its pauses.
+With ``--probe-work-us``, the probes' slow-CPU gauge (``realtime.stallprobe --work-us``): of the
+stack's own stale cycles, how many a slow piece of the probes' work overlaps, beside the chance
+level, and at a fault the slow work in the 100 ms before it.
 With ``--out-dir`` the logs, the sim's traces (``runK.simtrace.npz``) and what the orchestrator
 said (``runK.json``, the probes' stalls among it) are kept.
 At the end the medians over the runs. Take it on an idle machine; the figures say what the
@@ -73,9 +76,20 @@ def explained(t_ns: np.ndarray, stalls: list, before_ns: int, after_ns: int) -> 
     """For each time: does a probe-seen stall [due, due + late] overlap [t - before, t + after]?"""
     if not len(t_ns) or not stalls:
         return np.zeros(len(t_ns), dtype=bool)
-    s = np.array([[due, due + late] for _, due, late in stalls], dtype=np.int64)
+    # the stalls merged into disjoint intervals (ends then increase): [lo, hi] overlaps one
+    # iff the first interval ending at or after lo starts at or before hi
+    merged: list[list[int]] = []
+    for a, b in sorted((due, due + late) for _, due, late in stalls):
+        if merged and a <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], b)
+        else:
+            merged.append([a, b])
+    starts, ends = np.array(merged, dtype=np.int64).T
     lo, hi = t_ns - before_ns, t_ns + after_ns
-    return ((s[None, :, 0] <= hi[:, None]) & (s[None, :, 1] >= lo[:, None])).any(axis=1)
+    i = np.searchsorted(ends, lo)
+    hit = i < len(ends)
+    hit[hit] = starts[i[hit]] <= hi[hit]
+    return hit
 
 
 def _covered(lo: int, hi: int, stalls: list) -> int:
@@ -151,8 +165,10 @@ def trace_figures(cyc: np.ndarray, trace, period_ns: int, rx_deadline_ns: int, s
     return out
 
 
-def one_run(scenario: str, out: Path, duration: float, threshold_us: int) -> dict:
+def one_run(scenario: str, out: Path, duration: float, threshold_us: int, work_us: int = 0) -> dict:
     env = dict(os.environ, PROBE_THRESHOLD_US=str(threshold_us), SIM_TRACE=str(out.with_suffix(".simtrace.npz")))
+    if work_us:
+        env["PROBE_WORK_US"] = str(work_us)
     r = subprocess.run(["unshare", "-n", sys.executable, str(ROOT / "tests" / "netns_orchestrate.py"), scenario,
                         str(out), str(duration), "realtime", "none"],
                        capture_output=True, text=True, timeout=duration + 300, env=env)
@@ -186,6 +202,19 @@ def figures(res: dict, log: Path, period_ns: int, rx_deadline_ns: int) -> dict:
         with np.load(trace_path) as z:
             trace = trace_figures(cyc, z, period_ns, rx_deadline_ns, stale.copy() & ~_full(ex_stale, stale),
                                   fault is not None, res["stalls"])
+    slow = None
+    if "slow_cpu" in res:  # the probes' slow-CPU gauge: slow work overlapping a stale cycle's window
+        sl = [[cpu, t, took] for cpu, t, took in res["slow_cpu"]]
+        st_stack = stale.copy() & ~_full(ex_stale, stale)
+        in_slow = explained(cyc[st_stack, 0], sl, period_ns, rx_deadline_ns)
+        slow = {"samples": len(sl), "work_median_us": {c: round(v / 1e3, 1) for c, v in res["probe_work_median_ns"].items()},
+                "stale_cycles_stack_in_slow_cpu": int(in_slow.sum()), "stale_cycles_stack": int(st_stack.sum()),
+                # the chance level: the share of all cycles whose window a slow sample overlaps
+                "cycles_in_slow_windows": round(float(explained(cyc[:, 0], sl, period_ns, rx_deadline_ns).mean()), 4)
+                if n else None}
+        if fault is not None and n:
+            t_end = int(cyc[-1, 0])
+            slow["before_fault_ms"] = sum(round(took / 1e6, 2) for _, t, took in sl if t_end - 100_000_000 <= t <= t_end + 25_000_000)
     return {
         "completed": res["rc"] == 0, "fault": fault, "cycles": n, "stall_before_fault_ms": before_fault,
         "rx_us": {"p50": round(float(p50), 1), "p99": round(float(p99), 1), "p99.9": round(float(p999), 1)},
@@ -218,6 +247,7 @@ def figures(res: dict, log: Path, period_ns: int, rx_deadline_ns: int) -> dict:
         "probe_stalls": len(res["stalls"]),
         "probe_longest_ms": round(max((late for _, _, late in res["stalls"]), default=0) / 1e6, 2),
         "sim_trace": trace,
+        "slow_cpu": slow,
     }
 
 
@@ -236,10 +266,13 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--probe-threshold-us", type=int, default=1000,
                     help="the probes record wake-ups later than this [us] (default 1000)")
+    ap.add_argument("--probe-work-us", type=int, default=0,
+                    help="the probes also gauge the CPU's speed with this much work per wake-up "
+                         "(realtime.stallprobe --work-us; default 0: off)")
     ap.add_argument("--out-dir", help="keep the logs here (default: a temporary directory, removed)")
     a = ap.parse_args(argv)
-    if a.runs < 1 or not a.duration > 0 or a.probe_threshold_us <= 0:
-        ap.error("--runs >= 1, --duration > 0 and --probe-threshold-us > 0 expected")
+    if a.runs < 1 or not a.duration > 0 or a.probe_threshold_us <= 0 or not 0 <= a.probe_work_us < 1000:
+        ap.error("--runs >= 1, --duration > 0, --probe-threshold-us > 0 and 0 <= --probe-work-us < 1000 expected")
     from hil.config import load_scenario
     scen = load_scenario(a.scenario)
     period = scen.run.period_ns
@@ -251,7 +284,7 @@ def main(argv=None) -> int:
     rows = []
     for k in range(a.runs):
         log = out_dir / f"run{k}.mcap"
-        res = one_run(a.scenario, log, a.duration, a.probe_threshold_us)
+        res = one_run(a.scenario, log, a.duration, a.probe_threshold_us, a.probe_work_us)
         if not log.exists():
             raise SystemExit(f"bench_realtime: run {k}: no log ({res['stderr'].strip()[-1000:]})")
         if a.out_dir:  # what the orchestrator said (the probes' stalls among it), for a later look

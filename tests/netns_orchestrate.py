@@ -69,6 +69,8 @@ def start_probes(env: dict) -> list[subprocess.Popen]:
     (``PROBE_THRESHOLD_US``: the shortest stall recorded, default the probe's own)."""
     threshold = os.environ.get("PROBE_THRESHOLD_US")
     opt = ["--threshold-us", threshold] if threshold else []
+    if os.environ.get("PROBE_WORK_US"):  # the slow-CPU gauge (realtime.stallprobe --work-us)
+        opt += ["--work-us", os.environ["PROBE_WORK_US"]]
     probes = [subprocess.Popen([sys.executable, "-m", "realtime.stallprobe", "--cpu", str(cpu), *opt], cwd=ROOT, env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
               for cpu in sorted(os.sched_getaffinity(0))]
@@ -78,15 +80,23 @@ def start_probes(env: dict) -> list[subprocess.Popen]:
 
 
 def stop_probes(probes: list[subprocess.Popen]) -> dict:
-    """Every stall the probes saw, [cpu, due ns, late ns], in time order, and each CPU's longest."""
-    stalls, longest = [], {}
+    """Every stall the probes saw, [cpu, due ns, late ns], in time order, and each CPU's longest;
+    with the slow-CPU gauge on, every slow piece of work, [cpu, start ns, took ns], and each
+    CPU's calibrated median."""
+    stalls, longest, slow, work = [], {}, [], {}
     for p in probes:
         p.send_signal(signal.SIGTERM)
         out, _ = p.communicate(timeout=10)
         r = json.loads(out.strip().splitlines()[-1])
         stalls += [[r["cpu"], due, late] for due, late in r["stalls"]]
         longest[str(r["cpu"])] = r["max_late_ns"]
-    return {"stalls": sorted(stalls, key=lambda s: s[1]), "probe_max_late_ns": longest}
+        if "slow" in r:
+            slow += [[r["cpu"], t, took] for t, took in r["slow"]]
+            work[str(r["cpu"])] = r["work_median_ns"]
+    out = {"stalls": sorted(stalls, key=lambda s: s[1]), "probe_max_late_ns": longest}
+    if work:
+        out.update({"slow_cpu": sorted(slow, key=lambda s: s[1]), "probe_work_median_ns": work})
+    return out
 
 
 def stop_sim_for(sim: subprocess.Popen, stop_ms: float) -> dict:
