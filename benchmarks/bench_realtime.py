@@ -103,6 +103,20 @@ def _covered(lo: int, hi: int, stalls: list) -> int:
     return total
 
 
+def _slow_answers(trace) -> dict | None:
+    wall = trace["answered"] - trace["arrived"]
+    if not len(wall) or "answer_faults" not in trace:
+        return None
+    slow = wall > 4 * np.median(wall)
+    cpu, faults, pre = trace["answer_cpu"], trace["answer_faults"], trace["answer_preempted"]
+    out = {"count": int(slow.sum()), "all_faults_p50": float(np.median(faults)), "all_preempted_p50": float(np.median(pre))}
+    if slow.any():
+        out.update({"cpu_share_p50": round(float(np.median(cpu[slow] / wall[slow])), 3),
+                    "faults_p50": float(np.median(faults[slow])), "faults_max": int(faults[slow].max()),
+                    "preempted_p50": float(np.median(pre[slow])), "preempted_max": int(pre[slow].max())})
+    return out
+
+
 def trace_figures(cyc: np.ndarray, trace, period_ns: int, rx_deadline_ns: int, stale_stack: np.ndarray,
                   faulted: bool, stalls: list) -> dict:
     """The daemon's cycles against the sim's own record of them (``SyncTrace``): each cycle's
@@ -130,6 +144,9 @@ def trace_figures(cyc: np.ndarray, trace, period_ns: int, rx_deadline_ns: int, s
     held = lambda j: (answered[j] - arrived[j] - answer_cpu[j]) / 1e3  # noqa: E731
     out = {"cycles_matched": int(ok.sum()), "sync_delivery_us": q(delivery), "answer_us": q(answer),
            "answer_not_running_us": q(held(i[ok])),
+           # answers over 4x the median: how much of their wall time the thread ran, and
+           # its page faults and involuntary switches in them (against all answers' p50)
+           "slow_answers": _slow_answers(trace),
            "stale_stack": {"cycles": int(st.sum()), "sim_saw_no_sync": int((st & ~ok).sum()),
                            "delivery_us": q((arrived[i[st_ok]] - sent[st_ok]) / 1e3),
                            "answer_us": q((answered[i[st_ok]] - arrived[i[st_ok]]) / 1e3),

@@ -7,6 +7,7 @@ first integrates the gap, so the plant follows the sim's own monotonic clock.
 """
 from __future__ import annotations
 
+import functools
 import sys
 import threading
 import time
@@ -65,7 +66,8 @@ class SyncTrace:
       clock every process of a run shares), when its TPDOs were out, and the CPU time the
       sim's thread got in between (CLOCK_THREAD_CPUTIME_ID [ns]: on a guest kernel with
       paravirt steal accounting, time the hypervisor took the CPU away is not counted, so
-      a slow answer with little CPU time was held up, one with all of it was slow work);
+      a slow answer with little CPU time was held up, one with all of it was slow work), and
+      the thread's page faults and involuntary context switches in between (getrusage);
     - every pause of the sim's loop longer than ``pause_ns`` (the first ``max_pauses``): the
       loop's wait (``recv`` with a timeout) returned, a frame or its timeout, later than
       ``pause_ns`` after it last returned (the frames' handling in between included), as
@@ -83,6 +85,8 @@ class SyncTrace:
         self.arrived = np.zeros(size, dtype=np.int64)
         self.answered = np.zeros(size, dtype=np.int64)
         self.answer_cpu = np.zeros(size, dtype=np.int64)
+        self.answer_faults = np.zeros(size, dtype=np.int64)
+        self.answer_preempted = np.zeros(size, dtype=np.int64)
         self.n = 0
         self.pauses: list[list[int]] = []
         self.pauses_total = 0
@@ -98,22 +102,26 @@ class SyncTrace:
             if len(self.pauses) < self.max_pauses:
                 self.pauses.append([last, now_ns - last, int(frame), cpu_ns - last_cpu])
 
-    def sync(self, arrived_ns: int, answered_ns: int, cpu_ns: int) -> None:
+    def sync(self, arrived_ns: int, answered_ns: int, cpu_ns: int, faults: int = 0, preempted: int = 0) -> None:
         """A SYNC that arrived at ``arrived_ns`` was answered at ``answered_ns`` with
-        ``cpu_ns`` of the thread's CPU time in between."""
+        ``cpu_ns`` of the thread's CPU time, ``faults`` page faults (minor and major) and
+        ``preempted`` involuntary context switches in between."""
         i = self.n % self.size
         self.arrived[i] = arrived_ns
         self.answered[i] = answered_ns
         self.answer_cpu[i] = cpu_ns
+        self.answer_faults[i] = faults
+        self.answer_preempted[i] = preempted
         self.n += 1
 
     def save(self, file) -> None:
         """To ``file`` (a path or a binary file), numpy's ``.npz``: ``arrived``/``answered``/
-        ``answer_cpu`` [ns] oldest first, ``pauses`` (k x 4), ``syncs_total``, ``pauses_total``,
-        ``pause_ns``."""
+        ``answer_cpu`` [ns], ``answer_faults``, ``answer_preempted`` oldest first, ``pauses``
+        (k x 4), ``syncs_total``, ``pauses_total``, ``pause_ns``."""
         k = min(self.n, self.size)
         order = (np.arange(k) + (self.n - k)) % self.size
         np.savez(file, arrived=self.arrived[order], answered=self.answered[order], answer_cpu=self.answer_cpu[order],
+                 answer_faults=self.answer_faults[order], answer_preempted=self.answer_preempted[order],
                  pauses=np.array(self.pauses, dtype=np.int64).reshape(-1, 4),
                  syncs_total=self.n, pauses_total=self.pauses_total, pause_ns=self.pause_ns)
 
@@ -220,6 +228,9 @@ class SimRunner:
         trace = self.trace if not arm.lockstep else None
         cpu = time.thread_time_ns
         cpu0 = 0
+        if trace is not None:
+            import resource
+            usage = functools.partial(resource.getrusage, resource.RUSAGE_THREAD)
         while not self.stop_event.is_set() and not (until and until()):
             msg = recv(self._recv_timeout(period, spin) if spin else self.poll_s)
             if trace is not None:
@@ -253,6 +264,7 @@ class SimRunner:
                             gap_commands = arm.commands()
                     self.frames_in += 1
                     if trace is not None and is_sync:
+                        ru0 = usage()
                         cpu0 = cpu()
                     t0 = perf()
                     out = arm.handle(msg.arbitration_id, bytes(msg.data), now, rtr=msg.is_remote_frame)
@@ -261,7 +273,9 @@ class SimRunner:
                     t1 = perf()
                     if is_sync:
                         if trace is not None:
-                            trace.sync(now, self.clock(), cpu() - cpu0)
+                            cpu1, ru1 = cpu(), usage()
+                            faults = ru1.ru_minflt + ru1.ru_majflt - ru0.ru_minflt - ru0.ru_majflt
+                            trace.sync(now, self.clock(), cpu1 - cpu0, faults, ru1.ru_nivcsw - ru0.ru_nivcsw)
                         times.add("answer", t1 - t0)
                         times.add("answer_nodes", tn - t0)
                         times.add("answer_sends", t1 - tn)

@@ -124,7 +124,7 @@ def test_sync_trace_keeps_the_last_syncs_oldest_first_and_every_long_pause(tmp_p
     from sim_target.runner import SyncTrace
     t = SyncTrace(size=4, pause_ns=10_000_000, max_pauses=2)
     for k in range(6):  # the first two fall out of the ring
-        t.sync(1000 * k, 1000 * k + 300, 100 + k)
+        t.sync(1000 * k, 1000 * k + 300, 100 + k, k % 2, k // 3)
     # the loop's wait returned at 0, 5, 20 (a 15 ms pause, a frame), 30 (10 ms: not over),
     # 45 (15 ms, a timeout) and 60 ms (kept in the total only: max_pauses); the thread's
     # CPU time then: 1 ms more at each return but the pause from 30 to 45 ms (7 ms)
@@ -136,6 +136,7 @@ def test_sync_trace_keeps_the_last_syncs_oldest_first_and_every_long_pause(tmp_p
         assert z["arrived"].tolist() == [2000, 3000, 4000, 5000]
         assert (z["answered"] - z["arrived"]).tolist() == [300] * 4
         assert z["answer_cpu"].tolist() == [102, 103, 104, 105]
+        assert z["answer_faults"].tolist() == [0, 1, 0, 1] and z["answer_preempted"].tolist() == [0, 1, 1, 1]
         assert z["pauses"].tolist() == [[5_000_000, 15_000_000, 1, 1_000_000], [30_000_000, 15_000_000, 0, 7_000_000]]
         assert int(z["syncs_total"]) == 6 and int(z["pauses_total"]) == 3 and int(z["pause_ns"]) == 10_000_000
 
@@ -176,6 +177,7 @@ def test_a_real_time_runner_traces_each_sync_when_it_arrived_and_when_it_was_ans
     arrived, answered = tr.arrived[:3], tr.answered[:3]
     assert np.all(np.diff(arrived) > 0) and np.all(answered > arrived)
     assert np.all(tr.answer_cpu[:3] > 0)  # the thread's own CPU time (the real clock)
+    assert np.all(tr.answer_faults[:3] >= 0) and np.all(tr.answer_preempted[:3] >= 0)
     # each answer is read after its TPDOs' send returned, and before the next frame's handling
     assert all(any(a < s <= b for s in sent_at) for a, b in zip(arrived, answered))
     assert tr.pauses == []  # a fake microsecond clock never pauses 10 ms
