@@ -25,7 +25,7 @@ Per run, from the daemon's own log (``/loop/timing``, one record per cycle):
   counters in the namespace and its softnet drops and receive-budget squeezes (machine-wide).
 - the sim's own record (``sim_target --trace``, ``SyncTrace``): each cycle's SYNC delivery (the
   daemon's wake to its arrival at the sim) and the sim's answer, with the part of it the
-  sim's thread did not run (its CPU time, which leaves out time the hypervisor stole),
+  sim's thread did not run (its CPU time leaves out what the host reports as stolen),
   over all cycles and over the stack's own stale cycles; the sim's loop pauses over 10 ms,
   the longest part of one that no probe-seen stall covers and the share of them the sim
   ran; the CPUs' steal time over the run (/proc/stat); at a fault, the 100 ms before it: the
@@ -139,8 +139,8 @@ def trace_figures(cyc: np.ndarray, trace, period_ns: int, rx_deadline_ns: int, s
                    "max": round(float(a.max()), 1)} if len(a) else None
     st = stale_stack & (cyc[:, 0] >= (arrived[0] if len(arrived) else np.inf))
     st_ok = ok & st
-    # the answer's wall time the sim's thread did not run (CPU time excludes time the
-    # hypervisor stole, on a guest that accounts it, and time other tasks had the CPU)
+    # the answer's wall time the sim's thread did not run (CPU time excludes what the host
+    # reports as stolen, on a guest that accounts it, and time other tasks had the CPU)
     held = lambda j: (answered[j] - arrived[j] - answer_cpu[j]) / 1e3  # noqa: E731
     out = {"cycles_matched": int(ok.sum()), "sync_delivery_us": q(delivery), "answer_us": q(answer),
            "answer_not_running_us": q(held(i[ok])),

@@ -65,8 +65,9 @@ class SyncTrace:
     - the last ``size`` SYNCs: when each arrived (the sim's clock, CLOCK_MONOTONIC [ns], the
       clock every process of a run shares), when its TPDOs were out, and the CPU time the
       sim's thread got in between (CLOCK_THREAD_CPUTIME_ID [ns]: on a guest kernel with
-      paravirt steal accounting, time the hypervisor took the CPU away is not counted, so
-      a slow answer with little CPU time was held up, one with all of it was slow work), and
+      paravirt steal accounting, time the host reports as stolen is not counted, so a slow
+      answer with little CPU time was held up; one with all of it ran slowly or was taken
+      without the host saying so, which the probes' CPU gauge tells apart), and
       the thread's page faults and involuntary context switches in between (getrusage);
     - every pause of the sim's loop longer than ``pause_ns`` (the first ``max_pauses``): the
       loop's wait (``recv`` with a timeout) returned, a frame or its timeout, later than
