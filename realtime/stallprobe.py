@@ -31,7 +31,8 @@ def steal_ms(proc: str = "/proc") -> dict[str, float]:
     """Per CPU, the time the hypervisor ran something else while this guest wanted the CPU
     [ms] (/proc/stat's steal column, in USER_HZ ticks), since boot; {} where there is no
     /proc/stat. A probe sees a stolen stretch only when one lasts past its threshold; this
-    counts the short ones too (coarse: 10 ms ticks)."""
+    counts the short ones too (coarse: 10 ms ticks), but only what the host reports: this
+    VM's host reports little of what the probes see (docs/BENCHMARKS.md)."""
     hz = os.sysconf("SC_CLK_TCK")
     out = {}
     try:
