@@ -5,7 +5,9 @@ a kill or a stop of the sim target, foreign traffic, a second daemon), and print
 line with what happened. Beside the run, one stall probe per CPU (``realtime.stallprobe``)
 records the machine's own stalls, so that a test can tell a fault it provoked from one the
 machine caused; ``t_provoke_ns`` says when the provocation began (CLOCK_MONOTONIC).
-Used by tests/test_daemon_processes.py (never multicast in the host namespace)."""
+Used by tests/test_daemon_processes.py and benchmarks/bench_realtime.py (never multicast in
+the host namespace). Environment: ``PROBE_THRESHOLD_US`` (the probes' stall threshold),
+``PROBE_WORK_US`` (their slow-CPU gauge), ``SIM_TRACE`` (the sim's ``--trace`` file)."""
 from __future__ import annotations
 
 import json
