@@ -201,7 +201,11 @@ def figures(res: dict, log: Path, period_ns: int, rx_deadline_ns: int) -> dict:
     missed = cyc[:, 4] > 0
     ok = cyc[:, 1] > 0  # rx 0: nothing arrived before the deadline
     rx = cyc[ok, 1] / 1e3
-    ex_stale = explained(cyc[stale, 0], res["stalls"], period_ns, rx_deadline_ns)
+    # each cycle's window (one period before its deadline to the end of its receive deadline)
+    # overlapped by a probe-seen stall: the stale cycles so explained, and the chance level
+    in_stall = explained(cyc[:, 0], res["stalls"], period_ns, rx_deadline_ns)
+    ex_stale = in_stall[stale]
+    stale_stack = stale & ~in_stall  # the stack's own: no probe-seen stall in the window
     ex_missed = explained(cyc[missed, 0], res["stalls"], 2 * period_ns, period_ns)
     per10k = (lambda k: round(1e4 * k / n, 1)) if n else (lambda k: float("nan"))
     fault = next((ln for ln in res["stderr"].splitlines() if "fault" in ln), None)
@@ -217,21 +221,19 @@ def figures(res: dict, log: Path, period_ns: int, rx_deadline_ns: int) -> dict:
     trace = None
     if trace_path.exists():
         with np.load(trace_path) as z:
-            trace = trace_figures(cyc, z, period_ns, rx_deadline_ns, stale.copy() & ~_full(ex_stale, stale),
-                                  fault is not None, res["stalls"])
+            trace = trace_figures(cyc, z, period_ns, rx_deadline_ns, stale_stack, fault is not None, res["stalls"])
     slow = None
     if "slow_cpu" in res:  # the probes' slow-CPU gauge: slow work overlapping a stale cycle's window
-        sl = [[cpu, t, took] for cpu, t, took in res["slow_cpu"]]
-        st_stack = stale.copy() & ~_full(ex_stale, stale)
-        in_slow = explained(cyc[st_stack, 0], sl, period_ns, rx_deadline_ns)
+        sl = res["slow_cpu"]  # [cpu, start ns, took ns], as the stalls
+        in_slow = explained(cyc[:, 0], sl, period_ns, rx_deadline_ns)
         slow = {"samples": len(sl), "work_median_us": {c: round(v / 1e3, 1) for c, v in res["probe_work_median_ns"].items()},
-                "stale_cycles_stack_in_slow_cpu": int(in_slow.sum()), "stale_cycles_stack": int(st_stack.sum()),
+                "stale_cycles_stack_in_slow_cpu": int((in_slow & stale_stack).sum()),
+                "stale_cycles_stack": int(stale_stack.sum()),
                 # the chance level: the share of all cycles whose window a slow sample overlaps
-                "cycles_in_slow_windows": round(float(explained(cyc[:, 0], sl, period_ns, rx_deadline_ns).mean()), 4)
-                if n else None}
+                "cycles_in_slow_windows": round(float(in_slow.mean()), 4) if n else None}
         if fault is not None and n:
             t_end = int(cyc[-1, 0])
-            slow["before_fault_ms"] = sum(round(took / 1e6, 2) for _, t, took in sl if t_end - 100_000_000 <= t <= t_end + 25_000_000)
+            slow["before_fault_ms"] = round(sum(took for _, t, took in sl if t_end - 100_000_000 <= t <= t_end + 25_000_000) / 1e6, 2)
     return {
         "completed": res["rc"] == 0, "fault": fault, "cycles": n, "stall_before_fault_ms": before_fault,
         "rx_us": {"p50": round(float(p50), 1), "p99": round(float(p99), 1), "p99.9": round(float(p999), 1)},
@@ -246,8 +248,7 @@ def figures(res: dict, log: Path, period_ns: int, rx_deadline_ns: int) -> dict:
         "missed_stack_per_10k": per10k(int((~ex_missed).sum())),
         # the chance level: the share of all cycles whose window a stall overlaps (a stale
         # cycle explained no more often than this would say the attribution means nothing)
-        "cycles_in_stall_windows": round(float(explained(cyc[:, 0], res["stalls"], period_ns, rx_deadline_ns).mean()), 4)
-        if n else None,
+        "cycles_in_stall_windows": round(float(in_stall.mean()), 4) if n else None,
         # the sim target's own per-SYNC steps [us] (its summary at exit): answer = SYNC in to
         # its TPDOs sent (= its nodes' handling + the sends), advance = the plant's period after it,
         # catch_up = a gap the plant fell behind, integrated after a SYNC's answer (count: how many SYNCs)
@@ -267,12 +268,6 @@ def figures(res: dict, log: Path, period_ns: int, rx_deadline_ns: int) -> dict:
         "slow_cpu": slow,
     }
 
-
-def _full(sub: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """``sub`` (one value per True of ``mask``) spread back over all of ``mask``'s cycles."""
-    out = np.zeros(len(mask), dtype=bool)
-    out[mask] = sub
-    return out
 
 
 def main(argv=None) -> int:
