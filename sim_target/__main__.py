@@ -82,12 +82,15 @@ def main(argv: list[str] | None = None) -> int:
         except OSError as exc:
             print(f"sim_target: cannot write --trace {args.trace}: {exc.strerror}", file=sys.stderr)
             return 2
+
+    def drop_trace() -> None:  # a refusal after it was opened: nothing ran, no empty trace left behind
+        if trace_file is not None:
+            trace_file.close()
+            os.unlink(args.trace)
     try:
         bus = open_bus(spec, fd=scenario.bus.fd)
     except BusError as exc:
-        if trace_file is not None:  # nothing was run: no empty trace left behind
-            trace_file.close()
-            os.unlink(args.trace)
+        drop_trace()
         print(f"sim_target: {exc}", file=sys.stderr)
         return 2
     arm = SimArm(scenario, lockstep=lockstep)
@@ -100,9 +103,7 @@ def main(argv: list[str] | None = None) -> int:
                                     n_joints=scenario.robot.dof)
         except OSError as exc:
             bus.shutdown()
-            if trace_file is not None:
-                trace_file.close()
-                os.unlink(args.trace)
+            drop_trace()
             print(f"sim_target: cannot write --out {args.out}: {exc.strerror}", file=sys.stderr)
             return 2
     # its own process in real time: it may poll for the SYNC (SimRunner.SYNC_SPIN_NS)
