@@ -30,6 +30,16 @@ class Measured:
     """joint velocities dq_R [rad/s]"""
     force: np.ndarray
     """tared external force on the end effector, base frame [N] (3 components)"""
+    age_s: np.ndarray | None = None
+    """per joint, how old its q and dq are at this cycle's SYNC [s]: 0 for a fresh sample;
+    for a stale one (its TPDO missed the receive deadline, ``ArmState.missing``: the master
+    re-used the last values) the time since the SYNC it was sampled at. None: all fresh."""
+
+    def stale(self) -> np.ndarray:
+        """The joints whose sample is not this cycle's (bool per joint)."""
+        if self.age_s is None:
+            return np.zeros(np.shape(self.q), dtype=bool)
+        return np.asarray(self.age_s, float) > 0.0
 
 
 @dataclass(frozen=True)
@@ -111,7 +121,13 @@ class Controller(ABC):
     @abstractmethod
     def compute(self, measured: Measured, period_s: float) -> tuple[Command, Internals | None]:
         """The command for this cycle (applied by the drives from the next SYNC on), and
-        what to log of the controller's own state (None: nothing)."""
+        what to log of the controller's own state (None: nothing).
+
+        ``period_s``: the time since the previous cycle's SYNC [s], i.e. how long the
+        command of the cycle before last acted on the arm: the nominal period in lock-step;
+        in real time longer after a late cycle (a late wake-up, skipped deadlines), while
+        the arm kept moving under the last command. ``measured.age_s`` says which joints'
+        values are stale (repeated from an earlier cycle)."""
 
     def restart(self) -> None:
         """Forget any state: the next :meth:`compute` starts from the measured state

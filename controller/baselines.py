@@ -40,7 +40,10 @@ class _CompensatedImpedance(ImpedanceController):
     def __init__(self, model: NominalModel, law: str, gains, **kw):
         super().__init__(model, law, gains, None, **kw)
 
-    def _compensation(self, q: np.ndarray, dq: np.ndarray, force: np.ndarray, dyn, period_s: float) -> np.ndarray:
+    def _compensation(self, q: np.ndarray, dq: np.ndarray, force: np.ndarray, dyn, period_s: float,
+                      stale: np.ndarray | None = None) -> np.ndarray:
+        """``period_s``: the real time since the last SYNC [s]; ``stale``: the joints whose
+        sample is an earlier cycle's (``Measured.stale``)."""
         raise NotImplementedError  # pragma: no cover - both subclasses define it
 
     def compute(self, meas: Measured, period_s: float) -> tuple[Command, Internals]:
@@ -48,7 +51,7 @@ class _CompensatedImpedance(ImpedanceController):
             self.reset(meas)
         q, dq = np.asarray(meas.q, float), np.asarray(meas.dq, float)
         tau_c, dyn = self._tau_c(q, dq)
-        tau_a = self._compensation(q, dq, np.asarray(meas.force, float), dyn, period_s)
+        tau_a = self._compensation(q, dq, np.asarray(meas.force, float), dyn, period_s, meas.stale())
         cmd = Command(tau_c + tau_a, tau_c, tau_a)
         self._last = cmd
         pose = EePose(dyn.p, _pad3(dyn.pdot), self.p_desired)
@@ -66,6 +69,8 @@ class DisturbanceObserver(_CompensatedImpedance):
         self._dq_prev: np.ndarray | None = None
         self._f_prev: np.ndarray | None = None
         self._d_hat: np.ndarray | None = None
+        self._dt_since = 0.0
+        """time [s] between the last fresh sample and the cycle before this one (stale cycles)"""
         self._sent: list[np.ndarray] = []  # committed torques, oldest first (the last two)
 
     @classmethod
@@ -77,20 +82,30 @@ class DisturbanceObserver(_CompensatedImpedance):
         super().reset(meas)
         n = self.model.nq
         self._dq_prev, self._f_prev = None, None
+        self._dt_since = 0.0
         self._d_hat = np.zeros(n)
         self._sent = [np.zeros(n), np.zeros(n)]  # nothing acted before the first command
 
     def restart(self) -> None:
         super().restart()
         self._dq_prev = None
+        self._dt_since = 0.0
 
-    def _compensation(self, q, dq, force, dyn, period_s):
+    def _compensation(self, q, dq, force, dyn, period_s, stale=None):
+        if stale is not None and stale.any():
+            # a repeated sample has no acceleration in it (ddq 0, then the whole change
+            # at once over one interval): the estimate is held and the next fresh sample
+            # is differenced against the last fresh one over the real time between them
+            self._dt_since += period_s
+            return -self._d_hat
+        dt = period_s + self._dt_since
+        self._dt_since = 0.0
         if self._dq_prev is not None:
             # the torque that acted over [k-1, k]: computed at k-2 (one period on the bus) or at k-1
             acted = self._sent[-2] if self.delay_matched else self._sent[-1]
-            ddq = (dq - self._dq_prev) / period_s
+            ddq = (dq - self._dq_prev) / dt  # over the real time since the last fresh sample [rad/s^2]
             u = dyn.M @ ddq + dyn.Cdq + dyn.g - acted - dyn.J.T @ self._f_prev[:self.model.task_dim]
-            alpha = 1.0 - math.exp(-2.0 * math.pi * self.bandwidth_hz * period_s)
+            alpha = 1.0 - math.exp(-2.0 * math.pi * self.bandwidth_hz * dt)
             self._d_hat = self._d_hat + alpha * (u - self._d_hat)
         self._dq_prev, self._f_prev = dq.copy(), force.copy()
         return -self._d_hat
@@ -126,7 +141,7 @@ class FrictionFeedforward(_CompensatedImpedance):
         return cls(model, cfg.law, _gains(cfg), coulomb=ff.coulomb, viscous=ff.viscous,
                    velocity_eps=ff.velocity_eps, p_desired=cfg.impedance.position_desired)
 
-    def _compensation(self, q, dq, force, dyn, period_s):
+    def _compensation(self, q, dq, force, dyn, period_s, stale=None):
         return self.coulomb * np.tanh(dq / self.velocity_eps) + self.viscous * dq
 
 

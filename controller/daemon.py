@@ -128,6 +128,11 @@ class ControlLoop:
         self.tare: FtTare | None = None
         self._log_failed_said = False
         self._early_frames: list[tuple[int, int, bytes, bool]] = []
+        self.tick: Tick | None = None
+        """the current cycle's wake-up (the scheduler's), set before read/update"""
+        self.sample_clock: SampleClock | None = None
+        """what each cycle hands the controller besides the values: the time since the last
+        SYNC and the age of every joint's sample (made by the first update)"""
         if recorder is not None and view.bus.record_frames:
             drv.frame_tap = self._tap
 
@@ -239,11 +244,12 @@ class ControlLoop:
             self.recorder.metadata("clock", {"t0_monotonic_ns": str(self.t_start), "log_time": "lockstep: cycle x period"
                                              if self.lockstep else "real time: deadline index x period since t0"})
             self._flush_early_frames()
+        self.sample_clock = None  # the cycles start afresh: the first interval is one period
         for k in range(n_cycles) if n_cycles is not None else itertools.count():
             self.k = k
             if stop.set_by:
                 break
-            tick = self.clock.wait()
+            self.tick = tick = self.clock.wait()
             res.missed += tick.missed
             state, stale_nodes, late_frames = self.read()
             t0 = time.perf_counter_ns()
@@ -270,12 +276,18 @@ class ControlLoop:
 
     def update(self, st: ArmState) -> tuple[Command, Internals | None, Wrench]:
         """Tare -> controller -> safety chain: (the command as it will be sent, the
-        controller's internals, the tared base-frame wrench)."""
+        controller's internals, the tared base-frame wrench). The controller is told the
+        real time since the last SYNC (from ``self.tick``, this cycle's wake-up; one period
+        without it) and which joints' values are stale (``st.missing``): ``SampleClock``."""
         wrench, said = self.tare.apply(st.force, st.torque, self.model.ee_rotation(st.q))
         if said:
             self.event("info", said)
+        if self.sample_clock is None:
+            self.sample_clock = SampleClock(self.period_ns, self.view.robot.joint_ids, self.view.bus.hub_node_id)
+        tick = self.tick if self.tick is not None else Tick(self.k, self.k * self.period_ns, 0, 0)
+        elapsed_s, age_s = self.sample_clock.step(tick, st.missing)
         try:
-            cmd, internals = self.ctl.compute(Measured(st.q, st.dq, wrench.force), self.period_s)
+            cmd, internals = self.ctl.compute(Measured(st.q, st.dq, wrench.force, age_s), elapsed_s)
         except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
             raise _Fault(f"control law failed at q = {np.round(st.q, 4).tolist()} rad: {exc} "
                          "(singular configuration?)") from None
@@ -364,6 +376,46 @@ class ControlLoop:
 
 class _Fault(Exception):
     pass
+
+
+class SampleClock:
+    """What the loop tells the controller about time, from the scheduler's ticks and the
+    master's stale-TPDO report, clock-free itself (the ticks carry the times).
+
+    - ``elapsed_s``: the time from the last SYNC to this one [s], wake-up to wake-up
+      (deadline + lateness). The drives hold the command latched at the last SYNC for all
+      of it, and the arm moves for all of it: after a late cycle (a late wake-up, skipped
+      deadlines) it is longer than the period, and a controller integrating a model of the
+      arm (NRIC's nominal plant (18)) must integrate that, not one period, or its model
+      falls behind the arm by the lost time at every late cycle.
+    - ``age_s`` per joint: 0 when its TPDO of this cycle came in; while its values are the
+      last ones re-used (``ArmState.missing``; the CAN FD arm hub's id: every joint), the
+      time since the SYNC they were sampled at. None when every joint is fresh.
+    """
+
+    def __init__(self, period_ns: int, joint_ids, hub_id: int | None = None) -> None:
+        self.period_ns = int(period_ns)
+        self.joint_ids = tuple(joint_ids)
+        self.hub_id = hub_id
+        self._index = {nid: i for i, nid in enumerate(self.joint_ids)}
+        self._prev_ns: int | None = None
+        self._age_ns = np.zeros(len(self.joint_ids), dtype=np.int64)
+
+    def step(self, tick: Tick, missing: tuple[int, ...] = ()) -> tuple[float, np.ndarray | None]:
+        """(elapsed_s, age_s) of the cycle woken at ``tick`` with the nodes ``missing``
+        (the F/T sensor's id is not a joint's: its force is held, as sampled)."""
+        now = tick.deadline_ns + tick.wake_late_ns
+        elapsed = self.period_ns if self._prev_ns is None else max(now - self._prev_ns, 1)
+        self._prev_ns = now
+        stale = np.zeros(len(self.joint_ids), dtype=bool)
+        for nid in missing:
+            if nid == self.hub_id:  # the hub carries every joint's values
+                stale[:] = True
+            elif nid in self._index:
+                stale[self._index[nid]] = True
+        self._age_ns[~stale] = 0
+        self._age_ns[stale] += elapsed
+        return elapsed * 1e-9, (self._age_ns * 1e-9 if stale.any() else None)
 
 
 def measured_bus_load(stats, duration_ns: int, bitrate_bps: int, *, cycles: int,

@@ -26,6 +26,15 @@ instead of tau_c: when the drives saturate, the nominal plant does not run away 
 real arm. As a last resort, if |e_RN| exceeds ``resync_rad`` on any joint the nominal
 state is reset to the measured one (counted in ``resyncs``).
 
+Late and stale cycles (real time): ``period_s`` is the real time since the last SYNC
+(``controller.daemon.SampleClock``), so after a late cycle the nominal plant is integrated
+over as long as the arm moved, with the command the drives held all that time. A joint
+whose sample is stale (``Measured.age_s`` > 0: the master re-used its last TPDO) takes the
+tau_a of its last fresh sample, decaying with the loop's time constant M_N,ii / (K_a +
+1/gamma^2) over the sample's age: compared with the nominal state of now, a repeated sample
+is an e_RN of -dq_R x age that grows every cycle, and (24) would push the arm along its
+motion harder every cycle (docs/TUNING.md, "Late and stale cycles").
+
 With NRIC off, tau = tau_c computed from the real (measured) state.
 """
 from __future__ import annotations
@@ -102,6 +111,9 @@ class ImpedanceController(Controller):
         self._J_n: np.ndarray | None = None
         self.q_rest: np.ndarray | None = None
         self.resyncs = 0
+        self._tau_a_fresh = np.zeros(model.nq)
+        """tau_a (24) of each joint's last fresh sample [N m] (held while its sample is stale)"""
+        self._e_rn_fresh = np.zeros(model.nq)
         self._u_hist: list[np.ndarray] = []  # committed impedance torques, oldest first
         self._last: Command | None = None
 
@@ -129,6 +141,8 @@ class ImpedanceController(Controller):
         if self.law == "parameterization":  # the null-space basis of (10), well posed at the start pose
             self.basis = NullspaceBasis.best_for(self.model.jacobian(self.q_n))
         self._u_hist = [np.zeros(self.model.nq)]  # what acted before the first command
+        self._tau_a_fresh = np.zeros(self.model.nq)
+        self._e_rn_fresh = np.zeros(self.model.nq)
         self._f_prev = np.asarray(meas.force, float)
         self._last = None
         self.resyncs = 0
@@ -169,12 +183,20 @@ class ImpedanceController(Controller):
             pose = EePose(dyn.p, _pad3(dyn.pdot), self.p_desired)
             self._last = cmd
             return cmd, Internals(JointState(q_r, dq_r), pose, pose, np.zeros_like(q_r), 0)
+        stale = meas.stale()
         if self._last is not None:
             # the interval [k-1, k] just ended: what did the nominal plant receive in it?
+            # (the drives latch at SYNC: whatever its length, the command latched at SYNC
+            # k-1, i.e. computed at k-2, acted over all of it)
             u = self._u_hist[-2] if self.delay_matched and len(self._u_hist) >= 2 else self._u_hist[-1]
-            # the force sampled at k-1, held over [k-1, k] like the torque (zero-order hold)
+            # the force sampled at k-1, held over [k-1, k] like the torque (zero-order hold),
+            # for the interval's real length period_s: after a late cycle the real arm moved
+            # for longer than one period, and so must the nominal plant (18), or it lags the
+            # arm by the lost time and e_RN reads the arm's motion as an error
             self._advance_nominal(u, self._f_prev, period_s)
-            if not np.abs(q_r - self.q_n).max() <= self.resync_rad:  # also true for NaN
+            # a stale joint's old sample against the nominal state of now says nothing
+            gap = np.where(stale, 0.0, q_r - self.q_n)
+            if not np.abs(gap).max() <= self.resync_rad:  # also true for NaN
                 self.q_n, self.dq_n = q_r.copy(), dq_r.copy()
                 self._J_n = None
                 self.resyncs += 1
@@ -182,6 +204,24 @@ class ImpedanceController(Controller):
         tau_c, dyn_n = self._tau_c(self.q_n, self.dq_n)
         self._J_n = dyn_n.J  # J(q_N(k)): the start of the next interval
         e_rn, tau_a = _aux_input(q_r, dq_r, self.q_n, self.dq_n, self.nric.K_P, self.nric.gain)  # (19), (24)
+        if stale.any():
+            # a stale joint's q_R, dq_R are the values of an earlier SYNC: against the
+            # nominal state of now they read as e_RN = -dq_R x age, a lag that grows every
+            # cycle, and (24) would push the real arm along its motion harder every cycle
+            # (energy in, the one-sided ramp of a stale stretch). No new measurement, no
+            # new feedback: the joint takes the tau_a of its last fresh sample ((24) at the
+            # sample's time, e_RN compared like with like), decayed as s would have decayed
+            # under it, ds/dt = -(G/M_ii) s: held at full size for the whole stretch (up to
+            # the stale-TPDO time, many times M/G), the correction of one period would be
+            # applied many times over and overshoot. M_N,ii (without the rotor inertia the
+            # controller does not know) makes the decay fast rather than slow. The nominal
+            # plant runs on.
+            tau_ms = np.diag(dyn_n.M) / self.nric.gain  # M_N,ii / (K_a + 1/gamma^2) [s]
+            age = np.asarray(meas.age_s, float)
+            tau_a[stale] = self._tau_a_fresh[stale] * np.exp(-age[stale] / tau_ms[stale])
+            e_rn[stale] = self._e_rn_fresh[stale]
+        fresh = ~stale
+        self._tau_a_fresh[fresh], self._e_rn_fresh[fresh] = tau_a[fresh], e_rn[fresh]
         cmd = Command(tau_c + tau_a, tau_c, tau_a)
         self._last = cmd
         self._u_hist = [self._u_hist[-1], tau_c]
