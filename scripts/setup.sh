@@ -26,6 +26,9 @@ fi
 # again only when a source file of the packages that hold kernels changed
 warm=.venv/.lwa3-hil-kernels
 if [ ! -f "$warm" ] || [ -n "$(find controller sim_target drivers -name '*.py' -newer "$warm" | head -1)" ]; then
+    echo "setup.sh: compiling the numba kernels into __pycache__ (after an install or a change of their" \
+         "sources; 10-40 s, once) ..." >&2
+    t0=$SECONDS
     if .venv/bin/python - <<'PY' >.venv/warm.log 2>&1
 import tempfile
 from pathlib import Path
@@ -40,6 +43,7 @@ with tempfile.TemporaryDirectory() as d:
 PY
     then
         touch "$warm"
+        echo "setup.sh: kernels compiled in $((SECONDS - t0)) s" >&2
     else
         cat .venv/warm.log >&2
         echo "setup.sh: compiling the kernels failed (log above, also in .venv/warm.log)" >&2

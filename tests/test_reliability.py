@@ -398,7 +398,9 @@ def test_a_60ms_stall_of_the_sim_in_real_time_is_a_fault_naming_the_nodes(tmp_pa
 @needs_netns
 def test_sigkill_of_the_daemon_leaves_a_log_that_reads_to_the_last_second(tmp_path):
     out = tmp_path / "killed.mcap"
-    env = dict(os.environ, RUN_BEFORE_SIGNAL_S="3.0")
+    # long enough for well over a second of log time on a machine 3-5x slower than this one
+    # (lock-step runs at the machine's speed; the loss is bounded in log time, a chunk)
+    env = dict(os.environ, RUN_BEFORE_SIGNAL_S="6.0")
     res = orchestrate("planar-ideal", out, 600.0, "lockstep", "sigkill-group", "--no-nric", env=env)
     assert res["rc"] == -9
     r = subprocess.run([sys.executable, "-m", "hil", "inspect", str(out), "--json"], cwd=ROOT,
