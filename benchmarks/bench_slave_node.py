@@ -7,7 +7,9 @@ encodes its TPDOs; no bus), the nodes brought up by our master as in a run: back
 (hot caches), and with one period of ``--gap-ms`` asleep before each SYNC, as in real time,
 where the CPU halts and other work runs between SYNCs. The second is what a real-time sim
 target pays (its ``answer_nodes`` step); the ratio says how much of it is cold caches and
-wake-up rather than the nodes' own work.
+wake-up rather than the nodes' own work. Both for the compiled SYNC answer (one kernel
+call for all nodes, ``SimArm(compiled=True)``) and the pure-Python reference path
+(``compiled=False``), in the same run, and the ratio of the two.
 
     .venv/bin/python benchmarks/bench_slave_node.py [--scenario lwa3-sinusoid] [--gap-ms 3] [--syncs 2000]
 """
@@ -28,8 +30,9 @@ from drivers.protocol.od import JointParams
 from sim_target.node import JointIO, JointNode
 
 
-def arm_answer(scenario: str, gap_ms: float, syncs: int) -> None:
-    """SimArm.handle(SYNC) [us], p50/p99 over ``syncs``, hot and with ``gap_ms`` asleep before each."""
+def arm_answer(scenario: str, gap_ms: float, syncs: int, compiled: bool) -> tuple[np.ndarray, np.ndarray]:
+    """SimArm.handle(SYNC) [us] over ``syncs``, hot and with ``gap_ms`` asleep before each
+    (printed as p50/p99); returns the two samples."""
     from drivers.bus import open_bus
     from drivers.master.driver import ArmDriver
     from drivers.protocol.constants import COB_SYNC
@@ -37,7 +40,7 @@ def arm_answer(scenario: str, gap_ms: float, syncs: int) -> None:
     from sim_target.arm import SimArm
     from sim_target.runner import SimRunner
     scen = load_scenario(scenario, ())
-    arm = SimArm(scen, lockstep=True)
+    arm = SimArm(scen, lockstep=True, compiled=compiled)
     sim_bus, bus = open_bus("virtual:bench-node"), open_bus("virtual:bench-node")
     runner = SimRunner(sim_bus, arm).start()
     drv = ArmDriver(bus, scen.robot.joint_ids, scen.robot.ft_node_id, period_ns=scen.run.period_ns, lockstep=True)
@@ -67,10 +70,14 @@ def arm_answer(scenario: str, gap_ms: float, syncs: int) -> None:
         cold.append(answer())
     cold = np.array(cold) / 1e3
     n = len(arm.nodes)
+    path = "compiled" if compiled else "reference"
+    if compiled and arm.group.kernel_calls < 2 * syncs:
+        raise SystemExit(f"{scenario}: the compiled path answered only {arm.group.kernel_calls} of the SYNCs")
     for name, a in (("back to back", hot), (f"{gap_ms:g} ms asleep before each", cold)):
-        print(f"{scenario}: SYNC answer of {n} nodes, {name}: p50 {np.median(a):.1f} us "
+        print(f"{scenario} [{path}]: SYNC answer of {n} nodes, {name}: p50 {np.median(a):.1f} us "
               f"({np.median(a) / n:.1f} us per node), p99 {np.percentile(a, 99):.1f} us")
-    print(f"{scenario}: ratio asleep / back to back (p50): {np.median(cold) / np.median(hot):.2f}x")
+    print(f"{scenario} [{path}]: ratio asleep / back to back (p50): {np.median(cold) / np.median(hot):.2f}x")
+    return hot, cold
 
 
 def main() -> None:
@@ -81,7 +88,7 @@ def main() -> None:
     a = ap.parse_args()
     if a.gap_ms < 0 or a.syncs < 1:
         ap.error("--gap-ms >= 0 and --syncs >= 1 expected")
-    j = JointNode(3, JointParams(), JointIO(), period_ns=1_000_000)
+    j = JointNode(3, JointParams(), JointIO(), period_ns=1_000_000, compiled=False)
     j.power_on(0)
 
     def sdo(index: int, sub: int, data: bytes) -> None:
@@ -100,8 +107,11 @@ def main() -> None:
         j.tick(t[0])
     n = 200_000
     best = min(timeit.repeat(cycle, number=n, repeat=5)) / n
-    print(f"RPDO1 + SYNC + tick, one joint node: {best * 1e6:.2f} us per cycle")
-    arm_answer(a.scenario, a.gap_ms, a.syncs)
+    print(f"RPDO1 + SYNC + tick, one joint node (reference path): {best * 1e6:.2f} us per cycle")
+    runs = {compiled: arm_answer(a.scenario, a.gap_ms, a.syncs, compiled) for compiled in (True, False)}
+    for k, name in enumerate(("back to back", f"{a.gap_ms:g} ms asleep before each")):
+        ratio = np.median(runs[True][k]) / np.median(runs[False][k])
+        print(f"{a.scenario}: compiled / reference (p50), {name}: {ratio:.3f} (1/{1 / ratio:.1f})")
 
 
 if __name__ == "__main__":

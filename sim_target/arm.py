@@ -14,11 +14,13 @@ from collections import deque
 
 import numpy as np
 
+from drivers.protocol import node_kernels as nk
 from drivers.protocol.codec import Frame
 from drivers.protocol.constants import COB_SYNC, emcy_cob, heartbeat_cob, sdo_tx_cob, tpdo_cob
 from drivers.protocol.od import JointParams
+from drivers.slave.node import SyncGroup, default_compiled
 from hil.config import Scenario
-from sim_target.node import FtNode, HubNode, JointIO, JointNode, WrenchIO
+from sim_target.node import BoundJointIO, BoundWrenchIO, FtNode, HubNode, JointIO, JointNode, WrenchIO
 from sim_target.drive import DriveParams, DriveTrain
 from sim_target.plant import ArmPlant
 from sim_target.world import World
@@ -48,9 +50,16 @@ def joint_params(scenario: Scenario, plant: ArmPlant) -> list[JointParams]:
 
 
 class SimArm:
-    """All nodes of one arm and its plant."""
+    """All nodes of one arm and its plant.
 
-    def __init__(self, scenario: Scenario, *, lockstep: bool = True):
+    ``compiled`` (default: unless ``HIL_REFERENCE_PATH=1``): the nodes keep their PDO objects
+    in one process image and a SYNC is answered by one compiled call for all of them
+    (:class:`drivers.slave.node.SyncGroup`), the plant's values in one IO array; a SYNC
+    on which a node needs a CiA 301/402 service goes the Python path, node by node, which
+    is the reference (``compiled=False``: the same frames)."""
+
+    def __init__(self, scenario: Scenario, *, lockstep: bool = True, compiled: bool | None = None):
+        self.compiled = default_compiled() if compiled is None else compiled
         self.scenario = scenario
         self.lockstep = lockstep
         self.period_ns = scenario.run.period_ns
@@ -62,24 +71,31 @@ class SimArm:
         self.plant = ArmPlant(r.urdf_path, r.home, gravity=scenario.robot.gravity,
                                     mass_scale=scenario.plant.mass_scale,
                                     substep_s=scenario.plant.substep_s, drive=drive)
-        self.joint_io = [JointIO() for _ in range(self.plant.nq)]
+        nq = self.plant.nq
+        self._io = np.zeros((nq + 1, nk.IO_WIDTH)) if self.compiled else None
+        """compiled: the plant IO array, a row per joint then the F/T sensor's (``nk.IO_*``)"""
+        self.joint_io = [BoundJointIO(self._io, i) for i in range(nq)] if self.compiled else [JointIO() for _ in range(nq)]
         self.params = joint_params(scenario, self.plant)
         self.fd = scenario.bus.fd
         """CAN FD bus profile (``bus.fd``): the nodes take FD frames and PDOs of up to 64 bytes"""
-        self.joints = [JointNode(nid, p, io, period_ns=self.period_ns, realtime=not lockstep, fd=self.fd)
+        self.joints = [JointNode(nid, p, io, period_ns=self.period_ns, realtime=not lockstep, fd=self.fd,
+                                 compiled=self.compiled)
                        for nid, p, io in zip(r.joint_ids, self.params, self.joint_io)]
-        self.wrench_io = WrenchIO()
+        self.wrench_io = BoundWrenchIO(self._io, nq) if self.compiled else WrenchIO()
         self.world = World(scenario.world, self.plant.ee_position(), scenario.run.tare_s)
         self.rng = np.random.default_rng(scenario.run.seed)
         self.f_ext = np.zeros(3)
         """external force applied in the last interval, world frame [N] (/sim/truth)"""
-        self.ft = FtNode(r.ft_node_id, self.wrench_io, realtime=not lockstep, fd=self.fd)
+        self.ft = FtNode(r.ft_node_id, self.wrench_io, realtime=not lockstep, fd=self.fd, compiled=self.compiled)
         hub_id = scenario.bus.hub_node_id
-        self.hub = (HubNode(hub_id, self.joints, device_name=f"{r.model} CAN FD arm hub", realtime=not lockstep)
+        self.hub = (HubNode(hub_id, self.joints, device_name=f"{r.model} CAN FD arm hub", realtime=not lockstep,
+                            compiled=self.compiled)
                     if hub_id is not None else None)
         """the CAN FD arm hub (``bus.fd_arm_tpdo``): after the joints, so that at a SYNC it
         sends what they sampled at that SYNC"""
         self.nodes = [*self.joints, self.ft] + ([self.hub] if self.hub is not None else [])
+        self.group = SyncGroup(self.nodes, self._io) if self.compiled else None
+        """compiled: the nodes answered by one kernel call per SYNC"""
         self._routes: dict[int, tuple[tuple, tuple]] = {}
         """COB-ID -> (the nodes that want it, the others), from each node's ``wants``: asked
         once per COB-ID instead of per frame, dropped when a node's answer may change or
@@ -126,9 +142,14 @@ class SimArm:
             route = self._routes[cob_id] = (tuple(n for n, w in zip(self.nodes, wants) if w),
                                             tuple(n for n, w in zip(self.nodes, wants) if not w))
         wanting, others = route  # a node's handle changes only its own answer to wants
-        out: list[Frame] = []
-        for n in wanting:
-            out += n.handle(cob_id, data, now_ns, rtr=rtr)
+        out = None
+        if cob_id == COB_SYNC and not rtr and len(data) == 1 and self.group is not None \
+                and wanting == self.group.nodes:
+            out = self.group.answer(data[0], now_ns)  # None: a node needs the Python path
+        if out is None:
+            out = []
+            for n in wanting:
+                out += n.handle(cob_id, data, now_ns, rtr=rtr)
         for n in others:
             n.counters["other_traffic"] += 1
         if cob_id == COB_SYNC and not rtr:
@@ -202,6 +223,14 @@ class SimArm:
     def _publish(self) -> None:
         """Plant state -> joint IO (measured torque: current-derived, or the ideal source's)."""
         self._publish_wrench()
+        if self._io is not None:  # compiled: the same values, written into the IO array at once
+            io, p, nq = self._io, self.plant, self.plant.nq
+            io[:nq, nk.IO_Q] = p.q
+            io[:nq, nk.IO_DQ] = p.dq
+            io[:nq, nk.IO_TAU_MEASURED] = np.where(io[:nq, nk.IO_BRAKE] != 0.0, p.tau_measured, 0.0)
+            io[:nq, nk.IO_LIMITED] = p.torque_limited
+            io[:nq, nk.IO_Q][~np.isfinite(io[:nq, nk.IO_Q])] = 0.0
+            return
         for i, io in enumerate(self.joint_io):
             io.q = float(self.plant.q[i])
             io.dq = float(self.plant.dq[i])

@@ -9,15 +9,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from drivers.protocol import codec as c
+from drivers.protocol import node_kernels as nk
 from drivers.protocol.codec import DataType, Frame
 from drivers.protocol.ds402 import Ds402State
 from drivers.protocol.od import (
-    HUB_POSITION_INDEX, HUB_TORQUE_INDEX, HUB_VELOCITY_INDEX, JointParams, ObjectStore, ft_dictionary, hub_dictionary,
-    joint_dictionary,
+    HUB_POSITION_INDEX, HUB_TORQUE_INDEX, HUB_VELOCITY_INDEX, ImageObjectStore, JointParams, ObjectStore, ft_dictionary,
+    hub_dictionary, joint_dictionary,
 )
 from drivers.slave.drive import Cia402Drive
-from drivers.slave.node import Cia301Node
+from drivers.slave.node import Cia301Node, default_compiled
 
 I16 = DataType.INTEGER16
 
@@ -42,14 +45,41 @@ class JointIO:
     """the drive could not produce tau_command (current or max-torque limit)"""
 
 
+def _io_field(col: int, kind=float) -> property:
+    """One value of an IO row, as ``kind``."""
+    return property(lambda self: kind(self.row[col]), lambda self, v: self.row.__setitem__(col, v))
+
+
+class BoundJointIO:
+    """A :class:`JointIO` whose values are row ``row`` of the plant IO array ``array``
+    (float64, ``nk.IO_*`` columns): what the compiled SYNC answer reads (q, dq, the measured
+    torque, the limit flag) and writes (the torque command) in place."""
+
+    def __init__(self, array: np.ndarray, row: int):
+        self.array, self.index = array, row
+        self.row = array[row]
+
+    q = _io_field(nk.IO_Q)
+    dq = _io_field(nk.IO_DQ)
+    tau_measured = _io_field(nk.IO_TAU_MEASURED)
+    tau_command = _io_field(nk.IO_TAU_COMMAND)
+    brake_released = _io_field(nk.IO_BRAKE, bool)
+    torque_limited = _io_field(nk.IO_LIMITED, bool)
+
+
 class JointNode(Cia402Drive):
     """A joint drive on the plant: the target torque goes to ``io.tau_command`` (limited by
     0x6072 of the rated torque), the plant's q, dq and current-derived torque come back."""
 
-    def __init__(self, node_id: int, params: JointParams, io: JointIO, *, period_ns: int,
-                 realtime: bool = False, fd: bool = False):
+    def __init__(self, node_id: int, params: JointParams, io: JointIO | BoundJointIO, *, period_ns: int,
+                 realtime: bool = False, fd: bool = False, compiled: bool | None = None):
+        """``compiled`` (default: unless ``HIL_REFERENCE_PATH=1``): the PDO objects and 0x6072 in
+        a process image; the kernel answers its SYNCs in a group with a :class:`BoundJointIO`."""
         self.io = io
-        super().__init__(node_id, ObjectStore(joint_dictionary(params), node_id), realtime=realtime, fd=fd)
+        compiled = default_compiled() if compiled is None else compiled
+        od = joint_dictionary(params)
+        store = ImageObjectStore(od, node_id, extra=((0x6072, 0),)) if compiled else ObjectStore(od, node_id)
+        super().__init__(node_id, store, realtime=realtime, fd=fd, compiled=compiled)
         self.params = params
         self.period_ns = period_ns
         self.torque_scale = params.torque_scale
@@ -66,6 +96,22 @@ class JointNode(Cia402Drive):
 
     def internal_limit(self) -> bool:
         return self.io.torque_limited
+
+    def _kernel_ready(self) -> bool:
+        return super()._kernel_ready() and self._cyc[nk.C_IO_ROW] >= 0
+
+    def kernel_device(self, group_index: dict):
+        """The joint's step (``nk.K_JOINT``) on its IO row, when its IO is a row of the group's array."""
+        slot = self.store.slot
+        keys = {nk.J_TARGET: 0x2003, nk.J_MAX_TORQUE: 0x6072, nk.J_POS: 0x6064, nk.J_VEL: 0x606C,
+                nk.J_VEL16: 0x2001, nk.J_TAU: 0x2002, nk.J_PERMILLE: 0x6077, nk.J_STATUS: 0x6041,
+                nk.J_CW: 0x6040, nk.J_MODE: 0x6060}
+        fields = {nk.C_SLOTS + j: slot[index, 0] for j, index in keys.items()}
+        fields[nk.C_IO_ROW] = self.io.index if isinstance(self.io, BoundJointIO) else -1
+        consts = {nk.F_RATED: self._rated_torque, nk.F_TORQUE_SCALE: self.torque_scale,
+                  nk.F_PERMILLE_SCALE: self._permille_scale, nk.F_POSITION_SCALE: c.POSITION_SCALE,
+                  nk.F_VELOCITY_SCALE: c.VELOCITY_SCALE}
+        return nk.K_JOINT, fields, consts, []
 
     def apply_target(self) -> None:
         if self.state is not Ds402State.OPERATION_ENABLED:
@@ -99,13 +145,57 @@ class WrenchIO:
     status: int = 0
 
 
+class BoundWrenchIO:
+    """A :class:`WrenchIO` whose values are row ``row`` of the plant IO array ``array``
+    (float64: force ``nk.IO_FORCE``.., torque ``nk.IO_TORQUE``.., status ``nk.IO_STATUS``)."""
+
+    def __init__(self, array: np.ndarray, row: int):
+        self.array, self.index = array, row
+        self.row = array[row]
+
+    @property
+    def force(self) -> tuple[float, float, float]:
+        return tuple(float(x) for x in self.row[nk.IO_FORCE:nk.IO_FORCE + 3])
+
+    @force.setter
+    def force(self, v) -> None:
+        self.row[nk.IO_FORCE:nk.IO_FORCE + 3] = v
+
+    @property
+    def torque(self) -> tuple[float, float, float]:
+        return tuple(float(x) for x in self.row[nk.IO_TORQUE:nk.IO_TORQUE + 3])
+
+    @torque.setter
+    def torque(self, v) -> None:
+        self.row[nk.IO_TORQUE:nk.IO_TORQUE + 3] = v
+
+    status = _io_field(nk.IO_STATUS, int)
+
+
 class FtNode(Cia301Node):
     """The force/torque sensor node (node 16 by default)."""
 
-    def __init__(self, node_id: int, io: WrenchIO, *, realtime: bool = False, fd: bool = False):
-        super().__init__(node_id, ObjectStore(ft_dictionary(), node_id), realtime=realtime, fd=fd)
+    samples = property(lambda self: self._cyc[nk.C_SAMPLES], lambda self, v: self._cyc.__setitem__(nk.C_SAMPLES, v),
+                       doc="the sample counter (0x2103, wraps at 16 bits)")
+
+    def __init__(self, node_id: int, io: WrenchIO | BoundWrenchIO, *, realtime: bool = False, fd: bool = False,
+                 compiled: bool | None = None):
+        compiled = default_compiled() if compiled is None else compiled
+        store = (ImageObjectStore if compiled else ObjectStore)(ft_dictionary(), node_id)
         self.io = io
+        super().__init__(node_id, store, realtime=realtime, fd=fd, compiled=compiled)
         self.samples = 0
+
+    def _kernel_ready(self) -> bool:
+        return super()._kernel_ready() and self._cyc[nk.C_IO_ROW] >= 0
+
+    def kernel_device(self, group_index: dict):
+        """The F/T step (``nk.K_WRENCH``) on its IO row, when its IO is a row of the group's array."""
+        slot = self.store.slot
+        keys = [(0x2100, 1), (0x2100, 2), (0x2100, 3), (0x2101, 1), (0x2101, 2), (0x2101, 3), (0x2102, 0), (0x2103, 0)]
+        fields = {nk.C_SLOTS + nk.W_FX + i: slot[k] for i, k in enumerate(keys)}
+        fields[nk.C_IO_ROW] = self.io.index if isinstance(self.io, BoundWrenchIO) else -1
+        return nk.K_WRENCH, fields, {nk.F_FORCE_SCALE: c.FORCE_SCALE, nk.F_FT_TORQUE_SCALE: c.FT_TORQUE_SCALE}, []
 
     def on_sync(self, now_ns: int) -> list[Frame]:
         self.samples = (self.samples + 1) & 0xFFFF
@@ -130,10 +220,29 @@ class HubNode(Cia301Node):
     them in its one CAN FD TPDO1. The backplane is the joints' dictionaries: the arm hands
     the SYNC to the joints before the hub (:class:`sim_target.arm.SimArm`)."""
 
-    def __init__(self, node_id: int, joints: list[JointNode], *, device_name: str, realtime: bool = False):
-        super().__init__(node_id, ObjectStore(hub_dictionary([j.node_id for j in joints], device_name), node_id),
-                         realtime=realtime, fd=True)
+    def __init__(self, node_id: int, joints: list[JointNode], *, device_name: str, realtime: bool = False,
+                 compiled: bool | None = None):
+        compiled = default_compiled() if compiled is None else compiled
+        od = hub_dictionary([j.node_id for j in joints], device_name)
+        super().__init__(node_id, (ImageObjectStore if compiled else ObjectStore)(od, node_id), realtime=realtime,
+                         fd=True, compiled=compiled)
         self.joints = joints
+
+    def _kernel_ready(self) -> bool:
+        return super()._kernel_ready() and self._cyc[nk.C_KIND] == nk.K_HUB
+
+    def kernel_device(self, group_index: dict):
+        """The backplane (``nk.K_HUB``): each joint's sampled 0x6064, 0x2001, 0x2002 copied into
+        the hub's arrays; the joints must be in the group (before the hub)."""
+        if any(j not in group_index or group_index[j] > group_index[self] for j in self.joints):
+            return nk.K_GENERIC, {}, {}, []  # not all its joints before it: the Python path
+        slot, copies = self.store.slot, []
+        for k, j in enumerate(self.joints, 1):
+            js = j.store.slot
+            copies += [(slot[HUB_POSITION_INDEX, k], group_index[j], js[0x6064, 0]),
+                       (slot[HUB_VELOCITY_INDEX, k], group_index[j], js[0x2001, 0]),
+                       (slot[HUB_TORQUE_INDEX, k], group_index[j], js[0x2002, 0])]
+        return nk.K_HUB, {}, {}, copies
 
     def on_sync(self, now_ns: int) -> list[Frame]:
         store = self.store

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 from operator import itemgetter
 from typing import Callable, Iterable, Iterator, Sequence
 
+import numpy as np
+
 from drivers.protocol.codec import DataType, MappingEntry, pack_value, unpack_value
 from drivers.errors import ProtocolError, SdoAbortError
 from drivers.protocol.constants import COB_SYNC, RPDO_BASES, SYNC_COUNTER_MAX, TPDO_BASES, Abort
@@ -486,3 +488,83 @@ class ObjectStore:
         if dt.bits != me.bits:
             raise SdoAbortError(Abort.LENGTH_MISMATCH, index=me.index, subindex=me.subindex)
         return dt
+
+
+class ImageObjectStore(ObjectStore):
+    """An :class:`ObjectStore` whose PDO-mappable objects (and ``extra`` keys a device needs
+    at every SYNC, e.g. 0x6072) live in a process image: one int64 row, ``image``, that the
+    compiled SYNC answer (:mod:`drivers.protocol.node_kernels`) reads and writes in place.
+    SDO reads and writes, ``get``/``set`` and the hooks behave as the plain store's; the
+    image objects hold integers (their types are the integer types)."""
+
+    def __init__(self, od: ObjectDictionary, node_id: int, extra: Sequence[tuple[int, int]] = ()):
+        keys = [(e.index, e.subindex) for e in od if e.pdo_mappable] + list(extra)
+        bad = [f"0x{i:04X}:{s}" for i, s in keys if not od.entry(i, s).dtype.is_integer]
+        if bad:
+            raise ValueError(f"process image: integer objects only, got {', '.join(bad)}")
+        self.image_keys: tuple[tuple[int, int], ...] = tuple(dict.fromkeys(keys))
+        """the image's objects, slot by slot"""
+        self.slot: dict[tuple[int, int], int] = {k: i for i, k in enumerate(self.image_keys)}
+        """(index, sub-index) -> its slot in the image row"""
+        self.image = np.zeros(len(self.image_keys), dtype=np.int64)
+        self._img = memoryview(self.image)
+        super().__init__(od, node_id)
+
+    def bind_image(self, row: np.ndarray) -> None:
+        """Move the image into ``row`` (a node group's shared array), values kept."""
+        if row.dtype != np.int64 or row.ndim != 1 or row.size < self.image.size or not row.flags.c_contiguous:
+            raise ValueError(f"process image: a contiguous int64 row of >= {self.image.size} slots expected")
+        row[:self.image.size] = self.image
+        self.image = row
+        self._img = memoryview(row)
+
+    def entry_of_slot(self, slot: int) -> MappingEntry:
+        """The mapping entry of an image slot (index, sub-index, the type's bits)."""
+        index, sub = self.image_keys[slot]
+        return MappingEntry(index, sub, self.od.entry(index, sub).dtype.bits)
+
+    def reset(self, indices: Iterable[int] | None = None) -> None:
+        super().reset(indices)
+        values, img = self._values, self._img
+        for key, slot in self.slot.items():
+            if key in values:
+                img[slot] = values.pop(key)
+
+    def get(self, index: int, subindex: int = 0):
+        slot = self.slot.get((index, subindex))
+        return super().get(index, subindex) if slot is None else self._img[slot]
+
+    def reader(self, keys: Sequence[tuple[int, int]]) -> Callable[[], tuple]:
+        if not keys or any(k not in self.slot for k in keys):
+            return super().reader(keys)
+        img, slots = self._img, [self.slot[k] for k in keys]
+        if len(slots) == 1:
+            slot = slots[0]
+            return lambda: (img[slot],)
+        get = itemgetter(*slots)
+        return lambda: get(img)
+
+    def set(self, index: int, subindex: int, value) -> None:
+        slot = self.slot.get((index, subindex))
+        if slot is None:
+            self._values[(index, subindex)] = value
+        else:
+            self._img[slot] = value
+
+    def set_many(self, values: dict[tuple[int, int], int]) -> None:
+        for (index, subindex), v in values.items():
+            self.set(index, subindex, v)
+
+    def read(self, index: int, subindex: int) -> bytes:
+        slot = self.slot.get((index, subindex))
+        if slot is None:
+            return super().read(index, subindex)
+        if not self.od.entry(index, subindex).access.readable:
+            raise SdoAbortError(Abort.WRITE_ONLY, index=index, subindex=subindex)
+        return pack_value(self.od.entry(index, subindex).dtype, self._img[slot])
+
+    def write(self, index: int, subindex: int, data: bytes) -> None:
+        super().write(index, subindex, data)  # checks, hooks, then the value in the table
+        slot = self.slot.get((index, subindex))
+        if slot is not None:
+            self._img[slot] = self._values.pop((index, subindex))

@@ -14,12 +14,13 @@ from __future__ import annotations
 from drivers.errors import ProtocolError, SdoAbortError
 from drivers.protocol import codec as c
 from drivers.protocol import ds402
+from drivers.protocol import node_kernels as nk
 from drivers.protocol.codec import Frame
 from drivers.protocol.constants import Abort
 from drivers.protocol.ds402 import Command, Ds402State
 from drivers.protocol.nmt import NmtState
 from drivers.protocol.od import MODE_CST, PDO_EVENT_TIMER_SUB, SYNC_WATCHDOG_INDEX, ObjectStore
-from drivers.slave.node import Cia301Node
+from drivers.slave.node import Cia301Node, _ctl_property
 
 ERR_GENERIC = 0x01
 """Error register (0x1001) bit 0: generic error."""
@@ -40,19 +41,69 @@ _HOLDING = frozenset({(Ds402State.OPERATION_ENABLED, Command.ENABLE_OPERATION),
 
 
 class Cia402Drive(Cia301Node):
-    """A CiA 402 drive in cyclic synchronous torque mode (the only mode it offers)."""
+    """A CiA 402 drive in cyclic synchronous torque mode (the only mode it offers).
 
-    def __init__(self, node_id: int, store: ObjectStore, *, realtime: bool = False, fd: bool = False):
-        super().__init__(node_id, store, realtime=realtime, fd=fd)
+    Compiled (see :class:`Cia301Node`): the synchronous RPDO values are latched per image
+    slot (``_tables``: value, insertion order) for the kernel to apply; ``_latched`` reads
+    them back as the reference's dict."""
+
+    _last_sync_ns = _ctl_property(nk.C_LAST_SYNC_NS, none=True, doc="when the last SYNC came [ns] (None: none yet)")
+
+    def __init__(self, node_id: int, store: ObjectStore, *, realtime: bool = False, fd: bool = False,
+                 compiled: bool = False):
         self.state = Ds402State.NOT_READY_TO_SWITCH_ON
-        self._latched: dict | None = None
-        """synchronous RPDO values since the last SYNC: (index, sub-index) -> (entry, value)"""
-        self._last_cw = 0
-        self._last_sync_ns: int | None = None
-        self.emcy_log: list[int] = []
         self._pending: list[Frame] = []
+        self._last_cw = 0
+        self._latched_dict: dict | None = None
+        super().__init__(node_id, store, realtime=realtime, fd=fd, compiled=compiled)
+        self._last_sync_ns = None
+        self.emcy_log: list[int] = []
         self.store.on_write(0x6040, 0, lambda e, v: self._controlword(v))
         self.store.on_write(0x6060, 0, self._mode_hook)
+
+    @property
+    def _latched(self) -> dict | None:
+        """synchronous RPDO values since the last SYNC: (index, sub-index) -> (entry, value),
+        in the order the objects were first latched (None: nothing latched)"""
+        if not self.compiled:
+            return self._latched_dict
+        t = self._tables
+        slots = sorted((seq, slot) for slot, seq in enumerate(t.lf) if seq)
+        if not slots:
+            return None
+        store = self.store
+        return {store.image_keys[slot]: (store.entry_of_slot(slot), t.lv[slot]) for _, slot in slots}
+
+    @_latched.setter
+    def _latched(self, value: dict | None) -> None:
+        if not self.compiled:
+            self._latched_dict = value
+            return
+        if value:
+            raise ValueError("a compiled drive latches RPDO values through on_rpdo only")
+        self._tables.latch_first[self._tables.latch_row] = 0
+        self._cyc[nk.C_LATCH_SEQ] = 0
+
+    def _latch(self, values) -> None:
+        """Compiled: latch synchronous RPDO values per image slot, the latest value of each
+        object kept, its first latching's order too (as the reference dict keeps them)."""
+        t, slot_of, cyc = self._tables, self.store.slot, self._cyc
+        lv, lf = t.lv, t.lf
+        seq = cyc[nk.C_LATCH_SEQ]
+        for e, v in values:
+            slot = slot_of[e.index, e.subindex]
+            lv[slot] = v
+            if not lf[slot]:
+                seq += 1
+                lf[slot] = seq
+        cyc[nk.C_LATCH_SEQ] = seq
+
+    def _kernel_ready(self) -> bool:
+        """Also: in operation enabled, no EMCY pending; the holding controlword noted (a
+        latched controlword other than it takes the Python path)."""
+        cmd = ds402.decode_controlword(self._last_cw)
+        self._cyc[nk.C_NOOP_CW] = self._last_cw if cmd is Command.ENABLE_OPERATION else -1
+        return (super()._kernel_ready() and self.state is Ds402State.OPERATION_ENABLED and not self._pending)
 
     # ------------------------------------------------------------------ the device's part
     def apply_target(self) -> None:
@@ -106,6 +157,11 @@ class Cia402Drive(Cia301Node):
 
     # ------------------------------------------------------------------ DS402
     def _controlword(self, cw: int) -> None:
+        self._transition(cw)
+        self._refresh_fast()
+
+    def _transition(self, cw: int) -> None:
+        """The CiA 402 transition a controlword asks for (none for a repeat that holds the state)."""
         rising_reset = bool(cw & 0x80) and not self._last_cw & 0x80
         self._last_cw = cw
         cmd = ds402.decode_controlword(cw)
@@ -159,6 +215,7 @@ class Cia402Drive(Cia301Node):
         extra = ds402.SW_REMOTE | (ds402.SW_INTERNAL_LIMIT if self.internal_limit() else 0)
         self.store.set(0x6041, 0, ds402.statusword(self.state, extra))
         self.on_power_state()
+        self._refresh_fast()
 
     def _publish_internal_limit(self) -> None:
         """Statusword bit 11 follows :meth:`internal_limit` (called by ``sample``)."""
@@ -182,6 +239,9 @@ class Cia402Drive(Cia301Node):
         # packed torque RPDO and an RPDO1 with a new controlword both count), the latest
         # value of each object wins, as on a device that keeps one buffer per object: held
         # per object, so RPDOs without SYNCs (a stalled or foreign master) cannot pile up
+        if self.compiled:
+            self._latch(values)
+            return
         latched = self._latched
         if latched is None:
             latched = self._latched = {}
@@ -190,12 +250,15 @@ class Cia402Drive(Cia301Node):
 
     def on_sync(self, now_ns: int) -> list[Frame]:
         self._last_sync_ns = now_ns
-        if self._latched is not None:
-            self._apply_rpdo_values(self._latched.values())
+        latched = self._latched
+        if latched is not None:
+            self._apply_rpdo_values(latched.values())
             self._latched = None
         self.apply_target()
         self.sample()
         out, self._pending = self._pending, []
+        if out:
+            self._refresh_fast()
         return out
 
     def before_sdo(self) -> None:
@@ -228,8 +291,10 @@ class Cia402Drive(Cia301Node):
             hb = self.store.get(0x1016, 1)  # the consumed heartbeat (real time only, as the watchdogs)
             if hb & 0xFFFF and now_ns - self._master_hb_ns > (hb & 0xFFFF) * 1_000_000:
                 self.fault(EMCY_HEARTBEAT, now_ns)
-        out += self._pending
-        self._pending = []
+        if self._pending:
+            out += self._pending
+            self._pending = []
+            self._refresh_fast()
         if self._event_tpdos and self.nmt is NmtState.OPERATIONAL:
             out += self.event_tpdo_frames(now_ns)  # a fault just raised changes the statusword
         return out

@@ -10,20 +10,52 @@ Whoever owns the bus (e.g. ``sim_target.runner``) does the I/O.
 """
 from __future__ import annotations
 
+import os
 from collections import Counter
 from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
+
 from drivers.errors import ProtocolError, SdoAbortError
 from drivers.protocol import codec as c
+from drivers.protocol import node_kernels as nk
 from drivers.protocol.codec import DataType, Frame, MappingEntry
 from drivers.protocol.constants import (
     COB_NMT, FUNCTION_MASK, HEARTBEAT_BASE, NODE_ID_MASK, SYNC_COUNTER_MAX, Abort, FrameKind, HeartbeatState,
     classify, sdo_rx_cob, sdo_tx_cob,
 )
 from drivers.protocol.nmt import NmtEvent, NmtState, PDO_ALLOWED, SDO_ALLOWED, nmt_transition
-from drivers.protocol.od import DUMMY_TYPES, PDO_COB_INVALID, PDO_EVENT_TIMER_SUB, ObjectStore
+from drivers.protocol.od import DUMMY_TYPES, PDO_COB_INVALID, PDO_EVENT_TIMER_SUB, ImageObjectStore, ObjectStore
 from drivers.protocol.sdo import SdoServer
+
+REFERENCE_PATH_ENV = "HIL_REFERENCE_PATH"
+"""``HIL_REFERENCE_PATH=1``: nodes and arms built without ``compiled=`` take the pure-Python
+SYNC path (the reference the compiled one is checked against)"""
+
+
+def default_compiled() -> bool:
+    """Compiled SYNC answer unless ``HIL_REFERENCE_PATH=1`` is set."""
+    return os.environ.get(REFERENCE_PATH_ENV) != "1"
+
+
+def _ctl_property(field: int, none: bool = False, doc: str = "") -> property:
+    """A node's SYNC bookkeeping value, held in its control row (``_cyc``) so that the
+    compiled SYNC answer reads and writes it in place; ``none``: -1 there is None."""
+    if none:
+        def get(self):
+            v = self._cyc[field]
+            return None if v < 0 else v
+
+        def put(self, value):
+            self._cyc[field] = -1 if value is None else value
+    else:
+        def get(self):
+            return self._cyc[field]
+
+        def put(self, value):
+            self._cyc[field] = value
+    return property(get, put, doc=doc)
 
 
 def _tpdo_frame(cob: int, data: bytes) -> Frame:
@@ -59,9 +91,26 @@ class _Pdo:
 class Cia301Node:
     """Common CiA 301 behaviour: NMT, SDO server, SYNC, heartbeat, PDO mapping, RPDO
     deadline bookkeeping. Devices subclass it and fill in the hooks (``on_boot``,
-    ``on_nmt_state``, ``before_sdo``, ``on_sync``, ``on_rpdo``)."""
+    ``on_nmt_state``, ``before_sdo``, ``on_sync``, ``on_rpdo``).
 
-    def __init__(self, node_id: int, store: ObjectStore, *, realtime: bool = False, fd: bool = False):
+    ``compiled`` (the store an :class:`ImageObjectStore`): the synchronous TPDOs are packed
+    by :mod:`drivers.protocol.node_kernels` from the process image, and a :class:`SyncGroup`
+    of such nodes answers a SYNC in one compiled call; the reference (``compiled=False``)
+    is the pure-Python path. Both give the same frames."""
+
+    sync_count = _ctl_property(nk.C_SYNC_COUNT, doc="SYNCs received")
+    _expected_sync = _ctl_property(nk.C_EXPECTED, none=True, doc="the next SYNC counter expected (None: any)")
+    _sync_phase = _ctl_property(nk.C_PHASE, doc="the SYNC counter (or count) the cyclic TPDOs go by")
+    _sync_overflow = _ctl_property(nk.C_OVERFLOW, doc="0x1019, cached: refreshed by its write hook and at boot")
+
+    def __init__(self, node_id: int, store: ObjectStore, *, realtime: bool = False, fd: bool = False,
+                 compiled: bool = False):
+        self.compiled = compiled
+        if compiled and not isinstance(store, ImageObjectStore):
+            raise ValueError("a compiled node keeps its PDO objects in a process image: an ImageObjectStore expected")
+        self._tables = _NodeTables(store) if compiled else None
+        """compiled: the node's rows of the kernel's arrays (its own until a SyncGroup binds them)"""
+        self._cyc = self._tables.ctl_view if compiled else [0] * nk.CTL_WIDTH
         self.node_id = node_id
         self.fd = fd
         """CAN FD profile: frames of up to 64 data bytes, PDOs of up to 512 bits (CiA 1301),
@@ -80,6 +129,7 @@ class Cia301Node:
         self._last_hb_ns: int | None = None
         self._master_hb_ns: int | None = None
         self._pdos: list[_Pdo] = []
+        self._expected_sync = None
         self._rpdo_by_cob: dict[int, _Pdo] = {}
         for base_c, base_m, rx in ((0x1400, 0x1600, True), (0x1800, 0x1A00, False)):
             for i in range(4):
@@ -104,8 +154,6 @@ class Cia301Node:
         """valid TPDOs of an event-driven type (0xFE/0xFF): checked after every frame and tick"""
         self._sync_tpdos: list[_Pdo] = []
         """valid TPDOs of a synchronous type (0..240) with a mapping: looked at at every SYNC"""
-        self._sync_overflow = 0
-        """0x1019, cached: refreshed by its write hook and at boot"""
         self.on_routing_change: Callable[[], None] | None = None
         """called when what :meth:`wants` answers may have changed (the SYNC COB-ID, the
         RPDOs' COB-IDs): whoever caches it (``sim_target.arm.SimArm``) drops its cache"""
@@ -123,6 +171,7 @@ class Cia301Node:
         self._expected_sync = None
         self._last_hb_ns = now_ns
         self.on_boot(now_ns)
+        self._refresh_fast()
         return [c.encode_heartbeat(self.node_id, HeartbeatState.BOOTUP)]
 
     def on_boot(self, now_ns: int) -> None:
@@ -198,6 +247,7 @@ class Cia301Node:
                 p.last_sent = p.last_sent_ns = None
         self.nmt = nxt
         self.on_nmt_state(nxt, now_ns)
+        self._refresh_fast()
         return []
 
     def on_nmt_state(self, state: NmtState, now_ns: int) -> None:
@@ -280,6 +330,8 @@ class Cia301Node:
     # ------------------------------------------------------------------ PDOs
     def _tpdo_frames(self) -> list[Frame]:
         """The synchronous TPDOs due at this SYNC (event-driven types: event_tpdo_frames)."""
+        if self.compiled:
+            return self._compiled_tpdo_frames()
         out = []
         phase = self._sync_phase
         for p in self._sync_tpdos:
@@ -292,6 +344,33 @@ class Cia301Node:
             p.last_sent = data
             out.append(_tpdo_frame(p.cob, data))
         return out
+
+    def _compiled_tpdo_frames(self) -> list[Frame]:
+        """:meth:`_tpdo_frames` packed by the kernel from the process image (the same
+        frames; a value that does not fit its type raises the same ProtocolError)."""
+        t = self._tables
+        n = nk.pack_tpdos(t.image, t.tp, t.tp_last, self._sync_phase, t.out_data, t.out_meta, 0)
+        if n < 0:
+            p = self._sync_tpdos[-n - 1]
+            p.layout.pack(p.read())  # raises: which value does not fit
+        return t.frames(n)
+
+    def _refresh_fast(self) -> None:
+        """Compiled: whether a SYNC may be answered by the kernel (``C_FAST``), after any
+        change of the state it depends on (NMT, the device's, the PDOs)."""
+        if self.compiled:
+            self._cyc[nk.C_FAST] = int(self._kernel_ready())
+
+    def _kernel_ready(self) -> bool:
+        """The node's state lets the kernel answer its SYNC: operational, no event-driven
+        TPDO (checked in Python after every frame), and the device's own conditions."""
+        return self.nmt is NmtState.OPERATIONAL and not self._event_tpdos
+
+    def kernel_device(self, group_index: dict) -> tuple[int, dict[int, int], dict[int, float], list]:
+        """What the kernel does for this device at a SYNC: (kind ``nk.K_*``, its control-row
+        fields, its constants, its backplane copies (dst slot, src node, src slot));
+        ``group_index``: node -> its row in the group. The generic node: bookkeeping only."""
+        return nk.K_GENERIC, {}, {}, []
 
     def event_tpdo_frames(self, now_ns: int) -> list[Frame]:
         """Event-driven TPDOs (transmission type 0xFE/0xFF, CiA 301): sent when a
@@ -341,6 +420,9 @@ class Cia301Node:
                              and not p.cob & PDO_COB_INVALID]
         self._sync_tpdos = [p for p in self._pdos if not p.rx and p.ttype <= 240 and p.entries
                             and not p.cob & PDO_COB_INVALID]
+        if self.compiled:
+            self._tables.compile_tpdos(self.store, self._sync_tpdos)
+            self._refresh_fast()
         if self.on_routing_change is not None:
             self.on_routing_change()
 
@@ -400,3 +482,123 @@ class Cia301Node:
             self.store.set(p.comm, 1, value)
             self._refresh_pdos()
         return hook
+
+
+class _NodeTables:
+    """A compiled node's rows of the kernel's arrays (:mod:`drivers.protocol.node_kernels`):
+    its control row (SYNC bookkeeping, device slots), its RPDO latch (value and insertion
+    order per image slot), its synchronous TPDOs as slot/type rows with their last sent
+    bytes, and its process image (the store's). Its own arrays until a :class:`SyncGroup`
+    binds them into the group's."""
+
+    def __init__(self, store: ImageObjectStore):
+        n = store.image.size
+        ctl = np.zeros((1, nk.CTL_WIDTH), dtype=np.int64)
+        ctl[0, [nk.C_EXPECTED, nk.C_LAST_SYNC_NS, nk.C_NOOP_CW, nk.C_IO_ROW]] = -1
+        latch = np.zeros((2, 1, n), dtype=np.int64)
+        tp = np.zeros((nk.TPDOS_PER_NODE, nk.TP_WIDTH), dtype=np.int64)
+        tp_last = np.zeros((nk.TPDOS_PER_NODE, nk.FRAME_BYTES), dtype=np.uint8)
+        self.store = store
+        self.out_data = np.zeros(nk.TPDOS_PER_NODE * nk.FRAME_BYTES, dtype=np.uint8)
+        self.out_meta = np.zeros((nk.TPDOS_PER_NODE, 3), dtype=np.int64)
+        self._use(ctl[0], latch[0], latch[1], 0, tp, tp_last)
+        nk.pack_tpdos(self.image, tp[:0], tp_last[:0], 1, self.out_data, self.out_meta, 0)  # loaded now, not at a SYNC
+
+    def _use(self, ctl_row, latch_val, latch_first, row, tp, tp_last) -> None:
+        self.ctl_row, self.ctl_view = ctl_row, memoryview(ctl_row)
+        self.latch_val, self.latch_first = latch_val, latch_first
+        self.latch_row = row
+        """this node's row in ``latch_val``/``latch_first`` (2-D: the kernel's shape)"""
+        self.lv, self.lf = memoryview(latch_val[row]), memoryview(latch_first[row])
+        self.tp, self.tp_last = tp, tp_last
+        self.image = self.store.image
+
+    def bind(self, group: "SyncGroup", i: int) -> None:
+        """Move these rows into row ``i`` of ``group``'s arrays (values kept)."""
+        base = i * nk.TPDOS_PER_NODE
+        tp, tp_last = group.tp[base:base + nk.TPDOS_PER_NODE], group.tp_last[base:base + nk.TPDOS_PER_NODE]
+        n = self.image.size
+        group.ctl[i] = self.ctl_row
+        group.latch_val[i, :n], group.latch_first[i, :n] = self.latch_val[self.latch_row], self.latch_first[self.latch_row]
+        tp[:], tp_last[:] = self.tp, self.tp_last
+        self.store.bind_image(group.image[i])
+        self._use(group.ctl[i], group.latch_val, group.latch_first, i, tp, tp_last)
+
+    def compile_tpdos(self, store: ImageObjectStore, sync_tpdos: list[_Pdo]) -> None:
+        """The synchronous TPDOs as kernel rows, in the node's order (their last sent
+        bytes dropped, as ``_refresh_pdos`` drops ``last_sent``)."""
+        if len(sync_tpdos) > nk.TPDOS_PER_NODE:
+            raise ValueError(f"at most {nk.TPDOS_PER_NODE} TPDOs per node, got {len(sync_tpdos)}")
+        self.tp[:] = 0
+        for row, p in zip(self.tp, sync_tpdos):
+            nk.tpdo_row(row, p.cob, p.ttype, [store.slot[k] for k in p.keys], p.dtypes)
+
+    def frames(self, n: int) -> list[Frame]:
+        """The first ``n`` frames the kernel packed into this node's buffers."""
+        return _packed_frames(n, self.out_data, self.out_meta)
+
+
+def _packed_frames(n: int, out_data: np.ndarray, out_meta: np.ndarray) -> list[Frame]:
+    """The first ``n`` frames a kernel packed: ``out_meta`` rows (COB-ID, offset, length)
+    into ``out_data``."""
+    if n <= 0:
+        return []
+    raw = out_data.tobytes()
+    return [Frame(cob, raw[o:o + ln]) for cob, o, ln in out_meta[:n].tolist()]
+
+
+class SyncGroup:
+    """Compiled nodes that answer a SYNC in one compiled call (``sim_target.arm.SimArm``:
+    all nodes of an arm, the hub after the joints). It owns the arrays the kernel works
+    on, the nodes' rows bound into them; ``io`` is the plant IO array (float64, one row per
+    device that has one, ``nk.IO_WIDTH`` wide) the devices' IO objects are rows of.
+    :meth:`answer` returns the frames, or None when a node needs the Python path (then
+    the caller hands the SYNC to each node's ``handle``)."""
+
+    def __init__(self, nodes: list[Cia301Node], io: np.ndarray | None = None):
+        if not nodes or not all(n.compiled for n in nodes):
+            raise ValueError("a SyncGroup takes one or more compiled nodes")
+        self.nodes = tuple(nodes)
+        n, width = len(nodes), max(node.store.image.size for node in nodes)
+        self.image = np.zeros((n, width), dtype=np.int64)
+        self.ctl = np.zeros((n, nk.CTL_WIDTH), dtype=np.int64)
+        self.latch_val = np.zeros((n, width), dtype=np.int64)
+        self.latch_first = np.zeros((n, width), dtype=np.int64)
+        self.tp = np.zeros((n * nk.TPDOS_PER_NODE, nk.TP_WIDTH), dtype=np.int64)
+        self.tp_last = np.zeros((n * nk.TPDOS_PER_NODE, nk.FRAME_BYTES), dtype=np.uint8)
+        self.io = np.zeros((1, nk.IO_WIDTH)) if io is None else io
+        self.fp = np.zeros((n, nk.FP_WIDTH))
+        self.out_data = np.zeros(n * nk.TPDOS_PER_NODE * nk.FRAME_BYTES, dtype=np.uint8)
+        self.out_meta = np.zeros((n * nk.TPDOS_PER_NODE, 3), dtype=np.int64)
+        self.kernel_calls = 0
+        """SYNCs the kernel answered (the Python path's are not counted)"""
+        index = {node: i for i, node in enumerate(nodes)}
+        copies = []
+        for i, node in enumerate(nodes):
+            node._tables.bind(self, i)
+            node._cyc = node._tables.ctl_view
+            kind, fields, consts, node_copies = node.kernel_device(index)
+            self.ctl[i, nk.C_KIND] = kind
+            self.ctl[i, nk.C_COPY_START], self.ctl[i, nk.C_COPY_COUNT] = len(copies), len(node_copies)
+            for f, v in fields.items():
+                self.ctl[i, f] = v
+            for f, v in consts.items():
+                self.fp[i, f] = v
+            copies += node_copies
+        self.copies = np.array(copies or [(0, 0, 0)], dtype=np.int64).reshape(-1, 3)
+        for node in nodes:
+            node._refresh_fast()
+        self._call(0, 0)  # compiled or loaded from the cache now, not at the first SYNC (counter 0: refused)
+
+    def _call(self, counter: int, now_ns: int) -> int:
+        return nk.sync_answer(self.image, self.ctl, self.latch_val, self.latch_first, self.tp, self.tp_last,
+                              self.io, self.fp, self.copies, self.out_data, self.out_meta, counter, now_ns)
+
+    def answer(self, counter: int, now_ns: int) -> list[Frame] | None:
+        """Every node's answer to a SYNC with ``counter`` (1..240), in node order, or None
+        (nothing done) when a node needs the Python path."""
+        n = self._call(counter, now_ns)
+        if n < 0:
+            return None
+        self.kernel_calls += 1
+        return _packed_frames(n, self.out_data, self.out_meta)
