@@ -5,8 +5,12 @@ loop runs at 80, the stall probes at 90), spins ``--busy-us`` of every ``--perio
 sleeps the rest: everything else on that CPU gets the remaining share of it, so Python
 runs ``period / (period - busy)`` times slower (200 of 300 us: 3x), in slices short enough
 (the busy part is below the probes' 1 ms stall threshold) that a real-time loop sees a slow
-CPU rather than stalls. The kernel's RT throttling (``sched_rt_runtime_us``, 95% by
-default) stays above the busy share, so nothing starves for good.
+CPU rather than stalls. The kernel's real-time throttling is switched off for the run
+(``/proc/sys/kernel/sched_rt_runtime_us`` = -1, restored after): the spinners' 67% plus the
+stack's own SCHED_FIFO threads exceed its 95% budget, and the kernel then stops every
+real-time task on that CPU for the rest of its 1 s period ("sched: RT throttling
+activated"), 20 ms stalls a slow machine does not have. The spinners sleep a third of
+every period, so the CPU is never taken for good.
 
     .venv/bin/python benchmarks/slow_machine.py [--busy-us 200] [--period-us 300] -- COMMAND ...
 
@@ -22,6 +26,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 
 def gauge_s() -> float:
@@ -59,6 +64,13 @@ def main() -> int:
         ap.error(f"--busy-us {a.busy_us} must be > 0 and below --period-us {a.period_us}")
     cmd = a.command[1:] if a.command[:1] == ["--"] else a.command
     print(f"slow_machine: gauge before {gauge_s():.2f} s", file=sys.stderr, flush=True)
+    rt_runtime = Path("/proc/sys/kernel/sched_rt_runtime_us")
+    rt_before = rt_runtime.read_text().strip()
+    try:
+        rt_runtime.write_text("-1")
+    except OSError as exc:
+        print(f"slow_machine: cannot switch off RT throttling ({rt_runtime}: {exc}); the stack's real-time "
+              "threads may be throttled beside the spinners", file=sys.stderr)
     kids = []
     for cpu in sorted(os.sched_getaffinity(0)):
         pid = os.fork()
@@ -83,6 +95,10 @@ def main() -> int:
         for pid in kids:
             os.kill(pid, signal.SIGKILL)
             os.waitpid(pid, 0)
+        try:
+            rt_runtime.write_text(rt_before)
+        except OSError:
+            pass
 
 
 if __name__ == "__main__":

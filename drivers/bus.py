@@ -15,11 +15,13 @@ from __future__ import annotations
 
 import os
 import queue
+import select
 import socket
 import time
 from dataclasses import dataclass
 
 import can
+from can.interfaces.udp_multicast import UdpMulticastBus
 from can.interfaces.virtual import VirtualBus, channels_lock as virtual_channels_lock
 
 from drivers.errors import BusError, BusSpecError
@@ -181,6 +183,99 @@ class LeanVirtualBus(VirtualBus):
             raise can.CanOperationError("Could not send message to one or more recipients")
 
 
+class EchoFreeUdpMulticastBus(UdpMulticastBus):
+    """python-can's ``udp_multicast`` bus, with the same wire format (python-can's
+    ``pack_message``/``unpack_message``, so it talks to any python-can peer) and without
+    the cost of the frames it gets back from itself.
+
+    Every member of a multicast group on one host gets each datagram, the sender too
+    (python-can leaves IP_MULTICAST_LOOP on: that is how processes on one host hear each
+    other), so a process gets back each of its own frames: half of what a sim target or a
+    master receives per cycle. ``UdpMulticastBus`` turns every datagram into a checked
+    ``can.Message`` (select, recvmsg with its time stamp, msgpack, ``Message(check=True)``):
+    9 frames ~140 us here, ~16 us a frame, against ~3 us for the bare ``recv``. This bus
+    remembers the datagrams it sent (the last ``ECHO_MEMORY``, as a multiset of their
+    bytes) and drops each one's first return at the socket, before any decoding; it counts
+    them in :attr:`echoes_dropped`. A datagram of another station is never one of ours:
+    python-can packs the message's own time stamp, 0.0 for a new message, so only
+    byte-identical frames (same COB-ID, data, flags and time stamp) could be mistaken, and
+    on udp_multicast a frame on one of our COB-IDs is taken for our echo anyway
+    (:func:`echoes_own_frames`). The rest is python-can's: its socket, its unpacking and
+    checks; a received message's ``timestamp`` is this process's ``time.time()`` at the
+    read (no kernel time stamp: nothing of the stack reads it). It waits with ``poll``
+    only when nothing is queued (a queued datagram is read at once)."""
+
+    ECHO_MEMORY = 1024
+    """sent datagrams remembered: far more than a cycle's frames; an echo that never came
+    back (a full receive buffer) is forgotten after this many more sends"""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        from collections import deque
+
+        from can.interfaces.udp_multicast.utils import pack_message, unpack_message
+        self._pack, self._unpack = pack_message, unpack_message
+        mc = self._multicast
+        self._sock, self._dest, self._max = mc._socket, mc._send_destination, mc.max_buffer
+        self._sent: dict[bytes, int] = {}
+        self._order: deque[bytes] = deque()
+        self._poller = select.poll()
+        self._poller.register(self._sock.fileno(), select.POLLIN)
+        self.echoes_dropped = 0
+        """own datagrams dropped on their return"""
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.is_fd and self.protocol is not can.CanProtocol.CAN_FD:
+            raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
+        data = self._pack(msg)
+        self._multicast.send(data, timeout)
+        sent, order = self._sent, self._order
+        sent[data] = sent.get(data, 0) + 1
+        order.append(data)
+        if len(order) > self.ECHO_MEMORY:
+            self._forget(order.popleft())
+
+    def _forget(self, data: bytes) -> None:
+        n = self._sent.get(data, 0)
+        if n > 1:
+            self._sent[data] = n - 1
+        elif n:
+            del self._sent[data]
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        sock, sent = self._sock, self._sent
+        deadline = None
+        while True:
+            try:
+                data = sock.recv(self._max, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                if timeout is not None and timeout <= 0:
+                    return None, False
+                if deadline is None and timeout is not None:
+                    deadline = time.monotonic() + timeout
+                left = None if deadline is None else max(0.0, deadline - time.monotonic())
+                try:
+                    ready = self._poller.poll(None if left is None else left * 1e3)
+                except OSError as exc:
+                    raise can.CanOperationError(f"Failed to wait for IP/UDP socket: {exc}") from exc
+                if not ready:
+                    return None, False
+                continue
+            except OSError as exc:
+                raise can.CanOperationError(f"Failed to receive from IP/UDP socket: {exc}") from exc
+            if data in sent:  # our own datagram back: dropped before any decoding
+                self._forget(data)
+                self.echoes_dropped += 1
+                continue
+            try:
+                msg = self._unpack(data, replace={"timestamp": time.time()}, check=True)
+            except Exception as exc:
+                raise can.CanOperationError("could not unpack received message") from exc
+            if msg.is_fd and self.protocol is not can.CanProtocol.CAN_FD:
+                continue  # as UdpMulticastBus: an FD frame on a classic bus is not received
+            return msg, False
+
+
 def socketcan_mtu(channel: str) -> int | None:
     """MTU of network interface ``channel`` (72: CAN FD, 16: classic CAN), None if unknown."""
     try:
@@ -215,6 +310,8 @@ def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False, fd: boo
     try:
         if spec.interface == "virtual":
             return LeanVirtualBus(spec.channel, **kwargs)
+        if spec.interface == "udp_multicast":
+            return EchoFreeUdpMulticastBus(spec.channel, **kwargs)
         return can.Bus(interface=spec.interface, channel=spec.channel, **kwargs)
     except (OSError, can.CanError, ImportError, ValueError) as exc:
         hint = ""
@@ -262,12 +359,11 @@ def echoes_own_frames(bus: can.BusABC) -> bool:
     IP_MULTICAST_LOOP on, which is how processes on one host hear each other); the
     in-process virtual bus when opened with ``receive_own_messages``; socketcan never as
     :func:`open_bus` opens it (CAN_RAW_RECV_OWN_MSGS off, python-can's default)."""
-    from can.interfaces.udp_multicast import UdpMulticastBus
     return isinstance(bus, UdpMulticastBus) or bool(getattr(bus, "receive_own_messages", False))
 
 
 def fast_recv(bus: can.BusABC):
-    """A ``recv(timeout) -> Message | None`` for the master's cycle.
+    """A ``recv(timeout) -> Message | None`` for the cyclic paths (the master, the sim target).
 
     ``BusABC.recv`` wraps the backend hook ``_recv_internal`` (python-can's documented
     extension point) with a software-filter check and a debug log call per frame; with no

@@ -17,7 +17,7 @@ import can
 import numpy as np
 
 from drivers.budget import frame_time_ns
-from drivers.bus import profile_mismatch, send_frame
+from drivers.bus import fast_recv, profile_mismatch, send_frame
 from drivers.protocol.constants import COB_SYNC
 from sim_target.arm import SimArm
 
@@ -223,7 +223,7 @@ class SimRunner:
             import gc
             gc.collect()
             gc.freeze()
-        recv = self.bus.recv
+        recv = fast_recv(self.bus)  # the backend hook: no filter check or debug log per frame
         times, perf = self.times, time.perf_counter_ns
         spin = self.sync_spin_ns
         trace = self.trace if not arm.lockstep else None

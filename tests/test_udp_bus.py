@@ -1,0 +1,72 @@
+"""``drivers.bus.EchoFreeUdpMulticastBus``: python-can's udp_multicast wire format, the
+bus's own frames dropped on their way back before any decoding.
+
+Each case runs in its own network namespace (``unshare -n``, never multicast in the host's):
+the checks run in a child process that prints one JSON line.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+from test_daemon_processes import needs_netns
+
+ROOT = Path(__file__).resolve().parent.parent
+
+CHILD = textwrap.dedent("""
+    import json, sys, time
+    sys.path.insert(0, %(root)r)
+    from realtime.netns import prepare_private_netns
+    prepare_private_netns()
+    import can
+    from drivers.bus import fast_recv, open_bus  # udp_multicast: EchoFreeUdpMulticastBus
+    G = "239.74.163.9"
+    out = {}
+    for fd in (False, True):
+        ours, peer = open_bus("udp_multicast:" + G, fd=fd), open_bus("udp_multicast:" + G, fd=fd)
+        plain = can.Bus(interface="udp_multicast", channel=G, fd=fd)  # python-can's own
+        n = 12 if fd else 8
+        msgs = [can.Message(arbitration_id=0x181 + i, data=bytes([i]) * n, is_extended_id=False, is_fd=fd,
+                            bitrate_switch=fd) for i in range(9)]
+        for m in msgs:
+            ours.send(m)
+        plain.send(can.Message(arbitration_id=0x201, data=b"\\x0f\\x00\\x10\\x27", is_extended_id=False, is_fd=fd))
+        time.sleep(0.05)
+        def drain(bus):
+            r, got = fast_recv(bus), []
+            while (m := r(0.0)) is not None:
+                got.append([m.arbitration_id, bytes(m.data).hex(), m.is_fd])
+            return got
+        case = {"ours": drain(ours), "peer": drain(peer), "plain": drain(plain),
+                "dropped": ours.echoes_dropped, "peer_dropped": peer.echoes_dropped}
+        t0 = time.monotonic()
+        case["empty"] = fast_recv(ours)(0.05) is None
+        case["waited_s"] = time.monotonic() - t0
+        case["sent"] = [[m.arbitration_id, bytes(m.data).hex(), fd] for m in msgs]
+        out[str(fd)] = case
+        for b in (ours, peer, plain):
+            b.shutdown()
+    print(json.dumps(out))
+""")
+
+
+@needs_netns
+def test_own_frames_are_dropped_and_everything_else_is_python_cans():
+    r = subprocess.run(["unshare", "-n", sys.executable, "-c", CHILD % {"root": str(ROOT)}],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    for fd, case in res.items():
+        plain_frame = [0x201, "0f001027", fd == "True"]
+        # our bus: its 9 frames back are dropped uncounted as input; python-can's frame received
+        assert case["ours"] == [plain_frame], case
+        assert case["dropped"] == 9
+        # another of ours too; python-can's own bus receives our frames as sent, in order (and its own back, as it does)
+        assert case["plain"] == case["sent"] + [plain_frame]
+        assert case["peer"] == case["sent"] + [plain_frame] and case["peer_dropped"] == 0
+        # a receive with a timeout waits for it and returns nothing
+        assert case["empty"] and 0.04 <= case["waited_s"] < 0.5
+
