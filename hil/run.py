@@ -247,7 +247,8 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
 
     view = controller_view(scen)
     arm = SimArm(scen, lockstep=lockstep)
-    arm.truth = TruthWriter(truth_log, flatten(scen), split=split, run_id=run_id, n_joints=scen.robot.dof)
+    arm.truth = TruthWriter(truth_log, flatten(scen), split=split, run_id=run_id, n_joints=scen.robot.dof,
+                            blocking=lockstep)  # real time: never waits for its child (drops, counted)
     if lockstep:  # the sim in the daemon's thread, frames in order through InlineSimBus
         sim_bus, runner = None, None
         bus = InlineSimBus(arm, channel=spec.channel)
@@ -273,7 +274,11 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
         if runner is not None:
             runner.stop()
             sim_bus.shutdown()
+        dropped = arm.truth.dropped
         truth_ok = arm.truth.close()
+        if dropped:
+            say(f"hil: /sim/truth: {dropped} records dropped (its writer fell behind; the loop did not wait; "
+                "the truth file's truth_writer metadata)")
     if res.exit_code == 0 and not (rec_ok and truth_ok):  # control finished, but a log is cut: not clean
         which = " and ".join(w for w, ok in (("the controller's log", rec_ok), ("the sim's truth", truth_ok)) if not ok)
         res.exit_code, res.reason = 1, (f"{which} did not finish cleanly (its writer failed or timed out; "

@@ -99,8 +99,9 @@ def main(argv: list[str] | None = None) -> int:
         from sim_target.truth import TruthWriter
         try:
             # the child now, before the real-time set-up and the first SYNC
+            # real time: the loop never waits for the writer (a full pipe drops, counted)
             arm.truth = TruthWriter(args.out, flatten(scenario), split=split, run_id=args.run_id,
-                                    n_joints=scenario.robot.dof)
+                                    n_joints=scenario.robot.dof, blocking=lockstep)
         except OSError as exc:
             bus.shutdown()
             drop_trace()
@@ -154,8 +155,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"sim_target: garbage collector: {gc.collect()} unreachable objects at the end "
                   "(off in the loop)", flush=True)
         if arm.truth is not None:
+            dropped = arm.truth.dropped
             if arm.truth.close():
-                print(f"sim_target: wrote {arm.truth.count} /sim/truth messages to {args.out}", flush=True)
+                print(f"sim_target: wrote {arm.truth.count - dropped} /sim/truth messages to {args.out}"
+                      + (f"; {dropped} dropped: the writer fell behind and the loop did not wait for it "
+                         "(the file's truth_writer metadata)" if dropped else ""), flush=True)
             else:
                 print(f"sim_target: the truth log {args.out} did not finish cleanly (its writer failed or "
                       "timed out; it is cut at its last complete chunk)", file=sys.stderr, flush=True)

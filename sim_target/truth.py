@@ -9,8 +9,14 @@ cycle's simulated time in integer ns. Chunks of 64 KiB, so a killed sim loses li
 The encoding and the file are a child process's: per cycle the sim packs one fixed-size
 record (cycle, time and the float64 values, ~1 us) into a batch that goes down a pipe
 every ``BATCH_BYTES``; the child encodes and writes. JSON and MCAP in the sim's own thread
-cost ~20 us a cycle, which in lock-step is the loop's time (docs/BENCHMARKS.md). The pipe
-blocks when full, so nothing is lost; ``close`` flushes and waits for the file.
+cost ~20 us a cycle, which in lock-step is the loop's time (docs/BENCHMARKS.md). In lock-step
+(``blocking=True``) the pipe blocks when full, so nothing is lost. In real time
+(``blocking=False``) the sim's loop never waits for the child: the pipe is non-blocking,
+each batch at most ``PIPE_BUF`` bytes of whole records (so a write is all or nothing), and
+a batch that finds the pipe full (a child starved of CPU for the ~10 s the pipe holds) is
+dropped and counted in :attr:`TruthWriter.dropped`; ``close`` hands the count to the child,
+which writes it into the file as the ``truth_writer`` metadata (``records_dropped``).
+``close`` flushes and waits for the file.
 """
 from __future__ import annotations
 
@@ -27,6 +33,8 @@ import logformat as lf
 from logformat.split import Split, SplitWriter, remove_probe, run_files
 
 _HDR = struct.Struct("<qq")  # cycle, log time [ns]
+_TRAILER_CYCLE = -1
+"""a record with this cycle is the parent's last word: its time field is the records dropped"""
 BATCH_BYTES = 16 * 1024
 CHUNK_SIZE = 64 * 1024
 
@@ -75,6 +83,9 @@ def _write(fd_r: int, path: str, n: int, metadata: dict | None, split: Split | N
             whole = len(buf) - len(buf) % size
             for pos in range(0, whole, size):
                 cycle, t_ns = _HDR.unpack_from(buf, pos)
+                if cycle == _TRAILER_CYCLE:  # the parent's count of the records it dropped
+                    w.add_metadata("truth_writer", {"records_dropped": str(t_ns)})
+                    continue
                 v = np.frombuffer(buf, np.float64, 3 + 3 * n, pos + _HDR.size).tolist()
                 w.add_message(ch, log_time=t_ns, publish_time=t_ns, sequence=seq, data=lf.SIM_TRUTH.encode(
                     cycle, {"f_ext": v[f_ext], "tau_friction": v[fric], "q": v[q], "dq": v[dq]}))
@@ -85,8 +96,10 @@ def _write(fd_r: int, path: str, n: int, metadata: dict | None, split: Split | N
 
 class TruthWriter:
     def __init__(self, path: str | Path, metadata: dict[str, str] | None = None, *, split: Split | None = None,
-                 run_id: str | None = None, n_joints: int | None = None):
+                 run_id: str | None = None, n_joints: int | None = None, blocking: bool = True):
         """``split``: rotate the file (``logformat.split``); ``run_id``: the id its parts carry.
+        ``blocking``: wait for the child when the pipe is full (lock-step: nothing lost);
+        False (real time): drop the batch and count it in :attr:`dropped`.
         ``n_joints``: start the child now (a fork of a large process costs milliseconds: in
         real time it must come before the real-time set-up and the first SYNC, not on a
         cycle); without it, at the first record."""
@@ -107,6 +120,11 @@ class TruthWriter:
         self._batch = bytearray()
         self._w = -1
         self._pid: int | None = None
+        self.blocking = blocking
+        self.dropped = 0
+        """records dropped because the pipe was full (real time only: the child fell behind)"""
+        self._batch_bytes = BATCH_BYTES
+        """when a batch goes down the pipe (real time: the whole records that fit in PIPE_BUF)"""
         self.failed = False
         """the child stopped writing (it said why on stderr): the rest of the truth is lost"""
         if n_joints is not None:
@@ -114,13 +132,18 @@ class TruthWriter:
 
     def _start(self, n: int) -> None:
         """The child, for records of ``n`` joints."""
+        import fcntl
+        import select
         self._n = n
         r, w = os.pipe()
         try:
-            import fcntl
-            fcntl.fcntl(w, 1031, 1 << 20)  # F_SETPIPE_SZ: ~10 s of records before it blocks
+            fcntl.fcntl(w, fcntl.F_SETPIPE_SZ, 1 << 20)  # ~10 s of records before it is full
         except OSError:
             pass
+        if not self.blocking:
+            fcntl.fcntl(w, fcntl.F_SETFL, fcntl.fcntl(w, fcntl.F_GETFL) | os.O_NONBLOCK)
+            size = _HDR.size + 8 * (3 + 3 * n)
+            self._batch_bytes = max(size, select.PIPE_BUF // size * size)  # one atomic write
         pid = os.fork()
         if pid == 0:  # the child: never returns
             try:
@@ -144,11 +167,20 @@ class TruthWriter:
                              f"q, dq of {self._n} each, got {np.size(f_ext)}, {np.size(tau_friction)}, "
                              f"{np.size(q)}, {np.size(dq)}")
         self.count += 1
-        if len(b) >= BATCH_BYTES:
+        if len(b) >= self._batch_bytes:
             self._flush()
 
     def _flush(self) -> None:
         if not self._batch or self._w < 0 or self.failed:
+            self._batch.clear()
+            return
+        if not self.blocking:  # at most PIPE_BUF: all of it goes in, or none (pipe full)
+            try:
+                os.write(self._w, self._batch)
+            except BlockingIOError:
+                self.dropped += len(self._batch) // (_HDR.size + 8 * (3 + 3 * self._n))
+            except BrokenPipeError:
+                self.failed = True
             self._batch.clear()
             return
         view = memoryview(self._batch)
@@ -178,6 +210,11 @@ class TruthWriter:
             self._start(0)
         if self._w >= 0:
             self._flush()
+            if self.dropped:  # the count, as the last record (blocking now: the run is over)
+                os.set_blocking(self._w, True)
+                self.blocking = True
+                self._batch += _HDR.pack(_TRAILER_CYCLE, self.dropped) + bytes(8 * (3 + 3 * self._n))
+                self._flush()
             os.close(self._w)
             self._w = -1
         deadline = time.monotonic() + timeout_s

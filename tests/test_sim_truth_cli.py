@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -118,6 +120,33 @@ def test_truth_writer_starts_its_child_at_once_when_told_the_joints_and_refuses_
     assert first.close() and len(first.paths) >= 1
     with pytest.raises(FileExistsError, match=r"parts of an earlier run exist"):
         TruthWriter(tmp_path / "run.mcap", split=split, run_id="b", n_joints=3)
+
+
+def test_a_real_time_truth_writer_never_waits_for_a_stopped_child_and_the_file_says_what_it_dropped(tmp_path):
+    """blocking=False (real time): with the child stopped (SIGSTOP: a writer starved of
+    CPU) the sim's writes go on without waiting once the pipe is full; the batches that
+    found it full are counted, and the file, finished after the child runs again, has
+    every record that went in and the count as its truth_writer metadata."""
+    import signal
+
+    tw = TruthWriter(tmp_path / "rt.mcap", n_joints=7, blocking=False)
+    os.kill(tw.child_pid, signal.SIGSTOP)
+    try:
+        t0 = time.monotonic()
+        n = 12_000  # 2.5 MB of records: more than the 1 MiB pipe holds
+        for k in range(n):
+            tw.write(k, k * 3_000_000, [0.0] * 3, [0.1] * 7, [0.2] * 7, [0.3] * 7)
+        wrote_s = time.monotonic() - t0
+    finally:
+        os.kill(tw.child_pid, signal.SIGCONT)
+    assert tw.dropped > 0 and wrote_s < 5.0  # nothing blocked on the stopped child
+    assert tw.close()
+    with open(tmp_path / "rt.mcap", "rb") as f:
+        r = make_reader(f)
+        kept = sum(1 for _ in r.iter_messages(topics=["/sim/truth"]))
+        meta = {m.name: m.metadata for m in r.iter_metadata()}
+    assert kept == n - tw.dropped
+    assert meta["truth_writer"] == {"records_dropped": str(tw.dropped)}
 
 
 def test_sync_trace_keeps_the_last_syncs_oldest_first_and_every_long_pause(tmp_path):
