@@ -438,6 +438,24 @@ def _local_child(conn, task: dict, runs_dir: str) -> None:
     conn.close()
 
 
+LOOPBACK = "127.0.0.1"
+"""the address a local Ray cluster (``--engine ray`` without ``--address``) runs on"""
+RAY_SINGLE_NODE_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+"""what keeps a local Ray cluster on loopback: Ray (2.x) turns 127.0.0.1, ``--node-ip-address``
+and ``_node_ip_address`` included, into the machine's outward address whenever multi-node
+clusters are enabled (``services.resolve_ip_for_localhost``); with them disabled, as Ray
+does on Windows and macOS, the node and its workers bind and talk on 127.0.0.1 only. Read
+when ``ray`` is first imported, so set before that; the workers inherit it."""
+
+
+def _loopback(address: str) -> bool:
+    """Whether a Ray address (``HOST:PORT``) is on this machine's loopback: a cluster there
+    is a single-node one, which the driver must join on 127.0.0.1 too (RAY_SINGLE_NODE_ENV;
+    else Ray dials the machine's outward address, where the head does not listen)."""
+    host = address.rsplit(":", 1)[0].strip("[]")
+    return host == "localhost" or host == "::1" or host.startswith("127.")
+
+
 class RayEngine:
     """Each point a Ray task (``num_cpus=1``, no retries: a dead worker is that point's
     ``lost`` row) on the cluster at ``address``, or on a local cluster started here with
@@ -446,6 +464,11 @@ class RayEngine:
     name = "ray"
 
     def __init__(self, address: str | None, jobs: int | None):
+        if not address or _loopback(address):  # this machine only: loopback (before ray's first import)
+            if sys.modules.get("ray") is not None and os.environ.get("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER") != "0":
+                raise ValueError(f"--engine ray{' --address ' + address if address else ''}: ray was imported "
+                                 "before the engine could keep it on 127.0.0.1 (hil.sweep.RAY_SINGLE_NODE_ENV)")
+            os.environ.update(RAY_SINGLE_NODE_ENV)
         try:
             import ray
         except ImportError:
@@ -459,13 +482,22 @@ class RayEngine:
         else:  # this machine: the workers import this checkout in place (its compiled kernels cached)
             env = {"env_vars": {"PYTHONPATH": os.pathsep.join(
                 [str(root)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else []))}}
-            ray.init(address="local", num_cpus=jobs or os.cpu_count() or 1, runtime_env=env, **kw)
+            # on loopback only (RAY_SINGLE_NODE_ENV): its processes bind and talk on 127.0.0.1
+            ray.init(address="local", num_cpus=jobs or os.cpu_count() or 1, runtime_env=env,
+                     _node_ip_address=LOOPBACK, **kw)
+            hosts = {n["NodeManagerAddress"] for n in ray.nodes()}
+            if hosts != {LOOPBACK}:
+                ray.shutdown()
+                raise ValueError(f"--engine ray: the local cluster came up on {', '.join(sorted(hosts))}, "
+                                   f"not {LOOPBACK} only; refusing to run on another address")
         self.remote = ray.remote(num_cpus=1, max_retries=0)(_ray_point)
         self._refs: dict = {}
 
     def describe(self) -> str:
         cpus = self.ray.cluster_resources().get("CPU", 0)
         where = f"cluster at {self.address}" if self.address else "a local cluster"
+        hosts = sorted({n["NodeManagerAddress"] for n in self.ray.nodes() if n.get("Alive")})
+        where += f" on {', '.join(hosts)}" if hosts else ""
         return f"ray engine, {where} with {cpus:g} CPUs" + (f", at most {self.jobs} in flight" if self.jobs else "")
 
     def slots(self) -> int:

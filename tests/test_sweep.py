@@ -19,7 +19,7 @@ import pytest
 
 from hil.config import ConfigError
 from hil.mcaplog import read_log
-from hil.sweep import load_sweep
+from hil.sweep import RAY_SINGLE_NODE_ENV, load_sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -253,6 +253,7 @@ def _check_killed(proc, out, lost_reason):
     assert [x["status"] for x in rows] == ["lost", "ok", "ok"], rows
     assert lost_reason in rows[0]["reason"]
     assert "point 0" in stderr and "lost" in stderr
+    return stderr
 
 
 def test_local_worker_killed_is_one_lost_row_and_resumes(tmp_path):
@@ -285,9 +286,13 @@ def ray_head(tmp_path_factory):
     pytest.importorskip("ray")
     port = _free_port()
     ray_bin = Path(sys.executable).parent / "ray"
-    proc = subprocess.Popen([str(ray_bin), "start", "--head", "--block", "--num-cpus", "2", "--port", str(port),
-                             "--include-dashboard", "false", "--disable-usage-stats"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    log = tmp_path_factory.mktemp("ray") / "ray-start.log"
+    with open(log, "wb") as out:  # ray's own words, for the failure message if it does not start
+        proc = subprocess.Popen([str(ray_bin), "start", "--head", "--block", "--num-cpus", "2", "--port", str(port),
+                                 "--node-ip-address", "127.0.0.1", "--include-dashboard", "false",
+                                 "--disable-usage-stats"],
+                                stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
+                                env=dict(os.environ, **RAY_SINGLE_NODE_ENV))  # on 127.0.0.1 (not resolved away)
     address = f"127.0.0.1:{port}"
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline:
@@ -295,7 +300,8 @@ def ray_head(tmp_path_factory):
             socket.create_connection(("127.0.0.1", port), timeout=1).close()
             break
         except OSError:
-            assert proc.poll() is None, "ray start --head exited"
+            assert proc.poll() is None, (f"ray start --head exited {proc.returncode}; it said:\n"
+                                         f"{log.read_text(errors='replace')[-4000:]}")
             time.sleep(0.5)
     yield address
     os.killpg(proc.pid, signal.SIGTERM)
@@ -317,7 +323,7 @@ def test_ray_gives_the_same_rows_as_local(local4, ray_head, tmp_path):
     out = tmp_path / "ray"
     r = hil("sweep", str(sweep), "--engine", "ray", "--address", ray_head, "--out", str(out))
     assert r.returncode == 0, r.stderr
-    assert "ray engine, cluster at" in r.stderr
+    assert f"ray engine, cluster at {ray_head} on 127.0.0.1 with" in r.stderr
     a, b = _rows(local_out), _rows(out)
     assert len(a) == len(b) == 4
     for x, y in zip(a, b):
@@ -344,7 +350,8 @@ def test_ray_worker_killed_is_one_lost_row(tmp_path):
                     continue
         return None
     _kill_first_point(proc, find)
-    _check_killed(proc, out, "Ray worker died")
+    stderr = _check_killed(proc, out, "Ray worker died")
+    assert "a local cluster on 127.0.0.1 with" in stderr  # loopback only (LOOPBACK), no other address
 
 
 def test_summary_figure_and_table_for_random_and_list_keys(tmp_path):
