@@ -1,9 +1,10 @@
-"""Master-side Python time per cycle for 7 joints, ArmDriver against canopen's PDO API.
+"""Master-side Python time per cycle for 7 joints, ArmDriver (its compiled path and its
+reference path, ``ArmDriver(compiled=...)``) against canopen's PDO API.
 
 One cycle = SYNC sent, 7 joint TPDO1s (+ F/T) received and decoded, 7 RPDOs encoded and
-sent, the TPDOs answering the SYNC the master sent. Two paths, each with ours and canopen
+sent, the TPDOs answering the SYNC the master sent. Two paths, each with the three masters
 alternating ``--repeats`` times (figures: the medians over the repeats, and the spread of
-the canopen/ours ratio between repeats):
+each ratio between repeats):
 
 - the master's own path: the node side answers inside ``send()`` in the caller's thread
   (:class:`ScriptedNodes`, pre-encoded TPDOs, like ``sim_target.inline.InlineSimBus``
@@ -22,8 +23,9 @@ than the whole cycle (p50 150-350 us unpinned against ~45 us pinned).
 from __future__ import annotations
 
 import argparse
-import os
+import functools
 import gc
+import os
 import threading
 import sys
 import time
@@ -74,9 +76,11 @@ def measure(cycle, master_threads, n: int) -> np.ndarray:
         cycle(k)
     out = np.empty(n)
     clocks = [time.pthread_getcpuclockid(t.ident) for t in master_threads]
-
-    def cpu() -> int:
-        return sum(time.clock_gettime_ns(c) for c in clocks)
+    if len(clocks) == 1:  # the common case without the sum's generator (~0.5 us a reading, timed)
+        cpu = functools.partial(time.clock_gettime_ns, clocks[0])
+    else:
+        def cpu() -> int:
+            return sum(time.clock_gettime_ns(c) for c in clocks)
 
     gc.disable()
     try:
@@ -89,10 +93,10 @@ def measure(cycle, master_threads, n: int) -> np.ndarray:
     return out
 
 
-def bench_ours(n: int) -> np.ndarray:
+def bench_ours(n: int, compiled: bool) -> np.ndarray:
     runner, sim_bus = start_sim("virtual:bench-ours")
     bus = open_bus("virtual:bench-ours")
-    drv = ArmDriver(bus, range(1, 8), 16, period_ns=3_003_003, lockstep=True)
+    drv = ArmDriver(bus, range(1, 8), 16, period_ns=3_003_003, lockstep=True, compiled=compiled)
     drv.bring_up()
     res = measure(driver_cycle(drv), [threading.main_thread()], n)
     drv.shutdown()
@@ -128,10 +132,10 @@ class ScriptedNodes(can.BusABC):
         return (self.rx.popleft() if self.rx else None), False
 
 
-def bench_ours_own_path(n: int) -> np.ndarray:
+def bench_ours_own_path(n: int, compiled: bool) -> np.ndarray:
     """ArmDriver's cycle on :class:`ScriptedNodes`: the TPDOs answer the SYNC it sent."""
     bus = ScriptedNodes()
-    drv = ArmDriver(bus, range(1, 8), 16, period_ns=3_003_003, lockstep=True)
+    drv = ArmDriver(bus, range(1, 8), 16, period_ns=3_003_003, lockstep=True, compiled=compiled)
     drv._scales = [0.01] * 7  # what bring-up reads from the nodes
     res = measure(driver_cycle(drv), [threading.main_thread()], n)
     bus.shutdown()
@@ -232,6 +236,9 @@ PATHS = {
     "own path (scripted node side, no thread)": (bench_ours_own_path, bench_canopen_own_path),
     "with the thread hand-over (sim in its own thread)": (bench_ours, bench_canopen),
 }
+COMPILED, REFERENCE, CANOPEN = "ArmDriver compiled", "ArmDriver reference", "canopen PDO API"
+RATIOS = ((CANOPEN, COMPILED), (CANOPEN, REFERENCE), (REFERENCE, COMPILED))
+"""the ratios printed, slower / faster at p50"""
 
 
 def main() -> None:
@@ -247,9 +254,10 @@ def main() -> None:
           f"{'unpinned' if args.no_pin else 'pinned to one CPU'}")
     for path, (ours, theirs) in PATHS.items():
         print(f" {path}:")
-        rows = {"lwa3-hil ArmDriver": [], "canopen PDO API": []}
+        runs = {COMPILED: lambda n: ours(n, True), REFERENCE: lambda n: ours(n, False), CANOPEN: theirs}
+        rows: dict[str, list] = {name: [] for name in runs}
         for r in range(args.repeats):
-            for name, fn in (("lwa3-hil ArmDriver", ours), ("canopen PDO API", theirs)):
+            for name, fn in runs.items():
                 v = fn(args.cycles) / 1000
                 rows[name].append((np.percentile(v, 50), np.percentile(v, 99), v.max()))
                 print(f"  repeat {r + 1}: {name:20s} p50 {rows[name][-1][0]:7.1f} us   "
@@ -257,10 +265,14 @@ def main() -> None:
         for name, v in rows.items():
             p50, p99, mx = np.median(np.array(v), axis=0)
             print(f"  median {name:20s} p50 {p50:7.1f} us   p99 {p99:7.1f} us   max {mx:8.1f} us")
-        ratios = [t[0] / o[0] for o, t in zip(rows["lwa3-hil ArmDriver"], rows["canopen PDO API"])]
-        print(f"  ratio canopen / ours at p50, per repeat: {', '.join(f'{x:.2f}x' for x in ratios)}; "
-              f"median {np.median(ratios):.2f}x, spread {min(ratios):.2f}-{max(ratios):.2f}x "
-              f"({100 * (max(ratios) - min(ratios)) / np.median(ratios):.0f}% of the median)")
+        for slow, fast in RATIOS:
+            ratios = [s[0] / f[0] for s, f in zip(rows[slow], rows[fast])]
+            print(f"  ratio {slow} / {fast} at p50, per repeat: {', '.join(f'{x:.2f}x' for x in ratios)}; "
+                  f"median {np.median(ratios):.2f}x, spread {min(ratios):.2f}-{max(ratios):.2f}x "
+                  f"({100 * (max(ratios) - min(ratios)) / np.median(ratios):.0f}% of the median)")
+        p99 = [np.median([x[1] for x in rows[CANOPEN]]) / np.median([x[1] for x in rows[name]])
+               for name in (COMPILED, REFERENCE)]
+        print(f"  ratio canopen PDO API at p99 (medians): / compiled {p99[0]:.2f}x, / reference {p99[1]:.2f}x")
 
 
 if __name__ == "__main__":

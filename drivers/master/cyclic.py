@@ -5,6 +5,12 @@ the heartbeat consumer and the stale-TPDO rule.
 :class:`CyclicExchange` is one half of :class:`~drivers.master.driver.ArmDriver` (the
 state it works on is set up in ``ArmDriver.__init__``). Its receive side, :meth:`_dispatch`,
 handles every frame the master gets, in bring-up too.
+
+Two paths, one behaviour (``ArmDriver(compiled=...)``): the compiled one keeps each cyclic
+TPDO's data for one call of :func:`drivers.protocol.master_kernels.decode_tpdos` once the
+cycle's frames are in (:meth:`_decode_pending`) and encodes the torque RPDOs with one call
+of :func:`~drivers.protocol.master_kernels.encode_torques` into frames built once; the
+reference decodes and encodes every PDO in interpreted Python through the codec.
 """
 from __future__ import annotations
 
@@ -14,14 +20,14 @@ from typing import Sequence
 import can
 import numpy as np
 
-from drivers.bus import profile_mismatch, send_frame
+from drivers.bus import profile_mismatch, send_frame, to_message
 from drivers.errors import BusError, NodeFault, NodeTimeout, ProtocolError
 from drivers.master.state import ArmState
 from drivers.protocol import codec as c
 from drivers.protocol.codec import Frame
 from drivers.protocol.constants import (
-    COB_NMT, COB_SYNC, MASTER_NODE_ID, FrameKind, HeartbeatState, classify, emcy_meaning, rpdo_cob, sdo_rx_cob,
-    heartbeat_cob, tpdo_cob,
+    COB_NMT, COB_SYNC, MASTER_NODE_ID, SYNC_COUNTER_MAX, FrameKind, HeartbeatState, classify, emcy_meaning, rpdo_cob,
+    sdo_rx_cob, heartbeat_cob, tpdo_cob,
 )
 from drivers.protocol.ds402 import CONTROLWORD, Command
 
@@ -29,6 +35,8 @@ FT_TPDO2_EVERY = 4
 """The F/T TPDO2 (torque) is configured as transmission type 4: it is sent at the SYNCs
 whose counter is a multiple of 4, and the master waits for it in those cycles."""
 ENABLE_OPERATION = CONTROLWORD[Command.ENABLE_OPERATION]
+F64 = np.dtype(np.float64)
+"""the dtype of a torque vector the compiled encode reads in place (any other is copied)"""
 ANOMALY_WINDOW = 100
 """cycles over which :meth:`CyclicExchange.tpdo_anomalies` reports duplicate and
 implausible TPDOs (the last ones before a fault)"""
@@ -41,6 +49,32 @@ after cycle, and a frame of other data is an implausible jump, named at once"""
 
 class CyclicExchange:
     """SYNC -> TPDO -> RPDO on the bus, and every received frame's dispatch."""
+
+    # ------------------------------------------------------------------ typed parameters
+    @property
+    def _scales(self) -> tuple[float, ...]:
+        """Each joint's PDO torque scale [N m/count] (bring-up reads 0x2000); the compiled
+        path's typed copy follows every assignment."""
+        return self._scale_values
+
+    @_scales.setter
+    def _scales(self, values: Sequence[float]) -> None:
+        self._scale_values = tuple(values)
+        if self._params is not None:
+            self._params[:len(self.joint_ids)] = self._scale_values
+
+    @property
+    def _jump_limit(self) -> tuple[float, ...]:
+        """Each joint's implausible position step in one period [rad] (bring-up sets it from
+        the velocity limits); the compiled path's typed copy follows every assignment."""
+        return self._jump_values
+
+    @_jump_limit.setter
+    def _jump_limit(self, values: Sequence[float]) -> None:
+        self._jump_values = tuple(values)
+        if self._params is not None:
+            n = len(self.joint_ids)
+            self._params[n:2 * n] = self._jump_values
 
     # ------------------------------------------------------------------ receive
     def _build_dispatch(self) -> None:
@@ -69,10 +103,68 @@ class CyclicExchange:
             own.add(self.fd_rpdo_cob_id)
         self._own = own
 
+    def _build_kernels(self) -> None:
+        """The compiled path's typed arrays, slots and frames; loads (first ever: compiles,
+        seconds, then cached on disk) the kernels, so that no cycle does."""
+        from drivers.protocol import master_kernels as mk
+        n = len(self.joint_ids)
+        self._params = np.empty(2 * n + len(mk.FIXED_SCALES))
+        self._params[:n] = self._scales
+        self._params[n:2 * n] = self._jump_limit
+        self._params[2 * n:] = mk.FIXED_SCALES
+        self._raw = bytearray(mk.EVENTS * mk.ROW)
+        self._raw_np = np.frombuffer(self._raw, np.uint8)
+        self._row = mk.ROW
+        self._flags = np.zeros(mk.EVENTS, np.int64)
+        self._epoch = 0
+        awaited = mk.awaited_slots(n)
+        self._seen_epoch = np.full(awaited, -1, np.int64)
+        self._sw_decoded = np.zeros(n, np.int64)
+        hub = self.hub_id is not None
+        cobs = ([tpdo_cob(1, nid) for nid in self.joint_ids] + [self._ft_tpdo1, self._ft_tpdo2, self._hub_tpdo]
+                + [tpdo_cob(2, nid) for nid in self.joint_ids])
+        decoded = [not hub] * n + [self.ft_id is not None] * 2 + [hub] + [True] * n
+        nodes = (*self.joint_ids, self.ft_id, None, self.hub_id) + (None,) * n  # None: no last-seen time
+        slots = enumerate(zip(cobs, decoded, mk.slot_lengths(n, hub), nodes))
+        self._slot_of = {cob: (slot, size, node, slot if slot < awaited else None)
+                         for slot, (cob, take, size, node) in slots if take and not (self._echoes and cob in self._own)}
+        """COB-ID -> (slot, data length, the node whose last-seen time it sets, what
+        :meth:`_dispatch` returns) of every TPDO the compiled path decodes (the slots:
+        :mod:`drivers.protocol.master_kernels`); with echoes, none of our own COB-IDs"""
+        self._slot_cob = cobs
+        self._sync_msgs = [None] + [to_message(c.encode_sync(k), self.fd) for k in range(1, SYNC_COUNTER_MAX + 1)]
+        """the SYNC of each counter, built once (index: the counter)"""
+        self._rpdo_bytes = bytearray(n * 64)
+        """the encode's output, a row of 64 bytes per frame (kept as bytes: a slice of them is
+        the cheapest source of a frame's data)"""
+        self._rpdo_out = np.frombuffer(self._rpdo_bytes, np.uint8).reshape(n, 64)
+        classic = self._rpdo_frames_built(mk.classic_layout(n), self._rpdo_cobs)
+        if self.fd:
+            self._profile_rpdos = self._rpdo_frames_built(mk.fd_layout(n), (self.fd_rpdo_cob_id,))
+        elif self.packed_rpdo:
+            self._profile_rpdos = self._rpdo_frames_built(mk.packed_layout(n), self.packed_cob_ids)
+        else:
+            self._profile_rpdos = classic
+        self._classic_rpdos = classic
+        self._tau_in = np.zeros(n)
+        self._scale_arr = self._params[:n]
+        self._decode, self._encode = mk.entry_point(mk.decode_tpdos), mk.entry_point(mk.encode_torques)
+        self._flag_bits = (mk.DUPLICATE, mk.JUMP, mk.STATUSWORD)
+        self._first_statusword = awaited
+        self._dispatch = self._compiled_dispatch()
+
+    def _rpdo_frames_built(self, layout: tuple[np.ndarray, tuple[int, ...]], cobs: Sequence[int]) -> tuple:
+        """(layout, the frames' messages, each one's span of ``_rpdo_bytes``) for one layout:
+        the messages are sent every cycle with their data rewritten in place."""
+        table, lengths = layout
+        msgs = tuple(to_message(Frame(cob, bytes(size)), self.fd) for cob, size in zip(cobs, lengths))
+        return table, msgs, tuple((64 * f, 64 * f + size) for f, size in enumerate(lengths))
+
     def _dispatch(self, msg: can.Message, now: int) -> int | None:
         """Handle one received frame. Returns its slot among the TPDOs a cycle waits for
         (joint i's TPDO1: i; the F/T TPDO1: ``_ft_force_slot``; the F/T TPDO2:
-        ``_ft_torque_slot``; the CAN FD arm hub's TPDO: ``_hub_slot``), None for any other frame."""
+        ``_ft_torque_slot``; the CAN FD arm hub's TPDO: ``_hub_slot``), None for any other frame.
+        The compiled path's handler is :meth:`_compiled_dispatch`'s, in front of this one."""
         if self._echoes and msg.arbitration_id in self._own and not msg.is_error_frame:
             # our own frame given back by the bus (udp_multicast): already logged as sent,
             # neither a received frame nor traffic of another station
@@ -148,6 +240,61 @@ class CyclicExchange:
             self.stats.malformed += 1
         return None
 
+    def _compiled_dispatch(self):
+        """Compiled path: the handler that replaces :meth:`_dispatch` on this driver. A cyclic
+        TPDO's data is kept, in order, for :meth:`_decode_pending` (run by the caller), after
+        the checks :meth:`_dispatch` makes of it (the frame tap, the length the codec's
+        decoders take: another one is malformed); any other frame goes on to
+        :meth:`_dispatch`. A closure over what it reads every frame: most of a cycle's Python."""
+        slot_of, raw, row, last_seen = self._slot_of.get, self._raw, self._row, self._last_seen_ns
+        stats, frames_rx, full = self.stats, self.stats.frames_rx, len(self._raw)
+        other = CyclicExchange._dispatch.__get__(self)
+
+        def dispatch(msg: can.Message, now: int) -> int | None:
+            kept = slot_of(msg.arbitration_id)
+            if kept is None or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+                return other(msg, now)
+            slot, size, node, taken = kept
+            data = msg.data
+            n = len(data)
+            if self.frame_tap is not None:
+                self.frame_tap(now, msg.arbitration_id, bytes(data), False)
+            if n != size:
+                frames_rx[n if n <= 64 else 64] += 1
+                stats.malformed += 1
+                return None
+            frames_rx[n] += 1
+            off = self._fill
+            if off == full:
+                self._decode_pending()
+                off = 0
+            raw[off] = slot
+            raw[off + 1:off + 1 + n] = data
+            self._fill = off + row
+            if node is not None:
+                last_seen[node] = now
+            return taken
+        return dispatch
+
+    def _decode_pending(self) -> None:
+        """Compiled path: decode the TPDOs kept since the last call, in one kernel call, into
+        q, dq, tau, force, torque and the statuswords; count and remember the duplicates and
+        implausible jumps in the order they came."""
+        fill = self._fill
+        self._fill = 0
+        if self._decode(self._raw_np, fill, self._epoch, self._params, self._state, self._seen_epoch,
+                        self._sw_decoded, self._flags):
+            dup, jump, sw = self._flag_bits
+            for e in np.flatnonzero(self._flags[:fill // self._row]).tolist():
+                flags, slot = int(self._flags[e]), self._raw[e * self._row]
+                if flags & dup:
+                    self._anomaly(self._slot_cob[slot], "duplicate_tpdo")
+                if flags & jump:
+                    self._anomaly(self._slot_cob[slot], "implausible_jump")
+                if flags & sw:
+                    j = slot - self._first_statusword
+                    self._sw[j] = int(self._sw_decoded[j])
+
     def _hub_feedback(self, data: bytes, now: int) -> int:
         """The CAN FD arm hub's TPDO: every joint's q, dq, tau at once (the rules of a joint
         TPDO1: a second one in a cycle counted as a duplicate and the newer used; a position
@@ -176,11 +323,15 @@ class CyclicExchange:
     def _pump(self, timeout_s: float) -> None:
         self._produce_heartbeat(self.clock())  # also while waiting (bring-up, SDO)
         msg = self._recv(timeout_s)
-        while msg is not None:
-            if msg.is_fd != self.fd and not msg.is_error_frame:  # bring-up: the profiles are never mixed
-                raise BusError(f"controller: {profile_mismatch(msg, self.fd)}")
-            self._dispatch(msg, self.clock())
-            msg = self._recv(0.0)
+        try:
+            while msg is not None:
+                if msg.is_fd != self.fd and not msg.is_error_frame:  # bring-up: the profiles are never mixed
+                    raise BusError(f"controller: {profile_mismatch(msg, self.fd)}")
+                self._dispatch(msg, self.clock())
+                msg = self._recv(0.0)
+        finally:
+            if self._fill:  # compiled: what was kept, decoded before the caller looks
+                self._decode_pending()
 
     # ------------------------------------------------------------------ send
     def _send(self, frame: Frame) -> None:
@@ -188,11 +339,12 @@ class CyclicExchange:
         send_frame(self.bus, frame, self.fd)
         self._sent(frame.cob_id, frame.data, None)
 
-    def _sent(self, cob: int, data: bytes, t_ns: int | None) -> None:
-        """Account for a frame the interface took: count it, show it to the frame tap."""
+    def _sent(self, cob: int, data: bytes | bytearray, t_ns: int | None) -> None:
+        """Account for a frame the interface took: count it, show it to the frame tap (as
+        bytes: the compiled path's frames are rewritten every cycle)."""
         self.stats.frames_tx[len(data)] += 1
         if self.frame_tap is not None:
-            self.frame_tap(self.clock() if t_ns is None else t_ns, cob, data, True)
+            self.frame_tap(self.clock() if t_ns is None else t_ns, cob, bytes(data), True)
 
     def _send_raw(self, cob: int, data: bytes, t_ns: int | None = None) -> bool:
         """Cyclic send that never raises on the first failures: a refused frame (e.g.
@@ -200,19 +352,27 @@ class CyclicExchange:
         adapter) is counted and dropped; the nodes then miss one RPDO/SYNC, which their
         own watchdogs and the stale rule cover. :meth:`sync` gives up (BusError) once
         sends failed in consecutive cycles for longer than the stale-TPDO time ``max_stale_ms``."""
+        if self.fd:  # the CAN FD profile: every frame an FD frame with bit-rate switch
+            msg = can.Message(arbitration_id=cob, is_extended_id=False, data=data, is_fd=True, bitrate_switch=True)
+        else:
+            msg = can.Message(arbitration_id=cob, is_extended_id=False, data=data)
+        return self._send_message(msg, t_ns)
+
+    def _send_message(self, msg: can.Message, t_ns: int | None = None) -> bool:
+        """:meth:`_send_raw` of a built message (the compiled path's are built once)."""
         try:
-            if self.fd:  # the CAN FD profile: every frame an FD frame with bit-rate switch
-                self.bus.send(can.Message(arbitration_id=cob, is_extended_id=False, data=data, is_fd=True,
-                                          bitrate_switch=True))
-            else:
-                self.bus.send(can.Message(arbitration_id=cob, is_extended_id=False, data=data))
+            self.bus.send(msg)
         except (can.CanError, OSError) as exc:
-            self.stats.send_failures += 1
-            self._send_failed_this_cycle = True
-            self._last_send_error = f"send of 0x{cob:03X} failed: {exc}"
+            self._send_refused(msg, exc)
             return False
-        self._sent(cob, data, t_ns)
+        self._sent(msg.arbitration_id, msg.data, t_ns)
         return True
+
+    def _send_refused(self, msg: can.Message, exc: Exception) -> None:
+        """Count a cyclic frame the interface refused, for :meth:`sync`'s lasting-failure rule."""
+        self.stats.send_failures += 1
+        self._send_failed_this_cycle = True
+        self._last_send_error = f"send of 0x{msg.arbitration_id:03X} failed: {exc}"
 
     # ------------------------------------------------------------------ cyclic
     def positions(self) -> np.ndarray:
@@ -227,10 +387,14 @@ class CyclicExchange:
         this SYNC: without this, one late TPDO would shift every later cycle by one."""
         recv, dispatch = self._recv, self._dispatch
         msg = recv(0.0)
-        while msg is not None:
-            if dispatch(msg, self.clock()) is not None:
-                self.stats.late_frames += 1
-            msg = recv(0.0)
+        try:
+            while msg is not None:
+                if dispatch(msg, self.clock()) is not None:
+                    self.stats.late_frames += 1
+                msg = recv(0.0)
+        finally:
+            if self._fill:  # compiled: the late ones belong to the cycle before, decoded in it
+                self._decode_pending()
         if self._send_failed_this_cycle:
             self._send_failed_this_cycle = False
             self._send_fail_cycles += 1
@@ -239,12 +403,17 @@ class CyclicExchange:
                                f"cycles ({self.stats.send_failures} frames in all); last: {self._last_send_error}")
         else:
             self._send_fail_cycles = 0
-        self._seen.clear()
+        if self.compiled:
+            self._epoch += 1  # the slots seen so far are the last cycle's
+        else:
+            self._seen.clear()
         self._sync_counter = c.next_sync_counter(self._sync_counter)
         self._cycle += 1
         self._t_sync_prev, self._t_sync = self._t_sync, self.clock()
-        data = c.encode_sync(self._sync_counter).data
-        self._send_raw(COB_SYNC, data, self._t_sync)
+        if self.compiled:
+            self._send_message(self._sync_msgs[self._sync_counter], self._t_sync)
+        else:
+            self._send_raw(COB_SYNC, c.encode_sync(self._sync_counter).data, self._t_sync)
         return self._cycle
 
     def collect(self) -> ArmState:
@@ -264,20 +433,24 @@ class CyclicExchange:
         recv, clock, dispatch = self._recv, self.clock, self._dispatch
         poll = self.poll_rx and self._cycle > 0  # the receive window polled (real time only)
         now = clock()
-        while need:
-            left = limit - now
-            # at the deadline, frames already queued still count: they arrived in time and
-            # waited for this process (a loaded machine), they are not missing
-            msg = recv(left * 1e-9) if left > 0 and not poll else recv(0.0)
-            if msg is None and left <= 0:
-                break
-            now = clock()
-            if msg is None:
-                continue
-            slot = dispatch(msg, now)
-            if slot is not None:
-                need.discard(slot)
-                last = now
+        try:
+            while need:
+                left = limit - now
+                # at the deadline, frames already queued still count: they arrived in time and
+                # waited for this process (a loaded machine), they are not missing
+                msg = recv(left * 1e-9) if left > 0 and not poll else recv(0.0)
+                if msg is None and left <= 0:
+                    break
+                now = clock()
+                if msg is None:
+                    continue
+                slot = dispatch(msg, now)
+                if slot is not None:
+                    need.discard(slot)
+                    last = now
+        finally:
+            if self._fill:  # compiled: the kept TPDOs decoded, whatever ended the wait
+                self._decode_pending()
         self.stats.cycles += 1
         missing: tuple[int, ...] = ()
         if need:
@@ -286,8 +459,9 @@ class CyclicExchange:
             self._stale = [0] * len(self._stale)
         if self.emcy_events:
             self._raise_emcy_faults()
-        return ArmState(self._cycle, self._q.copy(), self._dq.copy(), self._tau.copy(),
-                        self._force.copy(), self._torque.copy(), tuple(self._sw), last - t0, missing)
+        st = self._state.copy()  # one array a cycle: the state's fields are views of it
+        q, dq, tau, force, torque = self._state_fields
+        return ArmState(self._cycle, st[q], st[dq], st[tau], st[force], st[torque], tuple(self._sw), last - t0, missing)
 
     def _raise_emcy_faults(self) -> None:
         """The EMCYs received since the last cycle: NodeFault naming every node whose latest
@@ -357,14 +531,26 @@ class CyclicExchange:
         (controlword + torque) per joint, or, with packed RPDOs and the steady "enable
         operation" controlword, one frame per 4 joints (a different controlword, e.g. quick
         stop, always goes out in every joint's RPDO1); on CAN FD one arm RPDO with every
-        joint's controlword and torque."""
+        joint's controlword and torque. A torque that does not fit its frame: ProtocolError
+        naming the joint(s), the frames before it sent."""
+        if self.compiled and len(tau) == len(self.joint_ids):
+            self._send_torques_compiled(tau, controlword)
+        else:  # the reference (and the compiled path's answer to a count that is not one per joint)
+            for cob, data in self._rpdo_frames(tau, controlword):
+                self._send_raw(cob, data)
+        self.service()
+
+    def _rpdo_frames(self, tau: Sequence[float], controlword: int):
+        """The reference's RPDOs of :meth:`send_torques`, (COB-ID, data) in sending order,
+        each encoded by the codec when it is taken: a frame that does not fit raises its
+        ProtocolError there, worded for the joint(s) it carries."""
         values = tau.tolist() if isinstance(tau, np.ndarray) else list(tau)
         if self.fd:  # CAN FD: every joint's controlword and torque in one frame
             try:
                 data = c.encode_fd_arm_rpdo([controlword] * len(values), values, self._scales)
             except ProtocolError as exc:
                 raise ProtocolError(f"CAN FD arm RPDO: {exc}") from None
-            self._send_raw(self.fd_rpdo_cob_id, data)
+            yield self.fd_rpdo_cob_id, data
         elif self.packed_rpdo and controlword == ENABLE_OPERATION:
             for f, cob in enumerate(self.packed_cob_ids):
                 sl = slice(4 * f, 4 * f + 4)
@@ -372,7 +558,7 @@ class CyclicExchange:
                     data = c.encode_packed_torques(values[sl], self._scales[sl])
                 except ProtocolError as exc:
                     raise ProtocolError(f"joints {', '.join(map(str, self.joint_ids[sl]))}: {exc}") from None
-                self._send_raw(cob, data)
+                yield cob, data
         else:
             encode = c.encode_joint_rpdo1
             for nid, cob, scale, value in zip(self.joint_ids, self._rpdo_cobs, self._scales, values):
@@ -380,8 +566,35 @@ class CyclicExchange:
                     data = encode(controlword, value, scale)
                 except ProtocolError as exc:
                     raise ProtocolError(f"joint {nid}: {exc} (+-{0x7FFF * scale:.1f} N m)") from None
-                self._send_raw(cob, data)
-        self.service()
+                yield cob, data
+
+    def _send_torques_compiled(self, tau: Sequence[float], controlword: int) -> None:
+        """:meth:`send_torques` with one kernel call encoding every frame into the messages
+        built at construction. A refused frame (a torque out of range or not finite, a
+        controlword beyond UINT16) is re-encoded by the codec for the reference's error."""
+        steady = self.fd or (self.packed_rpdo and controlword == ENABLE_OPERATION)
+        layout, msgs, spans = self._profile_rpdos if steady else self._classic_rpdos
+        typed = tau
+        if not (type(tau) is np.ndarray and tau.dtype is F64 and tau.ndim == 1):  # else read in place
+            typed = self._tau_in
+            typed[:] = tau
+        ok = 0 <= controlword <= 0xFFFF
+        bad = self._encode(typed, controlword, self._scale_arr, layout, self._rpdo_out) if ok else 0
+        out, send, tap, tx = self._rpdo_bytes, self.bus.send, self.frame_tap, self.stats.frames_tx
+        for msg, (a, b) in zip(msgs, spans) if bad < 0 else zip(msgs[:bad], spans[:bad]):
+            msg.data[:] = out[a:b]
+            try:  # _send_message's, inline: a tenth of the cycle
+                send(msg)
+            except (can.CanError, OSError) as exc:
+                self._send_refused(msg, exc)
+                continue
+            tx[b - a] += 1
+            if tap is not None:
+                tap(self.clock(), msg.arbitration_id, bytes(msg.data), True)
+        if bad >= 0:
+            for _ in self._rpdo_frames(tau, controlword):  # raises at the frame the kernel refused
+                pass
+            raise AssertionError(f"the compiled encode refused RPDO {bad} of torques {list(tau)}, the codec took it")
 
     # ------------------------------------------------------------------ anomalies
     def _anomaly(self, cob: int, kind: str) -> None:

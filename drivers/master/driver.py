@@ -10,6 +10,7 @@ or waits for comes from its injected ``clock`` (ns).
 """
 from __future__ import annotations
 
+import os
 import time
 from collections import deque
 from typing import Callable, Sequence
@@ -23,6 +24,9 @@ from drivers.master.bringup import BringUp
 from drivers.master.cyclic import CyclicExchange
 from drivers.master.state import DriverStats, JointInfo
 from drivers.protocol.constants import FD_ARM_RPDO_COB_ID, FT_NODE_ID, PACKED_RPDO_COB_IDS
+
+REFERENCE_PATH_ENV = "HIL_REFERENCE_PATH"
+"""set to 1: every ArmDriver built without ``compiled=`` takes the reference path"""
 
 
 class ArmDriver(BringUp, CyclicExchange):
@@ -39,6 +43,11 @@ class ArmDriver(BringUp, CyclicExchange):
     (0x2010) are written to every joint at bring-up; ``heartbeat_consumer_ms`` is both the
     nodes' time for the master's heartbeat (0x1016) and the master's for theirs, and must
     be at least twice the producer time, so that one late heartbeat is no fault.
+
+    ``compiled`` (default: yes, unless the environment has ``HIL_REFERENCE_PATH=1``): the
+    cyclic TPDOs are decoded and the RPDOs encoded by the compiled kernels of
+    :mod:`drivers.protocol.master_kernels` (loaded here, never in a cycle); ``False``: by
+    the reference path, interpreted Python through the codec, frame for frame the same.
     """
 
     def __init__(self, bus: can.BusABC, joint_ids: Sequence[int], ft_id: int | None = FT_NODE_ID, *,
@@ -48,8 +57,12 @@ class ArmDriver(BringUp, CyclicExchange):
                  sync_watchdog_ms: int = 20, heartbeat_consumer_ms: int | None = None, packed_rpdo: bool = False,
                  packed_cob_ids: Sequence[int] = PACKED_RPDO_COB_IDS, fd: bool = False,
                  fd_rpdo_cob_id: int = FD_ARM_RPDO_COB_ID, fd_hub_id: int | None = None, poll_rx: bool = False,
-                 clock: Callable[[], int] = time.monotonic_ns):
+                 clock: Callable[[], int] = time.monotonic_ns, compiled: bool | None = None):
         self.bus = bus
+        self.compiled = compiled if compiled is not None else os.environ.get(REFERENCE_PATH_ENV) != "1"
+        """the cyclic PDOs by the compiled kernels, else by the reference path (the class docstring)"""
+        self._params: np.ndarray | None = None
+        """compiled path: the torque scales, jump limits and the codec's fixed scales, typed"""
         self.joint_ids = tuple(joint_ids)
         self.ft_id = ft_id
         self.hub_id = fd_hub_id
@@ -110,11 +123,13 @@ class ArmDriver(BringUp, CyclicExchange):
         self.joints: list[JointInfo] = []
         self.emcy_events: list[tuple[int, int, int]] = []  # (node, code, error register)
         n = len(self.joint_ids)
-        self._q = np.zeros(n)
-        self._dq = np.zeros(n)
-        self._tau = np.zeros(n)
-        self._force = np.zeros(3)
-        self._torque = np.zeros(3)
+        self._state = np.zeros(3 * n + 6)
+        """q [rad], dq [rad/s], tau [N m] of every joint, then the F/T force [N] and torque
+        [N m]: one array, which the compiled decode writes (the names below are its views)"""
+        self._state_fields = (slice(0, n), slice(n, 2 * n), slice(2 * n, 3 * n), slice(3 * n, 3 * n + 3),
+                              slice(3 * n + 3, 3 * n + 6))
+        """where q, dq, tau, force and torque are in ``_state`` (and in each ArmState's one array)"""
+        self._q, self._dq, self._tau, self._force, self._torque = (self._state[f] for f in self._state_fields)
         self._sw = [0] * n
         n_nodes = len(self.node_ids)
         self._stale = [0] * n_nodes
@@ -143,6 +158,9 @@ class ArmDriver(BringUp, CyclicExchange):
         self._echoes = echoes_own_frames(bus)
         """the bus gives back what we send (udp_multicast): those frames are not received ones"""
         self._seen: set[int] = set()
+        """reference path: the slots taken since the last SYNC (the compiled path: epochs)"""
+        self._fill = 0
+        """compiled path: bytes of received TPDOs kept, not yet decoded (:meth:`_decode_pending`)"""
         self._jump_limit = [float("inf")] * n  # set from the velocity limits at bring-up
         self._send_failed_this_cycle = False
         self._send_fail_cycles = 0
@@ -150,6 +168,8 @@ class ArmDriver(BringUp, CyclicExchange):
         self.frame_tap: Callable[[int, int, bytes, bool], None] | None = None
         """optional (t_ns, cob_id, data, transmitted) callback for every frame sent and received"""
         self._build_dispatch()
+        if self.compiled:
+            self._build_kernels()
 
     def __enter__(self) -> "ArmDriver":
         return self

@@ -28,9 +28,13 @@ class JointInfo:
     name: str = ""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class ArmState:
-    """One cycle's measurements of the whole arm, decoded (SI units, joint order)."""
+    """One cycle's measurements of the whole arm, decoded (SI units, joint order).
+
+    Frozen; built once per cycle, by an ``__init__`` that fills the instance's dict at
+    once (a frozen dataclass's own sets each field through ``object.__setattr__``, ~1 us
+    of a compiled cycle's ~20)."""
 
     cycle: int
     """global cycle index (0 = first SYNC after bring-up)"""
@@ -51,6 +55,11 @@ class ArmState:
     missing: tuple[int, ...] = ()
     """node ids whose TPDO1 did not arrive by the deadline (their values are the last ones;
     the CAN FD arm hub's id: every joint's values are the last ones)"""
+
+    def __init__(self, cycle: int, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, force: np.ndarray,
+                 torque: np.ndarray, statuswords: tuple[int, ...], rx_ns: int, missing: tuple[int, ...] = ()):
+        self.__dict__.update(cycle=cycle, q=q, dq=dq, tau=tau, force=force, torque=torque, statuswords=statuswords,
+                             rx_ns=rx_ns, missing=missing)
 
 
 @dataclass

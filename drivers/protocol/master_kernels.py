@@ -1,0 +1,177 @@
+"""The master's cyclic PDOs compiled (numba): one call decodes a cycle's received TPDOs
+into the arm's state arrays, one call encodes the cycle's torque RPDOs. No I/O.
+
+The byte layouts are :mod:`drivers.protocol.codec`'s (docs/PROTOCOL.md), and so are the
+scales (passed in, never read here as globals, so that the on-disk cache cannot keep an
+old one); the codec stays the reference that the tests compare these kernels with, and
+the source of every error message (:mod:`drivers.master.cyclic` re-encodes a refused frame
+through it). Why compiled: in interpreted Python each TPDO's decode and each RPDO's
+encode cost ~1 us of calls for nanoseconds of arithmetic (docs/ARCHITECTURE.md, "Compiled
+kernels").
+
+Received frames are *events*: the master copies each TPDO's data into one row of a byte
+buffer (:data:`ROW` bytes: the slot, then the data, whose length it has checked) in the
+order they came, and :func:`decode_tpdos` applies them in that order, so that the rules
+that depend on order (a second TPDO of one slot in a cycle is a duplicate, a position step
+is measured from the value before it) are the reference path's. Slots, in a driver of ``n`` joints:
+joint ``i``'s TPDO1 ``i``; the F/T TPDO1 ``n``, its TPDO2 ``n + 1``; the CAN FD arm hub's
+TPDO ``n + 2``; joint ``j``'s TPDO2 (statusword) ``n + 3 + j``.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, types
+
+from drivers.protocol import codec as c
+
+ROW = 65
+"""bytes per received event: the slot (one byte), then up to 64 data bytes (CAN FD)"""
+EVENTS = 64
+"""events buffered before they are decoded (the master decodes earlier when they fill)"""
+DUPLICATE, JUMP, STATUSWORD = 1, 2, 4
+"""an event's flags (:func:`decode_tpdos`): a second TPDO of its slot since the epoch
+began, a position step beyond a joint's jump limit, a statusword decoded"""
+FIXED_SCALES = (c.POSITION_SCALE, c.VELOCITY_SCALE, c.FORCE_SCALE, c.FT_TORQUE_SCALE)
+"""the codec's fixed scales, the last four of :func:`decode_tpdos`'s ``params``: rad, rad/s, N, N m per count"""
+NO_CONTROLWORD = -1
+"""a layout's controlword offset for a joint whose frame carries none (packed RPDOs)"""
+
+_U8 = types.Array(types.uint8, 1, "C")
+_F64 = types.Array(types.float64, 1, "C")
+_I64 = types.Array(types.int64, 1, "C")
+
+
+# --------------------------------------------------------------------------- typed layouts
+
+def awaited_slots(n_joints: int) -> int:
+    """The slots below this one are TPDOs a cycle can wait for (the joints' TPDO1, the F/T
+    TPDOs, the arm hub's); joint ``j``'s statusword is slot ``awaited_slots(n) + j``."""
+    return n_joints + 3
+
+
+def slot_lengths(n_joints: int, hub: bool) -> tuple[int, ...]:
+    """The data length [bytes] of each slot's TPDO (module docstring: the slots), as the
+    codec's decoders require it: joint TPDO1 and the F/T TPDOs 8, the arm hub's TPDO its
+    padded length (``hub``; 0 without one: no such frame is taken), a joint TPDO2 4."""
+    hub_len = c.fd_arm_tpdo_length(n_joints) if hub else 0
+    return (8,) * n_joints + (8, 8, hub_len) + (4,) * n_joints
+
+
+def classic_layout(n_joints: int) -> tuple[np.ndarray, tuple[int, ...]]:
+    """Joint RPDO1 (controlword UINT16, target torque INT16): one 4-byte frame per joint.
+    Returns (per joint: frame, torque offset, controlword offset), the frames' lengths."""
+    return np.array([(j, 2, 0) for j in range(n_joints)], np.int64).reshape(n_joints, 3), (4,) * n_joints
+
+
+def packed_layout(n_joints: int) -> tuple[np.ndarray, tuple[int, ...]]:
+    """Packed torque RPDOs: up to 4 INT16 torques per frame in joint order, no
+    controlword (:func:`drivers.protocol.codec.encode_packed_torques`)."""
+    layout = np.array([(j // 4, 2 * (j % 4), NO_CONTROLWORD) for j in range(n_joints)], np.int64)
+    return layout.reshape(n_joints, 3), tuple(2 * min(4, n_joints - 4 * f) for f in range(-(-n_joints // 4)))
+
+
+def fd_layout(n_joints: int) -> tuple[np.ndarray, tuple[int, ...]]:
+    """The CAN FD arm RPDO: per joint controlword UINT16 + torque INT16 at 4 j, zero
+    padding to the FD length (:func:`drivers.protocol.codec.encode_fd_arm_rpdo`)."""
+    layout = np.array([(0, 4 * j + 2, 4 * j) for j in range(n_joints)], np.int64).reshape(n_joints, 3)
+    return layout, (c.fd_arm_rpdo_length(n_joints),)
+
+
+# --------------------------------------------------------------------------- decode
+
+@njit(types.int64(_U8, types.int64), cache=True, nogil=True)
+def _i16(b, o):
+    v = np.int64(b[o]) | np.int64(b[o + 1]) << 8
+    return v - 0x10000 if v >= 0x8000 else v
+
+
+@njit(types.int64(_U8, types.int64), cache=True, nogil=True)
+def _i32(b, o):
+    v = np.int64(b[o]) | np.int64(b[o + 1]) << 8 | np.int64(b[o + 2]) << 16 | np.int64(b[o + 3]) << 24
+    return v - 0x1_0000_0000 if v >= 0x8000_0000 else v
+
+
+@njit(types.int64(_U8, types.int64, types.int64, _F64, _F64, _I64, _I64, _I64), cache=True, nogil=True)
+def decode_tpdos(raw, fill, epoch, params, state, seen, statuswords, flags):
+    """Apply the received TPDOs in the first ``fill`` bytes of ``raw`` (rows of :data:`ROW`),
+    in order, to ``state`` (q [rad], dq [rad/s], tau [N m] of the n joints, then the F/T
+    force [N] and torque [N m]: 3 n + 6) and ``statuswords`` (n); ``params``: each joint's
+    torque scale [N m/count], each joint's jump limit [rad], then :data:`FIXED_SCALES` (2 n + 4).
+
+    A joint TPDO1 or the hub's TPDO sets q, dq, tau of its joint(s); flagged
+    :data:`DUPLICATE` if its slot was seen in this ``epoch`` already (``seen`` holds each
+    awaited slot's last epoch), :data:`JUMP` if a position moved more than its joint's
+    limit from the value before (the hub: once per frame); the value is used either way.
+    The F/T TPDOs set force or torque; a joint TPDO2 its statusword (flagged
+    :data:`STATUSWORD`). Writes each event's flags to ``flags``; returns them OR-ed."""
+    n = statuswords.shape[0]
+    pos_scale, vel_scale, force_scale, torque_scale = params[2 * n:2 * n + 4]
+    any_flags = 0
+    for e in range(fill // ROW):
+        o = e * ROW
+        slot = np.int64(raw[o])
+        d = o + 1
+        f = 0
+        if slot < n or slot == n + 2:
+            if seen[slot] == epoch:
+                f |= DUPLICATE
+            seen[slot] = epoch
+            first, count = (slot, 1) if slot < n else (0, n)
+            jumped = False
+            for j in range(first, first + count):
+                b = d + 8 * (j - first)
+                q = _i32(raw, b) * pos_scale
+                jumped |= abs(q - state[j]) > params[n + j]
+                state[j] = q
+                state[n + j] = _i16(raw, b + 4) * vel_scale
+                state[2 * n + j] = _i16(raw, b + 6) * params[j]
+            if jumped:
+                f |= JUMP
+        elif slot == n:
+            for k in range(3):
+                state[3 * n + k] = _i16(raw, d + 2 * k) * force_scale
+        elif slot == n + 1:
+            for k in range(3):
+                state[3 * n + 3 + k] = _i16(raw, d + 2 * k) * torque_scale
+        else:
+            statuswords[slot - n - 3] = np.int64(raw[d]) | np.int64(raw[d + 1]) << 8
+            f |= STATUSWORD
+        flags[e] = f
+        any_flags |= f
+    return any_flags
+
+
+# --------------------------------------------------------------------------- encode
+
+@njit(types.int64(types.Array(types.float64, 1, "A"), types.int64, _F64, types.Array(types.int64, 2, "C"),
+                  types.Array(types.uint8, 2, "C")), cache=True, nogil=True)
+def encode_torques(tau, controlword, scales, layout, out):
+    """Encode the target torques ``tau`` [N m] at ``scales`` [N m/count] (INT16, rounded
+    half to even as the codec's ``round``) and ``controlword`` (UINT16, checked by the
+    caller) into the rows of ``out`` per ``layout`` (per joint: frame, torque offset,
+    controlword offset or :data:`NO_CONTROLWORD`). Returns -1, or the first frame a
+    torque does not fit (not finite, or beyond -0x8000..0x7FFF counts); the frames
+    before it are complete."""
+    for j in range(tau.shape[0]):
+        x = tau[j]
+        if not np.isfinite(x):
+            return layout[j, 0]
+        count = np.rint(x / scales[j])
+        if not -0x8000 <= count <= 0x7FFF:
+            return layout[j, 0]
+        v = np.int64(count) & 0xFFFF
+        row, t, cw = layout[j, 0], layout[j, 1], layout[j, 2]
+        out[row, t] = v & 0xFF
+        out[row, t + 1] = v >> 8
+        if cw != NO_CONTROLWORD:
+            out[row, cw] = controlword & 0xFF
+            out[row, cw + 1] = controlword >> 8
+    return -1
+
+
+def entry_point(kernel):
+    """The compiled function of a kernel's one signature, called without the dispatcher's
+    typing of every argument (~0.2-0.5 us a call): for a caller whose arguments are the
+    typed arrays it built once for that signature. No compile can follow a call."""
+    (signature,) = kernel.signatures
+    return kernel.overloads[signature].entry_point
