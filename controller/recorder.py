@@ -611,10 +611,15 @@ class Recorder:
         return self._flush() and ok if self._batch is not None else ok
 
     def close(self, timeout_s: float = 30.0) -> bool:
-        """Close the pipe and wait for the child to finish the MCAP; True if it did."""
+        """Close the pipe and wait for the child to finish the MCAP; True if it did. Records
+        dropped on a full pipe (real time) are counted in the file too: the ``recorder``
+        metadata's ``records_dropped``, sent blocking (the run is over)."""
         if self._w >= 0:
             if self._batch is not None:
                 self._flush()
+            if self.dropped:
+                os.set_blocking(self._w, True)
+                self.metadata("recorder", {"records_dropped": str(self.dropped)})
             os.close(self._w)
             self._w = -1
         self._proc.join(timeout_s)

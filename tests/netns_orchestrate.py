@@ -7,7 +7,8 @@ records the machine's own stalls, so that a test can tell a fault it provoked fr
 machine caused; ``t_provoke_ns`` says when the provocation began (CLOCK_MONOTONIC).
 Used by tests/test_daemon_processes.py and benchmarks/bench_realtime.py (never multicast in
 the host namespace). Environment: ``PROBE_THRESHOLD_US`` (the probes' stall threshold),
-``PROBE_WORK_US`` (their slow-CPU gauge), ``SIM_TRACE`` (the sim's ``--trace`` file)."""
+``PROBE_WORK_US`` (their slow-CPU gauge), ``SIM_TRACE`` (the sim's ``--trace`` file),
+``HOGS`` (that many CPU-bound processes at normal priority beside the run, e.g. a build)."""
 from __future__ import annotations
 
 import json
@@ -131,6 +132,7 @@ def main() -> int:
     bus = "udp_multicast:239.74.163.2"
     env = dict(os.environ, PYTHONPATH=ROOT)
     probes = start_probes(env)
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(int(os.environ.get("HOGS", "0")))]
     robot = "planar3" if scenario.startswith("planar") else "lwa3"
     trace = ["--trace", os.environ["SIM_TRACE"]] if os.environ.get("SIM_TRACE") else []  # SyncTrace
     sim = subprocess.Popen([sys.executable, "-m", "sim_target", "--robot", robot, "--bus", bus,
@@ -199,6 +201,9 @@ def main() -> int:
     except subprocess.TimeoutExpired:
         sim.kill()
         sim_out, sim_err = sim.communicate()
+    for h in hogs:
+        h.kill()
+        h.wait()
     extra_out.update(stop_probes(probes))
     extra_out["kernel_net"] = kernel_net_delta(net_before, kernel_net_counters())
     extra_out["steal_ms"] = {cpu: round(v - steal_before.get(cpu, 0.0), 1) for cpu, v in steal_ms().items()}

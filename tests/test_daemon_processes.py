@@ -266,3 +266,23 @@ def test_a_one_day_realtime_run_starts_like_a_short_one(tmp_path):
     assert "done (stopped by SIGTERM)" in res["stdout"]
     counts, _, _, events = read_log(out)
     assert counts["/loop/timing"] > 1000 and events[-1]["message"] == "clean stop: stopped by SIGTERM"
+
+
+@needs_netns
+def test_lwa3_at_333hz_real_time_completes_beside_two_cpu_bound_processes(tmp_path):
+    """Issue 30: two CPU-bound processes at normal priority beside the run (a build, a
+    test suite): the loop and the sim preempt them, and their children (the recorder, the
+    sim's truth writer), which do not, may fall behind but never hold a loop: 10 s of
+    lwa3 at 333 Hz over udp_multicast end without a fault the stack caused; what the
+    children dropped is counted in the summary."""
+    env = dict(os.environ, HOGS="2")
+
+    def attempt(k):
+        out = tmp_path / f"hogs{k}.mcap"
+        return orchestrate("lwa3-sinusoid", out, 10.0, "realtime", "none", env=env), out
+    res, out, _ = run_realtime(attempt, expect_fault=False)
+    assert "done (duration 10 s reached)" in res["stdout"], res["stdout"]
+    import re
+    cycles, dropped = map(int, re.search(r"(\d+) cycles, .* (\d+) log records dropped", res["stdout"]).groups())
+    counts, _, _, _ = read_log(out)
+    assert cycles >= 3300 and cycles - dropped <= counts["/loop/timing"] <= cycles  # logged or counted

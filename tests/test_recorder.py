@@ -87,6 +87,35 @@ def _record_cycles(rec: Recorder, n_joints: int, cycles: range) -> None:
                    LoopTiming(0, 0, 0, False, 0, 0))
 
 
+def test_a_real_time_recorder_never_waits_for_a_stopped_child_and_the_log_says_what_it_dropped(tmp_path):
+    """Real time (non-blocking): with the child stopped (SIGSTOP: a writer starved of CPU)
+    the loop's records go on without waiting once the pipe is full; the dropped ones are
+    counted, and the log, finished after the child runs again, has the count as its
+    ``recorder`` metadata beside every record that went in."""
+    import os
+    import signal
+    import time
+
+    from mcap.reader import make_reader
+    out = tmp_path / "rt.mcap"
+    rec = Recorder(out, 7, {"name": "t"}, blocking=False)
+    os.kill(rec.child_pid, signal.SIGSTOP)
+    try:
+        t0 = time.monotonic()
+        _record_cycles(rec, 7, range(20_000))  # far more than the pipe holds
+        took = time.monotonic() - t0
+    finally:
+        os.kill(rec.child_pid, signal.SIGCONT)
+    assert rec.dropped > 0 and took < 10.0
+    assert rec.close()
+    with open(out, "rb") as f:
+        r = make_reader(f)
+        kept = sum(1 for _ in r.iter_messages(topics=["/loop/timing"]))
+        meta = {m.name: m.metadata for m in r.iter_metadata()}
+    assert kept == 20_000 - rec.dropped
+    assert meta["recorder"] == {"records_dropped": str(rec.dropped)}
+
+
 def test_lock_step_batches_lose_nothing_and_keep_the_order(tmp_path):
     """Blocking (lock-step) mode hands the records over in batches: every cycle arrives, in
     order, with events and metadata where they were recorded."""
