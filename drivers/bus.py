@@ -213,8 +213,9 @@ class EchoFreeUdpMulticastBus(UdpMulticastBus):
         super().__init__(*args, **kwargs)
         from collections import deque
 
+        import msgpack
         from can.interfaces.udp_multicast.utils import pack_message, unpack_message
-        self._pack, self._unpack = pack_message, unpack_message
+        self._pack, self._unpack, self._packb = pack_message, unpack_message, msgpack.packb
         mc = self._multicast
         self._sock, self._dest, self._max = mc._socket, mc._send_destination, mc.max_buffer
         self._sent: dict[bytes, int] = {}
@@ -229,6 +230,28 @@ class EchoFreeUdpMulticastBus(UdpMulticastBus):
             raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
         data = self._pack(msg)
         self._multicast.send(data, timeout)
+        self._remember(data)
+
+    def send_data_frame(self, cob_id: int, data: bytes, fd: bool = False) -> None:
+        """Send an 11-bit data frame (``fd``: CAN FD with bit-rate switch) without a
+        ``can.Message``: the datagram python-can's ``pack_message`` makes of
+        ``drivers.bus.to_message``'s message (its fields in its order, time stamp 0.0; the
+        tests hold the two byte for byte together), ~2.5 us a frame less here."""
+        if fd and self.protocol is not can.CanProtocol.CAN_FD:
+            raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
+        datagram = self._packb({"timestamp": 0.0, "arbitration_id": cob_id, "is_extended_id": False,
+                                "is_remote_frame": False, "is_error_frame": False, "channel": None,
+                                "dlc": len(data), "data": data, "is_fd": fd, "bitrate_switch": fd,
+                                "error_state_indicator": False}, use_bin_type=True)
+        try:
+            if self._sock.sendto(datagram, self._dest) < len(datagram):
+                raise can.CanOperationError("failed to send via socket: datagram cut")
+        except OSError as exc:
+            raise can.CanOperationError(f"failed to send via socket: {exc}") from exc
+        self._remember(datagram)
+
+    def _remember(self, data: bytes) -> None:
+        """A datagram sent: its first return is ours (an echo), dropped when it comes."""
         sent, order = self._sent, self._order
         sent[data] = sent.get(data, 0) + 1
         order.append(data)
@@ -346,8 +369,13 @@ def profile_mismatch(msg: can.Message, fd: bool) -> str | None:
 
 def send_frame(bus: can.BusABC, frame, fd: bool = False) -> None:
     """Send a codec Frame (``fd``: as a CAN FD frame); BusError (with the frame) if the
-    interface refuses it."""
+    interface refuses it. A bus with ``send_data_frame`` (the echo-free udp_multicast bus)
+    takes it without a ``can.Message``."""
     try:
+        direct = getattr(bus, "send_data_frame", None)
+        if direct is not None:
+            direct(frame.cob_id, frame.data, fd)
+            return
         bus.send(to_message(frame, fd))
     except (can.CanError, OSError) as exc:
         raise BusError(f"send of 0x{frame.cob_id:03X} [{frame.data.hex()}] failed: {exc}") from exc

@@ -31,8 +31,24 @@ CHILD = textwrap.dedent("""
         n = 12 if fd else 8
         msgs = [can.Message(arbitration_id=0x181 + i, data=bytes([i]) * n, is_extended_id=False, is_fd=fd,
                             bitrate_switch=fd) for i in range(9)]
-        for m in msgs:
-            ours.send(m)
+        from can.interfaces.udp_multicast.utils import pack_message
+        from drivers.bus import send_frame, to_message
+        from drivers.protocol.codec import Frame
+        frames = [Frame(m.arbitration_id, bytes(m.data)) for m in msgs]
+        class Tap:  # the bus's socket, keeping what it sends
+            def __init__(self, sock):
+                self.sock, self.sent = sock, []
+            def sendto(self, data, dest):
+                self.sent.append(bytes(data))
+                return self.sock.sendto(data, dest)
+            def recv(self, *a):
+                return self.sock.recv(*a)
+        tap = ours._sock = Tap(ours._sock)
+        for i, (m, f) in enumerate(zip(msgs, frames)):
+            if i & 1:
+                ours.send(m)
+            else:
+                send_frame(ours, f, fd)  # EchoFreeUdpMulticastBus.send_data_frame
         plain.send(can.Message(arbitration_id=0x201, data=b"\\x0f\\x00\\x10\\x27", is_extended_id=False, is_fd=fd))
         time.sleep(0.05)
         def drain(bus):
@@ -46,6 +62,8 @@ CHILD = textwrap.dedent("""
         case["empty"] = fast_recv(ours)(0.05) is None
         case["waited_s"] = time.monotonic() - t0
         case["sent"] = [[m.arbitration_id, bytes(m.data).hex(), fd] for m in msgs]
+        # without a can.Message (even frames): python-can's own datagram, byte for byte
+        case["same_datagram"] = [sent == pack_message(to_message(f, fd)) for sent, f in zip(tap.sent, frames[::2])]
         out[str(fd)] = case
         for b in (ours, peer, plain):
             b.shutdown()
@@ -63,7 +81,7 @@ def test_own_frames_are_dropped_and_everything_else_is_python_cans():
         plain_frame = [0x201, "0f001027", fd == "True"]
         # our bus: its 9 frames back are dropped uncounted as input; python-can's frame received
         assert case["ours"] == [plain_frame], case
-        assert case["dropped"] == 9
+        assert case["dropped"] == 9 and case["same_datagram"] == [True] * 5
         # another of ours too; python-can's own bus receives our frames as sent, in order (and its own back, as it does)
         assert case["plain"] == case["sent"] + [plain_frame]
         assert case["peer"] == case["sent"] + [plain_frame] and case["peer_dropped"] == 0
