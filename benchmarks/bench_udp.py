@@ -4,7 +4,8 @@
 One "cycle" is what a sim target or a master reads per SYNC on udp_multicast: its own 9
 frames back (every member of the group gets each datagram, the sender too) and 9 frames
 of the other side; both buses read them all through ``fast_recv`` (the cyclic paths'
-reader). Also the 9 sends alone. p50/p99 over ``--cycles``, alternating the two buses
+reader). Also the 9 sends alone: python-can's ``bus.send(can.Message)`` against
+``drivers.bus.send_frame`` on ours (its ``send_data_frame``: no ``can.Message``). p50/p99 over ``--cycles``, alternating the two buses
 cycle by cycle so that both see the same machine.
 
     unshare -n .venv/bin/python benchmarks/bench_udp.py [--cycles 2000]
@@ -39,11 +40,13 @@ def main() -> int:
     prepare_private_netns()
     import can
 
-    from drivers.bus import fast_recv, open_bus
+    from drivers.bus import fast_recv, open_bus, send_frame
+    from drivers.protocol.codec import Frame
     other = open_bus(f"udp_multicast:{GROUP}")
     ours = open_bus(f"udp_multicast:{GROUP}")
     plain = can.Bus(interface="udp_multicast", channel=GROUP)
     own = [can.Message(arbitration_id=0x181 + i, data=bytes([i]) * 8, is_extended_id=False) for i in range(9)]
+    own_frames = [Frame(m.arbitration_id, bytes(m.data)) for m in own]
     theirs = [can.Message(arbitration_id=0x201 + i, data=bytes([i]) * 6, is_extended_id=False) for i in range(9)]
     readers = {"python-can": (plain, fast_recv(plain)), "echo-free": (ours, fast_recv(ours))}
     for bus, recv in readers.values():  # both start empty
@@ -54,8 +57,12 @@ def main() -> int:
     def cycle(name: str) -> int:
         bus, recv = readers[name]
         t0 = time.perf_counter_ns()
-        for m in own:
-            bus.send(m)
+        if name == "echo-free":  # as the stack sends: send_frame, no can.Message
+            for f in own_frames:
+                send_frame(bus, f)
+        else:
+            for m in own:
+                bus.send(m)
         t1 = time.perf_counter_ns()
         for m in theirs:
             other.send(m)
