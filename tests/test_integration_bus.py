@@ -254,6 +254,10 @@ def test_a_lost_arm_hub_is_named_with_the_joints_it_carries(rig):
 @pytest.mark.parametrize("rig", [{"overrides": ["bus.fd=true"], "scenario": "planar-ideal"}], indirect=True)
 def test_a_hub_that_carries_other_joints_is_refused_at_bring_up(rig):
     drv, arm, _ = rig
+    deadline = time.monotonic() + 10
+    while arm.hub.nmt.name == "INITIALISING":  # the runner's power-on (a store reset) first
+        assert time.monotonic() < deadline, "the sim's runner never powered the nodes on"
+        time.sleep(0.001)
     arm.hub.store.set(0x2203, 1, 9)  # the hub's backplane says slot 1 holds node 9
     with pytest.raises(ProtocolError, match=r"node 32: the CAN FD arm hub carries joints \[9, 2, 3\] \(0x2203\), "
                        r"expected this arm's \[1, 2, 3\] in joint order"):
