@@ -50,6 +50,16 @@ def _io_field(col: int, kind=float) -> property:
     return property(lambda self: kind(self.row[col]), lambda self, v: self.row.__setitem__(col, v))
 
 
+def _io_vector(col: int) -> property:
+    """Three values of an IO row from ``col`` on, as a tuple of floats (a force or a torque)."""
+    def get(self) -> tuple[float, float, float]:
+        return tuple(float(x) for x in self.row[col:col + 3])
+
+    def put(self, v) -> None:
+        self.row[col:col + 3] = v
+    return property(get, put)
+
+
 class BoundJointIO:
     """A :class:`JointIO` whose values are row ``row`` of the plant IO array ``array``
     (float64, ``nk.IO_*`` columns): what the compiled SYNC answer reads (q, dq, the measured
@@ -153,22 +163,8 @@ class BoundWrenchIO:
         self.array, self.index = array, row
         self.row = array[row]
 
-    @property
-    def force(self) -> tuple[float, float, float]:
-        return tuple(float(x) for x in self.row[nk.IO_FORCE:nk.IO_FORCE + 3])
-
-    @force.setter
-    def force(self, v) -> None:
-        self.row[nk.IO_FORCE:nk.IO_FORCE + 3] = v
-
-    @property
-    def torque(self) -> tuple[float, float, float]:
-        return tuple(float(x) for x in self.row[nk.IO_TORQUE:nk.IO_TORQUE + 3])
-
-    @torque.setter
-    def torque(self, v) -> None:
-        self.row[nk.IO_TORQUE:nk.IO_TORQUE + 3] = v
-
+    force = _io_vector(nk.IO_FORCE)
+    torque = _io_vector(nk.IO_TORQUE)
     status = _io_field(nk.IO_STATUS, int)
 
 

@@ -36,6 +36,11 @@ _HDR = struct.Struct("<qq")  # cycle, log time [ns]
 _TRAILER_CYCLE = -1
 """a record with this cycle is the parent's last word: its time field is the records dropped"""
 BATCH_BYTES = 16 * 1024
+
+
+def record_size(n: int) -> int:
+    """Bytes of one record of ``n`` joints: cycle and time, f_ext (3), tau_friction, q, dq (n each)."""
+    return _HDR.size + 8 * (3 + 3 * n)
 CHUNK_SIZE = 64 * 1024
 
 
@@ -64,7 +69,7 @@ def _child(fd_r: int, path: str, n: int, metadata: dict | None, split: Split | N
 
 def _write(fd_r: int, path: str, n: int, metadata: dict | None, split: Split | None = None,
            run_id: str | None = None) -> None:
-    size = _HDR.size + 8 * (3 + 3 * n)
+    size = record_size(n)
     f_ext, fric, q = slice(0, 3), slice(3, 3 + n), slice(3 + n, 3 + 2 * n)
     dq = slice(3 + 2 * n, 3 + 3 * n)
     # one MCAP at ``path``, or its split parts (logformat.split)
@@ -135,6 +140,7 @@ class TruthWriter:
         import fcntl
         import select
         self._n = n
+        self._size = record_size(n)
         r, w = os.pipe()
         try:
             fcntl.fcntl(w, fcntl.F_SETPIPE_SZ, 1 << 20)  # ~10 s of records before it is full
@@ -142,8 +148,7 @@ class TruthWriter:
             pass
         if not self.blocking:
             fcntl.fcntl(w, fcntl.F_SETFL, fcntl.fcntl(w, fcntl.F_GETFL) | os.O_NONBLOCK)
-            size = _HDR.size + 8 * (3 + 3 * n)
-            self._batch_bytes = max(size, select.PIPE_BUF // size * size)  # one atomic write
+            self._batch_bytes = max(self._size, select.PIPE_BUF // self._size * self._size)  # one atomic write
         pid = os.fork()
         if pid == 0:  # the child: never returns
             try:
@@ -161,7 +166,7 @@ class TruthWriter:
         b += _HDR.pack(cycle, int(t_ns))
         for v in (f_ext, tau_friction, q, dq):
             b += np.asarray(v, dtype=np.float64).tobytes()
-        if len(b) - start != _HDR.size + 8 * (3 + 3 * self._n):
+        if len(b) - start != self._size:
             del b[start:]
             raise ValueError(f"/sim/truth record of cycle {cycle}: expected f_ext of 3 values and tau_friction, "
                              f"q, dq of {self._n} each, got {np.size(f_ext)}, {np.size(tau_friction)}, "
@@ -178,12 +183,19 @@ class TruthWriter:
             try:
                 os.write(self._w, self._batch)
             except BlockingIOError:
-                self.dropped += len(self._batch) // (_HDR.size + 8 * (3 + 3 * self._n))
+                self.dropped += len(self._batch) // self._size
             except BrokenPipeError:
                 self.failed = True
             self._batch.clear()
             return
-        view = memoryview(self._batch)
+        try:
+            self._write_all(self._batch)
+        finally:
+            self._batch.clear()
+
+    def _write_all(self, data) -> None:
+        """Write all of ``data`` into the blocking pipe (a broken pipe: ``failed``)."""
+        view = memoryview(data)
         try:
             while view:
                 view = view[os.write(self._w, view):]
@@ -191,7 +203,6 @@ class TruthWriter:
             self.failed = True
         finally:
             view.release()
-            self._batch.clear()
 
     @property
     def child_pid(self) -> int | None:
@@ -210,11 +221,9 @@ class TruthWriter:
             self._start(0)
         if self._w >= 0:
             self._flush()
-            if self.dropped:  # the count, as the last record (blocking now: the run is over)
+            if self.dropped and not self.failed:  # the count, as the last record (blocking: the run is over)
                 os.set_blocking(self._w, True)
-                self.blocking = True
-                self._batch += _HDR.pack(_TRAILER_CYCLE, self.dropped) + bytes(8 * (3 + 3 * self._n))
-                self._flush()
+                self._write_all(_HDR.pack(_TRAILER_CYCLE, self.dropped) + bytes(self._size - _HDR.size))
             os.close(self._w)
             self._w = -1
         deadline = time.monotonic() + timeout_s

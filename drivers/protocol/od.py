@@ -383,6 +383,18 @@ DUMMY_TYPES = {int(dt): dt for dt in (I8, I16, I32, U8, U16, U32)}
 WriteHook = Callable[[Entry, int | float | str], None]
 
 
+def _table_reader(table, keys: Sequence) -> Callable[[], tuple]:
+    """A function that returns ``table[key]`` for each of ``keys`` as a tuple, in one
+    C-level ``itemgetter`` (a store's value dict, or a process image and its slots)."""
+    if not keys:
+        return tuple
+    if len(keys) == 1:
+        key = keys[0]
+        return lambda: (table[key],)
+    get = itemgetter(*keys)
+    return lambda: get(table)
+
+
 class ObjectStore:
     """One node's object values, with the checks of an SDO server.
 
@@ -421,14 +433,7 @@ class ObjectStore:
         """A function that returns the values of ``keys`` (index, sub-index) as a tuple, for
         a PDO read at every SYNC: one C-level ``itemgetter`` on the value table, which stays
         the same dict for the store's life (``reset`` reloads it in place)."""
-        values = self._values
-        if not keys:
-            return tuple
-        if len(keys) == 1:
-            key = keys[0]
-            return lambda: (values[key],)
-        get = itemgetter(*keys)
-        return lambda: get(values)
+        return _table_reader(self._values, keys)
 
     def set(self, index: int, subindex: int, value) -> None:
         """Local write by the device itself (no access or hook checks)."""
@@ -537,12 +542,7 @@ class ImageObjectStore(ObjectStore):
     def reader(self, keys: Sequence[tuple[int, int]]) -> Callable[[], tuple]:
         if not keys or any(k not in self.slot for k in keys):
             return super().reader(keys)
-        img, slots = self._img, [self.slot[k] for k in keys]
-        if len(slots) == 1:
-            slot = slots[0]
-            return lambda: (img[slot],)
-        get = itemgetter(*slots)
-        return lambda: get(img)
+        return _table_reader(self._img, [self.slot[k] for k in keys])
 
     def set(self, index: int, subindex: int, value) -> None:
         slot = self.slot.get((index, subindex))
