@@ -107,8 +107,12 @@ def test_lockstep_cycles_compile_import_and_keep_nothing(name, overrides, tmp_pa
 
 def test_realtime_cycles_compile_and_import_nothing_on_either_side(tmp_path):
     """Real time, the sim's runner in its own thread (its real-time path: the catch-up, the
-    SYNC-driven advance) beside the daemon."""
-    res, compiles, seen = _run("lwa3-sinusoid", False, 700, tmp_path=tmp_path)
+    SYNC-driven advance) beside the daemon. What is counted is compiles and imports, not
+    timing: the watchdogs are made long (2 s; the heartbeat consumer 5 s), so that a stall
+    of the machine cannot end the run before the cycles it needs."""
+    patient = ("bus.rpdo_timeout_ms=2000", "bus.sync_watchdog_ms=2000", "controller.safety.max_stale_ms=2000",
+               "bus.heartbeat_consumer_ms=5000")
+    res, compiles, seen = _run("lwa3-sinusoid", False, 700, patient, tmp_path=tmp_path)
     assert seen.get("last", 0) >= WARM + 200, f"the run ended at cycle {seen.get('last')}: {res.reason}"
     assert compiles == 0, f"numba compiled or loaded {compiles} kernels after cycle {WARM}"
     assert seen["modules_end"] - seen["modules"] == set(), "modules imported after the warm-up"
