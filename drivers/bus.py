@@ -220,6 +220,8 @@ class EchoFreeUdpMulticastBus(UdpMulticastBus):
         self._sock, self._dest, self._max = mc._socket, mc._send_destination, mc.max_buffer
         self._sent: dict[bytes, int] = {}
         self._order: deque[bytes] = deque()
+        self._templates: dict[tuple, tuple[bytes, bytes]] = {}
+        """(a frame's fields but its data) -> (its datagram's bytes before the data, after it)"""
         self._poller = select.poll()
         self._poller.register(self._sock.fileno(), select.POLLIN)
         self.echoes_dropped = 0
@@ -228,27 +230,66 @@ class EchoFreeUdpMulticastBus(UdpMulticastBus):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if msg.is_fd and self.protocol is not can.CanProtocol.CAN_FD:
             raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
-        data = self._pack(msg)
-        self._multicast.send(data, timeout)
-        self._remember(data)
+        data = msg.data
+        parts = self._templates.get((msg.arbitration_id, len(data), msg.dlc, msg.is_fd, msg.bitrate_switch,
+                                     msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame,
+                                     msg.error_state_indicator, msg.channel, msg.timestamp))
+        datagram = self._template_for(msg) if parts is None else parts[0] + data + parts[1]
+        self._multicast.send(datagram, timeout)
+        self._remember(datagram)
 
     def send_data_frame(self, cob_id: int, data: bytes, fd: bool = False) -> None:
         """Send an 11-bit data frame (``fd``: CAN FD with bit-rate switch) without a
         ``can.Message``: the datagram python-can's ``pack_message`` makes of
-        ``drivers.bus.to_message``'s message (its fields in its order, time stamp 0.0; the
-        tests hold the two byte for byte together), ~2.5 us a frame less here."""
+        ``drivers.bus.to_message``'s message (time stamp 0.0; the tests hold the two byte
+        for byte together), from the frame's datagram template (:meth:`_template_for`)."""
         if fd and self.protocol is not can.CanProtocol.CAN_FD:
             raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
-        datagram = self._packb({"timestamp": 0.0, "arbitration_id": cob_id, "is_extended_id": False,
-                                "is_remote_frame": False, "is_error_frame": False, "channel": None,
-                                "dlc": len(data), "data": data, "is_fd": fd, "bitrate_switch": fd,
-                                "error_state_indicator": False}, use_bin_type=True)
+        parts = self._templates.get((cob_id, len(data), fd))
+        if parts is None:
+            datagram = self._template_for(can.Message(arbitration_id=cob_id, is_extended_id=False, data=data,
+                                                      is_fd=fd, bitrate_switch=fd), (cob_id, len(data), fd))
+        else:
+            datagram = parts[0] + data + parts[1]
         try:
             if self._sock.sendto(datagram, self._dest) < len(datagram):
                 raise can.CanOperationError("failed to send via socket: datagram cut")
         except OSError as exc:
             raise can.CanOperationError(f"failed to send via socket: {exc}") from exc
         self._remember(datagram)
+
+    TEMPLATES_MAX = 4096
+    """datagram templates kept (one per COB-ID, length and flags a process sends: tens)"""
+
+    def _template_for(self, msg: can.Message, key: tuple | None = None) -> bytes:
+        """python-can's datagram of ``msg`` (``pack_message``), and its template kept for
+        the next message with the same fields but the data: msgpack writes the map's
+        entries in order and the data as a bin header of its length and the bytes, so a
+        frame's datagram is (the bytes before the data) + data + (the bytes after it). The
+        split is checked once against ``pack_message`` (byte-identical or no template);
+        each later frame then costs two concatenations instead of a dict and a pack
+        (``benchmarks/bench_udp.py``). A stamped message (forwarded, its time stamp not
+        0.0) gets no template: its stamp is one of its fields."""
+        datagram = self._pack(msg)
+        if msg.timestamp != 0.0 or len(self._templates) >= self.TEMPLATES_MAX:
+            return datagram
+        data = bytes(msg.data)
+        before = len(datagram) - len(data) - len(self._after_data(msg))
+        prefix, suffix = datagram[:before], datagram[before + len(data):]
+        if prefix + data + suffix == datagram:
+            if key is None:
+                key = (msg.arbitration_id, len(data), msg.dlc, msg.is_fd, msg.bitrate_switch, msg.is_extended_id,
+                       msg.is_remote_frame, msg.is_error_frame, msg.error_state_indicator, msg.channel,
+                       msg.timestamp)
+            self._templates[key] = (prefix, suffix)
+        return datagram
+
+    def _after_data(self, msg: can.Message) -> bytes:
+        """The packed map entries after ``data`` (python-can's order: is_fd,
+        bitrate_switch, error_state_indicator)."""
+        pk = self._packb
+        return b"".join(pk(k) + pk(v) for k, v in (("is_fd", msg.is_fd), ("bitrate_switch", msg.bitrate_switch),
+                                                   ("error_state_indicator", msg.error_state_indicator)))
 
     def _remember(self, data: bytes) -> None:
         """A datagram sent: its first return is ours (an echo), dropped when it comes."""

@@ -67,6 +67,41 @@ CHILD = textwrap.dedent("""
         out[str(fd)] = case
         for b in (ours, peer, plain):
             b.shutdown()
+    # every datagram sent, by either path, the first of its kind and the later ones (the
+    # datagram templates), against python-can's pack_message of the same message
+    for fd in (False, True):
+        bus = open_bus("udp_multicast:" + G, fd=fd)
+        sent = []
+        class Tap:
+            def __init__(self, sock):
+                self.sock = sock
+            def settimeout(self, t):
+                self.sock.settimeout(t)
+            def sendto(self, data, dest):
+                sent.append(bytes(data))
+                return self.sock.sendto(data, dest)
+        bus._sock = bus._multicast._socket = Tap(bus._multicast._socket)
+        want = []
+        for rnd in range(3):
+            for i, n in enumerate((0, 1, 8) + ((12, 64) if fd else ())):
+                n = rnd if i == 0 else n  # one COB-ID with another length each round
+                m = can.Message(arbitration_id=0x180 + i, data=bytes([rnd * 16 + i]) * n, is_extended_id=False,
+                                is_fd=fd, bitrate_switch=fd)
+                if rnd == 2 and i == 1:
+                    m.timestamp = 1234.5  # a stamped (forwarded) message: packed as it is
+                if rnd == 2 and i == 2:
+                    m.is_extended_id, m.arbitration_id = True, 0x1ABCDE0  # other fields, another template
+                want.append(pack_message(m))
+                if (rnd + i) & 1 or m.is_extended_id or m.timestamp:
+                    bus.send(m)
+                else:
+                    f = Frame(m.arbitration_id, bytes(m.data))
+                    send_frame(bus, f, fd)
+                    want[-1] = pack_message(to_message(f, fd))
+        out["templates " + str(fd)] = {"same": [a == b for a, b in zip(sent, want)], "n": len(sent),
+                                       "want": len(want)}
+        bus._multicast._socket = bus._multicast._socket.sock
+        bus.shutdown()
     print(json.dumps(out))
 """)
 
@@ -77,6 +112,9 @@ def test_own_frames_are_dropped_and_everything_else_is_python_cans():
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout.strip().splitlines()[-1])
+    for fd in ("False", "True"):  # the datagram templates: python-can's datagram, byte for byte, every time
+        t = res.pop("templates " + fd)
+        assert t["n"] == t["want"] and t["same"] == [True] * t["want"], t
     for fd, case in res.items():
         plain_frame = [0x201, "0f001027", fd == "True"]
         # our bus: its 9 frames back are dropped uncounted as input; python-can's frame received
