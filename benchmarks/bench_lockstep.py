@@ -44,7 +44,8 @@ def plant_alone(scen, n_cycles: int) -> float:
 
 def whole_stack(scen, tmp: Path) -> tuple[float, float, int]:
     """(wall time of the cycles [s], wall time from the call to the finished log [s], cycles)."""
-    from controller.daemon import StopFlag, run
+    from controller.daemon import StopFlag
+    from controller.launch import run
     from controller.recorder import Recorder
     from sim_target.arm import SimArm
     from sim_target.inline import InlineSimBus

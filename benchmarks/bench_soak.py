@@ -45,7 +45,8 @@ def main(argv=None) -> int:
 
     from mcap.reader import make_reader
 
-    from controller.daemon import StopFlag, run
+    from controller.daemon import StopFlag
+    from controller.launch import run
     from controller.recorder import Recorder
     from hil.config import controller_view, flatten, load_scenario
     from logformat.split import Split, run_files

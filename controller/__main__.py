@@ -130,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
         print("controller: note: --duration inf writes one file whose chunk index grows with it; "
               "--split-duration/--split-size rotate it (bounded memory, complete files)", flush=True)
 
-    from controller.daemon import describe_bus_load, install_signal_handlers, run
+    from controller.daemon import describe_bus_load, install_signal_handlers
+    from controller.launch import run
     from controller.recorder import Recorder, RecorderError, check_log_path
     from realtime import background_cpu, setup_realtime
 

@@ -1,11 +1,13 @@
 """What a controller exchanges with the daemon's loop, and the loop's per-cycle records.
 
 A controller is an object with one method, ``compute(measured, period_s) -> (Command,
-Internals | None)``: the loop owns time and the bus (read: SYNC and collect the TPDOs;
+Internals | None)``: the loop owns time and the robot (read: SYNC and collect the TPDOs;
 tare the F/T sensor; update: the controller, then the safety chain; write: RPDOs and one
-log record). Subclass :class:`Controller` and pass a factory to
-``controller.daemon.run(..., controller=...)`` to run your own law against the simulated
-arm (docs/examples/joint_pd.py). Every field is in SI units, joint order, base frame.
+log record). The time comes in (``Measured.t_s``, ``period_s``), never from a clock; a
+controller ends the motion with ``Command(..., finished=True)``. Subclass
+:class:`Controller` and pass a factory to ``controller.launch.run(..., controller=...)``
+to run your own law against the simulated arm (docs/examples/joint_pd.py). Every field is
+in SI units, joint order, base frame.
 
 The records' field names are the log's field names (``logformat``): ``Command`` ->
 ``/arm/command``, ``Wrench`` -> ``/ee/wrench``, ``Internals.nominal`` -> ``/arm/nominal``,
@@ -34,6 +36,9 @@ class Measured:
     """per joint, how old its q and dq are at this cycle's SYNC [s]: 0 for a fresh sample;
     for a stale one (its TPDO missed the receive deadline, ``ArmState.missing``: the master
     re-used the last values) the time since the SYNC it was sampled at. None: all fresh."""
+    t_s: float = 0.0
+    """this cycle's time since the run's first cycle [s] (its SYNC; lock-step: cycle x
+    period): the controller's clock, given, never read (a trajectory's time)"""
 
     def stale(self) -> np.ndarray:
         """The joints whose sample is not this cycle's (bool per joint)."""
@@ -50,6 +55,9 @@ class Command:
     """impedance torque, from the nominal state with NRIC on [N m]"""
     tau_a: np.ndarray
     """NRIC auxiliary torque (24) [N m] (zero with NRIC off)"""
+    finished: bool = False
+    """the motion is finished (libfranka's MotionFinished): the loop sends this command
+    and then stops the run cleanly (hold, brakes, disable), exit 0"""
 
 
 @dataclass(frozen=True)

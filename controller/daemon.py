@@ -1,12 +1,18 @@
-"""The controller daemon: bring-up, the fixed-period loop, clean stop or safe fault.
+"""The controller daemon's loop: the robot's lifecycle, the fixed-period cycles, clean stop or safe fault.
 
-The daemon owns time and the loop (ros2_control's read / update / write, DESIGN 2):
+The loop owns time (ros2_control's read / update / write, DESIGN 2); its caller hands it
+the robot (a ``controller.robot.RobotInterface``: configure, activate, read, write,
+deactivate, fault_stop) and the controller (a factory of ``controller.api.Controller``);
+``controller.launch`` composes the two for a scenario:
 
-- read: wait for the deadline (real time; lock-step does not wait), SYNC, collect the
-  TPDOs into one ``ArmState``;
-- update: the F/T tare step, the controller (``controller.api.Controller.compute``: the
-  scenario's NRIC/impedance controller, or your own), the safety chain;
-- write: the RPDOs, then one record to the recorder child.
+- read: wait for the deadline (real time; lock-step does not wait), ``robot.read()``
+  (SYNC, the TPDOs into one ``ArmState``);
+- update: the F/T tare step, the controller (``Controller.compute``, told the time and the
+  samples' ages), the safety chain;
+- write: ``robot.write(tau)`` (the RPDOs), then one record to the recorder child.
+
+A controller may end the motion (``Command.finished``, libfranka's MotionFinished): that
+cycle's command is sent, and the run stops cleanly after it.
 
 A run lasts ``duration_s`` (``math.inf``: until stopped). SIGTERM and SIGINT end the run
 cleanly: hold gravity, close the brakes, disable, stop the nodes, finish the MCAP, exit 0. A
@@ -28,14 +34,13 @@ import numpy as np
 
 from controller.api import Command, Controller, Internals, LoopTiming, Measured, Wrench
 from controller.nominal_model import NominalModel
-from controller.baselines import controller_factory
 from controller.recorder import Recorder
+from controller.robot import RobotInterface
 from controller.safety import JointLimits, SafetyChain, warm_kernels as warm_safety
 from controller.scheduler import LockstepClock, PeriodicScheduler, Tick
 from controller.stats import TimingStats
 from controller.tare import FtTare
 from drivers.errors import BusBusyError, DriverError
-from drivers.master.driver import ArmDriver
 from drivers.master.state import ArmState
 
 ControllerFactory = Callable[[NominalModel], Controller]
@@ -68,47 +73,25 @@ class StopFlag:
         self.set_by = signal.Signals(signum).name
 
 
-def run(view, bus, recorder: Recorder | None, *, lockstep: bool, nric: bool = True, duration_s: float,
-        stop: StopFlag, realtime_setup=None, log=print, progress=None,
-        controller: ControllerFactory | None = None, compensation: str | None = None,
-        poll_rx: bool = False) -> RunResult:
-    """One run of the scenario ``view`` (``hil.config.controller_view``) on ``bus``.
-
-    ``controller``: a factory from the nominal model to a :class:`controller.api.Controller`;
-    default the scenario's impedance controller with NRIC on or off (``nric``).
-    ``compensation``: one of ``controller.baselines.COMPENSATIONS`` (``--compensation``:
-    nric, none, dob, friction_ff; all with the scenario's impedance law), overrides ``nric``;
-    an unknown name or a missing parameter raises ValueError before the bus is touched.
-    ``duration_s``: the run's length [s]; ``math.inf`` runs until ``stop`` is set (SIGTERM/SIGINT).
-    ``progress(k, missed)`` is called after every cycle, ``log(line)`` for what to tell the user.
-    ``poll_rx``: real time, the receive window polled (``ArmDriver.poll_rx``), for a daemon
-    with a CPU of its own (``python -m controller`` sets it with the real-time set-up)."""
-    r, c = view.robot, view.controller
-    if controller is None:  # before the bus is touched: a bad name or a missing parameter fails here
-        comp = compensation if compensation is not None else ("nric" if nric else "none")
-        controller = controller_factory(c, comp)
-        label = {"nric": "NRIC on", "none": "NRIC off"}.get(comp, f"compensation {comp}")
-    else:
-        label = "own controller"
-    period_ns = view.run.period_ns
-    drv = ArmDriver(bus, r.joint_ids, r.ft_node_id, period_ns=period_ns, lockstep=lockstep,
-                    heartbeat_ms=view.bus.heartbeat_ms, heartbeat_consumer_ms=view.bus.heartbeat_consumer_ms,
-                    rx_deadline_ns=int(view.bus.rx_deadline_fraction * period_ns),
-                    max_stale_ms=c.safety.max_stale_ms, rpdo_timeout_ms=view.bus.rpdo_timeout_ms,
-                    sync_watchdog_ms=view.bus.sync_watchdog_ms, boot_timeout_s=60.0, sdo_timeout_s=2.0,
-                    packed_rpdo=view.bus.packed_rpdo, fd=view.bus.fd, poll_rx=poll_rx,
-                    fd_hub_id=view.bus.hub_node_id)
-    return ControlLoop(view, drv, recorder, lockstep=lockstep, log=log, progress=progress).run(
+def run_loop(view, robot: RobotInterface, recorder: Recorder | None, controller: ControllerFactory, label: str, *,
+             lockstep: bool, duration_s: float, stop: StopFlag, realtime_setup=None, log=print,
+             progress=None) -> RunResult:
+    """One run of ``controller`` (a factory from the nominal model) on ``robot``, for the
+    scenario ``view`` (``hil.config.controller_view``: the period, the safety limits, the
+    tare time); ``label`` names the controller in the log. ``duration_s``: the run's
+    length [s]; ``math.inf`` runs until ``stop`` is set (SIGTERM/SIGINT).
+    ``progress(k, missed)`` is called after every cycle, ``log(line)`` for what to tell the user."""
+    return ControlLoop(view, robot, recorder, lockstep=lockstep, log=log, progress=progress).run(
         controller, label, duration_s, stop, realtime_setup)
 
 
 class ControlLoop:
-    """The loop around one :class:`ArmDriver`: bring-up, warm-up, the cycles (read, update,
-    write), the clean stop, or the safe stop on a fault."""
+    """The loop around one :class:`RobotInterface`: warm-up, configure, activate, the
+    cycles (read, update, write), the clean stop (deactivate), or the safe stop on a fault."""
 
-    def __init__(self, view, drv: ArmDriver, recorder: Recorder | None, *, lockstep: bool, log=print,
+    def __init__(self, view, robot: RobotInterface, recorder: Recorder | None, *, lockstep: bool, log=print,
                  progress=None):
-        self.view, self.drv, self.recorder = view, drv, recorder
+        self.view, self.robot, self.recorder = view, robot, recorder
         self.lockstep, self.log, self.progress = lockstep, log, progress
         self.period_ns = view.run.period_ns
         self.period_s = self.period_ns * 1e-9
@@ -130,11 +113,13 @@ class ControlLoop:
         self._early_frames: list[tuple[int, int, bytes, bool]] = []
         self.tick: Tick | None = None
         """the current cycle's wake-up (the scheduler's), set before read/update"""
+        self.finished_at: int | None = None
+        """the cycle whose command said the motion is finished (``Command.finished``), if any"""
         self.sample_clock: SampleClock | None = None
         """what each cycle hands the controller besides the values: the time since the last
         SYNC and the age of every joint's sample (made by the first update)"""
         if recorder is not None and view.bus.record_frames:
-            drv.frame_tap = self._tap
+            robot.frame_tap = self._tap
 
     def _tap(self, t_ns: int, cob: int, data: bytes, tx: bool) -> None:
         """/can/frames on the log's clock: in lock-step the cycle's time (cycle x period,
@@ -164,13 +149,14 @@ class ControlLoop:
     # ------------------------------------------------------------------ the run
     def run(self, make_controller: ControllerFactory, label: str, duration_s: float, stop: StopFlag,
             realtime_setup=None) -> RunResult:
-        res, drv = self.res, self.drv
+        res, robot = self.res, self.robot
         try:
             if not duration_s > 0:
                 raise ValueError(f"duration must be > 0 s (math.inf: until stopped), got {duration_s}")
             self._start(make_controller, label, realtime_setup)
             self._cycles(None if math.isinf(duration_s) else max(1, round(duration_s / self.period_s)), stop)
-            why = f"stopped by {stop.set_by}" if stop.set_by else f"duration {duration_s:g} s reached"
+            why = (f"the controller finished the motion at cycle {self.finished_at}" if self.finished_at is not None
+                   else f"stopped by {stop.set_by}" if stop.set_by else f"duration {duration_s:g} s reached")
             self._clean_stop(why)
         except BusBusyError as exc:  # another master owns the bus: touch nothing, send nothing
             res.exit_code, res.reason = 1, f"{type(exc).__name__}: {exc}"
@@ -180,7 +166,7 @@ class ControlLoop:
         except (_Fault, DriverError) as exc:
             self._fault(str(exc) if isinstance(exc, _Fault) else f"{type(exc).__name__}: {exc}")
         self._flush_early_frames()  # a run that ended before cycle 0 still logs its bring-up frames
-        res.stale = drv.stats.stale_uses
+        res.stale = robot.stats.stale_uses
         self._log_watchdogs()
         if self.safety is not None:
             res.saturated, res.rate_limited = self.safety.counters.saturated, self.safety.counters.rate_limited
@@ -190,7 +176,7 @@ class ControlLoop:
         """What the watchdogs allowed and what they saw, as metadata (also after a fault)."""
         if self.recorder is None:
             return
-        b, st = self.view.bus, self.drv.stats
+        b, st = self.view.bus, self.robot.stats
         self.recorder.metadata("watchdogs", {
             "max_stale_ms": str(self.view.controller.safety.max_stale_ms), "rpdo_timeout_ms": str(b.rpdo_timeout_ms),
             "sync_watchdog_ms": str(b.sync_watchdog_ms), "heartbeat_consumer_ms": str(b.heartbeat_consumer_ms),
@@ -199,7 +185,7 @@ class ControlLoop:
 
     def _start(self, make_controller: ControllerFactory, label: str, realtime_setup) -> None:
         """The real-time set-up, the controller and its warm-up, then bring-up (the drives enabled last)."""
-        r, c, drv = self.view.robot, self.view.controller, self.drv
+        r, c, robot = self.view.robot, self.view.controller, self.robot
         if not self.lockstep and realtime_setup is not None:
             # before bring-up: mlockall and the rest take long enough (hundreds of ms) to
             # reach the nodes' heartbeat consumer time once the master's heartbeat is armed
@@ -224,7 +210,8 @@ class ControlLoop:
             self.ctl.compute(warm, self.period_s)
         self.ctl.restart()
         warm_safety(r.dof)
-        joints = drv.bring_up()  # ends with the drives' enable: the brakes open just before the first SYNC
+        joints = robot.configure()
+        robot.activate()  # the drives' enable: the brakes open just before the first SYNC
         self.log(f"controller: {len(joints)} joints + F/T {r.ft_node_id} in operation enabled "
                  f"({'lock-step' if self.lockstep else 'real-time'}, {1e9 / self.period_ns:.1f} Hz, {label})")
         self.safety = SafetyChain(JointLimits.from_joints(joints, c.safety.torque_limit_fraction),
@@ -233,11 +220,10 @@ class ControlLoop:
 
     def _cycles(self, n_cycles: int | None, stop: StopFlag) -> None:
         """``n_cycles`` cycles, or (None) until ``stop`` is set."""
-        drv, res = self.drv, self.res
-        stats = self.stats
+        res, stats, counts = self.res, self.stats, self.robot.stats
         # the measured bus load covers the cyclic run (heartbeats included), not bring-up
-        drv.stats.frames_tx[:] = [0] * len(drv.stats.frames_tx)
-        drv.stats.frames_rx[:] = [0] * len(drv.stats.frames_rx)
+        counts.frames_tx[:] = [0] * len(counts.frames_tx)
+        counts.frames_rx[:] = [0] * len(counts.frames_rx)
         self.clock = LockstepClock(self.period_ns) if self.lockstep else PeriodicScheduler(self.period_ns)
         self.t_start = self.clock.t0
         if self.recorder is not None:  # log time 0 on the system-wide monotonic clock (other processes)
@@ -261,18 +247,16 @@ class ControlLoop:
                 self.progress(k, res.missed)
             self.record(tick, state, wrench, command, internals,
                         LoopTiming(tick.wake_late_ns, compute_ns, state.rx_ns, tick.missed > 0, stale_nodes, late_frames))
+            if command.finished:  # its command is sent: the run ends cleanly after this cycle
+                self.finished_at = k
+                break
         res.cycles = stats.done
 
     def read(self) -> tuple[ArmState, int, int]:
-        """SYNC and collect: (the measured state, nodes whose TPDO was missing at the receive
+        """``robot.read()``: (the measured state, nodes whose TPDO was missing at the receive
         deadline, TPDOs of earlier cycles taken late at this SYNC)."""
-        stats = self.drv.stats
-        late0 = stats.late_frames
-        self.drv.sync()
-        late_frames = stats.late_frames - late0
-        stale0 = stats.stale_uses
-        self.state = st = self.drv.collect()
-        return st, stats.stale_uses - stale0, late_frames
+        self.state, stale_nodes, late_frames = self.robot.read()
+        return self.state, stale_nodes, late_frames
 
     def update(self, st: ArmState) -> tuple[Command, Internals | None, Wrench]:
         """Tare -> controller -> safety chain: (the command as it will be sent, the
@@ -287,7 +271,8 @@ class ControlLoop:
         tick = self.tick if self.tick is not None else Tick(self.k, self.k * self.period_ns, 0, 0)
         elapsed_s, age_s = self.sample_clock.step(tick, st.missing)
         try:
-            cmd, internals = self.ctl.compute(Measured(st.q, st.dq, wrench.force, age_s), elapsed_s)
+            cmd, internals = self.ctl.compute(Measured(st.q, st.dq, wrench.force, age_s, self.sample_clock.t_s),
+                                              elapsed_s)
         except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
             raise _Fault(f"control law failed at q = {np.round(st.q, 4).tolist()} rad: {exc} "
                          "(singular configuration?)") from None
@@ -298,7 +283,7 @@ class ControlLoop:
         return dataclasses.replace(cmd, tau=sres.tau), internals, wrench
 
     def write(self, command: Command) -> None:
-        self.drv.send_torques(command.tau)
+        self.robot.write(command.tau)
 
     def record(self, tick: Tick, state: ArmState, wrench: Wrench, command: Command, internals: Internals | None,
                timing: LoopTiming) -> None:
@@ -321,7 +306,7 @@ class ControlLoop:
         res = self.res
         bus = self.view.bus
         try:
-            res.bus_load = measured_bus_load(self.drv.stats, t_cyclic_ns, bus.bitrate, cycles=res.cycles,
+            res.bus_load = measured_bus_load(self.robot.stats, t_cyclic_ns, bus.bitrate, cycles=res.cycles,
                                              data_bitrate_bps=bus.data_bitrate if bus.fd else None)
         except Exception as exc:  # noqa: BLE001 - a statistic never stands between the arm and its stop
             self.log(f"controller: bus load of the run not computed: {type(exc).__name__}: {exc}")
@@ -338,21 +323,21 @@ class ControlLoop:
 
     def _clean_stop(self, why: str) -> None:
         """Bus load and timing of the run, then hold gravity for one cycle, brakes, disable, NMT stop."""
-        res, drv = self.res, self.drv
+        res = self.res
         self._log_bus_load(res.cycles * self.period_ns if self.lockstep else time.monotonic_ns() - self.t_start)
         self._timing(self._elapsed_ns(time.monotonic_ns()))
         hold = None
         if res.cycles:  # a signal before the first cycle: nothing to hold yet
             lim = self.safety.limits.tau_max
             hold = np.clip(self.model.compute(self.state.q, np.zeros(self.view.robot.dof)).g, -lim, lim)
-        problems = drv.shutdown(hold_torque=hold)
+        problems = self.robot.deactivate(hold_torque=hold)
         self.event("info", f"clean stop: {why}" + (f" ({'; '.join(problems)})" if problems else ""))
         res.exit_code, res.reason = 0, why
 
     def _fault(self, reason: str) -> None:
         """Quick stop and shut down what is still heard; the timing of the cycles that ran."""
-        res, drv = self.res, self.drv
-        seen = drv.tpdo_anomalies()
+        res = self.res
+        seen = self.robot.anomalies()
         if seen:  # e.g. a limit breach from a second station's frames on a node's COB-ID
             reason = f"{reason}; {seen}"
         res.exit_code, res.reason = 1, reason
@@ -361,11 +346,8 @@ class ControlLoop:
         self.event("fault", reason)
         if self.clock is not None:  # the bus load and counters of the cycles that ran
             self._log_bus_load(res.cycles * self.period_ns if self.lockstep else t_fault - self.t_start)
-        # quick stop and NMT stop go once to all; SDO only to the nodes still heard, all at
-        # once: a dead arm does not hold the stop one SDO timeout per node
         try:
-            self.drv.quick_stop()
-            problems = self.drv.shutdown(sdo_timeout_s=0.1)
+            problems = self.robot.fault_stop()
         except DriverError as exc:
             problems = [str(exc)]
         if problems:
@@ -391,6 +373,8 @@ class SampleClock:
     - ``age_s`` per joint: 0 when its TPDO of this cycle came in; while its values are the
       last ones re-used (``ArmState.missing``; the CAN FD arm hub's id: every joint), the
       time since the SYNC they were sampled at. None when every joint is fresh.
+    - ``t_s`` (after :meth:`step`): this cycle's time since the first cycle's [s], wake-up to
+      wake-up (lock-step: cycle x period), ``Measured.t_s``.
     """
 
     def __init__(self, period_ns: int, joint_ids, hub_id: int | None = None) -> None:
@@ -399,7 +383,10 @@ class SampleClock:
         self.hub_id = hub_id
         self._index = {nid: i for i, nid in enumerate(self.joint_ids)}
         self._prev_ns: int | None = None
+        self._first_ns: int | None = None
         self._age_ns = np.zeros(len(self.joint_ids), dtype=np.int64)
+        self.t_s = 0.0
+        """the last stepped cycle's time since the first one's [s]"""
 
     def step(self, tick: Tick, missing: tuple[int, ...] = ()) -> tuple[float, np.ndarray | None]:
         """(elapsed_s, age_s) of the cycle woken at ``tick`` with the nodes ``missing``
@@ -407,6 +394,9 @@ class SampleClock:
         now = tick.deadline_ns + tick.wake_late_ns
         elapsed = self.period_ns if self._prev_ns is None else max(now - self._prev_ns, 1)
         self._prev_ns = now
+        if self._first_ns is None:
+            self._first_ns = now
+        self.t_s = (now - self._first_ns) * 1e-9
         stale = np.zeros(len(self.joint_ids), dtype=bool)
         for nid in missing:
             if nid == self.hub_id:  # the hub carries every joint's values

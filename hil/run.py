@@ -69,7 +69,7 @@ def run_outcome(scenario: str, *, bus: str = "auto", duration: float | None = No
     (validated with the file); ``compensation`` one of COMPENSATIONS (``nric=False`` is
     ``none``; default: the scenario's ``controller.nric.enabled``). ``controller``: your own
     controller, a factory from the nominal model to a ``controller.api.Controller`` (see
-    ``controller.daemon.run``; docs/examples/joint_pd.py); it runs in this process, so it
+    ``controller.launch.run``; docs/examples/joint_pd.py); it runs in this process, so it
     needs an in-process ``virtual:`` bus. ``duration``: [s], ``math.inf`` until SIGTERM/SIGINT.
     ``live``: a port for the live view (Foxglove WebSocket on localhost, served by the
     recorder process). ``record_frames``: log every raw CAN frame to ``/can/frames`` (``hil
@@ -238,7 +238,8 @@ def _progress_printer(say, period_s: float, duration_s: float, every_s: float = 
 
 def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=None, live=None, split=None,
                 run_id=None, compensation: str = "nric") -> tuple[int, str]:
-    from controller.daemon import StopFlag, run as run_daemon
+    from controller.daemon import StopFlag
+    from controller.launch import run as run_daemon
     from controller.recorder import Recorder
     from sim_target.arm import SimArm
     from sim_target.inline import InlineSimBus

@@ -1,6 +1,6 @@
 """The baselines against NRIC (controller/baselines.py): a joint-space disturbance observer
 and model-based friction feedforward with the same impedance law, and their selection by
-``--compensation`` (controller.baselines.controller_factory, controller.daemon.run)."""
+``--compensation`` (controller.baselines.controller_factory, controller.launch.run)."""
 from __future__ import annotations
 
 import dataclasses

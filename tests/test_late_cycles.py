@@ -55,7 +55,7 @@ def _closed_loop(scenario: str, duration_s: float, *, p_late: float, max_late_pe
     arm = SimArm(scen, lockstep=True)  # its plant advanced by hand below, on the virtual wall clock
     n = arm.plant.nq
     period_ns = scen.run.period_ns
-    loop = ControlLoop(view, drv=None, recorder=None, lockstep=False, log=lambda *a: None)
+    loop = ControlLoop(view, robot=None, recorder=None, lockstep=False, log=lambda *a: None)
     loop.model = NominalModel(r.urdf_path, r.task_dim, gravity=r.gravity, mass_scale=c.nominal.mass_scale,
                               armature=c.nominal.armature)
     loop.ctl = controller_factory(c, compensation)(loop.model)

@@ -35,7 +35,8 @@ def test_a_child_failure_of_any_kind_cuts_the_log_with_one_line_and_control_cont
     """A record the child cannot decode (not an OSError) at cycle 1000 of a 2000-cycle
     lock-step run: every cycle still runs, the daemon says once that logging failed, the
     child says why in one line, and the file reads up to its last complete chunk."""
-    from controller.daemon import StopFlag, run
+    from controller.daemon import StopFlag
+    from controller.launch import run
     from drivers.bus import open_bus
     from sim_target.arm import SimArm
     from sim_target.runner import SimRunner

@@ -109,7 +109,8 @@ def test_foreign_traffic_during_a_run_is_ignored_and_counted_and_the_run_complet
     cyclic phase of a lock-step run. Expected: no exception, every cycle run, anomalies
     counted in the run's bus_load metadata. (Frames with valid EMCY/NMT on our IDs would
     stop the run safely: CAN frames carry no sender, see docs/RELIABILITY.md.)"""
-    from controller.daemon import StopFlag, run
+    from controller.daemon import StopFlag
+    from controller.launch import run
     from controller.recorder import Recorder
     from hil.config import controller_view, flatten, load_scenario
     from hil.mcaplog import read_log as read_any
@@ -627,9 +628,10 @@ def test_a_stop_waits_on_the_nodes_still_heard_at_once_not_in_turn():
 
 def test_a_dead_arm_in_lock_step_ends_the_daemon_within_1_5_s_of_the_fault():
     """Fault: the arm's nodes all go silent mid-run of the daemon (lock-step, in-process).
-    Expected: the fault names the nodes, and ``controller.daemon.run`` returns within
+    Expected: the fault names the nodes, and ``controller.launch.run`` returns within
     1.5 s of the fault (not one SDO timeout per dead node)."""
-    from controller.daemon import StopFlag, run
+    from controller.daemon import StopFlag
+    from controller.launch import run
     from hil.config import controller_view, load_scenario
     bus = _DyingArmBus.make("lwa3-sinusoid")
     view = controller_view(load_scenario("lwa3-sinusoid"))
@@ -669,7 +671,8 @@ def test_a_second_sender_on_a_nodes_tpdo_cob_id_is_named_in_the_fault_and_counte
     order is fixed). Expected: the
     run stops safely (exit 1), the reason names the duplicates on 0x181, and the log's
     ``bus_load`` metadata holds the counts, which ``hil inspect`` shows."""
-    from controller.daemon import StopFlag, run
+    from controller.daemon import StopFlag
+    from controller.launch import run
     from controller.recorder import Recorder
     from drivers.protocol.codec import Frame
     from hil.config import controller_view, flatten, load_scenario

@@ -20,7 +20,8 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap.records import Message
 
-from controller.daemon import StopFlag, run as run_daemon, timing_summary, warm_percentiles
+from controller.daemon import StopFlag, timing_summary, warm_percentiles
+from controller.launch import run as run_daemon
 from controller.recorder import CHUNK_SIZE, Recorder
 from controller.stats import BATCH, WARM_MAX, TimingStats
 from hil.config import controller_view, flatten, load_scenario, scenario_names

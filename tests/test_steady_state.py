@@ -22,7 +22,8 @@ import tracemalloc
 import pytest
 from numba.core import event as numba_event
 
-from controller.daemon import StopFlag, run as run_daemon
+from controller.daemon import StopFlag
+from controller.launch import run as run_daemon
 from controller.recorder import Recorder
 from drivers.bus import open_bus
 from hil.config import controller_view, load_scenario

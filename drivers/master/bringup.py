@@ -138,8 +138,10 @@ class BringUp:
                                    "daemon or use another channel)")
             self._dispatch(msg, self.clock())  # boot-ups and heartbeats of the nodes still count
 
-    def bring_up(self, *, check_master: bool = True) -> list[JointInfo]:
-        """Full bring-up to "operation enabled" (DESIGN 2 / issue 3 order)."""
+    def bring_up(self, *, check_master: bool = True, enable: bool = True) -> list[JointInfo]:
+        """Full bring-up to "operation enabled" (DESIGN 2 / issue 3 order); with
+        ``enable=False`` up to NMT operational with the drives not enabled (brakes closed):
+        :meth:`enable` then opens them (``controller.robot``'s configure / activate)."""
         if check_master:
             self.check_no_other_master()
         self.wait_for_nodes()
@@ -164,13 +166,20 @@ class BringUp:
         for i, nid in enumerate(self.joint_ids):  # a valid "last value" before the first TPDO
             self._q[i] = c.position_from_counts(self._read_u(nid, 0x6064, 0, I32))
             self._dq[i] = c.velocity_from_counts(self._read_u(nid, 0x606C, 0, I32))
-        # the enable last: from here the brakes are open, so the caller's first SYNC should
-        # follow at once (the daemon warms up before bring-up)
+        self._cycle = -1
+        if enable:
+            self.enable()
+        return self.joints
+
+    def enable(self) -> None:
+        """Every joint to "operation enabled", after :meth:`bring_up` with ``enable=False``.
+        The enable last: from here the brakes are open, so the caller's first SYNC should
+        follow at once (the daemon warms up before bring-up)."""
+        if not self.joints:
+            raise DriverError("enable before bring-up: no joint configured (bring_up(enable=False) first)")
         for nid in self.joint_ids:
             self.enable_joint(nid)
         self._enabled = True
-        self._cycle = -1
-        return self.joints
 
     def _read_joint(self, nid: int) -> JointInfo:
         dev = self._read_u(nid, 0x1000)
