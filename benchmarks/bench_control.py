@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from controller.nric import ImpedanceController, Measured  # noqa: E402
 from controller.nominal_model import NominalModel  # noqa: E402
-from hil.config import load_scenario  # noqa: E402
+from scenario import load_scenario  # noqa: E402
 
 
 def _baseline(reps: int, A: np.ndarray, x: np.ndarray) -> None:

@@ -76,7 +76,7 @@ def relaxed(scenario: str, tmp: Path) -> Path:
     10 periods: the Python sim over udp_multicast answers a SYNC in ~0.3 ms typically but
     several ms now and then, and this benchmark measures the loop, not the sim's latency (reported)."""
     import yaml
-    from hil.config import scenario_path
+    from scenario import scenario_path
     d = yaml.safe_load(scenario_path(scenario).read_text())
     d.setdefault("bus", {})["rx_deadline_fraction"] = 0.9
     d["controller"].setdefault("safety", {})["max_stale_ms"] = max(20.0, 10e3 / d["run"]["rate_hz"])
@@ -88,7 +88,7 @@ def relaxed(scenario: str, tmp: Path) -> Path:
 def one(scenario: str, record: bool, seconds: float, tmp: Path, relax: bool, live: bool = False) -> dict:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     robot = "planar3" if scenario.startswith("planar") else "lwa3"
-    from hil.config import scenario_path
+    from scenario import scenario_path
     scenario_file = relaxed(scenario, tmp) if relax else scenario_path(scenario)
     sim_out = (tmp / f"{scenario}-sim.out").open("w+")
     sim = subprocess.Popen([sys.executable, "-m", "sim_target", "--robot", robot, "--bus", BUS, "--scenario",

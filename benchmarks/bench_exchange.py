@@ -42,7 +42,7 @@ from drivers.master.cyclic import FT_TPDO2_EVERY  # noqa: E402
 from drivers.master.driver import ArmDriver  # noqa: E402
 from drivers.protocol.constants import COB_SYNC  # noqa: E402
 from drivers.protocol.eds import EDS_DIR  # noqa: E402
-from hil.config import load_scenario  # noqa: E402
+from scenario import load_scenario  # noqa: E402
 from sim_target.arm import SimArm  # noqa: E402
 from sim_target.runner import SimRunner  # noqa: E402
 

@@ -27,7 +27,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60.0)
     a = ap.parse_args()
-    from hil.config import scenario_path
+    from scenario import scenario_path
     from realtime.netns import in_private_netns
     from hil.jitter import format_text
     if not in_private_netns():

@@ -26,7 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from hil.config import controller_view, flatten, load_scenario  # noqa: E402
+from scenario import controller_view, flatten, load_scenario  # noqa: E402
 
 
 def plant_alone(scen, n_cycles: int) -> float:

@@ -18,7 +18,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from hil.config import load_scenario  # noqa: E402
+from scenario import load_scenario  # noqa: E402
 from sim_target.arm import SimArm  # noqa: E402
 
 

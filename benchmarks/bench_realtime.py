@@ -285,7 +285,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.runs < 1 or not a.duration > 0 or a.probe_threshold_us <= 0 or not 0 <= a.probe_work_us < 1000:
         ap.error("--runs >= 1, --duration > 0, --probe-threshold-us > 0 and 0 <= --probe-work-us < 1000 expected")
-    from hil.config import load_scenario
+    from scenario import load_scenario
     scen = load_scenario(a.scenario)
     period = scen.run.period_ns
     rx_deadline = int(scen.bus.rx_deadline_fraction * period)

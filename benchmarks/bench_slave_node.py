@@ -36,7 +36,7 @@ def arm_answer(scenario: str, gap_ms: float, syncs: int, compiled: bool) -> tupl
     from drivers.bus import open_bus
     from drivers.master.driver import ArmDriver
     from drivers.protocol.constants import COB_SYNC
-    from hil.config import load_scenario
+    from scenario import load_scenario
     from sim_target.arm import SimArm
     from sim_target.runner import SimRunner
     scen = load_scenario(scenario, ())

@@ -47,7 +47,7 @@ def main(argv=None) -> int:
 
     from controller.daemon import StopFlag, run
     from controller.recorder import Recorder
-    from hil.config import controller_view, flatten, load_scenario
+    from scenario import controller_view, flatten, load_scenario
     from logformat.split import Split, run_files
     from sim_target.arm import SimArm
     from sim_target.inline import InlineSimBus

@@ -17,7 +17,7 @@ import os
 import sys
 from pathlib import Path
 
-from hil.config import COMPENSATIONS  # the schema leaf: light, no numpy
+from scenario import COMPENSATIONS  # the schema leaf: light, no numpy
 
 
 SUMMARY_KEYS = ("exit_code", "reason", "cycles", "missed", "stale", "saturated", "rate_limited", "dropped_records",
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     from drivers.budget import bus_cycle_budget, check_budget
     from drivers.bus import open_bus, resolve_bus_spec
     from drivers.errors import BusError, BusSpecError
-    from hil.config import ConfigError, controller_view, flatten, load_scenario
+    from scenario import ConfigError, controller_view, flatten, load_scenario
 
     try:
         view = controller_view(load_scenario(args.scenario))  # plant and world dropped here

@@ -31,7 +31,7 @@ import numpy as np
 from controller.api import Command, EePose, Internals, JointState, Measured
 from controller.nominal_model import NominalModel
 from controller.nric import ImpedanceController, _pad3
-from hil.config import COMPENSATIONS as _COMPENSATIONS
+from scenario import COMPENSATIONS as _COMPENSATIONS
 
 
 class _CompensatedImpedance(ImpedanceController):

@@ -17,7 +17,7 @@ import pinocchio as pin
 from numba import njit
 
 from controller.smallmat import inv, mm, mm_t, mv, symmetric_from_upper
-from hil.config.robot_model import build_model
+from scenario.robot_model import build_model
 
 
 @dataclass(frozen=True)

@@ -193,7 +193,7 @@ def _urdf_of(metadata: dict, attachments: dict) -> str | None:
         if name.endswith(".urdf"):
             return data.decode()
     try:
-        from hil.config.schema import default_urdf
+        from scenario import default_urdf
         path = metadata.get("robot.urdf", "null")
         if path == "null":
             path = default_urdf(metadata["robot.model"])

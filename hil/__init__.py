@@ -1,1 +1,1 @@
-"""hil: the scenario schema (leaf :mod:`hil.config`), orchestration and the ``hil`` CLI."""
+"""hil: orchestration and the ``hil`` CLI (the scenario it runs: the leaf package :mod:`scenario`)."""

@@ -197,7 +197,7 @@ def nominal_model(cfg: dict):
     """The controller's nominal model as configured in the log's metadata (or None)."""
     try:
         from controller.nominal_model import NominalModel
-        from hil.config.schema import default_urdf
+        from scenario import default_urdf
         model = cfg["robot.model"]
         urdf = cfg["robot.urdf"] if cfg.get("robot.urdf", "null") != "null" else str(default_urdf(model))
         return NominalModel(urdf, 2 if model == "planar3" else 3, gravity=cfg.get("robot.gravity", "True") == "True",
@@ -250,7 +250,7 @@ def analyze(log: Log, smooth_s: float = SMOOTH_S) -> dict:
         out["nric_resyncs"] = int(nominal[-1][1]["resyncs"])
     if cfg.get("robot.model") and rate:
         from drivers.budget import arm_cycle_budget
-        from hil.config import period_ns_of
+        from scenario import period_ns_of
         dof = 3 if cfg["robot.model"] == "planar3" else 7
         fd = cfg.get("bus.fd") == "True"  # logs written before the CAN FD profile have no bus.fd: classic
         # the arm hub's one TPDO (bus.fd_arm_tpdo); FD logs written before the hub have no key: a TPDO1 per joint

@@ -19,7 +19,7 @@ import pinocchio as pin
 from drivers.bus import open_bus, resolve_bus_spec
 from drivers.master.driver import ArmDriver
 from drivers.protocol.ds402 import state_from_statusword
-from hil.config import load_scenario
+from scenario import load_scenario
 
 SCENARIO_FOR = {"planar3": "planar-ideal", "lwa3": "lwa3-sinusoid"}
 

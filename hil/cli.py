@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from drivers.errors import BusError, BusSpecError, DriverError
-from hil.config import ConfigError, load_scenario, scenario_names
+from scenario import ConfigError, load_scenario, scenario_names
 
 
 def cmd_scenarios(args) -> int:

@@ -33,7 +33,7 @@ import numpy as np
 
 from drivers.bus import resolve_bus_spec
 from drivers.errors import BusSpecError
-from hil.config import ConfigError, load_scenario, period_ns_of, scenario_path
+from scenario import ConfigError, load_scenario, period_ns_of, scenario_path
 from realtime.netns import in_private_netns, prepare_private_netns
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -264,7 +264,7 @@ class Jitter:
         """The daemon's MCAP with the figures as ``jitter`` metadata (flattened strings)."""
         if not self._mcap.is_file():
             return None
-        from hil.config import flatten
+        from scenario import flatten
         from hil.mcaplog import merge
         out.parent.mkdir(parents=True, exist_ok=True)
         merge(out, self._mcap, extra_metadata={"jitter": flatten(res)})

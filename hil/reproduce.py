@@ -187,8 +187,8 @@ def seeded_scenario(name: str, seed: int, where: Path) -> str:
     ``where`` (the shipped file's values, anchors resolved); seed 0 is the shipped file."""
     import yaml
 
-    from hil.config import load_scenario
-    from hil.config.schema import scenario_path
+    from scenario import load_scenario
+    from scenario import scenario_path
     if seed == load_scenario(name).run.seed:
         return name
     doc = yaml.safe_load(scenario_path(name).read_text())
@@ -202,7 +202,7 @@ def _baseline_runs(name: str, logs: Path, duration: float | None, failed_runs: l
     """{compensation: analyze(log)} of the baselines on ``name`` (an in-process bus: they run
     as this process' controller)."""
     from controller.baselines import controller_factory
-    from hil.config import load_scenario
+    from scenario import load_scenario
     cfg = load_scenario(name).controller
     out = {}
     for comp in BASELINES:
@@ -390,7 +390,7 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
         md += [f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]} | {r[5]} |" for r in seed_rows]
     fd = _fd_run(logs, duration, failed_runs)
     if _axes(fd):
-        from hil.config import load_scenario
+        from scenario import load_scenario
         name, sets = FD_RUN
         md += ["", "## The LWA3 at 1 kHz on CAN FD", "",
                f"`hil run {name} --lockstep {' '.join('--set ' + x for x in sets)}` (NRIC, the arm hub's one TPDO "

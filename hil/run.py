@@ -26,7 +26,7 @@ from pathlib import Path
 
 from drivers.budget import bus_cycle_budget, check_budget
 from drivers.bus import open_bus, resolve_bus_spec
-from hil.config import COMPENSATIONS, controller_view, flatten, load_scenario, scenario_yaml
+from scenario import COMPENSATIONS, controller_view, flatten, load_scenario, scenario_yaml
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -65,7 +65,7 @@ def run_outcome(scenario: str, *, bus: str = "auto", duration: float | None = No
                 compensation: str | None = None, overrides=(), mode: str | None = None, out: str | None = None,
                 force: bool = False, quiet: bool = False, controller=None, live: int | None = None,
                 record_frames: bool = False, split=None) -> RunOutcome:
-    """One ``hil run``. ``overrides``: ``--set KEY=VALUE`` strings or ``hil.config.Override``
+    """One ``hil run``. ``overrides``: ``--set KEY=VALUE`` strings or ``scenario.Override``
     (validated with the file); ``compensation`` one of COMPENSATIONS (``nric=False`` is
     ``none``; default: the scenario's ``controller.nric.enabled``). ``controller``: your own
     controller, a factory from the nominal model to a ``controller.api.Controller`` (see

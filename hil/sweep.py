@@ -50,15 +50,14 @@ from typing import Any, Iterator
 
 import yaml
 
-from hil.config import ConfigError, Override, flatten, load_scenario, scenario_names, split_key
-from hil.config.schema import SCENARIO_DIR
+from scenario import SCENARIO_DIR, ConfigError, Override, flatten, load_scenario, scenario_names, split_key
 
 SWEEP_DIR = SCENARIO_DIR / "sweeps"
 """The shipped sweep files (``hil sweep NAME`` finds them by name)."""
 DONE = ("ok", "fault")
 """Statuses of a finished run: a rerun skips these points."""
 RAY_INSTALL = "pip install 'ray>=2.9' into the project's environment (it is in the test extra: pip install -e '.[test]')"
-PACKAGES = ("drivers", "controller", "sim_target", "hil", "realtime", "logformat")
+PACKAGES = ("drivers", "controller", "sim_target", "hil", "realtime", "logformat", "scenario")
 """The project's packages, shipped to Ray workers with the job."""
 
 

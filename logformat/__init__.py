@@ -5,7 +5,7 @@ The one owner of the format: the controller's recorder, the sim target's truth w
 ``hil inspect``/``plot``/``reproduce`` and the merge all take topic names and fields from
 here. A top-level package that imports nothing else of the project (only the standard
 library and ``orjson``), because both ``controller`` and ``sim_target`` write logs and
-neither may import the other or ``hil`` (beyond ``hil.config``).
+neither may import the other or ``hil``.
 
 Field names are the names of the values all the way from the driver to the file: a
 topic's fields are read by name from the typed object that carries them

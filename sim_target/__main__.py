@@ -13,7 +13,7 @@ import sys
 
 from drivers.bus import open_bus, resolve_bus_spec
 from drivers.errors import BusError, BusSpecError
-from hil.config import ConfigError, load_scenario
+from scenario import ConfigError, load_scenario
 
 DEFAULT_SCENARIO = {"planar3": "planar-ideal", "lwa3": "lwa3-sinusoid"}
 
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     arm = SimArm(scenario, lockstep=lockstep)
     if args.out:
-        from hil.config import flatten
+        from scenario import flatten
         from sim_target.truth import TruthWriter
         try:
             # the child now, before the real-time set-up and the first SYNC

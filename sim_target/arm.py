@@ -19,7 +19,7 @@ from drivers.protocol.codec import Frame
 from drivers.protocol.constants import COB_SYNC, emcy_cob, heartbeat_cob, sdo_tx_cob, tpdo_cob
 from drivers.protocol.od import JointParams
 from drivers.slave.node import SyncGroup, default_compiled
-from hil.config import Scenario
+from scenario import Scenario
 from sim_target.node import BoundJointIO, BoundWrenchIO, FtNode, HubNode, JointIO, JointNode, WrenchIO
 from sim_target.drive import DriveParams, DriveTrain
 from sim_target.plant import ArmPlant

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from drivers.protocol.dbc import DBC_DIR, BusNode, generate_dbc
-from hil.config import load_scenario
+from scenario import load_scenario
 
 ROBOT_SCENARIOS = {"lwa3": "lwa3-sinusoid", "planar3": "planar-ideal"}
 """The scenario each shipped DBC is generated from (the sim target's default per robot)."""

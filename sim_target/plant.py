@@ -16,7 +16,7 @@ import numpy as np
 import pinocchio as pin
 from numba import njit
 
-from hil.config.robot_model import build_model
+from scenario.robot_model import build_model
 from sim_target.drive import _drive_substep
 
 

@@ -16,7 +16,7 @@ from controller.baselines import (
 )
 from controller.nominal_model import NominalModel
 from controller.nric import ImpedanceController
-from hil.config import ConfigError, load_scenario
+from scenario import ConfigError, load_scenario
 
 
 def _model(s):
@@ -106,7 +106,7 @@ def test_dob_rejects_a_bad_bandwidth():
 
 
 def test_config_checks_the_friction_model_per_joint(tmp_path):
-    from hil.config.schema import scenario_path
+    from scenario import scenario_path
     text = scenario_path("planar-friction").read_text().replace("coulomb: [1.2, 1.2, 1.2]", "coulomb: [1.2, 1.2]")
     p = tmp_path / "bad.yaml"
     p.write_text(text)

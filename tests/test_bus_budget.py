@@ -210,7 +210,7 @@ def test_fd_arm_budget_planar3_with_the_hub_and_both_arms_without_it():
 
 def test_the_budget_of_a_scenario_follows_its_fd_keys():
     from drivers.budget import bus_cycle_budget
-    from hil.config import load_scenario
+    from scenario import load_scenario
     on = load_scenario("lwa3-sinusoid", ["bus.fd=true", "run.rate_hz=1000"])
     off = load_scenario("lwa3-sinusoid", ["bus.fd=true", "bus.fd_arm_tpdo=false", "run.rate_hz=1000"])
     classic = load_scenario("lwa3-sinusoid")

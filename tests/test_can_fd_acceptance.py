@@ -54,7 +54,7 @@ def test_every_joints_q_comes_from_the_hubs_one_frame(fd_logs):
     and no joint TPDO1 (0x181..0x187); the q logged on /arm/measured is the hub frame's,
     decoded; the daemon's measured load is the model's plus the heartbeats."""
     from drivers.protocol import codec as c
-    from hil.config import load_scenario
+    from scenario import load_scenario
     log = read_log(fd_logs[True])
     cfg = log.metadata["config"]
     assert (cfg["bus.fd"], cfg["bus.fd_arm_tpdo"], cfg["bus.fd_hub_node_id"]) == ("True", "True", "32")

@@ -9,10 +9,10 @@ from pathlib import Path
 import pytest
 import yaml
 
-from hil.config import (
+from scenario import (
     ConfigError, ControllerView, controller_view, flatten, load_scenario, scenario_names, scenario_yaml,
 )
-from hil.config.schema import SCENARIO_DIR
+from scenario import SCENARIO_DIR
 
 PAPER = {"planar-ideal", "planar-friction", "lwa3-sinusoid", "lwa3-zero-stiffness"}
 
@@ -172,14 +172,14 @@ def test_controller_view_excludes_plant_and_world():
 
 
 def test_config_is_a_leaf_module():
-    """hil/config imports nothing of the project (DESIGN 3.6)."""
-    project = {"drivers", "controller", "sim_target", "hil"}
+    """scenario/ imports nothing of the project (DESIGN 3.6)."""
+    project = {"drivers", "controller", "sim_target", "hil", "logformat", "realtime"}
     for f in (SCENARIO_DIR.parent).glob("*.py"):
         tree = ast.parse(f.read_text())
         for node in ast.walk(tree):
             if isinstance(node, ast.ImportFrom) and node.module:
                 top = node.module.split(".")[0]
-                assert top not in project or node.module.startswith("hil.config"), (f, node.module)
+                assert top not in project, (f, node.module)
             elif isinstance(node, ast.Import):
                 for a in node.names:
                     assert a.name.split(".")[0] not in project, (f, a.name)

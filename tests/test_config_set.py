@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from hil.config import ConfigError, Override, load_scenario, scenario_names, scenario_yaml, split_key
-from hil.config.schema import SCENARIO_DIR
+from scenario import ConfigError, Override, load_scenario, scenario_names, scenario_yaml, split_key
+from scenario import SCENARIO_DIR
 from hil.mcaplog import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -173,7 +173,7 @@ def test_the_compensations_are_named_in_one_place():
     import controller.__main__ as daemon_cli
     import hil.run as hr
     from controller.baselines import COMPENSATIONS as built
-    from hil.config import COMPENSATIONS
+    from scenario import COMPENSATIONS
     assert COMPENSATIONS == ("nric", "none", "dob", "friction_ff") == built  # DESIGN 3.5
     assert daemon_cli.COMPENSATIONS is COMPENSATIONS and hr.COMPENSATIONS is COMPENSATIONS
     with pytest.raises(ValueError, match=r"unknown compensation 'pid': expected one of nric, none, dob, friction_ff"):

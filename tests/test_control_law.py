@@ -14,10 +14,10 @@ from controller.impedance import (
     ImpedanceGains, NullspaceBasis, law_nonredundant, law_parameterization, law_projection,
 )
 from controller.nominal_model import NominalModel
-from hil.config import load_scenario
+from scenario import load_scenario
 from nric_balance import Trajectory, l2_gain_25, passivity_39
 
-ROBOTS = {"planar3": (2, "hil/config/robots/planar3.urdf"), "lwa3": (3, "hil/config/robots/lwa3.urdf")}
+ROBOTS = {"planar3": (2, "scenario/robots/planar3.urdf"), "lwa3": (3, "scenario/robots/lwa3.urdf")}
 
 
 def model_of(robot, **kw):

@@ -181,7 +181,7 @@ def test_bad_inputs_exit_2_with_one_clear_line(tmp_path):
 
 def test_budget_refusal_and_force(tmp_path):
     import yaml
-    data = yaml.safe_load((ROOT / "hil/config/scenarios/lwa3-sinusoid.yaml").read_text())
+    data = yaml.safe_load((ROOT / "scenario/scenarios/lwa3-sinusoid.yaml").read_text())
     data["run"]["rate_hz"] = 1000
     p = tmp_path / "fast.yaml"
     p.write_text(yaml.safe_dump(data))
@@ -199,7 +199,7 @@ def test_signal_before_the_first_cycle_still_stops_cleanly(tmp_path):
     from controller.recorder import Recorder
     from drivers.bus import open_bus
     from drivers.protocol.ds402 import Ds402State
-    from hil.config import controller_view, flatten, load_scenario
+    from scenario import controller_view, flatten, load_scenario
     from sim_target.arm import SimArm
     from sim_target.runner import SimRunner
 

@@ -19,7 +19,7 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 import logformat as lf
-from hil.config import load_scenario
+from scenario import load_scenario
 from hil.mcaplog import read_log
 from test_hil_cli import ROOT, hil
 

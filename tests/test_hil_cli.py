@@ -16,7 +16,7 @@ from controller.api import Command, EePose, Internals, JointState, LoopTiming, W
 from controller.recorder import Recorder
 from drivers.master.state import ArmState
 from helpers import fd_heartbeat_load, is_heartbeat
-from hil.config import flatten, controller_view, load_scenario
+from scenario import flatten, controller_view, load_scenario
 from hil.mcaplog import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -175,7 +175,7 @@ def test_analysis_reads_a_log_cut_at_any_byte(tmp_path):
 
 def test_raw_frames_are_recorded_when_switched_on(tmp_path):
     import yaml
-    d = yaml.safe_load((ROOT / "hil/config/scenarios/planar-ideal.yaml").read_text())
+    d = yaml.safe_load((ROOT / "scenario/scenarios/planar-ideal.yaml").read_text())
     d["bus"]["record_frames"] = True
     scen = tmp_path / "frames.yaml"
     scen.write_text(yaml.safe_dump(d))

@@ -15,7 +15,7 @@ from drivers.master.driver import ArmDriver
 from drivers.protocol.ds402 import Ds402State
 from drivers.errors import BusError, NodeFault, NodeTimeout, ProtocolError, SdoAbortError
 from drivers.protocol.constants import COB_SYNC, MASTER_NODE_ID, Abort, heartbeat_cob
-from hil.config import load_scenario
+from scenario import load_scenario
 from sim_target.arm import SimArm
 from sim_target.runner import SimRunner
 

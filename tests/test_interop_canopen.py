@@ -29,7 +29,7 @@ from drivers.protocol.ds402 import Ds402State, state_from_statusword
 from drivers.protocol.eds import EDS_DIR
 from drivers.slave.drive import EMCY_RPDO_TIMEOUT
 from helpers import stop
-from hil.config import load_scenario
+from scenario import load_scenario
 from sim_target.arm import SimArm
 from sim_target.runner import SimRunner
 

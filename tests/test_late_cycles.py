@@ -29,7 +29,7 @@ from controller.safety import JointLimits, SafetyChain
 from controller.scheduler import PeriodicScheduler
 from controller.tare import FtTare
 from drivers.master.state import ArmState
-from hil.config import controller_view, load_scenario
+from scenario import controller_view, load_scenario
 from sim_target.arm import SimArm
 
 

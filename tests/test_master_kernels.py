@@ -17,7 +17,7 @@ from drivers.master.cyclic import ENABLE_OPERATION
 from drivers.master.driver import ArmDriver
 from drivers.protocol import codec as c
 from drivers.protocol.constants import COB_SYNC, emcy_cob, heartbeat_cob, rpdo_cob, sdo_tx_cob, tpdo_cob
-from hil.config import load_scenario
+from scenario import load_scenario
 from sim_target.arm import SimArm
 from sim_target.inline import InlineSimBus
 

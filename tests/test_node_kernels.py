@@ -17,7 +17,7 @@ from drivers.protocol import codec as c
 from drivers.protocol import node_kernels as nk
 from drivers.protocol.constants import COB_SYNC
 from drivers.protocol.od import JointParams
-from hil.config import load_scenario
+from scenario import load_scenario
 from sim_target.arm import SimArm
 from sim_target.node import JointIO, JointNode
 

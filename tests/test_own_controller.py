@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from controller.nominal_model import NominalModel
-from hil.config import controller_view, load_scenario
+from scenario import controller_view, load_scenario
 from hil.mcaplog import read_log
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -45,7 +45,7 @@ def _mutant_factory(model, gain: float = MUTANT_GAIN, overrides=()):
     anti-windup): the controller a wrong gain or sign in the implementation would be."""
     from controller.api import Command
     from controller.nric import ImpedanceController
-    from hil.config import load_scenario
+    from scenario import load_scenario
 
     class Mutant(ImpedanceController):
         def compute(self, meas, period_s):
@@ -106,7 +106,7 @@ def trajectory_of_log(log, scenario: str, max_s: float, overrides=()):
     tau: sent, tau_a), the force the controller used (``/ee/wrench``: the tared base-frame
     force the daemon hands the controller and records), cycle by cycle."""
     import logformat as lf
-    from hil.config import load_scenario
+    from scenario import load_scenario
     s = load_scenario(scenario, overrides)
     by_cycle = [{m["cycle"]: m for _, m in log.messages[topic.name]}
                 for topic in (lf.SIM_TRUTH, lf.ARM_NOMINAL, lf.ARM_COMMAND, lf.EE_WRENCH)]

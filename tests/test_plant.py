@@ -8,7 +8,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from hil.config import load_scenario
+from scenario import load_scenario
 from sim_target.arm import SimArm
 from sim_target.drive import DriveParams, DriveTrain
 from sim_target.plant import ArmPlant

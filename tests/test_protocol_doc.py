@@ -39,7 +39,7 @@ def test_the_can_utils_recipe_does_what_it_says():
     """The cansend lines of "From can-utils", fed to the simulated arm in order: each
     answers as its comment says."""
     import re
-    from hil.config import load_scenario
+    from scenario import load_scenario
     from sim_target.arm import SimArm
     block = TEXT[TEXT.index("### From can-utils"):TEXT.index("## CiA 301 / CiA 402")]
     lines = re.findall(r"cansend vcan0 ([0-9A-F]{3})#([0-9A-F]*)\s+# (.*)", block)

@@ -66,7 +66,7 @@ def test_tpdo_loss_reuses_the_last_value_at_most_2_cycles_counts_every_stale_use
 
 
 def test_a_node_counts_lost_syncs_by_the_counter():
-    from hil.config import load_scenario
+    from scenario import load_scenario
     from sim_target.arm import SimArm
     arm = SimArm(load_scenario("planar-ideal"), lockstep=True)
     j = arm.joints[0]
@@ -111,7 +111,7 @@ def test_foreign_traffic_during_a_run_is_ignored_and_counted_and_the_run_complet
     stop the run safely: CAN frames carry no sender, see docs/RELIABILITY.md.)"""
     from controller.daemon import StopFlag, run
     from controller.recorder import Recorder
-    from hil.config import controller_view, flatten, load_scenario
+    from scenario import controller_view, flatten, load_scenario
     from hil.mcaplog import read_log as read_any
     from sim_target.arm import SimArm
     from sim_target.runner import SimRunner
@@ -211,7 +211,7 @@ def test_send_failures_are_counted_and_only_a_lasting_failure_stops():
 def test_the_sim_target_counts_its_refused_sends_and_keeps_the_first_reason():
     """A refused send (ENOBUFS) does not stop the sim; it is counted, the first reason kept
     (``python -m sim_target`` prints both at exit, the real-time benchmark reports them)."""
-    from hil.config import load_scenario
+    from scenario import load_scenario
     from sim_target.arm import SimArm
     from sim_target.runner import SimRunner
     ch = f"virtual:rel-{next(_ids)}"
@@ -445,7 +445,7 @@ def test_a_full_disk_at_start_is_refused_with_exit_2_and_nothing_started(tmp_pat
 @settings(max_examples=400, deadline=None)
 @given(st.integers(0, 0x7FF), st.binary(max_size=8), st.booleans())
 def test_fuzz_a_joint_node_takes_any_frame_without_exception(cob, data, rtr):
-    from hil.config import load_scenario
+    from scenario import load_scenario
     from sim_target.arm import SimArm
     global _ARM
     if "_ARM" not in globals():
@@ -477,7 +477,7 @@ def test_fuzz_both_state_machines_with_command_sequences(seq):
     """Random controlwords (CiA 402) and NMT commands in any order: the joint stays in a
     defined state and the brake is released only in operation enabled."""
     from drivers.protocol.ds402 import Ds402State
-    from hil.config import load_scenario
+    from scenario import load_scenario
     from sim_target.arm import SimArm
     arm = SimArm(load_scenario("planar-ideal"), lockstep=True)
     arm.power_on(0)
@@ -542,9 +542,9 @@ def test_emcy_stops_the_run_with_the_decoded_code_but_error_reset_does_not():
 def test_no_config_value_is_ever_executed(tmp_path, value):
     """YAML tags that would construct Python objects are refused with the file, line and
     key; nothing runs (the scenario is composed with yaml.SafeLoader)."""
-    from hil.config import ConfigError, load_scenario
+    from scenario import ConfigError, load_scenario
     flag = tmp_path / "executed"
-    text = (ROOT / "hil/config/scenarios/planar-ideal.yaml").read_text()
+    text = (ROOT / "scenario/scenarios/planar-ideal.yaml").read_text()
     bad = tmp_path / "evil.yaml"
     bad.write_text(text.replace("  rate_hz: 1000", "  rate_hz: " + value.format(flag=flag)))
     with pytest.raises(ConfigError, match=r"evil\.yaml:\d+: run\.rate_hz: "):
@@ -559,7 +559,7 @@ class _DyingArmBus:
 
     @staticmethod
     def make(scenario: str):
-        from hil.config import load_scenario
+        from scenario import load_scenario
         from sim_target.arm import SimArm
         from sim_target.inline import InlineSimBus
 
@@ -630,7 +630,7 @@ def test_a_dead_arm_in_lock_step_ends_the_daemon_within_1_5_s_of_the_fault():
     Expected: the fault names the nodes, and ``controller.daemon.run`` returns within
     1.5 s of the fault (not one SDO timeout per dead node)."""
     from controller.daemon import StopFlag, run
-    from hil.config import controller_view, load_scenario
+    from scenario import controller_view, load_scenario
     bus = _DyingArmBus.make("lwa3-sinusoid")
     view = controller_view(load_scenario("lwa3-sinusoid"))
     faults = []
@@ -672,7 +672,7 @@ def test_a_second_sender_on_a_nodes_tpdo_cob_id_is_named_in_the_fault_and_counte
     from controller.daemon import StopFlag, run
     from controller.recorder import Recorder
     from drivers.protocol.codec import Frame
-    from hil.config import controller_view, flatten, load_scenario
+    from scenario import controller_view, flatten, load_scenario
     from hil.inspect import inspect_files
     from sim_target.arm import SimArm
     from sim_target.inline import InlineSimBus

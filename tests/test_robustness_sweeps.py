@@ -1,4 +1,4 @@
-"""The robustness study's sweep files (hil/config/scenarios/sweeps/robustness-*.yaml,
+"""The robustness study's sweep files (scenario/scenarios/sweeps/robustness-*.yaml,
 docs/ROBUSTNESS.md) name keys the scenario has, with values of the right shape, and only
 compensations that exist: checked here so that they do not rot before ``hil sweep`` runs
 them (which validates every point like ``--set``)."""
@@ -10,9 +10,9 @@ import pytest
 import yaml
 
 from controller.baselines import COMPENSATIONS
-from hil.config import load_scenario
+from scenario import load_scenario
 
-SWEEPS = sorted((Path(__file__).resolve().parents[1] / "hil/config/scenarios/sweeps").glob("robustness-*.yaml"))
+SWEEPS = sorted((Path(__file__).resolve().parents[1] / "scenario/scenarios/sweeps").glob("robustness-*.yaml"))
 
 
 def test_the_study_has_its_files():

@@ -13,7 +13,7 @@ from mcap.reader import make_reader
 
 from drivers.bus import open_bus
 from drivers.master.driver import ArmDriver
-from hil.config import flatten, load_scenario
+from scenario import flatten, load_scenario
 from sim_target.arm import SimArm
 from sim_target.runner import SimRunner
 from sim_target.truth import TruthWriter

@@ -239,7 +239,7 @@ def test_the_arm_routes_each_frame_by_its_nodes_present_cob_ids():
     answer: an SDO write of a node's SYNC COB-ID to one that nobody wanted re-routes at once
     (that node answers the new SYNC only, the others the old one), and a node taken off the
     bus hears nothing."""
-    from hil.config import load_scenario
+    from scenario import load_scenario
     from sim_target.arm import SimArm
     arm = SimArm(load_scenario("planar-ideal", ()), lockstep=True)
     arm.power_on(0)

@@ -25,7 +25,7 @@ from numba.core import event as numba_event
 from controller.daemon import StopFlag, run as run_daemon
 from controller.recorder import Recorder
 from drivers.bus import open_bus
-from hil.config import controller_view, load_scenario
+from scenario import controller_view, load_scenario
 from sim_target.arm import SimArm
 from sim_target.inline import InlineSimBus
 from sim_target.runner import SimRunner

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.config import ConfigError
+from scenario import ConfigError
 from hil.mcaplog import read_log
 from hil.sweep import RAY_SINGLE_NODE_ENV, load_sweep
 

@@ -18,7 +18,7 @@ from drivers.budget import bus_cycle_budget
 from drivers.bus import open_bus, socketcan_mtu
 from drivers.errors import BusError
 from helpers import captured_cycles, fd_heartbeat_load
-from hil.config import load_scenario, scenario_yaml
+from scenario import load_scenario, scenario_yaml
 from hil.mcaplog import read_log
 
 pytestmark = pytest.mark.vcan

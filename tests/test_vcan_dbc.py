@@ -18,7 +18,7 @@ import yaml
 from controller.nominal_model import NominalModel
 from drivers.protocol.dbc import DBC_DIR, load
 from helpers import stop, vcan_run
-from hil.config import load_scenario
+from scenario import load_scenario
 from hil.export import export, read_back
 from hil.mcaplog import read_log
 
@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_candump_capture_decoded_with_the_dbc_equals_the_log(tmp_path, python_exe):
-    d = yaml.safe_load((ROOT / "hil/config/scenarios/lwa3-sinusoid.yaml").read_text())
+    d = yaml.safe_load((ROOT / "scenario/scenarios/lwa3-sinusoid.yaml").read_text())
     d["run"]["tare_s"] = 0.03  # 10 cycles: most of a short guest run is past the tare window
     scen_path = tmp_path / "dbc.yaml"
     scen_path.write_text(yaml.safe_dump(d))

@@ -1,6 +1,7 @@
-"""Loading a robot's Pinocchio model from its URDF, the same way for the sim target (true
-parameters) and the controller (nominal parameters). Part of the config leaf: it imports
-nothing of the project, only Pinocchio and numpy."""
+"""The one construction of a robot's Pinocchio model from its URDF, the same for the sim
+target (true parameters), the controller (nominal parameters) and the bus demo. Part of
+the scenario leaf: it imports nothing of the project, only Pinocchio and numpy (which is
+why :mod:`scenario` does not import it itself)."""
 from __future__ import annotations
 
 from pathlib import Path

@@ -125,7 +125,7 @@ class BusConfig:
     fd_hub_node_id: int = _f(32, lo=1, hi=127, requires=("fd", "fd_arm_tpdo"),
                              doc="node id of the CAN FD arm hub (bus.fd and bus.fd_arm_tpdo only); its arm TPDO "
                                  "is its TPDO1, 0x180 + this id")
-    """default: drivers.protocol.constants.FD_HUB_NODE_ID (hil/config imports nothing of the project)"""
+    """default: drivers.protocol.constants.FD_HUB_NODE_ID (scenario/ imports nothing of the project)"""
     heartbeat_ms: int = _f(100, lo=10, hi=10_000, doc="producer heartbeat time of every node [ms]")
     heartbeat_consumer_ms: int = _f(250, lo=20, hi=65_535,
                                     doc="heartbeat consumer time, the nodes' for the master's heartbeat (0x1016) "
