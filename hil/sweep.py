@@ -50,7 +50,7 @@ from typing import Any, Iterator
 
 import yaml
 
-from scenario import SCENARIO_DIR, ConfigError, Override, flatten, load_scenario, scenario_names, split_key
+from scenario import SCENARIO_DIR, ConfigError, Override, flatten, load_scenario, load_yaml, scenario_names, split_key
 
 SWEEP_DIR = SCENARIO_DIR / "sweeps"
 """The shipped sweep files (``hil sweep NAME`` finds them by name)."""
@@ -111,43 +111,12 @@ def load_sweep(name_or_path: str | Path) -> Sweep:
     """Parse and validate a sweep file and every point's scenario (ConfigError naming the
     file, line, key and what was expected)."""
     path = sweep_path(str(name_or_path))
-    file = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        hint = f" (shipped sweeps: {', '.join(shipped_sweeps())})" if shipped_sweeps() else ""
-        raise ConfigError(f"sweep file not found{hint}", file) from None
-    except OSError as exc:
-        raise ConfigError(f"cannot read: {exc.strerror}", file) from None
-    try:
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        raise ConfigError(f"not valid YAML: {getattr(exc, 'problem', exc)}", file, mark.line + 1 if mark else None) from None
+    hint = f" (shipped sweeps: {', '.join(shipped_sweeps())})" if shipped_sweeps() else ""
+    doc = load_yaml(path, empty="expected scenario, grid, seeds, compensation, ...",
+                    not_found=f"sweep file not found{hint}")
+    file, root, err, value = doc.file, doc.root, doc.err, doc.value
 
-    def err(node, key, msg):
-        return ConfigError(msg, file, node.start_mark.line + 1 if node is not None else None, key)
-
-    def value(node):
-        return yaml.safe_load(yaml.serialize(node))
-
-    def mapping(node, key) -> list[tuple[str, yaml.Node, yaml.Node]]:
-        if not isinstance(node, yaml.MappingNode):
-            raise err(node, key, "expected a mapping")
-        out, seen = [], set()
-        for k, v in node.value:
-            name = value(k)
-            if not isinstance(name, str):
-                raise err(k, key, f"expected a string key, got {name!r}")
-            if name in seen:
-                raise err(k, f"{key}.{name}" if key else name, "key given twice")
-            seen.add(name)
-            out.append((name, k, v))
-        return out
-
-    if root is None:
-        raise ConfigError("file is empty: expected scenario, grid, seeds, compensation, ...", file)
-    top = {name: (k, v) for name, k, v in mapping(root, "")}
+    top = {name: (k, v) for name, k, v in doc.mapping(root, "")}
     known = ("scenario", "duration_s", "grid", "random", "seeds", "compensation")
     for name, (k, _) in top.items():
         if name not in known:
@@ -155,7 +124,7 @@ def load_sweep(name_or_path: str | Path) -> Sweep:
     if "scenario" not in top:
         raise err(root, "scenario", "missing required key (a scenario name or a path to its YAML file)")
     scen_node = top["scenario"][1]
-    scen = value(scen_node)
+    scen = value(scen_node, "scenario")
     if not isinstance(scen, str) or not scen:
         raise err(scen_node, "scenario", f"expected a scenario name or path, got {scen!r}")
     if scen not in scenario_names():
@@ -171,11 +140,11 @@ def load_sweep(name_or_path: str | Path) -> Sweep:
     duration = base.run.duration_s
     if "duration_s" in top:
         node = top["duration_s"][1]
-        d = value(node)
+        d = value(node, "duration_s")
         if isinstance(d, bool) or not isinstance(d, (int, float)) or not d > 0:
             raise err(node, "duration_s", f"expected a run length in seconds > 0, got {d!r}")
         duration = float(d)
-        fixed.append(Override("run.duration_s", duration, f"{file}:{node.start_mark.line + 1}: duration_s={d}"))
+        fixed.append(Override("run.duration_s", duration, f"{doc.where(node)}: duration_s={d}"))
 
     def check_key(knode, section, key):
         try:
@@ -188,25 +157,25 @@ def load_sweep(name_or_path: str | Path) -> Sweep:
 
     grid: list[tuple[str, list[Override]]] = []
     if "grid" in top:
-        for key, knode, vnode in mapping(top["grid"][1], "grid"):
+        for key, knode, vnode in doc.mapping(top["grid"][1], "grid"):
             check_key(knode, "grid", key)
             if not isinstance(vnode, yaml.SequenceNode) or not vnode.value:
                 raise err(vnode, f"grid.{key}", "expected a non-empty list of values")
-            grid.append((key, [Override(key, value(n), f"{file}:{n.start_mark.line + 1}: grid {key}={_text(value(n))}")
-                               for n in vnode.value]))
+            given = [(n, value(n, f"grid.{key}")) for n in vnode.value]
+            grid.append((key, [Override(key, v, f"{doc.where(n)}: grid {key}={_text(v)}") for n, v in given]))
     draws: list[list[Override]] = [[]]
     random_keys: list[str] = []
     if "random" in top:
         import numpy as np
         rnode = top["random"][1]
-        entries = mapping(rnode, "random")
+        entries = list(doc.mapping(rnode, "random"))
         opts = {name: (k, v) for name, k, v in entries if name in ("samples", "seed")}
         if "samples" not in opts:
             raise err(rnode, "random.samples", "missing required key (how many draws)")
-        samples = value(opts["samples"][1])
+        samples = value(opts["samples"][1], "random.samples")
         if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
             raise err(opts["samples"][1], "random.samples", f"expected an integer >= 1, got {samples!r}")
-        rseed = value(opts["seed"][1]) if "seed" in opts else 0
+        rseed = value(opts["seed"][1], "random.seed") if "seed" in opts else 0
         if isinstance(rseed, bool) or not isinstance(rseed, int) or rseed < 0:
             raise err(opts["seed"][1], "random.seed", f"expected an integer >= 0, got {rseed!r}")
         ranges = []
@@ -216,11 +185,11 @@ def load_sweep(name_or_path: str | Path) -> Sweep:
             check_key(knode, "random", key)
             if any(key == g for g, _ in grid):
                 raise err(knode, f"random.{key}", "also in grid: expected each key in one of grid or random")
-            lohi = value(vnode)
+            lohi = value(vnode, f"random.{key}")
             if (not isinstance(lohi, list) or len(lohi) != 2
                     or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in lohi) or lohi[0] > lohi[1]):
                 raise err(vnode, f"random.{key}", f"expected [low, high] numbers with low <= high, got {lohi!r}")
-            ranges.append((key, lohi, vnode.start_mark.line + 1))
+            ranges.append((key, lohi, doc.where(vnode)))
             random_keys.append(key)
         if not ranges:
             raise err(rnode, "random", "expected at least one dotted key -> [low, high] beside samples and seed")
@@ -228,17 +197,17 @@ def load_sweep(name_or_path: str | Path) -> Sweep:
         draws = []
         for i in range(samples):
             row = []
-            for key, (lo, hi), line in ranges:
+            for key, (lo, hi), at in ranges:
                 if isinstance(lo, int) and isinstance(hi, int):
                     v = int(rng.integers(lo, hi, endpoint=True))
                 else:
                     v = float(f"{rng.uniform(lo, hi):.6g}")  # 6 significant digits: readable, exact in the rows
-                row.append(Override(key, v, f"{file}:{line}: random {key} sample {i} = {v}"))
+                row.append(Override(key, v, f"{at}: random {key} sample {i} = {v}"))
             draws.append(row)
     seeds = [base.run.seed]
     if "seeds" in top:
         node = top["seeds"][1]
-        seeds = value(node)
+        seeds = value(node, "seeds")
         if (not isinstance(seeds, list) or not seeds
                 or any(isinstance(x, bool) or not isinstance(x, int) or x < 0 for x in seeds)):
             raise err(node, "seeds", f"expected a non-empty list of integers >= 0, got {seeds!r}")
@@ -251,7 +220,7 @@ def load_sweep(name_or_path: str | Path) -> Sweep:
         comps = []
         for n in node.value:
             try:
-                comps.append(check_compensation(value(n)))
+                comps.append(check_compensation(value(n, "compensation")))
             except ValueError as exc:
                 raise err(n, "compensation", str(exc)) from None
     keys = tuple([k for k, _ in grid] + random_keys)

@@ -1,9 +1,10 @@
 """The scenario file (DESIGN 3.6): schema, loader and validator.
 
 One YAML file with the sections ``robot``, ``bus``, ``run``, ``controller``, ``plant``,
-``world``. It is validated once, into frozen dataclasses; every error names the file, the
-line, the key path and what was expected. This module is a leaf: it imports nothing of
-the project (only the standard library and PyYAML).
+``world``. It is read by :mod:`scenario.yamlfile` and validated once, into frozen
+dataclasses; every error names the file, the line, the key path and what was expected.
+It imports nothing of the project beyond its own package (only the standard library and
+PyYAML).
 
 The controller process is given :class:`ControllerView` (``robot``, ``bus``, ``run``,
 ``controller``), never ``plant`` or ``world``.
@@ -20,6 +21,8 @@ from pathlib import Path
 from typing import Any, Literal, Union
 
 import yaml
+
+from scenario.yamlfile import ConfigError, OriginMark, YamlDoc, is_null, kind, load_yaml, plain_node, walk
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 ROBOT_DOF = {"planar3": 3, "lwa3": 7}
@@ -39,18 +42,6 @@ def period_ns_of(rate_hz: float) -> int:
 def default_urdf(model: str) -> Path:
     """The shipped URDF of a robot model (one source for the sim and the controller)."""
     return ROBOT_DIR / f"{model}.urdf"
-
-
-class ConfigError(ValueError):
-    """A scenario does not validate. The message names file, line, key path, expectation."""
-
-    def __init__(self, message: str, file: str | None = None, line: int | None = None,
-                 path: str | None = None):
-        self.file, self.line, self.path, self.detail = file, line, path, message
-        where = file or "<scenario>"
-        if line is not None:
-            where += f":{line}"
-        super().__init__(f"{where}: {path + ': ' if path else ''}{message}")
 
 
 def _f(default=dataclasses.MISSING, *, lo=None, hi=None, lo_open=False, doc="", factory=None, requires=None):
@@ -333,135 +324,93 @@ def controller_view(s: Scenario) -> ControllerView:
 
 # --------------------------------------------------------------------------- validation
 
-class _Ctx:
-    def __init__(self, file: str):
-        self.file = file
-
-    def err(self, node: yaml.Node | None, path: str, msg: str) -> ConfigError:
-        mark = node.start_mark if node is not None else None
-        if isinstance(mark, _OriginMark):  # a value given by an override, not by the file
-            return ConfigError(msg, mark.origin, None, path)
-        line = mark.line + 1 if mark is not None else None
-        return ConfigError(msg, self.file, line, path)
-
-
-def _scalar(ctx: _Ctx, node: yaml.Node, path: str) -> Any:
-    if not isinstance(node, yaml.ScalarNode):
-        raise ctx.err(node, path, f"expected a single value, got a {_kind(node)}")
-    try:
-        return yaml.safe_load(yaml.serialize(node))
-    except yaml.YAMLError:  # e.g. !!python/name:...: a tag safe YAML does not construct
-        raise ctx.err(node, path, f"unsupported YAML tag {node.tag!r}: expected a plain value") from None
-
-
-def _kind(node: yaml.Node) -> str:
-    return {yaml.MappingNode: "mapping", yaml.SequenceNode: "list"}.get(type(node), "value")
-
-
-def _check_range(ctx, node, path, value, md) -> None:
+def _check_range(doc, node, path, value, md) -> None:
     lo, hi = md.get("lo"), md.get("hi")
     if lo is not None and (value < lo or (md.get("lo_open") and value == lo)):
         op = ">" if md.get("lo_open") else ">="
-        raise ctx.err(node, path, f"expected a value {op} {lo}, got {value}")
+        raise doc.err(node, path, f"expected a value {op} {lo}, got {value}")
     if hi is not None and value > hi:
-        raise ctx.err(node, path, f"expected a value <= {hi}, got {value}")
+        raise doc.err(node, path, f"expected a value <= {hi}, got {value}")
 
 
-def _convert(ctx: _Ctx, node: yaml.Node, tp: Any, path: str, md: dict) -> Any:
+def _convert(doc: YamlDoc, node: yaml.Node, tp: Any, path: str, md: dict) -> Any:
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
     if origin in (Union, types.UnionType):
         non_none = [a for a in args if a is not type(None)]
-        if isinstance(node, yaml.ScalarNode) and node.tag == "tag:yaml.org,2002:null":
+        if is_null(node):
             return None
-        return _convert(ctx, node, non_none[0], path, md)
+        return _convert(doc, node, non_none[0], path, md)
     if origin is Literal:
-        v = _scalar(ctx, node, path)
+        v = doc.scalar(node, path)
         if v not in args:
-            raise ctx.err(node, path, f"expected one of {', '.join(map(repr, args))}, got {v!r}")
+            raise doc.err(node, path, f"expected one of {', '.join(map(repr, args))}, got {v!r}")
         return v
     if origin is tuple:
         if not isinstance(node, yaml.SequenceNode):
-            raise ctx.err(node, path, f"expected a list, got a {_kind(node)}")
+            raise doc.err(node, path, f"expected a list, got a {kind(node)}")
         elem = args[0]
-        return tuple(_convert(ctx, n, elem, f"{path}[{i}]", md) for i, n in enumerate(node.value))
+        return tuple(_convert(doc, n, elem, f"{path}[{i}]", md) for i, n in enumerate(node.value))
     if dataclasses.is_dataclass(tp):
-        return _build(ctx, node, tp, path)
-    v = _scalar(ctx, node, path)
+        return _build(doc, node, tp, path)
+    v = doc.scalar(node, path)
     if tp is bool:
         if not isinstance(v, bool):
-            raise ctx.err(node, path, f"expected true or false, got {v!r}")
+            raise doc.err(node, path, f"expected true or false, got {v!r}")
         return v
     if tp is int:
         if isinstance(v, bool) or not isinstance(v, int):
-            raise ctx.err(node, path, f"expected an integer, got {v!r}")
-        _check_range(ctx, node, path, v, md)
+            raise doc.err(node, path, f"expected an integer, got {v!r}")
+        _check_range(doc, node, path, v, md)
         return v
     if tp is float:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ctx.err(node, path, f"expected a number, got {v!r}")
+            raise doc.err(node, path, f"expected a number, got {v!r}")
         v = float(v)
         if not math.isfinite(v):
-            raise ctx.err(node, path, f"expected a finite number, got {v!r}")
-        _check_range(ctx, node, path, v, md)
+            raise doc.err(node, path, f"expected a finite number, got {v!r}")
+        _check_range(doc, node, path, v, md)
         return v
     if tp is str:
         if not isinstance(v, str):
-            raise ctx.err(node, path, f"expected a string, got {v!r}")
+            raise doc.err(node, path, f"expected a string, got {v!r}")
         return v
     raise TypeError(f"schema type {tp!r} not supported")  # a bug in the schema, not the input
 
 
-def _build(ctx: _Ctx, node: yaml.Node, cls: type, path: str) -> Any:
-    if not isinstance(node, yaml.MappingNode):
-        raise ctx.err(node, path or "<top>", f"expected a mapping (section {cls.__name__}), got a {_kind(node)}")
+def _build(doc: YamlDoc, node: yaml.Node, cls: type, path: str) -> Any:
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
     seen: dict[str, Any] = {}
-    for knode, vnode in node.value:
-        key = _scalar(ctx, knode, path or "<top>")
-        kpath = f"{path}.{key}" if path else str(key)
+    for key, knode, vnode in doc.mapping(node, path, f"a mapping (section {cls.__name__})"):
+        kpath = f"{path}.{key}" if path else key
         if key not in fields:
-            raise ctx.err(knode, kpath, f"unknown key; expected one of {', '.join(sorted(fields))}")
-        if key in seen:
-            raise ctx.err(knode, kpath, "key given twice")
-        seen[key] = _convert(ctx, vnode, hints[key], kpath, dict(fields[key].metadata))
+            raise doc.err(knode, kpath, f"unknown key; expected one of {', '.join(sorted(fields))}")
+        seen[key] = _convert(doc, vnode, hints[key], kpath, dict(fields[key].metadata))
     for name, f in fields.items():
         if name not in seen and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            raise ctx.err(node, f"{path}.{name}" if path else name,
+            raise doc.err(node, f"{path}.{name}" if path else name,
                           f"missing required key ({f.metadata.get('doc', '')})")
     return cls(**seen)
 
 
-def _cross_checks(ctx: _Ctx, root: yaml.Node, s: Scenario) -> None:
+def _cross_checks(doc: YamlDoc, root: yaml.Node, s: Scenario) -> None:
     """Checks that span fields: lengths against the robot's joints and task axes."""
-    def walk(*keys) -> tuple[yaml.Node, bool]:
-        """(the deepest node of the path the file has, whether it has the whole path)"""
-        n = root
-        for k in keys:
-            if not isinstance(n, yaml.MappingNode):
-                return n, False
-            nxt = next((v for kn, v in n.value if kn.value == k), None)
-            if nxt is None:
-                return n, False
-            n = nxt
-        return n, True
-
     def node_at(*keys):
-        return walk(*keys)[0]
+        return walk(root, *keys)[0]
 
     def given(*keys) -> bool:
-        return walk(*keys)[1]
+        return walk(root, *keys)[1]
 
     dof, tdim = s.robot.dof, s.robot.task_dim
     imp = s.controller.impedance
 
     def need_len(value, n, keys, what):
         if value is not None and len(value) != n:
-            raise ctx.err(node_at(*keys), ".".join(keys), f"expected {n} values ({what}), got {len(value)}")
+            raise doc.err(node_at(*keys), ".".join(keys), f"expected {n} values ({what}), got {len(value)}")
 
     if imp.nullspace_stiffness and s.controller.law != "projection":
-        raise ctx.err(node_at("controller", "impedance", "nullspace_stiffness"), "controller.impedance.nullspace_stiffness",
+        raise doc.err(node_at("controller", "impedance", "nullspace_stiffness"), "controller.impedance.nullspace_stiffness",
                       f"only law projection (7) has a null-space posture stiffness (law is {s.controller.law}); "
                       "expected 0 or no key")
     need_len(imp.stiffness, tdim, ("controller", "impedance", "stiffness"), f"one per task axis of {s.robot.model}")
@@ -480,67 +429,67 @@ def _cross_checks(ctx: _Ctx, root: yaml.Node, s: Scenario) -> None:
     if s.robot.node_ids is not None:
         ids = list(s.robot.node_ids) + [s.robot.ft_node_id]
         if len(set(ids)) != len(ids):
-            raise ctx.err(node_at("robot", "node_ids"), "robot.node_ids",
+            raise doc.err(node_at("robot", "node_ids"), "robot.node_ids",
                           f"node ids must be unique (F/T sensor is {s.robot.ft_node_id}), got {ids}")
     if not s.plant.ideal and s.plant.drives is None:
-        raise ctx.err(node_at("plant"), "plant.drives", "required when plant.ideal is false (one per joint)")
+        raise doc.err(node_at("plant"), "plant.drives", "required when plant.ideal is false (one per joint)")
     # a watchdog shorter than two periods trips on one late cycle (the machine's, not a fault)
     period_ms = s.run.period_ns / 1e6
     for keys, value in ((("bus", "rpdo_timeout_ms"), s.bus.rpdo_timeout_ms),
                         (("bus", "sync_watchdog_ms"), s.bus.sync_watchdog_ms),
                         (("controller", "safety", "max_stale_ms"), s.controller.safety.max_stale_ms)):
         if value < 2 * period_ms:
-            raise ctx.err(node_at(*keys), ".".join(keys), f"expected at least two periods "
+            raise doc.err(node_at(*keys), ".".join(keys), f"expected at least two periods "
                           f"({2 * period_ms:g} ms at {s.run.rate_hz:g} Hz), got {value:g} ms")
 
     if s.bus.fd and s.bus.packed_rpdo:
-        raise ctx.err(node_at("bus", "packed_rpdo"), "bus.packed_rpdo",
+        raise doc.err(node_at("bus", "packed_rpdo"), "bus.packed_rpdo",
                       "packed RPDOs are the classic-CAN packing; with bus.fd: true every joint's torque goes in "
                       "the one CAN FD arm RPDO: expected bus.packed_rpdo: false (or bus.fd: false)")
     if not s.bus.fd and given("bus", "data_bitrate"):
-        raise ctx.err(node_at("bus", "data_bitrate"), "bus.data_bitrate",
+        raise doc.err(node_at("bus", "data_bitrate"), "bus.data_bitrate",
                       "a data-phase bit rate exists only on CAN FD: expected bus.fd: true with it "
                       "(classic CAN has one bit rate, bus.bitrate)")
     if not s.bus.fd and given("bus", "fd_arm_tpdo"):
-        raise ctx.err(node_at("bus", "fd_arm_tpdo"), "bus.fd_arm_tpdo",
+        raise doc.err(node_at("bus", "fd_arm_tpdo"), "bus.fd_arm_tpdo",
                       "the arm hub's one TPDO for the whole arm is a CAN FD frame (up to 64 bytes): expected "
                       "bus.fd: true with it (on classic CAN every joint sends its own TPDO1)")
     if given("bus", "fd_hub_node_id") and not (s.bus.fd and s.bus.fd_arm_tpdo):
-        raise ctx.err(node_at("bus", "fd_hub_node_id"), "bus.fd_hub_node_id",
+        raise doc.err(node_at("bus", "fd_hub_node_id"), "bus.fd_hub_node_id",
                       "the CAN FD arm hub exists only with bus.fd: true and bus.fd_arm_tpdo: true: expected "
                       "both with it, or no bus.fd_hub_node_id")
     if s.bus.hub_node_id in (*s.robot.joint_ids, s.robot.ft_node_id):
-        raise ctx.err(node_at("bus", "fd_hub_node_id") if given("bus", "fd_hub_node_id") else node_at("bus"),
+        raise doc.err(node_at("bus", "fd_hub_node_id") if given("bus", "fd_hub_node_id") else node_at("bus"),
                       "bus.fd_hub_node_id",
                       f"the CAN FD arm hub needs a node id of its own: {s.bus.fd_hub_node_id} is taken by "
                       f"{'the F/T sensor' if s.bus.fd_hub_node_id == s.robot.ft_node_id else 'a joint'} "
                       f"(joints {', '.join(map(str, s.robot.joint_ids))}, F/T {s.robot.ft_node_id}): expected "
                       "another bus.fd_hub_node_id")
     if s.bus.heartbeat_consumer_ms < 2 * s.bus.heartbeat_ms:
-        raise ctx.err(node_at("bus", "heartbeat_consumer_ms"), "bus.heartbeat_consumer_ms",
+        raise doc.err(node_at("bus", "heartbeat_consumer_ms"), "bus.heartbeat_consumer_ms",
                       f"expected at least 2 x bus.heartbeat_ms ({2 * s.bus.heartbeat_ms} ms), so that one late "
                       f"heartbeat is no fault; got {s.bus.heartbeat_consumer_ms} ms")
     if s.run.tare_s >= s.run.duration_s:
-        raise ctx.err(node_at("run", "tare_s"), "run.tare_s",
+        raise doc.err(node_at("run", "tare_s"), "run.tare_s",
                       f"expected less than run.duration_s ({s.run.duration_s} s)")
     for i, fr in enumerate(s.plant.friction or ()):
         if fr.stiction < fr.coulomb:
-            raise ctx.err(node_at("plant", "friction"), f"plant.friction[{i}].stiction",
+            raise doc.err(node_at("plant", "friction"), f"plant.friction[{i}].stiction",
                           f"expected >= coulomb ({fr.coulomb}), got {fr.stiction}")
     for i, fp in enumerate(s.world.forces):
         p = f"world.forces[{i}]"
         if fp.kind in ("sines", "operator"):
             if not fp.amplitude or len(fp.amplitude) != len(fp.frequency):
-                raise ctx.err(node_at("world", "forces"), p,
+                raise doc.err(node_at("world", "forces"), p,
                               "expected amplitude and frequency lists of the same, non-zero length")
             if fp.phase and len(fp.phase) != len(fp.amplitude):
-                raise ctx.err(node_at("world", "forces"), p + ".phase", "expected one phase per amplitude")
+                raise doc.err(node_at("world", "forces"), p + ".phase", "expected one phase per amplitude")
         if fp.kind == "constant" and len(fp.amplitude) != 1:
-            raise ctx.err(node_at("world", "forces"), p + ".amplitude", "constant: expected one value [N]")
+            raise doc.err(node_at("world", "forces"), p + ".amplitude", "constant: expected one value [N]")
         if fp.kind in ("operator", "wall") and fp.stiffness <= 0:
-            raise ctx.err(node_at("world", "forces"), p + ".stiffness", f"{fp.kind}: expected a stiffness > 0")
+            raise doc.err(node_at("world", "forces"), p + ".stiffness", f"{fp.kind}: expected a stiffness > 0")
         if s.robot.model == "planar3" and fp.axis == "z":
-            raise ctx.err(node_at("world", "forces"), p + ".axis", "planar3 moves in x-y: expected x or y")
+            raise doc.err(node_at("world", "forces"), p + ".axis", "planar3 moves in x-y: expected x or y")
 
 
 def load_scenario(name_or_path: str | Path, overrides: "typing.Iterable[Override | str]" = ()) -> Scenario:
@@ -551,27 +500,13 @@ def load_scenario(name_or_path: str | Path, overrides: "typing.Iterable[Override
     like the file, and an error in an overridden value names the override."""
     ovs = [o if isinstance(o, Override) else Override.parse(o) for o in overrides]
     path = scenario_path(name_or_path)
-    file = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError("file not found", file) from None
-    except OSError as exc:
-        raise ConfigError(f"cannot read: {exc.strerror}", file) from None
-    ctx = _Ctx(file)
-    try:
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        raise ConfigError(f"not valid YAML: {getattr(exc, 'problem', exc)}", file,
-                          mark.line + 1 if mark else None) from None
-    if root is None:
-        raise ConfigError("file is empty: expected a mapping with robot, run, controller, ...", file)
+    doc = load_yaml(path, empty="expected a mapping with robot, run, controller, ...")
+    file, root = doc.file, doc.root
     for ov in ovs:
-        root = ov.apply(ctx, root)
+        root = ov.apply(root)
     try:
-        scen = _build(ctx, root, Scenario, "")
-        _cross_checks(ctx, root, scen)
+        scen = _build(doc, root, Scenario, "")
+        _cross_checks(doc, root, scen)
     except ConfigError as exc:
         if ovs and not any(exc.file == o.origin for o in ovs):  # the file's key is at fault only with the overrides
             raise ConfigError(f"{exc.detail} (with {', '.join(o.origin for o in ovs)})", exc.file, exc.line,
@@ -580,8 +515,7 @@ def load_scenario(name_or_path: str | Path, overrides: "typing.Iterable[Override
     if scen.robot.urdf is not None:
         urdf = (path.parent / scen.robot.urdf).resolve()
         if not urdf.is_file():
-            line = next((k.start_mark.line + 1 for k, v in root.value if k.value == "robot"), None)
-            raise ConfigError(f"URDF file not found: {urdf}", file, line, "robot.urdf")
+            raise doc.err(walk(root, "robot", "urdf")[0], "robot.urdf", f"URDF file not found: {urdf}")
         scen = dataclasses.replace(scen, robot=dataclasses.replace(scen.robot, urdf=str(urdf)))
     return dataclasses.replace(scen, source=file)
 
@@ -626,14 +560,6 @@ def flatten(obj: Any, prefix: str = "") -> dict[str, str]:
 
 
 # --------------------------------------------------------------------------- overrides
-
-class _OriginMark(yaml.Mark):
-    """The mark of a node that an override put into the tree: errors name the override."""
-
-    def __init__(self, origin: str):
-        super().__init__(origin, 0, 0, 0, None, None)
-        self.origin = origin
-
 
 _INDEX = re.compile(r"\[(\d+)\]")
 
@@ -686,37 +612,23 @@ class Override:
                               "true/false, a string or a [list]", origin, None, key.strip()) from None
         return cls(key.strip(), value, origin)
 
-    def node(self) -> yaml.Node:
-        """The value as a YAML node whose every part carries this override's origin."""
-        root = yaml.compose(yaml.safe_dump(self.value), Loader=yaml.SafeLoader)
-        mark = _OriginMark(self.origin)
-        stack = [root]
-        while stack:
-            n = stack.pop()
-            n.start_mark = n.end_mark = mark
-            if isinstance(n, yaml.SequenceNode):
-                stack.extend(n.value)
-            elif isinstance(n, yaml.MappingNode):
-                stack.extend(x for kv in n.value for x in kv)
-        return root
-
-    def apply(self, ctx: "_Ctx", root: yaml.Node) -> yaml.Node:
+    def apply(self, root: yaml.Node) -> yaml.Node:
         """A copy of the tree ``root`` with this key replaced (the nodes along the path are
         copied: the file's anchors and aliases share nodes, which must not all change)."""
         try:
             parts = split_key(self.key)
         except ValueError as exc:
             raise ConfigError(str(exc), self.origin, None, self.key) from None
-        mark = _OriginMark(self.origin)
+        mark = OriginMark(self.origin)
 
         def put(node: yaml.Node | None, i: int) -> yaml.Node:
             if i == len(parts):
-                return self.node()
+                return plain_node(self.value, self.origin)
             here = _join(parts[:i]) or "<top>"
             head = parts[i]
             if isinstance(head, int):
                 if not isinstance(node, yaml.SequenceNode):
-                    what = "absent" if node is None or node.tag.endswith(":null") else f"a {_kind(node)}"
+                    what = "absent" if is_null(node) else f"a {kind(node)}"
                     raise ConfigError(f"index {head}: {here} is {what}, not a list; expected the whole list, "
                                       f"e.g. --set {here}=[...]", self.origin, None, _join(parts[:i + 1]))
                 if head >= len(node.value):
@@ -725,10 +637,10 @@ class Override:
                 items = list(node.value)
                 items[head] = put(items[head], i + 1)
                 return yaml.SequenceNode(node.tag, items, node.start_mark, node.end_mark, node.flow_style)
-            if node is None or (isinstance(node, yaml.ScalarNode) and node.tag.endswith(":null")):
+            if is_null(node):
                 node = yaml.MappingNode("tag:yaml.org,2002:map", [], mark, mark)
             if not isinstance(node, yaml.MappingNode):
-                raise ConfigError(f"{here} is a {_kind(node)}, not a section: {self.key} has no key {head!r} there",
+                raise ConfigError(f"{here} is a {kind(node)}, not a section: {self.key} has no key {head!r} there",
                                   self.origin, None, _join(parts[:i + 1]))
             pairs = list(node.value)
             at = next((j for j, (k, _) in enumerate(pairs) if isinstance(k, yaml.ScalarNode) and k.value == head), None)
