@@ -20,6 +20,7 @@ from drivers.bus import open_bus, resolve_bus_spec
 from drivers.master.driver import ArmDriver
 from drivers.protocol.ds402 import state_from_statusword
 from scenario import load_scenario
+from scenario.robot_model import build_model
 
 SCENARIO_FOR = {"planar3": "planar-ideal", "lwa3": "lwa3-sinusoid"}
 
@@ -52,9 +53,7 @@ def run(robot: str, bus_spec: str, cycles: int, every: int, python: str = sys.ex
         child = subprocess.Popen([python, "-m", "sim_target", "--robot", robot, "--bus", str(spec),
                                   "--lockstep"])
     bus = open_bus(spec)
-    model = pin.buildModelFromUrdf(str(scenario.robot.urdf_path))
-    if not scenario.robot.gravity:
-        model.gravity.linear[:] = 0.0
+    model = build_model(scenario.robot.urdf_path, gravity=scenario.robot.gravity)
     data = model.createData()
     period_s = scenario.run.period_ns * 1e-9
     try:

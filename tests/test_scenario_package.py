@@ -1,17 +1,25 @@
-"""The scenario package: a light leaf every process imports, and the one YAML loader with
-line numbers that the scenario files and the sweep files share."""
+"""The scenario package: a light leaf every process imports, the one construction of a
+robot's Pinocchio model from its URDF, and the one YAML loader with line numbers that the
+scenario files and the sweep files share."""
 from __future__ import annotations
 
+import ast
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pinocchio as pin
 import pytest
 
 from hil.sweep import load_sweep
-from scenario import ConfigError, Override, load_scenario, load_yaml
+from scenario import ConfigError, Override, default_urdf, load_scenario, load_yaml
+from scenario.robot_model import build_model
 
 ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("drivers", "controller", "sim_target", "hil", "realtime", "logformat", "scenario", "benchmarks",
+            "scripts")
+"""every directory of the project's Python code (the tests build reference models of their own)"""
 
 
 def test_importing_the_scenario_loads_neither_numpy_nor_pinocchio():
@@ -20,6 +28,50 @@ def test_importing_the_scenario_loads_neither_numpy_nor_pinocchio():
             "print(sorted(m for m in ('numpy', 'pinocchio') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def _model_builders(tree: ast.AST):
+    """(line, name, enclosing class) of every call of a Pinocchio model builder."""
+    def visit(node, cls):
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.Call):
+                f = child.func
+                name = f.attr if isinstance(f, ast.Attribute) else f.id if isinstance(f, ast.Name) else ""
+                if name.startswith("buildModel") or name == "RobotWrapper":
+                    yield child.lineno, name, cls
+            yield from visit(child, child.name if isinstance(child, ast.ClassDef) else cls)
+    yield from visit(tree, None)
+
+
+def test_one_function_builds_the_robot_model():
+    """Every dynamic model (sim plant, controller's nominal model, bus demo) comes from
+    scenario.robot_model.build_model. The one other builder is the log writer's forward
+    kinematics (class Kinematics), from the URDF text attached to a log: kinematics only,
+    no masses or gravity to get wrong."""
+    found = []
+    for pkg in PACKAGES:
+        for f in sorted((ROOT / pkg).rglob("*.py")):
+            rel = f.relative_to(ROOT).as_posix()
+            for line, name, cls in _model_builders(ast.parse(f.read_text(), rel)):
+                if rel != "scenario/robot_model.py" and cls != "Kinematics":
+                    found.append(f"{rel}:{line}: {name}")
+    assert not found, "build the model with scenario.robot_model.build_model: " + ", ".join(found)
+
+
+def test_build_model_scales_masses_switches_gravity_and_sets_armature():
+    urdf = default_urdf("lwa3")
+    bare = pin.buildModelFromUrdf(str(urdf))
+    m = build_model(urdf, gravity=False, mass_scale=1.5, armature=[0.1] * bare.nv)
+    assert m.nq == bare.nq == 7
+    for i in range(1, bare.njoints):
+        assert m.inertias[i].mass == pytest.approx(1.5 * bare.inertias[i].mass)
+        np.testing.assert_allclose(m.inertias[i].inertia, 1.5 * bare.inertias[i].inertia)
+        np.testing.assert_allclose(m.inertias[i].lever, bare.inertias[i].lever)
+    assert not m.gravity.linear.any() and bare.gravity.linear.any()
+    np.testing.assert_allclose(m.armature, 0.1)
+    same = build_model(urdf)
+    np.testing.assert_allclose(same.gravity.linear, bare.gravity.linear)
+    assert all(same.inertias[i].mass == bare.inertias[i].mass for i in range(1, bare.njoints))
 
 
 # --------------------------------------------------------------------------- the one YAML loader
