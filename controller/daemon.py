@@ -77,7 +77,7 @@ def run_loop(view, robot: RobotInterface, recorder: Recorder | None, controller:
              lockstep: bool, duration_s: float, stop: StopFlag, realtime_setup=None, log=print,
              progress=None) -> RunResult:
     """One run of ``controller`` (a factory from the nominal model) on ``robot``, for the
-    scenario ``view`` (``hil.config.controller_view``: the period, the safety limits, the
+    scenario ``view`` (``scenario.controller_view``: the period, the safety limits, the
     tare time); ``label`` names the controller in the log. ``duration_s``: the run's
     length [s]; ``math.inf`` runs until ``stop`` is set (SIGTERM/SIGINT).
     ``progress(k, missed)`` is called after every cycle, ``log(line)`` for what to tell the user."""

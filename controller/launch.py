@@ -19,7 +19,7 @@ def run(view, bus: can.BusABC, recorder: Recorder | None, *, lockstep: bool, nri
         stop: StopFlag, realtime_setup=None, log=print, progress=None,
         controller: ControllerFactory | None = None, compensation: str | None = None,
         poll_rx: bool = False) -> RunResult:
-    """One run of the scenario ``view`` (``hil.config.controller_view``) on ``bus``.
+    """One run of the scenario ``view`` (``scenario.controller_view``) on ``bus``.
 
     ``controller``: a factory from the nominal model to a :class:`controller.api.Controller`;
     default the scenario's impedance controller with NRIC on or off (``nric``).

@@ -85,7 +85,7 @@ class RobotInterface(ABC):
 class CanArm(RobotInterface):
     """The CANopen arm (CiA 301/402 joints, an F/T node, the CAN FD hub) on a python-can
     bus, through the master :class:`ArmDriver`. Built from a scenario's controller view
-    (``hil.config.controller_view``): node ids, period, watchdogs, PDO profile."""
+    (``scenario.controller_view``): node ids, period, watchdogs, PDO profile."""
 
     def __init__(self, view, bus: can.BusABC, *, lockstep: bool, poll_rx: bool = False,
                  boot_timeout_s: float = 60.0, sdo_timeout_s: float = 2.0):

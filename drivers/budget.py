@@ -299,7 +299,7 @@ def arm_cycle_budget(n_joints: int, period_ns: int, *, bitrate_bps: int = BITRAT
 
 
 def bus_cycle_budget(bus, n_joints: int, period_ns: int) -> CycleBudget:
-    """The budget of a scenario's ``bus`` section (:class:`hil.config.schema.BusConfig`:
+    """The budget of a scenario's ``bus`` section (:class:`scenario.schema.BusConfig`:
     ``bitrate``, ``packed_rpdo``, ``fd``, ``data_bitrate``, ``fd_arm_tpdo``) for ``n_joints`` at ``period_ns``."""
     return arm_cycle_budget(n_joints, period_ns, bitrate_bps=bus.bitrate, packed=bus.packed_rpdo,
                             fd=bus.fd, data_bitrate_bps=bus.data_bitrate, fd_arm_tpdo=bus.fd_arm_tpdo)

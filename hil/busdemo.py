@@ -24,7 +24,7 @@ from controller.nominal_model import NominalModel
 from controller.robot import CanArm
 from drivers.bus import open_bus, resolve_bus_spec
 from drivers.protocol.ds402 import state_from_statusword
-from hil.config import controller_view, load_scenario
+from scenario import controller_view, load_scenario
 
 SCENARIO_FOR = {"planar3": "planar-ideal", "lwa3": "lwa3-sinusoid"}
 

@@ -19,7 +19,7 @@ from controller.daemon import ControlLoop, StopFlag, run_loop
 from controller.robot import CanArm, Reading, RobotInterface
 from drivers.errors import NodeTimeout
 from drivers.master.state import ArmState, DriverStats, JointInfo
-from hil.config import controller_view, load_scenario
+from scenario import controller_view, load_scenario
 
 
 class ScriptedRobot(RobotInterface):

@@ -26,7 +26,7 @@ from controller.daemon import StopFlag
 from controller.launch import run as run_daemon
 from controller.recorder import Recorder
 from drivers.bus import open_bus
-from hil.config import controller_view, load_scenario
+from scenario import controller_view, load_scenario
 from sim_target.arm import SimArm
 from sim_target.inline import InlineSimBus
 from sim_target.runner import SimRunner
