@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from drivers.protocol.od import JointParams
-from sim_target.node import JointIO, JointNode
+from sim_target.devices import JointIO, JointNode
 
 
 def arm_answer(scenario: str, gap_ms: float, syncs: int, compiled: bool) -> tuple[np.ndarray, np.ndarray]:

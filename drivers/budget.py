@@ -36,7 +36,8 @@ import enum
 from dataclasses import dataclass
 from typing import Iterable
 
-from drivers.protocol.codec import FD_DATA_LENGTHS, fd_arm_rpdo_length, fd_arm_tpdo_length, fd_frame_length
+from drivers.protocol.frame import FD_DATA_LENGTHS, fd_frame_length
+from drivers.protocol.pdo import fd_arm_rpdo_length, fd_arm_tpdo_length
 from drivers.protocol.constants import BITRATE_BPS, DATA_BITRATE_BPS
 
 WARN_FRACTION = 0.70

@@ -15,13 +15,13 @@ from collections import deque
 import numpy as np
 
 from drivers.protocol import node_kernels as nk
-from drivers.protocol.codec import Frame
+from drivers.protocol.frame import Frame
 from drivers.protocol.constants import COB_SYNC, emcy_cob, heartbeat_cob, sdo_tx_cob, tpdo_cob
 from drivers.protocol.od import JointParams
 from drivers.slave.node import SyncGroup, default_compiled
 from hil.config import Scenario
-from sim_target.node import BoundJointIO, BoundWrenchIO, FtNode, HubNode, JointIO, JointNode, WrenchIO
-from sim_target.drive import DriveParams, DriveTrain
+from sim_target.devices import BoundJointIO, BoundWrenchIO, FtNode, HubNode, JointIO, JointNode, WrenchIO
+from sim_target.drivetrain import DriveParams, DriveTrain
 from sim_target.plant import ArmPlant
 from sim_target.world import World
 

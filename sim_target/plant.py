@@ -1,5 +1,5 @@
 """The arm's plant: Pinocchio rigid-body dynamics, optionally with the drive train of
-:mod:`sim_target.drive` (motor, current loop, gear, rotor inertia, LuGre friction), brakes
+:mod:`sim_target.drivetrain` (motor, current loop, gear, rotor inertia, LuGre friction), brakes
 and hard stops.
 
 Without a drive train (``drive=None``) the joints are ideal torque sources: the paper's
@@ -17,7 +17,7 @@ import pinocchio as pin
 from numba import njit
 
 from hil.config.robot_model import build_model
-from sim_target.drive import _drive_substep
+from sim_target.drivetrain import drive_substep
 
 
 @njit(cache=True)
@@ -130,7 +130,7 @@ class ArmPlant:
             applied = np.empty(self.nq)
         for _ in range(n):
             if drive is not None:
-                _drive_substep(P, cur, z, tau, dq, h, fr, tau_total, meas)  # c dq (if any) in tau_total, explicit share
+                drive_substep(P, cur, z, tau, dq, h, fr, tau_total, meas)  # c dq (if any) in tau_total, explicit share
                 joint_tau = tau_total
             else:
                 joint_tau = meas = tau

@@ -19,7 +19,7 @@ from drivers.protocol.constants import COB_SYNC
 from drivers.protocol.od import JointParams
 from hil.config import load_scenario
 from sim_target.arm import SimArm
-from sim_target.node import JointIO, JointNode
+from sim_target.devices import JointIO, JointNode
 
 CYCLES = 10_000
 

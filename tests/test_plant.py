@@ -10,7 +10,7 @@ import pytest
 
 from hil.config import load_scenario
 from sim_target.arm import SimArm
-from sim_target.drive import DriveParams, DriveTrain
+from sim_target.drivetrain import DriveParams, DriveTrain
 from sim_target.plant import ArmPlant
 from sim_target.world import World
 

@@ -12,7 +12,7 @@ from drivers.protocol.ds402 import Ds402State
 from drivers.protocol.od import (
     JOINT_TPDO2_EVENT_TIMER_MS, JOINT_TPDO2_INHIBIT_100US, MODE_CST, JointParams, TX_EVENT_DRIVEN,
 )
-from sim_target.node import JointIO, JointNode
+from sim_target.devices import JointIO, JointNode
 
 NID = 3
 TPDO2 = 0x280 + NID

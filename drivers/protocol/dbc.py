@@ -31,19 +31,20 @@ from cantools.database.can.formats.dbc.dbc_attribute import DbcAttribute
 from cantools.database.can.formats.dbc.dbc_attribute_definition import DbcAttributeDefinition
 from cantools.database.conversion import BaseConversion
 
-from drivers.protocol import codec as c
-from drivers.protocol.codec import DataType, MappingEntry
+from drivers.protocol import pdo
+from drivers.protocol.datatypes import DataType
 from drivers.protocol.constants import (
     COB_NMT, COB_SYNC, FD_ARM_RPDO_COB_ID, MASTER_NODE_ID, PACKED_RPDO_COB_IDS, HeartbeatState, emcy_cob,
     heartbeat_cob, rpdo_cob, tpdo_cob,
 )
-from drivers.protocol.od import DUMMY_TYPES, HUB_JOINT_IDS_INDEX, MODE_CST, PDO_COB_INVALID, Entry, ObjectDictionary
+from drivers.protocol.od import (
+    DUMMY_TYPES, HUB_JOINT_IDS_INDEX, MODE_CST, PDO_COB_INVALID, TORQUE_SCALE_INDEX, Entry, MappingEntry,
+    ObjectDictionary,
+)
 
 DBC_DIR = Path(__file__).resolve().parents[1] / "dbc"
 """Where the shipped DBC files live (``drivers/dbc/``, beside ``drivers/eds/``)."""
 MASTER = "Master"
-TORQUE_SCALE_INDEX = 0x2000
-"""The joint's torque PDO scale [uN m per count]: its default is the node's own scale."""
 
 
 @dataclass(frozen=True)
@@ -70,13 +71,13 @@ def scale_and_unit(entry: Entry, od: ObjectDictionary) -> tuple[float, str]:
     PDO scales (the one place they are defined)."""
     unit = entry.unit
     if unit == "urad":
-        return c.POSITION_SCALE, "rad"
+        return pdo.POSITION_SCALE, "rad"
     if unit == "mrad/s":
-        return c.VELOCITY_SCALE, "rad/s"
+        return pdo.VELOCITY_SCALE, "rad/s"
     if unit == "0.01 N":
-        return c.FORCE_SCALE, "N"
+        return pdo.FORCE_SCALE, "N"
     if unit == "0.001 N m":
-        return c.FT_TORQUE_SCALE, "N m"
+        return pdo.FT_TORQUE_SCALE, "N m"
     if unit == "torque scale":
         return od.entry(TORQUE_SCALE_INDEX, 0).default / 1e6, "N m"
     if unit == "per mille of rated torque":
@@ -227,7 +228,7 @@ def fd_arm_rpdo_message(nodes: Sequence[BusNode]) -> Message:
                             comment=f"0x6040 Controlword of node {n.node_id}"))
         sigs.append(_signal(f"TargetTorque{n.name}", 32 * k + 16, n.od.entry(0x2003, 0), n.od, [n.name],
                             comment=f"0x2003 Target torque (PDO) of node {n.node_id}"))
-    return Message(FD_ARM_RPDO_COB_ID, "ArmRpdoFD", c.fd_arm_rpdo_length(len(joints)), sigs, senders=[MASTER],
+    return Message(FD_ARM_RPDO_COB_ID, "ArmRpdoFD", pdo.fd_arm_rpdo_length(len(joints)), sigs, senders=[MASTER],
                    is_fd=True, comment="CAN FD arm RPDO (bus.fd: true): every joint's controlword and target torque, "
                                        "transmission type 1; mapped into each joint's RPDO1")
 
@@ -253,7 +254,7 @@ def fd_arm_tpdo_message(nodes: Sequence[BusNode]) -> Message | None:
             sigs.append(_signal(f"{what}{j.name}", 64 * k + start, e, j.od, [MASTER],
                                 comment=f"0x{index:04X} {e.name} of node {nid}, as its TPDO1 carries it"))
     cob = hub.od.entry(0x1800, 1).default_for(hub.node_id)
-    return Message(cob & 0x7FF, f"{hub.name}_ArmTpdoFD", c.fd_arm_tpdo_length(len(carried)), sigs,
+    return Message(cob & 0x7FF, f"{hub.name}_ArmTpdoFD", pdo.fd_arm_tpdo_length(len(carried)), sigs,
                    senders=[hub.name], is_fd=True,
                    comment=f"CAN FD arm TPDO (bus.fd_arm_tpdo): TPDO1 of the arm hub, node {hub.node_id}, every "
                            "joint's position, velocity and torque, transmission type 1; the joints' own TPDO1 "

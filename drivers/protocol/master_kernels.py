@@ -1,11 +1,14 @@
 """The master's cyclic PDOs compiled (numba): one call decodes a cycle's received TPDOs
 into the arm's state arrays, one call encodes the cycle's torque RPDOs. No I/O.
 
-The byte layouts are :mod:`drivers.protocol.codec`'s (docs/PROTOCOL.md), and so are the
-scales (passed in, never read here as globals, so that the on-disk cache cannot keep an
-old one); the codec stays the reference that the tests compare these kernels with, and
-the source of every error message (:mod:`drivers.master.cyclic` re-encodes a refused frame
-through it). Why compiled: in interpreted Python each TPDO's decode and each RPDO's
+The byte layouts are the PDO codec's (:mod:`drivers.protocol.pdo`, derived from the object
+dictionary's mappings; docs/PROTOCOL.md): the encode's per-joint offsets are arrays built
+from them (:func:`classic_layout` ..), the decode's offsets are this module's constants
+taken from them, compiled in, and checked against the codec's bytes when this module is
+imported (a cache compiled for another layout is compiled again). The scales are passed
+in, never read here as globals, so that the on-disk cache cannot keep an old one; the
+codec stays the reference that the tests compare these kernels with, and the source of
+every error message (:mod:`drivers.master.cyclic` re-encodes a refused frame through it). Why compiled: in interpreted Python each TPDO's decode and each RPDO's
 encode cost ~1 us of calls for nanoseconds of arithmetic (docs/ARCHITECTURE.md, "Compiled
 kernels").
 
@@ -22,7 +25,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, types
 
-from drivers.protocol import codec as c
+from drivers.protocol import pdo
+from drivers.protocol.datatypes import DataType
 
 ROW = 65
 """bytes per received event: the slot (one byte), then up to 64 data bytes (CAN FD)"""
@@ -31,10 +35,42 @@ EVENTS = 64
 DUPLICATE, JUMP, STATUSWORD = 1, 2, 4
 """an event's flags (:func:`decode_tpdos`): a second TPDO of its slot since the epoch
 began, a position step beyond a joint's jump limit, a statusword decoded"""
-FIXED_SCALES = (c.POSITION_SCALE, c.VELOCITY_SCALE, c.FORCE_SCALE, c.FT_TORQUE_SCALE)
+FIXED_SCALES = (pdo.POSITION_SCALE, pdo.VELOCITY_SCALE, pdo.FORCE_SCALE, pdo.FT_TORQUE_SCALE)
 """the codec's fixed scales, the last four of :func:`decode_tpdos`'s ``params``: rad, rad/s, N, N m per count"""
 NO_CONTROLWORD = -1
 """a layout's controlword offset for a joint whose frame carries none (packed RPDOs)"""
+
+
+# --------------------------------------------------------------------------- the codec's layouts
+
+_I16, _I32, _U16 = DataType.INTEGER16, DataType.INTEGER32, DataType.UNSIGNED16
+_KERNEL_TYPES = {
+    "joint TPDO1 (position, velocity, torque)": (pdo.JOINT_TPDO1.dtypes, (_I32, _I16, _I16)),
+    "joint TPDO2 (statusword)": (pdo.JOINT_TPDO2.dtypes[:1], (_U16,)),
+    "F/T TPDO1 (force)": (pdo.FT_TPDO1.dtypes[:3], (_I16,) * 3),
+    "F/T TPDO2 (torque)": (pdo.FT_TPDO2.dtypes[:3], (_I16,) * 3),
+    "joint RPDO1 (controlword, target torque)": (pdo.JOINT_RPDO1.dtypes, (_U16, _I16)),
+    "packed RPDO (target torque)": (pdo.PACKED_TORQUE.dtypes, (_I16,)),
+}
+for _what, (_mapped, _read) in _KERNEL_TYPES.items():
+    if tuple(_mapped) != _read:
+        raise ValueError(f"master kernels: the {_what} maps {[dt.name for dt in _mapped]}, the compiled decode "
+                         f"and encode read and write {[dt.name for dt in _read]}: adapt this module's kernels")
+
+POS_AT, VEL_AT, TAU_AT = pdo.JOINT_TPDO1.offsets
+"""the joint TPDO1's position, velocity and torque offsets [bytes] (also of each joint's
+slot of the arm hub's TPDO, whose layout the codec checks is the joint TPDO1's)"""
+JOINT_BYTES = pdo.JOINT_TPDO1.size
+"""bytes of one joint's feedback (a joint TPDO1, a slot of the arm TPDO)"""
+FORCE_AT = pdo.FT_TPDO1.offsets[:3]
+"""Fx, Fy, Fz offsets in the F/T TPDO1 [bytes]"""
+FT_TORQUE_AT = pdo.FT_TPDO2.offsets[:3]
+"""Tx, Ty, Tz offsets in the F/T TPDO2 [bytes]"""
+STATUSWORD_AT = pdo.JOINT_TPDO2.offsets[0]
+"""the statusword's offset in the joint TPDO2 [bytes]"""
+CONTROLWORD_AT, TARGET_AT = pdo.JOINT_RPDO1.offsets
+"""the controlword's and target torque's offsets in a joint RPDO1 (and in each joint's slot
+of the CAN FD arm RPDO) [bytes]"""
 
 _U8 = types.Array(types.uint8, 1, "C")
 _F64 = types.Array(types.float64, 1, "C")
@@ -53,28 +89,32 @@ def slot_lengths(n_joints: int, hub: bool) -> tuple[int, ...]:
     """The data length [bytes] of each slot's TPDO (module docstring: the slots), as the
     codec's decoders require it: joint TPDO1 and the F/T TPDOs 8, the arm hub's TPDO its
     padded length (``hub``; 0 without one: no such frame is taken), a joint TPDO2 4."""
-    hub_len = c.fd_arm_tpdo_length(n_joints) if hub else 0
-    return (8,) * n_joints + (8, 8, hub_len) + (4,) * n_joints
+    hub_len = pdo.fd_arm_tpdo_length(n_joints) if hub else 0
+    return ((JOINT_BYTES,) * n_joints + (pdo.FT_TPDO1.size, pdo.FT_TPDO2.size, hub_len)
+            + (pdo.JOINT_TPDO2.size,) * n_joints)
 
 
 def classic_layout(n_joints: int) -> tuple[np.ndarray, tuple[int, ...]]:
     """Joint RPDO1 (controlword UINT16, target torque INT16): one 4-byte frame per joint.
     Returns (per joint: frame, torque offset, controlword offset), the frames' lengths."""
-    return np.array([(j, 2, 0) for j in range(n_joints)], np.int64).reshape(n_joints, 3), (4,) * n_joints
+    layout = np.array([(j, TARGET_AT, CONTROLWORD_AT) for j in range(n_joints)], np.int64)
+    return layout.reshape(n_joints, 3), (pdo.JOINT_RPDO1.size,) * n_joints
 
 
 def packed_layout(n_joints: int) -> tuple[np.ndarray, tuple[int, ...]]:
     """Packed torque RPDOs: up to 4 INT16 torques per frame in joint order, no
-    controlword (:func:`drivers.protocol.codec.encode_packed_torques`)."""
-    layout = np.array([(j // 4, 2 * (j % 4), NO_CONTROLWORD) for j in range(n_joints)], np.int64)
-    return layout.reshape(n_joints, 3), tuple(2 * min(4, n_joints - 4 * f) for f in range(-(-n_joints // 4)))
+    controlword (:func:`drivers.protocol.pdo.encode_packed_torques`)."""
+    per, size = pdo.PACKED_MAX_JOINTS, pdo.PACKED_TORQUE.size
+    layout = np.array([(j // per, size * (j % per), NO_CONTROLWORD) for j in range(n_joints)], np.int64)
+    return layout.reshape(n_joints, 3), tuple(size * min(per, n_joints - per * f) for f in range(-(-n_joints // per)))
 
 
 def fd_layout(n_joints: int) -> tuple[np.ndarray, tuple[int, ...]]:
     """The CAN FD arm RPDO: per joint controlword UINT16 + torque INT16 at 4 j, zero
-    padding to the FD length (:func:`drivers.protocol.codec.encode_fd_arm_rpdo`)."""
-    layout = np.array([(0, 4 * j + 2, 4 * j) for j in range(n_joints)], np.int64).reshape(n_joints, 3)
-    return layout, (c.fd_arm_rpdo_length(n_joints),)
+    padding to the FD length (:func:`drivers.protocol.pdo.encode_fd_arm_rpdo`)."""
+    step = pdo.JOINT_RPDO1.size
+    layout = np.array([(0, step * j + TARGET_AT, step * j + CONTROLWORD_AT) for j in range(n_joints)], np.int64)
+    return layout.reshape(n_joints, 3), (pdo.fd_arm_rpdo_length(n_joints),)
 
 
 # --------------------------------------------------------------------------- decode
@@ -119,22 +159,22 @@ def decode_tpdos(raw, fill, epoch, params, state, seen, statuswords, flags):
             first, count = (slot, 1) if slot < n else (0, n)
             jumped = False
             for j in range(first, first + count):
-                b = d + 8 * (j - first)
-                q = _i32(raw, b) * pos_scale
+                b = d + JOINT_BYTES * (j - first)
+                q = _i32(raw, b + POS_AT) * pos_scale
                 jumped |= abs(q - state[j]) > params[n + j]
                 state[j] = q
-                state[n + j] = _i16(raw, b + 4) * vel_scale
-                state[2 * n + j] = _i16(raw, b + 6) * params[j]
+                state[n + j] = _i16(raw, b + VEL_AT) * vel_scale
+                state[2 * n + j] = _i16(raw, b + TAU_AT) * params[j]
             if jumped:
                 f |= JUMP
         elif slot == n:
             for k in range(3):
-                state[3 * n + k] = _i16(raw, d + 2 * k) * force_scale
+                state[3 * n + k] = _i16(raw, d + FORCE_AT[k]) * force_scale
         elif slot == n + 1:
             for k in range(3):
-                state[3 * n + 3 + k] = _i16(raw, d + 2 * k) * torque_scale
+                state[3 * n + 3 + k] = _i16(raw, d + FT_TORQUE_AT[k]) * torque_scale
         else:
-            statuswords[slot - n - 3] = np.int64(raw[d]) | np.int64(raw[d + 1]) << 8
+            statuswords[slot - n - 3] = np.int64(raw[d + STATUSWORD_AT]) | np.int64(raw[d + STATUSWORD_AT + 1]) << 8
             f |= STATUSWORD
         flags[e] = f
         any_flags |= f
@@ -175,3 +215,29 @@ def entry_point(kernel):
     typed arrays it built once for that signature. No compile can follow a call."""
     (signature,) = kernel.signatures
     return kernel.overloads[signature].entry_point
+
+
+# --------------------------------------------------------------------------- the cache holds this layout
+
+def _decodes_the_codecs_bytes() -> bool:
+    """Whether the loaded :func:`decode_tpdos` reads the codec's bytes of one joint's TPDO1 and
+    TPDO2 and the F/T TPDOs to the counts they were packed from (scales 1). Its offsets are
+    compiled in: a cache compiled before the dictionary's mappings changed would not."""
+    frames = ((0, pdo.JOINT_TPDO1.struct.pack(123_456, -321, 77)), (1, pdo.FT_TPDO1.struct.pack(11, -22, 33, 5)),
+              (2, pdo.FT_TPDO2.struct.pack(-44, 55, -66, 7)), (4, pdo.JOINT_TPDO2.struct.pack(0x1237, 0, 10)))
+    raw = np.zeros(EVENTS * ROW, np.uint8)
+    for e, (slot, data) in enumerate(frames):
+        raw[e * ROW] = slot
+        raw[e * ROW + 1:e * ROW + 1 + len(data)] = np.frombuffer(data, np.uint8)
+    state, statuswords = np.zeros(9), np.zeros(1, np.int64)
+    params = np.array([1.0, np.inf, 1.0, 1.0, 1.0, 1.0])
+    decode_tpdos(raw, len(frames) * ROW, 0, params, state, np.full(awaited_slots(1), -1, np.int64), statuswords,
+                 np.zeros(EVENTS, np.int64))
+    return state.tolist() == [123_456, -321, 77, 11, -22, 33, -44, 55, -66] and statuswords[0] == 0x1237
+
+
+if not _decodes_the_codecs_bytes():
+    decode_tpdos.recompile()  # the on-disk cache was compiled for other offsets
+    if not _decodes_the_codecs_bytes():
+        raise RuntimeError("master kernels: decode_tpdos does not read the codec's PDO layouts "
+                           "(drivers.protocol.pdo); adapt drivers/protocol/master_kernels.py")

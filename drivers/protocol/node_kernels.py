@@ -5,7 +5,7 @@ The nodes' PDO-mappable objects live in a process image (an int64 row per node, 
 :class:`drivers.protocol.od.ImageObjectStore`); the TPDO mappings are compiled to rows of
 image slots and wire types (:func:`tpdo_row`) whenever a mapping, COB-ID or transmission
 type changes. What the kernels do is what the Python path does (``drivers.slave``,
-``sim_target.node``), to the bit: the same float operations in the same order (no
+``sim_target.devices``), to the bit: the same float operations in the same order (no
 fastmath), round half to even as Python's ``round``, the same saturation; the CiA 301/402
 services (SDO, NMT, EMCY, the CiA 402 transitions, mapping) stay Python. A SYNC that
 needs one of them is refused (:func:`sync_answer` returns -1, nothing changed) and taken
@@ -17,13 +17,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from drivers.protocol.codec import FD_DATA_LENGTHS, DataType
+from drivers.protocol.datatypes import DataType
+from drivers.protocol.frame import fd_frame_length
 
 # ---------------------------------------------------------------- wire types of the image slots
-# code = 2 * size [bytes] + signed: the little-endian integer types a PDO maps
-WIRE_CODE = {DataType.BOOLEAN: 2, DataType.UNSIGNED8: 2, DataType.INTEGER8: 3, DataType.UNSIGNED16: 4,
-             DataType.INTEGER16: 5, DataType.UNSIGNED32: 8, DataType.INTEGER32: 9}
-"""wire code of each integer type: 2 * size in bytes + 1 if signed"""
+WIRE_CODE = {dt: 2 * dt.size + (dt.int_range[0] < 0) for dt in DataType if dt.is_integer}
+"""wire code of each integer type a PDO maps (little-endian): 2 * size in bytes + 1 if signed"""
 
 # ---------------------------------------------------------------- one node's control row (int64)
 C_FAST = 0
@@ -79,17 +78,12 @@ FRAME_BYTES = 64
 """bytes of one output frame slot (the CAN FD maximum)"""
 
 
-def frame_length(size: int) -> int:
-    """A TPDO's frame length [bytes]: its mapped size, over 8 padded to a CAN FD length."""
-    return size if size <= 8 else next(n for n in FD_DATA_LENGTHS if n >= size)
-
-
 def tpdo_row(row: np.ndarray, cob: int, ttype: int, slots, dtypes) -> None:
     """Fill one TPDO row: a valid synchronous TPDO on ``cob`` mapping image ``slots`` of ``dtypes``."""
     row[:] = 0
     size = sum(dt.size for dt in dtypes)
     row[T_VALID], row[T_COB], row[T_TTYPE], row[T_COUNT] = 1, cob & 0x7FF, ttype, len(slots)
-    row[T_SIZE], row[T_FRAME_LEN] = size, frame_length(size)
+    row[T_SIZE], row[T_FRAME_LEN] = size, fd_frame_length(size)  # up to 8 bytes: the size itself
     for i, (s, dt) in enumerate(zip(slots, dtypes)):
         row[T_ENTRIES + i] = s
         row[T_ENTRIES + MAX_ENTRIES + i] = WIRE_CODE[dt]

@@ -10,13 +10,13 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 from operator import itemgetter
-from typing import Callable, Iterable, Iterator, Sequence
+from typing import Callable, Iterable, Iterator, NamedTuple, Sequence
 
 import numpy as np
 
-from drivers.protocol.codec import DataType, MappingEntry, pack_value, unpack_value
 from drivers.errors import ProtocolError, SdoAbortError
 from drivers.protocol.constants import COB_SYNC, RPDO_BASES, SYNC_COUNTER_MAX, TPDO_BASES, Abort
+from drivers.protocol.datatypes import DataType, pack_value, unpack_value
 
 
 class Access(enum.Enum):
@@ -116,6 +116,87 @@ class ObjectDictionary:
             yield from obj.entries
 
 
+class MappingEntry(NamedTuple):
+    """One PDO mapping entry (0x1600/0x1A00 sub 1..8): index, subindex, length in bits."""
+
+    index: int
+    subindex: int
+    bits: int
+
+    @classmethod
+    def from_u32(cls, value: int) -> "MappingEntry":
+        return cls(value >> 16 & 0xFFFF, value >> 8 & 0xFF, value & 0xFF)
+
+    def to_u32(self) -> int:
+        return self.index << 16 | self.subindex << 8 | self.bits
+
+
+# --------------------------------------------------------------------------- object indices
+# Each object a program reads or writes by its index is named here once; the dictionaries
+# below are built from these names (docs/PROTOCOL.md has the tables).
+
+# CiA 301 communication area, every device
+DEVICE_TYPE_INDEX = 0x1000
+ERROR_REGISTER_INDEX = 0x1001
+SYNC_COB_ID_INDEX = 0x1005
+CYCLE_PERIOD_INDEX = 0x1006
+"""communication cycle period [us]: the joints watch the SYNC only while it is set"""
+DEVICE_NAME_INDEX = 0x1008
+CONSUMER_HEARTBEAT_INDEX = 0x1016
+PRODUCER_HEARTBEAT_INDEX = 0x1017
+IDENTITY_INDEX = 0x1018
+SYNC_OVERFLOW_INDEX = 0x1019
+COMMUNICATION_AREA = range(0x1000, 0x2000)
+"""the indices a reset communication reloads (CiA 301)"""
+RPDO_COMM_INDEX, RPDO_MAP_INDEX, TPDO_COMM_INDEX, TPDO_MAP_INDEX = 0x1400, 0x1600, 0x1800, 0x1A00
+"""the first PDO communication and mapping parameters; PDO n (1..) is the base + n - 1"""
+
+# joint drive: manufacturer objects
+TORQUE_SCALE_INDEX = 0x2000
+"""torque PDO scale [uN m per count]"""
+VELOCITY_PDO_INDEX = 0x2001
+"""velocity actual value as INT16 [mrad/s] (the TPDO1's)"""
+TORQUE_PDO_INDEX = 0x2002
+"""torque actual value as INT16 [torque scale] (the TPDO1's)"""
+TARGET_TORQUE_PDO_INDEX = 0x2003
+"""target torque as INT16 [torque scale] (the RPDO's)"""
+SYNC_WATCHDOG_INDEX = 0x2010
+"""Manufacturer object of a joint: SYNC watchdog time [ms]. In operation enabled, no SYNC
+for longer than this (while 0x1006, the communication cycle period, is non-zero) is SYNC
+loss: fault, EMCY 0x8100. 0 = off. Written by the master at bring-up."""
+
+# joint drive: CiA 402
+ERROR_CODE_INDEX = 0x603F
+QUICK_STOP_OPTION_INDEX = 0x605A
+FAULT_REACTION_OPTION_INDEX = 0x605E
+CONTROLWORD_INDEX = 0x6040
+STATUSWORD_INDEX = 0x6041
+MODES_OF_OPERATION_INDEX = 0x6060
+MODES_DISPLAY_INDEX = 0x6061
+POSITION_ACTUAL_INDEX = 0x6064
+"""position actual value INT32 [urad]"""
+VELOCITY_ACTUAL_INDEX = 0x606C
+"""velocity actual value INT32 [mrad/s]"""
+TARGET_TORQUE_INDEX = 0x6071
+MAX_TORQUE_INDEX = 0x6072
+"""max torque [per mille of the rated torque]"""
+RATED_TORQUE_INDEX = 0x6076
+TORQUE_ACTUAL_INDEX = 0x6077
+"""torque actual value [per mille of the rated torque]"""
+POSITION_LIMIT_INDEX = 0x607D
+MAX_VELOCITY_INDEX = 0x607F
+GEAR_RATIO_INDEX = 0x6091
+SUPPORTED_MODES_INDEX = 0x6502
+
+# F/T sensor
+FT_FORCE_INDEX = 0x2100
+"""Fx, Fy, Fz (sub 1..3) INT16 [0.01 N]"""
+FT_TORQUE_INDEX = 0x2101
+"""Tx, Ty, Tz (sub 1..3) INT16 [0.001 N m]"""
+FT_STATUS_INDEX = 0x2102
+FT_COUNTER_INDEX = 0x2103
+
+
 # --------------------------------------------------------------------------- builders
 
 U8, U16, U32 = DataType.UNSIGNED8, DataType.UNSIGNED16, DataType.UNSIGNED32
@@ -160,12 +241,15 @@ def _pdo_map(index: int, name: str, mapped: list[MappingEntry], max_entries: int
     return Object(index, name, ObjectType.RECORD, tuple(entries))
 
 
-# default PDO mappings (DESIGN 3.2); the fixed codec layouts are checked against these
-JOINT_TPDO1_MAP = [MappingEntry(0x6064, 0, 32), MappingEntry(0x2001, 0, 16), MappingEntry(0x2002, 0, 16)]
-JOINT_TPDO2_MAP = [MappingEntry(0x6041, 0, 16), MappingEntry(0x1001, 0, 8), MappingEntry(0x6061, 0, 8)]
-JOINT_RPDO1_MAP = [MappingEntry(0x6040, 0, 16), MappingEntry(0x2003, 0, 16)]
-FT_TPDO1_MAP = [MappingEntry(0x2100, i, 16) for i in (1, 2, 3)] + [MappingEntry(0x2102, 0, 16)]
-FT_TPDO2_MAP = [MappingEntry(0x2101, i, 16) for i in (1, 2, 3)] + [MappingEntry(0x2103, 0, 16)]
+# default PDO mappings (DESIGN 3.2): the codec's cyclic layouts are derived from these
+# (drivers.protocol.pdo), and so are the compiled kernels' (master_kernels)
+JOINT_TPDO1_MAP = [MappingEntry(POSITION_ACTUAL_INDEX, 0, 32), MappingEntry(VELOCITY_PDO_INDEX, 0, 16),
+                   MappingEntry(TORQUE_PDO_INDEX, 0, 16)]
+JOINT_TPDO2_MAP = [MappingEntry(STATUSWORD_INDEX, 0, 16), MappingEntry(ERROR_REGISTER_INDEX, 0, 8),
+                   MappingEntry(MODES_DISPLAY_INDEX, 0, 8)]
+JOINT_RPDO1_MAP = [MappingEntry(CONTROLWORD_INDEX, 0, 16), MappingEntry(TARGET_TORQUE_PDO_INDEX, 0, 16)]
+FT_TPDO1_MAP = [MappingEntry(FT_FORCE_INDEX, i, 16) for i in (1, 2, 3)] + [MappingEntry(FT_STATUS_INDEX, 0, 16)]
+FT_TPDO2_MAP = [MappingEntry(FT_TORQUE_INDEX, i, 16) for i in (1, 2, 3)] + [MappingEntry(FT_COUNTER_INDEX, 0, 16)]
 
 DEVICE_TYPE_JOINT = 0x0002_0192
 """0x1000 of a joint: CiA 402 (0x192 = 402), additional info 0x0002 = servo drive."""
@@ -177,10 +261,6 @@ QUICK_STOP_STAY = 6
 """0x605A default: quick stop ramp, then stay in quick stop active (CiA 402 option 6)."""
 MODE_CST = 10
 """Modes of operation value of cyclic synchronous torque (CiA 402)."""
-SYNC_WATCHDOG_INDEX = 0x2010
-"""Manufacturer object of a joint: SYNC watchdog time [ms]. In operation enabled, no SYNC
-for longer than this (while 0x1006, the communication cycle period, is non-zero) is SYNC
-loss: fault, EMCY 0x8100. 0 = off. Written by the master at bring-up."""
 PDO_EVENT_TIMER_SUB = 5
 """Sub-index of the event timer (RPDO: deadline monitoring time) in 0x1400../0x1800.. [ms]."""
 PDO_COB_INVALID = 0x8000_0000
@@ -234,22 +314,22 @@ class JointParams:
 def _cia301_objects(device_type: int, device_name: str, product_code: int) -> list[Object]:
     """The CiA 301 communication objects every device here has (0x1000-0x1019)."""
     return [
-        _var(0x1000, "Device type", U32, CONST, device_type),
-        _var(0x1001, "Error register", U8, RO, 0, pdo_mappable=True),
-        _var(0x1005, "COB-ID SYNC message", U32, RW, COB_SYNC),
-        _var(0x1006, "Communication cycle period", U32, RW, 0, unit="us"),
-        _var(0x1008, "Manufacturer device name", STR, CONST, device_name),
-        _record(0x1016, "Consumer heartbeat time", [
+        _var(DEVICE_TYPE_INDEX, "Device type", U32, CONST, device_type),
+        _var(ERROR_REGISTER_INDEX, "Error register", U8, RO, 0, pdo_mappable=True),
+        _var(SYNC_COB_ID_INDEX, "COB-ID SYNC message", U32, RW, COB_SYNC),
+        _var(CYCLE_PERIOD_INDEX, "Communication cycle period", U32, RW, 0, unit="us"),
+        _var(DEVICE_NAME_INDEX, "Manufacturer device name", STR, CONST, device_name),
+        _record(CONSUMER_HEARTBEAT_INDEX, "Consumer heartbeat time", [
             ("Consumer heartbeat time 1", U32, RW, 0, {"unit": "node id << 16 | ms"}),
         ], otype=ObjectType.ARRAY),
-        _var(0x1017, "Producer heartbeat time", U16, RW, 100, unit="ms"),
-        _record(0x1018, "Identity object", [
+        _var(PRODUCER_HEARTBEAT_INDEX, "Producer heartbeat time", U16, RW, 100, unit="ms"),
+        _record(IDENTITY_INDEX, "Identity object", [
             ("Vendor-ID", U32, RO, VENDOR_ID, {}),
             ("Product code", U32, RO, product_code, {}),
             ("Revision number", U32, RO, 0x0001_0000, {}),
             ("Serial number", U32, RO, 0, {}),
         ]),
-        _var(0x1019, "Synchronous counter overflow value", U8, RW, SYNC_COUNTER_MAX,
+        _var(SYNC_OVERFLOW_INDEX, "Synchronous counter overflow value", U8, RW, SYNC_COUNTER_MAX,
              low=0, high=SYNC_COUNTER_MAX),
     ]
 
@@ -259,45 +339,45 @@ def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
     m = dict(pdo_mappable=True)
     objs = [
         *_cia301_objects(DEVICE_TYPE_JOINT, p.device_name, p.product_code),
-        _pdo_comm(0x1400, "RPDO1 communication parameter", NodeRelative(RPDO_BASES[0]), 1),
-        _pdo_comm(0x1401, "RPDO2 communication parameter", PDO_COB_INVALID | RPDO_BASES[1], 1),
-        _pdo_map(0x1600, "RPDO1 mapping parameter", JOINT_RPDO1_MAP),
-        _pdo_map(0x1601, "RPDO2 mapping parameter", []),
-        _pdo_comm(0x1800, "TPDO1 communication parameter", NodeRelative(TPDO_BASES[0]), 1),
-        _pdo_comm(0x1801, "TPDO2 communication parameter", NodeRelative(TPDO_BASES[1]), TX_EVENT_DRIVEN,
+        _pdo_comm(RPDO_COMM_INDEX, "RPDO1 communication parameter", NodeRelative(RPDO_BASES[0]), 1),
+        _pdo_comm(RPDO_COMM_INDEX + 1, "RPDO2 communication parameter", PDO_COB_INVALID | RPDO_BASES[1], 1),
+        _pdo_map(RPDO_MAP_INDEX, "RPDO1 mapping parameter", JOINT_RPDO1_MAP),
+        _pdo_map(RPDO_MAP_INDEX + 1, "RPDO2 mapping parameter", []),
+        _pdo_comm(TPDO_COMM_INDEX, "TPDO1 communication parameter", NodeRelative(TPDO_BASES[0]), 1),
+        _pdo_comm(TPDO_COMM_INDEX + 1, "TPDO2 communication parameter", NodeRelative(TPDO_BASES[1]), TX_EVENT_DRIVEN,
                   inhibit_100us=JOINT_TPDO2_INHIBIT_100US, event_timer_ms=JOINT_TPDO2_EVENT_TIMER_MS),
-        _pdo_map(0x1A00, "TPDO1 mapping parameter", JOINT_TPDO1_MAP),
-        _pdo_map(0x1A01, "TPDO2 mapping parameter", JOINT_TPDO2_MAP),
-        _var(0x2000, "Torque PDO scale", U32, RO, p.torque_scale_unm, unit="uN m/count"),
-        _var(0x2001, "Velocity actual value (PDO)", I16, RO, 0, unit="mrad/s", **m),
-        _var(0x2002, "Torque actual value (PDO)", I16, RO, 0, unit="torque scale", **m),
-        _var(0x2003, "Target torque (PDO)", I16, RW, 0, unit="torque scale", **m),
+        _pdo_map(TPDO_MAP_INDEX, "TPDO1 mapping parameter", JOINT_TPDO1_MAP),
+        _pdo_map(TPDO_MAP_INDEX + 1, "TPDO2 mapping parameter", JOINT_TPDO2_MAP),
+        _var(TORQUE_SCALE_INDEX, "Torque PDO scale", U32, RO, p.torque_scale_unm, unit="uN m/count"),
+        _var(VELOCITY_PDO_INDEX, "Velocity actual value (PDO)", I16, RO, 0, unit="mrad/s", **m),
+        _var(TORQUE_PDO_INDEX, "Torque actual value (PDO)", I16, RO, 0, unit="torque scale", **m),
+        _var(TARGET_TORQUE_PDO_INDEX, "Target torque (PDO)", I16, RW, 0, unit="torque scale", **m),
         _var(SYNC_WATCHDOG_INDEX, "SYNC watchdog time", U16, RW, 0, unit="ms"),
-        _var(0x603F, "Error code", U16, RO, 0, **m),
+        _var(ERROR_CODE_INDEX, "Error code", U16, RO, 0, **m),
         # 6: quick stop ramp, stay in quick stop active (a torque drive's ramp is immediate);
         # 0-4 end in switch on disabled, 5-8 stay (CiA 402)
-        _var(0x605A, "Quick stop option code", I16, RW, QUICK_STOP_STAY, low=0, high=8),
-        _var(0x605E, "Fault reaction option code", I16, RW, 0, low=0, high=2),
-        _var(0x6040, "Controlword", U16, RW, 0, **m),
-        _var(0x6041, "Statusword", U16, RO, 0, **m),
-        _var(0x6060, "Modes of operation", I8, RW, 0, low=0, high=MODE_CST, **m),
-        _var(0x6061, "Modes of operation display", I8, RO, 0, **m),
-        _var(0x6064, "Position actual value", I32, RO, 0, unit="urad", **m),
-        _var(0x606C, "Velocity actual value", I32, RO, 0, unit="mrad/s", **m),
-        _var(0x6071, "Target torque", I16, RW, 0, unit="per mille of rated torque", **m),
-        _var(0x6072, "Max torque", U16, RW, 1000, low=0, high=1000, unit="per mille of rated torque"),
-        _var(0x6076, "Motor rated torque", U32, RO, p.rated_torque_mnm, unit="mN m"),
-        _var(0x6077, "Torque actual value", I16, RO, 0, unit="per mille of rated torque", **m),
-        _record(0x607D, "Software position limit", [
+        _var(QUICK_STOP_OPTION_INDEX, "Quick stop option code", I16, RW, QUICK_STOP_STAY, low=0, high=8),
+        _var(FAULT_REACTION_OPTION_INDEX, "Fault reaction option code", I16, RW, 0, low=0, high=2),
+        _var(CONTROLWORD_INDEX, "Controlword", U16, RW, 0, **m),
+        _var(STATUSWORD_INDEX, "Statusword", U16, RO, 0, **m),
+        _var(MODES_OF_OPERATION_INDEX, "Modes of operation", I8, RW, 0, low=0, high=MODE_CST, **m),
+        _var(MODES_DISPLAY_INDEX, "Modes of operation display", I8, RO, 0, **m),
+        _var(POSITION_ACTUAL_INDEX, "Position actual value", I32, RO, 0, unit="urad", **m),
+        _var(VELOCITY_ACTUAL_INDEX, "Velocity actual value", I32, RO, 0, unit="mrad/s", **m),
+        _var(TARGET_TORQUE_INDEX, "Target torque", I16, RW, 0, unit="per mille of rated torque", **m),
+        _var(MAX_TORQUE_INDEX, "Max torque", U16, RW, 1000, low=0, high=1000, unit="per mille of rated torque"),
+        _var(RATED_TORQUE_INDEX, "Motor rated torque", U32, RO, p.rated_torque_mnm, unit="mN m"),
+        _var(TORQUE_ACTUAL_INDEX, "Torque actual value", I16, RO, 0, unit="per mille of rated torque", **m),
+        _record(POSITION_LIMIT_INDEX, "Software position limit", [
             ("Min position limit", I32, RO, p.position_min_urad, {"unit": "urad"}),
             ("Max position limit", I32, RO, p.position_max_urad, {"unit": "urad"}),
         ], otype=ObjectType.ARRAY),
-        _var(0x607F, "Max profile velocity", U32, RO, p.velocity_max_mrad_s, unit="mrad/s"),
-        _record(0x6091, "Gear ratio", [
+        _var(MAX_VELOCITY_INDEX, "Max profile velocity", U32, RO, p.velocity_max_mrad_s, unit="mrad/s"),
+        _record(GEAR_RATIO_INDEX, "Gear ratio", [
             ("Motor revolutions", U32, RO, p.gear_motor_revs, {}),
             ("Shaft revolutions", U32, RO, p.gear_shaft_revs, {}),
         ]),
-        _var(0x6502, "Supported drive modes", U32, RO, 1 << 9),  # bit 9: cst
+        _var(SUPPORTED_MODES_INDEX, "Supported drive modes", U32, RO, 1 << 9),  # bit 9: cst
     ]
     return ObjectDictionary("joint", tuple(objs))
 
@@ -307,18 +387,18 @@ def ft_dictionary(device_name: str = "LWA3-sim F/T sensor") -> ObjectDictionary:
     m = dict(pdo_mappable=True)
     objs = [
         *_cia301_objects(DEVICE_TYPE_FT, device_name, 0x0000_0010),
-        _pdo_comm(0x1800, "TPDO1 communication parameter", NodeRelative(TPDO_BASES[0]), 1),
-        _pdo_comm(0x1801, "TPDO2 communication parameter", NodeRelative(TPDO_BASES[1]), FT_TPDO2_EVERY),
-        _pdo_map(0x1A00, "TPDO1 mapping parameter", FT_TPDO1_MAP),
-        _pdo_map(0x1A01, "TPDO2 mapping parameter", FT_TPDO2_MAP),
-        _record(0x2100, "Force", [
+        _pdo_comm(TPDO_COMM_INDEX, "TPDO1 communication parameter", NodeRelative(TPDO_BASES[0]), 1),
+        _pdo_comm(TPDO_COMM_INDEX + 1, "TPDO2 communication parameter", NodeRelative(TPDO_BASES[1]), FT_TPDO2_EVERY),
+        _pdo_map(TPDO_MAP_INDEX, "TPDO1 mapping parameter", FT_TPDO1_MAP),
+        _pdo_map(TPDO_MAP_INDEX + 1, "TPDO2 mapping parameter", FT_TPDO2_MAP),
+        _record(FT_FORCE_INDEX, "Force", [
             (f"F{a}", I16, RO, 0, {"unit": "0.01 N", "pdo_mappable": True}) for a in "xyz"
         ], otype=ObjectType.ARRAY),
-        _record(0x2101, "Torque", [
+        _record(FT_TORQUE_INDEX, "Torque", [
             (f"T{a}", I16, RO, 0, {"unit": "0.001 N m", "pdo_mappable": True}) for a in "xyz"
         ], otype=ObjectType.ARRAY),
-        _var(0x2102, "Sensor status", U16, RO, 0, **m),
-        _var(0x2103, "Sample counter", U16, RO, 0, **m),
+        _var(FT_STATUS_INDEX, "Sensor status", U16, RO, 0, **m),
+        _var(FT_COUNTER_INDEX, "Sample counter", U16, RO, 0, **m),
     ]
     return ObjectDictionary("ft_sensor", tuple(objs))
 
@@ -362,8 +442,8 @@ def hub_dictionary(joint_ids=tuple(range(1, 8)), device_name: str = "LWA3-sim CA
 
     objs = [
         *_cia301_objects(DEVICE_TYPE_HUB, device_name, HUB_PRODUCT_CODE),
-        _pdo_comm(0x1800, "TPDO1 communication parameter", NodeRelative(TPDO_BASES[0]), 1),
-        _pdo_map(0x1A00, "TPDO1 mapping parameter", hub_tpdo_map(len(ids)), max_entries=HUB_MAX_MAPPED),
+        _pdo_comm(TPDO_COMM_INDEX, "TPDO1 communication parameter", NodeRelative(TPDO_BASES[0]), 1),
+        _pdo_map(TPDO_MAP_INDEX, "TPDO1 mapping parameter", hub_tpdo_map(len(ids)), max_entries=HUB_MAX_MAPPED),
         _record(HUB_POSITION_INDEX, "Joint position actual value", per_joint(I32, "urad"), otype=ObjectType.ARRAY),
         _record(HUB_VELOCITY_INDEX, "Joint velocity actual value (PDO)", per_joint(I16, "mrad/s"),
                 otype=ObjectType.ARRAY),
@@ -376,6 +456,27 @@ def hub_dictionary(joint_ids=tuple(range(1, 8)), device_name: str = "LWA3-sim CA
 
 DUMMY_TYPES = {int(dt): dt for dt in (I8, I16, I32, U8, U16, U32)}
 """Dummy mapping objects 0x0002..0x0007 (EDS [DummyUsage]): their index is their data type."""
+
+
+def mapped_types(od: ObjectDictionary, mapping: Sequence[MappingEntry]) -> tuple[DataType, ...]:
+    """The wire types of ``mapping`` in mapping order, as ``od`` defines its objects (a dummy
+    entry 0x0002..0x0007: its own type): what a PDO of that mapping carries. ValueError
+    for an object ``od`` does not have or an entry whose length is not its type's."""
+    out = []
+    for me in mapping:
+        if me.index in DUMMY_TYPES and me.subindex == 0:
+            dt = DUMMY_TYPES[me.index]
+        else:
+            try:
+                dt = od.entry(me.index, me.subindex).dtype
+            except SdoAbortError:
+                raise ValueError(f"PDO mapping of the {od.device} dictionary: it has no object "
+                                 f"0x{me.index:04X}:{me.subindex}") from None
+        if dt.bits != me.bits:
+            raise ValueError(f"PDO mapping of the {od.device} dictionary: 0x{me.index:04X}:{me.subindex} "
+                             f"maps {me.bits} bits, its type {dt.name} has {dt.bits}")
+        out.append(dt)
+    return tuple(out)
 
 
 # --------------------------------------------------------------------------- one node's values

@@ -1,19 +1,275 @@
-"""SDO transfers, sans I/O: a server (one per node) and client transfers (the master).
+"""SDO, sans I/O: the typed SDO frames and their codec, a server (one per node) and client
+transfers (the master).
 
-Both sides speak expedited and segmented upload/download through the codec's typed SDO
-frames. The server answers every request with exactly one response (possibly an abort);
-client transfers are driven by feeding them the server's responses. Neither side touches
-a bus or a clock: the caller sends what they return and owns the timeout (0x05040000).
+Both sides speak expedited and segmented upload/download through the typed frames
+(:func:`encode_sdo_request` .. :func:`decode_sdo_response`, always 8 data bytes). The
+server answers every request with exactly one response (possibly an abort); client
+transfers are driven by feeding them the server's responses. Neither side touches a bus
+or a clock: the caller sends what they return and owns the timeout (0x05040000).
 """
 from __future__ import annotations
 
+import enum
+import struct
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from drivers.protocol import codec as c
 from drivers.errors import ProtocolError, SdoAbortError
 from drivers.protocol.constants import Abort
+from drivers.protocol.frame import need_length
 
+
+# --------------------------------------------------------------------------- frames
+
+class SdoMessage:
+    """Base of the typed SDO frames (one frame each, both directions)."""
+
+
+@dataclass(frozen=True)
+class SdoInitiateDownload(SdoMessage):
+    """Client -> server. Expedited when ``data`` is given (1..4 bytes), else segmented
+    with the total ``size`` (None = size not indicated)."""
+
+    index: int
+    subindex: int
+    data: bytes | None = None
+    size: int | None = None
+
+
+@dataclass(frozen=True)
+class SdoDownloadSegment(SdoMessage):
+    """Client -> server: 0..7 data bytes, ``last`` set on the final segment."""
+
+    toggle: int
+    data: bytes
+    last: bool
+
+
+@dataclass(frozen=True)
+class SdoInitiateUpload(SdoMessage):
+    """Client -> server: read request."""
+
+    index: int
+    subindex: int
+
+
+@dataclass(frozen=True)
+class SdoUploadSegmentRequest(SdoMessage):
+    """Client -> server: ask for the next segment."""
+
+    toggle: int
+
+
+@dataclass(frozen=True)
+class SdoDownloadResponse(SdoMessage):
+    """Server -> client: initiate download confirmed."""
+
+    index: int
+    subindex: int
+
+
+@dataclass(frozen=True)
+class SdoDownloadSegmentResponse(SdoMessage):
+    """Server -> client: segment confirmed."""
+
+    toggle: int
+
+
+@dataclass(frozen=True)
+class SdoUploadResponse(SdoMessage):
+    """Server -> client. Expedited with ``data`` (1..4 bytes), else segmented with ``size``."""
+
+    index: int
+    subindex: int
+    data: bytes | None = None
+    size: int | None = None
+
+
+@dataclass(frozen=True)
+class SdoUploadSegment(SdoMessage):
+    """Server -> client: 0..7 data bytes, ``last`` set on the final segment."""
+
+    toggle: int
+    data: bytes
+    last: bool
+
+
+@dataclass(frozen=True)
+class SdoAbortMessage(SdoMessage):
+    """Abort transfer, either direction, with a CiA 301 abort code."""
+
+    index: int
+    subindex: int
+    code: int
+
+
+class ClientCommand(enum.IntEnum):
+    """SDO client command specifier: bits 5..7 of byte 0 of a request (CiA 301)."""
+
+    DOWNLOAD_SEGMENT = 0
+    INITIATE_DOWNLOAD = 1
+    INITIATE_UPLOAD = 2
+    UPLOAD_SEGMENT = 3
+    ABORT = 4
+
+
+class ServerCommand(enum.IntEnum):
+    """SDO server command specifier: bits 5..7 of byte 0 of a response (CiA 301)."""
+
+    UPLOAD_SEGMENT = 0
+    DOWNLOAD_SEGMENT = 1
+    INITIATE_UPLOAD = 2
+    INITIATE_DOWNLOAD = 3
+    ABORT = 4
+
+
+_CS_SHIFT = 5
+_CS_WITH_MUX = frozenset((ClientCommand.INITIATE_DOWNLOAD, ClientCommand.INITIATE_UPLOAD, ServerCommand.INITIATE_UPLOAD,
+                          ServerCommand.INITIATE_DOWNLOAD, ClientCommand.ABORT))
+"""Command specifiers of the SDO frames that carry index and subindex (either direction)."""
+_MUX = struct.Struct("<HB")
+_ABORT = struct.Struct("<BHBI")
+_SIZE = struct.Struct("<BHBI")
+
+
+def _check_mux(index: int, subindex: int) -> None:
+    if not 0 <= index <= 0xFFFF or not 0 <= subindex <= 0xFF:
+        raise ProtocolError(f"SDO: multiplexer 0x{index:X}:{subindex:X} out of range")
+
+
+def _check_toggle(toggle: int) -> None:
+    if toggle not in (0, 1):
+        raise ProtocolError(f"SDO: toggle must be 0 or 1, got {toggle}")
+
+
+def _expedited(cs: int, index: int, sub: int, data: bytes) -> bytes:
+    if not 1 <= len(data) <= 4:
+        raise ProtocolError(f"SDO: expedited data must be 1..4 bytes, got {len(data)}")
+    n = 4 - len(data)
+    return bytes((cs << _CS_SHIFT | n << 2 | 0x03,)) + _MUX.pack(index, sub) + bytes(data).ljust(4, b"\0")
+
+
+def _initiate_segmented(cs: int, index: int, sub: int, size: int | None) -> bytes:
+    if size is None:
+        return bytes((cs << _CS_SHIFT,)) + _MUX.pack(index, sub) + b"\0" * 4
+    if not 0 <= size <= 0xFFFF_FFFF:
+        raise ProtocolError(f"SDO: size {size} out of range")
+    return _SIZE.pack(cs << _CS_SHIFT | 0x01, index, sub, size)
+
+
+def _segment(cs: int, toggle: int, data: bytes, last: bool) -> bytes:
+    _check_toggle(toggle)
+    if len(data) > 7:
+        raise ProtocolError(f"SDO: a segment carries at most 7 bytes, got {len(data)}")
+    n = 7 - len(data)
+    return bytes((cs << _CS_SHIFT | toggle << 4 | n << 1 | int(last),)) + bytes(data).ljust(7, b"\0")
+
+
+def _encode_abort(m: SdoAbortMessage) -> bytes:
+    _check_mux(m.index, m.subindex)
+    if not 0 <= m.code <= 0xFFFF_FFFF:
+        raise ProtocolError(f"SDO: abort code {m.code} out of range")
+    return _ABORT.pack(ClientCommand.ABORT << _CS_SHIFT, m.index, m.subindex, m.code)  # same code both ways
+
+
+def encode_sdo_request(m: SdoMessage) -> bytes:
+    """Client -> server SDO frame data (always 8 bytes)."""
+    if isinstance(m, SdoInitiateDownload):
+        _check_mux(m.index, m.subindex)
+        if m.data is not None:
+            return _expedited(ClientCommand.INITIATE_DOWNLOAD, m.index, m.subindex, m.data)
+        return _initiate_segmented(ClientCommand.INITIATE_DOWNLOAD, m.index, m.subindex, m.size)
+    if isinstance(m, SdoDownloadSegment):
+        return _segment(ClientCommand.DOWNLOAD_SEGMENT, m.toggle, m.data, m.last)
+    if isinstance(m, SdoInitiateUpload):
+        _check_mux(m.index, m.subindex)
+        return bytes((ClientCommand.INITIATE_UPLOAD << _CS_SHIFT,)) + _MUX.pack(m.index, m.subindex) + b"\0" * 4
+    if isinstance(m, SdoUploadSegmentRequest):
+        _check_toggle(m.toggle)
+        return bytes((ClientCommand.UPLOAD_SEGMENT << _CS_SHIFT | m.toggle << 4,)) + b"\0" * 7
+    if isinstance(m, SdoAbortMessage):
+        return _encode_abort(m)
+    raise ProtocolError(f"SDO: {type(m).__name__} is not a client request")
+
+
+def encode_sdo_response(m: SdoMessage) -> bytes:
+    """Server -> client SDO frame data (always 8 bytes)."""
+    if isinstance(m, SdoUploadResponse):
+        _check_mux(m.index, m.subindex)
+        if m.data is not None:
+            return _expedited(ServerCommand.INITIATE_UPLOAD, m.index, m.subindex, m.data)
+        return _initiate_segmented(ServerCommand.INITIATE_UPLOAD, m.index, m.subindex, m.size)
+    if isinstance(m, SdoUploadSegment):
+        return _segment(ServerCommand.UPLOAD_SEGMENT, m.toggle, m.data, m.last)
+    if isinstance(m, SdoDownloadResponse):
+        _check_mux(m.index, m.subindex)
+        return bytes((ServerCommand.INITIATE_DOWNLOAD << _CS_SHIFT,)) + _MUX.pack(m.index, m.subindex) + b"\0" * 4
+    if isinstance(m, SdoDownloadSegmentResponse):
+        _check_toggle(m.toggle)
+        return bytes((ServerCommand.DOWNLOAD_SEGMENT << _CS_SHIFT | m.toggle << 4,)) + b"\0" * 7
+    if isinstance(m, SdoAbortMessage):
+        return _encode_abort(m)
+    raise ProtocolError(f"SDO: {type(m).__name__} is not a server response")
+
+
+def _decode_initiate(b0: int, data: bytes, expedited_cls, segmented_cls):
+    index, sub = _MUX.unpack_from(data, 1)
+    e, s = b0 >> 1 & 1, b0 & 1
+    if e:
+        n = (b0 >> 2 & 3) if s else 0
+        return expedited_cls(index, sub, data=bytes(data[4:8 - n]))
+    size = struct.unpack_from("<I", data, 4)[0] if s else None
+    return segmented_cls(index, sub, size=size)
+
+
+def decode_sdo_request(data: bytes) -> SdoMessage:
+    """Client -> server frame; raises ProtocolError for a bad length or command specifier."""
+    need_length(data, 8, "SDO request")
+    b0 = data[0]
+    ccs = b0 >> _CS_SHIFT
+    if ccs == ClientCommand.INITIATE_DOWNLOAD:
+        return _decode_initiate(b0, data, SdoInitiateDownload, SdoInitiateDownload)
+    if ccs == ClientCommand.DOWNLOAD_SEGMENT:
+        n = b0 >> 1 & 7
+        return SdoDownloadSegment(b0 >> 4 & 1, bytes(data[1:8 - n]), bool(b0 & 1))
+    if ccs == ClientCommand.INITIATE_UPLOAD:
+        return SdoInitiateUpload(*_MUX.unpack_from(data, 1))
+    if ccs == ClientCommand.UPLOAD_SEGMENT:
+        return SdoUploadSegmentRequest(b0 >> 4 & 1)
+    if ccs == ClientCommand.ABORT:
+        _, index, sub, code = _ABORT.unpack(data)
+        return SdoAbortMessage(index, sub, code)
+    raise ProtocolError(f"SDO request: client command specifier {ccs} not supported (0x{b0:02X})")
+
+
+def decode_sdo_response(data: bytes) -> SdoMessage:
+    """Server -> client frame; raises ProtocolError for a bad length or command specifier."""
+    need_length(data, 8, "SDO response")
+    b0 = data[0]
+    scs = b0 >> _CS_SHIFT
+    if scs == ServerCommand.INITIATE_UPLOAD:
+        return _decode_initiate(b0, data, SdoUploadResponse, SdoUploadResponse)
+    if scs == ServerCommand.UPLOAD_SEGMENT:
+        n = b0 >> 1 & 7
+        return SdoUploadSegment(b0 >> 4 & 1, bytes(data[1:8 - n]), bool(b0 & 1))
+    if scs == ServerCommand.INITIATE_DOWNLOAD:
+        return SdoDownloadResponse(*_MUX.unpack_from(data, 1))
+    if scs == ServerCommand.DOWNLOAD_SEGMENT:
+        return SdoDownloadSegmentResponse(b0 >> 4 & 1)
+    if scs == ServerCommand.ABORT:
+        _, index, sub, code = _ABORT.unpack(data)
+        return SdoAbortMessage(index, sub, code)
+    raise ProtocolError(f"SDO response: server command specifier {scs} not supported (0x{b0:02X})")
+
+
+def sdo_mux(data: bytes) -> tuple[int, int] | None:
+    """(index, subindex) of an 8-byte initiate/abort SDO frame, else None (for error replies)."""
+    if len(data) == 8 and data[0] >> _CS_SHIFT in _CS_WITH_MUX:
+        return _MUX.unpack_from(data, 1)
+    return None
+
+
+# --------------------------------------------------------------------------- server and client
 
 class ObjectAccess(Protocol):
     """What a server needs of a node's objects (``drivers.od.ObjectStore`` fits)."""
@@ -23,7 +279,7 @@ class ObjectAccess(Protocol):
 
 
 def _abort(index: int, subindex: int, code: int) -> bytes:
-    return c.encode_sdo_response(c.SdoAbortMessage(index, subindex, int(code)))
+    return encode_sdo_response(SdoAbortMessage(index, subindex, int(code)))
 
 
 @dataclass
@@ -55,9 +311,9 @@ class SdoServer:
     def handle(self, data: bytes) -> bytes | None:
         """Answer one client request. Returns None only for a received abort."""
         try:
-            req = c.decode_sdo_request(data)
+            req = decode_sdo_request(data)
         except ProtocolError:
-            mux = c.sdo_mux(data) or (0, 0)
+            mux = sdo_mux(data) or (0, 0)
             self._seg = None
             self.aborts_sent += 1
             return _abort(*mux, Abort.BAD_COMMAND)
@@ -68,38 +324,38 @@ class SdoServer:
             self.aborts_sent += 1
             return _abort(exc.index, exc.subindex, exc.code)
 
-    def _dispatch(self, req: c.SdoMessage) -> bytes | None:
+    def _dispatch(self, req: SdoMessage) -> bytes | None:
         seg = self._seg
-        if isinstance(req, c.SdoAbortMessage):
+        if isinstance(req, SdoAbortMessage):
             self._seg = None
             return None
-        if isinstance(req, c.SdoInitiateUpload):
+        if isinstance(req, SdoInitiateUpload):
             self._seg = None
             value = self.objects.read(req.index, req.subindex)
             if len(value) <= 4 and len(value) > 0:
-                return c.encode_sdo_response(c.SdoUploadResponse(req.index, req.subindex, data=value))
+                return encode_sdo_response(SdoUploadResponse(req.index, req.subindex, data=value))
             self._seg = _Segmented(req.index, req.subindex, upload=True, buffer=bytearray(value))
-            return c.encode_sdo_response(c.SdoUploadResponse(req.index, req.subindex, size=len(value)))
-        if isinstance(req, c.SdoInitiateDownload):
+            return encode_sdo_response(SdoUploadResponse(req.index, req.subindex, size=len(value)))
+        if isinstance(req, SdoInitiateDownload):
             self._seg = None
             if req.data is not None:
                 self.objects.write(req.index, req.subindex, req.data)
             else:
                 self._seg = _Segmented(req.index, req.subindex, upload=False, size=req.size)
-            return c.encode_sdo_response(c.SdoDownloadResponse(req.index, req.subindex))
-        if isinstance(req, c.SdoUploadSegmentRequest):
+            return encode_sdo_response(SdoDownloadResponse(req.index, req.subindex))
+        if isinstance(req, SdoUploadSegmentRequest):
             if seg is None or not seg.upload:
                 raise SdoAbortError(Abort.BAD_COMMAND)
             if req.toggle != seg.toggle:
                 raise SdoAbortError(Abort.TOGGLE, index=seg.index, subindex=seg.subindex)
             chunk, seg.buffer = bytes(seg.buffer[:7]), seg.buffer[7:]
             last = not seg.buffer
-            resp = c.SdoUploadSegment(seg.toggle, chunk, last)
+            resp = SdoUploadSegment(seg.toggle, chunk, last)
             seg.toggle ^= 1
             if last:
                 self._seg = None
-            return c.encode_sdo_response(resp)
-        if isinstance(req, c.SdoDownloadSegment):
+            return encode_sdo_response(resp)
+        if isinstance(req, SdoDownloadSegment):
             if seg is None or seg.upload:
                 raise SdoAbortError(Abort.BAD_COMMAND)
             if req.toggle != seg.toggle:
@@ -107,14 +363,14 @@ class SdoServer:
             seg.buffer += req.data
             if seg.size is not None and len(seg.buffer) > seg.size:
                 raise SdoAbortError(Abort.LENGTH_MISMATCH, index=seg.index, subindex=seg.subindex)
-            resp = c.SdoDownloadSegmentResponse(seg.toggle)
+            resp = SdoDownloadSegmentResponse(seg.toggle)
             seg.toggle ^= 1
             if req.last:
                 self._seg = None
                 if seg.size is not None and len(seg.buffer) != seg.size:
                     raise SdoAbortError(Abort.LENGTH_MISMATCH, index=seg.index, subindex=seg.subindex)
                 self.objects.write(seg.index, seg.subindex, bytes(seg.buffer))
-            return c.encode_sdo_response(resp)
+            return encode_sdo_response(resp)
         raise SdoAbortError(Abort.BAD_COMMAND)
 
 
@@ -130,17 +386,17 @@ class ClientTransfer:
         self.result: bytes | None = None
 
     def abort_request(self, code: int) -> bytes:
-        return c.encode_sdo_request(c.SdoAbortMessage(self.index, self.subindex, int(code)))
+        return encode_sdo_request(SdoAbortMessage(self.index, self.subindex, int(code)))
 
     def _fail(self, code: int) -> SdoAbortError:
         return SdoAbortError(code, node_id=self.node_id, index=self.index, subindex=self.subindex)
 
-    def _decode(self, data: bytes) -> c.SdoMessage:
+    def _decode(self, data: bytes) -> SdoMessage:
         try:
-            resp = c.decode_sdo_response(data)
+            resp = decode_sdo_response(data)
         except ProtocolError:
             raise self._fail(Abort.BAD_COMMAND) from None
-        if isinstance(resp, c.SdoAbortMessage):
+        if isinstance(resp, SdoAbortMessage):
             raise SdoAbortError(resp.code, node_id=self.node_id, index=resp.index,
                                 subindex=resp.subindex)
         return resp
@@ -157,20 +413,20 @@ class UploadTransfer(ClientTransfer):
         self._segmented = False
 
     def first(self) -> bytes:
-        return c.encode_sdo_request(c.SdoInitiateUpload(self.index, self.subindex))
+        return encode_sdo_request(SdoInitiateUpload(self.index, self.subindex))
 
     def step(self, data: bytes) -> bytes | None:
         resp = self._decode(data)
         if not self._segmented:
-            if not isinstance(resp, c.SdoUploadResponse) or (resp.index, resp.subindex) != (
+            if not isinstance(resp, SdoUploadResponse) or (resp.index, resp.subindex) != (
                     self.index, self.subindex):
                 raise self._fail(Abort.BAD_COMMAND)
             if resp.data is not None:
                 self.result, self.done = resp.data, True
                 return None
             self._segmented, self._size = True, resp.size
-            return c.encode_sdo_request(c.SdoUploadSegmentRequest(0))
-        if not isinstance(resp, c.SdoUploadSegment):
+            return encode_sdo_request(SdoUploadSegmentRequest(0))
+        if not isinstance(resp, SdoUploadSegment):
             raise self._fail(Abort.BAD_COMMAND)
         if resp.toggle != self._toggle:
             raise self._fail(Abort.TOGGLE)
@@ -181,7 +437,7 @@ class UploadTransfer(ClientTransfer):
             self.result, self.done = bytes(self._buf), True
             return None
         self._toggle ^= 1
-        return c.encode_sdo_request(c.SdoUploadSegmentRequest(self._toggle))
+        return encode_sdo_request(SdoUploadSegmentRequest(self._toggle))
 
 
 class DownloadTransfer(ClientTransfer):
@@ -196,19 +452,19 @@ class DownloadTransfer(ClientTransfer):
 
     def first(self) -> bytes:
         if 1 <= len(self.value) <= 4:
-            return c.encode_sdo_request(c.SdoInitiateDownload(self.index, self.subindex, data=self.value))
-        return c.encode_sdo_request(c.SdoInitiateDownload(self.index, self.subindex, size=len(self.value)))
+            return encode_sdo_request(SdoInitiateDownload(self.index, self.subindex, data=self.value))
+        return encode_sdo_request(SdoInitiateDownload(self.index, self.subindex, size=len(self.value)))
 
     def _next_segment(self) -> bytes:
         chunk = self.value[self._pos:self._pos + 7]
         self._pos += len(chunk)
         last = self._pos >= len(self.value)
-        return c.encode_sdo_request(c.SdoDownloadSegment(self._toggle, chunk, last))
+        return encode_sdo_request(SdoDownloadSegment(self._toggle, chunk, last))
 
     def step(self, data: bytes) -> bytes | None:
         resp = self._decode(data)
         if not self._initiated:
-            if not isinstance(resp, c.SdoDownloadResponse) or (resp.index, resp.subindex) != (
+            if not isinstance(resp, SdoDownloadResponse) or (resp.index, resp.subindex) != (
                     self.index, self.subindex):
                 raise self._fail(Abort.BAD_COMMAND)
             self._initiated = True
@@ -216,7 +472,7 @@ class DownloadTransfer(ClientTransfer):
                 self.done = True
                 return None
             return self._next_segment()
-        if not isinstance(resp, c.SdoDownloadSegmentResponse):
+        if not isinstance(resp, SdoDownloadSegmentResponse):
             raise self._fail(Abort.BAD_COMMAND)
         if resp.toggle != self._toggle:
             raise self._fail(Abort.TOGGLE)

@@ -7,20 +7,24 @@ while 0x1006 is set), RPDO deadline monitoring per RPDO against its event timer
 
 What the drive does with the target and where its actual values come from is the
 device's: a subclass implements :meth:`Cia402Drive.apply_target`, :meth:`Cia402Drive.sample`
-and :meth:`Cia402Drive.on_power_state` (e.g. ``sim_target.node.JointNode`` on a plant).
+and :meth:`Cia402Drive.on_power_state` (e.g. ``sim_target.devices.JointNode`` on a plant).
 """
 from __future__ import annotations
 
 from drivers.errors import ProtocolError, SdoAbortError
-from drivers.protocol import codec as c
 from drivers.protocol import ds402
 from drivers.protocol import node_kernels as nk
-from drivers.protocol.codec import Frame
+from drivers.protocol.frame import Frame
 from drivers.protocol.constants import Abort
 from drivers.protocol.ds402 import Command, Ds402State
 from drivers.protocol.nmt import NmtState
-from drivers.protocol.od import MODE_CST, PDO_EVENT_TIMER_SUB, SYNC_WATCHDOG_INDEX, ObjectStore
-from drivers.slave.node import Cia301Node, _ctl_property
+from drivers.protocol.od import (
+    CONSUMER_HEARTBEAT_INDEX, CONTROLWORD_INDEX, CYCLE_PERIOD_INDEX, ERROR_CODE_INDEX, ERROR_REGISTER_INDEX,
+    MODE_CST, MODES_DISPLAY_INDEX, MODES_OF_OPERATION_INDEX, PDO_EVENT_TIMER_SUB, QUICK_STOP_OPTION_INDEX,
+    STATUSWORD_INDEX, SYNC_WATCHDOG_INDEX, ObjectStore,
+)
+from drivers.protocol.sync_emcy import encode_emcy
+from drivers.slave.node import Cia301Node, ctl_property
 
 ERR_GENERIC = 0x01
 """Error register (0x1001) bit 0: generic error."""
@@ -47,7 +51,7 @@ class Cia402Drive(Cia301Node):
     slot (``_tables``: value, insertion order) for the kernel to apply; ``_latched`` reads
     them back as the reference's dict."""
 
-    _last_sync_ns = _ctl_property(nk.C_LAST_SYNC_NS, none=True, doc="when the last SYNC came [ns] (None: none yet)")
+    _last_sync_ns = ctl_property(nk.C_LAST_SYNC_NS, none=True, doc="when the last SYNC came [ns] (None: none yet)")
 
     def __init__(self, node_id: int, store: ObjectStore, *, realtime: bool = False, fd: bool = False,
                  compiled: bool = False):
@@ -58,8 +62,8 @@ class Cia402Drive(Cia301Node):
         super().__init__(node_id, store, realtime=realtime, fd=fd, compiled=compiled)
         self._last_sync_ns = None
         self.emcy_log: list[int] = []
-        self.store.on_write(0x6040, 0, lambda e, v: self._controlword(v))
-        self.store.on_write(0x6060, 0, self._mode_hook)
+        self.store.on_write(CONTROLWORD_INDEX, 0, lambda e, v: self._controlword(v))
+        self.store.on_write(MODES_OF_OPERATION_INDEX, 0, self._mode_hook)
 
     @property
     def _latched(self) -> dict | None:
@@ -136,18 +140,18 @@ class Cia402Drive(Cia301Node):
         (CiA 402). Leaving the torque mode while the drive produces torque is refused
         (0x08000022): the drive has no other mode to continue in."""
         if value not in (0, MODE_CST):
-            raise SdoAbortError(Abort.VALUE_RANGE, index=0x6060, subindex=0)
+            raise SdoAbortError(Abort.VALUE_RANGE, index=MODES_OF_OPERATION_INDEX, subindex=0)
         if value != MODE_CST and self.state.torque_applied:
-            raise SdoAbortError(Abort.DEVICE_STATE, index=0x6060, subindex=0)
-        self.store.set(0x6060, 0, value)
-        self.store.set(0x6061, 0, value)
+            raise SdoAbortError(Abort.DEVICE_STATE, index=MODES_OF_OPERATION_INDEX, subindex=0)
+        self.store.set(MODES_OF_OPERATION_INDEX, 0, value)
+        self.store.set(MODES_DISPLAY_INDEX, 0, value)
 
     def _apply_rpdo_values(self, values) -> None:
         for e, v in values:
             index = e.index
-            if index == 0x6040 and not e.subindex:
+            if index == CONTROLWORD_INDEX and not e.subindex:
                 self._controlword(v)
-            elif index == 0x6060 and not e.subindex:
+            elif index == MODES_OF_OPERATION_INDEX and not e.subindex:
                 try:
                     self._set_mode(v)
                 except SdoAbortError:
@@ -171,7 +175,7 @@ class Cia402Drive(Cia301Node):
             return
         if (self.state, cmd) in _HOLDING:
             return  # holding the current state (a cyclic RPDO repeats it): not a transition
-        if cmd is Command.ENABLE_OPERATION and self.store.get(0x6060) != MODE_CST:
+        if cmd is Command.ENABLE_OPERATION and self.store.get(MODES_OF_OPERATION_INDEX) != MODE_CST:
             self.counters["refused_transition"] += 1  # only cyclic synchronous torque is offered
             return
         try:
@@ -179,7 +183,7 @@ class Cia402Drive(Cia301Node):
         except ProtocolError:
             self.counters["refused_transition"] += 1
             return
-        if nxt is Ds402State.QUICK_STOP_ACTIVE and self.store.get(0x605A) <= 4:
+        if nxt is Ds402State.QUICK_STOP_ACTIVE and self.store.get(QUICK_STOP_OPTION_INDEX) <= 4:
             # quick stop option codes 0-4 end in switch on disabled (transition 12 once the
             # drive stopped: a torque drive drops its torque and closes the brake at once);
             # 5-8 stay in quick stop active until disable voltage or enable operation
@@ -187,9 +191,9 @@ class Cia402Drive(Cia301Node):
             self.on_power_state()
             nxt = Ds402State.SWITCH_ON_DISABLED
         if self.state is Ds402State.FAULT and nxt is Ds402State.SWITCH_ON_DISABLED:
-            self.store.set(0x1001, 0, 0)
-            self.store.set(0x603F, 0, 0)
-            self._pending.append(c.encode_emcy(self.node_id, EMCY_ERROR_RESET, 0))
+            self.store.set(ERROR_REGISTER_INDEX, 0, 0)
+            self.store.set(ERROR_CODE_INDEX, 0, 0)
+            self._pending.append(encode_emcy(self.node_id, EMCY_ERROR_RESET, 0))
         if nxt is Ds402State.OPERATION_ENABLED:
             self._restart_watchdogs()
         self.state = nxt
@@ -201,10 +205,10 @@ class Cia402Drive(Cia301Node):
             return
         self.state = ds402.fault(self.state)
         reg = ERR_GENERIC | (ERR_COMMUNICATION if code >> 8 == 0x81 or code >> 8 == 0x82 else 0)
-        self.store.set(0x1001, 0, reg)
-        self.store.set(0x603F, 0, code)
+        self.store.set(ERROR_REGISTER_INDEX, 0, reg)
+        self.store.set(ERROR_CODE_INDEX, 0, code)
         self.emcy_log.append(code)
-        self._pending.append(c.encode_emcy(self.node_id, code, reg))
+        self._pending.append(encode_emcy(self.node_id, code, reg))
         self.on_power_state()
         # 0x605E fault reaction: 0 = disable drive at once; 1/2 = ramp (the torque is already
         # zero in a torque drive, so both end in fault within this cycle)
@@ -213,15 +217,15 @@ class Cia402Drive(Cia301Node):
 
     def _publish_state(self) -> None:
         extra = ds402.SW_REMOTE | (ds402.SW_INTERNAL_LIMIT if self.internal_limit() else 0)
-        self.store.set(0x6041, 0, ds402.statusword(self.state, extra))
+        self.store.set(STATUSWORD_INDEX, 0, ds402.statusword(self.state, extra))
         self.on_power_state()
         self._refresh_fast()
 
     def _publish_internal_limit(self) -> None:
         """Statusword bit 11 follows :meth:`internal_limit` (called by ``sample``)."""
-        sw = self.store.get(0x6041)
+        sw = self.store.get(STATUSWORD_INDEX)
         limited = (sw | ds402.SW_INTERNAL_LIMIT) if self.internal_limit() else (sw & ~ds402.SW_INTERNAL_LIMIT)
-        self.store.set(0x6041, 0, limited)
+        self.store.set(STATUSWORD_INDEX, 0, limited)
 
     def on_nmt_state(self, state: NmtState, now_ns: int) -> None:
         if state is not NmtState.OPERATIONAL and self.state is Ds402State.OPERATION_ENABLED:
@@ -278,7 +282,7 @@ class Cia402Drive(Cia301Node):
             # SYNC loss against the SYNC watchdog time (monitored while 0x1006 is set); RPDO
             # deadline monitoring per valid RPDO against its event timer (0x1400+n sub 5)
             sync_ms = self.store.get(SYNC_WATCHDOG_INDEX)
-            if sync_ms and self.store.get(0x1006) and self._last_sync_ns is not None \
+            if sync_ms and self.store.get(CYCLE_PERIOD_INDEX) and self._last_sync_ns is not None \
                     and now_ns - self._last_sync_ns > sync_ms * 1_000_000:
                 self.fault(EMCY_SYNC_LOST, now_ns)
             else:
@@ -288,7 +292,7 @@ class Cia402Drive(Cia301Node):
                         self.fault(EMCY_RPDO_TIMEOUT, now_ns)
                         break
         if self.realtime and self._master_hb_ns is not None and self.state is Ds402State.OPERATION_ENABLED:
-            hb = self.store.get(0x1016, 1)  # the consumed heartbeat (real time only, as the watchdogs)
+            hb = self.store.get(CONSUMER_HEARTBEAT_INDEX, 1)  # the consumed heartbeat (real time only, as watchdogs)
             if hb & 0xFFFF and now_ns - self._master_hb_ns > (hb & 0xFFFF) * 1_000_000:
                 self.fault(EMCY_HEARTBEAT, now_ns)
         if self._pending:

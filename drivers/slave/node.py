@@ -18,16 +18,24 @@ from typing import Callable
 import numpy as np
 
 from drivers.errors import ProtocolError, SdoAbortError
-from drivers.protocol import codec as c
 from drivers.protocol import node_kernels as nk
-from drivers.protocol.codec import DataType, Frame, MappingEntry
 from drivers.protocol.constants import (
     COB_NMT, FUNCTION_MASK, HEARTBEAT_BASE, NODE_ID_MASK, SYNC_COUNTER_MAX, Abort, FrameKind, HeartbeatState,
     classify, sdo_rx_cob, sdo_tx_cob,
 )
-from drivers.protocol.nmt import NmtEvent, NmtState, PDO_ALLOWED, SDO_ALLOWED, nmt_transition
-from drivers.protocol.od import DUMMY_TYPES, PDO_COB_INVALID, PDO_EVENT_TIMER_SUB, ImageObjectStore, ObjectStore
+from drivers.protocol.datatypes import DataType
+from drivers.protocol.frame import Frame, fd_frame_length, fd_padded
+from drivers.protocol.nmt import (
+    PDO_ALLOWED, SDO_ALLOWED, NmtEvent, NmtState, decode_nmt, encode_heartbeat, nmt_transition,
+)
+from drivers.protocol.od import (
+    COMMUNICATION_AREA, CONSUMER_HEARTBEAT_INDEX, CYCLE_PERIOD_INDEX, DUMMY_TYPES, PDO_COB_INVALID,
+    PDO_EVENT_TIMER_SUB, PRODUCER_HEARTBEAT_INDEX, RPDO_COMM_INDEX, RPDO_MAP_INDEX, SYNC_COB_ID_INDEX,
+    SYNC_OVERFLOW_INDEX, TPDO_COMM_INDEX, TPDO_MAP_INDEX, ImageObjectStore, MappingEntry, ObjectStore,
+)
+from drivers.protocol.pdo import PdoLayout
 from drivers.protocol.sdo import SdoServer
+from drivers.protocol.sync_emcy import decode_sync, next_sync_counter
 
 REFERENCE_PATH_ENV = "HIL_REFERENCE_PATH"
 """``HIL_REFERENCE_PATH=1``: nodes and arms built without ``compiled=`` take the pure-Python
@@ -39,7 +47,7 @@ def default_compiled() -> bool:
     return os.environ.get(REFERENCE_PATH_ENV) != "1"
 
 
-def _ctl_property(field: int, none: bool = False, doc: str = "") -> property:
+def ctl_property(field: int, none: bool = False, doc: str = "") -> property:
     """A node's SYNC bookkeeping value, held in its control row (``_cyc``) so that the
     compiled SYNC answer reads and writes it in place; ``none``: -1 there is None."""
     if none:
@@ -61,7 +69,7 @@ def _ctl_property(field: int, none: bool = False, doc: str = "") -> property:
 def _tpdo_frame(cob: int, data: bytes) -> Frame:
     """A TPDO's frame: over 8 bytes (a mapping only the CAN FD profile allows) padded to
     the next valid CAN FD length, for the synchronous and the event-driven TPDOs alike."""
-    return Frame(cob & 0x7FF, data if len(data) <= 8 else c.fd_padded(data))
+    return Frame(cob & 0x7FF, data if len(data) <= 8 else fd_padded(data))
 
 
 @dataclass
@@ -71,7 +79,7 @@ class _Pdo:
     rx: bool
     dtypes: tuple[DataType, ...] = ()
     entries: tuple[MappingEntry, ...] = ()
-    layout: c.PdoLayout = c.PdoLayout(())
+    layout: PdoLayout = PdoLayout(())
     """the mapping's wire layout (built when the mapping changes)"""
     keys: tuple[tuple[int, int], ...] = ()
     """(index, sub-index) of each mapped object"""
@@ -98,10 +106,10 @@ class Cia301Node:
     of such nodes answers a SYNC in one compiled call; the reference (``compiled=False``)
     is the pure-Python path. Both give the same frames."""
 
-    sync_count = _ctl_property(nk.C_SYNC_COUNT, doc="SYNCs received")
-    _expected_sync = _ctl_property(nk.C_EXPECTED, none=True, doc="the next SYNC counter expected (None: any)")
-    _sync_phase = _ctl_property(nk.C_PHASE, doc="the SYNC counter (or count) the cyclic TPDOs go by")
-    _sync_overflow = _ctl_property(nk.C_OVERFLOW, doc="0x1019, cached: refreshed by its write hook and at boot")
+    sync_count = ctl_property(nk.C_SYNC_COUNT, doc="SYNCs received")
+    _expected_sync = ctl_property(nk.C_EXPECTED, none=True, doc="the next SYNC counter expected (None: any)")
+    _sync_phase = ctl_property(nk.C_PHASE, doc="the SYNC counter (or count) the cyclic TPDOs go by")
+    _sync_overflow = ctl_property(nk.C_OVERFLOW, doc="0x1019, cached: refreshed by its write hook and at boot")
 
     def __init__(self, node_id: int, store: ObjectStore, *, realtime: bool = False, fd: bool = False,
                  compiled: bool = False):
@@ -131,7 +139,8 @@ class Cia301Node:
         self._pdos: list[_Pdo] = []
         self._expected_sync = None
         self._rpdo_by_cob: dict[int, _Pdo] = {}
-        for base_c, base_m, rx in ((0x1400, 0x1600, True), (0x1800, 0x1A00, False)):
+        for base_c, base_m, rx in ((RPDO_COMM_INDEX, RPDO_MAP_INDEX, True),
+                                   (TPDO_COMM_INDEX, TPDO_MAP_INDEX, False)):
             for i in range(4):
                 if store.od.has_object(base_c + i):
                     self._pdos.append(_Pdo(base_c + i, base_m + i, rx))
@@ -142,12 +151,12 @@ class Cia301Node:
                 store.on_write(p.mapping, sub, self._mapping_entry_hook(p))
             store.on_write(p.comm, 1, self._cob_hook(p))
             store.on_write(p.comm, 2, self._ttype_hook(p))
-        if store.od.has_object(0x1019):
-            store.on_write(0x1019, 0, self._sync_overflow_hook)
-        if store.od.has_object(0x1005):
-            store.on_write(0x1005, 0, self._sync_cob_hook)
-        if store.od.has_object(0x1017):
-            store.on_write(0x1017, 0, self._heartbeat_time_hook)
+        if store.od.has_object(SYNC_OVERFLOW_INDEX):
+            store.on_write(SYNC_OVERFLOW_INDEX, 0, self._sync_overflow_hook)
+        if store.od.has_object(SYNC_COB_ID_INDEX):
+            store.on_write(SYNC_COB_ID_INDEX, 0, self._sync_cob_hook)
+        if store.od.has_object(PRODUCER_HEARTBEAT_INDEX):
+            store.on_write(PRODUCER_HEARTBEAT_INDEX, 0, self._heartbeat_time_hook)
         self._hb_ns = 0
         """producer heartbeat time 0x1017 in ns (0: none), cached: refreshed by its write hook and at boot"""
         self._event_tpdos: list[_Pdo] = []
@@ -172,7 +181,7 @@ class Cia301Node:
         self._last_hb_ns = now_ns
         self.on_boot(now_ns)
         self._refresh_fast()
-        return [c.encode_heartbeat(self.node_id, HeartbeatState.BOOTUP)]
+        return [encode_heartbeat(self.node_id, HeartbeatState.BOOTUP)]
 
     def on_boot(self, now_ns: int) -> None:
         """Device-specific reset (overridden)."""
@@ -226,7 +235,7 @@ class Cia301Node:
         return []
 
     def _on_nmt(self, data: bytes, now_ns: int) -> list[Frame]:
-        msg = c.decode_nmt(data)
+        msg = decode_nmt(data)
         if msg.node_id not in (0, self.node_id):
             return []
         if self.nmt is NmtState.INITIALISING:
@@ -240,7 +249,7 @@ class Cia301Node:
             self.store.reset()
             return self._boot(now_ns)
         if event is NmtEvent.RESET_COMMUNICATION:
-            self.store.reset(idx for idx in {e.index for e in self.store.od} if 0x1000 <= idx < 0x2000)
+            self.store.reset(idx for idx in {e.index for e in self.store.od} if idx in COMMUNICATION_AREA)
             return self._boot(now_ns)
         if nxt is NmtState.OPERATIONAL and self.nmt is not NmtState.OPERATIONAL:
             for p in self._event_tpdos:  # entering operational: event-driven TPDOs go out once
@@ -265,13 +274,13 @@ class Cia301Node:
 
     def _on_sync(self, data: bytes, now_ns: int) -> list[Frame]:
         overflow = self._sync_overflow
-        counter = c.decode_sync(data)
+        counter = decode_sync(data)
         if overflow and counter is None:
             self.counters["sync_without_counter"] += 1
         if counter is not None and self._expected_sync is not None and counter != self._expected_sync:
             self.counters["sync_lost"] += (counter - self._expected_sync) % (overflow or SYNC_COUNTER_MAX)
         if counter is not None:
-            self._expected_sync = c.next_sync_counter(counter, overflow or SYNC_COUNTER_MAX)
+            self._expected_sync = next_sync_counter(counter, overflow or SYNC_COUNTER_MAX)
         self.sync_count += 1
         # cyclic TPDOs of type n go out when the SYNC counter is a multiple of n (so the
         # master knows which SYNC carries them); without a counter, every n-th SYNC received
@@ -292,7 +301,7 @@ class Cia301Node:
             self.counters["rpdo_too_short"] += 1
             return []
         if len(data) > need:
-            if not (self.fd and len(data) == c.fd_frame_length(need)):  # FD: zero padding, not too long
+            if not (self.fd and len(data) == fd_frame_length(need)):  # FD: zero padding, not too long
                 self.counters["rpdo_too_long"] += 1
             data = data[:need]
         values = pdo.layout.unpack(data)
@@ -316,15 +325,15 @@ class Cia301Node:
         hb_ns = self._hb_ns
         if hb_ns and (self._last_hb_ns is None or now_ns - self._last_hb_ns >= hb_ns):
             self._last_hb_ns = now_ns
-            out.append(c.encode_heartbeat(self.node_id, self.nmt.heartbeat))
+            out.append(encode_heartbeat(self.node_id, self.nmt.heartbeat))
         if self._event_tpdos and self.nmt is NmtState.OPERATIONAL:
             out += self.event_tpdo_frames(now_ns)
         return out
 
     def _consumed_node(self) -> int | None:
-        if not self.store.od.has_object(0x1016):
+        if not self.store.od.has_object(CONSUMER_HEARTBEAT_INDEX):
             return None
-        v = self.store.get(0x1016, 1)
+        v = self.store.get(CONSUMER_HEARTBEAT_INDEX, 1)
         return (v >> 16) & 0x7F if v & 0xFFFF else None
 
     # ------------------------------------------------------------------ PDOs
@@ -398,16 +407,17 @@ class Cia301Node:
     def _refresh_pdos(self) -> None:
         """The PDOs' and the SYNC's cached settings, from the dictionary (at boot, and by the
         write hooks of the mapping, COB-ID and transmission type entries)."""
-        self._sync_cob = self.store.get(0x1005) & 0x7FF if self.store.od.has_object(0x1005) else None
-        self._sync_overflow = self.store.get(0x1019) if self.store.od.has_object(0x1019) else 0
-        self._hb_ns = self.store.get(0x1017) * 1_000_000 if self.store.od.has_object(0x1017) else 0
+        get, has = self.store.get, self.store.od.has_object
+        self._sync_cob = get(SYNC_COB_ID_INDEX) & 0x7FF if has(SYNC_COB_ID_INDEX) else None
+        self._sync_overflow = get(SYNC_OVERFLOW_INDEX) if has(SYNC_OVERFLOW_INDEX) else 0
+        self._hb_ns = get(PRODUCER_HEARTBEAT_INDEX) * 1_000_000 if has(PRODUCER_HEARTBEAT_INDEX) else 0
         self._rpdo_by_cob = {}
         for p in self._pdos:
             n = self.store.get(p.mapping, 0)
             entries = tuple(MappingEntry.from_u32(self.store.get(p.mapping, i)) for i in range(1, n + 1))
             p.entries = entries
             p.dtypes = tuple(self.store.check_mappable(e, p.rx) for e in entries)
-            p.layout = c.PdoLayout(p.dtypes)
+            p.layout = PdoLayout(p.dtypes)
             p.keys = tuple((e.index, e.subindex) for e in entries)
             p.read = self.store.reader(p.keys)
             p.last_sent = None
@@ -457,8 +467,8 @@ class Cia301Node:
 
     def _sync_overflow_hook(self, entry, value):
         # CiA 301 (0x1019): changed only while the communication cycle period 0x1006 is 0
-        if self.store.od.has_object(0x1006) and self.store.get(0x1006):
-            raise SdoAbortError(Abort.DEVICE_STATE, index=0x1019, subindex=0)
+        if self.store.od.has_object(CYCLE_PERIOD_INDEX) and self.store.get(CYCLE_PERIOD_INDEX):
+            raise SdoAbortError(Abort.DEVICE_STATE, index=SYNC_OVERFLOW_INDEX, subindex=0)
         self._sync_overflow = value  # the store takes the value after this hook
 
     def _ttype_hook(self, p: _Pdo):

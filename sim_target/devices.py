@@ -11,18 +11,25 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.protocol import codec as c
 from drivers.protocol import node_kernels as nk
-from drivers.protocol.codec import DataType, Frame
+from drivers.protocol import pdo
+from drivers.protocol.datatypes import DataType
 from drivers.protocol.ds402 import Ds402State
+from drivers.protocol.frame import Frame
 from drivers.protocol.od import (
-    HUB_POSITION_INDEX, HUB_TORQUE_INDEX, HUB_VELOCITY_INDEX, ImageObjectStore, JointParams, ObjectStore, ft_dictionary,
-    hub_dictionary, joint_dictionary,
+    CONTROLWORD_INDEX, FT_COUNTER_INDEX, FT_FORCE_INDEX, FT_STATUS_INDEX, FT_TORQUE_INDEX, HUB_POSITION_INDEX,
+    HUB_TORQUE_INDEX, HUB_VELOCITY_INDEX, MAX_TORQUE_INDEX, MODES_OF_OPERATION_INDEX, POSITION_ACTUAL_INDEX,
+    STATUSWORD_INDEX, TARGET_TORQUE_PDO_INDEX, TORQUE_ACTUAL_INDEX, TORQUE_PDO_INDEX, VELOCITY_ACTUAL_INDEX,
+    VELOCITY_PDO_INDEX, ImageObjectStore, JointParams, ObjectStore, ft_dictionary, hub_dictionary, joint_dictionary,
 )
 from drivers.slave.drive import Cia402Drive
 from drivers.slave.node import Cia301Node, default_compiled
 
 I16 = DataType.INTEGER16
+FORCE_KEYS = tuple((FT_FORCE_INDEX, k) for k in (1, 2, 3))
+"""the F/T sensor's Fx, Fy, Fz objects (index, sub-index)"""
+TORQUE_KEYS = tuple((FT_TORQUE_INDEX, k) for k in (1, 2, 3))
+"""the F/T sensor's Tx, Ty, Tz objects (index, sub-index)"""
 
 
 # ====================================================================== joint
@@ -88,7 +95,7 @@ class JointNode(Cia402Drive):
         self.io = io
         compiled = default_compiled() if compiled is None else compiled
         od = joint_dictionary(params)
-        store = ImageObjectStore(od, node_id, extra=((0x6072, 0),)) if compiled else ObjectStore(od, node_id)
+        store = ImageObjectStore(od, node_id, extra=((MAX_TORQUE_INDEX, 0),)) if compiled else ObjectStore(od, node_id)
         super().__init__(node_id, store, realtime=realtime, fd=fd, compiled=compiled)
         self.params = params
         self.period_ns = period_ns
@@ -113,14 +120,15 @@ class JointNode(Cia402Drive):
     def kernel_device(self, group_index: dict):
         """The joint's step (``nk.K_JOINT``) on its IO row, when its IO is a row of the group's array."""
         slot = self.store.slot
-        keys = {nk.J_TARGET: 0x2003, nk.J_MAX_TORQUE: 0x6072, nk.J_POS: 0x6064, nk.J_VEL: 0x606C,
-                nk.J_VEL16: 0x2001, nk.J_TAU: 0x2002, nk.J_PERMILLE: 0x6077, nk.J_STATUS: 0x6041,
-                nk.J_CW: 0x6040, nk.J_MODE: 0x6060}
+        keys = {nk.J_TARGET: TARGET_TORQUE_PDO_INDEX, nk.J_MAX_TORQUE: MAX_TORQUE_INDEX,
+                nk.J_POS: POSITION_ACTUAL_INDEX, nk.J_VEL: VELOCITY_ACTUAL_INDEX, nk.J_VEL16: VELOCITY_PDO_INDEX,
+                nk.J_TAU: TORQUE_PDO_INDEX, nk.J_PERMILLE: TORQUE_ACTUAL_INDEX, nk.J_STATUS: STATUSWORD_INDEX,
+                nk.J_CW: CONTROLWORD_INDEX, nk.J_MODE: MODES_OF_OPERATION_INDEX}
         fields = {nk.C_SLOTS + j: slot[index, 0] for j, index in keys.items()}
         fields[nk.C_IO_ROW] = self.io.index if isinstance(self.io, BoundJointIO) else -1
         consts = {nk.F_RATED: self._rated_torque, nk.F_TORQUE_SCALE: self.torque_scale,
-                  nk.F_PERMILLE_SCALE: self._permille_scale, nk.F_POSITION_SCALE: c.POSITION_SCALE,
-                  nk.F_VELOCITY_SCALE: c.VELOCITY_SCALE}
+                  nk.F_PERMILLE_SCALE: self._permille_scale, nk.F_POSITION_SCALE: pdo.POSITION_SCALE,
+                  nk.F_VELOCITY_SCALE: pdo.VELOCITY_SCALE}
         return nk.K_JOINT, fields, consts, []
 
     def apply_target(self) -> None:
@@ -128,18 +136,19 @@ class JointNode(Cia402Drive):
             self.io.tau_command = 0.0
             return
         get = self.store.get
-        limit = self._rated_torque * min(get(0x6072), 1000) / 1000.0
-        tau = c.torque_from_counts(get(0x2003), self.torque_scale)
+        limit = self._rated_torque * min(get(MAX_TORQUE_INDEX), 1000) / 1000.0
+        tau = pdo.torque_from_counts(get(TARGET_TORQUE_PDO_INDEX), self.torque_scale)
         self.io.tau_command = -limit if tau < -limit else limit if tau > limit else tau
 
     def sample(self) -> None:
         """Copy the plant's joint state into the dictionary (saturated to the object ranges)."""
         io = self.io
         # 0x6077 in CiA units: per mille of the rated torque
-        pos, vel, vel16, tau, permille = c.joint_sample_counts(io.q, io.dq, io.tau_measured, self.torque_scale,
+        pos, vel, vel16, tau, permille = pdo.joint_sample_counts(io.q, io.dq, io.tau_measured, self.torque_scale,
                                                                 self._permille_scale)
-        self.store.set_many({(0x6064, 0): pos, (0x606C, 0): vel, (0x2001, 0): vel16, (0x2002, 0): tau,
-                             (0x6077, 0): permille})
+        self.store.set_many({(POSITION_ACTUAL_INDEX, 0): pos, (VELOCITY_ACTUAL_INDEX, 0): vel,
+                             (VELOCITY_PDO_INDEX, 0): vel16, (TORQUE_PDO_INDEX, 0): tau,
+                             (TORQUE_ACTUAL_INDEX, 0): permille})
         self._publish_internal_limit()
 
 
@@ -188,20 +197,20 @@ class FtNode(Cia301Node):
     def kernel_device(self, group_index: dict):
         """The F/T step (``nk.K_WRENCH``) on its IO row, when its IO is a row of the group's array."""
         slot = self.store.slot
-        keys = [(0x2100, 1), (0x2100, 2), (0x2100, 3), (0x2101, 1), (0x2101, 2), (0x2101, 3), (0x2102, 0), (0x2103, 0)]
+        keys = [*FORCE_KEYS, *TORQUE_KEYS, (FT_STATUS_INDEX, 0), (FT_COUNTER_INDEX, 0)]
         fields = {nk.C_SLOTS + nk.W_FX + i: slot[k] for i, k in enumerate(keys)}
         fields[nk.C_IO_ROW] = self.io.index if isinstance(self.io, BoundWrenchIO) else -1
-        return nk.K_WRENCH, fields, {nk.F_FORCE_SCALE: c.FORCE_SCALE, nk.F_FT_TORQUE_SCALE: c.FT_TORQUE_SCALE}, []
+        return nk.K_WRENCH, fields, {nk.F_FORCE_SCALE: pdo.FORCE_SCALE, nk.F_FT_TORQUE_SCALE: pdo.FT_TORQUE_SCALE}, []
 
     def on_sync(self, now_ns: int) -> list[Frame]:
         self.samples = (self.samples + 1) & 0xFFFF
-        sat, (fx, fy, fz), (tx, ty, tz) = c.saturated_counts, self.io.force, self.io.torque
+        sat, (fx, fy, fz), (tx, ty, tz) = pdo.saturated_counts, self.io.force, self.io.torque
+        (kfx, kfy, kfz), (ktx, kty, ktz) = FORCE_KEYS, TORQUE_KEYS
         self.store.set_many({
-            (0x2100, 1): sat(fx, c.FORCE_SCALE, I16), (0x2100, 2): sat(fy, c.FORCE_SCALE, I16),
-            (0x2100, 3): sat(fz, c.FORCE_SCALE, I16),
-            (0x2101, 1): sat(tx, c.FT_TORQUE_SCALE, I16), (0x2101, 2): sat(ty, c.FT_TORQUE_SCALE, I16),
-            (0x2101, 3): sat(tz, c.FT_TORQUE_SCALE, I16),
-            (0x2102, 0): self.io.status, (0x2103, 0): self.samples})
+            kfx: sat(fx, pdo.FORCE_SCALE, I16), kfy: sat(fy, pdo.FORCE_SCALE, I16), kfz: sat(fz, pdo.FORCE_SCALE, I16),
+            ktx: sat(tx, pdo.FT_TORQUE_SCALE, I16), kty: sat(ty, pdo.FT_TORQUE_SCALE, I16),
+            ktz: sat(tz, pdo.FT_TORQUE_SCALE, I16),
+            (FT_STATUS_INDEX, 0): self.io.status, (FT_COUNTER_INDEX, 0): self.samples})
         return []
 
 
@@ -235,16 +244,16 @@ class HubNode(Cia301Node):
         slot, copies = self.store.slot, []
         for k, j in enumerate(self.joints, 1):
             js = j.store.slot
-            copies += [(slot[HUB_POSITION_INDEX, k], group_index[j], js[0x6064, 0]),
-                       (slot[HUB_VELOCITY_INDEX, k], group_index[j], js[0x2001, 0]),
-                       (slot[HUB_TORQUE_INDEX, k], group_index[j], js[0x2002, 0])]
+            copies += [(slot[HUB_POSITION_INDEX, k], group_index[j], js[POSITION_ACTUAL_INDEX, 0]),
+                       (slot[HUB_VELOCITY_INDEX, k], group_index[j], js[VELOCITY_PDO_INDEX, 0]),
+                       (slot[HUB_TORQUE_INDEX, k], group_index[j], js[TORQUE_PDO_INDEX, 0])]
         return nk.K_HUB, {}, {}, copies
 
     def on_sync(self, now_ns: int) -> list[Frame]:
         store = self.store
         for k, j in enumerate(self.joints, 1):  # the backplane: the values the joint sampled at this SYNC
             js = j.store
-            store.set(HUB_POSITION_INDEX, k, js.get(0x6064))
-            store.set(HUB_VELOCITY_INDEX, k, js.get(0x2001))
-            store.set(HUB_TORQUE_INDEX, k, js.get(0x2002))
+            store.set(HUB_POSITION_INDEX, k, js.get(POSITION_ACTUAL_INDEX))
+            store.set(HUB_VELOCITY_INDEX, k, js.get(VELOCITY_PDO_INDEX))
+            store.set(HUB_TORQUE_INDEX, k, js.get(TORQUE_PDO_INDEX))
         return []

@@ -79,7 +79,7 @@ def _current_step(P, i, tau_cmd, dq, tau_out, meas_out):
 
 
 @njit(cache=True)
-def _drive_substep(P, i, z, tau_cmd, dq, h, friction, tau_out, meas_out):
+def drive_substep(P, i, z, tau_cmd, dq, h, friction, tau_out, meas_out):
     """Current loop, friction and the implicit damping's explicit share in one pass: the
     joint torque for the rigid body [N m] and the measured current-derived torque."""
     for j in range(i.size):
@@ -209,7 +209,7 @@ class DriveTrain:
     def warm(self, n: int) -> None:
         """Compile (or load from the cache) the kernels without touching this drive's state."""
         i, z, P = self.i.copy(), self.z.copy(), self.P.copy()
-        _drive_substep(P, i, z, np.zeros(n), np.zeros(n), 1e-4, self.has_friction, np.empty(n), np.empty(n))
+        drive_substep(P, i, z, np.zeros(n), np.zeros(n), 1e-4, self.has_friction, np.empty(n), np.empty(n))
         _current_step(P, i, np.zeros(n), np.zeros(n), np.empty(n), np.empty(n))
         _limited(P, np.zeros(n), np.zeros(n), np.empty(n, dtype=np.bool_))
         self.friction_torque(np.zeros(n))
@@ -218,11 +218,11 @@ class DriveTrain:
                 meas_out: np.ndarray) -> None:
         """One plant substep of the whole drive train: ``tau_out`` = motor torque at the joint
         - explicit friction - c dq (the plant adds c dq_new implicitly), ``meas_out`` = the
-        current-derived torque [N m]. (The plant's loop calls ``_drive_substep`` directly
+        current-derived torque [N m]. (The plant's loop calls ``drive_substep`` directly
         with the same arguments.)"""
         if h != self._h:
             self._prepare(h)
-        _drive_substep(self.P, self.i, self.z, tau_cmd, dq, h, self.has_friction, tau_out, meas_out)
+        drive_substep(self.P, self.i, self.z, tau_cmd, dq, h, self.has_friction, tau_out, meas_out)
 
     def limited(self, tau_cmd: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """Joints whose commanded torque exceeds what the drive can deliver now: a current
