@@ -346,13 +346,13 @@ def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False, fd: boo
         raise BusError(f"cannot open bus {spec}: {exc}{hint}") from exc
 
 
-def to_message(frame, fd: bool = False) -> can.Message:
-    """A codec Frame as a python-can message (11-bit id, data frame); ``fd``: a CAN FD
-    frame with bit-rate switch (the FD profile sends every frame so)."""
-    if fd:
-        return can.Message(arbitration_id=frame.cob_id, data=frame.data, is_extended_id=False, is_fd=True,
-                           bitrate_switch=True)
-    return can.Message(arbitration_id=frame.cob_id, data=frame.data, is_extended_id=False)
+def to_message(frame, fd: bool = False, *, timestamp: float = 0.0, channel=None, is_rx: bool = True) -> can.Message:
+    """A codec Frame as a python-can message (11-bit id, data frame): the one place a frame
+    becomes one. ``fd``: a CAN FD frame with bit-rate switch (the FD profile sends every
+    frame so); ``timestamp`` [s], ``channel`` and ``is_rx`` as python-can has them (its
+    defaults: 0.0, none, received)."""
+    return can.Message(timestamp=timestamp, arbitration_id=frame.cob_id, data=frame.data, is_extended_id=False,
+                       channel=channel, is_rx=is_rx, is_fd=fd, bitrate_switch=fd)
 
 
 def profile_mismatch(msg: can.Message, fd: bool) -> str | None:

@@ -22,6 +22,8 @@ from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 import logformat as lf
+from drivers.bus import to_message
+from drivers.protocol.frame import Frame
 
 WRITERS = {"candump": (can.CanutilsLogWriter, ".log"), "asc": (can.ASCWriter, ".asc"),
            "blf": (can.BLFWriter, ".blf"), "trc": (can.TRCWriter, ".trc")}
@@ -70,9 +72,8 @@ def read_frames(path: str | Path) -> tuple[list[can.Message], dict[str, dict[str
 def _message(m: dict, t0_ns: int, path: Path, i: int, fd: bool = False) -> can.Message:
     try:
         data = bytes.fromhex(m["data"])
-        return can.Message(timestamp=(t0_ns + int(m["timestamp_ns"])) * 1e-9, arbitration_id=int(m["id"]),
-                           is_extended_id=False, dlc=len(data), data=data, is_rx=m["direction"] != "tx",
-                           is_fd=fd, bitrate_switch=fd)
+        return to_message(Frame(int(m["id"]), data), fd, timestamp=(t0_ns + int(m["timestamp_ns"])) * 1e-9,
+                          is_rx=m["direction"] != "tx")
     except (KeyError, ValueError, TypeError) as exc:
         raise ExportError(f"export: {path}: /can/frames message {i} is malformed ({type(exc).__name__}: {exc}); "
                           f"expected id, data (hex), timestamp_ns and direction") from None

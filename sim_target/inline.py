@@ -22,7 +22,7 @@ from typing import Callable
 
 import can
 
-from drivers.bus import profile_mismatch
+from drivers.bus import profile_mismatch, to_message
 from drivers.protocol.constants import COB_SYNC
 from sim_target.arm import SimArm
 
@@ -46,15 +46,9 @@ class InlineSimBus(can.BusABC):
         self._queue(arm.power_on(clock()))
 
     def _queue(self, frames) -> None:
-        rx = self._rx
-        if self.arm.fd:  # the CAN FD profile: every frame an FD frame with bit-rate switch
-            for f in frames:
-                rx.append(can.Message(arbitration_id=f.cob_id, data=f.data, is_extended_id=False, is_rx=True,
-                                      channel=self.channel_info, is_fd=True, bitrate_switch=True))
-        else:
-            for f in frames:
-                rx.append(can.Message(arbitration_id=f.cob_id, data=f.data, is_extended_id=False, is_rx=True,
-                                      channel=self.channel_info))
+        rx, fd, channel = self._rx, self.arm.fd, self.channel_info  # CAN FD profile: every frame FD, with BRS
+        for f in frames:
+            rx.append(to_message(f, fd, channel=channel))
         self.frames_out += len(frames)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:

@@ -27,6 +27,7 @@ from numba import njit, types
 
 from drivers.protocol import pdo
 from drivers.protocol.datatypes import DataType
+from drivers.protocol.frame import fd_padded
 
 ROW = 65
 """bytes per received event: the slot (one byte), then up to 64 data bytes (CAN FD)"""
@@ -219,21 +220,31 @@ def entry_point(kernel):
 
 # --------------------------------------------------------------------------- the cache holds this layout
 
-def _decodes_the_codecs_bytes() -> bool:
-    """Whether the loaded :func:`decode_tpdos` reads the codec's bytes of one joint's TPDO1 and
-    TPDO2 and the F/T TPDOs to the counts they were packed from (scales 1). Its offsets are
-    compiled in: a cache compiled before the dictionary's mappings changed would not."""
-    frames = ((0, pdo.JOINT_TPDO1.struct.pack(123_456, -321, 77)), (1, pdo.FT_TPDO1.struct.pack(11, -22, 33, 5)),
-              (2, pdo.FT_TPDO2.struct.pack(-44, 55, -66, 7)), (4, pdo.JOINT_TPDO2.struct.pack(0x1237, 0, 10)))
+def _decoded(frames) -> tuple[list[float], list[int]]:
+    """State and statuswords :func:`decode_tpdos` makes of ``frames`` ((slot, data), two
+    joints, every scale 1: the counts)."""
     raw = np.zeros(EVENTS * ROW, np.uint8)
     for e, (slot, data) in enumerate(frames):
         raw[e * ROW] = slot
         raw[e * ROW + 1:e * ROW + 1 + len(data)] = np.frombuffer(data, np.uint8)
-    state, statuswords = np.zeros(9), np.zeros(1, np.int64)
-    params = np.array([1.0, np.inf, 1.0, 1.0, 1.0, 1.0])
-    decode_tpdos(raw, len(frames) * ROW, 0, params, state, np.full(awaited_slots(1), -1, np.int64), statuswords,
+    state, statuswords = np.zeros(3 * 2 + 6), np.zeros(2, np.int64)
+    params = np.array([1.0, 1.0, np.inf, np.inf, 1.0, 1.0, 1.0, 1.0])
+    decode_tpdos(raw, len(frames) * ROW, 0, params, state, np.full(awaited_slots(2), -1, np.int64), statuswords,
                  np.zeros(EVENTS, np.int64))
-    return state.tolist() == [123_456, -321, 77, 11, -22, 33, -44, 55, -66] and statuswords[0] == 0x1237
+    return state.tolist(), statuswords.tolist()
+
+
+def _decodes_the_codecs_bytes() -> bool:
+    """Whether the loaded :func:`decode_tpdos` reads the codec's bytes (a joint's TPDO1 and
+    TPDO2, the F/T TPDOs, the arm hub's TPDO) to the counts they were packed from. Its
+    offsets are compiled in: a cache compiled before the dictionary's mappings changed
+    would not (the on-disk cache is keyed by this file's text only)."""
+    cyclic = _decoded(((0, pdo.JOINT_TPDO1.struct.pack(123_456, -321, 77)),
+                       (2, pdo.FT_TPDO1.struct.pack(11, -22, 33, 5)), (3, pdo.FT_TPDO2.struct.pack(-44, 55, -66, 7)),
+                       (5, pdo.JOINT_TPDO2.struct.pack(0x1237, 0, 10))))
+    hub = _decoded(((4, fd_padded(pdo.arm_tpdo_layout(2).struct.pack(-7, 8, -9, 10, -11, 12))),))
+    return (cyclic == ([123_456, 0, -321, 0, 77, 0, 11, -22, 33, -44, 55, -66], [0x1237, 0])
+            and hub == ([-7, 10, 8, -11, -9, 12] + [0] * 6, [0, 0]))
 
 
 if not _decodes_the_codecs_bytes():
