@@ -195,11 +195,6 @@ class CycleBudget:
         return load_fraction(self.bits_worst_cycle, self.period_ns, self.bitrate_bps)
 
     @property
-    def wire_time_ns(self) -> int:
-        """Time the busiest cycle's frames take on the wire, worst-case stuffing."""
-        return int(self.bits_worst_cycle * 1_000_000_000 // self.bitrate_bps)
-
-    @property
     def level(self) -> BudgetLevel:
         if self.load_worst > REFUSE_FRACTION:
             return BudgetLevel.REFUSE
