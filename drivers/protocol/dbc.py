@@ -38,8 +38,10 @@ from drivers.protocol.constants import (
     heartbeat_cob, rpdo_cob, tpdo_cob,
 )
 from drivers.protocol.od import (
-    DUMMY_TYPES, HUB_JOINT_IDS_INDEX, MODE_CST, PDO_COB_INVALID, TORQUE_SCALE_INDEX, Entry, MappingEntry,
-    ObjectDictionary,
+    CONTROLWORD_INDEX, DUMMY_TYPES, HUB_JOINT_IDS_INDEX, MODE_CST, MODES_DISPLAY_INDEX, MODES_OF_OPERATION_INDEX,
+    PDO_COB_INVALID, POSITION_ACTUAL_INDEX, RATED_TORQUE_INDEX, RPDO_COMM_INDEX, RPDO_MAP_INDEX,
+    TARGET_TORQUE_PDO_INDEX, TORQUE_PDO_INDEX, TORQUE_SCALE_INDEX, TPDO_COMM_INDEX, TPDO_MAP_INDEX,
+    VELOCITY_PDO_INDEX, Entry, MappingEntry, ObjectDictionary,
 )
 
 DBC_DIR = Path(__file__).resolve().parents[1] / "dbc"
@@ -81,7 +83,7 @@ def scale_and_unit(entry: Entry, od: ObjectDictionary) -> tuple[float, str]:
     if unit == "torque scale":
         return od.entry(TORQUE_SCALE_INDEX, 0).default / 1e6, "N m"
     if unit == "per mille of rated torque":
-        return od.entry(0x6076, 0).default / 1e6, "N m"  # 0x6076 [mN m] / 1000 per count
+        return od.entry(RATED_TORQUE_INDEX, 0).default / 1e6, "N m"  # 0x6076 [mN m] / 1000 per count
     if unit:
         raise ValueError(f"{od.device} 0x{entry.index:04X}:{entry.subindex:02X} '{entry.name}': "
                          f"unit {unit!r} has no SI scale for a DBC (known: urad, mrad/s, 0.01 N, "
@@ -97,8 +99,8 @@ def _raw_range(dtype: DataType) -> tuple[int, int]:
 
 
 CHOICES = {
-    (0x6061, 0): {0: "NoMode", MODE_CST: "CyclicSynchronousTorque"},
-    (0x6060, 0): {0: "NoMode", MODE_CST: "CyclicSynchronousTorque"},
+    (MODES_DISPLAY_INDEX, 0): {0: "NoMode", MODE_CST: "CyclicSynchronousTorque"},
+    (MODES_OF_OPERATION_INDEX, 0): {0: "NoMode", MODE_CST: "CyclicSynchronousTorque"},
 }
 
 
@@ -137,7 +139,7 @@ def pdo_messages(node: BusNode) -> list[Message]:
     """One message per valid PDO of the node's power-on mapping."""
     od = node.od
     out = []
-    for base_c, base_m, rx in ((0x1400, 0x1600, True), (0x1800, 0x1A00, False)):
+    for base_c, base_m, rx in ((RPDO_COMM_INDEX, RPDO_MAP_INDEX, True), (TPDO_COMM_INDEX, TPDO_MAP_INDEX, False)):
         for i in range(4):
             if not od.has_object(base_c + i):
                 continue
@@ -205,14 +207,15 @@ def packed_rpdo_messages(nodes: Sequence[BusNode]) -> list[Message]:
     torques per frame at each joint's torque scale, mapped by the master at bring-up."""
     joints = [n for n in nodes if n.od.device == "joint"]
     out = []
+    per, slot = pdo.PACKED_MAX_JOINTS, pdo.PACKED_TORQUE.size
     for f, cob in enumerate(PACKED_RPDO_COB_IDS):
-        group = joints[4 * f: 4 * f + 4]
+        group = joints[per * f: per * f + per]
         if not group:
             break
-        sigs = [_signal(f"TargetTorque{n.name}", 16 * k, n.od.entry(0x2003, 0), n.od, [n.name],
-                        comment=f"0x2003 Target torque (PDO) of node {n.node_id}")
+        sigs = [_signal(f"TargetTorque{n.name}", 8 * slot * k, n.od.entry(TARGET_TORQUE_PDO_INDEX, 0), n.od,
+                        [n.name], comment=f"0x2003 Target torque (PDO) of node {n.node_id}")
                 for k, n in enumerate(group)]
-        out.append(Message(cob, f"PackedTorque{f + 1}", 2 * len(group), sigs, senders=[MASTER],
+        out.append(Message(cob, f"PackedTorque{f + 1}", slot * len(group), sigs, senders=[MASTER],
                            comment="packed torque RPDO (only with bus.packed_rpdo: true), transmission type 1"))
     return out
 
@@ -222,12 +225,15 @@ def fd_arm_rpdo_message(nodes: Sequence[BusNode]) -> Message:
     target torque at its torque scale, 4 bytes each, padded to a valid FD length; each
     joint maps its slot into its RPDO1 at bring-up (32-bit dummies for the others)."""
     joints = [n for n in nodes if n.od.device == "joint"]
+    slot = pdo.JOINT_RPDO1  # each joint's slot: its RPDO1's layout
+    cw_at, target_at = (8 * o for o in slot.offsets)
     sigs = []
     for k, n in enumerate(joints):
-        sigs.append(_signal(f"Controlword{n.name}", 32 * k, n.od.entry(0x6040, 0), n.od, [n.name],
+        at = 8 * slot.size * k
+        sigs.append(_signal(f"Controlword{n.name}", at + cw_at, n.od.entry(CONTROLWORD_INDEX, 0), n.od, [n.name],
                             comment=f"0x6040 Controlword of node {n.node_id}"))
-        sigs.append(_signal(f"TargetTorque{n.name}", 32 * k + 16, n.od.entry(0x2003, 0), n.od, [n.name],
-                            comment=f"0x2003 Target torque (PDO) of node {n.node_id}"))
+        sigs.append(_signal(f"TargetTorque{n.name}", at + target_at, n.od.entry(TARGET_TORQUE_PDO_INDEX, 0), n.od,
+                            [n.name], comment=f"0x2003 Target torque (PDO) of node {n.node_id}"))
     return Message(FD_ARM_RPDO_COB_ID, "ArmRpdoFD", pdo.fd_arm_rpdo_length(len(joints)), sigs, senders=[MASTER],
                    is_fd=True, comment="CAN FD arm RPDO (bus.fd: true): every joint's controlword and target torque, "
                                        "transmission type 1; mapped into each joint's RPDO1")
@@ -247,13 +253,16 @@ def fd_arm_tpdo_message(nodes: Sequence[BusNode]) -> Message | None:
     if sorted(carried) != sorted(joints):
         raise ValueError(f"DBC: the arm hub {hub.node_id} carries joints {carried}, the bus has {sorted(joints)}")
     sigs = []
+    tpdo1 = pdo.JOINT_TPDO1  # each joint's slot: its TPDO1's layout
+    fields = tuple(zip(("Position", "Velocity", "Torque"),
+                       (POSITION_ACTUAL_INDEX, VELOCITY_PDO_INDEX, TORQUE_PDO_INDEX), (8 * o for o in tpdo1.offsets)))
     for k, nid in enumerate(carried):
         j = joints[nid]
-        for what, index, start in (("Position", 0x6064, 0), ("Velocity", 0x2001, 32), ("Torque", 0x2002, 48)):
+        for what, index, start in fields:
             e = j.od.entry(index, 0)
-            sigs.append(_signal(f"{what}{j.name}", 64 * k + start, e, j.od, [MASTER],
+            sigs.append(_signal(f"{what}{j.name}", 8 * tpdo1.size * k + start, e, j.od, [MASTER],
                                 comment=f"0x{index:04X} {e.name} of node {nid}, as its TPDO1 carries it"))
-    cob = hub.od.entry(0x1800, 1).default_for(hub.node_id)
+    cob = hub.od.entry(TPDO_COMM_INDEX, 1).default_for(hub.node_id)
     return Message(cob & 0x7FF, f"{hub.name}_ArmTpdoFD", pdo.fd_arm_tpdo_length(len(carried)), sigs,
                    senders=[hub.name], is_fd=True,
                    comment=f"CAN FD arm TPDO (bus.fd_arm_tpdo): TPDO1 of the arm hub, node {hub.node_id}, every "

@@ -10,7 +10,9 @@ import sys
 from pathlib import Path
 
 from drivers.protocol.od import (
-    DUMMY_TYPES, Entry, NodeRelative, ObjectDictionary, ObjectType, ft_dictionary, hub_dictionary, joint_dictionary,
+    DEVICE_NAME_INDEX, DEVICE_TYPE_INDEX, DUMMY_TYPES, ERROR_REGISTER_INDEX, IDENTITY_INDEX, MANUFACTURER_AREA,
+    RPDO_COMM_INDEX, RPDO_MAP_INDEX, TPDO_COMM_INDEX, TPDO_MAP_INDEX, Entry, NodeRelative, ObjectDictionary,
+    ObjectType, ft_dictionary, hub_dictionary, joint_dictionary,
 )
 
 EDS_DIR = Path(__file__).resolve().parents[1] / "eds"
@@ -18,7 +20,7 @@ EDS_DIR = Path(__file__).resolve().parents[1] / "eds"
 EDS_FILES = {"lwa3_joint.eds": joint_dictionary, "ft_sensor.eds": ft_dictionary,
              "lwa3_fd_hub.eds": hub_dictionary}
 """the shipped files and their dictionaries (the CAN FD arm hub's for the lwa3's joints 1..7)"""
-MANDATORY = (0x1000, 0x1001, 0x1018)
+MANDATORY = (DEVICE_TYPE_INDEX, ERROR_REGISTER_INDEX, IDENTITY_INDEX)
 
 
 def _fmt_default(e: Entry) -> str:
@@ -46,10 +48,10 @@ def _entry_lines(section: str, e: Entry) -> list[str]:
 
 
 def generate_eds(od: ObjectDictionary, file_name: str) -> str:
-    ident = {e.subindex: e.default for e in od if e.index == 0x1018}
-    name_entry = next(e for e in od if e.index == 0x1008)
-    n_rpdo = sum(1 for o in od.objects if 0x1400 <= o.index < 0x1600)
-    n_tpdo = sum(1 for o in od.objects if 0x1800 <= o.index < 0x1A00)
+    ident = {e.subindex: e.default for e in od if e.index == IDENTITY_INDEX}
+    name_entry = next(e for e in od if e.index == DEVICE_NAME_INDEX)
+    n_rpdo = sum(1 for o in od.objects if RPDO_COMM_INDEX <= o.index < RPDO_MAP_INDEX)
+    n_tpdo = sum(1 for o in od.objects if TPDO_COMM_INDEX <= o.index < TPDO_MAP_INDEX)
     out = [
         "[FileInfo]", f"FileName={file_name}", "FileVersion=1", "FileRevision=1", "EDSVersion=4.0",
         f"Description={name_entry.default} (lwa3-hil simulated device, generated from drivers/protocol/od.py)",
@@ -69,8 +71,8 @@ def generate_eds(od: ObjectDictionary, file_name: str) -> str:
     groups = {
         "MandatoryObjects": [o for o in od.objects if o.index in MANDATORY],
         "OptionalObjects": [o for o in od.objects if o.index not in MANDATORY
-                            and not 0x2000 <= o.index < 0x6000],
-        "ManufacturerObjects": [o for o in od.objects if 0x2000 <= o.index < 0x6000],
+                            and o.index not in MANUFACTURER_AREA],
+        "ManufacturerObjects": [o for o in od.objects if o.index in MANUFACTURER_AREA],
     }
     for group, objs in groups.items():
         out += [f"[{group}]", f"SupportedObjects={len(objs)}"]

@@ -148,6 +148,8 @@ IDENTITY_INDEX = 0x1018
 SYNC_OVERFLOW_INDEX = 0x1019
 COMMUNICATION_AREA = range(0x1000, 0x2000)
 """the indices a reset communication reloads (CiA 301)"""
+MANUFACTURER_AREA = range(0x2000, 0x6000)
+"""the manufacturer-specific profile area (CiA 301)"""
 RPDO_COMM_INDEX, RPDO_MAP_INDEX, TPDO_COMM_INDEX, TPDO_MAP_INDEX = 0x1400, 0x1600, 0x1800, 0x1A00
 """the first PDO communication and mapping parameters; PDO n (1..) is the base + n - 1"""
 
