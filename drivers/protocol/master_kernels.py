@@ -234,7 +234,7 @@ def _decoded(frames) -> tuple[list[float], list[int]]:
     return state.tolist(), statuswords.tolist()
 
 
-def _decodes_the_codecs_bytes() -> bool:
+def decodes_the_codecs_bytes() -> bool:
     """Whether the loaded :func:`decode_tpdos` reads the codec's bytes (a joint's TPDO1 and
     TPDO2, the F/T TPDOs, the arm hub's TPDO) to the counts they were packed from. Its
     offsets are compiled in: a cache compiled before the dictionary's mappings changed
@@ -247,8 +247,8 @@ def _decodes_the_codecs_bytes() -> bool:
             and hub == ([-7, 10, 8, -11, -9, 12] + [0] * 6, [0, 0]))
 
 
-if not _decodes_the_codecs_bytes():
+if not decodes_the_codecs_bytes():
     decode_tpdos.recompile()  # the on-disk cache was compiled for other offsets
-    if not _decodes_the_codecs_bytes():
+    if not decodes_the_codecs_bytes():
         raise RuntimeError("master kernels: decode_tpdos does not read the codec's PDO layouts "
                            "(drivers.protocol.pdo); adapt drivers/protocol/master_kernels.py")

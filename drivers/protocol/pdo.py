@@ -65,6 +65,7 @@ class PdoLayout:
         self.offsets = tuple(offsets)
         """each mapped value's first byte [bytes from the frame's start]"""
         self._bool = tuple(i for i, dt in enumerate(self.dtypes) if dt is DataType.BOOLEAN)
+
     def pack(self, values: Sequence[int]) -> bytes:
         try:
             data = self.struct.pack(*values)
@@ -133,6 +134,9 @@ PACKED_TORQUE = PdoLayout([_JOINT_OD.entry(TARGET_TORQUE_PDO_INDEX, 0).dtype])
 PACKED_MAX_JOINTS = 8 // PACKED_TORQUE.size
 """joints per packed RPDO (a classic frame's 8 bytes)"""
 
+_ARM_TPDO: dict[int, PdoLayout] = {}
+"""the arm TPDO's layout by joint count"""
+
 
 def arm_tpdo_layout(n_joints: int) -> PdoLayout:
     """The CAN FD arm TPDO's layout (unpadded) for ``n_joints``: the hub's TPDO1 mapping
@@ -148,8 +152,6 @@ def arm_tpdo_layout(n_joints: int) -> PdoLayout:
     return st
 
 
-_ARM_TPDO: dict[int, PdoLayout] = {}
-"""the arm TPDO's layout by joint count"""
 _ARM_TPDO_JOINT = mapped_layout(hub_dictionary((1,)), hub_tpdo_map(1),
                                 ((HUB_POSITION_INDEX, 1), (HUB_VELOCITY_INDEX, 1), (HUB_TORQUE_INDEX, 1)))
 if _ARM_TPDO_JOINT.dtypes != JOINT_TPDO1.dtypes:
@@ -160,8 +162,6 @@ if _ARM_TPDO_JOINT.dtypes != JOINT_TPDO1.dtypes:
 
 # --------------------------------------------------------------------------- scales
 
-# --------------------------------------------------------------------------- PDO scaling
-
 POSITION_SCALE = 1e-6
 """rad per count of the joint TPDO1 position (INT32 at 1 urad)."""
 VELOCITY_SCALE = 1e-3
@@ -170,6 +170,7 @@ FORCE_SCALE = 0.01
 """N per count of the F/T TPDO1 force components (INT16 at 0.01 N)."""
 FT_TORQUE_SCALE = 0.001
 """N m per count of the F/T TPDO2 torque components (INT16 at 0.001 N m)."""
+
 
 def position_from_counts(count: int) -> float:
     """Joint position [rad] of a count at 1 urad (TPDO1, and 0x6064/0x607D over SDO)."""
@@ -218,7 +219,6 @@ def joint_sample_counts(q: float, dq: float, tau: float, torque_scale: float,
 
 
 # --------------------------------------------------------------------------- decoded values
-
 
 @dataclass(frozen=True)
 class JointFeedback:
