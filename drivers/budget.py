@@ -36,7 +36,8 @@ import enum
 from dataclasses import dataclass
 from typing import Iterable
 
-from drivers.protocol.codec import FD_DATA_LENGTHS, fd_arm_rpdo_length, fd_arm_tpdo_length, fd_frame_length
+from drivers.protocol.frame import FD_DATA_LENGTHS, fd_frame_length
+from drivers.protocol.pdo import fd_arm_rpdo_length, fd_arm_tpdo_length
 from drivers.protocol.constants import BITRATE_BPS, DATA_BITRATE_BPS
 
 WARN_FRACTION = 0.70
@@ -192,11 +193,6 @@ class CycleBudget:
     @property
     def load_worst_cycle(self) -> float:
         return load_fraction(self.bits_worst_cycle, self.period_ns, self.bitrate_bps)
-
-    @property
-    def wire_time_ns(self) -> int:
-        """Time the busiest cycle's frames take on the wire, worst-case stuffing."""
-        return int(self.bits_worst_cycle * 1_000_000_000 // self.bitrate_bps)
 
     @property
     def level(self) -> BudgetLevel:

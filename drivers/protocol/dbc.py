@@ -31,19 +31,22 @@ from cantools.database.can.formats.dbc.dbc_attribute import DbcAttribute
 from cantools.database.can.formats.dbc.dbc_attribute_definition import DbcAttributeDefinition
 from cantools.database.conversion import BaseConversion
 
-from drivers.protocol import codec as c
-from drivers.protocol.codec import DataType, MappingEntry
+from drivers.protocol import pdo
+from drivers.protocol.datatypes import DataType
 from drivers.protocol.constants import (
     COB_NMT, COB_SYNC, FD_ARM_RPDO_COB_ID, MASTER_NODE_ID, PACKED_RPDO_COB_IDS, HeartbeatState, emcy_cob,
     heartbeat_cob, rpdo_cob, tpdo_cob,
 )
-from drivers.protocol.od import DUMMY_TYPES, HUB_JOINT_IDS_INDEX, MODE_CST, PDO_COB_INVALID, Entry, ObjectDictionary
+from drivers.protocol.od import (
+    CONTROLWORD_INDEX, DUMMY_TYPES, HUB_JOINT_IDS_INDEX, MODE_CST, MODES_DISPLAY_INDEX, MODES_OF_OPERATION_INDEX,
+    PDO_COB_INVALID, POSITION_ACTUAL_INDEX, RATED_TORQUE_INDEX, RPDO_COMM_INDEX, RPDO_MAP_INDEX,
+    TARGET_TORQUE_PDO_INDEX, TORQUE_PDO_INDEX, TORQUE_SCALE_INDEX, TPDO_COMM_INDEX, TPDO_MAP_INDEX,
+    VELOCITY_PDO_INDEX, Entry, MappingEntry, ObjectDictionary,
+)
 
 DBC_DIR = Path(__file__).resolve().parents[1] / "dbc"
 """Where the shipped DBC files live (``drivers/dbc/``, beside ``drivers/eds/``)."""
 MASTER = "Master"
-TORQUE_SCALE_INDEX = 0x2000
-"""The joint's torque PDO scale [uN m per count]: its default is the node's own scale."""
 
 
 @dataclass(frozen=True)
@@ -70,17 +73,17 @@ def scale_and_unit(entry: Entry, od: ObjectDictionary) -> tuple[float, str]:
     PDO scales (the one place they are defined)."""
     unit = entry.unit
     if unit == "urad":
-        return c.POSITION_SCALE, "rad"
+        return pdo.POSITION_SCALE, "rad"
     if unit == "mrad/s":
-        return c.VELOCITY_SCALE, "rad/s"
+        return pdo.VELOCITY_SCALE, "rad/s"
     if unit == "0.01 N":
-        return c.FORCE_SCALE, "N"
+        return pdo.FORCE_SCALE, "N"
     if unit == "0.001 N m":
-        return c.FT_TORQUE_SCALE, "N m"
+        return pdo.FT_TORQUE_SCALE, "N m"
     if unit == "torque scale":
         return od.entry(TORQUE_SCALE_INDEX, 0).default / 1e6, "N m"
     if unit == "per mille of rated torque":
-        return od.entry(0x6076, 0).default / 1e6, "N m"  # 0x6076 [mN m] / 1000 per count
+        return od.entry(RATED_TORQUE_INDEX, 0).default / 1e6, "N m"  # 0x6076 [mN m] / 1000 per count
     if unit:
         raise ValueError(f"{od.device} 0x{entry.index:04X}:{entry.subindex:02X} '{entry.name}': "
                          f"unit {unit!r} has no SI scale for a DBC (known: urad, mrad/s, 0.01 N, "
@@ -96,8 +99,8 @@ def _raw_range(dtype: DataType) -> tuple[int, int]:
 
 
 CHOICES = {
-    (0x6061, 0): {0: "NoMode", MODE_CST: "CyclicSynchronousTorque"},
-    (0x6060, 0): {0: "NoMode", MODE_CST: "CyclicSynchronousTorque"},
+    (MODES_DISPLAY_INDEX, 0): {0: "NoMode", MODE_CST: "CyclicSynchronousTorque"},
+    (MODES_OF_OPERATION_INDEX, 0): {0: "NoMode", MODE_CST: "CyclicSynchronousTorque"},
 }
 
 
@@ -136,7 +139,7 @@ def pdo_messages(node: BusNode) -> list[Message]:
     """One message per valid PDO of the node's power-on mapping."""
     od = node.od
     out = []
-    for base_c, base_m, rx in ((0x1400, 0x1600, True), (0x1800, 0x1A00, False)):
+    for base_c, base_m, rx in ((RPDO_COMM_INDEX, RPDO_MAP_INDEX, True), (TPDO_COMM_INDEX, TPDO_MAP_INDEX, False)):
         for i in range(4):
             if not od.has_object(base_c + i):
                 continue
@@ -204,14 +207,15 @@ def packed_rpdo_messages(nodes: Sequence[BusNode]) -> list[Message]:
     torques per frame at each joint's torque scale, mapped by the master at bring-up."""
     joints = [n for n in nodes if n.od.device == "joint"]
     out = []
+    per, slot = pdo.PACKED_MAX_JOINTS, pdo.PACKED_TORQUE.size
     for f, cob in enumerate(PACKED_RPDO_COB_IDS):
-        group = joints[4 * f: 4 * f + 4]
+        group = joints[per * f: per * f + per]
         if not group:
             break
-        sigs = [_signal(f"TargetTorque{n.name}", 16 * k, n.od.entry(0x2003, 0), n.od, [n.name],
-                        comment=f"0x2003 Target torque (PDO) of node {n.node_id}")
+        sigs = [_signal(f"TargetTorque{n.name}", 8 * slot * k, n.od.entry(TARGET_TORQUE_PDO_INDEX, 0), n.od,
+                        [n.name], comment=f"0x2003 Target torque (PDO) of node {n.node_id}")
                 for k, n in enumerate(group)]
-        out.append(Message(cob, f"PackedTorque{f + 1}", 2 * len(group), sigs, senders=[MASTER],
+        out.append(Message(cob, f"PackedTorque{f + 1}", slot * len(group), sigs, senders=[MASTER],
                            comment="packed torque RPDO (only with bus.packed_rpdo: true), transmission type 1"))
     return out
 
@@ -221,13 +225,16 @@ def fd_arm_rpdo_message(nodes: Sequence[BusNode]) -> Message:
     target torque at its torque scale, 4 bytes each, padded to a valid FD length; each
     joint maps its slot into its RPDO1 at bring-up (32-bit dummies for the others)."""
     joints = [n for n in nodes if n.od.device == "joint"]
+    slot = pdo.JOINT_RPDO1  # each joint's slot: its RPDO1's layout
+    cw_at, target_at = (8 * o for o in slot.offsets)
     sigs = []
     for k, n in enumerate(joints):
-        sigs.append(_signal(f"Controlword{n.name}", 32 * k, n.od.entry(0x6040, 0), n.od, [n.name],
+        at = 8 * slot.size * k
+        sigs.append(_signal(f"Controlword{n.name}", at + cw_at, n.od.entry(CONTROLWORD_INDEX, 0), n.od, [n.name],
                             comment=f"0x6040 Controlword of node {n.node_id}"))
-        sigs.append(_signal(f"TargetTorque{n.name}", 32 * k + 16, n.od.entry(0x2003, 0), n.od, [n.name],
-                            comment=f"0x2003 Target torque (PDO) of node {n.node_id}"))
-    return Message(FD_ARM_RPDO_COB_ID, "ArmRpdoFD", c.fd_arm_rpdo_length(len(joints)), sigs, senders=[MASTER],
+        sigs.append(_signal(f"TargetTorque{n.name}", at + target_at, n.od.entry(TARGET_TORQUE_PDO_INDEX, 0), n.od,
+                            [n.name], comment=f"0x2003 Target torque (PDO) of node {n.node_id}"))
+    return Message(FD_ARM_RPDO_COB_ID, "ArmRpdoFD", pdo.fd_arm_rpdo_length(len(joints)), sigs, senders=[MASTER],
                    is_fd=True, comment="CAN FD arm RPDO (bus.fd: true): every joint's controlword and target torque, "
                                        "transmission type 1; mapped into each joint's RPDO1")
 
@@ -246,14 +253,17 @@ def fd_arm_tpdo_message(nodes: Sequence[BusNode]) -> Message | None:
     if sorted(carried) != sorted(joints):
         raise ValueError(f"DBC: the arm hub {hub.node_id} carries joints {carried}, the bus has {sorted(joints)}")
     sigs = []
+    tpdo1 = pdo.JOINT_TPDO1  # each joint's slot: its TPDO1's layout
+    fields = tuple(zip(("Position", "Velocity", "Torque"),
+                       (POSITION_ACTUAL_INDEX, VELOCITY_PDO_INDEX, TORQUE_PDO_INDEX), (8 * o for o in tpdo1.offsets)))
     for k, nid in enumerate(carried):
         j = joints[nid]
-        for what, index, start in (("Position", 0x6064, 0), ("Velocity", 0x2001, 32), ("Torque", 0x2002, 48)):
+        for what, index, start in fields:
             e = j.od.entry(index, 0)
-            sigs.append(_signal(f"{what}{j.name}", 64 * k + start, e, j.od, [MASTER],
+            sigs.append(_signal(f"{what}{j.name}", 8 * tpdo1.size * k + start, e, j.od, [MASTER],
                                 comment=f"0x{index:04X} {e.name} of node {nid}, as its TPDO1 carries it"))
-    cob = hub.od.entry(0x1800, 1).default_for(hub.node_id)
-    return Message(cob & 0x7FF, f"{hub.name}_ArmTpdoFD", c.fd_arm_tpdo_length(len(carried)), sigs,
+    cob = hub.od.entry(TPDO_COMM_INDEX, 1).default_for(hub.node_id)
+    return Message(cob & 0x7FF, f"{hub.name}_ArmTpdoFD", pdo.fd_arm_tpdo_length(len(carried)), sigs,
                    senders=[hub.name], is_fd=True,
                    comment=f"CAN FD arm TPDO (bus.fd_arm_tpdo): TPDO1 of the arm hub, node {hub.node_id}, every "
                            "joint's position, velocity and torque, transmission type 1; the joints' own TPDO1 "
