@@ -38,7 +38,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from drivers.bus import open_bus  # noqa: E402
-from drivers.master.cyclic import FT_TPDO2_EVERY  # noqa: E402
+from drivers.protocol.od import FT_TPDO2_EVERY  # noqa: E402
 from drivers.master.driver import ArmDriver  # noqa: E402
 from drivers.protocol.constants import COB_SYNC  # noqa: E402
 from drivers.protocol.eds import EDS_DIR  # noqa: E402
@@ -136,7 +136,7 @@ def bench_ours_own_path(n: int, compiled: bool) -> np.ndarray:
     """ArmDriver's cycle on :class:`ScriptedNodes`: the TPDOs answer the SYNC it sent."""
     bus = ScriptedNodes()
     drv = ArmDriver(bus, range(1, 8), 16, period_ns=3_003_003, lockstep=True, compiled=compiled)
-    drv._scales = [0.01] * 7  # what bring-up reads from the nodes
+    drv.exchange.scales = [0.01] * 7  # what bring-up reads from the nodes
     res = measure(driver_cycle(drv), [threading.main_thread()], n)
     bus.shutdown()
     return res

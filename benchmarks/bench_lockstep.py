@@ -105,16 +105,16 @@ class Budget:
 
 def budget_run(scen, tmp: Path) -> tuple[dict, int, float]:
     import controller.daemon as d
-    import drivers.master.driver as drv_mod
+    import drivers.master.cyclic as cyclic_mod
     import sim_target.arm as arm_mod
     import sim_target.inline as inline_mod
     import sim_target.truth as truth_mod
     import controller.recorder as rec_mod
     b = Budget()
     b.wrap(d.ControlLoop, "_cycles", "loop (the rest)")
-    b.wrap(drv_mod.ArmDriver, "sync", "master: SYNC, drain")
-    b.wrap(drv_mod.ArmDriver, "collect", "master: collect, decode TPDOs")
-    b.wrap(drv_mod.ArmDriver, "send_torques", "master: encode, send RPDOs")
+    b.wrap(cyclic_mod.CyclicExchange, "sync", "master: SYNC, drain")
+    b.wrap(cyclic_mod.CyclicExchange, "collect", "master: collect, decode TPDOs")
+    b.wrap(cyclic_mod.CyclicExchange, "send_torques", "master: encode, send RPDOs")
     b.wrap(d.ControlLoop, "update", "controller: tare, law, safety")
     b.wrap(rec_mod.Recorder, "record", "recorder hand-off (pipe)")
     b.wrap(arm_mod.SimArm, "handle", "sim: nodes' frame handling")

@@ -137,7 +137,7 @@ def driver_pair(**kw) -> tuple[ArmDriver, can.BusABC, can.BusABC]:
     args = dict(period_ns=10_000_000, lockstep=False, rx_deadline_ns=1_000_000, max_stale_ms=15.0) | kw
     clock = CycleClock(args["period_ns"], cap_ns=min(args["rx_deadline_ns"] + 1_000_000, args["period_ns"]))
     drv = ArmDriver(master, [1, 2], ft_id=None, clock=clock, **args)
-    drv._cycle = 5
+    drv.exchange._cycle = 5
     return drv, master, node
 
 

@@ -99,7 +99,7 @@ def test_one_late_answer_is_not_named_as_a_second_station_but_repeated_duplicate
         assert drv.stats.counters["duplicate_tpdo"] == ANOMALY_MIN == 3
         assert "0x181: 3 duplicate TPDOs, 0 implausible jumps: two stations may be sending" in drv.tpdo_anomalies()
         assert "0x182" not in drv.tpdo_anomalies()
-        drv._jump_limit = [0.1, 0.1]  # what bring-up sets from the velocity limits [rad per period]
+        drv.exchange.jump_limit = [0.1, 0.1]  # what bring-up sets from the velocity limits [rad per period]
         drv.clock.next_cycle()
         drv.sync()
         send_tpdo(node, 1, 0.1)
@@ -121,12 +121,12 @@ def test_the_receive_window_is_polled_only_when_asked_and_takes_the_same_answers
     # however fast or loaded the machine is (a stall cannot end it early)
     drv.clock = itertools.count(drv.clock(), 50_000).__next__
     timeouts = []
-    inner = drv._recv
+    inner = drv.link.recv
 
     def recv(timeout):
         timeouts.append(timeout)
         return inner(timeout)
-    drv._recv = recv
+    drv.link.recv = recv
     try:
         drv.sync()
         send_tpdo(node, 1, 0.25)  # joint 2 stays silent: the window runs to its deadline

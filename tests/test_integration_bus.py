@@ -604,7 +604,7 @@ def test_frames_a_bus_gives_back_are_logged_once_as_sent_and_another_stations_on
                 b.shutdown()
         if echoing:
             assert drv.stats.echo_ignored >= sum(tx for *_, tx in taps)
-    received_on_ours = {e: [(cob, data) for cob, data, tx in taps if not tx and cob in drv._own]
+    received_on_ours = {e: [(cob, data) for cob, data, tx in taps if not tx and cob in drv.link.own]
                         for e, taps in logs.items()}
     assert received_on_ours == {True: [], False: [(COB_SYNC, b"\xf0")]}
     # the same frames sent either way (the master's heartbeat left out: it goes by the wall clock)

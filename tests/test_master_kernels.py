@@ -94,10 +94,10 @@ def twin(scen, up: ArmDriver, t0: int, compiled: bool, echo: bool) -> ArmDriver:
                     period_ns=scen.run.period_ns, lockstep=False, packed_rpdo=scen.bus.packed_rpdo, fd=scen.bus.fd,
                     fd_hub_id=scen.bus.hub_node_id, clock=clock, compiled=compiled)
     drv.joints = up.joints
-    drv._scales = up._scales
-    drv._jump_limit = up._jump_limit
-    drv._q[:], drv._dq[:] = up._q, up._dq
-    drv._sw = list(up._sw)
+    drv.exchange.scales = up.exchange.scales
+    drv.exchange.jump_limit = up.exchange.jump_limit
+    drv.exchange._q[:], drv.exchange._dq[:] = up.exchange._q, up.exchange._dq
+    drv.exchange._sw = list(up.exchange._sw)
     drv.taps = []
     drv.frame_tap = lambda t, cob, data, tx: drv.taps.append((t, cob, data, tx))
     return drv
@@ -126,10 +126,10 @@ def foreign(rng, drv: ArmDriver, k: int) -> tuple[int, bytes, dict]:
     # another station's feedback: a duplicate with an implausible jump
     if hub:
         q = rng.uniform(-2, 2, n)
-        kinds.append((tpdo_cob(1, drv.hub_id), c.encode_fd_arm_tpdo(q, np.zeros(n), np.zeros(n), drv._scales), {}))
-        kinds.append((tpdo_cob(1, nid), c.encode_joint_tpdo1(0.5, 0.0, 0.0, drv._scales[j]), {}))  # switched off
+        kinds.append((tpdo_cob(1, drv.hub_id), c.encode_fd_arm_tpdo(q, np.zeros(n), np.zeros(n), drv.exchange.scales), {}))
+        kinds.append((tpdo_cob(1, nid), c.encode_joint_tpdo1(0.5, 0.0, 0.0, drv.exchange.scales[j]), {}))  # switched off
     else:
-        kinds.append((tpdo_cob(1, nid), c.encode_joint_tpdo1(float(rng.uniform(-2, 2)), 0.0, 0.0, drv._scales[j]), {}))
+        kinds.append((tpdo_cob(1, nid), c.encode_joint_tpdo1(float(rng.uniform(-2, 2)), 0.0, 0.0, drv.exchange.scales[j]), {}))
     return kinds[int(rng.integers(len(kinds)))]
 
 
@@ -164,9 +164,9 @@ def test_compiled_and_reference_give_the_same_states_and_frames(scenario, profil
     scen, arm, up, t0 = brought_up_arm(scenario, FAST + PROFILES[profile])
     echo = scenario == "planar-friction"
     ref, cmp = twin(scen, up, t0, compiled=False, echo=echo), twin(scen, up, t0, compiled=True, echo=echo)
-    assert (ref.compiled, cmp.compiled) == (False, True) and ref._echoes is cmp._echoes is echo
+    assert (ref.compiled, cmp.compiled) == (False, True) and ref.link.echoes is cmp.link.echoes is echo
     rng = np.random.default_rng(7)
-    q0 = up._q.copy()
+    q0 = up.exchange._q.copy()
     limit = 0.5 * np.array([j.rated_torque for j in up.joints])  # half the rated torques
     targets = q0 + 0.2 * np.sin(1e-3 * np.arange(CYCLES)[:, None] + np.arange(len(q0)))  # changing
     period = scen.run.period_ns
@@ -233,7 +233,7 @@ def test_compiled_and_reference_give_the_same_states_and_frames(scenario, profil
     assert ref.stats == cmp.stats
     assert ref.taps == cmp.taps
     assert sum(r != "" for r in reports) > 10  # reports that named COB-IDs, the same
-    assert ref._sw == cmp._sw != list(up._sw)
+    assert ref.exchange._sw == cmp.exchange._sw != list(up.exchange._sw)
     # the run met what it is for: every kind of disturbance, and the rules they trigger
     assert min(seen.values()) > 100
     st = ref.stats
@@ -252,7 +252,7 @@ def test_a_torque_out_of_range_names_the_joint_the_same_on_both_paths(profile):
         drv = ArmDriver(ScriptBus(clock, scen.bus.fd), scen.robot.joint_ids, scen.robot.ft_node_id,
                         packed_rpdo=scen.bus.packed_rpdo, fd=scen.bus.fd, fd_hub_id=scen.bus.hub_node_id,
                         clock=clock, compiled=compiled)
-        drv._scales = [0.01, 0.01, 0.01, 0.01, 0.02, 0.01, 0.01]
+        drv.exchange.scales = [0.01, 0.01, 0.01, 0.01, 0.02, 0.01, 0.01]
         for bad in (1e4, -400.0, float("nan"), float("inf"), 40_000):
             tau = [0] * 7 if isinstance(bad, int) else np.zeros(7)  # a list of ints: its repr in the message
             tau[5] = bad
@@ -288,7 +288,7 @@ def test_nothing_compiles_once_built_and_the_compiled_path_is_the_one_that_ran(m
         scen, arm, up, t0 = brought_up_arm("planar-friction", overrides)
         drv = ArmDriver(up.bus, scen.robot.joint_ids, scen.robot.ft_node_id, period_ns=scen.run.period_ns,
                         lockstep=True, fd=scen.bus.fd, fd_hub_id=scen.bus.hub_node_id, clock=up.clock)
-        drv._scales, drv._jump_limit = up._scales, up._jump_limit
+        drv.exchange.scales, drv.exchange.jump_limit = up.exchange.scales, up.exchange.jump_limit
         signatures = {k: len(k.signatures) for k in (mk.decode_tpdos, mk.encode_torques)}
         modules = set(sys.modules)
         with monkeypatch.context() as m:
@@ -305,7 +305,7 @@ def test_nothing_compiles_once_built_and_the_compiled_path_is_the_one_that_ran(m
             ref = ArmDriver(up.bus, scen.robot.joint_ids, scen.robot.ft_node_id, period_ns=scen.run.period_ns,
                             lockstep=True, fd=scen.bus.fd, fd_hub_id=scen.bus.hub_node_id, clock=up.clock,
                             compiled=False)
-            ref._sync_counter = drv._sync_counter
+            ref.exchange._sync_counter = drv.exchange._sync_counter
             with pytest.raises(AssertionError, match="the reference path's codec call"):
                 ref.sync()
                 ref.collect()

@@ -82,7 +82,7 @@ def test_duplicates_and_implausible_jumps_of_our_cob_ids_are_detected_and_counte
     try:
         from drivers.master.state import JointInfo
         drv.joints = [JointInfo(n, 100.0, 0.01, 10.0, -3, 3, 2.0) for n in (1, 2)]
-        drv._jump_limit = [2.0 * 2.0 * 0.01 + 1e-3] * 2  # as bring-up sets it
+        drv.exchange.jump_limit = [2.0 * 2.0 * 0.01 + 1e-3] * 2  # as bring-up sets it
         drv.sync()
         send_tpdo(node, 1, 0.01); send_tpdo(node, 1, 0.9); send_tpdo(node, 2, 0.0)  # noqa: E702
         st_ = drv.collect()
@@ -187,7 +187,7 @@ def test_send_failures_are_counted_and_only_a_lasting_failure_stops():
     ch = f"virtual:rel-{next(_ids)}"
     fb, node = _FailingBus(open_bus(ch)), open_bus(ch)
     drv = ArmDriver(fb, [1], ft_id=None, period_ns=10_000_000, lockstep=False, rx_deadline_ns=1_000_000)
-    drv._cycle = 5
+    drv.exchange._cycle = 5
     try:
         fb.fail = True
         drv.sync()  # the SYNC is refused: counted, no exception
@@ -468,7 +468,7 @@ def fuzz_driver():
 @settings(max_examples=400, deadline=None)
 @given(st.integers(0, 0x7FF), st.binary(max_size=8))
 def test_fuzz_the_master_dispatch_takes_any_frame_without_exception(fuzz_driver, cob, data):
-    fuzz_driver._dispatch(can.Message(arbitration_id=cob, is_extended_id=False, data=data), 0)
+    fuzz_driver.exchange.dispatch(can.Message(arbitration_id=cob, is_extended_id=False, data=data), 0)
 
 
 @settings(max_examples=200, deadline=None)
