@@ -59,10 +59,15 @@ class NodeMonitor:
     # ------------------------------------------------------------------ each cycle
     def cycle_step(self) -> None:
         """The cycle's error control, after its TPDOs are in: NodeFault for the EMCYs of
-        faults received (:meth:`raise_emcy_faults`), then :meth:`service`."""
+        faults received (:meth:`raise_emcy_faults`), then what :meth:`service` does
+        (written out here: the cycle makes the calls it made before, no more)."""
         if self.emcy_events:
             self.raise_emcy_faults()
-        self.service()
+        link = self._link
+        now = link.clock()
+        self.produce_heartbeat(now)
+        if not link.lockstep:
+            self.check_heartbeats(now)
 
     def service(self, now: int | None = None) -> None:
         """The master's heartbeat when due, and (real time) the heartbeat consumer's check."""
