@@ -212,3 +212,31 @@ def test_a_missing_hub_frame_is_the_stale_rule_of_the_hub_named_with_its_joints(
                        r"joints 1, 2$") as ei:
         drv.collect()
     assert ei.value.node_ids == (32,)
+
+
+def test_a_silent_node_is_named_by_collect_the_step_that_finds_it_never_by_send_torques():
+    """The heartbeat consumer is the last step of ``collect`` (the node monitor's cycle
+    step): a node silent for longer than the consumer time (250 ms, 25 periods here) is a
+    NodeTimeout from ``collect`` of the cycle that finds it; ``send_torques`` only sends."""
+    drv, master, node = driver_pair(max_stale_ms=1000.0)  # the stale-TPDO rule out of the way
+    try:
+        found = None
+        for k in range(40):
+            drv.clock.next_cycle()
+            drv.sync()
+            send_tpdo(node, 1, 0.0)
+            if k < 5:  # joint 2 answers the first 5 SYNCs, then falls silent
+                send_tpdo(node, 2, 0.0)
+            try:
+                drv.collect()
+            except NodeTimeout as exc:
+                found = k, exc
+                break
+            drv.send_torques([0.0, 0.0])
+        assert found is not None, "no NodeTimeout in 40 cycles"
+        k, exc = found
+        assert exc.node_ids == (2,) and "node 2 silent for more than 250 ms" in str(exc)
+        assert 4 + 25 <= k <= 4 + 26  # last heard in cycle 4: found 25 periods later
+    finally:
+        master.shutdown()
+        node.shutdown()
