@@ -54,12 +54,6 @@ class BringUp:
         self.enabled = False
         """the drives were enabled by bring-up and not yet shut down"""
 
-    def _read_u(self, node: int, index: int, sub: int = 0, dtype: DataType = U32) -> int:
-        return self._sdo.read_value(node, index, sub, dtype)
-
-    def _write(self, node: int, index: int, sub: int, dtype: DataType, value: int) -> None:
-        self._sdo.write_value(node, index, sub, dtype, value)
-
     # ------------------------------------------------------------------ bring-up
     def wait_for_nodes(self, timeout_s: float | None = None, *, bootup_only: bool = False) -> None:
         """Wait until every node has sent a boot-up (or, unless ``bootup_only``, a heartbeat)."""
@@ -127,8 +121,8 @@ class BringUp:
             self._configure_hub(link.hub_id)
         monitor.command(NmtCommand.START)
         # a valid "last value" before the first TPDO
-        q = [c.position_from_counts(self._read_u(nid, 0x6064, 0, I32)) for nid in link.joint_ids]
-        dq = [c.velocity_from_counts(self._read_u(nid, 0x606C, 0, I32)) for nid in link.joint_ids]
+        q = [c.position_from_counts(self._sdo.read_value(nid, 0x6064, 0, I32)) for nid in link.joint_ids]
+        dq = [c.velocity_from_counts(self._sdo.read_value(nid, 0x606C, 0, I32)) for nid in link.joint_ids]
         exchange.start(q, dq)
         # the enable last: from here the brakes are open, so the caller's first SYNC should
         # follow at once (the daemon warms up before bring-up)
@@ -138,49 +132,49 @@ class BringUp:
         return self.joints
 
     def _read_joint(self, nid: int) -> JointInfo:
-        dev = self._read_u(nid, 0x1000)
+        dev = self._sdo.read_value(nid, 0x1000)
         if dev & 0xFFFF != DEVICE_TYPE_JOINT & 0xFFFF:
             raise ProtocolError(f"node {nid}: device type 0x{dev:08X} is not a CiA 402 drive "
                                 f"(expected low 16 bits 0x{DEVICE_TYPE_JOINT & 0xFFFF:04X}); wrong node id?")
-        motor = self._read_u(nid, 0x6091, 1)
-        shaft = self._read_u(nid, 0x6091, 2)
+        motor = self._sdo.read_value(nid, 0x6091, 1)
+        shaft = self._sdo.read_value(nid, 0x6091, 2)
         if shaft == 0:
             raise ProtocolError(f"node {nid}: gear ratio 0x6091 has 0 shaft revolutions")
         return JointInfo(
             node_id=nid, gear_ratio=motor / shaft,
-            torque_scale=self._read_u(nid, 0x2000) * 1e-6,  # uN m/count -> N m/count
-            rated_torque=self._read_u(nid, 0x6076) * 1e-3,  # mN m -> N m
-            position_min=c.position_from_counts(self._read_u(nid, 0x607D, 1, I32)),
-            position_max=c.position_from_counts(self._read_u(nid, 0x607D, 2, I32)),
-            velocity_max=c.velocity_from_counts(self._read_u(nid, 0x607F)),
+            torque_scale=self._sdo.read_value(nid, 0x2000) * 1e-6,  # uN m/count -> N m/count
+            rated_torque=self._sdo.read_value(nid, 0x6076) * 1e-3,  # mN m -> N m
+            position_min=c.position_from_counts(self._sdo.read_value(nid, 0x607D, 1, I32)),
+            position_max=c.position_from_counts(self._sdo.read_value(nid, 0x607D, 2, I32)),
+            velocity_max=c.velocity_from_counts(self._sdo.read_value(nid, 0x607F)),
             name=self._sdo.read(nid, 0x1008).decode("ascii", "replace"),
         )
 
     def _configure_common(self, nid: int) -> None:
         link = self._link
-        self._write(nid, 0x1017, 0, U16, link.heartbeat_ms)
+        self._sdo.write_value(nid, 0x1017, 0, U16, link.heartbeat_ms)
         # consume the master's heartbeat (produced every heartbeat_ms): one may be late
-        self._write(nid, 0x1016, 1, U32, MASTER_NODE_ID << 16 | min(0xFFFF, link.heartbeat_consumer_ms))
-        self._write(nid, 0x1006, 0, U32, link.period_ns // 1000)
+        self._sdo.write_value(nid, 0x1016, 1, U32, MASTER_NODE_ID << 16 | min(0xFFFF, link.heartbeat_consumer_ms))
+        self._sdo.write_value(nid, 0x1006, 0, U32, link.period_ns // 1000)
 
     def _map_pdo(self, nid: int, comm: int, mapping: int, entries: Iterable[MappingEntry],
                  cob: int, ttype: int) -> None:
         """CiA 301 mapping procedure: invalidate, clear, write entries, set count, validate."""
         entries = list(entries)
-        self._write(nid, comm, 1, U32, PDO_COB_INVALID | cob)
-        self._write(nid, mapping, 0, U8, 0)
+        self._sdo.write_value(nid, comm, 1, U32, PDO_COB_INVALID | cob)
+        self._sdo.write_value(nid, mapping, 0, U8, 0)
         for k, e in enumerate(entries, 1):
-            self._write(nid, mapping, k, U32, e.to_u32())
-        self._write(nid, mapping, 0, U8, len(entries))
-        self._write(nid, comm, 2, U8, ttype)
-        self._write(nid, comm, 1, U32, cob)
+            self._sdo.write_value(nid, mapping, k, U32, e.to_u32())
+        self._sdo.write_value(nid, mapping, 0, U8, len(entries))
+        self._sdo.write_value(nid, comm, 2, U8, ttype)
+        self._sdo.write_value(nid, comm, 1, U32, cob)
 
     def _configure_joint(self, nid: int) -> None:
         link = self._link
         if link.hub_id is None:
             self._map_pdo(nid, 0x1800, 0x1A00, JOINT_TPDO1_MAP, tpdo_cob(1, nid), 1)
         else:  # the CAN FD arm hub sends this joint's q, dq, tau: its own TPDO1 is switched off (CiA 301 valid bit)
-            self._write(nid, 0x1800, 1, U32, PDO_COB_INVALID | tpdo_cob(1, nid))
+            self._sdo.write_value(nid, 0x1800, 1, U32, PDO_COB_INVALID | tpdo_cob(1, nid))
         self._map_pdo(nid, 0x1801, 0x1A01, JOINT_TPDO2_MAP, tpdo_cob(2, nid), 0)
         if link.fd:  # RPDO1 = this joint's slot (controlword + torque) of the CAN FD arm RPDO
             slot = link.joint_ids.index(nid)
@@ -192,8 +186,8 @@ class BringUp:
         # deadline monitoring (real time): on the RPDO that carries the torque every cycle;
         # with packed RPDOs, RPDO1 goes out only when the controlword changes
         rpdo_ms = 0 if link.lockstep else self.rpdo_timeout_ms
-        self._write(nid, 0x1400, PDO_EVENT_TIMER_SUB, U16, 0 if link.packed_rpdo else rpdo_ms)
-        self._write(nid, SYNC_WATCHDOG_INDEX, 0, U16, 0 if link.lockstep else self.sync_watchdog_ms)
+        self._sdo.write_value(nid, 0x1400, PDO_EVENT_TIMER_SUB, U16, 0 if link.packed_rpdo else rpdo_ms)
+        self._sdo.write_value(nid, SYNC_WATCHDOG_INDEX, 0, U16, 0 if link.lockstep else self.sync_watchdog_ms)
         if link.packed_rpdo:  # RPDO2 = this joint's slot of a packed torque frame
             i = link.joint_ids.index(nid)
             frame, slot = divmod(i, 4)
@@ -201,12 +195,12 @@ class BringUp:
             dummy = MappingEntry(int(DataType.INTEGER16), 0, 16)
             entries = [dummy] * slot + [MappingEntry(0x2003, 0, 16)] + [dummy] * (in_frame - slot - 1)
             self._map_pdo(nid, 0x1401, 0x1601, entries, link.packed_cob_ids[frame], 1)
-            self._write(nid, 0x1401, PDO_EVENT_TIMER_SUB, U16, rpdo_ms)
-        self._write(nid, 0x6060, 0, I8, MODE_CST)
-        self._write(nid, 0x6072, 0, U16, 1000)
+            self._sdo.write_value(nid, 0x1401, PDO_EVENT_TIMER_SUB, U16, rpdo_ms)
+        self._sdo.write_value(nid, 0x6060, 0, I8, MODE_CST)
+        self._sdo.write_value(nid, 0x6072, 0, U16, 1000)
 
     def _configure_ft(self, nid: int) -> None:
-        dev = self._read_u(nid, 0x1000)
+        dev = self._sdo.read_value(nid, 0x1000)
         if dev & 0xFFFF != DEVICE_TYPE_FT & 0xFFFF:
             raise ProtocolError(f"node {nid}: device type 0x{dev:08X} is not the F/T sensor "
                                 f"(expected low 16 bits 0x{DEVICE_TYPE_FT & 0xFFFF:04X})")
@@ -217,13 +211,13 @@ class BringUp:
         """The CAN FD arm hub: checked to be one (device type, product code) carrying exactly
         this arm's joints in joint order (0x2203), then its TPDO1 mapped (the CiA 301
         procedure, 3 entries per joint, CiA 1301 allows 64) to every SYNC."""
-        dev, product = self._read_u(nid, 0x1000), self._read_u(nid, 0x1018, 2)
+        dev, product = self._sdo.read_value(nid, 0x1000), self._sdo.read_value(nid, 0x1018, 2)
         if dev != DEVICE_TYPE_HUB or product != HUB_PRODUCT_CODE:
             raise ProtocolError(f"node {nid}: device type 0x{dev:08X}, product code 0x{product:08X} is not the CAN FD "
                                 f"arm hub (expected 0x{DEVICE_TYPE_HUB:08X}, 0x{HUB_PRODUCT_CODE:08X}); wrong "
                                 "bus.fd_hub_node_id?")
-        n = self._read_u(nid, HUB_JOINT_IDS_INDEX, 0, U8)
-        carried = [self._read_u(nid, HUB_JOINT_IDS_INDEX, k, U8) for k in range(1, n + 1)]
+        n = self._sdo.read_value(nid, HUB_JOINT_IDS_INDEX, 0, U8)
+        carried = [self._sdo.read_value(nid, HUB_JOINT_IDS_INDEX, k, U8) for k in range(1, n + 1)]
         joint_ids = self._link.joint_ids
         if carried != list(joint_ids):
             raise ProtocolError(f"node {nid}: the CAN FD arm hub carries joints {carried} (0x{HUB_JOINT_IDS_INDEX:04X}), "
@@ -231,13 +225,13 @@ class BringUp:
         self._map_pdo(nid, 0x1800, 0x1A00, hub_tpdo_map(len(joint_ids)), tpdo_cob(1, nid), 1)
 
     def joint_state(self, nid: int) -> Ds402State:
-        return ds402.state_from_statusword(self._read_u(nid, 0x6041, 0, U16))
+        return ds402.state_from_statusword(self._sdo.read_value(nid, 0x6041, 0, U16))
 
     def enable_joint(self, nid: int) -> None:
         """Drive one joint to operation enabled through the CiA 402 state machine (SDO)."""
         state = self.joint_state(nid)
         for cmd in ds402.path_to_enabled(state):
-            self._write(nid, 0x6040, 0, U16, ds402.CONTROLWORD[cmd])
+            self._sdo.write_value(nid, 0x6040, 0, U16, ds402.CONTROLWORD[cmd])
         final = self.joint_state(nid)
         if final is not Ds402State.OPERATION_ENABLED:
             raise NodeFault(f"node {nid}: CiA 402 enable stopped in '{final.value}' "
