@@ -247,8 +247,7 @@ class EchoFreeUdpMulticastBus(UdpMulticastBus):
             raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
         parts = self._templates.get((cob_id, len(data), fd))
         if parts is None:
-            datagram = self._template_for(can.Message(arbitration_id=cob_id, is_extended_id=False, data=data,
-                                                      is_fd=fd, bitrate_switch=fd), (cob_id, len(data), fd))
+            datagram = self._template_for(message_of(cob_id, data, fd), (cob_id, len(data), fd))
         else:
             datagram = parts[0] + data + parts[1]
         try:
@@ -388,11 +387,17 @@ def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False, fd: boo
 
 
 def to_message(frame, fd: bool = False, *, timestamp: float = 0.0, channel=None, is_rx: bool = True) -> can.Message:
-    """A codec Frame as a python-can message (11-bit id, data frame): the one place a frame
+    """A codec Frame as a python-can message: :func:`message_of` its COB-ID and data."""
+    return message_of(frame.cob_id, frame.data, fd, timestamp=timestamp, channel=channel, is_rx=is_rx)
+
+
+def message_of(cob_id: int, data, fd: bool = False, *, timestamp: float = 0.0, channel=None,
+               is_rx: bool = True) -> can.Message:
+    """A frame as a python-can message (11-bit id, data frame): the one place a frame
     becomes one. ``fd``: a CAN FD frame with bit-rate switch (the FD profile sends every
     frame so); ``timestamp`` [s], ``channel`` and ``is_rx`` as python-can has them (its
     defaults: 0.0, none, received)."""
-    return can.Message(timestamp=timestamp, arbitration_id=frame.cob_id, data=frame.data, is_extended_id=False,
+    return can.Message(timestamp=timestamp, arbitration_id=cob_id, data=data, is_extended_id=False,
                        channel=channel, is_rx=is_rx, is_fd=fd, bitrate_switch=fd)
 
 

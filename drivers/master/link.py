@@ -13,7 +13,7 @@ from typing import Callable, Sequence
 
 import can
 
-from drivers.bus import echoes_own_frames, fast_recv, send_frame
+from drivers.bus import echoes_own_frames, fast_recv, message_of, send_frame
 from drivers.errors import DriverError
 from drivers.master.state import DriverStats
 from drivers.protocol.codec import Frame
@@ -118,11 +118,8 @@ class Link:
         available", from a full socketcan tx queue, or a bus-off adapter) is counted and
         dropped (:meth:`send_refused`); the nodes then miss one RPDO/SYNC/heartbeat, which
         their own watchdogs and the stale rule cover."""
-        if self.fd:  # the CAN FD profile: every frame an FD frame with bit-rate switch
-            msg = can.Message(arbitration_id=cob, is_extended_id=False, data=data, is_fd=True, bitrate_switch=True)
-        else:
-            msg = can.Message(arbitration_id=cob, is_extended_id=False, data=data)
-        return self.send_message(msg, t_ns)
+        # the CAN FD profile: every frame an FD frame with bit-rate switch
+        return self.send_message(message_of(cob, data, self.fd), t_ns)
 
     def send_message(self, msg: can.Message, t_ns: int | None = None) -> bool:
         """:meth:`send_raw` of a built message (the compiled path's are built once)."""
