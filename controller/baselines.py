@@ -30,7 +30,7 @@ import numpy as np
 
 from controller.api import Command, EePose, Internals, JointState, Measured
 from controller.nominal_model import NominalModel
-from controller.nric import ImpedanceController, _pad3
+from controller.nric import ImpedanceController, pad3
 from scenario import COMPENSATIONS as _COMPENSATIONS
 
 
@@ -54,7 +54,7 @@ class _CompensatedImpedance(ImpedanceController):
         tau_a = self._compensation(q, dq, np.asarray(meas.force, float), dyn, period_s, meas.stale())
         cmd = Command(tau_c + tau_a, tau_c, tau_a)
         self._last = cmd
-        pose = EePose(dyn.p, _pad3(dyn.pdot), self.p_desired)
+        pose = EePose(dyn.p, pad3(dyn.pdot), self.p_desired)
         return cmd, Internals(JointState(q, dq), pose, pose, np.zeros_like(q), 0)
 
 

@@ -83,7 +83,8 @@ def _aux_input(q_r, dq_r, q_n, dq_n, K_P, gain):
     return e_rn, -gain * ((dq_r - dq_n) + K_P * e_rn)
 
 
-def _pad3(v: np.ndarray) -> np.ndarray:
+def pad3(v: np.ndarray) -> np.ndarray:
+    """A task vector (2 components for the planar arm, 3 for the LWA3) as 3 components, z = 0 where absent."""
     out = np.zeros(3)
     out[:v.size] = v
     return out
@@ -180,7 +181,7 @@ class ImpedanceController(Controller):
         if self.nric is None:
             tau_c, dyn = self._tau_c(q_r, dq_r)
             cmd = Command(tau_c, tau_c, np.zeros_like(tau_c))
-            pose = EePose(dyn.p, _pad3(dyn.pdot), self.p_desired)
+            pose = EePose(dyn.p, pad3(dyn.pdot), self.p_desired)
             self._last = cmd
             return cmd, Internals(JointState(q_r, dq_r), pose, pose, np.zeros_like(q_r), 0)
         stale = meas.stale()
@@ -227,8 +228,8 @@ class ImpedanceController(Controller):
         self._u_hist = [self._u_hist[-1], tau_c]
         p_r, J_r = self.model.kinematics(q_r)
         return cmd, Internals(JointState(self.q_n.copy(), self.dq_n.copy()),
-                              EePose(p_r, _pad3(J_r @ dq_r), self.p_desired),
-                              EePose(dyn_n.p, _pad3(dyn_n.pdot), self.p_desired), e_rn, self.resyncs)
+                              EePose(p_r, pad3(J_r @ dq_r), self.p_desired),
+                              EePose(dyn_n.p, pad3(dyn_n.pdot), self.p_desired), e_rn, self.resyncs)
 
     def commit(self, tau_sent: np.ndarray) -> None:
         """Anti-windup: the safety chain tells what it actually sent this cycle."""

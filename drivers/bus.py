@@ -143,7 +143,16 @@ def _received_copy(msg: can.Message, timestamp: float, channel, is_rx: bool) -> 
 _new_message = object.__new__
 
 
-class LeanVirtualBus(VirtualBus):
+class UncheckedRecv:
+    """A mixin for the project's own buses: ``recv_unchecked``, the bus's own receive hook
+    without ``BusABC.recv``'s software filters and per-frame debug log (for a bus with no
+    filters set; :func:`fast_recv` picks it)."""
+
+    def recv_unchecked(self, timeout: float | None) -> can.Message | None:
+        return self._recv_internal(timeout)[0]
+
+
+class LeanVirtualBus(UncheckedRecv, VirtualBus):
     """python-can's in-process ``virtual`` bus, with the contract of ``VirtualBus`` and
     without its per-receiver ``deepcopy``.
 
@@ -183,7 +192,7 @@ class LeanVirtualBus(VirtualBus):
             raise can.CanOperationError("Could not send message to one or more recipients")
 
 
-class EchoFreeUdpMulticastBus(UdpMulticastBus):
+class EchoFreeUdpMulticastBus(UncheckedRecv, UdpMulticastBus):
     """python-can's ``udp_multicast`` bus, with the same wire format (python-can's
     ``pack_message``/``unpack_message``, so it talks to any python-can peer) and without
     the cost of the frames it gets back from itself.
@@ -439,16 +448,14 @@ def echoes_own_frames(bus: can.BusABC) -> bool:
 def fast_recv(bus: can.BusABC):
     """A ``recv(timeout) -> Message | None`` for the cyclic paths (the master, the sim target).
 
-    ``BusABC.recv`` wraps the backend hook ``_recv_internal`` (python-can's documented
-    extension point) with a software-filter check and a debug log call per frame; with no
-    filters set, both are dead weight on the hot path (measured ~2 us per frame here), so
-    the hook is called directly. With filters, the full ``recv`` is used.
+    ``BusABC.recv`` wraps the backend hook ``_recv_internal`` with a software-filter check
+    and a debug log call per frame; with no filters set, both are dead weight on the hot
+    path (~2 us per frame, docs/BENCHMARKS.md). The project's own buses (the in-process
+    ``LeanVirtualBus``, ``EchoFreeUdpMulticastBus``, the lock-step ``InlineSimBus``) offer
+    :class:`UncheckedRecv`'s ``recv_unchecked``, their own hook without the two; any other
+    bus (python-can's socketcan, a USB adapter, or one with filters) is read through its
+    public ``recv``, as BusABC asks: its hook is never called from outside it.
     """
-    hook = getattr(type(bus), "_recv_internal", None)
-    if bus.filters is None and hook is not None and hook is not can.BusABC._recv_internal:
-        internal = bus._recv_internal
-
-        def recv(timeout: float | None) -> can.Message | None:
-            return internal(timeout)[0]
-        return recv
+    if bus.filters is None and isinstance(bus, UncheckedRecv):
+        return bus.recv_unchecked
     return bus.recv

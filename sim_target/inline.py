@@ -22,12 +22,12 @@ from typing import Callable
 
 import can
 
-from drivers.bus import profile_mismatch, to_message
+from drivers.bus import UncheckedRecv, profile_mismatch, to_message
 from drivers.protocol.constants import COB_SYNC
 from sim_target.arm import SimArm
 
 
-class InlineSimBus(can.BusABC):
+class InlineSimBus(UncheckedRecv, can.BusABC):
     """A bus with the simulated arm on its other end, driven in the caller's thread."""
 
     def __init__(self, arm: SimArm, *, channel: str = "inline", clock: Callable[[], int] = time.monotonic_ns,
