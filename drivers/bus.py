@@ -357,6 +357,12 @@ def socketcan_mtu(channel: str) -> int | None:
         return None
 
 
+OWN_INTERFACES = {"virtual": "lwa3_virtual", "udp_multicast": "lwa3_udp_multicast"}
+"""spec interface -> the python-can interface name of the project's bus that opens it
+(pyproject.toml's ``can.interface`` entry points: ``LeanVirtualBus``,
+``EchoFreeUdpMulticastBus``)"""
+
+
 def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False, fd: bool = False) -> can.BusABC:
     """Open a python-can bus for a resolved spec. BusError names the spec and the cause.
 
@@ -380,11 +386,8 @@ def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False, fd: boo
                            f"('ip link set {spec.channel} mtu {CANFD_MTU}', with the link down on real CAN), "
                            "or bus.fd: false")
     try:
-        if spec.interface == "virtual":
-            return LeanVirtualBus(spec.channel, **kwargs)
-        if spec.interface == "udp_multicast":
-            return EchoFreeUdpMulticastBus(spec.channel, **kwargs)
-        return can.Bus(interface=spec.interface, channel=spec.channel, **kwargs)
+        # the spec's interface, or the project's bus registered for it with python-can
+        return can.Bus(interface=OWN_INTERFACES.get(spec.interface, spec.interface), channel=spec.channel, **kwargs)
     except (OSError, can.CanError, ImportError, ValueError) as exc:
         hint = ""
         if spec.interface == "socketcan":

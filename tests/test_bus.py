@@ -75,3 +75,21 @@ def test_preserve_timestamps_and_a_bounded_queue_as_virtual_bus_has_them():
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_the_projects_buses_are_python_can_interfaces():
+    """pyproject.toml registers them (``can.interface`` entry points): any python-can user
+    opens them by name, and open_bus opens its specs through the same registry."""
+    import can
+
+    from drivers.bus import LeanVirtualBus, open_bus
+    a = can.Bus(interface="lwa3_virtual", channel="registry-test")
+    b = open_bus("virtual:registry-test")
+    try:
+        assert type(a) is LeanVirtualBus and type(b) is LeanVirtualBus
+        b.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))
+        got = a.recv(1.0)
+        assert got is not None and got.arbitration_id == 0x123 and bytes(got.data) == b"\x01\x02"
+    finally:
+        a.shutdown()
+        b.shutdown()

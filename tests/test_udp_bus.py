@@ -67,6 +67,10 @@ CHILD = textwrap.dedent("""
         out[str(fd)] = case
         for b in (ours, peer, plain):
             b.shutdown()
+    from drivers.bus import EchoFreeUdpMulticastBus
+    named = can.Bus(interface="lwa3_udp_multicast", channel=G)  # the registered python-can interface
+    out["registered"] = type(named) is EchoFreeUdpMulticastBus
+    named.shutdown()
     # every datagram sent, by either path, the first of its kind and the later ones (the
     # datagram templates), against python-can's pack_message of the same message
     for fd in (False, True):
@@ -112,6 +116,7 @@ def test_own_frames_are_dropped_and_everything_else_is_python_cans():
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res.pop("registered")
     for fd in ("False", "True"):  # the datagram templates: python-can's datagram, byte for byte, every time
         t = res.pop("templates " + fd)
         assert t["n"] == t["want"] and t["same"] == [True] * t["want"], t
