@@ -156,8 +156,8 @@ class LeanVirtualBus(UncheckedRecv, VirtualBus):
     """python-can's in-process ``virtual`` bus, with the contract of ``VirtualBus`` and
     without its per-receiver ``deepcopy``.
 
-    Measured here (``timeit``, send + recv, one peer): ``VirtualBus`` ~11 us per frame,
-    almost all of it ``copy.deepcopy``; this bus ~1.6 us. Like ``VirtualBus``, the sender's
+    ``VirtualBus``'s time per frame is almost all ``copy.deepcopy`` (docs/BENCHMARKS.md,
+    "In-process bus"). Like ``VirtualBus``, the sender's
     :class:`can.Message` is left as it was, and every receiver (its own queue too with
     ``receive_own_messages``) gets its own instance with its own data, stamped with the
     send time, the channel and ``is_rx``; the copy is made field by field
@@ -201,8 +201,8 @@ class EchoFreeUdpMulticastBus(UncheckedRecv, UdpMulticastBus):
     (python-can leaves IP_MULTICAST_LOOP on: that is how processes on one host hear each
     other), so a process gets back each of its own frames: half of what a sim target or a
     master receives per cycle. ``UdpMulticastBus`` turns every datagram into a checked
-    ``can.Message`` (select, recvmsg with its time stamp, msgpack, ``Message(check=True)``):
-    9 frames ~140 us here, ~16 us a frame, against ~3 us for the bare ``recv``. This bus
+    ``can.Message`` (select, recvmsg with its time stamp, msgpack, ``Message(check=True)``),
+    several times the bare ``recv`` (docs/BENCHMARKS.md, ``bench_udp.py``). This bus
     remembers the datagrams it sent (the last ``ECHO_MEMORY``, as a multiset of their
     bytes) and drops each one's first return at the socket, before any decoding; it counts
     them in :attr:`echoes_dropped`. A datagram of another station is never one of ours:

@@ -86,7 +86,7 @@ class BringUp:
             if msg is None or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 continue
             if msg.is_fd != link.fd:  # the profiles are never mixed on one bus
-                raise BusError(f"controller: {profile_mismatch(msg, link.fd)}")
+                raise BusError(f"master: {profile_mismatch(msg, link.fd)}")
             cob = msg.arbitration_id
             if cob in (COB_SYNC, COB_NMT, master_hb):
                 what = {COB_SYNC: f"a SYNC (0x{COB_SYNC:03X})", COB_NMT: f"an NMT command (0x{COB_NMT:03X})"}.get(

@@ -385,7 +385,7 @@ class CyclicExchange:
         try:
             while msg is not None:
                 if msg.is_fd != link.fd and not msg.is_error_frame:
-                    raise BusError(f"controller: {profile_mismatch(msg, link.fd)}")
+                    raise BusError(f"master: {profile_mismatch(msg, link.fd)}")
                 self.dispatch(msg, link.clock())
                 msg = recv(0.0)
         finally:
