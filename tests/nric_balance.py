@@ -46,18 +46,31 @@ class Trajectory:
     """the (tared, base-frame) force the controller used at k, 3 components [N]"""
     resyncs: np.ndarray
     """the controller's resync count so far"""
+    tau_joint: np.ndarray | None = None
+    """the sim's truth: the joint torque the real arm's rigid body received over [k, k+1]
+    apart from the external force (the drives' output minus the true friction) [N m]"""
+    f_ext: np.ndarray | None = None
+    """the sim's truth: the external force on the end effector over [k, k+1], base frame [N]"""
+
+    _ROWS = ("q_r", "dq_r", "q_n", "dq_n", "tau", "tau_a", "force", "resyncs", "tau_joint", "f_ext")
 
     def __post_init__(self):
         n = len(self.q_r)
-        for name in ("dq_r", "q_n", "dq_n", "tau", "tau_a", "force", "resyncs"):
-            if len(getattr(self, name)) != n:
-                raise ValueError(f"Trajectory.{name} has {len(getattr(self, name))} rows, q_r has {n}")
+        for name in self._ROWS[1:]:
+            v = getattr(self, name)
+            if v is not None and len(v) != n:
+                raise ValueError(f"Trajectory.{name} has {len(v)} rows, q_r has {n}")
 
     @classmethod
     def from_rows(cls, dt: float, rows) -> "Trajectory":
-        """From rows (q_r, dq_r, q_n, dq_n, tau, tau_a, force, resyncs)."""
+        """From rows (q_r, dq_r, q_n, dq_n, tau, tau_a, force, resyncs[, tau_joint, f_ext])."""
         cols = list(zip(*rows))
-        return cls(dt, *(np.array(c, float) for c in cols[:7]), np.array(cols[7], int))
+        truth = [np.array(c, float) for c in cols[8:10]]
+        return cls(dt, *(np.array(c, float) for c in cols[:7]), np.array(cols[7], int), *truth)
+
+    def rows(self, sl: slice) -> "Trajectory":
+        """The rows ``sl`` of every column."""
+        return Trajectory(self.dt, *(None if getattr(self, f) is None else getattr(self, f)[sl] for f in self._ROWS))
 
     def s(self, K_P: np.ndarray) -> np.ndarray:
         """s = de_RN + K_P e_RN (19), per row."""
@@ -71,28 +84,78 @@ class Trajectory:
         """The rows before the nominal state was first reset (a resync is a jump of x_DN and
         x_RN outside the dynamics (18), (19): no storage balance spans it)."""
         jumped = np.flatnonzero(self.resyncs > self.resyncs[0])
-        end = int(jumped[0]) if jumped.size else len(self.q_r)
-        return Trajectory(self.dt, *(getattr(self, f)[:end] for f in
-                                     ("q_r", "dq_r", "q_n", "dq_n", "tau", "tau_a", "force", "resyncs")))
+        return self.rows(slice(0, int(jumped[0]) if jumped.size else len(self.q_r)))
 
 
-def l2_gain_25(tr: Trajectory, K_P, K_a, gamma, real, start: int = 0) -> tuple[float, float]:
-    """(int x'Qx + tau_a'R tau_a dt, gamma^2 int w'w dt) of (25) from row ``start``, Q (31),
-    R (28) with the given gains; w from (19) with the forward difference of s and
-    ``real``'s M_R, C_R at the row, and the tau_a that acted (row k-1's; none before row 0).
-    x(0) = 0 when the nominal plant starts at the measured state."""
+def _acted(tr: Trajectory, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(tau_a, tau_c) that acted on the real arm over [k, k+1]: computed at k-1 (the
+    one-cycle bus delay), tau_c = the torque sent minus tau_a (after the safety chain: what
+    the drives were asked for); zeros before row 0's command arrived."""
+    if k == 0:
+        z = np.zeros_like(tr.tau_a[0])
+        return z, z
+    return tr.tau_a[k - 1], tr.tau[k - 1] - tr.tau_a[k - 1]
+
+
+def w_residual_19(tr: Trajectory, K_P, real, k: int) -> np.ndarray:
+    """w of row k as the residual of (19), M_R (s_{k+1} - s_k)/dt + C_R s_k - tau_a(acted),
+    with ``real``'s M_R, C_R at the real state: from the trajectory's own differences."""
+    S_k, S_1 = (tr.dq_r[j] - tr.dq_n[j] + K_P * (tr.q_r[j] - tr.q_n[j]) for j in (k, k + 1))
+    dyn = real.compute(tr.q_r[k], tr.dq_r[k])
+    return dyn.M @ (S_1 - S_k) / tr.dt + dyn.C @ S_k - _acted(tr, k)[0]
+
+
+def w_from_20(tr: Trajectory, K_P, real, nominal, k: int) -> np.ndarray:
+    """w of row k from (20), with the sim's truth for the real arm and the controller's
+    nominal model for the nominal plant, never the trajectory's differences:
+
+        w = M_R (a_R - a_N) + M_R K_P de_RN + C_R s - tau_a,
+        a_R = M_R^-1 (tau_joint + J(q_R)^T f_ext - C_R dq_R - g_R)      (17), the truth
+        a_N = M_N^-1 (tau_c + J(q_N)^T f - C_N dq_N - g_N)              (18), the model
+
+    ``real``: the true plant's rigid body (its M_R, C_R, g_R, J at the real state);
+    ``nominal``: the controller's model (at the logged nominal state); tau_joint and f_ext
+    the truth's (the drives' torque minus the true friction, the true force: tau_c + tau_a
+    + d of (17) with d the friction, the drives' efficiency and the difference of the true
+    force from the one the controller used); tau_c, tau_a the ones that acted (_acted), f
+    the force the controller used at k. Expanding a_R and a_N gives the paper's (20), w =
+    (I - M_R M_N^-1)(tau_c + tau_ext) + M_R K_P de_RN + C_R K_P e_RN + M_R M_N^-1 (C_N dq_N
+    + g_N) - C_R dq_N - g_R + d (the printed (20) leaves tau_ext in d and writes dq_N as dq_D
+    - de_DN). The controller's claim that its nominal plant obeys (18) with the same tau_c
+    as the arm, and that tau_a is (24), is not in w: it is what (25) then tests."""
+    if tr.tau_joint is None or tr.f_ext is None:
+        raise ValueError("w_from_20 needs the sim's truth: a Trajectory with tau_joint and f_ext")
+    k_task = nominal.task_dim
+    tau_a, tau_c = _acted(tr, k)
+    R = real.compute(tr.q_r[k], tr.dq_r[k])
+    a_r = real.forward_dynamics(tr.q_r[k], tr.dq_r[k], tr.tau_joint[k] + R.J.T @ tr.f_ext[k][:k_task])
+    J_n = nominal.jacobian(tr.q_n[k])
+    a_n = nominal.forward_dynamics(tr.q_n[k], tr.dq_n[k], tau_c + J_n.T @ tr.force[k][:k_task])
+    de, e = tr.dq_r[k] - tr.dq_n[k], tr.q_r[k] - tr.q_n[k]
+    return R.M @ (a_r - a_n + K_P * de) + R.C @ (de + K_P * e) - tau_a
+
+
+def l2_gain_25(tr: Trajectory, K_P, K_a, gamma, real, nominal, start: int = 0) -> dict:
+    """(25) from row ``start``: lhs = int x'Qx + tau_a'R tau_a dt with Q (31), R (28) of the
+    given gains (the configured ones: a controller that runs with others fails), rhs =
+    gamma^2 int w'w dt with w from (20) (:func:`w_from_20`), and the same rhs with w the
+    residual of (19) (``rhs_19``, :func:`w_residual_19`) with ``mismatch`` = int |w_20 -
+    w_19|^2 / int |w_20|^2: how far the loop is from the system (18)-(19) the theorem is
+    about (a few 1e-3 on a correct loop: the drives' current loop and the interval's
+    friction, which the truth gives at the SYNCs only). x(0) = 0 when the nominal plant
+    starts at the measured state."""
     gain = K_a + 1.0 / gamma ** 2
-    S = tr.s(K_P)
     dt = tr.dt
-    lhs = rhs = 0.0
-    for k in range(start, len(S) - 1):
+    lhs = rhs = rhs_19 = diff = 0.0
+    for k in range(start, len(tr.q_r) - 1):
         e, de, ta = tr.q_r[k] - tr.q_n[k], tr.dq_r[k] - tr.dq_n[k], tr.tau_a[k]
-        acted = tr.tau_a[k - 1] if k > 0 else np.zeros_like(ta)
-        dyn = real.compute(tr.q_r[k], tr.dq_r[k])
-        w = dyn.M @ (S[k + 1] - S[k]) / dt + dyn.C @ S[k] - acted
+        w20, w19 = w_from_20(tr, K_P, real, nominal, k), w_residual_19(tr, K_P, real, k)
         lhs += dt * (e @ (K_P ** 2 * K_a * e) + de @ (K_a * de) + ta @ (ta / gain))
-        rhs += dt * gamma ** 2 * (w @ w)
-    return lhs, rhs
+        rhs += dt * gamma ** 2 * (w20 @ w20)
+        rhs_19 += dt * gamma ** 2 * (w19 @ w19)
+        diff += dt * gamma ** 2 * ((w20 - w19) @ (w20 - w19))
+    return dict(lhs=lhs, rhs=rhs, rhs_19=rhs_19, mismatch=diff / rhs if rhs > 0 else float("nan"),
+                rows=len(tr.q_r) - 1 - start)
 
 
 def passivity_39(tr: Trajectory, K_P, real, nominal, K, p_desired) -> dict:

@@ -32,15 +32,17 @@ def M_of(model, q):  # independent of NominalModel.mass_matrix
 
 # ------------------------------------------------------------------ L2 gain (25), passivity (39) of the controller's own code
 
-def _closed_loop(scenario: str = "planar-friction", T: float = 3.0, seed: int = 0, overrides=(), gains=None):
+def _closed_loop(scenario: str = "planar-friction", T: float = 3.0, seed: int = 0, overrides=(), gains=None,
+                 mutant=None):
     """The shipped controller (ImpedanceController as the daemon builds it, the scenario's
     own nominal model: armature 0) closing the loop at its rate around a different "real"
     arm: links 10% heavier, the drives' rotor inertia (0.03 kg m^2 at the joint), Coulomb
     1.5 N m (smoothed) + viscous 0.5 N m s/rad, one period of bus delay (the command of k
     acts over [k+1, k+2]), a sinusoidal external force sensed perfectly. Integrated at 10
     substeps per period. ``overrides``: ``--set`` strings on the scenario; ``gains``: a
-    function of the controller's ImpedanceGains to the ones it runs with (a mutant).
-    Returns (the Trajectory: the real state = the sim's truth, the nominal state and the
+    function of the controller's ImpedanceGains to the ones it runs with (a mutant);
+    ``mutant``: a function that changes the built controller in place (another of the
+    mutants below). Returns (the Trajectory: the real state = the sim's truth, the nominal state and the
     torques as the controller computed them, the force it was given; the controller; the
     real arm's model)."""
     s = load_scenario(scenario, overrides)
@@ -51,6 +53,8 @@ def _closed_loop(scenario: str = "planar-friction", T: float = 3.0, seed: int = 
     ctl = ImpedanceController.from_config(s.controller, nom)
     if gains is not None:
         ctl.gains = gains(ctl.gains)
+    if mutant is not None:
+        mutant(ctl)
     n, dt, sub = nom.nq, 1.0 / s.run.rate_hz, 10
     q, dq = np.array(s.robot.home, float), np.zeros(n)
     ph = np.random.default_rng(seed).uniform(0, 2 * np.pi, 2)
@@ -61,47 +65,134 @@ def _closed_loop(scenario: str = "planar-friction", T: float = 3.0, seed: int = 
         f = np.array([3 * np.sin(2 * np.pi * 0.7 * t + ph[0]), 12 * np.sin(2 * np.pi * 0.95 * t + ph[1]), 0.0])
         cmd, it = ctl.compute(Measured(q.copy(), dq.copy(), f), dt)
         ctl.commit(cmd.tau)
-        rows.append((q.copy(), dq.copy(), it.nominal.q.copy(), it.nominal.dq.copy(), cmd.tau.copy(), cmd.tau_a.copy(),
-                     f.copy(), it.resyncs))
+        row = (q.copy(), dq.copy(), it.nominal.q.copy(), it.nominal.dq.copy(), cmd.tau.copy(), cmd.tau_a.copy(),
+               f.copy(), it.resyncs)
         J = real.jacobian(q)
+        fr_sum = np.zeros(n)
         for _ in range(sub):
             fr = -1.5 * np.tanh(dq / 0.01) - 0.5 * dq
+            fr_sum += fr / sub
             dq = dq + dt / sub * real.forward_dynamics(q, dq, applied + J.T @ f[:k] + fr)
             q = q + dt / sub * dq
+        rows.append(row + (applied + fr_sum, f.copy()))  # the truth of [k, k+1]: tau_joint, f_ext
         applied = cmd.tau
     return Trajectory.from_rows(dt, rows), ctl, real
 
 
-def _l2_gain_terms(tr, ctl, real) -> tuple[float, float]:
-    """(25) with the controller's own gains (nric_balance.l2_gain_25)."""
-    return l2_gain_25(tr, ctl.nric.K_P, ctl.nric.K_a, ctl.nric.gamma, real)
+L2_MISMATCH_MAX = 0.05
+"""Largest int |w_20 - w_19|^2 / int |w_20|^2 (nric_balance.l2_gain_25's ``mismatch``) of a
+loop that is the system (18)-(20): a correct loop reads 3e-4 here (ideal torque sources,
+the truth's friction averaged over each interval: what is left is the rigid body's M_R, C_R
+held over the period) and ~1e-2 on the sim target's log (its current loop lags the command
+by ~0.1 ms and the truth gives the friction at the SYNCs only); the mutants below read 0.5
+and more. 0.05 is 5x the largest correct and 10x under the smallest mutant."""
+
+
+def _l2_gain_terms(tr, ctl, real, scenario: str = "planar-friction") -> dict:
+    """(25) with the scenario's configured gains (not the controller's: a controller that
+    runs with other gains is what must fail), w from (20) with the truth of the loop's real
+    arm and the scenario's nominal model (nric_balance.l2_gain_25)."""
+    n = load_scenario(scenario).controller.nric
+    return l2_gain_25(tr, np.array(n.k_p), np.array(n.k_aux), n.gamma, real, ctl.model)
+
+
+def _l2_holds(b: dict) -> bool:
+    """The loop is the system (18)-(20) (w from (20) explains the difference dynamics) and
+    the bound (25) holds with that w."""
+    return b["mismatch"] <= L2_MISMATCH_MAX and b["lhs"] <= b["rhs"]
 
 
 def test_l2_gain_25_of_the_controllers_own_tau_a():
-    """(25) with x(0) = 0 on a closed loop of the shipped controller: the bound holds and is
-    not loose (lhs over half of rhs), and the nominal plant never resynced."""
+    """(25) with x(0) = 0 on a closed loop of the shipped controller, w from (20) with the
+    loop's truth (the real arm's torque and friction over each interval, its true M_R, C_R)
+    against the controller's nominal model, never from the trajectory's differences: the
+    loop is the system (18)-(20) (mismatch under L2_MISMATCH_MAX), the bound holds and is not
+    loose (lhs over 0.3 rhs: Young's inequality in (33) costs at most a factor 2 for the
+    worst w; this loop reads 0.54, so a bound that held only because lhs vanished would
+    show), and the nominal plant never resynced."""
     tr, ctl, real = _closed_loop()
     assert tr.x0() == 0  # x(0) = 0
-    lhs, rhs = _l2_gain_terms(tr, ctl, real)
+    b = _l2_gain_terms(tr, ctl, real)
     assert ctl.resyncs == 0
-    assert 0.3 * rhs < lhs <= rhs, (lhs, rhs)
+    assert b["mismatch"] <= L2_MISMATCH_MAX, b
+    assert 0.3 * b["rhs"] < b["lhs"] <= b["rhs"], b
 
 
-@pytest.mark.parametrize("mutant", ["wrong sign", "gain x0.3", "no tau_a"])
-def test_l2_gain_25_fails_for_a_wrong_tau_a(monkeypatch, mutant):
-    """The check above can fail: with tau_a of the wrong sign (the loop runs away: resyncs)
-    or a third of the gain, (25) is broken."""
-    import controller.nric as nric_mod
-    orig = nric_mod._aux_input
-    scale = {"wrong sign": -1.0, "gain x0.3": 0.3, "no tau_a": 0.0}[mutant]
+def _arm_gets_more_tau_c(ctl):
+    """The command carries 1.5 tau_c while the nominal plant integrates tau_c: the arm and
+    (18) no longer receive the same impedance torque (e.g. a scale applied after the
+    anti-windup's bookkeeping)."""
+    from controller.api import Command
 
-    def mutated(q_r, dq_r, q_n, dq_n, K_P, gain):
-        e, tau_a = orig(q_r, dq_r, q_n, dq_n, K_P, gain)
-        return e, scale * tau_a
-    monkeypatch.setattr(nric_mod, "_aux_input", mutated)
-    tr, ctl, real = _closed_loop()
-    lhs, rhs = _l2_gain_terms(tr, ctl, real)
-    assert ctl.resyncs > 0 or not lhs <= rhs, (mutant, lhs, rhs)
+    class Mutant(type(ctl)):
+        def compute(self, meas, period_s):
+            cmd, it = super().compute(meas, period_s)
+            self._last = Command(1.5 * cmd.tau_c + cmd.tau_a, cmd.tau_c, cmd.tau_a)
+            return self._last, it
+
+        def commit(self, tau_sent):
+            super().commit(tau_sent - 0.5 * self._last.tau_c)
+    ctl.__class__ = Mutant
+
+
+def _nominal_without_tau_ext(ctl):
+    """The nominal plant (18) integrated without tau_ext = J(q_N)^T f."""
+    class Mutant(type(ctl)):
+        def _advance_nominal(self, u, force, period_s):
+            super()._advance_nominal(u, 0.0 * force, period_s)
+    ctl.__class__ = Mutant
+
+
+def _nominal_half_step(ctl):
+    """The nominal plant integrated over half the period (a unit slip in the step)."""
+    class Mutant(type(ctl)):
+        def _advance_nominal(self, u, force, period_s):
+            super()._advance_nominal(u, force, 0.5 * period_s)
+    ctl.__class__ = Mutant
+
+
+def _gains(ka: float = 1.0, gamma: float = 1.0, kp: float = 1.0):
+    """The controller runs with K_a x ka, gamma x gamma, K_P x kp (the test keeps the
+    configured ones)."""
+    def mutate(ctl):
+        ctl.nric = NricGains(ctl.nric.gamma * gamma, ctl.nric.K_a * ka, ctl.nric.K_P * kp)
+    return mutate
+
+
+L2_MUTANTS = {
+    # mutant: (what it changes, what catches it: "mismatch" = the loop is not (18)-(20),
+    # "bound" = (25) is broken, "both")
+    "arm gets 1.5 tau_c": (_arm_gets_more_tau_c, "both"),
+    "nominal plant without tau_ext": (_nominal_without_tau_ext, "both"),
+    "nominal plant over half the period": (_nominal_half_step, "mismatch"),
+    "K_a = 0": (_gains(ka=0.0), "bound"),
+    "K_a x0.3, gamma x3": (_gains(ka=0.3, gamma=3.0), "bound"),
+    "K_P x0.3": (_gains(kp=0.3), "bound"),
+    "K_a x3": (_gains(ka=3.0), "resync"),
+}
+
+
+@pytest.mark.parametrize("mutant", list(L2_MUTANTS))
+def test_l2_gain_25_fails_for_a_wrong_controller(mutant):
+    """The check above can fail, and not only for a wrong tau_a (what the residual of (19)
+    alone could see: with w = M_R ds/dt + C_R s - tau_a, (25) holds for any trajectory once
+    tau_a = -(K_a + I/gamma^2) s). With w from (20) each mutant is caught where the test
+    says: an arm that receives another tau_c than the nominal plant, a nominal plant not
+    integrated as (18), and gains other than the configured ones (K_a x3 beyond the
+    one-cycle-delay limit: the loop runs away, resyncs)."""
+    mutate, caught_by = L2_MUTANTS[mutant]
+    tr, ctl, real = _closed_loop(mutant=mutate)
+    if caught_by == "resync":
+        assert ctl.resyncs > 0, mutant
+        return
+    assert ctl.resyncs == 0, mutant  # caught by the checks, not by the loop running away
+    b = _l2_gain_terms(tr, ctl, real)
+    assert not _l2_holds(b), (mutant, b)
+    by_mismatch, by_bound = b["mismatch"] > L2_MISMATCH_MAX, b["lhs"] > b["rhs"]
+    assert {"mismatch": by_mismatch, "bound": by_bound, "both": by_mismatch and by_bound}[caught_by], (mutant, b)
+    # the residual of (19) alone misses every mutant that leaves tau_a = -(K_a + I/gamma^2) s
+    if caught_by != "bound":
+        assert b["lhs"] <= b["rhs_19"], (mutant, b)
 
 
 PASSIVE = ("controller.passive=true",)
