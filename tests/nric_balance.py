@@ -221,3 +221,31 @@ def passivity_39(tr: Trajectory, K_P, real, nominal, K, p_desired) -> dict:
                 s0=float(s_rn[0] + s_dn[0]), d_s_rn=float(s_rn[-1] - s_rn[0]), d_s_dn=float(s_dn[-1] - s_dn[0]),
                 ws=float(ws.sum()), ext=float(ext.sum()), res_rn=float(np.abs(res_rn).sum()),
                 res_dn=float(np.abs(res_dn).sum()), rows=n)
+
+
+def port_balance(q: np.ndarray, dq: np.ndarray, f: np.ndarray, arm, K, p_desired) -> dict:
+    """Passivity at the physical port (f, pdot): the energy the environment supplies through
+    the end effector, int f . pdot dt, against the storage of the impedance the arm is to
+    realize,
+
+        S = 1/2 dq^T M(q) dq + U_g(q) + 1/2 e^T K e,   e = p(q) - p_D (task rows),
+
+    ``arm``'s M, potential energy U_g and p at the rows' states (q, dq at the start of each
+    interval; f the force held over it, so the supply of [k, k+1] is f_k . (p(q_{k+1}) -
+    p(q_k)) exactly). A passive closed loop has S(t) - S(0) <= int_0^t f . pdot for every t;
+    ``gap`` is the largest excess over t (energy in the storage the environment did not
+    supply), ``gross`` the sum of |supply| per interval (the scale a tolerance is relative
+    to), ``supplied`` and ``stored`` the totals."""
+    import pinocchio as pin
+    k = arm.task_dim
+    S, P = [], []
+    for qi, dqi in zip(q, dq):
+        d = arm.compute(qi, dqi)
+        e = d.p[:k] - np.asarray(p_desired, float)[:k]
+        S.append(0.5 * dqi @ d.M @ dqi + pin.computePotentialEnergy(arm.model, arm.data, qi) + 0.5 * e @ (K * e))
+        P.append(d.p[:k])
+    S, P = np.array(S), np.array(P)
+    supply = np.einsum("ij,ij->i", np.asarray(f, float)[:-1, :k], np.diff(P, axis=0))
+    excess = (S[1:] - S[0]) - np.cumsum(supply)
+    return dict(gap=float(max(0.0, excess.max())), gross=float(np.abs(supply).sum()),
+                supplied=float(supply.sum()), stored=float(S[-1] - S[0]), rows=len(S))

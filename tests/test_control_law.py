@@ -288,6 +288,56 @@ def test_passivity_39_fails_for_a_wrong_controller(monkeypatch, mutant):
     assert b["gap"] > b["res_rn"] + b["res_dn"], (mutant, b)  # not a discretisation artefact either
 
 
+PORT_REL_TOL = 0.01
+"""Tolerance of the port balance (nric_balance.port_balance) of the lossless loop below,
+relative to its gross supply: the law is held over each control period (zero-order hold),
+and a sampled spring injects energy of the order of its period (measured on the passive law:
+2.4% of the gross supply at 1 ms, 0.4% at the 0.2 ms used here); the Coriolis-cancelling
+law's excess there is 25%."""
+
+
+def _port_loop(passive: bool, T: float = 3.0, dt: float = 2e-4, sub: int = 4):
+    """The shipped law (10) of planar-friction on its own model as the arm (perfect model,
+    ideal torque sources, no delay, NRIC off), made lossless (D = 0, k_nv = 0) so that its
+    port balance is an equality: the storage of nric_balance.port_balance changes by exactly
+    the operator's supply for the passive law; the Coriolis-cancelling one adds the power
+    dq^T (C dq - J^T Lambda Jdot dq ...) of its cancelled terms, of either sign, cubic in the
+    speed. The force is the closed-loop tests' sines, the arm integrated at ``sub`` substeps.
+    Returns the balance."""
+    from nric_balance import port_balance
+    s = load_scenario("planar-friction", (f"controller.passive={'true' if passive else 'false'}",
+                                          "controller.impedance.damping=[0.0, 0.0]",
+                                          "controller.impedance.nullspace_damping=0.0"))
+    arm = NominalModel(s.robot.urdf_path, 2, gravity=False)
+    ctl = ImpedanceController.from_config(s.controller, arm, nric=False)
+    assert ctl.gains.passive == passive
+    q, dq = np.array(s.robot.home, float), np.zeros(3)
+    Q, DQ, F = [], [], []
+    for i in range(int(T / dt)):
+        t = i * dt
+        f = np.array([3 * np.sin(2 * np.pi * 0.7 * t), 12 * np.sin(2 * np.pi * 0.95 * t), 0.0])
+        cmd, _ = ctl.compute(Measured(q.copy(), dq.copy(), f), dt)
+        Q.append(q.copy()), DQ.append(dq.copy()), F.append(f)
+        for _ in range(sub):
+            dq = dq + dt / sub * arm.forward_dynamics(q, dq, cmd.tau + arm.jacobian(q).T @ f[:2])
+            q = q + dt / sub * dq
+    return port_balance(np.array(Q), np.array(DQ), np.array(F), arm, ctl.gains.K, ctl.p_desired)
+
+
+def test_passivity_at_the_port_tells_the_passive_law_from_the_coriolis_cancelling_one():
+    """Passivity at the physical port (f, pdot): the operator's supplied energy int f . pdot
+    against the storage 1/2 dq^T M dq + 1/2 e^T K e. With the damping on, both laws pass
+    (the damping dissipates far more than the cancelled Coriolis terms create at these
+    speeds), which is why the balance (39) could not tell them apart; made lossless, the
+    passive law (10) keeps S(t) - S(0) <= int f . pdot within PORT_REL_TOL of the gross
+    supply at every t, and the Coriolis-cancelling law stores energy nobody supplied: more
+    than 10 x that tolerance."""
+    passive, cancelling = _port_loop(True), _port_loop(False)
+    assert passive["gross"] > 1.0, passive  # the operator did work: not a balance of zeros
+    assert passive["gap"] <= PORT_REL_TOL * passive["gross"], passive
+    assert cancelling["gap"] > 10 * PORT_REL_TOL * cancelling["gross"], cancelling
+
+
 # ------------------------------------------------------------------ hand-derived 2-DOF arm
 
 L1, L2, LC1, LC2, M1, M2, I1, I2 = 0.4, 0.3, 0.2, 0.15, 2.0, 1.5, 0.03, 0.02

@@ -5,10 +5,14 @@ scenarios through ``hil run``'s own code, judged by ``hil reproduce``'s own acce
   impedance control alone at least 1.5x stiffer than asked by the signed force-displacement
   slope on the friction axes (hil.reproduce.FRICTION_AXES), a stuck axis never a pass;
 - planar-ideal: K within 3% with and without NRIC;
-- the L2 gain (25) on the NRIC run's log with w from the sim's truth, and broken by a
-  mutant whose tau_a has a third of the gain;
+- the L2 gain (25) on the NRIC run's log with w from (20) and the sim's truth (the true
+  friction, the drives' torque, the true force and the true plant against the nominal
+  model), and broken by a mutant whose nominal plant is integrated without tau_ext (which
+  the residual of (19) cannot see);
 - the passivity (38)-(39) on the log of an NRIC run with the passive impedance law
-  (``--set controller.passive=true``), and broken by a mutant whose tau_a has the wrong sign.
+  (``--set controller.passive=true``), and broken by a mutant whose tau_a has the wrong sign;
+- the passivity at the physical port (the operator's supply int f . pdot against the real
+  arm's storage) on the same two logs.
 
 The six runs (and the three short ones of the L2 and passivity checks) are shared by module-scoped fixtures and run two at a time (the machine has
 two cores). Durations are the shortest at which the figures are stable over the
@@ -29,8 +33,8 @@ from nric_balance import Trajectory, l2_gain_25, passivity_39
 DURATION_S = {"planar-friction": 12.0, "lwa3-sinusoid": 16.0, "planar-ideal": 6.0}
 
 
-MUTANT_GAIN = 0.3
-"""The mutant of the L2-gain check: NRIC with tau_a at this fraction of (24)."""
+MUTANT_GAIN = -1.0
+"""The passivity mutant: NRIC with tau_a at this multiple of (24) (the wrong sign)."""
 
 PASSIVE = ("controller.passive=true",)
 """The passive impedance law of paper II-D (Coriolis terms not cancelled): the passivity runs."""
@@ -56,13 +60,25 @@ def _mutant_factory(model, gain: float = MUTANT_GAIN, overrides=()):
     return Mutant.from_config(load_scenario("planar-friction", overrides).controller, model)
 
 
+def _no_tau_ext_factory(model):
+    """ImpedanceController whose nominal plant (18) is integrated without tau_ext = J(q_N)^T
+    f: tau_a is still (24) of the state it sees, so the residual of (19) cannot tell."""
+    from controller.nric import ImpedanceController
+    from hil.config import load_scenario
+
+    class Mutant(ImpedanceController):
+        def _advance_nominal(self, u, force, period_s):
+            super()._advance_nominal(u, 0.0 * force, period_s)
+    return Mutant.from_config(load_scenario("planar-friction").controller, model)
+
+
 def _one_run(args: tuple[str, bool | str, str, float]) -> int:
     import functools
 
     from hil.run import run
     name, nric, out, duration = args
     if nric == "mutant":
-        return run(name, bus="virtual:claims-mutant", controller=_mutant_factory, mode="lockstep", out=out,
+        return run(name, bus="virtual:claims-mutant", controller=_no_tau_ext_factory, mode="lockstep", out=out,
                    duration=duration, quiet=True, force=True)
     if nric == "passive-mutant":
         return run(name, bus="virtual:claims-passive-mutant", overrides=PASSIVE, mode="lockstep", out=out,
@@ -105,6 +121,8 @@ def trajectory_of_log(log, scenario: str, max_s: float, overrides=()):
     dq), the nominal plant (``/arm/nominal`` q, dq, resyncs), the torques (``/arm/command``
     tau: sent, tau_a), the force the controller used (``/ee/wrench``: the tared base-frame
     force the daemon hands the controller and records), cycle by cycle."""
+    import numpy as np
+
     import logformat as lf
     from hil.config import load_scenario
     s = load_scenario(scenario, overrides)
@@ -114,8 +132,20 @@ def trajectory_of_log(log, scenario: str, max_s: float, overrides=()):
     cycles = sorted(set.intersection(*(set(d) for d in by_cycle)))
     assert cycles and cycles == list(range(cycles[0], cycles[0] + len(cycles))), "cycles missing from the log"
     cycles = cycles[:int(round(max_s * s.run.rate_hz))]
+    # the truth of [k, k+1] (sim_target.arm: a record holds q, dq at its SYNC, the force
+    # applied over the interval after it, the friction at the interval's end): the rigid
+    # body received eta x the command that acted (computed a period before, the drives'
+    # gear efficiency; their current loop taken as instantaneous) minus the friction,
+    # averaged over the interval's two ends
+    eta = np.array([d.efficiency for d in s.plant.drives]) if s.plant.drives else 1.0
+    fric = lambda c: np.array(truth[c]["tau_friction"], float)  # noqa: E731
+
+    def tau_joint(i: int, c: int) -> np.ndarray:
+        sent = np.array(command[cycles[i - 1]]["tau"], float) if i else np.zeros(len(truth[c]["q"]))
+        return eta * sent - 0.5 * (fric(cycles[i - 1]) + fric(c)) if i else -fric(c)
     rows = [(truth[c]["q"], truth[c]["dq"], nominal[c]["q"], nominal[c]["dq"], command[c]["tau"],
-             command[c]["tau_a"], wrench[c]["force"], nominal[c]["resyncs"]) for c in cycles]
+             command[c]["tau_a"], wrench[c]["force"], nominal[c]["resyncs"], tau_joint(i, c), truth[c]["f_ext"])
+            for i, c in enumerate(cycles)]
     return Trajectory.from_rows(1.0 / s.run.rate_hz, rows), s
 
 
@@ -127,19 +157,26 @@ def real_arm_of(s):
                         armature=[d.gear_ratio ** 2 * d.rotor_inertia for d in s.plant.drives])
 
 
-def l2_gain_of_log(path: Path, scenario: str, max_s: float = 6.0) -> tuple[float, float, float]:
-    """(int x'Qx + tau_a'R tau_a dt, gamma^2 int w'w dt, |x(0)|) of (25) on a closed-loop
-    log (nric_balance.l2_gain_25 from the second cycle: the tau_a that acted in the first is
-    the log's): x_RN from the sim's truth against the nominal plant, tau_a from
-    ``/arm/command``, Q (31) and R (28) with the logged run's gains, and w rebuilt from
-    (19), w = M_R ds/dt + C_R s - tau_a, with the true plant's M_R, C_R (real_arm_of) and
-    the tau_a that acted (computed a period before); over the first ``max_s`` of the log
-    (the mutant's length)."""
+def nominal_of(s):
+    """The controller's nominal model as the daemon builds it (the scenario's controller.nominal)."""
+    from controller.nominal_model import NominalModel
+    c = s.controller
+    return NominalModel(s.robot.urdf_path, s.robot.task_dim, gravity=s.robot.gravity,
+                        mass_scale=c.nominal.mass_scale, armature=c.nominal.armature)
+
+
+def l2_gain_of_log(path: Path, scenario: str, max_s: float = 6.0) -> tuple[dict, float]:
+    """(nric_balance.l2_gain_25 on a closed-loop log from its second cycle (the tau_a that
+    acted in the first is the log's), |x(0)|): x_RN from the sim's truth against the
+    nominal plant, tau_a from ``/arm/command``, Q (31) and R (28) with the scenario's
+    configured gains, w from (20) with the truth of each interval (trajectory_of_log) and
+    the true plant's rigid body (real_arm_of) against the controller's nominal model; over
+    the first ``max_s`` of the log (the mutant's length)."""
     import numpy as np
     tr, s = trajectory_of_log(read_log(path), scenario, max_s)
     n = s.controller.nric
-    lhs, rhs = l2_gain_25(tr, np.array(n.k_p), np.array(n.k_aux), n.gamma, real_arm_of(s), start=1)
-    return lhs, rhs, tr.x0()
+    b = l2_gain_25(tr, np.array(n.k_p), np.array(n.k_aux), n.gamma, real_arm_of(s), nominal_of(s), start=1)
+    return b, tr.x0()
 
 
 def passivity_of_log(path: Path, scenario: str, max_s: float, overrides=PASSIVE) -> tuple[dict, object]:
@@ -152,12 +189,10 @@ def passivity_of_log(path: Path, scenario: str, max_s: float, overrides=PASSIVE)
     import numpy as np
 
     import logformat as lf
-    from controller.nominal_model import NominalModel
     log = read_log(path)
     tr, s = trajectory_of_log(log, scenario, max_s, overrides)
     c = s.controller
-    nominal = NominalModel(s.robot.urdf_path, s.robot.task_dim, gravity=s.robot.gravity,
-                           mass_scale=c.nominal.mass_scale, armature=c.nominal.armature)
+    nominal = nominal_of(s)
     p_d = {tuple(m["position_desired"]) for _, m in log.messages[lf.EE_TASK.name]}
     assert len(p_d) == 1, f"p_D moved during the run: {sorted(p_d)[:3]}"
     tr = tr.until_first_resync()
@@ -166,13 +201,23 @@ def passivity_of_log(path: Path, scenario: str, max_s: float, overrides=PASSIVE)
 
 
 def test_l2_gain_25_on_the_closed_loop_log(logs):
-    """(25) on the planar-friction run with NRIC, w from the sim's truth, x(0) = 0: the bound
-    holds and is not loose; the same check on the mutant (tau_a at 0.3 x (24)) is broken."""
-    lhs, rhs, x0 = l2_gain_of_log(logs[("planar-friction", True)], "planar-friction")
+    """(25) on the planar-friction run with NRIC, w from (20) with the sim's truth, x(0) = 0:
+    the loop is the system (18)-(20) (w from (20) explains the logged difference dynamics:
+    mismatch under L2_MISMATCH_MAX, whose margin tests/test_control_law.py states), the
+    bound holds and is not loose (lhs over 0.3 rhs, as there). The mutant (its nominal plant
+    integrated without tau_ext, tau_a still (24) of what it sees) is caught: its loop is not
+    (18)-(20) (mismatch 1.6 against ~1e-2 on the correct run), while the residual of (19)
+    alone would have passed it. (Its bound with w from (20) happens to hold on this arm:
+    stiction holds the real arm near the nominal plant that does not feel the force; in the
+    loop of tests/test_control_law.py, without stiction, it is broken too.)"""
+    from test_control_law import L2_MISMATCH_MAX
+    b, x0 = l2_gain_of_log(logs[("planar-friction", True)], "planar-friction")
     assert x0 < 1e-12, x0
-    assert 0.3 * rhs < lhs <= rhs, (lhs, rhs)
-    lhs_m, rhs_m, _ = l2_gain_of_log(logs[("planar-friction", "mutant")], "planar-friction")
-    assert lhs_m > rhs_m, (lhs_m, rhs_m)
+    assert b["mismatch"] <= L2_MISMATCH_MAX, b
+    assert 0.3 * b["rhs"] < b["lhs"] <= b["rhs"], b
+    m, _ = l2_gain_of_log(logs[("planar-friction", "mutant")], "planar-friction")
+    assert m["mismatch"] > L2_MISMATCH_MAX, m
+    assert m["lhs"] <= m["rhs_19"], m  # what the residual of (19) alone would have passed
 
 
 def test_passivity_39_on_the_closed_loop_log(logs):
@@ -191,6 +236,38 @@ def test_passivity_39_on_the_closed_loop_log(logs):
     m, tr_m = passivity_of_log(logs[("planar-friction", "passive-mutant")], "planar-friction", PASSIVE_MUTANT_S)
     assert tr_m.x0() < 1e-12 and m["rows"] > 10, (tr_m.x0(), m)
     assert m["gap"] > 100 * m["tol"] and m["gap"] > m["res_rn"] + m["res_dn"], m
+
+
+def port_balance_of_log(path: Path, scenario: str, max_s: float, overrides=PASSIVE) -> dict:
+    """nric_balance.port_balance on a closed-loop log: the real arm's state (``/sim/truth``
+    q, dq) with the true plant's rigid body (real_arm_of), the true force over each interval
+    (``/sim/truth`` f_ext), K and the logged p_D (``/ee/task``)."""
+    import numpy as np
+
+    import logformat as lf
+    from nric_balance import port_balance
+    log = read_log(path)
+    tr, s = trajectory_of_log(log, scenario, max_s, overrides)
+    p_d = {tuple(m["position_desired"]) for _, m in log.messages[lf.EE_TASK.name]}
+    assert len(p_d) == 1, f"p_D moved during the run: {sorted(p_d)[:3]}"
+    return port_balance(tr.q_r, tr.dq_r, tr.f_ext, real_arm_of(s), np.array(s.controller.impedance.stiffness),
+                        np.array(p_d.pop()))
+
+
+def test_passivity_at_the_physical_port_on_the_closed_loop_log(logs):
+    """Passivity at the physical port on the logs of the passivity runs: the operator's
+    supply int f . pdot (the truth's force and the real arm's motion) against the storage
+    1/2 dq_R^T M_R dq_R + 1/2 e_R^T K e_R of the real arm. With NRIC and the passive law the
+    storage never exceeds the supply, within PORT_REL_TOL of the gross supply (the sampled
+    law's energy, tests/test_control_law.py; here the damping and the friction dissipate
+    most of what the operator supplies). The mutant (tau_a of the wrong sign) stores more
+    than 10 times its gross supply that nobody supplied: the controller drives the arm."""
+    from test_control_law import PORT_REL_TOL
+    b = port_balance_of_log(logs[("planar-friction", "passive")], "planar-friction", PASSIVE_S)
+    assert b["rows"] == round(PASSIVE_S * 1000) and b["supplied"] > 0.1, b  # the operator did work
+    assert b["gap"] <= PORT_REL_TOL * b["gross"], b
+    m = port_balance_of_log(logs[("planar-friction", "passive-mutant")], "planar-friction", PASSIVE_MUTANT_S)
+    assert m["gap"] > 10 * m["gross"], m
 
 
 def _failed(checks: list[tuple[str, bool]]) -> list[str]:
