@@ -10,6 +10,12 @@ because a constant m is biased when Lambda varies with q and couples the axes; c
 external force of ``/sim/truth`` when present; and the RMS error between the actual
 displacement and the ideal impedance (5) driven by the measured force with a constant
 Lambda (the paper's footnote 4), Lambda taken at the first measured pose.
+
+Beside the time-domain figures, per axis ``frequency``: the impedance Z(jw) = F/X [N/m] at
+the excitation's lines (the scenario's ``world`` section, as the sim logged it in the
+``sim_config`` metadata) with the coherence and 95% intervals, and its verdict
+(:mod:`hil.frequency`): an axis that is "not an impedance" there has no stiffness, whatever
+least squares reads (``hil inspect`` then shows no k for it).
 """
 from __future__ import annotations
 
@@ -18,6 +24,7 @@ import ast
 import numpy as np
 
 import logformat as lf
+from hil.frequency import axis_impedance, excitation_lines
 from hil.mcaplog import Log
 
 AXES = "xyz"
@@ -376,6 +383,7 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
         for j in range(start, n):
             q = np.array(meas[j][1]["q"])
             LA[j] = nm.compute(q, np.zeros_like(q)).Lambda @ A[j]
+    lines = excitation_lines(log.metadata["sim_config"]) if "sim_config" in log.metadata else None
     axes = {}
     for i in range(len(K or [])):
         rms_disp = float(np.sqrt(np.mean((E[start:, i] - E[start:, i].mean()) ** 2)))
@@ -389,6 +397,7 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
                 ax["rms_error_vs_ideal_m"] = float(np.sqrt(np.mean((E[start:, i] - x_id) ** 2)))
                 sr = slope_ratio(x_id, E[start:, i], F[start:, i])  # of the sensor noise: shown, never judged
                 ax["stiffer_slope"] = None if sr is None else round(sr, 3)
+            ax["frequency"] = _frequency(F[start:, i], E[start:, i], dt, lines, AXES[i], lam[i] if lam is not None else None)
             axes[AXES[i]] = ax
             continue
         Fs, Es, Vs = (smooth(x[start:, i], dt, smooth_s) for x in (F, E, V))
@@ -418,6 +427,20 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
         ax["spread"] = _window_spread(F[start:, i], E[start:, i], V[start:, i], dt, smooth_s,
                                       lam[i] if lam is not None else None, D[i], K[i])
         ax["rms_displacement_m"] = rms_disp
+        ax["frequency"] = _frequency(F[start:, i], E[start:, i], dt, lines, AXES[i], lam[i] if lam is not None else None)
         axes[AXES[i]] = ax
     return {"axes": axes, "window_s": [round(start * dt, 3), round(n * dt, 3)], "nric": config_bool(cfg, "run.nric"),
             "smooth_s": smooth_s}
+
+
+def _frequency(f: np.ndarray, e: np.ndarray, dt: float, lines: dict | None, axis: str, mass) -> dict:
+    """hil.frequency.axis_impedance of one axis at its excitation lines (the other axes'
+    lines as nuisance terms, the nominal Lambda_ii as the mass when one line is judged), or
+    why there is none."""
+    if lines is None:
+        return {"verdict": "undetermined", "why": "the excitation's lines are unknown: the log has no sim_config "
+                                                  "(the scenario's world section)"}
+    if axis not in lines:
+        return {"verdict": "undetermined", "why": f"the excitation has no line on {axis}"}
+    nuisance = [fr for a, frs in lines.items() if a != axis for fr in frs]
+    return axis_impedance(f, e, dt, lines[axis], nuisance, None if mass is None else float(mass))

@@ -42,8 +42,16 @@ def format_text(r: dict) -> str:
         lines.append(f"  impedance ({compensation_label(imp['nric'])}), identified over {imp['window_s'][0]}-{imp['window_s'][1]} s"
                      f" (signals smoothed over {imp.get('smooth_s', 0):g} s):")
         for a, v in imp["axes"].items():
+            fq = v.get("frequency") or {}
             if v.get("stuck"):
                 s = f"    {a}: {v['note']} (desired k {v['k_desired']:g}, d {v['d_desired']:g})"
+                if "rms_error_vs_ideal_m" in v:
+                    s += f"  RMS vs ideal {1000 * v['rms_error_vs_ideal_m']:.2f} mm"
+                lines.append(s)
+                continue
+            if fq.get("verdict") == "not an impedance":  # no number: it is no stiffness
+                s = (f"    {a}: not an impedance: {fq['why']} (desired k {v['k_desired']:g}, d {v['d_desired']:g}; "
+                     f"the time-domain least squares, R^2 {v.get('r2', float('nan')):.3f}, is not a stiffness here)")
                 if "rms_error_vs_ideal_m" in v:
                     s += f"  RMS vs ideal {1000 * v['rms_error_vs_ideal_m']:.2f} mm"
                 lines.append(s)
@@ -67,9 +75,29 @@ def format_text(r: dict) -> str:
                 s += (f", slope {sp['stiffer_slope'][0]:.2f}..{sp['stiffer_slope'][1]:.2f}x]" if sp.get("stiffer_slope")
                       else "]")
             lines.append(s)
+            if fq:
+                lines.append(f"       {frequency_text(fq)}")
     elif imp:
         lines.append(f"  impedance: {imp.get('note')}")
     return "\n".join(lines)
+
+
+def frequency_text(fq: dict) -> str:
+    """One axis' Z(jw) (hil.frequency.axis_impedance) in a line: the fit with its 95%
+    intervals and the coherence at each line, or the verdict and why."""
+    if fq.get("verdict") != "impedance":
+        return f"Z(jw): {fq['verdict']}: {fq['why']}"
+    ci = lambda lo_hi: f"[{lo_hi[0]:.1f}, {lo_hi[1]:.1f}]"  # noqa: E731
+    coh = ", ".join(f"{r['f_hz']:g} Hz {r['coherence']:.3f}" if r["coherence"] is not None
+                    else f"{r['f_hz']:g} Hz -" for r in fq["lines"])
+    judged = sum(r["judged"] for r in fq["lines"])
+    m = ("m not separable from one line" if fq["m"] is None else
+         f"m {fq['m']:.2f} kg (given: the model's Lambda, one line judged)" if fq["m_given"]
+         else f"m {fq['m']:.2f} {ci(fq['m_ci'])} kg")
+    k = "k not separable from one line" if fq["k"] is None else f"k {fq['k']:.1f} {ci(fq['k_ci'])} N/m"
+    return (f"Z(jw) = F/X [N/m] at the excitation's lines: {k}, d {fq['d']:.1f} {ci(fq['d_ci'])} N s/m, {m} "
+            f"(95% intervals; coherence {coh}; {judged} of {len(fq['lines'])} lines with >= {fq['min_segments']} "
+            f"periods; line fractions {fq['line_fraction']['displacement']:.3f} / {fq['line_fraction']['force']:.3f})")
 
 
 def inspect_files(paths: list[str], as_json: bool, smooth_s: float = SMOOTH_S) -> tuple[str, int]:
