@@ -134,7 +134,10 @@ def line_estimates(f: np.ndarray, e: np.ndarray, dt: float, lines: list[float],
         Fs, Xs = np.array(Fs), np.array(Xs)
         row = {"f_hz": fj, "segments": n, "z": None, "z_ci": None, "coherence": None,
                "judged": n >= MIN_SEGMENTS}
-        if n >= 1 and np.all(np.abs(Xs) > 0):
+        if n >= 2:  # one segment's "coherence" is 1 whatever the signals
+            den = float(np.sum(np.abs(Fs) ** 2) * np.sum(np.abs(Xs) ** 2))
+            row["coherence"] = float(abs(np.sum(Fs * np.conj(Xs))) ** 2 / den) if den > 0 else 0.0
+        if n >= 1 and np.all(np.abs(Xs) > 0):  # a segment without motion at f_j has no ratio
             Zs = Fs / Xs
             z = Zs.mean()
             row["z"] = [float(z.real), float(z.imag)]
@@ -143,8 +146,6 @@ def line_estimates(f: np.ndarray, e: np.ndarray, dt: float, lines: list[float],
                 sr, si = float(np.std(Zs.real, ddof=1)), float(np.std(Zs.imag, ddof=1))
                 row["z_ci"] = [[float(z.real - h * sr), float(z.real + h * sr)],
                                [float(z.imag - h * si), float(z.imag + h * si)]]
-                den = float(np.sum(np.abs(Fs) ** 2) * np.sum(np.abs(Xs) ** 2))
-                row["coherence"] = float(abs(np.sum(Fs * np.conj(Xs))) ** 2 / den) if den > 0 else 0.0
         out.append(row)
     return out
 
@@ -217,13 +218,14 @@ def axis_impedance(f: np.ndarray, e: np.ndarray, dt: float, lines: list[float], 
                  "min_segments": MIN_SEGMENTS, "line_fraction": fr, "line_fraction_min": LINE_FRACTION_MIN,
                  "lines": rows}
     judged = [r for r in rows if r["judged"]]
-    low = [r for r in judged if r["coherence"] is None or r["coherence"] < COHERENCE_MIN]
+    low = [r for r in judged if r["coherence"] < COHERENCE_MIN or r["z_ci"] is None]
     off = [k for k, v in fr.items() if v < LINE_FRACTION_MIN]
     if low or off:
         why = []
         if low:
-            why.append("coherence " + ", ".join(f"{r['coherence']:.2f} at {r['f_hz']:g} Hz" for r in low)
-                       + f" < {COHERENCE_MIN:g}")
+            why.append("coherence " + ", ".join(f"{r['coherence']:.2f} at {r['f_hz']:g} Hz"
+                                                + ("" if r["z_ci"] else " (a segment without motion there)")
+                                                for r in low) + f" < {COHERENCE_MIN:g}")
         if off:
             why.append(" and ".join(f"{fr[k]:.3f} of the {k}'s variance" for k in off)
                        + f" at the excitation's lines < {LINE_FRACTION_MIN:g}")
