@@ -8,11 +8,14 @@ k and m, Im Z / w gives d.
 The estimator, per axis and per line f_j (the frequencies of the scenario's ``world``
 profiles on that axis, ``sines`` and ``operator``; :func:`excitation_lines`):
 
-- the window is cut into non-overlapping segments of one period of f_j each (whole periods
-  of the line, so that the segments are alike);
+- the window is cut into non-overlapping segments of whole periods of f_j, as many as it
+  takes to span a period of the axis' slowest line (one for the slowest: e.g. 3 periods
+  of 0.8 Hz beside 0.3 Hz), so that every line of the axis completes a cycle in a segment
+  and none leaks into another's estimate (with one period of the fast line only, a strong
+  slow line leaked into it: coherence 0.92 at lwa3-sinusoid's y 0.8 Hz with NRIC, 0.99
+  with the longer segments);
 - in every segment f(t) and e(t) are fitted by least squares with an offset and a cosine
-  and a sine at every line of this axis (a slower line than f_j is a smooth curve over the
-  segment, which its terms absorb) and at the other axes' lines that the segment resolves
+  and a sine at every line of this axis and at the other axes' lines that the segment resolves
   from this axis' (at least a cycle apart over it: nuisance terms that the inertia's
   coupling leaks into this axis), which gives the phasors F_s, X_s at f_j (x(t) =
   Re(X e^{jwt}));
@@ -43,14 +46,15 @@ import numpy as np
 COHERENCE_MIN = 0.9
 """An axis whose coherence at a judged line is below this is not an impedance."""
 
-LINE_FRACTION_MIN = 0.95
+LINE_FRACTION_MIN = 0.965
 """An axis whose displacement or force has less than this fraction of its variance at the
 excitation's lines is not an impedance: a linear time-invariant arm driven at the lines
-responds at the lines only (the shipped scenarios' sensor noise leaves > 0.98), while the
-jumps of stick-slip spread the response over other frequencies (the harmonics of the
-slips: 0.61-0.94 of the variance left at the lines on the friction scenarios without
-compensation, where the coherence at a single line can still read 0.8 or more: a
-deterministic response repeats from segment to segment even when it is not linear)."""
+responds at the lines only (with NRIC on the shipped friction scenarios at least 0.982 is
+left there: the sensor noise and the pose-dependence of Lambda), while the jumps of
+stick-slip spread the response over other frequencies (the slips' harmonics: 0.71-0.95
+left at the lines on the friction scenarios with impedance control alone or friction_ff,
+where the coherence at a single line can still read 0.9 or more: a deterministic response
+repeats from segment to segment even when it is not linear). 0.965 halves that gap."""
 
 MIN_SEGMENTS = 4
 """Segments (whole periods of a line) needed to judge the coherence at it."""
@@ -120,10 +124,11 @@ def line_estimates(f: np.ndarray, e: np.ndarray, dt: float, lines: list[float],
     t = np.arange(len(f)) * dt
     out = []
     for fj in lines:
-        seg = int(round(1.0 / (fj * dt)))
-        # a nuisance line is fitted only where one period of f_j resolves it from every line
-        # of this axis (a cycle apart over the segment); closer, it would be collinear with them
-        allf = np.array(sorted(set(lines) | {fk for fk in nuisance if all(abs(fk - fl) >= fj for fl in lines)}))
+        seg = int(round(math.ceil(fj / min(lines) - 1e-9) / (fj * dt)))  # whole periods of f_j >= one of the slowest
+        # a nuisance line is fitted only where the segment resolves it from every line of
+        # this axis (a cycle apart over it); closer, it would be collinear with them
+        allf = np.array(sorted(set(lines) | {fk for fk in nuisance
+                                             if all(abs(fk - fl) * seg * dt >= 1.0 for fl in lines)}))
         j = int(np.flatnonzero(allf == fj)[0])
         n = len(f) // seg if seg > 0 else 0
         Fs, Xs = [], []
@@ -150,14 +155,15 @@ def line_estimates(f: np.ndarray, e: np.ndarray, dt: float, lines: list[float],
     return out
 
 
-def line_fraction(y: np.ndarray, dt: float, freqs: list[float]) -> float:
+def line_fraction(y: np.ndarray, dt: float, freqs: list[float], nuisance: list[float] = ()) -> float:
     """The fraction of the variance of y (sampled every dt [s]) that an offset and sinusoids
-    at ``freqs`` [Hz] explain by least squares over the whole record (freqs closer than one
-    cycle over the record to another are dropped: they would be collinear with it)."""
+    at ``freqs`` [Hz] (this axis' lines) and at the ``nuisance`` lines the record resolves
+    from them (at least one cycle apart over it; closer ones would be collinear) explain
+    by least squares over the whole record."""
     y = np.asarray(y, float)
     T = len(y) * dt
-    keep: list[float] = []
-    for fr in sorted(freqs):
+    keep = sorted(set(freqs))
+    for fr in sorted(nuisance):
         if all(abs(fr - k) * T >= 1.0 for k in keep):
             keep.append(fr)
     t = np.arange(len(y)) * dt
@@ -212,8 +218,8 @@ def axis_impedance(f: np.ndarray, e: np.ndarray, dt: float, lines: list[float], 
     impedance the fit of :func:`fit_kdm` (k, d, m with their ``*_ci``). Z is force over
     displacement [N/m] (``z_units``)."""
     rows = line_estimates(f, e, dt, lines, nuisance)
-    fr = {"displacement": round(line_fraction(e, dt, list(lines) + list(nuisance)), 4),
-          "force": round(line_fraction(f, dt, list(lines) + list(nuisance)), 4)}
+    fr = {"displacement": round(line_fraction(e, dt, lines, nuisance), 4),
+          "force": round(line_fraction(f, dt, lines, nuisance), 4)}
     out: dict = {"z_units": "N/m (force over displacement)", "coherence_min": COHERENCE_MIN,
                  "min_segments": MIN_SEGMENTS, "line_fraction": fr, "line_fraction_min": LINE_FRACTION_MIN,
                  "lines": rows}

@@ -4,6 +4,7 @@ excitation's lines read from a log's metadata, and the text that shows no stiffn
 axis that is not an impedance."""
 from __future__ import annotations
 
+import functools
 import json
 
 import numpy as np
@@ -96,13 +97,15 @@ def test_noise_is_not_an_impedance():
     assert "coherence" in r["why"] and "k" not in r and "d" not in r, r
 
 
-def _one_dof_against_an_operator(k_h: float, stiction: float, coulomb: float, T: float = 30.0):
+@functools.lru_cache(maxsize=None)
+def _one_dof_against_an_operator(k_h: float, stiction: float, coulomb: float, T: float = 70.0):
     """(f, e, v) per millisecond of one axis under impedance control alone (K 50 N/m, D 30 N
     s/m on a 6.2 kg arm: the LWA3's x) with stick-slip friction at the end effector
     (Karnopp: stuck while |applied| <= the breakaway, else Coulomb against the motion) and
     an operator's hand as lwa3-sinusoid's x: a spring k_h with damping 20 N s/m whose rest
     point moves by 0.05 sin(2 pi 0.08 t) + 0.02 sin(2 pi 0.25 t) m; the force sensor's
-    noise 0.1 N. Integrated at 0.1 ms."""
+    noise 0.1 N. Integrated at 0.1 ms, for 70 s: 4 segments of 4 periods of 0.25 Hz (each
+    spans a period of 0.08 Hz) to judge the coherence at both lines."""
     m, K, D, d_h, sub = 6.2, 50.0, 30.0, 20.0, 10
     rng = np.random.default_rng(0)
     x = v = 0.0
@@ -132,7 +135,9 @@ def test_stick_slip_against_an_operator_spring_is_not_an_impedance():
     N/m; breakaway 8 N, Coulomb 6 N) gives a negative least-squares K (in each slip the arm
     moves towards the hand while f falls: f - e has the slope -k_h) with a low R^2; in
     frequency it is "not an impedance", no number. The same arm without friction is an
-    impedance with K within its interval of 50 N/m (the check can pass)."""
+    impedance with k and d within 2% of 50 N/m and 30 N s/m (the check can pass; not
+    within the intervals, which are 0.1% wide there: the impedance force held over each
+    millisecond moves the discrete loop's d by O(K dt), 0.3% measured)."""
     start = int(1.5 / DT)
     f, e, v = _one_dof_against_an_operator(150.0, 8.0, 6.0)
     fs, es, vs = (smooth(x[start:], DT, 0.1) for x in (f, e, v))
@@ -142,8 +147,8 @@ def test_stick_slip_against_an_operator_spring_is_not_an_impedance():
     assert r["verdict"] == "not an impedance" and "k" not in r, r
     f0, e0, _ = _one_dof_against_an_operator(150.0, 0.0, 0.0)
     r0 = axis_impedance(f0[start:], e0[start:], DT, [0.08, 0.25], mass=6.2)
-    assert r0["verdict"] == "impedance" and r0["k_ci"][0] <= 50.0 <= r0["k_ci"][1], r0
-    assert r0["d_ci"][0] <= 30.0 <= r0["d_ci"][1], r0
+    assert r0["verdict"] == "impedance", r0
+    assert r0["k"] == pytest.approx(50.0, rel=0.02) and r0["d"] == pytest.approx(30.0, rel=0.02), r0
 
 
 def test_the_text_shows_no_stiffness_for_what_is_not_an_impedance():
