@@ -31,6 +31,27 @@ velocity, is so noisy that least squares shrinks m towards 0 and k absorbs -m w^
 errors-in-variables bias: with the earlier excitation planar-ideal K_x came out 3.6% low
 for that reason alone).
 
+Beside it, the impedance in frequency (`hil inspect`, hil/frequency.py): Z(jw) = F/X, force
+over displacement [N/m], per axis at the excitation's lines (the scenario's `world` forces),
+estimated over non-overlapping segments of whole periods of each line (each spanning a
+period of the axis' slowest line), with the magnitude-squared coherence over the segments
+and 95% intervals from their spread; k, d, m are fitted to Re Z = k - m w^2, Im Z = d w. An
+axis is "not an impedance" when the coherence at a line judged on at least 4 segments is
+below 0.9, or when less than 0.965 of its displacement's or force's variance lies at the
+lines (a linear arm responds at the lines only; stick-slip's jumps spread the response);
+it is then shown as "not an impedance", never as a stiffness. Why: the least-squares fit
+alone answers any data with a number. On lwa3-sinusoid's x with friction_ff it read
+K_x = -80.1 N/m (R^2 0.64), which this document once carried as a stiffness: the x force is
+the operator's spring (400 N/m), and in each slip the arm moves toward the hand while the
+force falls, so f against e has the slope -k_h; in frequency that axis is not an impedance
+(0.80 of the force's variance at the lines, against 0.98 and more with NRIC; the same case
+on a 1-DOF arm, tests/test_frequency.py, reads a negative least-squares K and coherence
+0.60 at 0.25 Hz). R^2 alone is no gate, and the windows of 60/80/100% of the run are
+nested and not whole periods, so their spread is no uncertainty, which the segments'
+intervals now are. Where an axis has too few periods
+of its lines in the run (lwa3-sinusoid's x: 0.08 Hz, 12.5 s, beside 0.25 Hz; 3 x 0.08 Hz
+lies next to 0.25 Hz) its Z(jw) is "undetermined" and the time-domain figures stand alone.
+
 ## Excitation
 
 The scenarios' forces are designed for this identification (the plant was fixed before):
@@ -51,8 +72,9 @@ Without NRIC stick-slip is not a spring-damper: least squares folds the stick ph
 large d and a k that can come out low, while the figures, like the paper's, show the arm far
 stiffer than asked. The acceptance therefore judges "stiffer than asked" by the signed
 force-displacement slope ratio, never by the least-squares k, which it reports beside it with
-its R^2 (0.4-0.7 without NRIC on the friction scenarios, 0.97-0.9997 with it); the
-least-squares k is judged only where the model fits (NRIC within 10%, planar-ideal within 3%).
+its R^2 (0.4-0.7 without NRIC on the friction scenarios, 0.96-1.00 with it); the
+least-squares k and d are judged only where the model fits (NRIC within 10%, planar-ideal
+within 3%), d as k: a damping that misses is a miss.
 Every figure is shown with its spread over windows: without NRIC it moves with the window
 (planar y 118 N/m over 20 s, 299 N/m over 25 s), with NRIC it does not.
 """
@@ -115,6 +137,12 @@ STIFFER_MIN = 1.5
 slope ratio (hil.analysis.slope_ratio), on every friction axis."""
 
 
+def not_an_impedance(v: dict) -> bool:
+    """The axis result's impedance in frequency says it is none (hil.frequency): its
+    least-squares k and d are then shown as "not an impedance", never as figures."""
+    return (v.get("frequency") or {}).get("verdict") == "not an impedance"
+
+
 def _pct(v) -> str:
     return "n/a" if v is None else f"{100 * v:+.1f}%"
 
@@ -139,10 +167,18 @@ def acceptance(name: str, on: dict, off: dict, log_on=None) -> list[tuple[str, b
                f"{_spread_txt(v, 'k', 1.0, '.1f')} N/m)")
         return (txt, abs(v["k_error"]) <= tol)
 
+    def d_within(tag: str, ax: str, v: dict, tol: float) -> tuple[str, bool]:
+        """D is judged where K is, by the same least squares and tolerance."""
+        if v.get("stuck") or v.get("d_error") is None:
+            return (f"{tag}: D_{ax} within {100 * tol:g}% ({ax} stuck: did not move, nothing identified)", False)
+        return (f"{tag}: D_{ax} within {100 * tol:g}% ({_pct(v['d_error'])}, d {v['d']:.1f} N s/m)",
+                abs(v["d_error"]) <= tol)
+
     if name == "planar-ideal":
         for tag, a in (("NRIC", a_on), ("no NRIC", a_off)):
             for ax, v in a.items():
                 out.append(k_within(tag, ax, v, 0.03))
+                out.append(d_within(tag, ax, v, 0.03))
     elif name in ("planar-friction", "lwa3-sinusoid"):
         for ax in FRICTION_AXES[name]:
             v = a_off.get(ax, {})
@@ -157,6 +193,7 @@ def acceptance(name: str, on: dict, off: dict, log_on=None) -> list[tuple[str, b
                             sr is not None and sr >= STIFFER_MIN))
         for ax, v in a_on.items():
             out.append(k_within("NRIC", ax, v, 0.10))
+            out.append(d_within("NRIC", ax, v, 0.10))
             ratio = rms(a_off, ax) / rms(a_on, ax)
             out.append((f"RMS vs ideal on {ax} >= 5x smaller with NRIC ({ratio:.1f}x)", ratio >= 5))
     elif name == "lwa3-zero-stiffness":
@@ -294,7 +331,12 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
                            figs / f"{name}.png")
         for ax in _axes(res[True]):
             on, off = _axes(res[True])[ax], _axes(res[False]).get(ax, {})
-            st = lambda v, key: "stuck" if v.get("stuck") else v.get(key)  # noqa: E731
+            def st(v: dict, key: str):
+                if v.get("stuck"):
+                    return "stuck"
+                if key in ("k", "d", "k_lambda") and not_an_impedance(v):
+                    return "not an impedance"  # a least-squares figure there is no stiffness or damping
+                return v.get(key)
             rows.append((name, ax, on["k_desired"], on["d_desired"], st(off, "k"), st(on, "k"), st(off, "d"), st(on, "d"),
                          off.get("rms_error_vs_ideal_m"), on.get("rms_error_vs_ideal_m"),
                          st(off, "stiffer_slope"), st(on, "stiffer_slope"),
@@ -341,7 +383,8 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
           "R^2 is the least-squares fit's: low R^2 means the arm is no spring-damper and its K is not a "
           "property. \"over windows\": [min..max] over windows of 60, 80 and 100% of the run. The range "
           "ratio is the ideal's displacement range over the actual one (unsigned). \"stuck\": the axis never moved (friction "
-          "held it), so no stiffness can be fitted.", "",
+          "held it), so no stiffness can be fitted. \"not an impedance\": Z(jw) at the excitation's lines says the "
+          "axis is none (see \"Identification\"), so its least-squares K and D are no figures.", "",
           "| scenario | axis | K desired | D desired | K without NRIC | K with NRIC | D without | D with | "
           "RMS vs ideal without [mm] | with [mm] | stiffer than asked (slope) without | with | K Lambda(q) without | with | "
           "R^2 without | with | K without over windows | K with over windows | stiffer (slope) without over windows | "
@@ -367,8 +410,9 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
                "impedance control alone, `nric` the paper's, `dob` a joint-space disturbance observer with the "
                "nominal inertia (Q-filter bandwidth `controller.dob.bandwidth_hz`), `friction_ff` Coulomb + "
                "viscous feedforward from the controller's own nominal friction model (80% of the truth in the "
-               "shipped scenarios). Per compensation: least-squares K (R^2), the signed stiffer-than-asked slope "
-               "ratio, the RMS error against the ideal impedance [mm].", "",
+               "shipped scenarios). Per compensation: least-squares K (R^2), or \"not an impedance\" (R^2) where "
+               "Z(jw) at the excitation's lines says so (see \"Identification\"), the signed stiffer-than-asked "
+               "slope ratio, the RMS error against the ideal impedance [mm].", "",
                "| scenario | axis | K desired | " + " | ".join(
                    f"{c} K (R^2) | {c} slope | {c} RMS [mm]" for c, _ in base_rows[0][2]) + " |",
                "|---|---|---|" + "---|---|---|" * len(base_rows[0][2])]
@@ -379,7 +423,9 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
                 if v.get("stuck"):
                     txt += ["stuck", "stuck", rms_mm(v)]
                     continue
-                k = "n/a" if v.get("k") is None else f"{v['k']:.1f} ({v.get('r2', float('nan')):.2f})"
+                k = ("n/a" if v.get("k") is None else
+                     f"not an impedance ({v.get('r2', float('nan')):.2f})" if not_an_impedance(v) else
+                     f"{v['k']:.1f} ({v.get('r2', float('nan')):.2f})")
                 txt += [k, f(v.get("stiffer_slope"), 2), rms_mm(v)]
             md.append(f"| {name} | {ax} | {kd:g} | " + " | ".join(txt) + " |")
     if seed_rows:

@@ -1,10 +1,10 @@
 """The paper's headline claims as regression tests: short lock-step runs of the shipped
 scenarios through ``hil run``'s own code, judged by ``hil reproduce``'s own acceptance.
 
-- planar-friction and lwa3-sinusoid: with NRIC the identified K within 10% on every axis;
+- planar-friction and lwa3-sinusoid: with NRIC the identified K and D within 10% on every axis;
   impedance control alone at least 1.5x stiffer than asked by the signed force-displacement
   slope on the friction axes (hil.reproduce.FRICTION_AXES), a stuck axis never a pass;
-- planar-ideal: K within 3% with and without NRIC;
+- planar-ideal: K and D within 3% with and without NRIC;
 - the L2 gain (25) on the NRIC run's log with w from (20) and the sim's truth (the true
   friction, the drives' torque, the true force and the true plant against the nominal
   model), and broken by a mutant whose nominal plant is integrated without tau_ext (which
@@ -12,10 +12,13 @@ scenarios through ``hil run``'s own code, judged by ``hil reproduce``'s own acce
 - the passivity (38)-(39) on the log of an NRIC run with the passive impedance law
   (``--set controller.passive=true``), and broken by a mutant whose tau_a has the wrong sign;
 - the passivity at the physical port (the operator's supply int f . pdot against the real
-  arm's storage) on the same two logs.
+  arm's storage) on the same two logs;
+- the friction_ff baseline on the LWA3's x, whose least squares read a negative K, is "not an
+  impedance" in frequency (hil.frequency).
 
-The six runs (and the three short ones of the L2 and passivity checks) are shared by module-scoped fixtures and run two at a time (the machine has
-two cores). Durations are the shortest at which the figures are stable over the
+The six runs (the three short ones of the L2 and passivity checks, and the friction_ff
+baseline's LWA3 run of the impedance-in-frequency check) are shared by module-scoped
+fixtures and run two at a time (the machine has two cores). Durations are the shortest at which the figures are stable over the
 identification windows (lwa3 x has a 0.08 Hz component: 12.5 s period).
 """
 from __future__ import annotations
@@ -42,6 +45,11 @@ PASSIVE = ("controller.passive=true",)
 PASSIVE_S, PASSIVE_MUTANT_S = 6.0, 1.5
 """Simulated length of the passivity run and of its mutant's (tau_a of the wrong sign runs
 away within tens of cycles once the force starts at 0.5 s)."""
+
+
+FRICTION_FF_S = 30.0
+"""The friction_ff baseline's LWA3 run: the scenario's own length, where the least squares
+read the K_x = -80.1 N/m of docs/RESULTS.md."""
 
 
 def _mutant_factory(model, gain: float = MUTANT_GAIN, overrides=()):
@@ -84,6 +92,9 @@ def _one_run(args: tuple[str, bool | str, str, float]) -> int:
         return run(name, bus="virtual:claims-passive-mutant", overrides=PASSIVE, mode="lockstep", out=out,
                    controller=functools.partial(_mutant_factory, gain=-1.0, overrides=PASSIVE),
                    duration=duration, quiet=True, force=True)
+    if nric == "friction_ff":
+        return run(name, bus="auto", compensation="friction_ff", mode="lockstep", out=out, duration=duration,
+                   quiet=True, force=True)
     if nric == "passive":
         return run(name, bus="auto", nric=True, overrides=PASSIVE, mode="lockstep", out=out, duration=duration,
                    quiet=True, force=True)
@@ -97,6 +108,7 @@ def logs(tmp_path_factory) -> dict[tuple[str, bool | str], Path]:
     jobs = [(name, nric, str(tmp / f"{name}-{int(nric)}.mcap"), d)
             for name, d in DURATION_S.items() for nric in (True, False)]
     jobs.append(("planar-friction", "mutant", str(tmp / "planar-friction-mutant.mcap"), 6.0))
+    jobs.append(("lwa3-sinusoid", "friction_ff", str(tmp / "lwa3-sinusoid-friction_ff.mcap"), FRICTION_FF_S))
     jobs.append(("planar-friction", "passive", str(tmp / "planar-friction-passive.mcap"), PASSIVE_S))
     jobs.append(("planar-friction", "passive-mutant", str(tmp / "planar-friction-passive-mutant.mcap"),
                  PASSIVE_MUTANT_S))
@@ -270,6 +282,20 @@ def test_passivity_at_the_physical_port_on_the_closed_loop_log(logs):
     assert m["gap"] > 10 * m["gross"], m
 
 
+def test_friction_ff_lwa3_x_is_not_an_impedance(logs):
+    """The friction_ff baseline on the LWA3's x (operator spring 400 N/m, stick-slip): the
+    least squares read a negative K (the -80 N/m that docs/RESULTS.md once quoted as a
+    stiffness) with a poor R^2; in frequency it is "not an impedance", and hil inspect's
+    text shows the reason, not the number."""
+    from hil.inspect import format_text
+    r = analyze(read_log(logs[("lwa3-sinusoid", "friction_ff")]))
+    x = r["impedance"]["axes"]["x"]
+    assert x["k"] < 0 and x["r2"] < 0.8, x
+    assert x["frequency"]["verdict"] == "not an impedance", x["frequency"]
+    line = next(ln for ln in format_text(r).splitlines() if ln.startswith("    x:"))
+    assert "not an impedance" in line and f"{x['k']:.2f}" not in line, line
+
+
 def _failed(checks: list[tuple[str, bool]]) -> list[str]:
     return [text for text, ok in checks if not ok]
 
@@ -307,8 +333,8 @@ def test_a_stuck_axis_is_never_a_pass():
     """A stuck axis (no motion: nothing measured) fails the stiffening check and NRIC's."""
     ax = {"stuck": True, "k": None, "k_error": None, "k_desired": 50.0, "d_desired": 30.0,
           "rms_error_vs_ideal_m": 0.01, "stiffer_slope": None}
-    moved = {"stuck": None, "k": 50.0, "k_error": 0.0, "r2": 0.99, "k_desired": 50.0, "d_desired": 30.0,
-             "rms_error_vs_ideal_m": 0.0001, "stiffer_slope": 1.0}
+    moved = {"stuck": None, "k": 50.0, "k_error": 0.0, "d": 30.0, "d_error": 0.0, "r2": 0.99, "k_desired": 50.0,
+             "d_desired": 30.0, "rms_error_vs_ideal_m": 0.0001, "stiffer_slope": 1.0}
     off = {"impedance": {"axes": {"x": ax, "y": dict(moved, stiffer_slope=3.0, rms_error_vs_ideal_m=0.01)}}}
     on = {"impedance": {"axes": {"x": moved, "y": moved}}}
     failed = _failed(acceptance("planar-friction", on, off))
