@@ -189,7 +189,8 @@ def acceptance(name: str, on: dict, off: dict, log_on=None) -> list[tuple[str, b
             else:
                 out.append((f"no NRIC: {ax} at least {STIFFER_MIN:g}x stiffer than asked by the force-displacement "
                             f"slope ({'n/a' if sr is None else f'{sr:.2f}x'}{_spread_txt(v, 'stiffer_slope')}; "
-                            f"least squares K {v.get('k')} with R^2 {v.get('r2')})",
+                            + (f"not an impedance in frequency, least-squares R^2 {v.get('r2')})" if not_an_impedance(v)
+                               else f"least squares K {v.get('k')} with R^2 {v.get('r2')})"),
                             sr is not None and sr >= STIFFER_MIN))
         for ax, v in a_on.items():
             out.append(k_within("NRIC", ax, v, 0.10))
@@ -341,7 +342,8 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
                          off.get("rms_error_vs_ideal_m"), on.get("rms_error_vs_ideal_m"),
                          st(off, "stiffer_slope"), st(on, "stiffer_slope"),
                          st(off, "k_lambda"), st(on, "k_lambda"),
-                         off.get("r2"), on.get("r2"), _sp(off, "k"), _sp(on, "k"), _sp(off, "stiffer_slope"),
+                         off.get("r2"), on.get("r2"), *("not an impedance" if not_an_impedance(v) else _sp(v, "k")
+                                                         for v in (off, on)), _sp(off, "stiffer_slope"),
                          st(off, "stiffer_than_ideal")))
         if baselines and name in FRICTION_AXES:
             res_b = _baseline_runs(name, logs, duration, failed_runs)
