@@ -397,7 +397,8 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
                 ax["rms_error_vs_ideal_m"] = float(np.sqrt(np.mean((E[start:, i] - x_id) ** 2)))
                 sr = slope_ratio(x_id, E[start:, i], F[start:, i])  # of the sensor noise: shown, never judged
                 ax["stiffer_slope"] = None if sr is None else round(sr, 3)
-            ax["frequency"] = _frequency(F[start:, i], E[start:, i], dt, lines, AXES[i], lam[i] if lam is not None else None)
+            ax["frequency"] = _frequency(F[start:, i], E[start:, i], dt, lines, AXES[i],
+                                         lam[i] if lam is not None else None)
             axes[AXES[i]] = ax
             continue
         Fs, Es, Vs = (smooth(x[start:, i], dt, smooth_s) for x in (F, E, V))
@@ -427,7 +428,8 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
         ax["spread"] = _window_spread(F[start:, i], E[start:, i], V[start:, i], dt, smooth_s,
                                       lam[i] if lam is not None else None, D[i], K[i])
         ax["rms_displacement_m"] = rms_disp
-        ax["frequency"] = _frequency(F[start:, i], E[start:, i], dt, lines, AXES[i], lam[i] if lam is not None else None)
+        ax["frequency"] = _frequency(F[start:, i], E[start:, i], dt, lines, AXES[i],
+                                     lam[i] if lam is not None else None)
         axes[AXES[i]] = ax
     return {"axes": axes, "window_s": [round(start * dt, 3), round(n * dt, 3)], "nric": config_bool(cfg, "run.nric"),
             "smooth_s": smooth_s}

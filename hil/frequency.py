@@ -27,12 +27,13 @@ profiles on that axis, ``sines`` and ``operator``; :func:`excitation_lines`):
 
 Besides, the share of the displacement's and the force's variance at the excitation's lines
 (:func:`line_fraction`, over the whole window) must be at least LINE_FRACTION_MIN: a linear
-arm responds at the lines only. A line is judged only with at least MIN_SEGMENTS segments (with n segments of unrelated
-signals the coherence exceeds c with probability (1 - c)^(n - 1): 1e-3 for c = 0.9 at n = 4).
-An axis is an impedance when every judged line has gamma^2 >= COHERENCE_MIN and both line
-fractions are at least LINE_FRACTION_MIN; otherwise it is "not an impedance" (no number: the force is not a linear function of the
+arm responds at the lines only. A line is judged only with at least MIN_SEGMENTS segments
+(with n segments of unrelated signals the coherence exceeds c with probability
+(1 - c)^(n - 1): 1e-3 for c = 0.9 at n = 4). An axis is an impedance when every judged line
+has gamma^2 >= COHERENCE_MIN and both line fractions are at least LINE_FRACTION_MIN;
+otherwise it is "not an impedance" (no number: the force is not a linear function of the
 displacement there, e.g. stick-slip against an operator's spring, or noise); with no line
-judged it is "undetermined". k, d, m are fitted from the judged lines of an impedance by
+judged and the fractions met it is "undetermined". k, d, m are fitted from the judged lines of an impedance by
 weighted least squares (Re Z_j = k - m w_j^2, Im Z_j = d w_j, weights from the intervals);
 with one line m is taken as given (the nominal model's Lambda) and said so.
 """
@@ -54,13 +55,13 @@ left there: the sensor noise and the pose-dependence of Lambda), while the jumps
 stick-slip spread the response over other frequencies (the slips' harmonics: 0.71-0.95
 left at the lines on the friction scenarios with impedance control alone or friction_ff,
 where the coherence at a single line can still read 0.9 or more: a deterministic response
-repeats from segment to segment even when it is not linear). 0.965 halves that gap."""
+repeats from segment to segment even when it is not linear). 0.965 halves that gap. On an
+operator axis the force is the stricter of the two: the hand's spring turns the
+displacement off the lines into force off the lines, k_h / |Z| times larger (about 8 on
+lwa3-sinusoid's x, where the DOB at its 20 Hz default leaves 0.76 of the force there)."""
 
 MIN_SEGMENTS = 4
 """Segments (whole periods of a line) needed to judge the coherence at it."""
-
-CONFIDENCE = 0.95
-"""Two-sided level of the confidence intervals."""
 
 _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
          2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
@@ -188,8 +189,9 @@ def fit_kdm(rows: list[dict], mass: float | None = None) -> dict:
     re = np.array([r["z"][0] for r in rows])
     im = np.array([r["z"][1] for r in rows])
     # the interval's half width is t(n_j - 1) sigma_j: back to sigma_j with each line's own t
-    sig = lambda k: np.array([max((r["z_ci"][k][1] - r["z_ci"][k][0]) / (2 * t975(r["segments"] - 1)), 1e-12)  # noqa: E731
-                              for r in rows])
+    def sig(k: int) -> np.ndarray:
+        return np.array([max((r["z_ci"][k][1] - r["z_ci"][k][0]) / (2 * t975(r["segments"] - 1)), 1e-12)
+                         for r in rows])
     s_re, s_im = sig(0), sig(1)
     wi = 1 / s_im ** 2
     d = float(np.sum(wi * im * w) / np.sum(wi * w * w))
