@@ -19,11 +19,11 @@ from drivers.protocol.frame import Frame
 from drivers.protocol.od import (
     CONTROLWORD_INDEX, FT_COUNTER_INDEX, FT_FORCE_INDEX, FT_STATUS_INDEX, FT_TORQUE_INDEX, HUB_POSITION_INDEX,
     HUB_TORQUE_INDEX, HUB_VELOCITY_INDEX, MAX_TORQUE_INDEX, MODES_OF_OPERATION_INDEX, POSITION_ACTUAL_INDEX,
-    STATUSWORD_INDEX, TARGET_TORQUE_PDO_INDEX, TORQUE_ACTUAL_INDEX, TORQUE_PDO_INDEX, VELOCITY_ACTUAL_INDEX,
+    STATUSWORD_INDEX, TARGET_TORQUE_INDEX, TARGET_TORQUE_PDO_INDEX, TORQUE_ACTUAL_INDEX, TORQUE_PDO_INDEX, VELOCITY_ACTUAL_INDEX,
     VELOCITY_PDO_INDEX, ImageObjectStore, JointParams, ObjectStore, ft_dictionary, hub_dictionary, joint_dictionary,
 )
 from drivers.slave.drive import Cia402Drive
-from drivers.slave.node import Cia301Node, default_compiled
+from drivers.slave.node import Cia301Node, ctl_property, default_compiled
 
 I16 = DataType.INTEGER16
 FORCE_KEYS = tuple((FT_FORCE_INDEX, k) for k in (1, 2, 3))
@@ -86,7 +86,16 @@ class BoundJointIO:
 
 class JointNode(Cia402Drive):
     """A joint drive on the plant: the target torque goes to ``io.tau_command`` (limited by
-    0x6072 of the rated torque), the plant's q, dq and current-derived torque come back."""
+    0x6072 of the rated torque), the plant's q, dq and current-derived torque come back.
+
+    The target torque of cyclic synchronous torque is 0x6071 (per mille of 0x6076, CiA
+    402), what a third-party master maps; 0x2003 is the same target at the finer PDO torque
+    scale 0x2000 (0.01 N m a count where 0x6071 has 0.176 N m), which our own master maps
+    (also into packed and CAN FD RPDOs). Whichever of the two was written last (SDO or
+    RPDO) is the one in force; the other keeps its last value."""
+
+    _torque_src = ctl_property(nk.C_TORQUE_SRC, doc="the target in force: 0 = 0x2003, 1 = 0x6071")
+    _clamped = ctl_property(nk.C_CLAMPED, doc="the last command was clamped by 0x6072 (statusword bit 11)")
 
     def __init__(self, node_id: int, params: JointParams, io: JointIO | BoundJointIO, *, period_ns: int,
                  realtime: bool = False, fd: bool = False, compiled: bool | None = None):
@@ -104,7 +113,11 @@ class JointNode(Cia402Drive):
         self._rated_torque = params.rated_torque
         """0x6076 [N m] (the params are frozen)"""
         self._permille_scale = params.rated_torque / 1000
-        """N m per count of 0x6077 (per mille of the rated torque)"""
+        """N m per count of 0x6077 and 0x6071 (per mille of the rated torque)"""
+        self._torque_src = 0
+        self._clamped = 0
+        self.store.on_write(TARGET_TORQUE_PDO_INDEX, 0, lambda e, v: setattr(self, "_torque_src", 0))
+        self.store.on_write(TARGET_TORQUE_INDEX, 0, lambda e, v: setattr(self, "_torque_src", 1))
 
     def on_power_state(self) -> None:
         self.io.brake_released = self.state.brake_released
@@ -112,7 +125,21 @@ class JointNode(Cia402Drive):
             self.io.tau_command = 0.0
 
     def internal_limit(self) -> bool:
-        return self.io.torque_limited
+        return bool(self.io.torque_limited or self._clamped)
+
+    def on_boot(self, now_ns: int) -> None:
+        self._torque_src = 0
+        self._clamped = 0
+        super().on_boot(now_ns)
+
+    def _apply_rpdo_values(self, values) -> None:
+        values = list(values)
+        super()._apply_rpdo_values(values)
+        for e, _ in values:  # the later of the two target torques is the one in force
+            if e.index == TARGET_TORQUE_PDO_INDEX:
+                self._torque_src = 0
+            elif e.index == TARGET_TORQUE_INDEX:
+                self._torque_src = 1
 
     def _kernel_ready(self) -> bool:
         return super()._kernel_ready() and self._cyc[nk.C_IO_ROW] >= 0
@@ -123,7 +150,7 @@ class JointNode(Cia402Drive):
         keys = {nk.J_TARGET: TARGET_TORQUE_PDO_INDEX, nk.J_MAX_TORQUE: MAX_TORQUE_INDEX,
                 nk.J_POS: POSITION_ACTUAL_INDEX, nk.J_VEL: VELOCITY_ACTUAL_INDEX, nk.J_VEL16: VELOCITY_PDO_INDEX,
                 nk.J_TAU: TORQUE_PDO_INDEX, nk.J_PERMILLE: TORQUE_ACTUAL_INDEX, nk.J_STATUS: STATUSWORD_INDEX,
-                nk.J_CW: CONTROLWORD_INDEX, nk.J_MODE: MODES_OF_OPERATION_INDEX}
+                nk.J_CW: CONTROLWORD_INDEX, nk.J_MODE: MODES_OF_OPERATION_INDEX, nk.J_TARGET_CIA: TARGET_TORQUE_INDEX}
         fields = {nk.C_SLOTS + j: slot[index, 0] for j, index in keys.items()}
         fields[nk.C_IO_ROW] = self.io.index if isinstance(self.io, BoundJointIO) else -1
         consts = {nk.F_RATED: self._rated_torque, nk.F_TORQUE_SCALE: self.torque_scale,
@@ -134,10 +161,15 @@ class JointNode(Cia402Drive):
     def apply_target(self) -> None:
         if self.state is not Ds402State.OPERATION_ENABLED:
             self.io.tau_command = 0.0
+            self._clamped = 0
             return
         get = self.store.get
         limit = self._rated_torque * min(get(MAX_TORQUE_INDEX), 1000) / 1000.0
-        tau = pdo.torque_from_counts(get(TARGET_TORQUE_PDO_INDEX), self.torque_scale)
+        if self._torque_src:
+            tau = get(TARGET_TORQUE_INDEX) * self._permille_scale
+        else:
+            tau = pdo.torque_from_counts(get(TARGET_TORQUE_PDO_INDEX), self.torque_scale)
+        self._clamped = 1 if tau < -limit or tau > limit else 0
         self.io.tau_command = -limit if tau < -limit else limit if tau > limit else tau
 
     def sample(self) -> None:

@@ -311,6 +311,19 @@ def test_remote_node_reads_every_object_and_writes_every_writable_one(network):
         elif var.index in (0x1400, 0x1401, 0x1800, 0x1801) and var.subindex == 1:
             new = old ^ 0x8000_0000  # COB-ID: valid <-> invalid (the id itself only while invalid)
             sdo.raw = new
+        elif var.index in (0x1400, 0x1401, 0x1800, 0x1801) and var.subindex in (3, 6):
+            # inhibit time, SYNC start value: only while the PDO is invalid (CiA 301)
+            cob = node.sdo[var.index][1].raw
+            node.sdo[var.index][1].raw = cob | 0x8000_0000
+            new = _other_value(var, old)
+            sdo.raw = new
+            assert sdo.raw == new == joint.store.get(*key), key
+            sdo.raw = old
+            node.sdo[var.index][1].raw = cob
+            new = old
+        elif key == (0x1003, 0):
+            new = 0  # the error history: only 0 (clear) may be written (CiA 301)
+            sdo.raw = new
         elif key == (0x1005, 0):
             new = old  # moving the SYNC COB-ID would cut the node off this master's SYNC
             sdo.raw = new

@@ -48,7 +48,7 @@ def test_statusword_tpdo_is_event_driven_with_inhibit_time_and_event_timer(joint
     assert joint.tick(1 * MS) == []  # nothing changed
     # a change is sent at once ...
     _, ev = sdo_write(joint, 0x6040, 0, b"\x06\x00", 2 * MS)
-    assert [(f.cob_id, f.data[:2]) for f in ev] == [(TPDO2, b"\x21\x02")]
+    assert [(f.cob_id, f.data[:2]) for f in ev] == [(TPDO2, b"\x31\x02")]  # ready to switch on, voltage enabled
     # ... but not again inside the inhibit time: it is sent when the inhibit time ends
     inhibit = JOINT_TPDO2_INHIBIT_100US * 100_000
     _, ev = sdo_write(joint, 0x6040, 0, b"\x07\x00", 2 * MS + inhibit // 2)
@@ -273,3 +273,338 @@ def test_the_producer_heartbeat_time_written_over_sdo_takes_effect_at_once(joint
     joint.handle(0x000, bytes([0x82, NID]), 1000 * MS)  # reset communication: 0x1017 = 100 ms again
     assert joint.store.get(0x1017) == 100
     assert hb(joint.tick(1100 * MS)) and not hb(joint.tick(1150 * MS))
+
+
+# ---------------------------------------------------------------------- issue 32: the findings
+
+SDO_TX = 0x580 + NID
+RPDO1 = 0x200 + NID
+EMCY = 0x080 + NID
+u32 = lambda v: struct.pack("<I", v)  # noqa: E731
+
+
+def sdo_raw(node, req: bytes, now: int) -> bytes:
+    """One SDO request frame in, its answer out."""
+    resp = [f.data for f in node.handle(0x600 + NID, req, now) if f.cob_id == SDO_TX]
+    assert len(resp) == 1
+    return bytes(resp[0])
+
+
+def abort_of(resp: bytes) -> tuple[int, int, int] | None:
+    """(index, sub-index, code) of an SDO abort answer, else None."""
+    return struct.unpack("<HBI", resp[1:8]) if resp[0] == 0x80 else None
+
+
+def emcys(frames) -> list[tuple[int, int, bytes]]:
+    """(code, error register, manufacturer bytes) of the node's EMCY frames."""
+    return [(struct.unpack_from("<H", f.data)[0], f.data[2], bytes(f.data[3:8])) for f in frames if f.cob_id == EMCY]
+
+
+def enable(j: JointNode, now: int, *, by_sdo: bool = True) -> None:
+    sdo_write(j, 0x6060, 0, bytes([MODE_CST]), now)
+    for cw in (0x06, 0x07, 0x0F):
+        sdo_write(j, 0x6040, 0, bytes([cw, 0]), now)
+    assert j.state is Ds402State.OPERATION_ENABLED
+
+
+@pytest.fixture
+def rt_joint():
+    """A joint paced by real time (its watchdogs run)."""
+    j = JointNode(NID, JointParams(), JointIO(), period_ns=MS, realtime=True)
+    j.power_on(0)
+    return j
+
+
+# --- SDO
+
+@pytest.mark.parametrize("index, data, value", [(0x6060, bytes([MODE_CST, 0xAA, 0xBB, 0xCC]), MODE_CST),
+                                                (0x1017, struct.pack("<H", 250) + b"\xAA\xBB", 250)])
+def test_expedited_download_without_size_indication_uses_the_objects_length(joint, index, data, value):
+    """Command 0x22 (expedited, no size): CiA 301 allows it, the object's own length counts."""
+    resp = sdo_raw(joint, bytes([0x22, index & 0xFF, index >> 8, 0]) + data, 0)
+    assert resp[0] == 0x60, abort_of(resp)
+    assert joint.store.get(index) == value
+
+
+def test_master_sdo_client_takes_an_expedited_upload_without_size_indication():
+    """The mirror case: a server answering 0x42 (4 data bytes, no size) to a 1- or 2-byte object."""
+    from drivers.master.sdo_client import SdoClient
+    from drivers.protocol.datatypes import DataType
+
+    class Wire:  # the bus as the client sees it: each request answered by a server of our own rules
+        now = 0
+
+        def __init__(self, answer):
+            self.answer, self.client = answer, None
+
+        def send(self, frame):
+            self.client.on_response(NID, self.answer(frame.data))
+
+        def clock(self):
+            return self.now
+
+        def lose(self, nodes):
+            return nodes
+
+    wire = Wire(lambda req: bytes([0x42]) + bytes(req[1:4]) + bytes([MODE_CST, 0xAA, 0xBB, 0xCC]))
+    client = SdoClient(wire, lambda s: None, 0.1)
+    wire.client = client
+    assert client.read_value(NID, 0x6061, 0, DataType.INTEGER8) == MODE_CST
+    wire.answer = lambda req: bytes([0x42]) + bytes(req[1:4]) + struct.pack("<H", 100) + b"\xAA\xBB"
+    assert client.read_value(NID, 0x1017, 0, DataType.UNSIGNED16) == 100
+
+
+@pytest.mark.parametrize("index, code", [(0x1008, 0x06010002), (0x5FFF, 0x06020000)])
+def test_segmented_download_to_a_const_or_missing_object_is_aborted_at_its_initiate(joint, index, code):
+    resp = sdo_raw(joint, bytes([0x21, index & 0xFF, index >> 8, 0]) + u32(20), 0)
+    assert abort_of(resp) == (index, 0, code)
+
+
+@pytest.mark.parametrize("request_byte", [0xC6, 0xA4])  # block download initiate (size), block upload initiate
+def test_a_block_transfer_request_is_aborted_with_the_index_asked(joint, request_byte):
+    resp = sdo_raw(joint, bytes([request_byte, 0x17, 0x10, 0]) + u32(2), 0)
+    assert abort_of(resp) == (0x1017, 0, 0x05040001)
+
+
+# --- objects
+
+def test_sync_counter_overflow_1_is_reserved(joint):
+    assert sdo_write(joint, 0x1019, 0, b"\x01", 0)[0] == 0x06090030
+    assert sdo_write(joint, 0x1019, 0, b"\x02", 0)[0] == 0 and joint.store.get(0x1019) == 2
+
+
+@pytest.mark.parametrize("cob", [0x000, 0x001, 0x07F, 0x080, 0x080 + NID, 0x101, 0x581, 0x580 + NID, 0x600 + NID,
+                                 0x601, 0x6E0, 0x701, 0x77F, 0x7E5])
+def test_restricted_pdo_cob_ids_are_refused(joint, cob):
+    """CiA 301's restricted CAN-IDs, the node's SYNC (0x080) and its EMCY: 0x06090030, also for an invalid PDO."""
+    for comm in (0x1400, 0x1800):
+        assert sdo_write(joint, comm, 1, u32(0x8000_0000 | cob), 0)[0] == 0x06090030, hex(comm)
+    assert sdo_write(joint, 0x1800, 1, u32(0x8000_0000 | 0x1A5), 0)[0] == 0  # an unrestricted id: taken
+
+
+@pytest.mark.parametrize("bits", [0x4000_0000, 0x2000_0000])
+def test_sync_cob_id_with_the_producer_or_extended_bit_is_refused(joint, bits):
+    """0x1005 bit 30: this node would generate SYNC (no node here can); bit 29: a 29-bit id."""
+    assert sdo_write(joint, 0x1005, 0, u32(bits | 0x080), 0)[0] == 0x06090030
+    assert joint.store.get(0x1005) == 0x080
+
+
+@pytest.mark.parametrize("sub", [3, 6])
+def test_inhibit_time_and_sync_start_change_only_while_the_pdo_is_invalid(joint, sub):
+    data = struct.pack("<H", 5) if sub == 3 else b"\x05"
+    assert sdo_write(joint, 0x1800, sub, data, 0)[0] == 0x06090030
+    assert sdo_write(joint, 0x1800, 1, u32(0x8000_0000 | 0x180 + NID), 0)[0] == 0
+    assert sdo_write(joint, 0x1800, sub, data, 0)[0] == 0 and joint.store.get(0x1800, sub) == 5
+
+
+def test_emcy_cob_id_object_names_the_emcy_the_node_sends(joint):
+    assert joint.store.get(0x1014) == EMCY
+    assert sdo_write(joint, 0x1014, 0, u32(0x100), 0)[0] == 0x06010002
+
+
+def test_several_consumer_heartbeat_entries_node_id_0_unused_a_second_for_one_node_refused(rt_joint):
+    j = rt_joint
+    assert sdo_write(j, 0x1016, 1, u32(127 << 16 | 100), 0)[0] == 0  # the master
+    assert sdo_write(j, 0x1016, 2, u32(5 << 16 | 50), 0)[0] == 0  # another node
+    assert sdo_write(j, 0x1016, 3, u32(0 << 16 | 10), 0)[0] == 0  # node id 0: accepted, not used
+    assert sdo_write(j, 0x1016, 4, u32(5 << 16 | 80), 0)[0] == 0x06040043  # node 5 twice
+    assert sdo_write(j, 0x1016, 4, u32(1 << 24 | 6 << 16 | 80), 0)[0] == 0x06090030  # reserved bits
+    start(j, 0)
+    j.handle(0x77F, b"\x05", 1 * MS)
+    j.handle(0x705, b"\x05", 1 * MS)
+    assert emcys(j.tick(40 * MS)) == []
+    j.handle(0x77F, b"\x05", 45 * MS)  # the master goes on, node 5 falls silent
+    out = emcys(j.tick(52 * MS))
+    assert [(c, m[0]) for c, m in [(c, m) for c, _, m in out]] == [(0x8130, 5)]  # the lost node's id
+    assert j.state is Ds402State.FAULT  # 0x6007 = 1 (default): fault
+    assert emcys(j.tick(60 * MS)) == []  # once, not at every tick
+
+
+# --- PDOs
+
+def test_an_rpdo_of_the_wrong_length_is_an_emcy(joint):
+    start(joint, 0)
+    out = emcys(joint.handle(RPDO1, b"\x06\x00\x01", MS))  # 3 bytes, the mapping has 4
+    assert [c for c, _, _ in out] == [0x8210]
+    assert emcys(joint.handle(RPDO1, b"\x06\x00\x01", MS)) == []  # once per run of them
+    assert emcys(joint.handle(RPDO1, b"\x06\x00\x01\x00", MS)) == []  # a good one ends the run
+    out = emcys(joint.handle(RPDO1, b"\x06\x00\x01\x00\x00", MS))  # 5 bytes
+    assert [c for c, _, _ in out] == [0x8220]
+    joint.handle(0x080, b"", 2 * MS)
+    assert joint.state is Ds402State.READY_TO_SWITCH_ON  # the first 4 bytes were used
+
+
+def _tpdo1_syncs(node, counters, now0=MS) -> list[int]:
+    sent = []
+    for k, counter in enumerate(counters):
+        if any(f.cob_id == 0x180 + NID for f in node.handle(0x080, bytes([counter]), now0 + k * MS)):
+            sent.append(k + 1)
+    return sent
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_a_tpdo_of_type_n_goes_every_nth_sync_whatever_the_counter_overflow(compiled):
+    """0x1019 = 10, type 4: every 4th SYNC after the start, not at the counter's multiples
+    of 4 (which gave intervals 4, 6, 4, 6)."""
+    j = JointNode(NID, JointParams(), JointIO(), period_ns=MS, compiled=compiled)
+    j.power_on(0)
+    assert sdo_write(j, 0x1019, 0, b"\x0A", 0)[0] == 0
+    assert sdo_write(j, 0x1800, 1, u32(0x8000_0000 | 0x180 + NID), 0)[0] == 0
+    assert sdo_write(j, 0x1800, 2, b"\x04", 0)[0] == 0
+    assert sdo_write(j, 0x1800, 1, u32(0x180 + NID), 0)[0] == 0
+    start(j, 0)
+    counters = [(k % 10) + 1 for k in range(2, 26)]  # the master's counter is at 3 when the node starts
+    sent = _tpdo1_syncs(j, counters)
+    assert sent == [4, 8, 12, 16, 20, 24]
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_a_tpdo_with_a_sync_start_value_starts_at_that_counter(compiled):
+    j = JointNode(NID, JointParams(), JointIO(), period_ns=MS, compiled=compiled)
+    j.power_on(0)
+    assert sdo_write(j, 0x1019, 0, b"\x0A", 0)[0] == 0
+    assert sdo_write(j, 0x1800, 1, u32(0x8000_0000 | 0x180 + NID), 0)[0] == 0
+    assert sdo_write(j, 0x1800, 2, b"\x04", 0)[0] == 0
+    assert sdo_write(j, 0x1800, 6, b"\x07", 0)[0] == 0
+    assert sdo_write(j, 0x1800, 1, u32(0x180 + NID), 0)[0] == 0
+    start(j, 0)
+    counters = [(k % 10) + 1 for k in range(2, 20)]  # 3, 4, ..., 10, 1, ...
+    sent = _tpdo1_syncs(j, counters)
+    assert [counters[k - 1] for k in sent][0] == 7 and sent == [5, 9, 13, 17]
+
+
+# --- CiA 402
+
+def test_a_controlword_by_rpdo_is_stored_in_0x6040(joint):
+    sdo_write(joint, 0x6060, 0, bytes([MODE_CST]), 0)
+    start(joint, 0)
+    for k, cw in enumerate((0x06, 0x07, 0x0F), 1):
+        joint.handle(RPDO1, struct.pack("<Hh", cw, 0), k * MS)
+        joint.handle(0x080, b"", k * MS)
+    assert joint.state is Ds402State.OPERATION_ENABLED
+    resp = sdo_raw(joint, bytes([0x40, 0x40, 0x60, 0]) + bytes(4), 5 * MS)
+    assert resp[0] == 0x4B and struct.unpack_from("<H", resp, 4)[0] == 0x0F
+
+
+def test_statusword_bits_4_11_12_follow_the_state_the_mode_and_the_clamp(joint):
+    sdo_write(joint, 0x6060, 0, bytes([MODE_CST]), 0)
+    sdo_write(joint, 0x6040, 0, b"\x06\x00", 0)
+    assert joint.store.get(0x6041) & 0x0010  # bit 4 voltage enabled in ready to switch on
+    sdo_write(joint, 0x6040, 0, b"\x0F\x00", 0)
+    assert joint.store.get(0x6041) & 0x1000  # bit 12: CST, the target torque is used
+    start(joint, 0)
+    assert sdo_write(joint, 0x6072, 0, struct.pack("<H", 100), 0)[0] == 0  # 10 % of the rated torque
+    joint.handle(RPDO1, struct.pack("<Hh", 0x0F, 100), MS)  # 1 N m: inside the limit
+    joint.handle(0x080, b"", 2 * MS)
+    assert not joint.store.get(0x6041) & 0x0800
+    joint.handle(RPDO1, struct.pack("<Hh", 0x0F, 5000), 3 * MS)  # 50 N m: clamped to 17.6 N m
+    joint.handle(0x080, b"", 4 * MS)
+    assert joint.io.tau_command == pytest.approx(17.6)
+    assert joint.store.get(0x6041) & 0x0800  # bit 11: internal limit active
+    sdo_write(joint, 0x6040, 0, b"\x07\x00", 5 * MS)
+    assert not joint.store.get(0x6041) & 0x1000  # switched on: no target used
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_0x6071_is_the_target_torque_in_per_mille_of_the_rated_torque(compiled):
+    """A master mapping RPDO1 = 0x6040 + 0x6071 (the usual CST mapping) gets its torque on
+    the plant; 0x2003 written later takes over again (the one written last is in force)."""
+    j = JointNode(NID, JointParams(), JointIO(), period_ns=MS, compiled=compiled)
+    j.power_on(0)
+    assert sdo_write(j, 0x1400, 1, u32(0x8000_0000 | RPDO1), 0)[0] == 0
+    assert sdo_write(j, 0x1600, 0, b"\x00", 0)[0] == 0
+    assert sdo_write(j, 0x1600, 2, u32(0x6071_0010), 0)[0] == 0
+    assert sdo_write(j, 0x1600, 0, b"\x02", 0)[0] == 0
+    assert sdo_write(j, 0x1400, 1, u32(RPDO1), 0)[0] == 0
+    enable(j, 0)
+    start(j, 0)
+    j.handle(RPDO1, struct.pack("<Hh", 0x0F, 50), MS)  # 5 % of 176 N m
+    j.handle(0x080, b"", 2 * MS)
+    assert j.io.tau_command == pytest.approx(8.8) and j.store.get(0x6071) == 50
+    j.handle(RPDO1, struct.pack("<Hh", 0x0F, -1200), 3 * MS)  # beyond 0x6072 = 1000: clamped
+    j.handle(0x080, b"", 4 * MS)
+    assert j.io.tau_command == pytest.approx(-176.0)
+    assert sdo_write(j, 0x2003, 0, struct.pack("<h", 150), 5 * MS)[0] == 0  # 1.5 N m at 0.01 N m/count
+    j.handle(0x080, b"", 6 * MS)
+    assert j.io.tau_command == pytest.approx(1.5)
+
+
+def test_nmt_reset_communication_keeps_a_drive_fault(rt_joint):
+    j = rt_joint
+    assert sdo_write(j, 0x1016, 1, u32(127 << 16 | 50), 0)[0] == 0
+    enable(j, 0)
+    start(j, 0)
+    j.handle(0x77F, b"\x05", MS)
+    out = emcys(j.tick(60 * MS))
+    assert [c for c, _, _ in out] == [0x8130] and j.state is Ds402State.FAULT
+    boot = j.handle(0x000, bytes([0x82, NID]), 70 * MS)  # reset communication
+    assert [f.cob_id for f in boot] == [0x700 + NID]
+    assert j.state is Ds402State.FAULT
+    assert j.store.get(0x603F) == 0x8130 and j.store.get(0x1001) == 0x11
+    assert j.store.get(0x6041) & 0x4F == 0x08
+    assert [e & 0xFFFF for e in (j.store.get(0x1003, 1),)] == [0x8130]  # the history is kept
+    sdo_write(j, 0x6040, 0, b"\x80\x00", 80 * MS)  # only a fault reset clears it
+    assert j.state is Ds402State.SWITCH_ON_DISABLED and j.store.get(0x1001) == 0
+
+
+def test_loss_of_the_master_is_seen_in_every_drive_state(rt_joint):
+    """A master silent while the drive is switched on (not enabled): EMCY 0x8130 and the
+    0x6007 reaction (fault); the NMT state per 0x1029."""
+    j = rt_joint
+    assert sdo_write(j, 0x1016, 1, u32(127 << 16 | 100), 0)[0] == 0
+    sdo_write(j, 0x6040, 0, b"\x06\x00", 0)
+    sdo_write(j, 0x6040, 0, b"\x07\x00", 0)
+    assert j.state is Ds402State.SWITCHED_ON
+    start(j, 0)
+    j.handle(0x77F, b"\x05", MS)
+    assert emcys(j.tick(100 * MS)) == []
+    out = emcys(j.tick(202 * MS))
+    assert [(c, m[0]) for c, _, m in out] == [(0x8130, 127)]
+    assert j.state is Ds402State.FAULT and j.nmt.name == "OPERATIONAL"  # 0x1029 = 1: no NMT change
+
+
+@pytest.mark.parametrize("behaviour, nmt", [(0, "PRE_OPERATIONAL"), (1, "OPERATIONAL"), (2, "STOPPED")])
+def test_error_behaviour_0x1029_sets_the_nmt_state_on_a_communication_error(rt_joint, behaviour, nmt):
+    j = rt_joint
+    assert sdo_write(j, 0x1029, 1, b"\x03", 0)[0] == 0x06090031
+    assert sdo_write(j, 0x1029, 1, bytes([behaviour]), 0)[0] == 0
+    assert sdo_write(j, 0x1016, 1, u32(127 << 16 | 20), 0)[0] == 0
+    start(j, 0)
+    j.handle(0x77F, b"\x05", MS)
+    j.tick(30 * MS)
+    assert j.nmt.name == nmt
+
+
+@pytest.mark.parametrize("option, state, reg", [(0, Ds402State.OPERATION_ENABLED, 0x11),
+                                                (1, Ds402State.FAULT, 0x11),
+                                                (2, Ds402State.SWITCH_ON_DISABLED, 0x11),
+                                                (3, Ds402State.QUICK_STOP_ACTIVE, 0x11)])
+def test_abort_connection_option_code_0x6007(rt_joint, option, state, reg):
+    j = rt_joint
+    assert sdo_write(j, 0x6007, 0, struct.pack("<h", option), 0)[0] == 0
+    assert sdo_write(j, 0x1016, 1, u32(127 << 16 | 20), 0)[0] == 0
+    enable(j, 0)
+    start(j, 0)
+    j.handle(0x77F, b"\x05", MS)
+    out = emcys(j.tick(30 * MS))
+    assert [(c, r) for c, r, _ in out] == [(0x8130, reg)]
+    assert j.state is state
+    if option != 1:  # the master is back: the communication error is over
+        j.handle(0x77F, b"\x05", 40 * MS)
+        assert [(c, r) for c, r, _ in emcys(j.tick(41 * MS))] == [(0x0000, 0)]
+        assert j.store.get(0x1001) == 0
+
+
+def test_error_history_0x1003_holds_the_emcy_codes_sent_newest_first(rt_joint):
+    j = rt_joint
+    start(j, 0)
+    j.handle(RPDO1, b"\x06", MS)  # 0x8210
+    j.handle(RPDO1, b"\x06\x00\x00\x00", MS)
+    j.handle(RPDO1, b"\x06\x00\x00\x00\x00", MS)  # 0x8220
+    assert j.store.get(0x1003, 0) == 2
+    assert [j.store.get(0x1003, k) & 0xFFFF for k in (1, 2)] == [0x8220, 0x8210]
+    resp = sdo_raw(j, bytes([0x40, 0x03, 0x10, 1]) + bytes(4), 2 * MS)
+    assert struct.unpack_from("<H", resp, 4)[0] == 0x8220
+    assert sdo_write(j, 0x1003, 0, b"\x01", 2 * MS)[0] == 0x06090030
+    assert sdo_write(j, 0x1003, 0, b"\x00", 2 * MS)[0] == 0
+    assert j.store.get(0x1003, 0) == 0 and j.store.get(0x1003, 1) == 0

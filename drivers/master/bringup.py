@@ -22,7 +22,9 @@ from drivers.master.state import JointInfo
 from drivers.protocol import codec as c
 from drivers.protocol import ds402
 from drivers.protocol.codec import DataType, MappingEntry
-from drivers.protocol.constants import COB_NMT, COB_SYNC, MASTER_NODE_ID, NmtCommand, heartbeat_cob, rpdo_cob, tpdo_cob
+from drivers.protocol.constants import (
+    COB_NMT, COB_SYNC, MASTER_NODE_ID, NmtCommand, emcy_meaning, heartbeat_cob, rpdo_cob, tpdo_cob,
+)
 from drivers.protocol.ds402 import Command, Ds402State
 from drivers.protocol.od import (
     DEVICE_TYPE_FT, DEVICE_TYPE_HUB, DEVICE_TYPE_JOINT, FT_TPDO1_MAP, FT_TPDO2_EVERY, FT_TPDO2_MAP,
@@ -145,6 +147,7 @@ class BringUp:
         if dev & 0xFFFF != DEVICE_TYPE_JOINT & 0xFFFF:
             raise ProtocolError(f"node {nid}: device type 0x{dev:08X} is not a CiA 402 drive "
                                 f"(expected low 16 bits 0x{DEVICE_TYPE_JOINT & 0xFFFF:04X}); wrong node id?")
+        fault = self._fault_left(nid)
         motor = self._sdo.read_value(nid, 0x6091, 1)
         shaft = self._sdo.read_value(nid, 0x6091, 2)
         if shaft == 0:
@@ -157,7 +160,23 @@ class BringUp:
             position_max=c.position_from_counts(self._sdo.read_value(nid, 0x607D, 2, I32)),
             velocity_max=c.velocity_from_counts(self._sdo.read_value(nid, 0x607F)),
             name=self._sdo.read(nid, 0x1008).decode("ascii", "replace"),
+            fault_at_start=fault,
         )
+
+    def _fault_left(self, nid: int) -> int | None:
+        """A fault the joint is still in after the reset communication (left from the last
+        run: a reset communication does not clear it, CiA 301): its error code 0x603F,
+        reported in :attr:`JointInfo.fault_at_start` and cleared here explicitly by a fault
+        reset (rising edge of controlword bit 7); NodeFault if the drive stays in fault."""
+        if self.joint_state(nid) is not Ds402State.FAULT:
+            return None
+        code = self._sdo.read_value(nid, 0x603F, 0, U16)
+        for cw in (ds402.CONTROLWORD[Command.DISABLE_VOLTAGE], ds402.CONTROLWORD[Command.FAULT_RESET]):
+            self._sdo.write_value(nid, 0x6040, 0, U16, cw)
+        if self.joint_state(nid) is Ds402State.FAULT:
+            raise NodeFault(f"node {nid}: in fault at bring-up (0x603F = 0x{code:04X}, {emcy_meaning(code)}, "
+                            "left from the last run) and a fault reset did not clear it", node_id=nid)
+        return code
 
     def _configure_common(self, nid: int) -> None:
         link = self._link
@@ -167,8 +186,9 @@ class BringUp:
         self._sdo.write_value(nid, 0x1006, 0, U32, link.period_ns // 1000)
 
     def _map_pdo(self, nid: int, comm: int, mapping: int, entries: Iterable[MappingEntry],
-                 cob: int, ttype: int) -> None:
-        """CiA 301 mapping procedure: invalidate, clear, write entries, set count, validate."""
+                 cob: int, ttype: int, sync_start: int | None = None) -> None:
+        """CiA 301 mapping procedure: invalidate, clear, write entries, set count, validate
+        (``sync_start``: a TPDO's SYNC start value, sub 6, written while it is invalid)."""
         entries = list(entries)
         self._sdo.write_value(nid, comm, 1, U32, PDO_COB_INVALID | cob)
         self._sdo.write_value(nid, mapping, 0, U8, 0)
@@ -176,6 +196,8 @@ class BringUp:
             self._sdo.write_value(nid, mapping, k, U32, e.to_u32())
         self._sdo.write_value(nid, mapping, 0, U8, len(entries))
         self._sdo.write_value(nid, comm, 2, U8, ttype)
+        if sync_start is not None:
+            self._sdo.write_value(nid, comm, 6, U8, sync_start)
         self._sdo.write_value(nid, comm, 1, U32, cob)
 
     def _configure_joint(self, nid: int) -> None:
@@ -214,7 +236,9 @@ class BringUp:
             raise ProtocolError(f"node {nid}: device type 0x{dev:08X} is not the F/T sensor "
                                 f"(expected low 16 bits 0x{DEVICE_TYPE_FT & 0xFFFF:04X})")
         self._map_pdo(nid, 0x1800, 0x1A00, FT_TPDO1_MAP, tpdo_cob(1, nid), 1)
-        self._map_pdo(nid, 0x1801, 0x1A01, FT_TPDO2_MAP, tpdo_cob(2, nid), FT_TPDO2_EVERY)
+        # every 4th SYNC from the one with counter 4 on: the SYNCs whose counter is a multiple
+        # of 4 (0x1019 = 240), which the exchange awaits it at
+        self._map_pdo(nid, 0x1801, 0x1A01, FT_TPDO2_MAP, tpdo_cob(2, nid), FT_TPDO2_EVERY, sync_start=FT_TPDO2_EVERY)
 
     def _configure_hub(self, nid: int) -> None:
         """The CAN FD arm hub: checked to be one (device type, product code) carrying exactly

@@ -97,13 +97,15 @@ class NodeMonitor:
 
     def raise_emcy_faults(self) -> None:
         """The EMCYs received since the last cycle: NodeFault naming every node whose latest
-        EMCY is a fault (not 0x0000, error reset), grouped by code, e.g. all joints' SYNC
-        watchdogs at once after a stall. ``node_id``/``code``: the last such EMCY. Error
-        resets alone clear the list."""
+        EMCY is a fault (not 0x0000, error reset, and with the generic error bit 0 of the error
+        register: an error in force, CiA 301), grouped by code, e.g. all joints' SYNC watchdogs
+        at once after a stall. ``node_id``/``code``: the last such EMCY. Error resets and
+        events without the generic bit (an RPDO of the wrong length, 0x8210/0x8220: counted
+        in ``stats.emcy``, not a fault) alone clear the list."""
         latest = {}
         for node, code, reg in self.emcy_events:
             latest[node] = (code, reg)  # a node's later EMCY replaces its earlier one
-        faults = [(node, code, reg) for node, (code, reg) in latest.items() if code != 0x0000]
+        faults = [(node, code, reg) for node, (code, reg) in latest.items() if code != 0x0000 and reg & 0x01]
         if not faults:
             self.emcy_events.clear()
             return
@@ -114,5 +116,5 @@ class NodeMonitor:
                          f"0x{code:04X} ({emcy_meaning(code)}), error register 0x{reg:02X}"
                          for (code, reg), nodes in by_code.items())
         # the last EMCY of a node whose latest is a fault (reversed: a node's first is its latest)
-        node = next(n for n, _, _ in reversed(self.emcy_events) if latest[n][0] != 0x0000)
+        node = next(n for n, _, _ in reversed(self.emcy_events) if latest[n][0] != 0x0000 and latest[n][1] & 0x01)
         raise NodeFault(said, node_id=node, code=latest[node][0])

@@ -95,7 +95,10 @@ class SdoClient:
 
     def read_value(self, node: int, index: int, sub: int = 0, dtype: DataType = U32) -> int:
         """Upload one object's value as an integer of ``dtype``; ProtocolError naming the object if it is not one."""
-        raw = self.read(node, index, sub)
+        transfer = UploadTransfer(index, sub, node_id=node)
+        raw = self.transfer(node, transfer)
+        if transfer.unsized and dtype.size is not None:
+            raw = raw[:dtype.size]  # expedited without size indication (0x42): the type's length counts
         try:
             return c.unpack_value(dtype, raw)
         except ProtocolError as exc:

@@ -26,6 +26,9 @@ class JointInfo:
     velocity_max: float
     """joint velocity limit [rad/s] (0x607F)"""
     name: str = ""
+    fault_at_start: int | None = None
+    """0x603F of a fault the joint was in at bring-up (left from the last run; the bring-up
+    cleared it by a fault reset); None: none"""
 
 
 @dataclass(frozen=True, init=False)

@@ -156,6 +156,7 @@ class Abort(enum.IntEnum):
     NO_OBJECT = 0x06020000
     NOT_MAPPABLE = 0x06040041
     PDO_LENGTH = 0x06040042
+    PARAMETER_INCOMPATIBLE = 0x06040043
     LENGTH_MISMATCH = 0x06070010
     LENGTH_TOO_HIGH = 0x06070012
     LENGTH_TOO_LOW = 0x06070013
@@ -184,6 +185,8 @@ EMCY_CODES: dict[int, str] = {
     0x8100: "communication: SYNC/heartbeat lost",
     0x8110: "CAN overrun (objects lost)",
     0x8130: "life guard error or heartbeat error",
+    0x8210: "PDO not processed due to length error",
+    0x8220: "PDO length exceeded",
     0x8250: "RPDO timeout",
     0x8611: "following error",
     0xFF00: "manufacturer specific",

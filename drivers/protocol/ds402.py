@@ -110,12 +110,14 @@ SW_REMOTE = 0x0200
 SW_TARGET_REACHED = 0x0400
 SW_INTERNAL_LIMIT = 0x0800
 """Statusword bit 11: internal limit active (torque limited by current limit or 0x6072)."""
+SW_TARGET_USED = 0x1000
+"""Statusword bit 12 in cyclic synchronous torque: the target torque is used as input."""
 
 
 def statusword(state: Ds402State, extra: int = SW_REMOTE) -> int:
     """Statusword reported in ``state``; ``extra`` adds bits 4, 7, 9-15 (remote by default)."""
     sw = STATUSWORD_VALUE[state] | extra
-    if state in (Ds402State.SWITCHED_ON, Ds402State.OPERATION_ENABLED,
+    if state in (Ds402State.READY_TO_SWITCH_ON, Ds402State.SWITCHED_ON, Ds402State.OPERATION_ENABLED,
                  Ds402State.QUICK_STOP_ACTIVE, Ds402State.FAULT_REACTION_ACTIVE):
         sw |= SW_VOLTAGE_ENABLED
     return sw

@@ -37,6 +37,9 @@ C_KIND, C_IO_ROW, C_SAMPLES = 8, 9, 10
 """device kind (K_*); its row of the plant IO array (-1: none); the F/T sample counter 0x2103"""
 C_COPY_START, C_COPY_COUNT = 11, 12
 """the hub's backplane copies: its first row in the copy table, how many"""
+C_TORQUE_SRC, C_CLAMPED = 13, 14
+"""joint: the target torque in force (0: 0x2003 at the torque scale, 1: 0x6071 per mille of
+0x6076, whichever was written last); the last SYNC's command was clamped by 0x6072 (0/1)"""
 C_SLOTS = 16
 """from here: the device's image slots (joint: J_*, F/T: W_*)"""
 CTL_WIDTH = 32
@@ -45,8 +48,9 @@ K_GENERIC, K_JOINT, K_WRENCH, K_HUB = 0, 1, 2, 3
 """device kinds: CiA 301 only; CiA 402 torque drive on the plant; F/T sensor; CAN FD arm hub"""
 
 # joint slots, after C_SLOTS: target torque 0x2003, max torque 0x6072, the sample (0x6064,
-# 0x606C, 0x2001, 0x2002, 0x6077), statusword 0x6041, controlword 0x6040, mode 0x6060
-J_TARGET, J_MAX_TORQUE, J_POS, J_VEL, J_VEL16, J_TAU, J_PERMILLE, J_STATUS, J_CW, J_MODE = range(10)
+# 0x606C, 0x2001, 0x2002, 0x6077), statusword 0x6041, controlword 0x6040, mode 0x6060,
+# target torque 0x6071
+J_TARGET, J_MAX_TORQUE, J_POS, J_VEL, J_VEL16, J_TAU, J_PERMILLE, J_STATUS, J_CW, J_MODE, J_TARGET_CIA = range(11)
 # F/T slots: 0x2100:1..3, 0x2101:1..3, status 0x2102, counter 0x2103
 W_FX, W_FY, W_FZ, W_TX, W_TY, W_TZ, W_STATUS, W_COUNTER = range(8)
 
@@ -65,10 +69,12 @@ F_FORCE_SCALE, F_FT_TORQUE_SCALE = 0, 1
 FP_WIDTH = 8
 
 # ---------------------------------------------------------------- one TPDO row (int64)
-T_VALID, T_COB, T_TTYPE, T_COUNT, T_SIZE, T_FRAME_LEN, T_HAS_LAST = range(7)
+T_VALID, T_COB, T_TTYPE, T_COUNT, T_SIZE, T_FRAME_LEN, T_HAS_LAST, T_LEFT, T_START = range(9)
 """synchronous and valid (1/0); COB-ID; transmission type 0..240; mapped entries; mapped
-bytes; frame length (CAN FD padded); the last sent bytes held (type 0)"""
-T_ENTRIES = 8
+bytes; frame length (CAN FD padded); the last sent bytes held (type 0); type n: SYNCs
+until due (0: counting starts at the next SYNC, -1: waiting for the SYNC start value); the
+SYNC start value (0x1800+n sub 6; 0: none)"""
+T_ENTRIES = 10
 """from here: per entry its image slot, then (after MAX_ENTRIES) its wire code"""
 MAX_ENTRIES = 64
 """mapping entries of a TPDO (CiA 1301: up to 64 in a CAN FD PDO)"""
@@ -78,11 +84,13 @@ FRAME_BYTES = 64
 """bytes of one output frame slot (the CAN FD maximum)"""
 
 
-def tpdo_row(row: np.ndarray, cob: int, ttype: int, slots, dtypes) -> None:
-    """Fill one TPDO row: a valid synchronous TPDO on ``cob`` mapping image ``slots`` of ``dtypes``."""
+def tpdo_row(row: np.ndarray, cob: int, ttype: int, slots, dtypes, start: int = 0) -> None:
+    """Fill one TPDO row: a valid synchronous TPDO on ``cob`` mapping image ``slots`` of
+    ``dtypes``, SYNC start value ``start`` (its countdown starts afresh)."""
     row[:] = 0
     size = sum(dt.size for dt in dtypes)
     row[T_VALID], row[T_COB], row[T_TTYPE], row[T_COUNT] = 1, cob & 0x7FF, ttype, len(slots)
+    row[T_START] = start
     row[T_SIZE], row[T_FRAME_LEN] = size, fd_frame_length(size)  # up to 8 bytes: the size itself
     for i, (s, dt) in enumerate(zip(slots, dtypes)):
         row[T_ENTRIES + i] = s
@@ -130,17 +138,42 @@ def _tpdo_in_range(image, tp) -> bool:
 
 
 @njit(cache=True)
+def sync_due(tp, k, counter) -> bool:
+    """Is the cyclic TPDO ``k`` (type n) due at this SYNC (``counter``, 0: none)? CiA 301:
+    every n-th SYNC, counted from the first SYNC after its start (entering operational, a
+    new configuration); with a SYNC start value s (sub 6, SYNCs with a counter), first at
+    the SYNC whose counter is s, then every n-th. Advances its countdown."""
+    ttype = tp[k, T_TTYPE]
+    start = tp[k, T_START] if counter else 0
+    left = tp[k, T_LEFT]
+    if left == 0:
+        left = -1 if start else ttype
+    if left == -1:
+        if counter != start:
+            tp[k, T_LEFT] = -1
+            return False
+        left = 1
+    left -= 1
+    if left:
+        tp[k, T_LEFT] = left
+        return False
+    tp[k, T_LEFT] = ttype
+    return True
+
+
+@njit(cache=True)
 def pack_tpdos(image, tp, tp_last, phase, out_data, out_meta, n_out) -> int:
-    """Pack the TPDOs of ``tp`` (one node's rows) due at ``phase``: cyclic type n when
-    ``phase`` is a multiple of n, type 0 only when its bytes changed (``tp_last`` holds the
-    last sent). Frames go to ``out_data`` (FRAME_BYTES each, zero padded) and ``out_meta``
-    (COB-ID, offset, length) from frame ``n_out``; returns the new frame count, or
-    -(k + 1) if a value of TPDO k does not fit its type (nothing of it packed)."""
+    """Pack the TPDOs of ``tp`` (one node's rows) due at this SYNC (``phase``: its counter,
+    0 without one): cyclic type n as :func:`sync_due` says, type 0 only when its bytes
+    changed (``tp_last`` holds the last sent). Frames go to ``out_data`` (FRAME_BYTES each,
+    zero padded) and ``out_meta`` (COB-ID, offset, length) from frame ``n_out``; returns the
+    new frame count, or -(k + 1) if a value of TPDO k does not fit its type (nothing of it
+    packed)."""
     for k in range(tp.shape[0]):
         if not tp[k, T_VALID]:
             continue
         ttype = tp[k, T_TTYPE]
-        if ttype and phase % ttype:
+        if ttype and not sync_due(tp, k, phase):
             continue
         off = n_out * FRAME_BYTES
         pos = off
@@ -198,20 +231,28 @@ def _ready(image, ctl, latch_val, latch_first, tp, io, node, counter) -> bool:
 @njit(cache=True)
 def _joint_step(image, c, latch_val, latch_first, io_row, fp, node, now_ns) -> None:
     """CiA 402 ``on_sync`` in operation enabled: the latched RPDO values applied (the
-    controlword, a repeat, not stored), the target torque on the plant (limited by 0x6072
-    of 0x6076), the plant sampled into 0x6064, 0x606C, 0x2001, 0x2002, 0x6077 and
-    statusword bit 11 (internal limit) set or cleared."""
+    controlword, a repeat, stored in 0x6040 too), the target torque in force (0x2003 or
+    0x6071, the later latched) on the plant (limited by 0x6072 of 0x6076), the plant
+    sampled into 0x6064, 0x606C, 0x2001, 0x2002, 0x6077 and statusword bit 11 (internal
+    limit: the plant's, or the clamp by 0x6072) set or cleared."""
     img = image[node]
     c[C_LAST_SYNC_NS] = now_ns
-    cw = c[C_SLOTS + J_CW]
+    tgt, tgt_cia = c[C_SLOTS + J_TARGET], c[C_SLOTS + J_TARGET_CIA]
+    seq_pdo, seq_cia = latch_first[node, tgt], latch_first[node, tgt_cia]
+    if seq_pdo or seq_cia:
+        c[C_TORQUE_SRC] = 1 if seq_cia > seq_pdo else 0
     for s in range(latch_first.shape[1]):
         if latch_first[node, s]:
-            if s != cw:
-                img[s] = latch_val[node, s]
+            img[s] = latch_val[node, s]
             latch_first[node, s] = 0
     c[C_LATCH_SEQ] = 0
     limit = fp[F_RATED] * min(img[c[C_SLOTS + J_MAX_TORQUE]], 1000) / 1000.0
-    tau = img[c[C_SLOTS + J_TARGET]] * fp[F_TORQUE_SCALE]
+    if c[C_TORQUE_SRC]:
+        tau = img[tgt_cia] * fp[F_PERMILLE_SCALE]
+    else:
+        tau = img[tgt] * fp[F_TORQUE_SCALE]
+    clamped = tau < -limit or tau > limit
+    c[C_CLAMPED] = 1 if clamped else 0
     io_row[IO_TAU_COMMAND] = -limit if tau < -limit else limit if tau > limit else tau
     q, dq, t = io_row[IO_Q], io_row[IO_DQ], io_row[IO_TAU_MEASURED]
     p = q / fp[F_POSITION_SCALE] if np.isfinite(q) else 0.0
@@ -226,7 +267,7 @@ def _joint_step(image, c, latch_val, latch_first, io_row, fp, node, now_ns) -> N
     img[c[C_SLOTS + J_TAU]] = _saturated(tq, -0x8000, 0x7FFF)
     img[c[C_SLOTS + J_PERMILLE]] = _saturated(m, -0x8000, 0x7FFF)
     sw = c[C_SLOTS + J_STATUS]
-    img[sw] = img[sw] | 0x0800 if io_row[IO_LIMITED] != 0.0 else img[sw] & ~np.int64(0x0800)
+    img[sw] = img[sw] | 0x0800 if io_row[IO_LIMITED] != 0.0 or clamped else img[sw] & ~np.int64(0x0800)
 
 
 @njit(cache=True)

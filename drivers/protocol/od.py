@@ -15,7 +15,7 @@ from typing import Callable, Iterable, Iterator, NamedTuple, Sequence
 import numpy as np
 
 from drivers.errors import ProtocolError, SdoAbortError
-from drivers.protocol.constants import COB_SYNC, RPDO_BASES, SYNC_COUNTER_MAX, TPDO_BASES, Abort
+from drivers.protocol.constants import COB_SYNC, EMCY_BASE, RPDO_BASES, SYNC_COUNTER_MAX, TPDO_BASES, Abort
 from drivers.protocol.datatypes import DataType, pack_value, unpack_value
 
 
@@ -141,13 +141,27 @@ ERROR_REGISTER_INDEX = 0x1001
 SYNC_COB_ID_INDEX = 0x1005
 CYCLE_PERIOD_INDEX = 0x1006
 """communication cycle period [us]: the joints watch the SYNC only while it is set"""
+ERROR_HISTORY_INDEX = 0x1003
+"""pre-defined error field: sub 0 the number of errors (writing 0 clears), sub 1 the newest,
+each the EMCY code in bits 0..15 and its first two manufacturer bytes in bits 16..31"""
+ERROR_HISTORY_DEPTH = 8
 DEVICE_NAME_INDEX = 0x1008
+EMCY_COB_ID_INDEX = 0x1014
 CONSUMER_HEARTBEAT_INDEX = 0x1016
+CONSUMER_HEARTBEAT_ENTRIES = 4
+"""consumer heartbeat entries of 0x1016 (the master's and up to three other nodes')"""
 PRODUCER_HEARTBEAT_INDEX = 0x1017
 IDENTITY_INDEX = 0x1018
 SYNC_OVERFLOW_INDEX = 0x1019
+ERROR_BEHAVIOUR_INDEX = 0x1029
+"""error behaviour (CiA 301), sub 1: the NMT state a communication error leads to
+(0: pre-operational if operational, 1: no change, 2: stopped). The nodes power on with 1:
+a drive's reaction is its abort connection option code 0x6007 (fault), and in NMT
+operational its statusword TPDO goes on telling a master about the fault."""
+ERROR_BEHAVIOUR_PREOP, ERROR_BEHAVIOUR_KEEP, ERROR_BEHAVIOUR_STOPPED = 0, 1, 2
 COMMUNICATION_AREA = range(0x1000, 0x2000)
-"""the indices a reset communication reloads (CiA 301)"""
+"""the indices a reset communication reloads (CiA 301; the error history 0x1003 is kept,
+see ``Cia301Node``)"""
 MANUFACTURER_AREA = range(0x2000, 0x6000)
 """the manufacturer-specific profile area (CiA 301)"""
 RPDO_COMM_INDEX, RPDO_MAP_INDEX, TPDO_COMM_INDEX, TPDO_MAP_INDEX = 0x1400, 0x1600, 0x1800, 0x1A00
@@ -168,6 +182,10 @@ for longer than this (while 0x1006, the communication cycle period, is non-zero)
 loss: fault, EMCY 0x8100. 0 = off. Written by the master at bring-up."""
 
 # joint drive: CiA 402
+ABORT_CONNECTION_INDEX = 0x6007
+"""abort connection option code (CiA 402): what the drive does on a communication error
+(heartbeat lost, RPDO or SYNC timeout): 0 nothing, 1 fault, 2 disable voltage, 3 quick stop"""
+ABORT_CONNECTION_FAULT = 1
 ERROR_CODE_INDEX = 0x603F
 QUICK_STOP_OPTION_INDEX = 0x605A
 FAULT_REACTION_OPTION_INDEX = 0x605E
@@ -223,15 +241,20 @@ def _pdo_comm(index: int, name: str, cob: Default, tx_type: int, *, inhibit_100u
               event_timer_ms: int = 0) -> Object:
     """CiA 301 PDO communication parameter. Sub 3 is the inhibit time of event-driven
     TPDOs (the least time between two, 100 us). Sub 5 is the event timer: for an RPDO the
-    deadline monitoring time (no RPDO for that long in operation enabled is a fault, EMCY
-    0x8250), for a TPDO the period of event-driven types 0xFE/0xFF; 0 = off."""
-    return _record(index, name, [
+    deadline monitoring time (no RPDO for that long in NMT operational is a communication
+    error, EMCY 0x8250), for a TPDO the period of event-driven types 0xFE/0xFF; 0 = off.
+    A TPDO has sub 6, the SYNC start value: 0, or the SYNC counter at which a TPDO of type n
+    is first sent (then every n-th SYNC)."""
+    subs = [
         ("COB-ID used by PDO", U32, RW, cob, {}),
         ("Transmission type", U8, RW, tx_type, {}),
         ("Inhibit time", U16, RW, inhibit_100us, {"unit": "100 us"}),
         ("Compatibility entry", U8, RW, 0, {}),
         ("Event timer", U16, RW, event_timer_ms, {"unit": "ms"}),
-    ])
+    ]
+    if index >= TPDO_COMM_INDEX:
+        subs.append(("SYNC start value", U8, RW, 0, {"low": 0, "high": SYNC_COUNTER_MAX}))
+    return _record(index, name, subs)
 
 
 def _pdo_map(index: int, name: str, mapped: list[MappingEntry], max_entries: int = 8) -> Object:
@@ -314,15 +337,21 @@ class JointParams:
 
 
 def _cia301_objects(device_type: int, device_name: str, product_code: int) -> list[Object]:
-    """The CiA 301 communication objects every device here has (0x1000-0x1019)."""
+    """The CiA 301 communication objects every device here has (0x1000-0x1029)."""
     return [
         _var(DEVICE_TYPE_INDEX, "Device type", U32, CONST, device_type),
         _var(ERROR_REGISTER_INDEX, "Error register", U8, RO, 0, pdo_mappable=True),
+        Object(ERROR_HISTORY_INDEX, "Pre-defined error field", ObjectType.ARRAY, (
+            Entry(ERROR_HISTORY_INDEX, 0, "Number of errors", U8, RW, 0),
+            *(Entry(ERROR_HISTORY_INDEX, i, f"Standard error field {i}", U32, RO, 0)
+              for i in range(1, ERROR_HISTORY_DEPTH + 1)))),
         _var(SYNC_COB_ID_INDEX, "COB-ID SYNC message", U32, RW, COB_SYNC),
         _var(CYCLE_PERIOD_INDEX, "Communication cycle period", U32, RW, 0, unit="us"),
         _var(DEVICE_NAME_INDEX, "Manufacturer device name", STR, CONST, device_name),
+        _var(EMCY_COB_ID_INDEX, "COB-ID EMCY", U32, RO, NodeRelative(EMCY_BASE)),
         _record(CONSUMER_HEARTBEAT_INDEX, "Consumer heartbeat time", [
-            ("Consumer heartbeat time 1", U32, RW, 0, {"unit": "node id << 16 | ms"}),
+            (f"Consumer heartbeat time {i}", U32, RW, 0, {"unit": "node id << 16 | ms"})
+            for i in range(1, CONSUMER_HEARTBEAT_ENTRIES + 1)
         ], otype=ObjectType.ARRAY),
         _var(PRODUCER_HEARTBEAT_INDEX, "Producer heartbeat time", U16, RW, 100, unit="ms"),
         _record(IDENTITY_INDEX, "Identity object", [
@@ -333,6 +362,9 @@ def _cia301_objects(device_type: int, device_name: str, product_code: int) -> li
         ]),
         _var(SYNC_OVERFLOW_INDEX, "Synchronous counter overflow value", U8, RW, SYNC_COUNTER_MAX,
              low=0, high=SYNC_COUNTER_MAX),
+        _record(ERROR_BEHAVIOUR_INDEX, "Error behaviour", [
+            ("Communication error", U8, RW, ERROR_BEHAVIOUR_KEEP, {"low": 0, "high": 2}),
+        ], otype=ObjectType.ARRAY),
     ]
 
 
@@ -355,6 +387,7 @@ def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
         _var(TORQUE_PDO_INDEX, "Torque actual value (PDO)", I16, RO, 0, unit="torque scale", **m),
         _var(TARGET_TORQUE_PDO_INDEX, "Target torque (PDO)", I16, RW, 0, unit="torque scale", **m),
         _var(SYNC_WATCHDOG_INDEX, "SYNC watchdog time", U16, RW, 0, unit="ms"),
+        _var(ABORT_CONNECTION_INDEX, "Abort connection option code", I16, RW, ABORT_CONNECTION_FAULT, low=0, high=3),
         _var(ERROR_CODE_INDEX, "Error code", U16, RO, 0, **m),
         # 6: quick stop ramp, stay in quick stop active (a torque drive's ramp is immediate);
         # 0-4 end in switch on disabled, 5-8 stay (CiA 402)
@@ -552,6 +585,14 @@ class ObjectStore:
         if not e.access.readable:
             raise SdoAbortError(Abort.WRITE_ONLY, index=index, subindex=subindex)
         return pack_value(e.dtype, self._values[(index, subindex)])
+
+    def check_writable(self, index: int, subindex: int) -> int | None:
+        """SDO download initiate: the abort for a missing or read-only object, else its
+        length in bytes (None: variable length)."""
+        e = self.od.entry(index, subindex)
+        if not e.access.writable:
+            raise SdoAbortError(Abort.READ_ONLY, index=index, subindex=subindex)
+        return e.dtype.size
 
     def write(self, index: int, subindex: int, data: bytes) -> None:
         e = self.od.entry(index, subindex)

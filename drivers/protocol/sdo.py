@@ -28,12 +28,15 @@ class SdoMessage:
 @dataclass(frozen=True)
 class SdoInitiateDownload(SdoMessage):
     """Client -> server. Expedited when ``data`` is given (1..4 bytes), else segmented
-    with the total ``size`` (None = size not indicated)."""
+    with the total ``size`` (None = size not indicated). ``unsized``: an expedited frame
+    without size indication (command 0x22, CiA 301): ``data`` is the 4 bytes of the frame,
+    the object's own length says how many count."""
 
     index: int
     subindex: int
     data: bytes | None = None
     size: int | None = None
+    unsized: bool = False
 
 
 @dataclass(frozen=True)
@@ -77,12 +80,15 @@ class SdoDownloadSegmentResponse(SdoMessage):
 
 @dataclass(frozen=True)
 class SdoUploadResponse(SdoMessage):
-    """Server -> client. Expedited with ``data`` (1..4 bytes), else segmented with ``size``."""
+    """Server -> client. Expedited with ``data`` (1..4 bytes), else segmented with ``size``.
+    ``unsized``: expedited without size indication (command 0x42, CiA 301): ``data`` is the
+    4 bytes of the frame, the reader's type says how many count."""
 
     index: int
     subindex: int
     data: bytes | None = None
     size: int | None = None
+    unsized: bool = False
 
 
 @dataclass(frozen=True)
@@ -142,9 +148,11 @@ def _check_toggle(toggle: int) -> None:
         raise ProtocolError(f"SDO: toggle must be 0 or 1, got {toggle}")
 
 
-def _expedited(cs: int, index: int, sub: int, data: bytes) -> bytes:
+def _expedited(cs: int, index: int, sub: int, data: bytes, unsized: bool = False) -> bytes:
     if not 1 <= len(data) <= 4:
         raise ProtocolError(f"SDO: expedited data must be 1..4 bytes, got {len(data)}")
+    if unsized:  # e = 1, s = 0: no size indication
+        return bytes((cs << _CS_SHIFT | 0x02,)) + _MUX.pack(index, sub) + bytes(data).ljust(4, b"\0")
     n = 4 - len(data)
     return bytes((cs << _CS_SHIFT | n << 2 | 0x03,)) + _MUX.pack(index, sub) + bytes(data).ljust(4, b"\0")
 
@@ -177,7 +185,7 @@ def encode_sdo_request(m: SdoMessage) -> bytes:
     if isinstance(m, SdoInitiateDownload):
         _check_mux(m.index, m.subindex)
         if m.data is not None:
-            return _expedited(ClientCommand.INITIATE_DOWNLOAD, m.index, m.subindex, m.data)
+            return _expedited(ClientCommand.INITIATE_DOWNLOAD, m.index, m.subindex, m.data, m.unsized)
         return _initiate_segmented(ClientCommand.INITIATE_DOWNLOAD, m.index, m.subindex, m.size)
     if isinstance(m, SdoDownloadSegment):
         return _segment(ClientCommand.DOWNLOAD_SEGMENT, m.toggle, m.data, m.last)
@@ -197,7 +205,7 @@ def encode_sdo_response(m: SdoMessage) -> bytes:
     if isinstance(m, SdoUploadResponse):
         _check_mux(m.index, m.subindex)
         if m.data is not None:
-            return _expedited(ServerCommand.INITIATE_UPLOAD, m.index, m.subindex, m.data)
+            return _expedited(ServerCommand.INITIATE_UPLOAD, m.index, m.subindex, m.data, m.unsized)
         return _initiate_segmented(ServerCommand.INITIATE_UPLOAD, m.index, m.subindex, m.size)
     if isinstance(m, SdoUploadSegment):
         return _segment(ServerCommand.UPLOAD_SEGMENT, m.toggle, m.data, m.last)
@@ -216,8 +224,9 @@ def _decode_initiate(b0: int, data: bytes, expedited_cls, segmented_cls):
     index, sub = _MUX.unpack_from(data, 1)
     e, s = b0 >> 1 & 1, b0 & 1
     if e:
-        n = (b0 >> 2 & 3) if s else 0
-        return expedited_cls(index, sub, data=bytes(data[4:8 - n]))
+        if not s:  # no size indication: the 4 data bytes, the object's length decides
+            return expedited_cls(index, sub, data=bytes(data[4:8]), unsized=True)
+        return expedited_cls(index, sub, data=bytes(data[4:8 - (b0 >> 2 & 3)]))
     size = struct.unpack_from("<I", data, 4)[0] if s else None
     return segmented_cls(index, sub, size=size)
 
@@ -262,9 +271,19 @@ def decode_sdo_response(data: bytes) -> SdoMessage:
     raise ProtocolError(f"SDO response: server command specifier {scs} not supported (0x{b0:02X})")
 
 
+BLOCK_UPLOAD, BLOCK_DOWNLOAD = 5, 6
+"""client command specifiers of the block transfer (CiA 301; not offered here, aborted)"""
+
+
 def sdo_mux(data: bytes) -> tuple[int, int] | None:
-    """(index, subindex) of an 8-byte initiate/abort SDO frame, else None (for error replies)."""
-    if len(data) == 8 and data[0] >> _CS_SHIFT in _CS_WITH_MUX:
+    """(index, subindex) of an 8-byte initiate/abort SDO frame, else None (for error replies);
+    also of a client's block download initiate (sub-command bit 0 clear) or block upload
+    initiate (bits 0..1 clear), so that its abort names the object asked for."""
+    if len(data) != 8:
+        return None
+    cs = data[0] >> _CS_SHIFT
+    if cs in _CS_WITH_MUX or (cs == BLOCK_DOWNLOAD and not data[0] & 0x01) or (
+            cs == BLOCK_UPLOAD and not data[0] & 0x03):
         return _MUX.unpack_from(data, 1)
     return None
 
@@ -276,6 +295,9 @@ class ObjectAccess(Protocol):
 
     def read(self, index: int, subindex: int) -> bytes: ...
     def write(self, index: int, subindex: int, data: bytes) -> None: ...
+    def check_writable(self, index: int, subindex: int) -> int | None:
+        """The abort a write to the object would get for what it is (missing, read-only),
+        else the object's length in bytes (None: variable, e.g. a string)."""
 
 
 def _abort(index: int, subindex: int, code: int) -> bytes:
@@ -338,8 +360,11 @@ class SdoServer:
             return encode_sdo_response(SdoUploadResponse(req.index, req.subindex, size=len(value)))
         if isinstance(req, SdoInitiateDownload):
             self._seg = None
+            size = self.objects.check_writable(req.index, req.subindex)  # refused at the initiate
             if req.data is not None:
-                self.objects.write(req.index, req.subindex, req.data)
+                # without size indication (0x22) the object's own length counts (CiA 301)
+                data = req.data[:size] if req.unsized and size is not None else req.data
+                self.objects.write(req.index, req.subindex, data)
             else:
                 self._seg = _Segmented(req.index, req.subindex, upload=False, size=req.size)
             return encode_sdo_response(SdoDownloadResponse(req.index, req.subindex))
@@ -411,6 +436,9 @@ class UploadTransfer(ClientTransfer):
         self._size: int | None = None
         self._buf = bytearray()
         self._segmented = False
+        self.unsized = False
+        """the server answered expedited without size indication (0x42): ``result`` is the
+        frame's 4 bytes, of which the object's type says how many count"""
 
     def first(self) -> bytes:
         return encode_sdo_request(SdoInitiateUpload(self.index, self.subindex))
@@ -422,7 +450,7 @@ class UploadTransfer(ClientTransfer):
                     self.index, self.subindex):
                 raise self._fail(Abort.BAD_COMMAND)
             if resp.data is not None:
-                self.result, self.done = resp.data, True
+                self.result, self.done, self.unsized = resp.data, True, resp.unsized
                 return None
             self._segmented, self._size = True, resp.size
             return encode_sdo_request(SdoUploadSegmentRequest(0))

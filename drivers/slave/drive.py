@@ -19,21 +19,15 @@ from drivers.protocol.constants import Abort
 from drivers.protocol.ds402 import Command, Ds402State
 from drivers.protocol.nmt import NmtState
 from drivers.protocol.od import (
-    CONSUMER_HEARTBEAT_INDEX, CONTROLWORD_INDEX, CYCLE_PERIOD_INDEX, ERROR_CODE_INDEX, ERROR_REGISTER_INDEX,
-    MODE_CST, MODES_DISPLAY_INDEX, MODES_OF_OPERATION_INDEX, PDO_EVENT_TIMER_SUB, QUICK_STOP_OPTION_INDEX,
-    STATUSWORD_INDEX, SYNC_WATCHDOG_INDEX, ObjectStore,
+    ABORT_CONNECTION_FAULT, ABORT_CONNECTION_INDEX, CONTROLWORD_INDEX, CYCLE_PERIOD_INDEX, ERROR_CODE_INDEX,
+    ERROR_REGISTER_INDEX, MODE_CST, MODES_DISPLAY_INDEX, MODES_OF_OPERATION_INDEX, PDO_EVENT_TIMER_SUB,
+    QUICK_STOP_OPTION_INDEX, STATUSWORD_INDEX, SYNC_WATCHDOG_INDEX, ObjectStore,
 )
-from drivers.protocol.sync_emcy import encode_emcy
-from drivers.slave.node import Cia301Node, ctl_property
+from drivers.slave.node import (  # noqa: F401 (the EMCY codes are this module's API too)
+    EMCY_ERROR_RESET, EMCY_HEARTBEAT, EMCY_RPDO_TIMEOUT, ERR_COMMUNICATION, ERR_GENERIC, Cia301Node, ctl_property,
+)
 
-ERR_GENERIC = 0x01
-"""Error register (0x1001) bit 0: generic error."""
-ERR_COMMUNICATION = 0x10
-"""Error register (0x1001) bit 4: communication error."""
-EMCY_ERROR_RESET = 0x0000
 EMCY_SYNC_LOST = 0x8100
-EMCY_HEARTBEAT = 0x8130
-EMCY_RPDO_TIMEOUT = 0x8250
 
 
 _HOLDING = frozenset({(Ds402State.OPERATION_ENABLED, Command.ENABLE_OPERATION),
@@ -57,11 +51,12 @@ class Cia402Drive(Cia301Node):
                  compiled: bool = False):
         self.state = Ds402State.NOT_READY_TO_SWITCH_ON
         self._pending: list[Frame] = []
+        self._error_register = 0
+        """0x1001 of the fault in force (0: none): kept across a reset communication"""
         self._last_cw = 0
         self._latched_dict: dict | None = None
         super().__init__(node_id, store, realtime=realtime, fd=fd, compiled=compiled)
         self._last_sync_ns = None
-        self.emcy_log: list[int] = []
         self.store.on_write(CONTROLWORD_INDEX, 0, lambda e, v: self._controlword(v))
         self.store.on_write(MODES_OF_OPERATION_INDEX, 0, self._mode_hook)
 
@@ -126,9 +121,22 @@ class Cia402Drive(Cia301Node):
     # ------------------------------------------------------------------ lifecycle
     def on_boot(self, now_ns: int) -> None:
         self.state = Ds402State.SWITCH_ON_DISABLED  # transitions 0 + 1: self test done
+        self._error_register = 0
         self._latched = None
         self._restart_watchdogs()
-        self._master_hb_ns = None  # CiA 301: consumer monitoring starts with the first heartbeat
+        self._publish_state()
+
+    def on_reset_communication(self, now_ns: int) -> None:
+        """NMT reset communication resets the communication, not the application (CiA 301):
+        the power state stays (a drive in operation enabled disables, as when it leaves
+        operational, since PDOs stop), and so does a fault: 0x603F keeps its code and the
+        reloaded error register 0x1001 shows it again, until a fault reset."""
+        self._latched = None
+        self._restart_watchdogs()
+        if self.state is Ds402State.FAULT:
+            self.store.set(ERROR_REGISTER_INDEX, 0, self._error_register)
+        if self.state is Ds402State.OPERATION_ENABLED:
+            self.state = Ds402State.SWITCH_ON_DISABLED
         self._publish_state()
 
     def _mode_hook(self, entry, value):
@@ -151,6 +159,7 @@ class Cia402Drive(Cia301Node):
             index = e.index
             if index == CONTROLWORD_INDEX and not e.subindex:
                 self._controlword(v)
+                self.store.set(CONTROLWORD_INDEX, 0, v)  # 0x6040 holds what came, as by SDO
             elif index == MODES_OF_OPERATION_INDEX and not e.subindex:
                 try:
                     self._set_mode(v)
@@ -191,24 +200,26 @@ class Cia402Drive(Cia301Node):
             self.on_power_state()
             nxt = Ds402State.SWITCH_ON_DISABLED
         if self.state is Ds402State.FAULT and nxt is Ds402State.SWITCH_ON_DISABLED:
+            self._error_register = 0
             self.store.set(ERROR_REGISTER_INDEX, 0, 0)
             self.store.set(ERROR_CODE_INDEX, 0, 0)
-            self._pending.append(encode_emcy(self.node_id, EMCY_ERROR_RESET, 0))
+            self._comm_errors.clear()
+            self._pending.append(self.emcy(EMCY_ERROR_RESET, 0))
         if nxt is Ds402State.OPERATION_ENABLED:
             self._restart_watchdogs()
         self.state = nxt
         self._publish_state()
 
-    def fault(self, code: int, now_ns: int) -> None:
+    def fault(self, code: int, now_ns: int, manufacturer: bytes = b"") -> None:
         """Transition 13: fault reaction (torque off, brake closes), EMCY, then fault."""
         if self.state in (Ds402State.FAULT, Ds402State.FAULT_REACTION_ACTIVE):
             return
         self.state = ds402.fault(self.state)
         reg = ERR_GENERIC | (ERR_COMMUNICATION if code >> 8 == 0x81 or code >> 8 == 0x82 else 0)
+        self._error_register = reg
         self.store.set(ERROR_REGISTER_INDEX, 0, reg)
         self.store.set(ERROR_CODE_INDEX, 0, code)
-        self.emcy_log.append(code)
-        self._pending.append(encode_emcy(self.node_id, code, reg))
+        self._pending.append(self.emcy(code, reg, manufacturer))
         self.on_power_state()
         # 0x605E fault reaction: 0 = disable drive at once; 1/2 = ramp (the torque is already
         # zero in a torque drive, so both end in fault within this cycle)
@@ -217,6 +228,8 @@ class Cia402Drive(Cia301Node):
 
     def _publish_state(self) -> None:
         extra = ds402.SW_REMOTE | (ds402.SW_INTERNAL_LIMIT if self.internal_limit() else 0)
+        if self.state is Ds402State.OPERATION_ENABLED and self.store.get(MODES_DISPLAY_INDEX) == MODE_CST:
+            extra |= ds402.SW_TARGET_USED  # CST: the target torque is used as input (CiA 402)
         self.store.set(STATUSWORD_INDEX, 0, ds402.statusword(self.state, extra))
         self.on_power_state()
         self._refresh_fast()
@@ -275,30 +288,45 @@ class Cia402Drive(Cia301Node):
         for p in self._pdos:
             p.last_rx_ns = None
 
-    def tick(self, now_ns: int) -> list[Frame]:
-        out = super().tick(now_ns)
-        if self.realtime and self.state is Ds402State.OPERATION_ENABLED and self.nmt is NmtState.OPERATIONAL:
-            # the watchdogs are times, as CiA 301 has them (a stall shorter than one is ridden through):
-            # SYNC loss against the SYNC watchdog time (monitored while 0x1006 is set); RPDO
-            # deadline monitoring per valid RPDO against its event timer (0x1400+n sub 5)
-            sync_ms = self.store.get(SYNC_WATCHDOG_INDEX)
-            if sync_ms and self.store.get(CYCLE_PERIOD_INDEX) and self._last_sync_ns is not None \
-                    and now_ns - self._last_sync_ns > sync_ms * 1_000_000:
-                self.fault(EMCY_SYNC_LOST, now_ns)
-            else:
-                for p in self._rpdo_by_cob.values():
-                    timer_ms = self.store.get(p.comm, PDO_EVENT_TIMER_SUB)
-                    if timer_ms and p.last_rx_ns is not None and now_ns - p.last_rx_ns > timer_ms * 1_000_000:
-                        self.fault(EMCY_RPDO_TIMEOUT, now_ns)
-                        break
-        if self.realtime and self._master_hb_ns is not None and self.state is Ds402State.OPERATION_ENABLED:
-            hb = self.store.get(CONSUMER_HEARTBEAT_INDEX, 1)  # the consumed heartbeat (real time only, as watchdogs)
-            if hb & 0xFFFF and now_ns - self._master_hb_ns > (hb & 0xFFFF) * 1_000_000:
-                self.fault(EMCY_HEARTBEAT, now_ns)
-        if self._pending:
-            out += self._pending
-            self._pending = []
-            self._refresh_fast()
-        if self._event_tpdos and self.nmt is NmtState.OPERATIONAL:
-            out += self.event_tpdo_frames(now_ns)  # a fault just raised changes the statusword
-        return out
+    def check_connections(self, now_ns: int) -> None:
+        """Also, while the drive applies torque (operation enabled, quick stop active) in
+        NMT operational: SYNC loss against the SYNC watchdog time 0x2010 (while 0x1006 is
+        set; EMCY 0x8100) and each valid RPDO's deadline, its event timer 0x1400+n sub 5
+        (EMCY 0x8250), each from its first SYNC / RPDO after the drive was enabled. A drive
+        without torque has no target to lose, and a master that disables its drives stops
+        the cyclic frames first (ours does at its clean stop)."""
+        super().check_connections(now_ns)
+        if self.nmt is not NmtState.OPERATIONAL or not self.state.torque_applied:
+            return
+        sync_ms = self.store.get(SYNC_WATCHDOG_INDEX)
+        if sync_ms and self.store.get(CYCLE_PERIOD_INDEX) and self._last_sync_ns is not None \
+                and now_ns - self._last_sync_ns > sync_ms * 1_000_000:
+            self._last_sync_ns = None
+            self.communication_error("sync", EMCY_SYNC_LOST, now_ns)
+            return
+        for p in list(self._rpdo_by_cob.values()):
+            timer_ms = self.store.get(p.comm, PDO_EVENT_TIMER_SUB)
+            if timer_ms and p.last_rx_ns is not None and now_ns - p.last_rx_ns > timer_ms * 1_000_000:
+                p.last_rx_ns = None
+                self.communication_error(f"rpdo {p.comm:04X}", EMCY_RPDO_TIMEOUT, now_ns,
+                                         (p.comm - 0x1400 + 1).to_bytes(1, "little"))
+                return
+
+    def on_communication_error(self, code: int, now_ns: int, manufacturer: bytes) -> bool:
+        """The abort connection option code 0x6007 (CiA 402): 1 fault (EMCY from the fault
+        reaction), 2 disable voltage, 3 quick stop, 0 no action on the drive (with 0, 2, 3
+        the node sends the EMCY with the communication bit)."""
+        option = self.store.get(ABORT_CONNECTION_INDEX)
+        if option == ABORT_CONNECTION_FAULT and self.state not in (Ds402State.FAULT,
+                                                                   Ds402State.FAULT_REACTION_ACTIVE):
+            self.fault(code, now_ns, manufacturer)
+            return True
+        cmd = {2: Command.DISABLE_VOLTAGE, 3: Command.QUICK_STOP}.get(option)
+        if cmd is not None and self.state not in (Ds402State.FAULT, Ds402State.FAULT_REACTION_ACTIVE):
+            self._transition(ds402.CONTROLWORD[cmd])
+        return False
+
+    def communication_recovered(self, now_ns: int) -> None:
+        """A drive in fault keeps its error register until the fault reset."""
+        if self.state is not Ds402State.FAULT:
+            super().communication_recovered(now_ns)

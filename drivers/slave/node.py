@@ -21,7 +21,7 @@ from drivers.errors import ProtocolError, SdoAbortError
 from drivers.protocol import node_kernels as nk
 from drivers.protocol.constants import (
     COB_NMT, FUNCTION_MASK, HEARTBEAT_BASE, NODE_ID_MASK, SYNC_COUNTER_MAX, Abort, FrameKind, HeartbeatState,
-    classify, sdo_rx_cob, sdo_tx_cob,
+    classify, emcy_cob, sdo_rx_cob, sdo_tx_cob,
 )
 from drivers.protocol.datatypes import DataType
 from drivers.protocol.frame import Frame, fd_frame_length, fd_padded
@@ -29,13 +29,40 @@ from drivers.protocol.nmt import (
     PDO_ALLOWED, SDO_ALLOWED, NmtEvent, NmtState, decode_nmt, encode_heartbeat, nmt_transition,
 )
 from drivers.protocol.od import (
-    COMMUNICATION_AREA, CONSUMER_HEARTBEAT_INDEX, CYCLE_PERIOD_INDEX, DUMMY_TYPES, PDO_COB_INVALID,
+    COMMUNICATION_AREA, CONSUMER_HEARTBEAT_INDEX, CYCLE_PERIOD_INDEX, DUMMY_TYPES, ERROR_BEHAVIOUR_INDEX,
+    ERROR_BEHAVIOUR_KEEP, ERROR_BEHAVIOUR_PREOP, ERROR_BEHAVIOUR_STOPPED, ERROR_HISTORY_INDEX, ERROR_REGISTER_INDEX, PDO_COB_INVALID,
     PDO_EVENT_TIMER_SUB, PRODUCER_HEARTBEAT_INDEX, RPDO_COMM_INDEX, RPDO_MAP_INDEX, SYNC_COB_ID_INDEX,
     SYNC_OVERFLOW_INDEX, TPDO_COMM_INDEX, TPDO_MAP_INDEX, ImageObjectStore, MappingEntry, ObjectStore,
 )
 from drivers.protocol.pdo import PdoLayout
 from drivers.protocol.sdo import SdoServer
-from drivers.protocol.sync_emcy import decode_sync, next_sync_counter
+from drivers.protocol.sync_emcy import decode_sync, encode_emcy, next_sync_counter
+
+ERR_GENERIC = 0x01
+"""Error register (0x1001) bit 0: generic error."""
+ERR_COMMUNICATION = 0x10
+"""Error register (0x1001) bit 4: communication error."""
+EMCY_ERROR_RESET = 0x0000
+EMCY_HEARTBEAT = 0x8130
+"""heartbeat consumer: a monitored node's heartbeat lost (manufacturer byte 0: its node id)"""
+EMCY_PDO_LENGTH = 0x8210
+"""an RPDO shorter than its mapping: not processed (CiA 301)"""
+EMCY_PDO_LENGTH_EXCEEDED = 0x8220
+"""an RPDO longer than its mapping: its first bytes used (CiA 301)"""
+EMCY_RPDO_TIMEOUT = 0x8250
+
+SYNC_COB_GENERATE = 0x4000_0000
+"""0x1005 bit 30: the device generates SYNC (no node here can)"""
+COB_EXTENDED = 0x2000_0000
+"""bit 29 of a COB-ID entry: a 29-bit CAN-ID (not offered)"""
+RESTRICTED_COB_IDS = (range(0x000, 0x080), range(0x101, 0x181), range(0x581, 0x600), range(0x601, 0x680),
+                      range(0x6E0, 0x700), range(0x701, 0x780), range(0x780, 0x800))
+"""CAN-IDs CiA 301 (table "restricted CAN-IDs") reserves: no PDO may use them (0x06090030)"""
+
+
+def restricted_cob(cob: int) -> bool:
+    """An 11-bit CAN-ID in the restricted ranges of CiA 301."""
+    return any(cob in r for r in RESTRICTED_COB_IDS)
 
 REFERENCE_PATH_ENV = "HIL_REFERENCE_PATH"
 """``HIL_REFERENCE_PATH=1``: nodes and arms built without ``compiled=`` take the pure-Python
@@ -94,6 +121,13 @@ class _Pdo:
     """event-driven TPDO: when it was last sent (inhibit time, event timer)"""
     last_rx_ns: int | None = None
     """RPDO: when it last arrived (deadline monitoring, sub 5); None until the first one"""
+    length_error: bool = False
+    """RPDO: the last one had the wrong length (its EMCY sent; the next good one clears it)"""
+    start: int = 0
+    """TPDO: its SYNC start value (sub 6), cached with the mapping"""
+    sync_left: int = 0
+    """synchronous TPDO of type n: SYNCs until it is due (0: counting starts at the next
+    SYNC; -1: waiting for the SYNC counter to equal the SYNC start value, sub 6)"""
 
 
 class Cia301Node:
@@ -135,7 +169,16 @@ class Cia301Node:
         self._sync_phase = 0
         self._expected_sync: int | None = None
         self._last_hb_ns: int | None = None
-        self._master_hb_ns: int | None = None
+        self._pending: list[Frame] = []
+        """EMCY frames to send (with the next tick or SYNC answer)"""
+        self._hb_consumers: dict[int, int] = {}
+        """consumer heartbeat (0x1016): monitored node -> its time [ns], entries in use only"""
+        self._hb_seen: dict[int, int] = {}
+        """monitored node -> when its heartbeat last came (monitoring starts with the first one)"""
+        self._comm_errors: dict[str, int] = {}
+        """communication errors in force (what was lost -> its EMCY code), until it comes back"""
+        self.emcy_log: list[int] = []
+        """every EMCY code sent (also in 0x1003 while it holds them)"""
         self._pdos: list[_Pdo] = []
         self._expected_sync = None
         self._rpdo_by_cob: dict[int, _Pdo] = {}
@@ -151,12 +194,20 @@ class Cia301Node:
                 store.on_write(p.mapping, sub, self._mapping_entry_hook(p))
             store.on_write(p.comm, 1, self._cob_hook(p))
             store.on_write(p.comm, 2, self._ttype_hook(p))
+            store.on_write(p.comm, 3, self._while_invalid_hook(p, 3))
+            if not p.rx:
+                store.on_write(p.comm, 6, self._while_invalid_hook(p, 6))
         if store.od.has_object(SYNC_OVERFLOW_INDEX):
             store.on_write(SYNC_OVERFLOW_INDEX, 0, self._sync_overflow_hook)
         if store.od.has_object(SYNC_COB_ID_INDEX):
             store.on_write(SYNC_COB_ID_INDEX, 0, self._sync_cob_hook)
         if store.od.has_object(PRODUCER_HEARTBEAT_INDEX):
             store.on_write(PRODUCER_HEARTBEAT_INDEX, 0, self._heartbeat_time_hook)
+        if store.od.has_object(CONSUMER_HEARTBEAT_INDEX):
+            for sub in range(1, store.get(CONSUMER_HEARTBEAT_INDEX, 0) + 1):
+                store.on_write(CONSUMER_HEARTBEAT_INDEX, sub, self._consumer_hook)
+        if store.od.has_object(ERROR_HISTORY_INDEX):
+            store.on_write(ERROR_HISTORY_INDEX, 0, self._error_history_hook)
         self._hb_ns = 0
         """producer heartbeat time 0x1017 in ns (0: none), cached: refreshed by its write hook and at boot"""
         self._event_tpdos: list[_Pdo] = []
@@ -174,17 +225,30 @@ class Cia301Node:
         self.store.reset()
         return self._boot(now_ns)
 
-    def _boot(self, now_ns: int) -> list[Frame]:
+    def _boot(self, now_ns: int, application: bool = True) -> list[Frame]:
+        """Enter pre-operational after power-on or an NMT reset; ``application``: the
+        device's own state resets too (power-on, reset node), not after a reset
+        communication, which reloads the communication objects only (CiA 301)."""
         self._refresh_pdos()
+        self._refresh_consumers()
         self.nmt = NmtState.PRE_OPERATIONAL
         self._expected_sync = None
         self._last_hb_ns = now_ns
-        self.on_boot(now_ns)
+        self._hb_seen = {}  # CiA 301: consumer monitoring starts with the first heartbeat
+        self._comm_errors = {}
+        self._pending = []
+        if application:
+            self.on_boot(now_ns)
+        else:
+            self.on_reset_communication(now_ns)
         self._refresh_fast()
         return [encode_heartbeat(self.node_id, HeartbeatState.BOOTUP)]
 
     def on_boot(self, now_ns: int) -> None:
         """Device-specific reset (overridden)."""
+
+    def on_reset_communication(self, now_ns: int) -> None:
+        """Hook: after an NMT reset communication (the device's state is kept; overridden)."""
 
     # ------------------------------------------------------------------ frames in
     def handle(self, cob_id: int, data: bytes, now_ns: int, *, rtr: bool = False) -> list[Frame]:
@@ -225,8 +289,8 @@ class Cia301Node:
                 return []
             return self._on_rpdo(pdo, data, now_ns)
         kind, node = classify(cob_id)
-        if kind is FrameKind.HEARTBEAT and node == self._consumed_node():
-            self._master_hb_ns = now_ns
+        if kind is FrameKind.HEARTBEAT and node in self._hb_consumers:
+            self._hb_seen[node] = now_ns
             return []
         if node == self.node_id and kind is not FrameKind.UNKNOWN:
             self.counters["own_id_unexpected"] += 1  # e.g. a TPDO/EMCY with our id from elsewhere
@@ -249,11 +313,15 @@ class Cia301Node:
             self.store.reset()
             return self._boot(now_ns)
         if event is NmtEvent.RESET_COMMUNICATION:
-            self.store.reset(idx for idx in {e.index for e in self.store.od} if idx in COMMUNICATION_AREA)
-            return self._boot(now_ns)
+            # the communication objects reload; the error history 0x1003 is kept (it tells a
+            # master what happened before), and so is the application (CiA 301)
+            self.store.reset(idx for idx in {e.index for e in self.store.od}
+                             if idx in COMMUNICATION_AREA and idx != ERROR_HISTORY_INDEX)
+            return self._boot(now_ns, application=False)
         if nxt is NmtState.OPERATIONAL and self.nmt is not NmtState.OPERATIONAL:
             for p in self._event_tpdos:  # entering operational: event-driven TPDOs go out once
                 p.last_sent = p.last_sent_ns = None
+            self._restart_sync_tpdos()
         self.nmt = nxt
         self.on_nmt_state(nxt, now_ns)
         self._refresh_fast()
@@ -282,9 +350,9 @@ class Cia301Node:
         if counter is not None:
             self._expected_sync = next_sync_counter(counter, overflow or SYNC_COUNTER_MAX)
         self.sync_count += 1
-        # cyclic TPDOs of type n go out when the SYNC counter is a multiple of n (so the
-        # master knows which SYNC carries them); without a counter, every n-th SYNC received
-        self._sync_phase = counter if counter is not None else self.sync_count
+        # cyclic TPDOs of type n go out every n-th SYNC after their start, or from the SYNC
+        # whose counter is their SYNC start value (0x1800+n sub 6) on (CiA 301)
+        self._sync_phase = counter if counter is not None else 0
         if self.nmt is not NmtState.OPERATIONAL:
             return []
         frames = self.on_sync(now_ns)
@@ -297,18 +365,111 @@ class Cia301Node:
 
     def _on_rpdo(self, pdo: _Pdo, data: bytes, now_ns: int) -> list[Frame]:
         need = pdo.layout.size
-        if len(data) < need:
+        if len(data) < need:  # CiA 301: not processed, EMCY 0x8210 (once until a good one)
             self.counters["rpdo_too_short"] += 1
-            return []
+            return self._rpdo_length_error(pdo, EMCY_PDO_LENGTH)
+        out = []
         if len(data) > need:
             if not (self.fd and len(data) == fd_frame_length(need)):  # FD: zero padding, not too long
-                self.counters["rpdo_too_long"] += 1
+                self.counters["rpdo_too_long"] += 1  # CiA 301: the first bytes used, EMCY 0x8220
+                out = self._rpdo_length_error(pdo, EMCY_PDO_LENGTH_EXCEEDED)
+            else:
+                pdo.length_error = False
             data = data[:need]
+        else:
+            pdo.length_error = False
         values = pdo.layout.unpack(data)
         pdo.last_rx_ns = now_ns
         self.on_rpdo([(e, v) for e, v in zip(pdo.entries, values) if e.index not in DUMMY_TYPES], now_ns,
                      synchronous=pdo.ttype <= 240)
-        return []
+        return out
+
+    def _rpdo_length_error(self, pdo: _Pdo, code: int) -> list[Frame]:
+        """EMCY ``code`` for an RPDO of the wrong length, at the first of a run (a master
+        sending the wrong length every cycle gets one, not one per cycle). A one-off event:
+        the error register is not latched."""
+        if pdo.length_error:
+            return []
+        pdo.length_error = True
+        return [self.emcy(code, self.store.get(ERROR_REGISTER_INDEX) | ERR_COMMUNICATION,
+                          (pdo.comm - RPDO_COMM_INDEX + 1).to_bytes(1, "little"))]
+
+    # ------------------------------------------------------------------ EMCY and errors
+    def emcy(self, code: int, register: int, manufacturer: bytes = b"") -> Frame:
+        """One EMCY frame (0x1014), its code entered into the error history 0x1003 (newest
+        first; the code in bits 0..15, the first two manufacturer bytes in 16..31) unless it
+        is the error reset 0x0000."""
+        self.emcy_log.append(code)
+        store = self.store
+        if code != EMCY_ERROR_RESET and store.od.has_object(ERROR_HISTORY_INDEX):
+            depth = store.get(ERROR_HISTORY_INDEX, 0)
+            cap = max(e.subindex for e in store.od if e.index == ERROR_HISTORY_INDEX)
+            for sub in range(min(depth + 1, cap), 1, -1):
+                store.set(ERROR_HISTORY_INDEX, sub, store.get(ERROR_HISTORY_INDEX, sub - 1))
+            extra = int.from_bytes(bytes(manufacturer[:2]).ljust(2, b"\0"), "little")
+            store.set(ERROR_HISTORY_INDEX, 1, code | extra << 16)
+            store.set(ERROR_HISTORY_INDEX, 0, min(depth + 1, cap))
+        return encode_emcy(self.node_id, code, register, manufacturer)
+
+    def _error_history_hook(self, entry, value):
+        # CiA 301: writing 0 to sub 0 clears the history; any other value is refused
+        if value != 0:
+            raise SdoAbortError(Abort.VALUE_RANGE, index=ERROR_HISTORY_INDEX, subindex=0)
+        for sub in range(1, max(e.subindex for e in self.store.od if e.index == ERROR_HISTORY_INDEX) + 1):
+            self.store.set(ERROR_HISTORY_INDEX, sub, 0)
+
+    def check_connections(self, now_ns: int) -> None:
+        """Loss monitoring (real time): every consumed heartbeat (0x1016) in every NMT state
+        but initialising, from its first heartbeat on; a lost one is a communication error
+        (EMCY 0x8130 with the node's id), monitored again from its next heartbeat. Devices
+        add their own (a drive: RPDO deadline, SYNC watchdog)."""
+        for node, limit in self._hb_consumers.items():
+            seen = self._hb_seen.get(node)
+            if seen is not None and now_ns - seen > limit:
+                del self._hb_seen[node]
+                self.communication_error(f"heartbeat {node}", EMCY_HEARTBEAT, now_ns, bytes([node]))
+        for what in [w for w in self._comm_errors if w.startswith("heartbeat ")]:
+            if int(what.split()[1]) in self._hb_seen:  # heard again
+                del self._comm_errors[what]
+                if not self._comm_errors:
+                    self.communication_recovered(now_ns)
+
+    def communication_error(self, what: str, code: int, now_ns: int, manufacturer: bytes = b"") -> None:
+        """A communication error (``what`` was lost): the device's reaction
+        (:meth:`on_communication_error`), the EMCY, then the NMT state 0x1029:1 asks for
+        (0: pre-operational if operational, 1: no change, 2: stopped; CiA 301)."""
+        self._comm_errors[what] = code
+        if not self.on_communication_error(code, now_ns, manufacturer):
+            reg = self.store.get(ERROR_REGISTER_INDEX) | ERR_GENERIC | ERR_COMMUNICATION
+            self.store.set(ERROR_REGISTER_INDEX, 0, reg)
+            self._pending.append(self.emcy(code, reg, manufacturer))
+        behaviour = (self.store.get(ERROR_BEHAVIOUR_INDEX, 1) if self.store.od.has_object(ERROR_BEHAVIOUR_INDEX)
+                     else ERROR_BEHAVIOUR_KEEP)
+        nxt = None
+        if behaviour == ERROR_BEHAVIOUR_PREOP and self.nmt is NmtState.OPERATIONAL:
+            nxt = NmtState.PRE_OPERATIONAL
+        elif behaviour == ERROR_BEHAVIOUR_STOPPED and self.nmt is not NmtState.STOPPED:
+            nxt = NmtState.STOPPED
+        if nxt is not None:
+            self.nmt = nxt
+            self.on_nmt_state(nxt, now_ns)
+        self._refresh_fast()
+
+    def on_communication_error(self, code: int, now_ns: int, manufacturer: bytes) -> bool:
+        """Hook: the device's reaction to a communication error; True if it sent the EMCY
+        itself (a drive's fault), else the node sends it with the communication bit set."""
+        return False
+
+    def communication_recovered(self, now_ns: int) -> None:
+        """Every lost connection is back: the communication bits of 0x1001 cleared, and
+        when nothing else is set, the error reset EMCY 0x0000 (overridden by a drive in fault,
+        which keeps its error until a fault reset)."""
+        reg = self.store.get(ERROR_REGISTER_INDEX)
+        if reg & ERR_COMMUNICATION:
+            reg &= ~(ERR_COMMUNICATION | ERR_GENERIC)
+            self.store.set(ERROR_REGISTER_INDEX, 0, reg)
+            if not reg:
+                self._pending.append(self.emcy(EMCY_ERROR_RESET, 0))
 
     def on_rpdo(self, values: list[tuple[MappingEntry, int]], now_ns: int, *, synchronous: bool = True) -> None:
         """Hook: an RPDO arrived. ``synchronous`` (transmission type 0..240): to be applied
@@ -326,15 +487,43 @@ class Cia301Node:
         if hb_ns and (self._last_hb_ns is None or now_ns - self._last_hb_ns >= hb_ns):
             self._last_hb_ns = now_ns
             out.append(encode_heartbeat(self.node_id, self.nmt.heartbeat))
+        if self.realtime:
+            self.check_connections(now_ns)
+        if self._pending:
+            out += self._pending
+            self._pending = []
+            self._refresh_fast()
         if self._event_tpdos and self.nmt is NmtState.OPERATIONAL:
             out += self.event_tpdo_frames(now_ns)
         return out
 
-    def _consumed_node(self) -> int | None:
+    def _refresh_consumers(self) -> None:
+        """The consumer heartbeat entries in use (0x1016): node id 1..127 with a time (CiA 301:
+        an entry with node id 0 or a time of 0 is not used)."""
+        self._hb_consumers = {}
         if not self.store.od.has_object(CONSUMER_HEARTBEAT_INDEX):
-            return None
-        v = self.store.get(CONSUMER_HEARTBEAT_INDEX, 1)
-        return (v >> 16) & 0x7F if v & 0xFFFF else None
+            return
+        for sub in range(1, self.store.get(CONSUMER_HEARTBEAT_INDEX, 0) + 1):
+            v = self.store.get(CONSUMER_HEARTBEAT_INDEX, sub)
+            node, ms = (v >> 16) & 0xFF, v & 0xFFFF
+            if 1 <= node <= 127 and ms:
+                self._hb_consumers[node] = ms * 1_000_000
+        self._hb_seen = {n: t for n, t in self._hb_seen.items() if n in self._hb_consumers}
+
+    def _consumer_hook(self, entry, value):
+        # CiA 301: bits 24..31 reserved; a second entry with a time for the same node id is
+        # refused (0x06040043); node id 0 or > 127 (or time 0): the entry is not used
+        node, ms = (value >> 16) & 0xFF, value & 0xFFFF
+        if value >> 24:
+            raise SdoAbortError(Abort.VALUE_RANGE, index=CONSUMER_HEARTBEAT_INDEX, subindex=entry.subindex)
+        if 1 <= node <= 127 and ms:
+            for sub in range(1, self.store.get(CONSUMER_HEARTBEAT_INDEX, 0) + 1):
+                other = self.store.get(CONSUMER_HEARTBEAT_INDEX, sub)
+                if sub != entry.subindex and (other >> 16) & 0xFF == node and other & 0xFFFF:
+                    raise SdoAbortError(Abort.PARAMETER_INCOMPATIBLE, index=CONSUMER_HEARTBEAT_INDEX,
+                                        subindex=entry.subindex)
+        self.store.set(CONSUMER_HEARTBEAT_INDEX, entry.subindex, value)
+        self._refresh_consumers()
 
     # ------------------------------------------------------------------ PDOs
     def _tpdo_frames(self) -> list[Frame]:
@@ -345,7 +534,7 @@ class Cia301Node:
         phase = self._sync_phase
         for p in self._sync_tpdos:
             ttype = p.ttype
-            if ttype and phase % ttype:
+            if ttype and not self._sync_due(p, phase):
                 continue  # cyclic type n: not this SYNC (nothing sampled for it, nothing packed)
             data = p.layout.pack(p.read())
             if not ttype and data == p.last_sent:
@@ -353,6 +542,33 @@ class Cia301Node:
             p.last_sent = data
             out.append(_tpdo_frame(p.cob, data))
         return out
+
+    @staticmethod
+    def _sync_due(p: _Pdo, counter: int) -> bool:
+        """``nk.sync_due`` of the reference: every n-th SYNC after the TPDO's start, or from
+        the SYNC whose counter is its SYNC start value on (``counter`` 0: SYNC without one)."""
+        start = p.start if counter else 0
+        left = p.sync_left
+        if left == 0:
+            left = -1 if start else p.ttype
+        if left == -1:
+            if counter != start:
+                p.sync_left = -1
+                return False
+            left = 1
+        left -= 1
+        if left:
+            p.sync_left = left
+            return False
+        p.sync_left = p.ttype
+        return True
+
+    def _restart_sync_tpdos(self) -> None:
+        """Entering operational: the cyclic TPDOs count their SYNCs afresh (CiA 301)."""
+        for p in self._sync_tpdos:
+            p.sync_left = 0
+        if self.compiled:
+            self._tables.tp[:, nk.T_LEFT] = 0
 
     def _compiled_tpdo_frames(self) -> list[Frame]:
         """:meth:`_tpdo_frames` packed by the kernel from the process image (the same
@@ -372,8 +588,9 @@ class Cia301Node:
 
     def _kernel_ready(self) -> bool:
         """The node's state lets the kernel answer its SYNC: operational, no event-driven
-        TPDO (checked in Python after every frame), and the device's own conditions."""
-        return self.nmt is NmtState.OPERATIONAL and not self._event_tpdos
+        TPDO (checked in Python after every frame), no EMCY pending, and the device's own
+        conditions."""
+        return self.nmt is NmtState.OPERATIONAL and not self._event_tpdos and not self._pending
 
     def kernel_device(self, group_index: dict) -> tuple[int, dict[int, int], dict[int, float], list]:
         """What the kernel does for this device at a SYNC: (kind ``nk.K_*``, its control-row
@@ -422,6 +639,8 @@ class Cia301Node:
             p.read = self.store.reader(p.keys)
             p.last_sent = None
             p.last_sent_ns = None
+            p.sync_left = 0
+            p.start = 0 if p.rx else self.store.get(p.comm, 6)
             p.ttype = self.store.get(p.comm, 2)
             p.cob = cob = self.store.get(p.comm, 1)
             if p.rx and not cob & PDO_COB_INVALID and entries:
@@ -458,6 +677,9 @@ class Cia301Node:
         return hook
 
     def _sync_cob_hook(self, entry, value):
+        # CiA 301: bit 30 = this device generates SYNC (none here can), bit 29 = 29-bit id (not offered)
+        if value & (SYNC_COB_GENERATE | COB_EXTENDED):
+            raise SdoAbortError(Abort.VALUE_RANGE, index=SYNC_COB_ID_INDEX, subindex=0)
         self._sync_cob = value & 0x7FF  # the store takes the value after this hook
         if self.on_routing_change is not None:
             self.on_routing_change()
@@ -469,6 +691,8 @@ class Cia301Node:
         # CiA 301 (0x1019): changed only while the communication cycle period 0x1006 is 0
         if self.store.od.has_object(CYCLE_PERIOD_INDEX) and self.store.get(CYCLE_PERIOD_INDEX):
             raise SdoAbortError(Abort.DEVICE_STATE, index=SYNC_OVERFLOW_INDEX, subindex=0)
+        if value == 1:  # CiA 301: 0 = no counter, 1 reserved, 2..240 the overflow value
+            raise SdoAbortError(Abort.VALUE_RANGE, index=SYNC_OVERFLOW_INDEX, subindex=0)
         self._sync_overflow = value  # the store takes the value after this hook
 
     def _ttype_hook(self, p: _Pdo):
@@ -487,10 +711,24 @@ class Cia301Node:
             # CiA 301: the COB-ID may only change while the PDO is invalid (bit 31 set)
             if not cur & PDO_COB_INVALID and not value & PDO_COB_INVALID and (value & 0x7FF) != (cur & 0x7FF):
                 raise SdoAbortError(Abort.VALUE_RANGE, index=p.comm, subindex=1)
-            if value & 0x7FF == 0 or value & 0x2000_0000:
+            # CiA 301: no 29-bit id, none of the restricted CAN-IDs, and not this node's SYNC
+            # or EMCY (its own SDO ids are in the restricted ranges)
+            cob = value & 0x7FF
+            if value & COB_EXTENDED or restricted_cob(cob) or cob in (self._sync_cob, emcy_cob(self.node_id)):
                 raise SdoAbortError(Abort.VALUE_RANGE, index=p.comm, subindex=1)
             self.store.set(p.comm, 1, value)
             self._refresh_pdos()
+        return hook
+
+    def _while_invalid_hook(self, p: _Pdo, sub: int):
+        def hook(entry, value):
+            # CiA 301: the inhibit time (sub 3) and the SYNC start value (sub 6) change only
+            # while the PDO is not valid (COB-ID bit 31 set)
+            if not self.store.get(p.comm, 1) & PDO_COB_INVALID and value != self.store.get(p.comm, sub):
+                raise SdoAbortError(Abort.VALUE_RANGE, index=p.comm, subindex=sub)
+            self.store.set(p.comm, sub, value)
+            if sub == 6:
+                self._refresh_pdos()
         return hook
 
 
@@ -541,7 +779,7 @@ class _NodeTables:
             raise ValueError(f"at most {nk.TPDOS_PER_NODE} TPDOs per node, got {len(sync_tpdos)}")
         self.tp[:] = 0
         for row, p in zip(self.tp, sync_tpdos):
-            nk.tpdo_row(row, p.cob, p.ttype, [store.slot[k] for k in p.keys], p.dtypes)
+            nk.tpdo_row(row, p.cob, p.ttype, [store.slot[k] for k in p.keys], p.dtypes, p.start)
 
     def frames(self, n: int) -> list[Frame]:
         """The first ``n`` frames the kernel packed into this node's buffers."""
