@@ -518,6 +518,28 @@ def test_realtime_sync_loss_is_a_joint_fault_with_emcy(rig):
     assert arm.joints[0].state is Ds402State.OPERATION_ENABLED
 
 
+@pytest.mark.parametrize("rig", [{"lockstep": False}], indirect=True)
+def test_a_fault_left_from_the_last_run_is_reported_and_reset_by_the_next_bring_up(rig):
+    """NMT reset communication (the start of bring-up) keeps a drive fault (CiA 301: it
+    resets the communication, not the application): the next bring-up reads it (0x603F),
+    reports it in JointInfo.fault_at_start and clears it by an explicit fault reset."""
+    drv, arm, _ = rig
+    drv.period_ns = arm.period_ns
+    drv.sync_watchdog_ms = drv.rpdo_timeout_ms = 100
+    drv.bring_up()
+    for _ in range(3):
+        drv.sync(); drv.collect(); drv.send_torques([0.0] * 7)  # noqa: E702
+    deadline = time.monotonic() + 2.0  # the run ends without a clean stop: SYNC, RPDOs, heartbeat stop
+    while time.monotonic() < deadline and not all(n.state is Ds402State.FAULT for n in arm.joints):
+        drv._pump(0.01)
+    assert all(n.state is Ds402State.FAULT for n in arm.joints)
+    joints = drv.bring_up()
+    assert [j.fault_at_start for j in joints] == [n.emcy_log[0] for n in arm.joints]
+    assert {j.fault_at_start for j in joints} <= {0x8100, 0x8130, 0x8250}
+    assert all(n.state is Ds402State.OPERATION_ENABLED and n.store.get(0x603F) == 0 for n in arm.joints)
+    drv.sync(); drv.collect()  # noqa: E702 (no fault raised: the error resets came)
+
+
 def test_lockstep_is_deterministic():
     def run():
         scen = load_scenario("planar-ideal")

@@ -202,6 +202,48 @@ def test_basenode402_sees_rpdo_deadline_fault_and_resets_it(realtime_network):
     assert arm.joint_io[1].brake_released
 
 
+def test_basenode402_drives_a_joint_in_cst_with_the_standard_target_torque_mapping(network):
+    """The usual cyclic synchronous torque mapping of a third-party master, RPDO1 =
+    controlword 0x6040 + target torque 0x6071 (per mille of 0x6076), mapped over SDO: the
+    torque reaches the plant and moves the joint."""
+    net, arm = network
+    nid = 4
+    joint = arm.joints[nid - 1]
+    node = BaseNode402(nid, JOINT_EDS)
+    net.add_node(node)
+    node.sdo.RESPONSE_TIMEOUT = 1.0
+    node.nmt.state = "PRE-OPERATIONAL"
+    node.rpdo.read()
+    node.rpdo[1].clear()
+    node.rpdo[1].add_variable("Controlword")
+    node.rpdo[1].add_variable("Target torque")
+    node.rpdo[1].enabled = True
+    node.rpdo.save()
+    assert [joint.store.get(0x1600, k) for k in (0, 1, 2)] == [2, 0x6040_0010, 0x6071_0010]
+    node.nmt.state = "OPERATIONAL"
+    node.setup_402_state_machine()
+    node.rpdo[1]["Target torque"].raw = 0
+    net.sync.start(SYNC_S)
+    node.rpdo[1].start(SYNC_S)
+    node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
+    node.state = "OPERATION ENABLED"
+    assert node.state == "OPERATION ENABLED" and node.statusword & 0x1000  # bit 12: target torque used
+    q0 = arm.plant.q[nid - 1]
+    permille = 100  # 10 % of the rated torque
+    node.rpdo[1]["Target torque"].raw = permille
+    node.rpdo[1].update()
+    expected = permille * joint.params.rated_torque / 1000
+    deadline = time.monotonic() + 2.0
+    while abs(arm.joint_io[nid - 1].tau_command - expected) > 1e-9 and time.monotonic() < deadline:
+        time.sleep(SYNC_S)
+    assert arm.joint_io[nid - 1].tau_command == pytest.approx(expected)
+    time.sleep(30 * SYNC_S)
+    node.state = "SWITCHED ON"
+    moved = arm.plant.q[nid - 1] - q0
+    assert abs(moved) > 1e-3, moved  # the torque acted on the plant
+    assert node.sdo[0x6071].raw == permille
+
+
 def test_nmt_heartbeat_and_bootup_through_canopen(network):
     net, arm = network
     node = canopen.RemoteNode(5, JOINT_EDS)

@@ -81,7 +81,8 @@ def _sdo_write(bus: TwinArmBus, nid: int, index: int, sub: int, value: int, size
 
 def _events(bus: TwinArmBus, arms, k: int) -> None:
     """The services mid-run, at cycle ``k``: quick stop, disable, fault and fault reset,
-    re-enable, a TPDO remap, transmission type changes, a refused mode write."""
+    re-enable, a TPDO remap, transmission type changes, a refused mode write, an RPDO remapped
+    to the CiA 402 target torque 0x6071, a SYNC start value."""
     cw = lambda nid, v: _sdo_write(bus, nid, 0x6040, 0, v, 2)  # noqa: E731
     if k == 1000:
         cw(2, 0x02)  # quick stop (0x605A = 6: stays in quick stop active)
@@ -111,6 +112,20 @@ def _events(bus: TwinArmBus, arms, k: int) -> None:
         _sdo_write(bus, 2, 0x1801, 2, 0, 1)
     elif k == 7000:
         _sdo_write(bus, 1, 0x6060, 0, 0, 1)  # leaving the torque mode while enabled: refused
+    elif k == 8000:  # joint 3's RPDO1 maps 0x6071 where 0x2003 was: the master's counts read
+        # as per mille of 0x6076, mostly beyond 0x6072 (clamped, statusword bit 11)
+        store = arms[0].joints[2].store
+        cob, count = store.get(0x1400, 1), store.get(0x1600, 0)
+        at = [store.get(0x1600, i) for i in range(1, count + 1)].index(0x2003_0010) + 1
+        _sdo_write(bus, 3, 0x1400, 1, 0x8000_0000 | cob, 4)
+        _sdo_write(bus, 3, 0x1600, 0, 0, 1)
+        _sdo_write(bus, 3, 0x1600, at, 0x6071_0010, 4)
+        _sdo_write(bus, 3, 0x1600, 0, count, 1)
+        _sdo_write(bus, 3, 0x1400, 1, cob, 4)
+    elif k == 9000:  # the F/T force TPDO (type 3) from the SYNC with counter 5 on
+        _sdo_write(bus, 16, 0x1800, 1, 0x8000_0190, 4)
+        _sdo_write(bus, 16, 0x1800, 6, 5, 1)
+        _sdo_write(bus, 16, 0x1800, 1, 0x190, 4)
 
 
 @pytest.mark.parametrize("scenario,overrides", [

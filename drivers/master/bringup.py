@@ -109,6 +109,9 @@ class BringUp:
         monitor.forget_boot_ups()
         monitor.command(NmtCommand.RESET_COMMUNICATION)
         self.wait_for_nodes(bootup_only=True)
+        # the EMCYs from before the reset are history: a drive fault still in force (a
+        # reset communication keeps it) is read from the joint itself (_fault_left)
+        monitor.emcy_events.clear()
         self.joints = []
         for nid in link.joint_ids:
             self.joints.append(self._read_joint(nid))
