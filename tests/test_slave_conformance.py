@@ -608,3 +608,21 @@ def test_error_history_0x1003_holds_the_emcy_codes_sent_newest_first(rt_joint):
     assert sdo_write(j, 0x1003, 0, b"\x01", 2 * MS)[0] == 0x06090030
     assert sdo_write(j, 0x1003, 0, b"\x00", 2 * MS)[0] == 0
     assert j.store.get(0x1003, 0) == 0 and j.store.get(0x1003, 1) == 0
+
+
+def test_an_rpdo_deadline_without_a_fault_reaction_ends_with_an_error_reset(rt_joint):
+    """0x6007 = 0: the RPDO timeout is an EMCY with the communication bit, the drive goes
+    on; the next RPDO ends the error (EMCY 0x0000, 0x1001 clear)."""
+    j = rt_joint
+    assert sdo_write(j, 0x6007, 0, struct.pack("<h", 0), 0)[0] == 0
+    assert sdo_write(j, 0x1400, 5, struct.pack("<H", 20), 0)[0] == 0
+    enable(j, 0)
+    start(j, 0)
+    j.handle(RPDO1, struct.pack("<Hh", 0x0F, 0), MS)
+    out = emcys(j.tick(25 * MS))
+    assert [(c, r, m[0]) for c, r, m in out] == [(0x8250, 0x11, 1)]  # RPDO1
+    assert j.state is Ds402State.OPERATION_ENABLED and j.store.get(0x1001) == 0x11
+    assert emcys(j.tick(50 * MS)) == []
+    j.handle(RPDO1, struct.pack("<Hh", 0x0F, 0), 60 * MS)
+    assert [(c, r) for c, r, _ in emcys(j.tick(61 * MS))] == [(0x0000, 0)]
+    assert j.store.get(0x1001) == 0

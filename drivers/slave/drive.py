@@ -1,9 +1,11 @@
 """The generic CiA 402 drive on the CiA 301 node: the power state machine driven by the
 controlword (SDO or RPDO), the statusword, synchronous RPDOs latched until the next SYNC,
-the fault reaction (EMCY, error register, 0x603F) and the watchdogs, which are times as
-CANopen has them (real time only): SYNC loss against the SYNC watchdog time (0x2010,
-while 0x1006 is set), RPDO deadline monitoring per RPDO against its event timer
-(0x1400+n sub 5), and the consumed master heartbeat (0x1016).
+the fault reaction (EMCY, error register, 0x603F) and, on top of the node's consumed
+heartbeats (0x1016), the drive's watchdogs, which are times as CANopen has them (real time
+only): SYNC loss against the SYNC watchdog time (0x2010, while 0x1006 is set) and RPDO
+deadline monitoring per RPDO against its event timer (0x1400+n sub 5); a lost connection
+acts as the abort connection option code 0x6007 says. A reset communication keeps the
+drive's state and its fault.
 
 What the drive does with the target and where its actual values come from is the
 device's: a subclass implements :meth:`Cia402Drive.apply_target`, :meth:`Cia402Drive.sample`
@@ -21,10 +23,10 @@ from drivers.protocol.nmt import NmtState
 from drivers.protocol.od import (
     ABORT_CONNECTION_FAULT, ABORT_CONNECTION_INDEX, CONTROLWORD_INDEX, CYCLE_PERIOD_INDEX, ERROR_CODE_INDEX,
     ERROR_REGISTER_INDEX, MODE_CST, MODES_DISPLAY_INDEX, MODES_OF_OPERATION_INDEX, PDO_EVENT_TIMER_SUB,
-    QUICK_STOP_OPTION_INDEX, STATUSWORD_INDEX, SYNC_WATCHDOG_INDEX, ObjectStore,
+    QUICK_STOP_OPTION_INDEX, RPDO_COMM_INDEX, STATUSWORD_INDEX, SYNC_WATCHDOG_INDEX, ObjectStore,
 )
-from drivers.slave.node import (  # noqa: F401 (the EMCY codes are this module's API too)
-    EMCY_ERROR_RESET, EMCY_HEARTBEAT, EMCY_RPDO_TIMEOUT, ERR_COMMUNICATION, ERR_GENERIC, Cia301Node, ctl_property,
+from drivers.slave.node import (
+    EMCY_ERROR_RESET, EMCY_RPDO_TIMEOUT, ERR_COMMUNICATION, ERR_GENERIC, Cia301Node, ctl_property,
 )
 
 EMCY_SYNC_LOST = 0x8100
@@ -50,7 +52,6 @@ class Cia402Drive(Cia301Node):
     def __init__(self, node_id: int, store: ObjectStore, *, realtime: bool = False, fd: bool = False,
                  compiled: bool = False):
         self.state = Ds402State.NOT_READY_TO_SWITCH_ON
-        self._pending: list[Frame] = []
         self._error_register = 0
         """0x1001 of the fault in force (0: none): kept across a reset communication"""
         self._last_cw = 0
@@ -302,15 +303,24 @@ class Cia402Drive(Cia301Node):
         if sync_ms and self.store.get(CYCLE_PERIOD_INDEX) and self._last_sync_ns is not None \
                 and now_ns - self._last_sync_ns > sync_ms * 1_000_000:
             self._last_sync_ns = None
-            self.communication_error("sync", EMCY_SYNC_LOST, now_ns)
+            self.communication_error(("sync", 0), EMCY_SYNC_LOST, now_ns)
             return
         for p in list(self._rpdo_by_cob.values()):
             timer_ms = self.store.get(p.comm, PDO_EVENT_TIMER_SUB)
             if timer_ms and p.last_rx_ns is not None and now_ns - p.last_rx_ns > timer_ms * 1_000_000:
                 p.last_rx_ns = None
-                self.communication_error(f"rpdo {p.comm:04X}", EMCY_RPDO_TIMEOUT, now_ns,
-                                         (p.comm - 0x1400 + 1).to_bytes(1, "little"))
+                self.communication_error(("rpdo", p.comm), EMCY_RPDO_TIMEOUT, now_ns,
+                                         (p.comm - RPDO_COMM_INDEX + 1).to_bytes(1, "little"))
                 return
+
+    def connection_back(self, what: tuple[str, int]) -> bool:
+        """Also: the SYNC (a SYNC came since), an RPDO (it came again)."""
+        kind, comm = what
+        if kind == "sync":
+            return self._last_sync_ns is not None
+        if kind == "rpdo":
+            return any(p.comm == comm and p.last_rx_ns is not None for p in self._pdos)
+        return super().connection_back(what)
 
     def on_communication_error(self, code: int, now_ns: int, manufacturer: bytes) -> bool:
         """The abort connection option code 0x6007 (CiA 402): 1 fault (EMCY from the fault

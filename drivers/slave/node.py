@@ -3,8 +3,10 @@
 The slave side of the protocol the master speaks (:mod:`drivers.master`), built on the
 shared codec, object dictionary, SDO server and NMT state machine of
 :mod:`drivers.protocol`: NMT, the SDO server, SYNC (with counter), heartbeat production and
-the consumed heartbeat, PDO mapping by SDO (CiA 301 procedure) and the RPDO arrival times
-that deadline monitoring needs. A node never raises on a bad frame: SDO requests get the
+the consumed heartbeats (a lost one a communication error: EMCY, the error behaviour
+0x1029), EMCY with the error history 0x1003, PDO mapping by SDO (CiA 301 procedure), the
+CiA 301 checks of the communication objects, and the RPDO arrival times that deadline
+monitoring needs. A node never raises on a bad frame: SDO requests get the
 right abort, everything else that does not fit is counted in ``counters`` and ignored.
 Whoever owns the bus (e.g. ``sim_target.runner``) does the I/O.
 """
@@ -175,8 +177,9 @@ class Cia301Node:
         """consumer heartbeat (0x1016): monitored node -> its time [ns], entries in use only"""
         self._hb_seen: dict[int, int] = {}
         """monitored node -> when its heartbeat last came (monitoring starts with the first one)"""
-        self._comm_errors: dict[str, int] = {}
-        """communication errors in force (what was lost -> its EMCY code), until it comes back"""
+        self._comm_errors: dict[tuple[str, int], int] = {}
+        """communication errors in force (what was lost: ("heartbeat", node), a device's own
+        kinds -> its EMCY code), until it comes back (:meth:`connection_back`)"""
         self.emcy_log: list[int] = []
         """every EMCY code sent (also in 0x1003 while it holds them)"""
         self._pdos: list[_Pdo] = []
@@ -427,14 +430,20 @@ class Cia301Node:
             seen = self._hb_seen.get(node)
             if seen is not None and now_ns - seen > limit:
                 del self._hb_seen[node]
-                self.communication_error(f"heartbeat {node}", EMCY_HEARTBEAT, now_ns, bytes([node]))
-        for what in [w for w in self._comm_errors if w.startswith("heartbeat ")]:
-            if int(what.split()[1]) in self._hb_seen:  # heard again
-                del self._comm_errors[what]
-                if not self._comm_errors:
-                    self.communication_recovered(now_ns)
+                self.communication_error(("heartbeat", node), EMCY_HEARTBEAT, now_ns, bytes([node]))
+        back = [what for what in self._comm_errors if self.connection_back(what)]
+        for what in back:
+            del self._comm_errors[what]
+        if back and not self._comm_errors:
+            self.communication_recovered(now_ns)
 
-    def communication_error(self, what: str, code: int, now_ns: int, manufacturer: bytes = b"") -> None:
+    def connection_back(self, what: tuple[str, int]) -> bool:
+        """Is the lost connection ``what`` back? (a heartbeat: heard again; a device's own
+        kinds: overridden)"""
+        kind, node = what
+        return kind == "heartbeat" and node in self._hb_seen
+
+    def communication_error(self, what: tuple[str, int], code: int, now_ns: int, manufacturer: bytes = b"") -> None:
         """A communication error (``what`` was lost): the device's reaction
         (:meth:`on_communication_error`), the EMCY, then the NMT state 0x1029:1 asks for
         (0: pre-operational if operational, 1: no change, 2: stopped; CiA 301)."""
