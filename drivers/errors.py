@@ -43,12 +43,44 @@ class NodeFault(DriverError):
         self.code = code
 
 
+ABORT_CODES: dict[int, str] = {
+    0x05030000: "toggle bit not alternated",
+    0x05040000: "SDO protocol timed out",
+    0x05040001: "client/server command specifier not valid or unknown",
+    0x05040005: "out of memory",
+    0x06010000: "unsupported access to an object",
+    0x06010001: "attempt to read a write only object",
+    0x06010002: "attempt to write a read only object",
+    0x06020000: "object does not exist in the object dictionary",
+    0x06040041: "object cannot be mapped to the PDO",
+    0x06040042: "the number and length of the objects to be mapped would exceed PDO length",
+    0x06040043: "general parameter incompatibility",
+    0x06060000: "access failed due to a hardware error",
+    0x06070010: "data type does not match, length of service parameter does not match",
+    0x06070012: "data type does not match, length of service parameter too high",
+    0x06070013: "data type does not match, length of service parameter too low",
+    0x06090011: "sub-index does not exist",
+    0x06090030: "invalid value for parameter (download only)",
+    0x06090031: "value of parameter written too high (download only)",
+    0x06090032: "value of parameter written too low (download only)",
+    0x08000000: "general error",
+    0x08000020: "data cannot be transferred or stored to the application",
+    0x08000021: "data cannot be transferred because of local control",
+    0x08000022: "data cannot be transferred because of the present device state",
+}
+"""CiA 301 SDO abort codes and their meanings (the words an SdoAbortError says;
+``drivers.protocol.constants.Abort`` names the ones this stack produces)"""
+
+
+def abort_meaning(code: int) -> str:
+    """Human-readable meaning of a CiA 301 SDO abort code ("unknown abort code" if unlisted)."""
+    return ABORT_CODES.get(code, "unknown abort code")
+
+
 class SdoAbortError(ProtocolError):
     """An SDO transfer was aborted (by the server or by us), with its CiA 301 abort code."""
 
     def __init__(self, code: int, node_id: int | None = None, index: int = 0, subindex: int = 0):
-        from drivers.protocol.constants import abort_meaning
-
         self.code = code
         self.node_id = node_id
         self.index = index
