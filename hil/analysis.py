@@ -13,40 +13,23 @@ Lambda (the paper's footnote 4), Lambda taken at the first measured pose.
 """
 from __future__ import annotations
 
-import ast
-
 import numpy as np
 
 import logformat as lf
-from hil.mcaplog import Log
+from logformat.reader import Log
+from logformat.runinfo import RunInfo
 
 AXES = "xyz"
 
 
-def run_config(log: Log) -> dict[str, str]:
-    """The run's resolved scenario as logged (flattened dotted keys -> strings)."""
-    return log.metadata.get("config", {})
-
-
-def config_bool(cfg: dict, key: str) -> bool | None:
-    """A flag of the flattened config ("True"/"False") as a bool; None when absent."""
-    v = cfg.get(key)
-    if v in (None, "null"):
-        return None
-    if v not in ("True", "False"):
-        raise ValueError(f"log metadata config.{key}: expected True or False, got {v!r}")
-    return v == "True"
+def run_info(log: Log) -> RunInfo:
+    """The run's configuration as the log's metadata gives it (``logformat.runinfo``)."""
+    return RunInfo.from_metadata(log.metadata)
 
 
 def compensation_label(nric: bool | None) -> str:
     """How a run's compensation is named in text and legends."""
     return {True: "with NRIC", False: "impedance control alone", None: "compensation unknown"}[nric]
-
-
-def config_value(cfg: dict, key: str):
-    """A list or number of the flattened config (``None`` for null or absent)."""
-    v = cfg.get(key)
-    return None if v in (None, "null") else ast.literal_eval(v)
 
 
 def _series(log: Log, topic: lf.Topic, field: str) -> np.ndarray:
@@ -193,24 +176,23 @@ def ideal_response(f: np.ndarray, m: float, d: float, k: float, dt: float, x0: f
     return out
 
 
-def nominal_model(cfg: dict):
+def nominal_model(info: RunInfo):
     """The controller's nominal model as configured in the log's metadata (or None)."""
     try:
         from controller.nominal_model import NominalModel
         from hil.config.schema import default_urdf
-        model = cfg["robot.model"]
-        urdf = cfg["robot.urdf"] if cfg.get("robot.urdf", "null") != "null" else str(default_urdf(model))
-        return NominalModel(urdf, 2 if model == "planar3" else 3, gravity=cfg.get("robot.gravity", "True") == "True",
-                            mass_scale=float(cfg.get("controller.nominal.mass_scale", "1.0")),
-                            armature=config_value(cfg, "controller.nominal.armature"))
+        model = info.need("robot_model")
+        urdf = info.robot_urdf if info.robot_urdf is not None else str(default_urdf(model))
+        return NominalModel(urdf, 2 if model == "planar3" else 3, gravity=info.robot_gravity,
+                            mass_scale=info.nominal_mass_scale, armature=info.nominal_armature)
     except Exception:  # noqa: BLE001 - optional
         return None
 
 
-def lambda_diag(cfg: dict, q0: np.ndarray, nm=None) -> np.ndarray | None:
+def lambda_diag(info: RunInfo, q0: np.ndarray, nm=None) -> np.ndarray | None:
     """Diagonal of the nominal task-space inertia at q0 (the controller's model; ``nm`` if
     already built)."""
-    nm = nm if nm is not None else nominal_model(cfg)
+    nm = nm if nm is not None else nominal_model(info)
     if nm is None:
         return None
     try:
@@ -220,7 +202,7 @@ def lambda_diag(cfg: dict, q0: np.ndarray, nm=None) -> np.ndarray | None:
 
 
 def analyze(log: Log, smooth_s: float = SMOOTH_S) -> dict:
-    cfg = run_config(log)
+    info = run_info(log)
     out: dict = {"file": str(log.path), "complete": log.complete}
     if log.note:
         out["note"] = log.note
@@ -231,7 +213,7 @@ def analyze(log: Log, smooth_s: float = SMOOTH_S) -> dict:
         topics[t] = {"count": len(msgs), "rate_hz": round((len(msgs) - 1) / span, 2) if span > 0 else None}
     out["topics"] = topics
     meas = log.messages.get(lf.ARM_MEASURED.name, [])
-    rate = float(cfg.get("run.rate_hz", "0") or 0)
+    rate = info.rate_hz
     dt = 1.0 / rate if rate else None
     out["duration_s"] = round((meas[-1][0] - meas[0][0]) * 1e-9, 3) if len(meas) > 1 else 0.0
     out["cycles"] = len(meas)
@@ -248,16 +230,14 @@ def analyze(log: Log, smooth_s: float = SMOOTH_S) -> dict:
     nominal = log.messages.get(lf.ARM_NOMINAL.name)
     if nominal and "resyncs" in nominal[-1][1]:  # logs written before the field existed lack it
         out["nric_resyncs"] = int(nominal[-1][1]["resyncs"])
-    if cfg.get("robot.model") and rate:
+    if info.robot_model and rate:
         from drivers.budget import arm_cycle_budget
         from hil.config import period_ns_of
-        dof = 3 if cfg["robot.model"] == "planar3" else 7
-        fd = cfg.get("bus.fd") == "True"  # logs written before the CAN FD profile have no bus.fd: classic
-        # the arm hub's one TPDO (bus.fd_arm_tpdo); FD logs written before the hub have no key: a TPDO1 per joint
-        fd_kw = {"fd": True, "data_bitrate_bps": int(cfg["bus.data_bitrate"]),
-                 "fd_arm_tpdo": cfg.get("bus.fd_arm_tpdo") == "True"} if fd else {}
-        b = arm_cycle_budget(dof, period_ns_of(rate), packed=cfg.get("bus.packed_rpdo") == "True",
-                             bitrate_bps=int(cfg.get("bus.bitrate", "1000000")), **fd_kw)
+        dof = 3 if info.robot_model == "planar3" else 7
+        fd_kw = ({"fd": True, "data_bitrate_bps": info.bus_data_bitrate, "fd_arm_tpdo": info.bus_fd_arm_tpdo}
+                 if info.bus_fd else {})
+        b = arm_cycle_budget(dof, period_ns_of(rate), packed=info.bus_packed_rpdo, bitrate_bps=info.bus_bitrate,
+                             **fd_kw)
         out["bus_load"] = {"worst_case": round(b.load_worst, 4), "nominal": round(b.load_nominal, 4),
                            "busiest_cycle": round(b.load_worst_cycle, 4), "text": "model: " + b.describe()}
     measured = bus_load_from_log(log)
@@ -266,7 +246,7 @@ def analyze(log: Log, smooth_s: float = SMOOTH_S) -> dict:
     anomalies = tpdo_anomalies_from_log(log)
     if anomalies:
         out["tpdo_anomalies"] = anomalies
-    out["impedance"] = _fidelity(log, cfg, dt, smooth_s)
+    out["impedance"] = _fidelity(log, info, dt, smooth_s)
     return out
 
 
@@ -280,10 +260,10 @@ def bus_load_from_log(log: Log) -> dict | None:
         from drivers.budget import bits_for_counts, load_fraction
         n_by_len = np.bincount([len(m["data"]) // 2 for _, m in frames], minlength=9)
         span_ns = frames[-1][0] - frames[0][0]
-        cfg = log.metadata.get("config", {})
-        rate = float(cfg.get("bus.bitrate", "1000000"))
-        kw = ({"bitrate_bps": rate, "data_bitrate_bps": float(cfg["bus.data_bitrate"])}
-              if cfg.get("bus.fd") == "True" else {})  # CAN FD: in bit times of the nominal rate
+        info = run_info(log)
+        rate = float(info.bus_bitrate)
+        kw = ({"bitrate_bps": rate, "data_bitrate_bps": float(info.bus_data_bitrate)}
+              if info.bus_fd else {})  # CAN FD: in bit times of the nominal rate
         if span_ns > 0:
             w = load_fraction(bits_for_counts(n_by_len, True, **kw), span_ns, rate)
             nom = load_fraction(bits_for_counts(n_by_len, False, **kw), span_ns, rate)
@@ -339,14 +319,13 @@ def _window_spread(F: np.ndarray, E: np.ndarray, V: np.ndarray, dt: float, smoot
     return out
 
 
-def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S) -> dict | None:
+def _fidelity(log: Log, info: RunInfo, dt: float | None, smooth_s: float = SMOOTH_S) -> dict | None:
     pose, wrench = log.messages.get(lf.EE_POSE.name, []), log.messages.get(lf.EE_WRENCH.name, [])
     if not pose or not wrench or not dt:
         return None
     n = min(len(pose), len(wrench))
-    K, D = config_value(cfg, "controller.impedance.stiffness"), config_value(cfg, "controller.impedance.damping")
-    tare = float(cfg.get("run.tare_s", "0.5"))
-    start = int((tare + 1.0) / dt)  # past the tare window and the first transient
+    K, D = info.need("stiffness"), info.need("damping")
+    start = int((info.tare_s + 1.0) / dt)  # past the tare window and the first transient
     if n - start < int(1.0 / dt):
         return {"note": "too short to identify the impedance (needs > 1 s after the tare window + 1 s)"}
     _, E, V, F = pose_series(log)
@@ -365,8 +344,8 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
             Ft = np.array([tmap.get(c, [0, 0, 0]) for c in cyc])
     meas = log.messages.get(lf.ARM_MEASURED.name, [])
     q0 = np.array(meas[0][1]["q"]) if meas else None
-    nm = nominal_model(cfg)
-    lam = lambda_diag(cfg, q0, nm) if q0 is not None else None
+    nm = nominal_model(info)
+    lam = lambda_diag(info, q0, nm) if q0 is not None else None
     # second estimate: the inertial term from the model along the motion, f - Lambda(q) a = d v + k e + c
     # (the constant-m fit is biased when Lambda varies and couples the axes)
     LA = None
@@ -419,5 +398,5 @@ def _fidelity(log: Log, cfg: dict, dt: float | None, smooth_s: float = SMOOTH_S)
                                       lam[i] if lam is not None else None, D[i], K[i])
         ax["rms_displacement_m"] = rms_disp
         axes[AXES[i]] = ax
-    return {"axes": axes, "window_s": [round(start * dt, 3), round(n * dt, 3)], "nric": config_bool(cfg, "run.nric"),
+    return {"axes": axes, "window_s": [round(start * dt, 3), round(n * dt, 3)], "nric": info.nric,
             "smooth_s": smooth_s}

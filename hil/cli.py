@@ -41,7 +41,7 @@ def cmd_export(args) -> int:
 
 def cmd_inspect(args) -> int:
     from hil.inspect import inspect_logs
-    from hil.mcaplog import check_mcap, read_logs
+    from logformat.reader import check_mcap, read_logs
     for p in args.logs:
         check_mcap(p, "inspect")
     if not args.smooth >= 0:

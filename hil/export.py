@@ -22,6 +22,7 @@ from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 import logformat as lf
+from logformat.runinfo import RunInfo
 
 WRITERS = {"candump": (can.CanutilsLogWriter, ".log"), "asc": (can.ASCWriter, ".asc"),
            "blf": (can.BLFWriter, ".blf"), "trc": (can.TRCWriter, ".trc")}
@@ -62,9 +63,8 @@ def read_frames(path: str | Path) -> tuple[list[can.Message], dict[str, dict[str
     if frames_channel is None:
         raise ExportError(f"export: {path} has no {lf.CAN_FRAMES.name} topic: record the frames with "
                           f"'hil run --record-frames' (or bus.record_frames: true in the scenario)")
-    t0_ns = int(metadata.get("clock", {}).get("t0_monotonic_ns", "0"))
-    fd = metadata.get("config", {}).get("bus.fd") == "True"  # the CAN FD profile: every frame FD, with BRS
-    return [_message(m, t0_ns, path, i, fd) for i, m in enumerate(raw)], metadata, complete
+    info = RunInfo.from_metadata(metadata)  # the CAN FD profile (bus.fd): every frame FD, with BRS
+    return [_message(m, info.t0_monotonic_ns, path, i, info.bus_fd) for i, m in enumerate(raw)], metadata, complete
 
 
 def _message(m: dict, t0_ns: int, path: Path, i: int, fd: bool = False) -> can.Message:
@@ -83,8 +83,7 @@ def _channel(fmt: str, metadata: dict[str, dict[str, str]]):
     formats number channels from 1."""
     if fmt != "candump":
         return 1
-    spec = metadata.get("config", {}).get("bus.spec", "")
-    iface, _, chan = spec.partition(":")
+    iface, _, chan = RunInfo.from_metadata(metadata).bus_spec.partition(":")
     return chan if iface == "socketcan" and chan else "can0"
 
 

@@ -8,7 +8,7 @@ import json
 from pathlib import Path
 
 from hil.analysis import SMOOTH_S, analyze, compensation_label
-from hil.mcaplog import read_logs
+from logformat.reader import read_logs
 
 
 def format_text(r: dict) -> str:

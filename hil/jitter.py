@@ -247,7 +247,7 @@ class Jitter:
                                            for s in series[:-1] if "with sim" in s.name}
         if "bus_load" in info:  # as hil inspect reads it from the log's metadata
             from hil.analysis import bus_load_from_log
-            from hil.mcaplog import Log
+            from logformat.reader import Log
             bl = bus_load_from_log(Log(self.tmp / "controller.mcap",
                                        metadata={"bus_load": {k: str(v) for k, v in info["bus_load"].items()}}))
             if bl:
@@ -265,7 +265,7 @@ class Jitter:
         if not self._mcap.is_file():
             return None
         from hil.config import flatten
-        from hil.mcaplog import merge
+        from logformat.reader import merge
         out.parent.mkdir(parents=True, exist_ok=True)
         merge(out, self._mcap, extra_metadata={"jitter": flatten(res)})
         return out

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 import logformat as lf
-from hil.analysis import AXES, compensation_label, config_bool, config_value, ideal_response, lambda_diag, pose_series
-from hil.mcaplog import Log
+from hil.analysis import AXES, compensation_label, ideal_response, lambda_diag, pose_series, run_info
+from logformat.reader import Log
 
 
 IDEAL_STYLE, IDEAL_Z, MEASURED_Z = "k--", 2, 3
@@ -30,23 +30,21 @@ def plot_logs(logs: list[Log], out: str | Path) -> tuple[Path, list[tuple[str, s
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cfg = logs[0].metadata.get("config", {})
-    K, D = config_value(cfg, "controller.impedance.stiffness"), config_value(cfg, "controller.impedance.damping")
-    rate = float(cfg.get("run.rate_hz", "1000"))
-    dt = 1.0 / rate
-    tare = float(cfg.get("run.tare_s", "0.5"))
+    infos = [run_info(lg) for lg in logs]
+    first = infos[0]
+    K, D = first.need("stiffness"), first.need("damping")
+    dt = first.period_s
     k = len(K)
     fig, axs = plt.subplots(2, k, figsize=(5 * k, 8), squeeze=False)
-    kinds = [compensation_label(config_bool(lg.metadata.get("config", {}), "run.nric")) for lg in logs]
+    kinds = [compensation_label(info.nric) for info in infos]
     for j, log in enumerate(logs):
         if not log.messages.get(lf.EE_POSE.name):
             continue
         t, E, V, F = pose_series(log)
-        s0 = min(len(t) - 1, int(tare / dt))
-        c = log.metadata.get("config", {})
+        s0 = min(len(t) - 1, int(first.tare_s / dt))
         label = kinds[j] if kinds.count(kinds[j]) == 1 else f"{kinds[j]} ({log.path.stem})"
         q0 = np.array(log.messages[lf.ARM_MEASURED.name][0][1]["q"])
-        lam = lambda_diag(c, q0)
+        lam = lambda_diag(infos[j], q0)
         for i in range(k):
             ax = axs[0][i]
             ax.plot(E[s0:, i] * 1000, F[s0:, i], lw=1.0, zorder=MEASURED_Z, label=f"measured, {label}")
@@ -67,7 +65,7 @@ def plot_logs(logs: list[Log], out: str | Path) -> tuple[Path, list[tuple[str, s
         axs[1][i].set_ylabel(f"e_{AXES[i]} [mm]")
         axs[1][i].grid(True, alpha=0.3)
         axs[1][i].legend(fontsize=7)
-    fig.suptitle(f"{cfg.get('name', '')}: actual against ideal impedance behaviour")
+    fig.suptitle(f"{first.name}: actual against ideal impedance behaviour")
     fig.tight_layout()
     out = Path(out)
     fig.savefig(out, dpi=80)

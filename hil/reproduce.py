@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.analysis import analyze
-from hil.mcaplog import read_log
+from logformat.reader import read_log
 from hil.plot import plot_logs
 from hil.run import ROOT, run
 
@@ -76,9 +76,9 @@ def push_holds(log, axis: int = 0, quiet_n: float = 0.3, settle_s: float = 0.75,
     tare window) for settle_s + at least min_s: (t0, t1, e(t0), e(t1)) [s, m] with t0 =
     settle_s after the force went quiet (the arm coasts for a few Lambda/D ~ 0.2 s). With
     zero stiffness the displacement a push left must stay through such a window."""
-    from hil.analysis import pose_series, run_config, smooth
-    cfg = run_config(log)
-    dt = 1.0 / float(cfg["run.rate_hz"])
+    from hil.analysis import pose_series, run_info, smooth
+    info = run_info(log)
+    dt = info.period_s
     _, E, _, F = pose_series(log)
     n = len(E)
     if n < 2:
@@ -86,7 +86,7 @@ def push_holds(log, axis: int = 0, quiet_n: float = 0.3, settle_s: float = 0.75,
     e = E[:, axis]
     f = smooth(F[:, axis], dt)
     quiet = np.abs(f) < quiet_n
-    quiet[: int((float(cfg.get("run.tare_s", "0.5")) + 0.5) / dt)] = False
+    quiet[: int((info.tare_s + 0.5) / dt)] = False
     out, i = [], 0
     while i < n:
         if quiet[i]:

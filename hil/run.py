@@ -144,7 +144,7 @@ def run_outcome(scenario: str, *, bus: str = "auto", duration: float | None = No
         if rc == 2:  # the run could not start (bus, config, log path): no log file of it
             say(f"hil: the run did not start: no log written to {out_path}")
         elif inputs:
-            from hil.mcaplog import epoch_start_ns, merge
+            from logformat.reader import epoch_start_ns, merge
             # the sim's truth is in simulated time since the start: onto the controller log's wall clock
             t0 = epoch_start_ns(ctl_log) if ctl_log in inputs else None
             n = merge(out_path, *inputs, time_offset_ns={truth_log: t0})
@@ -191,7 +191,7 @@ def _split_run(scen, spec, lockstep, nric, out_path: Path, split, say, result, c
 
 def _summary(path: Path, say) -> None:
     from hil.analysis import analyze
-    from hil.mcaplog import read_log
+    from logformat.reader import read_log
     r = analyze(read_log(path))
     t = r.get("timing_us", {})
     say(f"hil: {r['cycles']} cycles, {r['duration_s']} s simulated, "

@@ -306,7 +306,7 @@ def run_point(task: dict, work_dir: str | Path) -> dict:
             part = {"status": status, "exit_code": o.exit_code, "reason": o.reason}
             if status == "ok" and o.log is not None:
                 from hil.analysis import analyze
-                from hil.mcaplog import read_log
+                from logformat.reader import read_log
                 r = analyze(read_log(o.log))
                 part["cycles"] = r["cycles"]
                 part["nric_resyncs"] = r.get("nric_resyncs")  # NRIC's nominal plant reset to the arm
@@ -378,7 +378,7 @@ class LocalEngine:
         import multiprocessing as mp
         from multiprocessing.connection import wait
         import importlib
-        for m in ("hil.run", "hil.analysis", "hil.mcaplog", "controller.daemon", "sim_target.arm", "sim_target.inline"):
+        for m in ("hil.run", "hil.analysis", "logformat.reader", "controller.daemon", "sim_target.arm", "sim_target.inline"):
             importlib.import_module(m)  # imported once here, inherited by every forked point
         ctx = mp.get_context("fork")
         self._runs_dir = runs_dir

@@ -16,7 +16,7 @@ import pytest
 
 from helpers import map_in_spawned_workers
 from hil.analysis import analyze
-from hil.mcaplog import read_log
+from logformat.reader import read_log
 from hil.reproduce import acceptance
 
 SCENARIO = "lwa3-sinusoid"

@@ -126,7 +126,7 @@ def test_inspect_json_is_a_list_with_real_booleans_and_numbers(tmp_path):
 
 
 def test_plot_legends_name_the_compensation_and_the_ideal_lies_beneath_dashed(tmp_path):
-    from hil.mcaplog import read_log
+    from logformat.reader import read_log
     from hil.plot import IDEAL_Z, MEASURED_Z, plot_logs
     a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
     synthetic_log(a, T=4.0, nric=True)

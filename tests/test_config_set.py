@@ -15,7 +15,7 @@ import yaml
 
 from hil.config import ConfigError, Override, load_scenario, scenario_names, scenario_yaml, split_key
 from hil.config.schema import SCENARIO_DIR
-from hil.mcaplog import read_log
+from logformat.reader import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -228,7 +228,7 @@ def test_signal_before_the_first_cycle_still_stops_cleanly(tmp_path):
 def test_indefinite_realtime_run_stops_cleanly_on_sigterm_with_complete_rotated_logs(tmp_path):
     """Issue 23, for an idle machine: ``--duration inf --split-duration 1`` in real time,
     SIGTERM after 4 s: exit 0, every part a complete MCAP, the cycles contiguous across them."""
-    from hil.mcaplog import read_logs
+    from logformat.reader import read_logs
     from logformat.split import run_files
     env = dict(os.environ, RUN_BEFORE_SIGNAL_S="4")
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from hil.export import READERS, read_back, read_frames
-from hil.mcaplog import read_log
+from logformat.reader import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
 

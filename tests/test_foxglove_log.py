@@ -20,7 +20,7 @@ from mcap.writer import CompressionType, Writer
 
 import logformat as lf
 from hil.config import load_scenario
-from hil.mcaplog import read_log
+from logformat.reader import read_log
 from test_hil_cli import ROOT, hil
 
 NODE_DIR = ROOT / "tests" / "mcap_reader_node"

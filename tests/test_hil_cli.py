@@ -17,7 +17,7 @@ from controller.recorder import Recorder
 from drivers.master.state import ArmState
 from helpers import fd_heartbeat_load, is_heartbeat
 from hil.config import flatten, controller_view, load_scenario
-from hil.mcaplog import read_log
+from logformat.reader import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
 TOPICS = {"/arm/measured", "/arm/command", "/arm/nominal", "/ee/wrench", "/ee/pose", "/ee/pose_nominal", "/ee/task",

@@ -18,7 +18,7 @@ import time
 
 import pytest
 
-from hil.mcaplog import read_log
+from logformat.reader import read_log
 from test_hil_cli import ROOT, hil
 
 websockets = pytest.importorskip("websockets")

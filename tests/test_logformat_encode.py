@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 import logformat as lf
 from controller.api import Command, EePose, Internals, JointState, LoopTiming, Wrench
 from controller.recorder import Recorder
-from hil.mcaplog import read_log
+from logformat.reader import read_log
 
 
 def _reference(topic: lf.Topic, cycle: int, values: dict) -> bytes:

@@ -9,7 +9,7 @@ import numpy as np
 
 from controller.nominal_model import NominalModel
 from hil.config import controller_view, load_scenario
-from hil.mcaplog import read_log
+from logformat.reader import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
 

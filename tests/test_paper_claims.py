@@ -22,7 +22,7 @@ import pytest
 
 from helpers import map_in_spawned_workers
 from hil.analysis import analyze
-from hil.mcaplog import read_log
+from logformat.reader import read_log
 from hil.reproduce import FRICTION_AXES, STIFFER_MIN, acceptance
 from nric_balance import Trajectory, l2_gain_25, passivity_39
 
@@ -100,7 +100,7 @@ def analyses(logs) -> dict[tuple[str, bool], dict]:
 
 
 def trajectory_of_log(log, scenario: str, max_s: float, overrides=()):
-    """(the nric_balance.Trajectory of a closed-loop log (hil.mcaplog.read_log) over its
+    """(the nric_balance.Trajectory of a closed-loop log (logformat.reader.read_log) over its
     first ``max_s``, the scenario): the real state from the sim's truth (``/sim/truth`` q,
     dq), the nominal plant (``/arm/nominal`` q, dq, resyncs), the torques (``/arm/command``
     tau: sent, tau_a), the force the controller used (``/ee/wrench``: the tared base-frame

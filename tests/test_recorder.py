@@ -9,7 +9,7 @@ import select
 import logformat as lf
 from controller.recorder import REC_EVENT, Recorder
 from hil.config import controller_view, flatten, load_scenario
-from hil.mcaplog import read_log
+from logformat.reader import read_log
 
 _ids = itertools.count()
 

@@ -112,7 +112,7 @@ def test_foreign_traffic_during_a_run_is_ignored_and_counted_and_the_run_complet
     from controller.daemon import StopFlag, run
     from controller.recorder import Recorder
     from hil.config import controller_view, flatten, load_scenario
-    from hil.mcaplog import read_log as read_any
+    from logformat.reader import read_log as read_any
     from sim_target.arm import SimArm
     from sim_target.runner import SimRunner
     scen = load_scenario("planar-ideal")
@@ -374,7 +374,7 @@ def test_a_10ms_stall_of_the_sim_in_real_time_is_ridden_through_and_counted(tmp_
     assert 10 <= res["stop_ms"] < 15, res["stop_ms"]
     m = re.search(r"(\d+) stale TPDO uses", res["stdout"])
     assert m and int(m.group(1)) >= len(ALL_LWA3_NODES), res["stdout"]  # at least one whole cycle
-    from hil.mcaplog import read_log as read_any
+    from logformat.reader import read_log as read_any
     meta = read_any(out).metadata
     assert int(meta["watchdogs"]["stale_uses"]) == int(m.group(1))
     assert int(meta["watchdogs"]["late_frames"]) >= 1 and int(meta["bus_load"]["late_frames"]) >= 1
@@ -427,7 +427,7 @@ def test_disk_full_mid_run_is_reported_and_control_continues(tmp_path):
     assert "control continued to the end" in res["stderr"]
     assert "logging failed at cycle" in res["stdout"]
     assert "4000 cycles" in res["stdout"]  # every cycle ran
-    from hil.mcaplog import read_log as read_any
+    from logformat.reader import read_log as read_any
     log = read_any(out)
     print(f"log cut at {len(log.messages['/loop/timing'])} of 4000 cycles")
     assert 0 < len(log.messages["/loop/timing"]) < 4000

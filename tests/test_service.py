@@ -24,7 +24,7 @@ from controller.daemon import StopFlag, run as run_daemon, timing_summary, warm_
 from controller.recorder import CHUNK_SIZE, Recorder
 from controller.stats import BATCH, WARM_MAX, TimingStats
 from hil.config import controller_view, flatten, load_scenario, scenario_names
-from hil.mcaplog import read_log, read_logs
+from logformat.reader import read_log, read_logs
 from logformat.split import SPLIT_META, Split, SplitWriter, part_path, run_files
 import logformat as lf
 

@@ -71,7 +71,7 @@ def test_truth_writer_child_keeps_order_refuses_a_bad_record_and_holds_no_other_
     import pytest
 
     from controller.recorder import Recorder
-    from hil.mcaplog import read_log
+    from logformat.reader import read_log
     rec = Recorder(tmp_path / "ctl.mcap", 3, {"name": "t"}, blocking=True)
     tw = TruthWriter(tmp_path / "truth.mcap")
     for k in range(2000):  # several batches

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from hil.config import ConfigError
-from hil.mcaplog import read_log
+from logformat.reader import read_log
 from hil.sweep import RAY_SINGLE_NODE_ENV, load_sweep
 
 ROOT = Path(__file__).resolve().parent.parent

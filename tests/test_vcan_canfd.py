@@ -19,7 +19,7 @@ from drivers.bus import open_bus, socketcan_mtu
 from drivers.errors import BusError
 from helpers import captured_cycles, fd_heartbeat_load
 from hil.config import load_scenario, scenario_yaml
-from hil.mcaplog import read_log
+from logformat.reader import read_log
 
 pytestmark = pytest.mark.vcan
 FD_LINE = re.compile(r"^\((\d+\.\d+)\)\s+vcan0\s+([0-9A-F]{3})##([0-9A-F])([0-9A-F]*)$")

@@ -68,7 +68,7 @@ def test_cangen_foreign_traffic_on_vcan0_is_ignored_and_counted(tmp_path, python
 def test_daemon_on_vcan_runs_until_sigterm_with_rotated_complete_logs(tmp_path, python_exe):
     """``--duration inf --split-duration 1`` as a service runs it: SIGTERM, exit 0, every part
     a complete MCAP with the run's metadata, and the parts read back as one run."""
-    from hil.mcaplog import read_logs
+    from logformat.reader import read_logs
     from logformat.split import run_files
     out = tmp_path / "svc.mcap"
     with vcan_run(python_exe, "planar-friction", "planar3", out,
@@ -97,7 +97,7 @@ def test_hil_run_on_vcan_rotates_both_processes_logs_into_one_readable_run(tmp_p
     """``hil run`` with the sim target and the daemon as processes on vcan0 and
     ``--split-duration``: both write their parts (one run id), read back as one run."""
     import os
-    from hil.mcaplog import read_logs
+    from logformat.reader import read_logs
     from logformat.split import run_files
     out = tmp_path / "h.mcap"
     r = subprocess.run([python_exe, "-m", "hil", "run", "planar-ideal", "--bus", "socketcan:vcan0", "--lockstep",

@@ -20,7 +20,7 @@ from drivers.protocol.dbc import DBC_DIR, load
 from helpers import stop, vcan_run
 from hil.config import load_scenario
 from hil.export import export, read_back
-from hil.mcaplog import read_log
+from logformat.reader import read_log
 
 pytestmark = pytest.mark.vcan
 ROOT = Path(__file__).resolve().parent.parent

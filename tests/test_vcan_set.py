@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.mcaplog import read_log
+from logformat.reader import read_log
 
 pytestmark = pytest.mark.vcan
 ROOT = Path(__file__).resolve().parent.parent
