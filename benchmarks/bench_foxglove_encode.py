@@ -24,7 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import logformat as lf  # noqa: E402
-from controller.recorder import Kinematics  # noqa: E402
+from logformat.recorder import Kinematics  # noqa: E402
 from hil.config.schema import default_urdf  # noqa: E402
 
 

@@ -45,10 +45,10 @@ def plant_alone(scen, n_cycles: int) -> float:
 def whole_stack(scen, tmp: Path) -> tuple[float, float, int]:
     """(wall time of the cycles [s], wall time from the call to the finished log [s], cycles)."""
     from controller.daemon import StopFlag, run
-    from controller.recorder import Recorder
+    from logformat.recorder import Recorder
     from sim_target.arm import SimArm
     from sim_target.inline import InlineSimBus
-    from sim_target.truth import TruthWriter
+    from logformat.truth import TruthWriter
     t_call = time.perf_counter()
     view = controller_view(scen)
     arm = SimArm(scen, lockstep=True)
@@ -108,8 +108,8 @@ def budget_run(scen, tmp: Path) -> tuple[dict, int, float]:
     import drivers.master.driver as drv_mod
     import sim_target.arm as arm_mod
     import sim_target.inline as inline_mod
-    import sim_target.truth as truth_mod
-    import controller.recorder as rec_mod
+    import logformat.truth as truth_mod
+    import logformat.recorder as rec_mod
     b = Budget()
     b.wrap(d.ControlLoop, "_cycles", "loop (the rest)")
     b.wrap(drv_mod.ArmDriver, "sync", "master: SYNC, drain")

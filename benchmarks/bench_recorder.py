@@ -1,13 +1,13 @@
 """Cost of writing the run log, as the lock-step loop sees it.
 
 * recorder child: N cycle records (every topic, with the controller's internals) fed
-  through ``controller.recorder.Recorder`` with ``blocking=True`` (lock-step); the child's
+  through ``logformat.recorder.Recorder`` with ``blocking=True`` (lock-step); the child's
   throughput in us per cycle = wall time from the first record to the finished file / N.
   The pipe holds ~1 MiB, far less than N records, so the time is the child's, not the
   parent's. The parent's own cost per ``record()`` call is printed beside it.
   The child's CPU time per cycle is printed too: on a loaded machine (another process
   at real-time priority) the wall time is mostly waiting for a CPU, the CPU time is not.
-* truth writer: ``sim_target.truth.TruthWriter``: the sim's own CPU per ``write`` call (it
+* truth writer: ``logformat.truth.TruthWriter``: the sim's own CPU per ``write`` call (it
   runs in the loop's thread in lock-step; it packs a record, its child encodes and writes)
   and the child's throughput (wall time from the first record to the finished file / N).
 
@@ -32,8 +32,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from controller.api import Command, EePose, Internals, JointState, LoopTiming, Wrench  # noqa: E402
-from controller.recorder import Recorder  # noqa: E402
-from sim_target.truth import TruthWriter  # noqa: E402
+from controller.log_records import cycle_record, internals_record  # noqa: E402
+from logformat.recorder import Recorder  # noqa: E402
+from logformat.truth import TruthWriter  # noqa: E402
 
 
 class _State:
@@ -69,7 +70,7 @@ def child_us_per_cycle(n: int, cycles: int, tmp: Path) -> tuple[float, float, fl
     args = _cycles(n, cycles)
     rec = Recorder(tmp / f"bench_{n}.mcap", n, {"bench": "1"}, blocking=True)
     st, wr, cmd, it, tm = args[0]
-    rec.record(0, 0, st, wr, cmd, it, tm)
+    rec.record(0, 0, cycle_record(st, wr, cmd, tm), internals_record(it))
     time.sleep(0.5)  # the child is up, imported and has written its header: not counted
     parent = 0.0
     t0 = time.perf_counter()
@@ -77,7 +78,7 @@ def child_us_per_cycle(n: int, cycles: int, tmp: Path) -> tuple[float, float, fl
     for c in range(1, cycles + 1):
         st, wr, cmd, it, tm = args[c % len(args)]
         p0 = time.perf_counter()
-        rec.record(c, c * period, st, wr, cmd, it, tm)
+        rec.record(c, c * period, cycle_record(st, wr, cmd, tm), internals_record(it))
         parent += time.perf_counter() - p0
     ok = rec.close()
     t1 = time.perf_counter()

@@ -46,12 +46,12 @@ def main(argv=None) -> int:
     from mcap.reader import make_reader
 
     from controller.daemon import StopFlag, run
-    from controller.recorder import Recorder
+    from logformat.recorder import Recorder
     from hil.config import controller_view, flatten, load_scenario
     from logformat.split import Split, run_files
     from sim_target.arm import SimArm
     from sim_target.inline import InlineSimBus
-    from sim_target.truth import TruthWriter
+    from logformat.truth import TruthWriter
 
     scen = load_scenario(a.scenario)
     view = controller_view(scen)

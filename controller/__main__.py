@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
               "--split-duration/--split-size rotate it (bounded memory, complete files)", flush=True)
 
     from controller.daemon import describe_bus_load, install_signal_handlers, run
-    from controller.recorder import Recorder, RecorderError, check_log_path
+    from logformat.recorder import Recorder, RecorderError, check_log_path
     from realtime import background_cpu, setup_realtime
 
     stop = install_signal_handlers()

@@ -29,7 +29,7 @@ import numpy as np
 from controller.api import Command, Controller, Internals, LoopTiming, Measured, Wrench
 from controller.nominal_model import NominalModel
 from controller.baselines import controller_factory
-from controller.recorder import Recorder
+from controller.log_records import cycle_record, internals_record
 from controller.safety import JointLimits, SafetyChain, warm_kernels as warm_safety
 from controller.scheduler import LockstepClock, PeriodicScheduler, Tick
 from controller.stats import TimingStats
@@ -37,6 +37,7 @@ from controller.tare import FtTare
 from drivers.errors import BusBusyError, DriverError
 from drivers.master.driver import ArmDriver
 from drivers.master.state import ArmState
+from logformat.recorder import Recorder
 
 ControllerFactory = Callable[[NominalModel], Controller]
 """builds the controller once the arm is up, from the nominal model of the scenario's robot"""
@@ -305,7 +306,8 @@ class ControlLoop:
         rec = self.recorder
         if rec is None:
             return
-        rec.record(self.k, tick.index * self.period_ns, state, wrench, command, internals, timing)
+        rec.record(self.k, tick.index * self.period_ns, cycle_record(state, wrench, command, timing),
+                   internals_record(internals))
         if rec.failed and not self._log_failed_said:
             self._log_failed_said = True  # said once; the loop goes on without a log
             self.log(f"controller: logging failed at cycle {self.k} (see the recorder's message); "

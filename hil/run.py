@@ -110,7 +110,7 @@ def run_outcome(scenario: str, *, bus: str = "auto", duration: float | None = No
         return RunOutcome(2, verdict.message, None, 0.0)
     say(f"hil: {verdict.message}")
     if live is not None:  # a port in use is bad input, found before anything starts
-        from controller.recorder import check_live_port
+        from logformat.recorder import check_live_port
         try:
             check_live_port(live)
         except OSError as exc:
@@ -239,11 +239,11 @@ def _progress_printer(say, period_s: float, duration_s: float, every_s: float = 
 def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=None, live=None, split=None,
                 run_id=None, compensation: str = "nric") -> tuple[int, str]:
     from controller.daemon import StopFlag, run as run_daemon
-    from controller.recorder import Recorder
+    from logformat.recorder import Recorder
     from sim_target.arm import SimArm
     from sim_target.inline import InlineSimBus
     from sim_target.runner import SimRunner
-    from sim_target.truth import TruthWriter
+    from logformat.truth import TruthWriter
 
     view = controller_view(scen)
     arm = SimArm(scen, lockstep=lockstep)

@@ -1,15 +1,24 @@
-"""The run log's format (DESIGN 3.7): every MCAP topic's name, its JSON Schema, its field
-names, and the one rule for values JSON cannot hold.
+"""The run log (DESIGN 3.7): its format here, every MCAP topic's name, its JSON Schema, its
+field names, and the one rule for values JSON cannot hold; and in the package's modules
+everything else of the log:
 
-The one owner of the format: the controller's recorder, the sim target's truth writer,
-``hil inspect``/``plot``/``reproduce`` and the merge all take topic names and fields from
-here. A top-level package that imports nothing else of the project (only the standard
-library and ``orjson``), because both ``controller`` and ``sim_target`` write logs and
-neither may import the other or ``hil`` (beyond ``hil.config``).
+- ``records``: the typed records the writers take, one per topic, whose fields are the
+  topic's (checked at import), and the fixed layout a cycle crosses the pipe in;
+- ``pipe``: the one hand-off of both writers, a pipe to a forked child that writes the
+  file (real time: non-blocking, a full pipe drops and counts; lock-step: blocking, in
+  batches);
+- ``recorder``: the controller's log (``Recorder``); ``truth``: the sim's ``/sim/truth``
+  (``TruthWriter``);
+- ``split``: rotation, a run as complete MCAP files; ``reader``: reading (a killed run's
+  file too, a split run as one) and merging;
+- ``runinfo``: the run's configuration as the log's metadata carries it, parsed in one
+  place (``RunInfo``).
 
-Field names are the names of the values all the way from the driver to the file: a
-topic's fields are read by name from the typed object that carries them
-(``ArmState.tau`` -> ``/arm/measured.tau``, ``EePose.velocity`` -> ``/ee/pose.velocity``).
+A top-level package that imports nothing else of the project (the standard library,
+``numpy``, ``orjson``, ``mcap``; ``pinocchio`` and ``foxglove`` in the recorder child),
+because both ``controller`` and ``sim_target`` write logs and neither may import the other
+or ``hil``. The controller turns its own types into the records in one place
+(``controller.log_records``).
 
 Non-finite numbers (NaN, +-inf: a lost sensor value, a diverged law) are written as JSON
 ``null``; JSON has no NaN, and a substitute number such as 0.0 would be indistinguishable

@@ -195,11 +195,6 @@ class SplitWriter:
             self._fh.close()
             self._w = self._fh = None
 
-    @property
-    def bytes_written(self) -> int:
-        """of the current file (finished chunks)"""
-        return self._fh.written if self._fh is not None else 0
-
 
 def remove_probe(path: str | Path) -> None:
     """A split log's parts carry the data: drop the probe file written at the plain path."""

@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     arm = SimArm(scenario, lockstep=lockstep)
     if args.out:
         from hil.config import flatten
-        from sim_target.truth import TruthWriter
+        from logformat.truth import TruthWriter
         try:
             # the child now, before the real-time set-up and the first SYNC
             # real time: the loop never waits for the writer (a full pipe drops, counted)

@@ -107,7 +107,7 @@ class SimArm:
         self.sim_time_ns = 0
         self.advance_pending = False
         self.truth = None
-        """optional :class:`sim_target.truth.TruthWriter`"""
+        """optional :class:`logformat.truth.TruthWriter`"""
         self._sync_state = None
         d = scenario.plant.delay_cycles
         self._held = deque(np.zeros(self.plant.nq) for _ in range(d - 1)) if d > 1 else None

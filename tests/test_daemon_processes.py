@@ -196,7 +196,7 @@ def test_signal_before_the_first_cycle_still_stops_cleanly(tmp_path):
     """In-process: a stop request that arrives during bring-up ends with zero cycles,
     brakes closed, nodes stopped, a finished log, exit 0 (no hold torque to compute)."""
     from controller.daemon import StopFlag, run
-    from controller.recorder import Recorder
+    from logformat.recorder import Recorder
     from drivers.bus import open_bus
     from drivers.protocol.ds402 import Ds402State
     from hil.config import controller_view, flatten, load_scenario

@@ -13,7 +13,8 @@ import pytest
 from mcap.reader import make_reader
 
 from controller.api import Command, EePose, Internals, JointState, LoopTiming, Wrench
-from controller.recorder import Recorder
+from controller.log_records import cycle_record, internals_record
+from logformat.recorder import Recorder
 from drivers.master.state import ArmState
 from helpers import fd_heartbeat_load, is_heartbeat
 from hil.config import flatten, controller_view, load_scenario
@@ -70,9 +71,10 @@ def record_pose(rec: Recorder, k: int, t_ns: int, q, force, p, p_d, v) -> None:
     """One cycle of a synthetic log: the measured end-effector pose and force, zeros elsewhere."""
     z, z3 = np.zeros(len(q)), np.zeros(3)
     pose = EePose(np.asarray(p, float), np.asarray(v, float), np.asarray(p_d, float))
-    rec.record(k, t_ns, ArmState(k, np.asarray(q, float), z, z, z3, z3, (), 0), Wrench(np.asarray(force, float), z3),
-               Command(z, z, z), Internals(JointState(z, z), pose, EePose(z3, z3, z3), z, 0),
-               LoopTiming(0, 0, 0, False, 0, 0))
+    rec.record(k, t_ns, cycle_record(ArmState(k, np.asarray(q, float), z, z, z3, z3, (), 0),
+                                     Wrench(np.asarray(force, float), z3), Command(z, z, z),
+                                     LoopTiming(0, 0, 0, False, 0, 0)),
+               internals_record(Internals(JointState(z, z), pose, EePose(z3, z3, z3), z, 0)))
 
 
 def synthetic_log(path: Path, K=(80.0, 1200.0), D=(25.0, 250.0), m=(1.3, 2.1), rate=1000.0, T=12.0,

@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 
 import logformat as lf
 from controller.api import Command, EePose, Internals, JointState, LoopTiming, Wrench
-from controller.recorder import Recorder
+from controller.log_records import cycle_record, internals_record
+from logformat.recorder import Recorder
 from logformat.reader import read_log
 
 
@@ -113,7 +114,8 @@ def test_a_recorded_cycle_reads_back_every_value_with_null_for_non_finite(tmp_pa
     out = tmp_path / "r.mcap"
     rec = Recorder(out, n, {"name": "t"}, blocking=True)
     for c in range(3):
-        assert rec.record(c, c * 1_000_000, state, wrench, cmd, internals if c != 1 else None, timing)
+        assert rec.record(c, c * 1_000_000, cycle_record(state, wrench, cmd, timing),
+                          internals_record(internals if c != 1 else None))
     assert rec.close()
     log = read_log(out)
     meas = [m for _, m in log.messages["/arm/measured"]]

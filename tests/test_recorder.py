@@ -7,7 +7,7 @@ import json
 import select
 
 import logformat as lf
-from controller.recorder import REC_EVENT, Recorder
+from logformat.recorder import REC_EVENT, Recorder
 from hil.config import controller_view, flatten, load_scenario
 from logformat.reader import read_log
 
@@ -80,11 +80,12 @@ def _record_cycles(rec: Recorder, n_joints: int, cycles: range) -> None:
     from types import SimpleNamespace
 
     from controller.api import Command, LoopTiming, Wrench
+    from controller.log_records import cycle_record
     for k in cycles:
         v = np.full(n_joints, float(k))
         st = SimpleNamespace(q=v, dq=v + 0.5, tau=v + 0.25)  # the ArmState fields the recorder reads
-        rec.record(k, k * 1_000_000, st, Wrench(np.zeros(3), np.zeros(3)), Command(v, v, v), None,
-                   LoopTiming(0, 0, 0, False, 0, 0))
+        rec.record(k, k * 1_000_000, cycle_record(st, Wrench(np.zeros(3), np.zeros(3)), Command(v, v, v),
+                                                  LoopTiming(0, 0, 0, False, 0, 0)))
 
 
 def test_a_real_time_recorder_never_waits_for_a_stopped_child_and_the_log_says_what_it_dropped(tmp_path):
@@ -146,7 +147,7 @@ def test_an_event_reaches_the_child_at_once_in_lock_step(tmp_path):
         import os, signal, sys
         sys.path.insert(0, {str(__import__('pathlib').Path(__file__).resolve().parent)!r})
         from test_recorder import _record_cycles
-        from controller.recorder import Recorder
+        from logformat.recorder import Recorder
         rec = Recorder({str(out)!r}, 3, {{"name": "t"}}, blocking=True)
         _record_cycles(rec, 3, range(10))
         rec.event(10, 10_000_000, "fault", "the reason")

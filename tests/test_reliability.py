@@ -110,7 +110,7 @@ def test_foreign_traffic_during_a_run_is_ignored_and_counted_and_the_run_complet
     counted in the run's bus_load metadata. (Frames with valid EMCY/NMT on our IDs would
     stop the run safely: CAN frames carry no sender, see docs/RELIABILITY.md.)"""
     from controller.daemon import StopFlag, run
-    from controller.recorder import Recorder
+    from logformat.recorder import Recorder
     from hil.config import controller_view, flatten, load_scenario
     from logformat.reader import read_log as read_any
     from sim_target.arm import SimArm
@@ -670,7 +670,7 @@ def test_a_second_sender_on_a_nodes_tpdo_cob_id_is_named_in_the_fault_and_counte
     run stops safely (exit 1), the reason names the duplicates on 0x181, and the log's
     ``bus_load`` metadata holds the counts, which ``hil inspect`` shows."""
     from controller.daemon import StopFlag, run
-    from controller.recorder import Recorder
+    from logformat.recorder import Recorder
     from drivers.protocol.codec import Frame
     from hil.config import controller_view, flatten, load_scenario
     from hil.inspect import inspect_files

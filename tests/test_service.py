@@ -21,7 +21,7 @@ from mcap.stream_reader import StreamReader
 from mcap.records import Message
 
 from controller.daemon import StopFlag, run as run_daemon, timing_summary, warm_percentiles
-from controller.recorder import CHUNK_SIZE, Recorder
+from logformat.recorder import CHUNK_SIZE, Recorder
 from controller.stats import BATCH, WARM_MAX, TimingStats
 from hil.config import controller_view, flatten, load_scenario, scenario_names
 from logformat.reader import read_log, read_logs

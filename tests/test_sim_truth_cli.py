@@ -16,7 +16,7 @@ from drivers.master.driver import ArmDriver
 from hil.config import flatten, load_scenario
 from sim_target.arm import SimArm
 from sim_target.runner import SimRunner
-from sim_target.truth import TruthWriter
+from logformat.truth import TruthWriter
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -70,7 +70,7 @@ def test_truth_writer_child_keeps_order_refuses_a_bad_record_and_holds_no_other_
 
     import pytest
 
-    from controller.recorder import Recorder
+    from logformat.recorder import Recorder
     from logformat.reader import read_log
     rec = Recorder(tmp_path / "ctl.mcap", 3, {"name": "t"}, blocking=True)
     tw = TruthWriter(tmp_path / "truth.mcap")

@@ -23,7 +23,7 @@ import pytest
 from numba.core import event as numba_event
 
 from controller.daemon import StopFlag, run as run_daemon
-from controller.recorder import Recorder
+from logformat.recorder import Recorder
 from drivers.bus import open_bus
 from hil.config import controller_view, load_scenario
 from sim_target.arm import SimArm
