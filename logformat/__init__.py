@@ -107,7 +107,7 @@ class Topic:
 
         Serialized by orjson: the same JSON values as ``json.dumps`` (floats printed as the
         shortest repr that round-trips, so they decode to the same bits; NaN and +-inf as
-        null, the rule above), ~10x faster. What orjson refuses (an integer beyond 64 bits,
+        null, the rule above), several times faster (docs/BENCHMARKS.md). What orjson refuses (an integer beyond 64 bits,
         a string with a lone surrogate) is written by ``json`` instead, as before."""
         msg = {"cycle": int(cycle)}
         for name, convert in self._convert:
@@ -137,7 +137,7 @@ _CONVERT = {"vector": _floats, "integer": int, "boolean": bool, "string": str}
 
 
 def decode(data: bytes) -> dict:
-    """One message back from its JSON bytes (null stays None). orjson: ~2x faster than
+    """One message back from its JSON bytes (null stays None). orjson: faster than
     ``json.loads`` on these messages (reading a log is mostly this); files written before
     the NaN rule may hold the literals NaN/Infinity, which only ``json`` reads."""
     try:

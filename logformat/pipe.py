@@ -21,12 +21,12 @@ wake-up of the child per ~20-40 cycles), and a record sent with ``at_once`` (an 
 metadata record) goes at once with the batch before it, so that a SIGKILL of the writing
 process loses at most one batch of cycles and never an event it logged.
 
-The pipe holds ``PIPE_BYTES`` (about 1 s of the controller's records at 1 kHz, ~10 s of
-the sim's), so the child may fall that far behind. At :meth:`PipeWriter.close` the count
-of dropped records goes to the child as the metadata record ``{dropped_meta}`` with
-``records_dropped`` (sent blocking: the run is over), and the parent waits for the file to
-be finished (a child that cannot finish in time is killed; the file ends at its last
-complete chunk).
+The pipe holds ``PIPE_BYTES`` (1-2 s of the controller's records at 1 kHz, several
+seconds of the sim's), so the child may fall that far behind. At :meth:`PipeWriter.close`
+the count of dropped records goes to the child as the metadata record named by
+``dropped_meta`` (``recorder``, ``truth_writer``) with ``records_dropped`` (sent blocking:
+the run is over), and the parent waits for the file to be finished (a child that cannot
+finish in time is killed; the file ends at its last complete chunk).
 
 The child ignores SIGINT/SIGTERM (Ctrl-C in a terminal does not cut the log; it sees
 end-of-file when the writing process ends, however it ends, and finishes the file), keeps
@@ -62,7 +62,6 @@ REC_META, REC_PIECE = 4, 5
 piece of a record larger than ``PIPE_BUF``; the writers number their own kinds around them"""
 _HDR = struct.Struct("<BIqq")  # kind, payload length, cycle, log time [ns]
 _PIECE = struct.Struct("<BHH")  # a piece of a larger record: its kind, piece index, piece count
-HEADER_BYTES = _HDR.size
 PIECE_BYTES = select.PIPE_BUF - _HDR.size - _PIECE.size
 """payload bytes per piece: header + piece header + payload = PIPE_BUF, one atomic write"""
 MAX_PIECES = 0xFFFF

@@ -57,8 +57,8 @@ def read_log(path: str | Path) -> Log:
             summary = reader.get_summary()
             if summary is None:
                 raise ValueError("no summary")
-            # in file order (the writer's order; no merge across chunks by log time: a tenth
-            # of the read), each topic then checked, and sorted only if out of order
+            # in file order (the writer's order; no merge across chunks by log time, which
+            # cost most of the read), each topic then checked, and sorted only if out of order
             decode, by_topic = lf.decode, log.messages
             for _, ch, m in reader.iter_messages(log_time_order=False):
                 msgs = by_topic.get(ch.topic)

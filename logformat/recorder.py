@@ -9,7 +9,7 @@ decodes the records and writes the DESIGN 3.7 topics as JSON messages with JSON 
 (names, fields and the NaN rule from ``logformat``), in chunks of 256 KiB (about 0.3-1 s of
 data at the shipped rates), so a SIGKILL of the whole process group loses at most about a
 second; a SIGKILL of the daemon alone loses nothing in real time (in lock-step, what is
-still in the parent's batch of ``BATCH_BYTES``, 20-40 cycles): the child sees end-of-file
+still in the parent's batch of ``logformat.pipe.BATCH_BYTES``, 20-40 cycles): the child sees end-of-file
 and finishes the file. Whatever stops the child, it says why in one line on stderr and
 exits; the file ends at its last complete chunk and the parent's writes fail from then on
 (``Recorder.failed``) without ever raising into the control loop.

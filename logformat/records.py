@@ -9,7 +9,7 @@ values as arguments.
 
 A :class:`Layout` packs the parts of one cycle record, in its order, into float64 (a
 per-joint vector ``n`` values, a task-space one 3, an integer or a boolean one value;
-numpy, ~1 us) and turns such a record back into (topic, field name -> value) in the child.
+numpy) and turns such a record back into (topic, field name -> value) in the child.
 """
 from __future__ import annotations
 

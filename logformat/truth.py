@@ -8,13 +8,13 @@ and the rule for non-finite values (null) are ``logformat.SIM_TRUTH``'s.
 
 The encoding and the file are a child process's, through the log pipe the controller's
 recorder uses too (``logformat.pipe``): per cycle the sim frames one fixed-size record
-(cycle, time and the float64 values, ~1 us); the child encodes and writes. JSON and MCAP in
-the sim's own thread cost ~20 us a cycle, which in lock-step is the loop's time
-(docs/BENCHMARKS.md). In lock-step (``blocking=True``) the pipe blocks when full, so nothing
+(cycle, time and the float64 values); the child encodes and writes. JSON and MCAP in the
+sim's own thread would cost many times that per cycle, which in lock-step is the loop's
+time (docs/BENCHMARKS.md, "Writing the log"). In lock-step (``blocking=True``) the pipe blocks when full, so nothing
 is lost. In real time (``blocking=False``) the sim's loop never waits for the child: the
 pipe is non-blocking, the records go in batches of whole records of at most ``PIPE_BUF``
 bytes (so a write is all or nothing), and a batch that finds the pipe full (a child
-starved of CPU for the ~10 s the pipe holds) is dropped and counted in
+starved of CPU for the seconds the pipe holds) is dropped and counted in
 :attr:`TruthWriter.dropped`; ``close`` hands the count to the child, which writes it into
 the file as the ``truth_writer`` metadata (``records_dropped``). ``close`` flushes and
 waits for the file.
