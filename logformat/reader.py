@@ -13,6 +13,7 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 import logformat as lf
+from logformat.runinfo import CLOCK_META, RunInfo
 from logformat.split import SPLIT_META
 
 
@@ -98,14 +99,16 @@ def read_log(path: str | Path) -> Log:
 def epoch_start_ns(path: str | Path) -> int | None:
     """The run's wall-clock start [ns since the epoch] from a log's ``clock`` metadata
     (``t0_epoch_ns``); None for files written before log times were wall-clock."""
+    clock = None
     with open(path, "rb") as fh:
         try:
             for rec in StreamReader(fh, skip_magic=False).records:
-                if isinstance(rec, Metadata) and rec.name == "clock" and "t0_epoch_ns" in rec.metadata:
-                    return int(rec.metadata["t0_epoch_ns"])
+                if isinstance(rec, Metadata) and rec.name == CLOCK_META and "t0_epoch_ns" in rec.metadata:
+                    clock = dict(rec.metadata)
+                    break
         except Exception:  # noqa: BLE001 - a truncated file: what was read
             pass
-    return None
+    return None if clock is None else RunInfo.from_metadata({CLOCK_META: clock}).t0_epoch_ns
 
 
 def read_logs(paths) -> list[Log]:

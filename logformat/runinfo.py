@@ -81,6 +81,16 @@ def _vector(cfg, key: str) -> tuple[float, ...] | None:
     return out
 
 
+def _clock_ns(clock: Mapping[str, str], key: str) -> int | None:
+    v = clock.get(key)
+    if v is None:
+        return None
+    try:
+        return int(v)
+    except ValueError:
+        raise RunInfoError(f"log metadata {CLOCK_META}.{key}: expected an integer [ns], got {v!r}") from None
+
+
 @dataclass(frozen=True)
 class RunInfo:
     """What the log says about its run (each field's config key in its ``metadata``)."""
@@ -117,6 +127,9 @@ class RunInfo:
     t0_monotonic_ns: int = dataclasses.field(default=0, metadata={"key": f"{CLOCK_META}.t0_monotonic_ns"})
     """log time 0 on the system-wide monotonic clock [ns] (the ``clock`` metadata; 0 in
     logs written before it)"""
+    t0_epoch_ns: int | None = dataclasses.field(default=None, metadata={"key": f"{CLOCK_META}.t0_epoch_ns"})
+    """log time 0 on the wall clock [ns since the epoch] (the ``clock`` metadata; None in
+    logs written before log times were wall-clock)"""
 
     @classmethod
     def from_config(cls, config: Mapping[str, str]) -> "RunInfo":
@@ -142,15 +155,9 @@ class RunInfo:
     def from_metadata(cls, metadata: Mapping[str, Mapping[str, str]]) -> "RunInfo":
         """From a log's metadata records (name -> record): ``config`` and ``clock``."""
         info = cls.from_config(metadata.get(CONFIG_META, {}))
-        t0 = metadata.get(CLOCK_META, {}).get("t0_monotonic_ns")
-        if t0 is None:
-            return info
-        try:
-            t0_ns = int(t0)
-        except ValueError:
-            raise RunInfoError(f"log metadata {CLOCK_META}.t0_monotonic_ns: expected an integer [ns], "
-                               f"got {t0!r}") from None
-        return dataclasses.replace(info, t0_monotonic_ns=t0_ns)
+        clock = metadata.get(CLOCK_META, {})
+        t0_mono, t0_epoch = _clock_ns(clock, "t0_monotonic_ns"), _clock_ns(clock, "t0_epoch_ns")
+        return dataclasses.replace(info, t0_monotonic_ns=0 if t0_mono is None else t0_mono, t0_epoch_ns=t0_epoch)
 
     def need(self, field: str):
         """The value of ``field``; a :class:`RunInfoError` naming its key if the log lacks it."""

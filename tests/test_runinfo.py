@@ -20,6 +20,7 @@ def test_a_scenarios_flattened_config_reads_back_typed():
     info = RunInfo.from_metadata({"config": cfg, "clock": {"t0_monotonic_ns": "123"}})
     assert info.rate_hz == view.run.rate_hz and info.period_s == pytest.approx(1.0 / view.run.rate_hz)
     assert info.nric is True and info.robot_model == "lwa3" and info.t0_monotonic_ns == 123
+    assert info.t0_epoch_ns is None  # written by the recorder child beside the daemon's t0
     assert info.stiffness == tuple(view.controller.impedance.stiffness)
     assert info.bus_bitrate == view.bus.bitrate and info.bus_fd is view.bus.fd
 
@@ -51,6 +52,7 @@ def test_can_fd_needs_its_data_bit_rate_and_the_clock_an_integer():
         RunInfo.from_config({"bus.fd": "True"})
     with pytest.raises(RunInfoError, match=r"clock\.t0_monotonic_ns: expected an integer \[ns\], got 'soon'"):
         RunInfo.from_metadata({"clock": {"t0_monotonic_ns": "soon"}})
+    assert RunInfo.from_metadata({"clock": {"t0_epoch_ns": "17"}}).t0_epoch_ns == 17
 
 
 def test_the_recorder_refuses_a_malformed_config_before_it_starts(tmp_path):
