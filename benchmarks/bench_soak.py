@@ -47,12 +47,12 @@ def main(argv=None) -> int:
 
     from controller.daemon import StopFlag
     from controller.launch import run
-    from controller.recorder import Recorder
+    from logformat.recorder import Recorder
     from scenario import controller_view, flatten, load_scenario
     from logformat.split import Split, run_files
     from sim_target.arm import SimArm
     from sim_target.inline import InlineSimBus
-    from sim_target.truth import TruthWriter
+    from logformat.truth import TruthWriter
 
     scen = load_scenario(a.scenario)
     view = controller_view(scen)

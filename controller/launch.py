@@ -11,7 +11,7 @@ import can
 
 from controller.baselines import controller_factory
 from controller.daemon import ControllerFactory, RunResult, StopFlag, run_loop
-from controller.recorder import Recorder
+from logformat.recorder import Recorder
 from controller.robot import CanArm
 
 

@@ -110,7 +110,7 @@ def run_outcome(scenario: str, *, bus: str = "auto", duration: float | None = No
         return RunOutcome(2, verdict.message, None, 0.0)
     say(f"hil: {verdict.message}")
     if live is not None:  # a port in use is bad input, found before anything starts
-        from controller.recorder import check_live_port
+        from logformat.recorder import check_live_port
         try:
             check_live_port(live)
         except OSError as exc:
@@ -144,7 +144,7 @@ def run_outcome(scenario: str, *, bus: str = "auto", duration: float | None = No
         if rc == 2:  # the run could not start (bus, config, log path): no log file of it
             say(f"hil: the run did not start: no log written to {out_path}")
         elif inputs:
-            from hil.mcaplog import epoch_start_ns, merge
+            from logformat.reader import epoch_start_ns, merge
             # the sim's truth is in simulated time since the start: onto the controller log's wall clock
             t0 = epoch_start_ns(ctl_log) if ctl_log in inputs else None
             n = merge(out_path, *inputs, time_offset_ns={truth_log: t0})
@@ -191,7 +191,7 @@ def _split_run(scen, spec, lockstep, nric, out_path: Path, split, say, result, c
 
 def _summary(path: Path, say) -> None:
     from hil.analysis import analyze
-    from hil.mcaplog import read_log
+    from logformat.reader import read_log
     r = analyze(read_log(path))
     t = r.get("timing_us", {})
     say(f"hil: {r['cycles']} cycles, {r['duration_s']} s simulated, "
@@ -240,11 +240,11 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
                 run_id=None, compensation: str = "nric") -> tuple[int, str]:
     from controller.daemon import StopFlag
     from controller.launch import run as run_daemon
-    from controller.recorder import Recorder
+    from logformat.recorder import Recorder
     from sim_target.arm import SimArm
     from sim_target.inline import InlineSimBus
     from sim_target.runner import SimRunner
-    from sim_target.truth import TruthWriter
+    from logformat.truth import TruthWriter
 
     view = controller_view(scen)
     arm = SimArm(scen, lockstep=lockstep)

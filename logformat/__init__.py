@@ -1,15 +1,24 @@
-"""The run log's format (DESIGN 3.7): every MCAP topic's name, its JSON Schema, its field
-names, and the one rule for values JSON cannot hold.
+"""The run log (DESIGN 3.7): its format here, every MCAP topic's name, its JSON Schema, its
+field names, and the one rule for values JSON cannot hold; and in the package's modules
+everything else of the log:
 
-The one owner of the format: the controller's recorder, the sim target's truth writer,
-``hil inspect``/``plot``/``reproduce`` and the merge all take topic names and fields from
-here. A top-level package that imports nothing else of the project (only the standard
-library and ``orjson``), because both ``controller`` and ``sim_target`` write logs and
-neither may import the other or ``hil``.
+- ``records``: the typed records the writers take, one per topic, whose fields are the
+  topic's (checked at import), and the fixed layout a cycle crosses the pipe in;
+- ``pipe``: the one hand-off of both writers, a pipe to a forked child that writes the
+  file (real time: non-blocking, a full pipe drops and counts; lock-step: blocking, in
+  batches);
+- ``recorder``: the controller's log (``Recorder``); ``truth``: the sim's ``/sim/truth``
+  (``TruthWriter``);
+- ``split``: rotation, a run as complete MCAP files; ``reader``: reading (a killed run's
+  file too, a split run as one) and merging;
+- ``runinfo``: the run's configuration as the log's metadata carries it, parsed in one
+  place (``RunInfo``).
 
-Field names are the names of the values all the way from the driver to the file: a
-topic's fields are read by name from the typed object that carries them
-(``ArmState.tau`` -> ``/arm/measured.tau``, ``EePose.velocity`` -> ``/ee/pose.velocity``).
+A top-level package that imports nothing else of the project (the standard library,
+``numpy``, ``orjson``, ``mcap``; ``pinocchio`` and ``foxglove`` in the recorder child),
+because both ``controller`` and ``sim_target`` write logs and neither may import the other
+or ``hil``. The controller turns its own types into the records in one place
+(``controller.log_records``).
 
 Non-finite numbers (NaN, +-inf: a lost sensor value, a diverged law) are written as JSON
 ``null``; JSON has no NaN, and a substitute number such as 0.0 would be indistinguishable
@@ -98,7 +107,7 @@ class Topic:
 
         Serialized by orjson: the same JSON values as ``json.dumps`` (floats printed as the
         shortest repr that round-trips, so they decode to the same bits; NaN and +-inf as
-        null, the rule above), ~10x faster. What orjson refuses (an integer beyond 64 bits,
+        null, the rule above), several times faster (docs/BENCHMARKS.md). What orjson refuses (an integer beyond 64 bits,
         a string with a lone surrogate) is written by ``json`` instead, as before."""
         msg = {"cycle": int(cycle)}
         for name, convert in self._convert:
@@ -128,7 +137,7 @@ _CONVERT = {"vector": _floats, "integer": int, "boolean": bool, "string": str}
 
 
 def decode(data: bytes) -> dict:
-    """One message back from its JSON bytes (null stays None). orjson: ~2x faster than
+    """One message back from its JSON bytes (null stays None). orjson: faster than
     ``json.loads`` on these messages (reading a log is mostly this); files written before
     the NaN rule may hold the literals NaN/Infinity, which only ``json`` reads."""
     try:

@@ -15,7 +15,7 @@ import yaml
 
 from scenario import ConfigError, Override, load_scenario, scenario_names, scenario_yaml, split_key
 from scenario import SCENARIO_DIR
-from hil.mcaplog import read_log
+from logformat.reader import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -197,7 +197,7 @@ def test_signal_before_the_first_cycle_still_stops_cleanly(tmp_path):
     brakes closed, nodes stopped, a finished log, exit 0 (no hold torque to compute)."""
     from controller.daemon import StopFlag
     from controller.launch import run
-    from controller.recorder import Recorder
+    from logformat.recorder import Recorder
     from drivers.bus import open_bus
     from drivers.protocol.ds402 import Ds402State
     from scenario import controller_view, flatten, load_scenario
@@ -229,7 +229,7 @@ def test_signal_before_the_first_cycle_still_stops_cleanly(tmp_path):
 def test_indefinite_realtime_run_stops_cleanly_on_sigterm_with_complete_rotated_logs(tmp_path):
     """Issue 23, for an idle machine: ``--duration inf --split-duration 1`` in real time,
     SIGTERM after 4 s: exit 0, every part a complete MCAP, the cycles contiguous across them."""
-    from hil.mcaplog import read_logs
+    from logformat.reader import read_logs
     from logformat.split import run_files
     env = dict(os.environ, RUN_BEFORE_SIGNAL_S="4")
 

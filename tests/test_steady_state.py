@@ -24,7 +24,7 @@ from numba.core import event as numba_event
 
 from controller.daemon import StopFlag
 from controller.launch import run as run_daemon
-from controller.recorder import Recorder
+from logformat.recorder import Recorder
 from drivers.bus import open_bus
 from scenario import controller_view, load_scenario
 from sim_target.arm import SimArm
