@@ -12,6 +12,7 @@ import can
 import numpy as np
 import pytest
 
+from drivers.bus import UncheckedRecv
 from drivers.errors import ProtocolError
 from drivers.master.cyclic import ENABLE_OPERATION
 from drivers.master.driver import ArmDriver
@@ -37,11 +38,12 @@ class ScriptClock:
         return self.t
 
 
-class ScriptBus(can.BusABC):
+class ScriptBus(UncheckedRecv, can.BusABC):
     """The master's end of a scripted bus: ``send`` records (COB-ID, data, FD) and, with
     ``echo`` (as udp_multicast), gives the frame back; ``recv`` takes the frames queued,
     the clock running ``FRAME_NS`` per frame, or, with none queued, lets the clock run
-    through the wait (a receive deadline passes)."""
+    through the wait (a receive deadline passes). Read unchecked (``UncheckedRecv``), as
+    the project's own buses are: one hook call per receive, the clock advanced once."""
 
     def __init__(self, clock: ScriptClock, fd: bool, echo: bool = False):
         self.clock, self.fd = clock, fd
