@@ -322,6 +322,12 @@ def test_remote_node_reads_every_object_and_writes_every_writable_one(network):
             new = 10
             sdo.raw = new
             assert node.sdo[0x6061].raw == 10
+        elif var.min is not None and var.min == var.max:  # one value only (0x60B2 torque offset: 0)
+            with pytest.raises(canopen.SdoAbortedError) as err:
+                sdo.raw = old + 1
+            assert err.value.code == 0x06090031, key
+            new = old
+            sdo.raw = new
         else:
             new = _other_value(var, old)
             assert new != old, key

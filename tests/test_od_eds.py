@@ -1,5 +1,13 @@
-"""Object dictionary vs EDS files vs codec layouts, and the object store's SDO checks."""
+"""Object dictionary vs EDS and DCF files (lely's dcfchk, canopen's importer, CiA 306 fields)
+vs codec layouts, and the object store's SDO checks."""
 from __future__ import annotations
+
+import configparser
+import re
+import struct
+import subprocess
+import sys
+from datetime import datetime
 
 import canopen
 import pytest
@@ -10,7 +18,7 @@ from drivers.errors import SdoAbortError
 from drivers.protocol.od import (
     DUMMY_TYPES,
     FT_TPDO1_MAP, FT_TPDO2_MAP, JOINT_RPDO1_MAP, JOINT_TPDO1_MAP, JOINT_TPDO2_MAP, Access,
-    MappingEntry, ObjectStore, ft_dictionary, joint_dictionary,
+    MappingEntry, NodeRelative, ObjectStore, ft_dictionary, joint_dictionary,
 )
 from drivers.protocol.constants import Abort
 
@@ -22,7 +30,8 @@ def test_shipped_eds_is_generated_from_the_dictionary(name):
         f"drivers/eds/{name} is stale: run 'python -m drivers.protocol.eds'")
 
 
-@pytest.mark.parametrize("name,node_id", [("lwa3_joint.eds", 3), ("ft_sensor.eds", 16), ("lwa3_fd_hub.eds", 32)])
+@pytest.mark.parametrize("name,node_id", [("lwa3_joint.eds", 3), ("ft_sensor.eds", 16), ("lwa3_fd_hub.eds", 32),
+                                          ("planar3_fd_hub.eds", 32)])
 def test_third_party_tool_loads_the_same_objects(name, node_id):
     """The canopen package parses the EDS into exactly our entries (type, access, default)."""
     ours = EDS_FILES[name]()
@@ -147,3 +156,186 @@ def test_the_fd_arm_hubs_default_mapping_is_the_codecs_arm_tpdo():
                                                     [t * sc for (_, _, t), sc in zip(counts, scales)], scales)
     with pytest.raises(ValueError, match="1..8 joints"):
         hub_dictionary(range(1, 10))
+
+
+# --------------------------------------------------------------------------- DCFs, dcfchk, CiA 306 fields
+
+SHIPPED_EDS = sorted(EDS_DIR.glob("*.eds"))
+SHIPPED_DCF = sorted(EDS_DIR.glob("*.dcf"))
+
+
+def _dcf_files():
+    from sim_target.dcf import dcf_files
+    return dcf_files()
+
+
+def _ini(path) -> configparser.ConfigParser:
+    cfg = configparser.ConfigParser(interpolation=None, strict=True)
+    cfg.optionxform = str  # CiA 306 keys keep their case
+    cfg.read_string(path.read_text(encoding="ascii"))
+    return cfg
+
+
+def test_every_shipped_eds_is_one_of_ours_and_the_planar_hub_has_one():
+    assert sorted(p.name for p in SHIPPED_EDS) == sorted(EDS_FILES)
+    od = EDS_FILES["planar3_fd_hub.eds"]()
+    assert [od.entry(0x2203, k).default for k in (1, 2, 3)] == [1, 2, 3]
+    assert od.entry(0x2203, 0).default == 3 and od.entry(0x1A00, 0).default == 9
+
+
+def test_shipped_dcfs_are_generated_from_each_nodes_dictionary():
+    from sim_target.dcf import generate_all
+    generated = generate_all()
+    assert sorted(p.name for p in SHIPPED_DCF) == sorted(generated), "run 'python -m sim_target.dcf'"
+    for p in SHIPPED_DCF:
+        assert p.read_text(encoding="ascii") == generated[p.name], (
+            f"drivers/eds/{p.name} is stale: run 'python -m sim_target.dcf'")
+
+
+def test_one_dcf_per_node_of_every_shipped_robot():
+    files = _dcf_files()
+    by_robot = {}
+    for name, (robot, eds, node) in files.items():
+        by_robot.setdefault(robot, set()).add(node.node_id)
+        assert eds in EDS_FILES, name
+    assert by_robot == {"lwa3": {*range(1, 8), 16, 32}, "planar3": {1, 2, 3, 16, 32}}
+
+
+@pytest.mark.parametrize("path", SHIPPED_EDS + SHIPPED_DCF, ids=lambda p: p.name)
+def test_lely_dcfchk_accepts_every_shipped_eds_and_dcf(path):
+    """lely-core's ``dcfchk`` (PyPI ``dcf-tools``: console script ``dcfchk`` = ``dcf.cli``),
+    warnings as errors; an EDS is checked as node 1 (it has ``$NODEID`` defaults)."""
+    node = ["-n", "1"] if path.suffix == ".eds" else []
+    r = subprocess.run([sys.executable, "-W", "error", "-m", "dcf.cli", *node, str(path)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stderr == "", f"dcfchk {path.name}: rc {r.returncode}\n{r.stderr}"
+
+
+def test_lely_dcfchk_rejects_a_broken_dcf(tmp_path):
+    """The check above can fail: a default too large for its type, an unknown key."""
+    text = SHIPPED_DCF[0].read_text(encoding="ascii")
+    for bad in (text.replace("[1017]\n", "[1017]\nBogusKey=1\n", 1),
+                re.sub(r"(\[1017\]\n(?:.*\n)*?DefaultValue=)\w+", r"\g<1>0x10000", text, count=1)):
+        assert bad != text
+        p = tmp_path / "bad.dcf"
+        p.write_text(bad, encoding="ascii")
+        r = subprocess.run([sys.executable, "-W", "error", "-m", "dcf.cli", str(p)], capture_output=True, text=True,
+                           timeout=120)
+        assert r.returncode != 0, bad[:200]
+
+
+_TIME = re.compile(r"(0[1-9]|1[0-2]):[0-5][0-9](AM|PM)")
+_DATE = re.compile(r"(0[1-9]|1[0-2])-(0[1-9]|[12][0-9]|3[01])-[0-9]{4}")
+
+
+@pytest.mark.parametrize("path", SHIPPED_EDS + SHIPPED_DCF, ids=lambda p: p.name)
+def test_file_info_and_commissioning_fields_are_cia306(path):
+    """What dcfchk does not check: [FileInfo] names the file, has its creation and
+    modification times (CiA 306 hh:mm(AM|PM), mm-dd-yyyy) and authors; a DCF names its EDS
+    (LastEDS), has [DeviceComissioning] and a ParameterValue in every object entry, an EDS
+    neither."""
+    cfg = _ini(path)
+    fi = cfg["FileInfo"]
+    assert fi["FileName"] == path.name and fi["EDSVersion"] == "4.0"
+    for what in ("Creation", "Modification"):
+        assert _TIME.fullmatch(fi[f"{what}Time"]), (path.name, fi[f"{what}Time"])
+        assert _DATE.fullmatch(fi[f"{what}Date"]), (path.name, fi[f"{what}Date"])
+    assert fi["CreatedBy"] and fi["ModifiedBy"]
+    stamp = {w: datetime.strptime(fi[f"{w}Date"] + fi[f"{w}Time"], "%m-%d-%Y%I:%M%p") for w in ("Creation", "Modification")}
+    assert stamp["Creation"] <= stamp["Modification"], path.name
+    entries = [s for s in cfg.sections() if re.fullmatch(r"[0-9A-F]{4}(sub[0-9A-F]+)?", s)
+               and cfg[s].get("ObjectType", "0x7") == "0x7"]
+    if path.suffix == ".eds":
+        assert "LastEDS" not in fi and not cfg.has_section("DeviceComissioning")
+        assert not [s for s in entries if cfg.has_option(s, "ParameterValue")]
+        return
+    assert fi["LastEDS"] in EDS_FILES
+    dc = cfg["DeviceComissioning"]
+    assert 1 <= int(dc["NodeID"]) <= 127 and dc["NodeName"] and int(dc["Baudrate"]) == 1000
+    assert [s for s in entries if not cfg.has_option(s, "ParameterValue")] == []
+    # the DCF is its EDS's objects, entry by entry (type, access, mapping): a tool matches them
+    eds = _ini(EDS_DIR / fi["LastEDS"])
+    keys = ("ParameterName", "ObjectType", "DataType", "AccessType", "PDOMapping", "SubNumber")
+    assert [s for s in cfg.sections() if re.fullmatch(r"[0-9A-F]{4}(sub[0-9A-F]+)?", s)] == \
+        [s for s in eds.sections() if re.fullmatch(r"[0-9A-F]{4}(sub[0-9A-F]+)?", s)], path.name
+    for s in entries:
+        assert {k: cfg[s].get(k) for k in keys} == {k: eds[s].get(k) for k in keys}, (path.name, s)
+
+
+def test_the_files_are_deterministic():
+    """Regeneration gives the same bytes (no clock in the text): the times are fixed values."""
+    from drivers.protocol.eds import MODIFIED
+    name = "lwa3_joint.eds"
+    assert generate_eds(EDS_FILES[name](), name) == generate_eds(EDS_FILES[name](), name)
+    assert f"ModificationDate={MODIFIED:%m-%d-%Y}" in generate_eds(EDS_FILES[name](), name)
+
+
+def test_each_dcf_carries_its_nodes_own_values():
+    """canopen imports every DCF into the node's values as the node holds them at power-on
+    (ParameterValue; the node id from [DeviceComissioning]); each lwa3 joint's node-specific
+    objects differ from its device type's EDS defaults, which is why the DCFs exist."""
+    eds_defaults = canopen.objectdictionary.import_od(str(EDS_DIR / "lwa3_joint.eds"), 1)
+    differ = set()
+    for name, (robot, eds, node) in _dcf_files().items():
+        theirs = canopen.objectdictionary.import_od(str(EDS_DIR / name))
+        assert theirs.node_id == node.node_id, name
+        for e in node.store.od:
+            obj = theirs[e.index]
+            var = obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[e.subindex]
+            assert var.value == node.store.get(e.index, e.subindex), (name, hex(e.index), e.subindex)
+            if robot == "lwa3" and eds == "lwa3_joint.eds":
+                theirs_default = eds_defaults[e.index]
+                if not isinstance(theirs_default, canopen.objectdictionary.ODVariable):
+                    theirs_default = theirs_default[e.subindex]
+                if var.value != theirs_default.default and e.index not in (0x1400, 0x1401, 0x1800, 0x1801):
+                    differ.add(e.index)
+    assert {0x1008, 0x2000, 0x6076, 0x607D, 0x6091} <= differ, sorted(map(hex, differ))
+
+
+def test_pdo_cob_id_defaults_are_node_relative():
+    """Every PDO's default COB-ID is ``$NODEID``-relative (RPDO2's too, invalid as it powers on)."""
+    for name, builder in EDS_FILES.items():
+        for e in builder():
+            if (0x1400 <= e.index < 0x1600 or 0x1800 <= e.index < 0x1A00) and e.subindex == 1:
+                assert isinstance(e.default, NodeRelative), (name, hex(e.index))
+    s = ObjectStore(joint_dictionary(), 5)
+    assert s.get(0x1401, 1) == 0x8000_0305 and s.get(0x1400, 1) == 0x205
+    assert "DefaultValue=$NODEID+0x80000300" in (EDS_DIR / "lwa3_joint.eds").read_text()
+
+
+PROFILE_OBJECTS = {402: (0x603F, 0x6040, 0x6041, 0x6060, 0x6061, 0x6502)}
+"""the objects a device type's profile (0x1000 low 16 bits) brings that the nodes have"""
+
+
+@pytest.mark.parametrize("name", sorted(EDS_FILES))
+def test_a_device_type_claims_only_a_profile_whose_objects_it_has(name):
+    """0x1000 names a device profile only with that profile's objects (CiA 301: 0 = none);
+    the F/T sensor has only manufacturer objects, so it is device type 0."""
+    od = EDS_FILES[name]()
+    profile = od.entry(0x1000, 0).default & 0xFFFF
+    if profile == 0:
+        assert not [hex(o.index) for o in od.objects if 0x6000 <= o.index < 0xA000], name
+    else:
+        assert profile in PROFILE_OBJECTS, f"{name}: device type claims CiA {profile} without its objects"
+        assert all(od.has_object(i) for i in PROFILE_OBJECTS[profile]), name
+
+
+def _sdo_download(node, nid: int, index: int, sub: int, data: bytes) -> int:
+    """An expedited SDO download to ``node``, frames in and out: the abort code, or 0."""
+    req = bytes([0x23 | ((4 - len(data)) << 2), index & 0xFF, index >> 8, sub]) + data.ljust(4, b"\0")
+    resp = [f for f in node.handle(0x600 + nid, req, 1_000_000) if f.cob_id == 0x580 + nid]
+    assert len(resp) == 1
+    return struct.unpack_from("<I", resp[0].data, 4)[0] if resp[0].data[0] == 0x80 else 0
+
+
+def test_start_up_writes_of_common_masters_are_accepted():
+    """CODESYS, ros2_canopen and others write the interpolation period 0x60C2 and the torque
+    offset 0x60B2 at start-up: accepted (0x60B2 only as 0: the drive adds no offset)."""
+    from drivers.protocol.od import JointParams
+    from sim_target.devices import JointIO, JointNode
+    j = JointNode(3, JointParams(), JointIO(), period_ns=1_000_000, compiled=False)
+    j.power_on(0)
+    assert _sdo_download(j, 3, 0x60C2, 1, b"\x02") == 0 and j.store.get(0x60C2, 1) == 2
+    assert _sdo_download(j, 3, 0x60C2, 2, struct.pack("<b", -3)) == 0 and j.store.get(0x60C2, 2) == -3
+    assert _sdo_download(j, 3, 0x60B2, 0, struct.pack("<h", 0)) == 0
+    assert _sdo_download(j, 3, 0x60B2, 0, struct.pack("<h", 50)) == Abort.VALUE_TOO_HIGH

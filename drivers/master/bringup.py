@@ -25,7 +25,7 @@ from drivers.protocol.codec import DataType, MappingEntry
 from drivers.protocol.constants import COB_NMT, COB_SYNC, MASTER_NODE_ID, NmtCommand, heartbeat_cob, rpdo_cob, tpdo_cob
 from drivers.protocol.ds402 import Command, Ds402State
 from drivers.protocol.od import (
-    DEVICE_TYPE_FT, DEVICE_TYPE_HUB, DEVICE_TYPE_JOINT, FT_TPDO1_MAP, FT_TPDO2_EVERY, FT_TPDO2_MAP,
+    DEVICE_TYPE_FT, DEVICE_TYPE_HUB, DEVICE_TYPE_JOINT, FT_PRODUCT_CODE, FT_TPDO1_MAP, FT_TPDO2_EVERY, FT_TPDO2_MAP,
     HUB_JOINT_IDS_INDEX, HUB_PRODUCT_CODE, JOINT_RPDO1_MAP, JOINT_TPDO1_MAP, JOINT_TPDO2_MAP, MODE_CST,
     PDO_COB_INVALID, PDO_EVENT_TIMER_SUB, SYNC_WATCHDOG_INDEX, hub_tpdo_map,
 )
@@ -209,10 +209,11 @@ class BringUp:
         self._sdo.write_value(nid, 0x6072, 0, U16, 1000)
 
     def _configure_ft(self, nid: int) -> None:
-        dev = self._sdo.read_value(nid, 0x1000)
-        if dev & 0xFFFF != DEVICE_TYPE_FT & 0xFFFF:
-            raise ProtocolError(f"node {nid}: device type 0x{dev:08X} is not the F/T sensor "
-                                f"(expected low 16 bits 0x{DEVICE_TYPE_FT & 0xFFFF:04X})")
+        dev, product = self._sdo.read_value(nid, 0x1000), self._sdo.read_value(nid, 0x1018, 2)
+        if dev != DEVICE_TYPE_FT or product != FT_PRODUCT_CODE:
+            raise ProtocolError(f"node {nid}: device type 0x{dev:08X}, product code 0x{product:08X} is not the F/T "
+                                f"sensor (expected 0x{DEVICE_TYPE_FT:08X}, 0x{FT_PRODUCT_CODE:08X}); wrong "
+                                "robot.ft_node_id?")
         self._map_pdo(nid, 0x1800, 0x1A00, FT_TPDO1_MAP, tpdo_cob(1, nid), 1)
         self._map_pdo(nid, 0x1801, 0x1A01, FT_TPDO2_MAP, tpdo_cob(2, nid), FT_TPDO2_EVERY)
 

@@ -188,6 +188,12 @@ TORQUE_ACTUAL_INDEX = 0x6077
 POSITION_LIMIT_INDEX = 0x607D
 MAX_VELOCITY_INDEX = 0x607F
 GEAR_RATIO_INDEX = 0x6091
+TORQUE_OFFSET_INDEX = 0x60B2
+"""torque offset [per mille of the rated torque]: present for the masters that write 0 at
+start-up; only 0 is accepted (this drive adds no offset to its target torque)"""
+INTERPOLATION_PERIOD_INDEX = 0x60C2
+"""interpolation time period (sub 1 value, sub 2 index: value x 10^index s), written by
+masters at start-up; stored only (the drive acts at each SYNC, whatever it holds)"""
 SUPPORTED_MODES_INDEX = 0x6502
 
 # F/T sensor
@@ -255,8 +261,13 @@ FT_TPDO2_MAP = [MappingEntry(FT_TORQUE_INDEX, i, 16) for i in (1, 2, 3)] + [Mapp
 
 DEVICE_TYPE_JOINT = 0x0002_0192
 """0x1000 of a joint: CiA 402 (0x192 = 402), additional info 0x0002 = servo drive."""
-DEVICE_TYPE_FT = 0x0000_0194
-"""0x1000 of the F/T sensor: CiA 404 measuring device (0x194 = 404)."""
+DEVICE_TYPE_FT = 0x0000_0000
+"""0x1000 of the F/T sensor: no standardised device profile (CiA 301: 0). Its values are
+manufacturer objects (0x2100..0x2103, INT16 counts); it has none of the CiA 404 measuring
+device objects (0x6100.. analogue inputs), so it does not claim CiA 404. The master tells
+it by its product code (0x1018:2, :data:`FT_PRODUCT_CODE`)."""
+FT_PRODUCT_CODE = 0x0000_0010
+"""0x1018:2 of the F/T sensor."""
 VENDOR_ID = 0x0000_0A3B
 """Identity vendor id used by the simulated devices (not a registered vendor id)."""
 QUICK_STOP_STAY = 6
@@ -342,7 +353,8 @@ def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
     objs = [
         *_cia301_objects(DEVICE_TYPE_JOINT, p.device_name, p.product_code),
         _pdo_comm(RPDO_COMM_INDEX, "RPDO1 communication parameter", NodeRelative(RPDO_BASES[0]), 1),
-        _pdo_comm(RPDO_COMM_INDEX + 1, "RPDO2 communication parameter", PDO_COB_INVALID | RPDO_BASES[1], 1),
+        _pdo_comm(RPDO_COMM_INDEX + 1, "RPDO2 communication parameter",
+                  NodeRelative(PDO_COB_INVALID | RPDO_BASES[1]), 1),
         _pdo_map(RPDO_MAP_INDEX, "RPDO1 mapping parameter", JOINT_RPDO1_MAP),
         _pdo_map(RPDO_MAP_INDEX + 1, "RPDO2 mapping parameter", []),
         _pdo_comm(TPDO_COMM_INDEX, "TPDO1 communication parameter", NodeRelative(TPDO_BASES[0]), 1),
@@ -379,6 +391,11 @@ def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
             ("Motor revolutions", U32, RO, p.gear_motor_revs, {}),
             ("Shaft revolutions", U32, RO, p.gear_shaft_revs, {}),
         ]),
+        _var(TORQUE_OFFSET_INDEX, "Torque offset", I16, RW, 0, low=0, high=0, unit="per mille of rated torque"),
+        _record(INTERPOLATION_PERIOD_INDEX, "Interpolation time period", [
+            ("Interpolation time period value", U8, RW, 1, {}),
+            ("Interpolation time index", I8, RW, -3, {"low": -128, "high": 63, "unit": "10^index s"}),
+        ]),
         _var(SUPPORTED_MODES_INDEX, "Supported drive modes", U32, RO, 1 << 9),  # bit 9: cst
     ]
     return ObjectDictionary("joint", tuple(objs))
@@ -388,7 +405,7 @@ def ft_dictionary(device_name: str = "LWA3-sim F/T sensor") -> ObjectDictionary:
     """Object dictionary of the force/torque sensor (node 16)."""
     m = dict(pdo_mappable=True)
     objs = [
-        *_cia301_objects(DEVICE_TYPE_FT, device_name, 0x0000_0010),
+        *_cia301_objects(DEVICE_TYPE_FT, device_name, FT_PRODUCT_CODE),
         _pdo_comm(TPDO_COMM_INDEX, "TPDO1 communication parameter", NodeRelative(TPDO_BASES[0]), 1),
         _pdo_comm(TPDO_COMM_INDEX + 1, "TPDO2 communication parameter", NodeRelative(TPDO_BASES[1]), FT_TPDO2_EVERY),
         _pdo_map(TPDO_MAP_INDEX, "TPDO1 mapping parameter", FT_TPDO1_MAP),
