@@ -16,10 +16,11 @@ from drivers.protocol import pdo
 from drivers.protocol.datatypes import DataType
 from drivers.protocol.ds402 import Ds402State
 from drivers.protocol.frame import Frame
+from drivers.protocol.nmt import NmtState
 from drivers.protocol.od import (
-    CONTROLWORD_INDEX, FT_COUNTER_INDEX, FT_FORCE_INDEX, FT_STATUS_INDEX, FT_TORQUE_INDEX, HUB_POSITION_INDEX,
-    HUB_TORQUE_INDEX, HUB_VELOCITY_INDEX, MAX_TORQUE_INDEX, MODES_OF_OPERATION_INDEX, POSITION_ACTUAL_INDEX,
-    STATUSWORD_INDEX, TARGET_TORQUE_PDO_INDEX, TORQUE_ACTUAL_INDEX, TORQUE_PDO_INDEX, VELOCITY_ACTUAL_INDEX,
+    CONTROLWORD_INDEX, FT_COUNTER_INDEX, FT_FORCE_INDEX, FT_STATUS_INDEX, FT_TORQUE_INDEX, HUB_COUNTER_INDEX,
+    HUB_POSITION_INDEX, HUB_STATUS_INDEX, HUB_TORQUE_INDEX, HUB_VELOCITY_INDEX, MAX_TORQUE_INDEX,
+    MODES_OF_OPERATION_INDEX, POSITION_ACTUAL_INDEX, STATUSWORD_INDEX, TARGET_TORQUE_PDO_INDEX, TORQUE_ACTUAL_INDEX, TORQUE_PDO_INDEX, VELOCITY_ACTUAL_INDEX,
     VELOCITY_PDO_INDEX, ImageObjectStore, JointParams, ObjectStore, ft_dictionary, hub_dictionary, joint_dictionary,
 )
 from drivers.slave.drive import Cia402Drive
@@ -232,6 +233,9 @@ class HubNode(Cia301Node):
         super().__init__(node_id, (ImageObjectStore if compiled else ObjectStore)(od, node_id), realtime=realtime,
                          fd=True, compiled=compiled)
         self.joints = joints
+        self._joint_syncs = [j.sync_count for j in joints]
+        """each joint's SYNC count at the hub's last sample: a joint sampled at this SYNC has
+        counted it (and is operational); one stopped or off the backplane has not"""
 
     def _kernel_ready(self) -> bool:
         return super()._kernel_ready() and self._cyc[nk.C_KIND] == nk.K_HUB
@@ -247,13 +251,23 @@ class HubNode(Cia301Node):
             copies += [(slot[HUB_POSITION_INDEX, k], group_index[j], js[POSITION_ACTUAL_INDEX, 0]),
                        (slot[HUB_VELOCITY_INDEX, k], group_index[j], js[VELOCITY_PDO_INDEX, 0]),
                        (slot[HUB_TORQUE_INDEX, k], group_index[j], js[TORQUE_PDO_INDEX, 0])]
-        return nk.K_HUB, {}, {}, copies
+        # a SYNC the kernel answers, every joint answered before the hub (all operational): all fresh
+        fields = {nk.C_SLOTS + nk.H_STATUS: slot[HUB_STATUS_INDEX, 0],
+                  nk.C_SLOTS + nk.H_COUNTER: slot[HUB_COUNTER_INDEX, 0],
+                  nk.C_SLOTS + nk.H_ALL_FRESH: (1 << len(self.joints)) - 1}
+        return nk.K_HUB, fields, {}, copies
 
     def on_sync(self, now_ns: int) -> list[Frame]:
-        store = self.store
+        store, fresh = self.store, 0
         for k, j in enumerate(self.joints, 1):  # the backplane: the values the joint sampled at this SYNC
             js = j.store
             store.set(HUB_POSITION_INDEX, k, js.get(POSITION_ACTUAL_INDEX))
             store.set(HUB_VELOCITY_INDEX, k, js.get(VELOCITY_PDO_INDEX))
             store.set(HUB_TORQUE_INDEX, k, js.get(TORQUE_PDO_INDEX))
+            count = j.sync_count
+            if j.nmt is NmtState.OPERATIONAL and count != self._joint_syncs[k - 1]:
+                fresh |= 1 << (k - 1)
+            self._joint_syncs[k - 1] = count
+        store.set(HUB_STATUS_INDEX, 0, fresh)
+        store.set(HUB_COUNTER_INDEX, 0, (store.get(HUB_COUNTER_INDEX) + 1) & 0xFF)
         return []

@@ -147,12 +147,13 @@ def send_tpdo(node: can.BusABC, nid: int, q: float, data: bytes | None = None) -
                           data=data if data is not None else c.encode_joint_tpdo1(q, 0.0, 0.0, 0.01)))
 
 
-def send_hub_tpdo(node: can.BusABC, qs, hub_id: int = 32, scales=None) -> None:
+def send_hub_tpdo(node: can.BusABC, qs, hub_id: int = 32, scales=None, status: int | None = None) -> None:
     """The CAN FD arm hub's TPDO (its TPDO1, 0x180 + ``hub_id``) with the joints at
-    positions ``qs`` [rad] (velocity and torque 0), as an FD frame with bit-rate switch."""
+    positions ``qs`` [rad] (velocity and torque 0) and joint sample status ``status``
+    (default: every joint fresh), as an FD frame with bit-rate switch."""
     scales = scales if scales is not None else [0.01] * len(qs)
     node.send(can.Message(arbitration_id=0x180 + hub_id, is_extended_id=False, is_fd=True, bitrate_switch=True,
-                          data=c.encode_fd_arm_tpdo(qs, [0.0] * len(qs), [0.0] * len(qs), scales)))
+                          data=c.encode_fd_arm_tpdo(qs, [0.0] * len(qs), [0.0] * len(qs), scales, status=status)))
 
 
 def map_in_spawned_workers(fn: Callable, jobs: list, workers: int = 2) -> list:

@@ -193,12 +193,13 @@ def test_fd_arm_budget_lwa3_at_1khz_with_the_arm_hub_is_within_50_percent():
 
 
 def test_fd_arm_budget_planar3_with_the_hub_and_both_arms_without_it():
-    """planar3: the hub's frame is 3 x 8 = 24 bytes exactly (CRC-21: 24 > 16), 26.8% at 1 kHz.
-    bus.fd_arm_tpdo: false, one 8-byte TPDO1 per joint: the lwa3 61.5%, planar3 34.8%."""
-    assert fd_frame_bits(24) == (34, 1 + 4 + 192 + 4 + 21 + 7 + (17 + 5 + 192 - 1) // 4 - 4) == (34, 278)
+    """planar3: the hub's frame is 3 x 8 + 2 (status, counter) = 26 bytes, padded to 32
+    (CRC-21: 32 > 16), 28.4% at 1 kHz. bus.fd_arm_tpdo: false, one 8-byte TPDO1 per joint:
+    the lwa3 61.5%, planar3 34.8%."""
+    assert fd_frame_bits(32) == (34, 1 + 4 + 256 + 4 + 21 + 7 + (17 + 5 + 256 - 1) // 4 - 4) == (34, 358)
     b = arm_cycle_budget(3, 1_000_000, fd=True)
-    assert [f.n_bytes for f in b.frames] == [1, 24, 12, 8, 8]
-    assert b.bits_worst == pytest.approx(42.6 + 89.6 + 64.6 + 56.6 + 56.6 / 4) == pytest.approx(267.55)
+    assert [f.n_bytes for f in b.frames] == [1, 32, 12, 8, 8]
+    assert b.bits_worst == pytest.approx(42.6 + 105.6 + 64.6 + 56.6 + 56.6 / 4) == pytest.approx(283.55)
     off7 = arm_cycle_budget(7, 1_000_000, fd=True, fd_arm_tpdo=False)
     assert [f.n_bytes for f in off7.frames] == [1] + [8] * 7 + [32, 8, 8]
     assert off7.bits_worst == pytest.approx(42.6 + 7 * 56.6 + 105.6 + 56.6 + 56.6 / 4)  # 615.15

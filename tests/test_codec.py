@@ -271,13 +271,20 @@ def test_fd_arm_rpdo_golden_bytes():
 
 def test_fd_arm_tpdo_golden_bytes():
     """The arm hub's TPDO: per joint the joint TPDO1's 8 bytes (position INT32 @ 1 urad,
-    velocity INT16 @ 1 mrad/s, torque INT16 at its scale), little-endian, in joint order;
-    3 joints fill a 24-byte FD frame exactly, 7 joints (56 bytes) pad to 64."""
+    velocity INT16 @ 1 mrad/s, torque INT16 at its scale), little-endian, in joint order,
+    then the joint sample status and the sample counter (a byte each); 3 joints (26 bytes)
+    pad to a 32-byte FD frame, 7 joints (58 bytes) to 64."""
     scales = [0.01, 0.01, 0.05]
     data = c.encode_fd_arm_tpdo([0.5, -1.0, 1e-6], [-1.25, 0.001, 32.767], [3.21, -0.5, 1.0], scales)
     assert data == bytes.fromhex("20a10700" "1efb" "4101"  # 500000 urad, -1250 mrad/s, 321 counts
                                  "c0bdf0ff" "0100" "ceff"  # -1000000 urad, 1 mrad/s, -50 counts
-                                 "01000000" "ff7f" "1400")  # 1 urad, 32767 mrad/s, 20 counts at 0.05
+                                 "01000000" "ff7f" "1400"  # 1 urad, 32767 mrad/s, 20 counts at 0.05
+                                 "07" "00" + "00" * 6)  # every joint fresh, counter 0, padding
+    assert c.fd_arm_tpdo_status(data, 3) == (0b111, 0)
+    stale = c.encode_fd_arm_tpdo([0.5, -1.0, 1e-6], [-1.25, 0.001, 32.767], [3.21, -0.5, 1.0], scales, status=0b101,
+                                 counter=200)
+    assert stale[:24] == data[:24] and stale[24:] == bytes([0b101, 200]) + bytes(6)
+    assert c.fd_arm_tpdo_status(stale, 3) == (0b101, 200)
     fb = c.decode_fd_arm_tpdo(data, scales)
     assert [f.position for f in fb] == pytest.approx([0.5, -1.0, 1e-6])
     assert [f.velocity for f in fb] == pytest.approx([-1.25, 0.001, 32.767])
@@ -287,11 +294,11 @@ def test_fd_arm_tpdo_golden_bytes():
     seven = c.encode_fd_arm_tpdo([0.001 * k for k in range(1, 8)], [0.0] * 7, [0.01 * k for k in range(1, 8)],
                                  [0.01] * 7)
     assert seven == b"".join((1000 * k).to_bytes(4, "little") + b"\x00\x00" + k.to_bytes(2, "little")
-                             for k in range(1, 8)) + b"\x00" * 8
+                             for k in range(1, 8)) + b"\x7f\x00" + b"\x00" * 6
     q, dq, tau = c.decode_fd_arm_tpdo_values(seven, [0.01] * 7)
     assert q == pytest.approx([0.001 * k for k in range(1, 8)]) and dq == [0.0] * 7
     assert tau == pytest.approx([0.01 * k for k in range(1, 8)])
-    assert c.fd_arm_tpdo_length(7) == 64 and c.fd_arm_tpdo_length(3) == 24 and c.fd_arm_tpdo_length(8) == 64
+    assert c.fd_arm_tpdo_length(7) == 64 and c.fd_arm_tpdo_length(3) == 32 and c.fd_arm_tpdo_length(2) == 20
 
 
 def test_fd_arm_tpdo_refuses_what_does_not_fit():
@@ -301,8 +308,10 @@ def test_fd_arm_tpdo_refuses_what_does_not_fit():
         c.encode_fd_arm_tpdo([float("nan")], [0.0], [0.0], [0.01])
     with pytest.raises(ProtocolError, match="one velocity, torque and torque scale per position"):
         c.encode_fd_arm_tpdo([0.0, 0.0], [0.0], [0.0, 0.0], [0.01, 0.01])
-    with pytest.raises(ProtocolError, match="1..8 joints"):
-        c.encode_fd_arm_tpdo([0.0] * 9, [0.0] * 9, [0.0] * 9, [0.01] * 9)
+    with pytest.raises(ProtocolError, match="1..7 joints"):
+        c.encode_fd_arm_tpdo([0.0] * 8, [0.0] * 8, [0.0] * 8, [0.01] * 8)
+    with pytest.raises(ProtocolError, match="status 0..0x3 and counter 0..255 expected, got 0x4 and 0"):
+        c.encode_fd_arm_tpdo([0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.01, 0.01], status=0b100)
     with pytest.raises(ProtocolError, match="CAN FD arm TPDO of 7 joints: expected 64 data bytes, got 56"):
         c.decode_fd_arm_tpdo_values(b"\x00" * 56, [0.01] * 7)
 

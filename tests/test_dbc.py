@@ -61,10 +61,12 @@ def test_cantools_loads_the_shipped_file_into_the_same_messages(robot):
         assert arm.length == c.fd_arm_rpdo_length(len(joints)) and len(arm.signals) == 2 * len(joints)
         hub = db.get_message_by_frame_id(0x1A0)  # the hub's TPDO1, 0x180 + 32
         assert hub.name == "Hub32_ArmTpdoFD" and hub.senders == ["Hub32"]
-        assert hub.length == c.fd_arm_tpdo_length(len(joints)) == {3: 24, 7: 64}[len(joints)]
+        assert hub.length == c.fd_arm_tpdo_length(len(joints)) == {3: 32, 7: 64}[len(joints)]
         assert [s.name for s in hub.signals] == [f"{w}{n.name}" for n in joints for w in ("Position", "Velocity",
-                                                                                            "Torque")]
-        assert [s.start for s in hub.signals] == [64 * k + o for k in range(len(joints)) for o in (0, 32, 48)]
+                                                                                            "Torque")] + [
+            "SampleStatusHub32", "SampleCounterHub32"]
+        assert [s.start for s in hub.signals] == [64 * k + o for k in range(len(joints)) for o in (0, 32, 48)] + [
+            64 * len(joints), 64 * len(joints) + 8]
         assert [hub.get_signal_by_name(f"Torque{n.name}").scale for n in joints] == [
             n.od.entry(0x2000, 0).default / 1e6 for n in joints]
     else:
@@ -144,7 +146,9 @@ def test_cantools_decodes_the_codecs_frames_within_quantization(robot):
         for _ in range(50):
             q, dq = rng.uniform(-3, 3, len(joints)), rng.uniform(-2, 2, len(joints))
             tau = rng.uniform(-300, 300, len(joints)) * np.array(scales)
-            got = db.decode_message(0x1A0, c.encode_fd_arm_tpdo(q, dq, tau, scales))
+            status, counter = int(rng.integers(0, 1 << len(joints))), int(rng.integers(0, 256))
+            got = db.decode_message(0x1A0, c.encode_fd_arm_tpdo(q, dq, tau, scales, status=status, counter=counter))
+            assert got["SampleStatusHub32"] == status and got["SampleCounterHub32"] == counter
             for k, n in enumerate(joints):
                 assert abs(got[f"Position{n.name}"] - q[k]) <= c.POSITION_SCALE / 2 + 1e-12
                 assert abs(got[f"Velocity{n.name}"] - dq[k]) <= c.VELOCITY_SCALE / 2 + 1e-12

@@ -214,6 +214,39 @@ def test_a_missing_hub_frame_is_the_stale_rule_of_the_hub_named_with_its_joints(
     assert ei.value.node_ids == (32,)
 
 
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_joint_not_fresh_behind_the_hub_is_stale_and_named_within_the_stale_time(compiled):
+    """The hub's TPDO keeps coming, but its joint sample status (0x2204) says joint 2's slot
+    is not fresh (the joint stopped on the backplane): joint 2 is stale (its last values
+    used, counted), and its third such cycle stops the run naming node 2 within the 15 ms
+    stale-TPDO time, not after its 250 ms heartbeat; both paths alike."""
+    from helpers import send_hub_tpdo
+    drv, master, node = driver_pair(rx_deadline_ns=3_000_000, fd=True, fd_hub_id=32, compiled=compiled)
+    try:
+        drv.clock.next_cycle()
+        drv.sync()
+        send_hub_tpdo(node, [0.1, 0.2])
+        assert drv.collect().missing == ()
+        for k in range(2):
+            drv.clock.next_cycle()
+            drv.sync()
+            send_hub_tpdo(node, [0.3, 0.2], status=0b01)
+            st = drv.collect()
+            assert st.missing == (2,) and st.q == pytest.approx([0.3, 0.2], abs=1e-6)
+            assert drv.stats.stale_uses == k + 1
+        drv.clock.next_cycle()
+        drv.sync()
+        send_hub_tpdo(node, [0.3, 0.2], status=0b01)
+        with pytest.raises(NodeTimeout, match=r"node 2 missed its TPDO for 3 consecutive cycles, missing for 2\d\.\d ms "
+                           r".*; joint 2 behind the CAN FD arm hub \(node 32\): its TPDO came without their sample "
+                           r"status bit \(0x2204\), their values not fresh$") as ei:
+            drv.collect()
+        assert ei.value.node_ids == (2,)
+    finally:
+        master.shutdown()
+        node.shutdown()
+
+
 def test_a_silent_node_is_named_by_collect_the_step_that_finds_it_never_by_send_torques():
     """The heartbeat consumer is the last step of ``collect`` (the node monitor's cycle
     step): a node silent for longer than the consumer time (250 ms, 25 periods here) is a

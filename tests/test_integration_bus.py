@@ -172,9 +172,10 @@ def test_fd_arm_rpdo_configured_over_sdo_carries_every_joint_in_one_fd_frame(rig
 def test_fd_arm_hub_configured_over_sdo_sends_every_joints_feedback_in_one_frame(rig):
     """CAN FD profile with the arm hub (bus.fd_arm_tpdo, on by default): at bring-up, over
     SDO, every joint's TPDO1 is switched off (the CiA 301 valid bit) and the hub's TPDO1 is
-    mapped (3 entries per joint); then each SYNC brings one hub frame (64 bytes for the
-    lwa3, 24 for planar3) instead of the joints' TPDO1s, carrying every joint's q, dq and
-    tau as sampled at that SYNC, and the joints' statusword TPDO2 as before."""
+    mapped (3 entries per joint, then its joint sample status and sample counter); then each
+    SYNC brings one hub frame (64 bytes for the lwa3, 32 for planar3) instead of the joints'
+    TPDO1s, carrying every joint's q, dq and tau as sampled at that SYNC, and the joints'
+    statusword TPDO2 as before."""
     from drivers.protocol import codec as c
     drv, arm, runner = rig
     n = len(drv.joint_ids)
@@ -187,7 +188,8 @@ def test_fd_arm_hub_configured_over_sdo_sends_every_joints_feedback_in_one_frame
     hub = arm.hub.store
     assert hub.get(0x1800, 1) == 0x1A0 and hub.get(0x1800, 2) == 1
     assert [hub.get(0x1A00, s) for s in range(1, hub.get(0x1A00, 0) + 1)] == [
-        idx << 16 | k << 8 | bits for k in range(1, n + 1) for idx, bits in ((0x2200, 32), (0x2201, 16), (0x2202, 16))]
+        idx << 16 | k << 8 | bits for k in range(1, n + 1) for idx, bits in ((0x2200, 32), (0x2201, 16), (0x2202, 16))
+    ] + [0x2204_0008, 0x2205_0008]
     assert hub.get(0x1017) == drv.heartbeat_ms and hub.get(0x1016, 1) >> 16 == 0x7F
     assert arm.hub.nmt.name == "OPERATIONAL"
     received = []
@@ -211,7 +213,8 @@ def test_fd_arm_hub_configured_over_sdo_sends_every_joints_feedback_in_one_frame
     assert np.abs(states[-1].q - states[0].q).max() > 1e-4  # it moved
     hub_frames = [x for x in received if x[0] == 0x1A0]
     assert len(hub_frames) == 40 and set(hub_frames) == {(0x1A0, c.fd_arm_tpdo_length(n))} == {
-        (0x1A0, {3: 24, 7: 64}[n])}
+        (0x1A0, {3: 32, 7: 64}[n])}
+    assert hub.get(0x2204) == (1 << n) - 1  # every joint fresh at every SYNC
     assert not any(0x181 <= cob <= 0x180 + n for cob, _ in received)
     assert drv.stats.counters["unexpected_tpdo1"] == 0 and drv.stats.malformed == 0
     assert runner.profile_refused == 0
@@ -249,6 +252,29 @@ def test_a_lost_arm_hub_is_named_with_the_joints_it_carries(rig):
     assert ei.value.node_ids == (32,)
     assert drv.shutdown(sdo_timeout_s=0.5) == []  # the joints are still heard: their stop is confirmed
     assert all(j.state is Ds402State.SWITCH_ON_DISABLED for j in arm.joints)
+
+
+@pytest.mark.parametrize("rig", [{"overrides": ["bus.fd=true"]}], indirect=True)
+def test_a_joint_stopped_behind_the_hub_is_found_by_the_hubs_sample_status_not_its_heartbeat(rig):
+    """Joint 2 NMT-stopped after bring-up (lock-step): the hub still sends every joint's
+    slot, joint 2's with the values it sampled last, but its sample status 0x2204 clears
+    joint 2's bit, so the cycle that follows names node 2 at once (not the 250 ms heartbeat
+    consumer, not the 1 s watchdog); the hub's sample counter counts its SYNCs."""
+    drv, arm, _ = rig
+    drv.bring_up()
+    drv.sync()
+    drv.collect()
+    counter = arm.hub.store.get(0x2205)
+    assert arm.hub.store.get(0x2204) == 0x7F and counter > 0
+    drv.link.send_raw(0x000, bytes([0x02, 2]))  # NMT stop, node 2
+    drv.sync()
+    t0 = time.monotonic()
+    with pytest.raises(NodeTimeout, match=r"node 2 .*; joint 2 behind the CAN FD arm hub \(node 32\): its TPDO came "
+                       r"without their sample status bit \(0x2204\), their values not fresh$") as ei:
+        drv.collect()
+    assert time.monotonic() - t0 < 0.25 and ei.value.node_ids == (2,)
+    assert arm.joints[1].nmt.name == "STOPPED" and arm.hub.store.get(0x2204) == 0x7F & ~0b10
+    assert arm.hub.store.get(0x2205) == (counter + 1) & 0xFF
 
 
 @pytest.mark.parametrize("rig", [{"overrides": ["bus.fd=true"], "scenario": "planar-ideal"}], indirect=True)

@@ -137,8 +137,9 @@ def test_mapping_checks():
 
 
 def test_the_fd_arm_hubs_default_mapping_is_the_codecs_arm_tpdo():
-    """The CAN FD arm hub's TPDO1 mapping (3 entries per joint, 64 allowed by CiA 1301) packs
-    its arrays into the codec's arm TPDO, which is the joints' TPDO1s one after the other."""
+    """The CAN FD arm hub's TPDO1 mapping (3 entries per joint, 64 allowed by CiA 1301, then
+    its joint sample status and sample counter) packs its arrays into the codec's arm TPDO,
+    which is the joints' TPDO1s one after the other, then the status and counter bytes."""
     from drivers.protocol.od import HUB_MAX_MAPPED, hub_dictionary, hub_tpdo_map
     od = hub_dictionary((4, 5, 6))
     s = ObjectStore(od, 32)
@@ -148,14 +149,16 @@ def test_the_fd_arm_hubs_default_mapping_is_the_codecs_arm_tpdo():
     assert [s.get(0x2203, k) for k in (1, 2, 3)] == [4, 5, 6]  # which joint each slot holds
     counts = [(500_000, -1250, 321), (-7, 3, -32768), (2_000_000_000, 32767, 0)]
     layout = c.PdoLayout([s.check_mappable(m, rpdo=False) for m in hub_tpdo_map(3)])
-    raw = layout.pack([v for joint in counts for v in joint])
+    raw = layout.pack([v for joint in counts for v in joint] + [0b110, 17])  # then status and counter
     scales = (0.01, 0.05, 0.002)
     assert raw == b"".join(c.encode_joint_tpdo1(p * c.POSITION_SCALE, v * c.VELOCITY_SCALE, t * sc, sc)
-                           for (p, v, t), sc in zip(counts, scales))
+                           for (p, v, t), sc in zip(counts, scales)) + bytes([0b110, 17])
     assert c.fd_padded(raw) == c.encode_fd_arm_tpdo([p * 1e-6 for p, _, _ in counts], [v * 1e-3 for _, v, _ in counts],
-                                                    [t * sc for (_, _, t), sc in zip(counts, scales)], scales)
-    with pytest.raises(ValueError, match="1..8 joints"):
-        hub_dictionary(range(1, 10))
+                                                    [t * sc for (_, _, t), sc in zip(counts, scales)], scales,
+                                                    status=0b110, counter=17)
+    assert hub_tpdo_map(3)[-2:] == [MappingEntry(0x2204, 0, 8), MappingEntry(0x2205, 0, 8)]
+    with pytest.raises(ValueError, match="1..7 joints"):
+        hub_dictionary(range(1, 9))
 
 
 # --------------------------------------------------------------------------- DCFs, dcfchk, CiA 306 fields
@@ -180,7 +183,7 @@ def test_every_shipped_eds_is_one_of_ours_and_the_planar_hub_has_one():
     assert sorted(p.name for p in SHIPPED_EDS) == sorted(EDS_FILES)
     od = EDS_FILES["planar3_fd_hub.eds"]()
     assert [od.entry(0x2203, k).default for k in (1, 2, 3)] == [1, 2, 3]
-    assert od.entry(0x2203, 0).default == 3 and od.entry(0x1A00, 0).default == 9
+    assert od.entry(0x2203, 0).default == 3 and od.entry(0x1A00, 0).default == 3 * 3 + 2  # + status, counter
 
 
 def test_shipped_dcfs_are_generated_from_each_nodes_dictionary():

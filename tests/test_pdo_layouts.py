@@ -27,7 +27,7 @@ def test_a_mapping_entry_whose_length_is_not_its_types_or_whose_object_is_missin
 
 def test_the_layouts_follow_the_dictionarys_types_and_offsets():
     assert pdo.JOINT_TPDO1.struct.format == "<ihh" and pdo.JOINT_TPDO1.offsets == (0, 4, 6)
-    assert pdo.arm_tpdo_layout(3).struct.format == "<" + "ihh" * 3
+    assert pdo.arm_tpdo_layout(3).struct.format == "<" + "ihh" * 3 + "BB"  # the joints, then status and counter
     assert pdo.FT_TPDO1.size == pdo.FT_TPDO2.size == 8 and pdo.JOINT_RPDO1.offsets == (0, 2)
 
 

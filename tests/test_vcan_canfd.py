@@ -101,12 +101,12 @@ def test_daemon_and_sim_target_on_fd_vcan0_until_sigterm(tmp_path, python_exe, f
     meta = log.metadata
     assert meta["config"]["bus.fd"] == "True" and meta["bus_load"]["data_bitrate_bps"] == "5000000"
     assert int(meta["bus_load"]["cycles"]) > 100
-    # lock-step: the load per simulated second; the FD model's 26.8% (with the arm hub) plus the
+    # lock-step: the load per simulated second; the FD model's 28.4% (with the arm hub) plus the
     # heartbeats (1-byte FD frames), which come every 100 ms of *wall* time: as many as the
     # guest's speed made, counted in the logged frames of the cyclic phase
     assert meta["config"]["bus.fd_arm_tpdo"] == "True"
     scen = load_scenario("planar-ideal", ["bus.fd=true", "run.rate_hz=1000"])
     model = bus_cycle_budget(scen.bus, 3, scen.run.period_ns).load_worst
     hb, hb_load = fd_heartbeat_load(log, float(meta["bus_load"]["duration_s"]))
-    assert 0.2675 <= model <= 0.2685 and hb > 0
+    assert 0.2830 <= model <= 0.2840 and hb > 0
     assert float(meta["bus_load"]["load_worst"]) == pytest.approx(model + hb_load, abs=0.002), (meta["bus_load"], hb)

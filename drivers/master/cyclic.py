@@ -86,7 +86,8 @@ class CyclicExchange:
         n_nodes = len(link.node_ids)
         self._stale = [0] * n_nodes
         """consecutive cycles each node's TPDO1 was missing (in the order of ``node_ids``: the
-        joints, the F/T sensor, the CAN FD arm hub; a joint's stays 0 with the hub)"""
+        joints, the F/T sensor, the CAN FD arm hub; with the hub, a joint's counts the cycles
+        whose hub TPDO came without that joint's sample status bit, its values not fresh)"""
         self._missing_ns = [0] * n_nodes
         """how long each node's current run of missing TPDOs has lasted up to this cycle's
         SYNC [ns, driver clock]: from the first SYNC it left unanswered, at most one period
@@ -370,6 +371,8 @@ class CyclicExchange:
         q, limit = self._q, self.jump_limit
         if any(abs(qn - q[i]) > limit[i] for i, qn in enumerate(qs)):
             self._anomaly(cob, "implausible_jump")
+        fresh = c.fd_arm_tpdo_status(data, self._n)[0]
+        self._seen.update(j for j in range(self._n) if fresh >> j & 1)  # joint j's slot: its values fresh
         q[:] = qs
         self._dq[:] = dqs
         self._tau[:] = taus
@@ -474,6 +477,8 @@ class CyclicExchange:
             if self._fill:  # compiled: the kept TPDOs decoded, whatever ended the wait
                 self._decode_pending()
         self._stats.cycles += 1
+        if link.hub_id is not None and self._hub_slot not in need:
+            need |= self._not_fresh_behind_hub()
         missing: tuple[int, ...] = ()
         if need:
             missing = self._missed(need)
@@ -483,6 +488,24 @@ class CyclicExchange:
         st = self._state.copy()  # one array a cycle: the state's fields are views of it
         q, dq, tau, force, torque = self._state_fields
         return ArmState(self._cycle, st[q], st[dq], st[tau], st[force], st[torque], tuple(self._sw), last - t0, missing)
+
+    def _not_fresh_behind_hub(self) -> set[int]:
+        """The joints (indices) whose values the CAN FD arm hub's TPDO of this cycle did not
+        mark fresh (its joint sample status 0x2204): stale, as a joint TPDO1 that did not come."""
+        if self.compiled:
+            seen, epoch = self._seen_epoch, self._epoch
+            return {j for j in range(self._n) if seen[j] != epoch}
+        return {j for j in range(self._n) if j not in self._seen}
+
+    def _behind_hub_note(self, nodes) -> str:
+        """What a NodeTimeout adds when it names joints behind the CAN FD arm hub."""
+        link = self._link
+        behind = [nid for nid in nodes if nid in link.joint_ids] if link.hub_id is not None else []
+        if not behind:
+            return ""
+        return (f"; joint{'s' if len(behind) > 1 else ''} {', '.join(map(str, behind))} behind the CAN FD arm hub "
+                f"(node {link.hub_id}): its TPDO came without their sample status bit (0x2204), their values "
+                "not fresh")
 
     def _missed(self, need: set[int]) -> tuple[int, ...]:
         """Account for the TPDOs (slots) that did not arrive this cycle; raise when that is fatal."""
@@ -497,7 +520,8 @@ class CyclicExchange:
             what = "lock-step watchdog" if link.lockstep else "start-up watchdog of the first cycle"
             raise NodeTimeout(
                 f"cycle {self._cycle}: no TPDO from node{'s' if len(missing) > 1 else ''} "
-                f"{', '.join(map(str, missing))} within the {self.watchdog_s:g} s {what}{link.hub_note(missing)}",
+                f"{', '.join(map(str, missing))} within the {self.watchdog_s:g} s {what}{link.hub_note(missing)}"
+                f"{self._behind_hub_note(missing)}",
                 link.lose(missing))
         now = link.clock()
         over = []
@@ -523,7 +547,7 @@ class CyclicExchange:
                 f"missing for {(self._missing_ns[i] + now - self._t_sync) / 1e6:.1f} ms of cycles since the first "
                 f"unanswered SYNC (stale-TPDO time "
                 f"{self.max_stale_ns / 1e6:g} ms; receive deadline {self.rx_deadline_ns / 1e6:.2f} ms after SYNC)"
-                f"{link.hub_note(nodes)}", link.lose(nodes))
+                f"{link.hub_note(nodes)}{self._behind_hub_note(nodes)}", link.lose(nodes))
         return missing
 
     def send_torques(self, tau: Sequence[float], controlword: int = ENABLE_OPERATION) -> None:

@@ -30,8 +30,8 @@ from drivers.protocol.pdo import (
     decode_ft_tpdo2, decode_joint_rpdo1, decode_joint_tpdo1, decode_joint_tpdo1_values, decode_joint_tpdo2,
     decode_packed_torques, encode_fd_arm_rpdo, encode_fd_arm_tpdo, encode_ft_tpdo1, encode_ft_tpdo2,
     encode_joint_rpdo1, encode_joint_tpdo1, encode_joint_tpdo2, encode_packed_torques, fd_arm_rpdo_length,
-    fd_arm_tpdo_length, joint_sample_counts, pack_pdo, position_from_counts, saturated_counts, torque_from_counts,
-    unpack_pdo, velocity_from_counts,
+    fd_arm_tpdo_length, fd_arm_tpdo_status, joint_sample_counts, pack_pdo, position_from_counts, saturated_counts,
+    torque_from_counts, unpack_pdo, velocity_from_counts,
 )
 from drivers.protocol.sdo import (
     ClientCommand, SdoAbortMessage, SdoDownloadResponse, SdoDownloadSegment, SdoDownloadSegmentResponse,
@@ -51,7 +51,7 @@ __all__ = [
     "decode_fd_arm_tpdo_values", "decode_ft_tpdo1", "decode_ft_tpdo2", "decode_joint_rpdo1", "decode_joint_tpdo1",
     "decode_joint_tpdo1_values", "decode_joint_tpdo2", "decode_packed_torques", "encode_fd_arm_rpdo",
     "encode_fd_arm_tpdo", "encode_ft_tpdo1", "encode_ft_tpdo2", "encode_joint_rpdo1", "encode_joint_tpdo1",
-    "encode_joint_tpdo2", "encode_packed_torques", "fd_arm_rpdo_length", "fd_arm_tpdo_length",
+    "encode_joint_tpdo2", "encode_packed_torques", "fd_arm_rpdo_length", "fd_arm_tpdo_length", "fd_arm_tpdo_status",
     "joint_sample_counts", "pack_pdo", "position_from_counts", "saturated_counts", "torque_from_counts",
     "unpack_pdo", "velocity_from_counts", "ClientCommand", "SdoAbortMessage", "SdoDownloadResponse",
     "SdoDownloadSegment", "SdoDownloadSegmentResponse", "SdoInitiateDownload", "SdoInitiateUpload", "SdoMessage",

@@ -38,8 +38,8 @@ from drivers.protocol.constants import (
     heartbeat_cob, rpdo_cob, tpdo_cob,
 )
 from drivers.protocol.od import (
-    CONTROLWORD_INDEX, DUMMY_TYPES, HUB_JOINT_IDS_INDEX, MODE_CST, MODES_DISPLAY_INDEX, MODES_OF_OPERATION_INDEX,
-    PDO_COB_INVALID, POSITION_ACTUAL_INDEX, RATED_TORQUE_INDEX, RPDO_COMM_INDEX, RPDO_MAP_INDEX,
+    CONTROLWORD_INDEX, DUMMY_TYPES, HUB_COUNTER_INDEX, HUB_JOINT_IDS_INDEX, HUB_STATUS_INDEX, MODE_CST,
+    MODES_DISPLAY_INDEX, MODES_OF_OPERATION_INDEX, PDO_COB_INVALID, POSITION_ACTUAL_INDEX, RATED_TORQUE_INDEX, RPDO_COMM_INDEX, RPDO_MAP_INDEX,
     TARGET_TORQUE_PDO_INDEX, TORQUE_PDO_INDEX, TORQUE_SCALE_INDEX, TPDO_COMM_INDEX, TPDO_MAP_INDEX,
     VELOCITY_PDO_INDEX, Entry, MappingEntry, ObjectDictionary,
 )
@@ -262,12 +262,19 @@ def fd_arm_tpdo_message(nodes: Sequence[BusNode]) -> Message | None:
             e = j.od.entry(index, 0)
             sigs.append(_signal(f"{what}{j.name}", 8 * tpdo1.size * k + start, e, j.od, [MASTER],
                                 comment=f"0x{index:04X} {e.name} of node {nid}, as its TPDO1 carries it"))
+    at = 8 * pdo.FD_ARM_TPDO_STATUS_AT * len(carried)
+    for k, (index, what, comment) in enumerate((
+            (HUB_STATUS_INDEX, "SampleStatus", "bit k: joint k + 1 sampled at this SYNC (its values fresh)"),
+            (HUB_COUNTER_INDEX, "SampleCounter", "+1 at every SYNC the hub samples, wraps at 256"))):
+        e = hub.od.entry(index, 0)
+        sigs.append(_signal(f"{what}{hub.name}", at + 8 * k, e, hub.od, [MASTER],
+                            comment=f"0x{index:04X} {e.name} of the arm hub: {comment}"))
     cob = hub.od.entry(TPDO_COMM_INDEX, 1).default_for(hub.node_id)
     return Message(cob & 0x7FF, f"{hub.name}_ArmTpdoFD", pdo.fd_arm_tpdo_length(len(carried)), sigs,
                    senders=[hub.name], is_fd=True,
                    comment=f"CAN FD arm TPDO (bus.fd_arm_tpdo): TPDO1 of the arm hub, node {hub.node_id}, every "
-                           "joint's position, velocity and torque, transmission type 1; the joints' own TPDO1 "
-                           "are switched off at bring-up")
+                           "joint's position, velocity and torque, then its joint sample status and sample "
+                           "counter, transmission type 1; the joints' own TPDO1 are switched off at bring-up")
 
 
 _BUS_TYPE = DbcAttributeDefinition("BusType", default_value="", kind=None, type_name="STRING")

@@ -67,6 +67,8 @@ FORCE_AT = pdo.FT_TPDO1.offsets[:3]
 """Fx, Fy, Fz offsets in the F/T TPDO1 [bytes]"""
 FT_TORQUE_AT = pdo.FT_TPDO2.offsets[:3]
 """Tx, Ty, Tz offsets in the F/T TPDO2 [bytes]"""
+HUB_STATUS_AT = pdo.FD_ARM_TPDO_STATUS_AT
+"""per joint of the arm hub's TPDO: its joint sample status byte is at ``HUB_STATUS_AT * n`` [bytes]"""
 STATUSWORD_AT = pdo.JOINT_TPDO2.offsets[0]
 """the statusword's offset in the joint TPDO2 [bytes]"""
 CONTROLWORD_AT, TARGET_AT = pdo.JOINT_RPDO1.offsets
@@ -143,6 +145,8 @@ def decode_tpdos(raw, fill, epoch, params, state, seen, statuswords, flags):
     :data:`DUPLICATE` if its slot was seen in this ``epoch`` already (``seen`` holds each
     awaited slot's last epoch), :data:`JUMP` if a position moved more than its joint's
     limit from the value before (the hub: once per frame); the value is used either way.
+    The hub's TPDO also marks each joint its sample status calls fresh as seen (joint
+    ``j``'s slot ``j``, which no joint TPDO1 uses with the hub): the master's stale rule.
     The F/T TPDOs set force or torque; a joint TPDO2 its statusword (flagged
     :data:`STATUSWORD`). Writes each event's flags to ``flags``; returns them OR-ed."""
     n = statuswords.shape[0]
@@ -168,6 +172,11 @@ def decode_tpdos(raw, fill, epoch, params, state, seen, statuswords, flags):
                 state[2 * n + j] = _i16(raw, b + TAU_AT) * params[j]
             if jumped:
                 f |= JUMP
+            if slot == n + 2:  # the hub's joint sample status: a fresh joint's slot is seen
+                status = np.int64(raw[d + HUB_STATUS_AT * n])
+                for j in range(n):
+                    if status >> j & 1:
+                        seen[j] = epoch
         elif slot == n:
             for k in range(3):
                 state[3 * n + k] = _i16(raw, d + FORCE_AT[k]) * force_scale
@@ -220,18 +229,18 @@ def entry_point(kernel):
 
 # --------------------------------------------------------------------------- the cache holds this layout
 
-def _decoded(frames) -> tuple[list[float], list[int]]:
-    """State and statuswords :func:`decode_tpdos` makes of ``frames`` ((slot, data), two
-    joints, every scale 1: the counts)."""
+def _decoded(frames) -> tuple[list[float], list[int], list[int]]:
+    """State, statuswords and the seen epochs :func:`decode_tpdos` makes of ``frames``
+    ((slot, data), two joints, every scale 1: the counts; epoch 0, -1 unseen)."""
     raw = np.zeros(EVENTS * ROW, np.uint8)
     for e, (slot, data) in enumerate(frames):
         raw[e * ROW] = slot
         raw[e * ROW + 1:e * ROW + 1 + len(data)] = np.frombuffer(data, np.uint8)
     state, statuswords = np.zeros(3 * 2 + 6), np.zeros(2, np.int64)
     params = np.array([1.0, 1.0, np.inf, np.inf, 1.0, 1.0, 1.0, 1.0])
-    decode_tpdos(raw, len(frames) * ROW, 0, params, state, np.full(awaited_slots(2), -1, np.int64), statuswords,
-                 np.zeros(EVENTS, np.int64))
-    return state.tolist(), statuswords.tolist()
+    seen = np.full(awaited_slots(2), -1, np.int64)
+    decode_tpdos(raw, len(frames) * ROW, 0, params, state, seen, statuswords, np.zeros(EVENTS, np.int64))
+    return state.tolist(), statuswords.tolist(), seen.tolist()
 
 
 def decodes_the_codecs_bytes() -> bool:
@@ -242,9 +251,9 @@ def decodes_the_codecs_bytes() -> bool:
     cyclic = _decoded(((0, pdo.JOINT_TPDO1.struct.pack(123_456, -321, 77)),
                        (2, pdo.FT_TPDO1.struct.pack(11, -22, 33, 5)), (3, pdo.FT_TPDO2.struct.pack(-44, 55, -66, 7)),
                        (5, pdo.JOINT_TPDO2.struct.pack(0x1237, 0, 10))))
-    hub = _decoded(((4, fd_padded(pdo.arm_tpdo_layout(2).struct.pack(-7, 8, -9, 10, -11, 12))),))
-    return (cyclic == ([123_456, 0, -321, 0, 77, 0, 11, -22, 33, -44, 55, -66], [0x1237, 0])
-            and hub == ([-7, 10, 8, -11, -9, 12] + [0] * 6, [0, 0]))
+    hub = _decoded(((4, fd_padded(pdo.arm_tpdo_layout(2).struct.pack(-7, 8, -9, 10, -11, 12, 0b10, 9))),))
+    return (cyclic == ([123_456, 0, -321, 0, 77, 0, 11, -22, 33, -44, 55, -66], [0x1237, 0], [0, -1, -1, -1, -1])
+            and hub == ([-7, 10, 8, -11, -9, 12] + [0] * 6, [0, 0], [-1, 0, -1, -1, 0]))
 
 
 if not decodes_the_codecs_bytes():

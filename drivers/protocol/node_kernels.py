@@ -49,6 +49,9 @@ K_GENERIC, K_JOINT, K_WRENCH, K_HUB = 0, 1, 2, 3
 J_TARGET, J_MAX_TORQUE, J_POS, J_VEL, J_VEL16, J_TAU, J_PERMILLE, J_STATUS, J_CW, J_MODE = range(10)
 # F/T slots: 0x2100:1..3, 0x2101:1..3, status 0x2102, counter 0x2103
 W_FX, W_FY, W_FZ, W_TX, W_TY, W_TZ, W_STATUS, W_COUNTER = range(8)
+# hub fields, after C_SLOTS: the slots of its joint sample status 0x2204 and sample counter
+# 0x2205, and the status of every joint fresh
+H_STATUS, H_COUNTER, H_ALL_FRESH = range(3)
 
 # ---------------------------------------------------------------- plant IO row (float64)
 IO_Q, IO_DQ, IO_TAU_MEASURED, IO_LIMITED, IO_TAU_COMMAND, IO_BRAKE = range(6)
@@ -268,6 +271,11 @@ def sync_answer(image, ctl, latch_val, latch_first, tp, tp_last, io, fp, copies,
         elif kind == K_HUB:
             for r in range(c[C_COPY_START], c[C_COPY_START] + c[C_COPY_COUNT]):
                 image[node, copies[r, 0]] = image[copies[r, 1], copies[r, 2]]
+            # every joint answered this SYNC before the hub (the kernel runs only when all are
+            # ready, so operational): all fresh; the sample counter counts the SYNC
+            image[node, c[C_SLOTS + H_STATUS]] = c[C_SLOTS + H_ALL_FRESH]
+            cs = c[C_SLOTS + H_COUNTER]
+            image[node, cs] = (image[node, cs] + 1) & 0xFF
         base = node * TPDOS_PER_NODE
         n_out = pack_tpdos(image[node], tp[base:base + TPDOS_PER_NODE], tp_last[base:base + TPDOS_PER_NODE],
                            counter, out_data, out_meta, n_out)

@@ -431,19 +431,28 @@ HUB_POSITION_INDEX, HUB_VELOCITY_INDEX, HUB_TORQUE_INDEX, HUB_JOINT_IDS_INDEX = 
 """The hub's arrays, sub k = joint k in joint order: position INT32 @ 1 urad, velocity INT16
 @ 1 mrad/s, torque INT16 @ joint k's torque scale (the joint TPDO1's objects 0x6064,
 0x2001, 0x2002 as sampled at the SYNC), and the node ID whose values sub k holds."""
+HUB_STATUS_INDEX, HUB_COUNTER_INDEX = 0x2204, 0x2205
+"""The hub's joint sample status (UNSIGNED8, bit k - 1 = slot k: set when joint k sampled its
+values at this SYNC, i.e. it is operational on the backplane; clear when the slot repeats the
+last values the joint sampled) and its sample counter (UNSIGNED8, +1 at every SYNC it
+samples, wrapping at 256): mapped after the joints, so that a master applies its stale rule
+to a joint behind the hub as to a joint TPDO1 that did not come."""
 HUB_MAX_MAPPED = 64
 """Mapping entries of the hub's TPDO1 (0x1A00 sub 1..64, CiA 1301: up to 64 in a CAN FD PDO)."""
+HUB_MAX_JOINTS = 7
+"""joints of one hub: 8 bytes each and the status and counter bytes in one 64-byte frame (and
+one status bit each in 0x2204)"""
 
 
 def hub_tpdo_map(n_joints: int) -> list[MappingEntry]:
     """The hub's TPDO1 mapping (the CAN FD arm TPDO): per joint k, in joint order, its
     position, velocity and torque (0x2200:k, 0x2201:k, 0x2202:k; 8 bytes, the joint TPDO1's
-    layout)."""
+    layout), then the joint sample status 0x2204 and the sample counter 0x2205."""
     out = []
     for k in range(1, n_joints + 1):
         out += [MappingEntry(HUB_POSITION_INDEX, k, 32), MappingEntry(HUB_VELOCITY_INDEX, k, 16),
                 MappingEntry(HUB_TORQUE_INDEX, k, 16)]
-    return out
+    return out + [MappingEntry(HUB_STATUS_INDEX, 0, 8), MappingEntry(HUB_COUNTER_INDEX, 0, 8)]
 
 
 def hub_dictionary(joint_ids=tuple(range(1, 8)), device_name: str = "LWA3-sim CAN FD arm hub") -> ObjectDictionary:
@@ -452,8 +461,9 @@ def hub_dictionary(joint_ids=tuple(range(1, 8)), device_name: str = "LWA3-sim CA
     their sampled q, dq, tau in one CAN FD TPDO (TPDO1, 0x180 + its node ID). Its TPDO1
     mapping powers on as :func:`hub_tpdo_map`; the master maps it again at bring-up."""
     ids = tuple(joint_ids)
-    if not 1 <= len(ids) <= 8:
-        raise ValueError(f"CAN FD arm hub: 1..8 joints (8 bytes each in one 64-byte frame), got {len(ids)}")
+    if not 1 <= len(ids) <= HUB_MAX_JOINTS:
+        raise ValueError(f"CAN FD arm hub: 1..{HUB_MAX_JOINTS} joints (8 bytes each, then its status and counter "
+                         f"bytes, in one 64-byte frame), got {len(ids)}")
 
     def per_joint(dtype: DataType, unit: str, mappable: bool = True, default=None):
         return [(f"Joint {k}", dtype, RO, ids[k - 1] if default == "id" else 0,
@@ -469,6 +479,8 @@ def hub_dictionary(joint_ids=tuple(range(1, 8)), device_name: str = "LWA3-sim CA
         _record(HUB_TORQUE_INDEX, "Joint torque actual value (PDO)", per_joint(I16, "the joint's torque scale"),
                 otype=ObjectType.ARRAY),
         _record(HUB_JOINT_IDS_INDEX, "Joint node ID", per_joint(U8, "", False, "id"), otype=ObjectType.ARRAY),
+        _var(HUB_STATUS_INDEX, "Joint sample status", U8, RO, 0, pdo_mappable=True),
+        _var(HUB_COUNTER_INDEX, "Sample counter", U8, RO, 0, pdo_mappable=True),
     ]
     return ObjectDictionary("fd_arm_hub", tuple(objs))
 

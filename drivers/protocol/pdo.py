@@ -20,7 +20,8 @@ either changes the bytes here or fails at once naming the difference. The compil
 - CAN FD arm RPDO (``bus.fd: true``): per joint the joint RPDO1's layout (controlword +
   target torque @ its torque scale), in joint order, zero-padded to a valid CAN FD data length
 - CAN FD arm TPDO (the arm hub's TPDO1, ``hub_tpdo_map``, ``bus.fd_arm_tpdo``): per joint
-  the joint TPDO1's layout, in joint order, zero-padded to a valid CAN FD data length
+  the joint TPDO1's layout, in joint order, then the hub's joint sample status and sample
+  counter (UINT8 each), zero-padded to a valid CAN FD data length
 """
 from __future__ import annotations
 
@@ -34,7 +35,8 @@ from drivers.protocol.datatypes import STRUCT_CODE, DataType, pack_value
 from drivers.protocol.frame import fd_frame_length, need_length
 from drivers.protocol.od import (
     CONTROLWORD_INDEX, ERROR_REGISTER_INDEX, FT_COUNTER_INDEX, FT_FORCE_INDEX, FT_STATUS_INDEX, FT_TORQUE_INDEX,
-    FT_TPDO1_MAP, FT_TPDO2_MAP, HUB_POSITION_INDEX, HUB_TORQUE_INDEX, HUB_VELOCITY_INDEX, JOINT_RPDO1_MAP,
+    FT_TPDO1_MAP, FT_TPDO2_MAP, HUB_COUNTER_INDEX, HUB_MAX_JOINTS, HUB_POSITION_INDEX, HUB_STATUS_INDEX,
+    HUB_TORQUE_INDEX, HUB_VELOCITY_INDEX, JOINT_RPDO1_MAP,
     JOINT_TPDO1_MAP, JOINT_TPDO2_MAP, MODES_DISPLAY_INDEX, POSITION_ACTUAL_INDEX, STATUSWORD_INDEX,
     TARGET_TORQUE_PDO_INDEX, TORQUE_PDO_INDEX, VELOCITY_PDO_INDEX, MappingEntry, ObjectDictionary, ft_dictionary,
     hub_dictionary, hub_tpdo_map, joint_dictionary, mapped_types,
@@ -147,13 +149,19 @@ def arm_tpdo_layout(n_joints: int) -> PdoLayout:
         fd_arm_tpdo_length(n_joints)  # raises for a count the frame cannot carry
         objects = [(index, k) for k in range(1, n_joints + 1)
                    for index in (HUB_POSITION_INDEX, HUB_VELOCITY_INDEX, HUB_TORQUE_INDEX)]
+        objects += [(HUB_STATUS_INDEX, 0), (HUB_COUNTER_INDEX, 0)]
         st = _ARM_TPDO[n_joints] = mapped_layout(hub_dictionary(range(1, n_joints + 1)), hub_tpdo_map(n_joints),
                                                  objects)
     return st
 
 
-_ARM_TPDO_JOINT = mapped_layout(hub_dictionary((1,)), hub_tpdo_map(1),
+_ARM_TPDO_JOINT = mapped_layout(hub_dictionary((1,)), hub_tpdo_map(1)[:3],
                                 ((HUB_POSITION_INDEX, 1), (HUB_VELOCITY_INDEX, 1), (HUB_TORQUE_INDEX, 1)))
+_ARM_TPDO_TAIL = mapped_layout(hub_dictionary((1,)), hub_tpdo_map(1)[3:], ((HUB_STATUS_INDEX, 0), (HUB_COUNTER_INDEX, 0)))
+"""the arm TPDO after the joints: the hub's joint sample status and its sample counter"""
+if _ARM_TPDO_TAIL.dtypes != (DataType.UNSIGNED8, DataType.UNSIGNED8):
+    raise ValueError(f"the hub's arm TPDO maps after the joints {[dt.name for dt in _ARM_TPDO_TAIL.dtypes]}, "
+                     "the codec and the master's decode read UNSIGNED8 status and counter")
 if _ARM_TPDO_JOINT.dtypes != JOINT_TPDO1.dtypes:
     raise ValueError(f"the hub's arm TPDO maps per joint {[dt.name for dt in _ARM_TPDO_JOINT.dtypes]}, "
                      f"the joint TPDO1 {[dt.name for dt in JOINT_TPDO1.dtypes]}: a joint's feedback must "
@@ -408,25 +416,45 @@ def decode_fd_arm_rpdo(data: bytes, torque_scales: Sequence[float]) -> tuple[Joi
 
 def fd_arm_tpdo_length(n_joints: int) -> int:
     """Data length of the CAN FD arm TPDO (the arm hub's TPDO1) for ``n_joints``: 8 bytes
-    each, padded to a valid CAN FD length (7 joints: 56 -> 64 bytes; 3 joints: 24; at
-    most 8 joints in 64 bytes)."""
+    each and the status and counter bytes, padded to a valid CAN FD length (7 joints: 58 ->
+    64 bytes; 3 joints: 26 -> 32; at most 7 joints in 64 bytes)."""
     if not 1 <= n_joints <= FD_ARM_TPDO_MAX_JOINTS:
         raise ProtocolError(f"CAN FD arm TPDO: 1..{FD_ARM_TPDO_MAX_JOINTS} joints ({_ARM_TPDO_JOINT.size} bytes "
-                            f"each in at most 64), got {n_joints}")
-    return fd_frame_length(_ARM_TPDO_JOINT.size * n_joints)
+                            f"each and {_ARM_TPDO_TAIL.size} of status and counter in at most 64), got {n_joints}")
+    return fd_frame_length(_ARM_TPDO_JOINT.size * n_joints + _ARM_TPDO_TAIL.size)
 
 
-FD_ARM_TPDO_MAX_JOINTS = 64 // _ARM_TPDO_JOINT.size
-"""joints of one CAN FD arm TPDO (a joint TPDO1's layout each in at most 64 bytes)"""
+FD_ARM_TPDO_MAX_JOINTS = min(HUB_MAX_JOINTS, (64 - _ARM_TPDO_TAIL.size) // _ARM_TPDO_JOINT.size)
+"""joints of one CAN FD arm TPDO (a joint TPDO1's layout each, then the status and the
+counter, in at most 64 bytes; a status bit each)"""
+FD_ARM_TPDO_STATUS_AT = _ARM_TPDO_JOINT.size
+"""per joint count n: the status byte is at ``FD_ARM_TPDO_STATUS_AT * n``, the counter after it"""
+
+
+def fd_arm_tpdo_status(data: bytes, n_joints: int) -> tuple[int, int]:
+    """(joint sample status, sample counter) of a CAN FD arm TPDO of ``n_joints``: bit k of
+    the status set when joint k + 1's slot holds what it sampled at this SYNC. The length
+    must be the padded one."""
+    if len(data) != fd_arm_tpdo_length(n_joints):
+        raise ProtocolError(f"CAN FD arm TPDO of {n_joints} joints: expected {fd_arm_tpdo_length(n_joints)} data "
+                            f"bytes, got {len(data)}")
+    at = FD_ARM_TPDO_STATUS_AT * n_joints
+    return data[at], data[at + 1]
 
 
 def encode_fd_arm_tpdo(positions: Sequence[float], velocities: Sequence[float], torques: Sequence[float],
-                       torque_scales: Sequence[float]) -> bytes:
+                       torque_scales: Sequence[float], *, status: int | None = None, counter: int = 0) -> bytes:
     """CAN FD arm TPDO: per joint, in joint order, q [rad] as INT32 @ 1 urad, dq [rad/s]
     as INT16 @ 1 mrad/s, tau [N m] as INT16 at the joint's torque scale [N m/count] (the
-    joint TPDO1's 8 bytes, :func:`encode_joint_tpdo1`); zero bytes up to the FD length
-    (:func:`fd_arm_tpdo_length`)."""
+    joint TPDO1's 8 bytes, :func:`encode_joint_tpdo1`); then the joint sample status
+    (UNSIGNED8, bit k: joint k + 1 sampled at this SYNC; default: every joint) and the
+    sample counter (UNSIGNED8); zero bytes up to the FD length (:func:`fd_arm_tpdo_length`)."""
     n = len(positions)
+    if status is None:
+        status = (1 << n) - 1
+    if not 0 <= status < 1 << n or not 0 <= counter <= 0xFF:
+        raise ProtocolError(f"CAN FD arm TPDO of {n} joints: status 0..0x{(1 << n) - 1:X} and counter 0..255 "
+                            f"expected, got 0x{status:X} and {counter}")
     if not (len(velocities) == len(torques) == len(torque_scales) == n):
         raise ProtocolError(f"CAN FD arm TPDO: one velocity, torque and torque scale per position, got "
                             f"{n}, {len(velocities)}, {len(torques)} and {len(torque_scales)}")
@@ -435,7 +463,7 @@ def encode_fd_arm_tpdo(positions: Sequence[float], velocities: Sequence[float], 
         counts += (_to_count(q, POSITION_SCALE, *_POS_RANGE, f"joint {k + 1} position"),
                    _to_count(dq, VELOCITY_SCALE, *_VEL_RANGE, f"joint {k + 1} velocity"),
                    _to_count(tau, sc, *_TAU_RANGE, f"joint {k + 1} torque"))
-    return arm_tpdo_layout(n).struct.pack(*counts).ljust(fd_arm_tpdo_length(n), b"\0")
+    return arm_tpdo_layout(n).struct.pack(*counts, status, counter).ljust(fd_arm_tpdo_length(n), b"\0")
 
 
 def decode_fd_arm_tpdo(data: bytes, torque_scales: Sequence[float]) -> tuple[JointFeedback, ...]:
@@ -454,7 +482,7 @@ def decode_fd_arm_tpdo_values(data: bytes, torque_scales: Sequence[float]
     if len(data) != fd_arm_tpdo_length(n):
         raise ProtocolError(f"CAN FD arm TPDO of {n} joints: expected {fd_arm_tpdo_length(n)} data bytes, "
                             f"got {len(data)}")
-    v = st.unpack_from(data)
+    v = st.unpack_from(data)[:3 * n]
     return ([p * POSITION_SCALE for p in v[0::3]], [d * VELOCITY_SCALE for d in v[1::3]],
             [t * sc for t, sc in zip(v[2::3], torque_scales)])
 
