@@ -20,8 +20,9 @@ from drivers.protocol.nmt import NmtState
 from drivers.protocol.od import (
     CONTROLWORD_INDEX, FT_COUNTER_INDEX, FT_FORCE_INDEX, FT_STATUS_INDEX, FT_TORQUE_INDEX, HUB_COUNTER_INDEX,
     HUB_POSITION_INDEX, HUB_STATUS_INDEX, HUB_TORQUE_INDEX, HUB_VELOCITY_INDEX, MAX_TORQUE_INDEX,
-    MODES_OF_OPERATION_INDEX, POSITION_ACTUAL_INDEX, STATUSWORD_INDEX, TARGET_TORQUE_PDO_INDEX, TORQUE_ACTUAL_INDEX, TORQUE_PDO_INDEX, VELOCITY_ACTUAL_INDEX,
-    VELOCITY_PDO_INDEX, ImageObjectStore, JointParams, ObjectStore, ft_dictionary, hub_dictionary, joint_dictionary,
+    MODES_OF_OPERATION_INDEX, POSITION_ACTUAL_INDEX, STATUSWORD_INDEX, TARGET_TORQUE_PDO_INDEX, TORQUE_ACTUAL_INDEX,
+    TORQUE_PDO_INDEX, VELOCITY_ACTUAL_INDEX, VELOCITY_PDO_INDEX, ImageObjectStore, JointParams, ObjectStore,
+    ft_dictionary, hub_dictionary, joint_dictionary,
 )
 from drivers.slave.drive import Cia402Drive
 from drivers.slave.node import Cia301Node, default_compiled

@@ -237,9 +237,9 @@ def test_a_joint_not_fresh_behind_the_hub_is_stale_and_named_within_the_stale_ti
         drv.clock.next_cycle()
         drv.sync()
         send_hub_tpdo(node, [0.3, 0.2], status=0b01)
-        with pytest.raises(NodeTimeout, match=r"node 2 missed its TPDO for 3 consecutive cycles, missing for 2\d\.\d ms "
-                           r".*; joint 2 behind the CAN FD arm hub \(node 32\): its TPDO came without their sample "
-                           r"status bit \(0x2204\), their values not fresh$") as ei:
+        with pytest.raises(NodeTimeout, match=r"node 2 missed its TPDO for 3 consecutive cycles, missing for "
+                           r"2\d\.\d ms .*; joint 2 behind the CAN FD arm hub \(node 32\): its TPDO came without "
+                           r"their sample status bit \(0x2204\), their values not fresh$") as ei:
             drv.collect()
         assert ei.value.node_ids == (2,)
     finally:

@@ -244,7 +244,8 @@ def test_file_info_and_commissioning_fields_are_cia306(path):
         assert _TIME.fullmatch(fi[f"{what}Time"]), (path.name, fi[f"{what}Time"])
         assert _DATE.fullmatch(fi[f"{what}Date"]), (path.name, fi[f"{what}Date"])
     assert fi["CreatedBy"] and fi["ModifiedBy"]
-    stamp = {w: datetime.strptime(fi[f"{w}Date"] + fi[f"{w}Time"], "%m-%d-%Y%I:%M%p") for w in ("Creation", "Modification")}
+    stamp = {w: datetime.strptime(fi[f"{w}Date"] + fi[f"{w}Time"], "%m-%d-%Y%I:%M%p")
+             for w in ("Creation", "Modification")}
     assert stamp["Creation"] <= stamp["Modification"], path.name
     entries = [s for s in cfg.sections() if re.fullmatch(r"[0-9A-F]{4}(sub[0-9A-F]+)?", s)
                and cfg[s].get("ObjectType", "0x7") == "0x7"]

@@ -157,7 +157,8 @@ def arm_tpdo_layout(n_joints: int) -> PdoLayout:
 
 _ARM_TPDO_JOINT = mapped_layout(hub_dictionary((1,)), hub_tpdo_map(1)[:3],
                                 ((HUB_POSITION_INDEX, 1), (HUB_VELOCITY_INDEX, 1), (HUB_TORQUE_INDEX, 1)))
-_ARM_TPDO_TAIL = mapped_layout(hub_dictionary((1,)), hub_tpdo_map(1)[3:], ((HUB_STATUS_INDEX, 0), (HUB_COUNTER_INDEX, 0)))
+_ARM_TPDO_TAIL = mapped_layout(hub_dictionary((1,)), hub_tpdo_map(1)[3:],
+                               ((HUB_STATUS_INDEX, 0), (HUB_COUNTER_INDEX, 0)))
 """the arm TPDO after the joints: the hub's joint sample status and its sample counter"""
 if _ARM_TPDO_TAIL.dtypes != (DataType.UNSIGNED8, DataType.UNSIGNED8):
     raise ValueError(f"the hub's arm TPDO maps after the joints {[dt.name for dt in _ARM_TPDO_TAIL.dtypes]}, "
