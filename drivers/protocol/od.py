@@ -206,6 +206,12 @@ TORQUE_ACTUAL_INDEX = 0x6077
 POSITION_LIMIT_INDEX = 0x607D
 MAX_VELOCITY_INDEX = 0x607F
 GEAR_RATIO_INDEX = 0x6091
+TORQUE_OFFSET_INDEX = 0x60B2
+"""torque offset [per mille of the rated torque]: present for the masters that write 0 at
+start-up; only 0 is accepted (this drive adds no offset to its target torque)"""
+INTERPOLATION_PERIOD_INDEX = 0x60C2
+"""interpolation time period (sub 1 value, sub 2 index: value x 10^index s), written by
+masters at start-up; stored only (the drive acts at each SYNC, whatever it holds)"""
 SUPPORTED_MODES_INDEX = 0x6502
 
 # F/T sensor
@@ -278,8 +284,13 @@ FT_TPDO2_MAP = [MappingEntry(FT_TORQUE_INDEX, i, 16) for i in (1, 2, 3)] + [Mapp
 
 DEVICE_TYPE_JOINT = 0x0002_0192
 """0x1000 of a joint: CiA 402 (0x192 = 402), additional info 0x0002 = servo drive."""
-DEVICE_TYPE_FT = 0x0000_0194
-"""0x1000 of the F/T sensor: CiA 404 measuring device (0x194 = 404)."""
+DEVICE_TYPE_FT = 0x0000_0000
+"""0x1000 of the F/T sensor: no standardised device profile (CiA 301: 0). Its values are
+manufacturer objects (0x2100..0x2103, INT16 counts); it has none of the CiA 404 measuring
+device objects (0x6100.. analogue inputs), so it does not claim CiA 404. The master tells
+it by its product code (0x1018:2, :data:`FT_PRODUCT_CODE`)."""
+FT_PRODUCT_CODE = 0x0000_0010
+"""0x1018:2 of the F/T sensor."""
 VENDOR_ID = 0x0000_0A3B
 """Identity vendor id used by the simulated devices (not a registered vendor id)."""
 QUICK_STOP_STAY = 6
@@ -374,7 +385,8 @@ def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
     objs = [
         *_cia301_objects(DEVICE_TYPE_JOINT, p.device_name, p.product_code),
         _pdo_comm(RPDO_COMM_INDEX, "RPDO1 communication parameter", NodeRelative(RPDO_BASES[0]), 1),
-        _pdo_comm(RPDO_COMM_INDEX + 1, "RPDO2 communication parameter", PDO_COB_INVALID | RPDO_BASES[1], 1),
+        _pdo_comm(RPDO_COMM_INDEX + 1, "RPDO2 communication parameter",
+                  NodeRelative(PDO_COB_INVALID | RPDO_BASES[1]), 1),
         _pdo_map(RPDO_MAP_INDEX, "RPDO1 mapping parameter", JOINT_RPDO1_MAP),
         _pdo_map(RPDO_MAP_INDEX + 1, "RPDO2 mapping parameter", []),
         _pdo_comm(TPDO_COMM_INDEX, "TPDO1 communication parameter", NodeRelative(TPDO_BASES[0]), 1),
@@ -412,6 +424,11 @@ def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
             ("Motor revolutions", U32, RO, p.gear_motor_revs, {}),
             ("Shaft revolutions", U32, RO, p.gear_shaft_revs, {}),
         ]),
+        _var(TORQUE_OFFSET_INDEX, "Torque offset", I16, RW, 0, low=0, high=0, unit="per mille of rated torque"),
+        _record(INTERPOLATION_PERIOD_INDEX, "Interpolation time period", [
+            ("Interpolation time period value", U8, RW, 1, {}),
+            ("Interpolation time index", I8, RW, -3, {"low": -128, "high": 63, "unit": "10^index s"}),
+        ]),
         _var(SUPPORTED_MODES_INDEX, "Supported drive modes", U32, RO, 1 << 9),  # bit 9: cst
     ]
     return ObjectDictionary("joint", tuple(objs))
@@ -421,7 +438,7 @@ def ft_dictionary(device_name: str = "LWA3-sim F/T sensor") -> ObjectDictionary:
     """Object dictionary of the force/torque sensor (node 16)."""
     m = dict(pdo_mappable=True)
     objs = [
-        *_cia301_objects(DEVICE_TYPE_FT, device_name, 0x0000_0010),
+        *_cia301_objects(DEVICE_TYPE_FT, device_name, FT_PRODUCT_CODE),
         _pdo_comm(TPDO_COMM_INDEX, "TPDO1 communication parameter", NodeRelative(TPDO_BASES[0]), 1),
         _pdo_comm(TPDO_COMM_INDEX + 1, "TPDO2 communication parameter", NodeRelative(TPDO_BASES[1]), FT_TPDO2_EVERY),
         _pdo_map(TPDO_MAP_INDEX, "TPDO1 mapping parameter", FT_TPDO1_MAP),
@@ -447,19 +464,28 @@ HUB_POSITION_INDEX, HUB_VELOCITY_INDEX, HUB_TORQUE_INDEX, HUB_JOINT_IDS_INDEX = 
 """The hub's arrays, sub k = joint k in joint order: position INT32 @ 1 urad, velocity INT16
 @ 1 mrad/s, torque INT16 @ joint k's torque scale (the joint TPDO1's objects 0x6064,
 0x2001, 0x2002 as sampled at the SYNC), and the node ID whose values sub k holds."""
+HUB_STATUS_INDEX, HUB_COUNTER_INDEX = 0x2204, 0x2205
+"""The hub's joint sample status (UNSIGNED8, bit k - 1 = slot k: set when joint k sampled its
+values at this SYNC, i.e. it is operational on the backplane; clear when the slot repeats the
+last values the joint sampled) and its sample counter (UNSIGNED8, +1 at every SYNC it
+samples, wrapping at 256): mapped after the joints, so that a master applies its stale rule
+to a joint behind the hub as to a joint TPDO1 that did not come."""
 HUB_MAX_MAPPED = 64
 """Mapping entries of the hub's TPDO1 (0x1A00 sub 1..64, CiA 1301: up to 64 in a CAN FD PDO)."""
+HUB_MAX_JOINTS = 7
+"""joints of one hub: 8 bytes each and the status and counter bytes in one 64-byte frame (and
+one status bit each in 0x2204)"""
 
 
 def hub_tpdo_map(n_joints: int) -> list[MappingEntry]:
     """The hub's TPDO1 mapping (the CAN FD arm TPDO): per joint k, in joint order, its
     position, velocity and torque (0x2200:k, 0x2201:k, 0x2202:k; 8 bytes, the joint TPDO1's
-    layout)."""
+    layout), then the joint sample status 0x2204 and the sample counter 0x2205."""
     out = []
     for k in range(1, n_joints + 1):
         out += [MappingEntry(HUB_POSITION_INDEX, k, 32), MappingEntry(HUB_VELOCITY_INDEX, k, 16),
                 MappingEntry(HUB_TORQUE_INDEX, k, 16)]
-    return out
+    return out + [MappingEntry(HUB_STATUS_INDEX, 0, 8), MappingEntry(HUB_COUNTER_INDEX, 0, 8)]
 
 
 def hub_dictionary(joint_ids=tuple(range(1, 8)), device_name: str = "LWA3-sim CAN FD arm hub") -> ObjectDictionary:
@@ -468,8 +494,9 @@ def hub_dictionary(joint_ids=tuple(range(1, 8)), device_name: str = "LWA3-sim CA
     their sampled q, dq, tau in one CAN FD TPDO (TPDO1, 0x180 + its node ID). Its TPDO1
     mapping powers on as :func:`hub_tpdo_map`; the master maps it again at bring-up."""
     ids = tuple(joint_ids)
-    if not 1 <= len(ids) <= 8:
-        raise ValueError(f"CAN FD arm hub: 1..8 joints (8 bytes each in one 64-byte frame), got {len(ids)}")
+    if not 1 <= len(ids) <= HUB_MAX_JOINTS:
+        raise ValueError(f"CAN FD arm hub: 1..{HUB_MAX_JOINTS} joints (8 bytes each, then its status and counter "
+                         f"bytes, in one 64-byte frame), got {len(ids)}")
 
     def per_joint(dtype: DataType, unit: str, mappable: bool = True, default=None):
         return [(f"Joint {k}", dtype, RO, ids[k - 1] if default == "id" else 0,
@@ -485,6 +512,8 @@ def hub_dictionary(joint_ids=tuple(range(1, 8)), device_name: str = "LWA3-sim CA
         _record(HUB_TORQUE_INDEX, "Joint torque actual value (PDO)", per_joint(I16, "the joint's torque scale"),
                 otype=ObjectType.ARRAY),
         _record(HUB_JOINT_IDS_INDEX, "Joint node ID", per_joint(U8, "", False, "id"), otype=ObjectType.ARRAY),
+        _var(HUB_STATUS_INDEX, "Joint sample status", U8, RO, 0, pdo_mappable=True),
+        _var(HUB_COUNTER_INDEX, "Sample counter", U8, RO, 0, pdo_mappable=True),
     ]
     return ObjectDictionary("fd_arm_hub", tuple(objs))
 
