@@ -392,7 +392,7 @@ def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False, fd: boo
         hint = ""
         if spec.interface == "socketcan":
             if not hasattr(socket, "AF_CAN"):
-                hint = " (this kernel has no AF_CAN: use ../shared/vcan-uml/uml-run, or a virtual bus via 'hil run')"
+                hint = " (this kernel has no AF_CAN: use a kernel with SocketCAN (CONFIG_CAN_VCAN; .ci/run boots one), or a virtual bus via 'hil run')"
             elif not os.path.exists(f"/sys/class/net/{spec.channel}"):
                 hint = f" (no interface {spec.channel}: 'ip link add {spec.channel} type vcan && ip link set {spec.channel} up')"
         raise BusError(f"cannot open bus {spec}: {exc}{hint}") from exc

@@ -1,6 +1,6 @@
 """Shared test setup: the ``vcan`` marker's skip/fail policy.
 
-vcan tests need a real SocketCAN ``vcan0`` (inside ../shared/vcan-uml/uml-run here, or
+vcan tests need a real SocketCAN ``vcan0`` (inside the user-mode Linux guest .ci/run boots where the host kernel has no CAN, or
 natively after ``modprobe vcan`` on a normal Linux machine). They are skipped where vcan0
 cannot be opened, and fail instead when ``REQUIRE_VCAN=1`` (so a broken guest cannot pass).
 """
@@ -38,7 +38,7 @@ def pytest_collection_modifyitems(config, items):
             if require:
                 item.add_marker(pytest.mark.usefixtures("_vcan_required_but_missing"))
             else:
-                item.add_marker(pytest.mark.skip(reason="vcan0 cannot be opened here (run inside ../shared/vcan-uml/uml-run or 'modprobe vcan')"))
+                item.add_marker(pytest.mark.skip(reason="vcan0 cannot be opened here ('modprobe vcan' and 'ip link add vcan0 type vcan', or the kernel .ci/run boots)"))
 
 
 @pytest.fixture
