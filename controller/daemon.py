@@ -212,6 +212,12 @@ class ControlLoop:
         self.ctl.restart()
         warm_safety(r.dof)
         joints = robot.configure()
+        for j in joints:  # a fault left from the last run, reset by the bring-up: said, logged
+            if j.fault_at_start is not None:
+                said = (f"joint {j.node_id} was in fault 0x{j.fault_at_start:04X} at start (left from the last "
+                        "run or its stop); bring-up reset it")
+                self.log(f"controller: warning: {said}")
+                self.event("warning", said)
         robot.activate()  # the drives' enable: the brakes open just before the first SYNC
         self.log(f"controller: {len(joints)} joints + F/T {r.ft_node_id} in operation enabled "
                  f"({'lock-step' if self.lockstep else 'real-time'}, {1e9 / self.period_ns:.1f} Hz, {label})")

@@ -13,6 +13,7 @@ and the two send/receive helpers both sides use (:func:`send_frame`, :func:`fast
 """
 from __future__ import annotations
 
+import copy
 import os
 import queue
 import select
@@ -274,7 +275,8 @@ class EchoFreeUdpMulticastBus(UncheckedRecv, UdpMulticastBus):
         the next message with the same fields but the data: msgpack writes the map's
         entries in order and the data as a bin header of its length and the bytes, so a
         frame's datagram is (the bytes before the data) + data + (the bytes after it). The
-        split is checked once against ``pack_message`` (byte-identical or no template);
+        split is checked once against ``pack_message``, with the frame's data and with a
+        second payload unlike it in every byte (byte-identical both times or no template);
         each later frame then costs two concatenations instead of a dict and a pack
         (``benchmarks/bench_udp.py``). A stamped message (forwarded, its time stamp not
         0.0) gets no template: its stamp is one of its fields."""
@@ -284,7 +286,10 @@ class EchoFreeUdpMulticastBus(UncheckedRecv, UdpMulticastBus):
         data = bytes(msg.data)
         before = len(datagram) - len(data) - len(self._after_data(msg))
         prefix, suffix = datagram[:before], datagram[before + len(data):]
-        if prefix + data + suffix == datagram:
+        other = bytes(b ^ 0xFF for b in data)  # a second payload, unlike the first in every byte
+        probe = copy.copy(msg)  # the same fields, the other payload
+        probe.data = bytearray(other)
+        if prefix + data + suffix == datagram and prefix + other + suffix == self._pack(probe):
             if key is None:
                 key = (msg.arbitration_id, len(data), msg.dlc, msg.is_fd, msg.bitrate_switch, msg.is_extended_id,
                        msg.is_remote_frame, msg.is_error_frame, msg.error_state_indicator, msg.channel,
@@ -357,10 +362,10 @@ def socketcan_mtu(channel: str) -> int | None:
         return None
 
 
-OWN_INTERFACES = {"virtual": "lwa3_virtual", "udp_multicast": "lwa3_udp_multicast"}
-"""spec interface -> the python-can interface name of the project's bus that opens it
-(pyproject.toml's ``can.interface`` entry points: ``LeanVirtualBus``,
-``EchoFreeUdpMulticastBus``)"""
+OWN_BUSES: dict[str, type] = {"virtual": LeanVirtualBus, "udp_multicast": EchoFreeUdpMulticastBus}
+"""spec interface -> the project's bus that opens it (``LeanVirtualBus``,
+``EchoFreeUdpMulticastBus``); the same classes are python-can interfaces for anyone else
+(pyproject.toml's ``can.interface`` entry points ``lwa3_virtual``, ``lwa3_udp_multicast``)"""
 
 
 def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False, fd: bool = False) -> can.BusABC:
@@ -386,9 +391,11 @@ def open_bus(spec: BusSpec | str, *, receive_own_messages: bool = False, fd: boo
                            f"('ip link set {spec.channel} mtu {CANFD_MTU}', with the link down on real CAN), "
                            "or bus.fd: false")
     try:
-        # the spec's interface, or the project's bus registered for it with python-can
-        return can.Bus(interface=OWN_INTERFACES.get(spec.interface, spec.interface), channel=spec.channel, **kwargs)
-    except (OSError, can.CanError, ImportError, ValueError) as exc:
+        own = OWN_BUSES.get(spec.interface)
+        if own is not None:  # the project's bus for it (built here: no install needed for the registry)
+            return own(spec.channel, **kwargs)
+        return can.Bus(interface=spec.interface, channel=spec.channel, **kwargs)
+    except (OSError, can.CanError, ImportError, ValueError, NotImplementedError) as exc:
         hint = ""
         if spec.interface == "socketcan":
             if not hasattr(socket, "AF_CAN"):

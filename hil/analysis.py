@@ -362,7 +362,10 @@ def _fidelity(log: Log, info: RunInfo, dt: float | None, smooth_s: float = SMOOT
         for j in range(start, n):
             q = np.array(meas[j][1]["q"])
             LA[j] = nm.compute(q, np.zeros_like(q)).Lambda @ A[j]
-    lines = excitation_lines(log.metadata["sim_config"]) if "sim_config" in log.metadata else None
+    try:
+        lines = excitation_lines(log.metadata["sim_config"]) if "sim_config" in log.metadata else None
+    except ValueError as exc:  # a malformed excitation in the metadata: the rest of the analysis stands
+        lines = {"error": str(exc)}
     axes = {}
     for i in range(len(K or [])):
         rms_disp = float(np.sqrt(np.mean((E[start:, i] - E[start:, i].mean()) ** 2)))
@@ -421,6 +424,9 @@ def _frequency(f: np.ndarray, e: np.ndarray, dt: float, lines: dict | None, axis
     if lines is None:
         return {"verdict": "undetermined", "why": "the excitation's lines are unknown: the log has no sim_config "
                                                   "(the scenario's world section)"}
+    if "error" in lines:
+        return {"verdict": "undetermined", "why": f"the excitation in the log's sim_config cannot be read: "
+                                                  f"{lines['error']}"}
     if axis not in lines:
         return {"verdict": "undetermined", "why": f"the excitation has no line on {axis}"}
     nuisance = [fr for a, frs in lines.items() if a != axis for fr in frs]

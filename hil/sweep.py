@@ -346,7 +346,7 @@ class LocalEngine:
         import multiprocessing as mp
         from multiprocessing.connection import wait
         import importlib
-        for m in ("hil.run", "hil.analysis", "logformat.reader", "controller.daemon", "sim_target.arm", "sim_target.inline"):
+        for m in ("hil.run", "hil.analysis", "logformat.reader", "controller.daemon", "controller.launch", "sim_target.arm", "sim_target.inline"):
             importlib.import_module(m)  # imported once here, inherited by every forked point
         ctx = mp.get_context("fork")
         self._runs_dir = runs_dir

@@ -80,7 +80,7 @@ class TruthWriter:
         if self._split is not None:
             remove_probe(self.path)  # the parts carry the truth
         self.count = 0
-        """records written (``write`` calls that were not refused)"""
+        """records handed to the pipe (the dropped ones included: :attr:`dropped` counts those)"""
         self._n: int | None = None
         self._metadata = metadata
         self._blocking = blocking

@@ -79,7 +79,7 @@ def test_preserve_timestamps_and_a_bounded_queue_as_virtual_bus_has_them():
 
 def test_the_projects_buses_are_python_can_interfaces():
     """pyproject.toml registers them (``can.interface`` entry points): any python-can user
-    opens them by name, and open_bus opens its specs through the same registry."""
+    opens them by name, and open_bus opens its specs with the same classes."""
     import can
 
     from drivers.bus import LeanVirtualBus, open_bus

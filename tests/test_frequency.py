@@ -189,3 +189,13 @@ def test_t_quantiles():
     assert t975(60) == pytest.approx(2.000, abs=2e-3) and t975(120) == pytest.approx(1.980, abs=2e-3)
     with pytest.raises(ValueError, match="at least 1 degree"):
         t975(0)
+
+
+def test_a_bad_excitation_in_the_log_leaves_the_rest_of_the_analysis_standing():
+    """``hil inspect`` on a log whose sim_config has a malformed frequency list: each axis'
+    Z(jw) is "undetermined" with the reason, not an exception that ends the analysis."""
+    from hil.analysis import _frequency
+    rng = np.random.default_rng(1)
+    f, e = rng.standard_normal(2000), rng.standard_normal(2000)
+    out = _frequency(f, e, 1e-3, {"error": "log metadata world.forces[1].frequency: expected a list"}, "x", None)
+    assert out["verdict"] == "undetermined" and "world.forces[1].frequency" in out["why"]

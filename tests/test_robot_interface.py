@@ -196,3 +196,18 @@ def test_bus_demo_runs_on_the_loop_with_the_safety_chain(capsys):
     saturated = [ln for ln in out.out.splitlines() if "saturated by the safety chain" in ln]
     assert (rc == 0 and saturated and not saturated[0].split("; ")[-1].startswith("0 ")) or \
         (rc == 1 and "limit" in out.err), (rc, out.out[-500:], out.err[-500:])
+
+
+def test_a_fault_the_bring_up_found_and_reset_is_said(view):
+    """A joint the interface found in fault at configure (left from the last run, reset by
+    the bring-up, ``JointInfo.fault_at_start``) is told to the user, not passed over."""
+    period = view.run.period_ns * 1e-9
+    robot = ScriptedRobot(period, view.robot.home)
+    robot.joints[1] = replace(robot.joints[1], fault_at_start=0x8130)
+    said: list[str] = []
+    res = run_loop(view, robot, None, lambda _m: Recording(), "test", lockstep=True, duration_s=5 * period,
+                   stop=StopFlag(), log=said.append)
+    assert res.exit_code == 0
+    assert [ln for ln in said if "warning" in ln] == [
+        "controller: warning: joint 2 was in fault 0x8130 at start (left from the last run or its stop); "
+        "bring-up reset it"]

@@ -409,6 +409,8 @@ def test_several_consumer_heartbeat_entries_node_id_0_unused_a_second_for_one_no
     assert sdo_write(j, 0x1016, 3, u32(0 << 16 | 10), 0)[0] == 0  # node id 0: accepted, not used
     assert sdo_write(j, 0x1016, 4, u32(5 << 16 | 80), 0)[0] == 0x06040043  # node 5 twice
     assert sdo_write(j, 0x1016, 4, u32(1 << 24 | 6 << 16 | 80), 0)[0] == 0x06090030  # reserved bits
+    sdo_write(j, 0x6040, 0, b"\x06\x00", 0)  # switched on: the power stage the 0x6007 reaction acts on
+    sdo_write(j, 0x6040, 0, b"\x07\x00", 0)
     start(j, 0)
     j.handle(0x77F, b"\x05", 1 * MS)
     j.handle(0x705, b"\x05", 1 * MS)
@@ -626,3 +628,23 @@ def test_an_rpdo_deadline_without_a_fault_reaction_ends_with_an_error_reset(rt_j
     j.handle(RPDO1, struct.pack("<Hh", 0x0F, 0), 60 * MS)
     assert [(c, r) for c, r, _ in emcys(j.tick(61 * MS))] == [(0x0000, 0)]
     assert j.store.get(0x1001) == 0
+
+
+@pytest.mark.parametrize("enable", [False, True])
+def test_loss_of_the_master_without_power_is_an_emcy_not_a_fault(rt_joint, enable):
+    """After a master's clean stop (disable voltage: switch on disabled) or before it
+    enables (ready to switch on), a lost master heartbeat is an EMCY 0x8130 and nothing
+    else: the 0x6007 reaction is the power stage's, and a drive left in fault by its last
+    master's clean stop would greet the next run with a fault to reset."""
+    j = rt_joint
+    assert sdo_write(j, 0x1016, 1, u32(127 << 16 | 100), 0)[0] == 0
+    if enable:
+        sdo_write(j, 0x6040, 0, b"\x06\x00", 0)
+        assert j.state is Ds402State.READY_TO_SWITCH_ON
+    else:
+        assert j.state is Ds402State.SWITCH_ON_DISABLED
+    start(j, 0)
+    j.handle(0x77F, b"\x05", MS)
+    out = emcys(j.tick(202 * MS))
+    assert [(c, m[0]) for c, _, m in out] == [(0x8130, 127)]
+    assert j.state in (Ds402State.SWITCH_ON_DISABLED, Ds402State.READY_TO_SWITCH_ON)

@@ -141,9 +141,11 @@ class BringUp:
         follow at once (the daemon warms up before bring-up)."""
         if not self.joints:
             raise DriverError("enable before bring-up: no joint configured (bring_up(enable=False) first)")
+        # enabled before the first joint is: a refusal part-way leaves the joints before it
+        # enabled (brakes open), and the shutdown (``with``, the daemon's stop) must know it
+        self.enabled = True
         for nid in self._link.joint_ids:
             self.enable_joint(nid)
-        self.enabled = True
 
     def _read_joint(self, nid: int) -> JointInfo:
         dev = self._sdo.read_value(nid, 0x1000)

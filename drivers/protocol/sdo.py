@@ -291,7 +291,7 @@ def sdo_mux(data: bytes) -> tuple[int, int] | None:
 # --------------------------------------------------------------------------- server and client
 
 class ObjectAccess(Protocol):
-    """What a server needs of a node's objects (``drivers.od.ObjectStore`` fits)."""
+    """What a server needs of a node's objects (``drivers.protocol.od.ObjectStore`` fits)."""
 
     def read(self, index: int, subindex: int) -> bytes: ...
     def write(self, index: int, subindex: int, data: bytes) -> None: ...

@@ -325,7 +325,15 @@ class Cia402Drive(Cia301Node):
     def on_communication_error(self, code: int, now_ns: int, manufacturer: bytes) -> bool:
         """The abort connection option code 0x6007 (CiA 402): 1 fault (EMCY from the fault
         reaction), 2 disable voltage, 3 quick stop, 0 no action on the drive (with 0, 2, 3
-        the node sends the EMCY with the communication bit)."""
+        the node sends the EMCY with the communication bit). The reaction is the power
+        stage's: in the states without it (switch on disabled, ready to switch on: after a
+        clean stop's disable, or before a master enables) there is nothing to stop, and the
+        drive does nothing but send the EMCY, so a master's clean stop does not leave its
+        drives in fault for the next run."""
+        option = self.store.get(ABORT_CONNECTION_INDEX)
+        if self.state in (Ds402State.NOT_READY_TO_SWITCH_ON, Ds402State.SWITCH_ON_DISABLED,
+                          Ds402State.READY_TO_SWITCH_ON):
+            return False
         option = self.store.get(ABORT_CONNECTION_INDEX)
         if option == ABORT_CONNECTION_FAULT and self.state not in (Ds402State.FAULT,
                                                                    Ds402State.FAULT_REACTION_ACTIVE):
