@@ -82,7 +82,7 @@ def _sdo_write(bus: TwinArmBus, nid: int, index: int, sub: int, value: int, size
 def _events(bus: TwinArmBus, arms, k: int) -> None:
     """The services mid-run, at cycle ``k``: quick stop, disable, fault and fault reset,
     re-enable, a TPDO remap, transmission type changes, a refused mode write, an RPDO remapped
-    to the CiA 402 target torque 0x6071, a SYNC start value."""
+    to the CiA 402 target torque 0x6071, RPDOs of the wrong length, a SYNC start value."""
     cw = lambda nid, v: _sdo_write(bus, nid, 0x6040, 0, v, 2)  # noqa: E731
     if k == 1000:
         cw(2, 0x02)  # quick stop (0x605A = 6: stays in quick stop active)
@@ -122,6 +122,14 @@ def _events(bus: TwinArmBus, arms, k: int) -> None:
         _sdo_write(bus, 3, 0x1600, at, 0x6071_0010, 4)
         _sdo_write(bus, 3, 0x1600, 0, count, 1)
         _sdo_write(bus, 3, 0x1400, 1, cob, 4)
+    elif k == 8500 and not arms[0].fd:  # joint 2's RPDO1 too short (not processed, EMCY
+        # 0x8210), then too long (its first bytes used, EMCY 0x8220): the latch's direct path
+        # takes only the exact length (on CAN FD the hub's arm RPDO carries the torques)
+        rpdo = arms[0].joints[1]._rpdo_by_cob
+        cob = min(rpdo)
+        size = rpdo[cob].layout.size
+        bus.deliver(cob, bytes(size - 1))
+        bus.deliver(cob, bytes([0x0F, 0]) + bytes(size))
     elif k == 9000:  # the F/T force TPDO (type 3) from the SYNC with counter 5 on
         _sdo_write(bus, 16, 0x1800, 1, 0x8000_0190, 4)
         _sdo_write(bus, 16, 0x1800, 6, 5, 1)

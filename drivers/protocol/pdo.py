@@ -67,6 +67,8 @@ class PdoLayout:
         self.offsets = tuple(offsets)
         """each mapped value's first byte [bytes from the frame's start]"""
         self._bool = tuple(i for i, dt in enumerate(self.dtypes) if dt is DataType.BOOLEAN)
+        self.has_boolean = bool(self._bool)
+        """a BOOLEAN is mapped (:meth:`unpack` checks it: 0 or 1)"""
 
     def pack(self, values: Sequence[int]) -> bytes:
         try:

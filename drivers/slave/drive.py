@@ -22,7 +22,7 @@ from drivers.protocol.ds402 import Command, Ds402State
 from drivers.protocol.nmt import NmtState
 from drivers.protocol.od import (
     ABORT_CONNECTION_FAULT, ABORT_CONNECTION_INDEX, CONTROLWORD_INDEX, CYCLE_PERIOD_INDEX, ERROR_CODE_INDEX,
-    ERROR_REGISTER_INDEX, MODE_CST, MODES_DISPLAY_INDEX, MODES_OF_OPERATION_INDEX, PDO_EVENT_TIMER_SUB,
+    DUMMY_TYPES, ERROR_REGISTER_INDEX, MODE_CST, MODES_DISPLAY_INDEX, MODES_OF_OPERATION_INDEX, PDO_EVENT_TIMER_SUB,
     QUICK_STOP_OPTION_INDEX, RPDO_COMM_INDEX, STATUSWORD_INDEX, SYNC_WATCHDOG_INDEX, ObjectStore,
 )
 from drivers.slave.node import (
@@ -87,16 +87,33 @@ class Cia402Drive(Cia301Node):
     def _latch(self, values) -> None:
         """Compiled: latch synchronous RPDO values per image slot, the latest value of each
         object kept, its first latching's order too (as the reference dict keeps them)."""
-        t, slot_of, cyc = self._tables, self.store.slot, self._cyc
+        slot_of = self.store.slot
+        values = list(values)
+        self._latch_values(tuple(slot_of[e.index, e.subindex] for e, _ in values), tuple(v for _, v in values))
+
+    def _latch_values(self, slots: tuple[int, ...], values: tuple[int, ...]) -> None:
+        t, cyc = self._tables, self._cyc
         lv, lf = t.lv, t.lf
         seq = cyc[nk.C_LATCH_SEQ]
-        for e, v in values:
-            slot = slot_of[e.index, e.subindex]
+        for slot, v in zip(slots, values):
             lv[slot] = v
             if not lf[slot]:
                 seq += 1
                 lf[slot] = seq
         cyc[nk.C_LATCH_SEQ] = seq
+
+    def _latchable_rpdos(self) -> dict:
+        """Compiled, with this class's RPDO handling: every valid synchronous RPDO (type
+        0..240) that maps no dummy and no BOOLEAN, latched by ``handle`` straight into the
+        image slots (one struct unpack and the loop of :meth:`_latch_values`: what the
+        generic path does for them, ~5x fewer steps; tests/test_node_kernels.py holds both
+        paths to the reference's frames)."""
+        if not self.compiled or type(self).on_rpdo is not Cia402Drive.on_rpdo:
+            return {}
+        slot_of = self.store.slot
+        return {cob: (p, p.layout.struct.unpack, tuple(slot_of[k] for k in p.keys))
+                for cob, p in self._rpdo_by_cob.items()
+                if p.ttype <= 240 and not p.layout.has_boolean and not any(e.index in DUMMY_TYPES for e in p.entries)}
 
     def _kernel_ready(self) -> bool:
         """Also: in operation enabled, no EMCY pending; the holding controlword noted (a

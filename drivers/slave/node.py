@@ -185,6 +185,10 @@ class Cia301Node:
         self._pdos: list[_Pdo] = []
         self._expected_sync = None
         self._rpdo_by_cob: dict[int, _Pdo] = {}
+        self._latch_rpdos: dict[int, tuple[_Pdo, Callable, tuple[int, ...]]] = {}
+        """compiled drive: COB-ID -> (its synchronous RPDO, its struct's unpack, the image slot
+        of each mapped value) for the RPDOs whose values :meth:`handle` latches directly
+        (:meth:`_latchable_rpdos`); rebuilt with the PDOs"""
         for base_c, base_m, rx in ((RPDO_COMM_INDEX, RPDO_MAP_INDEX, True),
                                    (TPDO_COMM_INDEX, TPDO_MAP_INDEX, False)):
             for i in range(4):
@@ -256,6 +260,14 @@ class Cia301Node:
     # ------------------------------------------------------------------ frames in
     def handle(self, cob_id: int, data: bytes, now_ns: int, *, rtr: bool = False) -> list[Frame]:
         """Process one received frame; returns the frames to send (never raises)."""
+        latch = self._latch_rpdos.get(cob_id)
+        if latch is not None and not rtr and self.nmt is NmtState.OPERATIONAL and cob_id != self._sync_cob:
+            p, unpack, slots = latch
+            if len(data) == p.layout.size:  # the common case of every cycle: no length error
+                p.length_error = False
+                p.last_rx_ns = now_ns
+                self._latch_values(slots, unpack(data))
+                return self.event_tpdo_frames(now_ns) if self._event_tpdos else []
         if rtr:
             self.counters["rtr_ignored"] += 1
             return []
@@ -654,6 +666,7 @@ class Cia301Node:
             p.cob = cob = self.store.get(p.comm, 1)
             if p.rx and not cob & PDO_COB_INVALID and entries:
                 self._rpdo_by_cob[cob & 0x7FF] = p
+        self._latch_rpdos = self._latchable_rpdos()
         self._event_tpdos = [p for p in self._pdos if not p.rx and p.ttype > 240 and p.entries
                              and not p.cob & PDO_COB_INVALID]
         self._sync_tpdos = [p for p in self._pdos if not p.rx and p.ttype <= 240 and p.entries
@@ -663,6 +676,12 @@ class Cia301Node:
             self._refresh_fast()
         if self.on_routing_change is not None:
             self.on_routing_change()
+
+    def _latchable_rpdos(self) -> dict[int, tuple[_Pdo, Callable, tuple[int, ...]]]:
+        """The RPDOs :meth:`handle` may latch without the generic path (see ``_latch_rpdos``),
+        with the device's ``_latch_values(slots, values)``: none here; a compiled drive's
+        synchronous ones (``drivers.slave.drive``)."""
+        return {}
 
     def _mapping_count_hook(self, p: _Pdo):
         def hook(entry, value):
