@@ -14,6 +14,7 @@ and the two send/receive helpers both sides use (:func:`send_frame`, :func:`fast
 from __future__ import annotations
 
 import copy
+import errno
 import os
 import queue
 import select
@@ -144,6 +145,72 @@ def _received_copy(msg: can.Message, timestamp: float, channel, is_rx: bool) -> 
 _new_message = object.__new__
 
 
+# ------------------------------------------------------------------ CAN error frames
+# linux/can/error.h: an error frame's COB-ID field holds its classes, its 8 data bytes the details
+CAN_ERR_TX_TIMEOUT, CAN_ERR_LOSTARB, CAN_ERR_CRTL, CAN_ERR_PROT = 0x001, 0x002, 0x004, 0x008
+CAN_ERR_TRX, CAN_ERR_ACK, CAN_ERR_BUSOFF, CAN_ERR_BUSERROR = 0x010, 0x020, 0x040, 0x080
+CAN_ERR_RESTARTED, CAN_ERR_CNT = 0x100, 0x200
+CAN_ERR_MASK = 0x1FFFFFFF
+"""every error class: the error filter (CAN_RAW_ERR_FILTER) python-can's socketcan sets"""
+CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE, CAN_ERR_CRTL_ACTIVE = 0x10, 0x20, 0x40
+CAN_ERR_PROT_STUFF = 0x04
+BUS_OFF_RECOVERY_BITS = 128 * 11
+"""ISO 11898-1: a bus-off controller is back (error active) after 128 x 11 recessive bits"""
+
+_ERR_CLASSES = ((CAN_ERR_TX_TIMEOUT, "TX timeout"), (CAN_ERR_LOSTARB, "lost arbitration"),
+                (CAN_ERR_CRTL, "controller problem"), (CAN_ERR_PROT, "protocol violation"),
+                (CAN_ERR_TRX, "transceiver problem"), (CAN_ERR_ACK, "no ACK on transmission"),
+                (CAN_ERR_BUSOFF, "bus-off"), (CAN_ERR_BUSERROR, "bus error"),
+                (CAN_ERR_RESTARTED, "controller restarted"), (CAN_ERR_CNT, "error counters"))
+_ERR_CRTL = ((0x01, "RX buffer overflow"), (0x02, "TX buffer overflow"), (0x04, "RX error warning level"),
+             (0x08, "TX error warning level"), (0x10, "RX error passive"), (0x20, "TX error passive"),
+             (0x40, "back to error active"))
+_ERR_PROT = ((0x01, "single bit error"), (0x02, "frame format error"), (0x04, "bit stuffing error"),
+             (0x08, "unable to send a dominant bit"), (0x10, "unable to send a recessive bit"),
+             (0x20, "bus overload"), (0x40, "active error announcement"), (0x80, "on transmission"))
+_ERR_TRX = {0x04: "CANH no wire", 0x05: "CANH short to battery", 0x06: "CANH short to VCC",
+            0x07: "CANH short to ground", 0x40: "CANL no wire", 0x50: "CANL short to battery",
+            0x60: "CANL short to VCC", 0x70: "CANL short to ground", 0x80: "CANL short to CANH"}
+
+
+def bus_off_recovery_s(bitrate: int) -> float:
+    """The bus-off recovery time at ``bitrate`` [bit/s]: 128 x 11 recessive bits [s] (1.408 ms at 1 Mbit/s)."""
+    return BUS_OFF_RECOVERY_BITS / bitrate
+
+
+def error_frame(classes: int, *, crtl: int = 0, prot: int = 0, trx: int = 0, tx_errors: int = 0,
+                rx_errors: int = 0) -> can.Message:
+    """An error frame as python-can gives SocketCAN's (``is_error_frame``, the classes in
+    ``arbitration_id``, ``CAN_ERR_DLC`` = 8 data bytes: data[1] controller, data[2]
+    protocol, data[4] transceiver, data[6]/data[7] TX/RX error counters)."""
+    data = bytearray(8)
+    data[1], data[2], data[4], data[6], data[7] = crtl, prot, trx, tx_errors, rx_errors
+    return can.Message(arbitration_id=classes, is_extended_id=False, is_error_frame=True, data=data, dlc=8)
+
+
+def describe_error_frame(msg: can.Message) -> str:
+    """What an error frame says, in words (linux/can/error.h), e.g. "controller problem
+    (RX error passive, TX error passive)" or "bus-off"."""
+    classes, d = msg.arbitration_id, bytes(msg.data).ljust(8, b"\0")
+    said = []
+    for bit, name in _ERR_CLASSES:
+        if not classes & bit:
+            continue
+        detail = []
+        if bit == CAN_ERR_CRTL:
+            detail = [w for b, w in _ERR_CRTL if d[1] & b]
+        elif bit == CAN_ERR_PROT:
+            detail = [w for b, w in _ERR_PROT if d[2] & b] + ([f"location 0x{d[3]:02X}"] if d[3] else [])
+        elif bit == CAN_ERR_TRX and d[4]:
+            detail = [_ERR_TRX.get(d[4], f"status 0x{d[4]:02X}")]
+        elif bit == CAN_ERR_LOSTARB and d[0]:
+            detail = [f"at bit {d[0]}"]
+        elif bit == CAN_ERR_CNT:
+            detail = [f"TX {d[6]}, RX {d[7]}"]
+        said.append(f"{name} ({', '.join(detail)})" if detail else name)
+    return "; ".join(said) if said else f"error frame without a class (0x{classes:03X})"
+
+
 class UncheckedRecv:
     """A mixin for the project's own buses: ``recv_unchecked``, the bus's own receive hook
     without ``BusABC.recv``'s software filters and per-frame debug log (for a bus with no
@@ -153,7 +220,155 @@ class UncheckedRecv:
         return self._recv_internal(timeout)[0]
 
 
-class LeanVirtualBus(UncheckedRecv, VirtualBus):
+class ErrorStates:
+    """A mixin for the project's own buses: the CAN error state of the station this bus is,
+    as python-can reports a real adapter's (:attr:`state`, a ``can.BusState``), set from a
+    scenario's ``bus.faults`` or a test (:meth:`set_error_state`), and error frames injected
+    (:meth:`inject_error_frame`).
+
+    - error passive (``BusState.PASSIVE``): the station keeps sending and receiving;
+    - bus-off (``BusState.ERROR``): it sends nothing (``send`` raises
+      ``can.CanOperationError`` with ENETDOWN, as SocketCAN's ``sendmsg`` does) and
+      receives nothing (what reaches it is lost, counted in :attr:`frames_lost_bus_off`),
+      until ``restart_s`` has passed (the bus-off recovery, :func:`bus_off_recovery_s`, or
+      a configured restart as SocketCAN's ``restart-ms``; None: until set active again);
+    - every change is reported to the station itself as SocketCAN's kernel reports it, an
+      error frame in its own receive queue (``CAN_ERR_CRTL`` error passive / active,
+      ``CAN_ERR_BUSOFF``, ``CAN_ERR_RESTARTED``; :func:`error_frame`), which a master
+      takes as it takes the kernel's.
+
+    No cost per frame while the station is error active with nothing to report: the
+    faulted send and receive are instance attributes over the class's own, put there by a
+    fault and taken away when it is over."""
+
+    _error_state = can.BusState.ACTIVE
+    _recover_at: float | None = None
+    """bus-off: when the controller is back on the bus [s, time.monotonic]; None: not by itself"""
+    _pending: "list[can.Message] | None" = None
+    """received before the bus: the error frames the station's own controller reported, and
+    the frames that came after a bus-off's restart, before it was noticed"""
+    frames_lost_bus_off = 0
+    """frames that reached this station while it was bus-off (lost)"""
+
+    @property
+    def state(self) -> can.BusState:
+        """python-can's ``BusState`` of this station (bus-off ends by itself after ``restart_s``)."""
+        self._recovered()
+        return self._error_state
+
+    @state.setter
+    def state(self, new_state: can.BusState) -> None:
+        self.set_error_state(new_state)
+
+    def set_error_state(self, state: can.BusState, *, restart_s: float | None = None) -> None:
+        """Put this station into ``state``: ``BusState.ACTIVE``, ``PASSIVE`` (error passive)
+        or ``ERROR`` (bus-off, back after ``restart_s`` [s]; None: until set active)."""
+        if not isinstance(state, can.BusState):
+            raise TypeError(f"error state: expected a can.BusState (ACTIVE, PASSIVE, ERROR), got {state!r}")
+        if restart_s is not None and (state is not can.BusState.ERROR or not restart_s >= 0):
+            raise ValueError(f"restart_s: a time >= 0 [s] for a bus-off (BusState.ERROR) only, got {restart_s!r} "
+                             f"with {state}")
+        was = self._error_state
+        if state is was and state is not can.BusState.ERROR:
+            return
+        self._error_state = state
+        if state is can.BusState.ERROR:
+            self._recover_at = None if restart_s is None else time.monotonic() + restart_s
+            self._report(error_frame(CAN_ERR_BUSOFF))
+            self.send = self._send_bus_off
+            if hasattr(type(self), "send_data_frame"):
+                self.send_data_frame = self._send_data_frame_bus_off
+        else:
+            if was is can.BusState.ERROR:
+                self._back_on_bus()
+            self._report(error_frame(CAN_ERR_CRTL, crtl=CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE
+                                     if state is can.BusState.PASSIVE else CAN_ERR_CRTL_ACTIVE))
+
+    def inject_error_frame(self, msg: can.Message | None = None) -> None:
+        """Send an error frame to every other station (default: a bus error, a bit-stuffing
+        error seen on reception: :func:`error_frame`), as a controller that saw a bus error
+        reports it to its host; ``msg``: another one (``is_error_frame`` set)."""
+        msg = error_frame(CAN_ERR_PROT | CAN_ERR_BUSERROR, prot=CAN_ERR_PROT_STUFF) if msg is None else msg
+        if not msg.is_error_frame:
+            raise ValueError(f"inject_error_frame: expected an error frame (is_error_frame=True), got {msg}")
+        self.send(msg)
+
+    def _recovered(self) -> bool:
+        """Whether the station is on the bus; a bus-off past its restart ends here."""
+        if self._error_state is not can.BusState.ERROR:
+            return True
+        if self._recover_at is None or time.monotonic() < self._recover_at:
+            return False
+        self._error_state = can.BusState.ACTIVE
+        self._back_on_bus()
+        return True
+
+    def _back_on_bus(self) -> None:
+        """Leave bus-off: what reached the station while off is lost (what came after the
+        restart is kept, in order); the restart reported."""
+        self.__dict__.pop("send", None)
+        self.__dict__.pop("send_data_frame", None)
+        back = time.time() - (0.0 if self._recover_at is None else max(0.0, time.monotonic() - self._recover_at))
+        self._recover_at = None
+        kept = []
+        while (msg := type(self)._recv_internal(self, 0.0)[0]) is not None:
+            if msg.timestamp < back:
+                self.frames_lost_bus_off += 1
+            else:
+                kept.append(msg)
+        self._report(error_frame(CAN_ERR_RESTARTED))
+        self._pending += kept
+
+    def _report(self, msg: can.Message) -> None:
+        """An error frame of the station's own controller, received before anything else."""
+        msg.timestamp = time.time()
+        if self._pending is None:
+            self._pending = []
+        self._pending.append(msg)
+        self._recv_internal = self._recv_faulted
+
+    def _send_bus_off(self, msg: can.Message, timeout: float | None = None) -> None:
+        if not self._recovered():
+            raise self._bus_off_error()
+        self.send(msg, timeout)
+
+    def _send_data_frame_bus_off(self, cob_id: int, data: bytes, fd: bool = False) -> None:
+        if not self._recovered():
+            raise self._bus_off_error()
+        self.send_data_frame(cob_id, data, fd)
+
+    @staticmethod
+    def _bus_off_error() -> can.CanOperationError:
+        return can.CanOperationError(f"bus-off: this station's CAN controller is off the bus "
+                                     f"({os.strerror(errno.ENETDOWN)})", error_code=errno.ENETDOWN)
+
+    def _recv_faulted(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        """The receive while the station has reports or is bus-off (then it receives nothing)."""
+        own = type(self)._recv_internal
+        if self._recovered():
+            if self._pending:
+                return self._pending.pop(0), False
+            self._pending = None
+            self.__dict__.pop("_recv_internal", None)
+            return own(self, timeout)
+        if self._pending:
+            return self._pending.pop(0), False
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = None if deadline is None else deadline - time.monotonic()
+            if self._recover_at is not None:
+                to_restart = self._recover_at - time.monotonic()
+                left = to_restart if left is None else min(left, to_restart)
+            msg = own(self, max(0.0, left) if left is not None else None)[0]
+            if msg is not None:
+                self.frames_lost_bus_off += 1
+            if self._recovered() or self._pending:
+                return self._recv_faulted(None if deadline is None else max(0.0, deadline - time.monotonic()))
+            if msg is None and deadline is not None and time.monotonic() >= deadline:
+                return None, False
+
+
+class LeanVirtualBus(ErrorStates, UncheckedRecv, VirtualBus):
     """python-can's in-process ``virtual`` bus, with the contract of ``VirtualBus`` and
     without its per-receiver ``deepcopy``.
 
@@ -193,7 +408,7 @@ class LeanVirtualBus(UncheckedRecv, VirtualBus):
             raise can.CanOperationError("Could not send message to one or more recipients")
 
 
-class EchoFreeUdpMulticastBus(UncheckedRecv, UdpMulticastBus):
+class EchoFreeUdpMulticastBus(ErrorStates, UncheckedRecv, UdpMulticastBus):
     """python-can's ``udp_multicast`` bus, with the same wire format (python-can's
     ``pack_message``/``unpack_message``, so it talks to any python-can peer) and without
     the cost of the frames it gets back from itself.
