@@ -119,6 +119,8 @@ class ControlLoop:
         self.sample_clock: SampleClock | None = None
         """what each cycle hands the controller besides the values: the time since the last
         SYNC and the age of every joint's sample (made by the first update)"""
+        self._master_faults = None
+        """``bus.faults`` of the master's own controller (``CanArm.master_faults``), made at the start"""
         if recorder is not None and view.bus.record_frames:
             robot.frame_tap = self._tap
 
@@ -183,10 +185,16 @@ class ControlLoop:
             "sync_watchdog_ms": str(b.sync_watchdog_ms), "heartbeat_consumer_ms": str(b.heartbeat_consumer_ms),
             "mode": "lock-step (>= 1 s watchdog, the times unused)" if self.lockstep else "real time",
             "stale_uses": str(st.stale_uses), "late_frames": str(st.late_frames)})
+        can_errors = getattr(self.robot, "can_errors", None)
+        if can_errors is not None:
+            self.recorder.metadata("can_errors", can_errors())
 
     def _start(self, make_controller: ControllerFactory, label: str, realtime_setup) -> None:
         """The real-time set-up, the controller and its warm-up, then bring-up (the drives enabled last)."""
         r, c, robot = self.view.robot, self.view.controller, self.robot
+        master_faults = getattr(robot, "master_faults", None)
+        if master_faults is not None:  # refused before anything moves if the bus cannot take them
+            self._master_faults = master_faults(self.view)
         if not self.lockstep and realtime_setup is not None:
             # before bring-up: mlockall and the rest take long enough (hundreds of ms) to
             # reach the nodes' heartbeat consumer time once the master's heartbeat is armed
@@ -238,10 +246,16 @@ class ControlLoop:
                                              if self.lockstep else "real time: deadline index x period since t0"})
             self._flush_early_frames()
         self.sample_clock = None  # the cycles start afresh: the first interval is one period
+        faults = self._master_faults
         for k in range(n_cycles) if n_cycles is not None else itertools.count():
             self.k = k
             if stop.set_by:
                 break
+            if faults is not None and k >= faults.next_cycle:  # bus.faults of the master's own controller
+                said = faults.step(k)
+                self.event("warning", said)
+                if faults.next_cycle is None:
+                    faults = None
             self.tick = tick = self.clock.wait()
             res.missed += tick.missed
             state, stale_nodes, late_frames = self.read()
@@ -435,7 +449,8 @@ def measured_bus_load(stats, duration_ns: int, bitrate_bps: int, *, cycles: int,
            "load_nominal": round(load_fraction(bits_n, duration_ns, bitrate_bps), 4),
            "late_frames": stats.late_frames, "send_failures": stats.send_failures,
            "error_frames": stats.counters.get("error_frames", 0), "foreign_ignored": stats.foreign_ignored,
-           "malformed": stats.malformed, "duplicate_tpdo": stats.counters.get("duplicate_tpdo", 0),
+           "malformed": stats.malformed, "error_passive": stats.error_passive,
+           "duplicate_tpdo": stats.counters.get("duplicate_tpdo", 0),
            "implausible_jump": stats.counters.get("implausible_jump", 0)}
     if data_bitrate_bps is not None:  # the CAN FD profile (classic results keep their keys)
         out["data_bitrate_bps"] = data_bitrate_bps
@@ -449,7 +464,8 @@ def describe_bus_load(b: dict) -> str:
             f"{b['bitrate_bps'] / 1e6:g} Mbit/s"
             + (f" nominal, CAN FD data phase at {b['data_bitrate_bps'] / 1e6:g} Mbit/s" if "data_bitrate_bps" in b else "")
             + f"; {b['late_frames']} late, {b['send_failures']} send failures, "
-            f"{b['error_frames']} error frames, {b['foreign_ignored']} foreign, {b['malformed']} malformed")
+            f"{b['error_frames']} error frames, {b['foreign_ignored']} foreign, {b['malformed']} malformed"
+            + (f", {b['error_passive']} error passive" if b.get("error_passive") else ""))
 
 
 def warm_percentiles(a_us: np.ndarray) -> dict | None:

@@ -139,3 +139,67 @@ class CanArm(RobotInterface):
 
     def anomalies(self) -> str:
         return self.driver.tpdo_anomalies()
+
+    # ------------------------------------------------------------------ CAN error states
+    def master_faults(self, view) -> "MasterFaults | None":
+        """The scenario's ``bus.faults`` of the master's own controller (``master: true``,
+        and the whole bus's error passive and bus-off), None if there are none; BusError
+        if the bus cannot be put into an error state (only the project's in-process buses
+        can: on socketcan the kernel's error frames are taken as they come)."""
+        mine = [f for f in view.bus.faults if f.master or (f.node is None and f.state != "error_frame")]
+        if not mine:
+            return None
+        bus = self.driver.bus
+        if not hasattr(bus, "set_error_state"):
+            from drivers.errors import BusError
+            raise BusError(f"bus.faults of the master's own controller need one of the project's in-process buses "
+                           f"(virtual, udp_multicast), whose error state can be set; {type(bus).__name__} cannot "
+                           "be put into error passive or bus-off from here: expected no master: true fault (and "
+                           "every whole-bus error_passive / bus_off given a node) on this bus")
+        return MasterFaults(mine, bus, view.run.period_ns, view.bus.bitrate)
+
+    def can_errors(self) -> dict[str, str]:
+        """What the master saw of CAN error states (the log's ``can_errors`` metadata): error
+        passive events, bus-off (its own, the nodes'), the error frames by what they said."""
+        st, link = self.driver.stats, self.driver.link
+        out = {"error_passive": str(st.error_passive), "error_frames": str(st.counters.get("error_frames", 0)),
+               "bus_off": link.bus_off, "bus_off_nodes": ", ".join(map(str, sorted(link.bus_off_nodes)))}
+        out.update({f"error frame: {said}": str(n) for said, n in st.error_frame_kinds.items()})
+        return out
+
+
+class MasterFaults:
+    """``bus.faults`` on the master's side: its own controller put into error passive or
+    bus-off, or told of a bus error, from cycle ``round(at_s / period)`` on, before that
+    cycle's SYNC (the master then reacts as to its interface's own report)."""
+
+    def __init__(self, faults, bus: can.BusABC, period_ns: int, bitrate: int):
+        from drivers.bus import CAN_ERR_BUSERROR, CAN_ERR_PROT, CAN_ERR_PROT_STUFF, bus_off_recovery_s, error_frame
+        self._bus = bus
+        self._events = []
+        for f in faults:
+            k = round(f.at_s * 1e9 / period_ns)
+            if f.state == "bus_off":
+                restart = f.restart_ms / 1e3 if f.restart_ms is not None else bus_off_recovery_s(bitrate)
+                self._events.append((k, f"bus-off (restart after {restart * 1e3:g} ms)",
+                                     lambda r=restart: bus.set_error_state(can.BusState.ERROR, restart_s=r)))
+            elif f.state == "error_passive":
+                self._events.append((k, "error passive", lambda: bus.set_error_state(can.BusState.PASSIVE)))
+            else:
+                frame = error_frame(CAN_ERR_PROT | CAN_ERR_BUSERROR, prot=CAN_ERR_PROT_STUFF)
+                self._events.append((k, "a bus error (error frame)", lambda m=frame: bus.report_error(m)))
+        self._events.sort(key=lambda e: e[0])
+
+    @property
+    def next_cycle(self) -> int | None:
+        """The cycle of the next event (None: none left)."""
+        return self._events[0][0] if self._events else None
+
+    def step(self, k: int) -> str:
+        """Act on every event due by cycle ``k``; what was done, for the log."""
+        said = []
+        while self._events and self._events[0][0] <= k:
+            _, what, act = self._events.pop(0)
+            act()
+            said.append(what)
+        return f"bus.faults: the master's CAN controller: {', '.join(said)} at cycle {k}"

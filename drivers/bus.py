@@ -274,14 +274,14 @@ class ErrorStates:
         self._error_state = state
         if state is can.BusState.ERROR:
             self._recover_at = None if restart_s is None else time.monotonic() + restart_s
-            self._report(error_frame(CAN_ERR_BUSOFF))
+            self.report_error(error_frame(CAN_ERR_BUSOFF))
             self.send = self._send_bus_off
             if hasattr(type(self), "send_data_frame"):
                 self.send_data_frame = self._send_data_frame_bus_off
         else:
             if was is can.BusState.ERROR:
                 self._back_on_bus()
-            self._report(error_frame(CAN_ERR_CRTL, crtl=CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE
+            self.report_error(error_frame(CAN_ERR_CRTL, crtl=CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE
                                      if state is can.BusState.PASSIVE else CAN_ERR_CRTL_ACTIVE))
 
     def inject_error_frame(self, msg: can.Message | None = None) -> None:
@@ -316,11 +316,12 @@ class ErrorStates:
                 self.frames_lost_bus_off += 1
             else:
                 kept.append(msg)
-        self._report(error_frame(CAN_ERR_RESTARTED))
+        self.report_error(error_frame(CAN_ERR_RESTARTED))
         self._pending += kept
 
-    def _report(self, msg: can.Message) -> None:
-        """An error frame of the station's own controller, received before anything else."""
+    def report_error(self, msg: can.Message) -> None:
+        """An error frame of the station's own controller (``msg``), received by it before
+        anything else, as SocketCAN's kernel reports its controller's state to its sockets."""
         msg.timestamp = time.time()
         if self._pending is None:
             self._pending = []

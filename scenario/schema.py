@@ -97,6 +97,29 @@ class RobotConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class BusFault:
+    """One CAN error state put on a station, or on the whole bus, during a run (bus.faults;
+    docs/RELIABILITY.md, CAN error states)."""
+
+    at_s: float = _f(lo=0.0, lo_open=True, hi=86_400.0,
+                     doc="when [s] after the first SYNC, in control periods: the fault acts from cycle "
+                         "round(at_s / period) on (the station misses that SYNC if it goes bus-off)")
+    state: Literal["error_passive", "bus_off", "error_frame"] = _f(
+        doc="error_passive: the station's controller goes error passive (a node sends EMCY 0x8120 once and keeps "
+            "working); bus_off: it sends and receives nothing until its restart (a node then sends EMCY 0x8140 "
+            "and follows 0x1029:01; the master's own is a safe stop); error_frame: it signals one bus error (a "
+            "bit-stuffing error), an error frame every other station receives")
+    node: int | None = _f(None, lo=1, hi=127, doc="the station: this node of the arm (a joint, the F/T sensor, "
+                                                  "the CAN FD hub); with neither node nor master: every station")
+    master: bool = _f(False, doc="the station is the master's own CAN controller (the project's in-process buses "
+                                 "only: virtual, udp_multicast)")
+    restart_ms: float | None = _f(None, lo=0.0, lo_open=True, hi=60_000.0,
+                                  doc="bus_off only: how long the controller stays off the bus [ms], as SocketCAN's "
+                                      "restart-ms; default the bus-off recovery, 128 x 11 recessive bits at "
+                                      "bus.bitrate (1.408 ms at 1 Mbit/s)")
+
+
+@dataclass(frozen=True, kw_only=True)
 class BusConfig:
     spec: str = _f("auto", doc="INTERFACE:CHANNEL or auto (DESIGN 3.1)")
     bitrate: int = _f(1_000_000, lo=10_000, hi=1_000_000, doc="nominal bit rate [bit/s] for load accounting")
@@ -132,6 +155,8 @@ class BusConfig:
     record_frames: bool = _f(False, doc="log raw frames to /can/frames")
     wire_time: bool = _f(False, doc="the sim target emulates wire time at the bit rate: frames take their "
                                     "worst-case-stuffed duration on a shared bus, its own sent in arbitration order")
+    faults: tuple[BusFault, ...] = _f(factory=tuple, doc="CAN error states put on stations during the run "
+                                                         "(error passive, bus-off, error frames), in any order")
 
     @property
     def hub_node_id(self) -> int | None:
@@ -469,6 +494,25 @@ def _cross_checks(doc: YamlDoc, root: yaml.Node, s: Scenario) -> None:
         raise doc.err(node_at("bus", "heartbeat_consumer_ms"), "bus.heartbeat_consumer_ms",
                       f"expected at least 2 x bus.heartbeat_ms ({2 * s.bus.heartbeat_ms} ms), so that one late "
                       f"heartbeat is no fault; got {s.bus.heartbeat_consumer_ms} ms")
+    for i, bf in enumerate(s.bus.faults):
+        p = f"bus.faults[{i}]"
+        at = walk(root, "bus", "faults")[0].value[i]
+
+        def key(k: str, at=at) -> yaml.Node:
+            return walk(at, k)[0]
+        if bf.master and bf.node is not None:
+            raise doc.err(at, p, f"one station a fault: node {bf.node} or the master, not both; expected node or "
+                                 "master: true (neither: every station)")
+        if bf.node is not None and bf.node not in (*s.robot.joint_ids, s.robot.ft_node_id, s.bus.hub_node_id):
+            raise doc.err(key("node"), p + ".node", f"no node {bf.node} on this bus: expected one of the arm's "
+                          f"(joints {', '.join(map(str, s.robot.joint_ids))}, F/T {s.robot.ft_node_id}"
+                          f"{f', CAN FD hub {s.bus.hub_node_id}' if s.bus.hub_node_id is not None else ''})")
+        if bf.restart_ms is not None and bf.state != "bus_off":
+            raise doc.err(key("restart_ms"), p + ".restart_ms", f"a restart time belongs to a bus-off: expected state bus_off "
+                          f"with it, or no restart_ms (state is {bf.state})")
+        if bf.at_s >= s.run.duration_s:
+            raise doc.err(key("at_s"), p + ".at_s", f"expected a time within the run, less than run.duration_s "
+                          f"({s.run.duration_s:g} s), got {bf.at_s:g} s")
     if s.run.tare_s >= s.run.duration_s:
         raise doc.err(node_at("run", "tare_s"), "run.tare_s",
                       f"expected less than run.duration_s ({s.run.duration_s} s)")

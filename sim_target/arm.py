@@ -94,6 +94,8 @@ class SimArm:
         """the CAN FD arm hub (``bus.fd_arm_tpdo``): after the joints, so that at a SYNC it
         sends what they sampled at that SYNC"""
         self.nodes = [*self.joints, self.ft] + ([self.hub] if self.hub is not None else [])
+        self._all_nodes = tuple(self.nodes)
+        """every node of the arm, in order (one in bus-off is out of ``nodes``)"""
         self.group = SyncGroup(self.nodes, self._io) if self.compiled else None
         """compiled: the nodes answered by one kernel call per SYNC"""
         self._routes: dict[int, tuple[tuple, tuple]] = {}
@@ -123,6 +125,32 @@ class SimArm:
             nid = n.node_id
             ids |= {emcy_cob(nid), sdo_tx_cob(nid), heartbeat_cob(nid), *(tpdo_cob(n, nid) for n in (1, 2, 3, 4))}
         return ids
+
+    def node(self, node_id: int):
+        """The arm's node ``node_id`` (KeyError naming the arm's node ids if none)."""
+        for n in self._all_nodes:
+            if n.node_id == node_id:
+                return n
+        raise KeyError(f"no node {node_id} in this arm: expected one of "
+                       f"{', '.join(str(n.node_id) for n in self._all_nodes)}")
+
+    def bus_off(self, node_id: int, now_ns: int) -> None:
+        """Node ``node_id``'s CAN controller goes bus-off: the node is off the bus (out of
+        ``nodes``: it receives nothing, sends nothing, its tick is not run) until
+        :meth:`back_on_bus`."""
+        n = self.node(node_id)
+        if n in self.nodes:
+            n.can_bus_off(now_ns)
+            self.nodes = [m for m in self.nodes if m is not n]
+
+    def back_on_bus(self, node_id: int, now_ns: int) -> None:
+        """Node ``node_id`` recovered from bus-off: back on the bus in its place, its EMCY
+        0x8140 sent with its next tick (``Cia301Node.can_bus_off_recovered``)."""
+        n = self.node(node_id)
+        if n not in self.nodes:
+            on = {id(m) for m in self.nodes} | {id(n)}
+            self.nodes = [m for m in self._all_nodes if id(m) in on]
+            n.can_bus_off_recovered(now_ns)
 
     def power_on(self, now_ns: int) -> list[Frame]:
         out: list[Frame] = []

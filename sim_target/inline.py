@@ -22,13 +22,17 @@ from typing import Callable
 
 import can
 
-from drivers.bus import UncheckedRecv, profile_mismatch, to_message
+from drivers.bus import ErrorStates, UncheckedRecv, profile_mismatch, to_message
 from drivers.protocol.constants import COB_SYNC
 from sim_target.arm import SimArm
+from sim_target.canfaults import NodeFaults
 
 
-class InlineSimBus(UncheckedRecv, can.BusABC):
-    """A bus with the simulated arm on its other end, driven in the caller's thread."""
+class InlineSimBus(ErrorStates, UncheckedRecv, can.BusABC):
+    """A bus with the simulated arm on its other end, driven in the caller's thread. Its
+    own station (the master's) takes CAN error states as the in-process buses do
+    (:class:`~drivers.bus.ErrorStates`); the arm's nodes take the scenario's
+    ``bus.faults`` after each SYNC, as the runner gives them (:class:`NodeFaults`)."""
 
     def __init__(self, arm: SimArm, *, channel: str = "inline", clock: Callable[[], int] = time.monotonic_ns,
                  idle_sleep_s: float = 0.001, **kwargs):
@@ -42,6 +46,10 @@ class InlineSimBus(UncheckedRecv, can.BusABC):
         self._rx: deque[can.Message] = deque()
         self.frames_in = 0
         self.frames_out = 0
+        bus_cfg = arm.scenario.bus
+        self.faults = NodeFaults(arm, bus_cfg.faults, bitrate=bus_cfg.bitrate) if bus_cfg.faults else None
+        """the scenario's CAN error states of the arm's nodes (``bus.faults``), stepped after each SYNC"""
+        self._faults_left = self.faults if self.faults is not None and self.faults.next_cycle is not None else None
         super().__init__(channel=channel, **kwargs)
         self._queue(arm.power_on(clock()))
 
@@ -65,6 +73,11 @@ class InlineSimBus(UncheckedRecv, can.BusABC):
         self._queue(arm.handle(msg.arbitration_id, bytes(msg.data), now, rtr=msg.is_remote_frame))
         if msg.arbitration_id == COB_SYNC:
             arm.finish_cycle()  # the plant integrates one period after this SYNC's TPDOs
+            faults = self._faults_left
+            if faults is not None and arm.cycles >= faults.next_cycle:
+                faults.step(now, self._rx.append)  # before the tick: a recovered node's EMCY goes with it
+                if faults.next_cycle is None:
+                    self._faults_left = None
             self._queue(arm.tick(now))
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:

@@ -20,6 +20,7 @@ from drivers.budget import frame_time_ns
 from drivers.bus import fast_recv, profile_mismatch, send_frame
 from drivers.protocol.constants import COB_SYNC
 from sim_target.arm import SimArm
+from sim_target.canfaults import NodeFaults
 
 
 class StepTimes:
@@ -175,6 +176,9 @@ class SimRunner:
         """the sim side's per-cycle budget (``python -m sim_target`` prints its summary)"""
         self.trace: SyncTrace | None = None
         """real time, when set: the SYNCs' arrivals and answers and the loop's pauses"""
+        self.faults = NodeFaults(arm, bus_cfg.faults, bitrate=bus_cfg.bitrate) if bus_cfg.faults else None
+        """the scenario's CAN error states of the arm's nodes (``bus.faults``), stepped between frames"""
+        self.error_frames_sent = 0
         self._thread: threading.Thread | None = None
 
     def _send(self, frames, *, answer: bool = False) -> None:
@@ -193,6 +197,17 @@ class SimRunner:
                 self.send_errors += 1
                 if self.first_send_error is None:
                     self.first_send_error = f"{type(exc).__name__}: {exc}"
+
+    def _send_error_frame(self, msg: can.Message) -> None:
+        """A bus error signalled (``bus.faults``' error_frame): an error frame to every
+        other station; a refusal is counted as any refused send."""
+        try:
+            self.bus.send(msg)
+            self.error_frames_sent += 1
+        except (can.CanError, OSError) as exc:
+            self.send_errors += 1
+            if self.first_send_error is None:
+                self.first_send_error = f"{type(exc).__name__}: {exc}"
 
     def _wait_for_wire(self, n_bytes: int, *, answer: bool = False) -> None:
         """Emulated wire time: a frame occupies the bus for its worst-case-stuffed bits
@@ -229,6 +244,7 @@ class SimRunner:
         trace = self.trace if not arm.lockstep else None
         cpu = time.thread_time_ns
         cpu0 = 0
+        faults = self.faults if self.faults is not None and self.faults.next_cycle is not None else None
         if trace is not None:
             import resource
             usage = functools.partial(resource.getrusage, resource.RUSAGE_THREAD)
@@ -304,6 +320,10 @@ class SimRunner:
                 # no SYNC for two periods (bring-up, a skipped cycle, a stopped master):
                 # the plant keeps running on the sim's own clock
                 self._catch_up(now, period)
+            if faults is not None and arm.cycles >= faults.next_cycle:
+                faults.step(now, self._send_error_frame)  # before the tick: a recovered node's EMCY goes with it
+                if faults.next_cycle is None:
+                    faults = None
             self._send(arm.tick(now))
 
     def _recv_timeout(self, period: int, spin: int) -> float:

@@ -24,7 +24,8 @@ from typing import Callable, Sequence
 import can
 import numpy as np
 
-from drivers.bus import profile_mismatch, to_message
+from drivers.bus import (CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE,
+                         describe_error_frame, profile_mismatch, to_message)
 from drivers.errors import BusError, NodeTimeout, ProtocolError
 from drivers.master.link import Link
 from drivers.master.state import ArmState
@@ -242,6 +243,7 @@ class CyclicExchange:
             link.frame_tap(now, msg.arbitration_id, bytes(msg.data), False)
         if msg.is_error_frame:
             stats.counters["error_frames"] += 1  # bus errors reported by the adapter
+            self._on_error_frame(msg)
             return None
         if msg.is_remote_frame or msg.is_extended_id:
             stats.counters["non_data_frames"] += 1
@@ -302,6 +304,20 @@ class CyclicExchange:
         except ProtocolError:
             stats.malformed += 1
         return None
+
+    def _on_error_frame(self, msg: can.Message) -> None:
+        """An error frame (SocketCAN's kernel, an adapter, the in-process bus: about this
+        station's own controller, or a bus error it saw): counted by what it said; error
+        passive counted with the nodes'; bus-off remembered for :meth:`sync`, which stops."""
+        link, stats = self._link, self._stats
+        said = describe_error_frame(msg)
+        stats.error_frame_kinds[said] += 1
+        classes, crtl = msg.arbitration_id, msg.data[1] if len(msg.data) > 1 else 0
+        if classes & CAN_ERR_CRTL and crtl & (CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE):
+            stats.error_passive += 1
+        if classes & CAN_ERR_BUSOFF and not link.bus_off:
+            link.bus_off = f"error frame: {said}"
+            link.send_failed = True  # the next SYNC's send check stops the run
 
     def _compiled_dispatch(self):
         """Compiled path: the handler that replaces :meth:`dispatch` on this exchange. A cyclic
@@ -419,6 +435,10 @@ class CyclicExchange:
             if self._fill:  # compiled: the late ones belong to the cycle before, decoded in it
                 self._decode_pending()
         if link.send_failed:
+            if link.bus_off:
+                refused = self._stats.send_failures
+                raise BusError(f"cycle {self._cycle}: bus-off: the master's CAN controller is off the bus "
+                               f"({link.bus_off}{f'; {refused} frames refused, last: {link.last_send_error}' if refused else ''})")
             link.send_failed = False
             self._send_fail_cycles += 1
             if self._send_fail_cycles * link.period_ns > self.max_stale_ns:
@@ -521,7 +541,7 @@ class CyclicExchange:
             raise NodeTimeout(
                 f"cycle {self._cycle}: no TPDO from node{'s' if len(missing) > 1 else ''} "
                 f"{', '.join(map(str, missing))} within the {self.watchdog_s:g} s {what}{link.hub_note(missing)}"
-                f"{self._behind_hub_note(missing)}",
+                f"{self._behind_hub_note(missing)}{link.bus_off_note(missing)}",
                 link.lose(missing))
         now = link.clock()
         over = []
@@ -547,7 +567,7 @@ class CyclicExchange:
                 f"missing for {(self._missing_ns[i] + now - self._t_sync) / 1e6:.1f} ms of cycles since the first "
                 f"unanswered SYNC (stale-TPDO time "
                 f"{self.max_stale_ns / 1e6:g} ms; receive deadline {self.rx_deadline_ns / 1e6:.2f} ms after SYNC)"
-                f"{link.hub_note(nodes)}{self._behind_hub_note(nodes)}", link.lose(nodes))
+                f"{link.hub_note(nodes)}{self._behind_hub_note(nodes)}{link.bus_off_note(nodes)}", link.lose(nodes))
         return missing
 
     def send_torques(self, tau: Sequence[float], controlword: int = ENABLE_OPERATION) -> None:

@@ -25,7 +25,8 @@ class Link:
 
     __slots__ = ("bus", "fd", "clock", "recv", "echoes", "stats", "frame_tap", "joint_ids", "ft_id", "hub_id",
                  "node_ids", "period_ns", "lockstep", "heartbeat_ms", "heartbeat_consumer_ms", "packed_rpdo",
-                 "packed_cob_ids", "fd_rpdo_cob_id", "own", "last_seen_ns", "lost", "send_failed", "last_send_error")
+                 "packed_cob_ids", "fd_rpdo_cob_id", "own", "last_seen_ns", "lost", "send_failed", "last_send_error",
+                 "bus_off", "bus_off_nodes")
 
     def __init__(self, bus: can.BusABC, joint_ids: Sequence[int], ft_id: int | None, hub_id: int | None, *,
                  fd: bool, lockstep: bool, period_ns: int, heartbeat_ms: int, heartbeat_consumer_ms: int | None,
@@ -99,6 +100,11 @@ class Link:
         self.send_failed = False
         """a frame was refused since the cyclic exchange last looked (its lasting-failure rule)"""
         self.last_send_error = ""
+        self.bus_off = ""
+        """why the master's own CAN controller is known bus-off (its error frame, its
+        interface's ``BusState.ERROR``); "": not known to be"""
+        self.bus_off_nodes: dict[int, int] = {}
+        """nodes that said they were bus-off (EMCY 0x8140, recovered from bus-off), with when [ns]"""
 
     # ------------------------------------------------------------------ send
     def send(self, frame: Frame) -> None:
@@ -136,6 +142,8 @@ class Link:
         self.stats.send_failures += 1
         self.send_failed = True
         self.last_send_error = f"send of 0x{msg.arbitration_id:03X} failed: {exc}"
+        if not self.bus_off and getattr(self.bus, "state", None) is can.BusState.ERROR:
+            self.bus_off = "its interface reports BusState.ERROR"
 
     # ------------------------------------------------------------------ lost nodes
     def lose(self, nodes) -> tuple[int, ...]:
@@ -149,6 +157,14 @@ class Link:
         """False for a node marked lost and not heard from (TPDO, heartbeat) since."""
         lost_at = self.lost.get(node)
         return lost_at is None or self.last_seen_ns.get(node, lost_at) > lost_at
+
+    def bus_off_note(self, nodes) -> str:
+        """What a NodeTimeout adds for the nodes among ``nodes`` that said they were bus-off."""
+        said = [n for n in nodes if n in self.bus_off_nodes]
+        if not said:
+            return ""
+        return (f"; node{'s' if len(said) > 1 else ''} {', '.join(map(str, said))} "
+                f"{'were' if len(said) > 1 else 'was'} bus-off (EMCY 0x8140, recovered from bus-off)")
 
     def hub_note(self, nodes) -> str:
         """What a NodeTimeout adds when it names the CAN FD arm hub: whose values it carries."""

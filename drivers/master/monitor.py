@@ -11,7 +11,8 @@ from __future__ import annotations
 from drivers.errors import NodeFault, NodeTimeout
 from drivers.master.link import Link
 from drivers.protocol import codec as c
-from drivers.protocol.constants import MASTER_NODE_ID, HeartbeatState, NmtCommand, emcy_meaning
+from drivers.protocol.constants import (EMCY_BUS_OFF_RECOVERED, EMCY_ERROR_PASSIVE, MASTER_NODE_ID, HeartbeatState,
+                                        NmtCommand, emcy_meaning)
 
 
 class NodeMonitor:
@@ -53,7 +54,12 @@ class NodeMonitor:
     def on_emcy(self, node: int, data: bytes) -> None:
         """A node's EMCY (0x080 + node): kept for the cycle step. ProtocolError if malformed."""
         e = c.decode_emcy(data)
-        self._link.stats.emcy += 1
+        link = self._link
+        link.stats.emcy += 1
+        if e.code == EMCY_ERROR_PASSIVE:
+            link.stats.error_passive += 1
+        elif e.code == EMCY_BUS_OFF_RECOVERED:
+            link.bus_off_nodes[node] = link.clock()
         self.emcy_events.append((node, e.code, e.error_register))
 
     # ------------------------------------------------------------------ each cycle
@@ -93,7 +99,8 @@ class NodeMonitor:
         if silent:
             raise NodeTimeout(f"node{'s' if len(silent) > 1 else ''} {', '.join(map(str, silent))} "
                               f"silent for more than {link.heartbeat_consumer_ms} ms (heartbeat consumer time; "
-                              f"producer time {link.heartbeat_ms} ms){link.hub_note(silent)}", link.lose(silent))
+                              f"producer time {link.heartbeat_ms} ms){link.hub_note(silent)}{link.bus_off_note(silent)}",
+                              link.lose(silent))
 
     def raise_emcy_faults(self) -> None:
         """The EMCYs received since the last cycle: NodeFault naming every node whose latest

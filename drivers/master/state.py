@@ -85,4 +85,9 @@ class DriverStats:
     foreign_ignored: int = 0
     malformed: int = 0
     emcy: int = 0
+    error_passive: int = 0
+    """error-passive events: a node's EMCY 0x8120, the master's own controller's error frame
+    (or its interface's ``BusState.PASSIVE``); counted and logged, never a fault"""
+    error_frame_kinds: Counter = field(default_factory=Counter)
+    """the error frames received, by what they said (``drivers.bus.describe_error_frame``)"""
     counters: Counter = field(default_factory=Counter)

@@ -158,13 +158,23 @@ EMCY_CODES: dict[int, str] = {
     0x7121: "motor blocked",
     0x8100: "communication: SYNC/heartbeat lost",
     0x8110: "CAN overrun (objects lost)",
+    0x8120: "CAN in error passive mode",
     0x8130: "life guard error or heartbeat error",
+    0x8140: "recovered from bus-off",
     0x8210: "PDO not processed due to length error",
     0x8220: "PDO length exceeded",
     0x8250: "RPDO timeout",
     0x8611: "following error",
     0xFF00: "manufacturer specific",
 }
+
+
+EMCY_ERROR_PASSIVE = 0x8120
+"""a node's CAN controller went error passive: sent once, with the communication bit of the
+error register and not the generic one (the node keeps working; a master counts it)"""
+EMCY_BUS_OFF_RECOVERED = 0x8140
+"""a node's CAN controller is back from bus-off: a communication error (generic and
+communication bits; the node's 0x1029:01 behaviour; a master's fault naming it)"""
 
 
 def emcy_meaning(code: int) -> str:

@@ -22,8 +22,8 @@ import numpy as np
 from drivers.errors import ProtocolError, SdoAbortError
 from drivers.protocol import node_kernels as nk
 from drivers.protocol.constants import (
-    COB_NMT, FUNCTION_MASK, HEARTBEAT_BASE, NODE_ID_MASK, SYNC_COUNTER_MAX, Abort, FrameKind, HeartbeatState,
-    classify, emcy_cob, sdo_rx_cob, sdo_tx_cob,
+    COB_NMT, EMCY_BUS_OFF_RECOVERED, EMCY_ERROR_PASSIVE, FUNCTION_MASK, HEARTBEAT_BASE, NODE_ID_MASK,
+    SYNC_COUNTER_MAX, Abort, FrameKind, HeartbeatState, classify, emcy_cob, sdo_rx_cob, sdo_tx_cob,
 )
 from drivers.protocol.datatypes import DataType
 from drivers.protocol.frame import Frame, fd_frame_length, fd_padded
@@ -52,6 +52,8 @@ EMCY_PDO_LENGTH = 0x8210
 EMCY_PDO_LENGTH_EXCEEDED = 0x8220
 """an RPDO longer than its mapping: its first bytes used (CiA 301)"""
 EMCY_RPDO_TIMEOUT = 0x8250
+BUS_OFF = ("bus-off", 0)
+"""the communication error of a node back from bus-off (in force until an NMT reset)"""
 
 SYNC_COB_GENERATE = 0x4000_0000
 """0x1005 bit 30: the device generates SYNC (no node here can)"""
@@ -182,6 +184,8 @@ class Cia301Node:
         kinds -> its EMCY code), until it comes back (:meth:`connection_back`)"""
         self.emcy_log: list[int] = []
         """every EMCY code sent (also in 0x1003 while it holds them)"""
+        self.error_passive = False
+        """the CAN controller is error passive (EMCY 0x8120 sent)"""
         self._pdos: list[_Pdo] = []
         self._expected_sync = None
         self._rpdo_by_cob: dict[int, _Pdo] = {}
@@ -463,6 +467,42 @@ class Cia301Node:
             self.nmt = nxt
             self.on_nmt_state(nxt, now_ns)
         self._refresh_fast()
+
+    # ------------------------------------------------------------------ CAN error states
+    def can_error_passive(self, now_ns: int) -> None:
+        """The node's CAN controller went error passive (its error counters past 127): EMCY
+        0x8120 once (until it is error active again: :meth:`can_error_active`, a bus-off's
+        recovery), with the communication bit 4 of the error register and not the generic
+        bit 0; the node keeps working, in its NMT state (error passive is no communication
+        error: 0x1029 is not applied)."""
+        if self.error_passive:
+            return
+        self.error_passive = True
+        self.counters["error_passive"] += 1
+        reg = self.store.get(ERROR_REGISTER_INDEX) | ERR_COMMUNICATION
+        self.store.set(ERROR_REGISTER_INDEX, 0, reg)
+        self._pending.append(self.emcy(EMCY_ERROR_PASSIVE, reg))
+        self._refresh_fast()
+
+    def can_error_active(self, now_ns: int) -> None:
+        """The controller is error active again: the next error passive is said again (the
+        error register keeps its communication bit until an NMT reset or recovery)."""
+        self.error_passive = False
+
+    def can_bus_off(self, now_ns: int) -> None:
+        """The node's CAN controller went bus-off: the frames it had queued are lost (it
+        sends and receives nothing until :meth:`can_bus_off_recovered`; whoever holds its
+        bus, ``sim_target.arm.SimArm``, keeps it off)."""
+        self.counters["bus_off"] += 1
+        self._pending = []
+        self._refresh_fast()
+
+    def can_bus_off_recovered(self, now_ns: int) -> None:
+        """Back on the bus after bus-off (error active): EMCY 0x8140, a communication error
+        (:meth:`communication_error`: the device's reaction, the generic and communication
+        bits, the NMT state 0x1029:01 asks for), in force until an NMT reset."""
+        self.error_passive = False
+        self.communication_error(BUS_OFF, EMCY_BUS_OFF_RECOVERED, now_ns)
 
     def on_communication_error(self, code: int, now_ns: int, manufacturer: bytes) -> bool:
         """Hook: the device's reaction to a communication error; True if it sent the EMCY

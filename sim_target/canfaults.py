@@ -1,0 +1,64 @@
+"""The scenario's CAN error states on the sim target's side (``bus.faults``): the arm's
+nodes put into error passive and bus-off, error frames signalled (docs/RELIABILITY.md,
+CAN error states).
+
+Time is counted in SYNCs (the master's cycles): a fault ``at_s`` acts from cycle
+``round(at_s / period)`` on, i.e. once the sim has received that many SYNCs, so a node
+that goes bus-off misses the SYNC of that cycle; it is back after its restart time
+(``restart_ms``, default the bus-off recovery of 128 x 11 recessive bits at the bit rate),
+rounded up to whole periods, at least one. Lock-step runs are so exactly repeatable; in
+real time the SYNCs are the wall clock's periods. A fault of the master alone is the
+controller's (``controller.daemon``); a fault of the whole bus (no node, not the master)
+acts on every node here, and on the master there.
+"""
+from __future__ import annotations
+
+import math
+
+from drivers.bus import bus_off_recovery_s, error_frame, CAN_ERR_BUSERROR, CAN_ERR_PROT, CAN_ERR_PROT_STUFF
+
+
+class NodeFaults:
+    """The sim's part of ``bus.faults`` for one :class:`~sim_target.arm.SimArm`, stepped
+    by the runner between frames (:meth:`step`); what it did is in :attr:`done`."""
+
+    def __init__(self, arm, faults, *, bitrate: int):
+        period = arm.period_ns
+        self._arm = arm
+        events = []
+        for f in faults:
+            if f.master:
+                continue  # the master's own controller: the controller's side
+            nodes = (f.node,) if f.node is not None else tuple(n.node_id for n in arm.nodes)
+            k = round(f.at_s * 1e9 / period)
+            if f.state == "bus_off":
+                restart_s = f.restart_ms / 1e3 if f.restart_ms is not None else bus_off_recovery_s(bitrate)
+                back = k + max(1, math.ceil(restart_s * 1e9 / period))
+                events += [(k, "bus_off", nodes), (back, "back_on_bus", nodes)]
+            else:
+                events.append((k, f.state, nodes))
+        self._events = sorted(events, key=lambda e: e[0])
+        self.done: list[tuple[int, str, tuple[int, ...]]] = []
+        """(cycle, what, nodes) of every event so far, in order"""
+
+    @property
+    def next_cycle(self) -> int | None:
+        """The cycle of the next event (None: none left)."""
+        return self._events[0][0] if self._events else None
+
+    def step(self, now_ns: int, send_error_frame) -> None:
+        """Act on every event due by the SYNCs received so far (``arm.cycles``);
+        ``send_error_frame(msg)`` puts an error frame on the bus."""
+        arm = self._arm
+        while self._events and self._events[0][0] <= arm.cycles:
+            k, what, nodes = self._events.pop(0)
+            for nid in nodes:
+                if what == "bus_off":
+                    arm.bus_off(nid, now_ns)
+                elif what == "back_on_bus":
+                    arm.back_on_bus(nid, now_ns)
+                elif what == "error_passive":
+                    arm.node(nid).can_error_passive(now_ns)
+            if what == "error_frame":  # one bus error, seen by every station (one frame for the whole bus)
+                send_error_frame(error_frame(CAN_ERR_PROT | CAN_ERR_BUSERROR, prot=CAN_ERR_PROT_STUFF))
+            self.done.append((k, what, nodes))
