@@ -23,6 +23,8 @@ from typing import Callable, NamedTuple, Sequence
 import can
 import numpy as np
 
+from drivers.bus import bus_error_frame, fault_cycle, restart_s
+from drivers.errors import BusError
 from drivers.master.driver import ArmDriver
 from drivers.master.state import ArmState, DriverStats, JointInfo
 
@@ -151,7 +153,6 @@ class CanArm(RobotInterface):
             return None
         bus = self.driver.bus
         if not hasattr(bus, "set_error_state"):
-            from drivers.errors import BusError
             raise BusError(f"bus.faults of the master's own controller need one of the project's in-process buses "
                            f"(virtual, udp_multicast), whose error state can be set; {type(bus).__name__} cannot "
                            "be put into error passive or bus-off from here: expected no master: true fault (and "
@@ -174,20 +175,17 @@ class MasterFaults:
     cycle's SYNC (the master then reacts as to its interface's own report)."""
 
     def __init__(self, faults, bus: can.BusABC, period_ns: int, bitrate: int):
-        from drivers.bus import CAN_ERR_BUSERROR, CAN_ERR_PROT, CAN_ERR_PROT_STUFF, bus_off_recovery_s, error_frame
-        self._bus = bus
         self._events = []
         for f in faults:
-            k = round(f.at_s * 1e9 / period_ns)
+            k = fault_cycle(f.at_s, period_ns)
             if f.state == "bus_off":
-                restart = f.restart_ms / 1e3 if f.restart_ms is not None else bus_off_recovery_s(bitrate)
+                restart = restart_s(f.restart_ms, bitrate)
                 self._events.append((k, f"bus-off (restart after {restart * 1e3:g} ms)",
                                      lambda r=restart: bus.set_error_state(can.BusState.ERROR, restart_s=r)))
             elif f.state == "error_passive":
                 self._events.append((k, "error passive", lambda: bus.set_error_state(can.BusState.PASSIVE)))
             else:
-                frame = error_frame(CAN_ERR_PROT | CAN_ERR_BUSERROR, prot=CAN_ERR_PROT_STUFF)
-                self._events.append((k, "a bus error (error frame)", lambda m=frame: bus.report_error(m)))
+                self._events.append((k, "a bus error (error frame)", lambda: bus.report_error(bus_error_frame())))
         self._events.sort(key=lambda e: e[0])
 
     @property

@@ -178,6 +178,23 @@ def bus_off_recovery_s(bitrate: int) -> float:
     return BUS_OFF_RECOVERY_BITS / bitrate
 
 
+def fault_cycle(at_s: float, period_ns: int) -> int:
+    """The cycle a ``bus.faults`` entry acts from: ``round(at_s / period)``, the station
+    missing that cycle's SYNC if it goes bus-off (the controller's side and the sim's alike)."""
+    return round(at_s * 1e9 / period_ns)
+
+
+def restart_s(restart_ms: float | None, bitrate: int) -> float:
+    """A bus-off's restart time [s]: ``restart_ms``, default the bus-off recovery at ``bitrate``."""
+    return restart_ms / 1e3 if restart_ms is not None else bus_off_recovery_s(bitrate)
+
+
+def bus_error_frame() -> can.Message:
+    """The bus error ``bus.faults``' error_frame signals, as SocketCAN reports one: a
+    protocol violation (a bit-stuffing error) and a bus error."""
+    return error_frame(CAN_ERR_PROT | CAN_ERR_BUSERROR, prot=CAN_ERR_PROT_STUFF)
+
+
 def error_frame(classes: int, *, crtl: int = 0, prot: int = 0, trx: int = 0, tx_errors: int = 0,
                 rx_errors: int = 0) -> can.Message:
     """An error frame as python-can gives SocketCAN's (``is_error_frame``, the classes in
@@ -234,8 +251,8 @@ class ErrorStates:
       a configured restart as SocketCAN's ``restart-ms``; None: until set active again);
     - every change is reported to the station itself as SocketCAN's kernel reports it, an
       error frame in its own receive queue (``CAN_ERR_CRTL`` error passive / active,
-      ``CAN_ERR_BUSOFF``, ``CAN_ERR_RESTARTED``; :func:`error_frame`), which a master
-      takes as it takes the kernel's.
+      ``CAN_ERR_BUSOFF``, ``CAN_ERR_RESTARTED``; :func:`error_frame`, :meth:`report_error`),
+      which a master takes as it takes the kernel's.
 
     No cost per frame while the station is error active with nothing to report: the
     faulted send and receive are instance attributes over the class's own, put there by a
@@ -288,7 +305,7 @@ class ErrorStates:
         """Send an error frame to every other station (default: a bus error, a bit-stuffing
         error seen on reception: :func:`error_frame`), as a controller that saw a bus error
         reports it to its host; ``msg``: another one (``is_error_frame`` set)."""
-        msg = error_frame(CAN_ERR_PROT | CAN_ERR_BUSERROR, prot=CAN_ERR_PROT_STUFF) if msg is None else msg
+        msg = bus_error_frame() if msg is None else msg
         if not msg.is_error_frame:
             raise ValueError(f"inject_error_frame: expected an error frame (is_error_frame=True), got {msg}")
         self.send(msg)

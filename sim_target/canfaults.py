@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 
-from drivers.bus import bus_off_recovery_s, error_frame, CAN_ERR_BUSERROR, CAN_ERR_PROT, CAN_ERR_PROT_STUFF
+from drivers.bus import bus_error_frame, fault_cycle, restart_s
 
 
 class NodeFaults:
@@ -30,10 +30,9 @@ class NodeFaults:
             if f.master:
                 continue  # the master's own controller: the controller's side
             nodes = (f.node,) if f.node is not None else tuple(n.node_id for n in arm.nodes)
-            k = round(f.at_s * 1e9 / period)
+            k = fault_cycle(f.at_s, period)
             if f.state == "bus_off":
-                restart_s = f.restart_ms / 1e3 if f.restart_ms is not None else bus_off_recovery_s(bitrate)
-                back = k + max(1, math.ceil(restart_s * 1e9 / period))
+                back = k + max(1, math.ceil(restart_s(f.restart_ms, bitrate) * 1e9 / period))
                 events += [(k, "bus_off", nodes), (back, "back_on_bus", nodes)]
             else:
                 events.append((k, f.state, nodes))
@@ -60,5 +59,5 @@ class NodeFaults:
                 elif what == "error_passive":
                     arm.node(nid).can_error_passive(now_ns)
             if what == "error_frame":  # one bus error, seen by every station (one frame for the whole bus)
-                send_error_frame(error_frame(CAN_ERR_PROT | CAN_ERR_BUSERROR, prot=CAN_ERR_PROT_STUFF))
+                send_error_frame(bus_error_frame())
             self.done.append((k, what, nodes))

@@ -6,7 +6,12 @@ from __future__ import annotations
 
 import errno
 import itertools
+import json
+import subprocess
+import sys
+import textwrap
 import time
+from pathlib import Path
 
 import can
 import pytest
@@ -21,7 +26,9 @@ from drivers.protocol.frame import Frame
 from drivers.protocol.od import ERROR_BEHAVIOUR_INDEX, ERROR_REGISTER_INDEX
 from drivers.protocol.nmt import NmtState
 from helpers import driver_pair, send_tpdo
+from test_daemon_processes import needs_netns
 
+ROOT = Path(__file__).resolve().parent.parent
 _ids = itertools.count()
 
 
@@ -68,6 +75,54 @@ def test_a_bus_off_station_sends_and_receives_nothing_until_its_recovery():
     finally:
         a.shutdown()
         b.shutdown()
+
+
+UDP_CHILD = textwrap.dedent("""
+    import json, sys, time
+    sys.path.insert(0, %(root)r)
+    from realtime.netns import prepare_private_netns
+    prepare_private_netns()
+    import can
+    from drivers.bus import describe_error_frame, fast_recv, open_bus, send_frame
+    from drivers.protocol.codec import Frame
+    G = "239.74.163.10"
+    a, b = open_bus("udp_multicast:" + G), open_bus("udp_multicast:" + G)
+    ra, rb = fast_recv(a), fast_recv(b)
+    out = {}
+    b.set_error_state(can.BusState.ERROR, restart_s=0.1)
+    out["own_report"] = describe_error_frame(rb(0.0))
+    try:
+        send_frame(b, Frame(0x181, b"\\x01"))  # send_data_frame, the bus's own fast path
+        out["sent_while_off"] = True
+    except Exception as exc:
+        out["refused"] = str(exc)
+    a.send(can.Message(arbitration_id=0x201, data=b"\\x02", is_extended_id=False))
+    out["received_while_off"] = rb(0.02) is not None
+    out["lost"] = b.frames_lost_bus_off
+    time.sleep(0.1)
+    out["restarted"] = describe_error_frame(rb(0.1))
+    send_frame(b, Frame(0x181, b"\\x01"))
+    m = ra(0.5)
+    out["after"] = m.arbitration_id if m is not None else None
+    b.inject_error_frame()
+    m = ra(0.5)
+    out["error_frame"] = describe_error_frame(m) if m is not None and m.is_error_frame else None
+    a.shutdown(); b.shutdown()
+    print(json.dumps(out))
+""")
+
+
+@needs_netns
+def test_the_udp_multicast_bus_takes_the_same_error_states():
+    """The echo-free udp_multicast bus (a private network namespace): bus-off refuses its
+    own fast send path too, loses what reaches it, restarts; its error frames cross."""
+    r = subprocess.run(["unshare", "-n", sys.executable, "-c", UDP_CHILD % {"root": str(ROOT)}],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["own_report"] == "bus-off" and "bus-off" in res["refused"] and "sent_while_off" not in res
+    assert not res["received_while_off"] and res["lost"] == 1 and res["restarted"] == "controller restarted"
+    assert res["after"] == 0x181 and res["error_frame"] == "protocol violation (bit stuffing error); bus error"
 
 
 def test_a_station_without_a_restart_stays_bus_off_until_set_active():
