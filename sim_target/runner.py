@@ -244,7 +244,7 @@ class SimRunner:
         trace = self.trace if not arm.lockstep else None
         cpu = time.thread_time_ns
         cpu0 = 0
-        faults = self.faults if self.faults is not None and self.faults.next_cycle is not None else None
+        can_faults = self.faults if self.faults is not None and self.faults.next_cycle is not None else None
         if trace is not None:
             import resource
             usage = functools.partial(resource.getrusage, resource.RUSAGE_THREAD)
@@ -320,10 +320,10 @@ class SimRunner:
                 # no SYNC for two periods (bring-up, a skipped cycle, a stopped master):
                 # the plant keeps running on the sim's own clock
                 self._catch_up(now, period)
-            if faults is not None and arm.cycles >= faults.next_cycle:
-                faults.step(now, self._send_error_frame)  # before the tick: a recovered node's EMCY goes with it
-                if faults.next_cycle is None:
-                    faults = None
+            if can_faults is not None and arm.cycles >= can_faults.next_cycle:
+                can_faults.step(now, self._send_error_frame)  # before the tick: a recovered node's EMCY goes with it
+                if can_faults.next_cycle is None:
+                    can_faults = None
             self._send(arm.tick(now))
 
     def _recv_timeout(self, period: int, spin: int) -> float:
