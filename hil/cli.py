@@ -39,6 +39,15 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_replay(args) -> int:
+    from hil.replay import as_json, replay
+    mode = "lockstep" if args.lockstep else "realtime" if args.realtime else None
+    r = replay(args.record, getattr(args, "as"), scenario=args.scenario, overrides=args.set, mode=mode,
+               say=lambda *a: print(*a, file=sys.stderr, flush=True))
+    print(as_json(r) if args.json else r.text)
+    return r.exit_code
+
+
 def cmd_inspect(args) -> int:
     from hil.inspect import inspect_logs
     from logformat.reader import check_mcap, read_logs
@@ -123,6 +132,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="candump -L log, Vector ASC or BLF, PEAK TRC (python-can's writers)")
     p.add_argument("--out", help="file to write (default: the log's path with .log/.asc/.blf/.trc)")
     p.set_defaults(func=cmd_export)
+    p = sub.add_parser("replay", help="play one side of a recorded bus against the other side live and compare, "
+                                      "cycle by cycle (exit 1 when they differ: a regression check)")
+    p.add_argument("record", help="MCAP written with --record-frames, or a python-can log (.asc .blf .trc .log .csv "
+                                  ".mf4) with --scenario")
+    p.add_argument("--as", required=True, choices=("arm", "master"),
+                   help="arm: the record's arm frames answer a live master and controller, whose frames are compared; "
+                        "master: the record's master frames drive a live sim arm, whose answers are compared")
+    p.add_argument("--scenario", help="the scenario the record ran (required for a foreign log; an MCAP's own by default)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="change the live side's scenario by a dotted key, e.g. controller.impedance.stiffness=[60,1000] "
+                        "(repeatable; as hil run --set)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", action="store_true",
+                      help="frames strictly in order, one sim period per SYNC: compared bit for bit (default for a "
+                           "lock-step record)")
+    mode.add_argument("--realtime", action="store_true",
+                      help="frames at their recorded times, the live side on the wall clock: compared by what each "
+                           "cycle carries, timing-tolerant (default for a real-time record)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_replay)
     p = sub.add_parser("inspect", help="summarize run logs: topics, timing, bus load, identified impedance")
     p.add_argument("logs", nargs="+", help="MCAP files")
     p.add_argument("--json", action="store_true", help="print a JSON list with one object per file (also for one file)")

@@ -37,20 +37,20 @@ class ExportError(ValueError):
     """The log cannot be exported (no such file, not an MCAP, no /can/frames)."""
 
 
-def read_frames(path: str | Path) -> tuple[list[can.Message], dict[str, dict[str, str]], bool]:
+def read_frames(path: str | Path, what: str = "export") -> tuple[list[can.Message], dict[str, dict[str, str]], bool]:
     """The /can/frames of a log as python-can messages, in the log's order; the log's
     metadata; and whether the file was complete (a killed run's file is read as far as it
-    goes)."""
+    goes). ``what`` starts the errors (the command reading: export, replay)."""
     path = Path(path)
     if not path.is_file():
-        raise ExportError(f"export: no such log file: {path}")
+        raise ExportError(f"{what}: no such log file: {path}")
     metadata: dict[str, dict[str, str]] = {}
     raw: list[dict] = []
     complete = True
     frames_channel: int | None = None
     with path.open("rb") as fh:
         if fh.read(8) != b"\x89MCAP0\r\n":
-            raise ExportError(f"export: {path} is not an MCAP file (expected the MCAP magic at its start)")
+            raise ExportError(f"{what}: {path} is not an MCAP file (expected the MCAP magic at its start)")
         fh.seek(0)
         try:
             for rec in StreamReader(fh, skip_magic=False).records:
@@ -63,19 +63,20 @@ def read_frames(path: str | Path) -> tuple[list[can.Message], dict[str, dict[str
         except Exception:  # noqa: BLE001 - the end of a killed run's file
             complete = False
     if frames_channel is None:
-        raise ExportError(f"export: {path} has no {lf.CAN_FRAMES.name} topic: record the frames with "
-                          f"'hil run --record-frames' (or bus.record_frames: true in the scenario)")
+        raise ExportError(f"{what}: {path} has no {lf.CAN_FRAMES.name} topic: its run had bus.record_frames off "
+                          f"(the default); record the frames with 'hil run --record-frames' (or bus.record_frames: "
+                          f"true in the scenario)")
     info = RunInfo.from_metadata(metadata)  # the CAN FD profile (bus.fd): every frame FD, with BRS
-    return [_message(m, info.t0_monotonic_ns, path, i, info.bus_fd) for i, m in enumerate(raw)], metadata, complete
+    return [_message(m, info.t0_monotonic_ns, path, i, info.bus_fd, what) for i, m in enumerate(raw)], metadata, complete
 
 
-def _message(m: dict, t0_ns: int, path: Path, i: int, fd: bool = False) -> can.Message:
+def _message(m: dict, t0_ns: int, path: Path, i: int, fd: bool = False, what: str = "export") -> can.Message:
     try:
         data = bytes.fromhex(m["data"])
         return to_message(Frame(int(m["id"]), data), fd, timestamp=(t0_ns + int(m["timestamp_ns"])) * 1e-9,
                           is_rx=m["direction"] != "tx")
     except (KeyError, ValueError, TypeError) as exc:
-        raise ExportError(f"export: {path}: /can/frames message {i} is malformed ({type(exc).__name__}: {exc}); "
+        raise ExportError(f"{what}: {path}: /can/frames message {i} is malformed ({type(exc).__name__}: {exc}); "
                           f"expected id, data (hex), timestamp_ns and direction") from None
 
 
