@@ -44,6 +44,8 @@ import yaml
 
 from drivers.bus import UncheckedRecv, message_of, open_bus
 from drivers.protocol.constants import COB_SYNC, FrameKind, MASTER_NODE_ID, classify
+from drivers.slave.drive import EMCY_SYNC_LOST
+from drivers.slave.node import EMCY_HEARTBEAT, EMCY_RPDO_TIMEOUT
 from logformat.reader import MAGIC
 from logformat.runinfo import RunInfo
 from scenario import ConfigError, Override, Scenario, controller_view, flatten, load_scenario
@@ -56,6 +58,10 @@ MASTER_KINDS = frozenset({FrameKind.NMT, FrameKind.SYNC, FrameKind.RPDO1, FrameK
 CYCLIC_KINDS = frozenset({FrameKind.SYNC, FrameKind.TPDO1, FrameKind.TPDO2, FrameKind.TPDO3, FrameKind.TPDO4,
                           FrameKind.RPDO1, FrameKind.RPDO2, FrameKind.RPDO3, FrameKind.RPDO4})
 """frames whose values are sampled or computed on the run's clock (real time: compared by COB-ID only)"""
+WATCHDOG_EMCY = frozenset({EMCY_SYNC_LOST, EMCY_HEARTBEAT, EMCY_RPDO_TIMEOUT})
+"""the EMCY codes of a node's watchdogs: in real time, the machine stalled past a watchdog"""
+DRAIN_S = 5.0
+"""real time, after the last recorded frame: how long the live arm's late answers are waited for at most [s]"""
 NOT_SCENARIO_KEYS = frozenset({"name", "source", "description", "run.nric", "run.compensation", "run.lockstep",
                                "run.duration_s", "bus.record_frames", "controller.nric.enabled"})
 """keys of a log's configuration metadata not put back into the scenario: said by the run
@@ -353,17 +359,23 @@ def _as_master_realtime(rec: Record, say) -> tuple[list[RecFrame], str]:
     runner = SimRunner(sim_bus, SimArm(rec.scenario, lockstep=False)).start()
     got: list[RecFrame] = []
     t_base, start = rec.frames[0].t_ns, time.monotonic_ns()
+    def take(m) -> None:
+        got.append(RecFrame(time.monotonic_ns() - start, m.arbitration_id, bytes(m.data)))
+
     try:
-        for f in [*(f for f in rec.frames if sender(f.cob) == "master"), None]:
-            due = start + (f.t_ns - t_base if f is not None else rec.frames[-1].t_ns - t_base
-                           + 2 * rec.scenario.run.period_ns)
+        for f in rec.frames:
+            if sender(f.cob) != "master":
+                continue
+            due = start + f.t_ns - t_base
             while (left := due - time.monotonic_ns()) > 0:
-                m = bus.recv(left * 1e-9)
-                if m is not None:
-                    got.append(RecFrame(time.monotonic_ns() - start, m.arbitration_id, bytes(m.data)))
-            if f is not None:
-                got.append(f)
-                bus.send(message_of(f.cob, f.data, fd))
+                if (m := bus.recv(left * 1e-9)) is not None:
+                    take(m)
+            got.append(f)
+            bus.send(message_of(f.cob, f.data, fd))
+        # the answers still on their way (a loaded machine's sim lags): until the bus is quiet
+        quiet_s, give_up = max(0.05, 10 * rec.scenario.run.period_ns * 1e-9), time.monotonic() + DRAIN_S
+        while time.monotonic() < give_up and (m := bus.recv(quiet_s)) is not None:
+            take(m)
     finally:
         runner.stop()
         bus.shutdown()
@@ -383,6 +395,10 @@ class Comparison:
     got: list[tuple[int, bytes]] = field(default_factory=list)
     where: list[str] = field(default_factory=list)
     """the first differing frames, named by the DBC where it can"""
+    watchdog_cycle: int | None = None
+    """real time: the first cycle in which a live node's watchdog fired that did not in the
+    record (its EMCY: the machine stalled past the watchdog; what differs from then on may
+    be the machine's, not the code's)"""
     shifted: int = 0
     """real time: cycles off only by frames that came late or early (the machine's timing, not a difference)"""
     strict: bool = True
@@ -538,10 +554,22 @@ def replay(record: str | Path, side: str, *, scenario: str | None = None, overri
     say(f"hil: replay: {rec.path} plays the {side} ({'lock-step' if lockstep else 'real time'}), "
         f"the live {live} answers")
     got, problem = runner(rec, say)
-    cmp = compare(by_cycle(rec.frames, live), by_cycle(got, live), strict=lockstep)
+    expected, answered = by_cycle(rec.frames, live), by_cycle(got, live)
+    cmp = compare(expected, answered, strict=lockstep)
+    if not lockstep:
+        cmp.watchdog_cycle = _watchdog_cycle(expected, answered)
     if not cmp.same:
         cmp.where = name_frames(rec.scenario, cmp.expected, cmp.got)
     return ReplayResult(side, lockstep, cmp, problem, _text(cmp, live, lockstep, problem))
+
+
+def _watchdog_cycle(expected: dict[int, list], got: dict[int, list]) -> int | None:
+    """The first cycle with a watchdog EMCY (``WATCHDOG_EMCY``) of the live side's that the record lacks."""
+    def fired(d):
+        return [(k, c, b[:2]) for k in sorted(d) for c, b in d[k]
+                if classify(c)[0] is FrameKind.EMCY and len(b) >= 2 and int.from_bytes(b[:2], "little") in WATCHDOG_EMCY]
+    recorded = {f[1:] for f in fired(expected)}
+    return next((k for k, c, code in fired(got) if (c, code) not in recorded), None)
 
 
 def _text(c: Comparison, live: str, lockstep: bool, problem: str) -> str:
@@ -557,6 +585,9 @@ def _text(c: Comparison, live: str, lockstep: bool, problem: str) -> str:
         lines.append(f"replay: the {live}'s frames first differ at {where}, from its frame {i}: expected "
                      f"{_frames_text(c.expected[i:])}; got {_frames_text(c.got[i:])}")
         lines += [f"replay:   {w}" for w in c.where]
+    if c.watchdog_cycle is not None:
+        lines.append(f"replay: a live node's watchdog fired at cycle {c.watchdog_cycle} (its EMCY; not in the record): "
+                     "the machine stalled past it, so what differs from there on may be the machine's, not the code's")
     if problem:
         lines.append(f"replay: {problem}")
     return "\n".join(lines)
@@ -565,6 +596,7 @@ def _text(c: Comparison, live: str, lockstep: bool, problem: str) -> str:
 def as_json(r: ReplayResult) -> str:
     c = r.comparison
     return json.dumps({"as": r.side, "lockstep": r.lockstep, "cycles": c.cycles, "identical": c.identical,
-                       "same": c.same, "first_differing_cycle": c.first, "shifted": c.shifted,
+                       "same": c.same, "first_differing_cycle": c.first,
+                       "watchdog_cycle": c.watchdog_cycle, "shifted": c.shifted,
                        "expected": [[i, d.hex()] for i, d in c.expected], "got": [[i, d.hex()] for i, d in c.got],
                        "where": c.where, "live_problem": r.live_problem or None})

@@ -20,7 +20,8 @@ from drivers.bus import socketcan_available  # noqa: E402
 
 
 SERIAL_FILES = frozenset({"test_timing.py", "test_realtime.py", "test_daemon_processes.py", "test_reliability.py",
-                          "test_steady_state.py", "test_sweep.py", "test_udp_bus.py", "test_controller_summary.py"})
+                          "test_steady_state.py", "test_sweep.py", "test_udp_bus.py", "test_controller_summary.py",
+                          "test_replay_realtime.py"})
 """files whose tests run alone on the machine (marked ``serial``): real time over
 udp_multicast judged against the machine's stalls, a real-time run in process, sweeps that
 size themselves to the CPUs; scripts/test.sh runs the rest first on every CPU (xdist)"""
