@@ -32,6 +32,7 @@ bit, in order).
 """
 from __future__ import annotations
 
+import ast
 import json
 import threading
 import time
@@ -174,7 +175,7 @@ def _scenario_of(path: Path, metadata: dict, overrides) -> Scenario:
     ovs = [o if isinstance(o, Override) else Override.parse(o) for o in overrides]
     try:
         base = flatten(load_scenario(base_name))
-        own = [Override(k, yaml.safe_load(v), f"the log's {k}={v}") for k, v in cfg.items()
+        own = [Override(k, _value(v), f"the log's {k}={v}") for k, v in cfg.items()
                if k not in NOT_SCENARIO_KEYS and k in base and base[k] != v]
         return load_scenario(base_name, [*own, *ovs])
     except ConfigError as exc:
@@ -182,6 +183,17 @@ def _scenario_of(path: Path, metadata: dict, overrides) -> Scenario:
             raise
         raise ReplayError(f"replay: {path}: its scenario {cfg['name']!r} cannot be rebuilt from its metadata ({exc}); "
                           "give it with --scenario NAME|PATH") from None
+
+
+def _value(text: str):
+    """A metadata value (``scenario.flatten``'s text) as the plain value it was: Python's
+    literals first (``1e-05``, which YAML 1.1 reads as a string), YAML for the rest."""
+    if text == "null":
+        return None
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return yaml.safe_load(text)
 
 
 def _check_fits(rec: Record) -> None:
