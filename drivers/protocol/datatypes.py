@@ -25,6 +25,8 @@ class DataType(enum.IntEnum):
     UNSIGNED32 = 0x0007
     REAL32 = 0x0008
     VISIBLE_STRING = 0x0009
+    INTEGER64 = 0x0015
+    UNSIGNED64 = 0x001B
 
     @property
     def size(self) -> int | None:
@@ -48,11 +50,12 @@ class DataType(enum.IntEnum):
 _SIZE = {
     DataType.BOOLEAN: 1, DataType.INTEGER8: 1, DataType.INTEGER16: 2, DataType.INTEGER32: 4,
     DataType.UNSIGNED8: 1, DataType.UNSIGNED16: 2, DataType.UNSIGNED32: 4, DataType.REAL32: 4,
-    DataType.VISIBLE_STRING: None,
+    DataType.VISIBLE_STRING: None, DataType.INTEGER64: 8, DataType.UNSIGNED64: 8,
 }
 STRUCT_CODE = {
     DataType.BOOLEAN: "B", DataType.INTEGER8: "b", DataType.INTEGER16: "h", DataType.INTEGER32: "i",
     DataType.UNSIGNED8: "B", DataType.UNSIGNED16: "H", DataType.UNSIGNED32: "I", DataType.REAL32: "f",
+    DataType.INTEGER64: "q", DataType.UNSIGNED64: "Q",
 }
 """the ``struct`` format character of each fixed-size type (little-endian with ``<``): a PDO
 layout is its mapped types' characters in mapping order"""
@@ -62,6 +65,7 @@ _INT_RANGE = {
     DataType.INTEGER16: (-0x8000, 0x7FFF), DataType.INTEGER32: (-0x8000_0000, 0x7FFF_FFFF),
     DataType.UNSIGNED8: (0, 0xFF), DataType.UNSIGNED16: (0, 0xFFFF),
     DataType.UNSIGNED32: (0, 0xFFFF_FFFF),
+    DataType.INTEGER64: (-0x8000_0000_0000_0000, 0x7FFF_FFFF_FFFF_FFFF), DataType.UNSIGNED64: (0, 0xFFFF_FFFF_FFFF_FFFF),
 }
 
 

@@ -21,8 +21,9 @@ from drivers.protocol.datatypes import DataType
 from drivers.protocol.frame import fd_frame_length
 
 # ---------------------------------------------------------------- wire types of the image slots
-WIRE_CODE = {dt: 2 * dt.size + (dt.int_range[0] < 0) for dt in DataType if dt.is_integer}
-"""wire code of each integer type a PDO maps (little-endian): 2 * size in bytes + 1 if signed"""
+WIRE_CODE = {dt: 2 * dt.size + (dt.int_range[0] < 0) for dt in DataType if dt.is_integer and dt.size <= 4}
+"""wire code of each integer type of up to 32 bits a PDO maps (little-endian): 2 * size in
+bytes + 1 if signed (the 64-bit types are a plain node's only: the image is int64)"""
 
 # ---------------------------------------------------------------- one node's control row (int64)
 C_FAST = 0
