@@ -111,6 +111,10 @@ class ObjectDictionary:
     def has_object(self, index: int) -> bool:
         return any(o.index == index for o in self.objects)
 
+    def has_entry(self, index: int, subindex: int) -> bool:
+        """The dictionary has (index, subindex) (a foreign EDS may leave out optional subs)."""
+        return (index, subindex) in self._by_key
+
     def __iter__(self) -> Iterator[Entry]:
         for obj in self.objects:
             yield from obj.entries
@@ -677,9 +681,10 @@ class ImageObjectStore(ObjectStore):
 
     def __init__(self, od: ObjectDictionary, node_id: int, extra: Sequence[tuple[int, int]] = ()):
         keys = [(e.index, e.subindex) for e in od if e.pdo_mappable] + list(extra)
-        bad = [f"0x{i:04X}:{s}" for i, s in keys if not od.entry(i, s).dtype.is_integer]
+        bad = [f"0x{i:04X}:{s}" for i, s in keys
+               if not od.entry(i, s).dtype.is_integer or od.entry(i, s).dtype.bits > 32]
         if bad:
-            raise ValueError(f"process image: integer objects only, got {', '.join(bad)}")
+            raise ValueError(f"process image: integer objects of up to 32 bits only, got {', '.join(bad)}")
         self.image_keys: tuple[tuple[int, int], ...] = tuple(dict.fromkeys(keys))
         """the image's objects, slot by slot"""
         self.slot: dict[tuple[int, int], int] = {k: i for i, k in enumerate(self.image_keys)}

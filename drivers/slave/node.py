@@ -22,7 +22,7 @@ import numpy as np
 from drivers.errors import ProtocolError, SdoAbortError
 from drivers.protocol import node_kernels as nk
 from drivers.protocol.constants import (
-    COB_NMT, FUNCTION_MASK, HEARTBEAT_BASE, NODE_ID_MASK, SYNC_COUNTER_MAX, Abort, FrameKind, HeartbeatState,
+    COB_NMT, COB_SYNC, FUNCTION_MASK, HEARTBEAT_BASE, NODE_ID_MASK, SYNC_COUNTER_MAX, Abort, FrameKind, HeartbeatState,
     classify, emcy_cob, sdo_rx_cob, sdo_tx_cob,
 )
 from drivers.protocol.datatypes import DataType
@@ -197,8 +197,10 @@ class Cia301Node:
                 store.on_write(p.mapping, sub, self._mapping_entry_hook(p))
             store.on_write(p.comm, 1, self._cob_hook(p))
             store.on_write(p.comm, 2, self._ttype_hook(p))
-            store.on_write(p.comm, 3, self._while_invalid_hook(p, 3))
-            if not p.rx:
+            # inhibit time and SYNC start value are optional (CiA 301; a foreign EDS may lack them)
+            if store.od.has_entry(p.comm, 3):
+                store.on_write(p.comm, 3, self._while_invalid_hook(p, 3))
+            if not p.rx and store.od.has_entry(p.comm, 6):
                 store.on_write(p.comm, 6, self._while_invalid_hook(p, 6))
         if store.od.has_object(SYNC_OVERFLOW_INDEX):
             store.on_write(SYNC_OVERFLOW_INDEX, 0, self._sync_overflow_hook)
@@ -620,10 +622,10 @@ class Cia301Node:
             if last is not None:
                 since = now_ns - last
                 if data == p.last_sent:
-                    timer_ms = self.store.get(p.comm, PDO_EVENT_TIMER_SUB)
+                    timer_ms = self._comm_sub(p, PDO_EVENT_TIMER_SUB)
                     if not timer_ms or since < timer_ms * 1_000_000:
                         continue
-                elif since < self.store.get(p.comm, 3) * 100_000:
+                elif since < self._comm_sub(p, 3) * 100_000:
                     continue  # inhibit time: sent at the first look after it ends
             p.last_sent = data
             p.last_sent_ns = now_ns
@@ -634,7 +636,8 @@ class Cia301Node:
         """The PDOs' and the SYNC's cached settings, from the dictionary (at boot, and by the
         write hooks of the mapping, COB-ID and transmission type entries)."""
         get, has = self.store.get, self.store.od.has_object
-        self._sync_cob = get(SYNC_COB_ID_INDEX) & 0x7FF if has(SYNC_COB_ID_INDEX) else None
+        # without 0x1005 (optional in a foreign EDS) the pre-defined connection set's SYNC
+        self._sync_cob = get(SYNC_COB_ID_INDEX) & 0x7FF if has(SYNC_COB_ID_INDEX) else COB_SYNC
         self._sync_overflow = get(SYNC_OVERFLOW_INDEX) if has(SYNC_OVERFLOW_INDEX) else 0
         self._hb_ns = get(PRODUCER_HEARTBEAT_INDEX) * 1_000_000 if has(PRODUCER_HEARTBEAT_INDEX) else 0
         self._rpdo_by_cob = {}
@@ -649,7 +652,7 @@ class Cia301Node:
             p.last_sent = None
             p.last_sent_ns = None
             p.sync_left = 0
-            p.start = 0 if p.rx else self.store.get(p.comm, 6)
+            p.start = 0 if p.rx else self._comm_sub(p, 6)
             p.ttype = self.store.get(p.comm, 2)
             p.cob = cob = self.store.get(p.comm, 1)
             if p.rx and not cob & PDO_COB_INVALID and entries:
@@ -663,6 +666,11 @@ class Cia301Node:
             self._refresh_fast()
         if self.on_routing_change is not None:
             self.on_routing_change()
+
+    def _comm_sub(self, p: _Pdo, sub: int) -> int:
+        """A PDO communication parameter's optional sub (3 inhibit time, 5 event timer,
+        6 SYNC start value), 0 (off) where the dictionary does not have it."""
+        return self.store.get(p.comm, sub) if self.store.od.has_entry(p.comm, sub) else 0
 
     def _mapping_count_hook(self, p: _Pdo):
         def hook(entry, value):
