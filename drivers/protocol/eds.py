@@ -113,7 +113,9 @@ def _device_file(od: ObjectDictionary, file_name: str, node: tuple[int, str, str
         *(() if node is None else (f"LastEDS={node[1]}",)), "",
         *(() if node is None else (
             "[DeviceComissioning]", f"NodeID={node_id}", f"NodeName={node[2]}", f"Baudrate={BAUD_RATE_KBIT}",
-            "NetNumber=0", f"NetworkName={node[3]}", "CANopenManager=0", "LSS_SerialNumber=0", "")),
+            "NetNumber=0", f"NetworkName={node[3]}", "CANopenManager=0",
+            # the identity's serial number (CiA 306; lely's dcfchk checks that they agree)
+            f"LSS_SerialNumber={ident.get(4, 0)}", "")),
         "[DeviceInfo]", "VendorName=lwa3-hil", f"VendorNumber=0x{ident[1]:08X}",
         f"ProductName={name_entry.default}", f"ProductNumber=0x{ident[2]:08X}",
         f"RevisionNumber=0x{ident[3]:08X}", "OrderCode=",
