@@ -11,17 +11,20 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import Sequence
 
 import numpy as np
 
 from drivers.protocol import node_kernels as nk
 from drivers.protocol.frame import Frame
 from drivers.protocol.constants import COB_SYNC, emcy_cob, heartbeat_cob, sdo_tx_cob, tpdo_cob
-from drivers.protocol.od import JointParams
+from drivers.protocol.eds_import import DeviceFile
+from drivers.protocol.od import TPDO_COMM_INDEX, JointParams
 from drivers.slave.node import SyncGroup, default_compiled
 from scenario import Scenario
 from sim_target.devices import BoundJointIO, BoundWrenchIO, FtNode, HubNode, JointIO, JointNode, WrenchIO
 from sim_target.drivetrain import DriveParams, DriveTrain
+from sim_target.extra_nodes import check_node_ids, extra_node
 from sim_target.plant import ArmPlant
 from sim_target.world import World
 
@@ -58,7 +61,8 @@ class SimArm:
     on which a node needs a CiA 301/402 service goes the Python path, node by node, which
     is the reference (``compiled=False``: the same frames)."""
 
-    def __init__(self, scenario: Scenario, *, lockstep: bool = True, compiled: bool | None = None):
+    def __init__(self, scenario: Scenario, *, lockstep: bool = True, compiled: bool | None = None,
+                 extra_devices: Sequence[DeviceFile] = ()):
         self.compiled = default_compiled() if compiled is None else compiled
         self.scenario = scenario
         self.lockstep = lockstep
@@ -96,6 +100,11 @@ class SimArm:
         self.nodes = [*self.joints, self.ft] + ([self.hub] if self.hub is not None else [])
         self.group = SyncGroup(self.nodes, self._io) if self.compiled else None
         """compiled: the nodes answered by one kernel call per SYNC"""
+        check_node_ids(extra_devices, {n.node_id: f"that of the arm's {type(n).__name__}" for n in self.nodes})
+        self.extra = [extra_node(dev, realtime=not lockstep, fd=self.fd) for dev in extra_devices]
+        """devices from an EDS/DCF (``--extra-node``): plain dictionary nodes on the same bus,
+        after the arm's nodes (they answer a SYNC on the Python path, after the group)"""
+        self.nodes += self.extra
         self._routes: dict[int, tuple[tuple, tuple]] = {}
         """COB-ID -> (the nodes that want it, the others), from each node's ``wants``: asked
         once per COB-ID instead of per frame, dropped when a node's answer may change or
@@ -122,6 +131,9 @@ class SimArm:
         for n in self.nodes:
             nid = n.node_id
             ids |= {emcy_cob(nid), sdo_tx_cob(nid), heartbeat_cob(nid), *(tpdo_cob(n, nid) for n in (1, 2, 3, 4))}
+        for n in self.extra:  # a device file's TPDOs may have COB-IDs of their own
+            ids |= {n.store.get(i, 1) & 0x7FF for i in range(TPDO_COMM_INDEX, TPDO_COMM_INDEX + 4)
+                    if n.store.od.has_entry(i, 1)}
         return ids
 
     def power_on(self, now_ns: int) -> list[Frame]:
@@ -143,9 +155,13 @@ class SimArm:
                                             tuple(n for n, w in zip(self.nodes, wants) if not w))
         wanting, others = route  # a node's handle changes only its own answer to wants
         out = None
-        if cob_id == COB_SYNC and not rtr and len(data) == 1 and self.group is not None \
-                and wanting == self.group.nodes:
-            out = self.group.answer(data[0], now_ns)  # None: a node needs the Python path
+        group = self.group
+        if cob_id == COB_SYNC and not rtr and len(data) == 1 and group is not None \
+                and (wanting == group.nodes or self.extra and wanting[:len(group.nodes)] == group.nodes):
+            out = group.answer(data[0], now_ns)  # None: a node needs the Python path
+            if out is not None and self.extra:  # the extra nodes after the group's
+                for n in wanting[len(group.nodes):]:
+                    out += n.handle(cob_id, data, now_ns, rtr=rtr)
         if out is None:
             out = []
             for n in wanting:
