@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from drivers.protocol.eds_import import DeviceFile, DeviceFileError, load_device_file
+from drivers.protocol.eds_import import PDOS_SERVED, DeviceFile, DeviceFileError, load_device_file
 from drivers.protocol.od import RPDO_MAP_INDEX, TPDO_MAP_INDEX, MappingEntry, ObjectStore
 from drivers.slave.node import Cia301Node
 
@@ -73,7 +73,7 @@ def load_extra_node(spec: ExtraNodeSpec, *, fd: bool) -> DeviceFile:
     store = ObjectStore(dev.od, dev.node_id)
     max_bits = 512 if fd else 64
     for base, kind in ((RPDO_MAP_INDEX, "RPDO"), (TPDO_MAP_INDEX, "TPDO")):
-        for n in range(4):
+        for n in range(PDOS_SERVED):
             if dev.od.has_object(base + n):
                 bits = sum(MappingEntry.from_u32(store.get(base + n, s)).bits
                            for s in range(1, store.get(base + n, 0) + 1))

@@ -308,6 +308,9 @@ def test_foreign_files_refused_for_what_our_dictionary_cannot_hold(tmp_path):
     compact = _edit(E35, tmp_path, "NrOfRXPDO=4", "CompactPDO=1\nNrOfRXPDO=4")
     with pytest.raises(DeviceFileError, match=r"CompactPDO is set: the PDO objects it implies are not supported"):
         load_device_file(compact, 5)
+    garbled = _edit(E35, tmp_path, "NrOfRXPDO=4", "CompactPDO=maybe\nNrOfRXPDO=4", "garbled.eds")
+    with pytest.raises(DeviceFileError, match=r"garbled\.eds: \[DeviceInfo\] CompactPDO='maybe': a number expected"):
+        load_device_file(garbled, 5)
     fifth = tmp_path / "fifth.eds"
     fifth.write_text(E35.read_text(encoding="ascii").replace("[1803", "[1804"), encoding="ascii")
     with pytest.raises(DeviceFileError, match=r"fifth\.eds: object 0x1804 .*at most 4 TPDOs are served"):

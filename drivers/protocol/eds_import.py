@@ -91,13 +91,21 @@ def _node_id(path: Path, cfg: RawConfigParser, node_id: int | None) -> int:
     return node_id
 
 
+def _flag(path: Path, cfg: RawConfigParser, section: str, key: str) -> int:
+    raw = cfg.get(section, key, fallback="0").strip() or "0"
+    try:
+        return int(raw, 0)
+    except ValueError:
+        raise DeviceFileError(f"{path}: [{section}] {key}={raw!r}: a number expected") from None
+
+
 def _refuse_compact(path: Path, cfg: RawConfigParser) -> None:
-    if int(cfg.get("DeviceInfo", "CompactPDO", fallback="0") or "0", 0):
+    if _flag(path, cfg, "DeviceInfo", "CompactPDO"):
         raise DeviceFileError(f"{path}: [DeviceInfo] CompactPDO is set: the PDO objects it implies are not "
                               "supported, the file must list each 0x1400../0x1600../0x1800../0x1A00.. object")
     for section in cfg.sections():
         where = f"{path}: object 0x{section[:4].upper()}" if len(section) >= 4 else f"{path}: [{section}]"
-        if cfg.has_option(section, "CompactSubObj") and int(cfg.get(section, "CompactSubObj") or "0", 0):
+        if _flag(path, cfg, section, "CompactSubObj"):
             raise DeviceFileError(f"{where}: CompactSubObj is not supported: each sub-index in its own "
                                   "[XXXXsubN] section expected")
         if len(section) == 4 and cfg.get(section, "ObjectType", fallback="0x7").strip().lower() in ("0x2", "2"):
