@@ -581,6 +581,11 @@ class Cia301Node:
         if self.compiled:
             self._tables.tp[:, nk.T_LEFT] = 0
 
+    def _comm_sub(self, p: _Pdo, sub: int) -> int:
+        """A PDO communication parameter's optional sub (3 inhibit time, 5 event timer,
+        6 SYNC start value), 0 (off) where the dictionary does not have it."""
+        return self.store.get(p.comm, sub) if self.store.od.has_entry(p.comm, sub) else 0
+
     def _compiled_tpdo_frames(self) -> list[Frame]:
         """:meth:`_tpdo_frames` packed by the kernel from the process image (the same
         frames; a value that does not fit its type raises the same ProtocolError)."""
@@ -666,11 +671,6 @@ class Cia301Node:
             self._refresh_fast()
         if self.on_routing_change is not None:
             self.on_routing_change()
-
-    def _comm_sub(self, p: _Pdo, sub: int) -> int:
-        """A PDO communication parameter's optional sub (3 inhibit time, 5 event timer,
-        6 SYNC start value), 0 (off) where the dictionary does not have it."""
-        return self.store.get(p.comm, sub) if self.store.od.has_entry(p.comm, sub) else 0
 
     def _mapping_count_hook(self, p: _Pdo):
         def hook(entry, value):
