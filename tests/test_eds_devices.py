@@ -14,6 +14,7 @@ dcfchk.
 """
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -29,12 +30,14 @@ from drivers.bus import open_bus
 from drivers.protocol.constants import COB_NMT, COB_SYNC
 from drivers.protocol.eds import generate_dcf
 from drivers.protocol.eds_import import DeviceFileError, load_device_file
+from helpers import stop
 from scenario import load_scenario
 from sim_target.arm import SimArm
 from sim_target.extra_nodes import load_extra_node, parse_extra_node
 from sim_target.runner import SimRunner
 
-DATA = Path(__file__).resolve().parent / "data" / "canopen"
+ROOT = Path(__file__).resolve().parent.parent
+DATA = ROOT / "tests" / "data" / "canopen"
 E35 = DATA / "e35.eds"
 IO_NODE = 0x21
 DRIVE_NODE = 0x25
@@ -346,3 +349,43 @@ def test_cli_refuses_an_extra_node_it_cannot_serve(spec, message):
     assert r.returncode == 2, r.stderr
     assert r.stderr.startswith("sim_target: ") and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert re.search(message, r.stderr), r.stderr
+
+
+@pytest.mark.vcan
+def test_vcan_extra_nodes_of_a_sim_target_process(python_exe, io_dcf):
+    """``python -m sim_target --robot planar3 --bus socketcan:vcan0 --extra-node DCF
+    --extra-node EDS:ID:dictionary`` in its own process: both devices boot beside the arm,
+    canopen reads them by SDO and decodes the I/O module's TPDO1 on its SYNC."""
+    net = canopen.Network()
+    net.connect(interface="socketcan", channel="vcan0")
+    sim = None
+    try:
+        io = canopen.RemoteNode(0x2A, str(io_dcf))
+        drive = canopen.RemoteNode(DRIVE_NODE, str(E35))
+        net.add_node(io)
+        net.add_node(drive)
+        booted = threading.Event()
+        io.nmt.add_heartbeat_callback(lambda state: booted.set() if state == 0 else None)
+        sim = subprocess.Popen([python_exe, "-m", "sim_target", "--robot", "planar3", "--bus", "socketcan:vcan0",
+                                "--lockstep", "--extra-node", str(io_dcf),
+                                "--extra-node", f"{E35}:{DRIVE_NODE}:dictionary"],
+                               cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert booted.wait(120), "no boot-up from node 0x2A within 120 s"
+        for node in (io, drive):
+            node.sdo.RESPONSE_TIMEOUT = 2.0
+        assert io.sdo[0x6200][1].raw == 0x3C  # the DCF's ParameterValue
+        assert drive.sdo[0x1008].raw == "emcl"
+        io.tpdo.read()
+        got = _received(io.tpdo[1])
+        io.nmt.state = "OPERATIONAL"
+        net.sync.transmit()
+        assert got.wait(2.0), "no TPDO1 after the SYNC"
+        assert [v.raw for v in io.tpdo[1].map] == [0x5A, -1234]
+    finally:
+        net.disconnect()
+        if sim is not None:
+            stop(sim)
+    out = sim.stdout.read()
+    assert sim.returncode == 0, sim.stderr.read()
+    assert f"and IO-16 module (io401_node42.dcf) 42 and example (e35.eds) {DRIVE_NODE}" in out, out
