@@ -142,6 +142,16 @@ def _received(pdo) -> threading.Event:
     return ev
 
 
+def _tpdo1_at_sync(net, node) -> list:
+    """``node`` to operational, one SYNC: the values of its TPDO1 as canopen decodes them
+    (its mapping read before by ``node.tpdo.read()``)."""
+    got = _received(node.tpdo[1])
+    node.nmt.state = "OPERATIONAL"
+    net.sync.transmit()
+    assert got.wait(2.0), "no TPDO1 after the SYNC"
+    return [v.raw for v in node.tpdo[1].map]
+
+
 def _abort(fn) -> int:
     with pytest.raises(canopen.SdoAbortedError) as exc:
         fn()
@@ -174,11 +184,7 @@ def test_io_module_served_to_canopen_remote_node(io_eds):
         node.tpdo.read()
         assert [(v.index, v.subindex) for v in node.tpdo[1].map] == [(0x6000, 1), (0x6401, 1)]
         node.rpdo.read()
-        got = _received(node.tpdo[1])
-        node.nmt.state = "OPERATIONAL"
-        net.sync.transmit()
-        assert got.wait(2.0), "no TPDO1 after the SYNC"
-        assert [v.raw for v in node.tpdo[1].map] == [0x5A, -1234]
+        assert _tpdo1_at_sync(net, node) == [0x5A, -1234]
         # RPDO1 (event-driven): written into the dictionary at once
         node.rpdo[1].map[0].raw = 0xA5
         node.rpdo[1].map[1].raw = -700
@@ -216,11 +222,7 @@ def test_drive_file_served_as_its_dictionary(tmp_path):
         assert [(v.index, v.subindex) for v in node.tpdo[1].map] == [(0x606C, 0), (0x6041, 0)]
         arm.extra[0].store.set(0x606C, 0, -4321)
         arm.extra[0].store.set(0x6041, 0, 0x0237)
-        got = _received(node.tpdo[1])
-        node.nmt.state = "OPERATIONAL"
-        net.sync.transmit()
-        assert got.wait(2.0), "no TPDO1 after the SYNC"
-        assert [v.raw for v in node.tpdo[1].map] == [-4321, 0x0237]
+        assert _tpdo1_at_sync(net, node) == [-4321, 0x0237]
     finally:
         close()
 
@@ -377,11 +379,7 @@ def test_vcan_extra_nodes_of_a_sim_target_process(python_exe, io_dcf):
         assert io.sdo[0x6200][1].raw == 0x3C  # the DCF's ParameterValue
         assert drive.sdo[0x1008].raw == "emcl"
         io.tpdo.read()
-        got = _received(io.tpdo[1])
-        io.nmt.state = "OPERATIONAL"
-        net.sync.transmit()
-        assert got.wait(2.0), "no TPDO1 after the SYNC"
-        assert [v.raw for v in io.tpdo[1].map] == [0x5A, -1234]
+        assert _tpdo1_at_sync(net, io) == [0x5A, -1234]
     finally:
         net.disconnect()
         if sim is not None:
