@@ -22,9 +22,10 @@ import numpy as np
 from drivers.errors import ProtocolError, SdoAbortError
 from drivers.protocol import node_kernels as nk
 from drivers.protocol.constants import (
-    COB_NMT, COB_SYNC, FUNCTION_MASK, HEARTBEAT_BASE, NODE_ID_MASK, SYNC_COUNTER_MAX, Abort, FrameKind, HeartbeatState,
+    COB_NMT, FUNCTION_MASK, HEARTBEAT_BASE, NODE_ID_MASK, SYNC_COUNTER_MAX, Abort, FrameKind, HeartbeatState,
     classify, emcy_cob, sdo_rx_cob, sdo_tx_cob,
 )
+from drivers.protocol.constants import COB_SYNC  # the default SYNC of a dictionary without 0x1005
 from drivers.protocol.datatypes import DataType
 from drivers.protocol.frame import Frame, fd_frame_length, fd_padded
 from drivers.protocol.nmt import (
