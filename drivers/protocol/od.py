@@ -222,6 +222,12 @@ FT_TORQUE_INDEX = 0x2101
 FT_STATUS_INDEX = 0x2102
 FT_COUNTER_INDEX = 0x2103
 
+# SDO block transfer: a writable object longer than a segment
+FT_CALIBRATION_NOTE_INDEX = 0x2104
+"""the F/T sensor's calibration note: a VISIBLE_STRING a master may write and read (e.g. the
+calibration certificate's id and date), of any length; a block transfer's use case"""
+FT_CALIBRATION_NOTE_DEFAULT = "factory calibration"
+
 
 # --------------------------------------------------------------------------- builders
 
@@ -451,6 +457,7 @@ def ft_dictionary(device_name: str = "LWA3-sim F/T sensor") -> ObjectDictionary:
         ], otype=ObjectType.ARRAY),
         _var(FT_STATUS_INDEX, "Sensor status", U16, RO, 0, **m),
         _var(FT_COUNTER_INDEX, "Sample counter", U16, RO, 0, **m),
+        _var(FT_CALIBRATION_NOTE_INDEX, "Calibration note", STR, RW, FT_CALIBRATION_NOTE_DEFAULT),
     ]
     return ObjectDictionary("ft_sensor", tuple(objs))
 
