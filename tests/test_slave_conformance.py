@@ -361,9 +361,9 @@ def test_segmented_download_to_a_const_or_missing_object_is_aborted_at_its_initi
 
 
 @pytest.mark.parametrize("request_byte", [0xC6, 0xA4])  # block download initiate (size), block upload initiate
-def test_a_block_transfer_request_is_aborted_with_the_index_asked(joint, request_byte):
-    resp = sdo_raw(joint, bytes([request_byte, 0x17, 0x10, 0]) + u32(2), 0)
-    assert abort_of(resp) == (0x1017, 0, 0x05040001)
+def test_a_block_transfer_request_to_a_missing_object_is_aborted_with_the_index_asked(joint, request_byte):
+    resp = sdo_raw(joint, bytes([request_byte, 0xFF, 0x5F, 0]) + u32(2), 0)
+    assert abort_of(resp) == (0x5FFF, 0, 0x06020000)
 
 
 # --- objects
