@@ -196,13 +196,13 @@ class ArmDriver:
         return self.bringup.shutdown(hold_torque, sdo_timeout_s=sdo_timeout_s)
 
     # ------------------------------------------------------------------ SDO
-    def sdo_read(self, node: int, index: int, subindex: int = 0) -> bytes:
-        """Upload one object's value (:meth:`SdoClient.read`)."""
-        return self.sdo.read(node, index, subindex)
+    def sdo_read(self, node: int, index: int, subindex: int = 0, *, block: bool = False, pst: int = 0) -> bytes:
+        """Upload one object's value (:meth:`SdoClient.read`; ``block``: a block upload)."""
+        return self.sdo.read(node, index, subindex, block=block, pst=pst)
 
-    def sdo_write(self, node: int, index: int, subindex: int, data: bytes) -> None:
-        """Download one object's value (:meth:`SdoClient.write`)."""
-        self.sdo.write(node, index, subindex, data)
+    def sdo_write(self, node: int, index: int, subindex: int, data: bytes, *, block: bool = False) -> None:
+        """Download one object's value (:meth:`SdoClient.write`; ``block``: a block download)."""
+        self.sdo.write(node, index, subindex, data, block=block)
 
     # ------------------------------------------------------------------ what the cycles saw
     def positions(self) -> np.ndarray:

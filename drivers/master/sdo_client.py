@@ -14,13 +14,15 @@ from drivers.master.link import Link
 from drivers.protocol import codec as c
 from drivers.protocol.codec import DataType, Frame
 from drivers.protocol.constants import Abort, sdo_rx_cob
-from drivers.protocol.sdo import ClientTransfer, DownloadTransfer, UploadTransfer
+from drivers.protocol.sdo import (
+    BlockDownloadTransfer, BlockUploadTransfer, ClientTransfer, DownloadTransfer, UploadTransfer,
+)
 
 U32 = DataType.UNSIGNED32
 
 
 class SdoClient:
-    """Expedited and segmented SDO uploads and downloads to the arm's nodes over one :class:`Link`."""
+    """Expedited, segmented and block SDO uploads and downloads to the arm's nodes over one :class:`Link`."""
 
     def __init__(self, link: Link, wait: Callable[[float], None], timeout_s: float):
         self._link = link
@@ -60,21 +62,25 @@ class SdoClient:
         while deadline:
             for node in list(deadline):
                 transfer = transfers[node]
-                if pending.get(node):
+                answers = pending.get(node)
+                while answers and node in deadline:  # a block upload's block: every segment at once
                     try:
-                        req = transfer.step(pending[node].pop(0))
+                        requests = transfer.respond(answers.pop(0))
                     except SdoAbortError as exc:
+                        if transfer.local_abort is not None:  # our finding: the server is told
+                            link.send(Frame(sdo_rx_cob(node), transfer.abort_request(transfer.local_abort)))
                         if exc.node_id is None:
                             exc.node_id = node
                         errors[node] = exc
                         del deadline[node]
-                        continue
-                    if req is None:
+                        break
+                    for req in requests:
+                        link.send(Frame(sdo_rx_cob(node), req))
+                    if transfer.done:
                         del deadline[node]
                     else:
-                        link.send(Frame(sdo_rx_cob(node), req))
                         deadline[node] = link.clock() + timeout_ns
-                elif link.clock() >= deadline[node]:
+                if node in deadline and not answers and link.clock() >= deadline[node]:
                     del deadline[node]
                     link.send(Frame(sdo_rx_cob(node), transfer.abort_request(Abort.TIMEOUT)))
                     errors[node] = NodeTimeout(
@@ -85,13 +91,18 @@ class SdoClient:
                 self._wait(min(0.05, max(0, min(deadline.values()) - link.clock()) * 1e-9))
         return errors
 
-    def read(self, node: int, index: int, subindex: int = 0) -> bytes:
-        """Upload one object's value (raw bytes)."""
+    def read(self, node: int, index: int, subindex: int = 0, *, block: bool = False, pst: int = 0) -> bytes:
+        """Upload one object's value (raw bytes); ``block``: by a block upload (CRC checked),
+        which the node may switch to an expedited or segmented one for at most ``pst`` bytes."""
+        if block:
+            return self.transfer(node, BlockUploadTransfer(index, subindex, node_id=node, pst=pst))
         return self.transfer(node, UploadTransfer(index, subindex, node_id=node))
 
-    def write(self, node: int, index: int, subindex: int, data: bytes) -> None:
-        """Download one object's value (raw bytes)."""
-        self.transfer(node, DownloadTransfer(index, subindex, data, node_id=node))
+    def write(self, node: int, index: int, subindex: int, data: bytes, *, block: bool = False) -> None:
+        """Download one object's value (raw bytes); ``block``: by a block download (with a CRC)."""
+        transfer = (BlockDownloadTransfer(index, subindex, data, node_id=node) if block
+                    else DownloadTransfer(index, subindex, data, node_id=node))
+        self.transfer(node, transfer)
 
     def read_value(self, node: int, index: int, sub: int = 0, dtype: DataType = U32) -> int:
         """Upload one object's value as an integer of ``dtype``; ProtocolError naming the object if it is not one."""

@@ -283,8 +283,7 @@ class Cia301Node:
                 self.counters["sdo_ignored_stopped"] += 1
                 return []
             self.before_sdo()
-            resp = self.sdo.handle(data)
-            return [] if resp is None else [Frame(self._sdo_tx, resp)]
+            return [Frame(self._sdo_tx, resp) for resp in self.sdo.serve(data, now_ns)]
         pdo = self._rpdo_by_cob.get(cob_id)
         if pdo is not None:
             if self.nmt not in PDO_ALLOWED:
@@ -488,7 +487,8 @@ class Cia301Node:
 
     # ------------------------------------------------------------------ time
     def tick(self, now_ns: int) -> list[Frame]:
-        """Heartbeat production (0x1017); call often (every cycle at least)."""
+        """Heartbeat production (0x1017), and in real time the watchdogs (consumer heartbeat,
+        an SDO transfer whose client went silent); call often (every cycle at least)."""
         if self.nmt is NmtState.INITIALISING:
             return []
         out = []
@@ -498,6 +498,9 @@ class Cia301Node:
             out.append(encode_heartbeat(self.node_id, self.nmt.heartbeat))
         if self.realtime:
             self.check_connections(now_ns)
+            late = self.sdo.expire(now_ns)  # a client silent in mid-transfer (0x05040000)
+            if late is not None:
+                out.append(Frame(self._sdo_tx, late))
         if self._pending:
             out += self._pending
             self._pending = []
