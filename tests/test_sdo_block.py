@@ -10,14 +10,16 @@ from __future__ import annotations
 import struct
 import time
 
+import can
 import canopen
 import pytest
 from canopen.sdo.base import CrcXmodem
 from hypothesis import given, settings, strategies as st
 
 from drivers.bus import open_bus
-from drivers.errors import SdoAbortError
+from drivers.errors import NodeTimeout, SdoAbortError
 from drivers.master.driver import ArmDriver
+from drivers.master.sdo_client import SdoClient
 from drivers.protocol.constants import Abort
 from drivers.protocol.eds import EDS_DIR
 from drivers.protocol.od import (
@@ -446,7 +448,6 @@ class _ServerLink:
 
 
 def _client(link):
-    from drivers.master.sdo_client import SdoClient
     client = SdoClient(link, link.wait, 0.1)
     link.client = client
     return client
@@ -466,7 +467,6 @@ def test_sdo_client_tells_the_server_what_it_found_wrong(store):
 def test_the_last_segment_of_a_block_lost_ends_in_the_timeout(store):
     """Only a block's last sequence number (or c) makes the receiver acknowledge: its loss is
     found by the client's timeout, which aborts 0x05040000 (CiA 301)."""
-    from drivers.errors import NodeTimeout
     link = _ServerLink(SdoServer(store), lambda frame: None if frame[0] == 0x83 else frame)
     with pytest.raises(NodeTimeout, match="no SDO answer within 100 ms for 0x1008:00"):
         _client(link).read(FT_NID, 0x1008, block=True)
@@ -580,7 +580,6 @@ class _CanopenServerLink:
         self.client = None
 
     def send(self, frame) -> None:
-        import can
         self.bus.send(can.Message(arbitration_id=frame.cob_id, data=frame.data, is_extended_id=False))
 
     def clock(self) -> int:
@@ -602,7 +601,6 @@ class _CanopenServerLink:
 def test_our_client_against_canopens_server_without_block_transfer():
     """canopen's LocalNode switches a block upload to a segmented one (CiA 301 allows it) and
     aborts a block download 0x05040001: our client follows the first and raises the second."""
-    from drivers.master.sdo_client import SdoClient
     link = _CanopenServerLink("sdo-block-local", 21)
     try:
         client = SdoClient(link, link.wait, 2.0)
