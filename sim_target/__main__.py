@@ -1,4 +1,4 @@
-"""python -m sim_target --robot {planar3,lwa3} --bus SPEC [--scenario S] [--lockstep|--realtime] [--seed N] [--out TRUTH.mcap] [--trace T.npz]
+"""python -m sim_target --robot {planar3,lwa3} --bus SPEC [--scenario S] [--lockstep|--realtime] [--seed N] [--out TRUTH.mcap] [--trace T.npz] [--unconfigured-ft SERIAL]
 
 Runs every node of the arm (joints + F/T sensor) in one process until SIGTERM/SIGINT.
 Exit codes: 0 done, 2 bad input, 1 runtime fault.
@@ -16,6 +16,11 @@ from drivers.errors import BusError, BusSpecError
 from scenario import ConfigError, load_scenario
 
 DEFAULT_SCENARIO = {"planar3": "planar-ideal", "lwa3": "lwa3-sinusoid"}
+
+
+def serial_number(text: str) -> int:
+    """A serial number on the command line: decimal or 0x hexadecimal."""
+    return int(text, 0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,6 +49,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="real time: write when each SYNC arrived and was answered (the last 262,144) and the "
                          "loop's pauses over 10 ms to this file at exit (sim_target.runner.SyncTrace)")
     ap.add_argument("--cycles", type=int, default=0, help="exit after this many SYNCs (0 = until signalled)")
+    ap.add_argument("--unconfigured-ft", type=serial_number, metavar="SERIAL",
+                    help="also a spare F/T sensor without a node id (0xFF) and with serial number SERIAL "
+                         "(0x1018:4, 1..0xFFFFFFFF): it waits for an LSS master (CiA 305) to give it one")
     args = ap.parse_args(argv)
     from logformat.split import Split
     try:
@@ -94,6 +102,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sim_target: {exc}", file=sys.stderr)
         return 2
     arm = SimArm(scenario, lockstep=lockstep)
+    spare = None
+    if args.unconfigured_ft is not None:
+        try:
+            spare = arm.add_unconfigured_ft(args.unconfigured_ft)
+        except ValueError as exc:
+            bus.shutdown()
+            drop_trace()
+            print(f"sim_target: --unconfigured-ft: {exc}", file=sys.stderr)
+            return 2
     if args.out:
         from scenario import flatten
         from logformat.truth import TruthWriter
@@ -118,6 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"sim_target: {args.robot} with nodes {', '.join(map(str, scenario.robot.joint_ids))} "
           f"and F/T {scenario.robot.ft_node_id}"
           + (f" and the CAN FD arm hub {arm.hub.node_id}" if arm.hub is not None else "")
+          + (f" and a spare F/T sensor (serial {spare.serial_number}) waiting for LSS" if spare is not None else "")
           + f" on {spec} ({'lock-step' if lockstep else 'real-time'})",
           flush=True)
     if not lockstep and not args.no_rt:

@@ -16,8 +16,8 @@ import numpy as np
 
 from drivers.protocol import node_kernels as nk
 from drivers.protocol.frame import Frame
-from drivers.protocol.constants import COB_SYNC, emcy_cob, heartbeat_cob, sdo_tx_cob, tpdo_cob
-from drivers.protocol.od import JointParams
+from drivers.protocol.constants import COB_SYNC, UNCONFIGURED_NODE_ID, emcy_cob, heartbeat_cob, sdo_tx_cob, tpdo_cob
+from drivers.protocol.od import IDENTITY_INDEX, JointParams
 from drivers.slave.node import SyncGroup, default_compiled
 from scenario import Scenario
 from sim_target.devices import BoundJointIO, BoundWrenchIO, FtNode, HubNode, JointIO, JointNode, WrenchIO
@@ -117,12 +117,31 @@ class SimArm:
         self._publish()
 
     def transmitted_cob_ids(self) -> set[int]:
-        """COB-IDs this arm's nodes send (their echo on udp_multicast is not input)."""
+        """COB-IDs this arm's nodes send (their echo on udp_multicast is not input); a node
+        without a node id (waiting for LSS) sends none of them yet."""
         ids = set()
         for n in self.nodes:
             nid = n.node_id
+            if nid == UNCONFIGURED_NODE_ID:
+                continue
             ids |= {emcy_cob(nid), sdo_tx_cob(nid), heartbeat_cob(nid), *(tpdo_cob(n, nid) for n in (1, 2, 3, 4))}
         return ids
+
+    def add_unconfigured_ft(self, serial_number: int) -> FtNode:
+        """Put a spare F/T sensor on the bus: not mounted (it reads zero), without a node id
+        (0xFF), so that at power-on it waits for LSS (CiA 305) until a master gives it one
+        (``python -m sim_target --unconfigured-ft SERIAL``). ``serial_number`` (1..0xFFFFFFFF)
+        tells its LSS address (0x1018) from the arm's own F/T sensor's (serial 0). It is
+        answered in Python, outside the compiled group: configured, it takes the arm's
+        SYNC off the kernel path (the same frames, a slower answer)."""
+        own = self.ft.store.get(IDENTITY_INDEX, 4)
+        if not 0 <= serial_number <= 0xFFFF_FFFF or serial_number == own:
+            raise ValueError(f"serial number {serial_number} of the spare F/T sensor: 0..0xFFFFFFFF other than the "
+                             f"arm's own F/T sensor's ({own}), which shares its vendor, product and revision")
+        node = FtNode(UNCONFIGURED_NODE_ID, WrenchIO(), realtime=not self.lockstep, fd=self.fd, compiled=False,
+                      serial_number=serial_number)
+        self.nodes.append(node)
+        return node
 
     def power_on(self, now_ns: int) -> list[Frame]:
         out: list[Frame] = []

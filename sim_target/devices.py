@@ -218,11 +218,11 @@ class FtNode(Cia301Node):
                        doc="the sample counter (0x2103, wraps at 16 bits)")
 
     def __init__(self, node_id: int, io: WrenchIO | BoundWrenchIO, *, realtime: bool = False, fd: bool = False,
-                 compiled: bool | None = None):
+                 compiled: bool | None = None, serial_number: int | None = None):
         compiled = default_compiled() if compiled is None else compiled
         store = (ImageObjectStore if compiled else ObjectStore)(ft_dictionary(), node_id)
         self.io = io
-        super().__init__(node_id, store, realtime=realtime, fd=fd, compiled=compiled)
+        super().__init__(node_id, store, realtime=realtime, fd=fd, compiled=compiled, serial_number=serial_number)
         self.samples = 0
 
     def _kernel_ready(self) -> bool:

@@ -45,6 +45,14 @@ HEARTBEAT_BASE = 0x700
 FUNCTION_MASK = 0x780
 NODE_ID_MASK = 0x07F
 
+COB_LSS_SLAVE = 0x7E4
+"""CiA 305 layer setting services: the LSS slaves' answers (:mod:`drivers.protocol.lss`)."""
+COB_LSS_MASTER = 0x7E5
+"""CiA 305 layer setting services: the LSS master's requests."""
+UNCONFIGURED_NODE_ID = 0xFF
+"""CiA 305: the node id of a node without a valid one; it waits for LSS (no boot-up, no NMT,
+SDO or PDO) until it is given one."""
+
 MASTER_NODE_ID = 0x7F
 """Node id under which the master produces its heartbeat (0x77F); the joints consume it
 (0x1016)."""

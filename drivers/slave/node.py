@@ -22,17 +22,19 @@ import numpy as np
 from drivers.errors import ProtocolError, SdoAbortError
 from drivers.protocol import node_kernels as nk
 from drivers.protocol.constants import (
-    COB_NMT, FUNCTION_MASK, HEARTBEAT_BASE, NODE_ID_MASK, SYNC_COUNTER_MAX, Abort, FrameKind, HeartbeatState,
-    classify, emcy_cob, sdo_rx_cob, sdo_tx_cob,
+    COB_LSS_MASTER, COB_NMT, FUNCTION_MASK, HEARTBEAT_BASE, NODE_ID_MASK, SYNC_COUNTER_MAX, Abort, FrameKind, HeartbeatState,
+    UNCONFIGURED_NODE_ID, NmtCommand, classify, emcy_cob, sdo_rx_cob, sdo_tx_cob,
 )
 from drivers.protocol.datatypes import DataType
 from drivers.protocol.frame import Frame, fd_frame_length, fd_padded
+from drivers.protocol.lss import LssMode, LssSlave, node_id_valid
 from drivers.protocol.nmt import (
     PDO_ALLOWED, SDO_ALLOWED, NmtEvent, NmtState, decode_nmt, encode_heartbeat, nmt_transition,
 )
 from drivers.protocol.od import (
     COMMUNICATION_AREA, CONSUMER_HEARTBEAT_INDEX, CYCLE_PERIOD_INDEX, DUMMY_TYPES, ERROR_BEHAVIOUR_INDEX,
-    ERROR_BEHAVIOUR_KEEP, ERROR_BEHAVIOUR_PREOP, ERROR_BEHAVIOUR_STOPPED, ERROR_HISTORY_INDEX, ERROR_REGISTER_INDEX, PDO_COB_INVALID,
+    ERROR_BEHAVIOUR_KEEP, ERROR_BEHAVIOUR_PREOP, ERROR_BEHAVIOUR_STOPPED, ERROR_HISTORY_INDEX, ERROR_REGISTER_INDEX, IDENTITY_INDEX,
+    PDO_COB_INVALID,
     PDO_EVENT_TIMER_SUB, PRODUCER_HEARTBEAT_INDEX, RPDO_COMM_INDEX, RPDO_MAP_INDEX, SYNC_COB_ID_INDEX,
     SYNC_OVERFLOW_INDEX, TPDO_COMM_INDEX, TPDO_MAP_INDEX, ImageObjectStore, MappingEntry, ObjectStore,
 )
@@ -60,6 +62,9 @@ COB_EXTENDED = 0x2000_0000
 RESTRICTED_COB_IDS = (range(0x000, 0x080), range(0x101, 0x181), range(0x581, 0x600), range(0x601, 0x680),
                       range(0x6E0, 0x700), range(0x701, 0x780), range(0x780, 0x800))
 """CAN-IDs CiA 301 (table "restricted CAN-IDs") reserves: no PDO may use them (0x06090030)"""
+
+
+_RESETS = (NmtCommand.RESET_NODE, NmtCommand.RESET_COMMUNICATION)
 
 
 def restricted_cob(cob: int) -> bool:
@@ -140,7 +145,15 @@ class Cia301Node:
     ``compiled`` (the store an :class:`ImageObjectStore`): the synchronous TPDOs are packed
     by :mod:`drivers.protocol.node_kernels` from the process image, and a :class:`SyncGroup`
     of such nodes answers a SYNC in one compiled call; the reference (``compiled=False``)
-    is the pure-Python path. Both give the same frames."""
+    is the pure-Python path. Both give the same frames.
+
+    Every node is an LSS slave (CiA 305, :attr:`lss`). ``node_id`` 0xFF
+    (``UNCONFIGURED_NODE_ID``): the node has no valid id; powered on, it waits for LSS (no
+    boot-up, NMT, SDO or PDO) until it is given one (configure node id) and then either
+    switched back to LSS waiting or sent an NMT reset (to all). A configured id replaces
+    the current one at the next NMT reset; a stored one (store configuration) is the id
+    the node powers on with. ``serial_number``: its 0x1018:4 (the LSS address's last part)
+    instead of the dictionary's default."""
 
     sync_count = ctl_property(nk.C_SYNC_COUNT, doc="SYNCs received")
     _expected_sync = ctl_property(nk.C_EXPECTED, none=True, doc="the next SYNC counter expected (None: any)")
@@ -148,7 +161,11 @@ class Cia301Node:
     _sync_overflow = ctl_property(nk.C_OVERFLOW, doc="0x1019, cached: refreshed by its write hook and at boot")
 
     def __init__(self, node_id: int, store: ObjectStore, *, realtime: bool = False, fd: bool = False,
-                 compiled: bool = False):
+                 compiled: bool = False, serial_number: int | None = None):
+        if not node_id_valid(node_id):
+            raise ValueError(f"node id {node_id}: 1..127 expected, or 0xFF for a node without one (it waits for LSS)")
+        if serial_number is not None and not 0 <= serial_number <= 0xFFFF_FFFF:
+            raise ValueError(f"serial number {serial_number}: 0..0xFFFFFFFF expected (0x1018:4, UNSIGNED32)")
         self.compiled = compiled
         if compiled and not isinstance(store, ImageObjectStore):
             raise ValueError("a compiled node keeps its PDO objects in a process image: an ImageObjectStore expected")
@@ -156,12 +173,18 @@ class Cia301Node:
         """compiled: the node's rows of the kernel's arrays (its own until a SyncGroup binds them)"""
         self._cyc = self._tables.ctl_view if compiled else [0] * nk.CTL_WIDTH
         self.node_id = node_id
+        self.default_node_id = node_id
+        """the device's own node id: the one it powers on with until LSS stores another"""
+        self.serial_number = serial_number
+        self.lss = LssSlave(self._identity, node_id)
+        self._lss_only = False
+        """powered on (or reset) without a valid node id: LSS and NMT only (CiA 305)"""
         self.fd = fd
         """CAN FD profile: frames of up to 64 data bytes, PDOs of up to 512 bits (CiA 1301),
         an RPDO padded to a valid FD length taken as is; classic CAN: 8 bytes, 64 bits"""
         self._max_len = 64 if fd else 8
         self._max_pdo_bits = 8 * self._max_len
-        self._sdo_rx, self._sdo_tx = sdo_rx_cob(node_id), sdo_tx_cob(node_id)
+        self._sdo_rx, self._sdo_tx = sdo_rx_cob(node_id), sdo_tx_cob(node_id)  # 0x6FF/0x67F for 0xFF: never served
         self.store = store
         self.sdo = SdoServer(store)
         self.realtime = realtime
@@ -224,14 +247,64 @@ class Cia301Node:
 
     # ------------------------------------------------------------------ lifecycle
     def power_on(self, now_ns: int) -> list[Frame]:
-        """Boot: load defaults, enter pre-operational, send the boot-up message."""
-        self.store.reset()
+        """Boot: load defaults, enter pre-operational, send the boot-up message; with the
+        node id LSS stored, else the device's own; without a valid one (0xFF): wait for LSS."""
+        stored = self.lss.stored_node_id
+        self._set_node_id(self.default_node_id if stored is None else stored)
+        self.lss.power_on(self.node_id)
+        self._reset_store()
+        if self.node_id == UNCONFIGURED_NODE_ID:
+            return self._wait_for_lss()
+        return self._boot(now_ns)
+
+    def _identity(self) -> tuple[int, int, int, int]:
+        """The LSS address: 0x1018 sub 1..4."""
+        get = self.store.get
+        return get(IDENTITY_INDEX, 1), get(IDENTITY_INDEX, 2), get(IDENTITY_INDEX, 3), get(IDENTITY_INDEX, 4)
+
+    def _reset_store(self, indices=None) -> None:
+        """Load the defaults (all objects, or those in ``indices``), the serial number the
+        node's own."""
+        self.store.reset(indices)
+        if self.serial_number is not None:
+            self.store.set(IDENTITY_INDEX, 4, self.serial_number)
+
+    def _set_node_id(self, node_id: int) -> None:
+        """Use ``node_id`` from now on (its COB-IDs; the dictionary's node-relative defaults
+        at its next reset)."""
+        self.node_id = self.store.node_id = node_id
+        self._sdo_rx, self._sdo_tx = sdo_rx_cob(node_id), sdo_tx_cob(node_id)
+
+    def _wait_for_lss(self) -> list[Frame]:
+        """No valid node id: NMT initialising, no boot-up; LSS and NMT only (CiA 305)."""
+        self._lss_only = True
+        self.nmt = NmtState.INITIALISING
+        self._pending = []
+        self._refresh_fast()
+        if self.on_routing_change is not None:
+            self.on_routing_change()
+        return []
+
+    def _on_lss(self, data: bytes, now_ns: int) -> list[Frame]:
+        """An LSS request (0x7E5): the answer; a node waiting for an id that was given one
+        and switched back to waiting boots with it (CiA 305)."""
+        answer = self.lss.handle(data, self.node_id)
+        out = [] if answer is None else [answer]
+        if self._lss_only and self.lss.configured and self.lss.mode is LssMode.WAITING:
+            out += self._start_with_lss_id(now_ns)
+        return out
+
+    def _start_with_lss_id(self, now_ns: int) -> list[Frame]:
+        """A node that waited for LSS boots with the node id it was given."""
+        self._set_node_id(self.lss.pending_node_id)
+        self._reset_store()  # the node-relative defaults now with the new id
         return self._boot(now_ns)
 
     def _boot(self, now_ns: int, application: bool = True) -> list[Frame]:
         """Enter pre-operational after power-on or an NMT reset; ``application``: the
         device's own state resets too (power-on, reset node), not after a reset
         communication, which reloads the communication objects only (CiA 301)."""
+        self._lss_only = False
         self._refresh_pdos()
         self._refresh_consumers()
         self.nmt = NmtState.PRE_OPERATIONAL
@@ -275,7 +348,7 @@ class Cia301Node:
         if cob_id == COB_NMT:
             return self._on_nmt(data, now_ns)
         if self.nmt is NmtState.INITIALISING:
-            return []
+            return self._on_lss(data, now_ns) if self._lss_only and cob_id == COB_LSS_MASTER else []
         if cob_id == self._sync_cob:
             return self._on_sync(data, now_ns)
         if cob_id == self._sdo_rx:
@@ -291,6 +364,8 @@ class Cia301Node:
                 self.counters["pdo_ignored_not_operational"] += 1
                 return []
             return self._on_rpdo(pdo, data, now_ns)
+        if cob_id == COB_LSS_MASTER:
+            return self._on_lss(data, now_ns)
         kind, node = classify(cob_id)
         if kind is FrameKind.HEARTBEAT and node in self._hb_consumers:
             self._hb_seen[node] = now_ns
@@ -306,21 +381,28 @@ class Cia301Node:
         if msg.node_id not in (0, self.node_id):
             return []
         if self.nmt is NmtState.INITIALISING:
+            # waiting for LSS: a reset (to all) starts the node once it was given an id
+            if self._lss_only and self.lss.configured and msg.command in _RESETS:
+                return self._start_with_lss_id(now_ns)
             return []
         try:
             nxt, event = nmt_transition(self.nmt, msg.command)
         except ProtocolError:
             self.counters["nmt_refused"] += 1
             return []
+        if event is not NmtEvent.NONE and self.lss.pending_node_id != self.node_id:
+            self._set_node_id(self.lss.pending_node_id)  # CiA 305: a configured id is taken at a reset
         if event is NmtEvent.RESET_APPLICATION:
-            self.store.reset()
-            return self._boot(now_ns)
-        if event is NmtEvent.RESET_COMMUNICATION:
+            self._reset_store()
+        elif event is NmtEvent.RESET_COMMUNICATION:
             # the communication objects reload; the error history 0x1003 is kept (it tells a
             # master what happened before), and so is the application (CiA 301)
-            self.store.reset(idx for idx in {e.index for e in self.store.od}
-                             if idx in COMMUNICATION_AREA and idx != ERROR_HISTORY_INDEX)
-            return self._boot(now_ns, application=False)
+            self._reset_store(idx for idx in {e.index for e in self.store.od}
+                              if idx in COMMUNICATION_AREA and idx != ERROR_HISTORY_INDEX)
+        if event is not NmtEvent.NONE:
+            if self.node_id == UNCONFIGURED_NODE_ID:
+                return self._wait_for_lss()
+            return self._boot(now_ns, application=event is NmtEvent.RESET_APPLICATION)
         if nxt is NmtState.OPERATIONAL and self.nmt is not NmtState.OPERATIONAL:
             for p in self._event_tpdos:  # entering operational: event-driven TPDOs go out once
                 p.last_sent = p.last_sent_ns = None
@@ -338,10 +420,13 @@ class Cia301Node:
 
     def wants(self, cob_id: int) -> bool:
         """Cheap pre-filter: could this frame concern this node? (NMT, SYNC, its SDO
-        requests, its RPDOs, the heartbeat it consumes; anything else is other traffic.)"""
+        requests, its RPDOs, the heartbeat it consumes, LSS; anything else is other traffic;
+        waiting for LSS: NMT and LSS only.)"""
+        if self._lss_only:
+            return cob_id == COB_NMT or cob_id == COB_LSS_MASTER
         return (cob_id == COB_NMT or cob_id == self._sync_cob or cob_id == self._sdo_rx
                 or cob_id in self._rpdo_by_cob or (cob_id & FUNCTION_MASK) == HEARTBEAT_BASE
-                or (cob_id & NODE_ID_MASK) == self.node_id)
+                or (cob_id & NODE_ID_MASK) == self.node_id or cob_id == COB_LSS_MASTER)
 
     def _on_sync(self, data: bytes, now_ns: int) -> list[Frame]:
         overflow = self._sync_overflow
