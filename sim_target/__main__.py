@@ -19,8 +19,16 @@ DEFAULT_SCENARIO = {"planar3": "planar-ideal", "lwa3": "lwa3-sinusoid"}
 
 
 def serial_number(text: str) -> int:
-    """A serial number on the command line: decimal or 0x hexadecimal."""
-    return int(text, 0)
+    """``--unconfigured-ft``: a serial number, decimal or 0x hexadecimal, 1..0xFFFFFFFF (0 is
+    the arm's own F/T sensor's)."""
+    try:
+        value = int(text, 0)
+    except ValueError:
+        value = -1
+    if not 1 <= value <= 0xFFFF_FFFF:
+        raise argparse.ArgumentTypeError(f"serial number {text!r}: 1..0xFFFFFFFF (decimal or 0x hexadecimal) "
+                                         "expected (0 is the arm's own F/T sensor's)")
+    return value
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -102,15 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sim_target: {exc}", file=sys.stderr)
         return 2
     arm = SimArm(scenario, lockstep=lockstep)
-    spare = None
-    if args.unconfigured_ft is not None:
-        try:
-            spare = arm.add_unconfigured_ft(args.unconfigured_ft)
-        except ValueError as exc:
-            bus.shutdown()
-            drop_trace()
-            print(f"sim_target: --unconfigured-ft: {exc}", file=sys.stderr)
-            return 2
+    spare = arm.add_unconfigured_ft(args.unconfigured_ft) if args.unconfigured_ft is not None else None
     if args.out:
         from scenario import flatten
         from logformat.truth import TruthWriter
