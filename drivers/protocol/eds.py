@@ -34,7 +34,7 @@ CREATED = {"lwa3_joint.eds": datetime(2026, 12, 13, 1, 36), "ft_sensor.eds": dat
            "lwa3_fd_hub.eds": datetime(2026, 12, 16, 14, 46)}
 """``CreationDate``/``CreationTime`` of an EDS: the commit that added it (UTC); a file not
 listed (the planar3 hub's, every DCF) was created with :data:`MODIFIED`"""
-MODIFIED = datetime(2026, 12, 22, 4, 40)
+MODIFIED = datetime(2026, 12, 22, 6, 0)
 """``ModificationDate``/``ModificationTime`` of every file: the last change of the
 dictionaries (UTC). Set it anew, with :data:`FILE_REVISION`, when a dictionary changes."""
 FILE_REVISION = 2
@@ -120,7 +120,7 @@ def _device_file(od: ObjectDictionary, file_name: str, node: tuple[int, str, str
         *(f"BaudRate_{b}={int(b == BAUD_RATE_KBIT)}" for b in (10, 20, 50, 125, 250, 500, 800, 1000)),
         "SimpleBootUpMaster=0", "SimpleBootUpSlave=1", "Granularity=8",
         "DynamicChannelsSupported=0", "GroupMessaging=0",
-        f"NrOfRXPDO={n_rpdo}", f"NrOfTXPDO={n_tpdo}", "LSS_Supported=0", "",
+        f"NrOfRXPDO={n_rpdo}", f"NrOfTXPDO={n_tpdo}", "LSS_Supported=1", "",
         "[DummyUsage]",
         # dummy entries fill unused slices of a received PDO: offered only with RPDOs
         *(f"Dummy{i:04X}={int(i in DUMMY_TYPES and n_rpdo > 0)}" for i in range(1, 8)), "",
