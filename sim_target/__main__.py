@@ -1,4 +1,4 @@
-"""python -m sim_target --robot {planar3,lwa3} --bus SPEC [--scenario S] [--lockstep|--realtime] [--seed N] [--out TRUTH.mcap] [--trace T.npz] [--extra-node FILE[:NODE_ID]]
+"""python -m sim_target --robot {planar3,lwa3} --bus SPEC [--scenario S] [--lockstep|--realtime] [--seed N] [--out TRUTH.mcap] [--trace T.npz] [--extra-node FILE[:NODE_ID]] [--unconfigured-ft SERIAL]
 
 Runs every node of the arm (joints + F/T sensor) in one process until SIGTERM/SIGINT,
 and beside them a node for each --extra-node device file (EDS or DCF).
@@ -17,6 +17,19 @@ from drivers.errors import BusError, BusSpecError
 from scenario import ConfigError, load_scenario
 
 DEFAULT_SCENARIO = {"planar3": "planar-ideal", "lwa3": "lwa3-sinusoid"}
+
+
+def serial_number(text: str) -> int:
+    """``--unconfigured-ft``: a serial number, decimal or 0x hexadecimal, 1..0xFFFFFFFF (0 is
+    the arm's own F/T sensor's)."""
+    try:
+        value = int(text, 0)
+    except ValueError:
+        value = -1
+    if not 1 <= value <= 0xFFFF_FFFF:
+        raise argparse.ArgumentTypeError(f"serial number {text!r}: 1..0xFFFFFFFF (decimal or 0x hexadecimal) "
+                                         "expected (0 is the arm's own F/T sensor's)")
+    return value
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="also serve the device an EDS or DCF describes, on NODE_ID (default: the DCF's "
                          "[DeviceComissioning] NodeID), as a plain dictionary node; a CiA 402 drive's file only "
                          "with ':dictionary' (repeatable; docs/PROTOCOL.md 'Devices from an EDS')")
+    ap.add_argument("--unconfigured-ft", type=serial_number, metavar="SERIAL",
+                    help="also a spare F/T sensor without a node id (0xFF) and with serial number SERIAL "
+                         "(0x1018:4, 1..0xFFFFFFFF): it waits for an LSS master (CiA 305) to give it one")
     args = ap.parse_args(argv)
     from logformat.split import Split
     try:
@@ -106,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sim_target: {exc}", file=sys.stderr)
         return 2
     arm = SimArm(scenario, lockstep=lockstep, extra_devices=extra)
+    spare = arm.add_unconfigured_ft(args.unconfigured_ft) if args.unconfigured_ft is not None else None
     if args.out:
         from scenario import flatten
         from logformat.truth import TruthWriter
@@ -131,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
           f"and F/T {scenario.robot.ft_node_id}"
           + (f" and the CAN FD arm hub {arm.hub.node_id}" if arm.hub is not None else "")
           + "".join(f" and {dev.name} ({dev.path.name}) {dev.node_id}" for dev in extra)
+          + (f" and a spare F/T sensor (serial {spare.serial_number}) waiting for LSS" if spare is not None else "")
           + f" on {spec} ({'lock-step' if lockstep else 'real-time'})",
           flush=True)
     if not lockstep and not args.no_rt:

@@ -17,9 +17,9 @@ import numpy as np
 
 from drivers.protocol import node_kernels as nk
 from drivers.protocol.frame import Frame
-from drivers.protocol.constants import COB_SYNC, emcy_cob, heartbeat_cob, sdo_tx_cob, tpdo_cob
+from drivers.protocol.constants import COB_SYNC, UNCONFIGURED_NODE_ID, emcy_cob, heartbeat_cob, sdo_tx_cob, tpdo_cob
 from drivers.protocol.eds_import import DeviceFile
-from drivers.protocol.od import TPDO_COMM_INDEX, JointParams
+from drivers.protocol.od import IDENTITY_INDEX, TPDO_COMM_INDEX, JointParams
 from drivers.slave.node import SyncGroup, default_compiled
 from scenario import Scenario
 from sim_target.devices import BoundJointIO, BoundWrenchIO, FtNode, HubNode, JointIO, JointNode, WrenchIO
@@ -98,8 +98,6 @@ class SimArm:
         """the CAN FD arm hub (``bus.fd_arm_tpdo``): after the joints, so that at a SYNC it
         sends what they sampled at that SYNC"""
         self.nodes = [*self.joints, self.ft] + ([self.hub] if self.hub is not None else [])
-        self._all_nodes = tuple(self.nodes)
-        """every node of the arm, in order (one in bus-off is out of ``nodes``)"""
         self.group = SyncGroup(self.nodes, self._io) if self.compiled else None
         """compiled: the nodes answered by one kernel call per SYNC"""
         check_node_ids(extra_devices, {n.node_id: f"that of the arm's {type(n).__name__}" for n in self.nodes})
@@ -107,6 +105,8 @@ class SimArm:
         """devices from an EDS/DCF (``--extra-node``): plain dictionary nodes on the same bus,
         after the arm's nodes (they answer a SYNC on the Python path, after the group)"""
         self.nodes += self.extra
+        self._all_nodes = tuple(self.nodes)
+        """every node on the arm's bus, in order (one in bus-off is out of ``nodes``)"""
         self._routes: dict[int, tuple[tuple, tuple]] = {}
         """COB-ID -> (the nodes that want it, the others), from each node's ``wants``: asked
         once per COB-ID instead of per frame, dropped when a node's answer may change or
@@ -128,10 +128,13 @@ class SimArm:
         self._publish()
 
     def transmitted_cob_ids(self) -> set[int]:
-        """COB-IDs this arm's nodes send (their echo on udp_multicast is not input)."""
+        """COB-IDs this arm's nodes send (their echo on udp_multicast is not input); a node
+        without a node id (waiting for LSS) sends none of them yet."""
         ids = set()
         for n in self.nodes:
             nid = n.node_id
+            if nid == UNCONFIGURED_NODE_ID:
+                continue
             ids |= {emcy_cob(nid), sdo_tx_cob(nid), heartbeat_cob(nid), *(tpdo_cob(n, nid) for n in (1, 2, 3, 4))}
         for n in self.extra:  # a device file's TPDOs may have COB-IDs of their own
             ids |= {n.store.get(i, 1) & 0x7FF for i in range(TPDO_COMM_INDEX, TPDO_COMM_INDEX + 4)
@@ -164,6 +167,22 @@ class SimArm:
             self.nodes = [m for m in self._all_nodes if id(m) in on]
             n.can_bus_off_recovered(now_ns)
 
+    def add_unconfigured_ft(self, serial_number: int) -> FtNode:
+        """Put a spare F/T sensor on the bus: not mounted (it reads zero), without a node id
+        (0xFF), so that at power-on it waits for LSS (CiA 305) until a master gives it one
+        (``python -m sim_target --unconfigured-ft SERIAL``). ``serial_number`` (1..0xFFFFFFFF)
+        tells its LSS address (0x1018) from the arm's own F/T sensor's (serial 0). It is
+        answered in Python, after the compiled group's kernel call."""
+        own = self.ft.store.get(IDENTITY_INDEX, 4)
+        if not 0 <= serial_number <= 0xFFFF_FFFF or serial_number == own:
+            raise ValueError(f"serial number {serial_number} of the spare F/T sensor: 0..0xFFFFFFFF other than the "
+                             f"arm's own F/T sensor's ({own}), which shares its vendor, product and revision")
+        node = FtNode(UNCONFIGURED_NODE_ID, WrenchIO(), realtime=not self.lockstep, fd=self.fd, compiled=False,
+                      serial_number=serial_number)
+        self.nodes.append(node)
+        self._all_nodes += (node,)
+        return node
+
     def power_on(self, now_ns: int) -> list[Frame]:
         out: list[Frame] = []
         for n in self.nodes:
@@ -185,9 +204,9 @@ class SimArm:
         out = None
         group = self.group
         if cob_id == COB_SYNC and not rtr and len(data) == 1 and group is not None \
-                and (wanting == group.nodes or self.extra and wanting[:len(group.nodes)] == group.nodes):
+                and wanting[:len(group.nodes)] == group.nodes:
             out = group.answer(data[0], now_ns)  # None: a node needs the Python path
-            if out is not None and self.extra:  # the extra nodes after the group's
+            if out is not None:  # the nodes outside the group (extra devices, a spare) after its
                 for n in wanting[len(group.nodes):]:
                     out += n.handle(cob_id, data, now_ns, rtr=rtr)
         if out is None:
