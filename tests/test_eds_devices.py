@@ -387,3 +387,18 @@ def test_vcan_extra_nodes_of_a_sim_target_process(python_exe, io_dcf):
     out = sim.stdout.read()
     assert sim.returncode == 0, sim.stderr.read()
     assert f"and IO-16 module (io401_node42.dcf) 42 and example (e35.eds) {DRIVE_NODE}" in out, out
+
+
+def test_an_arm_node_back_from_bus_off_keeps_the_extra_node_on_the_bus(io_eds):
+    """A joint's bus-off and recovery rebuild the arm's nodes in order: the extra device
+    stays served (its TPDO still answers the SYNC)."""
+    arm = SimArm(load_scenario("planar-ideal"), lockstep=True, compiled=True,
+                 extra_devices=[load_device_file(io_eds, IO_NODE)])
+    arm.power_on(0)
+    arm.handle(COB_NMT, bytes([0x01, 0]), 1)
+    arm.bus_off(2, 2)
+    assert arm.joints[1] not in arm.nodes and arm.extra[0] in arm.nodes
+    arm.back_on_bus(2, 3)
+    assert arm.nodes == [*arm.joints, arm.ft, *arm.extra]
+    assert 0x80 + 2 in [f.cob_id for f in arm.tick(4)]  # its EMCY 0x8140
+    assert 0x180 + IO_NODE in [f.cob_id for f in arm.handle(COB_SYNC, b"\x01", 1_000_000)]
