@@ -19,7 +19,8 @@ Every point runs through :func:`hil.run.run_outcome` (the code of ``hil run``) o
 in-process virtual bus in lock-step, its scenario validated exactly like ``--set`` (a bad
 key or value refuses the whole sweep, exit 2, before anything runs). Its row: the point's
 values, the identified k, d, m per task axis with their errors against the desired, the
-RMS against the ideal impedance, the stiffer-than-ideal ratio, stuck axes, status, exit
+RMS against the ideal impedance, the stiffer-than-ideal ratio, the Z(jw) verdict and its
+lowest coherence (hil.frequency), stuck axes, status, exit
 code and reason, wall time. A point is identified by a hash of its resolved scenario and
 compensation, so a rerun into the same ``--out`` skips the points already done (status
 ``ok`` or ``fault``: a finished run; ``lost``, ``error`` and ``interrupted`` run again).
@@ -253,6 +254,17 @@ AXIS_FIELDS = (("k", "k"), ("k_desired", "k_desired"), ("k_error", "k_error"), (
                ("m", "m"), ("r2", "r2"), ("rms_vs_ideal_m", "rms_error_vs_ideal_m"),
                ("stiffer_slope", "stiffer_slope"), ("slope_r2", "slope_r2"), ("stiffer_than_ideal", "stiffer_than_ideal"))
 """(row column suffix, field of hil.analysis' axis result)"""
+Z_FIELDS = ("z_verdict", "z_coherence")
+"""Row column suffixes of the axis' Z(jw) (hil.frequency.axis_impedance): its verdict
+("impedance", "not an impedance", "undetermined") and the lowest coherence over its judged
+lines (empty when no line was judged)."""
+
+
+def z_columns(frequency: dict | None) -> dict[str, Any]:
+    """The Z_FIELDS of one axis from hil.analysis' ``frequency`` entry."""
+    fr = frequency or {}
+    coh = [ln["coherence"] for ln in fr.get("lines", ()) if ln.get("judged") and ln.get("coherence") is not None]
+    return {"z_verdict": fr.get("verdict"), "z_coherence": round(min(coh), 4) if coh else None}
 
 
 def run_point(task: dict, work_dir: str | Path) -> dict:
@@ -282,6 +294,7 @@ def run_point(task: dict, work_dir: str | Path) -> dict:
                 for a, v in axes.items():
                     for col, fld in AXIS_FIELDS:
                         part[f"{col}_{a}"] = v.get(fld)
+                    part.update({f"{col}_{a}": x for col, x in z_columns(v.get("frequency")).items()})
                 part["stuck"] = ";".join(a for a, v in axes.items() if v.get("stuck"))
                 if not axes:  # a finished run that the identification cannot use (e.g. too short): said in the row
                     note = (r.get("impedance") or {}).get("note", "no pose or wrench logged")
@@ -529,7 +542,7 @@ def columns(sw: Sweep) -> list[str]:
     cols = ["index", "point", "scenario", *sw.keys, "seed", "compensation", "duration_s", "status", "exit_code",
             "reason"]
     for a in sw.axes:
-        cols += [f"{c}_{a}" for c, _ in AXIS_FIELDS]
+        cols += [f"{c}_{a}" for c, _ in AXIS_FIELDS] + [f"{c}_{a}" for c in Z_FIELDS]
     return cols + ["stuck", "cycles", "nric_resyncs", "wall_s", "log"]
 
 
