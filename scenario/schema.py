@@ -289,6 +289,10 @@ class SensorConfig:
 class WorldConfig:
     forces: tuple[ForceProfile, ...] = _f(factory=tuple, doc="external force profiles at the end effector")
     sensor: SensorConfig = _f(factory=lambda: SensorConfig(), doc="simulated F/T sensor")
+    phase_spread: float = _f(0.0, lo=0.0, hi=1.0, doc="every sines/operator component's phase plus this times "
+                                                      "a draw uniform in [0, 2 pi) from run.seed (a stream of "
+                                                      "its own beside the sensor noise's): 1 = seeds that vary "
+                                                      "the excitation's phases, 0 = the phases as given")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -82,7 +82,7 @@ class SimArm:
                                  compiled=self.compiled)
                        for nid, p, io in zip(r.joint_ids, self.params, self.joint_io)]
         self.wrench_io = BoundWrenchIO(self._io, nq) if self.compiled else WrenchIO()
-        self.world = World(scenario.world, self.plant.ee_position(), scenario.run.tare_s)
+        self.world = World(scenario.world, self.plant.ee_position(), scenario.run.tare_s, seed=scenario.run.seed)
         self.rng = np.random.default_rng(scenario.run.seed)
         self.f_ext = np.zeros(3)
         """external force applied in the last interval, world frame [N] (/sim/truth)"""

@@ -9,6 +9,10 @@ Profiles, each along one base axis, summed:
 - ``wall``: a unilateral spring-damper at x_0 + position along the axis: pushes back with
   k * penetration + d * penetration rate when the end effector goes beyond it.
 
+Phases: each component's ``phase`` (default 0), plus ``world.phase_spread`` times a draw
+uniform in [0, 2 pi) from the run's seed (PHASE_STREAM: its own stream, so the sensor
+noise of a seed is the same with or without it), drawn once per run in profile order.
+
 Every profile is zero before max(start_s, run.tare_s): each scenario starts with a
 zero-force window in which the controller tares its F/T sensor. A smooth ramp
 (1 - cos) over ``ramp_s`` avoids a step at the start.
@@ -20,11 +24,28 @@ import math
 import numpy as np
 
 AXIS = {"x": 0, "y": 1, "z": 2}
+PHASE_STREAM = 1
+"""The second word of the phase draws' seed ([run.seed, PHASE_STREAM])."""
+
+
+def phases(world_cfg, seed: int) -> list[tuple[float, ...]]:
+    """Per profile, the phase of each component [rad]: the given ones plus
+    ``world_cfg.phase_spread`` x U[0, 2 pi) from ``seed`` (sines and operator only)."""
+    rng = np.random.default_rng([seed, PHASE_STREAM])
+    out = []
+    for pr in world_cfg.forces:
+        given = pr.phase or (0.0,) * len(pr.amplitude)
+        if pr.kind in ("sines", "operator") and world_cfg.phase_spread:
+            draw = rng.uniform(0.0, 2 * math.pi, len(given))
+            given = tuple(float(ph + world_cfg.phase_spread * d) for ph, d in zip(given, draw))
+        out.append(tuple(given))
+    return out
 
 
 class World:
-    def __init__(self, world_cfg, p0: np.ndarray, tare_s: float):
+    def __init__(self, world_cfg, p0: np.ndarray, tare_s: float, seed: int = 0):
         self.profiles = world_cfg.forces
+        self.phases = phases(world_cfg, seed)
         self.p0 = np.asarray(p0, dtype=float).copy()
         self.tare_s = tare_s
 
@@ -38,7 +59,7 @@ class World:
     def force(self, t: float, p: np.ndarray, pdot: np.ndarray) -> np.ndarray:
         """External force on the end effector at time t [s], position p, velocity pdot."""
         f = np.zeros(3)
-        for pr in self.profiles:
+        for pr, phase in zip(self.profiles, self.phases):
             start = max(pr.start_s, self.tare_s)
             w = self._ramp(t, start, pr.ramp_s)
             if w == 0.0:
@@ -47,9 +68,9 @@ class World:
             tt = t - start
             if pr.kind == "sines":
                 f[a] += w * sum(A * math.sin(2 * math.pi * fr * tt + ph) for A, fr, ph in
-                                zip(pr.amplitude, pr.frequency, pr.phase or (0.0,) * len(pr.amplitude)))
+                                zip(pr.amplitude, pr.frequency, phase))
             elif pr.kind == "operator":
-                ph = pr.phase or (0.0,) * len(pr.amplitude)
+                ph = phase
                 x_h = sum(A * math.sin(2 * math.pi * fr * tt + phi) for A, fr, phi in zip(pr.amplitude, pr.frequency, ph))
                 v_h = sum(A * 2 * math.pi * fr * math.cos(2 * math.pi * fr * tt + phi)
                           for A, fr, phi in zip(pr.amplitude, pr.frequency, ph))
