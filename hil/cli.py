@@ -71,7 +71,7 @@ def cmd_sweep(args) -> int:
 def cmd_robustness(args) -> int:
     from hil.robustness import robustness
     return robustness(args.out, engine=args.engine, jobs=args.jobs, address=args.address,
-                      report_only=args.report_only)
+                      report_only=args.report_only, studies=tuple(args.study) if args.study else None)
 
 
 def cmd_reproduce(args) -> int:
@@ -160,7 +160,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--engine", choices=("local", "ray"), default="local", help="as hil sweep --engine")
     p.add_argument("--jobs", type=int, metavar="N", help="as hil sweep --jobs")
     p.add_argument("--address", metavar="ADDR", help="as hil sweep --address (a Ray cluster's head)")
-    p.add_argument("--report-only", action="store_true", help="run nothing: write docs/ROBUSTNESS.md from the rows in DIR")
+    p.add_argument("--study", action="append", metavar="NAME",
+                   help="run only this study (robustness-NAME.yaml; repeatable); the document is written from "
+                        "every study's committed rows")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: write docs/ROBUSTNESS.md from the committed rows in docs/robustness/")
     p.set_defaults(func=cmd_robustness)
     p = sub.add_parser("jitter", help="the real loop's timing against the machine's floor (cyclictest, empty loop)")
     p.add_argument("--scenario", help="scenario name or YAML path (default planar-friction)")

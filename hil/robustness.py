@@ -1,43 +1,74 @@
 """``hil robustness``: the robustness study of issue 20 - the shipped robustness sweeps
-(scenario/scenarios/sweeps/robustness-*.yaml) run with ``hil sweep``'s code, and
-docs/ROBUSTNESS.md written from their rows (nothing in it is typed by hand: every figure
-comes from a ``results.json``).
+(scenario/scenarios/sweeps/robustness-*.yaml) run with ``hil sweep``'s code, their rows
+committed, and docs/ROBUSTNESS.md written from those rows (nothing in it is typed by hand:
+every figure comes from a row).
 
 Each sweep runs into ``OUT/robustness-<study>`` (default OUT: logs/sweeps), resumable like
-``hil sweep`` (a rerun skips the points already done), so ``--report-only`` rewrites the
-document from the rows there without running anything.
+``hil sweep`` (a rerun skips the points already done) but only at the commit it started at
+(``OUT/robustness-<study>/commit``: rows of another commit are refused). Its rows are then
+exported to ``docs/robustness/robustness-<study>.csv`` (ROW_FIELDS, compact) under a header
+that names the commit they were made at and the SHA-256 of the sweep file and of its
+scenario file (:func:`export`), and the document is written from the committed rows alone
+(:func:`write_report`): ``--report-only`` rewrites it without running anything, and
+tests/test_robustness_sweeps.py regenerates it byte for byte.
 
-How a point is judged (per value of the swept key and compensation, over the seeds):
-- K error per axis: the least-squares k against the desired K (``hil inspect``), mean and
-  range over the seeds;
-- the signed stiffer-than-asked slope ratio per axis (1 = as asked, > 1 stiffer);
-- RMS against the ideal impedance (5) [mm];
-- **holds**: every seed finished without a fault and without a resync of NRIC's nominal plant
-  (its last resort when the arm runs away from it), and identified K within HOLD_TOL on
-  every axis (the tolerance of the paper-claims regression tests for NRIC); otherwise the
-  row says why it breaks (a fault, a resync, a stuck axis, or the K error). The gains
-  study's stability edge uses the same rule: stable = no fault and no resync.
+How a point is judged (per value of the swept keys and compensation, over the seeds):
+- per axis and seed: the Z(jw) verdict of hil.frequency (coherence at every judged line and
+  the share of the variance at the excitation's lines), the least-squares K and D against
+  the desired (``hil inspect``), and the signed stiffer-than-asked slope ratio (1 = as asked);
+- **holds**: every seed finished without a fault and without a resync of NRIC's nominal
+  plant (RESYNC: its last resort when the arm runs away from it), no axis stuck, and on
+  every axis of every seed the Z(jw) verdict "impedance", K and D within HOLD_TOL of the
+  desired and the slope ratio within HOLD_TOL of 1; each failure is named in the row.
+  When the only failures are Z(jw) verdicts "undetermined" (too few whole periods of the
+  excitation's lines in the run), the point is **not judged**: it neither holds nor breaks.
+  A figure a row does not have (a D error with D = 0 asked) is not judged. The gains study's
+  stability edge: stable = no fault and no resync.
 """
 from __future__ import annotations
 
+import csv
+import hashlib
+import inspect
+import io
 import json
 import math
-import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 from hil.sweep import SWEEP_DIR, load_sweep, sweep
 
-STUDIES = ("model", "friction", "delay", "gains", "rate", "dob")
+STUDIES = ("model", "friction", "delay", "gains", "rate", "dob", "lwa3-delay")
 """The study's sweeps, in the order of the document (robustness-<name>.yaml)."""
 HOLD_TOL = 0.10
-"""|K error| within which a point holds on an axis (tests/test_paper_claims.py's NRIC tolerance)"""
+"""|K error|, |D error| and |slope ratio - 1| within which a point holds on an axis
+(tests/test_paper_claims.py's NRIC tolerances for K and for the slope ratio)"""
 COMP_NAMES = {"none": "impedance control alone", "nric": "NRIC", "dob": "disturbance observer",
               "friction_ff": "friction feed-forward"}
+ROWS_DIR = "docs/robustness"
+"""Where the committed rows are (relative to the checkout)."""
+ROW_FIELDS = ("k_error", "d_error", "stiffer_slope", "rms_vs_ideal_m", "z_verdict", "z_coherence")
+"""The per-axis columns of a committed row (hil.sweep's row columns, suffixed _<axis>)."""
+PROVENANCE = ("commit", "sweep", "sweep_sha256", "scenario", "scenario_sha256")
+"""The header of a committed rows file, one ``# key: value`` line each."""
+
+
+def resync_rad() -> float:
+    """NRIC's resync threshold on |q_R - q_N| [rad] (controller.nric.ImpedanceController)."""
+    from controller.nric import ImpedanceController
+    return inspect.signature(ImpedanceController.__init__).parameters["resync_rad"].default
+
+
+def resync_rule() -> str:
+    """The rule the controller applies, in words, with its threshold from the code."""
+    return (f"NRIC resets its nominal plant to the measured state (a resync) when |q_R - q_N| exceeds "
+            f"{resync_rad():g} rad on any joint whose sample is fresh (controller/nric.py, `resync_rad`)")
 
 
 COMPARED = """
-Four compensations with the same impedance law (DESIGN 3.5, `--compensation`), on planar-friction
-(100:1 gears, LuGre stick-slip friction, 1 kHz):
+Four compensations with the same impedance law (DESIGN 3.5, `--compensation`), on the scenario
+each study names (planar-friction: 3-DOF, 100:1 gears, LuGre stick-slip friction, 1 kHz):
 
 | compensation | what acts beside the impedance law | its parameters |
 |---|---|---|
@@ -60,8 +91,22 @@ def _value_text(v) -> str:
     return f"{v:g}" if isinstance(v, (int, float)) else str(v)
 
 
+def _worst(xs, target: float):
+    xs = [x for x in xs if x is not None]
+    return max(xs, key=lambda x: abs(x - target)) if xs else None
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:+.0f}%"
+
+
+def _ratio_text(x: float) -> str:
+    return "> 100" if x > 100 else "< -100" if x < -100 else f"{x:.2f}"
+
+
 def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> list[dict]:
-    """One entry per (values of the swept keys, compensation), the seeds summarised."""
+    """One entry per (values of the swept keys, compensation), the seeds summarised and
+    judged (the module's rule): ``holds``, ``judged`` (False: not judged) and ``why``."""
     out: dict[tuple, dict] = {}
     for r in sorted(rows, key=lambda r: r["index"]):
         k = (tuple(json.dumps(r.get(key)) for key in keys), r["compensation"])
@@ -76,13 +121,18 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> lis
         g["resyncs"] = sum(int(r.get("nric_resyncs") or 0) for r in ok)
         g["axes"] = {}
         for a in axes:
-            # a stuck axis has no stiffness: its K and slope (of the bristles' deflection) are
-            # not figures; its RMS against the ideal is
+            # a stuck axis has no stiffness: its K, D, slope (of the bristles' deflection) and
+            # Z(jw) are not figures; its RMS against the ideal is
             moved = [r for r in ok if a not in (r.get("stuck") or "").split(";")]
-            errs = [r.get(f"k_error_{a}") for r in moved if r.get(f"k_error_{a}") is not None]
-            g["axes"][a] = {"k_err": errs, "slope": [r.get(f"stiffer_slope_{a}") for r in moved],
-                            "rms": [r.get(f"rms_vs_ideal_m_{a}") for r in ok], "stuck": len(ok) - len(moved)}
-        why = []
+            g["axes"][a] = {"k_err": [r.get(f"k_error_{a}") for r in moved if r.get(f"k_error_{a}") is not None],
+                            "d_err": [r.get(f"d_error_{a}") for r in moved if r.get(f"d_error_{a}") is not None],
+                            "slope": [r.get(f"stiffer_slope_{a}") for r in moved],
+                            "rms": [r.get(f"rms_vs_ideal_m_{a}") for r in ok], "stuck": len(ok) - len(moved),
+                            "z": [r.get(f"z_verdict_{a}") for r in moved if r.get(f"z_verdict_{a}") is not None],
+                            "coh": [r.get(f"z_coherence_{a}") for r in moved
+                                    if r.get(f"z_coherence_{a}") is not None],
+                            "moved": len(moved)}
+        why, undetermined = [], []
         if g["faults"]:
             why.append(f"{len(g['faults'])} of {len(rs)} seeds faulted")
         if g["stuck"]:
@@ -90,14 +140,28 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> lis
         if g["resyncs"]:
             why.append(f"NRIC's nominal plant resynced {g['resyncs']} times")
         for a in axes:
-            errs = g["axes"][a]["k_err"]
-            if g["axes"][a]["stuck"]:
-                continue  # said above
-            if ok and (len(errs) < len(ok) or any(not abs(e) <= HOLD_TOL for e in errs)):
-                worst = max(errs, key=abs) if errs else None
-                why.append(f"K_{a} off by {100 * worst:+.0f}%" if worst is not None else f"K_{a} not identified")
-        g["holds"] = not why
-        g["why"] = "; ".join(why)
+            v = g["axes"][a]
+            if v["stuck"] or not v["moved"]:
+                continue  # said above (or no finished seed: the faults are)
+            bad_z = sum(z == "not an impedance" for z in v["z"])
+            if bad_z:
+                coh = f"; lowest coherence {min(v['coh']):.2f}" if v["coh"] else ""
+                why.append(f"Z(jw) {a} not an impedance on {bad_z} of {v['moved']} seeds{coh}")
+            und = sum(z == "undetermined" for z in v["z"])
+            if und:
+                undetermined.append(f"Z(jw) {a} undetermined on {und} of {v['moved']} seeds")
+            errs = v["k_err"]
+            if len(errs) < v["moved"] or any(not abs(e) <= HOLD_TOL for e in errs):
+                worst = _worst(errs, 0.0)
+                why.append(f"K_{a} off by {_pct(worst)}" if worst is not None else f"K_{a} not identified")
+            if any(not abs(e) <= HOLD_TOL for e in v["d_err"]):
+                why.append(f"D_{a} off by {_pct(_worst(v['d_err'], 0.0))}")
+            slopes = [x for x in v["slope"] if x is not None]
+            if any(not abs(x - 1) <= HOLD_TOL for x in slopes):
+                why.append(f"slope ratio {a} {_ratio_text(_worst(slopes, 1.0))}")
+        g["holds"] = not why and not undetermined
+        g["judged"] = bool(why) or not undetermined
+        g["why"] = "; ".join(why + undetermined) if why else "; ".join(undetermined)
     return list(out.values())
 
 
@@ -121,8 +185,7 @@ def _slope_cell(v: dict) -> str:
     xs = [x for x in v["slope"] if x is not None and math.isfinite(x)]
     if not xs:
         return "n/a"
-    m = _mean(xs)
-    return "> 100" if m > 100 else "< -100" if m < -100 else f"{m:.2f}"
+    return _ratio_text(_mean(xs))
 
 
 def _k_cell(v: dict) -> str:
@@ -131,35 +194,72 @@ def _k_cell(v: dict) -> str:
     return _pct_cell(v["k_err"]) + (f" (stuck in {v['stuck']})" if v["stuck"] else "")
 
 
+def _d_cell(v: dict) -> str:
+    return "stuck" if v["stuck"] and not v["d_err"] else _pct_cell(v["d_err"])
+
+
+def _z_cell(v: dict) -> str:
+    """Z(jw) over the seeds: the lowest coherence when every seed is an impedance, else how
+    many seeds are not one or undetermined."""
+    if v["stuck"] and not v["z"]:
+        return "stuck"
+    if not v["z"]:
+        return "n/a"
+    bad, und = v["z"].count("not an impedance"), v["z"].count("undetermined")
+    if not bad and not und:
+        return f"impedance, coherence >= {min(v['coh']):.2f}" if v["coh"] else "impedance"
+    return ", ".join(t for t in (f"not an impedance {bad}/{len(v['z'])}" if bad else "",
+                                 f"undetermined {und}/{len(v['z'])}" if und else "") if t)
+
+
+def _verdict(g: dict) -> str:
+    return "yes" if g["holds"] else f"**no**: {g['why']}" if g["judged"] else f"not judged: {g['why']}"
+
+
+def shown_keys(keys: tuple[str, ...], groups: list[dict]) -> list[int]:
+    """The indices of the swept keys with more than one value (a key with one value is a
+    setting of the study, said in its text, not a column)."""
+    return [i for i, _ in enumerate(keys) if len({json.dumps(g["values"][i]) for g in groups}) > 1]
+
+
 def table(groups: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> list[str]:
-    head = [*keys, "compensation"] + [f"K_{a} error [%] mean [range]" for a in axes] + \
-        [f"slope ratio {a}" for a in axes] + [f"RMS {a} [mm]" for a in axes] + ["resyncs", "holds"]
+    shown = shown_keys(keys, groups)
+    head = [keys[i] for i in shown] + ["compensation"] + [f"K_{a} error [%] mean [range]" for a in axes] + \
+        [f"D_{a} error [%]" for a in axes] + [f"slope ratio {a}" for a in axes] + \
+        [f"Z(jw) {a}" for a in axes] + [f"RMS {a} [mm]" for a in axes] + ["resyncs", "holds"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for g in groups:
-        cells = [_value_text(v) for v in g["values"]] + [COMP_NAMES.get(g["compensation"], g["compensation"])]
+        cells = [_value_text(g["values"][i]) for i in shown] + [COMP_NAMES.get(g["compensation"], g["compensation"])]
         cells += [_k_cell(g["axes"][a]) for a in axes]
+        cells += [_d_cell(g["axes"][a]) for a in axes]
         cells += [_slope_cell(g["axes"][a]) for a in axes]
+        cells += [_z_cell(g["axes"][a]) for a in axes]
         cells += [_num_cell(g["axes"][a]["rms"], 1000.0, 2) for a in axes]
-        cells += [str(g["resyncs"]), "yes" if g["holds"] else f"**no**: {g['why']}"]
+        cells += [str(g["resyncs"]), _verdict(g)]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
 
 def holds_summary(groups: list[dict], keys: tuple[str, ...]) -> list[str]:
-    """Per compensation: where it holds and where it breaks (generated from the rows)."""
+    """Per compensation: where it holds, where it breaks and where it is not judged."""
+    shown = shown_keys(keys, groups)
     lines = []
     for comp in dict.fromkeys(g["compensation"] for g in groups):
         gs = [g for g in groups if g["compensation"] == comp]
-        fmt = lambda g: ", ".join(f"{k.split('.')[-1]} {_value_text(v)}" for k, v in zip(keys, g["values"])) or "-"  # noqa: E731
-        good, bad = [g for g in gs if g["holds"]], [g for g in gs if not g["holds"]]
+        fmt = lambda g: ", ".join(f"{keys[i].split('.')[-1]} {_value_text(g['values'][i])}" for i in shown) or "-"  # noqa: E731
+        good = [g for g in gs if g["holds"]]
+        bad = [g for g in gs if g["judged"] and not g["holds"]]
+        unjudged = [g for g in gs if not g["judged"]]
         name = COMP_NAMES.get(comp, comp)
-        if not bad:
+        tail = (f"; not judged at {len(unjudged)} ({unjudged[0]['why']})" if unjudged else "")
+        if len(good) == len(gs):
             lines.append(f"- {name}: holds at every point ({len(gs)}).")
-        elif not good:
+        elif not good and not unjudged:
             lines.append(f"- {name}: holds at no point ({len(gs)}; e.g. {fmt(bad[0])}: {bad[0]['why']}).")
         else:
-            lines.append(f"- {name}: holds at {len(good)} of {len(gs)} points; breaks at "
-                         + "; ".join(f"{fmt(g)} ({g['why']})" for g in bad) + ".")
+            lines.append(f"- {name}: holds at {len(good)} of {len(gs)} points"
+                         + ("; breaks at " + "; ".join(f"{fmt(g)} ({g['why']})" for g in bad) if bad else "")
+                         + tail + ".")
     return lines
 
 
@@ -206,41 +306,207 @@ def _point_key(values: dict, seed, compensation: str, keys) -> tuple:
     return (*(json.dumps(values.get(k)) for k in keys), seed, compensation)
 
 
-def report(out_dir: Path, doc: Path, figs: Path) -> list[str]:
-    """docs/ROBUSTNESS.md from the sweeps' rows under ``out_dir``; returns the studies missing."""
+# --------------------------------------------------------------------------- committed rows
+
+def _root() -> Path:
+    from hil.run import ROOT
+    return ROOT
+
+
+def _rel(path: Path) -> str:
+    """A path as the repository names it (relative to the checkout), else as given."""
+    try:
+        return str(Path(path).resolve().relative_to(_root()))
+    except ValueError:
+        return str(path)
+
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def head_commit() -> str:
+    """The checkout's commit, with `` with uncommitted changes`` when a tracked file outside
+    the study's own outputs (ROWS_DIR, docs/ROBUSTNESS.md) differs from it."""
+    root = _root()
+    try:
+        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                f":!{ROWS_DIR}", ":!docs/ROBUSTNESS.md"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError) as exc:
+        raise RuntimeError(f"hil robustness: cannot read the commit of {root} with git ({exc}); the rows must "
+                           "name the commit they were made at") from None
+    return sha + (" with uncommitted changes" if dirty else "")
+
+
+def scenario_file(sw) -> Path:
+    from scenario import SCENARIO_DIR, scenario_names
+    return SCENARIO_DIR / f"{sw.scenario}.yaml" if sw.scenario in scenario_names() else Path(sw.scenario)
+
+
+def row_columns(sw) -> list[str]:
+    """The columns of a committed rows file of sweep ``sw``."""
+    return (["index", "seed", "compensation", *sw.keys, "status", "reason", "stuck", "nric_resyncs"]
+            + [f"{c}_{a}" for a in sw.axes for c in ROW_FIELDS])
+
+
+def _csv_cell(col: str, v, keys) -> str:
+    if v is None:
+        return ""
+    if col in keys:
+        return json.dumps(v)
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def rows_text(sw, rows: list[dict], provenance: dict) -> str:
+    """A committed rows file: the PROVENANCE header, then CSV (figures to 6 significant
+    digits, the swept values as JSON, an empty cell for a missing figure)."""
+    buf = io.StringIO()
+    for k in PROVENANCE:
+        buf.write(f"# {k}: {provenance[k]}\n")
+    cols = row_columns(sw)
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(cols)
+    for r in sorted(rows, key=lambda r: r["index"]):
+        w.writerow([_csv_cell(c, r.get(c), sw.keys) for c in cols])
+    return buf.getvalue()
+
+
+def read_rows(path: Path, sw) -> tuple[list[dict], dict]:
+    """(rows, provenance) of a committed rows file; ValueError naming the file, line and
+    what was expected when it is not one of sweep ``sw``."""
+    lines = Path(path).read_text().splitlines()
+    prov = {}
+    for i, line in enumerate(lines[:len(PROVENANCE)]):
+        key, sep, val = line[2:].partition(": ")
+        if not line.startswith("# ") or not sep or key != PROVENANCE[i]:
+            raise ValueError(f"{path}:{i + 1}: expected the header line '# {PROVENANCE[i]}: ...', got {line!r}")
+        prov[key] = val
+    reader = csv.reader(lines[len(PROVENANCE):])
+    cols = next(reader, None)
+    if cols != row_columns(sw):
+        raise ValueError(f"{path}:{len(PROVENANCE) + 1}: expected the columns {','.join(row_columns(sw))} "
+                         f"(of {sw.file.name}), got {','.join(cols or [])}")
+    rows = []
+    for n, cells in enumerate(reader, start=len(PROVENANCE) + 2):
+        if len(cells) != len(cols):
+            raise ValueError(f"{path}:{n}: expected {len(cols)} cells, got {len(cells)}")
+        r = {}
+        for c, x in zip(cols, cells):
+            try:
+                if x == "":
+                    r[c] = None if c not in ("stuck", "reason") else ""
+                elif c in sw.keys:
+                    r[c] = json.loads(x)
+                elif c in ("index", "seed", "nric_resyncs"):
+                    r[c] = int(x)
+                elif c in ("compensation", "status", "reason", "stuck") or c.startswith("z_verdict_"):
+                    r[c] = x
+                else:
+                    r[c] = float(x)
+            except ValueError:
+                raise ValueError(f"{path}:{n}: column {c}: expected a "
+                                 f"{'JSON value' if c in sw.keys else 'number'}, got {x!r}") from None
+        rows.append(r)
+    return rows, prov
+
+
+def export(out_dir: Path, rows_dir: Path, commit: str | None = None, studies: tuple[str, ...] = STUDIES) -> list[str]:
+    """Each of ``studies``' rows under ``out_dir`` (robustness-<study>/results.json) into
+    ``rows_dir``/robustness-<study>.csv with their provenance (``commit``: the one the
+    sweep ran at, default the checkout's); a study without results is left as it is.
+    Returns the studies exported."""
+    done = []
+    commit = commit or head_commit()
+    for study in studies:
+        res = Path(out_dir) / f"robustness-{study}" / "results.json"
+        if not res.exists():
+            continue
+        sw = load_sweep(SWEEP_DIR / f"robustness-{study}.yaml")
+        want = {_point_key(p.values, p.seed, p.compensation, sw.keys) for p in sw.points}
+        rows = [r for r in json.loads(res.read_text())
+                if _point_key(r, r["seed"], r["compensation"], sw.keys) in want and r["status"] in ("ok", "fault")]
+        scen = scenario_file(sw)
+        prov = {"commit": commit, "sweep": _rel(sw.file), "sweep_sha256": sha256(sw.file),
+                "scenario": _rel(scen), "scenario_sha256": sha256(scen)}
+        rows_dir.mkdir(parents=True, exist_ok=True)
+        (rows_dir / f"robustness-{study}.csv").write_text(rows_text(sw, rows, prov))
+        done.append(study)
+    return done
+
+
+def write_report(rows_dir: Path, doc: Path) -> list[str]:
+    """docs/ROBUSTNESS.md from the committed rows in ``rows_dir`` alone; returns the
+    studies without all their rows."""
+    text, missing = report_text(rows_dir)
+    doc.write_text(text)
+    return missing
+
+
+def report_text(rows_dir: Path) -> tuple[str, list[str]]:
+    """(the document, the studies without all their rows) from the rows in ``rows_dir``."""
+    from hil.frequency import COHERENCE_MIN, LINE_FRACTION_MIN, MIN_SEGMENTS
     from scenario import load_scenario
     missing = []
     md = ["# Robustness: where NRIC and the baselines hold and where they break", "", COMPARED.strip(), "",
-          "Generated by `hil robustness` (hil/robustness.py) from the rows of the sweeps below; "
-          "rerun it to regenerate (`--report-only` rewrites this file from the rows already there). "
-          f"A point **holds** when every seed finished without a fault and the identified K is within "
-          f"{100 * HOLD_TOL:.0f}% of the desired on every axis (the NRIC tolerance of tests/test_paper_claims.py). "
-          "K error: least-squares k against the desired K, mean over the seeds and [range]; slope ratio: the "
-          "signed stiffer-than-asked ratio of the force-displacement slope (1 = as asked, > 1 stiffer, the "
-          "paper's Fig. 3(b) reading); RMS: against the ideal impedance (5); resyncs: NRIC's nominal plant "
-          "reset to the measured state (summed over the seeds).", ""]
+          f"Generated by `hil robustness` (hil/robustness.py) from the committed rows in `{ROWS_DIR}/` (one "
+          "CSV per study, headed by the commit it was made at and the SHA-256 of its sweep and scenario files); "
+          "`hil robustness --report-only` regenerates this file from them, and tests/test_robustness_sweeps.py "
+          "checks that it does so byte for byte.", "",
+          f"A point **holds** when every seed finished without a fault and without a resync ({resync_rule()}), "
+          f"no axis stuck, and on every axis of every seed: the Z(jw) verdict of hil/frequency.py is "
+          f"\"impedance\" (coherence >= {COHERENCE_MIN:g} at every line with at least {MIN_SEGMENTS} whole "
+          f"periods in the run, and at least {LINE_FRACTION_MIN:g} of the force's and the displacement's "
+          f"variance at the excitation's lines), the least-squares K and D within {100 * HOLD_TOL:.0f}% of the "
+          f"desired (the NRIC tolerance of tests/test_paper_claims.py) and the slope ratio within "
+          f"{100 * HOLD_TOL:.0f}% of 1. Every failure is named in the row. A point is **not judged** when its "
+          "only failures are Z(jw) verdicts \"undetermined\" (fewer whole periods of the excitation's lines "
+          "than that in the run). K and D error: against the desired, mean over the seeds and [range]; slope "
+          "ratio: the signed stiffer-than-asked ratio of the force-displacement slope (1 = as asked, > 1 "
+          "stiffer, the paper's Fig. 3(b) reading); Z(jw): the lowest coherence over the seeds, or on how many "
+          "seeds it is not an impedance or undetermined; RMS: against the ideal impedance (5); resyncs: summed "
+          "over the seeds.", ""]
     tally: dict = {}
     for study in STUDIES:
         path = SWEEP_DIR / f"robustness-{study}.yaml"
         sw = load_sweep(path)
-        res = out_dir / f"robustness-{study}" / "results.json"
+        res = Path(rows_dir) / f"robustness-{study}.csv"
         header = [l[2:] for l in path.read_text().splitlines() if l.startswith("# ")]
         md += [f"## {study}: {path.name}", "", " ".join(header), ""]
         if not res.exists():
             missing.append(study)
-            md += [f"Not run: no {res}.", ""]
+            md += [f"Not run: no rows (no {_rel(res)}; `hil robustness` writes it from its sweep's "
+                   f"robustness-{study}/results.json).", ""]
             continue
+        rows, prov = read_rows(res, sw)
+        scen = scenario_file(sw)
+        md += [f"Rows: `{_rel(res)}`, made at commit {prov['commit']} from {prov['sweep']} (SHA-256 "
+               f"{prov['sweep_sha256'][:12]}) and {prov['scenario']} (SHA-256 {prov['scenario_sha256'][:12]})."]
+        changed = [f"{name} (SHA-256 now {now[:12]})" for name, now, then in
+                   ((_rel(sw.file), sha256(sw.file), prov["sweep_sha256"]),
+                    (_rel(scen), sha256(scen), prov["scenario_sha256"])) if now != then]
+        if changed:
+            md += ["**Stale: " + " and ".join(changed) + " changed since; rerun the study.**"]
+        fixed = [k for i, k in enumerate(sw.keys) if len({json.dumps(p.values[k]) for p in sw.points}) == 1]
+        if fixed:
+            md += ["Set for every point: " + ", ".join(f"`{k}` = {_value_text(sw.points[0].values[k])}"
+                                                      for k in fixed) + "."]
+        md += [""]
+        want = {_point_key(p.values, p.seed, p.compensation, sw.keys) for p in sw.points}
         # matched to the sweep's points by what the study varies (the swept values, seed and
         # compensation), not by the points' hashes: those are of the whole resolved scenario,
         # which a new schema key with its default changes without changing the run
-        want = {_point_key(p.values, p.seed, p.compensation, sw.keys) for p in sw.points}
-        rows = [r for r in json.loads(res.read_text())
-                if _point_key(r, r["seed"], r["compensation"], sw.keys) in want and r["status"] in ("ok", "fault")]
+        rows = [r for r in rows if _point_key(r, r["seed"], r["compensation"], sw.keys) in want]
         groups = group(rows, sw.keys, sw.axes)
         for g in groups:
-            t = tally.setdefault(g["compensation"], {}).setdefault(study, [0, 0])
+            t = tally.setdefault(g["compensation"], {}).setdefault(study, [0, 0, 0])
             t[0] += g["holds"]
             t[1] += 1
+            t[2] += not g["judged"]
         if len(rows) < len(sw.points):
             missing.append(study)
             md += [f"**Incomplete: {len(rows)} of {len(sw.points)} points have rows.**", ""]
@@ -249,41 +515,81 @@ def report(out_dir: Path, doc: Path, figs: Path) -> list[str]:
             rate = load_scenario(sw.scenario).run.rate_hz
             md += ["Stability edge against docs/TUNING.md's rule K_P T <= 0.2 (rows: K_P; columns: gamma, "
                    "G = K_a + 1/gamma^2):", ""] + gains_edge(groups, rate) + [""]
-        png = out_dir / f"robustness-{study}" / "summary.png"
-        if png.exists():
-            figs.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(png, figs / f"robustness-{study}.png")
-            md += [f"![{study}](results/robustness-{study}.png)", ""]
     # the summary first: per compensation, at how many of each study's points it holds
     head = md.index(next(l for l in md if l.startswith("## ")))
     comps = [c for c in COMP_NAMES if c in tally]
     studies = [st for st in STUDIES if any(st in tally[c] for c in comps)]
-    summary = ["## Summary: points where each compensation holds", "",
-               "| compensation | " + " | ".join(studies) + " |", "|---|" + "---|" * len(studies)]
-    for c in comps:
-        summary.append(f"| {COMP_NAMES[c]} | " + " | ".join(
-            f"{tally[c][st][0]} of {tally[c][st][1]}" if st in tally[c] else "-" for st in studies) + " |")
+    summary = ["## Summary: points where each compensation holds", ""]
+    if studies:
+        summary += ["| compensation | " + " | ".join(studies) + " |", "|---|" + "---|" * len(studies)]
+        for c in comps:
+            summary.append(f"| {COMP_NAMES[c]} | " + " | ".join(
+                (f"{tally[c][st][0]} of {tally[c][st][1]}" + (f" ({tally[c][st][2]} not judged)"
+                                                              if tally[c][st][2] else ""))
+                if st in tally[c] else "-" for st in studies) + " |")
+    else:
+        summary += ["No study has committed rows."]
+    not_run = [st for st in STUDIES if st not in studies]
+    if not_run:
+        summary += ["", "Not run at a committed commit (no rows): " + ", ".join(not_run) + "."]
     md[head:head] = summary + [""]
-    doc.write_text("\n".join(md) + "\n")
-    return missing
+    return "\n".join(md) + "\n", missing
+
+
+def report(out_dir: Path, doc: Path, rows_dir: Path, commit: str | None = None) -> list[str]:
+    """The studies' rows under ``out_dir`` exported into ``rows_dir`` (:func:`export`),
+    then ``doc`` from ``rows_dir`` (:func:`write_report`); returns the studies without all
+    their rows."""
+    export(out_dir, rows_dir, commit)
+    return write_report(rows_dir, doc)
+
+
+def _start_commit(study_dir: Path) -> str:
+    """The commit the study's sweep runs at: the checkout's, recorded in ``study_dir``/commit;
+    a directory whose rows were made at another commit is refused (rows of two commits would
+    be committed under one)."""
+    now = head_commit()
+    if now.endswith(" with uncommitted changes"):
+        raise RuntimeError(f"hil robustness: the checkout has uncommitted changes ({now}); commit them first, "
+                           "so that the rows name the code they were made with")
+    rec = study_dir / "commit"
+    if rec.exists() and rec.read_text().strip() != now:
+        raise RuntimeError(f"hil robustness: the rows in {study_dir} were made at commit "
+                           f"{rec.read_text().strip()}, this checkout is {now}; remove the directory or "
+                           "choose another --out")
+    study_dir.mkdir(parents=True, exist_ok=True)
+    rec.write_text(now + "\n")
+    return now
 
 
 def robustness(out: str | None = None, *, engine: str = "local", jobs: int | None = None,
-               address: str | None = None, report_only: bool = False, docs: str | None = None) -> int:
-    """Run the studies (unless ``report_only``) and write ROBUSTNESS.md; 0 when every study
-    has all its rows, 1 otherwise (a rerun resumes)."""
-    from hil.run import ROOT
-    out_dir = Path(out) if out else ROOT / "logs" / "sweeps"
-    docs_dir = Path(docs) if docs else ROOT / "docs"
+               address: str | None = None, report_only: bool = False, docs: str | None = None,
+               studies: tuple[str, ...] | None = None) -> int:
+    """Run the studies (``studies``, default all; none with ``report_only``), commit-ready
+    rows into docs/robustness/, and write ROBUSTNESS.md from the committed rows; 0 when
+    every study has all its rows, 1 otherwise (a rerun resumes), 2 on a refused directory."""
+    out_dir = Path(out) if out else _root() / "logs" / "sweeps"
+    docs_dir = Path(docs) if docs else _root() / "docs"
+    rows_dir = docs_dir / Path(ROWS_DIR).name
+    for st in studies or ():
+        if st not in STUDIES:
+            raise ValueError(f"hil robustness: unknown study {st!r}: expected one of {', '.join(STUDIES)}")
     rc = 0
     if not report_only:
-        for study in STUDIES:
+        for study in studies or STUDIES:
+            study_dir = out_dir / f"robustness-{study}"
+            try:
+                commit = _start_commit(study_dir)
+            except RuntimeError as exc:
+                print(exc, file=sys.stderr)
+                return 2
             r = sweep(str(SWEEP_DIR / f"robustness-{study}.yaml"), engine=engine, jobs=jobs, address=address,
-                      out=str(out_dir / f"robustness-{study}"), logs=False)
+                      out=str(study_dir), logs=False)
             if r == 130:
                 return 130
             rc = rc or r
-    missing = report(out_dir, docs_dir / "ROBUSTNESS.md", docs_dir / "results")
-    print(f"hil: wrote {docs_dir / 'ROBUSTNESS.md'}" + (f"; studies without all their rows: {', '.join(missing)}"
-                                                        if missing else ""))
+            export(out_dir, rows_dir, commit, (study,))  # this study's only: the others' may be of other commits
+    missing = write_report(rows_dir, docs_dir / "ROBUSTNESS.md")
+    print(f"hil: wrote {docs_dir / 'ROBUSTNESS.md'} from {rows_dir}"
+          + (f"; studies without all their rows: {', '.join(missing)}" if missing else ""))
     return 1 if (rc or missing) else 0
