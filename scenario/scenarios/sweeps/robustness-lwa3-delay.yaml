@@ -1,14 +1,15 @@
 # The LWA3 at its 333 Hz (lwa3-sinusoid): the delay from SYNC to the torque acting 1 cycle
-# (the bus's own, the one NRIC's delay matching assumes), 2, 4 and 8 cycles (plant.delay_cycles
-# holds the command in the drives: 3-24 ms), no controller knowing of the extra delay. Every
-# compensation; the seeds vary the excitation's phases (world.phase_spread 1) and the sensor
-# noise. 4 x 4 x 3 = 48 runs of 16 s (hil robustness --study lwa3-delay): too short for four
-# periods of the operator's 0.08 Hz line on x, so Z(jw) x is undetermined and no point holds
-# better than "not judged"; a point breaks on a fault, a resync, K, D or the slope ratio.
+# (the bus's own, the one NRIC's delay matching assumes), 3 and 8 cycles (plant.delay_cycles
+# holds the command in the drives: 3, 9 and 24 ms), no controller knowing of the extra delay.
+# NRIC against the disturbance observer; the seeds vary the excitation's phases
+# (world.phase_spread 1) and the sensor noise. 3 x 2 x 3 = 18 runs of 16 s (hil robustness
+# --study lwa3-delay): too short for four periods of the operator's 0.08 Hz line on x, so
+# Z(jw) x is undetermined and no point holds better than "not judged"; a point breaks on a
+# fault, a resync, K, D or the slope ratio.
 scenario: lwa3-sinusoid
 duration_s: 16
 grid:
-  plant.delay_cycles: [1, 2, 4, 8]
+  plant.delay_cycles: [1, 3, 8]
   world.phase_spread: [1.0]
 seeds: [0, 1, 2]
-compensation: [none, nric, dob, friction_ff]
+compensation: [nric, dob]
