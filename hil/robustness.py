@@ -161,7 +161,7 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> lis
                 why.append(f"slope ratio {a} {_ratio_text(_worst(slopes, 1.0))}")
         g["holds"] = not why and not undetermined
         g["judged"] = bool(why) or not undetermined
-        g["why"] = "; ".join(why + undetermined) if why else "; ".join(undetermined)
+        g["why"] = "; ".join(why + undetermined)
     return list(out.values())
 
 

@@ -1,4 +1,4 @@
-# The disturbance observer's Q-filter bandwidth (its one gain) against the delay of the bus:
+# The disturbance observer's Q-filter bandwidth (its one gain), at the bus's own one-cycle delay:
 # 5 x 3 = 15 runs of 25 s (hil sweep robustness-dob).
 scenario: planar-friction
 duration_s: 25
