@@ -39,7 +39,7 @@ from pathlib import Path
 
 from hil.sweep import SWEEP_DIR, load_sweep, sweep
 
-STUDIES = ("model", "friction", "delay", "gains", "rate", "dob", "lwa3-delay")
+STUDIES = ("model", "friction", "delay", "gains", "rate", "dob", "lwa3-delay", "lwa3-noise")
 """The study's sweeps, in the order of the document (robustness-<name>.yaml)."""
 HOLD_TOL = 0.10
 """|K error|, |D error| and |slope ratio - 1| within which a point holds on an axis
