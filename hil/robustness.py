@@ -207,7 +207,7 @@ def _z_cell(v: dict) -> str:
         return "n/a"
     bad, und = v["z"].count("not an impedance"), v["z"].count("undetermined")
     if not bad and not und:
-        return f"impedance, coherence >= {min(v['coh']):.2f}" if v["coh"] else "impedance"
+        return f"impedance, coherence >= {min(v['coh']):.3f}" if v["coh"] else "impedance"
     return ", ".join(t for t in (f"not an impedance {bad}/{len(v['z'])}" if bad else "",
                                  f"undetermined {und}/{len(v['z'])}" if und else "") if t)
 
