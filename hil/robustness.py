@@ -145,7 +145,10 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> lis
                 continue  # said above (or no finished seed: the faults are)
             bad_z = sum(z == "not an impedance" for z in v["z"])
             if bad_z:
-                coh = f"; lowest coherence {min(v['coh']):.2f}" if v["coh"] else ""
+                from hil.frequency import COHERENCE_MIN
+                # the verdict's other cause: too little of the variance at the excitation's lines
+                coh = (f"; lowest coherence {min(v['coh']):.2f}" if v["coh"] and min(v["coh"]) < COHERENCE_MIN
+                       else "; too little of the variance at the excitation's lines")
                 why.append(f"Z(jw) {a} not an impedance on {bad_z} of {v['moved']} seeds{coh}")
             und = sum(z == "undetermined" for z in v["z"])
             if und:
