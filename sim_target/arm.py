@@ -26,13 +26,23 @@ from sim_target.plant import ArmPlant
 from sim_target.world import World
 
 DEFAULT_TORQUE_SCALE = {"lwa3": (0.05, 0.05, 0.01, 0.01, 0.01, 0.01, 0.01), "planar3": (0.01,) * 3}
+LOOP_KV_T_PER_M = 0.3
+"""the drives' factory tuning of their velocity loop (csp, csv): K_v T / J = 0.3 at the home
+pose (T the SYNC period, J the joint's apparent inertia, its rotor's N^2 J_m included), a
+bandwidth K_v / J = 0.3 / T; the integral's corner and the position loop's gain are a tenth
+of it"""
+LOOP_FRACTION = 0.1
+"""K_i / K_v and the position loop gain, as fractions of the velocity loop's bandwidth"""
 
 
 def joint_params(scenario: Scenario, plant: ArmPlant) -> list[JointParams]:
     """The per-joint values each node exposes over SDO, from the scenario and the URDF."""
     out = []
     model = scenario.robot.model
+    T = scenario.run.period_ns * 1e-9
+    inertia = plant.apparent_inertia()  # the plant at its start (the home pose)
     for i in range(plant.nq):
+        kv = LOOP_KV_T_PER_M * float(inertia[i]) / T
         drive = scenario.plant.drives[i] if scenario.plant.drives else None
         rated = drive.rated_torque if drive else float(plant.model.effortLimit[i])
         scale = drive.torque_scale if drive else DEFAULT_TORQUE_SCALE[model][i]
@@ -45,6 +55,8 @@ def joint_params(scenario: Scenario, plant: ArmPlant) -> list[JointParams]:
             position_min_urad=round(plant.lower[i] * 1e6), position_max_urad=round(plant.upper[i] * 1e6),
             velocity_max_mrad_s=round(float(plant.model.velocityLimit[i]) * 1000),
             device_name=f"{model} joint {i + 1}",
+            velocity_gain_mnm_s=round(kv * 1000), velocity_integral_mnm=round(kv * LOOP_FRACTION * LOOP_KV_T_PER_M / T * 1000),
+            position_gain_mhz=round(LOOP_FRACTION * LOOP_KV_T_PER_M / T * 1000),
         ))
     return out
 

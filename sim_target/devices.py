@@ -14,20 +14,25 @@ import numpy as np
 from drivers.protocol import node_kernels as nk
 from drivers.protocol import pdo
 from drivers.protocol.datatypes import DataType
-from drivers.protocol.ds402 import Ds402State
+from drivers.protocol.ds402 import SW_FOLLOWING_ERROR, Ds402State
 from drivers.protocol.frame import Frame
 from drivers.protocol.nmt import NmtState
 from drivers.protocol.od import (
-    CONTROLWORD_INDEX, FT_COUNTER_INDEX, FT_FORCE_INDEX, FT_STATUS_INDEX, FT_TORQUE_INDEX, HUB_COUNTER_INDEX,
-    HUB_POSITION_INDEX, HUB_STATUS_INDEX, HUB_TORQUE_INDEX, HUB_VELOCITY_INDEX, MAX_TORQUE_INDEX,
-    MODES_OF_OPERATION_INDEX, POSITION_ACTUAL_INDEX, STATUSWORD_INDEX, TARGET_TORQUE_INDEX, TARGET_TORQUE_PDO_INDEX, TORQUE_ACTUAL_INDEX,
-    TORQUE_PDO_INDEX, VELOCITY_ACTUAL_INDEX, VELOCITY_PDO_INDEX, ImageObjectStore, JointParams, ObjectStore,
-    ft_dictionary, hub_dictionary, joint_dictionary,
+    CONTROLWORD_INDEX, FOLLOWING_ERROR_ACTUAL_INDEX, FOLLOWING_ERROR_OFF, FOLLOWING_ERROR_TIMEOUT_INDEX,
+    FOLLOWING_ERROR_WINDOW_INDEX, FT_COUNTER_INDEX, FT_FORCE_INDEX, FT_STATUS_INDEX, FT_TORQUE_INDEX,
+    HUB_COUNTER_INDEX, HUB_POSITION_INDEX, HUB_STATUS_INDEX, HUB_TORQUE_INDEX, HUB_VELOCITY_INDEX, MAX_TORQUE_INDEX,
+    MAX_VELOCITY_INDEX, MODE_CSP, MODE_CST, MODES_DISPLAY_INDEX, MODES_OF_OPERATION_INDEX,
+    POSITION_ACTUAL_INDEX, POSITION_GAIN_INDEX, POSITION_LIMIT_INDEX, STATUSWORD_INDEX, TARGET_POSITION_INDEX,
+    TARGET_TORQUE_INDEX, TARGET_TORQUE_PDO_INDEX, TARGET_VELOCITY_INDEX, TORQUE_ACTUAL_INDEX, TORQUE_OFFSET_INDEX,
+    TORQUE_PDO_INDEX, VELOCITY_ACTUAL_INDEX, VELOCITY_GAIN_INDEX, VELOCITY_INTEGRAL_INDEX, VELOCITY_OFFSET_INDEX,
+    VELOCITY_PDO_INDEX, ImageObjectStore, JointParams, ObjectStore, ft_dictionary, hub_dictionary, joint_dictionary,
 )
 from drivers.slave.drive import Cia402Drive
 from drivers.slave.node import Cia301Node, ctl_property, default_compiled
 
 I16 = DataType.INTEGER16
+EMCY_FOLLOWING_ERROR = 0x8611
+"""EMCY code of a following error (CiA 402)"""
 FORCE_KEYS = tuple((FT_FORCE_INDEX, k) for k in (1, 2, 3))
 """the F/T sensor's Fx, Fy, Fz objects (index, sub-index)"""
 TORQUE_KEYS = tuple((FT_TORQUE_INDEX, k) for k in (1, 2, 3))
@@ -94,7 +99,16 @@ class JointNode(Cia402Drive):
     402), what a third-party master maps; 0x2003 is the same target at the finer PDO torque
     scale 0x2000 (0.01 N m a count where 0x6071 has 0.176 N m), which our own master maps
     (also into packed and CAN FD RPDOs). Whichever of the two was written last (SDO or
-    RPDO) is the one in force; the other keeps its last value."""
+    RPDO) is the one in force; the other keeps its last value.
+
+    Cyclic synchronous position and velocity are the drive's own loops at each SYNC on the
+    plant's q and dq (docs/PROTOCOL.md): csp's position loop (P, 0x2020) makes the velocity
+    demand, with the velocity offset 0x60B1 as feed-forward; csv's demand is 0x60FF plus
+    0x60B1; both are limited to 0x607F and go through the velocity loop (PI, 0x2021 and
+    0x2022, the integral held while the torque is at its limit), plus the torque offset
+    0x60B2, limited by 0x6072. csp's target is clamped to 0x607D, and its following error
+    beyond 0x6065 for 0x6066 ms is a fault (EMCY 0x8611, statusword bit 13). These modes
+    take the Python path (the kernel answers cst only)."""
 
     _torque_src = ctl_property(nk.C_TORQUE_SRC, doc="the target in force: 0 = 0x2003, 1 = 0x6071")
     _clamped = ctl_property(nk.C_CLAMPED, doc="the last command was clamped by 0x6072 (statusword bit 11)")
@@ -118,13 +132,53 @@ class JointNode(Cia402Drive):
         """N m per count of 0x6077 and 0x6071 (per mille of the rated torque)"""
         self._torque_src = 0
         self._clamped = 0
+        self._loop_on = False
+        """csp/csv: the loops run (operation enabled); their state is the following"""
+        self._integral = 0.0
+        """the velocity loop's integral [N m]"""
+        self._loop_sync = -1
+        """the SYNC count the loops last integrated at (an asynchronous RPDO does not integrate)"""
+        self._target_written = False
+        """0x607A written since the drive last left csp operation (else csp starts at the actual position)"""
+        self._fe_since = None
+        """the SYNC count from which the following error has been beyond the window (None: inside)"""
+        self._following_error = False
+        """the fault in force is a following error (statusword bit 13 until the fault reset)"""
         self.store.on_write(TARGET_TORQUE_PDO_INDEX, 0, lambda e, v: setattr(self, "_torque_src", 0))
         self.store.on_write(TARGET_TORQUE_INDEX, 0, lambda e, v: setattr(self, "_torque_src", 1))
+        self.store.on_write(TARGET_POSITION_INDEX, 0, lambda e, v: setattr(self, "_target_written", True))
 
     def on_power_state(self) -> None:
         self.io.brake_released = self.state.brake_released
         if not self.state.brake_released:
             self.io.tau_command = 0.0
+        enabled = self.state is Ds402State.OPERATION_ENABLED
+        if enabled and not self._loop_on:
+            self._start_loops(0.0)
+        elif not enabled and self._loop_on:
+            self._loop_on = False
+            self._target_written = False
+        if self.state is Ds402State.SWITCH_ON_DISABLED:
+            self._following_error = False  # a fault reset (or a fault it never was)
+
+    def on_mode(self, old: int, new: int) -> None:
+        if old == MODE_CSP:
+            self._target_written = False
+        if self._loop_on:  # bumpless: the integral takes the torque the drive produced
+            self._start_loops(self.io.tau_command - self.store.get(TORQUE_OFFSET_INDEX) * self._permille_scale)
+
+    def _start_loops(self, integral: float) -> None:
+        """csp/csv start (operation enabled, or a switch into them): csp without a target
+        position written holds the actual position."""
+        self._loop_on = True
+        self._integral = integral
+        self._fe_since = None
+        if self.store.get(MODES_DISPLAY_INDEX) == MODE_CSP and not self._target_written:
+            self.store.set(TARGET_POSITION_INDEX, 0, pdo.joint_sample_counts(
+                self.io.q, 0.0, 0.0, self.torque_scale, self._permille_scale)[0])
+
+    def mode_status(self) -> int:
+        return SW_FOLLOWING_ERROR if self._following_error else 0
 
     def internal_limit(self) -> bool:
         return bool(self.io.torque_limited or self._clamped)
@@ -132,6 +186,7 @@ class JointNode(Cia402Drive):
     def on_boot(self, now_ns: int) -> None:
         self._torque_src = 0
         self._clamped = 0
+        self._loop_on = self._target_written = self._following_error = False
         super().on_boot(now_ns)
 
     def _apply_rpdo_values(self, values) -> None:
@@ -142,9 +197,13 @@ class JointNode(Cia402Drive):
                 self._torque_src = 0
             elif e.index == TARGET_TORQUE_INDEX:
                 self._torque_src = 1
+            elif e.index == TARGET_POSITION_INDEX:
+                self._target_written = True
 
     def _kernel_ready(self) -> bool:
-        return super()._kernel_ready() and self._cyc[nk.C_IO_ROW] >= 0
+        """Also: in cyclic synchronous torque (the kernel's; csp and csv are Python's)."""
+        return (super()._kernel_ready() and self._cyc[nk.C_IO_ROW] >= 0
+                and self.store.get(MODES_DISPLAY_INDEX) == MODE_CST)
 
     def kernel_device(self, group_index: dict):
         """The joint's step (``nk.K_JOINT``) on its IO row, when its IO is a row of the group's array."""
@@ -167,12 +226,56 @@ class JointNode(Cia402Drive):
             return
         get = self.store.get
         limit = self._rated_torque * min(get(MAX_TORQUE_INDEX), 1000) / 1000.0
-        if self._torque_src:
+        if get(MODES_DISPLAY_INDEX) != MODE_CST:
+            tau = self._loops(limit)
+            if self.state is not Ds402State.OPERATION_ENABLED:  # the loops' fault (following error)
+                self._clamped = 0
+                return
+        elif self._torque_src:
             tau = get(TARGET_TORQUE_INDEX) * self._permille_scale
         else:
             tau = pdo.torque_from_counts(get(TARGET_TORQUE_PDO_INDEX), self.torque_scale)
         self._clamped = 1 if tau < -limit or tau > limit else 0
         self.io.tau_command = -limit if tau < -limit else limit if tau > limit else tau
+
+    def _loops(self, limit: float) -> float:
+        """csp / csv: the torque demand of the drive's loops (before the limit ``limit``);
+        at a SYNC the integral steps and csp's following error is watched."""
+        get, io = self.store.get, self.io
+        at_sync = self._loop_sync != self.sync_count
+        self._loop_sync = self.sync_count
+        vmax = get(MAX_VELOCITY_INDEX) * pdo.VELOCITY_SCALE
+        lo, hi = get(POSITION_LIMIT_INDEX, 1), get(POSITION_LIMIT_INDEX, 2)
+        v_off = get(VELOCITY_OFFSET_INDEX) * pdo.VELOCITY_SCALE
+        if get(MODES_DISPLAY_INDEX) == MODE_CSP:
+            target = min(max(get(TARGET_POSITION_INDEX), lo), hi)  # the software position limits
+            error = target * pdo.POSITION_SCALE - io.q
+            v_ref = get(POSITION_GAIN_INDEX) * 1e-3 * error + v_off
+            if at_sync:
+                self._watch_following_error(round(error / pdo.POSITION_SCALE))
+        else:
+            v_ref = get(TARGET_VELOCITY_INDEX) * pdo.VELOCITY_SCALE + v_off
+            if (io.q >= hi * pdo.POSITION_SCALE and v_ref > 0) or (io.q <= lo * pdo.POSITION_SCALE and v_ref < 0):
+                v_ref = 0.0  # at a software position limit: no further out
+        v_ref = min(max(v_ref, -vmax), vmax)
+        ev = v_ref - io.dq
+        tau = get(VELOCITY_GAIN_INDEX) * 1e-3 * ev + self._integral + get(TORQUE_OFFSET_INDEX) * self._permille_scale
+        if at_sync and not (tau > limit and ev > 0) and not (tau < -limit and ev < 0):
+            self._integral += get(VELOCITY_INTEGRAL_INDEX) * 1e-3 * ev * self.period_ns * 1e-9
+        return tau
+
+    def _watch_following_error(self, error: int) -> None:
+        """csp at a SYNC: 0x60F4; beyond the window 0x6065 for the time 0x6066 or longer: fault."""
+        self.store.set(FOLLOWING_ERROR_ACTUAL_INDEX, 0, max(-0x8000_0000, min(error, 0x7FFF_FFFF)))
+        window = self.store.get(FOLLOWING_ERROR_WINDOW_INDEX)
+        if window == FOLLOWING_ERROR_OFF or abs(error) <= window:
+            self._fe_since = None
+            return
+        if self._fe_since is None:
+            self._fe_since = self.sync_count
+        if (self.sync_count - self._fe_since) * self.period_ns >= self.store.get(FOLLOWING_ERROR_TIMEOUT_INDEX) * 1_000_000:
+            self._following_error = True
+            self.fault(EMCY_FOLLOWING_ERROR, self._last_sync_ns or 0, error.to_bytes(4, "little", signed=True))
 
     def sample(self) -> None:
         """Copy the plant's joint state into the dictionary (saturated to the object ranges)."""

@@ -171,6 +171,14 @@ class ArmPlant:
     def gravity_torque(self) -> np.ndarray:
         return pin.computeGeneralizedGravity(self.model, self.data, self.q).copy()
 
+    def apparent_inertia(self) -> np.ndarray:
+        """Each joint's apparent inertia at the current q, 1 / (M^-1)_ii, rotor inertias
+        included [kg m^2]: what a torque on the joint alone accelerates, the others free
+        (the least inertia a joint's own loop sees) [kg m^2]."""
+        M = pin.crba(self.model, self.model.createData(), self.q)
+        M = np.triu(M) + np.triu(M, 1).T  # crba fills the upper triangle
+        return 1.0 / np.diag(np.linalg.inv(M))
+
     def friction_torque(self) -> np.ndarray:
         """True joint friction torque at the current state [N m] (zero without a drive)."""
         return self.drive.friction_torque(self.dq) if self.drive is not None else np.zeros(self.nq)

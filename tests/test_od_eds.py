@@ -334,7 +334,7 @@ def _sdo_download(node, nid: int, index: int, sub: int, data: bytes) -> int:
 
 def test_start_up_writes_of_common_masters_are_accepted():
     """CODESYS, ros2_canopen and others write the interpolation period 0x60C2 and the torque
-    offset 0x60B2 at start-up: accepted (0x60B2 only as 0: the drive adds no offset)."""
+    offset 0x60B2 at start-up: accepted (0x60B2 within +-1000 per mille of the rated torque)."""
     from drivers.protocol.od import JointParams
     from sim_target.devices import JointIO, JointNode
     j = JointNode(3, JointParams(), JointIO(), period_ns=1_000_000, compiled=False)
@@ -342,4 +342,4 @@ def test_start_up_writes_of_common_masters_are_accepted():
     assert _sdo_download(j, 3, 0x60C2, 1, b"\x02") == 0 and j.store.get(0x60C2, 1) == 2
     assert _sdo_download(j, 3, 0x60C2, 2, struct.pack("<b", -3)) == 0 and j.store.get(0x60C2, 2) == -3
     assert _sdo_download(j, 3, 0x60B2, 0, struct.pack("<h", 0)) == 0
-    assert _sdo_download(j, 3, 0x60B2, 0, struct.pack("<h", 50)) == Abort.VALUE_TOO_HIGH
+    assert _sdo_download(j, 3, 0x60B2, 0, struct.pack("<h", 1001)) == Abort.VALUE_TOO_HIGH

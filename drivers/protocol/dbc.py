@@ -38,7 +38,7 @@ from drivers.protocol.constants import (
     heartbeat_cob, rpdo_cob, tpdo_cob,
 )
 from drivers.protocol.od import (
-    CONTROLWORD_INDEX, DUMMY_TYPES, HUB_COUNTER_INDEX, HUB_JOINT_IDS_INDEX, HUB_STATUS_INDEX, MODE_CST,
+    CONTROLWORD_INDEX, DUMMY_TYPES, HUB_COUNTER_INDEX, HUB_JOINT_IDS_INDEX, HUB_STATUS_INDEX, MODE_CSP, MODE_CST, MODE_CSV,
     MODES_DISPLAY_INDEX, MODES_OF_OPERATION_INDEX, PDO_COB_INVALID, POSITION_ACTUAL_INDEX, RATED_TORQUE_INDEX,
     RPDO_COMM_INDEX, RPDO_MAP_INDEX, TARGET_TORQUE_PDO_INDEX, TORQUE_PDO_INDEX, TORQUE_SCALE_INDEX, TPDO_COMM_INDEX,
     TPDO_MAP_INDEX, VELOCITY_PDO_INDEX, Entry, MappingEntry, ObjectDictionary,
@@ -98,10 +98,9 @@ def _raw_range(dtype: DataType) -> tuple[int, int]:
     return 0, (1 << bits) - 1
 
 
-CHOICES = {
-    (MODES_DISPLAY_INDEX, 0): {0: "NoMode", MODE_CST: "CyclicSynchronousTorque"},
-    (MODES_OF_OPERATION_INDEX, 0): {0: "NoMode", MODE_CST: "CyclicSynchronousTorque"},
-}
+_MODE_NAMES = {0: "NoMode", MODE_CSP: "CyclicSynchronousPosition", MODE_CSV: "CyclicSynchronousVelocity",
+               MODE_CST: "CyclicSynchronousTorque"}
+CHOICES = {(MODES_DISPLAY_INDEX, 0): _MODE_NAMES, (MODES_OF_OPERATION_INDEX, 0): _MODE_NAMES}
 
 
 def _signal(name: str, start: int, entry: Entry, od: ObjectDictionary, receivers: list[str],

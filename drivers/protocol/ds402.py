@@ -111,7 +111,10 @@ SW_TARGET_REACHED = 0x0400
 SW_INTERNAL_LIMIT = 0x0800
 """Statusword bit 11: internal limit active (torque limited by current limit or 0x6072)."""
 SW_TARGET_USED = 0x1000
-"""Statusword bit 12 in cyclic synchronous torque: the target torque is used as input."""
+"""Statusword bit 12 in the cyclic synchronous modes: the drive follows the target (position,
+velocity, torque) as input."""
+SW_FOLLOWING_ERROR = 0x2000
+"""Statusword bit 13 in cyclic synchronous position: following error."""
 
 
 def statusword(state: Ds402State, extra: int = SW_REMOTE) -> int:

@@ -34,7 +34,7 @@ CREATED = {"lwa3_joint.eds": datetime(2026, 12, 13, 1, 36), "ft_sensor.eds": dat
            "lwa3_fd_hub.eds": datetime(2026, 12, 16, 14, 46)}
 """``CreationDate``/``CreationTime`` of an EDS: the commit that added it (UTC); a file not
 listed (the planar3 hub's, every DCF) was created with :data:`MODIFIED`"""
-MODIFIED = datetime(2026, 12, 22, 4, 40)
+MODIFIED = datetime(2026, 12, 22, 5, 30)
 """``ModificationDate``/``ModificationTime`` of every file: the last change of the
 dictionaries (UTC). Set it anew, with :data:`FILE_REVISION`, when a dictionary changes."""
 FILE_REVISION = 2

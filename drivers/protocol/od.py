@@ -206,13 +206,44 @@ TORQUE_ACTUAL_INDEX = 0x6077
 POSITION_LIMIT_INDEX = 0x607D
 MAX_VELOCITY_INDEX = 0x607F
 GEAR_RATIO_INDEX = 0x6091
-TORQUE_OFFSET_INDEX = 0x60B2
-"""torque offset [per mille of the rated torque]: present for the masters that write 0 at
-start-up; only 0 is accepted (this drive adds no offset to its target torque)"""
 INTERPOLATION_PERIOD_INDEX = 0x60C2
 """interpolation time period (sub 1 value, sub 2 index: value x 10^index s), written by
 masters at start-up; stored only (the drive acts at each SYNC, whatever it holds)"""
 SUPPORTED_MODES_INDEX = 0x6502
+
+# joint drive: the cyclic synchronous position and velocity modes (CiA 402 csp, csv) and
+# the drive's own loops (docs/PROTOCOL.md, "Cyclic synchronous position and velocity")
+TARGET_POSITION_INDEX = 0x607A
+"""target position INT32 [urad] (csp), clamped to the software position limits 0x607D"""
+TARGET_VELOCITY_INDEX = 0x60FF
+"""target velocity INT32 [mrad/s] (csv)"""
+VELOCITY_OFFSET_INDEX = 0x60B1
+"""velocity offset INT32 [mrad/s]: csp's velocity feed-forward, added to csv's target"""
+TORQUE_OFFSET_INDEX = 0x60B2
+"""torque offset [per mille of the rated torque]: added to the loops' torque (csp, csv),
+before the limit 0x6072 (not in cst, whose target torque is the whole demand)"""
+FOLLOWING_ERROR_WINDOW_INDEX = 0x6065
+"""following error window UNSIGNED32 [urad] (csp; 0xFFFFFFFF: off)"""
+FOLLOWING_ERROR_TIMEOUT_INDEX = 0x6066
+"""following error time out UNSIGNED16 [ms]: the error beyond the window for longer is a
+fault (EMCY 0x8611)"""
+FOLLOWING_ERROR_ACTUAL_INDEX = 0x60F4
+"""following error actual value INT32 [urad] (csp: the clamped target minus the actual position)"""
+POSITION_GAIN_INDEX = 0x2020
+"""Manufacturer object of a joint: position loop gain [0.001 /s] (velocity demand per
+position error)"""
+VELOCITY_GAIN_INDEX = 0x2021
+"""Manufacturer object of a joint: velocity loop proportional gain [mN m s/rad]"""
+VELOCITY_INTEGRAL_INDEX = 0x2022
+"""Manufacturer object of a joint: velocity loop integral gain [mN m/rad] (0: P only)"""
+MODE_CSP, MODE_CSV = 8, 9
+"""Modes of operation values of cyclic synchronous position and velocity (CiA 402)."""
+FOLLOWING_ERROR_OFF = 0xFFFF_FFFF
+"""0x6065 value that switches the following error monitoring off (CiA 402)."""
+FOLLOWING_ERROR_WINDOW_URAD = 100_000
+"""0x6065 default: 0.1 rad"""
+FOLLOWING_ERROR_TIMEOUT_MS = 100
+"""0x6066 default"""
 
 # F/T sensor
 FT_FORCE_INDEX = 0x2100
@@ -335,6 +366,12 @@ class JointParams:
     """0x607F max velocity [mrad/s]"""
     device_name: str = "LWA3-sim joint"
     product_code: int = 0x0000_0001
+    position_gain_mhz: int = 10_000
+    """0x2020 csp position loop gain [0.001/s]"""
+    velocity_gain_mnm_s: int = 10_000
+    """0x2021 csp/csv velocity loop proportional gain [mN m s/rad]"""
+    velocity_integral_mnm: int = 100_000
+    """0x2022 csp/csv velocity loop integral gain [mN m/rad]"""
 
     @property
     def torque_scale(self) -> float:
@@ -379,8 +416,29 @@ def _cia301_objects(device_type: int, device_name: str, product_code: int) -> li
     ]
 
 
+def cyclic_mode_objects(p: JointParams) -> list[Object]:
+    """The joint's objects of csp and csv (their own block, after the cst objects)."""
+    m = dict(pdo_mappable=True)
+    return [
+        _var(POSITION_GAIN_INDEX, "Position loop gain", U32, RW, p.position_gain_mhz, unit="0.001/s"),
+        _var(VELOCITY_GAIN_INDEX, "Velocity loop gain", U32, RW, p.velocity_gain_mnm_s, unit="mN m s/rad"),
+        _var(VELOCITY_INTEGRAL_INDEX, "Velocity loop integral gain", U32, RW, p.velocity_integral_mnm,
+             unit="mN m/rad"),
+        _var(FOLLOWING_ERROR_WINDOW_INDEX, "Following error window", U32, RW, FOLLOWING_ERROR_WINDOW_URAD,
+             unit="urad"),
+        _var(FOLLOWING_ERROR_TIMEOUT_INDEX, "Following error time out", U16, RW, FOLLOWING_ERROR_TIMEOUT_MS,
+             unit="ms"),
+        _var(TARGET_POSITION_INDEX, "Target position", I32, RW, 0, unit="urad", **m),
+        _var(VELOCITY_OFFSET_INDEX, "Velocity offset", I32, RW, 0, unit="mrad/s", **m),
+        _var(TORQUE_OFFSET_INDEX, "Torque offset", I16, RW, 0, low=-1000, high=1000,
+             unit="per mille of rated torque", **m),
+        _var(FOLLOWING_ERROR_ACTUAL_INDEX, "Following error actual value", I32, RO, 0, unit="urad", **m),
+        _var(TARGET_VELOCITY_INDEX, "Target velocity", I32, RW, 0, unit="mrad/s", **m),
+    ]
+
+
 def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
-    """Object dictionary of a joint drive (CiA 402 style, cyclic synchronous torque)."""
+    """Object dictionary of a joint drive (CiA 402 style: cyclic synchronous torque, position, velocity)."""
     m = dict(pdo_mappable=True)
     objs = [
         *_cia301_objects(DEVICE_TYPE_JOINT, p.device_name, p.product_code),
@@ -424,12 +482,12 @@ def joint_dictionary(p: JointParams = JointParams()) -> ObjectDictionary:
             ("Motor revolutions", U32, RO, p.gear_motor_revs, {}),
             ("Shaft revolutions", U32, RO, p.gear_shaft_revs, {}),
         ]),
-        _var(TORQUE_OFFSET_INDEX, "Torque offset", I16, RW, 0, low=0, high=0, unit="per mille of rated torque"),
         _record(INTERPOLATION_PERIOD_INDEX, "Interpolation time period", [
             ("Interpolation time period value", U8, RW, 1, {}),
             ("Interpolation time index", I8, RW, -3, {"low": -128, "high": 63, "unit": "10^index s"}),
         ]),
-        _var(SUPPORTED_MODES_INDEX, "Supported drive modes", U32, RO, 1 << 9),  # bit 9: cst
+        _var(SUPPORTED_MODES_INDEX, "Supported drive modes", U32, RO, 1 << 7 | 1 << 8 | 1 << 9),  # csp, csv, cst
+        *cyclic_mode_objects(p),
     ]
     return ObjectDictionary("joint", tuple(objs))
 

@@ -22,7 +22,7 @@ from drivers.protocol.ds402 import Command, Ds402State
 from drivers.protocol.nmt import NmtState
 from drivers.protocol.od import (
     ABORT_CONNECTION_FAULT, ABORT_CONNECTION_INDEX, CONTROLWORD_INDEX, CYCLE_PERIOD_INDEX, ERROR_CODE_INDEX,
-    ERROR_REGISTER_INDEX, MODE_CST, MODES_DISPLAY_INDEX, MODES_OF_OPERATION_INDEX, PDO_EVENT_TIMER_SUB,
+    ERROR_REGISTER_INDEX, MODE_CSP, MODE_CST, MODE_CSV, MODES_DISPLAY_INDEX, MODES_OF_OPERATION_INDEX, PDO_EVENT_TIMER_SUB,
     QUICK_STOP_OPTION_INDEX, RPDO_COMM_INDEX, STATUSWORD_INDEX, SYNC_WATCHDOG_INDEX, ObjectStore,
 )
 from drivers.slave.node import (
@@ -30,6 +30,8 @@ from drivers.slave.node import (
 )
 
 EMCY_SYNC_LOST = 0x8100
+CYCLIC_MODES = (MODE_CSP, MODE_CSV, MODE_CST)
+"""the modes of operation the drive offers: cyclic synchronous position, velocity, torque"""
 
 
 _HOLDING = frozenset({(Ds402State.OPERATION_ENABLED, Command.ENABLE_OPERATION),
@@ -41,7 +43,8 @@ _HOLDING = frozenset({(Ds402State.OPERATION_ENABLED, Command.ENABLE_OPERATION),
 
 
 class Cia402Drive(Cia301Node):
-    """A CiA 402 drive in cyclic synchronous torque mode (the only mode it offers).
+    """A CiA 402 drive in the cyclic synchronous modes (:data:`CYCLIC_MODES`): what it
+    does with each mode's target is the device's (:meth:`apply_target`).
 
     Compiled (see :class:`Cia301Node`): the synchronous RPDO values are latched per image
     slot (``_tables``: value, insertion order) for the kernel to apply; ``_latched`` reads
@@ -103,7 +106,8 @@ class Cia402Drive(Cia301Node):
         latched controlword other than it takes the Python path)."""
         cmd = ds402.decode_controlword(self._last_cw)
         self._cyc[nk.C_NOOP_CW] = self._last_cw if cmd is Command.ENABLE_OPERATION else -1
-        return (super()._kernel_ready() and self.state is Ds402State.OPERATION_ENABLED and not self._pending)
+        return (super()._kernel_ready() and self.state is Ds402State.OPERATION_ENABLED and not self._pending
+                and self.store.get(MODES_OF_OPERATION_INDEX) == self.store.get(MODES_DISPLAY_INDEX))
 
     # ------------------------------------------------------------------ the device's part
     def apply_target(self) -> None:
@@ -118,6 +122,15 @@ class Cia402Drive(Cia301Node):
     def internal_limit(self) -> bool:
         """Statusword bit 11: the device limits its output (current or max torque)."""
         return False
+
+    def mode_status(self) -> int:
+        """Statusword bits the device adds for its mode (e.g. bit 13, following error); bit
+        12 in operation enabled is the drive's."""
+        return 0
+
+    def on_mode(self, old: int, new: int) -> None:
+        """The mode display 0x6061 changed from ``old`` to ``new`` (in operation enabled: at
+        the SYNC after 0x6060 was written, before :meth:`apply_target`)."""
 
     # ------------------------------------------------------------------ lifecycle
     def on_boot(self, now_ns: int) -> None:
@@ -144,16 +157,26 @@ class Cia402Drive(Cia301Node):
         self._set_mode(value)
 
     def _set_mode(self, value: int) -> None:
-        """0x6060 written (SDO or RPDO). The drive offers cyclic synchronous torque and "no
-        mode" (0); the mode display 0x6061 follows at once when the mode is accepted
-        (CiA 402). Leaving the torque mode while the drive produces torque is refused
-        (0x08000022): the drive has no other mode to continue in."""
-        if value not in (0, MODE_CST):
+        """0x6060 written (SDO or RPDO). The drive offers the cyclic synchronous modes and
+        "no mode" (0); others are refused (0x06090030). While the drive produces torque a
+        switch between the cyclic synchronous modes is taken at the next SYNC (CiA 402: the
+        mode display 0x6061 follows then); "no mode" is refused (0x08000022: the drive has
+        no mode to continue in). Without torque, 0x6061 follows at once."""
+        if value not in (0, *CYCLIC_MODES):
             raise SdoAbortError(Abort.VALUE_RANGE, index=MODES_OF_OPERATION_INDEX, subindex=0)
-        if value != MODE_CST and self.state.torque_applied:
+        if value not in CYCLIC_MODES and self.state.torque_applied:
             raise SdoAbortError(Abort.DEVICE_STATE, index=MODES_OF_OPERATION_INDEX, subindex=0)
         self.store.set(MODES_OF_OPERATION_INDEX, 0, value)
-        self.store.set(MODES_DISPLAY_INDEX, 0, value)
+        if not self.state.torque_applied:
+            self._follow_mode()
+        self._refresh_fast()
+
+    def _follow_mode(self) -> None:
+        """The mode display 0x6061 takes the mode 0x6060 (and the device is told)."""
+        old, new = self.store.get(MODES_DISPLAY_INDEX), self.store.get(MODES_OF_OPERATION_INDEX)
+        if old != new:
+            self.store.set(MODES_DISPLAY_INDEX, 0, new)
+            self.on_mode(old, new)
 
     def _apply_rpdo_values(self, values) -> None:
         for e, v in values:
@@ -185,8 +208,8 @@ class Cia402Drive(Cia301Node):
             return
         if (self.state, cmd) in _HOLDING:
             return  # holding the current state (a cyclic RPDO repeats it): not a transition
-        if cmd is Command.ENABLE_OPERATION and self.store.get(MODES_OF_OPERATION_INDEX) != MODE_CST:
-            self.counters["refused_transition"] += 1  # only cyclic synchronous torque is offered
+        if cmd is Command.ENABLE_OPERATION and self.store.get(MODES_OF_OPERATION_INDEX) not in CYCLIC_MODES:
+            self.counters["refused_transition"] += 1  # no mode of operation to enable in
             return
         try:
             nxt = ds402.ds402_transition(self.state, cmd)
@@ -228,9 +251,11 @@ class Cia402Drive(Cia301Node):
         self._publish_state()
 
     def _publish_state(self) -> None:
-        extra = ds402.SW_REMOTE | (ds402.SW_INTERNAL_LIMIT if self.internal_limit() else 0)
-        if self.state is Ds402State.OPERATION_ENABLED and self.store.get(MODES_DISPLAY_INDEX) == MODE_CST:
-            extra |= ds402.SW_TARGET_USED  # CST: the target torque is used as input (CiA 402)
+        if not self.state.torque_applied:
+            self._follow_mode()  # a switch written while the drive produced torque, not yet taken
+        extra = ds402.SW_REMOTE | (ds402.SW_INTERNAL_LIMIT if self.internal_limit() else 0) | self.mode_status()
+        if self.state is Ds402State.OPERATION_ENABLED and self.store.get(MODES_DISPLAY_INDEX) in CYCLIC_MODES:
+            extra |= ds402.SW_TARGET_USED  # the drive follows the target (csp, csv, cst: CiA 402)
         self.store.set(STATUSWORD_INDEX, 0, ds402.statusword(self.state, extra))
         self.on_power_state()
         self._refresh_fast()
@@ -272,6 +297,9 @@ class Cia402Drive(Cia301Node):
         if latched is not None:
             self._apply_rpdo_values(latched.values())
             self._latched = None
+        if self.store.get(MODES_OF_OPERATION_INDEX) != self.store.get(MODES_DISPLAY_INDEX):
+            self._follow_mode()  # a switch between the cyclic synchronous modes: at this SYNC
+            self._publish_state()
         self.apply_target()
         self.sample()
         out, self._pending = self._pending, []
