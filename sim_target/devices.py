@@ -178,7 +178,8 @@ class JointNode(Cia402Drive):
                 self.io.q, 0.0, 0.0, self.torque_scale, self._permille_scale)[0])
 
     def mode_status(self) -> int:
-        return SW_FOLLOWING_ERROR if self._following_error else 0
+        in_fault = self.state in (Ds402State.FAULT, Ds402State.FAULT_REACTION_ACTIVE)
+        return SW_FOLLOWING_ERROR if self._following_error and in_fault else 0
 
     def internal_limit(self) -> bool:
         return bool(self.io.torque_limited or self._clamped)

@@ -10,7 +10,7 @@ import pytest
 
 from drivers.protocol.ds402 import Ds402State
 from drivers.protocol.od import (
-    JOINT_TPDO2_EVENT_TIMER_MS, JOINT_TPDO2_INHIBIT_100US, MODE_CST, JointParams, TX_EVENT_DRIVEN,
+    JOINT_TPDO2_EVENT_TIMER_MS, JOINT_TPDO2_INHIBIT_100US, MODE_CSP, MODE_CST, MODE_CSV, JointParams, TX_EVENT_DRIVEN,
 )
 from sim_target.devices import JointIO, JointNode
 
@@ -648,3 +648,121 @@ def test_loss_of_the_master_without_power_is_an_emcy_not_a_fault(rt_joint, enabl
     out = emcys(j.tick(202 * MS))
     assert [(c, m[0]) for c, _, m in out] == [(0x8130, 127)]
     assert j.state in (Ds402State.SWITCH_ON_DISABLED, Ds402State.READY_TO_SWITCH_ON)
+
+
+# ---------------------------------------------------------------- cyclic synchronous position / velocity
+
+def enable_in(j: JointNode, mode: int, now: int) -> None:
+    """0x6060 = ``mode``, then 0x06, 0x07, 0x0F by SDO: operation enabled."""
+    assert sdo_write(j, 0x6060, 0, bytes([mode]), now)[0] == 0
+    for cw in (0x06, 0x07, 0x0F):
+        sdo_write(j, 0x6040, 0, bytes([cw, 0]), now)
+    assert j.state is Ds402State.OPERATION_ENABLED
+
+
+def sdo_read_u32(j: JointNode, index: int, sub: int, now: int) -> int:
+    resp = sdo_raw(j, bytes([0x40, index & 0xFF, index >> 8, sub]) + bytes(4), now)
+    assert resp[0] & 0xE0 == 0x40, resp.hex()
+    return struct.unpack_from("<I", resp, 4)[0]
+
+
+def test_csp_and_csv_are_offered_and_a_switch_while_enabled_is_taken_at_the_next_sync(joint):
+    """0x6502 says csp, csv, cst (canopen's BaseNode402 checks it); 0x6060 = 8 or 9 is
+    accepted, enable operation in them too; a switch while enabled shows in 0x6061 (and its
+    TPDO2 event) at the next SYNC, "no mode" is refused while enabled, other modes always."""
+    assert sdo_read_u32(joint, 0x6502, 0, 0) == 0x380
+    assert sdo_write(joint, 0x6060, 0, bytes([1]), 0)[0] == 0x06090030  # profile position: not offered
+    enable_in(joint, MODE_CSP, 0)
+    assert joint.store.get(0x6061) == MODE_CSP and joint.store.get(0x6041) & 0x1000  # bit 12: follows the target
+    start(joint, MS)
+    assert sdo_write(joint, 0x6060, 0, bytes([MODE_CSV]), 2 * MS)[0] == 0
+    assert joint.store.get(0x6061) == MODE_CSP  # not before the SYNC
+    out = joint.handle(0x080, b"", 3 * MS)
+    assert joint.store.get(0x6061) == MODE_CSV
+    assert [f.data[3] for f in out if f.cob_id == TPDO2] == [MODE_CSV]
+    assert sdo_write(joint, 0x6060, 0, bytes([MODE_CST]), 4 * MS)[0] == 0
+    joint.handle(0x080, b"", 5 * MS)
+    assert joint.store.get(0x6061) == MODE_CST and joint.state is Ds402State.OPERATION_ENABLED
+    assert sdo_write(joint, 0x6060, 0, b"\x00", 6 * MS)[0] == 0x08000022
+    assert sdo_write(joint, 0x6060, 0, bytes([MODE_CSP]), 7 * MS)[0] == 0
+    sdo_write(joint, 0x6040, 0, b"\x07\x00", 7 * MS)  # disabled before the SYNC: the display follows at once
+    assert joint.store.get(0x6061) == MODE_CSP and not joint.store.get(0x6041) & 0x1000
+
+
+def test_csp_holds_the_actual_position_without_a_target_and_follows_one_by_rpdo(joint):
+    """Enable in csp without 0x607A written: the actual position is the target (no jump).
+    RPDO1 = 0x6040 + 0x607A (the usual csp mapping): the target, clamped to 0x607D, goes
+    through the loop law: tau = K_v (K_p (target - q) + 0x60B1 - dq) + I + 0x60B2."""
+    joint.io.q, joint.io.dq = 0.5, 0.1
+    enable_in(joint, MODE_CSP, 0)
+    assert joint.store.get(0x607A) == 500_000
+    assert sdo_write(joint, 0x1400, 1, u32(0x8000_0000 | RPDO1), 0)[0] == 0
+    assert sdo_write(joint, 0x1600, 0, b"\x00", 0)[0] == 0
+    assert sdo_write(joint, 0x1600, 2, u32(0x607A_0020), 0)[0] == 0
+    assert sdo_write(joint, 0x1600, 0, b"\x02", 0)[0] == 0
+    assert sdo_write(joint, 0x1400, 1, u32(RPDO1), 0)[0] == 0
+    start(joint, 0)
+    kp, kv, rated = 10.0, 10.0, JointParams().rated_torque  # JointParams' defaults 0x2020, 0x2021
+    joint.handle(RPDO1, struct.pack("<Hi", 0x0F, 510_000), MS)
+    joint.handle(0x080, b"", 2 * MS)
+    assert joint.io.tau_command == pytest.approx(kv * (kp * 0.01 - 0.1))
+    assert joint.store.get(0x60F4) == 10_000  # following error actual value [urad]
+    assert sdo_write(joint, 0x60B1, 0, struct.pack("<i", 200), 3 * MS)[0] == 0  # 0.2 rad/s feed-forward
+    assert sdo_write(joint, 0x60B2, 0, struct.pack("<h", 10), 3 * MS)[0] == 0  # 1 % of the rated torque
+    integral = 100.0 * (kp * 0.01 - 0.1) * 1e-3  # K_i e_v T of the first SYNC
+    joint.handle(0x080, b"", 4 * MS)
+    assert joint.io.tau_command == pytest.approx(kv * (kp * 0.01 + 0.2 - 0.1) + integral + 0.01 * rated)
+    # a target beyond the software position limit 0x607D:2 is clamped to it, the velocity
+    # demand to 0x607F (2 rad/s)
+    joint.handle(RPDO1, struct.pack("<Hi", 0x0F, 4_000_000), 5 * MS)
+    before = joint._integral
+    joint.handle(0x080, b"", 6 * MS)
+    assert joint.store.get(0x60F4) == joint.store.get(0x607D, 2) - 500_000
+    assert joint.io.tau_command == pytest.approx(kv * (2.0 - 0.1) + before + 0.01 * rated)
+
+
+def test_csv_follows_the_target_velocity_with_the_offsets_limited_by_0x6072(joint):
+    joint.io.dq = 0.05
+    enable_in(joint, MODE_CSV, 0)
+    start(joint, 0)
+    assert sdo_write(joint, 0x60FF, 0, struct.pack("<i", 250), MS)[0] == 0  # 0.25 rad/s
+    joint.handle(0x080, b"", 2 * MS)
+    assert joint.io.tau_command == pytest.approx(10.0 * 0.2)
+    assert sdo_write(joint, 0x6072, 0, struct.pack("<H", 5), 3 * MS)[0] == 0  # 0.88 N m
+    assert sdo_write(joint, 0x60B1, 0, struct.pack("<i", -1000), 3 * MS)[0] == 0
+    joint.handle(0x080, b"", 4 * MS)
+    assert joint.io.tau_command == pytest.approx(-0.88) and joint.store.get(0x6041) & 0x0800
+    joint.io.q = 3.2  # beyond 0x607D:2: no velocity further out
+    assert sdo_write(joint, 0x60B1, 0, b"\0\0\0\0", 5 * MS)[0] == 0
+    assert sdo_write(joint, 0x6072, 0, struct.pack("<H", 1000), 5 * MS)[0] == 0
+    before = joint._integral
+    joint.handle(0x080, b"", 6 * MS)
+    assert joint.io.tau_command == pytest.approx(10.0 * -0.05 + before)
+
+
+def test_a_following_error_beyond_the_window_for_its_time_is_a_fault_with_emcy_0x8611(joint):
+    """The joint does not move (no plant): 0x607A 0.2 rad away, window 0x6065 = 0.1 rad,
+    time 0x6066 = 5 ms at a 1 ms SYNC: the fault at the SYNC 5 ms after the error left the
+    window, EMCY 0x8611 with 0x60F4 in its manufacturer bytes, statusword bit 13 until the
+    fault reset; the torque is off and the brake closed."""
+    assert sdo_write(joint, 0x6066, 0, struct.pack("<H", 5), 0)[0] == 0
+    enable_in(joint, MODE_CSP, 0)
+    start(joint, 0)
+    assert sdo_write(joint, 0x607A, 0, struct.pack("<i", 200_000), 0)[0] == 0
+    for k in range(1, 6):
+        out = joint.handle(0x080, b"", k * MS)
+        assert joint.state is Ds402State.OPERATION_ENABLED and not [f for f in out if f.cob_id == EMCY]
+    out = joint.handle(0x080, b"", 6 * MS)
+    emcy = [f.data for f in out if f.cob_id == EMCY]
+    assert emcy == [struct.pack("<HB", 0x8611, 0x01) + struct.pack("<i", 200_000) + b"\0"]
+    assert joint.state is Ds402State.FAULT and not joint.io.brake_released and joint.io.tau_command == 0.0
+    assert joint.store.get(0x603F) == 0x8611 and joint.store.get(0x6041) & 0x2000
+    sdo_write(joint, 0x6040, 0, b"\x80\x00", 7 * MS)  # fault reset
+    assert joint.state is Ds402State.SWITCH_ON_DISABLED and not joint.store.get(0x6041) & 0x2000
+    assert sdo_write(joint, 0x6065, 0, u32(0xFFFF_FFFF), 8 * MS)[0] == 0  # monitoring off
+    enable_in(joint, MODE_CSP, 8 * MS)
+    assert joint.store.get(0x607A) == 0  # the actual position: the old target was before the fault
+    assert sdo_write(joint, 0x607A, 0, struct.pack("<i", 200_000), 8 * MS)[0] == 0
+    for k in range(9, 30):
+        joint.handle(0x080, b"", k * MS)
+    assert joint.state is Ds402State.OPERATION_ENABLED
