@@ -13,7 +13,9 @@ in-process bus (and on a real vcan0 in the guest, marker ``vcan``).
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import struct
 import subprocess
 import threading
 import time
@@ -202,6 +204,20 @@ def test_basenode402_sees_rpdo_deadline_fault_and_resets_it(realtime_network):
     assert arm.joint_io[1].brake_released
 
 
+def _map_rpdos(node, *maps: list[str]) -> None:
+    """RPDO n = the objects ``maps[n - 1]`` (synchronous, type 1), mapped over SDO in
+    pre-operational with canopen's ``rpdo.save()``."""
+    node.nmt.state = "PRE-OPERATIONAL"
+    node.rpdo.read()
+    for n, names in enumerate(maps, 1):
+        node.rpdo[n].clear()
+        for name in names:
+            node.rpdo[n].add_variable(name)
+        node.rpdo[n].trans_type = 1
+        node.rpdo[n].enabled = True
+    node.rpdo.save()
+
+
 def test_basenode402_drives_a_joint_in_cst_with_the_standard_target_torque_mapping(network):
     """The usual cyclic synchronous torque mapping of a third-party master, RPDO1 =
     controlword 0x6040 + target torque 0x6071 (per mille of 0x6076), mapped over SDO: the
@@ -212,13 +228,7 @@ def test_basenode402_drives_a_joint_in_cst_with_the_standard_target_torque_mappi
     node = BaseNode402(nid, JOINT_EDS)
     net.add_node(node)
     node.sdo.RESPONSE_TIMEOUT = 1.0
-    node.nmt.state = "PRE-OPERATIONAL"
-    node.rpdo.read()
-    node.rpdo[1].clear()
-    node.rpdo[1].add_variable("Controlword")
-    node.rpdo[1].add_variable("Target torque")
-    node.rpdo[1].enabled = True
-    node.rpdo.save()
+    _map_rpdos(node, ["Controlword", "Target torque"])
     assert [joint.store.get(0x1600, k) for k in (0, 1, 2)] == [2, 0x6040_0010, 0x6071_0010]
     node.nmt.state = "OPERATIONAL"
     node.setup_402_state_machine()
@@ -244,6 +254,68 @@ def test_basenode402_drives_a_joint_in_cst_with_the_standard_target_torque_mappi
     assert node.sdo[0x6071].raw == permille
 
 
+def _wait_for(cond, timeout: float) -> bool:
+    """Poll ``cond()`` every SYNC period until true or ``timeout`` [s] passed."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(SYNC_S)
+    return True
+
+
+def _csp_then_csv(net, node: BaseNode402, truth, timeout: float = 10.0) -> None:
+    """canopen's BaseNode402 as a csp/csv master: RPDO1 = 0x6040 + 0x607A, RPDO2 = 0x60FF
+    (mapped over SDO with ``rpdo.save()``), SYNC and RPDO1 every 10 ms, RPDO2 when its
+    target changes (synchronous: the drive holds it from the next SYNC on); csp to a
+    target 0.05 rad from where the joint stands, then csv (switched while enabled) at 0.1
+    rad/s and back to 0. ``truth()``: the joint's (q [rad], dq [rad/s]) as the sim has them."""
+    node.TIMEOUT_SWITCH_STATE_FINAL = node.TIMEOUT_SWITCH_OP_MODE = 5.0  # a slow host (the guest) rides through,
+    node.TIMEOUT_CHECK_TPDO = 2.0  # and a statusword TPDO (its event timer: 100 ms) that comes late
+    _map_rpdos(node, ["Controlword", "Target position"], ["Target velocity"])
+    node.nmt.state = "OPERATIONAL"
+    node.setup_402_state_machine()
+    q0 = node.sdo["Position actual value"].raw
+    node.rpdo[1]["Target position"].raw = q0
+    node.rpdo[2]["Target velocity"].raw = 0
+    net.sync.start(SYNC_S)
+    node.rpdo[1].start(SYNC_S)
+    node.rpdo[2].transmit()
+    node.op_mode = "CYCLIC SYNCHRONOUS POSITION"
+    assert node.op_mode == "CYCLIC SYNCHRONOUS POSITION" and node.sdo[0x6061].raw == 8
+    node.state = "OPERATION ENABLED"
+    assert node.state == "OPERATION ENABLED" and node.statusword & 0x1000  # bit 12: follows the target
+    target = q0 + 50_000  # [urad]
+    node.rpdo[1]["Target position"].raw = target
+    node.rpdo[1].update()
+    assert _wait_for(lambda: abs(truth()[0] - target * 1e-6) < 2e-3, timeout), (truth()[0], target * 1e-6)
+    node.rpdo[2]["Target velocity"].raw = 100  # [mrad/s]
+    node.rpdo[2].transmit()
+    node.op_mode = "CYCLIC SYNCHRONOUS VELOCITY"  # while enabled: taken at the next SYNC
+    assert node.op_mode == "CYCLIC SYNCHRONOUS VELOCITY" and node.state == "OPERATION ENABLED"
+    assert _wait_for(lambda: abs(truth()[1] - 0.1) < 0.01, timeout), truth()
+    q1 = truth()[0]
+    assert _wait_for(lambda: truth()[0] - q1 > 0.01, timeout)  # it moves on at the target velocity
+    node.rpdo[2]["Target velocity"].raw = 0
+    node.rpdo[2].transmit()
+    assert _wait_for(lambda: abs(truth()[1]) < 0.01, timeout), truth()
+    node.state = "SWITCHED ON"
+    assert node.state == "SWITCHED ON"
+    node.rpdo[1].stop()
+
+
+def test_basenode402_drives_a_joint_in_csp_and_csv(network):
+    """The issue's master: canopen's BaseNode402 in cyclic synchronous position, then
+    velocity; the plant's q and dq follow the targets."""
+    net, arm = network
+    nid = 4
+    node = BaseNode402(nid, JOINT_EDS)
+    net.add_node(node)
+    node.sdo.RESPONSE_TIMEOUT = 2.0
+    _csp_then_csv(net, node, lambda: (arm.plant.q[nid - 1], arm.plant.dq[nid - 1]))
+    assert arm.joints[nid - 1].counters["refused_mode"] == 0 and arm.joints[nid - 1].store.get(0x6061) == 9
+
+
 def test_nmt_heartbeat_and_bootup_through_canopen(network):
     net, arm = network
     node = canopen.RemoteNode(5, JOINT_EDS)
@@ -264,23 +336,38 @@ def test_nmt_heartbeat_and_bootup_through_canopen(network):
 
 # ---------------------------------------------------------------------------- vcan0 (guest)
 
-@pytest.mark.vcan
-def test_vcan_basenode402_against_sim_target_process(python_exe):
-    """The issue's set-up: ``python -m sim_target --robot lwa3 --bus socketcan:vcan0`` in
-    its own process, canopen's BaseNode402 on vcan0 in this one."""
+@contextlib.contextmanager
+def _sim_target_on_vcan0(python_exe, nid: int):
+    """``python -m sim_target --robot lwa3 --bus socketcan:vcan0 --lockstep`` in its own
+    process, canopen's network on vcan0 in this one with a BaseNode402 for joint ``nid``,
+    listening before the target starts (its boot-up cannot be missed): (network, node)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     net = canopen.Network()
     net.connect(interface="socketcan", channel="vcan0")
     sim = None
     try:
-        node = BaseNode402(4, JOINT_EDS)
+        node = BaseNode402(nid, JOINT_EDS)
         net.add_node(node)
-        booted = _bootup_event(node)  # listening before the target starts: its boot-up cannot be missed
+        booted = _bootup_event(node)
         sim = subprocess.Popen([python_exe, "-m", "sim_target", "--robot", "lwa3", "--bus", "socketcan:vcan0",
                                 "--lockstep"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                text=True)
-        assert booted.wait(120), "no boot-up from node 4 within 120 s"  # the sim's first start compiles (numba)
+        assert booted.wait(120), f"no boot-up from node {nid} within 120 s"  # the sim's first start compiles (numba)
         node.sdo.RESPONSE_TIMEOUT = 2.0
+        yield net, node
+    finally:
+        net.sync.stop()
+        net.disconnect()
+        if sim is not None:
+            stop(sim)
+    assert sim.returncode == 0, sim.stderr.read()
+
+
+@pytest.mark.vcan
+def test_vcan_basenode402_against_sim_target_process(python_exe):
+    """The issue's set-up: ``python -m sim_target --robot lwa3 --bus socketcan:vcan0`` in
+    its own process, canopen's BaseNode402 on vcan0 in this one."""
+    with _sim_target_on_vcan0(python_exe, 4) as (net, node):
         node.nmt.state = "OPERATIONAL"
         node.setup_402_state_machine()
         net.sync.start(SYNC_S)
@@ -289,12 +376,23 @@ def test_vcan_basenode402_against_sim_target_process(python_exe):
         node.nmt.state = "PRE-OPERATIONAL"
         got = node.nmt.wait_for_heartbeat(1.0)
         assert got == "PRE-OPERATIONAL" or node.nmt.wait_for_heartbeat(1.0) == "PRE-OPERATIONAL"
-    finally:
-        net.sync.stop()
-        net.disconnect()
-        if sim is not None:
-            stop(sim)
-    assert sim.returncode == 0, sim.stderr.read()
+
+
+@pytest.mark.vcan
+def test_vcan_basenode402_drives_the_sim_target_process_in_csp_and_csv(python_exe):
+    """The csp/csv master on vcan0 against the sim target in its own process; the truth is
+    what the sim samples of its plant at each SYNC, read back from its TPDO1 (0x6064
+    position, 0x2001 velocity)."""
+    nid = 4
+    with _sim_target_on_vcan0(python_exe, nid) as (net, node):
+        tpdo1 = {}
+
+        def sampled(cob, data, t):
+            pos, vel, _ = struct.unpack_from("<ihh", data)
+            tpdo1["q"], tpdo1["dq"] = pos * 1e-6, vel * 1e-3
+        net.subscribe(0x180 + nid, sampled)
+        _csp_then_csv(net, node, lambda: (tpdo1.get("q", float("nan")), tpdo1.get("dq", float("nan"))),
+                      timeout=60.0)
 
 
 # ---------------------------------------------------------------------------- RemoteNode: every object

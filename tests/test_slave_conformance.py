@@ -300,11 +300,21 @@ def emcys(frames) -> list[tuple[int, int, bytes]]:
     return [(struct.unpack_from("<H", f.data)[0], f.data[2], bytes(f.data[3:8])) for f in frames if f.cob_id == EMCY]
 
 
-def enable(j: JointNode, now: int, *, by_sdo: bool = True) -> None:
-    sdo_write(j, 0x6060, 0, bytes([MODE_CST]), now)
+def enable(j: JointNode, now: int, *, by_sdo: bool = True, mode: int = MODE_CST) -> None:
+    assert sdo_write(j, 0x6060, 0, bytes([mode]), now)[0] == 0
     for cw in (0x06, 0x07, 0x0F):
         sdo_write(j, 0x6040, 0, bytes([cw, 0]), now)
     assert j.state is Ds402State.OPERATION_ENABLED
+
+
+def map_rpdo1_target(j: JointNode, entry: int) -> None:
+    """RPDO1 = 0x6040 + ``entry`` (a mapping entry as a UNSIGNED32), by CiA 301's procedure:
+    the PDO invalid, its count 0, the entry, the count, valid again."""
+    assert sdo_write(j, 0x1400, 1, u32(0x8000_0000 | RPDO1), 0)[0] == 0
+    assert sdo_write(j, 0x1600, 0, b"\x00", 0)[0] == 0
+    assert sdo_write(j, 0x1600, 2, u32(entry), 0)[0] == 0
+    assert sdo_write(j, 0x1600, 0, b"\x02", 0)[0] == 0
+    assert sdo_write(j, 0x1400, 1, u32(RPDO1), 0)[0] == 0
 
 
 @pytest.fixture
@@ -513,11 +523,7 @@ def test_0x6071_is_the_target_torque_in_per_mille_of_the_rated_torque(compiled):
     the plant; 0x2003 written later takes over again (the one written last is in force)."""
     j = JointNode(NID, JointParams(), JointIO(), period_ns=MS, compiled=compiled)
     j.power_on(0)
-    assert sdo_write(j, 0x1400, 1, u32(0x8000_0000 | RPDO1), 0)[0] == 0
-    assert sdo_write(j, 0x1600, 0, b"\x00", 0)[0] == 0
-    assert sdo_write(j, 0x1600, 2, u32(0x6071_0010), 0)[0] == 0
-    assert sdo_write(j, 0x1600, 0, b"\x02", 0)[0] == 0
-    assert sdo_write(j, 0x1400, 1, u32(RPDO1), 0)[0] == 0
+    map_rpdo1_target(j, 0x6071_0010)
     enable(j, 0)
     start(j, 0)
     j.handle(RPDO1, struct.pack("<Hh", 0x0F, 50), MS)  # 5 % of 176 N m
@@ -652,14 +658,6 @@ def test_loss_of_the_master_without_power_is_an_emcy_not_a_fault(rt_joint, enabl
 
 # ---------------------------------------------------------------- cyclic synchronous position / velocity
 
-def enable_in(j: JointNode, mode: int, now: int) -> None:
-    """0x6060 = ``mode``, then 0x06, 0x07, 0x0F by SDO: operation enabled."""
-    assert sdo_write(j, 0x6060, 0, bytes([mode]), now)[0] == 0
-    for cw in (0x06, 0x07, 0x0F):
-        sdo_write(j, 0x6040, 0, bytes([cw, 0]), now)
-    assert j.state is Ds402State.OPERATION_ENABLED
-
-
 def sdo_read_u32(j: JointNode, index: int, sub: int, now: int) -> int:
     resp = sdo_raw(j, bytes([0x40, index & 0xFF, index >> 8, sub]) + bytes(4), now)
     assert resp[0] & 0xE0 == 0x40, resp.hex()
@@ -672,7 +670,7 @@ def test_csp_and_csv_are_offered_and_a_switch_while_enabled_is_taken_at_the_next
     TPDO2 event) at the next SYNC, "no mode" is refused while enabled, other modes always."""
     assert sdo_read_u32(joint, 0x6502, 0, 0) == 0x380
     assert sdo_write(joint, 0x6060, 0, bytes([1]), 0)[0] == 0x06090030  # profile position: not offered
-    enable_in(joint, MODE_CSP, 0)
+    enable(joint, 0, mode=MODE_CSP)
     assert joint.store.get(0x6061) == MODE_CSP and joint.store.get(0x6041) & 0x1000  # bit 12: follows the target
     start(joint, MS)
     assert sdo_write(joint, 0x6060, 0, bytes([MODE_CSV]), 2 * MS)[0] == 0
@@ -694,13 +692,9 @@ def test_csp_holds_the_actual_position_without_a_target_and_follows_one_by_rpdo(
     RPDO1 = 0x6040 + 0x607A (the usual csp mapping): the target, clamped to 0x607D, goes
     through the loop law: tau = K_v (K_p (target - q) + 0x60B1 - dq) + I + 0x60B2."""
     joint.io.q, joint.io.dq = 0.5, 0.1
-    enable_in(joint, MODE_CSP, 0)
+    enable(joint, 0, mode=MODE_CSP)
     assert joint.store.get(0x607A) == 500_000
-    assert sdo_write(joint, 0x1400, 1, u32(0x8000_0000 | RPDO1), 0)[0] == 0
-    assert sdo_write(joint, 0x1600, 0, b"\x00", 0)[0] == 0
-    assert sdo_write(joint, 0x1600, 2, u32(0x607A_0020), 0)[0] == 0
-    assert sdo_write(joint, 0x1600, 0, b"\x02", 0)[0] == 0
-    assert sdo_write(joint, 0x1400, 1, u32(RPDO1), 0)[0] == 0
+    map_rpdo1_target(joint, 0x607A_0020)
     start(joint, 0)
     kp, kv, rated = 10.0, 10.0, JointParams().rated_torque  # JointParams' defaults 0x2020, 0x2021
     joint.handle(RPDO1, struct.pack("<Hi", 0x0F, 510_000), MS)
@@ -723,7 +717,7 @@ def test_csp_holds_the_actual_position_without_a_target_and_follows_one_by_rpdo(
 
 def test_csv_follows_the_target_velocity_with_the_offsets_limited_by_0x6072(joint):
     joint.io.dq = 0.05
-    enable_in(joint, MODE_CSV, 0)
+    enable(joint, 0, mode=MODE_CSV)
     start(joint, 0)
     assert sdo_write(joint, 0x60FF, 0, struct.pack("<i", 250), MS)[0] == 0  # 0.25 rad/s
     joint.handle(0x080, b"", 2 * MS)
@@ -746,7 +740,7 @@ def test_a_following_error_beyond_the_window_for_its_time_is_a_fault_with_emcy_0
     window, EMCY 0x8611 with 0x60F4 in its manufacturer bytes, statusword bit 13 until the
     fault reset; the torque is off and the brake closed."""
     assert sdo_write(joint, 0x6066, 0, struct.pack("<H", 5), 0)[0] == 0
-    enable_in(joint, MODE_CSP, 0)
+    enable(joint, 0, mode=MODE_CSP)
     start(joint, 0)
     assert sdo_write(joint, 0x607A, 0, struct.pack("<i", 200_000), 0)[0] == 0
     for k in range(1, 6):
@@ -760,7 +754,7 @@ def test_a_following_error_beyond_the_window_for_its_time_is_a_fault_with_emcy_0
     sdo_write(joint, 0x6040, 0, b"\x80\x00", 7 * MS)  # fault reset
     assert joint.state is Ds402State.SWITCH_ON_DISABLED and not joint.store.get(0x6041) & 0x2000
     assert sdo_write(joint, 0x6065, 0, u32(0xFFFF_FFFF), 8 * MS)[0] == 0  # monitoring off
-    enable_in(joint, MODE_CSP, 8 * MS)
+    enable(joint, 8 * MS, mode=MODE_CSP)
     assert joint.store.get(0x607A) == 0  # the actual position: the old target was before the fault
     assert sdo_write(joint, 0x607A, 0, struct.pack("<i", 200_000), 8 * MS)[0] == 0
     for k in range(9, 30):
