@@ -14,10 +14,15 @@ every controller here they are pure and clock-free (the period is an argument).
   (with the bus' one-period delay: the one computed a period before it, as NRIC's delay
   matching). The command is tau = tau_c - tau_d_hat.
 - ``FrictionFeedforward`` (``friction_ff``): model-based friction compensation from a
-  nominal friction model of the controller's own (``controller.friction_ff``: Coulomb and
-  viscous per joint, joint side), with its own error against the truth:
-  tau = tau_c + F_c tanh(dq / v_eps) + F_v dq (the tanh keeps the Coulomb term from
-  chattering at rest; it cannot supply the breakaway torque, which is the point).
+  friction model of the controller's own (``controller.friction_ff``, joint side, per
+  joint: Coulomb F_c and viscous F_v, optionally breakaway F_s and Stribeck velocity v_s,
+  e.g. identified by ``hil friction-fit``), with its own error against the truth, times
+  ``scale``: tau = tau_c + scale [tanh(dq / v_eps) (F_c + (F_s - F_c) exp(-(dq / v_s)^2))
+  + F_v dq] (the tanh keeps the Coulomb term from chattering at rest; a feed-forward of
+  the velocity cannot supply the breakaway torque at rest, which is the point).
+
+``FrictionExcitation`` is no compensation: the joint-space run that friction is identified
+from (``hil.friction_fit``), slow constant-velocity sweeps of every joint at once.
 
 The compensation torque is logged as ``tau_a`` of ``/arm/command`` (tau = tau_c + tau_a), so
 that the same tools read it for every compensation.
@@ -28,7 +33,7 @@ import math
 
 import numpy as np
 
-from controller.api import Command, EePose, Internals, JointState, Measured
+from controller.api import Command, Controller, EePose, Internals, JointState, Measured
 from controller.nominal_model import NominalModel
 from controller.nric import ImpedanceController, pad3
 from scenario import COMPENSATIONS as _COMPENSATIONS
@@ -121,16 +126,25 @@ class DisturbanceObserver(_CompensatedImpedance):
 
 
 class FrictionFeedforward(_CompensatedImpedance):
-    def __init__(self, model: NominalModel, law: str, gains, *, coulomb, viscous, velocity_eps: float, **kw):
+    def __init__(self, model: NominalModel, law: str, gains, *, coulomb, viscous, velocity_eps: float,
+                 stiction=None, stribeck_velocity=None, scale: float = 1.0, **kw):
         super().__init__(model, law, gains, **kw)
         n = model.nq
         self.coulomb, self.viscous = np.asarray(coulomb, float), np.asarray(viscous, float)
-        for name, v in (("coulomb", self.coulomb), ("viscous", self.viscous)):
+        self.stiction = self.coulomb if stiction is None else np.asarray(stiction, float)
+        self.stribeck_velocity = np.ones(n) if stribeck_velocity is None else np.asarray(stribeck_velocity, float)
+        for name, v in (("coulomb", self.coulomb), ("viscous", self.viscous), ("stiction", self.stiction)):
             if v.shape != (n,) or not np.all(v >= 0):
                 raise ValueError(f"friction feedforward {name}: expected {n} values >= 0 (one per joint), got {v}")
+        if self.stribeck_velocity.shape != (n,) or not np.all(self.stribeck_velocity > 0):
+            raise ValueError(f"friction feedforward stribeck_velocity: expected {n} values > 0 rad/s (one per joint), "
+                             f"got {self.stribeck_velocity}")
         if not velocity_eps > 0:
             raise ValueError(f"friction feedforward velocity_eps must be > 0 rad/s, got {velocity_eps}")
+        if not scale >= 0:
+            raise ValueError(f"friction feedforward scale must be >= 0, got {scale}")
         self.velocity_eps = float(velocity_eps)
+        self.scale = float(scale)
 
     @classmethod
     def from_config(cls, cfg, model: NominalModel, **_) -> "FrictionFeedforward":
@@ -139,10 +153,69 @@ class FrictionFeedforward(_CompensatedImpedance):
             raise ValueError("compensation friction_ff needs the controller's nominal friction model: "
                              "controller.friction_ff.coulomb and .viscous (one per joint, joint side) are not set")
         return cls(model, cfg.law, _gains(cfg), coulomb=ff.coulomb, viscous=ff.viscous,
-                   velocity_eps=ff.velocity_eps, p_desired=cfg.impedance.position_desired)
+                   velocity_eps=ff.velocity_eps, stiction=ff.stiction, stribeck_velocity=ff.stribeck_velocity,
+                   scale=ff.scale, p_desired=cfg.impedance.position_desired)
 
     def _compensation(self, q, dq, force, dyn, period_s, stale=None):
-        return self.coulomb * np.tanh(dq / self.velocity_eps) + self.viscous * dq
+        level = self.coulomb + (self.stiction - self.coulomb) * np.exp(-(dq / self.stribeck_velocity) ** 2)
+        return self.scale * (level * np.tanh(dq / self.velocity_eps) + self.viscous * dq)
+
+
+class FrictionExcitation(Controller):
+    """The friction identification run (``hil.friction_fit``): every joint follows, from
+    its start pose, a velocity of +v for ``half_s`` then -v back, for each v of ``speeds``
+    in turn (a slow constant-velocity sweep both ways, back at the start pose after each),
+    after ``hold_s`` at rest; then the run finishes. The tracking law is the joint-space
+    velocity loop of NRIC's gains from the scenario (per joint G = K_a + 1/gamma^2, the
+    delay rule of docs/TUNING.md, and its K_P) with the nominal gravity and Coriolis
+    terms: tau = g_N + C_N dq + G ((dq_ref - dq) + K_P (q_ref - q)). Friction is whatever
+    the drives' torque does beyond that, which is what the fit reads from the log."""
+
+    def __init__(self, model: NominalModel, gain, k_p, *, speeds=(0.01, 0.02, 0.05, 0.1, 0.2, 0.5),
+                 half_s: float = 0.8, hold_s: float = 1.0):
+        self.model = model
+        self.gain, self.k_p = np.asarray(gain, float), np.asarray(k_p, float)
+        self.speeds = tuple(float(v) for v in speeds)
+        if not self.speeds or not all(v > 0 for v in self.speeds):
+            raise ValueError(f"friction excitation: expected speeds > 0 rad/s, got {speeds}")
+        if not half_s > 0 or not hold_s >= 0:
+            raise ValueError(f"friction excitation: expected half_s > 0 and hold_s >= 0 [s], got {half_s}, {hold_s}")
+        self.half_s, self.hold_s = float(half_s), float(hold_s)
+        self.q0: np.ndarray | None = None
+        self.t = 0.0
+
+    @classmethod
+    def from_config(cls, cfg, model: NominalModel, **kw) -> "FrictionExcitation":
+        return cls(model, np.array(cfg.nric.k_aux) + 1.0 / cfg.nric.gamma ** 2, np.array(cfg.nric.k_p), **kw)
+
+    @property
+    def duration_s(self) -> float:
+        """The excitation's length after the start [s]."""
+        return self.hold_s + 2 * self.half_s * len(self.speeds)
+
+    def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(q_ref - q0, dq_ref) at ``t`` [s] after the start, the same for every joint."""
+        n = self.model.nq
+        k, r = divmod(t - self.hold_s, 2 * self.half_s)
+        if t < self.hold_s or k >= len(self.speeds):
+            return np.zeros(n), np.zeros(n)
+        v = self.speeds[int(k)]
+        up = r < self.half_s
+        return np.full(n, v * (r if up else 2 * self.half_s - r)), np.full(n, v if up else -v)
+
+    def restart(self) -> None:
+        self.q0 = None
+
+    def compute(self, meas: Measured, period_s: float) -> tuple[Command, None]:
+        if self.q0 is None:
+            self.q0, self.t = np.array(meas.q, float), 0.0
+        else:
+            self.t += period_s
+        q, dq = np.asarray(meas.q, float), np.asarray(meas.dq, float)
+        e, de = self.reference(self.t)
+        dyn = self.model.compute(q, dq)
+        tau = dyn.g + dyn.Cdq + self.gain * ((de - dq) + self.k_p * (self.q0 + e - q))
+        return Command(tau, tau, np.zeros_like(tau), finished=self.t >= self.duration_s), None
 
 
 def _gains(cfg):

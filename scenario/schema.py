@@ -191,6 +191,13 @@ class FrictionFfConfig:
     viscous: tuple[float, ...] | None = _f(None, lo=0.0, doc="the controller's nominal viscous friction, joint side, "
                                                              "per joint (compensation friction_ff) [N m s/rad]")
     velocity_eps: float = _f(0.01, lo=0.0, lo_open=True, doc="tanh smoothing of the Coulomb term [rad/s]")
+    stiction: tuple[float, ...] | None = _f(None, lo=0.0, doc="the controller's breakaway friction, joint side, per "
+                                                              "joint (default: the Coulomb values, no Stribeck "
+                                                              "term) [N m]")
+    stribeck_velocity: tuple[float, ...] | None = _f(None, lo=0.0, lo_open=True,
+                                                     doc="the controller's Stribeck velocity, joint side, per joint "
+                                                         "[rad/s] (with stiction)")
+    scale: float = _f(1.0, lo=0.0, doc="the whole feed-forward times this (a sweep of the model's size)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -421,6 +428,9 @@ def _cross_checks(doc: YamlDoc, root: yaml.Node, s: Scenario) -> None:
     need_len(s.controller.nominal.armature, dof, ("controller", "nominal", "armature"), "one per joint")
     need_len(s.controller.friction_ff.coulomb, dof, ("controller", "friction_ff", "coulomb"), "one per joint")
     need_len(s.controller.friction_ff.viscous, dof, ("controller", "friction_ff", "viscous"), "one per joint")
+    need_len(s.controller.friction_ff.stiction, dof, ("controller", "friction_ff", "stiction"), "one per joint")
+    need_len(s.controller.friction_ff.stribeck_velocity, dof, ("controller", "friction_ff", "stribeck_velocity"),
+             "one per joint")
     need_len(s.robot.node_ids, dof, ("robot", "node_ids"), f"one per joint of {s.robot.model}")
     need_len(s.robot.q0, dof, ("robot", "q0"), f"one per joint of {s.robot.model}")
     need_len(s.plant.drives, dof, ("plant", "drives"), "one per joint")
