@@ -74,6 +74,16 @@ def cmd_robustness(args) -> int:
                       report_only=args.report_only)
 
 
+def cmd_tune(args) -> int:
+    from hil.tuning import tune
+    return tune(tuple(args.arms), jobs=args.jobs, out=args.out, report_only=args.report_only)
+
+
+def cmd_friction_fit(args) -> int:
+    from hil.friction_fit import friction_fit_cli
+    return friction_fit_cli(args.log, out=args.out, v_min=args.v_min, as_json=args.json)
+
+
 def cmd_reproduce(args) -> int:
     from hil.reproduce import reproduce
     return reproduce(args.out_dir, bus=args.bus, duration=args.duration, seeds=tuple(args.seeds),
@@ -155,6 +165,23 @@ def build_parser() -> argparse.ArgumentParser:
                                                 "a rerun into DIR skips the points already done")
     p.add_argument("--no-logs", action="store_true", help="delete each point's MCAP once its row is written")
     p.set_defaults(func=cmd_sweep)
+    from hil.tuning import ARMS
+    p = sub.add_parser("tune", help="the one tuning procedure of NRIC's K_P and the DOB's bandwidth (the tune-*.yaml "
+                                    "sweeps), its table in docs/TUNING.md")
+    p.add_argument("arms", nargs="*", default=list(ARMS), metavar="ARM",
+                   help=f"the arms to run the sweeps of ({', '.join(ARMS)}; default both)")
+    p.add_argument("--jobs", type=int, default=1, metavar="N", help="as hil sweep --jobs (default 1)")
+    p.add_argument("--out", metavar="DIR", help="the sweeps' directories go here (default logs/tune; resumable)")
+    p.add_argument("--report-only", action="store_true", help="no runs: the table from the sweeps' results")
+    p.set_defaults(func=cmd_tune)
+    p = sub.add_parser("friction-fit", help="identify joint friction (Coulomb, breakaway, Stribeck, viscous) from "
+                                            "a run's log, with its error")
+    p.add_argument("log", metavar="LOG.mcap", help="a run's log (best: hil reproduce's friction identification run)")
+    p.add_argument("--out", metavar="FIT.yaml", help="write the fit as a controller.friction_ff section")
+    p.add_argument("--v-min", type=float, default=2e-3, metavar="RAD_S",
+                   help="slowest joint speed a sample may have (default 0.002 rad/s)")
+    p.add_argument("--json", action="store_true", help="print the fits as JSON")
+    p.set_defaults(func=cmd_friction_fit)
     p = sub.add_parser("robustness", help="the robustness study: the robustness-*.yaml sweeps, then docs/ROBUSTNESS.md")
     p.add_argument("--out", metavar="DIR", help="the sweeps' directories go here (default logs/sweeps; resumable)")
     p.add_argument("--engine", choices=("local", "ray"), default="local", help="as hil sweep --engine")

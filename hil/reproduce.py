@@ -236,23 +236,141 @@ def seeded_scenario(name: str, seed: int, where: Path) -> str:
     return str(path)
 
 
-def _baseline_runs(name: str, logs: Path, duration: float | None, failed_runs: list) -> dict[str, dict]:
-    """{compensation: analyze(log)} of the baselines on ``name`` (an in-process bus: they run
-    as this process' controller)."""
-    from controller.baselines import controller_factory
+FF_SCALES = (0.6, 0.8, 1.0, 1.2)
+"""The friction feed-forward's size swept against the truth (the true joint friction,
+breakaway and Stribeck included, times each)"""
+
+
+def friction_identification(name: str, logs: Path, failed_runs: list) -> tuple[list, dict | None]:
+    """The friction identification of ``name``: a run of
+    ``controller.baselines.FrictionExcitation`` (slow constant-velocity sweeps of every
+    joint, no external force, the tuning runs' first noise seed), then ``hil.friction_fit``
+    on its log. Returns (the per-joint fits, the ``controller.friction_ff`` values) or
+    ([], None) when the run failed."""
+    from controller.baselines import FrictionExcitation
+    from hil.friction_fit import as_config, fit_log
+    from hil.sweep import load_sweep
+    from hil.tuning import tuning_sweep
     from scenario import load_scenario
     cfg = load_scenario(name).controller
+    seed = min(p.seed for p in load_sweep(tuning_sweep(name, "nric")).points)
+    path = logs / f"{name}-friction-id.mcap"
+    ex = FrictionExcitation.from_config(cfg, _nominal_of(name))  # for its length only
+    rc = run(name, bus="virtual:reproduce-fid", controller=lambda m: FrictionExcitation.from_config(cfg, m),
+             mode="lockstep", out=str(path), duration=ex.duration_s + load_scenario(name).run.tare_s + 1.0,
+             quiet=True, overrides=["world.forces=[]", f"run.seed={seed}"])
+    if rc != 0 or not path.exists():
+        failed_runs.append(f"{name} (friction identification): exit {rc}")
+        return [], None
+    fits = fit_log(read_log(path))
+    return fits, as_config(fits)
+
+
+def _nominal_of(name: str):
+    """The controller's nominal model of scenario ``name``."""
+    from controller.nominal_model import NominalModel
+    from scenario import load_scenario
+    s = load_scenario(name)
+    return NominalModel(s.robot.urdf_path, s.robot.task_dim, gravity=s.robot.gravity,
+                        mass_scale=s.controller.nominal.mass_scale, armature=s.controller.nominal.armature)
+
+
+def _ff_overrides(model: dict, scale: float = 1.0) -> list[str]:
+    """--set strings that give friction_ff ``model`` (controller.friction_ff values) at ``scale``."""
+    return [f"controller.friction_ff.{k}={list(v)}" for k, v in model.items()] + [
+        f"controller.friction_ff.scale={scale}"]
+
+
+def _baseline_runs(name: str, logs: Path, duration: float | None, failed_runs: list,
+                   ff_model: dict | None) -> dict[str, dict]:
+    """{compensation: analyze(log)} of the baselines on ``name`` (an in-process bus: they run
+    as this process' controller): ``dob`` with the scenario's (tuned) bandwidth,
+    ``friction_ff`` with the identified model ``ff_model`` (skipped when None), and
+    ``friction_ff truth xS`` with the true friction times each of :data:`FF_SCALES`."""
+    from controller.baselines import controller_factory
+    from hil.friction_fit import truth_of
+    from scenario import load_scenario
+    cases = [("dob", "dob", [])]
+    if ff_model is not None:
+        cases.append(("friction_ff", "friction_ff", _ff_overrides(ff_model)))
+    truth = truth_of(load_scenario(name))
+    cases += [(f"friction_ff truth x{sc:g}", "friction_ff", _ff_overrides(truth, sc)) for sc in FF_SCALES]
     out = {}
-    for comp in BASELINES:
-        if comp == "friction_ff" and cfg.friction_ff.coulomb is None:
-            continue
-        path = logs / f"{name}-{comp}.mcap"
+    for label, comp, sets in cases:
+        cfg = load_scenario(name, sets).controller
+        path = logs / f"{name}-{label.replace(' ', '-')}.mcap"
         rc = run(name, bus=f"virtual:reproduce-{comp}", controller=controller_factory(cfg, comp), mode="lockstep",
-                 out=str(path), duration=duration, quiet=True)
+                 out=str(path), duration=duration, quiet=True, overrides=sets)
         if rc != 0:
-            failed_runs.append(f"{name} ({comp}): exit {rc}")
-        out[comp] = analyze(read_log(path)) if path.exists() else {}
+            failed_runs.append(f"{name} ({label}): exit {rc}")
+        out[label] = analyze(read_log(path)) if path.exists() else {}
     return out
+
+
+def _dob_seeds(name: str, logs: Path, seeds, duration: float | None, failed_runs: list) -> dict:
+    """{axis: [RMS vs ideal [m] per extra seed]} of the DOB on ``name`` (as seed 0's run)."""
+    from controller.baselines import controller_factory
+    from scenario import load_scenario
+    out: dict = {}
+    for seed in seeds:
+        scen = seeded_scenario(name, seed, logs)
+        path = logs / f"{name}-dob-seed{seed}.mcap"
+        rc = run(scen, bus="virtual:reproduce-dob", controller=controller_factory(load_scenario(scen).controller, "dob"),
+                 mode="lockstep", out=str(path), duration=duration, quiet=True)
+        if rc != 0 or not path.exists():
+            failed_runs.append(f"{name} seed {seed} (dob): exit {rc}")
+            continue
+        for ax, v in _axes(analyze(read_log(path))).items():
+            if v.get("rms_error_vs_ideal_m") is not None:
+                out.setdefault(ax, []).append(v["rms_error_vs_ideal_m"])
+    return out
+
+
+SEPARATION_MARGIN = 0.10
+"""Two methods' RMS errors separate on an axis when their ranges over the seeds are
+disjoint with this much room: the larger's lowest above the smaller's highest x 1.1"""
+
+
+def separated(a: list[float], b: list[float], margin: float = SEPARATION_MARGIN) -> int:
+    """-1 when every value of ``a`` is below every value of ``b`` with ``margin`` to spare
+    (max(a) (1 + margin) < min(b)), +1 the other way round, 0 when neither: the two ranges
+    over the seeds lie within each other's reach."""
+    if not a or not b:
+        raise ValueError(f"separated: expected values of both methods, got {a} and {b}")
+    if max(a) * (1 + margin) < min(b):
+        return -1
+    if max(b) * (1 + margin) < min(a):
+        return 1
+    return 0
+
+
+def separation_sentence(rows: list[tuple[str, str, list[float], list[float]]], seeds) -> str:
+    """The comparison's verdict, from the numbers: rows (scenario, axis, NRIC's RMS [m] per
+    seed, the DOB's RMS [m] per seed)."""
+    if not rows:
+        raise ValueError("separation_sentence: no rows (NRIC and the DOB were not both run)")
+    rng = lambda v: (f"{1000 * min(v):.2f}" if min(v) == max(v)  # noqa: E731
+                     else f"{1000 * min(v):.2f}..{1000 * max(v):.2f}")
+    txt = [(f"{sc} {ax} (NRIC {rng(a)} mm, DOB {rng(b)} mm)", separated(a, b)) for sc, ax, a, b in rows]
+    seeds_txt = f"seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}"
+    nric_better = [t for t, s in txt if s < 0]
+    dob_better = [t for t, s in txt if s > 0]
+    alike = [t for t, s in txt if s == 0]
+    if not nric_better and not dob_better:
+        return (f"This study does not separate NRIC from the tuned DOB: on every axis their RMS errors against the "
+                f"ideal impedance over the sim's noise {seeds_txt} lie within {100 * SEPARATION_MARGIN:g}% of each "
+                f"other's range ({'; '.join(alike)}).")
+    parts = []
+    if nric_better:
+        parts.append(f"NRIC has the smaller RMS error on {'; '.join(nric_better)}")
+    if dob_better:
+        parts.append(f"the tuned DOB has the smaller RMS error on {'; '.join(dob_better)}")
+    tail = (f"; on {'; '.join(alike)} the two lie within {100 * SEPARATION_MARGIN:g}% of each other's range"
+            if alike else "")
+    return (f"This study separates NRIC from the tuned DOB on {len(nric_better) + len(dob_better)} of {len(txt)} "
+            f"axes (RMS against the ideal impedance, ranges over the sim's noise {seeds_txt} apart by more than "
+            f"{100 * SEPARATION_MARGIN:g}%): " + "; ".join(parts) + tail + ". The seeds vary the sensor noise only, "
+            "not the arm: a separation here is one of this plant and excitation.")
 
 
 FD_RUN = ("lwa3-sinusoid", ("bus.fd=true", "run.rate_hz=1000"))
@@ -273,8 +391,8 @@ def _fd_run(logs: Path, duration: float | None, failed_runs: list) -> dict:
 
 
 def _seed_spread(name: str, logs: Path, seeds, duration: float | None, failed_runs: list) -> dict:
-    """{(nric, axis): {"k": [min, max], "stiffer_slope": [min, max]}} over the extra seeds' runs
-    together with seed 0's figures (filled in by the caller)."""
+    """{(nric, axis): {"k": [...], "stiffer_slope": [...], "rms": [...], "stuck": n, "runs": n}}
+    over the extra seeds' runs, to which the caller adds seed 0's figures."""
     out: dict = {}
     for seed in seeds:
         scen = seeded_scenario(name, seed, logs)
@@ -285,8 +403,12 @@ def _seed_spread(name: str, logs: Path, seeds, duration: float | None, failed_ru
                 failed_runs.append(f"{name} seed {seed} ({'NRIC' if nric else 'no NRIC'}): exit {rc}")
                 continue
             for ax, v in _axes(analyze(read_log(path))).items():
-                _add_seed(out.setdefault((nric, ax), {"k": [], "stiffer_slope": [], "stuck": 0, "runs": 0}), v)
+                _add_seed(out.setdefault((nric, ax), _spread_entry()), v)
     return out
+
+
+def _spread_entry() -> dict:
+    return {"k": [], "stiffer_slope": [], "rms": [], "stuck": 0, "runs": 0}
 
 
 def _add_seed(d: dict, v: dict) -> None:
@@ -296,13 +418,82 @@ def _add_seed(d: dict, v: dict) -> None:
     if v.get("stuck"):
         d["stuck"] += 1
         return
-    for key in ("k", "stiffer_slope"):
-        if v.get(key) is not None:
-            d[key].append(v[key])
+    for key, src in (("k", "k"), ("stiffer_slope", "stiffer_slope"), ("rms", "rms_error_vs_ideal_m")):
+        if key in d and v.get(src) is not None:  # the figures the spread keeps
+            d[key].append(v[src])
 
 
 def _range(vals) -> str:
     return "n/a" if not vals else f"{min(vals):.2f}..{max(vals):.2f}"
+
+
+def _cell_texts(v: dict) -> list[str]:
+    """An axis result as the baseline tables' three cells: K (R^2), slope, RMS [mm]."""
+    rms = "n/a" if v.get("rms_error_vs_ideal_m") is None else f"{1000 * v['rms_error_vs_ideal_m']:.2f}"
+    if v.get("stuck"):
+        return ["stuck", "stuck", rms]
+    k = ("n/a" if v.get("k") is None else
+         f"not an impedance ({v.get('r2', float('nan')):.2f})" if not_an_impedance(v) else
+         f"{v['k']:.1f} ({v.get('r2', float('nan')):.2f})")
+    sl = "n/a" if v.get("stiffer_slope") is None else f"{v['stiffer_slope']:.2f}"
+    return [k, sl, rms]
+
+
+def _baseline_markdown(base_rows, scale_rows, sep_rows, fid: dict, seeds) -> list[str]:
+    """The sections of RESULTS.md on the baselines: the comparison table and its verdict,
+    the friction identification, friction_ff against its size."""
+    from hil.friction_fit import fit_table, truth_of
+    from hil.tuning import TUNED, tuning_sweep, value_text
+    from scenario import load_scenario
+    names = list(dict.fromkeys(r[0] for r in base_rows))
+    tuned = "; ".join(f"{n}: NRIC K_P {value_text(list(load_scenario(n).controller.nric.k_p))} 1/s, DOB "
+                      f"{load_scenario(n).controller.dob.bandwidth_hz:g} Hz" for n in names)
+    md = ["", "## Baselines against NRIC", "",
+          "The same impedance law with each compensation, same scenario and duration (lock-step): `none` "
+          "impedance control alone, `nric` the paper's, `dob` a joint-space disturbance observer with the "
+          "nominal inertia (Q-filter bandwidth `controller.dob.bandwidth_hz`), `friction_ff` feed-forward of the "
+          "friction model identified below (Coulomb, breakaway, Stribeck, viscous; \"Friction identification\"). "
+          f"NRIC's `{TUNED['nric']}` and the DOB's `{TUNED['dob']}` are the shipped scenarios', chosen by one "
+          "tuning procedure with the same budget on a tuning excitation other than this one (`hil tune`, "
+          f"docs/TUNING.md; the sweeps {', '.join(tuning_sweep(n, m) for n in names for m in TUNED)}): {tuned}. "
+          "Per compensation: least-squares K (R^2), or \"not an impedance\" (R^2) where Z(jw) at the excitation's "
+          "lines says so (see \"Identification\"), the signed stiffer-than-asked slope ratio, the RMS error "
+          "against the ideal impedance [mm].", "",
+          "| scenario | axis | K desired | " + " | ".join(
+              f"{c} K (R^2) | {c} slope | {c} RMS [mm]" for c, _ in base_rows[0][2]) + " |",
+          "|---|---|---|" + "---|---|---|" * len(base_rows[0][2])]
+    for name, ax, cells in base_rows:
+        kd = next((v.get("k_desired") for _, v in cells if v.get("k_desired") is not None), None)
+        md.append(f"| {name} | {ax} | {'n/a' if kd is None else f'{kd:g}'} | "
+                  + " | ".join(t for _, v in cells for t in _cell_texts(v)) + " |")
+    if sep_rows:
+        md += ["", "**NRIC against the tuned DOB.** " + separation_sentence(sep_rows, seeds)
+               + " NRIC and a disturbance observer are structurally close: both feed back the difference between "
+               "the measured arm and a nominal model of it, NRIC through its nominal plant's state (24), the DOB "
+               "through the torque that model needs; in the linear case the two are equivalent."]
+    if fid:
+        md += ["", "## Friction identification", "",
+               "Per friction scenario one run of `controller.baselines.FrictionExcitation` (every joint at once: "
+               "constant velocities both ways, slow to fast, no external force), then `hil friction-fit` on its "
+               "log (hil/friction_fit.py): Coulomb F_c, breakaway F_s, Stribeck velocity v_s and viscous F_v per "
+               "joint by least squares on the quasi-steady sliding samples, from the current-derived torque with "
+               "the controller's nominal model; +- one standard error, against the truth of the sim's LuGre "
+               "steady state. The standard errors are the noise's; the current-derived torque knows nothing "
+               "of the gears' efficiency, which the fit cannot see, so its error against the truth is larger.", ""]
+        for name, fits in fid.items():
+            md += [f"### {name}", ""] + (fit_table(fits, truth_of(load_scenario(name))) if fits
+                                           else ["The identification run failed: no fit."]) + [""]
+    if scale_rows and scale_rows[0][2]:
+        labels = [c for c, _ in scale_rows[0][2]]
+        md += ["## Friction feed-forward against its size", "",
+               "friction_ff with the true friction model (breakaway and Stribeck included) times "
+               f"{', '.join(c.split(' x')[-1] for c in labels)}: whether any size of an exact model's "
+               "feed-forward makes the arm an impedance. Per size: K (R^2), slope, RMS [mm].", "",
+               "| scenario | axis | " + " | ".join(f"x{c.split(' x')[-1]} K (R^2) | slope | RMS [mm]" for c in labels)
+               + " |", "|---|---|" + "---|---|---|" * len(labels)]
+        for name, ax, cells in scale_rows:
+            md.append(f"| {name} | {ax} | " + " | ".join(t for _, v in cells for t in _cell_texts(v)) + " |")
+    return md
 
 
 def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: float | None = None,
@@ -317,7 +508,7 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
     logs.mkdir(parents=True, exist_ok=True)
     rows, checks, failed_runs = [], [], []
     classic_nric: dict = {}
-    base_rows, seed_rows = [], []
+    base_rows, seed_rows, scale_rows, sep_rows, fid = [], [], [], [], {}
     for name in SCENARIOS:
         res, read, paths = {}, {}, {}
         for nric in (True, False):
@@ -345,19 +536,28 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
                          off.get("r2"), on.get("r2"), *("not an impedance" if not_an_impedance(v) else _sp(v, "k")
                                                          for v in (off, on)), _sp(off, "stiffer_slope"),
                          st(off, "stiffer_than_ideal")))
+        sp = _seed_spread(name, logs, seeds[1:], duration, failed_runs) if len(seeds) > 1 else {}
         if baselines and name in FRICTION_AXES:
-            res_b = _baseline_runs(name, logs, duration, failed_runs)
+            fits, ff_model = friction_identification(name, logs, failed_runs)
+            fid[name] = fits
+            res_b = _baseline_runs(name, logs, duration, failed_runs, ff_model)
+            dob_seeds = _dob_seeds(name, logs, seeds[1:], duration, failed_runs) if len(seeds) > 1 else {}
             for ax in _axes(res[True]):
-                cells = []
-                for comp, r in (("none", res[False]), ("nric", res[True]), *res_b.items()):
-                    v = _axes(r).get(ax, {})
-                    cells.append((comp, v))
+                cells = [(comp, _axes(r).get(ax, {})) for comp, r in
+                         (("none", res[False]), ("nric", res[True]), *((c, r) for c, r in res_b.items()
+                                                                       if not c.startswith("friction_ff truth")))]
                 base_rows.append((name, ax, cells))
+                scale_rows.append((name, ax, [(c, _axes(r).get(ax, {})) for c, r in res_b.items()
+                                              if c.startswith("friction_ff truth")]))
+                rms = lambda r: [x for x in [_axes(r).get(ax, {}).get("rms_error_vs_ideal_m")] if x is not None]  # noqa: E731
+                a = rms(res[True]) + sp.get((True, ax), _spread_entry())["rms"]
+                b = rms(res_b.get("dob", {})) + dob_seeds.get(ax, [])
+                if a and b:
+                    sep_rows.append((name, ax, a, b))
         if len(seeds) > 1:
-            sp = _seed_spread(name, logs, seeds[1:], duration, failed_runs)
             for ax in _axes(res[True]):
                 for nric in (True, False):
-                    d = sp.get((nric, ax), {"k": [], "stiffer_slope": [], "stuck": 0, "runs": 0})
+                    d = sp.get((nric, ax), _spread_entry())
                     if ax in _axes(res[nric]):  # seed 0's run, when it identified this axis
                         _add_seed(d, _axes(res[nric])[ax])
                     stuck = f"stuck in {d['stuck']} of {d['runs']}" if d["stuck"] else ""
@@ -407,29 +607,7 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
                   f"{f(r[10], 2)} | {f(r[11], 2)} | {f(r[12])} | {f(r[13])} | {f(r[14], 3)} | {f(r[15], 3)} | "
                   f"{r[16]} | {r[17]} | {r[18]} | {f(r[19], 2)} |")
     if base_rows:
-        md += ["", "## Baselines against NRIC", "",
-               "The same impedance law with each compensation, same scenario and duration (lock-step): `none` "
-               "impedance control alone, `nric` the paper's, `dob` a joint-space disturbance observer with the "
-               "nominal inertia (Q-filter bandwidth `controller.dob.bandwidth_hz`), `friction_ff` Coulomb + "
-               "viscous feedforward from the controller's own nominal friction model (80% of the truth in the "
-               "shipped scenarios). Per compensation: least-squares K (R^2), or \"not an impedance\" (R^2) where "
-               "Z(jw) at the excitation's lines says so (see \"Identification\"), the signed stiffer-than-asked "
-               "slope ratio, the RMS error against the ideal impedance [mm].", "",
-               "| scenario | axis | K desired | " + " | ".join(
-                   f"{c} K (R^2) | {c} slope | {c} RMS [mm]" for c, _ in base_rows[0][2]) + " |",
-               "|---|---|---|" + "---|---|---|" * len(base_rows[0][2])]
-        for name, ax, cells in base_rows:
-            kd = next((v.get("k_desired") for _, v in cells if v.get("k_desired") is not None), None)
-            txt = []
-            for _, v in cells:
-                if v.get("stuck"):
-                    txt += ["stuck", "stuck", rms_mm(v)]
-                    continue
-                k = ("n/a" if v.get("k") is None else
-                     f"not an impedance ({v.get('r2', float('nan')):.2f})" if not_an_impedance(v) else
-                     f"{v['k']:.1f} ({v.get('r2', float('nan')):.2f})")
-                txt += [k, f(v.get("stiffer_slope"), 2), rms_mm(v)]
-            md.append(f"| {name} | {ax} | {kd:g} | " + " | ".join(txt) + " |")
+        md += _baseline_markdown(base_rows, scale_rows, sep_rows, fid, seeds)
     if seed_rows:
         md += ["", "## Spread over seeds", "",
                f"The sim's noise seeds {', '.join(map(str, seeds))} (`hil reproduce --seeds`): [min..max] of the "
