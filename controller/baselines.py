@@ -165,23 +165,27 @@ class FrictionExcitation(Controller):
     """The friction identification run (``hil.friction_fit``): every joint follows, from
     its start pose, a velocity of +v for ``half_s`` then -v back, for each v of ``speeds``
     in turn (a slow constant-velocity sweep both ways, back at the start pose after each),
-    after ``hold_s`` at rest; then the run finishes. The tracking law is the joint-space
-    velocity loop of NRIC's gains from the scenario (per joint G = K_a + 1/gamma^2, the
-    delay rule of docs/TUNING.md, and its K_P) with the nominal gravity and Coriolis
-    terms: tau = g_N + C_N dq + G ((dq_ref - dq) + K_P (q_ref - q)). Friction is whatever
-    the drives' torque does beyond that, which is what the fit reads from the log."""
+    after ``hold_s`` at rest; then the run finishes. Each change of velocity is a ramp of
+    ``ramp_s`` (a step would overshoot the joints' velocity limits at the reversals). The
+    tracking law is the joint-space velocity loop of NRIC's gains from the scenario (per
+    joint G = K_a + 1/gamma^2, the delay rule of docs/TUNING.md, and its K_P) with the
+    nominal gravity and Coriolis terms: tau = g_N + C_N dq + G ((dq_ref - dq) + K_P (q_ref
+    - q)), q_ref the integral of dq_ref. Friction is whatever the drives' torque does beyond
+    that, which is what the fit reads from the log."""
 
     def __init__(self, model: NominalModel, gain, k_p, *, speeds=(0.01, 0.02, 0.05, 0.1, 0.2, 0.5),
-                 half_s: float = 0.8, hold_s: float = 1.0):
+                 half_s: float = 0.8, hold_s: float = 1.0, ramp_s: float = 0.1):
         self.model = model
         self.gain, self.k_p = np.asarray(gain, float), np.asarray(k_p, float)
         self.speeds = tuple(float(v) for v in speeds)
         if not self.speeds or not all(v > 0 for v in self.speeds):
             raise ValueError(f"friction excitation: expected speeds > 0 rad/s, got {speeds}")
-        if not half_s > 0 or not hold_s >= 0:
-            raise ValueError(f"friction excitation: expected half_s > 0 and hold_s >= 0 [s], got {half_s}, {hold_s}")
-        self.half_s, self.hold_s = float(half_s), float(hold_s)
+        if not half_s > 0 or not hold_s >= 0 or not 0 < ramp_s <= half_s / 2:
+            raise ValueError(f"friction excitation: expected half_s > 0, hold_s >= 0 and 0 < ramp_s <= half_s / 2 "
+                             f"[s], got {half_s}, {hold_s}, {ramp_s}")
+        self.half_s, self.hold_s, self.ramp_s = float(half_s), float(hold_s), float(ramp_s)
         self.q0: np.ndarray | None = None
+        self.q_ref: np.ndarray | None = None
         self.t = 0.0
 
     @classmethod
@@ -193,15 +197,15 @@ class FrictionExcitation(Controller):
         """The excitation's length after the start [s]."""
         return self.hold_s + 2 * self.half_s * len(self.speeds)
 
-    def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """(q_ref - q0, dq_ref) at ``t`` [s] after the start, the same for every joint."""
-        n = self.model.nq
+    def velocity(self, t: float) -> float:
+        """dq_ref at ``t`` [s] after the start [rad/s], the same for every joint: per speed v
+        a trapezoid, 0 -> +v -> -v -> 0, whose integral is 0 (back at the start pose)."""
         k, r = divmod(t - self.hold_s, 2 * self.half_s)
         if t < self.hold_s or k >= len(self.speeds):
-            return np.zeros(n), np.zeros(n)
-        v = self.speeds[int(k)]
-        up = r < self.half_s
-        return np.full(n, v * (r if up else 2 * self.half_s - r)), np.full(n, v if up else -v)
+            return 0.0
+        v, h, ramp = self.speeds[int(k)], self.half_s, self.ramp_s
+        shape = np.interp(r, [0.0, ramp, h - ramp, h + ramp, 2 * h - ramp, 2 * h], [0.0, 1.0, 1.0, -1.0, -1.0, 0.0])
+        return float(v * shape)
 
     def restart(self) -> None:
         self.q0 = None
@@ -209,12 +213,14 @@ class FrictionExcitation(Controller):
     def compute(self, meas: Measured, period_s: float) -> tuple[Command, None]:
         if self.q0 is None:
             self.q0, self.t = np.array(meas.q, float), 0.0
-        else:
+            self.q_ref = self.q0.copy()
+        else:  # the reference moves on by the interval just ended (trapezoidal rule)
+            v0 = self.velocity(self.t)
             self.t += period_s
+            self.q_ref = self.q_ref + 0.5 * (v0 + self.velocity(self.t)) * period_s
         q, dq = np.asarray(meas.q, float), np.asarray(meas.dq, float)
-        e, de = self.reference(self.t)
         dyn = self.model.compute(q, dq)
-        tau = dyn.g + dyn.Cdq + self.gain * ((de - dq) + self.k_p * (self.q0 + e - q))
+        tau = dyn.g + dyn.Cdq + self.gain * ((self.velocity(self.t) - dq) + self.k_p * (self.q_ref - q))
         return Command(tau, tau, np.zeros_like(tau), finished=self.t >= self.duration_s), None
 
 

@@ -28,8 +28,8 @@ smoothed with the same zero-phase filter (a 0.1 s triangular moving average; `hi
 --smooth`), then a is the derivative of the smoothed v. The same linear filter on both sides
 leaves the relation unchanged; without it a, differentiated from the TPDOs' quantized
 velocity, is so noisy that least squares shrinks m towards 0 and k absorbs -m w^2 (an
-errors-in-variables bias: with the earlier excitation planar-ideal K_x came out 3.6% low
-for that reason alone).
+errors-in-variables bias, which made planar-ideal's K_x come out low with an earlier
+excitation).
 
 Beside it, the impedance in frequency (`hil inspect`, hil/frequency.py): Z(jw) = F/X, force
 over displacement [N/m], per axis at the excitation's lines (the scenario's `world` forces),
@@ -40,13 +40,13 @@ axis is "not an impedance" when the coherence at a line judged on at least 4 seg
 below 0.9, or when less than 0.965 of its displacement's or force's variance lies at the
 lines (a linear arm responds at the lines only; stick-slip's jumps spread the response);
 it is then shown as "not an impedance", never as a stiffness. Why: the least-squares fit
-alone answers any data with a number. On lwa3-sinusoid's x with friction_ff it read
-K_x = -80.1 N/m (R^2 0.64), which this document once carried as a stiffness: the x force is
-the operator's spring (400 N/m), and in each slip the arm moves toward the hand while the
-force falls, so f against e has the slope -k_h; in frequency that axis is not an impedance
-(0.80 of the force's variance at the lines, against 0.98 and more with NRIC; the same case
-on a 1-DOF arm, tests/test_frequency.py, reads a negative least-squares K and coherence
-0.60 at 0.25 Hz). R^2 alone is no gate, and the windows of 60/80/100% of the run are
+alone answers any data with a number. On lwa3-sinusoid's x with friction_ff (a nominal
+Coulomb + viscous model) it read a negative K, which this document once carried as a
+stiffness: the x force is the operator's spring (400 N/m), and in each slip the arm moves
+toward the hand while the force falls, so f against e has the slope -k_h; in frequency
+that axis is not an impedance (tests/test_paper_claims.py checks that run; the same case
+on a 1-DOF arm, tests/test_frequency.py, reads a negative least-squares K and a low
+coherence). R^2 alone is no gate, and the windows of 60/80/100% of the run are
 nested and not whole periods, so their spread is no uncertainty, which the segments'
 intervals now are. Where an axis has too few periods
 of its lines in the run (lwa3-sinusoid's x: 0.08 Hz, 12.5 s, beside 0.25 Hz; 3 x 0.08 Hz
@@ -72,12 +72,21 @@ Without NRIC stick-slip is not a spring-damper: least squares folds the stick ph
 large d and a k that can come out low, while the figures, like the paper's, show the arm far
 stiffer than asked. The acceptance therefore judges "stiffer than asked" by the signed
 force-displacement slope ratio, never by the least-squares k, which it reports beside it with
-its R^2 (0.4-0.7 without NRIC on the friction scenarios, 0.96-1.00 with it); the
+its R^2 (@R2_OFF@ without NRIC on the friction scenarios, @R2_ON@ with it, in the table above); the
 least-squares k and d are judged only where the model fits (NRIC within 10%, planar-ideal
 within 3%), d as k: a damping that misses is a miss.
-Every figure is shown with its spread over windows: without NRIC it moves with the window
-(planar y 118 N/m over 20 s, 299 N/m over 25 s), with NRIC it does not.
+Every figure is shown with its spread over windows (the "over windows" columns), which says
+whether it is a property of the arm or of the window.
 """
+
+
+def method_notes(rows) -> str:
+    """:data:`METHOD_NOTES` with its figures from the main table's ``rows``: the least
+    squares' R^2 range without and with NRIC on the friction scenarios."""
+    def r2(i):
+        vals = [r[i] for r in rows if r[0] != "planar-ideal" and isinstance(r[i], float)]
+        return "n/a" if not vals else f"{min(vals):.2f}-{max(vals):.2f}"
+    return METHOD_NOTES.strip().replace("@R2_OFF@", r2(14)).replace("@R2_ON@", r2(15))
 
 
 def _sp(v: dict, key: str, p: int = 1) -> str:
@@ -236,6 +245,8 @@ def seeded_scenario(name: str, seed: int, where: Path) -> str:
     return str(path)
 
 
+FRICTION_ID_MAX_S = 60.0
+"""Bound of the friction identification run [s] (FrictionExcitation finishes it before)"""
 FF_SCALES = (0.6, 0.8, 1.0, 1.2)
 """The friction feed-forward's size swept against the truth (the true joint friction,
 breakaway and Stribeck included, times each)"""
@@ -255,24 +266,15 @@ def friction_identification(name: str, logs: Path, failed_runs: list) -> tuple[l
     cfg = load_scenario(name).controller
     seed = min(p.seed for p in load_sweep(tuning_sweep(name, "nric")).points)
     path = logs / f"{name}-friction-id.mcap"
-    ex = FrictionExcitation.from_config(cfg, _nominal_of(name))  # for its length only
+    # the excitation ends the run itself (Command.finished) after its sweeps; the duration is only a bound
     rc = run(name, bus="virtual:reproduce-fid", controller=lambda m: FrictionExcitation.from_config(cfg, m),
-             mode="lockstep", out=str(path), duration=ex.duration_s + load_scenario(name).run.tare_s + 1.0,
-             quiet=True, overrides=["world.forces=[]", f"run.seed={seed}"])
+             mode="lockstep", out=str(path), duration=FRICTION_ID_MAX_S, quiet=True,
+             overrides=["world.forces=[]", f"run.seed={seed}"])
     if rc != 0 or not path.exists():
         failed_runs.append(f"{name} (friction identification): exit {rc}")
         return [], None
     fits = fit_log(read_log(path))
     return fits, as_config(fits)
-
-
-def _nominal_of(name: str):
-    """The controller's nominal model of scenario ``name``."""
-    from controller.nominal_model import NominalModel
-    from scenario import load_scenario
-    s = load_scenario(name)
-    return NominalModel(s.robot.urdf_path, s.robot.task_dim, gravity=s.robot.gravity,
-                        mass_scale=s.controller.nominal.mass_scale, armature=s.controller.nominal.armature)
 
 
 def _ff_overrides(model: dict, scale: float = 1.0) -> list[str]:
@@ -282,15 +284,16 @@ def _ff_overrides(model: dict, scale: float = 1.0) -> list[str]:
 
 
 def _baseline_runs(name: str, logs: Path, duration: float | None, failed_runs: list,
-                   ff_model: dict | None) -> dict[str, dict]:
-    """{compensation: analyze(log)} of the baselines on ``name`` (an in-process bus: they run
-    as this process' controller): ``dob`` with the scenario's (tuned) bandwidth,
-    ``friction_ff`` with the identified model ``ff_model`` (skipped when None), and
-    ``friction_ff truth xS`` with the true friction times each of :data:`FF_SCALES`."""
+                   ff_model: dict | None, tuned: list[str]) -> dict[str, dict]:
+    """{compensation: analyze(log)} of the comparison on ``name`` (an in-process bus: they
+    run as this process' controller): ``nric`` and ``dob`` at the values ``hil tune`` chose
+    (``tuned``: --set strings), ``friction_ff`` with the identified model ``ff_model``
+    (skipped when None), and ``friction_ff truth xS`` with the true friction times each of
+    :data:`FF_SCALES`."""
     from controller.baselines import controller_factory
     from hil.friction_fit import truth_of
     from scenario import load_scenario
-    cases = [("dob", "dob", [])]
+    cases = [("nric", "nric", tuned), ("dob", "dob", tuned)]
     if ff_model is not None:
         cases.append(("friction_ff", "friction_ff", _ff_overrides(ff_model)))
     truth = truth_of(load_scenario(name))
@@ -307,22 +310,26 @@ def _baseline_runs(name: str, logs: Path, duration: float | None, failed_runs: l
     return out
 
 
-def _dob_seeds(name: str, logs: Path, seeds, duration: float | None, failed_runs: list) -> dict:
-    """{axis: [RMS vs ideal [m] per extra seed]} of the DOB on ``name`` (as seed 0's run)."""
+def _tuned_seeds(name: str, logs: Path, seeds, duration: float | None, failed_runs: list,
+                 tuned: list[str]) -> dict:
+    """{(compensation, axis): [RMS vs ideal [m] per extra seed]} of NRIC and the DOB at the
+    tuned values on ``name`` (as seed 0's runs of :func:`_baseline_runs`)."""
     from controller.baselines import controller_factory
     from scenario import load_scenario
     out: dict = {}
     for seed in seeds:
         scen = seeded_scenario(name, seed, logs)
-        path = logs / f"{name}-dob-seed{seed}.mcap"
-        rc = run(scen, bus="virtual:reproduce-dob", controller=controller_factory(load_scenario(scen).controller, "dob"),
-                 mode="lockstep", out=str(path), duration=duration, quiet=True)
-        if rc != 0 or not path.exists():
-            failed_runs.append(f"{name} seed {seed} (dob): exit {rc}")
-            continue
-        for ax, v in _axes(analyze(read_log(path))).items():
-            if v.get("rms_error_vs_ideal_m") is not None:
-                out.setdefault(ax, []).append(v["rms_error_vs_ideal_m"])
+        for comp in ("nric", "dob"):
+            path = logs / f"{name}-{comp}-tuned-seed{seed}.mcap"
+            rc = run(scen, bus=f"virtual:reproduce-{comp}", mode="lockstep", out=str(path), duration=duration,
+                     controller=controller_factory(load_scenario(scen, tuned).controller, comp), quiet=True,
+                     overrides=tuned)
+            if rc != 0 or not path.exists():
+                failed_runs.append(f"{name} seed {seed} ({comp}, tuned): exit {rc}")
+                continue
+            for ax, v in _axes(analyze(read_log(path))).items():
+                if v.get("rms_error_vs_ideal_m") is not None:
+                    out.setdefault((comp, ax), []).append(v["rms_error_vs_ideal_m"])
     return out
 
 
@@ -391,8 +398,8 @@ def _fd_run(logs: Path, duration: float | None, failed_runs: list) -> dict:
 
 
 def _seed_spread(name: str, logs: Path, seeds, duration: float | None, failed_runs: list) -> dict:
-    """{(nric, axis): {"k": [...], "stiffer_slope": [...], "rms": [...], "stuck": n, "runs": n}}
-    over the extra seeds' runs, to which the caller adds seed 0's figures."""
+    """{(nric, axis): {"k": [...], "stiffer_slope": [...], "stuck": n, "runs": n}} over the
+    extra seeds' runs, to which the caller adds seed 0's figures."""
     out: dict = {}
     for seed in seeds:
         scen = seeded_scenario(name, seed, logs)
@@ -408,7 +415,7 @@ def _seed_spread(name: str, logs: Path, seeds, duration: float | None, failed_ru
 
 
 def _spread_entry() -> dict:
-    return {"k": [], "stiffer_slope": [], "rms": [], "stuck": 0, "runs": 0}
+    return {"k": [], "stiffer_slope": [], "stuck": 0, "runs": 0}
 
 
 def _add_seed(d: dict, v: dict) -> None:
@@ -418,9 +425,9 @@ def _add_seed(d: dict, v: dict) -> None:
     if v.get("stuck"):
         d["stuck"] += 1
         return
-    for key, src in (("k", "k"), ("stiffer_slope", "stiffer_slope"), ("rms", "rms_error_vs_ideal_m")):
-        if key in d and v.get(src) is not None:  # the figures the spread keeps
-            d[key].append(v[src])
+    for key in ("k", "stiffer_slope"):
+        if v.get(key) is not None:
+            d[key].append(v[key])
 
 
 def _range(vals) -> str:
@@ -443,29 +450,31 @@ def _baseline_markdown(base_rows, scale_rows, sep_rows, fid: dict, seeds) -> lis
     """The sections of RESULTS.md on the baselines: the comparison table and its verdict,
     the friction identification, friction_ff against its size."""
     from hil.friction_fit import fit_table, truth_of
-    from hil.tuning import TUNED, tuning_sweep, value_text
+    from hil.tuning import TUNED, tuned_overrides, tuning_sweep, value_text
     from scenario import load_scenario
     names = list(dict.fromkeys(r[0] for r in base_rows))
-    tuned = "; ".join(f"{n}: NRIC K_P {value_text(list(load_scenario(n).controller.nric.k_p))} 1/s, DOB "
-                      f"{load_scenario(n).controller.dob.bandwidth_hz:g} Hz" for n in names)
+    comps = list(dict.fromkeys(c for _, _, cells in base_rows for c, _ in cells))
+    tuned = "; ".join(f"{n}: NRIC K_P {value_text(list(c.nric.k_p))} 1/s, DOB {c.dob.bandwidth_hz:g} Hz"
+                      for n in names for c in [load_scenario(n, tuned_overrides(n)).controller])
     md = ["", "## Baselines against NRIC", "",
           "The same impedance law with each compensation, same scenario and duration (lock-step): `none` "
           "impedance control alone, `nric` the paper's, `dob` a joint-space disturbance observer with the "
           "nominal inertia (Q-filter bandwidth `controller.dob.bandwidth_hz`), `friction_ff` feed-forward of the "
           "friction model identified below (Coulomb, breakaway, Stribeck, viscous; \"Friction identification\"). "
-          f"NRIC's `{TUNED['nric']}` and the DOB's `{TUNED['dob']}` are the shipped scenarios', chosen by one "
-          "tuning procedure with the same budget on a tuning excitation other than this one (`hil tune`, "
-          f"docs/TUNING.md; the sweeps {', '.join(tuning_sweep(n, m) for n in names for m in TUNED)}): {tuned}. "
+          f"Here NRIC's `{TUNED['nric']}` and the DOB's `{TUNED['dob']}` are the values one tuning procedure "
+          "chose for each, with the same budget, on a tuning excitation other than this one (`hil tune`, "
+          f"docs/TUNING.md; the sweeps {', '.join(tuning_sweep(n, m) for n in names for m in TUNED)}; "
+          f"`scenario/tuned.yaml`): {tuned}; `none` and the tables above run the shipped scenarios. "
           "Per compensation: least-squares K (R^2), or \"not an impedance\" (R^2) where Z(jw) at the excitation's "
           "lines says so (see \"Identification\"), the signed stiffer-than-asked slope ratio, the RMS error "
           "against the ideal impedance [mm].", "",
-          "| scenario | axis | K desired | " + " | ".join(
-              f"{c} K (R^2) | {c} slope | {c} RMS [mm]" for c, _ in base_rows[0][2]) + " |",
-          "|---|---|---|" + "---|---|---|" * len(base_rows[0][2])]
+          "| scenario | axis | K desired | " + " | ".join(f"{c} K (R^2) | {c} slope | {c} RMS [mm]" for c in comps)
+          + " |", "|---|---|---|" + "---|---|---|" * len(comps)]
     for name, ax, cells in base_rows:
         kd = next((v.get("k_desired") for _, v in cells if v.get("k_desired") is not None), None)
+        by = dict(cells)  # a compensation that did not run (e.g. no identified model): its cells n/a
         md.append(f"| {name} | {ax} | {'n/a' if kd is None else f'{kd:g}'} | "
-                  + " | ".join(t for _, v in cells for t in _cell_texts(v)) + " |")
+                  + " | ".join(t for c in comps for t in _cell_texts(by.get(c, {}))) + " |")
     if sep_rows:
         md += ["", "**NRIC against the tuned DOB.** " + separation_sentence(sep_rows, seeds)
                + " NRIC and a disturbance observer are structurally close: both feed back the difference between "
@@ -501,6 +510,10 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
     """Run every scenario with and without NRIC (and the baselines on the friction
     scenarios), write RESULTS.md; ``seeds``: the sim's noise seeds, the first one's runs make
     the main table and figures, all of them the spread over seeds."""
+    from hil.tuning import tuned_overrides
+    if baselines:  # the comparison runs NRIC and the DOB at hil tune's values: there, before any run
+        for name in FRICTION_AXES:
+            tuned_overrides(name)
     docs = Path(out_dir) if out_dir else ROOT / "docs"
     figs = docs / "results"
     figs.mkdir(parents=True, exist_ok=True)
@@ -540,18 +553,19 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
         if baselines and name in FRICTION_AXES:
             fits, ff_model = friction_identification(name, logs, failed_runs)
             fid[name] = fits
-            res_b = _baseline_runs(name, logs, duration, failed_runs, ff_model)
-            dob_seeds = _dob_seeds(name, logs, seeds[1:], duration, failed_runs) if len(seeds) > 1 else {}
+            tuned = tuned_overrides(name)
+            res_b = _baseline_runs(name, logs, duration, failed_runs, ff_model, tuned)
+            more = _tuned_seeds(name, logs, seeds[1:], duration, failed_runs, tuned) if len(seeds) > 1 else {}
             for ax in _axes(res[True]):
                 cells = [(comp, _axes(r).get(ax, {})) for comp, r in
-                         (("none", res[False]), ("nric", res[True]), *((c, r) for c, r in res_b.items()
-                                                                       if not c.startswith("friction_ff truth")))]
+                         (("none", res[False]), *((c, r) for c, r in res_b.items()
+                                                  if not c.startswith("friction_ff truth")))]
                 base_rows.append((name, ax, cells))
                 scale_rows.append((name, ax, [(c, _axes(r).get(ax, {})) for c, r in res_b.items()
                                               if c.startswith("friction_ff truth")]))
                 rms = lambda r: [x for x in [_axes(r).get(ax, {}).get("rms_error_vs_ideal_m")] if x is not None]  # noqa: E731
-                a = rms(res[True]) + sp.get((True, ax), _spread_entry())["rms"]
-                b = rms(res_b.get("dob", {})) + dob_seeds.get(ax, [])
+                a = rms(res_b.get("nric", {})) + more.get(("nric", ax), [])
+                b = rms(res_b.get("dob", {})) + more.get(("dob", ax), [])
                 if a and b:
                     sep_rows.append((name, ax, a, b))
         if len(seeds) > 1:
@@ -639,7 +653,7 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
             md.append(f"- {'PASS' if ok else '**MISS**'} {name}: {text}")
     if failed_runs:
         md += ["", "Runs that did not finish cleanly: " + "; ".join(failed_runs)]
-    md += ["", METHOD_NOTES.strip(), "", "## Figures", ""]
+    md += ["", method_notes(rows), "", "## Figures", ""]
     for name in SCENARIOS:
         md += [f"### {name}", "", f"![{name}](results/{name}.png)", ""]
     (docs / "RESULTS.md").write_text("\n".join(md) + "\n")

@@ -77,22 +77,27 @@ def test_friction_feedforward_of_an_identified_model():
 
 
 def test_the_excitation_sweeps_each_speed_both_ways_and_finishes():
+    """Per speed a trapezoid 0 -> +v -> -v -> 0 with ramps; the reference pose comes back
+    to the start after each; the run finishes at the end of the last."""
     s = load_scenario("planar-friction")
-    ex = FrictionExcitation.from_config(s.controller, _model(s), speeds=(0.1, 0.4), half_s=0.5, hold_s=0.25)
+    ex = FrictionExcitation.from_config(s.controller, _model(s), speeds=(0.1, 0.4), half_s=0.5, hold_s=0.25,
+                                        ramp_s=0.1)
     assert ex.duration_s == pytest.approx(2.25)
-    assert not ex.reference(0.1)[1].any()
-    np.testing.assert_allclose(ex.reference(0.5), (np.full(3, 0.025), np.full(3, 0.1)))
-    np.testing.assert_allclose(ex.reference(1.0), (np.full(3, 0.025), np.full(3, -0.1)))
-    np.testing.assert_allclose(ex.reference(1.5), (np.full(3, 0.1), np.full(3, 0.4)))
-    assert not ex.reference(2.3)[1].any()
+    assert [ex.velocity(t) for t in (0.1, 0.3, 0.5, 0.75, 1.0, 1.5, 1.75, 2.3)] == pytest.approx(
+        [0.0, 0.05, 0.1, 0.0, -0.1, 0.4, 0.0, 0.0])
     meas = Measured(np.array(s.robot.home), np.zeros(3), np.zeros(3))
     cmd, _ = ex.compute(meas, 1e-3)
-    assert not cmd.finished
-    for _ in range(2300):
+    refs = []
+    while not cmd.finished:
         cmd, _ = ex.compute(meas, 1e-3)
-    assert cmd.finished
+        refs.append(ex.q_ref[0] - ex.q0[0])
+    assert len(refs) == pytest.approx(2250, abs=1)
+    assert max(refs) == pytest.approx(0.4 * 0.4, rel=0.01)  # the fast one's way out, ramps included
+    assert abs(refs[1250]) < 1e-5 and abs(refs[-1]) < 1e-9  # back at the start after each speed (within a step)
     with pytest.raises(ValueError, match="expected speeds > 0"):
         FrictionExcitation.from_config(s.controller, _model(s), speeds=(0.1, -0.2))
+    with pytest.raises(ValueError, match="0 < ramp_s <= half_s / 2"):
+        FrictionExcitation.from_config(s.controller, _model(s), ramp_s=0.5)
 
 
 def test_the_fit_on_the_sims_identification_run(tmp_path):

@@ -26,6 +26,15 @@ def test_the_rule_picks_the_known_optimum():
     assert best["score"] == pytest.approx(math.sqrt(1e-3 * 1.015 * 1e-4), rel=1e-3)
 
 
+def test_of_the_values_nearly_as_good_as_the_best_the_smallest_gain_is_chosen():
+    """Scores 1.0, 0.55, 0.52, 0.5 (x 1 mm): 0.55 is within 10% of the best, so its gain
+    (the second smallest) is chosen, with more delay margin than the best's."""
+    rows = [_row(v, 1, 1e-3 * sc, 1e-3 * sc) for v, sc in ((10.0, 1.0), (20.0, 0.55), (40.0, 0.52), (80.0, 0.5))]
+    sel = select(rows, "controller.dob.bandwidth_hz", "xy")
+    assert sel["chosen"] == 20.0 and not sel["edge"]
+    assert select(rows, "controller.dob.bandwidth_hz", "xy", tolerance=0.0)["chosen"] == 80.0
+
+
 def test_a_faulted_value_is_out_and_an_edge_optimum_is_said():
     rows = [_row(v, s, 1e-3 / v, 1e-4 / v) for v in (10.0, 20.0, 40.0) for s in (1, 2)]
     rows[-1] = _row(40.0, 2, None, None, status="fault")
@@ -105,3 +114,25 @@ def test_the_comparison_sentence_is_computed_from_the_rows():
     assert "on planar-friction x (NRIC" in s and "seed 0" in s
     with pytest.raises(ValueError, match="no rows"):
         separation_sentence([], (0,))
+
+
+def test_the_chosen_values_reach_the_comparisons_runs(tmp_path):
+    """hil tune writes what it chose per arm; hil reproduce's comparison reads it back as
+    --set strings that the scenario takes."""
+    from hil.sweep import load_sweep
+    from hil.tuning import tuned_overrides, write_tuned
+    from scenario import load_scenario
+    res = {}
+    for m in TUNED:
+        sw = load_sweep(f"tune-planar-friction-{m}")
+        rows = [_row(p.values[TUNED[m]], p.seed, 1e-3, 1e-4, key=TUNED[m]) for p in sw.points]
+        res[m] = (sw, select(rows, TUNED[m], sw.axes))
+    path = tmp_path / "tuned.yaml"
+    write_tuned({"planar-friction": res}, path)
+    sets = tuned_overrides("planar-friction", path)
+    c = load_scenario("planar-friction", sets).controller
+    assert list(c.nric.k_p) == res["nric"][1]["chosen"] and c.dob.bandwidth_hz == res["dob"][1]["chosen"]
+    with pytest.raises(ValueError, match="expected lwa3-sinusoid with the keys"):
+        tuned_overrides("lwa3-sinusoid", path)
+    with pytest.raises(FileNotFoundError, match="run hil tune first"):
+        tuned_overrides("planar-friction", tmp_path / "none.yaml")
