@@ -42,6 +42,8 @@ V_MIN = 2e-3
 OUTLIER_MADS = 5.0
 """A sample whose residual exceeds this many robust standard deviations (1.4826 MAD) is
 left out of the fit (and the fit repeated)"""
+OUTLIER_FLOOR = 0.02
+"""... but the robust deviation taken is at least this fraction of the median |tau_f|"""
 STEADY_S, STEADY_FRACTION = 0.1, 0.2
 """Only quasi-steady sliding is fitted: a sample whose velocity would change by 20% of
 itself within 0.1 s is left out (a reversal, a start: there the bristles, not the
@@ -115,7 +117,11 @@ def fit_joint(v: np.ndarray, tau_f: np.ndarray, ddq: np.ndarray | None = None, *
     for rounds in range(6):
         sse, vs, p, r = _lstsq(v[use][keep], tau_f[use][keep], {k: c[use][keep] for k, c in extra.items()},
                                v_min, vs_grid)
-        mad = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        # (a floor of OUTLIER_FLOOR of the typical friction torque: with near-noiseless
+        # data the robust deviation is tiny, and it would drop whole velocities the model
+        # misses by a little, not the stray samples)
+        mad = max(1.4826 * float(np.median(np.abs(r - np.median(r)))),
+                  OUTLIER_FLOOR * float(np.median(np.abs(tau_f[use][keep]))))
         out = np.abs(r) > OUTLIER_MADS * mad if mad > 0 else np.zeros(r.size, bool)
         if not out.any() or rounds == 5:  # at most 5 rounds of outliers: the last fit stands
             break

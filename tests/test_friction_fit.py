@@ -107,11 +107,10 @@ def test_the_fit_on_the_sims_identification_run(tmp_path):
     from hil.run import run
     from logformat.reader import read_log
     s = load_scenario("planar-friction")
-    ex = lambda m: FrictionExcitation.from_config(s.controller, m, speeds=(0.03, 0.1, 0.3), half_s=0.6,  # noqa: E731
-                                                  hold_s=0.5)
+    ex = lambda m: FrictionExcitation.from_config(s.controller, m, half_s=0.5, hold_s=0.5)  # noqa: E731
     out = tmp_path / "fid.mcap"
     assert run("planar-friction", bus="virtual:test-fid", controller=ex, mode="lockstep", out=str(out),
-               duration=6.0, quiet=True, overrides=["world.forces=[]"]) == 0
+               duration=10.0, quiet=True, overrides=["world.forces=[]"]) == 0
     truth = truth_of(s)
     for j, f in enumerate(fit_log(read_log(out))):
         assert not isinstance(f, str), f
