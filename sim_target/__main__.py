@@ -1,7 +1,8 @@
-"""python -m sim_target --robot {planar3,lwa3} --bus SPEC [--scenario S] [--lockstep|--realtime] [--seed N] [--out TRUTH.mcap] [--trace T.npz] [--extra-node FILE[:NODE_ID]]
+"""python -m sim_target --robot {planar3,lwa3} --bus SPEC [--scenario S] [--lockstep|--realtime] [--seed N] [--out TRUTH.mcap] [--trace T.npz] [--extra-node FILE[:NODE_ID][:dictionary|:joint=K]]
 
 Runs every node of the arm (joints + F/T sensor) in one process until SIGTERM/SIGINT,
-and beside them a node for each --extra-node device file (EDS or DCF).
+and beside them a node for each --extra-node device file (EDS or DCF); a CiA 402
+drive's file with :joint=K replaces the arm's joint node K on the plant.
 Exit codes: 0 done, 2 bad input, 1 runtime fault.
 """
 from __future__ import annotations
@@ -45,10 +46,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="real time: write when each SYNC arrived and was answered (the last 262,144) and the "
                          "loop's pauses over 10 ms to this file at exit (sim_target.runner.SyncTrace)")
     ap.add_argument("--cycles", type=int, default=0, help="exit after this many SYNCs (0 = until signalled)")
-    ap.add_argument("--extra-node", action="append", default=[], metavar="FILE[:NODE_ID][:dictionary]",
+    ap.add_argument("--extra-node", action="append", default=[], metavar="FILE[:NODE_ID][:dictionary|:joint=K]",
                     help="also serve the device an EDS or DCF describes, on NODE_ID (default: the DCF's "
-                         "[DeviceComissioning] NodeID), as a plain dictionary node; a CiA 402 drive's file only "
-                         "with ':dictionary' (repeatable; docs/PROTOCOL.md 'Devices from an EDS')")
+                         "[DeviceComissioning] NodeID), as a plain dictionary node; a CiA 402 drive's file with "
+                         "':dictionary' so, or with ':joint=K' as the drive of plant joint K in place of the arm's "
+                         "joint node K (repeatable; docs/PROTOCOL.md 'Devices from an EDS')")
     args = ap.parse_args(argv)
     from logformat.split import Split
     try:
@@ -57,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(exc))  # exit 2, one line
     if split is not None and not args.out:
         ap.error("--split-size/--split-duration rotate the --out file: give --out")
-    from sim_target.extra_nodes import check_node_ids, load_extra_node, parse_extra_node
+    from sim_target.extra_nodes import JointDriveFile, check_joints, check_node_ids, load_extra_node, parse_extra_node
     try:
         scenario = load_scenario(args.scenario or DEFAULT_SCENARIO[args.robot])
         if scenario.robot.model != args.robot:
@@ -68,7 +70,9 @@ def main(argv: list[str] | None = None) -> int:
         spec, _ = resolve_bus_spec(args.bus, standalone=True)
         extra = [load_extra_node(parse_extra_node(s), fd=scenario.bus.fd) for s in args.extra_node]
         r = scenario.robot
-        check_node_ids(extra, {**{nid: f"the arm's joint {i}" for i, nid in enumerate(r.joint_ids, 1)},
+        replaced = check_joints(extra, r.dof, hub=scenario.bus.hub_node_id is not None)
+        check_node_ids(extra, {**{nid: f"the arm's joint {i}" for i, nid in enumerate(r.joint_ids, 1)
+                                  if i not in replaced},
                                r.ft_node_id: "the arm's F/T sensor",
                                **({scenario.bus.hub_node_id: "the arm's CAN FD hub"}
                                   if scenario.bus.hub_node_id is not None else {})})
@@ -130,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"sim_target: {args.robot} with nodes {', '.join(map(str, scenario.robot.joint_ids))} "
           f"and F/T {scenario.robot.ft_node_id}"
           + (f" and the CAN FD arm hub {arm.hub.node_id}" if arm.hub is not None else "")
-          + "".join(f" and {dev.name} ({dev.path.name}) {dev.node_id}" for dev in extra)
+          + "".join(f" and {dev.name} ({dev.path.name}) {dev.node_id}"
+                    + (f" as joint {dev.joint}" if isinstance(dev, JointDriveFile) else "") for dev in extra)
           + f" on {spec} ({'lock-step' if lockstep else 'real-time'})",
           flush=True)
     if not lockstep and not args.no_rt:

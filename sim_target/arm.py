@@ -24,7 +24,7 @@ from drivers.slave.node import SyncGroup, default_compiled
 from scenario import Scenario
 from sim_target.devices import BoundJointIO, BoundWrenchIO, FtNode, HubNode, JointIO, JointNode, WrenchIO
 from sim_target.drivetrain import DriveParams, DriveTrain
-from sim_target.extra_nodes import check_node_ids, extra_node
+from sim_target.extra_nodes import check_joints, check_node_ids, extra_node
 from sim_target.plant import ArmPlant
 from sim_target.world import World
 
@@ -82,9 +82,13 @@ class SimArm:
         self.params = joint_params(scenario, self.plant)
         self.fd = scenario.bus.fd
         """CAN FD bus profile (``bus.fd``): the nodes take FD frames and PDOs of up to 64 bytes"""
+        replaced = check_joints(extra_devices, nq, hub=scenario.bus.hub_node_id is not None)
         self.joints = [JointNode(nid, p, io, period_ns=self.period_ns, realtime=not lockstep, fd=self.fd,
                                  compiled=self.compiled)
-                       for nid, p, io in zip(r.joint_ids, self.params, self.joint_io)]
+                       for k, (nid, p, io) in enumerate(zip(r.joint_ids, self.params, self.joint_io), 1)
+                       if k not in replaced]
+        """the arm's joint nodes: one per plant joint but those a device file's drive replaces
+        (``--extra-node FILE:joint=K``)"""
         self.wrench_io = BoundWrenchIO(self._io, nq) if self.compiled else WrenchIO()
         self.world = World(scenario.world, self.plant.ee_position(), scenario.run.tare_s)
         self.rng = np.random.default_rng(scenario.run.seed)
@@ -103,9 +107,11 @@ class SimArm:
         self.group = SyncGroup(self.nodes, self._io) if self.compiled else None
         """compiled: the nodes answered by one kernel call per SYNC"""
         check_node_ids(extra_devices, {n.node_id: f"that of the arm's {type(n).__name__}" for n in self.nodes})
-        self.extra = [extra_node(dev, realtime=not lockstep, fd=self.fd) for dev in extra_devices]
-        """devices from an EDS/DCF (``--extra-node``): plain dictionary nodes on the same bus,
-        after the arm's nodes (they answer a SYNC on the Python path, after the group)"""
+        self.extra = [extra_node(dev, realtime=not lockstep, fd=self.fd, joint_io=self.joint_io)
+                      for dev in extra_devices]
+        """devices from an EDS/DCF (``--extra-node``): plain dictionary nodes, or CiA 402 drives
+        on a plant joint's IO, on the same bus after the arm's nodes (they answer a SYNC on
+        the Python path, after the group)"""
         self.nodes += self.extra
         self._routes: dict[int, tuple[tuple, tuple]] = {}
         """COB-ID -> (the nodes that want it, the others), from each node's ``wants``: asked

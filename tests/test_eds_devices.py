@@ -328,7 +328,7 @@ def test_extra_node_spec_and_bus_profile(tmp_path):
     assert parse_extra_node("a.eds").node_id is None
     s = parse_extra_node("dir/a.dcf:0x10:dictionary")
     assert (s.path, s.node_id, s.dictionary) == (Path("dir/a.dcf"), 16, True)
-    for bad in ("a.eds:0", "a.eds:5:6", "a.eds:joint=3", ":5"):
+    for bad in ("a.eds:0", "a.eds:5:6", "a.eds:joint=0", ":5"):
         with pytest.raises(ValueError, match="--extra-node"):
             parse_extra_node(bad)
     wide = tmp_path / "wide.eds"  # TPDO1 of 72 bits: a CAN FD PDO only

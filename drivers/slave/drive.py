@@ -30,6 +30,11 @@ from drivers.slave.node import (
 )
 
 EMCY_SYNC_LOST = 0x8100
+OPTION_DEFAULTS = {QUICK_STOP_OPTION_INDEX: 2, ABORT_CONNECTION_INDEX: ABORT_CONNECTION_FAULT, SYNC_WATCHDOG_INDEX: 0,
+                   CYCLE_PERIOD_INDEX: 0}
+"""objects the drive acts on that a foreign dictionary (a device file's) may not have, and
+the value it acts on then: CiA 402's default quick stop option code 2 (stop, then switch on
+disabled) and abort connection option code 1 (fault), no SYNC watchdog"""
 
 
 _HOLDING = frozenset({(Ds402State.OPERATION_ENABLED, Command.ENABLE_OPERATION),
@@ -57,6 +62,8 @@ class Cia402Drive(Cia301Node):
         self._last_cw = 0
         self._latched_dict: dict | None = None
         super().__init__(node_id, store, realtime=realtime, fd=fd, compiled=compiled)
+        self._absent = {i: v for i, v in OPTION_DEFAULTS.items() if not store.od.has_entry(i, 0)}
+        """the ``OPTION_DEFAULTS`` the dictionary has not: index -> the value acted on"""
         self._last_sync_ns = None
         self.store.on_write(CONTROLWORD_INDEX, 0, lambda e, v: self._controlword(v))
         self.store.on_write(MODES_OF_OPERATION_INDEX, 0, self._mode_hook)
@@ -157,6 +164,11 @@ class Cia402Drive(Cia301Node):
             self.state = Ds402State.SWITCH_ON_DISABLED
         self._publish_state()
 
+    def _option(self, index: int) -> int:
+        """An object of ``OPTION_DEFAULTS``: the dictionary's value, else its default."""
+        absent = self._absent
+        return absent[index] if index in absent else self.store.get(index)
+
     def _mode_hook(self, entry, value):
         self._set_mode(value)
 
@@ -210,7 +222,7 @@ class Cia402Drive(Cia301Node):
         except ProtocolError:
             self.counters["refused_transition"] += 1
             return
-        if nxt is Ds402State.QUICK_STOP_ACTIVE and self.store.get(QUICK_STOP_OPTION_INDEX) <= 4:
+        if nxt is Ds402State.QUICK_STOP_ACTIVE and self._option(QUICK_STOP_OPTION_INDEX) <= 4:
             # quick stop option codes 0-4 end in switch on disabled (transition 12 once the
             # drive stopped: a torque drive drops its torque and closes the brake at once);
             # 5-8 stay in quick stop active until disable voltage or enable operation
@@ -316,8 +328,8 @@ class Cia402Drive(Cia301Node):
         super().check_connections(now_ns)
         if self.nmt is not NmtState.OPERATIONAL or not self.state.torque_applied:
             return
-        sync_ms = self.store.get(SYNC_WATCHDOG_INDEX)
-        if sync_ms and self.store.get(CYCLE_PERIOD_INDEX) and self._last_sync_ns is not None \
+        sync_ms = self._option(SYNC_WATCHDOG_INDEX)
+        if sync_ms and self._option(CYCLE_PERIOD_INDEX) and self._last_sync_ns is not None \
                 and now_ns - self._last_sync_ns > sync_ms * 1_000_000:
             self._last_sync_ns = None
             self.communication_error(("sync", 0), EMCY_SYNC_LOST, now_ns)
@@ -347,11 +359,10 @@ class Cia402Drive(Cia301Node):
         clean stop's disable, or before a master enables) there is nothing to stop, and the
         drive does nothing but send the EMCY, so a master's clean stop does not leave its
         drives in fault for the next run."""
-        option = self.store.get(ABORT_CONNECTION_INDEX)
         if self.state in (Ds402State.NOT_READY_TO_SWITCH_ON, Ds402State.SWITCH_ON_DISABLED,
                           Ds402State.READY_TO_SWITCH_ON):
             return False
-        option = self.store.get(ABORT_CONNECTION_INDEX)
+        option = self._option(ABORT_CONNECTION_INDEX)
         if option == ABORT_CONNECTION_FAULT and self.state not in (Ds402State.FAULT,
                                                                    Ds402State.FAULT_REACTION_ACTIVE):
             self.fault(code, now_ns, manufacturer)
