@@ -123,9 +123,10 @@ def check_drive_file(dev: DeviceFile) -> None:
             missing.append(f"0x{index:04X} ({name})")
             continue
         e = od.entry(index, 0)
-        if (writable and not e.access.writable) or (mappable and not e.pdo_mappable):
-            missing.append(f"0x{index:04X} ({name}) " + " and ".join(
-                w for w, need in (("SDO-writable", writable), ("PDO-mappable", mappable)) if need))
+        lacks = [w for w, bad in (("SDO-writable", writable and not e.access.writable),
+                                  ("PDO-mappable", mappable and not e.pdo_mappable)) if bad]
+        if lacks:
+            missing.append(f"0x{index:04X} ({name}) {' and '.join(lacks)}")
     for sub in (1, 2):
         if not od.has_entry(ENCODER_RESOLUTION_INDEX, sub):
             missing.append(f"0x{ENCODER_RESOLUTION_INDEX:04X}:{sub} (position encoder resolution)")
@@ -313,7 +314,7 @@ class FileDrive(Cia402Drive):
     def sample(self) -> None:
         io, units = self.io, self.units
         per_rad = units.position_per_rad()
-        si = {POSITION_ACTUAL_INDEX: (io.q, 1 / per_rad), POSITION_INTERNAL_INDEX: (io.q, 1 / units.increments_per_rad()),
-              VELOCITY_ACTUAL_INDEX: (io.dq, 1 / per_rad), TORQUE_ACTUAL_INDEX: (io.tau_measured, units.permille_nm())}
+        si = {POSITION_ACTUAL_INDEX: (io.q, 1 / per_rad),
+              POSITION_INTERNAL_INDEX: (io.q, 1 / units.increments_per_rad()), VELOCITY_ACTUAL_INDEX: (io.dq, 1 / per_rad), TORQUE_ACTUAL_INDEX: (io.tau_measured, units.permille_nm())}
         self.store.set_many({(i, 0): saturated_counts(*si[i], dtype) for i, dtype in self._actual})
         self._publish_internal_limit()
