@@ -242,3 +242,32 @@ def test_cli_refuses_a_binding_it_cannot_serve(spec, message):
     assert r.returncode == 2, r.stderr
     assert r.stderr.startswith("sim_target: ") and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert re.search(message, r.stderr), r.stderr
+
+
+def test_real_time_watchdogs_of_a_file_without_their_objects():
+    """Real time (the wall-clock watchdogs on each tick): e35.eds has no 0x2010, 0x605A, 0x6007
+    and RPDO communication parameters without sub 5: the drive acts on CiA 402's defaults
+    (no SYNC watchdog, no RPDO deadline) and stays enabled without SYNCs; a quick stop
+    (option code 2 by default) ends in switch on disabled with the torque off."""
+    from drivers.protocol.ds402 import Ds402State
+    from sim_target.devices import JointIO
+    from sim_target.extra_nodes import extra_node
+
+    io = JointIO()
+    drive = extra_node(_drive(f"{E35}:5:joint=1"), realtime=True, fd=False, joint_io=[io])
+    drive.power_on(0)
+    for index, sub, value, size in ((0x1400, 1, 0x80000205, 4), (0x1600, 1, 0x60400010, 4), (0x1600, 2, 0x60710010, 4),
+                                    (0x1600, 0, 2, 1), (0x1400, 1, 0x205, 4), (0x6060, 0, 10, 1)):
+        cmd = {1: 0x2F, 2: 0x2B, 4: 0x23}[size]
+        (reply,) = drive.handle(0x605, bytes([cmd, index & 0xFF, index >> 8, sub]) + value.to_bytes(4, "little"), 1)
+        assert reply.data[0] == 0x60, bytes(reply.data).hex()
+    drive.handle(COB_NMT, bytes([0x01, 5]), 1)
+    for k, cw in enumerate((6, 7, 15), 2):
+        drive.handle(0x205, cw.to_bytes(2, "little") + (100).to_bytes(2, "little"), k * 1000)
+        drive.handle(COB_SYNC, b"", k * 1000 + 1)
+    assert io.tau_command == pytest.approx(0.1 * RATED_NM) and io.brake_released
+    for t in range(1, 6):  # no SYNC, no RPDO for seconds
+        drive.tick(t * 1_000_000_000)
+    assert drive.state is Ds402State.OPERATION_ENABLED
+    drive.handle(0x605, bytes([0x2B, 0x40, 0x60, 0, 0x02, 0, 0, 0]), 7_000_000_000)  # quick stop
+    assert drive.state is Ds402State.SWITCH_ON_DISABLED and io.tau_command == 0.0 and not io.brake_released

@@ -335,7 +335,7 @@ class Cia402Drive(Cia301Node):
             self.communication_error(("sync", 0), EMCY_SYNC_LOST, now_ns)
             return
         for p in list(self._rpdo_by_cob.values()):
-            timer_ms = self.store.get(p.comm, PDO_EVENT_TIMER_SUB)
+            timer_ms = self._comm_sub(p, PDO_EVENT_TIMER_SUB)
             if timer_ms and p.last_rx_ns is not None and now_ns - p.last_rx_ns > timer_ms * 1_000_000:
                 p.last_rx_ns = None
                 self.communication_error(("rpdo", p.comm), EMCY_RPDO_TIMEOUT, now_ns,
