@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         runner.trace = SyncTrace()
     signal.signal(signal.SIGTERM, lambda *_: runner.stop_event.set())
     signal.signal(signal.SIGINT, lambda *_: runner.stop_event.set())
-    print(f"sim_target: {args.robot} with nodes {', '.join(map(str, scenario.robot.joint_ids))} "
+    print(f"sim_target: {args.robot} with nodes {', '.join(str(j.node_id) for j in arm.joints)} "
           f"and F/T {scenario.robot.ft_node_id}"
           + (f" and the CAN FD arm hub {arm.hub.node_id}" if arm.hub is not None else "")
           + "".join(f" and {dev.name} ({dev.path.name}) {dev.node_id}"
