@@ -38,6 +38,7 @@ from drivers.protocol.od import (
 from drivers.protocol.pdo import saturated_counts
 from drivers.slave.drive import Cia402Drive
 from drivers.slave.node import Cia301Node
+from sim_target.devices import JointNode
 
 PROFILE_DRIVE = 402
 """CiA 402 (drives and motion control): 0x1000's low 16 bits"""
@@ -292,13 +293,10 @@ class FileDrive(Cia402Drive):
             self.store.set(SUPPORTED_MODES_INDEX, 0, CST_SUPPORTED)
         super().on_boot(now_ns)
 
-    def on_power_state(self) -> None:
-        self.io.brake_released = self.state.brake_released
-        if not self.state.brake_released:
-            self.io.tau_command = 0.0
-
-    def internal_limit(self) -> bool:
-        return bool(self.io.torque_limited or self._clamped)
+    on_power_state = JointNode.on_power_state
+    """the brake follows the power state, no torque with it closed (as the arm's joint node)"""
+    internal_limit = JointNode.internal_limit
+    """the plant limited the torque, or 0x6072 clamped the target (as the arm's joint node)"""
 
     def apply_target(self) -> None:
         if self.state is not Ds402State.OPERATION_ENABLED:

@@ -343,6 +343,9 @@ def test_extra_node_spec_and_bus_profile(tmp_path):
     (f"{E35}:3:dictionary", r"node id 3 is the arm's joint 3 already"),
     (f"{E35}:5", r"a CiA 402 drive"),
     (f"{DATA / 'sample.eds'}", r"CompactSubObj is not supported"),
+    (f"{E35}:1:joint=2", r"node id 1 is the arm's joint 1 already"),
+    (f"{E35}:5:joint=9", r"joint=9: the plant has joints 1\.\.3"),
+    (f"{E35}:5:joint=0", r"joint=K with K a plant joint"),
 ])
 def test_cli_refuses_an_extra_node_it_cannot_serve(spec, message):
     """``python -m sim_target --extra-node``: exit 2, one line naming the file, before any bus is opened."""

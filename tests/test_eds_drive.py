@@ -12,9 +12,6 @@ drive is refused naming what is missing.
 from __future__ import annotations
 
 import math
-import re
-import subprocess
-import sys
 import threading
 
 import canopen
@@ -26,7 +23,7 @@ from drivers.protocol.eds_import import DeviceFileError
 from scenario import load_scenario
 from sim_target.arm import SimArm
 from sim_target.extra_nodes import FileDrive, load_extra_node, parse_extra_node
-from test_eds_devices import DATA, E35, _io_module, _rig
+from test_eds_devices import E35, _io_module, _rig
 
 JOINT = 2
 RATED_NM = 0.310
@@ -228,20 +225,6 @@ def test_joint_binding_of_a_file_that_is_no_drive_refused(tmp_path):
     with pytest.raises(DeviceFileError, match=r"io401\.eds: joint=1 binds a CiA 402 drive, but 0x1000's low 16 "
                                               r"bits are 401"):
         _drive(f"{io}:5:joint=1")
-
-
-@pytest.mark.parametrize("spec, message", [
-    (f"{E35}:1:joint={JOINT}", r"node id 1 is the arm's joint 1 already"),
-    (f"{E35}:5:joint=9", r"joint=9: the plant has joints 1\.\.3"),
-    (f"{DATA / 'e35.eds'}:5:joint=0", r"joint=K with K a plant joint"),
-])
-def test_cli_refuses_a_binding_it_cannot_serve(spec, message):
-    """``python -m sim_target --extra-node FILE:joint=K``: exit 2, one line, before any bus is opened."""
-    r = subprocess.run([sys.executable, "-m", "sim_target", "--robot", "planar3", "--bus", "socketcan:vcan0",
-                        "--extra-node", spec], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2, r.stderr
-    assert r.stderr.startswith("sim_target: ") and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    assert re.search(message, r.stderr), r.stderr
 
 
 def test_real_time_watchdogs_of_a_file_without_their_objects():
