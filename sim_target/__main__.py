@@ -1,4 +1,4 @@
-"""python -m sim_target --robot {planar3,lwa3} --bus SPEC [--scenario S] [--lockstep|--realtime] [--seed N] [--out TRUTH.mcap] [--trace T.npz] [--extra-node FILE[:NODE_ID][:dictionary|:joint=K]]
+"""python -m sim_target --robot {planar3,lwa3} --bus SPEC [--scenario S] [--lockstep|--realtime] [--seed N] [--out TRUTH.mcap] [--trace T.npz] [--extra-node FILE[:NODE_ID]]
 
 Runs every node of the arm (joints + F/T sensor) in one process until SIGTERM/SIGINT,
 and beside them a node for each --extra-node device file (EDS or DCF); a CiA 402
@@ -48,9 +48,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cycles", type=int, default=0, help="exit after this many SYNCs (0 = until signalled)")
     ap.add_argument("--extra-node", action="append", default=[], metavar="FILE[:NODE_ID][:dictionary|:joint=K]",
                     help="also serve the device an EDS or DCF describes, on NODE_ID (default: the DCF's "
-                         "[DeviceComissioning] NodeID), as a plain dictionary node; a CiA 402 drive's file with "
-                         "':dictionary' so, or with ':joint=K' as the drive of plant joint K in place of the arm's "
-                         "joint node K (repeatable; docs/PROTOCOL.md 'Devices from an EDS')")
+                         "[DeviceComissioning] NodeID), as a plain dictionary node; a CiA 402 drive's file as the "
+                         "drive of plant joint K in place of the arm's joint node K with ':joint=K', as its "
+                         "dictionary only "
+                         "with ':dictionary' (repeatable; docs/PROTOCOL.md 'Devices from an EDS')")
     args = ap.parse_args(argv)
     from logformat.split import Split
     try:
@@ -131,11 +132,12 @@ def main(argv: list[str] | None = None) -> int:
         runner.trace = SyncTrace()
     signal.signal(signal.SIGTERM, lambda *_: runner.stop_event.set())
     signal.signal(signal.SIGINT, lambda *_: runner.stop_event.set())
-    print(f"sim_target: {args.robot} with nodes {', '.join(str(j.node_id) for j in arm.joints)} "
+    joints = ", ".join([str(j.node_id) for j in arm.joints] + [f"{d.node_id} (joint {d.joint}, {d.path.name})"
+                                                              for d in extra if isinstance(d, JointDriveFile)])
+    print(f"sim_target: {args.robot} with nodes {joints} "
           f"and F/T {scenario.robot.ft_node_id}"
           + (f" and the CAN FD arm hub {arm.hub.node_id}" if arm.hub is not None else "")
-          + "".join(f" and {dev.name} ({dev.path.name}) {dev.node_id}"
-                    + (f" as joint {dev.joint}" if isinstance(dev, JointDriveFile) else "") for dev in extra)
+          + "".join(f" and {dev.name} ({dev.path.name}) {dev.node_id}" for dev in extra)
           + f" on {spec} ({'lock-step' if lockstep else 'real-time'})",
           flush=True)
     if not lockstep and not args.no_rt:

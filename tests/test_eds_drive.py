@@ -299,4 +299,4 @@ def test_vcan_a_sim_target_process_with_a_foreign_drive_on_joint_2(python_exe):
             stop(sim)
     out = sim.stdout.read()
     assert sim.returncode == 0, sim.stderr.read()
-    assert "planar3 with nodes 1, 3 and F/T 16" in out and f"(e35.eds) {node_id} as joint {JOINT}" in out, out
+    assert f"planar3 with nodes 1, 3, {node_id} (joint {JOINT}, e35.eds) and F/T 16" in out, out
