@@ -52,6 +52,8 @@ POSITION_INTERNAL_INDEX = 0x6063
 """position actual internal value [increments] (CiA 402)"""
 CST_SUPPORTED = 1 << 9
 """0x6502 bit 9: cyclic synchronous torque"""
+OFFERED_MODES = (0, MODE_CST)
+"""the values of 0x6060 a bound drive takes: no mode, cyclic synchronous torque"""
 _BINDING_NEEDS = ((CONTROLWORD_INDEX, "controlword", True, False), (STATUSWORD_INDEX, "statusword", False, False),
                   (MODES_OF_OPERATION_INDEX, "modes of operation", True, False),
                   (MODES_DISPLAY_INDEX, "modes of operation display", False, False),
@@ -255,7 +257,8 @@ class DriveUnits:
 class FileDrive(Cia402Drive):
     """A CiA 402 drive from a device file bound to a plant joint (``:joint=K``), on the
     reference path (``compiled=False``): in cyclic synchronous torque (0x6060 = 10; 0 "no
-    mode" too, any other value refused with SDO abort 0x06090030), the target torque 0x6071
+    mode" too, any other value refused with SDO abort 0x06090030; a file's default mode
+    other than these powers on as 0), the target torque 0x6071
     goes to ``io.tau_command`` (limited by 0x6072 of 0x6076 where the file has 0x6072), the
     plant's q, dq and measured torque come back into 0x6064, 0x6063, 0x606C and 0x6077 (those
     the file has, saturated to their types) in the file's units (:class:`DriveUnits`).
@@ -291,10 +294,22 @@ class FileDrive(Cia402Drive):
         self._clamped = False
         if self.store.od.has_entry(SUPPORTED_MODES_INDEX, 0):
             self.store.set(SUPPORTED_MODES_INDEX, 0, CST_SUPPORTED)
+        if self.store.get(MODES_OF_OPERATION_INDEX) not in OFFERED_MODES:
+            self.store.set(MODES_OF_OPERATION_INDEX, 0, 0)  # a default mode not offered: no mode
         super().on_boot(now_ns)
 
-    on_power_state = JointNode.on_power_state
-    """the brake follows the power state, no torque with it closed (as the arm's joint node)"""
+    def _set_mode(self, value: int) -> None:
+        """Only the modes offered (``OFFERED_MODES``), others refused (0x06090030), whatever
+        modes the generic drive has: the file's drive is bound to the plant by its torque."""
+        if value not in OFFERED_MODES:
+            raise SdoAbortError(Abort.VALUE_RANGE, index=MODES_OF_OPERATION_INDEX, subindex=0)
+        super()._set_mode(value)
+
+    def on_power_state(self) -> None:
+        self.io.brake_released = self.state.brake_released
+        if not self.state.brake_released:
+            self.io.tau_command = 0.0
+
     internal_limit = JointNode.internal_limit
     """the plant limited the torque, or 0x6072 clamped the target (as the arm's joint node)"""
 

@@ -112,7 +112,8 @@ def test_foreign_drive_drives_the_plant_joint_in_its_units(node_id):
             assert [n.node_id for n in arm.group.nodes] == [1, 3, 16]
         m = Master(arm, node_id)
         m.frames += [(f.cob_id, bytes(f.data)) for f in arm.power_on(0)]
-        assert m.write(0x6060, 0, 1, 1) == 0x06090030  # profile position: not offered
+        assert m.read(0x6060) == 0  # the file's default, profile position (1), is not offered: no mode
+        assert m.write(0x6060, 0, 1, 1) == m.write(0x6060, 0, 8, 1) == 0x06090030  # pp, csp: not offered
         assert m.read(0x6502, signed=False) == 1 << 9  # the drive offers CST only
         assert m.write(0x6092, 2, 0, 4) == 0x06090030  # a factor of 0 is refused
         tpdos = _enable(m, 500)

@@ -30,11 +30,6 @@ from drivers.slave.node import (
 )
 
 EMCY_SYNC_LOST = 0x8100
-OPTION_DEFAULTS = {QUICK_STOP_OPTION_INDEX: 2, ABORT_CONNECTION_INDEX: ABORT_CONNECTION_FAULT, SYNC_WATCHDOG_INDEX: 0,
-                   CYCLE_PERIOD_INDEX: 0}
-"""objects the drive acts on that a foreign dictionary (a device file's) may not have, and
-the value it acts on then: CiA 402's default quick stop option code 2 (stop, then switch on
-disabled) and abort connection option code 1 (fault), no SYNC watchdog"""
 
 
 _HOLDING = frozenset({(Ds402State.OPERATION_ENABLED, Command.ENABLE_OPERATION),
@@ -43,6 +38,12 @@ _HOLDING = frozenset({(Ds402State.OPERATION_ENABLED, Command.ENABLE_OPERATION),
                       (Ds402State.SWITCH_ON_DISABLED, Command.DISABLE_VOLTAGE),
                       (Ds402State.QUICK_STOP_ACTIVE, Command.QUICK_STOP)})
 """(state, command) pairs that hold the state: a repeated command, not a transition"""
+
+OPTION_DEFAULTS = {QUICK_STOP_OPTION_INDEX: 2, ABORT_CONNECTION_INDEX: ABORT_CONNECTION_FAULT, SYNC_WATCHDOG_INDEX: 0,
+                   CYCLE_PERIOD_INDEX: 0}
+"""objects the drive acts on that a foreign dictionary (a device file's) may not have, and
+the value it acts on then: CiA 402's default quick stop option code 2 (stop, then switch on
+disabled) and abort connection option code 1 (fault), no SYNC watchdog"""
 
 
 class Cia402Drive(Cia301Node):
