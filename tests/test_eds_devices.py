@@ -356,37 +356,47 @@ def test_cli_refuses_an_extra_node_it_cannot_serve(spec, message):
     assert re.search(message, r.stderr), r.stderr
 
 
-@pytest.mark.vcan
-def test_vcan_extra_nodes_of_a_sim_target_process(python_exe, io_dcf):
-    """``python -m sim_target --robot planar3 --bus socketcan:vcan0 --extra-node DCF
-    --extra-node EDS:ID:dictionary`` in its own process: both devices boot beside the arm,
-    canopen reads them by SDO and decodes the I/O module's TPDO1 on its SYNC."""
+def run_sim_target(python_exe, specs, nodes, talk) -> str:
+    """``python -m sim_target --robot planar3 --bus socketcan:vcan0 --lockstep`` with an
+    ``--extra-node`` for each of ``specs`` in its own process, canopen's ``nodes`` on vcan0:
+    ``talk(net)`` once the first of them booted; the process's stdout after its clean exit."""
     net = canopen.Network()
     net.connect(interface="socketcan", channel="vcan0")
     sim = None
     try:
-        io = canopen.RemoteNode(0x2A, str(io_dcf))
-        drive = canopen.RemoteNode(DRIVE_NODE, str(E35))
-        net.add_node(io)
-        net.add_node(drive)
+        for node in nodes:
+            net.add_node(node)
         booted = threading.Event()
-        io.nmt.add_heartbeat_callback(lambda state: booted.set() if state == 0 else None)
+        nodes[0].nmt.add_heartbeat_callback(lambda state: booted.set() if state == 0 else None)
         sim = subprocess.Popen([python_exe, "-m", "sim_target", "--robot", "planar3", "--bus", "socketcan:vcan0",
-                                "--lockstep", "--extra-node", str(io_dcf),
-                                "--extra-node", f"{E35}:{DRIVE_NODE}:dictionary"],
+                                "--lockstep", *(a for spec in specs for a in ("--extra-node", spec))],
                                cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        assert booted.wait(120), "no boot-up from node 0x2A within 120 s"
-        for node in (io, drive):
-            node.sdo.RESPONSE_TIMEOUT = 2.0
-        assert io.sdo[0x6200][1].raw == 0x3C  # the DCF's ParameterValue
-        assert drive.sdo[0x1008].raw == "emcl"
-        io.tpdo.read()
-        assert _tpdo1_at_sync(net, io) == [0x5A, -1234]
+        assert booted.wait(120), f"no boot-up from node 0x{nodes[0].id:02X} within 120 s"
+        talk(net)
     finally:
         net.disconnect()
         if sim is not None:
             stop(sim)
     out = sim.stdout.read()
     assert sim.returncode == 0, sim.stderr.read()
+    return out
+
+
+@pytest.mark.vcan
+def test_vcan_extra_nodes_of_a_sim_target_process(python_exe, io_dcf):
+    """``python -m sim_target --robot planar3 --bus socketcan:vcan0 --extra-node DCF
+    --extra-node EDS:ID:dictionary`` in its own process: both devices boot beside the arm,
+    canopen reads them by SDO and decodes the I/O module's TPDO1 on its SYNC."""
+    io = canopen.RemoteNode(0x2A, str(io_dcf))
+    drive = canopen.RemoteNode(DRIVE_NODE, str(E35))
+
+    def talk(net):
+        for node in (io, drive):
+            node.sdo.RESPONSE_TIMEOUT = 2.0
+        assert io.sdo[0x6200][1].raw == 0x3C  # the DCF's ParameterValue
+        assert drive.sdo[0x1008].raw == "emcl"
+        io.tpdo.read()
+        assert _tpdo1_at_sync(net, io) == [0x5A, -1234]
+    out = run_sim_target(python_exe, [str(io_dcf), f"{E35}:{DRIVE_NODE}:dictionary"], [io, drive], talk)
     assert f"and IO-16 module (io401_node42.dcf) 42 and example (e35.eds) {DRIVE_NODE}" in out, out

@@ -12,8 +12,6 @@ drive is refused naming what is missing.
 from __future__ import annotations
 
 import math
-import os
-import subprocess
 import threading
 import time
 
@@ -26,8 +24,7 @@ from drivers.protocol.eds_import import DeviceFileError
 from scenario import load_scenario
 from sim_target.arm import SimArm
 from sim_target.extra_nodes import FileDrive, load_extra_node, parse_extra_node
-from helpers import stop
-from test_eds_devices import E35, ROOT, _io_module, _rig
+from test_eds_devices import E35, _io_module, _rig, run_sim_target
 
 JOINT = 2
 RATED_NM = 0.310
@@ -268,22 +265,12 @@ def test_vcan_a_sim_target_process_with_a_foreign_drive_on_joint_2(python_exe):
     canopen's ``BaseNode402`` with the file sets CST, enables it, writes 0x6071, and the
     drive's 0x6077 (the plant's measured torque of joint 2) follows."""
     node_id = 0x25
-    net = canopen.Network()
-    net.connect(interface="socketcan", channel="vcan0")
-    sim = None
-    try:
-        node = canopen.BaseNode402(node_id, str(E35))
-        net.add_node(node)
-        # syscalls are slow in the guest: canopen's state and mode switches given time
-        node.TIMEOUT_SWITCH_OP_MODE = node.TIMEOUT_SWITCH_STATE_SINGLE = 3.0
-        node.TIMEOUT_SWITCH_STATE_FINAL = 10.0
-        booted = threading.Event()
-        node.nmt.add_heartbeat_callback(lambda state: booted.set() if state == 0 else None)
-        sim = subprocess.Popen([python_exe, "-m", "sim_target", "--robot", "planar3", "--bus", "socketcan:vcan0",
-                                "--lockstep", "--extra-node", f"{E35}:{node_id}:joint={JOINT}"],
-                               cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        assert booted.wait(120), f"no boot-up from node {node_id} within 120 s"
+    node = canopen.BaseNode402(node_id, str(E35))
+    # syscalls are slow in the guest: canopen's state and mode switches given time
+    node.TIMEOUT_SWITCH_OP_MODE = node.TIMEOUT_SWITCH_STATE_SINGLE = 3.0
+    node.TIMEOUT_SWITCH_STATE_FINAL = 10.0
+
+    def talk(net):
         node.sdo.RESPONSE_TIMEOUT = 2.0
         node.nmt.state = "OPERATIONAL"
         node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
@@ -294,10 +281,5 @@ def test_vcan_a_sim_target_process_with_a_foreign_drive_on_joint_2(python_exe):
             time.sleep(0.1)
         assert node.sdo[0x6077].raw > 0
         node.state = "SWITCH ON DISABLED"
-    finally:
-        net.disconnect()
-        if sim is not None:
-            stop(sim)
-    out = sim.stdout.read()
-    assert sim.returncode == 0, sim.stderr.read()
+    out = run_sim_target(python_exe, [f"{E35}:{node_id}:joint={JOINT}"], [node], talk)
     assert f"planar3 with nodes 1, 3, {node_id} (joint {JOINT}, e35.eds) and F/T 16" in out, out
