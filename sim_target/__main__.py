@@ -1,4 +1,4 @@
-"""python -m sim_target --robot {planar3,lwa3} --bus SPEC [--scenario S] [--lockstep|--realtime] [--seed N] [--out TRUTH.mcap] [--trace T.npz] [--extra-node FILE[:NODE_ID]] [--unconfigured-ft SERIAL]
+"""python -m sim_target --robot {planar3,lwa3} --bus SPEC [--scenario S] [--lockstep|--realtime] [--seed N] [--out TRUTH.mcap] [--trace T.npz] [--extra-node FILE[:NODE_ID][:dictionary|:joint=K]] [--unconfigured-ft SERIAL]
 
 Runs every node of the arm (joints + F/T sensor) in one process until SIGTERM/SIGINT,
 and beside them a node for each --extra-node device file (EDS or DCF); a CiA 402
