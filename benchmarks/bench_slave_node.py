@@ -3,7 +3,8 @@ TPDO1) and a tick, as the sim target runs them, with TPDO2 as our master configu
 (transmission type 0). Best of 5 x 200,000 cycles.
 
 Then the whole arm's SYNC answer (``SimArm.handle``: every node samples the plant and
-encodes its TPDOs; no bus), the nodes brought up by our master as in a run: back to back
+encodes its TPDOs; no bus) and the latching of one cycle's RPDOs as our master sends them
+(``SimArm.handle`` per RPDO, back to back), the nodes brought up by our master as in a run: back to back
 (hot caches), and with one period of ``--gap-ms`` asleep before each SYNC, as in real time,
 where the CPU halts and other work runs between SYNCs. The second is what a real-time sim
 target pays (its ``answer_nodes`` step); the ratio says how much of it is cold caches and
@@ -44,15 +45,30 @@ def arm_answer(scenario: str, gap_ms: float, syncs: int, compiled: bool) -> tupl
     sim_bus, bus = open_bus("virtual:bench-node"), open_bus("virtual:bench-node")
     runner = SimRunner(sim_bus, arm).start()
     drv = ArmDriver(bus, scen.robot.joint_ids, scen.robot.ft_node_id, period_ns=scen.run.period_ns, lockstep=True)
+    rpdos = []
     try:
         drv.bring_up()  # the PDO mapping and transmission types our master sets
         for _ in range(5):
-            drv.sync(); drv.collect(); drv.send_torques(np.zeros(len(drv.joint_ids)))  # noqa: E702
+            drv.sync(); drv.collect(); drv.send_torques(np.full(len(drv.joint_ids), 0.5))  # noqa: E702
+        send = bus.send
+        bus.send = lambda m, timeout=None: (rpdos.append((m.arbitration_id, bytes(m.data))), send(m, timeout))
+        drv.send_torques(np.full(len(drv.joint_ids), 0.5))  # one cycle's RPDOs, as the master sends them
+        bus.send = send
     finally:
         runner.stop()
         bus.shutdown()
         sim_bus.shutdown()
     counter = [0]
+
+    def dispatch() -> int:
+        """The cycle's RPDOs handed to the arm (latched for the next SYNC), then that SYNC."""
+        now = time.monotonic_ns()
+        t0 = time.perf_counter_ns()
+        for cob, data in rpdos:
+            arm.handle(cob, data, now)
+        dt = time.perf_counter_ns() - t0
+        answer()
+        return dt
 
     def answer() -> int:
         counter[0] = counter[0] % 240 + 1
@@ -64,6 +80,7 @@ def arm_answer(scenario: str, gap_ms: float, syncs: int, compiled: bool) -> tupl
     for _ in range(200):
         answer()  # warm-up
     hot = np.array([answer() for _ in range(syncs)]) / 1e3
+    rx = np.array([dispatch() for _ in range(syncs)]) / 1e3
     cold = []
     for _ in range(syncs):
         time.sleep(gap_ms * 1e-3)
@@ -77,6 +94,8 @@ def arm_answer(scenario: str, gap_ms: float, syncs: int, compiled: bool) -> tupl
         print(f"{scenario} [{path}]: SYNC answer of {n} nodes, {name}: p50 {np.median(a):.1f} us "
               f"({np.median(a) / n:.1f} us per node), p99 {np.percentile(a, 99):.1f} us")
     print(f"{scenario} [{path}]: ratio asleep / back to back (p50): {np.median(cold) / np.median(hot):.2f}x")
+    print(f"{scenario} [{path}]: the {len(rpdos)} RPDOs of a cycle latched, back to back: p50 {np.median(rx):.1f} us "
+          f"({np.median(rx) / max(len(rpdos), 1):.1f} us per RPDO), p99 {np.percentile(rx, 99):.1f} us")
     return hot, cold
 
 
