@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -284,9 +285,22 @@ def _free_port() -> int:
 def ray_head(tmp_path_factory):
     """One local Ray cluster for the module (``ray start --head --block``, ended by its process group)."""
     pytest.importorskip("ray")
+    with pytest.MonkeyPatch.context() as mp:
+        yield from _ray_head(tmp_path_factory.mktemp("ray"), mp)
+
+
+def _ray_head(tmp: Path, mp: pytest.MonkeyPatch):
     port = _free_port()
     ray_bin = Path(sys.executable).parent / "ray"
-    log = tmp_path_factory.mktemp("ray") / "ray-start.log"
+    log = tmp / "ray-start.log"
+    # Ray 2.5x+ runs a cluster with token authentication, and `ray start` refuses to make the
+    # token (every node needs the same one; `ray.init` makes one for its own local cluster):
+    # this cluster's token in a file of its own, named to the head and, through the environment
+    # the hil processes inherit, to the sweep's driver (a fresh home has no ~/.ray/auth_token)
+    token = tmp / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    mp.setenv("RAY_AUTH_TOKEN_PATH", str(token))
     with open(log, "wb") as out:  # ray's own words, for the failure message if it does not start
         proc = subprocess.Popen([str(ray_bin), "start", "--head", "--block", "--num-cpus", "2", "--port", str(port),
                                  "--node-ip-address", "127.0.0.1", "--include-dashboard", "false",
@@ -294,27 +308,29 @@ def ray_head(tmp_path_factory):
                                 stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
                                 env=dict(os.environ, **RAY_SINGLE_NODE_ENV))  # on 127.0.0.1 (not resolved away)
     address = f"127.0.0.1:{port}"
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline:
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=1).close()
-            break
-        except OSError:
-            assert proc.poll() is None, (f"ray start --head exited {proc.returncode}; it said:\n"
-                                         f"{log.read_text(errors='replace')[-4000:]}")
-            time.sleep(0.5)
-    yield address
-    os.killpg(proc.pid, signal.SIGTERM)
     try:
-        proc.wait(5)  # its monitor loop may take longer to notice; what is left gets SIGKILL
-    except subprocess.TimeoutExpired:
-        pass
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                assert proc.poll() is None, (f"ray start --head exited {proc.returncode}; it said:\n"
+                                             f"{log.read_text(errors='replace')[-4000:]}")
+                time.sleep(0.5)
+        yield address
     finally:
+        os.killpg(proc.pid, signal.SIGTERM)
         try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
+            proc.wait(5)  # its monitor loop may take longer to notice; what is left gets SIGKILL
+        except subprocess.TimeoutExpired:
             pass
-        proc.wait()
+        finally:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            proc.wait()
 
 
 def test_ray_gives_the_same_rows_as_local(local4, ray_head, tmp_path):
