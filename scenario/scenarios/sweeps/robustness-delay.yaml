@@ -1,10 +1,13 @@
 # Delay from SYNC to the torque acting: 1 cycle (the bus's own: the command of SYNC k acts
 # from SYNC k+1), 2 and 3 cycles (plant.delay_cycles holds it in the drives), at the
 # scenario's 1 kHz; no controller knows of the extra delay. Every compensation, three seeds.
-# 3 x 4 x 3 = 36 runs of 25 s (hil sweep robustness-delay).
+# 3 x 4 x 3 = 36 runs of 42 s (hil robustness --study delay): four whole periods of x's 0.1 Hz line after the tare and
+# the first second, so Z(jw) x is judged; the seeds vary the excitation's phases (world.phase_spread 1)
+# and the sensor noise.
 scenario: planar-friction
-duration_s: 25
+duration_s: 42
 grid:
   plant.delay_cycles: [1, 2, 3]
+  world.phase_spread: [1.0]
 seeds: [0, 1, 2]
 compensation: [none, nric, dob, friction_ff]
