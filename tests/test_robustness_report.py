@@ -62,7 +62,7 @@ def test_a_rows_file_of_another_shape_is_refused_with_where(tmp_path):
     f.write_text(good.replace("z_coherence_y", "coherence_y"))
     with pytest.raises(ValueError, match=r"robustness-dob.csv:6: expected the columns index,seed"):
         read_rows(f, sw)
-    f.write_text(good + "0,0,dob,5.0,ok,done,,zero" + "," * 12 + "\n")
+    f.write_text(good + "0,0,dob,5.0,1.0,ok,done,,zero" + "," * 12 + "\n")  # keys: bandwidth_hz, phase_spread
     with pytest.raises(ValueError, match=r"robustness-dob.csv:7: column nric_resyncs: expected a number, got 'zero'"):
         read_rows(f, sw)
 
