@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass
 
 import can
+import numpy as np
 from can.interfaces.udp_multicast import UdpMulticastBus
 from can.interfaces.virtual import VirtualBus, channels_lock as virtual_channels_lock
 
@@ -384,6 +385,78 @@ class ErrorStates:
                 return self._recv_faulted(None if deadline is None else max(0.0, deadline - time.monotonic()))
             if msg is None and deadline is not None and time.monotonic() >= deadline:
                 return None, False
+
+
+class FrameLoss:
+    """Frames lost on the wire by design (a scenario's ``bus.loss``), deterministic: a frame
+    of a lossy kind is lost with that kind's probability, drawn from a generator of its own
+    per kind (numpy's ``default_rng([*seed, k])``, k the kind's place in ``rates``), in the
+    order the frames pass, so that a kind's pattern depends on its own rate and frames
+    only. Knows no protocol: a kind is a set of COB-IDs the caller names. Frames pass
+    unharmed until :attr:`active` is set (the caller's start of the cyclic phase).
+    :attr:`passed` and :attr:`lost_count` count, per kind, the frames that could have been
+    lost and those that were."""
+
+    BLOCK = 4096
+    """draws taken from a kind's generator at a time (the same sequence as one by one)"""
+
+    def __init__(self, rates: dict[str, float], cob_ids: dict[str, "set[int] | frozenset[int]"], seed) -> None:
+        self.rates = dict(rates)
+        for kind, p in self.rates.items():
+            if not (isinstance(p, (int, float)) and 0.0 <= p <= 1.0):
+                raise ValueError(f"frame loss {kind}: expected a probability in [0, 1], got {p!r}")
+            if kind not in cob_ids:
+                raise ValueError(f"frame loss {kind}: no COB-IDs given for it (kinds with COB-IDs: "
+                                 f"{', '.join(cob_ids) or 'none'})")
+        self._kind_of: dict[int, str] = {}
+        for kind, cobs in cob_ids.items():
+            if not self.rates.get(kind):
+                continue
+            for cob in cobs:
+                other = self._kind_of.setdefault(cob, kind)
+                if other != kind:
+                    raise ValueError(f"frame loss: COB-ID 0x{cob:03X} is both {other} and {kind}; expected each "
+                                     "COB-ID in one kind")
+        words = list(seed) if isinstance(seed, (list, tuple)) else [seed]
+        self._rng = {kind: np.random.default_rng([*words, k]) for k, kind in enumerate(self.rates)}
+        self._draws = {kind: self._rng[kind].random(self.BLOCK).tolist() for kind in self.rates}
+        self._at = dict.fromkeys(self.rates, 0)
+        self.passed = dict.fromkeys(self.rates, 0)
+        self.lost_count = dict.fromkeys(self.rates, 0)
+        self.active = False
+        """frames are drawn for only while this is set"""
+
+    def lost(self, cob_id: int) -> bool:
+        """Whether this frame (by COB-ID) is lost; counted."""
+        kind = self._kind_of.get(cob_id)
+        if kind is None or not self.active:
+            return False
+        self.passed[kind] += 1
+        at = self._at[kind]
+        if at == self.BLOCK:
+            self._draws[kind] = self._rng[kind].random(self.BLOCK).tolist()
+            at = 0
+        self._at[kind] = at + 1
+        if self._draws[kind][at] < self.rates[kind]:
+            self.lost_count[kind] += 1
+            return True
+        return False
+
+    def summary(self) -> str:
+        """What was lost of each lossy kind (rate > 0), in words ("tpdo 41 of 2000 (2.05%), rpdo ...")."""
+        return ", ".join(f"{k} {self.lost_count[k]} of {self.passed[k]}"
+                         + (f" ({100 * self.lost_count[k] / self.passed[k]:.2f}%)" if self.passed[k] else "")
+                         for k, p in self.rates.items() if p > 0) or "none lossy"
+
+
+def drops_frames_in_lockstep(bus: can.BusABC) -> bool:
+    """Whether ``bus`` is a lock-step bus that loses cyclic frames by design (a
+    :class:`FrameLoss` as its ``frame_loss``): its far end answers every frame within
+    ``send`` (``answers_in_send``, the in-process lock-step bus ``sim_target.inline``'s), so
+    once nothing is queued every answer has come or was lost. The master then ends a
+    cycle's wait there and takes what did not come as missing at the receive deadline, as
+    real time does, instead of waiting out the lock-step watchdog for it."""
+    return bool(getattr(bus, "answers_in_send", False)) and getattr(bus, "frame_loss", None) is not None
 
 
 class LeanVirtualBus(ErrorStates, UncheckedRecv, VirtualBus):

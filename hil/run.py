@@ -101,6 +101,9 @@ def run_outcome(scenario: str, *, bus: str = "auto", duration: float | None = No
     spec, note = resolve_bus_spec(bus if bus != "auto" else scen.bus.spec, standalone=False)
     if note:
         say(f"hil: {note}")
+    if scen.bus.loss.any and not (lockstep and spec.interface == "virtual"):
+        raise ValueError(f"bus.loss is drawn on the in-process lock-step bus: expected lock-step on a virtual bus "
+                         f"with it, got {'lock-step' if lockstep else 'real time'} on {spec} (or no bus.loss)")
     if controller is not None and spec.interface != "virtual":
         raise ValueError(f"an own controller runs in this process: it needs an in-process bus (virtual:NAME), "
                          f"not {spec}")
@@ -280,6 +283,9 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
         if dropped:
             say(f"hil: /sim/truth: {dropped} records dropped (its writer fell behind; the loop did not wait; "
                 "the truth file's truth_writer metadata)")
+    loss = getattr(bus, "frame_loss", None)  # lock-step: the inline bus's bus.loss (docs/RELIABILITY.md)
+    if loss is not None:
+        say(f"hil: frame loss (bus.loss): {loss.summary()} lost; {res.stale} stale TPDO uses by the master")
     if res.exit_code == 0 and not (rec_ok and truth_ok):  # control finished, but a log is cut: not clean
         which = " and ".join(w for w, ok in (("the controller's log", rec_ok), ("the sim's truth", truth_ok)) if not ok)
         res.exit_code, res.reason = 1, (f"{which} did not finish cleanly (its writer failed or timed out; "

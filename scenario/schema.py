@@ -120,6 +120,27 @@ class BusFault:
 
 
 @dataclass(frozen=True, kw_only=True)
+class BusLoss:
+    """Cyclic frames lost on the wire (bus.loss; docs/RELIABILITY.md, "Frame loss"): each frame
+    of a kind lost with its probability, drawn from run.seed on a stream of its own per kind,
+    from cycle 1 on (cycle 0's answer is the start-up's, which the master waits for);
+    lock-step on the in-process bus of ``hil run`` only (sim_target/inline.py)."""
+
+    tpdo: float = _f(0.0, lo=0.0, hi=1.0,
+                     doc="probability that a cyclic TPDO on its way to the master is lost (a joint's TPDO1, "
+                         "the F/T sensor's TPDO1 and TPDO2, the CAN FD arm hub's TPDO): the master's stale rule "
+                         "takes it as missing at the receive deadline")
+    rpdo: float = _f(0.0, lo=0.0, hi=1.0,
+                     doc="probability that a torque RPDO on its way to the drives is lost (a joint's RPDO1, a "
+                         "packed RPDO, the CAN FD arm RPDO): the drives keep the torque they latched last")
+
+    @property
+    def any(self) -> bool:
+        """Whether any frame may be lost."""
+        return self.tpdo > 0 or self.rpdo > 0
+
+
+@dataclass(frozen=True, kw_only=True)
 class BusConfig:
     spec: str = _f("auto", doc="INTERFACE:CHANNEL or auto (DESIGN 3.1)")
     bitrate: int = _f(1_000_000, lo=10_000, hi=1_000_000, doc="nominal bit rate [bit/s] for load accounting")
@@ -157,6 +178,8 @@ class BusConfig:
                                     "worst-case-stuffed duration on a shared bus, its own sent in arbitration order")
     faults: tuple[BusFault, ...] = _f(factory=tuple, doc="CAN error states put on stations during the run "
                                                          "(error passive, bus-off, error frames), in any order")
+    loss: BusLoss = _f(factory=lambda: BusLoss(), doc="cyclic frames lost on the wire, seeded (lock-step on the "
+                                                      "in-process bus only): bus.loss.tpdo, bus.loss.rpdo")
 
     @property
     def hub_node_id(self) -> int | None:
@@ -527,6 +550,10 @@ def _cross_checks(doc: YamlDoc, root: yaml.Node, s: Scenario) -> None:
         if bf.at_s >= s.run.duration_s:
             raise doc.err(key("at_s"), p + ".at_s", f"expected a time within the run, less than run.duration_s "
                           f"({s.run.duration_s:g} s), got {bf.at_s:g} s")
+    if s.bus.loss.any and s.run.mode != "lockstep":
+        raise doc.err(node_at("bus", "loss"), "bus.loss",
+                      "frame loss is drawn on the in-process lock-step bus of 'hil run' (sim_target/inline.py); "
+                      f"expected run.mode: lockstep with it (run.mode is {s.run.mode}), or no bus.loss")
     if s.run.tare_s >= s.run.duration_s:
         raise doc.err(node_at("run", "tare_s"), "run.tare_s",
                       f"expected less than run.duration_s ({s.run.duration_s} s)")

@@ -97,6 +97,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sim_target: {exc}", file=sys.stderr)
         return 2
     lockstep = not args.realtime if (args.lockstep or args.realtime) else scenario.run.mode == "lockstep"
+    if scenario.bus.loss.any:
+        print("sim_target: bus.loss is drawn on the in-process lock-step bus of 'hil run' only: expected no "
+              "bus.loss for a sim target process", file=sys.stderr)
+        return 2
     if not lockstep and not args.no_rt:
         from realtime import check_env
         try:

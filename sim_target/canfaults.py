@@ -10,12 +10,42 @@ rounded up to whole periods, at least one. Lock-step runs are so exactly repeata
 real time the SYNCs are the wall clock's periods. A fault of the master alone is the
 controller's (``controller.daemon``); a fault of the whole bus (no node, not the master)
 acts on every node here, and on the master there.
+
+The scenario's frame loss (``bus.loss``) is built here too (:func:`frame_loss`): which
+frames are the cyclic TPDOs and torque RPDOs of this arm, and their seed; the in-process
+lock-step bus (``sim_target.inline``) draws it on the frames it carries.
 """
 from __future__ import annotations
 
 import math
 
-from drivers.bus import bus_error_frame, fault_cycle, restart_s
+from drivers.bus import FrameLoss, bus_error_frame, fault_cycle, restart_s
+from drivers.protocol.constants import FD_ARM_RPDO_COB_ID, PACKED_RPDO_COB_IDS, rpdo_cob, tpdo_cob
+
+LOSS_STREAM = 2
+"""The second word of bus.loss's seeds ([run.seed, LOSS_STREAM, k], k = 0 for the TPDOs, 1
+for the RPDOs; the world's phase draws are stream 1, the sensor noise run.seed alone)."""
+
+
+def frame_loss(scenario) -> FrameLoss | None:
+    """The scenario's ``bus.loss`` on this arm's cyclic frames (None: no loss): ``tpdo`` on
+    every TPDO a cycle's wait counts (each joint's TPDO1, the F/T sensor's TPDO1 and TPDO2,
+    the CAN FD arm hub's TPDO1), ``rpdo`` on every frame that carries a torque (each
+    joint's RPDO1, the packed RPDOs, the CAN FD arm RPDO), seeded [run.seed, LOSS_STREAM]."""
+    loss = scenario.bus.loss
+    if not loss.any:
+        return None
+    r, b = scenario.robot, scenario.bus
+    tpdos = {tpdo_cob(1, nid) for nid in r.joint_ids} | {tpdo_cob(1, r.ft_node_id), tpdo_cob(2, r.ft_node_id)}
+    if b.hub_node_id is not None:
+        tpdos.add(tpdo_cob(1, b.hub_node_id))
+    rpdos = {rpdo_cob(1, nid) for nid in r.joint_ids}
+    if b.packed_rpdo:
+        rpdos |= set(PACKED_RPDO_COB_IDS)
+    if b.fd:
+        rpdos.add(FD_ARM_RPDO_COB_ID)
+    return FrameLoss({"tpdo": loss.tpdo, "rpdo": loss.rpdo}, {"tpdo": tpdos, "rpdo": rpdos},
+                     (scenario.run.seed, LOSS_STREAM))
 
 
 class NodeFaults:

@@ -142,10 +142,14 @@ class SimRunner:
 
     def __init__(self, bus: can.BusABC, arm: SimArm, *, clock: Callable[[], int] = time.monotonic_ns,
                  poll_s: float | None = None, wire_time: bool | None = None, sync_spin_ns: int | None = None):
+        bus_cfg = arm.scenario.bus
+        if bus_cfg.loss.any:
+            raise ValueError("bus.loss: frame loss is drawn on the in-process lock-step bus of 'hil run' "
+                             "(sim_target.inline.InlineSimBus), not by the runner (a sim thread or process): "
+                             "expected no bus.loss here, or 'hil run' in lock-step")
         self.bus = bus
         self.arm = arm
         self.clock = clock
-        bus_cfg = arm.scenario.bus
         self.wire_time = bus_cfg.wire_time if wire_time is None else wire_time
         self.ns_per_bit = 1e9 / bus_cfg.bitrate
         data_bps = bus_cfg.data_bitrate if bus_cfg.fd else None

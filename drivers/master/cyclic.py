@@ -461,15 +461,22 @@ class CyclicExchange:
 
     def collect(self) -> ArmState:
         """Collect this cycle's TPDOs: until all arrived, or the receive deadline
-        (real-time) / watchdog (lock-step) passes; then the cycle's error control (the
-        node monitor's step: EMCY faults, heartbeats)."""
+        (real-time) / watchdog (lock-step) passes; on a lossy lock-step bus (``bus.loss``,
+        ``Link.lossy``), from cycle 1 on, until nothing more is queued, what did not come
+        taken as missing at the receive deadline (the stale rule, as real time); then the
+        cycle's error control (the node monitor's step: EMCY faults, heartbeats)."""
         link = self._link
         need = set(self._awaited)
         if self._has_ft and self._sync_counter % FT_TPDO2_EVERY == 0:
             need.add(self._ft_torque_slot)
         t0 = self._t_sync
         last = t0
-        if link.lockstep or self._cycle == 0:
+        if link.lossy and self._cycle > 0:
+            # lock-step on a lossy bus: the arm answered within the SYNC's send, so its answers
+            # are queued now; what is not there was lost on the wire (taken as real time takes
+            # a TPDO that missed its receive deadline)
+            limit = t0
+        elif link.lockstep or self._cycle == 0:
             # lock-step: the >= 1 s watchdog; real time: the first cycle after bring-up too
             # (the nodes' first SYNC answer), the receive deadline from then on
             limit = t0 + int(self.watchdog_s * 1e9)
@@ -536,14 +543,17 @@ class CyclicExchange:
         missing = (tuple(link.joint_ids[i] for i in sorted(need) if i < n) + ((link.ft_id,) if ft_missing else ())
                    + ((link.hub_id,) if hub_missing else ()))
         self._stats.deadline_misses += 1
-        if link.lockstep or self._cycle == 0:
+        if (link.lockstep and not link.lossy) or self._cycle == 0:
             what = "lock-step watchdog" if link.lockstep else "start-up watchdog of the first cycle"
             raise NodeTimeout(
                 f"cycle {self._cycle}: no TPDO from node{'s' if len(missing) > 1 else ''} "
                 f"{', '.join(map(str, missing))} within the {self.watchdog_s:g} s {what}{link.hub_note(missing)}"
                 f"{self._behind_hub_note(missing)}{link.bus_off_note(missing)}",
                 link.lose(missing))
-        now = link.clock()
+        if link.lossy:  # lock-step: a cycle lasts its period, the wait ended at the receive deadline
+            waited, step = self.rx_deadline_ns, link.period_ns
+        else:
+            waited, step = link.clock() - self._t_sync, min(self._t_sync - self._t_sync_prev, link.period_ns)
         over = []
         hub_i = len(self._stale) - 1 if link.hub_id is not None else -1  # node_ids: joints, F/T, hub
         for i in range(len(self._stale)):
@@ -553,10 +563,10 @@ class CyclicExchange:
             if self._stale[i] == 0:
                 self._missing_ns[i] = 0
             else:
-                self._missing_ns[i] += min(self._t_sync - self._t_sync_prev, link.period_ns)
+                self._missing_ns[i] += step
             self._stale[i] += 1
             self._stats.stale_uses += 1
-            if self._missing_ns[i] + now - self._t_sync > self.max_stale_ns:
+            if self._missing_ns[i] + waited > self.max_stale_ns:
                 over.append(i)
         if over:
             i = over[0]
@@ -564,7 +574,7 @@ class CyclicExchange:
             raise NodeTimeout(
                 f"cycle {self._cycle}: node{'s' if len(nodes) > 1 else ''} {', '.join(map(str, nodes))} missed "
                 f"{'their' if len(nodes) > 1 else 'its'} TPDO for {self._stale[i]} consecutive cycles, "
-                f"missing for {(self._missing_ns[i] + now - self._t_sync) / 1e6:.1f} ms of cycles since the first "
+                f"missing for {(self._missing_ns[i] + waited) / 1e6:.1f} ms of cycles since the first "
                 f"unanswered SYNC (stale-TPDO time "
                 f"{self.max_stale_ns / 1e6:g} ms; receive deadline {self.rx_deadline_ns / 1e6:.2f} ms after SYNC)"
                 f"{link.hub_note(nodes)}{self._behind_hub_note(nodes)}{link.bus_off_note(nodes)}", link.lose(nodes))

@@ -13,7 +13,7 @@ from typing import Callable, Sequence
 
 import can
 
-from drivers.bus import echoes_own_frames, fast_recv, message_of, send_frame
+from drivers.bus import drops_frames_in_lockstep, echoes_own_frames, fast_recv, message_of, send_frame
 from drivers.errors import DriverError
 from drivers.master.state import DriverStats
 from drivers.protocol.codec import Frame
@@ -26,7 +26,7 @@ class Link:
     __slots__ = ("bus", "fd", "clock", "recv", "echoes", "stats", "frame_tap", "joint_ids", "ft_id", "hub_id",
                  "node_ids", "period_ns", "lockstep", "heartbeat_ms", "heartbeat_consumer_ms", "packed_rpdo",
                  "packed_cob_ids", "fd_rpdo_cob_id", "own", "last_seen_ns", "lost", "send_failed", "last_send_error",
-                 "bus_off", "bus_off_nodes")
+                 "bus_off", "bus_off_nodes", "lossy")
 
     def __init__(self, bus: can.BusABC, joint_ids: Sequence[int], ft_id: int | None, hub_id: int | None, *,
                  fd: bool, lockstep: bool, period_ns: int, heartbeat_ms: int, heartbeat_consumer_ms: int | None,
@@ -61,6 +61,10 @@ class Link:
             raise DriverError(f"node ids must be unique, got {self.node_ids}")
         self.period_ns = int(period_ns)
         self.lockstep = lockstep
+        self.lossy = lockstep and drops_frames_in_lockstep(bus)
+        """lock-step on a bus that loses cyclic frames by design (``bus.loss``): a cycle's wait
+        ends when nothing more is queued, and what did not come is missing as at the real-time
+        receive deadline (the stale rule), not a lock-step watchdog fault"""
         self.heartbeat_ms = heartbeat_ms
         """the nodes' heartbeat producer time (0x1017) and the master's own"""
         self.heartbeat_consumer_ms = int(heartbeat_consumer_ms if heartbeat_consumer_ms is not None
