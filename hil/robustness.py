@@ -39,7 +39,7 @@ from pathlib import Path
 
 from hil.sweep import SWEEP_DIR, load_sweep, sweep
 
-STUDIES = ("model", "friction", "delay", "gains", "rate", "dob", "lwa3-delay", "lwa3-noise")
+STUDIES = ("model", "friction", "delay", "gains", "rate", "dob", "lwa3-delay", "lwa3-noise", "lwa3-bus")
 """The study's sweeps, in the order of the document (robustness-<name>.yaml)."""
 HOLD_TOL = 0.10
 """|K error|, |D error| and |slope ratio - 1| within which a point holds on an axis
@@ -85,6 +85,8 @@ def _mean(xs):
 
 
 def _value_text(v) -> str:
+    if isinstance(v, dict):  # a section swept whole (e.g. bus.loss: {tpdo, rpdo})
+        return ", ".join(f"{k} {_value_text(x)}" for k, x in v.items())
     if isinstance(v, list):
         return "[" + ", ".join(f"{x:g}" if isinstance(x, (int, float)) else str(x) for x in v) + "]" \
             if len(set(map(str, v))) > 1 else f"{v[0]:g} (each joint)"

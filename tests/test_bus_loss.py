@@ -243,6 +243,33 @@ def test_without_loss_the_lock_step_master_keeps_its_watchdog():
         bus.shutdown()
 
 
+def test_the_lwa3_bus_sweep_takes_bus_loss_whole_per_point_and_its_rows_read_back(tmp_path):
+    """robustness-lwa3-bus.yaml sweeps bus.loss as a mapping ({tpdo, rpdo}): every point's
+    scenario has those rates, the committed rows file keeps the mapping as JSON and reads
+    it back to the same points (hil.robustness), and the document names it in words."""
+    from hil.robustness import _point_key, _value_text, read_rows, rows_text
+    from hil.sweep import SWEEP_DIR, load_sweep
+    sw = load_sweep(SWEEP_DIR / "robustness-lwa3-bus.yaml")
+    assert sw.keys[0] == "bus.loss" and len(sw.points) <= 32
+    levels = []
+    for p in sw.points:
+        v = p.values["bus.loss"]
+        s = load_scenario(p.scenario, p.overrides)
+        assert (s.bus.loss.tpdo, s.bus.loss.rpdo) == (v["tpdo"], v["rpdo"]) and s.run.rate_hz == 333.0
+        levels.append((v["tpdo"], v["rpdo"]))
+    assert levels[0] == (0.0, 0.0) and len(set(levels)) >= 4
+    rows = [{"index": p.index, "seed": p.seed, "compensation": p.compensation, **p.values, "status": "ok",
+             "reason": "done", "stuck": "", "nric_resyncs": 0} for p in sw.points]
+    prov = {"commit": "a" * 40, "sweep": "s", "sweep_sha256": "0", "scenario": "c", "scenario_sha256": "0"}
+    f = tmp_path / "robustness-lwa3-bus.csv"
+    f.write_text(rows_text(sw, rows, prov))
+    back, _ = read_rows(f, sw)
+    assert [r["bus.loss"] for r in back] == [p.values["bus.loss"] for p in sw.points]
+    assert ({_point_key(r, r["seed"], r["compensation"], sw.keys) for r in back}
+            == {_point_key(p.values, p.seed, p.compensation, sw.keys) for p in sw.points})
+    assert _value_text({"tpdo": 0.1, "rpdo": 0.05}) == "tpdo 0.1, rpdo 0.05"
+
+
 class _Events:
     """A recorder that keeps the events and metadata only."""
     failed = False

@@ -4,6 +4,7 @@ compensations that exist: checked here so that they do not rot before ``hil swee
 them (which validates every point like ``--set``)."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -33,6 +34,10 @@ def test_sweep_keys_exist_in_the_scenario(path):
         for v in values:
             if isinstance(obj, tuple):
                 assert isinstance(v, list) and len(v) == len(obj), f"{path.name}: {key}={v}: expected {len(obj)} values"
+            elif dataclasses.is_dataclass(obj):  # a section swept whole (bus.loss): a mapping of its own numbers
+                assert isinstance(v, dict) and v and all(
+                    hasattr(obj, k) and isinstance(x, (int, float)) and not isinstance(x, bool) for k, x in v.items()), \
+                    f"{path.name}: {key}={v!r}: expected a mapping of {type(obj).__name__}'s keys to numbers"
             else:
                 assert isinstance(v, (int, float)) and not isinstance(v, bool), f"{path.name}: {key}={v!r}"
     assert len(doc["seeds"]) >= 3
