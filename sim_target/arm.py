@@ -105,7 +105,13 @@ class SimArm:
         self.world = World(scenario.world, self.plant.ee_position(), scenario.run.tare_s, seed=scenario.run.seed)
         self.rng = np.random.default_rng(scenario.run.seed)
         self.f_ext = np.zeros(3)
-        """external force applied in the last interval, world frame [N] (/sim/truth)"""
+        """external force applied over the last interval, world frame [N] (/sim/truth's f_ext):
+        the held profiles' plus a wall's mean over the interval's substeps (it acts at every
+        substep: sim_target.world)"""
+        self.f_sample = self.f_ext
+        """the external force the F/T sensor reads at this sample, world frame [N]: the held
+        profiles' (as applied over the last interval) plus a wall's at the plant's state now;
+        without a wall ``f_ext`` itself"""
         self.ft = FtNode(r.ft_node_id, self.wrench_io, realtime=not lockstep, fd=self.fd, compiled=self.compiled)
         hub_id = scenario.bus.hub_node_id
         self.hub = (HubNode(hub_id, self.joints, device_name=f"{r.model} CAN FD arm hub", realtime=not lockstep,
@@ -283,11 +289,23 @@ class SimArm:
     def advance(self, duration_ns: int, commands: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Integrate the plant for ``duration_ns`` with the drives' current commands (or
         ``commands``, from :meth:`commands`); the external force is evaluated at the start
-        of the interval and held over it."""
+        of the interval and held over it, but a wall's, which the plant evaluates at every
+        substep from that substep's state (``World.wall_force``: a stiff spring held over a
+        period would feed energy into the contact)."""
         tau, brake = self.commands() if commands is None else commands
         p, _, J = self.plant.ee_kinematics()  # at the state the last period ended in
-        self.f_ext = self.world.force(self.sim_time_ns * 1e-9, p, J @ self.plant.dq)
-        self.plant.step(tau, brake, duration_ns * 1e-9, self.f_ext if self.f_ext.any() else None)
+        t = self.sim_time_ns * 1e-9
+        if self.world.has_walls:  # the walls at every substep, from its own state (sim_target.world)
+            held = self.world.held_force(t, p, J @ self.plant.dq)
+            wall_mean = self.plant.step(tau, brake, duration_ns * 1e-9, held,
+                                        contact=lambda pp, vv: self.world.wall_force(t, pp, vv))
+            self.f_ext = held + wall_mean  # the truth: what acted over the interval
+            p, _, J = self.plant.ee_kinematics()
+            # what the sensor reads at this sample: the walls at the state the interval ended in
+            self.f_sample = held + self.world.wall_force(t, p, J @ self.plant.dq)
+        else:
+            self.f_ext = self.f_sample = self.world.force(t, p, J @ self.plant.dq)
+            self.plant.step(tau, brake, duration_ns * 1e-9, self.f_ext if self.f_ext.any() else None)
         self.sim_time_ns += duration_ns
         self._publish()
 
@@ -296,7 +314,7 @@ class SimArm:
         effector) frame, plus the scenario's offset and Gaussian noise."""
         sc = self.scenario.world.sensor
         R = self.plant.ee_kinematics()[1]
-        f = R.T @ self.f_ext + np.asarray(sc.offset_n) + (self.rng.normal(0.0, sc.noise_n, 3) if sc.noise_n else 0.0)
+        f = R.T @ self.f_sample + np.asarray(sc.offset_n) + (self.rng.normal(0.0, sc.noise_n, 3) if sc.noise_n else 0.0)
         t = self.rng.normal(0.0, sc.noise_nm, 3) if sc.noise_nm else np.zeros(3)
         self.wrench_io.force = tuple(float(x) for x in f)
         self.wrench_io.torque = tuple(float(x) for x in t)

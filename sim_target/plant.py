@@ -93,9 +93,15 @@ class ArmPlant:
             self.drive.warm(n)
 
     def step(self, tau: np.ndarray, brake_closed: np.ndarray, duration_s: float,
-             f_ext_world: np.ndarray | None = None) -> None:
+             f_ext_world: np.ndarray | None = None, contact=None) -> np.ndarray | None:
         """Integrate ``duration_s`` with joint torques ``tau`` [N m] and an optional force
-        [N] at the end effector (world frame), applied as J^T f."""
+        [N] at the end effector (world frame), applied as J^T f. ``contact(p, v)``: a force
+        [N] (world frame) of the end effector's position [m] and velocity [m/s], evaluated
+        at every substep from the substep's own state and added to ``f_ext_world`` (a wall).
+
+        Returns, with ``contact``, its mean over the substeps integrated [N] (the impulse it
+        gave over the call / their time; at the current state if the call integrated no
+        substep, a duration below the one carried), else None."""
         # whole substeps of exactly substep_s; the remainder is carried to the next call, so
         # the stepping model (which depends on h) is built once, and any duration works
         total = duration_s + self._debt_s
@@ -124,18 +130,25 @@ class ArmPlant:
             if h != drive._h:
                 drive._prepare(h)
             P, cur, z, fr = drive.P, drive.i, drive.z, drive.has_friction
-        with_f = f_ext_world is not None
+        with_f = f_ext_world is not None or contact is not None
         if with_f:
-            f = np.asarray(f_ext_world, dtype=float)
+            f = np.zeros(3) if f_ext_world is None else np.asarray(f_ext_world, dtype=float)
+            f_held = f
             applied = np.empty(self.nq)
+        contact_sum = np.zeros(3)
         for _ in range(n):
             if drive is not None:
                 drive_substep(P, cur, z, tau, dq, h, fr, tau_total, meas)  # c dq (if any) in tau_total, explicit share
                 joint_tau = tau_total
             else:
                 joint_tau = meas = tau
-            if with_f:  # J(q)^T f at every substep, the force held over the call
-                _add_jt_f(applied, joint_tau, jacobian(kin_model, kin_data, q, ee, LWA), f)
+            if with_f:  # J(q)^T f at every substep, the force held over the call (a contact's: the substep's)
+                Jee = jacobian(kin_model, kin_data, q, ee, LWA)
+                if contact is not None:  # the jacobian's pass placed the frame: p, v of this substep
+                    fc = contact(kin_data.oMf[ee].translation, Jee[:3] @ dq)
+                    contact_sum += fc
+                    f = f_held + fc
+                _add_jt_f(applied, joint_tau, Jee, f)
                 ddq = aba(model, data, q, dq, applied)
             else:
                 ddq = aba(model, data, q, dq, joint_tau)
@@ -145,6 +158,12 @@ class ArmPlant:
         self.time_s += duration_s
         if drive is not None:
             self.torque_limited = drive.limited(tau, self.dq)
+        if contact is None:
+            return None
+        if n == 0:
+            p, _, J = self.ee_kinematics()
+            return np.asarray(contact(p, J @ self.dq), dtype=float)
+        return contact_sum / n
 
     def ee_kinematics(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(position [3], orientation [3x3], world-aligned linear Jacobian [3 x n]) of the end

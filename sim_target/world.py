@@ -7,7 +7,16 @@ Profiles, each along one base axis, summed:
   x_hand = x_0 + sum A_j sin(2 pi f_j t + phi_j) [m] (the paper's Fig. 5);
 - ``constant``: a push of A [N] (ramped in over ``ramp_s``);
 - ``wall``: a unilateral spring-damper at x_0 + position along the axis: pushes back with
-  k * penetration + d * penetration rate when the end effector goes beyond it.
+  k * penetration + d * penetration rate when the end effector goes beyond it. Unlike the
+  others it is evaluated at every plant substep (``wall_force``, from the substep's own
+  end-effector position and velocity), not held over the control period: a stiff wall's
+  force held for a 3 ms period would feed energy into the contact (a zero-order hold of a
+  spring of stiffness k_w lags it by half a period, a negative damping of about k_w T / 2:
+  150 N s/m for 1e5 N/m at 333 Hz, half the LWA3's desired D), an instability of the
+  simulation, not of the controller under test. The F/T sensor reads a wall's force at
+  the sample (the state the interval ended in), /sim/truth its mean over the interval's
+  substeps (``SimArm.f_sample``, ``SimArm.f_ext``); a wall's ramp is taken at the
+  interval's start.
 
 Phases: each component's ``phase`` (default 0), plus ``world.phase_spread`` times a draw
 uniform in [0, 2 pi) from the run's seed (PHASE_STREAM: its own stream, so the sensor
@@ -56,10 +65,28 @@ class World:
             return 1.0
         return 0.5 * (1 - math.cos(math.pi * (t - start) / ramp))
 
+    @property
+    def has_walls(self) -> bool:
+        return any(pr.kind == "wall" for pr in self.profiles)
+
     def force(self, t: float, p: np.ndarray, pdot: np.ndarray) -> np.ndarray:
-        """External force on the end effector at time t [s], position p, velocity pdot."""
+        """External force on the end effector at time t [s], position p, velocity pdot:
+        every profile, walls included."""
+        return self.held_force(t, p, pdot) + self.wall_force(t, p, pdot)
+
+    def held_force(self, t: float, p: np.ndarray, pdot: np.ndarray) -> np.ndarray:
+        """The profiles but the walls (the part held over a control period)."""
+        return self._force(t, p, pdot, walls=False)
+
+    def wall_force(self, t: float, p: np.ndarray, pdot: np.ndarray) -> np.ndarray:
+        """The walls' force alone (the part evaluated at every plant substep)."""
+        return self._force(t, p, pdot, walls=True)
+
+    def _force(self, t: float, p: np.ndarray, pdot: np.ndarray, walls: bool) -> np.ndarray:
         f = np.zeros(3)
         for pr, phase in zip(self.profiles, self.phases):
+            if (pr.kind == "wall") != walls:
+                continue
             start = max(pr.start_s, self.tare_s)
             w = self._ramp(t, start, pr.ramp_s)
             if w == 0.0:

@@ -59,7 +59,7 @@ class TwinArmBus(can.BusABC):
         if cob == COB_SYNC:
             np.testing.assert_array_equal(comp.commands()[0], ref.commands()[0])
             comp.finish_cycle()
-            ref.advance_pending, ref.f_ext = False, comp.f_ext
+            ref.advance_pending, ref.f_ext, ref.f_sample = False, comp.f_ext, comp.f_sample
             ref.sim_time_ns = comp.sim_time_ns
             ref._publish()
             self._queue(self._same(comp.tick(self.now), ref.tick(self.now)))

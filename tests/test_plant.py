@@ -207,10 +207,10 @@ def test_ft_sensor_reports_world_force_in_the_ee_frame_with_offset():
     s = load_scenario("lwa3-sinusoid")
     s = dataclasses.replace(s, world=dataclasses.replace(s.world, sensor=dataclasses.replace(s.world.sensor, noise_n=0.0)))
     arm = SimArm(s)
-    arm.f_ext = np.array([1.0, 2.0, 3.0])
+    arm.f_sample = np.array([1.0, 2.0, 3.0])  # what the sensor reads at the sample (sim_target.arm)
     arm._publish()
     R = arm.plant.ee_rotation()
-    np.testing.assert_allclose(arm.wrench_io.force, R.T @ arm.f_ext + np.array(s.world.sensor.offset_n), atol=1e-12)
+    np.testing.assert_allclose(arm.wrench_io.force, R.T @ arm.f_sample + np.array(s.world.sensor.offset_n), atol=1e-12)
 
 
 def test_external_force_moves_the_ideal_arm_as_J_T_f():

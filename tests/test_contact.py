@@ -1,0 +1,139 @@
+"""The world's wall (sim_target/world.py ``wall``) evaluated at every plant substep: a stiff
+wall at a 333 Hz control period settles where the force held over the period (the
+zero-order hold it replaced) pumps energy into the contact; at rest the wall pushes back
+with k * penetration = the known push; the sensor and /sim/truth read it."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from scenario import load_scenario
+from scenario.schema import ForceProfile
+from sim_target.arm import SimArm
+
+K_WALL = 1e5
+"""wall stiffness [N/m]: the stiff end of the contact study"""
+PUSH_N = 10.0
+"""the constant push along +x into the wall [N]"""
+WALL_AT = 0.002
+"""the wall's surface from the start position along +x [m]"""
+JOINT_DAMPING = 0.5
+"""the torque -c dq the test commands (held over each control period), c [N m s/rad]"""
+
+
+def wall_arm(wall_damping: float = 50.0, rate_hz: float = 333.0) -> SimArm:
+    """planar-ideal (no gravity, no friction) pushed along +x into a wall, no sensor noise
+    or offset, nothing else acting."""
+    s = load_scenario("planar-ideal")
+    forces = (ForceProfile(kind="constant", axis="x", amplitude=(PUSH_N,), ramp_s=0.2),
+              ForceProfile(kind="wall", axis="x", stiffness=K_WALL, damping=wall_damping, position=WALL_AT, ramp_s=0.0))
+    world = dataclasses.replace(s.world, forces=forces,
+                                sensor=dataclasses.replace(s.world.sensor, noise_n=0.0, noise_nm=0.0,
+                                                           offset_n=(0.0, 0.0, 0.0)))
+    s = dataclasses.replace(s, world=world, run=dataclasses.replace(s.run, rate_hz=rate_hz, tare_s=0.0))
+    return SimArm(s)
+
+
+def contact_energy(arm: SimArm) -> float:
+    """Kinetic + the wall's spring - the push's work [J] (no gravity: planar-ideal)."""
+    p = arm.plant
+    M = pin.crba(p.model, p.data, p.q)
+    M = np.triu(M) + np.triu(M, 1).T
+    x = p.ee_position()[0] - arm.world.p0[0]
+    pen = max(0.0, x - WALL_AT)
+    return 0.5 * p.dq @ M @ p.dq + 0.5 * K_WALL * pen ** 2 - PUSH_N * x
+
+
+def run(arm: SimArm, seconds: float, held_wall: bool = False) -> list[float]:
+    """Step the arm ``seconds`` with tau = -c dq per control period; the energy after each.
+    ``held_wall``: the wall's force evaluated at the period's start and held over it (the
+    zero-order hold the per-substep wall replaced), for the comparison."""
+    out = []
+    closed = np.zeros(arm.plant.nq, dtype=bool)
+    for _ in range(int(seconds / (arm.period_ns * 1e-9))):
+        tau = -JOINT_DAMPING * arm.plant.dq
+        if held_wall:
+            p, _, J = arm.plant.ee_kinematics()
+            f = arm.world.force(arm.sim_time_ns * 1e-9, p, J @ arm.plant.dq)
+            arm.plant.step(tau, closed, arm.period_ns * 1e-9, f)
+            arm.sim_time_ns += arm.period_ns
+        else:
+            arm.advance(arm.period_ns, (tau, closed))
+        out.append(contact_energy(arm))
+    return out
+
+
+def test_a_stiff_wall_at_333_hz_settles_where_the_held_wall_pumps_energy_into_the_contact():
+    # wall damping 50 N s/m: below the hold's negative damping k T / 2 = 150 N s/m
+    e = np.array(run(wall_arm(wall_damping=50.0), 4.0))
+    arm = wall_arm(wall_damping=50.0)
+    held = np.array(run(arm, 4.0, held_wall=True))
+    # per substep: the contact's energy (kinetic + spring - push work) starts at 0 and only
+    # falls (the push ramps in with x >= 0, the damping dissipates), down to the static
+    # minimum -F d - F^2 / (2 k) of the arm resting in the wall
+    assert e.max() <= 1e-9
+    assert e[-1] == pytest.approx(-PUSH_N * WALL_AT - PUSH_N ** 2 / (2 * K_WALL), rel=1e-3)
+    # held over the period: the hold creates energy (the artefact the per-substep wall removes)
+    assert held.max() > 0.1 and held[-1] > e[-1] + 0.01
+
+
+def test_at_rest_the_wall_pushes_back_with_k_times_the_penetration_equal_to_the_push():
+    arm = wall_arm()
+    run(arm, 6.0)
+    p = arm.plant
+    assert np.abs(p.dq).max() < 1e-5  # at rest
+    pen = p.ee_position()[0] - (arm.world.p0[0] + WALL_AT)
+    # static equilibrium: the wall's k pen balances the push (no gravity, no friction; the
+    # arm's only other force is -c dq = 0 at rest; J^T f = 0 needs f = 0 in the plane)
+    assert pen == pytest.approx(PUSH_N / K_WALL, rel=1e-3)
+    assert arm.f_sample[0] == pytest.approx(0.0, abs=1e-3 * PUSH_N)  # push + wall = 0 at the sample
+    assert arm.world.wall_force(arm.sim_time_ns * 1e-9, p.ee_position(), np.zeros(3))[0] == \
+        pytest.approx(-K_WALL * pen, rel=1e-12)
+    # the truth (the interval's mean) and the sensor (the sample) agree at rest, the sensor
+    # in its own frame
+    np.testing.assert_allclose(arm.f_ext, arm.f_sample, atol=1e-3)
+    np.testing.assert_allclose(arm.wrench_io.force, p.ee_rotation().T @ arm.f_sample, atol=1e-12)
+
+
+def test_in_motion_the_sensor_reads_the_wall_at_the_sample_and_the_truth_its_mean_over_the_interval():
+    arm = wall_arm(wall_damping=0.0)
+    closed, zero = np.zeros(arm.plant.nq, dtype=bool), np.zeros(arm.plant.nq)
+    twin = wall_arm(wall_damping=0.0).plant  # replays one interval, collecting the substeps' wall forces
+    checked = 0
+    for _ in range(int(1.0 / (arm.period_ns * 1e-9))):
+        t = arm.sim_time_ns * 1e-9
+        p, _, J = arm.plant.ee_kinematics()
+        held = arm.world.held_force(t, p, J @ arm.plant.dq)
+        twin.q, twin.dq, twin._debt_s = arm.plant.q.copy(), arm.plant.dq.copy(), arm.plant._debt_s
+        arm.advance(arm.period_ns, (zero, closed))
+        p, _, J = arm.plant.ee_kinematics()
+        np.testing.assert_allclose(arm.f_sample, held + arm.world.wall_force(t, p, J @ arm.plant.dq), atol=1e-12)
+        if arm.f_sample[0] == held[0] or checked:
+            continue  # not yet in the wall (or checked at the first interval in it)
+        sub = []
+
+        def wall(pp, vv):
+            f = arm.world.wall_force(t, pp, vv)
+            sub.append(f.copy())
+            return f
+        mean = twin.step(zero, closed, arm.period_ns * 1e-9, held, contact=wall)
+        np.testing.assert_array_equal(twin.q, arm.plant.q)  # the same interval
+        assert len(sub) >= 30  # 3 ms at 0.1 ms substeps
+        np.testing.assert_allclose(mean, np.mean(sub, axis=0), rtol=1e-12)
+        np.testing.assert_allclose(arm.f_ext, held + mean, atol=1e-12)  # the truth: the interval's mean
+        # ... which is not the sample's value while the wall's force changes
+        assert abs(arm.f_ext[0] - arm.f_sample[0]) > 1e-3
+        checked += 1
+    assert checked, "the push never brought the arm to the wall"
+
+
+def test_without_a_wall_the_sensor_reads_the_held_force_as_before():
+    s = load_scenario("planar-ideal")
+    arm = SimArm(s)
+    closed = np.zeros(arm.plant.nq, dtype=bool)
+    for _ in range(700):
+        arm.advance(arm.period_ns, (np.zeros(arm.plant.nq), closed))
+    assert not arm.world.has_walls and arm.f_sample is arm.f_ext and np.abs(arm.f_ext).max() > 0
