@@ -16,6 +16,9 @@ the excitation's lines (the scenario's ``world`` section, as the sim logged it i
 ``sim_config`` metadata) with the coherence and 95% intervals, and its verdict
 (:mod:`hil.frequency`): an axis that is "not an impedance" there has no stiffness, whatever
 least squares reads (``hil inspect`` then shows no k for it).
+
+``contact`` (a scenario with a ``wall``: :func:`contact_figures`): per wall axis, the
+contact force against what the desired impedance predicts at rest, and its stability.
 """
 from __future__ import annotations
 
@@ -254,7 +257,118 @@ def analyze(log: Log, smooth_s: float = SMOOTH_S) -> dict:
     if anomalies:
         out["tpdo_anomalies"] = anomalies
     out["impedance"] = _fidelity(log, info, dt, smooth_s)
+    contact = contact_figures(log, info, dt)
+    if contact is not None:
+        out["contact"] = contact
     return out
+
+
+CONTACT_EPS_N = 1e-6
+"""A wall force above this [N] is contact (below: rounding of the push subtracted)."""
+CONTACT_SETTLE_S = 1.0
+"""The contact force's mean and RMS are taken from this long after the first contact (or
+after the push is fully ramped in, whichever is later) to the end [s]."""
+
+
+def _profiles(flat: dict[str, str]) -> list[dict]:
+    """The ``world.forces`` of a log's ``sim_config`` metadata: kind, axis and the numbers."""
+    import ast
+    out, i = [], 0
+    while f"world.forces[{i}].kind" in flat:
+        g = lambda k: flat.get(f"world.forces[{i}].{k}")  # noqa: E731
+        out.append({"kind": g("kind"), "axis": g("axis"), "amplitude": [float(x) for x in ast.literal_eval(g("amplitude"))],
+                    **{k: float(g(k)) for k in ("start_s", "ramp_s", "stiffness", "damping", "position")}})
+        i += 1
+    return out
+
+
+def predicted_contact_force(k_wall: float, push_n: float, k_desired: float, distance_m: float) -> float:
+    """The wall's force at rest [N] that the desired impedance predicts: a push ``push_n``
+    [N] toward a wall ``distance_m`` [m] from p_D, the desired stiffness K in series with
+    the wall's k_w: x = (F + k_w d) / (K + k_w), f = k_w (x - d) = k_w (F - K d) / (K + k_w);
+    0 when the push does not reach it (F <= K d)."""
+    return k_wall * (push_n - k_desired * distance_m) / (k_desired + k_wall) if push_n > k_desired * distance_m else 0.0
+
+
+def contact_figures(log: Log, info: RunInfo, dt: float | None) -> dict | None:
+    """Per wall axis of the scenario (the log's ``sim_config``): the contact force f_c [N]
+    = the wall's force, positive pushing back, per control period (/sim/truth's f_ext on
+    the axis, the period's mean, minus the axis' ``constant`` pushes, their ramps at c T),
+    and the figures ``hil robustness`` judges: ``predicted_n`` (:func:`predicted_contact_force`
+    with the pushes toward the wall, the desired K of the axis and the wall's distance from
+    p_D), ``mean_n`` and ``rms_n`` (about the mean) over the settled window
+    (CONTACT_SETTLE_S), ``error`` = mean / predicted - 1, ``peak_n`` (after the first
+    contact), ``losses`` (contact lost after the first contact: periods of f_c > CONTACT_EPS_N
+    followed by one without). None without a wall; a ``note`` when not measurable."""
+    flat = log.metadata.get("sim_config")
+    if not flat or not dt:
+        return None
+    try:
+        prof = _profiles(flat)
+    except (ValueError, SyntaxError, TypeError) as exc:
+        return {"note": f"the log's sim_config world.forces cannot be read: {exc}"}
+    walls = [p for p in prof if p["kind"] == "wall"]
+    if not walls:
+        return None
+    truth = log.messages.get(lf.SIM_TRUTH.name)
+    if not truth:
+        return {"note": "no /sim/truth in the log: the contact force is the truth's"}
+    pose = log.messages.get(lf.EE_POSE.name, [])
+    if not pose:
+        return {"note": "no /ee/pose in the log"}
+    _, E, _, _ = pose_series(log)
+    P, Pd = lf.task_values([m for _, m in pose[:1]], [m for _, m in log.messages.get(lf.EE_TASK.name, [])[:1]])[:2]
+    x0, pd = np.asarray(P[0], float), np.asarray(Pd[0], float)
+    K = info.need("stiffness")
+    cyc = np.array([m["cycle"] for _, m in truth])
+    F = np.array([m["f_ext"] for _, m in truth], dtype=float)
+    t = cyc * dt
+    tare = info.tare_s or 0.0
+    out = {}
+    for a in dict.fromkeys(w["axis"] for w in walls):
+        ia = AXES.index(a)
+        mine = [p for p in prof if p["axis"] == a]
+        wall = [p for p in mine if p["kind"] == "wall"]
+        if len(wall) > 1 or any(p["kind"] in ("sines", "operator") for p in mine):
+            out[a] = {"note": f"{a}: the wall's force cannot be told from the other forces on the axis (one wall "
+                              "and constant pushes only)"}
+            continue
+        w = wall[0]
+        direction = 1.0 if w["position"] >= 0 else -1.0
+        push = np.zeros(len(t))
+        done_s = tare
+        for p in mine:
+            if p["kind"] != "constant":
+                continue
+            start = max(p["start_s"], tare)
+            ramp = np.clip((t - start) / p["ramp_s"], 0.0, 1.0) if p["ramp_s"] > 0 else (t >= start).astype(float)
+            push += np.where(t < start, 0.0, 0.5 * (1 - np.cos(np.pi * ramp))) * p["amplitude"][0]
+            done_s = max(done_s, start + p["ramp_s"])
+        fc = -direction * (F[:, ia] - push)  # the wall's force, positive pushing back
+        push_in = direction * sum(p["amplitude"][0] for p in mine if p["kind"] == "constant")
+        dist = direction * (x0[ia] + w["position"] - pd[ia])
+        pred = predicted_contact_force(w["stiffness"], push_in, K[ia], dist)
+        on = fc > CONTACT_EPS_N
+        ax = {"k_wall": w["stiffness"], "predicted_n": round(pred, 4), "push_n": push_in, "distance_m": round(dist, 6)}
+        if not on.any():
+            ax.update(first_contact_s=None, mean_n=None, rms_n=None, peak_n=None, error=None, losses=None)
+            out[a] = ax
+            continue
+        first = int(np.argmax(on))
+        start = max(t[first] + CONTACT_SETTLE_S, done_s + CONTACT_SETTLE_S)
+        win = fc[t >= start]
+        ax["first_contact_s"] = round(float(t[first]), 4)
+        ax["losses"] = int(np.sum(on[first:-1] & ~on[first + 1:]))
+        ax["peak_n"] = round(float(fc[first:].max()), 4)
+        if len(win) < 2:
+            ax.update(mean_n=None, rms_n=None, error=None, note="too short: no settled window after the first contact")
+        else:
+            m = float(win.mean())
+            ax.update(mean_n=round(m, 4), rms_n=round(float(win.std()), 4),
+                      error=round(m / pred - 1, 4) if pred > 0 else None,
+                      window_s=[round(float(start), 3), round(float(t[-1]), 3)])
+        out[a] = ax
+    return {"axes": out}
 
 
 def bus_load_from_log(log: Log) -> dict | None:

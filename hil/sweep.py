@@ -20,7 +20,8 @@ in-process virtual bus in lock-step, its scenario validated exactly like ``--set
 key or value refuses the whole sweep, exit 2, before anything runs). Its row: the point's
 values, the identified k, d, m per task axis with their errors against the desired, the
 RMS against the ideal impedance, the stiffer-than-ideal ratio, the Z(jw) verdict and its
-lowest coherence (hil.frequency), stuck axes, status, exit
+lowest coherence (hil.frequency), per wall axis the contact figures (CONTACT_FIELDS,
+hil.analysis.contact_figures), stuck axes, status, exit
 code and reason, wall time. A point is identified by a hash of its resolved scenario and
 compensation, so a rerun into the same ``--out`` skips the points already done (status
 ``ok`` or ``fault``: a finished run; ``lost``, ``error`` and ``interrupted`` run again).
@@ -94,6 +95,8 @@ class Sweep:
     """the swept keys, grid first then random, as in the file"""
     points: tuple[Point, ...]
     axes: tuple[str, ...]
+    contact_axes: tuple[str, ...] = ()
+    """the axes with a ``wall`` in any point's scenario: rows get CONTACT_FIELDS for them"""
 
 
 def sweep_path(name_or_path: str) -> Path:
@@ -227,6 +230,7 @@ def load_sweep(name_or_path: str | Path) -> Sweep:
     keys = tuple([k for k, _ in grid] + random_keys)
     points: list[Point] = []
     seen: dict[str, int] = {}
+    walls: set[str] = set()
     combos = itertools.product(*[vals for _, vals in grid]) if grid else [()]
     for combo, draw, seed, comp in itertools.product(list(combos), draws, seeds, comps):
         ovs = tuple(fixed) + tuple(combo) + tuple(draw) + (Override("run.seed", seed, f"{file}: seeds {seed}"),)
@@ -238,10 +242,11 @@ def load_sweep(name_or_path: str | Path) -> Sweep:
             raise ConfigError(f"points {seen[h]} and {idx} are the same run ({', '.join(o.origin for o in ovs)}); "
                               "expected every point to differ", file)
         seen[h] = idx
+        walls |= {fp.axis for fp in s.world.forces if fp.kind == "wall"}
         points.append(Point(idx, h, scen, ovs, {o.key: o.value for o in tuple(combo) + tuple(draw)}, seed, comp,
                             tuple("xyz"[:s.robot.task_dim]), s.run.duration_s))
     axes = max((p.axes for p in points), key=len)
-    return Sweep(path, scen, keys, tuple(points), axes)
+    return Sweep(path, scen, keys, tuple(points), axes, tuple(a for a in "xyz" if a in walls))
 
 
 def _text(v: Any) -> str:
@@ -258,6 +263,11 @@ Z_FIELDS = ("z_verdict", "z_coherence")
 """Row column suffixes of the axis' Z(jw) (hil.frequency.axis_impedance): its verdict
 ("impedance", "not an impedance", "undetermined") and the lowest coherence over its judged
 lines (empty when no line was judged)."""
+CONTACT_FIELDS = (("contact_force_mean_n", "mean_n"), ("contact_force_predicted_n", "predicted_n"),
+                  ("contact_force_error", "error"), ("contact_force_peak_n", "peak_n"),
+                  ("contact_force_rms_n", "rms_n"), ("contact_losses", "losses"))
+"""(row column prefix, field of hil.analysis.contact_figures' axis result), suffixed _<axis>
+for each wall axis of the sweep (``Sweep.contact_axes``)"""
 
 
 def z_columns(frequency: dict | None) -> dict[str, Any]:
@@ -296,6 +306,8 @@ def run_point(task: dict, work_dir: str | Path) -> dict:
                         part[f"{col}_{a}"] = v.get(fld)
                     part.update({f"{col}_{a}": x for col, x in z_columns(v.get("frequency")).items()})
                 part["stuck"] = ";".join(a for a, v in axes.items() if v.get("stuck"))
+                for a, v in ((r.get("contact") or {}).get("axes") or {}).items():
+                    part.update({f"{col}_{a}": v.get(fld) for col, fld in CONTACT_FIELDS})
                 if not axes:  # a finished run that the identification cannot use (e.g. too short): said in the row
                     note = (r.get("impedance") or {}).get("note", "no pose or wrench logged")
                     part["reason"] = f"{o.reason}; no impedance identified: {note}"
@@ -543,6 +555,7 @@ def columns(sw: Sweep) -> list[str]:
             "reason"]
     for a in sw.axes:
         cols += [f"{c}_{a}" for c, _ in AXIS_FIELDS] + [f"{c}_{a}" for c in Z_FIELDS]
+    cols += [f"{c}_{a}" for a in sw.contact_axes for c, _ in CONTACT_FIELDS]
     return cols + ["stuck", "cycles", "nric_resyncs", "wall_s", "log"]
 
 
