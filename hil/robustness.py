@@ -24,6 +24,14 @@ How a point is judged (per value of the swept keys and compensation, over the se
   excitation's lines in the run), the point is **not judged**: it neither holds nor breaks.
   A figure a row does not have (a D error with D = 0 asked) is not judged. The gains study's
   stability edge: stable = no fault and no resync.
+- a contact study (a ``wall`` in its scenario, e.g. lwa3-contact): the wall's axis is judged
+  by its contact, not by Z(jw), K and D (the wall adds its stiffness there): the contact
+  force f_c (the wall's, from /sim/truth, hil.analysis.contact_figures) against what the
+  desired impedance predicts at rest, f_pred = k_w (F - K d) / (K + k_w) (a push F toward a
+  wall d from p_D, K in series with the wall's k_w). The point **holds** on that axis when on
+  every seed the arm made contact, never lost it after the first contact (no bounce), the
+  mean contact force over the settled window is within HOLD_TOL of f_pred and its RMS about
+  that mean (chatter) within HOLD_TOL of f_pred; the other axes are judged as above.
 """
 from __future__ import annotations
 
@@ -39,7 +47,7 @@ from pathlib import Path
 
 from hil.sweep import SWEEP_DIR, load_sweep, sweep
 
-STUDIES = ("model", "friction", "delay", "gains", "rate", "dob", "lwa3-delay", "lwa3-noise")
+STUDIES = ("model", "friction", "delay", "gains", "rate", "dob", "lwa3-delay", "lwa3-noise", "lwa3-contact")
 """The study's sweeps, in the order of the document (robustness-<name>.yaml)."""
 HOLD_TOL = 0.10
 """|K error|, |D error| and |slope ratio - 1| within which a point holds on an axis
@@ -50,6 +58,9 @@ ROWS_DIR = "docs/robustness"
 """Where the committed rows are (relative to the checkout)."""
 ROW_FIELDS = ("k_error", "d_error", "stiffer_slope", "rms_vs_ideal_m", "z_verdict", "z_coherence")
 """The per-axis columns of a committed row (hil.sweep's row columns, suffixed _<axis>)."""
+CONTACT_ROW_FIELDS = ("contact_force_mean_n", "contact_force_predicted_n", "contact_force_error",
+                      "contact_force_rms_n", "contact_losses")
+"""The columns of a committed row per wall axis of a contact study (hil.sweep.CONTACT_FIELDS)."""
 PROVENANCE = ("commit", "sweep", "sweep_sha256", "scenario", "scenario_sha256")
 """The header of a committed rows file, one ``# key: value`` line each."""
 
@@ -104,9 +115,11 @@ def _ratio_text(x: float) -> str:
     return "> 100" if x > 100 else "< -100" if x < -100 else f"{x:.2f}"
 
 
-def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> list[dict]:
+def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...],
+          contact_axes: tuple[str, ...] = ()) -> list[dict]:
     """One entry per (values of the swept keys, compensation), the seeds summarised and
-    judged (the module's rule): ``holds``, ``judged`` (False: not judged) and ``why``."""
+    judged (the module's rule): ``holds``, ``judged`` (False: not judged) and ``why``;
+    ``axes`` judged by their impedance, ``contact_axes`` (a wall's) by their contact."""
     out: dict[tuple, dict] = {}
     for r in sorted(rows, key=lambda r: r["index"]):
         k = (tuple(json.dumps(r.get(key)) for key in keys), r["compensation"])
@@ -117,7 +130,7 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> lis
         g["seeds"] = len(rs)
         g["faults"] = [f"seed {r['seed']}: {r['reason']}" for r in rs if r["status"] != "ok"]
         ok = [r for r in rs if r["status"] == "ok"]
-        g["stuck"] = sorted({a for r in ok for a in (r.get("stuck") or "").split(";") if a})
+        g["stuck"] = sorted({a for r in ok for a in (r.get("stuck") or "").split(";") if a in axes})
         g["resyncs"] = sum(int(r.get("nric_resyncs") or 0) for r in ok)
         g["axes"] = {}
         for a in axes:
@@ -162,6 +175,32 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> lis
             slopes = [x for x in v["slope"] if x is not None]
             if any(not abs(x - 1) <= HOLD_TOL for x in slopes):
                 why.append(f"slope ratio {a} {_ratio_text(_worst(slopes, 1.0))}")
+        g["contact"] = {}
+        for a in contact_axes:
+            c = {f: [r.get(f"{f}_{a}") for r in ok] for f in CONTACT_ROW_FIELDS}
+            g["contact"][a] = c
+            pred = [x for x in c["contact_force_predicted_n"] if x is not None]
+            if not ok:
+                continue
+            if len(pred) < len(ok):
+                why.append(f"contact {a} not measured")
+                continue
+            if not any(pred):
+                continue  # no contact predicted: nothing to judge
+            if any(m is None for m in c["contact_force_mean_n"]):
+                why.append(f"no settled contact on {a} on {sum(m is None for m in c['contact_force_mean_n'])} "
+                           f"of {len(ok)} seeds")
+                continue
+            lost = [int(x) for x in c["contact_losses"] if x]
+            if lost:
+                why.append(f"contact {a} lost {max(lost)} times after the first contact")
+            errs = [e for e in c["contact_force_error"] if e is not None]
+            if any(not abs(e) <= HOLD_TOL for e in errs):
+                why.append(f"contact force {a} off by {_pct(_worst(errs, 0.0))}")
+            chatter = [rms / p for rms, p in zip(c["contact_force_rms_n"], c["contact_force_predicted_n"])
+                       if rms is not None and p]
+            if any(not x <= HOLD_TOL for x in chatter):
+                why.append(f"contact force {a} oscillates (RMS {100 * max(chatter):.0f}% of the predicted)")
         g["holds"] = not why and not undetermined
         g["judged"] = bool(why) or not undetermined
         g["why"] = "; ".join(why + undetermined)
@@ -225,11 +264,14 @@ def shown_keys(keys: tuple[str, ...], groups: list[dict]) -> list[int]:
     return [i for i, _ in enumerate(keys) if len({json.dumps(g["values"][i]) for g in groups}) > 1]
 
 
-def table(groups: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> list[str]:
+def table(groups: list[dict], keys: tuple[str, ...], axes: tuple[str, ...],
+          contact_axes: tuple[str, ...] = ()) -> list[str]:
     shown = shown_keys(keys, groups)
     head = [keys[i] for i in shown] + ["compensation"] + [f"K_{a} error [%] mean [range]" for a in axes] + \
         [f"D_{a} error [%]" for a in axes] + [f"slope ratio {a}" for a in axes] + \
-        [f"Z(jw) {a}" for a in axes] + [f"RMS {a} [mm]" for a in axes] + ["resyncs", "holds"]
+        [f"Z(jw) {a}" for a in axes] + [f"RMS {a} [mm]" for a in axes] + \
+        [h for a in contact_axes for h in (f"contact F_{a} [N] mean (predicted)", f"contact F_{a} error [%]",
+                                           f"contact F_{a} RMS [N]", f"contact losses {a}")] + ["resyncs", "holds"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for g in groups:
         cells = [_value_text(g["values"][i]) for i in shown] + [COMP_NAMES.get(g["compensation"], g["compensation"])]
@@ -238,6 +280,14 @@ def table(groups: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> l
         cells += [_slope_cell(g["axes"][a]) for a in axes]
         cells += [_z_cell(g["axes"][a]) for a in axes]
         cells += [_num_cell(g["axes"][a]["rms"], 1000.0, 2) for a in axes]
+        for a in contact_axes:
+            c = g["contact"][a]
+            pred = _num_cell(c["contact_force_predicted_n"])
+            cells += [f"{_num_cell(c['contact_force_mean_n'])} ({pred})",
+                      _pct_cell([e for e in c["contact_force_error"] if e is not None]),
+                      _num_cell(c["contact_force_rms_n"]),
+                      str(int(sum(x for x in c["contact_losses"] if x))) if any(x is not None for x in
+                                                                              c["contact_losses"]) else "n/a"]
         cells += [str(g["resyncs"]), _verdict(g)]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
@@ -352,7 +402,8 @@ def scenario_file(sw) -> Path:
 def row_columns(sw) -> list[str]:
     """The columns of a committed rows file of sweep ``sw``."""
     return (["index", "seed", "compensation", *sw.keys, "status", "reason", "stuck", "nric_resyncs"]
-            + [f"{c}_{a}" for a in sw.axes for c in ROW_FIELDS])
+            + [f"{c}_{a}" for a in sw.axes for c in ROW_FIELDS]
+            + [f"{c}_{a}" for a in sw.contact_axes for c in CONTACT_ROW_FIELDS])
 
 
 def _csv_cell(col: str, v, keys) -> str:
@@ -452,6 +503,7 @@ def write_report(rows_dir: Path, doc: Path) -> list[str]:
 
 def report_text(rows_dir: Path) -> tuple[str, list[str]]:
     """(the document, the studies without all their rows) from the rows in ``rows_dir``."""
+    from hil.analysis import CONTACT_SETTLE_S
     from hil.frequency import COHERENCE_MIN, LINE_FRACTION_MIN, MIN_SEGMENTS
     from scenario import load_scenario
     missing = []
@@ -472,7 +524,17 @@ def report_text(rows_dir: Path) -> tuple[str, list[str]]:
           "ratio: the signed stiffer-than-asked ratio of the force-displacement slope (1 = as asked, > 1 "
           "stiffer, the paper's Fig. 3(b) reading); Z(jw): the lowest coherence over the seeds, or on how many "
           "seeds it is not an impedance or undetermined; RMS: against the ideal impedance (5); resyncs: summed "
-          "over the seeds.", ""]
+          "over the seeds.", "",
+          "In a contact study (a wall in its scenario) the wall's axis is judged by its contact instead of Z(jw), K "
+          "and D: the contact force f_c is the wall's (from /sim/truth, averaged over each control period), "
+          "f_pred = k_w (F - K d) / (K + k_w) what the desired impedance predicts at rest (a push F toward a wall d "
+          "from p_D, the desired K in series with the wall's stiffness k_w). The point holds there when on every "
+          "seed the arm made contact and never lost it after the first contact (contact losses: periods in contact "
+          "followed by one without), and over the settled window (from "
+          f"{CONTACT_SETTLE_S:g} s after the first contact or the push's ramp, whichever is later, to the end) the "
+          f"mean contact force is within {100 * HOLD_TOL:.0f}% of f_pred and its RMS about that mean (chatter) "
+          f"within {100 * HOLD_TOL:.0f}% of f_pred. Contact columns: the mean over the seeds (the mean of "
+          "f_pred), the error mean / f_pred - 1 [%] mean [range], the RMS, the losses summed over the seeds.", ""]
     tally: dict = {}
     for study in STUDIES:
         path = SWEEP_DIR / f"robustness-{study}.yaml"
@@ -504,7 +566,8 @@ def report_text(rows_dir: Path) -> tuple[str, list[str]]:
         # compensation), not by the points' hashes: those are of the whole resolved scenario,
         # which a new schema key with its default changes without changing the run
         rows = [r for r in rows if _point_key(r, r["seed"], r["compensation"], sw.keys) in want]
-        groups = group(rows, sw.keys, sw.axes)
+        judged_axes = tuple(a for a in sw.axes if a not in sw.contact_axes)
+        groups = group(rows, sw.keys, judged_axes, sw.contact_axes)
         for g in groups:
             t = tally.setdefault(g["compensation"], {}).setdefault(study, [0, 0, 0])
             t[0] += g["holds"]
@@ -513,7 +576,7 @@ def report_text(rows_dir: Path) -> tuple[str, list[str]]:
         if len(rows) < len(sw.points):
             missing.append(study)
             md += [f"**Incomplete: {len(rows)} of {len(sw.points)} points have rows.**", ""]
-        md += table(groups, sw.keys, sw.axes) + [""] + holds_summary(groups, sw.keys) + [""]
+        md += table(groups, sw.keys, judged_axes, sw.contact_axes) + [""] + holds_summary(groups, sw.keys) + [""]
         if study == "gains":
             rate = load_scenario(sw.scenario).run.rate_hz
             md += ["Stability edge against docs/TUNING.md's rule K_P T <= 0.2 (rows: K_P; columns: gamma, "

@@ -137,3 +137,68 @@ def test_without_a_wall_the_sensor_reads_the_held_force_as_before():
     for _ in range(700):
         arm.advance(arm.period_ns, (np.zeros(arm.plant.nq), closed))
     assert not arm.world.has_walls and arm.f_sample is arm.f_ext and np.abs(arm.f_ext).max() > 0
+
+
+# --------------------------------------------------------------------------- the contact study's judgement
+
+def test_the_predicted_contact_force_is_the_desired_stiffness_in_series_with_the_wall():
+    from hil.analysis import predicted_contact_force
+    # 20 N toward a wall 10 mm from p_D, K = 1000 N/m: 10 N left after K d, shared k_w / (K + k_w)
+    assert predicted_contact_force(1e5, 20.0, 1000.0, 0.01) == pytest.approx(1e5 * 10.0 / 101_000, rel=1e-12)
+    assert predicted_contact_force(1e3, 20.0, 1000.0, 0.01) == pytest.approx(5.0, rel=1e-12)
+    assert predicted_contact_force(1e5, 5.0, 1000.0, 0.01) == 0.0  # the push stops 5 mm short of the wall
+
+
+def _contact_row(index, seed, **over):
+    r = {"index": index, "seed": seed, "compensation": "nric", "world.forces.3.stiffness": 1e4, "status": "ok",
+         "reason": "done", "stuck": "z", "nric_resyncs": 0}  # z stuck in the wall: not an identification axis
+    for a in "xy":
+        r.update({f"k_error_{a}": 0.02, f"d_error_{a}": -0.03, f"stiffer_slope_{a}": 1.01,
+                  f"rms_vs_ideal_m_{a}": 1e-3, f"z_verdict_{a}": "impedance", f"z_coherence_{a}": 0.99})
+    r.update({"contact_force_mean_n_z": 9.2, "contact_force_predicted_n_z": 9.0909, "contact_force_error_z": 0.012,
+              "contact_force_rms_n_z": 0.3, "contact_losses_z": 0})
+    r.update(over)
+    return r
+
+
+def _judge_contact(*rows):
+    from hil.robustness import group
+    (g,) = group(list(rows), ("world.forces.3.stiffness",), ("x", "y"), ("z",))
+    return g
+
+
+def test_a_contact_point_holds_only_without_losses_with_the_predicted_force_and_no_chatter():
+    from hil.robustness import HOLD_TOL
+    assert _judge_contact(_contact_row(0, 0), _contact_row(1, 1))["holds"]
+    g = _judge_contact(_contact_row(0, 0), _contact_row(1, 1, contact_losses_z=3))
+    assert not g["holds"] and g["judged"] and g["why"] == "contact z lost 3 times after the first contact"
+    g = _judge_contact(_contact_row(0, 0, contact_force_error_z=HOLD_TOL + 0.05))
+    assert not g["holds"] and g["why"] == "contact force z off by +15%"
+    g = _judge_contact(_contact_row(0, 0, contact_force_rms_n_z=2.0))
+    assert not g["holds"] and g["why"] == "contact force z oscillates (RMS 22% of the predicted)"
+    g = _judge_contact(_contact_row(0, 0, contact_force_mean_n_z=None, contact_force_error_z=None))
+    assert not g["holds"] and g["why"] == "no settled contact on z on 1 of 1 seeds"
+    g = _judge_contact(_contact_row(0, 0, contact_force_predicted_n_z=None))
+    assert not g["holds"] and g["why"] == "contact z not measured"
+    # the identification axes are still judged beside the contact
+    g = _judge_contact(_contact_row(0, 0, k_error_y=-0.3))
+    assert not g["holds"] and g["why"] == "K_y off by -30%"
+
+
+def test_the_contact_study_s_rows_carry_the_contact_columns_and_read_back():
+    from hil.robustness import SWEEP_DIR, read_rows, row_columns, rows_text
+    from hil.sweep import load_sweep
+    sw = load_sweep(SWEEP_DIR / "robustness-lwa3-contact.yaml")
+    assert sw.contact_axes == ("z",) and len(sw.points) <= 48
+    assert {"contact_force_mean_n_z", "contact_losses_z"} <= set(row_columns(sw))
+    prov = {"commit": "a" * 40, "sweep": "s", "sweep_sha256": "0", "scenario": "c", "scenario_sha256": "0"}
+    row = {c: None for c in row_columns(sw)}
+    row.update(_contact_row(0, 0))
+    text = rows_text(sw, [row], prov)
+    import tempfile
+    from pathlib import Path
+    with tempfile.TemporaryDirectory() as d:
+        f = Path(d) / "robustness-lwa3-contact.csv"
+        f.write_text(text)
+        (back,), _ = read_rows(f, sw)
+    assert back["contact_force_mean_n_z"] == 9.2 and back["contact_losses_z"] == 0

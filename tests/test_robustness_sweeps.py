@@ -28,6 +28,10 @@ def test_sweep_keys_exist_in_the_scenario(path):
     for key, values in doc["grid"].items():
         obj = scen
         for part in key.split("."):
+            if isinstance(obj, tuple) and part.isdigit():  # a list's entry (world.forces.3.stiffness)
+                assert int(part) < len(obj), f"{path.name}: grid key {key}: {part} is past the list's {len(obj)} entries"
+                obj = obj[int(part)]
+                continue
             assert hasattr(obj, part), f"{path.name}: grid key {key}: {type(obj).__name__} has no {part!r}"
             obj = getattr(obj, part)
         for v in values:
