@@ -79,6 +79,33 @@ def format_text(r: dict) -> str:
                 lines.append(f"       {frequency_text(fq)}")
     elif imp:
         lines.append(f"  impedance: {imp.get('note')}")
+    contact = r.get("contact")
+    if contact:
+        lines.append(contact_text(contact))
+    return "\n".join(lines)
+
+
+def contact_text(contact: dict) -> str:
+    """hil.analysis.contact_figures in lines: per wall axis the contact force against the
+    prediction, its chatter and losses."""
+    if "note" in contact:
+        return f"  contact: {contact['note']}"
+    lines = ["  contact (the wall's force from /sim/truth, per control period):"]
+    for a, v in contact["axes"].items():
+        if "note" in v and v.get("mean_n") is None and "predicted_n" not in v:
+            lines.append(f"    {a}: {v['note']}")
+            continue
+        head = (f"    {a}: wall {v['k_wall']:g} N/m, {v['push_n']:g} N pushed toward it {1000 * v['distance_m']:.1f} mm "
+                f"from p_D: predicted at rest {v['predicted_n']:.2f} N")
+        if v.get("first_contact_s") is None:
+            lines.append(head + "; no contact")
+        elif v.get("mean_n") is None:
+            lines.append(head + f"; first contact at {v['first_contact_s']:g} s, {v.get('note', '')}")
+        else:
+            err = f" ({100 * v['error']:+.1f}%)" if v.get("error") is not None else ""
+            lines.append(head + f"; over {v['window_s'][0]:g}-{v['window_s'][1]:g} s mean {v['mean_n']:.2f} N{err}, "
+                         f"RMS {v['rms_n']:.2f} N, peak {v['peak_n']:.2f} N, {v['losses']} contact losses after the "
+                         f"first at {v['first_contact_s']:g} s")
     return "\n".join(lines)
 
 
