@@ -111,6 +111,7 @@ def test_in_motion_the_sensor_reads_the_wall_at_the_sample_and_the_truth_its_mea
         arm.advance(arm.period_ns, (zero, closed))
         p, _, J = arm.plant.ee_kinematics()
         np.testing.assert_allclose(arm.f_sample, held + arm.world.wall_force(t, p, J @ arm.plant.dq), atol=1e-12)
+        np.testing.assert_allclose(arm.wrench_io.force, arm.plant.ee_rotation().T @ arm.f_sample, atol=1e-12)
         if arm.f_sample[0] == held[0] or checked:
             continue  # not yet in the wall (or checked at the first interval in it)
         sub = []
@@ -202,3 +203,25 @@ def test_the_contact_study_s_rows_carry_the_contact_columns_and_read_back():
         f.write_text(text)
         (back,), _ = read_rows(f, sw)
     assert back["contact_force_mean_n_z"] == 9.2 and back["contact_losses_z"] == 0
+
+
+def test_the_compiled_and_the_reference_arm_and_real_time_read_the_same_wall():
+    """The wall's force reaches the sensor through ``SimArm._publish`` alike on the compiled
+    path (the IO array) and the reference (the node objects), lock-step or real time: the
+    same plant stepping gives the same wrench, sample for sample."""
+    base = wall_arm(wall_damping=50.0)
+    arms = [SimArm(base.scenario, compiled=True), SimArm(base.scenario, compiled=False),
+            SimArm(base.scenario, lockstep=False)]
+    closed = np.zeros(base.plant.nq, dtype=bool)
+    touched = False
+    for _ in range(400):
+        tau = -JOINT_DAMPING * arms[0].plant.dq
+        for a in arms:
+            a.advance(a.period_ns, (tau, closed))
+        ref = arms[0]
+        touched |= ref.plant.ee_position()[0] > ref.world.p0[0] + WALL_AT  # in the wall
+        for a in arms[1:]:
+            np.testing.assert_array_equal(a.plant.q, ref.plant.q)
+            np.testing.assert_array_equal(a.f_ext, ref.f_ext)
+            assert a.wrench_io.force == ref.wrench_io.force
+    assert touched, "the arm never reached the wall"
