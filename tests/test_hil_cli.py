@@ -55,7 +55,8 @@ def test_scenarios_lists_one_line_each():
     r = hil("scenarios")
     assert r.returncode == 0
     lines = r.stdout.strip().splitlines()
-    assert {ln.split()[0] for ln in lines} == {"planar-ideal", "planar-friction", "lwa3-sinusoid", "lwa3-zero-stiffness"}
+    assert {ln.split()[0] for ln in lines} == {"planar-ideal", "planar-friction", "lwa3-sinusoid", "lwa3-zero-stiffness",
+                                               "lwa3-contact"}
 
 
 def test_bad_inputs_exit_2():
