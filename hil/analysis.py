@@ -316,7 +316,6 @@ def contact_figures(log: Log, info: RunInfo, dt: float | None) -> dict | None:
     pose = log.messages.get(lf.EE_POSE.name, [])
     if not pose:
         return {"note": "no /ee/pose in the log"}
-    _, E, _, _ = pose_series(log)
     P, Pd = lf.task_values([m for _, m in pose[:1]], [m for _, m in log.messages.get(lf.EE_TASK.name, [])[:1]])[:2]
     x0, pd = np.asarray(P[0], float), np.asarray(Pd[0], float)
     K = info.need("stiffness")
