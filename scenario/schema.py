@@ -281,6 +281,12 @@ class FrictionConfig:
     joint_damping: float = _f(0.0, lo=0.0, doc="joint-side viscous damping [N m s/rad]")
 
 
+ENCODER_COUNTS_MIN = 16
+"""The coarsest encoder plant.encoder_counts takes [counts per joint revolution] (a quantum of 22.5 deg)."""
+ENCODER_COUNTS_MAX = 1 << 24
+"""The finest [counts per joint revolution]: a quantum of 0.37 urad, below the PDO's 1 urad."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class PlantConfig:
     ideal: bool = _f(False, doc="ideal torque sources, no friction, no motor (paper Fig. 3a)")
@@ -294,6 +300,13 @@ class PlantConfig:
                                                "acting: 1 = the bus's own (the command of SYNC k acts from "
                                                "SYNC k+1), n > 1 holds it n - 1 more periods in the drives")
     substep_s: float = _f(1e-4, lo=1e-6, hi=2e-4, doc="internal integration step [s] (<= 0.2 ms)")
+    encoder_counts: int = _f(0, lo=0, hi=ENCODER_COUNTS_MAX,
+                             doc="every joint's encoder resolution [counts per joint revolution, joint side]: "
+                                 "the position each drive samples is rounded to the quantum 2 pi / counts [rad] "
+                                 "and the velocity it reports is the difference of two such samples over the "
+                                 "time between them (one period in lock-step), as a drive derives it; 0: no "
+                                 "encoder quantisation (the plant's q and dq, then the PDO's 1 urad and "
+                                 f"1 mrad/s); else at least {ENCODER_COUNTS_MIN}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -310,11 +323,21 @@ class ForceProfile:
     position: float = _f(0.0, doc="wall: surface offset from the start position along axis [m]")
 
 
+DRIFT_N_S_MAX = 100.0
+"""|world.sensor.drift_n_s| at most [N/s] (a sensor drifting faster is broken, not drifting)."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class SensorConfig:
     noise_n: float = _f(0.0, lo=0.0, doc="force noise standard deviation [N]")
     noise_nm: float = _f(0.0, lo=0.0, doc="torque noise standard deviation [N m]")
     offset_n: tuple[float, ...] = _f((0.0, 0.0, 0.0), doc="force offset (tared by the controller) [N]")
+    drift_n_s: tuple[float, ...] = _f((0.0, 0.0, 0.0), lo=-DRIFT_N_S_MAX, hi=DRIFT_N_S_MAX,
+                                      doc="force bias drift after the tare, sensor frame Fx, Fy, Fz [N/s]: the "
+                                          "sample reads offset_n + drift_n_s (t - t_1 - run.tare_s) from the end "
+                                          "of the controller's tare window on (t_1 the first SYNC's sim time: 0 in "
+                                          "lock-step, after the bring-up in real time), which the controller's "
+                                          "tare (the mean over the window) cannot see")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -465,6 +488,11 @@ def _cross_checks(doc: YamlDoc, root: yaml.Node, s: Scenario) -> None:
     need_len(s.plant.drives, dof, ("plant", "drives"), "one per joint")
     need_len(s.plant.friction, dof, ("plant", "friction"), "one per joint")
     need_len(s.world.sensor.offset_n, 3, ("world", "sensor", "offset_n"), "Fx, Fy, Fz")
+    need_len(s.world.sensor.drift_n_s, 3, ("world", "sensor", "drift_n_s"), "Fx, Fy, Fz [N/s]")
+    if 0 < s.plant.encoder_counts < ENCODER_COUNTS_MIN:
+        raise doc.err(node_at("plant", "encoder_counts"), "plant.encoder_counts",
+                      f"expected 0 (no encoder quantisation) or at least {ENCODER_COUNTS_MIN} counts per joint "
+                      f"revolution, got {s.plant.encoder_counts}")
     if s.robot.node_ids is not None:
         ids = list(s.robot.node_ids) + [s.robot.ft_node_id]
         if len(set(ids)) != len(ids):

@@ -143,6 +143,16 @@ class SimArm:
         """plant.delay_cycles > 1: the commands latched at the last d - 1 SYNCs, oldest first"""
         self._tau_acting = np.zeros(self.plant.nq)
         """plant.delay_cycles > 1: the command latched d - 1 SYNCs ago, acting now [N m]"""
+        counts = scenario.plant.encoder_counts
+        self.encoder_quantum = 2 * math.pi / counts if counts else 0.0
+        """plant.encoder_counts: the joint encoders' position quantum [rad] (0: none)"""
+        self._encoder_last: tuple[np.ndarray, int, np.ndarray] | None = None
+        """the last quantised sample (q [rad], sim time [ns], the velocity reported [rad/s]):
+        the next velocity is the difference from it"""
+        self._drift_from_ns: int | None = None
+        """world.sensor.drift_n_s: the sim time [ns] the F/T bias starts drifting, the end of
+        the controller's tare window (run.tare_s after the first SYNC, the controller's first
+        cycle: sim time 0 in lock-step, after the bring-up in real time); None before it"""
         self._publish()
 
     def transmitted_cob_ids(self) -> set[int]:
@@ -235,6 +245,8 @@ class SimArm:
             n.counters["other_traffic"] += 1
         if cob_id == COB_SYNC and not rtr:
             self.cycles += 1
+            if self._drift_from_ns is None:  # the controller's tare window starts at its first SYNC
+                self._drift_from_ns = self.sim_time_ns + round(self.scenario.run.tare_s * 1e9)
             if self._held is not None:
                 self._hold_commands()
             self._sync_state = (self.plant.q.copy(), self.plant.dq.copy(), self.sim_time_ns)
@@ -293,28 +305,50 @@ class SimArm:
 
     def _publish_wrench(self) -> None:
         """F/T sensor: the force the environment exerts on the robot, in the sensor (= end
-        effector) frame, plus the scenario's offset and Gaussian noise."""
+        effector) frame, plus the scenario's offset, its drift since the end of the
+        controller's tare window (world.sensor.drift_n_s [N/s], :attr:`_drift_from_ns`) and
+        Gaussian noise."""
         sc = self.scenario.world.sensor
         R = self.plant.ee_kinematics()[1]
-        f = R.T @ self.f_ext + np.asarray(sc.offset_n) + (self.rng.normal(0.0, sc.noise_n, 3) if sc.noise_n else 0.0)
+        bias = np.asarray(sc.offset_n)
+        if self._drift_from_ns is not None and self.sim_time_ns > self._drift_from_ns and any(sc.drift_n_s):
+            bias = bias + np.asarray(sc.drift_n_s) * ((self.sim_time_ns - self._drift_from_ns) * 1e-9)
+        f = R.T @ self.f_ext + bias + (self.rng.normal(0.0, sc.noise_n, 3) if sc.noise_n else 0.0)
         t = self.rng.normal(0.0, sc.noise_nm, 3) if sc.noise_nm else np.zeros(3)
         self.wrench_io.force = tuple(float(x) for x in f)
         self.wrench_io.torque = tuple(float(x) for x in t)
 
+    def sampled_joints(self) -> tuple[np.ndarray, np.ndarray]:
+        """(q [rad], dq [rad/s]) as the drives sample them: the plant's, or with
+        plant.encoder_counts q rounded to the encoder's quantum and dq the difference of two
+        quantised samples over the sim time between them (0 at the first sample, the arm at
+        rest). Called once per publish (it keeps the last sample)."""
+        p = self.plant
+        if not self.encoder_quantum:
+            return p.q, p.dq
+        qq = np.round(p.q / self.encoder_quantum) * self.encoder_quantum
+        last = self._encoder_last
+        dt_ns = self.sim_time_ns - last[1] if last is not None else 0
+        dq = (qq - last[0]) / (dt_ns * 1e-9) if dt_ns > 0 else (np.zeros_like(qq) if last is None else last[2])
+        self._encoder_last = (qq, self.sim_time_ns, dq)
+        return qq, dq
+
     def _publish(self) -> None:
-        """Plant state -> joint IO (measured torque: current-derived, or the ideal source's)."""
+        """Plant state -> joint IO (measured torque: current-derived, or the ideal source's);
+        q and dq as the drives sample them (:meth:`sampled_joints`), the same for both paths."""
         self._publish_wrench()
+        q, dq = self.sampled_joints()
         if self._io is not None:  # compiled: the same values, written into the IO array at once
             io, p, nq = self._io, self.plant, self.plant.nq
-            io[:nq, nk.IO_Q] = p.q
-            io[:nq, nk.IO_DQ] = p.dq
+            io[:nq, nk.IO_Q] = q
+            io[:nq, nk.IO_DQ] = dq
             io[:nq, nk.IO_TAU_MEASURED] = np.where(io[:nq, nk.IO_BRAKE] != 0.0, p.tau_measured, 0.0)
             io[:nq, nk.IO_LIMITED] = p.torque_limited
             io[:nq, nk.IO_Q][~np.isfinite(io[:nq, nk.IO_Q])] = 0.0
             return
         for i, io in enumerate(self.joint_io):
-            io.q = float(self.plant.q[i])
-            io.dq = float(self.plant.dq[i])
+            io.q = float(q[i])
+            io.dq = float(dq[i])
             io.tau_measured = float(self.plant.tau_measured[i]) if io.brake_released else 0.0
             io.torque_limited = bool(self.plant.torque_limited[i])
             if not math.isfinite(io.q):
