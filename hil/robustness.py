@@ -22,7 +22,9 @@ How a point is judged (per value of the swept keys and compensation, over the se
   desired and the slope ratio within HOLD_TOL of 1; each failure is named in the row.
   When the only failures are Z(jw) verdicts "undetermined" (too few whole periods of the
   excitation's lines in the run), the point is **not judged**: it neither holds nor breaks.
-  A figure a row does not have (a D error with D = 0 asked) is not judged. The gains study's
+  A figure a row does not have (a D error with D = 0 asked) is not judged, but a K asked to be 0
+  is: the identified K itself within ZERO_K_TOL_N_M (committed as the k_<axis> column of the
+  sweeps that ask it, ZERO_K_COLUMN). The gains study's
   stability edge: stable = no fault and no resync.
 """
 from __future__ import annotations
@@ -39,11 +41,16 @@ from pathlib import Path
 
 from hil.sweep import SWEEP_DIR, load_sweep, sweep
 
-STUDIES = ("model", "friction", "delay", "gains", "rate", "dob", "lwa3-delay", "lwa3-noise")
+STUDIES = ("model", "friction", "delay", "gains", "rate", "dob", "lwa3-delay", "lwa3-noise", "lwa3-hand",
+           "lwa3-hand-zero", "lwa3-drift", "lwa3-encoder")
 """The study's sweeps, in the order of the document (robustness-<name>.yaml)."""
 HOLD_TOL = 0.10
 """|K error|, |D error| and |slope ratio - 1| within which a point holds on an axis
 (tests/test_paper_claims.py's NRIC tolerances for K and for the slope ratio)"""
+ZERO_K_TOL_N_M = 5.0
+"""|K| [N/m] within which an axis asked for K = 0 holds (a zero has no relative error):
+HOLD_TOL of the softest stiffness a shipped scenario asks, lwa3-sinusoid's K_x = 50 N/m,
+i.e. the stiffness error that K_x = 50 may have, allowed where K_x = 0 replaces it"""
 COMP_NAMES = {"none": "impedance control alone", "nric": "NRIC", "dob": "disturbance observer",
               "friction_ff": "friction feed-forward"}
 ROWS_DIR = "docs/robustness"
@@ -125,6 +132,9 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> lis
             # Z(jw) are not figures; its RMS against the ideal is
             moved = [r for r in ok if a not in (r.get("stuck") or "").split(";")]
             g["axes"][a] = {"k_err": [r.get(f"k_error_{a}") for r in moved if r.get(f"k_error_{a}") is not None],
+                            # K = 0 asked: no relative error, the identified K itself [N/m] (ZERO_K_COLUMN)
+                            "k_abs": [r[f"k_{a}"] for r in moved
+                                      if r.get(f"k_error_{a}") is None and r.get(f"k_{a}") is not None],
                             "d_err": [r.get(f"d_error_{a}") for r in moved if r.get(f"d_error_{a}") is not None],
                             "slope": [r.get(f"stiffer_slope_{a}") for r in moved],
                             "rms": [r.get(f"rms_vs_ideal_m_{a}") for r in ok], "stuck": len(ok) - len(moved),
@@ -154,9 +164,11 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...]) -> lis
             if und:
                 undetermined.append(f"Z(jw) {a} undetermined on {und} of {v['moved']} seeds")
             errs = v["k_err"]
-            if len(errs) < v["moved"] or any(not abs(e) <= HOLD_TOL for e in errs):
+            if len(errs) + len(v["k_abs"]) < v["moved"] or any(not abs(e) <= HOLD_TOL for e in errs):
                 worst = _worst(errs, 0.0)
                 why.append(f"K_{a} off by {_pct(worst)}" if worst is not None else f"K_{a} not identified")
+            if any(not abs(k) <= ZERO_K_TOL_N_M for k in v["k_abs"]):
+                why.append(f"K_{a} {_worst(v['k_abs'], 0.0):+.1f} N/m with 0 asked")
             if any(not abs(e) <= HOLD_TOL for e in v["d_err"]):
                 why.append(f"D_{a} off by {_pct(_worst(v['d_err'], 0.0))}")
             slopes = [x for x in v["slope"] if x is not None]
@@ -194,6 +206,10 @@ def _slope_cell(v: dict) -> str:
 def _k_cell(v: dict) -> str:
     if v["stuck"] and not v["k_err"]:
         return "stuck"
+    ks = v.get("k_abs")
+    if ks and not v["k_err"]:  # K = 0 asked: the identified K itself
+        return (f"K {_mean(ks):+.1f} [{min(ks):+.1f}, {max(ks):+.1f}] N/m, 0 asked" if len(ks) > 1
+                else f"K {ks[0]:+.1f} N/m, 0 asked")
     return _pct_cell(v["k_err"]) + (f" (stuck in {v['stuck']})" if v["stuck"] else "")
 
 
@@ -352,7 +368,26 @@ def scenario_file(sw) -> Path:
 def row_columns(sw) -> list[str]:
     """The columns of a committed rows file of sweep ``sw``."""
     return (["index", "seed", "compensation", *sw.keys, "status", "reason", "stuck", "nric_resyncs"]
-            + [f"{c}_{a}" for a in sw.axes for c in ROW_FIELDS])
+            + [f"{c}_{a}" for a in sw.axes for c in ROW_FIELDS]
+            + [f"{ZERO_K_COLUMN}_{a}" for a in zero_k_axes(sw)])
+
+
+ZERO_K_COLUMN = "k"
+"""The identified K [N/m] (hil.sweep's row column k_<axis>), committed for the axes on which
+some point of the sweep asks K = 0 (:func:`zero_k_axes`): judged against ZERO_K_TOL_N_M."""
+
+
+def zero_k_axes(sw) -> list[str]:
+    """The task axes on which some point of sweep ``sw`` asks for zero stiffness (the
+    scenario's, or a point's override of controller.impedance.stiffness)."""
+    from scenario import load_scenario
+    base = load_scenario(sw.scenario).controller.impedance.stiffness
+    zero = {a for a, x in zip(sw.axes, base) if x == 0}
+    for p in sw.points:
+        if any(o.key.startswith("controller.impedance.stiffness") for o in p.overrides):
+            k = load_scenario(p.scenario, p.overrides).controller.impedance.stiffness
+            zero |= {a for a, x in zip(sw.axes, k) if x == 0}
+    return [a for a in sw.axes if a in zero]
 
 
 def _csv_cell(col: str, v, keys) -> str:
@@ -466,7 +501,9 @@ def report_text(rows_dir: Path) -> tuple[str, list[str]]:
           f"periods in the run, and at least {LINE_FRACTION_MIN:g} of the force's and the displacement's "
           f"variance at the excitation's lines), the least-squares K and D within {100 * HOLD_TOL:.0f}% of the "
           f"desired (the NRIC tolerance of tests/test_paper_claims.py) and the slope ratio within "
-          f"{100 * HOLD_TOL:.0f}% of 1. Every failure is named in the row. A point is **not judged** when its "
+          f"{100 * HOLD_TOL:.0f}% of 1. An axis asked for K = 0 (a zero has no relative error) holds on the "
+          f"identified |K| <= {ZERO_K_TOL_N_M:g} N/m instead (`ZERO_K_TOL_N_M`, hil/robustness.py), its cell "
+          "the identified K. Every failure is named in the row. A point is **not judged** when its "
           "only failures are Z(jw) verdicts \"undetermined\" (fewer whole periods of the excitation's lines "
           "than that in the run). K and D error: against the desired, mean over the seeds and [range]; slope "
           "ratio: the signed stiffer-than-asked ratio of the force-displacement slope (1 = as asked, > 1 "

@@ -170,3 +170,37 @@ def test_phase_spread_out_of_range_is_refused():
     from scenario import ConfigError, load_scenario
     with pytest.raises(ConfigError, match="phase_spread"):
         load_scenario("lwa3-sinusoid", ["world.phase_spread=1.5"])
+
+
+# --------------------------------------------------------------------------- K = 0 asked (lwa3-hand-zero)
+
+def test_a_zero_stiffness_axis_is_judged_on_the_identified_k_itself():
+    from hil.robustness import ZERO_K_TOL_N_M, _k_cell
+    zero = dict(k_error_x=None, k_x=0.4 * ZERO_K_TOL_N_M)  # K_x = 0 asked: no relative error, K itself
+    g = _judge(_row(0, 0, **zero), _row(1, 1, **zero))
+    assert g["holds"], g["why"]
+    assert _k_cell(g["axes"]["x"]) == f"K {0.4 * ZERO_K_TOL_N_M:+.1f} [{0.4 * ZERO_K_TOL_N_M:+.1f}, " \
+                                      f"{0.4 * ZERO_K_TOL_N_M:+.1f}] N/m, 0 asked"
+    g = _judge(_row(0, 0, **zero), _row(1, 1, k_error_x=None, k_x=-(ZERO_K_TOL_N_M + 1.5)))
+    assert not g["holds"] and g["why"] == f"K_x {-(ZERO_K_TOL_N_M + 1.5):+.1f} N/m with 0 asked"
+    g = _judge(_row(0, 0, **zero), _row(1, 1, k_error_x=None))  # neither an error nor a K: not identified
+    assert not g["holds"] and g["why"] == "K_x not identified"
+
+
+def test_the_zero_stiffness_sweep_commits_k_and_the_others_do_not(tmp_path):
+    from hil.robustness import row_columns, zero_k_axes
+    sw = load_sweep(SWEEP_DIR / "robustness-lwa3-hand-zero.yaml")
+    assert zero_k_axes(sw) == ["x"] and row_columns(sw)[-1] == "k_x"
+    hand = load_sweep(SWEEP_DIR / "robustness-lwa3-hand.yaml")
+    assert zero_k_axes(hand) == [] and not any(c.startswith("k_x") and c != "k_error_x" for c in row_columns(hand))
+    rows = []
+    for p in sw.points[:4]:
+        r = {c: None for c in row_columns(sw)}
+        r.update(index=p.index, seed=p.seed, compensation=p.compensation, status="ok", reason="done", stuck="",
+                 nric_resyncs=0, **p.values, k_x=1.25 + p.index, k_error_y=0.01, z_verdict_x="impedance")
+        rows.append(r)
+    prov = {"commit": "a" * 40, "sweep": "s", "sweep_sha256": "0", "scenario": "c", "scenario_sha256": "0"}
+    f = tmp_path / "robustness-lwa3-hand-zero.csv"
+    f.write_text(rows_text(sw, rows, prov))
+    back, _ = read_rows(f, sw)
+    assert [r["k_x"] for r in back] == [1.25, 2.25, 3.25, 4.25] and back[0]["k_error_x"] is None

@@ -28,6 +28,10 @@ def test_sweep_keys_exist_in_the_scenario(path):
     for key, values in doc["grid"].items():
         obj = scen
         for part in key.split("."):
+            if part.isdigit():  # a list entry (world.forces.0.stiffness)
+                assert isinstance(obj, tuple) and int(part) < len(obj), f"{path.name}: grid key {key}: no entry {part}"
+                obj = obj[int(part)]
+                continue
             assert hasattr(obj, part), f"{path.name}: grid key {key}: {type(obj).__name__} has no {part!r}"
             obj = getattr(obj, part)
         for v in values:
@@ -37,6 +41,19 @@ def test_sweep_keys_exist_in_the_scenario(path):
                 assert isinstance(v, (int, float)) and not isinstance(v, bool), f"{path.name}: {key}={v!r}"
     assert len(doc["seeds"]) >= 3
     assert set(doc["compensation"]) <= set(COMPENSATIONS)
+
+
+@pytest.mark.parametrize("path", SWEEPS, ids=lambda p: p.stem)
+def test_the_header_says_how_many_runs_the_sweep_has(path):
+    """Each sweep's header comment (what it varies and why, the document's text) gives its
+    run count as "= N runs": N must be the points the sweep expands to."""
+    import re
+
+    from hil.sweep import load_sweep
+    header = " ".join(line.lstrip("# ") for line in path.read_text().splitlines() if line.startswith("#"))
+    said = re.findall(r"= (\d+) runs", header)
+    assert len(said) == 1, f"{path.name}: expected one '= N runs' in the header comment, got {said}"
+    assert int(said[0]) == len(load_sweep(path).points), f"{path.name}: the header says {said[0]} runs"
 
 
 # --------------------------------------------------------------------------- hil robustness's judgement
