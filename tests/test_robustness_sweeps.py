@@ -48,6 +48,19 @@ def test_sweep_keys_exist_in_the_scenario(path):
     assert set(doc["compensation"]) <= set(COMPENSATIONS)
 
 
+@pytest.mark.parametrize("path", SWEEPS, ids=lambda p: p.stem)
+def test_the_header_says_how_many_runs_the_sweep_has(path):
+    """Each sweep's header comment (what it varies and why, the document's text) gives its
+    run count as "= N runs": N must be the points the sweep expands to."""
+    import re
+
+    from hil.sweep import load_sweep
+    header = " ".join(line.lstrip("# ") for line in path.read_text().splitlines() if line.startswith("#"))
+    said = re.findall(r"= (\d+) runs", header)
+    assert len(said) == 1, f"{path.name}: expected one '= N runs' in the header comment, got {said}"
+    assert int(said[0]) == len(load_sweep(path).points), f"{path.name}: the header says {said[0]} runs"
+
+
 # --------------------------------------------------------------------------- hil robustness's judgement
 
 def _rows(study: str, fill) -> list[dict]:
