@@ -555,6 +555,12 @@ def replay(record: str | Path, side: str, *, scenario: str | None = None, overri
     if side not in SIDES:
         raise ReplayError(f"replay: --as {side!r}: expected one of {', '.join(SIDES)}")
     rec = load_record(record, scenario=scenario, overrides=overrides)
+    loss = rec.scenario.bus.loss
+    if loss.any:  # the record lacks the frames lost by design; neither side here knows which they were
+        raise ReplayError(f"replay: {rec.path} runs with bus.loss (tpdo {loss.tpdo:g}, rpdo {loss.rpdo:g}): the "
+                          "frames lost by design are missing from its record and replay does not draw them again, "
+                          "so the live side would wait for them; expected a record without bus.loss "
+                          "(or --set bus.loss.tpdo=0 --set bus.loss.rpdo=0 to compare against a lossless run)")
     lockstep = rec.lockstep if mode is None else mode == "lockstep"
     if rec.skipped:
         say(f"hil: replay: {rec.skipped} frames of {rec.path} skipped (extended ids, remote or error frames)")

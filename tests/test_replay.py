@@ -113,6 +113,12 @@ def test_bad_inputs_are_refused_with_exit_2_and_one_line(record, tmp_path):
     assert "unknown key" in refused(str(record), "--as", "arm", "--set", "controller.impedance.stiffnes=[1, 2]")
     r = hil("replay", str(record), "--as", "both")
     assert r.returncode == 2 and "invalid choice" in r.stderr
+    lossy = tmp_path / "lossy.mcap"  # frames lost by design are not in the record: refused, naming bus.loss
+    assert hil("run", "planar-ideal", "--duration", "0.05", "--lockstep", "--record-frames", "--set",
+               "bus.loss.tpdo=0.2", "--out", str(lossy), "--bus", "virtual:lossy").returncode == 0
+    line = refused(str(lossy), "--as", "arm")
+    assert "bus.loss (tpdo 0.2, rpdo 0)" in line and "expected a record without bus.loss" in line
+    assert "bus.loss" in refused(str(record), "--as", "master", "--set", "bus.loss.rpdo=0.1")
 
 
 S, T1, T2, R1 = (0x080, b"\x01"), (0x181, b"\x00" * 8), (0x182, b"\x00" * 8), (0x201, b"\x0f\x00\x00\x00")
