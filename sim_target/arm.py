@@ -155,6 +155,8 @@ class SimArm:
         self._encoder_last: tuple[np.ndarray, int, np.ndarray] | None = None
         """the last quantised sample (q [rad], sim time [ns], the velocity reported [rad/s]):
         the next velocity is the difference from it"""
+        self._drifts = any(scenario.world.sensor.drift_n_s)
+        """world.sensor.drift_n_s is not zero (fixed at construction)"""
         self._drift_from_ns: int | None = None
         """world.sensor.drift_n_s: the sim time [ns] the F/T bias starts drifting, the end of
         the controller's tare window (run.tare_s after the first SYNC, the controller's first
@@ -329,7 +331,7 @@ class SimArm:
         sc = self.scenario.world.sensor
         R = self.plant.ee_kinematics()[1]
         bias = np.asarray(sc.offset_n)
-        if self._drift_from_ns is not None and self.sim_time_ns > self._drift_from_ns and any(sc.drift_n_s):
+        if self._drifts and self._drift_from_ns is not None and self.sim_time_ns > self._drift_from_ns:
             bias = bias + np.asarray(sc.drift_n_s) * ((self.sim_time_ns - self._drift_from_ns) * 1e-9)
         f = R.T @ self.f_sample + bias + (self.rng.normal(0.0, sc.noise_n, 3) if sc.noise_n else 0.0)
         t = self.rng.normal(0.0, sc.noise_nm, 3) if sc.noise_nm else np.zeros(3)

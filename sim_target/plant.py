@@ -135,7 +135,7 @@ class ArmPlant:
             f = np.zeros(3) if f_ext_world is None else np.asarray(f_ext_world, dtype=float)
             f_held = f
             applied = np.empty(self.nq)
-        contact_sum = np.zeros(3)
+        contact_sum = np.zeros(3) if contact is not None else None
         for _ in range(n):
             if drive is not None:
                 drive_substep(P, cur, z, tau, dq, h, fr, tau_total, meas)  # c dq (if any) in tau_total, explicit share

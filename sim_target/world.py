@@ -55,6 +55,8 @@ class World:
     def __init__(self, world_cfg, p0: np.ndarray, tare_s: float, seed: int = 0):
         self.profiles = world_cfg.forces
         self.phases = phases(world_cfg, seed)
+        self.has_walls = any(pr.kind == "wall" for pr in self.profiles)
+        """whether a profile is a wall (evaluated at every plant substep; fixed at construction)"""
         self.p0 = np.asarray(p0, dtype=float).copy()
         self.tare_s = tare_s
 
@@ -65,14 +67,10 @@ class World:
             return 1.0
         return 0.5 * (1 - math.cos(math.pi * (t - start) / ramp))
 
-    @property
-    def has_walls(self) -> bool:
-        return any(pr.kind == "wall" for pr in self.profiles)
-
     def force(self, t: float, p: np.ndarray, pdot: np.ndarray) -> np.ndarray:
         """External force on the end effector at time t [s], position p, velocity pdot:
-        every profile, walls included."""
-        return self.held_force(t, p, pdot) + self.wall_force(t, p, pdot)
+        every profile, walls included (one pass over them)."""
+        return self._force(t, p, pdot, walls=None)
 
     def held_force(self, t: float, p: np.ndarray, pdot: np.ndarray) -> np.ndarray:
         """The profiles but the walls (the part held over a control period)."""
@@ -82,10 +80,11 @@ class World:
         """The walls' force alone (the part evaluated at every plant substep)."""
         return self._force(t, p, pdot, walls=True)
 
-    def _force(self, t: float, p: np.ndarray, pdot: np.ndarray, walls: bool) -> np.ndarray:
+    def _force(self, t: float, p: np.ndarray, pdot: np.ndarray, walls: bool | None) -> np.ndarray:
+        """The profiles' force: only the walls (``walls`` True), all but them (False), every one (None)."""
         f = np.zeros(3)
         for pr, phase in zip(self.profiles, self.phases):
-            if (pr.kind == "wall") != walls:
+            if walls is not None and (pr.kind == "wall") != walls:
                 continue
             start = max(pr.start_s, self.tare_s)
             w = self._ramp(t, start, pr.ramp_s)

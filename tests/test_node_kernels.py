@@ -141,6 +141,7 @@ def _events(bus: TwinArmBus, arms, k: int) -> None:
     ("planar-friction", ()), ("planar-friction", ("bus.packed_rpdo=true",)), ("planar-friction", ("bus.fd=true",)),
     # the encoder's quantised q and its difference velocity, the F/T bias drifting: what both paths sample
     ("lwa3-sinusoid", ("plant.encoder_counts=65536", "world.sensor.drift_n_s=[0.2, -0.1, 0.05]")),
+    ("lwa3-contact", ()),  # a wall at every substep: the wrench both paths pack is the wall's at the sample
 ])
 def test_the_compiled_arm_answers_byte_for_byte_as_the_reference(scenario, overrides):
     """A bring-up by our master, then 10,000 cycles of changing torques with the services
