@@ -190,3 +190,24 @@ def fd_heartbeat_load(log, duration_s: float, bitrate_bps: float = 1e6, data_bit
     from drivers.budget import frame_time_ns
     n = sum(1 for _, m in log.messages["/can/frames"] if m["cycle"] >= 0 and is_heartbeat(m["id"]))
     return n, n * frame_time_ns(1, bitrate_bps, data_bitrate_bps) * 1e-9 / duration_s
+
+
+class EventsOnly:
+    """A recorder for a run of the control loop that keeps its events ((cycle, level, text))
+    and metadata only, for tests that judge what the run said."""
+    failed = False
+
+    def __init__(self):
+        self.events, self.meta = [], {}
+
+    def event(self, k, t, level, text):
+        self.events.append((k, level, text))
+
+    def metadata(self, name, values):
+        self.meta[name] = values
+
+    def record(self, *a):
+        pass
+
+    def frame(self, *a):
+        pass

@@ -15,6 +15,8 @@ from drivers.errors import NodeTimeout
 from drivers.protocol.constants import rpdo_cob, tpdo_cob
 from scenario import ConfigError, controller_view, load_scenario
 
+from helpers import EventsOnly
+
 
 def _binomial_bound(n: int, p: float) -> float:
     """5 standard deviations of a binomial count: a fixed seed either is inside it or not,
@@ -270,26 +272,6 @@ def test_the_lwa3_bus_sweep_takes_bus_loss_whole_per_point_and_its_rows_read_bac
     assert _value_text({"tpdo": 0.1, "rpdo": 0.05}) == "tpdo 0.1, rpdo 0.05"
 
 
-class _Events:
-    """A recorder that keeps the events and metadata only."""
-    failed = False
-
-    def __init__(self):
-        self.events, self.meta = [], {}
-
-    def event(self, k, t, level, text):
-        self.events.append((k, level, text))
-
-    def metadata(self, name, values):
-        self.meta[name] = values
-
-    def record(self, *a):
-        pass
-
-    def frame(self, *a):
-        pass
-
-
 def _daemon_run(seed: int) -> tuple:
     from controller.daemon import StopFlag
     from controller.launch import run
@@ -299,7 +281,7 @@ def _daemon_run(seed: int) -> tuple:
                                        f"run.seed={seed}"])
     bus = InlineSimBus(SimArm(s, lockstep=True))
     try:
-        res = run(controller_view(s), bus, _Events(), lockstep=True, nric=True, duration_s=0.6, stop=StopFlag(),
+        res = run(controller_view(s), bus, EventsOnly(), lockstep=True, nric=True, duration_s=0.6, stop=StopFlag(),
                   log=lambda line: None)
     finally:
         bus.shutdown()

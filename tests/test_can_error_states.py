@@ -25,7 +25,7 @@ from drivers.protocol.constants import COB_NMT, NmtCommand
 from drivers.protocol.frame import Frame
 from drivers.protocol.od import ERROR_BEHAVIOUR_INDEX, ERROR_REGISTER_INDEX
 from drivers.protocol.nmt import NmtState
-from helpers import driver_pair, send_tpdo
+from helpers import EventsOnly, driver_pair, send_tpdo
 from test_daemon_processes import needs_netns
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -319,25 +319,6 @@ def test_an_interface_reporting_bus_state_error_stops_the_master_at_the_next_syn
 
 
 # ---------------------------------------------------------------- from the scenario, the whole stack
-class _Events:
-    failed = False
-
-    def __init__(self):
-        self.events, self.meta = [], {}
-
-    def event(self, k, t, level, text):
-        self.events.append((k, level, text))
-
-    def metadata(self, name, values):
-        self.meta[name] = values
-
-    def record(self, *a):
-        pass
-
-    def frame(self, *a):
-        pass
-
-
 def _run(faults: str, *, duration_s: float = 1.0, inline: bool = True, more=()):
     """planar-ideal (1 kHz) in lock-step with ``bus.faults``: the daemon's loop in this
     thread against the sim on the inline bus (as ``hil run``) or a SimRunner thread."""
@@ -355,7 +336,7 @@ def _run(faults: str, *, duration_s: float = 1.0, inline: bool = True, more=()):
     else:
         sim_bus, bus = _pair()
         runner = SimRunner(sim_bus, arm).start()
-    rec = _Events()
+    rec = EventsOnly()
     try:
         res = run(controller_view(s), bus, rec, lockstep=True, nric=False, duration_s=duration_s, stop=StopFlag(),
                   log=lambda line: None)
