@@ -4,6 +4,10 @@ The sweep file::
 
     scenario: planar-friction         # a shipped name or a path (relative to this file)
     duration_s: 5                     # optional: run.duration_s of every point
+    tuned: planar-friction            # optional: every point at the gains hil tune chose for this
+                                      # arm (scenario/tuned.yaml: NRIC's K_P, the DOB's bandwidth),
+                                      # each a one-value grid key (so in the rows); a key the grid
+                                      # sweeps keeps the grid's values
     grid:                             # dotted key -> values; the product is taken
       controller.nric.gamma: [0.2, 0.3]
       plant.mass_scale: [1.0, 1.2]
@@ -121,7 +125,7 @@ def load_sweep(name_or_path: str | Path) -> Sweep:
     file, root, err, value = doc.file, doc.root, doc.err, doc.value
 
     top = {name: (k, v) for name, k, v in doc.mapping(root, "")}
-    known = ("scenario", "duration_s", "grid", "random", "seeds", "compensation")
+    known = ("scenario", "duration_s", "tuned", "grid", "random", "seeds", "compensation")
     for name, (k, _) in top.items():
         if name not in known:
             raise err(k, name, f"unknown key; expected one of {', '.join(known)}")
@@ -167,6 +171,22 @@ def load_sweep(name_or_path: str | Path) -> Sweep:
                 raise err(vnode, f"grid.{key}", "expected a non-empty list of values")
             given = [(n, value(n, f"grid.{key}")) for n in vnode.value]
             grid.append((key, [Override(key, v, f"{doc.where(n)}: grid {key}={_text(v)}") for n, v in given]))
+    if "tuned" in top:  # the gains hil tune chose (scenario/tuned.yaml), each a one-value grid key
+        from hil.tuning import TUNED_FILE, tuned_overrides
+        tnode = top["tuned"][1]
+        arm = value(tnode, "tuned")
+        try:
+            chosen = [s.split("=", 1) for s in tuned_overrides(arm)] if isinstance(arm, str) else None
+        except (FileNotFoundError, ValueError) as exc:
+            raise err(tnode, "tuned", str(exc)) from None
+        if chosen is None:
+            raise err(tnode, "tuned", f"expected an arm of {TUNED_FILE.name} (whose tuned gains every point runs "
+                      f"at), got {arm!r}")
+        swept = {g for g, _ in grid}
+        for key, text in chosen:  # a key the grid sweeps keeps the grid's values
+            if key not in swept:
+                v = json.loads(text)
+                grid.append((key, [Override(key, v, f"{doc.where(tnode)}: tuned {arm}: {key}={text}")]))
     draws: list[list[Override]] = [[]]
     random_keys: list[str] = []
     if "random" in top:

@@ -24,7 +24,10 @@ def test_the_study_has_its_files():
 @pytest.mark.parametrize("path", SWEEPS, ids=lambda p: p.stem)
 def test_sweep_keys_exist_in_the_scenario(path):
     doc = yaml.safe_load(path.read_text())
-    assert set(doc) <= {"scenario", "duration_s", "grid", "random", "seeds", "compensation"}, set(doc)
+    assert set(doc) <= {"scenario", "duration_s", "tuned", "grid", "random", "seeds", "compensation"}, set(doc)
+    if "tuned" in doc:  # the tuned arm is the scenario's own or the one its gains come from
+        assert doc["tuned"] in ("planar-friction", "lwa3-sinusoid") and doc["tuned"].split("-")[0] == \
+            doc["scenario"].split("-")[0], f"{path.name}: tuned {doc['tuned']} for scenario {doc['scenario']}"
     scen = load_scenario(doc["scenario"])
     for key, values in doc["grid"].items():
         obj = scen

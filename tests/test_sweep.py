@@ -107,12 +107,31 @@ compensation: [nric, none]
     ("scenario: nope.yaml\n", "sweep.yaml:1: scenario", "nope.yaml: file not found"),
     ("scenario: planar-friction\nduration_s: 0.2\n", "planar-friction.yaml", "run.tare_s: expected less than"),
     ("scenario: planar-friction\ngrid:\n  plant.mass_scale: [1.0, 1.0]\n", "sweep.yaml", "are the same run"),
+    ("scenario: planar-friction\ntuned: planar-frictio\n", "sweep.yaml:2: tuned",
+     "expected planar-frictio with the keys controller.nric.k_p, controller.dob.bandwidth_hz, got None"),
+    ("scenario: planar-friction\ntuned: [planar-friction]\n", "sweep.yaml:2: tuned",
+     "expected an arm of tuned.yaml (whose tuned gains every point runs at), got ['planar-friction']"),
 ])
 def test_bad_sweep_file_names_file_line_key(tmp_path, body, where, expected):
     with pytest.raises(ConfigError) as e:
         load_sweep(_file(tmp_path, body))
     msg = str(e.value)
     assert where in msg and expected in msg, msg
+
+
+def test_tuned_runs_every_point_at_the_gains_hil_tune_chose_and_the_grid_keeps_its_own(tmp_path):
+    import yaml
+    from hil.tuning import TUNED_FILE
+    chosen = yaml.safe_load(TUNED_FILE.read_text())["planar-friction"]
+    sw = load_sweep(_file(tmp_path, "scenario: planar-friction\ntuned: planar-friction\ngrid:\n"
+                                    "  controller.dob.bandwidth_hz: [5.0, 10.0]\ncompensation: [nric, dob]\n"))
+    assert sw.keys == ("controller.dob.bandwidth_hz", "controller.nric.k_p")  # in the rows, the grid's first
+    assert [p.values["controller.dob.bandwidth_hz"] for p in sw.points] == [5.0, 5.0, 10.0, 10.0]
+    assert all(p.values["controller.nric.k_p"] == chosen["controller.nric.k_p"] for p in sw.points)
+    from scenario import load_scenario
+    s = load_scenario(sw.points[0].scenario, sw.points[0].overrides)
+    assert list(s.controller.nric.k_p) == chosen["controller.nric.k_p"] and s.controller.dob.bandwidth_hz == 5.0
+    assert chosen["controller.nric.k_p"] != list(load_scenario("planar-friction").controller.nric.k_p)
 
 
 def test_bad_sweep_exits_2_before_any_run(tmp_path):

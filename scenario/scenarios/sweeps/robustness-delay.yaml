@@ -4,8 +4,10 @@
 # 3 x 4 x 3 = 36 runs of 42 s (hil robustness --study delay): four whole periods of x's 0.1 Hz line after the tare and
 # the first second, so Z(jw) x is judged; the seeds vary the excitation's phases (world.phase_spread 1)
 # and the sensor noise.
+# NRIC and the DOB run at the gains hil tune chose for planar-friction (scenario/tuned.yaml, docs/TUNING.md).
 scenario: planar-friction
 duration_s: 42
+tuned: planar-friction
 grid:
   plant.delay_cycles: [1, 2, 3]
   world.phase_spread: [1.0]

@@ -12,8 +12,10 @@
 # noise and the losses.
 # 5 x 2 x 3 = 30 runs of 52 s (hil robustness --study lwa3-bus): four whole periods of the
 # operator's 0.08 Hz line on x after the tare and the first second, so Z(jw) x is judged.
+# NRIC and the DOB run at the gains hil tune chose for lwa3-sinusoid (scenario/tuned.yaml, docs/TUNING.md).
 scenario: lwa3-sinusoid
 duration_s: 52
+tuned: lwa3-sinusoid
 grid:
   bus.loss:
     - {tpdo: 0.0, rpdo: 0.0}

@@ -7,8 +7,10 @@
 # (world.phase_spread 1) and the sensor noise. 3 x 4 x 3 = 36 runs of 25 s (hil robustness
 # --study lwa3-contact): four whole periods of each of the excitation's lines (x 0.2 and 0.35
 # Hz, y 0.3 and 0.8 Hz) after the tare window and the first second, so Z(jw) x and y are judged.
+# NRIC and the DOB run at the gains hil tune chose for lwa3-sinusoid (scenario/tuned.yaml, docs/TUNING.md).
 scenario: lwa3-contact
 duration_s: 25
+tuned: lwa3-sinusoid
 grid:
   world.forces.3.stiffness: [1.0e+3, 1.0e+4, 1.0e+5]
   world.phase_spread: [1.0]

@@ -6,8 +6,10 @@
 # wrench) carries too. NRIC against the disturbance observer; the seeds vary the excitation's
 # phases (world.phase_spread 1) and the sensor noise. 4 x 2 x 3 = 24 runs of 52 s (hil
 # robustness --study lwa3-drift): four whole periods of x's 0.08 Hz line, so every axis is judged.
+# NRIC and the DOB run at the gains hil tune chose for lwa3-sinusoid (scenario/tuned.yaml, docs/TUNING.md).
 scenario: lwa3-sinusoid
 duration_s: 52
+tuned: lwa3-sinusoid
 grid:
   world.sensor.drift_n_s: [[0.0, 0.0, 0.0], [0.05, 0.05, 0.05], [0.2, 0.2, 0.2], [1.0, 1.0, 1.0]]
   world.phase_spread: [1.0]

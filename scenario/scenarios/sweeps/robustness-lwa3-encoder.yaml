@@ -6,8 +6,10 @@
 # controller's, from the sampled joints). NRIC against the disturbance observer; the seeds
 # vary the excitation's phases (world.phase_spread 1) and the sensor noise. 4 x 2 x 3 = 24
 # runs of 52 s (hil robustness --study lwa3-encoder): four whole periods of x's 0.08 Hz line.
+# NRIC and the DOB run at the gains hil tune chose for lwa3-sinusoid (scenario/tuned.yaml, docs/TUNING.md).
 scenario: lwa3-sinusoid
 duration_s: 52
+tuned: lwa3-sinusoid
 grid:
   plant.encoder_counts: [4096, 16384, 65536, 1048576]
   world.phase_spread: [1.0]

@@ -16,8 +16,10 @@
 # and the sensor noise. 4 x 2 x 3 = 24 runs of 52 s (hil robustness --study
 # lwa3-hand-zero): four whole periods of x's 0.08 Hz line after the tare and the first
 # second, so that Z(jw) x is judged.
+# NRIC and the DOB run at the gains hil tune chose for lwa3-sinusoid (scenario/tuned.yaml, docs/TUNING.md).
 scenario: lwa3-sinusoid
 duration_s: 52
+tuned: lwa3-sinusoid
 grid:
   controller.impedance.stiffness: [[0.0, 1000.0, 1000.0]]
   world.forces.0.stiffness: [150.0, 400.0, 1000.0, 3000.0]

@@ -17,8 +17,10 @@
 # (world.phase_spread 1) and the sensor noise. 4 x 2 x 2 x 3 = 48 runs of 52 s (hil
 # robustness --study lwa3-hand): four whole periods of x's 0.08 Hz line after the tare and
 # the first second, so that Z(jw) x is judged.
+# NRIC and the DOB run at the gains hil tune chose for lwa3-sinusoid (scenario/tuned.yaml, docs/TUNING.md).
 scenario: lwa3-sinusoid
 duration_s: 52
+tuned: lwa3-sinusoid
 grid:
   world.forces.0.stiffness: [150.0, 400.0, 1000.0, 3000.0]
   world.forces.0.damping: [5.0, 50.0]

@@ -3,6 +3,8 @@
 # 3 x 4 x 3 = 36 runs of 42 s (hil robustness --study rate): four whole periods of x's 0.1 Hz line after the tare and
 # the first second, so Z(jw) x is judged; the seeds vary the excitation's phases (world.phase_spread 1)
 # and the sensor noise.
+# Not at the tuned gains (scenario/tuned.yaml): those were chosen at 1 kHz, and the DOB's 320 Hz is
+# beyond the Nyquist rate of 333 and 500 Hz.
 scenario: planar-friction
 duration_s: 42
 grid:
