@@ -211,3 +211,16 @@ class EventsOnly:
 
     def frame(self, *a):
         pass
+
+
+def set_refusal(scenario: str, text: str, path: str) -> str:
+    """The error of ``--set text`` on ``scenario``, asserted to be a ConfigError that starts
+    with the override and the key path it names (``--set TEXT: PATH: ...``)."""
+    import pytest
+    from scenario import ConfigError, load_scenario
+    with pytest.raises(ConfigError) as e:
+        load_scenario(scenario, [text])
+    msg = str(e.value)
+    assert msg.startswith(f"--set {text}: {path}: "), msg
+    return msg
+

@@ -16,6 +16,7 @@ import yaml
 from scenario import ConfigError, Override, load_scenario, scenario_names, scenario_yaml, split_key
 from scenario import SCENARIO_DIR
 from logformat.reader import read_log
+from helpers import set_refusal
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -91,10 +92,7 @@ def test_overrides_apply_in_order():
     ("plant.friction_scale=-1", "plant.friction_scale", "expected a value >= 0.0, got -1.0"),
 ])
 def test_bad_set_names_the_override_key_and_expectation(text, path, expected):
-    with pytest.raises(ConfigError) as e:
-        load_scenario("planar-friction", [text])
-    msg = str(e.value)
-    assert msg.startswith(f"--set {text}: {path}: "), msg
+    msg = set_refusal("planar-friction", text, path)
     assert expected in msg, msg
 
 

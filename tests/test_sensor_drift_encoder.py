@@ -12,6 +12,7 @@ import yaml
 from drivers.protocol.constants import COB_SYNC
 from scenario import SCENARIO_DIR, ConfigError, load_scenario
 from sim_target.arm import SimArm
+from helpers import set_refusal
 
 HOME = load_scenario("planar-ideal").robot.home
 """the planar arm's start [rad]"""
@@ -113,10 +114,7 @@ def test_without_an_encoder_the_drives_sample_the_plant():
     ("world.sensor.drift_n_s=0.1", "world.sensor.drift_n_s", "expected a list"),
 ])
 def test_bad_drift_and_encoder_values_are_refused_with_what_was_expected(text, path, expected):
-    with pytest.raises(ConfigError) as e:
-        load_scenario("lwa3-sinusoid", [text])
-    msg = str(e.value)
-    assert msg.startswith(f"--set {text}: {path}: "), msg
+    msg = set_refusal("lwa3-sinusoid", text, path)
     assert expected in msg, msg
 
 
