@@ -322,6 +322,11 @@ class PlantConfig:
     delay_cycles: int = _f(1, lo=1, hi=10, doc="control cycles from a SYNC to the torque commanded after it "
                                                "acting: 1 = the bus's own (the command of SYNC k acts from "
                                                "SYNC k+1), n > 1 holds it n - 1 more periods in the drives")
+    delay_jitter_cycles: int = _f(0, lo=0, hi=10, doc="a delay that varies from cycle to cycle: each command acts "
+                                                      "from delay_cycles - 1 + x SYNCs after the one that latched it, "
+                                                      "x uniform in {0, ..., delay_jitter_cycles} (seeded from "
+                                                      "run.seed), never before the command latched before it (a bus "
+                                                      "keeps one sender's frames in order); 0: no jitter")
     substep_s: float = _f(1e-4, lo=1e-6, hi=2e-4, doc="internal integration step [s] (<= 0.2 ms)")
     encoder_counts: int = _f(0, lo=0, hi=ENCODER_COUNTS_MAX,
                              doc="every joint's encoder resolution [counts per joint revolution, joint side]: "

@@ -34,6 +34,9 @@ LOOP_KV_T_PER_M = 0.3
 pose (T the SYNC period, J the joint's apparent inertia, its rotor's N^2 J_m included), a
 bandwidth K_v / J = 0.3 / T; the integral's corner and the position loop's gain are a tenth
 of it"""
+JITTER_STREAM = 3
+"""The second word of plant.delay_jitter_cycles's seed ([run.seed, JITTER_STREAM]; the world's
+phases are stream 1, bus.loss's 2)."""
 LOOP_FRACTION = 0.1
 """K_i / K_v and the position loop gain, as fractions of the velocity loop's bandwidth"""
 
@@ -144,11 +147,18 @@ class SimArm:
         self.truth = None
         """optional :class:`logformat.truth.TruthWriter`"""
         self._sync_state = None
-        d = scenario.plant.delay_cycles
-        self._held = deque(np.zeros(self.plant.nq) for _ in range(d - 1)) if d > 1 else None
-        """plant.delay_cycles > 1: the commands latched at the last d - 1 SYNCs, oldest first"""
+        d, jitter = scenario.plant.delay_cycles, scenario.plant.delay_jitter_cycles
+        self._held = deque(np.zeros(self.plant.nq) for _ in range(d - 1)) if d > 1 and not jitter else None
+        """plant.delay_cycles > 1 (no jitter): the commands latched at the last d - 1 SYNCs, oldest first"""
+        self._jitter = jitter
+        """plant.delay_jitter_cycles: J > 0, each command's delay d - 1 + U{0..J} SYNCs"""
+        self._in_flight: deque[tuple[int, np.ndarray]] = deque()
+        """plant.delay_jitter_cycles > 0: (the SYNC it acts from, the command), oldest first"""
+        self._arrival = 0
+        """the SYNC index the newest command in flight acts from (the wire keeps order)"""
+        self._jitter_rng = np.random.default_rng((scenario.run.seed, JITTER_STREAM))
         self._tau_acting = np.zeros(self.plant.nq)
-        """plant.delay_cycles > 1: the command latched d - 1 SYNCs ago, acting now [N m]"""
+        """plant.delay_cycles > 1 or a jitter: the command acting now [N m]"""
         counts = scenario.plant.encoder_counts
         self.encoder_quantum = 2 * math.pi / counts if counts else 0.0
         """plant.encoder_counts: the joint encoders' position quantum [rad] (0: none)"""
@@ -257,6 +267,8 @@ class SimArm:
                 self._drift_from_ns = self.sim_time_ns + round(self.scenario.run.tare_s * 1e9)
             if self._held is not None:
                 self._hold_commands()
+            elif self._jitter:
+                self._jitter_commands()
             self._sync_state = (self.plant.q.copy(), self.plant.dq.copy(), self.sim_time_ns)
             if self.lockstep:
                 self.advance_pending = True  # the runner integrates after sending the TPDOs
@@ -274,6 +286,24 @@ class SimArm:
         stopped = [i for i, io in enumerate(self.joint_io) if not io.brake_released]
         for held in (*self._held, self._tau_acting):
             held[stopped] = 0.0
+
+    def _jitter_commands(self) -> None:
+        """plant.delay_jitter_cycles = J: the command latched at SYNC n acts from SYNC n + d -
+        1 + x, x uniform in {0, ..., J} (seeded [run.seed, JITTER_STREAM]), never before the
+        one latched before it (a bus delivers one sender's frames in order: a late command
+        holds back the next); at each SYNC the newest command that has arrived acts, the
+        older ones it overtook never do. J = 0 is plant.delay_cycles alone. A joint whose
+        brake is closed drops what is in flight for it, as :meth:`_hold_commands`."""
+        n = self.cycles
+        due = n + self.scenario.plant.delay_cycles - 1 + int(self._jitter_rng.integers(0, self._jitter + 1))
+        self._arrival = max(self._arrival, due)
+        self._in_flight.append((self._arrival, np.array([io.tau_command for io in self.joint_io])))
+        while self._in_flight and self._in_flight[0][0] <= n:
+            self._tau_acting = self._in_flight.popleft()[1]
+        stopped = [i for i, io in enumerate(self.joint_io) if not io.brake_released]
+        for _, held in self._in_flight:
+            held[stopped] = 0.0
+        self._tau_acting[stopped] = 0.0
 
     def finish_cycle(self) -> None:
         """Lock-step: integrate exactly one period after this SYNC's TPDOs went out; then
@@ -296,8 +326,8 @@ class SimArm:
         """(the joint torques acting now [N m], the joints whose brake is closed): what
         :meth:`advance` integrates with; taken before a SYNC to integrate, after the answer,
         a gap that the commands of the last cycle acted in."""
-        tau = (np.array([io.tau_command for io in self.joint_io]) if self._held is None
-               else self._tau_acting.copy())  # plant.delay_cycles > 1: the command of d - 1 SYNCs ago
+        tau = (np.array([io.tau_command for io in self.joint_io]) if self._held is None and not self._jitter
+               else self._tau_acting.copy())  # plant.delay_cycles > 1 or a jitter: the command in the drives
         return tau, np.array([not io.brake_released for io in self.joint_io])
 
     def advance(self, duration_ns: int, commands: tuple[np.ndarray, np.ndarray] | None = None) -> None:

@@ -352,6 +352,64 @@ def test_plant_delay_cycles_holds_the_command_in_the_drives(rig, delay):
     assert all(abs(x) < 0.05 for i, x in enumerate(seen) if i != delay + 1), seen
 
 
+def _acting_delays(drv, cycles: int) -> list[int]:
+    """Joint 1 commanded (c + 1) x 0.1 N m in cycle c: for every cycle m, the delay in SYNCs
+    (m - 1 - c) of the command c that acted over [SYNC m - 1, SYNC m], read from the
+    current-derived torque sampled at SYNC m (-1: none yet)."""
+    drv.bring_up()
+    seen = []
+    for c in range(cycles):
+        drv.sync()
+        seen.append(drv.collect().tau[0])
+        drv.send_torques([(c + 1) * 0.1] + [0.0] * 6)
+    out = []
+    for m, tau in enumerate(seen):
+        c = round(tau / 0.1) - 1
+        assert abs(tau - (c + 1) * 0.1) < 0.02 or c == -1, (m, tau)  # one of the commands sent, whole
+        out.append(m - 1 - c if c >= 0 else -1)
+    return out
+
+
+@pytest.mark.parametrize("rig,delay,jitter", [({"overrides": [f"plant.delay_cycles={d}", f"plant.delay_jitter_cycles={j}",
+                                                              "run.seed=4"]}, d, j) for d, j in ((1, 1), (2, 2))],
+                         indirect=["rig"])
+def test_plant_delay_jitter_varies_the_delay_in_its_range_and_keeps_the_order(rig, delay, jitter):
+    """plant.delay_jitter_cycles = J: every command acts delay_cycles to delay_cycles + J
+    SYNCs after the cycle it was computed in, each delay in that range occurs, and the
+    commands act in the order they were sent (none older after a newer one): a delay that
+    varies per cycle, from the seed."""
+    drv, _, _ = rig
+    delays = _acting_delays(drv, 200)
+    commands = [m - 1 - d for m, d in enumerate(delays) if d >= 0]
+    assert commands == sorted(commands), "an older command acted after a newer one"
+    steady = [d for d in delays[delay + jitter + 2:]]
+    assert min(steady) >= delay and max(steady) <= delay + jitter, sorted(set(steady))
+    assert set(steady) == set(range(delay, delay + jitter + 1)), sorted(set(steady))
+
+
+def test_plant_delay_jitter_is_the_seeds(tmp_path):
+    """The same seed draws the same delays; another seed others; J = 0 is the fixed delay."""
+    def delays(*overrides):
+        scen = load_scenario("lwa3-sinusoid", ["plant.delay_cycles=2", *overrides])
+        ch = f"virtual:it-{next(_ids)}"
+        arm = SimArm(scen, lockstep=True)
+        sim_bus, bus = open_bus(ch), open_bus(ch)
+        runner = SimRunner(sim_bus, arm)
+        runner.start()
+        try:
+            drv = ArmDriver(bus, scen.robot.joint_ids, scen.robot.ft_node_id, period_ns=scen.run.period_ns,
+                            lockstep=True)
+            return _acting_delays(drv, 60)
+        finally:
+            runner.stop()
+            sim_bus.shutdown()
+            bus.shutdown()
+    a, b = delays("plant.delay_jitter_cycles=2", "run.seed=1"), delays("plant.delay_jitter_cycles=2", "run.seed=1")
+    assert a == b
+    assert delays("plant.delay_jitter_cycles=2", "run.seed=2") != a
+    assert set(delays()[4:]) == {2}
+
+
 @pytest.mark.parametrize("rig", [{"overrides": ["plant.delay_cycles=3"]}], indirect=True)
 def test_plant_delay_drops_what_a_stopped_drive_held(rig):
     """A command held in the drives does not survive a stop: 10 N m commanded at cycle 0
