@@ -49,8 +49,9 @@ from pathlib import Path
 
 from hil.sweep import SWEEP_DIR, load_sweep, sweep
 
-STUDIES = ("model", "friction", "delay", "gains", "rate", "dob", "lwa3-delay", "lwa3-noise", "lwa3-bus",
-           "lwa3-contact", "lwa3-hand", "lwa3-hand-zero", "lwa3-drift", "lwa3-encoder")
+STUDIES = ("model", "friction", "delay", "gains", "rate", "dob", "lwa3-model", "lwa3-friction", "lwa3-delay",
+           "lwa3-jitter", "lwa3-gains", "lwa3-dob", "lwa3-noise", "lwa3-bus", "lwa3-contact", "lwa3-hand",
+           "lwa3-hand-zero", "lwa3-drift", "lwa3-encoder")
 """The study's sweeps, in the order of the document (robustness-<name>.yaml)."""
 HOLD_TOL = 0.10
 """|K error|, |D error| and |slope ratio - 1| within which a point holds on an axis
@@ -619,7 +620,7 @@ def report_text(rows_dir: Path) -> tuple[str, list[str]]:
             missing.append(study)
             md += [f"**Incomplete: {len(rows)} of {len(sw.points)} points have rows.**", ""]
         md += table(groups, sw.keys, judged_axes, sw.contact_axes) + [""] + holds_summary(groups, sw.keys) + [""]
-        if study == "gains":
+        if study in ("gains", "lwa3-gains"):
             rate = load_scenario(sw.scenario).run.rate_hz
             md += ["Stability edge against docs/TUNING.md's rule K_P T <= 0.2 (rows: K_P; columns: gamma, "
                    "G = K_a + 1/gamma^2):", ""] + gains_edge(groups, rate) + [""]
