@@ -95,8 +95,12 @@ def cmd_friction_fit(args) -> int:
 
 def cmd_reproduce(args) -> int:
     from hil.reproduce import reproduce
-    return reproduce(args.out_dir, bus=args.bus, duration=args.duration, seeds=tuple(args.seeds),
-                     baselines=not args.no_baselines)
+    try:
+        return reproduce(args.out_dir, bus=args.bus, duration=args.duration, seeds=tuple(args.seeds),
+                         baselines=not args.no_baselines, report_only=args.report_only)
+    except ValueError as exc:  # the committed rows unreadable: said, nothing written
+        print(f"hil reproduce: {exc}", file=sys.stderr)
+        return 2
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -179,6 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "over seeds (default 0)")
     p.add_argument("--no-baselines", action="store_true",
                    help="skip the dob and friction_ff baselines on the friction scenarios")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: write RESULTS.md from the committed rows (docs/results/rows.json)")
     p.set_defaults(func=cmd_reproduce)
     p = sub.add_parser("sweep", help="a parameter study: every point one lock-step run, rows in DIR/results.csv/.json")
     p.add_argument("sweep", metavar="SWEEP.yaml", help="sweep file (scenario, duration_s, grid, random, seeds, compensation; "

@@ -24,7 +24,7 @@ METHOD_NOTES = """
 
 Least squares per axis on f = m a + d v + k e + c over the measured arm (`/ee/wrench`,
 `/ee/pose`; never the nominal plant), from 1 s after the tare window. f, e and v are first
-smoothed with the same zero-phase filter (a 0.1 s triangular moving average; `hil inspect
+smoothed with the same zero-phase filter (a @SMOOTH@ s triangular moving average; `hil inspect
 --smooth`), then a is the derivative of the smoothed v. The same linear filter on both sides
 leaves the relation unchanged; without it a, differentiated from the TPDOs' quantized
 velocity, is so noisy that least squares shrinks m towards 0 and k absorbs -m w^2 (an
@@ -36,8 +36,8 @@ over displacement [N/m], per axis at the excitation's lines (the scenario's `wor
 estimated over non-overlapping segments of whole periods of each line (each spanning a
 period of the axis' slowest line), with the magnitude-squared coherence over the segments
 and 95% intervals from their spread; k, d, m are fitted to Re Z = k - m w^2, Im Z = d w. An
-axis is "not an impedance" when the coherence at a line judged on at least 4 segments is
-below 0.9, or when less than 0.965 of its displacement's or force's variance lies at the
+axis is "not an impedance" when the coherence at a line judged on at least @SEG@ segments is
+below @COH@, or when less than @FRAC@ of its displacement's or force's variance lies at the
 lines (a linear arm responds at the lines only; stick-slip's jumps spread the response);
 it is then shown as "not an impedance", never as a stiffness. Why: the least-squares fit
 alone answers any data with a number. On lwa3-sinusoid's x with friction_ff (a nominal
@@ -80,13 +80,17 @@ whether it is a property of the arm or of the window.
 """
 
 
-def method_notes(rows) -> str:
-    """:data:`METHOD_NOTES` with its figures from the main table's ``rows``: the least
-    squares' R^2 range without and with NRIC on the friction scenarios."""
+def method_notes(rows, coherence_min: float, line_fraction_min: float, min_segments: int) -> str:
+    """:data:`METHOD_NOTES` with its figures from the main table's ``rows`` (the least
+    squares' R^2 range without and with NRIC on the friction scenarios) and the thresholds
+    of hil.frequency and the smoothing of hil.analysis from the code."""
+    from hil.analysis import SMOOTH_S
     def r2(i):
         vals = [r[i] for r in rows if r[0] != "planar-ideal" and isinstance(r[i], float)]
         return "n/a" if not vals else f"{min(vals):.2f}-{max(vals):.2f}"
-    return METHOD_NOTES.strip().replace("@R2_OFF@", r2(14)).replace("@R2_ON@", r2(15))
+    return (METHOD_NOTES.strip().replace("@R2_OFF@", r2(14)).replace("@R2_ON@", r2(15))
+            .replace("@SMOOTH@", f"{SMOOTH_S:g}").replace("@SEG@", str(min_segments))
+            .replace("@COH@", f"{coherence_min:g}").replace("@FRAC@", f"{line_fraction_min:g}"))
 
 
 def _sp(v: dict, key: str, p: int = 1) -> str:
@@ -446,25 +450,23 @@ def _cell_texts(v: dict) -> list[str]:
     return [k, sl, rms]
 
 
-def _baseline_markdown(base_rows, scale_rows, sep_rows, fid: dict, seeds) -> list[str]:
-    """The sections of RESULTS.md on the baselines: the comparison table and its verdict,
-    the friction identification, friction_ff against its size."""
-    from hil.friction_fit import fit_table, truth_of
-    from hil.tuning import TUNED, tuned_overrides, tuning_sweep, value_text
-    from scenario import load_scenario
+def _baseline_markdown(b: dict, seeds) -> list[str]:
+    """The sections of RESULTS.md on the baselines, from the rows' ``baselines``: the
+    comparison table and its verdict, the friction identification, friction_ff against its size."""
+    from hil.friction_fit import fit_table
+    from hil.tuning import tuning_sweep
+    base_rows, scale_rows, sep_rows = b["base"], b["scale"], b["separation"]
     names = list(dict.fromkeys(r[0] for r in base_rows))
     comps = list(dict.fromkeys(c for _, _, cells in base_rows for c, _ in cells))
-    tuned = "; ".join(f"{n}: NRIC K_P {value_text(list(c.nric.k_p))} 1/s, DOB {c.dob.bandwidth_hz:g} Hz"
-                      for n in names for c in [load_scenario(n, tuned_overrides(n)).controller])
     md = ["", "## Baselines against NRIC", "",
           "The same impedance law with each compensation, same scenario and duration (lock-step): `none` "
           "impedance control alone, `nric` the paper's, `dob` a joint-space disturbance observer with the "
           "nominal inertia (Q-filter bandwidth `controller.dob.bandwidth_hz`), `friction_ff` feed-forward of the "
           "friction model identified below (Coulomb, breakaway, Stribeck, viscous; \"Friction identification\"). "
-          f"Here NRIC's `{TUNED['nric']}` and the DOB's `{TUNED['dob']}` are the values one tuning procedure "
-          "chose for each, with the same budget, on a tuning excitation other than this one (`hil tune`, "
-          f"docs/TUNING.md; the sweeps {', '.join(tuning_sweep(n, m) for n in names for m in TUNED)}; "
-          f"`scenario/tuned.yaml`): {tuned}; `none` and the tables above run the shipped scenarios. "
+          f"Here NRIC's `{b['tuned_keys']['nric']}` and the DOB's `{b['tuned_keys']['dob']}` are the values one tuning "
+          "procedure chose for each, with the same budget, on a tuning excitation other than this one (`hil tune`, "
+          f"docs/TUNING.md; the sweeps {', '.join(tuning_sweep(n, m) for n in names for m in b['tuned_keys'])}; "
+          f"`scenario/tuned.yaml`): {b['tuned']}; `none` and the tables above run the shipped scenarios. "
           "Per compensation: least-squares K (R^2), or \"not an impedance\" (R^2) where Z(jw) at the excitation's "
           "lines says so (see \"Identification\"), the signed stiffer-than-asked slope ratio, the RMS error "
           "against the ideal impedance [mm].", "",
@@ -480,7 +482,7 @@ def _baseline_markdown(base_rows, scale_rows, sep_rows, fid: dict, seeds) -> lis
                + " NRIC and a disturbance observer are structurally close: both feed back the difference between "
                "the measured arm and a nominal model of it, NRIC through its nominal plant's state (24), the DOB "
                "through the torque that model needs; in the linear case the two are equivalent."]
-    if fid:
+    if b["friction_id"]:
         md += ["", "## Friction identification", "",
                "Per friction scenario one run of `controller.baselines.FrictionExcitation` (every joint at once: "
                "constant velocities both ways, slow to fast, no external force), then `hil friction-fit` on its "
@@ -489,8 +491,8 @@ def _baseline_markdown(base_rows, scale_rows, sep_rows, fid: dict, seeds) -> lis
                "the controller's nominal model; +- one standard error, against the truth of the sim's LuGre "
                "steady state. The standard errors are the noise's; the current-derived torque knows nothing "
                "of the gears' efficiency, which the fit cannot see, so its error against the truth is larger.", ""]
-        for name, fits in fid.items():
-            md += [f"### {name}", ""] + (fit_table(fits, truth_of(load_scenario(name))) if fits
+        for name, fi in b["friction_id"].items():
+            md += [f"### {name}", ""] + (fit_table([_fit_of(x) for x in fi["fits"]], fi["truth"]) if fi["fits"]
                                            else ["The identification run failed: no fit."]) + [""]
     if scale_rows and scale_rows[0][2]:
         labels = [c for c, _ in scale_rows[0][2]]
@@ -505,18 +507,56 @@ def _baseline_markdown(base_rows, scale_rows, sep_rows, fid: dict, seeds) -> lis
     return md
 
 
-def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: float | None = None,
-              seeds: tuple[int, ...] = (0,), baselines: bool = True) -> int:
+RESULTS_ROWS = "docs/results/rows.json"
+"""Where the committed rows of docs/RESULTS.md are (relative to the checkout): every figure
+the document shows, with the commit they were made at (``hil reproduce --report-only``
+writes the document from them alone)."""
+ROWS_FORMAT = 1
+"""The rows file's format (``format`` in it); another one is refused with its name."""
+AXIS_KEYS = ("k", "d", "r2", "k_desired", "d_desired", "k_error", "d_error", "stiffer_slope", "stiffer_than_ideal",
+             "rms_error_vs_ideal_m", "k_lambda", "stuck")
+"""The figures of one axis' analysis (hil.analysis) that the document shows, with the
+identification windows' ``spread`` of k and the slope ratio and the Z(jw) ``verdict``."""
+
+
+def _trim(v: dict) -> dict:
+    """An axis' analysis as its row: :data:`AXIS_KEYS`, the spread over windows of k and of
+    the slope ratio, the frequency verdict (the rest of the analysis is not in the document)."""
+    out = {k: v[k] for k in AXIS_KEYS if k in v}
+    spread = {k: list(x) for k, x in (v.get("spread") or {}).items() if k in ("k", "stiffer_slope") and x}
+    if spread:
+        out["spread"] = spread
+    verdict = (v.get("frequency") or {}).get("verdict")
+    if verdict is not None:
+        out["frequency"] = {"verdict": verdict}
+    return out
+
+
+def _trim_axes(r: dict) -> dict:
+    return {ax: _trim(v) for ax, v in _axes(r).items()}
+
+
+def _fit_row(jf) -> dict | str:
+    import dataclasses
+    return dataclasses.asdict(jf) if not isinstance(jf, str) else jf
+
+
+def _fit_of(row):
+    from hil.friction_fit import JointFit
+    return row if isinstance(row, str) else JointFit(**row)
+
+
+def collect(figs: Path, bus: str = "auto", duration: float | None = None, seeds: tuple[int, ...] = (0,),
+            baselines: bool = True) -> dict:
     """Run every scenario with and without NRIC (and the baselines on the friction
-    scenarios), write RESULTS.md; ``seeds``: the sim's noise seeds, the first one's runs make
-    the main table and figures, all of them the spread over seeds."""
-    from hil.tuning import tuned_overrides
+    scenarios), the figures into ``figs``; returns the rows of docs/RESULTS.md (every figure
+    it shows, :func:`results_text`'s input). ``seeds``: the sim's noise seeds, the first
+    one's runs make the main table and figures, all of them the spread over seeds."""
+    from hil.tuning import TUNED, tuned_overrides, value_text
+    from scenario import load_scenario
     if baselines:  # the comparison runs NRIC and the DOB at hil tune's values: there, before any run
         for name in FRICTION_AXES:
             tuned_overrides(name)
-    docs = Path(out_dir) if out_dir else ROOT / "docs"
-    figs = docs / "results"
-    figs.mkdir(parents=True, exist_ok=True)
     logs = ROOT / "logs" / "reproduce"
     logs.mkdir(parents=True, exist_ok=True)
     rows, checks, failed_runs = [], [], []
@@ -532,8 +572,8 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
             read[nric] = read_log(path) if path.exists() else None  # read once: analysis, figure, acceptance
             res[nric] = analyze(read[nric]) if read[nric] is not None else {}
         # a missing log fails here, in read_log, with its own message (as before)
-        png, _ = plot_logs([read[x] if read[x] is not None else read_log(paths[x]) for x in (True, False)],
-                           figs / f"{name}.png")
+        plot_logs([read[x] if read[x] is not None else read_log(paths[x]) for x in (True, False)],
+                  figs / f"{name}.png")
         for ax in _axes(res[True]):
             on, off = _axes(res[True])[ax], _axes(res[False]).get(ax, {})
             def st(v: dict, key: str):
@@ -557,11 +597,11 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
             res_b = _baseline_runs(name, logs, duration, failed_runs, ff_model, tuned)
             more = _tuned_seeds(name, logs, seeds[1:], duration, failed_runs, tuned) if len(seeds) > 1 else {}
             for ax in _axes(res[True]):
-                cells = [(comp, _axes(r).get(ax, {})) for comp, r in
+                cells = [(comp, _trim(_axes(r).get(ax, {}))) for comp, r in
                          (("none", res[False]), *((c, r) for c, r in res_b.items()
                                                   if not c.startswith("friction_ff truth")))]
                 base_rows.append((name, ax, cells))
-                scale_rows.append((name, ax, [(c, _axes(r).get(ax, {})) for c, r in res_b.items()
+                scale_rows.append((name, ax, [(c, _trim(_axes(r).get(ax, {}))) for c, r in res_b.items()
                                               if c.startswith("friction_ff truth")]))
                 rms = lambda r: [x for x in [_axes(r).get(ax, {}).get("rms_error_vs_ideal_m")] if x is not None]  # noqa: E731
                 a = rms(res_b.get("nric", {})) + more.get(("nric", ax), [])
@@ -584,13 +624,58 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
         checks.append((name, cs))
         for text, ok in cs:
             print(f"{name:20s} {'PASS' if ok else 'MISS'}  {text}", flush=True)
+    fd = _fd_run(logs, duration, failed_runs)
+    names = list(dict.fromkeys(r[0] for r in base_rows))
+    from hil.friction_fit import truth_of
+    return {
+        "format": ROWS_FORMAT, "seeds": list(seeds), "main": rows, "checks": checks, "seed_rows": seed_rows,
+        "baselines": {
+            "base": base_rows, "scale": scale_rows, "separation": sep_rows,
+            # what the comparison ran at (scenario/tuned.yaml then), in the document's words
+            "tuned": "; ".join(f"{n}: NRIC K_P {value_text(list(c.nric.k_p))} 1/s, DOB {c.dob.bandwidth_hz:g} Hz"
+                               for n in names for c in [load_scenario(n, tuned_overrides(n)).controller]),
+            "tuned_keys": dict(TUNED),
+            "friction_id": {n: {"fits": [_fit_row(f) for f in fits], "truth": truth_of(load_scenario(n))}
+                            for n, fits in fid.items()},
+        },
+        "fd": {"scenario": FD_RUN[0], "sets": list(FD_RUN[1]), "classic_rate_hz": load_scenario(FD_RUN[0]).run.rate_hz,
+               "axes": _trim_axes(fd), "classic": _trim_axes(classic_nric)},
+        "failed_runs": failed_runs,
+    }
+
+
+def _f(v, p=1):
+    return "n/a" if v is None else v if isinstance(v, str) else f"{v:.{p}f}"
+
+
+def _mm(v) -> str:
+    """A length [m] in mm, 2 decimals."""
+    return _f(None if v is None else 1000 * v, 2)
+
+
+def results_text(data: dict, provenance: dict) -> str:
+    """docs/RESULTS.md from its rows (:func:`collect`) and their provenance (the commit and
+    date they were made at, the files' SHA-256 then): no figure typed, every one from the rows."""
+    from hil.analysis import SMOOTH_S
+    from hil.frequency import COHERENCE_MIN, LINE_FRACTION_MIN, MIN_SEGMENTS
+    if data.get("format") != ROWS_FORMAT:
+        raise ValueError(f"{RESULTS_ROWS}: format {data.get('format')!r}, expected {ROWS_FORMAT}: rerun hil reproduce")
+    seeds = data["seeds"]
     md = ["# Results: the paper reproduced", "",
-          f"Generated by `hil reproduce` on {_dt.date.today().isoformat()} (lock-step, every paper scenario with "
-          "and without NRIC). Logs in `logs/reproduce/`; regenerate with `.venv/bin/hil reproduce`.",
+          f"Generated by `hil reproduce` (hil/reproduce.py; lock-step, every paper scenario with and without NRIC) "
+          f"from the rows in `{RESULTS_ROWS}`, made at commit {provenance['commit']} on {provenance['date']} "
+          f"(seeds {', '.join(map(str, seeds))}). `hil reproduce --report-only` writes this file from those rows "
+          "alone, and tests/test_reproduce_rows.py checks that it does so byte for byte; `hil reproduce` reruns "
+          "every run (logs in `logs/reproduce/`), the rows and the figures."]
+    changed = [f"{name} (SHA-256 now {now[:12]})" for name, then in provenance["files"].items()
+               for now in [_file_sha(name)] if now != then]
+    if changed:
+        md += ["", "**Stale: " + " and ".join(changed) + " changed since the rows were made; rerun hil reproduce.**"]
+    md += ["",
           "Stiffness and damping are identified by least squares on the measured arm (`hil inspect`); the RMS "
           "error is against the ideal impedance (5) driven by the measured force with constant Lambda.", "",
           "The K columns use f = m a + d v + k e (constant m), on f, e and v "
-          "smoothed alike over 0.1 s before a is differentiated (see \"Identification\" below); the "
+          f"smoothed alike over {SMOOTH_S:g} s before a is differentiated (see \"Identification\" below); the "
           "Lambda(q) columns take the inertial term from the nominal model along the motion. "
           "\"Stiffer than asked (slope)\" is the signed ratio of the force-displacement slopes, the "
           "ideal impedance's over the actual arm's under the same measured force (a line e = c f + b "
@@ -606,56 +691,113 @@ def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: fl
           "R^2 without | with | K without over windows | K with over windows | stiffer (slope) without over windows | "
           "range ratio without |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-
-    def f(v, p=1):
-        return "n/a" if v is None else v if isinstance(v, str) else f"{v:.{p}f}"
-
-    def mm(v) -> str:  # a length [m] in mm, 2 decimals
-        return f(None if v is None else 1000 * v, 2)
-
-    def rms_mm(d: dict) -> str:  # an axis result's RMS against the ideal impedance [mm]
-        return mm(d.get("rms_error_vs_ideal_m"))
+    f, mm = _f, _mm
+    rows = data["main"]
     for r in rows:
         md.append(f"| {r[0]} | {r[1]} | {r[2]:g} | {r[3]:g} | {f(r[4])} | {f(r[5])} | {f(r[6])} | {f(r[7])} | "
                   f"{mm(r[8])} | {mm(r[9])} | "
                   f"{f(r[10], 2)} | {f(r[11], 2)} | {f(r[12])} | {f(r[13])} | {f(r[14], 3)} | {f(r[15], 3)} | "
                   f"{r[16]} | {r[17]} | {r[18]} | {f(r[19], 2)} |")
-    if base_rows:
-        md += _baseline_markdown(base_rows, scale_rows, sep_rows, fid, seeds)
-    if seed_rows:
+    b = data["baselines"]
+    if b["base"]:
+        md += _baseline_markdown(b, seeds)
+    if data["seed_rows"]:
         md += ["", "## Spread over seeds", "",
                f"The sim's noise seeds {', '.join(map(str, seeds))} (`hil reproduce --seeds`): [min..max] of the "
                "least-squares K and of the signed slope ratio over the runs.", "",
                "| scenario | axis | compensation | runs | K | stiffer than asked (slope) |", "|---|---|---|---|---|---|"]
-        md += [f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]} | {r[5]} |" for r in seed_rows]
-    fd = _fd_run(logs, duration, failed_runs)
-    if _axes(fd):
-        from scenario import load_scenario
-        name, sets = FD_RUN
+        md += [f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]} | {r[5]} |" for r in data["seed_rows"]]
+    checks = [(name, list(cs)) for name, cs in data["checks"]]
+    fd = data["fd"]
+    if fd["axes"]:
+        name, sets = fd["scenario"], fd["sets"]
         md += ["", "## The LWA3 at 1 kHz on CAN FD", "",
                f"`hil run {name} --lockstep {' '.join('--set ' + x for x in sets)}` (NRIC, the arm hub's one TPDO "
                "and the FD arm RPDO, docs/PROTOCOL.md \"CAN FD profile\") against the same scenario at its "
-               f"{load_scenario(name).run.rate_hz:g} Hz on classic CAN (the table above), seed 0.", "",
+               f"{fd['classic_rate_hz']:g} Hz on classic CAN (the table above), seed {seeds[0]}.", "",
                "| axis | K desired | K classic | K 1 kHz FD | K error 1 kHz FD | R^2 1 kHz FD | slope 1 kHz FD | "
                "RMS vs ideal classic [mm] | RMS 1 kHz FD [mm] |", "|---|---|---|---|---|---|---|---|---|"]
         fd_ok = True
-        for ax, v in _axes(fd).items():
-            c = _axes(classic_nric).get(ax, {})
+        for ax, v in fd["axes"].items():
+            c = fd["classic"].get(ax, {})
             kd, k = v["k_desired"], v.get("k")
             err = None if k is None or not kd else (k - kd) / kd
             fd_ok &= (err is not None and abs(err) <= 0.10) if kd else (k is not None and abs(k) <= 5.0)
             md.append(f"| {ax} | {kd:g} | {f(c.get('k'))} | {f(k)} | {'n/a' if err is None else f'{100 * err:+.1f}%'} | "
-                      f"{f(v.get('r2'), 3)} | {f(v.get('stiffer_slope'), 2)} | {rms_mm(c)} | {rms_mm(v)} |")
+                      f"{f(v.get('r2'), 3)} | {f(v.get('stiffer_slope'), 2)} | {mm(c.get('rms_error_vs_ideal_m'))} | "
+                      f"{mm(v.get('rms_error_vs_ideal_m'))} |")
         checks.append((f"{name} at 1 kHz on CAN FD", [("NRIC within 10% of the desired K on every axis", fd_ok)]))
     md += ["", "## Acceptance", ""]
     for name, cs in checks:
         for text, ok in cs:
             md.append(f"- {'PASS' if ok else '**MISS**'} {name}: {text}")
-    if failed_runs:
-        md += ["", "Runs that did not finish cleanly: " + "; ".join(failed_runs)]
-    md += ["", method_notes(rows), "", "## Figures", ""]
-    for name in SCENARIOS:
+    if data["failed_runs"]:
+        md += ["", "Runs that did not finish cleanly: " + "; ".join(data["failed_runs"])]
+    md += ["", method_notes(rows, COHERENCE_MIN, LINE_FRACTION_MIN, MIN_SEGMENTS), "", "## Figures", "",
+           "Made by the runs of the rows above (`hil reproduce`; `--report-only` leaves them as they are).", ""]
+    for name in dict.fromkeys(r[0] for r in rows):
         md += [f"### {name}", "", f"![{name}](results/{name}.png)", ""]
-    (docs / "RESULTS.md").write_text("\n".join(md) + "\n")
-    print(f"hil: wrote {docs / 'RESULTS.md'} and {len(SCENARIOS)} figures in {figs}")
-    return 0 if not failed_runs else 1
+    return "\n".join(md) + "\n"
+
+
+def provenance_files() -> list[Path]:
+    """The input files whose SHA-256 the rows carry: the scenarios, scenario/tuned.yaml."""
+    from scenario import scenario_path
+    return [scenario_path(n) for n in SCENARIOS] + [ROOT / "scenario" / "tuned.yaml"]
+
+
+def _file_sha(rel: str) -> str:
+    from hil.robustness import sha256
+    path = ROOT / rel
+    return sha256(path) if path.exists() else "missing"
+
+
+def write_rows(path: Path, data: dict, commit: str, date: str) -> dict:
+    """The rows file: provenance (commit, date, the input files' SHA-256) and the rows."""
+    import json
+
+    from hil.robustness import sha256
+    prov = {"commit": commit, "date": date,
+            "files": {str(p.relative_to(ROOT)): sha256(p) for p in provenance_files()}}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"provenance": prov, **data}, indent=1) + "\n")
+    return prov
+
+
+def read_rows(path: Path) -> tuple[dict, dict]:
+    """(rows, provenance) of a rows file; ValueError naming the file and what is wrong."""
+    import json
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no rows: run `hil reproduce` to make them") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}:{exc.lineno}: not the rows of hil reproduce: {exc.msg}") from None
+    missing = [k for k in ("provenance", "format", "seeds", "main", "checks", "seed_rows", "baselines", "fd",
+                           "failed_runs") if k not in doc]
+    if missing:
+        raise ValueError(f"{path}: not the rows of hil reproduce: no {', '.join(missing)}")
+    prov = doc.pop("provenance")
+    return doc, prov
+
+
+def reproduce(out_dir: str | Path | None = None, bus: str = "auto", duration: float | None = None,
+              seeds: tuple[int, ...] = (0,), baselines: bool = True, report_only: bool = False) -> int:
+    """Run every scenario (:func:`collect`), write the rows (RESULTS_ROWS under ``out_dir``,
+    default the checkout's docs/), the figures and RESULTS.md from the rows; ``report_only``:
+    no run, RESULTS.md from the committed rows alone. Exit 1 when a run did not finish."""
+    from hil.robustness import head_commit
+    docs = Path(out_dir) if out_dir else ROOT / "docs"
+    rows_path = docs / Path(RESULTS_ROWS).relative_to("docs")
+    if report_only:
+        data, prov = read_rows(rows_path)
+    else:
+        commit = head_commit(outputs=("docs/RESULTS.md", "docs/results"), who="hil reproduce")
+        figs = docs / "results"
+        figs.mkdir(parents=True, exist_ok=True)
+        data = collect(figs, bus=bus, duration=duration, seeds=seeds, baselines=baselines)
+        prov = write_rows(rows_path, data, commit, _dt.date.today().isoformat())
+        data, prov = read_rows(rows_path)  # the document from what was written, as --report-only reads it
+    (docs / "RESULTS.md").write_text(results_text(data, prov))
+    print(f"hil: wrote {docs / 'RESULTS.md'} from {rows_path}" + ("" if report_only else f" and the figures in {docs / 'results'}"))
+    return 0 if not data["failed_runs"] else 1

@@ -400,18 +400,18 @@ def sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def head_commit() -> str:
+def head_commit(outputs: tuple[str, ...] = (ROWS_DIR, "docs/ROBUSTNESS.md"), who: str = "hil robustness") -> str:
     """The checkout's commit, with `` with uncommitted changes`` when a tracked file outside
-    the study's own outputs (ROWS_DIR, docs/ROBUSTNESS.md) differs from it."""
+    the command's own ``outputs`` (the study's: ROWS_DIR, docs/ROBUSTNESS.md) differs from it."""
     root = _root()
     try:
         sha = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
                              check=True).stdout.strip()
         dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--", ".",
-                                f":!{ROWS_DIR}", ":!docs/ROBUSTNESS.md"],
+                                *(f":!{o}" for o in outputs)],
                                capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError) as exc:
-        raise RuntimeError(f"hil robustness: cannot read the commit of {root} with git ({exc}); the rows must "
+        raise RuntimeError(f"{who}: cannot read the commit of {root} with git ({exc}); the rows must "
                            "name the commit they were made at") from None
     return sha + (" with uncommitted changes" if dirty else "")
 
