@@ -172,9 +172,12 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...],
             v = g["axes"][a]
             if v["stuck"] or not v["moved"]:
                 continue  # said above (or no finished seed: the faults are)
+            from hil.frequency import COHERENCE_MIN
+            zero_k = bool(v["k_abs"])  # K = 0 asked: a damper, judged on its coherence, K and D
             bad_z = sum(z == "not an impedance" for z in v["z"])
+            if zero_k and bad_z and v["coh"] and min(v["coh"]) >= COHERENCE_MIN:
+                bad_z = 0  # the variance-fraction test: a damper integrates any force offset into a drift
             if bad_z:
-                from hil.frequency import COHERENCE_MIN
                 # the verdict's other cause: too little of the variance at the excitation's lines
                 coh = (f"; lowest coherence {min(v['coh']):.2f}" if v["coh"] and min(v["coh"]) < COHERENCE_MIN
                        else "; too little of the variance at the excitation's lines")
@@ -190,7 +193,7 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...],
                 why.append(f"K_{a} {_worst(v['k_abs'], 0.0):+.1f} N/m with 0 asked")
             if any(not abs(e) <= HOLD_TOL for e in v["d_err"]):
                 why.append(f"D_{a} off by {_pct(_worst(v['d_err'], 0.0))}")
-            slopes = [x for x in v["slope"] if x is not None]
+            slopes = [x for x in v["slope"] if x is not None] if not zero_k else []  # a damper has no e-f slope
             if any(not abs(x - 1) <= HOLD_TOL for x in slopes):
                 why.append(f"slope ratio {a} {_ratio_text(_worst(slopes, 1.0))}")
         g["contact"] = {}
@@ -561,7 +564,11 @@ def report_text(rows_dir: Path) -> tuple[str, list[str]]:
           f"desired (the NRIC tolerance of tests/test_paper_claims.py) and the slope ratio within "
           f"{100 * HOLD_TOL:.0f}% of 1. An axis asked for K = 0 (a zero has no relative error) holds on the "
           f"identified |K| <= {ZERO_K_TOL_N_M:g} N/m instead (`ZERO_K_TOL_N_M`, hil/robustness.py), its cell "
-          "the identified K. Every failure is named in the row. A point is **not judged** when its "
+          "the identified K; there the desired impedance is a damper (and a mass), whose displacement is the "
+          "integral of the force: in quadrature with it at every line, so that a line e = c f + b has no slope to "
+          "compare (the slope ratio is a ratio of two near-zeros, not judged), and carrying any force offset left "
+          "after the tare as a drift off the lines (the variance-fraction part of the Z(jw) verdict is not judged; "
+          f"the coherence >= {COHERENCE_MIN:g} at the lines is, with K and D). Every failure is named in the row. A point is **not judged** when its "
           "only failures are Z(jw) verdicts \"undetermined\" (fewer whole periods of the excitation's lines "
           "than that in the run). K and D error: against the desired, mean over the seeds and [range]; slope "
           "ratio: the signed stiffer-than-asked ratio of the force-displacement slope (1 = as asked, > 1 "

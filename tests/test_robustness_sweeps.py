@@ -110,6 +110,40 @@ def test_a_point_holds_only_when_every_seed_is_within_tolerance():
     assert _slope_cell({"stuck": 0, "slope": [250.0, 300.0]}) == "> 100"  # a ratio of ~0 slopes: a bound
 
 
+def test_a_zero_stiffness_axis_is_judged_as_a_damper():
+    """K = 0 asked on x (lwa3-hand-zero): |K_x| within ZERO_K_TOL_N_M, D_x within tolerance
+    and the coherence at the lines hold it, whatever the slope ratio (a damper's e is in
+    quadrature with f) and a verdict "not an impedance" from the variance fraction alone
+    (a damper drifts with any force offset); a low coherence, a K or a D off still fail it,
+    and on y (K = 1000 asked) the slope ratio and the verdict are judged as everywhere."""
+    from hil.frequency import COHERENCE_MIN
+    from hil.robustness import ZERO_K_TOL_N_M, group
+
+    def fill(p, r):
+        k_h = p.values["world.forces.0.stiffness"]
+        r.update(k_error_x=None, k_x=-2.0, d_error_x=0.03, stiffer_slope_x=0.8, z_verdict_x="not an impedance",
+                 z_coherence_x=0.99, z_verdict_y="impedance", z_coherence_y=0.99)
+        if p.compensation == "dob" and k_h == 150.0:
+            r["d_error_x"] = -0.2  # D off
+        if p.compensation == "dob" and k_h == 400.0:
+            r["z_coherence_x"] = COHERENCE_MIN - 0.1  # not coherent at the lines
+        if p.compensation == "dob" and k_h == 1000.0:
+            r["k_x"] = ZERO_K_TOL_N_M + 1.0  # a stiffness left where none was asked
+        if p.compensation == "nric" and k_h == 1000.0:
+            r.update(stiffer_slope_y=0.8, z_verdict_y="not an impedance")  # judged on y
+    rows = _rows("lwa3-hand-zero", fill)
+    keys = ("controller.impedance.stiffness", "world.forces.0.stiffness")
+    g = {(x["values"][1], x["compensation"]): x for x in group(rows, keys, ("x", "y", "z"))}
+    assert g[(150.0, "nric")]["holds"] and g[(400.0, "nric")]["holds"], g[(150.0, "nric")]["why"]
+    assert not g[(150.0, "dob")]["holds"] and g[(150.0, "dob")]["why"] == "D_x off by -20%"
+    assert not g[(400.0, "dob")]["holds"] and "Z(jw) x not an impedance on 3 of 3 seeds; lowest coherence" \
+        in g[(400.0, "dob")]["why"]
+    assert not g[(1000.0, "dob")]["holds"] and g[(1000.0, "dob")]["why"] == f"K_x {ZERO_K_TOL_N_M + 1:+.1f} N/m with 0 asked"
+    why = g[(1000.0, "nric")]["why"]
+    assert not g[(1000.0, "nric")]["holds"] and "Z(jw) y not an impedance" in why and "slope ratio y 0.80" in why
+    assert "slope ratio x" not in why and "Z(jw) x" not in why
+
+
 def test_gains_edge_names_the_unstable_points(tmp_path):
     from hil.robustness import gains_edge, group
 

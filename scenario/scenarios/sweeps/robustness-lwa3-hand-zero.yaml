@@ -7,11 +7,13 @@
 # Lambda a alone; a K that friction or the compensation leaves shows as a force against
 # the displacement the hand imposes. At 3000 N/m the coupled loop is past its edge (tried
 # with --set, NRIC, 4 s: joint 3 past its velocity limit at 1.3 s; robustness-lwa3-hand.yaml
-# says why). Holds means here: no fault, no resync, Z(jw) x an impedance (a drift off the
-# hand's lines, or an unstable coupled mode, leaves too little of the variance at them),
-# D_x within 10% of the 30 N s/m asked, the slope ratio within 10% of 1, and K_x near 0:
-# |K_x| at most hil/robustness.py's ZERO_K_TOL_N_M (a zero has no relative error; the
-# identified K_x is committed as the k_x column); y and z as in every study. NRIC against
+# says why). Holds means here: no fault, no resync, Z(jw) x coherent at the hand's lines
+# (its variance-fraction test is not judged on x: the desired impedance is a damper, which
+# integrates any force offset the tare leaves into a drift off the lines), D_x within 10% of
+# the 30 N s/m asked and K_x near 0: |K_x| at most hil/robustness.py's ZERO_K_TOL_N_M (a zero
+# has no relative error; the identified K_x is committed as the k_x column); x's slope ratio
+# is shown, not judged (a damper's displacement is in quadrature with the force: no e-f
+# slope to compare); y and z as in every study. NRIC against
 # the disturbance observer; the seeds vary the excitation's phases (world.phase_spread 1)
 # and the sensor noise. 4 x 2 x 3 = 24 runs of 52 s (hil robustness --study
 # lwa3-hand-zero): four whole periods of x's 0.08 Hz line after the tare and the first
