@@ -94,11 +94,11 @@ def cmd_friction_fit(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from hil.reproduce import reproduce
+    from hil.reproduce import RowsError, reproduce
     try:
         return reproduce(args.out_dir, bus=args.bus, duration=args.duration, seeds=tuple(args.seeds),
                          baselines=not args.no_baselines, report_only=args.report_only)
-    except ValueError as exc:  # the committed rows unreadable: said, nothing written
+    except RowsError as exc:  # the rows unreadable: said, nothing written
         print(f"hil reproduce: {exc}", file=sys.stderr)
         return 2
 

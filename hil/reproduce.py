@@ -80,17 +80,17 @@ whether it is a property of the arm or of the window.
 """
 
 
-def method_notes(rows, coherence_min: float, line_fraction_min: float, min_segments: int) -> str:
+def method_notes(rows, method: dict) -> str:
     """:data:`METHOD_NOTES` with its figures from the main table's ``rows`` (the least
-    squares' R^2 range without and with NRIC on the friction scenarios) and the thresholds
-    of hil.frequency and the smoothing of hil.analysis from the code."""
-    from hil.analysis import SMOOTH_S
+    squares' R^2 range without and with NRIC on the friction scenarios) and from ``method``
+    (the rows' identification thresholds and smoothing, those of hil.frequency and
+    hil.analysis when the rows were made)."""
     def r2(i):
         vals = [r[i] for r in rows if r[0] != "planar-ideal" and isinstance(r[i], float)]
         return "n/a" if not vals else f"{min(vals):.2f}-{max(vals):.2f}"
     return (METHOD_NOTES.strip().replace("@R2_OFF@", r2(14)).replace("@R2_ON@", r2(15))
-            .replace("@SMOOTH@", f"{SMOOTH_S:g}").replace("@SEG@", str(min_segments))
-            .replace("@COH@", f"{coherence_min:g}").replace("@FRAC@", f"{line_fraction_min:g}"))
+            .replace("@SMOOTH@", f"{method['smooth_s']:g}").replace("@SEG@", str(method['min_segments']))
+            .replace("@COH@", f"{method['coherence_min']:g}").replace("@FRAC@", f"{method['line_fraction_min']:g}"))
 
 
 def _sp(v: dict, key: str, p: int = 1) -> str:
@@ -454,7 +454,6 @@ def _baseline_markdown(b: dict, seeds) -> list[str]:
     """The sections of RESULTS.md on the baselines, from the rows' ``baselines``: the
     comparison table and its verdict, the friction identification, friction_ff against its size."""
     from hil.friction_fit import fit_table
-    from hil.tuning import tuning_sweep
     base_rows, scale_rows, sep_rows = b["base"], b["scale"], b["separation"]
     names = list(dict.fromkeys(r[0] for r in base_rows))
     comps = list(dict.fromkeys(c for _, _, cells in base_rows for c, _ in cells))
@@ -465,7 +464,7 @@ def _baseline_markdown(b: dict, seeds) -> list[str]:
           "friction model identified below (Coulomb, breakaway, Stribeck, viscous; \"Friction identification\"). "
           f"Here NRIC's `{b['tuned_keys']['nric']}` and the DOB's `{b['tuned_keys']['dob']}` are the values one tuning "
           "procedure chose for each, with the same budget, on a tuning excitation other than this one (`hil tune`, "
-          f"docs/TUNING.md; the sweeps {', '.join(tuning_sweep(n, m) for n in names for m in b['tuned_keys'])}; "
+          f"docs/TUNING.md; the sweeps {', '.join(b['tuning_sweeps'])}; "
           f"`scenario/tuned.yaml`): {b['tuned']}; `none` and the tables above run the shipped scenarios. "
           "Per compensation: least-squares K (R^2), or \"not an impedance\" (R^2) where Z(jw) at the excitation's "
           "lines says so (see \"Identification\"), the signed stiffer-than-asked slope ratio, the RMS error "
@@ -513,6 +512,10 @@ the document shows, with the commit they were made at (``hil reproduce --report-
 writes the document from them alone)."""
 ROWS_FORMAT = 1
 """The rows file's format (``format`` in it); another one is refused with its name."""
+
+
+class RowsError(ValueError):
+    """A rows file that is not hil reproduce's (its path and what is wrong in the message)."""
 AXIS_KEYS = ("k", "d", "r2", "k_desired", "d_desired", "k_error", "d_error", "stiffer_slope", "stiffer_than_ideal",
              "rms_error_vs_ideal_m", "k_lambda", "stuck")
 """The figures of one axis' analysis (hil.analysis) that the document shows, with the
@@ -626,10 +629,17 @@ def collect(figs: Path, bus: str = "auto", duration: float | None = None, seeds:
             print(f"{name:20s} {'PASS' if ok else 'MISS'}  {text}", flush=True)
     fd = _fd_run(logs, duration, failed_runs)
     names = list(dict.fromkeys(r[0] for r in base_rows))
+    from hil.analysis import SMOOTH_S
     from hil.friction_fit import truth_of
+    from hil.frequency import COHERENCE_MIN, LINE_FRACTION_MIN, MIN_SEGMENTS
+    from hil.tuning import tuning_sweep
     return {
         "format": ROWS_FORMAT, "seeds": list(seeds), "main": rows, "checks": checks, "seed_rows": seed_rows,
+        # the identification the verdicts were made with (hil.analysis, hil.frequency then)
+        "method": {"smooth_s": SMOOTH_S, "coherence_min": COHERENCE_MIN, "line_fraction_min": LINE_FRACTION_MIN,
+                   "min_segments": MIN_SEGMENTS},
         "baselines": {
+            "tuning_sweeps": [tuning_sweep(n, m) for n in names for m in TUNED],
             "base": base_rows, "scale": scale_rows, "separation": sep_rows,
             # what the comparison ran at (scenario/tuned.yaml then), in the document's words
             "tuned": "; ".join(f"{n}: NRIC K_P {value_text(list(c.nric.k_p))} 1/s, DOB {c.dob.bandwidth_hz:g} Hz"
@@ -655,12 +665,13 @@ def _mm(v) -> str:
 
 def results_text(data: dict, provenance: dict) -> str:
     """docs/RESULTS.md from its rows (:func:`collect`) and their provenance (the commit and
-    date they were made at, the files' SHA-256 then): no figure typed, every one from the rows."""
-    from hil.analysis import SMOOTH_S
-    from hil.frequency import COHERENCE_MIN, LINE_FRACTION_MIN, MIN_SEGMENTS
+    date they were made at, the files' SHA-256 then): no figure typed, every one from the rows.
+    Judged now, from the rows: the NRIC-DOB separation (SEPARATION_MARGIN) and the CAN FD
+    check; and a "Stale" line when an input file's SHA-256 is no longer the rows' (the
+    document then differs from the committed one until the rows are made again)."""
     if data.get("format") != ROWS_FORMAT:
-        raise ValueError(f"{RESULTS_ROWS}: format {data.get('format')!r}, expected {ROWS_FORMAT}: rerun hil reproduce")
-    seeds = data["seeds"]
+        raise RowsError(f"rows of format {data.get('format')!r}, expected {ROWS_FORMAT}: rerun hil reproduce")
+    seeds, method = data["seeds"], data["method"]
     md = ["# Results: the paper reproduced", "",
           f"Generated by `hil reproduce` (hil/reproduce.py; lock-step, every paper scenario with and without NRIC) "
           f"from the rows in `{RESULTS_ROWS}`, made at commit {provenance['commit']} on {provenance['date']} "
@@ -675,7 +686,7 @@ def results_text(data: dict, provenance: dict) -> str:
           "Stiffness and damping are identified by least squares on the measured arm (`hil inspect`); the RMS "
           "error is against the ideal impedance (5) driven by the measured force with constant Lambda.", "",
           "The K columns use f = m a + d v + k e (constant m), on f, e and v "
-          f"smoothed alike over {SMOOTH_S:g} s before a is differentiated (see \"Identification\" below); the "
+          f"smoothed alike over {method['smooth_s']:g} s before a is differentiated (see \"Identification\" below); the "
           "Lambda(q) columns take the inertial term from the nominal model along the motion. "
           "\"Stiffer than asked (slope)\" is the signed ratio of the force-displacement slopes, the "
           "ideal impedance's over the actual arm's under the same measured force (a line e = c f + b "
@@ -733,7 +744,7 @@ def results_text(data: dict, provenance: dict) -> str:
             md.append(f"- {'PASS' if ok else '**MISS**'} {name}: {text}")
     if data["failed_runs"]:
         md += ["", "Runs that did not finish cleanly: " + "; ".join(data["failed_runs"])]
-    md += ["", method_notes(rows, COHERENCE_MIN, LINE_FRACTION_MIN, MIN_SEGMENTS), "", "## Figures", "",
+    md += ["", method_notes(rows, method), "", "## Figures", "",
            "Made by the runs of the rows above (`hil reproduce`; `--report-only` leaves them as they are).", ""]
     for name in dict.fromkeys(r[0] for r in rows):
         md += [f"### {name}", "", f"![{name}](results/{name}.png)", ""]
@@ -760,7 +771,12 @@ def write_rows(path: Path, data: dict, commit: str, date: str) -> dict:
     prov = {"commit": commit, "date": date,
             "files": {str(p.relative_to(ROOT)): sha256(p) for p in provenance_files()}}
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"provenance": prov, **data}, indent=1) + "\n")
+    def plain(x):  # numpy's scalars (an analysis' figures, a check's verdict) as JSON's
+        if isinstance(x, np.generic):
+            return x.item()
+        raise TypeError(f"hil reproduce: a row holds a {type(x).__name__}, not a JSON value: {x!r}")
+    # Python's json: a figure that is not a number (an R^2 of a flat axis) is NaN, which it reads back
+    path.write_text(json.dumps({"provenance": prov, **data}, indent=1, default=plain) + "\n")
     return prov
 
 
@@ -770,14 +786,22 @@ def read_rows(path: Path) -> tuple[dict, dict]:
     try:
         doc = json.loads(path.read_text())
     except FileNotFoundError:
-        raise ValueError(f"{path}: no rows: run `hil reproduce` to make them") from None
+        raise RowsError(f"{path}: no rows: run `hil reproduce` to make them") from None
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}:{exc.lineno}: not the rows of hil reproduce: {exc.msg}") from None
-    missing = [k for k in ("provenance", "format", "seeds", "main", "checks", "seed_rows", "baselines", "fd",
-                           "failed_runs") if k not in doc]
+        raise RowsError(f"{path}:{exc.lineno}: not the rows of hil reproduce: {exc.msg}") from None
+    if not isinstance(doc, dict):
+        raise RowsError(f"{path}: not the rows of hil reproduce: a {type(doc).__name__}, expected an object")
+    missing = [k for k in ("provenance", "format", "seeds", "main", "checks", "seed_rows", "method", "baselines",
+                           "fd", "failed_runs") if k not in doc]
     if missing:
-        raise ValueError(f"{path}: not the rows of hil reproduce: no {', '.join(missing)}")
+        raise RowsError(f"{path}: not the rows of hil reproduce: no {', '.join(missing)}")
+    if doc["format"] != ROWS_FORMAT:
+        raise RowsError(f"{path}: rows of format {doc['format']!r}, expected {ROWS_FORMAT}: rerun hil reproduce")
     prov = doc.pop("provenance")
+    gone = [k for k in ("commit", "date", "files") if k not in (prov if isinstance(prov, dict) else {})]
+    if gone:
+        raise RowsError(f"{path}: its provenance has no {', '.join(gone)} (expected the commit, date and input "
+                        "files' SHA-256 the rows were made at)")
     return doc, prov
 
 

@@ -24,7 +24,12 @@ How a point is judged (per value of the swept keys and compensation, over the se
   excitation's lines in the run), the point is **not judged**: it neither holds nor breaks.
   A figure a row does not have (a D error with D = 0 asked) is not judged, but a K asked to be 0
   is: the identified K itself within ZERO_K_TOL_N_M (committed as the k_<axis> column of the
-  sweeps that ask it, ZERO_K_COLUMN). The gains study's
+  sweeps that ask it, ZERO_K_COLUMN). Such an axis is asked to be a damper (and a mass),
+  whose displacement is the integral of the force: there a seed's verdict "not an impedance"
+  fails only when its coherence at the lines is below hil.frequency's COHERENCE_MIN (or not
+  known), not for the share of the variance at the lines (a damper drifts with any force
+  offset the tare leaves), and the slope ratio is not judged (e is in quadrature with f at
+  every line: no e-f slope to compare); K, D and the coherence are. The gains study's
   stability edge: stable = no fault and no resync.
 - a contact study (a ``wall`` in its scenario, e.g. lwa3-contact): the wall's axis is judged
   by its contact, not by Z(jw), K and D (the wall adds its stiffness there): the contact
@@ -161,6 +166,13 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...],
                             "coh": [r.get(f"z_coherence_{a}") for r in moved
                                     if r.get(f"z_coherence_{a}") is not None],
                             "moved": len(moved)}
+            v = g["axes"][a]
+            v["zero_k"] = bool(v["k_abs"])
+            # K = 0 asked (a damper): the seeds whose verdict is "not an impedance" with a
+            # coherence below COHERENCE_MIN at the lines, or none known (module doc)
+            v["incoherent"] = sum(1 for r in moved if r.get(f"z_verdict_{a}") == "not an impedance"
+                                  and not (r.get(f"z_coherence_{a}") is not None
+                                           and r[f"z_coherence_{a}"] >= _coherence_min()))
         why, undetermined = [], []
         if g["faults"]:
             why.append(f"{len(g['faults'])} of {len(rs)} seeds faulted")
@@ -173,10 +185,8 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...],
             if v["stuck"] or not v["moved"]:
                 continue  # said above (or no finished seed: the faults are)
             from hil.frequency import COHERENCE_MIN
-            zero_k = bool(v["k_abs"])  # K = 0 asked: a damper, judged on its coherence, K and D
-            bad_z = sum(z == "not an impedance" for z in v["z"])
-            if zero_k and bad_z and v["coh"] and min(v["coh"]) >= COHERENCE_MIN:
-                bad_z = 0  # the variance-fraction test: a damper integrates any force offset into a drift
+            zero_k = v["zero_k"]  # K = 0 asked: a damper, judged on its coherence, K and D
+            bad_z = sum(z == "not an impedance" for z in v["z"]) if not zero_k else v["incoherent"]
             if bad_z:
                 # the verdict's other cause: too little of the variance at the excitation's lines
                 coh = (f"; lowest coherence {min(v['coh']):.2f}" if v["coh"] and min(v["coh"]) < COHERENCE_MIN
@@ -228,6 +238,11 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...],
     return list(out.values())
 
 
+def _coherence_min() -> float:
+    from hil.frequency import COHERENCE_MIN
+    return COHERENCE_MIN
+
+
 def _pct_cell(errs) -> str:
     if not errs:
         return "n/a"
@@ -273,6 +288,8 @@ def _z_cell(v: dict) -> str:
     if not v["z"]:
         return "n/a"
     bad, und = v["z"].count("not an impedance"), v["z"].count("undetermined")
+    if v.get("zero_k") and bad and not v["incoherent"] and not und:  # a damper, judged on its coherence
+        return f"damper, coherence >= {min(v['coh']):.3f}"
     if not bad and not und:
         return f"impedance, coherence >= {min(v['coh']):.3f}" if v["coh"] else "impedance"
     return ", ".join(t for t in (f"not an impedance {bad}/{len(v['z'])}" if bad else "",

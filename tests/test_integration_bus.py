@@ -387,7 +387,7 @@ def test_plant_delay_jitter_varies_the_delay_in_its_range_and_keeps_the_order(ri
     assert set(steady) == set(range(delay, delay + jitter + 1)), sorted(set(steady))
 
 
-def test_plant_delay_jitter_is_the_seeds(tmp_path):
+def test_plant_delay_jitter_is_the_seeds():
     """The same seed draws the same delays; another seed others; J = 0 is the fixed delay."""
     def delays(*overrides):
         scen = load_scenario("lwa3-sinusoid", ["plant.delay_cycles=2", *overrides])
@@ -410,7 +410,9 @@ def test_plant_delay_jitter_is_the_seeds(tmp_path):
     assert set(delays()[4:]) == {2}
 
 
-@pytest.mark.parametrize("rig", [{"overrides": ["plant.delay_cycles=3"]}], indirect=True)
+@pytest.mark.parametrize("rig", [{"overrides": ["plant.delay_cycles=3"]},
+                                 {"overrides": ["plant.delay_cycles=2", "plant.delay_jitter_cycles=2"]}],
+                         indirect=True, ids=["fixed", "jitter"])
 def test_plant_delay_drops_what_a_stopped_drive_held(rig):
     """A command held in the drives does not survive a stop: 10 N m commanded at cycle 0
     (due over [SYNC 3, SYNC 4]), a quick stop at SYNC 2, the drives enabled again: the

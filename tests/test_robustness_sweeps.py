@@ -131,6 +131,8 @@ def test_a_zero_stiffness_axis_is_judged_as_a_damper():
             r["k_x"] = ZERO_K_TOL_N_M + 1.0  # a stiffness left where none was asked
         if p.compensation == "nric" and k_h == 1000.0:
             r.update(stiffer_slope_y=0.8, z_verdict_y="not an impedance")  # judged on y
+        if k_h == 3000.0 and p.seed == 1:  # seed by seed: one incoherent seed, one whose coherence is unknown
+            r["z_coherence_x"] = COHERENCE_MIN - 0.1 if p.compensation == "nric" else None
     rows = _rows("lwa3-hand-zero", fill)
     keys = ("controller.impedance.stiffness", "world.forces.0.stiffness")
     g = {(x["values"][1], x["compensation"]): x for x in group(rows, keys, ("x", "y", "z"))}
@@ -142,6 +144,11 @@ def test_a_zero_stiffness_axis_is_judged_as_a_damper():
     why = g[(1000.0, "nric")]["why"]
     assert not g[(1000.0, "nric")]["holds"] and "Z(jw) y not an impedance" in why and "slope ratio y 0.80" in why
     assert "slope ratio x" not in why and "Z(jw) x" not in why
+    for comp in ("nric", "dob"):
+        assert not g[(3000.0, comp)]["holds"] and "Z(jw) x not an impedance on 1 of 3 seeds" in g[(3000.0, comp)]["why"]
+    from hil.robustness import _z_cell
+    assert _z_cell(g[(150.0, "nric")]["axes"]["x"]) == "damper, coherence >= 0.990"
+    assert _z_cell(g[(400.0, "dob")]["axes"]["x"]) == "not an impedance 3/3"
 
 
 def test_gains_edge_names_the_unstable_points(tmp_path):
