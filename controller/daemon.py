@@ -188,6 +188,10 @@ class ControlLoop:
         can_errors = getattr(self.robot, "can_errors", None)
         if can_errors is not None:
             self.recorder.metadata("can_errors", can_errors())
+        frame_loss = getattr(self.robot, "frame_loss", None)  # bus.loss: what the wire took, beside the stale uses
+        lost = frame_loss() if frame_loss is not None else None
+        if lost is not None:
+            self.recorder.metadata("frame_loss", lost)
 
     def _start(self, make_controller: ControllerFactory, label: str, realtime_setup) -> None:
         """The real-time set-up, the controller and its warm-up, then bring-up (the drives enabled last)."""

@@ -159,6 +159,19 @@ class CanArm(RobotInterface):
                            "every whole-bus error_passive / bus_off given a node) on this bus")
         return MasterFaults(mine, bus, view.run.period_ns, view.bus.bitrate)
 
+    def frame_loss(self) -> dict[str, str] | None:
+        """The frames the bus's ``bus.loss`` took (the log's ``frame_loss`` metadata): per
+        kind its rate, the frames lost and passed; None on a bus without loss (all but the
+        lock-step in-process bus of a scenario with ``bus.loss``)."""
+        loss = getattr(self.driver.bus, "frame_loss", None)
+        if loss is None:
+            return None
+        out = {}
+        for kind, rate in loss.rates.items():
+            out.update({f"{kind}_rate": f"{rate:g}", f"{kind}_lost": str(loss.lost_count[kind]),
+                        f"{kind}_passed": str(loss.passed[kind])})
+        return out
+
     def can_errors(self) -> dict[str, str]:
         """What the master saw of CAN error states (the log's ``can_errors`` metadata): error
         passive events, bus-off (its own, the nodes'), the error frames by what they said."""

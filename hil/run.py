@@ -285,7 +285,8 @@ def _in_process(scen, spec, lockstep, nric, ctl_log, truth_log, say, controller=
                 "the truth file's truth_writer metadata)")
     loss = getattr(bus, "frame_loss", None)  # lock-step: the inline bus's bus.loss (docs/RELIABILITY.md)
     if loss is not None:
-        say(f"hil: frame loss (bus.loss): {loss.summary()} lost; {res.stale} stale TPDO uses by the master")
+        say(f"hil: frame loss (bus.loss): {loss.summary()} lost; {res.stale} stale TPDO uses by the master "
+            "(the log's frame_loss and watchdogs metadata)")
     if res.exit_code == 0 and not (rec_ok and truth_ok):  # control finished, but a log is cut: not clean
         which = " and ".join(w for w, ok in (("the controller's log", rec_ok), ("the sim's truth", truth_ok)) if not ok)
         res.exit_code, res.reason = 1, (f"{which} did not finish cleanly (its writer failed or timed out; "

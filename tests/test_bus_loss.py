@@ -280,11 +280,18 @@ def _daemon_run(seed: int) -> tuple:
     s = load_scenario("planar-ideal", ["bus.loss.tpdo=0.1", "bus.loss.rpdo=0.1", "run.duration_s=0.6",
                                        f"run.seed={seed}"])
     bus = InlineSimBus(SimArm(s, lockstep=True))
+    rec = EventsOnly()
     try:
-        res = run(controller_view(s), bus, EventsOnly(), lockstep=True, nric=True, duration_s=0.6, stop=StopFlag(),
+        res = run(controller_view(s), bus, rec, lockstep=True, nric=True, duration_s=0.6, stop=StopFlag(),
                   log=lambda line: None)
     finally:
         bus.shutdown()
+    loss = bus.frame_loss
+    # the log's metadata says what the wire took, as the bus counted it, beside the master's stale uses
+    assert rec.meta["frame_loss"] == {
+        "tpdo_rate": "0.1", "tpdo_lost": str(loss.lost_count["tpdo"]), "tpdo_passed": str(loss.passed["tpdo"]),
+        "rpdo_rate": "0.1", "rpdo_lost": str(loss.lost_count["rpdo"]), "rpdo_passed": str(loss.passed["rpdo"])}
+    assert rec.meta["watchdogs"]["stale_uses"] == str(res.stale)
     return res.exit_code, res.reason, res.cycles, res.stale, dict(bus.frame_loss.lost_count)
 
 
