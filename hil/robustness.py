@@ -138,6 +138,7 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...],
     """One entry per (values of the swept keys, compensation), the seeds summarised and
     judged (the module's rule): ``holds``, ``judged`` (False: not judged) and ``why``;
     ``axes`` judged by their impedance, ``contact_axes`` (a wall's) by their contact."""
+    from hil.frequency import COHERENCE_MIN
     out: dict[tuple, dict] = {}
     for r in sorted(rows, key=lambda r: r["index"]):
         k = (tuple(json.dumps(r.get(key)) for key in keys), r["compensation"])
@@ -172,7 +173,7 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...],
             # coherence below COHERENCE_MIN at the lines, or none known (module doc)
             v["incoherent"] = sum(1 for r in moved if r.get(f"z_verdict_{a}") == "not an impedance"
                                   and not (r.get(f"z_coherence_{a}") is not None
-                                           and r[f"z_coherence_{a}"] >= _coherence_min()))
+                                           and r[f"z_coherence_{a}"] >= COHERENCE_MIN))
         why, undetermined = [], []
         if g["faults"]:
             why.append(f"{len(g['faults'])} of {len(rs)} seeds faulted")
@@ -184,7 +185,6 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...],
             v = g["axes"][a]
             if v["stuck"] or not v["moved"]:
                 continue  # said above (or no finished seed: the faults are)
-            from hil.frequency import COHERENCE_MIN
             zero_k = v["zero_k"]  # K = 0 asked: a damper, judged on its coherence, K and D
             bad_z = sum(z == "not an impedance" for z in v["z"]) if not zero_k else v["incoherent"]
             if bad_z:
@@ -236,11 +236,6 @@ def group(rows: list[dict], keys: tuple[str, ...], axes: tuple[str, ...],
         g["judged"] = bool(why) or not undetermined
         g["why"] = "; ".join(why + undetermined)
     return list(out.values())
-
-
-def _coherence_min() -> float:
-    from hil.frequency import COHERENCE_MIN
-    return COHERENCE_MIN
 
 
 def _pct_cell(errs) -> str:

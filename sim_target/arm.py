@@ -283,8 +283,12 @@ class SimArm:
         with that much internal delay would."""
         self._held.append(np.array([io.tau_command for io in self.joint_io]))
         self._tau_acting = self._held.popleft()
+        self._drop_for_stopped((*self._held, self._tau_acting))
+
+    def _drop_for_stopped(self, commands) -> None:
+        """Zero, in each of ``commands``, the joints whose brake is closed at this SYNC."""
         stopped = [i for i, io in enumerate(self.joint_io) if not io.brake_released]
-        for held in (*self._held, self._tau_acting):
+        for held in commands:
             held[stopped] = 0.0
 
     def _jitter_commands(self) -> None:
@@ -300,10 +304,7 @@ class SimArm:
         self._in_flight.append((self._arrival, np.array([io.tau_command for io in self.joint_io])))
         while self._in_flight and self._in_flight[0][0] <= n:
             self._tau_acting = self._in_flight.popleft()[1]
-        stopped = [i for i, io in enumerate(self.joint_io) if not io.brake_released]
-        for _, held in self._in_flight:
-            held[stopped] = 0.0
-        self._tau_acting[stopped] = 0.0
+        self._drop_for_stopped((*(held for _, held in self._in_flight), self._tau_acting))
 
     def finish_cycle(self) -> None:
         """Lock-step: integrate exactly one period after this SYNC's TPDOs went out; then
