@@ -1,10 +1,12 @@
 """Control-law compute time per cycle: nominal step (18) + impedance law + NRIC (24) +
 a saturation clip (the safety chain's arithmetic), p50/p99 over N cycles, per robot.
 
-Each cycle is followed by one of a baseline: a fixed chain of small numpy matrix products
-calibrated to the same median, so both see the same machine noise. Its p99 is what this
-machine's tail alone does to a workload of that size; the ratio of ours to it is the part
-of our tail that is ours.
+Each cycle is followed by the same cycle on the reference path (``NominalModel(compiled=
+False)``: Pinocchio's passes called from Python and the controller's Python step, fed the
+same measurement), and by one of a baseline: a fixed chain of small numpy matrix products
+calibrated to the compiled path's median, so all three see the same machine noise. Its p99
+is what this machine's tail alone does to a workload of that size; the ratio of ours to it
+is the part of our tail that is ours.
 
     .venv/bin/python benchmarks/bench_control.py [--cycles N]
 """
@@ -30,23 +32,27 @@ def _baseline(reps: int, A: np.ndarray, x: np.ndarray) -> None:
         x = A @ x
 
 
-def bench(scenario: str, n: int) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """(ours [us], baseline [us], baseline matrix products per call, dof), interleaved."""
+def bench(scenario: str, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
+    """(ours [us], the reference path [us], baseline [us], baseline matrix products per
+    call, dof), interleaved."""
     s = load_scenario(scenario)
     arm = [d.gear_ratio ** 2 * d.rotor_inertia for d in s.plant.drives]
-    model = NominalModel(s.robot.urdf_path, s.robot.task_dim, gravity=s.robot.gravity, armature=arm)
-    ctl = ImpedanceController.from_config(s.controller, model)
+    ctls = [ImpedanceController.from_config(s.controller, NominalModel(
+        s.robot.urdf_path, s.robot.task_dim, gravity=s.robot.gravity, armature=arm, compiled=c)) for c in (True, False)]
+    assert ctls[0].model.compiled, ctls[0].model.chain_refused
     period = s.run.period_ns * 1e-9
     limit = np.array([d.rated_torque for d in s.plant.drives])
     q0 = np.array(s.robot.home)
     rng = np.random.default_rng(0)
     A, x = np.eye(q0.size) * 0.999, np.ones(q0.size)
-    ours, base = np.empty(n), np.empty(n)
+    ours, ref, base = np.empty(n), np.empty(n), np.empty(n)
     clock = time.perf_counter_ns
 
-    def cycle() -> int:
-        meas = Measured(q0 + 1e-3 * rng.standard_normal(q0.size), 1e-2 * rng.standard_normal(q0.size),
+    def measurement() -> Measured:
+        return Measured(q0 + 1e-3 * rng.standard_normal(q0.size), 1e-2 * rng.standard_normal(q0.size),
                         np.array([1.0, -2.0, 0.5]))
+
+    def cycle(meas: Measured, ctl: ImpedanceController = ctls[0]) -> int:
         t0 = clock()
         cmd, _ = ctl.compute(meas, period)
         tau = np.clip(cmd.tau, -limit, limit)
@@ -63,26 +69,35 @@ def bench(scenario: str, n: int) -> tuple[np.ndarray, np.ndarray, int, int]:
 
     gc.disable()
     try:
-        warm = np.array([cycle() for _ in range(500)])
+        warm = []
+        for _ in range(500):
+            meas = measurement()
+            warm.append(cycle(meas))
+            cycle(meas, ctls[1])
         per = np.median([base_call(100) for _ in range(200)]) / 100
         reps = max(1, round(np.median(warm) / per))
         for k in range(n):
-            ours[k] = cycle()
+            meas = measurement()
+            ours[k] = cycle(meas)
+            ref[k] = cycle(meas, ctls[1])
             base[k] = base_call(reps)
     finally:
         gc.enable()
-    return ours / 1000, base / 1000, reps, q0.size
+    return ours / 1000, ref / 1000, base / 1000, reps, q0.size
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--cycles", type=int, default=20000)
     args = ap.parse_args()
-    print(f"control-law compute per cycle (NRIC on), {args.cycles} cycles, each followed by a baseline call")
+    print(f"control-law compute per cycle (NRIC on), {args.cycles} cycles, each followed by the reference "
+          "path's and a baseline call")
     for scen in ("planar-friction", "lwa3-sinusoid"):
-        v, b, reps, dof = bench(scen, args.cycles)
+        v, r, b, reps, dof = bench(scen, args.cycles)
         p = lambda a, q: np.percentile(a, q)  # noqa: E731
         print(f"  {scen:16s} p50 {p(v, 50):7.1f} us   p99 {p(v, 99):7.1f} us   max {v.max():8.1f} us")
+        print(f"  {'reference path':16s} p50 {p(r, 50):7.1f} us   p99 {p(r, 99):7.1f} us   max {r.max():8.1f} us"
+              f"   (compiled: 1/{p(r, 50) / p(v, 50):.2f} of it at p50)")
         print(f"  {'baseline':16s} p50 {p(b, 50):7.1f} us   p99 {p(b, 99):7.1f} us   max {b.max():8.1f} us"
               f"   ({reps} products of {dof}x{dof} matrices)")
         print(f"  {'ours / baseline':16s} p50 {p(v, 50) / p(b, 50):7.2f}x     p99 {p(v, 99) / p(b, 99):7.2f}x")

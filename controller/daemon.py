@@ -305,6 +305,8 @@ class ControlLoop:
         if sres.stop:
             raise _Fault(f"limit: {sres.stop}")
         self.ctl.commit(sres.tau)
+        if type(cmd) is Command:  # dataclasses.replace's field walk costs ~10 us a cycle
+            return Command(sres.tau, cmd.tau_c, cmd.tau_a, cmd.finished), internals, wrench
         return dataclasses.replace(cmd, tau=sres.tau), internals, wrench
 
     def write(self, command: Command) -> None:
@@ -411,6 +413,8 @@ class SampleClock:
         self._prev_ns: int | None = None
         self._first_ns: int | None = None
         self._age_ns = np.zeros(len(self.joint_ids), dtype=np.int64)
+        self._aged = False
+        """some joint's age is not zero (its stale stretch not yet ended by a fresh sample)"""
         self.t_s = 0.0
         """the last stepped cycle's time since the first one's [s]"""
 
@@ -423,6 +427,11 @@ class SampleClock:
         if self._first_ns is None:
             self._first_ns = now
         self.t_s = (now - self._first_ns) * 1e-9
+        if not missing:  # the common cycle: every joint fresh (its ages zeroed once, after a stale stretch)
+            if self._aged:
+                self._age_ns[:] = 0
+                self._aged = False
+            return elapsed * 1e-9, None
         stale = np.zeros(len(self.joint_ids), dtype=bool)
         for nid in missing:
             if nid == self.hub_id:  # the hub carries every joint's values
@@ -431,7 +440,8 @@ class SampleClock:
                 stale[self._index[nid]] = True
         self._age_ns[~stale] = 0
         self._age_ns[stale] += elapsed
-        return elapsed * 1e-9, (self._age_ns * 1e-9 if stale.any() else None)
+        self._aged = bool(stale.any())
+        return elapsed * 1e-9, (self._age_ns * 1e-9 if self._aged else None)
 
 
 def measured_bus_load(stats, duration_ns: int, bitrate_bps: int, *, cycles: int,

@@ -81,13 +81,13 @@ def _f_c(p, p_desired, pdot, K, D, comp):
 
 
 @njit(cache=True)
-def _law5(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive):
+def law5_kernel(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive):
     _, comp = _task_terms(Lam, J, M_inv, g, Cdq, Jdot_dq, passive)
     return mtv(J, _f_c(p, p_desired, pdot, K, D, comp))
 
 
 @njit(cache=True)
-def _law7(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive, q, dq, D_n, K_n, q_rest, posture):
+def law7_kernel(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive, q, dq, D_n, K_n, q_rest, posture):
     JbarT, comp = _task_terms(Lam, J, M_inv, g, Cdq, Jdot_dq, passive)
     f_c = _f_c(p, p_desired, pdot, K, D, comp)
     xi = -D_n * dq + g
@@ -109,7 +109,7 @@ def _columns(A, idx):
 
 
 @njit(cache=True)
-def _law10(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive, M, C, Jdot, dq, k_nv, a, b):
+def law10_kernel(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive, M, C, Jdot, dq, k_nv, a, b):
     _, comp = _task_terms(Lam, J, M_inv, g, Cdq, Jdot_dq, passive)
     f_c = _f_c(p, p_desired, pdot, K, D, comp)
     # Z = [-X^T | I_r], X = J_a^-1 J_b; dX/dt = J_a^-1 (Jdot_b - Jdot_a X); dZ_a/dt = -(dX/dt)^T
@@ -140,7 +140,7 @@ def law_nonredundant(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains
     """Eq. (5): tau_c = J^T f_c (J square)."""
     if dyn.J.shape[0] != dyn.J.shape[1]:
         raise ValueError(f"law (5) needs a square Jacobian, got {dyn.J.shape}: use (7) or (10)")
-    return _law5(dyn.Lambda, dyn.J, dyn.M_inv, dyn.g, dyn.Cdq, dyn.Jdot_dq, dyn.p, dyn.pdot,
+    return law5_kernel(dyn.Lambda, dyn.J, dyn.M_inv, dyn.g, dyn.Cdq, dyn.Jdot_dq, dyn.p, dyn.pdot,
                  np.asarray(p_desired, float), gains.K, gains.D, gains.passive)
 
 
@@ -148,7 +148,7 @@ def law_projection(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains,
                    q_rest: np.ndarray | None = None) -> np.ndarray:
     """Eq. (7): tau_c = J^T f_c + (I - J^T Jbar^T) xi_c, xi_c = -D_n dq [- K_n (q - q_rest)] + g [+ C dq]."""
     posture = bool(gains.K_n) and q_rest is not None
-    return _law7(dyn.Lambda, dyn.J, dyn.M_inv, dyn.g, dyn.Cdq, dyn.Jdot_dq, dyn.p, dyn.pdot,
+    return law7_kernel(dyn.Lambda, dyn.J, dyn.M_inv, dyn.g, dyn.Cdq, dyn.Jdot_dq, dyn.p, dyn.pdot,
                  np.asarray(p_desired, float), gains.K, gains.D, gains.passive, dyn.q, dyn.dq, float(gains.D_n),
                  float(gains.K_n), q_rest if posture else dyn.q, posture)
 
@@ -209,7 +209,7 @@ def law_parameterization(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceG
         eta_c = Lambda_nn (-k_nv ndot + Z g + Z C dq - d(ZM)/dt dq),
     and d(ZM)/dt dq = dZ/dt M dq + Z Mdot dq with Mdot = C + C^T (Pinocchio's C makes
     Mdot - 2C skew), so Z C dq - Z Mdot dq = -Z C^T dq. dZ/dt is analytic, from Jdot
-    (in the kernel, _law10); the tests check the closed loop against a finite difference."""
-    return _law10(dyn.Lambda, dyn.J, dyn.M_inv, dyn.g, dyn.Cdq, dyn.Jdot_dq, dyn.p, dyn.pdot,
+    (in the kernel, law10_kernel); the tests check the closed loop against a finite difference."""
+    return law10_kernel(dyn.Lambda, dyn.J, dyn.M_inv, dyn.g, dyn.Cdq, dyn.Jdot_dq, dyn.p, dyn.pdot,
                   np.asarray(p_desired, float), gains.K, gains.D, gains.passive, dyn.M, dyn.C, dyn.Jdot, dyn.dq,
                   float(gains.D_n), basis.a_idx, basis.b_idx)

@@ -46,10 +46,11 @@ import numpy as np
 from numba import njit
 
 from controller.api import Command, Controller, EePose, Internals, JointState, Measured
+from controller.chain import chain_kinematics
 from controller.impedance import (
-    ImpedanceGains, NullspaceBasis, law_nonredundant, law_parameterization, law_projection,
+    ImpedanceGains, NullspaceBasis, law5_kernel, law7_kernel, law10_kernel, law_nonredundant, law_parameterization, law_projection,
 )
-from controller.nominal_model import NominalModel
+from controller.nominal_model import NominalModel, chain_dynamics
 
 
 @dataclass(frozen=True)
@@ -68,19 +69,74 @@ class NricGains:
 
 
 @njit(cache=True)
-def _euler_step(q, dq, ddq, h):
-    """Semi-implicit Euler of the nominal plant (18): dq' = dq + h ddq, q' = q + h dq'
-    (new arrays)."""
-    dq_new = dq + h * ddq
-    return q + h * dq_new, dq_new
-
-
-@njit(cache=True)
 def _aux_input(q_r, dq_r, q_n, dq_n, K_P, gain):
     """(e_RN, tau_a) of (24): e_RN = q_R - q_N, s = de_RN + K_P e_RN (19),
     tau_a = -(K_a + I/gamma^2) s."""
     e_rn = q_r - q_n
     return e_rn, -gain * ((dq_r - dq_n) + K_P * e_rn)
+
+
+LAWS = ("nonredundant", "projection", "parameterization")
+"""The laws (5), (7), (10), in the order of the compiled step's ``law`` index."""
+
+
+@njit(cache=True)
+def _law_step(R0, p0, axis, mass, lever, inertia, armature, a0, ee_joint, ee_R, ee_p, k,
+              law, p_desired, K, D, passive, D_n, K_n, q_rest, posture, a_idx, b_idx,
+              K_P, gain, resync_rad, check, q_r, dq_r, age, q_n, dq_n, tau_a_fresh, e_rn_fresh):
+    """The compiled path of :meth:`ImpedanceController.compute` after the nominal plant's
+    step, in one call (the reference is the Python below it, term for term): the resync
+    check (with ``check``; q_n, dq_n reset in place), the nominal model's terms at (q_N,
+    dq_N), tau_c by the law, e_RN and tau_a of (19), (24) with the stale joints' decayed
+    hold (tau_a_fresh, e_rn_fresh updated in place), the measured pose.
+
+    Returns (out, J(q_N), resynced): out holds tau, tau_c, tau_a, e_RN (n each), then p_N,
+    pdot_N, p_R, pdot_R (3 each, task rows padded with zeros)."""
+    n = q_r.shape[0]
+    resynced = False
+    if check:
+        for j in range(n):  # a stale joint's old sample against the nominal state says nothing
+            if not age[j] > 0.0 and not abs(q_r[j] - q_n[j]) <= resync_rad:  # also true for NaN
+                resynced = True
+        if resynced:
+            q_n[:] = q_r
+            dq_n[:] = dq_r
+    M, C, Cdq, g, J, Jdot, Jdot_dq, p, pdot, M_inv, Lam = chain_dynamics(
+        R0, p0, axis, mass, lever, inertia, armature, a0, ee_joint, ee_R, ee_p, q_n, dq_n, k)
+    if law == 0:
+        tau_c = law5_kernel(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive)
+    elif law == 1:
+        tau_c = law7_kernel(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive, q_n, dq_n, D_n, K_n,
+                      q_rest, posture)
+    else:
+        tau_c = law10_kernel(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive, M, C, Jdot, dq_n, D_n,
+                       a_idx, b_idx)
+    out = np.zeros(4 * n + 12)
+    for j in range(n):
+        e = q_r[j] - q_n[j]  # (19), (24)
+        ta = -gain[j] * ((dq_r[j] - dq_n[j]) + K_P[j] * e)
+        if age[j] > 0.0:  # the last fresh sample's tau_a, decayed over the sample's age
+            ta = tau_a_fresh[j] * np.exp(-age[j] / (M[j, j] / gain[j]))
+            e = e_rn_fresh[j]
+        else:
+            tau_a_fresh[j] = ta
+            e_rn_fresh[j] = e
+        out[j] = tau_c[j] + ta
+        out[n + j] = tau_c[j]
+        out[2 * n + j] = ta
+        out[3 * n + j] = e
+    _, p_r, J6 = chain_kinematics(R0, p0, axis, ee_joint, ee_R, ee_p, q_r)
+    b = 4 * n
+    for r in range(3):
+        out[b + r] = p[r]
+        out[b + 6 + r] = p_r[r]
+    for r in range(k):
+        out[b + 3 + r] = pdot[r]
+        acc = 0.0
+        for j in range(n):
+            acc += J6[r, j] * dq_r[j]
+        out[b + 9 + r] = acc
+    return out, J, resynced
 
 
 def pad3(v: np.ndarray) -> np.ndarray:
@@ -94,7 +150,7 @@ class ImpedanceController(Controller):
     def __init__(self, model: NominalModel, law: str, gains: ImpedanceGains, nric: NricGains | None, *,
                  delay_matched: bool = True, p_desired: np.ndarray | None = None,
                  resync_rad: float = 0.3, max_substep_s: float = 1e-3):
-        if law not in ("nonredundant", "projection", "parameterization"):
+        if law not in LAWS:
             raise ValueError(f"unknown law {law!r}: expected nonredundant, projection or parameterization")
         if gains.K_n and law != "projection":
             raise ValueError(f"a null-space posture stiffness K_n needs law projection (7), not {law}")
@@ -117,6 +173,12 @@ class ImpedanceController(Controller):
         self._e_rn_fresh = np.zeros(model.nq)
         self._u_hist: list[np.ndarray] = []  # committed impedance torques, oldest first
         self._last: Command | None = None
+        # the compiled step's constant arguments
+        self._law = LAWS.index(law)
+        self._posture = bool(gains.K_n)  # K_n of (7) towards q_rest (set at reset)
+        self._no_age = np.zeros(model.nq)
+        self._basis_idx = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+        """(a, b) of law (10)'s joint partition (chosen at reset)"""
 
     @classmethod
     def from_config(cls, cfg, model: NominalModel, *, nric: bool | None = None) -> "ImpedanceController":
@@ -141,6 +203,7 @@ class ImpedanceController(Controller):
                           else self.model.ee_position(self.q_n))
         if self.law == "parameterization":  # the null-space basis of (10), well posed at the start pose
             self.basis = NullspaceBasis.best_for(self.model.jacobian(self.q_n))
+            self._basis_idx = (self.basis.a_idx, self.basis.b_idx)
         self._u_hist = [np.zeros(self.model.nq)]  # what acted before the first command
         self._tau_a_fresh = np.zeros(self.model.nq)
         self._e_rn_fresh = np.zeros(self.model.nq)
@@ -163,21 +226,22 @@ class ImpedanceController(Controller):
         return law_nonredundant(dyn, self.p_desired, self.gains), dyn
 
     def _advance_nominal(self, u: np.ndarray, force: np.ndarray, period_s: float) -> None:
-        """Integrate (18) over one period with the impedance torque u held (semi-implicit Euler)."""
+        """Integrate (18) over one period with the impedance torque u held (semi-implicit
+        Euler, :meth:`NominalModel.integrate`)."""
         n = max(1, math.ceil(period_s / self.max_substep_s - 1e-9))
         h = period_s / n
         # tau_ext = J(q_N)^T f, held over the period like the force sample itself; J(q_N) at
         # the interval's start is the one the law used there (cached), else computed
         J = self._J_n if self._J_n is not None else self.model.jacobian(self.q_n)
         tau = u + J.T @ force[:self.model.task_dim]
-        for _ in range(n):
-            ddq = self.model.forward_dynamics(self.q_n, self.dq_n, tau)
-            self.q_n, self.dq_n = _euler_step(self.q_n, self.dq_n, ddq, h)
+        self.q_n, self.dq_n = self.model.integrate(self.q_n, self.dq_n, tau, h, n)
 
     def compute(self, meas: Measured, period_s: float) -> tuple[Command, Internals]:
         if self.q_n is None:
             self.reset(meas)
         q_r, dq_r = np.asarray(meas.q, float), np.asarray(meas.dq, float)
+        if self.nric is not None and self.model.compiled:
+            return self._compute_compiled(meas, q_r, dq_r, period_s)
         if self.nric is None:
             tau_c, dyn = self._tau_c(q_r, dq_r)
             cmd = Command(tau_c, tau_c, np.zeros_like(tau_c))
@@ -230,6 +294,36 @@ class ImpedanceController(Controller):
         return cmd, Internals(JointState(self.q_n.copy(), self.dq_n.copy()),
                               EePose(p_r, pad3(J_r @ dq_r), self.p_desired),
                               EePose(dyn_n.p, pad3(dyn_n.pdot), self.p_desired), e_rn, self.resyncs)
+
+    def _compute_compiled(self, meas: Measured, q_r: np.ndarray, dq_r: np.ndarray,
+                          period_s: float) -> tuple[Command, Internals]:
+        """:meth:`compute` with NRIC on a compiled nominal model: the nominal plant's step
+        (:meth:`_advance_nominal`, one call) and :func:`_law_step` (one call)."""
+        m, nric = self.model, self.nric
+        n = m.nq
+        check = self._last is not None
+        if check:  # the interval [k-1, k] that just ended, as in the reference below
+            u = self._u_hist[-2] if self.delay_matched and len(self._u_hist) >= 2 else self._u_hist[-1]
+            self._advance_nominal(u, self._f_prev, period_s)
+        self._f_prev = np.asarray(meas.force, float)
+        if self._law == 0 and m.task_dim != n:
+            raise ValueError(f"law (5) needs a square Jacobian, got {(m.task_dim, n)}: use (7) or (10)")
+        age = self._no_age if meas.age_s is None else np.asarray(meas.age_s, float)
+        g, basis = self.gains, self._basis_idx
+        out, self._J_n, resynced = _law_step(
+            *m.kernel_args, m.task_dim, self._law, self.p_desired, g.K, g.D, g.passive, float(g.D_n), float(g.K_n),
+            self.q_rest, self._posture, basis[0], basis[1], nric.K_P, nric.gain, self.resync_rad, check,
+            q_r, dq_r, age, self.q_n, self.dq_n, self._tau_a_fresh, self._e_rn_fresh)
+        if resynced:
+            self.resyncs += 1
+        tau_c = out[n:2 * n]
+        cmd = Command(out[:n], tau_c, out[2 * n:3 * n])
+        self._last = cmd
+        self._u_hist = [self._u_hist[-1], tau_c]
+        b = 4 * n
+        return cmd, Internals(JointState(self.q_n.copy(), self.dq_n.copy()),
+                              EePose(out[b + 6:b + 9], out[b + 9:b + 12], self.p_desired),
+                              EePose(out[b:b + 3], out[b + 3:b + 6], self.p_desired), out[3 * n:b], self.resyncs)
 
     def commit(self, tau_sent: np.ndarray) -> None:
         """Anti-windup: the safety chain tells what it actually sent this cycle."""

@@ -33,7 +33,7 @@ def M_of(model, q):  # independent of NominalModel.mass_matrix
 # ------------------------------------------------------------------ L2 gain (25), passivity (39) of the controller's own code
 
 def _closed_loop(scenario: str = "planar-friction", T: float = 3.0, seed: int = 0, overrides=(), gains=None,
-                 mutant=None):
+                 mutant=None, compiled: bool = True):
     """The shipped controller (ImpedanceController as the daemon builds it, the scenario's
     own nominal model: armature 0) closing the loop at its rate around a different "real"
     arm: links 10% heavier, the drives' rotor inertia (0.03 kg m^2 at the joint), Coulomb
@@ -42,13 +42,14 @@ def _closed_loop(scenario: str = "planar-friction", T: float = 3.0, seed: int = 
     substeps per period. ``overrides``: ``--set`` strings on the scenario; ``gains``: a
     function of the controller's ImpedanceGains to the ones it runs with (a mutant);
     ``mutant``: a function that changes the built controller in place (another of the
-    mutants below). Returns (the Trajectory: the real state = the sim's truth, the nominal state and the
+    mutants below); ``compiled``: the nominal model's path (False: Pinocchio's passes and
+    the controller's Python reference, for a mutant of a Python function). Returns (the Trajectory: the real state = the sim's truth, the nominal state and the
     torques as the controller computed them, the force it was given; the controller; the
     real arm's model)."""
     s = load_scenario(scenario, overrides)
     k = 2 if s.robot.model == "planar3" else 3
     nom = NominalModel(s.robot.urdf_path, k, gravity=s.robot.gravity, mass_scale=s.controller.nominal.mass_scale,
-                       armature=s.controller.nominal.armature)
+                       armature=s.controller.nominal.armature, compiled=compiled)
     real = NominalModel(s.robot.urdf_path, k, gravity=s.robot.gravity, mass_scale=1.1, armature=[0.03] * nom.nq)
     ctl = ImpedanceController.from_config(s.controller, nom)
     if gains is not None:
@@ -271,7 +272,9 @@ def test_passivity_39_fails_for_a_wrong_controller(monkeypatch, mutant):
     wrong sign of K_P (s^T tau_a > 0 where K_P e dominates de), and the impedance law (10)
     with negative damping (the nominal loop is not passive) each break (39) before the
     nominal plant's first resync, by more than 100 times the tolerance (and by more than
-    the measured discretisation residuals, which grow as the loop runs away)."""
+    the measured discretisation residuals, which grow as the loop runs away). The aux
+    input's mutants replace the Python ``_aux_input`` and so run on the controller's
+    reference path (test_chain_dynamics ties the compiled one to it)."""
     import dataclasses
 
     import controller.nric as nric_mod
@@ -281,7 +284,7 @@ def test_passivity_39_fails_for_a_wrong_controller(monkeypatch, mutant):
     else:
         wrap = _flip_tau_a if mutant == "tau_a wrong sign" else _minus_kp
         monkeypatch.setattr(nric_mod, "_aux_input", wrap(nric_mod._aux_input))
-    tr, ctl, real = _closed_loop(T=1.0, overrides=PASSIVE, gains=gains)
+    tr, ctl, real = _closed_loop(T=1.0, overrides=PASSIVE, gains=gains, compiled=gains is not None)
     assert tr.x0() == 0
     b = _passivity_terms(tr.until_first_resync(), ctl, real)
     assert b["gap"] > 100 * b["tol"], (mutant, b)
