@@ -449,6 +449,14 @@ class FrameLoss:
                          for k, p in self.rates.items() if p > 0) or "none lossy"
 
 
+def sole_master(bus: can.BusABC) -> bool:
+    """Whether ``bus`` can carry no other master: its only other station is a simulated
+    arm that answers every frame within ``send`` (``answers_in_send``, the in-process
+    lock-step bus ``sim_target.inline``'s). The master's listen for another one before
+    bring-up (0.3 s of every start) is then skipped; on any other bus it listens."""
+    return bool(getattr(bus, "answers_in_send", False))
+
+
 def drops_frames_in_lockstep(bus: can.BusABC) -> bool:
     """Whether ``bus`` is a lock-step bus that loses cyclic frames by design (a
     :class:`FrameLoss` as its ``frame_loss``): its far end answers every frame within

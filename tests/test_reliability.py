@@ -269,6 +269,30 @@ def test_a_second_master_on_the_bus_is_refused_before_it_sends_anything():
         mine.shutdown()
 
 
+def test_the_in_process_lockstep_bus_is_not_listened_on_for_another_master():
+    """Its far end is the simulated arm alone (it answers within send): no other master can
+    be on it, so bring-up does not spend the 0.3 s listen; any other bus is listened on."""
+    from drivers.bus import sole_master
+    from scenario import load_scenario
+    from sim_target.arm import SimArm
+    from sim_target.inline import InlineSimBus
+    inline = InlineSimBus(SimArm(load_scenario("planar-ideal")))
+    virtual = open_bus(f"virtual:rel-{next(_ids)}")
+    try:
+        assert sole_master(inline) and not sole_master(virtual)
+
+        def no_recv(*_a, **_k):
+            raise AssertionError("listened on a bus that cannot carry another master")
+        for bus in (inline, virtual):  # the master reads through whichever of the two it binds
+            bus.recv = bus.recv_unchecked = no_recv
+        ArmDriver(inline, [1, 2, 3], ft_id=None).check_no_other_master()
+        with pytest.raises(AssertionError, match="listened"):
+            ArmDriver(virtual, [1, 2, 3], ft_id=None).check_no_other_master()
+    finally:
+        inline.shutdown()
+        virtual.shutdown()
+
+
 @needs_netns
 def test_a_second_daemon_on_the_same_channel_refuses_to_start(tmp_path):
     res = orchestrate("planar-ideal", tmp_path / "a.mcap", 600.0, "lockstep", "second-daemon", "--no-nric")

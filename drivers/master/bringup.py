@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Callable, Iterable, Sequence
 
-from drivers.bus import profile_mismatch
+from drivers.bus import profile_mismatch, sole_master
 from drivers.errors import BusBusyError, BusError, DriverError, NodeFault, NodeTimeout, ProtocolError
 from drivers.master.cyclic import CyclicExchange
 from drivers.master.link import Link
@@ -79,8 +79,12 @@ class BringUp:
     def check_no_other_master(self, listen_s: float = 0.3) -> None:
         """One controller per bus: listen before sending anything; a SYNC, an NMT command or
         a master heartbeat (0x77F) heard now comes from another master (our own frames
-        cannot echo yet: nothing has been sent). Raises :class:`BusBusyError`."""
+        cannot echo yet: nothing has been sent). Raises :class:`BusBusyError`. Not on a bus
+        that cannot carry another master (:func:`drivers.bus.sole_master`: the in-process
+        lock-step bus, whose far end is the simulated arm alone)."""
         link = self._link
+        if sole_master(link.bus):
+            return
         master_hb = heartbeat_cob(MASTER_NODE_ID)
         deadline = link.clock() + int(listen_s * 1e9)
         while (left := deadline - link.clock()) > 0:
