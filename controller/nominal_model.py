@@ -8,7 +8,7 @@ The controller's own parameters (mass scale, armature) come from the scenario's
 ``controller.nominal`` section; the true plant parameters are never seen here.
 
 Two paths give the same terms (to rounding, tests/test_chain_dynamics.py): compiled
-(the default), one numba call of :mod:`controller.chain` per state and one per period of
+(the default), one numba call of :mod:`scenario.chain` per state and one per period of
 the nominal plant's substeps; and Pinocchio's passes called from Python (``compiled=False``,
 and any model that is not a serial chain of revolute joints), the reference.
 """
@@ -21,7 +21,7 @@ import numpy as np
 import pinocchio as pin
 from numba import njit
 
-from controller.chain import Chain, ChainError, chain_aba, chain_kinematics, chain_terms
+from scenario.chain import Chain, ChainError, chain_aba, chain_kinematics, chain_terms
 from controller.smallmat import inv, mm, mm_t, mv, symmetric_from_upper
 from scenario.robot_model import build_model
 
@@ -72,7 +72,7 @@ def _terms(M_upper, M_inv_upper, C, dq, J6, Jdot6, k):
 
 @njit(cache=True)
 def chain_dynamics(R0, p0, axis, mass, lever, inertia, armature, a0, ee_joint, ee_R, ee_p, q, dq, k):
-    """Every term of :class:`Dynamics` but q, dq from :func:`controller.chain.chain_terms`."""
+    """Every term of :class:`Dynamics` but q, dq from :func:`scenario.chain.chain_terms`."""
     M, C, Cdq, g, J6, Jdot6, R_ee, p = chain_terms(R0, p0, axis, mass, lever, inertia, armature, a0,
                                                    ee_joint, ee_R, ee_p, q, dq, True)
     M_inv = inv(M)

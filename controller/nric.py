@@ -46,7 +46,7 @@ import numpy as np
 from numba import njit
 
 from controller.api import Command, Controller, EePose, Internals, JointState, Measured
-from controller.chain import chain_kinematics
+from scenario.chain import chain_kinematics
 from controller.impedance import (
     ImpedanceGains, NullspaceBasis, law5_kernel, law7_kernel, law10_kernel, law_nonredundant, law_parameterization, law_projection,
 )

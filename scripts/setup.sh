@@ -25,14 +25,14 @@ fi
 # run (~20 s): a 10 ms lock-step run of each robot and compensation compiles them all;
 # again only when a source file of the packages that hold kernels changed
 warm=.venv/.lwa3-hil-kernels
-if [ ! -f "$warm" ] || [ -n "$(find controller sim_target drivers -name '*.py' -newer "$warm" | head -1)" ]; then
+if [ ! -f "$warm" ] || [ -n "$(find controller sim_target drivers scenario -name '*.py' -newer "$warm" | head -1)" ]; then
     echo "setup.sh: compiling the numba kernels into __pycache__ (after an install or a change of their" \
          "sources; 10-40 s, once) ..." >&2
     t0=$SECONDS
     # numba checks a cached kernel against its own file only: one that calls a kernel of
-    # another file (the NRIC step calls controller/chain.py's) would load stale after that
+    # another file (the NRIC step calls scenario/chain.py's) would load stale after that
     # file changed; so every cached kernel goes and all compile afresh
-    find controller sim_target drivers -name '*.nbi' -delete -o -name '*.nbc' -delete
+    find controller sim_target drivers scenario -name '*.nbi' -delete -o -name '*.nbc' -delete
     if .venv/bin/python - <<'PY' >.venv/warm.log 2>&1
 import tempfile
 from pathlib import Path

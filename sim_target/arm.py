@@ -89,7 +89,7 @@ class SimArm:
                                                        scenario.plant.friction_scale))
         self.plant = ArmPlant(r.urdf_path, r.home, gravity=scenario.robot.gravity,
                                     mass_scale=scenario.plant.mass_scale,
-                                    substep_s=scenario.plant.substep_s, drive=drive)
+                                    substep_s=scenario.plant.substep_s, drive=drive, compiled=self.compiled)
         nq = self.plant.nq
         self._io = np.zeros((nq + 1, nk.IO_WIDTH)) if self.compiled else None
         """compiled: the plant IO array, a row per joint then the F/T sensor's (``nk.IO_*``)"""

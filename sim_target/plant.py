@@ -16,6 +16,7 @@ import numpy as np
 import pinocchio as pin
 from numba import njit
 
+from scenario.chain import Chain, ChainError, chain_aba, chain_kinematics
 from scenario.robot_model import build_model
 from sim_target.drivetrain import drive_substep
 
@@ -47,6 +48,29 @@ def _add_jt_f(out, tau, J, f) -> None:
         out[j] = tau[j] + (J[0, j] * f[0] + J[1, j] * f[1] + J[2, j] * f[2])
 
 
+@njit(cache=True)
+def _substeps(R0, p0, axis, mass, lever, inertia, armature, a0, ee_joint, ee_R, ee_p, q, dq, tau, n, h, locked,
+              lower, upper, drive, P, cur, z, friction, tau_total, meas, with_f, f, applied) -> None:
+    """:meth:`ArmPlant.step`'s n substeps in one call (q, dq, the drive's current and
+    friction state in place): the drive train's substep, J(q)^T f of the force held, the
+    rigid body's ddq (:func:`scenario.chain.chain_aba`, the stepping model's armature),
+    semi-implicit Euler with brakes and hard stops. The same sequence as the reference loop
+    in ``step``, with Pinocchio's aba and frame Jacobian there."""
+    for _ in range(n):
+        if drive:
+            drive_substep(P, cur, z, tau, dq, h, friction, tau_total, meas)
+            joint_tau = tau_total
+        else:
+            joint_tau = tau
+        if with_f:
+            _, _, J6 = chain_kinematics(R0, p0, axis, ee_joint, ee_R, ee_p, q)
+            _add_jt_f(applied, joint_tau, J6, f)
+            ddq = chain_aba(R0, p0, axis, mass, lever, inertia, armature, a0, q, dq, applied)
+        else:
+            ddq = chain_aba(R0, p0, axis, mass, lever, inertia, armature, a0, q, dq, joint_tau)
+        _integrate(q, dq, ddq, h, locked, lower, upper)
+
+
 class ArmPlant:
     """q, dq integrated with semi-implicit Euler at a fixed substep.
 
@@ -56,7 +80,7 @@ class ArmPlant:
     """
 
     def __init__(self, urdf: str | Path, q0, *, gravity: bool = True, mass_scale: float = 1.0,
-                 substep_s: float = 1e-4, ee_frame: str = "ee", drive=None):
+                 substep_s: float = 1e-4, ee_frame: str = "ee", drive=None, compiled: bool = True):
         self.drive = drive
         self.model = build_model(urdf, gravity=gravity, mass_scale=mass_scale,
                                  armature=drive.p.armature if drive is not None else None)
@@ -81,6 +105,20 @@ class ArmPlant:
         """current-derived joint torque k_t N i (the commanded torque without a drive) [N m]"""
         self.torque_limited = np.zeros(self.nq, dtype=bool)
         self._lower_tri = np.tril_indices(self.nq, -1)
+        self.chain: Chain | None = None
+        """compiled substeps (``step`` without a ``contact``: one call for a period's
+        substeps, scenario.chain's dynamics); None: Pinocchio's aba per substep from Python
+        (``compiled=False``, the reference, or a model that is not a serial chain of
+        revolute joints: ``chain_refused`` says why)"""
+        self.chain_refused = "" if compiled else "compiled=False"
+        if compiled:
+            try:
+                self.chain = Chain.from_model(self.model, self.ee_frame)
+            except ChainError as exc:
+                self.chain_refused = str(exc)
+        self._chain_args: tuple = ()
+        """the kernel's chain arguments for the stepping model (its armature), per substep length"""
+        self._no_drive = (np.zeros((1, self.nq)), np.zeros(self.nq), np.zeros(self.nq))
         self._warm_kernels()
 
     def _warm_kernels(self) -> None:
@@ -91,6 +129,14 @@ class ArmPlant:
         _add_jt_f(np.zeros(n), np.zeros(n), np.zeros((6, n)), np.zeros(3))
         if self.drive is not None:
             self.drive.warm(n)
+        if self.chain is not None:  # the compiled substeps, with and without a drive and a force
+            zero, off = np.zeros(n), np.zeros(n, dtype=bool)
+            P, cur, z = self._no_drive if self.drive is None else (self.drive.P, self.drive.i, self.drive.z)
+            for drive in {False, self.drive is not None}:
+                for with_f in (False, True):
+                    _substeps(*self.chain.args, zero.copy(), zero.copy(), zero, 1, 0.0, off, self.lower, self.upper,
+                              drive, P, cur.copy(), z.copy(), False, np.zeros(n), np.zeros(n), with_f, np.zeros(3),
+                              np.zeros(n))
 
     def step(self, tau: np.ndarray, brake_closed: np.ndarray, duration_s: float,
              f_ext_world: np.ndarray | None = None, contact=None) -> np.ndarray | None:
@@ -122,6 +168,14 @@ class ArmPlant:
         q, dq = self.q.copy(), self.dq.copy()  # integrated in place (float64 arrays, never shared)
         tau_total, meas = np.empty(self.nq), np.empty(self.nq)
         lower, upper = self.lower, self.upper
+        if self.chain is not None and contact is None:
+            self._step_compiled(q, dq, tau, n, h, locked, tau_total, meas, f_ext_world)
+            self.q, self.dq = q, dq
+            self.tau_measured = meas.copy() if drive is not None else np.array(tau)
+            self.time_s += duration_s
+            if drive is not None:
+                self.torque_limited = drive.limited(tau, self.dq)
+            return None
         # the loop calls Pinocchio and the compiled kernels directly: at 5-15 substeps per
         # cycle, Python's attribute look-ups and numpy's temporaries were half its cost
         aba, jacobian, LWA, ee = pin.aba, pin.computeFrameJacobian, pin.LOCAL_WORLD_ALIGNED, self.ee_frame
@@ -164,6 +218,27 @@ class ArmPlant:
             p, _, J = self.ee_kinematics()
             return np.asarray(contact(p, J @ self.dq), dtype=float)
         return contact_sum / n
+
+    def _step_compiled(self, q, dq, tau, n, h, locked, tau_total, meas, f_ext_world) -> None:
+        """``step``'s substeps by :func:`_substeps`, with the stepping model's armature (the
+        implicit friction damping folded in, as the reference's ``_step_model``)."""
+        drive = self.drive
+        if not self._chain_args or self._chain_args[0] != h:
+            arm = self.chain.armature
+            if drive is not None and drive.implicit_damping:
+                arm = np.ascontiguousarray(drive.p.armature + h * drive.c, dtype=float)
+            a = self.chain.args
+            self._chain_args = (h, (*a[:6], arm, *a[7:]))
+        if drive is not None:
+            if h != drive._h:
+                drive._prepare(h)
+            P, cur, z, fr = drive.P, drive.i, drive.z, drive.has_friction
+        else:
+            (P, cur, z), fr = self._no_drive, False
+        with_f = f_ext_world is not None
+        f = np.asarray(f_ext_world, dtype=float) if with_f else np.zeros(3)
+        _substeps(*self._chain_args[1], q, dq, tau, n, h, locked, self.lower, self.upper, drive is not None,
+                  P, cur, z, fr, tau_total, meas, with_f, f, np.empty(self.nq))
 
     def ee_kinematics(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(position [3], orientation [3x3], world-aligned linear Jacobian [3 x n]) of the end

@@ -1,4 +1,4 @@
-"""The nominal model's compiled rigid-body terms (controller/chain.py) against Pinocchio's,
+"""The nominal model's compiled rigid-body terms (scenario/chain.py) against Pinocchio's,
 term by term, at random states of both arms, and the controller on either path."""
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from controller.chain import Chain, ChainError, cholesky_solve
+from scenario.chain import Chain, ChainError, cholesky_solve
 from controller.nominal_model import NominalModel
 from controller.nric import ImpedanceController, Measured
 from scenario import load_scenario

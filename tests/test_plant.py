@@ -241,3 +241,41 @@ def test_lockstep_sim_is_bit_identical_with_friction_noise_and_forces():
         return out
     a, b = run(), run()
     assert all(np.array_equal(x[0], y[0]) and x[1] == y[1] for x, y in zip(a, b))
+
+
+@pytest.mark.parametrize("scenario", ["planar-friction", "lwa3-sinusoid", "planar-ideal"])
+def test_the_compiled_substeps_are_the_reference_loops(scenario):
+    """ArmPlant.step's substeps in one compiled call (scenario.chain's dynamics) against the
+    reference loop (Pinocchio's aba and frame Jacobian per substep from Python): drive train
+    and LuGre friction (stick-slip included), a force at the end effector, a brake closed for
+    a while, joint 1 driven into its hard stop (reached on the planar arm); 2 s of cycles
+    agree to rounding all along."""
+    s = load_scenario(scenario)
+
+    def plant(compiled):
+        d = None if s.plant.ideal else DriveTrain(DriveParams.from_config(s.plant.drives, s.plant.friction))
+        return ArmPlant(s.robot.urdf_path, s.robot.home, gravity=s.robot.gravity, substep_s=s.plant.substep_s,
+                        drive=d, compiled=compiled)
+    fast, ref = plant(True), plant(False)
+    assert fast.chain is not None and ref.chain is None and ref.chain_refused == "compiled=False"
+    n, period = fast.nq, s.run.period_ns * 1e-9
+    lim = np.array([d.rated_torque for d in s.plant.drives]) if s.plant.drives else np.full(n, 2.0)
+    hit_stop = False
+    for k in range(int(2.0 / period)):
+        t = k * period
+        tau = 0.6 * lim * np.sin(2 * np.pi * 0.8 * t + np.arange(n))
+        tau[0] = lim[0] if t > 1.5 else tau[0]  # into joint 1's hard stop
+        brake = np.zeros(n, dtype=bool)
+        brake[-1] = 0.5 < t < 0.8
+        f = np.array([5.0 * np.sin(3 * t), -4.0, 2.0]) if k % 3 else None
+        for p in (fast, ref):
+            p.step(tau, brake, period, f)
+        scale = 1.0 + np.abs(ref.dq).max()
+        assert np.abs(fast.q - ref.q).max() <= 1e-9 * scale, (k, fast.q - ref.q)
+        assert np.abs(fast.dq - ref.dq).max() <= 1e-9 * scale, (k, fast.dq - ref.dq)
+        np.testing.assert_allclose(fast.tau_measured, ref.tau_measured, rtol=1e-9, atol=1e-9)
+        if ref.drive is not None:
+            np.testing.assert_allclose(fast.drive.z, ref.drive.z, rtol=1e-9, atol=1e-12)
+        hit_stop |= bool(ref.q[0] >= ref.upper[0] - 1e-12 or ref.q[0] <= ref.lower[0] + 1e-12)
+    assert np.abs(ref.q - np.asarray(s.robot.home)).max() > 0.05  # the arm moved
+    assert hit_stop or scenario != "planar-friction"  # the stop was reached there (the LWA3's is farther)
