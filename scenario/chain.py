@@ -1,11 +1,13 @@
-"""The nominal model's rigid-body terms in one compiled call: a serial chain of revolute joints.
+"""A robot model's rigid-body terms in one compiled call: a serial chain of revolute joints.
 
 Why (docs/BENCHMARKS.md, issue 30): per state the controller called eight Pinocchio passes
-from Python, and per substep of its nominal plant (18) one ABA; each call costs a few us of
-Python around a few us of arithmetic, and the Python around them was half the controller's
-cycle. Here the same terms of a serial chain (joint i's parent is joint i-1: both arms of
-the project) come from one numba call, computed in the world frame with 6x6 spatial
-matrices, linear rows first as in Pinocchio:
+from Python, per substep of its nominal plant (18) one ABA, and the sim's plant one ABA per
+substep too; each call costs a few us of Python around a few us of arithmetic, and the
+Python around them was half the controller's cycle. Here the same terms of a serial chain
+(joint i's parent is joint i-1: both arms of the project) come from one numba call, so that
+the controller's step (``controller.nric``, ``controller.nominal_model``) and the plant's
+substeps (``sim_target.plant``) each run as one kernel. Computed in the world frame with
+6x6 spatial matrices, linear rows first as in Pinocchio:
 
 - kinematics: oM_i = oM_(i-1) * jointPlacement_i * exp(axis_i q_i);
 - S_i = (p_i x a_i, a_i): joint i's motion axis a_i (world) through its origin p_i, as a
@@ -18,14 +20,14 @@ matrices, linear rows first as in Pinocchio:
 - the end effector's position Jacobian in LOCAL_WORLD_ALIGNED and its time variation along
   dq (``getFrameJacobianTimeVariation``'s formula).
 
-Forward dynamics (the nominal plant's substeps) solve (M + armature) ddq = tau - C dq - g by
-Cholesky, where Pinocchio runs ABA: the same ddq to rounding.
+Forward dynamics solve (M + armature) ddq = tau - C dq - g (RNEA with ddq = 0, CRBA,
+Cholesky), where Pinocchio runs ABA: the same ddq to rounding.
 
-Pinocchio stays the truth: the plant integrates with it, the model's parameters are read
-from its ``Model`` (built by ``scenario.robot_model.build_model``), and
-tests/test_chain_dynamics.py compares every term with Pinocchio's at random states of both
-arms. A model that is not such a chain is refused here (:class:`ChainError`), and
-:class:`controller.nominal_model.NominalModel` then keeps Pinocchio's passes.
+Pinocchio stays the truth: the models are built by it (``scenario.robot_model.build_model``)
+and their parameters read from its ``Model``; tests/test_chain_dynamics.py compares every
+term with Pinocchio's at random states of both arms, and the plant's and the controller's
+reference paths (``compiled=False``) are Pinocchio's calls. A model that is not such a chain
+is refused here (:class:`ChainError`), and its users keep Pinocchio's passes.
 """
 from __future__ import annotations
 
