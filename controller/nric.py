@@ -46,11 +46,12 @@ import numpy as np
 from numba import njit
 
 from controller.api import Command, Controller, EePose, Internals, JointState, Measured
-from scenario.chain import chain_kinematics
 from controller.impedance import (
-    ImpedanceGains, NullspaceBasis, law5_kernel, law7_kernel, law10_kernel, law_nonredundant, law_parameterization, law_projection,
+    ImpedanceGains, NullspaceBasis, law5_kernel, law7_kernel, law10_kernel, law_nonredundant,
+    law_parameterization, law_projection,
 )
 from controller.nominal_model import NominalModel, chain_dynamics
+from scenario.chain import chain_kinematics
 
 
 @dataclass(frozen=True)
@@ -106,11 +107,11 @@ def _law_step(R0, p0, axis, mass, lever, inertia, armature, a0, ee_joint, ee_R, 
     if law == 0:
         tau_c = law5_kernel(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive)
     elif law == 1:
-        tau_c = law7_kernel(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive, q_n, dq_n, D_n, K_n,
-                      q_rest, posture)
+        tau_c = law7_kernel(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive, q_n, dq_n, D_n,
+                            K_n, q_rest, posture)
     else:
-        tau_c = law10_kernel(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive, M, C, Jdot, dq_n, D_n,
-                       a_idx, b_idx)
+        tau_c = law10_kernel(Lam, J, M_inv, g, Cdq, Jdot_dq, p, pdot, p_desired, K, D, passive, M, C, Jdot, dq_n,
+                             D_n, a_idx, b_idx)
     out = np.zeros(4 * n + 12)
     for j in range(n):
         e = q_r[j] - q_n[j]  # (19), (24)

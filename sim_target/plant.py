@@ -170,11 +170,7 @@ class ArmPlant:
         lower, upper = self.lower, self.upper
         if self.chain is not None and contact is None:
             self._step_compiled(q, dq, tau, n, h, locked, tau_total, meas, f_ext_world)
-            self.q, self.dq = q, dq
-            self.tau_measured = meas.copy() if drive is not None else np.array(tau)
-            self.time_s += duration_s
-            if drive is not None:
-                self.torque_limited = drive.limited(tau, self.dq)
+            self._stepped(q, dq, tau, meas, duration_s)
             return None
         # the loop calls Pinocchio and the compiled kernels directly: at 5-15 substeps per
         # cycle, Python's attribute look-ups and numpy's temporaries were half its cost
@@ -207,17 +203,21 @@ class ArmPlant:
             else:
                 ddq = aba(model, data, q, dq, joint_tau)
             _integrate(q, dq, ddq, h, locked, lower, upper)
-        self.q, self.dq = q, dq
-        self.tau_measured = meas.copy() if drive is not None else np.array(tau)
-        self.time_s += duration_s
-        if drive is not None:
-            self.torque_limited = drive.limited(tau, self.dq)
+        self._stepped(q, dq, tau, meas, duration_s)
         if contact is None:
             return None
         if n == 0:
             p, _, J = self.ee_kinematics()
             return np.asarray(contact(p, J @ self.dq), dtype=float)
         return contact_sum / n
+
+    def _stepped(self, q, dq, tau, meas, duration_s: float) -> None:
+        """After a step's substeps: the new state, the measured torque, the time, the drives' limits."""
+        self.q, self.dq = q, dq
+        self.tau_measured = meas.copy() if self.drive is not None else np.array(tau)
+        self.time_s += duration_s
+        if self.drive is not None:
+            self.torque_limited = self.drive.limited(tau, self.dq)
 
     def _step_compiled(self, q, dq, tau, n, h, locked, tau_total, meas, f_ext_world) -> None:
         """``step``'s substeps by :func:`_substeps`, with the stepping model's armature (the
