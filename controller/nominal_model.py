@@ -21,7 +21,7 @@ import numpy as np
 import pinocchio as pin
 from numba import njit
 
-from scenario.chain import Chain, ChainError, chain_aba, chain_kinematics, chain_terms
+from scenario.chain import Chain, chain_aba, chain_kinematics, chain_terms
 from controller.smallmat import inv, mm, mm_t, mv, symmetric_from_upper
 from scenario.robot_model import build_model
 
@@ -73,8 +73,9 @@ def _terms(M_upper, M_inv_upper, C, dq, J6, Jdot6, k):
 @njit(cache=True)
 def chain_dynamics(R0, p0, axis, mass, lever, inertia, armature, a0, ee_joint, ee_R, ee_p, q, dq, k):
     """Every term of :class:`Dynamics` but q, dq from :func:`scenario.chain.chain_terms`."""
-    M, C, Cdq, g, J6, Jdot6, R_ee, p = chain_terms(R0, p0, axis, mass, lever, inertia, armature, a0,
-                                                   ee_joint, ee_R, ee_p, q, dq, True)
+    M, C, g, J6, Jdot6, R_ee, p = chain_terms(R0, p0, axis, mass, lever, inertia, armature, a0,
+                                              ee_joint, ee_R, ee_p, q, dq, True)
+    Cdq = mv(C, dq)
     M_inv = inv(M)
     for i in range(M_inv.shape[0]):  # exactly symmetric, as Pinocchio's computeMinverse
         for j in range(i):
@@ -105,15 +106,10 @@ class NominalModel:
         self.ee = self.model.getFrameId(ee_frame)
         self.lower = self.model.lowerPositionLimit.copy()
         self.upper = self.model.upperPositionLimit.copy()
-        self.chain: Chain | None = None
+        self.chain: Chain | None
         """the compiled path's parameters; None: Pinocchio's passes (``compiled=False``, or a
         model that is not a serial chain of revolute joints: ``chain_refused`` says why)"""
-        self.chain_refused = "" if compiled else "compiled=False"
-        if compiled:
-            try:
-                self.chain = Chain.from_model(self.model, self.ee)
-            except ChainError as exc:
-                self.chain_refused = str(exc)
+        self.chain, self.chain_refused = Chain.if_possible(self.model, self.ee, compiled)
         self.kernel_args: tuple = self.chain.args if self.chain is not None else ()
         """the compiled kernels' leading arguments (:attr:`Chain.args`; empty on the reference path)"""
         self._fd_args = self.kernel_args[:8]

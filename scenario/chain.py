@@ -102,9 +102,20 @@ class Chain:
                    armature=arr(model.armature), a0=a0, ee_joint=int(frame.parentJoint) - 1,
                    ee_R=arr(frame.placement.rotation), ee_p=arr(frame.placement.translation))
 
+    @classmethod
+    def if_possible(cls, model: "pin.Model", ee_frame: int, compiled: bool) -> tuple["Chain | None", str]:
+        """(the model's chain, "") with ``compiled`` when it is one; else (None, why not:
+        "compiled=False" or the :class:`ChainError`'s words), and its user keeps Pinocchio."""
+        if not compiled:
+            return None, "compiled=False"
+        try:
+            return cls.from_model(model, ee_frame), ""
+        except ChainError as exc:
+            return None, str(exc)
+
     def terms(self, q: np.ndarray, dq: np.ndarray, coriolis: bool = True):
-        """(M with the armature, C (zeros without ``coriolis``), C dq, g, J6, Jdot6, ee
-        rotation, ee position): J6 and Jdot6 are the end effector's 6 x n Jacobian and its
+        """(M with the armature, C (zeros without ``coriolis``), g, J6, Jdot6, ee rotation,
+        ee position): J6 and Jdot6 are the end effector's 6 x n Jacobian and its
         time variation along dq, LOCAL_WORLD_ALIGNED, linear rows first."""
         return chain_terms(self.R0, self.p0, self.axis, self.mass, self.lever, self.inertia, self.armature,
                            self.a0, self.ee_joint, self.ee_R, self.ee_p, q, dq, coriolis)
@@ -247,32 +258,27 @@ def _coriolis_B(Y, V, B):
             for c in range(6):
                 acc += Yi[r, c] * V[i, c]
             f[r] = 0.5 * acc
-        fl0, fl1, fl2, fa0, fa1, fa2 = f[0], f[1], f[2], f[3], f[4], f[5]
-        # += [[0, -[fl]x], [-[fl]x, -[fa]x]]; -[v]x = [[0, v2, -v1], [-v2, 0, v0], [v1, -v0, 0]]
-        Bi[0, 4] += fl2
-        Bi[0, 5] -= fl1
-        Bi[1, 3] -= fl2
-        Bi[1, 5] += fl0
-        Bi[2, 3] += fl1
-        Bi[2, 4] -= fl0
-        Bi[3, 1] += fl2
-        Bi[3, 2] -= fl1
-        Bi[4, 0] -= fl2
-        Bi[4, 2] += fl0
-        Bi[5, 0] += fl1
-        Bi[5, 1] -= fl0
-        Bi[3, 4] += fa2
-        Bi[3, 5] -= fa1
-        Bi[4, 3] -= fa2
-        Bi[4, 5] += fa0
-        Bi[5, 3] += fa1
-        Bi[5, 4] -= fa0
+        # += [[0, -[fl]x], [-[fl]x, -[fa]x]]
+        _sub_skew(Bi, 0, 3, f[0], f[1], f[2])
+        _sub_skew(Bi, 3, 0, f[0], f[1], f[2])
+        _sub_skew(Bi, 3, 3, f[3], f[4], f[5])
+
+
+@njit(cache=True)
+def _sub_skew(X, r0, c0, v0, v1, v2):
+    """X[r0:r0+3, c0:c0+3] -= [v]x, where -[v]x = [[0, v2, -v1], [-v2, 0, v0], [v1, -v0, 0]]."""
+    X[r0, c0 + 1] += v2
+    X[r0, c0 + 2] -= v1
+    X[r0 + 1, c0] -= v2
+    X[r0 + 1, c0 + 2] += v0
+    X[r0 + 2, c0] += v1
+    X[r0 + 2, c0 + 1] -= v0
 
 
 @njit(cache=True)
 def chain_terms(R0, p0, axis, mass, lever, inertia, armature, a0, ee_joint, ee_R, ee_p, q, dq, coriolis):
-    """M (armature included), C, C dq, g, J6, Jdot6, the end effector's rotation and
-    position (see :meth:`Chain.terms`)."""
+    """M (armature included), C, g, J6, Jdot6, the end effector's rotation and position
+    (see :meth:`Chain.terms`)."""
     n = q.shape[0]
     Rw, pw = np.empty((n, 3, 3)), np.empty((n, 3))
     S, V, dS = np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6))
@@ -309,16 +315,10 @@ def chain_terms(R0, p0, axis, mass, lever, inertia, armature, a0, ee_joint, ee_R
                     Y[i - 1, r, c] += Y[i, r, c]
                     B[i - 1, r, c] += B[i, r, c]
         M[i, i] += armature[i]
-    Cdq = np.zeros(n)
-    for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc += C[i, j] * dq[j]
-        Cdq[i] = acc
     R_ee, p_ee = np.empty((3, 3)), np.empty(3)
     J6, Jdot6 = np.zeros((6, n)), np.zeros((6, n))
     _end_effector(Rw, pw, S, V, dS, ee_joint, ee_R, ee_p, R_ee, p_ee, J6, Jdot6, True)
-    return M, C, Cdq, g, J6, Jdot6, R_ee, p_ee
+    return M, C, g, J6, Jdot6, R_ee, p_ee
 
 
 @njit(cache=True)

@@ -16,7 +16,7 @@ import numpy as np
 import pinocchio as pin
 from numba import njit
 
-from scenario.chain import Chain, ChainError, chain_aba, chain_kinematics
+from scenario.chain import Chain, chain_aba, chain_kinematics
 from scenario.robot_model import build_model
 from sim_target.drivetrain import drive_substep
 
@@ -105,17 +105,12 @@ class ArmPlant:
         """current-derived joint torque k_t N i (the commanded torque without a drive) [N m]"""
         self.torque_limited = np.zeros(self.nq, dtype=bool)
         self._lower_tri = np.tril_indices(self.nq, -1)
-        self.chain: Chain | None = None
+        self.chain: Chain | None
         """compiled substeps (``step`` without a ``contact``: one call for a period's
         substeps, scenario.chain's dynamics); None: Pinocchio's aba per substep from Python
         (``compiled=False``, the reference, or a model that is not a serial chain of
         revolute joints: ``chain_refused`` says why)"""
-        self.chain_refused = "" if compiled else "compiled=False"
-        if compiled:
-            try:
-                self.chain = Chain.from_model(self.model, self.ee_frame)
-            except ChainError as exc:
-                self.chain_refused = str(exc)
+        self.chain, self.chain_refused = Chain.if_possible(self.model, self.ee_frame, compiled)
         self._chain_args: tuple = ()
         """the kernel's chain arguments for the stepping model (its armature), per substep length"""
         self._no_drive = (np.zeros((1, self.nq)), np.zeros(self.nq), np.zeros(self.nq))

@@ -40,7 +40,8 @@ def test_every_term_is_pinocchios(robot, kw):
     assert nm.compiled, nm.chain_refused
     m, d, ch = nm.model, nm.data, nm.chain
     for q, dq, tau in _states(nm.nq, 100, seed=len(robot)):
-        M, C, Cdq, g, J6, Jdot6, R, p = ch.terms(q, dq)
+        M, C, g, J6, Jdot6, R, p = ch.terms(q, dq)
+        Cdq = C @ dq
         Mp = pin.crba(m, d, q)
         _close(M, np.triu(Mp) + np.triu(Mp, 1).T, "M (armature included)")
         _close(C, pin.computeCoriolisMatrix(m, d, q, dq), "C")
