@@ -141,7 +141,7 @@ def law_nonredundant(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains
     if dyn.J.shape[0] != dyn.J.shape[1]:
         raise ValueError(f"law (5) needs a square Jacobian, got {dyn.J.shape}: use (7) or (10)")
     return law5_kernel(dyn.Lambda, dyn.J, dyn.M_inv, dyn.g, dyn.Cdq, dyn.Jdot_dq, dyn.p, dyn.pdot,
-                 np.asarray(p_desired, float), gains.K, gains.D, gains.passive)
+                       np.asarray(p_desired, float), gains.K, gains.D, gains.passive)
 
 
 def law_projection(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains,
@@ -149,8 +149,8 @@ def law_projection(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceGains,
     """Eq. (7): tau_c = J^T f_c + (I - J^T Jbar^T) xi_c, xi_c = -D_n dq [- K_n (q - q_rest)] + g [+ C dq]."""
     posture = bool(gains.K_n) and q_rest is not None
     return law7_kernel(dyn.Lambda, dyn.J, dyn.M_inv, dyn.g, dyn.Cdq, dyn.Jdot_dq, dyn.p, dyn.pdot,
-                 np.asarray(p_desired, float), gains.K, gains.D, gains.passive, dyn.q, dyn.dq, float(gains.D_n),
-                 float(gains.K_n), q_rest if posture else dyn.q, posture)
+                       np.asarray(p_desired, float), gains.K, gains.D, gains.passive, dyn.q, dyn.dq,
+                       float(gains.D_n), float(gains.K_n), q_rest if posture else dyn.q, posture)
 
 
 class NullspaceBasis:
@@ -211,5 +211,5 @@ def law_parameterization(dyn: Dynamics, p_desired: np.ndarray, gains: ImpedanceG
     Mdot - 2C skew), so Z C dq - Z Mdot dq = -Z C^T dq. dZ/dt is analytic, from Jdot
     (in the kernel, law10_kernel); the tests check the closed loop against a finite difference."""
     return law10_kernel(dyn.Lambda, dyn.J, dyn.M_inv, dyn.g, dyn.Cdq, dyn.Jdot_dq, dyn.p, dyn.pdot,
-                  np.asarray(p_desired, float), gains.K, gains.D, gains.passive, dyn.M, dyn.C, dyn.Jdot, dyn.dq,
-                  float(gains.D_n), basis.a_idx, basis.b_idx)
+                        np.asarray(p_desired, float), gains.K, gains.D, gains.passive, dyn.M, dyn.C, dyn.Jdot,
+                        dyn.dq, float(gains.D_n), basis.a_idx, basis.b_idx)

@@ -74,7 +74,7 @@ def _terms(M_upper, M_inv_upper, C, dq, J6, Jdot6, k):
 def chain_dynamics(R0, p0, axis, mass, lever, inertia, armature, a0, ee_joint, ee_R, ee_p, q, dq, k):
     """Every term of :class:`Dynamics` but q, dq from :func:`scenario.chain.chain_terms`."""
     M, C, g, J6, Jdot6, R_ee, p = chain_terms(R0, p0, axis, mass, lever, inertia, armature, a0,
-                                              ee_joint, ee_R, ee_p, q, dq, True)
+                                              ee_joint, ee_R, ee_p, q, dq)
     Cdq = mv(C, dq)
     M_inv = inv(M)
     for i in range(M_inv.shape[0]):  # exactly symmetric, as Pinocchio's computeMinverse

@@ -113,12 +113,11 @@ class Chain:
         except ChainError as exc:
             return None, str(exc)
 
-    def terms(self, q: np.ndarray, dq: np.ndarray, coriolis: bool = True):
-        """(M with the armature, C (zeros without ``coriolis``), g, J6, Jdot6, ee rotation,
-        ee position): J6 and Jdot6 are the end effector's 6 x n Jacobian and its
+    def terms(self, q: np.ndarray, dq: np.ndarray):
+        """(M with the armature, C, g, J6, Jdot6, ee rotation, ee position): J6 and Jdot6 are the end effector's 6 x n Jacobian and its
         time variation along dq, LOCAL_WORLD_ALIGNED, linear rows first."""
         return chain_terms(self.R0, self.p0, self.axis, self.mass, self.lever, self.inertia, self.armature,
-                           self.a0, self.ee_joint, self.ee_R, self.ee_p, q, dq, coriolis)
+                           self.a0, self.ee_joint, self.ee_R, self.ee_p, q, dq)
 
     @property
     def args(self) -> tuple:
@@ -139,9 +138,10 @@ class Chain:
 # scalars into them.
 
 @njit(cache=True)
-def _forward(R0, p0, axis, mass, lever, inertia, q, dq, Rw, pw, S, V, dS, Y):
+def _forward(R0, p0, axis, mass, lever, inertia, q, dq, Rw, pw, S, V, dS, Y, inertias):
     """Per joint i, into the given arrays: its world rotation Rw[i] and origin pw[i], S_i,
-    the body velocity V[i] = sum_(j<=i) S_j dq_j, dS_i = V_i x S_i, and the body's spatial
+    the body velocity V[i] = sum_(j<=i) S_j dq_j, dS_i = V_i x S_i, and (with ``inertias``;
+    without, kinematics only: mass, lever, inertia and Y are not read) the body's spatial
     inertia at the world origin Y[i] = [[m E, -m [c]x], [m [c]x, Ic - m [c]x [c]x]] (c its
     centre of mass, Ic its inertia about c, world axes)."""
     n = q.shape[0]
@@ -186,6 +186,8 @@ def _forward(R0, p0, axis, mass, lever, inertia, q, dq, Rw, pw, S, V, dS, Y):
         dS[i, 3] = va1 * az - va2 * ay
         dS[i, 4] = va2 * ax - va0 * az
         dS[i, 5] = va0 * ay - va1 * ax
+        if not inertias:
+            continue
         # the body's inertia at the world origin
         m = mass[i]
         cx = px + R[0, 0] * lever[i, 0] + R[0, 1] * lever[i, 1] + R[0, 2] * lever[i, 2]
@@ -207,7 +209,7 @@ def _forward(R0, p0, axis, mass, lever, inertia, q, dq, Rw, pw, S, V, dS, Y):
                 Yi[r, c] = m if r == c else 0.0
                 Yi[3 + r, 3 + c] += m * ((cc if r == c else 0.0) - cv[r] * cv[c])
         # m [c]x in the lower left, -m [c]x in the upper right
-        Yi[3, 3 - 3], Yi[3, 1], Yi[3, 2] = 0.0, -m * cz, m * cy
+        Yi[3, 0], Yi[3, 1], Yi[3, 2] = 0.0, -m * cz, m * cy
         Yi[4, 0], Yi[4, 1], Yi[4, 2] = m * cz, 0.0, -m * cx
         Yi[5, 0], Yi[5, 1], Yi[5, 2] = -m * cy, m * cx, 0.0
         for r in range(3):
@@ -222,6 +224,17 @@ def _mv6_into(A, x, out):
         for c in range(6):
             acc += A[r, c] * x[c]
         out[r] = acc
+
+
+@njit(cache=True)
+def _mass_column(S, Yi, i, armature, M, Ag):
+    """CRBA's column i: Ag = Ic_i S_i (Yi: the composite inertia of i's subtree), M_ji =
+    M_ij = S_j^T Ag for j <= i, the armature on the diagonal."""
+    _mv6_into(Yi, S[i], Ag)
+    for j in range(i + 1):
+        M[j, i] = _dot6(S[j], Ag)
+        M[i, j] = M[j, i]
+    M[i, i] += armature[i]
 
 
 @njit(cache=True)
@@ -276,45 +289,39 @@ def _sub_skew(X, r0, c0, v0, v1, v2):
 
 
 @njit(cache=True)
-def chain_terms(R0, p0, axis, mass, lever, inertia, armature, a0, ee_joint, ee_R, ee_p, q, dq, coriolis):
+def chain_terms(R0, p0, axis, mass, lever, inertia, armature, a0, ee_joint, ee_R, ee_p, q, dq):
     """M (armature included), C, g, J6, Jdot6, the end effector's rotation and position
     (see :meth:`Chain.terms`)."""
     n = q.shape[0]
     Rw, pw = np.empty((n, 3, 3)), np.empty((n, 3))
     S, V, dS = np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6))
     Y, B = np.empty((n, 6, 6)), np.zeros((n, 6, 6))
-    _forward(R0, p0, axis, mass, lever, inertia, q, dq, Rw, pw, S, V, dS, Y)
+    _forward(R0, p0, axis, mass, lever, inertia, q, dq, Rw, pw, S, V, dS, Y, True)
     M, C, g = np.zeros((n, n)), np.zeros((n, n)), np.zeros(n)
-    if coriolis:
-        _coriolis_B(Y, V, B)
+    _coriolis_B(Y, V, B)
     dFdv = np.zeros((n, 6))
     Ag, SB, t6 = np.empty(6), np.empty(6), np.empty(6)
     for i in range(n - 1, -1, -1):  # backward: Y[i], B[i] are the composites of i's subtree
-        _mv6_into(Y[i], S[i], Ag)
-        for j in range(i + 1):
-            M[j, i] = _dot6(S[j], Ag)
-            M[i, j] = M[j, i]
+        _mass_column(S, Y[i], i, armature, M, Ag)
         g[i] = _dot6(Ag, a0)  # S_i^T Ic_i a_0 (Ic symmetric)
-        if coriolis:
-            _mv6_into(Y[i], dS[i], dFdv[i])
-            _mv6_into(B[i], S[i], t6)
+        _mv6_into(Y[i], dS[i], dFdv[i])
+        _mv6_into(B[i], S[i], t6)
+        for r in range(6):
+            dFdv[i, r] += t6[r]
+        for j in range(i, n):
+            C[i, j] = _dot6(S[i], dFdv[j])
+        for c in range(6):  # SB = B_i^T S_i
+            acc = 0.0
             for r in range(6):
-                dFdv[i, r] += t6[r]
-            for j in range(i, n):
-                C[i, j] = _dot6(S[i], dFdv[j])
-            for c in range(6):  # SB = B_i^T S_i
-                acc = 0.0
-                for r in range(6):
-                    acc += B[i, r, c] * S[i, r]
-                SB[c] = acc
-            for j in range(i):
-                C[i, j] = _dot6(Ag, dS[j]) + _dot6(SB, S[j])
+                acc += B[i, r, c] * S[i, r]
+            SB[c] = acc
+        for j in range(i):
+            C[i, j] = _dot6(Ag, dS[j]) + _dot6(SB, S[j])
         if i > 0:
             for r in range(6):
                 for c in range(6):
                     Y[i - 1, r, c] += Y[i, r, c]
                     B[i - 1, r, c] += B[i, r, c]
-        M[i, i] += armature[i]
     R_ee, p_ee = np.empty((3, 3)), np.empty(3)
     J6, Jdot6 = np.zeros((6, n)), np.zeros((6, n))
     _end_effector(Rw, pw, S, V, dS, ee_joint, ee_R, ee_p, R_ee, p_ee, J6, Jdot6, True)
@@ -375,11 +382,7 @@ def _bias_and_mass(S, V, dS, Y, dq, a0, armature, tau, M):
         F[i, 5] = t6[5] + vl0 * h[1] - vl1 * h[0] + va0 * h[4] - va1 * h[3]
     for i in range(n - 1, -1, -1):
         tau[i] = _dot6(S[i], F[i])
-        _mv6_into(Y[i], S[i], t6)
-        for j in range(i + 1):
-            M[j, i] = _dot6(S[j], t6)
-            M[i, j] = M[j, i]
-        M[i, i] += armature[i]
+        _mass_column(S, Y[i], i, armature, M, t6)
         if i > 0:
             for r in range(6):
                 F[i - 1, r] += F[i, r]
@@ -428,10 +431,35 @@ def chain_aba(R0, p0, axis, mass, lever, inertia, armature, a0, q, dq, tau):
     n = q.shape[0]
     Rw, pw = np.empty((n, 3, 3)), np.empty((n, 3))
     S, V, dS, Y = np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6, 6))
-    _forward(R0, p0, axis, mass, lever, inertia, q, dq, Rw, pw, S, V, dS, Y)
+    _forward(R0, p0, axis, mass, lever, inertia, q, dq, Rw, pw, S, V, dS, Y, True)
     bias, M = np.empty(n), np.zeros((n, n))
     _bias_and_mass(S, V, dS, Y, dq, a0, armature, bias, M)
     return cholesky_solve(M, tau - bias)
+
+
+@njit(cache=True)
+def add_jt_f(out, tau, J, f) -> None:
+    """out = tau + J[:3]^T f: the joint torques of a force f [N] at the end effector, J its
+    6 x n LOCAL_WORLD_ALIGNED Jacobian (the linear rows)."""
+    for j in range(out.size):
+        out[j] = tau[j] + (J[0, j] * f[0] + J[1, j] * f[1] + J[2, j] * f[2])
+
+
+@njit(cache=True)
+def chain_aba_force(R0, p0, axis, mass, lever, inertia, armature, a0, ee_joint, ee_R, ee_p, q, dq, tau, f):
+    """ddq of (M + armature) ddq + C dq + g = tau + J(q)^T f, f [N] a force at the end
+    effector (world axes): :func:`chain_aba` with J from the same forward pass."""
+    n = q.shape[0]
+    Rw, pw = np.empty((n, 3, 3)), np.empty((n, 3))
+    S, V, dS, Y = np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6, 6))
+    _forward(R0, p0, axis, mass, lever, inertia, q, dq, Rw, pw, S, V, dS, Y, True)
+    R_ee, p_ee, J6 = np.empty((3, 3)), np.empty(3), np.zeros((6, n))
+    _end_effector(Rw, pw, S, V, dS, ee_joint, ee_R, ee_p, R_ee, p_ee, J6, J6, False)
+    rhs = np.empty(n)
+    add_jt_f(rhs, tau, J6, f)
+    bias, M = np.empty(n), np.zeros((n, n))
+    _bias_and_mass(S, V, dS, Y, dq, a0, armature, bias, M)
+    return cholesky_solve(M, rhs - bias)
 
 
 @njit(cache=True)
@@ -439,9 +467,9 @@ def chain_kinematics(R0, p0, axis, ee_joint, ee_R, ee_p, q):
     """(the end effector's rotation, position, 6 x n LOCAL_WORLD_ALIGNED Jacobian) at q."""
     n = q.shape[0]
     Rw, pw = np.empty((n, 3, 3)), np.empty((n, 3))
-    S, V, dS, Y = np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6, 6))
+    S, V, dS, Y = np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6)), np.empty((1, 6, 6))
     z = np.zeros(n)
-    _forward(R0, p0, axis, z, p0, R0, q, z, Rw, pw, S, V, dS, Y)  # no masses: kinematics only
+    _forward(R0, p0, axis, z, p0, R0, q, z, Rw, pw, S, V, dS, Y, False)  # kinematics only: no inertia read
     R_ee, p_ee, J6 = np.empty((3, 3)), np.empty(3), np.zeros((6, n))
     _end_effector(Rw, pw, S, V, dS, ee_joint, ee_R, ee_p, R_ee, p_ee, J6, J6, False)
     return R_ee, p_ee, J6

@@ -16,7 +16,7 @@ import numpy as np
 import pinocchio as pin
 from numba import njit
 
-from scenario.chain import Chain, chain_aba, chain_kinematics
+from scenario.chain import Chain, add_jt_f, chain_aba, chain_aba_force
 from scenario.robot_model import build_model
 from sim_target.drivetrain import drive_substep
 
@@ -41,19 +41,12 @@ def _integrate(q, dq, ddq, h, locked, lower, upper) -> None:
 
 
 @njit(cache=True)
-def _add_jt_f(out, tau, J, f) -> None:
-    """out = tau + J[:3]^T f: the joint torques of a force f [N] at the end effector, J the
-    6 x n world-aligned frame Jacobian (its linear rows)."""
-    for j in range(out.size):
-        out[j] = tau[j] + (J[0, j] * f[0] + J[1, j] * f[1] + J[2, j] * f[2])
-
-
-@njit(cache=True)
 def _substeps(R0, p0, axis, mass, lever, inertia, armature, a0, ee_joint, ee_R, ee_p, q, dq, tau, n, h, locked,
-              lower, upper, drive, P, cur, z, friction, tau_total, meas, with_f, f, applied) -> None:
+              lower, upper, drive, P, cur, z, friction, tau_total, meas, with_f, f) -> None:
     """:meth:`ArmPlant.step`'s n substeps in one call (q, dq, the drive's current and
     friction state in place): the drive train's substep, J(q)^T f of the force held, the
-    rigid body's ddq (:func:`scenario.chain.chain_aba`, the stepping model's armature),
+    rigid body's ddq (:func:`scenario.chain.chain_aba`, with the force
+    :func:`~scenario.chain.chain_aba_force`: J from the same pass; the stepping model's armature),
     semi-implicit Euler with brakes and hard stops. The same sequence as the reference loop
     in ``step``, with Pinocchio's aba and frame Jacobian there."""
     for _ in range(n):
@@ -63,9 +56,8 @@ def _substeps(R0, p0, axis, mass, lever, inertia, armature, a0, ee_joint, ee_R, 
         else:
             joint_tau = tau
         if with_f:
-            _, _, J6 = chain_kinematics(R0, p0, axis, ee_joint, ee_R, ee_p, q)
-            _add_jt_f(applied, joint_tau, J6, f)
-            ddq = chain_aba(R0, p0, axis, mass, lever, inertia, armature, a0, q, dq, applied)
+            ddq = chain_aba_force(R0, p0, axis, mass, lever, inertia, armature, a0, ee_joint, ee_R, ee_p, q, dq,
+                                  joint_tau, f)
         else:
             ddq = chain_aba(R0, p0, axis, mass, lever, inertia, armature, a0, q, dq, joint_tau)
         _integrate(q, dq, ddq, h, locked, lower, upper)
@@ -121,7 +113,7 @@ class ArmPlant:
         the first call costs up to seconds, which in real time must not fall on a SYNC."""
         n = self.nq
         _integrate(np.zeros(n), np.zeros(n), np.zeros(n), 0.0, np.zeros(n, dtype=bool), self.lower, self.upper)
-        _add_jt_f(np.zeros(n), np.zeros(n), np.zeros((6, n)), np.zeros(3))
+        add_jt_f(np.zeros(n), np.zeros(n), np.zeros((6, n)), np.zeros(3))
         if self.drive is not None:
             self.drive.warm(n)
         if self.chain is not None:  # the compiled substeps, with and without a drive and a force
@@ -130,8 +122,7 @@ class ArmPlant:
             for drive in {False, self.drive is not None}:
                 for with_f in (False, True):
                     _substeps(*self.chain.args, zero.copy(), zero.copy(), zero, 1, 0.0, off, self.lower, self.upper,
-                              drive, P, cur.copy(), z.copy(), False, np.zeros(n), np.zeros(n), with_f, np.zeros(3),
-                              np.zeros(n))
+                              drive, P, cur.copy(), z.copy(), False, np.zeros(n), np.zeros(n), with_f, np.zeros(3))
 
     def step(self, tau: np.ndarray, brake_closed: np.ndarray, duration_s: float,
              f_ext_world: np.ndarray | None = None, contact=None) -> np.ndarray | None:
@@ -193,7 +184,7 @@ class ArmPlant:
                     fc = contact(kin_data.oMf[ee].translation, Jee[:3] @ dq)
                     contact_sum += fc
                     f = f_held + fc
-                _add_jt_f(applied, joint_tau, Jee, f)
+                add_jt_f(applied, joint_tau, Jee, f)
                 ddq = aba(model, data, q, dq, applied)
             else:
                 ddq = aba(model, data, q, dq, joint_tau)
@@ -233,7 +224,7 @@ class ArmPlant:
         with_f = f_ext_world is not None
         f = np.asarray(f_ext_world, dtype=float) if with_f else np.zeros(3)
         _substeps(*self._chain_args[1], q, dq, tau, n, h, locked, self.lower, self.upper, drive is not None,
-                  P, cur, z, fr, tau_total, meas, with_f, f, np.empty(self.nq))
+                  P, cur, z, fr, tau_total, meas, with_f, f)
 
     def ee_kinematics(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(position [3], orientation [3x3], world-aligned linear Jacobian [3 x n]) of the end
